@@ -1,0 +1,268 @@
+//! The op set the model is written over, and the contract every backend implements.
+//!
+//! The SAMatcher forward pass (`crate::model`) is written once, generically over [`Backend`].
+//! Two backends implement it:
+//! * [`crate::cpu::Cpu`]: the plain, obviously correct reference (f32 storage; reductions
+//!   accumulate in f64 where that is cheap; a GEMM crate under the matmuls),
+//! * [`crate::gpu::Gpu`]: the hand-written WGSL kernels (`shaders/*.wgsl`) on wgpu.
+//!
+//! All tensors are dense, contiguous, row-major `f32`. `reshape` is free (a view of the same
+//! storage); every other op returns a new tensor. Shapes are checked by every op and a mismatch
+//! is an [`Error::Shape`](crate::Error::Shape), never a panic.
+//!
+//! Layout words used below: "NCHW" = `(B, C, H, W)`; "channels-last" / "NHWC" = `(B, H, W, C)`;
+//! "tokens" = `(G, N, C)`; "rows" = all leading axes flattened, the last axis is the row.
+
+use crate::error::Result;
+
+/// Epilogue activation fused into [`Backend::linear`] / [`Backend::matmul`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Act {
+    None,
+    /// Exact erf GELU: `0.5·x·(1+erf(x/√2))`.
+    Gelu,
+    Relu,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Unary {
+    /// Exact erf GELU.
+    Gelu,
+    Relu,
+    Sigmoid,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum BinOp {
+    Add,
+    Sub,
+    Mul,
+}
+
+/// Interpolation modes with PyTorch `F.interpolate` semantics (no antialias).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Interp {
+    /// `mode="bilinear"`. `align_corners=false`: `src = (dst+0.5)·in/out − 0.5`, clamped below at 0,
+    /// taps `⌊src⌋` and `min(⌊src⌋+1, in−1)`. `align_corners=true`: `src = dst·(in−1)/(out−1)`.
+    Bilinear { align_corners: bool },
+    /// `mode="bicubic"`, A = −0.75, `align_corners=false`: `s = (o+0.5)·in/out − 0.5` (not clamped),
+    /// `i = ⌊s⌋`, `t = s − i`, taps `i−1..i+2` clamped into `[0, in−1]`, separable.
+    Bicubic,
+    /// `mode="nearest"`: `src = ⌊dst·in/out⌋` (PyTorch's legacy nearest, = `⌊dst/2⌋` for ×2).
+    Nearest,
+}
+
+/// What [`Backend::upsample_mask`] applies after resampling.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum MaskPost {
+    /// Logits.
+    None,
+    /// `sigmoid(logit)`.
+    Sigmoid,
+    /// `1.0` where `sigmoid(logit) > t`, else `0.0`.
+    Threshold(f32),
+}
+
+/// How attention logits are formed.
+#[derive(Clone, Copy, Debug)]
+pub enum AttnScale<'a, T> {
+    /// `a_ij = (q_i·k_j) · scale` (softmax attention; `scale = 1/√d_h` in the model).
+    Dot(f32),
+    /// Cosine attention: `a_ij = ⟨q̂_i, k̂_j⟩ · exp(min(ls_h, ln 100))` with `x̂ = x / max(‖x‖₂, 1e-12)`;
+    /// `logit_scale` holds one value per head (shape `(heads,)` or `(heads,1,1)`).
+    Cosine { logit_scale: &'a T },
+}
+
+/// 1-D rotate-half RoPE over the token index `p` inside each group (window), applied to q and k
+/// before the logits. Frequencies `f_i = base^(−2i/d_h)`, `i < d_h/2` (computed in f32 as
+/// `1 / base^(2i/d_h)`), angle `θ = (p + off)·f_i` in f32 where `off = offset_even` for even `p`
+/// and `offset_odd` for odd `p`; for `x = [x₁ | x₂]`: `x₁' = x₁cosθ − x₂sinθ`, `x₂' = x₁sinθ + x₂cosθ`.
+/// (The official model: base 10000, offsets 0. The paper's view-aware variant: offset 0.1 on the
+/// positions of view 1 — odd positions in interleaved windows, all positions for a view-1 window.)
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Rope {
+    pub base: f32,
+    pub offset_even: f32,
+    pub offset_odd: f32,
+}
+
+/// A column range `[start, start+len)` of a tensor's last axis (e.g. q, k or v inside a packed
+/// `qkv` tensor). The leading axes are read as `(G, N)`.
+#[derive(Clone, Copy, Debug)]
+pub struct Cols<'a, T> {
+    pub t: &'a T,
+    pub start: usize,
+    pub len: usize,
+}
+
+impl<'a, T> Cols<'a, T> {
+    pub fn new(t: &'a T, start: usize, len: usize) -> Self {
+        Cols { t, start, len }
+    }
+}
+
+/// Attention problem description for [`Backend::attention`].
+#[derive(Clone, Copy, Debug)]
+pub struct AttnSpec<'a, T> {
+    pub heads: usize,
+    pub head_dim: usize,
+    pub scale: AttnScale<'a, T>,
+    pub rope: Option<Rope>,
+    /// Additive mask `(nW, Nq, Nk)`: group `g` adds `mask[g mod nW]` to its logits (after scaling).
+    pub mask: Option<&'a T>,
+}
+
+/// Result of [`Backend::select_masks`].
+#[derive(Clone, Debug)]
+pub struct MaskSelection<T> {
+    /// `(N, HW)` the SAM mask chosen per sample.
+    pub selected: T,
+    /// `(N,)` stability score of token 0 (`#{m₀ > δ} / #{m₀ > −δ}`, 1 if the denominator is 0).
+    pub stability: T,
+    /// `(N,)` chosen SAM token index as f32 (0, or `1 + argmax(iou[1..4])`).
+    pub index: T,
+}
+
+/// How the single SAM mask is chosen (MODEL.md §8.5).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaskSelect {
+    /// Dynamic multimask via stability (the official eval behaviour): token 0 if its stability
+    /// ≥ 0.98, else token `1 + argmax(iou[1..4])` (first index on ties).
+    #[default]
+    Official,
+    /// Always token 0 (what training saw).
+    Token0,
+}
+
+/// A dense f32 tensor handle of a backend.
+pub trait TensorLike: Clone {
+    fn shape(&self) -> &[usize];
+    fn numel(&self) -> usize {
+        self.shape().iter().product()
+    }
+}
+
+/// The op set. Every op validates shapes and returns a new contiguous tensor.
+pub trait Backend {
+    type Tensor: TensorLike;
+
+    /// Human-readable backend/adapter name.
+    fn name(&self) -> String;
+
+    // ---- data movement --------------------------------------------------------------------
+    fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
+    /// Reads a tensor back (flushes pending work). The model calls this only at the end of a
+    /// forward, or for debugging intermediates.
+    fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;
+    /// Same storage, new shape (same element count).
+    fn reshape(&self, t: &Self::Tensor, shape: &[usize]) -> Result<Self::Tensor>;
+    /// General axis permutation (rank ≤ 6): `out.shape[i] = x.shape[perm[i]]`.
+    fn permute(&self, x: &Self::Tensor, perm: &[usize]) -> Result<Self::Tensor>;
+    /// `x[.., start..start+len, ..]` along `axis` (copy).
+    fn narrow(&self, x: &Self::Tensor, axis: usize, start: usize, len: usize) -> Result<Self::Tensor>;
+    /// Concatenation along `axis`; all other axes equal.
+    fn concat(&self, xs: &[&Self::Tensor], axis: usize) -> Result<Self::Tensor>;
+
+    // ---- dense algebra --------------------------------------------------------------------
+    /// `y = act(x·Wᵀ + b) + residual`: `x (.., K)`, `w (N, K)`, `b (N)`, `residual` shaped like `y`
+    /// `(.., N)`. f32 accumulation.
+    fn linear(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        act: Act,
+        residual: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor>;
+    /// Batched `C[i] = alpha · A[i]·B[i]` (or `A[i]·B[i]ᵀ` with `trans_b`): `a (batch, M, K)`,
+    /// `b (batch, K, N)` or `(batch, N, K)`; a `b` with batch 1 is shared by every batch.
+    fn matmul(&self, a: &Self::Tensor, b: &Self::Tensor, trans_b: bool, alpha: f32) -> Result<Self::Tensor>;
+
+    // ---- elementwise / normalisation -------------------------------------------------------
+    fn unary(&self, x: &Self::Tensor, op: Unary) -> Result<Self::Tensor>;
+    /// `out[i] = a[i] op b[i mod b.numel()]` (b.numel() must divide a.numel(): this covers
+    /// same-shape and trailing-suffix broadcasting such as `(B,C,H,W) + (1,C,H,W)`).
+    fn binary(&self, a: &Self::Tensor, b: &Self::Tensor, op: BinOp) -> Result<Self::Tensor>;
+    /// `x·scale + bias`.
+    fn affine(&self, x: &Self::Tensor, scale: f32, bias: f32) -> Result<Self::Tensor>;
+    /// Softmax over the last axis.
+    fn softmax(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
+    /// LayerNorm over the last axis, biased variance: `(x−μ)/√(σ²+eps)·γ+β`.
+    fn layer_norm(&self, x: &Self::Tensor, g: &Self::Tensor, b: &Self::Tensor, eps: f32) -> Result<Self::Tensor>;
+    /// LayerNorm over the channel axis of NCHW.
+    fn layer_norm2d(&self, x: &Self::Tensor, g: &Self::Tensor, b: &Self::Tensor, eps: f32) -> Result<Self::Tensor>;
+
+    // ---- convolution / resampling -----------------------------------------------------------
+    /// Conv2d NCHW, weight `(O, I, kh, kw)`, zero padding, any stride.
+    fn conv2d(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<Self::Tensor>;
+    /// ConvTranspose2d kernel 2, stride 2, NCHW, weight `(I, O, 2, 2)`:
+    /// `out[o, 2y+i, 2x+j] = b[o] + Σ_c in[c,y,x]·W[c,o,i,j]`.
+    fn conv_transpose2x2(&self, x: &Self::Tensor, w: &Self::Tensor, b: Option<&Self::Tensor>) -> Result<Self::Tensor>;
+    /// Resize NCHW (any leading axes: the last two are (H, W)) to `(oh, ow)`.
+    fn resize(&self, x: &Self::Tensor, oh: usize, ow: usize, mode: Interp) -> Result<Self::Tensor>;
+    /// Mask upsampling as the dloc wrapper + evaluation.py do it: logits `(N, h, w)` →
+    /// bilinear (align_corners=false) to `(s, s)` → crop `[0..ch, 0..cw]` → bilinear to `(oh, ow)`
+    /// → `post`. Output `(N, oh, ow)`.
+    #[allow(clippy::too_many_arguments)]
+    fn upsample_mask(
+        &self,
+        x: &Self::Tensor,
+        s: usize,
+        ch: usize,
+        cw: usize,
+        oh: usize,
+        ow: usize,
+        post: MaskPost,
+    ) -> Result<Self::Tensor>;
+    /// 2×2 max-pool, stride 2, floor, on channels-last `(B, H, W, C)` → `(B, H/2, W/2, C)`.
+    fn maxpool2x2(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
+
+    // ---- windows ----------------------------------------------------------------------------
+    /// Channels-last `(B, H, W, C)` → tokens `(B·nWh·nWw, ws·ws, C)`: first a cyclic roll by
+    /// `−shift` on both axes (`u'[y,x] = u[(y+shift) mod H, (x+shift) mod W]`), then zero padding at
+    /// the bottom/right to multiples of `ws`, windows row-major (batch-major), tokens row-major.
+    fn window_partition(&self, x: &Self::Tensor, ws: usize, shift: usize) -> Result<Self::Tensor>;
+    /// Inverse: tokens `(B·nWh·nWw, ws·ws, C)` with `nWh = ⌈h/ws⌉`, `nWw = ⌈w/ws⌉` → reassemble
+    /// the padded grid, crop to `(h, w)`, roll by `+shift`. Output `(B, h, w, C)`.
+    fn window_unpartition(&self, x: &Self::Tensor, b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Result<Self::Tensor>;
+
+    // ---- attention ----------------------------------------------------------------------------
+    /// Multi-head attention per group: `q (G, Nq, ·)`, `k`,`v` `(G, Nk, ·)` column ranges of width
+    /// `heads·head_dim` (head-major channels). Output `(G, Nq, heads·head_dim)`:
+    /// `o = softmax(logits)·v` with logits per [`AttnScale`], optional [`Rope`] and mask.
+    fn attention(
+        &self,
+        q: Cols<'_, Self::Tensor>,
+        k: Cols<'_, Self::Tensor>,
+        v: Cols<'_, Self::Tensor>,
+        spec: &AttnSpec<'_, Self::Tensor>,
+    ) -> Result<Self::Tensor>;
+
+    // ---- decoder helpers -------------------------------------------------------------------------
+    /// Dynamic-stability mask selection (MODEL.md §8.5): `masks (N, 4, HW)` SAM logits of tokens
+    /// 0..3, `iou (N, 4)`, threshold offset `delta` (0.05) and stability threshold (0.98).
+    fn select_masks(
+        &self,
+        masks: &Self::Tensor,
+        iou: &Self::Tensor,
+        delta: f32,
+        thresh: f32,
+        mode: MaskSelect,
+    ) -> Result<MaskSelection<Self::Tensor>>;
+
+    // ---- profiling -------------------------------------------------------------------------------
+    /// Marks the start of a named stage (trunk, neck, fuser, decoder …) for timing.
+    fn mark(&self, _label: &str) {}
+    /// Waits for all submitted work.
+    fn sync(&self) -> Result<()> {
+        Ok(())
+    }
+}
