@@ -3,6 +3,8 @@
 
 pub mod backend;
 pub mod error;
+pub mod gpu;
+pub mod kernels;
 
 pub use backend::{Backend, TensorLike};
 pub use error::{Error, Result};

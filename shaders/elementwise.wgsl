@@ -1,0 +1,94 @@
+// Elementwise kernels: unary activations, broadcasting binary ops, affine, row softmax.
+// Dispatch: 1-D over elements, folded into (x, y) workgroups; 256 threads per workgroup.
+
+struct Params {
+    n: u32,      // elements in this dispatch
+    bn: u32,     // elements of the cyclic second operand (binary)
+    op: u32,     // unary: 0 gelu, 1 relu, 2 sigmoid; binary: 0 add, 1 sub, 2 mul
+    b_off: u32,  // element offset of this chunk inside the cyclic operand (binary)
+    scale: f32,
+    bias: f32,
+    cols: u32,   // softmax row length
+    rows: u32,   // softmax rows
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read_write> y: array<f32>;
+
+// erfc with relative error < 1.2e-7 everywhere (Chebyshev fit, Numerical Recipes `erfcc`).
+fn erfc_approx(xv: f32) -> f32 {
+    let z = abs(xv);
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
+        t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
+        t * (-0.82215223 + t * 0.17087277)))))))));
+    return select(2.0 - r, r, xv >= 0.0);
+}
+
+// Exact-erf GELU: 0.5·x·(1+erf(x/√2)) = 0.5·x·erfc(−x/√2).
+fn gelu(v: f32) -> f32 {
+    return 0.5 * v * erfc_approx(-v * 0.70710678118654752);
+}
+
+fn sigmoid(v: f32) -> f32 {
+    return 1.0 / (1.0 + exp(-v));
+}
+
+fn flat_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.y * nwg.x + wid.x) * 256u + lid;
+}
+
+@compute @workgroup_size(256)
+fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+         @builtin(local_invocation_index) lid: u32) {
+    let i = flat_id(wid, nwg, lid);
+    if (i >= p.n) { return; }
+    let v = x[i];
+    var r: f32;
+    switch p.op {
+        case 0u: { r = gelu(v); }
+        case 1u: { r = max(v, 0.0); }
+        default: { r = sigmoid(v); }
+    }
+    y[i] = r;
+}
+
+@compute @workgroup_size(256)
+fn affine(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let i = flat_id(wid, nwg, lid);
+    if (i >= p.n) { return; }
+    y[i] = fma(x[i], p.scale, p.bias);
+}
+
+@compute @workgroup_size(256)
+fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) lid: u32) {
+    let row = wid.y * nwg.x + wid.x;
+    if (row >= p.rows) { return; }
+    let base = row * p.cols;
+    var m = -3.4028235e38;
+    for (var c = lid; c < p.cols; c += 256u) { m = max(m, x[base + c]); }
+    red[lid] = m;
+    workgroupBarrier();
+    for (var s = 128u; s > 0u; s >>= 1u) {
+        if (lid < s) { red[lid] = max(red[lid], red[lid + s]); }
+        workgroupBarrier();
+    }
+    m = red[0];
+    workgroupBarrier();
+    var acc = 0.0;
+    for (var c = lid; c < p.cols; c += 256u) { acc += exp(x[base + c] - m); }
+    red[lid] = acc;
+    workgroupBarrier();
+    for (var s = 128u; s > 0u; s >>= 1u) {
+        if (lid < s) { red[lid] = red[lid] + red[lid + s]; }
+        workgroupBarrier();
+    }
+    let inv = 1.0 / red[0];
+    for (var c = lid; c < p.cols; c += 256u) { y[base + c] = exp(x[base + c] - m) * inv; }
+}
+
+var<workgroup> red: array<f32, 256>;

@@ -1,0 +1,129 @@
+// Batched GEMM with fused epilogue:
+//   C[b] = act(alpha · A[b]·op(B[b]) + bias) + R[b]
+// A (M×K) row-major, B either (N×K) ("trans_b", a Linear weight) or (K×N), f32 accumulation.
+// 64×64 output tile per 256-thread workgroup, 4×4 register tile per thread, K tiles of 16 staged
+// in workgroup memory. Any M/N/K (edges zero-filled).
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,      // bit0 bias, bit1 residual, bit2 trans_b, bits 4..5 act (0 none, 1 gelu, 2 relu)
+    a_bs: u32,       // batch strides in elements (0 = shared)
+    b_bs: u32,
+    c_bs: u32,
+    alpha: f32,
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> A: array<f32>;
+@group(0) @binding(1) var<storage, read> B: array<f32>;
+@group(0) @binding(2) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read> R: array<f32>;
+@group(0) @binding(4) var<storage, read_write> C: array<f32>;
+
+const TM: u32 = 64u;
+const TN: u32 = 64u;
+const TK: u32 = 16u;
+
+var<workgroup> As: array<vec4<f32>, 256>;  // [k][m/4]: 16 × 16 vec4
+var<workgroup> Bs: array<vec4<f32>, 256>;  // [k][n/4]
+
+fn erfc_approx(xv: f32) -> f32 {
+    let z = abs(xv);
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
+        t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
+        t * (-0.82215223 + t * 0.17087277)))))))));
+    return select(2.0 - r, r, xv >= 0.0);
+}
+
+fn epilogue(v: f32, act: u32) -> f32 {
+    if (act == 1u) { return 0.5 * v * erfc_approx(-v * 0.70710678118654752); }
+    if (act == 2u) { return max(v, 0.0); }
+    return v;
+}
+
+@compute @workgroup_size(256)
+fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let tx = lid % 16u;
+    let ty = lid / 16u;
+    let n0 = wid.x * TN;
+    let m0 = wid.y * TM;
+    let bat = wid.z;
+    let a_base = bat * p.a_bs;
+    let b_base = bat * p.b_bs;
+    let c_base = bat * p.c_bs;
+    let trans_b = (p.flags & 4u) != 0u;
+
+    var acc: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i++) { acc[i] = vec4<f32>(0.0); }
+
+    let ktiles = (p.k + TK - 1u) / TK;
+    for (var kt = 0u; kt < ktiles; kt++) {
+        let k0 = kt * TK;
+        // A tile: 64 rows × 16 k. Thread loads 4 consecutive rows at one k.
+        {
+            let kk = lid % 16u;
+            let r4 = lid / 16u;              // 0..15: rows r4*4 .. r4*4+3
+            let gk = k0 + kk;
+            var v = vec4<f32>(0.0);
+            for (var j = 0u; j < 4u; j++) {
+                let gm = m0 + r4 * 4u + j;
+                if (gm < p.m && gk < p.k) { v[j] = A[a_base + gm * p.k + gk]; }
+            }
+            As[kk * 16u + r4] = v;
+        }
+        // B tile: 16 k × 64 n.
+        if (trans_b) {
+            let kk = lid % 16u;
+            let c4 = lid / 16u;
+            let gk = k0 + kk;
+            var v = vec4<f32>(0.0);
+            for (var j = 0u; j < 4u; j++) {
+                let gn = n0 + c4 * 4u + j;
+                if (gn < p.n && gk < p.k) { v[j] = B[b_base + gn * p.k + gk]; }
+            }
+            Bs[kk * 16u + c4] = v;
+        } else {
+            let c4 = lid % 16u;
+            let kk = lid / 16u;
+            let gk = k0 + kk;
+            var v = vec4<f32>(0.0);
+            for (var j = 0u; j < 4u; j++) {
+                let gn = n0 + c4 * 4u + j;
+                if (gn < p.n && gk < p.k) { v[j] = B[b_base + gk * p.n + gn]; }
+            }
+            Bs[kk * 16u + c4] = v;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < TK; kk++) {
+            let a = As[kk * 16u + ty];
+            let b = Bs[kk * 16u + tx];
+            acc[0] = fma(vec4<f32>(a.x), b, acc[0]);
+            acc[1] = fma(vec4<f32>(a.y), b, acc[1]);
+            acc[2] = fma(vec4<f32>(a.z), b, acc[2]);
+            acc[3] = fma(vec4<f32>(a.w), b, acc[3]);
+        }
+        workgroupBarrier();
+    }
+
+    let act = (p.flags >> 4u) & 3u;
+    let has_bias = (p.flags & 1u) != 0u;
+    let has_res = (p.flags & 2u) != 0u;
+    for (var i = 0u; i < 4u; i++) {
+        let gm = m0 + ty * 4u + i;
+        if (gm >= p.m) { continue; }
+        for (var j = 0u; j < 4u; j++) {
+            let gn = n0 + tx * 4u + j;
+            if (gn >= p.n) { continue; }
+            var v = acc[i][j] * p.alpha;
+            if (has_bias) { v += bias[gn]; }
+            v = epilogue(v, act);
+            let ci = c_base + gm * p.n + gn;
+            if (has_res) { v += R[ci]; }
+            C[ci] = v;
+        }
+    }
+}

@@ -1,0 +1,122 @@
+// Data movement: strided copy (permute / narrow / concat pieces), Hiera/Swin window partition
+// and reverse (cyclic roll, zero padding, crop), 2×2 max-pool on channels-last grids.
+
+struct Params {
+    shape_lo: vec4<u32>,   // copy: iteration shape, innermost last (up to 8 axes)
+    shape_hi: vec4<u32>,
+    in_lo: vec4<u32>,      // copy: input strides (elements)
+    in_hi: vec4<u32>,
+    out_lo: vec4<u32>,     // copy: output strides
+    out_hi: vec4<u32>,
+    in_off: u32,
+    out_off: u32,
+    n: u32,
+    rank: u32,
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read_write> y: array<f32>;
+
+fn pick(lo: vec4<u32>, hi: vec4<u32>, i: u32) -> u32 {
+    if (i < 4u) { return lo[i]; }
+    return hi[i - 4u];
+}
+
+@compute @workgroup_size(256)
+fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if (idx >= p.n) { return; }
+    var rem = idx;
+    var si = p.in_off;
+    var so = p.out_off;
+    for (var d = i32(p.rank) - 1; d >= 0; d--) {
+        let ud = u32(d);
+        let s = pick(p.shape_lo, p.shape_hi, ud);
+        let c = rem % s;
+        rem = rem / s;
+        si += c * pick(p.in_lo, p.in_hi, ud);
+        so += c * pick(p.out_lo, p.out_hi, ud);
+    }
+    y[so] = x[si];
+}
+
+// Window partition: (B, H, W, C) → (B·nWh·nWw, ws·ws, C); roll by −shift, then zero pad.
+// Packed in the generic fields: shape_lo = (B, H, W, C), shape_hi = (ws, shift, nWh, nWw).
+@compute @workgroup_size(256)
+fn window_partition(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_index) lid: u32) {
+    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if (idx >= p.n) { return; }
+    let h = p.shape_lo.y;
+    let w = p.shape_lo.z;
+    let c = p.shape_lo.w;
+    let ws = p.shape_hi.x;
+    let sh = p.shape_hi.y;
+    let nwh = p.shape_hi.z;
+    let nww = p.shape_hi.w;
+    let ch = idx % c;
+    let t = (idx / c) % (ws * ws);
+    let win = idx / (c * ws * ws);
+    let b = win / (nwh * nww);
+    let wy = (win / nww) % nwh;
+    let wx = win % nww;
+    let yy = wy * ws + t / ws;
+    let xx = wx * ws + t % ws;
+    var v = 0.0;
+    if (yy < h && xx < w) {
+        let sy = (yy + sh) % h;
+        let sx = (xx + sh) % w;
+        v = x[((b * h + sy) * w + sx) * c + ch];
+    }
+    y[idx] = v;
+}
+
+// Window reverse: (B·nWh·nWw, ws·ws, C) → (B, h, w, C): crop the padded grid, roll by +shift.
+// shape_lo = (B, h, w, C), shape_hi = (ws, shift, nWh, nWw). One thread per output element.
+@compute @workgroup_size(256)
+fn window_unpartition(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                      @builtin(local_invocation_index) lid: u32) {
+    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if (idx >= p.n) { return; }
+    let h = p.shape_lo.y;
+    let w = p.shape_lo.z;
+    let c = p.shape_lo.w;
+    let ws = p.shape_hi.x;
+    let sh = p.shape_hi.y;
+    let nwh = p.shape_hi.z;
+    let nww = p.shape_hi.w;
+    let ch = idx % c;
+    let ox = (idx / c) % w;
+    let oy = (idx / (c * w)) % h;
+    let b = idx / (c * w * h);
+    // Output (oy, ox) holds the unrolled value at ((oy − shift) mod h, (ox − shift) mod w).
+    let yy = (oy + h - sh % h) % h;
+    let xx = (ox + w - sh % w) % w;
+    let win = (b * nwh + yy / ws) * nww + xx / ws;
+    let t = (yy % ws) * ws + xx % ws;
+    y[idx] = x[(win * ws * ws + t) * c + ch];
+}
+
+// 2×2 max-pool, stride 2, floor, channels-last: shape_lo = (B, H, W, C), out (B, H/2, W/2, C).
+@compute @workgroup_size(256)
+fn maxpool2x2(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if (idx >= p.n) { return; }
+    let h = p.shape_lo.y;
+    let w = p.shape_lo.z;
+    let c = p.shape_lo.w;
+    let oh = h / 2u;
+    let ow = w / 2u;
+    let ch = idx % c;
+    let ox = (idx / c) % ow;
+    let oy = (idx / (c * ow)) % oh;
+    let b = idx / (c * ow * oh);
+    let i00 = ((b * h + 2u * oy) * w + 2u * ox) * c + ch;
+    let a = max(x[i00], x[i00 + c]);
+    let bb = max(x[i00 + w * c], x[i00 + w * c + c]);
+    y[idx] = max(a, bb);
+}

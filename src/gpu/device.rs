@@ -1,0 +1,264 @@
+//! Instance/adapter selection, device creation with the adapter's real limits, and error capture.
+
+use std::sync::{Arc, Mutex};
+
+use crate::error::{Error, Result};
+
+/// How to choose the adapter. Defaults come from the environment:
+/// `SAMATCHER_BACKEND` (`vulkan`, `metal`, `dx12`, `gl`, `all`) and `SAMATCHER_ADAPTER`
+/// (an index into the enumeration, or a case-insensitive substring of the adapter name).
+#[derive(Clone, Debug, Default)]
+pub struct AdapterChoice {
+    pub backend: Option<String>,
+    pub adapter: Option<String>,
+    /// Force a smaller max storage-binding size (bytes), to exercise the splitting paths.
+    pub max_binding_override: Option<u64>,
+}
+
+impl AdapterChoice {
+    pub fn from_env() -> Self {
+        AdapterChoice {
+            backend: std::env::var("SAMATCHER_BACKEND").ok().filter(|s| !s.is_empty()),
+            adapter: std::env::var("SAMATCHER_ADAPTER").ok().filter(|s| !s.is_empty()),
+            max_binding_override: std::env::var("SAMATCHER_MAX_BINDING")
+                .ok()
+                .and_then(|s| s.parse().ok()),
+        }
+    }
+
+    /// Environment values unless overridden by explicit flags.
+    pub fn with_flags(backend: Option<String>, adapter: Option<String>) -> Self {
+        let mut c = Self::from_env();
+        if backend.is_some() {
+            c.backend = backend;
+        }
+        if adapter.is_some() {
+            c.adapter = adapter;
+        }
+        c
+    }
+}
+
+pub fn parse_backends(s: Option<&str>) -> Result<wgpu::Backends> {
+    Ok(match s.map(|s| s.to_ascii_lowercase()) {
+        None => wgpu::Backends::all(),
+        Some(s) => match s.as_str() {
+            "all" => wgpu::Backends::all(),
+            "vulkan" | "vk" => wgpu::Backends::VULKAN,
+            "metal" => wgpu::Backends::METAL,
+            "dx12" => wgpu::Backends::DX12,
+            "gl" | "gles" | "opengl" => wgpu::Backends::GL,
+            other => {
+                return Err(Error::Device(format!(
+                    "unknown backend `{other}` (expected vulkan, metal, dx12, gl or all)"
+                )))
+            }
+        },
+    })
+}
+
+/// A summary of one adapter, for `samatcher info`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterSummary {
+    pub index: usize,
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+}
+
+fn summary(i: usize, a: &wgpu::Adapter) -> AdapterSummary {
+    let info = a.get_info();
+    AdapterSummary {
+        index: i,
+        name: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+    }
+}
+
+fn instance(backends: wgpu::Backends) -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends,
+        flags: wgpu::InstanceFlags::empty(),
+        ..wgpu::InstanceDescriptor::new_without_display_handle()
+    })
+}
+
+/// All adapters the choice's backends enumerate.
+pub fn enumerate(choice: &AdapterChoice) -> Result<Vec<AdapterSummary>> {
+    let backends = parse_backends(choice.backend.as_deref())?;
+    let inst = instance(backends);
+    let adapters = pollster::block_on(inst.enumerate_adapters(backends));
+    Ok(adapters.iter().enumerate().map(|(i, a)| summary(i, a)).collect())
+}
+
+fn rank(a: &wgpu::Adapter) -> (u32, u32) {
+    let info = a.get_info();
+    let ty = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 5,
+        wgpu::DeviceType::IntegratedGpu => 4,
+        wgpu::DeviceType::VirtualGpu => 3,
+        wgpu::DeviceType::Cpu => 2,
+        wgpu::DeviceType::Other => 1,
+    };
+    // Prefer Vulkan/Metal/DX12 over GL (lavapipe enumerates on both Vulkan and GL).
+    let be = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 2,
+        wgpu::Backend::Gl => 1,
+        _ => 0,
+    };
+    (ty, be)
+}
+
+/// Features we use when the adapter has them.
+pub const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
+    .union(wgpu::Features::SUBGROUP)
+    .union(wgpu::Features::TIMESTAMP_QUERY)
+    .union(wgpu::Features::IMMEDIATES);
+
+/// What the device was granted.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DeviceInfo {
+    pub adapter: AdapterSummary,
+    pub shader_f16: bool,
+    pub subgroups: bool,
+    pub subgroup_min_size: u32,
+    pub subgroup_max_size: u32,
+    pub timestamps: bool,
+    pub immediates: bool,
+    pub max_storage_binding: u64,
+    pub max_buffer_size: u64,
+    pub max_workgroup_storage: u32,
+    pub max_invocations_per_workgroup: u32,
+    pub max_workgroups_per_dim: u32,
+    pub max_immediate_size: u32,
+    pub storage_offset_alignment: u32,
+    pub max_storage_buffers_per_stage: u32,
+}
+
+pub(crate) struct Opened {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: DeviceInfo,
+    pub lost: Arc<Mutex<Option<String>>>,
+    pub uncaptured: Arc<Mutex<Option<String>>>,
+}
+
+pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
+    let backends = parse_backends(choice.backend.as_deref())?;
+    let inst = instance(backends);
+    let adapters = pollster::block_on(inst.enumerate_adapters(backends));
+    if adapters.is_empty() {
+        return Err(Error::NoAdapter(format!(
+            " for backends {backends:?} (on Debian: apt-get install mesa-vulkan-drivers libvulkan1 for the lavapipe CPU Vulkan driver)"
+        )));
+    }
+    let idx = match &choice.adapter {
+        Some(sel) => {
+            if let Ok(i) = sel.parse::<usize>() {
+                if i >= adapters.len() {
+                    return Err(Error::NoAdapter(format!(
+                        ": adapter index {i} requested but only {} enumerate",
+                        adapters.len()
+                    )));
+                }
+                i
+            } else {
+                let low = sel.to_ascii_lowercase();
+                adapters
+                    .iter()
+                    .position(|a| a.get_info().name.to_ascii_lowercase().contains(&low))
+                    .ok_or_else(|| {
+                        let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+                        Error::NoAdapter(format!(" matching `{sel}` (available: {})", names.join(", ")))
+                    })?
+            }
+        }
+        None => {
+            let mut best = 0;
+            for (i, a) in adapters.iter().enumerate() {
+                if rank(a) > rank(&adapters[best]) {
+                    best = i;
+                }
+            }
+            best
+        }
+    };
+    let adapter = &adapters[idx];
+    let feats = adapter.features() & WANTED_FEATURES;
+    let alim = adapter.limits();
+    let mut limits = wgpu::Limits::downlevel_defaults();
+    limits.max_storage_buffer_binding_size = alim.max_storage_buffer_binding_size;
+    limits.max_buffer_size = alim.max_buffer_size;
+    limits.max_compute_workgroup_storage_size = alim.max_compute_workgroup_storage_size;
+    limits.max_compute_invocations_per_workgroup = alim.max_compute_invocations_per_workgroup;
+    limits.max_compute_workgroup_size_x = alim.max_compute_workgroup_size_x;
+    limits.max_compute_workgroup_size_y = alim.max_compute_workgroup_size_y;
+    limits.max_compute_workgroup_size_z = alim.max_compute_workgroup_size_z;
+    limits.max_compute_workgroups_per_dimension = alim.max_compute_workgroups_per_dimension;
+    limits.max_storage_buffers_per_shader_stage = alim.max_storage_buffers_per_shader_stage.min(16);
+    limits.max_bind_groups = alim.max_bind_groups.min(4);
+    limits.min_storage_buffer_offset_alignment = alim.min_storage_buffer_offset_alignment;
+    limits.min_uniform_buffer_offset_alignment = alim.min_uniform_buffer_offset_alignment;
+    if feats.contains(wgpu::Features::IMMEDIATES) {
+        limits.max_immediate_size = alim.max_immediate_size.min(256);
+    }
+    if !feats.contains(wgpu::Features::IMMEDIATES) || limits.max_immediate_size < 128 {
+        return Err(Error::Device(format!(
+            "adapter `{}` lacks immediate data (push constants) of at least 128 bytes, which every kernel uses",
+            adapter.get_info().name
+        )));
+    }
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("samatcher"),
+        required_features: feats,
+        required_limits: limits.clone(),
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .map_err(|e| Error::Device(format!("request_device on `{}`: {e}", adapter.get_info().name)))?;
+
+    let lost = Arc::new(Mutex::new(None));
+    let uncaptured = Arc::new(Mutex::new(None));
+    {
+        let lost = lost.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            if let Ok(mut l) = lost.lock() {
+                *l = Some(format!("{reason:?}: {msg}"));
+            }
+        });
+        let unc = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            if let Ok(mut u) = unc.lock() {
+                if u.is_none() {
+                    *u = Some(e.to_string());
+                }
+            }
+        }));
+    }
+    let mut max_binding = limits.max_storage_buffer_binding_size as u64;
+    if let Some(o) = choice.max_binding_override {
+        max_binding = max_binding.min(o.max(1024));
+    }
+    let info = DeviceInfo {
+        adapter: summary(idx, adapter),
+        shader_f16: feats.contains(wgpu::Features::SHADER_F16),
+        subgroups: feats.contains(wgpu::Features::SUBGROUP),
+        subgroup_min_size: adapter.get_info().subgroup_min_size,
+        subgroup_max_size: adapter.get_info().subgroup_max_size,
+        timestamps: feats.contains(wgpu::Features::TIMESTAMP_QUERY),
+        immediates: true,
+        max_storage_binding: max_binding,
+        max_buffer_size: limits.max_buffer_size,
+        max_workgroup_storage: limits.max_compute_workgroup_storage_size,
+        max_invocations_per_workgroup: limits.max_compute_invocations_per_workgroup,
+        max_workgroups_per_dim: limits.max_compute_workgroups_per_dimension,
+        max_immediate_size: limits.max_immediate_size,
+        storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
+        max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
+    };
+    Ok(Opened { device, queue, info, lost, uncaptured })
+}

@@ -1,0 +1,434 @@
+//! The wgpu runtime: device, tensors, buffer pool, pipeline cache, command recording, profiler.
+//!
+//! Thread-safety: [`Gpu`] is `Send + Sync`; its internal state sits behind mutexes, so calls from
+//! several threads are serialised (one command stream per device). For parallel work, open one
+//! `Gpu` per thread.
+
+pub mod device;
+pub mod pool;
+pub mod profiler;
+pub mod tensor;
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+pub use device::{AdapterChoice, AdapterSummary, DeviceInfo};
+pub use pool::PoolStats;
+pub use tensor::GpuTensor;
+
+use crate::backend::TensorLike;
+use crate::error::{Error, Result};
+use crate::kernels::registry;
+
+/// Bytes of immediate data every pipeline layout reserves.
+pub(crate) const IMMEDIATE_BYTES: u32 = 128;
+/// Recorded dispatches are submitted in batches of this many.
+const FLUSH_EVERY: usize = 192;
+
+/// Identifies one compute pipeline: shader family, entry point, text `defines` (substituted on
+/// lines tagged `// @define NAME`), `override` constants and the binding layout.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub(crate) struct PipelineKey {
+    pub shader: &'static str,
+    pub entry: &'static str,
+    pub defines: Vec<(&'static str, u32)>,
+    pub overrides: Vec<(&'static str, u32)>,
+    pub read_only: Vec<bool>,
+}
+
+/// One buffer range bound to a kernel.
+pub(crate) struct Bind<'a> {
+    pub buf: &'a wgpu::Buffer,
+    pub offset: u64,
+    pub size: u64,
+    pub read_only: bool,
+}
+
+struct Recorded {
+    pipeline: Arc<wgpu::ComputePipeline>,
+    bind_group: wgpu::BindGroup,
+    imm: Vec<u8>,
+    groups: [u32; 3],
+    label: u32,
+}
+
+#[derive(Default)]
+struct Recorder {
+    cmds: Vec<Recorded>,
+}
+
+pub struct Gpu {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    pub info: DeviceInfo,
+    lost: Arc<Mutex<Option<String>>>,
+    uncaptured: Arc<Mutex<Option<String>>>,
+    pipelines: Mutex<HashMap<PipelineKey, Arc<wgpu::ComputePipeline>>>,
+    layouts: Mutex<HashMap<Vec<bool>, (Arc<wgpu::BindGroupLayout>, Arc<wgpu::PipelineLayout>)>>,
+    pub(crate) pool: Arc<Mutex<pool::Pool>>,
+    rec: Mutex<Recorder>,
+    pub(crate) profiler: Mutex<profiler::Profiler>,
+    pipeline_creations: Mutex<usize>,
+    aux: Mutex<HashMap<String, GpuTensor>>,
+}
+
+impl Gpu {
+    /// Opens the adapter chosen by `choice` (see [`AdapterChoice`]).
+    pub fn new(choice: &AdapterChoice) -> Result<Self> {
+        let o = device::open(choice)?;
+        let prof = profiler::Profiler::new(&o.device, &o.queue, o.info.timestamps);
+        Ok(Gpu {
+            device: o.device,
+            queue: o.queue,
+            info: o.info,
+            lost: o.lost,
+            uncaptured: o.uncaptured,
+            pipelines: Mutex::new(HashMap::new()),
+            layouts: Mutex::new(HashMap::new()),
+            pool: Arc::new(Mutex::new(pool::Pool::default())),
+            rec: Mutex::new(Recorder::default()),
+            profiler: Mutex::new(prof),
+            pipeline_creations: Mutex::new(0),
+            aux: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// The default adapter from the environment (`SAMATCHER_BACKEND`, `SAMATCHER_ADAPTER`).
+    pub fn from_env() -> Result<Self> {
+        Self::new(&AdapterChoice::from_env())
+    }
+
+    pub fn adapter_name(&self) -> String {
+        format!("{} ({})", self.info.adapter.name, self.info.adapter.backend)
+    }
+
+    /// Checks for a lost device or an uncaptured wgpu error since the last check.
+    pub(crate) fn check(&self) -> Result<()> {
+        if let Some(l) = self.lost.lock().map_err(poison)?.clone() {
+            return Err(Error::DeviceLost(l));
+        }
+        if let Some(e) = self.uncaptured.lock().map_err(poison)?.take() {
+            return Err(Error::Device(e));
+        }
+        Ok(())
+    }
+
+    /// How many pipelines were compiled so far (for the "no pipeline creation in the hot path"
+    /// checks).
+    pub fn pipeline_count(&self) -> usize {
+        *self.pipeline_creations.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn pool_stats(&self) -> PoolStats {
+        self.pool.lock().map(|p| p.stats()).unwrap_or_default()
+    }
+
+    /// Largest byte range one storage binding may cover.
+    pub fn max_binding(&self) -> u64 {
+        self.info.max_storage_binding
+    }
+
+    /// Storage-binding offset alignment in bytes.
+    pub(crate) fn align(&self) -> u64 {
+        self.info.storage_offset_alignment.max(4) as u64
+    }
+
+    fn layout(&self, read_only: &[bool]) -> Result<(Arc<wgpu::BindGroupLayout>, Arc<wgpu::PipelineLayout>)> {
+        let mut layouts = self.layouts.lock().map_err(poison)?;
+        if let Some(l) = layouts.get(read_only) {
+            return Ok(l.clone());
+        }
+        let entries: Vec<wgpu::BindGroupLayoutEntry> = read_only
+            .iter()
+            .enumerate()
+            .map(|(i, &ro)| wgpu::BindGroupLayoutEntry {
+                binding: i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: ro },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        let bgl = Arc::new(self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: None,
+            entries: &entries,
+        }));
+        let pl = Arc::new(self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: None,
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: IMMEDIATE_BYTES,
+        }));
+        layouts.insert(read_only.to_vec(), (bgl.clone(), pl.clone()));
+        Ok((bgl, pl))
+    }
+
+    /// Returns the cached pipeline for `key`, compiling it on first use.
+    pub(crate) fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>> {
+        if let Some(p) = self.pipelines.lock().map_err(poison)?.get(key) {
+            return Ok(p.clone());
+        }
+        let src = registry::source(key.shader, &key.defines)?;
+        let (_, pl) = self.layout(&key.read_only)?;
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(key.shader),
+            source: wgpu::ShaderSource::Wgsl(src.into()),
+        });
+        let consts: Vec<(&str, f64)> = key.overrides.iter().map(|(n, v)| (*n, *v as f64)).collect();
+        let pipe = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(key.entry),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some(key.entry),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &consts,
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Shader {
+                shader: format!("{}::{}", key.shader, key.entry),
+                msg: e.to_string(),
+            });
+        }
+        let p = Arc::new(pipe);
+        self.pipelines.lock().map_err(poison)?.insert(key.clone(), p.clone());
+        *self.pipeline_creations.lock().map_err(poison)? += 1;
+        Ok(p)
+    }
+
+    /// Records one dispatch. `imm` is the kernel's parameter block (≤ 128 bytes).
+    pub(crate) fn dispatch(&self, key: &PipelineKey, binds: &[Bind<'_>], imm: &[u8], groups: [u32; 3]) -> Result<()> {
+        if key.read_only.len() != binds.len() || key.read_only.iter().zip(binds).any(|(r, b)| *r != b.read_only) {
+            return Err(Error::Device(format!("kernel {}: bindings do not match the pipeline layout", key.entry)));
+        }
+        if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 {
+            return Err(Error::Device(format!(
+                "kernel {}: parameter block of {} bytes",
+                key.entry,
+                imm.len()
+            )));
+        }
+        let maxg = self.info.max_workgroups_per_dim;
+        if groups.iter().any(|&g| g > maxg) {
+            return Err(Error::Device(format!(
+                "kernel {}: dispatch {:?} exceeds {} workgroups per dimension",
+                key.entry, groups, maxg
+            )));
+        }
+        if groups.contains(&0) {
+            return Ok(());
+        }
+        for b in binds {
+            if b.size > self.max_binding() {
+                return Err(Error::Device(format!(
+                    "kernel {}: binding of {} bytes exceeds the adapter's max storage binding of {} bytes (op not split)",
+                    key.entry,
+                    b.size,
+                    self.max_binding()
+                )));
+            }
+            if b.offset % self.align() != 0 {
+                return Err(Error::Device(format!(
+                    "kernel {}: binding offset {} not aligned to {}",
+                    key.entry,
+                    b.offset,
+                    self.align()
+                )));
+            }
+        }
+        let pipeline = self.pipeline(key)?;
+        let (bgl, _) = self.layout(&key.read_only)?;
+        let entries: Vec<wgpu::BindGroupEntry> = binds
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: b.buf,
+                    offset: b.offset,
+                    size: std::num::NonZeroU64::new(b.size.max(4)),
+                }),
+            })
+            .collect();
+        let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &bgl,
+            entries: &entries,
+        });
+        let mut imm_v = imm.to_vec();
+        imm_v.resize(IMMEDIATE_BYTES as usize, 0);
+        let label = self.profiler.lock().map_err(poison)?.label_for(key.entry);
+        let n = {
+            let mut rec = self.rec.lock().map_err(poison)?;
+            rec.cmds.push(Recorded { pipeline, bind_group, imm: imm_v, groups, label });
+            rec.cmds.len()
+        };
+        if n >= FLUSH_EVERY {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Submits every recorded dispatch (one command encoder, one compute pass — or one pass per
+    /// dispatch with timestamps while profiling).
+    pub fn flush(&self) -> Result<()> {
+        let cmds = std::mem::take(&mut self.rec.lock().map_err(poison)?.cmds);
+        if cmds.is_empty() {
+            return self.check();
+        }
+        let mut prof = self.profiler.lock().map_err(poison)?;
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let timed = prof.gpu_timing_active();
+        if timed {
+            let qs = prof.query_set(&self.device, cmds.len())?;
+            for (i, c) in cmds.iter().enumerate() {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: None,
+                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                        query_set: qs,
+                        beginning_of_pass_write_index: Some(2 * i as u32),
+                        end_of_pass_write_index: Some(2 * i as u32 + 1),
+                    }),
+                });
+                pass.set_pipeline(&c.pipeline);
+                pass.set_bind_group(0, &c.bind_group, &[]);
+                pass.set_immediates(0, &c.imm);
+                pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
+            }
+            prof.resolve(&mut enc, cmds.len());
+        } else {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            for c in &cmds {
+                pass.set_pipeline(&c.pipeline);
+                pass.set_bind_group(0, &c.bind_group, &[]);
+                pass.set_immediates(0, &c.imm);
+                pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
+            }
+        }
+        self.queue.submit(Some(enc.finish()));
+        if timed {
+            let labels: Vec<u32> = cmds.iter().map(|c| c.label).collect();
+            prof.collect(&self.device, &labels)?;
+        }
+        drop(cmds);
+        self.check()
+    }
+
+    /// Blocks until the GPU is idle (no timeout: a hung device surfaces through device-lost).
+    pub fn wait(&self) -> Result<()> {
+        self.flush()?;
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Device(format!("poll: {e}")))?;
+        self.check()
+    }
+
+    /// A small constant tensor built once per key (RoPE tables, placeholders).
+    pub(crate) fn cached(&self, name: &str, make: impl FnOnce() -> (Vec<usize>, Vec<f32>)) -> Result<GpuTensor> {
+        if let Some(t) = self.aux.lock().map_err(poison)?.get(name) {
+            return Ok(t.clone());
+        }
+        let (shape, data) = make();
+        let t = self.upload_f32(&shape, &data)?;
+        self.aux.lock().map_err(poison)?.insert(name.to_string(), t.clone());
+        Ok(t)
+    }
+
+    /// A 4-element tensor bound where a kernel's optional input is absent.
+    pub(crate) fn dummy(&self) -> Result<GpuTensor> {
+        self.cached("dummy", || (vec![4], vec![0.0; 4]))
+    }
+
+    /// Allocates an uninitialised tensor from the pool.
+    pub fn empty(&self, shape: &[usize]) -> Result<GpuTensor> {
+        let n: usize = shape.iter().product();
+        let buf = pool::Pool::take(&self.pool, &self.device, (n.max(1) * 4) as u64, &self.info)?;
+        Ok(GpuTensor::new(shape.to_vec(), buf))
+    }
+
+    /// Uploads host data into a new tensor.
+    pub fn upload_f32(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
+        let n: usize = shape.iter().product();
+        if n != data.len() {
+            return Err(Error::shape("upload", format!("shape {shape:?} needs {n} values, got {}", data.len())));
+        }
+        // Recorded dispatches may still read a recycled buffer: submit them before the write.
+        self.flush()?;
+        let t = self.empty(shape)?;
+        if !data.is_empty() {
+            self.queue.write_buffer(t.buffer(), 0, bytemuck::cast_slice(data));
+        }
+        Ok(t)
+    }
+
+    /// Reads a tensor back to the host.
+    pub fn download_f32(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        let n = t.numel();
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        self.flush()?;
+        let bytes = (n * 4) as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        enc.copy_buffer_to_buffer(t.buffer(), 0, &staging, 0, bytes);
+        self.queue.submit(Some(enc.finish()));
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Device(format!("poll: {e}")))?;
+        self.check()?;
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(Error::Device(format!("map readback buffer: {e}"))),
+            Err(_) => return Err(Error::DeviceLost("readback callback never ran".into())),
+        }
+        let view = staging
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| Error::Device(format!("mapped range: {e}")))?;
+        let out: Vec<f32> = bytemuck::cast_slice(&view).to_vec();
+        drop(view);
+        staging.unmap();
+        Ok(out)
+    }
+
+    /// Fills a tensor with a constant (used to poison outputs in tests).
+    pub fn fill(&self, t: &GpuTensor, v: f32) -> Result<()> {
+        self.flush()?;
+        let data = vec![v; t.numel()];
+        self.queue.write_buffer(t.buffer(), 0, bytemuck::cast_slice(&data));
+        Ok(())
+    }
+
+    /// Turns per-dispatch GPU timing on or off (timestamps when the adapter has them, else the
+    /// CPU clock per stage).
+    pub fn set_profiling(&self, on: bool) {
+        if let Ok(mut p) = self.profiler.lock() {
+            p.set_enabled(on);
+        }
+    }
+
+    /// Per-stage and per-kernel times since the last call, milliseconds.
+    pub fn take_profile(&self) -> Result<profiler::Profile> {
+        self.wait()?;
+        Ok(self.profiler.lock().map_err(poison)?.take())
+    }
+}
+
+pub(crate) fn poison<T>(_: std::sync::PoisonError<T>) -> Error {
+    Error::Device("internal lock poisoned by an earlier panic".into())
+}

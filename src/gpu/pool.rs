@@ -1,0 +1,130 @@
+//! Size-class buffer pool: a dropped tensor returns its buffer, the next request of the same size
+//! class reuses it, so a warm forward allocates nothing.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::DeviceInfo;
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct PoolStats {
+    /// Buffers created on the device so far.
+    pub allocations: usize,
+    /// Bytes held by tensors now.
+    pub live_bytes: u64,
+    /// Peak of `live_bytes`.
+    pub peak_live_bytes: u64,
+    /// Bytes of all buffers the pool owns (live + free).
+    pub reserved_bytes: u64,
+}
+
+#[derive(Default)]
+pub struct Pool {
+    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    stats: PoolStats,
+}
+
+/// Rounds a request up to its size class: multiples of 256 B up to 4 KiB, then quarter steps
+/// between powers of two (≤ 25 % waste).
+pub fn size_class(bytes: u64) -> u64 {
+    let b = bytes.max(256);
+    if b <= 4096 {
+        return b.div_ceil(256) * 256;
+    }
+    let p = b.next_power_of_two();
+    let q = p / 8;
+    for k in [5u64, 6, 7] {
+        if q * k >= b {
+            return q * k;
+        }
+    }
+    p
+}
+
+/// A pooled buffer: goes back to its pool when the last tensor using it is dropped.
+pub struct PooledBuf {
+    buf: Option<wgpu::Buffer>,
+    class: u64,
+    pool: Arc<Mutex<Pool>>,
+}
+
+impl PooledBuf {
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.buf.as_ref().expect("buffer present until drop")
+    }
+    pub fn capacity(&self) -> u64 {
+        self.class
+    }
+}
+
+impl Drop for PooledBuf {
+    fn drop(&mut self) {
+        if let (Some(b), Ok(mut p)) = (self.buf.take(), self.pool.lock()) {
+            p.stats.live_bytes -= self.class;
+            p.free.entry(self.class).or_default().push(b);
+        }
+    }
+}
+
+impl Pool {
+    pub fn stats(&self) -> PoolStats {
+        self.stats
+    }
+
+    /// Takes a buffer of at least `bytes` bytes.
+    pub fn take(pool: &Arc<Mutex<Pool>>, device: &wgpu::Device, bytes: u64, info: &DeviceInfo) -> Result<PooledBuf> {
+        let class = size_class(bytes);
+        if class > info.max_buffer_size {
+            return Err(Error::OutOfMemory(format!(
+                "allocating a {bytes}-byte tensor: the adapter's max buffer size is {} bytes",
+                info.max_buffer_size
+            )));
+        }
+        let mut p = pool.lock().map_err(super::poison)?;
+        let reused = p.free.get_mut(&class).and_then(|v| v.pop());
+        let buf = match reused {
+            Some(b) => b,
+            None => {
+                drop(p);
+                let scope = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+                let b = device.create_buffer(&wgpu::BufferDescriptor {
+                    label: None,
+                    size: class,
+                    usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                if let Some(e) = pollster::block_on(scope.pop()) {
+                    return Err(Error::OutOfMemory(format!("allocating {class} bytes: {e}")));
+                }
+                p = pool.lock().map_err(super::poison)?;
+                p.stats.allocations += 1;
+                p.stats.reserved_bytes += class;
+                b
+            }
+        };
+        p.stats.live_bytes += class;
+        p.stats.peak_live_bytes = p.stats.peak_live_bytes.max(p.stats.live_bytes);
+        Ok(PooledBuf { buf: Some(buf), class, pool: pool.clone() })
+    }
+
+    /// Releases every free buffer back to the driver.
+    pub fn trim(&mut self) {
+        for (class, v) in self.free.drain() {
+            self.stats.reserved_bytes -= class * v.len() as u64;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::size_class;
+    #[test]
+    fn classes_cover_and_bound_waste() {
+        for b in [1u64, 255, 256, 257, 4095, 4097, 5000, 1 << 20, (1 << 20) + 1, 151_000_000] {
+            let c = size_class(b);
+            assert!(c >= b, "{b} -> {c}");
+            assert!(c as f64 <= (b.max(256) as f64) * 1.25 + 256.0, "{b} -> {c}");
+        }
+    }
+}

@@ -1,0 +1,117 @@
+//! `shaders/conv.wgsl`: direct Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW). Split over the
+//! batch when a tensor exceeds the binding limit.
+
+use super::{bytes_of, chunks, grid, key, range, whole};
+use crate::backend::TensorLike;
+use crate::ensure_shape;
+use crate::error::Result;
+use crate::gpu::{Gpu, GpuTensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    ci: u32,
+    h: u32,
+    w: u32,
+    co: u32,
+    oh: u32,
+    ow: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    has_bias: u32,
+}
+
+pub fn conv2d(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, stride: usize, pad: usize) -> Result<GpuTensor> {
+    ensure_shape!(x.shape().len() == 4 && w.shape().len() == 4, "conv2d", "expects NCHW input and (O,I,kh,kw) weight, got {:?}, {:?}", x.shape(), w.shape());
+    let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    let (co, wi, kh, kw) = (w.shape()[0], w.shape()[1], w.shape()[2], w.shape()[3]);
+    ensure_shape!(wi == ci, "conv2d", "weight {:?} expects {wi} input channels, input has {ci}", w.shape());
+    ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
+    ensure_shape!(h + 2 * pad >= kh && wd + 2 * pad >= kw, "conv2d", "kernel {kh}×{kw} larger than padded input {h}×{wd} (pad {pad})");
+    if let Some(b) = b {
+        ensure_shape!(b.numel() == co, "conv2d", "bias {:?} does not match {co} outputs", b.shape());
+    }
+    let oh = (h + 2 * pad - kh) / stride + 1;
+    let ow = (wd + 2 * pad - kw) / stride + 1;
+    let y = gpu.empty(&[n, co, oh, ow])?;
+    let k = key("conv", "conv2d", &[true, true, true, false]);
+    for (s, len) in chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")? {
+        let p = Params {
+            n: len as u32,
+            ci: ci as u32,
+            h: h as u32,
+            w: wd as u32,
+            co: co as u32,
+            oh: oh as u32,
+            ow: ow as u32,
+            kh: kh as u32,
+            kw: kw as u32,
+            stride: stride as u32,
+            pad: pad as u32,
+            has_bias: b.is_some() as u32,
+        };
+        let total = len * co * oh * ow;
+        gpu.dispatch(
+            &k,
+            &[
+                range(x, s * ci * h * wd, len * ci * h * wd, true),
+                whole(w, true),
+                whole(b.unwrap_or(w), true),
+                range(&y, s * co * oh * ow, len * co * oh * ow, false),
+            ],
+            bytes_of(&p),
+            grid(gpu, total.div_ceil(256))?,
+        )?;
+    }
+    Ok(y)
+}
+
+pub fn conv_transpose2x2(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+    ensure_shape!(
+        x.shape().len() == 4 && w.shape().len() == 4 && w.shape()[2] == 2 && w.shape()[3] == 2,
+        "conv_transpose2x2",
+        "expects NCHW input and (I,O,2,2) weight, got {:?}, {:?}",
+        x.shape(),
+        w.shape()
+    );
+    let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    let co = w.shape()[1];
+    ensure_shape!(w.shape()[0] == ci, "conv_transpose2x2", "weight {:?} expects {} input channels, input has {ci}", w.shape(), w.shape()[0]);
+    if let Some(b) = b {
+        ensure_shape!(b.numel() == co, "conv_transpose2x2", "bias {:?} does not match {co} outputs", b.shape());
+    }
+    let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
+    let k = key("conv", "conv_transpose2x2", &[true, true, true, false]);
+    for (s, len) in chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")? {
+        let p = Params {
+            n: len as u32,
+            ci: ci as u32,
+            h: h as u32,
+            w: wd as u32,
+            co: co as u32,
+            oh: 0,
+            ow: 0,
+            kh: 2,
+            kw: 2,
+            stride: 2,
+            pad: 0,
+            has_bias: b.is_some() as u32,
+        };
+        let total = len * co * 4 * h * wd;
+        gpu.dispatch(
+            &k,
+            &[
+                range(x, s * ci * h * wd, len * ci * h * wd, true),
+                whole(w, true),
+                whole(b.unwrap_or(w), true),
+                range(&y, s * co * 4 * h * wd, len * co * 4 * h * wd, false),
+            ],
+            bytes_of(&p),
+            grid(gpu, total.div_ceil(256))?,
+        )?;
+    }
+    Ok(y)
+}

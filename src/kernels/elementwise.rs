@@ -1,0 +1,94 @@
+//! `shaders/elementwise.wgsl`, `shaders/binary.wgsl`: activations, broadcasting binary ops,
+//! affine, row softmax.
+
+use super::{bytes_of, chunks, grid, key, range};
+use crate::backend::{BinOp, TensorLike, Unary};
+use crate::ensure_shape;
+use crate::error::Result;
+use crate::gpu::{Gpu, GpuTensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    bn: u32,
+    op: u32,
+    b_off: u32,
+    scale: f32,
+    bias: f32,
+    cols: u32,
+    rows: u32,
+}
+
+fn run_map(gpu: &Gpu, entry: &'static str, x: &GpuTensor, op: u32, scale: f32, bias: f32) -> Result<GpuTensor> {
+    let y = gpu.empty(x.shape())?;
+    let n = x.numel();
+    let k = key("elementwise", entry, &[true, false]);
+    for (s, len) in chunks(gpu, n, &[1, 1], entry)? {
+        let p = Params { n: len as u32, bn: 0, op, b_off: 0, scale, bias, cols: 0, rows: 0 };
+        gpu.dispatch(&k, &[range(x, s, len, true), range(&y, s, len, false)], bytes_of(&p), grid(gpu, len.div_ceil(256))?)?;
+    }
+    Ok(y)
+}
+
+pub fn unary(gpu: &Gpu, x: &GpuTensor, op: Unary) -> Result<GpuTensor> {
+    let code = match op {
+        Unary::Gelu => 0,
+        Unary::Relu => 1,
+        Unary::Sigmoid => 2,
+    };
+    run_map(gpu, "unary", x, code, 0.0, 0.0)
+}
+
+pub fn affine(gpu: &Gpu, x: &GpuTensor, scale: f32, bias: f32) -> Result<GpuTensor> {
+    run_map(gpu, "affine", x, 0, scale, bias)
+}
+
+pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuTensor> {
+    let n = a.numel();
+    let bn = b.numel();
+    ensure_shape!(
+        bn > 0 && n % bn == 0,
+        "binary",
+        "second operand {:?} does not broadcast cyclically over {:?}",
+        b.shape(),
+        a.shape()
+    );
+    let y = gpu.empty(a.shape())?;
+    let code = match op {
+        BinOp::Add => 0,
+        BinOp::Sub => 1,
+        BinOp::Mul => 2,
+    };
+    let k = key("binary", "binary", &[true, true, false]);
+    let same = bn == n;
+    for (s, len) in chunks(gpu, n, &[1, 1], "binary")? {
+        let (bs, blen, bnn, boff) = if same { (s, len, len, 0) } else { (0, bn, bn, s % bn) };
+        let p = [len as u32, bnn as u32, code, boff as u32];
+        gpu.dispatch(
+            &k,
+            &[range(a, s, len, true), range(b, bs, blen, true), range(&y, s, len, false)],
+            bytemuck::cast_slice(&p),
+            grid(gpu, len.div_ceil(256))?,
+        )?;
+    }
+    Ok(y)
+}
+
+pub fn softmax(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
+    ensure_shape!(!x.shape().is_empty(), "softmax", "needs at least one axis");
+    let cols = *x.shape().last().unwrap_or(&1);
+    let rows = if cols == 0 { 0 } else { x.numel() / cols };
+    let y = gpu.empty(x.shape())?;
+    let k = key("elementwise", "softmax", &[true, false]);
+    for (s, len) in chunks(gpu, rows, &[cols], "softmax")? {
+        let p = Params { n: 0, bn: 0, op: 0, b_off: 0, scale: 0.0, bias: 0.0, cols: cols as u32, rows: len as u32 };
+        gpu.dispatch(
+            &k,
+            &[range(x, s * cols, len * cols, true), range(&y, s * cols, len * cols, false)],
+            bytes_of(&p),
+            grid(gpu, len)?,
+        )?;
+    }
+    Ok(y)
+}

@@ -1,0 +1,256 @@
+//! Typed launchers, one module per kernel family (next to `shaders/<family>.wgsl`), and the
+//! [`Backend`] implementation of [`Gpu`]. Each launcher checks shapes, picks the cached
+//! pipeline by key, binds buffer ranges (split into chunks when a tensor exceeds the adapter's
+//! storage-binding limit) and records the dispatch; nothing is read back.
+
+pub mod attention;
+pub mod conv;
+pub mod elementwise;
+pub mod gemm;
+pub mod layout;
+pub mod norm;
+pub mod registry;
+pub mod resize;
+pub mod select;
+
+use crate::backend::*;
+use crate::ensure_shape;
+use crate::error::{Error, Result};
+use crate::gpu::{Bind, Gpu, GpuTensor, PipelineKey};
+
+pub(crate) fn key(shader: &'static str, entry: &'static str, read_only: &[bool]) -> PipelineKey {
+    PipelineKey { shader, entry, defines: vec![], overrides: vec![], read_only: read_only.to_vec() }
+}
+
+/// Binds a whole tensor.
+pub(crate) fn whole(t: &GpuTensor, read_only: bool) -> Bind<'_> {
+    Bind { buf: t.buffer(), offset: 0, size: t.bytes().max(4), read_only }
+}
+
+/// Binds elements `[start, start+len)` of a tensor.
+pub(crate) fn range(t: &GpuTensor, start: usize, len: usize, read_only: bool) -> Bind<'_> {
+    Bind { buf: t.buffer(), offset: (start * 4) as u64, size: (len.max(1) * 4) as u64, read_only }
+}
+
+/// Workgroup grid for `n` workgroups, folded into (x, y) under the per-dimension limit.
+pub(crate) fn grid(gpu: &Gpu, n: usize) -> Result<[u32; 3]> {
+    let maxd = gpu.info.max_workgroups_per_dim as usize;
+    if n == 0 {
+        return Ok([0, 1, 1]);
+    }
+    let x = n.min(maxd);
+    let y = n.div_ceil(x);
+    if y > maxd {
+        return Err(Error::Device(format!("{n} workgroups exceed the adapter's dispatch limit")));
+    }
+    Ok([x as u32, y as u32, 1])
+}
+
+/// Splits `outer` items, each spanning `per_item[i]` elements in binding `i`, into chunks whose
+/// every binding fits the storage-binding limit and starts at an aligned offset.
+pub(crate) fn chunks(gpu: &Gpu, outer: usize, per_item: &[usize], op: &'static str) -> Result<Vec<(usize, usize)>> {
+    let limit = gpu.max_binding() as usize;
+    let align = gpu.align() as usize;
+    let max_item = per_item.iter().copied().max().unwrap_or(1).max(1);
+    if max_item * 4 * outer.max(1) <= limit {
+        return Ok(vec![(0, outer)]);
+    }
+    if max_item * 4 > limit {
+        return Err(Error::Device(format!(
+            "{op}: one item of {} bytes exceeds the adapter's storage-binding limit of {limit} bytes",
+            max_item * 4
+        )));
+    }
+    // Items per chunk must keep each binding's byte offset a multiple of `align`.
+    let mut step = 1usize;
+    for &e in per_item {
+        let bytes = (e * 4).max(1);
+        let need = align / gcd(align, bytes);
+        step = lcm(step, need);
+    }
+    let per = (limit / (max_item * 4)) / step * step;
+    if per == 0 {
+        return Err(Error::Device(format!("{op}: cannot split under the storage-binding limit of {limit} bytes")));
+    }
+    let mut v = Vec::new();
+    let mut s = 0;
+    while s < outer {
+        let n = per.min(outer - s);
+        v.push((s, n));
+        s += n;
+    }
+    Ok(v)
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+fn lcm(a: usize, b: usize) -> usize {
+    a / gcd(a, b) * b
+}
+
+pub(crate) fn bytes_of<T: bytemuck::Pod>(p: &T) -> &[u8] {
+    bytemuck::bytes_of(p)
+}
+
+fn numel(s: &[usize]) -> usize {
+    s.iter().product()
+}
+
+impl Backend for Gpu {
+    type Tensor = GpuTensor;
+
+    fn name(&self) -> String {
+        format!("gpu: {}", self.adapter_name())
+    }
+
+    fn upload(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
+        self.upload_f32(shape, data)
+    }
+
+    fn download(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        self.download_f32(t)
+    }
+
+    fn reshape(&self, t: &GpuTensor, shape: &[usize]) -> Result<GpuTensor> {
+        ensure_shape!(
+            numel(shape) == t.numel(),
+            "reshape",
+            "cannot view {:?} ({} elements) as {:?}",
+            t.shape(),
+            t.numel(),
+            shape
+        );
+        Ok(t.with_shape(shape.to_vec()))
+    }
+
+    fn permute(&self, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
+        layout::permute(self, x, perm)
+    }
+
+    fn narrow(&self, x: &GpuTensor, axis: usize, start: usize, len: usize) -> Result<GpuTensor> {
+        layout::narrow(self, x, axis, start, len)
+    }
+
+    fn concat(&self, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
+        layout::concat(self, xs, axis)
+    }
+
+    fn linear(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        act: Act,
+        residual: Option<&GpuTensor>,
+    ) -> Result<GpuTensor> {
+        gemm::linear(self, x, w, b, act, residual)
+    }
+
+    fn matmul(&self, a: &GpuTensor, b: &GpuTensor, trans_b: bool, alpha: f32) -> Result<GpuTensor> {
+        gemm::matmul(self, a, b, trans_b, alpha)
+    }
+
+    fn unary(&self, x: &GpuTensor, op: Unary) -> Result<GpuTensor> {
+        elementwise::unary(self, x, op)
+    }
+
+    fn binary(&self, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuTensor> {
+        elementwise::binary(self, a, b, op)
+    }
+
+    fn affine(&self, x: &GpuTensor, scale: f32, bias: f32) -> Result<GpuTensor> {
+        elementwise::affine(self, x, scale, bias)
+    }
+
+    fn softmax(&self, x: &GpuTensor) -> Result<GpuTensor> {
+        elementwise::softmax(self, x)
+    }
+
+    fn layer_norm(&self, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+        norm::layer_norm(self, x, g, b, eps)
+    }
+
+    fn layer_norm2d(&self, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+        norm::layer_norm2d(self, x, g, b, eps)
+    }
+
+    fn conv2d(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, stride: usize, pad: usize) -> Result<GpuTensor> {
+        conv::conv2d(self, x, w, b, stride, pad)
+    }
+
+    fn conv_transpose2x2(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+        conv::conv_transpose2x2(self, x, w, b)
+    }
+
+    fn resize(&self, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<GpuTensor> {
+        resize::resize(self, x, oh, ow, mode)
+    }
+
+    fn upsample_mask(
+        &self,
+        x: &GpuTensor,
+        s: usize,
+        ch: usize,
+        cw: usize,
+        oh: usize,
+        ow: usize,
+        post: MaskPost,
+    ) -> Result<GpuTensor> {
+        resize::upsample_mask(self, x, s, ch, cw, oh, ow, post)
+    }
+
+    fn maxpool2x2(&self, x: &GpuTensor) -> Result<GpuTensor> {
+        layout::maxpool2x2(self, x)
+    }
+
+    fn window_partition(&self, x: &GpuTensor, ws: usize, shift: usize) -> Result<GpuTensor> {
+        layout::window_partition(self, x, ws, shift)
+    }
+
+    fn window_unpartition(&self, x: &GpuTensor, b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Result<GpuTensor> {
+        layout::window_unpartition(self, x, b, h, w, ws, shift)
+    }
+
+    fn attention(
+        &self,
+        q: Cols<'_, GpuTensor>,
+        k: Cols<'_, GpuTensor>,
+        v: Cols<'_, GpuTensor>,
+        spec: &AttnSpec<'_, GpuTensor>,
+    ) -> Result<GpuTensor> {
+        attention::attention(self, q, k, v, spec)
+    }
+
+    fn select_masks(
+        &self,
+        masks: &GpuTensor,
+        iou: &GpuTensor,
+        delta: f32,
+        thresh: f32,
+        mode: MaskSelect,
+    ) -> Result<MaskSelection<GpuTensor>> {
+        select::select_masks(self, masks, iou, delta, thresh, mode)
+    }
+
+    fn mark(&self, label: &str) {
+        let cpu_clock = self.profiler.lock().map(|p| p.uses_cpu_clock()).unwrap_or(false);
+        if cpu_clock {
+            let _ = self.wait();
+        }
+        if let Ok(mut p) = self.profiler.lock() {
+            p.set_stage(label);
+            if cpu_clock {
+                p.cpu_mark(label);
+            }
+        }
+    }
+
+    fn sync(&self) -> Result<()> {
+        self.wait()
+    }
+}

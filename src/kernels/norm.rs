@@ -1,0 +1,67 @@
+//! `shaders/norm.wgsl`: LayerNorm over the last axis, LayerNorm2d over the channels of NCHW.
+
+use super::{bytes_of, chunks, grid, key, range, whole};
+use crate::backend::TensorLike;
+use crate::ensure_shape;
+use crate::error::Result;
+use crate::gpu::{Gpu, GpuTensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    c: u32,
+    hw: u32,
+    _pad: u32,
+    eps: f32,
+}
+
+pub fn layer_norm(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+    let c = *x.shape().last().unwrap_or(&0);
+    ensure_shape!(c > 0, "layer_norm", "input {:?} has an empty last axis", x.shape());
+    ensure_shape!(
+        g.numel() == c && b.numel() == c,
+        "layer_norm",
+        "weight {:?} / bias {:?} do not match {c} channels",
+        g.shape(),
+        b.shape()
+    );
+    let rows = x.numel() / c;
+    let y = gpu.empty(x.shape())?;
+    let k = key("norm", "layer_norm", &[true, true, true, false]);
+    for (s, len) in chunks(gpu, rows, &[c, c], "layer_norm")? {
+        let p = Params { rows: len as u32, c: c as u32, hw: 0, _pad: 0, eps };
+        gpu.dispatch(
+            &k,
+            &[range(x, s * c, len * c, true), whole(g, true), whole(b, true), range(&y, s * c, len * c, false)],
+            bytes_of(&p),
+            grid(gpu, len)?,
+        )?;
+    }
+    Ok(y)
+}
+
+pub fn layer_norm2d(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+    ensure_shape!(x.shape().len() == 4, "layer_norm2d", "expects NCHW, got {:?}", x.shape());
+    let (n, c, hw) = (x.shape()[0], x.shape()[1], x.shape()[2] * x.shape()[3]);
+    ensure_shape!(
+        g.numel() == c && b.numel() == c,
+        "layer_norm2d",
+        "weight {:?} / bias {:?} do not match {c} channels",
+        g.shape(),
+        b.shape()
+    );
+    let y = gpu.empty(x.shape())?;
+    let k = key("norm", "layer_norm2d", &[true, true, true, false]);
+    for (s, len) in chunks(gpu, n, &[c * hw, c * hw], "layer_norm2d")? {
+        let px = len * hw;
+        let p = Params { rows: px as u32, c: c as u32, hw: hw as u32, _pad: 0, eps };
+        gpu.dispatch(
+            &k,
+            &[range(x, s * c * hw, len * c * hw, true), whole(g, true), whole(b, true), range(&y, s * c * hw, len * c * hw, false)],
+            bytes_of(&p),
+            grid(gpu, px.div_ceil(128))?,
+        )?;
+    }
+    Ok(y)
+}

@@ -1,0 +1,47 @@
+//! `shaders/select.wgsl`: the decoder's dynamic-stability mask selection, on the GPU (no
+//! readback of the decision).
+
+use super::{key, whole};
+use crate::backend::{MaskSelect, MaskSelection, TensorLike};
+use crate::ensure_shape;
+use crate::error::Result;
+use crate::gpu::{Gpu, GpuTensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    hw: u32,
+    mode: u32,
+    _pad: u32,
+    delta: f32,
+    thresh: f32,
+}
+
+pub fn select_masks(gpu: &Gpu, masks: &GpuTensor, iou: &GpuTensor, delta: f32, thresh: f32, mode: MaskSelect) -> Result<MaskSelection<GpuTensor>> {
+    ensure_shape!(masks.shape().len() == 3 && masks.shape()[1] == 4, "select_masks", "masks must be (N, 4, HW), got {:?}", masks.shape());
+    let (n, hw) = (masks.shape()[0], masks.shape()[2]);
+    ensure_shape!(iou.shape() == [n, 4], "select_masks", "iou {:?} is not ({n}, 4)", iou.shape());
+    let sel = gpu.empty(&[n, hw])?;
+    let stab = gpu.empty(&[n])?;
+    let idx = gpu.empty(&[n])?;
+    let p = Params {
+        n: n as u32,
+        hw: hw as u32,
+        mode: match mode {
+            MaskSelect::Official => 0,
+            MaskSelect::Token0 => 1,
+        },
+        _pad: 0,
+        delta,
+        thresh,
+    };
+    let k = key("select", "select_masks", &[true, true, false, false, false]);
+    gpu.dispatch(
+        &k,
+        &[whole(masks, true), whole(iou, true), whole(&sel, false), whole(&stab, false), whole(&idx, false)],
+        bytemuck::bytes_of(&p),
+        [n as u32, 1, 1],
+    )?;
+    Ok(MaskSelection { selected: sel, stability: stab, index: idx })
+}

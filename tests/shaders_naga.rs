@@ -1,0 +1,35 @@
+//! Every WGSL shader parses and validates with naga (no adapter needed), including each
+//! specialisation the launchers build.
+
+use samatcher::kernels::registry::{source, SHADERS};
+
+fn validate(name: &str, src: &str) {
+    let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: parse error:\n{}", e.emit_to_string(src)));
+    let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
+    v.validate(&module).unwrap_or_else(|e| panic!("{name}: validation error: {e:?}"));
+}
+
+#[test]
+fn every_shader_validates() {
+    assert!(SHADERS.len() >= 9);
+    for (name, _) in SHADERS {
+        let src = source(name, &[]).unwrap();
+        validate(name, &src);
+    }
+}
+
+#[test]
+fn attention_specialisations_validate() {
+    for dh in [4u32, 8, 16, 24, 32, 48, 64, 72, 96, 128] {
+        let tk = samatcher::kernels::attention::keys_per_tile(dh as usize) as u32;
+        let src = source("attention", &[("DH", dh), ("TK", tk)]).unwrap();
+        assert!(src.contains(&format!("const DH: u32 = {dh}u;")));
+        validate(&format!("attention DH={dh}"), &src);
+    }
+}
+
+#[test]
+fn unknown_define_is_an_error() {
+    assert!(source("attention", &[("NOPE", 1)]).is_err());
+    assert!(source("no_such_shader", &[]).is_err());
+}
