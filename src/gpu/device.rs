@@ -148,8 +148,17 @@ pub(crate) struct Opened {
 
 pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     let backends = parse_backends(choice.backend.as_deref())?;
-    let inst = instance(backends);
-    let adapters = pollster::block_on(inst.enumerate_adapters(backends));
+    // Without an explicit backend, look at Vulkan/Metal/DX12 first and only then at GL (GL
+    // enumeration is noisy and slower on headless machines).
+    let mut adapters = Vec::new();
+    if choice.backend.is_none() {
+        let inst = instance(wgpu::Backends::PRIMARY);
+        adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::PRIMARY));
+    }
+    if adapters.is_empty() {
+        let inst = instance(backends);
+        adapters = pollster::block_on(inst.enumerate_adapters(backends));
+    }
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(
             " for backends {backends:?} (on Debian: apt-get install mesa-vulkan-drivers libvulkan1 for the lavapipe CPU Vulkan driver)"

@@ -406,6 +406,18 @@ impl Gpu {
         Ok(out)
     }
 
+    /// Overwrites every pooled free buffer with `v` (tests poison outputs this way: an op's
+    /// output comes from the pool, so an element the kernel never writes stays `v`).
+    pub fn poison_free_buffers(&self, v: f32) -> Result<()> {
+        self.flush()?;
+        let pool = self.pool.lock().map_err(poison)?;
+        pool.for_each_free(|b| {
+            let data = vec![v; (b.size() / 4) as usize];
+            self.queue.write_buffer(b, 0, bytemuck::cast_slice(&data));
+        });
+        Ok(())
+    }
+
     /// Fills a tensor with a constant (used to poison outputs in tests).
     pub fn fill(&self, t: &GpuTensor, v: f32) -> Result<()> {
         self.flush()?;

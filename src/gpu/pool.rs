@@ -108,6 +108,14 @@ impl Pool {
         Ok(PooledBuf { buf: Some(buf), class, pool: pool.clone() })
     }
 
+    pub fn for_each_free(&self, mut f: impl FnMut(&wgpu::Buffer)) {
+        for v in self.free.values() {
+            for b in v {
+                f(b);
+            }
+        }
+    }
+
     /// Releases every free buffer back to the driver.
     pub fn trim(&mut self) {
         for (class, v) in self.free.drain() {
