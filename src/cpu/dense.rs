@@ -1,0 +1,345 @@
+//! Dense algebra: linear, batched matmul, conv2d, conv-transpose 2×2.
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::gemm::{gemm, par, Mat};
+use super::{apply_act, numel, par_rows, CpuTensor};
+use crate::backend::{Act, TensorLike};
+use crate::ensure_shape;
+use crate::error::Result;
+
+/// Above this many multiply-adds per matrix product, one product uses all threads; below it,
+/// independent products of a batch run in parallel with one thread each.
+const BIG_GEMM: usize = 1 << 20;
+
+pub(super) fn linear(
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+    act: Act,
+    residual: Option<&CpuTensor>,
+) -> Result<CpuTensor> {
+    ensure_shape!(!x.shape.is_empty(), "linear", "x is a scalar");
+    ensure_shape!(
+        w.shape.len() == 2,
+        "linear",
+        "weight must be (N, K), got {:?}",
+        w.shape
+    );
+    let k = *x.shape.last().unwrap_or(&0);
+    let (n, wk) = (w.shape[0], w.shape[1]);
+    ensure_shape!(
+        wk == k,
+        "linear",
+        "x {:?} has K = {k} but weight {:?} expects {wk}",
+        x.shape,
+        w.shape
+    );
+    if let Some(b) = b {
+        ensure_shape!(
+            b.numel() == n,
+            "linear",
+            "bias {:?} does not have {n} elements",
+            b.shape
+        );
+    }
+    let mut shape = x.shape.clone();
+    *shape.last_mut().unwrap_or(&mut 0) = n;
+    if let Some(r) = residual {
+        ensure_shape!(
+            r.shape == shape,
+            "linear",
+            "residual {:?} is not shaped like the output {shape:?}",
+            r.shape
+        );
+    }
+    let m = numel(&x.shape[..x.shape.len() - 1]);
+    let mut out = vec![0f32; m * n];
+    gemm(
+        m,
+        n,
+        k,
+        Mat::rm(x.data(), k),
+        Mat::rm_t(w.data(), k),
+        &mut out,
+        n,
+        1.0,
+        false,
+        par(),
+    )?;
+    let bias = b.map(|b| b.data());
+    let res = residual.map(|r| r.data());
+    if bias.is_some() || res.is_some() || act != Act::None {
+        par_rows(&mut out, n, |row, dst| {
+            for (j, o) in dst.iter_mut().enumerate() {
+                let mut v = *o;
+                if let Some(bias) = bias {
+                    v += bias[j];
+                }
+                v = apply_act(v, act);
+                if let Some(res) = res {
+                    v += res[row * n + j];
+                }
+                *o = v;
+            }
+        });
+    }
+    Ok(CpuTensor::new(shape, out))
+}
+
+pub(super) fn matmul(a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) -> Result<CpuTensor> {
+    ensure_shape!(
+        a.shape.len() == 3 && b.shape.len() == 3,
+        "matmul",
+        "expected rank-3 operands, got a {:?}, b {:?}",
+        a.shape,
+        b.shape
+    );
+    let (batch, m, k) = (a.shape[0], a.shape[1], a.shape[2]);
+    let (bb, bk, n) = if trans_b {
+        (b.shape[0], b.shape[2], b.shape[1])
+    } else {
+        (b.shape[0], b.shape[1], b.shape[2])
+    };
+    ensure_shape!(
+        bb == batch || bb == 1,
+        "matmul",
+        "b batch {bb} is neither 1 nor a's batch {batch} (a {:?}, b {:?})",
+        a.shape,
+        b.shape
+    );
+    ensure_shape!(
+        bk == k,
+        "matmul",
+        "inner dims differ: a {:?}, b {:?} (trans_b = {trans_b})",
+        a.shape,
+        b.shape
+    );
+    let mut out = vec![0f32; batch * m * n];
+    let (ad, bd) = (a.data(), b.data());
+    let one = |i: usize, dst: &mut [f32], p: Parallelism| -> Result<()> {
+        let am = Mat::rm(&ad[i * m * k..(i + 1) * m * k], k);
+        let bi = if bb == 1 { 0 } else { i };
+        let bs = &bd[bi * k * n..(bi + 1) * k * n];
+        let bm = if trans_b {
+            Mat::rm_t(bs, k)
+        } else {
+            Mat::rm(bs, n)
+        };
+        gemm(m, n, k, am, bm, dst, n, alpha, false, p)
+    };
+    if m * n == 0 {
+        return Ok(CpuTensor::new(vec![batch, m, n], out));
+    }
+    if m * n * k >= BIG_GEMM || batch == 1 {
+        for (i, dst) in out.chunks_mut(m * n).enumerate() {
+            one(i, dst, par())?;
+        }
+    } else {
+        out.par_chunks_mut(m * n)
+            .enumerate()
+            .try_for_each(|(i, dst)| one(i, dst, Parallelism::None))?;
+    }
+    Ok(CpuTensor::new(vec![batch, m, n], out))
+}
+
+pub(super) fn conv2d(
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<CpuTensor> {
+    ensure_shape!(
+        x.shape.len() == 4,
+        "conv2d",
+        "x must be NCHW, got {:?}",
+        x.shape
+    );
+    ensure_shape!(
+        w.shape.len() == 4,
+        "conv2d",
+        "weight must be (O, I, kh, kw), got {:?}",
+        w.shape
+    );
+    ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
+    let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+    let (co, wi, kh, kw) = (w.shape[0], w.shape[1], w.shape[2], w.shape[3]);
+    ensure_shape!(
+        wi == ci,
+        "conv2d",
+        "x has {ci} channels but weight {:?} expects {wi}",
+        w.shape
+    );
+    ensure_shape!(
+        kh >= 1 && kw >= 1 && h + 2 * pad >= kh && wd + 2 * pad >= kw,
+        "conv2d",
+        "kernel {kh}×{kw} does not fit the padded input {:?} (pad {pad})",
+        x.shape
+    );
+    if let Some(b) = b {
+        ensure_shape!(
+            b.numel() == co,
+            "conv2d",
+            "bias {:?} does not have {co} elements",
+            b.shape
+        );
+    }
+    let oh = (h + 2 * pad - kh) / stride + 1;
+    let ow = (wd + 2 * pad - kw) / stride + 1;
+    let (ohw, hw) = (oh * ow, h * wd);
+    let mut out = vec![0f32; bn * co * ohw];
+    if out.is_empty() {
+        return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
+    }
+    let xd = x.data();
+    if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
+        // Pointwise: out[b] (O × HW) = W (O × I) · x[b] (I × HW), f32 GEMM.
+        for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
+            let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
+            gemm(
+                co,
+                ohw,
+                ci,
+                Mat::rm(w.data(), ci),
+                Mat::rm(xs, hw),
+                dst,
+                ohw,
+                1.0,
+                false,
+                par(),
+            )?;
+        }
+    } else {
+        // im2col in f64, then an f64 GEMM: out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW).
+        let kk = ci * kh * kw;
+        let wf: Vec<f64> = w.data().iter().map(|&v| v as f64).collect();
+        let mut cols = vec![0f64; kk * ohw];
+        let mut acc = vec![0f64; co * ohw];
+        for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
+            let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
+            cols.par_chunks_mut(ohw).enumerate().for_each(|(r, row)| {
+                let (c, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
+                for oy in 0..oh {
+                    let iy = (oy * stride + ky) as isize - pad as isize;
+                    let dst = &mut row[oy * ow..(oy + 1) * ow];
+                    if iy < 0 || iy >= h as isize {
+                        dst.fill(0.0);
+                        continue;
+                    }
+                    let src = &xs[c * hw + iy as usize * wd..c * hw + (iy as usize + 1) * wd];
+                    for (ox, d) in dst.iter_mut().enumerate() {
+                        let ix = (ox * stride + kx) as isize - pad as isize;
+                        *d = if ix < 0 || ix >= wd as isize {
+                            0.0
+                        } else {
+                            src[ix as usize] as f64
+                        };
+                    }
+                }
+            });
+            gemm(
+                co,
+                ohw,
+                kk,
+                Mat::rm(&wf, kk),
+                Mat::rm(&cols, ohw),
+                &mut acc,
+                ohw,
+                1.0,
+                false,
+                par(),
+            )?;
+            for (d, a) in dst.iter_mut().zip(&acc) {
+                *d = *a as f32;
+            }
+        }
+    }
+    if let Some(b) = b {
+        let bd = b.data();
+        par_rows(&mut out, ohw, |r, dst| {
+            let bv = bd[r % co];
+            dst.iter_mut().for_each(|v| *v += bv);
+        });
+    }
+    Ok(CpuTensor::new(vec![bn, co, oh, ow], out))
+}
+
+pub(super) fn conv_transpose2x2(
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+) -> Result<CpuTensor> {
+    ensure_shape!(
+        x.shape.len() == 4,
+        "conv_transpose2x2",
+        "x must be NCHW, got {:?}",
+        x.shape
+    );
+    ensure_shape!(
+        w.shape.len() == 4 && w.shape[2] == 2 && w.shape[3] == 2,
+        "conv_transpose2x2",
+        "weight must be (I, O, 2, 2), got {:?}",
+        w.shape
+    );
+    let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+    let (wi, co) = (w.shape[0], w.shape[1]);
+    ensure_shape!(
+        wi == ci,
+        "conv_transpose2x2",
+        "x has {ci} channels but weight {:?} expects {wi}",
+        w.shape
+    );
+    if let Some(b) = b {
+        ensure_shape!(
+            b.numel() == co,
+            "conv_transpose2x2",
+            "bias {:?} does not have {co} elements",
+            b.shape
+        );
+    }
+    let hw = h * wd;
+    let (oh, ow) = (2 * h, 2 * wd);
+    // Y (O·4 × HW) = Wᵀ (O·4 × I) · X (I × HW), in f64; W viewed as (I, O·4) row-major.
+    let r = co * 4;
+    let wf: Vec<f64> = w.data().iter().map(|&v| v as f64).collect();
+    let bias = b.map(|b| b.data());
+    let mut out = vec![0f32; bn * co * oh * ow];
+    if out.is_empty() {
+        return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
+    }
+    let mut y = vec![0f64; r * hw];
+    for (s, dst) in out.chunks_mut(co * oh * ow).enumerate() {
+        let xs: Vec<f64> = x.data()[s * ci * hw..(s + 1) * ci * hw]
+            .iter()
+            .map(|&v| v as f64)
+            .collect();
+        gemm(
+            r,
+            hw,
+            ci,
+            Mat::rm_t(&wf, r),
+            Mat::rm(&xs, hw),
+            &mut y,
+            hw,
+            1.0,
+            false,
+            par(),
+        )?;
+        par_rows(dst, oh * ow, |o, plane| {
+            let bv = bias.map(|b| b[o] as f64).unwrap_or(0.0);
+            for yy in 0..h {
+                for xx in 0..wd {
+                    for i in 0..2 {
+                        for j in 0..2 {
+                            let v = y[(o * 4 + i * 2 + j) * hw + yy * wd + xx];
+                            plane[(2 * yy + i) * ow + 2 * xx + j] = (v + bv) as f32;
+                        }
+                    }
+                }
+            }
+        });
+    }
+    Ok(CpuTensor::new(vec![bn, co, oh, ow], out))
+}

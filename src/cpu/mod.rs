@@ -1,0 +1,560 @@
+//! The CPU reference backend: plain loops over contiguous row-major `f32` storage.
+//!
+//! This is the reference every WGSL kernel is tested against, so it favours obvious correctness:
+//! * reductions accumulate in `f64` (LayerNorm statistics, softmax sums, convolution sums via an
+//!   `f64` GEMM, resampling taps); attention materialises its logits in `f64`;
+//! * `linear`, `matmul` and 1×1 convolutions use the `gemm` crate in `f32` (the op contract says
+//!   f32 accumulation there), parallelised with rayon;
+//! * elementwise ops evaluate in `f64` and round once to `f32`.
+//!
+//! Every op validates its shapes and returns [`Error::Shape`] instead of panicking.
+
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::backend::{
+    Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, TensorLike,
+    Unary,
+};
+use crate::ensure_shape;
+use crate::error::Result;
+
+mod attention;
+mod dense;
+pub(crate) mod gemm;
+mod resample;
+mod select;
+#[cfg(test)]
+mod tests;
+mod window;
+
+/// A dense, contiguous, row-major `f32` tensor in host memory. Cloning is cheap (shared storage).
+#[derive(Clone, Debug)]
+pub struct CpuTensor {
+    shape: Vec<usize>,
+    data: Arc<Vec<f32>>,
+}
+
+impl CpuTensor {
+    /// A tensor from owned data; `data.len()` must equal the product of `shape`.
+    pub fn from_vec(shape: &[usize], data: Vec<f32>) -> Result<Self> {
+        let n: usize = shape.iter().product();
+        ensure_shape!(
+            n == data.len(),
+            "CpuTensor::from_vec",
+            "shape {shape:?} holds {n} elements but {} values were given",
+            data.len()
+        );
+        Ok(CpuTensor {
+            shape: shape.to_vec(),
+            data: Arc::new(data),
+        })
+    }
+
+    /// Internal constructor for op outputs (the length is correct by construction).
+    fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        CpuTensor {
+            shape,
+            data: Arc::new(data),
+        }
+    }
+
+    /// The values, row-major.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// The values as an owned vector (no copy when this is the only handle).
+    pub fn into_vec(self) -> Vec<f32> {
+        Arc::try_unwrap(self.data).unwrap_or_else(|a| (*a).clone())
+    }
+}
+
+impl TensorLike for CpuTensor {
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+}
+
+/// The CPU backend. Uses rayon's global thread pool.
+#[derive(Debug, Default)]
+pub struct Cpu {
+    marks: Mutex<Vec<(String, Instant)>>,
+}
+
+impl Cpu {
+    pub fn new() -> Self {
+        Cpu::default()
+    }
+
+    /// The stage marks recorded by [`Backend::mark`] since the last call, as
+    /// `(label, seconds until the next mark or until now)`; clears the record.
+    pub fn take_stage_times(&self) -> Vec<(String, f64)> {
+        let now = Instant::now();
+        let mut marks = self.marks.lock().unwrap_or_else(|e| e.into_inner());
+        let out = marks
+            .iter()
+            .enumerate()
+            .map(|(i, (l, t))| {
+                let end = marks.get(i + 1).map(|m| m.1).unwrap_or(now);
+                (l.clone(), end.duration_since(*t).as_secs_f64())
+            })
+            .collect();
+        marks.clear();
+        out
+    }
+}
+
+pub(crate) fn numel(shape: &[usize]) -> usize {
+    shape.iter().product()
+}
+
+/// Runs `f(row_index, row)` over the `row_len`-sized rows of `out` in parallel (no-op when empty).
+pub(crate) fn par_rows<F>(out: &mut [f32], row_len: usize, f: F)
+where
+    F: Fn(usize, &mut [f32]) + Sync + Send,
+{
+    if row_len == 0 || out.is_empty() {
+        return;
+    }
+    out.par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(i, r)| f(i, r));
+}
+
+pub(crate) fn gelu(x: f64) -> f64 {
+    0.5 * x * (1.0 + libm::erf(x * std::f64::consts::FRAC_1_SQRT_2))
+}
+
+pub(crate) fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+pub(crate) fn apply_act(x: f32, act: Act) -> f32 {
+    match act {
+        Act::None => x,
+        Act::Gelu => gelu(x as f64) as f32,
+        Act::Relu => x.max(0.0),
+    }
+}
+
+/// `(outer, n, inner)` for splitting `shape` around `axis`.
+fn split_axis(shape: &[usize], axis: usize) -> (usize, usize, usize) {
+    (
+        numel(&shape[..axis]),
+        shape[axis],
+        numel(&shape[axis + 1..]),
+    )
+}
+
+impl Backend for Cpu {
+    type Tensor = CpuTensor;
+
+    fn name(&self) -> String {
+        format!("cpu (reference, {} threads)", rayon::current_num_threads())
+    }
+
+    // ---- data movement ------------------------------------------------------------------------
+
+    fn upload(&self, shape: &[usize], data: &[f32]) -> Result<CpuTensor> {
+        let n = numel(shape);
+        ensure_shape!(
+            n == data.len(),
+            "upload",
+            "shape {shape:?} holds {n} elements but {} values were given",
+            data.len()
+        );
+        Ok(CpuTensor::new(shape.to_vec(), data.to_vec()))
+    }
+
+    fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {
+        Ok(t.data.as_ref().clone())
+    }
+
+    fn reshape(&self, t: &CpuTensor, shape: &[usize]) -> Result<CpuTensor> {
+        ensure_shape!(
+            numel(shape) == t.numel(),
+            "reshape",
+            "cannot view {:?} ({} elements) as {shape:?} ({} elements)",
+            t.shape,
+            t.numel(),
+            numel(shape)
+        );
+        Ok(CpuTensor {
+            shape: shape.to_vec(),
+            data: t.data.clone(),
+        })
+    }
+
+    fn permute(&self, x: &CpuTensor, perm: &[usize]) -> Result<CpuTensor> {
+        let rank = x.shape.len();
+        ensure_shape!(
+            perm.len() == rank && (1..=6).contains(&rank),
+            "permute",
+            "permutation {perm:?} does not match rank {rank} (ranks 1..=6 supported)"
+        );
+        let mut seen = [false; 6];
+        for &p in perm {
+            ensure_shape!(
+                p < rank && !seen[p],
+                "permute",
+                "{perm:?} is not a permutation of 0..{rank}"
+            );
+            seen[p] = true;
+        }
+        let mut in_strides = vec![1usize; rank];
+        for i in (0..rank.saturating_sub(1)).rev() {
+            in_strides[i] = in_strides[i + 1] * x.shape[i + 1];
+        }
+        let out_shape: Vec<usize> = perm.iter().map(|&p| x.shape[p]).collect();
+        let src_strides: Vec<usize> = perm.iter().map(|&p| in_strides[p]).collect();
+        let inner = out_shape[rank - 1];
+        let inner_stride = src_strides[rank - 1];
+        let src = x.data();
+        let mut out = vec![0f32; x.numel()];
+        par_rows(&mut out, inner, |row, chunk| {
+            let mut rem = row;
+            let mut off = 0;
+            for ax in (0..rank - 1).rev() {
+                let i = rem % out_shape[ax];
+                rem /= out_shape[ax];
+                off += i * src_strides[ax];
+            }
+            for (j, o) in chunk.iter_mut().enumerate() {
+                *o = src[off + j * inner_stride];
+            }
+        });
+        Ok(CpuTensor::new(out_shape, out))
+    }
+
+    fn narrow(&self, x: &CpuTensor, axis: usize, start: usize, len: usize) -> Result<CpuTensor> {
+        ensure_shape!(
+            axis < x.shape.len(),
+            "narrow",
+            "axis {axis} out of range for shape {:?}",
+            x.shape
+        );
+        ensure_shape!(
+            start.checked_add(len).is_some_and(|e| e <= x.shape[axis]),
+            "narrow",
+            "range {start}..{start}+{len} out of bounds for axis {axis} of {:?}",
+            x.shape
+        );
+        let (outer, n, inner) = split_axis(&x.shape, axis);
+        let mut shape = x.shape.clone();
+        shape[axis] = len;
+        let block = len * inner;
+        let src = x.data();
+        let mut out = vec![0f32; outer * block];
+        par_rows(&mut out, block, |o, dst| {
+            let s = o * n * inner + start * inner;
+            dst.copy_from_slice(&src[s..s + block]);
+        });
+        Ok(CpuTensor::new(shape, out))
+    }
+
+    fn concat(&self, xs: &[&CpuTensor], axis: usize) -> Result<CpuTensor> {
+        ensure_shape!(!xs.is_empty(), "concat", "no tensors given");
+        let first = &xs[0].shape;
+        ensure_shape!(
+            axis < first.len(),
+            "concat",
+            "axis {axis} out of range for shape {first:?}"
+        );
+        let mut total = 0;
+        for t in xs {
+            ensure_shape!(
+                t.shape.len() == first.len()
+                    && t.shape
+                        .iter()
+                        .zip(first)
+                        .enumerate()
+                        .all(|(i, (a, b))| i == axis || a == b),
+                "concat",
+                "shape {:?} does not match {first:?} outside axis {axis}",
+                t.shape
+            );
+            total += t.shape[axis];
+        }
+        let outer = numel(&first[..axis]);
+        let inner = numel(&first[axis + 1..]);
+        let mut shape = first.clone();
+        shape[axis] = total;
+        let row = total * inner;
+        let mut out = vec![0f32; outer * row];
+        par_rows(&mut out, row, |o, dst| {
+            let mut at = 0;
+            for t in xs {
+                let b = t.shape[axis] * inner;
+                dst[at..at + b].copy_from_slice(&t.data()[o * b..(o + 1) * b]);
+                at += b;
+            }
+        });
+        Ok(CpuTensor::new(shape, out))
+    }
+
+    // ---- dense algebra ------------------------------------------------------------------------
+
+    fn linear(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        act: Act,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        dense::linear(x, w, b, act, residual)
+    }
+
+    fn matmul(&self, a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) -> Result<CpuTensor> {
+        dense::matmul(a, b, trans_b, alpha)
+    }
+
+    // ---- elementwise / normalisation -----------------------------------------------------------
+
+    fn unary(&self, x: &CpuTensor, op: Unary) -> Result<CpuTensor> {
+        let f: fn(f32) -> f32 = match op {
+            Unary::Gelu => |v| gelu(v as f64) as f32,
+            Unary::Relu => |v| v.max(0.0),
+            Unary::Sigmoid => |v| sigmoid(v as f64) as f32,
+        };
+        let out: Vec<f32> = x.data().par_iter().map(|&v| f(v)).collect();
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn binary(&self, a: &CpuTensor, b: &CpuTensor, op: BinOp) -> Result<CpuTensor> {
+        let nb = b.numel();
+        ensure_shape!(
+            (nb > 0 && a.numel() % nb == 0) || (nb == 0 && a.numel() == 0),
+            "binary",
+            "b {:?} ({nb} elements) does not tile a {:?} ({} elements)",
+            b.shape,
+            a.shape,
+            a.numel()
+        );
+        let f: fn(f32, f32) -> f32 = match op {
+            BinOp::Add => |x, y| x + y,
+            BinOp::Sub => |x, y| x - y,
+            BinOp::Mul => |x, y| x * y,
+        };
+        let (ad, bd) = (a.data(), b.data());
+        let mut out = vec![0f32; a.numel()];
+        par_rows(&mut out, nb.max(1), |r, dst| {
+            let s = r * nb;
+            for (j, o) in dst.iter_mut().enumerate() {
+                *o = f(ad[s + j], bd[j]);
+            }
+        });
+        Ok(CpuTensor::new(a.shape.clone(), out))
+    }
+
+    fn affine(&self, x: &CpuTensor, scale: f32, bias: f32) -> Result<CpuTensor> {
+        let out: Vec<f32> = x.data().par_iter().map(|&v| v * scale + bias).collect();
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn softmax(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        ensure_shape!(!x.shape.is_empty(), "softmax", "scalar input");
+        let c = x.shape[x.shape.len() - 1];
+        let src = x.data();
+        let mut out = vec![0f32; x.numel()];
+        par_rows(&mut out, c, |r, dst| {
+            let row = &src[r * c..(r + 1) * c];
+            let m = row.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v as f64));
+            let mut sum = 0f64;
+            for &v in row {
+                sum += (v as f64 - m).exp();
+            }
+            for (o, &v) in dst.iter_mut().zip(row) {
+                *o = ((v as f64 - m).exp() / sum) as f32;
+            }
+        });
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn layer_norm(
+        &self,
+        x: &CpuTensor,
+        g: &CpuTensor,
+        b: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        ensure_shape!(!x.shape.is_empty(), "layer_norm", "scalar input");
+        let c = x.shape[x.shape.len() - 1];
+        ensure_shape!(
+            g.numel() == c && b.numel() == c,
+            "layer_norm",
+            "gamma {:?} / beta {:?} do not match {c} channels of {:?}",
+            g.shape,
+            b.shape,
+            x.shape
+        );
+        let (src, gd, bd) = (x.data(), g.data(), b.data());
+        let mut out = vec![0f32; x.numel()];
+        par_rows(&mut out, c, |r, dst| {
+            let row = &src[r * c..(r + 1) * c];
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
+            let inv = 1.0 / (var + eps as f64).sqrt();
+            for i in 0..c {
+                dst[i] = ((row[i] as f64 - mean) * inv * gd[i] as f64 + bd[i] as f64) as f32;
+            }
+        });
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn layer_norm2d(
+        &self,
+        x: &CpuTensor,
+        g: &CpuTensor,
+        b: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        ensure_shape!(
+            x.shape.len() == 4,
+            "layer_norm2d",
+            "expected NCHW, got {:?}",
+            x.shape
+        );
+        let (c, hw) = (x.shape[1], x.shape[2] * x.shape[3]);
+        ensure_shape!(
+            g.numel() == c && b.numel() == c,
+            "layer_norm2d",
+            "gamma {:?} / beta {:?} do not match {c} channels of {:?}",
+            g.shape,
+            b.shape,
+            x.shape
+        );
+        let (src, gd, bd) = (x.data(), g.data(), b.data());
+        let mut out = vec![0f32; x.numel()];
+        // One task per sample; inside, positions are processed in place column by column.
+        par_rows(&mut out, c * hw, |s, dst| {
+            let base = s * c * hw;
+            let mut mean = vec![0f64; hw];
+            let mut var = vec![0f64; hw];
+            for ch in 0..c {
+                let row = &src[base + ch * hw..base + (ch + 1) * hw];
+                for (m, &v) in mean.iter_mut().zip(row) {
+                    *m += v as f64;
+                }
+            }
+            mean.iter_mut().for_each(|m| *m /= c as f64);
+            for ch in 0..c {
+                let row = &src[base + ch * hw..base + (ch + 1) * hw];
+                for ((q, &v), m) in var.iter_mut().zip(row).zip(&mean) {
+                    *q += (v as f64 - m).powi(2);
+                }
+            }
+            let inv: Vec<f64> = var
+                .iter()
+                .map(|q| 1.0 / (q / c as f64 + eps as f64).sqrt())
+                .collect();
+            for ch in 0..c {
+                let row = &src[base + ch * hw..base + (ch + 1) * hw];
+                let o = &mut dst[ch * hw..(ch + 1) * hw];
+                let (gg, bb) = (gd[ch] as f64, bd[ch] as f64);
+                for p in 0..hw {
+                    o[p] = ((row[p] as f64 - mean[p]) * inv[p] * gg + bb) as f32;
+                }
+            }
+        });
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    // ---- convolution / resampling --------------------------------------------------------------
+
+    fn conv2d(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<CpuTensor> {
+        dense::conv2d(x, w, b, stride, pad)
+    }
+
+    fn conv_transpose2x2(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        dense::conv_transpose2x2(x, w, b)
+    }
+
+    fn resize(&self, x: &CpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<CpuTensor> {
+        resample::resize(x, oh, ow, mode)
+    }
+
+    fn upsample_mask(
+        &self,
+        x: &CpuTensor,
+        s: usize,
+        ch: usize,
+        cw: usize,
+        oh: usize,
+        ow: usize,
+        post: MaskPost,
+    ) -> Result<CpuTensor> {
+        resample::upsample_mask(x, s, ch, cw, oh, ow, post)
+    }
+
+    fn maxpool2x2(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        resample::maxpool2x2(x)
+    }
+
+    // ---- windows ---------------------------------------------------------------------------------
+
+    fn window_partition(&self, x: &CpuTensor, ws: usize, shift: usize) -> Result<CpuTensor> {
+        window::partition(x, ws, shift)
+    }
+
+    fn window_unpartition(
+        &self,
+        x: &CpuTensor,
+        b: usize,
+        h: usize,
+        w: usize,
+        ws: usize,
+        shift: usize,
+    ) -> Result<CpuTensor> {
+        window::unpartition(x, b, h, w, ws, shift)
+    }
+
+    // ---- attention -------------------------------------------------------------------------------
+
+    fn attention(
+        &self,
+        q: Cols<'_, CpuTensor>,
+        k: Cols<'_, CpuTensor>,
+        v: Cols<'_, CpuTensor>,
+        spec: &AttnSpec<'_, CpuTensor>,
+    ) -> Result<CpuTensor> {
+        attention::attention(q, k, v, spec)
+    }
+
+    // ---- decoder helpers -------------------------------------------------------------------------
+
+    fn select_masks(
+        &self,
+        masks: &CpuTensor,
+        iou: &CpuTensor,
+        delta: f32,
+        thresh: f32,
+        mode: MaskSelect,
+    ) -> Result<MaskSelection<CpuTensor>> {
+        select::select_masks(masks, iou, delta, thresh, mode)
+    }
+
+    fn mark(&self, label: &str) {
+        log::debug!("cpu: stage `{label}`");
+        self.marks
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push((label.to_string(), Instant::now()));
+    }
+}

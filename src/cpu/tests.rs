@@ -1,0 +1,784 @@
+//! Unit tests of the CPU reference ops against small hand-computed values and naive loops.
+
+use super::resample::{cubic_weights, taps};
+use super::*;
+use crate::backend::{AttnScale, Rope};
+use crate::Error;
+
+fn t(shape: &[usize], data: Vec<f32>) -> CpuTensor {
+    CpuTensor::from_vec(shape, data).unwrap()
+}
+
+fn close(a: &[f32], b: &[f32], tol: f32) {
+    assert_eq!(a.len(), b.len(), "length mismatch");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * (1.0 + y.abs()),
+            "element {i}: {x} vs {y}\n got {a:?}\nwant {b:?}"
+        );
+    }
+}
+
+/// Deterministic pseudo-random values in [-1, 1).
+fn rnd(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn is_shape_err<T: std::fmt::Debug>(r: Result<T>) {
+    match r {
+        Err(Error::Shape { .. }) => {}
+        other => panic!("expected a shape error, got {other:?}"),
+    }
+}
+
+#[test]
+fn cubic_weights_hand_values() {
+    close(
+        &cubic_weights(0.0).map(|v| v as f32),
+        &[0.0, 1.0, 0.0, 0.0],
+        1e-7,
+    );
+    // c2(1.5) = -0.09375, c1(0.5) = 0.59375
+    close(
+        &cubic_weights(0.5).map(|v| v as f32),
+        &[-0.09375, 0.59375, 0.59375, -0.09375],
+        1e-7,
+    );
+    // t = 0.25: c2(1.25) = -0.10546875, c1(0.25) = 0.87890625, c1(0.75) = 0.26171875, c2(1.75) = -0.03515625
+    close(
+        &cubic_weights(0.25).map(|v| v as f32),
+        &[-0.10546875, 0.87890625, 0.26171875, -0.03515625],
+        1e-7,
+    );
+}
+
+#[test]
+fn bicubic_resize_matches_pytorch() {
+    // F.interpolate([[0, 1]], size=(1, 4), mode="bicubic", align_corners=False)
+    //   = [-0.10546875, 0.2265625, 0.7734375, 1.10546875]
+    let cpu = Cpu::new();
+    let x = t(&[1, 1, 1, 2], vec![0.0, 1.0]);
+    let y = cpu.resize(&x, 1, 4, Interp::Bicubic).unwrap();
+    assert_eq!(y.shape(), &[1, 1, 1, 4]);
+    close(
+        y.data(),
+        &[-0.10546875, 0.2265625, 0.7734375, 1.10546875],
+        1e-6,
+    );
+    // taps at the left border are clamped: s = -0.25 → i = -1, taps -2..1 → 0,0,0,1
+    let tp = taps(Interp::Bicubic, 2, 4, 0);
+    assert_eq!(tp.idx, [0, 0, 0, 1]);
+    // Downsampling 4 → 2: s = 0.5, 2.5; i = 0, 2; t = 0.5.
+    let x = t(&[1, 4], vec![1.0, 2.0, 4.0, 8.0]);
+    let y = cpu.resize(&x, 1, 2, Interp::Bicubic).unwrap();
+    let w = [-0.09375f32, 0.59375, 0.59375, -0.09375];
+    let e0 = w[0] * 1.0 + w[1] * 1.0 + w[2] * 2.0 + w[3] * 4.0;
+    let e1 = w[0] * 2.0 + w[1] * 4.0 + w[2] * 8.0 + w[3] * 8.0;
+    close(y.data(), &[e0, e1], 1e-6);
+}
+
+#[test]
+fn bilinear_resize_both_conventions() {
+    let cpu = Cpu::new();
+    let x = t(&[1, 2], vec![0.0, 1.0]);
+    let y = cpu
+        .resize(
+            &x,
+            1,
+            4,
+            Interp::Bilinear {
+                align_corners: false,
+            },
+        )
+        .unwrap();
+    close(y.data(), &[0.0, 0.25, 0.75, 1.0], 1e-7);
+    let y = cpu
+        .resize(
+            &x,
+            1,
+            3,
+            Interp::Bilinear {
+                align_corners: true,
+            },
+        )
+        .unwrap();
+    close(y.data(), &[0.0, 0.5, 1.0], 1e-7);
+    let x = t(&[1, 3], vec![0.0, 1.0, 4.0]);
+    let y = cpu
+        .resize(
+            &x,
+            1,
+            2,
+            Interp::Bilinear {
+                align_corners: true,
+            },
+        )
+        .unwrap();
+    close(y.data(), &[0.0, 4.0], 1e-7);
+    // Shrinking 3 → 2 (align_corners=false): src = 0.25, 1.75 → 0.25, 1 + 0.75·3 = 3.25.
+    let y = cpu
+        .resize(
+            &x,
+            1,
+            2,
+            Interp::Bilinear {
+                align_corners: false,
+            },
+        )
+        .unwrap();
+    close(y.data(), &[0.25, 3.25], 1e-7);
+    // 2-D: 2×2 → 3×3 with align_corners=true is the midpoint grid.
+    let x = t(&[1, 1, 2, 2], vec![0.0, 2.0, 4.0, 6.0]);
+    let y = cpu
+        .resize(
+            &x,
+            3,
+            3,
+            Interp::Bilinear {
+                align_corners: true,
+            },
+        )
+        .unwrap();
+    close(
+        y.data(),
+        &[0.0, 1.0, 2.0, 2.0, 3.0, 4.0, 4.0, 5.0, 6.0],
+        1e-7,
+    );
+}
+
+#[test]
+fn nearest_resize() {
+    let cpu = Cpu::new();
+    let x = t(&[1, 1, 2, 2], vec![1.0, 2.0, 3.0, 4.0]);
+    let y = cpu.resize(&x, 4, 4, Interp::Nearest).unwrap();
+    close(
+        y.data(),
+        &[
+            1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 4.0, 3.0, 3.0, 4.0, 4.0,
+        ],
+        0.0,
+    );
+    let x = t(&[1, 3], vec![1.0, 2.0, 3.0]);
+    let y = cpu.resize(&x, 1, 2, Interp::Nearest).unwrap();
+    close(y.data(), &[1.0, 2.0], 0.0);
+}
+
+#[test]
+fn window_partition_roll_and_pad() {
+    let cpu = Cpu::new();
+    // 4×4 grid, value = 4y + x, one channel; ws 2, shift 1: u'[y,x] = u[(y+1)%4, (x+1)%4].
+    let x = t(&[1, 4, 4, 1], (0..16).map(|v| v as f32).collect());
+    let w = cpu.window_partition(&x, 2, 1).unwrap();
+    assert_eq!(w.shape(), &[4, 4, 1]);
+    close(&w.data()[0..4], &[5.0, 6.0, 9.0, 10.0], 0.0);
+    // window 1 (top-right): u'[0,2]=u[1,3]=7, u'[0,3]=u[1,0]=4, u'[1,2]=u[2,3]=11, u'[1,3]=u[2,0]=8
+    close(&w.data()[4..8], &[7.0, 4.0, 11.0, 8.0], 0.0);
+    // window 3 (bottom-right) wraps both axes: u[3,3]=15, u[3,0]=12, u[0,3]=3, u[0,0]=0
+    close(&w.data()[12..16], &[15.0, 12.0, 3.0, 0.0], 0.0);
+    let back = cpu.window_unpartition(&w, 1, 4, 4, 2, 1).unwrap();
+    close(back.data(), x.data(), 0.0);
+
+    // 3×3 grid padded to 4×4 with zeros, no shift.
+    let x = t(&[1, 3, 3, 1], (1..=9).map(|v| v as f32).collect());
+    let w = cpu.window_partition(&x, 2, 0).unwrap();
+    assert_eq!(w.shape(), &[4, 4, 1]);
+    close(
+        w.data(),
+        &[
+            1., 2., 4., 5., 3., 0., 6., 0., 7., 8., 0., 0., 9., 0., 0., 0.,
+        ],
+        0.0,
+    );
+    let back = cpu.window_unpartition(&w, 1, 3, 3, 2, 0).unwrap();
+    close(back.data(), x.data(), 0.0);
+
+    // Round trip with channels, batch 2, padding and shift together.
+    let x = t(&[2, 5, 7, 3], rnd(2 * 5 * 7 * 3, 1));
+    let w = cpu.window_partition(&x, 4, 2).unwrap();
+    assert_eq!(w.shape(), &[2 * 2 * 2, 16, 3]);
+    let back = cpu.window_unpartition(&w, 2, 5, 7, 4, 2).unwrap();
+    close(back.data(), x.data(), 0.0);
+    is_shape_err(cpu.window_unpartition(&w, 2, 5, 9, 4, 2));
+}
+
+#[test]
+fn maxpool_floor_channels_last() {
+    let cpu = Cpu::new();
+    // 3×3 single channel → 1×1: max of the top-left 2×2.
+    let x = t(&[1, 3, 3, 1], vec![1., 5., 9., 3., 2., 9., 9., 9., 9.]);
+    let y = cpu.maxpool2x2(&x).unwrap();
+    assert_eq!(y.shape(), &[1, 1, 1, 1]);
+    close(y.data(), &[5.0], 0.0);
+    // Two channels are pooled independently.
+    let x = t(&[1, 2, 2, 2], vec![1., -1., 2., -2., 3., -3., 4., -4.]);
+    close(cpu.maxpool2x2(&x).unwrap().data(), &[4.0, -1.0], 0.0);
+    is_shape_err(cpu.maxpool2x2(&t(&[1, 1, 4, 1], vec![0.0; 4])));
+}
+
+#[test]
+fn layer_norms() {
+    let cpu = Cpu::new();
+    let x = t(&[2, 3], vec![1., 2., 3., -1., -1., -1.]);
+    let g = t(&[3], vec![1., 2., 1.]);
+    let b = t(&[3], vec![0., 0., 0.5]);
+    let y = cpu.layer_norm(&x, &g, &b, 0.0).unwrap();
+    let s = (1.5f64).sqrt() as f32; // (x-μ)/σ with σ² = 2/3
+    close(&y.data()[..3], &[-s, 0.0, s + 0.5], 1e-6);
+    // constant row with eps: zeros + beta
+    let y = cpu.layer_norm(&x, &g, &b, 1e-5).unwrap();
+    close(&y.data()[3..], &[0.0, 0.0, 0.5], 1e-6);
+    // LN2d = LN over channels of NCHW.
+    let x4 = t(&[1, 3, 1, 2], vec![1., -1., 2., -1., 3., -1.]);
+    let y = cpu.layer_norm2d(&x4, &g, &b, 0.0).unwrap();
+    let yp = cpu.permute(&y, &[0, 2, 3, 1]).unwrap();
+    close(&yp.data()[..3], &[-s, 0.0, s + 0.5], 1e-6);
+    is_shape_err(cpu.layer_norm(&x, &t(&[2], vec![1., 1.]), &b, 1e-5));
+}
+
+#[test]
+fn elementwise_and_softmax() {
+    let cpu = Cpu::new();
+    let x = t(&[4], vec![-1.0, 0.0, 1.0, 2.0]);
+    close(
+        cpu.unary(&x, Unary::Gelu).unwrap().data(),
+        &[-0.15865525, 0.0, 0.8413447, 1.9544997],
+        1e-6,
+    );
+    close(
+        cpu.unary(&x, Unary::Relu).unwrap().data(),
+        &[0.0, 0.0, 1.0, 2.0],
+        0.0,
+    );
+    close(
+        cpu.unary(&x, Unary::Sigmoid).unwrap().data(),
+        &[0.26894142, 0.5, 0.7310586, 0.8807971],
+        1e-6,
+    );
+    let b = t(&[2], vec![10.0, 20.0]);
+    close(
+        cpu.binary(&x, &b, BinOp::Add).unwrap().data(),
+        &[9.0, 20.0, 11.0, 22.0],
+        0.0,
+    );
+    close(
+        cpu.binary(&x, &b, BinOp::Sub).unwrap().data(),
+        &[-11.0, -20.0, -9.0, -18.0],
+        0.0,
+    );
+    close(
+        cpu.binary(&x, &b, BinOp::Mul).unwrap().data(),
+        &[-10.0, 0.0, 10.0, 40.0],
+        0.0,
+    );
+    is_shape_err(cpu.binary(&x, &t(&[3], vec![0.0; 3]), BinOp::Add));
+    close(
+        cpu.affine(&x, 2.0, 1.0).unwrap().data(),
+        &[-1.0, 1.0, 3.0, 5.0],
+        0.0,
+    );
+    let s = cpu
+        .softmax(&t(&[2, 2], vec![0.0, (3f32).ln(), 1000.0, 1000.0]))
+        .unwrap();
+    close(s.data(), &[0.25, 0.75, 0.5, 0.5], 1e-6);
+}
+
+#[test]
+fn data_movement() {
+    let cpu = Cpu::new();
+    let x = t(&[2, 3], vec![0., 1., 2., 3., 4., 5.]);
+    let p = cpu.permute(&x, &[1, 0]).unwrap();
+    assert_eq!(p.shape(), &[3, 2]);
+    close(p.data(), &[0., 3., 1., 4., 2., 5.], 0.0);
+    let x3 = t(&[2, 2, 3], (0..12).map(|v| v as f32).collect());
+    let p = cpu.permute(&x3, &[2, 0, 1]).unwrap();
+    close(
+        p.data(),
+        &[0., 3., 6., 9., 1., 4., 7., 10., 2., 5., 8., 11.],
+        0.0,
+    );
+    is_shape_err(cpu.permute(&x3, &[0, 0, 1]));
+    let n = cpu.narrow(&x3, 2, 1, 2).unwrap();
+    close(n.data(), &[1., 2., 4., 5., 7., 8., 10., 11.], 0.0);
+    is_shape_err(cpu.narrow(&x3, 2, 2, 2));
+    let c = cpu.concat(&[&x, &x], 1).unwrap();
+    assert_eq!(c.shape(), &[2, 6]);
+    close(
+        c.data(),
+        &[0., 1., 2., 0., 1., 2., 3., 4., 5., 3., 4., 5.],
+        0.0,
+    );
+    is_shape_err(cpu.concat(&[&x, &x3], 0));
+    let r = cpu.reshape(&x, &[3, 2]).unwrap();
+    assert_eq!(r.shape(), &[3, 2]);
+    is_shape_err(cpu.reshape(&x, &[4, 2]));
+    // Width interleaving of two views as the fuser does it.
+    let a = t(&[1, 1, 2, 1], vec![1., 2.]);
+    let b = t(&[1, 1, 2, 1], vec![10., 20.]);
+    let a5 = cpu.reshape(&a, &[1, 1, 2, 1, 1]).unwrap();
+    let b5 = cpu.reshape(&b, &[1, 1, 2, 1, 1]).unwrap();
+    let il = cpu.concat(&[&a5, &b5], 3).unwrap();
+    close(il.data(), &[1., 10., 2., 20.], 0.0);
+}
+
+fn naive_linear(x: &[f32], w: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
+    let mut y = vec![0f32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut acc = b[j] as f64;
+            for kk in 0..k {
+                acc += x[i * k + kk] as f64 * w[j * k + kk] as f64;
+            }
+            y[i * n + j] = acc as f32;
+        }
+    }
+    y
+}
+
+#[test]
+fn linear_and_matmul() {
+    let cpu = Cpu::new();
+    let (m, n, k) = (37, 19, 23);
+    let (xv, wv, bv, rv) = (rnd(m * k, 2), rnd(n * k, 3), rnd(n, 4), rnd(m * n, 5));
+    let x = t(&[m, k], xv.clone());
+    let w = t(&[n, k], wv.clone());
+    let b = t(&[n], bv.clone());
+    let r = t(&[m, n], rv.clone());
+    let want = naive_linear(&xv, &wv, &bv, m, n, k);
+    let y = cpu.linear(&x, &w, Some(&b), Act::None, None).unwrap();
+    close(y.data(), &want, 1e-5);
+    let y = cpu.linear(&x, &w, Some(&b), Act::Relu, Some(&r)).unwrap();
+    let want2: Vec<f32> = want.iter().zip(&rv).map(|(v, r)| v.max(0.0) + r).collect();
+    close(y.data(), &want2, 1e-5);
+    let y = cpu.linear(&x, &w, Some(&b), Act::Gelu, None).unwrap();
+    let want3: Vec<f32> = want.iter().map(|&v| gelu(v as f64) as f32).collect();
+    close(y.data(), &want3, 1e-5);
+    is_shape_err(cpu.linear(
+        &x,
+        &t(&[n, k + 1], rnd(n * (k + 1), 6)),
+        None,
+        Act::None,
+        None,
+    ));
+    is_shape_err(cpu.linear(&x, &w, None, Act::None, Some(&t(&[n, m], rv.clone()))));
+
+    // matmul, batch 3, shared and per-batch b, trans_b.
+    let (bt, mm, kk, nn) = (3, 5, 4, 6);
+    let av = rnd(bt * mm * kk, 7);
+    let bvv = rnd(bt * kk * nn, 8);
+    let a = t(&[bt, mm, kk], av.clone());
+    let bb = t(&[bt, kk, nn], bvv.clone());
+    let y = cpu.matmul(&a, &bb, false, 0.5).unwrap();
+    let mut want = vec![0f32; bt * mm * nn];
+    for i in 0..bt {
+        for r in 0..mm {
+            for c in 0..nn {
+                let mut acc = 0f64;
+                for q in 0..kk {
+                    acc += av[(i * mm + r) * kk + q] as f64 * bvv[(i * kk + q) * nn + c] as f64;
+                }
+                want[(i * mm + r) * nn + c] = 0.5 * acc as f32;
+            }
+        }
+    }
+    close(y.data(), &want, 1e-5);
+    // trans_b: pass bᵀ explicitly.
+    let bt_t = cpu.permute(&bb, &[0, 2, 1]).unwrap();
+    let y2 = cpu.matmul(&a, &bt_t, true, 0.5).unwrap();
+    close(y2.data(), &want, 1e-5);
+    // shared b (batch 1)
+    let b1 = cpu.narrow(&bb, 0, 0, 1).unwrap();
+    let y3 = cpu.matmul(&a, &b1, false, 1.0).unwrap();
+    let y30 = cpu
+        .matmul(&cpu.narrow(&a, 0, 2, 1).unwrap(), &b1, false, 1.0)
+        .unwrap();
+    close(&y3.data()[2 * mm * nn..], y30.data(), 1e-6);
+    is_shape_err(cpu.matmul(&a, &a, false, 1.0));
+}
+
+fn naive_conv(
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    (bn, ci, h, wd): (usize, usize, usize, usize),
+    (co, kh, kw): (usize, usize, usize),
+    stride: usize,
+    pad: usize,
+) -> Vec<f32> {
+    let oh = (h + 2 * pad - kh) / stride + 1;
+    let ow = (wd + 2 * pad - kw) / stride + 1;
+    let mut y = vec![0f32; bn * co * oh * ow];
+    for s in 0..bn {
+        for o in 0..co {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = b[o] as f64;
+                    for c in 0..ci {
+                        for ky in 0..kh {
+                            for kx in 0..kw {
+                                let iy = (oy * stride + ky) as isize - pad as isize;
+                                let ix = (ox * stride + kx) as isize - pad as isize;
+                                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < wd {
+                                    acc += x[((s * ci + c) * h + iy as usize) * wd + ix as usize]
+                                        as f64
+                                        * w[((o * ci + c) * kh + ky) * kw + kx] as f64;
+                                }
+                            }
+                        }
+                    }
+                    y[((s * co + o) * oh + oy) * ow + ox] = acc as f32;
+                }
+            }
+        }
+    }
+    y
+}
+
+#[test]
+fn conv2d_general_and_pointwise() {
+    let cpu = Cpu::new();
+    for &(bn, ci, h, wd, co, k, stride, pad) in &[
+        (2, 3, 11, 9, 5, 7, 4, 3),
+        (1, 4, 6, 6, 3, 3, 1, 1),
+        (2, 6, 5, 4, 7, 1, 1, 0),
+        (1, 2, 5, 5, 2, 2, 2, 0),
+    ] {
+        let xv = rnd(bn * ci * h * wd, 10 + k as u64);
+        let wv = rnd(co * ci * k * k, 20 + k as u64);
+        let bv = rnd(co, 30);
+        let y = cpu
+            .conv2d(
+                &t(&[bn, ci, h, wd], xv.clone()),
+                &t(&[co, ci, k, k], wv.clone()),
+                Some(&t(&[co], bv.clone())),
+                stride,
+                pad,
+            )
+            .unwrap();
+        let want = naive_conv(&xv, &wv, &bv, (bn, ci, h, wd), (co, k, k), stride, pad);
+        assert_eq!(
+            y.shape(),
+            &[
+                bn,
+                co,
+                (h + 2 * pad - k) / stride + 1,
+                (wd + 2 * pad - k) / stride + 1
+            ]
+        );
+        close(y.data(), &want, 1e-5);
+    }
+    // Hand value: 1 channel 2×2 input, 3×3 all-ones kernel, pad 1 → every output is the sum of
+    // the in-bounds neighbourhood = the total 10.
+    let y = cpu
+        .conv2d(
+            &t(&[1, 1, 2, 2], vec![1., 2., 3., 4.]),
+            &t(&[1, 1, 3, 3], vec![1.0; 9]),
+            None,
+            1,
+            1,
+        )
+        .unwrap();
+    close(y.data(), &[10.0; 4], 0.0);
+    is_shape_err(cpu.conv2d(
+        &t(&[1, 2, 2, 2], vec![0.0; 8]),
+        &t(&[1, 1, 3, 3], vec![1.0; 9]),
+        None,
+        1,
+        1,
+    ));
+}
+
+#[test]
+fn conv_transpose_hand_values() {
+    let cpu = Cpu::new();
+    // 1 in-channel 1×1 input of value 2, 2 out-channels; W[0, o, i, j] = o*10 + 2i + j.
+    let w: Vec<f32> = (0..2)
+        .flat_map(|o| (0..4).map(move |ij| (o * 10 + ij) as f32))
+        .collect();
+    let y = cpu
+        .conv_transpose2x2(
+            &t(&[1, 1, 1, 1], vec![2.0]),
+            &t(&[1, 2, 2, 2], w),
+            Some(&t(&[2], vec![0.5, -0.5])),
+        )
+        .unwrap();
+    assert_eq!(y.shape(), &[1, 2, 2, 2]);
+    close(y.data(), &[0.5, 2.5, 4.5, 6.5, 19.5, 21.5, 23.5, 25.5], 0.0);
+    // Random check against the definition.
+    let (bn, ci, h, wd, co) = (2, 3, 2, 3, 4);
+    let xv = rnd(bn * ci * h * wd, 40);
+    let wv = rnd(ci * co * 4, 41);
+    let y = cpu
+        .conv_transpose2x2(
+            &t(&[bn, ci, h, wd], xv.clone()),
+            &t(&[ci, co, 2, 2], wv.clone()),
+            None,
+        )
+        .unwrap();
+    for s in 0..bn {
+        for o in 0..co {
+            for yy in 0..2 * h {
+                for xx in 0..2 * wd {
+                    let mut acc = 0f64;
+                    for c in 0..ci {
+                        acc += xv[((s * ci + c) * h + yy / 2) * wd + xx / 2] as f64
+                            * wv[((c * co + o) * 2 + yy % 2) * 2 + xx % 2] as f64;
+                    }
+                    let got = y.data()[((s * co + o) * 2 * h + yy) * 2 * wd + xx];
+                    assert!((got as f64 - acc).abs() < 1e-6, "{got} vs {acc}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn attention_dot_mask_and_rope() {
+    let cpu = Cpu::new();
+    // One group, one head, d = 2, two tokens; q = k = v rows.
+    let x = t(&[1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+    fn c(t: &CpuTensor) -> Cols<'_, CpuTensor> {
+        Cols::new(t, 0, 2)
+    }
+    let spec = AttnSpec {
+        heads: 1,
+        head_dim: 2,
+        scale: AttnScale::Dot(2.0),
+        rope: None,
+        mask: None,
+    };
+    let y = cpu.attention(c(&x), c(&x), c(&x), &spec).unwrap();
+    // token 0: logits [2, 0] → p = [e²/(e²+1), 1/(e²+1)], out = p (since v = I).
+    let p = (2f64).exp() / ((2f64).exp() + 1.0);
+    close(
+        y.data(),
+        &[p as f32, (1.0 - p) as f32, (1.0 - p) as f32, p as f32],
+        1e-6,
+    );
+    // With a mask of -100 on the off-diagonal the result is ~the identity.
+    let m = t(&[1, 2, 2], vec![0.0, -100.0, -100.0, 0.0]);
+    let spec_m = AttnSpec {
+        mask: Some(&m),
+        ..spec
+    };
+    let y = cpu.attention(c(&x), c(&x), c(&x), &spec_m).unwrap();
+    close(y.data(), &[1.0, 0.0, 0.0, 1.0], 1e-6);
+    // RoPE with base 1: f_0 = 1, θ = p. q (p=0) = (1,0) is unrotated; k rows (1,0) at p=0, 1
+    // become (1,0) and (cos 1, sin 1) → logits [1, cos 1] (scale 1).
+    let ones = t(&[1, 2, 2], vec![1.0, 0.0, 1.0, 0.0]);
+    let vv = t(&[1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+    let rope = Rope {
+        base: 1.0,
+        offset_even: 0.0,
+        offset_odd: 0.0,
+    };
+    let spec_r = AttnSpec {
+        heads: 1,
+        head_dim: 2,
+        scale: AttnScale::Dot(1.0),
+        rope: Some(rope),
+        mask: None,
+    };
+    let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r).unwrap();
+    let (l0, l1) = (1f64, (1f64).cos());
+    let p0 = l0.exp() / (l0.exp() + l1.exp());
+    close(&y.data()[..2], &[p0 as f32, (1.0 - p0) as f32], 1e-6);
+    // offset_odd shifts odd positions: θ(p=1) = 1 + 0.5.
+    let rope2 = Rope {
+        offset_odd: 0.5,
+        ..rope
+    };
+    let spec_r2 = AttnSpec {
+        rope: Some(rope2),
+        ..spec_r
+    };
+    let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r2).unwrap();
+    let l1 = (1.5f64).cos();
+    let p0 = l0.exp() / (l0.exp() + l1.exp());
+    close(&y.data()[..2], &[p0 as f32, (1.0 - p0) as f32], 1e-6);
+}
+
+#[test]
+fn attention_cosine_and_heads_against_naive() {
+    let cpu = Cpu::new();
+    let (g, nq, nk, heads, d) = (3, 5, 7, 2, 4);
+    let w = heads * d;
+    // q packed at columns 3.. of a wider tensor to exercise Cols.
+    let qv = rnd(g * nq * (w + 3), 50);
+    let kv = rnd(g * nk * 2 * w, 51);
+    let q = t(&[g, nq, w + 3], qv.clone());
+    let kvt = t(&[g, nk, 2 * w], kv.clone());
+    let ls = t(&[heads, 1, 1], vec![(10f32).ln(), 5.0]); // second is clamped at ln 100
+    let mask_v = rnd(2 * nq * nk, 52);
+    let mask = t(&[2, nq, nk], mask_v.clone());
+    let spec = AttnSpec {
+        heads,
+        head_dim: d,
+        scale: AttnScale::Cosine { logit_scale: &ls },
+        rope: None,
+        mask: Some(&mask),
+    };
+    let y = cpu
+        .attention(
+            Cols::new(&q, 3, w),
+            Cols::new(&kvt, 0, w),
+            Cols::new(&kvt, w, w),
+            &spec,
+        )
+        .unwrap();
+    assert_eq!(y.shape(), &[g, nq, w]);
+    let sc = [10f64, 100f64];
+    for gi in 0..g {
+        for h in 0..heads {
+            for i in 0..nq {
+                let qi: Vec<f64> = (0..d)
+                    .map(|j| qv[(gi * nq + i) * (w + 3) + 3 + h * d + j] as f64)
+                    .collect();
+                let qn = qi.iter().map(|v| v * v).sum::<f64>().sqrt();
+                let mut logits = vec![0f64; nk];
+                for (jk, l) in logits.iter_mut().enumerate() {
+                    let kj: Vec<f64> = (0..d)
+                        .map(|j| kv[(gi * nk + jk) * 2 * w + h * d + j] as f64)
+                        .collect();
+                    let kn = kj.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    let dot: f64 = qi.iter().zip(&kj).map(|(a, b)| a * b).sum();
+                    *l = dot / qn / kn * sc[h] + mask_v[((gi % 2) * nq + i) * nk + jk] as f64;
+                }
+                let mx = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = logits.iter().map(|l| (l - mx).exp()).collect();
+                let s: f64 = e.iter().sum();
+                for j in 0..d {
+                    let o: f64 = (0..nk)
+                        .map(|jk| e[jk] / s * kv[(gi * nk + jk) * 2 * w + w + h * d + j] as f64)
+                        .sum();
+                    let got = y.data()[(gi * nq + i) * w + h * d + j];
+                    assert!(
+                        (got as f64 - o).abs() < 1e-5,
+                        "g{gi} h{h} i{i} j{j}: {got} vs {o}"
+                    );
+                }
+            }
+        }
+    }
+    is_shape_err(cpu.attention(
+        Cols::new(&q, 3, w),
+        Cols::new(&kvt, 0, w),
+        Cols::new(&kvt, w + 1, w),
+        &spec,
+    ));
+    let bad_ls = t(&[3], vec![0.0; 3]);
+    let spec_bad = AttnSpec {
+        scale: AttnScale::Cosine {
+            logit_scale: &bad_ls,
+        },
+        ..spec
+    };
+    is_shape_err(cpu.attention(
+        Cols::new(&q, 3, w),
+        Cols::new(&kvt, 0, w),
+        Cols::new(&kvt, w, w),
+        &spec_bad,
+    ));
+}
+
+#[test]
+fn select_masks_both_branches() {
+    let cpu = Cpu::new();
+    let hw = 4;
+    // sample 0: token 0 = [1, 1, 1, -1] → #>0.05 = 3, #>-0.05 = 3 → stable (1.0).
+    // sample 1: token 0 = [1, 0, 0, -1] → 1 / 3 → unstable; iou[1..] = [0.2, 0.7, 0.7] → token 2.
+    let mut m = vec![0f32; 2 * 4 * hw];
+    m[0..4].copy_from_slice(&[1., 1., 1., -1.]);
+    m[16..20].copy_from_slice(&[1., 0., 0., -1.]);
+    for tok in 1..4 {
+        for p in 0..hw {
+            m[tok * hw + p] = (10 * tok + p) as f32;
+            m[16 + tok * hw + p] = (100 * tok + p) as f32;
+        }
+    }
+    let masks = t(&[2, 4, hw], m);
+    let iou = t(&[2, 4], vec![0.1, 0.9, 0.9, 0.9, 0.0, 0.2, 0.7, 0.7]);
+    let s = cpu
+        .select_masks(&masks, &iou, 0.05, 0.98, MaskSelect::Official)
+        .unwrap();
+    close(s.stability.data(), &[1.0, 1.0 / 3.0], 1e-7);
+    close(s.index.data(), &[0.0, 2.0], 0.0);
+    close(&s.selected.data()[..4], &[1., 1., 1., -1.], 0.0);
+    close(&s.selected.data()[4..], &[200., 201., 202., 203.], 0.0);
+    let s = cpu
+        .select_masks(&masks, &iou, 0.05, 0.98, MaskSelect::Token0)
+        .unwrap();
+    close(s.index.data(), &[0.0, 0.0], 0.0);
+    close(&s.selected.data()[4..], &[1., 0., 0., -1.], 0.0);
+    // Empty union → stability 1.
+    let z = t(&[1, 4, 1], vec![-1.0, 5.0, 6.0, 7.0]);
+    let s = cpu
+        .select_masks(
+            &z,
+            &t(&[1, 4], vec![0.0; 4]),
+            0.05,
+            0.98,
+            MaskSelect::Official,
+        )
+        .unwrap();
+    close(s.stability.data(), &[1.0], 0.0);
+    is_shape_err(cpu.select_masks(
+        &masks,
+        &t(&[2, 3], vec![0.0; 6]),
+        0.05,
+        0.98,
+        MaskSelect::Official,
+    ));
+}
+
+#[test]
+fn upsample_mask_chain() {
+    let cpu = Cpu::new();
+    let x = t(&[1, 2, 2], vec![0.0, 1.0, 2.0, 3.0]);
+    // 2×2 → 4×4 bilinear, crop 3×2, → 3×2 (identity), logits.
+    let y = cpu
+        .upsample_mask(&x, 4, 3, 2, 3, 2, MaskPost::None)
+        .unwrap();
+    let full = cpu.resize(
+        &t(&[1, 1, 2, 2], vec![0.0, 1.0, 2.0, 3.0]),
+        4,
+        4,
+        Interp::Bilinear {
+            align_corners: false,
+        },
+    );
+    let f = full.unwrap();
+    let want: Vec<f32> = (0..3)
+        .flat_map(|r| f.data()[r * 4..r * 4 + 2].to_vec())
+        .collect();
+    close(y.data(), &want, 1e-7);
+    let y = cpu
+        .upsample_mask(&x, 2, 2, 2, 2, 2, MaskPost::Threshold(0.8))
+        .unwrap();
+    // sigmoid([0,1,2,3]) = [0.5, 0.73, 0.88, 0.95] > 0.8 → [0, 0, 1, 1]
+    close(y.data(), &[0.0, 0.0, 1.0, 1.0], 0.0);
+    let y = cpu
+        .upsample_mask(&x, 2, 2, 2, 2, 2, MaskPost::Sigmoid)
+        .unwrap();
+    close(y.data(), &[0.5, 0.7310586, 0.8807971, 0.95257413], 1e-6);
+    is_shape_err(cpu.upsample_mask(&x, 4, 5, 2, 3, 2, MaskPost::None));
+}
+
+#[test]
+fn upload_and_from_vec_validate() {
+    let cpu = Cpu::new();
+    is_shape_err(cpu.upload(&[2, 2], &[0.0; 3]));
+    is_shape_err(CpuTensor::from_vec(&[3], vec![0.0; 2]));
+    let x = cpu.upload(&[2], &[1.0, 2.0]).unwrap();
+    assert_eq!(cpu.download(&x).unwrap(), vec![1.0, 2.0]);
+    assert_eq!(x.clone().into_vec(), vec![1.0, 2.0]);
+}
