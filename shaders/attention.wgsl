@@ -3,16 +3,19 @@
 // stream through workgroup memory in tiles of TK rows. Optional 1-D rotate-half RoPE (host-built
 // cos/sin table, f32 angles as the reference computes them), cosine attention
 // (q̂·k̂·exp(min(ls_h, ln 100))) or dot attention (q·k·scale), additive mask per window.
+//
+// Head vectors live in vec4 registers (DH4 = padded head dim / 4) so the per-key loops have a
+// small constant trip count: drivers unroll them (llvmpipe also caps the loop iterations of one
+// invocation at 65535, which long scalar loops over 4096 keys would exceed).
 
-const DH: u32 = 64u; // @define DH  (head dim; one pipeline per head dim)
-const TK: u32 = 32u; // @define TK  (keys per tile)
-const HALF: u32 = DH / 2u;
+const DH4: u32 = 16u; // @define DH4 (head dim rounded up to 4, divided by 4)
+const TK: u32 = 32u;  // @define TK  (keys per tile)
 
 struct Params {
     nq: u32, nk: u32, heads: u32, nw: u32,       // nw: mask windows (0 = no mask)
     q_rs: u32, q_off: u32, k_rs: u32, k_off: u32,
     v_rs: u32, v_off: u32, o_rs: u32, g_off: u32, // g_off: group index of this chunk's first group
-    cosine: u32, rope: u32, scale: f32, _pad: u32,
+    cosine: u32, rope: u32, scale: f32, dh: u32,  // dh: real head dim (≤ 4·DH4)
 }
 
 var<immediate> p: Params;
@@ -22,11 +25,36 @@ var<immediate> p: Params;
 @group(0) @binding(2) var<storage, read> V: array<f32>;
 @group(0) @binding(3) var<storage, read> LS: array<f32>;    // logit scale per head (cosine)
 @group(0) @binding(4) var<storage, read> MASK: array<f32>;  // (nw, nq, nk)
-@group(0) @binding(5) var<storage, read> ROPE: array<f32>;  // (positions, DH): cos | sin
+@group(0) @binding(5) var<storage, read> ROPE: array<f32>;  // (positions, dh): cos | sin
 @group(0) @binding(6) var<storage, read_write> O: array<f32>;
 
-var<workgroup> Ks: array<f32, TK * DH>;
-var<workgroup> Vs: array<f32, TK * DH>;
+var<workgroup> Ks: array<vec4<f32>, TK * DH4>;
+var<workgroup> Vs: array<vec4<f32>, TK * DH4>;
+
+// Loads one head vector (row base `b`), applies RoPE at position `pos` if enabled, returns it
+// as a scalar array padded with zeros.
+fn load_row(src: u32, b: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    var r: array<f32, 4 * DH4>;
+    for (var i = 0u; i < 4u * DH4; i++) {
+        var v = 0.0;
+        if (i < p.dh) {
+            if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
+        }
+        r[i] = v;
+    }
+    if (rope) {
+        let half = p.dh / 2u;
+        for (var i = 0u; i < half; i++) {
+            let c = ROPE[pos * p.dh + i];
+            let s = ROPE[pos * p.dh + half + i];
+            let x1 = r[i];
+            let x2 = r[i + half];
+            r[i] = x1 * c - x2 * s;
+            r[i + half] = x1 * s + x2 * c;
+        }
+    }
+    return r;
+}
 
 @compute @workgroup_size(64)
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -34,96 +62,81 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let h = wid.y;
     let qi = wid.x * 64u + lid;
     let valid = qi < p.nq;
+    let rope = p.rope != 0u;
 
-    var q: array<f32, DH>;
-    var o: array<f32, DH>;
-    for (var i = 0u; i < DH; i++) { o[i] = 0.0; q[i] = 0.0; }
+    var q: array<vec4<f32>, DH4>;
+    var o: array<vec4<f32>, DH4>;
+    for (var i = 0u; i < DH4; i++) { o[i] = vec4<f32>(0.0); q[i] = vec4<f32>(0.0); }
     if (valid) {
-        let qb = (g * p.nq + qi) * p.q_rs + p.q_off + h * DH;
-        for (var i = 0u; i < DH; i++) { q[i] = Q[qb + i]; }
-        if (p.rope != 0u) {
-            for (var i = 0u; i < HALF; i++) {
-                let c = ROPE[qi * DH + i];
-                let s = ROPE[qi * DH + HALF + i];
-                let x1 = q[i];
-                let x2 = q[i + HALF];
-                q[i] = x1 * c - x2 * s;
-                q[i + HALF] = x1 * s + x2 * c;
-            }
-        }
+        let r = load_row(0u, (g * p.nq + qi) * p.q_rs + p.q_off + h * p.dh, qi, rope);
         var f = p.scale;
         if (p.cosine != 0u) {
             var ss = 0.0;
-            for (var i = 0u; i < DH; i++) { ss += q[i] * q[i]; }
+            for (var i = 0u; i < 4u * DH4; i++) { ss += r[i] * r[i]; }
             f = exp(min(LS[h], 4.605170185988091)) / max(sqrt(ss), 1e-12);
         }
-        for (var i = 0u; i < DH; i++) { q[i] *= f; }
+        for (var i = 0u; i < DH4; i++) {
+            q[i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
+        }
     }
 
     var m = -3.4028235e38;
     var l = 0.0;
-    var s: array<f32, TK>;
     for (var t0 = 0u; t0 < p.nk; t0 += TK) {
-        for (var r = lid; r < 2u * TK; r += 64u) {
-            let isk = r < TK;
-            let rr = select(r - TK, r, isk);
+        for (var rr0 = lid; rr0 < 2u * TK; rr0 += 64u) {
+            let isk = rr0 < TK;
+            let rr = select(rr0 - TK, rr0, isk);
             let j = t0 + rr;
             if (j < p.nk) {
                 if (isk) {
-                    let kb = (g * p.nk + j) * p.k_rs + p.k_off + h * DH;
-                    var kr: array<f32, DH>;
-                    for (var i = 0u; i < DH; i++) { kr[i] = K[kb + i]; }
-                    if (p.rope != 0u) {
-                        for (var i = 0u; i < HALF; i++) {
-                            let c = ROPE[j * DH + i];
-                            let sn = ROPE[j * DH + HALF + i];
-                            let x1 = kr[i];
-                            let x2 = kr[i + HALF];
-                            kr[i] = x1 * c - x2 * sn;
-                            kr[i + HALF] = x1 * sn + x2 * c;
-                        }
-                    }
+                    let r = load_row(1u, (g * p.nk + j) * p.k_rs + p.k_off + h * p.dh, j, rope);
                     var f = 1.0;
                     if (p.cosine != 0u) {
                         var ss = 0.0;
-                        for (var i = 0u; i < DH; i++) { ss += kr[i] * kr[i]; }
+                        for (var i = 0u; i < 4u * DH4; i++) { ss += r[i] * r[i]; }
                         f = 1.0 / max(sqrt(ss), 1e-12);
                     }
-                    for (var i = 0u; i < DH; i++) { Ks[rr * DH + i] = kr[i] * f; }
+                    for (var i = 0u; i < DH4; i++) {
+                        Ks[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
+                    }
                 } else {
-                    let vb = (g * p.nk + j) * p.v_rs + p.v_off + h * DH;
-                    for (var i = 0u; i < DH; i++) { Vs[rr * DH + i] = V[vb + i]; }
+                    let r = load_row(2u, (g * p.nk + j) * p.v_rs + p.v_off + h * p.dh, j, false);
+                    for (var i = 0u; i < DH4; i++) {
+                        Vs[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]);
+                    }
                 }
             }
         }
         workgroupBarrier();
         if (valid) {
             let nt = min(TK, p.nk - t0);
-            var mt = -3.4028235e38;
             let mb = ((g + p.g_off) % max(p.nw, 1u)) * p.nq * p.nk + qi * p.nk + t0;
             for (var jj = 0u; jj < nt; jj++) {
-                var d = 0.0;
-                for (var i = 0u; i < DH; i++) { d = fma(q[i], Ks[jj * DH + i], d); }
+                var acc = vec4<f32>(0.0);
+                for (var i = 0u; i < DH4; i++) { acc = fma(q[i], Ks[jj * DH4 + i], acc); }
+                var d = (acc.x + acc.y) + (acc.z + acc.w);
                 if (p.nw != 0u) { d += MASK[mb + jj]; }
-                s[jj] = d;
-                mt = max(mt, d);
-            }
-            let mn = max(m, mt);
-            let corr = exp(m - mn);
-            l *= corr;
-            for (var i = 0u; i < DH; i++) { o[i] *= corr; }
-            for (var jj = 0u; jj < nt; jj++) {
-                let e = exp(s[jj] - mn);
+                if (d > m) {
+                    let corr = exp(m - d);
+                    l *= corr;
+                    for (var i = 0u; i < DH4; i++) { o[i] *= corr; }
+                    m = d;
+                }
+                let e = exp(d - m);
                 l += e;
-                for (var i = 0u; i < DH; i++) { o[i] = fma(e, Vs[jj * DH + i], o[i]); }
+                for (var i = 0u; i < DH4; i++) { o[i] = fma(vec4<f32>(e), Vs[jj * DH4 + i], o[i]); }
             }
-            m = mn;
         }
         workgroupBarrier();
     }
     if (valid) {
-        let ob = (g * p.nq + qi) * p.o_rs + h * DH;
+        let ob = (g * p.nq + qi) * p.o_rs + h * p.dh;
         let inv = 1.0 / l;
-        for (var i = 0u; i < DH; i++) { O[ob + i] = o[i] * inv; }
+        for (var i = 0u; i < DH4; i++) {
+            let v = o[i] * inv;
+            for (var c = 0u; c < 4u; c++) {
+                if (4u * i + c < p.dh) { O[ob + 4u * i + c] = v[c]; }
+            }
+        }
     }
 }

@@ -6,6 +6,7 @@ pub mod cpu;
 pub mod error;
 pub mod gpu;
 pub mod kernels;
+pub mod validate;
 
 pub use backend::{Backend, TensorLike};
 pub use error::{Error, Result};

@@ -374,6 +374,7 @@ pub fn cases(full: bool) -> Vec<Case> {
     v.push(attn_case("attention", 2, 36, 1, 24, false, false, None, 1e-5));
     v.push(attn_case("attention", 1, 256, 2, 24, false, false, None, 1e-5));
     v.push(attn_case("attention", 1, 1031, 1, 48, false, false, None, 1e-4));
+    v.push(attn_case("attention", 1, 2048, 1, 72, true, true, None, 1e-4));
     v.push(case(
         "attention",
         "token→image 2x9 vs 4096 h8 d16",

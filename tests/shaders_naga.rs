@@ -20,10 +20,10 @@ fn every_shader_validates() {
 
 #[test]
 fn attention_specialisations_validate() {
-    for dh in [4u32, 8, 16, 24, 32, 48, 64, 72, 96, 128] {
+    for dh in [2u32, 4, 6, 8, 16, 24, 32, 48, 64, 72, 96, 128, 256] {
         let tk = samatcher::kernels::attention::keys_per_tile(dh as usize) as u32;
-        let src = source("attention", &[("DH", dh), ("TK", tk)]).unwrap();
-        assert!(src.contains(&format!("const DH: u32 = {dh}u;")));
+        let src = source("attention", &[("DH4", dh.div_ceil(4)), ("TK", tk)]).unwrap();
+        assert!(src.contains(&format!("const DH4: u32 = {}u;", dh.div_ceil(4))));
         validate(&format!("attention DH={dh}"), &src);
     }
 }

@@ -26,7 +26,7 @@ struct Params {
     cosine: u32,
     rope: u32,
     scale: f32,
-    _pad: u32,
+    dh: u32,
 }
 
 /// Largest head dim a pipeline is built for.
@@ -34,8 +34,9 @@ pub const MAX_HEAD_DIM: usize = 256;
 
 /// Keys per workgroup-memory tile for a head dim: K and V tiles stay ≤ 16 KiB.
 pub fn keys_per_tile(dh: usize) -> usize {
+    let dhp = dh.div_ceil(4) * 4;
     let mut t = 64;
-    while t > 4 && t * dh * 8 > 16 * 1024 {
+    while t > 4 && t * dhp * 8 > 16 * 1024 {
         t /= 2;
     }
     t
@@ -104,7 +105,7 @@ pub fn attention(gpu: &Gpu, q: Cols<'_, GpuTensor>, k: Cols<'_, GpuTensor>, v: C
     let kk = crate::gpu::PipelineKey {
         shader: "attention",
         entry: "attention",
-        defines: vec![("DH", dh as u32), ("TK", tk as u32)],
+        defines: vec![("DH4", dh.div_ceil(4) as u32), ("TK", tk as u32)],
         overrides: vec![],
         read_only: vec![true, true, true, true, true, true, false],
     };
@@ -132,7 +133,7 @@ pub fn attention(gpu: &Gpu, q: Cols<'_, GpuTensor>, k: Cols<'_, GpuTensor>, v: C
                 cosine,
                 rope: rope_t.is_some() as u32,
                 scale,
-                _pad: 0,
+                dh: dh as u32,
             };
             gpu.dispatch(
                 &kk,
