@@ -4,6 +4,7 @@
 pub mod backend;
 pub mod cpu;
 pub mod error;
+pub mod model;
 
 pub use backend::{Backend, TensorLike};
 pub use error::{Error, Result};

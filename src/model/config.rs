@@ -1,0 +1,432 @@
+//! Model configuration: the JSON schema of `tiny.json` / `official_config.json`, plus optional
+//! behaviour switches that default to the official inference code.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::backend::MaskSelect;
+use crate::error::{Error, Result};
+
+/// Hiera trunk hyper-parameters (`image_encoder.trunk`).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrunkConfig {
+    pub embed_dim: usize,
+    pub num_heads: usize,
+    pub stages: Vec<usize>,
+    pub global_att_blocks: Vec<usize>,
+    pub window_pos_embed_bkg_spatial_size: Vec<usize>,
+    pub window_spec: Vec<usize>,
+}
+
+/// SymSwinFuser hyper-parameters (`fuser`).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FuserConfig {
+    pub double_depths: Vec<usize>,
+    pub single_depths: Vec<usize>,
+    pub num_heads: Vec<usize>,
+    pub window_size: usize,
+}
+
+/// Variants described in the paper but not done by the official code (all off by default).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PaperVariant {
+    /// View-aware RoPE: position offset δ = 0.1 on view-1 tokens (odd positions of interleaved
+    /// windows in double blocks; every position of view 1 in single blocks).
+    pub view_aware_rope: bool,
+    /// Apply the double-stage-0 blocks one after the other (like every later stage) instead of
+    /// the official quirk where each block reads the original input and only the last counts.
+    pub double_stage0_sequential: bool,
+}
+
+/// The model configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Input side length (inputs are `image_size²`).
+    pub image_size: usize,
+    pub trunk: TrunkConfig,
+    /// Width of the FPN, fuser and mask decoder.
+    pub d_model: usize,
+    pub fuser: FuserConfig,
+    /// How the SAM part of the final mask is chosen (default: the official dynamic stability).
+    #[serde(default)]
+    pub mask_select: MaskSelect,
+    #[serde(default)]
+    pub paper_variant: PaperVariant,
+    /// Fields this engine does not know (kept to report them; they have no effect).
+    #[serde(flatten, skip_serializing)]
+    pub unknown: BTreeMap<String, serde_json::Value>,
+}
+
+/// Fixed architecture constants of the official code (not part of the config schema).
+pub mod consts {
+    /// Hiera: number of q-pool stage transitions, q stride, dim/head multipliers, MLP ratio.
+    pub const Q_POOL: usize = 3;
+    pub const HIERA_MLP_RATIO: usize = 4;
+    pub const HIERA_LN_EPS: f32 = 1e-6;
+    /// Fuser: MLP ratio, LayerNorm eps (PyTorch default), RoPE base, view offset.
+    pub const FUSER_MLP_RATIO: usize = 4;
+    pub const FUSER_LN_EPS: f32 = 1e-5;
+    pub const ROPE_BASE: f32 = 10000.0;
+    pub const VIEW_OFFSET: f32 = 0.1;
+    pub const SHIFT_MASK_VALUE: f32 = -100.0;
+    /// Mask decoder: TwoWayTransformer depth, heads, MLP width, attention downsample rate.
+    pub const TWOWAY_DEPTH: usize = 2;
+    pub const TWOWAY_HEADS: usize = 8;
+    pub const TWOWAY_MLP: usize = 2048;
+    pub const TWOWAY_DOWNSAMPLE: usize = 2;
+    pub const TWOWAY_LN_EPS: f32 = 1e-5;
+    pub const LN2D_EPS: f32 = 1e-6;
+    /// IoU / box / object-score head hidden width and depth.
+    pub const HEAD_HIDDEN: usize = 256;
+    pub const NUM_MASK_TOKENS: usize = 4;
+    /// Dynamic multimask via stability.
+    pub const STABILITY_DELTA: f32 = 0.05;
+    pub const STABILITY_THRESH: f32 = 0.98;
+    /// Backbone stride of the fuser/decoder grid.
+    pub const BACKBONE_STRIDE: usize = 16;
+}
+
+/// One Hiera block's static schedule (MODEL.md §3.2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HieraBlockSpec {
+    pub dim: usize,
+    pub dim_out: usize,
+    pub heads: usize,
+    /// 0 = global attention.
+    pub window: usize,
+    pub q_pool: bool,
+}
+
+/// One fuser block's static schedule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FuserBlockSpec {
+    pub heads: usize,
+    pub head_dim: usize,
+    pub window: usize,
+    pub shift: usize,
+    /// Grid the block runs on, `(H, W)`.
+    pub grid: (usize, usize),
+}
+
+impl Config {
+    /// The official configuration (`sam2.1_hiera_l_sammatcher.yaml` + the hard-coded fuser).
+    pub fn official() -> Config {
+        Config {
+            image_size: 1024,
+            trunk: TrunkConfig {
+                embed_dim: 144,
+                num_heads: 2,
+                stages: vec![2, 6, 36, 4],
+                global_att_blocks: vec![23, 33, 43],
+                window_pos_embed_bkg_spatial_size: vec![7, 7],
+                window_spec: vec![8, 4, 16, 8],
+            },
+            d_model: 256,
+            fuser: FuserConfig {
+                double_depths: vec![4, 4],
+                single_depths: vec![4, 2],
+                num_heads: vec![8, 16, 32, 64],
+                window_size: 8,
+            },
+            mask_select: MaskSelect::Official,
+            paper_variant: PaperVariant::default(),
+            unknown: BTreeMap::new(),
+        }
+    }
+
+    /// Parses and validates a config from JSON text.
+    pub fn from_json(text: &str) -> Result<Config> {
+        let c: Config = serde_json::from_str(text)
+            .map_err(|e| Error::Config(format!("cannot parse config JSON: {e}")))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Reads, parses and validates a config JSON file.
+    pub fn from_json_file(path: impl AsRef<std::path::Path>) -> Result<Config> {
+        let p = path.as_ref();
+        let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+        Config::from_json(&text).map_err(|e| match e {
+            Error::Config(m) => Error::Config(format!("{}: {m}", p.display())),
+            e => e,
+        })
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
+    /// Token grid after the patch embedding (`image_size / 4`).
+    pub fn patch_grid(&self) -> usize {
+        self.image_size / 4
+    }
+
+    /// Grid of the fuser / decoder image embedding (`image_size / 16`).
+    pub fn feat_size(&self) -> usize {
+        self.image_size / consts::BACKBONE_STRIDE
+    }
+
+    /// Mask output side (`image_size / 4`).
+    pub fn mask_size(&self) -> usize {
+        4 * self.feat_size()
+    }
+
+    /// Per-block schedule of the Hiera trunk.
+    pub fn hiera_blocks(&self) -> Vec<HieraBlockSpec> {
+        let t = &self.trunk;
+        let stage_ends = self.stage_ends();
+        let q_pool_blocks: Vec<usize> = stage_ends[..stage_ends.len().saturating_sub(1)]
+            .iter()
+            .map(|e| e + 1)
+            .take(consts::Q_POOL)
+            .collect();
+        let depth: usize = t.stages.iter().sum();
+        let (mut dim, mut heads, mut cur) = (t.embed_dim, t.num_heads, 1usize);
+        let mut out = Vec::with_capacity(depth);
+        for i in 0..depth {
+            let mut window = t.window_spec.get(cur - 1).copied().unwrap_or(0);
+            if t.global_att_blocks.contains(&i) {
+                window = 0;
+            }
+            let mut dim_out = dim;
+            if i > 0 && stage_ends.contains(&(i - 1)) {
+                dim_out = 2 * dim;
+                heads *= 2;
+                cur += 1;
+            }
+            out.push(HieraBlockSpec {
+                dim,
+                dim_out,
+                heads,
+                window,
+                q_pool: q_pool_blocks.contains(&i),
+            });
+            dim = dim_out;
+        }
+        out
+    }
+
+    /// Cumulative stage ends (`[1, 7, 43, 47]` officially).
+    pub fn stage_ends(&self) -> Vec<usize> {
+        let mut acc = 0;
+        self.trunk
+            .stages
+            .iter()
+            .map(|s| {
+                acc += s;
+                acc.saturating_sub(1)
+            })
+            .collect()
+    }
+
+    /// Channel width of each trunk stage output.
+    pub fn stage_dims(&self) -> Vec<usize> {
+        (0..self.trunk.stages.len())
+            .map(|i| self.trunk.embed_dim << i)
+            .collect()
+    }
+
+    /// Window/shift of fuser block `j` on a grid `(h, w)` (the official adjustment: a window not
+    /// smaller than the grid's short side becomes that side, without shift).
+    fn fuser_block(&self, heads: usize, j: usize, grid: (usize, usize)) -> FuserBlockSpec {
+        let ws = self.fuser.window_size;
+        let mut shift = if j % 2 == 0 { 0 } else { ws / 2 };
+        let mut window = ws;
+        if grid.0.min(grid.1) <= ws {
+            shift = 0;
+            window = grid.0.min(grid.1);
+        }
+        FuserBlockSpec {
+            heads,
+            head_dim: self.d_model / heads.max(1),
+            window,
+            shift,
+            grid,
+        }
+    }
+
+    fn fuser_heads(&self, idx: usize) -> usize {
+        let h = &self.fuser.num_heads;
+        h[idx.min(h.len().saturating_sub(1))]
+    }
+
+    /// Schedules of the double stages (`[stage][block]`), grid `(feat, 2·feat)`.
+    pub fn double_blocks(&self) -> Vec<Vec<FuserBlockSpec>> {
+        let f = self.feat_size();
+        self.fuser
+            .double_depths
+            .iter()
+            .enumerate()
+            .map(|(i, &d)| {
+                (0..d)
+                    .map(|j| self.fuser_block(self.fuser_heads(i), j, (f, 2 * f)))
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Schedules of the single stages (`[stage][block]`), grid `(feat, feat)`.
+    pub fn single_blocks(&self) -> Vec<Vec<FuserBlockSpec>> {
+        let f = self.feat_size();
+        let nd = self.fuser.double_depths.len();
+        self.fuser
+            .single_depths
+            .iter()
+            .enumerate()
+            .map(|(i, &d)| {
+                (0..d)
+                    .map(|j| self.fuser_block(self.fuser_heads(nd + i), j, (f, f)))
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Checks everything the forward pass relies on; the message names the offending field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        let t = &self.trunk;
+        let s = self.image_size;
+        if s == 0 || s % 32 != 0 {
+            return bad(format!(
+                "image_size {s} must be a positive multiple of 32 (patch stride 4 × three 2× poolings, \
+                 and the FPN top-down ×2 must meet the stride-16 level)"
+            ));
+        }
+        if t.stages.len() != 4 {
+            return bad(format!(
+                "trunk.stages has {} entries; the FPN neck needs exactly 4 stages",
+                t.stages.len()
+            ));
+        }
+        if let Some(i) = t.stages.iter().position(|&n| n == 0) {
+            return bad(format!(
+                "trunk.stages[{i}] is 0; every stage needs at least one block"
+            ));
+        }
+        if t.window_spec.len() != t.stages.len() {
+            return bad(format!(
+                "trunk.window_spec has {} entries but trunk.stages has {}",
+                t.window_spec.len(),
+                t.stages.len()
+            ));
+        }
+        if t.embed_dim == 0 || t.num_heads == 0 || t.embed_dim % t.num_heads != 0 {
+            return bad(format!(
+                "trunk.embed_dim {} must be a positive multiple of trunk.num_heads {}",
+                t.embed_dim, t.num_heads
+            ));
+        }
+        if t.window_pos_embed_bkg_spatial_size.len() != 2
+            || t.window_pos_embed_bkg_spatial_size.contains(&0)
+        {
+            return bad(format!(
+                "trunk.window_pos_embed_bkg_spatial_size must be two positive sizes, got {:?}",
+                t.window_pos_embed_bkg_spatial_size
+            ));
+        }
+        let depth: usize = t.stages.iter().sum();
+        if let Some(b) = t.global_att_blocks.iter().find(|&&b| b >= depth) {
+            return bad(format!(
+                "trunk.global_att_blocks contains {b} but the trunk has only {depth} blocks"
+            ));
+        }
+        let g = self.patch_grid();
+        let w0 = t.window_spec[0];
+        if w0 == 0 || g % w0 != 0 {
+            return bad(format!(
+                "the patch grid {g} (image_size/4) must be a multiple of trunk.window_spec[0] = {w0} \
+                 (the window position embedding is tiled over it)"
+            ));
+        }
+        // Window sizes and q-pool reassembly: ceil(H/ws) windows must also tile the pooled grid.
+        let mut grid = g;
+        for (i, b) in self.hiera_blocks().iter().enumerate() {
+            if b.heads == 0 || b.dim_out % b.heads != 0 {
+                return bad(format!(
+                    "Hiera block {i}: width {} is not divisible by {} heads",
+                    b.dim_out, b.heads
+                ));
+            }
+            if b.q_pool {
+                let out = grid / 2;
+                if b.window > 0 {
+                    let half = b.window / 2;
+                    if half == 0 || grid.div_ceil(b.window) != out.div_ceil(half) {
+                        return bad(format!(
+                            "Hiera q-pool block {i}: window {} on a {grid}² grid cannot be reassembled on the \
+                             pooled {out}² grid (window {half})",
+                            b.window
+                        ));
+                    }
+                }
+                grid = out;
+            }
+        }
+        let d = self.d_model;
+        if d == 0 || d % 8 != 0 {
+            return bad(format!(
+                "d_model {d} must be a positive multiple of 8 (decoder upscaling to d/4 and d/8 channels)"
+            ));
+        }
+        if d % consts::TWOWAY_HEADS != 0
+            || (d / consts::TWOWAY_DOWNSAMPLE) % consts::TWOWAY_HEADS != 0
+        {
+            return bad(format!(
+                "d_model {d}: the decoder's {} attention heads must divide both d_model and d_model/2",
+                consts::TWOWAY_HEADS
+            ));
+        }
+        let f = &self.fuser;
+        if f.num_heads.is_empty() {
+            return bad("fuser.num_heads is empty".into());
+        }
+        if let Some(i) = f.double_depths.iter().position(|&n| n == 0) {
+            return bad(format!(
+                "fuser.double_depths[{i}] is 0; every stage needs at least one block"
+            ));
+        }
+        if let Some(i) = f.single_depths.iter().position(|&n| n == 0) {
+            return bad(format!(
+                "fuser.single_depths[{i}] is 0; every stage needs at least one block"
+            ));
+        }
+        if f.window_size == 0 {
+            return bad("fuser.window_size must be ≥ 1".into());
+        }
+        let nstages = f.double_depths.len() + f.single_depths.len();
+        for idx in 0..nstages {
+            let h = self.fuser_heads(idx);
+            if h == 0 || d % h != 0 {
+                return bad(format!(
+                    "fuser stage {idx}: d_model {d} is not divisible by {h} heads (fuser.num_heads)"
+                ));
+            }
+            if (d / h) % 2 != 0 {
+                return bad(format!(
+                    "fuser stage {idx}: head dim d_model/heads = {d}/{h} = {} must be even (RoPE rotates halves)",
+                    d / h
+                ));
+            }
+        }
+        let fs = self.feat_size();
+        for b in self
+            .double_blocks()
+            .iter()
+            .chain(self.single_blocks().iter())
+            .flatten()
+        {
+            if b.grid.0 % b.window != 0 || b.grid.1 % b.window != 0 {
+                return bad(format!(
+                    "the fuser grid {fs} (image_size/16) must be a multiple of fuser.window_size {} \
+                     (the fuser windows are not padded)",
+                    f.window_size
+                ));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,416 @@
+//! Learnable prompts, dense PE, TwoWayTransformer and MaskDecoderHQ (MODEL.md §6–§8).
+
+use super::config::{consts, Config};
+use super::weights::{HostTensor, Taker, PE_KEY};
+use super::{up, Conv, Lin, Norm, Output, Rec};
+use crate::backend::{
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, TensorLike, Unary,
+};
+use crate::error::{Error, Result};
+
+/// The dense positional encoding `(1, d, f, f)` from the gaussian matrix `G (2, d/2)`, with the
+/// reference's f32 arithmetic for the coordinates and the projection (MODEL.md §6).
+pub(crate) fn dense_pe(g: &HostTensor, f: usize) -> HostTensor {
+    let half = g.shape[1];
+    let two_pi = (2.0 * std::f64::consts::PI) as f32;
+    let mut out = vec![0f32; 2 * half * f * f];
+    for y in 0..f {
+        for x in 0..f {
+            let u = 2.0 * ((x as f32 + 0.5) / f as f32) - 1.0;
+            let v = 2.0 * ((y as f32 + 0.5) / f as f32) - 1.0;
+            for j in 0..half {
+                let phi = (u * g.data[j] + v * g.data[half + j]) * two_pi;
+                out[(j * f + y) * f + x] = (phi as f64).sin() as f32;
+                out[((half + j) * f + y) * f + x] = (phi as f64).cos() as f32;
+            }
+        }
+    }
+    HostTensor::new(vec![1, 2 * half, f, f], out)
+}
+
+/// `Attention` of the TwoWayTransformer (q/k/v projections to `inner`, 8 heads, out_proj).
+struct AttnMod<B: Backend> {
+    q: Lin<B>,
+    k: Lin<B>,
+    v: Lin<B>,
+    out: Lin<B>,
+    inner: usize,
+}
+
+impl<B: Backend> AttnMod<B> {
+    fn load(be: &B, tk: &Taker<'_>, p: &str, inner: usize) -> Result<Self> {
+        Ok(AttnMod {
+            q: Lin::load(be, tk, &format!("{p}.q_proj"))?,
+            k: Lin::load(be, tk, &format!("{p}.k_proj"))?,
+            v: Lin::load(be, tk, &format!("{p}.v_proj"))?,
+            out: Lin::load(be, tk, &format!("{p}.out_proj"))?,
+            inner,
+        })
+    }
+
+    fn fwd(
+        &self,
+        be: &B,
+        q: &B::Tensor,
+        k: &B::Tensor,
+        v: &B::Tensor,
+        res: Option<&B::Tensor>,
+    ) -> Result<B::Tensor> {
+        let qp = self.q.fwd(be, q, Act::None, None)?;
+        let kp = self.k.fwd(be, k, Act::None, None)?;
+        let vp = self.v.fwd(be, v, Act::None, None)?;
+        let heads = consts::TWOWAY_HEADS;
+        let hd = self.inner / heads;
+        let spec = AttnSpec {
+            heads,
+            head_dim: hd,
+            scale: AttnScale::Dot(1.0 / (hd as f32).sqrt()),
+            rope: None,
+            mask: None,
+        };
+        let n = self.inner;
+        let o = be.attention(
+            Cols::new(&qp, 0, n),
+            Cols::new(&kp, 0, n),
+            Cols::new(&vp, 0, n),
+            &spec,
+        )?;
+        self.out.fwd(be, &o, Act::None, res)
+    }
+}
+
+struct Layer<B: Backend> {
+    self_attn: AttnMod<B>,
+    norm1: Norm<B>,
+    t2i: AttnMod<B>,
+    norm2: Norm<B>,
+    mlp0: Lin<B>,
+    mlp1: Lin<B>,
+    norm3: Norm<B>,
+    norm4: Norm<B>,
+    i2t: AttnMod<B>,
+    skip_first_layer_pe: bool,
+}
+
+/// A 3-layer MLP with ReLU between layers.
+struct Mlp3<B: Backend> {
+    l: [Lin<B>; 3],
+}
+
+impl<B: Backend> Mlp3<B> {
+    fn load(be: &B, tk: &Taker<'_>, p: &str) -> Result<Self> {
+        Ok(Mlp3 {
+            l: [
+                Lin::load(be, tk, &format!("{p}.layers.0"))?,
+                Lin::load(be, tk, &format!("{p}.layers.1"))?,
+                Lin::load(be, tk, &format!("{p}.layers.2"))?,
+            ],
+        })
+    }
+    fn fwd(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
+        let h = self.l[0].fwd(be, x, Act::Relu, None)?;
+        let h = self.l[1].fwd(be, &h, Act::Relu, None)?;
+        self.l[2].fwd(be, &h, Act::None, None)
+    }
+}
+
+pub(crate) struct Decoder<B: Backend> {
+    /// `[obj, iou, mask×4, hf, bbox, sparse_lemb]`, `(1, 9, d)`.
+    tokens0: B::Tensor,
+    dense_lemb: B::Tensor,
+    /// Dense PE, NCHW `(1, d, f, f)` and as tokens `(1, f·f, d)`.
+    dense_pe: B::Tensor,
+    pe_tokens: B::Tensor,
+    layers: Vec<Layer<B>>,
+    final_attn: AttnMod<B>,
+    norm_final: Norm<B>,
+    up0: Conv<B>,
+    up_ln: Norm<B>,
+    up3: Conv<B>,
+    mf0: Conv<B>,
+    mf_ln: Norm<B>,
+    mf3: Conv<B>,
+    hyper: Vec<Mlp3<B>>,
+    hf_mlp: Mlp3<B>,
+    iou_head: Mlp3<B>,
+    bbox_head: Mlp3<B>,
+    /// Dead object-score head: evaluated only to record `inter.dec.obj_score_logits`.
+    obj_head: Option<Mlp3<B>>,
+    /// `(1, 4, 1)` ones, to sum a one-hot selection (intermediates only).
+    ones4: B::Tensor,
+}
+
+impl<B: Backend> Decoder<B> {
+    pub fn load(be: &B, cfg: &Config, tk: &Taker<'_>) -> Result<Self> {
+        let d = cfg.d_model;
+        let f = cfg.feat_size();
+        let md = "sam_mask_decoder";
+        let mut tok = Vec::with_capacity(9 * d);
+        for name in [
+            "obj_score_token",
+            "iou_token",
+            "mask_tokens",
+            "hf_token",
+            "bbox_token",
+        ] {
+            tok.extend(tk.get(&format!("{md}.{name}.weight"))?.data);
+        }
+        tok.extend(tk.get("sparse_lemb.weight")?.data);
+        let ntok = tok.len() / d;
+        let tokens0 = be.upload(&[1, ntok, d], &tok)?;
+        let pe = dense_pe(&tk.get(PE_KEY)?, f);
+        let dense_pe_t = up(be, pe)?;
+        let pe_tokens = be.reshape(&be.permute(&dense_pe_t, &[0, 2, 3, 1])?, &[1, f * f, d])?;
+        let ci = d / consts::TWOWAY_DOWNSAMPLE;
+        let mut layers = Vec::new();
+        for l in 0..consts::TWOWAY_DEPTH {
+            let p = format!("{md}.transformer.layers.{l}");
+            layers.push(Layer {
+                self_attn: AttnMod::load(be, tk, &format!("{p}.self_attn"), d)?,
+                norm1: Norm::load(be, tk, &format!("{p}.norm1"))?,
+                t2i: AttnMod::load(be, tk, &format!("{p}.cross_attn_token_to_image"), ci)?,
+                norm2: Norm::load(be, tk, &format!("{p}.norm2"))?,
+                mlp0: Lin::load(be, tk, &format!("{p}.mlp.layers.0"))?,
+                mlp1: Lin::load(be, tk, &format!("{p}.mlp.layers.1"))?,
+                norm3: Norm::load(be, tk, &format!("{p}.norm3"))?,
+                norm4: Norm::load(be, tk, &format!("{p}.norm4"))?,
+                i2t: AttnMod::load(be, tk, &format!("{p}.cross_attn_image_to_token"), ci)?,
+                skip_first_layer_pe: l == 0,
+            });
+        }
+        let obj_p = format!("{md}.pred_obj_score_head");
+        let obj_all = (0..3).all(|i| {
+            tk.has(&format!("{obj_p}.layers.{i}.weight"))
+                && tk.has(&format!("{obj_p}.layers.{i}.bias"))
+        });
+        Ok(Decoder {
+            tokens0,
+            dense_lemb: up(be, tk.get("dense_lemb")?)?,
+            dense_pe: dense_pe_t,
+            pe_tokens,
+            layers,
+            final_attn: AttnMod::load(
+                be,
+                tk,
+                &format!("{md}.transformer.final_attn_token_to_image"),
+                ci,
+            )?,
+            norm_final: Norm::load(be, tk, &format!("{md}.transformer.norm_final_attn"))?,
+            up0: Conv::load(be, tk, &format!("{md}.output_upscaling.0"))?,
+            up_ln: Norm::load(be, tk, &format!("{md}.output_upscaling.1"))?,
+            up3: Conv::load(be, tk, &format!("{md}.output_upscaling.3"))?,
+            mf0: Conv::load(be, tk, &format!("{md}.embedding_maskfeature.0"))?,
+            mf_ln: Norm::load(be, tk, &format!("{md}.embedding_maskfeature.1"))?,
+            mf3: Conv::load(be, tk, &format!("{md}.embedding_maskfeature.3"))?,
+            hyper: (0..consts::NUM_MASK_TOKENS)
+                .map(|i| Mlp3::load(be, tk, &format!("{md}.output_hypernetworks_mlps.{i}")))
+                .collect::<Result<_>>()?,
+            hf_mlp: Mlp3::load(be, tk, &format!("{md}.hf_mlp"))?,
+            iou_head: Mlp3::load(be, tk, &format!("{md}.iou_prediction_head"))?,
+            bbox_head: Mlp3::load(be, tk, &format!("{md}.bbox_prediction_head"))?,
+            obj_head: if obj_all {
+                Some(Mlp3::load(be, tk, &obj_p)?)
+            } else {
+                None
+            },
+            ones4: be.upload(&[1, 4, 1], &[1.0; 4])?,
+        })
+    }
+
+    /// Token `i` of `hs (N, 9, d)` as `(N, 1, d)`.
+    fn token(be: &B, hs: &B::Tensor, i: usize) -> Result<B::Tensor> {
+        be.narrow(hs, 1, i, 1)
+    }
+
+    /// `one_hot(idx)[k] = relu(1 − (idx − k))·relu(1 + (idx − k))` for integer-valued `idx (N,)`
+    /// → `(N, 4)`; used only to record the selected IoU.
+    fn one_hot4(be: &B, idx: &B::Tensor) -> Result<B::Tensor> {
+        let n = idx.shape()[0];
+        let mut cols = Vec::with_capacity(4);
+        for k in 0..4 {
+            let a = be.unary(&be.affine(idx, -1.0, 1.0 + k as f32)?, Unary::Relu)?;
+            let b = be.unary(&be.affine(idx, 1.0, 1.0 - k as f32)?, Unary::Relu)?;
+            cols.push(be.reshape(&be.binary(&a, &b, BinOp::Mul)?, &[n, 1])?);
+        }
+        let refs: Vec<&B::Tensor> = cols.iter().collect();
+        be.concat(&refs, 1)
+    }
+
+    /// Runs both views as one batch of `2B` samples `[view 0 …, view 1 …]`.
+    pub fn forward(
+        &self,
+        be: &B,
+        cfg: &Config,
+        emb: [&B::Tensor; 2],
+        feat_s0: [&B::Tensor; 2],
+        feat_s1: [&B::Tensor; 2],
+        rec: &mut Rec<'_, '_, B::Tensor>,
+    ) -> Result<Output<B>> {
+        let e = be.concat(&[emb[0], emb[1]], 0)?;
+        let (n, d, fh, fw) = (e.shape()[0], e.shape()[1], e.shape()[2], e.shape()[3]);
+        let bsz = n / 2;
+        let src = be.binary(&e, &self.dense_lemb, BinOp::Add)?;
+        let reps: Vec<&B::Tensor> = vec![&self.tokens0; n];
+        let tokens = be.concat(&reps, 0)?;
+        if rec.on() {
+            rec.put("inter.dense_pe", &self.dense_pe);
+            rec.put("inter.dec.transformer_in_src", &src);
+            rec.put("inter.dec.transformer_in_tokens", &tokens);
+        }
+        // TwoWayTransformer.
+        let keys0 = be.reshape(&be.permute(&src, &[0, 2, 3, 1])?, &[n, fh * fw, d])?;
+        let (mut q, mut k) = (tokens.clone(), keys0);
+        let kpe = &self.pe_tokens;
+        for layer in &self.layers {
+            q = if layer.skip_first_layer_pe {
+                layer.self_attn.fwd(be, &q, &q, &q, None)?
+            } else {
+                let qq = be.binary(&q, &tokens, BinOp::Add)?;
+                layer.self_attn.fwd(be, &qq, &qq, &q, Some(&q))?
+            };
+            q = layer.norm1.ln(be, &q, consts::TWOWAY_LN_EPS)?;
+            let qq = be.binary(&q, &tokens, BinOp::Add)?;
+            let kk = be.binary(&k, kpe, BinOp::Add)?;
+            q = layer.norm2.ln(
+                be,
+                &layer.t2i.fwd(be, &qq, &kk, &k, Some(&q))?,
+                consts::TWOWAY_LN_EPS,
+            )?;
+            let m = layer.mlp0.fwd(be, &q, Act::Relu, None)?;
+            q = layer.norm3.ln(
+                be,
+                &layer.mlp1.fwd(be, &m, Act::None, Some(&q))?,
+                consts::TWOWAY_LN_EPS,
+            )?;
+            let qq = be.binary(&q, &tokens, BinOp::Add)?;
+            k = layer.norm4.ln(
+                be,
+                &layer.i2t.fwd(be, &kk, &qq, &q, Some(&k))?,
+                consts::TWOWAY_LN_EPS,
+            )?;
+        }
+        let qq = be.binary(&q, &tokens, BinOp::Add)?;
+        let kk = be.binary(&k, kpe, BinOp::Add)?;
+        let hs = self.norm_final.ln(
+            be,
+            &self.final_attn.fwd(be, &qq, &kk, &k, Some(&q))?,
+            consts::TWOWAY_LN_EPS,
+        )?;
+        if rec.on() {
+            rec.put("inter.dec.hs", &hs);
+            rec.put("inter.dec.src", &k);
+            rec.put(
+                "inter.dec.mask_tokens_out",
+                &be.narrow(&hs, 1, 2, consts::NUM_MASK_TOKENS + 1)?,
+            );
+        }
+        // Mask features.
+        let s = be.permute(&be.reshape(&k, &[n, fh, fw, d])?, &[0, 3, 1, 2])?;
+        let fs1 = be.concat(&[feat_s1[0], feat_s1[1]], 0)?;
+        let fs0 = be.concat(&[feat_s0[0], feat_s0[1]], 0)?;
+        let a = be.conv_transpose2x2(&s, &self.up0.w, Some(&self.up0.b))?;
+        if a.shape() != fs1.shape() {
+            return Err(Error::shape(
+                "decoder",
+                format!("upscaled {:?} vs feat_s1 {:?}", a.shape(), fs1.shape()),
+            ));
+        }
+        let a = be.binary(&a, &fs1, BinOp::Add)?;
+        let a = be.unary(&self.up_ln.ln2d(be, &a, consts::LN2D_EPS)?, Unary::Gelu)?;
+        let u = be.conv_transpose2x2(&a, &self.up3.w, Some(&self.up3.b))?;
+        if u.shape() != fs0.shape() {
+            return Err(Error::shape(
+                "decoder",
+                format!("upscaled {:?} vs feat_s0 {:?}", u.shape(), fs0.shape()),
+            ));
+        }
+        let u = be.unary(&be.binary(&u, &fs0, BinOp::Add)?, Unary::Gelu)?;
+        let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1)?;
+        let uhq = be.unary(&self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS)?, Unary::Gelu)?;
+        let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1)?;
+        if rec.on() {
+            rec.put("inter.dec.upscaled", &u);
+            rec.put("inter.dec.upscaled_hq", &uhq);
+        }
+        // Hypernetworks and mask products.
+        let (cu, mh, mw) = (u.shape()[1], u.shape()[2], u.shape()[3]);
+        let hw = mh * mw;
+        let mut hyp = Vec::with_capacity(consts::NUM_MASK_TOKENS);
+        for (i, mlp) in self.hyper.iter().enumerate() {
+            hyp.push(mlp.fwd(be, &Self::token(be, &hs, 2 + i)?)?);
+        }
+        let hrefs: Vec<&B::Tensor> = hyp.iter().collect();
+        let hyper = be.concat(&hrefs, 1)?;
+        let h_hq = self
+            .hf_mlp
+            .fwd(be, &Self::token(be, &hs, 2 + consts::NUM_MASK_TOKENS)?)?;
+        let masks_sam = be.matmul(&hyper, &be.reshape(&u, &[n, cu, hw])?, false, 1.0)?;
+        let m_hq = be.matmul(&h_hq, &be.reshape(&uhq, &[n, cu, hw])?, false, 1.0)?;
+        if rec.on() {
+            let all = be.concat(&[&masks_sam, &m_hq], 1)?;
+            rec.put(
+                "inter.dec.masks_all",
+                &be.reshape(&all, &[n, consts::NUM_MASK_TOKENS + 1, mh, mw])?,
+            );
+        }
+        // Heads.
+        let iou = be.unary(
+            &self.iou_head.fwd(be, &Self::token(be, &hs, 1)?)?,
+            Unary::Sigmoid,
+        )?;
+        let iou = be.reshape(&iou, &[n, consts::NUM_MASK_TOKENS])?;
+        let bbox_tok = 3 + consts::NUM_MASK_TOKENS;
+        let bbox = be.unary(
+            &self.bbox_head.fwd(be, &Self::token(be, &hs, bbox_tok)?)?,
+            Unary::Sigmoid,
+        )?;
+        let bbox = be.reshape(&bbox, &[n, 4])?;
+        let (delta, thresh) = (consts::STABILITY_DELTA, consts::STABILITY_THRESH);
+        let sel = be.select_masks(&masks_sam, &iou, delta, thresh, cfg.mask_select)?;
+        let m = be.binary(&be.reshape(&m_hq, &[n, hw])?, &sel.selected, BinOp::Add)?;
+        if rec.on() {
+            rec.put("inter.dec.iou_pred", &iou);
+            rec.put("inter.dec.bbox_sigmoid", &bbox);
+            if let Some(obj) = &self.obj_head {
+                let o = obj.fwd(be, &Self::token(be, &hs, 0)?)?;
+                rec.put("inter.dec.obj_score_logits", &be.reshape(&o, &[n, 1])?);
+            }
+            rec.put(
+                "inter.dec.stability_token0",
+                &be.reshape(&sel.stability, &[n, 1])?,
+            );
+            // is_stable = (stability ≥ thresh) = (official selection picks token 0).
+            let official_idx = if cfg.mask_select == MaskSelect::Official {
+                sel.index.clone()
+            } else {
+                be.select_masks(&masks_sam, &iou, delta, thresh, MaskSelect::Official)?
+                    .index
+            };
+            let stable = be.unary(&be.affine(&official_idx, -1.0, 1.0)?, Unary::Relu)?;
+            rec.put("inter.dec.is_stable", &be.reshape(&stable, &[n, 1])?);
+            // The fallback candidate 1 + argmax(iou[1..4]), whatever the stability.
+            let fb =
+                be.select_masks(&masks_sam, &iou, delta, f32::INFINITY, MaskSelect::Official)?;
+            rec.put("inter.dec.best_multimask_index", &fb.index);
+            rec.put("inter.dec.selected_index", &sel.index);
+            let oh = Self::one_hot4(be, &sel.index)?;
+            let picked = be.reshape(&be.binary(&iou, &oh, BinOp::Mul)?, &[n, 1, 4])?;
+            let iou_sel = be.matmul(&picked, &self.ones4, false, 1.0)?;
+            rec.put("inter.dec.iou_selected", &be.reshape(&iou_sel, &[n, 1])?);
+            rec.put(
+                "inter.dec.masks_sam_selected",
+                &be.reshape(&sel.selected, &[n, 1, mh, mw])?,
+            );
+            rec.put("inter.dec.masks_out", &be.reshape(&m, &[n, 1, mh, mw])?);
+        }
+        // Outputs: masks (B, 2, h, w) = [view 0, view 1]; boxes scaled by the input size.
+        let masks = be.permute(&be.reshape(&m, &[2, bsz, mh, mw])?, &[1, 0, 2, 3])?;
+        let size = cfg.image_size as f32;
+        let boxes = be.affine(&bbox, size, 0.0)?;
+        Ok(Output {
+            masks,
+            boxes0: be.narrow(&boxes, 0, 0, bsz)?,
+            boxes1: be.narrow(&boxes, 0, bsz, bsz)?,
+        })
+    }
+}

@@ -1,0 +1,196 @@
+//! Hiera trunk (`image_encoder.trunk`, MODEL.md §3).
+
+use super::config::{consts, Config, HieraBlockSpec};
+use super::weights::{HostTensor, Taker};
+use super::{up, Lin, Norm, Rec};
+use crate::backend::{Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, TensorLike};
+use crate::error::{Error, Result};
+
+struct Block<B: Backend> {
+    spec: HieraBlockSpec,
+    norm1: Norm<B>,
+    qkv: Lin<B>,
+    proj: Lin<B>,
+    norm2: Norm<B>,
+    fc1: Lin<B>,
+    fc2: Lin<B>,
+    /// Shortcut projection where the width changes.
+    sc_proj: Option<Lin<B>>,
+}
+
+pub(crate) struct Trunk<B: Backend> {
+    patch_w: B::Tensor,
+    patch_b: B::Tensor,
+    /// Background (bicubic) + tiled window position embedding, channels-last `(1, g, g, E)`.
+    pos: B::Tensor,
+    blocks: Vec<Block<B>>,
+    stage_ends: Vec<usize>,
+}
+
+/// Tiles the window position embedding `(1, E, w, w)` periodically over a `(g, g)` grid.
+fn tile_window(win: &HostTensor, g: usize) -> HostTensor {
+    let (e, w) = (win.shape[1], win.shape[2]);
+    let mut out = vec![0f32; e * g * g];
+    for c in 0..e {
+        for y in 0..g {
+            for x in 0..g {
+                out[(c * g + y) * g + x] = win.data[(c * w + y % w) * w + x % w];
+            }
+        }
+    }
+    HostTensor::new(vec![1, e, g, g], out)
+}
+
+impl<B: Backend> Trunk<B> {
+    pub fn load(be: &B, cfg: &Config, tk: &Taker<'_>) -> Result<Self> {
+        let p = "image_encoder.trunk";
+        let g = cfg.patch_grid();
+        // pos = bicubic(pos_embed → g×g) + tile(pos_embed_window), then channels-last.
+        let bkg = up(be, tk.get(&format!("{p}.pos_embed"))?)?;
+        let bkg = be.resize(&bkg, g, g, Interp::Bicubic)?;
+        let win = up(
+            be,
+            tile_window(&tk.get(&format!("{p}.pos_embed_window"))?, g),
+        )?;
+        let pos = be.binary(&bkg, &win, BinOp::Add)?;
+        let pos = be.permute(&pos, &[0, 2, 3, 1])?;
+        let mut blocks = Vec::new();
+        for (i, spec) in cfg.hiera_blocks().into_iter().enumerate() {
+            let bp = format!("{p}.blocks.{i}");
+            blocks.push(Block {
+                spec,
+                norm1: Norm::load(be, tk, &format!("{bp}.norm1"))?,
+                qkv: Lin::load(be, tk, &format!("{bp}.attn.qkv"))?,
+                proj: Lin::load(be, tk, &format!("{bp}.attn.proj"))?,
+                norm2: Norm::load(be, tk, &format!("{bp}.norm2"))?,
+                fc1: Lin::load(be, tk, &format!("{bp}.mlp.layers.0"))?,
+                fc2: Lin::load(be, tk, &format!("{bp}.mlp.layers.1"))?,
+                sc_proj: if spec.dim != spec.dim_out {
+                    Some(Lin::load(be, tk, &format!("{bp}.proj"))?)
+                } else {
+                    None
+                },
+            });
+        }
+        Ok(Trunk {
+            patch_w: up(be, tk.get(&format!("{p}.patch_embed.proj.weight"))?)?,
+            patch_b: up(be, tk.get(&format!("{p}.patch_embed.proj.bias"))?)?,
+            pos,
+            blocks,
+            stage_ends: cfg.stage_ends(),
+        })
+    }
+
+    /// One view: returns the four stage outputs, NCHW.
+    pub fn forward(
+        &self,
+        be: &B,
+        img: &B::Tensor,
+        v: usize,
+        rec: &mut Rec<'_, '_, B::Tensor>,
+    ) -> Result<Vec<B::Tensor>> {
+        let x = be.conv2d(img, &self.patch_w, Some(&self.patch_b), 4, 3)?;
+        let x = be.permute(&x, &[0, 2, 3, 1])?;
+        if rec.on() {
+            rec.put(&format!("inter.trunk{v}.patch_embed"), &x);
+            if v == 0 {
+                rec.put("inter.trunk.pos_embed_full", &self.pos);
+            }
+        }
+        if x.shape()[1..] != self.pos.shape()[1..] {
+            return Err(Error::shape(
+                "hiera",
+                format!(
+                    "patch grid {:?} does not match the position embedding {:?}",
+                    x.shape(),
+                    self.pos.shape()
+                ),
+            ));
+        }
+        let mut x = be.binary(&x, &self.pos, BinOp::Add)?;
+        let mut outs = Vec::with_capacity(4);
+        for (i, blk) in self.blocks.iter().enumerate() {
+            x = blk.forward(be, &x)?;
+            if rec.on() {
+                rec.put(&format!("inter.trunk{v}.block{i}"), &x);
+            }
+            if self.stage_ends.contains(&i) {
+                let s = be.permute(&x, &[0, 3, 1, 2])?;
+                if rec.on() {
+                    rec.put(&format!("inter.trunk{v}.stage{}", outs.len()), &s);
+                }
+                outs.push(s);
+            }
+        }
+        Ok(outs)
+    }
+}
+
+impl<B: Backend> Block<B> {
+    /// `x (B, H, W, dim)` channels-last → `(B, H', W', dim_out)`.
+    fn forward(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
+        let sp = self.spec;
+        let (b, h, w) = (x.shape()[0], x.shape()[1], x.shape()[2]);
+        let u = self.norm1.ln(be, x, consts::HIERA_LN_EPS)?;
+        // Shortcut: projection of the normalised input, max-pooled (width changes only at q-pool).
+        let sc = match &self.sc_proj {
+            Some(p) => {
+                let s = p.fwd(be, &u, Act::None, None)?;
+                if sp.q_pool {
+                    be.maxpool2x2(&s)?
+                } else {
+                    s
+                }
+            }
+            None => x.clone(),
+        };
+        let (t, wh, ww) = if sp.window > 0 {
+            (be.window_partition(&u, sp.window, 0)?, sp.window, sp.window)
+        } else {
+            (be.reshape(&u, &[b, h * w, sp.dim])?, h, w)
+        };
+        let qkv = self.qkv.fwd(be, &t, Act::None, None)?;
+        let g = qkv.shape()[0];
+        let d_out = sp.dim_out;
+        let pooled;
+        let q = if sp.q_pool {
+            let q = be.narrow(&qkv, 2, 0, d_out)?;
+            let q = be.reshape(&q, &[g, wh, ww, d_out])?;
+            let q = be.maxpool2x2(&q)?;
+            pooled = be.reshape(&q, &[g, (wh / 2) * (ww / 2), d_out])?;
+            Cols::new(&pooled, 0, d_out)
+        } else {
+            Cols::new(&qkv, 0, d_out)
+        };
+        let hd = d_out / sp.heads;
+        let spec = AttnSpec {
+            heads: sp.heads,
+            head_dim: hd,
+            scale: AttnScale::Dot(1.0 / (hd as f32).sqrt()),
+            rope: None,
+            mask: None,
+        };
+        let o = be.attention(
+            q,
+            Cols::new(&qkv, d_out, d_out),
+            Cols::new(&qkv, 2 * d_out, d_out),
+            &spec,
+        )?;
+        let (h2, w2) = (sc.shape()[1], sc.shape()[2]);
+        let o = if sp.window > 0 {
+            let ws = if sp.q_pool { sp.window / 2 } else { sp.window };
+            be.window_unpartition(&o, b, h2, w2, ws, 0)?
+        } else {
+            be.reshape(&o, &[b, h2, w2, d_out])?
+        };
+        // proj is per token, so it commutes with the window reassembly; fuse the residual.
+        let x = self.proj.fwd(be, &o, Act::None, Some(&sc))?;
+        let hmid = self.fc1.fwd(
+            be,
+            &self.norm2.ln(be, &x, consts::HIERA_LN_EPS)?,
+            Act::Gelu,
+            None,
+        )?;
+        self.fc2.fwd(be, &hmid, Act::None, Some(&x))
+    }
+}

@@ -1,0 +1,252 @@
+//! The SAMatcher forward pass, written once over [`Backend`] (MODEL.md).
+//!
+//! [`SamMatcher`] holds the weights uploaded once and serves many forwards:
+//! `img0, img1 (B, 3, S, S)` → mask logits `(B, 2, S/4, S/4)` and boxes `(B, 4)` per view.
+//! An optional hook receives every intermediate under the golden files' names (`inter.*`).
+
+pub mod config;
+mod decoder;
+mod fuser;
+mod hiera;
+mod neck;
+pub mod weights;
+
+use std::path::Path;
+
+use crate::backend::{Act, Backend, TensorLike};
+use crate::error::{Error, Result};
+
+pub use config::{Config, FuserConfig, PaperVariant, TrunkConfig};
+pub use weights::{HostTensor, SingleAttn, WeightFile};
+
+/// Callback receiving `(name, tensor)` for every intermediate.
+pub type Hook<'a, T> = &'a mut dyn FnMut(&str, &T);
+
+/// Forwards intermediates to an optional hook.
+pub(crate) struct Rec<'a, 'b, T> {
+    hook: Option<&'a mut (dyn FnMut(&str, &T) + 'b)>,
+}
+
+impl<'a, 'b, T> Rec<'a, 'b, T> {
+    pub fn on(&self) -> bool {
+        self.hook.is_some()
+    }
+    pub fn put(&mut self, name: &str, t: &T) {
+        if let Some(h) = self.hook.as_mut() {
+            h(name, t);
+        }
+    }
+}
+
+/// A linear layer (`y = x·Wᵀ + b`).
+pub(crate) struct Lin<B: Backend> {
+    pub w: B::Tensor,
+    pub b: Option<B::Tensor>,
+}
+
+impl<B: Backend> Lin<B> {
+    pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
+        Ok(Lin {
+            w: up(be, tk.get(&format!("{p}.weight"))?)?,
+            b: Some(up(be, tk.get(&format!("{p}.bias"))?)?),
+        })
+    }
+    pub fn fwd(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        act: Act,
+        residual: Option<&B::Tensor>,
+    ) -> Result<B::Tensor> {
+        be.linear(x, &self.w, self.b.as_ref(), act, residual)
+    }
+}
+
+/// LayerNorm parameters.
+pub(crate) struct Norm<B: Backend> {
+    pub g: B::Tensor,
+    pub b: B::Tensor,
+}
+
+impl<B: Backend> Norm<B> {
+    pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
+        Ok(Norm {
+            g: up(be, tk.get(&format!("{p}.weight"))?)?,
+            b: up(be, tk.get(&format!("{p}.bias"))?)?,
+        })
+    }
+    pub fn ln(&self, be: &B, x: &B::Tensor, eps: f32) -> Result<B::Tensor> {
+        be.layer_norm(x, &self.g, &self.b, eps)
+    }
+    pub fn ln2d(&self, be: &B, x: &B::Tensor, eps: f32) -> Result<B::Tensor> {
+        be.layer_norm2d(x, &self.g, &self.b, eps)
+    }
+}
+
+/// A conv (weight + bias).
+pub(crate) struct Conv<B: Backend> {
+    pub w: B::Tensor,
+    pub b: B::Tensor,
+}
+
+impl<B: Backend> Conv<B> {
+    pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
+        Ok(Conv {
+            w: up(be, tk.get(&format!("{p}.weight"))?)?,
+            b: up(be, tk.get(&format!("{p}.bias"))?)?,
+        })
+    }
+}
+
+pub(crate) fn up<B: Backend>(be: &B, h: HostTensor) -> Result<B::Tensor> {
+    be.upload(&h.shape, &h.data)
+}
+
+/// Model outputs for a batch of `B` pairs.
+pub struct Output<B: Backend> {
+    /// `(B, 2, S/4, S/4)` mask logits: channel 0 = img0, channel 1 = img1.
+    pub masks: B::Tensor,
+    /// `(B, 4)` box of view 0 as `(x1, y1, x2, y2)` in input pixels.
+    pub boxes0: B::Tensor,
+    /// `(B, 4)` box of view 1.
+    pub boxes1: B::Tensor,
+}
+
+/// The SAMatcher model with its weights resident on a backend.
+pub struct SamMatcher<B: Backend> {
+    cfg: Config,
+    single_attn: Vec<Vec<SingleAttn>>,
+    trunk: hiera::Trunk<B>,
+    neck: neck::Neck<B>,
+    fuser: fuser::Fuser<B>,
+    decoder: decoder::Decoder<B>,
+}
+
+impl<B: Backend> SamMatcher<B> {
+    /// Loads a safetensors file. The config is `config` if given, else the file's metadata
+    /// (`samatcher.config`, or the golden files' `config` → `preset_values`), else the official one.
+    pub fn from_file(be: &B, path: impl AsRef<Path>, config: Option<Config>) -> Result<Self> {
+        let file = WeightFile::open(path)?;
+        SamMatcher::load(be, &file, config)
+    }
+
+    /// Builds the model from an opened weight file (see [`SamMatcher::from_file`]).
+    pub fn load(be: &B, file: &WeightFile, config: Option<Config>) -> Result<Self> {
+        let cfg = match config {
+            Some(c) => c,
+            None => match file.config()? {
+                Some(c) => {
+                    log::info!(
+                        "{}: using the config stored in the file's metadata",
+                        file.label()
+                    );
+                    c
+                }
+                None => {
+                    log::info!(
+                        "{}: no config in the metadata; using the official config",
+                        file.label()
+                    );
+                    Config::official()
+                }
+            },
+        };
+        cfg.validate()?;
+        if !cfg.unknown.is_empty() {
+            let names: Vec<&str> = cfg.unknown.keys().map(String::as_str).collect();
+            log::debug!(
+                "config fields without effect in this engine: {}",
+                names.join(", ")
+            );
+        }
+        let single_attn = weights::single_variants(&cfg, file);
+        let plan = weights::plan(&cfg, &single_attn);
+        let ok = weights::check(file, &plan)?;
+        let tk = weights::Taker::new(file, ok);
+        let flat: Vec<SingleAttn> = single_attn.iter().flatten().copied().collect();
+        let summary = if flat.iter().all(|&a| a == SingleAttn::Dot) {
+            "dot product (no `logit_scale` in the single blocks: flash-attn semantics)".to_string()
+        } else if flat.iter().all(|&a| a == SingleAttn::Cosine) {
+            "cosine (`logit_scale` present in the single blocks: the no-flash-attn fallback)"
+                .to_string()
+        } else {
+            format!("mixed per block: {single_attn:?}")
+        };
+        log::info!("{}: fuser single-block attention: {summary}", file.label());
+        let trunk = hiera::Trunk::load(be, &cfg, &tk)?;
+        let neck = neck::Neck::load(be, &tk)?;
+        let fuser = fuser::Fuser::load(be, &cfg, &tk, &single_attn)?;
+        let decoder = decoder::Decoder::load(be, &cfg, &tk)?;
+        Ok(SamMatcher {
+            cfg,
+            single_attn,
+            trunk,
+            neck,
+            fuser,
+            decoder,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// The attention variant of every fuser single block (`[stage][block]`).
+    pub fn single_attention(&self) -> &[Vec<SingleAttn>] {
+        &self.single_attn
+    }
+
+    /// Runs a batch of pairs `img0, img1 (B, 3, S, S)` (RGB in [0, 1], S = `image_size`).
+    pub fn forward(&self, be: &B, img0: &B::Tensor, img1: &B::Tensor) -> Result<Output<B>> {
+        self.forward_with(be, img0, img1, None)
+    }
+
+    /// [`SamMatcher::forward`] with an optional hook receiving every intermediate under the
+    /// golden names (`inter.trunk0.block3`, `inter.fuser.double1.0`, `inter.dec.hs`, …). With a
+    /// hook, the dead computations whose results the goldens record (the double-stage-0 blocks
+    /// before the last, the object-score head) are also evaluated, only for the record.
+    pub fn forward_with(
+        &self,
+        be: &B,
+        img0: &B::Tensor,
+        img1: &B::Tensor,
+        hook: Option<Hook<'_, B::Tensor>>,
+    ) -> Result<Output<B>> {
+        let s = self.cfg.image_size;
+        for (n, t) in [("img0", img0), ("img1", img1)] {
+            let sh = t.shape();
+            if sh.len() != 4 || sh[1] != 3 || sh[2] != s || sh[3] != s || sh[0] == 0 {
+                return Err(Error::Input(format!(
+                    "{n} has shape {sh:?}; expected (B, 3, {s}, {s}) for image_size {s}"
+                )));
+            }
+        }
+        if img0.shape() != img1.shape() {
+            return Err(Error::Input(format!(
+                "img0 {:?} and img1 {:?} must have the same shape",
+                img0.shape(),
+                img1.shape()
+            )));
+        }
+        let mut rec = Rec { hook };
+        be.mark("trunk");
+        let st0 = self.trunk.forward(be, img0, 0, &mut rec)?;
+        let st1 = self.trunk.forward(be, img1, 1, &mut rec)?;
+        be.mark("neck");
+        let n0 = self.neck.forward(be, &st0, 0, &mut rec)?;
+        drop(st0);
+        let n1 = self.neck.forward(be, &st1, 1, &mut rec)?;
+        drop(st1);
+        be.mark("fuser");
+        let (e0, e1) = self.fuser.forward(be, &n0.level2, &n1.level2, &mut rec)?;
+        be.mark("decoder");
+        self.decoder.forward(
+            be,
+            &self.cfg,
+            [&e0, &e1],
+            [&n0.feat_s0, &n1.feat_s0],
+            [&n0.feat_s1, &n1.feat_s1],
+            &mut rec,
+        )
+    }
+}

@@ -1,0 +1,91 @@
+//! FPN neck (`image_encoder.neck`) and the decoder's high-resolution projections (MODEL.md §4).
+
+use super::weights::Taker;
+use super::{Conv, Rec};
+use crate::backend::{Backend, BinOp, Interp, TensorLike};
+use crate::error::{Error, Result};
+
+pub(crate) struct Neck<B: Backend> {
+    /// `convs.k` is the lateral 1×1 conv of backbone level `3 − k`.
+    lat: Vec<Conv<B>>,
+    conv_s0: Conv<B>,
+    conv_s1: Conv<B>,
+}
+
+/// The neck outputs of one view.
+pub(crate) struct NeckOut<T> {
+    /// `conv_s0(L0)`, `(B, d/8, S/4, S/4)`.
+    pub feat_s0: T,
+    /// `conv_s1(L1)`, `(B, d/4, S/8, S/8)`.
+    pub feat_s1: T,
+    /// `L2`, `(B, d, S/16, S/16)`: the fuser input.
+    pub level2: T,
+}
+
+impl<B: Backend> Neck<B> {
+    pub fn load(be: &B, tk: &Taker<'_>) -> Result<Self> {
+        let lat = (0..4)
+            .map(|k| Conv::load(be, tk, &format!("image_encoder.neck.convs.{k}.conv")))
+            .collect::<Result<_>>()?;
+        Ok(Neck {
+            lat,
+            conv_s0: Conv::load(be, tk, "sam_mask_decoder.conv_s0")?,
+            conv_s1: Conv::load(be, tk, "sam_mask_decoder.conv_s1")?,
+        })
+    }
+
+    fn conv(be: &B, c: &Conv<B>, x: &B::Tensor) -> Result<B::Tensor> {
+        be.conv2d(x, &c.w, Some(&c.b), 1, 0)
+    }
+
+    /// `stages` = the trunk's four NCHW stage outputs of view `v`.
+    pub fn forward(
+        &self,
+        be: &B,
+        stages: &[B::Tensor],
+        v: usize,
+        rec: &mut Rec<'_, '_, B::Tensor>,
+    ) -> Result<NeckOut<B::Tensor>> {
+        if stages.len() != 4 {
+            return Err(Error::shape(
+                "neck",
+                format!("expected 4 trunk levels, got {}", stages.len()),
+            ));
+        }
+        // Top-down only into level 2 (fpn_top_down_levels = [2, 3]); level 3 is dropped (scalp).
+        let p3 = Self::conv(be, &self.lat[0], &stages[3])?;
+        let lat2 = Self::conv(be, &self.lat[1], &stages[2])?;
+        let (h, w) = (lat2.shape()[2], lat2.shape()[3]);
+        let td = be.resize(&p3, 2 * p3.shape()[2], 2 * p3.shape()[3], Interp::Nearest)?;
+        if td.shape() != lat2.shape() {
+            return Err(Error::shape(
+                "neck",
+                format!(
+                    "top-down {:?} does not match the level-2 lateral {:?} ({h}×{w})",
+                    td.shape(),
+                    lat2.shape()
+                ),
+            ));
+        }
+        let p2 = be.binary(&lat2, &td, BinOp::Add)?;
+        let p1 = Self::conv(be, &self.lat[2], &stages[1])?;
+        let p0 = Self::conv(be, &self.lat[3], &stages[0])?;
+        if rec.on() {
+            rec.put(&format!("inter.neck{v}.level0"), &p0);
+            rec.put(&format!("inter.neck{v}.level1"), &p1);
+            rec.put(&format!("inter.neck{v}.level2"), &p2);
+        }
+        let feat_s0 = Self::conv(be, &self.conv_s0, &p0)?;
+        let feat_s1 = Self::conv(be, &self.conv_s1, &p1)?;
+        if rec.on() {
+            rec.put(&format!("inter.fpn{v}.level0"), &feat_s0);
+            rec.put(&format!("inter.fpn{v}.level1"), &feat_s1);
+            rec.put(&format!("inter.fpn{v}.level2"), &p2);
+        }
+        Ok(NeckOut {
+            feat_s0,
+            feat_s1,
+            level2: p2,
+        })
+    }
+}

@@ -1,0 +1,163 @@
+//! Golden parity of the CPU backend against the official PyTorch outputs and every stored
+//! intermediate (`../shared/golden/*.safetensors`, see its README).
+//!
+//! Error metric per tensor: max|ours − ref| / max|ref|; the ceiling is 1e-4 (aim 1e-5).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use samatcher::backend::{Backend, MaskPost, TensorLike};
+use samatcher::cpu::{Cpu, CpuTensor};
+use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
+
+const TOL: f64 = 1e-4;
+
+/// The golden directory, or `None` (skip) when absent outside CI.
+fn golden_dir() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden");
+    if p.join("tiny_flash_seed7.safetensors").is_file() {
+        return Some(p);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!(
+            "golden data not found at {} (required when CI is set)",
+            p.display()
+        );
+    }
+    eprintln!("SKIPPING golden parity: no golden data at {}", p.display());
+    None
+}
+
+fn rel_err(ours: &[f32], refv: &[f32]) -> f64 {
+    let max_ref = refv.iter().fold(0f64, |m, &v| m.max((v as f64).abs()));
+    let max_diff = ours.iter().zip(refv).fold(0f64, |m, (&a, &b)| {
+        let d = (a as f64 - b as f64).abs();
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            m.max(d)
+        }
+    });
+    if max_ref == 0.0 {
+        max_diff
+    } else {
+        max_diff / max_ref
+    }
+}
+
+fn parity(file_name: &str, expect: SingleAttn) {
+    let Some(dir) = golden_dir() else { return };
+    let file = WeightFile::open(dir.join(file_name)).expect("open golden file");
+    let cpu = Cpu::new();
+    let t0 = std::time::Instant::now();
+    let model = SamMatcher::load(&cpu, &file, None).expect("load model from the golden file");
+    let load_s = t0.elapsed().as_secs_f64();
+    for st in model.single_attention() {
+        assert!(
+            st.iter().all(|&a| a == expect),
+            "{file_name}: single-block variant {st:?}, expected {expect:?}"
+        );
+    }
+    let input = |n: &str| {
+        let t = file
+            .get(n)
+            .unwrap()
+            .unwrap_or_else(|| panic!("{n} missing"));
+        CpuTensor::from_vec(&t.shape, t.data).unwrap()
+    };
+    let (img0, img1) = (input("input.img0"), input("input.img1"));
+    let mut got: BTreeMap<String, CpuTensor> = BTreeMap::new();
+    let t1 = std::time::Instant::now();
+    let out = {
+        let mut hook = |n: &str, t: &CpuTensor| {
+            assert!(
+                got.insert(n.to_string(), t.clone()).is_none(),
+                "intermediate {n} recorded twice"
+            );
+        };
+        model
+            .forward_with(&cpu, &img0, &img1, Some(&mut hook))
+            .expect("forward")
+    };
+    let fwd_s = t1.elapsed().as_secs_f64();
+    // A forward without the hook gives bit-identical outputs (the dead work is record-only).
+    let plain = model
+        .forward(&cpu, &img0, &img1)
+        .expect("forward without hook");
+    assert_eq!(
+        plain.masks.data(),
+        out.masks.data(),
+        "outputs depend on the intermediate hook"
+    );
+    assert_eq!(plain.boxes0.data(), out.boxes0.data());
+    assert_eq!(plain.boxes1.data(), out.boxes1.data());
+
+    // dloc upsampling of the output masks to the input size.
+    let s = model.config().image_size;
+    let (ms, mh) = (out.masks.shape()[2], out.masks.shape()[3]);
+    for v in 0..2 {
+        let mv = cpu.narrow(&out.masks, 1, v, 1).unwrap();
+        let mv = cpu.reshape(&mv, &[1, ms, mh]).unwrap();
+        let up = cpu
+            .upsample_mask(&mv, s, s, s, s, s, MaskPost::None)
+            .unwrap();
+        got.insert(format!("dloc.mask{v}"), cpu.reshape(&up, &[s, s]).unwrap());
+    }
+    got.insert("output.masks".into(), out.masks);
+    got.insert("output.boxes0".into(), out.boxes0);
+    got.insert("output.boxes1".into(), out.boxes1);
+
+    let mut rows = Vec::new();
+    let mut missing = Vec::new();
+    for name in file.names() {
+        let compared = name.starts_with("inter.")
+            || name.starts_with("output.")
+            || name.starts_with("dloc.mask");
+        if !compared {
+            continue;
+        }
+        let refv = file.get(name).unwrap().unwrap();
+        let Some(ours) = got.get(name) else {
+            missing.push(name.to_string());
+            continue;
+        };
+        assert_eq!(
+            ours.shape(),
+            refv.shape.as_slice(),
+            "{file_name}: shape of {name}"
+        );
+        rows.push((rel_err(ours.data(), &refv.data), name.to_string()));
+    }
+    rows.sort_by(|a, b| b.0.total_cmp(&a.0));
+    eprintln!(
+        "{file_name}: {} tensors compared (load {load_s:.2}s, forward with intermediates {fwd_s:.2}s); worst:",
+        rows.len()
+    );
+    for (e, n) in rows.iter().take(8) {
+        eprintln!("  {e:.3e}  {n}");
+    }
+    assert!(
+        missing.is_empty(),
+        "{file_name}: intermediates not produced: {missing:?}"
+    );
+    assert!(
+        rows.len() >= 70,
+        "{file_name}: too few tensors compared ({})",
+        rows.len()
+    );
+    let bad: Vec<_> = rows.iter().filter(|(e, _)| !(*e <= TOL)).collect();
+    assert!(
+        bad.is_empty(),
+        "{file_name}: tensors above {TOL:e}: {bad:?}"
+    );
+}
+
+#[test]
+fn golden_tiny_flash() {
+    parity("tiny_flash_seed7.safetensors", SingleAttn::Dot);
+}
+
+#[test]
+fn golden_tiny_cosine() {
+    parity("tiny_cosine_seed7.safetensors", SingleAttn::Cosine);
+}
