@@ -2,6 +2,7 @@
 //! backend. See `README.md`.
 
 pub mod backend;
+pub mod convert;
 pub mod error;
 
 pub use backend::{Backend, TensorLike};

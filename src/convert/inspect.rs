@@ -1,0 +1,293 @@
+//! `samatcher inspect`: the tensors (name, dtype, shape) and metadata of a PyTorch zip
+//! checkpoint or a safetensors file, format detected from the content.
+
+use std::collections::HashSet;
+use std::fmt;
+use std::path::Path;
+
+use super::merge::{detect_variant, DENSE_PROMPT, PER_VIEW_PROMPTS, PE_MATRIX, SPARSE_PROMPT};
+use super::pickle::{Id, Value};
+use super::stfile::SafetensorsFile;
+use super::torchzip::{detect_format, legacy_error, Entry, FileFormat, TorchCheckpoint};
+use crate::error::{Error, Result};
+
+/// Deepest nesting listed (deeper objects are summarised).
+const MAX_DEPTH: usize = 32;
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InspectTensor {
+    pub name: String,
+    pub dtype: String,
+    pub shape: Vec<u64>,
+    /// Storage location, for checkpoints.
+    pub note: String,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct InspectReport {
+    pub path: String,
+    pub format: String,
+    pub tensors: Vec<InspectTensor>,
+    /// Metadata (safetensors) or non-tensor leaves of the pickled object (checkpoints).
+    pub metadata: Vec<(String, String)>,
+    pub notes: Vec<String>,
+}
+
+impl fmt::Display for InspectReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "{}: {}", self.path, self.format)?;
+        if !self.metadata.is_empty() {
+            writeln!(f, "metadata ({}):", self.metadata.len())?;
+            for (k, v) in &self.metadata {
+                writeln!(f, "  {k} = {v}")?;
+            }
+        }
+        writeln!(f, "tensors ({}):", self.tensors.len())?;
+        let w = self.tensors.iter().map(|t| t.name.len()).max().unwrap_or(0);
+        for t in &self.tensors {
+            let shape = t
+                .shape
+                .iter()
+                .map(u64::to_string)
+                .collect::<Vec<_>>()
+                .join(", ");
+            writeln!(
+                f,
+                "  {:w$}  {:4}  [{shape}]{}",
+                t.name,
+                t.dtype,
+                if t.note.is_empty() {
+                    String::new()
+                } else {
+                    format!("  {}", t.note)
+                }
+            )?;
+        }
+        for n in &self.notes {
+            writeln!(f, "{n}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Inspects a checkpoint or model file.
+pub fn inspect(path: &Path) -> Result<InspectReport> {
+    match detect_format(path)? {
+        FileFormat::Safetensors => inspect_safetensors(path),
+        FileFormat::Zip => inspect_checkpoint(path),
+        FileFormat::LegacyTorch => Err(legacy_error(path)),
+        FileFormat::Unknown => Err(Error::Checkpoint {
+            path: path.display().to_string(),
+            msg: "neither a PyTorch zip checkpoint nor a safetensors file".into(),
+        }),
+    }
+}
+
+fn inspect_safetensors(path: &Path) -> Result<InspectReport> {
+    let f = SafetensorsFile::open(path)?;
+    let h = &f.header;
+    let bytes: u64 = h.tensors.iter().map(|t| t.end - t.start).sum();
+    Ok(InspectReport {
+        path: path.display().to_string(),
+        format: format!(
+            "safetensors ({} tensors, {bytes} data bytes)",
+            h.tensors.len()
+        ),
+        tensors: h
+            .tensors
+            .iter()
+            .map(|t| InspectTensor {
+                name: t.name.clone(),
+                dtype: t.dtype.safetensors_name().to_string(),
+                shape: t.shape.clone(),
+                note: String::new(),
+            })
+            .collect(),
+        metadata: h
+            .metadata
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect(),
+        notes: Vec::new(),
+    })
+}
+
+fn scalar(v: &Value) -> Option<String> {
+    Some(match v {
+        Value::None => "None".into(),
+        Value::Bool(b) => (if *b { "True" } else { "False" }).into(),
+        Value::Int(i) => i.to_string(),
+        Value::BigInt => "<int beyond 64 bits>".into(),
+        Value::Float(x) => format!("{x:?}"),
+        Value::Str(s) if s.chars().count() > 200 => {
+            format!("{:?}...", s.chars().take(200).collect::<String>())
+        }
+        Value::Str(s) => format!("{s:?}"),
+        Value::Bytes(b) => format!("<{} bytes>", b.len()),
+        Value::Global { module, name } => format!("<global {module}.{name}>"),
+        Value::Storage(s) => format!(
+            "<storage {} of {} {}>",
+            s.key,
+            s.numel,
+            s.dtype.torch_name()
+        ),
+        Value::Unsupported(g) => format!("<{g} object, not read>"),
+        Value::Invalid(m) => format!("<invalid: {m}>"),
+        _ => return None,
+    })
+}
+
+pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
+    let mut ck = TorchCheckpoint::open(path)?;
+    let mut rep = InspectReport {
+        path: path.display().to_string(),
+        format: format!(
+            "PyTorch zip checkpoint (top folder `{}`, byteorder {}, version {}, pickle protocol {})",
+            ck.prefix.trim_end_matches('/'),
+            if ck.big_endian { "big" } else { "little" },
+            ck.version.as_deref().unwrap_or("?"),
+            ck.pickle.protocol
+        ),
+        ..Default::default()
+    };
+    let pk = &ck.pickle;
+    // Iterative walk in document order; every container is listed once.
+    let mut seen: HashSet<Id> = HashSet::new();
+    let mut stack: Vec<(Id, String, usize)> = vec![(pk.root, String::new(), 0)];
+    let join = |p: &str, k: &str| {
+        if p.is_empty() {
+            k.to_string()
+        } else {
+            format!("{p}/{k}")
+        }
+    };
+    while let Some((id, p, depth)) = stack.pop() {
+        let v = pk.get(id);
+        if let Value::Tensor(t) = v {
+            let contiguous = t.is_contiguous();
+            rep.tensors.push(InspectTensor {
+                name: if p.is_empty() { "(root)".into() } else { p },
+                dtype: t.dtype().safetensors_name().to_string(),
+                shape: t.shape.clone(),
+                note: format!(
+                    "data/{}{}{}",
+                    t.storage.key,
+                    if t.offset > 0 {
+                        format!(" +{}", t.offset)
+                    } else {
+                        String::new()
+                    },
+                    if contiguous {
+                        String::new()
+                    } else {
+                        format!(" stride {:?}", t.stride)
+                    }
+                ),
+            });
+            continue;
+        }
+        if let Some(s) = scalar(v) {
+            rep.metadata
+                .push((if p.is_empty() { "(root)".into() } else { p }, s));
+            continue;
+        }
+        let children: Vec<(String, Id)> = match v {
+            Value::Dict(items) => items
+                .iter()
+                .map(|&(k, c)| {
+                    let key = match pk.get(k) {
+                        Value::Str(s) => s.clone(),
+                        other => scalar(other).unwrap_or_else(|| "?".into()),
+                    };
+                    (key, c)
+                })
+                .collect(),
+            Value::List(items) | Value::Tuple(items) | Value::Set(items) => items
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| (i.to_string(), c))
+                .collect(),
+            _ => Vec::new(),
+        };
+        if !seen.insert(id) {
+            rep.metadata
+                .push((p, "<shared reference, listed above>".into()));
+            continue;
+        }
+        if depth >= MAX_DEPTH {
+            rep.metadata.push((
+                p,
+                format!("<{} nested items, deeper than {MAX_DEPTH}>", children.len()),
+            ));
+            continue;
+        }
+        if children.is_empty() {
+            rep.metadata.push((
+                if p.is_empty() { "(root)".into() } else { p },
+                "<empty>".into(),
+            ));
+            continue;
+        }
+        for (k, c) in children.into_iter().rev() {
+            stack.push((c, join(&p, &k), depth + 1));
+        }
+    }
+    match ck.state_dict() {
+        Ok(sd) => {
+            let names: Vec<&str> = sd.entries.iter().map(|(k, _)| k.as_str()).collect();
+            let has = |k: &str| names.contains(&k);
+            rep.notes.push(format!(
+                "state_dict: {} entries ({} tensors) {}{}",
+                sd.entries.len(),
+                sd.tensor_count(),
+                sd.wrapper
+                    .as_deref()
+                    .map(|w| format!("under `{w}`"))
+                    .unwrap_or_else(|| "at the top level".into()),
+                if sd.stripped.is_empty() {
+                    String::new()
+                } else {
+                    format!(", prefix {} stripped", sd.stripped.join(" "))
+                }
+            ));
+            let enc = names
+                .iter()
+                .filter(|n| n.starts_with("image_encoder."))
+                .count();
+            rep.notes.push(format!("  image_encoder.* tensors: {enc}"));
+            let yn = |k: &str| if has(k) { "present" } else { "absent" };
+            rep.notes.push(format!(
+                "  SAMatcher-only tensors: {SPARSE_PROMPT} {}, {DENSE_PROMPT} {}, PE matrix {}; per-view prompts {}",
+                yn(SPARSE_PROMPT),
+                yn(DENSE_PROMPT),
+                yn(PE_MATRIX),
+                if PER_VIEW_PROMPTS.iter().any(|k| has(k)) { "present" } else { "absent" }
+            ));
+            if names.iter().any(|n| n.starts_with("fuser.single_layers.")) {
+                match detect_variant(names.iter().copied()) {
+                    Ok(v) => rep
+                        .notes
+                        .push(format!("  attention variant: {}", v.as_str())),
+                    Err(e) => rep.notes.push(format!("  attention variant: {e}")),
+                }
+            }
+            let mut bad = 0;
+            for (k, e) in &sd.entries {
+                if let Entry::Tensor(t) = e {
+                    if let Err(err) = ck.check_tensor(k, t) {
+                        if bad < 5 {
+                            rep.notes.push(format!("  problem: {err}"));
+                        }
+                        bad += 1;
+                    }
+                }
+            }
+            if bad > 5 {
+                rep.notes
+                    .push(format!("  ... {} more tensors with problems", bad - 5));
+            }
+        }
+        Err(e) => rep.notes.push(format!("no usable state_dict: {e}")),
+    }
+    Ok(rep)
+}
