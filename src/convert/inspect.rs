@@ -6,7 +6,7 @@ use std::fmt;
 use std::path::Path;
 
 use super::merge::{detect_variant, DENSE_PROMPT, PER_VIEW_PROMPTS, PE_MATRIX, SPARSE_PROMPT};
-use super::pickle::{Id, Value};
+use super::pickle::{Id, Pickle, Value};
 use super::stfile::SafetensorsFile;
 use super::torchzip::{detect_format, legacy_error, Entry, FileFormat, TorchCheckpoint};
 use crate::error::{Error, Result};
@@ -137,20 +137,12 @@ fn scalar(v: &Value) -> Option<String> {
     })
 }
 
-pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
-    let mut ck = TorchCheckpoint::open(path)?;
-    let mut rep = InspectReport {
-        path: path.display().to_string(),
-        format: format!(
-            "PyTorch zip checkpoint (top folder `{}`, byteorder {}, version {}, pickle protocol {})",
-            ck.prefix.trim_end_matches('/'),
-            if ck.big_endian { "big" } else { "little" },
-            ck.version.as_deref().unwrap_or("?"),
-            ck.pickle.protocol
-        ),
-        ..Default::default()
-    };
-    let pk = &ck.pickle;
+/// Every tensor and every non-tensor leaf of a pickled object graph, with `/`-joined paths,
+/// in document order; each container is listed once (shared references and cycles are noted),
+/// nesting is cut at a fixed depth. Never recurses.
+pub fn walk(pk: &Pickle) -> (Vec<InspectTensor>, Vec<(String, String)>) {
+    let mut tensors = Vec::new();
+    let mut metadata = Vec::new();
     // Iterative walk in document order; every container is listed once.
     let mut seen: HashSet<Id> = HashSet::new();
     let mut stack: Vec<(Id, String, usize)> = vec![(pk.root, String::new(), 0)];
@@ -165,7 +157,7 @@ pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
         let v = pk.get(id);
         if let Value::Tensor(t) = v {
             let contiguous = t.is_contiguous();
-            rep.tensors.push(InspectTensor {
+            tensors.push(InspectTensor {
                 name: if p.is_empty() { "(root)".into() } else { p },
                 dtype: t.dtype().safetensors_name().to_string(),
                 shape: t.shape.clone(),
@@ -187,8 +179,7 @@ pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
             continue;
         }
         if let Some(s) = scalar(v) {
-            rep.metadata
-                .push((if p.is_empty() { "(root)".into() } else { p }, s));
+            metadata.push((if p.is_empty() { "(root)".into() } else { p }, s));
             continue;
         }
         let children: Vec<(String, Id)> = match v {
@@ -210,19 +201,18 @@ pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
             _ => Vec::new(),
         };
         if !seen.insert(id) {
-            rep.metadata
-                .push((p, "<shared reference, listed above>".into()));
+            metadata.push((p, "<shared reference, listed above>".into()));
             continue;
         }
         if depth >= MAX_DEPTH {
-            rep.metadata.push((
+            metadata.push((
                 p,
                 format!("<{} nested items, deeper than {MAX_DEPTH}>", children.len()),
             ));
             continue;
         }
         if children.is_empty() {
-            rep.metadata.push((
+            metadata.push((
                 if p.is_empty() { "(root)".into() } else { p },
                 "<empty>".into(),
             ));
@@ -232,6 +222,25 @@ pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
             stack.push((c, join(&p, &k), depth + 1));
         }
     }
+    (tensors, metadata)
+}
+
+pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
+    let mut ck = TorchCheckpoint::open(path)?;
+    let mut rep = InspectReport {
+        path: path.display().to_string(),
+        format: format!(
+            "PyTorch zip checkpoint (top folder `{}`, byteorder {}, version {}, pickle protocol {})",
+            ck.prefix.trim_end_matches('/'),
+            if ck.big_endian { "big" } else { "little" },
+            ck.version.as_deref().unwrap_or("?"),
+            ck.pickle.protocol
+        ),
+        ..Default::default()
+    };
+    let (tensors, metadata) = walk(&ck.pickle);
+    rep.tensors = tensors;
+    rep.metadata = metadata;
     match ck.state_dict() {
         Ok(sd) => {
             let names: Vec<&str> = sd.entries.iter().map(|(k, _)| k.as_str()).collect();

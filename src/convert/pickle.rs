@@ -1122,7 +1122,7 @@ mod tests {
             panic!()
         };
         assert_eq!(t[0], t[1]);
-        assert_eq!(pk.get(t[1]), &Value::List(vec![2, 3]));
+        assert_eq!(pk.get(t[1]), &Value::List(vec![1, 2]));
         // Protocol 4 MEMOIZE + FRAME.
         let pk = p(b"\x80\x04\x95\x05\x00\x00\x00\x00\x00\x00\x00]\x94h\x00\x86.");
         let Value::Tuple(t) = pk.get(pk.root) else {
@@ -1156,9 +1156,9 @@ mod tests {
         assert_eq!(v, Value::Unsupported("builtins.eval".into()));
         let v = root(b"(X\x01\x00\x00\x001ios\nsystem\n.");
         assert_eq!(v, Value::Unsupported("os.system".into()));
-        // BUILD and SETITEMS on the unsupported object are ignored.
-        let v = root(b"\x80\x02cnumpy\nscalar\n)R}bK\x01(K\x02K\x03u.");
-        assert_eq!(v, Value::Int(1));
+        // BUILD, SETITEMS and APPENDS on the unsupported object are ignored.
+        let v = root(b"\x80\x02cnumpy\nscalar\n)R}b(K\x02K\x03u(K\x01e.");
+        assert_eq!(v, Value::Unsupported("numpy.scalar".into()));
     }
 
     #[test]

@@ -243,115 +243,9 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
         })
     }
 
-    /// The state_dict: the root object, or the dict under `state_dict`, `model_state_dict` or
-    /// `model`; a `module.` prefix is stripped where present, a uniform `model.` prefix with a
-    /// warning. Tensor values are checked against their storages later ([`Self::check_tensor`]).
+    /// The state_dict (see [`state_dict_of`]).
     pub fn state_dict(&self) -> Result<StateDict> {
-        let pk = &self.pickle;
-        let Some((top, non_str)) = pk.dict_items(pk.root) else {
-            return Err(self.err(format!(
-                "the checkpoint holds {}, not a dict or state_dict",
-                pk.get(pk.root).kind()
-            )));
-        };
-        let mut warnings = Vec::new();
-        let mut wrapper = None;
-        let mut sd_id = pk.root;
-        let candidates: Vec<&str> = ["state_dict", "model_state_dict", "model"]
-            .into_iter()
-            .filter(|k| top.iter().any(|(n, _)| n == k))
-            .collect();
-        if let Some(&key) = candidates.first() {
-            let id = pk.dict_get(pk.root, key).unwrap();
-            match pk.get(id) {
-                Value::Dict(_) => {
-                    if candidates.len() > 1 {
-                        warnings.push(format!(
-                            "{}: several state_dict keys ({}); using `{key}`",
-                            self.name,
-                            candidates.join(", ")
-                        ));
-                    }
-                    wrapper = Some(key.to_string());
-                    sd_id = id;
-                }
-                Value::Unsupported(g) => {
-                    return Err(self.err(format!(
-                        "`{key}` holds a pickled Python object (global `{g}`) instead of a \
-                         state_dict; re-save `model.state_dict()`"
-                    )))
-                }
-                Value::Tensor(_) => {} // a bare state_dict with a tensor called `model`...
-                other => {
-                    return Err(
-                        self.err(format!("`{key}` holds {}, not a state_dict", other.kind()))
-                    )
-                }
-            }
-        }
-        let (items, non_str) = if wrapper.is_some() {
-            pk.dict_items(sd_id).unwrap()
-        } else {
-            (top, non_str)
-        };
-        if non_str > 0 {
-            warnings.push(format!(
-                "{}: {non_str} state_dict entries with non-string keys ignored",
-                self.name
-            ));
-        }
-        let mut entries: Vec<(String, Entry)> = items
-            .into_iter()
-            .map(|(k, id)| (k, self.entry(id)))
-            .collect();
-        if wrapper.is_none() && !entries.iter().any(|(_, e)| matches!(e, Entry::Tensor(_))) {
-            return Err(self.err(format!(
-                "no tensors found: the top-level dict (keys {}) is neither a state_dict nor holds \
-                 one under `state_dict`, `model_state_dict` or `model`",
-                preview(entries.iter().map(|(k, _)| k.as_str()), 8)
-            )));
-        }
-        let mut stripped = Vec::new();
-        if entries.iter().any(|(k, _)| k.starts_with("module.")) {
-            for (k, _) in entries.iter_mut() {
-                if let Some(s) = k.strip_prefix("module.") {
-                    *k = s.to_string();
-                }
-            }
-            stripped.push("module.".to_string());
-        }
-        if !entries.is_empty() && entries.iter().all(|(k, _)| k.starts_with("model.")) {
-            for (k, _) in entries.iter_mut() {
-                *k = k["model.".len()..].to_string();
-            }
-            stripped.push("model.".to_string());
-            warnings.push(format!(
-                "{}: every name had a `model.` prefix; stripped it (the official loader would not)",
-                self.name
-            ));
-        }
-        let mut seen = std::collections::HashSet::new();
-        for (k, _) in &entries {
-            if !seen.insert(k.as_str()) {
-                return Err(self.err(format!(
-                    "`{k}` appears twice after stripping the `{}` prefix",
-                    stripped.join("`/`")
-                )));
-            }
-        }
-        Ok(StateDict {
-            wrapper,
-            stripped,
-            entries,
-            warnings,
-        })
-    }
-
-    fn entry(&self, id: Id) -> Entry {
-        match self.pickle.get(id) {
-            Value::Tensor(t) => Entry::Tensor((**t).clone()),
-            other => Entry::Other(other.kind()),
-        }
+        state_dict_of(&self.pickle, &self.name)
     }
 
     /// Size of the archive entry of storage `key`.
@@ -407,8 +301,8 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
         let have = self.storage_size(&s.key)?;
         if need > have {
             return Err(self.err(format!(
-                "storage `{}data/{}` declares {} {} elements ({need} bytes) but the archive entry \
-                 has {have} bytes",
+                "storage `{}data/{}` of `{name}` declares {} {} elements ({need} bytes) but the \
+                 archive entry has {have} bytes",
                 self.prefix,
                 s.key,
                 s.numel,
@@ -551,6 +445,121 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
     /// Names of the archive's entries.
     pub fn entry_names(&self) -> Vec<String> {
         self.archive.file_names().map(str::to_string).collect()
+    }
+}
+
+/// The state_dict: the root object, or the dict under `state_dict`, `model_state_dict` or
+/// `model`; a `module.` prefix is stripped where present, a uniform `model.` prefix with a
+/// warning. Tensor values are checked against their storages later ([`Self::check_tensor`]).
+pub fn state_dict_of(pk: &Pickle, name: &str) -> Result<StateDict> {
+    let err = |msg: String| Error::Checkpoint {
+        path: name.to_string(),
+        msg,
+    };
+    let Some((top, non_str)) = pk.dict_items(pk.root) else {
+        return Err(err(format!(
+            "the checkpoint holds {}, not a dict or state_dict",
+            pk.get(pk.root).kind()
+        )));
+    };
+    let mut warnings = Vec::new();
+    let mut wrapper = None;
+    let mut sd_id = pk.root;
+    let candidates: Vec<&str> = ["state_dict", "model_state_dict", "model"]
+        .into_iter()
+        .filter(|k| top.iter().any(|(n, _)| n == k))
+        .collect();
+    if let Some(&key) = candidates.first() {
+        let id = pk.dict_get(pk.root, key).unwrap();
+        match pk.get(id) {
+            Value::Dict(_) => {
+                if candidates.len() > 1 {
+                    warnings.push(format!(
+                        "{}: several state_dict keys ({}); using `{key}`",
+                        name,
+                        candidates.join(", ")
+                    ));
+                }
+                wrapper = Some(key.to_string());
+                sd_id = id;
+            }
+            Value::Unsupported(g) => {
+                return Err(err(format!(
+                    "`{key}` holds a pickled Python object (global `{g}`) instead of a \
+                     state_dict; re-save `model.state_dict()`"
+                )))
+            }
+            Value::Tensor(_) => {} // a bare state_dict with a tensor called `model`...
+            other => {
+                return Err(err(format!(
+                    "`{key}` holds {}, not a state_dict",
+                    other.kind()
+                )))
+            }
+        }
+    }
+    let (items, non_str) = if wrapper.is_some() {
+        pk.dict_items(sd_id).unwrap()
+    } else {
+        (top, non_str)
+    };
+    if non_str > 0 {
+        warnings.push(format!(
+            "{}: {non_str} state_dict entries with non-string keys ignored",
+            name
+        ));
+    }
+    let mut entries: Vec<(String, Entry)> = items
+        .into_iter()
+        .map(|(k, id)| (k, entry_of(pk, id)))
+        .collect();
+    if wrapper.is_none() && !entries.iter().any(|(_, e)| matches!(e, Entry::Tensor(_))) {
+        return Err(err(format!(
+            "no tensors found: the top-level dict (keys {}) is neither a state_dict nor holds \
+             one under `state_dict`, `model_state_dict` or `model`",
+            preview(entries.iter().map(|(k, _)| k.as_str()), 8)
+        )));
+    }
+    let mut stripped = Vec::new();
+    if entries.iter().any(|(k, _)| k.starts_with("module.")) {
+        for (k, _) in entries.iter_mut() {
+            if let Some(s) = k.strip_prefix("module.") {
+                *k = s.to_string();
+            }
+        }
+        stripped.push("module.".to_string());
+    }
+    if !entries.is_empty() && entries.iter().all(|(k, _)| k.starts_with("model.")) {
+        for (k, _) in entries.iter_mut() {
+            *k = k["model.".len()..].to_string();
+        }
+        stripped.push("model.".to_string());
+        warnings.push(format!(
+            "{}: every name had a `model.` prefix; stripped it (the official loader would not)",
+            name
+        ));
+    }
+    let mut seen = std::collections::HashSet::new();
+    for (k, _) in &entries {
+        if !seen.insert(k.as_str()) {
+            return Err(err(format!(
+                "`{k}` appears twice after stripping the `{}` prefix",
+                stripped.join("`/`")
+            )));
+        }
+    }
+    Ok(StateDict {
+        wrapper,
+        stripped,
+        entries,
+        warnings,
+    })
+}
+
+fn entry_of(pk: &Pickle, id: Id) -> Entry {
+    match pk.get(id) {
+        Value::Tensor(t) => Entry::Tensor((**t).clone()),
+        other => Entry::Other(other.kind()),
     }
 }
 
