@@ -1,0 +1,177 @@
+//! Golden parity of the GPU backend (WGSL kernels) against the official PyTorch outputs and every
+//! stored intermediate, plus GPU-vs-CPU whole-model parity with fresh random weights.
+//! Error metric per tensor: max|ours − ref| / max|ref| ≤ 1e-4 (README of the golden data).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use samatcher::backend::{Backend, MaskPost, TensorLike};
+use samatcher::cpu::Cpu;
+use samatcher::gpu::Gpu;
+use samatcher::model::{SamMatcher, WeightFile};
+
+const TOL: f64 = 1e-4;
+
+fn golden_dir() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden");
+    if p.join("tiny_flash_seed7.safetensors").is_file() {
+        return Some(p);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("golden data not found at {} (required when CI is set)", p.display());
+    }
+    eprintln!("SKIPPING golden GPU parity: no golden data at {}", p.display());
+    None
+}
+
+fn gpu() -> Option<Gpu> {
+    match Gpu::from_env() {
+        Ok(g) => Some(g),
+        Err(e) => {
+            if std::env::var("CI").is_ok() {
+                panic!("CI is set but no GPU adapter could be opened: {e}");
+            }
+            eprintln!("\n*** SKIPPING GPU golden tests: {e} ***\n");
+            None
+        }
+    }
+}
+
+fn rel_err(ours: &[f32], refv: &[f32]) -> f64 {
+    let max_ref = refv.iter().fold(0f64, |m, &v| m.max((v as f64).abs()));
+    let max_diff = ours.iter().zip(refv).fold(0f64, |m, (&a, &b)| {
+        let d = (a as f64 - b as f64).abs();
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            m.max(d)
+        }
+    });
+    if max_ref == 0.0 {
+        max_diff
+    } else {
+        max_diff / max_ref
+    }
+}
+
+fn parity(file_name: &str) {
+    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else { return };
+    let file = WeightFile::open(dir.join(file_name)).expect("open golden file");
+    let model = SamMatcher::load(&g, &file, None).expect("load model onto the GPU");
+    let input = |n: &str| {
+        let t = file.get(n).unwrap().unwrap_or_else(|| panic!("{n} missing"));
+        g.upload(&t.shape, &t.data).unwrap()
+    };
+    let (img0, img1) = (input("input.img0"), input("input.img1"));
+    // Warm-up forward (compiles pipelines, fills the pool), then one that must create nothing.
+    let out = model.forward(&g, &img0, &img1).expect("forward");
+    let first = g.download(&out.masks).unwrap();
+    drop(out);
+    g.wait().unwrap();
+    let (pipes, allocs) = (g.pipeline_count(), g.pool_stats().allocations);
+    let again = model.forward(&g, &img0, &img1).expect("second forward");
+    g.wait().unwrap();
+    assert_eq!(g.pipeline_count(), pipes, "the second forward compiled pipelines");
+    assert_eq!(g.pool_stats().allocations, allocs, "the second forward allocated GPU buffers");
+    assert_eq!(g.download(&again.masks).unwrap(), first, "forward is not deterministic");
+
+    let mut got: BTreeMap<String, <Gpu as Backend>::Tensor> = BTreeMap::new();
+    let out = {
+        let mut hook = |n: &str, t: &<Gpu as Backend>::Tensor| {
+            got.insert(n.to_string(), t.clone());
+        };
+        model.forward_with(&g, &img0, &img1, Some(&mut hook)).expect("forward with intermediates")
+    };
+    let s = model.config().image_size;
+    let (mh, mw) = (out.masks.shape()[2], out.masks.shape()[3]);
+    for v in 0..2 {
+        let mv = g.narrow(&out.masks, 1, v, 1).unwrap();
+        let mv = g.reshape(&mv, &[1, mh, mw]).unwrap();
+        let up = g.upsample_mask(&mv, s, s, s, s, s, MaskPost::None).unwrap();
+        got.insert(format!("dloc.mask{v}"), g.reshape(&up, &[s, s]).unwrap());
+    }
+    got.insert("output.masks".into(), out.masks);
+    got.insert("output.boxes0".into(), out.boxes0);
+    got.insert("output.boxes1".into(), out.boxes1);
+    let mut rows = Vec::new();
+    let mut missing = Vec::new();
+    for name in file.names() {
+        if !(name.starts_with("inter.") || name.starts_with("output.") || name.starts_with("dloc.mask")) {
+            continue;
+        }
+        let refv = file.get(name).unwrap().unwrap();
+        let Some(ours) = got.get(name) else {
+            missing.push(name.to_string());
+            continue;
+        };
+        assert_eq!(ours.shape(), refv.shape.as_slice(), "{file_name}: shape of {name}");
+        rows.push((rel_err(&g.download(ours).unwrap(), &refv.data), name.to_string()));
+    }
+    rows.sort_by(|a, b| b.0.total_cmp(&a.0));
+    eprintln!("{file_name} on {}: {} tensors; worst:", g.adapter_name(), rows.len());
+    for (e, n) in rows.iter().take(8) {
+        eprintln!("  {e:.3e}  {n}");
+    }
+    assert!(missing.is_empty(), "{file_name}: intermediates not produced: {missing:?}");
+    assert!(rows.len() >= 70, "{file_name}: too few tensors compared ({})", rows.len());
+    let bad: Vec<_> = rows.iter().filter(|(e, _)| !(*e <= TOL)).collect();
+    assert!(bad.is_empty(), "{file_name}: tensors above {TOL:e}: {bad:?}");
+}
+
+#[test]
+fn golden_tiny_flash_gpu() {
+    parity("tiny_flash_seed7.safetensors");
+}
+
+#[test]
+fn golden_tiny_cosine_gpu() {
+    parity("tiny_cosine_seed7.safetensors");
+}
+
+/// The whole model on GPU and CPU with fresh random weights (golden weights permuted by a new
+/// seed each run: every tensor's values are shuffled and rescaled, so shapes and names stay
+/// official while the numbers are new).
+#[test]
+fn gpu_matches_cpu_with_fresh_weights() {
+    use rand::{seq::SliceRandom, Rng, SeedableRng};
+    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else { return };
+    let seed: u64 = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    println!("fresh-weights seed {seed}");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let file = WeightFile::open(dir.join("tiny_flash_seed7.safetensors")).unwrap();
+    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+    for name in file.names() {
+        let t = file.get(name).unwrap().unwrap();
+        let mut d = t.data.clone();
+        let deterministic = name.ends_with("attn_mask") || name.ends_with("inv_freq");
+        if !(name.starts_with("input.") || name.starts_with("output.") || name.starts_with("inter.") || name.starts_with("dloc.") || deterministic) {
+            d.shuffle(&mut rng);
+            let s: f32 = rng.gen_range(0.8..1.25);
+            d.iter_mut().for_each(|v| *v *= s);
+        }
+        tensors.push((name.to_string(), t.shape.clone(), d));
+    }
+    let tmp = std::env::temp_dir().join(format!("samatcher-fresh-{seed}.safetensors"));
+    {
+        let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+            .iter()
+            .map(|(n, s, d)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), bytemuck::cast_slice(d)).unwrap()))
+            .collect();
+        let meta = Some(file.metadata().clone());
+        safetensors::serialize_to_file(views, meta, &tmp).unwrap();
+    }
+    let wf = WeightFile::open(&tmp).unwrap();
+    let cpu = Cpu::new();
+    let mc = SamMatcher::load(&cpu, &wf, None).unwrap();
+    let mg = SamMatcher::load(&g, &wf, None).unwrap();
+    let get = |n: &str| wf.get(n).unwrap().unwrap();
+    let (i0, i1) = (get("input.img0"), get("input.img1"));
+    let oc = mc.forward(&cpu, &cpu.upload(&i0.shape, &i0.data).unwrap(), &cpu.upload(&i1.shape, &i1.data).unwrap()).unwrap();
+    let og = mg.forward(&g, &g.upload(&i0.shape, &i0.data).unwrap(), &g.upload(&i1.shape, &i1.data).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&tmp);
+    for (n, a, b) in [("masks", &og.masks, &oc.masks), ("boxes0", &og.boxes0, &oc.boxes0), ("boxes1", &og.boxes1, &oc.boxes1)] {
+        let e = rel_err(&g.download(a).unwrap(), &cpu.download(b).unwrap());
+        println!("{n}: gpu vs cpu {e:.3e}");
+        assert!(e <= TOL, "{n}: GPU vs CPU {e:.3e} > {TOL:e} (seed {seed})");
+    }
+}
