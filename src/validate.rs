@@ -460,3 +460,51 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     v.push(case("binary", format!("mul {nb}x{cc}x{h}x{w} · {cc}x{h}x{w}"), Op::Binary(BinOp::Mul), vec![inp(&[nb, cc, h, w]), inp(&[cc, h, w])], 1e-5));
     v
 }
+
+/// Timing of one case on the GPU.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchRow {
+    pub kernel: String,
+    pub label: String,
+    pub median_ms: f64,
+    pub min_ms: f64,
+    pub gflops: f64,
+    pub gbps: f64,
+    pub bytes: u64,
+}
+
+/// Median wall time of `iters` runs after one warm-up (each run is submitted and waited for).
+pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
+    let data = make_inputs(&c.inputs, 1);
+    let gi: Vec<_> = c.inputs.iter().zip(&data).map(|(i, d)| gpu.upload(&i.shape, d)).collect::<Result<_>>()?;
+    let mut out_bytes = 0u64;
+    {
+        let o = c.op.apply(gpu, &gi)?;
+        gpu.wait()?;
+        for t in &o {
+            out_bytes += (t.numel() * 4) as u64;
+        }
+    }
+    let in_bytes: u64 = c.inputs.iter().map(|i| (i.shape.iter().product::<usize>() * 4) as u64).sum();
+    let mut times = Vec::with_capacity(iters);
+    for _ in 0..iters.max(1) {
+        let t0 = std::time::Instant::now();
+        let o = c.op.apply(gpu, &gi)?;
+        gpu.wait()?;
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        drop(o);
+    }
+    times.sort_by(|a, b| a.total_cmp(b));
+    let med = times[times.len() / 2];
+    let flops = c.op.flops(&c.inputs);
+    let bytes = in_bytes + out_bytes;
+    Ok(BenchRow {
+        kernel: c.kernel.to_string(),
+        label: c.label.clone(),
+        median_ms: med,
+        min_ms: times[0],
+        gflops: flops / (med * 1e-3) / 1e9,
+        gbps: bytes as f64 / (med * 1e-3) / 1e9,
+        bytes,
+    })
+}

@@ -9,6 +9,7 @@ mod decoder;
 mod fuser;
 mod hiera;
 mod neck;
+pub mod random;
 pub mod weights;
 
 use std::path::Path;
