@@ -67,3 +67,22 @@ fn layer_norm2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         y[i] = (x[i] - mean) * inv * g[c] + bt[c];
     }
 }
+
+// Short rows (C ≤ 256): one thread per row, no barriers (cheaper on CPU drivers and for the
+// narrow fuser/decoder rows).
+@compute @workgroup_size(64)
+fn layer_norm_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let row = (wid.y * nwg.x + wid.x) * 64u + lid;
+    if (row >= p.rows) { return; }
+    let base = row * p.c;
+    var s = 0.0;
+    for (var i = 0u; i < p.c; i++) { s += x[base + i]; }
+    let mean = s / f32(p.c);
+    var v = 0.0;
+    for (var i = 0u; i < p.c; i++) { let d = x[base + i] - mean; v += d * d; }
+    let inv = 1.0 / sqrt(v / f32(p.c) + p.eps);
+    for (var i = 0u; i < p.c; i++) {
+        y[base + i] = (x[base + i] - mean) * inv * g[i] + bt[i];
+    }
+}

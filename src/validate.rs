@@ -335,6 +335,7 @@ pub fn cases(full: bool) -> Vec<Case> {
     // norms
     v.push(case("norm", "layer_norm 333x144 eps1e-6", Op::LayerNorm(1e-6), vec![inp(&[333, 144]), inp(&[144]), inp(&[144])], 1e-5));
     v.push(case("norm", "layer_norm 65x1152 eps1e-5", Op::LayerNorm(1e-5), vec![inp_d(&[65, 1152], Dist::Uniform(2.0, 5.0)), inp(&[1152]), inp(&[1152])], 1e-5));
+    v.push(case("norm", "layer_norm wide 9x2305", Op::LayerNorm(1e-5), vec![inp(&[9, 2305]), inp(&[2305]), inp(&[2305])], 1e-5));
     v.push(case("norm", "layer_norm 7x3", Op::LayerNorm(1e-5), vec![inp(&[7, 3]), inp(&[3]), inp(&[3])], 1e-5));
     v.push(case("norm", "layer_norm2d 2x64x33x17", Op::LayerNorm2d(1e-6), vec![inp(&[2, 64, 33, 17]), inp(&[64]), inp(&[64])], 1e-5));
     // conv

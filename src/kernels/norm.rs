@@ -28,14 +28,17 @@ pub fn layer_norm(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f
     );
     let rows = x.numel() / c;
     let y = gpu.empty(x.shape())?;
-    let k = key("norm", "layer_norm", &[true, true, true, false]);
+    // Short rows: a thread per row; long rows: a workgroup per row.
+    let per_thread = c <= 256;
+    let k = key("norm", if per_thread { "layer_norm_rows" } else { "layer_norm" }, &[true, true, true, false]);
     for (s, len) in chunks(gpu, rows, &[c, c], "layer_norm")? {
         let p = Params { rows: len as u32, c: c as u32, hw: 0, _pad: 0, eps };
+        let groups = if per_thread { grid(gpu, len.div_ceil(64))? } else { grid(gpu, len)? };
         gpu.dispatch(
             &k,
             &[range(x, s * c, len * c, true), whole(g, true), whole(b, true), range(&y, s * c, len * c, false)],
             bytes_of(&p),
-            grid(gpu, len)?,
+            groups,
         )?;
     }
     Ok(y)
