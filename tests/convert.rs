@@ -54,12 +54,10 @@ fn forward_names<'a>(names: impl Iterator<Item = &'a str>, double0_depth: u64) -
         .collect()
 }
 
-fn read_all(
-    path: &Path,
-) -> (
-    BTreeMap<String, String>,
-    BTreeMap<String, (DType, Vec<u64>, Vec<u8>)>,
-) {
+/// name → (dtype, shape, raw bytes)
+type Tensors = BTreeMap<String, (DType, Vec<u64>, Vec<u8>)>;
+
+fn read_all(path: &Path) -> (BTreeMap<String, String>, Tensors) {
     let mut f = SafetensorsFile::open(path).unwrap();
     // The output must also be readable by the reference implementation.
     let bytes = std::fs::read(path).unwrap();
@@ -461,6 +459,63 @@ fn tensor_layouts_are_materialised_correctly() {
     );
 }
 
+/// `byteorder` = `big`: storages are byte-swapped on the way out; an unknown byte order is refused.
+#[test]
+fn big_endian_archives() {
+    let spec = |st: &str, key: &str| {
+        Val::Tensor(TensorSpec {
+            storage_type: st.into(),
+            key: key.into(),
+            storage_numel: 3,
+            offset: 0,
+            shape: vec![3],
+            stride: vec![1],
+        })
+    };
+    let entries = vec![
+        ("f".to_string(), spec("FloatStorage", "0")),
+        ("b".to_string(), spec("BFloat16Storage", "1")),
+    ];
+    let mut pk = Pk::new(false);
+    state_dict(&mut pk, &entries);
+    let pickle = pk.stop();
+    let f: Vec<u8> = [1.5f32, -2.0, 3.25]
+        .iter()
+        .flat_map(|v| v.to_be_bytes())
+        .collect();
+    let b: Vec<u8> = [0.5f32, -1.0, 4.0]
+        .iter()
+        .flat_map(|v| bf16::from_f32(*v).to_be_bytes())
+        .collect();
+    let storages = [("0".to_string(), f), ("1".to_string(), b)];
+    let mut ck = TorchCheckpoint::from_reader(
+        Cursor::new(torch_zip_with("be", &pickle, &storages, "big")),
+        "be",
+    )
+    .unwrap();
+    assert!(ck.big_endian);
+    let sd = ck.state_dict().unwrap();
+    for (name, want) in [("f", vec![1.5f32, -2.0, 3.25]), ("b", vec![0.5, -1.0, 4.0])] {
+        let Some((_, Entry::Tensor(t))) = sd.entries.iter().find(|(n, _)| n == name) else {
+            panic!()
+        };
+        let raw = ck.read_tensor(name, t, DType::F32).unwrap();
+        assert_eq!(
+            samatcher::convert::dtype::to_f32_vec(&raw, DType::F32),
+            want,
+            "{name}"
+        );
+    }
+    let e = TorchCheckpoint::from_reader(
+        Cursor::new(torch_zip_with("x", &pickle, &storages, "middle")),
+        "x",
+    )
+    .err()
+    .expect("unknown byte order")
+    .to_string();
+    assert!(e.contains("byteorder"), "{e}");
+}
+
 // ---------------------------------------------------------------------------------------------
 // Refusals and bad input
 
@@ -857,4 +912,101 @@ fn cli_convert_and_inspect() {
         .unwrap();
     assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("missing.pt"));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Full-size inputs (manual)
+
+/// Writes full-size (Hiera-L, ~0.9 GB each) checkpoints shaped like the official downloads into
+/// `$SAMATCHER_FULL_DIR` (`sam2_full.pt`: `{'model': sd}`; `samatcher_full.ckpt`:
+/// `{'model_state_dict': sd, 'epoch': 1}`, flash variant), with synthetic values, streaming
+/// each storage to disk; then converts them with the official config. For measuring time and
+/// peak memory of the CLI on realistic sizes:
+/// `SAMATCHER_FULL_DIR=/tmp/full cargo test --test convert full_size -- --ignored --nocapture`,
+/// then `/usr/bin/time -v samatcher convert --sam2 /tmp/full/sam2_full.pt --samatcher
+/// /tmp/full/samatcher_full.ckpt -o /tmp/full/m.safetensors`.
+#[test]
+#[ignore]
+fn full_size_checkpoints() {
+    use std::io::Write;
+    let Some(spec) = spec_dir() else { return };
+    let Some(dir) = std::env::var_os("SAMATCHER_FULL_DIR").map(PathBuf::from) else {
+        eprintln!("SKIPPED: set SAMATCHER_FULL_DIR");
+        return;
+    };
+    std::fs::create_dir_all(&dir).unwrap();
+    let tsv = std::fs::read_to_string(spec.join("samatcher_hiera_l_keys.tsv")).unwrap();
+    let rows: Vec<(String, Vec<u64>)> = tsv
+        .lines()
+        .skip(1)
+        .map(|l| l.split('\t').collect::<Vec<_>>())
+        .filter(|c| c[5] != "cosine-only")
+        .map(|c| {
+            let shape = if c[1].is_empty() {
+                vec![]
+            } else {
+                c[1].split('x').map(|d| d.parse().unwrap()).collect()
+            };
+            (c[0].to_string(), shape)
+        })
+        .collect();
+    for (file, wrapper, top) in [
+        ("sam2_full.pt", "model", "sam2_full"),
+        ("samatcher_full.ckpt", "model_state_dict", "samatcher_full"),
+    ] {
+        let f = std::fs::File::create(dir.join(file)).unwrap();
+        let mut zw = zip::ZipWriter::new(std::io::BufWriter::new(f));
+        let opt = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored)
+            .large_file(true);
+        let mut entries = Vec::new();
+        let mut chunk = Vec::with_capacity(4 << 20);
+        for (i, (name, shape)) in rows.iter().enumerate() {
+            let numel: u64 = shape.iter().product();
+            zw.start_file(format!("{top}/data/{i}"), opt).unwrap();
+            let mut done = 0u64;
+            while done < numel {
+                chunk.clear();
+                let n = (numel - done).min(1 << 20);
+                for k in done..done + n {
+                    let bits = 0x3c00_0000u32 | ((k as u32).wrapping_mul(2654435761) >> 12);
+                    chunk.extend_from_slice(&f32::from_bits(bits).to_le_bytes());
+                }
+                zw.write_all(&chunk).unwrap();
+                done += n;
+            }
+            entries.push((
+                name.clone(),
+                Val::Tensor(TensorSpec {
+                    storage_type: "FloatStorage".into(),
+                    key: i.to_string(),
+                    storage_numel: numel,
+                    offset: 0,
+                    shape: shape.clone(),
+                    stride: contiguous_stride(shape),
+                }),
+            ));
+        }
+        let mut pk = Pk::new(false);
+        pk.op(b'}').op(b'(').str(wrapper);
+        state_dict(&mut pk, &entries);
+        pk.str("epoch").int(1).op(b'u');
+        zw.start_file(format!("{top}/data.pkl"), opt).unwrap();
+        zw.write_all(&pk.stop()).unwrap();
+        zw.start_file(format!("{top}/byteorder"), opt).unwrap();
+        zw.write_all(b"little").unwrap();
+        zw.finish().unwrap();
+    }
+    let o = ConvertOptions {
+        sam2: dir.join("sam2_full.pt"),
+        samatcher: dir.join("samatcher_full.ckpt"),
+        output: dir.join("m.safetensors"),
+        config: None,
+        dtype: FloatStorage::F32,
+        keep_all: false,
+        progress: false,
+    };
+    let rep = convert(&o).unwrap();
+    eprint!("{rep}");
+    assert_eq!(rep.variant, AttentionVariant::Flash);
 }

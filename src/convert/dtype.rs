@@ -50,6 +50,23 @@ impl DType {
         })
     }
 
+    /// The dtype of a `torch.<name>` dtype global (`float32`, `bfloat16`, `long`, ...).
+    pub fn from_torch_dtype(name: &str) -> Option<DType> {
+        Some(match name {
+            "float64" | "double" => DType::F64,
+            "float32" | "float" => DType::F32,
+            "float16" | "half" => DType::F16,
+            "bfloat16" => DType::BF16,
+            "int64" | "long" => DType::I64,
+            "int32" | "int" => DType::I32,
+            "int16" | "short" => DType::I16,
+            "int8" => DType::I8,
+            "uint8" => DType::U8,
+            "bool" => DType::Bool,
+            _ => return None,
+        })
+    }
+
     /// The safetensors dtype string.
     pub fn safetensors_name(self) -> &'static str {
         match self {

@@ -906,6 +906,36 @@ impl<'a> Unpickler<'a> {
             ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => {
                 self.rebuild_tensor(args)
             }
+            // torch >= 2.3 for dtypes without a typed storage: an untyped (byte) storage plus
+            // the dtype, `(storage, offset, size, stride, requires_grad, hooks, dtype[, metadata])`.
+            ("torch._utils", "_rebuild_tensor_v3") => {
+                let dtype = match args.get(6).and_then(|&d| self.global_name(d)) {
+                    Some(("torch", n)) => match DType::from_torch_dtype(n) {
+                        Some(d) => d,
+                        None => {
+                            return Value::Invalid(format!("unsupported tensor dtype torch.{n}"))
+                        }
+                    },
+                    _ => return Value::Invalid("_rebuild_tensor_v3 without a dtype".into()),
+                };
+                match self.rebuild_tensor(args) {
+                    Value::Tensor(mut t) => {
+                        let s = &mut t.storage;
+                        if s.dtype != DType::U8 || s.numel % dtype.size() as u64 != 0 {
+                            return Value::Invalid(format!(
+                                "_rebuild_tensor_v3: a {}-byte {} storage cannot hold {}",
+                                s.numel,
+                                s.dtype.torch_name(),
+                                dtype.torch_name()
+                            ));
+                        }
+                        s.dtype = dtype;
+                        s.numel /= dtype.size() as u64;
+                        Value::Tensor(t)
+                    }
+                    other => other,
+                }
+            }
             ("torch._utils", "_rebuild_parameter")
             | ("torch._utils", "_rebuild_parameter_with_state") => match args.first() {
                 Some(&d) => match &self.nodes[d] {
@@ -1191,6 +1221,41 @@ mod tests {
         pb.extend_from_slice(&b[2..b.len() - 1]);
         pb.extend_from_slice(b"\x88ccollections\nOrderedDict\n)RtR.");
         assert!(matches!(root(&pb), Value::Tensor(_)));
+    }
+
+    fn tensor_args(storage_type: &str, numel: u8) -> Vec<u8> {
+        let mut b = b"(X\x07\x00\x00\x00storagectorch\n".to_vec();
+        b.extend_from_slice(storage_type.as_bytes());
+        b.extend_from_slice(b"\nX\x01\x00\x00\x000X\x03\x00\x00\x00cpuK");
+        b.push(numel);
+        b.extend_from_slice(b"tQK\x00K\x02\x85K\x01\x85\x89ccollections\nOrderedDict\n)R");
+        b
+    }
+
+    #[test]
+    fn tensor_rebuild_v3_and_from_type() {
+        // _rebuild_tensor_v3(untyped 8-byte storage, 0, (2,), (1,), False, {}, torch.float32)
+        let mut b = b"\x80\x02ctorch._utils\n_rebuild_tensor_v3\n(".to_vec();
+        b.extend(tensor_args("UntypedStorage", 8));
+        b.extend_from_slice(b"ctorch\nfloat32\ntR.");
+        let Value::Tensor(t) = root(&b) else { panic!() };
+        assert_eq!((t.storage.dtype, t.storage.numel), (DType::F32, 2));
+        // a 7-byte storage cannot hold float32
+        let mut b = b"\x80\x02ctorch._utils\n_rebuild_tensor_v3\n(".to_vec();
+        b.extend(tensor_args("UntypedStorage", 7));
+        b.extend_from_slice(b"ctorch\nfloat32\ntR.");
+        assert!(matches!(root(&b), Value::Invalid(m) if m.contains("cannot hold")));
+        // _rebuild_from_type_v2(_rebuild_tensor_v2, torch.Tensor, (args...), {})
+        let mut b = b"\x80\x02ctorch._tensor\n_rebuild_from_type_v2\n(ctorch._utils\n_rebuild_tensor_v2\nctorch\nTensor\n(".to_vec();
+        b.extend(tensor_args("HalfStorage", 2));
+        b.extend_from_slice(b"t}tR.");
+        let Value::Tensor(t) = root(&b) else { panic!() };
+        assert_eq!((t.storage.dtype, t.shape.clone()), (DType::F16, vec![2]));
+        // ... with a tensor subclass: not built
+        let mut b = b"\x80\x02ctorch._tensor\n_rebuild_from_type_v2\n(ctorch._utils\n_rebuild_tensor_v2\ncmylib\nFancyTensor\n(".to_vec();
+        b.extend(tensor_args("HalfStorage", 2));
+        b.extend_from_slice(b"t}tR.");
+        assert_eq!(root(&b), Value::Unsupported("mylib.FancyTensor".into()));
     }
 
     #[test]

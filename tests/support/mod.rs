@@ -256,13 +256,22 @@ pub fn state_dict(pk: &mut Pk, entries: &[(String, Val)]) {
 /// A torch-style zip archive: `<top>/data.pkl`, `<top>/byteorder`, `<top>/data/<key>`,
 /// `<top>/version`, all stored uncompressed.
 pub fn torch_zip(top: &str, pickle: &[u8], storages: &[(String, Vec<u8>)]) -> Vec<u8> {
+    torch_zip_with(top, pickle, storages, "little")
+}
+
+pub fn torch_zip_with(
+    top: &str,
+    pickle: &[u8],
+    storages: &[(String, Vec<u8>)],
+    byteorder: &str,
+) -> Vec<u8> {
     let mut zw = zip::ZipWriter::new(Cursor::new(Vec::new()));
     let opt =
         zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     zw.start_file(format!("{top}/data.pkl"), opt).unwrap();
     zw.write_all(pickle).unwrap();
     zw.start_file(format!("{top}/byteorder"), opt).unwrap();
-    zw.write_all(b"little").unwrap();
+    zw.write_all(byteorder.as_bytes()).unwrap();
     for (k, data) in storages {
         zw.start_file(format!("{top}/data/{k}"), opt).unwrap();
         zw.write_all(data).unwrap();
