@@ -220,7 +220,8 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
                 }
                 Ok(Some(buf))
             };
-        let data = read_small(&mut archive, &pkl, MAX_PICKLE_BYTES)?.expect("listed entry");
+        let data = read_small(&mut archive, &pkl, MAX_PICKLE_BYTES)?
+            .ok_or_else(|| cerr(format!("`{pkl}` is listed but cannot be found")))?;
         let big_endian = match read_small(&mut archive, &format!("{prefix}byteorder"), 64)? {
             None => false,
             Some(b) => match String::from_utf8_lossy(&b).trim() {
@@ -334,13 +335,27 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
                 "reading storage `{entry}` for `{what}`: {e} (truncated or corrupt entry?)"
             ),
         };
+        let mut numels = Vec::with_capacity(tensors.len());
+        for &(tname, t, out_dtype) in tensors {
+            if t.storage.key != key {
+                return Err(self.err(format!("internal: `{tname}` is not in storage `{key}`")));
+            }
+            let ok = out_dtype == t.dtype()
+                || (t.dtype().is_float() && matches!(out_dtype, DType::F32 | DType::F16));
+            if !ok {
+                return Err(self.err(format!(
+                    "internal: `{tname}` cannot be converted from {} to {out_dtype}",
+                    t.dtype()
+                )));
+            }
+            numels.push(self.check_tensor(tname, t)?);
+        }
         let mut reader = self.open_index(index)?;
         let mut pos = 0u64;
         let mut buf = Vec::new();
         let mut out = Vec::new();
-        for &(tname, t, out_dtype) in tensors {
+        for (&(tname, t, out_dtype), &numel) in tensors.iter().zip(&numels) {
             let es = t.dtype().size() as u64;
-            let numel = t.numel().unwrap_or(0);
             if numel == 0 {
                 continue;
             }
@@ -368,7 +383,7 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
                 pos += numel * es;
             } else {
                 // A strided view: hold the span it touches, gather in row-major order.
-                let end = t.storage_end().expect("checked");
+                let end = t.storage_end().unwrap_or(t.offset); // checked above
                 let span = (end - t.offset) * es;
                 let mut region = Vec::new();
                 (&mut reader)
@@ -421,7 +436,6 @@ impl<R: Read + Seek> TorchCheckpoint<R> {
 
     /// Reads one tensor converted to `out_dtype` into memory (for inspection and tests).
     pub fn read_tensor(&mut self, name: &str, t: &TensorRef, out_dtype: DType) -> Result<Vec<u8>> {
-        self.check_tensor(name, t)?;
         let mut out = Vec::new();
         let mut stats = ConvStats::default();
         self.stream_storage(
