@@ -145,7 +145,10 @@ fn parity(file_name: &str, expect: SingleAttn) {
         "{file_name}: too few tensors compared ({})",
         rows.len()
     );
-    let bad: Vec<_> = rows.iter().filter(|(e, _)| !(*e <= TOL)).collect();
+    let bad: Vec<_> = rows
+        .iter()
+        .filter(|(e, _)| !e.is_finite() || *e > TOL)
+        .collect();
     assert!(
         bad.is_empty(),
         "{file_name}: tensors above {TOL:e}: {bad:?}"

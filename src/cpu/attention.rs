@@ -12,6 +12,9 @@ use crate::error::Result;
 /// Queries per task: bounds the f64 logit block to `Q_BLOCK × Nk`.
 const Q_BLOCK: usize = 256;
 
+/// `(group, head, first query, output block)` of one task.
+type TaskOut = Result<(usize, usize, usize, Vec<f32>)>;
+
 fn check_cols(what: &str, c: &Cols<'_, CpuTensor>, width: usize) -> Result<(usize, usize, usize)> {
     let s = c.t.shape();
     ensure_shape!(
@@ -179,7 +182,7 @@ pub(super) fn attention(
     let tasks: Vec<(usize, usize, usize)> = (0..g)
         .flat_map(|gi| (0..heads).flat_map(move |h| (0..nqb).map(move |b| (gi, h, b))))
         .collect();
-    let results: Vec<Result<(usize, usize, usize, Vec<f32>)>> = tasks
+    let results: Vec<TaskOut> = tasks
         .par_iter()
         .map(|&(gi, h, b)| {
             let (r0, r1) = (b * Q_BLOCK, ((b + 1) * Q_BLOCK).min(nq));

@@ -1,4 +1,5 @@
 //! Unit tests of the CPU reference ops against small hand-computed values and naive loops.
+#![allow(clippy::excessive_precision)]
 
 use super::resample::{cubic_weights, taps};
 use super::*;

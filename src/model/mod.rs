@@ -22,9 +22,11 @@ pub use weights::{HostTensor, SingleAttn, WeightFile};
 /// Callback receiving `(name, tensor)` for every intermediate.
 pub type Hook<'a, T> = &'a mut dyn FnMut(&str, &T);
 
+type DynHook<'a, 'b, T> = &'a mut (dyn FnMut(&str, &T) + 'b);
+
 /// Forwards intermediates to an optional hook.
 pub(crate) struct Rec<'a, 'b, T> {
-    hook: Option<&'a mut (dyn FnMut(&str, &T) + 'b)>,
+    hook: Option<DynHook<'a, 'b, T>>,
 }
 
 impl<'a, 'b, T> Rec<'a, 'b, T> {

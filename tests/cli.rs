@@ -1,0 +1,84 @@
+//! `samatcher forward` end to end on a golden file.
+
+use std::path::Path;
+use std::process::Command;
+
+use samatcher::model::WeightFile;
+
+#[test]
+fn forward_subcommand_writes_outputs_and_intermediates() {
+    let g = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/golden/tiny_cosine_seed7.safetensors");
+    if !g.is_file() {
+        if std::env::var_os("CI").is_some() {
+            panic!(
+                "golden data not found at {} (required when CI is set)",
+                g.display()
+            );
+        }
+        eprintln!("SKIPPING: no golden data at {}", g.display());
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("samatcher-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("out.safetensors");
+    let exe = env!("CARGO_BIN_EXE_samatcher");
+    let st = Command::new(exe)
+        .args(["forward", "--model"])
+        .arg(&g)
+        .arg("--inputs")
+        .arg(&g)
+        .arg("-o")
+        .arg(&out)
+        .args(["--cpu", "--intermediates"])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let got = WeightFile::open(&out).unwrap();
+    let refs = WeightFile::open(&g).unwrap();
+    for name in [
+        "output.masks",
+        "output.boxes0",
+        "output.boxes1",
+        "inter.trunk0.block3",
+        "inter.dec.hs",
+    ] {
+        let a = got
+            .get(name)
+            .unwrap()
+            .unwrap_or_else(|| panic!("{name} not written"));
+        let b = refs.get(name).unwrap().unwrap();
+        assert_eq!(a.shape, b.shape, "{name}");
+        let m = b.data.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let d = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(d / m < 1e-4, "{name}: relative error {}", d / m);
+    }
+    assert!(got.metadata().contains_key("samatcher.config"));
+    // Errors are reported, not panicked: missing model file, and a missing backend flag.
+    let o = Command::new(exe)
+        .args(["forward", "--model", "/nonexistent.safetensors", "--inputs"])
+        .arg(&g)
+        .arg("-o")
+        .arg(&out)
+        .arg("--cpu")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent.safetensors"));
+    let o = Command::new(exe)
+        .args(["forward", "--model"])
+        .arg(&g)
+        .arg("--inputs")
+        .arg(&g)
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--cpu"));
+    std::fs::remove_dir_all(&dir).ok();
+}
