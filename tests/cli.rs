@@ -31,9 +31,13 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
         .arg("-o")
         .arg(&out)
         .args(["--cpu", "--intermediates"])
-        .status()
+        .output()
         .unwrap();
-    assert!(st.success());
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let got = WeightFile::open(&out).unwrap();
     let refs = WeightFile::open(&g).unwrap();
     for name in [
@@ -68,7 +72,8 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent.safetensors"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("/nonexistent.safetensors"), "{err}");
     let o = Command::new(exe)
         .args(["forward", "--model"])
         .arg(&g)
@@ -79,6 +84,7 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--cpu"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--cpu"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
