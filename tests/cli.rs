@@ -74,17 +74,27 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("/nonexistent.safetensors"), "{err}");
+    // Without --cpu the GPU backend runs (lavapipe in CI) and agrees with the CPU output.
+    let out_gpu = dir.join("out_gpu.safetensors");
     let o = Command::new(exe)
         .args(["forward", "--model"])
         .arg(&g)
         .arg("--inputs")
         .arg(&g)
         .arg("-o")
-        .arg(&out)
+        .arg(&out_gpu)
         .output()
         .unwrap();
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--cpu"), "{err}");
+    if o.status.success() {
+        let gg = WeightFile::open(&out_gpu).unwrap().get("output.masks").unwrap().unwrap();
+        let cc = got.get("output.masks").unwrap().unwrap();
+        let m = cc.data.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let d = gg.data.iter().zip(&cc.data).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(d / m < 1e-4, "GPU vs CPU forward: {}", d / m);
+    } else {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(std::env::var_os("CI").is_none(), "GPU forward failed under CI: {err}");
+        assert!(err.contains("adapter"), "{err}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -393,6 +393,7 @@ fn run_forward<B: Backend>(be: &B, file: &WeightFile, cfg: Option<Config>, i0: &
         .collect::<Result<_>>()?;
     let mut meta = std::collections::HashMap::new();
     meta.insert("backend".to_string(), be.name());
+    meta.insert("samatcher.config".to_string(), serde_json::to_string(model.config()).unwrap_or_default());
     safetensors::serialize_to_file(views, Some(meta), &a.output).map_err(|e| Error::Other(format!("writing {}: {e}", a.output.display())))?;
     println!("{}: forward {:.1} ms, wrote {} tensors to {}", be.name(), ms, tensors.len(), a.output.display());
     Ok(())
