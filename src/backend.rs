@@ -124,7 +124,9 @@ pub struct MaskSelection<T> {
 }
 
 /// How the single SAM mask is chosen (MODEL.md §8.5).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum MaskSelect {
     /// Dynamic multimask via stability (the official eval behaviour): token 0 if its stability
@@ -160,7 +162,13 @@ pub trait Backend {
     /// General axis permutation (rank ≤ 6): `out.shape[i] = x.shape[perm[i]]`.
     fn permute(&self, x: &Self::Tensor, perm: &[usize]) -> Result<Self::Tensor>;
     /// `x[.., start..start+len, ..]` along `axis` (copy).
-    fn narrow(&self, x: &Self::Tensor, axis: usize, start: usize, len: usize) -> Result<Self::Tensor>;
+    fn narrow(
+        &self,
+        x: &Self::Tensor,
+        axis: usize,
+        start: usize,
+        len: usize,
+    ) -> Result<Self::Tensor>;
     /// Concatenation along `axis`; all other axes equal.
     fn concat(&self, xs: &[&Self::Tensor], axis: usize) -> Result<Self::Tensor>;
 
@@ -177,7 +185,13 @@ pub trait Backend {
     ) -> Result<Self::Tensor>;
     /// Batched `C[i] = alpha · A[i]·B[i]` (or `A[i]·B[i]ᵀ` with `trans_b`): `a (batch, M, K)`,
     /// `b (batch, K, N)` or `(batch, N, K)`; a `b` with batch 1 is shared by every batch.
-    fn matmul(&self, a: &Self::Tensor, b: &Self::Tensor, trans_b: bool, alpha: f32) -> Result<Self::Tensor>;
+    fn matmul(
+        &self,
+        a: &Self::Tensor,
+        b: &Self::Tensor,
+        trans_b: bool,
+        alpha: f32,
+    ) -> Result<Self::Tensor>;
 
     // ---- elementwise / normalisation -------------------------------------------------------
     fn unary(&self, x: &Self::Tensor, op: Unary) -> Result<Self::Tensor>;
@@ -189,9 +203,21 @@ pub trait Backend {
     /// Softmax over the last axis.
     fn softmax(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
     /// LayerNorm over the last axis, biased variance: `(x−μ)/√(σ²+eps)·γ+β`.
-    fn layer_norm(&self, x: &Self::Tensor, g: &Self::Tensor, b: &Self::Tensor, eps: f32) -> Result<Self::Tensor>;
+    fn layer_norm(
+        &self,
+        x: &Self::Tensor,
+        g: &Self::Tensor,
+        b: &Self::Tensor,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
     /// LayerNorm over the channel axis of NCHW.
-    fn layer_norm2d(&self, x: &Self::Tensor, g: &Self::Tensor, b: &Self::Tensor, eps: f32) -> Result<Self::Tensor>;
+    fn layer_norm2d(
+        &self,
+        x: &Self::Tensor,
+        g: &Self::Tensor,
+        b: &Self::Tensor,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
 
     // ---- convolution / resampling -----------------------------------------------------------
     /// Conv2d NCHW, weight `(O, I, kh, kw)`, zero padding, any stride.
@@ -205,7 +231,12 @@ pub trait Backend {
     ) -> Result<Self::Tensor>;
     /// ConvTranspose2d kernel 2, stride 2, NCHW, weight `(I, O, 2, 2)`:
     /// `out[o, 2y+i, 2x+j] = b[o] + Σ_c in[c,y,x]·W[c,o,i,j]`.
-    fn conv_transpose2x2(&self, x: &Self::Tensor, w: &Self::Tensor, b: Option<&Self::Tensor>) -> Result<Self::Tensor>;
+    fn conv_transpose2x2(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor>;
     /// Resize NCHW (any leading axes: the last two are (H, W)) to `(oh, ow)`.
     fn resize(&self, x: &Self::Tensor, oh: usize, ow: usize, mode: Interp) -> Result<Self::Tensor>;
     /// Mask upsampling as the dloc wrapper + evaluation.py do it: logits `(N, h, w)` →
@@ -232,7 +263,15 @@ pub trait Backend {
     fn window_partition(&self, x: &Self::Tensor, ws: usize, shift: usize) -> Result<Self::Tensor>;
     /// Inverse: tokens `(B·nWh·nWw, ws·ws, C)` with `nWh = ⌈h/ws⌉`, `nWw = ⌈w/ws⌉` → reassemble
     /// the padded grid, crop to `(h, w)`, roll by `+shift`. Output `(B, h, w, C)`.
-    fn window_unpartition(&self, x: &Self::Tensor, b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Result<Self::Tensor>;
+    fn window_unpartition(
+        &self,
+        x: &Self::Tensor,
+        b: usize,
+        h: usize,
+        w: usize,
+        ws: usize,
+        shift: usize,
+    ) -> Result<Self::Tensor>;
 
     // ---- attention ----------------------------------------------------------------------------
     /// Multi-head attention per group: `q (G, Nq, ·)`, `k`,`v` `(G, Nk, ·)` column ranges of width

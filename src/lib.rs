@@ -3,6 +3,8 @@
 
 pub mod backend;
 pub mod error;
+pub mod eval;
+pub mod guide;
 
 pub use backend::{Backend, TensorLike};
 pub use error::{Error, Result};

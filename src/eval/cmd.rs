@@ -1,0 +1,481 @@
+//! `samatcher eval`: baseline and/or guided matching over a pair file, metric tables.
+
+use super::covis::{mask_box, mask_iou};
+use super::dataset::{read_pairs, PairFormat, PairGt};
+use super::metrics::{summarize, PairEval, Summary};
+use super::pose::PoseOpts;
+use crate::error::{Error, Result};
+use crate::guide::filter::PostFilter;
+use crate::guide::image::{load_rgb, Image};
+use crate::guide::matcher::Matcher;
+use crate::guide::pipeline::{
+    baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts, PairMatches,
+};
+use crate::guide::region::BoxF;
+use crate::guide::source::{GtCovis, MasksDir, RegionSource};
+use crate::guide::Mode;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// Pair file (`name0 name1 K0(9) K1(9) T_0to1(16)`).
+    #[arg(long)]
+    pub pairs: PathBuf,
+    /// Root the pair names are relative to.
+    #[arg(long)]
+    pub images: PathBuf,
+    /// Region source: per-pair mask folders (`DIR/<stem0>-<stem1>/mask{0,1}.png + result.json`).
+    #[arg(long, conflicts_with = "gt_covis")]
+    pub masks: Option<PathBuf>,
+    /// Region source: ground-truth co-visibility from depth + poses (an oracle).
+    #[arg(long)]
+    pub gt_covis: bool,
+    /// Only run the baseline.
+    #[arg(long)]
+    pub no_guide: bool,
+    /// Skip the baseline.
+    #[arg(long)]
+    pub no_baseline: bool,
+    /// Output folder (metrics.md, metrics.json, <method>/pairs.jsonl).
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Official (quirks included) or Clean.
+    #[arg(long, value_enum, default_value_t = Mode::Official)]
+    pub mode: Mode,
+    /// Built-in matcher.
+    #[arg(long, default_value = "sift-nn")]
+    pub matcher: String,
+    /// SIFT: keep the best N keypoints (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_features: usize,
+    /// Baseline long side (the official script's `--resize 1024`); -1 = original resolution.
+    #[arg(long, default_value_t = 1024, allow_hyphen_values = true)]
+    pub resize: i64,
+    /// Disable the mask post-filter (`--mask_filter`).
+    #[arg(long)]
+    pub no_post_filter: bool,
+    /// Depth units per metre for `--gt-covis` / IoU (1000 = millimetres).
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f32,
+    /// GT patch size (the training loader's 32 px; 1 = per-pixel masks).
+    #[arg(long, default_value_t = 32)]
+    pub gt_cell: usize,
+    /// Pair file with SuperGlue's rot0/rot1 tokens.
+    #[arg(long)]
+    pub superglue_format: bool,
+    /// Evaluate only the first N pairs.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Also write every pair's matches (`<method>/<key>.json`).
+    #[arg(long)]
+    pub save_matches: bool,
+}
+
+/// A built-in matcher by name.
+pub fn build_matcher(name: &str, max_features: usize) -> Result<Box<dyn Matcher>> {
+    match name {
+        "sift-nn" | "sift" => {
+            let p = crate::guide::sift::SiftParams {
+                max_features,
+                ..Default::default()
+            };
+            Ok(Box::new(crate::guide::matcher::FeatureMatcher {
+                detector: crate::guide::sift::Sift::new(p),
+                nn: Default::default(),
+            }))
+        }
+        other => Err(Error::Config(format!(
+            "unknown matcher `{other}` (built in: sift-nn)"
+        ))),
+    }
+}
+
+/// Extra per-pair facts of the guided run.
+#[derive(Clone, Debug, Serialize)]
+pub struct GuidedExtra {
+    pub branch: Branch,
+    pub boxes: [BoxF; 2],
+    pub n_before_post: usize,
+    pub crop_matches: Option<usize>,
+    pub reason: Option<String>,
+    /// IoU of {P > 0.3} with the per-pixel GT mask, per view (when depth is available).
+    pub mask_iou: Option<[f64; 2]>,
+    /// IoU of the refined box with the GT mask's box.
+    pub box_iou: Option<[f64; 2]>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PairRecord {
+    #[serde(flatten)]
+    pub eval: PairEval,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub guided: Option<GuidedExtra>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// Kept only with `--save-matches`.
+    #[serde(skip)]
+    pub matches: Option<PairMatches>,
+}
+
+/// One evaluated method.
+#[derive(Clone, Debug, Serialize)]
+pub struct MethodReport {
+    pub name: String,
+    pub summary: Summary,
+    pub seconds_total: f64,
+    pub seconds_per_pair: f64,
+    pub branches: BTreeMap<String, usize>,
+    pub mean_mask_iou: Option<f64>,
+    pub mean_box_iou: Option<f64>,
+    #[serde(skip)]
+    pub pairs: Vec<PairRecord>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub pairs_file: String,
+    pub mode: Mode,
+    pub matcher: String,
+    pub methods: Vec<MethodReport>,
+}
+
+impl EvalArgs {
+    /// The region source the flags ask for (`None` = baseline only).
+    pub fn region_source(&self) -> Option<Box<dyn RegionSource>> {
+        if let Some(d) = &self.masks {
+            return Some(Box::new(MasksDir { root: d.clone() }));
+        }
+        if self.gt_covis {
+            let mut g = GtCovis::new(self.images.clone());
+            g.depth_scale = self.depth_scale;
+            g.cell = self.gt_cell;
+            return Some(Box::new(g));
+        }
+        None
+    }
+}
+
+fn load_pair(root: &Path, p: &PairGt) -> Result<(Image, Image)> {
+    Ok((
+        load_rgb(&root.join(&p.name0))?,
+        load_rgb(&root.join(&p.name1))?,
+    ))
+}
+
+fn failed(p: &PairGt, e: &Error) -> PairRecord {
+    let empty = PairMatches::default();
+    let ev = PairEval::compute(p, &empty, &PoseOpts::default(), 0.0);
+    PairRecord {
+        eval: ev,
+        guided: None,
+        error: Some(e.to_string()),
+        matches: None,
+    }
+}
+
+fn progress(n: usize, msg: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(n as u64);
+    if let Ok(s) = indicatif::ProgressStyle::with_template(
+        "{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+    ) {
+        pb.set_style(s.progress_chars("=> "));
+    }
+    pb.set_message(msg.to_string());
+    pb
+}
+
+fn finish(name: &str, recs: Vec<PairRecord>, secs: f64) -> MethodReport {
+    let evals: Vec<PairEval> = recs.iter().map(|r| r.eval.clone()).collect();
+    let mut branches = BTreeMap::new();
+    let (mut mi, mut bi) = (Vec::new(), Vec::new());
+    for r in &recs {
+        if let Some(g) = &r.guided {
+            *branches.entry(format!("{:?}", g.branch)).or_insert(0) += 1;
+            if let Some(m) = g.mask_iou {
+                mi.extend(m);
+            }
+            if let Some(b) = g.box_iou {
+                bi.extend(b);
+            }
+        }
+        if r.error.is_some() {
+            *branches.entry("Error".into()).or_insert(0) += 1;
+        }
+    }
+    let mean = |v: &[f64]| {
+        let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+        (!f.is_empty()).then(|| f.iter().sum::<f64>() / f.len() as f64)
+    };
+    MethodReport {
+        name: name.into(),
+        summary: summarize(&evals),
+        seconds_total: secs,
+        seconds_per_pair: secs / recs.len().max(1) as f64,
+        branches,
+        mean_mask_iou: mean(&mi),
+        mean_box_iou: mean(&bi),
+        pairs: recs,
+    }
+}
+
+/// Evaluate with an explicit region source and matcher (the lead wires `--model` through here).
+pub fn run_with(
+    args: &EvalArgs,
+    source: Option<&dyn RegionSource>,
+    matcher: &dyn Matcher,
+) -> Result<EvalReport> {
+    let fmt = if args.superglue_format {
+        PairFormat::SuperGlue
+    } else {
+        PairFormat::Dloc
+    };
+    let mut pairs = read_pairs(&args.pairs, fmt)?;
+    if let Some(n) = args.limit {
+        pairs.truncate(n);
+    }
+    let pose = PoseOpts {
+        mode: args.mode,
+        ..Default::default()
+    };
+    let mut methods = Vec::new();
+    let mname = matcher.name();
+    if !args.no_baseline {
+        let bo = BaselineOpts {
+            mode: args.mode,
+            resize: if args.resize > 0 {
+                Some(args.resize as usize)
+            } else {
+                None
+            },
+            pad_square: true,
+        };
+        let pb = progress(pairs.len(), "baseline");
+        let t = Instant::now();
+        let recs: Vec<PairRecord> = pairs
+            .par_iter()
+            .map(|p| {
+                let t0 = Instant::now();
+                let r = load_pair(&args.images, p)
+                    .and_then(|(a, b)| baseline_match(&a, &b, matcher, &bo));
+                pb.inc(1);
+                match r {
+                    Ok(m) => PairRecord {
+                        eval: PairEval::compute(p, &m, &pose, t0.elapsed().as_secs_f64()),
+                        guided: None,
+                        error: None,
+                        matches: args.save_matches.then_some(m),
+                    },
+                    Err(e) => failed(p, &e),
+                }
+            })
+            .collect();
+        pb.finish_and_clear();
+        let res = if args.resize > 0 {
+            format!("@{}", args.resize)
+        } else {
+            "@orig".into()
+        };
+        methods.push(finish(
+            &format!("{mname}{res}"),
+            recs,
+            t.elapsed().as_secs_f64(),
+        ));
+    }
+    if let (Some(src), false) = (source, args.no_guide) {
+        let go = GuidedOpts {
+            mode: args.mode,
+            post: (!args.no_post_filter).then(PostFilter::default),
+            ..Default::default()
+        };
+        // GT masks for IoU when the source is not the GT itself
+        let gt = (src.name() != "gt-covis").then(|| {
+            let mut g = GtCovis::new(args.images.clone());
+            g.depth_scale = args.depth_scale;
+            g
+        });
+        let pb = progress(pairs.len(), "guided");
+        let t = Instant::now();
+        let recs: Vec<PairRecord> = pairs
+            .par_iter()
+            .map(|p| {
+                let t0 = Instant::now();
+                let r = load_pair(&args.images, p).and_then(|(a, b)| {
+                    let region = src.region(p, &a, &b)?;
+                    guided_match(&a, &b, &region, &p.dataset(), matcher, &go)
+                });
+                pb.inc(1);
+                match r {
+                    Ok(g) => {
+                        let ev =
+                            PairEval::compute(p, &g.matches, &pose, t0.elapsed().as_secs_f64());
+                        let (mut miou, mut biou) = (None, None);
+                        if let Some(Ok((m, _))) = gt.as_ref().map(|s| s.masks(p)) {
+                            let mi = [0, 1].map(|v| {
+                                mask_iou(&g.refined.soft[v], go.region.bin_thr, &m[v], 0.5)
+                                    .unwrap_or(f64::NAN)
+                            });
+                            let bi = [0, 1].map(|v| {
+                                mask_box(&m[v]).map_or(f64::NAN, |b| g.refined.boxes[v].iou(&b))
+                            });
+                            miou = Some(mi);
+                            biou = Some(bi);
+                        }
+                        let extra = GuidedExtra {
+                            branch: g.branch,
+                            boxes: g.boxes,
+                            n_before_post: g.n_before_post,
+                            crop_matches: g.crop_matches,
+                            reason: g.reason.clone(),
+                            mask_iou: miou,
+                            box_iou: biou,
+                        };
+                        PairRecord {
+                            eval: ev,
+                            guided: Some(extra),
+                            error: None,
+                            matches: args.save_matches.then_some(g.matches),
+                        }
+                    }
+                    Err(e) => failed(p, &e),
+                }
+            })
+            .collect();
+        pb.finish_and_clear();
+        methods.push(finish(
+            &format!("{mname}+{}", src.name()),
+            recs,
+            t.elapsed().as_secs_f64(),
+        ));
+    }
+    Ok(EvalReport {
+        pairs_file: args.pairs.display().to_string(),
+        mode: args.mode,
+        matcher: mname,
+        methods,
+    })
+}
+
+fn f2(v: f64) -> String {
+    if v.is_nan() {
+        "nan".into()
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+/// The markdown table: the overall (mean over scenes) row per method, then per-scene rows when
+/// there is more than one scene.
+pub fn markdown(r: &EvalReport) -> String {
+    let mut s = String::new();
+    s.push_str(&format!(
+        "Pairs: `{}` · mode: {:?} · matcher: {}\n\n",
+        r.pairs_file, r.mode, r.matcher
+    ));
+    s.push_str("| method | scene | pairs | AUC@5 | AUC@10 | AUC@20 | Acc@5 | Acc@10 | Acc@15 | Acc@20 | mAA@10 (code) | mAA@20 (code) | IMC mAA@10 | Prec@1e-5 | Prec@5e-4 | MS (official) | MS (std) | #matches | fails | s/pair |\n");
+    s.push_str(
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for m in &r.methods {
+        let mut rows: Vec<(String, &super::metrics::Metrics)> =
+            vec![("all (mean over scenes)".into(), &m.summary.overall)];
+        if m.summary.scenes.len() > 1 {
+            rows.extend(m.summary.scenes.iter().map(|(k, v)| (k.clone(), v)));
+        }
+        for (scene, x) in rows {
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} |\n",
+                m.name,
+                scene,
+                x.n_pairs,
+                f2(x.auc5),
+                f2(x.auc10),
+                f2(x.auc20),
+                f2(x.acc5),
+                f2(x.acc10),
+                f2(x.acc15),
+                f2(x.acc20),
+                f2(x.maa10),
+                f2(x.maa20),
+                f2(x.imc_maa10),
+                f2(x.prec_1e5),
+                f2(x.prec_5e4),
+                f2(x.ms_official),
+                f2(x.ms_standard),
+                f2(x.mean_matches),
+                x.failures,
+                m.seconds_per_pair
+            ));
+        }
+    }
+    for m in &r.methods {
+        if !m.branches.is_empty() || m.mean_mask_iou.is_some() {
+            s.push_str(&format!("\n`{}`: branches {:?}", m.name, m.branches));
+            if let Some(v) = m.mean_mask_iou {
+                s.push_str(&format!(", mean mask IoU vs GT {v:.3}"));
+            }
+            if let Some(v) = m.mean_box_iou {
+                s.push_str(&format!(", mean box IoU vs GT {v:.3}"));
+            }
+            s.push('\n');
+        }
+    }
+    s
+}
+
+/// Write metrics.md, metrics.json and per-method pairs.jsonl under `out`.
+pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let md = markdown(r);
+    let p = out.join("metrics.md");
+    std::fs::write(&p, &md).map_err(|e| Error::io(&p, e))?;
+    let p = out.join("metrics.json");
+    let js = serde_json::to_string_pretty(r).map_err(|e| Error::Other(e.to_string()))?;
+    std::fs::write(&p, js).map_err(|e| Error::io(&p, e))?;
+    for m in &r.methods {
+        let dir = out.join(m.name.replace(['/', '@', '+'], "_"));
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        let mut lines = String::new();
+        for rec in &m.pairs {
+            lines.push_str(&serde_json::to_string(rec).map_err(|e| Error::Other(e.to_string()))?);
+            lines.push('\n');
+        }
+        let p = dir.join("pairs.jsonl");
+        std::fs::write(&p, lines).map_err(|e| Error::io(&p, e))?;
+        if args.save_matches {
+            for rec in &m.pairs {
+                let Some(mm) = &rec.matches else { continue };
+                let key = format!(
+                    "{}-{}",
+                    super::dataset::stem(&rec.eval.name0),
+                    super::dataset::stem(&rec.eval.name1)
+                );
+                let p = dir.join(format!("{key}.json"));
+                let js = serde_json::to_string(mm).map_err(|e| Error::Other(e.to_string()))?;
+                std::fs::write(&p, js).map_err(|e| Error::io(&p, e))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `samatcher eval` entry point.
+pub fn run(args: &EvalArgs) -> Result<()> {
+    let matcher = build_matcher(&args.matcher, args.max_features)?;
+    let src = args.region_source();
+    if src.is_none() && !args.no_guide {
+        log::warn!("no region source (--masks / --gt-covis): running the baseline only");
+    }
+    if args.no_baseline && (src.is_none() || args.no_guide) {
+        return Err(Error::Config(
+            "nothing to run: --no-baseline without a guided run".into(),
+        ));
+    }
+    let r = run_with(args, src.as_deref(), matcher.as_ref())?;
+    write_report(&args.out, &r, args)?;
+    println!("{}", markdown(&r));
+    Ok(())
+}

@@ -1,0 +1,285 @@
+//! Pair files (`name0 name1 K0(9) K1(9) T_0to1(16) [ignored…]`, MATCHING.md b.1), scene
+//! grouping, and depth maps (16-bit PGM/PNG in millimetres or any scale).
+
+use super::{Mat3, Mat4};
+use crate::error::{Error, Result};
+use crate::guide::image::Grid;
+use std::path::{Path, PathBuf};
+
+/// Token layout of a pair line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum PairFormat {
+    /// dloc / SAMatcher: names, K0, K1, T_0to1.
+    #[default]
+    Dloc,
+    /// SuperGlue: names, rot0, rot1, K0, K1, T_0to1 (the rotations are dropped).
+    SuperGlue,
+}
+
+/// One evaluation pair with its ground truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairGt {
+    pub name0: String,
+    pub name1: String,
+    pub k0: Mat3,
+    pub k1: Mat3,
+    /// Camera-0 → camera-1: X1 = R·X0 + t.
+    pub t_0to1: Mat4,
+    /// 0-based index of the pair in its file.
+    pub index: usize,
+}
+
+impl PairGt {
+    /// dloc's scene: `Path(name0).parts[-3]` if there are ≥ 3 parts, else the first part.
+    pub fn scene(&self) -> String {
+        let parts: Vec<&str> = self.name0.split('/').filter(|s| !s.is_empty()).collect();
+        if parts.len() >= 3 {
+            parts[parts.len() - 3].to_string()
+        } else {
+            parts
+                .first()
+                .map_or_else(|| "default".into(), |s| s.to_string())
+        }
+    }
+    /// dloc's `dataset_name`: the first path component of name1.
+    pub fn dataset(&self) -> String {
+        self.name1.split('/').next().unwrap_or("").to_string()
+    }
+    /// `"<stem0>-<stem1>"`, the key of per-pair folders.
+    pub fn key(&self) -> String {
+        format!("{}-{}", stem(&self.name0), stem(&self.name1))
+    }
+    pub fn r(&self) -> Mat3 {
+        self.t_0to1.fixed_view::<3, 3>(0, 0).into_owned()
+    }
+    pub fn t(&self) -> super::Vec3 {
+        self.t_0to1.fixed_view::<3, 1>(0, 3).into_owned()
+    }
+}
+
+pub fn stem(name: &str) -> String {
+    Path::new(name)
+        .file_stem()
+        .map_or_else(|| name.to_string(), |s| s.to_string_lossy().into_owned())
+}
+
+fn nums(tok: &[&str], what: &str) -> Result<Vec<f64>> {
+    tok.iter()
+        .map(|t| {
+            let v: f64 = t
+                .parse()
+                .map_err(|_| Error::Input(format!("{what}: `{t}` is not a number")))?;
+            if !v.is_finite() {
+                return Err(Error::Input(format!("{what}: non-finite value `{t}`")));
+            }
+            Ok(v)
+        })
+        .collect()
+}
+
+/// Parse one pair line (`index` is stored in the result).
+pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<PairGt> {
+    let tok: Vec<&str> = line.split_whitespace().collect();
+    let off = match fmt {
+        PairFormat::Dloc => 2,
+        PairFormat::SuperGlue => 4,
+    };
+    if tok.len() < off + 34 {
+        return Err(Error::Input(format!(
+            "pair line {}: {} tokens, need names + K0(9) + K1(9) + T_0to1(16) = {}",
+            index + 1,
+            tok.len(),
+            off + 34
+        )));
+    }
+    let v = nums(&tok[off..off + 34], &format!("pair line {}", index + 1))?;
+    let k0 = Mat3::from_row_slice(&v[0..9]);
+    let k1 = Mat3::from_row_slice(&v[9..18]);
+    let t = Mat4::from_row_slice(&v[18..34]);
+    for (k, n) in [(&k0, "K0"), (&k1, "K1")] {
+        if k[(0, 0)] == 0.0 || k[(1, 1)] == 0.0 {
+            return Err(Error::Input(format!(
+                "pair line {}: {n} has a zero focal length",
+                index + 1
+            )));
+        }
+    }
+    Ok(PairGt {
+        name0: tok[0].to_string(),
+        name1: tok[1].to_string(),
+        k0,
+        k1,
+        t_0to1: t,
+        index,
+    })
+}
+
+/// Read a pair file; blank lines and lines starting with `#` are skipped.
+pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        let idx = out.len();
+        out.push(parse_pair_line(l, fmt, idx)?);
+    }
+    if out.is_empty() {
+        return Err(Error::Input(format!("no pairs in {}", path.display())));
+    }
+    Ok(out)
+}
+
+/// Read a depth map as metres (`scale` = units per metre, e.g. 1000 for millimetres); 0 = missing.
+/// Binary PGM (P5, 8/16-bit big-endian) is read directly, anything else through `image`.
+pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |m: &str| Error::Image {
+        path: path.display().to_string(),
+        msg: m.to_string(),
+    };
+    let raw = if bytes.starts_with(b"P5") {
+        read_pgm(&bytes).map_err(|m| bad(&m))?
+    } else {
+        let img = image::load_from_memory(&bytes).map_err(|e| bad(&e.to_string()))?;
+        let l = img.to_luma16();
+        Grid::from_vec(
+            l.width() as usize,
+            l.height() as usize,
+            l.pixels().map(|p| p.0[0] as f32).collect(),
+        )?
+    };
+    if !(scale > 0.0) {
+        return Err(Error::Config(format!(
+            "depth scale must be positive, got {scale}"
+        )));
+    }
+    Ok(raw.map(|v| v / scale))
+}
+
+fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
+    // header: P5 <ws> width <ws> height <ws> maxval <one ws> data; '#' comments allowed
+    let mut pos = 2;
+    let mut fields = Vec::new();
+    while fields.len() < 3 {
+        while pos < b.len() && (b[pos].is_ascii_whitespace() || b[pos] == b'#') {
+            if b[pos] == b'#' {
+                while pos < b.len() && b[pos] != b'\n' {
+                    pos += 1;
+                }
+            } else {
+                pos += 1;
+            }
+        }
+        let start = pos;
+        while pos < b.len() && b[pos].is_ascii_digit() {
+            pos += 1;
+        }
+        if start == pos {
+            return Err("truncated PGM header".into());
+        }
+        let v: usize = std::str::from_utf8(&b[start..pos])
+            .unwrap_or("")
+            .parse()
+            .map_err(|_| "bad PGM header")?;
+        fields.push(v);
+    }
+    pos += 1; // the single whitespace before the data
+    let (w, h, maxval) = (fields[0], fields[1], fields[2]);
+    if w == 0 || h == 0 || maxval == 0 || maxval > 65535 {
+        return Err(format!("unsupported PGM {w}×{h} maxval {maxval}"));
+    }
+    let bpp = if maxval > 255 { 2 } else { 1 };
+    let need = w * h * bpp;
+    if b.len() < pos + need {
+        return Err(format!(
+            "PGM data truncated: {} of {need} bytes",
+            b.len().saturating_sub(pos)
+        ));
+    }
+    let d = &b[pos..pos + need];
+    let data = if bpp == 2 {
+        d.chunks_exact(2)
+            .map(|c| u16::from_be_bytes([c[0], c[1]]) as f32)
+            .collect()
+    } else {
+        d.iter().map(|&v| v as f32).collect()
+    };
+    Ok(Grid { w, h, data })
+}
+
+/// Where the depth map of an image is: a path component `color`, `rgb`, `image` or `images` is
+/// replaced by `depth`, and the extensions `pgm`, `png`, `tiff`, `tif` are tried in that order.
+pub fn depth_path_for(root: &Path, name: &str) -> Result<PathBuf> {
+    let comps: Vec<&str> = name.split('/').collect();
+    for (i, c) in comps.iter().enumerate().rev() {
+        if ["color", "rgb", "image", "images"].contains(c) {
+            let mut parts: Vec<String> = comps.iter().map(|s| s.to_string()).collect();
+            parts[i] = "depth".into();
+            let rel = PathBuf::from(parts.join("/"));
+            for ext in ["pgm", "png", "tiff", "tif"] {
+                let p = root.join(rel.with_extension(ext));
+                if p.exists() {
+                    return Ok(p);
+                }
+            }
+        }
+    }
+    Err(Error::Input(format!(
+        "no depth map found for `{name}` under {} (expected a `color/`→`depth/` sibling with .pgm/.png/.tiff)",
+        root.display()
+    )))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LINE: &str = "a/b/images/x.jpg a/b/images/y.jpg 500 0 320 0 510 240 0 0 1 600 0 300 0 610 200 0 0 1 1 0 0 0.5 0 1 0 0 0 0 1 0 0 0 0 1 10,20,30,40";
+
+    #[test]
+    fn parses_dloc_line_and_scene() {
+        let p = parse_pair_line(LINE, PairFormat::Dloc, 0).unwrap();
+        assert_eq!(p.k0[(0, 2)], 320.0);
+        assert_eq!(p.k1[(1, 1)], 610.0);
+        assert_eq!(p.t()[0], 0.5);
+        assert_eq!(p.scene(), "b");
+        assert_eq!(p.dataset(), "a");
+        assert_eq!(p.key(), "x-y");
+        let q = parse_pair_line("color/1.png color/2.png 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", PairFormat::Dloc, 0).unwrap();
+        assert_eq!(q.scene(), "color");
+    }
+
+    #[test]
+    fn superglue_format_drops_rotations() {
+        let mut t: Vec<&str> = LINE.split_whitespace().collect();
+        t.insert(2, "0");
+        t.insert(3, "0");
+        let p = parse_pair_line(&t.join(" "), PairFormat::SuperGlue, 3).unwrap();
+        assert_eq!(p.k0[(0, 0)], 500.0);
+        assert_eq!(p.index, 3);
+    }
+
+    #[test]
+    fn bad_lines_error() {
+        assert!(parse_pair_line("a b 1 2 3", PairFormat::Dloc, 0).is_err());
+        let nan = LINE.replacen("500", "nan", 1);
+        assert!(parse_pair_line(&nan, PairFormat::Dloc, 0).is_err());
+        let zero = LINE.replacen("500", "0", 1);
+        assert!(parse_pair_line(&zero, PairFormat::Dloc, 0).is_err());
+        let txt = LINE.replacen("500", "abc", 1);
+        assert!(parse_pair_line(&txt, PairFormat::Dloc, 0).is_err());
+    }
+
+    #[test]
+    fn pgm_reader() {
+        let mut b = b"P5\n# c\n2 1\n65535\n".to_vec();
+        b.extend_from_slice(&[0x03, 0xE8, 0x00, 0x00]);
+        let g = read_pgm(&b).unwrap();
+        assert_eq!(g.data, vec![1000.0, 0.0]);
+        assert!(read_pgm(b"P5\n2 1\n65535\n\x00").is_err());
+        assert!(read_pgm(b"P5\n2").is_err());
+    }
+}

@@ -1,0 +1,356 @@
+//! SuperGlue's `estimate_pose` (MATCHING.md b.2) on top of the OpenCV-equivalent
+//! `findEssentialMat` and `recoverPose`, and the pose error of b.3.
+
+use super::ransac::{find_essential, CvRng, EssentialRansac};
+use super::{Mat3, Mat4, Vec3};
+use crate::guide::Mode;
+use nalgebra::{Matrix3x4, Matrix4};
+
+/// Options of [`estimate_pose`]; `Default` = the official evaluation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PoseOpts {
+    /// RANSAC threshold in pixels (1.0), divided by the mean focal.
+    pub px_threshold: f64,
+    pub confidence: f64,
+    pub max_iters: usize,
+    pub seed: u64,
+    /// Official: f_mean = (fx0 + fy1)/2, later `recoverPose` candidates see the mask left by
+    /// earlier ones, distance threshold 50. Clean: mean of all four focals, independent
+    /// candidates, distance threshold 1e9.
+    pub mode: Mode,
+}
+
+impl Default for PoseOpts {
+    fn default() -> Self {
+        PoseOpts {
+            px_threshold: 1.0,
+            confidence: 0.99999,
+            max_iters: 1000,
+            seed: CvRng::OPENCV_SEED,
+            mode: Mode::Official,
+        }
+    }
+}
+
+/// An estimated relative pose (t has unit norm).
+#[derive(Clone, Debug)]
+pub struct RelPose {
+    pub r: Mat3,
+    pub t: Vec3,
+    /// The mask after `recoverPose` (RANSAC inliers that pass the cheirality test).
+    pub inliers: Vec<bool>,
+    pub n_inliers: usize,
+    /// Essential-matrix candidates RANSAC returned.
+    pub n_candidates: usize,
+}
+
+/// `decomposeEssentialMat`: R1 = U·W·Vᵀ, R2 = U·Wᵀ·Vᵀ, t = u₃ (signs fixed so det U, det V > 0).
+pub fn decompose_essential(e: &Mat3) -> Option<(Mat3, Mat3, Vec3)> {
+    let svd = e.svd(true, true);
+    let mut u = svd.u?;
+    let mut vt = svd.v_t?;
+    if u.determinant() < 0.0 {
+        u = -u;
+    }
+    if vt.determinant() < 0.0 {
+        vt = -vt;
+    }
+    let w = Mat3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+    let r1 = u * w * vt;
+    let r2 = u * w.transpose() * vt;
+    let t: Vec3 = u.column(2).into_owned();
+    Some((r1, r2, t))
+}
+
+/// `triangulatePoints` (DLT, smallest singular vector) of one normalised correspondence with
+/// P0 = [I | 0] and `p1`; returns the homogeneous point.
+fn triangulate(p1: &Matrix3x4<f64>, a: &[f64; 2], b: &[f64; 2]) -> Option<nalgebra::Vector4<f64>> {
+    let p0 = Matrix3x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+    let mut m = Matrix4::<f64>::zeros();
+    for (j, (p, x)) in [(&p0, a), (p1, b)].into_iter().enumerate() {
+        for k in 0..4 {
+            m[(2 * j, k)] = x[0] * p[(2, k)] - p[(0, k)];
+            m[(2 * j + 1, k)] = x[1] * p[(2, k)] - p[(1, k)];
+        }
+    }
+    let svd = m.svd(false, true);
+    let vt = svd.v_t?;
+    // singular values are sorted descending by `svd`
+    Some(vt.row(3).transpose())
+}
+
+/// `recoverPose(E, x1, x2, I, R, t, distanceThresh, mask)`: returns the best hypothesis' count,
+/// R, t and its mask (the input mask AND-ed with the cheirality test). Ties prefer R1,t then R2,t,
+/// R1,−t, R2,−t like OpenCV.
+pub fn recover_pose(
+    e: &Mat3,
+    x1: &[[f64; 2]],
+    x2: &[[f64; 2]],
+    dist: f64,
+    mask: Option<&[bool]>,
+) -> Option<(usize, Mat3, Vec3, Vec<bool>)> {
+    let (r1, r2, t) = decompose_essential(e)?;
+    let hyps = [(r1, t), (r2, t), (r1, -t), (r2, -t)];
+    let mut best: Option<(usize, usize, Vec<bool>)> = None;
+    for (h, (r, tt)) in hyps.iter().enumerate() {
+        let mut p = Matrix3x4::<f64>::zeros();
+        p.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
+        p.fixed_view_mut::<3, 1>(0, 3).copy_from(tt);
+        let mut mk = vec![false; x1.len()];
+        for i in 0..x1.len() {
+            if let Some(m) = mask {
+                if !m[i] {
+                    continue;
+                }
+            }
+            let Some(q) = triangulate(&p, &x1[i], &x2[i]) else {
+                continue;
+            };
+            let mut ok = q[2] * q[3] > 0.0;
+            let qn = q / q[3];
+            ok &= qn[2] < dist;
+            let z1 = (p * qn)[2];
+            ok &= z1 > 0.0 && z1 < dist;
+            mk[i] = ok;
+        }
+        let good = mk.iter().filter(|&&b| b).count();
+        // strict ">" keeps the earlier hypothesis on ties (OpenCV's ≥ chain)
+        if best.as_ref().is_none_or(|b| good > b.0) {
+            best = Some((good, h, mk));
+        }
+    }
+    let (good, h, mk) = best?;
+    let (r, tt) = hyps[h];
+    Some((good, r, tt, mk))
+}
+
+/// Normalise pixels: ((x − cx) / fx, (y − cy) / fy).
+pub fn normalize(pts: &[[f32; 2]], k: &Mat3) -> Vec<[f64; 2]> {
+    pts.iter()
+        .map(|p| {
+            [
+                (p[0] as f64 - k[(0, 2)]) / k[(0, 0)],
+                (p[1] as f64 - k[(1, 2)]) / k[(1, 1)],
+            ]
+        })
+        .collect()
+}
+
+/// `estimate_pose(kpts0, kpts1, K0, K1, thresh=1.0, conf=0.99999)`; `None` = failure (+∞ error).
+pub fn estimate_pose(
+    mk0: &[[f32; 2]],
+    mk1: &[[f32; 2]],
+    k0: &Mat3,
+    k1: &Mat3,
+    o: &PoseOpts,
+) -> Option<RelPose> {
+    if mk0.len() < 5 || mk0.len() != mk1.len() {
+        return None;
+    }
+    let f_mean = match o.mode {
+        Mode::Official => (k0[(0, 0)] + k1[(1, 1)]) / 2.0,
+        Mode::Clean => (k0[(0, 0)] + k0[(1, 1)] + k1[(0, 0)] + k1[(1, 1)]) / 4.0,
+    };
+    if !(f_mean.is_finite() && f_mean != 0.0) {
+        return None;
+    }
+    let x1 = normalize(mk0, k0);
+    let x2 = normalize(mk1, k1);
+    let ransac = EssentialRansac {
+        threshold: o.px_threshold / f_mean,
+        confidence: o.confidence,
+        max_iters: o.max_iters,
+        seed: o.seed,
+    };
+    let res = find_essential(&x1, &x2, &ransac)?;
+    let dist = match o.mode {
+        Mode::Official => 50.0,
+        Mode::Clean => 1e9,
+    };
+    let mut mask = res.mask.clone();
+    let mut best = 0usize;
+    let mut ret: Option<RelPose> = None;
+    for e in &res.candidates {
+        let input = match o.mode {
+            Mode::Official => mask.clone(),
+            Mode::Clean => res.mask.clone(),
+        };
+        let Some((n, r, t, m)) = recover_pose(e, &x1, &x2, dist, Some(&input)) else {
+            continue;
+        };
+        if o.mode == Mode::Official {
+            mask = m.clone(); // written back in place
+        }
+        if n > best {
+            best = n;
+            ret = Some(RelPose {
+                r,
+                t,
+                inliers: m,
+                n_inliers: n,
+                n_candidates: res.candidates.len(),
+            });
+        }
+    }
+    ret
+}
+
+/// Angle between two vectors in degrees (cosine clipped); NaN if either is zero.
+pub fn angle_between(a: &Vec3, b: &Vec3) -> f64 {
+    let n = a.norm() * b.norm();
+    (a.dot(b) / n).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// Rotation angle of Rᵀ·R_gt in degrees.
+pub fn rotation_error(r: &Mat3, r_gt: &Mat3) -> f64 {
+    let c = (((r.transpose() * r_gt).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    c.acos().to_degrees().abs()
+}
+
+/// `compute_pose_error`: (err_t, err_R) in degrees, err_t folded to min(e, 180 − e).
+///
+/// Documented handling: a zero ground-truth translation (no direction to compare) gives
+/// err_t = 0, so the pose error is the rotation error; a non-finite estimate gives +∞.
+pub fn pose_error(t_0to1: &Mat4, r: &Mat3, t: &Vec3) -> (f64, f64) {
+    let r_gt: Mat3 = t_0to1.fixed_view::<3, 3>(0, 0).into_owned();
+    let t_gt: Vec3 = t_0to1.fixed_view::<3, 1>(0, 3).into_owned();
+    if r.iter().chain(t.iter()).any(|v| !v.is_finite()) {
+        return (f64::INFINITY, f64::INFINITY);
+    }
+    let et = if t_gt.norm() < 1e-12 {
+        0.0
+    } else {
+        let e = angle_between(t, &t_gt);
+        if e.is_nan() {
+            f64::INFINITY
+        } else {
+            e.min(180.0 - e)
+        }
+    };
+    (et, rotation_error(r, &r_gt))
+}
+
+/// Symmetric epipolar error in normalised coordinates under the GT E = [t]×R
+/// (`compute_epipolar_error`): the sum of the two squared point-to-line distances.
+pub fn symmetric_epipolar(
+    mk0: &[[f32; 2]],
+    mk1: &[[f32; 2]],
+    t_0to1: &Mat4,
+    k0: &Mat3,
+    k1: &Mat3,
+) -> Vec<f64> {
+    let r: Mat3 = t_0to1.fixed_view::<3, 3>(0, 0).into_owned();
+    let t: Vec3 = t_0to1.fixed_view::<3, 1>(0, 3).into_owned();
+    let tx = Mat3::new(0.0, -t[2], t[1], t[2], 0.0, -t[0], -t[1], t[0], 0.0);
+    let e = tx * r;
+    let a = normalize(mk0, k0);
+    let b = normalize(mk1, k1);
+    a.iter()
+        .zip(&b)
+        .map(|(p, q)| {
+            let p = Vec3::new(p[0], p[1], 1.0);
+            let q = Vec3::new(q[0], q[1], 1.0);
+            let ep0 = e * p;
+            let etp1 = e.transpose() * q;
+            let d = q.dot(&ep0);
+            d * d
+                * (1.0 / (ep0[0] * ep0[0] + ep0[1] * ep0[1])
+                    + 1.0 / (etp1[0] * etp1[0] + etp1[1] * etp1[1]))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn rot(ax: Vec3, ang: f64) -> Mat3 {
+        *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(ax), ang).matrix()
+    }
+
+    #[test]
+    fn decomposition_contains_truth_and_cheirality_picks_it() {
+        let r = rot(Vec3::new(0.2, 1.0, 0.1), 0.3);
+        let t = Vec3::new(0.8, 0.1, -0.3).normalize();
+        let tx = Mat3::new(0.0, -t[2], t[1], t[2], 0.0, -t[0], -t[1], t[0], 0.0);
+        let e = tx * r;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let (mut x1, mut x2) = (Vec::new(), Vec::new());
+        for _ in 0..40 {
+            let p = Vec3::new(
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(4.0..9.0),
+            );
+            let q = r * p + t;
+            x1.push([p[0] / p[2], p[1] / p[2]]);
+            x2.push([q[0] / q[2], q[1] / q[2]]);
+        }
+        let (n, rr, tt, m) = recover_pose(&e, &x1, &x2, 50.0, None).unwrap();
+        assert_eq!(n, 40);
+        assert!(m.iter().all(|&b| b));
+        assert!(rotation_error(&rr, &r) < 1e-6);
+        assert!(angle_between(&tt, &t) < 1e-6);
+        // −E decomposes to the same pose
+        let (n2, rr2, tt2, _) = recover_pose(&(-e), &x1, &x2, 50.0, None).unwrap();
+        assert_eq!(n2, 40);
+        assert!(rotation_error(&rr2, &r) < 1e-6 && angle_between(&tt2, &t) < 1e-6);
+        // the distance threshold drops far points: baseline 1, depth > 50
+        let far = [[0.01, 0.02]];
+        let pf = Vec3::new(0.6, 1.2, 60.0);
+        let qf = r * pf + t;
+        let far2 = [[qf[0] / qf[2], qf[1] / qf[2]]];
+        let _ = far;
+        let (nf, ..) =
+            recover_pose(&e, &[[pf[0] / pf[2], pf[1] / pf[2]]], &far2, 50.0, None).unwrap();
+        assert_eq!(nf, 0);
+        let (nf, ..) =
+            recover_pose(&e, &[[pf[0] / pf[2], pf[1] / pf[2]]], &far2, 1e9, None).unwrap();
+        assert_eq!(nf, 1);
+    }
+
+    #[test]
+    fn pose_error_definitions() {
+        let r_gt = rot(Vec3::new(0.0, 1.0, 0.0), 0.2);
+        let mut t_gt = Mat4::identity();
+        t_gt.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_gt);
+        t_gt.fixed_view_mut::<3, 1>(0, 3)
+            .copy_from(&Vec3::new(1.0, 0.0, 0.0));
+        // 10° rotation error about z, translation 30° off and sign-flipped
+        let r = r_gt * rot(Vec3::new(0.0, 0.0, 1.0), 10f64.to_radians());
+        let t = -Vec3::new(30f64.to_radians().cos(), 30f64.to_radians().sin(), 0.0);
+        let (et, er) = pose_error(&t_gt, &r, &t);
+        assert!((et - 30.0).abs() < 1e-9, "{et}");
+        assert!((er - 10.0).abs() < 1e-9, "{er}");
+        let (et, _) = pose_error(&Mat4::identity(), &r, &t);
+        assert_eq!(et, 0.0);
+        let (et, er) = pose_error(&t_gt, &r, &Vec3::new(f64::NAN, 0.0, 0.0));
+        assert!(et.is_infinite() && er.is_infinite());
+    }
+
+    #[test]
+    fn epipolar_error_is_squared_line_distance() {
+        // pure x translation: epipolar lines are horizontal; a 0.01 vertical offset in view 1 gives
+        // distance 0.01 in view 1 and 0.01 in view 0 → d = 2e-4
+        let mut t = Mat4::identity();
+        t[(0, 3)] = 1.0;
+        let k = Mat3::identity();
+        let d = symmetric_epipolar(&[[0.1, 0.2]], &[[0.3, 0.21]], &t, &k, &k);
+        assert!((d[0] - 2e-4).abs() < 1e-9, "{}", d[0]);
+    }
+
+    #[test]
+    fn too_few_or_degenerate_matches() {
+        let k = Mat3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);
+        let p = [[1.0f32, 2.0]; 4];
+        assert!(estimate_pose(&p, &p, &k, &k, &PoseOpts::default()).is_none());
+        // identical points: any outcome, but no panic and a finite pose if one is returned
+        let p = [[100.0f32, 100.0]; 20];
+        if let Some(r) = estimate_pose(&p, &p, &k, &k, &PoseOpts::default()) {
+            assert!(r.r.iter().all(|v| v.is_finite()) && r.t.iter().all(|v| v.is_finite()));
+        }
+        let n = [[f32::NAN, 1.0]; 20];
+        assert!(estimate_pose(&n, &n, &k, &k, &PoseOpts::default()).is_none());
+    }
+}

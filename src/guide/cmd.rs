@@ -1,0 +1,280 @@
+//! `samatcher match`: guided matching on one pair; writes `matches.json`, `matches.txt` and
+//! `matches.png`.
+
+use super::draw::{render, MatchPlot};
+use super::filter::PostFilter;
+use super::image::load_rgb;
+use super::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
+use super::region::BoxF;
+use super::source::{save_region, GtCovis, MasksDir, RegionSource};
+use super::Mode;
+use crate::error::{Error, Result};
+use crate::eval::cmd::build_matcher;
+use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
+use crate::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct MatchArgs {
+    pub img0: PathBuf,
+    pub img1: PathBuf,
+    /// Output folder.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Region: a pair folder with mask0.png / mask1.png / result.json, or a masks root holding
+    /// `<stem0>-<stem1>/`.
+    #[arg(long, conflicts_with = "gt_covis")]
+    pub masks: Option<PathBuf>,
+    /// Region: ground-truth co-visibility from depth (needs --pairs for K and the pose).
+    #[arg(long)]
+    pub gt_covis: bool,
+    /// Pair file to take K0, K1 and T_0to1 from (the line whose names resolve to img0/img1).
+    #[arg(long)]
+    pub pairs: Option<PathBuf>,
+    /// Root of the pair file's names (default: the pair file's folder).
+    #[arg(long)]
+    pub images: Option<PathBuf>,
+    #[arg(long, default_value = "sift-nn")]
+    pub matcher: String,
+    #[arg(long, value_enum, default_value_t = Mode::Official)]
+    pub mode: Mode,
+    #[arg(long, default_value_t = 0)]
+    pub max_features: usize,
+    #[arg(long)]
+    pub no_post_filter: bool,
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f32,
+    #[arg(long, default_value_t = 32)]
+    pub gt_cell: usize,
+}
+
+#[derive(Serialize)]
+struct MatchJson {
+    img0: String,
+    img1: String,
+    matcher: String,
+    mode: Mode,
+    branch: Option<super::pipeline::Branch>,
+    boxes: Option<[BoxF; 2]>,
+    n_kpts0: usize,
+    n_kpts1: usize,
+    /// `[x0, y0, x1, y1, conf]` in original pixels.
+    matches: Vec<[f32; 5]>,
+    /// With GT: symmetric epipolar error per match, pose errors.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    epipolar: Option<Vec<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    err_t: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    err_r: Option<f64>,
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// The pair line of a pair file whose names resolve to `img0`, `img1`.
+pub fn find_pair(pairs: &Path, root: &Path, img0: &Path, img1: &Path) -> Result<PairGt> {
+    for p in read_pairs(pairs, PairFormat::Dloc)? {
+        if same_file(&root.join(&p.name0), img0) && same_file(&root.join(&p.name1), img1) {
+            return Ok(p);
+        }
+    }
+    Err(Error::Input(format!(
+        "no line in {} names {} and {} (relative to {})",
+        pairs.display(),
+        img0.display(),
+        img1.display(),
+        root.display()
+    )))
+}
+
+/// `samatcher match` entry point.
+pub fn run(a: &MatchArgs) -> Result<()> {
+    let matcher = build_matcher(&a.matcher, a.max_features)?;
+    let root = a
+        .images
+        .clone()
+        .or_else(|| {
+            a.pairs
+                .as_ref()
+                .and_then(|p| p.parent().map(Path::to_path_buf))
+        })
+        .unwrap_or_else(|| PathBuf::from("."));
+    let gt = match &a.pairs {
+        Some(p) => Some(find_pair(p, &root, &a.img0, &a.img1)?),
+        None => None,
+    };
+    let img0 = load_rgb(&a.img0)?;
+    let img1 = load_rgb(&a.img1)?;
+    // a stand-in pair (identity geometry) for region sources when there is no GT line
+    let pair = match &gt {
+        Some(g) => g.clone(),
+        None => {
+            let line = format!(
+                "{} {} 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1",
+                a.img0.display(),
+                a.img1.display()
+            );
+            crate::eval::dataset::parse_pair_line(&line, PairFormat::Dloc, 0)?
+        }
+    };
+    let source: Option<Box<dyn RegionSource>> = if let Some(m) = &a.masks {
+        if m.join("mask0.png").exists() {
+            Some(Box::new(SinglePairDir { dir: m.clone() }))
+        } else {
+            Some(Box::new(MasksDir { root: m.clone() }))
+        }
+    } else if a.gt_covis {
+        if gt.is_none() {
+            return Err(Error::Config(
+                "--gt-covis needs --pairs (K and the pose come from the pair line)".into(),
+            ));
+        }
+        let mut g = GtCovis::new(root.clone());
+        g.depth_scale = a.depth_scale;
+        g.cell = a.gt_cell;
+        Some(Box::new(g))
+    } else {
+        None
+    };
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
+    let (m, branch, boxes, soft): (PairMatches, _, _, _) = match &source {
+        Some(src) => {
+            let region = src.region(&pair, &img0, &img1)?;
+            let opts = GuidedOpts {
+                mode: a.mode,
+                post: (!a.no_post_filter).then(PostFilter::default),
+                ..Default::default()
+            };
+            let r = guided_match(
+                &img0,
+                &img1,
+                &region,
+                &pair.dataset(),
+                matcher.as_ref(),
+                &opts,
+            )?;
+            if a.gt_covis {
+                save_region(&a.out.join("region"), &region)?;
+            }
+            log::info!(
+                "branch {:?}, {} matches ({} before the post-filter)",
+                r.branch,
+                r.matches.len(),
+                r.n_before_post
+            );
+            (r.matches, Some(r.branch), Some(r.boxes), Some(region.soft))
+        }
+        None => {
+            let opts = BaselineOpts {
+                mode: a.mode,
+                resize: None,
+                pad_square: false,
+            };
+            (
+                baseline_match(&img0, &img1, matcher.as_ref(), &opts)?,
+                None,
+                None,
+                None,
+            )
+        }
+    };
+    let (mut epi, mut et, mut er) = (None, None, None);
+    let mut correct = vec![None; m.len()];
+    if let Some(g) = &gt {
+        let d = symmetric_epipolar(&m.mkpts0, &m.mkpts1, &g.t_0to1, &g.k0, &g.k1);
+        correct = d.iter().map(|&v| Some(v < 5e-4)).collect();
+        epi = Some(d);
+        let po = PoseOpts {
+            mode: a.mode,
+            ..Default::default()
+        };
+        let (t, r) = match estimate_pose(&m.mkpts0, &m.mkpts1, &g.k0, &g.k1, &po) {
+            Some(p) => pose_error(&g.t_0to1, &p.r, &p.t),
+            None => (f64::INFINITY, f64::INFINITY),
+        };
+        et = Some(t);
+        er = Some(r);
+        println!("pose error: t {t:.2}°, R {r:.2}° ({} matches)", m.len());
+    }
+    let rows: Vec<[f32; 5]> = (0..m.len())
+        .map(|i| {
+            [
+                m.mkpts0[i][0],
+                m.mkpts0[i][1],
+                m.mkpts1[i][0],
+                m.mkpts1[i][1],
+                m.conf[i],
+            ]
+        })
+        .collect();
+    let js = MatchJson {
+        img0: a.img0.display().to_string(),
+        img1: a.img1.display().to_string(),
+        matcher: matcher.name(),
+        mode: a.mode,
+        branch,
+        boxes,
+        n_kpts0: m.n_kpts0,
+        n_kpts1: m.n_kpts1,
+        matches: rows.clone(),
+        epipolar: epi,
+        err_t: et.map(|v| if v.is_finite() { v } else { -1.0 }),
+        err_r: er.map(|v| if v.is_finite() { v } else { -1.0 }),
+    };
+    let p = a.out.join("matches.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&js).map_err(|e| Error::Other(e.to_string()))?,
+    )
+    .map_err(|e| Error::io(&p, e))?;
+    let mut txt = String::from("# x0 y0 x1 y1 conf (original pixels)\n");
+    for r in &rows {
+        txt.push_str(&format!(
+            "{:.3} {:.3} {:.3} {:.3} {:.5}\n",
+            r[0], r[1], r[2], r[3], r[4]
+        ));
+    }
+    let p = a.out.join("matches.txt");
+    std::fs::write(&p, txt).map_err(|e| Error::io(&p, e))?;
+    let plot = MatchPlot {
+        img0: &img0,
+        img1: &img1,
+        mkpts0: &m.mkpts0,
+        mkpts1: &m.mkpts1,
+        correct,
+        masks: soft.as_ref().map(|s| [&s[0], &s[1]]),
+        boxes,
+    };
+    let p = a.out.join("matches.png");
+    render(&plot).save(&p).map_err(|e| Error::Image {
+        path: p.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    println!("{} matches → {}", m.len(), a.out.display());
+    Ok(())
+}
+
+/// A masks folder given directly (`--masks DIR/<pair>`), whatever its name.
+struct SinglePairDir {
+    dir: PathBuf,
+}
+
+impl RegionSource for SinglePairDir {
+    fn name(&self) -> String {
+        "masks".into()
+    }
+    fn region(
+        &self,
+        _pair: &PairGt,
+        img0: &super::image::Image,
+        img1: &super::image::Image,
+    ) -> Result<super::region::PairRegion> {
+        super::source::read_region_dir(&self.dir, img0, img1)
+    }
+}

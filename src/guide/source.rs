@@ -1,0 +1,260 @@
+//! Where regions come from: the [`RegionSource`] trait and two sources, mask files on disk
+//! ([`MasksDir`]) and ground-truth co-visibility from depth ([`GtCovis`]). The co-visibility model
+//! plugs in as another `RegionSource` (its raw outputs go through
+//! [`raw_to_region`](super::region::raw_to_region)).
+//!
+//! ## The masks directory format
+//!
+//! `DIR/<stem0>-<stem1>/` (or dloc's `DIR/<stem0>-<stem1>-<index:06>/`) holds
+//! * `mask0.png`, `mask1.png`: the soft masks P (sigmoid probabilities) as grey PNGs, 16-bit
+//!   (P = v / 65535) or 8-bit (P = v / 255). A mask whose size differs from its image is resized
+//!   to it bilinearly (half-pixel centres).
+//! * `result.json` (optional): `{"bbox0": [x0, y0, x1, y1], "bbox1": [...]}`, the model boxes in
+//!   original-image pixels (after MATCHING.md a.1 step 4). Without it, or without a box, the box
+//!   is the whole image `[0, 0, W−1, H−1]`, so the mask's own box decides.
+
+use super::image::{resize_bilinear_torch, Grid, Image};
+use super::region::{BoxF, PairRegion};
+use crate::error::{Error, Result};
+use crate::eval::covis::{covis_from_depth, grid_gt, gt_region};
+use crate::eval::dataset::{depth_path_for, read_depth, PairGt};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Gives the co-visible region of a pair at original resolution.
+pub trait RegionSource: Send + Sync {
+    fn name(&self) -> String;
+    /// `img0`/`img1` are the RGB images in [0, 1] at original resolution.
+    fn region(&self, pair: &PairGt, img0: &Image, img1: &Image) -> Result<PairRegion>;
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ResultJson {
+    #[serde(default)]
+    pub bbox0: Option<[f32; 4]>,
+    #[serde(default)]
+    pub bbox1: Option<[f32; 4]>,
+}
+
+/// Masks + boxes produced elsewhere (e.g. by the model), in the format above.
+pub struct MasksDir {
+    pub root: PathBuf,
+}
+
+impl MasksDir {
+    pub fn pair_dir(&self, pair: &PairGt) -> Result<PathBuf> {
+        let a = self.root.join(pair.key());
+        if a.is_dir() {
+            return Ok(a);
+        }
+        let b = self.root.join(format!("{}-{:06}", pair.key(), pair.index));
+        if b.is_dir() {
+            return Ok(b);
+        }
+        Err(Error::Input(format!(
+            "no mask folder {} (or {})",
+            a.display(),
+            b.display()
+        )))
+    }
+}
+
+/// Read a soft mask PNG (16-bit → /65535, 8-bit → /255).
+pub fn read_mask(path: &Path) -> Result<Grid> {
+    let img = image::open(path).map_err(|e| Error::Image {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let data: Vec<f32> = match img {
+        image::DynamicImage::ImageLuma16(l) => {
+            l.pixels().map(|p| p.0[0] as f32 / 65535.0).collect()
+        }
+        other => other
+            .to_luma8()
+            .pixels()
+            .map(|p| p.0[0] as f32 / 255.0)
+            .collect(),
+    };
+    Grid::from_vec(w, h, data)
+}
+
+/// Write a mask in [0, 1] as a 16-bit PNG.
+pub fn write_mask(path: &Path, m: &Grid) -> Result<()> {
+    let buf: Vec<u16> = m
+        .data
+        .iter()
+        .map(|&v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16)
+        .collect();
+    let img =
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(m.w as u32, m.h as u32, buf)
+            .ok_or_else(|| Error::Input("mask buffer size".into()))?;
+    img.save(path).map_err(|e| Error::Image {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    })
+}
+
+/// Save a region in the masks-directory format (`dir` is the pair folder).
+pub fn save_region(dir: &Path, r: &PairRegion) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    write_mask(&dir.join("mask0.png"), &r.soft[0])?;
+    write_mask(&dir.join("mask1.png"), &r.soft[1])?;
+    let j = ResultJson {
+        bbox0: Some(r.boxes[0].to_array()),
+        bbox1: Some(r.boxes[1].to_array()),
+    };
+    let p = dir.join("result.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&j).map_err(|e| Error::Other(e.to_string()))?,
+    )
+    .map_err(|e| Error::io(&p, e))
+}
+
+impl RegionSource for MasksDir {
+    fn name(&self) -> String {
+        "masks".into()
+    }
+    fn region(&self, pair: &PairGt, img0: &Image, img1: &Image) -> Result<PairRegion> {
+        read_region_dir(&self.pair_dir(pair)?, img0, img1)
+    }
+}
+
+/// Read one pair folder of the masks format.
+pub fn read_region_dir(dir: &Path, img0: &Image, img1: &Image) -> Result<PairRegion> {
+    let rj = dir.join("result.json");
+    let res: ResultJson = if rj.exists() {
+        let t = std::fs::read_to_string(&rj).map_err(|e| Error::io(&rj, e))?;
+        serde_json::from_str(&t).map_err(|e| Error::Input(format!("{}: {e}", rj.display())))?
+    } else {
+        ResultJson::default()
+    };
+    let mut soft = Vec::new();
+    let mut boxes = Vec::new();
+    for (v, img) in [img0, img1].into_iter().enumerate() {
+        let mut m = read_mask(&dir.join(format!("mask{v}.png")))?;
+        if (m.w, m.h) != (img.w(), img.h()) {
+            m = resize_bilinear_torch(&m, img.w(), img.h())?;
+        }
+        let b = if v == 0 { res.bbox0 } else { res.bbox1 };
+        let b = match b {
+            Some(b) => {
+                if b.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::Input(format!(
+                        "{}: non-finite bbox{v}",
+                        rj.display()
+                    )));
+                }
+                BoxF::new(b[0], b[1], b[2], b[3])
+            }
+            None => BoxF::new(0.0, 0.0, (img.w() - 1) as f32, (img.h() - 1) as f32),
+        };
+        soft.push(m);
+        boxes.push(b);
+    }
+    Ok(PairRegion {
+        soft: soft.try_into().expect("two"),
+        boxes: boxes.try_into().expect("two"),
+    })
+}
+
+/// Ground-truth co-visibility as an oracle region: depth-consistent reprojection (±`rel_tol`),
+/// then the training loader's `cell`-px patch grid (valid if > `min_frac` of its pixels are).
+#[derive(Clone, Debug)]
+pub struct GtCovis {
+    pub images_root: PathBuf,
+    /// Depth units per metre (1000 for millimetre PGMs).
+    pub depth_scale: f32,
+    pub rel_tol: f32,
+    /// Patch size; ≤ 1 keeps the per-pixel mask.
+    pub cell: usize,
+    pub min_frac: f32,
+}
+
+impl GtCovis {
+    pub fn new(images_root: PathBuf) -> Self {
+        GtCovis {
+            images_root,
+            depth_scale: 1000.0,
+            rel_tol: 0.05,
+            cell: 32,
+            min_frac: 0.01,
+        }
+    }
+
+    /// Per-pixel GT masks and co-visible fractions.
+    pub fn masks(&self, pair: &PairGt) -> Result<([Grid; 2], [f64; 2])> {
+        let d0 = read_depth(
+            &depth_path_for(&self.images_root, &pair.name0)?,
+            self.depth_scale,
+        )?;
+        let d1 = read_depth(
+            &depth_path_for(&self.images_root, &pair.name1)?,
+            self.depth_scale,
+        )?;
+        covis_from_depth(&d0, &pair.k0, &d1, &pair.k1, &pair.t_0to1, self.rel_tol)
+    }
+}
+
+impl RegionSource for GtCovis {
+    fn name(&self) -> String {
+        "gt-covis".into()
+    }
+    fn region(&self, pair: &PairGt, img0: &Image, img1: &Image) -> Result<PairRegion> {
+        let (m, _) = self.masks(pair)?;
+        for (v, (mm, img)) in m.iter().zip([img0, img1]).enumerate() {
+            if (mm.w, mm.h) != (img.w(), img.h()) {
+                return Err(Error::Input(format!(
+                    "view {v}: depth is {}×{} but the image is {}×{}",
+                    mm.w,
+                    mm.h,
+                    img.w(),
+                    img.h()
+                )));
+            }
+        }
+        let g = [
+            grid_gt(&m[0], self.cell, self.min_frac),
+            grid_gt(&m[1], self.cell, self.min_frac),
+        ];
+        Ok(gt_region(&g))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn masks_dir_round_trip() {
+        let dir = std::env::temp_dir().join(format!("samatcher-masks-{}", std::process::id()));
+        let mut m = Grid::new(20, 10, 0.0);
+        m.set(3, 4, 0.75);
+        let r = PairRegion {
+            soft: [m.clone(), m.clone()],
+            boxes: [BoxF::new(1.0, 2.0, 15.5, 8.0); 2],
+        };
+        let pair = crate::eval::dataset::parse_pair_line(
+            "c/a.png c/b.png 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1",
+            Default::default(),
+            0,
+        )
+        .unwrap();
+        save_region(&dir.join(pair.key()), &r).unwrap();
+        let src = MasksDir { root: dir.clone() };
+        let img = Image::from_gray(Grid::new(20, 10, 0.0));
+        let back = src.region(&pair, &img, &img).unwrap();
+        assert!((back.soft[0].get(3, 4) - 0.75).abs() < 1e-4);
+        assert_eq!(back.boxes[1], r.boxes[1]);
+        // a differently sized image → the mask is resized
+        let big = Image::from_gray(Grid::new(40, 20, 0.0));
+        assert_eq!(src.region(&pair, &big, &big).unwrap().soft[0].w, 40);
+        // missing folder → error
+        let other = MasksDir {
+            root: dir.join("nope"),
+        };
+        assert!(other.region(&pair, &img, &img).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
