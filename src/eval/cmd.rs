@@ -52,6 +52,12 @@ pub struct EvalArgs {
     /// SIFT: keep the best N keypoints (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max_features: usize,
+    /// NN matcher: accept if 2(1 − cos) ≤ d² (dloc `NN`: 0.7); ≤ 0 disables.
+    #[arg(long, default_value_t = 0.7)]
+    pub nn_distance: f32,
+    /// NN matcher: Lowe ratio on descriptor distances (dloc's `ratio_threshold`; off by default).
+    #[arg(long)]
+    pub nn_ratio: Option<f32>,
     /// Baseline long side (the official script's `--resize 1024`); -1 = original resolution.
     #[arg(long, default_value_t = 1024, allow_hyphen_values = true)]
     pub resize: i64,
@@ -76,7 +82,22 @@ pub struct EvalArgs {
 }
 
 /// A built-in matcher by name.
-pub fn build_matcher(name: &str, max_features: usize) -> Result<Box<dyn Matcher>> {
+pub fn build_matcher(
+    name: &str,
+    max_features: usize,
+    nn_distance: f32,
+    nn_ratio: Option<f32>,
+) -> Result<Box<dyn Matcher>> {
+    if nn_ratio.is_some_and(|r| !(r > 0.0 && r <= 1.0)) {
+        return Err(Error::Config(format!(
+            "--nn-ratio must be in (0, 1], got {nn_ratio:?}"
+        )));
+    }
+    let nn = crate::guide::matcher::NnParams {
+        distance_threshold: (nn_distance > 0.0).then_some(nn_distance),
+        ratio_threshold: nn_ratio,
+        mutual: true,
+    };
     match name {
         "sift-nn" | "sift" => {
             let p = crate::guide::sift::SiftParams {
@@ -85,7 +106,7 @@ pub fn build_matcher(name: &str, max_features: usize) -> Result<Box<dyn Matcher>
             };
             Ok(Box::new(crate::guide::matcher::FeatureMatcher {
                 detector: crate::guide::sift::Sift::new(p),
-                nn: Default::default(),
+                nn,
             }))
         }
         other => Err(Error::Config(format!(
@@ -464,7 +485,12 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
 
 /// `samatcher eval` entry point.
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let matcher = build_matcher(&args.matcher, args.max_features)?;
+    let matcher = build_matcher(
+        &args.matcher,
+        args.max_features,
+        args.nn_distance,
+        args.nn_ratio,
+    )?;
     let src = args.region_source();
     if src.is_none() && !args.no_guide {
         log::warn!("no region source (--masks / --gt-covis): running the baseline only");

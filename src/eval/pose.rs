@@ -136,6 +136,26 @@ pub fn normalize(pts: &[[f32; 2]], k: &Mat3) -> Vec<[f64; 2]> {
         .collect()
 }
 
+/// The focal the pixel threshold is divided by: Official `mean(fx0, fy1, fx0, fy1)` (quirk),
+/// Clean the mean of all four focals.
+pub fn mean_focal(k0: &Mat3, k1: &Mat3, mode: Mode) -> f64 {
+    match mode {
+        Mode::Official => (k0[(0, 0)] + k1[(1, 1)]) / 2.0,
+        Mode::Clean => (k0[(0, 0)] + k0[(1, 1)] + k1[(0, 0)] + k1[(1, 1)]) / 4.0,
+    }
+}
+
+/// `recoverPose` distance threshold: the call `recoverPose(E, p0, p1, I, 1e9, mask=mask)` binds
+/// to the overload without `distanceThresh` (the one that returns 4 values, as the code unpacks;
+/// `1e9` lands in the `R` output slot), so OpenCV's default 50 applies (Official). Clean uses
+/// the intended 1e9.
+pub fn cheirality_distance(mode: Mode) -> f64 {
+    match mode {
+        Mode::Official => 50.0,
+        Mode::Clean => 1e9,
+    }
+}
+
 /// `estimate_pose(kpts0, kpts1, K0, K1, thresh=1.0, conf=0.99999)`; `None` = failure (+∞ error).
 pub fn estimate_pose(
     mk0: &[[f32; 2]],
@@ -147,10 +167,7 @@ pub fn estimate_pose(
     if mk0.len() < 5 || mk0.len() != mk1.len() {
         return None;
     }
-    let f_mean = match o.mode {
-        Mode::Official => (k0[(0, 0)] + k1[(1, 1)]) / 2.0,
-        Mode::Clean => (k0[(0, 0)] + k0[(1, 1)] + k1[(0, 0)] + k1[(1, 1)]) / 4.0,
-    };
+    let f_mean = mean_focal(k0, k1, o.mode);
     if !(f_mean.is_finite() && f_mean != 0.0) {
         return None;
     }
@@ -163,10 +180,7 @@ pub fn estimate_pose(
         seed: o.seed,
     };
     let res = find_essential(&x1, &x2, &ransac)?;
-    let dist = match o.mode {
-        Mode::Official => 50.0,
-        Mode::Clean => 1e9,
-    };
+    let dist = cheirality_distance(o.mode);
     let mut mask = res.mask.clone();
     let mut best = 0usize;
     let mut ret: Option<RelPose> = None;
@@ -352,5 +366,47 @@ mod tests {
         }
         let n = [[f32::NAN, 1.0]; 20];
         assert!(estimate_pose(&n, &n, &k, &k, &PoseOpts::default()).is_none());
+    }
+
+    #[test]
+    fn focal_mean_quirk_and_fix() {
+        let k0 = Mat3::new(100.0, 0.0, 0.0, 0.0, 300.0, 0.0, 0.0, 0.0, 1.0);
+        let k1 = Mat3::new(500.0, 0.0, 0.0, 0.0, 700.0, 0.0, 0.0, 0.0, 1.0);
+        assert_eq!(mean_focal(&k0, &k1, Mode::Official), 400.0); // (fx0 + fy1) / 2
+        assert_eq!(mean_focal(&k0, &k1, Mode::Clean), 400.0); // equal here by construction
+        let k1 = Mat3::new(900.0, 0.0, 0.0, 0.0, 700.0, 0.0, 0.0, 0.0, 1.0);
+        assert_eq!(mean_focal(&k0, &k1, Mode::Official), 400.0);
+        assert_eq!(mean_focal(&k0, &k1, Mode::Clean), 500.0);
+    }
+
+    #[test]
+    fn distance_threshold_official_50_clean_1e9() {
+        // a distant scene: depth ≈ 200 baselines → every point fails the depth < 50 test in
+        // Official mode (no pose), Clean keeps them
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let k = Mat3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);
+        let r = rot(Vec3::new(0.0, 1.0, 0.0), 0.05);
+        let t = Vec3::new(1.0, 0.0, 0.0);
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for _ in 0..50 {
+            let p = Vec3::new(
+                rng.gen_range(-60.0..60.0),
+                rng.gen_range(-40.0..40.0),
+                rng.gen_range(150.0..250.0),
+            );
+            let q = r * p + t;
+            let (u, v) = (k * (p / p[2]), k * (q / q[2]));
+            a.push([u[0] as f32, u[1] as f32]);
+            b.push([v[0] as f32, v[1] as f32]);
+        }
+        let tx = Mat3::new(0.0, -t[2], t[1], t[2], 0.0, -t[0], -t[1], t[0], 0.0);
+        let e = tx * r;
+        let x1 = normalize(&a, &k);
+        let x2 = normalize(&b, &k);
+        let (n_off, ..) =
+            recover_pose(&e, &x1, &x2, cheirality_distance(Mode::Official), None).unwrap();
+        let (n_cln, ..) =
+            recover_pose(&e, &x1, &x2, cheirality_distance(Mode::Clean), None).unwrap();
+        assert_eq!((n_off, n_cln), (0, 50));
     }
 }

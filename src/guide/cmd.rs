@@ -41,6 +41,12 @@ pub struct MatchArgs {
     pub mode: Mode,
     #[arg(long, default_value_t = 0)]
     pub max_features: usize,
+    /// NN matcher: accept if 2(1 − cos) ≤ d² (dloc `NN`: 0.7); ≤ 0 disables.
+    #[arg(long, default_value_t = 0.7)]
+    pub nn_distance: f32,
+    /// NN matcher: Lowe ratio (dloc's `ratio_threshold`; off by default).
+    #[arg(long)]
+    pub nn_ratio: Option<f32>,
     #[arg(long)]
     pub no_post_filter: bool,
     #[arg(long, default_value_t = 1000.0)]
@@ -95,7 +101,7 @@ pub fn find_pair(pairs: &Path, root: &Path, img0: &Path, img1: &Path) -> Result<
 
 /// `samatcher match` entry point.
 pub fn run(a: &MatchArgs) -> Result<()> {
-    let matcher = build_matcher(&a.matcher, a.max_features)?;
+    let matcher = build_matcher(&a.matcher, a.max_features, a.nn_distance, a.nn_ratio)?;
     let root = a
         .images
         .clone()

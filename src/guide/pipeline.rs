@@ -137,6 +137,25 @@ pub fn prepare_input(img: &Image, kind: ColorInput, mode: Mode) -> Result<Image>
     }
 }
 
+/// The prefilter's crop masks: B = (P > thr) cropped and resized like the images, bicubic in
+/// Official mode (overshoots and rings on {0, 1}), bilinear in Clean mode.
+pub fn crop_masks(
+    soft: &[Grid; 2],
+    plans: &[CropPlan; 2],
+    thr: f32,
+    mode: Mode,
+) -> Result<[Grid; 2]> {
+    let interp = match mode {
+        Mode::Official => Interp::Cubic,
+        Mode::Clean => Interp::Linear,
+    };
+    let bin = |g: &Grid| g.map(|v| if v > thr { 1.0 } else { 0.0 });
+    Ok([
+        plans[0].apply(&bin(&soft[0]), interp)?,
+        plans[1].apply(&bin(&soft[1]), interp)?,
+    ])
+}
+
 fn full_image_match(in0: &Image, in1: &Image, m: &dyn Matcher) -> Result<PairMatches> {
     let ctx = MatchContext {
         norm_size: [(in0.w(), in0.h()), (in1.w(), in1.h())],
@@ -178,15 +197,7 @@ pub fn guided_match(
             let p = plan_crops(&refined.boxes, sizes, matcher.crop_policy(), mode)?;
             let c0 = p[0].apply_image(&in0, Interp::Cubic)?;
             let c1 = p[1].apply_image(&in1, Interp::Cubic)?;
-            let mask_interp = match mode {
-                Mode::Official => Interp::Cubic,
-                Mode::Clean => Interp::Linear,
-            };
-            let thr = opts.region.bin_thr;
-            let bin = |g: &Grid| g.map(|v| if v > thr { 1.0 } else { 0.0 });
-            let cm0 = p[0].apply(&bin(&refined.soft[0]), mask_interp)?;
-            let cm1 = p[1].apply(&bin(&refined.soft[1]), mask_interp)?;
-            let cms = [cm0, cm1];
+            let cms = crop_masks(&refined.soft, &p, opts.region.bin_thr, mode)?;
             let pre = opts.prefilter;
             let min_keep = opts.prefilter_min_keep;
             let filter = move |v: usize, k: &[[f32; 2]]| {
@@ -354,6 +365,7 @@ mod tests {
         /// crop plans to map original → input coordinates (None = full image)
         plans: Mutex<Option<[CropPlan; 2]>>,
         calls: Mutex<Vec<((usize, usize), (usize, usize), bool)>>,
+        ctxs: Mutex<Vec<MatchContext>>,
     }
 
     impl Matcher for Oracle {
@@ -364,9 +376,10 @@ mod tests {
             &self,
             a: &Image,
             b: &Image,
-            _c: &MatchContext,
+            c: &MatchContext,
             f: Option<KeypointFilter>,
         ) -> Result<MatchSet> {
+            self.ctxs.lock().unwrap().push(*c);
             self.calls
                 .lock()
                 .unwrap()
@@ -447,6 +460,7 @@ mod tests {
                 pts,
                 plans: Mutex::new(None),
                 calls: Mutex::new(Vec::new()),
+                ctxs: Mutex::new(Vec::new()),
             },
             region,
         )
@@ -579,5 +593,60 @@ mod tests {
         let cln = prepare_input(&img, ColorInput::Gray, Mode::Clean).unwrap();
         assert!((off.channels[0].data[0] - 0.114).abs() < 1e-6);
         assert!((cln.channels[0].data[0] - 0.299).abs() < 1e-6);
+    }
+
+    #[test]
+    fn match_context_norm_size_official_full_clean_crop() {
+        // a 200×100 co-visible strip: the crop is rescaled to 400×200, the original is 400×400
+        let m = rect_mask(400, 400, [100, 100, 300, 200]);
+        let region = PairRegion {
+            soft: [m.clone(), m],
+            boxes: [BoxF::new(0.0, 0.0, 399.0, 399.0); 2],
+        };
+        let img = rgb(400, 400);
+        // Official crops [100, 299) × [100, 199) (end exclusive) → 199×99 → 400×198; Clean 200×100 → 400×200
+        for (mode, want, input) in [
+            (Mode::Official, (400, 400), (400, 198)),
+            (Mode::Clean, (400, 200), (400, 200)),
+        ] {
+            let (orc, _) = setup(0, 0);
+            let opts = GuidedOpts {
+                mode,
+                ..Default::default()
+            };
+            guided_match(&img, &img, &region, "x", &orc, &opts).unwrap();
+            let c = orc.ctxs.lock().unwrap()[0];
+            assert_eq!(c.norm_size, [want, want], "{mode:?}");
+            assert_eq!(
+                orc.calls.lock().unwrap()[0].0,
+                input,
+                "{mode:?}: crop input size"
+            );
+        }
+    }
+
+    #[test]
+    fn crop_masks_ring_in_official_not_in_clean() {
+        let m = rect_mask(64, 64, [20, 20, 30, 30]);
+        let soft = [m.clone(), m];
+        let boxes = [BoxF::new(10.0, 10.0, 40.0, 40.0); 2];
+        for mode in [Mode::Official, Mode::Clean] {
+            let p = plan_crops(&boxes, [(64, 64); 2], Default::default(), mode).unwrap();
+            let cm = crop_masks(&soft, &p, 0.3, mode).unwrap();
+            let (lo, hi) = cm[0]
+                .data
+                .iter()
+                .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+            match mode {
+                Mode::Official => assert!(
+                    hi > 1.0 && lo < 0.0,
+                    "bicubic overshoot expected: [{lo}, {hi}]"
+                ),
+                Mode::Clean => assert!(
+                    hi <= 1.0 && lo >= 0.0,
+                    "bilinear stays in [0, 1]: [{lo}, {hi}]"
+                ),
+            }
+        }
     }
 }
