@@ -1,0 +1,215 @@
+//! Real RGB-D pairs (`../shared/data/slambook_rgbd`): pair-file conventions, ground-truth
+//! co-visibility against the data README, and the baseline / GT-oracle-guided pipeline end to end.
+//! Without the data these tests fail when `CI` is set and skip loudly otherwise.
+
+use samatcher::eval::cmd::build_matcher;
+use samatcher::eval::dataset::{read_pairs, PairFormat};
+use samatcher::eval::metrics::PairEval;
+use samatcher::eval::pose::PoseOpts;
+use samatcher::eval::{Mat3, Mat4, Vec3};
+use samatcher::guide::image::load_rgb;
+use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
+use samatcher::guide::source::{GtCovis, RegionSource};
+use samatcher::guide::Mode;
+use std::path::PathBuf;
+
+fn data() -> Option<PathBuf> {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/slambook_rgbd");
+    if d.join("pairs.txt").exists() {
+        return Some(d);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("test data missing: {}", d.display());
+    }
+    eprintln!("SKIPPING: test data not found at {}", d.display());
+    None
+}
+
+fn twc(line: &str) -> Mat4 {
+    let v: Vec<f64> = line
+        .split_whitespace()
+        .map(|t| t.parse().unwrap())
+        .collect();
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        v[6], v[3], v[4], v[5],
+    ));
+    let mut m = Mat4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(q.to_rotation_matrix().matrix());
+    m.fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&Vec3::new(v[0], v[1], v[2]));
+    m
+}
+
+#[test]
+fn pair_file_matches_the_camera_poses() {
+    let Some(d) = data() else { return };
+    let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
+    assert_eq!(pairs.len(), 10);
+    let poses: Vec<Mat4> = std::fs::read_to_string(d.join("pose_Twc_txyz_qxyzw.txt"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(twc)
+        .collect();
+    for p in &pairs {
+        let i: usize = samatcher::eval::dataset::stem(&p.name0).parse().unwrap();
+        let j: usize = samatcher::eval::dataset::stem(&p.name1).parse().unwrap();
+        // T_0to1 = Tcw_j · Twc_i
+        let t = poses[j - 1].try_inverse().unwrap() * poses[i - 1];
+        assert!((t - p.t_0to1).norm() < 1e-4, "{} {}", p.name0, p.name1);
+        assert_eq!(p.scene(), "color");
+        assert_eq!(
+            p.k0,
+            Mat3::new(518.0, 0.0, 325.5, 0.0, 519.0, 253.5, 0.0, 0.0, 1.0)
+        );
+    }
+}
+
+#[test]
+fn gt_covisibility_matches_the_data_readme() {
+    let Some(d) = data() else { return };
+    // README: co-visible fraction of valid-depth pixels, i→j, depth-consistent within ±5 %
+    let want = [0.26, 0.21, 0.13, 0.10, 0.48, 0.26, 0.21, 0.46, 0.37, 0.75];
+    let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
+    let src = GtCovis::new(d.clone());
+    for (p, w) in pairs.iter().zip(want) {
+        let (m, fr) = src.masks(p).unwrap();
+        assert!(
+            (fr[0] - w).abs() < 0.02,
+            "{}→{}: {:.3} vs README {w}",
+            p.name0,
+            p.name1,
+            fr[0]
+        );
+        assert!(fr[1] > 0.0 && m[1].sum() > 0.0);
+    }
+}
+
+#[test]
+fn baseline_and_gt_oracle_guided_on_easy_pairs() {
+    let Some(d) = data() else { return };
+    let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
+    let matcher = build_matcher("sift-nn", 0, 0.7, None).unwrap();
+    let src = GtCovis::new(d.clone());
+    // 2→3 and 3→4 overlap ~47 %: both pipelines must recover the pose
+    for p in pairs.iter().filter(|p| p.index == 4 || p.index == 7) {
+        let a = load_rgb(&d.join(&p.name0)).unwrap();
+        let b = load_rgb(&d.join(&p.name1)).unwrap();
+        let base = baseline_match(
+            &a,
+            &b,
+            matcher.as_ref(),
+            &BaselineOpts {
+                resize: None,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let eb = PairEval::compute(p, &base, &PoseOpts::default(), 0.0);
+        assert!(
+            eb.pose_error < 10.0,
+            "baseline {}→{}: {:.2}°",
+            p.name0,
+            p.name1,
+            eb.pose_error
+        );
+        assert!(eb.n_matches > 100 && eb.precision_5e4 > 0.3, "{eb:?}");
+        let region = src.region(p, &a, &b).unwrap();
+        let g = guided_match(
+            &a,
+            &b,
+            &region,
+            &p.dataset(),
+            matcher.as_ref(),
+            &GuidedOpts::default(),
+        )
+        .unwrap();
+        assert_eq!(g.branch, Branch::Crop);
+        let eg = PairEval::compute(p, &g.matches, &PoseOpts::default(), 0.0);
+        assert!(
+            eg.pose_error < 5.0,
+            "guided {}→{}: {:.2}°",
+            p.name0,
+            p.name1,
+            eg.pose_error
+        );
+        // the crop + prefilter + post-filter keep matches inside the co-visible region: higher precision
+        assert!(
+            eg.precision_5e4 > eb.precision_5e4,
+            "guided precision {} ≤ baseline {}",
+            eg.precision_5e4,
+            eb.precision_5e4
+        );
+        let clean = GuidedOpts {
+            mode: Mode::Clean,
+            ..Default::default()
+        };
+        let gc = guided_match(&a, &b, &region, &p.dataset(), matcher.as_ref(), &clean).unwrap();
+        assert!(gc.matches.len() >= 30);
+    }
+}
+
+#[test]
+fn match_cli_writes_its_outputs() {
+    let Some(d) = data() else { return };
+    let out = std::env::temp_dir().join(format!("samatcher-match-cli-{}", std::process::id()));
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_samatcher"))
+        .args(["match", "--gt-covis", "--pairs"])
+        .arg(d.join("pairs.txt"))
+        .arg(d.join("color/3.png"))
+        .arg(d.join("color/4.png"))
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let js: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("matches.json")).unwrap()).unwrap();
+    let n = js["matches"].as_array().unwrap().len();
+    assert!(n >= 30, "{n} matches");
+    assert_eq!(js["branch"], "Crop");
+    assert!(js["err_r"].as_f64().unwrap() < 5.0);
+    let txt = std::fs::read_to_string(out.join("matches.txt")).unwrap();
+    assert_eq!(txt.lines().filter(|l| !l.starts_with('#')).count(), n);
+    let png = image::open(out.join("matches.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1280, 480));
+    assert!(out.join("region/mask0.png").exists() && out.join("region/result.json").exists());
+    // the saved region reads back through --masks
+    let out2 = out.join("again");
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_samatcher"))
+        .arg("match")
+        .arg("--masks")
+        .arg(out.join("region"))
+        .arg(d.join("color/3.png"))
+        .arg(d.join("color/4.png"))
+        .arg("-o")
+        .arg(&out2)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let js2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out2.join("matches.json")).unwrap()).unwrap();
+    assert_eq!(
+        js2["matches"].as_array().unwrap().len(),
+        n,
+        "same region, same matches"
+    );
+    // bad input: a missing image is a clear error, not a panic
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_samatcher"))
+        .args(["match", "/nonexistent.png", "/nonexistent2.png", "-o"])
+        .arg(&out2)
+        .output()
+        .unwrap();
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("error"));
+    std::fs::remove_dir_all(&out).ok();
+}
