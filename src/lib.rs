@@ -1,11 +1,13 @@
 //! samatcher: the SAMatcher co-visibility model on the GPU (WGSL via wgpu) with a CPU reference
-//! backend. See `README.md`.
+//! backend, co-visibility-guided matching and pose evaluation. See `README.md`.
 
 pub mod backend;
 pub mod convert;
 pub mod cpu;
 pub mod error;
+pub mod eval;
 pub mod gpu;
+pub mod guide;
 pub mod kernels;
 pub mod model;
 pub mod validate;

@@ -51,6 +51,10 @@ enum Commands {
     Convert(ConvertArgs),
     /// List the tensors and metadata of a checkpoint or model file.
     Inspect(InspectArgs),
+    /// Baseline and/or co-visibility-guided matching over a pair file, with the pose metrics.
+    Eval(samatcher::eval::cmd::EvalArgs),
+    /// Guided matching on one image pair (matches.json, matches.txt, matches.png).
+    Match(samatcher::guide::cmd::MatchArgs),
 }
 
 #[derive(Debug, Args)]
@@ -142,6 +146,8 @@ fn main() -> ExitCode {
         Commands::Forward(a) => forward(a),
         Commands::Convert(a) => a.run(),
         Commands::Inspect(a) => a.run(),
+        Commands::Eval(a) => samatcher::eval::cmd::run(a),
+        Commands::Match(a) => samatcher::guide::cmd::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
