@@ -46,14 +46,21 @@ fn validation_table_matches_cpu() {
     run_all(&g, &cases(false), s);
 }
 
+/// Random sizes, with the shaders compiled both without (the default) and with wgpu's
+/// bounds checks: an out-of-bounds access shows up as a difference between the two.
 #[test]
 fn random_sizes_match_cpu() {
     let Some(g) = gpu() else { return };
+    let mut choice = AdapterChoice::from_env();
+    choice.checked = true;
+    let gc = Gpu::new(&choice).expect("adapter opened above");
     let s = seed();
     for round in 0..3u64 {
         let rs = s.wrapping_add(round * 1_000_003);
         println!("random round {round}: seed {rs}");
         run_all(&g, &random_cases(rs), rs);
+        println!("random round {round} with bounds checks: seed {rs}");
+        run_all(&gc, &random_cases(rs), rs);
     }
 }
 

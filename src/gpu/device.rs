@@ -13,6 +13,8 @@ pub struct AdapterChoice {
     pub adapter: Option<String>,
     /// Force a smaller max storage-binding size (bytes), to exercise the splitting paths.
     pub max_binding_override: Option<u64>,
+    /// Keep the driver-side bounds checks in every shader (slower; `SAMATCHER_CHECKED=1`).
+    pub checked: bool,
 }
 
 impl AdapterChoice {
@@ -23,6 +25,7 @@ impl AdapterChoice {
             max_binding_override: std::env::var("SAMATCHER_MAX_BINDING")
                 .ok()
                 .and_then(|s| s.parse().ok()),
+            checked: std::env::var("SAMATCHER_CHECKED").map(|v| v == "1").unwrap_or(false),
         }
     }
 

@@ -70,6 +70,7 @@ pub struct Gpu {
     pub(crate) profiler: Mutex<profiler::Profiler>,
     pipeline_creations: Mutex<usize>,
     aux: Mutex<HashMap<String, GpuTensor>>,
+    unchecked: bool,
 }
 
 impl Gpu {
@@ -90,6 +91,7 @@ impl Gpu {
             profiler: Mutex::new(prof),
             pipeline_creations: Mutex::new(0),
             aux: Mutex::new(HashMap::new()),
+            unchecked: !choice.checked,
         })
     }
 
@@ -173,10 +175,15 @@ impl Gpu {
         let src = registry::source(key.shader, &key.defines)?;
         let (_, pl) = self.layout(&key.read_only)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(key.shader),
-            source: wgpu::ShaderSource::Wgsl(src.into()),
-        });
+        let desc = wgpu::ShaderModuleDescriptor { label: Some(key.shader), source: wgpu::ShaderSource::Wgsl(src.into()) };
+        let module = if self.unchecked {
+            // SAFETY: every launcher validates shapes and every kernel guards its indices against
+            // the sizes it is given (the randomized tests run with checks on, and poisoned
+            // outputs, and once more with the checks on); `SAMATCHER_CHECKED=1` keeps wgpu's bounds checks.
+            unsafe { self.device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+        } else {
+            self.device.create_shader_module(desc)
+        };
         let consts: Vec<(&str, f64)> = key.overrides.iter().map(|(n, v)| (*n, *v as f64)).collect();
         let pipe = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(key.entry),

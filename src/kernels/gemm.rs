@@ -22,6 +22,47 @@ struct Params {
 }
 
 const TILE: usize = 64;
+const SG_TILE: usize = 32;
+
+/// Which GEMM kernel serves a problem on this adapter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// 64×64 workgroup tile staged in workgroup memory (GPUs).
+    Tiled,
+    /// One 8-lane subgroup per 32×32 block, A shared by broadcast (CPU drivers such as llvmpipe).
+    Subgroup8,
+}
+
+/// The variant for `k`/`trans_b` on `gpu`: the subgroup kernel where the adapter's subgroups
+/// are exactly 8 lanes wide and it is a CPU device, K is a multiple of 4 and B is (N, K).
+/// `SAMATCHER_GEMM=tiled|subgroup` overrides (benchmarks).
+pub fn variant(gpu: &Gpu, k: usize, trans_b: bool) -> Variant {
+    let possible = gpu.info.subgroups && gpu.info.subgroup_min_size == 8 && gpu.info.subgroup_max_size == 8 && k % 4 == 0 && trans_b;
+    match std::env::var("SAMATCHER_GEMM").ok().as_deref() {
+        Some("tiled") => return Variant::Tiled,
+        Some("subgroup") if possible => return Variant::Subgroup8,
+        _ => {}
+    }
+    if possible && gpu.info.adapter.device_type == "Cpu" {
+        Variant::Subgroup8
+    } else {
+        Variant::Tiled
+    }
+}
+
+fn kernel_for(gpu: &Gpu, v: Variant, m: usize, n: usize, batch: usize) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
+    match v {
+        Variant::Tiled => Ok((key("gemm", "gemm", &[true, true, true, true, false]), groups(gpu, m, n, batch)?)),
+        Variant::Subgroup8 => {
+            let g = [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch];
+            let maxd = gpu.info.max_workgroups_per_dim as usize;
+            if g.iter().any(|&v| v > maxd) {
+                return Err(Error::Device(format!("gemm grid {g:?} exceeds {maxd} workgroups per dimension")));
+            }
+            Ok((key("gemm_sg", "gemm_sg8", &[true, true, true, true, false]), [g[0] as u32, g[1] as u32, g[2] as u32]))
+        }
+    }
+}
 
 fn act_bits(a: Act) -> u32 {
     match a {
@@ -69,8 +110,9 @@ pub fn linear(
     let m = x.numel() / k.max(1);
     let y = gpu.empty(&out_shape)?;
     let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
-    let kk = key("gemm", "gemm", &[true, true, true, true, false]);
+    let var = variant(gpu, k, true);
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
+        let (kk, grid) = kernel_for(gpu, var, len, n, 1)?;
         let p = Params { m: len as u32, n: n as u32, k: k as u32, flags, a_bs: 0, b_bs: 0, c_bs: 0, alpha: 1.0 };
         let a_b = range(x, s * k, len * k, true);
         let bias_b = b.map(|b| whole(b, true)).unwrap_or_else(|| whole(w, true));
@@ -82,7 +124,7 @@ pub fn linear(
             &kk,
             &[a_b, whole(w, true), bias_b, res_b, range(&y, s * n, len * n, false)],
             bytes_of(&p),
-            groups(gpu, len, n, 1)?,
+            grid,
         )?;
     }
     Ok(y)
@@ -97,8 +139,8 @@ pub fn matmul(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, trans_b: bool, alpha: f32
     ensure_shape!(bb == batch || bb == 1, "matmul", "batch {bb} of B neither 1 nor {batch}", );
     let y = gpu.empty(&[batch, m, n])?;
     let flags = if trans_b { 4 } else { 0 };
-    let kk = key("gemm", "gemm", &[true, true, true, true, false]);
     let shared_b = bb == 1;
+    let var = variant(gpu, k, trans_b);
     for (s, len) in chunks(gpu, batch, &[m * k, if shared_b { 0 } else { k * n }, m * n], "matmul")? {
         let p = Params {
             m: m as u32,
@@ -110,12 +152,13 @@ pub fn matmul(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, trans_b: bool, alpha: f32
             c_bs: (m * n) as u32,
             alpha,
         };
+        let (kk, grid) = kernel_for(gpu, var, m, n, len)?;
         let b_bind = if shared_b { whole(b, true) } else { range(b, s * k * n, len * k * n, true) };
         gpu.dispatch(
             &kk,
             &[range(a, s * m * k, len * m * k, true), b_bind, whole(b, true), whole(b, true), range(&y, s * m * n, len * m * n, false)],
             bytes_of(&p),
-            groups(gpu, m, n, len)?,
+            grid,
         )?;
     }
     Ok(y)

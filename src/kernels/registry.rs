@@ -9,6 +9,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("binary", include_str!("../../shaders/binary.wgsl")),
     ("norm", include_str!("../../shaders/norm.wgsl")),
     ("gemm", include_str!("../../shaders/gemm.wgsl")),
+    ("gemm_sg", include_str!("../../shaders/gemm_sg.wgsl")),
     ("conv", include_str!("../../shaders/conv.wgsl")),
     ("resize", include_str!("../../shaders/resize.wgsl")),
     ("layout", include_str!("../../shaders/layout.wgsl")),

@@ -1,0 +1,119 @@
+// GEMM variant for CPU-style adapters with 8-lane subgroups (llvmpipe): one subgroup per
+// workgroup computes a 32×32 block of C = act(A·Bᵀ + bias) + R. A rows are loaded once, spread
+// over the lanes (4 rows each, vec4 over k), and shared by subgroupBroadcast; each lane owns 4
+// output columns and reads its B rows as vec4. Loads per FMA are what limits such drivers, and
+// this layout does 64 FMAs per vec4 load. Requires K % 4 == 0 and trans_b (Linear weights).
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,      // bit0 bias, bit1 residual, bits 4..5 act (0 none, 1 gelu, 2 relu)
+    a_bs: u32,
+    b_bs: u32,
+    c_bs: u32,
+    alpha: f32,
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> B: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read> R: array<f32>;
+@group(0) @binding(4) var<storage, read_write> C: array<f32>;
+
+fn erfc_approx(xv: f32) -> f32 {
+    let z = abs(xv);
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
+        t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
+        t * (-0.82215223 + t * 0.17087277)))))))));
+    return select(2.0 - r, r, xv >= 0.0);
+}
+
+fn epilogue(v: f32, act: u32) -> f32 {
+    if (act == 1u) { return 0.5 * v * erfc_approx(-v * 0.70710678118654752); }
+    if (act == 2u) { return max(v, 0.0); }
+    return v;
+}
+
+@compute @workgroup_size(8)
+fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let n0 = wid.x * 32u;
+    let m0 = wid.y * 32u;
+    let k4 = p.k / 4u;
+    let a_base = wid.z * p.a_bs / 4u;
+    let b_base = wid.z * p.b_bs / 4u;
+    var acc: array<vec4<f32>, 32>;
+    for (var i = 0u; i < 32u; i++) { acc[i] = vec4<f32>(0.0); }
+    let col = n0 + lane * 4u;
+    for (var kk = 0u; kk < k4; kk++) {
+        // This lane's 4 rows of A (rows m0 + 4·lane + i) at k-chunk kk.
+        var ar: array<vec4<f32>, 4>;
+        for (var i = 0u; i < 4u; i++) {
+            let row = m0 + lane * 4u + i;
+            ar[i] = select(vec4<f32>(0.0), A[a_base + min(row, p.m - 1u) * k4 + kk], row < p.m);
+        }
+        // B rows of this lane's 4 columns, transposed to k-major vec4s over the columns.
+        var bn: array<vec4<f32>, 4>;
+        for (var j = 0u; j < 4u; j++) {
+            let c = col + j;
+            bn[j] = select(vec4<f32>(0.0), B[b_base + min(c, p.n - 1u) * k4 + kk], c < p.n);
+        }
+        let b0 = vec4<f32>(bn[0].x, bn[1].x, bn[2].x, bn[3].x);
+        let b1 = vec4<f32>(bn[0].y, bn[1].y, bn[2].y, bn[3].y);
+        let b2 = vec4<f32>(bn[0].z, bn[1].z, bn[2].z, bn[3].z);
+        let b3 = vec4<f32>(bn[0].w, bn[1].w, bn[2].w, bn[3].w);
+        { let a = subgroupBroadcast(ar[0], 0u); acc[0] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[0])))); }
+        { let a = subgroupBroadcast(ar[1], 0u); acc[1] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[1])))); }
+        { let a = subgroupBroadcast(ar[2], 0u); acc[2] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[2])))); }
+        { let a = subgroupBroadcast(ar[3], 0u); acc[3] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[3])))); }
+        { let a = subgroupBroadcast(ar[0], 1u); acc[4] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[4])))); }
+        { let a = subgroupBroadcast(ar[1], 1u); acc[5] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[5])))); }
+        { let a = subgroupBroadcast(ar[2], 1u); acc[6] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[6])))); }
+        { let a = subgroupBroadcast(ar[3], 1u); acc[7] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[7])))); }
+        { let a = subgroupBroadcast(ar[0], 2u); acc[8] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[8])))); }
+        { let a = subgroupBroadcast(ar[1], 2u); acc[9] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[9])))); }
+        { let a = subgroupBroadcast(ar[2], 2u); acc[10] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[10])))); }
+        { let a = subgroupBroadcast(ar[3], 2u); acc[11] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[11])))); }
+        { let a = subgroupBroadcast(ar[0], 3u); acc[12] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[12])))); }
+        { let a = subgroupBroadcast(ar[1], 3u); acc[13] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[13])))); }
+        { let a = subgroupBroadcast(ar[2], 3u); acc[14] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[14])))); }
+        { let a = subgroupBroadcast(ar[3], 3u); acc[15] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[15])))); }
+        { let a = subgroupBroadcast(ar[0], 4u); acc[16] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[16])))); }
+        { let a = subgroupBroadcast(ar[1], 4u); acc[17] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[17])))); }
+        { let a = subgroupBroadcast(ar[2], 4u); acc[18] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[18])))); }
+        { let a = subgroupBroadcast(ar[3], 4u); acc[19] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[19])))); }
+        { let a = subgroupBroadcast(ar[0], 5u); acc[20] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[20])))); }
+        { let a = subgroupBroadcast(ar[1], 5u); acc[21] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[21])))); }
+        { let a = subgroupBroadcast(ar[2], 5u); acc[22] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[22])))); }
+        { let a = subgroupBroadcast(ar[3], 5u); acc[23] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[23])))); }
+        { let a = subgroupBroadcast(ar[0], 6u); acc[24] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[24])))); }
+        { let a = subgroupBroadcast(ar[1], 6u); acc[25] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[25])))); }
+        { let a = subgroupBroadcast(ar[2], 6u); acc[26] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[26])))); }
+        { let a = subgroupBroadcast(ar[3], 6u); acc[27] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[27])))); }
+        { let a = subgroupBroadcast(ar[0], 7u); acc[28] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[28])))); }
+        { let a = subgroupBroadcast(ar[1], 7u); acc[29] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[29])))); }
+        { let a = subgroupBroadcast(ar[2], 7u); acc[30] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[30])))); }
+        { let a = subgroupBroadcast(ar[3], 7u); acc[31] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[31])))); }
+    }
+    let act = (p.flags >> 4u) & 3u;
+    let has_bias = (p.flags & 1u) != 0u;
+    let has_res = (p.flags & 2u) != 0u;
+    let c_base = wid.z * p.c_bs;
+    for (var r = 0u; r < 32u; r++) {
+        let gm = m0 + r;
+        if (gm >= p.m) { break; }
+        for (var j = 0u; j < 4u; j++) {
+            let gn = col + j;
+            if (gn >= p.n) { break; }
+            var v = acc[r][j] * p.alpha;
+            if (has_bias) { v += bias[gn]; }
+            v = epilogue(v, act);
+            let ci = c_base + gm * p.n + gn;
+            if (has_res) { v += R[ci]; }
+            C[ci] = v;
+        }
+    }
+}
