@@ -36,6 +36,9 @@ pub fn conv2d(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, st
     }
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
+    if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
+        return conv1x1(gpu, x, w, b);
+    }
     let y = gpu.empty(&[n, co, oh, ow])?;
     let k = key("conv", "conv2d", &[true, true, true, false]);
     for (s, len) in chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")? {
@@ -114,4 +117,17 @@ pub fn conv_transpose2x2(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&Gpu
         )?;
     }
     Ok(y)
+}
+
+/// 1×1 convolution as a GEMM over channels-last pixels: NCHW → NHWC, `linear`, → NCHW.
+fn conv1x1(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+    use crate::backend::Act;
+    let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    let co = w.shape()[0];
+    let xl = super::layout::permute(gpu, x, &[0, 2, 3, 1])?;
+    let w2 = w.with_shape(vec![co, ci]);
+    let yl = super::gemm::linear(gpu, &xl, &w2, b, Act::None, None)?;
+    drop(xl);
+    let yl = yl.with_shape(vec![n, h, wd, co]);
+    super::layout::permute(gpu, &yl, &[0, 3, 1, 2])
 }
