@@ -107,6 +107,10 @@ struct BenchArgs {
     /// Skip the CPU backend in the model bench.
     #[arg(long)]
     no_cpu: bool,
+    /// One profiled GPU forward only (no warm-up, no repeats): for very slow adapters such as
+    /// lavapipe at the full 1024² config. Its time includes pipeline compilation.
+    #[arg(long)]
+    once: bool,
     /// Machine-readable output.
     #[arg(long)]
     json: bool,
@@ -293,26 +297,39 @@ fn bench_model(gpu: &Gpu, file: &WeightFile, cfg: Option<Config>, a: &BenchArgs)
     let img2: Vec<f32> = img.iter().rev().copied().collect();
     let i0 = gpu.upload(&[1, 3, s, s], &img)?;
     let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
-    // Warm-up: pipelines compile on first use.
-    let t1 = Instant::now();
-    drop(model.forward(gpu, &i0, &i1)?);
-    gpu.wait()?;
-    let warm_s = t1.elapsed().as_secs_f64();
-    let mut times = Vec::new();
-    for _ in 0..a.iters.max(1) {
+    let (warm_s, times, prof, gpu_masks) = if a.once {
+        gpu.set_profiling(true);
         let t = Instant::now();
         let o = model.forward(gpu, &i0, &i1)?;
-        let _ = gpu.download(&o.boxes1)?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    times.sort_by(|x, y| x.total_cmp(y));
+        let m = gpu.download(&o.masks)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let prof = gpu.take_profile()?;
+        gpu.set_profiling(false);
+        (ms / 1e3, vec![ms], prof, m)
+    } else {
+        // Warm-up: pipelines compile on first use.
+        let t1 = Instant::now();
+        drop(model.forward(gpu, &i0, &i1)?);
+        gpu.wait()?;
+        let warm_s = t1.elapsed().as_secs_f64();
+        let mut times = Vec::new();
+        let mut last = Vec::new();
+        for _ in 0..a.iters.max(1) {
+            let t = Instant::now();
+            let o = model.forward(gpu, &i0, &i1)?;
+            last = gpu.download(&o.masks)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(|x, y| x.total_cmp(y));
+        gpu.set_profiling(true);
+        drop(model.forward(gpu, &i0, &i1)?);
+        let prof = gpu.take_profile()?;
+        gpu.set_profiling(false);
+        (warm_s, times, prof, last)
+    };
     let med = times[times.len() / 2];
-    gpu.set_profiling(true);
-    drop(model.forward(gpu, &i0, &i1)?);
-    let prof = gpu.take_profile()?;
-    gpu.set_profiling(false);
     let stats = gpu.pool_stats();
-    println!("GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1})", gpu.adapter_name(), load_s, warm_s, med, times.len(), times[0]);
+    println!("GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}", gpu.adapter_name(), load_s, warm_s, med, times.len(), times[0], if a.once { " [single profiled run incl. pipeline compilation]" } else { "" });
     println!("  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
     println!("  stages ({}):", prof.source);
     for (st, ms) in &prof.stages {
@@ -339,9 +356,8 @@ fn bench_model(gpu: &Gpu, file: &WeightFile, cfg: Option<Config>, a: &BenchArgs)
         for (n, sec) in &st {
             println!("    {n:<10} {:>10.2} ms", sec * 1e3);
         }
-        let gm = gpu.download(&model.forward(gpu, &i0, &i1)?.masks)?;
         let cm = cpu.download(&o.masks)?;
-        let e = validate::rel_err(&gm, &cm).unwrap_or(f64::NAN);
+        let e = validate::rel_err(&gpu_masks, &cm).unwrap_or(f64::NAN);
         println!("  GPU vs CPU masks: rel. error {e:.2e} ({} values)", o.masks.numel());
         cpu_v = serde_json::json!({ "forward_ms": cpu_ms, "stages_ms": st.iter().map(|(n, s)| (n.clone(), s * 1e3)).collect::<Vec<_>>(), "gpu_vs_cpu_rel_err": e });
     }
