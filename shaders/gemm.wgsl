@@ -30,17 +30,10 @@ const TK: u32 = 16u;
 var<workgroup> As: array<vec4<f32>, 256>;  // [k][m/4]: 16 × 16 vec4
 var<workgroup> Bs: array<vec4<f32>, 256>;  // [k][n/4]
 
-fn erfc_approx(xv: f32) -> f32 {
-    let z = abs(xv);
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
-        t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
-        t * (-0.82215223 + t * 0.17087277)))))))));
-    return select(2.0 - r, r, xv >= 0.0);
-}
+// @include erf
 
 fn epilogue(v: f32, act: u32) -> f32 {
-    if (act == 1u) { return 0.5 * v * erfc_approx(-v * 0.70710678118654752); }
+    if (act == 1u) { return gelu(v); }
     if (act == 2u) { return max(v, 0.0); }
     return v;
 }

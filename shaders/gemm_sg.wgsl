@@ -23,17 +23,10 @@ var<immediate> p: Params;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
 
-fn erfc_approx(xv: f32) -> f32 {
-    let z = abs(xv);
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
-        t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
-        t * (-0.82215223 + t * 0.17087277)))))))));
-    return select(2.0 - r, r, xv >= 0.0);
-}
+// @include erf
 
 fn epilogue(v: f32, act: u32) -> f32 {
-    if (act == 1u) { return 0.5 * v * erfc_approx(-v * 0.70710678118654752); }
+    if (act == 1u) { return gelu(v); }
     if (act == 2u) { return max(v, 0.0); }
     return v;
 }

@@ -3,8 +3,11 @@
 //!
 //! Error metric per tensor: max|ours − ref| / max|ref|; the ceiling is 1e-4 (aim 1e-5).
 
+mod support;
+
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+
+use support::{golden_dir, max_rel_err as rel_err};
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
@@ -12,38 +15,7 @@ use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
 
 const TOL: f64 = 1e-4;
 
-/// The golden directory, or `None` (skip) when absent outside CI.
-fn golden_dir() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden");
-    if p.join("tiny_flash_seed7.safetensors").is_file() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "golden data not found at {} (required when CI is set)",
-            p.display()
-        );
-    }
-    eprintln!("SKIPPING golden parity: no golden data at {}", p.display());
-    None
-}
 
-fn rel_err(ours: &[f32], refv: &[f32]) -> f64 {
-    let max_ref = refv.iter().fold(0f64, |m, &v| m.max((v as f64).abs()));
-    let max_diff = ours.iter().zip(refv).fold(0f64, |m, (&a, &b)| {
-        let d = (a as f64 - b as f64).abs();
-        if d.is_nan() {
-            f64::INFINITY
-        } else {
-            m.max(d)
-        }
-    });
-    if max_ref == 0.0 {
-        max_diff
-    } else {
-        max_diff / max_ref
-    }
-}
 
 fn parity(file_name: &str, expect: SingleAttn) {
     let Some(dir) = golden_dir() else { return };

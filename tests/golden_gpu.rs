@@ -2,8 +2,11 @@
 //! stored intermediate, plus GPU-vs-CPU whole-model parity with fresh random weights.
 //! Error metric per tensor: max|ours − ref| / max|ref| ≤ 1e-4 (README of the golden data).
 
+mod support;
+
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+
+use support::{golden_dir, gpu_or_skip as gpu, max_rel_err as rel_err};
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::Cpu;
@@ -12,47 +15,8 @@ use samatcher::model::{SamMatcher, WeightFile};
 
 const TOL: f64 = 1e-4;
 
-fn golden_dir() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden");
-    if p.join("tiny_flash_seed7.safetensors").is_file() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("golden data not found at {} (required when CI is set)", p.display());
-    }
-    eprintln!("SKIPPING golden GPU parity: no golden data at {}", p.display());
-    None
-}
 
-fn gpu() -> Option<Gpu> {
-    match Gpu::from_env() {
-        Ok(g) => Some(g),
-        Err(e) => {
-            if std::env::var("CI").is_ok() {
-                panic!("CI is set but no GPU adapter could be opened: {e}");
-            }
-            eprintln!("\n*** SKIPPING GPU golden tests: {e} ***\n");
-            None
-        }
-    }
-}
 
-fn rel_err(ours: &[f32], refv: &[f32]) -> f64 {
-    let max_ref = refv.iter().fold(0f64, |m, &v| m.max((v as f64).abs()));
-    let max_diff = ours.iter().zip(refv).fold(0f64, |m, (&a, &b)| {
-        let d = (a as f64 - b as f64).abs();
-        if d.is_nan() {
-            f64::INFINITY
-        } else {
-            m.max(d)
-        }
-    });
-    if max_ref == 0.0 {
-        max_diff
-    } else {
-        max_diff / max_ref
-    }
-}
 
 fn parity(file_name: &str) {
     let (Some(dir), Some(g)) = (golden_dir(), gpu()) else { return };

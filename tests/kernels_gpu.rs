@@ -2,22 +2,13 @@
 //! the fixed validation table plus randomly sized cases from a fresh seed (printed; replay with
 //! `SAMATCHER_SEED=<seed>`). Under `CI=true` a missing adapter fails the test.
 
+mod support;
+
 use samatcher::cpu::Cpu;
+use support::gpu_or_skip as gpu;
 use samatcher::gpu::{AdapterChoice, Gpu};
 use samatcher::validate::{cases, random_cases, run_case, Case};
 
-fn gpu() -> Option<Gpu> {
-    match Gpu::from_env() {
-        Ok(g) => Some(g),
-        Err(e) => {
-            if std::env::var("CI").is_ok() {
-                panic!("CI is set but no GPU adapter could be opened: {e}");
-            }
-            eprintln!("\n*** SKIPPING GPU TESTS: {e} ***\n");
-            None
-        }
-    }
-}
 
 fn seed() -> u64 {
     std::env::var("SAMATCHER_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| {

@@ -17,6 +17,9 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("select", include_str!("../../shaders/select.wgsl")),
 ];
 
+/// Snippets a shader pulls in with a `// @include NAME` line (WGSL has no imports).
+pub const INCLUDES: &[(&str, &str)] = &[("erf", include_str!("../../shaders/erf.wgsl"))];
+
 /// The source of `shader` with each `const NAME: u32 = …; // @define NAME` line set to the
 /// given value.
 pub fn source(shader: &str, defines: &[(&str, u32)]) -> Result<String> {
@@ -25,12 +28,17 @@ pub fn source(shader: &str, defines: &[(&str, u32)]) -> Result<String> {
         .find(|(n, _)| *n == shader)
         .map(|(_, s)| *s)
         .ok_or_else(|| Error::Shader { shader: shader.into(), msg: "no such shader family".into() })?;
-    if defines.is_empty() {
-        return Ok(src.to_string());
-    }
     let mut out = String::with_capacity(src.len() + 64);
     let mut seen = vec![false; defines.len()];
     for line in src.lines() {
+        if let Some(name) = line.trim().strip_prefix("// @include ") {
+            let inc = INCLUDES.iter().find(|(n, _)| *n == name.trim()).ok_or_else(|| Error::Shader {
+                shader: shader.into(),
+                msg: format!("unknown include `{}`", name.trim()),
+            })?;
+            out.push_str(inc.1);
+            continue;
+        }
         let mut replaced = false;
         if let Some(pos) = line.find("// @define ") {
             let name = line[pos + 11..].split_whitespace().next().unwrap_or("");

@@ -403,3 +403,38 @@ pub fn synth_checkpoint(
     let pickle = pk.stop();
     torch_zip("synthetic_ckpt", &pickle, &storages)
 }
+
+/// The default GPU adapter, or `None` (skip, loudly) when none opens; panics under `CI`.
+pub fn gpu_or_skip() -> Option<samatcher::gpu::Gpu> {
+    match samatcher::gpu::Gpu::from_env() {
+        Ok(g) => Some(g),
+        Err(e) => {
+            if std::env::var_os("CI").is_some() {
+                panic!("CI is set but no GPU adapter could be opened: {e}");
+            }
+            eprintln!("\n*** SKIPPING GPU TEST: {e} ***\n");
+            None
+        }
+    }
+}
+
+/// The golden files' metric: max|ours − ref| / max|ref| (max|diff| when ref is all zero; NaN → ∞).
+pub fn max_rel_err(ours: &[f32], refv: &[f32]) -> f64 {
+    let max_ref = refv.iter().fold(0f64, |m, &v| m.max((v as f64).abs()));
+    let max_diff = ours.iter().zip(refv).fold(0f64, |m, (&a, &b)| {
+        let d = (a as f64 - b as f64).abs();
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            m.max(d)
+        }
+    });
+    if ours.len() != refv.len() {
+        return f64::INFINITY;
+    }
+    if max_ref == 0.0 {
+        max_diff
+    } else {
+        max_diff / max_ref
+    }
+}

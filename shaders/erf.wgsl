@@ -1,0 +1,16 @@
+// Shared by the kernels that apply GELU (included with `// @include erf`).
+
+// erfc with relative error < 1.2e-7 everywhere (Chebyshev fit, Numerical Recipes `erfcc`).
+fn erfc_approx(xv: f32) -> f32 {
+    let z = abs(xv);
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
+        t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
+        t * (-0.82215223 + t * 0.17087277)))))))));
+    return select(2.0 - r, r, xv >= 0.0);
+}
+
+// Exact-erf GELU: 0.5·x·(1+erf(x/√2)) = 0.5·x·erfc(−x/√2).
+fn gelu(v: f32) -> f32 {
+    return 0.5 * v * erfc_approx(-v * 0.70710678118654752);
+}
