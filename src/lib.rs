@@ -10,6 +10,7 @@ pub mod gpu;
 pub mod guide;
 pub mod kernels;
 pub mod model;
+pub mod pipeline;
 pub mod validate;
 
 pub use backend::{Backend, TensorLike};

@@ -55,6 +55,10 @@ enum Commands {
     Eval(samatcher::eval::cmd::EvalArgs),
     /// Guided matching on one image pair (matches.json, matches.txt, matches.png).
     Match(samatcher::guide::cmd::MatchArgs),
+    /// Co-visible regions of an image pair (or a batch of pairs): masks, boxes, overlay, JSON.
+    Covis(samatcher::pipeline::cmd::CovisArgs),
+    /// The whole image-pair pipeline on two bundled images (random tiny model without --model).
+    Demo(samatcher::pipeline::cmd::DemoArgs),
 }
 
 #[derive(Debug, Args)]
@@ -148,6 +152,8 @@ fn main() -> ExitCode {
         Commands::Inspect(a) => a.run(),
         Commands::Eval(a) => samatcher::eval::cmd::run(a),
         Commands::Match(a) => samatcher::guide::cmd::run(a),
+        Commands::Covis(a) => samatcher::pipeline::cmd::run_covis(a),
+        Commands::Demo(a) => samatcher::pipeline::cmd::run_demo(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -34,6 +34,8 @@ pub struct EvalArgs {
     /// Region source: ground-truth co-visibility from depth + poses (an oracle).
     #[arg(long)]
     pub gt_covis: bool,
+    #[command(flatten)]
+    pub model: crate::pipeline::source::ModelArgs,
     /// Only run the baseline.
     #[arg(long)]
     pub no_guide: bool,
@@ -166,17 +168,17 @@ pub struct EvalReport {
 
 impl EvalArgs {
     /// The region source the flags ask for (`None` = baseline only).
-    pub fn region_source(&self) -> Option<Box<dyn RegionSource>> {
+    pub fn region_source(&self) -> Result<Option<Box<dyn RegionSource>>> {
         if let Some(d) = &self.masks {
-            return Some(Box::new(MasksDir { root: d.clone() }));
+            return Ok(Some(Box::new(MasksDir { root: d.clone() })));
         }
         if self.gt_covis {
             let mut g = GtCovis::new(self.images.clone());
             g.depth_scale = self.depth_scale;
             g.cell = self.gt_cell;
-            return Some(Box::new(g));
+            return Ok(Some(Box::new(g)));
         }
-        None
+        self.model.source()
     }
 }
 
@@ -491,9 +493,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         args.nn_distance,
         args.nn_ratio,
     )?;
-    let src = args.region_source();
+    let src = args.region_source()?;
     if src.is_none() && !args.no_guide {
-        log::warn!("no region source (--masks / --gt-covis): running the baseline only");
+        log::warn!("no region source (--masks / --gt-covis / --model): running the baseline only");
     }
     if args.no_baseline && (src.is_none() || args.no_guide) {
         return Err(Error::Config(

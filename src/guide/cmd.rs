@@ -29,6 +29,8 @@ pub struct MatchArgs {
     /// Region: ground-truth co-visibility from depth (needs --pairs for K and the pose).
     #[arg(long)]
     pub gt_covis: bool,
+    #[command(flatten)]
+    pub model: crate::pipeline::source::ModelArgs,
     /// Pair file to take K0, K1 and T_0to1 from (the line whose names resolve to img0/img1).
     #[arg(long)]
     pub pairs: Option<PathBuf>,
@@ -146,7 +148,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         g.cell = a.gt_cell;
         Some(Box::new(g))
     } else {
-        None
+        a.model.source()?
     };
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     let (m, branch, boxes, soft): (PairMatches, _, _, _) = match &source {

@@ -211,8 +211,9 @@ pub fn cubic_coeffs(x: f32) -> [f32; 4] {
     [c0, c1, c2, c3]
 }
 
-/// Per output index: 4 source indices (already border-clamped) and 4 weights.
-fn cv_axis(src: usize, dst: usize, interp: Interp) -> Vec<([usize; 4], [f32; 4])> {
+/// Per output index: 4 source indices (already border-clamped) and 4 weights (`cv2.resize`'s
+/// coefficient tables; shared with the model preprocessing).
+pub(crate) fn cv_axis(src: usize, dst: usize, interp: Interp) -> Vec<([usize; 4], [f32; 4])> {
     let inv_scale = dst as f64 / src as f64;
     let scale = 1.0 / inv_scale;
     let last = src as i64 - 1;

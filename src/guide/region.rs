@@ -94,6 +94,34 @@ impl InputMeta {
     }
 }
 
+impl InputMeta {
+    /// evaluation.py's content crop `(round(W/sx), round(H/sy))` (= `(w_new, h_new)`).
+    pub fn content_crop(&self) -> (usize, usize) {
+        let (sx, sy) = self.scales();
+        let cw = ((self.orig_w as f64 / sx).round_ties_even() as usize).max(1);
+        let ch = ((self.orig_h as f64 / sy).round_ties_even() as usize).max(1);
+        (cw, ch)
+    }
+}
+
+/// Step 4: a model box `(x0, y0, x1, y1)` in model-input pixels → original pixels: clamp x to
+/// `[0, w_new−1]`, y to `[0, h_new−1]`, scale by `(sx, sy)`, clamp to `[0, W−1] × [0, H−1]`.
+pub fn model_box_to_original(b: [f32; 4], m: &InputMeta) -> Result<BoxF> {
+    if b.iter().any(|x| !x.is_finite()) {
+        return Err(Error::Input(format!("non-finite model box {b:?}")));
+    }
+    let (cw, ch) = m.content_crop();
+    let (sx, sy) = m.scales();
+    let (sxf, syf) = (sx as f32, sy as f32);
+    let cx = |x: f32, hi: usize| x.clamp(0.0, (hi.max(1) - 1) as f32);
+    Ok(BoxF::new(
+        cx(cx(b[0], cw) * sxf, m.orig_w),
+        cx(cx(b[1], ch) * syf, m.orig_h),
+        cx(cx(b[2], cw) * sxf, m.orig_w),
+        cx(cx(b[3], ch) * syf, m.orig_h),
+    ))
+}
+
 /// What the co-visibility model returns for a pair: mask logits at any resolution covering the
 /// square canvas (256² for a 1024 input) and boxes in canvas pixels.
 #[derive(Clone, Debug)]
@@ -131,27 +159,14 @@ pub fn raw_to_region(raw: &RawCovis, meta: &[InputMeta; 2]) -> Result<PairRegion
             )));
         }
         let canvas = resize_bilinear_torch(logits, m.canvas, m.canvas)?;
-        let (sx, sy) = m.scales();
-        let cw = ((m.orig_w as f64 / sx).round_ties_even() as usize).max(1);
-        let ch = ((m.orig_h as f64 / sy).round_ties_even() as usize).max(1);
+        let (cw, ch) = m.content_crop();
         let content = canvas.crop(0, 0, cw, ch)?;
         let up = resize_bilinear_torch(&content, m.orig_w, m.orig_h)?;
         soft.push(up.map(sigmoid));
-        let b = raw.boxes[v];
-        if b.iter().any(|x| !x.is_finite()) {
-            return Err(Error::Input(format!(
-                "view {v}: non-finite model box {b:?}"
-            )));
-        }
-        let (sxf, syf) = (sx as f32, sy as f32);
-        let cx = |x: f32, hi: usize| x.clamp(0.0, (hi - 1) as f32);
-        let bx = BoxF::new(
-            cx(cx(b[0], cw) * sxf, m.orig_w),
-            cx(cx(b[1], ch) * syf, m.orig_h),
-            cx(cx(b[2], cw) * sxf, m.orig_w),
-            cx(cx(b[3], ch) * syf, m.orig_h),
-        );
-        boxes.push(bx);
+        boxes.push(model_box_to_original(raw.boxes[v], m).map_err(|e| match e {
+            Error::Input(s) => Error::Input(format!("view {v}: {s}")),
+            e => e,
+        })?);
     }
     let soft: [Grid; 2] = soft.try_into().expect("two views");
     let boxes: [BoxF; 2] = boxes.try_into().expect("two views");

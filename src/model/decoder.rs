@@ -134,7 +134,7 @@ pub(crate) struct Decoder<B: Backend> {
     hf_mlp: Mlp3<B>,
     iou_head: Mlp3<B>,
     bbox_head: Mlp3<B>,
-    /// Dead object-score head: evaluated only to record `inter.dec.obj_score_logits`.
+    /// Object-score head (its output is unused by the official wrapper; exposed as a score).
     obj_head: Option<Mlp3<B>>,
     /// `(1, 4, 1)` ones, to sum a one-hot selection (intermediates only).
     ones4: B::Tensor,
@@ -368,12 +368,16 @@ impl<B: Backend> Decoder<B> {
         let (delta, thresh) = (consts::STABILITY_DELTA, consts::STABILITY_THRESH);
         let sel = be.select_masks(&masks_sam, &iou, delta, thresh, cfg.mask_select)?;
         let m = be.binary(&be.reshape(&m_hq, &[n, hw])?, &sel.selected, BinOp::Add)?;
+        // Object-score logits (the official wrapper discards them; exposed as a score).
+        let obj = match &self.obj_head {
+            Some(h) => Some(h.fwd(be, &Self::token(be, &hs, 0)?)?),
+            None => None,
+        };
         if rec.on() {
             rec.put("inter.dec.iou_pred", &iou);
             rec.put("inter.dec.bbox_sigmoid", &bbox);
-            if let Some(obj) = &self.obj_head {
-                let o = obj.fwd(be, &Self::token(be, &hs, 0)?)?;
-                rec.put("inter.dec.obj_score_logits", &be.reshape(&o, &[n, 1])?);
+            if let Some(o) = &obj {
+                rec.put("inter.dec.obj_score_logits", &be.reshape(o, &[n, 1])?);
             }
             rec.put(
                 "inter.dec.stability_token0",
@@ -407,10 +411,26 @@ impl<B: Backend> Decoder<B> {
         let masks = be.permute(&be.reshape(&m, &[2, bsz, mh, mw])?, &[1, 0, 2, 3])?;
         let size = cfg.image_size as f32;
         let boxes = be.affine(&bbox, size, 0.0)?;
+        // Scores per (pair, view): `[view0 block, view1 block]` → `(B, 2, ..)`.
+        let per_view = |t: &B::Tensor, k: usize| -> Result<B::Tensor> {
+            let t = be.reshape(t, &[2, bsz, k])?;
+            be.reshape(&be.permute(&t, &[1, 0, 2])?, &[bsz, 2, k])
+        };
+        let iou_pv = per_view(&iou, consts::NUM_MASK_TOKENS)?;
+        let stability = be.reshape(&per_view(&sel.stability, 1)?, &[bsz, 2])?;
+        let mask_index = be.reshape(&per_view(&sel.index, 1)?, &[bsz, 2])?;
+        let obj_score = match &obj {
+            Some(o) => Some(be.reshape(&per_view(o, 1)?, &[bsz, 2])?),
+            None => None,
+        };
         Ok(Output {
             masks,
             boxes0: be.narrow(&boxes, 0, 0, bsz)?,
             boxes1: be.narrow(&boxes, 0, bsz, bsz)?,
+            iou: iou_pv,
+            stability,
+            mask_index,
+            obj_score,
         })
     }
 }

@@ -113,6 +113,15 @@ pub struct Output<B: Backend> {
     pub boxes0: B::Tensor,
     /// `(B, 4)` box of view 1.
     pub boxes1: B::Tensor,
+    /// `(B, 2, 4)` predicted IoU (sigmoid) of the four SAM mask tokens, per view.
+    pub iou: B::Tensor,
+    /// `(B, 2)` stability score of SAM token 0 (MODEL.md §8.5), per view.
+    pub stability: B::Tensor,
+    /// `(B, 2)` SAM token the mask selection picked (0..3, as f32), per view.
+    pub mask_index: B::Tensor,
+    /// `(B, 2)` object-score logits (`pred_obj_score_head`), per view; `None` when the weight
+    /// file has no object-score head.
+    pub obj_score: Option<B::Tensor>,
 }
 
 /// The SAMatcher model with its weights resident on a backend.

@@ -1,0 +1,442 @@
+//! `samatcher covis` (one pair or a batch) and `samatcher demo`.
+
+use super::decode::decode_bytes;
+use super::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
+use super::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
+use crate::error::{Error, Result};
+use crate::eval::dataset::stem;
+use crate::gpu::{AdapterChoice, Gpu};
+use crate::model::random::random_weights;
+use crate::model::{Config, SingleAttn};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `samatcher covis`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct CovisArgs {
+    /// Model weights (safetensors).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Model config JSON (default: the file's metadata, else the official config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// First image (single-pair mode).
+    #[arg(required_unless_present = "pairs")]
+    pub img0: Option<PathBuf>,
+    /// Second image (single-pair mode).
+    #[arg(required_unless_present = "pairs")]
+    pub img1: Option<PathBuf>,
+    /// Output folder (single pair: the pair folder; batch: the root of `<stem0>-<stem1>/`).
+    #[arg(short = 'o', long = "out")]
+    pub out: PathBuf,
+    /// Feed BGR instead of RGB (the official DISK / LoFTR pipelines do).
+    #[arg(long)]
+    pub bgr: bool,
+    /// Stride alignment of the model input content: 1, 8 (LoFTR) or 16 (DISK).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Also write raw.safetensors (logits at model resolution, soft masks, boxes).
+    #[arg(long)]
+    pub raw: bool,
+    /// Run on the CPU reference backend.
+    #[arg(long)]
+    pub cpu: bool,
+    /// Batch mode: a pair file (the first two tokens of a line are image paths under --images).
+    #[arg(long, conflicts_with_all = ["img0", "img1"], requires = "images")]
+    pub pairs: Option<PathBuf>,
+    /// Batch mode: root of the pair file's image paths.
+    #[arg(long)]
+    pub images: Option<PathBuf>,
+    /// Batch mode: process only pairs with index ≡ i (mod n), written `i/n`.
+    #[arg(long, requires = "pairs")]
+    pub shard: Option<String>,
+    /// GPU backend: vulkan, metal, dx12, gl.
+    #[arg(long)]
+    pub backend: Option<String>,
+    /// GPU adapter index or name substring.
+    #[arg(long)]
+    pub adapter: Option<String>,
+}
+
+/// `samatcher demo`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DemoArgs {
+    /// Real weights; without them a seeded random model at the tiny config is used.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run on the CPU reference backend.
+    #[arg(long)]
+    pub cpu: bool,
+    /// Where to write the pair folder.
+    #[arg(short = 'o', long = "out", default_value = "samatcher-demo")]
+    pub out: PathBuf,
+    /// Timed repetitions after the first (warm-up) call.
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    #[arg(long)]
+    pub backend: Option<String>,
+    #[arg(long)]
+    pub adapter: Option<String>,
+}
+
+fn load_cfg(p: &Option<PathBuf>) -> Result<Option<Config>> {
+    p.as_ref().map(Config::from_json_file).transpose()
+}
+
+/// Parse `i/n` (0 ≤ i < n).
+pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let bad = || Error::Config(format!("--shard must be i/n with 0 ≤ i < n, got `{s}`"));
+    let (a, b) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n): (usize, usize) = (
+        a.trim().parse().map_err(|_| bad())?,
+        b.trim().parse().map_err(|_| bad())?,
+    );
+    if n == 0 || i >= n {
+        return Err(bad());
+    }
+    Ok((i, n))
+}
+
+/// One batch line.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchPair {
+    /// 0-based index among the non-blank, non-comment lines (as the pair-file readers count).
+    pub index: usize,
+    pub line: usize,
+    pub name0: String,
+    pub name1: String,
+    /// Folder name: `<stem0>-<stem1>`, or `<stem0>-<stem1>-<index:06>` when that key repeats.
+    pub key: String,
+}
+
+/// Read a batch pair file: one pair per line, the first two tokens are image paths; lines with
+/// fewer tokens are errors `(line, message)` reported with the failures.
+pub fn read_batch(path: &Path) -> Result<(Vec<BatchPair>, Vec<(usize, String)>)> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut pairs = Vec::new();
+    let mut bad = Vec::new();
+    let mut index = 0;
+    for (ln, l) in text.lines().enumerate() {
+        let t = l.trim();
+        if t.is_empty() || t.starts_with('#') {
+            continue;
+        }
+        let tok: Vec<&str> = t.split_whitespace().collect();
+        if tok.len() < 2 {
+            bad.push((ln + 1, format!("line {}: needs two image paths", ln + 1)));
+        } else {
+            let key = format!("{}-{}", stem(tok[0]), stem(tok[1]));
+            pairs.push(BatchPair {
+                index,
+                line: ln + 1,
+                name0: tok[0].to_string(),
+                name1: tok[1].to_string(),
+                key,
+            });
+        }
+        index += 1;
+    }
+    let mut count: HashMap<String, usize> = HashMap::new();
+    for p in &pairs {
+        *count.entry(p.key.clone()).or_insert(0) += 1;
+    }
+    for p in &mut pairs {
+        if count[&p.key] > 1 {
+            p.key = format!("{}-{:06}", p.key, p.index);
+        }
+    }
+    Ok((pairs, bad))
+}
+
+fn print_timings(t: &Timings) {
+    println!(
+        "  decode {:.1} ms · preprocess {:.1} ms · upload {:.1} ms · forward {:.1} ms · post-process {:.1} ms · total {:.1} ms",
+        t.decode_ms, t.preprocess_ms, t.upload_ms, t.forward_ms, t.postprocess_ms, t.total_ms
+    );
+}
+
+fn print_result(c: &Covis) {
+    for (v, r) in c.post.views.iter().enumerate() {
+        let b = |x: [f32; 4]| format!("[{:.1}, {:.1}, {:.1}, {:.1}]", x[0], x[1], x[2], x[3]);
+        println!(
+            "  view {v}: {}×{}, model box {}, refined {}, IoU pred {:.3} (token {}), stability {:.3}{}",
+            r.meta.orig_w,
+            r.meta.orig_h,
+            b(r.model_box.to_array()),
+            b(r.refined_box.to_array()),
+            r.scores.iou_selected,
+            r.scores.mask_token,
+            r.scores.stability,
+            r.scores
+                .object_score
+                .map_or(String::new(), |o| format!(", object score {o:.3}"))
+        );
+    }
+    if c.post.degenerate {
+        println!(
+            "  degenerate region: {}",
+            c.post.degenerate_reason.as_deref().unwrap_or("")
+        );
+    }
+}
+
+/// `samatcher covis` entry point.
+pub fn run_covis(a: &CovisArgs) -> Result<()> {
+    if a.cpu {
+        covis_with(Engine::cpu(), a)
+    } else {
+        let e: Engine<Gpu> = Engine::gpu(&AdapterChoice::with_flags(
+            a.backend.clone(),
+            a.adapter.clone(),
+        ))?;
+        covis_with(e, a)
+    }
+}
+
+fn covis_with<B: EngineBackend>(e: Engine<B>, a: &CovisArgs) -> Result<()> {
+    let opts = CovisOpts {
+        stride: a.stride,
+        bgr: a.bgr,
+        ..Default::default()
+    };
+    let model = e.load_model(&a.model, load_cfg(&a.config)?)?;
+    let info = |images: [String; 2]| RunInfo {
+        images,
+        model: &model.info,
+        adapter: e.adapter(),
+        backend: e.be.kind(),
+        stride: a.stride,
+        bgr: a.bgr,
+    };
+    if let Some(pf) = &a.pairs {
+        let root = a.images.clone().unwrap_or_else(|| PathBuf::from("."));
+        return batch(&e, &model, &opts, a, pf, &root, &info);
+    }
+    let (Some(p0), Some(p1)) = (&a.img0, &a.img1) else {
+        return Err(Error::Config("covis needs IMG0 IMG1 or --pairs".into()));
+    };
+    let (c, d) = e.run_paths(&model, p0, p1, &opts)?;
+    let ri = info([p0.display().to_string(), p1.display().to_string()]);
+    write_pair(&a.out, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
+    println!(
+        "{} on {} → {}",
+        model.info.label,
+        e.adapter(),
+        a.out.display()
+    );
+    print_result(&c);
+    print_timings(&c.timings);
+    Ok(())
+}
+
+fn batch<'a, B: EngineBackend>(
+    e: &Engine<B>,
+    model: &Model<B>,
+    opts: &CovisOpts,
+    a: &CovisArgs,
+    pf: &Path,
+    root: &Path,
+    info: &dyn Fn([String; 2]) -> RunInfo<'a>,
+) -> Result<()> {
+    let (mut pairs, bad) = read_batch(pf)?;
+    if let Some(s) = &a.shard {
+        let (i, n) = parse_shard(s)?;
+        pairs.retain(|p| p.index % n == i);
+    }
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
+    let todo: Vec<&BatchPair> = pairs
+        .iter()
+        .filter(|p| !a.out.join(&p.key).join("result.json").exists())
+        .collect();
+    let done_before = pairs.len() - todo.len();
+    let pb = indicatif::ProgressBar::new(todo.len() as u64);
+    if let Ok(s) = indicatif::ProgressStyle::with_template(
+        "covis [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
+    ) {
+        pb.set_style(s.progress_chars("=> "));
+    }
+    let mut failures: Vec<String> = bad.iter().map(|(_, m)| m.clone()).collect();
+    for (_, m) in &bad {
+        pb.println(format!("FAILED {m}"));
+    }
+    let mut ok = 0usize;
+    let mut sum = Timings::default();
+    let t0 = Instant::now();
+    for p in todo {
+        pb.set_message(p.key.clone());
+        let r = e
+            .run_paths(model, &root.join(&p.name0), &root.join(&p.name1), opts)
+            .and_then(|(c, d)| {
+                let ri = info([p.name0.clone(), p.name1.clone()]);
+                write_pair_staged(&a.out, &p.key, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
+                Ok(c.timings)
+            });
+        match r {
+            Ok(t) => {
+                ok += 1;
+                sum.decode_ms += t.decode_ms;
+                sum.preprocess_ms += t.preprocess_ms;
+                sum.upload_ms += t.upload_ms;
+                sum.forward_ms += t.forward_ms;
+                sum.postprocess_ms += t.postprocess_ms;
+                sum.total_ms += t.total_ms;
+            }
+            Err(err) => {
+                let m = format!("line {} ({} {}): {err}", p.line, p.name0, p.name1);
+                pb.println(format!("FAILED {m}"));
+                failures.push(m);
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    println!(
+        "covis batch: {} pairs in this shard, {ok} done now, {done_before} already done, {} failed ({secs:.1} s, {} on {})",
+        pairs.len() + bad.len(),
+        failures.len(),
+        model.info.label,
+        e.adapter()
+    );
+    if ok > 0 {
+        let n = ok as f64;
+        print_timings(&Timings {
+            decode_ms: sum.decode_ms / n,
+            preprocess_ms: sum.preprocess_ms / n,
+            upload_ms: sum.upload_ms / n,
+            forward_ms: sum.forward_ms / n,
+            postprocess_ms: sum.postprocess_ms / n,
+            total_ms: sum.total_ms / n,
+        });
+    }
+    let log = a.out.join("covis-failures.txt");
+    if failures.is_empty() {
+        let _ = std::fs::remove_file(&log);
+        Ok(())
+    } else {
+        write_atomic(&log, (failures.join("\n") + "\n").as_bytes())?;
+        Err(Error::Other(format!(
+            "{} pair(s) failed (listed in {})",
+            failures.len(),
+            log.display()
+        )))
+    }
+}
+
+const DEMO0: &[u8] = include_bytes!("../../examples/images/slambook_1.png");
+const DEMO1: &[u8] = include_bytes!("../../examples/images/slambook_3.png");
+
+/// `samatcher demo` entry point.
+pub fn run_demo(a: &DemoArgs) -> Result<()> {
+    if a.cpu {
+        demo_with(Engine::cpu(), a)
+    } else {
+        let e: Engine<Gpu> = Engine::gpu(&AdapterChoice::with_flags(
+            a.backend.clone(),
+            a.adapter.clone(),
+        ))?;
+        demo_with(e, a)
+    }
+}
+
+fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
+    let d0 = decode_bytes(DEMO0, "examples/images/slambook_1.png")?;
+    let d1 = decode_bytes(DEMO1, "examples/images/slambook_3.png")?;
+    let t = Instant::now();
+    let model = match &a.model {
+        Some(p) => e.load_model(p, load_cfg(&a.config)?)?,
+        None => {
+            let cfg = match load_cfg(&a.config)? {
+                Some(c) => c,
+                None => Config::from_json(include_str!("../../configs/tiny.json"))?,
+            };
+            println!(
+                "NOTE: no --model given: using a seeded RANDOM model at the tiny config (image {}, d_model {}).\n      Its masks and boxes are NOT meaningful; this run only shows that the whole path works and how fast.",
+                cfg.image_size, cfg.d_model
+            );
+            let f = random_weights(&cfg, 7, SingleAttn::Dot)?;
+            e.load_weights(&f, Some(cfg), "random(seed 7, tiny config)")?
+        }
+    };
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    println!(
+        "demo: {} on {} ({}), images {}×{} and {}×{} (slambook frames 1 and 3, MIT, Gao Xiang et al.)",
+        model.info.label,
+        e.adapter(),
+        e.be.kind(),
+        d0.rgb.width(),
+        d0.rgb.height(),
+        d1.rgb.width(),
+        d1.rgb.height()
+    );
+    println!("model load {load_ms:.1} ms");
+    let opts = CovisOpts::default();
+    let first = e.run(&model, &d0.rgb, &d1.rgb, &opts)?;
+    println!("first call (pipeline compilation included):");
+    print_timings(&first.timings);
+    let mut runs = Vec::new();
+    for _ in 0..a.iters {
+        runs.push(e.run(&model, &d0.rgb, &d1.rgb, &opts)?);
+    }
+    let c = if runs.is_empty() {
+        first
+    } else {
+        runs.sort_by(|x, y| x.timings.total_ms.total_cmp(&y.timings.total_ms));
+        let m = runs.swap_remove(runs.len() / 2);
+        println!("warm call (median of {}):", a.iters);
+        print_timings(&m.timings);
+        m
+    };
+    print_result(&c);
+    let ri = RunInfo {
+        images: [
+            "examples/images/slambook_1.png".into(),
+            "examples/images/slambook_3.png".into(),
+        ],
+        model: &model.info,
+        adapter: e.adapter(),
+        backend: e.be.kind(),
+        stride: opts.stride,
+        bgr: opts.bgr,
+    };
+    write_pair(&a.out, &c, [&d0.rgb, &d1.rgb], &ri, false)?;
+    println!("wrote {}", a.out.display());
+    if a.model.is_none() {
+        println!("(random weights: the outputs above are not meaningful)");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shard_and_batch_parsing() {
+        assert_eq!(parse_shard("1/4").unwrap(), (1, 4));
+        assert!(parse_shard("4/4").is_err());
+        assert!(parse_shard("0/0").is_err());
+        assert!(parse_shard("x").is_err());
+        let d = std::env::temp_dir().join(format!("samatcher-batch-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let f = d.join("pairs.txt");
+        std::fs::write(
+            &f,
+            "# c\na/1.png b/2.png 1 2 3\n\nonly-one\nc/1.png d/2.png\ne/3.png f/4.png\n",
+        )
+        .unwrap();
+        let (p, bad) = read_batch(&f).unwrap();
+        assert_eq!(bad.len(), 1);
+        assert_eq!(bad[0].0, 4);
+        assert_eq!(p.len(), 3);
+        assert_eq!(
+            p.iter().map(|x| x.key.as_str()).collect::<Vec<_>>(),
+            ["1-2-000000", "1-2-000002", "3-4"]
+        );
+        assert_eq!(p[2].index, 3);
+        std::fs::remove_dir_all(&d).ok();
+    }
+}

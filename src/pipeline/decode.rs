@@ -1,0 +1,323 @@
+//! Image decoding as OpenCV's `imread(path, IMREAD_COLOR)` delivers it to the official pipeline,
+//! but in RGB order (the preprocessing swaps to BGR on request).
+//!
+//! * Formats: whatever the `image` crate decodes here (PNG, JPEG, TIFF, BMP, WebP), found from the
+//!   content, not the file name.
+//! * EXIF orientation is applied (imread does so unless `IMREAD_IGNORE_ORIENTATION`), for every
+//!   format whose decoder reports one (JPEG, PNG `eXIf`, TIFF, WebP).
+//! * Channels: grey is replicated to three channels; an alpha channel is dropped (no
+//!   compositing), as imread's `IMREAD_COLOR` does.
+//! * Depth: 16-bit samples become 8-bit as `value >> 8` (libpng's strip-16, what imread does for
+//!   `IMREAD_COLOR` without `IMREAD_ANYDEPTH`); float samples are taken as `[0, 1]`, scaled by
+//!   255, rounded and clamped.
+//! * Size: both sides ≥ 1 and at most [`MAX_PIXELS`] pixels (checked from the header, before the
+//!   pixels are decoded); anything else is an [`Error::Image`] naming the file and the problem.
+
+use crate::error::{Error, Result};
+use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
+use serde::Serialize;
+use std::io::{BufRead, Cursor, Seek};
+use std::path::Path;
+
+/// Largest accepted image: 100 megapixels (≈ 300 MB as RGB8, 1.2 GB as the f32 soft mask pair).
+pub const MAX_PIXELS: u64 = 100_000_000;
+
+/// What the file held, for the record.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SourceInfo {
+    /// Stored size (before orientation).
+    pub stored_width: u32,
+    pub stored_height: u32,
+    /// EXIF orientation code 1..8 (1 = none).
+    pub exif_orientation: u8,
+    /// The decoded colour type (`Rgb8`, `L16`, `Rgba8`, …).
+    pub color: String,
+}
+
+/// A decoded image: RGB8 at the (oriented) original resolution.
+#[derive(Clone, Debug)]
+pub struct Decoded {
+    pub rgb: RgbImage,
+    pub info: SourceInfo,
+}
+
+fn img_err(label: &str, msg: impl Into<String>) -> Error {
+    Error::Image {
+        path: label.to_string(),
+        msg: msg.into(),
+    }
+}
+
+/// Decode a file (see the module docs for the rules).
+pub fn decode_file(path: &Path) -> Result<Decoded> {
+    let label = path.display().to_string();
+    let reader = ImageReader::open(path).map_err(|e| img_err(&label, e.to_string()))?;
+    decode_reader(reader, &label, MAX_PIXELS)
+}
+
+/// Decode an in-memory file (`label` names it in errors).
+pub fn decode_bytes(bytes: &[u8], label: &str) -> Result<Decoded> {
+    decode_reader(ImageReader::new(Cursor::new(bytes)), label, MAX_PIXELS)
+}
+
+/// [`decode_bytes`] with an explicit pixel limit.
+pub fn decode_bytes_limited(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Decoded> {
+    decode_reader(ImageReader::new(Cursor::new(bytes)), label, max_pixels)
+}
+
+fn decode_reader<R: BufRead + Seek>(
+    reader: ImageReader<R>,
+    label: &str,
+    max_pixels: u64,
+) -> Result<Decoded> {
+    let mut reader = reader
+        .with_guessed_format()
+        .map_err(|e| img_err(label, e.to_string()))?;
+    if reader.format().is_none() {
+        return Err(img_err(label, "unknown or unsupported image format"));
+    }
+    // Our own pixel limit is checked below; the crate's allocation limit must not be tighter.
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(max_pixels.saturating_mul(16).max(1 << 20));
+    reader.limits(limits);
+    let mut dec = reader
+        .into_decoder()
+        .map_err(|e| img_err(label, format!("cannot decode: {e}")))?;
+    let (w, h) = dec.dimensions();
+    if w == 0 || h == 0 {
+        return Err(img_err(label, format!("image has zero size ({w}×{h})")));
+    }
+    let px = w as u64 * h as u64;
+    if px > max_pixels {
+        return Err(img_err(
+            label,
+            format!(
+                "{w}×{h} = {:.1} MP exceeds the limit of {:.0} MP",
+                px as f64 / 1e6,
+                max_pixels as f64 / 1e6
+            ),
+        ));
+    }
+    let orientation = dec
+        .orientation()
+        .unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut img =
+        DynamicImage::from_decoder(dec).map_err(|e| img_err(label, format!("corrupt: {e}")))?;
+    let color = format!("{:?}", img.color());
+    img.apply_orientation(orientation);
+    Ok(Decoded {
+        rgb: to_rgb8_imread(&img),
+        info: SourceInfo {
+            stored_width: w,
+            stored_height: h,
+            exif_orientation: orientation.to_exif(),
+            color,
+        },
+    })
+}
+
+/// The channel / depth policy of `imread(IMREAD_COLOR)` (module docs), in RGB order.
+pub fn to_rgb8_imread(img: &DynamicImage) -> RgbImage {
+    use DynamicImage as D;
+    let (w, h) = (img.width(), img.height());
+    let from = |f: &dyn Fn(u32, u32) -> [u8; 3]| {
+        let mut out = RgbImage::new(w, h);
+        for (x, y, p) in out.enumerate_pixels_mut() {
+            p.0 = f(x, y);
+        }
+        out
+    };
+    let f2u = |v: f32| (v * 255.0).round().clamp(0.0, 255.0) as u8;
+    match img {
+        D::ImageRgb8(i) => i.clone(),
+        D::ImageLuma8(i) => from(&|x, y| [i.get_pixel(x, y).0[0]; 3]),
+        D::ImageLumaA8(i) => from(&|x, y| [i.get_pixel(x, y).0[0]; 3]),
+        D::ImageRgba8(i) => from(&|x, y| {
+            let p = i.get_pixel(x, y).0;
+            [p[0], p[1], p[2]]
+        }),
+        D::ImageLuma16(i) => from(&|x, y| [(i.get_pixel(x, y).0[0] >> 8) as u8; 3]),
+        D::ImageLumaA16(i) => from(&|x, y| [(i.get_pixel(x, y).0[0] >> 8) as u8; 3]),
+        D::ImageRgb16(i) => from(&|x, y| i.get_pixel(x, y).0.map(|v| (v >> 8) as u8)),
+        D::ImageRgba16(i) => from(&|x, y| {
+            let p = i.get_pixel(x, y).0;
+            [p[0], p[1], p[2]].map(|v| (v >> 8) as u8)
+        }),
+        D::ImageRgb32F(i) => from(&|x, y| i.get_pixel(x, y).0.map(f2u)),
+        D::ImageRgba32F(i) => from(&|x, y| {
+            let p = i.get_pixel(x, y).0;
+            [p[0], p[1], p[2]].map(f2u)
+        }),
+        other => other.to_rgb8(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{ImageEncoder, Luma, Rgb, Rgba};
+
+    /// Big-endian TIFF-header EXIF block holding one Orientation entry.
+    fn exif_orientation(code: u16) -> Vec<u8> {
+        let mut e = b"MM\0\x2a\0\0\0\x08".to_vec();
+        e.extend_from_slice(&1u16.to_be_bytes()); // one entry
+        e.extend_from_slice(&0x0112u16.to_be_bytes()); // Orientation
+        e.extend_from_slice(&3u16.to_be_bytes()); // SHORT
+        e.extend_from_slice(&1u32.to_be_bytes()); // count
+        e.extend_from_slice(&code.to_be_bytes());
+        e.extend_from_slice(&[0, 0]);
+        e.extend_from_slice(&0u32.to_be_bytes()); // next IFD
+        e
+    }
+
+    /// A 3×2 image with distinct corner colours.
+    fn sample() -> RgbImage {
+        let mut i = RgbImage::new(3, 2);
+        for (x, y, p) in i.enumerate_pixels_mut() {
+            *p = Rgb([(x * 80) as u8, (y * 200) as u8, 7]);
+        }
+        i
+    }
+
+    fn png_with_exif(img: &RgbImage, code: Option<u16>) -> Vec<u8> {
+        let mut buf = Vec::new();
+        let mut enc = image::codecs::png::PngEncoder::new(&mut buf);
+        if let Some(c) = code {
+            enc.set_exif_metadata(exif_orientation(c)).unwrap();
+        }
+        enc.write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .unwrap();
+        buf
+    }
+
+    #[test]
+    fn png_exif_orientation_is_applied() {
+        let img = sample();
+        let plain = decode_bytes(&png_with_exif(&img, None), "plain").unwrap();
+        assert_eq!(plain.rgb, img);
+        assert_eq!(plain.info.exif_orientation, 1);
+        // 6 = rotate 90° clockwise: new (x, y) = (H−1−y, x) of the stored image
+        let rot = decode_bytes(&png_with_exif(&img, Some(6)), "rot").unwrap();
+        assert_eq!(rot.info.exif_orientation, 6);
+        assert_eq!((rot.rgb.width(), rot.rgb.height()), (2, 3));
+        for y in 0..3u32 {
+            for x in 0..2u32 {
+                assert_eq!(
+                    rot.rgb.get_pixel(x, y),
+                    img.get_pixel(y, 1 - x),
+                    "({x},{y})"
+                );
+            }
+        }
+        // 3 = rotate 180°
+        let r180 = decode_bytes(&png_with_exif(&img, Some(3)), "r180").unwrap();
+        assert_eq!(r180.rgb.get_pixel(0, 0), img.get_pixel(2, 1));
+    }
+
+    #[test]
+    fn jpeg_exif_orientation_is_applied() {
+        // a 16×8 JPEG, left half black, right half white; orientation 8 (rotate 270° cw)
+        let mut img = RgbImage::new(16, 8);
+        for (x, _, p) in img.enumerate_pixels_mut() {
+            *p = if x < 8 { Rgb([0; 3]) } else { Rgb([255; 3]) };
+        }
+        let mut buf = Vec::new();
+        let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 95);
+        enc.set_exif_metadata(exif_orientation(8)).unwrap();
+        enc.write_image(img.as_raw(), 16, 8, image::ExtendedColorType::Rgb8)
+            .unwrap();
+        let d = decode_bytes(&buf, "jpeg").unwrap();
+        assert_eq!(d.info.exif_orientation, 8);
+        assert_eq!((d.rgb.width(), d.rgb.height()), (8, 16));
+        // rotating 270° cw moves the right (white) half to the top
+        assert!(
+            d.rgb.get_pixel(4, 2).0[0] > 200,
+            "{:?}",
+            d.rgb.get_pixel(4, 2)
+        );
+        assert!(d.rgb.get_pixel(4, 13).0[0] < 50);
+    }
+
+    #[test]
+    fn gray_rgba_and_16_bit_follow_imread_color() {
+        let g = image::GrayImage::from_fn(2, 1, |x, _| Luma([if x == 0 { 10 } else { 250 }]));
+        let r = to_rgb8_imread(&DynamicImage::ImageLuma8(g));
+        assert_eq!(r.get_pixel(0, 0).0, [10, 10, 10]);
+        assert_eq!(r.get_pixel(1, 0).0, [250, 250, 250]);
+        let a = image::RgbaImage::from_pixel(1, 1, Rgba([1, 2, 3, 0]));
+        assert_eq!(
+            to_rgb8_imread(&DynamicImage::ImageRgba8(a))
+                .get_pixel(0, 0)
+                .0,
+            [1, 2, 3]
+        );
+        // 16-bit: v >> 8 (0x12FF → 0x12, not the rounded 0x13)
+        let l16 = image::ImageBuffer::<Luma<u16>, Vec<u16>>::from_pixel(1, 1, Luma([0x12FF]));
+        assert_eq!(
+            to_rgb8_imread(&DynamicImage::ImageLuma16(l16))
+                .get_pixel(0, 0)
+                .0,
+            [0x12; 3]
+        );
+        let c16 =
+            image::ImageBuffer::<Rgb<u16>, Vec<u16>>::from_pixel(1, 1, Rgb([65535, 256, 255]));
+        assert_eq!(
+            to_rgb8_imread(&DynamicImage::ImageRgb16(c16))
+                .get_pixel(0, 0)
+                .0,
+            [255, 1, 0]
+        );
+        // through the PNG decoder: a 16-bit grey PNG
+        let mut buf = Vec::new();
+        let px: Vec<u8> = [0xABCDu16, 0x0100]
+            .iter()
+            .flat_map(|v| v.to_be_bytes())
+            .collect();
+        image::codecs::png::PngEncoder::new(&mut buf)
+            .write_image(&px, 2, 1, image::ExtendedColorType::L16)
+            .unwrap();
+        let d = decode_bytes(&buf, "l16").unwrap();
+        assert_eq!(d.rgb.get_pixel(0, 0).0, [0xAB; 3]);
+        assert_eq!(d.rgb.get_pixel(1, 0).0, [0x01; 3]);
+        assert_eq!(d.info.color, "L16");
+    }
+
+    #[test]
+    fn bad_inputs_are_clear_errors() {
+        let e = decode_bytes(b"not an image at all", "junk").unwrap_err();
+        assert!(e.to_string().contains("junk"), "{e}");
+        // truncated PNG: header fine, data cut
+        let full = png_with_exif(&sample(), None);
+        let e = decode_bytes(&full[..full.len() / 2], "cut").unwrap_err();
+        assert!(e.to_string().contains("cut"), "{e}");
+        // the pixel limit is checked from the header
+        let big = png_with_exif(&RgbImage::new(100, 50), None);
+        let e = decode_bytes_limited(&big, "big", 4999).unwrap_err();
+        assert!(e.to_string().contains("exceeds the limit"), "{e}");
+        assert!(decode_bytes_limited(&big, "big", 5000).is_ok());
+        // the default 100 MP limit, from a BMP header claiming 20000×10000 (no pixel data)
+        let mut bmp = b"BM".to_vec();
+        bmp.extend_from_slice(&(54u32 + 600_000_000).to_le_bytes());
+        bmp.extend_from_slice(&[0; 4]);
+        bmp.extend_from_slice(&54u32.to_le_bytes());
+        for v in [40i32, 20000, 10000] {
+            bmp.extend_from_slice(&v.to_le_bytes());
+        }
+        bmp.extend_from_slice(&1u16.to_le_bytes());
+        bmp.extend_from_slice(&24u16.to_le_bytes());
+        bmp.extend_from_slice(&[0; 24]);
+        let e = decode_bytes(&bmp, "huge.bmp").unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("200.0 MP exceeds the limit of 100 MP"),
+            "{e}"
+        );
+        let e = decode_file(Path::new("/nonexistent/x.png")).unwrap_err();
+        assert!(e.to_string().contains("/nonexistent/x.png"), "{e}");
+    }
+}

@@ -1,0 +1,261 @@
+//! [`Engine`] (a backend: device, pipelines, buffer pool) and [`Model`] (weights resident on it),
+//! both loaded once and serving many calls: two images in, per view the soft mask at original
+//! resolution, the logits at model resolution, model and refined boxes, scores and timings.
+//!
+//! ## Thread-safety
+//! `Engine<Gpu>`, `Engine<Cpu>` and their `Model`s are `Send + Sync`. On the GPU every call is
+//! serialised by the device (one command stream): concurrent [`Engine::run`] calls are correct
+//! but do not overlap, and each one holds its own intermediates, so peak memory grows with the
+//! number of callers. For throughput, use one `Engine` + `Model` per thread (or per device); on
+//! the CPU backend the ops themselves are parallel (rayon).
+
+use super::decode::{decode_file, Decoded, SourceInfo};
+use super::postprocess::{postprocess, PairPost};
+use super::preprocess::{preprocess, PreOpts};
+use crate::backend::Backend;
+use crate::cpu::Cpu;
+use crate::error::{Error, Result};
+use crate::gpu::{AdapterChoice, Gpu};
+use crate::guide::region::RegionOpts;
+use crate::model::{Config, SamMatcher, WeightFile};
+use image::RgbImage;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+use std::path::Path;
+use std::time::Instant;
+
+/// What the engine needs from a backend beyond [`Backend`].
+pub trait EngineBackend: Backend + Send + Sync {
+    /// Largest tensor (bytes) one op may read or write in one piece.
+    fn max_plane_bytes(&self) -> u64;
+    /// Waits for all submitted work (for honest stage timings).
+    fn finish(&self) -> Result<()>;
+    /// `"gpu"` or `"cpu"`.
+    fn kind(&self) -> &'static str;
+}
+
+impl EngineBackend for Gpu {
+    fn max_plane_bytes(&self) -> u64 {
+        self.max_binding()
+    }
+    fn finish(&self) -> Result<()> {
+        self.wait()
+    }
+    fn kind(&self) -> &'static str {
+        "gpu"
+    }
+}
+
+impl EngineBackend for Cpu {
+    fn max_plane_bytes(&self) -> u64 {
+        u64::MAX
+    }
+    fn finish(&self) -> Result<()> {
+        Ok(())
+    }
+    fn kind(&self) -> &'static str {
+        "cpu"
+    }
+}
+
+/// Per-call options.
+#[derive(Clone, Debug)]
+pub struct CovisOpts {
+    /// Stride alignment of the model input content (1, 8, 16).
+    pub stride: usize,
+    /// Feed BGR (the official DISK / LoFTR pipelines do).
+    pub bgr: bool,
+    /// Refinement / degenerate-test constants (MATCHING.md a.1 steps 6–7).
+    pub region: RegionOpts,
+}
+
+impl Default for CovisOpts {
+    fn default() -> Self {
+        CovisOpts {
+            stride: 1,
+            bgr: false,
+            region: RegionOpts::default(),
+        }
+    }
+}
+
+/// Wall-clock milliseconds per stage of one call.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Timings {
+    /// File decode (0 when decoded images were passed in).
+    pub decode_ms: f64,
+    pub preprocess_ms: f64,
+    pub upload_ms: f64,
+    /// The forward pass, until its small outputs are read back (GPU work included).
+    pub forward_ms: f64,
+    /// Mask upsampling to the original size + read-back, box mapping, refinement.
+    pub postprocess_ms: f64,
+    pub total_ms: f64,
+}
+
+/// The result of one pair.
+#[derive(Clone, Debug)]
+pub struct Covis {
+    pub post: PairPost,
+    pub timings: Timings,
+    /// Source facts per view (only for [`Engine::run_paths`]).
+    pub sources: Option<[SourceInfo; 2]>,
+}
+
+/// Model metadata for reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct ModelInfo {
+    /// The file (or `random(seed)`).
+    pub label: String,
+    /// SHA-256 of the model file (hex), `None` for in-memory weights.
+    pub sha256: Option<String>,
+    pub image_size: usize,
+    pub d_model: usize,
+}
+
+/// A SAMatcher model with its weights resident on the engine's backend.
+pub struct Model<B: Backend> {
+    pub net: SamMatcher<B>,
+    pub info: ModelInfo,
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// A backend plus the calls of the image-pair pipeline.
+pub struct Engine<B: EngineBackend> {
+    pub be: B,
+}
+
+impl Engine<Gpu> {
+    /// Opens the adapter `choice` selects (see [`AdapterChoice`]).
+    pub fn gpu(choice: &AdapterChoice) -> Result<Self> {
+        Ok(Engine {
+            be: Gpu::new(choice)?,
+        })
+    }
+}
+
+impl Engine<Cpu> {
+    /// The CPU reference backend.
+    pub fn cpu() -> Self {
+        Engine { be: Cpu::new() }
+    }
+}
+
+impl<B: EngineBackend> Engine<B> {
+    pub fn new(be: B) -> Self {
+        Engine { be }
+    }
+
+    /// Adapter / backend name.
+    pub fn adapter(&self) -> String {
+        self.be.name()
+    }
+
+    /// Loads a model file (config: `config`, else the file's metadata, else the official one).
+    pub fn load_model(&self, path: &Path, config: Option<Config>) -> Result<Model<B>> {
+        let sha = sha256_file(path)?;
+        let file = WeightFile::open(path)?;
+        let mut m = self.load_weights(&file, config, &path.display().to_string())?;
+        m.info.sha256 = Some(sha);
+        Ok(m)
+    }
+
+    /// Loads opened (or in-memory, e.g. random) weights.
+    pub fn load_weights(
+        &self,
+        file: &WeightFile,
+        config: Option<Config>,
+        label: &str,
+    ) -> Result<Model<B>> {
+        let net = SamMatcher::load(&self.be, file, config)?;
+        self.be.finish()?;
+        let info = ModelInfo {
+            label: label.to_string(),
+            sha256: None,
+            image_size: net.config().image_size,
+            d_model: net.config().d_model,
+        };
+        Ok(Model { net, info })
+    }
+
+    /// Runs the pipeline on two decoded RGB8 images (original resolution, EXIF already applied).
+    pub fn run(
+        &self,
+        model: &Model<B>,
+        img0: &RgbImage,
+        img1: &RgbImage,
+        o: &CovisOpts,
+    ) -> Result<Covis> {
+        let t0 = Instant::now();
+        let pre = PreOpts {
+            image_size: model.net.config().image_size,
+            stride: o.stride,
+            bgr: o.bgr,
+        };
+        let (p0, p1) = rayon::join(|| preprocess(img0, &pre), || preprocess(img1, &pre));
+        let (p0, p1) = (
+            p0.map_err(|e| Error::Input(format!("image 0: {e}")))?,
+            p1.map_err(|e| Error::Input(format!("image 1: {e}")))?,
+        );
+        let t1 = Instant::now();
+        let s = pre.image_size;
+        let x0 = self.be.upload(&[1, 3, s, s], &p0.data)?;
+        let x1 = self.be.upload(&[1, 3, s, s], &p1.data)?;
+        drop((p0.data, p1.data));
+        self.be.finish()?;
+        let t2 = Instant::now();
+        let out = model.net.forward(&self.be, &x0, &x1)?;
+        // Reading a small output flushes and waits for the whole forward.
+        let _ = self.be.download(&out.boxes1)?;
+        let t3 = Instant::now();
+        let post = postprocess(&self.be, &out, &[p0.meta, p1.meta], &o.region)?;
+        let t4 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(Covis {
+            post,
+            timings: Timings {
+                decode_ms: 0.0,
+                preprocess_ms: ms(t0, t1),
+                upload_ms: ms(t1, t2),
+                forward_ms: ms(t2, t3),
+                postprocess_ms: ms(t3, t4),
+                total_ms: ms(t0, t4),
+            },
+            sources: None,
+        })
+    }
+
+    /// Decodes two image files (see [`super::decode`]) and runs [`Engine::run`].
+    pub fn run_paths(
+        &self,
+        model: &Model<B>,
+        path0: &Path,
+        path1: &Path,
+        o: &CovisOpts,
+    ) -> Result<(Covis, [Decoded; 2])> {
+        let t = Instant::now();
+        let (d0, d1) = rayon::join(|| decode_file(path0), || decode_file(path1));
+        let (d0, d1) = (d0?, d1?);
+        let dec_ms = t.elapsed().as_secs_f64() * 1e3;
+        let mut c = self.run(model, &d0.rgb, &d1.rgb, o)?;
+        c.timings.decode_ms = dec_ms;
+        c.timings.total_ms += dec_ms;
+        c.sources = Some([d0.info.clone(), d1.info.clone()]);
+        Ok((c, [d0, d1]))
+    }
+}

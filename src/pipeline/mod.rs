@@ -1,0 +1,28 @@
+//! From two image files to co-visible regions: decode ([`decode`]), preprocess exactly as dloc's
+//! `read_overlap_image` ([`preprocess`]), the model on a backend ([`engine`]), post-processing on
+//! the backend + refinement ([`postprocess`]), outputs ([`output`], [`overlay`]), the model as a
+//! guided-matching region source ([`source`]) and the `covis` / `demo` commands ([`cmd`]).
+//!
+//! ```no_run
+//! use samatcher::pipeline::{decode::decode_file, engine::{CovisOpts, Engine}};
+//! # fn main() -> samatcher::Result<()> {
+//! let engine = Engine::gpu(&samatcher::gpu::AdapterChoice::from_env())?;
+//! let model = engine.load_model("model.safetensors".as_ref(), None)?;
+//! let (a, b) = (decode_file("a.jpg".as_ref())?, decode_file("b.jpg".as_ref())?);
+//! let r = engine.run(&model, &a.rgb, &b.rgb, &CovisOpts::default())?;
+//! println!("{:?} {}", r.post.views[0].refined_box, r.timings.total_ms);
+//! # Ok(()) }
+//! ```
+//!
+//! Thread-safety: see [`engine`].
+
+pub mod cmd;
+pub mod decode;
+pub mod engine;
+pub mod output;
+pub mod overlay;
+pub mod postprocess;
+pub mod preprocess;
+pub mod source;
+
+pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
