@@ -260,7 +260,7 @@ fn batch<'a, B: EngineBackend>(
     }
     let mut failures: Vec<String> = bad.iter().map(|(_, m)| m.clone()).collect();
     for (_, m) in &bad {
-        pb.println(format!("FAILED {m}"));
+        pb.suspend(|| eprintln!("FAILED {m}"));
     }
     let mut ok = 0usize;
     let mut sum = Timings::default();
@@ -286,7 +286,7 @@ fn batch<'a, B: EngineBackend>(
             }
             Err(err) => {
                 let m = format!("line {} ({} {}): {err}", p.line, p.name0, p.name1);
-                pb.println(format!("FAILED {m}"));
+                pb.suspend(|| eprintln!("FAILED {m}"));
                 failures.push(m);
             }
         }

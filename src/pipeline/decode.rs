@@ -276,7 +276,7 @@ mod tests {
         let mut buf = Vec::new();
         let px: Vec<u8> = [0xABCDu16, 0x0100]
             .iter()
-            .flat_map(|v| v.to_be_bytes())
+            .flat_map(|v| v.to_ne_bytes())
             .collect();
         image::codecs::png::PngEncoder::new(&mut buf)
             .write_image(&px, 2, 1, image::ExtendedColorType::L16)
