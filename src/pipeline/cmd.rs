@@ -343,8 +343,10 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
 }
 
 fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
+    let t = Instant::now();
     let d0 = decode_bytes(DEMO0, "examples/images/slambook_1.png")?;
     let d1 = decode_bytes(DEMO1, "examples/images/slambook_3.png")?;
+    let decode_ms = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
     let model = match &a.model {
         Some(p) => e.load_model(p, load_cfg(&a.config)?)?,
@@ -372,7 +374,7 @@ fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
         d1.rgb.width(),
         d1.rgb.height()
     );
-    println!("model load {load_ms:.1} ms");
+    println!("decode (both embedded PNGs) {decode_ms:.1} ms, model load {load_ms:.1} ms");
     let opts = CovisOpts::default();
     let first = e.run(&model, &d0.rgb, &d1.rgb, &opts)?;
     println!("first call (pipeline compilation included):");
