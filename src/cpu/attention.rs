@@ -9,8 +9,8 @@ use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
 
-/// Queries per task: bounds the f64 logit block to `Q_BLOCK × Nk`.
-const Q_BLOCK: usize = 256;
+/// Queries per block: bounds the f64 logit block to `Q_BLOCK × Nk`.
+const Q_BLOCK: usize = 64;
 
 /// `(group, head, first query, output block)` of one task.
 type TaskOut = Result<(usize, usize, usize, Vec<f32>)>;
@@ -178,66 +178,80 @@ pub(super) fn attention(
         }
     };
     let mask = spec.mask.map(|m| (m.shape()[0], m.data()));
-    let nqb = nq.div_ceil(Q_BLOCK).max(1);
+    // Tasks: (group, head, query range); K and V are gathered once per task, queries are
+    // processed in blocks of Q_BLOCK so the f64 logit block stays cache-resident.
+    let want_tasks = 2 * rayon::current_num_threads();
+    let splits = want_tasks
+        .div_ceil(g * heads)
+        .clamp(1, nq.div_ceil(Q_BLOCK).max(1));
+    let per = nq.div_ceil(splits).max(1);
     let tasks: Vec<(usize, usize, usize)> = (0..g)
-        .flat_map(|gi| (0..heads).flat_map(move |h| (0..nqb).map(move |b| (gi, h, b))))
+        .flat_map(|gi| (0..heads).flat_map(move |h| (0..splits).map(move |c| (gi, h, c))))
         .collect();
     let results: Vec<TaskOut> = tasks
         .par_iter()
-        .map(|&(gi, h, b)| {
-            let (r0, r1) = (b * Q_BLOCK, ((b + 1) * Q_BLOCK).min(nq));
-            let m = r1 - r0;
-            let qh = gather(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine);
+        .map(|&(gi, h, c)| {
+            let (q0, q1) = ((c * per).min(nq), ((c + 1) * per).min(nq));
             let kh = gather(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine);
             let vh = gather(&v, gi, nk, 0, nk, h, d, None, false);
-            let mut s = vec![0f64; m * nk];
-            gemm(
-                m,
-                nk,
-                d,
-                Mat::rm(&qh, d),
-                Mat::rm_t(&kh, d),
-                &mut s,
-                nk,
-                1.0,
-                false,
-                Parallelism::None,
-            )?;
             let sc = scales[h];
-            for (i, row) in s.chunks_mut(nk).enumerate() {
-                let madd = mask.map(|(nw, md)| {
-                    let base = ((gi % nw) * nq + r0 + i) * nk;
-                    &md[base..base + nk]
-                });
-                let mut mx = f64::NEG_INFINITY;
-                for (j, x) in row.iter_mut().enumerate() {
-                    *x *= sc;
-                    if let Some(ma) = madd {
-                        *x += ma[j] as f64;
+            let mut out = Vec::with_capacity((q1 - q0) * d);
+            let mut s = vec![0f64; Q_BLOCK.min(q1 - q0) * nk];
+            let mut o = vec![0f64; Q_BLOCK.min(q1 - q0) * d];
+            let mut r0 = q0;
+            while r0 < q1 {
+                let r1 = (r0 + Q_BLOCK).min(q1);
+                let m = r1 - r0;
+                let qh = gather(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine);
+                let s = &mut s[..m * nk];
+                gemm(
+                    m,
+                    nk,
+                    d,
+                    Mat::rm(&qh, d),
+                    Mat::rm_t(&kh, d),
+                    s,
+                    nk,
+                    1.0,
+                    false,
+                    Parallelism::None,
+                )?;
+                for (i, row) in s.chunks_mut(nk).enumerate() {
+                    match mask {
+                        Some((nw, md)) => {
+                            let base = ((gi % nw) * nq + r0 + i) * nk;
+                            for (x, &ma) in row.iter_mut().zip(&md[base..base + nk]) {
+                                *x = *x * sc + ma as f64;
+                            }
+                        }
+                        None => row.iter_mut().for_each(|x| *x *= sc),
                     }
-                    mx = mx.max(*x);
+                    let mx = row.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+                    let mut sum = 0f64;
+                    for x in row.iter_mut() {
+                        *x = (*x - mx).exp();
+                        sum += *x;
+                    }
+                    let inv = 1.0 / sum;
+                    row.iter_mut().for_each(|x| *x *= inv);
                 }
-                let mut sum = 0f64;
-                for x in row.iter_mut() {
-                    *x = (*x - mx).exp();
-                    sum += *x;
-                }
-                row.iter_mut().for_each(|x| *x /= sum);
+                let o = &mut o[..m * d];
+                gemm(
+                    m,
+                    d,
+                    nk,
+                    Mat::rm(s, nk),
+                    Mat::rm(&vh, d),
+                    o,
+                    d,
+                    1.0,
+                    false,
+                    Parallelism::None,
+                )?;
+                out.extend(o.iter().map(|&x| x as f32));
+                r0 = r1;
             }
-            let mut o = vec![0f64; m * d];
-            gemm(
-                m,
-                d,
-                nk,
-                Mat::rm(&s, nk),
-                Mat::rm(&vh, d),
-                &mut o,
-                d,
-                1.0,
-                false,
-                Parallelism::None,
-            )?;
-            Ok((gi, h, r0, o.into_iter().map(|x| x as f32).collect()))
+            Ok((gi, h, q0, out))
         })
         .collect();
     let mut out = vec![0f32; g * nq * width];

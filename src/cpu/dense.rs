@@ -4,7 +4,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::gemm::{gemm, par, Mat};
-use super::{apply_act, numel, par_rows, CpuTensor};
+use super::{gelu, numel, par_rows, CpuTensor};
 use crate::backend::{Act, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
@@ -55,7 +55,22 @@ pub(super) fn linear(
         );
     }
     let m = numel(&x.shape[..x.shape.len() - 1]);
-    let mut out = vec![0f32; m * n];
+    let bias = b.map(|b| b.data());
+    // Without an activation, bias and residual go into the GEMM's initial accumulator; with one,
+    // only the bias does and the activation (then the residual) follows in one pass.
+    let fuse_res = act == Act::None && residual.is_some();
+    let mut out = match residual {
+        Some(r) if fuse_res => r.data().to_vec(),
+        _ => vec![0f32; m * n],
+    };
+    match (bias, fuse_res) {
+        (Some(bias), false) => par_rows(&mut out, n, |_, dst| dst.copy_from_slice(bias)),
+        (Some(bias), true) => par_rows(&mut out, n, |_, dst| {
+            dst.iter_mut().zip(bias).for_each(|(o, &b)| *o += b)
+        }),
+        (None, _) => {}
+    }
+    let accumulate = bias.is_some() || fuse_res;
     gemm(
         m,
         n,
@@ -65,23 +80,24 @@ pub(super) fn linear(
         &mut out,
         n,
         1.0,
-        false,
+        accumulate,
         par(),
     )?;
-    let bias = b.map(|b| b.data());
-    let res = residual.map(|r| r.data());
-    if bias.is_some() || res.is_some() || act != Act::None {
+    let res = if fuse_res {
+        None
+    } else {
+        residual.map(|r| r.data())
+    };
+    if res.is_some() || act != Act::None {
         par_rows(&mut out, n, |row, dst| {
-            for (j, o) in dst.iter_mut().enumerate() {
-                let mut v = *o;
-                if let Some(bias) = bias {
-                    v += bias[j];
-                }
-                v = apply_act(v, act);
-                if let Some(res) = res {
-                    v += res[row * n + j];
-                }
-                *o = v;
+            let r = res.map(|r| &r[row * n..(row + 1) * n]);
+            match act {
+                Act::None => {}
+                Act::Relu => dst.iter_mut().for_each(|v| *v = v.max(0.0)),
+                Act::Gelu => dst.iter_mut().for_each(|v| *v = gelu(*v)),
+            }
+            if let Some(r) = r {
+                dst.iter_mut().zip(r).for_each(|(o, &v)| *o += v);
             }
         });
     }
@@ -198,6 +214,11 @@ pub(super) fn conv2d(
         // Pointwise: out[b] (O × HW) = W (O × I) · x[b] (I × HW), f32 GEMM.
         for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
             let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
+            if let Some(b) = b {
+                for (o, row) in dst.chunks_mut(ohw).enumerate() {
+                    row.fill(b.data()[o]);
+                }
+            }
             gemm(
                 co,
                 ohw,
@@ -207,7 +228,7 @@ pub(super) fn conv2d(
                 dst,
                 ohw,
                 1.0,
-                false,
+                b.is_some(),
                 par(),
             )?;
         }
@@ -251,17 +272,13 @@ pub(super) fn conv2d(
                 false,
                 par(),
             )?;
-            for (d, a) in dst.iter_mut().zip(&acc) {
-                *d = *a as f32;
+            for (o, (drow, arow)) in dst.chunks_mut(ohw).zip(acc.chunks(ohw)).enumerate() {
+                let bv = b.map(|b| b.data()[o] as f64).unwrap_or(0.0);
+                for (d, a) in drow.iter_mut().zip(arow) {
+                    *d = (*a + bv) as f32;
+                }
             }
         }
-    }
-    if let Some(b) = b {
-        let bd = b.data();
-        par_rows(&mut out, ohw, |r, dst| {
-            let bv = bd[r % co];
-            dst.iter_mut().for_each(|v| *v += bv);
-        });
     }
     Ok(CpuTensor::new(vec![bn, co, oh, ow], out))
 }

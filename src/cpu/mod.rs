@@ -125,20 +125,15 @@ where
         .for_each(|(i, r)| f(i, r));
 }
 
-pub(crate) fn gelu(x: f64) -> f64 {
-    0.5 * x * (1.0 + libm::erf(x * std::f64::consts::FRAC_1_SQRT_2))
+/// Exact erf GELU, `0.5·x·(1 + erf(x/√2))`: `x/√2` and erf in f32 (musl's `erff`, < 1 ulp, as
+/// PyTorch evaluates it in f32), the combination in f64.
+pub(crate) fn gelu(x: f32) -> f32 {
+    let e = libm::erff(x * std::f32::consts::FRAC_1_SQRT_2) as f64;
+    (0.5 * x as f64 * (1.0 + e)) as f32
 }
 
 pub(crate) fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
-}
-
-pub(crate) fn apply_act(x: f32, act: Act) -> f32 {
-    match act {
-        Act::None => x,
-        Act::Gelu => gelu(x as f64) as f32,
-        Act::Relu => x.max(0.0),
-    }
 }
 
 /// `(outer, n, inner)` for splitting `shape` around `axis`.
@@ -317,7 +312,7 @@ impl Backend for Cpu {
 
     fn unary(&self, x: &CpuTensor, op: Unary) -> Result<CpuTensor> {
         let f: fn(f32) -> f32 = match op {
-            Unary::Gelu => |v| gelu(v as f64) as f32,
+            Unary::Gelu => gelu,
             Unary::Relu => |v| v.max(0.0),
             Unary::Sigmoid => |v| sigmoid(v as f64) as f32,
         };

@@ -360,8 +360,27 @@ fn linear_and_matmul() {
     let y = cpu.linear(&x, &w, Some(&b), Act::Relu, Some(&r)).unwrap();
     let want2: Vec<f32> = want.iter().zip(&rv).map(|(v, r)| v.max(0.0) + r).collect();
     close(y.data(), &want2, 1e-5);
+    // Residual without activation (fused into the accumulator), with and without bias.
+    let y = cpu.linear(&x, &w, Some(&b), Act::None, Some(&r)).unwrap();
+    let want_r: Vec<f32> = want.iter().zip(&rv).map(|(v, r)| v + r).collect();
+    close(y.data(), &want_r, 1e-5);
+    let zero_b = vec![0f32; n];
+    let want_nb = naive_linear(&xv, &wv, &zero_b, m, n, k);
+    let y = cpu.linear(&x, &w, None, Act::None, Some(&r)).unwrap();
+    let want_nbr: Vec<f32> = want_nb.iter().zip(&rv).map(|(v, r)| v + r).collect();
+    close(y.data(), &want_nbr, 1e-5);
+    let y = cpu.linear(&x, &w, None, Act::Gelu, Some(&r)).unwrap();
+    let want_g: Vec<f32> = want_nb
+        .iter()
+        .zip(&rv)
+        .map(|(&v, r)| (0.5 * v as f64 * (1.0 + libm::erf(v as f64 / 2f64.sqrt()))) as f32 + r)
+        .collect();
+    close(y.data(), &want_g, 1e-5);
     let y = cpu.linear(&x, &w, Some(&b), Act::Gelu, None).unwrap();
-    let want3: Vec<f32> = want.iter().map(|&v| gelu(v as f64) as f32).collect();
+    let want3: Vec<f32> = want
+        .iter()
+        .map(|&v| (0.5 * v as f64 * (1.0 + libm::erf(v as f64 / 2f64.sqrt()))) as f32)
+        .collect();
     close(y.data(), &want3, 1e-5);
     is_shape_err(cpu.linear(
         &x,
