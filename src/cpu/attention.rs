@@ -217,23 +217,30 @@ pub(super) fn attention(
                     Parallelism::None,
                 )?;
                 for (i, row) in s.chunks_mut(nk).enumerate() {
-                    match mask {
-                        Some((nw, md)) => {
-                            let base = ((gi % nw) * nq + r0 + i) * nk;
-                            for (x, &ma) in row.iter_mut().zip(&md[base..base + nk]) {
-                                *x = *x * sc + ma as f64;
-                            }
+                    if let Some((nw, md)) = mask {
+                        let base = ((gi % nw) * nq + r0 + i) * nk;
+                        let ma = &md[base..base + nk];
+                        for j in 0..nk {
+                            row[j] = row[j] * sc + ma[j] as f64;
                         }
-                        None => row.iter_mut().for_each(|x| *x *= sc),
+                    } else {
+                        for x in row.iter_mut() {
+                            *x *= sc;
+                        }
                     }
-                    let mx = row.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+                    let mut mx = f64::NEG_INFINITY;
+                    for &x in row.iter() {
+                        mx = mx.max(x);
+                    }
                     let mut sum = 0f64;
                     for x in row.iter_mut() {
                         *x = (*x - mx).exp();
                         sum += *x;
                     }
                     let inv = 1.0 / sum;
-                    row.iter_mut().for_each(|x| *x *= inv);
+                    for x in row.iter_mut() {
+                        *x *= inv;
+                    }
                 }
                 let o = &mut o[..m * d];
                 gemm(

@@ -93,11 +93,21 @@ pub(super) fn linear(
             let r = res.map(|r| &r[row * n..(row + 1) * n]);
             match act {
                 Act::None => {}
-                Act::Relu => dst.iter_mut().for_each(|v| *v = v.max(0.0)),
-                Act::Gelu => dst.iter_mut().for_each(|v| *v = gelu(*v)),
+                Act::Relu => {
+                    for v in dst.iter_mut() {
+                        *v = v.max(0.0);
+                    }
+                }
+                Act::Gelu => {
+                    for v in dst.iter_mut() {
+                        *v = gelu(*v);
+                    }
+                }
             }
             if let Some(r) = r {
-                dst.iter_mut().zip(r).for_each(|(o, &v)| *o += v);
+                for j in 0..dst.len() {
+                    dst[j] += r[j];
+                }
             }
         });
     }

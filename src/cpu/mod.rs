@@ -108,6 +108,26 @@ impl Cpu {
     }
 }
 
+/// Softmax of one row, in f64.
+#[inline]
+fn softmax_row(row: &[f32], dst: &mut [f32]) {
+    let mut m = f64::NEG_INFINITY;
+    for &v in row {
+        m = m.max(v as f64);
+    }
+    let mut sum = 0f64;
+    for &v in row {
+        sum += (v as f64 - m).exp();
+    }
+    let inv = 1.0 / sum;
+    for i in 0..row.len() {
+        dst[i] = ((row[i] as f64 - m).exp() * inv) as f32;
+    }
+}
+
+/// Elements per parallel task of the elementwise ops.
+const CHUNK: usize = 1 << 14;
+
 pub(crate) fn numel(shape: &[usize]) -> usize {
     shape.iter().product()
 }
@@ -125,11 +145,48 @@ where
         .for_each(|(i, r)| f(i, r));
 }
 
-/// Exact erf GELU, `0.5·x·(1 + erf(x/√2))`: `x/√2` and erf in f32 (musl's `erff`, < 1 ulp, as
-/// PyTorch evaluates it in f32), the combination in f64.
+/// `1 + erf(a)`, evaluated without cancellation for negative `a`. The polynomials are
+/// N. Juffa's single-precision erf approximations (≤ 1 ulp in f32), evaluated in f64:
+/// `erf(a) = a + a·p(a²)` for `|a| ≤ 0.927734375`, else `sign(a)·(1 − exp(q(|a|)))`; in the
+/// negative tail `a < −1.5`, where `exp(q)` loses relative accuracy, libm's `erfc`.
+#[inline]
+pub(crate) fn one_plus_erf(a: f64) -> f64 {
+    if a < -1.5 {
+        return libm::erfc(-a);
+    }
+    let t = a.abs();
+    let s = a * a;
+    if t > 0.927734375 {
+        let mut r = -1.72853470e-5 * t + 3.83197126e-4;
+        let u = -3.88396438e-3 * t + 2.42546219e-2;
+        r = r * s + u;
+        r = r * t - 1.06777877e-1;
+        r = r * t - 6.34846687e-1;
+        r = r * t - 1.28717512e-1;
+        r = r * t - t;
+        let e = r.exp(); // erfc(|a|)
+        if a > 0.0 {
+            2.0 - e
+        } else {
+            e
+        }
+    } else {
+        let mut r = -5.96761703e-4;
+        r = r * s + 4.99119423e-3;
+        r = r * s - 2.67681349e-2;
+        r = r * s + 1.12819925e-1;
+        r = r * s - 3.76125336e-1;
+        r = r * s + 1.28379166e-1;
+        1.0 + (r * a + a)
+    }
+}
+
+/// Exact erf GELU, `0.5·x·(1 + erf(x/√2))` (f64 evaluation, ~1 ulp in f32; see
+/// [`one_plus_erf`]; unit-tested against a double-precision erf).
+#[inline]
 pub(crate) fn gelu(x: f32) -> f32 {
-    let e = libm::erff(x * std::f32::consts::FRAC_1_SQRT_2) as f64;
-    (0.5 * x as f64 * (1.0 + e)) as f32
+    let x = x as f64;
+    (0.5 * x * one_plus_erf(x * std::f64::consts::FRAC_1_SQRT_2)) as f32
 }
 
 pub(crate) fn sigmoid(x: f64) -> f64 {
@@ -311,12 +368,28 @@ impl Backend for Cpu {
     // ---- elementwise / normalisation -----------------------------------------------------------
 
     fn unary(&self, x: &CpuTensor, op: Unary) -> Result<CpuTensor> {
-        let f: fn(f32) -> f32 = match op {
-            Unary::Gelu => gelu,
-            Unary::Relu => |v| v.max(0.0),
-            Unary::Sigmoid => |v| sigmoid(v as f64) as f32,
-        };
-        let out: Vec<f32> = x.data().par_iter().map(|&v| f(v)).collect();
+        let src = x.data();
+        let mut out = vec![0f32; src.len()];
+        par_rows(&mut out, CHUNK, |c, dst| {
+            let s = &src[c * CHUNK..c * CHUNK + dst.len()];
+            match op {
+                Unary::Gelu => {
+                    for i in 0..dst.len() {
+                        dst[i] = gelu(s[i]);
+                    }
+                }
+                Unary::Relu => {
+                    for i in 0..dst.len() {
+                        dst[i] = s[i].max(0.0);
+                    }
+                }
+                Unary::Sigmoid => {
+                    for i in 0..dst.len() {
+                        dst[i] = sigmoid(s[i] as f64) as f32;
+                    }
+                }
+            }
+        });
         Ok(CpuTensor::new(x.shape.clone(), out))
     }
 
@@ -347,7 +420,14 @@ impl Backend for Cpu {
     }
 
     fn affine(&self, x: &CpuTensor, scale: f32, bias: f32) -> Result<CpuTensor> {
-        let out: Vec<f32> = x.data().par_iter().map(|&v| v * scale + bias).collect();
+        let src = x.data();
+        let mut out = vec![0f32; src.len()];
+        par_rows(&mut out, CHUNK, |c, dst| {
+            let s = &src[c * CHUNK..c * CHUNK + dst.len()];
+            for i in 0..dst.len() {
+                dst[i] = s[i] * scale + bias;
+            }
+        });
         Ok(CpuTensor::new(x.shape.clone(), out))
     }
 
@@ -358,14 +438,7 @@ impl Backend for Cpu {
         let mut out = vec![0f32; x.numel()];
         par_rows(&mut out, c, |r, dst| {
             let row = &src[r * c..(r + 1) * c];
-            let m = row.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v as f64));
-            let mut sum = 0f64;
-            for &v in row {
-                sum += (v as f64 - m).exp();
-            }
-            for (o, &v) in dst.iter_mut().zip(row) {
-                *o = ((v as f64 - m).exp() / sum) as f32;
-            }
+            softmax_row(row, dst);
         });
         Ok(CpuTensor::new(x.shape.clone(), out))
     }
@@ -391,8 +464,17 @@ impl Backend for Cpu {
         let mut out = vec![0f32; x.numel()];
         par_rows(&mut out, c, |r, dst| {
             let row = &src[r * c..(r + 1) * c];
-            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
-            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
+            let mut mean = 0f64;
+            for &v in row {
+                mean += v as f64;
+            }
+            mean /= c as f64;
+            let mut var = 0f64;
+            for &v in row {
+                let d = v as f64 - mean;
+                var += d * d;
+            }
+            var /= c as f64;
             let inv = 1.0 / (var + eps as f64).sqrt();
             for i in 0..c {
                 dst[i] = ((row[i] as f64 - mean) * inv * gd[i] as f64 + bd[i] as f64) as f32;

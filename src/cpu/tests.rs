@@ -247,6 +247,28 @@ fn layer_norms() {
 }
 
 #[test]
+fn gelu_matches_double_precision_erf() {
+    // Dense sweep over [-12, 12]: relative error vs 0.5·x·erfc(-x/√2) in f64 (libm), which stays
+    // accurate in the negative tail.
+    let mut worst = 0f64;
+    let n = 2_000_000;
+    for i in 0..=n {
+        let x = (-12.0 + 24.0 * i as f64 / n as f64) as f32;
+        let xd = x as f64;
+        let want = 0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2);
+        if want.abs() < 1e-35 {
+            continue;
+        }
+        let got = gelu(x) as f64;
+        worst = worst.max(((got - want) / want).abs());
+    }
+    assert!(worst < 3e-7, "worst relative GELU error {worst:e}");
+    assert_eq!(gelu(0.0), 0.0);
+    assert_eq!(gelu(f32::INFINITY), f32::INFINITY);
+    assert_eq!(gelu(-100.0), 0.0);
+}
+
+#[test]
 fn elementwise_and_softmax() {
     let cpu = Cpu::new();
     let x = t(&[4], vec![-1.0, 0.0, 1.0, 2.0]);
