@@ -178,6 +178,9 @@ pub(super) fn attention(
         }
     };
     let mask = spec.mask.map(|m| (m.shape()[0], m.data()));
+    if g == 0 || nq == 0 {
+        return Ok(CpuTensor::new(vec![g, nq, width], Vec::new()));
+    }
     // Tasks: (group, head, query range); K and V are gathered once per task, queries are
     // processed in blocks of Q_BLOCK so the f64 logit block stays cache-resident.
     let want_tasks = 2 * rayon::current_num_threads();

@@ -251,7 +251,9 @@ impl Config {
 
     fn fuser_heads(&self, idx: usize) -> usize {
         let h = &self.fuser.num_heads;
-        h[idx.min(h.len().saturating_sub(1))]
+        h.get(idx.min(h.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(0)
     }
 
     /// Schedules of the double stages (`[stage][block]`), grid `(feat, 2·feat)`.

@@ -525,8 +525,16 @@ fn fuser_buffers(p: &mut Plan, pre: &str, b: &super::config::FuserBlockSpec) {
 /// the dead double-stage-0 blocks, the object-score head and the deterministic buffers), when
 /// every fuser single block uses `single` attention. Useful to build or convert checkpoints.
 pub fn expected_keys(cfg: &Config, single: SingleAttn) -> Vec<(String, Vec<usize>, bool)> {
-    let variants: Vec<Vec<SingleAttn>> = cfg.single_blocks().iter().map(|s| vec![single; s.len()]).collect();
-    plan(cfg, &variants).keys.into_iter().map(|k| (k.name, k.shape, k.need == Need::Required)).collect()
+    let variants: Vec<Vec<SingleAttn>> = cfg
+        .single_blocks()
+        .iter()
+        .map(|s| vec![single; s.len()])
+        .collect();
+    plan(cfg, &variants)
+        .keys
+        .into_iter()
+        .map(|k| (k.name, k.shape, k.need == Need::Required))
+        .collect()
 }
 
 /// Checks a file against a plan; returns the set of usable keys, or ONE error listing every
