@@ -133,7 +133,10 @@ fn parity(file_name: &str, expect: SingleAttn) {
         "{file_name}: {} tensors compared (load {load_s:.2}s, forward with intermediates {fwd_s:.2}s); worst:",
         rows.len()
     );
-    for (e, n) in rows.iter().take(8) {
+    for (e, n) in rows.iter().take(6) {
+        eprintln!("  {e:.3e}  {n}");
+    }
+    for (e, n) in rows.iter().filter(|r| r.1.starts_with("output.")) {
         eprintln!("  {e:.3e}  {n}");
     }
     assert!(
