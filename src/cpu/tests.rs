@@ -247,6 +247,28 @@ fn layer_norms() {
 }
 
 #[test]
+fn gelu_matches_double_precision_erf() {
+    // Dense sweep over [-12, 12]: relative error vs 0.5·x·erfc(-x/√2) in f64 (libm), which stays
+    // accurate in the negative tail.
+    let mut worst = 0f64;
+    let n = 2_000_000;
+    for i in 0..=n {
+        let x = (-12.0 + 24.0 * i as f64 / n as f64) as f32;
+        let xd = x as f64;
+        let want = 0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2);
+        if want.abs() < 1e-35 {
+            continue;
+        }
+        let got = gelu(x) as f64;
+        worst = worst.max(((got - want) / want).abs());
+    }
+    assert!(worst < 3e-7, "worst relative GELU error {worst:e}");
+    assert_eq!(gelu(0.0), 0.0);
+    assert_eq!(gelu(f32::INFINITY), f32::INFINITY);
+    assert_eq!(gelu(-100.0), 0.0);
+}
+
+#[test]
 fn elementwise_and_softmax() {
     let cpu = Cpu::new();
     let x = t(&[4], vec![-1.0, 0.0, 1.0, 2.0]);
@@ -360,8 +382,27 @@ fn linear_and_matmul() {
     let y = cpu.linear(&x, &w, Some(&b), Act::Relu, Some(&r)).unwrap();
     let want2: Vec<f32> = want.iter().zip(&rv).map(|(v, r)| v.max(0.0) + r).collect();
     close(y.data(), &want2, 1e-5);
+    // Residual without activation (fused into the accumulator), with and without bias.
+    let y = cpu.linear(&x, &w, Some(&b), Act::None, Some(&r)).unwrap();
+    let want_r: Vec<f32> = want.iter().zip(&rv).map(|(v, r)| v + r).collect();
+    close(y.data(), &want_r, 1e-5);
+    let zero_b = vec![0f32; n];
+    let want_nb = naive_linear(&xv, &wv, &zero_b, m, n, k);
+    let y = cpu.linear(&x, &w, None, Act::None, Some(&r)).unwrap();
+    let want_nbr: Vec<f32> = want_nb.iter().zip(&rv).map(|(v, r)| v + r).collect();
+    close(y.data(), &want_nbr, 1e-5);
+    let y = cpu.linear(&x, &w, None, Act::Gelu, Some(&r)).unwrap();
+    let want_g: Vec<f32> = want_nb
+        .iter()
+        .zip(&rv)
+        .map(|(&v, r)| (0.5 * v as f64 * (1.0 + libm::erf(v as f64 / 2f64.sqrt()))) as f32 + r)
+        .collect();
+    close(y.data(), &want_g, 1e-5);
     let y = cpu.linear(&x, &w, Some(&b), Act::Gelu, None).unwrap();
-    let want3: Vec<f32> = want.iter().map(|&v| gelu(v as f64) as f32).collect();
+    let want3: Vec<f32> = want
+        .iter()
+        .map(|&v| (0.5 * v as f64 * (1.0 + libm::erf(v as f64 / 2f64.sqrt()))) as f32)
+        .collect();
     close(y.data(), &want3, 1e-5);
     is_shape_err(cpu.linear(
         &x,
