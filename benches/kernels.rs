@@ -13,13 +13,22 @@ fn main() {
             std::process::exit(1);
         }
     };
-    let iters = std::env::var("SAMATCHER_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(5);
+    let iters = std::env::var("SAMATCHER_BENCH_ITERS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
     let full = std::env::var("SAMATCHER_BENCH_FULL").is_ok();
     println!("adapter: {}", gpu.adapter_name());
-    println!("{:<12} {:<58} {:>10} {:>9} {:>9} {:>12}", "kernel", "shape", "median ms", "GFLOP/s", "GB/s", "bytes");
+    println!(
+        "{:<12} {:<58} {:>10} {:>9} {:>9} {:>12}",
+        "kernel", "shape", "median ms", "GFLOP/s", "GB/s", "bytes"
+    );
     for c in cases(full) {
         match bench_case(&gpu, &c, iters) {
-            Ok(r) => println!("{:<12} {:<58} {:>10.3} {:>9.2} {:>9.2} {:>12}", r.kernel, r.label, r.median_ms, r.gflops, r.gbps, r.bytes),
+            Ok(r) => println!(
+                "{:<12} {:<58} {:>10.3} {:>9.2} {:>9.2} {:>12}",
+                r.kernel, r.label, r.median_ms, r.gflops, r.gbps, r.bytes
+            ),
             Err(e) => println!("{:<12} {:<58} error: {e}", c.kernel, c.label),
         }
     }

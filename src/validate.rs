@@ -30,37 +30,92 @@ pub struct Input {
 }
 
 fn inp(shape: &[usize]) -> Input {
-    Input { shape: shape.to_vec(), dist: Dist::Uniform(-1.0, 1.0) }
+    Input {
+        shape: shape.to_vec(),
+        dist: Dist::Uniform(-1.0, 1.0),
+    }
 }
 fn inp_d(shape: &[usize], dist: Dist) -> Input {
-    Input { shape: shape.to_vec(), dist }
+    Input {
+        shape: shape.to_vec(),
+        dist,
+    }
 }
 
 /// An op with its static parameters; inputs come separately.
 #[derive(Clone, Debug)]
 pub enum Op {
-    Linear { act: Act, bias: bool, residual: bool },
-    Matmul { trans_b: bool, alpha: f32 },
+    Linear {
+        act: Act,
+        bias: bool,
+        residual: bool,
+    },
+    Matmul {
+        trans_b: bool,
+        alpha: f32,
+    },
     Unary(Unary),
     Binary(BinOp),
     Affine(f32, f32),
     Softmax,
     LayerNorm(f32),
     LayerNorm2d(f32),
-    Conv2d { stride: usize, pad: usize, bias: bool },
-    ConvT2x2 { bias: bool },
-    Resize { oh: usize, ow: usize, mode: Interp },
-    UpsampleMask { s: usize, ch: usize, cw: usize, oh: usize, ow: usize, post: MaskPost },
+    Conv2d {
+        stride: usize,
+        pad: usize,
+        bias: bool,
+    },
+    ConvT2x2 {
+        bias: bool,
+    },
+    Resize {
+        oh: usize,
+        ow: usize,
+        mode: Interp,
+    },
+    UpsampleMask {
+        s: usize,
+        ch: usize,
+        cw: usize,
+        oh: usize,
+        ow: usize,
+        post: MaskPost,
+    },
     MaxPool2x2,
-    WindowPartition { ws: usize, shift: usize },
-    WindowUnpartition { b: usize, h: usize, w: usize, ws: usize, shift: usize },
+    WindowPartition {
+        ws: usize,
+        shift: usize,
+    },
+    WindowUnpartition {
+        b: usize,
+        h: usize,
+        w: usize,
+        ws: usize,
+        shift: usize,
+    },
     Permute(Vec<usize>),
-    Narrow { axis: usize, start: usize, len: usize },
-    Concat { axis: usize },
+    Narrow {
+        axis: usize,
+        start: usize,
+        len: usize,
+    },
+    Concat {
+        axis: usize,
+    },
     /// Inputs: qkv packed `(G, N, 3·h·d)` [, logit_scale (h)] [, mask (nW, N, N)].
-    Attention { heads: usize, dh: usize, cosine: bool, rope: Option<Rope>, mask: bool, scale: f32 },
+    Attention {
+        heads: usize,
+        dh: usize,
+        cosine: bool,
+        rope: Option<Rope>,
+        mask: bool,
+        scale: f32,
+    },
     /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`.
-    CrossAttention { heads: usize, dh: usize },
+    CrossAttention {
+        heads: usize,
+        dh: usize,
+    },
     Select(MaskSelect),
 }
 
@@ -68,9 +123,17 @@ impl Op {
     /// Runs the op on any backend. Multi-output ops return every output.
     pub fn apply<B: Backend>(&self, be: &B, x: &[B::Tensor]) -> Result<Vec<B::Tensor>> {
         Ok(match self {
-            Op::Linear { act, bias, residual } => {
+            Op::Linear {
+                act,
+                bias,
+                residual,
+            } => {
                 let b = if *bias { Some(&x[2]) } else { None };
-                let r = if *residual { Some(&x[if *bias { 3 } else { 2 }]) } else { None };
+                let r = if *residual {
+                    Some(&x[if *bias { 3 } else { 2 }])
+                } else {
+                    None
+                };
                 vec![be.linear(&x[0], &x[1], b, *act, r)?]
             }
             Op::Matmul { trans_b, alpha } => vec![be.matmul(&x[0], &x[1], *trans_b, *alpha)?],
@@ -81,32 +144,67 @@ impl Op {
             Op::LayerNorm(eps) => vec![be.layer_norm(&x[0], &x[1], &x[2], *eps)?],
             Op::LayerNorm2d(eps) => vec![be.layer_norm2d(&x[0], &x[1], &x[2], *eps)?],
             Op::Conv2d { stride, pad, bias } => {
-                vec![be.conv2d(&x[0], &x[1], if *bias { Some(&x[2]) } else { None }, *stride, *pad)?]
+                vec![be.conv2d(
+                    &x[0],
+                    &x[1],
+                    if *bias { Some(&x[2]) } else { None },
+                    *stride,
+                    *pad,
+                )?]
             }
-            Op::ConvT2x2 { bias } => vec![be.conv_transpose2x2(&x[0], &x[1], if *bias { Some(&x[2]) } else { None })?],
+            Op::ConvT2x2 { bias } => {
+                vec![be.conv_transpose2x2(&x[0], &x[1], if *bias { Some(&x[2]) } else { None })?]
+            }
             Op::Resize { oh, ow, mode } => vec![be.resize(&x[0], *oh, *ow, *mode)?],
-            Op::UpsampleMask { s, ch, cw, oh, ow, post } => vec![be.upsample_mask(&x[0], *s, *ch, *cw, *oh, *ow, *post)?],
+            Op::UpsampleMask {
+                s,
+                ch,
+                cw,
+                oh,
+                ow,
+                post,
+            } => vec![be.upsample_mask(&x[0], *s, *ch, *cw, *oh, *ow, *post)?],
             Op::MaxPool2x2 => vec![be.maxpool2x2(&x[0])?],
             Op::WindowPartition { ws, shift } => vec![be.window_partition(&x[0], *ws, *shift)?],
-            Op::WindowUnpartition { b, h, w, ws, shift } => vec![be.window_unpartition(&x[0], *b, *h, *w, *ws, *shift)?],
+            Op::WindowUnpartition { b, h, w, ws, shift } => {
+                vec![be.window_unpartition(&x[0], *b, *h, *w, *ws, *shift)?]
+            }
             Op::Permute(p) => vec![be.permute(&x[0], p)?],
             Op::Narrow { axis, start, len } => vec![be.narrow(&x[0], *axis, *start, *len)?],
             Op::Concat { axis } => {
                 let r: Vec<&B::Tensor> = x.iter().collect();
                 vec![be.concat(&r, *axis)?]
             }
-            Op::Attention { heads, dh, cosine, rope, mask, scale } => {
+            Op::Attention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                scale,
+            } => {
                 let w = heads * dh;
                 let ls_idx = 1;
                 let mask_idx = if *cosine { 2 } else { 1 };
                 let spec = AttnSpec {
                     heads: *heads,
                     head_dim: *dh,
-                    scale: if *cosine { AttnScale::Cosine { logit_scale: &x[ls_idx] } } else { AttnScale::Dot(*scale) },
+                    scale: if *cosine {
+                        AttnScale::Cosine {
+                            logit_scale: &x[ls_idx],
+                        }
+                    } else {
+                        AttnScale::Dot(*scale)
+                    },
                     rope: *rope,
                     mask: if *mask { Some(&x[mask_idx]) } else { None },
                 };
-                vec![be.attention(Cols::new(&x[0], 0, w), Cols::new(&x[0], w, w), Cols::new(&x[0], 2 * w, w), &spec)?]
+                vec![be.attention(
+                    Cols::new(&x[0], 0, w),
+                    Cols::new(&x[0], w, w),
+                    Cols::new(&x[0], 2 * w, w),
+                    &spec,
+                )?]
             }
             Op::CrossAttention { heads, dh } => {
                 let w = heads * dh;
@@ -117,7 +215,12 @@ impl Op {
                     rope: None,
                     mask: None,
                 };
-                vec![be.attention(Cols::new(&x[0], 0, w), Cols::new(&x[1], 0, w), Cols::new(&x[1], w, w), &spec)?]
+                vec![be.attention(
+                    Cols::new(&x[0], 0, w),
+                    Cols::new(&x[1], 0, w),
+                    Cols::new(&x[1], w, w),
+                    &spec,
+                )?]
             }
             Op::Select(mode) => {
                 let s = be.select_masks(&x[0], &x[1], 0.05, 0.98, *mode)?;
@@ -178,8 +281,20 @@ pub struct Case {
     pub tol: f64,
 }
 
-fn case(kernel: &'static str, label: impl Into<String>, op: Op, inputs: Vec<Input>, tol: f64) -> Case {
-    Case { kernel, label: label.into(), op, inputs, tol }
+fn case(
+    kernel: &'static str,
+    label: impl Into<String>,
+    op: Op,
+    inputs: Vec<Input>,
+    tol: f64,
+) -> Case {
+    Case {
+        kernel,
+        label: label.into(),
+        op,
+        inputs,
+        tol,
+    }
 }
 
 /// Host data for the inputs of a case.
@@ -259,10 +374,20 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
     };
     let data = make_inputs(&c.inputs, seed);
     let run = || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64)> {
-        let ci: Vec<_> = c.inputs.iter().zip(&data).map(|(i, d)| cpu.upload(&i.shape, d)).collect::<Result<_>>()?;
+        let ci: Vec<_> = c
+            .inputs
+            .iter()
+            .zip(&data)
+            .map(|(i, d)| cpu.upload(&i.shape, d))
+            .collect::<Result<_>>()?;
         let co = c.op.apply(cpu, &ci)?;
         let cv: Vec<Vec<f32>> = co.iter().map(|t| cpu.download(t)).collect::<Result<_>>()?;
-        let gi: Vec<_> = c.inputs.iter().zip(&data).map(|(i, d)| gpu.upload(&i.shape, d)).collect::<Result<_>>()?;
+        let gi: Vec<_> = c
+            .inputs
+            .iter()
+            .zip(&data)
+            .map(|(i, d)| gpu.upload(&i.shape, d))
+            .collect::<Result<_>>()?;
         gpu.poison_free_buffers(f32::NAN)?;
         gpu.wait()?;
         let t0 = std::time::Instant::now();
@@ -279,7 +404,14 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             for (g, cc) in gv.iter().zip(&cv) {
                 match rel_err(g, cc) {
                     Some(e) => worst = worst.max(e),
-                    None => return mk(f64::NAN, false, ms, "non-finite GPU output (unwritten or NaN)".into()),
+                    None => {
+                        return mk(
+                            f64::NAN,
+                            false,
+                            ms,
+                            "non-finite GPU output (unwritten or NaN)".into(),
+                        )
+                    }
                 }
             }
             mk(worst, worst <= c.tol, ms, String::new())
@@ -287,7 +419,17 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
     }
 }
 
-fn attn_case(kernel: &'static str, g: usize, n: usize, heads: usize, dh: usize, cosine: bool, rope: bool, mask: Option<usize>, tol: f64) -> Case {
+fn attn_case(
+    kernel: &'static str,
+    g: usize,
+    n: usize,
+    heads: usize,
+    dh: usize,
+    cosine: bool,
+    rope: bool,
+    mask: Option<usize>,
+    tol: f64,
+) -> Case {
     let mut inputs = vec![inp(&[g, n, 3 * heads * dh])];
     if cosine {
         inputs.push(inp_d(&[heads], Dist::Uniform(1.0, 5.5)));
@@ -295,7 +437,15 @@ fn attn_case(kernel: &'static str, g: usize, n: usize, heads: usize, dh: usize, 
     if let Some(nw) = mask {
         inputs.push(inp_d(&[nw, n, n], Dist::Mask));
     }
-    let r = if rope { Some(Rope { base: 10000.0, offset_even: 0.0, offset_odd: 0.0 }) } else { None };
+    let r = if rope {
+        Some(Rope {
+            base: 10000.0,
+            offset_even: 0.0,
+            offset_odd: 0.0,
+        })
+    } else {
+        None
+    };
     case(
         kernel,
         format!(
@@ -304,7 +454,14 @@ fn attn_case(kernel: &'static str, g: usize, n: usize, heads: usize, dh: usize, 
             if rope { " rope" } else { "" },
             if mask.is_some() { " mask" } else { "" }
         ),
-        Op::Attention { heads, dh, cosine, rope: r, mask: mask.is_some(), scale: 1.0 / (dh as f32).sqrt() },
+        Op::Attention {
+            heads,
+            dh,
+            cosine,
+            rope: r,
+            mask: mask.is_some(),
+            scale: 1.0 / (dh as f32).sqrt(),
+        },
         inputs,
         tol,
     )
@@ -314,68 +471,545 @@ fn attn_case(kernel: &'static str, g: usize, n: usize, heads: usize, dh: usize, 
 pub fn cases(full: bool) -> Vec<Case> {
     let mut v = Vec::new();
     // GEMM / linear
-    v.push(case("gemm", "linear 37x29·13 +b", Op::Linear { act: Act::None, bias: true, residual: false }, vec![inp(&[37, 29]), inp(&[13, 29]), inp(&[13])], 1e-5));
-    v.push(case("gemm", "linear 3x5x67·130 gelu +b +res", Op::Linear { act: Act::Gelu, bias: true, residual: true }, vec![inp(&[3, 5, 67]), inp(&[130, 67]), inp(&[130]), inp(&[3, 5, 130])], 1e-5));
-    v.push(case("gemm", "linear 100x256·2048 relu", Op::Linear { act: Act::Relu, bias: true, residual: false }, vec![inp(&[100, 256]), inp(&[2048, 256]), inp(&[2048])], 1e-5));
-    v.push(case("gemm", "hiera qkv 4096x576·1728", Op::Linear { act: Act::None, bias: true, residual: false }, vec![inp(&[4096, 576]), inp(&[1728, 576]), inp(&[1728])], 1e-5));
-    v.push(case("gemm", "hiera fc2 1024x4608·1152 +res", Op::Linear { act: Act::None, bias: true, residual: true }, vec![inp(&[1024, 4608]), inp(&[1152, 4608]), inp(&[1152]), inp(&[1024, 1152])], 1e-4));
-    v.push(case("gemm", "matmul 3x17x33·33x21", Op::Matmul { trans_b: false, alpha: 1.0 }, vec![inp(&[3, 17, 33]), inp(&[3, 33, 21])], 1e-5));
-    v.push(case("gemm", "matmul 2x5x32·(32x4096) shared-B ᵀ", Op::Matmul { trans_b: true, alpha: 0.5 }, vec![inp(&[2, 5, 32]), inp(&[1, 4096, 32])], 1e-5));
-    v.push(case("gemm", "hypernet 2x5x32·32x65536", Op::Matmul { trans_b: false, alpha: 1.0 }, vec![inp(&[2, 5, 32]), inp(&[2, 32, 65536])], 1e-5));
+    v.push(case(
+        "gemm",
+        "linear 37x29·13 +b",
+        Op::Linear {
+            act: Act::None,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[37, 29]), inp(&[13, 29]), inp(&[13])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "linear 3x5x67·130 gelu +b +res",
+        Op::Linear {
+            act: Act::Gelu,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[3, 5, 67]),
+            inp(&[130, 67]),
+            inp(&[130]),
+            inp(&[3, 5, 130]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "linear 100x256·2048 relu",
+        Op::Linear {
+            act: Act::Relu,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[100, 256]), inp(&[2048, 256]), inp(&[2048])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "hiera qkv 4096x576·1728",
+        Op::Linear {
+            act: Act::None,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[4096, 576]), inp(&[1728, 576]), inp(&[1728])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "hiera fc2 1024x4608·1152 +res",
+        Op::Linear {
+            act: Act::None,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[1024, 4608]),
+            inp(&[1152, 4608]),
+            inp(&[1152]),
+            inp(&[1024, 1152]),
+        ],
+        1e-4,
+    ));
+    v.push(case(
+        "gemm",
+        "matmul 3x17x33·33x21",
+        Op::Matmul {
+            trans_b: false,
+            alpha: 1.0,
+        },
+        vec![inp(&[3, 17, 33]), inp(&[3, 33, 21])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "matmul 2x5x32·(32x4096) shared-B ᵀ",
+        Op::Matmul {
+            trans_b: true,
+            alpha: 0.5,
+        },
+        vec![inp(&[2, 5, 32]), inp(&[1, 4096, 32])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "hypernet 2x5x32·32x65536",
+        Op::Matmul {
+            trans_b: false,
+            alpha: 1.0,
+        },
+        vec![inp(&[2, 5, 32]), inp(&[2, 32, 65536])],
+        1e-5,
+    ));
     // elementwise
-    for (u, nm) in [(Unary::Gelu, "gelu"), (Unary::Relu, "relu"), (Unary::Sigmoid, "sigmoid")] {
-        v.push(case("elementwise", format!("{nm} 1000003"), Op::Unary(u), vec![inp_d(&[1000003], Dist::Uniform(-8.0, 8.0))], 1e-5));
+    for (u, nm) in [
+        (Unary::Gelu, "gelu"),
+        (Unary::Relu, "relu"),
+        (Unary::Sigmoid, "sigmoid"),
+    ] {
+        v.push(case(
+            "elementwise",
+            format!("{nm} 1000003"),
+            Op::Unary(u),
+            vec![inp_d(&[1000003], Dist::Uniform(-8.0, 8.0))],
+            1e-5,
+        ));
     }
-    v.push(case("binary", "add same 7x333", Op::Binary(BinOp::Add), vec![inp(&[7, 333]), inp(&[7, 333])], 1e-5));
-    v.push(case("binary", "add dense_lemb 2x64x16x16 + 64x16x16", Op::Binary(BinOp::Add), vec![inp(&[2, 64, 16, 16]), inp(&[1, 64, 16, 16])], 1e-5));
-    v.push(case("binary", "mul box 6x4 · 4", Op::Binary(BinOp::Mul), vec![inp(&[6, 4]), inp(&[4])], 1e-5));
-    v.push(case("binary", "sub 5x7 - 7", Op::Binary(BinOp::Sub), vec![inp(&[5, 7]), inp(&[7])], 1e-5));
-    v.push(case("elementwise", "affine 12345", Op::Affine(1.7, -0.3), vec![inp(&[12345])], 1e-5));
-    v.push(case("elementwise", "softmax 37x1031", Op::Softmax, vec![inp_d(&[37, 1031], Dist::Uniform(-10.0, 10.0))], 1e-5));
+    v.push(case(
+        "binary",
+        "add same 7x333",
+        Op::Binary(BinOp::Add),
+        vec![inp(&[7, 333]), inp(&[7, 333])],
+        1e-5,
+    ));
+    v.push(case(
+        "binary",
+        "add dense_lemb 2x64x16x16 + 64x16x16",
+        Op::Binary(BinOp::Add),
+        vec![inp(&[2, 64, 16, 16]), inp(&[1, 64, 16, 16])],
+        1e-5,
+    ));
+    v.push(case(
+        "binary",
+        "mul box 6x4 · 4",
+        Op::Binary(BinOp::Mul),
+        vec![inp(&[6, 4]), inp(&[4])],
+        1e-5,
+    ));
+    v.push(case(
+        "binary",
+        "sub 5x7 - 7",
+        Op::Binary(BinOp::Sub),
+        vec![inp(&[5, 7]), inp(&[7])],
+        1e-5,
+    ));
+    v.push(case(
+        "elementwise",
+        "affine 12345",
+        Op::Affine(1.7, -0.3),
+        vec![inp(&[12345])],
+        1e-5,
+    ));
+    v.push(case(
+        "elementwise",
+        "softmax 37x1031",
+        Op::Softmax,
+        vec![inp_d(&[37, 1031], Dist::Uniform(-10.0, 10.0))],
+        1e-5,
+    ));
     // norms
-    v.push(case("norm", "layer_norm 333x144 eps1e-6", Op::LayerNorm(1e-6), vec![inp(&[333, 144]), inp(&[144]), inp(&[144])], 1e-5));
-    v.push(case("norm", "layer_norm 65x1152 eps1e-5", Op::LayerNorm(1e-5), vec![inp_d(&[65, 1152], Dist::Uniform(2.0, 5.0)), inp(&[1152]), inp(&[1152])], 1e-5));
-    v.push(case("norm", "layer_norm wide 9x2305", Op::LayerNorm(1e-5), vec![inp(&[9, 2305]), inp(&[2305]), inp(&[2305])], 1e-5));
-    v.push(case("norm", "layer_norm 7x3", Op::LayerNorm(1e-5), vec![inp(&[7, 3]), inp(&[3]), inp(&[3])], 1e-5));
-    v.push(case("norm", "layer_norm2d 2x64x33x17", Op::LayerNorm2d(1e-6), vec![inp(&[2, 64, 33, 17]), inp(&[64]), inp(&[64])], 1e-5));
+    v.push(case(
+        "norm",
+        "layer_norm 333x144 eps1e-6",
+        Op::LayerNorm(1e-6),
+        vec![inp(&[333, 144]), inp(&[144]), inp(&[144])],
+        1e-5,
+    ));
+    v.push(case(
+        "norm",
+        "layer_norm 65x1152 eps1e-5",
+        Op::LayerNorm(1e-5),
+        vec![
+            inp_d(&[65, 1152], Dist::Uniform(2.0, 5.0)),
+            inp(&[1152]),
+            inp(&[1152]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "norm",
+        "layer_norm wide 9x2305",
+        Op::LayerNorm(1e-5),
+        vec![inp(&[9, 2305]), inp(&[2305]), inp(&[2305])],
+        1e-5,
+    ));
+    v.push(case(
+        "norm",
+        "layer_norm 7x3",
+        Op::LayerNorm(1e-5),
+        vec![inp(&[7, 3]), inp(&[3]), inp(&[3])],
+        1e-5,
+    ));
+    v.push(case(
+        "norm",
+        "layer_norm2d 2x64x33x17",
+        Op::LayerNorm2d(1e-6),
+        vec![inp(&[2, 64, 33, 17]), inp(&[64]), inp(&[64])],
+        1e-5,
+    ));
     // conv
-    v.push(case("conv", "patch embed 1x3x67x61 k7 s4 p3", Op::Conv2d { stride: 4, pad: 3, bias: true }, vec![inp(&[1, 3, 67, 61]), inp(&[24, 3, 7, 7]), inp(&[24])], 1e-5));
-    v.push(case("conv", "3x3 p1 2x32x33x31→64", Op::Conv2d { stride: 1, pad: 1, bias: true }, vec![inp(&[2, 32, 33, 31]), inp(&[64, 32, 3, 3]), inp(&[64])], 1e-5));
-    v.push(case("conv", "1x1 1x144x40x24→256 nobias", Op::Conv2d { stride: 1, pad: 0, bias: false }, vec![inp(&[1, 144, 40, 24]), inp(&[256, 144, 1, 1])], 1e-5));
-    v.push(case("conv", "convT2x2 2x256x16x16→64", Op::ConvT2x2 { bias: true }, vec![inp(&[2, 256, 16, 16]), inp(&[256, 64, 2, 2]), inp(&[64])], 1e-5));
-    v.push(case("conv", "convT2x2 1x5x3x7→3 nobias", Op::ConvT2x2 { bias: false }, vec![inp(&[1, 5, 3, 7]), inp(&[5, 3, 2, 2])], 1e-5));
+    v.push(case(
+        "conv",
+        "patch embed 1x3x67x61 k7 s4 p3",
+        Op::Conv2d {
+            stride: 4,
+            pad: 3,
+            bias: true,
+        },
+        vec![inp(&[1, 3, 67, 61]), inp(&[24, 3, 7, 7]), inp(&[24])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "3x3 p1 2x32x33x31→64",
+        Op::Conv2d {
+            stride: 1,
+            pad: 1,
+            bias: true,
+        },
+        vec![inp(&[2, 32, 33, 31]), inp(&[64, 32, 3, 3]), inp(&[64])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "1x1 1x144x40x24→256 nobias",
+        Op::Conv2d {
+            stride: 1,
+            pad: 0,
+            bias: false,
+        },
+        vec![inp(&[1, 144, 40, 24]), inp(&[256, 144, 1, 1])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "convT2x2 2x256x16x16→64",
+        Op::ConvT2x2 { bias: true },
+        vec![inp(&[2, 256, 16, 16]), inp(&[256, 64, 2, 2]), inp(&[64])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "convT2x2 1x5x3x7→3 nobias",
+        Op::ConvT2x2 { bias: false },
+        vec![inp(&[1, 5, 3, 7]), inp(&[5, 3, 2, 2])],
+        1e-5,
+    ));
     // resampling
-    v.push(case("resize", "bicubic pos-embed 1x24x7x7→64x64", Op::Resize { oh: 64, ow: 64, mode: Interp::Bicubic }, vec![inp(&[1, 24, 7, 7])], 1e-5));
-    v.push(case("resize", "bicubic 2x3x13x9→5x31", Op::Resize { oh: 5, ow: 31, mode: Interp::Bicubic }, vec![inp(&[2, 3, 13, 9])], 1e-5));
-    v.push(case("resize", "bilinear 3x17x23→64x41", Op::Resize { oh: 64, ow: 41, mode: Interp::Bilinear { align_corners: false } }, vec![inp(&[3, 17, 23])], 1e-5));
-    v.push(case("resize", "bilinear shrink 2x50x40→13x7", Op::Resize { oh: 13, ow: 7, mode: Interp::Bilinear { align_corners: false } }, vec![inp(&[2, 50, 40])], 1e-5));
-    v.push(case("resize", "bilinear ac 2x9x11→20x5", Op::Resize { oh: 20, ow: 5, mode: Interp::Bilinear { align_corners: true } }, vec![inp(&[2, 9, 11])], 1e-5));
-    v.push(case("resize", "nearest x2 1x64x8x8→16x16", Op::Resize { oh: 16, ow: 16, mode: Interp::Nearest }, vec![inp(&[1, 64, 8, 8])], 1e-5));
-    v.push(case("resize", "nearest 1x3x7x5→11x13", Op::Resize { oh: 11, ow: 13, mode: Interp::Nearest }, vec![inp(&[1, 3, 7, 5])], 1e-5));
-    v.push(case("resize", "mask 2x64x64 →256 crop 256x171 →480x321 logits", Op::UpsampleMask { s: 256, ch: 256, cw: 171, oh: 480, ow: 321, post: MaskPost::None }, vec![inp_d(&[2, 64, 64], Dist::Uniform(-6.0, 6.0))], 1e-5));
-    v.push(case("resize", "mask 1x64x64 →256 crop 97x256 →37x100 sigmoid", Op::UpsampleMask { s: 256, ch: 97, cw: 256, oh: 37, ow: 100, post: MaskPost::Sigmoid }, vec![inp_d(&[1, 64, 64], Dist::Uniform(-6.0, 6.0))], 1e-5));
+    v.push(case(
+        "resize",
+        "bicubic pos-embed 1x24x7x7→64x64",
+        Op::Resize {
+            oh: 64,
+            ow: 64,
+            mode: Interp::Bicubic,
+        },
+        vec![inp(&[1, 24, 7, 7])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "bicubic 2x3x13x9→5x31",
+        Op::Resize {
+            oh: 5,
+            ow: 31,
+            mode: Interp::Bicubic,
+        },
+        vec![inp(&[2, 3, 13, 9])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "bilinear 3x17x23→64x41",
+        Op::Resize {
+            oh: 64,
+            ow: 41,
+            mode: Interp::Bilinear {
+                align_corners: false,
+            },
+        },
+        vec![inp(&[3, 17, 23])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "bilinear shrink 2x50x40→13x7",
+        Op::Resize {
+            oh: 13,
+            ow: 7,
+            mode: Interp::Bilinear {
+                align_corners: false,
+            },
+        },
+        vec![inp(&[2, 50, 40])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "bilinear ac 2x9x11→20x5",
+        Op::Resize {
+            oh: 20,
+            ow: 5,
+            mode: Interp::Bilinear {
+                align_corners: true,
+            },
+        },
+        vec![inp(&[2, 9, 11])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "nearest x2 1x64x8x8→16x16",
+        Op::Resize {
+            oh: 16,
+            ow: 16,
+            mode: Interp::Nearest,
+        },
+        vec![inp(&[1, 64, 8, 8])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "nearest 1x3x7x5→11x13",
+        Op::Resize {
+            oh: 11,
+            ow: 13,
+            mode: Interp::Nearest,
+        },
+        vec![inp(&[1, 3, 7, 5])],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "mask 2x64x64 →256 crop 256x171 →480x321 logits",
+        Op::UpsampleMask {
+            s: 256,
+            ch: 256,
+            cw: 171,
+            oh: 480,
+            ow: 321,
+            post: MaskPost::None,
+        },
+        vec![inp_d(&[2, 64, 64], Dist::Uniform(-6.0, 6.0))],
+        1e-5,
+    ));
+    v.push(case(
+        "resize",
+        "mask 1x64x64 →256 crop 97x256 →37x100 sigmoid",
+        Op::UpsampleMask {
+            s: 256,
+            ch: 97,
+            cw: 256,
+            oh: 37,
+            ow: 100,
+            post: MaskPost::Sigmoid,
+        },
+        vec![inp_d(&[1, 64, 64], Dist::Uniform(-6.0, 6.0))],
+        1e-5,
+    ));
     // layout
-    v.push(case("layout", "maxpool 2x17x15x48", Op::MaxPool2x2, vec![inp(&[2, 17, 15, 48])], 1e-5));
-    v.push(case("layout", "window_partition pad 2x16x13x24 ws6", Op::WindowPartition { ws: 6, shift: 0 }, vec![inp(&[2, 16, 13, 24])], 1e-5));
-    v.push(case("layout", "window_partition shift 1x16x32x64 ws8 s4", Op::WindowPartition { ws: 8, shift: 4 }, vec![inp(&[1, 16, 32, 64])], 1e-5));
-    v.push(case("layout", "window_unpartition crop 2·9x9x24 → 8x8 ws3", Op::WindowUnpartition { b: 2, h: 8, w: 8, ws: 3, shift: 0 }, vec![inp(&[18, 9, 24])], 1e-5));
-    v.push(case("layout", "window_unpartition shift 8x64x64 → 16x32 s4", Op::WindowUnpartition { b: 1, h: 16, w: 32, ws: 8, shift: 4 }, vec![inp(&[8, 64, 64])], 1e-5));
-    v.push(case("layout", "permute NCHW→NHWC 2x64x9x7", Op::Permute(vec![0, 2, 3, 1]), vec![inp(&[2, 64, 9, 7])], 1e-5));
-    v.push(case("layout", "permute 3x4x5x6x7 [4,2,0,3,1]", Op::Permute(vec![4, 2, 0, 3, 1]), vec![inp(&[3, 4, 5, 6, 7])], 1e-5));
-    v.push(case("layout", "narrow 5x9x11 axis1 2..7", Op::Narrow { axis: 1, start: 2, len: 5 }, vec![inp(&[5, 9, 11])], 1e-5));
-    v.push(case("layout", "narrow 9x4 axis0 3..9", Op::Narrow { axis: 0, start: 3, len: 6 }, vec![inp(&[9, 4])], 1e-5));
-    v.push(case("layout", "concat interleave 2x(1x4x8x1x16) axis3", Op::Concat { axis: 3 }, vec![inp(&[1, 4, 8, 1, 16]), inp(&[1, 4, 8, 1, 16])], 1e-5));
-    v.push(case("layout", "concat 3 parts axis0", Op::Concat { axis: 0 }, vec![inp(&[2, 5]), inp(&[1, 5]), inp(&[4, 5])], 1e-5));
+    v.push(case(
+        "layout",
+        "maxpool 2x17x15x48",
+        Op::MaxPool2x2,
+        vec![inp(&[2, 17, 15, 48])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "window_partition pad 2x16x13x24 ws6",
+        Op::WindowPartition { ws: 6, shift: 0 },
+        vec![inp(&[2, 16, 13, 24])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "window_partition shift 1x16x32x64 ws8 s4",
+        Op::WindowPartition { ws: 8, shift: 4 },
+        vec![inp(&[1, 16, 32, 64])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "window_unpartition crop 2·9x9x24 → 8x8 ws3",
+        Op::WindowUnpartition {
+            b: 2,
+            h: 8,
+            w: 8,
+            ws: 3,
+            shift: 0,
+        },
+        vec![inp(&[18, 9, 24])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "window_unpartition shift 8x64x64 → 16x32 s4",
+        Op::WindowUnpartition {
+            b: 1,
+            h: 16,
+            w: 32,
+            ws: 8,
+            shift: 4,
+        },
+        vec![inp(&[8, 64, 64])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "permute NCHW→NHWC 2x64x9x7",
+        Op::Permute(vec![0, 2, 3, 1]),
+        vec![inp(&[2, 64, 9, 7])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "permute 3x4x5x6x7 [4,2,0,3,1]",
+        Op::Permute(vec![4, 2, 0, 3, 1]),
+        vec![inp(&[3, 4, 5, 6, 7])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "narrow 5x9x11 axis1 2..7",
+        Op::Narrow {
+            axis: 1,
+            start: 2,
+            len: 5,
+        },
+        vec![inp(&[5, 9, 11])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "narrow 9x4 axis0 3..9",
+        Op::Narrow {
+            axis: 0,
+            start: 3,
+            len: 6,
+        },
+        vec![inp(&[9, 4])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "concat interleave 2x(1x4x8x1x16) axis3",
+        Op::Concat { axis: 3 },
+        vec![inp(&[1, 4, 8, 1, 16]), inp(&[1, 4, 8, 1, 16])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "concat 3 parts axis0",
+        Op::Concat { axis: 0 },
+        vec![inp(&[2, 5]), inp(&[1, 5]), inp(&[4, 5])],
+        1e-5,
+    ));
     // attention
-    v.push(attn_case("attention", 5, 64, 2, 24, false, false, None, 1e-5));
-    v.push(attn_case("attention", 3, 37, 3, 8, false, false, None, 1e-5));
-    v.push(attn_case("attention", 8, 64, 2, 32, true, true, Some(4), 1e-5));
+    v.push(attn_case(
+        "attention",
+        5,
+        64,
+        2,
+        24,
+        false,
+        false,
+        None,
+        1e-5,
+    ));
+    v.push(attn_case(
+        "attention",
+        3,
+        37,
+        3,
+        8,
+        false,
+        false,
+        None,
+        1e-5,
+    ));
+    v.push(attn_case(
+        "attention",
+        8,
+        64,
+        2,
+        32,
+        true,
+        true,
+        Some(4),
+        1e-5,
+    ));
     v.push(attn_case("attention", 4, 64, 4, 16, true, true, None, 1e-5));
-    v.push(attn_case("attention", 4, 64, 16, 4, false, true, Some(2), 1e-5));
-    v.push(attn_case("attention", 2, 36, 1, 24, false, false, None, 1e-5));
-    v.push(attn_case("attention", 1, 256, 2, 24, false, false, None, 1e-5));
-    v.push(attn_case("attention", 1, 1031, 1, 48, false, false, None, 1e-4));
-    v.push(attn_case("attention", 1, 2048, 1, 72, true, true, None, 1e-4));
+    v.push(attn_case(
+        "attention",
+        4,
+        64,
+        16,
+        4,
+        false,
+        true,
+        Some(2),
+        1e-5,
+    ));
+    v.push(attn_case(
+        "attention",
+        2,
+        36,
+        1,
+        24,
+        false,
+        false,
+        None,
+        1e-5,
+    ));
+    v.push(attn_case(
+        "attention",
+        1,
+        256,
+        2,
+        24,
+        false,
+        false,
+        None,
+        1e-5,
+    ));
+    v.push(attn_case(
+        "attention",
+        1,
+        1031,
+        1,
+        48,
+        false,
+        false,
+        None,
+        1e-4,
+    ));
+    v.push(attn_case(
+        "attention",
+        1,
+        2048,
+        1,
+        72,
+        true,
+        true,
+        None,
+        1e-4,
+    ));
     v.push(case(
         "attention",
         "token→image 2x9 vs 4096 h8 d16",
@@ -383,24 +1017,167 @@ pub fn cases(full: bool) -> Vec<Case> {
         vec![inp(&[2, 9, 128]), inp(&[2, 4096, 256])],
         1e-4,
     ));
-    v.push(case("attention", "image→token 2x4096 vs 9 h8 d16", Op::CrossAttention { heads: 8, dh: 16 }, vec![inp(&[2, 4096, 128]), inp(&[2, 9, 256])], 1e-5));
-    v.push(case("select", "select 4 samples 64x64", Op::Select(MaskSelect::Official), vec![inp_d(&[4, 4, 4096], Dist::Logits), inp(&[4, 4])], 1e-7));
-    v.push(case("select", "select token0 3 samples", Op::Select(MaskSelect::Token0), vec![inp_d(&[3, 4, 999], Dist::Logits), inp(&[3, 4])], 1e-7));
+    v.push(case(
+        "attention",
+        "image→token 2x4096 vs 9 h8 d16",
+        Op::CrossAttention { heads: 8, dh: 16 },
+        vec![inp(&[2, 4096, 128]), inp(&[2, 9, 256])],
+        1e-5,
+    ));
+    v.push(case(
+        "select",
+        "select 4 samples 64x64",
+        Op::Select(MaskSelect::Official),
+        vec![inp_d(&[4, 4, 4096], Dist::Logits), inp(&[4, 4])],
+        1e-7,
+    ));
+    v.push(case(
+        "select",
+        "select token0 3 samples",
+        Op::Select(MaskSelect::Token0),
+        vec![inp_d(&[3, 4, 999], Dist::Logits), inp(&[3, 4])],
+        1e-7,
+    ));
     if full {
         // The official model's real shapes (1024² input, B = 1).
-        v.push(attn_case("attention", 64, 64, 2, 72, false, false, None, 1e-5));
-        v.push(attn_case("attention", 16, 256, 8, 72, false, false, None, 1e-5));
-        v.push(attn_case("attention", 1, 4096, 8, 72, false, false, None, 1e-4));
-        v.push(attn_case("attention", 128, 64, 8, 32, true, true, Some(128), 1e-5));
-        v.push(attn_case("attention", 64, 64, 64, 4, false, true, Some(64), 1e-5));
-        v.push(case("gemm", "hiera s1 fc1 65536x144·576 gelu (151 MB out, split)", Op::Linear { act: Act::Gelu, bias: true, residual: false }, vec![inp(&[65536, 144]), inp(&[576, 144]), inp(&[576])], 1e-5));
-        v.push(case("gemm", "fuser fc1 8192x256·1024 gelu", Op::Linear { act: Act::Gelu, bias: true, residual: false }, vec![inp(&[8192, 256]), inp(&[1024, 256]), inp(&[1024])], 1e-5));
-        v.push(case("conv", "patch embed 1x3x1024x1024 k7 s4 p3", Op::Conv2d { stride: 4, pad: 3, bias: true }, vec![inp(&[1, 3, 1024, 1024]), inp(&[144, 3, 7, 7]), inp(&[144])], 1e-5));
-        v.push(case("conv", "maskfeature 3x3 2x32x256x256→64", Op::Conv2d { stride: 1, pad: 1, bias: true }, vec![inp(&[2, 32, 256, 256]), inp(&[64, 32, 3, 3]), inp(&[64])], 1e-5));
-        v.push(case("resize", "bicubic pos-embed 1x144x7x7→256x256", Op::Resize { oh: 256, ow: 256, mode: Interp::Bicubic }, vec![inp(&[1, 144, 7, 7])], 1e-5));
-        v.push(case("layout", "window_partition 1x256x256x144 ws8", Op::WindowPartition { ws: 8, shift: 0 }, vec![inp(&[1, 256, 256, 144])], 1e-5));
-        v.push(case("norm", "layer_norm 65536x144", Op::LayerNorm(1e-6), vec![inp(&[65536, 144]), inp(&[144]), inp(&[144])], 1e-5));
-        v.push(case("resize", "mask 2x256x256 →1024 crop 1024x683 →1280x960 sigmoid", Op::UpsampleMask { s: 1024, ch: 683, cw: 1024, oh: 960, ow: 1280, post: MaskPost::Sigmoid }, vec![inp_d(&[2, 256, 256], Dist::Uniform(-6.0, 6.0))], 1e-5));
+        v.push(attn_case(
+            "attention",
+            64,
+            64,
+            2,
+            72,
+            false,
+            false,
+            None,
+            1e-5,
+        ));
+        v.push(attn_case(
+            "attention",
+            16,
+            256,
+            8,
+            72,
+            false,
+            false,
+            None,
+            1e-5,
+        ));
+        v.push(attn_case(
+            "attention",
+            1,
+            4096,
+            8,
+            72,
+            false,
+            false,
+            None,
+            1e-4,
+        ));
+        v.push(attn_case(
+            "attention",
+            128,
+            64,
+            8,
+            32,
+            true,
+            true,
+            Some(128),
+            1e-5,
+        ));
+        v.push(attn_case(
+            "attention",
+            64,
+            64,
+            64,
+            4,
+            false,
+            true,
+            Some(64),
+            1e-5,
+        ));
+        v.push(case(
+            "gemm",
+            "hiera s1 fc1 65536x144·576 gelu (151 MB out, split)",
+            Op::Linear {
+                act: Act::Gelu,
+                bias: true,
+                residual: false,
+            },
+            vec![inp(&[65536, 144]), inp(&[576, 144]), inp(&[576])],
+            1e-5,
+        ));
+        v.push(case(
+            "gemm",
+            "fuser fc1 8192x256·1024 gelu",
+            Op::Linear {
+                act: Act::Gelu,
+                bias: true,
+                residual: false,
+            },
+            vec![inp(&[8192, 256]), inp(&[1024, 256]), inp(&[1024])],
+            1e-5,
+        ));
+        v.push(case(
+            "conv",
+            "patch embed 1x3x1024x1024 k7 s4 p3",
+            Op::Conv2d {
+                stride: 4,
+                pad: 3,
+                bias: true,
+            },
+            vec![inp(&[1, 3, 1024, 1024]), inp(&[144, 3, 7, 7]), inp(&[144])],
+            1e-5,
+        ));
+        v.push(case(
+            "conv",
+            "maskfeature 3x3 2x32x256x256→64",
+            Op::Conv2d {
+                stride: 1,
+                pad: 1,
+                bias: true,
+            },
+            vec![inp(&[2, 32, 256, 256]), inp(&[64, 32, 3, 3]), inp(&[64])],
+            1e-5,
+        ));
+        v.push(case(
+            "resize",
+            "bicubic pos-embed 1x144x7x7→256x256",
+            Op::Resize {
+                oh: 256,
+                ow: 256,
+                mode: Interp::Bicubic,
+            },
+            vec![inp(&[1, 144, 7, 7])],
+            1e-5,
+        ));
+        v.push(case(
+            "layout",
+            "window_partition 1x256x256x144 ws8",
+            Op::WindowPartition { ws: 8, shift: 0 },
+            vec![inp(&[1, 256, 256, 144])],
+            1e-5,
+        ));
+        v.push(case(
+            "norm",
+            "layer_norm 65536x144",
+            Op::LayerNorm(1e-6),
+            vec![inp(&[65536, 144]), inp(&[144]), inp(&[144])],
+            1e-5,
+        ));
+        v.push(case(
+            "resize",
+            "mask 2x256x256 →1024 crop 1024x683 →1280x960 sigmoid",
+            Op::UpsampleMask {
+                s: 1024,
+                ch: 683,
+                cw: 1024,
+                oh: 960,
+                ow: 1280,
+                post: MaskPost::Sigmoid,
+            },
+            vec![inp_d(&[2, 256, 256], Dist::Uniform(-6.0, 6.0))],
+            1e-5,
+        ));
     }
     v
 }
@@ -409,56 +1186,217 @@ pub fn cases(full: bool) -> Vec<Case> {
 pub fn random_cases(seed: u64) -> Vec<Case> {
     let mut r = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed_cafe);
     let mut v = Vec::new();
-    let (m, n, k) = (r.gen_range(1..300), r.gen_range(1..200), r.gen_range(1..400));
+    let (m, n, k) = (
+        r.gen_range(1..300),
+        r.gen_range(1..200),
+        r.gen_range(1..400),
+    );
     let act = [Act::None, Act::Gelu, Act::Relu][r.gen_range(0..3)];
-    v.push(case("gemm", format!("linear {m}x{k}·{n} {act:?} +b +res"), Op::Linear { act, bias: true, residual: true }, vec![inp(&[m, k]), inp(&[n, k]), inp(&[n]), inp(&[m, n])], 1e-5));
-    let (b, m2, n2, k2) = (r.gen_range(1..5), r.gen_range(1..70), r.gen_range(1..90), r.gen_range(1..130));
+    v.push(case(
+        "gemm",
+        format!("linear {m}x{k}·{n} {act:?} +b +res"),
+        Op::Linear {
+            act,
+            bias: true,
+            residual: true,
+        },
+        vec![inp(&[m, k]), inp(&[n, k]), inp(&[n]), inp(&[m, n])],
+        1e-5,
+    ));
+    let (b, m2, n2, k2) = (
+        r.gen_range(1..5),
+        r.gen_range(1..70),
+        r.gen_range(1..90),
+        r.gen_range(1..130),
+    );
     let tb = r.gen_bool(0.5);
     let bshape = if tb { [b, n2, k2] } else { [b, k2, n2] };
-    v.push(case("gemm", format!("matmul {b}x{m2}x{k2}·{n2} tb={tb}"), Op::Matmul { trans_b: tb, alpha: 0.7 }, vec![inp(&[b, m2, k2]), inp(&bshape)], 1e-5));
+    v.push(case(
+        "gemm",
+        format!("matmul {b}x{m2}x{k2}·{n2} tb={tb}"),
+        Op::Matmul {
+            trans_b: tb,
+            alpha: 0.7,
+        },
+        vec![inp(&[b, m2, k2]), inp(&bshape)],
+        1e-5,
+    ));
     let (rows, c) = (r.gen_range(1..200), r.gen_range(1..700));
-    v.push(case("norm", format!("layer_norm {rows}x{c}"), Op::LayerNorm(1e-6), vec![inp(&[rows, c]), inp(&[c]), inp(&[c])], 1e-5));
-    let (nb, cc, h, w) = (r.gen_range(1..3), r.gen_range(1..40), r.gen_range(1..30), r.gen_range(1..30));
-    v.push(case("norm", format!("layer_norm2d {nb}x{cc}x{h}x{w}"), Op::LayerNorm2d(1e-6), vec![inp(&[nb, cc, h, w]), inp(&[cc]), inp(&[cc])], 1e-5));
-    let (kk, st, pd) = ([1usize, 3, 5, 7][r.gen_range(0..4)], r.gen_range(1..4), r.gen_range(0..4));
+    v.push(case(
+        "norm",
+        format!("layer_norm {rows}x{c}"),
+        Op::LayerNorm(1e-6),
+        vec![inp(&[rows, c]), inp(&[c]), inp(&[c])],
+        1e-5,
+    ));
+    let (nb, cc, h, w) = (
+        r.gen_range(1..3),
+        r.gen_range(1..40),
+        r.gen_range(1..30),
+        r.gen_range(1..30),
+    );
+    v.push(case(
+        "norm",
+        format!("layer_norm2d {nb}x{cc}x{h}x{w}"),
+        Op::LayerNorm2d(1e-6),
+        vec![inp(&[nb, cc, h, w]), inp(&[cc]), inp(&[cc])],
+        1e-5,
+    ));
+    let (kk, st, pd) = (
+        [1usize, 3, 5, 7][r.gen_range(0..4)],
+        r.gen_range(1..4),
+        r.gen_range(0..4),
+    );
     let (hh, ww) = (r.gen_range(kk..40), r.gen_range(kk..40));
     let (ci, co) = (r.gen_range(1..9), r.gen_range(1..17));
-    v.push(case("conv", format!("conv2d {nb}x{ci}x{hh}x{ww} k{kk} s{st} p{pd} →{co}"), Op::Conv2d { stride: st, pad: pd, bias: true }, vec![inp(&[nb, ci, hh, ww]), inp(&[co, ci, kk, kk]), inp(&[co])], 1e-5));
-    v.push(case("conv", format!("convT {nb}x{ci}x{h}x{w} →{co}"), Op::ConvT2x2 { bias: true }, vec![inp(&[nb, ci, h, w]), inp(&[ci, co, 2, 2]), inp(&[co])], 1e-5));
+    v.push(case(
+        "conv",
+        format!("conv2d {nb}x{ci}x{hh}x{ww} k{kk} s{st} p{pd} →{co}"),
+        Op::Conv2d {
+            stride: st,
+            pad: pd,
+            bias: true,
+        },
+        vec![inp(&[nb, ci, hh, ww]), inp(&[co, ci, kk, kk]), inp(&[co])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        format!("convT {nb}x{ci}x{h}x{w} →{co}"),
+        Op::ConvT2x2 { bias: true },
+        vec![inp(&[nb, ci, h, w]), inp(&[ci, co, 2, 2]), inp(&[co])],
+        1e-5,
+    ));
     let (oh, ow) = (r.gen_range(1..70), r.gen_range(1..70));
-    let mode = [Interp::Bilinear { align_corners: false }, Interp::Bilinear { align_corners: true }, Interp::Bicubic, Interp::Nearest][r.gen_range(0..4)];
-    v.push(case("resize", format!("resize {nb}x{cc}x{h}x{w}→{oh}x{ow} {mode:?}"), Op::Resize { oh, ow, mode }, vec![inp(&[nb, cc, h, w])], 1e-5));
+    let mode = [
+        Interp::Bilinear {
+            align_corners: false,
+        },
+        Interp::Bilinear {
+            align_corners: true,
+        },
+        Interp::Bicubic,
+        Interp::Nearest,
+    ][r.gen_range(0..4)];
+    v.push(case(
+        "resize",
+        format!("resize {nb}x{cc}x{h}x{w}→{oh}x{ow} {mode:?}"),
+        Op::Resize { oh, ow, mode },
+        vec![inp(&[nb, cc, h, w])],
+        1e-5,
+    ));
     let s = r.gen_range(8..80);
     let (ch, cw) = (r.gen_range(1..=s), r.gen_range(1..=s));
-    v.push(case("resize", format!("upsample_mask {h}x{w}→{s} crop {ch}x{cw}→{oh}x{ow}"), Op::UpsampleMask { s, ch, cw, oh, ow, post: MaskPost::Sigmoid }, vec![inp_d(&[nb, h, w], Dist::Uniform(-5.0, 5.0))], 1e-5));
+    v.push(case(
+        "resize",
+        format!("upsample_mask {h}x{w}→{s} crop {ch}x{cw}→{oh}x{ow}"),
+        Op::UpsampleMask {
+            s,
+            ch,
+            cw,
+            oh,
+            ow,
+            post: MaskPost::Sigmoid,
+        },
+        vec![inp_d(&[nb, h, w], Dist::Uniform(-5.0, 5.0))],
+        1e-5,
+    ));
     let ws = r.gen_range(1..9);
     let (gh, gw) = (r.gen_range(1..30), r.gen_range(1..30));
-    v.push(case("layout", format!("window_partition {nb}x{gh}x{gw}x{cc} ws{ws}"), Op::WindowPartition { ws, shift: 0 }, vec![inp(&[nb, gh, gw, cc])], 1e-5));
+    v.push(case(
+        "layout",
+        format!("window_partition {nb}x{gh}x{gw}x{cc} ws{ws}"),
+        Op::WindowPartition { ws, shift: 0 },
+        vec![inp(&[nb, gh, gw, cc])],
+        1e-5,
+    ));
     let shift = r.gen_range(1..=ws);
     let (sh, sw) = (ws * r.gen_range(1..4), ws * r.gen_range(1..4));
-    v.push(case("layout", format!("window_partition {nb}x{sh}x{sw}x{cc} ws{ws} shift{shift}"), Op::WindowPartition { ws, shift }, vec![inp(&[nb, sh, sw, cc])], 1e-5));
+    v.push(case(
+        "layout",
+        format!("window_partition {nb}x{sh}x{sw}x{cc} ws{ws} shift{shift}"),
+        Op::WindowPartition { ws, shift },
+        vec![inp(&[nb, sh, sw, cc])],
+        1e-5,
+    ));
     let nw = nb * gh.div_ceil(ws) * gw.div_ceil(ws);
-    v.push(case("layout", format!("window_unpartition {nw}x{}x{cc} → {gh}x{gw}", ws * ws), Op::WindowUnpartition { b: nb, h: gh, w: gw, ws, shift: 0 }, vec![inp(&[nw, ws * ws, cc])], 1e-5));
+    v.push(case(
+        "layout",
+        format!("window_unpartition {nw}x{}x{cc} → {gh}x{gw}", ws * ws),
+        Op::WindowUnpartition {
+            b: nb,
+            h: gh,
+            w: gw,
+            ws,
+            shift: 0,
+        },
+        vec![inp(&[nw, ws * ws, cc])],
+        1e-5,
+    ));
     let ph = 2 * r.gen_range(1..12) + r.gen_range(0..2);
     let pw = 2 * r.gen_range(1..12) + r.gen_range(0..2);
-    v.push(case("layout", format!("maxpool {nb}x{ph}x{pw}x{cc}"), Op::MaxPool2x2, vec![inp(&[nb, ph, pw, cc])], 1e-5));
+    v.push(case(
+        "layout",
+        format!("maxpool {nb}x{ph}x{pw}x{cc}"),
+        Op::MaxPool2x2,
+        vec![inp(&[nb, ph, pw, cc])],
+        1e-5,
+    ));
     let g = r.gen_range(1..7);
     let nt = r.gen_range(1..260);
     let heads = r.gen_range(1..5);
     let dh = 2 * r.gen_range(1..37);
     let cosine = r.gen_bool(0.5);
     let rope = r.gen_bool(0.5);
-    let mask = if r.gen_bool(0.5) { Some(r.gen_range(1..=g)) } else { None };
-    v.push(attn_case("attention", g, nt, heads, dh, cosine, rope, mask, 1e-5));
+    let mask = if r.gen_bool(0.5) {
+        Some(r.gen_range(1..=g))
+    } else {
+        None
+    };
+    v.push(attn_case(
+        "attention",
+        g,
+        nt,
+        heads,
+        dh,
+        cosine,
+        rope,
+        mask,
+        1e-5,
+    ));
     let nq = r.gen_range(1..80);
     let nk = r.gen_range(1..600);
     let hd = [4usize, 8, 16, 32][r.gen_range(0..4)];
-    v.push(case("attention", format!("cross {g}x{nq} vs {nk} h{heads} d{hd}"), Op::CrossAttention { heads, dh: hd }, vec![inp(&[g, nq, heads * hd]), inp(&[g, nk, 2 * heads * hd])], 1e-5));
+    v.push(case(
+        "attention",
+        format!("cross {g}x{nq} vs {nk} h{heads} d{hd}"),
+        Op::CrossAttention { heads, dh: hd },
+        vec![inp(&[g, nq, heads * hd]), inp(&[g, nk, 2 * heads * hd])],
+        1e-5,
+    ));
     let n = r.gen_range(1..100_000);
-    v.push(case("elementwise", format!("gelu {n}"), Op::Unary(Unary::Gelu), vec![inp_d(&[n], Dist::Uniform(-6.0, 6.0))], 1e-5));
+    v.push(case(
+        "elementwise",
+        format!("gelu {n}"),
+        Op::Unary(Unary::Gelu),
+        vec![inp_d(&[n], Dist::Uniform(-6.0, 6.0))],
+        1e-5,
+    ));
     let (sr, sc) = (r.gen_range(1..50), r.gen_range(1..3000));
-    v.push(case("elementwise", format!("softmax {sr}x{sc}"), Op::Softmax, vec![inp_d(&[sr, sc], Dist::Uniform(-20.0, 20.0))], 1e-5));
-    v.push(case("binary", format!("mul {nb}x{cc}x{h}x{w} · {cc}x{h}x{w}"), Op::Binary(BinOp::Mul), vec![inp(&[nb, cc, h, w]), inp(&[cc, h, w])], 1e-5));
+    v.push(case(
+        "elementwise",
+        format!("softmax {sr}x{sc}"),
+        Op::Softmax,
+        vec![inp_d(&[sr, sc], Dist::Uniform(-20.0, 20.0))],
+        1e-5,
+    ));
+    v.push(case(
+        "binary",
+        format!("mul {nb}x{cc}x{h}x{w} · {cc}x{h}x{w}"),
+        Op::Binary(BinOp::Mul),
+        vec![inp(&[nb, cc, h, w]), inp(&[cc, h, w])],
+        1e-5,
+    ));
     v
 }
 
@@ -477,7 +1415,12 @@ pub struct BenchRow {
 /// Median wall time of `iters` runs after one warm-up (each run is submitted and waited for).
 pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
     let data = make_inputs(&c.inputs, 1);
-    let gi: Vec<_> = c.inputs.iter().zip(&data).map(|(i, d)| gpu.upload(&i.shape, d)).collect::<Result<_>>()?;
+    let gi: Vec<_> = c
+        .inputs
+        .iter()
+        .zip(&data)
+        .map(|(i, d)| gpu.upload(&i.shape, d))
+        .collect::<Result<_>>()?;
     let mut out_bytes = 0u64;
     {
         let o = c.op.apply(gpu, &gi)?;
@@ -486,7 +1429,11 @@ pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
             out_bytes += (t.numel() * 4) as u64;
         }
     }
-    let in_bytes: u64 = c.inputs.iter().map(|i| (i.shape.iter().product::<usize>() * 4) as u64).sum();
+    let in_bytes: u64 = c
+        .inputs
+        .iter()
+        .map(|i| (i.shape.iter().product::<usize>() * 4) as u64)
+        .sum();
     let mut times = Vec::with_capacity(iters);
     for _ in 0..iters.max(1) {
         let t0 = std::time::Instant::now();

@@ -86,14 +86,25 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
         .output()
         .unwrap();
     if o.status.success() {
-        let gg = WeightFile::open(&out_gpu).unwrap().get("output.masks").unwrap().unwrap();
+        let gg = WeightFile::open(&out_gpu)
+            .unwrap()
+            .get("output.masks")
+            .unwrap()
+            .unwrap();
         let cc = got.get("output.masks").unwrap().unwrap();
         let m = cc.data.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let d = gg.data.iter().zip(&cc.data).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        let d = gg
+            .data
+            .iter()
+            .zip(&cc.data)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
         assert!(d / m < 1e-4, "GPU vs CPU forward: {}", d / m);
     } else {
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(std::env::var_os("CI").is_none(), "GPU forward failed under CI: {err}");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "GPU forward failed under CI: {err}"
+        );
         assert!(err.contains("adapter"), "{err}");
     }
     std::fs::remove_dir_all(&dir).ok();

@@ -1010,3 +1010,49 @@ fn full_size_checkpoints() {
     eprint!("{rep}");
     assert_eq!(rep.variant, AttentionVariant::Flash);
 }
+
+/// The converted tiny model reproduces the golden file's outputs, on the CPU and on the GPU.
+#[test]
+fn converted_model_reproduces_golden_outputs() {
+    use samatcher::backend::Backend;
+    use samatcher::model::{SamMatcher, WeightFile};
+    let Some(g) = golden_dir() else { return };
+    let dir = tmpdir("fwd");
+    let out = dir.join("m.safetensors");
+    convert(&opts(&g, &g.join("tiny_seed7_samatcher_msd.ckpt"), &out)).unwrap();
+    let model_file = WeightFile::open(&out).unwrap();
+    let golden = WeightFile::open(g.join("tiny_flash_seed7.safetensors")).unwrap();
+    let get = |n: &str| golden.get(n).unwrap().unwrap();
+    let (i0, i1) = (get("input.img0"), get("input.img1"));
+    fn check<B: Backend>(
+        be: &B,
+        f: &WeightFile,
+        golden: &WeightFile,
+        i0: &samatcher::model::HostTensor,
+        i1: &samatcher::model::HostTensor,
+    ) {
+        let m = SamMatcher::load(be, f, None)
+            .expect("converted model loads (config from its metadata)");
+        let o = m
+            .forward(
+                be,
+                &be.upload(&i0.shape, &i0.data).unwrap(),
+                &be.upload(&i1.shape, &i1.data).unwrap(),
+            )
+            .unwrap();
+        for (n, t) in [
+            ("output.masks", &o.masks),
+            ("output.boxes0", &o.boxes0),
+            ("output.boxes1", &o.boxes1),
+        ] {
+            let want = golden.get(n).unwrap().unwrap();
+            let e = support::max_rel_err(&be.download(t).unwrap(), &want.data);
+            println!("{}: {n} {e:.2e}", be.name());
+            assert!(e <= 1e-4, "{}: {n} off by {e:.2e}", be.name());
+        }
+    }
+    check(&samatcher::cpu::Cpu::new(), &model_file, &golden, &i0, &i1);
+    if let Some(gpu) = support::gpu_or_skip() {
+        check(&gpu, &model_file, &golden, &i0, &i1);
+    }
+}

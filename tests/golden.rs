@@ -15,8 +15,6 @@ use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
 
 const TOL: f64 = 1e-4;
 
-
-
 fn parity(file_name: &str, expect: SingleAttn) {
     let Some(dir) = golden_dir() else { return };
     let file = WeightFile::open(dir.join(file_name)).expect("open golden file");

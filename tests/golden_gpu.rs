@@ -15,15 +15,17 @@ use samatcher::model::{SamMatcher, WeightFile};
 
 const TOL: f64 = 1e-4;
 
-
-
-
 fn parity(file_name: &str) {
-    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else { return };
+    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else {
+        return;
+    };
     let file = WeightFile::open(dir.join(file_name)).expect("open golden file");
     let model = SamMatcher::load(&g, &file, None).expect("load model onto the GPU");
     let input = |n: &str| {
-        let t = file.get(n).unwrap().unwrap_or_else(|| panic!("{n} missing"));
+        let t = file
+            .get(n)
+            .unwrap()
+            .unwrap_or_else(|| panic!("{n} missing"));
         g.upload(&t.shape, &t.data).unwrap()
     };
     let (img0, img1) = (input("input.img0"), input("input.img1"));
@@ -35,16 +37,30 @@ fn parity(file_name: &str) {
     let (pipes, allocs) = (g.pipeline_count(), g.pool_stats().allocations);
     let again = model.forward(&g, &img0, &img1).expect("second forward");
     g.wait().unwrap();
-    assert_eq!(g.pipeline_count(), pipes, "the second forward compiled pipelines");
-    assert_eq!(g.pool_stats().allocations, allocs, "the second forward allocated GPU buffers");
-    assert_eq!(g.download(&again.masks).unwrap(), first, "forward is not deterministic");
+    assert_eq!(
+        g.pipeline_count(),
+        pipes,
+        "the second forward compiled pipelines"
+    );
+    assert_eq!(
+        g.pool_stats().allocations,
+        allocs,
+        "the second forward allocated GPU buffers"
+    );
+    assert_eq!(
+        g.download(&again.masks).unwrap(),
+        first,
+        "forward is not deterministic"
+    );
 
     let mut got: BTreeMap<String, <Gpu as Backend>::Tensor> = BTreeMap::new();
     let out = {
         let mut hook = |n: &str, t: &<Gpu as Backend>::Tensor| {
             got.insert(n.to_string(), t.clone());
         };
-        model.forward_with(&g, &img0, &img1, Some(&mut hook)).expect("forward with intermediates")
+        model
+            .forward_with(&g, &img0, &img1, Some(&mut hook))
+            .expect("forward with intermediates")
     };
     let s = model.config().image_size;
     let (mh, mw) = (out.masks.shape()[2], out.masks.shape()[3]);
@@ -60,7 +76,10 @@ fn parity(file_name: &str) {
     let mut rows = Vec::new();
     let mut missing = Vec::new();
     for name in file.names() {
-        if !(name.starts_with("inter.") || name.starts_with("output.") || name.starts_with("dloc.mask")) {
+        if !(name.starts_with("inter.")
+            || name.starts_with("output.")
+            || name.starts_with("dloc.mask"))
+        {
             continue;
         }
         let refv = file.get(name).unwrap().unwrap();
@@ -68,18 +87,39 @@ fn parity(file_name: &str) {
             missing.push(name.to_string());
             continue;
         };
-        assert_eq!(ours.shape(), refv.shape.as_slice(), "{file_name}: shape of {name}");
-        rows.push((rel_err(&g.download(ours).unwrap(), &refv.data), name.to_string()));
+        assert_eq!(
+            ours.shape(),
+            refv.shape.as_slice(),
+            "{file_name}: shape of {name}"
+        );
+        rows.push((
+            rel_err(&g.download(ours).unwrap(), &refv.data),
+            name.to_string(),
+        ));
     }
     rows.sort_by(|a, b| b.0.total_cmp(&a.0));
-    eprintln!("{file_name} on {}: {} tensors; worst:", g.adapter_name(), rows.len());
+    eprintln!(
+        "{file_name} on {}: {} tensors; worst:",
+        g.adapter_name(),
+        rows.len()
+    );
     for (e, n) in rows.iter().take(8) {
         eprintln!("  {e:.3e}  {n}");
     }
-    assert!(missing.is_empty(), "{file_name}: intermediates not produced: {missing:?}");
-    assert!(rows.len() >= 70, "{file_name}: too few tensors compared ({})", rows.len());
+    assert!(
+        missing.is_empty(),
+        "{file_name}: intermediates not produced: {missing:?}"
+    );
+    assert!(
+        rows.len() >= 70,
+        "{file_name}: too few tensors compared ({})",
+        rows.len()
+    );
     let bad: Vec<_> = rows.iter().filter(|(e, _)| !(*e <= TOL)).collect();
-    assert!(bad.is_empty(), "{file_name}: tensors above {TOL:e}: {bad:?}");
+    assert!(
+        bad.is_empty(),
+        "{file_name}: tensors above {TOL:e}: {bad:?}"
+    );
 }
 
 #[test]
@@ -98,8 +138,13 @@ fn golden_tiny_cosine_gpu() {
 #[test]
 fn gpu_matches_cpu_with_fresh_weights() {
     use rand::{seq::SliceRandom, Rng, SeedableRng};
-    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else { return };
-    let seed: u64 = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else {
+        return;
+    };
+    let seed: u64 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
     println!("fresh-weights seed {seed}");
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let file = WeightFile::open(dir.join("tiny_flash_seed7.safetensors")).unwrap();
@@ -108,7 +153,12 @@ fn gpu_matches_cpu_with_fresh_weights() {
         let t = file.get(name).unwrap().unwrap();
         let mut d = t.data.clone();
         let deterministic = name.ends_with("attn_mask") || name.ends_with("inv_freq");
-        if !(name.starts_with("input.") || name.starts_with("output.") || name.starts_with("inter.") || name.starts_with("dloc.") || deterministic) {
+        if !(name.starts_with("input.")
+            || name.starts_with("output.")
+            || name.starts_with("inter.")
+            || name.starts_with("dloc.")
+            || deterministic)
+        {
             d.shuffle(&mut rng);
             let s: f32 = rng.gen_range(0.8..1.25);
             d.iter_mut().for_each(|v| *v *= s);
@@ -119,7 +169,17 @@ fn gpu_matches_cpu_with_fresh_weights() {
     {
         let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
             .iter()
-            .map(|(n, s, d)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), bytemuck::cast_slice(d)).unwrap()))
+            .map(|(n, s, d)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(
+                        safetensors::Dtype::F32,
+                        s.clone(),
+                        bytemuck::cast_slice(d),
+                    )
+                    .unwrap(),
+                )
+            })
             .collect();
         let meta = Some(file.metadata().clone());
         safetensors::serialize_to_file(views, meta, &tmp).unwrap();
@@ -130,10 +190,26 @@ fn gpu_matches_cpu_with_fresh_weights() {
     let mg = SamMatcher::load(&g, &wf, None).unwrap();
     let get = |n: &str| wf.get(n).unwrap().unwrap();
     let (i0, i1) = (get("input.img0"), get("input.img1"));
-    let oc = mc.forward(&cpu, &cpu.upload(&i0.shape, &i0.data).unwrap(), &cpu.upload(&i1.shape, &i1.data).unwrap()).unwrap();
-    let og = mg.forward(&g, &g.upload(&i0.shape, &i0.data).unwrap(), &g.upload(&i1.shape, &i1.data).unwrap()).unwrap();
+    let oc = mc
+        .forward(
+            &cpu,
+            &cpu.upload(&i0.shape, &i0.data).unwrap(),
+            &cpu.upload(&i1.shape, &i1.data).unwrap(),
+        )
+        .unwrap();
+    let og = mg
+        .forward(
+            &g,
+            &g.upload(&i0.shape, &i0.data).unwrap(),
+            &g.upload(&i1.shape, &i1.data).unwrap(),
+        )
+        .unwrap();
     let _ = std::fs::remove_file(&tmp);
-    for (n, a, b) in [("masks", &og.masks, &oc.masks), ("boxes0", &og.boxes0, &oc.boxes0), ("boxes1", &og.boxes1, &oc.boxes1)] {
+    for (n, a, b) in [
+        ("masks", &og.masks, &oc.masks),
+        ("boxes0", &og.boxes0, &oc.boxes0),
+        ("boxes1", &og.boxes1, &oc.boxes1),
+    ] {
         let e = rel_err(&g.download(a).unwrap(), &cpu.download(b).unwrap());
         println!("{n}: gpu vs cpu {e:.3e}");
         assert!(e <= TOL, "{n}: GPU vs CPU {e:.3e} > {TOL:e} (seed {seed})");

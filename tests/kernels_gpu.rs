@@ -5,15 +5,20 @@
 mod support;
 
 use samatcher::cpu::Cpu;
-use support::gpu_or_skip as gpu;
 use samatcher::gpu::{AdapterChoice, Gpu};
 use samatcher::validate::{cases, random_cases, run_case, Case};
-
+use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
-    std::env::var("SAMATCHER_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| {
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1)
-    })
+    std::env::var("SAMATCHER_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(1)
+        })
 }
 
 fn run_all(gpu: &Gpu, list: &[Case], seed: u64) {
@@ -21,9 +26,20 @@ fn run_all(gpu: &Gpu, list: &[Case], seed: u64) {
     let mut failed = Vec::new();
     for (i, c) in list.iter().enumerate() {
         let o = run_case(gpu, &cpu, c, seed.wrapping_add(i as u64));
-        println!("{:<12} {:<60} rel {:>10.3e} tol {:>7.0e} {} {}", o.kernel, o.label, o.rel_err, o.tol, if o.pass { "ok" } else { "FAIL" }, o.note);
+        println!(
+            "{:<12} {:<60} rel {:>10.3e} tol {:>7.0e} {} {}",
+            o.kernel,
+            o.label,
+            o.rel_err,
+            o.tol,
+            if o.pass { "ok" } else { "FAIL" },
+            o.note
+        );
         if !o.pass {
-            failed.push(format!("{} [{}] seed {}: rel {:.3e} > {:.0e} {}", o.kernel, o.label, o.seed, o.rel_err, o.tol, o.note));
+            failed.push(format!(
+                "{} [{}] seed {}: rel {:.3e} > {:.0e} {}",
+                o.kernel, o.label, o.seed, o.rel_err, o.tol, o.note
+            ));
         }
     }
     assert!(failed.is_empty(), "failed cases:\n{}", failed.join("\n"));
@@ -68,31 +84,180 @@ fn split_under_small_binding_limit() {
     choice.max_binding_override = Some(256 * 1024);
     let g = Gpu::new(&choice).expect("adapter opened above");
     assert_eq!(g.max_binding(), 256 * 1024);
-    let u = |s: &[usize]| Input { shape: s.to_vec(), dist: Dist::Uniform(-1.0, 1.0) };
-    let c = |k: &'static str, l: &str, op: Op, inputs: Vec<Input>| Case { kernel: k, label: l.into(), op, inputs, tol: 1e-5 };
+    let u = |s: &[usize]| Input {
+        shape: s.to_vec(),
+        dist: Dist::Uniform(-1.0, 1.0),
+    };
+    let c = |k: &'static str, l: &str, op: Op, inputs: Vec<Input>| Case {
+        kernel: k,
+        label: l.into(),
+        op,
+        inputs,
+        tol: 1e-5,
+    };
     let list = vec![
-        c("gemm", "linear 5000x64·96 gelu +res", Op::Linear { act: Act::Gelu, bias: true, residual: true }, vec![u(&[5000, 64]), u(&[96, 64]), u(&[96]), u(&[5000, 96])]),
-        c("gemm", "matmul 60x33x17·17x21", Op::Matmul { trans_b: false, alpha: 1.0 }, vec![u(&[60, 33, 17]), u(&[60, 17, 21])]),
-        c("elementwise", "gelu 300001", Op::Unary(Unary::Gelu), vec![u(&[300001])]),
-        c("binary", "add same 300001", Op::Binary(BinOp::Add), vec![u(&[300001]), u(&[300001])]),
-        c("binary", "add bcast 1000x333 + 333", Op::Binary(BinOp::Add), vec![u(&[1000, 333]), u(&[333])]),
-        c("elementwise", "softmax 300x1031", Op::Softmax, vec![u(&[300, 1031])]),
-        c("norm", "layer_norm 5000x100", Op::LayerNorm(1e-6), vec![u(&[5000, 100]), u(&[100]), u(&[100])]),
-        c("norm", "layer_norm2d 9x16x30x30", Op::LayerNorm2d(1e-6), vec![u(&[9, 16, 30, 30]), u(&[16]), u(&[16])]),
-        c("conv", "conv2d 6x8x40x40 k3", Op::Conv2d { stride: 1, pad: 1, bias: true }, vec![u(&[6, 8, 40, 40]), u(&[8, 8, 3, 3]), u(&[8])]),
-        c("conv", "convT 6x16x20x20", Op::ConvT2x2 { bias: true }, vec![u(&[6, 16, 20, 20]), u(&[16, 8, 2, 2]), u(&[8])]),
-        c("resize", "bilinear 40x50x50→60x60", Op::Resize { oh: 60, ow: 60, mode: Interp::Bilinear { align_corners: false } }, vec![u(&[40, 50, 50])]),
-        c("resize", "upsample_mask 8x64x64", Op::UpsampleMask { s: 256, ch: 200, cw: 256, oh: 150, ow: 190, post: MaskPost::None }, vec![u(&[8, 64, 64])]),
-        c("layout", "window_partition 8x30x30x24 ws8", Op::WindowPartition { ws: 8, shift: 0 }, vec![u(&[8, 30, 30, 24])]),
-        c("layout", "window_unpartition 72x64x24", Op::WindowUnpartition { b: 8, h: 20, w: 22, ws: 8, shift: 0 }, vec![u(&[72, 64, 24])]),
-        c("layout", "maxpool 8x40x40x24", Op::MaxPool2x2, vec![u(&[8, 40, 40, 24])]),
-        c("layout", "permute 8x64x30x30 →NHWC", Op::Permute(vec![0, 2, 3, 1]), vec![u(&[8, 64, 30, 30])]),
-        c("layout", "narrow 8x300x100 axis2", Op::Narrow { axis: 2, start: 10, len: 50 }, vec![u(&[8, 300, 100])]),
+        c(
+            "gemm",
+            "linear 5000x64·96 gelu +res",
+            Op::Linear {
+                act: Act::Gelu,
+                bias: true,
+                residual: true,
+            },
+            vec![u(&[5000, 64]), u(&[96, 64]), u(&[96]), u(&[5000, 96])],
+        ),
+        c(
+            "gemm",
+            "matmul 60x33x17·17x21",
+            Op::Matmul {
+                trans_b: false,
+                alpha: 1.0,
+            },
+            vec![u(&[60, 33, 17]), u(&[60, 17, 21])],
+        ),
+        c(
+            "elementwise",
+            "gelu 300001",
+            Op::Unary(Unary::Gelu),
+            vec![u(&[300001])],
+        ),
+        c(
+            "binary",
+            "add same 300001",
+            Op::Binary(BinOp::Add),
+            vec![u(&[300001]), u(&[300001])],
+        ),
+        c(
+            "binary",
+            "add bcast 1000x333 + 333",
+            Op::Binary(BinOp::Add),
+            vec![u(&[1000, 333]), u(&[333])],
+        ),
+        c(
+            "elementwise",
+            "softmax 300x1031",
+            Op::Softmax,
+            vec![u(&[300, 1031])],
+        ),
+        c(
+            "norm",
+            "layer_norm 5000x100",
+            Op::LayerNorm(1e-6),
+            vec![u(&[5000, 100]), u(&[100]), u(&[100])],
+        ),
+        c(
+            "norm",
+            "layer_norm2d 9x16x30x30",
+            Op::LayerNorm2d(1e-6),
+            vec![u(&[9, 16, 30, 30]), u(&[16]), u(&[16])],
+        ),
+        c(
+            "conv",
+            "conv2d 6x8x40x40 k3",
+            Op::Conv2d {
+                stride: 1,
+                pad: 1,
+                bias: true,
+            },
+            vec![u(&[6, 8, 40, 40]), u(&[8, 8, 3, 3]), u(&[8])],
+        ),
+        c(
+            "conv",
+            "convT 6x16x20x20",
+            Op::ConvT2x2 { bias: true },
+            vec![u(&[6, 16, 20, 20]), u(&[16, 8, 2, 2]), u(&[8])],
+        ),
+        c(
+            "resize",
+            "bilinear 40x50x50→60x60",
+            Op::Resize {
+                oh: 60,
+                ow: 60,
+                mode: Interp::Bilinear {
+                    align_corners: false,
+                },
+            },
+            vec![u(&[40, 50, 50])],
+        ),
+        c(
+            "resize",
+            "upsample_mask 8x64x64",
+            Op::UpsampleMask {
+                s: 256,
+                ch: 200,
+                cw: 256,
+                oh: 150,
+                ow: 190,
+                post: MaskPost::None,
+            },
+            vec![u(&[8, 64, 64])],
+        ),
+        c(
+            "layout",
+            "window_partition 8x30x30x24 ws8",
+            Op::WindowPartition { ws: 8, shift: 0 },
+            vec![u(&[8, 30, 30, 24])],
+        ),
+        c(
+            "layout",
+            "window_unpartition 72x64x24",
+            Op::WindowUnpartition {
+                b: 8,
+                h: 20,
+                w: 22,
+                ws: 8,
+                shift: 0,
+            },
+            vec![u(&[72, 64, 24])],
+        ),
+        c(
+            "layout",
+            "maxpool 8x40x40x24",
+            Op::MaxPool2x2,
+            vec![u(&[8, 40, 40, 24])],
+        ),
+        c(
+            "layout",
+            "permute 8x64x30x30 →NHWC",
+            Op::Permute(vec![0, 2, 3, 1]),
+            vec![u(&[8, 64, 30, 30])],
+        ),
+        c(
+            "layout",
+            "narrow 8x300x100 axis2",
+            Op::Narrow {
+                axis: 2,
+                start: 10,
+                len: 50,
+            },
+            vec![u(&[8, 300, 100])],
+        ),
         Case {
             kernel: "attention",
             label: "64 windows N64 h2 d24 cos rope mask(4)".into(),
-            op: Op::Attention { heads: 2, dh: 24, cosine: true, rope: Some(Rope { base: 10000.0, offset_even: 0.0, offset_odd: 0.0 }), mask: true, scale: 1.0 },
-            inputs: vec![u(&[64, 64, 144]), Input { shape: vec![2], dist: Dist::Uniform(1.0, 5.0) }, Input { shape: vec![4, 64, 64], dist: Dist::Mask }],
+            op: Op::Attention {
+                heads: 2,
+                dh: 24,
+                cosine: true,
+                rope: Some(Rope {
+                    base: 10000.0,
+                    offset_even: 0.0,
+                    offset_odd: 0.0,
+                }),
+                mask: true,
+                scale: 1.0,
+            },
+            inputs: vec![
+                u(&[64, 64, 144]),
+                Input {
+                    shape: vec![2],
+                    dist: Dist::Uniform(1.0, 5.0),
+                },
+                Input {
+                    shape: vec![4, 64, 64],
+                    dist: Dist::Mask,
+                },
+            ],
             tol: 1e-5,
         },
     ];
@@ -113,6 +278,9 @@ fn unsplittable_binding_is_a_clear_error() {
     use samatcher::backend::*;
     let x = g.upload(&[2, 4096], &vec![1.0; 8192]).unwrap();
     let w = g.upload(&[4, 4096], &vec![1.0; 16384]).unwrap();
-    let e = g.linear(&x, &w, None, Act::None, None).unwrap_err().to_string();
+    let e = g
+        .linear(&x, &w, None, Act::None, None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("storage-binding limit"), "{e}");
 }

@@ -14,7 +14,11 @@ use samatcher::validate;
 use samatcher::{Error, Result};
 
 #[derive(Debug, Parser)]
-#[command(name = "samatcher", version, about = "SAMatcher co-visibility model on the GPU (WGSL via wgpu) with a CPU reference backend")]
+#[command(
+    name = "samatcher",
+    version,
+    about = "SAMatcher co-visibility model on the GPU (WGSL via wgpu) with a CPU reference backend"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Commands,
@@ -33,7 +37,10 @@ struct AdapterArgs {
 
 impl AdapterArgs {
     fn open(&self) -> Result<Gpu> {
-        Gpu::new(&AdapterChoice::with_flags(self.backend.clone(), self.adapter.clone()))
+        Gpu::new(&AdapterChoice::with_flags(
+            self.backend.clone(),
+            self.adapter.clone(),
+        ))
     }
 }
 
@@ -183,12 +190,26 @@ fn info(a: &InfoArgs) -> Result<()> {
     }
     println!("adapters:");
     for s in &all {
-        println!("  [{}] {} ({}, {}) {}", s.index, s.name, s.backend, s.device_type, s.driver);
+        println!(
+            "  [{}] {} ({}, {}) {}",
+            s.index, s.name, s.backend, s.device_type, s.driver
+        );
     }
     let g = gpu?;
     let i = &g.info;
-    println!("chosen: [{}] {} ({})", i.adapter.index, i.adapter.name, i.adapter.backend);
-    println!("features: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}, immediates {}", i.shader_f16, i.subgroups, i.subgroup_min_size, i.subgroup_max_size, i.timestamps, i.immediates);
+    println!(
+        "chosen: [{}] {} ({})",
+        i.adapter.index, i.adapter.name, i.adapter.backend
+    );
+    println!(
+        "features: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}, immediates {}",
+        i.shader_f16,
+        i.subgroups,
+        i.subgroup_min_size,
+        i.subgroup_max_size,
+        i.timestamps,
+        i.immediates
+    );
     println!(
         "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations/workgroup, {} workgroups/dim, immediates {} B, offset alignment {} B",
         i.max_storage_binding >> 20,
@@ -209,7 +230,10 @@ fn validate_cmd(a: &ValidateArgs) -> Result<()> {
     let mut rows = Vec::new();
     if !a.json {
         println!("validate on {} (seed {})", gpu.adapter_name(), a.seed);
-        println!("{:<12} {:<58} {:>10} {:>8} {:>7} {:>9}", "kernel", "shape", "rel.err", "tol", "verdict", "gpu ms");
+        println!(
+            "{:<12} {:<58} {:>10} {:>8} {:>7} {:>9}",
+            "kernel", "shape", "rel.err", "tol", "verdict", "gpu ms"
+        );
     }
     for (i, c) in list.iter().enumerate() {
         let o = validate::run_case(&gpu, &cpu, c, a.seed.wrapping_add(i as u64));
@@ -232,10 +256,17 @@ fn validate_cmd(a: &ValidateArgs) -> Result<()> {
         let v = serde_json::json!({ "adapter": gpu.info.adapter, "seed": a.seed, "cases": rows, "failed": failed });
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     } else {
-        println!("{} cases, {} passed, {} failed", rows.len(), rows.len() - failed, failed);
+        println!(
+            "{} cases, {} passed, {} failed",
+            rows.len(),
+            rows.len() - failed,
+            failed
+        );
     }
     if failed > 0 {
-        return Err(Error::Other(format!("{failed} kernel case(s) failed validation")));
+        return Err(Error::Other(format!(
+            "{failed} kernel case(s) failed validation"
+        )));
     }
     Ok(())
 }
@@ -246,26 +277,48 @@ fn load_config(path: &Option<PathBuf>) -> Result<Option<Config>> {
 
 fn bench(a: &BenchArgs) -> Result<()> {
     if !a.kernels && a.model.is_none() {
-        return Err(Error::Input("nothing to bench: pass --kernels and/or --model FILE|random".into()));
+        return Err(Error::Input(
+            "nothing to bench: pass --kernels and/or --model FILE|random".into(),
+        ));
     }
     let gpu = a.adapter.open()?;
     let mut report = serde_json::Map::new();
-    report.insert("adapter".into(), serde_json::to_value(&gpu.info.adapter).unwrap_or_default());
+    report.insert(
+        "adapter".into(),
+        serde_json::to_value(&gpu.info.adapter).unwrap_or_default(),
+    );
     if a.kernels {
         if !a.json {
-            println!("kernel bench on {} (median of {} after warm-up)", gpu.adapter_name(), a.iters);
-            println!("{:<12} {:<58} {:>10} {:>10} {:>9} {:>9}", "kernel", "shape", "median ms", "min ms", "GFLOP/s", "GB/s");
+            println!(
+                "kernel bench on {} (median of {} after warm-up)",
+                gpu.adapter_name(),
+                a.iters
+            );
+            println!(
+                "{:<12} {:<58} {:>10} {:>10} {:>9} {:>9}",
+                "kernel", "shape", "median ms", "min ms", "GFLOP/s", "GB/s"
+            );
         }
         let mut rows = Vec::new();
         for c in validate::cases(a.full_shapes) {
             let r = validate::bench_case(&gpu, &c, a.iters)?;
             if !a.json {
-                let gf = if r.gflops > 0.0 { format!("{:.2}", r.gflops) } else { "-".into() };
-                println!("{:<12} {:<58} {:>10.3} {:>10.3} {:>9} {:>9.2}", r.kernel, r.label, r.median_ms, r.min_ms, gf, r.gbps);
+                let gf = if r.gflops > 0.0 {
+                    format!("{:.2}", r.gflops)
+                } else {
+                    "-".into()
+                };
+                println!(
+                    "{:<12} {:<58} {:>10.3} {:>10.3} {:>9} {:>9.2}",
+                    r.kernel, r.label, r.median_ms, r.min_ms, gf, r.gbps
+                );
             }
             rows.push(r);
         }
-        report.insert("kernels".into(), serde_json::to_value(&rows).unwrap_or_default());
+        report.insert(
+            "kernels".into(),
+            serde_json::to_value(&rows).unwrap_or_default(),
+        );
     }
     if let Some(m) = &a.model {
         let mut cfg = load_config(&a.config)?;
@@ -287,19 +340,29 @@ fn bench(a: &BenchArgs) -> Result<()> {
         report.insert("model".into(), bench_model(&gpu, &file, cfg.clone(), a)?);
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(report)).unwrap_or_default());
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::Value::Object(report)).unwrap_or_default()
+        );
     }
     Ok(())
 }
 
-fn bench_model(gpu: &Gpu, file: &WeightFile, cfg: Option<Config>, a: &BenchArgs) -> Result<serde_json::Value> {
+fn bench_model(
+    gpu: &Gpu,
+    file: &WeightFile,
+    cfg: Option<Config>,
+    a: &BenchArgs,
+) -> Result<serde_json::Value> {
     let t0 = Instant::now();
     let model = SamMatcher::load(gpu, file, cfg.clone())?;
     gpu.wait()?;
     let load_s = t0.elapsed().as_secs_f64();
     let s = model.config().image_size;
     let weights_bytes = gpu.pool_stats().live_bytes;
-    let img: Vec<f32> = (0..3 * s * s).map(|i| ((i * 7919) % 255) as f32 / 255.0).collect();
+    let img: Vec<f32> = (0..3 * s * s)
+        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+        .collect();
     let img2: Vec<f32> = img.iter().rev().copied().collect();
     let i0 = gpu.upload(&[1, 3, s, s], &img)?;
     let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
@@ -335,7 +398,20 @@ fn bench_model(gpu: &Gpu, file: &WeightFile, cfg: Option<Config>, a: &BenchArgs)
     };
     let med = times[times.len() / 2];
     let stats = gpu.pool_stats();
-    println!("GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}", gpu.adapter_name(), load_s, warm_s, med, times.len(), times[0], if a.once { " [single profiled run incl. pipeline compilation]" } else { "" });
+    println!(
+        "GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}",
+        gpu.adapter_name(),
+        load_s,
+        warm_s,
+        med,
+        times.len(),
+        times[0],
+        if a.once {
+            " [single profiled run incl. pipeline compilation]"
+        } else {
+            ""
+        }
+    );
     println!("  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
     println!("  stages ({}):", prof.source);
     for (st, ms) in &prof.stages {
@@ -358,13 +434,20 @@ fn bench_model(gpu: &Gpu, file: &WeightFile, cfg: Option<Config>, a: &BenchArgs)
         let o = mc.forward(&cpu, &c0, &c1)?;
         let cpu_ms = t.elapsed().as_secs_f64() * 1e3;
         let st = cpu.take_stage_times();
-        println!("CPU backend ({} threads): forward {:.1} ms", rayon::current_num_threads(), cpu_ms);
+        println!(
+            "CPU backend ({} threads): forward {:.1} ms",
+            rayon::current_num_threads(),
+            cpu_ms
+        );
         for (n, sec) in &st {
             println!("    {n:<10} {:>10.2} ms", sec * 1e3);
         }
         let cm = cpu.download(&o.masks)?;
         let e = validate::rel_err(&gpu_masks, &cm).unwrap_or(f64::NAN);
-        println!("  GPU vs CPU masks: rel. error {e:.2e} ({} values)", o.masks.numel());
+        println!(
+            "  GPU vs CPU masks: rel. error {e:.2e} ({} values)",
+            o.masks.numel()
+        );
         cpu_v = serde_json::json!({ "forward_ms": cpu_ms, "stages_ms": st.iter().map(|(n, s)| (n.clone(), s * 1e3)).collect::<Vec<_>>(), "gpu_vs_cpu_rel_err": e });
     }
     Ok(serde_json::json!({
@@ -381,7 +464,9 @@ fn forward(a: &ForwardArgs) -> Result<()> {
     let cfg = load_config(&a.config)?;
     let inputs = WeightFile::open(&a.inputs)?;
     let get = |n: &str| -> Result<samatcher::model::HostTensor> {
-        inputs.get(n)?.ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
+        inputs
+            .get(n)?
+            .ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
     if a.cpu {
@@ -391,7 +476,14 @@ fn forward(a: &ForwardArgs) -> Result<()> {
     }
 }
 
-fn run_forward<B: Backend>(be: &B, file: &WeightFile, cfg: Option<Config>, i0: &samatcher::model::HostTensor, i1: &samatcher::model::HostTensor, a: &ForwardArgs) -> Result<()> {
+fn run_forward<B: Backend>(
+    be: &B,
+    file: &WeightFile,
+    cfg: Option<Config>,
+    i0: &samatcher::model::HostTensor,
+    i1: &samatcher::model::HostTensor,
+    a: &ForwardArgs,
+) -> Result<()> {
     let model = SamMatcher::load(be, file, cfg)?;
     let x0 = be.upload(&i0.shape, &i0.data)?;
     let x1 = be.upload(&i1.shape, &i1.data)?;
@@ -404,7 +496,11 @@ fn run_forward<B: Backend>(be: &B, file: &WeightFile, cfg: Option<Config>, i0: &
         model.forward(be, &x0, &x1)?
     };
     let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
-    for (n, t) in [("output.masks", &out.masks), ("output.boxes0", &out.boxes0), ("output.boxes1", &out.boxes1)] {
+    for (n, t) in [
+        ("output.masks", &out.masks),
+        ("output.boxes0", &out.boxes0),
+        ("output.boxes1", &out.boxes1),
+    ] {
         tensors.push((n.to_string(), t.shape().to_vec(), be.download(t)?));
     }
     let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -414,15 +510,29 @@ fn run_forward<B: Backend>(be: &B, file: &WeightFile, cfg: Option<Config>, i0: &
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
         .map(|(n, s, d)| {
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), bytemuck::cast_slice(d))
-                .map(|v| (n.clone(), v))
-                .map_err(|e| Error::Other(format!("{n}: {e}")))
+            safetensors::tensor::TensorView::new(
+                safetensors::Dtype::F32,
+                s.clone(),
+                bytemuck::cast_slice(d),
+            )
+            .map(|v| (n.clone(), v))
+            .map_err(|e| Error::Other(format!("{n}: {e}")))
         })
         .collect::<Result<_>>()?;
     let mut meta = std::collections::HashMap::new();
     meta.insert("backend".to_string(), be.name());
-    meta.insert("samatcher.config".to_string(), serde_json::to_string(model.config()).unwrap_or_default());
-    safetensors::serialize_to_file(views, Some(meta), &a.output).map_err(|e| Error::Other(format!("writing {}: {e}", a.output.display())))?;
-    println!("{}: forward {:.1} ms, wrote {} tensors to {}", be.name(), ms, tensors.len(), a.output.display());
+    meta.insert(
+        "samatcher.config".to_string(),
+        serde_json::to_string(model.config()).unwrap_or_default(),
+    );
+    safetensors::serialize_to_file(views, Some(meta), &a.output)
+        .map_err(|e| Error::Other(format!("writing {}: {e}", a.output.display())))?;
+    println!(
+        "{}: forward {:.1} ms, wrote {} tensors to {}",
+        be.name(),
+        ms,
+        tensors.len(),
+        a.output.display()
+    );
     Ok(())
 }

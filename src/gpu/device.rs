@@ -20,12 +20,18 @@ pub struct AdapterChoice {
 impl AdapterChoice {
     pub fn from_env() -> Self {
         AdapterChoice {
-            backend: std::env::var("SAMATCHER_BACKEND").ok().filter(|s| !s.is_empty()),
-            adapter: std::env::var("SAMATCHER_ADAPTER").ok().filter(|s| !s.is_empty()),
+            backend: std::env::var("SAMATCHER_BACKEND")
+                .ok()
+                .filter(|s| !s.is_empty()),
+            adapter: std::env::var("SAMATCHER_ADAPTER")
+                .ok()
+                .filter(|s| !s.is_empty()),
             max_binding_override: std::env::var("SAMATCHER_MAX_BINDING")
                 .ok()
                 .and_then(|s| s.parse().ok()),
-            checked: std::env::var("SAMATCHER_CHECKED").map(|v| v == "1").unwrap_or(false),
+            checked: std::env::var("SAMATCHER_CHECKED")
+                .map(|v| v == "1")
+                .unwrap_or(false),
         }
     }
 
@@ -77,7 +83,9 @@ fn summary(i: usize, a: &wgpu::Adapter) -> AdapterSummary {
         name: info.name.clone(),
         backend: format!("{:?}", info.backend),
         device_type: format!("{:?}", info.device_type),
-        driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+        driver: format!("{} {}", info.driver, info.driver_info)
+            .trim()
+            .to_string(),
     }
 }
 
@@ -94,7 +102,11 @@ pub fn enumerate(choice: &AdapterChoice) -> Result<Vec<AdapterSummary>> {
     let backends = parse_backends(choice.backend.as_deref())?;
     let inst = instance(backends);
     let adapters = pollster::block_on(inst.enumerate_adapters(backends));
-    Ok(adapters.iter().enumerate().map(|(i, a)| summary(i, a)).collect())
+    Ok(adapters
+        .iter()
+        .enumerate()
+        .map(|(i, a)| summary(i, a))
+        .collect())
 }
 
 fn rank(a: &wgpu::Adapter) -> (u32, u32) {
@@ -183,8 +195,12 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
                     .iter()
                     .position(|a| a.get_info().name.to_ascii_lowercase().contains(&low))
                     .ok_or_else(|| {
-                        let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
-                        Error::NoAdapter(format!(" matching `{sel}` (available: {})", names.join(", ")))
+                        let names: Vec<String> =
+                            adapters.iter().map(|a| a.get_info().name).collect();
+                        Error::NoAdapter(format!(
+                            " matching `{sel}` (available: {})",
+                            names.join(", ")
+                        ))
                     })?
             }
         }
@@ -231,7 +247,12 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         memory_hints: wgpu::MemoryHints::Performance,
         trace: wgpu::Trace::Off,
     }))
-    .map_err(|e| Error::Device(format!("request_device on `{}`: {e}", adapter.get_info().name)))?;
+    .map_err(|e| {
+        Error::Device(format!(
+            "request_device on `{}`: {e}",
+            adapter.get_info().name
+        ))
+    })?;
 
     let lost = Arc::new(Mutex::new(None));
     let uncaptured = Arc::new(Mutex::new(None));
@@ -272,5 +293,11 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
     };
-    Ok(Opened { device, queue, info, lost, uncaptured })
+    Ok(Opened {
+        device,
+        queue,
+        info,
+        lost,
+        uncaptured,
+    })
 }

@@ -118,7 +118,10 @@ impl Gpu {
     /// How many pipelines were compiled so far (for the "no pipeline creation in the hot path"
     /// checks).
     pub fn pipeline_count(&self) -> usize {
-        *self.pipeline_creations.lock().unwrap_or_else(|e| e.into_inner())
+        *self
+            .pipeline_creations
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn pool_stats(&self) -> PoolStats {
@@ -135,7 +138,10 @@ impl Gpu {
         self.info.storage_offset_alignment.max(4) as u64
     }
 
-    fn layout(&self, read_only: &[bool]) -> Result<(Arc<wgpu::BindGroupLayout>, Arc<wgpu::PipelineLayout>)> {
+    fn layout(
+        &self,
+        read_only: &[bool],
+    ) -> Result<(Arc<wgpu::BindGroupLayout>, Arc<wgpu::PipelineLayout>)> {
         let mut layouts = self.layouts.lock().map_err(poison)?;
         if let Some(l) = layouts.get(read_only) {
             return Ok(l.clone());
@@ -154,15 +160,20 @@ impl Gpu {
                 count: None,
             })
             .collect();
-        let bgl = Arc::new(self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: None,
-            entries: &entries,
-        }));
-        let pl = Arc::new(self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: None,
-            bind_group_layouts: &[Some(&bgl)],
-            immediate_size: IMMEDIATE_BYTES,
-        }));
+        let bgl = Arc::new(self.device.create_bind_group_layout(
+            &wgpu::BindGroupLayoutDescriptor {
+                label: None,
+                entries: &entries,
+            },
+        ));
+        let pl = Arc::new(
+            self.device
+                .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                    label: None,
+                    bind_group_layouts: &[Some(&bgl)],
+                    immediate_size: IMMEDIATE_BYTES,
+                }),
+        );
         layouts.insert(read_only.to_vec(), (bgl.clone(), pl.clone()));
         Ok((bgl, pl))
     }
@@ -175,27 +186,35 @@ impl Gpu {
         let src = registry::source(key.shader, &key.defines)?;
         let (_, pl) = self.layout(&key.read_only)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let desc = wgpu::ShaderModuleDescriptor { label: Some(key.shader), source: wgpu::ShaderSource::Wgsl(src.into()) };
+        let desc = wgpu::ShaderModuleDescriptor {
+            label: Some(key.shader),
+            source: wgpu::ShaderSource::Wgsl(src.into()),
+        };
         let module = if self.unchecked {
             // SAFETY: every launcher validates shapes and every kernel guards its indices against
             // the sizes it is given (the randomized tests run with checks on, and poisoned
             // outputs, and once more with the checks on); `SAMATCHER_CHECKED=1` keeps wgpu's bounds checks.
-            unsafe { self.device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+            unsafe {
+                self.device
+                    .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+            }
         } else {
             self.device.create_shader_module(desc)
         };
         let consts: Vec<(&str, f64)> = key.overrides.iter().map(|(n, v)| (*n, *v as f64)).collect();
-        let pipe = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(key.entry),
-            layout: Some(&pl),
-            module: &module,
-            entry_point: Some(key.entry),
-            compilation_options: wgpu::PipelineCompilationOptions {
-                constants: &consts,
-                zero_initialize_workgroup_memory: false,
-            },
-            cache: None,
-        });
+        let pipe = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(key.entry),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some(key.entry),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: &consts,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Shader {
                 shader: format!("{}::{}", key.shader, key.entry),
@@ -203,15 +222,33 @@ impl Gpu {
             });
         }
         let p = Arc::new(pipe);
-        self.pipelines.lock().map_err(poison)?.insert(key.clone(), p.clone());
+        self.pipelines
+            .lock()
+            .map_err(poison)?
+            .insert(key.clone(), p.clone());
         *self.pipeline_creations.lock().map_err(poison)? += 1;
         Ok(p)
     }
 
     /// Records one dispatch. `imm` is the kernel's parameter block (≤ 128 bytes).
-    pub(crate) fn dispatch(&self, key: &PipelineKey, binds: &[Bind<'_>], imm: &[u8], groups: [u32; 3]) -> Result<()> {
-        if key.read_only.len() != binds.len() || key.read_only.iter().zip(binds).any(|(r, b)| *r != b.read_only) {
-            return Err(Error::Device(format!("kernel {}: bindings do not match the pipeline layout", key.entry)));
+    pub(crate) fn dispatch(
+        &self,
+        key: &PipelineKey,
+        binds: &[Bind<'_>],
+        imm: &[u8],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        if key.read_only.len() != binds.len()
+            || key
+                .read_only
+                .iter()
+                .zip(binds)
+                .any(|(r, b)| *r != b.read_only)
+        {
+            return Err(Error::Device(format!(
+                "kernel {}: bindings do not match the pipeline layout",
+                key.entry
+            )));
         }
         if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 {
             return Err(Error::Device(format!(
@@ -272,7 +309,13 @@ impl Gpu {
         let label = self.profiler.lock().map_err(poison)?.label_for(key.entry);
         let n = {
             let mut rec = self.rec.lock().map_err(poison)?;
-            rec.cmds.push(Recorded { pipeline, bind_group, imm: imm_v, groups, label });
+            rec.cmds.push(Recorded {
+                pipeline,
+                bind_group,
+                imm: imm_v,
+                groups,
+                label,
+            });
             rec.cmds.len()
         };
         if n >= FLUSH_EVERY {
@@ -289,7 +332,9 @@ impl Gpu {
             return self.check();
         }
         let mut prof = self.profiler.lock().map_err(poison)?;
-        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         let timed = prof.gpu_timing_active();
         if timed {
             let qs = prof.query_set(&self.device, cmds.len())?;
@@ -309,7 +354,10 @@ impl Gpu {
             }
             prof.resolve(&mut enc, cmds.len());
         } else {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: None,
+                timestamp_writes: None,
+            });
             for c in &cmds {
                 pass.set_pipeline(&c.pipeline);
                 pass.set_bind_group(0, &c.bind_group, &[]);
@@ -336,13 +384,20 @@ impl Gpu {
     }
 
     /// A small constant tensor built once per key (RoPE tables, placeholders).
-    pub(crate) fn cached(&self, name: &str, make: impl FnOnce() -> (Vec<usize>, Vec<f32>)) -> Result<GpuTensor> {
+    pub(crate) fn cached(
+        &self,
+        name: &str,
+        make: impl FnOnce() -> (Vec<usize>, Vec<f32>),
+    ) -> Result<GpuTensor> {
         if let Some(t) = self.aux.lock().map_err(poison)?.get(name) {
             return Ok(t.clone());
         }
         let (shape, data) = make();
         let t = self.upload_f32(&shape, &data)?;
-        self.aux.lock().map_err(poison)?.insert(name.to_string(), t.clone());
+        self.aux
+            .lock()
+            .map_err(poison)?
+            .insert(name.to_string(), t.clone());
         Ok(t)
     }
 
@@ -362,13 +417,17 @@ impl Gpu {
     pub fn upload_f32(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
         let n: usize = shape.iter().product();
         if n != data.len() {
-            return Err(Error::shape("upload", format!("shape {shape:?} needs {n} values, got {}", data.len())));
+            return Err(Error::shape(
+                "upload",
+                format!("shape {shape:?} needs {n} values, got {}", data.len()),
+            ));
         }
         // Recorded dispatches may still read a recycled buffer: submit them before the write.
         self.flush()?;
         let t = self.empty(shape)?;
         if !data.is_empty() {
-            self.queue.write_buffer(t.buffer(), 0, bytemuck::cast_slice(data));
+            self.queue
+                .write_buffer(t.buffer(), 0, bytemuck::cast_slice(data));
         }
         Ok(t)
     }
@@ -387,7 +446,9 @@ impl Gpu {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.copy_buffer_to_buffer(t.buffer(), 0, &staging, 0, bytes);
         self.queue.submit(Some(enc.finish()));
         let (tx, rx) = std::sync::mpsc::channel();
@@ -429,7 +490,8 @@ impl Gpu {
     pub fn fill(&self, t: &GpuTensor, v: f32) -> Result<()> {
         self.flush()?;
         let data = vec![v; t.numel()];
-        self.queue.write_buffer(t.buffer(), 0, bytemuck::cast_slice(&data));
+        self.queue
+            .write_buffer(t.buffer(), 0, bytemuck::cast_slice(&data));
         Ok(())
     }
 

@@ -73,7 +73,12 @@ impl Pool {
     }
 
     /// Takes a buffer of at least `bytes` bytes.
-    pub fn take(pool: &Arc<Mutex<Pool>>, device: &wgpu::Device, bytes: u64, info: &DeviceInfo) -> Result<PooledBuf> {
+    pub fn take(
+        pool: &Arc<Mutex<Pool>>,
+        device: &wgpu::Device,
+        bytes: u64,
+        info: &DeviceInfo,
+    ) -> Result<PooledBuf> {
         let class = size_class(bytes);
         if class > info.max_buffer_size {
             return Err(Error::OutOfMemory(format!(
@@ -91,7 +96,9 @@ impl Pool {
                 let b = device.create_buffer(&wgpu::BufferDescriptor {
                     label: None,
                     size: class,
-                    usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                    usage: wgpu::BufferUsages::STORAGE
+                        | wgpu::BufferUsages::COPY_SRC
+                        | wgpu::BufferUsages::COPY_DST,
                     mapped_at_creation: false,
                 });
                 if let Some(e) = pollster::block_on(scope.pop()) {
@@ -105,7 +112,11 @@ impl Pool {
         };
         p.stats.live_bytes += class;
         p.stats.peak_live_bytes = p.stats.peak_live_bytes.max(p.stats.live_bytes);
-        Ok(PooledBuf { buf: Some(buf), class, pool: pool.clone() })
+        Ok(PooledBuf {
+            buf: Some(buf),
+            class,
+            pool: pool.clone(),
+        })
     }
 
     pub fn for_each_free(&self, mut f: impl FnMut(&wgpu::Buffer)) {
@@ -129,7 +140,18 @@ mod tests {
     use super::size_class;
     #[test]
     fn classes_cover_and_bound_waste() {
-        for b in [1u64, 255, 256, 257, 4095, 4097, 5000, 1 << 20, (1 << 20) + 1, 151_000_000] {
+        for b in [
+            1u64,
+            255,
+            256,
+            257,
+            4095,
+            4097,
+            5000,
+            1 << 20,
+            (1 << 20) + 1,
+            151_000_000,
+        ] {
             let c = size_class(b);
             assert!(c >= b, "{b} -> {c}");
             assert!(c as f64 <= (b.max(256) as f64) * 1.25 + 256.0, "{b} -> {c}");

@@ -126,7 +126,9 @@ impl Profiler {
     }
 
     pub fn collect(&mut self, device: &wgpu::Device, labels: &[u32]) -> Result<()> {
-        let Some((_, _, read, _)) = &self.qs else { return Ok(()) };
+        let Some((_, _, read, _)) = &self.qs else {
+            return Ok(());
+        };
         let n = labels.len();
         let slice = read.slice(0..(2 * n * 8) as u64);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -141,7 +143,9 @@ impl Profiler {
             _ => return Err(Error::Device("timestamp readback failed".into())),
         }
         {
-            let view = slice.get_mapped_range().map_err(|e| Error::Device(e.to_string()))?;
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| Error::Device(e.to_string()))?;
             let ts: &[u64] = bytemuck::cast_slice(&view);
             for (i, &l) in labels.iter().enumerate() {
                 let d = ts[2 * i + 1].saturating_sub(ts[2 * i]) as f64 * self.period_ns;
@@ -177,11 +181,19 @@ impl Profiler {
             }
             kernels.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap_or(std::cmp::Ordering::Equal));
             self.ns.clear();
-            Profile { source: "gpu-timestamps".into(), stages, kernels }
+            Profile {
+                source: "gpu-timestamps".into(),
+                stages,
+                kernels,
+            }
         } else {
             self.cpu_mark("other");
             self.cpu_last = None;
-            Profile { source: "cpu-clock".into(), stages: std::mem::take(&mut self.cpu_stages), kernels: vec![] }
+            Profile {
+                source: "cpu-clock".into(),
+                stages: std::mem::take(&mut self.cpu_stages),
+                kernels: vec![],
+            }
         }
     }
 }

@@ -13,10 +13,16 @@ pub struct GpuTensor {
 
 impl GpuTensor {
     pub(crate) fn new(shape: Vec<usize>, buf: PooledBuf) -> Self {
-        GpuTensor { shape, buf: Arc::new(buf) }
+        GpuTensor {
+            shape,
+            buf: Arc::new(buf),
+        }
     }
     pub(crate) fn with_shape(&self, shape: Vec<usize>) -> Self {
-        GpuTensor { shape, buf: self.buf.clone() }
+        GpuTensor {
+            shape,
+            buf: self.buf.clone(),
+        }
     }
     pub fn buffer(&self) -> &wgpu::Buffer {
         self.buf.buffer()

@@ -48,7 +48,11 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
     let half = dh / 2;
     let mut t = vec![0f32; n * dh];
     for p in 0..n {
-        let off = if p % 2 == 0 { r.offset_even } else { r.offset_odd };
+        let off = if p % 2 == 0 {
+            r.offset_even
+        } else {
+            r.offset_odd
+        };
         let pos = p as f32 + off;
         for i in 0..half {
             let f = 1.0f32 / r.base.powf((2 * i) as f32 / dh as f32);
@@ -62,41 +66,98 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
 
 fn view_dims(c: &Cols<'_, GpuTensor>, what: &str) -> Result<(usize, usize, usize)> {
     let s = c.t.shape();
-    ensure_shape!(s.len() == 3, "attention", "{what} must be (G, N, C), got {:?}", s);
-    ensure_shape!(c.start + c.len <= s[2], "attention", "{what} columns {}..{} outside {:?}", c.start, c.start + c.len, s);
+    ensure_shape!(
+        s.len() == 3,
+        "attention",
+        "{what} must be (G, N, C), got {:?}",
+        s
+    );
+    ensure_shape!(
+        c.start + c.len <= s[2],
+        "attention",
+        "{what} columns {}..{} outside {:?}",
+        c.start,
+        c.start + c.len,
+        s
+    );
     Ok((s[0], s[1], s[2]))
 }
 
-pub fn attention(gpu: &Gpu, q: Cols<'_, GpuTensor>, k: Cols<'_, GpuTensor>, v: Cols<'_, GpuTensor>, spec: &AttnSpec<'_, GpuTensor>) -> Result<GpuTensor> {
+pub fn attention(
+    gpu: &Gpu,
+    q: Cols<'_, GpuTensor>,
+    k: Cols<'_, GpuTensor>,
+    v: Cols<'_, GpuTensor>,
+    spec: &AttnSpec<'_, GpuTensor>,
+) -> Result<GpuTensor> {
     let (h, dh) = (spec.heads, spec.head_dim);
     let width = h * dh;
     ensure_shape!(h > 0 && dh > 0, "attention", "heads {h}, head dim {dh}");
-    ensure_shape!(dh <= MAX_HEAD_DIM, "attention", "head dim {dh} above {MAX_HEAD_DIM}");
-    ensure_shape!(q.len == width && k.len == width && v.len == width, "attention", "q/k/v widths {}/{}/{} ≠ heads·head_dim = {width}", q.len, k.len, v.len);
+    ensure_shape!(
+        dh <= MAX_HEAD_DIM,
+        "attention",
+        "head dim {dh} above {MAX_HEAD_DIM}"
+    );
+    ensure_shape!(
+        q.len == width && k.len == width && v.len == width,
+        "attention",
+        "q/k/v widths {}/{}/{} ≠ heads·head_dim = {width}",
+        q.len,
+        k.len,
+        v.len
+    );
     let (g, nq, qrs) = view_dims(&q, "q")?;
     let (gk, nk, krs) = view_dims(&k, "k")?;
     let (gv, nv, vrs) = view_dims(&v, "v")?;
-    ensure_shape!(gk == g && gv == g && nv == nk, "attention", "groups/keys differ: q {:?}, k {:?}, v {:?}", q.t.shape(), k.t.shape(), v.t.shape());
+    ensure_shape!(
+        gk == g && gv == g && nv == nk,
+        "attention",
+        "groups/keys differ: q {:?}, k {:?}, v {:?}",
+        q.t.shape(),
+        k.t.shape(),
+        v.t.shape()
+    );
     ensure_shape!(nk > 0, "attention", "no keys");
     let mut nw = 0;
     if let Some(m) = spec.mask {
         let ms = m.shape();
-        ensure_shape!(ms.len() == 3 && ms[1] == nq && ms[2] == nk && ms[0] > 0, "attention", "mask {:?} is not (nW, {nq}, {nk})", ms);
+        ensure_shape!(
+            ms.len() == 3 && ms[1] == nq && ms[2] == nk && ms[0] > 0,
+            "attention",
+            "mask {:?} is not (nW, {nq}, {nk})",
+            ms
+        );
         nw = ms[0];
     }
     let (cosine, scale, ls) = match spec.scale {
         AttnScale::Dot(s) => (0u32, s, None),
         AttnScale::Cosine { logit_scale } => {
-            ensure_shape!(logit_scale.numel() == h, "attention", "logit_scale {:?} for {h} heads", logit_scale.shape());
+            ensure_shape!(
+                logit_scale.numel() == h,
+                "attention",
+                "logit_scale {:?} for {h} heads",
+                logit_scale.shape()
+            );
             (1u32, 1.0, Some(logit_scale))
         }
     };
     let rope_t = match &spec.rope {
         Some(r) => {
-            ensure_shape!(dh % 2 == 0, "attention", "RoPE needs an even head dim, got {dh}");
-            Some(gpu.cached(&format!("rope:{}:{dh}:{}:{}:{}", nq.max(nk), r.base, r.offset_even, r.offset_odd), || {
-                (vec![nq.max(nk), dh], rope_table(nq.max(nk), dh, r))
-            })?)
+            ensure_shape!(
+                dh % 2 == 0,
+                "attention",
+                "RoPE needs an even head dim, got {dh}"
+            );
+            Some(gpu.cached(
+                &format!(
+                    "rope:{}:{dh}:{}:{}:{}",
+                    nq.max(nk),
+                    r.base,
+                    r.offset_even,
+                    r.offset_odd
+                ),
+                || (vec![nq.max(nk), dh], rope_table(nq.max(nk), dh, r)),
+            )?)
         }
         None => None,
     };
@@ -112,7 +173,9 @@ pub fn attention(gpu: &Gpu, q: Cols<'_, GpuTensor>, k: Cols<'_, GpuTensor>, v: C
     let dummy = gpu.dummy()?;
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     if nq.div_ceil(64) > maxd || h > maxd {
-        return Err(Error::Device(format!("attention grid for {nq} queries × {h} heads exceeds the dispatch limit")));
+        return Err(Error::Device(format!(
+            "attention grid for {nq} queries × {h} heads exceeds the dispatch limit"
+        )));
     }
     let per = [nq * qrs, nk * krs, nk * vrs, nq * width];
     for (s, len) in chunks(gpu, g, &per, "attention")? {

@@ -24,15 +24,42 @@ struct Params {
     has_bias: u32,
 }
 
-pub fn conv2d(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, stride: usize, pad: usize) -> Result<GpuTensor> {
-    ensure_shape!(x.shape().len() == 4 && w.shape().len() == 4, "conv2d", "expects NCHW input and (O,I,kh,kw) weight, got {:?}, {:?}", x.shape(), w.shape());
+pub fn conv2d(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<GpuTensor> {
+    ensure_shape!(
+        x.shape().len() == 4 && w.shape().len() == 4,
+        "conv2d",
+        "expects NCHW input and (O,I,kh,kw) weight, got {:?}, {:?}",
+        x.shape(),
+        w.shape()
+    );
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let (co, wi, kh, kw) = (w.shape()[0], w.shape()[1], w.shape()[2], w.shape()[3]);
-    ensure_shape!(wi == ci, "conv2d", "weight {:?} expects {wi} input channels, input has {ci}", w.shape());
+    ensure_shape!(
+        wi == ci,
+        "conv2d",
+        "weight {:?} expects {wi} input channels, input has {ci}",
+        w.shape()
+    );
     ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
-    ensure_shape!(h + 2 * pad >= kh && wd + 2 * pad >= kw, "conv2d", "kernel {kh}×{kw} larger than padded input {h}×{wd} (pad {pad})");
+    ensure_shape!(
+        h + 2 * pad >= kh && wd + 2 * pad >= kw,
+        "conv2d",
+        "kernel {kh}×{kw} larger than padded input {h}×{wd} (pad {pad})"
+    );
     if let Some(b) = b {
-        ensure_shape!(b.numel() == co, "conv2d", "bias {:?} does not match {co} outputs", b.shape());
+        ensure_shape!(
+            b.numel() == co,
+            "conv2d",
+            "bias {:?} does not match {co} outputs",
+            b.shape()
+        );
     }
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
@@ -72,7 +99,12 @@ pub fn conv2d(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, st
     Ok(y)
 }
 
-pub fn conv_transpose2x2(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+pub fn conv_transpose2x2(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
     ensure_shape!(
         x.shape().len() == 4 && w.shape().len() == 4 && w.shape()[2] == 2 && w.shape()[3] == 2,
         "conv_transpose2x2",
@@ -82,9 +114,20 @@ pub fn conv_transpose2x2(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&Gpu
     );
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
-    ensure_shape!(w.shape()[0] == ci, "conv_transpose2x2", "weight {:?} expects {} input channels, input has {ci}", w.shape(), w.shape()[0]);
+    ensure_shape!(
+        w.shape()[0] == ci,
+        "conv_transpose2x2",
+        "weight {:?} expects {} input channels, input has {ci}",
+        w.shape(),
+        w.shape()[0]
+    );
     if let Some(b) = b {
-        ensure_shape!(b.numel() == co, "conv_transpose2x2", "bias {:?} does not match {co} outputs", b.shape());
+        ensure_shape!(
+            b.numel() == co,
+            "conv_transpose2x2",
+            "bias {:?} does not match {co} outputs",
+            b.shape()
+        );
     }
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
     let k = key("conv", "conv_transpose2x2", &[true, true, true, false]);

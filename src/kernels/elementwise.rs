@@ -20,13 +20,34 @@ struct Params {
     rows: u32,
 }
 
-fn run_map(gpu: &Gpu, entry: &'static str, x: &GpuTensor, op: u32, scale: f32, bias: f32) -> Result<GpuTensor> {
+fn run_map(
+    gpu: &Gpu,
+    entry: &'static str,
+    x: &GpuTensor,
+    op: u32,
+    scale: f32,
+    bias: f32,
+) -> Result<GpuTensor> {
     let y = gpu.empty(x.shape())?;
     let n = x.numel();
     let k = key("elementwise", entry, &[true, false]);
     for (s, len) in chunks(gpu, n, &[1, 1], entry)? {
-        let p = Params { n: len as u32, bn: 0, op, b_off: 0, scale, bias, cols: 0, rows: 0 };
-        gpu.dispatch(&k, &[range(x, s, len, true), range(&y, s, len, false)], bytes_of(&p), grid(gpu, len.div_ceil(256))?)?;
+        let p = Params {
+            n: len as u32,
+            bn: 0,
+            op,
+            b_off: 0,
+            scale,
+            bias,
+            cols: 0,
+            rows: 0,
+        };
+        gpu.dispatch(
+            &k,
+            &[range(x, s, len, true), range(&y, s, len, false)],
+            bytes_of(&p),
+            grid(gpu, len.div_ceil(256))?,
+        )?;
     }
     Ok(y)
 }
@@ -63,11 +84,19 @@ pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuT
     let k = key("binary", "binary", &[true, true, false]);
     let same = bn == n;
     for (s, len) in chunks(gpu, n, &[1, 1], "binary")? {
-        let (bs, blen, bnn, boff) = if same { (s, len, len, 0) } else { (0, bn, bn, s % bn) };
+        let (bs, blen, bnn, boff) = if same {
+            (s, len, len, 0)
+        } else {
+            (0, bn, bn, s % bn)
+        };
         let p = [len as u32, bnn as u32, code, boff as u32];
         gpu.dispatch(
             &k,
-            &[range(a, s, len, true), range(b, bs, blen, true), range(&y, s, len, false)],
+            &[
+                range(a, s, len, true),
+                range(b, bs, blen, true),
+                range(&y, s, len, false),
+            ],
             bytemuck::cast_slice(&p),
             grid(gpu, len.div_ceil(256))?,
         )?;
@@ -82,10 +111,22 @@ pub fn softmax(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
     let y = gpu.empty(x.shape())?;
     let k = key("elementwise", "softmax", &[true, false]);
     for (s, len) in chunks(gpu, rows, &[cols], "softmax")? {
-        let p = Params { n: 0, bn: 0, op: 0, b_off: 0, scale: 0.0, bias: 0.0, cols: cols as u32, rows: len as u32 };
+        let p = Params {
+            n: 0,
+            bn: 0,
+            op: 0,
+            b_off: 0,
+            scale: 0.0,
+            bias: 0.0,
+            cols: cols as u32,
+            rows: len as u32,
+        };
         gpu.dispatch(
             &k,
-            &[range(x, s * cols, len * cols, true), range(&y, s * cols, len * cols, false)],
+            &[
+                range(x, s * cols, len * cols, true),
+                range(&y, s * cols, len * cols, false),
+            ],
             bytes_of(&p),
             grid(gpu, len)?,
         )?;

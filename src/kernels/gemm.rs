@@ -37,7 +37,11 @@ pub enum Variant {
 /// are exactly 8 lanes wide and it is a CPU device, K is a multiple of 4 and B is (N, K).
 /// `SAMATCHER_GEMM=tiled|subgroup` overrides (benchmarks).
 pub fn variant(gpu: &Gpu, k: usize, trans_b: bool) -> Variant {
-    let possible = gpu.info.subgroups && gpu.info.subgroup_min_size == 8 && gpu.info.subgroup_max_size == 8 && k % 4 == 0 && trans_b;
+    let possible = gpu.info.subgroups
+        && gpu.info.subgroup_min_size == 8
+        && gpu.info.subgroup_max_size == 8
+        && k % 4 == 0
+        && trans_b;
     match std::env::var("SAMATCHER_GEMM").ok().as_deref() {
         Some("tiled") => return Variant::Tiled,
         Some("subgroup") if possible => return Variant::Subgroup8,
@@ -50,16 +54,30 @@ pub fn variant(gpu: &Gpu, k: usize, trans_b: bool) -> Variant {
     }
 }
 
-fn kernel_for(gpu: &Gpu, v: Variant, m: usize, n: usize, batch: usize) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
+fn kernel_for(
+    gpu: &Gpu,
+    v: Variant,
+    m: usize,
+    n: usize,
+    batch: usize,
+) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
     match v {
-        Variant::Tiled => Ok((key("gemm", "gemm", &[true, true, true, true, false]), groups(gpu, m, n, batch)?)),
+        Variant::Tiled => Ok((
+            key("gemm", "gemm", &[true, true, true, true, false]),
+            groups(gpu, m, n, batch)?,
+        )),
         Variant::Subgroup8 => {
             let g = [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch];
             let maxd = gpu.info.max_workgroups_per_dim as usize;
             if g.iter().any(|&v| v > maxd) {
-                return Err(Error::Device(format!("gemm grid {g:?} exceeds {maxd} workgroups per dimension")));
+                return Err(Error::Device(format!(
+                    "gemm grid {g:?} exceeds {maxd} workgroups per dimension"
+                )));
             }
-            Ok((key("gemm_sg", "gemm_sg8", &[true, true, true, true, false]), [g[0] as u32, g[1] as u32, g[2] as u32]))
+            Ok((
+                key("gemm_sg", "gemm_sg8", &[true, true, true, true, false]),
+                [g[0] as u32, g[1] as u32, g[2] as u32],
+            ))
         }
     }
 }
@@ -76,7 +94,9 @@ fn groups(gpu: &Gpu, m: usize, n: usize, batch: usize) -> Result<[u32; 3]> {
     let g = [n.div_ceil(TILE), m.div_ceil(TILE), batch];
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     if g.iter().any(|&v| v > maxd) {
-        return Err(Error::Device(format!("gemm grid {g:?} exceeds {maxd} workgroups per dimension")));
+        return Err(Error::Device(format!(
+            "gemm grid {g:?} exceeds {maxd} workgroups per dimension"
+        )));
     }
     Ok([g[0] as u32, g[1] as u32, g[2] as u32])
 }
@@ -89,7 +109,12 @@ pub fn linear(
     act: Act,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    ensure_shape!(w.shape().len() == 2, "linear", "weight must be (N, K), got {:?}", w.shape());
+    ensure_shape!(
+        w.shape().len() == 2,
+        "linear",
+        "weight must be (N, K), got {:?}",
+        w.shape()
+    );
     let (n, k) = (w.shape()[0], w.shape()[1]);
     let xs = x.shape();
     ensure_shape!(
@@ -100,12 +125,23 @@ pub fn linear(
         w.shape()
     );
     if let Some(b) = b {
-        ensure_shape!(b.numel() == n, "linear", "bias {:?} does not match N = {n}", b.shape());
+        ensure_shape!(
+            b.numel() == n,
+            "linear",
+            "bias {:?} does not match N = {n}",
+            b.shape()
+        );
     }
     let mut out_shape = xs.to_vec();
     *out_shape.last_mut().expect("non-empty") = n;
     if let Some(r) = residual {
-        ensure_shape!(r.shape() == out_shape.as_slice(), "linear", "residual {:?} is not {:?}", r.shape(), out_shape);
+        ensure_shape!(
+            r.shape() == out_shape.as_slice(),
+            "linear",
+            "residual {:?} is not {:?}",
+            r.shape(),
+            out_shape
+        );
     }
     let m = x.numel() / k.max(1);
     let y = gpu.empty(&out_shape)?;
@@ -113,7 +149,16 @@ pub fn linear(
     let var = variant(gpu, k, true);
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
         let (kk, grid) = kernel_for(gpu, var, len, n, 1)?;
-        let p = Params { m: len as u32, n: n as u32, k: k as u32, flags, a_bs: 0, b_bs: 0, c_bs: 0, alpha: 1.0 };
+        let p = Params {
+            m: len as u32,
+            n: n as u32,
+            k: k as u32,
+            flags,
+            a_bs: 0,
+            b_bs: 0,
+            c_bs: 0,
+            alpha: 1.0,
+        };
         let a_b = range(x, s * k, len * k, true);
         let bias_b = b.map(|b| whole(b, true)).unwrap_or_else(|| whole(w, true));
         let res_b: Bind = match residual {
@@ -122,7 +167,13 @@ pub fn linear(
         };
         gpu.dispatch(
             &kk,
-            &[a_b, whole(w, true), bias_b, res_b, range(&y, s * n, len * n, false)],
+            &[
+                a_b,
+                whole(w, true),
+                bias_b,
+                res_b,
+                range(&y, s * n, len * n, false),
+            ],
             bytes_of(&p),
             grid,
         )?;
@@ -130,18 +181,45 @@ pub fn linear(
     Ok(y)
 }
 
-pub fn matmul(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, trans_b: bool, alpha: f32) -> Result<GpuTensor> {
-    ensure_shape!(a.shape().len() == 3 && b.shape().len() == 3, "matmul", "expects 3-D operands, got {:?} and {:?}", a.shape(), b.shape());
+pub fn matmul(
+    gpu: &Gpu,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    trans_b: bool,
+    alpha: f32,
+) -> Result<GpuTensor> {
+    ensure_shape!(
+        a.shape().len() == 3 && b.shape().len() == 3,
+        "matmul",
+        "expects 3-D operands, got {:?} and {:?}",
+        a.shape(),
+        b.shape()
+    );
     let (batch, m, k) = (a.shape()[0], a.shape()[1], a.shape()[2]);
     let (bb, b1, b2) = (b.shape()[0], b.shape()[1], b.shape()[2]);
     let (kb, n) = if trans_b { (b2, b1) } else { (b1, b2) };
-    ensure_shape!(kb == k, "matmul", "inner dims differ: {:?} · {:?} (trans_b {trans_b})", a.shape(), b.shape());
-    ensure_shape!(bb == batch || bb == 1, "matmul", "batch {bb} of B neither 1 nor {batch}", );
+    ensure_shape!(
+        kb == k,
+        "matmul",
+        "inner dims differ: {:?} · {:?} (trans_b {trans_b})",
+        a.shape(),
+        b.shape()
+    );
+    ensure_shape!(
+        bb == batch || bb == 1,
+        "matmul",
+        "batch {bb} of B neither 1 nor {batch}",
+    );
     let y = gpu.empty(&[batch, m, n])?;
     let flags = if trans_b { 4 } else { 0 };
     let shared_b = bb == 1;
     let var = variant(gpu, k, trans_b);
-    for (s, len) in chunks(gpu, batch, &[m * k, if shared_b { 0 } else { k * n }, m * n], "matmul")? {
+    for (s, len) in chunks(
+        gpu,
+        batch,
+        &[m * k, if shared_b { 0 } else { k * n }, m * n],
+        "matmul",
+    )? {
         let p = Params {
             m: m as u32,
             n: n as u32,
@@ -153,10 +231,20 @@ pub fn matmul(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, trans_b: bool, alpha: f32
             alpha,
         };
         let (kk, grid) = kernel_for(gpu, var, m, n, len)?;
-        let b_bind = if shared_b { whole(b, true) } else { range(b, s * k * n, len * k * n, true) };
+        let b_bind = if shared_b {
+            whole(b, true)
+        } else {
+            range(b, s * k * n, len * k * n, true)
+        };
         gpu.dispatch(
             &kk,
-            &[range(a, s * m * k, len * m * k, true), b_bind, whole(b, true), whole(b, true), range(&y, s * m * n, len * m * n, false)],
+            &[
+                range(a, s * m * k, len * m * k, true),
+                b_bind,
+                whole(b, true),
+                whole(b, true),
+                range(&y, s * m * n, len * m * n, false),
+            ],
             bytes_of(&p),
             grid,
         )?;

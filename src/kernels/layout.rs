@@ -33,28 +33,70 @@ fn strides(shape: &[usize]) -> Vec<usize> {
 /// Copies the region `shape` from `x` (strides `in_st`, element offset `in_off`) into `y`
 /// (strides `out_st`, offset `out_off`).
 #[allow(clippy::too_many_arguments)]
-fn copy(gpu: &Gpu, x: &GpuTensor, x_range: (usize, usize), y: &GpuTensor, y_range: (usize, usize), shape: &[usize], in_st: &[usize], out_st: &[usize], in_off: usize, out_off: usize) -> Result<()> {
-    ensure_shape!(shape.len() <= MAX_RANK, "copy", "rank {} above {MAX_RANK}", shape.len());
+fn copy(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    x_range: (usize, usize),
+    y: &GpuTensor,
+    y_range: (usize, usize),
+    shape: &[usize],
+    in_st: &[usize],
+    out_st: &[usize],
+    in_off: usize,
+    out_off: usize,
+) -> Result<()> {
+    ensure_shape!(
+        shape.len() <= MAX_RANK,
+        "copy",
+        "rank {} above {MAX_RANK}",
+        shape.len()
+    );
     let n: usize = shape.iter().product();
     if n == 0 {
         return Ok(());
     }
-    let mut p = Params { shape: [1; 8], in_st: [0; 8], out_st: [0; 8], in_off: in_off as u32, out_off: out_off as u32, n: n as u32, rank: shape.len() as u32 };
+    let mut p = Params {
+        shape: [1; 8],
+        in_st: [0; 8],
+        out_st: [0; 8],
+        in_off: in_off as u32,
+        out_off: out_off as u32,
+        n: n as u32,
+        rank: shape.len() as u32,
+    };
     for i in 0..shape.len() {
         p.shape[i] = shape[i] as u32;
         p.in_st[i] = in_st[i] as u32;
         p.out_st[i] = out_st[i] as u32;
     }
     let k = key("layout", "copy_strided", &[true, false]);
-    gpu.dispatch(&k, &[range(x, x_range.0, x_range.1, true), range(y, y_range.0, y_range.1, false)], bytes_of(&p), grid(gpu, n.div_ceil(256))?)
+    gpu.dispatch(
+        &k,
+        &[
+            range(x, x_range.0, x_range.1, true),
+            range(y, y_range.0, y_range.1, false),
+        ],
+        bytes_of(&p),
+        grid(gpu, n.div_ceil(256))?,
+    )
 }
 
 pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
     let r = x.shape().len();
-    ensure_shape!(perm.len() == r, "permute", "permutation {:?} for rank {r}", perm);
+    ensure_shape!(
+        perm.len() == r,
+        "permute",
+        "permutation {:?} for rank {r}",
+        perm
+    );
     let mut seen = vec![false; r];
     for &a in perm {
-        ensure_shape!(a < r && !seen[a], "permute", "{:?} is not a permutation of 0..{r}", perm);
+        ensure_shape!(
+            a < r && !seen[a],
+            "permute",
+            "{:?} is not a permutation of 0..{r}",
+            perm
+        );
         seen[a] = true;
     }
     let ish = x.shape();
@@ -69,18 +111,52 @@ pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
         for (s, len) in chunks(gpu, lead, &[per, per], "permute")? {
             let mut sh = osh.clone();
             sh[0] = len;
-            copy(gpu, x, (s * per, len * per), &y, (s * per, len * per), &sh, &in_st, &ost, 0, 0)?;
+            copy(
+                gpu,
+                x,
+                (s * per, len * per),
+                &y,
+                (s * per, len * per),
+                &sh,
+                &in_st,
+                &ost,
+                0,
+                0,
+            )?;
         }
     } else {
-        copy(gpu, x, (0, x.numel()), &y, (0, y.numel()), &osh, &in_st, &ost, 0, 0)?;
+        copy(
+            gpu,
+            x,
+            (0, x.numel()),
+            &y,
+            (0, y.numel()),
+            &osh,
+            &in_st,
+            &ost,
+            0,
+            0,
+        )?;
     }
     Ok(y)
 }
 
-pub fn narrow(gpu: &Gpu, x: &GpuTensor, axis: usize, start: usize, len: usize) -> Result<GpuTensor> {
+pub fn narrow(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    axis: usize,
+    start: usize,
+    len: usize,
+) -> Result<GpuTensor> {
     let sh = x.shape();
     ensure_shape!(axis < sh.len(), "narrow", "axis {axis} for shape {:?}", sh);
-    ensure_shape!(start + len <= sh[axis], "narrow", "range {start}..{} outside axis {axis} of {:?}", start + len, sh);
+    ensure_shape!(
+        start + len <= sh[axis],
+        "narrow",
+        "range {start}..{} outside axis {axis} of {:?}",
+        start + len,
+        sh
+    );
     let mut osh = sh.to_vec();
     osh[axis] = len;
     let y = gpu.empty(&osh)?;
@@ -92,10 +168,32 @@ pub fn narrow(gpu: &Gpu, x: &GpuTensor, axis: usize, start: usize, len: usize) -
         for (s, l) in chunks(gpu, lead, &[pi, po], "narrow")? {
             let mut it = osh.clone();
             it[0] = l;
-            copy(gpu, x, (s * pi, l * pi), &y, (s * po, l * po), &it, &ist, &ost, start * ist[axis], 0)?;
+            copy(
+                gpu,
+                x,
+                (s * pi, l * pi),
+                &y,
+                (s * po, l * po),
+                &it,
+                &ist,
+                &ost,
+                start * ist[axis],
+                0,
+            )?;
         }
     } else {
-        copy(gpu, x, (0, x.numel()), &y, (0, y.numel()), &osh, &ist, &ost, start * ist[axis], 0)?;
+        copy(
+            gpu,
+            x,
+            (0, x.numel()),
+            &y,
+            (0, y.numel()),
+            &osh,
+            &ist,
+            &ost,
+            start * ist[axis],
+            0,
+        )?;
     }
     Ok(y)
 }
@@ -103,12 +201,21 @@ pub fn narrow(gpu: &Gpu, x: &GpuTensor, axis: usize, start: usize, len: usize) -
 pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
     ensure_shape!(!xs.is_empty(), "concat", "no inputs");
     let first = xs[0].shape();
-    ensure_shape!(axis < first.len(), "concat", "axis {axis} for shape {:?}", first);
+    ensure_shape!(
+        axis < first.len(),
+        "concat",
+        "axis {axis} for shape {:?}",
+        first
+    );
     let mut total = 0;
     for x in xs {
         let s = x.shape();
         ensure_shape!(
-            s.len() == first.len() && s.iter().zip(first).enumerate().all(|(i, (a, b))| i == axis || a == b),
+            s.len() == first.len()
+                && s.iter()
+                    .zip(first)
+                    .enumerate()
+                    .all(|(i, (a, b))| i == axis || a == b),
             "concat",
             "shape {:?} does not match {:?} off axis {axis}",
             s,
@@ -123,20 +230,63 @@ pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
     let mut off = 0;
     for x in xs {
         let sh = x.shape();
-        copy(gpu, x, (0, x.numel()), &y, (0, y.numel()), sh, &strides(sh), &ost, 0, off * ost[axis])?;
+        copy(
+            gpu,
+            x,
+            (0, x.numel()),
+            &y,
+            (0, y.numel()),
+            sh,
+            &strides(sh),
+            &ost,
+            0,
+            off * ost[axis],
+        )?;
         off += sh[axis];
     }
     Ok(y)
 }
 
-fn window_params(b: usize, h: usize, w: usize, c: usize, ws: usize, shift: usize, nwh: usize, nww: usize, n: usize) -> Params {
-    let mut p = Params { shape: [0; 8], in_st: [0; 8], out_st: [0; 8], in_off: 0, out_off: 0, n: n as u32, rank: 0 };
-    p.shape = [b as u32, h as u32, w as u32, c as u32, ws as u32, shift as u32, nwh as u32, nww as u32];
+fn window_params(
+    b: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    ws: usize,
+    shift: usize,
+    nwh: usize,
+    nww: usize,
+    n: usize,
+) -> Params {
+    let mut p = Params {
+        shape: [0; 8],
+        in_st: [0; 8],
+        out_st: [0; 8],
+        in_off: 0,
+        out_off: 0,
+        n: n as u32,
+        rank: 0,
+    };
+    p.shape = [
+        b as u32,
+        h as u32,
+        w as u32,
+        c as u32,
+        ws as u32,
+        shift as u32,
+        nwh as u32,
+        nww as u32,
+    ];
     p
 }
 
 pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Result<GpuTensor> {
-    ensure_shape!(x.shape().len() == 4, "window_partition", "expects (B,H,W,C), got {:?}", x.shape());
+    ensure_shape!(
+        x.shape().len() == 4,
+        "window_partition",
+        "expects (B,H,W,C), got {:?}",
+        x.shape()
+    );
     ensure_shape!(ws > 0, "window_partition", "window size 0");
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     ensure_shape!(h > 0 && w > 0, "window_partition", "empty grid {h}×{w}");
@@ -147,13 +297,34 @@ pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Re
     for (s, len) in chunks(gpu, b, &[pi, po], "window_partition")? {
         let n = len * po;
         let p = window_params(len, h, w, c, ws, shift, nwh, nww, n);
-        gpu.dispatch(&k, &[range(x, s * pi, len * pi, true), range(&y, s * po, len * po, false)], bytes_of(&p), grid(gpu, n.div_ceil(256))?)?;
+        gpu.dispatch(
+            &k,
+            &[
+                range(x, s * pi, len * pi, true),
+                range(&y, s * po, len * po, false),
+            ],
+            bytes_of(&p),
+            grid(gpu, n.div_ceil(256))?,
+        )?;
     }
     Ok(y)
 }
 
-pub fn window_unpartition(gpu: &Gpu, x: &GpuTensor, b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Result<GpuTensor> {
-    ensure_shape!(x.shape().len() == 3 && ws > 0 && h > 0 && w > 0, "window_unpartition", "expects (B·nW, ws², C) tokens, got {:?} (ws {ws}, {h}×{w})", x.shape());
+pub fn window_unpartition(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    b: usize,
+    h: usize,
+    w: usize,
+    ws: usize,
+    shift: usize,
+) -> Result<GpuTensor> {
+    ensure_shape!(
+        x.shape().len() == 3 && ws > 0 && h > 0 && w > 0,
+        "window_unpartition",
+        "expects (B·nW, ws², C) tokens, got {:?} (ws {ws}, {h}×{w})",
+        x.shape()
+    );
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let c = x.shape()[2];
     ensure_shape!(
@@ -168,22 +339,47 @@ pub fn window_unpartition(gpu: &Gpu, x: &GpuTensor, b: usize, h: usize, w: usize
     for (s, len) in chunks(gpu, b, &[pi, po], "window_unpartition")? {
         let n = len * po;
         let p = window_params(len, h, w, c, ws, shift, nwh, nww, n);
-        gpu.dispatch(&k, &[range(x, s * pi, len * pi, true), range(&y, s * po, len * po, false)], bytes_of(&p), grid(gpu, n.div_ceil(256))?)?;
+        gpu.dispatch(
+            &k,
+            &[
+                range(x, s * pi, len * pi, true),
+                range(&y, s * po, len * po, false),
+            ],
+            bytes_of(&p),
+            grid(gpu, n.div_ceil(256))?,
+        )?;
     }
     Ok(y)
 }
 
 pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
-    ensure_shape!(x.shape().len() == 4, "maxpool2x2", "expects (B,H,W,C), got {:?}", x.shape());
+    ensure_shape!(
+        x.shape().len() == 4,
+        "maxpool2x2",
+        "expects (B,H,W,C), got {:?}",
+        x.shape()
+    );
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    ensure_shape!(h >= 2 && w >= 2, "maxpool2x2", "grid {h}×{w} smaller than 2×2");
+    ensure_shape!(
+        h >= 2 && w >= 2,
+        "maxpool2x2",
+        "grid {h}×{w} smaller than 2×2"
+    );
     let y = gpu.empty(&[b, h / 2, w / 2, c])?;
     let k = key("layout", "maxpool2x2", &[true, false]);
     let (pi, po) = (h * w * c, (h / 2) * (w / 2) * c);
     for (s, len) in chunks(gpu, b, &[pi, po], "maxpool2x2")? {
         let n = len * po;
         let p = window_params(len, h, w, c, 0, 0, 0, 0, n);
-        gpu.dispatch(&k, &[range(x, s * pi, len * pi, true), range(&y, s * po, len * po, false)], bytes_of(&p), grid(gpu, n.div_ceil(256))?)?;
+        gpu.dispatch(
+            &k,
+            &[
+                range(x, s * pi, len * pi, true),
+                range(&y, s * po, len * po, false),
+            ],
+            bytes_of(&p),
+            grid(gpu, n.div_ceil(256))?,
+        )?;
     }
     Ok(y)
 }

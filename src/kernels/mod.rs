@@ -19,17 +19,33 @@ use crate::error::{Error, Result};
 use crate::gpu::{Bind, Gpu, GpuTensor, PipelineKey};
 
 pub(crate) fn key(shader: &'static str, entry: &'static str, read_only: &[bool]) -> PipelineKey {
-    PipelineKey { shader, entry, defines: vec![], overrides: vec![], read_only: read_only.to_vec() }
+    PipelineKey {
+        shader,
+        entry,
+        defines: vec![],
+        overrides: vec![],
+        read_only: read_only.to_vec(),
+    }
 }
 
 /// Binds a whole tensor.
 pub(crate) fn whole(t: &GpuTensor, read_only: bool) -> Bind<'_> {
-    Bind { buf: t.buffer(), offset: 0, size: t.bytes().max(4), read_only }
+    Bind {
+        buf: t.buffer(),
+        offset: 0,
+        size: t.bytes().max(4),
+        read_only,
+    }
 }
 
 /// Binds elements `[start, start+len)` of a tensor.
 pub(crate) fn range(t: &GpuTensor, start: usize, len: usize, read_only: bool) -> Bind<'_> {
-    Bind { buf: t.buffer(), offset: (start * 4) as u64, size: (len.max(1) * 4) as u64, read_only }
+    Bind {
+        buf: t.buffer(),
+        offset: (start * 4) as u64,
+        size: (len.max(1) * 4) as u64,
+        read_only,
+    }
 }
 
 /// Workgroup grid for `n` workgroups, folded into (x, y) under the per-dimension limit.
@@ -41,14 +57,21 @@ pub(crate) fn grid(gpu: &Gpu, n: usize) -> Result<[u32; 3]> {
     let x = n.min(maxd);
     let y = n.div_ceil(x);
     if y > maxd {
-        return Err(Error::Device(format!("{n} workgroups exceed the adapter's dispatch limit")));
+        return Err(Error::Device(format!(
+            "{n} workgroups exceed the adapter's dispatch limit"
+        )));
     }
     Ok([x as u32, y as u32, 1])
 }
 
 /// Splits `outer` items, each spanning `per_item[i]` elements in binding `i`, into chunks whose
 /// every binding fits the storage-binding limit and starts at an aligned offset.
-pub(crate) fn chunks(gpu: &Gpu, outer: usize, per_item: &[usize], op: &'static str) -> Result<Vec<(usize, usize)>> {
+pub(crate) fn chunks(
+    gpu: &Gpu,
+    outer: usize,
+    per_item: &[usize],
+    op: &'static str,
+) -> Result<Vec<(usize, usize)>> {
     let limit = gpu.max_binding() as usize;
     let align = gpu.align() as usize;
     let max_item = per_item.iter().copied().max().unwrap_or(1).max(1);
@@ -70,7 +93,9 @@ pub(crate) fn chunks(gpu: &Gpu, outer: usize, per_item: &[usize], op: &'static s
     }
     let per = (limit / (max_item * 4)) / step * step;
     if per == 0 {
-        return Err(Error::Device(format!("{op}: cannot split under the storage-binding limit of {limit} bytes")));
+        return Err(Error::Device(format!(
+            "{op}: cannot split under the storage-binding limit of {limit} bytes"
+        )));
     }
     let mut v = Vec::new();
     let mut s = 0;
@@ -171,19 +196,43 @@ impl Backend for Gpu {
         elementwise::softmax(self, x)
     }
 
-    fn layer_norm(&self, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+    fn layer_norm(
+        &self,
+        x: &GpuTensor,
+        g: &GpuTensor,
+        b: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
         norm::layer_norm(self, x, g, b, eps)
     }
 
-    fn layer_norm2d(&self, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+    fn layer_norm2d(
+        &self,
+        x: &GpuTensor,
+        g: &GpuTensor,
+        b: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
         norm::layer_norm2d(self, x, g, b, eps)
     }
 
-    fn conv2d(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, stride: usize, pad: usize) -> Result<GpuTensor> {
+    fn conv2d(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<GpuTensor> {
         conv::conv2d(self, x, w, b, stride, pad)
     }
 
-    fn conv_transpose2x2(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+    fn conv_transpose2x2(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+    ) -> Result<GpuTensor> {
         conv::conv_transpose2x2(self, x, w, b)
     }
 
@@ -212,7 +261,15 @@ impl Backend for Gpu {
         layout::window_partition(self, x, ws, shift)
     }
 
-    fn window_unpartition(&self, x: &GpuTensor, b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Result<GpuTensor> {
+    fn window_unpartition(
+        &self,
+        x: &GpuTensor,
+        b: usize,
+        h: usize,
+        w: usize,
+        ws: usize,
+        shift: usize,
+    ) -> Result<GpuTensor> {
         layout::window_unpartition(self, x, b, h, w, ws, shift)
     }
 
@@ -238,7 +295,11 @@ impl Backend for Gpu {
     }
 
     fn mark(&self, label: &str) {
-        let cpu_clock = self.profiler.lock().map(|p| p.uses_cpu_clock()).unwrap_or(false);
+        let cpu_clock = self
+            .profiler
+            .lock()
+            .map(|p| p.uses_cpu_clock())
+            .unwrap_or(false);
         if cpu_clock {
             let _ = self.wait();
         }

@@ -16,9 +16,20 @@ struct Params {
     eps: f32,
 }
 
-pub fn layer_norm(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+pub fn layer_norm(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    g: &GpuTensor,
+    b: &GpuTensor,
+    eps: f32,
+) -> Result<GpuTensor> {
     let c = *x.shape().last().unwrap_or(&0);
-    ensure_shape!(c > 0, "layer_norm", "input {:?} has an empty last axis", x.shape());
+    ensure_shape!(
+        c > 0,
+        "layer_norm",
+        "input {:?} has an empty last axis",
+        x.shape()
+    );
     ensure_shape!(
         g.numel() == c && b.numel() == c,
         "layer_norm",
@@ -30,13 +41,36 @@ pub fn layer_norm(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f
     let y = gpu.empty(x.shape())?;
     // Short rows: a thread per row; long rows: a workgroup per row.
     let per_thread = c <= 256;
-    let k = key("norm", if per_thread { "layer_norm_rows" } else { "layer_norm" }, &[true, true, true, false]);
+    let k = key(
+        "norm",
+        if per_thread {
+            "layer_norm_rows"
+        } else {
+            "layer_norm"
+        },
+        &[true, true, true, false],
+    );
     for (s, len) in chunks(gpu, rows, &[c, c], "layer_norm")? {
-        let p = Params { rows: len as u32, c: c as u32, hw: 0, _pad: 0, eps };
-        let groups = if per_thread { grid(gpu, len.div_ceil(64))? } else { grid(gpu, len)? };
+        let p = Params {
+            rows: len as u32,
+            c: c as u32,
+            hw: 0,
+            _pad: 0,
+            eps,
+        };
+        let groups = if per_thread {
+            grid(gpu, len.div_ceil(64))?
+        } else {
+            grid(gpu, len)?
+        };
         gpu.dispatch(
             &k,
-            &[range(x, s * c, len * c, true), whole(g, true), whole(b, true), range(&y, s * c, len * c, false)],
+            &[
+                range(x, s * c, len * c, true),
+                whole(g, true),
+                whole(b, true),
+                range(&y, s * c, len * c, false),
+            ],
             bytes_of(&p),
             groups,
         )?;
@@ -44,8 +78,19 @@ pub fn layer_norm(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f
     Ok(y)
 }
 
-pub fn layer_norm2d(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
-    ensure_shape!(x.shape().len() == 4, "layer_norm2d", "expects NCHW, got {:?}", x.shape());
+pub fn layer_norm2d(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    g: &GpuTensor,
+    b: &GpuTensor,
+    eps: f32,
+) -> Result<GpuTensor> {
+    ensure_shape!(
+        x.shape().len() == 4,
+        "layer_norm2d",
+        "expects NCHW, got {:?}",
+        x.shape()
+    );
     let (n, c, hw) = (x.shape()[0], x.shape()[1], x.shape()[2] * x.shape()[3]);
     ensure_shape!(
         g.numel() == c && b.numel() == c,
@@ -58,10 +103,21 @@ pub fn layer_norm2d(gpu: &Gpu, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor, eps:
     let k = key("norm", "layer_norm2d", &[true, true, true, false]);
     for (s, len) in chunks(gpu, n, &[c * hw, c * hw], "layer_norm2d")? {
         let px = len * hw;
-        let p = Params { rows: px as u32, c: c as u32, hw: hw as u32, _pad: 0, eps };
+        let p = Params {
+            rows: px as u32,
+            c: c as u32,
+            hw: hw as u32,
+            _pad: 0,
+            eps,
+        };
         gpu.dispatch(
             &k,
-            &[range(x, s * c * hw, len * c * hw, true), whole(g, true), whole(b, true), range(&y, s * c * hw, len * c * hw, false)],
+            &[
+                range(x, s * c * hw, len * c * hw, true),
+                whole(g, true),
+                whole(b, true),
+                range(&y, s * c * hw, len * c * hw, false),
+            ],
             bytes_of(&p),
             grid(gpu, px.div_ceil(128))?,
         )?;

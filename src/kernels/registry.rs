@@ -5,7 +5,10 @@ use crate::error::{Error, Result};
 
 /// Every shader family: (name, source).
 pub const SHADERS: &[(&str, &str)] = &[
-    ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
+    (
+        "elementwise",
+        include_str!("../../shaders/elementwise.wgsl"),
+    ),
     ("binary", include_str!("../../shaders/binary.wgsl")),
     ("norm", include_str!("../../shaders/norm.wgsl")),
     ("gemm", include_str!("../../shaders/gemm.wgsl")),
@@ -27,15 +30,21 @@ pub fn source(shader: &str, defines: &[(&str, u32)]) -> Result<String> {
         .iter()
         .find(|(n, _)| *n == shader)
         .map(|(_, s)| *s)
-        .ok_or_else(|| Error::Shader { shader: shader.into(), msg: "no such shader family".into() })?;
+        .ok_or_else(|| Error::Shader {
+            shader: shader.into(),
+            msg: "no such shader family".into(),
+        })?;
     let mut out = String::with_capacity(src.len() + 64);
     let mut seen = vec![false; defines.len()];
     for line in src.lines() {
         if let Some(name) = line.trim().strip_prefix("// @include ") {
-            let inc = INCLUDES.iter().find(|(n, _)| *n == name.trim()).ok_or_else(|| Error::Shader {
-                shader: shader.into(),
-                msg: format!("unknown include `{}`", name.trim()),
-            })?;
+            let inc = INCLUDES
+                .iter()
+                .find(|(n, _)| *n == name.trim())
+                .ok_or_else(|| Error::Shader {
+                    shader: shader.into(),
+                    msg: format!("unknown include `{}`", name.trim()),
+                })?;
             out.push_str(inc.1);
             continue;
         }
@@ -43,7 +52,10 @@ pub fn source(shader: &str, defines: &[(&str, u32)]) -> Result<String> {
         if let Some(pos) = line.find("// @define ") {
             let name = line[pos + 11..].split_whitespace().next().unwrap_or("");
             if let Some(i) = defines.iter().position(|(n, _)| *n == name) {
-                out.push_str(&format!("const {}: u32 = {}u; // @define {}\n", name, defines[i].1, name));
+                out.push_str(&format!(
+                    "const {}: u32 = {}u; // @define {}\n",
+                    name, defines[i].1, name
+                ));
                 seen[i] = true;
                 replaced = true;
             }

@@ -27,15 +27,23 @@ pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> R
     let r = x.shape().len();
     ensure_shape!(r >= 2, "resize", "needs (.., H, W), got {:?}", x.shape());
     let (ih, iw) = (x.shape()[r - 2], x.shape()[r - 1]);
-    ensure_shape!(ih > 0 && iw > 0 && oh > 0 && ow > 0, "resize", "empty size {ih}×{iw} → {oh}×{ow}");
+    ensure_shape!(
+        ih > 0 && iw > 0 && oh > 0 && ow > 0,
+        "resize",
+        "empty size {ih}×{iw} → {oh}×{ow}"
+    );
     let planes = x.numel() / (ih * iw);
     let mut shape = x.shape().to_vec();
     shape[r - 2] = oh;
     shape[r - 1] = ow;
     let y = gpu.empty(&shape)?;
     let code = match mode {
-        Interp::Bilinear { align_corners: false } => 0,
-        Interp::Bilinear { align_corners: true } => 1,
+        Interp::Bilinear {
+            align_corners: false,
+        } => 0,
+        Interp::Bilinear {
+            align_corners: true,
+        } => 1,
         Interp::Bicubic => 2,
         Interp::Nearest => 3,
     };
@@ -57,7 +65,10 @@ pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> R
         };
         gpu.dispatch(
             &k,
-            &[range(x, s * ih * iw, len * ih * iw, true), range(&y, s * oh * ow, len * oh * ow, false)],
+            &[
+                range(x, s * ih * iw, len * ih * iw, true),
+                range(&y, s * oh * ow, len * oh * ow, false),
+            ],
             bytes_of(&p),
             grid(gpu, (len * oh * ow).div_ceil(256))?,
         )?;
@@ -66,12 +77,38 @@ pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> R
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn upsample_mask(gpu: &Gpu, x: &GpuTensor, s: usize, ch: usize, cw: usize, oh: usize, ow: usize, post: MaskPost) -> Result<GpuTensor> {
-    ensure_shape!(x.shape().len() == 3, "upsample_mask", "expects (N, h, w) logits, got {:?}", x.shape());
+pub fn upsample_mask(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    s: usize,
+    ch: usize,
+    cw: usize,
+    oh: usize,
+    ow: usize,
+    post: MaskPost,
+) -> Result<GpuTensor> {
+    ensure_shape!(
+        x.shape().len() == 3,
+        "upsample_mask",
+        "expects (N, h, w) logits, got {:?}",
+        x.shape()
+    );
     let (n, ih, iw) = (x.shape()[0], x.shape()[1], x.shape()[2]);
-    ensure_shape!(ih > 0 && iw > 0 && s > 0, "upsample_mask", "empty input {ih}×{iw} or model size {s}");
-    ensure_shape!(ch >= 1 && cw >= 1 && ch <= s && cw <= s, "upsample_mask", "content {ch}×{cw} outside the {s}×{s} model input");
-    ensure_shape!(oh > 0 && ow > 0, "upsample_mask", "empty output size {oh}×{ow}");
+    ensure_shape!(
+        ih > 0 && iw > 0 && s > 0,
+        "upsample_mask",
+        "empty input {ih}×{iw} or model size {s}"
+    );
+    ensure_shape!(
+        ch >= 1 && cw >= 1 && ch <= s && cw <= s,
+        "upsample_mask",
+        "content {ch}×{cw} outside the {s}×{s} model input"
+    );
+    ensure_shape!(
+        oh > 0 && ow > 0,
+        "upsample_mask",
+        "empty output size {oh}×{ow}"
+    );
     let (code, t) = match post {
         MaskPost::None => (0, 0.0),
         MaskPost::Sigmoid => (1, 0.0),
@@ -96,7 +133,10 @@ pub fn upsample_mask(gpu: &Gpu, x: &GpuTensor, s: usize, ch: usize, cw: usize, o
         };
         gpu.dispatch(
             &k,
-            &[range(x, st * ih * iw, len * ih * iw, true), range(&y, st * oh * ow, len * oh * ow, false)],
+            &[
+                range(x, st * ih * iw, len * ih * iw, true),
+                range(&y, st * oh * ow, len * oh * ow, false),
+            ],
             bytes_of(&p),
             grid(gpu, (len * oh * ow).div_ceil(256))?,
         )?;

@@ -18,10 +18,27 @@ struct Params {
     thresh: f32,
 }
 
-pub fn select_masks(gpu: &Gpu, masks: &GpuTensor, iou: &GpuTensor, delta: f32, thresh: f32, mode: MaskSelect) -> Result<MaskSelection<GpuTensor>> {
-    ensure_shape!(masks.shape().len() == 3 && masks.shape()[1] == 4, "select_masks", "masks must be (N, 4, HW), got {:?}", masks.shape());
+pub fn select_masks(
+    gpu: &Gpu,
+    masks: &GpuTensor,
+    iou: &GpuTensor,
+    delta: f32,
+    thresh: f32,
+    mode: MaskSelect,
+) -> Result<MaskSelection<GpuTensor>> {
+    ensure_shape!(
+        masks.shape().len() == 3 && masks.shape()[1] == 4,
+        "select_masks",
+        "masks must be (N, 4, HW), got {:?}",
+        masks.shape()
+    );
     let (n, hw) = (masks.shape()[0], masks.shape()[2]);
-    ensure_shape!(iou.shape() == [n, 4], "select_masks", "iou {:?} is not ({n}, 4)", iou.shape());
+    ensure_shape!(
+        iou.shape() == [n, 4],
+        "select_masks",
+        "iou {:?} is not ({n}, 4)",
+        iou.shape()
+    );
     let sel = gpu.empty(&[n, hw])?;
     let stab = gpu.empty(&[n])?;
     let idx = gpu.empty(&[n])?;
@@ -39,9 +56,19 @@ pub fn select_masks(gpu: &Gpu, masks: &GpuTensor, iou: &GpuTensor, delta: f32, t
     let k = key("select", "select_masks", &[true, true, false, false, false]);
     gpu.dispatch(
         &k,
-        &[whole(masks, true), whole(iou, true), whole(&sel, false), whole(&stab, false), whole(&idx, false)],
+        &[
+            whole(masks, true),
+            whole(iou, true),
+            whole(&sel, false),
+            whole(&stab, false),
+            whole(&idx, false),
+        ],
         bytemuck::bytes_of(&p),
         [n as u32, 1, 1],
     )?;
-    Ok(MaskSelection { selected: sel, stability: stab, index: idx })
+    Ok(MaskSelection {
+        selected: sel,
+        stability: stab,
+        index: idx,
+    })
 }

@@ -14,7 +14,12 @@ use crate::error::Result;
 /// Builds an in-memory model file for `cfg` with the given single-block attention variant.
 pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<WeightFile> {
     cfg.validate()?;
-    let variants: Vec<Vec<SingleAttn>> = cfg.fuser.single_depths.iter().map(|&n| vec![single; n]).collect();
+    let variants: Vec<Vec<SingleAttn>> = cfg
+        .fuser
+        .single_depths
+        .iter()
+        .map(|&n| vec![single; n])
+        .collect();
     let p = plan(cfg, &variants);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut tensors = BTreeMap::new();
@@ -24,14 +29,22 @@ pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<Wei
             continue;
         }
         let n: usize = k.shape.iter().product();
-        let fan_in: usize = if k.shape.len() >= 2 { k.shape[1..].iter().product() } else { 1 };
+        let fan_in: usize = if k.shape.len() >= 2 {
+            k.shape[1..].iter().product()
+        } else {
+            1
+        };
         let last = k.name.rsplit('.').next().unwrap_or("");
-        let is_norm = k.name.contains("norm") || k.name.contains("output_upscaling.1") || k.name.contains("embedding_maskfeature.1");
+        let is_norm = k.name.contains("norm")
+            || k.name.contains("output_upscaling.1")
+            || k.name.contains("embedding_maskfeature.1");
         let data: Vec<f32> = (0..n)
             .map(|_| {
                 if last == "logit_scale" {
                     rng.gen_range(1.5..3.0)
-                } else if k.name.ends_with("positional_encoding_gaussian_matrix") || k.name.starts_with("sparse_lemb") {
+                } else if k.name.ends_with("positional_encoding_gaussian_matrix")
+                    || k.name.starts_with("sparse_lemb")
+                {
                     rng.gen_range(-1.7..1.7)
                 } else if is_norm && last == "weight" {
                     rng.gen_range(0.8..1.2)
@@ -46,7 +59,10 @@ pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<Wei
         tensors.insert(k.name.clone(), HostTensor::new(k.shape.clone(), data));
     }
     let mut meta = HashMap::new();
-    meta.insert("samatcher.config".to_string(), serde_json::to_string(cfg).unwrap_or_default());
+    meta.insert(
+        "samatcher.config".to_string(),
+        serde_json::to_string(cfg).unwrap_or_default(),
+    );
     meta.insert("samatcher.random_seed".to_string(), seed.to_string());
     WeightFile::from_tensors(tensors, meta)
 }
