@@ -14,3 +14,4 @@ $B info
 $B validate
 $B bench --kernels --iters 3
 $B bench --model random --iters 3
+$B demo -o target/demo
