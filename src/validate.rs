@@ -1203,6 +1203,22 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
         vec![inp(&[m, k]), inp(&[n, k]), inp(&[n]), inp(&[m, n])],
         1e-5,
     ));
+    let (m4, n4, k4) = (
+        r.gen_range(1..200),
+        r.gen_range(1..150),
+        4 * r.gen_range(1..100),
+    );
+    v.push(case(
+        "gemm",
+        format!("linear {m4}x{k4}·{n4} gelu +b (K % 4 = 0)"),
+        Op::Linear {
+            act: Act::Gelu,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[m4, k4]), inp(&[n4, k4]), inp(&[n4])],
+        1e-5,
+    ));
     let (b, m2, n2, k2) = (
         r.gen_range(1..5),
         r.gen_range(1..70),

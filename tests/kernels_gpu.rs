@@ -284,3 +284,25 @@ fn unsplittable_binding_is_a_clear_error() {
         .to_string();
     assert!(e.contains("storage-binding limit"), "{e}");
 }
+
+/// Both GEMM variants on this adapter (the subgroup kernel is picked on CPU adapters, the tiled
+/// one on GPUs): every GEMM case of the table and random sizes with each one forced.
+#[test]
+fn both_gemm_variants_match_cpu() {
+    if gpu().is_none() {
+        return;
+    }
+    let s = seed();
+    for v in ["tiled", "subgroup"] {
+        let mut choice = AdapterChoice::from_env();
+        choice.gemm = Some(v.to_string());
+        let g = Gpu::new(&choice).expect("adapter opened above");
+        let mut list: Vec<Case> = cases(false)
+            .into_iter()
+            .filter(|c| c.kernel == "gemm")
+            .collect();
+        list.extend(random_cases(s).into_iter().filter(|c| c.kernel == "gemm"));
+        println!("gemm variant {v}: seed {s}");
+        run_all(&g, &list, s);
+    }
+}

@@ -15,6 +15,8 @@ pub struct AdapterChoice {
     pub max_binding_override: Option<u64>,
     /// Keep the driver-side bounds checks in every shader (slower; `SAMATCHER_CHECKED=1`).
     pub checked: bool,
+    /// Force a GEMM kernel variant: `tiled` or `subgroup` (`SAMATCHER_GEMM`).
+    pub gemm: Option<String>,
 }
 
 impl AdapterChoice {
@@ -32,6 +34,9 @@ impl AdapterChoice {
             checked: std::env::var("SAMATCHER_CHECKED")
                 .map(|v| v == "1")
                 .unwrap_or(false),
+            gemm: std::env::var("SAMATCHER_GEMM")
+                .ok()
+                .filter(|s| !s.is_empty()),
         }
     }
 
@@ -151,6 +156,8 @@ pub struct DeviceInfo {
     pub max_immediate_size: u32,
     pub storage_offset_alignment: u32,
     pub max_storage_buffers_per_stage: u32,
+    /// GEMM variant forced by the adapter choice, if any.
+    pub gemm_override: Option<String>,
 }
 
 pub(crate) struct Opened {
@@ -292,6 +299,7 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         max_immediate_size: limits.max_immediate_size,
         storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
+        gemm_override: choice.gemm.clone(),
     };
     Ok(Opened {
         device,

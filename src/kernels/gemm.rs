@@ -35,14 +35,14 @@ pub enum Variant {
 
 /// The variant for `k`/`trans_b` on `gpu`: the subgroup kernel where the adapter's subgroups
 /// are exactly 8 lanes wide and it is a CPU device, K is a multiple of 4 and B is (N, K).
-/// `SAMATCHER_GEMM=tiled|subgroup` overrides (benchmarks).
+/// `AdapterChoice::gemm` (`SAMATCHER_GEMM=tiled|subgroup`) overrides it.
 pub fn variant(gpu: &Gpu, k: usize, trans_b: bool) -> Variant {
     let possible = gpu.info.subgroups
         && gpu.info.subgroup_min_size == 8
         && gpu.info.subgroup_max_size == 8
         && k % 4 == 0
         && trans_b;
-    match std::env::var("SAMATCHER_GEMM").ok().as_deref() {
+    match gpu.info.gemm_override.as_deref() {
         Some("tiled") => return Variant::Tiled,
         Some("subgroup") if possible => return Variant::Subgroup8,
         _ => {}
