@@ -52,6 +52,19 @@ fn parity(file_name: &str) {
         first,
         "forward is not deterministic"
     );
+    // From the second forward on the pool hands buffers out in the same order, so the third
+    // binds exactly what the second bound: no bind group is created.
+    drop(again);
+    g.wait().unwrap();
+    let bgs = g.bind_group_count();
+    let third = model.forward(&g, &img0, &img1).expect("third forward");
+    g.wait().unwrap();
+    assert_eq!(
+        g.bind_group_count(),
+        bgs,
+        "the third forward created bind groups"
+    );
+    drop(third);
 
     let mut got: BTreeMap<String, <Gpu as Backend>::Tensor> = BTreeMap::new();
     let out = {

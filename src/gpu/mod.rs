@@ -22,6 +22,9 @@ use crate::kernels::registry;
 
 /// Bytes of immediate data every pipeline layout reserves.
 pub(crate) const IMMEDIATE_BYTES: u32 = 128;
+/// Bind groups kept for reuse (cleared when full).
+const BIND_GROUP_CACHE: usize = 16384;
+type BindKey = (Vec<bool>, Vec<(wgpu::Buffer, u64, u64)>);
 /// Recorded dispatches are submitted in batches of this many.
 const FLUSH_EVERY: usize = 192;
 
@@ -71,6 +74,8 @@ pub struct Gpu {
     pipeline_creations: Mutex<usize>,
     aux: Mutex<HashMap<String, GpuTensor>>,
     unchecked: bool,
+    bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
+    bind_group_creations: Mutex<usize>,
 }
 
 impl Gpu {
@@ -92,6 +97,8 @@ impl Gpu {
             pipeline_creations: Mutex::new(0),
             aux: Mutex::new(HashMap::new()),
             unchecked: !choice.checked,
+            bind_groups: Mutex::new(HashMap::new()),
+            bind_group_creations: Mutex::new(0),
         })
     }
 
@@ -230,6 +237,54 @@ impl Gpu {
         Ok(p)
     }
 
+    /// The bind group for these buffer ranges, from the cache (a warm forward binds the same
+    /// pooled buffers again, so it creates none).
+    fn bind_group(&self, read_only: &[bool], binds: &[Bind<'_>]) -> Result<wgpu::BindGroup> {
+        let k: BindKey = (
+            read_only.to_vec(),
+            binds
+                .iter()
+                .map(|b| (b.buf.clone(), b.offset, b.size.max(4)))
+                .collect(),
+        );
+        if let Some(bg) = self.bind_groups.lock().map_err(poison)?.get(&k) {
+            return Ok(bg.clone());
+        }
+        let (bgl, _) = self.layout(read_only)?;
+        let entries: Vec<wgpu::BindGroupEntry> = binds
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: b.buf,
+                    offset: b.offset,
+                    size: std::num::NonZeroU64::new(b.size.max(4)),
+                }),
+            })
+            .collect();
+        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &bgl,
+            entries: &entries,
+        });
+        let mut cache = self.bind_groups.lock().map_err(poison)?;
+        if cache.len() >= BIND_GROUP_CACHE {
+            cache.clear();
+        }
+        cache.insert(k, bg.clone());
+        *self.bind_group_creations.lock().map_err(poison)? += 1;
+        Ok(bg)
+    }
+
+    /// Bind groups created so far (a warm forward adds none).
+    pub fn bind_group_count(&self) -> usize {
+        *self
+            .bind_group_creations
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Records one dispatch. `imm` is the kernel's parameter block (≤ 128 bytes).
     pub(crate) fn dispatch(
         &self,
@@ -286,24 +341,7 @@ impl Gpu {
             }
         }
         let pipeline = self.pipeline(key)?;
-        let (bgl, _) = self.layout(&key.read_only)?;
-        let entries: Vec<wgpu::BindGroupEntry> = binds
-            .iter()
-            .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: b.buf,
-                    offset: b.offset,
-                    size: std::num::NonZeroU64::new(b.size.max(4)),
-                }),
-            })
-            .collect();
-        let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
-            layout: &bgl,
-            entries: &entries,
-        });
+        let bind_group = self.bind_group(&key.read_only, binds)?;
         let mut imm_v = imm.to_vec();
         imm_v.resize(IMMEDIATE_BYTES as usize, 0);
         let label = self.profiler.lock().map_err(poison)?.label_for(key.entry);

@@ -21,7 +21,8 @@ pub struct PoolStats {
 
 #[derive(Default)]
 pub struct Pool {
-    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    /// Free buffers per size class, each with its creation index.
+    free: HashMap<u64, Vec<(u64, wgpu::Buffer)>>,
     stats: PoolStats,
 }
 
@@ -45,6 +46,7 @@ pub fn size_class(bytes: u64) -> u64 {
 /// A pooled buffer: goes back to its pool when the last tensor using it is dropped.
 pub struct PooledBuf {
     buf: Option<wgpu::Buffer>,
+    index: u64,
     class: u64,
     pool: Arc<Mutex<Pool>>,
 }
@@ -62,7 +64,7 @@ impl Drop for PooledBuf {
     fn drop(&mut self) {
         if let (Some(b), Ok(mut p)) = (self.buf.take(), self.pool.lock()) {
             p.stats.live_bytes -= self.class;
-            p.free.entry(self.class).or_default().push(b);
+            p.free.entry(self.class).or_default().push((self.index, b));
         }
     }
 }
@@ -87,8 +89,13 @@ impl Pool {
             )));
         }
         let mut p = pool.lock().map_err(super::poison)?;
-        let reused = p.free.get_mut(&class).and_then(|v| v.pop());
-        let buf = match reused {
+        // The oldest free buffer of the class: the choice depends only on which buffers are free,
+        // so every warm forward binds the same buffers in the same places (bind groups repeat).
+        let reused = p.free.get_mut(&class).and_then(|v| {
+            let i = (0..v.len()).min_by_key(|&i| v[i].0)?;
+            Some(v.swap_remove(i))
+        });
+        let (index, buf) = match reused {
             Some(b) => b,
             None => {
                 drop(p);
@@ -107,13 +114,14 @@ impl Pool {
                 p = pool.lock().map_err(super::poison)?;
                 p.stats.allocations += 1;
                 p.stats.reserved_bytes += class;
-                b
+                (p.stats.allocations as u64, b)
             }
         };
         p.stats.live_bytes += class;
         p.stats.peak_live_bytes = p.stats.peak_live_bytes.max(p.stats.live_bytes);
         Ok(PooledBuf {
             buf: Some(buf),
+            index,
             class,
             pool: pool.clone(),
         })
@@ -121,7 +129,7 @@ impl Pool {
 
     pub fn for_each_free(&self, mut f: impl FnMut(&wgpu::Buffer)) {
         for v in self.free.values() {
-            for b in v {
+            for (_, b) in v {
                 f(b);
             }
         }
