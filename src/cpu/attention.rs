@@ -33,14 +33,14 @@ fn check_cols(what: &str, c: &Cols<'_, CpuTensor>, width: usize) -> Result<(usiz
 }
 
 /// RoPE tables: `cos[p·half + i]`, `sin[..]` in f32, exactly as documented on [`Rope`].
-struct RopeTable {
-    half: usize,
-    cos: Vec<f32>,
-    sin: Vec<f32>,
+pub(crate) struct RopeTable {
+    pub(crate) half: usize,
+    pub(crate) cos: Vec<f32>,
+    pub(crate) sin: Vec<f32>,
 }
 
 impl RopeTable {
-    fn new(r: &Rope, d: usize, n: usize) -> Self {
+    pub(crate) fn new(r: &Rope, d: usize, n: usize) -> Self {
         let half = d / 2;
         let inv: Vec<f32> = (0..half)
             .map(|i| 1.0f32 / r.base.powf((2 * i) as f32 / d as f32))

@@ -21,7 +21,7 @@ use crate::backend::{
 use crate::ensure_shape;
 use crate::error::Result;
 
-mod attention;
+pub(crate) mod attention;
 mod dense;
 pub(crate) mod gemm;
 mod resample;

@@ -42,24 +42,15 @@ pub fn keys_per_tile(dh: usize) -> usize {
     t
 }
 
-/// The RoPE table `(n, dh)`: `[cos θ | sin θ]` per position, with the angles computed in f32 as
-/// the reference does (`θ = (p + off) · f_i`, `f_i = 1 / base^(2i/dh)`), the trig in f64.
+/// The RoPE table `(n, dh)`: `[cos θ | sin θ]` per position, the CPU reference's table
+/// ([`crate::cpu::attention::RopeTable`]) laid out for the kernel.
 pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
-    let half = dh / 2;
+    let rt = crate::cpu::attention::RopeTable::new(r, dh, n);
+    let half = rt.half;
     let mut t = vec![0f32; n * dh];
     for p in 0..n {
-        let off = if p % 2 == 0 {
-            r.offset_even
-        } else {
-            r.offset_odd
-        };
-        let pos = p as f32 + off;
-        for i in 0..half {
-            let f = 1.0f32 / r.base.powf((2 * i) as f32 / dh as f32);
-            let th = pos * f;
-            t[p * dh + i] = (th as f64).cos() as f32;
-            t[p * dh + half + i] = (th as f64).sin() as f32;
-        }
+        t[p * dh..p * dh + half].copy_from_slice(&rt.cos[p * half..(p + 1) * half]);
+        t[p * dh + half..(p + 1) * dh].copy_from_slice(&rt.sin[p * half..(p + 1) * half]);
     }
     t
 }
