@@ -29,6 +29,20 @@ fn px(base: u32, yy: i32, xx: i32) -> f32 {
     return x[base + cy * p.iw + cx];
 }
 
+// Bilinear sample of input plane `base` at source coordinates (sy, sx) ≥ 0: taps ⌊s⌋ and
+// min(⌊s⌋+1, in−1), as PyTorch's upsample_bilinear2d.
+fn bilerp(base: u32, sy: f32, sx: f32) -> f32 {
+    let y0 = min(u32(floor(sy)), p.ih - 1u);
+    let x0 = min(u32(floor(sx)), p.iw - 1u);
+    let y1 = min(y0 + 1u, p.ih - 1u);
+    let x1 = min(x0 + 1u, p.iw - 1u);
+    let ly = sy - f32(y0);
+    let lx = sx - f32(x0);
+    let top = (1.0 - lx) * x[base + y0 * p.iw + x0] + lx * x[base + y0 * p.iw + x1];
+    let bot = (1.0 - lx) * x[base + y1 * p.iw + x0] + lx * x[base + y1 * p.iw + x1];
+    return (1.0 - ly) * top + ly * bot;
+}
+
 @compute @workgroup_size(256)
 fn resize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) lid: u32) {
@@ -71,32 +85,14 @@ fn resize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
             sy = src_half(oy, p.ih, p.oh);
             sx = src_half(ox, p.iw, p.ow);
         }
-        let y0 = min(u32(floor(sy)), p.ih - 1u);
-        let x0 = min(u32(floor(sx)), p.iw - 1u);
-        let y1 = min(y0 + 1u, p.ih - 1u);
-        let x1 = min(x0 + 1u, p.iw - 1u);
-        let ly = sy - f32(y0);
-        let lx = sx - f32(x0);
-        let top = (1.0 - lx) * x[base + y0 * p.iw + x0] + lx * x[base + y0 * p.iw + x1];
-        let bot = (1.0 - lx) * x[base + y1 * p.iw + x0] + lx * x[base + y1 * p.iw + x1];
-        r = (1.0 - ly) * top + ly * bot;
+        r = bilerp(base, sy, sx);
     }
     y[idx] = r;
 }
 
 // Value of the (s × s) bilinear upsampling of plane `base` at integer position (yy, xx).
 fn up_s(base: u32, yy: u32, xx: u32) -> f32 {
-    let sy = src_half(yy, p.ih, p.s);
-    let sx = src_half(xx, p.iw, p.s);
-    let y0 = min(u32(floor(sy)), p.ih - 1u);
-    let x0 = min(u32(floor(sx)), p.iw - 1u);
-    let y1 = min(y0 + 1u, p.ih - 1u);
-    let x1 = min(x0 + 1u, p.iw - 1u);
-    let ly = sy - f32(y0);
-    let lx = sx - f32(x0);
-    let top = (1.0 - lx) * x[base + y0 * p.iw + x0] + lx * x[base + y0 * p.iw + x1];
-    let bot = (1.0 - lx) * x[base + y1 * p.iw + x0] + lx * x[base + y1 * p.iw + x1];
-    return (1.0 - ly) * top + ly * bot;
+    return bilerp(base, src_half(yy, p.ih, p.s), src_half(xx, p.iw, p.s));
 }
 
 @compute @workgroup_size(256)
