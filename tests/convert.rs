@@ -337,16 +337,7 @@ fn tensor_layouts_are_materialised_correctly() {
         .iter()
         .flat_map(|v| v.to_le_bytes())
         .collect();
-    let t = |st: &str, key: &str, n: u64, off: u64, shape: &[u64], stride: &[u64]| {
-        Val::Tensor(TensorSpec {
-            storage_type: st.into(),
-            key: key.into(),
-            storage_numel: n,
-            offset: off,
-            shape: shape.to_vec(),
-            stride: stride.to_vec(),
-        })
-    };
+    let t = Val::tensor;
     let entries = vec![
         (
             "whole".to_string(),

@@ -254,16 +254,7 @@ fn small_storages() -> Vec<(String, Vec<u8>)> {
 
 /// A small archive with every storage type, offsets, strides and a shared storage.
 fn small_archive(proto4: bool) -> Vec<u8> {
-    let t = |st: &str, key: &str, n: u64, off: u64, shape: &[u64], stride: &[u64]| {
-        Val::Tensor(TensorSpec {
-            storage_type: st.into(),
-            key: key.into(),
-            storage_numel: n,
-            offset: off,
-            shape: shape.to_vec(),
-            stride: stride.to_vec(),
-        })
-    };
+    let t = Val::tensor;
     let entries = vec![
         (
             "module.a".to_string(),

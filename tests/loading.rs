@@ -2,29 +2,14 @@
 //! modes, dead weights), on the CPU backend.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use samatcher::backend::{Backend, MaskSelect, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
 use samatcher::model::{Config, HostTensor, SamMatcher, WeightFile};
 use samatcher::Error;
 
-fn golden(name: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/golden")
-        .join(name);
-    if p.is_file() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "golden data not found at {} (required when CI is set)",
-            p.display()
-        );
-    }
-    eprintln!("SKIPPING: no golden data at {}", p.display());
-    None
-}
+mod support;
 
 fn tiny_json() -> &'static str {
     r#"{"image_size": 256,
@@ -156,7 +141,7 @@ fn load_err(map: BTreeMap<String, HostTensor>, meta: HashMap<String, String>) ->
 
 #[test]
 fn weight_errors_are_listed_together() {
-    let Some(p) = golden("tiny_flash_seed7.safetensors") else {
+    let Some(p) = support::shared_data("golden/tiny_flash_seed7.safetensors") else {
         return;
     };
     let (map, meta) = golden_map(&p);
@@ -248,7 +233,7 @@ fn max_rel(a: &[f32], b: &[f32]) -> f64 {
 
 #[test]
 fn dead_weights_prefix_batching_and_modes() {
-    let Some(p) = golden("tiny_flash_seed7.safetensors") else {
+    let Some(p) = support::shared_data("golden/tiny_flash_seed7.safetensors") else {
         return;
     };
     let cpu = Cpu::new();

@@ -14,28 +14,13 @@ use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn shared(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared")
-        .join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "test data missing at {} (required when CI is set)",
-            p.display()
-        );
-    }
-    eprintln!("\n*** SKIPPING: test data missing at {} ***\n", p.display());
-    None
-}
+mod support;
 
 fn data() -> Option<(PathBuf, PathBuf, PathBuf)> {
     Some((
-        shared("golden/tiny_flash_seed7.safetensors")?,
-        shared("golden/tiny.json")?,
-        shared("data/slambook_rgbd/color")?,
+        support::shared_data("golden/tiny_flash_seed7.safetensors")?,
+        support::shared_data("golden/tiny.json")?,
+        support::shared_data("data/slambook_rgbd/color")?,
     ))
 }
 

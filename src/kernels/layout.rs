@@ -247,6 +247,36 @@ pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
     Ok(y)
 }
 
+/// Dispatches `entry` once per chunk of the batch: `pi` input and `po` output elements per
+/// item, parameters from `params(items, output elements)`.
+#[allow(clippy::too_many_arguments)]
+fn per_batch(
+    gpu: &Gpu,
+    entry: &'static str,
+    x: &GpuTensor,
+    y: &GpuTensor,
+    b: usize,
+    pi: usize,
+    po: usize,
+    params: impl Fn(usize, usize) -> Params,
+) -> Result<()> {
+    let k = key("layout", entry, &[true, false]);
+    for (s, len) in chunks(gpu, b, &[pi, po], entry)? {
+        let n = len * po;
+        let p = params(len, n);
+        gpu.dispatch(
+            &k,
+            &[
+                range(x, s * pi, len * pi, true),
+                range(y, s * po, len * po, false),
+            ],
+            bytes_of(&p),
+            grid(gpu, n.div_ceil(256))?,
+        )?;
+    }
+    Ok(())
+}
+
 fn window_params(
     b: usize,
     h: usize,
@@ -292,21 +322,10 @@ pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Re
     ensure_shape!(h > 0 && w > 0, "window_partition", "empty grid {h}×{w}");
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let y = gpu.empty(&[b * nwh * nww, ws * ws, c])?;
-    let k = key("layout", "window_partition", &[true, false]);
     let (pi, po) = (h * w * c, nwh * nww * ws * ws * c);
-    for (s, len) in chunks(gpu, b, &[pi, po], "window_partition")? {
-        let n = len * po;
-        let p = window_params(len, h, w, c, ws, shift, nwh, nww, n);
-        gpu.dispatch(
-            &k,
-            &[
-                range(x, s * pi, len * pi, true),
-                range(&y, s * po, len * po, false),
-            ],
-            bytes_of(&p),
-            grid(gpu, n.div_ceil(256))?,
-        )?;
-    }
+    per_batch(gpu, "window_partition", x, &y, b, pi, po, |len, n| {
+        window_params(len, h, w, c, ws, shift, nwh, nww, n)
+    })?;
     Ok(y)
 }
 
@@ -334,21 +353,10 @@ pub fn window_unpartition(
         x.shape()
     );
     let y = gpu.empty(&[b, h, w, c])?;
-    let k = key("layout", "window_unpartition", &[true, false]);
     let (pi, po) = (nwh * nww * ws * ws * c, h * w * c);
-    for (s, len) in chunks(gpu, b, &[pi, po], "window_unpartition")? {
-        let n = len * po;
-        let p = window_params(len, h, w, c, ws, shift, nwh, nww, n);
-        gpu.dispatch(
-            &k,
-            &[
-                range(x, s * pi, len * pi, true),
-                range(&y, s * po, len * po, false),
-            ],
-            bytes_of(&p),
-            grid(gpu, n.div_ceil(256))?,
-        )?;
-    }
+    per_batch(gpu, "window_unpartition", x, &y, b, pi, po, |len, n| {
+        window_params(len, h, w, c, ws, shift, nwh, nww, n)
+    })?;
     Ok(y)
 }
 
@@ -366,20 +374,9 @@ pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
         "grid {h}×{w} smaller than 2×2"
     );
     let y = gpu.empty(&[b, h / 2, w / 2, c])?;
-    let k = key("layout", "maxpool2x2", &[true, false]);
     let (pi, po) = (h * w * c, (h / 2) * (w / 2) * c);
-    for (s, len) in chunks(gpu, b, &[pi, po], "maxpool2x2")? {
-        let n = len * po;
-        let p = window_params(len, h, w, c, 0, 0, 0, 0, n);
-        gpu.dispatch(
-            &k,
-            &[
-                range(x, s * pi, len * pi, true),
-                range(&y, s * po, len * po, false),
-            ],
-            bytes_of(&p),
-            grid(gpu, n.div_ceil(256))?,
-        )?;
-    }
+    per_batch(gpu, "maxpool2x2", x, &y, b, pi, po, |len, n| {
+        window_params(len, h, w, c, 0, 0, 0, 0, n)
+    })?;
     Ok(y)
 }

@@ -6,6 +6,24 @@ use std::collections::HashMap;
 use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
 
+/// `../shared/<rel>` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
+pub fn shared_data(rel: &str) -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared")
+        .join(rel);
+    if p.exists() {
+        return Some(p);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!(
+            "test data missing at {} (required when CI is set)",
+            p.display()
+        );
+    }
+    eprintln!("\n*** SKIPPING: test data missing at {} ***\n", p.display());
+    None
+}
+
 /// `../shared/golden` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
 pub fn golden_dir() -> Option<PathBuf> {
     let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden");
@@ -233,6 +251,27 @@ pub fn contiguous_stride(shape: &[u64]) -> Vec<u64> {
 pub enum Val {
     Tensor(TensorSpec),
     Raw(Vec<u8>),
+}
+
+impl Val {
+    /// A tensor view of storage `key` (`storage_type`, `numel` elements) at element `offset`.
+    pub fn tensor(
+        storage_type: &str,
+        key: &str,
+        numel: u64,
+        offset: u64,
+        shape: &[u64],
+        stride: &[u64],
+    ) -> Val {
+        Val::Tensor(TensorSpec {
+            storage_type: storage_type.into(),
+            key: key.into(),
+            storage_numel: numel,
+            offset,
+            shape: shape.to_vec(),
+            stride: stride.to_vec(),
+        })
+    }
 }
 
 /// Emits `OrderedDict` + `SETITEMS` of `entries`.
