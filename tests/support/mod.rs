@@ -26,33 +26,12 @@ pub fn shared_data(rel: &str) -> Option<PathBuf> {
 
 /// `../shared/golden` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
 pub fn golden_dir() -> Option<PathBuf> {
-    let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden");
-    if d.join("tiny_flash_seed7.safetensors").exists() {
-        return Some(d);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "golden data missing at {} (required when CI is set)",
-            d.display()
-        );
-    }
-    eprintln!("SKIPPED: golden data missing at {}", d.display());
-    None
+    shared_data("golden/tiny_flash_seed7.safetensors").map(|f| f.with_file_name(""))
 }
 
+/// `../shared/spec` (holding the key table); skip or panic as [`shared_data`].
 pub fn spec_dir() -> Option<PathBuf> {
-    let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/spec");
-    if d.join("samatcher_hiera_l_keys.tsv").exists() {
-        return Some(d);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "spec data missing at {} (required when CI is set)",
-            d.display()
-        );
-    }
-    eprintln!("SKIPPED: spec data missing at {}", d.display());
-    None
+    shared_data("spec/samatcher_hiera_l_keys.tsv").map(|f| f.with_file_name(""))
 }
 
 /// A fresh, empty temporary directory for one test.
