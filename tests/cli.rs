@@ -1,24 +1,14 @@
 //! `samatcher forward` end to end on a golden file.
 
-use std::path::Path;
 use std::process::Command;
 
 use samatcher::model::WeightFile;
 
+mod support;
+
 #[test]
 fn forward_subcommand_writes_outputs_and_intermediates() {
-    let g = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/golden/tiny_cosine_seed7.safetensors");
-    if !g.is_file() {
-        if std::env::var_os("CI").is_some() {
-            panic!(
-                "golden data not found at {} (required when CI is set)",
-                g.display()
-            );
-        }
-        eprintln!("SKIPPING: no golden data at {}", g.display());
-        return;
-    }
+    let g = support::golden_file("tiny_cosine_seed7");
     let dir = std::env::temp_dir().join(format!("samatcher-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("out.safetensors");

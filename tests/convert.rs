@@ -22,7 +22,7 @@ fn opts(g: &Path, sam: &Path, out: &Path) -> ConvertOptions {
         sam2: g.join("tiny_seed7_sam2.pt"),
         samatcher: sam.to_path_buf(),
         output: out.to_path_buf(),
-        config: Some(g.join("tiny.json")),
+        config: Some(config_file("tiny")),
         dtype: FloatStorage::F32,
         keep_all: false,
         progress: false,
@@ -98,11 +98,11 @@ fn no_leftovers(dir: &Path) {
 
 #[test]
 fn msd_checkpoint_converts_bitwise_exact() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("msd");
     let out = dir.join("m.safetensors");
     let rep = convert(&opts(&g, &g.join("tiny_seed7_samatcher_msd.ckpt"), &out)).unwrap();
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let (md, tensors) = read_all(&out);
     let want = forward_names(golden.iter().map(|(n, _, _)| n.as_str()), 2);
     assert_eq!(tensors.keys().cloned().collect::<BTreeSet<_>>(), want);
@@ -143,7 +143,7 @@ fn msd_checkpoint_converts_bitwise_exact() {
     assert_eq!(md["samatcher.attention_variant"], "flash");
     let cfg: serde_json::Value = serde_json::from_str(&md["samatcher.config"]).unwrap();
     let tiny: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(g.join("tiny.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(config_file("tiny")).unwrap()).unwrap();
     assert_eq!(cfg, tiny);
     assert_eq!(md["samatcher.dtype"], "f32");
     assert_eq!(md["samatcher.source.sam2.name"], "tiny_seed7_sam2.pt");
@@ -171,7 +171,7 @@ fn msd_checkpoint_converts_bitwise_exact() {
 
 #[test]
 fn bf16_checkpoint_takes_encoder_from_sam2_and_widens_exactly() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("bf16");
     let out = dir.join("m.safetensors");
     let rep = convert(&opts(
@@ -180,7 +180,7 @@ fn bf16_checkpoint_takes_encoder_from_sam2_and_widens_exactly() {
         &out,
     ))
     .unwrap();
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let (_, tensors) = read_all(&out);
     let want = forward_names(golden.iter().map(|(n, _, _)| n.as_str()), 2);
     assert_eq!(tensors.keys().cloned().collect::<BTreeSet<_>>(), want);
@@ -229,9 +229,9 @@ fn bf16_checkpoint_takes_encoder_from_sam2_and_widens_exactly() {
 
 #[test]
 fn keep_all_and_f16_storage() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("keepall");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let out = dir.join("all.safetensors");
     let mut o = opts(&g, &g.join("tiny_seed7_samatcher_msd.ckpt"), &out);
     o.keep_all = true;
@@ -268,9 +268,9 @@ fn keep_all_and_f16_storage() {
 /// the `state_dict` wrapper and protocol-4 opcodes: the output must still be bit-exact.
 #[test]
 fn cosine_variant_from_shared_strided_storage() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("cosine");
-    let golden = golden_weights(&g.join("tiny_cosine_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_cosine_seed7"));
     let layout = Layout {
         name_prefix: "module.".into(),
         wrapper: Some("state_dict".into()),
@@ -303,9 +303,9 @@ fn cosine_variant_from_shared_strided_storage() {
 /// A uniform `model.` prefix is stripped with a warning.
 #[test]
 fn model_prefix_is_stripped_with_a_warning() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("modelprefix");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let layout = Layout {
         name_prefix: "model.".into(),
         ..Default::default()
@@ -520,9 +520,9 @@ fn convert_err(o: &ConvertOptions) -> String {
 
 #[test]
 fn refuses_models_that_cannot_run() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("refuse");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let out = dir.join("m.safetensors");
     let case = |name: &str, ck: Vec<u8>, needles: &[&str]| {
         let p = dir.join(format!("{name}.ckpt"));
@@ -598,7 +598,7 @@ fn refuses_models_that_cannot_run() {
         &g.join("tiny_seed7_samatcher_msd.ckpt"),
         &g.join("tiny_seed7_samatcher_msd.ckpt"),
     );
-    o.config = Some(g.join("tiny.json"));
+    o.config = Some(config_file("tiny"));
     let e = convert(&o).unwrap_err().to_string();
     assert!(e.contains("one of the inputs"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
@@ -606,9 +606,9 @@ fn refuses_models_that_cannot_run() {
 
 #[test]
 fn forbidden_globals_are_errors_naming_them() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("forbidden");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let out = dir.join("m.safetensors");
     for stack_global in [false, true] {
         // os.system(...) as the value of a tensor the forward needs.
@@ -659,9 +659,9 @@ fn forbidden_globals_are_errors_naming_them() {
 
 #[test]
 fn huge_and_short_declared_sizes_are_refused_without_allocating() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("huge");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let out = dir.join("m.safetensors");
     let key = "sam_mask_decoder.mask_tokens.weight";
     let idx = golden.iter().position(|(n, _, _)| n == key).unwrap();
@@ -716,7 +716,7 @@ fn huge_and_short_declared_sizes_are_refused_without_allocating() {
 
 #[test]
 fn truncated_corrupt_and_foreign_files() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("corrupt");
     let out = dir.join("m.safetensors");
     let msd = std::fs::read(g.join("tiny_seed7_samatcher_msd.ckpt")).unwrap();
@@ -745,7 +745,7 @@ fn truncated_corrupt_and_foreign_files() {
         &["legacy", "re-save"],
     );
     // A corrupt entry: a flipped byte inside a storage's data (caught by the CRC) ...
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let ck = synth_checkpoint(&golden, &Layout::default(), &[], &[]);
     let dense_data = &golden.iter().find(|(n, _, _)| n == "dense_lemb").unwrap().2;
     let at = ck.windows(64).position(|w| w == &dense_data[..64]).unwrap();
@@ -766,7 +766,7 @@ fn truncated_corrupt_and_foreign_files() {
     bad[pkl + 1] = 9;
     check("pickle.ckpt", &bad, &["corrupt", "checksum", "protocol"]);
     // A safetensors file given as a checkpoint.
-    let e = convert_err(&opts(&g, &g.join("tiny_flash_seed7.safetensors"), &out));
+    let e = convert_err(&opts(&g, &golden_file("tiny_flash_seed7"), &out));
     assert!(
         e.contains("safetensors file, not a PyTorch checkpoint"),
         "{e}"
@@ -781,7 +781,7 @@ fn truncated_corrupt_and_foreign_files() {
 /// full model's key table, for both attention variants.
 #[test]
 fn expected_keys_match_the_official_key_table() {
-    let Some(spec) = spec_dir() else { return };
+    let spec = spec_dir();
     let tsv = std::fs::read_to_string(spec.join("samatcher_hiera_l_keys.tsv")).unwrap();
     let (cfg, _) = parse_config(OFFICIAL_CONFIG_JSON, "official").unwrap();
     for variant in [AttentionVariant::Flash, AttentionVariant::Cosine] {
@@ -817,7 +817,7 @@ fn bin() -> PathBuf {
 
 #[test]
 fn cli_convert_and_inspect() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("cli");
     let out = dir.join("m.safetensors");
     let r = Command::new(bin())
@@ -828,7 +828,7 @@ fn cli_convert_and_inspect() {
         .arg("-o")
         .arg(&out)
         .arg("--config")
-        .arg(g.join("tiny.json"))
+        .arg(config_file("tiny"))
         .args(["--dtype", "f16"])
         .output()
         .unwrap();
@@ -920,7 +920,7 @@ fn cli_convert_and_inspect() {
 #[ignore]
 fn full_size_checkpoints() {
     use std::io::Write;
-    let Some(spec) = spec_dir() else { return };
+    let spec = spec_dir();
     let Some(dir) = std::env::var_os("SAMATCHER_FULL_DIR").map(PathBuf::from) else {
         eprintln!("SKIPPED: set SAMATCHER_FULL_DIR");
         return;
@@ -1007,12 +1007,12 @@ fn full_size_checkpoints() {
 fn converted_model_reproduces_golden_outputs() {
     use samatcher::backend::Backend;
     use samatcher::model::{SamMatcher, WeightFile};
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("fwd");
     let out = dir.join("m.safetensors");
     convert(&opts(&g, &g.join("tiny_seed7_samatcher_msd.ckpt"), &out)).unwrap();
     let model_file = WeightFile::open(&out).unwrap();
-    let golden = WeightFile::open(g.join("tiny_flash_seed7.safetensors")).unwrap();
+    let golden = WeightFile::open(golden_file("tiny_flash_seed7")).unwrap();
     let get = |n: &str| golden.get(n).unwrap().unwrap();
     let (i0, i1) = (get("input.img0"), get("input.img1"));
     fn check<B: Backend>(

@@ -322,10 +322,9 @@ fn fuzz_pickle_reader() {
         pickle_of(&small_archive(false)),
         pickle_of(&small_archive(true)),
     ];
-    if let Some(g) = golden_dir() {
-        bases.push(data_pkl(&g.join("tiny_seed7_samatcher_msd.ckpt")));
-        bases.push(data_pkl(&g.join("tiny_seed7_samatcher_raw_bf16.ckpt")));
-    }
+    let g = golden_dir();
+    bases.push(data_pkl(&g.join("tiny_seed7_samatcher_msd.ckpt")));
+    bases.push(data_pkl(&g.join("tiny_seed7_samatcher_raw_bf16.ckpt")));
     for b in &bases {
         assert!(pickle::parse(b).is_ok(), "the unmutated bases parse");
     }
@@ -377,8 +376,8 @@ fn fuzz_archive_reader() {
 #[test]
 fn fuzz_safetensors_header() {
     let mut bases = vec![small_safetensors()];
-    if let Some(g) = golden_dir() {
-        let mut f = std::fs::File::open(g.join("tiny_cosine_seed7.safetensors")).unwrap();
+    {
+        let mut f = std::fs::File::open(golden_file("tiny_cosine_seed7")).unwrap();
         let mut n = [0u8; 8];
         f.read_exact(&mut n).unwrap();
         let n = u64::from_le_bytes(n) as usize;

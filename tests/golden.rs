@@ -1,5 +1,5 @@
 //! Golden parity of the CPU backend against the official PyTorch outputs and every stored
-//! intermediate (`../shared/golden/*.safetensors`, see its README).
+//! intermediate (`tests/data/golden`, see `tests/data/README.md`).
 //!
 //! Error metric per tensor: max|ours − ref| / max|ref|; the ceiling is 1e-4 (aim 1e-5).
 
@@ -7,7 +7,7 @@ mod support;
 
 use std::collections::BTreeMap;
 
-use support::{golden_dir, max_rel_err as rel_err};
+use support::{golden_file, max_rel_err as rel_err};
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
@@ -16,8 +16,7 @@ use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
 const TOL: f64 = 1e-4;
 
 fn parity(file_name: &str, expect: SingleAttn) {
-    let Some(dir) = golden_dir() else { return };
-    let file = WeightFile::open(dir.join(file_name)).expect("open golden file");
+    let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
     let cpu = Cpu::new();
     let t0 = std::time::Instant::now();
     let model = SamMatcher::load(&cpu, &file, None).expect("load model from the golden file");
@@ -130,10 +129,10 @@ fn parity(file_name: &str, expect: SingleAttn) {
 
 #[test]
 fn golden_tiny_flash() {
-    parity("tiny_flash_seed7.safetensors", SingleAttn::Dot);
+    parity("tiny_flash_seed7", SingleAttn::Dot);
 }
 
 #[test]
 fn golden_tiny_cosine() {
-    parity("tiny_cosine_seed7.safetensors", SingleAttn::Cosine);
+    parity("tiny_cosine_seed7", SingleAttn::Cosine);
 }

@@ -6,7 +6,7 @@ mod support;
 
 use std::collections::BTreeMap;
 
-use support::{golden_dir, gpu_or_skip as gpu, max_rel_err as rel_err};
+use support::{golden_file, gpu_or_skip as gpu, max_rel_err as rel_err};
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::Cpu;
@@ -16,10 +16,10 @@ use samatcher::model::{SamMatcher, WeightFile};
 const TOL: f64 = 1e-4;
 
 fn parity(file_name: &str) {
-    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else {
+    let Some(g) = gpu() else {
         return;
     };
-    let file = WeightFile::open(dir.join(file_name)).expect("open golden file");
+    let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
     let model = SamMatcher::load(&g, &file, None).expect("load model onto the GPU");
     let input = |n: &str| {
         let t = file
@@ -137,12 +137,12 @@ fn parity(file_name: &str) {
 
 #[test]
 fn golden_tiny_flash_gpu() {
-    parity("tiny_flash_seed7.safetensors");
+    parity("tiny_flash_seed7");
 }
 
 #[test]
 fn golden_tiny_cosine_gpu() {
-    parity("tiny_cosine_seed7.safetensors");
+    parity("tiny_cosine_seed7");
 }
 
 /// The whole model on GPU and CPU with fresh random weights (golden weights permuted by a new
@@ -151,7 +151,7 @@ fn golden_tiny_cosine_gpu() {
 #[test]
 fn gpu_matches_cpu_with_fresh_weights() {
     use rand::{seq::SliceRandom, Rng, SeedableRng};
-    let (Some(dir), Some(g)) = (golden_dir(), gpu()) else {
+    let Some(g) = gpu() else {
         return;
     };
     let seed: u64 = std::time::SystemTime::now()
@@ -160,7 +160,7 @@ fn gpu_matches_cpu_with_fresh_weights() {
         .as_nanos() as u64;
     println!("fresh-weights seed {seed}");
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let file = WeightFile::open(dir.join("tiny_flash_seed7.safetensors")).unwrap();
+    let file = WeightFile::open(golden_file("tiny_flash_seed7")).unwrap();
     let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     for name in file.names() {
         let t = file.get(name).unwrap().unwrap();

@@ -71,11 +71,10 @@ fn official_and_tiny_configs_validate() {
     );
     let s = off.single_blocks();
     assert_eq!((s[1][1].heads, s[1][1].head_dim, s[1][1].shift), (64, 4, 4));
-    let json_path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/spec/official_config.json");
-    if json_path.is_file() {
-        assert_eq!(Config::from_json_file(&json_path).unwrap(), off);
-    }
+    assert_eq!(
+        Config::from_json_file(&support::config_file("official")).unwrap(),
+        off
+    );
     let tiny = Config::from_json(tiny_json()).unwrap();
     assert_eq!(tiny.mask_select, MaskSelect::Official);
     assert!(!tiny.paper_variant.view_aware_rope && !tiny.paper_variant.double_stage0_sequential);
@@ -141,9 +140,7 @@ fn load_err(map: BTreeMap<String, HostTensor>, meta: HashMap<String, String>) ->
 
 #[test]
 fn weight_errors_are_listed_together() {
-    let Some(p) = support::shared_data("golden/tiny_flash_seed7.safetensors") else {
-        return;
-    };
+    let p = support::golden_file("tiny_flash_seed7");
     let (map, meta) = golden_map(&p);
 
     let mut m = map.clone();
@@ -233,9 +230,7 @@ fn max_rel(a: &[f32], b: &[f32]) -> f64 {
 
 #[test]
 fn dead_weights_prefix_batching_and_modes() {
-    let Some(p) = support::shared_data("golden/tiny_flash_seed7.safetensors") else {
-        return;
-    };
+    let p = support::golden_file("tiny_flash_seed7");
     let cpu = Cpu::new();
     let file = WeightFile::open(&p).unwrap();
     let (i0, i1) = (tensor(&file, "input.img0"), tensor(&file, "input.img1"));

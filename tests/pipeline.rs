@@ -1,8 +1,8 @@
 //! The image-pair pipeline end to end on the golden tiny model and real images
-//! (`../shared/golden`, `../shared/data/slambook_rgbd`): GPU vs CPU backend, the backend
+//! (`tests/data/golden`, `tests/data/slambook_rgbd`): GPU vs CPU backend, the backend
 //! post-processing vs the CPU reference of `guide::region`, the `covis` CLI (single pair, batch
 //! with bad pairs, resume), and its output read back by the `--masks` region source.
-//! Missing data: fail under `CI`, skip loudly otherwise. No GPU adapter: same rule.
+//! Missing data is a failure. No GPU adapter: fail under `CI`, skip loudly otherwise.
 
 use samatcher::gpu::Gpu;
 use samatcher::guide::image::{load_rgb, Grid};
@@ -16,12 +16,12 @@ use std::process::Command;
 
 mod support;
 
-fn data() -> Option<(PathBuf, PathBuf, PathBuf)> {
-    Some((
-        support::shared_data("golden/tiny_flash_seed7.safetensors")?,
-        support::shared_data("golden/tiny.json")?,
-        support::shared_data("data/slambook_rgbd/color")?,
-    ))
+fn data() -> (PathBuf, PathBuf, PathBuf) {
+    (
+        support::golden_file("tiny_flash_seed7"),
+        support::config_file("tiny"),
+        support::test_data("slambook_rgbd/color"),
+    )
 }
 
 fn gpu() -> Option<Gpu> {
@@ -80,9 +80,7 @@ fn check_post_against_reference(c: &Covis) {
 
 #[test]
 fn golden_model_on_real_images_gpu_vs_cpu() {
-    let Some((model, cfg, color)) = data() else {
-        return;
-    };
+    let (model, cfg, color) = data();
     let cfg = Config::from_json_file(&cfg).unwrap();
     let o = CovisOpts::default();
     let ce = Engine::cpu();
@@ -141,9 +139,7 @@ fn bin() -> Command {
 
 #[test]
 fn covis_cli_single_and_batch() {
-    let Some((model, cfg, color)) = data() else {
-        return;
-    };
+    let (model, cfg, color) = data();
     let tmp = std::env::temp_dir().join(format!("samatcher-covis-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).unwrap();
@@ -272,7 +268,7 @@ fn covis_cli_single_and_batch() {
 
 #[test]
 fn decode_matches_the_eval_loader_on_real_png() {
-    let Some((_, _, color)) = data() else { return };
+    let (_, _, color) = data();
     let d = decode_file(&color.join("2.png")).unwrap();
     let img = load_rgb(&color.join("2.png")).unwrap();
     let back = samatcher::pipeline::source::image_to_rgb8(&img).unwrap();

@@ -1,6 +1,6 @@
-//! Real RGB-D pairs (`../shared/data/slambook_rgbd`): pair-file conventions, ground-truth
+//! Real RGB-D pairs (`tests/data/slambook_rgbd`): pair-file conventions, ground-truth
 //! co-visibility against the data README, and the baseline / GT-oracle-guided pipeline end to end.
-//! Without the data these tests fail when `CI` is set and skip loudly otherwise.
+//! Missing data is a failure.
 
 use samatcher::eval::cmd::build_matcher;
 use samatcher::eval::dataset::{read_pairs, PairFormat};
@@ -13,16 +13,10 @@ use samatcher::guide::source::{GtCovis, RegionSource};
 use samatcher::guide::Mode;
 use std::path::PathBuf;
 
-fn data() -> Option<PathBuf> {
-    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/slambook_rgbd");
-    if d.join("pairs.txt").exists() {
-        return Some(d);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("test data missing: {}", d.display());
-    }
-    eprintln!("SKIPPING: test data not found at {}", d.display());
-    None
+mod support;
+
+fn data() -> PathBuf {
+    support::test_data("slambook_rgbd")
 }
 
 fn twc(line: &str) -> Mat4 {
@@ -43,7 +37,7 @@ fn twc(line: &str) -> Mat4 {
 
 #[test]
 fn pair_file_matches_the_camera_poses() {
-    let Some(d) = data() else { return };
+    let d = data();
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
     assert_eq!(pairs.len(), 10);
     let poses: Vec<Mat4> = std::fs::read_to_string(d.join("pose_Twc_txyz_qxyzw.txt"))
@@ -68,7 +62,7 @@ fn pair_file_matches_the_camera_poses() {
 
 #[test]
 fn gt_covisibility_matches_the_data_readme() {
-    let Some(d) = data() else { return };
+    let d = data();
     // README: co-visible fraction of valid-depth pixels, i→j, depth-consistent within ±5 %
     let want = [0.26, 0.21, 0.13, 0.10, 0.48, 0.26, 0.21, 0.46, 0.37, 0.75];
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
@@ -88,7 +82,7 @@ fn gt_covisibility_matches_the_data_readme() {
 
 #[test]
 fn baseline_and_gt_oracle_guided_on_easy_pairs() {
-    let Some(d) = data() else { return };
+    let d = data();
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
     let matcher = build_matcher("sift-nn", 0, 0.7, None).unwrap();
     let src = GtCovis::new(d.clone());
@@ -152,7 +146,7 @@ fn baseline_and_gt_oracle_guided_on_easy_pairs() {
 
 #[test]
 fn match_cli_writes_its_outputs() {
-    let Some(d) = data() else { return };
+    let d = data();
     let out = std::env::temp_dir().join(format!("samatcher-match-cli-{}", std::process::id()));
     let st = std::process::Command::new(env!("CARGO_BIN_EXE_samatcher"))
         .args(["match", "--gt-covis", "--pairs"])

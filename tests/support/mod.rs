@@ -6,32 +6,66 @@ use std::collections::HashMap;
 use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
 
-/// `../shared/<rel>` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
-pub fn shared_data(rel: &str) -> Option<PathBuf> {
+pub mod golden_data;
+
+/// `tests/data/<rel>` (see `tests/data/README.md`). Missing data is a test failure, always.
+pub fn test_data(rel: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared")
+        .join("tests/data")
         .join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "test data missing at {} (required when CI is set)",
-            p.display()
-        );
-    }
-    eprintln!("\n*** SKIPPING: test data missing at {} ***\n", p.display());
-    None
+    assert!(
+        p.exists(),
+        "test data missing at {} (it ships with the repository: see tests/data/README.md)",
+        p.display()
+    );
+    p
 }
 
-/// `../shared/golden` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
-pub fn golden_dir() -> Option<PathBuf> {
-    shared_data("golden/tiny_flash_seed7.safetensors").map(|f| f.with_file_name(""))
+/// `tests/data/golden`: the golden model's split files and the converter fixtures.
+pub fn golden_dir() -> PathBuf {
+    test_data("golden")
 }
 
-/// `../shared/spec` (holding the key table); skip or panic as [`shared_data`].
-pub fn spec_dir() -> Option<PathBuf> {
-    shared_data("spec/samatcher_hiera_l_keys.tsv").map(|f| f.with_file_name(""))
+/// `tests/data/spec` (holding the key table).
+pub fn spec_dir() -> PathBuf {
+    test_data("spec")
+}
+
+/// A model config of the repository (`configs/<name>.json`).
+pub fn config_file(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs")
+        .join(format!("{name}.json"));
+    assert!(p.is_file(), "config missing at {}", p.display());
+    p
+}
+
+/// The whole golden file of `variant` (`tiny_flash_seed7` or `tiny_cosine_seed7`: weights,
+/// inputs, outputs, intermediates, metadata), merged from its stored halves into a temporary
+/// file once per test process.
+pub fn golden_file(variant: &str) -> PathBuf {
+    static MERGED: std::sync::Mutex<Vec<(String, PathBuf)>> = std::sync::Mutex::new(Vec::new());
+    let mut merged = MERGED.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, p)) = merged.iter().find(|(v, _)| v == variant) {
+        return p.clone();
+    }
+    assert!(
+        golden_data::VARIANTS.contains(&variant),
+        "unknown golden variant {variant}"
+    );
+    let dir = golden_dir();
+    let read = |p: PathBuf| std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let bytes = golden_data::merge(
+        &read(dir.join(golden_data::COMMON)),
+        &read(dir.join(format!("{variant}.safetensors"))),
+    )
+    .unwrap_or_else(|e| panic!("golden data {variant}: {e}"));
+    let d = std::env::temp_dir().join(format!("samatcher-golden-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join(format!("{variant}.safetensors"));
+    std::fs::write(&p, bytes).unwrap();
+    merged.push((variant.to_string(), p.clone()));
+    p
 }
 
 /// A fresh, empty temporary directory for one test.
