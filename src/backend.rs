@@ -74,16 +74,26 @@ pub enum AttnScale<'a, T> {
 }
 
 /// 1-D rotate-half RoPE over the token index `p` inside each group (window), applied to q and k
-/// before the logits. Frequencies `f_i = base^(−2i/d_h)`, `i < d_h/2` (computed in f32 as
-/// `1 / base^(2i/d_h)`), angle `θ = (p + off)·f_i` in f32 where `off = offset_even` for even `p`
-/// and `offset_odd` for odd `p`; for `x = [x₁ | x₂]`: `x₁' = x₁cosθ − x₂sinθ`, `x₂' = x₁sinθ + x₂cosθ`.
+/// before the logits. Frequencies `f_i`, `i < d_h/2` (normally [`rope_inv_freq`]; a checkpoint's
+/// stored `inv_freq` buffer when it has one), angle `θ = (p + off)·f_i` in f32 where
+/// `off = offset_even` for even `p` and `offset_odd` for odd `p`; for `x = [x₁ | x₂]`:
+/// `x₁' = x₁cosθ − x₂sinθ`, `x₂' = x₁sinθ + x₂cosθ`.
 /// (The official model: base 10000, offsets 0. The paper's view-aware variant: offset 0.1 on the
 /// positions of view 1 — odd positions in interleaved windows, all positions for a view-1 window.)
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Rope {
-    pub base: f32,
+    /// `d_h/2` frequencies.
+    pub inv_freq: std::sync::Arc<[f32]>,
     pub offset_even: f32,
     pub offset_odd: f32,
+}
+
+/// The RoPE frequencies `1 / base^(2i/d)`, `i < d/2`, computed in f32 (as the official code's
+/// `inv_freq` buffer).
+pub fn rope_inv_freq(base: f32, d: usize) -> Vec<f32> {
+    (0..d / 2)
+        .map(|i| 1.0f32 / base.powf((2 * i) as f32 / d as f32))
+        .collect()
 }
 
 /// A column range `[start, start+len)` of a tensor's last axis (e.g. q, k or v inside a packed
@@ -102,7 +112,7 @@ impl<'a, T> Cols<'a, T> {
 }
 
 /// Attention problem description for [`Backend::attention`].
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct AttnSpec<'a, T> {
     pub heads: usize,
     pub head_dim: usize,

@@ -196,7 +196,7 @@ impl Op {
                     } else {
                         AttnScale::Dot(*scale)
                     },
-                    rope: *rope,
+                    rope: rope.clone(),
                     mask: if *mask { Some(&x[mask_idx]) } else { None },
                 };
                 vec![be.attention(
@@ -439,7 +439,7 @@ fn attn_case(
     }
     let r = if rope {
         Some(Rope {
-            base: 10000.0,
+            inv_freq: crate::backend::rope_inv_freq(10000.0, dh).into(),
             offset_even: 0.0,
             offset_odd: 0.0,
         })

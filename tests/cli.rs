@@ -99,3 +99,51 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `bench --model … --json`: stdout is exactly one JSON document (issue 9, defect 2); and no
+/// `error:` line on stderr of a successful run on a headless machine (defect 3).
+#[test]
+fn bench_json_stdout_is_one_document_and_no_error_lines() {
+    let exe = env!("CARGO_BIN_EXE_samatcher");
+    let r = Command::new(exe)
+        .args([
+            "bench", "--model", "random", "--iters", "1", "--no-cpu", "--json",
+        ])
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    let (out, err) = (
+        String::from_utf8_lossy(&r.stdout),
+        String::from_utf8_lossy(&r.stderr),
+    );
+    if !r.status.success() && err.contains("no GPU adapter") && std::env::var_os("CI").is_none() {
+        eprintln!("\n*** SKIPPING: {err} ***\n");
+        return;
+    }
+    assert!(r.status.success(), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)
+        .unwrap_or_else(|e| panic!("stdout is not one JSON document ({e}):\n{out}"));
+    assert!(v["model"]["gpu"]["forward_ms_median"].is_number(), "{v}");
+    assert!(
+        err.contains("forward median"),
+        "the human lines go to stderr: {err}"
+    );
+    let bad: Vec<_> = err.lines().filter(|l| l.starts_with("error:")).collect();
+    assert!(bad.is_empty(), "error lines on a successful run: {bad:?}");
+    let r = Command::new(exe)
+        .args(["info", "--json"])
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    serde_json::from_slice::<serde_json::Value>(&r.stdout).unwrap();
+    assert!(
+        !err.lines().any(|l| l.starts_with("error:")),
+        "error lines from `info`: {err}"
+    );
+}

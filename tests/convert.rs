@@ -277,6 +277,7 @@ fn cosine_variant_from_shared_strided_storage() {
         shared_storage: true,
         transpose_2d: true,
         proto4: true,
+        half: false,
     };
     let ck = dir.join("cos.ckpt");
     std::fs::write(&ck, synth_checkpoint(&golden, &layout, &[], &[])).unwrap();
@@ -297,6 +298,68 @@ fn cosine_variant_from_shared_strided_storage() {
             assert!(raw == data, "{n}");
         }
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A checkpoint saved in half precision (every float tensor f16, as `model.half()` +
+/// `torch.save`): converts and loads, the stored (rounded) RoPE frequencies accepted; a real
+/// mismatch of a stored `inv_freq` is refused naming the key and the difference (issue 9, defect 1).
+#[test]
+fn all_f16_checkpoint_converts_and_loads() {
+    use samatcher::cpu::Cpu;
+    use samatcher::model::{SamMatcher, WeightFile};
+    let dir = tmpdir("half");
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
+    let layout = Layout {
+        wrapper: Some("model".into()),
+        half: true,
+        ..Default::default()
+    };
+    let ck = dir.join("half.pt");
+    std::fs::write(&ck, synth_checkpoint(&golden, &layout, &[], &[])).unwrap();
+    let key = "fuser.double_layers.0.1.attn.rope.inv_freq";
+    for dtype in [FloatStorage::F32, FloatStorage::F16] {
+        let out = dir.join("m.safetensors");
+        let mut o = opts(&golden_dir(), &ck, &out);
+        o.sam2 = ck.clone();
+        o.dtype = dtype;
+        convert(&o).unwrap();
+        let f = WeightFile::open(&out).unwrap();
+        let stored = f.get(key).unwrap().unwrap().data;
+        let exact: Vec<f32> = (0..16)
+            .map(|i| 1.0 / 10000f32.powf((2 * i) as f32 / 32.0))
+            .collect();
+        assert_ne!(
+            stored, exact,
+            "the f16 rounding is visible in the stored values"
+        );
+        SamMatcher::load(&Cpu::new(), &f, None).unwrap_or_else(|e| panic!("{dtype:?}: {e}"));
+    }
+    // One frequency off by 1 %: refused, naming the key and the difference.
+    let tampered: Vec<_> = golden
+        .iter()
+        .map(|(n, s, d)| {
+            let mut d = d.clone();
+            if n == key {
+                let v = f32::from_le_bytes(d[8..12].try_into().unwrap()) * 1.01;
+                d[8..12].copy_from_slice(&v.to_le_bytes());
+            }
+            (n.clone(), s.clone(), d)
+        })
+        .collect();
+    std::fs::write(&ck, synth_checkpoint(&tampered, &layout, &[], &[])).unwrap();
+    let out = dir.join("bad.safetensors");
+    let mut o = opts(&golden_dir(), &ck, &out);
+    o.sam2 = ck.clone();
+    convert(&o).unwrap();
+    let e = SamMatcher::load(&Cpu::new(), &WeightFile::open(&out).unwrap(), None)
+        .err()
+        .expect("a wrong inv_freq must be refused")
+        .to_string();
+    assert!(
+        e.contains(key) && e.contains("differs") && e.contains("by up to"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

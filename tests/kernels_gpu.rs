@@ -240,7 +240,7 @@ fn split_under_small_binding_limit() {
                 dh: 24,
                 cosine: true,
                 rope: Some(Rope {
-                    base: 10000.0,
+                    inv_freq: samatcher::backend::rope_inv_freq(10000.0, 24).into(),
                     offset_even: 0.0,
                     offset_odd: 0.0,
                 }),
@@ -292,6 +292,14 @@ fn both_gemm_variants_match_cpu() {
     if gpu().is_none() {
         return;
     }
+    // An unknown variant is an error naming the valid ones, not silently ignored.
+    let mut bad = AdapterChoice::from_env();
+    bad.gemm = Some("tilde".into());
+    let e = Gpu::new(&bad)
+        .err()
+        .expect("unknown SAMATCHER_GEMM value")
+        .to_string();
+    assert!(e.contains("tilde") && e.contains("tiled, subgroup"), "{e}");
     let s = seed();
     for v in ["tiled", "subgroup"] {
         let mut choice = AdapterChoice::from_env();

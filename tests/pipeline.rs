@@ -275,3 +275,40 @@ fn decode_matches_the_eval_loader_on_real_png() {
     assert_eq!(d.rgb, back);
     assert_eq!(d.info.exif_orientation, 1);
 }
+
+/// A lost device (`wgpu::Device::destroy`) surfaces as a typed error, and a new `Engine` opens and
+/// runs afterwards in the same process (issue 9, defect 5).
+#[test]
+fn lost_device_is_a_typed_error_and_a_new_engine_runs() {
+    if gpu().is_none() {
+        return;
+    }
+    let (model, cfg, color) = data();
+    let cfg = Config::from_json_file(&cfg).unwrap();
+    let o = CovisOpts::default();
+    let choice = samatcher::gpu::AdapterChoice::from_env();
+    let e = Engine::gpu(&choice).unwrap();
+    let m = e.load_model(&model, Some(cfg.clone())).unwrap();
+    let before = run(&e, &m, &color, &o);
+    e.be.device().destroy();
+    match e.run_paths(&m, &color.join("1.png"), &color.join("3.png"), &o) {
+        Err(samatcher::Error::DeviceLost(msg)) => eprintln!("after destroy: device lost: {msg}"),
+        Err(other) => panic!("expected Error::DeviceLost, got {other:?}"),
+        Ok(_) => panic!("a destroyed device produced a result"),
+    }
+    assert!(matches!(
+        e.load_model(&model, Some(cfg.clone())),
+        Err(samatcher::Error::DeviceLost(_))
+    ));
+    drop(m);
+    drop(e);
+    let e2 = Engine::gpu(&choice).expect("a new engine after a lost device");
+    let m2 = e2.load_model(&model, Some(cfg)).unwrap();
+    let after = run(&e2, &m2, &color, &o);
+    for v in 0..2 {
+        assert_eq!(
+            after.post.views[v].soft.data,
+            before.post.views[v].soft.data
+        );
+    }
+}

@@ -275,6 +275,17 @@ fn load_config(path: &Option<PathBuf>) -> Result<Option<Config>> {
     path.as_ref().map(Config::from_json_file).transpose()
 }
 
+/// A human-readable line: stdout, or stderr when stdout carries the JSON document.
+macro_rules! say {
+    ($json:expr, $($t:tt)*) => {
+        if $json {
+            eprintln!($($t)*)
+        } else {
+            println!($($t)*)
+        }
+    };
+}
+
 fn bench(a: &BenchArgs) -> Result<()> {
     if !a.kernels && a.model.is_none() {
         return Err(Error::Input(
@@ -330,7 +341,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
                 Some(c) => c.clone(),
                 None => Config::from_json(include_str!("../../configs/tiny.json"))?,
             };
-            println!("model: seeded random weights (outputs are not meaningful), config image {} d_model {}", c.image_size, c.d_model);
+            say!(a.json, "model: seeded random weights (outputs are not meaningful), config image {} d_model {}", c.image_size, c.d_model);
             let f = random_weights(&c, 7, SingleAttn::Dot)?;
             cfg = Some(c);
             f
@@ -398,7 +409,8 @@ fn bench_model(
     };
     let med = times[times.len() / 2];
     let stats = gpu.pool_stats();
-    println!(
+    say!(
+        a.json,
         "GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}",
         gpu.adapter_name(),
         load_s,
@@ -412,15 +424,15 @@ fn bench_model(
             ""
         }
     );
-    println!("  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
-    println!("  stages ({}):", prof.source);
+    say!(a.json, "  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
+    say!(a.json, "  stages ({}):", prof.source);
     for (st, ms) in &prof.stages {
-        println!("    {st:<10} {ms:>10.2} ms");
+        say!(a.json, "    {st:<10} {ms:>10.2} ms");
     }
     if !prof.kernels.is_empty() {
-        println!("  top kernels:");
+        say!(a.json, "  top kernels:");
         for (k, ms, n) in prof.kernels.iter().take(8) {
-            println!("    {k:<22} {ms:>10.2} ms  ({n} dispatches)");
+            say!(a.json, "    {k:<22} {ms:>10.2} ms  ({n} dispatches)");
         }
     }
     let mut cpu_v = serde_json::Value::Null;
@@ -434,17 +446,19 @@ fn bench_model(
         let o = mc.forward(&cpu, &c0, &c1)?;
         let cpu_ms = t.elapsed().as_secs_f64() * 1e3;
         let st = cpu.take_stage_times();
-        println!(
+        say!(
+            a.json,
             "CPU backend ({} threads): forward {:.1} ms",
             rayon::current_num_threads(),
             cpu_ms
         );
         for (n, sec) in &st {
-            println!("    {n:<10} {:>10.2} ms", sec * 1e3);
+            say!(a.json, "    {n:<10} {:>10.2} ms", sec * 1e3);
         }
         let cm = cpu.download(&o.masks)?;
         let e = validate::rel_err(&gpu_masks, &cm).unwrap_or(f64::NAN);
-        println!(
+        say!(
+            a.json,
             "  GPU vs CPU masks: rel. error {e:.2e} ({} values)",
             o.masks.numel()
         );

@@ -40,11 +40,15 @@ pub(crate) struct RopeTable {
 }
 
 impl RopeTable {
-    pub(crate) fn new(r: &Rope, d: usize, n: usize) -> Self {
+    pub(crate) fn new(r: &Rope, d: usize, n: usize) -> Result<Self> {
         let half = d / 2;
-        let inv: Vec<f32> = (0..half)
-            .map(|i| 1.0f32 / r.base.powf((2 * i) as f32 / d as f32))
-            .collect();
+        ensure_shape!(
+            r.inv_freq.len() == half,
+            "attention",
+            "{} RoPE frequencies for head dim {d}",
+            r.inv_freq.len()
+        );
+        let inv = &r.inv_freq;
         let mut cos = vec![0f32; n * half];
         let mut sin = vec![0f32; n * half];
         for p in 0..n {
@@ -60,7 +64,7 @@ impl RopeTable {
                 sin[p * half + i] = th.sin();
             }
         }
-        RopeTable { half, cos, sin }
+        Ok(RopeTable { half, cos, sin })
     }
 
     /// Rotates one head vector (f32 arithmetic, like the reference implementation).
@@ -152,7 +156,7 @@ pub(super) fn attention(
                 "attention",
                 "RoPE needs an even head_dim, got {d}"
             );
-            Some(RopeTable::new(r, d, nq.max(nk)))
+            Some(RopeTable::new(r, d, nq.max(nk))?)
         }
         None => None,
     };

@@ -610,7 +610,7 @@ fn attention_dot_mask_and_rope() {
     let m = t(&[1, 2, 2], vec![0.0, -100.0, -100.0, 0.0]);
     let spec_m = AttnSpec {
         mask: Some(&m),
-        ..spec
+        ..spec.clone()
     };
     let y = cpu.attention(c(&x), c(&x), c(&x), &spec_m).unwrap();
     close(y.data(), &[1.0, 0.0, 0.0, 1.0], 1e-6);
@@ -619,7 +619,7 @@ fn attention_dot_mask_and_rope() {
     let ones = t(&[1, 2, 2], vec![1.0, 0.0, 1.0, 0.0]);
     let vv = t(&[1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
     let rope = Rope {
-        base: 1.0,
+        inv_freq: crate::backend::rope_inv_freq(1.0, 2).into(),
         offset_even: 0.0,
         offset_odd: 0.0,
     };
@@ -627,7 +627,7 @@ fn attention_dot_mask_and_rope() {
         heads: 1,
         head_dim: 2,
         scale: AttnScale::Dot(1.0),
-        rope: Some(rope),
+        rope: Some(rope.clone()),
         mask: None,
     };
     let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r).unwrap();
@@ -637,11 +637,11 @@ fn attention_dot_mask_and_rope() {
     // offset_odd shifts odd positions: θ(p=1) = 1 + 0.5.
     let rope2 = Rope {
         offset_odd: 0.5,
-        ..rope
+        ..rope.clone()
     };
     let spec_r2 = AttnSpec {
         rope: Some(rope2),
-        ..spec_r
+        ..spec_r.clone()
     };
     let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r2).unwrap();
     let l1 = (1.5f64).cos();
@@ -722,7 +722,7 @@ fn attention_cosine_and_heads_against_naive() {
         scale: AttnScale::Cosine {
             logit_scale: &bad_ls,
         },
-        ..spec
+        ..spec.clone()
     };
     is_shape_err(cpu.attention(
         Cols::new(&q, 3, w),

@@ -15,8 +15,68 @@ pub struct AdapterChoice {
     pub max_binding_override: Option<u64>,
     /// Keep the driver-side bounds checks in every shader (slower; `SAMATCHER_CHECKED=1`).
     pub checked: bool,
-    /// Force a GEMM kernel variant: `tiled` or `subgroup` (`SAMATCHER_GEMM`).
+    /// Force a GEMM kernel variant: `tiled` or `subgroup` (`SAMATCHER_GEMM`); parsed into a
+    /// [`GemmChoice`] when the device opens (an unknown value is an error there).
     pub gemm: Option<String>,
+}
+
+/// A forced GEMM kernel variant (`SAMATCHER_GEMM`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GemmChoice {
+    /// The workgroup-tile kernel.
+    Tiled,
+    /// The 8-lane subgroup kernel where the adapter allows it.
+    Subgroup,
+}
+
+impl GemmChoice {
+    pub const ALL: [(&'static str, GemmChoice); 2] = [
+        ("tiled", GemmChoice::Tiled),
+        ("subgroup", GemmChoice::Subgroup),
+    ];
+
+    pub fn parse(s: &str) -> Result<Self> {
+        Self::ALL
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(s))
+            .map(|&(_, v)| v)
+            .ok_or_else(|| {
+                let valid: Vec<_> = Self::ALL.iter().map(|(n, _)| *n).collect();
+                Error::Device(format!(
+                    "unknown GEMM variant `{s}` (SAMATCHER_GEMM; valid: {})",
+                    valid.join(", ")
+                ))
+            })
+    }
+}
+
+/// What kind of device an adapter is (wgpu's `DeviceType`, printable and serialisable).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum DeviceKind {
+    DiscreteGpu,
+    IntegratedGpu,
+    VirtualGpu,
+    Cpu,
+    Other,
+}
+
+impl From<wgpu::DeviceType> for DeviceKind {
+    fn from(t: wgpu::DeviceType) -> Self {
+        match t {
+            wgpu::DeviceType::DiscreteGpu => DeviceKind::DiscreteGpu,
+            wgpu::DeviceType::IntegratedGpu => DeviceKind::IntegratedGpu,
+            wgpu::DeviceType::VirtualGpu => DeviceKind::VirtualGpu,
+            wgpu::DeviceType::Cpu => DeviceKind::Cpu,
+            wgpu::DeviceType::Other => DeviceKind::Other,
+        }
+    }
+}
+
+impl std::fmt::Display for DeviceKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        std::fmt::Debug::fmt(self, f)
+    }
 }
 
 impl AdapterChoice {
@@ -77,7 +137,7 @@ pub struct AdapterSummary {
     pub index: usize,
     pub name: String,
     pub backend: String,
-    pub device_type: String,
+    pub device_type: DeviceKind,
     pub driver: String,
 }
 
@@ -87,7 +147,7 @@ fn summary(i: usize, a: &wgpu::Adapter) -> AdapterSummary {
         index: i,
         name: info.name.clone(),
         backend: format!("{:?}", info.backend),
-        device_type: format!("{:?}", info.device_type),
+        device_type: info.device_type.into(),
         driver: format!("{} {}", info.driver, info.driver_info)
             .trim()
             .to_string(),
@@ -102,12 +162,32 @@ fn instance(backends: wgpu::Backends) -> wgpu::Instance {
     })
 }
 
-/// All adapters the choice's backends enumerate.
-pub fn enumerate(choice: &AdapterChoice) -> Result<Vec<AdapterSummary>> {
+/// The backend sets to enumerate, in order, until one yields adapters: without an explicit
+/// backend Vulkan/Metal/DX12 first and GL only when they have nothing (GL enumeration probes a
+/// display: on a headless machine it prints `error: XDG_RUNTIME_DIR …` and is slower).
+pub fn probe_order(choice: &AdapterChoice) -> Result<Vec<wgpu::Backends>> {
     let backends = parse_backends(choice.backend.as_deref())?;
-    let inst = instance(backends);
-    let adapters = pollster::block_on(inst.enumerate_adapters(backends));
-    Ok(adapters
+    Ok(if choice.backend.is_none() {
+        vec![wgpu::Backends::PRIMARY, backends]
+    } else {
+        vec![backends]
+    })
+}
+
+/// The adapters of the first backend set in [`probe_order`] that has any.
+fn candidates(choice: &AdapterChoice) -> Result<Vec<wgpu::Adapter>> {
+    for b in probe_order(choice)? {
+        let adapters = pollster::block_on(instance(b).enumerate_adapters(b));
+        if !adapters.is_empty() {
+            return Ok(adapters);
+        }
+    }
+    Ok(Vec::new())
+}
+
+/// The adapters the choice selects from (see [`probe_order`]).
+pub fn enumerate(choice: &AdapterChoice) -> Result<Vec<AdapterSummary>> {
+    Ok(candidates(choice)?
         .iter()
         .enumerate()
         .map(|(i, a)| summary(i, a))
@@ -157,7 +237,7 @@ pub struct DeviceInfo {
     pub storage_offset_alignment: u32,
     pub max_storage_buffers_per_stage: u32,
     /// GEMM variant forced by the adapter choice, if any.
-    pub gemm_override: Option<String>,
+    pub gemm_override: Option<GemmChoice>,
 }
 
 pub(crate) struct Opened {
@@ -170,17 +250,8 @@ pub(crate) struct Opened {
 
 pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     let backends = parse_backends(choice.backend.as_deref())?;
-    // Without an explicit backend, look at Vulkan/Metal/DX12 first and only then at GL (GL
-    // enumeration is noisy and slower on headless machines).
-    let mut adapters = Vec::new();
-    if choice.backend.is_none() {
-        let inst = instance(wgpu::Backends::PRIMARY);
-        adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::PRIMARY));
-    }
-    if adapters.is_empty() {
-        let inst = instance(backends);
-        adapters = pollster::block_on(inst.enumerate_adapters(backends));
-    }
+    let gemm_override = choice.gemm.as_deref().map(GemmChoice::parse).transpose()?;
+    let adapters = candidates(choice)?;
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(
             " for backends {backends:?} (on Debian: apt-get install mesa-vulkan-drivers libvulkan1 for the lavapipe CPU Vulkan driver)"
@@ -299,7 +370,7 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         max_immediate_size: limits.max_immediate_size,
         storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
-        gemm_override: choice.gemm.clone(),
+        gemm_override,
     };
     Ok(Opened {
         device,
@@ -308,4 +379,34 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         lost,
         uncaptured,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gl_is_probed_only_when_asked_or_last() {
+        let auto = probe_order(&AdapterChoice::default()).unwrap();
+        assert_eq!(auto[0], wgpu::Backends::PRIMARY);
+        assert!(!auto[0].contains(wgpu::Backends::GL));
+        let gl = AdapterChoice {
+            backend: Some("gl".into()),
+            ..Default::default()
+        };
+        assert_eq!(probe_order(&gl).unwrap(), vec![wgpu::Backends::GL]);
+        let vk = AdapterChoice {
+            backend: Some("vulkan".into()),
+            ..Default::default()
+        };
+        assert_eq!(probe_order(&vk).unwrap(), vec![wgpu::Backends::VULKAN]);
+    }
+
+    #[test]
+    fn gemm_choice_is_typed_and_unknown_values_are_errors() {
+        assert_eq!(GemmChoice::parse("tiled").unwrap(), GemmChoice::Tiled);
+        assert_eq!(GemmChoice::parse("Subgroup").unwrap(), GemmChoice::Subgroup);
+        let e = GemmChoice::parse("tilde").unwrap_err().to_string();
+        assert!(e.contains("tilde") && e.contains("tiled, subgroup"), "{e}");
+    }
 }

@@ -107,6 +107,12 @@ impl Gpu {
         Self::new(&AdapterChoice::from_env())
     }
 
+    /// The wgpu device (e.g. to destroy it: every later call then fails with
+    /// [`Error::DeviceLost`]).
+    pub fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+
     pub fn adapter_name(&self) -> String {
         format!("{} ({})", self.info.adapter.name, self.info.adapter.backend)
     }
@@ -521,15 +527,6 @@ impl Gpu {
             let data = vec![v; (b.size() / 4) as usize];
             self.queue.write_buffer(b, 0, bytemuck::cast_slice(&data));
         });
-        Ok(())
-    }
-
-    /// Fills a tensor with a constant (used to poison outputs in tests).
-    pub fn fill(&self, t: &GpuTensor, v: f32) -> Result<()> {
-        self.flush()?;
-        let data = vec![v; t.numel()];
-        self.queue
-            .write_buffer(t.buffer(), 0, bytemuck::cast_slice(&data));
         Ok(())
     }
 

@@ -134,13 +134,6 @@ impl Pool {
             }
         }
     }
-
-    /// Releases every free buffer back to the driver.
-    pub fn trim(&mut self) {
-        for (class, v) in self.free.drain() {
-            self.stats.reserved_bytes -= class * v.len() as u64;
-        }
-    }
 }
 
 #[cfg(test)]

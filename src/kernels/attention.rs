@@ -44,15 +44,15 @@ pub fn keys_per_tile(dh: usize) -> usize {
 
 /// The RoPE table `(n, dh)`: `[cos θ | sin θ]` per position, the CPU reference's table
 /// ([`crate::cpu::attention::RopeTable`]) laid out for the kernel.
-pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
-    let rt = crate::cpu::attention::RopeTable::new(r, dh, n);
+pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Result<Vec<f32>> {
+    let rt = crate::cpu::attention::RopeTable::new(r, dh, n)?;
     let half = rt.half;
     let mut t = vec![0f32; n * dh];
     for p in 0..n {
         t[p * dh..p * dh + half].copy_from_slice(&rt.cos[p * half..(p + 1) * half]);
         t[p * dh + half..(p + 1) * dh].copy_from_slice(&rt.sin[p * half..(p + 1) * half]);
     }
-    t
+    Ok(t)
 }
 
 fn view_dims(c: &Cols<'_, GpuTensor>, what: &str) -> Result<(usize, usize, usize)> {
@@ -139,15 +139,21 @@ pub fn attention(
                 "attention",
                 "RoPE needs an even head dim, got {dh}"
             );
+            let freqs: Vec<String> = r
+                .inv_freq
+                .iter()
+                .map(|f| format!("{:x}", f.to_bits()))
+                .collect();
+            let table = rope_table(nq.max(nk), dh, r)?;
             Some(gpu.cached(
                 &format!(
                     "rope:{}:{dh}:{}:{}:{}",
                     nq.max(nk),
-                    r.base,
+                    freqs.join(","),
                     r.offset_even,
                     r.offset_odd
                 ),
-                || (vec![nq.max(nk), dh], rope_table(nq.max(nk), dh, r)),
+                || (vec![nq.max(nk), dh], table),
             )?)
         }
         None => None,

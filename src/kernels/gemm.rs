@@ -42,12 +42,13 @@ pub fn variant(gpu: &Gpu, k: usize, trans_b: bool) -> Variant {
         && gpu.info.subgroup_max_size == 8
         && k % 4 == 0
         && trans_b;
-    match gpu.info.gemm_override.as_deref() {
-        Some("tiled") => return Variant::Tiled,
-        Some("subgroup") if possible => return Variant::Subgroup8,
+    use crate::gpu::device::{DeviceKind, GemmChoice};
+    match gpu.info.gemm_override {
+        Some(GemmChoice::Tiled) => return Variant::Tiled,
+        Some(GemmChoice::Subgroup) if possible => return Variant::Subgroup8,
         _ => {}
     }
-    if possible && gpu.info.adapter.device_type == "Cpu" {
+    if possible && gpu.info.adapter.device_type == DeviceKind::Cpu {
         Variant::Subgroup8
     } else {
         Variant::Tiled

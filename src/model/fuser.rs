@@ -3,7 +3,7 @@
 use super::config::{consts, Config, FuserBlockSpec};
 use super::weights::{self, HostTensor, Need, SingleAttn, Taker};
 use super::{up, Lin, Norm, Rec};
-use crate::backend::{Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike};
+use crate::backend::{rope_inv_freq, Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike};
 use crate::error::{Error, Result};
 
 /// The Swin shift mask `(nW, ws², ws²)` of a `(h, w)` grid: 0 inside a region, −100 across
@@ -40,15 +40,52 @@ pub(crate) fn shift_mask(h: usize, w: usize, ws: usize, shift: usize) -> HostTen
     HostTensor::new(vec![nwh * nww, n, n], out)
 }
 
-/// The RoPE frequencies `1 / 10000^(2i/d)` (f32), as the `attn.rope.inv_freq` buffer holds them.
-pub(crate) fn rope_inv_freq(d: usize) -> Vec<f32> {
-    (0..d / 2)
-        .map(|i| 1.0f32 / consts::ROPE_BASE.powf((2 * i) as f32 / d as f32))
-        .collect()
+/// The frequencies a block runs with: a checkpoint's stored `attn.rope.inv_freq` (what the
+/// official code computes with) when it matches `1/10000^(2i/d)` within the rounding of the
+/// narrowest float type that holds it exactly (a `model.half()` or bf16 checkpoint stores the
+/// rounded values), else an error naming the key and the largest difference; the formula when the
+/// file has no such buffer.
+pub(crate) fn block_inv_freq(stored: Option<(&str, &[f32])>, d: usize) -> Result<Vec<f32>> {
+    let want = rope_inv_freq(consts::ROPE_BASE, d);
+    let Some((key, got)) = stored else {
+        return Ok(want);
+    };
+    if got.len() != want.len() {
+        return Err(Error::Weights(format!(
+            "`{key}` holds {} values, head dim {d} needs {}",
+            got.len(),
+            want.len()
+        )));
+    }
+    let exact_in = |round: fn(f32) -> f32| got.iter().all(|&v| round(v) == v);
+    // Relative rounding step (one unit in the last place) of the source type, with f32 slack.
+    let rel = if exact_in(|v| half::bf16::from_f32(v).to_f32()) {
+        2f64.powi(-7)
+    } else if exact_in(|v| half::f16::from_f32(v).to_f32()) {
+        2f64.powi(-10)
+    } else {
+        1e-6
+    };
+    let (mut worst, mut worst_rel) = (0f64, 0f64);
+    for (&a, &b) in got.iter().zip(&want) {
+        let diff = (a as f64 - b as f64).abs();
+        let diff = if diff.is_nan() { f64::INFINITY } else { diff };
+        worst = worst.max(diff);
+        worst_rel = worst_rel.max(diff / (b as f64).abs());
+    }
+    if !(worst_rel <= rel) {
+        return Err(Error::Weights(format!(
+            "`{key}` differs from 1/10000^(2i/{d}) by up to {worst:.3e} (relative {worst_rel:.3e}, \
+             more than the {rel:.1e} rounding of the type it is stored in): {got:?} vs {want:?}"
+        )));
+    }
+    Ok(got.to_vec())
 }
 
 pub(crate) struct Block<B: Backend> {
     spec: FuserBlockSpec,
+    /// RoPE frequencies ([`block_inv_freq`]).
+    inv_freq: std::sync::Arc<[f32]>,
     norm1: Norm<B>,
     qkv: Lin<B>,
     proj: Lin<B>,
@@ -64,23 +101,19 @@ impl<B: Backend> Block<B> {
     fn load(be: &B, tk: &Taker<'_>, p: &str, spec: FuserBlockSpec, cosine: bool) -> Result<Self> {
         // Deterministic buffers: verify when the file has them.
         let inv_key = format!("{p}.attn.rope.inv_freq");
-        if tk.has(&inv_key) {
-            let got = tk.get(&inv_key)?;
-            let want = rope_inv_freq(spec.head_dim);
-            if got
-                .data
-                .iter()
-                .zip(&want)
-                .any(|(a, b)| (a - b).abs() > 1e-6 * b.abs())
-            {
-                return Err(Error::Weights(format!(
-                    "{}: `{inv_key}` = {:?} differs from 1/10000^(2i/{}) = {want:?}",
-                    tk.file.label(),
-                    got.data,
-                    spec.head_dim
-                )));
-            }
-        }
+        let stored = if tk.has(&inv_key) {
+            Some(tk.get(&inv_key)?.data)
+        } else {
+            None
+        };
+        let inv_freq = block_inv_freq(
+            stored.as_deref().map(|s| (inv_key.as_str(), s)),
+            spec.head_dim,
+        )
+        .map_err(|e| match e {
+            Error::Weights(m) => Error::Weights(format!("{}: {m}", tk.file.label())),
+            e => e,
+        })?;
         let mask = if spec.shift > 0 {
             let m = shift_mask(spec.grid.0, spec.grid.1, spec.window, spec.shift);
             let key = format!("{p}.attn_mask");
@@ -100,6 +133,7 @@ impl<B: Backend> Block<B> {
         };
         Ok(Block {
             spec,
+            inv_freq: inv_freq.into(),
             norm1: Norm::load(be, tk, &format!("{p}.norm1"))?,
             qkv: Lin::load(be, tk, &format!("{p}.attn.qkv"))?,
             proj: Lin::load(be, tk, &format!("{p}.attn.proj"))?,
@@ -115,8 +149,13 @@ impl<B: Backend> Block<B> {
         })
     }
 
-    /// `z (B, H·W, C)` tokens on the block's grid.
-    fn forward(&self, be: &B, z: &B::Tensor, rope: Rope) -> Result<B::Tensor> {
+    /// `z (B, H·W, C)` tokens on the block's grid; RoPE position offsets `(even, odd)`.
+    fn forward(
+        &self,
+        be: &B,
+        z: &B::Tensor,
+        (offset_even, offset_odd): (f32, f32),
+    ) -> Result<B::Tensor> {
         let sp = self.spec;
         let (h, w) = sp.grid;
         let (b, l, c) = (z.shape()[0], z.shape()[1], z.shape()[2]);
@@ -138,7 +177,11 @@ impl<B: Backend> Block<B> {
             heads: sp.heads,
             head_dim: sp.head_dim,
             scale,
-            rope: Some(rope),
+            rope: Some(Rope {
+                inv_freq: self.inv_freq.clone(),
+                offset_even,
+                offset_odd,
+            }),
             mask: self.mask.as_ref(),
         };
         let o = be.attention(
@@ -171,14 +214,6 @@ pub(crate) struct Fuser<B: Backend> {
     single: Vec<Vec<Block<B>>>,
     view_aware: bool,
     seq0: bool,
-}
-
-fn rope(offset_even: f32, offset_odd: f32) -> Rope {
-    Rope {
-        base: consts::ROPE_BASE,
-        offset_even,
-        offset_odd,
-    }
 }
 
 impl<B: Backend> Fuser<B> {
@@ -295,7 +330,7 @@ impl<B: Backend> Fuser<B> {
         } else {
             0.0
         };
-        let rope_double = rope(0.0, off);
+        let rope_double = (0.0, off);
         if !self.double.is_empty() {
             let input = self.interleave(be, &x0, &x1)?;
             let mut x = input.clone();
@@ -327,8 +362,8 @@ impl<B: Backend> Fuser<B> {
         }
         for (i, stage) in self.single.iter().enumerate() {
             for (j, blk) in stage.iter().enumerate() {
-                x0 = blk.forward(be, &x0, rope(0.0, 0.0))?;
-                x1 = blk.forward(be, &x1, rope(off, off))?;
+                x0 = blk.forward(be, &x0, (0.0, 0.0))?;
+                x1 = blk.forward(be, &x1, (off, off))?;
                 if rec.on() {
                     rec.put(&format!("inter.fuser.single{i}.{j}.v0"), &x0);
                     rec.put(&format!("inter.fuser.single{i}.{j}.v1"), &x1);
@@ -344,5 +379,43 @@ impl<B: Backend> Fuser<B> {
             be.permute(&t, &[0, 3, 1, 2])
         };
         Ok((embed(&x0)?, embed(&x1)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stored_inv_freq_within_its_rounding_is_used() {
+        let exact = rope_inv_freq(consts::ROPE_BASE, 32);
+        assert_eq!(block_inv_freq(None, 32).unwrap(), exact);
+        assert_eq!(block_inv_freq(Some(("k", &exact)), 32).unwrap(), exact);
+        for round in [
+            |v: f32| half::f16::from_f32(v).to_f32(),
+            |v: f32| half::bf16::from_f32(v).to_f32(),
+        ] {
+            let r: Vec<f32> = exact.iter().map(|&v| round(v)).collect();
+            assert_ne!(r, exact);
+            assert_eq!(
+                block_inv_freq(Some(("k", &r)), 32).unwrap(),
+                r,
+                "stored values used"
+            );
+        }
+        // f32 values off by more than f32 rounding, and f16 values off by a few f16 steps.
+        let mut off = exact.clone();
+        off[3] *= 1.0 + 1e-4;
+        let e = block_inv_freq(Some(("fuser.x.inv_freq", &off)), 32).unwrap_err();
+        assert!(e.to_string().contains("fuser.x.inv_freq"), "{e}");
+        let f16_off: Vec<f32> = exact
+            .iter()
+            .map(|&v| half::f16::from_f32(v * 1.01).to_f32())
+            .collect();
+        assert!(block_inv_freq(Some(("k", &f16_off)), 32).is_err());
+        assert!(block_inv_freq(Some(("k", &exact[..4])), 32).is_err());
+        let mut nan = exact.clone();
+        nan[0] = f32::NAN;
+        assert!(block_inv_freq(Some(("k", &nan)), 32).is_err());
     }
 }

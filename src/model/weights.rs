@@ -5,7 +5,6 @@
 //! not need is ignored and listed at debug level. Missing or mis-shaped keys are reported as
 //! ONE [`Error::Weights`] listing every problem.
 
-use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
 
@@ -613,20 +612,15 @@ pub(crate) fn check(file: &WeightFile, plan: &Plan) -> Result<BTreeSet<String>> 
     Err(Error::Weights(msg))
 }
 
-/// Takes tensors after a successful [`check`], and records what was taken.
+/// Takes tensors after a successful [`check`].
 pub(crate) struct Taker<'a> {
     pub file: &'a WeightFile,
     pub ok: BTreeSet<String>,
-    taken: RefCell<BTreeSet<String>>,
 }
 
 impl<'a> Taker<'a> {
     pub fn new(file: &'a WeightFile, ok: BTreeSet<String>) -> Self {
-        Taker {
-            file,
-            ok,
-            taken: RefCell::new(BTreeSet::new()),
-        }
+        Taker { file, ok }
     }
 
     pub fn has(&self, name: &str) -> bool {
@@ -641,7 +635,6 @@ impl<'a> Taker<'a> {
                 self.file.label()
             )));
         }
-        self.taken.borrow_mut().insert(name.to_string());
         self.file
             .get(name)?
             .ok_or_else(|| Error::Weights(format!("{}: missing `{name}`", self.file.label())))

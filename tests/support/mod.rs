@@ -371,6 +371,9 @@ pub struct Layout {
     /// 2-D tensors stored transposed: views with strides `(1, rows)`.
     pub transpose_2d: bool,
     pub proto4: bool,
+    /// Every tensor stored as f16 (`HalfStorage`, rounded to nearest), as `model.half()` +
+    /// `torch.save` writes it.
+    pub half: bool,
 }
 
 /// A torch zip checkpoint holding `weights` (f32) with the given layout; `replace` substitutes
@@ -384,7 +387,17 @@ pub fn synth_checkpoint(
     let mut storages: Vec<(String, Vec<u8>)> = Vec::new();
     let mut entries = Vec::new();
     let mut shared = Vec::new();
+    let elem = if layout.half { 2 } else { 4 };
     for (i, (name, shape, data)) in weights.iter().enumerate() {
+        let data = &if layout.half {
+            data.chunks_exact(4)
+                .flat_map(|b| {
+                    half::f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])).to_le_bytes()
+                })
+                .collect()
+        } else {
+            data.clone()
+        };
         let name = rename
             .iter()
             .find(|(a, _)| a == name)
@@ -399,16 +412,16 @@ pub fn synth_checkpoint(
             entries.push((full, Val::Raw(raw.clone())));
             continue;
         }
-        let numel = (data.len() / 4) as u64;
+        let numel = (data.len() / elem) as u64;
         let (bytes, stride) =
             if layout.transpose_2d && shape.len() == 2 && shape[0] > 1 && shape[1] > 1 {
                 let (r, c) = (shape[0] as usize, shape[1] as usize);
                 let mut t = vec![0u8; data.len()];
                 for i in 0..r {
                     for j in 0..c {
-                        let src = (i * c + j) * 4;
-                        let dst = (j * r + i) * 4;
-                        t[dst..dst + 4].copy_from_slice(&data[src..src + 4]);
+                        let src = (i * c + j) * elem;
+                        let dst = (j * r + i) * elem;
+                        t[dst..dst + elem].copy_from_slice(&data[src..src + elem]);
                     }
                 }
                 (t, vec![1, r as u64])
@@ -416,7 +429,7 @@ pub fn synth_checkpoint(
                 (data.clone(), contiguous_stride(shape))
             };
         let (key, offset) = if layout.shared_storage {
-            let off = (shared.len() / 4) as u64;
+            let off = (shared.len() / elem) as u64;
             shared.extend_from_slice(&bytes);
             ("0".to_string(), off)
         } else {
@@ -426,7 +439,12 @@ pub fn synth_checkpoint(
         entries.push((
             full,
             Val::Tensor(TensorSpec {
-                storage_type: "FloatStorage".into(),
+                storage_type: if layout.half {
+                    "HalfStorage"
+                } else {
+                    "FloatStorage"
+                }
+                .into(),
                 key,
                 storage_numel: if layout.shared_storage { 0 } else { numel },
                 offset,
@@ -436,7 +454,7 @@ pub fn synth_checkpoint(
         ));
     }
     if layout.shared_storage {
-        let total = (shared.len() / 4) as u64;
+        let total = (shared.len() / elem) as u64;
         for (_, v) in entries.iter_mut() {
             if let Val::Tensor(t) = v {
                 t.storage_numel = total;
