@@ -7,10 +7,10 @@
 use samatcher::gpu::Gpu;
 use samatcher::guide::image::{load_rgb, Grid};
 use samatcher::guide::region::{raw_to_region, RawCovis};
-use samatcher::guide::source::read_region_dir;
 use samatcher::model::Config;
 use samatcher::pipeline::decode::decode_file;
 use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model};
+use samatcher::source::read_region_dir;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -271,7 +271,7 @@ fn decode_matches_the_eval_loader_on_real_png() {
     let (_, _, color) = data();
     let d = decode_file(&color.join("2.png")).unwrap();
     let img = load_rgb(&color.join("2.png")).unwrap();
-    let back = samatcher::pipeline::source::image_to_rgb8(&img).unwrap();
+    let back = samatcher::source::model::image_to_rgb8(&img).unwrap();
     assert_eq!(d.rgb, back);
     assert_eq!(d.info.exif_orientation, 1);
 }

@@ -9,8 +9,8 @@ use samatcher::eval::pose::PoseOpts;
 use samatcher::eval::{Mat3, Mat4, Vec3};
 use samatcher::guide::image::load_rgb;
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
-use samatcher::guide::source::{GtCovis, RegionSource};
 use samatcher::guide::Mode;
+use samatcher::source::{GtCovis, RegionSource};
 use std::path::PathBuf;
 
 mod support;

@@ -12,8 +12,8 @@ use crate::guide::pipeline::{
     baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts, PairMatches,
 };
 use crate::guide::region::BoxF;
-use crate::guide::source::{GtCovis, MasksDir, RegionSource};
 use crate::guide::Mode;
+use crate::source::{GtCovis, MasksDir, RegionSource};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -35,7 +35,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub gt_covis: bool,
     #[command(flatten)]
-    pub model: crate::pipeline::source::ModelArgs,
+    pub model: crate::source::model::ModelArgs,
     /// Only run the baseline.
     #[arg(long)]
     pub no_guide: bool,

@@ -6,12 +6,12 @@ use super::filter::PostFilter;
 use super::image::load_rgb;
 use super::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
 use super::region::BoxF;
-use super::source::{save_region, GtCovis, MasksDir, RegionSource};
 use super::Mode;
 use crate::error::{Error, Result};
 use crate::eval::cmd::build_matcher;
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
+use crate::source::{save_region, GtCovis, MasksDir, RegionSource};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -30,7 +30,7 @@ pub struct MatchArgs {
     #[arg(long)]
     pub gt_covis: bool,
     #[command(flatten)]
-    pub model: crate::pipeline::source::ModelArgs,
+    pub model: crate::source::model::ModelArgs,
     /// Pair file to take K0, K1 and T_0to1 from (the line whose names resolve to img0/img1).
     #[arg(long)]
     pub pairs: Option<PathBuf>,
@@ -283,6 +283,6 @@ impl RegionSource for SinglePairDir {
         img0: &super::image::Image,
         img1: &super::image::Image,
     ) -> Result<super::region::PairRegion> {
-        super::source::read_region_dir(&self.dir, img0, img1)
+        crate::source::read_region_dir(&self.dir, img0, img1)
     }
 }

@@ -1,6 +1,6 @@
 //! Co-visibility-guided matching: the official dloc "+SAMatcher" pipeline (MATCHING.md §a).
 //!
-//! Flow per pair: a [`RegionSource`](source::RegionSource) gives soft masks + boxes at original
+//! Flow per pair: a [`RegionSource`](crate::source::RegionSource) gives soft masks + boxes at original
 //! resolution ([`region::PairRegion`]); [`region::refine_region`] refines the boxes with the masks
 //! and decides crop vs fallback A; [`pipeline::guided_match`] crops and rescales both views
 //! ([`crop`]), runs any [`matcher::Matcher`] with the keypoint prefilter ([`filter`]), maps the
@@ -18,7 +18,6 @@ pub mod matcher;
 pub mod pipeline;
 pub mod region;
 pub mod sift;
-pub mod source;
 
 use serde::{Deserialize, Serialize};
 

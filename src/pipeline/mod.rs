@@ -23,6 +23,5 @@ pub mod output;
 pub mod overlay;
 pub mod postprocess;
 pub mod preprocess;
-pub mod source;
 
 pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};

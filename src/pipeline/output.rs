@@ -1,5 +1,5 @@
 //! The per-pair output folder, in the format the `--masks DIR` region source reads
-//! ([`crate::guide::source`]): `mask0.png`, `mask1.png` (8-bit soft masks, P = v/255),
+//! ([`crate::source`]): `mask0.png`, `mask1.png` (8-bit soft masks, P = v/255),
 //! `result.json` (`bbox0`/`bbox1` = model boxes in original pixels, plus refined boxes, scores,
 //! flags, sizes, timings, adapter, model SHA-256), `overlay.png`, and with `raw` a
 //! `raw.safetensors` (`output.masks (1,2,h,w)` logits and `output.boxes0/1 (1,4)` as the golden

@@ -2,15 +2,15 @@
 //! (`--model M`): the images the guided pipeline loaded go through the [`Engine`], the result is
 //! the soft masks and model boxes at original resolution (refinement happens in the pipeline).
 
-use super::engine::{CovisOpts, Engine, EngineBackend, Model};
+use super::RegionSource;
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
 use crate::eval::dataset::PairGt;
 use crate::gpu::{AdapterChoice, Gpu};
 use crate::guide::image::Image;
 use crate::guide::region::PairRegion;
-use crate::guide::source::RegionSource;
 use crate::model::Config;
+use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
 use image::RgbImage;
 use std::path::PathBuf;
 use std::sync::Mutex;

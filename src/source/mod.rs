@@ -1,7 +1,7 @@
 //! Where regions come from: the [`RegionSource`] trait and two sources, mask files on disk
 //! ([`MasksDir`]) and ground-truth co-visibility from depth ([`GtCovis`]). The co-visibility model
-//! plugs in as another `RegionSource` (its raw outputs go through
-//! [`raw_to_region`](super::region::raw_to_region)).
+//! plugs in as another `RegionSource` ([`model::ModelSource`]; its raw outputs go through
+//! [`raw_to_region`](crate::guide::region::raw_to_region)).
 //!
 //! ## The masks directory format
 //!
@@ -13,11 +13,13 @@
 //!   original-image pixels (after MATCHING.md a.1 step 4). Without it, or without a box, the box
 //!   is the whole image `[0, 0, W−1, H−1]`, so the mask's own box decides.
 
-use super::image::{resize_bilinear_torch, Grid, Image};
-use super::region::{BoxF, PairRegion};
+pub mod model;
+
 use crate::error::{Error, Result};
 use crate::eval::covis::{covis_from_depth, grid_gt, gt_region};
 use crate::eval::dataset::{depth_path_for, read_depth, PairGt};
+use crate::guide::image::{resize_bilinear_torch, Grid, Image};
+use crate::guide::region::{BoxF, PairRegion};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
