@@ -2,6 +2,7 @@
 //! backend, co-visibility-guided matching and pose evaluation. See `README.md`.
 
 pub mod backend;
+pub mod cli;
 pub mod convert;
 pub mod cpu;
 pub mod error;

@@ -2,7 +2,7 @@
 //! co-visibility against the data README, and the baseline / GT-oracle-guided pipeline end to end.
 //! Missing data is a failure.
 
-use samatcher::eval::cmd::build_matcher;
+use samatcher::cli::eval::build_matcher;
 use samatcher::eval::dataset::{read_pairs, PairFormat};
 use samatcher::eval::metrics::PairEval;
 use samatcher::eval::pose::PoseOpts;

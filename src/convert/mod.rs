@@ -12,7 +12,6 @@
 //! `samatcher.attention_variant` (`flash`/`cosine`), `samatcher.dtype`, `samatcher.selection`
 //! and `samatcher.source.{sam2,samatcher}.{name,size,sha256}`.
 
-pub mod cli;
 pub mod dtype;
 pub mod inspect;
 pub mod merge;

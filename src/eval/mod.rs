@@ -3,7 +3,6 @@
 //! cheirality-checked pose recovery, pose errors, AUC / Acc / mAA / precision / matching score per
 //! scene and their mean over scenes; plus ground-truth co-visibility from depth and poses.
 
-pub mod cmd;
 pub mod covis;
 pub mod dataset;
 pub mod fivepoint;

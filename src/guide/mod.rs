@@ -9,7 +9,6 @@
 //! [`Mode::Official`] reproduces the code, quirks included; [`Mode::Clean`] fixes the quirks
 //! MATCHING.md lists (see [`Mode`]).
 
-pub mod cmd;
 pub mod crop;
 pub mod draw;
 pub mod filter;

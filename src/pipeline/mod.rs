@@ -16,7 +16,6 @@
 //!
 //! Thread-safety: see [`engine`].
 
-pub mod cmd;
 pub mod decode;
 pub mod engine;
 pub mod output;

@@ -6,63 +6,12 @@ use super::RegionSource;
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
 use crate::eval::dataset::PairGt;
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::Gpu;
 use crate::guide::image::Image;
 use crate::guide::region::PairRegion;
-use crate::model::Config;
 use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
 use image::RgbImage;
-use std::path::PathBuf;
 use std::sync::Mutex;
-
-/// `--model` and friends, shared by `eval` and `match`.
-#[derive(clap::Args, Debug, Clone, Default)]
-pub struct ModelArgs {
-    /// Region source: run the co-visibility model (safetensors model file) on each pair. GPU by
-    /// default (adapter from SAMATCHER_BACKEND / SAMATCHER_ADAPTER).
-    #[arg(long = "model", conflicts_with_all = ["masks", "gt_covis"])]
-    pub model: Option<PathBuf>,
-    /// Model config JSON (default: the file's metadata, else the official config).
-    #[arg(long = "model-config", requires = "model")]
-    pub model_config: Option<PathBuf>,
-    /// Run the model on the CPU reference backend.
-    #[arg(long = "model-cpu", requires = "model")]
-    pub model_cpu: bool,
-    /// Model input stride alignment (1, 8 = dloc LoFTR, 16 = dloc DISK).
-    #[arg(long = "model-stride", default_value_t = 1)]
-    pub model_stride: usize,
-    /// Feed the model BGR (what the official DISK / LoFTR pipelines do).
-    #[arg(long = "model-bgr")]
-    pub model_bgr: bool,
-}
-
-impl ModelArgs {
-    /// The model source these flags ask for, if any.
-    pub fn source(&self) -> Result<Option<Box<dyn RegionSource>>> {
-        let Some(path) = &self.model else {
-            return Ok(None);
-        };
-        let cfg = self
-            .model_config
-            .as_ref()
-            .map(Config::from_json_file)
-            .transpose()?;
-        let opts = CovisOpts {
-            stride: self.model_stride,
-            bgr: self.model_bgr,
-            ..Default::default()
-        };
-        Ok(Some(if self.model_cpu {
-            let e = Engine::cpu();
-            let m = e.load_model(path, cfg)?;
-            Box::new(ModelSource::new(e, m, opts))
-        } else {
-            let e: Engine<Gpu> = Engine::gpu(&AdapterChoice::from_env())?;
-            let m = e.load_model(path, cfg)?;
-            Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
-        }))
-    }
-}
 
 /// Runs the model through an [`Engine`]; calls are serialised (one forward at a time).
 pub struct ModelSource<B: EngineBackend> {

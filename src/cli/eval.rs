@@ -1,10 +1,10 @@
 //! `samatcher eval`: baseline and/or guided matching over a pair file, metric tables.
 
-use super::covis::{mask_box, mask_iou};
-use super::dataset::{read_pairs, PairFormat, PairGt};
-use super::metrics::{summarize, PairEval, Summary};
-use super::pose::PoseOpts;
 use crate::error::{Error, Result};
+use crate::eval::covis::{mask_box, mask_iou};
+use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
+use crate::eval::metrics::{summarize, PairEval, Summary};
+use crate::eval::pose::PoseOpts;
 use crate::guide::filter::PostFilter;
 use crate::guide::image::{load_rgb, Image};
 use crate::guide::matcher::Matcher;
@@ -35,7 +35,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub gt_covis: bool,
     #[command(flatten)]
-    pub model: crate::source::model::ModelArgs,
+    pub model: super::ModelArgs,
+    #[command(flatten)]
+    pub adapter: super::AdapterArgs,
     /// Only run the baseline.
     #[arg(long)]
     pub no_guide: bool,
@@ -178,7 +180,7 @@ impl EvalArgs {
             g.cell = self.gt_cell;
             return Ok(Some(Box::new(g)));
         }
-        self.model.source()
+        self.model.source(&self.adapter)
     }
 }
 
@@ -403,7 +405,7 @@ pub fn markdown(r: &EvalReport) -> String {
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for m in &r.methods {
-        let mut rows: Vec<(String, &super::metrics::Metrics)> =
+        let mut rows: Vec<(String, &crate::eval::metrics::Metrics)> =
             vec![("all (mean over scenes)".into(), &m.summary.overall)];
         if m.summary.scenes.len() > 1 {
             rows.extend(m.summary.scenes.iter().map(|(k, v)| (k.clone(), v)));
@@ -473,8 +475,8 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
                 let Some(mm) = &rec.matches else { continue };
                 let key = format!(
                     "{}-{}",
-                    super::dataset::stem(&rec.eval.name0),
-                    super::dataset::stem(&rec.eval.name1)
+                    crate::eval::dataset::stem(&rec.eval.name0),
+                    crate::eval::dataset::stem(&rec.eval.name1)
                 );
                 let p = dir.join(format!("{key}.json"));
                 let js = serde_json::to_string(mm).map_err(|e| Error::Other(e.to_string()))?;

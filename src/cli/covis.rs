@@ -1,13 +1,13 @@
 //! `samatcher covis` (one pair or a batch) and `samatcher demo`.
 
-use super::decode::decode_bytes;
-use super::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
-use super::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
 use crate::error::{Error, Result};
 use crate::eval::dataset::stem;
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
+use crate::pipeline::decode::decode_bytes;
+use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
+use crate::pipeline::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -51,12 +51,8 @@ pub struct CovisArgs {
     /// Batch mode: process only pairs with index ≡ i (mod n), written `i/n`.
     #[arg(long, requires = "pairs")]
     pub shard: Option<String>,
-    /// GPU backend: vulkan, metal, dx12, gl.
-    #[arg(long)]
-    pub backend: Option<String>,
-    /// GPU adapter index or name substring.
-    #[arg(long)]
-    pub adapter: Option<String>,
+    #[command(flatten)]
+    pub adapter: super::AdapterArgs,
 }
 
 /// `samatcher demo`.
@@ -76,10 +72,8 @@ pub struct DemoArgs {
     /// Timed repetitions after the first (warm-up) call.
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
-    #[arg(long)]
-    pub backend: Option<String>,
-    #[arg(long)]
-    pub adapter: Option<String>,
+    #[command(flatten)]
+    pub adapter: super::AdapterArgs,
 }
 
 fn load_cfg(p: &Option<PathBuf>) -> Result<Option<Config>> {
@@ -188,10 +182,7 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
     if a.cpu {
         covis_with(Engine::cpu(), a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&AdapterChoice::with_flags(
-            a.backend.clone(),
-            a.adapter.clone(),
-        ))?;
+        let e: Engine<Gpu> = Engine::gpu(&a.adapter.choice())?;
         covis_with(e, a)
     }
 }
@@ -334,10 +325,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
     if a.cpu {
         demo_with(Engine::cpu(), a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&AdapterChoice::with_flags(
-            a.backend.clone(),
-            a.adapter.clone(),
-        ))?;
+        let e: Engine<Gpu> = Engine::gpu(&a.adapter.choice())?;
         demo_with(e, a)
     }
 }

@@ -1,16 +1,16 @@
 //! `samatcher match`: guided matching on one pair; writes `matches.json`, `matches.txt` and
 //! `matches.png`.
 
-use super::draw::{render, MatchPlot};
-use super::filter::PostFilter;
-use super::image::load_rgb;
-use super::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
-use super::region::BoxF;
-use super::Mode;
+use super::eval::build_matcher;
 use crate::error::{Error, Result};
-use crate::eval::cmd::build_matcher;
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
+use crate::guide::draw::{render, MatchPlot};
+use crate::guide::filter::PostFilter;
+use crate::guide::image::load_rgb;
+use crate::guide::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
+use crate::guide::region::BoxF;
+use crate::guide::Mode;
 use crate::source::{save_region, GtCovis, MasksDir, RegionSource};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -30,7 +30,9 @@ pub struct MatchArgs {
     #[arg(long)]
     pub gt_covis: bool,
     #[command(flatten)]
-    pub model: crate::source::model::ModelArgs,
+    pub model: super::ModelArgs,
+    #[command(flatten)]
+    pub adapter: super::AdapterArgs,
     /// Pair file to take K0, K1 and T_0to1 from (the line whose names resolve to img0/img1).
     #[arg(long)]
     pub pairs: Option<PathBuf>,
@@ -63,7 +65,7 @@ struct MatchJson {
     img1: String,
     matcher: String,
     mode: Mode,
-    branch: Option<super::pipeline::Branch>,
+    branch: Option<crate::guide::pipeline::Branch>,
     boxes: Option<[BoxF; 2]>,
     n_kpts0: usize,
     n_kpts1: usize,
@@ -148,7 +150,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         g.cell = a.gt_cell;
         Some(Box::new(g))
     } else {
-        a.model.source()?
+        a.model.source(&a.adapter)?
     };
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     let (m, branch, boxes, soft): (PairMatches, _, _, _) = match &source {
@@ -280,9 +282,9 @@ impl RegionSource for SinglePairDir {
     fn region(
         &self,
         _pair: &PairGt,
-        img0: &super::image::Image,
-        img1: &super::image::Image,
-    ) -> Result<super::region::PairRegion> {
+        img0: &crate::guide::image::Image,
+        img1: &crate::guide::image::Image,
+    ) -> Result<crate::guide::region::PairRegion> {
         crate::source::read_region_dir(&self.dir, img0, img1)
     }
 }

@@ -1,12 +1,12 @@
-//! The `convert` and `inspect` subcommands (clap argument structs and their entry points), kept
-//! here so that `src/bin/samatcher.rs` only dispatches.
+//! The `convert` and `inspect` subcommands (clap argument structs and their entry points), part of the
+//! command line ([`crate::cli`]).
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use clap::{Args, ValueEnum};
 
-use super::{convert, inspect::inspect, ConvertOptions, FloatStorage};
+use crate::convert::{convert, inspect::inspect, ConvertOptions, FloatStorage};
 use crate::error::Result;
 
 /// Floating-point storage of the written model.

@@ -1,0 +1,473 @@
+//! `info`, `validate`, `bench`, `forward`: the adapter, the kernels and the raw model.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+
+use super::AdapterArgs;
+use crate::backend::{Backend, TensorLike};
+use crate::cpu::Cpu;
+use crate::gpu::{AdapterChoice, Gpu};
+use crate::model::{random::random_weights, Config, SamMatcher, SingleAttn, WeightFile};
+use crate::validate;
+use crate::{Error, Result};
+
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    #[command(flatten)]
+    pub adapter: AdapterArgs,
+    /// Machine-readable output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ValidateArgs {
+    #[command(flatten)]
+    pub adapter: AdapterArgs,
+    /// Also run the official model's largest real shapes (needs a few GB).
+    #[arg(long)]
+    pub full: bool,
+    /// Seed of the random inputs (default: fixed 42 for reproducible tables).
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Machine-readable output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    pub adapter: AdapterArgs,
+    /// Benchmark every kernel of the validation table.
+    #[arg(long)]
+    pub kernels: bool,
+    /// Benchmark the whole model: a model file, or `random` for seeded random weights at the
+    /// config given by `--config` (default: the tiny golden config).
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Model config JSON (for `--model random`, or to override the file's).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Use the official full config (1024², Hiera-L) for `--model random`.
+    #[arg(long)]
+    pub full: bool,
+    /// Timed iterations (median reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Include the largest real shapes in the kernel bench.
+    #[arg(long)]
+    pub full_shapes: bool,
+    /// Skip the CPU backend in the model bench.
+    #[arg(long)]
+    pub no_cpu: bool,
+    /// One profiled GPU forward only (no warm-up, no repeats): for very slow adapters such as
+    /// lavapipe at the full 1024² config. Its time includes pipeline compilation.
+    #[arg(long)]
+    pub once: bool,
+    /// Machine-readable output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ForwardArgs {
+    #[command(flatten)]
+    pub adapter: AdapterArgs,
+    /// Model weights (safetensors, official state_dict names).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Model config JSON (default: the file's metadata, else the official config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Inputs: a safetensors file with `input.img0` and `input.img1` of shape (B,3,S,S).
+    #[arg(long)]
+    pub inputs: PathBuf,
+    /// Output safetensors file (`output.masks`, `output.boxes0`, `output.boxes1`).
+    #[arg(short = 'o', long = "output")]
+    pub output: PathBuf,
+    /// Run on the CPU reference backend instead of the GPU.
+    #[arg(long)]
+    pub cpu: bool,
+    /// Also write every intermediate (`inter.*`, the golden files' names).
+    #[arg(long)]
+    pub intermediates: bool,
+}
+
+pub fn info(a: &InfoArgs) -> Result<()> {
+    let choice = AdapterChoice::with_flags(a.adapter.backend.clone(), a.adapter.adapter.clone());
+    let all = crate::gpu::device::enumerate(&choice)?;
+    let gpu = Gpu::new(&choice);
+    if a.json {
+        let v = serde_json::json!({
+            "adapters": all,
+            "chosen": gpu.as_ref().ok().map(|g| &g.info),
+            "error": gpu.as_ref().err().map(|e| e.to_string()),
+        });
+        println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+        return gpu.map(|_| ());
+    }
+    println!("adapters:");
+    for s in &all {
+        println!(
+            "  [{}] {} ({}, {}) {}",
+            s.index, s.name, s.backend, s.device_type, s.driver
+        );
+    }
+    let g = gpu?;
+    let i = &g.info;
+    println!(
+        "chosen: [{}] {} ({})",
+        i.adapter.index, i.adapter.name, i.adapter.backend
+    );
+    println!(
+        "features: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}, immediates {}",
+        i.shader_f16,
+        i.subgroups,
+        i.subgroup_min_size,
+        i.subgroup_max_size,
+        i.timestamps,
+        i.immediates
+    );
+    println!(
+        "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations/workgroup, {} workgroups/dim, immediates {} B, offset alignment {} B",
+        i.max_storage_binding >> 20,
+        i.max_buffer_size >> 20,
+        i.max_workgroup_storage >> 10,
+        i.max_invocations_per_workgroup,
+        i.max_workgroups_per_dim,
+        i.max_immediate_size,
+        i.storage_offset_alignment
+    );
+    Ok(())
+}
+
+pub fn validate_cmd(a: &ValidateArgs) -> Result<()> {
+    let gpu = a.adapter.open()?;
+    let cpu = Cpu::new();
+    let list = validate::cases(a.full);
+    let mut rows = Vec::new();
+    if !a.json {
+        println!("validate on {} (seed {})", gpu.adapter_name(), a.seed);
+        println!(
+            "{:<12} {:<58} {:>10} {:>8} {:>7} {:>9}",
+            "kernel", "shape", "rel.err", "tol", "verdict", "gpu ms"
+        );
+    }
+    for (i, c) in list.iter().enumerate() {
+        let o = validate::run_case(&gpu, &cpu, c, a.seed.wrapping_add(i as u64));
+        if !a.json {
+            println!(
+                "{:<12} {:<58} {:>10.2e} {:>8.0e} {:>7} {:>9.2} {}",
+                o.kernel,
+                o.label,
+                o.rel_err,
+                o.tol,
+                if o.pass { "PASS" } else { "FAIL" },
+                o.gpu_ms,
+                o.note
+            );
+        }
+        rows.push(o);
+    }
+    let failed = rows.iter().filter(|o| !o.pass).count();
+    if a.json {
+        let v = serde_json::json!({ "adapter": gpu.info.adapter, "seed": a.seed, "cases": rows, "failed": failed });
+        println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+    } else {
+        println!(
+            "{} cases, {} passed, {} failed",
+            rows.len(),
+            rows.len() - failed,
+            failed
+        );
+    }
+    if failed > 0 {
+        return Err(Error::Other(format!(
+            "{failed} kernel case(s) failed validation"
+        )));
+    }
+    Ok(())
+}
+
+fn load_config(path: &Option<PathBuf>) -> Result<Option<Config>> {
+    path.as_ref().map(Config::from_json_file).transpose()
+}
+
+/// A human-readable line: stdout, or stderr when stdout carries the JSON document.
+macro_rules! say {
+    ($json:expr, $($t:tt)*) => {
+        if $json {
+            eprintln!($($t)*)
+        } else {
+            println!($($t)*)
+        }
+    };
+}
+
+pub fn bench(a: &BenchArgs) -> Result<()> {
+    if !a.kernels && a.model.is_none() {
+        return Err(Error::Input(
+            "nothing to bench: pass --kernels and/or --model FILE|random".into(),
+        ));
+    }
+    let gpu = a.adapter.open()?;
+    let mut report = serde_json::Map::new();
+    report.insert(
+        "adapter".into(),
+        serde_json::to_value(&gpu.info.adapter).unwrap_or_default(),
+    );
+    if a.kernels {
+        if !a.json {
+            println!(
+                "kernel bench on {} (median of {} after warm-up)",
+                gpu.adapter_name(),
+                a.iters
+            );
+            println!(
+                "{:<12} {:<58} {:>10} {:>10} {:>9} {:>9}",
+                "kernel", "shape", "median ms", "min ms", "GFLOP/s", "GB/s"
+            );
+        }
+        let mut rows = Vec::new();
+        for c in validate::cases(a.full_shapes) {
+            let r = validate::bench_case(&gpu, &c, a.iters)?;
+            if !a.json {
+                let gf = if r.gflops > 0.0 {
+                    format!("{:.2}", r.gflops)
+                } else {
+                    "-".into()
+                };
+                println!(
+                    "{:<12} {:<58} {:>10.3} {:>10.3} {:>9} {:>9.2}",
+                    r.kernel, r.label, r.median_ms, r.min_ms, gf, r.gbps
+                );
+            }
+            rows.push(r);
+        }
+        report.insert(
+            "kernels".into(),
+            serde_json::to_value(&rows).unwrap_or_default(),
+        );
+    }
+    if let Some(m) = &a.model {
+        let mut cfg = load_config(&a.config)?;
+        if a.full {
+            cfg = Some(Config::official());
+        }
+        let file = if m == "random" {
+            let c = match &cfg {
+                Some(c) => c.clone(),
+                None => Config::from_json(include_str!("../../configs/tiny.json"))?,
+            };
+            say!(a.json, "model: seeded random weights (outputs are not meaningful), config image {} d_model {}", c.image_size, c.d_model);
+            let f = random_weights(&c, 7, SingleAttn::Dot)?;
+            cfg = Some(c);
+            f
+        } else {
+            WeightFile::open(m)?
+        };
+        report.insert("model".into(), bench_model(&gpu, &file, cfg.clone(), a)?);
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::Value::Object(report)).unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+fn bench_model(
+    gpu: &Gpu,
+    file: &WeightFile,
+    cfg: Option<Config>,
+    a: &BenchArgs,
+) -> Result<serde_json::Value> {
+    let t0 = Instant::now();
+    let model = SamMatcher::load(gpu, file, cfg.clone())?;
+    gpu.wait()?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let s = model.config().image_size;
+    let weights_bytes = gpu.pool_stats().live_bytes;
+    let img: Vec<f32> = (0..3 * s * s)
+        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+        .collect();
+    let img2: Vec<f32> = img.iter().rev().copied().collect();
+    let i0 = gpu.upload(&[1, 3, s, s], &img)?;
+    let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
+    let (warm_s, times, prof, gpu_masks) = if a.once {
+        gpu.set_profiling(true);
+        let t = Instant::now();
+        let o = model.forward(gpu, &i0, &i1)?;
+        let m = gpu.download(&o.masks)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let prof = gpu.take_profile()?;
+        gpu.set_profiling(false);
+        (ms / 1e3, vec![ms], prof, m)
+    } else {
+        // Warm-up: pipelines compile on first use.
+        let t1 = Instant::now();
+        drop(model.forward(gpu, &i0, &i1)?);
+        gpu.wait()?;
+        let warm_s = t1.elapsed().as_secs_f64();
+        let mut times = Vec::new();
+        let mut last = Vec::new();
+        for _ in 0..a.iters.max(1) {
+            let t = Instant::now();
+            let o = model.forward(gpu, &i0, &i1)?;
+            last = gpu.download(&o.masks)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(|x, y| x.total_cmp(y));
+        gpu.set_profiling(true);
+        drop(model.forward(gpu, &i0, &i1)?);
+        let prof = gpu.take_profile()?;
+        gpu.set_profiling(false);
+        (warm_s, times, prof, last)
+    };
+    let med = times[times.len() / 2];
+    let stats = gpu.pool_stats();
+    say!(
+        a.json,
+        "GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}",
+        gpu.adapter_name(),
+        load_s,
+        warm_s,
+        med,
+        times.len(),
+        times[0],
+        if a.once {
+            " [single profiled run incl. pipeline compilation]"
+        } else {
+            ""
+        }
+    );
+    say!(a.json, "  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
+    say!(a.json, "  stages ({}):", prof.source);
+    for (st, ms) in &prof.stages {
+        say!(a.json, "    {st:<10} {ms:>10.2} ms");
+    }
+    if !prof.kernels.is_empty() {
+        say!(a.json, "  top kernels:");
+        for (k, ms, n) in prof.kernels.iter().take(8) {
+            say!(a.json, "    {k:<22} {ms:>10.2} ms  ({n} dispatches)");
+        }
+    }
+    let mut cpu_v = serde_json::Value::Null;
+    if !a.no_cpu {
+        let cpu = Cpu::new();
+        let mc = SamMatcher::load(&cpu, file, cfg)?;
+        let c0 = cpu.upload(&[1, 3, s, s], &img)?;
+        let c1 = cpu.upload(&[1, 3, s, s], &img2)?;
+        let _ = cpu.take_stage_times();
+        let t = Instant::now();
+        let o = mc.forward(&cpu, &c0, &c1)?;
+        let cpu_ms = t.elapsed().as_secs_f64() * 1e3;
+        let st = cpu.take_stage_times();
+        say!(
+            a.json,
+            "CPU backend ({} threads): forward {:.1} ms",
+            rayon::current_num_threads(),
+            cpu_ms
+        );
+        for (n, sec) in &st {
+            say!(a.json, "    {n:<10} {:>10.2} ms", sec * 1e3);
+        }
+        let cm = cpu.download(&o.masks)?;
+        let e = validate::rel_err(&gpu_masks, &cm).unwrap_or(f64::NAN);
+        say!(
+            a.json,
+            "  GPU vs CPU masks: rel. error {e:.2e} ({} values)",
+            o.masks.numel()
+        );
+        cpu_v = serde_json::json!({ "forward_ms": cpu_ms, "stages_ms": st.iter().map(|(n, s)| (n.clone(), s * 1e3)).collect::<Vec<_>>(), "gpu_vs_cpu_rel_err": e });
+    }
+    Ok(serde_json::json!({
+        "image_size": s,
+        "gpu": { "adapter": gpu.adapter_name(), "load_s": load_s, "first_forward_s": warm_s, "forward_ms_median": med, "forward_ms_all": times,
+                 "weights_bytes": weights_bytes, "peak_tensor_bytes": stats.peak_live_bytes, "reserved_bytes": stats.reserved_bytes,
+                 "profile": prof },
+        "cpu": cpu_v,
+    }))
+}
+
+pub fn forward(a: &ForwardArgs) -> Result<()> {
+    let file = WeightFile::open(&a.model)?;
+    let cfg = load_config(&a.config)?;
+    let inputs = WeightFile::open(&a.inputs)?;
+    let get = |n: &str| -> Result<crate::model::HostTensor> {
+        inputs
+            .get(n)?
+            .ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
+    };
+    let (i0, i1) = (get("input.img0")?, get("input.img1")?);
+    if a.cpu {
+        run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
+    } else {
+        run_forward(&a.adapter.open()?, &file, cfg, &i0, &i1, a)
+    }
+}
+
+fn run_forward<B: Backend>(
+    be: &B,
+    file: &WeightFile,
+    cfg: Option<Config>,
+    i0: &crate::model::HostTensor,
+    i1: &crate::model::HostTensor,
+    a: &ForwardArgs,
+) -> Result<()> {
+    let model = SamMatcher::load(be, file, cfg)?;
+    let x0 = be.upload(&i0.shape, &i0.data)?;
+    let x1 = be.upload(&i1.shape, &i1.data)?;
+    let mut inter: Vec<(String, B::Tensor)> = Vec::new();
+    let t = Instant::now();
+    let out = if a.intermediates {
+        let mut hook = |n: &str, t: &B::Tensor| inter.push((n.to_string(), t.clone()));
+        model.forward_with(be, &x0, &x1, Some(&mut hook))?
+    } else {
+        model.forward(be, &x0, &x1)?
+    };
+    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+    for (n, t) in [
+        ("output.masks", &out.masks),
+        ("output.boxes0", &out.boxes0),
+        ("output.boxes1", &out.boxes1),
+    ] {
+        tensors.push((n.to_string(), t.shape().to_vec(), be.download(t)?));
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    for (n, t) in &inter {
+        tensors.push((n.clone(), t.shape().to_vec(), be.download(t)?));
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(n, s, d)| {
+            safetensors::tensor::TensorView::new(
+                safetensors::Dtype::F32,
+                s.clone(),
+                bytemuck::cast_slice(d),
+            )
+            .map(|v| (n.clone(), v))
+            .map_err(|e| Error::Other(format!("{n}: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("backend".to_string(), be.name());
+    meta.insert(
+        "samatcher.config".to_string(),
+        serde_json::to_string(model.config()).unwrap_or_default(),
+    );
+    safetensors::serialize_to_file(views, Some(meta), &a.output)
+        .map_err(|e| Error::Other(format!("writing {}: {e}", a.output.display())))?;
+    println!(
+        "{}: forward {:.1} ms, wrote {} tensors to {}",
+        be.name(),
+        ms,
+        tensors.len(),
+        a.output.display()
+    );
+    Ok(())
+}
