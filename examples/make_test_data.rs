@@ -58,7 +58,10 @@ fn run() -> Result<(), String> {
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data"));
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
-    same_json(&src.join("golden/tiny.json"), &repo.join("configs/tiny.json"))?;
+    same_json(
+        &src.join("golden/tiny.json"),
+        &repo.join("configs/tiny.json"),
+    )?;
     same_json(
         &src.join("spec/official_config.json"),
         &repo.join("configs/official.json"),
@@ -82,7 +85,9 @@ fn run() -> Result<(), String> {
             .map(|(n, t)| (n.clone(), t.clone()))
             .collect();
         if back != want || back_md != orig.1 {
-            return Err(format!("{v}: the split does not merge back into the original"));
+            return Err(format!(
+                "{v}: the split does not merge back into the original"
+            ));
         }
         write(&out.join(format!("golden/{v}.safetensors")), &own_bytes)?;
     }
