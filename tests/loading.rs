@@ -340,3 +340,10 @@ fn dead_weights_prefix_batching_and_modes() {
         Err(Error::Input(_))
     ));
 }
+
+/// Missing test data is a failure, never a skip (issue 9).
+#[test]
+#[should_panic(expected = "test data missing")]
+fn missing_test_data_is_a_failure() {
+    support::test_data("golden/no-such-file.safetensors");
+}

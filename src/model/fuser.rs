@@ -73,7 +73,7 @@ pub(crate) fn block_inv_freq(stored: Option<(&str, &[f32])>, d: usize) -> Result
         worst = worst.max(diff);
         worst_rel = worst_rel.max(diff / (b as f64).abs());
     }
-    if !(worst_rel <= rel) {
+    if worst_rel > rel {
         return Err(Error::Weights(format!(
             "`{key}` differs from 1/10000^(2i/{d}) by up to {worst:.3e} (relative {worst_rel:.3e}, \
              more than the {rel:.1e} rounding of the type it is stored in): {got:?} vs {want:?}"
