@@ -41,8 +41,8 @@ pub fn config_file(name: &str) -> PathBuf {
 }
 
 /// The whole golden file of `variant` (`tiny_flash_seed7` or `tiny_cosine_seed7`: weights,
-/// inputs, outputs, intermediates, metadata), merged from its stored halves into a temporary
-/// file once per test process.
+/// inputs, outputs, intermediates, metadata), merged from its stored halves into
+/// `$CARGO_TARGET_TMPDIR/golden/` (rewritten, atomically, only when its bytes differ).
 pub fn golden_file(variant: &str) -> PathBuf {
     static MERGED: std::sync::Mutex<Vec<(String, PathBuf)>> = std::sync::Mutex::new(Vec::new());
     let mut merged = MERGED.lock().unwrap_or_else(|e| e.into_inner());
@@ -60,10 +60,14 @@ pub fn golden_file(variant: &str) -> PathBuf {
         &read(dir.join(format!("{variant}.safetensors"))),
     )
     .unwrap_or_else(|e| panic!("golden data {variant}: {e}"));
-    let d = std::env::temp_dir().join(format!("samatcher-golden-{}", std::process::id()));
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("golden");
     std::fs::create_dir_all(&d).unwrap();
     let p = d.join(format!("{variant}.safetensors"));
-    std::fs::write(&p, bytes).unwrap();
+    if std::fs::read(&p).ok().as_deref() != Some(bytes.as_slice()) {
+        let tmp = d.join(format!("{variant}.{}.tmp", std::process::id()));
+        std::fs::write(&tmp, &bytes).unwrap();
+        std::fs::rename(&tmp, &p).unwrap();
+    }
     merged.push((variant.to_string(), p.clone()));
     p
 }
