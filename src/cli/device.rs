@@ -442,26 +442,15 @@ fn run_forward<B: Backend>(
     for (n, t) in &inter {
         tensors.push((n.clone(), t.shape().to_vec(), be.download(t)?));
     }
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(n, s, d)| {
-            safetensors::tensor::TensorView::new(
-                safetensors::Dtype::F32,
-                s.clone(),
-                bytemuck::cast_slice(d),
-            )
-            .map(|v| (n.clone(), v))
-            .map_err(|e| Error::Other(format!("{n}: {e}")))
-        })
-        .collect::<Result<_>>()?;
     let mut meta = std::collections::HashMap::new();
     meta.insert("backend".to_string(), be.name());
     meta.insert(
         "samatcher.config".to_string(),
         serde_json::to_string(model.config()).unwrap_or_default(),
     );
-    safetensors::serialize_to_file(views, Some(meta), &a.output)
+    let bytes = crate::pipeline::output::f32_safetensors(&tensors, Some(meta))
         .map_err(|e| Error::Other(format!("writing {}: {e}", a.output.display())))?;
+    std::fs::write(&a.output, bytes).map_err(|e| Error::io(&a.output, e))?;
     println!(
         "{}: forward {:.1} ms, wrote {} tensors to {}",
         be.name(),

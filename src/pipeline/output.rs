@@ -131,7 +131,15 @@ fn raw_bytes(c: &Covis) -> Result<Vec<u8>> {
             r.refined_box.to_array().to_vec(),
         ));
     }
-    let views: Vec<(String, safetensors::tensor::TensorView)> = t
+    f32_safetensors(&t, None).map_err(|e| Error::Other(format!("raw.safetensors: {e}")))
+}
+
+/// A safetensors file of named f32 tensors `(name, shape, values)` with optional metadata.
+pub fn f32_safetensors(
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    meta: Option<std::collections::HashMap<String, String>>,
+) -> Result<Vec<u8>> {
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
         .map(|(n, s, d)| {
             safetensors::tensor::TensorView::new(
@@ -143,7 +151,7 @@ fn raw_bytes(c: &Covis) -> Result<Vec<u8>> {
             .map_err(|e| Error::Other(format!("{n}: {e}")))
         })
         .collect::<Result<_>>()?;
-    safetensors::serialize(views, None).map_err(|e| Error::Other(format!("raw.safetensors: {e}")))
+    safetensors::serialize(views, meta).map_err(|e| Error::Other(e.to_string()))
 }
 
 /// Write the pair folder `dir` (created if missing). Files appear atomically, `result.json` last.
