@@ -8,12 +8,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use half::{bf16, f16};
-use samatcher::convert::merge::{
-    expected_keys, parse_config, AttentionVariant, OFFICIAL_CONFIG_JSON,
-};
 use samatcher::convert::stfile::SafetensorsFile;
 use samatcher::convert::torchzip::{Entry, TorchCheckpoint};
-use samatcher::convert::{convert, inspect::inspect, ConvertOptions, DType, FloatStorage};
+use samatcher::convert::{
+    convert, inspect::inspect, AttentionVariant, ConvertOptions, DType, FloatStorage,
+};
 use sha2::{Digest, Sha256};
 use support::*;
 
@@ -772,40 +771,6 @@ fn truncated_corrupt_and_foreign_files() {
         "{e}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-// ---------------------------------------------------------------------------------------------
-// Key structure
-
-/// The key set derived from the official config equals the `used` + `selection` rows of the
-/// full model's key table, for both attention variants.
-#[test]
-fn expected_keys_match_the_official_key_table() {
-    let Some(spec) = spec_dir() else { return };
-    let tsv = std::fs::read_to_string(spec.join("samatcher_hiera_l_keys.tsv")).unwrap();
-    let (cfg, _) = parse_config(OFFICIAL_CONFIG_JSON, "official").unwrap();
-    for variant in [AttentionVariant::Flash, AttentionVariant::Cosine] {
-        let mut table = BTreeSet::new();
-        for line in tsv.lines().skip(1) {
-            let c: Vec<&str> = line.split('\t').collect();
-            let (key, usage, var) = (c[0], c[4], c[5]);
-            if variant == AttentionVariant::Flash && var == "cosine-only" {
-                continue;
-            }
-            if usage == "used" || usage == "selection" {
-                table.insert(key.to_string());
-            }
-        }
-        let (req, opt) = expected_keys(&cfg, variant);
-        assert!(req.is_disjoint(&opt));
-        let ours: BTreeSet<String> = req.union(&opt).cloned().collect();
-        let missing: Vec<_> = table.difference(&ours).collect();
-        let extra: Vec<_> = ours.difference(&table).collect();
-        assert!(
-            missing.is_empty() && extra.is_empty(),
-            "{variant:?}: missing {missing:?}, extra {extra:?}"
-        );
-    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -31,9 +31,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use sha2::{Digest, Sha256};
 
 pub use dtype::{DType, FloatStorage};
-pub use merge::{
-    AttentionVariant, DropReason, ModelConfigView, PromptStatus, Source, OFFICIAL_CONFIG_JSON,
-};
+pub use merge::{AttentionVariant, DropReason, PromptStatus, Source, OFFICIAL_CONFIG_JSON};
 
 use crate::error::{Error, Result};
 use dtype::ConvStats;

@@ -8,6 +8,10 @@ use serde::{Deserialize, Serialize};
 use crate::backend::MaskSelect;
 use crate::error::{Error, Result};
 
+/// The official configuration (`sam2.1_hiera_l_sammatcher.yaml` + the hard-coded fuser),
+/// embedded at compile time.
+pub const OFFICIAL_CONFIG_JSON: &str = include_str!("../../configs/official.json");
+
 /// Hiera trunk hyper-parameters (`image_encoder.trunk`).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -113,29 +117,10 @@ pub struct FuserBlockSpec {
 }
 
 impl Config {
-    /// The official configuration (`sam2.1_hiera_l_sammatcher.yaml` + the hard-coded fuser).
+    /// The official configuration ([`OFFICIAL_CONFIG_JSON`]).
     pub fn official() -> Config {
-        Config {
-            image_size: 1024,
-            trunk: TrunkConfig {
-                embed_dim: 144,
-                num_heads: 2,
-                stages: vec![2, 6, 36, 4],
-                global_att_blocks: vec![23, 33, 43],
-                window_pos_embed_bkg_spatial_size: vec![7, 7],
-                window_spec: vec![8, 4, 16, 8],
-            },
-            d_model: 256,
-            fuser: FuserConfig {
-                double_depths: vec![4, 4],
-                single_depths: vec![4, 2],
-                num_heads: vec![8, 16, 32, 64],
-                window_size: 8,
-            },
-            mask_select: MaskSelect::Official,
-            paper_variant: PaperVariant::default(),
-            unknown: BTreeMap::new(),
-        }
+        Config::from_json(OFFICIAL_CONFIG_JSON)
+            .expect("the embedded official config is valid (tested)")
     }
 
     /// Parses and validates a config from JSON text.

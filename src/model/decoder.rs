@@ -1,7 +1,8 @@
 //! Learnable prompts, dense PE, TwoWayTransformer and MaskDecoderHQ (MODEL.md §6–§8).
 
 use super::config::{consts, Config};
-use super::weights::{HostTensor, Taker, PE_KEY};
+use super::schema::PE_MATRIX;
+use super::weights::{HostTensor, Taker};
 use super::{up, Conv, Lin, Norm, Output, Rec};
 use crate::backend::{
     Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, TensorLike, Unary,
@@ -158,7 +159,7 @@ impl<B: Backend> Decoder<B> {
         tok.extend(tk.get("sparse_lemb.weight")?.data);
         let ntok = tok.len() / d;
         let tokens0 = be.upload(&[1, ntok, d], &tok)?;
-        let pe = dense_pe(&tk.get(PE_KEY)?, f);
+        let pe = dense_pe(&tk.get(PE_MATRIX)?, f);
         let dense_pe_t = up(be, pe)?;
         let pe_tokens = be.reshape(&be.permute(&dense_pe_t, &[0, 2, 3, 1])?, &[1, f * f, d])?;
         let ci = d / consts::TWOWAY_DOWNSAMPLE;

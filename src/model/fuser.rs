@@ -1,7 +1,8 @@
 //! SymSwinFuser (`fuser.*`, MODEL.md §5).
 
 use super::config::{consts, Config, FuserBlockSpec};
-use super::weights::{self, HostTensor, Need, SingleAttn, Taker};
+use super::schema::{self, SingleAttn};
+use super::weights::{HostTensor, Taker};
 use super::{up, Lin, Norm, Rec};
 use crate::backend::{Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike};
 use crate::error::{Error, Result};
@@ -193,19 +194,12 @@ impl<B: Backend> Fuser<B> {
         let mut dead0 = Vec::new();
         for (i, st) in cfg.double_blocks().into_iter().enumerate() {
             let mut live = Vec::new();
-            let n = st.len();
             for (j, spec) in st.into_iter().enumerate() {
                 let p = format!("fuser.double_layers.{i}.{j}");
-                if i == 0 && !seq0 && j + 1 < n {
+                if schema::double_block_dead(cfg, i, j) {
                     // Dead: load only if every key is present (they cannot affect outputs).
-                    let keys = weights::fuser_block_plan(
-                        &p,
-                        cfg.d_model,
-                        spec.heads,
-                        true,
-                        Need::Optional,
-                    );
-                    let all = keys.keys.iter().all(|k| tk.has(&k.name));
+                    let keys = schema::fuser_block_params(&p, cfg.d_model, spec.heads, true);
+                    let all = keys.iter().all(|k| tk.has(&k.name));
                     if all {
                         dead0.push((j, Block::load(be, tk, &p, spec, true)?));
                     }

@@ -10,6 +10,7 @@ mod fuser;
 mod hiera;
 mod neck;
 pub mod random;
+pub mod schema;
 pub mod weights;
 
 use std::path::Path;
@@ -172,8 +173,7 @@ impl<B: Backend> SamMatcher<B> {
             );
         }
         let single_attn = weights::single_variants(&cfg, file);
-        let plan = weights::plan(&cfg, &single_attn);
-        let ok = weights::check(file, &plan)?;
+        let ok = weights::check(file, &schema::keys(&cfg, &single_attn))?;
         let tk = weights::Taker::new(file, ok);
         let flat: Vec<SingleAttn> = single_attn.iter().flatten().copied().collect();
         let summary = if flat.iter().all(|&a| a == SingleAttn::Dot) {

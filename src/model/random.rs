@@ -1,4 +1,4 @@
-//! Seeded random weights for any config: every key of the model's weight plan, under the
+//! Seeded random weights for any config: every parameter of the model's weight schema, under the
 //! official names, drawn at sensible scales (fan-in scaled weights, LayerNorm γ ≈ 1, logit
 //! scales near ln 10, N(0,1) PE matrix). For benchmarks, demos and GPU-vs-CPU tests only: the
 //! outputs of such a model mean nothing.
@@ -7,25 +7,19 @@ use std::collections::{BTreeMap, HashMap};
 
 use rand::{Rng, SeedableRng};
 
-use super::weights::{plan, HostTensor, SingleAttn, WeightFile};
+use super::schema::{self, Kind, SingleAttn};
+use super::weights::{HostTensor, WeightFile};
 use super::Config;
 use crate::error::Result;
 
 /// Builds an in-memory model file for `cfg` with the given single-block attention variant.
 pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<WeightFile> {
     cfg.validate()?;
-    let variants: Vec<Vec<SingleAttn>> = cfg
-        .fuser
-        .single_depths
-        .iter()
-        .map(|&n| vec![single; n])
-        .collect();
-    let p = plan(cfg, &variants);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut tensors = BTreeMap::new();
-    for k in &p.keys {
+    for k in schema::keys(cfg, &schema::uniform_single(cfg, single)) {
         // Deterministic buffers are recomputed by the loader when absent.
-        if k.name.ends_with("attn_mask") || k.name.ends_with("inv_freq") {
+        if k.kind == Kind::Buffer {
             continue;
         }
         let n: usize = k.shape.iter().product();
@@ -56,7 +50,7 @@ pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<Wei
                 }
             })
             .collect();
-        tensors.insert(k.name.clone(), HostTensor::new(k.shape.clone(), data));
+        tensors.insert(k.name, HostTensor::new(k.shape, data));
     }
     let mut meta = HashMap::new();
     meta.insert(

@@ -1,4 +1,5 @@
-//! Loading official state_dict tensors from safetensors files, and the key plan of the model.
+//! Loading official state_dict tensors from safetensors files, checked against the model's
+//! weight schema ([`super::schema`]).
 //!
 //! A file may hold a full official state_dict (including modules the forward never runs, and
 //! for the golden files also `input.*`/`output.*`/`inter.*` tensors): whatever the model does
@@ -11,7 +12,10 @@ use std::path::Path;
 
 use safetensors::{Dtype, SafeTensors};
 
-use super::config::{consts, Config};
+use super::config::Config;
+use super::schema::{
+    self, KeySpec, DENSE_PROMPT, LOGIT_SCALE, PER_VIEW_PROMPTS, PE_MATRIX, SPARSE_PROMPT,
+};
 use crate::error::{Error, Result};
 
 /// A host tensor converted to f32.
@@ -216,109 +220,7 @@ impl WeightFile {
     }
 }
 
-/// Which variant a fuser single block uses (decided by the presence of its `logit_scale`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SingleAttn {
-    /// `fuser.single_layers.*.attn.logit_scale` present: cosine attention (no flash-attn).
-    Cosine,
-    /// Absent: plain scaled dot product (flash-attn semantics, how the release was trained).
-    Dot,
-}
-
-/// How a key is needed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Need {
-    /// Must be present with this shape.
-    Required,
-    /// Used when present (dead compute recorded as intermediates, or buffers to verify);
-    /// a wrong shape is still an error.
-    Optional,
-}
-
-/// One expected key.
-#[derive(Clone, Debug)]
-pub(crate) struct KeySpec {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub need: Need,
-}
-
-/// Accumulates the key plan.
-#[derive(Default)]
-pub(crate) struct Plan {
-    pub keys: Vec<KeySpec>,
-}
-
-impl Plan {
-    fn req(&mut self, name: String, shape: &[usize]) {
-        self.keys.push(KeySpec {
-            name,
-            shape: shape.to_vec(),
-            need: Need::Required,
-        });
-    }
-    fn opt(&mut self, name: String, shape: &[usize]) {
-        self.keys.push(KeySpec {
-            name,
-            shape: shape.to_vec(),
-            need: Need::Optional,
-        });
-    }
-    fn linear(&mut self, p: &str, out: usize, inp: usize, need: Need) {
-        let f = if need == Need::Required {
-            Plan::req
-        } else {
-            Plan::opt
-        };
-        f(self, format!("{p}.weight"), &[out, inp]);
-        f(self, format!("{p}.bias"), &[out]);
-    }
-    fn norm(&mut self, p: &str, c: usize, need: Need) {
-        let f = if need == Need::Required {
-            Plan::req
-        } else {
-            Plan::opt
-        };
-        f(self, format!("{p}.weight"), &[c]);
-        f(self, format!("{p}.bias"), &[c]);
-    }
-}
-
-pub(crate) const PE_KEY: &str = "sam_prompt_encoder.pe_layer.positional_encoding_gaussian_matrix";
-
-/// The parameter keys of one fuser block (buffers excluded).
-pub(crate) fn fuser_block_plan(p: &str, d: usize, heads: usize, cosine: bool, need: Need) -> Plan {
-    let mut plan = Plan::default();
-    fuser_block_keys(&mut plan, p, d, heads, cosine, need);
-    plan
-}
-
-fn fuser_block_keys(plan: &mut Plan, p: &str, d: usize, heads: usize, cosine: bool, need: Need) {
-    plan.norm(&format!("{p}.norm1"), d, need);
-    plan.linear(&format!("{p}.attn.qkv"), 3 * d, d, need);
-    plan.linear(&format!("{p}.attn.proj"), d, d, need);
-    if cosine {
-        let f = if need == Need::Required {
-            Plan::req
-        } else {
-            Plan::opt
-        };
-        f(plan, format!("{p}.attn.logit_scale"), &[heads, 1, 1]);
-    }
-    plan.norm(&format!("{p}.norm2"), d, need);
-    plan.linear(
-        &format!("{p}.mlp.fc1"),
-        consts::FUSER_MLP_RATIO * d,
-        d,
-        need,
-    );
-    plan.linear(
-        &format!("{p}.mlp.fc2"),
-        d,
-        consts::FUSER_MLP_RATIO * d,
-        need,
-    );
-}
+pub use super::schema::SingleAttn;
 
 /// Decides the single-block attention variant per block from the file.
 pub(crate) fn single_variants(cfg: &Config, file: &WeightFile) -> Vec<Vec<SingleAttn>> {
@@ -328,7 +230,7 @@ pub(crate) fn single_variants(cfg: &Config, file: &WeightFile) -> Vec<Vec<Single
         .map(|(i, st)| {
             (0..st.len())
                 .map(|j| {
-                    if file.contains(&format!("fuser.single_layers.{i}.{j}.attn.logit_scale")) {
+                    if file.contains(&format!("{}.{LOGIT_SCALE}", schema::single_block(i, j))) {
                         SingleAttn::Cosine
                     } else {
                         SingleAttn::Dot
@@ -339,213 +241,15 @@ pub(crate) fn single_variants(cfg: &Config, file: &WeightFile) -> Vec<Vec<Single
         .collect()
 }
 
-/// The full key plan of the model for `cfg` (dead double-stage-0 blocks and the object-score
-/// head are optional; deterministic buffers are optional and verified when present).
-pub(crate) fn plan(cfg: &Config, single: &[Vec<SingleAttn>]) -> Plan {
-    let mut p = Plan::default();
-    let t = &cfg.trunk;
-    let e = t.embed_dim;
-    let d = cfg.d_model;
-    let r = Need::Required;
-    // Trunk.
-    p.req(
-        "image_encoder.trunk.patch_embed.proj.weight".into(),
-        &[e, 3, 7, 7],
-    );
-    p.req("image_encoder.trunk.patch_embed.proj.bias".into(), &[e]);
-    let bs = &t.window_pos_embed_bkg_spatial_size;
-    p.req(
-        "image_encoder.trunk.pos_embed".into(),
-        &[1, e, bs[0], bs[1]],
-    );
-    p.req(
-        "image_encoder.trunk.pos_embed_window".into(),
-        &[1, e, t.window_spec[0], t.window_spec[0]],
-    );
-    for (i, b) in cfg.hiera_blocks().iter().enumerate() {
-        let pre = format!("image_encoder.trunk.blocks.{i}");
-        p.norm(&format!("{pre}.norm1"), b.dim, r);
-        p.linear(&format!("{pre}.attn.qkv"), 3 * b.dim_out, b.dim, r);
-        p.linear(&format!("{pre}.attn.proj"), b.dim_out, b.dim_out, r);
-        p.norm(&format!("{pre}.norm2"), b.dim_out, r);
-        p.linear(
-            &format!("{pre}.mlp.layers.0"),
-            consts::HIERA_MLP_RATIO * b.dim_out,
-            b.dim_out,
-            r,
-        );
-        p.linear(
-            &format!("{pre}.mlp.layers.1"),
-            b.dim_out,
-            consts::HIERA_MLP_RATIO * b.dim_out,
-            r,
-        );
-        if b.dim != b.dim_out {
-            p.linear(&format!("{pre}.proj"), b.dim_out, b.dim, r);
-        }
-    }
-    // Neck: convs.k maps backbone level 3-k.
-    let dims = cfg.stage_dims();
-    for k in 0..4 {
-        p.req(
-            format!("image_encoder.neck.convs.{k}.conv.weight"),
-            &[d, dims[3 - k], 1, 1],
-        );
-        p.req(format!("image_encoder.neck.convs.{k}.conv.bias"), &[d]);
-    }
-    p.req("sam_mask_decoder.conv_s0.weight".into(), &[d / 8, d, 1, 1]);
-    p.req("sam_mask_decoder.conv_s0.bias".into(), &[d / 8]);
-    p.req("sam_mask_decoder.conv_s1.weight".into(), &[d / 4, d, 1, 1]);
-    p.req("sam_mask_decoder.conv_s1.bias".into(), &[d / 4]);
-    // Fuser.
-    let seq0 = cfg.paper_variant.double_stage0_sequential;
-    for (i, st) in cfg.double_blocks().iter().enumerate() {
-        for (j, b) in st.iter().enumerate() {
-            let dead = i == 0 && !seq0 && j + 1 < st.len();
-            let need = if dead { Need::Optional } else { r };
-            let pre = format!("fuser.double_layers.{i}.{j}");
-            fuser_block_keys(&mut p, &pre, d, b.heads, true, need);
-            fuser_buffers(&mut p, &pre, b);
-        }
-    }
-    for (i, st) in cfg.single_blocks().iter().enumerate() {
-        for (j, b) in st.iter().enumerate() {
-            let pre = format!("fuser.single_layers.{i}.{j}");
-            let cos = single.get(i).and_then(|s| s.get(j)) == Some(&SingleAttn::Cosine);
-            fuser_block_keys(&mut p, &pre, d, b.heads, cos, r);
-            fuser_buffers(&mut p, &pre, b);
-        }
-    }
-    // Prompts and the dense PE.
-    let f = cfg.feat_size();
-    p.req("sparse_lemb.weight".into(), &[1, d]);
-    p.req("dense_lemb".into(), &[1, d, f, f]);
-    p.req(PE_KEY.into(), &[2, d / 2]);
-    // Mask decoder.
-    let md = "sam_mask_decoder";
-    for tok in ["obj_score_token", "iou_token", "hf_token", "bbox_token"] {
-        p.req(format!("{md}.{tok}.weight"), &[1, d]);
-    }
-    p.req(
-        format!("{md}.mask_tokens.weight"),
-        &[consts::NUM_MASK_TOKENS, d],
-    );
-    let ci = d / consts::TWOWAY_DOWNSAMPLE;
-    let attn = |p: &mut Plan, pre: &str, inner: usize| {
-        for n in ["q_proj", "k_proj", "v_proj"] {
-            p.linear(&format!("{pre}.{n}"), inner, d, r);
-        }
-        p.linear(&format!("{pre}.out_proj"), d, inner, r);
-    };
-    for l in 0..consts::TWOWAY_DEPTH {
-        let pre = format!("{md}.transformer.layers.{l}");
-        attn(&mut p, &format!("{pre}.self_attn"), d);
-        attn(&mut p, &format!("{pre}.cross_attn_token_to_image"), ci);
-        attn(&mut p, &format!("{pre}.cross_attn_image_to_token"), ci);
-        p.linear(&format!("{pre}.mlp.layers.0"), consts::TWOWAY_MLP, d, r);
-        p.linear(&format!("{pre}.mlp.layers.1"), d, consts::TWOWAY_MLP, r);
-        for n in 1..=4 {
-            p.norm(&format!("{pre}.norm{n}"), d, r);
-        }
-    }
-    attn(
-        &mut p,
-        &format!("{md}.transformer.final_attn_token_to_image"),
-        ci,
-    );
-    p.norm(&format!("{md}.transformer.norm_final_attn"), d, r);
-    p.req(format!("{md}.output_upscaling.0.weight"), &[d, d / 4, 2, 2]);
-    p.req(format!("{md}.output_upscaling.0.bias"), &[d / 4]);
-    p.norm(&format!("{md}.output_upscaling.1"), d / 4, r);
-    p.req(
-        format!("{md}.output_upscaling.3.weight"),
-        &[d / 4, d / 8, 2, 2],
-    );
-    p.req(format!("{md}.output_upscaling.3.bias"), &[d / 8]);
-    p.req(
-        format!("{md}.embedding_maskfeature.0.weight"),
-        &[d / 4, d / 8, 3, 3],
-    );
-    p.req(format!("{md}.embedding_maskfeature.0.bias"), &[d / 4]);
-    p.norm(&format!("{md}.embedding_maskfeature.1"), d / 4, r);
-    p.req(
-        format!("{md}.embedding_maskfeature.3.weight"),
-        &[d / 8, d / 4, 3, 3],
-    );
-    p.req(format!("{md}.embedding_maskfeature.3.bias"), &[d / 8]);
-    let mlp3 = |p: &mut Plan, pre: &str, hidden: usize, out: usize, need: Need| {
-        p.linear(&format!("{pre}.layers.0"), hidden, d, need);
-        p.linear(&format!("{pre}.layers.1"), hidden, hidden, need);
-        p.linear(&format!("{pre}.layers.2"), out, hidden, need);
-    };
-    for i in 0..consts::NUM_MASK_TOKENS {
-        mlp3(
-            &mut p,
-            &format!("{md}.output_hypernetworks_mlps.{i}"),
-            d,
-            d / 8,
-            r,
-        );
-    }
-    mlp3(&mut p, &format!("{md}.hf_mlp"), d, d / 8, r);
-    mlp3(
-        &mut p,
-        &format!("{md}.iou_prediction_head"),
-        consts::HEAD_HIDDEN,
-        consts::NUM_MASK_TOKENS,
-        r,
-    );
-    mlp3(
-        &mut p,
-        &format!("{md}.bbox_prediction_head"),
-        consts::HEAD_HIDDEN,
-        4,
-        r,
-    );
-    mlp3(
-        &mut p,
-        &format!("{md}.pred_obj_score_head"),
-        d,
-        1,
-        Need::Optional,
-    );
-    p
-}
-
-fn fuser_buffers(p: &mut Plan, pre: &str, b: &super::config::FuserBlockSpec) {
-    p.opt(format!("{pre}.attn.rope.inv_freq"), &[b.head_dim / 2]);
-    if b.shift > 0 {
-        let nw = (b.grid.0 / b.window) * (b.grid.1 / b.window);
-        let n = b.window * b.window;
-        p.opt(format!("{pre}.attn_mask"), &[nw, n, n]);
-    }
-}
-
-/// Every key the model reads for `cfg`, with its shape and whether it is required (optional:
-/// the dead double-stage-0 blocks, the object-score head and the deterministic buffers), when
-/// every fuser single block uses `single` attention. Useful to build or convert checkpoints.
-pub fn expected_keys(cfg: &Config, single: SingleAttn) -> Vec<(String, Vec<usize>, bool)> {
-    let variants: Vec<Vec<SingleAttn>> = cfg
-        .single_blocks()
-        .iter()
-        .map(|s| vec![single; s.len()])
-        .collect();
-    plan(cfg, &variants)
-        .keys
-        .into_iter()
-        .map(|k| (k.name, k.shape, k.need == Need::Required))
-        .collect()
-}
-
-/// Checks a file against a plan; returns the set of usable keys, or ONE error listing every
-/// missing / mis-shaped key (and a prompt-naming explanation where it applies).
-pub(crate) fn check(file: &WeightFile, plan: &Plan) -> Result<BTreeSet<String>> {
+/// Checks a file against the schema's keys; returns the set of usable keys, or ONE error
+/// listing every missing / mis-shaped key (and a prompt-naming explanation where it applies).
+pub(crate) fn check(file: &WeightFile, keys: &[KeySpec]) -> Result<BTreeSet<String>> {
     let mut problems = Vec::new();
     let mut ok = BTreeSet::new();
-    for k in &plan.keys {
+    for k in keys {
         match file.shape(&k.name) {
-            None if k.need == Need::Required => {
-                let note = if k.name == PE_KEY {
+            None if k.required() => {
+                let note = if k.name == PE_MATRIX {
                     " (random per training run: only the SAMatcher checkpoint holds it, never take it from SAM 2.1-HQ)"
                 } else {
                     ""
@@ -566,21 +270,16 @@ pub(crate) fn check(file: &WeightFile, plan: &Plan) -> Result<BTreeSet<String>> 
         }
     }
     let has = |k: &str| file.contains(k);
-    let per_view = [
-        "sparse_lemb0.weight",
-        "sparse_lemb1.weight",
-        "dense_lemb0",
-        "dense_lemb1",
-    ];
+    let per_view = PER_VIEW_PROMPTS;
     let mut head = String::new();
-    if (!has("sparse_lemb.weight") || !has("dense_lemb")) && per_view.iter().any(|k| has(k)) {
+    if (!has(SPARSE_PROMPT) || !has(DENSE_PROMPT)) && per_view.iter().any(|k| has(k)) {
         head = "the file holds the per-view prompts `sparse_lemb0/1.weight`, `dense_lemb0/1` but not the shared \
                 `sparse_lemb.weight` / `dense_lemb` that the official forward uses. The official code at this \
                 commit defines only the shared prompts and would silently run with random ones (its \
                 `train_layers` name `*_lemb0/1`, which match nothing), so the result would be irreproducible; \
                 refusing to run (MODEL.md §12, §15)."
             .to_string();
-    } else if has("sparse_lemb.weight") && per_view.iter().any(|k| has(k)) {
+    } else if has(SPARSE_PROMPT) && per_view.iter().any(|k| has(k)) {
         log::warn!(
             "{}: both the shared prompts (`sparse_lemb`, `dense_lemb`) and per-view `*_lemb0/1` are present; \
              using the shared ones, as the official code does",
@@ -588,7 +287,7 @@ pub(crate) fn check(file: &WeightFile, plan: &Plan) -> Result<BTreeSet<String>> 
         );
     }
     if problems.is_empty() {
-        let used: BTreeSet<&str> = plan.keys.iter().map(|k| k.name.as_str()).collect();
+        let used: BTreeSet<&str> = keys.iter().map(|k| k.name.as_str()).collect();
         let unused: Vec<&str> = file.names().filter(|n| !used.contains(n)).collect();
         if !unused.is_empty() {
             log::debug!(
