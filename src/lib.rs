@@ -11,6 +11,7 @@ pub mod guide;
 pub mod kernels;
 pub mod model;
 pub mod pipeline;
+pub mod rope;
 pub mod validate;
 
 pub use backend::{Backend, TensorLike};

@@ -1,7 +1,7 @@
 //! Every WGSL shader parses and validates with naga (no adapter needed), including each
 //! specialisation the launchers build.
 
-use samatcher::kernels::registry::{source, SHADERS};
+use samatcher::gpu::shaders::{source, Shader};
 
 fn validate(name: &str, src: &str) {
     let module = naga::front::wgsl::parse_str(src)
@@ -16,10 +16,9 @@ fn validate(name: &str, src: &str) {
 
 #[test]
 fn every_shader_validates() {
-    assert!(SHADERS.len() >= 9);
-    for (name, _) in SHADERS {
-        let src = source(name, &[]).unwrap();
-        validate(name, &src);
+    for shader in Shader::ALL {
+        let src = source(shader, &[]).unwrap();
+        validate(shader.name(), &src);
     }
 }
 
@@ -27,7 +26,7 @@ fn every_shader_validates() {
 fn attention_specialisations_validate() {
     for dh in [2u32, 4, 6, 8, 16, 24, 32, 48, 64, 72, 96, 128, 256] {
         let tk = samatcher::kernels::attention::keys_per_tile(dh as usize) as u32;
-        let src = source("attention", &[("DH4", dh.div_ceil(4)), ("TK", tk)]).unwrap();
+        let src = source(Shader::Attention, &[("DH4", dh.div_ceil(4)), ("TK", tk)]).unwrap();
         assert!(src.contains(&format!("const DH4: u32 = {}u;", dh.div_ceil(4))));
         validate(&format!("attention DH={dh}"), &src);
     }
@@ -35,6 +34,5 @@ fn attention_specialisations_validate() {
 
 #[test]
 fn unknown_define_is_an_error() {
-    assert!(source("attention", &[("NOPE", 1)]).is_err());
-    assert!(source("no_such_shader", &[]).is_err());
+    assert!(source(Shader::Attention, &[("NOPE", 1)]).is_err());
 }

@@ -5,9 +5,10 @@ use rayon::prelude::*;
 
 use super::gemm::{gemm, Mat};
 use super::CpuTensor;
-use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike};
+use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
+use crate::rope::RopeTable;
 
 /// Queries per block: bounds the f64 logit block to `Q_BLOCK × Nk`.
 const Q_BLOCK: usize = 64;
@@ -32,37 +33,7 @@ fn check_cols(what: &str, c: &Cols<'_, CpuTensor>, width: usize) -> Result<(usiz
     Ok((s[0], s[1], s[2]))
 }
 
-/// RoPE tables: `cos[p·half + i]`, `sin[..]` in f32, exactly as documented on [`Rope`].
-pub(crate) struct RopeTable {
-    pub(crate) half: usize,
-    pub(crate) cos: Vec<f32>,
-    pub(crate) sin: Vec<f32>,
-}
-
 impl RopeTable {
-    pub(crate) fn new(r: &Rope, d: usize, n: usize) -> Self {
-        let half = d / 2;
-        let inv: Vec<f32> = (0..half)
-            .map(|i| 1.0f32 / r.base.powf((2 * i) as f32 / d as f32))
-            .collect();
-        let mut cos = vec![0f32; n * half];
-        let mut sin = vec![0f32; n * half];
-        for p in 0..n {
-            let off = if p % 2 == 0 {
-                r.offset_even
-            } else {
-                r.offset_odd
-            };
-            let t = p as f32 + off;
-            for i in 0..half {
-                let th = t * inv[i];
-                cos[p * half + i] = th.cos();
-                sin[p * half + i] = th.sin();
-            }
-        }
-        RopeTable { half, cos, sin }
-    }
-
     /// Rotates one head vector (f32 arithmetic, like the reference implementation).
     fn apply(&self, p: usize, x: &[f32], out: &mut [f32]) {
         let h = self.half;

@@ -7,6 +7,7 @@
 pub mod device;
 pub mod pool;
 pub mod profiler;
+pub mod shaders;
 pub mod tensor;
 
 use std::collections::HashMap;
@@ -14,11 +15,11 @@ use std::sync::{Arc, Mutex};
 
 pub use device::{AdapterChoice, AdapterSummary, DeviceInfo};
 pub use pool::PoolStats;
+pub use shaders::Shader;
 pub use tensor::GpuTensor;
 
 use crate::backend::TensorLike;
 use crate::error::{Error, Result};
-use crate::kernels::registry;
 
 /// Bytes of immediate data every pipeline layout reserves.
 pub(crate) const IMMEDIATE_BYTES: u32 = 128;
@@ -32,8 +33,10 @@ const FLUSH_EVERY: usize = 192;
 /// lines tagged `// @define NAME`), `override` constants and the binding layout.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub(crate) struct PipelineKey {
-    pub shader: &'static str,
+    pub shader: Shader,
     pub entry: &'static str,
+    /// Size of the parameter block the kernel reads (checked on every dispatch).
+    pub params: usize,
     pub defines: Vec<(&'static str, u32)>,
     pub overrides: Vec<(&'static str, u32)>,
     pub read_only: Vec<bool>,
@@ -190,11 +193,11 @@ impl Gpu {
         if let Some(p) = self.pipelines.lock().map_err(poison)?.get(key) {
             return Ok(p.clone());
         }
-        let src = registry::source(key.shader, &key.defines)?;
+        let src = shaders::source(key.shader, &key.defines)?;
         let (_, pl) = self.layout(&key.read_only)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let desc = wgpu::ShaderModuleDescriptor {
-            label: Some(key.shader),
+            label: Some(key.shader.name()),
             source: wgpu::ShaderSource::Wgsl(src.into()),
         };
         let module = if self.unchecked {
@@ -224,7 +227,7 @@ impl Gpu {
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Shader {
-                shader: format!("{}::{}", key.shader, key.entry),
+                shader: format!("{}::{}", key.shader.name(), key.entry),
                 msg: e.to_string(),
             });
         }
@@ -305,11 +308,12 @@ impl Gpu {
                 key.entry
             )));
         }
-        if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 {
+        if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 || imm.len() != key.params {
             return Err(Error::Device(format!(
-                "kernel {}: parameter block of {} bytes",
+                "kernel {}: parameter block of {} bytes (its `Params` has {})",
                 key.entry,
-                imm.len()
+                imm.len(),
+                key.params
             )));
         }
         let maxg = self.info.max_workgroups_per_dim;

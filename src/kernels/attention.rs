@@ -2,15 +2,13 @@
 //! cosine/dot logits, 1-D RoPE and additive window masks. One pipeline per head dim. Groups are
 //! split when q/k/v/out exceed the binding limit.
 
-use super::{bytes_of, chunks, range, whole};
+use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
 use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     nq: u32,
     nk: u32,
     heads: u32,
@@ -27,7 +25,15 @@ struct Params {
     rope: u32,
     scale: f32,
     dh: u32,
-}
+} }
+
+const ATTENTION: Kernel = Kernel {
+    shader: Shader::Attention,
+    entry: "attention",
+    read_only: &[true, true, true, true, true, true, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 1] = [ATTENTION];
 
 /// Largest head dim a pipeline is built for.
 pub const MAX_HEAD_DIM: usize = 256;
@@ -43,9 +49,9 @@ pub fn keys_per_tile(dh: usize) -> usize {
 }
 
 /// The RoPE table `(n, dh)`: `[cos θ | sin θ]` per position, the CPU reference's table
-/// ([`crate::cpu::attention::RopeTable`]) laid out for the kernel.
+/// ([`crate::rope::RopeTable`]) laid out for the kernel.
 pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
-    let rt = crate::cpu::attention::RopeTable::new(r, dh, n);
+    let rt = crate::rope::RopeTable::new(r, dh, n);
     let half = rt.half;
     let mut t = vec![0f32; n * dh];
     for p in 0..n {
@@ -154,13 +160,10 @@ pub fn attention(
     };
     let y = gpu.empty(&[g, nq, width])?;
     let tk = keys_per_tile(dh);
-    let kk = crate::gpu::PipelineKey {
-        shader: "attention",
-        entry: "attention",
-        defines: vec![("DH4", dh.div_ceil(4) as u32), ("TK", tk as u32)],
-        overrides: vec![],
-        read_only: vec![true, true, true, true, true, true, false],
-    };
+    let kk = key_with(
+        &ATTENTION,
+        vec![("DH4", dh.div_ceil(4) as u32), ("TK", tk as u32)],
+    );
     let dummy = gpu.dummy()?;
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     if nq.div_ceil(64) > maxd || h > maxd {

@@ -1,15 +1,13 @@
 //! `shaders/conv.wgsl`: direct Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW). Split over the
 //! batch when a tensor exceeds the binding limit.
 
-use super::{bytes_of, chunks, grid, key, range, whole};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     n: u32,
     ci: u32,
     h: u32,
@@ -22,7 +20,21 @@ struct Params {
     stride: u32,
     pad: u32,
     has_bias: u32,
-}
+} }
+
+const CONV2D: Kernel = Kernel {
+    shader: Shader::Conv,
+    entry: "conv2d",
+    read_only: &[true, true, true, false],
+    params: Params::LAYOUT,
+};
+const CONV_TRANSPOSE2X2: Kernel = Kernel {
+    shader: Shader::Conv,
+    entry: "conv_transpose2x2",
+    read_only: &[true, true, true, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 2] = [CONV2D, CONV_TRANSPOSE2X2];
 
 pub fn conv2d(
     gpu: &Gpu,
@@ -67,7 +79,7 @@ pub fn conv2d(
         return conv1x1(gpu, x, w, b);
     }
     let y = gpu.empty(&[n, co, oh, ow])?;
-    let k = key("conv", "conv2d", &[true, true, true, false]);
+    let k = key(&CONV2D);
     for (s, len) in chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")? {
         let p = Params {
             n: len as u32,
@@ -130,7 +142,7 @@ pub fn conv_transpose2x2(
         );
     }
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
-    let k = key("conv", "conv_transpose2x2", &[true, true, true, false]);
+    let k = key(&CONV_TRANSPOSE2X2);
     for (s, len) in chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")? {
         let p = Params {
             n: len as u32,

@@ -1,15 +1,13 @@
 //! `shaders/elementwise.wgsl`, `shaders/binary.wgsl`: activations, broadcasting binary ops,
 //! affine, row softmax.
 
-use super::{bytes_of, chunks, grid, key, range};
+use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::{BinOp, TensorLike, Unary};
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     n: u32,
     bn: u32,
     op: u32,
@@ -18,11 +16,37 @@ struct Params {
     bias: f32,
     cols: u32,
     rows: u32,
+} }
+
+params! { BinaryParams {
+    n: u32,
+    bn: u32,
+    op: u32,
+    b_off: u32,
+} }
+
+const fn map(entry: &'static str) -> Kernel {
+    Kernel {
+        shader: Shader::Elementwise,
+        entry,
+        read_only: &[true, false],
+        params: Params::LAYOUT,
+    }
 }
+const UNARY: Kernel = map("unary");
+const AFFINE: Kernel = map("affine");
+const SOFTMAX: Kernel = map("softmax");
+const BINARY: Kernel = Kernel {
+    shader: Shader::Binary,
+    entry: "binary",
+    read_only: &[true, true, false],
+    params: BinaryParams::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 4] = [UNARY, AFFINE, SOFTMAX, BINARY];
 
 fn run_map(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: &Kernel,
     x: &GpuTensor,
     op: u32,
     scale: f32,
@@ -30,8 +54,8 @@ fn run_map(
 ) -> Result<GpuTensor> {
     let y = gpu.empty(x.shape())?;
     let n = x.numel();
-    let k = key("elementwise", entry, &[true, false]);
-    for (s, len) in chunks(gpu, n, &[1, 1], entry)? {
+    let k = key(kernel);
+    for (s, len) in chunks(gpu, n, &[1, 1], kernel.entry)? {
         let p = Params {
             n: len as u32,
             bn: 0,
@@ -58,11 +82,11 @@ pub fn unary(gpu: &Gpu, x: &GpuTensor, op: Unary) -> Result<GpuTensor> {
         Unary::Relu => 1,
         Unary::Sigmoid => 2,
     };
-    run_map(gpu, "unary", x, code, 0.0, 0.0)
+    run_map(gpu, &UNARY, x, code, 0.0, 0.0)
 }
 
 pub fn affine(gpu: &Gpu, x: &GpuTensor, scale: f32, bias: f32) -> Result<GpuTensor> {
-    run_map(gpu, "affine", x, 0, scale, bias)
+    run_map(gpu, &AFFINE, x, 0, scale, bias)
 }
 
 pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuTensor> {
@@ -81,7 +105,7 @@ pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuT
         BinOp::Sub => 1,
         BinOp::Mul => 2,
     };
-    let k = key("binary", "binary", &[true, true, false]);
+    let k = key(&BINARY);
     let same = bn == n;
     for (s, len) in chunks(gpu, n, &[1, 1], "binary")? {
         let (bs, blen, bnn, boff) = if same {
@@ -89,7 +113,12 @@ pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuT
         } else {
             (0, bn, bn, s % bn)
         };
-        let p = [len as u32, bnn as u32, code, boff as u32];
+        let p = BinaryParams {
+            n: len as u32,
+            bn: bnn as u32,
+            op: code,
+            b_off: boff as u32,
+        };
         gpu.dispatch(
             &k,
             &[
@@ -97,7 +126,7 @@ pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuT
                 range(b, bs, blen, true),
                 range(&y, s, len, false),
             ],
-            bytemuck::cast_slice(&p),
+            bytes_of(&p),
             grid(gpu, len.div_ceil(256))?,
         )?;
     }
@@ -109,7 +138,7 @@ pub fn softmax(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
     let cols = *x.shape().last().unwrap_or(&1);
     let rows = if cols == 0 { 0 } else { x.numel() / cols };
     let y = gpu.empty(x.shape())?;
-    let k = key("elementwise", "softmax", &[true, false]);
+    let k = key(&SOFTMAX);
     for (s, len) in chunks(gpu, rows, &[cols], "softmax")? {
         let p = Params {
             n: 0,

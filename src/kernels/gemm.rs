@@ -2,15 +2,13 @@
 //! `matmul`. Rows (linear) or batches (matmul) are split so every binding fits the adapter's
 //! storage-binding limit.
 
-use super::{bytes_of, chunks, key, range, whole};
+use super::{bytes_of, chunks, key, params, range, whole, Kernel};
 use crate::backend::{Act, TensorLike};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
-use crate::gpu::{Bind, Gpu, GpuTensor};
+use crate::gpu::{Bind, Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     m: u32,
     n: u32,
     k: u32,
@@ -19,7 +17,21 @@ struct Params {
     b_bs: u32,
     c_bs: u32,
     alpha: f32,
-}
+} }
+
+const GEMM: Kernel = Kernel {
+    shader: Shader::Gemm,
+    entry: "gemm",
+    read_only: &[true, true, true, true, false],
+    params: Params::LAYOUT,
+};
+const GEMM_SG8: Kernel = Kernel {
+    shader: Shader::GemmSg,
+    entry: "gemm_sg8",
+    read_only: &[true, true, true, true, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 2] = [GEMM, GEMM_SG8];
 
 const TILE: usize = 64;
 const SG_TILE: usize = 32;
@@ -62,10 +74,7 @@ fn kernel_for(
     batch: usize,
 ) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
     match v {
-        Variant::Tiled => Ok((
-            key("gemm", "gemm", &[true, true, true, true, false]),
-            groups(gpu, m, n, batch)?,
-        )),
+        Variant::Tiled => Ok((key(&GEMM), groups(gpu, m, n, batch)?)),
         Variant::Subgroup8 => {
             let g = [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch];
             let maxd = gpu.info.max_workgroups_per_dim as usize;
@@ -74,10 +83,7 @@ fn kernel_for(
                     "gemm grid {g:?} exceeds {maxd} workgroups per dimension"
                 )));
             }
-            Ok((
-                key("gemm_sg", "gemm_sg8", &[true, true, true, true, false]),
-                [g[0] as u32, g[1] as u32, g[2] as u32],
-            ))
+            Ok((key(&GEMM_SG8), [g[0] as u32, g[1] as u32, g[2] as u32]))
         }
     }
 }

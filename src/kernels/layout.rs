@@ -2,15 +2,13 @@
 //! with cyclic shift and zero padding, 2×2 max-pool on channels-last grids. Split along the
 //! leading axis when a tensor exceeds the binding limit and the op keeps that axis.
 
-use super::{bytes_of, chunks, grid, key, range};
+use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::TensorLike;
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     shape: [u32; 8],
     in_st: [u32; 8],
     out_st: [u32; 8],
@@ -18,7 +16,38 @@ struct Params {
     out_off: u32,
     n: u32,
     rank: u32,
-}
+} }
+
+const COPY_STRIDED: Kernel = Kernel {
+    shader: Shader::Layout,
+    entry: "copy_strided",
+    read_only: &[true, false],
+    params: Params::LAYOUT,
+};
+const WINDOW_PARTITION: Kernel = Kernel {
+    shader: Shader::Layout,
+    entry: "window_partition",
+    read_only: &[true, false],
+    params: Params::LAYOUT,
+};
+const WINDOW_UNPARTITION: Kernel = Kernel {
+    shader: Shader::Layout,
+    entry: "window_unpartition",
+    read_only: &[true, false],
+    params: Params::LAYOUT,
+};
+const MAXPOOL2X2: Kernel = Kernel {
+    shader: Shader::Layout,
+    entry: "maxpool2x2",
+    read_only: &[true, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 4] = [
+    COPY_STRIDED,
+    WINDOW_PARTITION,
+    WINDOW_UNPARTITION,
+    MAXPOOL2X2,
+];
 
 const MAX_RANK: usize = 8;
 
@@ -69,7 +98,7 @@ fn copy(
         p.in_st[i] = in_st[i] as u32;
         p.out_st[i] = out_st[i] as u32;
     }
-    let k = key("layout", "copy_strided", &[true, false]);
+    let k = key(&COPY_STRIDED);
     gpu.dispatch(
         &k,
         &[
@@ -252,7 +281,7 @@ pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
 #[allow(clippy::too_many_arguments)]
 fn per_batch(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: &Kernel,
     x: &GpuTensor,
     y: &GpuTensor,
     b: usize,
@@ -260,8 +289,8 @@ fn per_batch(
     po: usize,
     params: impl Fn(usize, usize) -> Params,
 ) -> Result<()> {
-    let k = key("layout", entry, &[true, false]);
-    for (s, len) in chunks(gpu, b, &[pi, po], entry)? {
+    let k = key(kernel);
+    for (s, len) in chunks(gpu, b, &[pi, po], kernel.entry)? {
         let n = len * po;
         let p = params(len, n);
         gpu.dispatch(
@@ -323,7 +352,7 @@ pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Re
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let y = gpu.empty(&[b * nwh * nww, ws * ws, c])?;
     let (pi, po) = (h * w * c, nwh * nww * ws * ws * c);
-    per_batch(gpu, "window_partition", x, &y, b, pi, po, |len, n| {
+    per_batch(gpu, &WINDOW_PARTITION, x, &y, b, pi, po, |len, n| {
         window_params(len, h, w, c, ws, shift, nwh, nww, n)
     })?;
     Ok(y)
@@ -354,7 +383,7 @@ pub fn window_unpartition(
     );
     let y = gpu.empty(&[b, h, w, c])?;
     let (pi, po) = (nwh * nww * ws * ws * c, h * w * c);
-    per_batch(gpu, "window_unpartition", x, &y, b, pi, po, |len, n| {
+    per_batch(gpu, &WINDOW_UNPARTITION, x, &y, b, pi, po, |len, n| {
         window_params(len, h, w, c, ws, shift, nwh, nww, n)
     })?;
     Ok(y)
@@ -375,7 +404,7 @@ pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
     );
     let y = gpu.empty(&[b, h / 2, w / 2, c])?;
     let (pi, po) = (h * w * c, (h / 2) * (w / 2) * c);
-    per_batch(gpu, "maxpool2x2", x, &y, b, pi, po, |len, n| {
+    per_batch(gpu, &MAXPOOL2X2, x, &y, b, pi, po, |len, n| {
         window_params(len, h, w, c, 0, 0, 0, 0, n)
     })?;
     Ok(y)

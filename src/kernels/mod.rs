@@ -9,22 +9,120 @@ pub mod elementwise;
 pub mod gemm;
 pub mod layout;
 pub mod norm;
-pub mod registry;
 pub mod resize;
 pub mod select;
 
 use crate::backend::*;
 use crate::ensure_shape;
 use crate::error::{Error, Result};
-use crate::gpu::{Bind, Gpu, GpuTensor, PipelineKey};
+use crate::gpu::{Bind, Gpu, GpuTensor, PipelineKey, Shader};
 
-pub(crate) fn key(shader: &'static str, entry: &'static str, read_only: &[bool]) -> PipelineKey {
+/// One kernel entry point, declared once next to its launcher: the shader, the bindings in
+/// binding order (`true` = `read`, `false` = `read_write`) and the layout of its immediate
+/// `Params` block. The pipeline layout is built from it, and `tests/params_layout.rs` checks it
+/// against the WGSL through naga reflection.
+#[derive(Clone, Copy, Debug)]
+pub struct Kernel {
+    pub shader: Shader,
+    pub entry: &'static str,
+    pub read_only: &'static [bool],
+    pub params: ParamsLayout,
+}
+
+/// The layout of a Rust `Params` struct (from `size_of` / `offset_of!`).
+#[derive(Clone, Copy, Debug)]
+pub struct ParamsLayout {
+    pub size: usize,
+    pub fields: &'static [ParamField],
+}
+
+/// One field of a `Params` struct: `count` consecutive 4-byte `scalar`s at `offset`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ParamField {
+    pub name: &'static str,
+    pub offset: usize,
+    pub scalar: Scalar,
+    pub count: usize,
+}
+
+/// The 4-byte scalar types a parameter block holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scalar {
+    U32,
+    F32,
+}
+
+/// A type a `Params` field may have.
+pub(crate) trait ParamType {
+    const SCALAR: Scalar;
+    const COUNT: usize;
+}
+impl ParamType for u32 {
+    const SCALAR: Scalar = Scalar::U32;
+    const COUNT: usize = 1;
+}
+impl ParamType for f32 {
+    const SCALAR: Scalar = Scalar::F32;
+    const COUNT: usize = 1;
+}
+impl<T: ParamType, const N: usize> ParamType for [T; N] {
+    const SCALAR: Scalar = T::SCALAR;
+    const COUNT: usize = N * T::COUNT;
+}
+
+/// Declares a `#[repr(C)]` parameter struct and its [`ParamsLayout`] (`Name::LAYOUT`).
+macro_rules! params {
+    ($(#[$m:meta])* $name:ident { $($f:ident: $ft:ty),* $(,)? }) => {
+        $(#[$m])*
+        #[repr(C)]
+        #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+        pub(crate) struct $name {
+            $(pub $f: $ft),*
+        }
+        impl $name {
+            pub(crate) const LAYOUT: $crate::kernels::ParamsLayout = $crate::kernels::ParamsLayout {
+                size: std::mem::size_of::<$name>(),
+                fields: &[$($crate::kernels::ParamField {
+                    name: stringify!($f),
+                    offset: std::mem::offset_of!($name, $f),
+                    scalar: <$ft as $crate::kernels::ParamType>::SCALAR,
+                    count: <$ft as $crate::kernels::ParamType>::COUNT,
+                }),*],
+            };
+        }
+    };
+}
+pub(crate) use params;
+
+/// Every kernel of every launcher.
+pub fn all_kernels() -> Vec<Kernel> {
+    [
+        &attention::KERNELS[..],
+        &conv::KERNELS[..],
+        &elementwise::KERNELS[..],
+        &gemm::KERNELS[..],
+        &layout::KERNELS[..],
+        &norm::KERNELS[..],
+        &resize::KERNELS[..],
+        &select::KERNELS[..],
+    ]
+    .concat()
+}
+
+/// The pipeline key of `k` without specialisation.
+pub(crate) fn key(k: &Kernel) -> PipelineKey {
+    key_with(k, vec![])
+}
+
+/// The pipeline key of `k` with `// @define` values.
+pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, u32)>) -> PipelineKey {
     PipelineKey {
-        shader,
-        entry,
-        defines: vec![],
+        shader: k.shader,
+        entry: k.entry,
+        params: k.params.size,
+        defines,
         overrides: vec![],
-        read_only: read_only.to_vec(),
+        read_only: k.read_only.to_vec(),
     }
 }
 

@@ -1,20 +1,38 @@
 //! `shaders/norm.wgsl`: LayerNorm over the last axis, LayerNorm2d over the channels of NCHW.
 
-use super::{bytes_of, chunks, grid, key, range, whole};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     rows: u32,
     c: u32,
     hw: u32,
     _pad: u32,
     eps: f32,
-}
+} }
+
+const LAYER_NORM2D: Kernel = Kernel {
+    shader: Shader::Norm,
+    entry: "layer_norm2d",
+    read_only: &[true, true, true, false],
+    params: Params::LAYOUT,
+};
+const LAYER_NORM: Kernel = Kernel {
+    shader: Shader::Norm,
+    entry: "layer_norm",
+    read_only: &[true, true, true, false],
+    params: Params::LAYOUT,
+};
+const LAYER_NORM_ROWS: Kernel = Kernel {
+    shader: Shader::Norm,
+    entry: "layer_norm_rows",
+    read_only: &[true, true, true, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 3] = [LAYER_NORM2D, LAYER_NORM, LAYER_NORM_ROWS];
 
 pub fn layer_norm(
     gpu: &Gpu,
@@ -41,15 +59,11 @@ pub fn layer_norm(
     let y = gpu.empty(x.shape())?;
     // Short rows: a thread per row; long rows: a workgroup per row.
     let per_thread = c <= 256;
-    let k = key(
-        "norm",
-        if per_thread {
-            "layer_norm_rows"
-        } else {
-            "layer_norm"
-        },
-        &[true, true, true, false],
-    );
+    let k = key(if per_thread {
+        &LAYER_NORM_ROWS
+    } else {
+        &LAYER_NORM
+    });
     for (s, len) in chunks(gpu, rows, &[c, c], "layer_norm")? {
         let p = Params {
             rows: len as u32,
@@ -100,7 +114,7 @@ pub fn layer_norm2d(
         b.shape()
     );
     let y = gpu.empty(x.shape())?;
-    let k = key("norm", "layer_norm2d", &[true, true, true, false]);
+    let k = key(&LAYER_NORM2D);
     for (s, len) in chunks(gpu, n, &[c * hw, c * hw], "layer_norm2d")? {
         let px = len * hw;
         let p = Params {

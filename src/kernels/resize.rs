@@ -1,14 +1,12 @@
 //! `shaders/resize.wgsl`: PyTorch-semantics interpolation and the fused dloc mask upsampling.
 
-use super::{bytes_of, chunks, grid, key, range};
+use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::{Interp, MaskPost, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     planes: u32,
     ih: u32,
     iw: u32,
@@ -21,7 +19,21 @@ struct Params {
     post: u32,
     thresh: f32,
     _pad: u32,
-}
+} }
+
+const RESIZE: Kernel = Kernel {
+    shader: Shader::Resize,
+    entry: "resize",
+    read_only: &[true, false],
+    params: Params::LAYOUT,
+};
+const UPSAMPLE_MASK: Kernel = Kernel {
+    shader: Shader::Resize,
+    entry: "upsample_mask",
+    read_only: &[true, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 2] = [RESIZE, UPSAMPLE_MASK];
 
 pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<GpuTensor> {
     let r = x.shape().len();
@@ -47,7 +59,7 @@ pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> R
         Interp::Bicubic => 2,
         Interp::Nearest => 3,
     };
-    let k = key("resize", "resize", &[true, false]);
+    let k = key(&RESIZE);
     for (s, len) in chunks(gpu, planes, &[ih * iw, oh * ow], "resize")? {
         let p = Params {
             planes: len as u32,
@@ -115,7 +127,7 @@ pub fn upsample_mask(
         MaskPost::Threshold(t) => (2, t),
     };
     let y = gpu.empty(&[n, oh, ow])?;
-    let k = key("resize", "upsample_mask", &[true, false]);
+    let k = key(&UPSAMPLE_MASK);
     for (st, len) in chunks(gpu, n, &[ih * iw, oh * ow], "upsample_mask")? {
         let p = Params {
             planes: len as u32,

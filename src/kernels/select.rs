@@ -1,22 +1,28 @@
 //! `shaders/select.wgsl`: the decoder's dynamic-stability mask selection, on the GPU (no
 //! readback of the decision).
 
-use super::{key, whole};
+use super::{key, params, whole, Kernel};
 use crate::backend::{MaskSelect, MaskSelection, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     n: u32,
     hw: u32,
     mode: u32,
     _pad: u32,
     delta: f32,
     thresh: f32,
-}
+} }
+
+const SELECT_MASKS: Kernel = Kernel {
+    shader: Shader::Select,
+    entry: "select_masks",
+    read_only: &[true, true, false, false, false],
+    params: Params::LAYOUT,
+};
+pub(crate) const KERNELS: [Kernel; 1] = [SELECT_MASKS];
 
 pub fn select_masks(
     gpu: &Gpu,
@@ -53,7 +59,7 @@ pub fn select_masks(
         delta,
         thresh,
     };
-    let k = key("select", "select_masks", &[true, true, false, false, false]);
+    let k = key(&SELECT_MASKS);
     gpu.dispatch(
         &k,
         &[

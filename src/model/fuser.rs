@@ -43,9 +43,7 @@ pub(crate) fn shift_mask(h: usize, w: usize, ws: usize, shift: usize) -> HostTen
 
 /// The RoPE frequencies `1 / 10000^(2i/d)` (f32), as the `attn.rope.inv_freq` buffer holds them.
 pub(crate) fn rope_inv_freq(d: usize) -> Vec<f32> {
-    (0..d / 2)
-        .map(|i| 1.0f32 / consts::ROPE_BASE.powf((2 * i) as f32 / d as f32))
-        .collect()
+    crate::rope::inv_freq(consts::ROPE_BASE, d)
 }
 
 pub(crate) struct Block<B: Backend> {
