@@ -660,10 +660,18 @@ fn forbidden_globals_are_errors_naming_them() {
 fn huge_and_short_declared_sizes_are_refused_without_allocating() {
     let Some(g) = golden_dir() else { return };
     let dir = tmpdir("huge");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let mut golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
     let out = dir.join("m.safetensors");
-    let key = "sam_mask_decoder.mask_tokens.weight";
-    let idx = golden.iter().position(|(n, _, _)| n == key).unwrap();
+    // A tensor outside the model's schema (whose shapes the converter checks first), written
+    // with `--keep-all` so that its storage is validated.
+    let key = "no_mem_embed";
+    let src = golden
+        .iter()
+        .find(|(n, _, _)| n == "sam_mask_decoder.mask_tokens.weight")
+        .unwrap()
+        .clone();
+    golden.push((key.to_string(), src.1, src.2));
+    let idx = golden.len() - 1;
     let spec = |numel: u64, shape: &[u64], offset: u64| {
         let mut pk = Pk::fragment(false);
         pk.tensor(&TensorSpec {
@@ -707,7 +715,9 @@ fn huge_and_short_declared_sizes_are_refused_without_allocating() {
         let ck = synth_checkpoint(&golden, &Layout::default(), &[(key, raw)], &[]);
         let p = dir.join("huge.ckpt");
         std::fs::write(&p, ck).unwrap();
-        let e = convert_err(&opts(&g, &p, &out));
+        let mut o = opts(&g, &p, &out);
+        o.keep_all = true;
+        let e = convert_err(&o);
         assert!(e.contains(needle) && e.contains(key), "{what}: {e}");
     }
     std::fs::remove_dir_all(&dir).unwrap();

@@ -30,6 +30,7 @@ fn official_schema_matches_the_key_table() {
         for line in tsv.lines().skip(1) {
             let c: Vec<&str> = line.split('\t').collect();
             let (key, shape, kind, usage, var) = (c[0], c[1], c[3], c[4], c[5]);
+            let note = c.get(7).copied().unwrap_or("");
             if variant == AttentionVariant::Flash && var == "cosine-only" {
                 continue;
             }
@@ -47,7 +48,9 @@ fn official_schema_matches_the_key_table() {
             };
             let kind = match kind {
                 "param" => Kind::Param,
-                "buffer" => Kind::Buffer,
+                // Buffers are deterministic except the dense-PE matrix (random at construction).
+                "buffer" if note.contains("only the samatcher ckpt has it") => Kind::Buffer,
+                "buffer" => Kind::Derived,
                 k => panic!("unknown kind `{k}` of `{key}`"),
             };
             let shape: Vec<usize> = shape.split('x').map(|d| d.parse().unwrap()).collect();
@@ -296,7 +299,7 @@ fn random_weights_follow_the_schema() {
         let keys = schema::keys(&cfg, &schema::uniform_single(&cfg, SingleAttn::Dot));
         let params: BTreeMap<&str, &[usize]> = keys
             .iter()
-            .filter(|k| k.kind == Kind::Param)
+            .filter(|k| k.kind != Kind::Derived)
             .map(|k| (k.name.as_str(), k.shape.as_slice()))
             .collect();
         let got: BTreeMap<&str, &[usize]> =

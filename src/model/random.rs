@@ -19,7 +19,7 @@ pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<Wei
     let mut tensors = BTreeMap::new();
     for k in schema::keys(cfg, &schema::uniform_single(cfg, single)) {
         // Deterministic buffers are recomputed by the loader when absent.
-        if k.kind == Kind::Buffer {
+        if k.kind == Kind::Derived {
             continue;
         }
         let n: usize = k.shape.iter().product();

@@ -48,9 +48,11 @@ pub enum SingleAttn {
 pub enum Kind {
     /// A trained parameter.
     Param,
+    /// A registered buffer that must be loaded (the dense-PE matrix: random per training run).
+    Buffer,
     /// A deterministic buffer (`attn.rope.inv_freq`, `attn_mask`): optional, verified when
     /// present, recomputed otherwise.
-    Buffer,
+    Derived,
 }
 
 /// Whether the outputs depend on a key.
@@ -73,9 +75,10 @@ pub struct KeySpec {
 }
 
 impl KeySpec {
-    /// Must be present (a used parameter); everything else is optional (but shape-checked).
+    /// Must be present (used and not recomputable); everything else is optional (but
+    /// shape-checked).
     pub fn required(&self) -> bool {
-        self.kind == Kind::Param && self.role == Role::Used
+        self.kind != Kind::Derived && self.role == Role::Used
     }
 }
 
@@ -165,13 +168,13 @@ fn fuser_buffers(k: &mut Keys, p: &str, b: &FuserBlockSpec) {
     k.push(
         format!("{p}.attn.rope.inv_freq"),
         &[b.head_dim / 2],
-        Kind::Buffer,
+        Kind::Derived,
     );
     // The official block registers `attn_mask = None` (no state_dict entry) without a shift.
     if b.shift > 0 {
         let nw = (b.grid.0 / b.window) * (b.grid.1 / b.window);
         let n = b.window * b.window;
-        k.push(format!("{p}.attn_mask"), &[nw, n, n], Kind::Buffer);
+        k.push(format!("{p}.attn_mask"), &[nw, n, n], Kind::Derived);
     }
 }
 
@@ -243,7 +246,7 @@ pub fn keys(cfg: &Config, single: &[Vec<SingleAttn>]) -> Vec<KeySpec> {
     let f = cfg.feat_size();
     k.param(SPARSE_PROMPT.into(), &[1, d]);
     k.param(DENSE_PROMPT.into(), &[1, d, f, f]);
-    k.param(PE_MATRIX.into(), &[2, d / 2]);
+    k.push(PE_MATRIX.into(), &[2, d / 2], Kind::Buffer);
     // Mask decoder.
     for tok in ["obj_score_token", "iou_token", "hf_token", "bbox_token"] {
         k.param(format!("{md}.{tok}.weight"), &[1, d]);
