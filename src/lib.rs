@@ -12,6 +12,7 @@ pub mod kernels;
 pub mod model;
 pub mod pipeline;
 pub mod rope;
+pub mod shape;
 pub mod validate;
 
 pub use backend::{Backend, TensorLike};

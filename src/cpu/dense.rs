@@ -5,8 +5,7 @@ use rayon::prelude::*;
 
 use super::gemm::{gemm, par, Mat};
 use super::{gelu, numel, par_rows, CpuTensor};
-use crate::backend::{Act, TensorLike};
-use crate::ensure_shape;
+use crate::backend::Act;
 use crate::error::Result;
 
 /// Above this many multiply-adds per matrix product, one product uses all threads; below it,
@@ -20,40 +19,16 @@ pub(super) fn linear(
     act: Act,
     residual: Option<&CpuTensor>,
 ) -> Result<CpuTensor> {
-    ensure_shape!(!x.shape.is_empty(), "linear", "x is a scalar");
-    ensure_shape!(
-        w.shape.len() == 2,
-        "linear",
-        "weight must be (N, K), got {:?}",
-        w.shape
-    );
+    crate::shape::linear(
+        &x.shape,
+        &w.shape,
+        b.map(|b| b.shape.as_slice()),
+        residual.map(|r| r.shape.as_slice()),
+    )?;
     let k = *x.shape.last().unwrap_or(&0);
-    let (n, wk) = (w.shape[0], w.shape[1]);
-    ensure_shape!(
-        wk == k,
-        "linear",
-        "x {:?} has K = {k} but weight {:?} expects {wk}",
-        x.shape,
-        w.shape
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == n,
-            "linear",
-            "bias {:?} does not have {n} elements",
-            b.shape
-        );
-    }
+    let n = w.shape[0];
     let mut shape = x.shape.clone();
     *shape.last_mut().unwrap_or(&mut 0) = n;
-    if let Some(r) = residual {
-        ensure_shape!(
-            r.shape == shape,
-            "linear",
-            "residual {:?} is not shaped like the output {shape:?}",
-            r.shape
-        );
-    }
     let m = numel(&x.shape[..x.shape.len() - 1]);
     let bias = b.map(|b| b.data());
     // Without an activation, bias and residual go into the GEMM's initial accumulator; with one,
@@ -115,33 +90,9 @@ pub(super) fn linear(
 }
 
 pub(super) fn matmul(a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) -> Result<CpuTensor> {
-    ensure_shape!(
-        a.shape.len() == 3 && b.shape.len() == 3,
-        "matmul",
-        "expected rank-3 operands, got a {:?}, b {:?}",
-        a.shape,
-        b.shape
-    );
+    crate::shape::matmul(&a.shape, &b.shape, trans_b)?;
     let (batch, m, k) = (a.shape[0], a.shape[1], a.shape[2]);
-    let (bb, bk, n) = if trans_b {
-        (b.shape[0], b.shape[2], b.shape[1])
-    } else {
-        (b.shape[0], b.shape[1], b.shape[2])
-    };
-    ensure_shape!(
-        bb == batch || bb == 1,
-        "matmul",
-        "b batch {bb} is neither 1 nor a's batch {batch} (a {:?}, b {:?})",
-        a.shape,
-        b.shape
-    );
-    ensure_shape!(
-        bk == k,
-        "matmul",
-        "inner dims differ: a {:?}, b {:?} (trans_b = {trans_b})",
-        a.shape,
-        b.shape
-    );
+    let (bb, n) = (b.shape[0], if trans_b { b.shape[1] } else { b.shape[2] });
     let mut out = vec![0f32; batch * m * n];
     let (ad, bd) = (a.data(), b.data());
     let one = |i: usize, dst: &mut [f32], p: Parallelism| -> Result<()> {
@@ -177,41 +128,15 @@ pub(super) fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<CpuTensor> {
-    ensure_shape!(
-        x.shape.len() == 4,
-        "conv2d",
-        "x must be NCHW, got {:?}",
-        x.shape
-    );
-    ensure_shape!(
-        w.shape.len() == 4,
-        "conv2d",
-        "weight must be (O, I, kh, kw), got {:?}",
-        w.shape
-    );
-    ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
+    crate::shape::conv2d(
+        &x.shape,
+        &w.shape,
+        b.map(|b| b.shape.as_slice()),
+        stride,
+        pad,
+    )?;
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
-    let (co, wi, kh, kw) = (w.shape[0], w.shape[1], w.shape[2], w.shape[3]);
-    ensure_shape!(
-        wi == ci,
-        "conv2d",
-        "x has {ci} channels but weight {:?} expects {wi}",
-        w.shape
-    );
-    ensure_shape!(
-        kh >= 1 && kw >= 1 && h + 2 * pad >= kh && wd + 2 * pad >= kw,
-        "conv2d",
-        "kernel {kh}×{kw} does not fit the padded input {:?} (pad {pad})",
-        x.shape
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == co,
-            "conv2d",
-            "bias {:?} does not have {co} elements",
-            b.shape
-        );
-    }
+    let (co, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
     let (ohw, hw) = (oh * ow, h * wd);
@@ -298,34 +223,9 @@ pub(super) fn conv_transpose2x2(
     w: &CpuTensor,
     b: Option<&CpuTensor>,
 ) -> Result<CpuTensor> {
-    ensure_shape!(
-        x.shape.len() == 4,
-        "conv_transpose2x2",
-        "x must be NCHW, got {:?}",
-        x.shape
-    );
-    ensure_shape!(
-        w.shape.len() == 4 && w.shape[2] == 2 && w.shape[3] == 2,
-        "conv_transpose2x2",
-        "weight must be (I, O, 2, 2), got {:?}",
-        w.shape
-    );
+    crate::shape::conv_transpose2x2(&x.shape, &w.shape, b.map(|b| b.shape.as_slice()))?;
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
-    let (wi, co) = (w.shape[0], w.shape[1]);
-    ensure_shape!(
-        wi == ci,
-        "conv_transpose2x2",
-        "x has {ci} channels but weight {:?} expects {wi}",
-        w.shape
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == co,
-            "conv_transpose2x2",
-            "bias {:?} does not have {co} elements",
-            b.shape
-        );
-    }
+    let co = w.shape[1];
     let hw = h * wd;
     let (oh, ow) = (2 * h, 2 * wd);
     // Y (O·4 × HW) = Wᵀ (O·4 × I) · X (I × HW), in f64; W viewed as (I, O·4) row-major.

@@ -212,13 +212,7 @@ impl Backend for Cpu {
     // ---- data movement ------------------------------------------------------------------------
 
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<CpuTensor> {
-        let n = numel(shape);
-        ensure_shape!(
-            n == data.len(),
-            "upload",
-            "shape {shape:?} holds {n} elements but {} values were given",
-            data.len()
-        );
+        crate::shape::upload(shape, data.len())?;
         Ok(CpuTensor::new(shape.to_vec(), data.to_vec()))
     }
 
@@ -227,14 +221,7 @@ impl Backend for Cpu {
     }
 
     fn reshape(&self, t: &CpuTensor, shape: &[usize]) -> Result<CpuTensor> {
-        ensure_shape!(
-            numel(shape) == t.numel(),
-            "reshape",
-            "cannot view {:?} ({} elements) as {shape:?} ({} elements)",
-            t.shape,
-            t.numel(),
-            numel(shape)
-        );
+        crate::shape::reshape(&t.shape, shape)?;
         Ok(CpuTensor {
             shape: shape.to_vec(),
             data: t.data.clone(),
@@ -242,26 +229,12 @@ impl Backend for Cpu {
     }
 
     fn permute(&self, x: &CpuTensor, perm: &[usize]) -> Result<CpuTensor> {
+        let out_shape = crate::shape::permute(&x.shape, perm)?;
         let rank = x.shape.len();
-        ensure_shape!(
-            perm.len() == rank && (1..=6).contains(&rank),
-            "permute",
-            "permutation {perm:?} does not match rank {rank} (ranks 1..=6 supported)"
-        );
-        let mut seen = [false; 6];
-        for &p in perm {
-            ensure_shape!(
-                p < rank && !seen[p],
-                "permute",
-                "{perm:?} is not a permutation of 0..{rank}"
-            );
-            seen[p] = true;
-        }
         let mut in_strides = vec![1usize; rank];
         for i in (0..rank.saturating_sub(1)).rev() {
             in_strides[i] = in_strides[i + 1] * x.shape[i + 1];
         }
-        let out_shape: Vec<usize> = perm.iter().map(|&p| x.shape[p]).collect();
         let src_strides: Vec<usize> = perm.iter().map(|&p| in_strides[p]).collect();
         let inner = out_shape[rank - 1];
         let inner_stride = src_strides[rank - 1];
@@ -283,18 +256,7 @@ impl Backend for Cpu {
     }
 
     fn narrow(&self, x: &CpuTensor, axis: usize, start: usize, len: usize) -> Result<CpuTensor> {
-        ensure_shape!(
-            axis < x.shape.len(),
-            "narrow",
-            "axis {axis} out of range for shape {:?}",
-            x.shape
-        );
-        ensure_shape!(
-            start.checked_add(len).is_some_and(|e| e <= x.shape[axis]),
-            "narrow",
-            "range {start}..{start}+{len} out of bounds for axis {axis} of {:?}",
-            x.shape
-        );
+        crate::shape::narrow(&x.shape, axis, start, len)?;
         let (outer, n, inner) = split_axis(&x.shape, axis);
         let mut shape = x.shape.clone();
         shape[axis] = len;
@@ -309,26 +271,13 @@ impl Backend for Cpu {
     }
 
     fn concat(&self, xs: &[&CpuTensor], axis: usize) -> Result<CpuTensor> {
-        ensure_shape!(!xs.is_empty(), "concat", "no tensors given");
+        crate::shape::concat(
+            &xs.iter().map(|t| t.shape.as_slice()).collect::<Vec<_>>(),
+            axis,
+        )?;
         let first = &xs[0].shape;
-        ensure_shape!(
-            axis < first.len(),
-            "concat",
-            "axis {axis} out of range for shape {first:?}"
-        );
         let mut total = 0;
         for t in xs {
-            ensure_shape!(
-                t.shape.len() == first.len()
-                    && t.shape
-                        .iter()
-                        .zip(first)
-                        .enumerate()
-                        .all(|(i, (a, b))| i == axis || a == b),
-                "concat",
-                "shape {:?} does not match {first:?} outside axis {axis}",
-                t.shape
-            );
             total += t.shape[axis];
         }
         let outer = numel(&first[..axis]);
@@ -394,15 +343,8 @@ impl Backend for Cpu {
     }
 
     fn binary(&self, a: &CpuTensor, b: &CpuTensor, op: BinOp) -> Result<CpuTensor> {
+        crate::shape::binary(&a.shape, &b.shape)?;
         let nb = b.numel();
-        ensure_shape!(
-            (nb > 0 && a.numel() % nb == 0) || (nb == 0 && a.numel() == 0),
-            "binary",
-            "b {:?} ({nb} elements) does not tile a {:?} ({} elements)",
-            b.shape,
-            a.shape,
-            a.numel()
-        );
         let f: fn(f32, f32) -> f32 = match op {
             BinOp::Add => |x, y| x + y,
             BinOp::Sub => |x, y| x - y,
@@ -432,7 +374,7 @@ impl Backend for Cpu {
     }
 
     fn softmax(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        ensure_shape!(!x.shape.is_empty(), "softmax", "scalar input");
+        crate::shape::softmax(&x.shape)?;
         let c = x.shape[x.shape.len() - 1];
         let src = x.data();
         let mut out = vec![0f32; x.numel()];
@@ -450,16 +392,8 @@ impl Backend for Cpu {
         b: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
-        ensure_shape!(!x.shape.is_empty(), "layer_norm", "scalar input");
+        crate::shape::layer_norm(&x.shape, &g.shape, &b.shape)?;
         let c = x.shape[x.shape.len() - 1];
-        ensure_shape!(
-            g.numel() == c && b.numel() == c,
-            "layer_norm",
-            "gamma {:?} / beta {:?} do not match {c} channels of {:?}",
-            g.shape,
-            b.shape,
-            x.shape
-        );
         let (src, gd, bd) = (x.data(), g.data(), b.data());
         let mut out = vec![0f32; x.numel()];
         par_rows(&mut out, c, |r, dst| {
@@ -490,21 +424,8 @@ impl Backend for Cpu {
         b: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
-        ensure_shape!(
-            x.shape.len() == 4,
-            "layer_norm2d",
-            "expected NCHW, got {:?}",
-            x.shape
-        );
+        crate::shape::layer_norm2d(&x.shape, &g.shape, &b.shape)?;
         let (c, hw) = (x.shape[1], x.shape[2] * x.shape[3]);
-        ensure_shape!(
-            g.numel() == c && b.numel() == c,
-            "layer_norm2d",
-            "gamma {:?} / beta {:?} do not match {c} channels of {:?}",
-            g.shape,
-            b.shape,
-            x.shape
-        );
         let (src, gd, bd) = (x.data(), g.data(), b.data());
         let mut out = vec![0f32; x.numel()];
         // One task per sample; inside, positions are processed in place column by column.

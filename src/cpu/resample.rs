@@ -174,19 +174,8 @@ pub(super) fn upsample_mask(
 }
 
 pub(super) fn maxpool2x2(x: &CpuTensor) -> Result<CpuTensor> {
-    ensure_shape!(
-        x.shape.len() == 4,
-        "maxpool2x2",
-        "expected channels-last (B, H, W, C), got {:?}",
-        x.shape
-    );
+    crate::shape::maxpool2x2(&x.shape)?;
     let (b, h, w, c) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
-    ensure_shape!(
-        h >= 2 && w >= 2,
-        "maxpool2x2",
-        "spatial size of {:?} is below 2×2",
-        x.shape
-    );
     let (oh, ow) = (h / 2, w / 2);
     let src = x.data();
     let mut out = vec![0f32; b * oh * ow * c];

@@ -1,24 +1,11 @@
 //! Window partition / unpartition with cyclic roll and zero padding.
 
 use super::{par_rows, CpuTensor};
-use crate::ensure_shape;
 use crate::error::Result;
 
 pub(super) fn partition(x: &CpuTensor, ws: usize, shift: usize) -> Result<CpuTensor> {
-    ensure_shape!(
-        x.shape.len() == 4,
-        "window_partition",
-        "expected channels-last (B, H, W, C), got {:?}",
-        x.shape
-    );
-    ensure_shape!(ws >= 1, "window_partition", "window size must be ≥ 1");
+    crate::shape::window_partition(&x.shape, ws)?;
     let (b, h, w, c) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
-    ensure_shape!(
-        h > 0 && w > 0,
-        "window_partition",
-        "empty grid {:?}",
-        x.shape
-    );
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let src = x.data();
     let mut out = vec![0f32; b * nwh * nww * ws * ws * c];
@@ -50,25 +37,9 @@ pub(super) fn unpartition(
     ws: usize,
     shift: usize,
 ) -> Result<CpuTensor> {
-    ensure_shape!(
-        x.shape.len() == 3,
-        "window_unpartition",
-        "expected tokens (G, ws·ws, C), got {:?}",
-        x.shape
-    );
-    ensure_shape!(
-        ws >= 1 && h > 0 && w > 0,
-        "window_unpartition",
-        "window size and grid must be non-empty"
-    );
+    crate::shape::window_unpartition(&x.shape, b, h, w, ws)?;
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
-    let (g, n, c) = (x.shape[0], x.shape[1], x.shape[2]);
-    ensure_shape!(
-        g == b * nwh * nww && n == ws * ws,
-        "window_unpartition",
-        "{:?} is not {b}·{nwh}·{nww} windows of {ws}×{ws} tokens (grid {h}×{w})",
-        x.shape
-    );
+    let (n, c) = (x.shape[1], x.shape[2]);
     let src = x.data();
     let mut out = vec![0f32; b * h * w * c];
     par_rows(&mut out, w * c, |row, dst| {

@@ -457,13 +457,7 @@ impl Gpu {
 
     /// Uploads host data into a new tensor.
     pub fn upload_f32(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
-        let n: usize = shape.iter().product();
-        if n != data.len() {
-            return Err(Error::shape(
-                "upload",
-                format!("shape {shape:?} needs {n} values, got {}", data.len()),
-            ));
-        }
+        crate::shape::upload(shape, data.len())?;
         // Recorded dispatches may still read a recycled buffer: submit them before the write.
         self.flush()?;
         let t = self.empty(shape)?;

@@ -3,7 +3,6 @@
 
 use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
-use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -44,35 +43,9 @@ pub fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4 && w.shape().len() == 4,
-        "conv2d",
-        "expects NCHW input and (O,I,kh,kw) weight, got {:?}, {:?}",
-        x.shape(),
-        w.shape()
-    );
+    crate::shape::conv2d(x.shape(), w.shape(), b.map(|b| b.shape()), stride, pad)?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    let (co, wi, kh, kw) = (w.shape()[0], w.shape()[1], w.shape()[2], w.shape()[3]);
-    ensure_shape!(
-        wi == ci,
-        "conv2d",
-        "weight {:?} expects {wi} input channels, input has {ci}",
-        w.shape()
-    );
-    ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
-    ensure_shape!(
-        h + 2 * pad >= kh && wd + 2 * pad >= kw,
-        "conv2d",
-        "kernel {kh}×{kw} larger than padded input {h}×{wd} (pad {pad})"
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == co,
-            "conv2d",
-            "bias {:?} does not match {co} outputs",
-            b.shape()
-        );
-    }
+    let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
     if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
@@ -117,30 +90,9 @@ pub fn conv_transpose2x2(
     w: &GpuTensor,
     b: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4 && w.shape().len() == 4 && w.shape()[2] == 2 && w.shape()[3] == 2,
-        "conv_transpose2x2",
-        "expects NCHW input and (I,O,2,2) weight, got {:?}, {:?}",
-        x.shape(),
-        w.shape()
-    );
+    crate::shape::conv_transpose2x2(x.shape(), w.shape(), b.map(|b| b.shape()))?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
-    ensure_shape!(
-        w.shape()[0] == ci,
-        "conv_transpose2x2",
-        "weight {:?} expects {} input channels, input has {ci}",
-        w.shape(),
-        w.shape()[0]
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == co,
-            "conv_transpose2x2",
-            "bias {:?} does not match {co} outputs",
-            b.shape()
-        );
-    }
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
     let k = key(&CONV_TRANSPOSE2X2);
     for (s, len) in chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")? {

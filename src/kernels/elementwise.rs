@@ -3,7 +3,6 @@
 
 use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::{BinOp, TensorLike, Unary};
-use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -90,15 +89,9 @@ pub fn affine(gpu: &Gpu, x: &GpuTensor, scale: f32, bias: f32) -> Result<GpuTens
 }
 
 pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuTensor> {
+    crate::shape::binary(a.shape(), b.shape())?;
     let n = a.numel();
     let bn = b.numel();
-    ensure_shape!(
-        bn > 0 && n % bn == 0,
-        "binary",
-        "second operand {:?} does not broadcast cyclically over {:?}",
-        b.shape(),
-        a.shape()
-    );
     let y = gpu.empty(a.shape())?;
     let code = match op {
         BinOp::Add => 0,
@@ -134,7 +127,7 @@ pub fn binary(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, op: BinOp) -> Result<GpuT
 }
 
 pub fn softmax(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
-    ensure_shape!(!x.shape().is_empty(), "softmax", "needs at least one axis");
+    crate::shape::softmax(x.shape())?;
     let cols = *x.shape().last().unwrap_or(&1);
     let rows = if cols == 0 { 0 } else { x.numel() / cols };
     let y = gpu.empty(x.shape())?;

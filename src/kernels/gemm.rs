@@ -4,7 +4,6 @@
 
 use super::{bytes_of, chunks, key, params, range, whole, Kernel};
 use crate::backend::{Act, TensorLike};
-use crate::ensure_shape;
 use crate::error::{Error, Result};
 use crate::gpu::{Bind, Gpu, GpuTensor, Shader};
 
@@ -115,40 +114,16 @@ pub fn linear(
     act: Act,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        w.shape().len() == 2,
-        "linear",
-        "weight must be (N, K), got {:?}",
-        w.shape()
-    );
+    crate::shape::linear(
+        x.shape(),
+        w.shape(),
+        b.map(|b| b.shape()),
+        residual.map(|r| r.shape()),
+    )?;
     let (n, k) = (w.shape()[0], w.shape()[1]);
     let xs = x.shape();
-    ensure_shape!(
-        !xs.is_empty() && xs[xs.len() - 1] == k,
-        "linear",
-        "input {:?} does not end in K = {k} (weight {:?})",
-        xs,
-        w.shape()
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == n,
-            "linear",
-            "bias {:?} does not match N = {n}",
-            b.shape()
-        );
-    }
     let mut out_shape = xs.to_vec();
     *out_shape.last_mut().expect("non-empty") = n;
-    if let Some(r) = residual {
-        ensure_shape!(
-            r.shape() == out_shape.as_slice(),
-            "linear",
-            "residual {:?} is not {:?}",
-            r.shape(),
-            out_shape
-        );
-    }
     let m = x.numel() / k.max(1);
     let y = gpu.empty(&out_shape)?;
     let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
@@ -194,28 +169,10 @@ pub fn matmul(
     trans_b: bool,
     alpha: f32,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        a.shape().len() == 3 && b.shape().len() == 3,
-        "matmul",
-        "expects 3-D operands, got {:?} and {:?}",
-        a.shape(),
-        b.shape()
-    );
+    crate::shape::matmul(a.shape(), b.shape(), trans_b)?;
     let (batch, m, k) = (a.shape()[0], a.shape()[1], a.shape()[2]);
     let (bb, b1, b2) = (b.shape()[0], b.shape()[1], b.shape()[2]);
-    let (kb, n) = if trans_b { (b2, b1) } else { (b1, b2) };
-    ensure_shape!(
-        kb == k,
-        "matmul",
-        "inner dims differ: {:?} · {:?} (trans_b {trans_b})",
-        a.shape(),
-        b.shape()
-    );
-    ensure_shape!(
-        bb == batch || bb == 1,
-        "matmul",
-        "batch {bb} of B neither 1 nor {batch}",
-    );
+    let n = if trans_b { b1 } else { b2 };
     let y = gpu.empty(&[batch, m, n])?;
     let flags = if trans_b { 4 } else { 0 };
     let shared_b = bb == 1;

@@ -49,7 +49,7 @@ pub(crate) const KERNELS: [Kernel; 4] = [
     MAXPOOL2X2,
 ];
 
-const MAX_RANK: usize = 8;
+use crate::shape::MAX_RANK;
 
 fn strides(shape: &[usize]) -> Vec<usize> {
     let mut s = vec![1; shape.len()];
@@ -111,30 +111,13 @@ fn copy(
 }
 
 pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
-    let r = x.shape().len();
-    ensure_shape!(
-        perm.len() == r,
-        "permute",
-        "permutation {:?} for rank {r}",
-        perm
-    );
-    let mut seen = vec![false; r];
-    for &a in perm {
-        ensure_shape!(
-            a < r && !seen[a],
-            "permute",
-            "{:?} is not a permutation of 0..{r}",
-            perm
-        );
-        seen[a] = true;
-    }
+    let osh = crate::shape::permute(x.shape(), perm)?;
     let ish = x.shape();
     let ist = strides(ish);
-    let osh: Vec<usize> = perm.iter().map(|&a| ish[a]).collect();
     let ost = strides(&osh);
     let y = gpu.empty(&osh)?;
     let in_st: Vec<usize> = perm.iter().map(|&a| ist[a]).collect();
-    if r > 0 && perm[0] == 0 {
+    if perm.first() == Some(&0) {
         let lead = ish[0];
         let per = x.numel() / lead.max(1);
         for (s, len) in chunks(gpu, lead, &[per, per], "permute")? {
@@ -178,16 +161,7 @@ pub fn narrow(
     len: usize,
 ) -> Result<GpuTensor> {
     let sh = x.shape();
-    ensure_shape!(axis < sh.len(), "narrow", "axis {axis} for shape {:?}", sh);
-    ensure_shape!(
-        start + len <= sh[axis],
-        "narrow",
-        "range {start}..{} outside axis {axis} of {:?}",
-        start + len,
-        sh
-    );
-    let mut osh = sh.to_vec();
-    osh[axis] = len;
+    let osh = crate::shape::narrow(sh, axis, start, len)?;
     let y = gpu.empty(&osh)?;
     let ist = strides(sh);
     let ost = strides(&osh);
@@ -228,32 +202,8 @@ pub fn narrow(
 }
 
 pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
-    ensure_shape!(!xs.is_empty(), "concat", "no inputs");
-    let first = xs[0].shape();
-    ensure_shape!(
-        axis < first.len(),
-        "concat",
-        "axis {axis} for shape {:?}",
-        first
-    );
-    let mut total = 0;
-    for x in xs {
-        let s = x.shape();
-        ensure_shape!(
-            s.len() == first.len()
-                && s.iter()
-                    .zip(first)
-                    .enumerate()
-                    .all(|(i, (a, b))| i == axis || a == b),
-            "concat",
-            "shape {:?} does not match {:?} off axis {axis}",
-            s,
-            first
-        );
-        total += s[axis];
-    }
-    let mut osh = first.to_vec();
-    osh[axis] = total;
+    let shapes: Vec<&[usize]> = xs.iter().map(|x| x.shape()).collect();
+    let osh = crate::shape::concat(&shapes, axis)?;
     let y = gpu.empty(&osh)?;
     let ost = strides(&osh);
     let mut off = 0;
@@ -340,15 +290,8 @@ fn window_params(
 }
 
 pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4,
-        "window_partition",
-        "expects (B,H,W,C), got {:?}",
-        x.shape()
-    );
-    ensure_shape!(ws > 0, "window_partition", "window size 0");
+    crate::shape::window_partition(x.shape(), ws)?;
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    ensure_shape!(h > 0 && w > 0, "window_partition", "empty grid {h}×{w}");
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let y = gpu.empty(&[b * nwh * nww, ws * ws, c])?;
     let (pi, po) = (h * w * c, nwh * nww * ws * ws * c);
@@ -367,20 +310,9 @@ pub fn window_unpartition(
     ws: usize,
     shift: usize,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 3 && ws > 0 && h > 0 && w > 0,
-        "window_unpartition",
-        "expects (B·nW, ws², C) tokens, got {:?} (ws {ws}, {h}×{w})",
-        x.shape()
-    );
+    crate::shape::window_unpartition(x.shape(), b, h, w, ws)?;
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let c = x.shape()[2];
-    ensure_shape!(
-        x.shape()[0] == b * nwh * nww && x.shape()[1] == ws * ws,
-        "window_unpartition",
-        "tokens {:?} do not hold {b}×{nwh}×{nww} windows of {ws}×{ws}",
-        x.shape()
-    );
     let y = gpu.empty(&[b, h, w, c])?;
     let (pi, po) = (nwh * nww * ws * ws * c, h * w * c);
     per_batch(gpu, &WINDOW_UNPARTITION, x, &y, b, pi, po, |len, n| {
@@ -390,18 +322,8 @@ pub fn window_unpartition(
 }
 
 pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4,
-        "maxpool2x2",
-        "expects (B,H,W,C), got {:?}",
-        x.shape()
-    );
+    crate::shape::maxpool2x2(x.shape())?;
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    ensure_shape!(
-        h >= 2 && w >= 2,
-        "maxpool2x2",
-        "grid {h}×{w} smaller than 2×2"
-    );
     let y = gpu.empty(&[b, h / 2, w / 2, c])?;
     let (pi, po) = (h * w * c, (h / 2) * (w / 2) * c);
     per_batch(gpu, &MAXPOOL2X2, x, &y, b, pi, po, |len, n| {

@@ -13,7 +13,6 @@ pub mod resize;
 pub mod select;
 
 use crate::backend::*;
-use crate::ensure_shape;
 use crate::error::{Error, Result};
 use crate::gpu::{Bind, Gpu, GpuTensor, PipelineKey, Shader};
 
@@ -220,10 +219,6 @@ pub(crate) fn bytes_of<T: bytemuck::Pod>(p: &T) -> &[u8] {
     bytemuck::bytes_of(p)
 }
 
-fn numel(s: &[usize]) -> usize {
-    s.iter().product()
-}
-
 impl Backend for Gpu {
     type Tensor = GpuTensor;
 
@@ -240,15 +235,7 @@ impl Backend for Gpu {
     }
 
     fn reshape(&self, t: &GpuTensor, shape: &[usize]) -> Result<GpuTensor> {
-        ensure_shape!(
-            numel(shape) == t.numel(),
-            "reshape",
-            "cannot view {:?} ({} elements) as {:?}",
-            t.shape(),
-            t.numel(),
-            shape
-        );
-        Ok(t.with_shape(shape.to_vec()))
+        Ok(t.with_shape(crate::shape::reshape(t.shape(), shape)?))
     }
 
     fn permute(&self, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {

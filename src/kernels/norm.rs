@@ -2,7 +2,6 @@
 
 use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
-use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -41,20 +40,8 @@ pub fn layer_norm(
     b: &GpuTensor,
     eps: f32,
 ) -> Result<GpuTensor> {
+    crate::shape::layer_norm(x.shape(), g.shape(), b.shape())?;
     let c = *x.shape().last().unwrap_or(&0);
-    ensure_shape!(
-        c > 0,
-        "layer_norm",
-        "input {:?} has an empty last axis",
-        x.shape()
-    );
-    ensure_shape!(
-        g.numel() == c && b.numel() == c,
-        "layer_norm",
-        "weight {:?} / bias {:?} do not match {c} channels",
-        g.shape(),
-        b.shape()
-    );
     let rows = x.numel() / c;
     let y = gpu.empty(x.shape())?;
     // Short rows: a thread per row; long rows: a workgroup per row.
@@ -99,20 +86,8 @@ pub fn layer_norm2d(
     b: &GpuTensor,
     eps: f32,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4,
-        "layer_norm2d",
-        "expects NCHW, got {:?}",
-        x.shape()
-    );
+    crate::shape::layer_norm2d(x.shape(), g.shape(), b.shape())?;
     let (n, c, hw) = (x.shape()[0], x.shape()[1], x.shape()[2] * x.shape()[3]);
-    ensure_shape!(
-        g.numel() == c && b.numel() == c,
-        "layer_norm2d",
-        "weight {:?} / bias {:?} do not match {c} channels",
-        g.shape(),
-        b.shape()
-    );
     let y = gpu.empty(x.shape())?;
     let k = key(&LAYER_NORM2D);
     for (s, len) in chunks(gpu, n, &[c * hw, c * hw], "layer_norm2d")? {

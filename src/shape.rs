@@ -1,0 +1,334 @@
+//! Op validation and output-shape inference, written once and device-independent: every
+//! [`crate::Backend`] op of both backends calls its rule here before computing, so the CPU
+//! reference and the GPU launchers accept exactly the same shapes and refuse the rest with the
+//! same error. The GPU launchers keep only their own binding / limit logic.
+
+use crate::ensure_shape;
+use crate::error::Result;
+
+/// Highest rank `permute` supports (the strided-copy kernel's parameter block).
+pub const MAX_RANK: usize = 8;
+
+fn numel(s: &[usize]) -> usize {
+    s.iter().product()
+}
+
+/// `upload`: `n` values for `shape`.
+pub fn upload(shape: &[usize], n: usize) -> Result<Vec<usize>> {
+    let want = numel(shape);
+    ensure_shape!(
+        want == n,
+        "upload",
+        "shape {shape:?} holds {want} elements but {n} values were given"
+    );
+    Ok(shape.to_vec())
+}
+
+/// `reshape`: same element count.
+pub fn reshape(x: &[usize], shape: &[usize]) -> Result<Vec<usize>> {
+    ensure_shape!(
+        numel(shape) == numel(x),
+        "reshape",
+        "cannot view {x:?} ({} elements) as {shape:?} ({} elements)",
+        numel(x),
+        numel(shape)
+    );
+    Ok(shape.to_vec())
+}
+
+/// `permute`: a permutation of `0..rank`, rank `1..=MAX_RANK`.
+pub fn permute(x: &[usize], perm: &[usize]) -> Result<Vec<usize>> {
+    let rank = x.len();
+    ensure_shape!(
+        perm.len() == rank && (1..=MAX_RANK).contains(&rank),
+        "permute",
+        "permutation {perm:?} does not match rank {rank} (ranks 1..={MAX_RANK} supported)"
+    );
+    let mut seen = [false; MAX_RANK];
+    for &p in perm {
+        ensure_shape!(
+            p < rank && !seen[p],
+            "permute",
+            "{perm:?} is not a permutation of 0..{rank}"
+        );
+        seen[p] = true;
+    }
+    Ok(perm.iter().map(|&p| x[p]).collect())
+}
+
+/// `narrow`: `start..start+len` inside `axis`.
+pub fn narrow(x: &[usize], axis: usize, start: usize, len: usize) -> Result<Vec<usize>> {
+    ensure_shape!(
+        axis < x.len(),
+        "narrow",
+        "axis {axis} out of range for shape {x:?}"
+    );
+    ensure_shape!(
+        start.checked_add(len).is_some_and(|e| e <= x[axis]),
+        "narrow",
+        "range {start}..{start}+{len} out of bounds for axis {axis} of {x:?}"
+    );
+    let mut s = x.to_vec();
+    s[axis] = len;
+    Ok(s)
+}
+
+/// `concat`: at least one input, equal shapes off `axis`.
+pub fn concat(xs: &[&[usize]], axis: usize) -> Result<Vec<usize>> {
+    ensure_shape!(!xs.is_empty(), "concat", "no tensors given");
+    let first = xs[0];
+    ensure_shape!(
+        axis < first.len(),
+        "concat",
+        "axis {axis} out of range for shape {first:?}"
+    );
+    let mut total = 0;
+    for t in xs {
+        ensure_shape!(
+            t.len() == first.len()
+                && t.iter()
+                    .zip(first)
+                    .enumerate()
+                    .all(|(i, (a, b))| i == axis || a == b),
+            "concat",
+            "shape {t:?} does not match {first:?} outside axis {axis}"
+        );
+        total += t[axis];
+    }
+    let mut s = first.to_vec();
+    s[axis] = total;
+    Ok(s)
+}
+
+/// `binary`: `b` tiles `a` cyclically (a non-empty `b` whose size divides `a`'s).
+pub fn binary(a: &[usize], b: &[usize]) -> Result<Vec<usize>> {
+    let (na, nb) = (numel(a), numel(b));
+    ensure_shape!(
+        nb > 0 && na % nb == 0,
+        "binary",
+        "b {b:?} ({nb} elements) does not tile a {a:?} ({na} elements)"
+    );
+    Ok(a.to_vec())
+}
+
+/// `softmax`: over the last axis (at least one axis).
+pub fn softmax(x: &[usize]) -> Result<Vec<usize>> {
+    ensure_shape!(!x.is_empty(), "softmax", "scalar input");
+    Ok(x.to_vec())
+}
+
+/// `layer_norm`: over a non-empty last axis of `C` channels; `g`, `b` hold `C` values.
+pub fn layer_norm(x: &[usize], g: &[usize], b: &[usize]) -> Result<Vec<usize>> {
+    ensure_shape!(
+        x.last().is_some_and(|&c| c > 0),
+        "layer_norm",
+        "input {x:?} has no (or an empty) last axis"
+    );
+    let c = x[x.len() - 1];
+    ensure_shape!(
+        numel(g) == c && numel(b) == c,
+        "layer_norm",
+        "gamma {g:?} / beta {b:?} do not match {c} channels of {x:?}"
+    );
+    Ok(x.to_vec())
+}
+
+/// `layer_norm2d`: NCHW over `C`; `g`, `b` hold `C` values.
+pub fn layer_norm2d(x: &[usize], g: &[usize], b: &[usize]) -> Result<Vec<usize>> {
+    ensure_shape!(x.len() == 4, "layer_norm2d", "expected NCHW, got {x:?}");
+    let c = x[1];
+    ensure_shape!(
+        numel(g) == c && numel(b) == c,
+        "layer_norm2d",
+        "gamma {g:?} / beta {b:?} do not match {c} channels of {x:?}"
+    );
+    Ok(x.to_vec())
+}
+
+/// `linear`: `x (…, K)`, `w (N, K)`, bias of `N`, residual shaped like the output `(…, N)`.
+pub fn linear(
+    x: &[usize],
+    w: &[usize],
+    b: Option<&[usize]>,
+    residual: Option<&[usize]>,
+) -> Result<Vec<usize>> {
+    ensure_shape!(!x.is_empty(), "linear", "x is a scalar");
+    ensure_shape!(w.len() == 2, "linear", "weight must be (N, K), got {w:?}");
+    let k = x[x.len() - 1];
+    let (n, wk) = (w[0], w[1]);
+    ensure_shape!(
+        wk == k,
+        "linear",
+        "x {x:?} has K = {k} but weight {w:?} expects {wk}"
+    );
+    if let Some(b) = b {
+        ensure_shape!(
+            numel(b) == n,
+            "linear",
+            "bias {b:?} does not have {n} elements"
+        );
+    }
+    let mut out = x.to_vec();
+    out[x.len() - 1] = n;
+    if let Some(r) = residual {
+        ensure_shape!(
+            r == out.as_slice(),
+            "linear",
+            "residual {r:?} is not shaped like the output {out:?}"
+        );
+    }
+    Ok(out)
+}
+
+/// `matmul`: `a (B, M, K)`, `b (B|1, K, N)` or `(B|1, N, K)` with `trans_b` → `(B, M, N)`.
+pub fn matmul(a: &[usize], b: &[usize], trans_b: bool) -> Result<Vec<usize>> {
+    ensure_shape!(
+        a.len() == 3 && b.len() == 3,
+        "matmul",
+        "expected rank-3 operands, got a {a:?}, b {b:?}"
+    );
+    let (batch, m, k) = (a[0], a[1], a[2]);
+    let (bb, bk, n) = if trans_b {
+        (b[0], b[2], b[1])
+    } else {
+        (b[0], b[1], b[2])
+    };
+    ensure_shape!(
+        bb == batch || bb == 1,
+        "matmul",
+        "b batch {bb} is neither 1 nor a's batch {batch} (a {a:?}, b {b:?})"
+    );
+    ensure_shape!(
+        bk == k,
+        "matmul",
+        "inner dims differ: a {a:?}, b {b:?} (trans_b = {trans_b})"
+    );
+    Ok(vec![batch, m, n])
+}
+
+/// `conv2d`: NCHW `x`, `w (O, I, kh, kw)` with `kh, kw ≥ 1` fitting the padded input,
+/// `stride ≥ 1`, bias of `O` → `(N, O, OH, OW)`.
+pub fn conv2d(
+    x: &[usize],
+    w: &[usize],
+    b: Option<&[usize]>,
+    stride: usize,
+    pad: usize,
+) -> Result<Vec<usize>> {
+    ensure_shape!(x.len() == 4, "conv2d", "x must be NCHW, got {x:?}");
+    ensure_shape!(
+        w.len() == 4,
+        "conv2d",
+        "weight must be (O, I, kh, kw), got {w:?}"
+    );
+    ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
+    let (bn, ci, h, wd) = (x[0], x[1], x[2], x[3]);
+    let (co, wi, kh, kw) = (w[0], w[1], w[2], w[3]);
+    ensure_shape!(
+        wi == ci,
+        "conv2d",
+        "x has {ci} channels but weight {w:?} expects {wi}"
+    );
+    let (ph, pw) = (h.checked_add(2 * pad), wd.checked_add(2 * pad));
+    ensure_shape!(
+        kh >= 1 && kw >= 1 && ph.is_some_and(|p| p >= kh) && pw.is_some_and(|p| p >= kw),
+        "conv2d",
+        "kernel {kh}×{kw} does not fit the padded input {x:?} (pad {pad})"
+    );
+    if let Some(b) = b {
+        ensure_shape!(
+            numel(b) == co,
+            "conv2d",
+            "bias {b:?} does not have {co} elements"
+        );
+    }
+    let oh = (h + 2 * pad - kh) / stride + 1;
+    let ow = (wd + 2 * pad - kw) / stride + 1;
+    Ok(vec![bn, co, oh, ow])
+}
+
+/// `conv_transpose2x2` (stride 2): NCHW `x`, `w (I, O, 2, 2)`, bias of `O` → `(N, O, 2H, 2W)`.
+pub fn conv_transpose2x2(x: &[usize], w: &[usize], b: Option<&[usize]>) -> Result<Vec<usize>> {
+    ensure_shape!(
+        x.len() == 4,
+        "conv_transpose2x2",
+        "x must be NCHW, got {x:?}"
+    );
+    ensure_shape!(
+        w.len() == 4 && w[2] == 2 && w[3] == 2,
+        "conv_transpose2x2",
+        "weight must be (I, O, 2, 2), got {w:?}"
+    );
+    let (bn, ci, h, wd) = (x[0], x[1], x[2], x[3]);
+    let (wi, co) = (w[0], w[1]);
+    ensure_shape!(
+        wi == ci,
+        "conv_transpose2x2",
+        "x has {ci} channels but weight {w:?} expects {wi}"
+    );
+    if let Some(b) = b {
+        ensure_shape!(
+            numel(b) == co,
+            "conv_transpose2x2",
+            "bias {b:?} does not have {co} elements"
+        );
+    }
+    Ok(vec![bn, co, 2 * h, 2 * wd])
+}
+
+/// `window_partition`: channels-last `(B, H, W, C)`, non-empty grid, `ws ≥ 1` →
+/// `(B·⌈H/ws⌉·⌈W/ws⌉, ws², C)`.
+pub fn window_partition(x: &[usize], ws: usize) -> Result<Vec<usize>> {
+    ensure_shape!(
+        x.len() == 4,
+        "window_partition",
+        "expected channels-last (B, H, W, C), got {x:?}"
+    );
+    ensure_shape!(ws >= 1, "window_partition", "window size must be ≥ 1");
+    let (b, h, w, c) = (x[0], x[1], x[2], x[3]);
+    ensure_shape!(h > 0 && w > 0, "window_partition", "empty grid {x:?}");
+    Ok(vec![b * h.div_ceil(ws) * w.div_ceil(ws), ws * ws, c])
+}
+
+/// `window_unpartition`: tokens `(B·nW, ws², C)` of a non-empty `h × w` grid → `(B, H, W, C)`.
+pub fn window_unpartition(
+    x: &[usize],
+    b: usize,
+    h: usize,
+    w: usize,
+    ws: usize,
+) -> Result<Vec<usize>> {
+    ensure_shape!(
+        x.len() == 3,
+        "window_unpartition",
+        "expected tokens (G, ws·ws, C), got {x:?}"
+    );
+    ensure_shape!(
+        ws >= 1 && h > 0 && w > 0,
+        "window_unpartition",
+        "window size and grid must be non-empty"
+    );
+    let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
+    ensure_shape!(
+        x[0] == b * nwh * nww && x[1] == ws * ws,
+        "window_unpartition",
+        "{x:?} is not {b}·{nwh}·{nww} windows of {ws}×{ws} tokens (grid {h}×{w})"
+    );
+    Ok(vec![b, h, w, x[2]])
+}
+
+/// `maxpool2x2`: channels-last `(B, H, W, C)` with `H, W ≥ 2` → `(B, H/2, W/2, C)` (floor).
+pub fn maxpool2x2(x: &[usize]) -> Result<Vec<usize>> {
+    ensure_shape!(
+        x.len() == 4,
+        "maxpool2x2",
+        "expected channels-last (B, H, W, C), got {x:?}"
+    );
+    let (b, h, w, c) = (x[0], x[1], x[2], x[3]);
+    ensure_shape!(
+        h >= 2 && w >= 2,
+        "maxpool2x2",
+        "grid {h}×{w} smaller than 2×2"
+    );
+    Ok(vec![b, h / 2, w / 2, c])
+}

@@ -1,0 +1,133 @@
+//! The shape rules live once (`samatcher::shape`): both backends refuse the same bad shapes with
+//! the same error, and accept the edge cases they used to disagree on (an empty `binary`
+//! operand, `conv2d` with a zero-sized kernel, `permute` up to rank 8).
+
+mod support;
+
+use samatcher::backend::{Act, BinOp, Unary};
+use samatcher::cpu::Cpu;
+use samatcher::{Backend, Error, TensorLike};
+
+/// One op call on any backend, from uploaded tensors of the given shapes.
+type Call<B> = Box<dyn Fn(&B, &[<B as Backend>::Tensor]) -> samatcher::Result<Vec<usize>>>;
+
+fn up<B: Backend>(be: &B, shapes: &[&[usize]]) -> Vec<B::Tensor> {
+    shapes
+        .iter()
+        .map(|s| {
+            let n: usize = s.iter().product();
+            be.upload(s, &vec![0.5; n]).unwrap()
+        })
+        .collect()
+}
+
+/// `(op, input shapes, call)`; the call is generic so the same case runs on both backends.
+macro_rules! cases {
+    ($B:ty; $($name:literal, [$($s:expr),*], |$be:ident, $t:ident| $body:expr;)*) => {
+        vec![$((
+            $name,
+            {
+                let v: Vec<&[usize]> = vec![$({ let s: &[usize] = &$s; s }),*];
+                v
+            },
+            Box::new(|$be: &$B, $t: &[<$B as Backend>::Tensor]| -> samatcher::Result<Vec<usize>> {
+                Ok($body?.shape().to_vec())
+            }) as Call<$B>,
+        )),*]
+    };
+}
+
+macro_rules! all_cases {
+    ($B:ty) => {
+        cases![$B;
+            "reshape", [[2, 3]], |be, t| be.reshape(&t[0], &[7]);
+            "permute", [[2, 3]], |be, t| be.permute(&t[0], &[0, 0]);
+            "permute", [[2, 3]], |be, t| be.permute(&t[0], &[1]);
+            "permute", [[1, 1, 1, 1, 1, 1, 1, 1, 2]], |be, t| be.permute(&t[0], &[8, 0, 1, 2, 3, 4, 5, 6, 7]);
+            "permute", [[1, 2, 1, 3, 1, 1, 2]], |be, t| be.permute(&t[0], &[6, 5, 4, 3, 2, 1, 0]);
+            "narrow", [[2, 3]], |be, t| be.narrow(&t[0], 2, 0, 1);
+            "narrow", [[2, 3]], |be, t| be.narrow(&t[0], 1, 2, 2);
+            "narrow", [[2, 3]], |be, t| be.narrow(&t[0], 1, usize::MAX, 2);
+            "concat", [[2, 3], [2, 4]], |be, t| be.concat(&[&t[0], &t[1]], 0);
+            "concat", [[2, 3]], |be, t| be.concat(&[&t[0]], 2);
+            "concat", [[2, 3]], |be, _t| be.concat(&[], 0);
+            "linear", [[2, 3], [4, 5]], |be, t| be.linear(&t[0], &t[1], None, Act::None, None);
+            "linear", [[2, 3], [4, 3], [5]], |be, t| be.linear(&t[0], &t[1], Some(&t[2]), Act::None, None);
+            "linear", [[2, 3], [4, 3], [2, 3]], |be, t| be.linear(&t[0], &t[1], None, Act::Gelu, Some(&t[2]));
+            "linear", [[2, 3], [4, 3, 1]], |be, t| be.linear(&t[0], &t[1], None, Act::None, None);
+            "matmul", [[2, 3, 4], [2, 5, 6]], |be, t| be.matmul(&t[0], &t[1], false, 1.0);
+            "matmul", [[2, 3, 4], [3, 4, 6]], |be, t| be.matmul(&t[0], &t[1], false, 1.0);
+            "matmul", [[2, 3, 4], [4, 6]], |be, t| be.matmul(&t[0], &t[1], true, 1.0);
+            "unary", [[0]], |be, t| be.unary(&t[0], Unary::Gelu);
+            "binary", [[2, 3], [4]], |be, t| be.binary(&t[0], &t[1], BinOp::Add);
+            "binary", [[2, 3], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Mul);
+            "binary", [[0], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Sub);
+            "softmax", [[]], |be, t| be.softmax(&t[0]);
+            "layer_norm", [[2, 3], [3], [4]], |be, t| be.layer_norm(&t[0], &t[1], &t[2], 1e-5);
+            "layer_norm", [[2, 0], [0], [0]], |be, t| be.layer_norm(&t[0], &t[1], &t[2], 1e-5);
+            "layer_norm2d", [[2, 3, 4], [3], [3]], |be, t| be.layer_norm2d(&t[0], &t[1], &t[2], 1e-6);
+            "layer_norm2d", [[1, 3, 2, 2], [2], [3]], |be, t| be.layer_norm2d(&t[0], &t[1], &t[2], 1e-6);
+            "conv2d", [[1, 3, 5, 5], [4, 3, 0, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 0);
+            "conv2d", [[1, 3, 5, 5], [4, 2, 3, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1);
+            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 0, 1);
+            "conv2d", [[1, 3, 2, 2], [4, 3, 5, 5]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1);
+            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3], [3]], |be, t| be.conv2d(&t[0], &t[1], Some(&t[2]), 1, 1);
+            "conv2d", [[3, 5, 5], [4, 3, 3, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1);
+            "conv_transpose2x2", [[1, 3, 2, 2], [3, 4, 3, 3]], |be, t| be.conv_transpose2x2(&t[0], &t[1], None);
+            "conv_transpose2x2", [[1, 3, 2, 2], [2, 4, 2, 2]], |be, t| be.conv_transpose2x2(&t[0], &t[1], None);
+            "conv_transpose2x2", [[1, 3, 2, 2], [3, 4, 2, 2], [3]], |be, t| be.conv_transpose2x2(&t[0], &t[1], Some(&t[2]));
+            "maxpool2x2", [[1, 1, 4, 3]], |be, t| be.maxpool2x2(&t[0]);
+            "maxpool2x2", [[4, 4, 3]], |be, t| be.maxpool2x2(&t[0]);
+            "window_partition", [[1, 4, 4, 3]], |be, t| be.window_partition(&t[0], 0, 0);
+            "window_partition", [[1, 0, 4, 3]], |be, t| be.window_partition(&t[0], 2, 0);
+            "window_partition", [[4, 4, 3]], |be, t| be.window_partition(&t[0], 2, 0);
+            "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 3, 0);
+            "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 0, 0);
+            "window_unpartition", [[4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 2, 0);
+        ]
+    };
+}
+
+fn outcomes<B: Backend>(be: &B) -> Vec<(String, Result<Vec<usize>, String>)> {
+    let cases: Vec<(&str, Vec<&[usize]>, Call<B>)> = all_cases!(B);
+    cases
+        .into_iter()
+        .map(|(name, shapes, call)| {
+            let t = up(be, &shapes);
+            let r = call(be, &t).map_err(|e| {
+                assert!(matches!(e, Error::Shape { .. }), "{name} {shapes:?}: {e}");
+                e.to_string()
+            });
+            (format!("{name} {shapes:?}"), r)
+        })
+        .collect()
+}
+
+/// Every case gives the same outcome on both backends: the same output shape or the same
+/// shape error (the refusals are the point: most cases are bad).
+#[test]
+fn both_backends_apply_the_same_shape_rules() {
+    let cpu = outcomes(&Cpu::new());
+    let refused = cpu.iter().filter(|(_, r)| r.is_err()).count();
+    assert!(
+        refused >= 35,
+        "only {refused} cases refused on the CPU: {cpu:#?}"
+    );
+    // The former CPU/GPU disagreements, now decided once.
+    let get = |cases: &[(String, Result<Vec<usize>, String>)], n: &str| {
+        cases.iter().find(|(k, _)| k == n).unwrap().1.clone()
+    };
+    assert!(get(&cpu, "conv2d [[1, 3, 5, 5], [4, 3, 0, 3]]").is_err());
+    assert!(get(&cpu, "binary [[0], [0]]").is_err());
+    assert_eq!(
+        get(&cpu, "permute [[1, 2, 1, 3, 1, 1, 2]]"),
+        Ok(vec![2, 1, 1, 3, 1, 2, 1])
+    );
+    let Some(gpu) = support::gpu_or_skip() else {
+        return;
+    };
+    let gpu = outcomes(&gpu);
+    for ((name, c), (_, g)) in cpu.iter().zip(&gpu) {
+        assert_eq!(c, g, "{name}: CPU vs GPU");
+    }
+}
