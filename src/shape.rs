@@ -13,6 +13,14 @@ fn numel(s: &[usize]) -> usize {
     s.iter().product()
 }
 
+/// An optional bias holds `n` values.
+fn bias(op: &'static str, b: Option<&[usize]>, n: usize) -> Result<()> {
+    if let Some(b) = b {
+        ensure_shape!(numel(b) == n, op, "bias {b:?} does not have {n} elements");
+    }
+    Ok(())
+}
+
 /// `upload`: `n` values for `shape`.
 pub fn upload(shape: &[usize], n: usize) -> Result<Vec<usize>> {
     let want = numel(shape);
@@ -161,13 +169,7 @@ pub fn linear(
         "linear",
         "x {x:?} has K = {k} but weight {w:?} expects {wk}"
     );
-    if let Some(b) = b {
-        ensure_shape!(
-            numel(b) == n,
-            "linear",
-            "bias {b:?} does not have {n} elements"
-        );
-    }
+    bias("linear", b, n)?;
     let mut out = x.to_vec();
     out[x.len() - 1] = n;
     if let Some(r) = residual {
@@ -235,13 +237,7 @@ pub fn conv2d(
         "conv2d",
         "kernel {kh}×{kw} does not fit the padded input {x:?} (pad {pad})"
     );
-    if let Some(b) = b {
-        ensure_shape!(
-            numel(b) == co,
-            "conv2d",
-            "bias {b:?} does not have {co} elements"
-        );
-    }
+    bias("conv2d", b, co)?;
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
     Ok(vec![bn, co, oh, ow])
@@ -266,13 +262,7 @@ pub fn conv_transpose2x2(x: &[usize], w: &[usize], b: Option<&[usize]>) -> Resul
         "conv_transpose2x2",
         "x has {ci} channels but weight {w:?} expects {wi}"
     );
-    if let Some(b) = b {
-        ensure_shape!(
-            numel(b) == co,
-            "conv_transpose2x2",
-            "bias {b:?} does not have {co} elements"
-        );
-    }
+    bias("conv_transpose2x2", b, co)?;
     Ok(vec![bn, co, 2 * h, 2 * wd])
 }
 

@@ -27,12 +27,12 @@ params! { Params {
     dh: u32,
 } }
 
-const ATTENTION: Kernel = Kernel {
-    shader: Shader::Attention,
-    entry: "attention",
-    read_only: &[true, true, true, true, true, true, false],
-    params: Params::LAYOUT,
-};
+const ATTENTION: Kernel = Kernel::new(
+    Shader::Attention,
+    "attention",
+    &[true, true, true, true, true, true, false],
+    Params::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 1] = [ATTENTION];
 
 /// Largest head dim a pipeline is built for.

@@ -21,18 +21,18 @@ params! { Params {
     has_bias: u32,
 } }
 
-const CONV2D: Kernel = Kernel {
-    shader: Shader::Conv,
-    entry: "conv2d",
-    read_only: &[true, true, true, false],
-    params: Params::LAYOUT,
-};
-const CONV_TRANSPOSE2X2: Kernel = Kernel {
-    shader: Shader::Conv,
-    entry: "conv_transpose2x2",
-    read_only: &[true, true, true, false],
-    params: Params::LAYOUT,
-};
+const CONV2D: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv2d",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const CONV_TRANSPOSE2X2: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv_transpose2x2",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 2] = [CONV2D, CONV_TRANSPOSE2X2];
 
 pub fn conv2d(

@@ -25,22 +25,17 @@ params! { BinaryParams {
 } }
 
 const fn map(entry: &'static str) -> Kernel {
-    Kernel {
-        shader: Shader::Elementwise,
-        entry,
-        read_only: &[true, false],
-        params: Params::LAYOUT,
-    }
+    Kernel::new(Shader::Elementwise, entry, &[true, false], Params::LAYOUT)
 }
 const UNARY: Kernel = map("unary");
 const AFFINE: Kernel = map("affine");
 const SOFTMAX: Kernel = map("softmax");
-const BINARY: Kernel = Kernel {
-    shader: Shader::Binary,
-    entry: "binary",
-    read_only: &[true, true, false],
-    params: BinaryParams::LAYOUT,
-};
+const BINARY: Kernel = Kernel::new(
+    Shader::Binary,
+    "binary",
+    &[true, true, false],
+    BinaryParams::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 4] = [UNARY, AFFINE, SOFTMAX, BINARY];
 
 fn run_map(

@@ -18,18 +18,18 @@ params! { Params {
     alpha: f32,
 } }
 
-const GEMM: Kernel = Kernel {
-    shader: Shader::Gemm,
-    entry: "gemm",
-    read_only: &[true, true, true, true, false],
-    params: Params::LAYOUT,
-};
-const GEMM_SG8: Kernel = Kernel {
-    shader: Shader::GemmSg,
-    entry: "gemm_sg8",
-    read_only: &[true, true, true, true, false],
-    params: Params::LAYOUT,
-};
+const GEMM: Kernel = Kernel::new(
+    Shader::Gemm,
+    "gemm",
+    &[true, true, true, true, false],
+    Params::LAYOUT,
+);
+const GEMM_SG8: Kernel = Kernel::new(
+    Shader::GemmSg,
+    "gemm_sg8",
+    &[true, true, true, true, false],
+    Params::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 2] = [GEMM, GEMM_SG8];
 
 const TILE: usize = 64;

@@ -18,30 +18,26 @@ params! { Params {
     rank: u32,
 } }
 
-const COPY_STRIDED: Kernel = Kernel {
-    shader: Shader::Layout,
-    entry: "copy_strided",
-    read_only: &[true, false],
-    params: Params::LAYOUT,
-};
-const WINDOW_PARTITION: Kernel = Kernel {
-    shader: Shader::Layout,
-    entry: "window_partition",
-    read_only: &[true, false],
-    params: Params::LAYOUT,
-};
-const WINDOW_UNPARTITION: Kernel = Kernel {
-    shader: Shader::Layout,
-    entry: "window_unpartition",
-    read_only: &[true, false],
-    params: Params::LAYOUT,
-};
-const MAXPOOL2X2: Kernel = Kernel {
-    shader: Shader::Layout,
-    entry: "maxpool2x2",
-    read_only: &[true, false],
-    params: Params::LAYOUT,
-};
+const COPY_STRIDED: Kernel = Kernel::new(
+    Shader::Layout,
+    "copy_strided",
+    &[true, false],
+    Params::LAYOUT,
+);
+const WINDOW_PARTITION: Kernel = Kernel::new(
+    Shader::Layout,
+    "window_partition",
+    &[true, false],
+    Params::LAYOUT,
+);
+const WINDOW_UNPARTITION: Kernel = Kernel::new(
+    Shader::Layout,
+    "window_unpartition",
+    &[true, false],
+    Params::LAYOUT,
+);
+const MAXPOOL2X2: Kernel =
+    Kernel::new(Shader::Layout, "maxpool2x2", &[true, false], Params::LAYOUT);
 pub(crate) const KERNELS: [Kernel; 4] = [
     COPY_STRIDED,
     WINDOW_PARTITION,

@@ -28,6 +28,22 @@ pub struct Kernel {
     pub params: ParamsLayout,
 }
 
+impl Kernel {
+    pub(crate) const fn new(
+        shader: Shader,
+        entry: &'static str,
+        read_only: &'static [bool],
+        params: ParamsLayout,
+    ) -> Kernel {
+        Kernel {
+            shader,
+            entry,
+            read_only,
+            params,
+        }
+    }
+}
+
 /// The layout of a Rust `Params` struct (from `size_of` / `offset_of!`).
 #[derive(Clone, Copy, Debug)]
 pub struct ParamsLayout {

@@ -13,24 +13,24 @@ params! { Params {
     eps: f32,
 } }
 
-const LAYER_NORM2D: Kernel = Kernel {
-    shader: Shader::Norm,
-    entry: "layer_norm2d",
-    read_only: &[true, true, true, false],
-    params: Params::LAYOUT,
-};
-const LAYER_NORM: Kernel = Kernel {
-    shader: Shader::Norm,
-    entry: "layer_norm",
-    read_only: &[true, true, true, false],
-    params: Params::LAYOUT,
-};
-const LAYER_NORM_ROWS: Kernel = Kernel {
-    shader: Shader::Norm,
-    entry: "layer_norm_rows",
-    read_only: &[true, true, true, false],
-    params: Params::LAYOUT,
-};
+const LAYER_NORM2D: Kernel = Kernel::new(
+    Shader::Norm,
+    "layer_norm2d",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const LAYER_NORM: Kernel = Kernel::new(
+    Shader::Norm,
+    "layer_norm",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const LAYER_NORM_ROWS: Kernel = Kernel::new(
+    Shader::Norm,
+    "layer_norm_rows",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 3] = [LAYER_NORM2D, LAYER_NORM, LAYER_NORM_ROWS];
 
 pub fn layer_norm(

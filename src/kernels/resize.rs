@@ -21,18 +21,13 @@ params! { Params {
     _pad: u32,
 } }
 
-const RESIZE: Kernel = Kernel {
-    shader: Shader::Resize,
-    entry: "resize",
-    read_only: &[true, false],
-    params: Params::LAYOUT,
-};
-const UPSAMPLE_MASK: Kernel = Kernel {
-    shader: Shader::Resize,
-    entry: "upsample_mask",
-    read_only: &[true, false],
-    params: Params::LAYOUT,
-};
+const RESIZE: Kernel = Kernel::new(Shader::Resize, "resize", &[true, false], Params::LAYOUT);
+const UPSAMPLE_MASK: Kernel = Kernel::new(
+    Shader::Resize,
+    "upsample_mask",
+    &[true, false],
+    Params::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 2] = [RESIZE, UPSAMPLE_MASK];
 
 pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<GpuTensor> {

@@ -16,12 +16,12 @@ params! { Params {
     thresh: f32,
 } }
 
-const SELECT_MASKS: Kernel = Kernel {
-    shader: Shader::Select,
-    entry: "select_masks",
-    read_only: &[true, true, false, false, false],
-    params: Params::LAYOUT,
-};
+const SELECT_MASKS: Kernel = Kernel::new(
+    Shader::Select,
+    "select_masks",
+    &[true, true, false, false, false],
+    Params::LAYOUT,
+);
 pub(crate) const KERNELS: [Kernel; 1] = [SELECT_MASKS];
 
 pub fn select_masks(
