@@ -322,3 +322,138 @@ pub fn maxpool2x2(x: &[usize]) -> Result<Vec<usize>> {
     );
     Ok(vec![b, h / 2, w / 2, c])
 }
+
+/// `resize`: at least `(H, W)`, non-empty input and output planes → `(…, oh, ow)`.
+pub fn resize(x: &[usize], oh: usize, ow: usize) -> Result<Vec<usize>> {
+    let r = x.len();
+    ensure_shape!(r >= 2, "resize", "need at least (H, W), got {x:?}");
+    let (h, w) = (x[r - 2], x[r - 1]);
+    ensure_shape!(
+        h > 0 && w > 0 && oh > 0 && ow > 0,
+        "resize",
+        "empty spatial size: {x:?} → ({oh}, {ow})"
+    );
+    let mut s = x.to_vec();
+    s[r - 2] = oh;
+    s[r - 1] = ow;
+    Ok(s)
+}
+
+/// `upsample_mask`: logits `(N, h, w)`, model size `s ≥ 1`, crop `(ch, cw)` in `1..=s`,
+/// non-empty output → `(N, oh, ow)`.
+pub fn upsample_mask(
+    x: &[usize],
+    s: usize,
+    ch: usize,
+    cw: usize,
+    oh: usize,
+    ow: usize,
+) -> Result<Vec<usize>> {
+    ensure_shape!(
+        x.len() == 3,
+        "upsample_mask",
+        "expected (N, h, w), got {x:?}"
+    );
+    ensure_shape!(
+        x[1] > 0 && x[2] > 0 && s > 0,
+        "upsample_mask",
+        "empty size: {x:?} → ({s}, {s})"
+    );
+    ensure_shape!(
+        (1..=s).contains(&ch) && (1..=s).contains(&cw) && oh > 0 && ow > 0,
+        "upsample_mask",
+        "crop ({ch}, {cw}) must lie in 1..={s} and the output ({oh}, {ow}) must be non-empty"
+    );
+    Ok(vec![x[0], oh, ow])
+}
+
+/// `select_masks`: `masks (N, 4, HW)`, `iou (N, 4)` → the selected masks `(N, HW)`.
+pub fn select_masks(masks: &[usize], iou: &[usize]) -> Result<Vec<usize>> {
+    ensure_shape!(
+        masks.len() == 3 && masks[1] == 4,
+        "select_masks",
+        "masks must be (N, 4, HW), got {masks:?}"
+    );
+    let n = masks[0];
+    ensure_shape!(
+        iou == [n, 4],
+        "select_masks",
+        "iou must be ({n}, 4), got {iou:?}"
+    );
+    Ok(vec![n, masks[2]])
+}
+
+/// A column range `start..start+len` of a `(G, N, C)` tensor (an attention operand).
+#[derive(Clone, Copy, Debug)]
+pub struct ColsShape<'a> {
+    pub shape: &'a [usize],
+    pub start: usize,
+    pub len: usize,
+}
+
+/// `attention`: q, k, v column ranges `heads·head_dim` wide inside `(G, N, C)` tensors with
+/// the same `G`, k and v the same `Nk ≥ 1`; `logit_scale` (cosine) one value per head; RoPE an
+/// even head dim; mask `(nW ≥ 1, Nq, Nk)` → `(G, Nq, heads·head_dim)`.
+pub fn attention(
+    q: ColsShape<'_>,
+    k: ColsShape<'_>,
+    v: ColsShape<'_>,
+    heads: usize,
+    head_dim: usize,
+    logit_scale: Option<&[usize]>,
+    rope: bool,
+    mask: Option<&[usize]>,
+) -> Result<Vec<usize>> {
+    ensure_shape!(
+        heads >= 1 && head_dim >= 1,
+        "attention",
+        "heads ({heads}) and head_dim ({head_dim}) must be ≥ 1"
+    );
+    let width = heads * head_dim;
+    for (what, c) in [("q", &q), ("k", &k), ("v", &v)] {
+        let s = c.shape;
+        ensure_shape!(
+            s.len() == 3,
+            "attention",
+            "{what} must be (G, N, C), got {s:?}"
+        );
+        ensure_shape!(
+            c.len == width && c.start.checked_add(c.len).is_some_and(|e| e <= s[2]),
+            "attention",
+            "{what} columns {}..{}+{} must be {width} wide and lie inside {s:?}",
+            c.start,
+            c.start,
+            c.len
+        );
+    }
+    let (g, nq, nk) = (q.shape[0], q.shape[1], k.shape[1]);
+    ensure_shape!(
+        k.shape[0] == g && v.shape[0] == g && v.shape[1] == nk,
+        "attention",
+        "q {:?}, k {:?}, v {:?}: groups and key counts must agree",
+        q.shape,
+        k.shape,
+        v.shape
+    );
+    ensure_shape!(nk >= 1, "attention", "no keys");
+    if let Some(m) = mask {
+        ensure_shape!(
+            m.len() == 3 && m[0] >= 1 && m[1] == nq && m[2] == nk,
+            "attention",
+            "mask must be (nW, {nq}, {nk}), got {m:?}"
+        );
+    }
+    if let Some(ls) = logit_scale {
+        ensure_shape!(
+            numel(ls) == heads,
+            "attention",
+            "logit_scale {ls:?} must hold one value per head ({heads})"
+        );
+    }
+    ensure_shape!(
+        !rope || head_dim % 2 == 0,
+        "attention",
+        "RoPE needs an even head_dim, got {head_dim}"
+    );
+    Ok(vec![g, nq, width])
+}

@@ -4,7 +4,9 @@
 
 mod support;
 
-use samatcher::backend::{Act, BinOp, Unary};
+use samatcher::backend::{
+    Act, AttnScale, AttnSpec, BinOp, Cols, Interp, MaskPost, MaskSelect, Rope, Unary,
+};
 use samatcher::cpu::Cpu;
 use samatcher::{Backend, Error, TensorLike};
 
@@ -19,6 +21,42 @@ fn up<B: Backend>(be: &B, shapes: &[&[usize]]) -> Vec<B::Tensor> {
             be.upload(s, &vec![0.5; n]).unwrap()
         })
         .collect()
+}
+
+/// Attention over q, k, v = `t[0..3]` with `width = heads·dh` columns from `start`; `t[extra]`
+/// is the cosine logit scale (`extra == 3` with `mask_at == None`) or the mask (`mask_at`).
+fn attn<B: Backend>(
+    be: &B,
+    t: &[B::Tensor],
+    heads: usize,
+    dh: usize,
+    start: usize,
+    mask_at: Option<usize>,
+    rope: bool,
+) -> samatcher::Result<B::Tensor> {
+    let w = heads * dh;
+    let mask = mask_at.filter(|&i| t[i].shape().len() == 3).map(|i| &t[i]);
+    let scale = match mask_at {
+        Some(i) if mask.is_none() => AttnScale::Cosine { logit_scale: &t[i] },
+        _ => AttnScale::Dot(0.5),
+    };
+    let spec = AttnSpec {
+        heads,
+        head_dim: dh,
+        scale,
+        rope: rope.then_some(Rope {
+            base: 10000.0,
+            offset_even: 0.0,
+            offset_odd: 0.0,
+        }),
+        mask,
+    };
+    be.attention(
+        Cols::new(&t[0], start, w),
+        Cols::new(&t[1], start, w),
+        Cols::new(&t[2], start, w),
+        &spec,
+    )
 }
 
 /// `(op, input shapes, call)`; the call is generic so the same case runs on both backends.
@@ -84,6 +122,24 @@ macro_rules! all_cases {
             "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 3, 0);
             "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 0, 0);
             "window_unpartition", [[4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 2, 0);
+            "resize", [[4]], |be, t| be.resize(&t[0], 2, 2, Interp::Nearest);
+            "resize", [[1, 0, 4]], |be, t| be.resize(&t[0], 2, 2, Interp::Nearest);
+            "resize", [[1, 3, 4]], |be, t| be.resize(&t[0], 0, 2, Interp::Nearest);
+            "upsample_mask", [[3, 4]], |be, t| be.upsample_mask(&t[0], 8, 8, 8, 5, 5, MaskPost::None);
+            "upsample_mask", [[1, 3, 4]], |be, t| be.upsample_mask(&t[0], 8, 9, 8, 5, 5, MaskPost::None);
+            "upsample_mask", [[1, 3, 4]], |be, t| be.upsample_mask(&t[0], 8, 8, 8, 0, 5, MaskPost::Sigmoid);
+            "select_masks", [[2, 3, 5], [2, 4]], |be, t| be.select_masks(&t[0], &t[1], 0.05, 0.98, MaskSelect::Official).map(|s| s.selected);
+            "select_masks", [[2, 4, 5], [3, 4]], |be, t| be.select_masks(&t[0], &t[1], 0.05, 0.98, MaskSelect::Official).map(|s| s.selected);
+            "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
+            "attention", [[2, 3, 8], [2, 5, 8], [2, 4, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
+            "attention", [[2, 3, 8], [1, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
+            "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 2, None, false);
+            "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 0, 4, 0, None, false);
+            "attention", [[2, 3, 6], [2, 5, 6], [2, 5, 6]], |be, t| attn(be, t, 2, 3, 0, None, true);
+            "attention", [[2, 3, 8], [2, 0, 8], [2, 0, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
+            "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8], [3]], |be, t| attn(be, t, 2, 4, 0, Some(3), false);
+            "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8], [1, 3, 4]], |be, t| attn(be, t, 2, 4, 0, Some(3), false);
+            "attention", [[3, 8], [2, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
         ]
     };
 }

@@ -6,7 +6,6 @@ use rayon::prelude::*;
 use super::gemm::{gemm, Mat};
 use super::CpuTensor;
 use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike};
-use crate::ensure_shape;
 use crate::error::Result;
 use crate::rope::RopeTable;
 
@@ -15,23 +14,6 @@ const Q_BLOCK: usize = 64;
 
 /// `(group, head, first query, output block)` of one task.
 type TaskOut = Result<(usize, usize, usize, Vec<f32>)>;
-
-fn check_cols(what: &str, c: &Cols<'_, CpuTensor>, width: usize) -> Result<(usize, usize, usize)> {
-    let s = c.t.shape();
-    ensure_shape!(
-        s.len() == 3,
-        "attention",
-        "{what} must be (G, N, C), got {s:?}"
-    );
-    ensure_shape!(
-        c.len == width && c.start + c.len <= s[2],
-        "attention",
-        "{what} columns {}..{} must be {width} wide and lie inside {s:?}",
-        c.start,
-        c.start + c.len
-    );
-    Ok((s[0], s[1], s[2]))
-}
 
 impl RopeTable {
     /// Rotates one head vector (f32 arithmetic, like the reference implementation).
@@ -89,54 +71,39 @@ pub(super) fn attention(
     v: Cols<'_, CpuTensor>,
     spec: &AttnSpec<'_, CpuTensor>,
 ) -> Result<CpuTensor> {
+    let out = crate::shape::attention(
+        crate::shape::ColsShape {
+            shape: q.t.shape(),
+            start: q.start,
+            len: q.len,
+        },
+        crate::shape::ColsShape {
+            shape: k.t.shape(),
+            start: k.start,
+            len: k.len,
+        },
+        crate::shape::ColsShape {
+            shape: v.t.shape(),
+            start: v.start,
+            len: v.len,
+        },
+        spec.heads,
+        spec.head_dim,
+        match spec.scale {
+            AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
+            AttnScale::Dot(_) => None,
+        },
+        spec.rope.is_some(),
+        spec.mask.map(|m| m.shape()),
+    )?;
     let (heads, d) = (spec.heads, spec.head_dim);
-    ensure_shape!(
-        heads >= 1 && d >= 1,
-        "attention",
-        "heads ({heads}) and head_dim ({d}) must be ≥ 1"
-    );
-    let width = heads * d;
-    let (g, nq, _) = check_cols("q", &q, width)?;
-    let (gk, nk, _) = check_cols("k", &k, width)?;
-    let (gv, nv, _) = check_cols("v", &v, width)?;
-    ensure_shape!(
-        gk == g && gv == g && nv == nk,
-        "attention",
-        "q {:?}, k {:?}, v {:?}: groups and key counts must agree",
-        q.t.shape(),
-        k.t.shape(),
-        v.t.shape()
-    );
-    ensure_shape!(nk >= 1 || nq == 0, "attention", "no keys");
-    if let Some(m) = spec.mask {
-        let s = m.shape();
-        ensure_shape!(
-            s.len() == 3 && s[0] >= 1 && s[1] == nq && s[2] == nk,
-            "attention",
-            "mask must be (nW, {nq}, {nk}), got {s:?}"
-        );
-    }
-    let rope = match &spec.rope {
-        Some(r) => {
-            ensure_shape!(
-                d % 2 == 0,
-                "attention",
-                "RoPE needs an even head_dim, got {d}"
-            );
-            Some(RopeTable::new(r, d, nq.max(nk)))
-        }
-        None => None,
-    };
+    let (g, nq, width) = (out[0], out[1], out[2]);
+    let nk = k.t.shape()[1];
+    let rope = spec.rope.map(|r| RopeTable::new(&r, d, nq.max(nk)));
     // Per-head logit multiplier.
     let (scales, cosine): (Vec<f64>, bool) = match spec.scale {
         AttnScale::Dot(s) => (vec![s as f64; heads], false),
         AttnScale::Cosine { logit_scale } => {
-            ensure_shape!(
-                logit_scale.numel() == heads,
-                "attention",
-                "logit_scale {:?} must hold one value per head ({heads})",
-                logit_scale.shape()
-            );
             let max = 100f32.ln();
             (
                 logit_scale

@@ -2,7 +2,6 @@
 
 use super::{numel, par_rows, sigmoid, CpuTensor};
 use crate::backend::{Interp, MaskPost};
-use crate::ensure_shape;
 use crate::error::Result;
 
 /// Up to four `(source index, weight)` taps of one output coordinate along one axis.
@@ -99,15 +98,9 @@ fn resize_planes(
 }
 
 pub(super) fn resize(x: &CpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<CpuTensor> {
+    crate::shape::resize(&x.shape, oh, ow)?;
     let r = x.shape.len();
-    ensure_shape!(r >= 2, "resize", "need at least (H, W), got {:?}", x.shape);
     let (h, w) = (x.shape[r - 2], x.shape[r - 1]);
-    ensure_shape!(
-        h > 0 && w > 0 && oh > 0 && ow > 0,
-        "resize",
-        "empty spatial size: {:?} → ({oh}, {ow})",
-        x.shape
-    );
     let planes = numel(&x.shape[..r - 2]);
     let out = resize_planes(x.data(), planes, h, w, oh, ow, mode);
     let mut shape = x.shape.clone();
@@ -125,24 +118,8 @@ pub(super) fn upsample_mask(
     ow: usize,
     post: MaskPost,
 ) -> Result<CpuTensor> {
-    ensure_shape!(
-        x.shape.len() == 3,
-        "upsample_mask",
-        "expected (N, h, w), got {:?}",
-        x.shape
-    );
+    crate::shape::upsample_mask(&x.shape, s, ch, cw, oh, ow)?;
     let (n, h, w) = (x.shape[0], x.shape[1], x.shape[2]);
-    ensure_shape!(
-        h > 0 && w > 0 && s > 0,
-        "upsample_mask",
-        "empty size: {:?} → ({s}, {s})",
-        x.shape
-    );
-    ensure_shape!(
-        (1..=s).contains(&ch) && (1..=s).contains(&cw) && oh > 0 && ow > 0,
-        "upsample_mask",
-        "crop ({ch}, {cw}) must lie in 1..={s} and the output ({oh}, {ow}) must be non-empty"
-    );
     let bil = Interp::Bilinear {
         align_corners: false,
     };

@@ -2,7 +2,6 @@
 
 use super::CpuTensor;
 use crate::backend::{MaskSelect, MaskSelection};
-use crate::ensure_shape;
 use crate::error::Result;
 
 pub(super) fn select_masks(
@@ -12,19 +11,8 @@ pub(super) fn select_masks(
     thresh: f32,
     mode: MaskSelect,
 ) -> Result<MaskSelection<CpuTensor>> {
-    ensure_shape!(
-        masks.shape.len() == 3 && masks.shape[1] == 4,
-        "select_masks",
-        "masks must be (N, 4, HW), got {:?}",
-        masks.shape
-    );
+    crate::shape::select_masks(&masks.shape, &iou.shape)?;
     let (n, hw) = (masks.shape[0], masks.shape[2]);
-    ensure_shape!(
-        iou.shape == [n, 4],
-        "select_masks",
-        "iou must be ({n}, 4), got {:?}",
-        iou.shape
-    );
     let (md, id) = (masks.data(), iou.data());
     let mut selected = vec![0f32; n * hw];
     let mut stability = vec![0f32; n];

@@ -61,25 +61,6 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
     t
 }
 
-fn view_dims(c: &Cols<'_, GpuTensor>, what: &str) -> Result<(usize, usize, usize)> {
-    let s = c.t.shape();
-    ensure_shape!(
-        s.len() == 3,
-        "attention",
-        "{what} must be (G, N, C), got {:?}",
-        s
-    );
-    ensure_shape!(
-        c.start + c.len <= s[2],
-        "attention",
-        "{what} columns {}..{} outside {:?}",
-        c.start,
-        c.start + c.len,
-        s
-    );
-    Ok((s[0], s[1], s[2]))
-}
-
 pub fn attention(
     gpu: &Gpu,
     q: Cols<'_, GpuTensor>,
@@ -87,75 +68,56 @@ pub fn attention(
     v: Cols<'_, GpuTensor>,
     spec: &AttnSpec<'_, GpuTensor>,
 ) -> Result<GpuTensor> {
+    crate::shape::attention(
+        crate::shape::ColsShape {
+            shape: q.t.shape(),
+            start: q.start,
+            len: q.len,
+        },
+        crate::shape::ColsShape {
+            shape: k.t.shape(),
+            start: k.start,
+            len: k.len,
+        },
+        crate::shape::ColsShape {
+            shape: v.t.shape(),
+            start: v.start,
+            len: v.len,
+        },
+        spec.heads,
+        spec.head_dim,
+        match spec.scale {
+            AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
+            AttnScale::Dot(_) => None,
+        },
+        spec.rope.is_some(),
+        spec.mask.map(|m| m.shape()),
+    )?;
     let (h, dh) = (spec.heads, spec.head_dim);
     let width = h * dh;
-    ensure_shape!(h > 0 && dh > 0, "attention", "heads {h}, head dim {dh}");
     ensure_shape!(
         dh <= MAX_HEAD_DIM,
         "attention",
         "head dim {dh} above {MAX_HEAD_DIM}"
     );
-    ensure_shape!(
-        q.len == width && k.len == width && v.len == width,
-        "attention",
-        "q/k/v widths {}/{}/{} ≠ heads·head_dim = {width}",
-        q.len,
-        k.len,
-        v.len
-    );
-    let (g, nq, qrs) = view_dims(&q, "q")?;
-    let (gk, nk, krs) = view_dims(&k, "k")?;
-    let (gv, nv, vrs) = view_dims(&v, "v")?;
-    ensure_shape!(
-        gk == g && gv == g && nv == nk,
-        "attention",
-        "groups/keys differ: q {:?}, k {:?}, v {:?}",
-        q.t.shape(),
-        k.t.shape(),
-        v.t.shape()
-    );
-    ensure_shape!(nk > 0, "attention", "no keys");
-    let mut nw = 0;
-    if let Some(m) = spec.mask {
-        let ms = m.shape();
-        ensure_shape!(
-            ms.len() == 3 && ms[1] == nq && ms[2] == nk && ms[0] > 0,
-            "attention",
-            "mask {:?} is not (nW, {nq}, {nk})",
-            ms
-        );
-        nw = ms[0];
-    }
+    let (g, nq, qrs) = (q.t.shape()[0], q.t.shape()[1], q.t.shape()[2]);
+    let (nk, krs, vrs) = (k.t.shape()[1], k.t.shape()[2], v.t.shape()[2]);
+    let nw = spec.mask.map_or(0, |m| m.shape()[0]);
     let (cosine, scale, ls) = match spec.scale {
         AttnScale::Dot(s) => (0u32, s, None),
-        AttnScale::Cosine { logit_scale } => {
-            ensure_shape!(
-                logit_scale.numel() == h,
-                "attention",
-                "logit_scale {:?} for {h} heads",
-                logit_scale.shape()
-            );
-            (1u32, 1.0, Some(logit_scale))
-        }
+        AttnScale::Cosine { logit_scale } => (1u32, 1.0, Some(logit_scale)),
     };
     let rope_t = match &spec.rope {
-        Some(r) => {
-            ensure_shape!(
-                dh % 2 == 0,
-                "attention",
-                "RoPE needs an even head dim, got {dh}"
-            );
-            Some(gpu.cached(
-                &format!(
-                    "rope:{}:{dh}:{}:{}:{}",
-                    nq.max(nk),
-                    r.base,
-                    r.offset_even,
-                    r.offset_odd
-                ),
-                || (vec![nq.max(nk), dh], rope_table(nq.max(nk), dh, r)),
-            )?)
-        }
+        Some(r) => Some(gpu.cached(
+            &format!(
+                "rope:{}:{dh}:{}:{}:{}",
+                nq.max(nk),
+                r.base,
+                r.offset_even,
+                r.offset_odd
+            ),
+            || (vec![nq.max(nk), dh], rope_table(nq.max(nk), dh, r)),
+        )?),
         None => None,
     };
     let y = gpu.empty(&[g, nq, width])?;

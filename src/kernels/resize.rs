@@ -2,7 +2,6 @@
 
 use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::{Interp, MaskPost, TensorLike};
-use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -31,14 +30,9 @@ const UPSAMPLE_MASK: Kernel = Kernel::new(
 pub(crate) const KERNELS: [Kernel; 2] = [RESIZE, UPSAMPLE_MASK];
 
 pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<GpuTensor> {
+    crate::shape::resize(x.shape(), oh, ow)?;
     let r = x.shape().len();
-    ensure_shape!(r >= 2, "resize", "needs (.., H, W), got {:?}", x.shape());
     let (ih, iw) = (x.shape()[r - 2], x.shape()[r - 1]);
-    ensure_shape!(
-        ih > 0 && iw > 0 && oh > 0 && ow > 0,
-        "resize",
-        "empty size {ih}×{iw} → {oh}×{ow}"
-    );
     let planes = x.numel() / (ih * iw);
     let mut shape = x.shape().to_vec();
     shape[r - 2] = oh;
@@ -94,28 +88,8 @@ pub fn upsample_mask(
     ow: usize,
     post: MaskPost,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 3,
-        "upsample_mask",
-        "expects (N, h, w) logits, got {:?}",
-        x.shape()
-    );
+    crate::shape::upsample_mask(x.shape(), s, ch, cw, oh, ow)?;
     let (n, ih, iw) = (x.shape()[0], x.shape()[1], x.shape()[2]);
-    ensure_shape!(
-        ih > 0 && iw > 0 && s > 0,
-        "upsample_mask",
-        "empty input {ih}×{iw} or model size {s}"
-    );
-    ensure_shape!(
-        ch >= 1 && cw >= 1 && ch <= s && cw <= s,
-        "upsample_mask",
-        "content {ch}×{cw} outside the {s}×{s} model input"
-    );
-    ensure_shape!(
-        oh > 0 && ow > 0,
-        "upsample_mask",
-        "empty output size {oh}×{ow}"
-    );
     let (code, t) = match post {
         MaskPost::None => (0, 0.0),
         MaskPost::Sigmoid => (1, 0.0),

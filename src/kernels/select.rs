@@ -3,7 +3,6 @@
 
 use super::{key, params, whole, Kernel};
 use crate::backend::{MaskSelect, MaskSelection, TensorLike};
-use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -32,19 +31,8 @@ pub fn select_masks(
     thresh: f32,
     mode: MaskSelect,
 ) -> Result<MaskSelection<GpuTensor>> {
-    ensure_shape!(
-        masks.shape().len() == 3 && masks.shape()[1] == 4,
-        "select_masks",
-        "masks must be (N, 4, HW), got {:?}",
-        masks.shape()
-    );
+    crate::shape::select_masks(masks.shape(), iou.shape())?;
     let (n, hw) = (masks.shape()[0], masks.shape()[2]);
-    ensure_shape!(
-        iou.shape() == [n, 4],
-        "select_masks",
-        "iou {:?} is not ({n}, 4)",
-        iou.shape()
-    );
     let sel = gpu.empty(&[n, hw])?;
     let stab = gpu.empty(&[n])?;
     let idx = gpu.empty(&[n])?;
