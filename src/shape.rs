@@ -3,6 +3,7 @@
 //! reference and the GPU launchers accept exactly the same shapes and refuse the rest with the
 //! same error. The GPU launchers keep only their own binding / limit logic.
 
+use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
 
@@ -456,4 +457,34 @@ pub fn attention(
         "RoPE needs an even head_dim, got {head_dim}"
     );
     Ok(vec![g, nq, width])
+}
+
+/// [`attention`] on a backend's operands.
+pub fn attention_of<T: TensorLike>(
+    q: &Cols<'_, T>,
+    k: &Cols<'_, T>,
+    v: &Cols<'_, T>,
+    spec: &AttnSpec<'_, T>,
+) -> Result<Vec<usize>> {
+    fn cols<'a, T: TensorLike>(c: &Cols<'a, T>) -> ColsShape<'a> {
+        ColsShape {
+            shape: c.t.shape(),
+            start: c.start,
+            len: c.len,
+        }
+    }
+    let ls = match spec.scale {
+        AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
+        AttnScale::Dot(_) => None,
+    };
+    attention(
+        cols(q),
+        cols(k),
+        cols(v),
+        spec.heads,
+        spec.head_dim,
+        ls,
+        spec.rope.is_some(),
+        spec.mask.map(|m| m.shape()),
+    )
 }

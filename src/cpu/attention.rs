@@ -71,31 +71,7 @@ pub(super) fn attention(
     v: Cols<'_, CpuTensor>,
     spec: &AttnSpec<'_, CpuTensor>,
 ) -> Result<CpuTensor> {
-    let out = crate::shape::attention(
-        crate::shape::ColsShape {
-            shape: q.t.shape(),
-            start: q.start,
-            len: q.len,
-        },
-        crate::shape::ColsShape {
-            shape: k.t.shape(),
-            start: k.start,
-            len: k.len,
-        },
-        crate::shape::ColsShape {
-            shape: v.t.shape(),
-            start: v.start,
-            len: v.len,
-        },
-        spec.heads,
-        spec.head_dim,
-        match spec.scale {
-            AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
-            AttnScale::Dot(_) => None,
-        },
-        spec.rope.is_some(),
-        spec.mask.map(|m| m.shape()),
-    )?;
+    let out = crate::shape::attention_of(&q, &k, &v, spec)?;
     let (heads, d) = (spec.heads, spec.head_dim);
     let (g, nq, width) = (out[0], out[1], out[2]);
     let nk = k.t.shape()[1];

@@ -68,31 +68,7 @@ pub fn attention(
     v: Cols<'_, GpuTensor>,
     spec: &AttnSpec<'_, GpuTensor>,
 ) -> Result<GpuTensor> {
-    crate::shape::attention(
-        crate::shape::ColsShape {
-            shape: q.t.shape(),
-            start: q.start,
-            len: q.len,
-        },
-        crate::shape::ColsShape {
-            shape: k.t.shape(),
-            start: k.start,
-            len: k.len,
-        },
-        crate::shape::ColsShape {
-            shape: v.t.shape(),
-            start: v.start,
-            len: v.len,
-        },
-        spec.heads,
-        spec.head_dim,
-        match spec.scale {
-            AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
-            AttnScale::Dot(_) => None,
-        },
-        spec.rope.is_some(),
-        spec.mask.map(|m| m.shape()),
-    )?;
+    crate::shape::attention_of(&q, &k, &v, spec)?;
     let (h, dh) = (spec.heads, spec.head_dim);
     let width = h * dh;
     ensure_shape!(
