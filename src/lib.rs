@@ -12,6 +12,8 @@ pub mod guide;
 pub mod kernels;
 pub mod model;
 pub mod pipeline;
+pub mod rope;
+pub mod shape;
 pub mod source;
 pub mod validate;
 

@@ -439,7 +439,7 @@ fn attn_case(
     }
     let r = if rope {
         Some(Rope {
-            inv_freq: crate::backend::rope_inv_freq(10000.0, dh).into(),
+            inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
             offset_even: 0.0,
             offset_odd: 0.0,
         })

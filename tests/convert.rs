@@ -8,12 +8,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use half::{bf16, f16};
-use samatcher::convert::merge::{
-    expected_keys, parse_config, AttentionVariant, OFFICIAL_CONFIG_JSON,
-};
 use samatcher::convert::stfile::SafetensorsFile;
 use samatcher::convert::torchzip::{Entry, TorchCheckpoint};
-use samatcher::convert::{convert, inspect::inspect, ConvertOptions, DType, FloatStorage};
+use samatcher::convert::{
+    convert, inspect::inspect, AttentionVariant, ConvertOptions, DType, FloatStorage,
+};
 use sha2::{Digest, Sha256};
 use support::*;
 
@@ -724,10 +723,18 @@ fn forbidden_globals_are_errors_naming_them() {
 fn huge_and_short_declared_sizes_are_refused_without_allocating() {
     let g = golden_dir();
     let dir = tmpdir("huge");
-    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
+    let mut golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let out = dir.join("m.safetensors");
-    let key = "sam_mask_decoder.mask_tokens.weight";
-    let idx = golden.iter().position(|(n, _, _)| n == key).unwrap();
+    // A tensor outside the model's schema (whose shapes the converter checks first), written
+    // with `--keep-all` so that its storage is validated.
+    let key = "no_mem_embed";
+    let src = golden
+        .iter()
+        .find(|(n, _, _)| n == "sam_mask_decoder.mask_tokens.weight")
+        .unwrap()
+        .clone();
+    golden.push((key.to_string(), src.1, src.2));
+    let idx = golden.len() - 1;
     let spec = |numel: u64, shape: &[u64], offset: u64| {
         let mut pk = Pk::fragment(false);
         pk.tensor(&TensorSpec {
@@ -771,7 +778,9 @@ fn huge_and_short_declared_sizes_are_refused_without_allocating() {
         let ck = synth_checkpoint(&golden, &Layout::default(), &[(key, raw)], &[]);
         let p = dir.join("huge.ckpt");
         std::fs::write(&p, ck).unwrap();
-        let e = convert_err(&opts(&g, &p, &out));
+        let mut o = opts(&g, &p, &out);
+        o.keep_all = true;
+        let e = convert_err(&o);
         assert!(e.contains(needle) && e.contains(key), "{what}: {e}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
@@ -835,40 +844,6 @@ fn truncated_corrupt_and_foreign_files() {
         "{e}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-// ---------------------------------------------------------------------------------------------
-// Key structure
-
-/// The key set derived from the official config equals the `used` + `selection` rows of the
-/// full model's key table, for both attention variants.
-#[test]
-fn expected_keys_match_the_official_key_table() {
-    let spec = spec_dir();
-    let tsv = std::fs::read_to_string(spec.join("samatcher_hiera_l_keys.tsv")).unwrap();
-    let (cfg, _) = parse_config(OFFICIAL_CONFIG_JSON, "official").unwrap();
-    for variant in [AttentionVariant::Flash, AttentionVariant::Cosine] {
-        let mut table = BTreeSet::new();
-        for line in tsv.lines().skip(1) {
-            let c: Vec<&str> = line.split('\t').collect();
-            let (key, usage, var) = (c[0], c[4], c[5]);
-            if variant == AttentionVariant::Flash && var == "cosine-only" {
-                continue;
-            }
-            if usage == "used" || usage == "selection" {
-                table.insert(key.to_string());
-            }
-        }
-        let (req, opt) = expected_keys(&cfg, variant);
-        assert!(req.is_disjoint(&opt));
-        let ours: BTreeSet<String> = req.union(&opt).cloned().collect();
-        let missing: Vec<_> = table.difference(&ours).collect();
-        let extra: Vec<_> = ours.difference(&table).collect();
-        assert!(
-            missing.is_empty() && extra.is_empty(),
-            "{variant:?}: missing {missing:?}, extra {extra:?}"
-        );
-    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -240,7 +240,7 @@ fn split_under_small_binding_limit() {
                 dh: 24,
                 cosine: true,
                 rope: Some(Rope {
-                    inv_freq: samatcher::backend::rope_inv_freq(10000.0, 24).into(),
+                    inv_freq: samatcher::rope::inv_freq(10000.0, 24).into(),
                     offset_even: 0.0,
                     offset_odd: 0.0,
                 }),

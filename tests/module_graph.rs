@@ -4,10 +4,6 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-/// Edges owned by the kernel-layer work of issue 9 (`gpu` ⇄ `kernels`, `kernels` → `cpu`),
-/// removed there; everything else must already be acyclic.
-const PENDING: [(&str, &str); 2] = [("kernels", "gpu"), ("kernels", "cpu")];
-
 fn rs_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();
@@ -99,12 +95,7 @@ fn cycle(g: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
 
 #[test]
 fn module_graph_is_acyclic() {
-    let mut g = graph();
-    for (a, b) in PENDING {
-        if let Some(d) = g.get_mut(a) {
-            d.remove(b);
-        }
-    }
+    let g = graph();
     for (m, d) in &g {
         eprintln!("{m} -> {d:?}");
     }

@@ -619,7 +619,7 @@ fn attention_dot_mask_and_rope() {
     let ones = t(&[1, 2, 2], vec![1.0, 0.0, 1.0, 0.0]);
     let vv = t(&[1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
     let rope = Rope {
-        inv_freq: crate::backend::rope_inv_freq(1.0, 2).into(),
+        inv_freq: crate::rope::inv_freq(1.0, 2).into(),
         offset_even: 0.0,
         offset_odd: 0.0,
     };

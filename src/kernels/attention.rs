@@ -2,15 +2,13 @@
 //! cosine/dot logits, 1-D RoPE and additive window masks. One pipeline per head dim. Groups are
 //! split when q/k/v/out exceed the binding limit.
 
-use super::{bytes_of, chunks, range, whole};
+use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
 use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     nq: u32,
     nk: u32,
     heads: u32,
@@ -27,7 +25,15 @@ struct Params {
     rope: u32,
     scale: f32,
     dh: u32,
-}
+} }
+
+const ATTENTION: Kernel = Kernel::new(
+    Shader::Attention,
+    "attention",
+    &[true, true, true, true, true, true, false],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 1] = [ATTENTION];
 
 /// Largest head dim a pipeline is built for.
 pub const MAX_HEAD_DIM: usize = 256;
@@ -43,9 +49,9 @@ pub fn keys_per_tile(dh: usize) -> usize {
 }
 
 /// The RoPE table `(n, dh)`: `[cos θ | sin θ]` per position, the CPU reference's table
-/// ([`crate::cpu::attention::RopeTable`]) laid out for the kernel.
-pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Result<Vec<f32>> {
-    let rt = crate::cpu::attention::RopeTable::new(r, dh, n)?;
+/// ([`crate::rope::RopeTable`]) laid out for the kernel.
+pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
+    let rt = crate::rope::RopeTable::new(r, dh, n);
     let half = rt.half;
     let mut t = vec![0f32; n * dh];
     for p in 0..n {
@@ -55,25 +61,6 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Result<Vec<f32>> {
     Ok(t)
 }
 
-fn view_dims(c: &Cols<'_, GpuTensor>, what: &str) -> Result<(usize, usize, usize)> {
-    let s = c.t.shape();
-    ensure_shape!(
-        s.len() == 3,
-        "attention",
-        "{what} must be (G, N, C), got {:?}",
-        s
-    );
-    ensure_shape!(
-        c.start + c.len <= s[2],
-        "attention",
-        "{what} columns {}..{} outside {:?}",
-        c.start,
-        c.start + c.len,
-        s
-    );
-    Ok((s[0], s[1], s[2]))
-}
-
 pub fn attention(
     gpu: &Gpu,
     q: Cols<'_, GpuTensor>,
@@ -81,92 +68,44 @@ pub fn attention(
     v: Cols<'_, GpuTensor>,
     spec: &AttnSpec<'_, GpuTensor>,
 ) -> Result<GpuTensor> {
+    crate::shape::attention_of(&q, &k, &v, spec)?;
     let (h, dh) = (spec.heads, spec.head_dim);
     let width = h * dh;
-    ensure_shape!(h > 0 && dh > 0, "attention", "heads {h}, head dim {dh}");
     ensure_shape!(
         dh <= MAX_HEAD_DIM,
         "attention",
         "head dim {dh} above {MAX_HEAD_DIM}"
     );
-    ensure_shape!(
-        q.len == width && k.len == width && v.len == width,
-        "attention",
-        "q/k/v widths {}/{}/{} ≠ heads·head_dim = {width}",
-        q.len,
-        k.len,
-        v.len
-    );
-    let (g, nq, qrs) = view_dims(&q, "q")?;
-    let (gk, nk, krs) = view_dims(&k, "k")?;
-    let (gv, nv, vrs) = view_dims(&v, "v")?;
-    ensure_shape!(
-        gk == g && gv == g && nv == nk,
-        "attention",
-        "groups/keys differ: q {:?}, k {:?}, v {:?}",
-        q.t.shape(),
-        k.t.shape(),
-        v.t.shape()
-    );
-    ensure_shape!(nk > 0, "attention", "no keys");
-    let mut nw = 0;
-    if let Some(m) = spec.mask {
-        let ms = m.shape();
-        ensure_shape!(
-            ms.len() == 3 && ms[1] == nq && ms[2] == nk && ms[0] > 0,
-            "attention",
-            "mask {:?} is not (nW, {nq}, {nk})",
-            ms
-        );
-        nw = ms[0];
-    }
+    let (g, nq, qrs) = (q.t.shape()[0], q.t.shape()[1], q.t.shape()[2]);
+    let (nk, krs, vrs) = (k.t.shape()[1], k.t.shape()[2], v.t.shape()[2]);
+    let nw = spec.mask.map_or(0, |m| m.shape()[0]);
     let (cosine, scale, ls) = match spec.scale {
         AttnScale::Dot(s) => (0u32, s, None),
-        AttnScale::Cosine { logit_scale } => {
-            ensure_shape!(
-                logit_scale.numel() == h,
-                "attention",
-                "logit_scale {:?} for {h} heads",
-                logit_scale.shape()
-            );
-            (1u32, 1.0, Some(logit_scale))
-        }
+        AttnScale::Cosine { logit_scale } => (1u32, 1.0, Some(logit_scale)),
     };
     let rope_t = match &spec.rope {
-        Some(r) => {
-            ensure_shape!(
-                dh % 2 == 0,
-                "attention",
-                "RoPE needs an even head dim, got {dh}"
-            );
-            let freqs: Vec<String> = r
-                .inv_freq
-                .iter()
-                .map(|f| format!("{:x}", f.to_bits()))
-                .collect();
-            let table = rope_table(nq.max(nk), dh, r)?;
-            Some(gpu.cached(
-                &format!(
-                    "rope:{}:{dh}:{}:{}:{}",
-                    nq.max(nk),
-                    freqs.join(","),
-                    r.offset_even,
-                    r.offset_odd
-                ),
-                || (vec![nq.max(nk), dh], table),
-            )?)
-        }
+        Some(r) => Some(gpu.cached(
+            &format!(
+                "rope:{}:{dh}:{}:{}:{}",
+                nq.max(nk),
+                r.inv_freq
+                    .iter()
+                    .map(|f| format!("{:x}", f.to_bits()))
+                    .collect::<Vec<_>>()
+                    .join(","),
+                r.offset_even,
+                r.offset_odd
+            ),
+            || (vec![nq.max(nk), dh], rope_table(nq.max(nk), dh, r)),
+        )?),
         None => None,
     };
     let y = gpu.empty(&[g, nq, width])?;
     let tk = keys_per_tile(dh);
-    let kk = crate::gpu::PipelineKey {
-        shader: "attention",
-        entry: "attention",
-        defines: vec![("DH4", dh.div_ceil(4) as u32), ("TK", tk as u32)],
-        overrides: vec![],
-        read_only: vec![true, true, true, true, true, true, false],
-    };
+    let kk = key_with(
+        &ATTENTION,
+        vec![("DH4", dh.div_ceil(4) as u32), ("TK", tk as u32)],
+    );
     let dummy = gpu.dummy()?;
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     if nq.div_ceil(64) > maxd || h > maxd {

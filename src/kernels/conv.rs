@@ -1,15 +1,12 @@
 //! `shaders/conv.wgsl`: direct Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW). Split over the
 //! batch when a tensor exceeds the binding limit.
 
-use super::{bytes_of, chunks, grid, key, range, whole};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
-use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     n: u32,
     ci: u32,
     h: u32,
@@ -22,7 +19,21 @@ struct Params {
     stride: u32,
     pad: u32,
     has_bias: u32,
-}
+} }
+
+const CONV2D: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv2d",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const CONV_TRANSPOSE2X2: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv_transpose2x2",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 2] = [CONV2D, CONV_TRANSPOSE2X2];
 
 pub fn conv2d(
     gpu: &Gpu,
@@ -32,42 +43,16 @@ pub fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4 && w.shape().len() == 4,
-        "conv2d",
-        "expects NCHW input and (O,I,kh,kw) weight, got {:?}, {:?}",
-        x.shape(),
-        w.shape()
-    );
+    crate::shape::conv2d(x.shape(), w.shape(), b.map(|b| b.shape()), stride, pad)?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    let (co, wi, kh, kw) = (w.shape()[0], w.shape()[1], w.shape()[2], w.shape()[3]);
-    ensure_shape!(
-        wi == ci,
-        "conv2d",
-        "weight {:?} expects {wi} input channels, input has {ci}",
-        w.shape()
-    );
-    ensure_shape!(stride >= 1, "conv2d", "stride must be ≥ 1");
-    ensure_shape!(
-        h + 2 * pad >= kh && wd + 2 * pad >= kw,
-        "conv2d",
-        "kernel {kh}×{kw} larger than padded input {h}×{wd} (pad {pad})"
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == co,
-            "conv2d",
-            "bias {:?} does not match {co} outputs",
-            b.shape()
-        );
-    }
+    let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
     if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
         return conv1x1(gpu, x, w, b);
     }
     let y = gpu.empty(&[n, co, oh, ow])?;
-    let k = key("conv", "conv2d", &[true, true, true, false]);
+    let k = key(&CONV2D);
     for (s, len) in chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")? {
         let p = Params {
             n: len as u32,
@@ -105,32 +90,11 @@ pub fn conv_transpose2x2(
     w: &GpuTensor,
     b: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4 && w.shape().len() == 4 && w.shape()[2] == 2 && w.shape()[3] == 2,
-        "conv_transpose2x2",
-        "expects NCHW input and (I,O,2,2) weight, got {:?}, {:?}",
-        x.shape(),
-        w.shape()
-    );
+    crate::shape::conv_transpose2x2(x.shape(), w.shape(), b.map(|b| b.shape()))?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
-    ensure_shape!(
-        w.shape()[0] == ci,
-        "conv_transpose2x2",
-        "weight {:?} expects {} input channels, input has {ci}",
-        w.shape(),
-        w.shape()[0]
-    );
-    if let Some(b) = b {
-        ensure_shape!(
-            b.numel() == co,
-            "conv_transpose2x2",
-            "bias {:?} does not match {co} outputs",
-            b.shape()
-        );
-    }
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
-    let k = key("conv", "conv_transpose2x2", &[true, true, true, false]);
+    let k = key(&CONV_TRANSPOSE2X2);
     for (s, len) in chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")? {
         let p = Params {
             n: len as u32,

@@ -2,15 +2,13 @@
 //! with cyclic shift and zero padding, 2×2 max-pool on channels-last grids. Split along the
 //! leading axis when a tensor exceeds the binding limit and the op keeps that axis.
 
-use super::{bytes_of, chunks, grid, key, range};
+use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::TensorLike;
 use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     shape: [u32; 8],
     in_st: [u32; 8],
     out_st: [u32; 8],
@@ -18,9 +16,36 @@ struct Params {
     out_off: u32,
     n: u32,
     rank: u32,
-}
+} }
 
-const MAX_RANK: usize = 8;
+const COPY_STRIDED: Kernel = Kernel::new(
+    Shader::Layout,
+    "copy_strided",
+    &[true, false],
+    Params::LAYOUT,
+);
+const WINDOW_PARTITION: Kernel = Kernel::new(
+    Shader::Layout,
+    "window_partition",
+    &[true, false],
+    Params::LAYOUT,
+);
+const WINDOW_UNPARTITION: Kernel = Kernel::new(
+    Shader::Layout,
+    "window_unpartition",
+    &[true, false],
+    Params::LAYOUT,
+);
+const MAXPOOL2X2: Kernel =
+    Kernel::new(Shader::Layout, "maxpool2x2", &[true, false], Params::LAYOUT);
+pub(crate) const KERNELS: [Kernel; 4] = [
+    COPY_STRIDED,
+    WINDOW_PARTITION,
+    WINDOW_UNPARTITION,
+    MAXPOOL2X2,
+];
+
+use crate::shape::MAX_RANK;
 
 fn strides(shape: &[usize]) -> Vec<usize> {
     let mut s = vec![1; shape.len()];
@@ -69,7 +94,7 @@ fn copy(
         p.in_st[i] = in_st[i] as u32;
         p.out_st[i] = out_st[i] as u32;
     }
-    let k = key("layout", "copy_strided", &[true, false]);
+    let k = key(&COPY_STRIDED);
     gpu.dispatch(
         &k,
         &[
@@ -82,30 +107,13 @@ fn copy(
 }
 
 pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
-    let r = x.shape().len();
-    ensure_shape!(
-        perm.len() == r,
-        "permute",
-        "permutation {:?} for rank {r}",
-        perm
-    );
-    let mut seen = vec![false; r];
-    for &a in perm {
-        ensure_shape!(
-            a < r && !seen[a],
-            "permute",
-            "{:?} is not a permutation of 0..{r}",
-            perm
-        );
-        seen[a] = true;
-    }
+    let osh = crate::shape::permute(x.shape(), perm)?;
     let ish = x.shape();
     let ist = strides(ish);
-    let osh: Vec<usize> = perm.iter().map(|&a| ish[a]).collect();
     let ost = strides(&osh);
     let y = gpu.empty(&osh)?;
     let in_st: Vec<usize> = perm.iter().map(|&a| ist[a]).collect();
-    if r > 0 && perm[0] == 0 {
+    if perm.first() == Some(&0) {
         let lead = ish[0];
         let per = x.numel() / lead.max(1);
         for (s, len) in chunks(gpu, lead, &[per, per], "permute")? {
@@ -149,16 +157,7 @@ pub fn narrow(
     len: usize,
 ) -> Result<GpuTensor> {
     let sh = x.shape();
-    ensure_shape!(axis < sh.len(), "narrow", "axis {axis} for shape {:?}", sh);
-    ensure_shape!(
-        start + len <= sh[axis],
-        "narrow",
-        "range {start}..{} outside axis {axis} of {:?}",
-        start + len,
-        sh
-    );
-    let mut osh = sh.to_vec();
-    osh[axis] = len;
+    let osh = crate::shape::narrow(sh, axis, start, len)?;
     let y = gpu.empty(&osh)?;
     let ist = strides(sh);
     let ost = strides(&osh);
@@ -199,32 +198,8 @@ pub fn narrow(
 }
 
 pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
-    ensure_shape!(!xs.is_empty(), "concat", "no inputs");
-    let first = xs[0].shape();
-    ensure_shape!(
-        axis < first.len(),
-        "concat",
-        "axis {axis} for shape {:?}",
-        first
-    );
-    let mut total = 0;
-    for x in xs {
-        let s = x.shape();
-        ensure_shape!(
-            s.len() == first.len()
-                && s.iter()
-                    .zip(first)
-                    .enumerate()
-                    .all(|(i, (a, b))| i == axis || a == b),
-            "concat",
-            "shape {:?} does not match {:?} off axis {axis}",
-            s,
-            first
-        );
-        total += s[axis];
-    }
-    let mut osh = first.to_vec();
-    osh[axis] = total;
+    let shapes: Vec<&[usize]> = xs.iter().map(|x| x.shape()).collect();
+    let osh = crate::shape::concat(&shapes, axis)?;
     let y = gpu.empty(&osh)?;
     let ost = strides(&osh);
     let mut off = 0;
@@ -252,7 +227,7 @@ pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
 #[allow(clippy::too_many_arguments)]
 fn per_batch(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: &Kernel,
     x: &GpuTensor,
     y: &GpuTensor,
     b: usize,
@@ -260,8 +235,8 @@ fn per_batch(
     po: usize,
     params: impl Fn(usize, usize) -> Params,
 ) -> Result<()> {
-    let k = key("layout", entry, &[true, false]);
-    for (s, len) in chunks(gpu, b, &[pi, po], entry)? {
+    let k = key(kernel);
+    for (s, len) in chunks(gpu, b, &[pi, po], kernel.entry)? {
         let n = len * po;
         let p = params(len, n);
         gpu.dispatch(
@@ -311,19 +286,12 @@ fn window_params(
 }
 
 pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4,
-        "window_partition",
-        "expects (B,H,W,C), got {:?}",
-        x.shape()
-    );
-    ensure_shape!(ws > 0, "window_partition", "window size 0");
+    crate::shape::window_partition(x.shape(), ws)?;
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    ensure_shape!(h > 0 && w > 0, "window_partition", "empty grid {h}×{w}");
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let y = gpu.empty(&[b * nwh * nww, ws * ws, c])?;
     let (pi, po) = (h * w * c, nwh * nww * ws * ws * c);
-    per_batch(gpu, "window_partition", x, &y, b, pi, po, |len, n| {
+    per_batch(gpu, &WINDOW_PARTITION, x, &y, b, pi, po, |len, n| {
         window_params(len, h, w, c, ws, shift, nwh, nww, n)
     })?;
     Ok(y)
@@ -338,44 +306,23 @@ pub fn window_unpartition(
     ws: usize,
     shift: usize,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 3 && ws > 0 && h > 0 && w > 0,
-        "window_unpartition",
-        "expects (B·nW, ws², C) tokens, got {:?} (ws {ws}, {h}×{w})",
-        x.shape()
-    );
+    crate::shape::window_unpartition(x.shape(), b, h, w, ws)?;
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let c = x.shape()[2];
-    ensure_shape!(
-        x.shape()[0] == b * nwh * nww && x.shape()[1] == ws * ws,
-        "window_unpartition",
-        "tokens {:?} do not hold {b}×{nwh}×{nww} windows of {ws}×{ws}",
-        x.shape()
-    );
     let y = gpu.empty(&[b, h, w, c])?;
     let (pi, po) = (nwh * nww * ws * ws * c, h * w * c);
-    per_batch(gpu, "window_unpartition", x, &y, b, pi, po, |len, n| {
+    per_batch(gpu, &WINDOW_UNPARTITION, x, &y, b, pi, po, |len, n| {
         window_params(len, h, w, c, ws, shift, nwh, nww, n)
     })?;
     Ok(y)
 }
 
 pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4,
-        "maxpool2x2",
-        "expects (B,H,W,C), got {:?}",
-        x.shape()
-    );
+    crate::shape::maxpool2x2(x.shape())?;
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    ensure_shape!(
-        h >= 2 && w >= 2,
-        "maxpool2x2",
-        "grid {h}×{w} smaller than 2×2"
-    );
     let y = gpu.empty(&[b, h / 2, w / 2, c])?;
     let (pi, po) = (h * w * c, (h / 2) * (w / 2) * c);
-    per_batch(gpu, "maxpool2x2", x, &y, b, pi, po, |len, n| {
+    per_batch(gpu, &MAXPOOL2X2, x, &y, b, pi, po, |len, n| {
         window_params(len, h, w, c, 0, 0, 0, 0, n)
     })?;
     Ok(y)

@@ -1,20 +1,37 @@
 //! `shaders/norm.wgsl`: LayerNorm over the last axis, LayerNorm2d over the channels of NCHW.
 
-use super::{bytes_of, chunks, grid, key, range, whole};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
-use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     rows: u32,
     c: u32,
     hw: u32,
     _pad: u32,
     eps: f32,
-}
+} }
+
+const LAYER_NORM2D: Kernel = Kernel::new(
+    Shader::Norm,
+    "layer_norm2d",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const LAYER_NORM: Kernel = Kernel::new(
+    Shader::Norm,
+    "layer_norm",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const LAYER_NORM_ROWS: Kernel = Kernel::new(
+    Shader::Norm,
+    "layer_norm_rows",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 3] = [LAYER_NORM2D, LAYER_NORM, LAYER_NORM_ROWS];
 
 pub fn layer_norm(
     gpu: &Gpu,
@@ -23,33 +40,17 @@ pub fn layer_norm(
     b: &GpuTensor,
     eps: f32,
 ) -> Result<GpuTensor> {
+    crate::shape::layer_norm(x.shape(), g.shape(), b.shape())?;
     let c = *x.shape().last().unwrap_or(&0);
-    ensure_shape!(
-        c > 0,
-        "layer_norm",
-        "input {:?} has an empty last axis",
-        x.shape()
-    );
-    ensure_shape!(
-        g.numel() == c && b.numel() == c,
-        "layer_norm",
-        "weight {:?} / bias {:?} do not match {c} channels",
-        g.shape(),
-        b.shape()
-    );
     let rows = x.numel() / c;
     let y = gpu.empty(x.shape())?;
     // Short rows: a thread per row; long rows: a workgroup per row.
     let per_thread = c <= 256;
-    let k = key(
-        "norm",
-        if per_thread {
-            "layer_norm_rows"
-        } else {
-            "layer_norm"
-        },
-        &[true, true, true, false],
-    );
+    let k = key(if per_thread {
+        &LAYER_NORM_ROWS
+    } else {
+        &LAYER_NORM
+    });
     for (s, len) in chunks(gpu, rows, &[c, c], "layer_norm")? {
         let p = Params {
             rows: len as u32,
@@ -85,22 +86,10 @@ pub fn layer_norm2d(
     b: &GpuTensor,
     eps: f32,
 ) -> Result<GpuTensor> {
-    ensure_shape!(
-        x.shape().len() == 4,
-        "layer_norm2d",
-        "expects NCHW, got {:?}",
-        x.shape()
-    );
+    crate::shape::layer_norm2d(x.shape(), g.shape(), b.shape())?;
     let (n, c, hw) = (x.shape()[0], x.shape()[1], x.shape()[2] * x.shape()[3]);
-    ensure_shape!(
-        g.numel() == c && b.numel() == c,
-        "layer_norm2d",
-        "weight {:?} / bias {:?} do not match {c} channels",
-        g.shape(),
-        b.shape()
-    );
     let y = gpu.empty(x.shape())?;
-    let k = key("norm", "layer_norm2d", &[true, true, true, false]);
+    let k = key(&LAYER_NORM2D);
     for (s, len) in chunks(gpu, n, &[c * hw, c * hw], "layer_norm2d")? {
         let px = len * hw;
         let p = Params {

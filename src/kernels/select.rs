@@ -1,22 +1,27 @@
 //! `shaders/select.wgsl`: the decoder's dynamic-stability mask selection, on the GPU (no
 //! readback of the decision).
 
-use super::{key, whole};
+use super::{key, params, whole, Kernel};
 use crate::backend::{MaskSelect, MaskSelection, TensorLike};
-use crate::ensure_shape;
 use crate::error::Result;
-use crate::gpu::{Gpu, GpuTensor};
+use crate::gpu::{Gpu, GpuTensor, Shader};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+params! { Params {
     n: u32,
     hw: u32,
     mode: u32,
     _pad: u32,
     delta: f32,
     thresh: f32,
-}
+} }
+
+const SELECT_MASKS: Kernel = Kernel::new(
+    Shader::Select,
+    "select_masks",
+    &[true, true, false, false, false],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 1] = [SELECT_MASKS];
 
 pub fn select_masks(
     gpu: &Gpu,
@@ -26,19 +31,8 @@ pub fn select_masks(
     thresh: f32,
     mode: MaskSelect,
 ) -> Result<MaskSelection<GpuTensor>> {
-    ensure_shape!(
-        masks.shape().len() == 3 && masks.shape()[1] == 4,
-        "select_masks",
-        "masks must be (N, 4, HW), got {:?}",
-        masks.shape()
-    );
+    crate::shape::select_masks(masks.shape(), iou.shape())?;
     let (n, hw) = (masks.shape()[0], masks.shape()[2]);
-    ensure_shape!(
-        iou.shape() == [n, 4],
-        "select_masks",
-        "iou {:?} is not ({n}, 4)",
-        iou.shape()
-    );
     let sel = gpu.empty(&[n, hw])?;
     let stab = gpu.empty(&[n])?;
     let idx = gpu.empty(&[n])?;
@@ -53,7 +47,7 @@ pub fn select_masks(
         delta,
         thresh,
     };
-    let k = key("select", "select_masks", &[true, true, false, false, false]);
+    let k = key(&SELECT_MASKS);
     gpu.dispatch(
         &k,
         &[

@@ -1,9 +1,10 @@
 //! SymSwinFuser (`fuser.*`, MODEL.md §5).
 
 use super::config::{consts, Config, FuserBlockSpec};
-use super::weights::{self, HostTensor, Need, SingleAttn, Taker};
+use super::schema::{self, SingleAttn};
+use super::weights::{HostTensor, Taker};
 use super::{up, Lin, Norm, Rec};
-use crate::backend::{rope_inv_freq, Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike};
+use crate::backend::{Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike};
 use crate::error::{Error, Result};
 
 /// The Swin shift mask `(nW, ws², ws²)` of a `(h, w)` grid: 0 inside a region, −100 across
@@ -46,7 +47,7 @@ pub(crate) fn shift_mask(h: usize, w: usize, ws: usize, shift: usize) -> HostTen
 /// rounded values), else an error naming the key and the largest difference; the formula when the
 /// file has no such buffer.
 pub(crate) fn block_inv_freq(stored: Option<(&str, &[f32])>, d: usize) -> Result<Vec<f32>> {
-    let want = rope_inv_freq(consts::ROPE_BASE, d);
+    let want = crate::rope::inv_freq(consts::ROPE_BASE, d);
     let Some((key, got)) = stored else {
         return Ok(want);
     };
@@ -228,19 +229,12 @@ impl<B: Backend> Fuser<B> {
         let mut dead0 = Vec::new();
         for (i, st) in cfg.double_blocks().into_iter().enumerate() {
             let mut live = Vec::new();
-            let n = st.len();
             for (j, spec) in st.into_iter().enumerate() {
                 let p = format!("fuser.double_layers.{i}.{j}");
-                if i == 0 && !seq0 && j + 1 < n {
+                if schema::double_block_dead(cfg, i, j) {
                     // Dead: load only if every key is present (they cannot affect outputs).
-                    let keys = weights::fuser_block_plan(
-                        &p,
-                        cfg.d_model,
-                        spec.heads,
-                        true,
-                        Need::Optional,
-                    );
-                    let all = keys.keys.iter().all(|k| tk.has(&k.name));
+                    let keys = schema::fuser_block_params(&p, cfg.d_model, spec.heads, true);
+                    let all = keys.iter().all(|k| tk.has(&k.name));
                     if all {
                         dead0.push((j, Block::load(be, tk, &p, spec, true)?));
                     }
@@ -388,7 +382,7 @@ mod tests {
 
     #[test]
     fn stored_inv_freq_within_its_rounding_is_used() {
-        let exact = rope_inv_freq(consts::ROPE_BASE, 32);
+        let exact = crate::rope::inv_freq(consts::ROPE_BASE, 32);
         assert_eq!(block_inv_freq(None, 32).unwrap(), exact);
         assert_eq!(block_inv_freq(Some(("k", &exact)), 32).unwrap(), exact);
         for round in [
