@@ -17,6 +17,7 @@ var<immediate> p: Params;
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read_write> y: array<f32>;
 
+// @include nan
 // @include erf
 
 
@@ -37,7 +38,7 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     var r: f32;
     switch p.op {
         case 0u: { r = gelu(v); }
-        case 1u: { r = max(v, 0.0); }
+        case 1u: { r = relu_nan(v); }
         default: { r = sigmoid(v); }
     }
     y[i] = r;

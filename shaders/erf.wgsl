@@ -1,4 +1,4 @@
-// Shared by the kernels that apply GELU (included with `// @include erf`).
+// Shared by the kernels that apply GELU (included with `// @include erf`, after `// @include nan`).
 
 // erfc with relative error < 1.2e-7 everywhere (Chebyshev fit, Numerical Recipes `erfcc`).
 fn erfc_approx(xv: f32) -> f32 {
@@ -11,6 +11,7 @@ fn erfc_approx(xv: f32) -> f32 {
 }
 
 // Exact-erf GELU: 0.5·x·(1+erf(x/√2)) = 0.5·x·erfc(−x/√2).
+// NaN propagates, as in torch.nn.functional.gelu.
 fn gelu(v: f32) -> f32 {
-    return 0.5 * v * erfc_approx(-v * 0.70710678118654752);
+    return select(0.5 * v * erfc_approx(-v * 0.70710678118654752), v, is_nan_f(v));
 }

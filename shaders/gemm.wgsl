@@ -30,11 +30,12 @@ const TK: u32 = 16u;
 var<workgroup> As: array<vec4<f32>, 256>;  // [k][m/4]: 16 × 16 vec4
 var<workgroup> Bs: array<vec4<f32>, 256>;  // [k][n/4]
 
+// @include nan
 // @include erf
 
 fn epilogue(v: f32, act: u32) -> f32 {
     if (act == 1u) { return gelu(v); }
-    if (act == 2u) { return max(v, 0.0); }
+    if (act == 2u) { return relu_nan(v); }
     return v;
 }
 

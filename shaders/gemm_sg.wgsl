@@ -23,11 +23,12 @@ var<immediate> p: Params;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
 
+// @include nan
 // @include erf
 
 fn epilogue(v: f32, act: u32) -> f32 {
     if (act == 1u) { return gelu(v); }
-    if (act == 2u) { return max(v, 0.0); }
+    if (act == 2u) { return relu_nan(v); }
     return v;
 }
 

@@ -1,6 +1,8 @@
 // Data movement: strided copy (permute / narrow / concat pieces), Hiera/Swin window partition
 // and reverse (cyclic roll, zero padding, crop), 2×2 max-pool on channels-last grids.
 
+// @include nan
+
 struct Params {
     shape_lo: vec4<u32>,   // copy: iteration shape, innermost last (up to 8 axes)
     shape_hi: vec4<u32>,
@@ -116,7 +118,7 @@ fn maxpool2x2(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     let oy = (idx / (c * ow)) % oh;
     let b = idx / (c * ow * oh);
     let i00 = ((b * h + 2u * oy) * w + 2u * ox) * c + ch;
-    let a = max(x[i00], x[i00 + c]);
-    let bb = max(x[i00 + w * c], x[i00 + w * c + c]);
-    y[idx] = max(a, bb);
+    let a = max_nan(x[i00], x[i00 + c]);
+    let bb = max_nan(x[i00 + w * c], x[i00 + w * c + c]);
+    y[idx] = max_nan(a, bb);
 }

@@ -137,15 +137,20 @@ fn scalar(v: &Value) -> Option<String> {
     })
 }
 
+/// Most entries (tensors + metadata lines) [`walk`] lists; the rest is summarised.
+pub const MAX_LISTED: usize = 100_000;
+
 /// Every tensor and every non-tensor leaf of a pickled object graph, with `/`-joined paths,
 /// in document order; each container is listed once (shared references and cycles are noted),
-/// nesting is cut at a fixed depth. Never recurses.
+/// nesting is cut at a fixed depth and the listing at [`MAX_LISTED`] entries (a container's
+/// children beyond that are counted, never materialised). Never recurses; memory is bounded by
+/// the listing, whatever the graph's sharing.
 pub fn walk(pk: &Pickle) -> (Vec<InspectTensor>, Vec<(String, String)>) {
     let mut tensors = Vec::new();
     let mut metadata = Vec::new();
-    // Iterative walk in document order; every container is listed once.
     let mut seen: HashSet<Id> = HashSet::new();
     let mut stack: Vec<(Id, String, usize)> = vec![(pk.root, String::new(), 0)];
+    let mut not_listed: u64 = 0;
     let join = |p: &str, k: &str| {
         if p.is_empty() {
             k.to_string()
@@ -153,12 +158,13 @@ pub fn walk(pk: &Pickle) -> (Vec<InspectTensor>, Vec<(String, String)>) {
             format!("{p}/{k}")
         }
     };
+    let root_or = |p: String| if p.is_empty() { "(root)".into() } else { p };
     while let Some((id, p, depth)) = stack.pop() {
         let v = pk.get(id);
         if let Value::Tensor(t) = v {
             let contiguous = t.is_contiguous();
             tensors.push(InspectTensor {
-                name: if p.is_empty() { "(root)".into() } else { p },
+                name: root_or(p),
                 dtype: t.dtype().safetensors_name().to_string(),
                 shape: t.shape.clone(),
                 note: format!(
@@ -179,48 +185,58 @@ pub fn walk(pk: &Pickle) -> (Vec<InspectTensor>, Vec<(String, String)>) {
             continue;
         }
         if let Some(s) = scalar(v) {
-            metadata.push((if p.is_empty() { "(root)".into() } else { p }, s));
+            metadata.push((root_or(p), s));
             continue;
         }
-        let children: Vec<(String, Id)> = match v {
-            Value::Dict(items) => items
-                .iter()
-                .map(|&(k, c)| {
-                    let key = match pk.get(k) {
-                        Value::Str(s) => s.clone(),
-                        other => scalar(other).unwrap_or_else(|| "?".into()),
-                    };
-                    (key, c)
-                })
-                .collect(),
-            Value::List(items) | Value::Tuple(items) | Value::Set(items) => items
-                .iter()
-                .enumerate()
-                .map(|(i, &c)| (i.to_string(), c))
-                .collect(),
-            _ => Vec::new(),
+        let len = match v {
+            Value::Dict(items) => items.len(),
+            Value::List(items) | Value::Tuple(items) | Value::Set(items) => items.len(),
+            _ => 0,
         };
         if !seen.insert(id) {
             metadata.push((p, "<shared reference, listed above>".into()));
             continue;
         }
         if depth >= MAX_DEPTH {
-            metadata.push((
-                p,
-                format!("<{} nested items, deeper than {MAX_DEPTH}>", children.len()),
-            ));
+            metadata.push((p, format!("<{len} nested items, deeper than {MAX_DEPTH}>")));
             continue;
         }
-        if children.is_empty() {
-            metadata.push((
-                if p.is_empty() { "(root)".into() } else { p },
-                "<empty>".into(),
-            ));
+        if len == 0 {
+            metadata.push((root_or(p), "<empty>".into()));
             continue;
         }
-        for (k, c) in children.into_iter().rev() {
+        // Room left in the listing (entries already listed and those waiting on the stack).
+        let room = MAX_LISTED.saturating_sub(tensors.len() + metadata.len() + stack.len());
+        let take = len.min(room);
+        if take < len {
+            not_listed += (len - take) as u64;
+        }
+        let key_of = |i: usize| -> (String, Id) {
+            match v {
+                Value::Dict(items) => {
+                    let (k, c) = items[i];
+                    let key = match pk.get(k) {
+                        Value::Str(s) => s.to_string(),
+                        other => scalar(other).unwrap_or_else(|| "?".into()),
+                    };
+                    (key, c)
+                }
+                Value::List(items) | Value::Tuple(items) | Value::Set(items) => {
+                    (i.to_string(), items[i])
+                }
+                _ => unreachable!("only containers have children"),
+            }
+        };
+        for i in (0..take).rev() {
+            let (k, c) = key_of(i);
             stack.push((c, join(&p, &k), depth + 1));
         }
+    }
+    if not_listed > 0 {
+        metadata.push((
+            "(listing)".into(),
+            format!("<{not_listed} more items not listed (at most {MAX_LISTED} entries)>"),
+        ));
     }
     (tensors, metadata)
 }

@@ -11,9 +11,20 @@
 //!
 //! Values live in an arena (`Vec<Value>`) and refer to each other by index, so shared and even
 //! cyclic references (through the memo) cost nothing and dropping the graph never recurses.
+//! Strings are reference-counted (`Arc<str>`): `STACK_GLOBAL`, `persistent_load` and the
+//! names of unsupported objects share them instead of copying.
 //! All lengths are checked against the remaining input before anything is allocated.
+//!
+//! **Memory budget.** Every byte the reader allocates (arena nodes, strings, container items,
+//! stack and memo entries, and the copies a supported constructor makes, e.g. `OrderedDict(list)`)
+//! is charged against a budget of [`BUDGET_PER_BYTE`] × the pickle's size + [`BUDGET_FLOOR`]
+//! (i.e. 32 bytes per input byte plus 256 MiB). A pickle that needs more — the signature of an
+//! amplification attack, a real state_dict pickle needs 2–6 bytes per input byte — is refused
+//! with a clear error instead of exhausting the machine's memory.
 
+use std::cell::Cell;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use super::dtype::DType;
 
@@ -85,7 +96,7 @@ pub enum Value {
     /// An integer outside the i64 range (its value is not kept).
     BigInt,
     Float(f64),
-    Str(String),
+    Str(Arc<str>),
     Bytes(Vec<u8>),
     Tuple(Vec<Id>),
     List(Vec<Id>),
@@ -95,14 +106,14 @@ pub enum Value {
     Set(Vec<Id>),
     /// A reference to a global pushed by `GLOBAL`/`STACK_GLOBAL`; never resolved.
     Global {
-        module: String,
-        name: String,
+        module: Arc<str>,
+        name: Arc<str>,
     },
     Storage(Box<StorageRef>),
     Tensor(Box<TensorRef>),
     /// An object that would be built by calling or instantiating a global this reader does not
     /// support (e.g. `numpy.core.multiarray.scalar`, `os.system`); nothing was built.
-    Unsupported(String),
+    Unsupported(Arc<str>),
     /// A supported constructor called with arguments it cannot accept.
     Invalid(String),
 }
@@ -176,11 +187,11 @@ impl Pickle {
         for &(k, v) in items {
             match self.get(k) {
                 Value::Str(s) => {
-                    if let Some(&i) = pos.get(s.as_str()) {
+                    if let Some(&i) = pos.get(&**s) {
                         out[i].1 = v;
                     } else {
-                        pos.insert(s.as_str(), out.len());
-                        out.push((s.clone(), v));
+                        pos.insert(s, out.len());
+                        out.push((s.to_string(), v));
                     }
                 }
                 _ => non_str += 1,
@@ -197,7 +208,7 @@ impl Pickle {
         items
             .iter()
             .rev()
-            .find(|(k, _)| matches!(self.get(*k), Value::Str(s) if s == key))
+            .find(|(k, _)| matches!(self.get(*k), Value::Str(s) if &**s == key))
             .map(|&(_, v)| v)
     }
 }
@@ -208,6 +219,22 @@ pub const MAX_NODES: usize = 8 << 20;
 const MAX_TEXT_MEMO: u64 = u32::MAX as u64;
 /// Largest number of dimensions of a tensor.
 pub const MAX_DIMS: usize = 64;
+/// Memory budget of one parse, per byte of pickle (see the module docs).
+pub const BUDGET_PER_BYTE: u64 = 32;
+/// Memory budget of one parse on top of the per-byte part.
+pub const BUDGET_FLOOR: u64 = 256 << 20;
+
+/// The memory budget of parsing a pickle of `len` bytes.
+pub fn budget_for(len: usize) -> u64 {
+    (len as u64)
+        .saturating_mul(BUDGET_PER_BYTE)
+        .saturating_add(BUDGET_FLOOR)
+}
+
+const NODE_BYTES: u64 = std::mem::size_of::<Value>() as u64;
+const ID_BYTES: u64 = std::mem::size_of::<Id>() as u64;
+/// A memo entry (hash map slot with its share of the table's slack).
+const MEMO_BYTES: u64 = 48;
 
 mod op {
     pub const MARK: u8 = b'(';
@@ -282,7 +309,14 @@ mod op {
 
 /// Decodes a pickle. Never executes anything; see the module docs.
 pub fn parse(data: &[u8]) -> Result<Pickle, PickleError> {
+    parse_with_budget(data, budget_for(data.len()))
+}
+
+/// [`parse`] with an explicit memory budget in bytes.
+pub fn parse_with_budget(data: &[u8], budget: u64) -> Result<Pickle, PickleError> {
     Unpickler {
+        budget: Cell::new(budget),
+        limit: budget,
         data,
         pos: 0,
         op_pos: 0,
@@ -296,6 +330,9 @@ pub fn parse(data: &[u8]) -> Result<Pickle, PickleError> {
 }
 
 struct Unpickler<'a> {
+    /// Bytes of the budget left, and the whole budget (for the message).
+    budget: Cell<u64>,
+    limit: u64,
     data: &'a [u8],
     pos: usize,
     op_pos: usize,
@@ -314,6 +351,30 @@ impl<'a> Unpickler<'a> {
             offset: self.op_pos,
             msg: msg.into(),
         })
+    }
+
+    /// Charges `bytes` against the memory budget.
+    fn charge(&self, bytes: u64) -> R<()> {
+        match self.budget.get().checked_sub(bytes) {
+            Some(left) => {
+                self.budget.set(left);
+                Ok(())
+            }
+            None => {
+                self.budget.set(0);
+                self.err(format!(
+                "decoding needs more than {} MiB of memory (budget: {BUDGET_PER_BYTE} bytes per \
+                 pickle byte + {} MiB): refusing an amplifying pickle",
+                self.limit >> 20,
+                BUDGET_FLOOR >> 20
+            ))
+            }
+        }
+    }
+
+    /// [`Self::charge`] for code that builds a [`Value`] and reports problems inside it.
+    fn charge_or_invalid(&self, bytes: u64) -> Option<Value> {
+        self.charge(bytes).err().map(|e| Value::Invalid(e.msg))
     }
 
     fn take(&mut self, n: u64) -> R<&'a [u8]> {
@@ -367,8 +428,33 @@ impl<'a> Unpickler<'a> {
                 "more than {MAX_NODES} objects: not a state_dict pickle"
             ));
         }
+        self.charge(NODE_BYTES + ID_BYTES + Self::heap_bytes(&v))?;
         self.nodes.push(v);
         self.stack.push(self.nodes.len() - 1);
+        Ok(())
+    }
+
+    /// Heap bytes a new node owns beyond its arena slot.
+    fn heap_bytes(v: &Value) -> u64 {
+        (match v {
+            Value::Str(s) => s.len(),
+            Value::Bytes(b) => b.len(),
+            Value::Tuple(l) | Value::List(l) | Value::Set(l) => l.len() * ID_BYTES as usize,
+            Value::Dict(d) => d.len() * 2 * ID_BYTES as usize,
+            Value::Unsupported(g) => g.len(),
+            Value::Invalid(m) => m.len(),
+            Value::Storage(s) => s.key.len() + s.location.len() + 64,
+            Value::Tensor(t) => {
+                t.storage.key.len() + t.storage.location.len() + 16 * t.shape.len() + 128
+            }
+            _ => 0,
+        }) as u64
+    }
+
+    /// Pushes an existing node again (DUP, GET).
+    fn push_ref(&mut self, id: Id) -> R<()> {
+        self.charge(ID_BYTES)?;
+        self.stack.push(id);
         Ok(())
     }
 
@@ -398,23 +484,22 @@ impl<'a> Unpickler<'a> {
 
     fn memo_put(&mut self, idx: u64) -> R<()> {
         let top = self.top()?;
-        self.memo.insert(idx, top);
+        if self.memo.insert(idx, top).is_none() {
+            self.charge(MEMO_BYTES)?;
+        }
         Ok(())
     }
 
     fn memo_get(&mut self, idx: u64) -> R<()> {
         match self.memo.get(&idx) {
-            Some(&id) => {
-                self.stack.push(id);
-                Ok(())
-            }
+            Some(&id) => self.push_ref(id),
             None => self.err(format!("memo entry {idx} does not exist")),
         }
     }
 
     fn str_node(&self, bytes: &[u8]) -> R<Value> {
         match std::str::from_utf8(bytes) {
-            Ok(s) => Ok(Value::Str(s.to_string())),
+            Ok(s) => Ok(Value::Str(s.into())),
             Err(_) => self.err("string is not valid UTF-8"),
         }
     }
@@ -498,7 +583,7 @@ impl<'a> Unpickler<'a> {
                 i += 1;
             }
         }
-        Ok(Value::Str(String::from_utf8_lossy(&out).into_owned()))
+        Ok(Value::Str(String::from_utf8_lossy(&out).into()))
     }
 
     fn run(mut self) -> R<Pickle> {
@@ -541,7 +626,7 @@ impl<'a> Unpickler<'a> {
                 }
                 op::DUP => {
                     let t = self.top()?;
-                    self.stack.push(t);
+                    self.push_ref(t)?;
                 }
                 // --- scalars
                 op::NONE => self.push(Value::None)?,
@@ -618,7 +703,7 @@ impl<'a> Unpickler<'a> {
                 }
                 op::UNICODE => {
                     let b = self.line()?;
-                    self.push(Value::Str(String::from_utf8_lossy(b).into_owned()))?;
+                    self.push(Value::Str(String::from_utf8_lossy(b).into()))?;
                 }
                 op::STRING => {
                     let b = self.line()?;
@@ -628,7 +713,7 @@ impl<'a> Unpickler<'a> {
                 op::SHORT_BINSTRING => {
                     let n = self.u8()? as u64;
                     let b = self.take(n)?;
-                    self.push(Value::Str(String::from_utf8_lossy(b).into_owned()))?;
+                    self.push(Value::Str(String::from_utf8_lossy(b).into()))?;
                 }
                 op::BINSTRING => {
                     let n = self.u32()? as i32;
@@ -636,7 +721,7 @@ impl<'a> Unpickler<'a> {
                         return self.err("BINSTRING with a negative length");
                     }
                     let b = self.take(n as u64)?;
-                    self.push(Value::Str(String::from_utf8_lossy(b).into_owned()))?;
+                    self.push(Value::Str(String::from_utf8_lossy(b).into()))?;
                 }
                 op::SHORT_BINBYTES => {
                     let n = self.u8()? as u64;
@@ -717,6 +802,7 @@ impl<'a> Unpickler<'a> {
                 op::ADDITEMS => {
                     let items = self.pop_mark()?;
                     let t = self.top()?;
+                    self.charge(items.len() as u64 * ID_BYTES)?;
                     match &mut self.nodes[t] {
                         Value::Set(s) => s.extend(items),
                         Value::Unsupported(_) => {}
@@ -763,16 +849,20 @@ impl<'a> Unpickler<'a> {
                 }
                 // --- globals and objects (nothing is ever imported or called)
                 op::GLOBAL => {
-                    let module = self.line_str()?;
-                    let name = self.line_str()?;
+                    let module = self.line_str()?.into();
+                    let name = self.line_str()?.into();
                     self.push(Value::Global { module, name })?;
                 }
                 op::STACK_GLOBAL => {
                     let name = self.pop()?;
                     let module = self.pop()?;
-                    match (self.nodes[module].clone(), self.nodes[name].clone()) {
+                    match (&self.nodes[module], &self.nodes[name]) {
                         (Value::Str(module), Value::Str(name)) => {
-                            self.push(Value::Global { module, name })?
+                            let (module, name) = (module.clone(), name.clone());
+                            // Shared, not copied: charged as a node only.
+                            self.charge(NODE_BYTES + ID_BYTES)?;
+                            self.nodes.push(Value::Global { module, name });
+                            self.stack.push(self.nodes.len() - 1);
                         }
                         _ => return self.err("STACK_GLOBAL needs two strings"),
                     }
@@ -814,11 +904,11 @@ impl<'a> Unpickler<'a> {
                     let module = self.line_str()?;
                     let name = self.line_str()?;
                     self.pop_mark()?;
-                    self.push(Value::Unsupported(format!("{module}.{name}")))?;
+                    self.push(Value::Unsupported(format!("{module}.{name}").into()))?;
                 }
                 op::PERSID => {
                     let pid = self.line_str()?;
-                    self.push(Value::Unsupported(format!("persistent id {pid:?}")))?;
+                    self.push(Value::Unsupported(format!("persistent id {pid:?}").into()))?;
                 }
                 op::BINPERSID => {
                     let pid = self.pop()?;
@@ -834,6 +924,7 @@ impl<'a> Unpickler<'a> {
     }
 
     fn extend_list(&mut self, target: Id, items: &[Id]) -> R<()> {
+        self.charge(items.len() as u64 * ID_BYTES)?;
         match &mut self.nodes[target] {
             Value::List(l) => {
                 l.extend_from_slice(items);
@@ -849,6 +940,7 @@ impl<'a> Unpickler<'a> {
     }
 
     fn set_items(&mut self, target: Id, items: &[Id]) -> R<()> {
+        self.charge(items.len() as u64 * ID_BYTES)?;
         match &mut self.nodes[target] {
             Value::Dict(d) => {
                 d.extend(items.chunks_exact(2).map(|c| (c[0], c[1])));
@@ -872,7 +964,7 @@ impl<'a> Unpickler<'a> {
     /// `NEWOBJ`/`OBJ`: instances of classes are never built.
     fn instantiate(&self, cls: Id) -> R<Value> {
         match &self.nodes[cls] {
-            Value::Global { module, name } => Ok(Value::Unsupported(format!("{module}.{name}"))),
+            Value::Global { module, name } => Ok(Self::unsupported(module, name)),
             Value::Unsupported(g) => Ok(Value::Unsupported(g.clone())),
             other => self.err(format!(
                 "object creation with {} as the class",
@@ -881,9 +973,26 @@ impl<'a> Unpickler<'a> {
         }
     }
 
+    /// The opaque node of an unsupported global (the name is cut to a readable length, so that
+    /// a huge module string is never copied).
+    fn unsupported(module: &str, name: &str) -> Value {
+        let cut = |s: &str| -> String {
+            if s.len() <= 200 {
+                s.to_string()
+            } else {
+                let mut e = 200;
+                while !s.is_char_boundary(e) {
+                    e -= 1;
+                }
+                format!("{}...", &s[..e])
+            }
+        };
+        Value::Unsupported(format!("{}.{}", cut(module), cut(name)).into())
+    }
+
     fn reduce(&self, func: Id, args: Id) -> R<Value> {
         let (module, name) = match &self.nodes[func] {
-            Value::Global { module, name } => (module.as_str(), name.as_str()),
+            Value::Global { module, name } => (&**module, &**name),
             Value::Unsupported(g) => return Ok(Value::Unsupported(g.clone())),
             Value::Invalid(m) => return Ok(Value::Invalid(m.clone())),
             other => return self.err(format!("REDUCE calls {}, not a global", other.kind())),
@@ -894,7 +1003,13 @@ impl<'a> Unpickler<'a> {
                 self.nodes[args].kind()
             ));
         };
-        Ok(self.call(module, name, args, 0))
+        let v = self.call(module, name, args, 0);
+        // The work of a call is bounded by what it allocates; a failed budget check inside a
+        // call is an error of the whole parse.
+        match &v {
+            Value::Invalid(m) if self.budget.get() == 0 => self.err(m.clone()),
+            _ => Ok(v),
+        }
     }
 
     /// The value a supported global returns for `args`, interpreted, not executed.
@@ -939,7 +1054,12 @@ impl<'a> Unpickler<'a> {
             ("torch._utils", "_rebuild_parameter")
             | ("torch._utils", "_rebuild_parameter_with_state") => match args.first() {
                 Some(&d) => match &self.nodes[d] {
-                    Value::Tensor(t) => Value::Tensor(t.clone()),
+                    Value::Tensor(t) => {
+                        match self.charge_or_invalid(Self::heap_bytes(&self.nodes[d])) {
+                            Some(e) => e,
+                            None => Value::Tensor(t.clone()),
+                        }
+                    }
                     Value::Unsupported(g) => Value::Unsupported(g.clone()),
                     other => Value::Invalid(format!("_rebuild_parameter of {}", other.kind())),
                 },
@@ -953,7 +1073,7 @@ impl<'a> Unpickler<'a> {
                 };
                 match self.global_name(*ty) {
                     Some(("torch", "Tensor")) | Some(("torch.nn.parameter", "Parameter")) => {}
-                    Some((m, n)) => return Value::Unsupported(format!("{m}.{n}")),
+                    Some((m, n)) => return Self::unsupported(m, n),
                     None => return Value::Invalid("_rebuild_from_type_v2: bad type".into()),
                 }
                 let (Some((fm, fname)), Value::Tuple(inner)) =
@@ -963,7 +1083,7 @@ impl<'a> Unpickler<'a> {
                 };
                 self.call(fm, fname, inner, depth + 1)
             }
-            _ => Value::Unsupported(format!("{module}.{name}")),
+            _ => Self::unsupported(module, name),
         }
     }
 
@@ -972,6 +1092,9 @@ impl<'a> Unpickler<'a> {
             [] => Value::Dict(Vec::new()),
             [items] => match &self.nodes[*items] {
                 Value::List(l) | Value::Tuple(l) => {
+                    if let Some(e) = self.charge_or_invalid(l.len() as u64 * 2 * ID_BYTES) {
+                        return e;
+                    }
                     let mut pairs = Vec::with_capacity(l.len());
                     for &p in l {
                         match &self.nodes[p] {
@@ -983,7 +1106,10 @@ impl<'a> Unpickler<'a> {
                     }
                     Value::Dict(pairs)
                 }
-                Value::Dict(d) => Value::Dict(d.clone()),
+                Value::Dict(d) => match self.charge_or_invalid(d.len() as u64 * 2 * ID_BYTES) {
+                    Some(e) => e,
+                    None => Value::Dict(d.clone()),
+                },
                 other => Value::Invalid(format!("{what} of {}", other.kind())),
             },
             _ => Value::Invalid(format!("{what} with {} arguments", args.len())),
@@ -1017,7 +1143,11 @@ impl<'a> Unpickler<'a> {
                 return Err(format!("_rebuild_tensor_v2 with {} arguments", args.len()));
             }
             let storage = match &self.nodes[args[0]] {
-                Value::Storage(s) => (**s).clone(),
+                Value::Storage(s) => {
+                    self.charge((s.key.len() + s.location.len()) as u64)
+                        .map_err(|e| e.msg)?;
+                    (**s).clone()
+                }
                 other => return Err(format!("tensor storage is {}", other.kind())),
             };
             let offset = match &self.nodes[args[1]] {
@@ -1049,10 +1179,12 @@ impl<'a> Unpickler<'a> {
     /// `torch.load`'s `persistent_load` for `('storage', storage_type, key, location, numel)`.
     fn persistent_load(&self, pid: Id) -> Value {
         let Value::Tuple(items) = &self.nodes[pid] else {
-            return Value::Unsupported(format!("persistent id of {}", self.nodes[pid].kind()));
+            return Value::Unsupported(
+                format!("persistent id of {}", self.nodes[pid].kind()).into(),
+            );
         };
         let tag = items.first().map(|&i| &self.nodes[i]);
-        if !matches!(tag, Some(Value::Str(s)) if s == "storage") || items.len() != 5 {
+        if !matches!(tag, Some(Value::Str(s)) if &**s == "storage") || items.len() != 5 {
             return Value::Unsupported("persistent id other than ('storage', ...)".into());
         }
         let dtype = match self.global_name(items[1]) {
@@ -1064,11 +1196,11 @@ impl<'a> Unpickler<'a> {
             None => return Value::Invalid("storage type is not a global".into()),
         };
         let key = match &self.nodes[items[2]] {
-            Value::Str(s) => s.clone(),
+            Value::Str(s) => s.to_string(),
             other => return Value::Invalid(format!("storage key is {}", other.kind())),
         };
         let location = match &self.nodes[items[3]] {
-            Value::Str(s) => s.clone(),
+            Value::Str(s) => s.to_string(),
             other => return Value::Invalid(format!("storage location is {}", other.kind())),
         };
         let numel = match &self.nodes[items[4]] {

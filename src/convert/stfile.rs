@@ -227,8 +227,7 @@ impl SafetensorsFile {
             path: path.display().to_string(),
             msg,
         };
-        let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-        let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+        let (mut file, len) = crate::fsutil::open_regular(path)?;
         let mut b = [0u8; 8];
         if len >= 8 {
             file.read_exact(&mut b).map_err(|e| Error::io(path, e))?;

@@ -35,8 +35,7 @@ pub enum FileFormat {
 
 /// Detects the format of `path` from its first bytes.
 pub fn detect_format(path: &Path) -> Result<FileFormat> {
-    let mut f = File::open(path).map_err(|e| Error::io(path, e))?;
-    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    let (mut f, len) = crate::fsutil::open_regular(path)?;
     let mut head = vec![0u8; 512.min(len as usize)];
     f.read_exact(&mut head).map_err(|e| Error::io(path, e))?;
     Ok(detect_format_bytes(&head, len))
@@ -137,7 +136,7 @@ impl TorchCheckpoint<BufReader<File>> {
                 })
             }
         }
-        let f = File::open(path).map_err(|e| Error::io(path, e))?;
+        let (f, _) = crate::fsutil::open_regular(path)?;
         Self::from_reader(
             BufReader::with_capacity(1 << 16, f),
             &path.display().to_string(),

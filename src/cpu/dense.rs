@@ -4,7 +4,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::gemm::{gemm, par, Mat};
-use super::{gelu, numel, par_rows, CpuTensor};
+use super::{gelu, numel, par_rows, relu, CpuTensor};
 use crate::backend::{Act, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
@@ -95,7 +95,7 @@ pub(super) fn linear(
                 Act::None => {}
                 Act::Relu => {
                     for v in dst.iter_mut() {
-                        *v = v.max(0.0);
+                        *v = relu(*v);
                     }
                 }
                 Act::Gelu => {

@@ -189,6 +189,16 @@ pub(crate) fn gelu(x: f32) -> f32 {
     (0.5 * x * one_plus_erf(x * std::f64::consts::FRAC_1_SQRT_2)) as f32
 }
 
+/// `torch.relu`: NaN propagates (`f32::max(NaN, 0)` would return 0).
+#[inline]
+pub(crate) fn relu(x: f32) -> f32 {
+    if x < 0.0 {
+        0.0
+    } else {
+        x
+    }
+}
+
 pub(crate) fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -380,7 +390,7 @@ impl Backend for Cpu {
                 }
                 Unary::Relu => {
                     for i in 0..dst.len() {
-                        dst[i] = s[i].max(0.0);
+                        dst[i] = relu(s[i]);
                     }
                 }
                 Unary::Sigmoid => {

@@ -135,7 +135,8 @@ pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
 /// Read a depth map as metres (`scale` = units per metre, e.g. 1000 for millimetres); 0 = missing.
 /// Binary PGM (P5, 8/16-bit big-endian) is read directly, anything else through `image`.
 pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes =
+        crate::fsutil::read_bounded(path, crate::pipeline::decode::MAX_FILE_BYTES, "depth map")?;
     let bad = |m: &str| Error::Image {
         path: path.display().to_string(),
         msg: m.to_string(),
@@ -143,7 +144,7 @@ pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
     let raw = if bytes.starts_with(b"P5") {
         read_pgm(&bytes).map_err(|m| bad(&m))?
     } else {
-        let img = image::load_from_memory(&bytes).map_err(|e| bad(&e.to_string()))?;
+        let img = crate::pipeline::decode::decode_dynamic(&bytes, &path.display().to_string())?;
         let l = img.to_luma16();
         Grid::from_vec(
             l.width() as usize,
@@ -192,8 +193,12 @@ fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
         return Err(format!("unsupported PGM {w}×{h} maxval {maxval}"));
     }
     let bpp = if maxval > 255 { 2 } else { 1 };
-    let need = w * h * bpp;
-    if b.len() < pos + need {
+    let need = w
+        .checked_mul(h)
+        .and_then(|n| n.checked_mul(bpp))
+        .filter(|&n| n as u64 <= crate::pipeline::decode::MAX_PIXELS * 2)
+        .ok_or_else(|| format!("PGM of {w}×{h} is larger than the image limit"))?;
+    if b.len().saturating_sub(pos) < need {
         return Err(format!(
             "PGM data truncated: {} of {need} bytes",
             b.len().saturating_sub(pos)
@@ -207,7 +212,7 @@ fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
     } else {
         d.iter().map(|&v| v as f32).collect()
     };
-    Ok(Grid { w, h, data })
+    Grid::from_vec(w, h, data).map_err(|e| e.to_string())
 }
 
 /// Where the depth map of an image is: a path component `color`, `rgb`, `image` or `images` is

@@ -27,11 +27,10 @@ impl Grid {
     }
 
     pub fn from_vec(w: usize, h: usize, data: Vec<f32>) -> Result<Self> {
-        if data.len() != w * h {
+        if w.checked_mul(h) != Some(data.len()) {
             return Err(Error::Input(format!(
-                "grid data has {} values, expected {w}×{h} = {}",
+                "grid data has {} values, expected {w}×{h}",
                 data.len(),
-                w * h
             )));
         }
         Ok(Grid { w, h, data })
@@ -180,13 +179,10 @@ impl Image {
 }
 
 /// Load an image file as RGB planes in [0, 1].
+/// Decoded by the product's one image loader ([`crate::pipeline::decode::decode_file`]: EXIF
+/// orientation applied, as `cv2.imread`; the same limits and refusals).
 pub fn load_rgb(path: &std::path::Path) -> Result<Image> {
-    let img = image::open(path)
-        .map_err(|e| Error::Image {
-            path: path.display().to_string(),
-            msg: e.to_string(),
-        })?
-        .to_rgb8();
+    let img = crate::pipeline::decode::decode_file(path)?.rgb;
     Image::from_rgb8(&img).map_err(|e| Error::Image {
         path: path.display().to_string(),
         msg: e.to_string(),

@@ -13,7 +13,7 @@
 //!   original-image pixels (after MATCHING.md a.1 step 4). Without it, or without a box, the box
 //!   is the whole image `[0, 0, W−1, H−1]`, so the mask's own box decides.
 
-use super::image::{resize_bilinear_torch, Grid, Image};
+use super::image::{Grid, Image};
 use super::region::{BoxF, PairRegion};
 use crate::error::{Error, Result};
 use crate::eval::covis::{covis_from_depth, grid_gt, gt_region};
@@ -42,12 +42,16 @@ pub struct MasksDir {
 }
 
 impl MasksDir {
+    /// The pair's folder: the batch key of `covis --pairs`
+    /// ([`crate::pipeline::batch::pair_key`]), else `<stem0>-<stem1>`.
     pub fn pair_dir(&self, pair: &PairGt) -> Result<PathBuf> {
-        let a = self.root.join(pair.key());
+        let a = self
+            .root
+            .join(crate::pipeline::batch::pair_key(&pair.name0, &pair.name1));
         if a.is_dir() {
             return Ok(a);
         }
-        let b = self.root.join(format!("{}-{:06}", pair.key(), pair.index));
+        let b = self.root.join(pair.key());
         if b.is_dir() {
             return Ok(b);
         }
@@ -61,10 +65,8 @@ impl MasksDir {
 
 /// Read a soft mask PNG (16-bit → /65535, 8-bit → /255).
 pub fn read_mask(path: &Path) -> Result<Grid> {
-    let img = image::open(path).map_err(|e| Error::Image {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })?;
+    let bytes = crate::fsutil::read_bounded(path, crate::pipeline::decode::MAX_FILE_BYTES, "mask")?;
+    let img = crate::pipeline::decode::decode_dynamic(&bytes, &path.display().to_string())?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let data: Vec<f32> = match img {
         image::DynamicImage::ImageLuma16(l) => {
@@ -125,7 +127,7 @@ impl RegionSource for MasksDir {
 pub fn read_region_dir(dir: &Path, img0: &Image, img1: &Image) -> Result<PairRegion> {
     let rj = dir.join("result.json");
     let res: ResultJson = if rj.exists() {
-        let t = std::fs::read_to_string(&rj).map_err(|e| Error::io(&rj, e))?;
+        let t = crate::fsutil::read_text(&rj, "result.json")?;
         serde_json::from_str(&t).map_err(|e| Error::Input(format!("{}: {e}", rj.display())))?
     } else {
         ResultJson::default()
@@ -133,9 +135,20 @@ pub fn read_region_dir(dir: &Path, img0: &Image, img1: &Image) -> Result<PairReg
     let mut soft = Vec::new();
     let mut boxes = Vec::new();
     for (v, img) in [img0, img1].into_iter().enumerate() {
-        let mut m = read_mask(&dir.join(format!("mask{v}.png")))?;
+        let mp = dir.join(format!("mask{v}.png"));
+        let m = read_mask(&mp)?;
         if (m.w, m.h) != (img.w(), img.h()) {
-            m = resize_bilinear_torch(&m, img.w(), img.h())?;
+            // Never resized silently: a size mismatch means the folder belongs to another image
+            // or orientation.
+            return Err(Error::Input(format!(
+                "{}: the mask is {}×{} but image {v} is {}×{} (EXIF-oriented): the folder does \
+                 not belong to this image",
+                mp.display(),
+                m.w,
+                m.h,
+                img.w(),
+                img.h()
+            )));
         }
         let b = if v == 0 { res.bbox0 } else { res.bbox1 };
         let b = match b {

@@ -21,7 +21,10 @@ pub const SHADERS: &[(&str, &str)] = &[
 ];
 
 /// Snippets a shader pulls in with a `// @include NAME` line (WGSL has no imports).
-pub const INCLUDES: &[(&str, &str)] = &[("erf", include_str!("../../shaders/erf.wgsl"))];
+pub const INCLUDES: &[(&str, &str)] = &[
+    ("nan", include_str!("../../shaders/nan.wgsl")),
+    ("erf", include_str!("../../shaders/erf.wgsl")),
+];
 
 /// The source of `shader` with each `const NAME: u32 = …; // @define NAME` line set to the
 /// given value.

@@ -74,7 +74,7 @@ impl WeightFile {
     /// Reads a safetensors file.
     pub fn open(path: impl AsRef<Path>) -> Result<WeightFile> {
         let p = path.as_ref();
-        let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+        let bytes = crate::fsutil::read_bounded(p, u64::MAX, "model file")?;
         WeightFile::from_bytes(bytes, &p.display().to_string())
     }
 

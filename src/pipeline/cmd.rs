@@ -1,14 +1,13 @@
 //! `samatcher covis` (one pair or a batch) and `samatcher demo`.
 
+use super::batch::{self, BatchPair, Done};
 use super::decode::decode_bytes;
 use super::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
 use super::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
 use crate::error::{Error, Result};
-use crate::eval::dataset::stem;
 use crate::gpu::{AdapterChoice, Gpu};
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -100,57 +99,6 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
     Ok((i, n))
 }
 
-/// One batch line.
-#[derive(Clone, Debug, PartialEq)]
-pub struct BatchPair {
-    /// 0-based index among the non-blank, non-comment lines (as the pair-file readers count).
-    pub index: usize,
-    pub line: usize,
-    pub name0: String,
-    pub name1: String,
-    /// Folder name: `<stem0>-<stem1>`, or `<stem0>-<stem1>-<index:06>` when that key repeats.
-    pub key: String,
-}
-
-/// Read a batch pair file: one pair per line, the first two tokens are image paths; lines with
-/// fewer tokens are errors `(line, message)` reported with the failures.
-pub fn read_batch(path: &Path) -> Result<(Vec<BatchPair>, Vec<(usize, String)>)> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let mut pairs = Vec::new();
-    let mut bad = Vec::new();
-    let mut index = 0;
-    for (ln, l) in text.lines().enumerate() {
-        let t = l.trim();
-        if t.is_empty() || t.starts_with('#') {
-            continue;
-        }
-        let tok: Vec<&str> = t.split_whitespace().collect();
-        if tok.len() < 2 {
-            bad.push((ln + 1, format!("line {}: needs two image paths", ln + 1)));
-        } else {
-            let key = format!("{}-{}", stem(tok[0]), stem(tok[1]));
-            pairs.push(BatchPair {
-                index,
-                line: ln + 1,
-                name0: tok[0].to_string(),
-                name1: tok[1].to_string(),
-                key,
-            });
-        }
-        index += 1;
-    }
-    let mut count: HashMap<String, usize> = HashMap::new();
-    for p in &pairs {
-        *count.entry(p.key.clone()).or_insert(0) += 1;
-    }
-    for p in &mut pairs {
-        if count[&p.key] > 1 {
-            p.key = format!("{}-{:06}", p.key, p.index);
-        }
-    }
-    Ok((pairs, bad))
-}
-
 fn print_timings(t: &Timings) {
     println!(
         "  decode {:.1} ms · preprocess {:.1} ms · upload {:.1} ms · forward {:.1} ms · post-process {:.1} ms · total {:.1} ms",
@@ -218,6 +166,7 @@ fn covis_with<B: EngineBackend>(e: Engine<B>, a: &CovisArgs) -> Result<()> {
     let (Some(p0), Some(p1)) = (&a.img0, &a.img1) else {
         return Err(Error::Config("covis needs IMG0 IMG1 or --pairs".into()));
     };
+    crate::fsutil::prepare_out_dir(&a.out)?;
     let (c, d) = e.run_paths(&model, p0, p1, &opts)?;
     let ri = info([p0.display().to_string(), p1.display().to_string()]);
     write_pair(&a.out, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
@@ -241,17 +190,36 @@ fn batch<'a, B: EngineBackend>(
     root: &Path,
     info: &dyn Fn([String; 2]) -> RunInfo<'a>,
 ) -> Result<()> {
-    let (mut pairs, bad) = read_batch(pf)?;
-    if let Some(s) = &a.shard {
-        let (i, n) = parse_shard(s)?;
+    let b = batch::read_batch(pf)?;
+    let (mut pairs, bad) = (b.pairs, b.bad);
+    let shard = a.shard.as_deref().map(parse_shard).transpose()?;
+    if let Some((i, n)) = shard {
         pairs.retain(|p| p.index % n == i);
     }
-    std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
-    let todo: Vec<&BatchPair> = pairs
-        .iter()
-        .filter(|p| !a.out.join(&p.key).join("result.json").exists())
-        .collect();
+    crate::fsutil::prepare_out_dir(&a.out)?;
+    let _lock = batch::lock_out_dir(&a.out, shard)?;
+    let stale = batch::clean_stale(&a.out);
+    if stale > 0 {
+        println!("removed {stale} stale partial output(s) of earlier, killed runs");
+    }
+    for (line, first) in &b.repeats {
+        println!("note: line {line} repeats the pair of line {first} (computed once)");
+    }
+    let model_js = serde_json::to_value(&model.info).map_err(|e| Error::Other(e.to_string()))?;
+    let mut todo: Vec<&BatchPair> = Vec::new();
+    for p in &pairs {
+        match batch::done_state(&a.out.join(&p.key), p, &model_js) {
+            Done::Yes => {}
+            Done::No => todo.push(p),
+            Done::Other(m) => {
+                return Err(Error::Input(format!(
+                    "resume: {m}; move that folder away (or use another -o) and rerun"
+                )))
+            }
+        }
+    }
     let done_before = pairs.len() - todo.len();
+    batch::catch_interrupts();
     let pb = indicatif::ProgressBar::new(todo.len() as u64);
     if let Ok(s) = indicatif::ProgressStyle::with_template(
         "covis [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
@@ -265,11 +233,19 @@ fn batch<'a, B: EngineBackend>(
     let mut ok = 0usize;
     let mut sum = Timings::default();
     let t0 = Instant::now();
+    let mut stopped = 0;
     for p in todo {
+        if batch::interrupted() != 0 {
+            stopped = batch::interrupted();
+            break;
+        }
         pb.set_message(p.key.clone());
         let r = e
             .run_paths(model, &root.join(&p.name0), &root.join(&p.name1), opts)
             .and_then(|(c, d)| {
+                if batch::interrupted() != 0 {
+                    return Err(Error::Other("interrupted".into()));
+                }
                 let ri = info([p.name0.clone(), p.name1.clone()]);
                 write_pair_staged(&a.out, &p.key, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
                 Ok(c.timings)
@@ -283,6 +259,10 @@ fn batch<'a, B: EngineBackend>(
                 sum.forward_ms += t.forward_ms;
                 sum.postprocess_ms += t.postprocess_ms;
                 sum.total_ms += t.total_ms;
+            }
+            Err(_) if batch::interrupted() != 0 => {
+                stopped = batch::interrupted();
+                break;
             }
             Err(err) => {
                 let m = format!("line {} ({} {}): {err}", p.line, p.name0, p.name1);
@@ -312,7 +292,16 @@ fn batch<'a, B: EngineBackend>(
             total_ms: sum.total_ms / n,
         });
     }
-    let log = a.out.join("covis-failures.txt");
+    if stopped != 0 {
+        return Err(Error::Other(format!(
+            "interrupted by signal {stopped} after {ok} pair(s) of this run; no partial folder \
+             was left: rerun the same command to resume"
+        )));
+    }
+    let log = a.out.join(match shard {
+        Some((i, n)) => format!("covis-failures-{i}-of-{n}.txt"),
+        None => "covis-failures.txt".into(),
+    });
     if failures.is_empty() {
         let _ = std::fs::remove_file(&log);
         Ok(())
@@ -410,35 +399,4 @@ fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
         println!("(random weights: the outputs above are not meaningful)");
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn shard_and_batch_parsing() {
-        assert_eq!(parse_shard("1/4").unwrap(), (1, 4));
-        assert!(parse_shard("4/4").is_err());
-        assert!(parse_shard("0/0").is_err());
-        assert!(parse_shard("x").is_err());
-        let d = std::env::temp_dir().join(format!("samatcher-batch-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        let f = d.join("pairs.txt");
-        std::fs::write(
-            &f,
-            "# c\na/1.png b/2.png 1 2 3\n\nonly-one\nc/1.png d/2.png\ne/3.png f/4.png\n",
-        )
-        .unwrap();
-        let (p, bad) = read_batch(&f).unwrap();
-        assert_eq!(bad.len(), 1);
-        assert_eq!(bad[0].0, 4);
-        assert_eq!(p.len(), 3);
-        assert_eq!(
-            p.iter().map(|x| x.key.as_str()).collect::<Vec<_>>(),
-            ["1-2-000000", "1-2-000002", "3-4"]
-        );
-        assert_eq!(p[2].index, 3);
-        std::fs::remove_dir_all(&d).ok();
-    }
 }

@@ -12,15 +12,38 @@
 //!   255, rounded and clamped.
 //! * Size: both sides ≥ 1 and at most [`MAX_PIXELS`] pixels (checked from the header, before the
 //!   pixels are decoded); anything else is an [`Error::Image`] naming the file and the problem.
+//! * Memory: the decoded buffer (width × height × bytes per pixel of the stored colour type) plus
+//!   its RGB8 conversion must fit the decode budget, [`DEFAULT_DECODE_BYTES`] (1 GiB) or `SAMATCHER_DECODE_BYTES=<bytes>`;
+//!   the decoder's own allocations are capped at the same number.
+//! * Files: only regular files (a FIFO or device is refused before it is opened), at most
+//!   [`MAX_FILE_BYTES`]; a JPEG without its end-of-image marker (a truncated file) is refused
+//!   instead of being decoded with grey filler.
 
 use crate::error::{Error, Result};
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 use serde::Serialize;
-use std::io::{BufRead, Cursor, Seek};
+use std::io::Cursor;
 use std::path::Path;
 
 /// Largest accepted image: 100 megapixels (≈ 300 MB as RGB8, 1.2 GB as the f32 soft mask pair).
 pub const MAX_PIXELS: u64 = 100_000_000;
+/// Largest image (or depth map) file read: 1 GiB.
+pub const MAX_FILE_BYTES: u64 = 1 << 30;
+/// Default decode budget in bytes of the decoded buffer.
+pub const DEFAULT_DECODE_BYTES: u64 = 1 << 30;
+
+/// The decode budget: `SAMATCHER_DECODE_BYTES` (a positive integer) or [`DEFAULT_DECODE_BYTES`].
+pub fn decode_budget() -> Result<u64> {
+    match std::env::var("SAMATCHER_DECODE_BYTES") {
+        Err(_) => Ok(DEFAULT_DECODE_BYTES),
+        Ok(v) => match v.trim().parse::<u64>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(Error::Config(format!(
+                "SAMATCHER_DECODE_BYTES must be a positive number of bytes, got `{v}`"
+            ))),
+        },
+    }
+}
 
 /// What the file held, for the record.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -50,35 +73,67 @@ fn img_err(label: &str, msg: impl Into<String>) -> Error {
 
 /// Decode a file (see the module docs for the rules).
 pub fn decode_file(path: &Path) -> Result<Decoded> {
-    let label = path.display().to_string();
-    let reader = ImageReader::open(path).map_err(|e| img_err(&label, e.to_string()))?;
-    decode_reader(reader, &label, MAX_PIXELS)
+    let bytes = crate::fsutil::read_bounded(path, MAX_FILE_BYTES, "image")?;
+    decode_bytes(&bytes, &path.display().to_string())
+}
+
+/// The stored image (before orientation and the colour policy) under the same rules, for readers
+/// that keep the stored channels (depth maps, masks).
+pub fn decode_dynamic(bytes: &[u8], label: &str) -> Result<DynamicImage> {
+    let (img, _, _) = decode_stored(bytes, label, MAX_PIXELS)?;
+    Ok(img)
 }
 
 /// Decode an in-memory file (`label` names it in errors).
 pub fn decode_bytes(bytes: &[u8], label: &str) -> Result<Decoded> {
-    decode_reader(ImageReader::new(Cursor::new(bytes)), label, MAX_PIXELS)
+    decode_reader(bytes, label, MAX_PIXELS)
 }
 
 /// [`decode_bytes`] with an explicit pixel limit.
 pub fn decode_bytes_limited(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Decoded> {
-    decode_reader(ImageReader::new(Cursor::new(bytes)), label, max_pixels)
+    decode_reader(bytes, label, max_pixels)
 }
 
-fn decode_reader<R: BufRead + Seek>(
-    reader: ImageReader<R>,
-    label: &str,
-    max_pixels: u64,
-) -> Result<Decoded> {
-    let mut reader = reader
+fn decode_reader(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Decoded> {
+    let (mut img, (w, h), orientation) = decode_stored(bytes, label, max_pixels)?;
+    let color = format!("{:?}", img.color());
+    img.apply_orientation(orientation);
+    Ok(Decoded {
+        rgb: to_rgb8_imread(&img),
+        info: SourceInfo {
+            stored_width: w,
+            stored_height: h,
+            exif_orientation: orientation.to_exif(),
+            color,
+        },
+    })
+}
+
+/// A JPEG must end with its end-of-image marker `FF D9` (trailing padding of up to 4 KiB
+/// allowed); entropy-coded data never contains it, so its absence means a truncated file.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let tail = &bytes[bytes.len().saturating_sub(4096)..];
+    tail.windows(2).any(|w| w == [0xff, 0xd9])
+}
+
+type Stored = (DynamicImage, (u32, u32), image::metadata::Orientation);
+
+fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Stored> {
+    let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| img_err(label, e.to_string()))?;
-    if reader.format().is_none() {
+    let Some(format) = reader.format() else {
         return Err(img_err(label, "unknown or unsupported image format"));
+    };
+    let budget = decode_budget()?;
+    if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        return Err(img_err(
+            label,
+            "truncated JPEG (no end-of-image marker): refusing to decode a partial image",
+        ));
     }
-    // Our own pixel limit is checked below; the crate's allocation limit must not be tighter.
     let mut limits = image::Limits::default();
-    limits.max_alloc = Some(max_pixels.saturating_mul(16).max(1 << 20));
+    limits.max_alloc = Some(budget);
     reader.limits(limits);
     let mut dec = reader
         .into_decoder()
@@ -98,22 +153,24 @@ fn decode_reader<R: BufRead + Seek>(
             ),
         ));
     }
+    // The stored buffer plus its RGB8 conversion.
+    let need = dec.total_bytes().saturating_add(w as u64 * h as u64 * 3);
+    if need > budget {
+        return Err(img_err(
+            label,
+            format!(
+                "decoding {w}×{h} {:?} needs {need} bytes, more than the decode budget of {budget} \
+                 bytes (SAMATCHER_DECODE_BYTES)",
+                dec.color_type()
+            ),
+        ));
+    }
     let orientation = dec
         .orientation()
         .unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut img =
+    let img =
         DynamicImage::from_decoder(dec).map_err(|e| img_err(label, format!("corrupt: {e}")))?;
-    let color = format!("{:?}", img.color());
-    img.apply_orientation(orientation);
-    Ok(Decoded {
-        rgb: to_rgb8_imread(&img),
-        info: SourceInfo {
-            stored_width: w,
-            stored_height: h,
-            exif_orientation: orientation.to_exif(),
-            color,
-        },
-    })
+    Ok((img, (w, h), orientation))
 }
 
 /// The channel / depth policy of `imread(IMREAD_COLOR)` (module docs), in RGB order.

@@ -122,7 +122,9 @@ pub struct Model<B: Backend> {
 /// SHA-256 of a file, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
     use std::io::Read;
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    // Regular files only, and never more than the size at open (`/dev/zero` would never end).
+    let (f, len) = crate::fsutil::open_regular(path)?;
+    let mut f = f.take(len);
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {

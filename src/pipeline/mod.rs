@@ -1,7 +1,8 @@
 //! From two image files to co-visible regions: decode ([`decode`]), preprocess exactly as dloc's
 //! `read_overlap_image` ([`preprocess`]), the model on a backend ([`engine`]), post-processing on
 //! the backend + refinement ([`postprocess`]), outputs ([`output`], [`overlay`]), the model as a
-//! guided-matching region source ([`source`]) and the `covis` / `demo` commands ([`cmd`]).
+//! guided-matching region source ([`source`]), the batch rules ([`batch`]: keys, resume, lock,
+//! interruption) and the `covis` / `demo` commands ([`cmd`]).
 //!
 //! ```no_run
 //! use samatcher::pipeline::{decode::decode_file, engine::{CovisOpts, Engine}};
@@ -16,6 +17,7 @@
 //!
 //! Thread-safety: see [`engine`].
 
+pub mod batch;
 pub mod cmd;
 pub mod decode;
 pub mod engine;

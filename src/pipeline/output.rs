@@ -188,7 +188,15 @@ pub fn write_pair_staged(
         if fin.exists() && !fin.join("result.json").exists() {
             std::fs::remove_dir_all(&fin).map_err(|e| Error::io(&fin, e))?;
         }
-        std::fs::rename(&stage, &fin).map_err(|e| Error::io(&fin, e))
+        match std::fs::rename(&stage, &fin) {
+            Ok(()) => Ok(()),
+            // Completed meanwhile by another writer: theirs stands, ours is dropped.
+            Err(_) if fin.join("result.json").is_file() => {
+                let _ = std::fs::remove_dir_all(&stage);
+                Ok(())
+            }
+            Err(e) => Err(Error::io(&fin, e)),
+        }
     });
     if r.is_err() {
         let _ = std::fs::remove_dir_all(&stage);

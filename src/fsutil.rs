@@ -1,0 +1,219 @@
+//! File access for input that may be hostile: only regular files are opened (a FIFO, device or
+//! directory is refused before `open()` could block on it), every read is bounded by the size
+//! the file had when it was opened (so `/dev/zero`-like streams end), and the output folder is
+//! checked before any work starts.
+
+use crate::error::{Error, Result};
+use std::fs::{File, Metadata};
+use std::io::Read;
+use std::path::Path;
+
+/// What a non-regular path is, for messages.
+fn kind_of(md: &Metadata) -> &'static str {
+    let ft = md.file_type();
+    if ft.is_dir() {
+        return "a directory";
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if ft.is_fifo() {
+            return "a FIFO (named pipe)";
+        }
+        if ft.is_char_device() {
+            return "a character device";
+        }
+        if ft.is_block_device() {
+            return "a block device";
+        }
+        if ft.is_socket() {
+            return "a socket";
+        }
+    }
+    "not a regular file"
+}
+
+fn not_regular(path: &Path, md: &Metadata) -> Error {
+    Error::Input(format!(
+        "{}: is {}, not a regular file (refused: only regular files are read)",
+        path.display(),
+        kind_of(md)
+    ))
+}
+
+/// The metadata of `path` (symlinks followed) if it is a regular file, else a clear error.
+/// `stat` never blocks, unlike `open` on a FIFO.
+pub fn regular_metadata(path: &Path) -> Result<Metadata> {
+    let md = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !md.is_file() {
+        return Err(not_regular(path, &md));
+    }
+    Ok(md)
+}
+
+/// Opens a regular file for reading and returns it with its size. The file is opened
+/// non-blocking (so a FIFO swapped in after the check cannot hang us) and checked again
+/// through the handle.
+pub fn open_regular(path: &Path) -> Result<(File, u64)> {
+    regular_metadata(path)?;
+    let mut oo = std::fs::OpenOptions::new();
+    oo.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        oo.custom_flags(libc::O_NONBLOCK);
+    }
+    let f = oo.open(path).map_err(|e| Error::io(path, e))?;
+    let md = f.metadata().map_err(|e| Error::io(path, e))?;
+    if !md.is_file() {
+        return Err(not_regular(path, &md));
+    }
+    Ok((f, md.len()))
+}
+
+/// Reads a whole regular file, at most `max` bytes (an error names the limit), never more than
+/// the size it had when opened.
+pub fn read_bounded(path: &Path, max: u64, what: &str) -> Result<Vec<u8>> {
+    let (f, len) = open_regular(path)?;
+    if len > max {
+        return Err(Error::Input(format!(
+            "{}: {what} of {len} bytes is larger than the limit of {max} bytes",
+            path.display()
+        )));
+    }
+    let mut buf = Vec::with_capacity(len as usize);
+    f.take(len)
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::io(path, e))?;
+    Ok(buf)
+}
+
+/// Largest text input (pair files, configs): 1 GiB.
+pub const MAX_TEXT_BYTES: u64 = 1 << 30;
+
+/// [`read_bounded`] for UTF-8 text files.
+pub fn read_text(path: &Path, what: &str) -> Result<String> {
+    let b = read_bounded(path, MAX_TEXT_BYTES, what)?;
+    String::from_utf8(b).map_err(|e| {
+        Error::Input(format!(
+            "{}: {what} is not UTF-8 text (byte {})",
+            path.display(),
+            e.utf8_error().valid_up_to()
+        ))
+    })
+}
+
+/// Checks that `out` can be an output folder before any work is done: an existing path must be
+/// a writable directory (a file there is named as such); a missing one must have a writable
+/// existing ancestor (it is created). Returns after creating the folder.
+pub fn prepare_out_dir(out: &Path) -> Result<()> {
+    match std::fs::metadata(out) {
+        Ok(md) if !md.is_dir() => {
+            return Err(Error::Input(format!(
+                "-o {}: exists and is {}, not a directory: choose a folder",
+                out.display(),
+                if md.is_file() {
+                    "a regular file"
+                } else {
+                    kind_of(&md)
+                }
+            )))
+        }
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::create_dir_all(out).map_err(|e| {
+                Error::Input(format!(
+                    "-o {}: cannot create the output folder: {e}",
+                    out.display()
+                ))
+            })?;
+        }
+        Err(e) => return Err(Error::io(out, e)),
+    }
+    // Writable: create and remove a probe file.
+    let probe = out.join(format!(".samatcher-write-probe-{}", std::process::id()));
+    match File::create(&probe) {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(Error::Input(format!(
+            "-o {}: the output folder is not writable: {e}",
+            out.display()
+        ))),
+    }
+}
+
+/// `a * b * c ...` for sizes read from files, `None` on overflow.
+pub fn checked_product(dims: &[u64]) -> Option<u64> {
+    dims.iter().try_fold(1u64, |a, &d| a.checked_mul(d))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let d =
+            std::env::temp_dir().join(format!("samatcher-fsutil-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn fifo_and_devices_are_refused_without_blocking() {
+        let d = tmp("fifo");
+        let fifo = d.join("pipe");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let e = read_bounded(&fifo, 1 << 20, "image")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("FIFO"), "{e}");
+        let e = read_bounded(Path::new("/dev/zero"), 1 << 20, "model")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("character device"), "{e}");
+        let e = read_bounded(&d, 1 << 20, "x").unwrap_err().to_string();
+        assert!(e.contains("directory"), "{e}");
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn reads_are_bounded() {
+        let d = tmp("bounded");
+        let f = d.join("f");
+        std::fs::write(&f, vec![7u8; 100]).unwrap();
+        assert_eq!(read_bounded(&f, 100, "x").unwrap().len(), 100);
+        let e = read_bounded(&f, 99, "pair file").unwrap_err().to_string();
+        assert!(e.contains("limit of 99"), "{e}");
+        std::fs::write(&f, [0xff, 0xfe]).unwrap();
+        assert!(read_text(&f, "pair file")
+            .unwrap_err()
+            .to_string()
+            .contains("UTF-8"));
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn output_folder_is_checked_first() {
+        let d = tmp("out");
+        let file = d.join("a-file");
+        std::fs::write(&file, b"x").unwrap();
+        let e = prepare_out_dir(&file).unwrap_err().to_string();
+        assert!(e.contains("regular file, not a directory"), "{e}");
+        let e = prepare_out_dir(&file.join("sub")).unwrap_err().to_string();
+        assert!(e.contains("cannot create"), "{e}");
+        prepare_out_dir(&d.join("new/nested")).unwrap();
+        assert!(d.join("new/nested").is_dir());
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn products_are_checked() {
+        assert_eq!(checked_product(&[2, 3, 4]), Some(24));
+        assert_eq!(checked_product(&[1 << 32, 1 << 32, 2]), None);
+    }
+}
