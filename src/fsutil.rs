@@ -120,7 +120,7 @@ pub fn prepare_out_dir(out: &Path) -> Result<()> {
             )))
         }
         Ok(_) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+        Err(_) => {
             std::fs::create_dir_all(out).map_err(|e| {
                 Error::Input(format!(
                     "-o {}: cannot create the output folder: {e}",
@@ -128,7 +128,6 @@ pub fn prepare_out_dir(out: &Path) -> Result<()> {
                 ))
             })?;
         }
-        Err(e) => return Err(Error::io(out, e)),
     }
     // Writable: create and remove a probe file.
     let probe = out.join(format!(".samatcher-write-probe-{}", std::process::id()));
@@ -140,6 +139,46 @@ pub fn prepare_out_dir(out: &Path) -> Result<()> {
         Err(e) => Err(Error::Input(format!(
             "-o {}: the output folder is not writable: {e}",
             out.display()
+        ))),
+    }
+}
+
+/// Checks that `out` can be written as an output file before any work is done: not a
+/// directory or other non-regular file, in an existing writable folder.
+pub fn prepare_out_file(out: &Path) -> Result<()> {
+    if let Ok(md) = std::fs::metadata(out) {
+        if !md.is_file() {
+            return Err(Error::Input(format!(
+                "-o {}: is {}, not a file to write",
+                out.display(),
+                kind_of(&md)
+            )));
+        }
+    }
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    match std::fs::metadata(parent) {
+        Ok(md) if md.is_dir() => {}
+        _ => {
+            return Err(Error::Input(format!(
+                "-o {}: the folder {} does not exist",
+                out.display(),
+                parent.display()
+            )))
+        }
+    }
+    let probe = parent.join(format!(".samatcher-write-probe-{}", std::process::id()));
+    match File::create(&probe) {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(Error::Input(format!(
+            "-o {}: the folder {} is not writable: {e}",
+            out.display(),
+            parent.display()
         ))),
     }
 }

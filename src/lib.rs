@@ -6,6 +6,7 @@ pub mod convert;
 pub mod cpu;
 pub mod error;
 pub mod eval;
+pub mod finite;
 pub mod fsutil;
 pub mod gpu;
 pub mod guide;

@@ -460,7 +460,9 @@ fn bench_model(
 }
 
 fn forward(a: &ForwardArgs) -> Result<()> {
+    samatcher::fsutil::prepare_out_file(&a.output)?;
     let file = WeightFile::open(&a.model)?;
+    samatcher::finite::check_weights(&file)?;
     let cfg = load_config(&a.config)?;
     let inputs = WeightFile::open(&a.inputs)?;
     let get = |n: &str| -> Result<samatcher::model::HostTensor> {
@@ -469,6 +471,8 @@ fn forward(a: &ForwardArgs) -> Result<()> {
             .ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
+    samatcher::finite::check_values("input.img0", &i0.data)?;
+    samatcher::finite::check_values("input.img1", &i1.data)?;
     if a.cpu {
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {
@@ -501,7 +505,9 @@ fn run_forward<B: Backend>(
         ("output.boxes0", &out.boxes0),
         ("output.boxes1", &out.boxes1),
     ] {
-        tensors.push((n.to_string(), t.shape().to_vec(), be.download(t)?));
+        let d = be.download(t)?;
+        samatcher::finite::check_values(&format!("the model's {n}"), &d)?;
+        tensors.push((n.to_string(), t.shape().to_vec(), d));
     }
     let ms = t.elapsed().as_secs_f64() * 1e3;
     for (n, t) in &inter {

@@ -316,3 +316,28 @@ pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
     }
     Ok(rep)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 15.1: a list of a million references to one `None` (DUP) is listed up to
+    /// [`MAX_LISTED`] entries and summarised, never expanded in memory.
+    #[test]
+    fn walk_is_bounded_by_the_listing() {
+        let mut b = b"](N".to_vec();
+        b.extend(std::iter::repeat_n(b'2', 1_000_000));
+        b.extend_from_slice(b"e.");
+        let pk = crate::convert::pickle::parse(&b).unwrap();
+        let (t, m) = walk(&pk);
+        assert!(t.is_empty());
+        assert!(m.len() <= MAX_LISTED + 1, "{}", m.len());
+        let last = &m.last().unwrap().1;
+        assert!(last.contains("more items not listed"), "{last}");
+        // A small graph is listed whole, shared containers once.
+        let pk = crate::convert::pickle::parse(b"\x80\x02]q\x00(K\x01K\x02eh\x00\x86.").unwrap();
+        let (_, m) = walk(&pk);
+        assert_eq!(m.len(), 3, "{m:?}");
+        assert!(m[2].1.contains("shared reference"));
+    }
+}

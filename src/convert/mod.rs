@@ -435,6 +435,29 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
             stats.overflowed
         ));
     }
+    // NaN / ±inf weights are converted as they are, with a warning (loading them is an error,
+    // see `crate::finite`).
+    {
+        let mut f = stfile::SafetensorsFile::open(&opts.output)?;
+        let names: Vec<String> = f.header.tensors.iter().map(|t| t.name.clone()).collect();
+        let mut bad = Vec::new();
+        for n in names {
+            if f.header.get(&n).is_some_and(|t| t.dtype.is_float()) {
+                let (a, b) = crate::finite::count_non_finite(&f.read_f32(&n)?);
+                if a + b > 0 {
+                    bad.push(format!("`{n}` ({a} NaN, {b} ±inf)"));
+                }
+            }
+        }
+        if !bad.is_empty() {
+            warnings.push(format!(
+                "{} tensor(s) hold NaN or ±inf (the engine refuses to load them): {}{}",
+                bad.len(),
+                bad.iter().take(5).cloned().collect::<Vec<_>>().join(", "),
+                if bad.len() > 5 { ", ..." } else { "" }
+            ));
+        }
+    }
     let names = |s: Source| {
         sel.kept
             .iter()

@@ -1429,6 +1429,58 @@ mod tests {
         }
     }
 
+    /// Issue 15.1: a big string memoised once and fed to STACK_GLOBAL thousands of times is
+    /// shared, not copied (it used to be 2000 × 16 MiB).
+    #[test]
+    fn stack_global_shares_memoised_strings() {
+        let n = 4 << 20;
+        let mut b = b"\x80\x04X".to_vec();
+        b.extend_from_slice(&(n as u32).to_le_bytes());
+        b.extend(std::iter::repeat_n(b'a', n));
+        b.push(0x94); // MEMOIZE -> 0
+        for _ in 0..2000 {
+            b.extend_from_slice(b"h\x00h\x00\x930");
+        }
+        b.extend_from_slice(b"0N.");
+        let pk = p(&b);
+        let Value::Str(s) = &pk.nodes[0] else {
+            panic!()
+        };
+        assert!(Arc::strong_count(s) > 4000, "{}", Arc::strong_count(s));
+    }
+
+    /// Issue 15.1: copies a constructor makes are charged; `OrderedDict(big_list)` 20000 times
+    /// exhausts the budget with a clear error instead of the machine's memory.
+    #[test]
+    fn copy_amplification_is_refused() {
+        let mut b = b"\x80\x02ccollections\nOrderedDict\nq\x00(".to_vec();
+        b.extend(std::iter::repeat_n(b'N', 100_000));
+        b.extend_from_slice(b"lq\x01");
+        for _ in 0..20_000 {
+            b.extend_from_slice(b"h\x00h\x01\x85R0");
+        }
+        b.extend_from_slice(b"N.");
+        let e = parse(&b).unwrap_err();
+        assert!(e.msg.contains("amplifying"), "{e}");
+        assert!(e.msg.contains("32 bytes per"), "{e}");
+    }
+
+    /// The budget is proportional to the input: memo and stack growth are charged too.
+    #[test]
+    fn memo_and_dup_growth_are_charged() {
+        let mut b = b"\x80\x04N".to_vec();
+        b.extend(std::iter::repeat_n(0x94u8, 100_000)); // MEMOIZE
+        b.push(b'.');
+        assert!(parse(&b).is_ok());
+        let e = parse_with_budget(&b, 1 << 20).unwrap_err();
+        assert!(e.msg.contains("amplifying"), "{e}");
+        let mut b = b"N".to_vec();
+        b.extend(std::iter::repeat_n(b'2', 200_000)); // DUP
+        b.push(b'.');
+        assert!(parse_with_budget(&b, 1 << 20).is_err());
+        assert_eq!(budget_for(1000), 32 * 1000 + (256 << 20));
+    }
+
     #[test]
     fn deep_nesting_does_not_recurse() {
         // 200k nested 1-tuples: building and dropping must not overflow the stack.

@@ -502,8 +502,39 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             "nothing to run: --no-baseline without a guided run".into(),
         ));
     }
+    crate::fsutil::prepare_out_dir(&args.out)?;
     let r = run_with(args, src.as_deref(), matcher.as_ref())?;
     write_report(&args.out, &r, args)?;
     println!("{}", markdown(&r));
-    Ok(())
+    report_failures(&args.out, &r)
+}
+
+/// Failed pairs (any method) go to `OUT/eval-failures.txt`, one line each, and make the run an
+/// error (non-zero exit); a run without failures removes a stale list.
+pub fn report_failures(out: &Path, r: &EvalReport) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut lines = Vec::new();
+    for m in &r.methods {
+        for rec in &m.pairs {
+            if let Some(e) = &rec.error {
+                if seen.insert((rec.eval.name0.clone(), rec.eval.name1.clone(), e.clone())) {
+                    lines.push(format!(
+                        "{} {} [{}]: {e}",
+                        rec.eval.name0, rec.eval.name1, m.name
+                    ));
+                }
+            }
+        }
+    }
+    let log = out.join("eval-failures.txt");
+    if lines.is_empty() {
+        let _ = std::fs::remove_file(&log);
+        return Ok(());
+    }
+    crate::pipeline::output::write_atomic(&log, (lines.join("\n") + "\n").as_bytes())?;
+    Err(Error::Other(format!(
+        "{} pair evaluation(s) failed (listed in {}); the metrics count them as failed poses",
+        lines.len(),
+        log.display()
+    )))
 }

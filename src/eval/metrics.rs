@@ -88,19 +88,26 @@ pub struct PairEval {
     pub scene: String,
     pub n_matches: usize,
     pub n_kpts0: usize,
+    #[serde(with = "float_repr")]
     pub err_t: f64,
+    #[serde(with = "float_repr")]
     pub err_r: f64,
     /// max(err_t, err_R); +∞ on failure.
+    #[serde(with = "float_repr")]
     pub pose_error: f64,
     /// Correct under the official threshold 1e-5 / the usual 5e-4.
     pub n_correct_1e5: usize,
     pub n_correct_5e4: usize,
     /// Fraction of matches correct (0 if there are none).
+    #[serde(with = "float_repr")]
     pub precision_1e5: f64,
+    #[serde(with = "float_repr")]
     pub precision_5e4: f64,
     /// The official "matching score": the first match's confidence (NaN without matches).
+    #[serde(with = "float_repr")]
     pub first_conf: f64,
     /// #correct(5e-4) / #keypoints in view 0 (SuperGlue / OETR); 0 without keypoints.
+    #[serde(with = "float_repr")]
     pub ms_standard: f64,
     pub n_inliers: usize,
     pub seconds: f64,
@@ -162,25 +169,41 @@ impl PairEval {
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct Metrics {
     pub n_pairs: usize,
+    #[serde(with = "float_repr")]
     pub auc5: f64,
+    #[serde(with = "float_repr")]
     pub auc10: f64,
+    #[serde(with = "float_repr")]
     pub auc20: f64,
+    #[serde(with = "float_repr")]
     pub acc5: f64,
+    #[serde(with = "float_repr")]
     pub acc10: f64,
+    #[serde(with = "float_repr")]
     pub acc15: f64,
+    #[serde(with = "float_repr")]
     pub acc20: f64,
     /// The code's "mAP@k": coarse 5°-step means of Acc.
+    #[serde(with = "float_repr")]
     pub maa5: f64,
+    #[serde(with = "float_repr")]
     pub maa10: f64,
+    #[serde(with = "float_repr")]
     pub maa20: f64,
     /// IMC mAA@10 (1° steps).
+    #[serde(with = "float_repr")]
     pub imc_maa10: f64,
     /// Precision (epipolar) at the official 1e-5 and at 5e-4.
+    #[serde(with = "float_repr")]
     pub prec_1e5: f64,
+    #[serde(with = "float_repr")]
     pub prec_5e4: f64,
     /// The official matching score (mean first confidence) and the standard one.
+    #[serde(with = "float_repr")]
     pub ms_official: f64,
+    #[serde(with = "float_repr")]
     pub ms_standard: f64,
+    #[serde(with = "float_repr")]
     pub mean_matches: f64,
     pub failures: usize,
 }
@@ -252,6 +275,49 @@ pub struct Summary {
     pub overall: Metrics,
 }
 
+/// JSON for the floats of the reports: finite numbers as numbers, and the non-finite values as
+/// the strings `"inf"`, `"-inf"` (a failed pose: infinite error) and `"NaN"` (undefined, e.g. the
+/// matching score of a pair without matches), so that they stay distinguishable (plain serde
+/// writes all three as `null`). Reading also accepts numbers and `null` (as NaN).
+pub mod float_repr {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else if v.is_nan() {
+            s.serialize_str("NaN")
+        } else if *v > 0.0 {
+            s.serialize_str("inf")
+        } else {
+            s.serialize_str("-inf")
+        }
+    }
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Repr {
+        Num(f64),
+        Str(String),
+        Null(()),
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        match Option::<Repr>::deserialize(d)? {
+            Some(Repr::Num(v)) => Ok(v),
+            Some(Repr::Str(t)) => match t.as_str() {
+                "inf" => Ok(f64::INFINITY),
+                "-inf" => Ok(f64::NEG_INFINITY),
+                "NaN" => Ok(f64::NAN),
+                other => Err(serde::de::Error::custom(format!(
+                    "expected a number, \"inf\", \"-inf\" or \"NaN\", got {other:?}"
+                ))),
+            },
+            Some(Repr::Null(())) | None => Ok(f64::NAN),
+        }
+    }
+}
+
 pub fn summarize(pairs: &[PairEval]) -> Summary {
     let mut by: BTreeMap<String, Vec<PairEval>> = BTreeMap::new();
     for p in pairs {
@@ -271,6 +337,28 @@ pub fn summarize(pairs: &[PairEval]) -> Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn failed_pose_and_nan_are_distinguishable_in_json() {
+        #[derive(serde::Serialize, serde::Deserialize)]
+        struct T {
+            #[serde(with = "float_repr")]
+            a: f64,
+        }
+        let js = |a: f64| serde_json::to_string(&T { a }).unwrap();
+        assert_eq!(js(f64::INFINITY), r#"{"a":"inf"}"#);
+        assert_eq!(js(f64::NAN), r#"{"a":"NaN"}"#);
+        assert_eq!(js(-f64::INFINITY), r#"{"a":"-inf"}"#);
+        assert_eq!(js(1.5), r#"{"a":1.5}"#);
+        for v in [f64::INFINITY, 2.0, -f64::INFINITY] {
+            assert_eq!(serde_json::from_str::<T>(&js(v)).unwrap().a, v);
+        }
+        assert!(serde_json::from_str::<T>(&js(f64::NAN)).unwrap().a.is_nan());
+        assert!(serde_json::from_str::<T>(r#"{"a":null}"#)
+            .unwrap()
+            .a
+            .is_nan());
+    }
 
     #[test]
     fn auc_analytic_values() {

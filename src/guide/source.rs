@@ -260,9 +260,20 @@ mod tests {
         let back = src.region(&pair, &img, &img).unwrap();
         assert!((back.soft[0].get(3, 4) - 0.75).abs() < 1e-4);
         assert_eq!(back.boxes[1], r.boxes[1]);
-        // a differently sized image → the mask is resized
+        // a differently sized image (e.g. one whose EXIF orientation was ignored) → an error,
+        // never a silent resize
         let big = Image::from_gray(Grid::new(40, 20, 0.0));
-        assert_eq!(src.region(&pair, &big, &big).unwrap().soft[0].w, 40);
+        let e = src.region(&pair, &big, &big).unwrap_err().to_string();
+        assert!(e.contains("20×10") && e.contains("40×20"), "{e}");
+        // the batch key of `covis --pairs` is found too
+        let dir2 = dir.join("batch");
+        save_region(
+            &dir2.join(crate::pipeline::batch::pair_key(&pair.name0, &pair.name1)),
+            &r,
+        )
+        .unwrap();
+        let src2 = MasksDir { root: dir2 };
+        assert!(src2.region(&pair, &img, &img).is_ok());
         // missing folder → error
         let other = MasksDir {
             root: dir.join("nope"),

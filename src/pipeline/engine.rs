@@ -184,6 +184,7 @@ impl<B: EngineBackend> Engine<B> {
         config: Option<Config>,
         label: &str,
     ) -> Result<Model<B>> {
+        crate::finite::check_weights(file)?;
         let net = SamMatcher::load(&self.be, file, config)?;
         self.be.finish()?;
         let info = ModelInfo {
@@ -226,6 +227,13 @@ impl<B: EngineBackend> Engine<B> {
         let _ = self.be.download(&out.boxes1)?;
         let t3 = Instant::now();
         let post = postprocess(&self.be, &out, &[p0.meta, p1.meta], &o.region)?;
+        for (v, r) in post.views.iter().enumerate() {
+            crate::finite::check_values(
+                &format!("the model's mask logits of view {v}"),
+                &r.logits.data,
+            )?;
+            crate::finite::check_values(&format!("the model's box of view {v}"), &r.box_input)?;
+        }
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(Covis {
