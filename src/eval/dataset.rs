@@ -160,7 +160,8 @@ pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
     Ok(raw.map(|v| v / scale))
 }
 
-fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
+/// A binary PGM (P5) from memory, sizes checked (overflow, image limit, truncation).
+pub fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
     // header: P5 <ws> width <ws> height <ws> maxval <one ws> data; '#' comments allowed
     let mut pos = 2;
     let mut fields = Vec::new();

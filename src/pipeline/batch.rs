@@ -48,7 +48,25 @@ pub fn pair_key(name0: &str, name1: &str) -> String {
     h.update(name1.as_bytes());
     let d = h.finalize();
     let hex: String = d[..6].iter().map(|b| format!("{b:02x}")).collect();
-    format!("{}-{}-{hex}", stem(name0), stem(name1))
+    // One path component whatever the names: separators and control characters become `_`,
+    // and a key never starts with `.` (hidden, or mistaken for a `.partial-` stage).
+    let clean = |s: String| -> String {
+        s.chars()
+            .map(|c| {
+                if c == '/' || c == '\\' || c.is_control() {
+                    '_'
+                } else {
+                    c
+                }
+            })
+            .collect()
+    };
+    let key = format!("{}-{}-{hex}", clean(stem(name0)), clean(stem(name1)));
+    if key.starts_with('.') {
+        format!("_{key}")
+    } else {
+        key
+    }
 }
 
 /// The tokens of one pair-file line (module docs), or a message.
@@ -349,6 +367,19 @@ mod tests {
         // Stems joined by '-' cannot collide either.
         assert_ne!(pair_key("a-b.png", "c.png"), pair_key("a.png", "b-c.png"));
         assert!(pair_key("d/1.png", "e/2.png").starts_with("1-2-"));
+        // Always one path component, never hidden.
+        for (a, b) in [
+            ("x/..", "y"),
+            ("..", "."),
+            (".partial", "1"),
+            ("a\\b", "c\n"),
+        ] {
+            let k = pair_key(a, b);
+            assert!(
+                !k.contains(['/', '\\', '\n']) && !k.starts_with('.'),
+                "{k:?}"
+            );
+        }
     }
 
     #[test]

@@ -80,22 +80,32 @@ pub fn decode_file(path: &Path) -> Result<Decoded> {
 /// The stored image (before orientation and the colour policy) under the same rules, for readers
 /// that keep the stored channels (depth maps, masks).
 pub fn decode_dynamic(bytes: &[u8], label: &str) -> Result<DynamicImage> {
-    let (img, _, _) = decode_stored(bytes, label, MAX_PIXELS)?;
+    let (img, _, _) = decode_stored(bytes, label, MAX_PIXELS, decode_budget()?)?;
     Ok(img)
 }
 
 /// Decode an in-memory file (`label` names it in errors).
 pub fn decode_bytes(bytes: &[u8], label: &str) -> Result<Decoded> {
-    decode_reader(bytes, label, MAX_PIXELS)
+    decode_reader(bytes, label, MAX_PIXELS, decode_budget()?)
 }
 
 /// [`decode_bytes`] with an explicit pixel limit.
 pub fn decode_bytes_limited(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Decoded> {
-    decode_reader(bytes, label, max_pixels)
+    decode_reader(bytes, label, max_pixels, decode_budget()?)
 }
 
-fn decode_reader(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Decoded> {
-    let (mut img, (w, h), orientation) = decode_stored(bytes, label, max_pixels)?;
+/// [`decode_bytes`] with an explicit pixel limit and decode budget (bytes).
+pub fn decode_bytes_with(
+    bytes: &[u8],
+    label: &str,
+    max_pixels: u64,
+    budget: u64,
+) -> Result<Decoded> {
+    decode_reader(bytes, label, max_pixels, budget)
+}
+
+fn decode_reader(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Result<Decoded> {
+    let (mut img, (w, h), orientation) = decode_stored(bytes, label, max_pixels, budget)?;
     let color = format!("{:?}", img.color());
     img.apply_orientation(orientation);
     Ok(Decoded {
@@ -118,14 +128,13 @@ fn jpeg_is_complete(bytes: &[u8]) -> bool {
 
 type Stored = (DynamicImage, (u32, u32), image::metadata::Orientation);
 
-fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Stored> {
+fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Result<Stored> {
     let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| img_err(label, e.to_string()))?;
     let Some(format) = reader.format() else {
         return Err(img_err(label, "unknown or unsupported image format"));
     };
-    let budget = decode_budget()?;
     if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
         return Err(img_err(
             label,

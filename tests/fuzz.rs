@@ -1,5 +1,6 @@
-//! Bounded-time mutation fuzzing of the pickle reader, the torch archive reader and the
-//! safetensors header parser: seeded byte flips, "interesting" length values, truncations,
+//! Bounded-time mutation fuzzing of the pickle reader, the torch archive reader, the
+//! safetensors header parser, the image decoders (PNG, JPEG, BMP, TIFF, PGM depth maps) and the
+//! pair-file parsers (batch and eval formats): seeded byte flips, "interesting" length values, truncations,
 //! insertions, deletions and duplications of real fixture bytes. Asserts no panic and no
 //! oversized allocation (this test binary tracks the largest single allocation request).
 //! Crashers are written to `tests/fixtures/` and replayed by `fixtures_regressions`.
@@ -421,6 +422,10 @@ fn fixtures_regressions() {
             archive_target
         } else if name.starts_with("safetensors-") {
             safetensors_target
+        } else if name.starts_with("image-") {
+            image_target
+        } else if name.starts_with("pairs-") {
+            pairs_target
         } else {
             continue;
         };
@@ -429,4 +434,85 @@ fn fixtures_regressions() {
         assert!(r.is_ok(), "{name} panics");
         assert!(largest() <= ALLOC_LIMIT, "{name} allocates too much");
     }
+}
+
+/// Images: decoded under a small pixel limit and decode budget (so that no accepted header can
+/// legally ask for more than the allocation limit); PGM through the depth reader.
+fn image_target(data: &[u8]) {
+    let _ = samatcher::pipeline::decode::decode_bytes_with(data, "fuzz", 1 << 18, 8 << 20);
+    if data.starts_with(b"P5") {
+        if let Ok(g) = samatcher::eval::dataset::read_pgm(data) {
+            assert_eq!(g.data.len(), g.w * g.h);
+        }
+    }
+}
+
+fn image_bases() -> Vec<Vec<u8>> {
+    use image::{DynamicImage, ImageFormat};
+    let rgb = image::RgbImage::from_fn(13, 7, |x, y| image::Rgb([x as u8 * 19, y as u8 * 37, 200]));
+    let enc = |img: DynamicImage, f: ImageFormat| {
+        let mut c = Cursor::new(Vec::new());
+        img.write_to(&mut c, f).unwrap();
+        c.into_inner()
+    };
+    let l16 = DynamicImage::ImageLuma16(image::ImageBuffer::from_fn(9, 5, |x, y| {
+        image::Luma([(x * 7000 + y * 300) as u16])
+    }));
+    let mut pgm = b"P5\n# depth\n5 3\n65535\n".to_vec();
+    pgm.extend((0..15u16).flat_map(|v| (v * 1000).to_be_bytes()));
+    vec![
+        enc(DynamicImage::ImageRgb8(rgb.clone()), ImageFormat::Png),
+        enc(DynamicImage::ImageRgb8(rgb.clone()), ImageFormat::Jpeg),
+        enc(DynamicImage::ImageRgb8(rgb.clone()), ImageFormat::Bmp),
+        enc(DynamicImage::ImageRgb8(rgb), ImageFormat::Tiff),
+        enc(l16, ImageFormat::Png),
+        pgm,
+    ]
+}
+
+#[test]
+fn fuzz_image_decoders() {
+    let bases = image_bases();
+    for b in &bases {
+        if b.starts_with(b"P5") {
+            samatcher::eval::dataset::read_pgm(b).unwrap();
+        } else {
+            samatcher::pipeline::decode::decode_bytes_with(b, "base", 1 << 18, 8 << 20).unwrap();
+        }
+    }
+    let n = fuzz("image", 5, &bases, 1500, image_target);
+    assert!(n >= 100, "too few iterations ({n})");
+}
+
+/// Pair files: the batch reader (quotes, tabs, keys) and the eval line parser (both formats).
+fn pairs_target(data: &[u8]) {
+    let text = String::from_utf8_lossy(data);
+    if let Ok(b) = samatcher::pipeline::batch::parse_batch(&text) {
+        for p in &b.pairs {
+            assert!(
+                !p.key.contains('/'),
+                "a key is one path component: {:?}",
+                p.key
+            );
+        }
+    }
+    use samatcher::eval::dataset::{parse_pair_line, PairFormat};
+    for (i, l) in text.lines().enumerate() {
+        for f in [PairFormat::Dloc, PairFormat::SuperGlue] {
+            let _ = std::hint::black_box(parse_pair_line(l, f, i));
+        }
+    }
+}
+
+#[test]
+fn fuzz_pair_files() {
+    let id = "1 0 0 0 1 0 0 0 1";
+    let t = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1";
+    let bases = vec![
+        format!("# dloc\nscene/color/1.png scene/color/2.png {id} {id} {t}\n").into_bytes(),
+        format!("a/1.jpg\tb c/2.jpg\t0 0 {id} {id} {t}\n\"q d/3.png\" e.png\n").into_bytes(),
+        b"1.png 2.png\n1.png 2.png\n1.png 2-000001.png\nonly-one\n".to_vec(),
+    ];
+    let n = fuzz("pairs", 6, &bases, 4000, pairs_target);
+    assert!(n >= 200, "too few iterations ({n})");
 }
