@@ -90,6 +90,11 @@ pub fn build_matcher(
     nn_distance: f32,
     nn_ratio: Option<f32>,
 ) -> Result<Box<dyn Matcher>> {
+    if nn_distance.is_nan() {
+        return Err(Error::Config(
+            "--nn-distance must be a number (≤ 0 disables the test), got NaN".into(),
+        ));
+    }
     if nn_ratio.is_some_and(|r| !(r > 0.0 && r <= 1.0)) {
         return Err(Error::Config(format!(
             "--nn-ratio must be in (0, 1], got {nn_ratio:?}"
@@ -487,6 +492,7 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
 
 /// `samatcher eval` entry point.
 pub fn run(args: &EvalArgs) -> Result<()> {
+    crate::fsutil::prepare_out_dir(&args.out)?;
     let matcher = build_matcher(
         &args.matcher,
         args.max_features,
@@ -502,7 +508,6 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             "nothing to run: --no-baseline without a guided run".into(),
         ));
     }
-    crate::fsutil::prepare_out_dir(&args.out)?;
     let r = run_with(args, src.as_deref(), matcher.as_ref())?;
     write_report(&args.out, &r, args)?;
     println!("{}", markdown(&r));

@@ -96,13 +96,43 @@ pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<Pair
     let k0 = Mat3::from_row_slice(&v[0..9]);
     let k1 = Mat3::from_row_slice(&v[9..18]);
     let t = Mat4::from_row_slice(&v[18..34]);
+    let line_no = index + 1;
     for (k, n) in [(&k0, "K0"), (&k1, "K1")] {
-        if k[(0, 0)] == 0.0 || k[(1, 1)] == 0.0 {
+        if k[(0, 0)] <= 0.0 || k[(1, 1)] <= 0.0 {
+            // A SuperGlue line read as dloc puts rot0/rot1 and K's first entries off by two.
+            let hint = if fmt == PairFormat::Dloc
+                && tok.len() >= 38
+                && tok[2].parse::<i64>().is_ok()
+                && tok[3].parse::<i64>().is_ok()
+            {
+                " (this looks like a SuperGlue-format line with rot0 rot1: pass --superglue-format)"
+            } else {
+                ""
+            };
             return Err(Error::Input(format!(
-                "pair line {}: {n} has a zero focal length",
-                index + 1
+                "pair line {line_no}: {n} has a zero or negative focal length ({}, {}){hint}",
+                k[(0, 0)],
+                k[(1, 1)]
             )));
         }
+        if k[(2, 2)] == 0.0 || k.determinant().abs() < 1e-12 {
+            return Err(Error::Input(format!(
+                "pair line {line_no}: {n} is singular (K[2,2] = {}, det {:e})",
+                k[(2, 2)],
+                k.determinant()
+            )));
+        }
+    }
+    // T_0to1 must be rigid: a rotation (RᵀR = I, det +1) and the last row (0 0 0 1).
+    let r = t.fixed_view::<3, 3>(0, 0).into_owned();
+    let ortho = (r.transpose() * r - Mat3::identity()).abs().max();
+    let last = [t[(3, 0)], t[(3, 1)], t[(3, 2)], t[(3, 3)]];
+    if ortho > 1e-3 || (r.determinant() - 1.0).abs() > 1e-3 || last != [0.0, 0.0, 0.0, 1.0] {
+        return Err(Error::Input(format!(
+            "pair line {line_no}: T_0to1 is not a rigid transform (|RᵀR − I| = {ortho:.2e}, \
+             det R = {:.4}, last row {last:?})",
+            r.determinant()
+        )));
     }
     Ok(PairGt {
         name0: tok[0].to_string(),
@@ -116,7 +146,7 @@ pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<Pair
 
 /// Read a pair file; blank lines and lines starting with `#` are skipped.
 pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path, "pair file")?;
     let mut out = Vec::new();
     for line in text.lines() {
         let l = line.trim();

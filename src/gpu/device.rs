@@ -28,9 +28,10 @@ impl AdapterChoice {
             adapter: std::env::var("SAMATCHER_ADAPTER")
                 .ok()
                 .filter(|s| !s.is_empty()),
+            // A bad value is reported when the device opens (`Gpu::new`).
             max_binding_override: std::env::var("SAMATCHER_MAX_BINDING")
                 .ok()
-                .and_then(|s| s.parse().ok()),
+                .map(|s| s.trim().parse::<u64>().ok().filter(|&v| v > 0).unwrap_or(0)),
             checked: std::env::var("SAMATCHER_CHECKED")
                 .map(|v| v == "1")
                 .unwrap_or(false),
@@ -281,7 +282,13 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     }
     let mut max_binding = limits.max_storage_buffer_binding_size as u64;
     if let Some(o) = choice.max_binding_override {
-        max_binding = max_binding.min(o.max(1024));
+        if o < 1024 {
+            return Err(Error::Config(format!(
+                "SAMATCHER_MAX_BINDING must be a whole number of bytes ≥ 1024, got `{}`",
+                std::env::var("SAMATCHER_MAX_BINDING").unwrap_or_else(|_| o.to_string())
+            )));
+        }
+        max_binding = max_binding.min(o);
     }
     let info = DeviceInfo {
         adapter: summary(idx, adapter),

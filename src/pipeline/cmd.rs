@@ -133,6 +133,8 @@ fn print_result(c: &Covis) {
 
 /// `samatcher covis` entry point.
 pub fn run_covis(a: &CovisArgs) -> Result<()> {
+    // `-o` is checked before the adapter, the model or any image is touched.
+    crate::fsutil::prepare_out_dir(&a.out)?;
     if a.cpu {
         covis_with(Engine::cpu(), a)
     } else {
@@ -166,7 +168,6 @@ fn covis_with<B: EngineBackend>(e: Engine<B>, a: &CovisArgs) -> Result<()> {
     let (Some(p0), Some(p1)) = (&a.img0, &a.img1) else {
         return Err(Error::Config("covis needs IMG0 IMG1 or --pairs".into()));
     };
-    crate::fsutil::prepare_out_dir(&a.out)?;
     let (c, d) = e.run_paths(&model, p0, p1, &opts)?;
     let ri = info([p0.display().to_string(), p1.display().to_string()]);
     write_pair(&a.out, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
@@ -196,7 +197,6 @@ fn batch<'a, B: EngineBackend>(
     if let Some((i, n)) = shard {
         pairs.retain(|p| p.index % n == i);
     }
-    crate::fsutil::prepare_out_dir(&a.out)?;
     let _lock = batch::lock_out_dir(&a.out, shard)?;
     let stale = batch::clean_stale(&a.out);
     if stale > 0 {

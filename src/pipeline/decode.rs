@@ -126,6 +126,85 @@ fn jpeg_is_complete(bytes: &[u8]) -> bool {
     tail.windows(2).any(|w| w == [0xff, 0xd9])
 }
 
+/// The TIFF decoder reads the first IFD with its own default limits (up to 256 MiB buffers)
+/// before ours apply (found by `tests/fuzz.rs`: a 483-byte file allocated 176 MB), so a TIFF's
+/// first IFD is checked here first: every tag's values lie inside the file, and the image size
+/// the tags claim fits the pixel limit and the decode budget.
+fn check_tiff(b: &[u8], max_pixels: u64, budget: u64) -> std::result::Result<(), String> {
+    let le = match b.get(..4) {
+        Some(b"II*\0") => true,
+        Some(b"MM\0*") => false,
+        _ => return Ok(()), // BigTIFF and others: left to the decoder
+    };
+    let u16_at = |o: usize| -> Option<u64> {
+        let s: [u8; 2] = b.get(o..o + 2)?.try_into().ok()?;
+        Some(if le {
+            u16::from_le_bytes(s)
+        } else {
+            u16::from_be_bytes(s)
+        } as u64)
+    };
+    let u32_at = |o: usize| -> Option<u64> {
+        let s: [u8; 4] = b.get(o..o + 4)?.try_into().ok()?;
+        Some(if le {
+            u32::from_le_bytes(s)
+        } else {
+            u32::from_be_bytes(s)
+        } as u64)
+    };
+    let bad = || "malformed TIFF header".to_string();
+    let ifd = u32_at(4).ok_or_else(bad)? as usize;
+    let n = u16_at(ifd).ok_or_else(bad)? as usize;
+    let (mut w, mut h, mut spp, mut bps) = (None, None, 1u64, 8u64);
+    for i in 0..n {
+        let e = ifd + 2 + 12 * i;
+        let (Some(tag), Some(ty), Some(count)) = (u16_at(e), u16_at(e + 2), u32_at(e + 4)) else {
+            return Err("truncated TIFF directory".into());
+        };
+        let size = match ty {
+            1 | 2 | 6 | 7 => 1,
+            3 | 8 => 2,
+            4 | 9 | 11 | 13 => 4,
+            5 | 10 | 12 | 16..=18 => 8,
+            _ => 1,
+        };
+        let bytes = count.saturating_mul(size);
+        if bytes > 4 {
+            let off = u32_at(e + 8).ok_or_else(bad)?;
+            if off.saturating_add(bytes) > b.len() as u64 {
+                return Err(format!(
+                    "TIFF tag {tag} claims {bytes} bytes of values beyond the end of the file"
+                ));
+            }
+        }
+        let val = || -> Option<u64> {
+            match ty {
+                3 => u16_at(e + 8),
+                4 => u32_at(e + 8),
+                _ => None,
+            }
+        };
+        match tag {
+            256 => w = val(),
+            257 => h = val(),
+            258 => bps = val().unwrap_or(8).max(1),
+            277 => spp = val().unwrap_or(1).max(1),
+            _ => {}
+        }
+    }
+    if let (Some(w), Some(h)) = (w, h) {
+        let px = w.saturating_mul(h);
+        let need = px.saturating_mul(spp).saturating_mul(bps.div_ceil(8));
+        if px > max_pixels || need.saturating_add(px.saturating_mul(3)) > budget {
+            return Err(format!(
+                "TIFF of {w}×{h} × {spp} samples of {bps} bits exceeds the pixel limit or the \
+                 decode budget of {budget} bytes"
+            ));
+        }
+    }
+    Ok(())
+}
+
 type Stored = (DynamicImage, (u32, u32), image::metadata::Orientation);
 
 fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Result<Stored> {
@@ -135,6 +214,9 @@ fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Res
     let Some(format) = reader.format() else {
         return Err(img_err(label, "unknown or unsupported image format"));
     };
+    if format == image::ImageFormat::Tiff {
+        check_tiff(bytes, max_pixels, budget).map_err(|m| img_err(label, m))?;
+    }
     if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
         return Err(img_err(
             label,
