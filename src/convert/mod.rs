@@ -269,6 +269,11 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// Memory stays bounded by the pickles plus one 1 MiB chunk (plus the span of a strided view,
 /// if any): storages are read entry by entry and the output is written incrementally to
 /// `<output>.partial`, renamed when complete.
+/// The output of `convert` is at most this many times the two checkpoints' total size ...
+pub const MAX_OUTPUT_FACTOR: u64 = 2;
+/// ... plus this.
+pub const MAX_OUTPUT_SLACK: u64 = 64 << 20;
+
 pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
     let t0 = Instant::now();
     let (cfg_text, config_name) = match &opts.config {
@@ -398,6 +403,22 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
         .map(|(n, _, t, d)| (n.to_string(), *d, t.shape.clone()))
         .collect();
     let (header, data_len) = stfile::encode_header(&header_tensors, &md)?;
+    // The total output is capped, not only each tensor: views (e.g. zero-stride broadcasts)
+    // of small storages must not turn a few MB of checkpoint into GBs of output.
+    let cap = (size_a + size_b).saturating_mul(MAX_OUTPUT_FACTOR) + MAX_OUTPUT_SLACK;
+    if data_len > cap {
+        return Err(Error::Checkpoint {
+            path: opts.output.display().to_string(),
+            msg: format!(
+                "the selected tensors would write {data_len} bytes, more than \
+                 {MAX_OUTPUT_FACTOR}× the two checkpoints' {} bytes + {} MiB: refusing (tensors \
+                 that are broadcast views of small storages?{})",
+                size_a + size_b,
+                MAX_OUTPUT_SLACK >> 20,
+                if opts.keep_all { " --keep-all keeps every one" } else { "" }
+            ),
+        });
+    }
 
     let mut w = stfile::StWriter::create(&opts.output, &header, data_len)?;
     let pb = progress_bar(
