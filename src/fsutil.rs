@@ -129,16 +129,21 @@ pub fn prepare_out_dir(out: &Path) -> Result<()> {
             })?;
         }
     }
-    // Writable: create and remove a probe file.
-    let probe = out.join(format!(".samatcher-write-probe-{}", std::process::id()));
+    probe_writable(out, out)
+}
+
+/// Creates and removes a probe file in `dir` (the folder of the output `out`).
+fn probe_writable(dir: &Path, out: &Path) -> Result<()> {
+    let probe = dir.join(format!(".samatcher-write-probe-{}", std::process::id()));
     match File::create(&probe) {
         Ok(_) => {
             let _ = std::fs::remove_file(&probe);
             Ok(())
         }
         Err(e) => Err(Error::Input(format!(
-            "-o {}: the output folder is not writable: {e}",
-            out.display()
+            "-o {}: the folder {} is not writable: {e}",
+            out.display(),
+            dir.display()
         ))),
     }
 }
@@ -169,18 +174,7 @@ pub fn prepare_out_file(out: &Path) -> Result<()> {
             )))
         }
     }
-    let probe = parent.join(format!(".samatcher-write-probe-{}", std::process::id()));
-    match File::create(&probe) {
-        Ok(_) => {
-            let _ = std::fs::remove_file(&probe);
-            Ok(())
-        }
-        Err(e) => Err(Error::Input(format!(
-            "-o {}: the folder {} is not writable: {e}",
-            out.display(),
-            parent.display()
-        ))),
-    }
+    probe_writable(parent, out)
 }
 
 /// `a * b * c ...` for sizes read from files, `None` on overflow.

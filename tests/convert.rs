@@ -1047,3 +1047,62 @@ fn converted_model_reproduces_golden_outputs() {
         check(&gpu, &model_file, &golden, &i0, &i1);
     }
 }
+
+/// Issue 15.9 / 15.6: the total output is capped (a 4-byte storage viewed as a zero-stride
+/// 8192×8192 tensor, kept by `--keep-all`, is refused instead of writing 256 MB), and a NaN
+/// weight converts with a warning.
+#[test]
+fn total_output_is_capped_and_nan_weights_warn() {
+    let Some(g) = golden_dir() else { return };
+    let dir = tmpdir("cap");
+    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let mut bomb = golden.clone();
+    let n = bomb.len();
+    bomb.push((
+        "extra.broadcast".into(),
+        vec![1],
+        1f32.to_le_bytes().to_vec(),
+    ));
+    let mut frag = Pk::fragment(false);
+    frag.tensor(&TensorSpec {
+        storage_type: "FloatStorage".into(),
+        key: n.to_string(),
+        storage_numel: 1,
+        offset: 0,
+        shape: vec![8192, 8192],
+        stride: vec![0, 0],
+    });
+    let ck = dir.join("bomb.ckpt");
+    let ckpt = synth_checkpoint(
+        &bomb,
+        &Layout::default(),
+        &[("extra.broadcast", frag.b)],
+        &[],
+    );
+    std::fs::write(&ck, ckpt).unwrap();
+    let out = dir.join("o.safetensors");
+    let mut o = opts(&g, &ck, &out);
+    o.keep_all = true;
+    let e = convert(&o).unwrap_err().to_string();
+    assert!(e.contains("refusing") && e.contains("--keep-all"), "{e}");
+    assert!(!out.exists());
+    let mut nan = golden.clone();
+    let i = nan
+        .iter()
+        .position(|(k, _, _)| k.starts_with("sam_mask_decoder."))
+        .unwrap();
+    nan[i].2[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let ck = dir.join("nan.ckpt");
+    std::fs::write(&ck, synth_checkpoint(&nan, &Layout::default(), &[], &[])).unwrap();
+    let mut o = opts(&g, &ck, &out);
+    o.keep_all = true;
+    let rep = convert(&o).unwrap();
+    assert!(
+        rep.warnings
+            .iter()
+            .any(|w| w.contains("NaN") && w.contains(&nan[i].0)),
+        "{:?}",
+        rep.warnings
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

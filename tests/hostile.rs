@@ -211,8 +211,9 @@ fn fifos_and_devices_never_hang() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 15.1 end to end: a 0.2 MB checkpoint whose pickle feeds one big list to
-/// `OrderedDict` 20000 times is refused by `inspect` (it used to reach 8 GB and abort).
+/// Issue 15.1: a 0.2 MB pickle feeding one big list to `OrderedDict` 20000 times (the copies
+/// are charged against the budget) is refused by the reader and by `inspect` on a checkpoint
+/// holding it (it used to reach 8 GB and abort).
 #[test]
 fn pickle_bomb_is_a_clear_error() {
     let d = tmp("bomb");
@@ -223,6 +224,11 @@ fn pickle_bomb_is_a_clear_error() {
         b.extend_from_slice(b"h\x00h\x01\x85R0");
     }
     b.extend_from_slice(b"N.");
+    let e = samatcher::convert::pickle::parse(&b).unwrap_err();
+    assert!(
+        e.msg.contains("amplifying") && e.msg.contains("32 bytes per"),
+        "{e}"
+    );
     let ck = d.join("bomb.pt");
     std::fs::write(&ck, support::torch_zip("bomb", &b, &[])).unwrap();
     fails_with(&["inspect", ck.to_str().unwrap()], "amplifying");
@@ -806,4 +812,46 @@ fn batch_rss_is_flat_1000_pairs() {
         "RSS grew by more than 5 % after the first 50 pairs"
     );
     std::fs::remove_dir_all(&b.dir).ok();
+}
+
+/// Issue 15.8: odd values that used to pass silently are refused with a message.
+#[test]
+fn odd_values_are_refused() {
+    use samatcher::eval::dataset::{parse_pair_line, PairFormat};
+    let id = "1 0 0 0 1 0 0 0 1";
+    let t = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1";
+    let line = |k0: &str, t: &str| format!("a.png b.png {k0} {id} {t}");
+    assert!(parse_pair_line(&line(id, t), PairFormat::Dloc, 0).is_ok());
+    for (l, needle) in [
+        (line("-5 0 0 0 5 0 0 0 1", t), "negative focal"),
+        (line("5 0 0 0 5 0 0 0 0", t), "singular"),
+        (line(id, "2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"), "not a rigid"),
+        (line(id, "1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1"), "not a rigid"),
+        (
+            format!("a.png b.png 0 0 {id} {id} {t}"),
+            "--superglue-format",
+        ),
+    ] {
+        let e = parse_pair_line(&l, PairFormat::Dloc, 0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(needle), "{l}: {e}");
+    }
+    let e = samatcher::eval::cmd::build_matcher("sift-nn", 0, f32::NAN, None);
+    assert!(e.err().unwrap().to_string().contains("--nn-distance"));
+    for bad in ["abc", "-5", "1e20", "12"] {
+        let o = Command::new(EXE)
+            .arg("info")
+            .env("SAMATCHER_MAX_BINDING", bad)
+            .output()
+            .unwrap();
+        let err = stderr(&o);
+        // Without an adapter `info` fails anyway; with one the value must be named.
+        if support::gpu_or_skip().is_some() {
+            assert!(
+                !o.status.success() && err.contains("SAMATCHER_MAX_BINDING"),
+                "{bad}: {err}"
+            );
+        }
+    }
 }

@@ -415,7 +415,11 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
                  that are broadcast views of small storages?{})",
                 size_a + size_b,
                 MAX_OUTPUT_SLACK >> 20,
-                if opts.keep_all { " --keep-all keeps every one" } else { "" }
+                if opts.keep_all {
+                    " --keep-all keeps every one"
+                } else {
+                    ""
+                }
             ),
         });
     }

@@ -1449,22 +1449,6 @@ mod tests {
         assert!(Arc::strong_count(s) > 4000, "{}", Arc::strong_count(s));
     }
 
-    /// Issue 15.1: copies a constructor makes are charged; `OrderedDict(big_list)` 20000 times
-    /// exhausts the budget with a clear error instead of the machine's memory.
-    #[test]
-    fn copy_amplification_is_refused() {
-        let mut b = b"\x80\x02ccollections\nOrderedDict\nq\x00(".to_vec();
-        b.extend(std::iter::repeat_n(b'N', 100_000));
-        b.extend_from_slice(b"lq\x01");
-        for _ in 0..20_000 {
-            b.extend_from_slice(b"h\x00h\x01\x85R0");
-        }
-        b.extend_from_slice(b"N.");
-        let e = parse(&b).unwrap_err();
-        assert!(e.msg.contains("amplifying"), "{e}");
-        assert!(e.msg.contains("32 bytes per"), "{e}");
-    }
-
     /// The budget is proportional to the input: memo and stack growth are charged too.
     #[test]
     fn memo_and_dup_growth_are_charged() {
