@@ -242,11 +242,13 @@ fn covis_cli_single_and_batch() {
             .output()
             .unwrap()
     };
+    let key = samatcher::pipeline::batch::pair_key;
+    let (k12, k23) = (key("s/1.png", "s/2.png"), key("s/2.png", "s/3.png"));
     // shard 1/2: only index 1 (2-3) and 3 (bad-3) and the short line's report
     let o = batch(&["--shard", "1/2"]);
     assert!(!o.status.success());
-    assert!(out_dir.join("2-3/result.json").is_file());
-    assert!(!out_dir.join("1-2").exists());
+    assert!(out_dir.join(&k23).join("result.json").is_file());
+    assert!(!out_dir.join(&k12).exists());
     let o = batch(&[]);
     let text = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{text}");
@@ -258,15 +260,24 @@ fn covis_cli_single_and_batch() {
         text.contains("1 done now, 1 already done, 3 failed"),
         "{text}"
     );
-    assert!(out_dir.join("1-2/mask1.png").is_file());
-    // nothing half-written: only complete pair folders and the failure log
+    assert!(out_dir.join(&k12).join("mask1.png").is_file());
+    // nothing half-written: only complete pair folders, the failure logs (whole run and
+    // shard) and the hidden lock files
     let names: Vec<String> = std::fs::read_dir(&out_dir)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.starts_with(".samatcher-batch"))
         .collect();
     let mut sorted = names.clone();
     sorted.sort();
-    assert_eq!(sorted, ["1-2", "2-3", "covis-failures.txt"], "{names:?}");
+    let mut want = vec![
+        k12,
+        k23,
+        "covis-failures-1-of-2.txt".to_string(),
+        "covis-failures.txt".to_string(),
+    ];
+    want.sort();
+    assert_eq!(sorted, want, "{names:?}");
     std::fs::remove_dir_all(&tmp).ok();
 }
 
