@@ -546,6 +546,34 @@ fn nan_weights_and_inputs_are_errors() {
         ],
         "input.img0 holds non-finite values",
     );
+    // Integer inputs are refused, not converted.
+    let u8s = vec![1u8; 3 * s * s];
+    let views = vec![
+        (
+            "input.img0",
+            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![1, 3, s, s], &u8s)
+                .unwrap(),
+        ),
+        (
+            "input.img1",
+            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![1, 3, s, s], &u8s)
+                .unwrap(),
+        ),
+    ];
+    safetensors::serialize_to_file(views, None, &inputs).unwrap();
+    fails_with(
+        &[
+            "forward",
+            "--cpu",
+            "--model",
+            good.to_str().unwrap(),
+            "--inputs",
+            inputs.to_str().unwrap(),
+            "-o",
+            d.join("out.safetensors").to_str().unwrap(),
+        ],
+        "not a float tensor",
+    );
     std::fs::remove_dir_all(&d).ok();
 }
 
