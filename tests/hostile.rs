@@ -518,62 +518,35 @@ fn nan_weights_and_inputs_are_errors() {
     let s = tiny_cfg().image_size;
     let mut img = vec![0.1f32; 3 * s * s];
     img[5] = f32::NAN;
-    let bytes: Vec<u8> = img.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let views = vec![
-        (
-            "input.img0",
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1, 3, s, s], &bytes)
-                .unwrap(),
-        ),
-        (
-            "input.img1",
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1, 3, s, s], &bytes)
-                .unwrap(),
-        ),
-    ];
-    let inputs = d.join("in.safetensors");
-    safetensors::serialize_to_file(views, None, &inputs).unwrap();
-    fails_with(
-        &[
-            "forward",
-            "--cpu",
-            "--model",
-            good.to_str().unwrap(),
-            "--inputs",
-            inputs.to_str().unwrap(),
-            "-o",
-            d.join("out.safetensors").to_str().unwrap(),
-        ],
-        "input.img0 holds non-finite values",
-    );
-    // Integer inputs are refused, not converted.
+    let f32s: Vec<u8> = img.iter().flat_map(|v| v.to_le_bytes()).collect();
     let u8s = vec![1u8; 3 * s * s];
-    let views = vec![
+    let inputs = d.join("in.safetensors");
+    // (dtype, bytes, expected message): a NaN pixel; integer inputs are refused, not converted.
+    for (dt, bytes, needle) in [
         (
-            "input.img0",
-            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![1, 3, s, s], &u8s)
-                .unwrap(),
+            safetensors::Dtype::F32,
+            &f32s,
+            "input.img0 holds non-finite values",
         ),
-        (
-            "input.img1",
-            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![1, 3, s, s], &u8s)
-                .unwrap(),
-        ),
-    ];
-    safetensors::serialize_to_file(views, None, &inputs).unwrap();
-    fails_with(
-        &[
-            "forward",
-            "--cpu",
-            "--model",
-            good.to_str().unwrap(),
-            "--inputs",
-            inputs.to_str().unwrap(),
-            "-o",
-            d.join("out.safetensors").to_str().unwrap(),
-        ],
-        "not a float tensor",
-    );
+        (safetensors::Dtype::U8, &u8s, "not a float tensor"),
+    ] {
+        let view = || safetensors::tensor::TensorView::new(dt, vec![1, 3, s, s], bytes).unwrap();
+        let views = vec![("input.img0", view()), ("input.img1", view())];
+        safetensors::serialize_to_file(views, None, &inputs).unwrap();
+        fails_with(
+            &[
+                "forward",
+                "--cpu",
+                "--model",
+                good.to_str().unwrap(),
+                "--inputs",
+                inputs.to_str().unwrap(),
+                "-o",
+                d.join("out.safetensors").to_str().unwrap(),
+            ],
+            needle,
+        );
+    }
     std::fs::remove_dir_all(&d).ok();
 }
 
