@@ -395,8 +395,23 @@ fn bench_model(
 }
 
 pub fn forward(a: &ForwardArgs) -> Result<()> {
+    crate::fsutil::prepare_out_file(&a.output)?;
     let file = WeightFile::open(&a.model)?;
+    crate::finite::check_weights(&file)?;
     let cfg = load_config(&a.config)?;
+    // Inputs are images as floats: integer or bool tensors are refused, not converted.
+    let hdr = crate::convert::stfile::SafetensorsFile::open(&a.inputs)?;
+    for n in ["input.img0", "input.img1"] {
+        if let Some(t) = hdr.header.get(n) {
+            if !t.dtype.is_float() {
+                return Err(Error::Input(format!(
+                    "`{}`: {n} is {}, not a float tensor (preprocessed images are f32/f16/bf16)",
+                    a.inputs.display(),
+                    t.dtype.safetensors_name()
+                )));
+            }
+        }
+    }
     let inputs = WeightFile::open(&a.inputs)?;
     let get = |n: &str| -> Result<crate::model::HostTensor> {
         inputs
@@ -404,6 +419,8 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
             .ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
+    crate::finite::check_values("input.img0", &i0.data)?;
+    crate::finite::check_values("input.img1", &i1.data)?;
     if a.cpu {
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {
@@ -436,7 +453,9 @@ fn run_forward<B: Backend>(
         ("output.boxes0", &out.boxes0),
         ("output.boxes1", &out.boxes1),
     ] {
-        tensors.push((n.to_string(), t.shape().to_vec(), be.download(t)?));
+        let d = be.download(t)?;
+        crate::finite::check_values(&format!("the model's {n}"), &d)?;
+        tensors.push((n.to_string(), t.shape().to_vec(), d));
     }
     let ms = t.elapsed().as_secs_f64() * 1e3;
     for (n, t) in &inter {

@@ -92,6 +92,11 @@ pub fn build_matcher(
     nn_distance: f32,
     nn_ratio: Option<f32>,
 ) -> Result<Box<dyn Matcher>> {
+    if nn_distance.is_nan() {
+        return Err(Error::Config(
+            "--nn-distance must be a number (≤ 0 disables the test), got NaN".into(),
+        ));
+    }
     if nn_ratio.is_some_and(|r| !(r > 0.0 && r <= 1.0)) {
         return Err(Error::Config(format!(
             "--nn-ratio must be in (0, 1], got {nn_ratio:?}"
@@ -489,6 +494,7 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
 
 /// `samatcher eval` entry point.
 pub fn run(args: &EvalArgs) -> Result<()> {
+    crate::fsutil::prepare_out_dir(&args.out)?;
     let matcher = build_matcher(
         &args.matcher,
         args.max_features,
@@ -507,5 +513,35 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let r = run_with(args, src.as_deref(), matcher.as_ref())?;
     write_report(&args.out, &r, args)?;
     println!("{}", markdown(&r));
-    Ok(())
+    report_failures(&args.out, &r)
+}
+
+/// Failed pairs (any method) go to `OUT/eval-failures.txt`, one line each, and make the run an
+/// error (non-zero exit); a run without failures removes a stale list.
+pub fn report_failures(out: &Path, r: &EvalReport) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut lines = Vec::new();
+    for m in &r.methods {
+        for rec in &m.pairs {
+            if let Some(e) = &rec.error {
+                if seen.insert((rec.eval.name0.clone(), rec.eval.name1.clone(), e.clone())) {
+                    lines.push(format!(
+                        "{} {} [{}]: {e}",
+                        rec.eval.name0, rec.eval.name1, m.name
+                    ));
+                }
+            }
+        }
+    }
+    let log = out.join("eval-failures.txt");
+    if lines.is_empty() {
+        let _ = std::fs::remove_file(&log);
+        return Ok(());
+    }
+    crate::pipeline::output::write_atomic(&log, (lines.join("\n") + "\n").as_bytes())?;
+    Err(Error::Other(format!(
+        "{} pair evaluation(s) failed (listed in {}); the metrics count them as failed poses",
+        lines.len(),
+        log.display()
+    )))
 }

@@ -266,6 +266,11 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// Memory stays bounded by the pickles plus one 1 MiB chunk (plus the span of a strided view,
 /// if any): storages are read entry by entry and the output is written incrementally to
 /// `<output>.partial`, renamed when complete.
+/// The output of `convert` is at most this many times the two checkpoints' total size ...
+pub const MAX_OUTPUT_FACTOR: u64 = 2;
+/// ... plus this.
+pub const MAX_OUTPUT_SLACK: u64 = 64 << 20;
+
 pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
     let t0 = Instant::now();
     let (cfg_text, config_name) = match &opts.config {
@@ -395,6 +400,26 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
         .map(|(n, _, t, d)| (n.to_string(), *d, t.shape.clone()))
         .collect();
     let (header, data_len) = stfile::encode_header(&header_tensors, &md)?;
+    // The total output is capped, not only each tensor: views (e.g. zero-stride broadcasts)
+    // of small storages must not turn a few MB of checkpoint into GBs of output.
+    let cap = (size_a + size_b).saturating_mul(MAX_OUTPUT_FACTOR) + MAX_OUTPUT_SLACK;
+    if data_len > cap {
+        return Err(Error::Checkpoint {
+            path: opts.output.display().to_string(),
+            msg: format!(
+                "the selected tensors would write {data_len} bytes, more than \
+                 {MAX_OUTPUT_FACTOR}× the two checkpoints' {} bytes + {} MiB: refusing (tensors \
+                 that are broadcast views of small storages?{})",
+                size_a + size_b,
+                MAX_OUTPUT_SLACK >> 20,
+                if opts.keep_all {
+                    " --keep-all keeps every one"
+                } else {
+                    ""
+                }
+            ),
+        });
+    }
 
     let mut w = stfile::StWriter::create(&opts.output, &header, data_len)?;
     let pb = progress_bar(
@@ -431,6 +456,29 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
             "{} finite values overflowed to infinity in the output type",
             stats.overflowed
         ));
+    }
+    // NaN / ±inf weights are converted as they are, with a warning (loading them is an error,
+    // see `crate::finite`).
+    {
+        let mut f = stfile::SafetensorsFile::open(&opts.output)?;
+        let names: Vec<String> = f.header.tensors.iter().map(|t| t.name.clone()).collect();
+        let mut bad = Vec::new();
+        for n in names {
+            if f.header.get(&n).is_some_and(|t| t.dtype.is_float()) {
+                let (a, b) = crate::finite::count_non_finite(&f.read_f32(&n)?);
+                if a + b > 0 {
+                    bad.push(format!("`{n}` ({a} NaN, {b} ±inf)"));
+                }
+            }
+        }
+        if !bad.is_empty() {
+            warnings.push(format!(
+                "{} tensor(s) hold NaN or ±inf (the engine refuses to load them): {}{}",
+                bad.len(),
+                bad.iter().take(5).cloned().collect::<Vec<_>>().join(", "),
+                if bad.len() > 5 { ", ..." } else { "" }
+            ));
+        }
     }
     let names = |s: Source| {
         sel.kept

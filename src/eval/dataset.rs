@@ -96,13 +96,43 @@ pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<Pair
     let k0 = Mat3::from_row_slice(&v[0..9]);
     let k1 = Mat3::from_row_slice(&v[9..18]);
     let t = Mat4::from_row_slice(&v[18..34]);
+    let line_no = index + 1;
     for (k, n) in [(&k0, "K0"), (&k1, "K1")] {
-        if k[(0, 0)] == 0.0 || k[(1, 1)] == 0.0 {
+        if k[(0, 0)] <= 0.0 || k[(1, 1)] <= 0.0 {
+            // A SuperGlue line read as dloc puts rot0/rot1 and K's first entries off by two.
+            let hint = if fmt == PairFormat::Dloc
+                && tok.len() >= 38
+                && tok[2].parse::<i64>().is_ok()
+                && tok[3].parse::<i64>().is_ok()
+            {
+                " (this looks like a SuperGlue-format line with rot0 rot1: pass --superglue-format)"
+            } else {
+                ""
+            };
             return Err(Error::Input(format!(
-                "pair line {}: {n} has a zero focal length",
-                index + 1
+                "pair line {line_no}: {n} has a zero or negative focal length ({}, {}){hint}",
+                k[(0, 0)],
+                k[(1, 1)]
             )));
         }
+        if k[(2, 2)] == 0.0 || k.determinant().abs() < 1e-12 {
+            return Err(Error::Input(format!(
+                "pair line {line_no}: {n} is singular (K[2,2] = {}, det {:e})",
+                k[(2, 2)],
+                k.determinant()
+            )));
+        }
+    }
+    // T_0to1 must be rigid: a rotation (RᵀR = I, det +1) and the last row (0 0 0 1).
+    let r = t.fixed_view::<3, 3>(0, 0).into_owned();
+    let ortho = (r.transpose() * r - Mat3::identity()).abs().max();
+    let last = [t[(3, 0)], t[(3, 1)], t[(3, 2)], t[(3, 3)]];
+    if ortho > 1e-3 || (r.determinant() - 1.0).abs() > 1e-3 || last != [0.0, 0.0, 0.0, 1.0] {
+        return Err(Error::Input(format!(
+            "pair line {line_no}: T_0to1 is not a rigid transform (|RᵀR − I| = {ortho:.2e}, \
+             det R = {:.4}, last row {last:?})",
+            r.determinant()
+        )));
     }
     Ok(PairGt {
         name0: tok[0].to_string(),
@@ -116,7 +146,7 @@ pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<Pair
 
 /// Read a pair file; blank lines and lines starting with `#` are skipped.
 pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path, "pair file")?;
     let mut out = Vec::new();
     for line in text.lines() {
         let l = line.trim();
@@ -135,7 +165,8 @@ pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
 /// Read a depth map as metres (`scale` = units per metre, e.g. 1000 for millimetres); 0 = missing.
 /// Binary PGM (P5, 8/16-bit big-endian) is read directly, anything else through `image`.
 pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes =
+        crate::fsutil::read_bounded(path, crate::pipeline::decode::MAX_FILE_BYTES, "depth map")?;
     let bad = |m: &str| Error::Image {
         path: path.display().to_string(),
         msg: m.to_string(),
@@ -143,7 +174,7 @@ pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
     let raw = if bytes.starts_with(b"P5") {
         read_pgm(&bytes).map_err(|m| bad(&m))?
     } else {
-        let img = image::load_from_memory(&bytes).map_err(|e| bad(&e.to_string()))?;
+        let img = crate::pipeline::decode::decode_dynamic(&bytes, &path.display().to_string())?;
         let l = img.to_luma16();
         Grid::from_vec(
             l.width() as usize,
@@ -159,7 +190,8 @@ pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
     Ok(raw.map(|v| v / scale))
 }
 
-fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
+/// A binary PGM (P5) from memory, sizes checked (overflow, image limit, truncation).
+pub fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
     // header: P5 <ws> width <ws> height <ws> maxval <one ws> data; '#' comments allowed
     let mut pos = 2;
     let mut fields = Vec::new();
@@ -192,8 +224,12 @@ fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
         return Err(format!("unsupported PGM {w}×{h} maxval {maxval}"));
     }
     let bpp = if maxval > 255 { 2 } else { 1 };
-    let need = w * h * bpp;
-    if b.len() < pos + need {
+    let need = w
+        .checked_mul(h)
+        .and_then(|n| n.checked_mul(bpp))
+        .filter(|&n| n as u64 <= crate::pipeline::decode::MAX_PIXELS * 2)
+        .ok_or_else(|| format!("PGM of {w}×{h} is larger than the image limit"))?;
+    if b.len().saturating_sub(pos) < need {
         return Err(format!(
             "PGM data truncated: {} of {need} bytes",
             b.len().saturating_sub(pos)
@@ -207,7 +243,7 @@ fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
     } else {
         d.iter().map(|&v| v as f32).collect()
     };
-    Ok(Grid { w, h, data })
+    Grid::from_vec(w, h, data).map_err(|e| e.to_string())
 }
 
 /// Where the depth map of an image is: a path component `color`, `rgb`, `image` or `images` is

@@ -58,7 +58,7 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
         t[p * dh..p * dh + half].copy_from_slice(&rt.cos[p * half..(p + 1) * half]);
         t[p * dh + half..(p + 1) * dh].copy_from_slice(&rt.sin[p * half..(p + 1) * half]);
     }
-    Ok(t)
+    t
 }
 
 pub fn attention(

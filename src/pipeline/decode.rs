@@ -12,15 +12,38 @@
 //!   255, rounded and clamped.
 //! * Size: both sides ≥ 1 and at most [`MAX_PIXELS`] pixels (checked from the header, before the
 //!   pixels are decoded); anything else is an [`Error::Image`] naming the file and the problem.
+//! * Memory: the decoded buffer (width × height × bytes per pixel of the stored colour type) plus
+//!   its RGB8 conversion must fit the decode budget, [`DEFAULT_DECODE_BYTES`] (1 GiB) or `SAMATCHER_DECODE_BYTES=<bytes>`;
+//!   the decoder's own allocations are capped at the same number.
+//! * Files: only regular files (a FIFO or device is refused before it is opened), at most
+//!   [`MAX_FILE_BYTES`]; a JPEG without its end-of-image marker (a truncated file) is refused
+//!   instead of being decoded with grey filler.
 
 use crate::error::{Error, Result};
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 use serde::Serialize;
-use std::io::{BufRead, Cursor, Seek};
+use std::io::Cursor;
 use std::path::Path;
 
 /// Largest accepted image: 100 megapixels (≈ 300 MB as RGB8, 1.2 GB as the f32 soft mask pair).
 pub const MAX_PIXELS: u64 = 100_000_000;
+/// Largest image (or depth map) file read: 1 GiB.
+pub const MAX_FILE_BYTES: u64 = 1 << 30;
+/// Default decode budget in bytes of the decoded buffer.
+pub const DEFAULT_DECODE_BYTES: u64 = 1 << 30;
+
+/// The decode budget: `SAMATCHER_DECODE_BYTES` (a positive integer) or [`DEFAULT_DECODE_BYTES`].
+pub fn decode_budget() -> Result<u64> {
+    match std::env::var("SAMATCHER_DECODE_BYTES") {
+        Err(_) => Ok(DEFAULT_DECODE_BYTES),
+        Ok(v) => match v.trim().parse::<u64>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(Error::Config(format!(
+                "SAMATCHER_DECODE_BYTES must be a positive number of bytes, got `{v}`"
+            ))),
+        },
+    }
+}
 
 /// What the file held, for the record.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -50,35 +73,158 @@ fn img_err(label: &str, msg: impl Into<String>) -> Error {
 
 /// Decode a file (see the module docs for the rules).
 pub fn decode_file(path: &Path) -> Result<Decoded> {
-    let label = path.display().to_string();
-    let reader = ImageReader::open(path).map_err(|e| img_err(&label, e.to_string()))?;
-    decode_reader(reader, &label, MAX_PIXELS)
+    let bytes = crate::fsutil::read_bounded(path, MAX_FILE_BYTES, "image")?;
+    decode_bytes(&bytes, &path.display().to_string())
+}
+
+/// The stored image (before orientation and the colour policy) under the same rules, for readers
+/// that keep the stored channels (depth maps, masks).
+pub fn decode_dynamic(bytes: &[u8], label: &str) -> Result<DynamicImage> {
+    let (img, _, _) = decode_stored(bytes, label, MAX_PIXELS, decode_budget()?)?;
+    Ok(img)
 }
 
 /// Decode an in-memory file (`label` names it in errors).
 pub fn decode_bytes(bytes: &[u8], label: &str) -> Result<Decoded> {
-    decode_reader(ImageReader::new(Cursor::new(bytes)), label, MAX_PIXELS)
+    decode_reader(bytes, label, MAX_PIXELS, decode_budget()?)
 }
 
 /// [`decode_bytes`] with an explicit pixel limit.
 pub fn decode_bytes_limited(bytes: &[u8], label: &str, max_pixels: u64) -> Result<Decoded> {
-    decode_reader(ImageReader::new(Cursor::new(bytes)), label, max_pixels)
+    decode_reader(bytes, label, max_pixels, decode_budget()?)
 }
 
-fn decode_reader<R: BufRead + Seek>(
-    reader: ImageReader<R>,
+/// [`decode_bytes`] with an explicit pixel limit and decode budget (bytes).
+pub fn decode_bytes_with(
+    bytes: &[u8],
     label: &str,
     max_pixels: u64,
+    budget: u64,
 ) -> Result<Decoded> {
-    let mut reader = reader
+    decode_reader(bytes, label, max_pixels, budget)
+}
+
+fn decode_reader(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Result<Decoded> {
+    let (mut img, (w, h), orientation) = decode_stored(bytes, label, max_pixels, budget)?;
+    let color = format!("{:?}", img.color());
+    img.apply_orientation(orientation);
+    Ok(Decoded {
+        rgb: to_rgb8_imread(&img),
+        info: SourceInfo {
+            stored_width: w,
+            stored_height: h,
+            exif_orientation: orientation.to_exif(),
+            color,
+        },
+    })
+}
+
+/// A JPEG must end with its end-of-image marker `FF D9` (trailing padding of up to 4 KiB
+/// allowed); entropy-coded data never contains it, so its absence means a truncated file.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let tail = &bytes[bytes.len().saturating_sub(4096)..];
+    tail.windows(2).any(|w| w == [0xff, 0xd9])
+}
+
+/// The TIFF decoder reads the first IFD with its own default limits (up to 256 MiB buffers)
+/// before ours apply (found by `tests/fuzz.rs`: a 483-byte file allocated 176 MB), so a TIFF's
+/// first IFD is checked here first: every tag's values lie inside the file, and the image size
+/// the tags claim fits the pixel limit and the decode budget.
+fn check_tiff(b: &[u8], max_pixels: u64, budget: u64) -> std::result::Result<(), String> {
+    let le = match b.get(..4) {
+        Some(b"II*\0") => true,
+        Some(b"MM\0*") => false,
+        _ => return Ok(()), // BigTIFF and others: left to the decoder
+    };
+    let u16_at = |o: usize| -> Option<u64> {
+        let s: [u8; 2] = b.get(o..o + 2)?.try_into().ok()?;
+        Some(if le {
+            u16::from_le_bytes(s)
+        } else {
+            u16::from_be_bytes(s)
+        } as u64)
+    };
+    let u32_at = |o: usize| -> Option<u64> {
+        let s: [u8; 4] = b.get(o..o + 4)?.try_into().ok()?;
+        Some(if le {
+            u32::from_le_bytes(s)
+        } else {
+            u32::from_be_bytes(s)
+        } as u64)
+    };
+    let bad = || "malformed TIFF header".to_string();
+    let ifd = u32_at(4).ok_or_else(bad)? as usize;
+    let n = u16_at(ifd).ok_or_else(bad)? as usize;
+    let (mut w, mut h, mut spp, mut bps) = (None, None, 1u64, 8u64);
+    for i in 0..n {
+        let e = ifd + 2 + 12 * i;
+        let (Some(tag), Some(ty), Some(count)) = (u16_at(e), u16_at(e + 2), u32_at(e + 4)) else {
+            return Err("truncated TIFF directory".into());
+        };
+        let size = match ty {
+            1 | 2 | 6 | 7 => 1,
+            3 | 8 => 2,
+            4 | 9 | 11 | 13 => 4,
+            5 | 10 | 12 | 16..=18 => 8,
+            _ => 1,
+        };
+        let bytes = count.saturating_mul(size);
+        if bytes > 4 {
+            let off = u32_at(e + 8).ok_or_else(bad)?;
+            if off.saturating_add(bytes) > b.len() as u64 {
+                return Err(format!(
+                    "TIFF tag {tag} claims {bytes} bytes of values beyond the end of the file"
+                ));
+            }
+        }
+        let val = || -> Option<u64> {
+            match ty {
+                3 => u16_at(e + 8),
+                4 => u32_at(e + 8),
+                _ => None,
+            }
+        };
+        match tag {
+            256 => w = val(),
+            257 => h = val(),
+            258 => bps = val().unwrap_or(8).max(1),
+            277 => spp = val().unwrap_or(1).max(1),
+            _ => {}
+        }
+    }
+    if let (Some(w), Some(h)) = (w, h) {
+        let px = w.saturating_mul(h);
+        let need = px.saturating_mul(spp).saturating_mul(bps.div_ceil(8));
+        if px > max_pixels || need.saturating_add(px.saturating_mul(3)) > budget {
+            return Err(format!(
+                "TIFF of {w}×{h} × {spp} samples of {bps} bits exceeds the pixel limit or the \
+                 decode budget of {budget} bytes"
+            ));
+        }
+    }
+    Ok(())
+}
+
+type Stored = (DynamicImage, (u32, u32), image::metadata::Orientation);
+
+fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Result<Stored> {
+    let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| img_err(label, e.to_string()))?;
-    if reader.format().is_none() {
+    let Some(format) = reader.format() else {
         return Err(img_err(label, "unknown or unsupported image format"));
+    };
+    if format == image::ImageFormat::Tiff {
+        check_tiff(bytes, max_pixels, budget).map_err(|m| img_err(label, m))?;
     }
-    // Our own pixel limit is checked below; the crate's allocation limit must not be tighter.
+    if format == image::ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        return Err(img_err(
+            label,
+            "truncated JPEG (no end-of-image marker): refusing to decode a partial image",
+        ));
+    }
     let mut limits = image::Limits::default();
-    limits.max_alloc = Some(max_pixels.saturating_mul(16).max(1 << 20));
+    limits.max_alloc = Some(budget);
     reader.limits(limits);
     let mut dec = reader
         .into_decoder()
@@ -98,22 +244,24 @@ fn decode_reader<R: BufRead + Seek>(
             ),
         ));
     }
+    // The stored buffer plus its RGB8 conversion.
+    let need = dec.total_bytes().saturating_add(w as u64 * h as u64 * 3);
+    if need > budget {
+        return Err(img_err(
+            label,
+            format!(
+                "decoding {w}×{h} {:?} needs {need} bytes, more than the decode budget of {budget} \
+                 bytes (SAMATCHER_DECODE_BYTES)",
+                dec.color_type()
+            ),
+        ));
+    }
     let orientation = dec
         .orientation()
         .unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut img =
+    let img =
         DynamicImage::from_decoder(dec).map_err(|e| img_err(label, format!("corrupt: {e}")))?;
-    let color = format!("{:?}", img.color());
-    img.apply_orientation(orientation);
-    Ok(Decoded {
-        rgb: to_rgb8_imread(&img),
-        info: SourceInfo {
-            stored_width: w,
-            stored_height: h,
-            exif_orientation: orientation.to_exif(),
-            color,
-        },
-    })
+    Ok((img, (w, h), orientation))
 }
 
 /// The channel / depth policy of `imread(IMREAD_COLOR)` (module docs), in RGB order.

@@ -122,7 +122,9 @@ pub struct Model<B: Backend> {
 /// SHA-256 of a file, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
     use std::io::Read;
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    // Regular files only, and never more than the size at open (`/dev/zero` would never end).
+    let (f, len) = crate::fsutil::open_regular(path)?;
+    let mut f = f.take(len);
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {
@@ -182,6 +184,7 @@ impl<B: EngineBackend> Engine<B> {
         config: Option<Config>,
         label: &str,
     ) -> Result<Model<B>> {
+        crate::finite::check_weights(file)?;
         let net = SamMatcher::load(&self.be, file, config)?;
         self.be.finish()?;
         let info = ModelInfo {
@@ -224,6 +227,13 @@ impl<B: EngineBackend> Engine<B> {
         let _ = self.be.download(&out.boxes1)?;
         let t3 = Instant::now();
         let post = postprocess(&self.be, &out, &[p0.meta, p1.meta], &o.region)?;
+        for (v, r) in post.views.iter().enumerate() {
+            crate::finite::check_values(
+                &format!("the model's mask logits of view {v}"),
+                &r.logits.data,
+            )?;
+            crate::finite::check_values(&format!("the model's box of view {v}"), &r.box_input)?;
+        }
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(Covis {

@@ -18,7 +18,7 @@ pub mod model;
 use crate::error::{Error, Result};
 use crate::eval::covis::{covis_from_depth, grid_gt, gt_region};
 use crate::eval::dataset::{depth_path_for, read_depth, PairGt};
-use crate::guide::image::{resize_bilinear_torch, Grid, Image};
+use crate::guide::image::{Grid, Image};
 use crate::guide::region::{BoxF, PairRegion};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -44,12 +44,16 @@ pub struct MasksDir {
 }
 
 impl MasksDir {
+    /// The pair's folder: the batch key of `covis --pairs`
+    /// ([`crate::pipeline::batch::pair_key`]), else `<stem0>-<stem1>`.
     pub fn pair_dir(&self, pair: &PairGt) -> Result<PathBuf> {
-        let a = self.root.join(pair.key());
+        let a = self
+            .root
+            .join(crate::pipeline::batch::pair_key(&pair.name0, &pair.name1));
         if a.is_dir() {
             return Ok(a);
         }
-        let b = self.root.join(format!("{}-{:06}", pair.key(), pair.index));
+        let b = self.root.join(pair.key());
         if b.is_dir() {
             return Ok(b);
         }
@@ -63,10 +67,8 @@ impl MasksDir {
 
 /// Read a soft mask PNG (16-bit → /65535, 8-bit → /255).
 pub fn read_mask(path: &Path) -> Result<Grid> {
-    let img = image::open(path).map_err(|e| Error::Image {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })?;
+    let bytes = crate::fsutil::read_bounded(path, crate::pipeline::decode::MAX_FILE_BYTES, "mask")?;
+    let img = crate::pipeline::decode::decode_dynamic(&bytes, &path.display().to_string())?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let data: Vec<f32> = match img {
         image::DynamicImage::ImageLuma16(l) => {
@@ -127,7 +129,7 @@ impl RegionSource for MasksDir {
 pub fn read_region_dir(dir: &Path, img0: &Image, img1: &Image) -> Result<PairRegion> {
     let rj = dir.join("result.json");
     let res: ResultJson = if rj.exists() {
-        let t = std::fs::read_to_string(&rj).map_err(|e| Error::io(&rj, e))?;
+        let t = crate::fsutil::read_text(&rj, "result.json")?;
         serde_json::from_str(&t).map_err(|e| Error::Input(format!("{}: {e}", rj.display())))?
     } else {
         ResultJson::default()
@@ -135,9 +137,20 @@ pub fn read_region_dir(dir: &Path, img0: &Image, img1: &Image) -> Result<PairReg
     let mut soft = Vec::new();
     let mut boxes = Vec::new();
     for (v, img) in [img0, img1].into_iter().enumerate() {
-        let mut m = read_mask(&dir.join(format!("mask{v}.png")))?;
+        let mp = dir.join(format!("mask{v}.png"));
+        let m = read_mask(&mp)?;
         if (m.w, m.h) != (img.w(), img.h()) {
-            m = resize_bilinear_torch(&m, img.w(), img.h())?;
+            // Never resized silently: a size mismatch means the folder belongs to another image
+            // or orientation.
+            return Err(Error::Input(format!(
+                "{}: the mask is {}×{} but image {v} is {}×{} (EXIF-oriented): the folder does \
+                 not belong to this image",
+                mp.display(),
+                m.w,
+                m.h,
+                img.w(),
+                img.h()
+            )));
         }
         let b = if v == 0 { res.bbox0 } else { res.bbox1 };
         let b = match b {
@@ -249,9 +262,20 @@ mod tests {
         let back = src.region(&pair, &img, &img).unwrap();
         assert!((back.soft[0].get(3, 4) - 0.75).abs() < 1e-4);
         assert_eq!(back.boxes[1], r.boxes[1]);
-        // a differently sized image → the mask is resized
+        // a differently sized image (e.g. one whose EXIF orientation was ignored) → an error,
+        // never a silent resize
         let big = Image::from_gray(Grid::new(40, 20, 0.0));
-        assert_eq!(src.region(&pair, &big, &big).unwrap().soft[0].w, 40);
+        let e = src.region(&pair, &big, &big).unwrap_err().to_string();
+        assert!(e.contains("20×10") && e.contains("40×20"), "{e}");
+        // the batch key of `covis --pairs` is found too
+        let dir2 = dir.join("batch");
+        save_region(
+            &dir2.join(crate::pipeline::batch::pair_key(&pair.name0, &pair.name1)),
+            &r,
+        )
+        .unwrap();
+        let src2 = MasksDir { root: dir2 };
+        assert!(src2.region(&pair, &img, &img).is_ok());
         // missing folder → error
         let other = MasksDir {
             root: dir.join("nope"),
