@@ -1091,7 +1091,7 @@ fn converted_model_reproduces_golden_outputs() {
 /// weight converts with a warning.
 #[test]
 fn total_output_is_capped_and_nan_weights_warn() {
-    let Some(g) = golden_dir() else { return };
+    let g = golden_dir();
     let dir = tmpdir("cap");
     let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
     let mut bomb = golden.clone();

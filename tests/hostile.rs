@@ -838,7 +838,7 @@ fn odd_values_are_refused() {
             .to_string();
         assert!(e.contains(needle), "{l}: {e}");
     }
-    let e = samatcher::eval::cmd::build_matcher("sift-nn", 0, f32::NAN, None);
+    let e = samatcher::cli::eval::build_matcher("sift-nn", 0, f32::NAN, None);
     assert!(e.err().unwrap().to_string().contains("--nn-distance"));
     for bad in ["abc", "-5", "1e20", "12"] {
         let o = Command::new(EXE)
