@@ -4,9 +4,9 @@
 
 use samatcher::cli::eval::build_matcher;
 use samatcher::eval::dataset::{read_pairs, PairFormat};
+use samatcher::eval::geom::{mat3_from_rows, DAffine3, DQuat, DVec3};
 use samatcher::eval::metrics::PairEval;
 use samatcher::eval::pose::PoseOpts;
-use samatcher::eval::{Mat3, Mat4, Vec3};
 use samatcher::guide::image::load_rgb;
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
 use samatcher::guide::Mode;
@@ -19,20 +19,14 @@ fn data() -> PathBuf {
     support::test_data("slambook_rgbd")
 }
 
-fn twc(line: &str) -> Mat4 {
+/// `tx ty tz qx qy qz qw` (TUM order) → camera-to-world.
+fn twc(line: &str) -> DAffine3 {
     let v: Vec<f64> = line
         .split_whitespace()
         .map(|t| t.parse().unwrap())
         .collect();
-    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        v[6], v[3], v[4], v[5],
-    ));
-    let mut m = Mat4::identity();
-    m.fixed_view_mut::<3, 3>(0, 0)
-        .copy_from(q.to_rotation_matrix().matrix());
-    m.fixed_view_mut::<3, 1>(0, 3)
-        .copy_from(&Vec3::new(v[0], v[1], v[2]));
-    m
+    let q = DQuat::from_xyzw(v[3], v[4], v[5], v[6]).normalize();
+    DAffine3::from_rotation_translation(q, DVec3::new(v[0], v[1], v[2]))
 }
 
 #[test]
@@ -40,7 +34,7 @@ fn pair_file_matches_the_camera_poses() {
     let d = data();
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
     assert_eq!(pairs.len(), 10);
-    let poses: Vec<Mat4> = std::fs::read_to_string(d.join("pose_Twc_txyz_qxyzw.txt"))
+    let poses: Vec<DAffine3> = std::fs::read_to_string(d.join("pose_Twc_txyz_qxyzw.txt"))
         .unwrap()
         .lines()
         .filter(|l| !l.trim().is_empty())
@@ -50,12 +44,12 @@ fn pair_file_matches_the_camera_poses() {
         let i: usize = samatcher::eval::dataset::stem(&p.name0).parse().unwrap();
         let j: usize = samatcher::eval::dataset::stem(&p.name1).parse().unwrap();
         // T_0to1 = Tcw_j · Twc_i
-        let t = poses[j - 1].try_inverse().unwrap() * poses[i - 1];
-        assert!((t - p.t_0to1).norm() < 1e-4, "{} {}", p.name0, p.name1);
+        let t = poses[j - 1].inverse() * poses[i - 1];
+        assert!(t.abs_diff_eq(p.t_0to1, 1e-4), "{} {}", p.name0, p.name1);
         assert_eq!(p.scene(), "color");
         assert_eq!(
             p.k0,
-            Mat3::new(518.0, 0.0, 325.5, 0.0, 519.0, 253.5, 0.0, 0.0, 1.0)
+            mat3_from_rows(&[518.0, 0.0, 325.5, 0.0, 519.0, 253.5, 0.0, 0.0, 1.0])
         );
     }
 }

@@ -3,21 +3,21 @@
 
 use rand::{Rng, SeedableRng};
 use samatcher::eval::dataset::PairGt;
+use samatcher::eval::geom::{mat3_from_rows, DAffine3, DMat3, DVec3};
 use samatcher::eval::metrics::{summarize, PairEval};
 use samatcher::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
 use samatcher::eval::ransac::{find_essential, EssentialRansac};
-use samatcher::eval::{Mat3, Mat4, Vec3};
 use samatcher::guide::pipeline::PairMatches;
 use samatcher::guide::Mode;
 
-fn rot(ax: Vec3, ang: f64) -> Mat3 {
-    *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(ax), ang).matrix()
+fn rot(ax: DVec3, ang: f64) -> DMat3 {
+    DMat3::from_axis_angle(ax.normalize(), ang)
 }
 
 struct Scene {
-    k0: Mat3,
-    k1: Mat3,
-    t: Mat4,
+    k0: DMat3,
+    k1: DMat3,
+    t: DAffine3,
     mk0: Vec<[f32; 2]>,
     mk1: Vec<[f32; 2]>,
     inlier: Vec<bool>,
@@ -27,17 +27,17 @@ struct Scene {
 /// matches replaced by random pixels.
 fn scene(seed: u64, n: usize, sigma: f64, outl: f64) -> Scene {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let k0 = Mat3::new(520.0, 0.0, 320.0, 0.0, 515.0, 240.0, 0.0, 0.0, 1.0);
-    let k1 = Mat3::new(610.0, 0.0, 300.0, 0.0, 600.0, 250.0, 0.0, 0.0, 1.0);
+    let k0 = mat3_from_rows(&[520.0, 0.0, 320.0, 0.0, 515.0, 240.0, 0.0, 0.0, 1.0]);
+    let k1 = mat3_from_rows(&[610.0, 0.0, 300.0, 0.0, 600.0, 250.0, 0.0, 0.0, 1.0]);
     let r = rot(
-        Vec3::new(
+        DVec3::new(
             rng.gen_range(-1.0..1.0),
             rng.gen_range(-1.0..1.0),
             rng.gen_range(-1.0..1.0),
         ),
         rng.gen_range(0.05..0.35),
     );
-    let c = Vec3::new(
+    let c = DVec3::new(
         rng.gen_range(-1.0..1.0),
         rng.gen_range(-0.3..0.3),
         rng.gen_range(-0.3..0.3),
@@ -45,9 +45,7 @@ fn scene(seed: u64, n: usize, sigma: f64, outl: f64) -> Scene {
     .normalize()
         * 0.8;
     let t = -r * c; // camera-1 centre at c in camera-0 coordinates
-    let mut tm = Mat4::identity();
-    tm.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    tm.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+    let tm = DAffine3::from_mat3_translation(r, t);
     let noise = |rng: &mut rand::rngs::StdRng| {
         // Box–Muller
         let (u1, u2): (f64, f64) = (rng.gen_range(1e-12..1.0), rng.gen());
@@ -55,25 +53,25 @@ fn scene(seed: u64, n: usize, sigma: f64, outl: f64) -> Scene {
     };
     let (mut mk0, mut mk1, mut inl) = (Vec::new(), Vec::new(), Vec::new());
     while mk0.len() < n {
-        let p = Vec3::new(
+        let p = DVec3::new(
             rng.gen_range(-3.0..3.0),
             rng.gen_range(-2.0..2.0),
             rng.gen_range(4.0..10.0),
         );
         let q = r * p + t;
-        if q[2] < 0.5 {
+        if q.z < 0.5 {
             continue;
         }
-        let u0 = k0 * (p / p[2]);
-        let u1 = k1 * (q / q[2]);
-        if u1[0] < 0.0
-            || u1[0] > 640.0
-            || u1[1] < 0.0
-            || u1[1] > 480.0
-            || u0[0] < 0.0
-            || u0[0] > 640.0
-            || u0[1] < 0.0
-            || u0[1] > 480.0
+        let u0 = k0 * (p / p.z);
+        let u1 = k1 * (q / q.z);
+        if u1.x < 0.0
+            || u1.x > 640.0
+            || u1.y < 0.0
+            || u1.y > 480.0
+            || u0.x < 0.0
+            || u0.x > 640.0
+            || u0.y < 0.0
+            || u0.y > 480.0
         {
             continue;
         }
@@ -83,12 +81,12 @@ fn scene(seed: u64, n: usize, sigma: f64, outl: f64) -> Scene {
             inl.push(false);
         } else {
             mk0.push([
-                (u0[0] + noise(&mut rng)) as f32,
-                (u0[1] + noise(&mut rng)) as f32,
+                (u0.x + noise(&mut rng)) as f32,
+                (u0.y + noise(&mut rng)) as f32,
             ]);
             mk1.push([
-                (u1[0] + noise(&mut rng)) as f32,
-                (u1[1] + noise(&mut rng)) as f32,
+                (u1.x + noise(&mut rng)) as f32,
+                (u1.y + noise(&mut rng)) as f32,
             ]);
             inl.push(true);
         }
@@ -110,7 +108,7 @@ fn noiseless_pose_is_exact() {
         let p = estimate_pose(&s.mk0, &s.mk1, &s.k0, &s.k1, &PoseOpts::default()).expect("pose");
         let (et, er) = pose_error(&s.t, &p.r, &p.t);
         assert!(et < 0.05 && er < 0.05, "seed {seed}: {et} {er}");
-        assert!((p.t.norm() - 1.0).abs() < 1e-9);
+        assert!((p.t.length() - 1.0).abs() < 1e-9);
         assert_eq!(p.n_inliers, 60);
     }
 }

@@ -1,7 +1,7 @@
 //! Ground-truth co-visibility from depth + poses (MATCHING.md b.5), the 32-px patch grid the
 //! training loader uses, and mask / box IoU against it.
 
-use super::{Mat3, Mat4, Vec3};
+use super::geom::{backproject, invert_rigid, project, DAffine3, DMat3, DVec2};
 use crate::error::{Error, Result};
 use crate::guide::image::Grid;
 use crate::guide::region::{box_from_mask, BoxF, PairRegion};
@@ -12,16 +12,12 @@ use crate::guide::region::{box_from_mask, BoxF, PairRegion};
 /// valid-depth source pixels.
 pub fn warp_covisible(
     src_depth: &Grid,
-    ks: &Mat3,
+    ks: &DMat3,
     dst_depth: &Grid,
-    kd: &Mat3,
-    t_src_to_dst: &Mat4,
+    kd: &DMat3,
+    t_src_to_dst: &DAffine3,
     rel_tol: f32,
 ) -> (Grid, usize) {
-    let r: Mat3 = t_src_to_dst.fixed_view::<3, 3>(0, 0).into_owned();
-    let t: Vec3 = t_src_to_dst.fixed_view::<3, 1>(0, 3).into_owned();
-    let (fx, fy, cx, cy) = (ks[(0, 0)], ks[(1, 1)], ks[(0, 2)], ks[(1, 2)]);
-    let (gx, gy, dx, dy) = (kd[(0, 0)], kd[(1, 1)], kd[(0, 2)], kd[(1, 2)]);
     let mut out = Grid::new(src_depth.w, src_depth.h, 0.0);
     let mut valid = 0;
     let (w1, h1) = (dst_depth.w as i64, dst_depth.h as i64);
@@ -32,18 +28,17 @@ pub fn warp_covisible(
                 continue;
             }
             valid += 1;
-            let p = Vec3::new((u as f64 - cx) / fx * d, (v as f64 - cy) / fy * d, d);
-            let q = r * p + t;
-            if !(q[2] > 0.0) {
+            let p = backproject(ks, DVec2::new(u as f64, v as f64), d);
+            let q = t_src_to_dst.transform_point3(p);
+            if !(q.z > 0.0) {
                 continue;
             }
-            let u1 = (gx * q[0] / q[2] + dx).round();
-            let v1 = (gy * q[1] / q[2] + dy).round();
+            let DVec2 { x: u1, y: v1 } = project(kd, q).round();
             if !(u1 >= 0.0 && v1 >= 0.0 && (u1 as i64) < w1 && (v1 as i64) < h1) {
                 continue;
             }
             let d1 = dst_depth.get(u1 as usize, v1 as usize) as f64;
-            if d1 > 0.0 && (q[2] - d1).abs() <= rel_tol as f64 * d1 {
+            if d1 > 0.0 && (q.z - d1).abs() <= rel_tol as f64 * d1 {
                 out.set(u, v, 1.0);
             }
         }
@@ -55,15 +50,13 @@ pub fn warp_covisible(
 /// fractions of valid-depth pixels.
 pub fn covis_from_depth(
     d0: &Grid,
-    k0: &Mat3,
+    k0: &DMat3,
     d1: &Grid,
-    k1: &Mat3,
-    t_0to1: &Mat4,
+    k1: &DMat3,
+    t_0to1: &DAffine3,
     rel_tol: f32,
 ) -> Result<([Grid; 2], [f64; 2])> {
-    let inv = t_0to1
-        .try_inverse()
-        .ok_or_else(|| Error::Input("T_0to1 is not invertible".into()))?;
+    let inv = invert_rigid(t_0to1)?;
     if d0.is_empty() || d1.is_empty() {
         return Err(Error::Input("empty depth map".into()));
     }
@@ -141,15 +134,15 @@ pub fn gt_region(masks: &[Grid; 2]) -> PairRegion {
 
 #[cfg(test)]
 mod tests {
+    use super::super::geom::{mat3_from_rows, DVec3};
     use super::*;
 
     #[test]
     fn plane_reprojection_is_consistent() {
         // a fronto-parallel plane at 2 m seen by two cameras 0.2 m apart along x
-        let k = Mat3::new(100.0, 0.0, 31.5, 0.0, 100.0, 23.5, 0.0, 0.0, 1.0);
+        let k = mat3_from_rows(&[100.0, 0.0, 31.5, 0.0, 100.0, 23.5, 0.0, 0.0, 1.0]);
         let d = Grid::new(64, 48, 2.0);
-        let mut t = Mat4::identity();
-        t[(0, 3)] = -0.2; // X1 = X0 − 0.2: view 1 sees view 0's right part
+        let t = DAffine3::from_translation(DVec3::new(-0.2, 0.0, 0.0)); // X1 = X0 − 0.2: view 1 sees view 0's right part
         let ([m0, m1], fr) = covis_from_depth(&d, &k, &d, &k, &t, 0.05).unwrap();
         // shift = f·b/z = 10 px: columns 0..9 of view 0 leave view 1 (u1 = u − 10 < 0)
         assert_eq!(m0.get(9, 10), 0.0);
@@ -167,7 +160,7 @@ mod tests {
         let ([m0b, _], _) = covis_from_depth(&d, &k, &d1, &k, &t, 0.05).unwrap();
         assert_eq!(m0b.get(20, 10), 0.0);
         assert_eq!(m0b.get(50, 10), 1.0);
-        assert!(covis_from_depth(&d, &k, &d, &k, &Mat4::zeros(), 0.05).is_err());
+        assert!(covis_from_depth(&d, &k, &d, &k, &DAffine3::ZERO, 0.05).is_err());
     }
 
     #[test]

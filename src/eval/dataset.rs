@@ -1,7 +1,7 @@
 //! Pair files (`name0 name1 K0(9) K1(9) T_0to1(16) [ignored…]`, MATCHING.md b.1), scene
 //! grouping, and depth maps (16-bit PGM/PNG in millimetres or any scale).
 
-use super::{Mat3, Mat4};
+use super::geom::{mat3_from_rows, rigid_from_rows, DAffine3, DMat3};
 use crate::error::{Error, Result};
 use crate::guide::image::Grid;
 use std::path::{Path, PathBuf};
@@ -21,10 +21,10 @@ pub enum PairFormat {
 pub struct PairGt {
     pub name0: String,
     pub name1: String,
-    pub k0: Mat3,
-    pub k1: Mat3,
+    pub k0: DMat3,
+    pub k1: DMat3,
     /// Camera-0 → camera-1: X1 = R·X0 + t.
-    pub t_0to1: Mat4,
+    pub t_0to1: DAffine3,
     /// 0-based index of the pair in its file.
     pub index: usize,
 }
@@ -48,12 +48,6 @@ impl PairGt {
     /// `"<stem0>-<stem1>"`, the key of per-pair folders.
     pub fn key(&self) -> String {
         format!("{}-{}", stem(&self.name0), stem(&self.name1))
-    }
-    pub fn r(&self) -> Mat3 {
-        self.t_0to1.fixed_view::<3, 3>(0, 0).into_owned()
-    }
-    pub fn t(&self) -> super::Vec3 {
-        self.t_0to1.fixed_view::<3, 1>(0, 3).into_owned()
     }
 }
 
@@ -93,11 +87,16 @@ pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<Pair
         )));
     }
     let v = nums(&tok[off..off + 34], &format!("pair line {}", index + 1))?;
-    let k0 = Mat3::from_row_slice(&v[0..9]);
-    let k1 = Mat3::from_row_slice(&v[9..18]);
-    let t = Mat4::from_row_slice(&v[18..34]);
+    let k0 = mat3_from_rows(&std::array::from_fn(|i| v[i]));
+    let k1 = mat3_from_rows(&std::array::from_fn(|i| v[9 + i]));
+    let t = rigid_from_rows(&std::array::from_fn(|i| v[18 + i])).ok_or_else(|| {
+        Error::Input(format!(
+            "pair line {}: the last row of T_0to1 is not 0 0 0 1",
+            index + 1
+        ))
+    })?;
     for (k, n) in [(&k0, "K0"), (&k1, "K1")] {
-        if k[(0, 0)] == 0.0 || k[(1, 1)] == 0.0 {
+        if k.x_axis.x == 0.0 || k.y_axis.y == 0.0 {
             return Err(Error::Input(format!(
                 "pair line {}: {n} has a zero focal length",
                 index + 1
@@ -242,9 +241,9 @@ mod tests {
     #[test]
     fn parses_dloc_line_and_scene() {
         let p = parse_pair_line(LINE, PairFormat::Dloc, 0).unwrap();
-        assert_eq!(p.k0[(0, 2)], 320.0);
-        assert_eq!(p.k1[(1, 1)], 610.0);
-        assert_eq!(p.t()[0], 0.5);
+        assert_eq!(p.k0.z_axis.x, 320.0);
+        assert_eq!(p.k1.y_axis.y, 610.0);
+        assert_eq!(p.t_0to1.translation.x, 0.5);
         assert_eq!(p.scene(), "b");
         assert_eq!(p.dataset(), "a");
         assert_eq!(p.key(), "x-y");
@@ -258,7 +257,7 @@ mod tests {
         t.insert(2, "0");
         t.insert(3, "0");
         let p = parse_pair_line(&t.join(" "), PairFormat::SuperGlue, 3).unwrap();
-        assert_eq!(p.k0[(0, 0)], 500.0);
+        assert_eq!(p.k0.x_axis.x, 500.0);
         assert_eq!(p.index, 3);
     }
 
@@ -271,6 +270,8 @@ mod tests {
         assert!(parse_pair_line(&zero, PairFormat::Dloc, 0).is_err());
         let txt = LINE.replacen("500", "abc", 1);
         assert!(parse_pair_line(&txt, PairFormat::Dloc, 0).is_err());
+        let proj = LINE.replacen("0 0 0 1 10,20", "0 0 0.5 1 10,20", 1);
+        assert!(parse_pair_line(&proj, PairFormat::Dloc, 0).is_err());
     }
 
     #[test]

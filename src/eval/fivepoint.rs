@@ -7,8 +7,8 @@
 //! solutions as eigenvectors (up to 10 real ones). Like OpenCV's `EMEstimatorCallback`, each E
 //! is returned with unit Frobenius norm, for x2ᵀ·E·x1 = 0 with x1 from the first view.
 
-use super::Mat3;
-use nalgebra::{SMatrix, SVector};
+use super::geom::{from_na, DMat3};
+use nalgebra::{Matrix3, SMatrix, SVector};
 
 /// Dense polynomial in x, y, z of total degree ≤ 3: coefficient of xⁱyʲzᵏ at `i*16 + j*4 + k`.
 #[derive(Clone, Copy)]
@@ -122,7 +122,7 @@ fn null_space(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Option<[[f64; 9]; 4]> {
 }
 
 /// All real essential matrices through 5 correspondences (normalised coordinates).
-pub fn essential_5pt(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Vec<Mat3> {
+pub fn essential_5pt(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Vec<DMat3> {
     let Some(ns) = null_space(x1, x2) else {
         return Vec::new();
     };
@@ -189,7 +189,7 @@ pub fn essential_5pt(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Vec<Mat3> {
         return Vec::new();
     };
     let eig = schur.complex_eigenvalues();
-    let mut out: Vec<Mat3> = Vec::new();
+    let mut out: Vec<Matrix3<f64>> = Vec::new();
     for ev in eig.iter() {
         if ev.im.abs() > 1e-8 * ev.re.abs().max(1.0) {
             continue;
@@ -210,7 +210,7 @@ pub fn essential_5pt(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Vec<Mat3> {
         for i in 0..9 {
             ev9[i] = x * ns[0][i] + y * ns[1][i] + z * ns[2][i] + ns[3][i];
         }
-        let mut em = Mat3::from_row_slice(&ev9);
+        let mut em = Matrix3::from_row_slice(&ev9);
         let n = em.norm();
         if !(n > 0.0) || !n.is_finite() {
             continue;
@@ -225,21 +225,17 @@ pub fn essential_5pt(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Vec<Mat3> {
         }
         out.push(em);
     }
-    out
+    out.iter().map(from_na).collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::Vec3;
+    use crate::eval::geom::{frobenius, skew, to_na, DVec3};
     use rand::{Rng, SeedableRng};
 
-    fn rot(ax: Vec3, ang: f64) -> Mat3 {
-        *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(ax), ang).matrix()
-    }
-
-    fn skew(t: &Vec3) -> Mat3 {
-        Mat3::new(0.0, -t[2], t[1], t[2], 0.0, -t[0], -t[1], t[0], 0.0)
+    fn rot(ax: DVec3, ang: f64) -> DMat3 {
+        DMat3::from_axis_angle(ax.normalize(), ang)
     }
 
     #[test]
@@ -247,28 +243,28 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
         for trial in 0..50 {
             let r = rot(
-                Vec3::new(rng.gen(), rng.gen(), rng.gen()),
+                DVec3::new(rng.gen(), rng.gen(), rng.gen()),
                 rng.gen_range(0.05..0.6),
             );
-            let t = Vec3::new(
+            let t = DVec3::new(
                 rng.gen_range(-1.0..1.0),
                 rng.gen_range(-1.0..1.0),
                 rng.gen_range(-1.0..1.0),
             )
             .normalize();
-            let mut e_true = skew(&t) * r;
-            e_true /= e_true.norm();
+            let e_true = skew(t) * r;
+            let e_true = e_true * (1.0 / frobenius(&e_true));
             let mut x1 = [[0.0; 2]; 5];
             let mut x2 = [[0.0; 2]; 5];
             for i in 0..5 {
-                let p = Vec3::new(
+                let p = DVec3::new(
                     rng.gen_range(-1.0..1.0),
                     rng.gen_range(-1.0..1.0),
                     rng.gen_range(3.0..8.0),
                 );
                 let q = r * p + t;
-                x1[i] = [p[0] / p[2], p[1] / p[2]];
-                x2[i] = [q[0] / q[2], q[1] / q[2]];
+                x1[i] = [p.x / p.z, p.y / p.z];
+                x2[i] = [q.x / q.z, q.y / q.z];
             }
             let sols = essential_5pt(&x1, &x2);
             assert!(
@@ -278,18 +274,18 @@ mod tests {
             );
             let best = sols
                 .iter()
-                .map(|e| (e - e_true).norm().min((e + e_true).norm()))
+                .map(|e| frobenius(&(*e - e_true)).min(frobenius(&(*e + e_true))))
                 .fold(f64::INFINITY, f64::min);
             assert!(best < 1e-6, "trial {trial}: closest solution off by {best}");
             for e in &sols {
                 // every solution satisfies the constraints it was built from
                 for i in 0..5 {
-                    let a = Vec3::new(x1[i][0], x1[i][1], 1.0);
-                    let b = Vec3::new(x2[i][0], x2[i][1], 1.0);
-                    assert!((b.transpose() * e * a)[0].abs() < 1e-8);
+                    let a = DVec3::new(x1[i][0], x1[i][1], 1.0);
+                    let b = DVec3::new(x2[i][0], x2[i][1], 1.0);
+                    assert!(b.dot(*e * a).abs() < 1e-8);
                 }
                 assert!(e.determinant().abs() < 1e-8);
-                let s = e.svd(false, false).singular_values;
+                let s = to_na(e).svd(false, false).singular_values;
                 let mut s: Vec<f64> = s.iter().copied().collect();
                 s.sort_by(|a, b| b.total_cmp(a));
                 assert!(

@@ -6,10 +6,7 @@
 pub mod covis;
 pub mod dataset;
 pub mod fivepoint;
+pub mod geom;
 pub mod metrics;
 pub mod pose;
 pub mod ransac;
-
-pub type Mat3 = nalgebra::Matrix3<f64>;
-pub type Mat4 = nalgebra::Matrix4<f64>;
-pub type Vec3 = nalgebra::Vector3<f64>;

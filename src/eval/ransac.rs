@@ -5,7 +5,7 @@
 //! OpenCV's polynomial roots, so results match OpenCV statistically, not bit for bit.
 
 use super::fivepoint::essential_5pt;
-use super::{Mat3, Vec3};
+use super::geom::{DMat3, DVec3};
 
 /// `cv::RNG`: multiply-with-carry, `state = (u32)state · 4164903690 + (state >> 32)`.
 #[derive(Clone, Debug)]
@@ -56,13 +56,13 @@ pub fn update_num_iters(p: f64, ep: f64, model_points: i32, max_iters: usize) ->
 }
 
 /// Sampson distance² of `EMEstimatorCallback::computeError`, in f32 like OpenCV.
-pub fn sampson_err(e: &Mat3, a: &[f64; 2], b: &[f64; 2]) -> f32 {
-    let x1 = Vec3::new(a[0], a[1], 1.0);
-    let x2 = Vec3::new(b[0], b[1], 1.0);
-    let ex1 = e * x1;
+pub fn sampson_err(e: &DMat3, a: &[f64; 2], b: &[f64; 2]) -> f32 {
+    let x1 = DVec3::new(a[0], a[1], 1.0);
+    let x2 = DVec3::new(b[0], b[1], 1.0);
+    let ex1 = *e * x1;
     let etx2 = e.transpose() * x2;
-    let x2tex1 = x2.dot(&ex1);
-    let d = ex1[0] * ex1[0] + ex1[1] * ex1[1] + etx2[0] * etx2[0] + etx2[1] * etx2[1];
+    let x2tex1 = x2.dot(ex1);
+    let d = ex1.x * ex1.x + ex1.y * ex1.y + etx2.x * etx2.x + etx2.y * etx2.y;
     (x2tex1 * x2tex1 / d) as f32
 }
 
@@ -80,12 +80,18 @@ pub struct EssentialRansac {
 /// and the inlier mask.
 #[derive(Clone, Debug)]
 pub struct EssentialResult {
-    pub candidates: Vec<Mat3>,
+    pub candidates: Vec<DMat3>,
     pub mask: Vec<bool>,
     pub iterations: usize,
 }
 
-fn find_inliers(e: &Mat3, x1: &[[f64; 2]], x2: &[[f64; 2]], thr2: f32, mask: &mut [bool]) -> usize {
+fn find_inliers(
+    e: &DMat3,
+    x1: &[[f64; 2]],
+    x2: &[[f64; 2]],
+    thr2: f32,
+    mask: &mut [bool],
+) -> usize {
     let mut n = 0;
     for i in 0..x1.len() {
         let err = sampson_err(e, &x1[i], &x2[i]);
@@ -135,7 +141,7 @@ pub fn find_essential(
     }
     let thr2 = (p.threshold * p.threshold) as f32;
     let mut niters = p.max_iters.max(1);
-    let mut best: Option<Mat3> = None;
+    let mut best: Option<DMat3> = None;
     let mut best_mask = vec![false; count];
     let mut mask = vec![false; count];
     let mut max_good = 0usize;
