@@ -5,6 +5,7 @@ use super::image::{resize_cv, Grid, Image, Interp};
 use super::region::BoxF;
 use super::Mode;
 use crate::error::{Error, Result};
+use glam::Vec2;
 use serde::{Deserialize, Serialize};
 
 /// How a crop is fitted into the reference size.
@@ -60,34 +61,31 @@ impl CropPlan {
         self.src[3] - self.src[1]
     }
 
+    /// The ratio and origin as vectors.
+    fn ratio_origin(&self) -> (Vec2, Vec2) {
+        (Vec2::from(self.ratio), Vec2::from(self.origin))
+    }
+
     /// Crop-image pixel → original pixel.
     pub fn to_original(&self, p: [f32; 2]) -> [f32; 2] {
+        let (p, (r, o)) = (Vec2::from(p), self.ratio_origin());
         if self.half_pixel {
-            [
-                (p[0] + 0.5) / self.ratio.0 - 0.5 + self.origin.0,
-                (p[1] + 0.5) / self.ratio.1 - 0.5 + self.origin.1,
-            ]
+            (p + 0.5) / r - 0.5 + o
         } else {
-            [
-                p[0] / self.ratio.0 + self.origin.0,
-                p[1] / self.ratio.1 + self.origin.1,
-            ]
+            p / r + o
         }
+        .to_array()
     }
 
     /// Original pixel → crop-image pixel (inverse of [`CropPlan::to_original`]).
     pub fn to_crop(&self, p: [f32; 2]) -> [f32; 2] {
+        let (p, (r, o)) = (Vec2::from(p), self.ratio_origin());
         if self.half_pixel {
-            [
-                (p[0] - self.origin.0 + 0.5) * self.ratio.0 - 0.5,
-                (p[1] - self.origin.1 + 0.5) * self.ratio.1 - 0.5,
-            ]
+            (p - o + 0.5) * r - 0.5
         } else {
-            [
-                (p[0] - self.origin.0) * self.ratio.0,
-                (p[1] - self.origin.1) * self.ratio.1,
-            ]
+            (p - o) * r
         }
+        .to_array()
     }
 
     /// Crop a grid and resize it as planned (`interp` for each resize).

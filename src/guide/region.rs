@@ -3,6 +3,7 @@
 
 use super::image::{resize_bilinear_torch, Grid};
 use crate::error::{Error, Result};
+use glam::{DVec2, Vec2};
 use serde::{Deserialize, Serialize};
 
 /// A box `(x0, y0, x1, y1)` in original-image pixels (f32, as the official torch tensors).
@@ -86,20 +87,18 @@ impl InputMeta {
         })
     }
     /// `overlap_scales = (W / w_new, H / h_new)`.
-    pub fn scales(&self) -> (f64, f64) {
-        (
-            self.orig_w as f64 / self.content_w as f64,
-            self.orig_h as f64 / self.content_h as f64,
-        )
+    pub fn scales(&self) -> DVec2 {
+        DVec2::new(self.orig_w as f64, self.orig_h as f64)
+            / DVec2::new(self.content_w as f64, self.content_h as f64)
     }
 }
 
 impl InputMeta {
     /// evaluation.py's content crop `(round(W/sx), round(H/sy))` (= `(w_new, h_new)`).
     pub fn content_crop(&self) -> (usize, usize) {
-        let (sx, sy) = self.scales();
-        let cw = ((self.orig_w as f64 / sx).round_ties_even() as usize).max(1);
-        let ch = ((self.orig_h as f64 / sy).round_ties_even() as usize).max(1);
+        let s = self.scales();
+        let cw = ((self.orig_w as f64 / s.x).round_ties_even() as usize).max(1);
+        let ch = ((self.orig_h as f64 / s.y).round_ties_even() as usize).max(1);
         (cw, ch)
     }
 }
@@ -111,15 +110,12 @@ pub fn model_box_to_original(b: [f32; 4], m: &InputMeta) -> Result<BoxF> {
         return Err(Error::Input(format!("non-finite model box {b:?}")));
     }
     let (cw, ch) = m.content_crop();
-    let (sx, sy) = m.scales();
-    let (sxf, syf) = (sx as f32, sy as f32);
-    let cx = |x: f32, hi: usize| x.clamp(0.0, (hi.max(1) - 1) as f32);
-    Ok(BoxF::new(
-        cx(cx(b[0], cw) * sxf, m.orig_w),
-        cx(cx(b[1], ch) * syf, m.orig_h),
-        cx(cx(b[2], cw) * sxf, m.orig_w),
-        cx(cx(b[3], ch) * syf, m.orig_h),
-    ))
+    let s = m.scales().as_vec2();
+    let last = |w: usize, h: usize| Vec2::new((w.max(1) - 1) as f32, (h.max(1) - 1) as f32);
+    let (content, orig) = (last(cw, ch), last(m.orig_w, m.orig_h));
+    let corner = |p: Vec2| (p.clamp(Vec2::ZERO, content) * s).clamp(Vec2::ZERO, orig);
+    let (p0, p1) = (corner(Vec2::new(b[0], b[1])), corner(Vec2::new(b[2], b[3])));
+    Ok(BoxF::new(p0.x, p0.y, p1.x, p1.y))
 }
 
 /// What the co-visibility model returns for a pair: mask logits at any resolution covering the
@@ -461,12 +457,13 @@ mod tests {
         lg.set(0, 0, 10.0);
         let raw = RawCovis {
             logits: [lg.clone(), lg],
-            boxes: [[0.0, 0.0, 2000.0, 2000.0], [512.0, 384.0, 1023.0, 767.0]],
+            boxes: [[-5.0, -0.5, 2000.0, 2000.0], [512.0, 384.0, 1023.0, 767.0]],
         };
         let r = raw_to_region(&raw, &[meta, meta]).unwrap();
         assert_eq!((r.soft[0].w, r.soft[0].h), (640, 480));
         assert!(r.soft[0].get(0, 0) > 0.99 && r.soft[0].get(639, 479) < 0.01);
-        // 2000 clamps to content 1023 / 767, × 0.625 → 639.375 / 479.375, clamped to W−1 / H−1
+        // negatives clamp to 0; 2000 clamps to content 1023 / 767, × 0.625 → 639.375 / 479.375,
+        // clamped to W−1 / H−1
         assert_eq!(r.boxes[0], BoxF::new(0.0, 0.0, 639.0, 479.0));
         assert_eq!(r.boxes[1], BoxF::new(320.0, 240.0, 639.0, 479.0));
         let bad = RawCovis {
