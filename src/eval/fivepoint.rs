@@ -231,8 +231,13 @@ pub fn essential_5pt(x1: &[[f64; 2]; 5], x2: &[[f64; 2]; 5]) -> Vec<DMat3> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::geom::{frobenius, skew, to_na, DVec3};
+    use crate::eval::geom::{skew, to_na, DVec3};
     use rand::{Rng, SeedableRng};
+
+    /// ‖M‖_F.
+    fn frobenius(m: &DMat3) -> f64 {
+        to_na(m).norm()
+    }
 
     fn rot(ax: DVec3, ang: f64) -> DMat3 {
         DMat3::from_axis_angle(ax.normalize(), ang)

@@ -75,11 +75,6 @@ pub fn trace(m: &DMat3) -> f64 {
     m.x_axis.x + m.y_axis.y + m.z_axis.z
 }
 
-/// Frobenius norm ‖M‖_F.
-pub fn frobenius(m: &DMat3) -> f64 {
-    to_na(m).norm()
-}
-
 /// The inverse of a transform; an error unless it is finite with det R ≠ 0.
 pub fn invert_rigid(t: &DAffine3) -> Result<DAffine3> {
     let inv = t.inverse();
