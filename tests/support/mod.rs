@@ -7,10 +7,12 @@ use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
 
 /// `../shared/<rel>` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
+/// `SAMATCHER_SHARED` overrides the location of `../shared` (e.g. for a git worktree).
 pub fn shared_data(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared")
-        .join(rel);
+    let root = std::env::var_os("SAMATCHER_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let p = root.join(rel);
     if p.exists() {
         return Some(p);
     }

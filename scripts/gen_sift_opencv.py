@@ -1,0 +1,63 @@
+#!/usr/bin/env python3
+"""Test-data generator (never used by the engine): OpenCV SIFT_create() defaults on slambook frames.
+
+    python3 -m venv /tmp/cvenv && /tmp/cvenv/bin/pip install opencv-python-headless numpy
+    /tmp/cvenv/bin/python scripts/gen_sift_opencv.py ../shared/data/slambook_rgbd tests/data/sift_opencv
+
+Per frame F (grey = cv2.cvtColor(imread(F), COLOR_BGR2GRAY), BT.601, rounded to uint8):
+  F.kpts.txt   one keypoint a line: x y size angle response octave (OpenCV KeyPoint fields)
+  F.desc.u8    n x 128 uint8 descriptors, row-major, same order
+For the pair of the first two frames: pair.txt with OpenCV BFMatcher ratio-0.8 and mutual-NN counts.
+With --time: SIFT extraction ms per megapixel on every frame (median of 5), printed.
+"""
+import sys, time, pathlib
+import cv2
+import numpy as np
+
+FRAMES = ["1", "2"]
+
+
+def gray(root, f):
+    img = cv2.imread(str(root / "color" / f"{f}.png"), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+def main():
+    root, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+    out.mkdir(parents=True, exist_ok=True)
+    cv2.setNumThreads(1)
+    sift = cv2.SIFT_create()
+    feats = {}
+    for f in FRAMES:
+        g = gray(root, f)
+        kps, desc = sift.detectAndCompute(g, None)
+        feats[f] = (kps, desc)
+        with open(out / f"{f}.kpts.txt", "w") as fh:
+            fh.write(f"# opencv {cv2.__version__} SIFT_create() on color/{f}.png grey {g.shape[1]}x{g.shape[0]}\n")
+            for k in kps:
+                fh.write(f"{k.pt[0]:.4f} {k.pt[1]:.4f} {k.size:.4f} {k.angle:.4f} {k.response:.6f} {k.octave}\n")
+        desc.astype(np.uint8).tofile(out / f"{f}.desc.u8")
+        print(f, len(kps))
+    (k0, d0), (k1, d1) = feats[FRAMES[0]], feats[FRAMES[1]]
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    knn = bf.knnMatch(d0, d1, k=2)
+    ratio = sum(1 for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance)
+    mutual = len(cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(d0, d1))
+    with open(out / "pair.txt", "w") as fh:
+        fh.write(f"# OpenCV BFMatcher on {FRAMES[0]}-{FRAMES[1]}: ratio-0.8 matches, mutual-NN matches\n")
+        fh.write(f"{ratio} {mutual}\n")
+    print("ratio", ratio, "mutual", mutual)
+    if "--time" in sys.argv:
+        for f in ["1", "2", "3", "4", "5"]:
+            g = gray(root, f)
+            ts = []
+            for _ in range(5):
+                t = time.perf_counter()
+                sift.detectAndCompute(g, None)
+                ts.append(time.perf_counter() - t)
+            mp = g.shape[0] * g.shape[1] / 1e6
+            print(f"frame {f}: {np.median(ts) * 1e3:.1f} ms, {np.median(ts) * 1e3 / mp:.1f} ms/MP (1 thread)")
+
+
+if __name__ == "__main__":
+    main()
