@@ -2,12 +2,12 @@
 //! co-visibility against the data README, and the baseline / GT-oracle-guided pipeline end to end.
 //! Without the data these tests fail when `CI` is set and skip loudly otherwise.
 
-use samatcher::eval::cmd::build_matcher;
 use samatcher::eval::dataset::{read_pairs, PairFormat};
 use samatcher::eval::metrics::PairEval;
 use samatcher::eval::pose::PoseOpts;
 use samatcher::eval::{Mat3, Mat4, Vec3};
 use samatcher::guide::image::load_rgb;
+use samatcher::guide::matcher::{MatcherArgs, MatcherKind};
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
 use samatcher::guide::source::{GtCovis, RegionSource};
 use samatcher::guide::Mode;
@@ -90,7 +90,12 @@ fn gt_covisibility_matches_the_data_readme() {
 fn baseline_and_gt_oracle_guided_on_easy_pairs() {
     let Some(d) = data() else { return };
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
-    let matcher = build_matcher("sift-nn", 0, 0.7, None).unwrap();
+    let matcher = MatcherArgs {
+        matcher: MatcherKind::SiftMnn,
+        ..Default::default()
+    }
+    .build()
+    .unwrap();
     let src = GtCovis::new(d.clone());
     // 2→3 and 3→4 overlap ~47 %: both pipelines must recover the pose
     for p in pairs.iter().filter(|p| p.index == 4 || p.index == 7) {

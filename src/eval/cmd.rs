@@ -7,7 +7,7 @@ use super::pose::PoseOpts;
 use crate::error::{Error, Result};
 use crate::guide::filter::PostFilter;
 use crate::guide::image::{load_rgb, Image};
-use crate::guide::matcher::Matcher;
+use crate::guide::matcher::{Matcher, MatcherArgs};
 use crate::guide::pipeline::{
     baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts, PairMatches,
 };
@@ -48,18 +48,8 @@ pub struct EvalArgs {
     /// Official (quirks included) or Clean.
     #[arg(long, value_enum, default_value_t = Mode::Official)]
     pub mode: Mode,
-    /// Built-in matcher.
-    #[arg(long, default_value = "sift-nn")]
-    pub matcher: String,
-    /// SIFT: keep the best N keypoints (0 = all).
-    #[arg(long, default_value_t = 0)]
-    pub max_features: usize,
-    /// NN matcher: accept if 2(1 − cos) ≤ d² (dloc `NN`: 0.7); ≤ 0 disables.
-    #[arg(long, default_value_t = 0.7)]
-    pub nn_distance: f32,
-    /// NN matcher: Lowe ratio on descriptor distances (dloc's `ratio_threshold`; off by default).
-    #[arg(long)]
-    pub nn_ratio: Option<f32>,
+    #[command(flatten)]
+    pub matcher: MatcherArgs,
     /// Baseline long side (the official script's `--resize 1024`); -1 = original resolution.
     #[arg(long, default_value_t = 1024, allow_hyphen_values = true)]
     pub resize: i64,
@@ -81,40 +71,6 @@ pub struct EvalArgs {
     /// Also write every pair's matches (`<method>/<key>.json`).
     #[arg(long)]
     pub save_matches: bool,
-}
-
-/// A built-in matcher by name.
-pub fn build_matcher(
-    name: &str,
-    max_features: usize,
-    nn_distance: f32,
-    nn_ratio: Option<f32>,
-) -> Result<Box<dyn Matcher>> {
-    if nn_ratio.is_some_and(|r| !(r > 0.0 && r <= 1.0)) {
-        return Err(Error::Config(format!(
-            "--nn-ratio must be in (0, 1], got {nn_ratio:?}"
-        )));
-    }
-    let nn = crate::guide::matcher::NnParams {
-        distance_threshold: (nn_distance > 0.0).then_some(nn_distance),
-        ratio_threshold: nn_ratio,
-        mutual: true,
-    };
-    match name {
-        "sift-nn" | "sift" => {
-            let p = crate::guide::sift::SiftParams {
-                max_features,
-                ..Default::default()
-            };
-            Ok(Box::new(crate::guide::matcher::FeatureMatcher {
-                detector: crate::guide::sift::Sift::new(p),
-                nn,
-            }))
-        }
-        other => Err(Error::Config(format!(
-            "unknown matcher `{other}` (built in: sift-nn)"
-        ))),
-    }
 }
 
 /// Extra per-pair facts of the guided run.
@@ -282,8 +238,10 @@ pub fn run_with(
             .par_iter()
             .map(|p| {
                 let t0 = Instant::now();
-                let r = load_pair(&args.images, p)
-                    .and_then(|(a, b)| baseline_match(&a, &b, matcher, &bo));
+                let r = load_pair(&args.images, p).and_then(|(a, b)| {
+                    let pm = matcher.for_pair(&p.name0, &p.name1)?;
+                    baseline_match(&a, &b, pm.as_deref().unwrap_or(matcher), &bo)
+                });
                 pb.inc(1);
                 match r {
                     Ok(m) => PairRecord {
@@ -328,7 +286,9 @@ pub fn run_with(
                 let t0 = Instant::now();
                 let r = load_pair(&args.images, p).and_then(|(a, b)| {
                     let region = src.region(p, &a, &b)?;
-                    guided_match(&a, &b, &region, &p.dataset(), matcher, &go)
+                    let pm = matcher.for_pair(&p.name0, &p.name1)?;
+                    let m = pm.as_deref().unwrap_or(matcher);
+                    guided_match(&a, &b, &region, &p.dataset(), m, &go)
                 });
                 pb.inc(1);
                 match r {
@@ -487,12 +447,7 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
 
 /// `samatcher eval` entry point.
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let matcher = build_matcher(
-        &args.matcher,
-        args.max_features,
-        args.nn_distance,
-        args.nn_ratio,
-    )?;
+    let matcher = args.matcher.build()?;
     let src = args.region_source()?;
     if src.is_none() && !args.no_guide {
         log::warn!("no region source (--masks / --gt-covis / --model): running the baseline only");

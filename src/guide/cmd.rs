@@ -9,7 +9,6 @@ use super::region::BoxF;
 use super::source::{save_region, GtCovis, MasksDir, RegionSource};
 use super::Mode;
 use crate::error::{Error, Result};
-use crate::eval::cmd::build_matcher;
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
 use serde::Serialize;
@@ -37,18 +36,10 @@ pub struct MatchArgs {
     /// Root of the pair file's names (default: the pair file's folder).
     #[arg(long)]
     pub images: Option<PathBuf>,
-    #[arg(long, default_value = "sift-nn")]
-    pub matcher: String,
+    #[command(flatten)]
+    pub matcher: super::matcher::MatcherArgs,
     #[arg(long, value_enum, default_value_t = Mode::Official)]
     pub mode: Mode,
-    #[arg(long, default_value_t = 0)]
-    pub max_features: usize,
-    /// NN matcher: accept if 2(1 − cos) ≤ d² (dloc `NN`: 0.7); ≤ 0 disables.
-    #[arg(long, default_value_t = 0.7)]
-    pub nn_distance: f32,
-    /// NN matcher: Lowe ratio (dloc's `ratio_threshold`; off by default).
-    #[arg(long)]
-    pub nn_ratio: Option<f32>,
     #[arg(long)]
     pub no_post_filter: bool,
     #[arg(long, default_value_t = 1000.0)]
@@ -103,7 +94,7 @@ pub fn find_pair(pairs: &Path, root: &Path, img0: &Path, img1: &Path) -> Result<
 
 /// `samatcher match` entry point.
 pub fn run(a: &MatchArgs) -> Result<()> {
-    let matcher = build_matcher(&a.matcher, a.max_features, a.nn_distance, a.nn_ratio)?;
+    let matcher = a.matcher.build()?;
     let root = a
         .images
         .clone()
@@ -131,6 +122,8 @@ pub fn run(a: &MatchArgs) -> Result<()> {
             crate::eval::dataset::parse_pair_line(&line, PairFormat::Dloc, 0)?
         }
     };
+    let pm = matcher.for_pair(&pair.name0, &pair.name1)?;
+    let matcher: &dyn super::matcher::Matcher = pm.as_deref().unwrap_or(matcher.as_ref());
     let source: Option<Box<dyn RegionSource>> = if let Some(m) = &a.masks {
         if m.join("mask0.png").exists() {
             Some(Box::new(SinglePairDir { dir: m.clone() }))
@@ -159,14 +152,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
                 post: (!a.no_post_filter).then(PostFilter::default),
                 ..Default::default()
             };
-            let r = guided_match(
-                &img0,
-                &img1,
-                &region,
-                &pair.dataset(),
-                matcher.as_ref(),
-                &opts,
-            )?;
+            let r = guided_match(&img0, &img1, &region, &pair.dataset(), matcher, &opts)?;
             if a.gt_covis {
                 save_region(&a.out.join("region"), &region)?;
             }
@@ -185,7 +171,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
                 pad_square: false,
             };
             (
-                baseline_match(&img0, &img1, matcher.as_ref(), &opts)?,
+                baseline_match(&img0, &img1, matcher, &opts)?,
                 None,
                 None,
                 None,

@@ -35,7 +35,7 @@ impl Default for CropPolicy {
 
 /// One view's crop: the integer source rectangle (end exclusive), the output size (and the
 /// intermediate size of the official double resize), the ratio and the back-mapping origin.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CropPlan {
     /// `[x0, y0, x1, y1)` in original pixels.
     pub src: [usize; 4],

@@ -1,10 +1,28 @@
-//! The plug-in points for matchers: [`Matcher`] (anything that matches two images) and
-//! [`Detector`] (keypoints + descriptors, matched by [`FeatureMatcher`] with dloc's mutual
-//! nearest neighbour `NN`).
+//! The plug-in points for matchers: [`Matcher`] (anything that matches two images),
+//! [`Detector`] (keypoints + descriptors, matched by [`FeatureMatcher`] with mutual nearest
+//! neighbour or Lowe's ratio test) and [`PrecomputedMatches`] (keypoints + matches made elsewhere,
+//! e.g. SuperPoint + LightGlue, given by the caller or read from a file by [`MatchesDir`]).
+//! [`MatcherArgs`] is the command-line face of all of them (`eval` and `match`).
+//!
+//! # Match-file format (`--matcher file --matches DIR`)
+//!
+//! One JSON file per pair, `DIR/<stem0>-<stem1>.json` (the stems of the pair line's two names):
+//!
+//! ```json
+//! { "kpts0": [[x, y], ...], "kpts1": [[x, y], ...], "matches": [[i0, i1], ...], "conf": [c, ...] }
+//! ```
+//!
+//! Keypoints are in original-image pixels (x right, y down, integer = pixel centre); `matches`
+//! index `kpts0` / `kpts1`; `conf` is optional (default 1). In the guided pipeline the keypoints
+//! are mapped into each crop, those outside it or rejected by the keypoint prefilter are dropped
+//! with their matches, and the rest goes through the same back-mapping and post-filter as the
+//! built-in matcher's.
 
-use super::crop::CropPolicy;
+use super::crop::{CropPlan, CropPolicy};
 use super::image::Image;
 use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 /// The image layout a matcher wants.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -21,6 +39,30 @@ pub struct MatchContext {
     /// The size `(W, H)` the official pipeline normalises SuperGlue keypoints by: the full original
     /// images in Official mode (quirk), the actual inputs in Clean mode.
     pub norm_size: [(usize, usize); 2],
+    /// When the inputs are crops: how each was cut from its original image (`None`: the inputs
+    /// are the original images, possibly resized by the baseline's `scale`).
+    pub crops: Option<[CropPlan; 2]>,
+    /// Original pixels per input pixel `(sx, sy)` per view for uncropped inputs (the baseline's
+    /// resize; 1 at original resolution).
+    pub scale: [(f32, f32); 2],
+}
+
+impl MatchContext {
+    /// Full original images as inputs.
+    pub fn full(sizes: [(usize, usize); 2]) -> Self {
+        MatchContext {
+            norm_size: sizes,
+            crops: None,
+            scale: [(1.0, 1.0); 2],
+        }
+    }
+    /// Original pixel → input pixel of view `v`.
+    pub fn to_input(&self, v: usize, p: [f32; 2]) -> [f32; 2] {
+        match &self.crops {
+            Some(c) => c[v].to_crop(p),
+            None => [p[0] / self.scale[v].0, p[1] / self.scale[v].1],
+        }
+    }
 }
 
 /// Per-view keypoint filter called between detection and matching: `(view, keypoints)` →
@@ -93,6 +135,11 @@ pub trait Matcher: Send + Sync {
         ctx: &MatchContext,
         filter: Option<KeypointFilter>,
     ) -> Result<MatchSet>;
+    /// A matcher specialised to one pair (`name0`, `name1` of the pair line), e.g. one holding
+    /// that pair's precomputed matches; `None` = use `self` for every pair.
+    fn for_pair(&self, _name0: &str, _name1: &str) -> Result<Option<Box<dyn Matcher>>> {
+        Ok(None)
+    }
 }
 
 /// Keypoints with scores and L2-normalised descriptors (`dim` floats per keypoint).
@@ -138,14 +185,40 @@ pub trait Detector: Send + Sync {
     fn detect(&self, img: &Image) -> Result<Features>;
 }
 
-/// dloc's `NN` matcher constants.
+/// Nearest-neighbour matcher constants (`Default`: dloc's `NN`, mutual with distance 0.7).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct NnParams {
-    /// Accept if 2·(1 − cos) ≤ distance_threshold² (0.7 → 0.49).
+    /// Accept if the L2 distance of the unit descriptors ≤ this, i.e. 2·(1 − cos) ≤ t² (0.7 → 0.49).
     pub distance_threshold: Option<f32>,
-    /// Lowe ratio on the squared distances (dloc's `ratio_threshold`, unused by the pipeline).
+    /// Lowe ratio: accept if best distance ≤ ratio · second-best distance (OpenCV's
+    /// `knnMatch(k=2)` test; dloc's `ratio_threshold`).
     pub ratio_threshold: Option<f32>,
     pub mutual: bool,
+}
+
+impl NnParams {
+    /// Lowe's ratio test, one-directional like OpenCV's `BFMatcher.knnMatch` + ratio.
+    pub fn ratio(r: f32) -> Self {
+        NnParams {
+            distance_threshold: None,
+            ratio_threshold: Some(r),
+            mutual: false,
+        }
+    }
+    /// Short description for tables (`mnn`, `mnn-d0.7`, `ratio0.8`, …).
+    pub fn describe(&self) -> String {
+        let mut s = match self.ratio_threshold {
+            Some(r) => format!("ratio{r}"),
+            None => "nn".into(),
+        };
+        if self.mutual {
+            s = format!("m{s}");
+        }
+        if let Some(d) = self.distance_threshold {
+            s.push_str(&format!("-d{d}"));
+        }
+        s
+    }
 }
 
 impl Default for NnParams {
@@ -272,7 +345,7 @@ pub struct FeatureMatcher<D: Detector> {
 
 impl<D: Detector> Matcher for FeatureMatcher<D> {
     fn name(&self) -> String {
-        format!("{}-nn", self.detector.name())
+        format!("{}-{}", self.detector.name(), self.nn.describe())
     }
     fn input(&self) -> ColorInput {
         self.detector.input()
@@ -305,6 +378,287 @@ impl<D: Detector> Matcher for FeatureMatcher<D> {
             }
         }
         Ok(out)
+    }
+}
+
+/// Keypoints and matches made elsewhere (original-image pixels), as a [`Matcher`] for one pair:
+/// the caller's way in for learned matchers. On crops the keypoints are mapped into each crop
+/// ([`MatchContext::to_input`]); keypoints outside the input, or rejected by the pipeline's
+/// keypoint filter, are dropped with their matches. The images themselves are not looked at.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PrecomputedMatches {
+    pub kpts0: Vec<[f32; 2]>,
+    pub kpts1: Vec<[f32; 2]>,
+    pub matches: Vec<[usize; 2]>,
+    #[serde(default)]
+    pub conf: Vec<f32>,
+    /// Name reported in tables.
+    #[serde(default = "file_name")]
+    pub name: String,
+}
+
+fn file_name() -> String {
+    "file".into()
+}
+
+impl PrecomputedMatches {
+    /// Check indices, confidences and coordinates.
+    pub fn validate(&self) -> Result<()> {
+        if !self.conf.is_empty() && self.conf.len() != self.matches.len() {
+            return Err(Error::Input(format!(
+                "{} matches but {} confidences",
+                self.matches.len(),
+                self.conf.len()
+            )));
+        }
+        if let Some(m) = self
+            .matches
+            .iter()
+            .find(|m| m[0] >= self.kpts0.len() || m[1] >= self.kpts1.len())
+        {
+            return Err(Error::Input(format!(
+                "match {m:?} indexes past the keypoints ({} / {})",
+                self.kpts0.len(),
+                self.kpts1.len()
+            )));
+        }
+        if let Some(p) = self
+            .kpts0
+            .iter()
+            .chain(&self.kpts1)
+            .find(|p| !(p[0].is_finite() && p[1].is_finite()))
+        {
+            return Err(Error::Input(format!("non-finite keypoint {p:?}")));
+        }
+        Ok(())
+    }
+
+    /// Read and validate one match file (format: module docs).
+    pub fn read(path: &Path) -> Result<Self> {
+        let txt = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let m: PrecomputedMatches = serde_json::from_str(&txt)
+            .map_err(|e| Error::Input(format!("{}: not a match file: {e}", path.display())))?;
+        m.validate()
+            .map_err(|e| Error::Input(format!("{}: {e}", path.display())))?;
+        Ok(m)
+    }
+}
+
+impl Matcher for PrecomputedMatches {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn match_pair(
+        &self,
+        img0: &Image,
+        img1: &Image,
+        ctx: &MatchContext,
+        filter: Option<KeypointFilter>,
+    ) -> Result<MatchSet> {
+        self.validate()?;
+        let view = |v: usize, kp: &[[f32; 2]], img: &Image| {
+            let (w, h) = (img.w() as f32, img.h() as f32);
+            // inputs cover [-0.5, w - 0.5) in pixel-centre coordinates
+            let pts: Vec<[f32; 2]> = kp.iter().map(|&p| ctx.to_input(v, p)).collect();
+            let inside: Vec<bool> = pts
+                .iter()
+                .map(|p| p[0] >= -0.5 && p[1] >= -0.5 && p[0] < w - 0.5 && p[1] < h - 0.5)
+                .collect();
+            (pts, inside)
+        };
+        let (p0, mut in0) = view(0, &self.kpts0, img0);
+        let (p1, mut in1) = view(1, &self.kpts1, img1);
+        if let Some(f) = filter {
+            for (v, pts, inside) in [(0, &p0, &mut in0), (1, &p1, &mut in1)] {
+                let idx: Vec<usize> = (0..pts.len()).filter(|&i| inside[i]).collect();
+                let sub: Vec<[f32; 2]> = idx.iter().map(|&i| pts[i]).collect();
+                let keep = f(v, &sub);
+                for (k, &i) in idx.iter().enumerate() {
+                    inside[i] = keep.get(k).copied().unwrap_or(false);
+                }
+            }
+        }
+        // renumber the surviving keypoints
+        let renumber = |pts: &[[f32; 2]], inside: &[bool]| {
+            let mut map = vec![usize::MAX; pts.len()];
+            let mut out = Vec::new();
+            for i in 0..pts.len() {
+                if inside[i] {
+                    map[i] = out.len();
+                    out.push(pts[i]);
+                }
+            }
+            (out, map)
+        };
+        let (k0, m0) = renumber(&p0, &in0);
+        let (k1, m1) = renumber(&p1, &in1);
+        let mut set = MatchSet {
+            kpts0: k0,
+            kpts1: k1,
+            ..Default::default()
+        };
+        let mut order: Vec<usize> = (0..self.matches.len()).collect();
+        order.sort_by_key(|&i| self.matches[i][0]);
+        for i in order {
+            let [a, b] = self.matches[i];
+            if m0[a] != usize::MAX && m1[b] != usize::MAX {
+                set.pairs.push([m0[a], m1[b]]);
+                set.conf.push(self.conf.get(i).copied().unwrap_or(1.0));
+            }
+        }
+        Ok(set)
+    }
+}
+
+/// Precomputed matches read per pair from `DIR/<stem0>-<stem1>.json` (format: module docs).
+pub struct MatchesDir {
+    pub dir: PathBuf,
+}
+
+impl MatchesDir {
+    pub fn path(&self, name0: &str, name1: &str) -> PathBuf {
+        let stem = crate::eval::dataset::stem;
+        self.dir
+            .join(format!("{}-{}.json", stem(name0), stem(name1)))
+    }
+}
+
+impl Matcher for MatchesDir {
+    fn name(&self) -> String {
+        format!("file:{}", self.dir.display())
+    }
+    fn match_pair(
+        &self,
+        _: &Image,
+        _: &Image,
+        _: &MatchContext,
+        _: Option<KeypointFilter>,
+    ) -> Result<MatchSet> {
+        Err(Error::Config(
+            "a match-file matcher needs the pair's names (Matcher::for_pair)".into(),
+        ))
+    }
+    fn for_pair(&self, name0: &str, name1: &str) -> Result<Option<Box<dyn Matcher>>> {
+        let mut m = PrecomputedMatches::read(&self.path(name0, name1))?;
+        m.name = self.name();
+        Ok(Some(Box::new(m)))
+    }
+}
+
+/// The matcher to use (`--matcher`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum MatcherKind {
+    /// Built-in SIFT + Lowe's ratio test (`--ratio`, 0.8), like OpenCV's `knnMatch` + ratio.
+    SiftRatio,
+    /// Built-in SIFT + mutual nearest neighbour with distance ≤ 0.7 (dloc's `NN`).
+    SiftMnn,
+    /// Keypoints + matches read per pair from `--matches DIR` (format: `guide::matcher` docs).
+    File,
+}
+
+/// Matcher flags shared by `eval` and `match`.
+#[derive(clap::Args, Debug, Clone, PartialEq)]
+pub struct MatcherArgs {
+    /// Matcher; the default has the best pose AUC on the slambook pairs (README).
+    #[arg(long, value_enum, default_value_t = MatcherKind::SiftRatio)]
+    pub matcher: MatcherKind,
+    /// Lowe ratio of `sift-ratio` (best ≤ ratio · second-best distance).
+    #[arg(long, default_value_t = 0.8)]
+    pub ratio: f32,
+    /// Also require mutual nearest neighbours with `sift-ratio`.
+    #[arg(long)]
+    pub mutual: bool,
+    /// Maximum L2 distance of unit descriptors (default: 0.7 for `sift-mnn`, none for
+    /// `sift-ratio`; 0 disables).
+    #[arg(long)]
+    pub max_distance: Option<f32>,
+    /// RootSIFT descriptors (L1-normalise, square root) instead of L2-normalised SIFT.
+    #[arg(long)]
+    pub root_sift: bool,
+    /// SIFT: keep the best N keypoints by response (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_features: usize,
+    /// `--matcher file`: the folder of per-pair match files.
+    #[arg(long, required_if_eq("matcher", "file"))]
+    pub matches: Option<PathBuf>,
+}
+
+impl Default for MatcherArgs {
+    fn default() -> Self {
+        MatcherArgs {
+            matcher: MatcherKind::SiftRatio,
+            ratio: 0.8,
+            mutual: false,
+            max_distance: None,
+            root_sift: false,
+            max_features: 0,
+            matches: None,
+        }
+    }
+}
+
+impl MatcherArgs {
+    /// The nearest-neighbour constants of the built-in matchers.
+    pub fn nn_params(&self) -> Result<NnParams> {
+        if let Some(d) = self.max_distance {
+            if !(d >= 0.0) || !d.is_finite() {
+                return Err(Error::Config(format!(
+                    "--max-distance must be ≥ 0, got {d}"
+                )));
+            }
+        }
+        let dist = |default: Option<f32>| match self.max_distance {
+            Some(d) if d > 0.0 => Some(d),
+            Some(_) => None,
+            None => default,
+        };
+        match self.matcher {
+            MatcherKind::SiftRatio => {
+                if !(self.ratio > 0.0 && self.ratio <= 1.0) {
+                    return Err(Error::Config(format!(
+                        "--ratio must be in (0, 1], got {}",
+                        self.ratio
+                    )));
+                }
+                Ok(NnParams {
+                    distance_threshold: dist(None),
+                    ratio_threshold: Some(self.ratio),
+                    mutual: self.mutual,
+                })
+            }
+            _ => Ok(NnParams {
+                distance_threshold: dist(Some(0.7)),
+                ratio_threshold: None,
+                mutual: true,
+            }),
+        }
+    }
+
+    /// Build the matcher the flags describe.
+    pub fn build(&self) -> Result<Box<dyn Matcher>> {
+        if self.matcher == MatcherKind::File {
+            let dir = self
+                .matches
+                .clone()
+                .ok_or_else(|| Error::Config("--matcher file needs --matches DIR".into()))?;
+            if !dir.is_dir() {
+                return Err(Error::Config(format!(
+                    "--matches {}: not a folder",
+                    dir.display()
+                )));
+            }
+            return Ok(Box::new(MatchesDir { dir }));
+        }
+        let p = super::sift::SiftParams {
+            max_features: self.max_features,
+            root_sift: self.root_sift,
+            ..Default::default()
+        };
+        Ok(Box::new(FeatureMatcher {
+            detector: super::sift::Sift::new(p),
+            nn: self.nn_params()?,
+        }))
     }
 }
 

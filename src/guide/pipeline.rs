@@ -157,9 +157,7 @@ pub fn crop_masks(
 }
 
 fn full_image_match(in0: &Image, in1: &Image, m: &dyn Matcher) -> Result<PairMatches> {
-    let ctx = MatchContext {
-        norm_size: [(in0.w(), in0.h()), (in1.w(), in1.h())],
-    };
+    let ctx = MatchContext::full([(in0.w(), in0.h()), (in1.w(), in1.h())]);
     let set = m.match_pair(in0, in1, &ctx, None)?;
     set.validate()?;
     Ok(PairMatches::from_set(&set, |p| p, |p| p))
@@ -208,6 +206,8 @@ pub fn guided_match(
                     Mode::Official => sizes,
                     Mode::Clean => [p[0].out, p[1].out],
                 },
+                crops: Some(p.clone()),
+                scale: [(1.0, 1.0); 2],
             };
             let set = matcher.match_pair(&c0, &c1, &ctx, Some(&filter))?;
             set.validate()?;
@@ -341,6 +341,8 @@ pub fn baseline_match(
     let (r1, s1) = baseline_input(&in1, opts.resize, stride, opts.pad_square)?;
     let ctx = MatchContext {
         norm_size: [(r0.w(), r0.h()), (r1.w(), r1.h())],
+        crops: None,
+        scale: [s0, s1],
     };
     let set = matcher.match_pair(&r0, &r1, &ctx, None)?;
     set.validate()?;

@@ -23,6 +23,9 @@ pub struct SiftParams {
     pub upsample: bool,
     /// Correct OpenCV's 0.25 px offset of keypoints found on the doubled image.
     pub centre_fix: bool,
+    /// [`Detector`] output: RootSIFT (L1-normalise, square root; Arandjelović & Zisserman 2012)
+    /// instead of L2-normalised descriptors.
+    pub root_sift: bool,
 }
 
 impl Default for SiftParams {
@@ -35,6 +38,7 @@ impl Default for SiftParams {
             sigma: 1.6,
             upsample: true,
             centre_fix: true,
+            root_sift: false,
         }
     }
 }
@@ -661,11 +665,15 @@ fn describe(
     }
 }
 
-/// SIFT as a [`Detector`]: descriptors L2-normalised (cosine similarity for dloc's `NN`),
-/// scores = responses.
+/// SIFT as a [`Detector`]: descriptors L2-normalised (cosine similarity for dloc's `NN`) or
+/// RootSIFT (unit L2 norm too), scores = responses.
 impl Detector for Sift {
     fn name(&self) -> String {
-        "sift".into()
+        if self.params.root_sift {
+            "rootsift".into()
+        } else {
+            "sift".into()
+        }
     }
     fn input(&self) -> ColorInput {
         ColorInput::Gray
@@ -679,9 +687,17 @@ impl Detector for Sift {
         }
         let (kps, mut desc) = self.detect_and_compute(&img.channels[0])?;
         for d in desc.chunks_mut(DESCR_DIM) {
-            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-            if n > 0.0 {
-                d.iter_mut().for_each(|v| *v /= n);
+            if self.params.root_sift {
+                // entries are ≥ 0: sqrt of the L1-normalised vector has unit L2 norm
+                let n = d.iter().sum::<f32>();
+                if n > 0.0 {
+                    d.iter_mut().for_each(|v| *v = (*v / n).sqrt());
+                }
+            } else {
+                let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+                if n > 0.0 {
+                    d.iter_mut().for_each(|v| *v /= n);
+                }
             }
         }
         Ok(Features {
