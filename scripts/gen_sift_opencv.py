@@ -8,9 +8,11 @@ Per frame F (grey = cv2.cvtColor(imread(F), COLOR_BGR2GRAY), BT.601, rounded to 
   F.kpts.txt   one keypoint a line: x y size angle response octave (OpenCV KeyPoint fields)
   F.desc.u8    n x 128 uint8 descriptors, row-major, same order
 For the pair of the first two frames: pair.txt with OpenCV BFMatcher ratio-0.8 and mutual-NN counts.
+For every pair of pairs.txt: ../opencv_matches/<stem0>-<stem1>.json, OpenCV SIFT + BFMatcher ratio 0.8
+  at original resolution in samatcher's match-file format (matched keypoints only).
 With --time: SIFT extraction ms per megapixel on every frame (median of 5), printed.
 """
-import sys, time, pathlib
+import json, sys, time, pathlib
 import cv2
 import numpy as np
 
@@ -20,6 +22,10 @@ FRAMES = ["1", "2"]
 def gray(root, f):
     img = cv2.imread(str(root / "color" / f"{f}.png"), cv2.IMREAD_COLOR)
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+def gray_path(root, name):
+    return cv2.cvtColor(cv2.imread(str(root / name), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
 
 
 def main():
@@ -47,6 +53,21 @@ def main():
         fh.write(f"# OpenCV BFMatcher on {FRAMES[0]}-{FRAMES[1]}: ratio-0.8 matches, mutual-NN matches\n")
         fh.write(f"{ratio} {mutual}\n")
     print("ratio", ratio, "mutual", mutual)
+    mdir = out.parent / "opencv_matches"
+    mdir.mkdir(exist_ok=True)
+    for line in open(root / "pairs.txt"):
+        t = line.split()
+        if len(t) < 2:
+            continue
+        ka, da = sift.detectAndCompute(gray_path(root, t[0]), None)
+        kb, db = sift.detectAndCompute(gray_path(root, t[1]), None)
+        good = [m[0] for m in bf.knnMatch(da, db, k=2) if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+        k0 = [[round(ka[m.queryIdx].pt[0], 3), round(ka[m.queryIdx].pt[1], 3)] for m in good]
+        k1 = [[round(kb[m.trainIdx].pt[0], 3), round(kb[m.trainIdx].pt[1], 3)] for m in good]
+        stem = lambda n: pathlib.Path(n).stem
+        with open(mdir / f"{stem(t[0])}-{stem(t[1])}.json", "w") as fh:
+            json.dump({"name": "opencv-sift-ratio0.8", "kpts0": k0, "kpts1": k1,
+                       "matches": [[i, i] for i in range(len(good))]}, fh, separators=(",", ":"))
     if "--time" in sys.argv:
         for f in ["1", "2", "3", "4", "5"]:
             g = gray(root, f)

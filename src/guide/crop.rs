@@ -170,7 +170,14 @@ pub fn plan_crops(
             )));
         }
         let (w, h) = (x1 - x0, y1 - y0);
-        let (nw, nh) = patch_resize(ref_w, ref_h, w, h, policy.fit);
+        let (nw, nh) = match (mode, patch_resize(ref_w, ref_h, w, h, policy.fit)) {
+            // Clean: an isotropic fit never upscales. The official fit blows small co-visible
+            // regions up to the full reference size (2-3x on slambook), where a detector sees
+            // interpolated texture at other scales than in the full image; at native resolution
+            // the crop's features are the full image's features inside the region.
+            (Mode::Clean, (nw, _)) if policy.fit == Fit::Isotropic && nw >= w => (w, h),
+            (_, s) => s,
+        };
         let (ow, oh) = (nw.div_ceil(d) * d, nh.div_ceil(d) * d);
         let first = match mode {
             Mode::Official => (nw, nh),
@@ -274,6 +281,39 @@ mod tests {
             .iter()
             .zip(&b.data)
             .any(|(x, y)| (x - y).abs() > 1e-3));
+    }
+
+    #[test]
+    fn clean_never_upscales_an_isotropic_fit() {
+        let boxes = [
+            BoxF::new(100.0, 100.0, 299.0, 199.0),
+            BoxF::new(0.0, 0.0, 639.0, 479.0),
+        ];
+        let p = plan_crops(
+            &boxes,
+            [(640, 480); 2],
+            CropPolicy::default(),
+            Mode::Official,
+        )
+        .unwrap();
+        assert_eq!(p[0].out, (640, 318), "official blows the 199×99 crop up");
+        let c = plan_crops(&boxes, [(640, 480); 2], CropPolicy::default(), Mode::Clean).unwrap();
+        assert_eq!(
+            (c[0].src, c[0].out, c[0].ratio),
+            ([100, 100, 300, 200], (200, 100), (1.0, 1.0))
+        );
+        assert_eq!(c[0].to_original([3.0, 4.0]), [103.0, 104.0]);
+        assert_eq!(c[1].out, (640, 480));
+        // a crop larger than the reference still shrinks to fit
+        let big = plan_crops(
+            &boxes,
+            [(640, 480), (320, 240)],
+            CropPolicy::default(),
+            Mode::Clean,
+        )
+        .unwrap();
+        assert_eq!(big[1].out, (320, 240));
+        assert_eq!(big[0].out, (200, 100));
     }
 
     #[test]

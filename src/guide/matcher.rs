@@ -557,6 +557,16 @@ pub enum MatcherKind {
     File,
 }
 
+/// Descriptor normalisation of the built-in SIFT (`--descriptor`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Descriptor {
+    /// L2-normalised SIFT (OpenCV's descriptor / 512).
+    Sift,
+    /// RootSIFT: L1-normalised, square root (Arandjelović & Zisserman 2012).
+    RootSift,
+}
+
 /// Matcher flags shared by `eval` and `match`.
 #[derive(clap::Args, Debug, Clone, PartialEq)]
 pub struct MatcherArgs {
@@ -573,9 +583,9 @@ pub struct MatcherArgs {
     /// `sift-ratio`; 0 disables).
     #[arg(long)]
     pub max_distance: Option<f32>,
-    /// RootSIFT descriptors (L1-normalise, square root) instead of L2-normalised SIFT.
-    #[arg(long)]
-    pub root_sift: bool,
+    /// Descriptor normalisation of the built-in SIFT (default: the better pose AUC, README).
+    #[arg(long, value_enum, default_value_t = Descriptor::RootSift)]
+    pub descriptor: Descriptor,
     /// SIFT: keep the best N keypoints by response (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max_features: usize,
@@ -591,7 +601,7 @@ impl Default for MatcherArgs {
             ratio: 0.8,
             mutual: false,
             max_distance: None,
-            root_sift: false,
+            descriptor: Descriptor::RootSift,
             max_features: 0,
             matches: None,
         }
@@ -652,7 +662,7 @@ impl MatcherArgs {
         }
         let p = super::sift::SiftParams {
             max_features: self.max_features,
-            root_sift: self.root_sift,
+            root_sift: self.descriptor == Descriptor::RootSift,
             ..Default::default()
         };
         Ok(Box::new(FeatureMatcher {
@@ -720,6 +730,241 @@ mod tests {
             dim: 3,
         };
         assert!(nn_match(&a, &c, &NnParams::default()).is_err());
+    }
+
+    #[test]
+    fn ratio_test_is_lowe_on_distances() {
+        // a0: best b0 (d 0), second b1 → accepted; a1 = (1, 1): b1 and b2 nearly tie → rejected
+        let a = feats(&[[1.0, 0.0], [1.0, 1.0]]);
+        let b = feats(&[[1.0, 0.0], [1.0, 0.9], [0.9, 1.0]]);
+        let (m, _) = nn_match(&a, &b, &NnParams::ratio(0.8)).unwrap();
+        assert_eq!(m, vec![0, -1]);
+        // ratio 1 accepts any strict best; one candidate only → no second neighbour → rejected
+        let (m, _) = nn_match(&a, &b, &NnParams::ratio(1.0)).unwrap();
+        assert_eq!(m[0], 0);
+        assert!(m[1] >= 1);
+        let one = feats(&[[1.0, 0.0]]);
+        assert_eq!(
+            nn_match(&a, &one, &NnParams::ratio(0.8)).unwrap().0,
+            vec![-1, -1]
+        );
+        // a distance threshold on top: a1's best (cos .9986) is close enough only without it
+        let p = NnParams {
+            distance_threshold: Some(0.01),
+            ..NnParams::ratio(1.0)
+        };
+        assert_eq!(nn_match(&a, &b, &p).unwrap().0, vec![0, -1]);
+        // not mutual by default: two rows may pick the same column
+        let c = feats(&[[1.0, 0.0], [1.0, 0.1]]);
+        let d = feats(&[[1.0, 0.0], [0.0, 1.0]]);
+        assert_eq!(
+            nn_match(&c, &d, &NnParams::ratio(0.8)).unwrap().0,
+            vec![0, 0]
+        );
+        let mutual = NnParams {
+            mutual: true,
+            ..NnParams::ratio(0.8)
+        };
+        assert_eq!(nn_match(&c, &d, &mutual).unwrap().0, vec![0, -1]);
+        assert_eq!(mutual.describe(), "mratio0.8");
+        assert_eq!(NnParams::default().describe(), "mnn-d0.7");
+    }
+
+    #[test]
+    fn matcher_args_defaults_and_errors() {
+        let a = MatcherArgs::default();
+        assert_eq!(a.nn_params().unwrap(), NnParams::ratio(0.8));
+        assert_eq!(a.build().unwrap().name(), "rootsift-ratio0.8");
+        let mnn = MatcherArgs {
+            matcher: MatcherKind::SiftMnn,
+            descriptor: Descriptor::Sift,
+            ..Default::default()
+        };
+        assert_eq!(mnn.nn_params().unwrap(), NnParams::default());
+        assert_eq!(mnn.build().unwrap().name(), "sift-mnn-d0.7");
+        let off = MatcherArgs {
+            max_distance: Some(0.0),
+            ..mnn.clone()
+        };
+        assert_eq!(off.nn_params().unwrap().distance_threshold, None);
+        for bad in [
+            MatcherArgs {
+                ratio: 1.5,
+                ..Default::default()
+            },
+            MatcherArgs {
+                ratio: f32::NAN,
+                ..Default::default()
+            },
+            MatcherArgs {
+                max_distance: Some(-1.0),
+                ..Default::default()
+            },
+            MatcherArgs {
+                matcher: MatcherKind::File,
+                ..Default::default()
+            },
+            MatcherArgs {
+                matcher: MatcherKind::File,
+                matches: Some("/nonexistent-samatcher-dir".into()),
+                ..Default::default()
+            },
+        ] {
+            assert!(bad.build().is_err(), "{bad:?}");
+        }
+        // the flags parse as typed values
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            m: MatcherArgs,
+        }
+        let c =
+            Cli::try_parse_from(["x", "--matcher", "sift-mnn", "--descriptor", "sift"]).unwrap();
+        assert_eq!(c.m, mnn);
+        assert!(Cli::try_parse_from(["x", "--matcher", "sift-nn"]).is_err());
+        assert!(
+            Cli::try_parse_from(["x", "--matcher", "file"]).is_err(),
+            "file needs --matches"
+        );
+    }
+
+    fn plan(x0: usize, y0: usize, w: usize, h: usize, scale: f32) -> CropPlan {
+        let out = ((w as f32 * scale) as usize, (h as f32 * scale) as usize);
+        CropPlan {
+            src: [x0, y0, x0 + w, y0 + h],
+            first: out,
+            out,
+            ratio: (scale, scale),
+            origin: (x0 as f32, y0 as f32),
+            half_pixel: true,
+        }
+    }
+
+    #[test]
+    fn precomputed_matches_follow_crops_and_filters() {
+        let pm = PrecomputedMatches {
+            kpts0: vec![[10.0, 10.0], [50.0, 50.0], [60.0, 55.0], [90.0, 90.0]],
+            kpts1: vec![[12.0, 11.0], [52.0, 49.0], [61.0, 57.0], [91.0, 92.0]],
+            matches: vec![[3, 3], [0, 0], [1, 1], [2, 2]],
+            conf: vec![0.4, 0.1, 0.2, 0.3],
+            name: "ext".into(),
+        };
+        let img = |w, h| Image::from_gray(super::super::image::Grid::new(w, h, 0.0));
+        // full images: everything, sorted by index 0
+        let full = pm
+            .match_pair(
+                &img(100, 100),
+                &img(100, 100),
+                &MatchContext::full([(100, 100); 2]),
+                None,
+            )
+            .unwrap();
+        full.validate().unwrap();
+        assert_eq!(full.pairs, vec![[0, 0], [1, 1], [2, 2], [3, 3]]);
+        assert_eq!(full.conf, vec![0.1, 0.2, 0.3, 0.4]);
+        // crops [40, 80)² at 2x: kpts 1 and 2 inside, in crop pixels
+        let crops = [plan(40, 40, 40, 40, 2.0), plan(40, 40, 40, 40, 2.0)];
+        let ctx = MatchContext {
+            norm_size: [(100, 100); 2],
+            crops: Some(crops),
+            scale: [(1.0, 1.0); 2],
+        };
+        let c = pm
+            .match_pair(&img(80, 80), &img(80, 80), &ctx, None)
+            .unwrap();
+        assert_eq!(c.pairs.len(), 2);
+        assert_eq!(c.conf, vec![0.2, 0.3]);
+        let back = crops[0].to_original(c.kpts0[c.pairs[0][0]]);
+        assert!((back[0] - 50.0).abs() < 1e-4 && (back[1] - 50.0).abs() < 1e-4);
+        // the keypoint filter sees input coordinates and drops matches with its keypoints
+        let seen = std::sync::Mutex::new(Vec::new());
+        let f = |v: usize, k: &[[f32; 2]]| {
+            seen.lock().unwrap().push((v, k.len()));
+            k.iter().map(|p| v == 1 || p[0] < 40.0).collect()
+        };
+        let c = pm
+            .match_pair(&img(80, 80), &img(80, 80), &ctx, Some(&f))
+            .unwrap();
+        assert_eq!(c.pairs.len(), 1);
+        assert_eq!(c.conf, vec![0.2]);
+        assert_eq!(*seen.lock().unwrap(), vec![(0, 2), (1, 2)]);
+        // a resized baseline input (scale 2: 50×50 input for a 100×100 original)
+        let half = MatchContext {
+            scale: [(2.0, 2.0); 2],
+            ..MatchContext::full([(50, 50); 2])
+        };
+        let h = pm
+            .match_pair(&img(50, 50), &img(50, 50), &half, None)
+            .unwrap();
+        assert_eq!(h.kpts0[0], [5.0, 5.0]);
+        // bad files are clear errors
+        let bad = PrecomputedMatches {
+            matches: vec![[0, 9]],
+            conf: vec![],
+            ..pm.clone()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("indexes past"));
+        let bad = PrecomputedMatches {
+            conf: vec![1.0],
+            ..pm.clone()
+        };
+        assert!(bad.validate().is_err());
+        let bad = PrecomputedMatches {
+            kpts0: vec![[f32::NAN, 0.0]; 4],
+            ..pm.clone()
+        };
+        assert!(bad.validate().is_err());
+        let dir = std::env::temp_dir().join(format!("samatcher-pm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("a-b.json"), serde_json::to_string(&pm).unwrap()).unwrap();
+        std::fs::write(dir.join("a-c.json"), "{\"kpts0\": 3}").unwrap();
+        let md = MatchesDir { dir: dir.clone() };
+        let m = md.for_pair("x/a.png", "y/b.png").unwrap().unwrap();
+        assert!(m.name().starts_with("file:"));
+        let e = md.for_pair("x/a.png", "y/c.png").err().unwrap();
+        assert!(e.to_string().contains("not a match file"), "{e}");
+        assert!(md.for_pair("x/a.png", "y/zz.png").is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn root_sift_descriptors_are_unit_and_differ() {
+        use super::super::sift::{Sift, SiftParams};
+        let mut g = super::super::image::Grid::new(64, 64, 0.0);
+        for y in 0..64 {
+            for x in 0..64 {
+                let (fx, fy) = (x as f32 - 32.0, y as f32 - 32.0);
+                g.set(
+                    x,
+                    y,
+                    0.5 + 0.4 * (-(fx * fx + fy * fy) / 60.0).exp() * (fx * 0.4).sin(),
+                );
+            }
+        }
+        let img = Image::from_gray(g);
+        let s = Sift::new(SiftParams::default()).detect(&img).unwrap();
+        let r = Sift::new(SiftParams {
+            root_sift: true,
+            ..Default::default()
+        })
+        .detect(&img)
+        .unwrap();
+        assert!(!s.is_empty());
+        assert_eq!(s.kpts, r.kpts);
+        for (a, b) in s.desc.chunks(s.dim).zip(r.desc.chunks(r.dim)) {
+            let n: f32 = b.iter().map(|v| v * v).sum();
+            assert!((n - 1.0).abs() < 1e-4, "unit L2 norm");
+            // RootSIFT = sqrt of the L1-normalised SIFT
+            let l1: f32 = a.iter().sum();
+            for (x, y) in a.iter().zip(b) {
+                assert!(((x / l1).sqrt() - y).abs() < 1e-5);
+            }
+        }
     }
 
     #[test]

@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 /// |---|---|---|
 /// | grey of an RGB array through `COLOR_BGR2GRAY` | 0.114 R + 0.587 G + 0.299 B | 0.299 R + 0.587 G + 0.114 B |
 /// | crop end exclusive at a box end ≤ W−1 | last row/column never cropped | box ends inclusive |
+/// | crop scale (isotropic fit) | fit inside the larger original image (small regions upscaled 2–3×) | the same fit, never upscaled (native resolution) |
 /// | size divisor | second bicubic resize of the resized crop | one resize to the rounded size |
 /// | back-mapping | `x / ratio + float box x0` | `(x + 0.5) / ratio − 0.5 + integer crop x0` |
 /// | crop masks | bicubic on {0, 1} (rings) | bilinear |

@@ -499,8 +499,8 @@ mod tests {
         assert_eq!(calls.len(), 1);
         assert_eq!(
             calls[0].0,
-            (400, 400),
-            "crop rescaled to the reference size"
+            (200, 200),
+            "Clean keeps the 200×200 crop at native resolution"
         );
         assert!(calls[0].2, "prefilter passed to the matcher");
     }
@@ -606,10 +606,11 @@ mod tests {
             boxes: [BoxF::new(0.0, 0.0, 399.0, 399.0); 2],
         };
         let img = rgb(400, 400);
-        // Official crops [100, 299) × [100, 199) (end exclusive) → 199×99 → 400×198; Clean 200×100 → 400×200
+        // Official crops [100, 299) × [100, 199) (end exclusive) → 199×99 → 400×198; Clean
+        // crops 200×100 and keeps it at native resolution (no upscaling)
         for (mode, want, input) in [
             (Mode::Official, (400, 400), (400, 198)),
-            (Mode::Clean, (400, 200), (400, 200)),
+            (Mode::Clean, (200, 100), (200, 100)),
         ] {
             let (orc, _) = setup(0, 0);
             let opts = GuidedOpts {
