@@ -1,28 +1,28 @@
 //! Real RGB-D pairs (`../shared/data/slambook_rgbd`): pair-file conventions, ground-truth
 //! co-visibility against the data README, and the baseline / GT-oracle-guided pipeline end to end.
 //! Without the data these tests fail when `CI` is set and skip loudly otherwise.
+//!
+//! Files read: `pairs.txt`, `pose_Twc_txyz_qxyzw.txt`, `color/{1..5}.png`, `depth/{1..5}.png`
+//! (through `tests/support`), and the committed OpenCV matches `tests/data/opencv_matches/`.
 
+mod support;
+
+use rayon::prelude::*;
 use samatcher::eval::dataset::{read_pairs, PairFormat};
+use samatcher::eval::metrics::summarize;
 use samatcher::eval::metrics::PairEval;
 use samatcher::eval::pose::PoseOpts;
 use samatcher::eval::{Mat3, Mat4, Vec3};
 use samatcher::guide::image::load_rgb;
+use samatcher::guide::matcher::{Descriptor, Matcher};
 use samatcher::guide::matcher::{MatcherArgs, MatcherKind};
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
 use samatcher::guide::source::{GtCovis, RegionSource};
 use samatcher::guide::Mode;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 fn data() -> Option<PathBuf> {
-    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/slambook_rgbd");
-    if d.join("pairs.txt").exists() {
-        return Some(d);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("test data missing: {}", d.display());
-    }
-    eprintln!("SKIPPING: test data not found at {}", d.display());
-    None
+    support::shared_data("data/slambook_rgbd/pairs.txt").map(|f| f.with_file_name(""))
 }
 
 fn twc(line: &str) -> Mat4 {
@@ -92,6 +92,7 @@ fn baseline_and_gt_oracle_guided_on_easy_pairs() {
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
     let matcher = MatcherArgs {
         matcher: MatcherKind::SiftMnn,
+        descriptor: Descriptor::Sift,
         ..Default::default()
     }
     .build()
@@ -217,4 +218,92 @@ fn match_cli_writes_its_outputs() {
     assert!(!st.status.success());
     assert!(String::from_utf8_lossy(&st.stderr).contains("error"));
     std::fs::remove_dir_all(&out).ok();
+}
+
+/// AUC@5/10/20 over all pairs: unguided at original resolution, or guided by the GT oracle.
+fn aucs(d: &Path, matcher: &dyn Matcher, guided: bool, mode: Mode) -> [f64; 3] {
+    let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
+    let src = GtCovis::new(d.to_path_buf());
+    let pose = PoseOpts {
+        mode,
+        ..Default::default()
+    };
+    let evals: Vec<PairEval> = pairs
+        .par_iter()
+        .map(|p| {
+            let a = load_rgb(&d.join(&p.name0)).unwrap();
+            let b = load_rgb(&d.join(&p.name1)).unwrap();
+            let pm = matcher.for_pair(&p.name0, &p.name1).unwrap();
+            let m = pm.as_deref().unwrap_or(matcher);
+            let matches = if guided {
+                let region = src.region(p, &a, &b).unwrap();
+                let opts = GuidedOpts {
+                    mode,
+                    ..Default::default()
+                };
+                guided_match(&a, &b, &region, &p.dataset(), m, &opts)
+                    .unwrap()
+                    .matches
+            } else {
+                let opts = BaselineOpts {
+                    mode,
+                    resize: None,
+                    pad_square: false,
+                };
+                baseline_match(&a, &b, m, &opts).unwrap()
+            };
+            PairEval::compute(p, &matches, &pose, 0.0)
+        })
+        .collect();
+    let o = summarize(&evals).overall;
+    [o.auc5, o.auc10, o.auc20]
+}
+
+fn at_least(guided: [f64; 3], base: [f64; 3]) -> bool {
+    guided.iter().zip(&base).all(|(g, b)| g >= b)
+}
+
+/// Issue 14's targets on the 10 pairs, Clean mode: the default built-in matcher beats OpenCV SIFT
+/// + ratio 0.8 (the committed matches, same RANSAC) and GT-oracle guidance is at least as good as
+/// the best unguided built-in matcher at every threshold.
+#[test]
+fn guidance_helps_and_builtin_beats_opencv() {
+    let Some(d) = data() else { return };
+    let mode = Mode::Clean;
+    let default = MatcherArgs::default().build().unwrap();
+    let mnn = MatcherArgs {
+        matcher: MatcherKind::SiftMnn,
+        descriptor: Descriptor::Sift,
+        ..Default::default()
+    }
+    .build()
+    .unwrap();
+    let opencv = MatcherArgs {
+        matcher: MatcherKind::File,
+        matches: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/opencv_matches")),
+        ..Default::default()
+    }
+    .build()
+    .unwrap();
+    let base = aucs(&d, default.as_ref(), false, mode);
+    let base_mnn = aucs(&d, mnn.as_ref(), false, mode);
+    let guided = aucs(&d, default.as_ref(), true, mode);
+    let cv = aucs(&d, opencv.as_ref(), false, mode);
+    let cv_guided = aucs(&d, opencv.as_ref(), true, mode);
+    eprintln!(
+        "AUC@5/10/20 (Clean): {} unguided {base:.2?}, guided {guided:.2?}; sift-mnn unguided \
+         {base_mnn:.2?}; OpenCV ratio 0.8 unguided {cv:.2?}, guided {cv_guided:.2?}",
+        default.name()
+    );
+    assert!(at_least(base, cv), "built-in {base:?} < OpenCV {cv:?}");
+    let best: [f64; 3] = [0, 1, 2].map(|i| base[i].max(base_mnn[i]));
+    assert!(
+        at_least(guided, best),
+        "guided {guided:?} < best unguided {best:?}"
+    );
+    // the plug-in path: guidance improves matches made elsewhere too
+    assert!(
+        at_least(cv_guided, cv),
+        "OpenCV guided {cv_guided:?} < unguided {cv:?}"
+    );
 }
