@@ -1,4 +1,4 @@
-//! The built-in SIFT against OpenCV 4.x `SIFT_create()` on two real slambook frames. The OpenCV
+//! The built-in SIFT against OpenCV's `SIFT_create()` (cv2 5.1.0 from pip) on two real slambook frames. The OpenCV
 //! keypoints and descriptors are committed under `tests/data/sift_opencv/` (made by
 //! `scripts/gen_sift_opencv.py`); the frames are read through `tests/support`.
 

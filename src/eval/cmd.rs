@@ -167,6 +167,18 @@ fn progress(n: usize, msg: &str) -> indicatif::ProgressBar {
     pb
 }
 
+/// One progress line per evaluated pair: runtime, matches, pose error (or the failure).
+fn pair_line(what: &str, r: &PairRecord) -> String {
+    let e = &r.eval;
+    match &r.error {
+        Some(err) => format!("{what} {} {}: failed: {err}", e.name0, e.name1),
+        None => format!(
+            "{what} {} {}: {:.2} s, {} matches, pose error {:.2}°",
+            e.name0, e.name1, e.seconds, e.n_matches, e.pose_error
+        ),
+    }
+}
+
 fn finish(name: &str, recs: Vec<PairRecord>, secs: f64) -> MethodReport {
     let evals: Vec<PairEval> = recs.iter().map(|r| r.eval.clone()).collect();
     let mut branches = BTreeMap::new();
@@ -243,7 +255,7 @@ pub fn run_with(
                     baseline_match(&a, &b, pm.as_deref().unwrap_or(matcher), &bo)
                 });
                 pb.inc(1);
-                match r {
+                let rec = match r {
                     Ok(m) => PairRecord {
                         eval: PairEval::compute(p, &m, &pose, t0.elapsed().as_secs_f64()),
                         guided: None,
@@ -251,7 +263,10 @@ pub fn run_with(
                         matches: args.save_matches.then_some(m),
                     },
                     Err(e) => failed(p, &e),
-                }
+                };
+                let line = pair_line("baseline", &rec);
+                pb.suspend(|| eprintln!("{line}"));
+                rec
             })
             .collect();
         pb.finish_and_clear();
@@ -291,7 +306,7 @@ pub fn run_with(
                     guided_match(&a, &b, &region, &p.dataset(), m, &go)
                 });
                 pb.inc(1);
-                match r {
+                let rec = match r {
                     Ok(g) => {
                         let ev =
                             PairEval::compute(p, &g.matches, &pose, t0.elapsed().as_secs_f64());
@@ -324,7 +339,10 @@ pub fn run_with(
                         }
                     }
                     Err(e) => failed(p, &e),
-                }
+                };
+                let line = pair_line("guided", &rec);
+                pb.suspend(|| eprintln!("{line}"));
+                rec
             })
             .collect();
         pb.finish_and_clear();
