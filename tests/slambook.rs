@@ -25,6 +25,17 @@ fn data() -> Option<PathBuf> {
     support::shared_data("data/slambook_rgbd/pairs.txt").map(|f| f.with_file_name(""))
 }
 
+/// dloc's `NN` on plain SIFT.
+fn sift_mnn() -> Box<dyn Matcher> {
+    MatcherArgs {
+        matcher: MatcherKind::SiftMnn,
+        descriptor: Descriptor::Sift,
+        ..Default::default()
+    }
+    .build()
+    .unwrap()
+}
+
 fn twc(line: &str) -> Mat4 {
     let v: Vec<f64> = line
         .split_whitespace()
@@ -90,13 +101,7 @@ fn gt_covisibility_matches_the_data_readme() {
 fn baseline_and_gt_oracle_guided_on_easy_pairs() {
     let Some(d) = data() else { return };
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
-    let matcher = MatcherArgs {
-        matcher: MatcherKind::SiftMnn,
-        descriptor: Descriptor::Sift,
-        ..Default::default()
-    }
-    .build()
-    .unwrap();
+    let matcher = sift_mnn();
     let src = GtCovis::new(d.clone());
     // 2→3 and 3→4 overlap ~47 %: both pipelines must recover the pose
     for p in pairs.iter().filter(|p| p.index == 4 || p.index == 7) {
@@ -271,13 +276,7 @@ fn guidance_helps_and_builtin_beats_opencv() {
     let Some(d) = data() else { return };
     let mode = Mode::Clean;
     let default = MatcherArgs::default().build().unwrap();
-    let mnn = MatcherArgs {
-        matcher: MatcherKind::SiftMnn,
-        descriptor: Descriptor::Sift,
-        ..Default::default()
-    }
-    .build()
-    .unwrap();
+    let mnn = sift_mnn();
     let opencv = MatcherArgs {
         matcher: MatcherKind::File,
         matches: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/opencv_matches")),

@@ -289,15 +289,10 @@ mod tests {
             BoxF::new(100.0, 100.0, 299.0, 199.0),
             BoxF::new(0.0, 0.0, 639.0, 479.0),
         ];
-        let p = plan_crops(
-            &boxes,
-            [(640, 480); 2],
-            CropPolicy::default(),
-            Mode::Official,
-        )
-        .unwrap();
+        let plan = |sizes, mode| plan_crops(&boxes, sizes, CropPolicy::default(), mode).unwrap();
+        let p = plan([(640, 480); 2], Mode::Official);
         assert_eq!(p[0].out, (640, 318), "official blows the 199×99 crop up");
-        let c = plan_crops(&boxes, [(640, 480); 2], CropPolicy::default(), Mode::Clean).unwrap();
+        let c = plan([(640, 480); 2], Mode::Clean);
         assert_eq!(
             (c[0].src, c[0].out, c[0].ratio),
             ([100, 100, 300, 200], (200, 100), (1.0, 1.0))
@@ -305,13 +300,7 @@ mod tests {
         assert_eq!(c[0].to_original([3.0, 4.0]), [103.0, 104.0]);
         assert_eq!(c[1].out, (640, 480));
         // a crop larger than the reference still shrinks to fit
-        let big = plan_crops(
-            &boxes,
-            [(640, 480), (320, 240)],
-            CropPolicy::default(),
-            Mode::Clean,
-        )
-        .unwrap();
+        let big = plan([(640, 480), (320, 240)], Mode::Clean);
         assert_eq!(big[1].out, (320, 240));
         assert_eq!(big[0].out, (200, 100));
     }

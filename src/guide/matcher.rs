@@ -65,6 +65,22 @@ impl MatchContext {
     }
 }
 
+/// Matches index `n0` / `n1` keypoints; `n_conf` (if given) confidences, one per match.
+fn check_matches(n0: usize, n1: usize, pairs: &[[usize; 2]], n_conf: Option<usize>) -> Result<()> {
+    if let Some(n) = n_conf.filter(|&n| n != pairs.len()) {
+        return Err(Error::Input(format!(
+            "{} matches but {n} confidences",
+            pairs.len()
+        )));
+    }
+    if let Some(m) = pairs.iter().find(|m| m[0] >= n0 || m[1] >= n1) {
+        return Err(Error::Input(format!(
+            "match {m:?} indexing past the keypoints ({n0} / {n1})"
+        )));
+    }
+    Ok(())
+}
+
 /// Per-view keypoint filter called between detection and matching: `(view, keypoints)` →
 /// keep-mask. Detector-free matchers ignore it.
 pub type KeypointFilter<'a> = &'a (dyn Fn(usize, &[[f32; 2]]) -> Vec<bool> + Sync);
@@ -96,21 +112,13 @@ impl MatchSet {
     }
     /// Check indices and lengths (a user matcher may return anything).
     pub fn validate(&self) -> Result<()> {
-        if self.conf.len() != self.pairs.len() {
-            return Err(Error::Input(format!(
-                "matcher returned {} matches but {} confidences",
-                self.pairs.len(),
-                self.conf.len()
-            )));
-        }
-        for p in &self.pairs {
-            if p[0] >= self.kpts0.len() || p[1] >= self.kpts1.len() {
-                return Err(Error::Input(format!(
-                    "matcher returned an out-of-range match {p:?}"
-                )));
-            }
-        }
-        Ok(())
+        check_matches(
+            self.kpts0.len(),
+            self.kpts1.len(),
+            &self.pairs,
+            Some(self.conf.len()),
+        )
+        .map_err(|e| Error::Input(format!("matcher returned {e}")))
     }
 }
 
@@ -404,24 +412,8 @@ fn file_name() -> String {
 impl PrecomputedMatches {
     /// Check indices, confidences and coordinates.
     pub fn validate(&self) -> Result<()> {
-        if !self.conf.is_empty() && self.conf.len() != self.matches.len() {
-            return Err(Error::Input(format!(
-                "{} matches but {} confidences",
-                self.matches.len(),
-                self.conf.len()
-            )));
-        }
-        if let Some(m) = self
-            .matches
-            .iter()
-            .find(|m| m[0] >= self.kpts0.len() || m[1] >= self.kpts1.len())
-        {
-            return Err(Error::Input(format!(
-                "match {m:?} indexes past the keypoints ({} / {})",
-                self.kpts0.len(),
-                self.kpts1.len()
-            )));
-        }
+        let n_conf = (!self.conf.is_empty()).then_some(self.conf.len());
+        check_matches(self.kpts0.len(), self.kpts1.len(), &self.matches, n_conf)?;
         if let Some(p) = self
             .kpts0
             .iter()
@@ -908,7 +900,7 @@ mod tests {
             .validate()
             .unwrap_err()
             .to_string()
-            .contains("indexes past"));
+            .contains("indexing past"));
         let bad = PrecomputedMatches {
             conf: vec![1.0],
             ..pm.clone()
