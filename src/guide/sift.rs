@@ -3,9 +3,8 @@
 //! 36-bin orientation histograms with peaks ≥ 0.8·max, 4×4×8 descriptors clipped at 0.2 and
 //! quantised like OpenCV (×512, saturated to u8), then L2-normalised for cosine matching.
 //!
-//! Gradient orientations use a degree-7 odd polynomial for `atan` (max error ~0.01°, the accuracy
-//! class of OpenCV's `fastAtan2`; libm's `atan2f` was a quarter of the run time). Difference from
-//! OpenCV, on purpose: keypoints are reported in true pixel-centre coordinates (OpenCV's doubled
+//! Differences from OpenCV, on purpose: exact `atan2`/`exp` instead of the vectorised
+//! approximations, and keypoints are reported in true pixel-centre coordinates (OpenCV's doubled
 //! base image puts its keypoints 0.25 px off; see [`SiftParams::centre_fix`]).
 
 use super::image::{resize_cv, Grid, Image, Interp};
@@ -120,35 +119,21 @@ fn gaussian_blur(src: &Grid, sigma: f32) -> Grid {
             *b = row[i];
         }
         let out = &mut tmp[y * w..(y + 1) * w];
-        // symmetric kernel: pair tap kk with its mirror
-        let ru = r as usize;
-        for (o, &v) in out.iter_mut().zip(&buf[ru..ru + w]) {
-            *o = v * k[ru];
-        }
-        for kk in 0..ru {
-            let (a, b) = (&buf[kk..kk + w], &buf[2 * ru - kk..2 * ru - kk + w]);
-            let wk = k[kk];
-            for ((o, &va), &vb) in out.iter_mut().zip(a).zip(b) {
-                *o += (va + vb) * wk;
+        for (kk, &wk) in k.iter().enumerate() {
+            let s = &buf[kk..kk + w];
+            for (o, &v) in out.iter_mut().zip(s) {
+                *o += v * wk;
             }
         }
     }
     let mut data = vec![0f32; w * h];
     for y in 0..h as i64 {
         let out = &mut data[y as usize * w..(y as usize + 1) * w];
-        let ru = r as usize;
-        let row = |d: i64| {
-            let sy = reflect101(y + d, h as i64);
-            &tmp[sy * w..(sy + 1) * w]
-        };
-        for (o, &v) in out.iter_mut().zip(row(0)) {
-            *o = v * k[ru];
-        }
-        for kk in 0..ru {
-            let d = (ru - kk) as i64;
-            let wk = k[kk];
-            for ((o, &va), &vb) in out.iter_mut().zip(row(-d)).zip(row(d)) {
-                *o += (va + vb) * wk;
+        for (kk, &wk) in k.iter().enumerate() {
+            let sy = reflect101(y + kk as i64 - r, h as i64);
+            let s = &tmp[sy * w..(sy + 1) * w];
+            for (o, &v) in out.iter_mut().zip(s) {
+                *o += v * wk;
             }
         }
     }
@@ -181,55 +166,24 @@ struct Gradients {
     ori: Vec<f32>,
 }
 
-/// `atan2(y, x)` in degrees in [0, 360): a minimax polynomial for atan on [0, 1] (error ≲ 0.01°)
-/// unfolded to the octants; branch-free enough to vectorise.
-#[inline]
-pub fn fast_atan2_deg(y: f32, x: f32) -> f32 {
-    const P1: f32 = 0.999_787_84 * (180.0 / std::f32::consts::PI);
-    const P3: f32 = -0.325_808_4 * (180.0 / std::f32::consts::PI);
-    const P5: f32 = 0.155_578_65 * (180.0 / std::f32::consts::PI);
-    const P7: f32 = -0.044_326_556 * (180.0 / std::f32::consts::PI);
-    let (ax, ay) = (x.abs(), y.abs());
-    let (num, den, swap) = if ax >= ay {
-        (ay, ax, false)
-    } else {
-        (ax, ay, true)
-    };
-    let c = num / (den + f32::MIN_POSITIVE);
-    let c2 = c * c;
-    let mut a = (((P7 * c2 + P5) * c2 + P3) * c2 + P1) * c;
-    if swap {
-        a = 90.0 - a;
-    }
-    if x < 0.0 {
-        a = 180.0 - a;
-    }
-    if y < 0.0 {
-        a = 360.0 - a;
-    }
-    if a >= 360.0 {
-        a - 360.0
-    } else {
-        a
-    }
-}
-
 fn gradients(img: &Grid) -> Gradients {
     let (w, h) = (img.w, img.h);
     let mut mag = vec![0f32; w * h];
     let mut ori = vec![0f32; w * h];
-    if w < 3 || h < 3 {
-        return Gradients { mag, ori };
-    }
-    for y in 1..h - 1 {
-        let (up, row, down) = (img.row(y - 1), img.row(y), img.row(y + 1));
-        let m = &mut mag[y * w..(y + 1) * w];
-        let o = &mut ori[y * w..(y + 1) * w];
-        for x in 1..w - 1 {
-            let dx = row[x + 1] - row[x - 1];
-            let dy = up[x] - down[x];
-            m[x] = (dx * dx + dy * dy).sqrt();
-            o[x] = fast_atan2_deg(dy, dx);
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            let dx = img.get(x + 1, y) - img.get(x - 1, y);
+            let dy = img.get(x, y - 1) - img.get(x, y + 1);
+            let i = y * w + x;
+            mag[i] = (dx * dx + dy * dy).sqrt();
+            let mut a = dy.atan2(dx).to_degrees();
+            if a < 0.0 {
+                a += 360.0;
+            }
+            if a >= 360.0 {
+                a -= 360.0;
+            }
+            ori[i] = a;
         }
     }
     Gradients { mag, ori }
@@ -532,7 +486,10 @@ impl Sift {
                 let dx = img.get(xu + 1, yu) - img.get(xu - 1, yu);
                 let dy = img.get(xu, yu - 1) - img.get(xu, yu + 1);
                 let wgt = (((i * i + j * j) as f32) * expf_scale).exp();
-                let a = fast_atan2_deg(dy, dx);
+                let mut a = dy.atan2(dx).to_degrees();
+                if a < 0.0 {
+                    a += 360.0;
+                }
                 let mag = (dx * dx + dy * dy).sqrt();
                 let mut bin = ((n as f32 / 360.0) * a).round() as i64;
                 if bin >= n as i64 {
@@ -769,26 +726,6 @@ mod tests {
             }
         }
         g
-    }
-
-    #[test]
-    fn fast_atan2_is_within_a_hundredth_of_a_degree() {
-        let mut worst = 0f32;
-        for k in 0..20000 {
-            let t = k as f32 * 0.000_314_159_27;
-            for r in [1e-3f32, 1.0, 250.0] {
-                let (y, x) = (r * t.sin(), r * t.cos());
-                let want = (y.atan2(x).to_degrees() + 360.0) % 360.0;
-                let got = fast_atan2_deg(y, x);
-                assert!((0.0..360.0).contains(&got), "{got}");
-                let d = (got - want).abs();
-                worst = worst.max(d.min(360.0 - d));
-            }
-        }
-        assert!(worst < 0.01, "max error {worst}°");
-        assert_eq!(fast_atan2_deg(0.0, 0.0), 0.0);
-        assert_eq!(fast_atan2_deg(0.0, -1.0), 180.0);
-        assert_eq!(fast_atan2_deg(-1.0, 0.0), 270.0);
     }
 
     #[test]
