@@ -2,7 +2,7 @@
 """Test-data generator (never used by the engine): OpenCV SIFT_create() defaults on slambook frames.
 
     python3 -m venv /tmp/cvenv && /tmp/cvenv/bin/pip install opencv-python-headless numpy
-    /tmp/cvenv/bin/python scripts/gen_sift_opencv.py ../shared/data/slambook_rgbd tests/data/sift_opencv
+    /tmp/cvenv/bin/python scripts/gen_sift_opencv.py tests/data/slambook_rgbd tests/data/sift_opencv
 
 Per frame F (grey = cv2.cvtColor(imread(F), COLOR_BGR2GRAY), BT.601, rounded to uint8):
   F.kpts.txt   one keypoint a line: x y size angle response octave (OpenCV KeyPoint fields)

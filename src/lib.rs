@@ -2,6 +2,7 @@
 //! backend, co-visibility-guided matching and pose evaluation. See `README.md`.
 
 pub mod backend;
+pub mod cli;
 pub mod convert;
 pub mod cpu;
 pub mod error;
@@ -11,6 +12,7 @@ pub mod guide;
 pub mod kernels;
 pub mod model;
 pub mod pipeline;
+pub mod source;
 pub mod validate;
 
 pub use backend::{Backend, TensorLike};

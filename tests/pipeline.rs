@@ -1,27 +1,27 @@
 //! The image-pair pipeline end to end on the golden tiny model and real images
-//! (`../shared/golden`, `../shared/data/slambook_rgbd`): GPU vs CPU backend, the backend
+//! (`tests/data/golden`, `tests/data/slambook_rgbd`): GPU vs CPU backend, the backend
 //! post-processing vs the CPU reference of `guide::region`, the `covis` CLI (single pair, batch
 //! with bad pairs, resume), and its output read back by the `--masks` region source.
-//! Missing data: fail under `CI`, skip loudly otherwise. No GPU adapter: same rule.
+//! Missing data is a failure. No GPU adapter: fail under `CI`, skip loudly otherwise.
 
 use samatcher::gpu::Gpu;
 use samatcher::guide::image::{load_rgb, Grid};
 use samatcher::guide::region::{raw_to_region, RawCovis};
-use samatcher::guide::source::read_region_dir;
 use samatcher::model::Config;
 use samatcher::pipeline::decode::decode_file;
 use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model};
+use samatcher::source::read_region_dir;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 mod support;
 
-fn data() -> Option<(PathBuf, PathBuf, PathBuf)> {
-    Some((
-        support::shared_data("golden/tiny_flash_seed7.safetensors")?,
-        support::shared_data("golden/tiny.json")?,
-        support::shared_data("data/slambook_rgbd/color")?,
-    ))
+fn data() -> (PathBuf, PathBuf, PathBuf) {
+    (
+        support::golden_file("tiny_flash_seed7"),
+        support::config_file("tiny"),
+        support::test_data("slambook_rgbd/color"),
+    )
 }
 
 fn gpu() -> Option<Gpu> {
@@ -80,9 +80,7 @@ fn check_post_against_reference(c: &Covis) {
 
 #[test]
 fn golden_model_on_real_images_gpu_vs_cpu() {
-    let Some((model, cfg, color)) = data() else {
-        return;
-    };
+    let (model, cfg, color) = data();
     let cfg = Config::from_json_file(&cfg).unwrap();
     let o = CovisOpts::default();
     let ce = Engine::cpu();
@@ -141,9 +139,7 @@ fn bin() -> Command {
 
 #[test]
 fn covis_cli_single_and_batch() {
-    let Some((model, cfg, color)) = data() else {
-        return;
-    };
+    let (model, cfg, color) = data();
     let tmp = std::env::temp_dir().join(format!("samatcher-covis-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).unwrap();
@@ -272,10 +268,47 @@ fn covis_cli_single_and_batch() {
 
 #[test]
 fn decode_matches_the_eval_loader_on_real_png() {
-    let Some((_, _, color)) = data() else { return };
+    let (_, _, color) = data();
     let d = decode_file(&color.join("2.png")).unwrap();
     let img = load_rgb(&color.join("2.png")).unwrap();
-    let back = samatcher::pipeline::source::image_to_rgb8(&img).unwrap();
+    let back = samatcher::source::model::image_to_rgb8(&img).unwrap();
     assert_eq!(d.rgb, back);
     assert_eq!(d.info.exif_orientation, 1);
+}
+
+/// A lost device (`wgpu::Device::destroy`) surfaces as a typed error, and a new `Engine` opens and
+/// runs afterwards in the same process (issue 9, defect 5).
+#[test]
+fn lost_device_is_a_typed_error_and_a_new_engine_runs() {
+    if gpu().is_none() {
+        return;
+    }
+    let (model, cfg, color) = data();
+    let cfg = Config::from_json_file(&cfg).unwrap();
+    let o = CovisOpts::default();
+    let choice = samatcher::gpu::AdapterChoice::from_env();
+    let e = Engine::gpu(&choice).unwrap();
+    let m = e.load_model(&model, Some(cfg.clone())).unwrap();
+    let before = run(&e, &m, &color, &o);
+    e.be.device().destroy();
+    match e.run_paths(&m, &color.join("1.png"), &color.join("3.png"), &o) {
+        Err(samatcher::Error::DeviceLost(msg)) => eprintln!("after destroy: device lost: {msg}"),
+        Err(other) => panic!("expected Error::DeviceLost, got {other:?}"),
+        Ok(_) => panic!("a destroyed device produced a result"),
+    }
+    assert!(matches!(
+        e.load_model(&model, Some(cfg.clone())),
+        Err(samatcher::Error::DeviceLost(_))
+    ));
+    drop(m);
+    drop(e);
+    let e2 = Engine::gpu(&choice).expect("a new engine after a lost device");
+    let m2 = e2.load_model(&model, Some(cfg)).unwrap();
+    let after = run(&e2, &m2, &color, &o);
+    for v in 0..2 {
+        assert_eq!(
+            after.post.views[v].soft.data,
+            before.post.views[v].soft.data
+        );
+    }
 }

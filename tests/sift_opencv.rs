@@ -1,6 +1,6 @@
 //! The built-in SIFT against OpenCV's `SIFT_create()` (cv2 5.1.0 from pip) on two real slambook frames. The OpenCV
 //! keypoints and descriptors are committed under `tests/data/sift_opencv/` (made by
-//! `scripts/gen_sift_opencv.py`); the frames are read through `tests/support`.
+//! `scripts/gen_sift_opencv.py`); the frames are `tests/data/slambook_rgbd/color/{1,2}.png`.
 
 mod support;
 
@@ -42,10 +42,10 @@ fn read_cv(frame: &str) -> (Vec<CvKp>, Vec<u8>) {
 }
 
 /// `cvtColor(imread(F), COLOR_BGR2GRAY)`: BT.601 rounded to u8 levels, in [0, 1].
-fn gray(frame: &str) -> Option<Grid> {
-    let p = support::shared_data(&format!("data/slambook_rgbd/color/{frame}.png"))?;
+fn gray(frame: &str) -> Grid {
+    let p = support::test_data(&format!("slambook_rgbd/color/{frame}.png"));
     let g = load_rgb(&p).unwrap().to_gray(GrayWeights::BT601);
-    Some(g.map(|v| (v * 255.0).round() / 255.0))
+    g.map(|v| (v * 255.0).round() / 255.0)
 }
 
 /// Our keypoints in OpenCV's convention (no centre fix) with raw u8-range descriptors.
@@ -94,7 +94,7 @@ fn to_features(kps: &[[f32; 2]], desc: impl Iterator<Item = f32>) -> Features {
 #[test]
 fn keypoints_and_descriptors_match_opencv() {
     for frame in ["1", "2"] {
-        let Some(g) = gray(frame) else { return };
+        let g = gray(frame);
         let (cv, cvd) = read_cv(frame);
         let (kp, desc) = ours(&g);
         // repeatability both ways: positions within 1 px
@@ -170,9 +170,7 @@ fn keypoints_and_descriptors_match_opencv() {
 
 #[test]
 fn matching_results_match_opencv() {
-    let (Some(g0), Some(g1)) = (gray("1"), gray("2")) else {
-        return;
-    };
+    let (g0, g1) = (gray("1"), gray("2"));
     let want: Vec<usize> = std::fs::read_to_string(data_dir().join("pair.txt"))
         .unwrap()
         .lines()

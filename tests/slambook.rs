@@ -1,11 +1,9 @@
-//! Real RGB-D pairs (`../shared/data/slambook_rgbd`): pair-file conventions, ground-truth
+//! Real RGB-D pairs (`tests/data/slambook_rgbd`): pair-file conventions, ground-truth
 //! co-visibility against the data README, and the baseline / GT-oracle-guided pipeline end to end.
-//! Without the data these tests fail when `CI` is set and skip loudly otherwise.
+//! Missing data is a failure.
 //!
-//! Files read: `pairs.txt`, `pose_Twc_txyz_qxyzw.txt`, `color/{1..5}.png`, `depth/{1..5}.png`
-//! (through `tests/support`), and the committed OpenCV matches `tests/data/opencv_matches/`.
-
-mod support;
+//! Files read: `tests/data/slambook_rgbd/` (through `tests/support`) and the committed OpenCV
+//! matches `tests/data/opencv_matches/`.
 
 use rayon::prelude::*;
 use samatcher::eval::dataset::{read_pairs, PairFormat};
@@ -17,12 +15,14 @@ use samatcher::guide::image::load_rgb;
 use samatcher::guide::matcher::{Descriptor, Matcher};
 use samatcher::guide::matcher::{MatcherArgs, MatcherKind};
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
-use samatcher::guide::source::{GtCovis, RegionSource};
 use samatcher::guide::Mode;
+use samatcher::source::{GtCovis, RegionSource};
 use std::path::{Path, PathBuf};
 
-fn data() -> Option<PathBuf> {
-    support::shared_data("data/slambook_rgbd/pairs.txt").map(|f| f.with_file_name(""))
+mod support;
+
+fn data() -> PathBuf {
+    support::test_data("slambook_rgbd")
 }
 
 /// dloc's `NN` on plain SIFT.
@@ -54,7 +54,7 @@ fn twc(line: &str) -> Mat4 {
 
 #[test]
 fn pair_file_matches_the_camera_poses() {
-    let Some(d) = data() else { return };
+    let d = data();
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
     assert_eq!(pairs.len(), 10);
     let poses: Vec<Mat4> = std::fs::read_to_string(d.join("pose_Twc_txyz_qxyzw.txt"))
@@ -79,7 +79,7 @@ fn pair_file_matches_the_camera_poses() {
 
 #[test]
 fn gt_covisibility_matches_the_data_readme() {
-    let Some(d) = data() else { return };
+    let d = data();
     // README: co-visible fraction of valid-depth pixels, i→j, depth-consistent within ±5 %
     let want = [0.26, 0.21, 0.13, 0.10, 0.48, 0.26, 0.21, 0.46, 0.37, 0.75];
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
@@ -99,7 +99,7 @@ fn gt_covisibility_matches_the_data_readme() {
 
 #[test]
 fn baseline_and_gt_oracle_guided_on_easy_pairs() {
-    let Some(d) = data() else { return };
+    let d = data();
     let pairs = read_pairs(&d.join("pairs.txt"), PairFormat::Dloc).unwrap();
     let matcher = sift_mnn();
     let src = GtCovis::new(d.clone());
@@ -163,7 +163,7 @@ fn baseline_and_gt_oracle_guided_on_easy_pairs() {
 
 #[test]
 fn match_cli_writes_its_outputs() {
-    let Some(d) = data() else { return };
+    let d = data();
     let out = std::env::temp_dir().join(format!("samatcher-match-cli-{}", std::process::id()));
     let st = std::process::Command::new(env!("CARGO_BIN_EXE_samatcher"))
         .args(["match", "--gt-covis", "--pairs"])
@@ -273,7 +273,7 @@ fn at_least(guided: [f64; 3], base: [f64; 3]) -> bool {
 /// the best unguided built-in matcher at every threshold.
 #[test]
 fn guidance_helps_and_builtin_beats_opencv() {
-    let Some(d) = data() else { return };
+    let d = data();
     let mode = Mode::Clean;
     let default = MatcherArgs::default().build().unwrap();
     let mnn = sift_mnn();

@@ -16,13 +16,11 @@
 //!
 //! Thread-safety: see [`engine`].
 
-pub mod cmd;
 pub mod decode;
 pub mod engine;
 pub mod output;
 pub mod overlay;
 pub mod postprocess;
 pub mod preprocess;
-pub mod source;
 
 pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};

@@ -1,5 +1,5 @@
 //! The per-pair output folder, in the format the `--masks DIR` region source reads
-//! ([`crate::guide::source`]): `mask0.png`, `mask1.png` (8-bit soft masks, P = v/255),
+//! ([`crate::source`]): `mask0.png`, `mask1.png` (8-bit soft masks, P = v/255),
 //! `result.json` (`bbox0`/`bbox1` = model boxes in original pixels, plus refined boxes, scores,
 //! flags, sizes, timings, adapter, model SHA-256), `overlay.png`, and with `raw` a
 //! `raw.safetensors` (`output.masks (1,2,h,w)` logits and `output.boxes0/1 (1,4)` as the golden
@@ -131,7 +131,15 @@ fn raw_bytes(c: &Covis) -> Result<Vec<u8>> {
             r.refined_box.to_array().to_vec(),
         ));
     }
-    let views: Vec<(String, safetensors::tensor::TensorView)> = t
+    f32_safetensors(&t, None).map_err(|e| Error::Other(format!("raw.safetensors: {e}")))
+}
+
+/// A safetensors file of named f32 tensors `(name, shape, values)` with optional metadata.
+pub fn f32_safetensors(
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    meta: Option<std::collections::HashMap<String, String>>,
+) -> Result<Vec<u8>> {
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
         .map(|(n, s, d)| {
             safetensors::tensor::TensorView::new(
@@ -143,7 +151,7 @@ fn raw_bytes(c: &Covis) -> Result<Vec<u8>> {
             .map_err(|e| Error::Other(format!("{n}: {e}")))
         })
         .collect::<Result<_>>()?;
-    safetensors::serialize(views, None).map_err(|e| Error::Other(format!("raw.safetensors: {e}")))
+    safetensors::serialize(views, meta).map_err(|e| Error::Other(e.to_string()))
 }
 
 /// Write the pair folder `dir` (created if missing). Files appear atomically, `result.json` last.

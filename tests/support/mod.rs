@@ -6,34 +6,70 @@ use std::collections::HashMap;
 use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
 
-/// `../shared/<rel>` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
-/// `SAMATCHER_SHARED` overrides the location of `../shared` (e.g. for a git worktree).
-pub fn shared_data(rel: &str) -> Option<PathBuf> {
-    let root = std::env::var_os("SAMATCHER_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
-    let p = root.join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "test data missing at {} (required when CI is set)",
-            p.display()
-        );
-    }
-    eprintln!("\n*** SKIPPING: test data missing at {} ***\n", p.display());
-    None
+pub mod golden_data;
+
+/// `tests/data/<rel>` (see `tests/data/README.md`). Missing data is a test failure, always.
+pub fn test_data(rel: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(rel);
+    assert!(
+        p.exists(),
+        "test data missing at {} (it ships with the repository: see tests/data/README.md)",
+        p.display()
+    );
+    p
 }
 
-/// `../shared/golden` relative to the crate; `None` (skip, loudly) if absent, panic under `CI`.
-pub fn golden_dir() -> Option<PathBuf> {
-    shared_data("golden/tiny_flash_seed7.safetensors").map(|f| f.with_file_name(""))
+/// `tests/data/golden`: the golden model's split files and the converter fixtures.
+pub fn golden_dir() -> PathBuf {
+    test_data("golden")
 }
 
-/// `../shared/spec` (holding the key table); skip or panic as [`shared_data`].
-pub fn spec_dir() -> Option<PathBuf> {
-    shared_data("spec/samatcher_hiera_l_keys.tsv").map(|f| f.with_file_name(""))
+/// `tests/data/spec` (holding the key table).
+pub fn spec_dir() -> PathBuf {
+    test_data("spec")
+}
+
+/// A model config of the repository (`configs/<name>.json`).
+pub fn config_file(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs")
+        .join(format!("{name}.json"));
+    assert!(p.is_file(), "config missing at {}", p.display());
+    p
+}
+
+/// The whole golden file of `variant` (`tiny_flash_seed7` or `tiny_cosine_seed7`: weights,
+/// inputs, outputs, intermediates, metadata), merged from its stored halves into
+/// `$CARGO_TARGET_TMPDIR/golden/` (rewritten, atomically, only when its bytes differ).
+pub fn golden_file(variant: &str) -> PathBuf {
+    static MERGED: std::sync::Mutex<Vec<(String, PathBuf)>> = std::sync::Mutex::new(Vec::new());
+    let mut merged = MERGED.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, p)) = merged.iter().find(|(v, _)| v == variant) {
+        return p.clone();
+    }
+    assert!(
+        golden_data::VARIANTS.contains(&variant),
+        "unknown golden variant {variant}"
+    );
+    let dir = golden_dir();
+    let read = |p: PathBuf| std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let bytes = golden_data::merge(
+        &read(dir.join(golden_data::COMMON)),
+        &read(dir.join(format!("{variant}.safetensors"))),
+    )
+    .unwrap_or_else(|e| panic!("golden data {variant}: {e}"));
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("golden");
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join(format!("{variant}.safetensors"));
+    if std::fs::read(&p).ok().as_deref() != Some(bytes.as_slice()) {
+        let tmp = d.join(format!("{variant}.{}.tmp", std::process::id()));
+        std::fs::write(&tmp, &bytes).unwrap();
+        std::fs::rename(&tmp, &p).unwrap();
+    }
+    merged.push((variant.to_string(), p.clone()));
+    p
 }
 
 /// A fresh, empty temporary directory for one test.
@@ -339,6 +375,9 @@ pub struct Layout {
     /// 2-D tensors stored transposed: views with strides `(1, rows)`.
     pub transpose_2d: bool,
     pub proto4: bool,
+    /// Every tensor stored as f16 (`HalfStorage`, rounded to nearest), as `model.half()` +
+    /// `torch.save` writes it.
+    pub half: bool,
 }
 
 /// A torch zip checkpoint holding `weights` (f32) with the given layout; `replace` substitutes
@@ -352,7 +391,17 @@ pub fn synth_checkpoint(
     let mut storages: Vec<(String, Vec<u8>)> = Vec::new();
     let mut entries = Vec::new();
     let mut shared = Vec::new();
+    let elem = if layout.half { 2 } else { 4 };
     for (i, (name, shape, data)) in weights.iter().enumerate() {
+        let data = &if layout.half {
+            data.chunks_exact(4)
+                .flat_map(|b| {
+                    half::f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])).to_le_bytes()
+                })
+                .collect()
+        } else {
+            data.clone()
+        };
         let name = rename
             .iter()
             .find(|(a, _)| a == name)
@@ -367,16 +416,16 @@ pub fn synth_checkpoint(
             entries.push((full, Val::Raw(raw.clone())));
             continue;
         }
-        let numel = (data.len() / 4) as u64;
+        let numel = (data.len() / elem) as u64;
         let (bytes, stride) =
             if layout.transpose_2d && shape.len() == 2 && shape[0] > 1 && shape[1] > 1 {
                 let (r, c) = (shape[0] as usize, shape[1] as usize);
                 let mut t = vec![0u8; data.len()];
                 for i in 0..r {
                     for j in 0..c {
-                        let src = (i * c + j) * 4;
-                        let dst = (j * r + i) * 4;
-                        t[dst..dst + 4].copy_from_slice(&data[src..src + 4]);
+                        let src = (i * c + j) * elem;
+                        let dst = (j * r + i) * elem;
+                        t[dst..dst + elem].copy_from_slice(&data[src..src + elem]);
                     }
                 }
                 (t, vec![1, r as u64])
@@ -384,7 +433,7 @@ pub fn synth_checkpoint(
                 (data.clone(), contiguous_stride(shape))
             };
         let (key, offset) = if layout.shared_storage {
-            let off = (shared.len() / 4) as u64;
+            let off = (shared.len() / elem) as u64;
             shared.extend_from_slice(&bytes);
             ("0".to_string(), off)
         } else {
@@ -394,7 +443,12 @@ pub fn synth_checkpoint(
         entries.push((
             full,
             Val::Tensor(TensorSpec {
-                storage_type: "FloatStorage".into(),
+                storage_type: if layout.half {
+                    "HalfStorage"
+                } else {
+                    "FloatStorage"
+                }
+                .into(),
                 key,
                 storage_numel: if layout.shared_storage { 0 } else { numel },
                 offset,
@@ -404,7 +458,7 @@ pub fn synth_checkpoint(
         ));
     }
     if layout.shared_storage {
-        let total = (shared.len() / 4) as u64;
+        let total = (shared.len() / elem) as u64;
         for (_, v) in entries.iter_mut() {
             if let Val::Tensor(t) = v {
                 t.storage_numel = total;

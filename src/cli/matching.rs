@@ -1,16 +1,16 @@
 //! `samatcher match`: guided matching on one pair; writes `matches.json`, `matches.txt` and
 //! `matches.png`.
 
-use super::draw::{render, MatchPlot};
-use super::filter::PostFilter;
-use super::image::load_rgb;
-use super::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
-use super::region::BoxF;
-use super::source::{save_region, GtCovis, MasksDir, RegionSource};
-use super::Mode;
 use crate::error::{Error, Result};
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
+use crate::guide::draw::{render, MatchPlot};
+use crate::guide::filter::PostFilter;
+use crate::guide::image::load_rgb;
+use crate::guide::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
+use crate::guide::region::BoxF;
+use crate::guide::Mode;
+use crate::source::{save_region, GtCovis, MasksDir, RegionSource};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -29,7 +29,9 @@ pub struct MatchArgs {
     #[arg(long)]
     pub gt_covis: bool,
     #[command(flatten)]
-    pub model: crate::pipeline::source::ModelArgs,
+    pub model: super::ModelArgs,
+    #[command(flatten)]
+    pub adapter: super::AdapterArgs,
     /// Pair file to take K0, K1 and T_0to1 from (the line whose names resolve to img0/img1).
     #[arg(long)]
     pub pairs: Option<PathBuf>,
@@ -37,7 +39,7 @@ pub struct MatchArgs {
     #[arg(long)]
     pub images: Option<PathBuf>,
     #[command(flatten)]
-    pub matcher: super::matcher::MatcherArgs,
+    pub matcher: crate::guide::matcher::MatcherArgs,
     #[arg(long, value_enum, default_value_t = Mode::Official)]
     pub mode: Mode,
     #[arg(long)]
@@ -54,7 +56,7 @@ struct MatchJson {
     img1: String,
     matcher: String,
     mode: Mode,
-    branch: Option<super::pipeline::Branch>,
+    branch: Option<crate::guide::pipeline::Branch>,
     boxes: Option<[BoxF; 2]>,
     n_kpts0: usize,
     n_kpts1: usize,
@@ -123,7 +125,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         }
     };
     let pm = matcher.for_pair(&pair.name0, &pair.name1)?;
-    let matcher: &dyn super::matcher::Matcher = pm.as_deref().unwrap_or(matcher.as_ref());
+    let matcher: &dyn crate::guide::matcher::Matcher = pm.as_deref().unwrap_or(matcher.as_ref());
     let source: Option<Box<dyn RegionSource>> = if let Some(m) = &a.masks {
         if m.join("mask0.png").exists() {
             Some(Box::new(SinglePairDir { dir: m.clone() }))
@@ -141,7 +143,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         g.cell = a.gt_cell;
         Some(Box::new(g))
     } else {
-        a.model.source()?
+        a.model.source(&a.adapter)?
     };
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     let (m, branch, boxes, soft): (PairMatches, _, _, _) = match &source {
@@ -266,9 +268,9 @@ impl RegionSource for SinglePairDir {
     fn region(
         &self,
         _pair: &PairGt,
-        img0: &super::image::Image,
-        img1: &super::image::Image,
-    ) -> Result<super::region::PairRegion> {
-        super::source::read_region_dir(&self.dir, img0, img1)
+        img0: &crate::guide::image::Image,
+        img1: &crate::guide::image::Image,
+    ) -> Result<crate::guide::region::PairRegion> {
+        crate::source::read_region_dir(&self.dir, img0, img1)
     }
 }
