@@ -253,7 +253,7 @@ pub fn run_with(
             .map(|p| {
                 let t0 = Instant::now();
                 let r = load_pair(&args.images, p).and_then(|(a, b)| {
-                    let pm = matcher.for_pair(&p.name0, &p.name1)?;
+                    let pm = matcher.for_pair(&p.key())?;
                     baseline_match(&a, &b, pm.as_deref().unwrap_or(matcher), &bo)
                 });
                 pb.inc(1);
@@ -303,7 +303,7 @@ pub fn run_with(
                 let t0 = Instant::now();
                 let r = load_pair(&args.images, p).and_then(|(a, b)| {
                     let region = src.region(p, &a, &b)?;
-                    let pm = matcher.for_pair(&p.name0, &p.name1)?;
+                    let pm = matcher.for_pair(&p.key())?;
                     let m = pm.as_deref().unwrap_or(matcher);
                     guided_match(&a, &b, &region, &p.dataset(), m, &go)
                 });

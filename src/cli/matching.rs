@@ -124,7 +124,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
             crate::eval::dataset::parse_pair_line(&line, PairFormat::Dloc, 0)?
         }
     };
-    let pm = matcher.for_pair(&pair.name0, &pair.name1)?;
+    let pm = matcher.for_pair(&pair.key())?;
     let matcher: &dyn crate::guide::matcher::Matcher = pm.as_deref().unwrap_or(matcher.as_ref());
     let source: Option<Box<dyn RegionSource>> = if let Some(m) = &a.masks {
         if m.join("mask0.png").exists() {

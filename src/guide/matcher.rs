@@ -143,9 +143,10 @@ pub trait Matcher: Send + Sync {
         ctx: &MatchContext,
         filter: Option<KeypointFilter>,
     ) -> Result<MatchSet>;
-    /// A matcher specialised to one pair (`name0`, `name1` of the pair line), e.g. one holding
-    /// that pair's precomputed matches; `None` = use `self` for every pair.
-    fn for_pair(&self, _name0: &str, _name1: &str) -> Result<Option<Box<dyn Matcher>>> {
+    /// A matcher specialised to one pair (`key` = `"<stem0>-<stem1>"` of the pair line's names,
+    /// `PairGt::key`), e.g. one holding that pair's precomputed matches; `None` = use `self` for
+    /// every pair.
+    fn for_pair(&self, _key: &str) -> Result<Option<Box<dyn Matcher>>> {
         Ok(None)
     }
 }
@@ -508,10 +509,9 @@ pub struct MatchesDir {
 }
 
 impl MatchesDir {
-    pub fn path(&self, name0: &str, name1: &str) -> PathBuf {
-        let stem = crate::eval::dataset::stem;
-        self.dir
-            .join(format!("{}-{}.json", stem(name0), stem(name1)))
+    /// The match file of the pair with key `"<stem0>-<stem1>"`.
+    pub fn path(&self, key: &str) -> PathBuf {
+        self.dir.join(format!("{key}.json"))
     }
 }
 
@@ -530,8 +530,8 @@ impl Matcher for MatchesDir {
             "a match-file matcher needs the pair's names (Matcher::for_pair)".into(),
         ))
     }
-    fn for_pair(&self, name0: &str, name1: &str) -> Result<Option<Box<dyn Matcher>>> {
-        let mut m = PrecomputedMatches::read(&self.path(name0, name1))?;
+    fn for_pair(&self, key: &str) -> Result<Option<Box<dyn Matcher>>> {
+        let mut m = PrecomputedMatches::read(&self.path(key))?;
         m.name = self.name();
         Ok(Some(Box::new(m)))
     }
@@ -916,11 +916,11 @@ mod tests {
         std::fs::write(dir.join("a-b.json"), serde_json::to_string(&pm).unwrap()).unwrap();
         std::fs::write(dir.join("a-c.json"), "{\"kpts0\": 3}").unwrap();
         let md = MatchesDir { dir: dir.clone() };
-        let m = md.for_pair("x/a.png", "y/b.png").unwrap().unwrap();
+        let m = md.for_pair("a-b").unwrap().unwrap();
         assert!(m.name().starts_with("file:"));
-        let e = md.for_pair("x/a.png", "y/c.png").err().unwrap();
+        let e = md.for_pair("a-c").err().unwrap();
         assert!(e.to_string().contains("not a match file"), "{e}");
-        assert!(md.for_pair("x/a.png", "y/zz.png").is_err());
+        assert!(md.for_pair("a-zz").is_err());
         std::fs::remove_dir_all(&dir).ok();
     }
 
