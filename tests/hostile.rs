@@ -838,8 +838,18 @@ fn odd_values_are_refused() {
             .to_string();
         assert!(e.contains(needle), "{l}: {e}");
     }
-    let e = samatcher::cli::eval::build_matcher("sift-nn", 0, f32::NAN, None);
-    assert!(e.err().unwrap().to_string().contains("--nn-distance"));
+    for kind in [
+        samatcher::guide::matcher::MatcherKind::SiftMnn,
+        samatcher::guide::matcher::MatcherKind::SiftRatio,
+    ] {
+        let e = samatcher::guide::matcher::MatcherArgs {
+            matcher: kind,
+            max_distance: Some(f32::NAN),
+            ..Default::default()
+        }
+        .build();
+        assert!(e.err().unwrap().to_string().contains("--max-distance"));
+    }
     for bad in ["abc", "-5", "1e20", "12"] {
         let o = Command::new(EXE)
             .arg("info")

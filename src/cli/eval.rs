@@ -7,7 +7,7 @@ use crate::eval::metrics::{summarize, PairEval, Summary};
 use crate::eval::pose::PoseOpts;
 use crate::guide::filter::PostFilter;
 use crate::guide::image::{load_rgb, Image};
-use crate::guide::matcher::Matcher;
+use crate::guide::matcher::{Matcher, MatcherArgs};
 use crate::guide::pipeline::{
     baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts, PairMatches,
 };
@@ -50,18 +50,8 @@ pub struct EvalArgs {
     /// Official (quirks included) or Clean.
     #[arg(long, value_enum, default_value_t = Mode::Official)]
     pub mode: Mode,
-    /// Built-in matcher.
-    #[arg(long, default_value = "sift-nn")]
-    pub matcher: String,
-    /// SIFT: keep the best N keypoints (0 = all).
-    #[arg(long, default_value_t = 0)]
-    pub max_features: usize,
-    /// NN matcher: accept if 2(1 − cos) ≤ d² (dloc `NN`: 0.7); ≤ 0 disables.
-    #[arg(long, default_value_t = 0.7)]
-    pub nn_distance: f32,
-    /// NN matcher: Lowe ratio on descriptor distances (dloc's `ratio_threshold`; off by default).
-    #[arg(long)]
-    pub nn_ratio: Option<f32>,
+    #[command(flatten)]
+    pub matcher: MatcherArgs,
     /// Baseline long side (the official script's `--resize 1024`); -1 = original resolution.
     #[arg(long, default_value_t = 1024, allow_hyphen_values = true)]
     pub resize: i64,
@@ -83,45 +73,6 @@ pub struct EvalArgs {
     /// Also write every pair's matches (`<method>/<key>.json`).
     #[arg(long)]
     pub save_matches: bool,
-}
-
-/// A built-in matcher by name.
-pub fn build_matcher(
-    name: &str,
-    max_features: usize,
-    nn_distance: f32,
-    nn_ratio: Option<f32>,
-) -> Result<Box<dyn Matcher>> {
-    if nn_distance.is_nan() {
-        return Err(Error::Config(
-            "--nn-distance must be a number (≤ 0 disables the test), got NaN".into(),
-        ));
-    }
-    if nn_ratio.is_some_and(|r| !(r > 0.0 && r <= 1.0)) {
-        return Err(Error::Config(format!(
-            "--nn-ratio must be in (0, 1], got {nn_ratio:?}"
-        )));
-    }
-    let nn = crate::guide::matcher::NnParams {
-        distance_threshold: (nn_distance > 0.0).then_some(nn_distance),
-        ratio_threshold: nn_ratio,
-        mutual: true,
-    };
-    match name {
-        "sift-nn" | "sift" => {
-            let p = crate::guide::sift::SiftParams {
-                max_features,
-                ..Default::default()
-            };
-            Ok(Box::new(crate::guide::matcher::FeatureMatcher {
-                detector: crate::guide::sift::Sift::new(p),
-                nn,
-            }))
-        }
-        other => Err(Error::Config(format!(
-            "unknown matcher `{other}` (built in: sift-nn)"
-        ))),
-    }
 }
 
 /// Extra per-pair facts of the guided run.
@@ -218,6 +169,18 @@ fn progress(n: usize, msg: &str) -> indicatif::ProgressBar {
     pb
 }
 
+/// One progress line per evaluated pair: runtime, matches, pose error (or the failure).
+fn pair_line(what: &str, r: &PairRecord) -> String {
+    let e = &r.eval;
+    match &r.error {
+        Some(err) => format!("{what} {} {}: failed: {err}", e.name0, e.name1),
+        None => format!(
+            "{what} {} {}: {:.2} s, {} matches, pose error {:.2}°",
+            e.name0, e.name1, e.seconds, e.n_matches, e.pose_error
+        ),
+    }
+}
+
 fn finish(name: &str, recs: Vec<PairRecord>, secs: f64) -> MethodReport {
     let evals: Vec<PairEval> = recs.iter().map(|r| r.eval.clone()).collect();
     let mut branches = BTreeMap::new();
@@ -289,10 +252,12 @@ pub fn run_with(
             .par_iter()
             .map(|p| {
                 let t0 = Instant::now();
-                let r = load_pair(&args.images, p)
-                    .and_then(|(a, b)| baseline_match(&a, &b, matcher, &bo));
+                let r = load_pair(&args.images, p).and_then(|(a, b)| {
+                    let pm = matcher.for_pair(&p.key())?;
+                    baseline_match(&a, &b, pm.as_deref().unwrap_or(matcher), &bo)
+                });
                 pb.inc(1);
-                match r {
+                let rec = match r {
                     Ok(m) => PairRecord {
                         eval: PairEval::compute(p, &m, &pose, t0.elapsed().as_secs_f64()),
                         guided: None,
@@ -300,7 +265,10 @@ pub fn run_with(
                         matches: args.save_matches.then_some(m),
                     },
                     Err(e) => failed(p, &e),
-                }
+                };
+                let line = pair_line("baseline", &rec);
+                pb.suspend(|| eprintln!("{line}"));
+                rec
             })
             .collect();
         pb.finish_and_clear();
@@ -335,10 +303,12 @@ pub fn run_with(
                 let t0 = Instant::now();
                 let r = load_pair(&args.images, p).and_then(|(a, b)| {
                     let region = src.region(p, &a, &b)?;
-                    guided_match(&a, &b, &region, &p.dataset(), matcher, &go)
+                    let pm = matcher.for_pair(&p.key())?;
+                    let m = pm.as_deref().unwrap_or(matcher);
+                    guided_match(&a, &b, &region, &p.dataset(), m, &go)
                 });
                 pb.inc(1);
-                match r {
+                let rec = match r {
                     Ok(g) => {
                         let ev =
                             PairEval::compute(p, &g.matches, &pose, t0.elapsed().as_secs_f64());
@@ -371,7 +341,10 @@ pub fn run_with(
                         }
                     }
                     Err(e) => failed(p, &e),
-                }
+                };
+                let line = pair_line("guided", &rec);
+                pb.suspend(|| eprintln!("{line}"));
+                rec
             })
             .collect();
         pb.finish_and_clear();
@@ -495,12 +468,7 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
 /// `samatcher eval` entry point.
 pub fn run(args: &EvalArgs) -> Result<()> {
     crate::fsutil::prepare_out_dir(&args.out)?;
-    let matcher = build_matcher(
-        &args.matcher,
-        args.max_features,
-        args.nn_distance,
-        args.nn_ratio,
-    )?;
+    let matcher = args.matcher.build()?;
     let src = args.region_source()?;
     if src.is_none() && !args.no_guide {
         log::warn!("no region source (--masks / --gt-covis / --model): running the baseline only");

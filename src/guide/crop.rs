@@ -36,7 +36,7 @@ impl Default for CropPolicy {
 
 /// One view's crop: the integer source rectangle (end exclusive), the output size (and the
 /// intermediate size of the official double resize), the ratio and the back-mapping origin.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CropPlan {
     /// `[x0, y0, x1, y1)` in original pixels.
     pub src: [usize; 4],
@@ -168,7 +168,14 @@ pub fn plan_crops(
             )));
         }
         let (w, h) = (x1 - x0, y1 - y0);
-        let (nw, nh) = patch_resize(ref_w, ref_h, w, h, policy.fit);
+        let (nw, nh) = match (mode, patch_resize(ref_w, ref_h, w, h, policy.fit)) {
+            // Clean: an isotropic fit never upscales. The official fit blows small co-visible
+            // regions up to the full reference size (2-3x on slambook), where a detector sees
+            // interpolated texture at other scales than in the full image; at native resolution
+            // the crop's features are the full image's features inside the region.
+            (Mode::Clean, (nw, _)) if policy.fit == Fit::Isotropic && nw >= w => (w, h),
+            (_, s) => s,
+        };
         let (ow, oh) = (nw.div_ceil(d) * d, nh.div_ceil(d) * d);
         let first = match mode {
             Mode::Official => (nw, nh),
@@ -272,6 +279,28 @@ mod tests {
             .iter()
             .zip(&b.data)
             .any(|(x, y)| (x - y).abs() > 1e-3));
+    }
+
+    #[test]
+    fn clean_never_upscales_an_isotropic_fit() {
+        let boxes = [
+            BoxF::new(100.0, 100.0, 299.0, 199.0),
+            BoxF::new(0.0, 0.0, 639.0, 479.0),
+        ];
+        let plan = |sizes, mode| plan_crops(&boxes, sizes, CropPolicy::default(), mode).unwrap();
+        let p = plan([(640, 480); 2], Mode::Official);
+        assert_eq!(p[0].out, (640, 318), "official blows the 199×99 crop up");
+        let c = plan([(640, 480); 2], Mode::Clean);
+        assert_eq!(
+            (c[0].src, c[0].out, c[0].ratio),
+            ([100, 100, 300, 200], (200, 100), (1.0, 1.0))
+        );
+        assert_eq!(c[0].to_original([3.0, 4.0]), [103.0, 104.0]);
+        assert_eq!(c[1].out, (640, 480));
+        // a crop larger than the reference still shrinks to fit
+        let big = plan([(640, 480), (320, 240)], Mode::Clean);
+        assert_eq!(big[1].out, (320, 240));
+        assert_eq!(big[0].out, (200, 100));
     }
 
     #[test]

@@ -1,10 +1,28 @@
-//! The plug-in points for matchers: [`Matcher`] (anything that matches two images) and
-//! [`Detector`] (keypoints + descriptors, matched by [`FeatureMatcher`] with dloc's mutual
-//! nearest neighbour `NN`).
+//! The plug-in points for matchers: [`Matcher`] (anything that matches two images),
+//! [`Detector`] (keypoints + descriptors, matched by [`FeatureMatcher`] with mutual nearest
+//! neighbour or Lowe's ratio test) and [`PrecomputedMatches`] (keypoints + matches made elsewhere,
+//! e.g. SuperPoint + LightGlue, given by the caller or read from a file by [`MatchesDir`]).
+//! [`MatcherArgs`] is the command-line face of all of them (`eval` and `match`).
+//!
+//! # Match-file format (`--matcher file --matches DIR`)
+//!
+//! One JSON file per pair, `DIR/<stem0>-<stem1>.json` (the stems of the pair line's two names):
+//!
+//! ```json
+//! { "kpts0": [[x, y], ...], "kpts1": [[x, y], ...], "matches": [[i0, i1], ...], "conf": [c, ...] }
+//! ```
+//!
+//! Keypoints are in original-image pixels (x right, y down, integer = pixel centre); `matches`
+//! index `kpts0` / `kpts1`; `conf` is optional (default 1). In the guided pipeline the keypoints
+//! are mapped into each crop, those outside it or rejected by the keypoint prefilter are dropped
+//! with their matches, and the rest goes through the same back-mapping and post-filter as the
+//! built-in matcher's.
 
-use super::crop::CropPolicy;
+use super::crop::{CropPlan, CropPolicy};
 use super::image::Image;
 use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 /// The image layout a matcher wants.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -21,6 +39,46 @@ pub struct MatchContext {
     /// The size `(W, H)` the official pipeline normalises SuperGlue keypoints by: the full original
     /// images in Official mode (quirk), the actual inputs in Clean mode.
     pub norm_size: [(usize, usize); 2],
+    /// When the inputs are crops: how each was cut from its original image (`None`: the inputs
+    /// are the original images, possibly resized by the baseline's `scale`).
+    pub crops: Option<[CropPlan; 2]>,
+    /// Original pixels per input pixel `(sx, sy)` per view for uncropped inputs (the baseline's
+    /// resize; 1 at original resolution).
+    pub scale: [(f32, f32); 2],
+}
+
+impl MatchContext {
+    /// Full original images as inputs.
+    pub fn full(sizes: [(usize, usize); 2]) -> Self {
+        MatchContext {
+            norm_size: sizes,
+            crops: None,
+            scale: [(1.0, 1.0); 2],
+        }
+    }
+    /// Original pixel → input pixel of view `v`.
+    pub fn to_input(&self, v: usize, p: [f32; 2]) -> [f32; 2] {
+        match &self.crops {
+            Some(c) => c[v].to_crop(p),
+            None => [p[0] / self.scale[v].0, p[1] / self.scale[v].1],
+        }
+    }
+}
+
+/// Matches index `n0` / `n1` keypoints; `n_conf` (if given) confidences, one per match.
+fn check_matches(n0: usize, n1: usize, pairs: &[[usize; 2]], n_conf: Option<usize>) -> Result<()> {
+    if let Some(n) = n_conf.filter(|&n| n != pairs.len()) {
+        return Err(Error::Input(format!(
+            "{} matches but {n} confidences",
+            pairs.len()
+        )));
+    }
+    if let Some(m) = pairs.iter().find(|m| m[0] >= n0 || m[1] >= n1) {
+        return Err(Error::Input(format!(
+            "match {m:?} indexing past the keypoints ({n0} / {n1})"
+        )));
+    }
+    Ok(())
 }
 
 /// Per-view keypoint filter called between detection and matching: `(view, keypoints)` →
@@ -54,21 +112,13 @@ impl MatchSet {
     }
     /// Check indices and lengths (a user matcher may return anything).
     pub fn validate(&self) -> Result<()> {
-        if self.conf.len() != self.pairs.len() {
-            return Err(Error::Input(format!(
-                "matcher returned {} matches but {} confidences",
-                self.pairs.len(),
-                self.conf.len()
-            )));
-        }
-        for p in &self.pairs {
-            if p[0] >= self.kpts0.len() || p[1] >= self.kpts1.len() {
-                return Err(Error::Input(format!(
-                    "matcher returned an out-of-range match {p:?}"
-                )));
-            }
-        }
-        Ok(())
+        check_matches(
+            self.kpts0.len(),
+            self.kpts1.len(),
+            &self.pairs,
+            Some(self.conf.len()),
+        )
+        .map_err(|e| Error::Input(format!("matcher returned {e}")))
     }
 }
 
@@ -93,6 +143,12 @@ pub trait Matcher: Send + Sync {
         ctx: &MatchContext,
         filter: Option<KeypointFilter>,
     ) -> Result<MatchSet>;
+    /// A matcher specialised to one pair (`key` = `"<stem0>-<stem1>"` of the pair line's names,
+    /// `PairGt::key`), e.g. one holding that pair's precomputed matches; `None` = use `self` for
+    /// every pair.
+    fn for_pair(&self, _key: &str) -> Result<Option<Box<dyn Matcher>>> {
+        Ok(None)
+    }
 }
 
 /// Keypoints with scores and L2-normalised descriptors (`dim` floats per keypoint).
@@ -138,14 +194,40 @@ pub trait Detector: Send + Sync {
     fn detect(&self, img: &Image) -> Result<Features>;
 }
 
-/// dloc's `NN` matcher constants.
+/// Nearest-neighbour matcher constants (`Default`: dloc's `NN`, mutual with distance 0.7).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct NnParams {
-    /// Accept if 2·(1 − cos) ≤ distance_threshold² (0.7 → 0.49).
+    /// Accept if the L2 distance of the unit descriptors ≤ this, i.e. 2·(1 − cos) ≤ t² (0.7 → 0.49).
     pub distance_threshold: Option<f32>,
-    /// Lowe ratio on the squared distances (dloc's `ratio_threshold`, unused by the pipeline).
+    /// Lowe ratio: accept if best distance ≤ ratio · second-best distance (OpenCV's
+    /// `knnMatch(k=2)` test; dloc's `ratio_threshold`).
     pub ratio_threshold: Option<f32>,
     pub mutual: bool,
+}
+
+impl NnParams {
+    /// Lowe's ratio test, one-directional like OpenCV's `BFMatcher.knnMatch` + ratio.
+    pub fn ratio(r: f32) -> Self {
+        NnParams {
+            distance_threshold: None,
+            ratio_threshold: Some(r),
+            mutual: false,
+        }
+    }
+    /// Short description for tables (`mnn`, `mnn-d0.7`, `ratio0.8`, …).
+    pub fn describe(&self) -> String {
+        let mut s = match self.ratio_threshold {
+            Some(r) => format!("ratio{r}"),
+            None => "nn".into(),
+        };
+        if self.mutual {
+            s = format!("m{s}");
+        }
+        if let Some(d) = self.distance_threshold {
+            s.push_str(&format!("-d{d}"));
+        }
+        s
+    }
 }
 
 impl Default for NnParams {
@@ -272,7 +354,7 @@ pub struct FeatureMatcher<D: Detector> {
 
 impl<D: Detector> Matcher for FeatureMatcher<D> {
     fn name(&self) -> String {
-        format!("{}-nn", self.detector.name())
+        format!("{}-{}", self.detector.name(), self.nn.describe())
     }
     fn input(&self) -> ColorInput {
         self.detector.input()
@@ -305,6 +387,280 @@ impl<D: Detector> Matcher for FeatureMatcher<D> {
             }
         }
         Ok(out)
+    }
+}
+
+/// Keypoints and matches made elsewhere (original-image pixels), as a [`Matcher`] for one pair:
+/// the caller's way in for learned matchers. On crops the keypoints are mapped into each crop
+/// ([`MatchContext::to_input`]); keypoints outside the input, or rejected by the pipeline's
+/// keypoint filter, are dropped with their matches. The images themselves are not looked at.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PrecomputedMatches {
+    pub kpts0: Vec<[f32; 2]>,
+    pub kpts1: Vec<[f32; 2]>,
+    pub matches: Vec<[usize; 2]>,
+    #[serde(default)]
+    pub conf: Vec<f32>,
+    /// Name reported in tables.
+    #[serde(default = "file_name")]
+    pub name: String,
+}
+
+fn file_name() -> String {
+    "file".into()
+}
+
+impl PrecomputedMatches {
+    /// Check indices, confidences and coordinates.
+    pub fn validate(&self) -> Result<()> {
+        let n_conf = (!self.conf.is_empty()).then_some(self.conf.len());
+        check_matches(self.kpts0.len(), self.kpts1.len(), &self.matches, n_conf)?;
+        if let Some(p) = self
+            .kpts0
+            .iter()
+            .chain(&self.kpts1)
+            .find(|p| !(p[0].is_finite() && p[1].is_finite()))
+        {
+            return Err(Error::Input(format!("non-finite keypoint {p:?}")));
+        }
+        Ok(())
+    }
+
+    /// Read and validate one match file (format: module docs).
+    pub fn read(path: &Path) -> Result<Self> {
+        let txt = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let m: PrecomputedMatches = serde_json::from_str(&txt)
+            .map_err(|e| Error::Input(format!("{}: not a match file: {e}", path.display())))?;
+        m.validate()
+            .map_err(|e| Error::Input(format!("{}: {e}", path.display())))?;
+        Ok(m)
+    }
+}
+
+impl Matcher for PrecomputedMatches {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn match_pair(
+        &self,
+        img0: &Image,
+        img1: &Image,
+        ctx: &MatchContext,
+        filter: Option<KeypointFilter>,
+    ) -> Result<MatchSet> {
+        self.validate()?;
+        let view = |v: usize, kp: &[[f32; 2]], img: &Image| {
+            let (w, h) = (img.w() as f32, img.h() as f32);
+            // inputs cover [-0.5, w - 0.5) in pixel-centre coordinates
+            let pts: Vec<[f32; 2]> = kp.iter().map(|&p| ctx.to_input(v, p)).collect();
+            let inside: Vec<bool> = pts
+                .iter()
+                .map(|p| p[0] >= -0.5 && p[1] >= -0.5 && p[0] < w - 0.5 && p[1] < h - 0.5)
+                .collect();
+            (pts, inside)
+        };
+        let (p0, mut in0) = view(0, &self.kpts0, img0);
+        let (p1, mut in1) = view(1, &self.kpts1, img1);
+        if let Some(f) = filter {
+            for (v, pts, inside) in [(0, &p0, &mut in0), (1, &p1, &mut in1)] {
+                let idx: Vec<usize> = (0..pts.len()).filter(|&i| inside[i]).collect();
+                let sub: Vec<[f32; 2]> = idx.iter().map(|&i| pts[i]).collect();
+                let keep = f(v, &sub);
+                for (k, &i) in idx.iter().enumerate() {
+                    inside[i] = keep.get(k).copied().unwrap_or(false);
+                }
+            }
+        }
+        // renumber the surviving keypoints
+        let renumber = |pts: &[[f32; 2]], inside: &[bool]| {
+            let mut map = vec![usize::MAX; pts.len()];
+            let mut out = Vec::new();
+            for i in 0..pts.len() {
+                if inside[i] {
+                    map[i] = out.len();
+                    out.push(pts[i]);
+                }
+            }
+            (out, map)
+        };
+        let (k0, m0) = renumber(&p0, &in0);
+        let (k1, m1) = renumber(&p1, &in1);
+        let mut set = MatchSet {
+            kpts0: k0,
+            kpts1: k1,
+            ..Default::default()
+        };
+        let mut order: Vec<usize> = (0..self.matches.len()).collect();
+        order.sort_by_key(|&i| self.matches[i][0]);
+        for i in order {
+            let [a, b] = self.matches[i];
+            if m0[a] != usize::MAX && m1[b] != usize::MAX {
+                set.pairs.push([m0[a], m1[b]]);
+                set.conf.push(self.conf.get(i).copied().unwrap_or(1.0));
+            }
+        }
+        Ok(set)
+    }
+}
+
+/// Precomputed matches read per pair from `DIR/<stem0>-<stem1>.json` (format: module docs).
+pub struct MatchesDir {
+    pub dir: PathBuf,
+}
+
+impl MatchesDir {
+    /// The match file of the pair with key `"<stem0>-<stem1>"`.
+    pub fn path(&self, key: &str) -> PathBuf {
+        self.dir.join(format!("{key}.json"))
+    }
+}
+
+impl Matcher for MatchesDir {
+    fn name(&self) -> String {
+        format!("file:{}", self.dir.display())
+    }
+    fn match_pair(
+        &self,
+        _: &Image,
+        _: &Image,
+        _: &MatchContext,
+        _: Option<KeypointFilter>,
+    ) -> Result<MatchSet> {
+        Err(Error::Config(
+            "a match-file matcher needs the pair's names (Matcher::for_pair)".into(),
+        ))
+    }
+    fn for_pair(&self, key: &str) -> Result<Option<Box<dyn Matcher>>> {
+        let mut m = PrecomputedMatches::read(&self.path(key))?;
+        m.name = self.name();
+        Ok(Some(Box::new(m)))
+    }
+}
+
+/// The matcher to use (`--matcher`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum MatcherKind {
+    /// Built-in SIFT + Lowe's ratio test (`--ratio`, 0.8), like OpenCV's `knnMatch` + ratio.
+    SiftRatio,
+    /// Built-in SIFT + mutual nearest neighbour with distance ≤ 0.7 (dloc's `NN`).
+    SiftMnn,
+    /// Keypoints + matches read per pair from `--matches DIR` (format: `guide::matcher` docs).
+    File,
+}
+
+/// Descriptor normalisation of the built-in SIFT (`--descriptor`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Descriptor {
+    /// L2-normalised SIFT (OpenCV's descriptor / 512).
+    Sift,
+    /// RootSIFT: L1-normalised, square root (Arandjelović & Zisserman 2012).
+    RootSift,
+}
+
+/// Matcher flags shared by `eval` and `match`.
+#[derive(clap::Args, Debug, Clone, PartialEq)]
+pub struct MatcherArgs {
+    /// Matcher; the default has the best pose AUC on the slambook pairs (README).
+    #[arg(long, value_enum, default_value_t = MatcherKind::SiftRatio)]
+    pub matcher: MatcherKind,
+    /// Lowe ratio of `sift-ratio` (best ≤ ratio · second-best distance).
+    #[arg(long, default_value_t = 0.8)]
+    pub ratio: f32,
+    /// Also require mutual nearest neighbours with `sift-ratio`.
+    #[arg(long)]
+    pub mutual: bool,
+    /// Maximum L2 distance of unit descriptors (default: 0.7 for `sift-mnn`, none for
+    /// `sift-ratio`; 0 disables).
+    #[arg(long)]
+    pub max_distance: Option<f32>,
+    /// Descriptor normalisation of the built-in SIFT (default: the better pose AUC, README).
+    #[arg(long, value_enum, default_value_t = Descriptor::RootSift)]
+    pub descriptor: Descriptor,
+    /// SIFT: keep the best N keypoints by response (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_features: usize,
+    /// `--matcher file`: the folder of per-pair match files.
+    #[arg(long, required_if_eq("matcher", "file"))]
+    pub matches: Option<PathBuf>,
+}
+
+impl Default for MatcherArgs {
+    fn default() -> Self {
+        MatcherArgs {
+            matcher: MatcherKind::SiftRatio,
+            ratio: 0.8,
+            mutual: false,
+            max_distance: None,
+            descriptor: Descriptor::RootSift,
+            max_features: 0,
+            matches: None,
+        }
+    }
+}
+
+impl MatcherArgs {
+    /// The nearest-neighbour constants of the built-in matchers.
+    pub fn nn_params(&self) -> Result<NnParams> {
+        if let Some(d) = self.max_distance {
+            if !(d >= 0.0) || !d.is_finite() {
+                return Err(Error::Config(format!(
+                    "--max-distance must be ≥ 0, got {d}"
+                )));
+            }
+        }
+        let dist = |default: Option<f32>| match self.max_distance {
+            Some(d) if d > 0.0 => Some(d),
+            Some(_) => None,
+            None => default,
+        };
+        match self.matcher {
+            MatcherKind::SiftRatio => {
+                if !(self.ratio > 0.0 && self.ratio <= 1.0) {
+                    return Err(Error::Config(format!(
+                        "--ratio must be in (0, 1], got {}",
+                        self.ratio
+                    )));
+                }
+                Ok(NnParams {
+                    distance_threshold: dist(None),
+                    ratio_threshold: Some(self.ratio),
+                    mutual: self.mutual,
+                })
+            }
+            _ => Ok(NnParams {
+                distance_threshold: dist(Some(0.7)),
+                ratio_threshold: None,
+                mutual: true,
+            }),
+        }
+    }
+
+    /// Build the matcher the flags describe.
+    pub fn build(&self) -> Result<Box<dyn Matcher>> {
+        if self.matcher == MatcherKind::File {
+            let dir = self
+                .matches
+                .clone()
+                .ok_or_else(|| Error::Config("--matcher file needs --matches DIR".into()))?;
+            if !dir.is_dir() {
+                return Err(Error::Config(format!(
+                    "--matches {}: not a folder",
+                    dir.display()
+                )));
+            }
+            return Ok(Box::new(MatchesDir { dir }));
+        }
+        let p = super::sift::SiftParams {
+            max_features: self.max_features,
+            root_sift: self.descriptor == Descriptor::RootSift,
+            ..Default::default()
+        };
+        Ok(Box::new(FeatureMatcher {
+            detector: super::sift::Sift::new(p),
+            nn: self.nn_params()?,
+        }))
     }
 }
 
@@ -366,6 +722,241 @@ mod tests {
             dim: 3,
         };
         assert!(nn_match(&a, &c, &NnParams::default()).is_err());
+    }
+
+    #[test]
+    fn ratio_test_is_lowe_on_distances() {
+        // a0: best b0 (d 0), second b1 → accepted; a1 = (1, 1): b1 and b2 nearly tie → rejected
+        let a = feats(&[[1.0, 0.0], [1.0, 1.0]]);
+        let b = feats(&[[1.0, 0.0], [1.0, 0.9], [0.9, 1.0]]);
+        let (m, _) = nn_match(&a, &b, &NnParams::ratio(0.8)).unwrap();
+        assert_eq!(m, vec![0, -1]);
+        // ratio 1 accepts any strict best; one candidate only → no second neighbour → rejected
+        let (m, _) = nn_match(&a, &b, &NnParams::ratio(1.0)).unwrap();
+        assert_eq!(m[0], 0);
+        assert!(m[1] >= 1);
+        let one = feats(&[[1.0, 0.0]]);
+        assert_eq!(
+            nn_match(&a, &one, &NnParams::ratio(0.8)).unwrap().0,
+            vec![-1, -1]
+        );
+        // a distance threshold on top: a1's best (cos .9986) is close enough only without it
+        let p = NnParams {
+            distance_threshold: Some(0.01),
+            ..NnParams::ratio(1.0)
+        };
+        assert_eq!(nn_match(&a, &b, &p).unwrap().0, vec![0, -1]);
+        // not mutual by default: two rows may pick the same column
+        let c = feats(&[[1.0, 0.0], [1.0, 0.1]]);
+        let d = feats(&[[1.0, 0.0], [0.0, 1.0]]);
+        assert_eq!(
+            nn_match(&c, &d, &NnParams::ratio(0.8)).unwrap().0,
+            vec![0, 0]
+        );
+        let mutual = NnParams {
+            mutual: true,
+            ..NnParams::ratio(0.8)
+        };
+        assert_eq!(nn_match(&c, &d, &mutual).unwrap().0, vec![0, -1]);
+        assert_eq!(mutual.describe(), "mratio0.8");
+        assert_eq!(NnParams::default().describe(), "mnn-d0.7");
+    }
+
+    #[test]
+    fn matcher_args_defaults_and_errors() {
+        let a = MatcherArgs::default();
+        assert_eq!(a.nn_params().unwrap(), NnParams::ratio(0.8));
+        assert_eq!(a.build().unwrap().name(), "rootsift-ratio0.8");
+        let mnn = MatcherArgs {
+            matcher: MatcherKind::SiftMnn,
+            descriptor: Descriptor::Sift,
+            ..Default::default()
+        };
+        assert_eq!(mnn.nn_params().unwrap(), NnParams::default());
+        assert_eq!(mnn.build().unwrap().name(), "sift-mnn-d0.7");
+        let off = MatcherArgs {
+            max_distance: Some(0.0),
+            ..mnn.clone()
+        };
+        assert_eq!(off.nn_params().unwrap().distance_threshold, None);
+        for bad in [
+            MatcherArgs {
+                ratio: 1.5,
+                ..Default::default()
+            },
+            MatcherArgs {
+                ratio: f32::NAN,
+                ..Default::default()
+            },
+            MatcherArgs {
+                max_distance: Some(-1.0),
+                ..Default::default()
+            },
+            MatcherArgs {
+                matcher: MatcherKind::File,
+                ..Default::default()
+            },
+            MatcherArgs {
+                matcher: MatcherKind::File,
+                matches: Some("/nonexistent-samatcher-dir".into()),
+                ..Default::default()
+            },
+        ] {
+            assert!(bad.build().is_err(), "{bad:?}");
+        }
+        // the flags parse as typed values
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            m: MatcherArgs,
+        }
+        let c =
+            Cli::try_parse_from(["x", "--matcher", "sift-mnn", "--descriptor", "sift"]).unwrap();
+        assert_eq!(c.m, mnn);
+        assert!(Cli::try_parse_from(["x", "--matcher", "sift-nn"]).is_err());
+        assert!(
+            Cli::try_parse_from(["x", "--matcher", "file"]).is_err(),
+            "file needs --matches"
+        );
+    }
+
+    fn plan(x0: usize, y0: usize, w: usize, h: usize, scale: f32) -> CropPlan {
+        let out = ((w as f32 * scale) as usize, (h as f32 * scale) as usize);
+        CropPlan {
+            src: [x0, y0, x0 + w, y0 + h],
+            first: out,
+            out,
+            ratio: (scale, scale),
+            origin: (x0 as f32, y0 as f32),
+            half_pixel: true,
+        }
+    }
+
+    #[test]
+    fn precomputed_matches_follow_crops_and_filters() {
+        let pm = PrecomputedMatches {
+            kpts0: vec![[10.0, 10.0], [50.0, 50.0], [60.0, 55.0], [90.0, 90.0]],
+            kpts1: vec![[12.0, 11.0], [52.0, 49.0], [61.0, 57.0], [91.0, 92.0]],
+            matches: vec![[3, 3], [0, 0], [1, 1], [2, 2]],
+            conf: vec![0.4, 0.1, 0.2, 0.3],
+            name: "ext".into(),
+        };
+        let img = |w, h| Image::from_gray(super::super::image::Grid::new(w, h, 0.0));
+        // full images: everything, sorted by index 0
+        let full = pm
+            .match_pair(
+                &img(100, 100),
+                &img(100, 100),
+                &MatchContext::full([(100, 100); 2]),
+                None,
+            )
+            .unwrap();
+        full.validate().unwrap();
+        assert_eq!(full.pairs, vec![[0, 0], [1, 1], [2, 2], [3, 3]]);
+        assert_eq!(full.conf, vec![0.1, 0.2, 0.3, 0.4]);
+        // crops [40, 80)² at 2x: kpts 1 and 2 inside, in crop pixels
+        let crops = [plan(40, 40, 40, 40, 2.0), plan(40, 40, 40, 40, 2.0)];
+        let ctx = MatchContext {
+            norm_size: [(100, 100); 2],
+            crops: Some(crops),
+            scale: [(1.0, 1.0); 2],
+        };
+        let c = pm
+            .match_pair(&img(80, 80), &img(80, 80), &ctx, None)
+            .unwrap();
+        assert_eq!(c.pairs.len(), 2);
+        assert_eq!(c.conf, vec![0.2, 0.3]);
+        let back = crops[0].to_original(c.kpts0[c.pairs[0][0]]);
+        assert!((back[0] - 50.0).abs() < 1e-4 && (back[1] - 50.0).abs() < 1e-4);
+        // the keypoint filter sees input coordinates and drops matches with its keypoints
+        let seen = std::sync::Mutex::new(Vec::new());
+        let f = |v: usize, k: &[[f32; 2]]| {
+            seen.lock().unwrap().push((v, k.len()));
+            k.iter().map(|p| v == 1 || p[0] < 40.0).collect()
+        };
+        let c = pm
+            .match_pair(&img(80, 80), &img(80, 80), &ctx, Some(&f))
+            .unwrap();
+        assert_eq!(c.pairs.len(), 1);
+        assert_eq!(c.conf, vec![0.2]);
+        assert_eq!(*seen.lock().unwrap(), vec![(0, 2), (1, 2)]);
+        // a resized baseline input (scale 2: 50×50 input for a 100×100 original)
+        let half = MatchContext {
+            scale: [(2.0, 2.0); 2],
+            ..MatchContext::full([(50, 50); 2])
+        };
+        let h = pm
+            .match_pair(&img(50, 50), &img(50, 50), &half, None)
+            .unwrap();
+        assert_eq!(h.kpts0[0], [5.0, 5.0]);
+        // bad files are clear errors
+        let bad = PrecomputedMatches {
+            matches: vec![[0, 9]],
+            conf: vec![],
+            ..pm.clone()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("indexing past"));
+        let bad = PrecomputedMatches {
+            conf: vec![1.0],
+            ..pm.clone()
+        };
+        assert!(bad.validate().is_err());
+        let bad = PrecomputedMatches {
+            kpts0: vec![[f32::NAN, 0.0]; 4],
+            ..pm.clone()
+        };
+        assert!(bad.validate().is_err());
+        let dir = std::env::temp_dir().join(format!("samatcher-pm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("a-b.json"), serde_json::to_string(&pm).unwrap()).unwrap();
+        std::fs::write(dir.join("a-c.json"), "{\"kpts0\": 3}").unwrap();
+        let md = MatchesDir { dir: dir.clone() };
+        let m = md.for_pair("a-b").unwrap().unwrap();
+        assert!(m.name().starts_with("file:"));
+        let e = md.for_pair("a-c").err().unwrap();
+        assert!(e.to_string().contains("not a match file"), "{e}");
+        assert!(md.for_pair("a-zz").is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn root_sift_descriptors_are_unit_and_differ() {
+        use super::super::sift::{Sift, SiftParams};
+        let mut g = super::super::image::Grid::new(64, 64, 0.0);
+        for y in 0..64 {
+            for x in 0..64 {
+                let (fx, fy) = (x as f32 - 32.0, y as f32 - 32.0);
+                g.set(
+                    x,
+                    y,
+                    0.5 + 0.4 * (-(fx * fx + fy * fy) / 60.0).exp() * (fx * 0.4).sin(),
+                );
+            }
+        }
+        let img = Image::from_gray(g);
+        let s = Sift::new(SiftParams::default()).detect(&img).unwrap();
+        let r = Sift::new(SiftParams {
+            root_sift: true,
+            ..Default::default()
+        })
+        .detect(&img)
+        .unwrap();
+        assert!(!s.is_empty());
+        assert_eq!(s.kpts, r.kpts);
+        for (a, b) in s.desc.chunks(s.dim).zip(r.desc.chunks(r.dim)) {
+            let n: f32 = b.iter().map(|v| v * v).sum();
+            assert!((n - 1.0).abs() < 1e-4, "unit L2 norm");
+            // RootSIFT = sqrt of the L1-normalised SIFT
+            let l1: f32 = a.iter().sum();
+            for (x, y) in a.iter().zip(b) {
+                assert!(((x / l1).sqrt() - y).abs() < 1e-5);
+            }
+        }
     }
 
     #[test]

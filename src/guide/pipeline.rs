@@ -157,9 +157,7 @@ pub fn crop_masks(
 }
 
 fn full_image_match(in0: &Image, in1: &Image, m: &dyn Matcher) -> Result<PairMatches> {
-    let ctx = MatchContext {
-        norm_size: [(in0.w(), in0.h()), (in1.w(), in1.h())],
-    };
+    let ctx = MatchContext::full([(in0.w(), in0.h()), (in1.w(), in1.h())]);
     let set = m.match_pair(in0, in1, &ctx, None)?;
     set.validate()?;
     Ok(PairMatches::from_set(&set, |p| p, |p| p))
@@ -208,6 +206,8 @@ pub fn guided_match(
                     Mode::Official => sizes,
                     Mode::Clean => [p[0].out, p[1].out],
                 },
+                crops: Some(p.clone()),
+                scale: [(1.0, 1.0); 2],
             };
             let set = matcher.match_pair(&c0, &c1, &ctx, Some(&filter))?;
             set.validate()?;
@@ -341,6 +341,8 @@ pub fn baseline_match(
     let (r1, s1) = baseline_input(&in1, opts.resize, stride, opts.pad_square)?;
     let ctx = MatchContext {
         norm_size: [(r0.w(), r0.h()), (r1.w(), r1.h())],
+        crops: None,
+        scale: [s0, s1],
     };
     let set = matcher.match_pair(&r0, &r1, &ctx, None)?;
     set.validate()?;
@@ -497,8 +499,8 @@ mod tests {
         assert_eq!(calls.len(), 1);
         assert_eq!(
             calls[0].0,
-            (400, 400),
-            "crop rescaled to the reference size"
+            (200, 200),
+            "Clean keeps the 200×200 crop at native resolution"
         );
         assert!(calls[0].2, "prefilter passed to the matcher");
     }
@@ -604,10 +606,11 @@ mod tests {
             boxes: [BoxF::new(0.0, 0.0, 399.0, 399.0); 2],
         };
         let img = rgb(400, 400);
-        // Official crops [100, 299) × [100, 199) (end exclusive) → 199×99 → 400×198; Clean 200×100 → 400×200
+        // Official crops [100, 299) × [100, 199) (end exclusive) → 199×99 → 400×198; Clean
+        // crops 200×100 and keeps it at native resolution (no upscaling)
         for (mode, want, input) in [
             (Mode::Official, (400, 400), (400, 198)),
-            (Mode::Clean, (400, 200), (400, 200)),
+            (Mode::Clean, (200, 100), (200, 100)),
         ] {
             let (orc, _) = setup(0, 0);
             let opts = GuidedOpts {
