@@ -155,7 +155,22 @@ fn summary(i: usize, a: &wgpu::Adapter) -> AdapterSummary {
     }
 }
 
+/// Mesa's implicit Vulkan layer `VK_LAYER_MESA_device_select` (installed with
+/// `mesa-vulkan-drivers`) connects to a Wayland/X11 display to rank devices; on a headless
+/// machine libwayland then prints `error: XDG_RUNTIME_DIR is invalid …` for every instance. The
+/// engine ranks adapters itself (`--adapter`, [`AdapterChoice`]), so the layer is switched off
+/// with its own variable `NODEVICE_SELECT=1`, unless the user has set that variable.
+fn quiet_device_select_layer() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("NODEVICE_SELECT").is_none() {
+            std::env::set_var("NODEVICE_SELECT", "1");
+        }
+    });
+}
+
 fn instance(backends: wgpu::Backends) -> wgpu::Instance {
+    quiet_device_select_layer();
     wgpu::Instance::new(wgpu::InstanceDescriptor {
         backends,
         flags: wgpu::InstanceFlags::empty(),
