@@ -182,6 +182,13 @@ pub fn checked_product(dims: &[u64]) -> Option<u64> {
     dims.iter().try_fold(1u64, |a, &d| a.checked_mul(d))
 }
 
+/// The file stem of a pair-file name (`"a/b/1.png"` → `"1"`), the name itself when it has none.
+pub fn stem(name: &str) -> String {
+    Path::new(name)
+        .file_stem()
+        .map_or_else(|| name.to_string(), |s| s.to_string_lossy().into_owned())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

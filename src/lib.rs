@@ -5,6 +5,7 @@ pub mod backend;
 pub mod cli;
 pub mod convert;
 pub mod cpu;
+pub mod decode;
 pub mod error;
 pub mod eval;
 pub mod finite;

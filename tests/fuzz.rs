@@ -438,7 +438,7 @@ fn fixtures_regressions() {
 /// Images: decoded under a small pixel limit and decode budget (so that no accepted header can
 /// legally ask for more than the allocation limit); PGM through the depth reader.
 fn image_target(data: &[u8]) {
-    let _ = samatcher::pipeline::decode::decode_bytes_with(data, "fuzz", 1 << 18, 8 << 20);
+    let _ = samatcher::decode::decode_bytes_with(data, "fuzz", 1 << 18, 8 << 20);
     if data.starts_with(b"P5") {
         if let Ok(g) = samatcher::eval::dataset::read_pgm(data) {
             assert_eq!(g.data.len(), g.w * g.h);
@@ -476,7 +476,7 @@ fn fuzz_image_decoders() {
         if b.starts_with(b"P5") {
             samatcher::eval::dataset::read_pgm(b).unwrap();
         } else {
-            samatcher::pipeline::decode::decode_bytes_with(b, "base", 1 << 18, 8 << 20).unwrap();
+            samatcher::decode::decode_bytes_with(b, "base", 1 << 18, 8 << 20).unwrap();
         }
     }
     let n = fuzz("image", 5, &bases, 1500, image_target);

@@ -8,7 +8,7 @@ use samatcher::gpu::Gpu;
 use samatcher::guide::image::{load_rgb, Grid};
 use samatcher::guide::region::{raw_to_region, RawCovis};
 use samatcher::model::Config;
-use samatcher::pipeline::decode::decode_file;
+use samatcher::decode::decode_file;
 use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model};
 use samatcher::source::read_region_dir;
 use std::path::{Path, PathBuf};

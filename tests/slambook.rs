@@ -58,8 +58,8 @@ fn pair_file_matches_the_camera_poses() {
         .map(twc)
         .collect();
     for p in &pairs {
-        let i: usize = samatcher::eval::dataset::stem(&p.name0).parse().unwrap();
-        let j: usize = samatcher::eval::dataset::stem(&p.name1).parse().unwrap();
+        let i: usize = samatcher::fsutil::stem(&p.name0).parse().unwrap();
+        let j: usize = samatcher::fsutil::stem(&p.name1).parse().unwrap();
         // T_0to1 = Tcw_j · Twc_i
         let t = poses[j - 1].inverse() * poses[i - 1];
         assert!(t.abs_diff_eq(p.t_0to1, 1e-4), "{} {}", p.name0, p.name1);

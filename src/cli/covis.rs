@@ -5,7 +5,7 @@ use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
-use crate::pipeline::decode::decode_bytes;
+use crate::decode::decode_bytes;
 use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
 use crate::pipeline::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
 use std::path::{Path, PathBuf};
@@ -26,9 +26,9 @@ pub struct CovisArgs {
     /// Second image (single-pair mode).
     #[arg(required_unless_present = "pairs")]
     pub img1: Option<PathBuf>,
-    /// Output folder (single pair: the pair folder; batch: the root of `<stem0>-<stem1>/`).
-    #[arg(short = 'o', long = "out")]
-    pub out: PathBuf,
+    /// Output folder (single pair: the pair folder; batch: the root of the pair folders).
+    #[command(flatten)]
+    pub out: super::OutDirArgs,
     /// Feed BGR instead of RGB (the official DISK / LoFTR pipelines do).
     #[arg(long)]
     pub bgr: bool,
@@ -128,7 +128,7 @@ fn print_result(c: &Covis) {
 /// `samatcher covis` entry point.
 pub fn run_covis(a: &CovisArgs) -> Result<()> {
     // `-o` is checked before the adapter, the model or any image is touched.
-    crate::fsutil::prepare_out_dir(&a.out)?;
+    a.out.prepare()?;
     if a.cpu {
         covis_with(Engine::cpu(), a)
     } else {
@@ -161,12 +161,12 @@ fn covis_with<B: EngineBackend>(e: Engine<B>, a: &CovisArgs) -> Result<()> {
     };
     let (c, d) = e.run_paths(&model, p0, p1, &opts)?;
     let ri = info([p0.display().to_string(), p1.display().to_string()]);
-    write_pair(&a.out, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
+    write_pair(&a.out.out, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
     println!(
         "{} on {} → {}",
         model.info.label,
         e.adapter(),
-        a.out.display()
+        a.out.out.display()
     );
     print_result(&c);
     print_timings(&c.timings);
@@ -188,8 +188,8 @@ fn batch<'a, B: EngineBackend>(
     if let Some((i, n)) = shard {
         pairs.retain(|p| p.index % n == i);
     }
-    let _lock = batch::lock_out_dir(&a.out, shard)?;
-    let stale = batch::clean_stale(&a.out);
+    let _lock = batch::lock_out_dir(&a.out.out, shard)?;
+    let stale = batch::clean_stale(&a.out.out);
     if stale > 0 {
         println!("removed {stale} stale partial output(s) of earlier, killed runs");
     }
@@ -199,7 +199,7 @@ fn batch<'a, B: EngineBackend>(
     let model_js = serde_json::to_value(&model.info).map_err(|e| Error::Other(e.to_string()))?;
     let mut todo: Vec<&BatchPair> = Vec::new();
     for p in &pairs {
-        match batch::done_state(&a.out.join(&p.key), p, &model_js) {
+        match batch::done_state(&a.out.out.join(&p.key), p, &model_js) {
             Done::Yes => {}
             Done::No => todo.push(p),
             Done::Other(m) => {
@@ -238,7 +238,7 @@ fn batch<'a, B: EngineBackend>(
                     return Err(Error::Other("interrupted".into()));
                 }
                 let ri = info([p.name0.clone(), p.name1.clone()]);
-                write_pair_staged(&a.out, &p.key, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
+                write_pair_staged(&a.out.out, &p.key, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
                 Ok(c.timings)
             });
         match r {
@@ -289,7 +289,7 @@ fn batch<'a, B: EngineBackend>(
              was left: rerun the same command to resume"
         )));
     }
-    let log = a.out.join(match shard {
+    let log = a.out.out.join(match shard {
         Some((i, n)) => format!("covis-failures-{i}-of-{n}.txt"),
         None => "covis-failures.txt".into(),
     });

@@ -28,14 +28,8 @@ pub struct EvalArgs {
     /// Root the pair names are relative to.
     #[arg(long)]
     pub images: PathBuf,
-    /// Region source: per-pair mask folders (`DIR/<stem0>-<stem1>/mask{0,1}.png + result.json`).
-    #[arg(long, conflicts_with = "gt_covis")]
-    pub masks: Option<PathBuf>,
-    /// Region source: ground-truth co-visibility from depth + poses (an oracle).
-    #[arg(long)]
-    pub gt_covis: bool,
     #[command(flatten)]
-    pub model: super::ModelArgs,
+    pub region: super::RegionArgs,
     #[command(flatten)]
     pub adapter: super::AdapterArgs,
     /// Only run the baseline.
@@ -44,9 +38,9 @@ pub struct EvalArgs {
     /// Skip the baseline.
     #[arg(long)]
     pub no_baseline: bool,
-    /// Output folder (metrics.md, metrics.json, <method>/pairs.jsonl).
-    #[arg(short, long)]
-    pub out: PathBuf,
+    /// Output folder: metrics.md, metrics.json, <method>/pairs.jsonl, eval-failures.txt.
+    #[command(flatten)]
+    pub out: super::OutDirArgs,
     /// Official (quirks included) or Clean.
     #[arg(long, value_enum, default_value_t = Mode::Official)]
     pub mode: Mode,
@@ -58,12 +52,6 @@ pub struct EvalArgs {
     /// Disable the mask post-filter (`--mask_filter`).
     #[arg(long)]
     pub no_post_filter: bool,
-    /// Depth units per metre for `--gt-covis` / IoU (1000 = millimetres).
-    #[arg(long, default_value_t = 1000.0)]
-    pub depth_scale: f32,
-    /// GT patch size (the training loader's 32 px; 1 = per-pixel masks).
-    #[arg(long, default_value_t = 32)]
-    pub gt_cell: usize,
     /// Pair file with SuperGlue's rot0/rot1 tokens.
     #[arg(long)]
     pub superglue_format: bool,
@@ -127,16 +115,11 @@ pub struct EvalReport {
 impl EvalArgs {
     /// The region source the flags ask for (`None` = baseline only).
     pub fn region_source(&self) -> Result<Option<Box<dyn RegionSource>>> {
-        if let Some(d) = &self.masks {
-            return Ok(Some(Box::new(MasksDir { root: d.clone() })));
-        }
-        if self.gt_covis {
-            let mut g = GtCovis::new(self.images.clone());
-            g.depth_scale = self.depth_scale;
-            g.cell = self.gt_cell;
-            return Ok(Some(Box::new(g)));
-        }
-        self.model.source(&self.adapter)
+        self.region.source(&self.images, &self.adapter, |d| {
+            Box::new(MasksDir {
+                root: d.to_path_buf(),
+            })
+        })
     }
 }
 
@@ -292,7 +275,7 @@ pub fn run_with(
         // GT masks for IoU when the source is not the GT itself
         let gt = (src.name() != "gt-covis").then(|| {
             let mut g = GtCovis::new(args.images.clone());
-            g.depth_scale = args.depth_scale;
+            g.depth_scale = args.region.depth_scale;
             g
         });
         let pb = progress(pairs.len(), "guided");
@@ -453,8 +436,8 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
                 let Some(mm) = &rec.matches else { continue };
                 let key = format!(
                     "{}-{}",
-                    crate::eval::dataset::stem(&rec.eval.name0),
-                    crate::eval::dataset::stem(&rec.eval.name1)
+                    crate::fsutil::stem(&rec.eval.name0),
+                    crate::fsutil::stem(&rec.eval.name1)
                 );
                 let p = dir.join(format!("{key}.json"));
                 let js = serde_json::to_string(mm).map_err(|e| Error::Other(e.to_string()))?;
@@ -467,7 +450,7 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
 
 /// `samatcher eval` entry point.
 pub fn run(args: &EvalArgs) -> Result<()> {
-    crate::fsutil::prepare_out_dir(&args.out)?;
+    let out = args.out.prepare()?;
     let matcher = args.matcher.build()?;
     let src = args.region_source()?;
     if src.is_none() && !args.no_guide {
@@ -479,9 +462,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         ));
     }
     let r = run_with(args, src.as_deref(), matcher.as_ref())?;
-    write_report(&args.out, &r, args)?;
+    write_report(out, &r, args)?;
     println!("{}", markdown(&r));
-    report_failures(&args.out, &r)
+    report_failures(out, &r)
 }
 
 /// Failed pairs (any method) go to `OUT/eval-failures.txt`, one line each, and make the run an

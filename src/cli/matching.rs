@@ -10,7 +10,7 @@ use crate::guide::image::load_rgb;
 use crate::guide::pipeline::{baseline_match, guided_match, BaselineOpts, GuidedOpts, PairMatches};
 use crate::guide::region::BoxF;
 use crate::guide::Mode;
-use crate::source::{save_region, GtCovis, MasksDir, RegionSource};
+use crate::source::{save_region, MasksDir, RegionSource};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -18,18 +18,11 @@ use std::path::{Path, PathBuf};
 pub struct MatchArgs {
     pub img0: PathBuf,
     pub img1: PathBuf,
-    /// Output folder.
-    #[arg(short, long)]
-    pub out: PathBuf,
-    /// Region: a pair folder with mask0.png / mask1.png / result.json, or a masks root holding
-    /// `<stem0>-<stem1>/`.
-    #[arg(long, conflicts_with = "gt_covis")]
-    pub masks: Option<PathBuf>,
-    /// Region: ground-truth co-visibility from depth (needs --pairs for K and the pose).
-    #[arg(long)]
-    pub gt_covis: bool,
+    /// Output folder: matches.json, matches.txt, matches.png (and region/ with --gt-covis).
     #[command(flatten)]
-    pub model: super::ModelArgs,
+    pub out: super::OutDirArgs,
+    #[command(flatten)]
+    pub region: super::RegionArgs,
     #[command(flatten)]
     pub adapter: super::AdapterArgs,
     /// Pair file to take K0, K1 and T_0to1 from (the line whose names resolve to img0/img1).
@@ -44,10 +37,6 @@ pub struct MatchArgs {
     pub mode: Mode,
     #[arg(long)]
     pub no_post_filter: bool,
-    #[arg(long, default_value_t = 1000.0)]
-    pub depth_scale: f32,
-    #[arg(long, default_value_t = 32)]
-    pub gt_cell: usize,
 }
 
 #[derive(Serialize)]
@@ -96,6 +85,7 @@ pub fn find_pair(pairs: &Path, root: &Path, img0: &Path, img1: &Path) -> Result<
 
 /// `samatcher match` entry point.
 pub fn run(a: &MatchArgs) -> Result<()> {
+    let out = a.out.prepare()?;
     let matcher = a.matcher.build()?;
     let root = a
         .images
@@ -126,26 +116,20 @@ pub fn run(a: &MatchArgs) -> Result<()> {
     };
     let pm = matcher.for_pair(&pair.key())?;
     let matcher: &dyn crate::guide::matcher::Matcher = pm.as_deref().unwrap_or(matcher.as_ref());
-    let source: Option<Box<dyn RegionSource>> = if let Some(m) = &a.masks {
+    if a.region.gt_covis && gt.is_none() {
+        return Err(Error::Config(
+            "--gt-covis needs --pairs (K and the pose come from the pair line)".into(),
+        ));
+    }
+    let source = a.region.source(&root, &a.adapter, |m| {
         if m.join("mask0.png").exists() {
-            Some(Box::new(SinglePairDir { dir: m.clone() }))
+            Box::new(SinglePairDir { dir: m.to_path_buf() })
         } else {
-            Some(Box::new(MasksDir { root: m.clone() }))
+            Box::new(MasksDir {
+                root: m.to_path_buf(),
+            })
         }
-    } else if a.gt_covis {
-        if gt.is_none() {
-            return Err(Error::Config(
-                "--gt-covis needs --pairs (K and the pose come from the pair line)".into(),
-            ));
-        }
-        let mut g = GtCovis::new(root.clone());
-        g.depth_scale = a.depth_scale;
-        g.cell = a.gt_cell;
-        Some(Box::new(g))
-    } else {
-        a.model.source(&a.adapter)?
-    };
-    std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
+    })?;
     let (m, branch, boxes, soft): (PairMatches, _, _, _) = match &source {
         Some(src) => {
             let region = src.region(&pair, &img0, &img1)?;
@@ -155,8 +139,8 @@ pub fn run(a: &MatchArgs) -> Result<()> {
                 ..Default::default()
             };
             let r = guided_match(&img0, &img1, &region, &pair.dataset(), matcher, &opts)?;
-            if a.gt_covis {
-                save_region(&a.out.join("region"), &region)?;
+            if a.region.gt_covis {
+                save_region(&out.join("region"), &region)?;
             }
             log::info!(
                 "branch {:?}, {} matches ({} before the post-filter)",
@@ -223,7 +207,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         err_t: et.map(|v| if v.is_finite() { v } else { -1.0 }),
         err_r: er.map(|v| if v.is_finite() { v } else { -1.0 }),
     };
-    let p = a.out.join("matches.json");
+    let p = out.join("matches.json");
     std::fs::write(
         &p,
         serde_json::to_string_pretty(&js).map_err(|e| Error::Other(e.to_string()))?,
@@ -236,7 +220,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
             r[0], r[1], r[2], r[3], r[4]
         ));
     }
-    let p = a.out.join("matches.txt");
+    let p = out.join("matches.txt");
     std::fs::write(&p, txt).map_err(|e| Error::io(&p, e))?;
     let plot = MatchPlot {
         img0: &img0,
@@ -247,12 +231,12 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         masks: soft.as_ref().map(|s| [&s[0], &s[1]]),
         boxes,
     };
-    let p = a.out.join("matches.png");
+    let p = out.join("matches.png");
     render(&plot).save(&p).map_err(|e| Error::Image {
         path: p.display().to_string(),
         msg: e.to_string(),
     })?;
-    println!("{} matches → {}", m.len(), a.out.display());
+    println!("{} matches → {}", m.len(), out.display());
     Ok(())
 }
 

@@ -1,5 +1,6 @@
 //! The command line: one module per command group, shared flattened argument groups
-//! ([`AdapterArgs`], [`ModelArgs`]); `src/bin/samatcher.rs` only parses and dispatches.
+//! ([`AdapterArgs`], [`ModelArgs`], [`RegionArgs`], [`OutDirArgs`]); `src/bin/samatcher.rs` only
+//! parses and dispatches.
 
 pub mod convert;
 pub mod covis;
@@ -7,7 +8,7 @@ pub mod device;
 pub mod eval;
 pub mod matching;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::{Args, Parser, Subcommand};
 
@@ -16,7 +17,7 @@ use crate::gpu::{AdapterChoice, Gpu};
 use crate::model::Config;
 use crate::pipeline::engine::{CovisOpts, Engine};
 use crate::source::model::ModelSource;
-use crate::source::RegionSource;
+use crate::source::{GtCovis, RegionSource};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -97,6 +98,66 @@ impl ModelArgs {
             let m = e.load_model(path, cfg)?;
             Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
         }))
+    }
+}
+
+/// Where the co-visible region of guided matching comes from (`eval`, `match`): mask folders,
+/// the ground truth from depth, or the model ([`ModelArgs`]); none of them = the baseline.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct RegionArgs {
+    /// Region source: mask folders written by `covis` (`DIR/<pair key>/mask{0,1}.png +
+    /// result.json`; `match` also takes one pair folder).
+    #[arg(long, conflicts_with = "gt_covis")]
+    pub masks: Option<PathBuf>,
+    /// Region source: ground-truth co-visibility from depth + poses (an oracle; K and the pose
+    /// come from the pair line).
+    #[arg(long)]
+    pub gt_covis: bool,
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Depth units per metre for `--gt-covis` / IoU (1000 = millimetres).
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f32,
+    /// GT patch size (the training loader's 32 px; 1 = per-pixel masks).
+    #[arg(long, default_value_t = 32)]
+    pub gt_cell: usize,
+}
+
+impl RegionArgs {
+    /// The region source the flags ask for (`None` = baseline only). `masks` turns the
+    /// `--masks` folder into a source; `images` is the root of the pair file's depth maps.
+    pub fn source(
+        &self,
+        images: &Path,
+        adapter: &AdapterArgs,
+        masks: impl FnOnce(&Path) -> Box<dyn RegionSource>,
+    ) -> Result<Option<Box<dyn RegionSource>>> {
+        if let Some(d) = &self.masks {
+            return Ok(Some(masks(d)));
+        }
+        if self.gt_covis {
+            let mut g = GtCovis::new(images.to_path_buf());
+            g.depth_scale = self.depth_scale;
+            g.cell = self.gt_cell;
+            return Ok(Some(Box::new(g)));
+        }
+        self.model.source(adapter)
+    }
+}
+
+/// `-o/--out`: an output folder, created if missing and checked writable before any work.
+#[derive(clap::Args, Debug, Clone)]
+pub struct OutDirArgs {
+    /// Output folder (created if missing; must be a writable folder, checked before any work).
+    #[arg(short = 'o', long = "out")]
+    pub out: PathBuf,
+}
+
+impl OutDirArgs {
+    /// Creates the folder and checks that it is writable (before anything is computed).
+    pub fn prepare(&self) -> Result<&Path> {
+        crate::fsutil::prepare_out_dir(&self.out)?;
+        Ok(&self.out)
     }
 }
 

@@ -3,6 +3,7 @@
 
 use super::geom::{focal, mat3_from_rows, rigid_from_rows, DAffine3, DMat3};
 use crate::error::{Error, Result};
+use crate::fsutil::stem;
 use crate::guide::image::Grid;
 use std::path::{Path, PathBuf};
 
@@ -51,11 +52,6 @@ impl PairGt {
     }
 }
 
-pub fn stem(name: &str) -> String {
-    Path::new(name)
-        .file_stem()
-        .map_or_else(|| name.to_string(), |s| s.to_string_lossy().into_owned())
-}
 
 fn nums(tok: &[&str], what: &str) -> Result<Vec<f64>> {
     tok.iter()
@@ -169,7 +165,7 @@ pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
 /// Binary PGM (P5, 8/16-bit big-endian) is read directly, anything else through `image`.
 pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
     let bytes =
-        crate::fsutil::read_bounded(path, crate::pipeline::decode::MAX_FILE_BYTES, "depth map")?;
+        crate::fsutil::read_bounded(path, crate::decode::MAX_FILE_BYTES, "depth map")?;
     let bad = |m: &str| Error::Image {
         path: path.display().to_string(),
         msg: m.to_string(),
@@ -177,7 +173,7 @@ pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
     let raw = if bytes.starts_with(b"P5") {
         read_pgm(&bytes).map_err(|m| bad(&m))?
     } else {
-        let img = crate::pipeline::decode::decode_dynamic(&bytes, &path.display().to_string())?;
+        let img = crate::decode::decode_dynamic(&bytes, &path.display().to_string())?;
         let l = img.to_luma16();
         Grid::from_vec(
             l.width() as usize,
@@ -230,7 +226,7 @@ pub fn read_pgm(b: &[u8]) -> std::result::Result<Grid, String> {
     let need = w
         .checked_mul(h)
         .and_then(|n| n.checked_mul(bpp))
-        .filter(|&n| n as u64 <= crate::pipeline::decode::MAX_PIXELS * 2)
+        .filter(|&n| n as u64 <= crate::decode::MAX_PIXELS * 2)
         .ok_or_else(|| format!("PGM of {w}×{h} is larger than the image limit"))?;
     if b.len().saturating_sub(pos) < need {
         return Err(format!(

@@ -179,10 +179,10 @@ impl Image {
 }
 
 /// Load an image file as RGB planes in [0, 1].
-/// Decoded by the product's one image loader ([`crate::pipeline::decode::decode_file`]: EXIF
+/// Decoded by the product's one image loader ([`crate::decode::decode_file`]: EXIF
 /// orientation applied, as `cv2.imread`; the same limits and refusals).
 pub fn load_rgb(path: &std::path::Path) -> Result<Image> {
-    let img = crate::pipeline::decode::decode_file(path)?.rgb;
+    let img = crate::decode::decode_file(path)?.rgb;
     Image::from_rgb8(&img).map_err(|e| Error::Image {
         path: path.display().to_string(),
         msg: e.to_string(),

@@ -22,7 +22,7 @@
 //!   stage for the next run). Rerunning resumes with the first pair not done.
 
 use crate::error::{Error, Result};
-use crate::eval::dataset::stem;
+use crate::fsutil::stem;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::fs::File;

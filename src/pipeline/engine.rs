@@ -9,7 +9,7 @@
 //! number of callers. For throughput, use one `Engine` + `Model` per thread (or per device); on
 //! the CPU backend the ops themselves are parallel (rayon).
 
-use super::decode::{decode_file, Decoded, SourceInfo};
+use crate::decode::{decode_file, Decoded, SourceInfo};
 use super::postprocess::{postprocess, PairPost};
 use super::preprocess::{preprocess, PreOpts};
 use crate::backend::Backend;
@@ -250,7 +250,7 @@ impl<B: EngineBackend> Engine<B> {
         })
     }
 
-    /// Decodes two image files (see [`super::decode`]) and runs [`Engine::run`].
+    /// Decodes two image files (see [`crate::decode`]) and runs [`Engine::run`].
     pub fn run_paths(
         &self,
         model: &Model<B>,

@@ -1,11 +1,13 @@
-//! From two image files to co-visible regions: decode ([`decode`]), preprocess exactly as dloc's
-//! `read_overlap_image` ([`preprocess`]), the model on a backend ([`engine`]), post-processing on
-//! the backend + refinement ([`postprocess`]), outputs ([`output`], [`overlay`]), the model as a
-//! guided-matching region source ([`source`]), the batch rules ([`batch`]: keys, resume, lock,
-//! interruption) and the `covis` / `demo` commands ([`cmd`]).
+//! From two image files to co-visible regions: decode (the product's one image loader,
+//! [`crate::decode`]), preprocess exactly as dloc's `read_overlap_image` ([`preprocess`]), the
+//! model on a backend ([`engine`]), post-processing on the backend + refinement
+//! ([`postprocess`]), outputs ([`output`], [`overlay`]) and the batch rules ([`batch`]: keys,
+//! resume, lock, interruption). The model as a region source is [`crate::source::model`]; the
+//! `covis` / `demo` commands live in [`crate::cli::covis`].
 //!
 //! ```no_run
-//! use samatcher::pipeline::{decode::decode_file, engine::{CovisOpts, Engine}};
+//! use samatcher::decode::decode_file;
+//! use samatcher::pipeline::engine::{CovisOpts, Engine};
 //! # fn main() -> samatcher::Result<()> {
 //! let engine = Engine::gpu(&samatcher::gpu::AdapterChoice::from_env())?;
 //! let model = engine.load_model("model.safetensors".as_ref(), None)?;
@@ -18,7 +20,6 @@
 //! Thread-safety: see [`engine`].
 
 pub mod batch;
-pub mod decode;
 pub mod engine;
 pub mod output;
 pub mod overlay;

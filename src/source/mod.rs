@@ -67,8 +67,8 @@ impl MasksDir {
 
 /// Read a soft mask PNG (16-bit → /65535, 8-bit → /255).
 pub fn read_mask(path: &Path) -> Result<Grid> {
-    let bytes = crate::fsutil::read_bounded(path, crate::pipeline::decode::MAX_FILE_BYTES, "mask")?;
-    let img = crate::pipeline::decode::decode_dynamic(&bytes, &path.display().to_string())?;
+    let bytes = crate::fsutil::read_bounded(path, crate::decode::MAX_FILE_BYTES, "mask")?;
+    let img = crate::decode::decode_dynamic(&bytes, &path.display().to_string())?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let data: Vec<f32> = match img {
         image::DynamicImage::ImageLuma16(l) => {
