@@ -4,11 +4,11 @@
 //! with bad pairs, resume), and its output read back by the `--masks` region source.
 //! Missing data is a failure. No GPU adapter: fail under `CI`, skip loudly otherwise.
 
+use samatcher::decode::decode_file;
 use samatcher::gpu::Gpu;
 use samatcher::guide::image::{load_rgb, Grid};
 use samatcher::guide::region::{raw_to_region, RawCovis};
 use samatcher::model::Config;
-use samatcher::decode::decode_file;
 use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model};
 use samatcher::source::read_region_dir;
 use std::path::{Path, PathBuf};

@@ -1,11 +1,11 @@
 //! `samatcher covis` (one pair or a batch) and `samatcher demo`.
 
+use crate::decode::decode_bytes;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
-use crate::decode::decode_bytes;
 use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
 use crate::pipeline::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
 use std::path::{Path, PathBuf};

@@ -123,7 +123,9 @@ pub fn run(a: &MatchArgs) -> Result<()> {
     }
     let source = a.region.source(&root, &a.adapter, |m| {
         if m.join("mask0.png").exists() {
-            Box::new(SinglePairDir { dir: m.to_path_buf() })
+            Box::new(SinglePairDir {
+                dir: m.to_path_buf(),
+            })
         } else {
             Box::new(MasksDir {
                 root: m.to_path_buf(),

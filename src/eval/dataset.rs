@@ -52,7 +52,6 @@ impl PairGt {
     }
 }
 
-
 fn nums(tok: &[&str], what: &str) -> Result<Vec<f64>> {
     tok.iter()
         .map(|t| {
@@ -164,8 +163,7 @@ pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
 /// Read a depth map as metres (`scale` = units per metre, e.g. 1000 for millimetres); 0 = missing.
 /// Binary PGM (P5, 8/16-bit big-endian) is read directly, anything else through `image`.
 pub fn read_depth(path: &Path, scale: f32) -> Result<Grid> {
-    let bytes =
-        crate::fsutil::read_bounded(path, crate::decode::MAX_FILE_BYTES, "depth map")?;
+    let bytes = crate::fsutil::read_bounded(path, crate::decode::MAX_FILE_BYTES, "depth map")?;
     let bad = |m: &str| Error::Image {
         path: path.display().to_string(),
         msg: m.to_string(),

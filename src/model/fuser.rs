@@ -101,7 +101,7 @@ pub(crate) struct Block<B: Backend> {
 impl<B: Backend> Block<B> {
     fn load(be: &B, tk: &Taker<'_>, p: &str, spec: FuserBlockSpec, cosine: bool) -> Result<Self> {
         // Deterministic buffers: verify when the file has them.
-        let inv_key = format!("{p}.attn.rope.inv_freq");
+        let inv_key = schema::rope_inv_freq_key(p);
         let stored = if tk.has(&inv_key) {
             Some(tk.get(&inv_key)?.data)
         } else {
@@ -117,7 +117,7 @@ impl<B: Backend> Block<B> {
         })?;
         let mask = if spec.shift > 0 {
             let m = shift_mask(spec.grid.0, spec.grid.1, spec.window, spec.shift);
-            let key = format!("{p}.attn_mask");
+            let key = schema::attn_mask_key(p);
             if tk.has(&key) && tk.get(&key)?.data != m.data {
                 return Err(Error::Weights(format!(
                     "{}: `{key}` differs from the Swin shift mask of a {}×{} grid (window {}, shift {})",

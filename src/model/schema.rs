@@ -164,17 +164,23 @@ fn fuser_block(k: &mut Keys, p: &str, d: usize, heads: usize, cosine: bool) {
     k.linear(&format!("{p}.mlp.fc2"), d, consts::FUSER_MLP_RATIO * d);
 }
 
+/// The key of fuser block `p`'s RoPE frequency buffer.
+pub fn rope_inv_freq_key(p: &str) -> String {
+    format!("{p}.attn.rope.inv_freq")
+}
+
+/// The key of fuser block `p`'s Swin shift-mask buffer (only blocks with a shift have one).
+pub fn attn_mask_key(p: &str) -> String {
+    format!("{p}.attn_mask")
+}
+
 fn fuser_buffers(k: &mut Keys, p: &str, b: &FuserBlockSpec) {
-    k.push(
-        format!("{p}.attn.rope.inv_freq"),
-        &[b.head_dim / 2],
-        Kind::Derived,
-    );
+    k.push(rope_inv_freq_key(p), &[b.head_dim / 2], Kind::Derived);
     // The official block registers `attn_mask = None` (no state_dict entry) without a shift.
     if b.shift > 0 {
         let nw = (b.grid.0 / b.window) * (b.grid.1 / b.window);
         let n = b.window * b.window;
-        k.push(format!("{p}.attn_mask"), &[nw, n, n], Kind::Derived);
+        k.push(attn_mask_key(p), &[nw, n, n], Kind::Derived);
     }
 }
 

@@ -9,11 +9,11 @@
 //! number of callers. For throughput, use one `Engine` + `Model` per thread (or per device); on
 //! the CPU backend the ops themselves are parallel (rayon).
 
-use crate::decode::{decode_file, Decoded, SourceInfo};
 use super::postprocess::{postprocess, PairPost};
 use super::preprocess::{preprocess, PreOpts};
 use crate::backend::Backend;
 use crate::cpu::Cpu;
+use crate::decode::{decode_file, Decoded, SourceInfo};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterChoice, Gpu};
 use crate::guide::region::RegionOpts;
