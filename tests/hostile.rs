@@ -866,3 +866,44 @@ fn odd_values_are_refused() {
         }
     }
 }
+
+/// Config sums and magnitudes are checked, never wrapped (issue 15.10: stages
+/// `[2^63, 2^63, 1, 1]` used to report "the trunk has only 2 blocks").
+#[test]
+fn config_arithmetic_is_checked() {
+    let base: serde_json::Value = serde_json::from_str(&Config::official().to_json()).unwrap();
+    let half = 1u64 << 63;
+    let cases: [(&str, serde_json::Value, &str); 5] = [
+        (
+            "/trunk/stages",
+            serde_json::json!([half, half, 1, 1]),
+            "the sum overflows",
+        ),
+        (
+            "/trunk/stages",
+            serde_json::json!([u64::MAX, 1, 1, 1]),
+            "the sum overflows",
+        ),
+        (
+            "/trunk/stages",
+            serde_json::json!([1_000_000, 1, 1, 1]),
+            "more than the supported",
+        ),
+        (
+            "/fuser/double_depths",
+            serde_json::json!([half, half]),
+            "the sum overflows",
+        ),
+        (
+            "/trunk/embed_dim",
+            serde_json::json!(half),
+            "more than the supported",
+        ),
+    ];
+    for (ptr, val, needle) in cases {
+        let mut v = base.clone();
+        *v.pointer_mut(ptr).unwrap() = val.clone();
+        let e = Config::from_json(&v.to_string()).unwrap_err().to_string();
+        assert!(e.contains(needle), "{ptr} = {val}: {e}");
+    }
+}

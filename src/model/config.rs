@@ -66,6 +66,20 @@ pub struct Config {
 }
 
 /// Fixed architecture constants of the official code (not part of the config schema).
+/// Largest `image_size` and window side accepted (the official model uses 1024).
+const MAX_IMAGE_SIZE: usize = 1 << 15;
+/// Largest channel width / head count accepted (official: 144 and 256).
+const MAX_WIDTH: usize = 1 << 16;
+/// Largest block count of the trunk, and of the fuser, accepted (official: 48 and 8).
+const MAX_BLOCKS: usize = 4096;
+
+/// The sum of the config list `field`, or an error naming it when the sum overflows.
+fn checked_sum(vals: &[usize], field: &str) -> Result<usize> {
+    vals.iter()
+        .try_fold(0usize, |a, &v| a.checked_add(v))
+        .ok_or_else(|| Error::Config(format!("{field} {vals:?}: the sum overflows")))
+}
+
 pub mod consts {
     /// Hiera: number of q-pool stage transitions, q stride, dim/head multipliers, MLP ratio.
     pub const Q_POOL: usize = 3;
@@ -169,9 +183,10 @@ impl Config {
             .map(|e| e + 1)
             .take(consts::Q_POOL)
             .collect();
-        let depth: usize = t.stages.iter().sum();
+        // Saturating: `validate` bounds the sum (MAX_BLOCKS) before anything relies on it.
+        let depth = t.stages.iter().fold(0usize, |a, &b| a.saturating_add(b));
         let (mut dim, mut heads, mut cur) = (t.embed_dim, t.num_heads, 1usize);
-        let mut out = Vec::with_capacity(depth);
+        let mut out = Vec::with_capacity(depth.min(MAX_BLOCKS));
         for i in 0..depth {
             let mut window = t.window_spec.get(cur - 1).copied().unwrap_or(0);
             if t.global_att_blocks.contains(&i) {
@@ -201,8 +216,9 @@ impl Config {
         self.trunk
             .stages
             .iter()
-            .map(|s| {
-                acc += s;
+            .map(|&s| {
+                // Saturating: `validate` refuses sums that overflow before anything relies on them.
+                acc = usize::saturating_add(acc, s);
                 acc.saturating_sub(1)
             })
             .collect()
@@ -272,6 +288,55 @@ impl Config {
             .collect()
     }
 
+    /// Refuses values so large that the schedules and weight shapes derived from them (sums of
+    /// block counts, `embed_dim·2³`, `4·d_model`, window², `image_size²`) would overflow or
+    /// describe a model no file could hold. Sums are computed checked.
+    fn check_magnitudes(&self) -> Result<()> {
+        let t = &self.trunk;
+        let f = &self.fuser;
+        let caps: [(&str, &[usize], usize); 9] = [
+            ("image_size", &[self.image_size], MAX_IMAGE_SIZE),
+            ("trunk.embed_dim", &[t.embed_dim], MAX_WIDTH),
+            ("trunk.num_heads", &[t.num_heads], MAX_WIDTH),
+            ("d_model", &[self.d_model], MAX_WIDTH),
+            ("trunk.window_spec", &t.window_spec, MAX_IMAGE_SIZE),
+            (
+                "trunk.window_pos_embed_bkg_spatial_size",
+                &t.window_pos_embed_bkg_spatial_size,
+                MAX_IMAGE_SIZE,
+            ),
+            ("fuser.window_size", &[f.window_size], MAX_IMAGE_SIZE),
+            ("fuser.num_heads", &f.num_heads, MAX_WIDTH),
+            ("trunk.global_att_blocks", &t.global_att_blocks, MAX_BLOCKS),
+        ];
+        for (field, vals, cap) in caps {
+            if let Some(v) = vals.iter().find(|&&v| v > cap) {
+                return Err(Error::Config(format!(
+                    "{field} contains {v}, more than the supported {cap}"
+                )));
+            }
+        }
+        let blocks = [
+            ("trunk.stages", checked_sum(&t.stages, "trunk.stages")?),
+            (
+                "fuser.double_depths + fuser.single_depths",
+                checked_sum(&f.double_depths, "fuser.double_depths")?
+                    .checked_add(checked_sum(&f.single_depths, "fuser.single_depths")?)
+                    .ok_or_else(|| {
+                        Error::Config("fuser.double_depths + fuser.single_depths overflows".into())
+                    })?,
+            ),
+        ];
+        for (field, n) in blocks {
+            if n > MAX_BLOCKS {
+                return Err(Error::Config(format!(
+                    "{field} sum to {n} blocks, more than the supported {MAX_BLOCKS}"
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// Checks everything the forward pass relies on; the message names the offending field.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
@@ -283,6 +348,7 @@ impl Config {
                  and the FPN top-down ×2 must meet the stride-16 level)"
             ));
         }
+        self.check_magnitudes()?;
         if t.stages.len() != 4 {
             return bad(format!(
                 "trunk.stages has {} entries; the FPN neck needs exactly 4 stages",
@@ -315,7 +381,7 @@ impl Config {
                 t.window_pos_embed_bkg_spatial_size
             ));
         }
-        let depth: usize = t.stages.iter().sum();
+        let depth = checked_sum(&t.stages, "trunk.stages")?;
         if let Some(b) = t.global_att_blocks.iter().find(|&&b| b >= depth) {
             return bad(format!(
                 "trunk.global_att_blocks contains {b} but the trunk has only {depth} blocks"
