@@ -907,3 +907,80 @@ fn config_arithmetic_is_checked() {
         assert!(e.contains(needle), "{ptr} = {val}: {e}");
     }
 }
+
+/// A copy of the safetensors file `src` whose header is rewritten by `edit` (data unchanged).
+fn edit_header(src: &Path, dst: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let b = std::fs::read(src).unwrap();
+    let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    let mut h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
+    edit(&mut h);
+    let mut json = serde_json::to_vec(&h).unwrap();
+    while json.len() % 8 != 0 {
+        json.push(b' ');
+    }
+    let mut out = (json.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&b[8 + n..]);
+    std::fs::write(dst, out).unwrap();
+}
+
+/// `covis` with `model` on two small images (the model is loaded, nothing else is odd).
+fn covis_args(d: &Path, model: &Path) -> Vec<String> {
+    let (a, b) = (d.join("a.png"), d.join("b.png"));
+    png(&a, 40, 30, 1);
+    png(&b, 40, 30, 2);
+    ["covis", "--cpu", "--model"]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(
+            [model, &a, &b, Path::new("-o"), &d.join("o")]
+                .iter()
+                .map(|p| p.display().to_string()),
+        )
+        .collect()
+}
+
+/// Issue 15.10: `inspect` and the model loader share one safetensors parser and report the
+/// same message: a duplicate `__metadata__`, a corrupt header length, an unknown dtype.
+#[test]
+fn inspect_and_loader_agree_on_bad_safetensors() {
+    let d = tmp("stagree");
+    let m = tiny_model(&d, None);
+    let key = samatcher::model::WeightFile::open(&m)
+        .unwrap()
+        .names()
+        .next()
+        .unwrap()
+        .to_string();
+    let dup = d.join("dup.safetensors");
+    let json = br#"{"__metadata__":{"a":"b"},"__metadata__":{"c":"d"}}"#;
+    let mut b = (json.len() as u64).to_le_bytes().to_vec();
+    b.extend_from_slice(json);
+    std::fs::write(&dup, b).unwrap();
+    let long = d.join("long.safetensors");
+    let mut b = std::fs::read(&m).unwrap();
+    b[..8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    std::fs::write(&long, b).unwrap();
+    let short = d.join("short.safetensors");
+    let mut b = std::fs::read(&m).unwrap();
+    let past_end = b.len() as u64;
+    b[..8].copy_from_slice(&past_end.to_le_bytes());
+    std::fs::write(&short, b).unwrap();
+    let u32s = d.join("u32.safetensors");
+    edit_header(&m, &u32s, |h| h[&key]["dtype"] = "U32".into());
+    for (file, needle) in [
+        (&dup, "key `__metadata__` appears twice".to_string()),
+        (&long, format!("header length {} exceeds", 1u64 << 40)),
+        (
+            &short,
+            format!("header length {past_end} but the file has only"),
+        ),
+        (&u32s, "unsupported dtype \"U32\"".to_string()),
+    ] {
+        fails_with(&["inspect", file.to_str().unwrap()], &needle);
+        let args = covis_args(&d, file);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        fails_with(&args, &needle);
+    }
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -399,20 +399,17 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
     let file = WeightFile::open(&a.model)?;
     crate::finite::check_weights(&file)?;
     let cfg = load_config(&a.config)?;
+    let inputs = WeightFile::open(&a.inputs)?;
     // Inputs are images as floats: integer or bool tensors are refused, not converted.
-    let hdr = crate::convert::stfile::SafetensorsFile::open(&a.inputs)?;
     for n in ["input.img0", "input.img1"] {
-        if let Some(t) = hdr.header.get(n) {
-            if !t.dtype.is_float() {
-                return Err(Error::Input(format!(
-                    "`{}`: {n} is {}, not a float tensor (preprocessed images are f32/f16/bf16)",
-                    a.inputs.display(),
-                    t.dtype.safetensors_name()
-                )));
-            }
+        if let Some(dt) = inputs.dtype(n).filter(|d| !d.is_float()) {
+            return Err(Error::Input(format!(
+                "`{}`: {n} is {}, not a float tensor (preprocessed images are f32/f16/bf16)",
+                a.inputs.display(),
+                dt.safetensors_name()
+            )));
         }
     }
-    let inputs = WeightFile::open(&a.inputs)?;
     let get = |n: &str| -> Result<crate::model::HostTensor> {
         inputs
             .get(n)?

@@ -2,7 +2,9 @@
 //! (`{"__metadata__": {str: str}, name: {"dtype", "shape", "data_offsets": [start, end]}}`,
 //! padded with spaces to a multiple of 8), then the tensor data back to back, little-endian.
 //! The writer emits the header first and then accepts the data incrementally; the reader parses
-//! and validates only the header and reads tensors on demand.
+//! and validates only the header and reads tensors on demand. This is the product's one
+//! safetensors parser: the model loader ([`crate::model::WeightFile`]), `inspect` and
+//! `forward`'s inputs all go through [`parse_header_json`].
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -97,21 +99,17 @@ pub fn parse_header_json(
     data_start: u64,
     data_len: u64,
 ) -> std::result::Result<StHeader, String> {
-    let v: Json =
-        serde_json::from_slice(json).map_err(|e| format!("header is not valid JSON: {e}"))?;
-    let Json::Object(map) = v else {
-        return Err("header is not a JSON object".into());
-    };
+    // Parsed as ordered entry lists so that a key given twice (a second `__metadata__`, a tensor
+    // or a field named twice) is an error instead of silently replacing the first.
+    let Obj(map) = serde_json::from_slice::<Obj<Obj<Json>>>(json)
+        .map_err(|e| format!("header is not a valid JSON object: {e}"))?;
     let mut out = StHeader {
         data_start,
         ..Default::default()
     };
-    for (name, val) in map {
+    for (name, Obj(fields)) in map {
         if name == "__metadata__" {
-            let Json::Object(m) = val else {
-                return Err("`__metadata__` is not an object".into());
-            };
-            for (k, v) in m {
+            for (k, v) in fields {
                 match v {
                     Json::String(s) => {
                         out.metadata.insert(k, s);
@@ -121,9 +119,7 @@ pub fn parse_header_json(
             }
             continue;
         }
-        let Json::Object(t) = val else {
-            return Err(format!("entry `{name}` is not an object"));
-        };
+        let t: Map<String, Json> = fields.into_iter().collect();
         let dtype = match t.get("dtype") {
             Some(Json::String(s)) => DType::from_safetensors_name(s)
                 .ok_or_else(|| format!("`{name}`: unsupported dtype {s:?}"))?,
@@ -187,6 +183,36 @@ pub fn parse_header_json(
     }
     out.tensors.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(out)
+}
+
+/// A JSON object as its entries in file order; a key that appears twice is an error.
+struct Obj<V>(Vec<(String, V)>);
+
+impl<'de, V: serde::Deserialize<'de>> serde::Deserialize<'de> for Obj<V> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct Visit<V>(std::marker::PhantomData<V>);
+        impl<'de, V: serde::Deserialize<'de>> serde::de::Visitor<'de> for Visit<V> {
+            type Value = Obj<V>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a JSON object")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut m: A,
+            ) -> std::result::Result<Obj<V>, A::Error> {
+                let mut seen = std::collections::HashSet::new();
+                let mut out = Vec::new();
+                while let Some(k) = m.next_key::<String>()? {
+                    if !seen.insert(k.clone()) {
+                        return Err(serde::de::Error::custom(format!("key `{k}` appears twice")));
+                    }
+                    out.push((k, m.next_value()?));
+                }
+                Ok(Obj(out))
+            }
+        }
+        d.deserialize_map(Visit(std::marker::PhantomData))
+    }
 }
 
 /// Parses the header of a whole in-memory safetensors file.

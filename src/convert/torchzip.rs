@@ -38,20 +38,18 @@ pub fn detect_format(path: &Path) -> Result<FileFormat> {
     let (mut f, len) = crate::fsutil::open_regular(path)?;
     let mut head = vec![0u8; 512.min(len as usize)];
     f.read_exact(&mut head).map_err(|e| Error::io(path, e))?;
-    Ok(detect_format_bytes(&head, len))
+    Ok(detect_format_bytes(&head))
 }
 
-/// [`detect_format`] on the first (up to 512) bytes of a file of `len` bytes.
-pub fn detect_format_bytes(head: &[u8], len: u64) -> FileFormat {
+/// [`detect_format`] on the first (up to 512) bytes of a file.
+pub fn detect_format_bytes(head: &[u8]) -> FileFormat {
     if head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06") {
         return FileFormat::Zip;
     }
-    // safetensors: u64 LE header length, then a JSON object.
-    if head.len() >= 9 {
-        let n = u64::from_le_bytes(head[..8].try_into().unwrap());
-        if n >= 2 && n.saturating_add(8) <= len && head[8] == b'{' {
-            return FileFormat::Safetensors;
-        }
+    // safetensors: u64 LE header length, then a JSON object. Recognised by the `{` alone, so
+    // that a corrupt length is reported by the safetensors parser (one message everywhere).
+    if head.len() >= 9 && head[8] == b'{' {
+        return FileFormat::Safetensors;
     }
     // Legacy torch.save: a pickle (PROTO 2..5) whose first object is the magic number
     // 0x1950a86a20f9469cfc6c (LONG1), or the old tar format.

@@ -9,12 +9,14 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
 
-use safetensors::{Dtype, SafeTensors};
+use safetensors::Dtype;
 
 use super::config::Config;
 use super::schema::{
     self, KeySpec, DENSE_PROMPT, LOGIT_SCALE, PER_VIEW_PROMPTS, PE_MATRIX, SPARSE_PROMPT,
 };
+use crate::convert::dtype::{to_f32_vec, DType};
+use crate::convert::stfile;
 use crate::error::{Error, Result};
 
 /// A host tensor converted to f32.
@@ -32,45 +34,20 @@ impl HostTensor {
 
 #[derive(Clone, Debug)]
 struct Entry {
-    dtype: Dtype,
+    dtype: DType,
     shape: Vec<usize>,
     start: usize,
     end: usize,
 }
 
-/// An opened safetensors file: raw bytes plus an index; tensors are converted to f32 on access
-/// (f32, f64, f16, bf16 and integer/bool dtypes are accepted).
+/// An opened safetensors file: raw bytes plus an index (the header parsed by the product's one
+/// safetensors parser, [`crate::convert::stfile`]); tensors are converted to f32 on access.
+/// Model parameters and buffers must be float ([`check`]); other tensors of any dtype are read.
 pub struct WeightFile {
     label: String,
     bytes: Vec<u8>,
     entries: BTreeMap<String, Entry>,
     metadata: HashMap<String, String>,
-}
-
-fn widen(dtype: Dtype, b: &[u8]) -> Option<Vec<f32>> {
-    macro_rules! conv {
-        ($n:expr, $f:expr) => {
-            b.chunks_exact($n).map($f).collect()
-        };
-    }
-    Some(match dtype {
-        Dtype::F32 => conv!(4, |c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
-        Dtype::F64 => conv!(8, |c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))
-            as f32),
-        Dtype::F16 => conv!(2, |c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()),
-        Dtype::BF16 => conv!(2, |c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()),
-        Dtype::I64 => conv!(8, |c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8]))
-            as f32),
-        Dtype::I32 => conv!(4, |c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32),
-        Dtype::I16 => conv!(2, |c| i16::from_le_bytes([c[0], c[1]]) as f32),
-        Dtype::I8 => conv!(1, |c| c[0] as i8 as f32),
-        Dtype::U8 | Dtype::BOOL => conv!(1, |c| c[0] as f32),
-        Dtype::U16 => conv!(2, |c| u16::from_le_bytes([c[0], c[1]]) as f32),
-        Dtype::U32 => conv!(4, |c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32),
-        Dtype::U64 => conv!(8, |c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8]))
-            as f32),
-        _ => return None,
-    })
 }
 
 impl WeightFile {
@@ -87,26 +64,22 @@ impl WeightFile {
             path: label.to_string(),
             msg,
         };
-        let st = SafeTensors::deserialize(&bytes)
+        let header = stfile::parse_bytes(&bytes)
             .map_err(|e| ckpt(format!("not a valid safetensors file: {e}")))?;
-        let (header_len, meta) = SafeTensors::read_metadata(&bytes)
-            .map_err(|e| ckpt(format!("bad safetensors header: {e}")))?;
-        let base = 8 + header_len;
+        let base = header.data_start as usize;
         let mut entries = BTreeMap::new();
-        for (name, info) in meta.tensors() {
-            let (s, e) = info.data_offsets;
+        for t in header.tensors {
             entries.insert(
-                name.clone(),
+                t.name,
                 Entry {
-                    dtype: info.dtype,
-                    shape: info.shape.clone(),
-                    start: base + s,
-                    end: base + e,
+                    dtype: t.dtype,
+                    shape: t.shape.iter().map(|&d| d as usize).collect(),
+                    start: base + t.start as usize,
+                    end: base + t.end as usize,
                 },
             );
         }
-        drop(st);
-        let metadata = meta.metadata().clone().unwrap_or_default();
+        let metadata: HashMap<String, String> = header.metadata.into_iter().collect();
         let mut strip = None;
         if !entries.keys().any(|k| k.starts_with("image_encoder.")) {
             for p in ["module.", "model."] {
@@ -181,17 +154,17 @@ impl WeightFile {
         self.entries.get(name).map(|e| e.shape.as_slice())
     }
 
-    /// The tensor converted to f32; `Ok(None)` if absent, an error for an unsupported dtype.
+    /// The stored element type of `name`.
+    pub fn dtype(&self, name: &str) -> Option<DType> {
+        self.entries.get(name).map(|e| e.dtype)
+    }
+
+    /// The tensor converted to f32 (integers and bools by value); `Ok(None)` if absent.
     pub fn get(&self, name: &str) -> Result<Option<HostTensor>> {
         let Some(e) = self.entries.get(name) else {
             return Ok(None);
         };
-        let data = widen(e.dtype, &self.bytes[e.start..e.end]).ok_or_else(|| {
-            Error::Weights(format!(
-                "{}: tensor `{name}` has unsupported dtype {:?}",
-                self.label, e.dtype
-            ))
-        })?;
+        let data = to_f32_vec(&self.bytes[e.start..e.end], e.dtype);
         Ok(Some(HostTensor::new(e.shape.clone(), data)))
     }
 
