@@ -940,6 +940,35 @@ fn covis_args(d: &Path, model: &Path) -> Vec<String> {
         .collect()
 }
 
+/// Issue 15.8: a weight relabelled F32→I32 (same bytes) is refused, naming the key and dtype,
+/// not read as integers; U32 and BOOL are refused by the header parser.
+#[test]
+fn integer_weights_are_refused() {
+    let d = tmp("intweights");
+    let m = tiny_model(&d, None);
+    let key = samatcher::model::WeightFile::open(&m)
+        .unwrap()
+        .names()
+        .next()
+        .unwrap()
+        .to_string();
+    for (dt, needle) in [
+        (
+            "I32",
+            format!("`{key}` has dtype I32; model parameters and buffers must be float"),
+        ),
+        ("U32", format!("`{key}`: unsupported dtype \"U32\"")),
+        ("BOOL", format!("`{key}`: data_offsets")),
+    ] {
+        let bad = d.join(format!("{dt}.safetensors"));
+        edit_header(&m, &bad, |h| h[&key]["dtype"] = dt.into());
+        let args = covis_args(&d, &bad);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        fails_with(&args, &needle);
+    }
+    std::fs::remove_dir_all(&d).ok();
+}
+
 /// Issue 15.10: `inspect` and the model loader share one safetensors parser and report the
 /// same message: a duplicate `__metadata__`, a corrupt header length, an unknown dtype.
 #[test]

@@ -236,6 +236,12 @@ pub(crate) fn check(file: &WeightFile, keys: &[KeySpec]) -> Result<BTreeSet<Stri
                 "`{}` has shape {s:?}, expected {:?}",
                 k.name, k.shape
             )),
+            Some(_) if !file.dtype(&k.name).is_some_and(DType::is_float) => problems.push(format!(
+                "`{}` has dtype {}; model parameters and buffers must be float \
+                     (F32, F16, BF16 or F64)",
+                k.name,
+                file.dtype(&k.name).map_or("?", DType::safetensors_name)
+            )),
             Some(_) => {
                 ok.insert(k.name.clone());
             }
