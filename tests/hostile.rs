@@ -1013,3 +1013,49 @@ fn inspect_and_loader_agree_on_bad_safetensors() {
     }
     std::fs::remove_dir_all(&d).ok();
 }
+
+/// Issue 15.8: a small JPEG whose frame header claims 9000×9000 cannot hold that image (a
+/// baseline block needs ≥ 2 bits, a progressive one ≥ 1): refused before decoding, naming the
+/// claimed size and the file size. Honest JPEGs of smooth content still decode.
+#[test]
+fn jpeg_claiming_more_than_it_holds() {
+    use samatcher::pipeline::decode::decode_bytes;
+    let jpeg = |img: &image::RgbImage| {
+        let mut buf = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 90)
+            .encode_image(img)
+            .unwrap();
+        buf
+    };
+    // Smooth content is the cheapest to code: a uniform 1024×768 image must still pass.
+    let flat = jpeg(&image::RgbImage::from_pixel(
+        1024,
+        768,
+        image::Rgb([90, 90, 90]),
+    ));
+    assert_eq!(
+        decode_bytes(&flat, "flat").unwrap().rgb.dimensions(),
+        (1024, 768)
+    );
+    let small = jpeg(&image::RgbImage::from_fn(16, 16, |x, y| {
+        image::Rgb([(x * 16) as u8, (y * 16) as u8, 7])
+    }));
+    assert!(decode_bytes(&small, "small").is_ok());
+    let sof = small
+        .windows(2)
+        .position(|w| w == [0xff, 0xc0])
+        .expect("a baseline SOF0");
+    for marker in [0xc0u8, 0xc2] {
+        let mut bomb = small.clone();
+        bomb[sof + 1] = marker;
+        bomb[sof + 5..sof + 7].copy_from_slice(&9000u16.to_be_bytes());
+        bomb[sof + 7..sof + 9].copy_from_slice(&9000u16.to_be_bytes());
+        let e = decode_bytes(&bomb, "bomb.jpg").unwrap_err().to_string();
+        assert!(
+            e.contains("bomb.jpg")
+                && e.contains("JPEG claims 9000×9000")
+                && e.contains(&format!("the file of {} bytes", bomb.len())),
+            "SOF {marker:#x}: {e}"
+        );
+    }
+}

@@ -17,7 +17,8 @@
 //!   the decoder's own allocations are capped at the same number.
 //! * Files: only regular files (a FIFO or device is refused before it is opened), at most
 //!   [`MAX_FILE_BYTES`]; a JPEG without its end-of-image marker (a truncated file) is refused
-//!   instead of being decoded with grey filler.
+//!   instead of being decoded with grey filler, and so is one whose coded data is too short for
+//!   the size its frame header claims ([`check_jpeg`]).
 
 use crate::error::{Error, Result};
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
@@ -126,6 +127,97 @@ fn jpeg_is_complete(bytes: &[u8]) -> bool {
     tail.windows(2).any(|w| w == [0xff, 0xd9])
 }
 
+/// Refuses a JPEG whose entropy-coded data is too short for the image its frame header claims
+/// (a tiny file claiming 9000×9000 would otherwise decode into an 81 MP buffer of filler).
+/// Honest lower bounds, with `B` the number of 8×8 blocks of all components (each component
+/// counted non-interleaved, the smallest count the format allows):
+/// * baseline / extended sequential Huffman (SOF0, SOF1): every block of every component holds
+///   a DC code and an end-of-block code (or AC codes), each at least 1 bit: `2·B` bits;
+/// * progressive Huffman (SOF2): end-of-band runs can skip the AC bands of thousands of blocks
+///   with one code, but the first DC scan codes each block's DC difference (≥ 1 bit): `B` bits.
+///
+/// Arithmetic-coded and lossless frames, and a height given later by a DNL marker, are left to
+/// the decode budget. The count of entropy-coded bytes includes stuffing bytes (an upper bound).
+fn check_jpeg(b: &[u8]) -> std::result::Result<(), String> {
+    let u16_at = |o: usize| {
+        b.get(o..o + 2)
+            .map(|s| u16::from_be_bytes([s[0], s[1]]) as usize)
+    };
+    let mut frame: Option<(u8, u64, u64, Vec<(u64, u64)>)> = None;
+    let (mut pos, mut entropy) = (2usize, 0u64);
+    while pos + 1 < b.len() {
+        if b[pos] != 0xff {
+            return Ok(()); // not a marker where one must be: left to the decoder
+        }
+        let m = b[pos + 1];
+        pos += 2;
+        match m {
+            0xff => pos -= 1, // fill byte
+            0xd8 | 0x01 | 0xd0..=0xd7 => {}
+            0xd9 => break,
+            _ => {
+                let Some(len) = u16_at(pos) else { break };
+                let seg = b.get(pos + 2..pos + len.max(2)).unwrap_or(&[]);
+                if frame.is_none() && matches!(m, 0xc0..=0xcf) && !matches!(m, 0xc4 | 0xc8 | 0xcc) {
+                    if seg.len() >= 6 {
+                        let (y, x, nf) = (
+                            u16::from_be_bytes([seg[1], seg[2]]) as u64,
+                            u16::from_be_bytes([seg[3], seg[4]]) as u64,
+                            seg[5] as usize,
+                        );
+                        let comps = seg
+                            .get(6..6 + 3 * nf)
+                            .unwrap_or(&[])
+                            .chunks_exact(3)
+                            .map(|c| ((c[1] >> 4) as u64, (c[1] & 15) as u64))
+                            .collect();
+                        frame = Some((m, x, y, comps));
+                    }
+                }
+                pos += len;
+                if m == 0xda {
+                    // Entropy-coded data up to the next marker other than RSTn / stuffing.
+                    let start = pos;
+                    while pos + 1 < b.len()
+                        && !(b[pos] == 0xff && !matches!(b[pos + 1], 0x00 | 0xd0..=0xd7))
+                    {
+                        pos += 1;
+                    }
+                    entropy += (pos - start.min(pos)) as u64;
+                }
+            }
+        }
+    }
+    let Some((sof, x, y, comps)) = frame else {
+        return Ok(());
+    };
+    let bits_per_block = match sof {
+        0xc0 | 0xc1 => 2,
+        0xc2 => 1,
+        _ => return Ok(()),
+    };
+    let hmax = comps.iter().map(|c| c.0).max().unwrap_or(0);
+    let vmax = comps.iter().map(|c| c.1).max().unwrap_or(0);
+    if x == 0 || y == 0 || hmax == 0 || vmax == 0 || comps.iter().any(|c| c.0 == 0 || c.1 == 0) {
+        return Ok(()); // DNL height or a malformed frame: left to the decoder
+    }
+    let blocks: u64 = comps
+        .iter()
+        .map(|&(h, v)| (x * h).div_ceil(hmax).div_ceil(8) * (y * v).div_ceil(vmax).div_ceil(8))
+        .sum();
+    let need = (blocks * bits_per_block).div_ceil(8);
+    if entropy < need {
+        return Err(format!(
+            "JPEG claims {x}×{y} ({} components, {blocks} blocks of 8×8) but the file of {} bytes \
+             holds only {entropy} bytes of coded data, fewer than the {need} such an image needs: \
+             refusing to decode it",
+            comps.len(),
+            b.len()
+        ));
+    }
+    Ok(())
+}
+
 /// The TIFF decoder reads the first IFD with its own default limits (up to 256 MiB buffers)
 /// before ours apply (found by `tests/fuzz.rs`: a 483-byte file allocated 176 MB), so a TIFF's
 /// first IFD is checked here first: every tag's values lie inside the file, and the image size
@@ -222,6 +314,9 @@ fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Res
             label,
             "truncated JPEG (no end-of-image marker): refusing to decode a partial image",
         ));
+    }
+    if format == image::ImageFormat::Jpeg {
+        check_jpeg(bytes).map_err(|m| img_err(label, m))?;
     }
     let mut limits = image::Limits::default();
     limits.max_alloc = Some(budget);
