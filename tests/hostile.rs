@@ -1059,3 +1059,73 @@ fn jpeg_claiming_more_than_it_holds() {
         );
     }
 }
+
+/// Issue 15.10: `convert` with the two checkpoints swapped is refused with a message that
+/// suggests the swap (rule in `convert::merge::swapped_inputs`); the right order converts.
+#[test]
+fn convert_refuses_swapped_inputs() {
+    let g = support::golden_dir();
+    let d = tmp("swap");
+    // Like the official SAM 2.1-HQ file: no `fuser.*`, in `{'model': sd}`.
+    let no_fuser: Vec<_> = support::golden_weights(&support::golden_file("tiny_flash_seed7"))
+        .into_iter()
+        .filter(|(n, _, _)| !n.starts_with("fuser."))
+        .collect();
+    let layout = support::Layout {
+        wrapper: Some("model".into()),
+        ..Default::default()
+    };
+    let sam2_like = d.join("sam2_like.pt");
+    std::fs::write(
+        &sam2_like,
+        support::synth_checkpoint(&no_fuser, &layout, &[], &[]),
+    )
+    .unwrap();
+    let (sam2, msd, raw) = (
+        g.join("tiny_seed7_sam2.pt"),
+        g.join("tiny_seed7_samatcher_msd.ckpt"),
+        g.join("tiny_seed7_samatcher_raw_bf16.ckpt"),
+    );
+    let cfg = support::config_file("tiny");
+    let out = d.join("m.safetensors");
+    let convert = |a: &Path, b: &Path| {
+        run(
+            &[
+                "convert",
+                "--sam2",
+                a.to_str().unwrap(),
+                "--samatcher",
+                b.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--config",
+                cfg.to_str().unwrap(),
+            ],
+            120,
+        )
+    };
+    for (a, b) in [(&msd, &sam2), (&raw, &sam2), (&msd, &sam2_like)] {
+        let o = convert(a, b);
+        let hint = format!(
+            "Did you mean `--sam2 {} --samatcher {}`?",
+            b.display(),
+            a.display()
+        );
+        assert!(
+            !o.status.success()
+                && stderr(&o).contains("look swapped")
+                && stderr(&o).contains(&hint),
+            "{} / {}: {}",
+            a.display(),
+            b.display(),
+            stderr(&o)
+        );
+        assert!(!out.exists());
+    }
+    for b in [&msd, &raw] {
+        let o = convert(&sam2, b);
+        assert!(o.status.success(), "{}: {}", b.display(), stderr(&o));
+        std::fs::remove_file(&out).unwrap();
+    }
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -11,8 +11,8 @@ use super::pickle::TensorRef;
 use super::torchzip::{preview, Entry, StateDict};
 use crate::error::{Error, Result};
 use crate::model::schema::{
-    self, KeySpec, Role, SingleAttn, DENSE_PROMPT, LOGIT_SCALE, PER_VIEW_PROMPTS, PE_MATRIX,
-    SINGLE_PREFIX, SPARSE_PROMPT,
+    self, KeySpec, Role, SingleAttn, DENSE_PROMPT, FUSER_PREFIX, LOGIT_SCALE, PER_VIEW_PROMPTS,
+    PE_MATRIX, SINGLE_PREFIX, SPARSE_PROMPT,
 };
 use crate::model::Config;
 
@@ -153,6 +153,35 @@ pub struct Selection {
     pub variant: AttentionVariant,
     pub warnings: Vec<String>,
 }
+
+/// Why the two inputs look swapped (`--sam2` given the SAMatcher checkpoint and `--samatcher`
+/// the SAM 2.1-HQ one), or `None`. The rule: SAM 2.1-HQ has no `fuser.*` tensor, so
+/// * a `--samatcher` file without `fuser.*` next to a `--sam2` file with it is swapped;
+/// * when both have `fuser.*` (test fixtures built from the full model), the wrapper decides:
+///   SAM 2.1-HQ is saved as `{'model': state_dict}`, a SAMatcher checkpoint as a bare
+///   `state_dict()` (or a `model_state_dict` / `state_dict` training wrapper), so a `--samatcher`
+///   file in the `model` wrapper next to a `--sam2` file in another form is swapped.
+pub fn swapped_inputs(sam2: &StateDict, samatcher: &StateDict) -> Option<String> {
+    let fuser = |sd: &StateDict| sd.entries.iter().any(|(k, _)| k.starts_with(FUSER_PREFIX));
+    let model_wrapped = |sd: &StateDict| sd.wrapper.as_deref() == Some(SAM2_WRAPPER);
+    match (fuser(sam2), fuser(samatcher)) {
+        (true, false) => Some(format!(
+            "the --samatcher file has no `{FUSER_PREFIX}*` tensor but the --sam2 file has (SAM 2.1-HQ has none)"
+        )),
+        (true, true) if model_wrapped(samatcher) && !model_wrapped(sam2) => Some(format!(
+            "the --samatcher file is wrapped as `{{'{SAM2_WRAPPER}': state_dict}}` like SAM 2.1-HQ, \
+             while the --sam2 file, holding `{FUSER_PREFIX}*` tensors, is {}",
+            match &sam2.wrapper {
+                Some(w) => format!("wrapped as `{{'{w}': ...}}`"),
+                None => "a bare state_dict".to_string(),
+            }
+        )),
+        _ => None,
+    }
+}
+
+/// The top-level key of the official SAM 2.1-HQ checkpoint.
+const SAM2_WRAPPER: &str = "model";
 
 /// Merges two state_dicts by the official rule and selects what the forward uses (or every
 /// tensor with `keep_all`). Refuses a model that cannot run: missing required tensors,

@@ -296,6 +296,13 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
     let mut ck_sam = TorchCheckpoint::open(&opts.samatcher)?;
     let sd_sam2 = ck_sam2.state_dict()?;
     let sd_sam = ck_sam.state_dict()?;
+    if let Some(why) = merge::swapped_inputs(&sd_sam2, &sd_sam) {
+        return Err(Error::Input(format!(
+            "the two checkpoints look swapped: {why}. Did you mean `--sam2 {} --samatcher {}`?",
+            opts.samatcher.display(),
+            opts.sam2.display()
+        )));
+    }
     let sel = merge::merge_and_select(&sd_sam2, &sd_sam, &cfg, opts.keep_all)?;
     let mut warnings: Vec<String> = sd_sam2
         .warnings

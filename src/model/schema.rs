@@ -13,9 +13,11 @@ use super::config::{consts, Config, FuserBlockSpec};
 pub const MODULES: [&str; 4] = [
     "image_encoder.trunk.",
     "image_encoder.neck.convs.",
-    "fuser.",
+    FUSER_PREFIX,
     "sam_mask_decoder.",
 ];
+/// The prefix of the cross-view fuser's keys (SAMatcher only: SAM 2.1-HQ has none).
+pub const FUSER_PREFIX: &str = "fuser.";
 /// The learnable sparse prompt, shared by both views.
 pub const SPARSE_PROMPT: &str = "sparse_lemb.weight";
 /// The learnable dense prompt, shared by both views.
