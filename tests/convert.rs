@@ -1093,7 +1093,7 @@ fn converted_model_reproduces_golden_outputs() {
 fn total_output_is_capped_and_nan_weights_warn() {
     let g = golden_dir();
     let dir = tmpdir("cap");
-    let golden = golden_weights(&g.join("tiny_flash_seed7.safetensors"));
+    let golden = golden_weights(&golden_file("tiny_flash_seed7"));
     let mut bomb = golden.clone();
     let n = bomb.len();
     bomb.push((
