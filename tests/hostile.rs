@@ -1,7 +1,9 @@
 //! The hostile-input corpus of issue 15, generated small inside each test (nothing is stored):
 //! FIFOs and devices as inputs, pickle bombs, overflowing image headers, batch folder-key
 //! collisions, resume of another pair's or model's folder, two writers on one folder, stale
-//! stages, signals mid-batch, NaN inputs and weights, failing eval pairs, `-o` naming a file.
+//! stages, signals mid-batch, NaN inputs and weights, failing eval pairs, `-o` naming a file,
+//! integer-relabelled weights, bad safetensors headers (inspect and loader agree), overflowing
+//! configs, swapped `convert` inputs, JPEGs claiming more than they hold.
 //! Each case asserts a clear error (or the documented behaviour) and that nothing hangs.
 //!
 //! The RSS measurement of a 1000-pair batch is the ignored test `batch_rss_is_flat_1000_pairs`
