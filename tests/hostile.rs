@@ -917,7 +917,7 @@ fn edit_header(src: &Path, dst: &Path, edit: impl FnOnce(&mut serde_json::Value)
     let mut h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
     edit(&mut h);
     let mut json = serde_json::to_vec(&h).unwrap();
-    while json.len() % 8 != 0 {
+    while !json.len().is_multiple_of(8) {
         json.push(b' ');
     }
     let mut out = (json.len() as u64).to_le_bytes().to_vec();

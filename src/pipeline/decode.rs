@@ -127,6 +127,9 @@ fn jpeg_is_complete(bytes: &[u8]) -> bool {
     tail.windows(2).any(|w| w == [0xff, 0xd9])
 }
 
+/// A JPEG frame header: SOF marker, width, height, per component (H, V) sampling factors.
+type JpegFrame = (u8, u64, u64, Vec<(u64, u64)>);
+
 /// Refuses a JPEG whose entropy-coded data is too short for the image its frame header claims
 /// (a tiny file claiming 9000×9000 would otherwise decode into an 81 MP buffer of filler).
 /// Honest lower bounds, with `B` the number of 8×8 blocks of all components (each component
@@ -143,7 +146,8 @@ fn check_jpeg(b: &[u8]) -> std::result::Result<(), String> {
         b.get(o..o + 2)
             .map(|s| u16::from_be_bytes([s[0], s[1]]) as usize)
     };
-    let mut frame: Option<(u8, u64, u64, Vec<(u64, u64)>)> = None;
+    // (SOF marker, width, height, sampling factors) of the first frame header.
+    let mut frame: Option<JpegFrame> = None;
     let (mut pos, mut entropy) = (2usize, 0u64);
     while pos + 1 < b.len() {
         if b[pos] != 0xff {
@@ -158,32 +162,32 @@ fn check_jpeg(b: &[u8]) -> std::result::Result<(), String> {
             _ => {
                 let Some(len) = u16_at(pos) else { break };
                 let seg = b.get(pos + 2..pos + len.max(2)).unwrap_or(&[]);
-                if frame.is_none() && matches!(m, 0xc0..=0xcf) && !matches!(m, 0xc4 | 0xc8 | 0xcc) {
-                    if seg.len() >= 6 {
-                        let (y, x, nf) = (
-                            u16::from_be_bytes([seg[1], seg[2]]) as u64,
-                            u16::from_be_bytes([seg[3], seg[4]]) as u64,
-                            seg[5] as usize,
-                        );
-                        let comps = seg
-                            .get(6..6 + 3 * nf)
-                            .unwrap_or(&[])
-                            .chunks_exact(3)
-                            .map(|c| ((c[1] >> 4) as u64, (c[1] & 15) as u64))
-                            .collect();
-                        frame = Some((m, x, y, comps));
-                    }
+                let is_sof = matches!(m, 0xc0..=0xcf) && !matches!(m, 0xc4 | 0xc8 | 0xcc);
+                if frame.is_none() && is_sof && seg.len() >= 6 {
+                    let (y, x, nf) = (
+                        u16::from_be_bytes([seg[1], seg[2]]) as u64,
+                        u16::from_be_bytes([seg[3], seg[4]]) as u64,
+                        seg[5] as usize,
+                    );
+                    // Per component: (horizontal, vertical) sampling factor.
+                    let comps: Vec<(u64, u64)> = seg
+                        .get(6..6 + 3 * nf)
+                        .unwrap_or(&[])
+                        .chunks_exact(3)
+                        .map(|c| ((c[1] >> 4) as u64, (c[1] & 15) as u64))
+                        .collect();
+                    frame = Some((m, x, y, comps));
                 }
                 pos += len;
                 if m == 0xda {
                     // Entropy-coded data up to the next marker other than RSTn / stuffing.
                     let start = pos;
                     while pos + 1 < b.len()
-                        && !(b[pos] == 0xff && !matches!(b[pos + 1], 0x00 | 0xd0..=0xd7))
+                        && (b[pos] != 0xff || matches!(b[pos + 1], 0x00 | 0xd0..=0xd7))
                     {
                         pos += 1;
                     }
-                    entropy += (pos - start.min(pos)) as u64;
+                    entropy += pos.saturating_sub(start) as u64;
                 }
             }
         }
