@@ -1,7 +1,9 @@
 //! The hostile-input corpus of issue 15, generated small inside each test (nothing is stored):
 //! FIFOs and devices as inputs, pickle bombs, overflowing image headers, batch folder-key
 //! collisions, resume of another pair's or model's folder, two writers on one folder, stale
-//! stages, signals mid-batch, NaN inputs and weights, failing eval pairs, `-o` naming a file.
+//! stages, signals mid-batch, NaN inputs and weights, failing eval pairs, `-o` naming a file,
+//! integer-relabelled weights, bad safetensors headers (inspect and loader agree), overflowing
+//! configs, swapped `convert` inputs, JPEGs claiming more than they hold.
 //! Each case asserts a clear error (or the documented behaviour) and that nothing hangs.
 //!
 //! The RSS measurement of a 1000-pair batch is the ignored test `batch_rss_is_flat_1000_pairs`
@@ -865,4 +867,267 @@ fn odd_values_are_refused() {
             );
         }
     }
+}
+
+/// Config sums and magnitudes are checked, never wrapped (issue 15.10: stages
+/// `[2^63, 2^63, 1, 1]` used to report "the trunk has only 2 blocks").
+#[test]
+fn config_arithmetic_is_checked() {
+    let base: serde_json::Value = serde_json::from_str(&Config::official().to_json()).unwrap();
+    let half = 1u64 << 63;
+    let cases: [(&str, serde_json::Value, &str); 5] = [
+        (
+            "/trunk/stages",
+            serde_json::json!([half, half, 1, 1]),
+            "the sum overflows",
+        ),
+        (
+            "/trunk/stages",
+            serde_json::json!([u64::MAX, 1, 1, 1]),
+            "the sum overflows",
+        ),
+        (
+            "/trunk/stages",
+            serde_json::json!([1_000_000, 1, 1, 1]),
+            "more than the supported",
+        ),
+        (
+            "/fuser/double_depths",
+            serde_json::json!([half, half]),
+            "the sum overflows",
+        ),
+        (
+            "/trunk/embed_dim",
+            serde_json::json!(half),
+            "more than the supported",
+        ),
+    ];
+    for (ptr, val, needle) in cases {
+        let mut v = base.clone();
+        *v.pointer_mut(ptr).unwrap() = val.clone();
+        let e = Config::from_json(&v.to_string()).unwrap_err().to_string();
+        assert!(e.contains(needle), "{ptr} = {val}: {e}");
+    }
+}
+
+/// A copy of the safetensors file `src` whose header is rewritten by `edit` (data unchanged).
+fn edit_header(src: &Path, dst: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let b = std::fs::read(src).unwrap();
+    let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    let mut h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
+    edit(&mut h);
+    let mut json = serde_json::to_vec(&h).unwrap();
+    while !json.len().is_multiple_of(8) {
+        json.push(b' ');
+    }
+    let mut out = (json.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&b[8 + n..]);
+    std::fs::write(dst, out).unwrap();
+}
+
+/// `covis` with `model` on two small images (the model is loaded, nothing else is odd).
+fn covis_args(d: &Path, model: &Path) -> Vec<String> {
+    let (a, b) = (d.join("a.png"), d.join("b.png"));
+    png(&a, 40, 30, 1);
+    png(&b, 40, 30, 2);
+    ["covis", "--cpu", "--model"]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(
+            [model, &a, &b, Path::new("-o"), &d.join("o")]
+                .iter()
+                .map(|p| p.display().to_string()),
+        )
+        .collect()
+}
+
+/// Issue 15.8: a weight relabelled F32→I32 (same bytes) is refused, naming the key and dtype,
+/// not read as integers; U32 and BOOL are refused by the header parser.
+#[test]
+fn integer_weights_are_refused() {
+    let d = tmp("intweights");
+    let m = tiny_model(&d, None);
+    let key = samatcher::model::WeightFile::open(&m)
+        .unwrap()
+        .names()
+        .next()
+        .unwrap()
+        .to_string();
+    for (dt, needle) in [
+        (
+            "I32",
+            format!("`{key}` has dtype I32; model parameters and buffers must be float"),
+        ),
+        ("U32", format!("`{key}`: unsupported dtype \"U32\"")),
+        ("BOOL", format!("`{key}`: data_offsets")),
+    ] {
+        let bad = d.join(format!("{dt}.safetensors"));
+        edit_header(&m, &bad, |h| h[&key]["dtype"] = dt.into());
+        let args = covis_args(&d, &bad);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        fails_with(&args, &needle);
+    }
+    std::fs::remove_dir_all(&d).ok();
+}
+
+/// Issue 15.10: `inspect` and the model loader share one safetensors parser and report the
+/// same message: a duplicate `__metadata__`, a corrupt header length, an unknown dtype.
+#[test]
+fn inspect_and_loader_agree_on_bad_safetensors() {
+    let d = tmp("stagree");
+    let m = tiny_model(&d, None);
+    let key = samatcher::model::WeightFile::open(&m)
+        .unwrap()
+        .names()
+        .next()
+        .unwrap()
+        .to_string();
+    let dup = d.join("dup.safetensors");
+    let json = br#"{"__metadata__":{"a":"b"},"__metadata__":{"c":"d"}}"#;
+    let mut b = (json.len() as u64).to_le_bytes().to_vec();
+    b.extend_from_slice(json);
+    std::fs::write(&dup, b).unwrap();
+    let long = d.join("long.safetensors");
+    let mut b = std::fs::read(&m).unwrap();
+    b[..8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    std::fs::write(&long, b).unwrap();
+    let short = d.join("short.safetensors");
+    let mut b = std::fs::read(&m).unwrap();
+    let past_end = b.len() as u64;
+    b[..8].copy_from_slice(&past_end.to_le_bytes());
+    std::fs::write(&short, b).unwrap();
+    let u32s = d.join("u32.safetensors");
+    edit_header(&m, &u32s, |h| h[&key]["dtype"] = "U32".into());
+    for (file, needle) in [
+        (&dup, "key `__metadata__` appears twice".to_string()),
+        (&long, format!("header length {} exceeds", 1u64 << 40)),
+        (
+            &short,
+            format!("header length {past_end} but the file has only"),
+        ),
+        (&u32s, "unsupported dtype \"U32\"".to_string()),
+    ] {
+        fails_with(&["inspect", file.to_str().unwrap()], &needle);
+        let args = covis_args(&d, file);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        fails_with(&args, &needle);
+    }
+    std::fs::remove_dir_all(&d).ok();
+}
+
+/// Issue 15.8: a small JPEG whose frame header claims 9000×9000 cannot hold that image (a
+/// baseline block needs ≥ 2 bits, a progressive one ≥ 1): refused before decoding, naming the
+/// claimed size and the file size. Honest JPEGs of smooth content still decode.
+#[test]
+fn jpeg_claiming_more_than_it_holds() {
+    use samatcher::pipeline::decode::decode_bytes;
+    let jpeg = |img: &image::RgbImage| {
+        let mut buf = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 90)
+            .encode_image(img)
+            .unwrap();
+        buf
+    };
+    // Smooth content is the cheapest to code: a uniform 1024×768 image must still pass.
+    let flat = jpeg(&image::RgbImage::from_pixel(
+        1024,
+        768,
+        image::Rgb([90, 90, 90]),
+    ));
+    assert_eq!(
+        decode_bytes(&flat, "flat").unwrap().rgb.dimensions(),
+        (1024, 768)
+    );
+    let small = jpeg(&image::RgbImage::from_fn(16, 16, |x, y| {
+        image::Rgb([(x * 16) as u8, (y * 16) as u8, 7])
+    }));
+    assert!(decode_bytes(&small, "small").is_ok());
+    let sof = small
+        .windows(2)
+        .position(|w| w == [0xff, 0xc0])
+        .expect("a baseline SOF0");
+    for marker in [0xc0u8, 0xc2] {
+        let mut bomb = small.clone();
+        bomb[sof + 1] = marker;
+        bomb[sof + 5..sof + 7].copy_from_slice(&9000u16.to_be_bytes());
+        bomb[sof + 7..sof + 9].copy_from_slice(&9000u16.to_be_bytes());
+        let e = decode_bytes(&bomb, "bomb.jpg").unwrap_err().to_string();
+        assert!(
+            e.contains("bomb.jpg")
+                && e.contains("JPEG claims 9000×9000")
+                && e.contains(&format!("the file of {} bytes", bomb.len())),
+            "SOF {marker:#x}: {e}"
+        );
+    }
+}
+
+/// Issue 15.10: `convert` with the two checkpoints swapped is refused with a message that
+/// suggests the swap (rule in `convert::merge::swapped_inputs`); the right order converts.
+#[test]
+fn convert_refuses_swapped_inputs() {
+    let g = support::golden_dir();
+    let d = tmp("swap");
+    // Like the official SAM 2.1-HQ file: no `fuser.*`, in `{'model': sd}`.
+    let no_fuser: Vec<_> = support::golden_weights(&support::golden_file("tiny_flash_seed7"))
+        .into_iter()
+        .filter(|(n, _, _)| !n.starts_with("fuser."))
+        .collect();
+    let layout = support::Layout {
+        wrapper: Some("model".into()),
+        ..Default::default()
+    };
+    let sam2_like = d.join("sam2_like.pt");
+    std::fs::write(
+        &sam2_like,
+        support::synth_checkpoint(&no_fuser, &layout, &[], &[]),
+    )
+    .unwrap();
+    let (sam2, msd, raw) = (
+        g.join("tiny_seed7_sam2.pt"),
+        g.join("tiny_seed7_samatcher_msd.ckpt"),
+        g.join("tiny_seed7_samatcher_raw_bf16.ckpt"),
+    );
+    let cfg = support::config_file("tiny");
+    let out = d.join("m.safetensors");
+    let convert = |a: &Path, b: &Path| {
+        run(
+            &[
+                "convert",
+                "--sam2",
+                a.to_str().unwrap(),
+                "--samatcher",
+                b.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--config",
+                cfg.to_str().unwrap(),
+            ],
+            120,
+        )
+    };
+    for (a, b) in [(&msd, &sam2), (&raw, &sam2), (&msd, &sam2_like)] {
+        let o = convert(a, b);
+        let hint = format!(
+            "Did you mean `--sam2 {} --samatcher {}`?",
+            b.display(),
+            a.display()
+        );
+        assert!(
+            !o.status.success()
+                && stderr(&o).contains("look swapped")
+                && stderr(&o).contains(&hint),
+            "{} / {}: {}",
+            a.display(),
+            b.display(),
+            stderr(&o)
+        );
+        assert!(!out.exists());
+    }
+    for b in [&msd, &raw] {
+        let o = convert(&sam2, b);
+        assert!(o.status.success(), "{}: {}", b.display(), stderr(&o));
+        std::fs::remove_file(&out).unwrap();
+    }
+    std::fs::remove_dir_all(&d).ok();
 }
