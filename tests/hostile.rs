@@ -1021,7 +1021,7 @@ fn inspect_and_loader_agree_on_bad_safetensors() {
 /// claimed size and the file size. Honest JPEGs of smooth content still decode.
 #[test]
 fn jpeg_claiming_more_than_it_holds() {
-    use samatcher::pipeline::decode::decode_bytes;
+    use samatcher::decode::decode_bytes;
     let jpeg = |img: &image::RgbImage| {
         let mut buf = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 90)
