@@ -18,6 +18,7 @@ pub mod pipeline;
 pub mod rope;
 pub mod shape;
 pub mod source;
+pub mod tensorio;
 pub mod validate;
 
 pub use backend::{Backend, TensorLike};

@@ -8,11 +8,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use half::{bf16, f16};
-use samatcher::convert::stfile::SafetensorsFile;
 use samatcher::convert::torchzip::{Entry, TorchCheckpoint};
 use samatcher::convert::{
     convert, inspect::inspect, AttentionVariant, ConvertOptions, DType, FloatStorage,
 };
+use samatcher::tensorio::stfile::SafetensorsFile;
 use sha2::{Digest, Sha256};
 use support::*;
 
@@ -456,7 +456,7 @@ fn tensor_layouts_are_materialised_correctly() {
             panic!("{name}")
         };
         let raw = ck.read_tensor(name, t, out).unwrap();
-        samatcher::convert::dtype::to_f32_vec(&raw, out)
+        samatcher::tensorio::dtype::to_f32_vec(&raw, out)
     };
     let r = |v: &[i32]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
     assert_eq!(
@@ -505,7 +505,7 @@ fn tensor_layouts_are_materialised_correctly() {
     ];
     ck.stream_storage("0", &group, &mut sink, &mut stats, &mut |_| {})
         .unwrap();
-    let v = samatcher::convert::dtype::to_f32_vec(&sink, DType::F32);
+    let v = samatcher::tensorio::dtype::to_f32_vec(&sink, DType::F32);
     assert_eq!(
         v,
         r(&[8, 9, 10, 11, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 1, 5, 9])
@@ -554,7 +554,7 @@ fn big_endian_archives() {
         };
         let raw = ck.read_tensor(name, t, DType::F32).unwrap();
         assert_eq!(
-            samatcher::convert::dtype::to_f32_vec(&raw, DType::F32),
+            samatcher::tensorio::dtype::to_f32_vec(&raw, DType::F32),
             want,
             "{name}"
         );

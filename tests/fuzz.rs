@@ -18,11 +18,11 @@ use std::time::{Duration, Instant};
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use samatcher::convert::dtype::DType;
 use samatcher::convert::inspect::walk;
 use samatcher::convert::pickle;
-use samatcher::convert::stfile::{encode_header, parse_bytes, parse_header_json};
 use samatcher::convert::torchzip::{state_dict_of, Entry, TorchCheckpoint};
+use samatcher::tensorio::dtype::DType;
+use samatcher::tensorio::stfile::{encode_header, parse_bytes, parse_header_json};
 use support::*;
 
 struct Tracking;

@@ -7,10 +7,10 @@ use std::path::Path;
 
 use super::merge::detect_variant;
 use super::pickle::{Id, Pickle, Value};
-use super::stfile::SafetensorsFile;
 use super::torchzip::{detect_format, legacy_error, Entry, FileFormat, TorchCheckpoint};
 use crate::error::{Error, Result};
 use crate::model::schema::{DENSE_PROMPT, PER_VIEW_PROMPTS, PE_MATRIX, SPARSE_PROMPT};
+use crate::tensorio::stfile::SafetensorsFile;
 
 /// Deepest nesting listed (deeper objects are summarised).
 const MAX_DEPTH: usize = 32;

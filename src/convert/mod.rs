@@ -4,7 +4,7 @@
 //! * [`pickle`]: a restricted pickle reader that never executes anything;
 //! * [`torchzip`]: PyTorch's zip checkpoint format, storages streamed entry by entry;
 //! * [`merge`]: the official loading rule and the selection of the tensors the forward uses;
-//! * [`stfile`]: streaming safetensors writer and a validating reader;
+//! * [`crate::tensorio::stfile`]: streaming safetensors writer and a validating reader;
 //! * [`inspect`]: listing of either format;
 //! * [`cli`]: the `convert` and `inspect` subcommands.
 //!
@@ -12,11 +12,9 @@
 //! `samatcher.attention_variant` (`flash`/`cosine`), `samatcher.dtype`, `samatcher.selection`
 //! and `samatcher.source.{sam2,samatcher}.{name,size,sha256}`.
 
-pub mod dtype;
 pub mod inspect;
 pub mod merge;
 pub mod pickle;
-pub mod stfile;
 pub mod torchzip;
 
 use std::collections::BTreeMap;
@@ -29,11 +27,12 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use sha2::{Digest, Sha256};
 
-pub use dtype::{DType, FloatStorage};
+pub use crate::tensorio::dtype::{DType, FloatStorage};
 pub use merge::{AttentionVariant, DropReason, PromptStatus, Source, OFFICIAL_CONFIG_JSON};
 
 use crate::error::{Error, Result};
-use dtype::ConvStats;
+use crate::tensorio::dtype::ConvStats;
+use crate::tensorio::stfile;
 use torchzip::{file_name, TorchCheckpoint};
 
 /// Metadata keys of a converted model file.

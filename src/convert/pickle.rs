@@ -26,7 +26,7 @@ use std::cell::Cell;
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::dtype::DType;
+use crate::tensorio::dtype::DType;
 
 /// Index of a value in [`Pickle::nodes`].
 pub type Id = usize;

@@ -10,9 +10,9 @@ use std::path::Path;
 use zip::result::ZipError;
 use zip::ZipArchive;
 
-use super::dtype::{convert_elements, ConvStats, DType};
 use super::pickle::{self, Id, Pickle, TensorRef, Value};
 use crate::error::{Error, Result};
+use crate::tensorio::dtype::{convert_elements, ConvStats, DType};
 
 /// Largest `data.pkl` accepted (a full SAMatcher state_dict pickle is about 150 kB).
 pub const MAX_PICKLE_BYTES: u64 = 64 << 20;

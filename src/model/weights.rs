@@ -15,9 +15,9 @@ use super::config::Config;
 use super::schema::{
     self, KeySpec, DENSE_PROMPT, LOGIT_SCALE, PER_VIEW_PROMPTS, PE_MATRIX, SPARSE_PROMPT,
 };
-use crate::convert::dtype::{to_f32_vec, DType};
-use crate::convert::stfile;
 use crate::error::{Error, Result};
+use crate::tensorio::dtype::{to_f32_vec, DType};
+use crate::tensorio::stfile;
 
 /// A host tensor converted to f32.
 #[derive(Clone, Debug, PartialEq)]
@@ -41,7 +41,7 @@ struct Entry {
 }
 
 /// An opened safetensors file: raw bytes plus an index (the header parsed by the product's one
-/// safetensors parser, [`crate::convert::stfile`]); tensors are converted to f32 on access.
+/// safetensors parser, [`crate::tensorio::stfile`]); tensors are converted to f32 on access.
 /// Model parameters and buffers must be float ([`check`]); other tensors of any dtype are read.
 pub struct WeightFile {
     label: String,
