@@ -397,7 +397,6 @@ fn bench_model(
 pub fn forward(a: &ForwardArgs) -> Result<()> {
     crate::fsutil::prepare_out_file(&a.output)?;
     let file = WeightFile::open(&a.model)?;
-    crate::finite::check_weights(&file)?;
     let cfg = load_config(&a.config)?;
     let inputs = WeightFile::open(&a.inputs)?;
     // Inputs are images as floats: integer or bool tensors are refused, not converted.

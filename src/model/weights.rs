@@ -313,8 +313,14 @@ impl<'a> Taker<'a> {
                 self.file.label()
             )));
         }
-        self.file
+        let t = self
+            .file
             .get(name)?
-            .ok_or_else(|| Error::Weights(format!("{}: missing `{name}`", self.file.label())))
+            .ok_or_else(|| Error::Weights(format!("{}: missing `{name}`", self.file.label())))?;
+        // A NaN or ±inf weight would turn every mask into NaN behind plausible boxes.
+        match crate::finite::non_finite(&format!("`{name}`"), &t.data) {
+            Some(m) => Err(Error::Weights(format!("{}: {m}", self.file.label()))),
+            None => Ok(t),
+        }
     }
 }

@@ -184,7 +184,6 @@ impl<B: EngineBackend> Engine<B> {
         config: Option<Config>,
         label: &str,
     ) -> Result<Model<B>> {
-        crate::finite::check_weights(file)?;
         let net = SamMatcher::load(&self.be, file, config)?;
         self.be.finish()?;
         let info = ModelInfo {
