@@ -19,12 +19,13 @@ fn main() {
         .unwrap_or(5);
     let full = std::env::var("SAMATCHER_BENCH_FULL").is_ok();
     println!("adapter: {}", gpu.adapter_name());
+    let peak = samatcher::gpu::roofline::peak(&gpu.info.adapter.name, None, None);
     println!(
         "{:<12} {:<58} {:>10} {:>9} {:>9} {:>12}",
         "kernel", "shape", "median ms", "GFLOP/s", "GB/s", "bytes"
     );
     for c in cases(full) {
-        match bench_case(&gpu, &c, iters) {
+        match bench_case(&gpu, &c, iters, peak.as_ref()) {
             Ok(r) => println!(
                 "{:<12} {:<58} {:>10.3} {:>9.2} {:>9.2} {:>12}",
                 r.kernel, r.label, r.median_ms, r.gflops, r.gbps, r.bytes

@@ -228,46 +228,6 @@ impl Op {
             }
         })
     }
-
-    /// FLOPs (2 × multiply-adds of the main product) for the bench's GFLOP/s; 0 where not a
-    /// compute-bound op.
-    pub fn flops(&self, inputs: &[Input]) -> f64 {
-        let n = |s: &[usize]| s.iter().product::<usize>() as f64;
-        match self {
-            Op::Linear { .. } => {
-                let w = &inputs[1].shape;
-                2.0 * n(&inputs[0].shape) / w[1] as f64 * w[0] as f64 * w[1] as f64
-            }
-            Op::Matmul { trans_b, .. } => {
-                let a = &inputs[0].shape;
-                let b = &inputs[1].shape;
-                let nn = if *trans_b { b[1] } else { b[2] };
-                2.0 * (a[0] * a[1] * a[2] * nn) as f64
-            }
-            Op::Conv2d { stride, pad, .. } => {
-                let x = &inputs[0].shape;
-                let w = &inputs[1].shape;
-                let oh = (x[2] + 2 * pad - w[2]) / stride + 1;
-                let ow = (x[3] + 2 * pad - w[3]) / stride + 1;
-                2.0 * (x[0] * w[0] * oh * ow * w[1] * w[2] * w[3]) as f64
-            }
-            Op::ConvT2x2 { .. } => {
-                let x = &inputs[0].shape;
-                let w = &inputs[1].shape;
-                2.0 * (x[0] * x[2] * x[3] * 4 * w[0] * w[1]) as f64
-            }
-            Op::Attention { heads, dh, .. } => {
-                let s = &inputs[0].shape;
-                4.0 * (s[0] * heads * s[1] * s[1] * dh) as f64
-            }
-            Op::CrossAttention { heads, dh } => {
-                let q = &inputs[0].shape;
-                let k = &inputs[1].shape;
-                4.0 * (q[0] * heads * q[1] * k[1] * dh) as f64
-            }
-            _ => 0.0,
-        }
-    }
 }
 
 /// One validation case.
@@ -1416,7 +1376,8 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     v
 }
 
-/// Timing of one case on the GPU.
+/// Timing of one case on the GPU, with the work its dispatches recorded (FLOPs and bytes from
+/// the launchers' shapes, see `gpu::roofline`).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct BenchRow {
     pub kernel: String,
@@ -1425,11 +1386,21 @@ pub struct BenchRow {
     pub min_ms: f64,
     pub gflops: f64,
     pub gbps: f64,
+    pub flops: f64,
     pub bytes: u64,
+    pub dispatches: usize,
+    /// Percent of the adapter's peak FLOP/s and bandwidth, when the peak is known.
+    pub pct_peak_flops: Option<f64>,
+    pub pct_peak_bw: Option<f64>,
 }
 
 /// Median wall time of `iters` runs after one warm-up (each run is submitted and waited for).
-pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
+pub fn bench_case(
+    gpu: &Gpu,
+    c: &Case,
+    iters: usize,
+    peak: Option<&crate::gpu::roofline::Peak>,
+) -> Result<BenchRow> {
     let data = make_inputs(&c.inputs, 1);
     let gi: Vec<_> = c
         .inputs
@@ -1437,19 +1408,10 @@ pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
         .zip(&data)
         .map(|(i, d)| gpu.upload(&i.shape, d))
         .collect::<Result<_>>()?;
-    let mut out_bytes = 0u64;
-    {
-        let o = c.op.apply(gpu, &gi)?;
-        gpu.wait()?;
-        for t in &o {
-            out_bytes += (t.numel() * 4) as u64;
-        }
-    }
-    let in_bytes: u64 = c
-        .inputs
-        .iter()
-        .map(|i| (i.shape.iter().product::<usize>() * 4) as u64)
-        .sum();
+    let _ = gpu.take_work();
+    drop(c.op.apply(gpu, &gi)?);
+    gpu.wait()?;
+    let work = gpu.take_work();
     let mut times = Vec::with_capacity(iters);
     for _ in 0..iters.max(1) {
         let t0 = std::time::Instant::now();
@@ -1458,17 +1420,21 @@ pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
         times.push(t0.elapsed().as_secs_f64() * 1e3);
         drop(o);
     }
+    let _ = gpu.take_work();
     times.sort_by(|a, b| a.total_cmp(b));
     let med = times[times.len() / 2];
-    let flops = c.op.flops(&c.inputs);
-    let bytes = in_bytes + out_bytes;
+    let pct = peak.map(|p| p.percent(work.flops, work.bytes, med));
     Ok(BenchRow {
         kernel: c.kernel.to_string(),
         label: c.label.clone(),
         median_ms: med,
         min_ms: times[0],
-        gflops: flops / (med * 1e-3) / 1e9,
-        gbps: bytes as f64 / (med * 1e-3) / 1e9,
-        bytes,
+        gflops: work.flops / (med * 1e-3) / 1e9,
+        gbps: work.bytes / (med * 1e-3) / 1e9,
+        flops: work.flops,
+        bytes: work.bytes as u64,
+        dispatches: work.dispatches,
+        pct_peak_flops: pct.map(|p| p.0),
+        pct_peak_bw: pct.map(|p| p.1),
     })
 }

@@ -8,7 +8,7 @@ use clap::Args;
 use super::AdapterArgs;
 use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::{profiler, roofline, AdapterChoice, Gpu};
 use crate::model::{random::random_weights, Config, SamMatcher, SingleAttn, WeightFile};
 use crate::validate;
 use crate::{Error, Result};
@@ -60,6 +60,13 @@ pub struct BenchArgs {
     /// Include the largest real shapes in the kernel bench.
     #[arg(long)]
     pub full_shapes: bool,
+    /// The adapter's peak f32 TFLOP/s, for the % of peak columns (default: the built-in table of
+    /// common GPUs, matched by adapter name).
+    #[arg(long)]
+    pub peak_tflops: Option<f64>,
+    /// The adapter's peak memory bandwidth in GB/s (default: the built-in table).
+    #[arg(long)]
+    pub peak_gbs: Option<f64>,
     /// Skip the CPU backend in the model bench.
     #[arg(long)]
     pub no_cpu: bool,
@@ -213,38 +220,59 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
             "nothing to bench: pass --kernels and/or --model FILE|random".into(),
         ));
     }
+    for (flag, v) in [("--peak-tflops", a.peak_tflops), ("--peak-gbs", a.peak_gbs)] {
+        if let Some(v) = v.filter(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(Error::Input(format!(
+                "{flag} must be a positive number, got {v}"
+            )));
+        }
+    }
     let gpu = a.adapter.open()?;
+    let peak = roofline::peak(&gpu.info.adapter.name, a.peak_tflops, a.peak_gbs);
     let mut report = serde_json::Map::new();
     report.insert(
         "adapter".into(),
         serde_json::to_value(&gpu.info.adapter).unwrap_or_default(),
     );
+    report.insert(
+        "peak".into(),
+        serde_json::to_value(&peak).unwrap_or_default(),
+    );
+    say!(a.json, "{}", peak_line(&peak));
     if a.kernels {
-        if !a.json {
-            println!(
-                "kernel bench on {} (median of {} after warm-up)",
-                gpu.adapter_name(),
-                a.iters
-            );
-            println!(
-                "{:<12} {:<58} {:>10} {:>10} {:>9} {:>9}",
-                "kernel", "shape", "median ms", "min ms", "GFLOP/s", "GB/s"
-            );
-        }
+        say!(
+            a.json,
+            "kernel bench on {} (median of {} after warm-up)",
+            gpu.adapter_name(),
+            a.iters
+        );
+        say!(
+            a.json,
+            "{:<12} {:<58} {:>10} {:>10} {:>9} {:>9} {:>7} {:>7}",
+            "kernel",
+            "shape",
+            "median ms",
+            "min ms",
+            "GFLOP/s",
+            "GB/s",
+            "%FLOP",
+            "%BW"
+        );
         let mut rows = Vec::new();
         for c in validate::cases(a.full_shapes) {
-            let r = validate::bench_case(&gpu, &c, a.iters)?;
-            if !a.json {
-                let gf = if r.gflops > 0.0 {
-                    format!("{:.2}", r.gflops)
-                } else {
-                    "-".into()
-                };
-                println!(
-                    "{:<12} {:<58} {:>10.3} {:>10.3} {:>9} {:>9.2}",
-                    r.kernel, r.label, r.median_ms, r.min_ms, gf, r.gbps
-                );
-            }
+            let r = validate::bench_case(&gpu, &c, a.iters, peak.as_ref())?;
+            say!(
+                a.json,
+                "{:<12} {:<58} {:>10.3} {:>10.3} {:>9} {:>9.2} {:>7} {:>7}",
+                r.kernel,
+                r.label,
+                r.median_ms,
+                r.min_ms,
+                rate(r.gflops),
+                r.gbps,
+                pct(r.pct_peak_flops.filter(|_| r.flops > 0.0)),
+                pct(r.pct_peak_bw)
+            );
             rows.push(r);
         }
         report.insert(
@@ -269,7 +297,10 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         } else {
             WeightFile::open(m)?
         };
-        report.insert("model".into(), bench_model(&gpu, &file, cfg.clone(), a)?);
+        report.insert(
+            "model".into(),
+            bench_model(&gpu, &file, cfg.clone(), a, peak.as_ref())?,
+        );
     }
     if a.json {
         println!(
@@ -280,11 +311,60 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
+fn peak_line(p: &Option<roofline::Peak>) -> String {
+    match p {
+        Some(p) => format!(
+            "peak: {} TFLOP/s f32, {} GB/s ({})",
+            p.tflops, p.gbs, p.source
+        ),
+        None => "peak: unknown for this adapter (pass --peak-tflops and --peak-gbs for % of peak)"
+            .into(),
+    }
+}
+
+fn rate(v: f64) -> String {
+    if v > 0.0 {
+        format!("{v:.2}")
+    } else {
+        "-".into()
+    }
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.1}"))
+}
+
+/// A profile row as printed and as carried in `--json` (with % of peak when known).
+fn row_json(r: &profiler::Row, peak: Option<&roofline::Peak>) -> serde_json::Value {
+    let p = peak.map(|p| p.percent(r.flops, r.bytes, r.ms));
+    serde_json::json!({
+        "name": r.name, "ms": r.ms, "dispatches": r.dispatches, "flops": r.flops,
+        "bytes": r.bytes, "gflops": r.gflops, "gbps": r.gbps,
+        "pct_peak_flops": p.map(|p| p.0), "pct_peak_bw": p.map(|p| p.1),
+    })
+}
+
+fn say_row(json: bool, r: &profiler::Row, peak: Option<&roofline::Peak>) {
+    let p = peak.map(|p| p.percent(r.flops, r.bytes, r.ms));
+    say!(
+        json,
+        "    {:<22} {:>10.2} ms {:>6} disp {:>9} GFLOP/s {:>9.2} GB/s {:>6} %FLOP {:>6} %BW",
+        r.name,
+        r.ms,
+        r.dispatches,
+        rate(r.gflops),
+        r.gbps,
+        pct(p.map(|p| p.0).filter(|_| r.flops > 0.0)),
+        pct(p.map(|p| p.1))
+    );
+}
+
 fn bench_model(
     gpu: &Gpu,
     file: &WeightFile,
     cfg: Option<Config>,
     a: &BenchArgs,
+    peak: Option<&roofline::Peak>,
 ) -> Result<serde_json::Value> {
     let t0 = Instant::now();
     let model = SamMatcher::load(gpu, file, cfg.clone())?;
@@ -347,13 +427,15 @@ fn bench_model(
     );
     say!(a.json, "  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
     say!(a.json, "  stages ({}):", prof.source);
-    for (st, ms) in &prof.stages {
-        say!(a.json, "    {st:<10} {ms:>10.2} ms");
+    for r in &prof.stages {
+        say_row(a.json, r, peak);
     }
+    let total = prof.total();
+    say_row(a.json, &total, peak);
     if !prof.kernels.is_empty() {
-        say!(a.json, "  top kernels:");
-        for (k, ms, n) in prof.kernels.iter().take(8) {
-            say!(a.json, "    {k:<22} {ms:>10.2} ms  ({n} dispatches)");
+        say!(a.json, "  kernels:");
+        for r in &prof.kernels {
+            say_row(a.json, r, peak);
         }
     }
     let mut cpu_v = serde_json::Value::Null;
@@ -389,7 +471,10 @@ fn bench_model(
         "image_size": s,
         "gpu": { "adapter": gpu.adapter_name(), "load_s": load_s, "first_forward_s": warm_s, "forward_ms_median": med, "forward_ms_all": times,
                  "weights_bytes": weights_bytes, "peak_tensor_bytes": stats.peak_live_bytes, "reserved_bytes": stats.reserved_bytes,
-                 "profile": prof },
+                 "profile": { "source": prof.source,
+                              "stages": prof.stages.iter().map(|r| row_json(r, peak)).collect::<Vec<_>>(),
+                              "kernels": prof.kernels.iter().map(|r| row_json(r, peak)).collect::<Vec<_>>(),
+                              "total": row_json(&total, peak) } },
         "cpu": cpu_v,
     }))
 }

@@ -7,6 +7,7 @@
 pub mod device;
 pub mod pool;
 pub mod profiler;
+pub mod roofline;
 pub mod shaders;
 pub mod tensor;
 
@@ -40,6 +41,8 @@ pub(crate) struct PipelineKey {
     pub defines: Vec<(&'static str, u32)>,
     pub overrides: Vec<(&'static str, u32)>,
     pub read_only: Vec<bool>,
+    /// The family's FLOP/byte count of a dispatch (ignored by `Eq`/`Hash`).
+    pub cost: roofline::CostModel,
 }
 
 /// One buffer range bound to a kernel.
@@ -79,6 +82,7 @@ pub struct Gpu {
     unchecked: bool,
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
     bind_group_creations: Mutex<usize>,
+    work: Mutex<roofline::Tally>,
 }
 
 impl Gpu {
@@ -102,6 +106,7 @@ impl Gpu {
             unchecked: !choice.checked,
             bind_groups: Mutex::new(HashMap::new()),
             bind_group_creations: Mutex::new(0),
+            work: Mutex::new(roofline::Tally::default()),
         })
     }
 
@@ -354,7 +359,14 @@ impl Gpu {
         let bind_group = self.bind_group(&key.read_only, binds)?;
         let mut imm_v = imm.to_vec();
         imm_v.resize(IMMEDIATE_BYTES as usize, 0);
-        let label = self.profiler.lock().map_err(poison)?.label_for(key.entry);
+        let (flops, bytes) = work_of(key, binds, imm, groups);
+        self.work.lock().map_err(poison)?.add(flops, bytes);
+        let label = {
+            let mut prof = self.profiler.lock().map_err(poison)?;
+            let l = prof.label_for(key.entry);
+            prof.add_work(l, flops, bytes);
+            l
+        };
         let n = {
             let mut rec = self.rec.lock().map_err(poison)?;
             rec.cmds.push(Recorded {
@@ -370,6 +382,14 @@ impl Gpu {
             self.flush()?;
         }
         Ok(())
+    }
+
+    /// The work (FLOPs, bytes, dispatches) recorded since the last call.
+    pub fn take_work(&self) -> roofline::Tally {
+        self.work
+            .lock()
+            .map(|mut w| std::mem::take(&mut *w))
+            .unwrap_or_default()
     }
 
     /// Submits every recorded dispatch (one command encoder, one compute pass — or one pass per
@@ -541,6 +561,29 @@ impl Gpu {
         self.wait()?;
         Ok(self.profiler.lock().map_err(poison)?.take())
     }
+}
+
+/// FLOPs and bytes of one dispatch: the family's cost function, and for bytes (unless the
+/// family counts them) the distinct buffer ranges bound.
+fn work_of(key: &PipelineKey, binds: &[Bind<'_>], imm: &[u8], groups: [u32; 3]) -> (f64, f64) {
+    let w = key
+        .cost
+        .0
+        .map(|f| f(key.entry, imm, groups))
+        .unwrap_or_default();
+    let bytes = w.bytes.unwrap_or_else(|| {
+        let mut seen: Vec<(&wgpu::Buffer, u64, u64)> = Vec::with_capacity(binds.len());
+        let mut total = 0u64;
+        for b in binds {
+            let r = (b.buf, b.offset, b.size);
+            if !seen.iter().any(|s| s.0 == r.0 && s.1 == r.1 && s.2 == r.2) {
+                seen.push(r);
+                total += b.size;
+            }
+        }
+        total as f64
+    });
+    (w.flops, bytes)
 }
 
 pub(crate) fn poison<T>(_: std::sync::PoisonError<T>) -> Error {

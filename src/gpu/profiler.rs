@@ -5,17 +5,80 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
+use super::roofline::Tally;
 use crate::error::{Error, Result};
 
-/// Times in milliseconds.
+/// One row of a profile: a stage or a kernel entry point, its time and its work.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Row {
+    pub name: String,
+    /// Milliseconds.
+    pub ms: f64,
+    pub dispatches: usize,
+    /// FLOPs and bytes of its dispatches (see [`super::roofline`]).
+    pub flops: f64,
+    pub bytes: f64,
+    /// Achieved rates over `ms` (0 when `ms` is 0).
+    pub gflops: f64,
+    pub gbps: f64,
+}
+
+impl Row {
+    fn new(name: String, ms: f64, t: Tally) -> Row {
+        let mut r = Row {
+            name,
+            ms,
+            dispatches: t.dispatches,
+            flops: t.flops,
+            bytes: t.bytes,
+            gflops: 0.0,
+            gbps: 0.0,
+        };
+        r.rates();
+        r
+    }
+    fn rates(&mut self) {
+        if self.ms > 0.0 {
+            self.gflops = self.flops / (self.ms * 1e-3) / 1e9;
+            self.gbps = self.bytes / (self.ms * 1e-3) / 1e9;
+        }
+    }
+    fn merge(&mut self, ms: f64, t: Tally) {
+        self.ms += ms;
+        self.dispatches += t.dispatches;
+        self.flops += t.flops;
+        self.bytes += t.bytes;
+        self.rates();
+    }
+}
+
+/// Times in milliseconds, with the work done in each stage and kernel.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Profile {
     /// `"gpu-timestamps"` or `"cpu-clock"`.
     pub source: String,
     /// Per stage label, in first-seen order.
-    pub stages: Vec<(String, f64)>,
-    /// Per kernel entry point: (name, total ms, dispatches).
-    pub kernels: Vec<(String, f64, usize)>,
+    pub stages: Vec<Row>,
+    /// Per kernel entry point, slowest first (empty with the CPU clock).
+    pub kernels: Vec<Row>,
+}
+
+impl Profile {
+    /// The sum over stages.
+    pub fn total(&self) -> Row {
+        let mut t = Row::new("total".into(), 0.0, Tally::default());
+        for s in &self.stages {
+            t.merge(
+                s.ms,
+                Tally {
+                    flops: s.flops,
+                    bytes: s.bytes,
+                    dispatches: s.dispatches,
+                },
+            );
+        }
+        t
+    }
 }
 
 pub struct Profiler {
@@ -27,6 +90,8 @@ pub struct Profiler {
     index: HashMap<(String, String), u32>,
     qs: Option<(wgpu::QuerySet, wgpu::Buffer, wgpu::Buffer, usize)>,
     ns: HashMap<u32, (f64, usize)>,
+    /// Work recorded per label while profiling.
+    work: HashMap<u32, Tally>,
     cpu_last: Option<(String, Instant)>,
     cpu_stages: Vec<(String, f64)>,
 }
@@ -42,6 +107,7 @@ impl Profiler {
             index: HashMap::new(),
             qs: None,
             ns: HashMap::new(),
+            work: HashMap::new(),
             cpu_last: None,
             cpu_stages: Vec::new(),
         }
@@ -90,6 +156,13 @@ impl Profiler {
         self.labels.push(k.clone());
         self.index.insert(k, i);
         i
+    }
+
+    /// Records the work of one dispatch under `label` (while profiling).
+    pub fn add_work(&mut self, label: u32, flops: f64, bytes: f64) {
+        if self.enabled {
+            self.work.entry(label).or_default().add(flops, bytes);
+        }
     }
 
     pub fn query_set(&mut self, device: &wgpu::Device, n: usize) -> Result<&wgpu::QuerySet> {
@@ -159,27 +232,48 @@ impl Profiler {
     }
 
     pub fn take(&mut self) -> Profile {
+        let work = std::mem::take(&mut self.work);
+        let mut stage_work: Vec<(String, Tally)> = Vec::new();
+        let mut ids: Vec<u32> = work.keys().copied().collect();
+        ids.sort();
+        for l in &ids {
+            let stage = &self.labels[*l as usize].0;
+            let w = work[l];
+            match stage_work.iter_mut().find(|(n, _)| n == stage) {
+                Some(e) => {
+                    e.1.flops += w.flops;
+                    e.1.bytes += w.bytes;
+                    e.1.dispatches += w.dispatches;
+                }
+                None => stage_work.push((stage.clone(), w)),
+            }
+        }
         if self.has_timestamps {
-            let mut stages: Vec<(String, f64)> = Vec::new();
-            let mut kernels: Vec<(String, f64, usize)> = Vec::new();
+            let mut stages: Vec<Row> = Vec::new();
+            let mut kernels: Vec<Row> = Vec::new();
             let mut ids: Vec<_> = self.ns.iter().map(|(k, v)| (*k, *v)).collect();
             ids.sort_by_key(|x| x.0);
             for (l, (ns, cnt)) in ids {
                 let (stage, kernel) = &self.labels[l as usize];
                 let ms = ns / 1e6;
-                match stages.iter_mut().find(|(n, _)| n == stage) {
-                    Some(e) => e.1 += ms,
-                    None => stages.push((stage.clone(), ms)),
+                let w = work.get(&l).copied().unwrap_or(Tally {
+                    dispatches: cnt,
+                    ..Default::default()
+                });
+                let w = Tally {
+                    dispatches: cnt,
+                    ..w
+                };
+                match stages.iter_mut().find(|r| &r.name == stage) {
+                    Some(e) => e.merge(ms, w),
+                    None => stages.push(Row::new(stage.clone(), ms, w)),
                 }
-                match kernels.iter_mut().find(|(n, _, _)| n == kernel) {
-                    Some(e) => {
-                        e.1 += ms;
-                        e.2 += cnt
-                    }
-                    None => kernels.push((kernel.clone(), ms, cnt)),
+                match kernels.iter_mut().find(|r| &r.name == kernel) {
+                    Some(e) => e.merge(ms, w),
+                    None => kernels.push(Row::new(kernel.clone(), ms, w)),
                 }
             }
-            kernels.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap_or(std::cmp::Ordering::Equal));
+            kernels.sort_by(|a, b| b.ms.partial_cmp(&a.ms).unwrap_or(std::cmp::Ordering::Equal));
             self.ns.clear();
             Profile {
                 source: "gpu-timestamps".into(),
@@ -189,9 +283,20 @@ impl Profiler {
         } else {
             self.cpu_mark("other");
             self.cpu_last = None;
+            let stages = std::mem::take(&mut self.cpu_stages)
+                .into_iter()
+                .map(|(n, ms)| {
+                    let w = stage_work
+                        .iter()
+                        .find(|(s, _)| *s == n)
+                        .map(|x| x.1)
+                        .unwrap_or_default();
+                    Row::new(n, ms, w)
+                })
+                .collect();
             Profile {
                 source: "cpu-clock".into(),
-                stages: std::mem::take(&mut self.cpu_stages),
+                stages,
                 kernels: vec![],
             }
         }

@@ -6,6 +6,7 @@ use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
 use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
+use crate::gpu::roofline::{read_params, Work};
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
 params! { Params {
@@ -163,4 +164,13 @@ fn split(s: usize, len: usize, max: usize) -> Vec<(usize, usize)> {
         o += n;
     }
     v
+}
+
+/// FLOPs of an attention dispatch: Q·Kᵀ and P·V, 4·nq·nk·dh per head and group (the grid's z
+/// is the group count); bytes are the bound ranges (q/k/v of a packed tensor count once).
+pub(crate) fn cost(_entry: &str, imm: &[u8], groups: [u32; 3]) -> Work {
+    let Some(p) = read_params::<Params>(imm) else {
+        return Work::default();
+    };
+    Work::flops(4.0 * groups[2] as f64 * p.heads as f64 * p.nq as f64 * p.nk as f64 * p.dh as f64)
 }

@@ -4,6 +4,7 @@
 use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
 use crate::error::Result;
+use crate::gpu::roofline::{read_params, Work};
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
 params! { Params {
@@ -137,4 +138,16 @@ fn conv1x1(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Re
     drop(xl);
     let yl = yl.with_shape(vec![n, h, wd, co]);
     super::layout::permute(gpu, &yl, &[0, 3, 1, 2])
+}
+
+/// FLOPs of a conv dispatch (2 per multiply-add); bytes are the bound ranges.
+pub(crate) fn cost(entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
+    let Some(p) = read_params::<Params>(imm) else {
+        return Work::default();
+    };
+    let f = |v: u32| v as f64;
+    Work::flops(match entry {
+        "conv_transpose2x2" => 2.0 * f(p.n) * f(p.co) * 4.0 * f(p.h) * f(p.w) * f(p.ci),
+        _ => 2.0 * f(p.n) * f(p.co) * f(p.oh) * f(p.ow) * f(p.ci) * f(p.kh) * f(p.kw),
+    })
 }

@@ -6,6 +6,7 @@ use super::{bytes_of, chunks, grid, key, params, range, Kernel};
 use crate::backend::TensorLike;
 use crate::ensure_shape;
 use crate::error::Result;
+use crate::gpu::roofline::{read_params, Work};
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
 params! { Params {
@@ -326,4 +327,16 @@ pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
         window_params(len, h, w, c, 0, 0, 0, 0, n)
     })?;
     Ok(y)
+}
+
+/// Layout kernels do no arithmetic; a strided copy moves its `n` elements once each way (its
+/// bindings may span more than it touches: narrow, concat).
+pub(crate) fn cost(entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
+    match (entry, read_params::<Params>(imm)) {
+        ("copy_strided", Some(p)) => Work {
+            flops: 0.0,
+            bytes: Some(8.0 * p.n as f64),
+        },
+        _ => Work::default(),
+    }
 }

@@ -7,6 +7,7 @@ pub mod attention;
 pub mod conv;
 pub mod elementwise;
 pub mod gemm;
+mod gemm_cost;
 pub mod layout;
 pub mod norm;
 pub mod resize;
@@ -138,6 +139,19 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, u32)>) -> Pipelin
         defines,
         overrides: vec![],
         read_only: k.read_only.to_vec(),
+        cost: crate::gpu::roofline::CostModel(cost_fn(k.shader)),
+    }
+}
+
+/// Each family's FLOP count (next to its kernel table); families without one move data only
+/// and are charged the bytes they bind (or count).
+fn cost_fn(s: Shader) -> Option<crate::gpu::roofline::CostFn> {
+    match s {
+        Shader::Gemm | Shader::GemmSg => Some(gemm_cost::cost),
+        Shader::Conv => Some(conv::cost),
+        Shader::Attention => Some(attention::cost),
+        Shader::Layout => Some(layout::cost),
+        _ => None,
     }
 }
 

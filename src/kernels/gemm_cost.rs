@@ -1,0 +1,20 @@
+//! The FLOP and byte count of the `shaders/gemm*.wgsl` dispatches, from their `Params` block
+//! (`gemm::Params`: m, n, k, flags, batch strides; the batch is the grid's z). Kept beside
+//! `gemm.rs` rather than inside it while the GEMM variants are reworked (issue 10).
+
+use super::gemm::Params;
+use crate::gpu::roofline::{read_params, Work};
+
+pub(crate) fn cost(_entry: &str, imm: &[u8], groups: [u32; 3]) -> Work {
+    let Some(p) = read_params::<Params>(imm) else {
+        return Work::default();
+    };
+    let (m, n, k, batch) = (p.m as f64, p.n as f64, p.k as f64, groups[2] as f64);
+    let bias = if p.flags & 1 != 0 { n } else { 0.0 };
+    let res = if p.flags & 2 != 0 { batch * m * n } else { 0.0 };
+    let b_mats = if p.b_bs != 0 { batch } else { 1.0 };
+    Work {
+        flops: 2.0 * m * n * k * batch,
+        bytes: Some(4.0 * (batch * m * k + b_mats * n * k + batch * m * n + bias + res)),
+    }
+}
