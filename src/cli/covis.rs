@@ -133,7 +133,15 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
         covis_with(Engine::cpu(), a)
     } else {
         let e: Engine<Gpu> = Engine::gpu(&a.adapter.choice())?;
-        covis_with(e, a)
+        let cache = super::pipeline_cache_line(&e.be);
+        covis_with(e, a)?;
+        if a.pairs.is_none() {
+            println!(
+                "cold start: process start → result written {:.2} s (one pair: its forward is this process's first, pipeline compilation included; {cache})",
+                super::process_start().elapsed().as_secs_f64()
+            );
+        }
+        Ok(())
     }
 }
 

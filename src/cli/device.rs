@@ -378,21 +378,28 @@ fn bench_model(
     let img2: Vec<f32> = img.iter().rev().copied().collect();
     let i0 = gpu.upload(&[1, 3, s, s], &img)?;
     let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
+    let cache_line = super::pipeline_cache_line(gpu);
+    let first_result_s: f64;
     let (warm_s, times, prof, gpu_masks) = if a.once {
         gpu.set_profiling(true);
         let t = Instant::now();
         let o = model.forward(gpu, &i0, &i1)?;
         let m = gpu.download(&o.masks)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
+        first_result_s = super::process_start().elapsed().as_secs_f64();
         let prof = gpu.take_profile()?;
         gpu.set_profiling(false);
         (ms / 1e3, vec![ms], prof, m)
     } else {
-        // Warm-up: pipelines compile on first use.
+        // Warm-up: pipelines compile on first use (or come from the pipeline cache).
         let t1 = Instant::now();
         drop(model.forward(gpu, &i0, &i1)?);
         gpu.wait()?;
         let warm_s = t1.elapsed().as_secs_f64();
+        first_result_s = super::process_start().elapsed().as_secs_f64();
+        if let Some(n) = gpu.save_pipeline_cache()? {
+            say!(a.json, "  pipeline cache written ({n} bytes)");
+        }
         let mut times = Vec::new();
         let mut last = Vec::new();
         for _ in 0..a.iters.max(1) {
@@ -424,6 +431,14 @@ fn bench_model(
         } else {
             ""
         }
+    );
+    say!(
+        a.json,
+        "  cold start: process start → first forward result {:.2} s; first forward {:.2} s = {:.2}× the warm median; {}",
+        first_result_s,
+        warm_s,
+        warm_s * 1e3 / med,
+        cache_line
     );
     say!(a.json, "  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
     say!(a.json, "  stages ({}):", prof.source);
@@ -469,7 +484,9 @@ fn bench_model(
     }
     Ok(serde_json::json!({
         "image_size": s,
-        "gpu": { "adapter": gpu.adapter_name(), "load_s": load_s, "first_forward_s": warm_s, "forward_ms_median": med, "forward_ms_all": times,
+        "gpu": { "adapter": gpu.adapter_name(), "load_s": load_s, "first_forward_s": warm_s,
+                 "process_start_to_first_result_s": first_result_s, "first_over_warm": warm_s * 1e3 / med,
+                 "pipeline_cache": gpu.pipeline_cache().0, "pipeline_cache_line": cache_line, "forward_ms_median": med, "forward_ms_all": times,
                  "weights_bytes": weights_bytes, "peak_tensor_bytes": stats.peak_live_bytes, "reserved_bytes": stats.reserved_bytes,
                  "profile": { "source": prof.source,
                               "stages": prof.stages.iter().map(|r| row_json(r, peak)).collect::<Vec<_>>(),

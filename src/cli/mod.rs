@@ -186,7 +186,30 @@ pub enum Commands {
 }
 
 /// Runs one parsed command line.
+/// When this process started its command (the first call; `run` makes it right after
+/// parsing the arguments), for the cold-start figures of `bench` and `covis`.
+pub fn process_start() -> std::time::Instant {
+    static START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    *START.get_or_init(std::time::Instant::now)
+}
+
+/// A one-line description of the pipeline cache a GPU opened with.
+pub fn pipeline_cache_line(gpu: &Gpu) -> String {
+    use crate::gpu::pcache::CacheState;
+    let (st, file) = gpu.pipeline_cache();
+    let f = file
+        .map(|p| format!(" {}", p.display()))
+        .unwrap_or_default();
+    match st {
+        CacheState::Disabled(w) => format!("pipeline cache off ({w})"),
+        CacheState::Empty => format!("pipeline cache empty (first run, written on exit){f}"),
+        CacheState::Loaded(n) => format!("pipeline cache loaded ({n} bytes){f}"),
+        CacheState::Ignored(w) => format!("pipeline cache ignored and rebuilt ({w}){f}"),
+    }
+}
+
 pub fn run(cli: &Cli) -> Result<()> {
+    process_start();
     match &cli.command {
         Commands::Info(a) => device::info(a),
         Commands::Validate(a) => device::validate_cmd(a),

@@ -310,6 +310,7 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     };
     let adapter = &adapters[idx];
     let feats = adapter.features() & WANTED_FEATURES;
+    let feats = feats | (adapter.features() & super::pcache::FEATURE);
     let alim = adapter.limits();
     let mut limits = wgpu::Limits::downlevel_defaults();
     limits.max_storage_buffer_binding_size = alim.max_storage_buffer_binding_size;

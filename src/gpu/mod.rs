@@ -5,6 +5,7 @@
 //! `Gpu` per thread.
 
 pub mod device;
+pub mod pcache;
 pub mod pool;
 pub mod profiler;
 pub mod roofline;
@@ -83,6 +84,7 @@ pub struct Gpu {
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
     bind_group_creations: Mutex<usize>,
     work: Mutex<roofline::Tally>,
+    pcache: Mutex<pcache::DiskCache>,
 }
 
 impl Gpu {
@@ -90,6 +92,7 @@ impl Gpu {
     pub fn new(choice: &AdapterChoice) -> Result<Self> {
         let o = device::open(choice)?;
         let prof = profiler::Profiler::new(&o.device, &o.queue, o.info.timestamps);
+        let pc = pcache::DiskCache::open(&o.device, &o.info, pcache::dir_from_env());
         Ok(Gpu {
             device: o.device,
             queue: o.queue,
@@ -107,6 +110,7 @@ impl Gpu {
             bind_groups: Mutex::new(HashMap::new()),
             bind_group_creations: Mutex::new(0),
             work: Mutex::new(roofline::Tally::default()),
+            pcache: Mutex::new(pc),
         })
     }
 
@@ -147,6 +151,31 @@ impl Gpu {
 
     pub fn pool_stats(&self) -> PoolStats {
         self.pool.lock().map(|p| p.stats()).unwrap_or_default()
+    }
+
+    /// The on-disk pipeline cache: its state when the device opened and its file.
+    pub fn pipeline_cache(&self) -> (pcache::CacheState, Option<std::path::PathBuf>) {
+        match self.pcache.lock() {
+            Ok(c) => (c.state.clone(), c.file().map(|p| p.to_path_buf())),
+            Err(_) => (pcache::CacheState::Disabled("lock poisoned".into()), None),
+        }
+    }
+
+    /// Writes the pipeline cache file if pipelines were compiled since the last write; returns
+    /// the payload bytes written (`None`: nothing to write, or the cache is off). Also done when
+    /// the `Gpu` is dropped.
+    pub fn save_pipeline_cache(&self) -> Result<Option<u64>> {
+        let n = self.pipeline_count();
+        let mut c = self.pcache.lock().map_err(poison)?;
+        if n <= c.saved_at {
+            return Ok(None);
+        }
+        let file = c
+            .file()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        c.save(n)
+            .map_err(|e| Error::Device(format!("writing the pipeline cache {file}: {e}")))
     }
 
     /// Largest byte range one storage binding may cover.
@@ -223,6 +252,7 @@ impl Gpu {
             self.device.create_shader_module(desc)
         };
         let consts: Vec<(&str, f64)> = key.overrides.iter().map(|(n, v)| (*n, *v as f64)).collect();
+        let disk = self.pcache.lock().map_err(poison)?.cache.clone();
         let pipe = self
             .device
             .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -234,7 +264,7 @@ impl Gpu {
                     constants: &consts,
                     zero_initialize_workgroup_memory: false,
                 },
-                cache: None,
+                cache: disk.as_ref(),
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Shader {
@@ -560,6 +590,14 @@ impl Gpu {
     pub fn take_profile(&self) -> Result<profiler::Profile> {
         self.wait()?;
         Ok(self.profiler.lock().map_err(poison)?.take())
+    }
+}
+
+impl Drop for Gpu {
+    fn drop(&mut self) {
+        if let Err(e) = self.save_pipeline_cache() {
+            log::warn!("{e}");
+        }
     }
 }
 
