@@ -658,6 +658,28 @@ pub fn cases(full: bool) -> Vec<Case> {
     ));
     v.push(case(
         "conv",
+        "maskfeature 3x3 p1 1x32x64x64→16",
+        Op::Conv2d {
+            stride: 1,
+            pad: 1,
+            bias: true,
+        },
+        vec![inp(&[1, 32, 64, 64]), inp(&[16, 32, 3, 3]), inp(&[16])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "3x3 s2 p0 1x5x9x11→33 nobias",
+        Op::Conv2d {
+            stride: 2,
+            pad: 0,
+            bias: false,
+        },
+        vec![inp(&[1, 5, 9, 11]), inp(&[33, 5, 3, 3])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
         "convT2x2 2x256x16x16→64",
         Op::ConvT2x2 { bias: true },
         vec![inp(&[2, 256, 16, 16]), inp(&[256, 64, 2, 2]), inp(&[64])],

@@ -314,3 +314,32 @@ fn both_gemm_variants_match_cpu() {
         run_all(&g, &list, s);
     }
 }
+
+/// Both implicit-GEMM convolution variants (subgroup: CPU adapters; workgroup: GPUs, forced here
+/// through `SAMATCHER_GEMM`, whose choice they follow): the conv cases of the table and random
+/// sizes against the CPU reference.
+#[test]
+fn both_conv_variants_match_cpu() {
+    if gpu().is_none() {
+        return;
+    }
+    let s = seed();
+    for v in ["tiled", "subgroup"] {
+        let mut choice = AdapterChoice::from_env();
+        choice.gemm = Some(v.to_string());
+        let g = Gpu::new(&choice).expect("adapter opened above");
+        let mut list: Vec<Case> = cases(false)
+            .into_iter()
+            .filter(|c| c.kernel == "conv")
+            .collect();
+        for k in 0..4 {
+            list.extend(
+                random_cases(s.wrapping_add(k))
+                    .into_iter()
+                    .filter(|c| c.kernel == "conv"),
+            );
+        }
+        println!("conv variant {v}: seed {s}");
+        run_all(&g, &list, s);
+    }
+}

@@ -1,9 +1,11 @@
-//! `shaders/conv.wgsl`: direct Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW). Split over the
-//! batch when a tensor exceeds the binding limit.
+//! `shaders/conv_gemm.wgsl`: Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW) as implicit GEMMs
+//! (operands gathered on the fly, no im2col buffer), in a subgroup variant for CPU adapters and
+//! a workgroup variant for GPUs. Split over the batch when a tensor exceeds the binding limit
+//! or the grid limit.
 
-use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
+use super::{bytes_of, chunks, key, params, range, whole, Kernel};
 use crate::backend::TensorLike;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::roofline::{read_params, Work};
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -22,20 +24,86 @@ params! { Params {
     has_bias: u32,
 } }
 
-const CONV2D: Kernel = Kernel::new(
+const CONV2D_SG8: Kernel = Kernel::new(
     Shader::Conv,
-    "conv2d",
+    "conv2d_sg8",
     &[true, true, true, false],
     Params::LAYOUT,
 );
-const CONV_TRANSPOSE2X2: Kernel = Kernel::new(
+const CONV_T2X2_SG8: Kernel = Kernel::new(
     Shader::Conv,
-    "conv_transpose2x2",
+    "conv_t2x2_sg8",
     &[true, true, true, false],
     Params::LAYOUT,
 );
-pub(crate) const KERNELS: [Kernel; 2] = [CONV2D, CONV_TRANSPOSE2X2];
+const CONV2D_TILED: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv2d_tiled",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+const CONV_T2X2_TILED: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv_t2x2_tiled",
+    &[true, true, true, false],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 4] = [CONV2D_SG8, CONV_T2X2_SG8, CONV2D_TILED, CONV_T2X2_TILED];
 
+/// Rows and columns of the output block one workgroup computes.
+const BLOCK: usize = 32;
+
+/// The implicit-GEMM variant for this adapter: the subgroup kernel wherever the GEMM picks its
+/// subgroup kernel (CPU adapters with 8-lane subgroups; `SAMATCHER_GEMM` forces either), the
+/// workgroup kernel otherwise.
+fn kernels_for(gpu: &Gpu) -> (&'static Kernel, &'static Kernel) {
+    match super::gemm::variant(gpu, 4, true) {
+        super::gemm::Variant::Subgroup8 => (&CONV2D_SG8, &CONV_T2X2_SG8),
+        _ => (&CONV2D_TILED, &CONV_T2X2_TILED),
+    }
+}
+
+/// Splits the batch chunks of `chunks` further so that `cols_per_item` columns per item fit the
+/// grid's x limit (`BLOCK` columns per workgroup).
+fn grid_chunks(
+    gpu: &Gpu,
+    parts: Vec<(usize, usize)>,
+    cols_per_item: usize,
+    op: &str,
+) -> Result<Vec<(usize, usize)>> {
+    let max_cols = gpu.info.max_workgroups_per_dim as usize * BLOCK;
+    if cols_per_item > max_cols {
+        return Err(Error::Device(format!(
+            "{op}: {cols_per_item} output pixels per image exceed the dispatch limit of {max_cols}"
+        )));
+    }
+    let per = (max_cols / cols_per_item.max(1)).max(1);
+    let mut v = Vec::new();
+    for (s, len) in parts {
+        let mut o = s;
+        while o < s + len {
+            let l = per.min(s + len - o);
+            v.push((o, l));
+            o += l;
+        }
+    }
+    Ok(v)
+}
+
+fn block_grid(gpu: &Gpu, cols: usize, rows: usize, op: &str) -> Result<[u32; 3]> {
+    let g = [cols.div_ceil(BLOCK), rows.div_ceil(BLOCK)];
+    let maxd = gpu.info.max_workgroups_per_dim as usize;
+    if g.iter().any(|&v| v > maxd) {
+        return Err(Error::Device(format!(
+            "{op}: grid {g:?} exceeds {maxd} workgroups per dimension"
+        )));
+    }
+    Ok([g[0] as u32, g[1] as u32, 1])
+}
+
+/// Conv2d (NCHW, zero padding) as an implicit GEMM: rows = output channels, columns = output
+/// pixels, k = (input channel, ky, kx) gathered from the input on the fly (no im2col buffer).
+/// 1×1 stride-1 convolutions go through the GEMM kernels over channels-last pixels.
 pub fn conv2d(
     gpu: &Gpu,
     x: &GpuTensor,
@@ -53,8 +121,9 @@ pub fn conv2d(
         return conv1x1(gpu, x, w, b);
     }
     let y = gpu.empty(&[n, co, oh, ow])?;
-    let k = key(&CONV2D);
-    for (s, len) in chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")? {
+    let k = key(kernels_for(gpu).0);
+    let parts = chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")?;
+    for (s, len) in grid_chunks(gpu, parts, oh * ow, "conv2d")? {
         let p = Params {
             n: len as u32,
             ci: ci as u32,
@@ -69,7 +138,6 @@ pub fn conv2d(
             pad: pad as u32,
             has_bias: b.is_some() as u32,
         };
-        let total = len * co * oh * ow;
         gpu.dispatch(
             &k,
             &[
@@ -79,12 +147,14 @@ pub fn conv2d(
                 range(&y, s * co * oh * ow, len * co * oh * ow, false),
             ],
             bytes_of(&p),
-            grid(gpu, total.div_ceil(256))?,
+            block_grid(gpu, len * oh * ow, co, "conv2d")?,
         )?;
     }
     Ok(y)
 }
 
+/// ConvTranspose2d 2×2 stride 2 as one GEMM: rows = (output channel, tap), columns = input
+/// pixels, k = input channel; the epilogue scatters each tap to its output pixel.
 pub fn conv_transpose2x2(
     gpu: &Gpu,
     x: &GpuTensor,
@@ -95,8 +165,9 @@ pub fn conv_transpose2x2(
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
-    let k = key(&CONV_TRANSPOSE2X2);
-    for (s, len) in chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")? {
+    let k = key(kernels_for(gpu).1);
+    let parts = chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")?;
+    for (s, len) in grid_chunks(gpu, parts, h * wd, "conv_transpose2x2")? {
         let p = Params {
             n: len as u32,
             ci: ci as u32,
@@ -111,7 +182,6 @@ pub fn conv_transpose2x2(
             pad: 0,
             has_bias: b.is_some() as u32,
         };
-        let total = len * co * 4 * h * wd;
         gpu.dispatch(
             &k,
             &[
@@ -121,7 +191,7 @@ pub fn conv_transpose2x2(
                 range(&y, s * co * 4 * h * wd, len * co * 4 * h * wd, false),
             ],
             bytes_of(&p),
-            grid(gpu, total.div_ceil(256))?,
+            block_grid(gpu, len * h * wd, 4 * co, "conv_transpose2x2")?,
         )?;
     }
     Ok(y)
@@ -147,7 +217,9 @@ pub(crate) fn cost(entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
     };
     let f = |v: u32| v as f64;
     Work::flops(match entry {
-        "conv_transpose2x2" => 2.0 * f(p.n) * f(p.co) * 4.0 * f(p.h) * f(p.w) * f(p.ci),
+        "conv_t2x2_sg8" | "conv_t2x2_tiled" => {
+            2.0 * f(p.n) * f(p.co) * 4.0 * f(p.h) * f(p.w) * f(p.ci)
+        }
         _ => 2.0 * f(p.n) * f(p.co) * f(p.oh) * f(p.ow) * f(p.ci) * f(p.kh) * f(p.kw),
     })
 }

@@ -1,0 +1,260 @@
+// Convolutions as implicit GEMMs (no im2col buffer): a workgroup computes a 32×32 block of
+// C[row, col] = Σ_k A[row, k]·B[col, k] (+ bias), whose operands are gathered on the fly.
+//
+// conv2d (NCHW, weight (O, I, kh, kw), zero padding, any stride): rows = output channels,
+// cols = output pixels of the batch (b, oy, ox), k = (c, ky, kx); A = the weight (row-major
+// (O, K)), B = the input pixel under tap k (0 in the padding).
+// conv_t2x2 (ConvTranspose2d kernel 2 stride 2, weight (I, O, 2, 2)): rows = (o, i, j), cols =
+// input pixels (b, y, x), k = c; A[(o,i,j), c] = W[c, o, i, j], B = X[b, c, y, x]; the epilogue
+// scatters C[(o,i,j), (b,y,x)] to Y[b, o, 2y+i, 2x+j].
+//
+// Two variants of the same product: `*_sg8` for CPU-style adapters with 8-lane subgroups
+// (llvmpipe): one subgroup per block, each lane loads 4 rows of A and 4 columns of B per k and
+// the A values are shared by subgroupBroadcast (32×4 multiply-adds per lane per 8 loads);
+// `*_tiled`: 64 invocations, each owning a 4×4 sub-block (GPUs).
+
+struct Params {
+    n: u32, ci: u32, h: u32, w: u32,
+    co: u32, oh: u32, ow: u32, kh: u32,
+    kw: u32, stride: u32, pad: u32, has_bias: u32,
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read> wt: array<f32>;
+@group(0) @binding(2) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+
+// One output column of conv2d: where its input window starts and its output goes.
+struct Col2d {
+    ok: bool,
+    xb: u32,     // b·ci·h·w
+    iy0: i32,
+    ix0: i32,
+    ob: u32,     // b·co·oh·ow + oy·ow + ox
+}
+
+fn col2d(col: u32) -> Col2d {
+    let npix = p.oh * p.ow;
+    let ncol = p.n * npix;
+    var c: Col2d;
+    c.ok = col < ncol;
+    let cc = min(col, ncol - 1u);
+    let b = cc / npix;
+    let pix = cc % npix;
+    let oy = pix / p.ow;
+    let ox = pix % p.ow;
+    c.xb = b * p.ci * p.h * p.w;
+    c.iy0 = i32(oy * p.stride) - i32(p.pad);
+    c.ix0 = i32(ox * p.stride) - i32(p.pad);
+    c.ob = b * p.co * npix + pix;
+    return c;
+}
+
+// Offset of input row (c, iy) of column `c`, or -1 when the row is padding / the column unused.
+fn row2d(c: Col2d, ch: u32, ky: u32) -> i32 {
+    let iy = c.iy0 + i32(ky);
+    let ok = c.ok && iy >= 0 && iy < i32(p.h);
+    return select(-1, i32(c.xb + (ch * p.h + u32(max(iy, 0))) * p.w), ok);
+}
+
+fn tap2d(c: Col2d, rowoff: i32, kx: u32) -> f32 {
+    let ix = c.ix0 + i32(kx);
+    let ok = rowoff >= 0 && ix >= 0 && ix < i32(p.w);
+    let v = x[select(0u, u32(rowoff + ix), ok)];
+    return select(0.0, v, ok);
+}
+
+// One input column of conv_t2x2.
+struct ColT {
+    ok: bool,
+    xb: u32,     // b·ci·h·w + y·w + x
+    b: u32,
+    iy: u32,
+    ix: u32,
+}
+
+fn colt(col: u32) -> ColT {
+    let npix = p.h * p.w;
+    let ncol = p.n * npix;
+    var c: ColT;
+    c.ok = col < ncol;
+    let cc = min(col, ncol - 1u);
+    c.b = cc / npix;
+    let pix = cc % npix;
+    c.iy = pix / p.w;
+    c.ix = pix % p.w;
+    c.xb = c.b * p.ci * npix + pix;
+    return c;
+}
+
+fn store_t(c: ColT, r: u32, v: f32) {
+    let o = r / 4u;
+    let i = (r / 2u) % 2u;
+    let j = r % 2u;
+    let ow = 2u * p.w;
+    y[((c.b * p.co + o) * 2u * p.h + 2u * c.iy + i) * ow + 2u * c.ix + j] = v;
+}
+
+fn bias_of(o: u32) -> f32 {
+    return select(0.0, bias[o], p.has_bias != 0u);
+}
+
+// acc[4·s + i] += A[row 4·s + i] · bv for the rows lane s holds in `av`.
+fn mac_sg8(acc: ptr<function, array<vec4<f32>, 32>>, av: vec4<f32>, bv: vec4<f32>) {
+    { let a = subgroupBroadcast(av, 0u); (*acc)[0] = fma(vec4<f32>(a.x), bv, (*acc)[0]); (*acc)[1] = fma(vec4<f32>(a.y), bv, (*acc)[1]); (*acc)[2] = fma(vec4<f32>(a.z), bv, (*acc)[2]); (*acc)[3] = fma(vec4<f32>(a.w), bv, (*acc)[3]); }
+    { let a = subgroupBroadcast(av, 1u); (*acc)[4] = fma(vec4<f32>(a.x), bv, (*acc)[4]); (*acc)[5] = fma(vec4<f32>(a.y), bv, (*acc)[5]); (*acc)[6] = fma(vec4<f32>(a.z), bv, (*acc)[6]); (*acc)[7] = fma(vec4<f32>(a.w), bv, (*acc)[7]); }
+    { let a = subgroupBroadcast(av, 2u); (*acc)[8] = fma(vec4<f32>(a.x), bv, (*acc)[8]); (*acc)[9] = fma(vec4<f32>(a.y), bv, (*acc)[9]); (*acc)[10] = fma(vec4<f32>(a.z), bv, (*acc)[10]); (*acc)[11] = fma(vec4<f32>(a.w), bv, (*acc)[11]); }
+    { let a = subgroupBroadcast(av, 3u); (*acc)[12] = fma(vec4<f32>(a.x), bv, (*acc)[12]); (*acc)[13] = fma(vec4<f32>(a.y), bv, (*acc)[13]); (*acc)[14] = fma(vec4<f32>(a.z), bv, (*acc)[14]); (*acc)[15] = fma(vec4<f32>(a.w), bv, (*acc)[15]); }
+    { let a = subgroupBroadcast(av, 4u); (*acc)[16] = fma(vec4<f32>(a.x), bv, (*acc)[16]); (*acc)[17] = fma(vec4<f32>(a.y), bv, (*acc)[17]); (*acc)[18] = fma(vec4<f32>(a.z), bv, (*acc)[18]); (*acc)[19] = fma(vec4<f32>(a.w), bv, (*acc)[19]); }
+    { let a = subgroupBroadcast(av, 5u); (*acc)[20] = fma(vec4<f32>(a.x), bv, (*acc)[20]); (*acc)[21] = fma(vec4<f32>(a.y), bv, (*acc)[21]); (*acc)[22] = fma(vec4<f32>(a.z), bv, (*acc)[22]); (*acc)[23] = fma(vec4<f32>(a.w), bv, (*acc)[23]); }
+    { let a = subgroupBroadcast(av, 6u); (*acc)[24] = fma(vec4<f32>(a.x), bv, (*acc)[24]); (*acc)[25] = fma(vec4<f32>(a.y), bv, (*acc)[25]); (*acc)[26] = fma(vec4<f32>(a.z), bv, (*acc)[26]); (*acc)[27] = fma(vec4<f32>(a.w), bv, (*acc)[27]); }
+    { let a = subgroupBroadcast(av, 7u); (*acc)[28] = fma(vec4<f32>(a.x), bv, (*acc)[28]); (*acc)[29] = fma(vec4<f32>(a.y), bv, (*acc)[29]); (*acc)[30] = fma(vec4<f32>(a.z), bv, (*acc)[30]); (*acc)[31] = fma(vec4<f32>(a.w), bv, (*acc)[31]); }
+}
+
+// The 4 weights of rows r..r+3 at k (rows past `nrows` read as 0).
+fn a2d(r: u32, k: u32, kdim: u32) -> vec4<f32> {
+    var v: vec4<f32>;
+    for (var i = 0u; i < 4u; i++) {
+        let row = r + i;
+        v[i] = select(0.0, wt[min(row, p.co - 1u) * kdim + k], row < p.co);
+    }
+    return v;
+}
+
+fn at2x2(r: u32, c: u32) -> vec4<f32> {
+    let nr = 4u * p.co;
+    var v: vec4<f32>;
+    for (var i = 0u; i < 4u; i++) {
+        let row = r + i;
+        v[i] = select(0.0, wt[c * nr + min(row, nr - 1u)], row < nr);
+    }
+    return v;
+}
+
+@compute @workgroup_size(8)
+fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col0 = wid.x * 32u + lane * 4u;
+    let r0 = wid.y * 32u;
+    let kdim = p.ci * p.kh * p.kw;
+    var cols: array<Col2d, 4>;
+    for (var j = 0u; j < 4u; j++) { cols[j] = col2d(col0 + j); }
+    var acc: array<vec4<f32>, 32>;
+    for (var i = 0u; i < 32u; i++) { acc[i] = vec4<f32>(0.0); }
+    var k = 0u;
+    for (var ch = 0u; ch < p.ci; ch++) {
+        for (var ky = 0u; ky < p.kh; ky++) {
+            var ro: array<i32, 4>;
+            for (var j = 0u; j < 4u; j++) { ro[j] = row2d(cols[j], ch, ky); }
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
+                                   tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
+                mac_sg8(&acc, a2d(r0 + lane * 4u, k, kdim), bv);
+                k++;
+            }
+        }
+    }
+    let npix = p.oh * p.ow;
+    for (var r = 0u; r < 32u; r++) {
+        let o = r0 + r;
+        if (o >= p.co) { break; }
+        let bo = bias_of(o);
+        for (var j = 0u; j < 4u; j++) {
+            if (cols[j].ok) { y[cols[j].ob + o * npix] = acc[r][j] + bo; }
+        }
+    }
+}
+
+@compute @workgroup_size(8)
+fn conv_t2x2_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col0 = wid.x * 32u + lane * 4u;
+    let r0 = wid.y * 32u;
+    let npix = p.h * p.w;
+    var cols: array<ColT, 4>;
+    for (var j = 0u; j < 4u; j++) { cols[j] = colt(col0 + j); }
+    var acc: array<vec4<f32>, 32>;
+    for (var i = 0u; i < 32u; i++) { acc[i] = vec4<f32>(0.0); }
+    for (var ch = 0u; ch < p.ci; ch++) {
+        var bv: vec4<f32>;
+        for (var j = 0u; j < 4u; j++) {
+            bv[j] = select(0.0, x[cols[j].xb + ch * npix], cols[j].ok);
+        }
+        mac_sg8(&acc, at2x2(r0 + lane * 4u, ch), bv);
+    }
+    for (var r = 0u; r < 32u; r++) {
+        let rr = r0 + r;
+        if (rr >= 4u * p.co) { break; }
+        let bo = bias_of(rr / 4u);
+        for (var j = 0u; j < 4u; j++) {
+            if (cols[j].ok) { store_t(cols[j], rr, acc[r][j] + bo); }
+        }
+    }
+}
+
+@compute @workgroup_size(64)
+fn conv2d_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let col0 = wid.x * 32u + (lid % 8u) * 4u;
+    let r0 = wid.y * 32u + (lid / 8u) * 4u;
+    let kdim = p.ci * p.kh * p.kw;
+    var cols: array<Col2d, 4>;
+    for (var j = 0u; j < 4u; j++) { cols[j] = col2d(col0 + j); }
+    var acc: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i++) { acc[i] = vec4<f32>(0.0); }
+    var k = 0u;
+    for (var ch = 0u; ch < p.ci; ch++) {
+        for (var ky = 0u; ky < p.kh; ky++) {
+            var ro: array<i32, 4>;
+            for (var j = 0u; j < 4u; j++) { ro[j] = row2d(cols[j], ch, ky); }
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
+                                   tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
+                let av = a2d(r0, k, kdim);
+                acc[0] = fma(vec4<f32>(av.x), bv, acc[0]);
+                acc[1] = fma(vec4<f32>(av.y), bv, acc[1]);
+                acc[2] = fma(vec4<f32>(av.z), bv, acc[2]);
+                acc[3] = fma(vec4<f32>(av.w), bv, acc[3]);
+                k++;
+            }
+        }
+    }
+    let npix = p.oh * p.ow;
+    for (var i = 0u; i < 4u; i++) {
+        let o = r0 + i;
+        if (o >= p.co) { break; }
+        let bo = bias_of(o);
+        for (var j = 0u; j < 4u; j++) {
+            if (cols[j].ok) { y[cols[j].ob + o * npix] = acc[i][j] + bo; }
+        }
+    }
+}
+
+@compute @workgroup_size(64)
+fn conv_t2x2_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let col0 = wid.x * 32u + (lid % 8u) * 4u;
+    let r0 = wid.y * 32u + (lid / 8u) * 4u;
+    let npix = p.h * p.w;
+    var cols: array<ColT, 4>;
+    for (var j = 0u; j < 4u; j++) { cols[j] = colt(col0 + j); }
+    var acc: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i++) { acc[i] = vec4<f32>(0.0); }
+    for (var ch = 0u; ch < p.ci; ch++) {
+        var bv: vec4<f32>;
+        for (var j = 0u; j < 4u; j++) {
+            bv[j] = select(0.0, x[cols[j].xb + ch * npix], cols[j].ok);
+        }
+        let av = at2x2(r0, ch);
+        acc[0] = fma(vec4<f32>(av.x), bv, acc[0]);
+        acc[1] = fma(vec4<f32>(av.y), bv, acc[1]);
+        acc[2] = fma(vec4<f32>(av.z), bv, acc[2]);
+        acc[3] = fma(vec4<f32>(av.w), bv, acc[3]);
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let rr = r0 + i;
+        if (rr >= 4u * p.co) { break; }
+        let bo = bias_of(rr / 4u);
+        for (var j = 0u; j < 4u; j++) {
+            if (cols[j].ok) { store_t(cols[j], rr, acc[i][j] + bo); }
+        }
+    }
+}
