@@ -103,7 +103,8 @@ fn block_grid(gpu: &Gpu, cols: usize, rows: usize, op: &str) -> Result<[u32; 3]>
 
 /// Conv2d (NCHW, zero padding) as an implicit GEMM: rows = output channels, columns = output
 /// pixels, k = (input channel, ky, kx) gathered from the input on the fly (no im2col buffer).
-/// 1×1 stride-1 convolutions go through the GEMM kernels over channels-last pixels.
+/// 1×1 convolutions too: reading the NCHW input in place needs no permute to channels-last and
+/// back.
 pub fn conv2d(
     gpu: &Gpu,
     x: &GpuTensor,
@@ -117,9 +118,6 @@ pub fn conv2d(
     let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
-    if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
-        return conv1x1(gpu, x, w, b);
-    }
     let y = gpu.empty(&[n, co, oh, ow])?;
     let k = key(kernels_for(gpu).0);
     let parts = chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")?;
@@ -195,19 +193,6 @@ pub fn conv_transpose2x2(
         )?;
     }
     Ok(y)
-}
-
-/// 1×1 convolution as a GEMM over channels-last pixels: NCHW → NHWC, `linear`, → NCHW.
-fn conv1x1(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
-    use crate::backend::Act;
-    let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
-    let co = w.shape()[0];
-    let xl = super::layout::permute(gpu, x, &[0, 2, 3, 1])?;
-    let w2 = w.with_shape(vec![co, ci]);
-    let yl = super::gemm::linear(gpu, &xl, &w2, b, Act::None, None)?;
-    drop(xl);
-    let yl = yl.with_shape(vec![n, h, wd, co]);
-    super::layout::permute(gpu, &yl, &[0, 3, 1, 2])
 }
 
 /// FLOPs of a conv dispatch (2 per multiply-add); bytes are the bound ranges.

@@ -81,6 +81,7 @@ fn copy(
     if n == 0 {
         return Ok(());
     }
+    let (shape, in_st, out_st) = collapse(shape, in_st, out_st);
     let mut p = Params {
         shape: [1; 8],
         in_st: [0; 8],
@@ -105,6 +106,38 @@ fn copy(
         bytes_of(&p),
         grid(gpu, n.div_ceil(256))?,
     )
+}
+
+/// The same copy over fewer axes: size-1 axes dropped, and an axis merged into the next inner
+/// one wherever both sides step through them contiguously (fewer index divisions per element).
+fn collapse(
+    shape: &[usize],
+    in_st: &[usize],
+    out_st: &[usize],
+) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let (mut sh, mut is, mut os): (Vec<usize>, Vec<usize>, Vec<usize>) = (vec![], vec![], vec![]);
+    for i in 0..shape.len() {
+        if shape[i] == 1 {
+            continue;
+        }
+        if let (Some(&li), Some(&lo)) = (is.last(), os.last()) {
+            // The outer axis (last pushed) merges into axis i when it steps by a whole axis i.
+            if li == in_st[i] * shape[i] && lo == out_st[i] * shape[i] {
+                let k = sh.len() - 1;
+                sh[k] *= shape[i];
+                is[k] = in_st[i];
+                os[k] = out_st[i];
+                continue;
+            }
+        }
+        sh.push(shape[i]);
+        is.push(in_st[i]);
+        os.push(out_st[i]);
+    }
+    if sh.is_empty() {
+        return (vec![1], vec![0], vec![0]);
+    }
+    (sh, is, os)
 }
 
 pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
