@@ -1,0 +1,179 @@
+#!/usr/bin/env bash
+# One prepared GPU benchmark: every number of the performance section from one command.
+#
+#   bash scripts/gpu-bench.sh OUTDIR [--allow-cpu] [--config C.json] [--quick] [--iters N]
+#
+# Builds the release binary if needed (or uses $SAMATCHER_BIN), refuses to run on a CPU adapter
+# (llvmpipe, ...) unless --allow-cpu, then writes into OUTDIR:
+#   info.json          adapters, the chosen one, features, limits
+#   validate.json      every kernel vs. the CPU reference (--full shapes unless --quick)
+#   kernels.json       kernel bench with GFLOP/s, GB/s, % of peak (--full-shapes unless --quick)
+#   model-<p>.json     the whole model, random weights, official full config (or --config),
+#                      per precision / GEMM variant the binary supports (detected: `--precision`
+#                      in `bench --help`, variants from the SAMATCHER_GEMM error message)
+#   cold-<n>.json      two fresh processes on an empty pipeline cache: first (cold) and second
+#                      (cache warm) process start -> first result, first vs warm forward
+#   summary.md         one page: pair latency, stages, top kernels, % of peak, cold start
+#   *.log              each command's human-readable output (stderr)
+# Target: < 8 minutes on an H100. Exit status non-zero when any step failed (the summary says
+# which); a missing GPU is a loud failure before anything runs.
+set -uo pipefail
+
+usage() { sed -n '2,20p' "$0" >&2; exit 2; }
+OUT="" ALLOW_CPU=0 CONFIG="" QUICK=0 ITERS=5
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --allow-cpu) ALLOW_CPU=1 ;;
+    --config) CONFIG="${2:?--config needs a file}"; shift ;;
+    --quick) QUICK=1 ;;
+    --iters) ITERS="${2:?--iters needs a number}"; shift ;;
+    -h|--help) usage ;;
+    -*) echo "gpu-bench: unknown option $1" >&2; usage ;;
+    *) [ -z "$OUT" ] || usage; OUT="$1" ;;
+  esac
+  shift
+done
+[ -n "$OUT" ] || usage
+command -v python3 >/dev/null || { echo "gpu-bench: FAILED: python3 is needed to read the JSON reports" >&2; exit 1; }
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+mkdir -p "$OUT" || exit 1
+OUT="$(cd "$OUT" && pwd)"
+T0=$(date +%s)
+
+BIN="${SAMATCHER_BIN:-$ROOT/target/release/samatcher}"
+if [ -z "${SAMATCHER_BIN:-}" ]; then
+  # Rebuild when the binary is missing or older than any source it is built from.
+  if [ ! -x "$BIN" ] || [ -n "$(find "$ROOT/src" "$ROOT/shaders" "$ROOT/Cargo.toml" "$ROOT/configs" -newer "$BIN" -print -quit)" ]; then
+    echo "gpu-bench: building the release binary" >&2
+    (cd "$ROOT" && cargo build --release --bin samatcher) || { echo "gpu-bench: FAILED: release build" >&2; exit 1; }
+  fi
+fi
+[ -x "$BIN" ] || { echo "gpu-bench: FAILED: no binary at $BIN" >&2; exit 1; }
+
+FAILED=()
+step() { # step NAME OUTFILE -- command...: stdout to OUTFILE, stderr to NAME.log
+  local name="$1" file="$2"; shift 3
+  local t=$(date +%s)
+  echo "gpu-bench: $name ..." >&2
+  "$@" >"$file" 2>"$OUT/$name.log"
+  local rc=$?
+  echo "gpu-bench: $name: exit $rc, $(( $(date +%s) - t )) s" >&2
+  if [ $rc -ne 0 ]; then FAILED+=("$name (exit $rc, see $name.log)"); tail -5 "$OUT/$name.log" >&2; fi
+  return $rc
+}
+
+# 1. The adapter: a GPU, or a loud failure.
+step info "$OUT/info.json" -- "$BIN" info --json
+KIND=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1])).get("chosen"); print(c["adapter"]["device_type"] if c else "none")' "$OUT/info.json" 2>/dev/null || echo none)
+NAME=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1])).get("chosen"); print(c["adapter"]["name"] if c else "")' "$OUT/info.json" 2>/dev/null || echo "")
+case "$KIND" in
+  none) echo "gpu-bench: FAILED: no adapter opens (see $OUT/info.log and info.json)" >&2; exit 1 ;;
+  Cpu) if [ $ALLOW_CPU -eq 0 ]; then
+         echo "gpu-bench: FAILED: the chosen adapter '$NAME' is a CPU adapter, not a GPU (install the GPU's Vulkan driver, pick it with --adapter/SAMATCHER_ADAPTER, or pass --allow-cpu to measure it anyway)" >&2
+         exit 1
+       fi
+       echo "gpu-bench: WARNING: CPU adapter '$NAME' (--allow-cpu)" >&2 ;;
+esac
+echo "gpu-bench: adapter '$NAME' ($KIND)" >&2
+
+FULL_V=(--full) FULL_K=(--full-shapes)
+[ $QUICK -eq 1 ] && FULL_V=() FULL_K=()
+if [ -n "$CONFIG" ]; then MODEL=(--model random --config "$CONFIG"); else MODEL=(--model random --full); fi
+
+# 2. Kernels.
+step validate "$OUT/validate.json" -- "$BIN" validate ${FULL_V[@]+"${FULL_V[@]}"} --json
+step kernels "$OUT/kernels.json" -- "$BIN" bench --kernels ${FULL_K[@]+"${FULL_K[@]}"} --iters "$ITERS" --json
+
+# 3. The model, per precision and GEMM variant the binary has.
+VARIANTS=$(SAMATCHER_GEMM=__list__ "$BIN" info 2>&1 | sed -n 's/.*valid: \([^)]*\)).*/\1/p' | tr -d ' ' | tr ',' ' ')
+PRECISIONS="f32"
+"$BIN" bench --help 2>/dev/null | grep -q -- '--precision' && PRECISIONS="f32 f16"
+for p in $PRECISIONS; do
+  PFLAG=()
+  [ "$p" != f32 ] && PFLAG=(--precision "$p")
+  step "model-$p" "$OUT/model-$p.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json
+  # Cooperative matrices on and off: force each GEMM variant whose name says coop, and a SIMT one.
+  for v in $VARIANTS; do
+    case "$v" in
+      *coop*) SAMATCHER_GEMM="$v" step "model-$p-gemm-$v" "$OUT/model-$p-gemm-$v.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json ;;
+    esac
+  done
+done
+
+# 4. Cold start: two fresh processes on an empty pipeline cache.
+PC="$OUT/pipeline-cache"
+rm -rf "$PC"
+for n in 1 2; do
+  SAMATCHER_PIPELINE_CACHE="$PC" step "cold-$n" "$OUT/cold-$n.json" -- "$BIN" bench "${MODEL[@]}" --no-cpu --iters 3 --json
+done
+
+# 5. The one-page summary.
+python3 - "$OUT" "$(( $(date +%s) - T0 ))" "${FAILED[@]+"${FAILED[@]}"}" <<'PY' >"$OUT/summary.md"
+import json, os, sys
+out, secs, failed = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+def load(n):
+    try:
+        with open(os.path.join(out, n)) as f:
+            return json.load(f)
+    except Exception:
+        return None
+def pct(v):
+    return "-" if v is None else f"{v:.1f}"
+info = load("info.json") or {}
+ch = (info.get("chosen") or {})
+ad = ch.get("adapter", {})
+print(f"# samatcher GPU benchmark\n")
+print(f"adapter: **{ad.get('name','?')}** ({ad.get('backend','?')}, {ad.get('device_type','?')}), driver `{ad.get('driver','?')}`; "
+      f"f16 {ch.get('shader_f16')}, subgroups {ch.get('subgroups')} ({ch.get('subgroup_min_size')}..{ch.get('subgroup_max_size')}), timestamps {ch.get('timestamps')}; script wall time {secs} s\n")
+if failed:
+    print("**FAILED steps:** " + "; ".join(failed) + "\n")
+v = load("validate.json")
+if v:
+    n = len(v.get("cases", []))
+    print(f"validate: {n - v.get('failed', 0)}/{n} kernel cases pass (worst rel. error {max((c['rel_err'] for c in v['cases'] if c['rel_err']==c['rel_err']), default=0):.2e})\n")
+models = sorted(f for f in os.listdir(out) if f.startswith("model-") and f.endswith(".json"))
+peak = None
+print("## Pair latency (random weights)\n")
+print("| run | image | forward median ms | min ms | first forward s | weights MB | peak tensors MB | GFLOP/s at the median | % peak FLOP |")
+print("|---|---|---|---|---|---|---|---|---|")
+for f in models:
+    m = load(f)
+    if not m: continue
+    peak = peak or m.get("peak")
+    g = m["model"]["gpu"]; t = g["profile"]["total"]
+    print(f"| {f[6:-5]} | {m['model']['image_size']}² | {g['forward_ms_median']:.1f} | {min(g['forward_ms_all']):.1f} | {g['first_forward_s']:.2f} | "
+          f"{g['weights_bytes']/1e6:.0f} | {g['peak_tensor_bytes']/1e6:.0f} | {t['flops']/1e9/max(g['forward_ms_median'],1e-9)*1e3:.1f} | "
+          f"{pct(100*t['flops']/(g['forward_ms_median']*1e-3)/(m['peak']['tflops']*1e12) if m.get('peak') else None)} |")
+if peak:
+    print(f"\npeak used for %: {peak['tflops']} TFLOP/s f32, {peak['gbs']} GB/s ({peak['source']})")
+else:
+    print("\npeak: unknown for this adapter (pass --peak-tflops/--peak-gbs to `samatcher bench`)")
+m = load(models[0]) if models else None
+if m:
+    p = m["model"]["gpu"]["profile"]
+    tot = p["total"]["ms"] or 1
+    print(f"\n## Stages and top kernels ({models[0][6:-5]}, one profiled forward, {p['source']}, {p['total']['dispatches']} dispatches)\n")
+    print("| stage | ms | GFLOP/s | GB/s | %FLOP | %BW |\n|---|---|---|---|---|---|")
+    for r in p["stages"]:
+        print(f"| {r['name']} | {r['ms']:.2f} | {r['gflops']:.1f} | {r['gbps']:.1f} | {pct(r['pct_peak_flops'])} | {pct(r['pct_peak_bw'])} |")
+    print("\n| kernel | ms | share | dispatches | GFLOP/s | GB/s | %FLOP | %BW |\n|---|---|---|---|---|---|---|---|")
+    for r in p["kernels"][:12]:
+        print(f"| {r['name']} | {r['ms']:.2f} | {100*r['ms']/tot:.1f} % | {r['dispatches']} | {r['gflops']:.1f} | {r['gbps']:.1f} | {pct(r['pct_peak_flops'] if r['flops'] else None)} | {pct(r['pct_peak_bw'])} |")
+k = load("kernels.json")
+if k and k.get("kernels"):
+    rows = sorted(k["kernels"], key=lambda r: -r["gflops"])[:10]
+    print("\n## Kernel bench: fastest cases by GFLOP/s\n\n| kernel | shape | median ms | GFLOP/s | GB/s | %FLOP | %BW |\n|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['kernel']} | {r['label']} | {r['median_ms']:.3f} | {r['gflops']:.1f} | {r['gbps']:.1f} | {pct(r['pct_peak_flops'])} | {pct(r['pct_peak_bw'])} |")
+print("\n## Cold start (fresh processes, empty pipeline cache first)\n\n| process | cache | process start → first result s | first forward s | first / warm |\n|---|---|---|---|---|")
+for n in (1, 2):
+    c = load(f"cold-{n}.json")
+    if c:
+        g = c["model"]["gpu"]
+        print(f"| {n} | {g['pipeline_cache_line']} | {g['process_start_to_first_result_s']:.2f} | {g['first_forward_s']:.2f} | {g['first_over_warm']:.2f}× |")
+PY
+echo "gpu-bench: wrote $OUT/summary.md ($(( $(date +%s) - T0 )) s)" >&2
+if [ ${#FAILED[@]} -gt 0 ]; then
+  printf 'gpu-bench: FAILED: %s\n' "${FAILED[@]}" >&2
+  exit 1
+fi
