@@ -609,17 +609,18 @@ fn work_of(key: &PipelineKey, binds: &[Bind<'_>], imm: &[u8], groups: [u32; 3]) 
         .0
         .map(|f| f(key.entry, imm, groups))
         .unwrap_or_default();
+    // Distinct ranges, compared in place (no allocation per dispatch).
     let bytes = w.bytes.unwrap_or_else(|| {
-        let mut seen: Vec<(&wgpu::Buffer, u64, u64)> = Vec::with_capacity(binds.len());
-        let mut total = 0u64;
-        for b in binds {
-            let r = (b.buf, b.offset, b.size);
-            if !seen.iter().any(|s| s.0 == r.0 && s.1 == r.1 && s.2 == r.2) {
-                seen.push(r);
-                total += b.size;
-            }
-        }
-        total as f64
+        binds
+            .iter()
+            .enumerate()
+            .filter(|(i, b)| {
+                !binds[..*i]
+                    .iter()
+                    .any(|o| o.buf == b.buf && o.offset == b.offset && o.size == b.size)
+            })
+            .map(|(_, b)| b.size as f64)
+            .sum()
     });
     (w.flops, bytes)
 }

@@ -176,7 +176,7 @@ mod tests {
         assert!(peak("llvmpipe", Some(1.0), None).is_none());
         let (pf, pb) = Peak {
             tflops: 1.0,
-            gbs: 1.0,
+            gbs: 1000.0,
             source: String::new(),
         }
         .percent(1e9, 1e8, 1.0);
