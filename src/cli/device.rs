@@ -10,6 +10,7 @@ use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
 use crate::gpu::{AdapterChoice, Gpu};
 use crate::model::{random::random_weights, Config, SamMatcher, SingleAttn, WeightFile};
+use crate::pipeline::engine::forward_host;
 use crate::validate;
 use crate::{Error, Result};
 
@@ -415,8 +416,6 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
             .ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
-    crate::finite::check_values("input.img0", &i0.data)?;
-    crate::finite::check_values("input.img1", &i1.data)?;
     if a.cpu {
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {
@@ -433,25 +432,21 @@ fn run_forward<B: Backend>(
     a: &ForwardArgs,
 ) -> Result<()> {
     let model = SamMatcher::load(be, file, cfg)?;
-    let x0 = be.upload(&i0.shape, &i0.data)?;
-    let x1 = be.upload(&i1.shape, &i1.data)?;
     let mut inter: Vec<(String, B::Tensor)> = Vec::new();
     let t = Instant::now();
     let out = if a.intermediates {
         let mut hook = |n: &str, t: &B::Tensor| inter.push((n.to_string(), t.clone()));
-        model.forward_with(be, &x0, &x1, Some(&mut hook))?
+        forward_host(be, &model, i0, i1, Some(&mut hook))?
     } else {
-        model.forward(be, &x0, &x1)?
+        forward_host(be, &model, i0, i1, None)?
     };
     let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     for (n, t) in [
-        ("output.masks", &out.masks),
-        ("output.boxes0", &out.boxes0),
-        ("output.boxes1", &out.boxes1),
+        ("output.masks", out.masks),
+        ("output.boxes0", out.boxes0),
+        ("output.boxes1", out.boxes1),
     ] {
-        let d = be.download(t)?;
-        crate::finite::check_values(&format!("the model's {n}"), &d)?;
-        tensors.push((n.to_string(), t.shape().to_vec(), d));
+        tensors.push((n.to_string(), t.shape, t.data));
     }
     let ms = t.elapsed().as_secs_f64() * 1e3;
     for (n, t) in &inter {

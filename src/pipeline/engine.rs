@@ -11,13 +11,13 @@
 
 use super::postprocess::{postprocess, PairPost};
 use super::preprocess::{preprocess, PreOpts};
-use crate::backend::Backend;
+use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
 use crate::decode::{decode_file, Decoded, SourceInfo};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterChoice, Gpu};
 use crate::guide::region::RegionOpts;
-use crate::model::{Config, SamMatcher, WeightFile};
+use crate::model::{Config, Hook, HostTensor, SamMatcher, WeightFile};
 use image::RgbImage;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -267,4 +267,46 @@ impl<B: EngineBackend> Engine<B> {
         c.sources = Some([d0.info.clone(), d1.info.clone()]);
         Ok((c, [d0, d1]))
     }
+}
+
+/// The raw model's three outputs on the host, exactly what `samatcher forward` writes:
+/// `output.masks (B,2,S/4,S/4)` logits, `output.boxes0/1 (B,4)`.
+#[derive(Clone, Debug)]
+pub struct RawOutput {
+    pub masks: HostTensor,
+    pub boxes0: HostTensor,
+    pub boxes1: HostTensor,
+}
+
+/// The raw model on preprocessed host images `(B,3,S,S)`: NaN/±inf in an input or an output is
+/// an error; `hook` receives every intermediate (see [`SamMatcher::forward_with`]). The one
+/// path of `samatcher forward`, the C ABI's `samatcher_forward` and Python's `Model.forward`.
+pub fn forward_host<B: Backend>(
+    be: &B,
+    net: &SamMatcher<B>,
+    img0: &HostTensor,
+    img1: &HostTensor,
+    hook: Option<Hook<'_, B::Tensor>>,
+) -> Result<RawOutput> {
+    if img0.shape != img1.shape {
+        return Err(Error::Input(format!(
+            "img0 has shape {:?} and img1 {:?}: the two inputs must have the same shape",
+            img0.shape, img1.shape
+        )));
+    }
+    crate::finite::check_values("input.img0", &img0.data)?;
+    crate::finite::check_values("input.img1", &img1.data)?;
+    let x0 = be.upload(&img0.shape, &img0.data)?;
+    let x1 = be.upload(&img1.shape, &img1.data)?;
+    let out = net.forward_with(be, &x0, &x1, hook)?;
+    let get = |n: &str, t: &B::Tensor| -> Result<HostTensor> {
+        let d = be.download(t)?;
+        crate::finite::check_values(&format!("the model's {n}"), &d)?;
+        Ok(HostTensor::new(t.shape().to_vec(), d))
+    };
+    Ok(RawOutput {
+        masks: get("output.masks", &out.masks)?,
+        boxes0: get("output.boxes0", &out.boxes0)?,
+        boxes1: get("output.boxes1", &out.boxes1)?,
+    })
 }

@@ -25,5 +25,7 @@ pub mod output;
 pub mod overlay;
 pub mod postprocess;
 pub mod preprocess;
+pub mod session;
 
-pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
+pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, RawOutput, Timings};
+pub use session::{Device, Session};

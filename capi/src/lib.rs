@@ -1,0 +1,551 @@
+//! The C ABI of samatcher: opaque model handles over [`samatcher::pipeline::Session`], error
+//! codes plus a thread-local message, every entry point behind `catch_unwind`. The header
+//! `include/samatcher.h` is generated from this file by cbindgen (`capi/cbindgen.toml`; the
+//! test `capi/tests/header.rs` keeps it up to date); the rules of threads and ownership are
+//! stated there.
+#![allow(non_camel_case_types)]
+// The raw-pointer entry points are `unsafe extern "C"`; their safety contract is the header.
+#![allow(clippy::missing_safety_doc)]
+
+use samatcher::decode::decode_file;
+use samatcher::error::Error;
+use samatcher::model::{Config, HostTensor};
+use samatcher::pipeline::output::mask_u8;
+use samatcher::pipeline::{CovisOpts, Device, Session};
+use std::cell::RefCell;
+use std::ffi::{c_char, c_int, CStr, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+
+/// Status codes: every function returning int returns one of these.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum samatcher_status {
+    /// Success.
+    SAMATCHER_OK = 0,
+    /// A NULL pointer, a string that is not UTF-8, or an unknown device string.
+    SAMATCHER_ERR_ARGUMENT = 1,
+    /// Bad input data: sizes, shapes, NaN/inf values, an unsupported stride.
+    SAMATCHER_ERR_INPUT = 2,
+    /// A file does not exist.
+    SAMATCHER_ERR_NOT_FOUND = 3,
+    /// Any other I/O error.
+    SAMATCHER_ERR_IO = 4,
+    /// The model file or its config is invalid (weights, checkpoint, config).
+    SAMATCHER_ERR_MODEL = 5,
+    /// An image file could not be decoded.
+    SAMATCHER_ERR_IMAGE = 6,
+    /// No GPU adapter (or none matching the device string).
+    SAMATCHER_ERR_NO_ADAPTER = 7,
+    /// A GPU device error (device lost, out of memory, shader compilation).
+    SAMATCHER_ERR_DEVICE = 8,
+    /// An internal error (a caught Rust panic): please report it.
+    SAMATCHER_ERR_PANIC = 9,
+    /// Any other error.
+    SAMATCHER_ERR_OTHER = 10,
+}
+
+use samatcher_status::*;
+
+/// The status code of an engine error (also used by the Python package's exception mapping).
+pub fn status_of(e: &Error) -> samatcher_status {
+    match e {
+        Error::NoAdapter(_) => SAMATCHER_ERR_NO_ADAPTER,
+        Error::Device(_) | Error::DeviceLost(_) | Error::OutOfMemory(_) | Error::Shader { .. } => {
+            SAMATCHER_ERR_DEVICE
+        }
+        Error::Shape { .. } | Error::Input(_) => SAMATCHER_ERR_INPUT,
+        Error::Config(_) | Error::Weights(_) | Error::Checkpoint { .. } => SAMATCHER_ERR_MODEL,
+        Error::Image { .. } => SAMATCHER_ERR_IMAGE,
+        Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+            SAMATCHER_ERR_NOT_FOUND
+        }
+        Error::Io { .. } => SAMATCHER_ERR_IO,
+        Error::Other(_) => SAMATCHER_ERR_OTHER,
+    }
+}
+
+/// An open model: an engine on one device with a model loaded on it (opaque).
+pub struct samatcher_model {
+    session: Session,
+    adapter: CString,
+}
+
+/// Options of samatcher_covis_rgb8; fill with samatcher_covis_options_init first.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct samatcher_covis_options {
+    /// Stride alignment of the model input content: 1 (default), 8 (dloc LoFTR) or 16 (DISK).
+    pub stride: u32,
+    /// Non-zero: feed the model BGR (the official DISK / LoFTR pipelines do). Default 0.
+    pub bgr: i32,
+}
+
+/// Per-stage wall-clock milliseconds of one samatcher_covis_rgb8 call.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct samatcher_timings {
+    pub preprocess_ms: f64,
+    pub upload_ms: f64,
+    /// The forward pass until its small outputs are read back.
+    pub forward_ms: f64,
+    /// Mask upsampling to the original size, box mapping, refinement.
+    pub postprocess_ms: f64,
+    pub total_ms: f64,
+}
+
+/// One view of a co-visibility result. Boxes are (x1, y1, x2, y2) in pixels.
+#[repr(C)]
+#[derive(Debug)]
+pub struct samatcher_view {
+    /// Original image size (the mask's size).
+    pub width: u32,
+    pub height: u32,
+    /// width*height bytes, row-major: the soft co-visibility mask P at original resolution as
+    /// round(P*255), byte for byte the `maskN.png` of `samatcher covis`. Owned by the result.
+    pub mask: *mut u8,
+    /// The model box mapped to original pixels (result.json `bboxN`).
+    pub model_box: [f32; 4],
+    /// The refined box: model box ∩ tight box of {P > 0.3} (result.json `refined_bboxN`).
+    pub refined_box: [f32; 4],
+    /// The model box in model-input pixels, as the network returns it.
+    pub box_input: [f32; 4],
+    /// Predicted IoU (sigmoid) of the four SAM mask tokens.
+    pub iou_pred: [f32; 4],
+    /// iou_pred[mask_token].
+    pub iou_selected: f32,
+    /// SAM token the mask selection used (0..3).
+    pub mask_token: u32,
+    /// Stability score of SAM token 0.
+    pub stability: f32,
+    /// Object-score logit; meaningful only when has_object_score is non-zero.
+    pub object_score: f32,
+    pub has_object_score: i32,
+}
+
+/// The result of samatcher_covis_rgb8; release with samatcher_covis_result_free.
+#[repr(C)]
+#[derive(Debug)]
+pub struct samatcher_covis_result {
+    pub views: [samatcher_view; 2],
+    /// Non-zero when the degenerate-region test fired (a guided matcher falls back to the full
+    /// images).
+    pub degenerate: i32,
+    pub timings: samatcher_timings,
+}
+
+/// A decoded RGB8 image (samatcher_load_rgb8); release with samatcher_image_free.
+#[repr(C)]
+#[derive(Debug)]
+pub struct samatcher_image {
+    /// width*height*3 bytes, row-major RGB.
+    pub data: *mut u8,
+    pub width: u32,
+    pub height: u32,
+}
+
+thread_local! {
+    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+    static ADAPTERS: RefCell<CString> = RefCell::new(CString::default());
+}
+
+fn set_error(msg: &str) {
+    let c = CString::new(msg.replace('\0', " ")).unwrap_or_default();
+    LAST_ERROR.with(|e| *e.borrow_mut() = c);
+}
+
+/// An error of this layer (argument checks) or of the engine.
+struct Fail(samatcher_status, String);
+
+impl From<Error> for Fail {
+    fn from(e: Error) -> Self {
+        Fail(status_of(&e), e.to_string())
+    }
+}
+
+fn arg(msg: impl Into<String>) -> Fail {
+    Fail(SAMATCHER_ERR_ARGUMENT, msg.into())
+}
+
+fn input(msg: impl Into<String>) -> Fail {
+    Fail(SAMATCHER_ERR_INPUT, msg.into())
+}
+
+/// Runs `f`, catching panics; sets (or clears) the thread's last error; returns the status.
+fn guard(f: impl FnOnce() -> Result<(), Fail>) -> c_int {
+    let r = catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| {
+        let m = p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic".into());
+        Err(Fail(
+            SAMATCHER_ERR_PANIC,
+            format!("internal error (caught panic): {m}"),
+        ))
+    });
+    match r {
+        Ok(()) => {
+            set_error("");
+            SAMATCHER_OK as c_int
+        }
+        Err(Fail(code, msg)) => {
+            set_error(&msg);
+            code as c_int
+        }
+    }
+}
+
+unsafe fn str_arg<'a>(p: *const c_char, what: &str) -> Result<&'a str, Fail> {
+    if p.is_null() {
+        return Err(arg(format!("{what} is NULL")));
+    }
+    CStr::from_ptr(p)
+        .to_str()
+        .map_err(|_| arg(format!("{what} is not valid UTF-8")))
+}
+
+unsafe fn model_ref<'a>(m: *const samatcher_model) -> Result<&'a samatcher_model, Fail> {
+    m.as_ref().ok_or_else(|| arg("model is NULL"))
+}
+
+/// Elements of `dims` multiplied, or an input error on overflow.
+fn count(dims: &[usize], what: &str) -> Result<usize, Fail> {
+    dims.iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| input(format!("{what}: {dims:?} elements overflow")))
+}
+
+/// The library version ("0.1.0"), a static string.
+#[no_mangle]
+pub extern "C" fn samatcher_version() -> *const c_char {
+    concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
+}
+
+/// The message of the last samatcher_* call on this thread: "" when it succeeded. Valid until
+/// the next samatcher_* call on the same thread; never NULL.
+#[no_mangle]
+pub extern "C" fn samatcher_last_error() -> *const c_char {
+    LAST_ERROR.with(|e| e.borrow().as_ptr())
+}
+
+/// The GPU adapters that enumerate, as a JSON array of {index, name, backend, device_type,
+/// driver} (the list `samatcher info` prints; an index or a name substring selects one through
+/// the device string "gpu:INDEX" / "gpu:NAME"). Returns NULL on error (see
+/// samatcher_last_error). The string is valid until the next samatcher_adapters call on the
+/// same thread.
+#[no_mangle]
+pub extern "C" fn samatcher_adapters() -> *const c_char {
+    let mut out: *const c_char = std::ptr::null();
+    let rc = guard(|| {
+        let list = samatcher::gpu::device::enumerate(&samatcher::gpu::AdapterChoice::from_env())?;
+        let js =
+            serde_json::to_string(&list).map_err(|e| Fail(SAMATCHER_ERR_OTHER, e.to_string()))?;
+        let c = CString::new(js).map_err(|e| Fail(SAMATCHER_ERR_OTHER, e.to_string()))?;
+        ADAPTERS.with(|a| {
+            *a.borrow_mut() = c;
+            out = a.borrow().as_ptr();
+        });
+        Ok(())
+    });
+    if rc == 0 {
+        out
+    } else {
+        std::ptr::null()
+    }
+}
+
+/// Opens a device and loads a model file (safetensors, as `samatcher convert` writes it).
+///
+/// `config_json_or_null`: the model config as JSON text, or NULL for the file's metadata (else
+/// the official config). `device`: "auto" (the best GPU adapter, else the CPU backend), "gpu",
+/// "gpu:INDEX" or "gpu:NAME" (as the CLI's --adapter; SAMATCHER_BACKEND / SAMATCHER_ADAPTER
+/// apply) or "cpu". On success `*out` holds the model (free it with samatcher_close); on error
+/// `*out` is set to NULL.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_open(
+    model_path: *const c_char,
+    config_json_or_null: *const c_char,
+    device: *const c_char,
+    out: *mut *mut samatcher_model,
+) -> c_int {
+    guard(|| {
+        if out.is_null() {
+            return Err(arg("out is NULL"));
+        }
+        *out = std::ptr::null_mut();
+        let path = str_arg(model_path, "model_path")?;
+        let cfg = if config_json_or_null.is_null() {
+            None
+        } else {
+            Some(Config::from_json(str_arg(
+                config_json_or_null,
+                "config_json_or_null",
+            )?)?)
+        };
+        let dev = Device::parse(str_arg(device, "device")?).map_err(|e| arg(e.to_string()))?;
+        let session = Session::open(Path::new(path), cfg, &dev)?;
+        let adapter = CString::new(session.adapter().replace('\0', " ")).unwrap_or_default();
+        *out = Box::into_raw(Box::new(samatcher_model { session, adapter }));
+        Ok(())
+    })
+}
+
+/// Releases a model (NULL is a no-op). No other call on it may run concurrently or follow.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_close(m: *mut samatcher_model) {
+    let _ = guard(|| {
+        if !m.is_null() {
+            drop(Box::from_raw(m));
+        }
+        Ok(())
+    });
+}
+
+/// The model input size S (the model's image_size), 0 when m is NULL.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_model_image_size(m: *const samatcher_model) -> u32 {
+    m.as_ref()
+        .map_or(0, |m| m.session.image_size().try_into().unwrap_or(0))
+}
+
+/// "gpu" or "cpu": the backend the model runs on (a static string), NULL when m is NULL.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_model_backend(m: *const samatcher_model) -> *const c_char {
+    match m.as_ref().map(|m| m.session.backend()) {
+        Some("gpu") => c"gpu".as_ptr(),
+        Some(_) => c"cpu".as_ptr(),
+        None => std::ptr::null(),
+    }
+}
+
+/// The adapter's name (or the CPU backend's), valid while the model is open; NULL when m is
+/// NULL.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_model_adapter(m: *const samatcher_model) -> *const c_char {
+    m.as_ref().map_or(std::ptr::null(), |m| m.adapter.as_ptr())
+}
+
+/// The raw model, exactly what `samatcher forward` writes: `img0`, `img1` are preprocessed
+/// images (batch, 3, size, size) float32, row-major (size must be the model's image size, see
+/// samatcher_model_image_size). Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
+/// floats (the (B, 2, S/4, S/4) mask logits, channel 0 = view 0), `boxes0_out` and
+/// `boxes1_out` batch*4 floats each ((x1, y1, x2, y2) in input pixels). NaN/inf in an input or
+/// an output is an error. On error the outputs are left untouched.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_forward(
+    m: *mut samatcher_model,
+    img0: *const f32,
+    img1: *const f32,
+    batch: u32,
+    size: u32,
+    masks_out: *mut f32,
+    boxes0_out: *mut f32,
+    boxes1_out: *mut f32,
+) -> c_int {
+    guard(|| {
+        let m = model_ref(m)?;
+        for (p, n) in [
+            (img0.is_null(), "img0"),
+            (img1.is_null(), "img1"),
+            (masks_out.is_null(), "masks_out"),
+            (boxes0_out.is_null(), "boxes0_out"),
+            (boxes1_out.is_null(), "boxes1_out"),
+        ] {
+            if p {
+                return Err(arg(format!("{n} is NULL")));
+            }
+        }
+        let (b, s) = (batch as usize, size as usize);
+        let want = m.session.image_size();
+        if b == 0 {
+            return Err(input("batch is 0"));
+        }
+        if s != want {
+            return Err(input(format!(
+                "size {s} differs from the model's image size {want}"
+            )));
+        }
+        let shape = [b, 3, s, s];
+        let n = count(&shape, "inputs")?;
+        let host = |p: *const f32| {
+            HostTensor::new(shape.to_vec(), std::slice::from_raw_parts(p, n).to_vec())
+        };
+        let out = m.session.forward(&host(img0), &host(img1))?;
+        let ms = [b, 2, s / 4, s / 4];
+        if out.masks.shape != ms || out.boxes0.shape != [b, 4] || out.boxes1.shape != [b, 4] {
+            return Err(Fail(
+                SAMATCHER_ERR_OTHER,
+                format!(
+                    "model outputs {:?}, {:?}, {:?} differ from the documented {ms:?}, [{b}, 4]",
+                    out.masks.shape, out.boxes0.shape, out.boxes1.shape
+                ),
+            ));
+        }
+        std::ptr::copy_nonoverlapping(out.masks.data.as_ptr(), masks_out, out.masks.data.len());
+        std::ptr::copy_nonoverlapping(out.boxes0.data.as_ptr(), boxes0_out, 4 * b);
+        std::ptr::copy_nonoverlapping(out.boxes1.data.as_ptr(), boxes1_out, 4 * b);
+        Ok(())
+    })
+}
+
+/// Fills `opt` with the defaults (stride 1, RGB). NULL is a no-op.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_covis_options_init(opt: *mut samatcher_covis_options) {
+    if let Some(o) = opt.as_mut() {
+        let d = CovisOpts::default();
+        *o = samatcher_covis_options {
+            stride: d.stride as u32,
+            bgr: d.bgr as i32,
+        };
+    }
+}
+
+fn rgb_image(p: *const u8, w: u32, h: u32, v: usize) -> Result<image::RgbImage, Fail> {
+    if p.is_null() {
+        return Err(arg(format!("rgb{v} is NULL")));
+    }
+    if w == 0 || h == 0 {
+        return Err(input(format!(
+            "image {v} is {w}×{h}: both sides must be positive"
+        )));
+    }
+    let n = count(&[w as usize, h as usize, 3], &format!("image {v}"))?;
+    let data = unsafe { std::slice::from_raw_parts(p, n) }.to_vec();
+    image::RgbImage::from_raw(w, h, data).ok_or_else(|| input(format!("image {v}: buffer size")))
+}
+
+/// The image pipeline of `samatcher covis` on two RGB8 images (w*h*3 bytes each, row-major,
+/// already oriented): dloc preprocessing, the forward, masks at original resolution (8-bit),
+/// model and refined boxes, scores, timings. `opt` may be NULL (defaults). On success `*out`
+/// holds the result (free its masks with samatcher_covis_result_free); on error `*out` is zeroed.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_covis_rgb8(
+    m: *mut samatcher_model,
+    rgb0: *const u8,
+    w0: u32,
+    h0: u32,
+    rgb1: *const u8,
+    w1: u32,
+    h1: u32,
+    opt: *const samatcher_covis_options,
+    out: *mut samatcher_covis_result,
+) -> c_int {
+    guard(|| {
+        if out.is_null() {
+            return Err(arg("out is NULL"));
+        }
+        std::ptr::write_bytes(out, 0, 1);
+        let m = model_ref(m)?;
+        let mut o = CovisOpts::default();
+        if let Some(opt) = opt.as_ref() {
+            o.stride = opt.stride as usize;
+            o.bgr = match opt.bgr {
+                0 => false,
+                1 => true,
+                v => return Err(arg(format!("options.bgr is {v}: use 0 or 1"))),
+            };
+        }
+        let (a, b) = (rgb_image(rgb0, w0, h0, 0)?, rgb_image(rgb1, w1, h1, 1)?);
+        let c = m.session.covis(&a, &b, &o)?;
+        let masks = [
+            mask_u8(&c.post.views[0].soft)?,
+            mask_u8(&c.post.views[1].soft)?,
+        ];
+        let view = |v: usize, mask: image::GrayImage| {
+            let r = &c.post.views[v];
+            let (w, h) = mask.dimensions();
+            samatcher_view {
+                width: w,
+                height: h,
+                mask: Box::into_raw(mask.into_raw().into_boxed_slice()).cast(),
+                model_box: r.model_box.to_array(),
+                refined_box: r.refined_box.to_array(),
+                box_input: r.box_input,
+                iou_pred: r.scores.iou_pred,
+                iou_selected: r.scores.iou_selected,
+                mask_token: r.scores.mask_token,
+                stability: r.scores.stability,
+                object_score: r.scores.object_score.unwrap_or(0.0),
+                has_object_score: r.scores.object_score.is_some() as i32,
+            }
+        };
+        let [m0, m1] = masks;
+        let t = &c.timings;
+        *out = samatcher_covis_result {
+            views: [view(0, m0), view(1, m1)],
+            degenerate: c.post.degenerate as i32,
+            timings: samatcher_timings {
+                preprocess_ms: t.preprocess_ms,
+                upload_ms: t.upload_ms,
+                forward_ms: t.forward_ms,
+                postprocess_ms: t.postprocess_ms,
+                total_ms: t.total_ms,
+            },
+        };
+        Ok(())
+    })
+}
+
+unsafe fn free_bytes(p: &mut *mut u8, len: usize) {
+    if !p.is_null() {
+        drop(Box::from_raw(std::ptr::slice_from_raw_parts_mut(*p, len)));
+        *p = std::ptr::null_mut();
+    }
+}
+
+/// Frees the masks of a result (the struct itself is the caller's) and zeroes their pointers;
+/// NULL, a zeroed result and a second call are no-ops. Do not change width/height before.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_covis_result_free(r: *mut samatcher_covis_result) {
+    let _ = guard(|| {
+        if let Some(r) = r.as_mut() {
+            for v in &mut r.views {
+                free_bytes(&mut v.mask, v.width as usize * v.height as usize);
+            }
+        }
+        Ok(())
+    });
+}
+
+/// Decodes an image file with the engine's loader (the one `samatcher covis` uses: PNG, JPEG,
+/// TIFF, BMP, WebP, PGM; EXIF orientation applied; grey/RGBA/16-bit converted as imread does)
+/// into `*out` (free with samatcher_image_free). On error `*out` is zeroed.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_load_rgb8(
+    path: *const c_char,
+    out: *mut samatcher_image,
+) -> c_int {
+    guard(|| {
+        if out.is_null() {
+            return Err(arg("out is NULL"));
+        }
+        std::ptr::write_bytes(out, 0, 1);
+        let p = str_arg(path, "path")?;
+        let d = decode_file(Path::new(p))?;
+        let (w, h) = d.rgb.dimensions();
+        *out = samatcher_image {
+            data: Box::into_raw(d.rgb.into_raw().into_boxed_slice()).cast(),
+            width: w,
+            height: h,
+        };
+        Ok(())
+    })
+}
+
+/// Frees the pixels of an image and zeroes its pointer; NULL and a zeroed image are no-ops.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_image_free(img: *mut samatcher_image) {
+    let _ = guard(|| {
+        if let Some(i) = img.as_mut() {
+            free_bytes(&mut i.data, i.width as usize * i.height as usize * 3);
+        }
+        Ok(())
+    });
+}
+
+/// Test hook: panics inside the guard, to check that no panic crosses the boundary.
+#[doc(hidden)]
+pub fn panic_through_guard_for_tests() -> c_int {
+    guard(|| panic!("deliberate test panic"))
+}

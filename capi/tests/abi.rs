@@ -1,0 +1,459 @@
+//! The C ABI called from Rust: `samatcher_forward` equals `samatcher forward` bit for bit and
+//! the golden outputs at 1e-4, `samatcher_covis_rgb8` equals `samatcher covis` (masks byte for
+//! byte, boxes and scores as result.json), bad arguments give codes and messages, the last
+//! error is per thread, a panic never crosses the boundary, one model serves several threads.
+
+mod common;
+
+use samatcher_capi::samatcher_status::*;
+use samatcher_capi::*;
+use std::ffi::{CStr, CString};
+use std::ptr::{null, null_mut};
+
+fn last() -> String {
+    unsafe { CStr::from_ptr(samatcher_last_error()) }
+        .to_str()
+        .unwrap()
+        .to_string()
+}
+
+fn open(path: &std::path::Path, device: &str) -> *mut samatcher_model {
+    let p = CString::new(path.to_str().unwrap()).unwrap();
+    let d = CString::new(device).unwrap();
+    let mut m = null_mut();
+    let rc = unsafe { samatcher_open(p.as_ptr(), null(), d.as_ptr(), &mut m) };
+    assert_eq!(rc, SAMATCHER_OK as i32, "open {device}: {}", last());
+    assert!(!m.is_null());
+    m
+}
+
+fn max_rel(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let m = b.iter().fold(0f64, |m, &x| m.max(x.abs() as f64));
+    let d = a
+        .iter()
+        .zip(b)
+        .fold(0f64, |m, (&x, &y)| m.max((x as f64 - y as f64).abs()));
+    if d.is_nan() {
+        f64::INFINITY
+    } else {
+        d / m.max(1e-30)
+    }
+}
+
+fn read_st(p: &std::path::Path) -> std::collections::HashMap<String, (Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(p).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors()
+        .into_iter()
+        .filter(|(_, t)| t.dtype() == safetensors::Dtype::F32)
+        .map(|(n, t)| {
+            let v = t
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (n, (t.shape().to_vec(), v))
+        })
+        .collect()
+}
+
+/// forward through the C ABI on one device vs `samatcher forward` (same device) and the golden.
+fn forward_parity(device: &str, cli_flag: Option<&str>) {
+    let model = common::golden_model();
+    let g = read_st(&model);
+    let (shape, img0) = g["input.img0"].clone();
+    let (_, img1) = g["input.img1"].clone();
+    let (b, s) = (shape[0], shape[2]);
+    let m = open(&model, device);
+    assert_eq!(unsafe { samatcher_model_image_size(m) } as usize, s);
+    // Outputs poisoned first: every value must be written.
+    let mut masks = vec![f32::NAN; b * 2 * (s / 4) * (s / 4)];
+    let mut b0 = vec![f32::NAN; b * 4];
+    let mut b1 = vec![f32::NAN; b * 4];
+    let rc = unsafe {
+        samatcher_forward(
+            m,
+            img0.as_ptr(),
+            img1.as_ptr(),
+            b as u32,
+            s as u32,
+            masks.as_mut_ptr(),
+            b0.as_mut_ptr(),
+            b1.as_mut_ptr(),
+        )
+    };
+    assert_eq!(rc, 0, "{}", last());
+    for (n, got) in [
+        ("output.masks", &masks),
+        ("output.boxes0", &b0),
+        ("output.boxes1", &b1),
+    ] {
+        let e = max_rel(got, &g[n].1);
+        println!("{device}: {n} vs golden: max rel {e:.2e}");
+        assert!(
+            e <= 1e-4,
+            "{device}: {n} differs from the golden output: {e:.2e}"
+        );
+    }
+    // The command line on the same inputs: identical bits.
+    let d = common::tmp(&format!("fwd-{}", device.replace(':', "_")));
+    let inputs = d.join("in.safetensors");
+    let bytes = samatcher::pipeline::output::f32_safetensors(
+        &[
+            ("input.img0".into(), shape.clone(), img0.clone()),
+            ("input.img1".into(), shape.clone(), img1.clone()),
+        ],
+        None,
+    )
+    .unwrap();
+    std::fs::write(&inputs, bytes).unwrap();
+    let out = d.join("out.safetensors");
+    let mut args = vec![
+        "forward",
+        "--model",
+        model.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ];
+    args.extend(cli_flag);
+    common::cli(&args);
+    let c = read_st(&out);
+    assert_eq!(c["output.masks"].0, vec![b, 2, s / 4, s / 4]);
+    assert_eq!(
+        c["output.masks"].1, masks,
+        "{device}: masks differ from samatcher forward"
+    );
+    assert_eq!(c["output.boxes0"].1, b0);
+    assert_eq!(c["output.boxes1"].1, b1);
+    unsafe { samatcher_close(m) };
+}
+
+#[test]
+fn forward_equals_cli_and_golden_cpu() {
+    forward_parity("cpu", Some("--cpu"));
+}
+
+#[test]
+fn forward_equals_cli_and_golden_gpu() {
+    if common::gpu_available("forward_equals_cli_and_golden_gpu") {
+        forward_parity("gpu", None);
+    }
+}
+
+fn png_gray(p: &std::path::Path) -> (u32, u32, Vec<u8>) {
+    let img = image::open(p).unwrap().into_luma8();
+    (img.width(), img.height(), img.into_raw())
+}
+
+fn covis_parity(device: &str, cli_flag: Option<&str>) {
+    let model = common::golden_model();
+    let root = common::root().join("examples/images");
+    let (p0, p1) = (root.join("slambook_1.png"), root.join("slambook_3.png"));
+    let m = open(&model, device);
+    let load = |p: &std::path::Path| {
+        let c = CString::new(p.to_str().unwrap()).unwrap();
+        let mut img = samatcher_image {
+            data: null_mut(),
+            width: 0,
+            height: 0,
+        };
+        assert_eq!(
+            unsafe { samatcher_load_rgb8(c.as_ptr(), &mut img) },
+            0,
+            "{}",
+            last()
+        );
+        img
+    };
+    let (mut i0, mut i1) = (load(&p0), load(&p1));
+    let mut opt = samatcher_covis_options { stride: 0, bgr: 7 };
+    unsafe { samatcher_covis_options_init(&mut opt) };
+    assert_eq!((opt.stride, opt.bgr), (1, 0));
+    let mut r: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    let rc = unsafe {
+        samatcher_covis_rgb8(
+            m, i0.data, i0.width, i0.height, i1.data, i1.width, i1.height, &opt, &mut r,
+        )
+    };
+    assert_eq!(rc, 0, "{}", last());
+    unsafe {
+        samatcher_image_free(&mut i0);
+        samatcher_image_free(&mut i1);
+    }
+    assert!(i0.data.is_null() && i1.data.is_null());
+    let d = common::tmp(&format!("covis-{}", device.replace(':', "_")));
+    let mut args = vec![
+        "covis",
+        "--model",
+        model.to_str().unwrap(),
+        p0.to_str().unwrap(),
+        p1.to_str().unwrap(),
+        "-o",
+        d.to_str().unwrap(),
+    ];
+    args.extend(cli_flag);
+    common::cli(&args);
+    let js: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("result.json")).unwrap()).unwrap();
+    for v in 0..2 {
+        let view = &r.views[v];
+        let mask = unsafe {
+            std::slice::from_raw_parts(view.mask, view.width as usize * view.height as usize)
+        };
+        let (w, h, png) = png_gray(&d.join(format!("mask{v}.png")));
+        assert_eq!((view.width, view.height), (w, h));
+        assert!(
+            mask == png.as_slice(),
+            "{device}: mask{v} differs from samatcher covis"
+        );
+        let arr = |k: &str| -> Vec<f32> {
+            js[k]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect()
+        };
+        assert_eq!(view.model_box.to_vec(), arr(&format!("bbox{v}")));
+        assert_eq!(view.refined_box.to_vec(), arr(&format!("refined_bbox{v}")));
+        let jv = &js["views"][v];
+        let s = &jv["scores"];
+        assert_eq!(
+            view.iou_selected,
+            s["iou_selected"].as_f64().unwrap() as f32
+        );
+        assert_eq!(view.mask_token as u64, s["mask_token"].as_u64().unwrap());
+        assert_eq!(view.stability, s["stability"].as_f64().unwrap() as f32);
+        println!(
+            "{device}: view {v} {}x{} box {:?} refined {:?}: equal to samatcher covis",
+            view.width, view.height, view.model_box, view.refined_box
+        );
+    }
+    assert_eq!(r.degenerate != 0, js["degenerate"].as_bool().unwrap());
+    unsafe {
+        samatcher_covis_result_free(&mut r);
+        samatcher_covis_result_free(&mut r); // second call: no-op
+        samatcher_close(m);
+    }
+    assert!(r.views[0].mask.is_null());
+}
+
+#[test]
+fn covis_equals_cli_cpu() {
+    covis_parity("cpu", Some("--cpu"));
+}
+
+#[test]
+fn covis_equals_cli_gpu() {
+    if common::gpu_available("covis_equals_cli_gpu") {
+        covis_parity("gpu", None);
+    }
+}
+
+#[test]
+fn bad_arguments_give_codes_and_messages() {
+    let cs = |s: &str| CString::new(s).unwrap();
+    let mut m = null_mut();
+    let dev = cs("cpu");
+    // NULL pointers.
+    assert_eq!(
+        unsafe { samatcher_open(null(), null(), dev.as_ptr(), &mut m) },
+        SAMATCHER_ERR_ARGUMENT as i32
+    );
+    assert!(last().contains("model_path is NULL"), "{}", last());
+    assert_eq!(
+        unsafe { samatcher_open(dev.as_ptr(), null(), dev.as_ptr(), null_mut()) },
+        SAMATCHER_ERR_ARGUMENT as i32
+    );
+    // A missing file.
+    let missing = cs("/nonexistent/model.safetensors");
+    m = 1 as *mut samatcher_model;
+    assert_eq!(
+        unsafe { samatcher_open(missing.as_ptr(), null(), dev.as_ptr(), &mut m) },
+        SAMATCHER_ERR_NOT_FOUND as i32
+    );
+    assert!(m.is_null(), "*out is NULL after an error");
+    assert!(
+        last().contains("/nonexistent/model.safetensors"),
+        "{}",
+        last()
+    );
+    // A bad device string and a bad config.
+    let model = common::golden_model();
+    let mp = cs(model.to_str().unwrap());
+    let bad = cs("cuda:0");
+    assert_eq!(
+        unsafe { samatcher_open(mp.as_ptr(), null(), bad.as_ptr(), &mut m) },
+        SAMATCHER_ERR_ARGUMENT as i32
+    );
+    assert!(
+        last().contains("cuda:0") && last().contains("\"auto\""),
+        "{}",
+        last()
+    );
+    let cfg = cs("{ not json");
+    assert_eq!(
+        unsafe { samatcher_open(mp.as_ptr(), cfg.as_ptr(), dev.as_ptr(), &mut m) },
+        SAMATCHER_ERR_MODEL as i32
+    );
+    assert!(last().contains("config"), "{}", last());
+    // Success clears the message.
+    let m = open(&model, "cpu");
+    assert_eq!(last(), "");
+    // forward: wrong size, zero batch, NULL outputs, NaN input; outputs untouched on error.
+    let s = unsafe { samatcher_model_image_size(m) } as usize;
+    let img = vec![0.5f32; 3 * s * s];
+    let mut masks = vec![-7.0f32; 2 * (s / 4) * (s / 4)];
+    let (mut b0, mut b1) = (vec![-7.0f32; 4], vec![-7.0f32; 4]);
+    let f = |i0: &[f32], b: u32, sz: u32, mo: *mut f32, b0: *mut f32, b1: *mut f32| unsafe {
+        samatcher_forward(m, i0.as_ptr(), img.as_ptr(), b, sz, mo, b0, b1)
+    };
+    let (mp_, b0p, b1p) = (masks.as_mut_ptr(), b0.as_mut_ptr(), b1.as_mut_ptr());
+    assert_eq!(
+        f(&img, 1, s as u32 + 1, mp_, b0p, b1p),
+        SAMATCHER_ERR_INPUT as i32
+    );
+    assert!(last().contains("image size"), "{}", last());
+    assert_eq!(
+        f(&img, 0, s as u32, mp_, b0p, b1p),
+        SAMATCHER_ERR_INPUT as i32
+    );
+    assert_eq!(
+        f(&img, 1, s as u32, null_mut(), b0p, b1p),
+        SAMATCHER_ERR_ARGUMENT as i32
+    );
+    assert!(last().contains("masks_out is NULL"), "{}", last());
+    let mut nan = img.clone();
+    nan[17] = f32::NAN;
+    assert_eq!(
+        f(&nan, 1, s as u32, mp_, b0p, b1p),
+        SAMATCHER_ERR_INPUT as i32
+    );
+    assert!(last().contains("input.img0"), "{}", last());
+    assert!(masks.iter().all(|&v| v == -7.0) && b0 == [-7.0; 4] && b1 == [-7.0; 4]);
+    // covis: empty image, NULL pixels, bad options, a bad stride from the engine.
+    let px = vec![128u8; 3 * 20 * 10];
+    let mut r: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    let c = |w0: u32,
+             p0: *const u8,
+             o: *const samatcher_covis_options,
+             r: &mut samatcher_covis_result| unsafe {
+        samatcher_covis_rgb8(m, p0, w0, 10, px.as_ptr(), 20, 10, o, r)
+    };
+    assert_eq!(
+        c(0, px.as_ptr(), null(), &mut r),
+        SAMATCHER_ERR_INPUT as i32
+    );
+    assert!(last().contains("image 0 is 0×10"), "{}", last());
+    assert_eq!(c(20, null(), null(), &mut r), SAMATCHER_ERR_ARGUMENT as i32);
+    let o = samatcher_covis_options { stride: 1, bgr: 2 };
+    assert_eq!(
+        c(20, px.as_ptr(), &o, &mut r),
+        SAMATCHER_ERR_ARGUMENT as i32
+    );
+    let o = samatcher_covis_options { stride: 3, bgr: 0 };
+    let rc = c(20, px.as_ptr(), &o, &mut r);
+    assert_ne!(rc, 0, "stride 3 is refused");
+    assert!(last().contains("stride"), "{}", last());
+    assert!(r.views[0].mask.is_null(), "result zeroed on error");
+    // A small image works (NULL options = defaults), then is freed.
+    assert_eq!(c(20, px.as_ptr(), null(), &mut r), 0, "{}", last());
+    assert_eq!((r.views[0].width, r.views[0].height), (20, 10));
+    unsafe { samatcher_covis_result_free(&mut r) };
+    // Image loader errors.
+    let mut im = samatcher_image {
+        data: null_mut(),
+        width: 0,
+        height: 0,
+    };
+    let nf = cs("/nonexistent.png");
+    assert_eq!(
+        unsafe { samatcher_load_rgb8(nf.as_ptr(), &mut im) },
+        SAMATCHER_ERR_NOT_FOUND as i32
+    );
+    let notimg = cs(model.to_str().unwrap());
+    assert_eq!(
+        unsafe { samatcher_load_rgb8(notimg.as_ptr(), &mut im) },
+        SAMATCHER_ERR_IMAGE as i32
+    );
+    assert!(im.data.is_null());
+    // NULL handles are harmless.
+    unsafe {
+        samatcher_close(null_mut());
+        samatcher_covis_result_free(null_mut());
+        samatcher_image_free(null_mut());
+        assert_eq!(samatcher_model_image_size(null()), 0);
+        assert!(samatcher_model_backend(null()).is_null());
+        assert_eq!(
+            CStr::from_ptr(samatcher_model_backend(m)).to_str().unwrap(),
+            "cpu"
+        );
+        assert_eq!(
+            CStr::from_ptr(samatcher_version()).to_str().unwrap(),
+            env!("CARGO_PKG_VERSION")
+        );
+        samatcher_close(m);
+    }
+}
+
+#[test]
+fn last_error_is_per_thread_and_panics_are_caught() {
+    let cs = CString::new("/nonexistent/a.safetensors").unwrap();
+    let dev = CString::new("cpu").unwrap();
+    let mut m = null_mut();
+    unsafe { samatcher_open(cs.as_ptr(), null(), dev.as_ptr(), &mut m) };
+    let mine = last();
+    assert!(mine.contains("/nonexistent/a.safetensors"));
+    let other = std::thread::spawn(|| {
+        let before = last();
+        assert_eq!(panic_through_guard_for_tests(), SAMATCHER_ERR_PANIC as i32);
+        (before, last())
+    })
+    .join()
+    .unwrap();
+    assert_eq!(other.0, "", "a fresh thread has no error");
+    assert!(other.1.contains("deliberate test panic"), "{}", other.1);
+    assert_eq!(last(), mine, "another thread's error does not leak here");
+}
+
+#[test]
+fn one_model_serves_threads() {
+    let model = common::golden_model();
+    let m = open(&model, "cpu") as usize;
+    let s = unsafe { samatcher_model_image_size(m as *mut samatcher_model) } as usize;
+    let run = move |seed: u32| {
+        let img: Vec<f32> = (0..3 * s * s)
+            .map(|i| {
+                ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 / 1000.0
+            })
+            .collect();
+        let mut masks = vec![0f32; 2 * (s / 4) * (s / 4)];
+        let (mut b0, mut b1) = ([0f32; 4], [0f32; 4]);
+        let rc = unsafe {
+            samatcher_forward(
+                m as *mut samatcher_model,
+                img.as_ptr(),
+                img.as_ptr(),
+                1,
+                s as u32,
+                masks.as_mut_ptr(),
+                b0.as_mut_ptr(),
+                b1.as_mut_ptr(),
+            )
+        };
+        assert_eq!(rc, 0, "{}", last());
+        (masks, b0, b1)
+    };
+    let serial: Vec<_> = (0..3).map(run).collect();
+    let threads: Vec<_> = (0..3).map(|i| std::thread::spawn(move || run(i))).collect();
+    for (i, t) in threads.into_iter().enumerate() {
+        assert!(
+            t.join().unwrap() == serial[i],
+            "thread {i} differs from the serial run"
+        );
+    }
+    unsafe { samatcher_close(m as *mut samatcher_model) };
+}

@@ -1,0 +1,163 @@
+//! `examples/c/covis.c` compiled with the system C compiler against the cdylib, run on the
+//! bundled slambook frames with the golden model, its printed boxes checked against the Rust
+//! API; a C++ program including the header, linked against the staticlib, run too.
+
+mod common;
+
+use samatcher::pipeline::{CovisOpts, Device, Session};
+use std::path::Path;
+use std::process::Command;
+
+fn run(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed ({}):\n{text}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+/// The lines covis.c prints for a pair, from the Rust API (timings left out).
+fn expected(model: &Path, p0: &Path, p1: &Path, device: &str) -> Vec<String> {
+    let s = Session::open(model, None, &Device::parse(device).unwrap()).unwrap();
+    let (c, _) = s.covis_paths(p0, p1, &CovisOpts::default()).unwrap();
+    let mut lines = vec![format!(
+        "samatcher {} on {} ({}), model input {}",
+        env!("CARGO_PKG_VERSION"),
+        s.adapter(),
+        s.backend(),
+        s.image_size()
+    )];
+    for (v, r) in c.post.views.iter().enumerate() {
+        let b = r.model_box.to_array();
+        let rb = r.refined_box.to_array();
+        let on = r
+            .soft
+            .data
+            .iter()
+            .filter(|&&p| (p.clamp(0.0, 1.0) * 255.0).round() > 127.0)
+            .count();
+        lines.push(format!(
+            "view {v}: {}x{} box [{:.3}, {:.3}, {:.3}, {:.3}] refined [{:.3}, {:.3}, {:.3}, {:.3}] iou {:.4} mask>0.5 {on} px",
+            r.meta.orig_w, r.meta.orig_h, b[0], b[1], b[2], b[3], rb[0], rb[1], rb[2], rb[3],
+            r.scores.iou_selected
+        ));
+    }
+    lines.push(format!("degenerate {}", c.post.degenerate as i32));
+    lines
+}
+
+fn check(printed: &str, want: &[String], device: &str) {
+    println!("covis.c on {device}:\n{printed}");
+    let got: Vec<&str> = printed.lines().collect();
+    assert_eq!(got.len(), want.len(), "{printed}");
+    for (g, w) in got.iter().zip(want) {
+        if w.starts_with("degenerate") {
+            assert!(g.starts_with(&format!("{w}, total ")), "{g} vs {w}");
+        } else {
+            assert_eq!(g, w);
+        }
+    }
+}
+
+#[test]
+fn c_example_prints_the_rust_boxes() {
+    let root = common::root();
+    let lib = common::lib_dir();
+    let d = common::tmp("c-example");
+    let exe = d.join("covis");
+    run(Command::new("cc")
+        .args(["-std=c99", "-Wall", "-Wextra", "-Werror", "-I"])
+        .arg(root.join("include"))
+        .arg(root.join("examples/c/covis.c"))
+        .arg("-L")
+        .arg(&lib)
+        .arg(format!("-Wl,-rpath,{}", lib.display()))
+        .args(["-lsamatcher_capi", "-o"])
+        .arg(&exe));
+    let model = common::golden_model();
+    let imgs = root.join("examples/images");
+    let (p0, p1) = (imgs.join("slambook_1.png"), imgs.join("slambook_3.png"));
+    let mut devices = vec!["cpu"];
+    if common::gpu_available("c_example_prints_the_rust_boxes") {
+        devices.push("gpu");
+    }
+    for dev in devices {
+        let out = run(Command::new(&exe).arg(&model).arg(&p0).arg(&p1).arg(dev));
+        check(&out, &expected(&model, &p0, &p1, dev), dev);
+    }
+    // Errors reach the C program as a code and the engine's message.
+    let out = Command::new(&exe)
+        .arg("/nonexistent/model.safetensors")
+        .arg(&p0)
+        .arg(&p1)
+        .arg("cpu")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("samatcher_open failed (3)") && err.contains("/nonexistent/model.safetensors"),
+        "{err}"
+    );
+}
+
+const CPP: &str = r#"
+#include <cstdio>
+#include <cstring>
+#include "samatcher.h"
+
+int main() {
+    samatcher_model *m = nullptr;
+    int rc = samatcher_open("/nonexistent.safetensors", nullptr, "cpu", &m);
+    if (rc != SAMATCHER_ERR_NOT_FOUND || m != nullptr) return 10;
+    if (std::strstr(samatcher_last_error(), "/nonexistent.safetensors") == nullptr) return 11;
+    rc = samatcher_open("x", nullptr, "tpu", &m);
+    if (rc != SAMATCHER_ERR_ARGUMENT) return 12;
+    samatcher_covis_options o;
+    samatcher_covis_options_init(&o);
+    if (o.stride != 1 || o.bgr != 0) return 13;
+    samatcher_close(nullptr);
+    std::printf("samatcher %s from C++: ok\n", samatcher_version());
+    return 0;
+}
+"#;
+
+#[test]
+fn cpp_includes_the_header_and_links_the_staticlib() {
+    if Command::new("c++").arg("--version").output().is_err() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "no C++ compiler under CI=true (.ci/run installs g++)"
+        );
+        eprintln!("SKIPPING: no c++ compiler");
+        return;
+    }
+    let root = common::root();
+    let lib = common::lib_dir();
+    let d = common::tmp("cpp");
+    let src = d.join("smoke.cpp");
+    std::fs::write(&src, CPP).unwrap();
+    let exe = d.join("smoke");
+    run(Command::new("c++")
+        .args(["-std=c++11", "-Wall", "-Wextra", "-Werror", "-I"])
+        .arg(root.join("include"))
+        .arg(&src)
+        .arg(lib.join("libsamatcher_capi.a"))
+        .args([
+            "-Wl,--gc-sections",
+            "-lpthread",
+            "-ldl",
+            "-lm",
+            "-lrt",
+            "-lgcc_s",
+            "-o",
+        ])
+        .arg(&exe));
+    let out = run(&mut Command::new(&exe));
+    assert!(out.contains("from C++: ok"), "{out}");
+    println!("{out}");
+}
