@@ -1,0 +1,288 @@
+//! `samatcher._native`: the Python extension module over [`samatcher::pipeline::Session`]. It
+//! takes and returns raw little-endian bytes plus shapes; `python/samatcher/__init__.py` turns
+//! numpy arrays into them and back (the public API, documented in `samatcher/__init__.pyi`).
+//! The GIL is released during every model call; a model's calls are serialised by its
+//! [`Session`].
+
+use pyo3::exceptions::{PyFileNotFoundError, PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyByteArray, PyDict};
+use samatcher::convert::{convert as convert_files, ConvertOptions, FloatStorage};
+use samatcher::error::Error;
+use samatcher::model::{Config, HostTensor};
+use samatcher::pipeline::output::mask_u8;
+use samatcher::pipeline::{Covis, CovisOpts, Device, Session};
+use std::path::PathBuf;
+
+/// The engine's error as a Python exception: bad input → ValueError, a missing file →
+/// FileNotFoundError, anything else → RuntimeError; the message is the engine's.
+fn py_err(e: Error) -> PyErr {
+    let msg = e.to_string();
+    match &e {
+        Error::Input(_) | Error::Shape { .. } | Error::Config(_) => PyValueError::new_err(msg),
+        Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+            PyFileNotFoundError::new_err(msg)
+        }
+        _ => PyRuntimeError::new_err(msg),
+    }
+}
+
+fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyByteArray> {
+    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    PyByteArray::new(py, &b)
+}
+
+fn host(data: &[u8], shape: Vec<usize>, what: &str) -> Result<HostTensor, Error> {
+    if data.len() % 4 != 0 {
+        return Err(Error::Input(format!("{what}: {} bytes is not a float32 buffer", data.len())));
+    }
+    let v: Vec<f32> = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| Error::Input(format!("{what}: shape {shape:?} overflows")))?;
+    if n != v.len() {
+        return Err(Error::Input(format!(
+            "{what}: shape {shape:?} needs {n} values, the buffer holds {}",
+            v.len()
+        )));
+    }
+    Ok(HostTensor::new(shape, v))
+}
+
+fn rgb(data: &[u8], w: u32, h: u32, v: usize) -> Result<image::RgbImage, Error> {
+    if w == 0 || h == 0 {
+        return Err(Error::Input(format!("image {v} is {w}×{h}: both sides must be positive")));
+    }
+    image::RgbImage::from_raw(w, h, data.to_vec()).ok_or_else(|| {
+        Error::Input(format!("image {v}: {} bytes for {w}×{h}×3", data.len()))
+    })
+}
+
+fn opts(bgr: bool, stride: usize) -> CovisOpts {
+    CovisOpts {
+        stride,
+        bgr,
+        ..Default::default()
+    }
+}
+
+/// One result as a dict of plain values (the Python side makes arrays and the result object).
+fn covis_dict<'py>(py: Python<'py>, c: &Covis) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (v, r) in c.post.views.iter().enumerate() {
+        let m = mask_u8(&r.soft).map_err(py_err)?;
+        let (w, h) = m.dimensions();
+        d.set_item(format!("mask{v}"), PyByteArray::new(py, m.as_raw()))?;
+        d.set_item(format!("size{v}"), (w, h))?;
+        d.set_item(format!("box{v}"), r.model_box.to_array().to_vec())?;
+        d.set_item(format!("refined_box{v}"), r.refined_box.to_array().to_vec())?;
+        d.set_item(format!("box_input{v}"), r.box_input.to_vec())?;
+        let s = PyDict::new(py);
+        s.set_item("iou_pred", r.scores.iou_pred.to_vec())?;
+        s.set_item("mask_token", r.scores.mask_token)?;
+        s.set_item("iou_selected", r.scores.iou_selected)?;
+        s.set_item("stability", r.scores.stability)?;
+        s.set_item("object_score", r.scores.object_score)?;
+        d.set_item(format!("scores{v}"), s)?;
+    }
+    d.set_item("degenerate", c.post.degenerate)?;
+    d.set_item("degenerate_reason", c.post.degenerate_reason.clone())?;
+    let t = &c.timings;
+    let td = PyDict::new(py);
+    for (k, x) in [
+        ("decode_ms", t.decode_ms),
+        ("preprocess_ms", t.preprocess_ms),
+        ("upload_ms", t.upload_ms),
+        ("forward_ms", t.forward_ms),
+        ("postprocess_ms", t.postprocess_ms),
+        ("total_ms", t.total_ms),
+    ] {
+        td.set_item(k, x)?;
+    }
+    d.set_item("timings", td)?;
+    Ok(d)
+}
+
+/// A model loaded on one device (see `samatcher.Model`).
+#[pyclass(frozen, module = "samatcher._native")]
+struct Model {
+    session: Session,
+}
+
+#[pymethods]
+impl Model {
+    #[new]
+    #[pyo3(signature = (path, config_json=None, config_path=None, device="auto"))]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        config_json: Option<String>,
+        config_path: Option<PathBuf>,
+        device: &str,
+    ) -> PyResult<Self> {
+        let dev = Device::parse(device).map_err(py_err)?;
+        py.detach(|| {
+            let cfg = match (config_json, config_path) {
+                (Some(j), _) => Some(Config::from_json(&j)?),
+                (None, Some(p)) => Some(Config::from_json_file(p)?),
+                (None, None) => None,
+            };
+            Session::open(&path, cfg, &dev)
+        })
+        .map(|session| Model { session })
+        .map_err(py_err)
+    }
+
+    #[getter]
+    fn backend(&self) -> &'static str {
+        self.session.backend()
+    }
+
+    #[getter]
+    fn adapter(&self) -> String {
+        self.session.adapter()
+    }
+
+    #[getter]
+    fn image_size(&self) -> usize {
+        self.session.image_size()
+    }
+
+    #[getter]
+    fn info_json(&self) -> String {
+        serde_json::to_string(self.session.info()).unwrap_or_default()
+    }
+
+    /// Raw forward: (masks bytes, masks shape, boxes0 bytes, boxes1 bytes, boxes shape,
+    /// milliseconds spent in the engine's forward: what the Python layer's overhead is
+    /// measured against).
+    #[allow(clippy::type_complexity)]
+    fn forward<'py>(
+        &self,
+        py: Python<'py>,
+        img0: &[u8],
+        img1: &[u8],
+        shape0: Vec<usize>,
+        shape1: Vec<usize>,
+    ) -> PyResult<(
+        Bound<'py, PyByteArray>,
+        Vec<usize>,
+        Bound<'py, PyByteArray>,
+        Bound<'py, PyByteArray>,
+        Vec<usize>,
+        f64,
+    )> {
+        let (out, ms) = py
+            .detach(|| {
+                let a = host(img0, shape0, "img0")?;
+                let b = host(img1, shape1, "img1")?;
+                let t = std::time::Instant::now();
+                let out = self.session.forward(&a, &b)?;
+                Ok::<_, Error>((out, t.elapsed().as_secs_f64() * 1e3))
+            })
+            .map_err(py_err)?;
+        Ok((
+            f32_bytes(py, &out.masks.data),
+            out.masks.shape.clone(),
+            f32_bytes(py, &out.boxes0.data),
+            f32_bytes(py, &out.boxes1.data),
+            out.boxes0.shape.clone(),
+            ms,
+        ))
+    }
+
+    /// The image pipeline on two RGB8 buffers (h*w*3 bytes each).
+    #[allow(clippy::too_many_arguments)]
+    fn covis_rgb8<'py>(
+        &self,
+        py: Python<'py>,
+        rgb0: &[u8],
+        w0: u32,
+        h0: u32,
+        rgb1: &[u8],
+        w1: u32,
+        h1: u32,
+        bgr: bool,
+        stride: usize,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let c = py
+            .detach(|| {
+                let a = rgb(rgb0, w0, h0, 0)?;
+                let b = rgb(rgb1, w1, h1, 1)?;
+                self.session.covis(&a, &b, &opts(bgr, stride))
+            })
+            .map_err(py_err)?;
+        covis_dict(py, &c)
+    }
+
+    /// The image pipeline on two image files (decoded by the engine, as `samatcher covis`).
+    fn covis_paths<'py>(
+        &self,
+        py: Python<'py>,
+        path0: PathBuf,
+        path1: PathBuf,
+        bgr: bool,
+        stride: usize,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let (c, _) = py
+            .detach(|| self.session.covis_paths(&path0, &path1, &opts(bgr, stride)))
+            .map_err(py_err)?;
+        covis_dict(py, &c)
+    }
+}
+
+/// The GPU adapters that enumerate, as JSON (see `samatcher.adapters`).
+#[pyfunction]
+fn adapters_json(py: Python<'_>) -> PyResult<String> {
+    let list = py
+        .detach(|| samatcher::gpu::device::enumerate(&samatcher::gpu::AdapterChoice::from_env()))
+        .map_err(py_err)?;
+    serde_json::to_string(&list).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+}
+
+/// Converts the official checkpoints (see `samatcher.convert`); returns (report, warnings).
+#[pyfunction]
+#[pyo3(signature = (sam2, samatcher_ckpt, out, dtype="f32", config=None, keep_all=false))]
+fn convert(
+    py: Python<'_>,
+    sam2: PathBuf,
+    samatcher_ckpt: PathBuf,
+    out: PathBuf,
+    dtype: &str,
+    config: Option<PathBuf>,
+    keep_all: bool,
+) -> PyResult<(String, Vec<String>)> {
+    let dtype = match dtype.to_ascii_lowercase().as_str() {
+        "f32" | "float32" => FloatStorage::F32,
+        "f16" | "float16" => FloatStorage::F16,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "dtype `{other}`: expected \"f32\" or \"f16\""
+            )))
+        }
+    };
+    let o = ConvertOptions {
+        sam2,
+        samatcher: samatcher_ckpt,
+        output: out,
+        config,
+        dtype,
+        keep_all,
+        progress: false,
+    };
+    let r = py.detach(|| convert_files(&o)).map_err(py_err)?;
+    Ok((r.to_string(), r.warnings.clone()))
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Model>()?;
+    m.add_function(wrap_pyfunction!(adapters_json, m)?)?;
+    m.add_function(wrap_pyfunction!(convert, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,183 @@
+"""The samatcher Python package: forward parity against the golden file (1e-4), covis against
+the `samatcher covis` command line for the same pair, bad inputs as exceptions, threads."""
+
+import json
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import samatcher
+from conftest import GOLDEN, IMAGES, ROOT, array, decode_png, read_safetensors, run_cli
+
+TOL = 1e-4
+
+
+def max_rel(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    assert a.shape == b.shape
+    d = np.max(np.abs(a - b))
+    return float("inf") if np.isnan(d) else d / max(np.max(np.abs(b)), 1e-30)
+
+
+def devices(gpu_ok):
+    return ["cpu"] + (["gpu"] if gpu_ok else [])
+
+
+def test_forward_matches_golden_and_cli(golden, cli, gpu_ok, tmp_path):
+    path, t = golden
+    img0, img1 = array(t["input.img0"]), array(t["input.img1"])
+    for dev in devices(gpu_ok):
+        m = samatcher.Model(path, device=dev)
+        assert m.backend == dev and m.image_size == img0.shape[-1]
+        out = m.forward(img0, img1)
+        for k in ("masks", "boxes0", "boxes1"):
+            ref = array(t[f"output.{k}"])
+            assert out[k].dtype == np.float32 and out[k].shape == ref.shape
+            e = max_rel(out[k], ref)
+            print(f"{dev}: {k} vs golden max rel {e:.2e}")
+            assert e <= TOL, (dev, k, e)
+        # (3,S,S) inputs and non-contiguous views give the same numbers.
+        single = m.forward(img0[0], img1[0])
+        assert np.array_equal(single["masks"], out["masks"][:1])
+        nc0 = np.ascontiguousarray(img0.transpose(0, 1, 3, 2)).transpose(0, 1, 3, 2)
+        assert not nc0.flags["C_CONTIGUOUS"]
+        assert np.array_equal(m.forward(nc0, img1)["masks"], out["masks"])
+        # `samatcher forward` on the same inputs writes the same bits.
+        out_st = tmp_path / f"out-{dev}.safetensors"
+        flags = ["--cpu"] if dev == "cpu" else []
+        run_cli(cli, "forward", "--model", path, "--inputs", path, "-o", out_st, *flags)
+        c, _ = read_safetensors(out_st)
+        for k in ("masks", "boxes0", "boxes1"):
+            assert np.array_equal(array(c[f"output.{k}"]), out[k]), (dev, k)
+
+
+def test_covis_matches_cli(golden, cli, gpu_ok, tmp_path):
+    path, _ = golden
+    p0, p1 = IMAGES / "slambook_1.png", IMAGES / "slambook_3.png"
+    for dev in devices(gpu_ok):
+        m = samatcher.Model(str(path), device=dev)
+        r = m.covis(p0, p1)
+        d = tmp_path / f"cli-{dev}"
+        flags = ["--cpu"] if dev == "cpu" else []
+        run_cli(cli, "covis", "--model", path, p0, p1, "-o", d, "--raw", *flags)
+        js = json.loads((d / "result.json").read_text())
+        raw, _ = read_safetensors(d / "raw.safetensors")
+        for v in (0, 1):
+            mask = getattr(r, f"mask{v}")
+            soft = array(raw[f"orig.mask{v}"])
+            assert mask.dtype == np.uint8 and mask.shape == soft.shape == (240, 320)
+            # The same bytes as the command line's mask{v}.png (round(P * 255)).
+            assert np.array_equal(mask, decode_png(d / f"mask{v}.png"))
+            assert np.max(np.abs(mask / 255.0 - soft)) <= 0.5 / 255 + 1e-6
+            assert np.array_equal(getattr(r, f"box{v}"), np.float32(js[f"bbox{v}"]))
+            assert np.array_equal(getattr(r, f"refined_box{v}"), np.float32(js[f"refined_bbox{v}"]))
+            s = js["views"][v]["scores"]
+            assert r.scores[v]["mask_token"] == s["mask_token"]
+            assert np.float32(r.scores[v]["iou_selected"]) == np.float32(s["iou_selected"])
+        assert r.degenerate == js["degenerate"]
+        assert set(r.timings) >= {"forward_ms", "total_ms"}
+        # Decoded arrays give the same result as the paths.
+        a, b = decode_png(p0), decode_png(p1)
+        ra = m.covis(a, b)
+        assert np.array_equal(ra.mask0, r.mask0) and np.array_equal(ra.box1, r.box1)
+        # bgr / stride reach the engine (BGR input = RGB of the channel-swapped image).
+        rb = m.covis(a, b, bgr=True, stride=16)
+        rs = m.covis(np.ascontiguousarray(a[..., ::-1]), np.ascontiguousarray(b[..., ::-1]), stride=16)
+        assert np.array_equal(rb.mask0, rs.mask0)
+        print(f"{dev}: {r}")
+
+
+def test_bad_inputs_raise(golden, tmp_path):
+    path, t = golden
+    m = samatcher.Model(path, device="cpu")
+    s = m.image_size
+    ok = np.zeros((1, 3, s, s), np.float32)
+    with pytest.raises(ValueError, match="expected .B, 3"):
+        m.forward(np.zeros((1, 3, s + 1, s), np.float32), np.zeros((1, 3, s + 1, s), np.float32))
+    with pytest.raises(ValueError, match="float32"):
+        m.forward(ok.astype(np.float64), ok)
+    with pytest.raises(ValueError, match="shape"):
+        m.forward(np.zeros((s, s), np.float32), ok)
+    with pytest.raises(ValueError, match="same shape"):
+        m.forward(np.zeros((2, 3, s, s), np.float32), ok)
+    nan = ok.copy()
+    nan[0, 1, 2, 3] = np.nan
+    with pytest.raises(ValueError, match="input.img0"):
+        m.forward(nan, ok)
+    img = np.zeros((10, 20, 3), np.uint8)
+    with pytest.raises(ValueError, match="H, W, 3"):
+        m.covis(np.zeros((10, 20, 4), np.uint8), img)
+    with pytest.raises(ValueError, match="uint8"):
+        m.covis(img.astype(np.float32), img)
+    with pytest.raises(ValueError, match="stride"):
+        m.covis(img, img, stride=3)
+    with pytest.raises(ValueError, match="0×"):
+        m.covis(np.zeros((0, 20, 3), np.uint8), img)
+    with pytest.raises(TypeError):
+        m.covis(IMAGES / "slambook_1.png", img)
+    with pytest.raises(FileNotFoundError, match="nope.png"):
+        m.covis(tmp_path / "nope.png", IMAGES / "slambook_1.png")
+    with pytest.raises(FileNotFoundError, match="missing.safetensors"):
+        samatcher.Model(tmp_path / "missing.safetensors", device="cpu")
+    with pytest.raises(ValueError, match="auto"):
+        samatcher.Model(path, device="cuda")
+    with pytest.raises(ValueError, match="config"):
+        samatcher.Model(path, config="{ not json", device="cpu")
+    with pytest.raises(RuntimeError):
+        samatcher.Model(IMAGES / "slambook_1.png", device="cpu")
+    with pytest.raises(ValueError, match="dtype"):
+        samatcher.convert(tmp_path / "a", tmp_path / "b", tmp_path / "c", dtype="int8")
+    # The model still works after all of that.
+    assert m.forward(ok, ok)["masks"].shape == (1, 2, s // 4, s // 4)
+
+
+def test_threads_share_a_model_and_the_gil_is_released(golden):
+    path, _ = golden
+    m = samatcher.Model(path, device="cpu")
+    s = m.image_size
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    imgs = [rng.random((1, 3, s, s), dtype=np.float32) for _ in range(4)]
+    serial = [m.forward(x, x[:, ::-1])["masks"] for x in imgs]
+    got = [None] * 4
+
+    def work(i):
+        got[i] = m.forward(imgs[i], imgs[i][:, ::-1])["masks"]
+
+    ts = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    for i in range(4):
+        assert np.array_equal(got[i], serial[i]), i
+    # While a forward runs in another thread, this thread keeps running Python code.
+    t = threading.Thread(target=work, args=(0,))
+    spins, t0 = 0, time.perf_counter()
+    t.start()
+    while t.is_alive():
+        spins += 1
+    dt = time.perf_counter() - t0
+    print(f"{spins} loop iterations during a {dt * 1e3:.0f} ms forward")
+    assert spins > 1000, "the GIL was held during the forward"
+
+
+def test_adapters_and_convert(tmp_path, golden):
+    ads = samatcher.adapters()
+    assert isinstance(ads, list)
+    for a in ads:
+        assert {"index", "name", "backend", "device_type"} <= set(a)
+    out = tmp_path / "converted.safetensors"
+    rep = samatcher.convert(
+        GOLDEN / "tiny_seed7_sam2.pt", GOLDEN / "tiny_seed7_samatcher_msd.ckpt", out,
+        config=ROOT / "configs" / "tiny.json",
+    )
+    assert isinstance(rep, str) and rep
+    # The converted model is the golden one: the same outputs.
+    _, t = golden
+    o = samatcher.Model(out, device="cpu").forward(array(t["input.img0"]), array(t["input.img1"]))
+    assert max_rel(o["masks"], array(t["output.masks"])) <= TOL
+    with pytest.raises(FileNotFoundError):
+        samatcher.convert(tmp_path / "no.pt", GOLDEN / "tiny_seed7_samatcher_msd.ckpt", tmp_path / "x")
