@@ -21,7 +21,10 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -73,14 +76,29 @@ fn k8s_manifest_is_consistent() {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/k8s/covis-indexed-job.yaml");
     let y = std::fs::read_to_string(p).unwrap();
     let field = |k: &str| -> String {
-        let l = y.lines().find(|l| l.trim_start().starts_with(k)).unwrap_or_else(|| panic!("{k}"));
-        l.split_once(':').unwrap().1.trim().trim_matches('"').to_string()
+        let l = y
+            .lines()
+            .find(|l| l.trim_start().starts_with(k))
+            .unwrap_or_else(|| panic!("{k}"));
+        l.split_once(':')
+            .unwrap()
+            .1
+            .trim()
+            .trim_matches('"')
+            .to_string()
     };
     assert_eq!(field("completionMode:"), "Indexed");
     let n = field("completions:");
     assert_eq!(field("parallelism:"), n);
-    let shards = y.lines().skip_while(|l| !l.contains("name: SHARDS")).nth(1).unwrap();
-    assert_eq!(shards.split_once(':').unwrap().1.trim().trim_matches('"'), n);
+    let shards = y
+        .lines()
+        .skip_while(|l| !l.contains("name: SHARDS"))
+        .nth(1)
+        .unwrap();
+    assert_eq!(
+        shards.split_once(':').unwrap().1.trim().trim_matches('"'),
+        n
+    );
     assert!(y.contains("samatcher covis") && y.contains("--pairs"));
     assert!(y.contains(r#"--shard "${JOB_COMPLETION_INDEX}/${SHARDS}""#));
 }
@@ -102,13 +120,19 @@ fn two_shards_equal_the_unsharded_run() {
     }
     let (a, b) = (files(&full), files(&sharded));
     let locks = |m: &BTreeMap<PathBuf, Vec<u8>>| -> Vec<String> {
-        m.keys().filter(|p| is_lock(p)).map(|p| p.display().to_string()).collect()
+        m.keys()
+            .filter(|p| is_lock(p))
+            .map(|p| p.display().to_string())
+            .collect()
     };
     for l in locks(&a) {
         assert_eq!(l, ".samatcher-batch.lock");
     }
     for l in locks(&b) {
-        assert!(l == ".samatcher-batch-0-of-2.lock" || l == ".samatcher-batch-1-of-2.lock", "{l}");
+        assert!(
+            l == ".samatcher-batch-0-of-2.lock" || l == ".samatcher-batch-1-of-2.lock",
+            "{l}"
+        );
     }
     let strip = |m: BTreeMap<PathBuf, Vec<u8>>| -> BTreeMap<PathBuf, Vec<u8>> {
         m.into_iter().filter(|(p, _)| !is_lock(p)).collect()

@@ -34,7 +34,10 @@ fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyByteArray> {
 
 fn host(data: &[u8], shape: Vec<usize>, what: &str) -> Result<HostTensor, Error> {
     if data.len() % 4 != 0 {
-        return Err(Error::Input(format!("{what}: {} bytes is not a float32 buffer", data.len())));
+        return Err(Error::Input(format!(
+            "{what}: {} bytes is not a float32 buffer",
+            data.len()
+        )));
     }
     let v: Vec<f32> = data
         .chunks_exact(4)
@@ -55,11 +58,12 @@ fn host(data: &[u8], shape: Vec<usize>, what: &str) -> Result<HostTensor, Error>
 
 fn rgb(data: &[u8], w: u32, h: u32, v: usize) -> Result<image::RgbImage, Error> {
     if w == 0 || h == 0 {
-        return Err(Error::Input(format!("image {v} is {w}×{h}: both sides must be positive")));
+        return Err(Error::Input(format!(
+            "image {v} is {w}×{h}: both sides must be positive"
+        )));
     }
-    image::RgbImage::from_raw(w, h, data.to_vec()).ok_or_else(|| {
-        Error::Input(format!("image {v}: {} bytes for {w}×{h}×3", data.len()))
-    })
+    image::RgbImage::from_raw(w, h, data.to_vec())
+        .ok_or_else(|| Error::Input(format!("image {v}: {} bytes for {w}×{h}×3", data.len())))
 }
 
 fn opts(bgr: bool, stride: usize) -> CovisOpts {
