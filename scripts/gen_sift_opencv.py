@@ -10,7 +10,10 @@ Per frame F (grey = cv2.cvtColor(imread(F), COLOR_BGR2GRAY), BT.601, rounded to 
 For the pair of the first two frames: pair.txt with OpenCV BFMatcher ratio-0.8 and mutual-NN counts.
 For every pair of pairs.txt: ../opencv_matches/<stem0>-<stem1>.json, OpenCV SIFT + BFMatcher ratio 0.8
   at original resolution in samatcher's match-file format (matched keypoints only).
-With --time: SIFT extraction ms per megapixel on every frame (median of 5), printed.
+With --time (nothing is written then): SIFT extraction ms and ms per megapixel on every frame, one
+thread, median of 5 after one warm-up, printed; the comparison with `cargo bench --bench sift`:
+
+    /tmp/cvenv/bin/python scripts/gen_sift_opencv.py --time tests/data/slambook_rgbd
 """
 import json, sys, time, pathlib
 import cv2
@@ -28,8 +31,29 @@ def gray_path(root, name):
     return cv2.cvtColor(cv2.imread(str(root / name), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
 
 
+def time_frames(root):
+    cv2.setNumThreads(1)
+    sift = cv2.SIFT_create()
+    for f in ["1", "2", "3", "4", "5"]:
+        g = gray(root, f)
+        sift.detectAndCompute(g, None)
+        ts = []
+        for _ in range(5):
+            t = time.perf_counter()
+            kps, _ = sift.detectAndCompute(g, None)
+            ts.append(time.perf_counter() - t)
+        mp = g.shape[0] * g.shape[1] / 1e6
+        ms = np.median(ts) * 1e3
+        print(f"frame {f}: {g.shape[1]}x{g.shape[0]} {ms:.1f} ms, {ms / mp:.1f} ms/MP, {len(kps)} kpts "
+              f"(cv2 {cv2.__version__}, 1 thread)")
+
+
 def main():
-    root, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if "--time" in sys.argv:
+        time_frames(pathlib.Path(args[0]))
+        return
+    root, out = pathlib.Path(args[0]), pathlib.Path(args[1])
     out.mkdir(parents=True, exist_ok=True)
     cv2.setNumThreads(1)
     sift = cv2.SIFT_create()
@@ -68,16 +92,6 @@ def main():
         with open(mdir / f"{stem(t[0])}-{stem(t[1])}.json", "w") as fh:
             json.dump({"name": "opencv-sift-ratio0.8", "kpts0": k0, "kpts1": k1,
                        "matches": [[i, i] for i in range(len(good))]}, fh, separators=(",", ":"))
-    if "--time" in sys.argv:
-        for f in ["1", "2", "3", "4", "5"]:
-            g = gray(root, f)
-            ts = []
-            for _ in range(5):
-                t = time.perf_counter()
-                sift.detectAndCompute(g, None)
-                ts.append(time.perf_counter() - t)
-            mp = g.shape[0] * g.shape[1] / 1e6
-            print(f"frame {f}: {np.median(ts) * 1e3:.1f} ms, {np.median(ts) * 1e3 / mp:.1f} ms/MP (1 thread)")
 
 
 if __name__ == "__main__":

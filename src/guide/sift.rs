@@ -103,40 +103,113 @@ fn gaussian_kernel(sigma: f32) -> Vec<f32> {
     v.iter().map(|x| (x / sum) as f32).collect()
 }
 
-/// Separable Gaussian blur, BORDER_REFLECT_101 (OpenCV's `GaussianBlur` default).
+/// Runs `$body` compiled for AVX2 when the CPU has it, else for the baseline target. The body
+/// is the same code either way and Rust never contracts `a * b + c` into a fused multiply-add,
+/// so both builds perform the same IEEE operations in the same order: bit-identical results,
+/// only wider vectors.
+macro_rules! simd_dispatch {
+    (fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2 (checked at run time just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
+/// Columns per register-blocked step of the blur: 32 accumulators stay in vector registers
+/// while every tap is added, in tap order, exactly like a plain `out += v * w` loop over taps.
+const BLUR_BLOCK: usize = 32;
+
+simd_dispatch! {
+    fn blur_rows(src: &[f32], w: usize, k: &[f32], xidx: &[usize], buf: &mut [f32], dst: &mut [f32]) {
+        // horizontal pass, one row at a time, from a reflected copy of the row
+        for (row, out) in src.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
+            for (b, &i) in buf.iter_mut().zip(xidx) {
+                *b = row[i];
+            }
+            let mut x = 0;
+            while x + BLUR_BLOCK <= w {
+                let mut acc = [0f32; BLUR_BLOCK];
+                for (kk, &wk) in k.iter().enumerate() {
+                    let s = &buf[x + kk..x + kk + BLUR_BLOCK];
+                    for l in 0..BLUR_BLOCK {
+                        acc[l] += s[l] * wk;
+                    }
+                }
+                out[x..x + BLUR_BLOCK].copy_from_slice(&acc);
+                x += BLUR_BLOCK;
+            }
+            for (x, o) in out.iter_mut().enumerate().skip(x) {
+                let mut a = 0f32;
+                for (kk, &wk) in k.iter().enumerate() {
+                    a += buf[x + kk] * wk;
+                }
+                *o = a;
+            }
+        }
+    }
+}
+
+simd_dispatch! {
+    fn blur_cols(src: &[f32], w: usize, h: usize, k: &[f32], ys: &mut [usize], dst: &mut [f32]) {
+        let r = (k.len() / 2) as i64;
+        for (y, out) in dst.chunks_exact_mut(w).enumerate().take(h) {
+            for (kk, sy) in ys.iter_mut().enumerate() {
+                *sy = reflect101(y as i64 + kk as i64 - r, h as i64) * w;
+            }
+            let mut x = 0;
+            while x + BLUR_BLOCK <= w {
+                let mut acc = [0f32; BLUR_BLOCK];
+                for (&wk, &sy) in k.iter().zip(ys.iter()) {
+                    let s = &src[sy + x..sy + x + BLUR_BLOCK];
+                    for l in 0..BLUR_BLOCK {
+                        acc[l] += s[l] * wk;
+                    }
+                }
+                out[x..x + BLUR_BLOCK].copy_from_slice(&acc);
+                x += BLUR_BLOCK;
+            }
+            for (x, o) in out.iter_mut().enumerate().skip(x) {
+                let mut a = 0f32;
+                for (&wk, &sy) in k.iter().zip(ys.iter()) {
+                    a += src[sy + x] * wk;
+                }
+                *o = a;
+            }
+        }
+    }
+}
+
+/// Separable Gaussian blur, BORDER_REFLECT_101 (OpenCV's `GaussianBlur` default). Each output
+/// is `((0 + v₀w₀) + v₁w₁) + …` over the taps in order, first along rows, then along columns.
 fn gaussian_blur(src: &Grid, sigma: f32) -> Grid {
     let k = gaussian_kernel(sigma);
     let r = (k.len() / 2) as i64;
     let (w, h) = (src.w, src.h);
+    if w == 0 || h == 0 {
+        return src.clone();
+    }
     let mut tmp = vec![0f32; w * h];
     let mut buf = vec![0f32; w + 2 * r as usize];
     let xidx: Vec<usize> = (0..buf.len() as i64)
         .map(|i| reflect101(i - r, w as i64))
         .collect();
-    for y in 0..h {
-        let row = src.row(y);
-        for (b, &i) in buf.iter_mut().zip(&xidx) {
-            *b = row[i];
-        }
-        let out = &mut tmp[y * w..(y + 1) * w];
-        for (kk, &wk) in k.iter().enumerate() {
-            let s = &buf[kk..kk + w];
-            for (o, &v) in out.iter_mut().zip(s) {
-                *o += v * wk;
-            }
-        }
-    }
+    blur_rows(&src.data, w, &k, &xidx, &mut buf, &mut tmp);
     let mut data = vec![0f32; w * h];
-    for y in 0..h as i64 {
-        let out = &mut data[y as usize * w..(y as usize + 1) * w];
-        for (kk, &wk) in k.iter().enumerate() {
-            let sy = reflect101(y + kk as i64 - r, h as i64);
-            let s = &tmp[sy * w..(sy + 1) * w];
-            for (o, &v) in out.iter_mut().zip(s) {
-                *o += v * wk;
-            }
-        }
-    }
+    let mut ys = vec![0usize; k.len()];
+    blur_cols(&tmp, w, h, &k, &mut ys, &mut data);
     Grid { w, h, data }
 }
 
@@ -159,34 +232,70 @@ fn sub(a: &Grid, b: &Grid) -> Grid {
     }
 }
 
-/// Gradient magnitude and orientation (degrees in [0, 360)) of a pyramid image, with OpenCV's
-/// differences dx = I(x+1) − I(x−1), dy = I(y−1) − I(y+1); zero on the border.
-struct Gradients {
+/// Side of the square tiles in which [`GradCache`] computes gradients.
+const GRAD_TILE: usize = 8;
+
+/// Gradient magnitude and orientation (degrees in [0, 360)) of one pyramid image, with OpenCV's
+/// differences dx = I(x+1) − I(x−1), dy = I(y−1) − I(y+1), computed on demand in
+/// [`GRAD_TILE`]² tiles: only the pixels that orientation histograms and descriptors read pay
+/// for the `atan2`. Only interior pixels (1 ≤ x < w − 1, 1 ≤ y < h − 1) may be asked for.
+struct GradCache {
+    w: usize,
+    h: usize,
+    tiles_x: usize,
     mag: Vec<f32>,
     ori: Vec<f32>,
+    done: Vec<bool>,
 }
 
-fn gradients(img: &Grid) -> Gradients {
-    let (w, h) = (img.w, img.h);
-    let mut mag = vec![0f32; w * h];
-    let mut ori = vec![0f32; w * h];
-    for y in 1..h.saturating_sub(1) {
-        for x in 1..w.saturating_sub(1) {
-            let dx = img.get(x + 1, y) - img.get(x - 1, y);
-            let dy = img.get(x, y - 1) - img.get(x, y + 1);
-            let i = y * w + x;
-            mag[i] = (dx * dx + dy * dy).sqrt();
-            let mut a = dy.atan2(dx).to_degrees();
-            if a < 0.0 {
-                a += 360.0;
-            }
-            if a >= 360.0 {
-                a -= 360.0;
-            }
-            ori[i] = a;
+impl GradCache {
+    fn new(w: usize, h: usize) -> Self {
+        let tiles_x = w.div_ceil(GRAD_TILE);
+        GradCache {
+            w,
+            h,
+            tiles_x,
+            mag: vec![0f32; w * h],
+            ori: vec![0f32; w * h],
+            done: vec![false; tiles_x * h.div_ceil(GRAD_TILE)],
         }
     }
-    Gradients { mag, ori }
+
+    /// Makes pixel (x, y) available; returns its index into `mag` / `ori`.
+    #[inline]
+    fn at(&mut self, img: &Grid, x: usize, y: usize) -> usize {
+        let t = (y / GRAD_TILE) * self.tiles_x + x / GRAD_TILE;
+        if !self.done[t] {
+            self.fill(img, t);
+        }
+        y * self.w + x
+    }
+
+    fn fill(&mut self, img: &Grid, t: usize) {
+        let (x0, y0) = (
+            (t % self.tiles_x) * GRAD_TILE,
+            (t / self.tiles_x) * GRAD_TILE,
+        );
+        let (w, h) = (self.w, self.h);
+        for y in y0.max(1)..(y0 + GRAD_TILE).min(h - 1) {
+            let (up, row, down) = (img.row(y - 1), img.row(y), img.row(y + 1));
+            for x in x0.max(1)..(x0 + GRAD_TILE).min(w - 1) {
+                let dx = row[x + 1] - row[x - 1];
+                let dy = up[x] - down[x];
+                let i = y * w + x;
+                self.mag[i] = (dx * dx + dy * dy).sqrt();
+                let mut a = dy.atan2(dx).to_degrees();
+                if a < 0.0 {
+                    a += 360.0;
+                }
+                if a >= 360.0 {
+                    a -= 360.0;
+                }
+                self.ori[i] = a;
+            }
+        }
+        self.done[t] = true;
+    }
 }
 
 fn solve3(h: [[f32; 3]; 3], b: [f32; 3]) -> [f32; 3] {
@@ -274,6 +383,13 @@ impl Sift {
             .collect();
 
         let threshold = (0.5 * p.contrast_threshold as f64 / nl as f64 * 255.0).floor() as f32;
+        // gradients of the pyramid images, computed where orientation histograms and
+        // descriptors read them (once per pixel)
+        let mut grads: Vec<Vec<Option<GradCache>>> = gpyr
+            .iter()
+            .map(|o| (0..o.len()).map(|_| None).collect())
+            .collect();
+        let mut ori_weights = Vec::new();
         let mut kps: Vec<SiftKeypoint> = Vec::new();
         for (o, doct) in dog.iter().enumerate() {
             let (w, h) = (doct[0].w as i64, doct[0].h as i64);
@@ -283,15 +399,19 @@ impl Sift {
             for layer in 1..=nl {
                 let (prev, cur, next) = (&doct[layer - 1], &doct[layer], &doct[layer + 1]);
                 for r in IMG_BORDER..h - IMG_BORDER {
+                    let row = cur.row(r as usize);
                     for c in IMG_BORDER..w - IMG_BORDER {
-                        let val = cur.get(c as usize, r as usize);
+                        let val = row[c as usize];
                         if val.abs() <= threshold
                             || !is_extremum(prev, cur, next, c as usize, r as usize, val)
                         {
                             continue;
                         }
                         if let Some(mut kp) = self.adjust(doct, o, layer, r, c) {
-                            self.orientations(&gpyr[o][kp.layer], &mut kp, &mut kps);
+                            let img = &gpyr[o][kp.layer];
+                            let g = grads[o][kp.layer]
+                                .get_or_insert_with(|| GradCache::new(img.w, img.h));
+                            orientations(img, g, &mut ori_weights, &mut kp, &mut kps);
                         }
                     }
                 }
@@ -320,27 +440,16 @@ impl Sift {
             let cut = resp[p.max_features - 1];
             kps.retain(|k| k.response >= cut);
         }
-        // descriptors, gradients computed once per used pyramid image
-        let mut grads: Vec<Vec<Option<Gradients>>> = gpyr
-            .iter()
-            .map(|o| (0..o.len()).map(|_| None).collect())
-            .collect();
-        for kp in &kps {
-            if grads[kp.octave][kp.layer].is_none() {
-                grads[kp.octave][kp.layer] = Some(gradients(&gpyr[kp.octave][kp.layer]));
-            }
-        }
         let mut desc = vec![0f32; kps.len() * DESCR_DIM];
         for (i, kp) in kps.iter().enumerate() {
             let img = &gpyr[kp.octave][kp.layer];
-            let g = grads[kp.octave][kp.layer].as_ref().expect("computed above");
+            let g = grads[kp.octave][kp.layer].get_or_insert_with(|| GradCache::new(img.w, img.h));
             let mut ang = 360.0 - kp.angle;
             if (ang - 360.0).abs() < f32::EPSILON {
                 ang = 0.0;
             }
             describe(
-                img.w,
-                img.h,
+                img,
                 g,
                 kp.oct_x,
                 kp.oct_y,
@@ -461,78 +570,95 @@ impl Sift {
             scl,
         })
     }
+}
 
-    /// `calcOrientationHist` + peak interpolation: pushes one keypoint per dominant orientation.
-    fn orientations(&self, img: &Grid, kp: &mut SiftKeypoint, out: &mut Vec<SiftKeypoint>) {
-        let n = ORI_HIST_BINS;
-        let radius = (ORI_RADIUS * kp.scl).round() as i64;
-        let sigma = ORI_SIG_FCTR * kp.scl;
-        let expf_scale = -1.0 / (2.0 * sigma * sigma);
-        let (pc, pr) = (kp.oct_x.round() as i64, kp.oct_y.round() as i64);
-        // OpenCV uses the integer extremum position (c, r), which `oct_x − xc` rounds back to.
-        let mut temp = vec![0f32; n + 4];
-        let (w, h) = (img.w as i64, img.h as i64);
-        for i in -radius..=radius {
-            let y = pr + i;
-            if y <= 0 || y >= h - 1 {
+/// `calcOrientationHist` + peak interpolation: pushes one keypoint per dominant orientation.
+/// `weights` is scratch space for the Gaussian weights, which depend on i² + j² only: each is
+/// computed once per (|i|, |j|) pair instead of once per pixel (the same `exp` of the same
+/// argument).
+fn orientations(
+    img: &Grid,
+    g: &mut GradCache,
+    weights: &mut Vec<f32>,
+    kp: &mut SiftKeypoint,
+    out: &mut Vec<SiftKeypoint>,
+) {
+    let n = ORI_HIST_BINS;
+    let radius = (ORI_RADIUS * kp.scl).round() as i64;
+    let sigma = ORI_SIG_FCTR * kp.scl;
+    let expf_scale = -1.0 / (2.0 * sigma * sigma);
+    let (pc, pr) = (kp.oct_x.round() as i64, kp.oct_y.round() as i64);
+    // OpenCV uses the integer extremum position (c, r), which `oct_x − xc` rounds back to.
+    let side = (radius + 1) as usize;
+    weights.clear();
+    weights.resize(side * side, 0.0);
+    for a in 0..side {
+        for b in 0..=a {
+            let v = (((a * a + b * b) as f32) * expf_scale).exp();
+            weights[a * side + b] = v;
+            weights[b * side + a] = v;
+        }
+    }
+    let mut temp = [0f32; ORI_HIST_BINS + 4];
+    let (w, h) = (img.w as i64, img.h as i64);
+    for i in -radius..=radius {
+        let y = pr + i;
+        if y <= 0 || y >= h - 1 {
+            continue;
+        }
+        let wrow = &weights[i.unsigned_abs() as usize * side..][..side];
+        for j in -radius..=radius {
+            let x = pc + j;
+            if x <= 0 || x >= w - 1 {
                 continue;
             }
-            for j in -radius..=radius {
-                let x = pc + j;
-                if x <= 0 || x >= w - 1 {
-                    continue;
-                }
-                let (xu, yu) = (x as usize, y as usize);
-                let dx = img.get(xu + 1, yu) - img.get(xu - 1, yu);
-                let dy = img.get(xu, yu - 1) - img.get(xu, yu + 1);
-                let wgt = (((i * i + j * j) as f32) * expf_scale).exp();
-                let mut a = dy.atan2(dx).to_degrees();
-                if a < 0.0 {
-                    a += 360.0;
-                }
-                let mag = (dx * dx + dy * dy).sqrt();
-                let mut bin = ((n as f32 / 360.0) * a).round() as i64;
-                if bin >= n as i64 {
-                    bin -= n as i64;
-                }
-                if bin < 0 {
-                    bin += n as i64;
-                }
-                temp[bin as usize + 2] += wgt * mag;
+            let idx = g.at(img, x as usize, y as usize);
+            let wgt = wrow[j.unsigned_abs() as usize];
+            // the cached angle is in [0, 360): OpenCV's angle only wraps negatives, but an angle
+            // of exactly 360 falls in bin 36 → 0 either way
+            let a = g.ori[idx];
+            let mag = g.mag[idx];
+            let mut bin = ((n as f32 / 360.0) * a).round() as i64;
+            if bin >= n as i64 {
+                bin -= n as i64;
             }
+            if bin < 0 {
+                bin += n as i64;
+            }
+            temp[bin as usize + 2] += wgt * mag;
         }
-        temp[1] = temp[n + 1];
-        temp[0] = temp[n];
-        temp[n + 2] = temp[2];
-        temp[n + 3] = temp[3];
-        let hist: Vec<f32> = (0..n)
-            .map(|i| {
-                let t = |d: i64| temp[(i as i64 + 2 + d) as usize];
-                (t(-2) + t(2)) * (1.0 / 16.0) + (t(-1) + t(1)) * (4.0 / 16.0) + t(0) * (6.0 / 16.0)
-            })
-            .collect();
-        let omax = hist.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let thr = omax * ORI_PEAK_RATIO;
-        for j in 0..n {
-            let l = if j > 0 { j - 1 } else { n - 1 };
-            let r2 = if j < n - 1 { j + 1 } else { 0 };
-            if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= thr {
-                let mut bin =
-                    j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
-                bin = if bin < 0.0 {
-                    n as f32 + bin
-                } else if bin >= n as f32 {
-                    bin - n as f32
-                } else {
-                    bin
-                };
-                let mut angle = 360.0 - (360.0 / n as f32) * bin;
-                if (angle - 360.0).abs() < f32::EPSILON {
-                    angle = 0.0;
-                }
-                kp.angle = angle;
-                out.push(*kp);
+    }
+    temp[1] = temp[n + 1];
+    temp[0] = temp[n];
+    temp[n + 2] = temp[2];
+    temp[n + 3] = temp[3];
+    let hist: Vec<f32> = (0..n)
+        .map(|i| {
+            let t = |d: i64| temp[(i as i64 + 2 + d) as usize];
+            (t(-2) + t(2)) * (1.0 / 16.0) + (t(-1) + t(1)) * (4.0 / 16.0) + t(0) * (6.0 / 16.0)
+        })
+        .collect();
+    let omax = hist.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let thr = omax * ORI_PEAK_RATIO;
+    for j in 0..n {
+        let l = if j > 0 { j - 1 } else { n - 1 };
+        let r2 = if j < n - 1 { j + 1 } else { 0 };
+        if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= thr {
+            let mut bin =
+                j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
+            bin = if bin < 0.0 {
+                n as f32 + bin
+            } else if bin >= n as f32 {
+                bin - n as f32
+            } else {
+                bin
+            };
+            let mut angle = 360.0 - (360.0 / n as f32) * bin;
+            if (angle - 360.0).abs() < f32::EPSILON {
+                angle = 0.0;
             }
+            kp.angle = angle;
+            out.push(*kp);
         }
     }
 }
@@ -552,18 +678,17 @@ fn is_extremum(prev: &Grid, cur: &Grid, next: &Grid, c: usize, r: usize, val: f3
     true
 }
 
-/// `calcSIFTDescriptor` (d = 4, n = 8) with precomputed gradients.
-#[allow(clippy::too_many_arguments)]
+/// `calcSIFTDescriptor` (d = 4, n = 8) on cached gradients.
 fn describe(
-    w: usize,
-    h: usize,
-    g: &Gradients,
+    img: &Grid,
+    g: &mut GradCache,
     ptx: f32,
     pty: f32,
     ori: f32,
     scl: f32,
     dst: &mut [f32],
 ) {
+    let (w, h) = (img.w, img.h);
     let d = DESCR_WIDTH as i64;
     let n = DESCR_HIST_BINS;
     let (px, py) = (ptx.round() as i64, pty.round() as i64);
@@ -578,7 +703,7 @@ fn describe(
     cos_t /= hist_width;
     sin_t /= hist_width;
     let hd = (d + 2) as usize;
-    let mut hist = vec![0f32; hd * hd * (n + 2)];
+    let mut hist = [0f32; (DESCR_WIDTH + 2) * (DESCR_WIDTH + 2) * (DESCR_HIST_BINS + 2)];
     let (wi, hi) = (w as i64, h as i64);
     // the Gaussian weight only depends on i² + j² (rotation keeps the norm)
     let wk: Vec<f32> = (-radius..=radius)
@@ -601,7 +726,7 @@ fn describe(
             if !(rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32) {
                 continue;
             }
-            let idx = r as usize * w + c as usize;
+            let idx = g.at(img, c as usize, r as usize);
             let weight = wk[(i + radius) as usize] * wk[(j + radius) as usize];
             let mag = g.mag[idx] * weight;
             let obin = (g.ori[idx] - ori) * bins_per_rad;
