@@ -108,7 +108,8 @@ fn gaussian_kernel(sigma: f32) -> Vec<f32> {
 /// so both builds perform the same IEEE operations in the same order: bit-identical results,
 /// only wider vectors.
 macro_rules! simd_dispatch {
-    (fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
         fn $name($($arg: $ty),*) {
             #[inline(always)]
             fn imp($($arg: $ty),*) $body
@@ -135,9 +136,11 @@ const BLUR_BLOCK: usize = 32;
 simd_dispatch! {
     fn blur_rows(src: &[f32], w: usize, k: &[f32], xidx: &[usize], buf: &mut [f32], dst: &mut [f32]) {
         // horizontal pass, one row at a time, from a reflected copy of the row
+        let r = (k.len() - 1) / 2;
         for (row, out) in src.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
-            for (b, &i) in buf.iter_mut().zip(xidx) {
-                *b = row[i];
+            buf[r..r + w].copy_from_slice(row);
+            for b in (0..r).chain(r + w..buf.len()) {
+                buf[b] = row[xidx[b]];
             }
             let mut x = 0;
             while x + BLUR_BLOCK <= w {
@@ -163,9 +166,9 @@ simd_dispatch! {
 }
 
 simd_dispatch! {
-    fn blur_cols(src: &[f32], w: usize, h: usize, k: &[f32], ys: &mut [usize], dst: &mut [f32]) {
+    fn blur_cols(src: &[f32], w: usize, h: usize, k: &[f32], ys: &mut [usize], dst: &mut Vec<f32>) {
         let r = (k.len() / 2) as i64;
-        for (y, out) in dst.chunks_exact_mut(w).enumerate().take(h) {
+        for y in 0..h {
             for (kk, sy) in ys.iter_mut().enumerate() {
                 *sy = reflect101(y as i64 + kk as i64 - r, h as i64) * w;
             }
@@ -178,15 +181,15 @@ simd_dispatch! {
                         acc[l] += s[l] * wk;
                     }
                 }
-                out[x..x + BLUR_BLOCK].copy_from_slice(&acc);
+                dst.extend_from_slice(&acc);
                 x += BLUR_BLOCK;
             }
-            for (x, o) in out.iter_mut().enumerate().skip(x) {
+            for x in x..w {
                 let mut a = 0f32;
                 for (&wk, &sy) in k.iter().zip(ys.iter()) {
                     a += src[sy + x] * wk;
                 }
-                *o = a;
+                dst.push(a);
             }
         }
     }
@@ -194,22 +197,24 @@ simd_dispatch! {
 
 /// Separable Gaussian blur, BORDER_REFLECT_101 (OpenCV's `GaussianBlur` default). Each output
 /// is `((0 + v₀w₀) + v₁w₁) + …` over the taps in order, first along rows, then along columns.
-fn gaussian_blur(src: &Grid, sigma: f32) -> Grid {
+/// `tmp` is scratch space for the row pass (reused across calls).
+fn gaussian_blur(src: &Grid, sigma: f32, tmp: &mut Vec<f32>) -> Grid {
     let k = gaussian_kernel(sigma);
     let r = (k.len() / 2) as i64;
     let (w, h) = (src.w, src.h);
     if w == 0 || h == 0 {
         return src.clone();
     }
-    let mut tmp = vec![0f32; w * h];
+    tmp.resize(w * h, 0.0);
+    let tmp = &mut tmp[..w * h];
     let mut buf = vec![0f32; w + 2 * r as usize];
     let xidx: Vec<usize> = (0..buf.len() as i64)
         .map(|i| reflect101(i - r, w as i64))
         .collect();
-    blur_rows(&src.data, w, &k, &xidx, &mut buf, &mut tmp);
-    let mut data = vec![0f32; w * h];
+    blur_rows(&src.data, w, &k, &xidx, &mut buf, tmp);
+    let mut data = Vec::with_capacity(w * h);
     let mut ys = vec![0usize; k.len()];
-    blur_cols(&tmp, w, h, &k, &mut ys, &mut data);
+    blur_cols(tmp, w, h, &k, &mut ys, &mut data);
     Grid { w, h, data }
 }
 
@@ -235,17 +240,22 @@ fn sub(a: &Grid, b: &Grid) -> Grid {
 /// Side of the square tiles in which [`GradCache`] computes gradients.
 const GRAD_TILE: usize = 8;
 
+const GRAD_TILE_LEN: usize = GRAD_TILE * GRAD_TILE;
+const NO_TILE: u32 = u32::MAX;
+
 /// Gradient magnitude and orientation (degrees in [0, 360)) of one pyramid image, with OpenCV's
 /// differences dx = I(x+1) − I(x−1), dy = I(y−1) − I(y+1), computed on demand in
-/// [`GRAD_TILE`]² tiles: only the pixels that orientation histograms and descriptors read pay
-/// for the `atan2`. Only interior pixels (1 ≤ x < w − 1, 1 ≤ y < h − 1) may be asked for.
+/// [`GRAD_TILE`]² tiles stored one after the other as they are first needed: only the pixels
+/// that orientation histograms and descriptors read pay for the `atan2`. Only interior pixels
+/// (1 ≤ x < w − 1, 1 ≤ y < h − 1) may be asked for.
 struct GradCache {
     w: usize,
     h: usize,
     tiles_x: usize,
+    /// Per tile: its slot in `mag` / `ori` (units of [`GRAD_TILE_LEN`]), or [`NO_TILE`].
+    slot: Vec<u32>,
     mag: Vec<f32>,
     ori: Vec<f32>,
-    done: Vec<bool>,
 }
 
 impl GradCache {
@@ -255,9 +265,9 @@ impl GradCache {
             w,
             h,
             tiles_x,
-            mag: vec![0f32; w * h],
-            ori: vec![0f32; w * h],
-            done: vec![false; tiles_x * h.div_ceil(GRAD_TILE)],
+            slot: vec![NO_TILE; tiles_x * h.div_ceil(GRAD_TILE)],
+            mag: Vec::new(),
+            ori: Vec::new(),
         }
     }
 
@@ -265,36 +275,64 @@ impl GradCache {
     #[inline]
     fn at(&mut self, img: &Grid, x: usize, y: usize) -> usize {
         let t = (y / GRAD_TILE) * self.tiles_x + x / GRAD_TILE;
-        if !self.done[t] {
-            self.fill(img, t);
+        let mut s = self.slot[t];
+        if s == NO_TILE {
+            s = self.fill(img, t);
         }
-        y * self.w + x
+        s as usize * GRAD_TILE_LEN + (y % GRAD_TILE) * GRAD_TILE + x % GRAD_TILE
     }
 
-    fn fill(&mut self, img: &Grid, t: usize) {
+    #[cold]
+    fn fill(&mut self, img: &Grid, t: usize) -> u32 {
+        let s = self.mag.len() / GRAD_TILE_LEN;
         let (x0, y0) = (
             (t % self.tiles_x) * GRAD_TILE,
             (t / self.tiles_x) * GRAD_TILE,
         );
-        let (w, h) = (self.w, self.h);
+        self.mag.resize((s + 1) * GRAD_TILE_LEN, 0.0);
+        self.ori.resize((s + 1) * GRAD_TILE_LEN, 0.0);
+        grad_tile(
+            img,
+            x0,
+            y0,
+            (self.w, self.h),
+            &mut self.mag[s * GRAD_TILE_LEN..],
+            &mut self.ori[s * GRAD_TILE_LEN..],
+        );
+        self.slot[t] = s as u32;
+        s as u32
+    }
+}
+
+simd_dispatch! {
+    /// One tile of [`GradCache`]: the differences and magnitudes row-vectorised, then the angles.
+    fn grad_tile(img: &Grid, x0: usize, y0: usize, wh: (usize, usize), mag: &mut [f32], ori: &mut [f32]) {
+        let (w, h) = wh;
+        let (xa, xb) = (x0.max(1), (x0 + GRAD_TILE).min(w - 1));
         for y in y0.max(1)..(y0 + GRAD_TILE).min(h - 1) {
             let (up, row, down) = (img.row(y - 1), img.row(y), img.row(y + 1));
-            for x in x0.max(1)..(x0 + GRAD_TILE).min(w - 1) {
-                let dx = row[x + 1] - row[x - 1];
-                let dy = up[x] - down[x];
-                let i = y * w + x;
-                self.mag[i] = (dx * dx + dy * dy).sqrt();
-                let mut a = dy.atan2(dx).to_degrees();
+            let o = (y - y0) * GRAD_TILE;
+            let mut dx = [0f32; GRAD_TILE];
+            let mut dy = [0f32; GRAD_TILE];
+            for x in xa..xb {
+                dx[x - x0] = row[x + 1] - row[x - 1];
+                dy[x - x0] = up[x] - down[x];
+            }
+            for l in 0..GRAD_TILE {
+                mag[o + l] = (dx[l] * dx[l] + dy[l] * dy[l]).sqrt();
+            }
+            for x in xa..xb {
+                let l = x - x0;
+                let mut a = dy[l].atan2(dx[l]).to_degrees();
                 if a < 0.0 {
                     a += 360.0;
                 }
                 if a >= 360.0 {
                     a -= 360.0;
                 }
-                self.ori[i] = a;
+                ori[o + l] = a;
             }
         }
-        self.done[t] = true;
     }
 }
 
@@ -332,16 +370,21 @@ impl Sift {
         }
         let nl = p.n_octave_layers;
         let img = gray.map(|v| if v.is_finite() { v * 255.0 } else { 0.0 });
+        let mut tmp = Vec::new();
         let base = if p.upsample {
             let sd = (p.sigma * p.sigma - INIT_SIGMA * INIT_SIGMA * 4.0)
                 .max(0.01)
                 .sqrt();
-            gaussian_blur(&resize_cv(&img, img.w * 2, img.h * 2, Interp::Linear)?, sd)
+            gaussian_blur(
+                &resize_cv(&img, img.w * 2, img.h * 2, Interp::Linear)?,
+                sd,
+                &mut tmp,
+            )
         } else {
             let sd = (p.sigma * p.sigma - INIT_SIGMA * INIT_SIGMA)
                 .max(0.01)
                 .sqrt();
-            gaussian_blur(&img, sd)
+            gaussian_blur(&img, sd, &mut tmp)
         };
         let min_side = base.w.min(base.h) as f64;
         let first_octave: i64 = if p.upsample { -1 } else { 0 };
@@ -359,15 +402,17 @@ impl Sift {
             *s = (total * total - prev * prev).sqrt();
         }
         let mut gpyr: Vec<Vec<Grid>> = Vec::with_capacity(n_oct);
+        let mut base = Some(base);
         for o in 0..n_oct {
             let mut oct: Vec<Grid> = Vec::with_capacity(nl + 3);
             for i in 0..nl + 3 {
-                let g = if o == 0 && i == 0 {
-                    base.clone()
-                } else if i == 0 {
-                    downsample(&gpyr[o - 1][nl])
+                let g = if i == 0 {
+                    match base.take() {
+                        Some(b) => b,
+                        None => downsample(&gpyr[o - 1][nl]),
+                    }
                 } else {
-                    gaussian_blur(&oct[i - 1], sig[i] as f32)
+                    gaussian_blur(&oct[i - 1], sig[i] as f32, &mut tmp)
                 };
                 oct.push(g);
             }
@@ -572,6 +617,7 @@ impl Sift {
     }
 }
 
+simd_dispatch! {
 /// `calcOrientationHist` + peak interpolation: pushes one keypoint per dominant orientation.
 /// `weights` is scratch space for the Gaussian weights, which depend on i² + j² only: each is
 /// computed once per (|i|, |j|) pair instead of once per pixel (the same `exp` of the same
@@ -662,22 +708,66 @@ fn orientations(
         }
     }
 }
-
-fn is_extremum(prev: &Grid, cur: &Grid, next: &Grid, c: usize, r: usize, val: f32) -> bool {
-    let pos = val > 0.0;
-    for g in [prev, cur, next] {
-        for y in r - 1..=r + 1 {
-            let row = &g.row(y)[c - 1..=c + 1];
-            for &v in row {
-                if pos && val < v || !pos && val > v {
-                    return false;
-                }
-            }
-        }
-    }
-    true
 }
 
+/// `val` (the centre of `cur` at (c, r)) is ≥ (val > 0) or ≤ (val ≤ 0) all 26 neighbours. The
+/// centre layer's row neighbours are compared first: most candidates fail there.
+fn is_extremum(prev: &Grid, cur: &Grid, next: &Grid, c: usize, r: usize, val: f32) -> bool {
+    let w = cur.w;
+    let i = r * w + c;
+    let ring = [
+        i - 1,
+        i + 1,
+        i - w - 1,
+        i - w,
+        i - w + 1,
+        i + w - 1,
+        i + w,
+        i + w + 1,
+    ];
+    let (p, q, n) = (&prev.data, &cur.data, &next.data);
+    // written as "not beaten" (!(val < v)) so that NaNs behave exactly as in the plain scan
+    if val > 0.0 {
+        ring.iter().all(|&k| !(val < q[k]))
+            && !(val < p[i])
+            && !(val < n[i])
+            && ring.iter().all(|&k| !(val < p[k]) && !(val < n[k]))
+    } else {
+        ring.iter().all(|&k| !(val > q[k]))
+            && !(val > p[i])
+            && !(val > n[i])
+            && ring.iter().all(|&k| !(val > p[k]) && !(val > n[k]))
+    }
+}
+
+/// The columns j ∈ [−radius, radius] of descriptor row i whose rotated coordinates
+/// (j·cos − i·sin, j·sin + i·cos) can lie within ±`half` (the histogram window), widened by one
+/// column each side: the exact per-pixel test still decides, this only skips columns that
+/// cannot pass it.
+fn window_span(i: i64, radius: i64, cos_t: f32, sin_t: f32, half: f64) -> (i64, i64) {
+    let (mut lo, mut hi) = (-radius as f64, radius as f64);
+    let (fi, c, s) = (i as f64, cos_t as f64, sin_t as f64);
+    // a·j + b ∈ (−half, half) for (a, b) = (cos, −i·sin) and (sin, i·cos). The f32 products
+    // of the exact test differ from these f64 ones by far less than ERR (|values| ≲ 2·radius /
+    // hist_width < 20, f32 ulp ≈ 2e-6): the span is widened by ERR / |a| columns more.
+    const ERR: f64 = 1e-3;
+    for (a, b) in [(c, -fi * s), (s, fi * c)] {
+        if a.abs() > 1e-12 {
+            let (p, q) = ((-half - b) / a, (half - b) / a);
+            let m = ERR / a.abs() + 1.0;
+            lo = lo.max((p.min(q) - m).floor());
+            hi = hi.min((p.max(q) + m).ceil());
+        } else if b.abs() >= half + ERR {
+            return (0, -1);
+        }
+    }
+    if lo > hi {
+        return (0, -1);
+    }
+    (lo as i64, hi as i64)
+}
+
+simd_dispatch! {
 /// `calcSIFTDescriptor` (d = 4, n = 8) on cached gradients.
 fn describe(
     img: &Grid,
@@ -714,11 +804,9 @@ fn describe(
         if r <= 0 || r >= hi - 1 {
             continue;
         }
-        for j in -radius..=radius {
+        let (ja, jb) = window_span(i, radius, cos_t, sin_t, d as f64 / 2.0 + 0.5);
+        for j in ja.max(1 - px)..=jb.min(wi - 2 - px) {
             let c = px + j;
-            if c <= 0 || c >= wi - 1 {
-                continue;
-            }
             let c_rot = j as f32 * cos_t - i as f32 * sin_t;
             let r_rot = j as f32 * sin_t + i as f32 * cos_t;
             let rbin = r_rot + (d / 2) as f32 - 0.5;
@@ -788,6 +876,7 @@ fn describe(
     for v in dst.iter_mut() {
         *v = (*v * s).round().clamp(0.0, 255.0);
     }
+}
 }
 
 /// SIFT as a [`Detector`]: descriptors L2-normalised (cosine similarity for dloc's `NN`) or
