@@ -435,6 +435,7 @@ impl Sift {
             .map(|o| (0..o.len()).map(|_| None).collect())
             .collect();
         let mut ori_weights = Vec::new();
+        let mut cand = Vec::new();
         let mut kps: Vec<SiftKeypoint> = Vec::new();
         for (o, doct) in dog.iter().enumerate() {
             let (w, h) = (doct[0].w as i64, doct[0].h as i64);
@@ -445,11 +446,13 @@ impl Sift {
                 let (prev, cur, next) = (&doct[layer - 1], &doct[layer], &doct[layer + 1]);
                 for r in IMG_BORDER..h - IMG_BORDER {
                     let row = cur.row(r as usize);
+                    row_candidates(row, threshold, &mut cand);
                     for c in IMG_BORDER..w - IMG_BORDER {
+                        if !cand[c as usize] {
+                            continue;
+                        }
                         let val = row[c as usize];
-                        if val.abs() <= threshold
-                            || !is_extremum(prev, cur, next, c as usize, r as usize, val)
-                        {
+                        if !is_extremum(prev, cur, next, c as usize, r as usize, val) {
                             continue;
                         }
                         if let Some(mut kp) = self.adjust(doct, o, layer, r, c) {
@@ -708,6 +711,26 @@ fn orientations(
         }
     }
 }
+}
+
+simd_dispatch! {
+    /// Per pixel of a DoG row: whether it passes the contrast threshold and is not beaten by
+    /// its left and right neighbours (the first tests of the scan, vectorised; the border
+    /// pixels are never candidates). NaNs stay candidates, as in the plain scan.
+    fn row_candidates(row: &[f32], threshold: f32, cand: &mut Vec<bool>) {
+        let w = row.len();
+        cand.clear();
+        cand.resize(w, false);
+        if w < 3 {
+            return;
+        }
+        for (k, m) in cand[1..w - 1].iter_mut().enumerate() {
+            let (l, v, r) = (row[k], row[k + 1], row[k + 2]);
+            let pos = !(v < l) & !(v < r);
+            let neg = !(v > l) & !(v > r);
+            *m = !(v.abs() <= threshold) & if v > 0.0 { pos } else { neg };
+        }
+    }
 }
 
 /// `val` (the centre of `cur` at (c, r)) is ≥ (val > 0) or ≤ (val ≤ 0) all 26 neighbours. The
