@@ -6,6 +6,13 @@
 //! Differences from OpenCV, on purpose: exact `atan2`/`exp` instead of the vectorised
 //! approximations, and keypoints are reported in true pixel-centre coordinates (OpenCV's doubled
 //! base image puts its keypoints 0.25 px off; see [`SiftParams::centre_fix`]).
+//!
+//! Speed without changing a bit of the output: the blur is register-blocked and, like the other
+//! hot loops, compiled for AVX2 when the CPU has it (`simd_dispatch!`: the same IEEE operations
+//! in the same order, no fused multiply-adds); gradients are computed on demand in 8×8 tiles
+//! that orientation histograms and descriptors share; Gaussian weights are tabled by symmetry;
+//! the extremum scan prefilters each row with the contrast and left/right tests. The bench
+//! (`benches/sift.rs`) prints a hash of the outputs to show that they stay identical.
 
 use super::image::{resize_cv, Grid, Image, Interp};
 use super::matcher::{ColorInput, Detector, Features};
@@ -119,7 +126,11 @@ macro_rules! simd_dispatch {
                 unsafe fn avx2($($arg: $ty),*) {
                     imp($($arg),*)
                 }
-                if std::is_x86_feature_detected!("avx2") {
+                #[cfg(test)]
+                let forced = FORCE_BASELINE.load(std::sync::atomic::Ordering::Relaxed);
+                #[cfg(not(test))]
+                let forced = false;
+                if !forced && std::is_x86_feature_detected!("avx2") {
                     // SAFETY: the CPU supports AVX2 (checked at run time just above).
                     return unsafe { avx2($($arg),*) };
                 }
@@ -128,6 +139,10 @@ macro_rules! simd_dispatch {
         }
     };
 }
+
+/// Tests: run the baseline build of every `simd_dispatch!` function even where AVX2 exists.
+#[cfg(test)]
+static FORCE_BASELINE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Columns per register-blocked step of the blur: 32 accumulators stay in vector registers
 /// while every tap is added, in tap order, exactly like a plain `out += v * w` loop over taps.
@@ -1054,6 +1069,80 @@ mod tests {
             total >= 3 && good * 10 >= total * 8,
             "{good}/{total} correct rotated matches"
         );
+    }
+
+    /// A textured odd-sized image (smooth blobs plus a seeded hash pattern).
+    fn textured(w: usize, h: usize, seed: u64) -> Grid {
+        let mut g = Grid::new(w, h, 0.0);
+        let mut st = seed | 1;
+        for y in 0..h {
+            for x in 0..w {
+                st ^= st << 13;
+                st ^= st >> 7;
+                st ^= st << 17;
+                let noise = (st >> 40) as f32 / (1u64 << 24) as f32;
+                let (fx, fy) = (x as f32 * 0.11, y as f32 * 0.07);
+                g.set(x, y, 0.4 + 0.25 * (fx.sin() * fy.cos()) + 0.15 * noise);
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn simd_build_is_bit_identical_to_baseline() {
+        use std::sync::atomic::Ordering;
+        let seed = rand::random::<u64>();
+        eprintln!("seed {seed}");
+        let g = textured(203, 157, seed);
+        let s = Sift::new(SiftParams::default());
+        let (ka, da) = s.detect_and_compute(&g).unwrap();
+        FORCE_BASELINE.store(true, Ordering::Relaxed);
+        let b = s.detect_and_compute(&g);
+        FORCE_BASELINE.store(false, Ordering::Relaxed);
+        let (kb, db) = b.unwrap();
+        assert!(ka.len() > 20, "{} keypoints", ka.len());
+        assert_eq!(ka, kb);
+        assert_eq!(
+            da.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            db.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn window_span_holds_every_column_the_exact_test_accepts() {
+        let seed = rand::random::<u64>();
+        eprintln!("seed {seed}");
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+        let d = DESCR_WIDTH as i64;
+        for t in 0..4000 {
+            // include the exact axis angles and angles a hair away from them
+            let ori: f32 = match t % 4 {
+                0 => [0.0, 90.0, 180.0, 270.0][t / 4 % 4],
+                1 => [0.0f32, 90.0, 180.0, 270.0][t / 4 % 4] + 1e-4,
+                _ => rand::Rng::gen_range(&mut rng, 0.0..360.0),
+            };
+            let scl: f32 = rand::Rng::gen_range(&mut rng, 1.0..8.0);
+            let hist_width = DESCR_SCL_FCTR * scl;
+            let radius =
+                (hist_width * std::f32::consts::SQRT_2 * (d as f32 + 1.0) * 0.5).round() as i64;
+            let rad = ori * (std::f32::consts::PI / 180.0);
+            let (cos_t, sin_t) = (rad.cos() / hist_width, rad.sin() / hist_width);
+            for i in -radius..=radius {
+                let (ja, jb) = window_span(i, radius, cos_t, sin_t, d as f64 / 2.0 + 0.5);
+                for j in -radius..=radius {
+                    let c_rot = j as f32 * cos_t - i as f32 * sin_t;
+                    let r_rot = j as f32 * sin_t + i as f32 * cos_t;
+                    let rbin = r_rot + (d / 2) as f32 - 0.5;
+                    let cbin = c_rot + (d / 2) as f32 - 0.5;
+                    if rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32 {
+                        assert!(
+                            ja <= j && j <= jb,
+                            "ori {ori} scl {scl} row {i}: column {j} outside [{ja}, {jb}]"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
