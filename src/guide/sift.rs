@@ -6,6 +6,13 @@
 //! Differences from OpenCV, on purpose: exact `atan2`/`exp` instead of the vectorised
 //! approximations, and keypoints are reported in true pixel-centre coordinates (OpenCV's doubled
 //! base image puts its keypoints 0.25 px off; see [`SiftParams::centre_fix`]).
+//!
+//! Speed without changing a bit of the output: the blur is register-blocked and, like the other
+//! hot loops, compiled for AVX2 when the CPU has it (`simd_dispatch!`: the same IEEE operations
+//! in the same order, no fused multiply-adds); gradients are computed on demand in 8×8 tiles
+//! that orientation histograms and descriptors share; Gaussian weights are tabled by symmetry;
+//! the extremum scan prefilters each row with the contrast and left/right tests. The bench
+//! (`benches/sift.rs`) prints a hash of the outputs to show that they stay identical.
 
 use super::image::{resize_cv, Grid, Image, Interp};
 use super::matcher::{ColorInput, Detector, Features};
@@ -103,40 +110,126 @@ fn gaussian_kernel(sigma: f32) -> Vec<f32> {
     v.iter().map(|x| (x / sum) as f32).collect()
 }
 
-/// Separable Gaussian blur, BORDER_REFLECT_101 (OpenCV's `GaussianBlur` default).
-fn gaussian_blur(src: &Grid, sigma: f32) -> Grid {
+/// Runs `$body` compiled for AVX2 when the CPU has it, else for the baseline target. The body
+/// is the same code either way and Rust never contracts `a * b + c` into a fused multiply-add,
+/// so both builds perform the same IEEE operations in the same order: bit-identical results,
+/// only wider vectors.
+macro_rules! simd_dispatch {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                #[cfg(test)]
+                let forced = FORCE_BASELINE.load(std::sync::atomic::Ordering::Relaxed);
+                #[cfg(not(test))]
+                let forced = false;
+                if !forced && std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2 (checked at run time just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
+/// Tests: run the baseline build of every `simd_dispatch!` function even where AVX2 exists.
+#[cfg(test)]
+static FORCE_BASELINE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Columns per register-blocked step of the blur: 32 accumulators stay in vector registers
+/// while every tap is added, in tap order, exactly like a plain `out += v * w` loop over taps.
+const BLUR_BLOCK: usize = 32;
+
+simd_dispatch! {
+    fn blur_rows(src: &[f32], w: usize, k: &[f32], xidx: &[usize], buf: &mut [f32], dst: &mut [f32]) {
+        // horizontal pass, one row at a time, from a reflected copy of the row
+        let r = (k.len() - 1) / 2;
+        for (row, out) in src.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
+            buf[r..r + w].copy_from_slice(row);
+            for b in (0..r).chain(r + w..buf.len()) {
+                buf[b] = row[xidx[b]];
+            }
+            let mut x = 0;
+            while x + BLUR_BLOCK <= w {
+                let mut acc = [0f32; BLUR_BLOCK];
+                for (kk, &wk) in k.iter().enumerate() {
+                    let s = &buf[x + kk..x + kk + BLUR_BLOCK];
+                    for l in 0..BLUR_BLOCK {
+                        acc[l] += s[l] * wk;
+                    }
+                }
+                out[x..x + BLUR_BLOCK].copy_from_slice(&acc);
+                x += BLUR_BLOCK;
+            }
+            for (x, o) in out.iter_mut().enumerate().skip(x) {
+                let mut a = 0f32;
+                for (kk, &wk) in k.iter().enumerate() {
+                    a += buf[x + kk] * wk;
+                }
+                *o = a;
+            }
+        }
+    }
+}
+
+simd_dispatch! {
+    fn blur_cols(src: &[f32], w: usize, h: usize, k: &[f32], ys: &mut [usize], dst: &mut Vec<f32>) {
+        let r = (k.len() / 2) as i64;
+        for y in 0..h {
+            for (kk, sy) in ys.iter_mut().enumerate() {
+                *sy = reflect101(y as i64 + kk as i64 - r, h as i64) * w;
+            }
+            let mut x = 0;
+            while x + BLUR_BLOCK <= w {
+                let mut acc = [0f32; BLUR_BLOCK];
+                for (&wk, &sy) in k.iter().zip(ys.iter()) {
+                    let s = &src[sy + x..sy + x + BLUR_BLOCK];
+                    for l in 0..BLUR_BLOCK {
+                        acc[l] += s[l] * wk;
+                    }
+                }
+                dst.extend_from_slice(&acc);
+                x += BLUR_BLOCK;
+            }
+            for x in x..w {
+                let mut a = 0f32;
+                for (&wk, &sy) in k.iter().zip(ys.iter()) {
+                    a += src[sy + x] * wk;
+                }
+                dst.push(a);
+            }
+        }
+    }
+}
+
+/// Separable Gaussian blur, BORDER_REFLECT_101 (OpenCV's `GaussianBlur` default). Each output
+/// is `((0 + v₀w₀) + v₁w₁) + …` over the taps in order, first along rows, then along columns.
+/// `tmp` is scratch space for the row pass (reused across calls).
+fn gaussian_blur(src: &Grid, sigma: f32, tmp: &mut Vec<f32>) -> Grid {
     let k = gaussian_kernel(sigma);
     let r = (k.len() / 2) as i64;
     let (w, h) = (src.w, src.h);
-    let mut tmp = vec![0f32; w * h];
+    if w == 0 || h == 0 {
+        return src.clone();
+    }
+    tmp.resize(w * h, 0.0);
+    let tmp = &mut tmp[..w * h];
     let mut buf = vec![0f32; w + 2 * r as usize];
     let xidx: Vec<usize> = (0..buf.len() as i64)
         .map(|i| reflect101(i - r, w as i64))
         .collect();
-    for y in 0..h {
-        let row = src.row(y);
-        for (b, &i) in buf.iter_mut().zip(&xidx) {
-            *b = row[i];
-        }
-        let out = &mut tmp[y * w..(y + 1) * w];
-        for (kk, &wk) in k.iter().enumerate() {
-            let s = &buf[kk..kk + w];
-            for (o, &v) in out.iter_mut().zip(s) {
-                *o += v * wk;
-            }
-        }
-    }
-    let mut data = vec![0f32; w * h];
-    for y in 0..h as i64 {
-        let out = &mut data[y as usize * w..(y as usize + 1) * w];
-        for (kk, &wk) in k.iter().enumerate() {
-            let sy = reflect101(y + kk as i64 - r, h as i64);
-            let s = &tmp[sy * w..(sy + 1) * w];
-            for (o, &v) in out.iter_mut().zip(s) {
-                *o += v * wk;
-            }
-        }
-    }
+    blur_rows(&src.data, w, &k, &xidx, &mut buf, tmp);
+    let mut data = Vec::with_capacity(w * h);
+    let mut ys = vec![0usize; k.len()];
+    blur_cols(tmp, w, h, &k, &mut ys, &mut data);
     Grid { w, h, data }
 }
 
@@ -159,34 +252,103 @@ fn sub(a: &Grid, b: &Grid) -> Grid {
     }
 }
 
-/// Gradient magnitude and orientation (degrees in [0, 360)) of a pyramid image, with OpenCV's
-/// differences dx = I(x+1) − I(x−1), dy = I(y−1) − I(y+1); zero on the border.
-struct Gradients {
+/// Side of the square tiles in which [`GradCache`] computes gradients.
+const GRAD_TILE: usize = 8;
+
+const GRAD_TILE_LEN: usize = GRAD_TILE * GRAD_TILE;
+const NO_TILE: u32 = u32::MAX;
+
+/// Gradient magnitude and orientation (degrees in [0, 360)) of one pyramid image, with OpenCV's
+/// differences dx = I(x+1) − I(x−1), dy = I(y−1) − I(y+1), computed on demand in
+/// [`GRAD_TILE`]² tiles stored one after the other as they are first needed: only the pixels
+/// that orientation histograms and descriptors read pay for the `atan2`. Only interior pixels
+/// (1 ≤ x < w − 1, 1 ≤ y < h − 1) may be asked for.
+struct GradCache {
+    w: usize,
+    h: usize,
+    tiles_x: usize,
+    /// Per tile: its slot in `mag` / `ori` (units of [`GRAD_TILE_LEN`]), or [`NO_TILE`].
+    slot: Vec<u32>,
     mag: Vec<f32>,
     ori: Vec<f32>,
 }
 
-fn gradients(img: &Grid) -> Gradients {
-    let (w, h) = (img.w, img.h);
-    let mut mag = vec![0f32; w * h];
-    let mut ori = vec![0f32; w * h];
-    for y in 1..h.saturating_sub(1) {
-        for x in 1..w.saturating_sub(1) {
-            let dx = img.get(x + 1, y) - img.get(x - 1, y);
-            let dy = img.get(x, y - 1) - img.get(x, y + 1);
-            let i = y * w + x;
-            mag[i] = (dx * dx + dy * dy).sqrt();
-            let mut a = dy.atan2(dx).to_degrees();
-            if a < 0.0 {
-                a += 360.0;
-            }
-            if a >= 360.0 {
-                a -= 360.0;
-            }
-            ori[i] = a;
+impl GradCache {
+    fn new(w: usize, h: usize) -> Self {
+        let tiles_x = w.div_ceil(GRAD_TILE);
+        GradCache {
+            w,
+            h,
+            tiles_x,
+            slot: vec![NO_TILE; tiles_x * h.div_ceil(GRAD_TILE)],
+            mag: Vec::new(),
+            ori: Vec::new(),
         }
     }
-    Gradients { mag, ori }
+
+    /// Makes pixel (x, y) available; returns its index into `mag` / `ori`.
+    #[inline]
+    fn at(&mut self, img: &Grid, x: usize, y: usize) -> usize {
+        let t = (y / GRAD_TILE) * self.tiles_x + x / GRAD_TILE;
+        let mut s = self.slot[t];
+        if s == NO_TILE {
+            s = self.fill(img, t);
+        }
+        s as usize * GRAD_TILE_LEN + (y % GRAD_TILE) * GRAD_TILE + x % GRAD_TILE
+    }
+
+    #[cold]
+    fn fill(&mut self, img: &Grid, t: usize) -> u32 {
+        let s = self.mag.len() / GRAD_TILE_LEN;
+        let (x0, y0) = (
+            (t % self.tiles_x) * GRAD_TILE,
+            (t / self.tiles_x) * GRAD_TILE,
+        );
+        self.mag.resize((s + 1) * GRAD_TILE_LEN, 0.0);
+        self.ori.resize((s + 1) * GRAD_TILE_LEN, 0.0);
+        grad_tile(
+            img,
+            x0,
+            y0,
+            (self.w, self.h),
+            &mut self.mag[s * GRAD_TILE_LEN..],
+            &mut self.ori[s * GRAD_TILE_LEN..],
+        );
+        self.slot[t] = s as u32;
+        s as u32
+    }
+}
+
+simd_dispatch! {
+    /// One tile of [`GradCache`]: the differences and magnitudes row-vectorised, then the angles.
+    fn grad_tile(img: &Grid, x0: usize, y0: usize, wh: (usize, usize), mag: &mut [f32], ori: &mut [f32]) {
+        let (w, h) = wh;
+        let (xa, xb) = (x0.max(1), (x0 + GRAD_TILE).min(w - 1));
+        for y in y0.max(1)..(y0 + GRAD_TILE).min(h - 1) {
+            let (up, row, down) = (img.row(y - 1), img.row(y), img.row(y + 1));
+            let o = (y - y0) * GRAD_TILE;
+            let mut dx = [0f32; GRAD_TILE];
+            let mut dy = [0f32; GRAD_TILE];
+            for x in xa..xb {
+                dx[x - x0] = row[x + 1] - row[x - 1];
+                dy[x - x0] = up[x] - down[x];
+            }
+            for l in 0..GRAD_TILE {
+                mag[o + l] = (dx[l] * dx[l] + dy[l] * dy[l]).sqrt();
+            }
+            for x in xa..xb {
+                let l = x - x0;
+                let mut a = dy[l].atan2(dx[l]).to_degrees();
+                if a < 0.0 {
+                    a += 360.0;
+                }
+                if a >= 360.0 {
+                    a -= 360.0;
+                }
+                ori[o + l] = a;
+            }
+        }
+    }
 }
 
 fn solve3(h: [[f32; 3]; 3], b: [f32; 3]) -> [f32; 3] {
@@ -223,16 +385,21 @@ impl Sift {
         }
         let nl = p.n_octave_layers;
         let img = gray.map(|v| if v.is_finite() { v * 255.0 } else { 0.0 });
+        let mut tmp = Vec::new();
         let base = if p.upsample {
             let sd = (p.sigma * p.sigma - INIT_SIGMA * INIT_SIGMA * 4.0)
                 .max(0.01)
                 .sqrt();
-            gaussian_blur(&resize_cv(&img, img.w * 2, img.h * 2, Interp::Linear)?, sd)
+            gaussian_blur(
+                &resize_cv(&img, img.w * 2, img.h * 2, Interp::Linear)?,
+                sd,
+                &mut tmp,
+            )
         } else {
             let sd = (p.sigma * p.sigma - INIT_SIGMA * INIT_SIGMA)
                 .max(0.01)
                 .sqrt();
-            gaussian_blur(&img, sd)
+            gaussian_blur(&img, sd, &mut tmp)
         };
         let min_side = base.w.min(base.h) as f64;
         let first_octave: i64 = if p.upsample { -1 } else { 0 };
@@ -250,15 +417,17 @@ impl Sift {
             *s = (total * total - prev * prev).sqrt();
         }
         let mut gpyr: Vec<Vec<Grid>> = Vec::with_capacity(n_oct);
+        let mut base = Some(base);
         for o in 0..n_oct {
             let mut oct: Vec<Grid> = Vec::with_capacity(nl + 3);
             for i in 0..nl + 3 {
-                let g = if o == 0 && i == 0 {
-                    base.clone()
-                } else if i == 0 {
-                    downsample(&gpyr[o - 1][nl])
+                let g = if i == 0 {
+                    match base.take() {
+                        Some(b) => b,
+                        None => downsample(&gpyr[o - 1][nl]),
+                    }
                 } else {
-                    gaussian_blur(&oct[i - 1], sig[i] as f32)
+                    gaussian_blur(&oct[i - 1], sig[i] as f32, &mut tmp)
                 };
                 oct.push(g);
             }
@@ -274,6 +443,14 @@ impl Sift {
             .collect();
 
         let threshold = (0.5 * p.contrast_threshold as f64 / nl as f64 * 255.0).floor() as f32;
+        // gradients of the pyramid images, computed where orientation histograms and
+        // descriptors read them (once per pixel)
+        let mut grads: Vec<Vec<Option<GradCache>>> = gpyr
+            .iter()
+            .map(|o| (0..o.len()).map(|_| None).collect())
+            .collect();
+        let mut ori_weights = Vec::new();
+        let mut cand = Vec::new();
         let mut kps: Vec<SiftKeypoint> = Vec::new();
         for (o, doct) in dog.iter().enumerate() {
             let (w, h) = (doct[0].w as i64, doct[0].h as i64);
@@ -283,15 +460,21 @@ impl Sift {
             for layer in 1..=nl {
                 let (prev, cur, next) = (&doct[layer - 1], &doct[layer], &doct[layer + 1]);
                 for r in IMG_BORDER..h - IMG_BORDER {
+                    let row = cur.row(r as usize);
+                    row_candidates(row, threshold, &mut cand);
                     for c in IMG_BORDER..w - IMG_BORDER {
-                        let val = cur.get(c as usize, r as usize);
-                        if val.abs() <= threshold
-                            || !is_extremum(prev, cur, next, c as usize, r as usize, val)
-                        {
+                        if !cand[c as usize] {
+                            continue;
+                        }
+                        let val = row[c as usize];
+                        if !is_extremum(prev, cur, next, c as usize, r as usize, val) {
                             continue;
                         }
                         if let Some(mut kp) = self.adjust(doct, o, layer, r, c) {
-                            self.orientations(&gpyr[o][kp.layer], &mut kp, &mut kps);
+                            let img = &gpyr[o][kp.layer];
+                            let g = grads[o][kp.layer]
+                                .get_or_insert_with(|| GradCache::new(img.w, img.h));
+                            orientations(img, g, &mut ori_weights, &mut kp, &mut kps);
                         }
                     }
                 }
@@ -320,27 +503,16 @@ impl Sift {
             let cut = resp[p.max_features - 1];
             kps.retain(|k| k.response >= cut);
         }
-        // descriptors, gradients computed once per used pyramid image
-        let mut grads: Vec<Vec<Option<Gradients>>> = gpyr
-            .iter()
-            .map(|o| (0..o.len()).map(|_| None).collect())
-            .collect();
-        for kp in &kps {
-            if grads[kp.octave][kp.layer].is_none() {
-                grads[kp.octave][kp.layer] = Some(gradients(&gpyr[kp.octave][kp.layer]));
-            }
-        }
         let mut desc = vec![0f32; kps.len() * DESCR_DIM];
         for (i, kp) in kps.iter().enumerate() {
             let img = &gpyr[kp.octave][kp.layer];
-            let g = grads[kp.octave][kp.layer].as_ref().expect("computed above");
+            let g = grads[kp.octave][kp.layer].get_or_insert_with(|| GradCache::new(img.w, img.h));
             let mut ang = 360.0 - kp.angle;
             if (ang - 360.0).abs() < f32::EPSILON {
                 ang = 0.0;
             }
             describe(
-                img.w,
-                img.h,
+                img,
                 g,
                 kp.oct_x,
                 kp.oct_y,
@@ -461,109 +633,190 @@ impl Sift {
             scl,
         })
     }
+}
 
-    /// `calcOrientationHist` + peak interpolation: pushes one keypoint per dominant orientation.
-    fn orientations(&self, img: &Grid, kp: &mut SiftKeypoint, out: &mut Vec<SiftKeypoint>) {
-        let n = ORI_HIST_BINS;
-        let radius = (ORI_RADIUS * kp.scl).round() as i64;
-        let sigma = ORI_SIG_FCTR * kp.scl;
-        let expf_scale = -1.0 / (2.0 * sigma * sigma);
-        let (pc, pr) = (kp.oct_x.round() as i64, kp.oct_y.round() as i64);
-        // OpenCV uses the integer extremum position (c, r), which `oct_x − xc` rounds back to.
-        let mut temp = vec![0f32; n + 4];
-        let (w, h) = (img.w as i64, img.h as i64);
-        for i in -radius..=radius {
-            let y = pr + i;
-            if y <= 0 || y >= h - 1 {
+simd_dispatch! {
+/// `calcOrientationHist` + peak interpolation: pushes one keypoint per dominant orientation.
+/// `weights` is scratch space for the Gaussian weights, which depend on i² + j² only: each is
+/// computed once per (|i|, |j|) pair instead of once per pixel (the same `exp` of the same
+/// argument).
+fn orientations(
+    img: &Grid,
+    g: &mut GradCache,
+    weights: &mut Vec<f32>,
+    kp: &mut SiftKeypoint,
+    out: &mut Vec<SiftKeypoint>,
+) {
+    let n = ORI_HIST_BINS;
+    let radius = (ORI_RADIUS * kp.scl).round() as i64;
+    let sigma = ORI_SIG_FCTR * kp.scl;
+    let expf_scale = -1.0 / (2.0 * sigma * sigma);
+    let (pc, pr) = (kp.oct_x.round() as i64, kp.oct_y.round() as i64);
+    // OpenCV uses the integer extremum position (c, r), which `oct_x − xc` rounds back to.
+    let side = (radius + 1) as usize;
+    weights.clear();
+    weights.resize(side * side, 0.0);
+    for a in 0..side {
+        for b in 0..=a {
+            let v = (((a * a + b * b) as f32) * expf_scale).exp();
+            weights[a * side + b] = v;
+            weights[b * side + a] = v;
+        }
+    }
+    let mut temp = [0f32; ORI_HIST_BINS + 4];
+    let (w, h) = (img.w as i64, img.h as i64);
+    for i in -radius..=radius {
+        let y = pr + i;
+        if y <= 0 || y >= h - 1 {
+            continue;
+        }
+        let wrow = &weights[i.unsigned_abs() as usize * side..][..side];
+        for j in -radius..=radius {
+            let x = pc + j;
+            if x <= 0 || x >= w - 1 {
                 continue;
             }
-            for j in -radius..=radius {
-                let x = pc + j;
-                if x <= 0 || x >= w - 1 {
-                    continue;
-                }
-                let (xu, yu) = (x as usize, y as usize);
-                let dx = img.get(xu + 1, yu) - img.get(xu - 1, yu);
-                let dy = img.get(xu, yu - 1) - img.get(xu, yu + 1);
-                let wgt = (((i * i + j * j) as f32) * expf_scale).exp();
-                let mut a = dy.atan2(dx).to_degrees();
-                if a < 0.0 {
-                    a += 360.0;
-                }
-                let mag = (dx * dx + dy * dy).sqrt();
-                let mut bin = ((n as f32 / 360.0) * a).round() as i64;
-                if bin >= n as i64 {
-                    bin -= n as i64;
-                }
-                if bin < 0 {
-                    bin += n as i64;
-                }
-                temp[bin as usize + 2] += wgt * mag;
+            let idx = g.at(img, x as usize, y as usize);
+            let wgt = wrow[j.unsigned_abs() as usize];
+            // the cached angle is in [0, 360): OpenCV's angle only wraps negatives, but an angle
+            // of exactly 360 falls in bin 36 → 0 either way
+            let a = g.ori[idx];
+            let mag = g.mag[idx];
+            let mut bin = ((n as f32 / 360.0) * a).round() as i64;
+            if bin >= n as i64 {
+                bin -= n as i64;
             }
+            if bin < 0 {
+                bin += n as i64;
+            }
+            temp[bin as usize + 2] += wgt * mag;
         }
-        temp[1] = temp[n + 1];
-        temp[0] = temp[n];
-        temp[n + 2] = temp[2];
-        temp[n + 3] = temp[3];
-        let hist: Vec<f32> = (0..n)
-            .map(|i| {
-                let t = |d: i64| temp[(i as i64 + 2 + d) as usize];
-                (t(-2) + t(2)) * (1.0 / 16.0) + (t(-1) + t(1)) * (4.0 / 16.0) + t(0) * (6.0 / 16.0)
-            })
-            .collect();
-        let omax = hist.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let thr = omax * ORI_PEAK_RATIO;
-        for j in 0..n {
-            let l = if j > 0 { j - 1 } else { n - 1 };
-            let r2 = if j < n - 1 { j + 1 } else { 0 };
-            if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= thr {
-                let mut bin =
-                    j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
-                bin = if bin < 0.0 {
-                    n as f32 + bin
-                } else if bin >= n as f32 {
-                    bin - n as f32
-                } else {
-                    bin
-                };
-                let mut angle = 360.0 - (360.0 / n as f32) * bin;
-                if (angle - 360.0).abs() < f32::EPSILON {
-                    angle = 0.0;
-                }
-                kp.angle = angle;
-                out.push(*kp);
+    }
+    temp[1] = temp[n + 1];
+    temp[0] = temp[n];
+    temp[n + 2] = temp[2];
+    temp[n + 3] = temp[3];
+    let hist: Vec<f32> = (0..n)
+        .map(|i| {
+            let t = |d: i64| temp[(i as i64 + 2 + d) as usize];
+            (t(-2) + t(2)) * (1.0 / 16.0) + (t(-1) + t(1)) * (4.0 / 16.0) + t(0) * (6.0 / 16.0)
+        })
+        .collect();
+    let omax = hist.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let thr = omax * ORI_PEAK_RATIO;
+    for j in 0..n {
+        let l = if j > 0 { j - 1 } else { n - 1 };
+        let r2 = if j < n - 1 { j + 1 } else { 0 };
+        if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= thr {
+            let mut bin =
+                j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
+            bin = if bin < 0.0 {
+                n as f32 + bin
+            } else if bin >= n as f32 {
+                bin - n as f32
+            } else {
+                bin
+            };
+            let mut angle = 360.0 - (360.0 / n as f32) * bin;
+            if (angle - 360.0).abs() < f32::EPSILON {
+                angle = 0.0;
             }
+            kp.angle = angle;
+            out.push(*kp);
+        }
+    }
+}
+}
+
+simd_dispatch! {
+    /// Per pixel of a DoG row: whether it passes the contrast threshold and is not beaten by
+    /// its left and right neighbours (the first tests of the scan, vectorised; the border
+    /// pixels are never candidates). NaNs stay candidates, as in the plain scan.
+    fn row_candidates(row: &[f32], threshold: f32, cand: &mut Vec<bool>) {
+        let w = row.len();
+        cand.clear();
+        cand.resize(w, false);
+        if w < 3 {
+            return;
+        }
+        for (k, m) in cand[1..w - 1].iter_mut().enumerate() {
+            let (l, v, r) = (row[k], row[k + 1], row[k + 2]);
+            let pos = !(v < l) & !(v < r);
+            let neg = !(v > l) & !(v > r);
+            *m = !(v.abs() <= threshold) & if v > 0.0 { pos } else { neg };
         }
     }
 }
 
+/// `val` (the centre of `cur` at (c, r)) is ≥ (val > 0) or ≤ (val ≤ 0) all 26 neighbours. The
+/// centre layer's row neighbours are compared first: most candidates fail there.
 fn is_extremum(prev: &Grid, cur: &Grid, next: &Grid, c: usize, r: usize, val: f32) -> bool {
-    let pos = val > 0.0;
-    for g in [prev, cur, next] {
-        for y in r - 1..=r + 1 {
-            let row = &g.row(y)[c - 1..=c + 1];
-            for &v in row {
-                if pos && val < v || !pos && val > v {
-                    return false;
-                }
-            }
-        }
+    let w = cur.w;
+    let i = r * w + c;
+    let ring = [
+        i - 1,
+        i + 1,
+        i - w - 1,
+        i - w,
+        i - w + 1,
+        i + w - 1,
+        i + w,
+        i + w + 1,
+    ];
+    let (p, q, n) = (&prev.data, &cur.data, &next.data);
+    // written as "not beaten" (!(val < v)) so that NaNs behave exactly as in the plain scan
+    if val > 0.0 {
+        ring.iter().all(|&k| !(val < q[k]))
+            && !(val < p[i])
+            && !(val < n[i])
+            && ring.iter().all(|&k| !(val < p[k]) && !(val < n[k]))
+    } else {
+        ring.iter().all(|&k| !(val > q[k]))
+            && !(val > p[i])
+            && !(val > n[i])
+            && ring.iter().all(|&k| !(val > p[k]) && !(val > n[k]))
     }
-    true
 }
 
-/// `calcSIFTDescriptor` (d = 4, n = 8) with precomputed gradients.
-#[allow(clippy::too_many_arguments)]
+/// The columns j ∈ [−radius, radius] of descriptor row i whose rotated coordinates
+/// (j·cos − i·sin, j·sin + i·cos) can lie within ±`half` (the histogram window), widened by one
+/// column each side: the exact per-pixel test still decides, this only skips columns that
+/// cannot pass it.
+fn window_span(i: i64, radius: i64, cos_t: f32, sin_t: f32, half: f64) -> (i64, i64) {
+    let (mut lo, mut hi) = (-radius as f64, radius as f64);
+    let (fi, c, s) = (i as f64, cos_t as f64, sin_t as f64);
+    // a·j + b ∈ (−half, half) for (a, b) = (cos, −i·sin) and (sin, i·cos). The f32 products
+    // of the exact test differ from these f64 ones by far less than ERR (|values| ≲ 2·radius /
+    // hist_width < 20, f32 ulp ≈ 2e-6): the span is widened by ERR / |a| columns more.
+    const ERR: f64 = 1e-3;
+    for (a, b) in [(c, -fi * s), (s, fi * c)] {
+        if a.abs() > 1e-12 {
+            let (p, q) = ((-half - b) / a, (half - b) / a);
+            let m = ERR / a.abs() + 1.0;
+            lo = lo.max((p.min(q) - m).floor());
+            hi = hi.min((p.max(q) + m).ceil());
+        } else if b.abs() >= half + ERR {
+            return (0, -1);
+        }
+    }
+    if lo > hi {
+        return (0, -1);
+    }
+    (lo as i64, hi as i64)
+}
+
+simd_dispatch! {
+/// `calcSIFTDescriptor` (d = 4, n = 8) on cached gradients.
 fn describe(
-    w: usize,
-    h: usize,
-    g: &Gradients,
+    img: &Grid,
+    g: &mut GradCache,
     ptx: f32,
     pty: f32,
     ori: f32,
     scl: f32,
     dst: &mut [f32],
 ) {
+    let (w, h) = (img.w, img.h);
     let d = DESCR_WIDTH as i64;
     let n = DESCR_HIST_BINS;
     let (px, py) = (ptx.round() as i64, pty.round() as i64);
@@ -578,7 +831,7 @@ fn describe(
     cos_t /= hist_width;
     sin_t /= hist_width;
     let hd = (d + 2) as usize;
-    let mut hist = vec![0f32; hd * hd * (n + 2)];
+    let mut hist = [0f32; (DESCR_WIDTH + 2) * (DESCR_WIDTH + 2) * (DESCR_HIST_BINS + 2)];
     let (wi, hi) = (w as i64, h as i64);
     // the Gaussian weight only depends on i² + j² (rotation keeps the norm)
     let wk: Vec<f32> = (-radius..=radius)
@@ -589,11 +842,9 @@ fn describe(
         if r <= 0 || r >= hi - 1 {
             continue;
         }
-        for j in -radius..=radius {
+        let (ja, jb) = window_span(i, radius, cos_t, sin_t, d as f64 / 2.0 + 0.5);
+        for j in ja.max(1 - px)..=jb.min(wi - 2 - px) {
             let c = px + j;
-            if c <= 0 || c >= wi - 1 {
-                continue;
-            }
             let c_rot = j as f32 * cos_t - i as f32 * sin_t;
             let r_rot = j as f32 * sin_t + i as f32 * cos_t;
             let rbin = r_rot + (d / 2) as f32 - 0.5;
@@ -601,7 +852,7 @@ fn describe(
             if !(rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32) {
                 continue;
             }
-            let idx = r as usize * w + c as usize;
+            let idx = g.at(img, c as usize, r as usize);
             let weight = wk[(i + radius) as usize] * wk[(j + radius) as usize];
             let mag = g.mag[idx] * weight;
             let obin = (g.ori[idx] - ori) * bins_per_rad;
@@ -663,6 +914,7 @@ fn describe(
     for v in dst.iter_mut() {
         *v = (*v * s).round().clamp(0.0, 255.0);
     }
+}
 }
 
 /// SIFT as a [`Detector`]: descriptors L2-normalised (cosine similarity for dloc's `NN`) or
@@ -817,6 +1069,80 @@ mod tests {
             total >= 3 && good * 10 >= total * 8,
             "{good}/{total} correct rotated matches"
         );
+    }
+
+    /// A textured odd-sized image (smooth blobs plus a seeded hash pattern).
+    fn textured(w: usize, h: usize, seed: u64) -> Grid {
+        let mut g = Grid::new(w, h, 0.0);
+        let mut st = seed | 1;
+        for y in 0..h {
+            for x in 0..w {
+                st ^= st << 13;
+                st ^= st >> 7;
+                st ^= st << 17;
+                let noise = (st >> 40) as f32 / (1u64 << 24) as f32;
+                let (fx, fy) = (x as f32 * 0.11, y as f32 * 0.07);
+                g.set(x, y, 0.4 + 0.25 * (fx.sin() * fy.cos()) + 0.15 * noise);
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn simd_build_is_bit_identical_to_baseline() {
+        use std::sync::atomic::Ordering;
+        let seed = rand::random::<u64>();
+        eprintln!("seed {seed}");
+        let g = textured(203, 157, seed);
+        let s = Sift::new(SiftParams::default());
+        let (ka, da) = s.detect_and_compute(&g).unwrap();
+        FORCE_BASELINE.store(true, Ordering::Relaxed);
+        let b = s.detect_and_compute(&g);
+        FORCE_BASELINE.store(false, Ordering::Relaxed);
+        let (kb, db) = b.unwrap();
+        assert!(ka.len() > 20, "{} keypoints", ka.len());
+        assert_eq!(ka, kb);
+        assert_eq!(
+            da.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            db.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn window_span_holds_every_column_the_exact_test_accepts() {
+        let seed = rand::random::<u64>();
+        eprintln!("seed {seed}");
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+        let d = DESCR_WIDTH as i64;
+        for t in 0..4000 {
+            // include the exact axis angles and angles a hair away from them
+            let ori: f32 = match t % 4 {
+                0 => [0.0, 90.0, 180.0, 270.0][t / 4 % 4],
+                1 => [0.0f32, 90.0, 180.0, 270.0][t / 4 % 4] + 1e-4,
+                _ => rand::Rng::gen_range(&mut rng, 0.0..360.0),
+            };
+            let scl: f32 = rand::Rng::gen_range(&mut rng, 1.0..8.0);
+            let hist_width = DESCR_SCL_FCTR * scl;
+            let radius =
+                (hist_width * std::f32::consts::SQRT_2 * (d as f32 + 1.0) * 0.5).round() as i64;
+            let rad = ori * (std::f32::consts::PI / 180.0);
+            let (cos_t, sin_t) = (rad.cos() / hist_width, rad.sin() / hist_width);
+            for i in -radius..=radius {
+                let (ja, jb) = window_span(i, radius, cos_t, sin_t, d as f64 / 2.0 + 0.5);
+                for j in -radius..=radius {
+                    let c_rot = j as f32 * cos_t - i as f32 * sin_t;
+                    let r_rot = j as f32 * sin_t + i as f32 * cos_t;
+                    let rbin = r_rot + (d / 2) as f32 - 0.5;
+                    let cbin = c_rot + (d / 2) as f32 - 0.5;
+                    if rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32 {
+                        assert!(
+                            ja <= j && j <= jb,
+                            "ori {ori} scl {scl} row {i}: column {j} outside [{ja}, {jb}]"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
