@@ -131,6 +131,31 @@ pub fn info(a: &InfoArgs) -> Result<()> {
         i.timestamps,
         i.immediates
     );
+    let configs: Vec<String> = i.coop_configs.iter().map(|c| c.to_string()).collect();
+    println!(
+        "cooperative matrices: {}{}",
+        i.cooperative_matrix,
+        if configs.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", configs.join(", "))
+        }
+    );
+    println!(
+        "gemm variants: tiled yes, subgroup {}, simt yes, coop {}{}",
+        if i.subgroups && i.subgroup_min_size == 8 && i.subgroup_max_size == 8 {
+            "yes"
+        } else {
+            "no"
+        },
+        match i.coop_unsupported() {
+            None => format!("yes ({0}x{0} f16->f32)", i.coop_f16_size().unwrap_or(0)),
+            Some(why) => format!("not supported here ({why})"),
+        },
+        i.gemm_override
+            .map(|g| format!("; forced: {}", g.name()))
+            .unwrap_or_default()
+    );
     println!(
         "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations/workgroup, {} workgroups/dim, immediates {} B, offset alignment {} B",
         i.max_storage_binding >> 20,

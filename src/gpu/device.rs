@@ -15,7 +15,7 @@ pub struct AdapterChoice {
     pub max_binding_override: Option<u64>,
     /// Keep the driver-side bounds checks in every shader (slower; `SAMATCHER_CHECKED=1`).
     pub checked: bool,
-    /// Force a GEMM kernel variant: `tiled` or `subgroup` (`SAMATCHER_GEMM`); parsed into a
+    /// Force a GEMM kernel variant: `tiled`, `subgroup`, `simt` or `coop` (`SAMATCHER_GEMM`); parsed into a
     /// [`GemmChoice`] when the device opens (an unknown value is an error there).
     pub gemm: Option<String>,
 }
@@ -28,13 +28,30 @@ pub enum GemmChoice {
     Tiled,
     /// The 8-lane subgroup kernel where the adapter allows it.
     Subgroup,
+    /// The GPU-class SIMT kernel (128×128 / 128×64 block tiles, 8×8 / 8×4 outputs per
+    /// invocation, vec4 loads, double-buffered workgroup memory) where the shape allows it.
+    Simt,
+    /// The cooperative-matrix kernel (f16 operands, f32 accumulation): needs
+    /// `EXPERIMENTAL_COOPERATIVE_MATRIX`, `SHADER_F16` and an f16→f32 configuration.
+    Coop,
 }
 
 impl GemmChoice {
-    pub const ALL: [(&'static str, GemmChoice); 2] = [
+    pub const ALL: [(&'static str, GemmChoice); 4] = [
         ("tiled", GemmChoice::Tiled),
         ("subgroup", GemmChoice::Subgroup),
+        ("simt", GemmChoice::Simt),
+        ("coop", GemmChoice::Coop),
     ];
+
+    /// The variant's name as `SAMATCHER_GEMM` spells it.
+    pub fn name(self) -> &'static str {
+        Self::ALL
+            .iter()
+            .find(|(_, v)| *v == self)
+            .map(|(n, _)| *n)
+            .unwrap_or("?")
+    }
 
     pub fn parse(s: &str) -> Result<Self> {
         Self::ALL
@@ -232,7 +249,84 @@ fn rank(a: &wgpu::Adapter) -> (u32, u32) {
 pub const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
     .union(wgpu::Features::TIMESTAMP_QUERY)
-    .union(wgpu::Features::IMMEDIATES);
+    .union(wgpu::Features::IMMEDIATES)
+    .union(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX);
+
+/// One cooperative-matrix configuration the adapter reports
+/// (`Adapter::cooperative_matrix_properties()`): `C (m×n) += A (m×k) · B (k×n)`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct CoopConfig {
+    pub m: u32,
+    pub n: u32,
+    pub k: u32,
+    /// Element type of A and B (`f16`, `f32`, `i32`, `u32`).
+    pub ab: &'static str,
+    /// Element type of C and the result.
+    pub cr: &'static str,
+    pub saturating: bool,
+}
+
+fn scalar_name(t: wgpu::CooperativeScalarType) -> &'static str {
+    match t {
+        wgpu::CooperativeScalarType::F32 => "f32",
+        wgpu::CooperativeScalarType::F16 => "f16",
+        wgpu::CooperativeScalarType::I32 => "i32",
+        wgpu::CooperativeScalarType::U32 => "u32",
+    }
+}
+
+impl std::fmt::Display for CoopConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}x{}x{} {}->{}{}",
+            self.m,
+            self.n,
+            self.k,
+            self.ab,
+            self.cr,
+            if self.saturating { " sat" } else { "" }
+        )
+    }
+}
+
+impl DeviceInfo {
+    /// The square f16→f32 cooperative-matrix size the coop GEMM uses (16 preferred over 8),
+    /// when the device has cooperative matrices, f16 shaders and such a configuration.
+    pub fn coop_f16_size(&self) -> Option<u32> {
+        if !self.cooperative_matrix || !self.shader_f16 {
+            return None;
+        }
+        [16u32, 8].into_iter().find(|&s| {
+            self.coop_configs
+                .iter()
+                .any(|c| c.m == s && c.n == s && c.k == s && c.ab == "f16" && c.cr == "f32")
+        })
+    }
+
+    /// Why the coop GEMM cannot run here (`None` when it can).
+    pub fn coop_unsupported(&self) -> Option<String> {
+        if !self.cooperative_matrix {
+            return Some("no EXPERIMENTAL_COOPERATIVE_MATRIX".into());
+        }
+        if !self.shader_f16 {
+            return Some("no SHADER_F16".into());
+        }
+        if self.coop_f16_size().is_none() {
+            return Some("no 8x8x8 or 16x16x16 f16->f32 configuration".into());
+        }
+        if !self.subgroups
+            || self.subgroup_min_size != self.subgroup_max_size
+            || self.subgroup_min_size == 0
+        {
+            return Some(format!(
+                "subgroup size not fixed ({}..{})",
+                self.subgroup_min_size, self.subgroup_max_size
+            ));
+        }
+        None
+    }
+}
 
 /// What the device was granted.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -244,6 +338,10 @@ pub struct DeviceInfo {
     pub subgroup_max_size: u32,
     pub timestamps: bool,
     pub immediates: bool,
+    /// `EXPERIMENTAL_COOPERATIVE_MATRIX` granted.
+    pub cooperative_matrix: bool,
+    /// The adapter's cooperative-matrix configurations.
+    pub coop_configs: Vec<CoopConfig>,
     pub max_storage_binding: u64,
     pub max_buffer_size: u64,
     pub max_workgroup_storage: u32,
@@ -310,6 +408,23 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     };
     let adapter = &adapters[idx];
     let feats = adapter.features() & WANTED_FEATURES;
+    let coop = feats.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX);
+    let coop_configs: Vec<CoopConfig> = if coop {
+        adapter
+            .cooperative_matrix_properties()
+            .iter()
+            .map(|c| CoopConfig {
+                m: c.m_size,
+                n: c.n_size,
+                k: c.k_size,
+                ab: scalar_name(c.ab_type),
+                cr: scalar_name(c.cr_type),
+                saturating: c.saturating_accumulation,
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     let alim = adapter.limits();
     let mut limits = wgpu::Limits::downlevel_defaults();
     limits.max_storage_buffer_binding_size = alim.max_storage_buffer_binding_size;
@@ -337,7 +452,14 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         label: Some("samatcher"),
         required_features: feats,
         required_limits: limits.clone(),
-        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        // SAFETY: the only experimental feature requested is cooperative matrices, used by one
+        // kernel (`gemm_coop`) that is validated against the CPU reference on every adapter
+        // that has them (tests/kernels_gpu.rs on the mesa-coop lavapipe).
+        experimental_features: if coop {
+            unsafe { wgpu::ExperimentalFeatures::enabled() }
+        } else {
+            wgpu::ExperimentalFeatures::disabled()
+        },
         memory_hints: wgpu::MemoryHints::Performance,
         trace: wgpu::Trace::Off,
     }))
@@ -384,6 +506,8 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         subgroup_max_size: adapter.get_info().subgroup_max_size,
         timestamps: feats.contains(wgpu::Features::TIMESTAMP_QUERY),
         immediates: true,
+        cooperative_matrix: coop,
+        coop_configs,
         max_storage_binding: max_binding,
         max_buffer_size: limits.max_buffer_size,
         max_workgroup_storage: limits.max_compute_workgroup_storage_size,
@@ -394,6 +518,14 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
         gemm_override,
     };
+    if gemm_override == Some(GemmChoice::Coop) {
+        if let Some(why) = info.coop_unsupported() {
+            return Err(Error::Device(format!(
+                "SAMATCHER_GEMM=coop: adapter `{}` cannot run the cooperative-matrix GEMM ({why})",
+                info.adapter.name
+            )));
+        }
+    }
     Ok(Opened {
         device,
         queue,
@@ -429,6 +561,14 @@ mod tests {
         assert_eq!(GemmChoice::parse("tiled").unwrap(), GemmChoice::Tiled);
         assert_eq!(GemmChoice::parse("Subgroup").unwrap(), GemmChoice::Subgroup);
         let e = GemmChoice::parse("tilde").unwrap_err().to_string();
-        assert!(e.contains("tilde") && e.contains("tiled, subgroup"), "{e}");
+        assert!(
+            e.contains("tilde") && e.contains("tiled, subgroup, simt, coop"),
+            "{e}"
+        );
+        assert_eq!(GemmChoice::parse("COOP").unwrap(), GemmChoice::Coop);
+        assert_eq!(GemmChoice::parse("simt").unwrap(), GemmChoice::Simt);
+        for (n, v) in GemmChoice::ALL {
+            assert_eq!(v.name(), n);
+        }
     }
 }
