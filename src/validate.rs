@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng};
 use crate::backend::*;
 use crate::cpu::Cpu;
 use crate::error::Result;
+use crate::gpu::device::GemmChoice;
 use crate::gpu::Gpu;
 
 /// How to draw an input.
@@ -279,7 +280,20 @@ pub struct Case {
     pub inputs: Vec<Input>,
     /// Bound on ‖gpu − cpu‖₂ / ‖cpu‖₂.
     pub tol: f64,
+    /// A GEMM variant forced for this case (`None`: the adapter's automatic choice). A forced
+    /// variant the adapter (or the shape) cannot run is reported `not supported here`.
+    pub gemm: Option<GemmChoice>,
+    /// For kernels that round their operands to f16 (the coop GEMM): a second bound, against
+    /// the CPU reference run on the f16-rounded operands (inputs 0 and 1) with f32 arithmetic.
+    pub f16_emulated_tol: Option<f64>,
 }
+
+/// The coop GEMM's bound against the f32 reference. Rounding A and B to f16 (unit roundoff
+/// u = 2⁻¹¹) perturbs each product a·b by a relative ≤ 2u, RMS √(2/3)·u for independent
+/// round-offs; over a K-term sum of random-signed products the perturbation and the result
+/// both grow as √K, so the normwise relative error stays ≈ √(2/3)·u ≈ 4.0e-4 at any K (bias
+/// and residual only shrink it; GELU's slope is ≤ 1.13). The bound is 4u = 2⁻⁹ ≈ 1.95e-3.
+pub const COOP_F32_TOL: f64 = 1.0 / 512.0;
 
 fn case(
     kernel: &'static str,
@@ -294,6 +308,8 @@ fn case(
         op,
         inputs,
         tol,
+        gemm: None,
+        f16_emulated_tol: None,
     }
 }
 
@@ -336,8 +352,58 @@ pub struct Outcome {
     pub rel_err: f64,
     pub tol: f64,
     pub pass: bool,
+    /// False when the case needs a kernel variant this adapter cannot run (then `pass` is
+    /// false too, and the case is listed as `not supported here`, never as a pass).
+    pub supported: bool,
     pub gpu_ms: f64,
     pub note: String,
+}
+
+impl Outcome {
+    /// `PASS`, `FAIL` or `not supported here`.
+    pub fn verdict(&self) -> &'static str {
+        if !self.supported {
+            "not supported here"
+        } else if self.pass {
+            "PASS"
+        } else {
+            "FAIL"
+        }
+    }
+}
+
+/// (m, n, k, trans_b) of a GEMM op, `None` for other ops.
+fn gemm_dims(op: &Op, inputs: &[Input]) -> Option<(usize, usize, usize, bool)> {
+    match op {
+        Op::Linear { .. } => {
+            let (n, k) = (inputs[1].shape[0], inputs[1].shape[1]);
+            let m = inputs[0].shape.iter().product::<usize>() / k.max(1);
+            Some((m, n, k, true))
+        }
+        Op::Matmul { trans_b, .. } => {
+            let a = &inputs[0].shape;
+            let b = &inputs[1].shape;
+            Some((a[1], if *trans_b { b[1] } else { b[2] }, a[2], *trans_b))
+        }
+        _ => None,
+    }
+}
+
+/// Why `c`'s forced GEMM variant cannot run on `gpu` (`None` when it can, or nothing is forced).
+pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
+    let want = c.gemm?;
+    if want == GemmChoice::Coop {
+        if let Some(why) = gpu.info.coop_unsupported() {
+            return Some(why);
+        }
+    }
+    let Some((m, n, k, tb)) = gemm_dims(&c.op, &c.inputs) else {
+        return Some("a GEMM variant forced on a non-GEMM op".into());
+    };
+    let prev = gpu.set_gemm_choice(Some(want)).ok()?;
+    let got = crate::kernels::gemm::variant(gpu, m, n, k, tb).choice();
+    let _ = gpu.set_gemm_choice(prev);
+    (got != want).then(|| format!("{} would run the {} kernel", want.name(), got.name()))
 }
 
 /// ‖a − b‖₂ / ‖b‖₂ (absolute when ‖b‖ = 0); `None` when `a` has a non-finite value where `b`
@@ -369,19 +435,29 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         rel_err: rel,
         tol: c.tol,
         pass,
+        supported: true,
         gpu_ms: ms,
         note,
     };
+    if let Some(why) = unsupported_reason(gpu, c) {
+        return Outcome {
+            supported: false,
+            ..mk(f64::NAN, false, 0.0, why)
+        };
+    }
     let data = make_inputs(&c.inputs, seed);
-    let run = || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64)> {
+    let cpu_ref = |data: &[Vec<f32>]| -> Result<Vec<Vec<f32>>> {
         let ci: Vec<_> = c
             .inputs
             .iter()
-            .zip(&data)
+            .zip(data)
             .map(|(i, d)| cpu.upload(&i.shape, d))
             .collect::<Result<_>>()?;
         let co = c.op.apply(cpu, &ci)?;
-        let cv: Vec<Vec<f32>> = co.iter().map(|t| cpu.download(t)).collect::<Result<_>>()?;
+        co.iter().map(|t| cpu.download(t)).collect()
+    };
+    let run = || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64)> {
+        let cv = cpu_ref(&data)?;
         let gi: Vec<_> = c
             .inputs
             .iter()
@@ -390,16 +466,50 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             .collect::<Result<_>>()?;
         gpu.poison_free_buffers(f32::NAN)?;
         gpu.wait()?;
+        let prev = match c.gemm {
+            Some(g) => Some(gpu.set_gemm_choice(Some(g))?),
+            None => None,
+        };
         let t0 = std::time::Instant::now();
-        let go = c.op.apply(gpu, &gi)?;
-        gpu.wait()?;
+        let go = c.op.apply(gpu, &gi);
+        let waited = gpu.wait();
         let ms = t0.elapsed().as_secs_f64() * 1e3;
+        if let Some(p) = prev {
+            gpu.set_gemm_choice(p)?;
+        }
+        let go = go?;
+        waited?;
         let gv: Vec<Vec<f32>> = go.iter().map(|t| gpu.download(t)).collect::<Result<_>>()?;
         Ok((gv, cv, ms))
+    };
+    // The f16-emulated reference: operands 0 and 1 rounded to f16, then the f32 CPU op.
+    let emulated = |gv: &[Vec<f32>]| -> Result<Option<(f64, f64)>> {
+        let Some(tol) = c.f16_emulated_tol else {
+            return Ok(None);
+        };
+        let mut d16 = data.clone();
+        for d in d16.iter_mut().take(2) {
+            for v in d.iter_mut() {
+                *v = half::f16::from_f32(*v).to_f32();
+            }
+        }
+        let ev = cpu_ref(&d16)?;
+        let mut worst = 0f64;
+        for (g, e) in gv.iter().zip(&ev) {
+            match rel_err(g, e) {
+                Some(x) => worst = worst.max(x),
+                None => return Ok(Some((f64::NAN, tol))),
+            }
+        }
+        Ok(Some((worst, tol)))
     };
     match run() {
         Err(e) => mk(f64::NAN, false, 0.0, format!("error: {e}")),
         Ok((gv, cv, ms)) => {
+            let em = match emulated(&gv) {
+                Ok(v) => v,
+                Err(e) => return mk(f64::NAN, false, ms, format!("error (f16 reference): {e}")),
+            };
             let mut worst = 0f64;
             for (g, cc) in gv.iter().zip(&cv) {
                 match rel_err(g, cc) {
@@ -414,7 +524,15 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
                     }
                 }
             }
-            mk(worst, worst <= c.tol, ms, String::new())
+            match em {
+                None => mk(worst, worst <= c.tol, ms, String::new()),
+                Some((e16, t16)) => mk(
+                    worst,
+                    worst <= c.tol && e16 <= t16,
+                    ms,
+                    format!("vs f16-rounded operands: rel {e16:.2e} (tol {t16:.0e})"),
+                ),
+            }
         }
     }
 }
@@ -467,8 +585,71 @@ fn attn_case(
     )
 }
 
+/// `c` with GEMM variant `g` forced (label prefixed with the variant); the coop variant gets
+/// the f16 tolerance against the f32 reference and keeps `c.tol` against the f16-rounded one.
+pub fn forced(c: &Case, g: GemmChoice) -> Case {
+    let mut f = c.clone();
+    f.label = format!("[{}] {}", g.name(), c.label);
+    f.gemm = Some(g);
+    if g == GemmChoice::Coop {
+        f.f16_emulated_tol = Some(c.tol);
+        f.tol = COOP_F32_TOL;
+    }
+    f
+}
+
+/// Whether variant `g` can serve `c`'s shape at all (on an adapter that has it): the subgroup
+/// kernel needs K % 4 == 0 and B (N, K); the SIMT kernel K % 4 == 0 and, for B (K, N),
+/// N % 4 == 0; tiled and coop take any shape.
+fn variant_fits(c: &Case, g: GemmChoice) -> bool {
+    let Some((_, n, k, tb)) = gemm_dims(&c.op, &c.inputs) else {
+        return false;
+    };
+    match g {
+        GemmChoice::Tiled | GemmChoice::Coop => true,
+        GemmChoice::Subgroup => k % 4 == 0 && tb,
+        GemmChoice::Simt => k % 4 == 0 && (tb || n % 4 == 0),
+    }
+}
+
+/// Every GEMM case of `base` once per forced variant that fits its shape.
+pub fn gemm_variants(base: &[Case]) -> Vec<Case> {
+    let mut v = Vec::new();
+    for (_, g) in GemmChoice::ALL {
+        for c in base.iter().filter(|c| c.kernel == "gemm") {
+            if variant_fits(c, g) {
+                v.push(forced(c, g));
+            }
+        }
+    }
+    v
+}
+
 /// The validation table. `full` adds the official model's largest real shapes (memory heavy).
 pub fn cases(full: bool) -> Vec<Case> {
+    let mut v = base_cases(full);
+    // Each GEMM variant on the GEMM rows (odd sizes and the model's real shapes), plus a
+    // (K×N) matmul with N % 4 == 0 for the SIMT kernel's vec4 B loads.
+    let mut g: Vec<Case> = v
+        .iter()
+        .filter(|c| c.kernel == "gemm" && !c.label.contains("65536"))
+        .cloned()
+        .collect();
+    g.push(case(
+        "gemm",
+        "matmul 3x17x36·36x20",
+        Op::Matmul {
+            trans_b: false,
+            alpha: 1.0,
+        },
+        vec![inp(&[3, 17, 36]), inp(&[3, 36, 20])],
+        1e-5,
+    ));
+    v.extend(gemm_variants(&g));
+    v
+}
+
+fn base_cases(full: bool) -> Vec<Case> {
     let mut v = Vec::new();
     // GEMM / linear
     v.push(case(
@@ -1182,8 +1363,44 @@ pub fn cases(full: bool) -> Vec<Case> {
     v
 }
 
-/// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests.
+/// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests; the GEMM
+/// cases once more per forced variant that fits their shape.
 pub fn random_cases(seed: u64) -> Vec<Case> {
+    let mut v = random_base_cases(seed);
+    let mut r = rand::rngs::StdRng::seed_from_u64(seed ^ 0x9e37_79b9);
+    // A (K×N) matmul with N % 4 == 0 and a batched (N×K) one, for the SIMT kernel.
+    let (b, m, n, k) = (
+        r.gen_range(1..4),
+        r.gen_range(1..300),
+        4 * r.gen_range(1..60),
+        4 * r.gen_range(1..120),
+    );
+    v.push(case(
+        "gemm",
+        format!("matmul {b}x{m}x{k}·{n} tb=false (N, K % 4 = 0)"),
+        Op::Matmul {
+            trans_b: false,
+            alpha: 1.3,
+        },
+        vec![inp(&[b, m, k]), inp(&[b, k, n])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        format!("matmul {b}x{m}x{k}·{n} tb=true (K % 4 = 0)"),
+        Op::Matmul {
+            trans_b: true,
+            alpha: 0.6,
+        },
+        vec![inp(&[b, m, k]), inp(&[b, n, k])],
+        1e-5,
+    ));
+    let g = gemm_variants(&v);
+    v.extend(g);
+    v
+}
+
+fn random_base_cases(seed: u64) -> Vec<Case> {
     let mut r = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed_cafe);
     let mut v = Vec::new();
     let (m, n, k) = (

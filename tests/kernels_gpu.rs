@@ -5,8 +5,9 @@
 mod support;
 
 use samatcher::cpu::Cpu;
+use samatcher::gpu::device::GemmChoice;
 use samatcher::gpu::{AdapterChoice, Gpu};
-use samatcher::validate::{cases, random_cases, run_case, Case};
+use samatcher::validate::{cases, forced, gemm_variants, random_cases, run_case, Case};
 use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
@@ -21,9 +22,12 @@ fn seed() -> u64 {
         })
 }
 
-fn run_all(gpu: &Gpu, list: &[Case], seed: u64) {
+/// Runs every case; a case whose forced GEMM variant this adapter cannot run is printed as
+/// `not supported here` and counted, never passed. Returns how many were not supported.
+fn run_all(gpu: &Gpu, list: &[Case], seed: u64) -> usize {
     let cpu = Cpu::new();
     let mut failed = Vec::new();
+    let mut unsupported = 0;
     for (i, c) in list.iter().enumerate() {
         let o = run_case(gpu, &cpu, c, seed.wrapping_add(i as u64));
         println!(
@@ -32,9 +36,28 @@ fn run_all(gpu: &Gpu, list: &[Case], seed: u64) {
             o.label,
             o.rel_err,
             o.tol,
-            if o.pass { "ok" } else { "FAIL" },
+            o.verdict(),
             o.note
         );
+        if !o.supported {
+            assert!(!o.pass, "an unsupported case must never pass");
+            unsupported += 1;
+            // Only a forced variant may be unsupported, and coop only where the adapter
+            // lacks it.
+            assert!(
+                c.gemm.is_some(),
+                "{}: unsupported without a forced variant",
+                c.label
+            );
+            if c.gemm == Some(GemmChoice::Coop) {
+                assert!(
+                    gpu.info.coop_unsupported().is_some(),
+                    "{}: coop refused on an adapter that has it",
+                    c.label
+                );
+            }
+            continue;
+        }
         if !o.pass {
             failed.push(format!(
                 "{} [{}] seed {}: rel {:.3e} > {:.0e} {}",
@@ -43,6 +66,8 @@ fn run_all(gpu: &Gpu, list: &[Case], seed: u64) {
         }
     }
     assert!(failed.is_empty(), "failed cases:\n{}", failed.join("\n"));
+    println!("{} cases, {unsupported} not supported here", list.len());
+    unsupported
 }
 
 #[test]
@@ -94,6 +119,8 @@ fn split_under_small_binding_limit() {
         op,
         inputs,
         tol: 1e-5,
+        gemm: None,
+        f16_emulated_tol: None,
     };
     let list = vec![
         c(
@@ -259,8 +286,20 @@ fn split_under_small_binding_limit() {
                 },
             ],
             tol: 1e-5,
+            gemm: None,
+            f16_emulated_tol: None,
         },
     ];
+    // Every GEMM variant through the split paths too.
+    let mut list = list;
+    let gemm: Vec<Case> = list
+        .iter()
+        .filter(|c| c.kernel == "gemm")
+        .cloned()
+        .collect();
+    for (_, v) in GemmChoice::ALL {
+        list.extend(gemm.iter().map(|c| forced(c, v)));
+    }
     let s = seed();
     println!("seed {s}, max binding {} bytes", g.max_binding());
     run_all(&g, &list, s);
@@ -285,32 +324,61 @@ fn unsplittable_binding_is_a_clear_error() {
     assert!(e.contains("storage-binding limit"), "{e}");
 }
 
-/// Both GEMM variants on this adapter (the subgroup kernel is picked on CPU adapters, the tiled
-/// one on GPUs): every GEMM case of the table and random sizes with each one forced.
+/// Every GEMM variant forced device-wide, as `SAMATCHER_GEMM` does, on random sizes (the
+/// per-case forcing of the table is covered above). `coop` on an adapter without cooperative
+/// matrices refuses to open, with the reason; an unknown value is an error naming the valid
+/// ones.
 #[test]
-fn both_gemm_variants_match_cpu() {
-    if gpu().is_none() {
-        return;
-    }
-    // An unknown variant is an error naming the valid ones, not silently ignored.
+fn every_gemm_variant_matches_cpu() {
+    let Some(g0) = gpu() else { return };
     let mut bad = AdapterChoice::from_env();
     bad.gemm = Some("tilde".into());
     let e = Gpu::new(&bad)
         .err()
         .expect("unknown SAMATCHER_GEMM value")
         .to_string();
-    assert!(e.contains("tilde") && e.contains("tiled, subgroup"), "{e}");
+    assert!(
+        e.contains("tilde") && e.contains("tiled, subgroup, simt, coop"),
+        "{e}"
+    );
+    let coop = g0.info.coop_unsupported();
+    println!(
+        "{}: cooperative matrices {:?}, coop GEMM: {}",
+        g0.adapter_name(),
+        g0.info.coop_configs,
+        coop.as_deref().unwrap_or("supported")
+    );
     let s = seed();
-    for v in ["tiled", "subgroup"] {
+    for (name, v) in GemmChoice::ALL {
         let mut choice = AdapterChoice::from_env();
-        choice.gemm = Some(v.to_string());
-        let g = Gpu::new(&choice).expect("adapter opened above");
-        let mut list: Vec<Case> = cases(false)
+        choice.gemm = Some(name.to_string());
+        let opened = Gpu::new(&choice);
+        if v == GemmChoice::Coop {
+            if let Some(why) = &coop {
+                let e = opened
+                    .err()
+                    .expect("coop forced without support")
+                    .to_string();
+                assert!(e.contains("coop") && e.contains(why.as_str()), "{e}");
+                let e = g0.set_gemm_choice(Some(v)).unwrap_err().to_string();
+                assert!(e.contains(why.as_str()), "{e}");
+                println!("gemm variant coop: not supported here ({why})");
+                continue;
+            }
+        }
+        let g = opened.expect("adapter opened above");
+        assert_eq!(g.gemm_choice(), Some(v));
+        let mut list: Vec<Case> = random_cases(s)
             .into_iter()
-            .filter(|c| c.kernel == "gemm")
+            .filter(|c| c.kernel == "gemm" && c.gemm.is_none())
             .collect();
-        list.extend(random_cases(s).into_iter().filter(|c| c.kernel == "gemm"));
-        println!("gemm variant {v}: seed {s}");
+        if v == GemmChoice::Coop {
+            list = list.iter().map(|c| forced(c, v)).collect();
+            for c in &mut list {
+                c.gemm = None; // device-wide, not per case
+            }
+        }
+        println!("gemm variant {name} (device-wide): seed {s}");
         run_all(&g, &list, s);
     }
 }

@@ -190,23 +190,27 @@ pub fn validate_cmd(a: &ValidateArgs) -> Result<()> {
                 o.label,
                 o.rel_err,
                 o.tol,
-                if o.pass { "PASS" } else { "FAIL" },
+                o.verdict(),
                 o.gpu_ms,
                 o.note
             );
         }
         rows.push(o);
     }
-    let failed = rows.iter().filter(|o| !o.pass).count();
+    let failed = rows.iter().filter(|o| o.supported && !o.pass).count();
+    let unsupported = rows.iter().filter(|o| !o.supported).count();
+    let passed = rows.iter().filter(|o| o.pass).count();
     if a.json {
-        let v = serde_json::json!({ "adapter": gpu.info.adapter, "seed": a.seed, "cases": rows, "failed": failed });
+        let v = serde_json::json!({ "adapter": gpu.info.adapter, "seed": a.seed, "cases": rows,
+            "passed": passed, "failed": failed, "not_supported": unsupported });
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     } else {
         println!(
-            "{} cases, {} passed, {} failed",
+            "{} cases, {} passed, {} failed, {} not supported here",
             rows.len(),
-            rows.len() - failed,
-            failed
+            passed,
+            failed,
+            unsupported
         );
     }
     if failed > 0 {

@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 
 pub use device::{AdapterChoice, AdapterSummary, DeviceInfo};
 pub use pool::PoolStats;
-pub use shaders::Shader;
+pub use shaders::{Def, Shader};
 pub use tensor::GpuTensor;
 
 use crate::backend::TensorLike;
@@ -37,7 +37,7 @@ pub(crate) struct PipelineKey {
     pub entry: &'static str,
     /// Size of the parameter block the kernel reads (checked on every dispatch).
     pub params: usize,
-    pub defines: Vec<(&'static str, u32)>,
+    pub defines: Vec<(&'static str, shaders::Def)>,
     pub overrides: Vec<(&'static str, u32)>,
     pub read_only: Vec<bool>,
 }
@@ -79,6 +79,8 @@ pub struct Gpu {
     unchecked: bool,
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
     bind_group_creations: Mutex<usize>,
+    /// The forced GEMM variant (from `SAMATCHER_GEMM`, changeable with `set_gemm_choice`).
+    gemm: Mutex<Option<device::GemmChoice>>,
 }
 
 impl Gpu {
@@ -86,6 +88,7 @@ impl Gpu {
     pub fn new(choice: &AdapterChoice) -> Result<Self> {
         let o = device::open(choice)?;
         let prof = profiler::Profiler::new(&o.device, &o.queue, o.info.timestamps);
+        let gemm = o.info.gemm_override;
         Ok(Gpu {
             device: o.device,
             queue: o.queue,
@@ -102,7 +105,33 @@ impl Gpu {
             unchecked: !choice.checked,
             bind_groups: Mutex::new(HashMap::new()),
             bind_group_creations: Mutex::new(0),
+            gemm: Mutex::new(gemm),
         })
+    }
+
+    /// The forced GEMM variant, if any (see `kernels::gemm::variant`).
+    pub fn gemm_choice(&self) -> Option<device::GemmChoice> {
+        *self.gemm.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Forces a GEMM variant for the following ops (`None`: automatic choice); returns the
+    /// previous setting. Forcing `coop` on an adapter that cannot run it is an error.
+    pub fn set_gemm_choice(
+        &self,
+        c: Option<device::GemmChoice>,
+    ) -> Result<Option<device::GemmChoice>> {
+        if c == Some(device::GemmChoice::Coop) {
+            if let Some(why) = self.info.coop_unsupported() {
+                return Err(Error::Device(format!(
+                    "the cooperative-matrix GEMM is not supported on `{}` ({why})",
+                    self.info.adapter.name
+                )));
+            }
+        }
+        Ok(std::mem::replace(
+            &mut *self.gemm.lock().map_err(poison)?,
+            c,
+        ))
     }
 
     /// The default adapter from the environment (`SAMATCHER_BACKEND`, `SAMATCHER_ADAPTER`).

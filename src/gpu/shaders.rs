@@ -1,5 +1,9 @@
 //! The WGSL sources (embedded from `shaders/`), and the `// @define NAME` substitution that
-//! specialises array sizes per pipeline.
+//! specialises a shader per pipeline: a tagged `const NAME: u32 = …;` line takes a
+//! [`Def::U32`] (array sizes, tile shapes), a tagged `alias NAME = …;` line a [`Def::Type`]
+//! (element and cooperative-matrix types). One mechanism for both: the launchers build the
+//! list, the pipeline key carries it, naga validates every specialisation in
+//! `tests/shaders_naga.rs`.
 
 use crate::error::{Error, Result};
 
@@ -11,6 +15,8 @@ pub enum Shader {
     Norm,
     Gemm,
     GemmSg,
+    GemmCoop,
+    GemmSimt,
     Conv,
     Resize,
     Layout,
@@ -20,12 +26,14 @@ pub enum Shader {
 
 impl Shader {
     /// Every shader family.
-    pub const ALL: [Shader; 10] = [
+    pub const ALL: [Shader; 12] = [
         Shader::Elementwise,
         Shader::Binary,
         Shader::Norm,
         Shader::Gemm,
         Shader::GemmSg,
+        Shader::GemmCoop,
+        Shader::GemmSimt,
         Shader::Conv,
         Shader::Resize,
         Shader::Layout,
@@ -41,6 +49,8 @@ impl Shader {
             Shader::Norm => "norm",
             Shader::Gemm => "gemm",
             Shader::GemmSg => "gemm_sg",
+            Shader::GemmCoop => "gemm_coop",
+            Shader::GemmSimt => "gemm_simt",
             Shader::Conv => "conv",
             Shader::Resize => "resize",
             Shader::Layout => "layout",
@@ -57,6 +67,8 @@ impl Shader {
             Shader::Norm => include_str!("../../shaders/norm.wgsl"),
             Shader::Gemm => include_str!("../../shaders/gemm.wgsl"),
             Shader::GemmSg => include_str!("../../shaders/gemm_sg.wgsl"),
+            Shader::GemmCoop => include_str!("../../shaders/gemm_coop.wgsl"),
+            Shader::GemmSimt => include_str!("../../shaders/gemm_simt.wgsl"),
             Shader::Conv => include_str!("../../shaders/conv.wgsl"),
             Shader::Resize => include_str!("../../shaders/resize.wgsl"),
             Shader::Layout => include_str!("../../shaders/layout.wgsl"),
@@ -66,15 +78,32 @@ impl Shader {
     }
 }
 
+/// One specialisation value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Def {
+    /// For a `const NAME: u32 = …; // @define NAME` line.
+    U32(u32),
+    /// For an `alias NAME = …; // @define NAME` line: a WGSL type such as `f16` or
+    /// `coop_mat8x8<f16, A>`.
+    Type(&'static str),
+}
+
+impl From<u32> for Def {
+    fn from(v: u32) -> Def {
+        Def::U32(v)
+    }
+}
+
 /// Snippets a shader pulls in with a `// @include NAME` line (WGSL has no imports).
 pub const INCLUDES: &[(&str, &str)] = &[
     ("nan", include_str!("../../shaders/nan.wgsl")),
     ("erf", include_str!("../../shaders/erf.wgsl")),
 ];
 
-/// The source of `shader` with each `const NAME: u32 = …; // @define NAME` line set to the
-/// given value.
-pub fn source(shader: Shader, defines: &[(&str, u32)]) -> Result<String> {
+/// The source of `shader` with each `const NAME: u32 = …; // @define NAME` or
+/// `alias NAME = …; // @define NAME` line set to the given value (a value of the wrong kind
+/// for its line, or one without a line, is an error).
+pub fn source(shader: Shader, defines: &[(&str, Def)]) -> Result<String> {
     let src = shader.text();
     let mut out = String::with_capacity(src.len() + 64);
     let mut seen = vec![false; defines.len()];
@@ -94,10 +123,21 @@ pub fn source(shader: Shader, defines: &[(&str, u32)]) -> Result<String> {
         if let Some(pos) = line.find("// @define ") {
             let name = line[pos + 11..].split_whitespace().next().unwrap_or("");
             if let Some(i) = defines.iter().position(|(n, _)| *n == name) {
-                out.push_str(&format!(
-                    "const {}: u32 = {}u; // @define {}\n",
-                    name, defines[i].1, name
-                ));
+                let is_alias = line.trim_start().starts_with("alias ");
+                let text = match (defines[i].1, is_alias) {
+                    (Def::U32(v), false) => format!("const {name}: u32 = {v}u;"),
+                    (Def::Type(t), true) => format!("alias {name} = {t};"),
+                    (d, _) => {
+                        return Err(Error::Shader {
+                            shader: shader.name().into(),
+                            msg: format!(
+                                "define `{name}` = {d:?} does not fit its line `{}`",
+                                line.trim()
+                            ),
+                        })
+                    }
+                };
+                out.push_str(&format!("{text} // @define {name}\n"));
                 seen[i] = true;
                 replaced = true;
             }

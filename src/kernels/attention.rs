@@ -104,7 +104,10 @@ pub fn attention(
     let tk = keys_per_tile(dh);
     let kk = key_with(
         &ATTENTION,
-        vec![("DH4", dh.div_ceil(4) as u32), ("TK", tk as u32)],
+        vec![
+            ("DH4", (dh.div_ceil(4) as u32).into()),
+            ("TK", (tk as u32).into()),
+        ],
     );
     let dummy = gpu.dummy()?;
     let maxd = gpu.info.max_workgroups_per_dim as usize;

@@ -1,8 +1,9 @@
-//! `shaders/gemm.wgsl`: `linear` (x·Wᵀ + b with fused activation and residual) and batched
-//! `matmul`. Rows (linear) or batches (matmul) are split so every binding fits the adapter's
-//! storage-binding limit.
+//! `shaders/gemm*.wgsl`: `linear` (x·Wᵀ + b with fused activation and residual) and batched
+//! `matmul`, in four variants sharing one parameter block and epilogue (tiled, 8-lane
+//! subgroup, GPU-class SIMT, cooperative matrix). Rows (linear) or batches (matmul) are split
+//! so every binding fits the adapter's storage-binding limit.
 
-use super::{bytes_of, chunks, key, params, range, whole, Kernel};
+use super::{bytes_of, chunks, key, key_with, params, range, whole, Kernel};
 use crate::backend::{Act, TensorLike};
 use crate::error::{Error, Result};
 use crate::gpu::{Bind, Gpu, GpuTensor, Shader};
@@ -30,40 +31,140 @@ const GEMM_SG8: Kernel = Kernel::new(
     &[true, true, true, true, false],
     Params::LAYOUT,
 );
-pub(crate) const KERNELS: [Kernel; 2] = [GEMM, GEMM_SG8];
+const GEMM_SIMT: Kernel = Kernel::new(
+    Shader::GemmSimt,
+    "gemm_simt",
+    &[true, true, true, true, false],
+    Params::LAYOUT,
+);
+const GEMM_COOP: Kernel = Kernel::new(
+    Shader::GemmCoop,
+    "gemm_coop",
+    &[true, true, true, true, false],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 4] = [GEMM, GEMM_SG8, GEMM_SIMT, GEMM_COOP];
 
 const TILE: usize = 64;
 const SG_TILE: usize = 32;
+const SIMT_TM: usize = 128;
 
 /// Which GEMM kernel serves a problem on this adapter.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Variant {
-    /// 64×64 workgroup tile staged in workgroup memory (GPUs).
+    /// 64×64 workgroup tile staged in workgroup memory (any shape; the fallback).
     Tiled,
     /// One 8-lane subgroup per 32×32 block, A shared by broadcast (CPU drivers such as llvmpipe).
     Subgroup8,
+    /// 128×`tn` block tile (`tn` 128 or 64), 8×(`tn`/16) outputs per invocation (GPUs, f32).
+    Simt { tn: u32 },
+    /// Cooperative matrices `cm`×`cm` (8 or 16), f16 operands, f32 accumulation, subgroups of
+    /// `sg` lanes.
+    Coop { cm: u32, sg: u32 },
 }
 
-/// The variant for `k`/`trans_b` on `gpu`: the subgroup kernel where the adapter's subgroups
-/// are exactly 8 lanes wide and it is a CPU device, K is a multiple of 4 and B is (N, K).
-/// `AdapterChoice::gemm` (`SAMATCHER_GEMM=tiled|subgroup`) overrides it.
-pub fn variant(gpu: &Gpu, k: usize, trans_b: bool) -> Variant {
-    let possible = gpu.info.subgroups
-        && gpu.info.subgroup_min_size == 8
-        && gpu.info.subgroup_max_size == 8
+impl Variant {
+    /// The `SAMATCHER_GEMM` name of this variant.
+    pub fn choice(self) -> crate::gpu::device::GemmChoice {
+        use crate::gpu::device::GemmChoice;
+        match self {
+            Variant::Tiled => GemmChoice::Tiled,
+            Variant::Subgroup8 => GemmChoice::Subgroup,
+            Variant::Simt { .. } => GemmChoice::Simt,
+            Variant::Coop { .. } => GemmChoice::Coop,
+        }
+    }
+}
+
+/// The SIMT kernel's block width for an M×N problem: 128 when N fills it and the 128×128 grid
+/// still has at least 64 workgroups (enough to occupy a GPU), else 64.
+pub fn simt_tn(m: usize, n: usize) -> u32 {
+    if n > 64 && m.div_ceil(SIMT_TM) * n.div_ceil(128) >= 64 {
+        128
+    } else {
+        64
+    }
+}
+
+/// The variant for an `m`×`n`×`k` problem (`trans_b`: B is (N, K)) on `gpu`.
+///
+/// Automatic choice: the subgroup kernel on CPU adapters with exactly 8-lane subgroups (K % 4
+/// == 0, B (N, K)); the SIMT kernel on every other adapter where its vec4 loads apply (K % 4 ==
+/// 0, and N % 4 == 0 when B is (K, N)); the tiled kernel otherwise. The coop kernel rounds its
+/// operands to f16, so it runs only when forced (f32 precision keeps exact parity).
+/// `SAMATCHER_GEMM=tiled|subgroup|simt|coop` ([`Gpu::gemm_choice`]) forces one: `coop` runs
+/// every shape (the device refuses to open without it), `subgroup` and `simt` fall back to the
+/// tiled kernel for shapes they cannot serve.
+pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Variant {
+    use crate::gpu::device::{DeviceKind, GemmChoice};
+    let info = &gpu.info;
+    let sg_possible = info.subgroups
+        && info.subgroup_min_size == 8
+        && info.subgroup_max_size == 8
         && k % 4 == 0
         && trans_b;
-    use crate::gpu::device::{DeviceKind, GemmChoice};
-    match gpu.info.gemm_override {
+    let simt_possible = k % 4 == 0 && (trans_b || n % 4 == 0) && gpu.align() % 16 == 0;
+    let simt = Variant::Simt { tn: simt_tn(m, n) };
+    match gpu.gemm_choice() {
         Some(GemmChoice::Tiled) => return Variant::Tiled,
-        Some(GemmChoice::Subgroup) if possible => return Variant::Subgroup8,
+        Some(GemmChoice::Subgroup) if sg_possible => return Variant::Subgroup8,
+        Some(GemmChoice::Simt) if simt_possible => return simt,
+        Some(GemmChoice::Coop) => {
+            if let (Some(cm), None) = (info.coop_f16_size(), info.coop_unsupported()) {
+                return Variant::Coop {
+                    cm,
+                    sg: info.subgroup_min_size,
+                };
+            }
+        }
         _ => {}
     }
-    if possible && gpu.info.adapter.device_type == DeviceKind::Cpu {
-        Variant::Subgroup8
+    if info.adapter.device_type == DeviceKind::Cpu {
+        if sg_possible {
+            Variant::Subgroup8
+        } else {
+            Variant::Tiled
+        }
+    } else if simt_possible {
+        simt
     } else {
         Variant::Tiled
     }
+}
+
+/// The `// @define`s of the coop kernel for matrix tiles of `cm` and subgroups of `sg` lanes.
+pub fn coop_defines(cm: u32, sg: u32) -> Vec<(&'static str, crate::gpu::Def)> {
+    use crate::gpu::Def;
+    let (a, b, c) = if cm == 16 {
+        (
+            "coop_mat16x16<f16, A>",
+            "coop_mat16x16<f16, B>",
+            "coop_mat16x16<f32, C>",
+        )
+    } else {
+        (
+            "coop_mat8x8<f16, A>",
+            "coop_mat8x8<f16, B>",
+            "coop_mat8x8<f32, C>",
+        )
+    };
+    vec![
+        ("CM", cm.into()),
+        ("SG", sg.into()),
+        ("CoopA", Def::Type(a)),
+        ("CoopB", Def::Type(b)),
+        ("CoopC", Def::Type(c)),
+    ]
+}
+
+fn grid3(gpu: &Gpu, g: [usize; 3]) -> Result<[u32; 3]> {
+    let maxd = gpu.info.max_workgroups_per_dim as usize;
+    if g.iter().any(|&v| v > maxd) {
+        return Err(Error::Device(format!(
+            "gemm grid {g:?} exceeds {maxd} workgroups per dimension"
+        )));
+    }
+    Ok([g[0] as u32, g[1] as u32, g[2] as u32])
 }
 
 fn kernel_for(
@@ -75,15 +176,20 @@ fn kernel_for(
 ) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
     match v {
         Variant::Tiled => Ok((key(&GEMM), groups(gpu, m, n, batch)?)),
-        Variant::Subgroup8 => {
-            let g = [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch];
-            let maxd = gpu.info.max_workgroups_per_dim as usize;
-            if g.iter().any(|&v| v > maxd) {
-                return Err(Error::Device(format!(
-                    "gemm grid {g:?} exceeds {maxd} workgroups per dimension"
-                )));
-            }
-            Ok((key(&GEMM_SG8), [g[0] as u32, g[1] as u32, g[2] as u32]))
+        Variant::Subgroup8 => Ok((
+            key(&GEMM_SG8),
+            grid3(gpu, [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch])?,
+        )),
+        Variant::Simt { tn } => Ok((
+            key_with(&GEMM_SIMT, vec![("TN", tn.into())]),
+            grid3(gpu, [n.div_ceil(tn as usize), m.div_ceil(SIMT_TM), batch])?,
+        )),
+        Variant::Coop { cm, sg } => {
+            let wt = 4 * cm as usize;
+            Ok((
+                key_with(&GEMM_COOP, coop_defines(cm, sg)),
+                grid3(gpu, [n.div_ceil(wt), m.div_ceil(wt), batch])?,
+            ))
         }
     }
 }
@@ -128,8 +234,8 @@ pub fn linear(
     let m = x.numel() / k.max(1);
     let y = gpu.empty(&out_shape)?;
     let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
-    let var = variant(gpu, k, true);
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
+        let var = variant(gpu, len, n, k, true);
         let (kk, grid) = kernel_for(gpu, var, len, n, 1)?;
         let p = Params {
             m: len as u32,
@@ -177,7 +283,7 @@ pub fn matmul(
     let y = gpu.empty(&[batch, m, n])?;
     let flags = if trans_b { 4 } else { 0 };
     let shared_b = bb == 1;
-    let var = variant(gpu, k, trans_b);
+    let var = variant(gpu, m, n, k, trans_b);
     for (s, len) in chunks(
         gpu,
         batch,

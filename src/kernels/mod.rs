@@ -130,7 +130,7 @@ pub(crate) fn key(k: &Kernel) -> PipelineKey {
 }
 
 /// The pipeline key of `k` with `// @define` values.
-pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, u32)>) -> PipelineKey {
+pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>) -> PipelineKey {
     PipelineKey {
         shader: k.shader,
         entry: k.entry,

@@ -1,0 +1,147 @@
+// Cooperative-matrix GEMM (f16 operands, f32 accumulation) with the fused epilogue of gemm.wgsl:
+//   C[b] = act(alpha · A[b]·op(B[b]) + bias) + R[b]
+// A (`a_in`, M×K) row-major f32, B (`b_in`) either (N×K) ("trans_b", a Linear weight) or (K×N), f32 storage;
+// C is `c_out` (A, B and C name the matrix roles in WGSL).
+// A workgroup of 4 subgroups computes a WT×WT output tile (WT = 4·CM); each subgroup owns a
+// 2×2 block of CM×CM matrix tiles. K is walked in steps of TK: A and B tiles are staged in
+// workgroup memory, converted f32→f16 on staging (zero-filled past M, N, K, so any M/N/K
+// works), and multiplied with coopMultiplyAdd. The accumulators go through workgroup memory to
+// the scalar epilogue, which bounds-checks every element. CM, SG (the fixed subgroup size) and
+// the matrix types come from the launcher (`// @define`), picked from the adapter's
+// cooperative_matrix_properties().
+
+enable f16;
+enable wgpu_cooperative_matrix;
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,      // bit0 bias, bit1 residual, bit2 trans_b, bits 4..5 act (0 none, 1 gelu, 2 relu)
+    a_bs: u32,       // batch strides in elements (0 = shared)
+    b_bs: u32,
+    c_bs: u32,
+    alpha: f32,
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> a_in: array<f32>;
+@group(0) @binding(1) var<storage, read> b_in: array<f32>;
+@group(0) @binding(2) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read> R: array<f32>;
+@group(0) @binding(4) var<storage, read_write> c_out: array<f32>;
+
+const CM: u32 = 8u; // @define CM (matrix tile edge: 8 or 16)
+const SG: u32 = 8u; // @define SG (subgroup size)
+alias CoopA = coop_mat8x8<f16, A>; // @define CoopA
+alias CoopB = coop_mat8x8<f16, B>; // @define CoopB
+alias CoopC = coop_mat8x8<f32, C>; // @define CoopC
+
+const WT: u32 = 4u * CM;  // workgroup output tile edge (M and N)
+const TK: u32 = 32u;      // K per staged tile (a multiple of CM)
+const WG: u32 = 4u * SG;  // invocations: 4 subgroups
+
+var<workgroup> As: array<f16, WT * TK>;  // [m][k], row-major
+var<workgroup> Bs: array<f16, TK * WT>;  // [k][n], row-major
+var<workgroup> Cs: array<f32, WT * WT>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (CM 16)
+
+// @include nan
+// @include erf
+
+fn epilogue(v: f32, act: u32) -> f32 {
+    if (act == 1u) { return gelu(v); }
+    if (act == 2u) { return relu_nan(v); }
+    return v;
+}
+
+@compute @workgroup_size(WG)
+fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32,
+             @builtin(subgroup_id) sid: u32) {
+    let n0 = wid.x * WT;
+    let m0 = wid.y * WT;
+    let bat = wid.z;
+    let a_base = bat * p.a_bs;
+    let b_base = bat * p.b_bs;
+    let c_base = bat * p.c_bs;
+    let trans_b = (p.flags & 4u) != 0u;
+    // This subgroup's 2×2 block of matrix tiles.
+    let sm = (sid / 2u) * 2u * CM;
+    let sn = (sid % 2u) * 2u * CM;
+
+    var c00: CoopC;
+    var c01: CoopC;
+    var c10: CoopC;
+    var c11: CoopC;
+
+    let ktiles = (p.k + TK - 1u) / TK;
+    for (var kt = 0u; kt < ktiles; kt++) {
+        let k0 = kt * TK;
+        // A tile: consecutive invocations read consecutive k of one row.
+        for (var i = lid; i < WT * TK; i += WG) {
+            let r = i / TK;
+            let kk = i % TK;
+            let gm = m0 + r;
+            let gk = k0 + kk;
+            var v = 0.0;
+            if (gm < p.m && gk < p.k) { v = a_in[a_base + gm * p.k + gk]; }
+            As[r * TK + kk] = f16(v);
+        }
+        // B tile, stored [k][n].
+        if (trans_b) {
+            for (var i = lid; i < WT * TK; i += WG) {
+                let c = i / TK;
+                let kk = i % TK;
+                let gn = n0 + c;
+                let gk = k0 + kk;
+                var v = 0.0;
+                if (gn < p.n && gk < p.k) { v = b_in[b_base + gn * p.k + gk]; }
+                Bs[kk * WT + c] = f16(v);
+            }
+        } else {
+            for (var i = lid; i < WT * TK; i += WG) {
+                let kk = i / WT;
+                let c = i % WT;
+                let gn = n0 + c;
+                let gk = k0 + kk;
+                var v = 0.0;
+                if (gn < p.n && gk < p.k) { v = b_in[b_base + gk * p.n + gn]; }
+                Bs[kk * WT + c] = f16(v);
+            }
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < TK; kk += CM) {
+            let a0 = coopLoadT<CoopA>(&As[sm * TK + kk], TK);
+            let a1 = coopLoadT<CoopA>(&As[(sm + CM) * TK + kk], TK);
+            let b0 = coopLoadT<CoopB>(&Bs[kk * WT + sn], WT);
+            let b1 = coopLoadT<CoopB>(&Bs[kk * WT + sn + CM], WT);
+            c00 = coopMultiplyAdd(a0, b0, c00);
+            c01 = coopMultiplyAdd(a0, b1, c01);
+            c10 = coopMultiplyAdd(a1, b0, c10);
+            c11 = coopMultiplyAdd(a1, b1, c11);
+        }
+        workgroupBarrier();
+    }
+
+    coopStoreT(c00, &Cs[sm * WT + sn], WT);
+    coopStoreT(c01, &Cs[sm * WT + sn + CM], WT);
+    coopStoreT(c10, &Cs[(sm + CM) * WT + sn], WT);
+    coopStoreT(c11, &Cs[(sm + CM) * WT + sn + CM], WT);
+    workgroupBarrier();
+
+    let act = (p.flags >> 4u) & 3u;
+    let has_bias = (p.flags & 1u) != 0u;
+    let has_res = (p.flags & 2u) != 0u;
+    for (var i = lid; i < WT * WT; i += WG) {
+        let gm = m0 + i / WT;
+        let gn = n0 + i % WT;
+        if (gm >= p.m || gn >= p.n) { continue; }
+        var v = Cs[i] * p.alpha;
+        if (has_bias) { v += bias[gn]; }
+        v = epilogue(v, act);
+        let ci = c_base + gm * p.n + gn;
+        if (has_res) { v += R[ci]; }
+        c_out[ci] = v;
+    }
+}

@@ -1,0 +1,181 @@
+// GPU-class SIMT GEMM (f32) with the fused epilogue of gemm.wgsl:
+//   C[b] = act(alpha · A[b]·op(B[b]) + bias) + R[b]
+// A (M×K) row-major, B either (N×K) ("trans_b", a Linear weight) or (K×N).
+// 256 invocations per workgroup compute a 128×TN block (TN = 128 or 64, `// @define`), each
+// 8 rows × RN columns (RN = TN/16: 8×8 or 8×4 outputs per invocation), as two 4-row halves
+// 64 rows apart and RN/4 vec4 column groups 64 columns apart, so a warp's workgroup reads are
+// broadcasts (A) or 16 consecutive vec4s (B). K advances in tiles of TK = 8: global loads are
+// vec4 (requires K % 4 == 0, and N % 4 == 0 when B is (K×N); the launcher falls back to the
+// tiled kernel otherwise), staged k-major in double-buffered workgroup memory with one vec4 of
+// padding per k row (the transposing scalar stores of two invocations that share a row but
+// not a k quad land in different banks). The next tile's loads are issued before the current
+// tile's FMAs; one barrier per tile. M and N edges are zero-filled and bounds-checked.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,      // bit0 bias, bit1 residual, bit2 trans_b, bits 4..5 act (0 none, 1 gelu, 2 relu)
+    a_bs: u32,       // batch strides in elements (0 = shared)
+    b_bs: u32,
+    c_bs: u32,
+    alpha: f32,
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> B: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read> R: array<f32>;
+@group(0) @binding(4) var<storage, read_write> C: array<f32>;
+
+const TM: u32 = 128u;
+const TN: u32 = 128u; // @define TN (128 or 64)
+const CG: u32 = TN / 64u;   // vec4 column groups per invocation (RN = 4·CG)
+const TK: u32 = 8u;
+const LDA: u32 = TM / 4u + 1u;  // vec4s per k row of As (padded)
+const LDB: u32 = TN / 4u + 1u;
+const ASZ: u32 = TK * LDA;      // one buffer
+const BSZ: u32 = TK * LDB;
+
+var<workgroup> As: array<vec4<f32>, 2u * ASZ>;  // [buf][k][m/4]
+var<workgroup> Bs: array<vec4<f32>, 2u * BSZ>;  // [buf][k][n/4]
+
+// @include nan
+// @include erf
+
+fn epilogue(v: f32, act: u32) -> f32 {
+    if (act == 1u) { return gelu(v); }
+    if (act == 2u) { return relu_nan(v); }
+    return v;
+}
+
+@compute @workgroup_size(256)
+fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let tx = lid % 16u;
+    let ty = lid / 16u;
+    let n0 = wid.x * TN;
+    let m0 = wid.y * TM;
+    let bat = wid.z;
+    let k4 = p.k / 4u;
+    let a_base = bat * p.a_bs / 4u;
+    let b_base = bat * p.b_bs / 4u;
+    let c_base = bat * p.c_bs;
+    let trans_b = (p.flags & 4u) != 0u;
+    let n4 = p.n / 4u;
+
+    // Staging roles. A: row lid/2, k quad lid%2 (128 rows × 2 quads = 256 vec4s).
+    let a_row = lid / 2u;
+    let a_q = lid % 2u;
+    // B (N×K): like A over TN rows (first TN·2 invocations).
+    // B (K×N): k row lid / (TN/4), n quad lid % (TN/4) (first TN·2 invocations).
+    let b_active = lid < TN * 2u;
+    let bt_row = lid / 2u;
+    let bt_q = lid % 2u;
+    let bn_k = lid / (TN / 4u);
+    let bn_q = lid % (TN / 4u);
+
+    var acc: array<vec4<f32>, 16>;
+    for (var i = 0u; i < 16u; i++) { acc[i] = vec4<f32>(0.0); }
+
+    let ktiles = (p.k + TK - 1u) / TK;
+    var ra: vec4<f32>;
+    var rb: vec4<f32>;
+
+    // Tile 0 into registers.
+    {
+        let gm = m0 + a_row;
+        let kq = a_q;
+        ra = vec4<f32>(0.0);
+        if (gm < p.m && kq < k4) { ra = A[a_base + gm * k4 + kq]; }
+        rb = vec4<f32>(0.0);
+        if (b_active) {
+            if (trans_b) {
+                let gn = n0 + bt_row;
+                if (gn < p.n && bt_q < k4) { rb = B[b_base + gn * k4 + bt_q]; }
+            } else {
+                let gq = n0 / 4u + bn_q;
+                if (bn_k < p.k && gq < n4) { rb = B[b_base + bn_k * n4 + gq]; }
+            }
+        }
+    }
+    for (var kt = 0u; kt < ktiles; kt++) {
+        let cur = kt % 2u;
+        // Registers → workgroup buffer `cur` (k-major; A and B (N×K) transposed on the way).
+        {
+            let ab = cur * ASZ;
+            for (var j = 0u; j < 4u; j++) {
+                As[ab + (a_q * 4u + j) * LDA + a_row / 4u][a_row % 4u] = ra[j];
+            }
+            if (b_active) {
+                let bb = cur * BSZ;
+                if (trans_b) {
+                    for (var j = 0u; j < 4u; j++) {
+                        Bs[bb + (bt_q * 4u + j) * LDB + bt_row / 4u][bt_row % 4u] = rb[j];
+                    }
+                } else {
+                    Bs[bb + bn_k * LDB + bn_q] = rb;
+                }
+            }
+        }
+        workgroupBarrier();
+        // Next tile's global loads, in flight during this tile's FMAs.
+        if (kt + 1u < ktiles) {
+            let kq0 = (kt + 1u) * (TK / 4u);
+            let gm = m0 + a_row;
+            ra = vec4<f32>(0.0);
+            if (gm < p.m && kq0 + a_q < k4) { ra = A[a_base + gm * k4 + kq0 + a_q]; }
+            rb = vec4<f32>(0.0);
+            if (b_active) {
+                if (trans_b) {
+                    let gn = n0 + bt_row;
+                    if (gn < p.n && kq0 + bt_q < k4) { rb = B[b_base + gn * k4 + kq0 + bt_q]; }
+                } else {
+                    let gk = (kt + 1u) * TK + bn_k;
+                    let gq = n0 / 4u + bn_q;
+                    if (gk < p.k && gq < n4) { rb = B[b_base + gk * n4 + gq]; }
+                }
+            }
+        }
+        let ab = cur * ASZ;
+        let bb = cur * BSZ;
+        for (var kk = 0u; kk < TK; kk++) {
+            let a0 = As[ab + kk * LDA + ty];
+            let a1 = As[ab + kk * LDA + 16u + ty];
+            for (var g = 0u; g < CG; g++) {
+                let b = Bs[bb + kk * LDB + g * 16u + tx];
+                acc[g * 8u + 0u] = fma(vec4<f32>(a0.x), b, acc[g * 8u + 0u]);
+                acc[g * 8u + 1u] = fma(vec4<f32>(a0.y), b, acc[g * 8u + 1u]);
+                acc[g * 8u + 2u] = fma(vec4<f32>(a0.z), b, acc[g * 8u + 2u]);
+                acc[g * 8u + 3u] = fma(vec4<f32>(a0.w), b, acc[g * 8u + 3u]);
+                acc[g * 8u + 4u] = fma(vec4<f32>(a1.x), b, acc[g * 8u + 4u]);
+                acc[g * 8u + 5u] = fma(vec4<f32>(a1.y), b, acc[g * 8u + 5u]);
+                acc[g * 8u + 6u] = fma(vec4<f32>(a1.z), b, acc[g * 8u + 6u]);
+                acc[g * 8u + 7u] = fma(vec4<f32>(a1.w), b, acc[g * 8u + 7u]);
+            }
+        }
+        // Buffer `cur` is written again two tiles later, after the next barrier: one
+        // barrier per tile suffices.
+    }
+
+    let act = (p.flags >> 4u) & 3u;
+    let has_bias = (p.flags & 1u) != 0u;
+    let has_res = (p.flags & 2u) != 0u;
+    for (var g = 0u; g < CG; g++) {
+        for (var i = 0u; i < 8u; i++) {
+            let gm = m0 + (i / 4u) * 64u + ty * 4u + i % 4u;
+            if (gm >= p.m) { continue; }
+            for (var j = 0u; j < 4u; j++) {
+                let gn = n0 + g * 64u + tx * 4u + j;
+                if (gn >= p.n) { continue; }
+                var v = acc[g * 8u + i][j] * p.alpha;
+                if (has_bias) { v += bias[gn]; }
+                v = epilogue(v, act);
+                let ci = c_base + gm * p.n + gn;
+                if (has_res) { v += R[ci]; }
+                C[ci] = v;
+            }
+        }
+    }
+}
