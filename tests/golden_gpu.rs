@@ -228,3 +228,40 @@ fn gpu_matches_cpu_with_fresh_weights() {
         assert!(e <= TOL, "{n}: GPU vs CPU {e:.3e} > {TOL:e} (seed {seed})");
     }
 }
+
+/// Every GEMM of the model on the cooperative-matrix kernel (f16 operands, f32 accumulation)
+/// on an adapter that has it: masks and boxes within the f16 bound of issue 10 (max|diff| /
+/// max|ref| ≤ 1e-2) of the official fp32 outputs, on both golden files. Everything else
+/// stays f32 (there is no f16 precision mode yet), so this bounds what f16 GEMM operands cost.
+#[test]
+fn golden_with_coop_gemm_within_f16_tolerance() {
+    let Some(g) = gpu() else {
+        return;
+    };
+    if support::coop_or_skip(&g, "golden coop").is_none() {
+        return;
+    }
+    g.set_gemm_choice(Some(samatcher::gpu::device::GemmChoice::Coop))
+        .expect("coop supported");
+    for name in ["tiny_flash_seed7", "tiny_cosine_seed7"] {
+        let file = WeightFile::open(golden_file(name)).expect("open golden file");
+        let model = SamMatcher::load(&g, &file, None).expect("load model");
+        let input = |n: &str| {
+            let t = file.get(n).unwrap().unwrap();
+            g.upload(&t.shape, &t.data).unwrap()
+        };
+        let out = model
+            .forward(&g, &input("input.img0"), &input("input.img1"))
+            .expect("forward");
+        for (key, t) in [
+            ("output.masks", &out.masks),
+            ("output.boxes0", &out.boxes0),
+            ("output.boxes1", &out.boxes1),
+        ] {
+            let refv = file.get(key).unwrap().unwrap();
+            let e = rel_err(&g.download(t).unwrap(), &refv.data);
+            println!("{name} coop GEMM on {}: {key} {e:.3e}", g.adapter_name());
+            assert!(e <= 1e-2, "{name}: {key} {e:.3e} > 1e-2 with the coop GEMM");
+        }
+    }
+}

@@ -292,14 +292,8 @@ fn split_under_small_binding_limit() {
     ];
     // Every GEMM variant through the split paths too.
     let mut list = list;
-    let gemm: Vec<Case> = list
-        .iter()
-        .filter(|c| c.kernel == "gemm")
-        .cloned()
-        .collect();
-    for (_, v) in GemmChoice::ALL {
-        list.extend(gemm.iter().map(|c| forced(c, v)));
-    }
+    let variants = gemm_variants(&list);
+    list.extend(variants);
     let s = seed();
     println!("seed {s}, max binding {} bytes", g.max_binding());
     run_all(&g, &list, s);
@@ -342,6 +336,8 @@ fn every_gemm_variant_matches_cpu() {
         "{e}"
     );
     let coop = g0.info.coop_unsupported();
+    // The mesa-coop pass of scripts/test.sh must really run the coop kernel.
+    let _ = support::coop_or_skip(&g0, "coop GEMM");
     println!(
         "{}: cooperative matrices {:?}, coop GEMM: {}",
         g0.adapter_name(),

@@ -512,3 +512,21 @@ pub fn max_rel_err(ours: &[f32], refv: &[f32]) -> f64 {
         max_diff / max_ref
     }
 }
+
+/// Whether this adapter runs the cooperative-matrix GEMM; `None` with the reason printed when
+/// it does not. Under `SAMATCHER_EXPECT_COOP=1` (set by `scripts/test.sh` for its mesa-coop
+/// pass) an adapter without it fails the test instead of skipping.
+pub fn coop_or_skip(g: &samatcher::gpu::Gpu, what: &str) -> Option<()> {
+    match g.info.coop_unsupported() {
+        None => Some(()),
+        Some(why) => {
+            assert!(
+                std::env::var("SAMATCHER_EXPECT_COOP").as_deref() != Ok("1"),
+                "{what}: SAMATCHER_EXPECT_COOP=1 but `{}` cannot run the coop GEMM: {why}",
+                g.adapter_name()
+            );
+            println!("{what}: skipped, coop GEMM not supported here ({why})");
+            None
+        }
+    }
+}
