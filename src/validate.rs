@@ -1646,7 +1646,26 @@ pub struct BenchRow {
 }
 
 /// Median wall time of `iters` runs after one warm-up (each run is submitted and waited for).
+/// A case whose forced GEMM variant the adapter cannot run is an error saying
+/// `not supported here` (check [`unsupported_reason`] first to list it instead).
 pub fn bench_case(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
+    if let Some(why) = unsupported_reason(gpu, c) {
+        return Err(crate::error::Error::Other(format!(
+            "not supported here: {why}"
+        )));
+    }
+    let prev = match c.gemm {
+        Some(g) => Some(gpu.set_gemm_choice(Some(g))?),
+        None => None,
+    };
+    let r = bench_inner(gpu, c, iters);
+    if let Some(p) = prev {
+        gpu.set_gemm_choice(p)?;
+    }
+    r
+}
+
+fn bench_inner(gpu: &Gpu, c: &Case, iters: usize) -> Result<BenchRow> {
     let data = make_inputs(&c.inputs, 1);
     let gi: Vec<_> = c
         .inputs

@@ -262,6 +262,15 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         }
         let mut rows = Vec::new();
         for c in validate::cases(a.full_shapes) {
+            if let Some(why) = validate::unsupported_reason(&gpu, &c) {
+                if !a.json {
+                    println!(
+                        "{:<12} {:<58} not supported here ({why})",
+                        c.kernel, c.label
+                    );
+                }
+                continue;
+            }
             let r = validate::bench_case(&gpu, &c, a.iters)?;
             if !a.json {
                 let gf = if r.gflops > 0.0 {
