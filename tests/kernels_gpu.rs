@@ -7,7 +7,7 @@ mod support;
 use samatcher::cpu::Cpu;
 use samatcher::gpu::device::GemmChoice;
 use samatcher::gpu::{AdapterChoice, Gpu};
-use samatcher::validate::{cases, forced, gemm_variants, random_cases, run_case, Case};
+use samatcher::validate::{cases, forced, random_cases, run_case, Case};
 use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
