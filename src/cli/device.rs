@@ -139,6 +139,31 @@ pub fn info(a: &InfoArgs) -> Result<()> {
         i.timestamps,
         i.immediates
     );
+    let configs: Vec<String> = i.coop_configs.iter().map(|c| c.to_string()).collect();
+    println!(
+        "cooperative matrices: {}{}",
+        i.cooperative_matrix,
+        if configs.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", configs.join(", "))
+        }
+    );
+    println!(
+        "gemm variants: tiled yes, subgroup {}, simt yes, coop {}{}",
+        if i.subgroups && i.subgroup_min_size == 8 && i.subgroup_max_size == 8 {
+            "yes"
+        } else {
+            "no"
+        },
+        match i.coop_unsupported() {
+            None => format!("yes ({0}x{0} f16->f32)", i.coop_f16_size().unwrap_or(0)),
+            Some(why) => format!("not supported here ({why})"),
+        },
+        i.gemm_override
+            .map(|g| format!("; forced: {}", g.name()))
+            .unwrap_or_default()
+    );
     println!(
         "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations/workgroup, {} workgroups/dim, immediates {} B, offset alignment {} B",
         i.max_storage_binding >> 20,
@@ -173,23 +198,27 @@ pub fn validate_cmd(a: &ValidateArgs) -> Result<()> {
                 o.label,
                 o.rel_err,
                 o.tol,
-                if o.pass { "PASS" } else { "FAIL" },
+                o.verdict(),
                 o.gpu_ms,
                 o.note
             );
         }
         rows.push(o);
     }
-    let failed = rows.iter().filter(|o| !o.pass).count();
+    let failed = rows.iter().filter(|o| o.supported && !o.pass).count();
+    let unsupported = rows.iter().filter(|o| !o.supported).count();
+    let passed = rows.iter().filter(|o| o.pass).count();
     if a.json {
-        let v = serde_json::json!({ "adapter": gpu.info.adapter, "seed": a.seed, "cases": rows, "failed": failed });
+        let v = serde_json::json!({ "adapter": gpu.info.adapter, "seed": a.seed, "cases": rows,
+            "passed": passed, "failed": failed, "not_supported": unsupported });
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     } else {
         println!(
-            "{} cases, {} passed, {} failed",
+            "{} cases, {} passed, {} failed, {} not supported here",
             rows.len(),
-            rows.len() - failed,
-            failed
+            passed,
+            failed,
+            unsupported
         );
     }
     if failed > 0 {
@@ -261,6 +290,15 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         );
         let mut rows = Vec::new();
         for c in validate::cases(a.full_shapes) {
+            if let Some(why) = validate::unsupported_reason(&gpu, &c) {
+                say!(
+                    a.json,
+                    "{:<12} {:<58} not supported here ({why})",
+                    c.kernel,
+                    c.label
+                );
+                continue;
+            }
             let r = validate::bench_case(&gpu, &c, a.iters, peak.as_ref())?;
             say!(
                 a.json,

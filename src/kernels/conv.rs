@@ -57,7 +57,7 @@ const BLOCK: usize = 32;
 /// subgroup kernel (CPU adapters with 8-lane subgroups; `SAMATCHER_GEMM` forces either), the
 /// workgroup kernel otherwise.
 fn kernels_for(gpu: &Gpu) -> (&'static Kernel, &'static Kernel) {
-    match super::gemm::variant(gpu, 4, true) {
+    match super::gemm::variant(gpu, 4, 4, 4, true) {
         super::gemm::Variant::Subgroup8 => (&CONV2D_SG8, &CONV_T2X2_SG8),
         _ => (&CONV2D_TILED, &CONV_T2X2_TILED),
     }
