@@ -67,6 +67,21 @@ pub struct BenchArgs {
     /// lavapipe at the full 1024² config. Its time includes pipeline compilation.
     #[arg(long)]
     pub once: bool,
+    /// The CPU backend only (no adapter is opened, no GPU forward): load, per-stage times,
+    /// median forward and peak RSS. Needs `--model`.
+    #[arg(long, conflicts_with_all = ["kernels", "no_cpu", "once"], requires = "model")]
+    pub cpu_only: bool,
+    /// CPU backend threads (default: `SAMATCHER_THREADS`, else every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// With `--model random`: also write the seeded random weights to this safetensors file
+    /// (official names; e.g. for `scripts/bench_pytorch.py`, so both sides run the same weights).
+    #[arg(long)]
+    pub write_model: Option<PathBuf>,
+    /// With `--model random`: the fuser's single blocks use cosine attention (`logit_scale`
+    /// keys), as the official code does without flash-attn (on a CPU); default: dot product.
+    #[arg(long)]
+    pub cosine_fuser: bool,
     /// Machine-readable output.
     #[arg(long)]
     pub json: bool,
@@ -91,6 +106,9 @@ pub struct ForwardArgs {
     /// Run on the CPU reference backend instead of the GPU.
     #[arg(long)]
     pub cpu: bool,
+    /// CPU backend threads (default: `SAMATCHER_THREADS`, else every core).
+    #[arg(long, requires = "cpu")]
+    pub threads: Option<usize>,
     /// Also write every intermediate (`inter.*`, the golden files' names).
     #[arg(long)]
     pub intermediates: bool,
@@ -213,6 +231,15 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
             "nothing to bench: pass --kernels and/or --model FILE|random".into(),
         ));
     }
+    if (a.write_model.is_some() || a.cosine_fuser) && a.model.as_deref() != Some("random") {
+        return Err(Error::Input(
+            "--write-model and --cosine-fuser are about seeded random weights: they need --model random".into(),
+        ));
+    }
+    crate::cpu::init_threads(a.threads)?;
+    if a.cpu_only {
+        return bench_cpu_only(a);
+    }
     let gpu = a.adapter.open()?;
     let mut report = serde_json::Map::new();
     report.insert(
@@ -253,22 +280,7 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         );
     }
     if let Some(m) = &a.model {
-        let mut cfg = load_config(&a.config)?;
-        if a.full {
-            cfg = Some(Config::official());
-        }
-        let file = if m == "random" {
-            let c = match &cfg {
-                Some(c) => c.clone(),
-                None => Config::from_json(include_str!("../../configs/tiny.json"))?,
-            };
-            say!(a.json, "model: seeded random weights (outputs are not meaningful), config image {} d_model {}", c.image_size, c.d_model);
-            let f = random_weights(&c, 7, SingleAttn::Dot)?;
-            cfg = Some(c);
-            f
-        } else {
-            WeightFile::open(m)?
-        };
+        let (file, cfg) = bench_weights(m, a)?;
         report.insert("model".into(), bench_model(&gpu, &file, cfg.clone(), a)?);
     }
     if a.json {
@@ -276,6 +288,145 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
             "{}",
             serde_json::to_string_pretty(&serde_json::Value::Object(report)).unwrap_or_default()
         );
+    }
+    Ok(())
+}
+
+/// The weight file and config of `bench --model M`: a file, or seeded random weights (written
+/// to `--write-model` when asked).
+fn bench_weights(m: &str, a: &BenchArgs) -> Result<(WeightFile, Option<Config>)> {
+    let mut cfg = load_config(&a.config)?;
+    if a.full {
+        cfg = Some(Config::official());
+    }
+    if m != "random" {
+        return Ok((WeightFile::open(m)?, cfg));
+    }
+    let c = match &cfg {
+        Some(c) => c.clone(),
+        None => Config::from_json(include_str!("../../configs/tiny.json"))?,
+    };
+    say!(
+        a.json,
+        "model: seeded random weights (outputs are not meaningful), config image {} d_model {}",
+        c.image_size,
+        c.d_model
+    );
+    let single = if a.cosine_fuser {
+        SingleAttn::Cosine
+    } else {
+        SingleAttn::Dot
+    };
+    let f = random_weights(&c, 7, single)?;
+    if let Some(path) = &a.write_model {
+        crate::fsutil::prepare_out_file(path)?;
+        let mut tensors = Vec::new();
+        for n in f.names() {
+            if let Some(t) = f.get(n)? {
+                tensors.push((n.to_string(), t.shape, t.data));
+            }
+        }
+        let meta = f.metadata().clone();
+        let bytes = crate::pipeline::output::f32_safetensors(&tensors, Some(meta))
+            .map_err(|e| Error::Other(format!("writing {}: {e}", path.display())))?;
+        drop(tensors);
+        std::fs::write(path, bytes).map_err(|e| Error::io(path, e))?;
+        say!(a.json, "  wrote the random weights to {}", path.display());
+    }
+    Ok((f, Some(c)))
+}
+
+/// The benchmark images: a fixed pattern and its reverse (`scripts/bench_pytorch.py` builds
+/// the same two).
+fn bench_images(s: usize) -> (Vec<f32>, Vec<f32>) {
+    let img: Vec<f32> = (0..3 * s * s)
+        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+        .collect();
+    let img2: Vec<f32> = img.iter().rev().copied().collect();
+    (img, img2)
+}
+
+/// Resets the kernel's peak-RSS mark of this process (`VmHWM`), so that a later
+/// [`crate::cpu::peak_rss_bytes`] covers only what follows. Returns whether it worked.
+fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+fn gb(b: Option<u64>) -> String {
+    b.map(|b| format!("{:.2} GB", b as f64 / 1e9))
+        .unwrap_or_else(|| "n/a".into())
+}
+
+/// `bench --cpu-only`: the CPU backend alone (no adapter).
+fn bench_cpu_only(a: &BenchArgs) -> Result<()> {
+    let m = a.model.as_deref().unwrap_or("random");
+    let cpu = Cpu::new();
+    let t0 = Instant::now();
+    let (file, cfg) = bench_weights(m, a)?;
+    let model = SamMatcher::load(&cpu, &file, cfg)?;
+    // The model holds its own copy of every weight: the file is not needed any more.
+    drop(file);
+    let load_s = t0.elapsed().as_secs_f64();
+    let load_rss = crate::cpu::peak_rss_bytes();
+    let s = model.config().image_size;
+    let (img, img2) = bench_images(s);
+    let c0 = cpu.upload(&[1, 3, s, s], &img)?;
+    let c1 = cpu.upload(&[1, 3, s, s], &img2)?;
+    drop((img, img2));
+    let reset = reset_peak_rss();
+    say!(
+        a.json,
+        "CPU backend, {} threads, image {s}: load {load_s:.2}s, peak RSS after load {}",
+        rayon::current_num_threads(),
+        gb(load_rss)
+    );
+    let mut times = Vec::new();
+    let mut stages: Vec<Vec<(String, f64)>> = Vec::new();
+    let mut boxes = Vec::new();
+    for it in 0..a.iters.max(1) {
+        let _ = cpu.take_stage_times();
+        let t = Instant::now();
+        let o = model.forward(&cpu, &c0, &c1)?;
+        let sec = t.elapsed().as_secs_f64();
+        let st = cpu.take_stage_times();
+        boxes = cpu.download(&o.boxes0)?;
+        drop(o);
+        let line: Vec<String> = st.iter().map(|(n, x)| format!("{n} {x:.2}")).collect();
+        say!(
+            a.json,
+            "  forward {}: {sec:.2} s ({})",
+            it + 1,
+            line.join(", ")
+        );
+        times.push(sec);
+        stages.push(st);
+    }
+    let fwd_rss = crate::cpu::peak_rss_bytes();
+    let mut sorted = times.clone();
+    sorted.sort_by(|x, y| x.total_cmp(y));
+    let med = sorted[sorted.len() / 2];
+    say!(
+        a.json,
+        "  forward median {med:.2} s, min {:.2} s over {}; peak RSS {} {}",
+        sorted[0],
+        times.len(),
+        gb(fwd_rss),
+        if reset {
+            "(during the forwards: weights + inputs + activations)"
+        } else {
+            "(whole process: the peak mark could not be reset)"
+        }
+    );
+    say!(a.json, "  boxes0 {boxes:?}");
+    if a.json {
+        let v = serde_json::json!({
+            "backend": cpu.name(), "threads": rayon::current_num_threads(), "image_size": s,
+            "load_s": load_s, "peak_rss_load_bytes": load_rss,
+            "forward_s": times, "forward_s_median": med, "forward_s_min": sorted[0],
+            "stages_s": stages, "peak_rss_forward_bytes": fwd_rss, "peak_rss_reset": reset,
+            "boxes0": boxes,
+        });
+        println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     }
     Ok(())
 }
@@ -418,6 +569,7 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
     crate::finite::check_values("input.img0", &i0.data)?;
     crate::finite::check_values("input.img1", &i1.data)?;
     if a.cpu {
+        crate::cpu::init_threads(a.threads)?;
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {
         run_forward(&a.adapter.open()?, &file, cfg, &i0, &i1, a)

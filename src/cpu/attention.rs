@@ -1,4 +1,13 @@
-//! Multi-head attention per group with f64 logits (dot or cosine scale, RoPE, additive mask).
+//! Multi-head attention per group in f32 (dot or cosine scale, RoPE, additive mask).
+//!
+//! One task per `(group, head, query range)`. Q, K and V are read in place through strided GEMM
+//! views (a head is `d` columns of the packed `(G, N, width)` tensor); only RoPE or cosine
+//! normalisation gather a head into a contiguous copy. Queries go in blocks whose `m × Nk` f32
+//! score block stays cache-resident (the full score matrix never exists): `S = Q·Kᵀ` (GEMM), one
+//! pass of scale + mask + row max, one vectorised `exp` pass with its row sum, `O = P·V` (GEMM),
+//! and the `1/Σ` scaling on the `m × d` output. Accumulation is f32 throughout; the test
+//! `attention_f32_long_rows_against_f64` bounds the error against an f64 evaluation at the
+//! model's longest rows (4096 keys).
 
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -9,8 +18,8 @@ use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike};
 use crate::error::Result;
 use crate::rope::RopeTable;
 
-/// Queries per block: bounds the f64 logit block to `Q_BLOCK × Nk`.
-const Q_BLOCK: usize = 64;
+/// Score-block budget in f32 elements (256 KiB): a block of `m` queries has `m·Nk ≤` this.
+const BLOCK_ELEMS: usize = 64 * 1024;
 
 /// `(group, head, first query, output block)` of one task.
 type TaskOut = Result<(usize, usize, usize, Vec<f32>)>;
@@ -28,8 +37,8 @@ impl RopeTable {
     }
 }
 
-/// Gathers rows `r0..r1` of one head of `c` into f64 `(rows, d)`, with optional RoPE and L2
-/// normalisation (`x / max(‖x‖, 1e-12)`).
+/// Rows `r0..r1` of one head of `c` as a contiguous f32 `(rows, d)` block, with optional RoPE
+/// and L2 normalisation (`x / max(‖x‖, 1e-12)`, the norm summed in f64).
 #[allow(clippy::too_many_arguments)]
 fn gather(
     c: &Cols<'_, CpuTensor>,
@@ -41,28 +50,190 @@ fn gather(
     d: usize,
     rope: Option<&RopeTable>,
     normalize: bool,
-) -> Vec<f64> {
+) -> Vec<f32> {
     let cw = c.t.shape()[2];
     let data = c.t.data();
-    let mut out = vec![0f64; (r1 - r0) * d];
-    let mut tmp = vec![0f32; d];
+    let mut out = vec![0f32; (r1 - r0) * d];
     for (ri, p) in (r0..r1).enumerate() {
         let s = (g * n + p) * cw + c.start + h * d;
         let src = &data[s..s + d];
         let row = &mut out[ri * d..(ri + 1) * d];
         match rope {
-            Some(t) => {
-                t.apply(p, src, &mut tmp);
-                row.iter_mut().zip(&tmp).for_each(|(o, &v)| *o = v as f64);
-            }
-            None => row.iter_mut().zip(src).for_each(|(o, &v)| *o = v as f64),
+            Some(t) => t.apply(p, src, row),
+            None => row.copy_from_slice(src),
         }
         if normalize {
-            let norm = row.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-            row.iter_mut().for_each(|v| *v /= norm);
+            let norm = row
+                .iter()
+                .map(|&v| v as f64 * v as f64)
+                .sum::<f64>()
+                .sqrt()
+                .max(1e-12);
+            row.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
         }
     }
     out
+}
+
+/// One head of `c` for rows `r0..r1`: a contiguous copy when RoPE or normalisation apply,
+/// else a strided view straight into the tensor.
+enum Head<'a> {
+    Owned(Vec<f32>),
+    View(&'a [f32], usize),
+}
+
+impl Head<'_> {
+    fn mat(&self, d: usize) -> Mat<'_, f32> {
+        match self {
+            Head::Owned(v) => Mat::rm(v, d),
+            Head::View(s, rs) => Mat {
+                data: s,
+                rs: *rs,
+                cs: 1,
+            },
+        }
+    }
+    /// The transpose (a `d × rows` view).
+    fn mat_t(&self, d: usize) -> Mat<'_, f32> {
+        let m = self.mat(d);
+        Mat {
+            data: m.data,
+            rs: m.cs,
+            cs: m.rs,
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn head<'a>(
+    c: &Cols<'a, CpuTensor>,
+    g: usize,
+    n: usize,
+    r0: usize,
+    r1: usize,
+    h: usize,
+    d: usize,
+    rope: Option<&RopeTable>,
+    normalize: bool,
+) -> Head<'a> {
+    if rope.is_some() || normalize {
+        return Head::Owned(gather(c, g, n, r0, r1, h, d, rope, normalize));
+    }
+    let cw = c.t.shape()[2];
+    let t: &'a CpuTensor = c.t;
+    let data: &'a [f32] = t.data();
+    let s = (g * n + r0) * cw + c.start + h * d;
+    let e = if r1 > r0 {
+        (g * n + r1 - 1) * cw + c.start + h * d + d
+    } else {
+        s
+    };
+    Head::View(&data[s..e], cw)
+}
+
+/// `e^x` for `x ≤ 0` in f32, branch-free so that loops over it vectorise (Cephes `expf`:
+/// `x = n·ln2 + r`, a degree-6 polynomial in `r`, `2^n` through the exponent bits; relative
+/// error ~2 ulp). Below −87.3 the result is `e^−87.3 ≈ 1e-38` instead of a denormal or 0 —
+/// ≤ 1e-38 relative to a softmax row whose maximum contributes 1. NaN propagates.
+#[inline(always)]
+fn exp_nonpos(x: f32) -> f32 {
+    const LO: f32 = -87.3;
+    let x = if x < LO { LO } else { x };
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut y = 1.987_569_1e-4f32;
+    y = y * r + 1.398_199_9e-3;
+    y = y * r + 8.333_452e-3;
+    y = y * r + 4.166_579_6e-2;
+    y = y * r + 1.666_666_5e-1;
+    y = y * r + 5.000_000_1e-1;
+    y = y * r * r + r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    y * scale
+}
+
+#[cfg(test)]
+pub(super) fn exp_nonpos_for_test(x: f32) -> f32 {
+    exp_nonpos(x)
+}
+
+/// `row ← exp(row − max)`; returns `Σ row` (eight f32 partial sums, combined in f64).
+#[inline(always)]
+fn exp_rows_body(row: &mut [f32], mx: f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut chunks = row.chunks_exact_mut(8);
+    for c in &mut chunks {
+        for (a, x) in acc.iter_mut().zip(c.iter_mut()) {
+            *x = exp_nonpos(*x - mx);
+            *a += *x;
+        }
+    }
+    let mut tail = 0f32;
+    for x in chunks.into_remainder() {
+        *x = exp_nonpos(*x - mx);
+        tail += *x;
+    }
+    (acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64) as f32
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_rows_avx512(row: &mut [f32], mx: f32) -> f32 {
+    exp_rows_body(row, mx)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_rows_avx2(row: &mut [f32], mx: f32) -> f32 {
+    exp_rows_body(row, mx)
+}
+
+/// [`exp_rows_body`] compiled for the widest vector unit the CPU has.
+fn exp_rows(row: &mut [f32], mx: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled target feature (checked just above).
+            return unsafe { exp_rows_avx512(row, mx) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { exp_rows_avx2(row, mx) };
+        }
+    }
+    exp_rows_body(row, mx)
+}
+
+/// Softmax numerators of one logit row, in place: `row ← exp(row·sc + mask − max)`; returns
+/// the row sum. NaN logits give a NaN sum (so a NaN output), never a silent 0.
+fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
+    let mut mx = f32::NEG_INFINITY;
+    let mut nan = false;
+    match mask {
+        Some(ma) => {
+            for (x, &m) in row.iter_mut().zip(ma) {
+                *x = *x * sc + m;
+                nan |= x.is_nan();
+                mx = if *x > mx { *x } else { mx };
+            }
+        }
+        None => {
+            for x in row.iter_mut() {
+                *x *= sc;
+                nan |= x.is_nan();
+                mx = if *x > mx { *x } else { mx };
+            }
+        }
+    }
+    if nan {
+        return f32::NAN;
+    }
+    if mx == f32::NEG_INFINITY {
+        // Every logit is −∞ (a fully masked row): torch's softmax gives NaN.
+        return f32::NAN;
+    }
+    exp_rows(row, mx)
 }
 
 pub(super) fn attention(
@@ -77,15 +248,15 @@ pub(super) fn attention(
     let nk = k.t.shape()[1];
     let rope = spec.rope.as_ref().map(|r| RopeTable::new(r, d, nq.max(nk)));
     // Per-head logit multiplier.
-    let (scales, cosine): (Vec<f64>, bool) = match spec.scale {
-        AttnScale::Dot(s) => (vec![s as f64; heads], false),
+    let (scales, cosine): (Vec<f32>, bool) = match spec.scale {
+        AttnScale::Dot(s) => (vec![s; heads], false),
         AttnScale::Cosine { logit_scale } => {
             let max = 100f32.ln();
             (
                 logit_scale
                     .data()
                     .iter()
-                    .map(|&ls| ls.min(max).exp() as f64)
+                    .map(|&ls| ls.min(max).exp())
                     .collect(),
                 true,
             )
@@ -95,12 +266,12 @@ pub(super) fn attention(
     if g == 0 || nq == 0 {
         return Ok(CpuTensor::new(vec![g, nq, width], Vec::new()));
     }
-    // Tasks: (group, head, query range); K and V are gathered once per task, queries are
-    // processed in blocks of Q_BLOCK so the f64 logit block stays cache-resident.
+    let q_block = (BLOCK_ELEMS / nk.max(1)).clamp(8, 256);
+    // Tasks: (group, head, query range); K and V are prepared once per task.
     let want_tasks = 2 * rayon::current_num_threads();
     let splits = want_tasks
         .div_ceil(g * heads)
-        .clamp(1, nq.div_ceil(Q_BLOCK).max(1));
+        .clamp(1, nq.div_ceil(q_block).max(1));
     let per = nq.div_ceil(splits).max(1);
     let tasks: Vec<(usize, usize, usize)> = (0..g)
         .flat_map(|gi| (0..heads).flat_map(move |h| (0..splits).map(move |c| (gi, h, c))))
@@ -109,70 +280,56 @@ pub(super) fn attention(
         .par_iter()
         .map(|&(gi, h, c)| {
             let (q0, q1) = ((c * per).min(nq), ((c + 1) * per).min(nq));
-            let kh = gather(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine);
-            let vh = gather(&v, gi, nk, 0, nk, h, d, None, false);
+            let mut out = vec![0f32; (q1 - q0) * d];
+            if q1 == q0 {
+                return Ok((gi, h, q0, out));
+            }
+            let kh = head(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine);
+            let vh = head(&v, gi, nk, 0, nk, h, d, None, false);
             let sc = scales[h];
-            let mut out = Vec::with_capacity((q1 - q0) * d);
-            let mut s = vec![0f64; Q_BLOCK.min(q1 - q0) * nk];
-            let mut o = vec![0f64; Q_BLOCK.min(q1 - q0) * d];
+            let mut s = vec![0f32; q_block.min(q1 - q0) * nk];
             let mut r0 = q0;
             while r0 < q1 {
-                let r1 = (r0 + Q_BLOCK).min(q1);
+                let r1 = (r0 + q_block).min(q1);
                 let m = r1 - r0;
-                let qh = gather(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine);
+                let qh = head(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine);
                 let s = &mut s[..m * nk];
                 gemm(
                     m,
                     nk,
                     d,
-                    Mat::rm(&qh, d),
-                    Mat::rm_t(&kh, d),
+                    qh.mat(d),
+                    kh.mat_t(d),
                     s,
                     nk,
                     1.0,
                     false,
                     Parallelism::None,
                 )?;
+                let mut inv = vec![0f32; m];
                 for (i, row) in s.chunks_mut(nk).enumerate() {
-                    if let Some((nw, md)) = mask {
+                    let ma = mask.map(|(nw, md)| {
                         let base = ((gi % nw) * nq + r0 + i) * nk;
-                        let ma = &md[base..base + nk];
-                        for j in 0..nk {
-                            row[j] = row[j] * sc + ma[j] as f64;
-                        }
-                    } else {
-                        for x in row.iter_mut() {
-                            *x *= sc;
-                        }
-                    }
-                    let mut mx = f64::NEG_INFINITY;
-                    for &x in row.iter() {
-                        mx = mx.max(x);
-                    }
-                    let mut sum = 0f64;
-                    for x in row.iter_mut() {
-                        *x = (*x - mx).exp();
-                        sum += *x;
-                    }
-                    let inv = 1.0 / sum;
-                    for x in row.iter_mut() {
-                        *x *= inv;
-                    }
+                        &md[base..base + nk]
+                    });
+                    inv[i] = 1.0 / softmax_numerators(row, sc, ma);
                 }
-                let o = &mut o[..m * d];
+                let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
                 gemm(
                     m,
                     d,
                     nk,
                     Mat::rm(s, nk),
-                    Mat::rm(&vh, d),
+                    vh.mat(d),
                     o,
                     d,
                     1.0,
                     false,
                     Parallelism::None,
                 )?;
-                out.extend(o.iter().map(|&x| x as f32));
+                for (row, &f) in o.chunks_mut(d).zip(&inv) {
+                    row.iter_mut().for_each(|x| *x *= f);
+                }
                 r0 = r1;
             }
             Ok((gi, h, q0, out))

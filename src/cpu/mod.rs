@@ -2,7 +2,8 @@
 //!
 //! This is the reference every WGSL kernel is tested against, so it favours obvious correctness:
 //! * reductions accumulate in `f64` (LayerNorm statistics, softmax sums, convolution sums via an
-//!   `f64` GEMM, resampling taps); attention materialises its logits in `f64`;
+//!   `f64` GEMM, resampling taps); attention runs in `f32` (GEMMs for `QKᵀ` and `PV`, a
+//!   vectorised `exp`), its error bounded against an `f64` evaluation by a test;
 //! * `linear`, `matmul` and 1×1 convolutions use the `gemm` crate in `f32` (the op contract says
 //!   f32 accumulation there), parallelised with rayon;
 //! * elementwise ops evaluate in `f64` and round once to `f32`.
@@ -106,6 +107,64 @@ impl Cpu {
         marks.clear();
         out
     }
+}
+
+/// The environment variable that sets the CPU backend's thread count when no flag does.
+pub const THREADS_ENV: &str = "SAMATCHER_THREADS";
+
+/// Parses a thread count: a positive integer.
+fn parse_threads(s: &str, from: &str) -> Result<usize> {
+    match s.trim().parse::<usize>() {
+        Ok(n) if n > 0 => Ok(n),
+        _ => Err(crate::Error::Input(format!(
+            "{from}: `{s}` is not a thread count (a positive integer)"
+        ))),
+    }
+}
+
+/// Sizes the CPU backend's thread pool (rayon's global pool, which the GEMM calls share):
+/// `threads` if given, else `SAMATCHER_THREADS`, else every core. Call it once, before the
+/// first CPU op; returns the count in force. A second call with another count is refused
+/// (rayon's global pool cannot be resized).
+pub fn init_threads(threads: Option<usize>) -> Result<usize> {
+    let want = match threads {
+        Some(0) => {
+            return Err(crate::Error::Input(
+                "--threads 0: the thread count must be at least 1".into(),
+            ))
+        }
+        Some(n) => Some(n),
+        None => match std::env::var(THREADS_ENV) {
+            Ok(s) => Some(parse_threads(&s, THREADS_ENV)?),
+            Err(std::env::VarError::NotPresent) => None,
+            Err(e) => {
+                return Err(crate::Error::Input(format!("{THREADS_ENV}: {e}")));
+            }
+        },
+    };
+    let Some(n) = want else {
+        return Ok(rayon::current_num_threads());
+    };
+    match rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+    {
+        Ok(()) => Ok(n),
+        Err(_) if rayon::current_num_threads() == n => Ok(n),
+        Err(e) => Err(crate::Error::Other(format!(
+            "cannot size the CPU thread pool to {n} threads (it already runs {}): {e}",
+            rayon::current_num_threads()
+        ))),
+    }
+}
+
+/// Peak resident set size of this process in bytes (`VmHWM` of `/proc/self/status`; `None`
+/// where the system has no such file).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// Softmax of one row, in f64.

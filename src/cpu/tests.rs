@@ -732,6 +732,134 @@ fn attention_cosine_and_heads_against_naive() {
     ));
 }
 
+/// A fresh seed per run (printed, so a failure can be replayed).
+fn fresh_seed(name: &str) -> u64 {
+    let s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(1);
+    println!("{name}: seed {s}");
+    s
+}
+
+#[test]
+fn attention_exp_matches_f64() {
+    let mut worst = 0f64;
+    for i in 0..=200_000 {
+        let x = -87.0 * i as f32 / 200_000.0;
+        let got = super::attention::exp_nonpos_for_test(x) as f64;
+        let want = (x as f64).exp();
+        worst = worst.max((got - want).abs() / want);
+    }
+    assert!(worst < 4e-7, "worst relative error {worst:e}");
+    assert!(super::attention::exp_nonpos_for_test(f32::NAN).is_nan());
+    assert!(super::attention::exp_nonpos_for_test(-1e30) < 1e-37);
+}
+
+/// f32 accumulation at the model's longest softmax rows: a global Hiera-L block at 1024²
+/// (4096 tokens, head dim 72), peaked logits (std ≈ 4), against an f64 evaluation of sampled
+/// query rows. Also an odd shape (nk = 1031 with a mask) and NaN propagation.
+#[test]
+fn attention_f32_long_rows_against_f64() {
+    let cpu = Cpu::new();
+    for &(nq, nk, heads, d, masked) in &[
+        (4096usize, 4096usize, 2usize, 72usize, false),
+        (37, 1031, 3, 36, true),
+    ] {
+        let seed = fresh_seed("attention_f32_long_rows_against_f64");
+        let w = heads * d;
+        let qv: Vec<f32> = rnd(nq * w, seed).iter().map(|v| v * 2.0).collect();
+        let kv: Vec<f32> = rnd(nk * 2 * w, seed ^ 0x9e37)
+            .iter()
+            .map(|v| v * 2.0)
+            .collect();
+        let mask_v: Vec<f32> = rnd(nq * nk, seed ^ 0x51).iter().map(|v| v * 3.0).collect();
+        let q = t(&[1, nq, w], qv.clone());
+        let kvt = t(&[1, nk, 2 * w], kv.clone());
+        let mask = t(&[1, nq, nk], mask_v.clone());
+        let scale = 1.0 / (d as f32).sqrt();
+        let spec = AttnSpec {
+            heads,
+            head_dim: d,
+            scale: AttnScale::Dot(scale),
+            rope: None,
+            mask: if masked { Some(&mask) } else { None },
+        };
+        let y = cpu
+            .attention(
+                Cols::new(&q, 0, w),
+                Cols::new(&kvt, 0, w),
+                Cols::new(&kvt, w, w),
+                &spec,
+            )
+            .unwrap();
+        let (mut num, mut den) = (0f64, 0f64);
+        let rows: Vec<usize> = (0..nq).step_by((nq / 24).max(1)).chain([nq - 1]).collect();
+        for h in 0..heads {
+            for &i in &rows {
+                let mut l: Vec<f64> = (0..nk)
+                    .map(|j| {
+                        let dot: f64 = (0..d)
+                            .map(|c| {
+                                qv[i * w + h * d + c] as f64 * kv[j * 2 * w + h * d + c] as f64
+                            })
+                            .sum();
+                        dot * scale as f64
+                            + if masked {
+                                mask_v[i * nk + j] as f64
+                            } else {
+                                0.0
+                            }
+                    })
+                    .collect();
+                let mx = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let mut sum = 0f64;
+                for x in l.iter_mut() {
+                    *x = (*x - mx).exp();
+                    sum += *x;
+                }
+                for c in 0..d {
+                    let o: f64 = (0..nk)
+                        .map(|j| l[j] / sum * kv[j * 2 * w + w + h * d + c] as f64)
+                        .sum();
+                    let got = y.data()[i * w + h * d + c] as f64;
+                    assert!(got.is_finite(), "h{h} i{i} c{c}: {got}");
+                    num += (got - o) * (got - o);
+                    den += o * o;
+                }
+            }
+        }
+        let rel = (num / den).sqrt();
+        println!("nq {nq} nk {nk} heads {heads} d {d} mask {masked}: rel. error {rel:.2e}");
+        assert!(rel < 1e-5, "relative error {rel:e} (tolerance 1e-5)");
+    }
+    // A NaN in one query poisons that query's output row, and only it.
+    let mut qv = rnd(4 * 8, 3);
+    qv[8] = f32::NAN;
+    let q = t(&[1, 4, 8], qv);
+    let kvt = t(&[1, 5, 16], rnd(5 * 16, 4));
+    let spec = AttnSpec {
+        heads: 1,
+        head_dim: 8,
+        scale: AttnScale::Dot(0.3),
+        rope: None,
+        mask: None,
+    };
+    let y = cpu
+        .attention(
+            Cols::new(&q, 0, 8),
+            Cols::new(&kvt, 0, 8),
+            Cols::new(&kvt, 8, 8),
+            &spec,
+        )
+        .unwrap();
+    assert!(y.data()[8..16].iter().all(|v| v.is_nan()));
+    assert!(y.data()[..8]
+        .iter()
+        .chain(&y.data()[16..])
+        .all(|v| v.is_finite()));
+}
+
 #[test]
 fn select_masks_both_branches() {
     let cpu = Cpu::new();
