@@ -87,9 +87,12 @@ def main():
     # The file holds what the forward reads; the official model also has never-run modules
     # (memory attention/encoder, object pointers, ...), which keep their initial values.
     loaded = set(sd)
-    run_prefixes = ("image_encoder.", "fuser.", "sam_mask_decoder.", "sam_prompt_encoder.",
+    # Deterministic buffers (RoPE frequencies, shifted-window masks) are built at init as
+    # our loader builds them; the prompt encoder runs only its dense PE (no prompts).
+    run_prefixes = ("image_encoder.", "fuser.", "sam_mask_decoder.", "sam_prompt_encoder.pe_layer.",
                     "sparse_lemb.", "dense_lemb")
-    not_loaded_but_run = [k for k in missing if k.startswith(run_prefixes)]
+    derived = (".rope.inv_freq", "attn_mask")
+    not_loaded_but_run = [k for k in missing if k.startswith(run_prefixes) and not k.endswith(derived)]
     del sd
     size = model.image_size
     cfg = json.loads(meta.get("samatcher.config", "{}") or "{}")
