@@ -13,19 +13,6 @@
 enable f16;
 enable wgpu_cooperative_matrix;
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,      // bit0 bias, bit1 residual, bit2 trans_b, bits 4..5 act (0 none, 1 gelu, 2 relu)
-    a_bs: u32,       // batch strides in elements (0 = shared)
-    b_bs: u32,
-    c_bs: u32,
-    alpha: f32,
-}
-
-var<immediate> p: Params;
-
 @group(0) @binding(0) var<storage, read> a_in: array<f32>;
 @group(0) @binding(1) var<storage, read> b_in: array<f32>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
@@ -48,12 +35,7 @@ var<workgroup> Cs: array<f32, WT * WT>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (CM 1
 
 // @include nan
 // @include erf
-
-fn epilogue(v: f32, act: u32) -> f32 {
-    if (act == 1u) { return gelu(v); }
-    if (act == 2u) { return relu_nan(v); }
-    return v;
-}
+// @include gemm_common
 
 @compute @workgroup_size(WG)
 fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,

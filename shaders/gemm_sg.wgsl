@@ -4,19 +4,6 @@
 // output columns and reads its B rows as vec4. Loads per FMA are what limits such drivers, and
 // this layout does 64 FMAs per vec4 load. Requires K % 4 == 0 and trans_b (Linear weights).
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,      // bit0 bias, bit1 residual, bits 4..5 act (0 none, 1 gelu, 2 relu)
-    a_bs: u32,
-    b_bs: u32,
-    c_bs: u32,
-    alpha: f32,
-}
-
-var<immediate> p: Params;
-
 @group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> B: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
@@ -25,12 +12,7 @@ var<immediate> p: Params;
 
 // @include nan
 // @include erf
-
-fn epilogue(v: f32, act: u32) -> f32 {
-    if (act == 1u) { return gelu(v); }
-    if (act == 2u) { return relu_nan(v); }
-    return v;
-}
+// @include gemm_common
 
 @compute @workgroup_size(8)
 fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {

@@ -11,19 +11,6 @@
 // not a k quad land in different banks). The next tile's loads are issued before the current
 // tile's FMAs; one barrier per tile. M and N edges are zero-filled and bounds-checked.
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,      // bit0 bias, bit1 residual, bit2 trans_b, bits 4..5 act (0 none, 1 gelu, 2 relu)
-    a_bs: u32,       // batch strides in elements (0 = shared)
-    b_bs: u32,
-    c_bs: u32,
-    alpha: f32,
-}
-
-var<immediate> p: Params;
-
 @group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> B: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
@@ -44,12 +31,7 @@ var<workgroup> Bs: array<vec4<f32>, 2u * BSZ>;  // [buf][k][n/4]
 
 // @include nan
 // @include erf
-
-fn epilogue(v: f32, act: u32) -> f32 {
-    if (act == 1u) { return gelu(v); }
-    if (act == 2u) { return relu_nan(v); }
-    return v;
-}
+// @include gemm_common
 
 @compute @workgroup_size(256)
 fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

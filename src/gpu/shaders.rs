@@ -98,6 +98,10 @@ impl From<u32> for Def {
 pub const INCLUDES: &[(&str, &str)] = &[
     ("nan", include_str!("../../shaders/nan.wgsl")),
     ("erf", include_str!("../../shaders/erf.wgsl")),
+    (
+        "gemm_common",
+        include_str!("../../shaders/gemm_common.wgsl"),
+    ),
 ];
 
 /// The source of `shader` with each `const NAME: u32 = …; // @define NAME` or
