@@ -15,6 +15,8 @@ fi
 if ! command -v c++ >/dev/null 2>&1; then apt_install g++; fi
 if ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then apt_install python3-venv python3-dev; fi
 cargo test
+# `cargo test` builds only the rlib of capi; its C tests link the cdylib and staticlib.
+cargo build -p samatcher-capi
 cargo test -p samatcher-capi
 # The wheel is built with the test build's profile, reusing its compiled engine where features agree.
 venv=target/py-venv

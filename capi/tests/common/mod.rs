@@ -45,7 +45,7 @@ pub fn lib_dir() -> PathBuf {
     for f in ["libsamatcher_capi.so", "libsamatcher_capi.a"] {
         assert!(
             d.join(f).is_file(),
-            "{} missing: cargo builds it with the tests (crate-type cdylib + staticlib)",
+            "{} missing: run `cargo build -p samatcher-capi` before its tests (`cargo test` builds only the rlib)",
             d.join(f).display()
         );
     }
