@@ -15,6 +15,17 @@
 
 use crate::error::Result;
 
+/// How the model uses a parameter tensor (see [`Backend::upload_param`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ParamRole {
+    /// The `w (N, K)` operand of [`Backend::linear`], nothing else.
+    LinearWeight,
+    /// The weight of [`Backend::conv2d`] or [`Backend::conv_transpose2x2`], nothing else.
+    ConvWeight,
+    /// Any other parameter (biases, norms, embeddings, prompts): used by any op.
+    Other,
+}
+
 /// Epilogue activation fused into [`Backend::linear`] / [`Backend::matmul`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Act {
@@ -156,6 +167,15 @@ pub trait Backend {
 
     // ---- data movement --------------------------------------------------------------------
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
+    /// Uploads a model parameter once, at load. `role` promises how the model uses the tensor
+    /// (a [`ParamRole::LinearWeight`] only ever as the `w` of [`Backend::linear`], a
+    /// [`ParamRole::ConvWeight`] only as the weight of [`Backend::conv2d`] /
+    /// [`Backend::conv_transpose2x2`]), so a backend may keep it in another precision or a
+    /// pre-packed layout for those ops. The default uploads it as any tensor.
+    fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<Self::Tensor> {
+        let _ = role;
+        self.upload(shape, data)
+    }
     /// Reads a tensor back (flushes pending work). The model calls this only at the end of a
     /// forward, or for debugging intermediates.
     fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;

@@ -21,5 +21,5 @@ pub mod source;
 pub mod tensorio;
 pub mod validate;
 
-pub use backend::{Backend, TensorLike};
+pub use backend::{Backend, ParamRole, TensorLike};
 pub use error::{Error, Result};

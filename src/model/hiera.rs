@@ -2,8 +2,10 @@
 
 use super::config::{consts, Config, HieraBlockSpec};
 use super::weights::{HostTensor, Taker};
-use super::{up, Lin, Norm, Rec};
-use crate::backend::{Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, TensorLike};
+use super::{up, up_as, Lin, Norm, Rec};
+use crate::backend::{
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, ParamRole, TensorLike,
+};
 use crate::error::{Error, Result};
 
 struct Block<B: Backend> {
@@ -73,7 +75,11 @@ impl<B: Backend> Trunk<B> {
             });
         }
         Ok(Trunk {
-            patch_w: up(be, tk.get(&format!("{p}.patch_embed.proj.weight"))?)?,
+            patch_w: up_as(
+                be,
+                tk.get(&format!("{p}.patch_embed.proj.weight"))?,
+                ParamRole::ConvWeight,
+            )?,
             patch_b: up(be, tk.get(&format!("{p}.patch_embed.proj.bias"))?)?,
             pos,
             blocks,

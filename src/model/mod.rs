@@ -15,7 +15,7 @@ pub mod weights;
 
 use std::path::Path;
 
-use crate::backend::{Act, Backend, TensorLike};
+use crate::backend::{Act, Backend, ParamRole, TensorLike};
 use crate::error::{Error, Result};
 
 pub use config::{Config, FuserConfig, PaperVariant, TrunkConfig};
@@ -51,7 +51,7 @@ pub(crate) struct Lin<B: Backend> {
 impl<B: Backend> Lin<B> {
     pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
         Ok(Lin {
-            w: up(be, tk.get(&format!("{p}.weight"))?)?,
+            w: up_as(be, tk.get(&format!("{p}.weight"))?, ParamRole::LinearWeight)?,
             b: Some(up(be, tk.get(&format!("{p}.bias"))?)?),
         })
     }
@@ -96,14 +96,19 @@ pub(crate) struct Conv<B: Backend> {
 impl<B: Backend> Conv<B> {
     pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
         Ok(Conv {
-            w: up(be, tk.get(&format!("{p}.weight"))?)?,
+            w: up_as(be, tk.get(&format!("{p}.weight"))?, ParamRole::ConvWeight)?,
             b: up(be, tk.get(&format!("{p}.bias"))?)?,
         })
     }
 }
 
 pub(crate) fn up<B: Backend>(be: &B, h: HostTensor) -> Result<B::Tensor> {
-    be.upload(&h.shape, &h.data)
+    up_as(be, h, ParamRole::Other)
+}
+
+/// Uploads a parameter for the use `role` promises (see [`Backend::upload_param`]).
+pub(crate) fn up_as<B: Backend>(be: &B, h: HostTensor, role: ParamRole) -> Result<B::Tensor> {
+    be.upload_param(&h.shape, &h.data, role)
 }
 
 /// Model outputs for a batch of `B` pairs.
