@@ -22,7 +22,11 @@ struct Params {
 var<immediate> p: Params;
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
-@group(0) @binding(1) var<storage, read> wt: array<f32>;
+// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
+// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
+alias WT = f32; // @define WT
+
+@group(0) @binding(1) var<storage, read> wt: array<WT>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
@@ -118,7 +122,7 @@ fn a2d(r: u32, k: u32, kdim: u32) -> vec4<f32> {
     var v: vec4<f32>;
     for (var i = 0u; i < 4u; i++) {
         let row = r + i;
-        v[i] = select(0.0, wt[min(row, p.co - 1u) * kdim + k], row < p.co);
+        v[i] = select(0.0, f32(wt[min(row, p.co - 1u) * kdim + k]), row < p.co);
     }
     return v;
 }
@@ -128,7 +132,7 @@ fn at2x2(r: u32, c: u32) -> vec4<f32> {
     var v: vec4<f32>;
     for (var i = 0u; i < 4u; i++) {
         let row = r + i;
-        v[i] = select(0.0, wt[c * nr + min(row, nr - 1u)], row < nr);
+        v[i] = select(0.0, f32(wt[c * nr + min(row, nr - 1u)]), row < nr);
     }
     return v;
 }

@@ -2,10 +2,14 @@
 //   C[b] = act(alpha · A[b]·op(B[b]) + bias) + R[b]
 // A (M×K) row-major, B either (N×K) ("trans_b", a Linear weight) or (K×N), f32 accumulation.
 // 64×64 output tile per 256-thread workgroup, 4×4 register tile per thread, K tiles of 16 staged
-// in workgroup memory. Any M/N/K (edges zero-filled).
+// in workgroup memory. Any M/N/K (edges zero-filled). B may be f16 (`WT`), A and C are f32.
+
+// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
+// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
+alias WT = f32; // @define WT
 
 @group(0) @binding(0) var<storage, read> A: array<f32>;
-@group(0) @binding(1) var<storage, read> B: array<f32>;
+@group(0) @binding(1) var<storage, read> B: array<WT>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
@@ -59,7 +63,7 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             var v = vec4<f32>(0.0);
             for (var j = 0u; j < 4u; j++) {
                 let gn = n0 + c4 * 4u + j;
-                if (gn < p.n && gk < p.k) { v[j] = B[b_base + gn * p.k + gk]; }
+                if (gn < p.n && gk < p.k) { v[j] = f32(B[b_base + gn * p.k + gk]); }
             }
             Bs[kk * 16u + c4] = v;
         } else {
@@ -69,7 +73,7 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             var v = vec4<f32>(0.0);
             for (var j = 0u; j < 4u; j++) {
                 let gn = n0 + c4 * 4u + j;
-                if (gn < p.n && gk < p.k) { v[j] = B[b_base + gk * p.n + gn]; }
+                if (gn < p.n && gk < p.k) { v[j] = f32(B[b_base + gk * p.n + gn]); }
             }
             Bs[kk * 16u + c4] = v;
         }

@@ -1,8 +1,8 @@
 // Cooperative-matrix GEMM (f16 operands, f32 accumulation) with the fused epilogue of gemm.wgsl:
 //   C[b] = act(alpha · A[b]·op(B[b]) + bias) + R[b]
-// A (`a_in`, M×K) row-major f32, B (`b_in`) either (N×K) ("trans_b", a Linear weight) or (K×N), f32 storage;
+// A (`a_in`, M×K) row-major f32, B (`b_in`) either (N×K) ("trans_b", a Linear weight) or (K×N), f32 or f16 (`WT`) storage;
 // C is `c_out` (A, B and C name the matrix roles in WGSL).
-// A workgroup of 4 subgroups computes a WT×WT output tile (WT = 4·CM); each subgroup owns a
+// A workgroup of 4 subgroups computes a TILE×TILE output tile (TILE = 4·CM); each subgroup owns a
 // 2×2 block of CM×CM matrix tiles. K is walked in steps of TK: A and B tiles are staged in
 // workgroup memory, converted f32→f16 on staging (zero-filled past M, N, K, so any M/N/K
 // works), and multiplied with coopMultiplyAdd. The accumulators go through workgroup memory to
@@ -13,8 +13,11 @@
 enable f16;
 enable wgpu_cooperative_matrix;
 
+// B's element type: f32, or f16 weights staged into the f16 tile as they are (`// @define`).
+alias WT = f32; // @define WT
+
 @group(0) @binding(0) var<storage, read> a_in: array<f32>;
-@group(0) @binding(1) var<storage, read> b_in: array<f32>;
+@group(0) @binding(1) var<storage, read> b_in: array<WT>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c_out: array<f32>;
@@ -25,13 +28,13 @@ alias CoopA = coop_mat8x8<f16, A>; // @define CoopA
 alias CoopB = coop_mat8x8<f16, B>; // @define CoopB
 alias CoopC = coop_mat8x8<f32, C>; // @define CoopC
 
-const WT: u32 = 4u * CM;  // workgroup output tile edge (M and N)
+const TILE: u32 = 4u * CM;  // workgroup output tile edge (M and N)
 const TK: u32 = 32u;      // K per staged tile (a multiple of CM)
 const WG: u32 = 4u * SG;  // invocations: 4 subgroups
 
-var<workgroup> As: array<f16, WT * TK>;  // [m][k], row-major
-var<workgroup> Bs: array<f16, TK * WT>;  // [k][n], row-major
-var<workgroup> Cs: array<f32, WT * WT>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (CM 16)
+var<workgroup> As: array<f16, TILE * TK>;  // [m][k], row-major
+var<workgroup> Bs: array<f16, TK * TILE>;  // [k][n], row-major
+var<workgroup> Cs: array<f32, TILE * TILE>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (CM 16)
 
 // @include nan
 // @include erf
@@ -41,8 +44,8 @@ var<workgroup> Cs: array<f32, WT * WT>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (CM 1
 fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
              @builtin(local_invocation_index) lid: u32,
              @builtin(subgroup_id) sid: u32) {
-    let n0 = wid.x * WT;
-    let m0 = wid.y * WT;
+    let n0 = wid.x * TILE;
+    let m0 = wid.y * TILE;
     let bat = wid.z;
     let a_base = bat * p.a_bs;
     let b_base = bat * p.b_bs;
@@ -61,7 +64,7 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
     for (var kt = 0u; kt < ktiles; kt++) {
         let k0 = kt * TK;
         // A tile: consecutive invocations read consecutive k of one row.
-        for (var i = lid; i < WT * TK; i += WG) {
+        for (var i = lid; i < TILE * TK; i += WG) {
             let r = i / TK;
             let kk = i % TK;
             let gm = m0 + r;
@@ -72,32 +75,32 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
         }
         // B tile, stored [k][n].
         if (trans_b) {
-            for (var i = lid; i < WT * TK; i += WG) {
+            for (var i = lid; i < TILE * TK; i += WG) {
                 let c = i / TK;
                 let kk = i % TK;
                 let gn = n0 + c;
                 let gk = k0 + kk;
-                var v = 0.0;
+                var v = WT(0.0);
                 if (gn < p.n && gk < p.k) { v = b_in[b_base + gn * p.k + gk]; }
-                Bs[kk * WT + c] = f16(v);
+                Bs[kk * TILE + c] = f16(v);
             }
         } else {
-            for (var i = lid; i < WT * TK; i += WG) {
-                let kk = i / WT;
-                let c = i % WT;
+            for (var i = lid; i < TILE * TK; i += WG) {
+                let kk = i / TILE;
+                let c = i % TILE;
                 let gn = n0 + c;
                 let gk = k0 + kk;
-                var v = 0.0;
+                var v = WT(0.0);
                 if (gn < p.n && gk < p.k) { v = b_in[b_base + gk * p.n + gn]; }
-                Bs[kk * WT + c] = f16(v);
+                Bs[kk * TILE + c] = f16(v);
             }
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk += CM) {
             let a0 = coopLoadT<CoopA>(&As[sm * TK + kk], TK);
             let a1 = coopLoadT<CoopA>(&As[(sm + CM) * TK + kk], TK);
-            let b0 = coopLoadT<CoopB>(&Bs[kk * WT + sn], WT);
-            let b1 = coopLoadT<CoopB>(&Bs[kk * WT + sn + CM], WT);
+            let b0 = coopLoadT<CoopB>(&Bs[kk * TILE + sn], TILE);
+            let b1 = coopLoadT<CoopB>(&Bs[kk * TILE + sn + CM], TILE);
             c00 = coopMultiplyAdd(a0, b0, c00);
             c01 = coopMultiplyAdd(a0, b1, c01);
             c10 = coopMultiplyAdd(a1, b0, c10);
@@ -106,18 +109,18 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
         workgroupBarrier();
     }
 
-    coopStoreT(c00, &Cs[sm * WT + sn], WT);
-    coopStoreT(c01, &Cs[sm * WT + sn + CM], WT);
-    coopStoreT(c10, &Cs[(sm + CM) * WT + sn], WT);
-    coopStoreT(c11, &Cs[(sm + CM) * WT + sn + CM], WT);
+    coopStoreT(c00, &Cs[sm * TILE + sn], TILE);
+    coopStoreT(c01, &Cs[sm * TILE + sn + CM], TILE);
+    coopStoreT(c10, &Cs[(sm + CM) * TILE + sn], TILE);
+    coopStoreT(c11, &Cs[(sm + CM) * TILE + sn + CM], TILE);
     workgroupBarrier();
 
     let act = (p.flags >> 4u) & 3u;
     let has_bias = (p.flags & 1u) != 0u;
     let has_res = (p.flags & 2u) != 0u;
-    for (var i = lid; i < WT * WT; i += WG) {
-        let gm = m0 + i / WT;
-        let gn = n0 + i % WT;
+    for (var i = lid; i < TILE * TILE; i += WG) {
+        let gm = m0 + i / TILE;
+        let gn = n0 + i % TILE;
         if (gm >= p.m || gn >= p.n) { continue; }
         var v = Cs[i] * p.alpha;
         if (has_bias) { v += bias[gn]; }

@@ -4,8 +4,12 @@
 // output columns and reads its B rows as vec4. Loads per FMA are what limits such drivers, and
 // this layout does 64 FMAs per vec4 load. Requires K % 4 == 0 and trans_b (Linear weights).
 
+// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
+// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
+alias WT = f32; // @define WT
+
 @group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
-@group(0) @binding(1) var<storage, read> B: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> B: array<vec4<WT>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
@@ -35,7 +39,7 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
         var bn: array<vec4<f32>, 4>;
         for (var j = 0u; j < 4u; j++) {
             let c = col + j;
-            bn[j] = select(vec4<f32>(0.0), B[b_base + min(c, p.n - 1u) * k4 + kk], c < p.n);
+            bn[j] = select(vec4<f32>(0.0), vec4<f32>(B[b_base + min(c, p.n - 1u) * k4 + kk]), c < p.n);
         }
         let b0 = vec4<f32>(bn[0].x, bn[1].x, bn[2].x, bn[3].x);
         let b1 = vec4<f32>(bn[0].y, bn[1].y, bn[2].y, bn[3].y);

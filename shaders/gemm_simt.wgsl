@@ -1,4 +1,4 @@
-// GPU-class SIMT GEMM (f32) with the fused epilogue of gemm.wgsl:
+// GPU-class SIMT GEMM (f32 accumulation; B f32 or f16, `WT`) with the fused epilogue of gemm.wgsl:
 //   C[b] = act(alpha · A[b]·op(B[b]) + bias) + R[b]
 // A (M×K) row-major, B either (N×K) ("trans_b", a Linear weight) or (K×N).
 // 256 invocations per workgroup compute a 128×TN block (TN = 128 or 64, `// @define`), each
@@ -11,8 +11,12 @@
 // not a k quad land in different banks). The next tile's loads are issued before the current
 // tile's FMAs; one barrier per tile. M and N edges are zero-filled and bounds-checked.
 
+// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
+// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
+alias WT = f32; // @define WT
+
 @group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
-@group(0) @binding(1) var<storage, read> B: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> B: array<vec4<WT>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
@@ -75,10 +79,10 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         if (b_active) {
             if (trans_b) {
                 let gn = n0 + bt_row;
-                if (gn < p.n && bt_q < k4) { rb = B[b_base + gn * k4 + bt_q]; }
+                if (gn < p.n && bt_q < k4) { rb = vec4<f32>(B[b_base + gn * k4 + bt_q]); }
             } else {
                 let gq = n0 / 4u + bn_q;
-                if (bn_k < p.k && gq < n4) { rb = B[b_base + bn_k * n4 + gq]; }
+                if (bn_k < p.k && gq < n4) { rb = vec4<f32>(B[b_base + bn_k * n4 + gq]); }
             }
         }
     }
@@ -112,11 +116,11 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             if (b_active) {
                 if (trans_b) {
                     let gn = n0 + bt_row;
-                    if (gn < p.n && kq0 + bt_q < k4) { rb = B[b_base + gn * k4 + kq0 + bt_q]; }
+                    if (gn < p.n && kq0 + bt_q < k4) { rb = vec4<f32>(B[b_base + gn * k4 + kq0 + bt_q]); }
                 } else {
                     let gk = (kt + 1u) * TK + bn_k;
                     let gq = n0 / 4u + bn_q;
-                    if (gk < p.k && gq < n4) { rb = B[b_base + gk * n4 + gq]; }
+                    if (gk < p.k && gq < n4) { rb = vec4<f32>(B[b_base + gk * n4 + gq]); }
                 }
             }
         }

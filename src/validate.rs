@@ -246,6 +246,10 @@ pub struct Case {
     /// For kernels that round their operands to f16 (the coop GEMM): a second bound, against
     /// the CPU reference run on the f16-rounded operands (inputs 0 and 1) with f32 arithmetic.
     pub f16_emulated_tol: Option<f64>,
+    /// The weight (input 1 of a linear or conv) is uploaded as f16, as in f16 precision: the
+    /// f16-weight build of the kernel runs, and `f16_emulated_tol` bounds the error against the
+    /// reference on the f16-rounded weight. Needs `SHADER_F16` (else `not supported here`).
+    pub f16_weight: bool,
 }
 
 /// The coop GEMM's bound against the f32 reference. Rounding A and B to f16 (unit roundoff
@@ -254,6 +258,15 @@ pub struct Case {
 /// both grow as √K, so the normwise relative error stays ≈ √(2/3)·u ≈ 4.0e-4 at any K (bias
 /// and residual only shrink it; GELU's slope is ≤ 1.13). The bound is 4u = 2⁻⁹ ≈ 1.95e-3.
 pub const COOP_F32_TOL: f64 = 1.0 / 512.0;
+
+/// The f16-weight kernels' bound against the f32 reference. Only the weight is rounded to f16
+/// (unit roundoff u = 2⁻¹¹; the activations and the f32 accumulation are exact as in the f32
+/// kernels): each product a·b becomes a·b·(1+δ), |δ| ≤ u, RMS u/√3 for uniform round-off,
+/// so by the argument of [`COOP_F32_TOL`] the normwise relative error is ≈ u/√3 ≈ 2.8e-4 at
+/// any K. The bound is 2u = 2⁻¹⁰ ≈ 9.8e-4. Against the reference computed on the f16-rounded
+/// weight, the f32 kernels' own tolerance applies unchanged (1e-5: the weight is converted
+/// exactly, f16 → f32).
+pub const F16W_F32_TOL: f64 = 1.0 / 1024.0;
 
 fn case(
     kernel: &'static str,
@@ -270,6 +283,7 @@ fn case(
         tol,
         gemm: None,
         f16_emulated_tol: None,
+        f16_weight: false,
     }
 }
 
@@ -351,7 +365,23 @@ fn gemm_dims(op: &Op, inputs: &[Input]) -> Option<(usize, usize, usize, bool)> {
 
 /// Why `c`'s forced GEMM variant cannot run on `gpu` (`None` when it can, or nothing is forced).
 pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
+    if c.f16_weight && !gpu.info.shader_f16 {
+        return Some("no SHADER_F16 (f16 weights)".into());
+    }
     let want = c.gemm?;
+    if matches!(c.op, Op::Conv2d { .. } | Op::ConvT2x2 { .. }) {
+        // The convolutions follow the GEMM's subgroup-or-not choice.
+        return match want {
+            GemmChoice::Tiled => None,
+            GemmChoice::Subgroup => {
+                let prev = gpu.set_gemm_choice(Some(want)).ok()?;
+                let got = crate::kernels::gemm::variant(gpu, 4, 4, 4, true).choice();
+                let _ = gpu.set_gemm_choice(prev);
+                (got != want).then(|| "no 8-lane subgroups for the conv kernel".into())
+            }
+            g => Some(format!("the convolutions have no {} variant", g.name())),
+        };
+    }
     if want == GemmChoice::Coop {
         if let Some(why) = gpu.info.coop_unsupported() {
             return Some(why);
@@ -422,7 +452,14 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             .inputs
             .iter()
             .zip(&data)
-            .map(|(i, d)| gpu.upload(&i.shape, d))
+            .enumerate()
+            .map(|(j, (i, d))| {
+                if c.f16_weight && j == 1 {
+                    gpu.upload_f16(&i.shape, d)
+                } else {
+                    gpu.upload(&i.shape, d)
+                }
+            })
             .collect::<Result<_>>()?;
         gpu.poison_free_buffers(f32::NAN)?;
         gpu.wait()?;
@@ -442,13 +479,19 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         let gv: Vec<Vec<f32>> = go.iter().map(|t| gpu.download(t)).collect::<Result<_>>()?;
         Ok((gv, cv, ms))
     };
-    // The f16-emulated reference: operands 0 and 1 rounded to f16, then the f32 CPU op.
+    // The f16-emulated reference: the operands the kernel rounds to f16 (the weight, input 1;
+    // with the coop GEMM input 0 too) rounded, then the f32 CPU op.
     let emulated = |gv: &[Vec<f32>]| -> Result<Option<(f64, f64)>> {
         let Some(tol) = c.f16_emulated_tol else {
             return Ok(None);
         };
         let mut d16 = data.clone();
-        for d in d16.iter_mut().take(2) {
+        let first = if c.gemm == Some(GemmChoice::Coop) {
+            0
+        } else {
+            1
+        };
+        for d in d16.iter_mut().take(2).skip(first) {
             for v in d.iter_mut() {
                 *v = half::f16::from_f32(*v).to_f32();
             }
@@ -558,6 +601,40 @@ pub fn forced(c: &Case, g: GemmChoice) -> Case {
     f
 }
 
+/// `c` with its weight (input 1) stored as f16 (label prefixed `[f16w]`): bounded by
+/// [`F16W_F32_TOL`] (or the coop bound, if larger) against the f32 reference and by `c.tol`
+/// against the reference on the f16-rounded operands.
+pub fn f16_weight(c: &Case) -> Case {
+    let mut f = c.clone();
+    f.label = format!("[f16w] {}", c.label);
+    f.f16_weight = true;
+    if f.f16_emulated_tol.is_none() {
+        f.f16_emulated_tol = Some(c.tol);
+    }
+    f.tol = c.tol.max(F16W_F32_TOL);
+    f
+}
+
+/// The f16-weight rows of a table: every linear GEMM case (automatic and each forced variant
+/// already in `all`) and every convolution (automatic, and forced `tiled` / `subgroup`, the
+/// two conv kernels).
+pub fn f16_weight_cases(all: &[Case]) -> Vec<Case> {
+    let mut v = Vec::new();
+    for c in all {
+        match c.op {
+            Op::Linear { .. } => v.push(f16_weight(c)),
+            Op::Conv2d { .. } | Op::ConvT2x2 { .. } if c.gemm.is_none() => {
+                v.push(f16_weight(c));
+                for g in [GemmChoice::Tiled, GemmChoice::Subgroup] {
+                    v.push(f16_weight(&forced(c, g)));
+                }
+            }
+            _ => {}
+        }
+    }
+    v
+}
+
 /// Whether variant `g` can serve `c`'s shape at all (on an adapter that has it): the subgroup
 /// kernel needs K % 4 == 0 and B (N, K); the SIMT kernel K % 4 == 0 and, for B (K, N),
 /// N % 4 == 0; tiled and coop take any shape.
@@ -606,6 +683,8 @@ pub fn cases(full: bool) -> Vec<Case> {
         1e-5,
     ));
     v.extend(gemm_variants(&g));
+    let f = f16_weight_cases(&v);
+    v.extend(f);
     v
 }
 
@@ -1379,6 +1458,8 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     ));
     let g = gemm_variants(&v);
     v.extend(g);
+    let f = f16_weight_cases(&v);
+    v.extend(f);
     v
 }
 
@@ -1669,7 +1750,14 @@ fn bench_inner(
         .inputs
         .iter()
         .zip(&data)
-        .map(|(i, d)| gpu.upload(&i.shape, d))
+        .enumerate()
+        .map(|(j, (i, d))| {
+            if c.f16_weight && j == 1 {
+                gpu.upload_f16(&i.shape, d)
+            } else {
+                gpu.upload(&i.shape, d)
+            }
+        })
         .collect::<Result<_>>()?;
     let _ = gpu.take_work();
     drop(c.op.apply(gpu, &gi)?);

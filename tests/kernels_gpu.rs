@@ -42,13 +42,20 @@ fn run_all(gpu: &Gpu, list: &[Case], seed: u64) -> usize {
         if !o.supported {
             assert!(!o.pass, "an unsupported case must never pass");
             unsupported += 1;
-            // Only a forced variant may be unsupported, and coop only where the adapter
-            // lacks it.
+            // Only a forced variant or f16 weights may be unsupported (f16 weights only
+            // without SHADER_F16), and coop only where the adapter lacks it.
             assert!(
-                c.gemm.is_some(),
-                "{}: unsupported without a forced variant",
+                c.gemm.is_some() || c.f16_weight,
+                "{}: unsupported without a forced variant or f16 weights",
                 c.label
             );
+            if c.f16_weight && c.gemm.is_none() {
+                assert!(
+                    !gpu.info.shader_f16,
+                    "{}: f16 weights refused on an adapter with SHADER_F16",
+                    c.label
+                );
+            }
             if c.gemm == Some(GemmChoice::Coop) {
                 assert!(
                     gpu.info.coop_unsupported().is_some(),
@@ -121,6 +128,7 @@ fn split_under_small_binding_limit() {
         tol: 1e-5,
         gemm: None,
         f16_emulated_tol: None,
+        f16_weight: false,
     };
     let list = vec![
         c(
@@ -288,12 +296,16 @@ fn split_under_small_binding_limit() {
             tol: 1e-5,
             gemm: None,
             f16_emulated_tol: None,
+            f16_weight: false,
         },
     ];
     // Every GEMM variant through the split paths too.
     let mut list = list;
     let variants = gemm_variants(&list);
     list.extend(variants);
+    // And with f16 weights.
+    let f16w = samatcher::validate::f16_weight_cases(&list);
+    list.extend(f16w);
     let s = seed();
     println!("seed {s}, max binding {} bytes", g.max_binding());
     run_all(&g, &list, s);
@@ -366,7 +378,7 @@ fn every_gemm_variant_matches_cpu() {
         assert_eq!(g.gemm_choice(), Some(v));
         let mut list: Vec<Case> = random_cases(s)
             .into_iter()
-            .filter(|c| c.kernel == "gemm" && c.gemm.is_none())
+            .filter(|c| c.kernel == "gemm" && c.gemm.is_none() && !c.f16_weight)
             .collect();
         if v == GemmChoice::Coop {
             list = list.iter().map(|c| forced(c, v)).collect();

@@ -139,3 +139,57 @@ fn params_and_bindings_match_the_wgsl() {
         );
     }
 }
+
+/// The element scalar of a storage binding's type (`array<T>`, `array<vecN<T>>`).
+fn element_scalar(m: &naga::Module, ty: naga::Handle<naga::Type>) -> naga::Scalar {
+    match &m.types[ty].inner {
+        TypeInner::Array { base, .. } => element_scalar(m, *base),
+        TypeInner::Vector { scalar, .. } | TypeInner::Scalar(scalar) => *scalar,
+        t => panic!("unexpected binding type {t:?}"),
+    }
+}
+
+/// Every binding's element type matches the kernel's dtype declaration (`Kernel::dtypes`, the
+/// table each dispatch checks its operands against): in the default build every binding is
+/// f32; in the f16-weight build (`WT` = f16) exactly the `Dt::Wt` bindings are f16.
+#[test]
+fn binding_dtypes_match_the_wgsl() {
+    use samatcher::gpu::shaders::Def;
+    use samatcher::kernels::Dt;
+    let mut f16_kernels = 0;
+    for k in all_kernels() {
+        let what = format!("{}::{}", k.shader.name(), k.entry);
+        assert!(
+            k.dtypes.is_empty() || k.dtypes.len() == k.read_only.len(),
+            "{what}: one dtype per binding"
+        );
+        let has_wt = k.dtypes.contains(&Dt::Wt);
+        let builds: Vec<(bool, Vec<(&str, Def)>)> = if has_wt {
+            vec![(false, vec![]), (true, vec![("WT", Def::Type("f16"))])]
+        } else {
+            vec![(false, vec![])]
+        };
+        for (f16, defs) in builds {
+            let src = source(k.shader, &defs).unwrap();
+            let m = naga::front::wgsl::parse_str(&src)
+                .unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(&src)));
+            for (_, g) in m.global_variables.iter() {
+                let AddressSpace::Storage { .. } = g.space else {
+                    continue;
+                };
+                let i = g.binding.as_ref().unwrap().binding as usize;
+                let s = element_scalar(&m, g.ty);
+                let want_f16 = f16 && k.dtypes.get(i) == Some(&Dt::Wt);
+                let want = if want_f16 { 2 } else { 4 };
+                assert_eq!(
+                    (s.kind, s.width),
+                    (ScalarKind::Float, want),
+                    "{what} (WT f16: {f16}): binding {i}"
+                );
+                f16_kernels += want_f16 as usize;
+            }
+        }
+    }
+    // The four GEMM variants and the four conv entry points read f16 weights.
+    assert_eq!(f16_kernels, 8);
+}

@@ -79,6 +79,81 @@ fn gemm_specialisations_validate() {
     }
 }
 
+/// The f16-weight build (`WT` = f16) of every GEMM variant and of the convolutions, with the
+/// capabilities each needs; the f16 build fails without `SHADER_FLOAT16` (the source builder
+/// adds `enable f16;` only there), the default build validates without it.
+#[test]
+fn f16_weight_specialisations_validate() {
+    use naga::valid::Capabilities as C;
+    use samatcher::kernels::gemm::coop_defines;
+    let wt = ("WT", Def::Type("f16"));
+    let base = C::SUBGROUP | C::IMMEDIATES;
+    let mut builds: Vec<(String, Shader, Vec<(&str, Def)>, C)> = vec![
+        ("gemm".into(), Shader::Gemm, vec![wt], base),
+        ("gemm_sg".into(), Shader::GemmSg, vec![wt], base),
+        ("conv_gemm".into(), Shader::Conv, vec![wt], base),
+    ];
+    for tn in [128u32, 64] {
+        builds.push((
+            format!("gemm_simt TN={tn}"),
+            Shader::GemmSimt,
+            vec![("TN", tn.into()), wt],
+            base,
+        ));
+    }
+    for (cm, sg) in [(8u32, 8u32), (8, 32), (16, 32), (16, 64)] {
+        let mut d = coop_defines(cm, sg);
+        d.push(wt);
+        builds.push((
+            format!("gemm_coop CM={cm} SG={sg}"),
+            Shader::GemmCoop,
+            d,
+            base | C::COOPERATIVE_MATRIX,
+        ));
+    }
+    for (what, shader, defs, caps) in builds {
+        let src = source(shader, &defs).unwrap();
+        assert!(src.contains("alias WT = f16;"), "{what}");
+        assert_eq!(
+            src.lines().filter(|l| l.trim() == "enable f16;").count(),
+            1,
+            "{what}: one `enable f16;`"
+        );
+        let module = naga::front::wgsl::parse_str(&src)
+            .unwrap_or_else(|e| panic!("{what} WT=f16: parse error:\n{}", e.emit_to_string(&src)));
+        let validator = |caps| {
+            let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps);
+            v.subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+                .subgroup_operations(naga::valid::SubgroupOperationSet::all());
+            v
+        };
+        validator(caps | C::SHADER_FLOAT16)
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{what} WT=f16: validation error: {e:?}"));
+        assert!(
+            validator(caps - C::SHADER_FLOAT16)
+                .validate(&module)
+                .is_err(),
+            "{what} WT=f16 validates without SHADER_FLOAT16"
+        );
+    }
+    // The default (f32) builds need no f16 (the coop kernel always does).
+    for shader in [Shader::Gemm, Shader::GemmSg, Shader::GemmSimt, Shader::Conv] {
+        let src = source(shader, &[]).unwrap();
+        assert!(
+            !src.lines().any(|l| l.trim() == "enable f16;"),
+            "{}",
+            shader.name()
+        );
+        let module = naga::front::wgsl::parse_str(&src).unwrap();
+        let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), base);
+        v.subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+            .subgroup_operations(naga::valid::SubgroupOperationSet::all());
+        v.validate(&module)
+            .unwrap_or_else(|e| panic!("{} f32 build without f16: {e:?}", shader.name()));
+    }
+}
+
 #[test]
 fn define_of_the_wrong_kind_is_an_error() {
     // A type for a `const` line and a number for an `alias` line.

@@ -18,6 +18,93 @@ pub struct AdapterChoice {
     /// Force a GEMM kernel variant: `tiled`, `subgroup`, `simt` or `coop` (`SAMATCHER_GEMM`); parsed into a
     /// [`GemmChoice`] when the device opens (an unknown value is an error there).
     pub gemm: Option<String>,
+    /// The model's precision on this device (`None`: `SAMATCHER_PRECISION`, else f32); `f16`
+    /// needs `SHADER_F16` (the device refuses to open without it).
+    pub precision: Option<Precision>,
+}
+
+/// The precision the model runs in on the GPU (`--precision`, `SAMATCHER_PRECISION`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Everything f32: exact official parity (the default).
+    #[default]
+    F32,
+    /// Linear and conv weights stored as f16 (converted once at load), read by the GEMM and
+    /// conv kernels with f32 accumulation; activations stay f32. Needs `SHADER_F16`; the coop
+    /// GEMM serves the linear layers where the adapter has cooperative matrices.
+    F16,
+}
+
+impl Precision {
+    pub const ALL: [(&'static str, Precision); 2] =
+        [("f32", Precision::F32), ("f16", Precision::F16)];
+
+    /// The name as `--precision` spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+        }
+    }
+
+    /// `f32` or `f16` (case-insensitive); anything else is an error naming `what`.
+    pub fn parse_for(s: &str, what: &str) -> Result<Self> {
+        Self::ALL
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(s.trim()))
+            .map(|&(_, v)| v)
+            .ok_or_else(|| {
+                Error::Config(format!("unknown precision `{s}` ({what}; valid: f32, f16)"))
+            })
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        Self::parse_for(s, "--precision")
+    }
+
+    /// `SAMATCHER_PRECISION` (unset or empty: `None`; an unknown value is an error).
+    pub fn from_env() -> Result<Option<Self>> {
+        match std::env::var("SAMATCHER_PRECISION") {
+            Ok(v) if !v.trim().is_empty() => Self::parse_for(&v, "SAMATCHER_PRECISION").map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    /// `flag`, else `SAMATCHER_PRECISION`, else f32.
+    pub fn resolve(flag: Option<Self>) -> Result<Self> {
+        match flag {
+            Some(p) => Ok(p),
+            None => Ok(Self::from_env()?.unwrap_or_default()),
+        }
+    }
+
+    /// The check of the CPU backend: it is the f32 reference, so f16 is an error.
+    pub fn check_cpu(self) -> Result<()> {
+        match self {
+            Precision::F32 => Ok(()),
+            Precision::F16 => Err(Error::Config(
+                "precision f16 is a GPU mode: the CPU reference runs f32 (use --precision f32, or a GPU backend)"
+                    .into(),
+            )),
+        }
+    }
+
+    /// The check of a device: f16 needs `SHADER_F16`.
+    pub fn check_device(self, adapter: &str, shader_f16: bool) -> Result<()> {
+        if self == Precision::F16 && !shader_f16 {
+            return Err(Error::Device(format!(
+                "precision f16 needs the SHADER_F16 feature, which adapter `{adapter}` lacks (use --precision f32)"
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// A forced GEMM kernel variant (`SAMATCHER_GEMM`).
@@ -115,6 +202,7 @@ impl AdapterChoice {
             gemm: std::env::var("SAMATCHER_GEMM")
                 .ok()
                 .filter(|s| !s.is_empty()),
+            precision: None,
         }
     }
 
@@ -352,6 +440,8 @@ pub struct DeviceInfo {
     pub max_storage_buffers_per_stage: u32,
     /// GEMM variant forced by the adapter choice, if any.
     pub gemm_override: Option<GemmChoice>,
+    /// The model's precision on this device.
+    pub precision: Precision,
 }
 
 pub(crate) struct Opened {
@@ -365,6 +455,7 @@ pub(crate) struct Opened {
 pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     let backends = parse_backends(choice.backend.as_deref())?;
     let gemm_override = choice.gemm.as_deref().map(GemmChoice::parse).transpose()?;
+    let precision = Precision::resolve(choice.precision)?;
     let adapters = candidates(choice)?;
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(
@@ -518,7 +609,9 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
         gemm_override,
+        precision,
     };
+    precision.check_device(&info.adapter.name, info.shader_f16)?;
     if gemm_override == Some(GemmChoice::Coop) {
         if let Some(why) = info.coop_unsupported() {
             return Err(Error::Device(format!(
@@ -571,5 +664,34 @@ mod tests {
         for (n, v) in GemmChoice::ALL {
             assert_eq!(v.name(), n);
         }
+    }
+
+    #[test]
+    fn precision_parses_and_checks() {
+        assert_eq!(Precision::parse("f16").unwrap(), Precision::F16);
+        assert_eq!(Precision::parse("F32").unwrap(), Precision::F32);
+        assert_eq!(Precision::default(), Precision::F32);
+        let e = Precision::parse("fp8").unwrap_err().to_string();
+        assert!(e.contains("fp8") && e.contains("f32, f16"), "{e}");
+        let e = Precision::parse_for("half", "SAMATCHER_PRECISION")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("SAMATCHER_PRECISION"), "{e}");
+        assert_eq!(
+            Precision::resolve(Some(Precision::F16)).unwrap(),
+            Precision::F16
+        );
+        // The CPU reference runs f32 only.
+        assert!(Precision::F32.check_cpu().is_ok());
+        let e = Precision::F16.check_cpu().unwrap_err().to_string();
+        assert!(e.contains("CPU reference runs f32"), "{e}");
+        // f16 without SHADER_F16 names the missing feature.
+        assert!(Precision::F16.check_device("x", true).is_ok());
+        assert!(Precision::F32.check_device("x", false).is_ok());
+        let e = Precision::F16
+            .check_device("weak", false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("SHADER_F16") && e.contains("weak"), "{e}");
     }
 }

@@ -15,10 +15,10 @@ pub mod tensor;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-pub use device::{AdapterChoice, AdapterSummary, DeviceInfo};
+pub use device::{AdapterChoice, AdapterSummary, DeviceInfo, Precision};
 pub use pool::PoolStats;
 pub use shaders::{Def, Shader};
-pub use tensor::GpuTensor;
+pub use tensor::{DType, GpuTensor};
 
 use crate::backend::TensorLike;
 use crate::error::{Error, Result};
@@ -42,6 +42,9 @@ pub(crate) struct PipelineKey {
     pub defines: Vec<(&'static str, shaders::Def)>,
     pub overrides: Vec<(&'static str, u32)>,
     pub read_only: Vec<bool>,
+    /// The element type each binding must hold (empty: all f32), resolved from the kernel's
+    /// declaration and this specialisation's `WT` define; checked on every dispatch.
+    pub dtypes: Vec<DType>,
     /// The family's FLOP/byte count of a dispatch (ignored by `Eq`/`Hash`).
     pub cost: roofline::CostModel,
 }
@@ -52,6 +55,8 @@ pub(crate) struct Bind<'a> {
     pub offset: u64,
     pub size: u64,
     pub read_only: bool,
+    /// The element type of the bound tensor.
+    pub dtype: DType,
 }
 
 struct Recorded {
@@ -378,6 +383,15 @@ impl Gpu {
                 key.entry
             )));
         }
+        for (i, b) in binds.iter().enumerate() {
+            let want = key.dtypes.get(i).copied().unwrap_or(DType::F32);
+            if b.dtype != want {
+                return Err(Error::Device(format!(
+                    "kernel {}: binding {i} holds {} data where this kernel reads {want} (an operand of the wrong dtype for this op)",
+                    key.entry, b.dtype
+                )));
+            }
+        }
         if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 || imm.len() != key.params {
             return Err(Error::Device(format!(
                 "kernel {}: parameter block of {} bytes (its `Params` has {})",
@@ -533,11 +547,55 @@ impl Gpu {
         self.cached("dummy", || (vec![4], vec![0.0; 4]))
     }
 
-    /// Allocates an uninitialised tensor from the pool.
+    /// The model's precision on this device (see [`Precision`]).
+    pub fn precision(&self) -> Precision {
+        self.info.precision
+    }
+
+    /// Allocates an uninitialised f32 tensor from the pool.
     pub fn empty(&self, shape: &[usize]) -> Result<GpuTensor> {
+        self.empty_dtype(shape, DType::F32)
+    }
+
+    /// Allocates an uninitialised tensor of `dtype` from the pool (sized by bytes).
+    pub fn empty_dtype(&self, shape: &[usize], dtype: DType) -> Result<GpuTensor> {
         let n: usize = shape.iter().product();
-        let buf = pool::Pool::take(&self.pool, &self.device, (n.max(1) * 4) as u64, &self.info)?;
-        Ok(GpuTensor::new(shape.to_vec(), buf))
+        let bytes = (n.max(1) * dtype.size()).next_multiple_of(4) as u64;
+        let buf = pool::Pool::take(&self.pool, &self.device, bytes, &self.info)?;
+        Ok(GpuTensor::new(shape.to_vec(), dtype, buf))
+    }
+
+    /// Uploads host data as an f16 tensor (round to nearest even, once). Needs `SHADER_F16`;
+    /// a value beyond f16's range (|x| > 65504, it would become ±inf) is an error, never
+    /// an inf on the device.
+    pub fn upload_f16(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
+        crate::shape::upload(shape, data.len())?;
+        if !self.info.shader_f16 {
+            return Err(Error::Device(format!(
+                "an f16 tensor needs the SHADER_F16 feature, which adapter `{}` lacks",
+                self.info.adapter.name
+            )));
+        }
+        let mut h: Vec<half::f16> = Vec::with_capacity(data.len() + 1);
+        for (i, &v) in data.iter().enumerate() {
+            let x = half::f16::from_f32(v);
+            if x.is_infinite() && v.is_finite() {
+                return Err(Error::Input(format!(
+                    "a {shape:?} parameter holds {v} at flat index {i}, beyond f16's range (±65504): run it in f32 precision"
+                )));
+            }
+            h.push(x);
+        }
+        if h.len() % 2 == 1 {
+            h.push(half::f16::ZERO); // writes are whole 4-byte words
+        }
+        self.flush()?;
+        let t = self.empty_dtype(shape, DType::F16)?;
+        if !h.is_empty() {
+            self.queue
+                .write_buffer(t.buffer(), 0, bytemuck::cast_slice(&h));
+        }
+        Ok(t)
     }
 
     /// Uploads host data into a new tensor.
@@ -553,14 +611,14 @@ impl Gpu {
         Ok(t)
     }
 
-    /// Reads a tensor back to the host.
+    /// Reads a tensor back to the host (an f16 tensor converted to f32).
     pub fn download_f32(&self, t: &GpuTensor) -> Result<Vec<f32>> {
         let n = t.numel();
         if n == 0 {
             return Ok(Vec::new());
         }
         self.flush()?;
-        let bytes = (n * 4) as u64;
+        let bytes = t.bytes().next_multiple_of(4);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes,
@@ -589,7 +647,13 @@ impl Gpu {
             .slice(..)
             .get_mapped_range()
             .map_err(|e| Error::Device(format!("mapped range: {e}")))?;
-        let out: Vec<f32> = bytemuck::cast_slice(&view).to_vec();
+        let out: Vec<f32> = match t.dtype() {
+            DType::F32 => bytemuck::cast_slice(&view).to_vec(),
+            DType::F16 => bytemuck::cast_slice::<u8, half::f16>(&view)[..n]
+                .iter()
+                .map(|v| v.to_f32())
+                .collect(),
+        };
         drop(view);
         staging.unmap();
         Ok(out)

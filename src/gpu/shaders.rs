@@ -3,7 +3,9 @@
 //! [`Def::U32`] (array sizes, tile shapes), a tagged `alias NAME = …;` line a [`Def::Type`]
 //! (element and cooperative-matrix types). One mechanism for both: the launchers build the
 //! list, the pipeline key carries it, naga validates every specialisation in
-//! `tests/shaders_naga.rs`.
+//! `tests/shaders_naga.rs`. A [`Def::Type`] naming `f16` (e.g. `WT` = `f16`, the f16-weight
+//! build of the GEMM and conv kernels) makes the source start with `enable f16;` (unless the
+//! shader has that line already), so the f32 build needs no f16 support.
 
 use crate::error::{Error, Result};
 
@@ -110,6 +112,12 @@ pub const INCLUDES: &[(&str, &str)] = &[
 pub fn source(shader: Shader, defines: &[(&str, Def)]) -> Result<String> {
     let src = shader.text();
     let mut out = String::with_capacity(src.len() + 64);
+    let wants_f16 = defines
+        .iter()
+        .any(|(_, d)| matches!(d, Def::Type(t) if t.contains("f16")));
+    if wants_f16 && !src.lines().any(|l| l.trim() == "enable f16;") {
+        out.push_str("enable f16;\n");
+    }
     let mut seen = vec![false; defines.len()];
     for line in src.lines() {
         if let Some(name) = line.trim().strip_prefix("// @include ") {

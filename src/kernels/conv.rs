@@ -3,7 +3,7 @@
 //! a workgroup variant for GPUs. Split over the batch when a tensor exceeds the binding limit
 //! or the grid limit.
 
-use super::{bytes_of, chunks, key, params, range, whole, Kernel};
+use super::{bytes_of, chunks, key_with, params, range, whole, wt_defines, Dt, Kernel};
 use crate::backend::TensorLike;
 use crate::error::{Error, Result};
 use crate::gpu::roofline::{read_params, Work};
@@ -24,30 +24,37 @@ params! { Params {
     has_bias: u32,
 } }
 
+/// Input, bias and output f32; the weight is `WT` (f16 in f16 precision).
+const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32];
+
 const CONV2D_SG8: Kernel = Kernel::new(
     Shader::Conv,
     "conv2d_sg8",
     &[true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 const CONV_T2X2_SG8: Kernel = Kernel::new(
     Shader::Conv,
     "conv_t2x2_sg8",
     &[true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 const CONV2D_TILED: Kernel = Kernel::new(
     Shader::Conv,
     "conv2d_tiled",
     &[true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 const CONV_T2X2_TILED: Kernel = Kernel::new(
     Shader::Conv,
     "conv_t2x2_tiled",
     &[true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 pub(crate) const KERNELS: [Kernel; 4] = [CONV2D_SG8, CONV_T2X2_SG8, CONV2D_TILED, CONV_T2X2_TILED];
 
 /// Rows and columns of the output block one workgroup computes.
@@ -119,7 +126,8 @@ pub fn conv2d(
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
     let y = gpu.empty(&[n, co, oh, ow])?;
-    let k = key(kernels_for(gpu).0);
+    let k = key_with(kernels_for(gpu).0, wt_defines(w.dtype()));
+    let dummy = gpu.dummy()?;
     let parts = chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")?;
     for (s, len) in grid_chunks(gpu, parts, oh * ow, "conv2d")? {
         let p = Params {
@@ -141,7 +149,7 @@ pub fn conv2d(
             &[
                 range(x, s * ci * h * wd, len * ci * h * wd, true),
                 whole(w, true),
-                whole(b.unwrap_or(w), true),
+                whole(b.unwrap_or(&dummy), true),
                 range(&y, s * co * oh * ow, len * co * oh * ow, false),
             ],
             bytes_of(&p),
@@ -163,7 +171,8 @@ pub fn conv_transpose2x2(
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
-    let k = key(kernels_for(gpu).1);
+    let k = key_with(kernels_for(gpu).1, wt_defines(w.dtype()));
+    let dummy = gpu.dummy()?;
     let parts = chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")?;
     for (s, len) in grid_chunks(gpu, parts, h * wd, "conv_transpose2x2")? {
         let p = Params {
@@ -185,7 +194,7 @@ pub fn conv_transpose2x2(
             &[
                 range(x, s * ci * h * wd, len * ci * h * wd, true),
                 whole(w, true),
-                whole(b.unwrap_or(w), true),
+                whole(b.unwrap_or(&dummy), true),
                 range(&y, s * co * 4 * h * wd, len * co * 4 * h * wd, false),
             ],
             bytes_of(&p),

@@ -3,10 +3,10 @@
 //! subgroup, GPU-class SIMT, cooperative matrix). Rows (linear) or batches (matmul) are split
 //! so every binding fits the adapter's storage-binding limit.
 
-use super::{bytes_of, chunks, key, key_with, params, range, whole, Kernel};
+use super::{bytes_of, chunks, key_with, params, range, whole, wt_defines, Dt, Kernel};
 use crate::backend::{Act, TensorLike};
 use crate::error::{Error, Result};
-use crate::gpu::{Bind, Gpu, GpuTensor, Shader};
+use crate::gpu::{Gpu, GpuTensor, Precision, Shader};
 
 params! { Params {
     m: u32,
@@ -19,30 +19,38 @@ params! { Params {
     alpha: f32,
 } }
 
+/// A and C (and bias, residual) are f32; B is the weight type `WT` (f16 weights in f16
+/// precision).
+const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
+
 const GEMM: Kernel = Kernel::new(
     Shader::Gemm,
     "gemm",
     &[true, true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 const GEMM_SG8: Kernel = Kernel::new(
     Shader::GemmSg,
     "gemm_sg8",
     &[true, true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 const GEMM_SIMT: Kernel = Kernel::new(
     Shader::GemmSimt,
     "gemm_simt",
     &[true, true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 const GEMM_COOP: Kernel = Kernel::new(
     Shader::GemmCoop,
     "gemm_coop",
     &[true, true, true, true, false],
     Params::LAYOUT,
-);
+)
+.with_dtypes(DTYPES);
 pub(crate) const KERNELS: [Kernel; 4] = [GEMM, GEMM_SG8, GEMM_SIMT, GEMM_COOP];
 
 const TILE: usize = 64;
@@ -132,6 +140,23 @@ pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Varian
     }
 }
 
+/// The variant of a `linear` (weights (N, K)): in f16 precision the coop kernel where the
+/// adapter has it and nothing is forced (f16 weights, f32 accumulation), else [`variant`].
+/// (`matmul`, whose operands are activations such as the mask logits' factors, never switches
+/// to f16 operands by itself.)
+pub fn linear_variant(gpu: &Gpu, m: usize, n: usize, k: usize) -> Variant {
+    let info = &gpu.info;
+    if gpu.precision() == Precision::F16 && gpu.gemm_choice().is_none() {
+        if let (Some(cm), None) = (info.coop_f16_size(), info.coop_unsupported()) {
+            return Variant::Coop {
+                cm,
+                sg: info.subgroup_min_size,
+            };
+        }
+    }
+    variant(gpu, m, n, k, true)
+}
+
 /// The `// @define`s of the coop kernel for matrix tiles of `cm` and subgroups of `sg` lanes.
 pub fn coop_defines(cm: u32, sg: u32) -> Vec<(&'static str, crate::gpu::Def)> {
     use crate::gpu::Def;
@@ -167,28 +192,36 @@ fn grid3(gpu: &Gpu, g: [usize; 3]) -> Result<[u32; 3]> {
     Ok([g[0] as u32, g[1] as u32, g[2] as u32])
 }
 
+/// The pipeline key and grid of variant `v` for B elements of type `b_dtype` (the `WT`
+/// specialisation).
 fn kernel_for(
     gpu: &Gpu,
     v: Variant,
     m: usize,
     n: usize,
     batch: usize,
+    b_dtype: crate::gpu::DType,
 ) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
+    let wt = wt_defines(b_dtype);
+    let with = |mut d: Vec<(&'static str, crate::gpu::Def)>| {
+        d.extend(wt.iter().copied());
+        d
+    };
     match v {
-        Variant::Tiled => Ok((key(&GEMM), groups(gpu, m, n, batch)?)),
+        Variant::Tiled => Ok((key_with(&GEMM, with(vec![])), groups(gpu, m, n, batch)?)),
         Variant::Subgroup8 => Ok((
-            key(&GEMM_SG8),
+            key_with(&GEMM_SG8, with(vec![])),
             grid3(gpu, [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch])?,
         )),
         Variant::Simt { tn } => Ok((
-            key_with(&GEMM_SIMT, vec![("TN", tn.into())]),
+            key_with(&GEMM_SIMT, with(vec![("TN", tn.into())])),
             grid3(gpu, [n.div_ceil(tn as usize), m.div_ceil(SIMT_TM), batch])?,
         )),
         Variant::Coop { cm, sg } => {
-            let wt = 4 * cm as usize;
+            let t = 4 * cm as usize;
             Ok((
-                key_with(&GEMM_COOP, coop_defines(cm, sg)),
-                grid3(gpu, [n.div_ceil(wt), m.div_ceil(wt), batch])?,
+                key_with(&GEMM_COOP, with(coop_defines(cm, sg))),
+                grid3(gpu, [n.div_ceil(t), m.div_ceil(t), batch])?,
             ))
         }
     }
@@ -234,9 +267,10 @@ pub fn linear(
     let m = x.numel() / k.max(1);
     let y = gpu.empty(&out_shape)?;
     let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
+    let dummy = gpu.dummy()?;
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
-        let var = variant(gpu, len, n, k, true);
-        let (kk, grid) = kernel_for(gpu, var, len, n, 1)?;
+        let var = linear_variant(gpu, len, n, k);
+        let (kk, grid) = kernel_for(gpu, var, len, n, 1, w.dtype())?;
         let p = Params {
             m: len as u32,
             n: n as u32,
@@ -248,10 +282,10 @@ pub fn linear(
             alpha: 1.0,
         };
         let a_b = range(x, s * k, len * k, true);
-        let bias_b = b.map(|b| whole(b, true)).unwrap_or_else(|| whole(w, true));
-        let res_b: Bind = match residual {
+        let bias_b = whole(b.unwrap_or(&dummy), true);
+        let res_b = match residual {
             Some(r) => range(r, s * n, len * n, true),
-            None => whole(w, true),
+            None => whole(&dummy, true),
         };
         gpu.dispatch(
             &kk,
@@ -284,6 +318,7 @@ pub fn matmul(
     let flags = if trans_b { 4 } else { 0 };
     let shared_b = bb == 1;
     let var = variant(gpu, m, n, k, trans_b);
+    let dummy = gpu.dummy()?;
     for (s, len) in chunks(
         gpu,
         batch,
@@ -300,7 +335,7 @@ pub fn matmul(
             c_bs: (m * n) as u32,
             alpha,
         };
-        let (kk, grid) = kernel_for(gpu, var, m, n, len)?;
+        let (kk, grid) = kernel_for(gpu, var, m, n, len, b.dtype())?;
         let b_bind = if shared_b {
             whole(b, true)
         } else {
@@ -311,8 +346,8 @@ pub fn matmul(
             &[
                 range(a, s * m * k, len * m * k, true),
                 b_bind,
-                whole(b, true),
-                whole(b, true),
+                whole(&dummy, true),
+                whole(&dummy, true),
                 range(&y, s * m * n, len * m * n, false),
             ],
             bytes_of(&p),

@@ -15,18 +15,30 @@ pub mod select;
 
 use crate::backend::*;
 use crate::error::{Error, Result};
-use crate::gpu::{Bind, Gpu, GpuTensor, PipelineKey, Shader};
+use crate::gpu::{Bind, DType, Def, Gpu, GpuTensor, PipelineKey, Precision, Shader};
 
 /// One kernel entry point, declared once next to its launcher: the shader, the bindings in
-/// binding order (`true` = `read`, `false` = `read_write`) and the layout of its immediate
-/// `Params` block. The pipeline layout is built from it, and `tests/params_layout.rs` checks it
-/// against the WGSL through naga reflection.
+/// binding order (`true` = `read`, `false` = `read_write`), the element type of each binding
+/// and the layout of its immediate `Params` block. The pipeline layout is built from it, every
+/// dispatch checks the dtypes of its operands against it, and `tests/params_layout.rs` checks
+/// it against the WGSL through naga reflection.
 #[derive(Clone, Copy, Debug)]
 pub struct Kernel {
     pub shader: Shader,
     pub entry: &'static str,
     pub read_only: &'static [bool],
+    /// Per binding (empty: every binding f32).
+    pub dtypes: &'static [Dt],
     pub params: ParamsLayout,
+}
+
+/// The element type a kernel binding holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dt {
+    F32,
+    /// The weight type `WT` of the specialisation (`// @define WT`: f32, or f16 in f16
+    /// precision).
+    Wt,
 }
 
 impl Kernel {
@@ -40,8 +52,23 @@ impl Kernel {
             shader,
             entry,
             read_only,
+            dtypes: &[],
             params,
         }
+    }
+
+    /// The same kernel with per-binding element types.
+    pub(crate) const fn with_dtypes(self, dtypes: &'static [Dt]) -> Kernel {
+        Kernel { dtypes, ..self }
+    }
+}
+
+/// The `// @define WT` of a weight dtype: none for f32 (the shader's default text), `f16`
+/// otherwise (the source builder then adds `enable f16;`).
+pub(crate) fn wt_defines(w: DType) -> Vec<(&'static str, Def)> {
+    match w {
+        DType::F32 => vec![],
+        DType::F16 => vec![("WT", Def::Type("f16"))],
     }
 }
 
@@ -132,7 +159,20 @@ pub(crate) fn key(k: &Kernel) -> PipelineKey {
 
 /// The pipeline key of `k` with `// @define` values.
 pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>) -> PipelineKey {
+    let wt = match defines.iter().find(|(n, _)| *n == "WT") {
+        Some((_, Def::Type("f16"))) => DType::F16,
+        _ => DType::F32,
+    };
+    let dtypes = k
+        .dtypes
+        .iter()
+        .map(|d| match d {
+            Dt::F32 => DType::F32,
+            Dt::Wt => wt,
+        })
+        .collect();
     PipelineKey {
+        dtypes,
         shader: k.shader,
         entry: k.entry,
         params: k.params.size,
@@ -160,18 +200,21 @@ pub(crate) fn whole(t: &GpuTensor, read_only: bool) -> Bind<'_> {
     Bind {
         buf: t.buffer(),
         offset: 0,
-        size: t.bytes().max(4),
+        size: t.bytes().next_multiple_of(4).max(4),
         read_only,
+        dtype: t.dtype(),
     }
 }
 
 /// Binds elements `[start, start+len)` of a tensor.
 pub(crate) fn range(t: &GpuTensor, start: usize, len: usize, read_only: bool) -> Bind<'_> {
+    let es = t.dtype().size();
     Bind {
         buf: t.buffer(),
-        offset: (start * 4) as u64,
-        size: (len.max(1) * 4) as u64,
+        offset: (start * es) as u64,
+        size: (len.max(1) * es).next_multiple_of(4) as u64,
         read_only,
+        dtype: t.dtype(),
     }
 }
 
@@ -258,6 +301,17 @@ impl Backend for Gpu {
 
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
         self.upload_f32(shape, data)
+    }
+
+    /// In f16 precision linear and conv weights are stored as f16 (converted once, here);
+    /// everything else as f32.
+    fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<GpuTensor> {
+        match (self.precision(), role) {
+            (Precision::F16, ParamRole::LinearWeight | ParamRole::ConvWeight) => {
+                self.upload_f16(shape, data)
+            }
+            _ => self.upload_f32(shape, data),
+        }
     }
 
     fn download(&self, t: &GpuTensor) -> Result<Vec<f32>> {
