@@ -265,3 +265,81 @@ fn golden_with_coop_gemm_within_f16_tolerance() {
         }
     }
 }
+
+/// f16 precision (linear and conv weights stored as f16, activations and accumulation f32;
+/// the coop GEMM serves the linear layers where the adapter has cooperative matrices) on
+/// every golden file: masks and boxes within 1e-2 (max|diff| / max|ref|, issue 10) of the
+/// official fp32 outputs, and the weights take less GPU memory than in f32. An adapter
+/// without SHADER_F16 must refuse f16 precision with an error naming the feature.
+#[test]
+fn golden_f16_precision_within_f16_tolerance() {
+    use samatcher::gpu::{AdapterChoice, Precision};
+    let Some(g32) = gpu() else {
+        return;
+    };
+    let mut choice = AdapterChoice::from_env();
+    choice.precision = Some(Precision::F16);
+    let g = match Gpu::new(&choice) {
+        Ok(g) => g,
+        Err(e) => {
+            assert!(
+                !g32.info.shader_f16,
+                "f16 precision refused on an adapter with SHADER_F16: {e}"
+            );
+            assert!(e.to_string().contains("SHADER_F16"), "{e}");
+            println!("f16 precision: not supported here ({e})");
+            return;
+        }
+    };
+    assert_eq!(g.precision(), Precision::F16);
+    let gemm = samatcher::kernels::gemm::linear_variant(&g, 256, 96, 64);
+    println!(
+        "f16 precision on {}: linear GEMM {:?} (coop: {})",
+        g.adapter_name(),
+        gemm,
+        g.info.coop_unsupported().unwrap_or_else(|| "yes".into())
+    );
+    for name in ["tiny_flash_seed7", "tiny_cosine_seed7"] {
+        let file = WeightFile::open(golden_file(name)).expect("open golden file");
+        let load = |be: &Gpu| {
+            be.wait().unwrap();
+            let before = be.pool_stats().live_bytes;
+            let m = SamMatcher::load(be, &file, None).expect("load model");
+            be.wait().unwrap();
+            (m, be.pool_stats().live_bytes - before)
+        };
+        let (_m32, w32) = load(&g32);
+        let (model, w16) = load(&g);
+        println!("{name}: weights {w32} B in f32, {w16} B in f16");
+        assert!(
+            (w16 as f64) < 0.75 * w32 as f64,
+            "{name}: f16 weights take {w16} B vs {w32} B in f32"
+        );
+        let input = |n: &str| {
+            let t = file.get(n).unwrap().unwrap();
+            g.upload(&t.shape, &t.data).unwrap()
+        };
+        g.poison_free_buffers(f32::NAN).unwrap();
+        let out = model
+            .forward(&g, &input("input.img0"), &input("input.img1"))
+            .expect("forward");
+        for (key, t) in [
+            ("output.masks", &out.masks),
+            ("output.boxes0", &out.boxes0),
+            ("output.boxes1", &out.boxes1),
+        ] {
+            let refv = file.get(key).unwrap().unwrap();
+            let ours = g.download(t).unwrap();
+            assert!(
+                ours.iter().all(|v| v.is_finite()),
+                "{name}: {key} not finite"
+            );
+            let e = rel_err(&ours, &refv.data);
+            println!(
+                "{name} f16 precision on {}: {key} {e:.3e}",
+                g.adapter_name()
+            );
+            assert!(e <= 1e-2, "{name}: {key} {e:.3e} > 1e-2 in f16 precision");
+        }
+    }
+}

@@ -419,3 +419,51 @@ fn both_conv_variants_match_cpu() {
         run_all(&g, &list, s);
     }
 }
+
+/// f16 tensors: a download converts to f32 (exactly the f16-rounded values), a value beyond
+/// f16's range is refused at upload, and an f16 operand where a kernel reads f32 (an
+/// activation op, the GEMM's A, a matmul output slot) is a clear error naming the dtypes,
+/// never garbage. Without SHADER_F16 the upload itself is refused.
+#[test]
+fn f16_tensors_convert_and_mismatches_are_errors() {
+    use samatcher::backend::*;
+    let Some(g) = gpu() else { return };
+    let data: Vec<f32> = (0..37).map(|i| (i as f32 - 18.3) * 0.731).collect();
+    if !g.info.shader_f16 {
+        let e = g.upload_f16(&[37], &data).unwrap_err().to_string();
+        assert!(e.contains("SHADER_F16"), "{e}");
+        return;
+    }
+    let t = g.upload_f16(&[37], &data).unwrap();
+    assert_eq!(t.dtype(), samatcher::gpu::DType::F16);
+    assert_eq!(t.bytes(), 74);
+    let back = g.download(&t).unwrap();
+    let want: Vec<f32> = data
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_f32())
+        .collect();
+    assert_eq!(back, want);
+    let e = g.upload_f16(&[2], &[1.0, 70000.0]).unwrap_err().to_string();
+    assert!(e.contains("70000") && e.contains("f16"), "{e}");
+    // Activation ops read f32 only.
+    let e = g.unary(&t, Unary::Gelu).unwrap_err().to_string();
+    assert!(e.contains("f16") && e.contains("wrong dtype"), "{e}");
+    let t2 = g.reshape(&t, &[1, 37]).unwrap();
+    let e = g.permute(&t2, &[1, 0]).unwrap_err().to_string();
+    assert!(e.contains("wrong dtype"), "{e}");
+    // The GEMM's A must be f32; its B (the weight) may be f16.
+    let w = g.upload_f16(&[5, 8], &vec![0.25; 40]).unwrap();
+    let x = g.upload(&[3, 8], &vec![1.0; 24]).unwrap();
+    let e = g
+        .linear(&w, &w, None, Act::None, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("binding 0") && e.contains("wrong dtype"), "{e}");
+    let y = g.linear(&x, &w, None, Act::None, None).unwrap();
+    assert_eq!(g.download(&y).unwrap(), vec![2.0; 15]);
+    // A conv's input must be f32.
+    let cw = g.upload_f16(&[2, 1, 1, 1], &[1.0, 2.0]).unwrap();
+    let cx = g.upload_f16(&[1, 1, 2, 2], &[1.0; 4]).unwrap();
+    let e = g.conv2d(&cx, &cw, None, 1, 0).unwrap_err().to_string();
+    assert!(e.contains("wrong dtype"), "{e}");
+}

@@ -51,6 +51,8 @@ pub struct CovisArgs {
     #[arg(long, requires = "pairs")]
     pub shard: Option<String>,
     #[command(flatten)]
+    pub precision: super::PrecisionArgs,
+    #[command(flatten)]
     pub adapter: super::AdapterArgs,
 }
 
@@ -71,6 +73,8 @@ pub struct DemoArgs {
     /// Timed repetitions after the first (warm-up) call.
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
     #[command(flatten)]
     pub adapter: super::AdapterArgs,
 }
@@ -130,9 +134,9 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
     // `-o` is checked before the adapter, the model or any image is touched.
     a.out.prepare()?;
     if a.cpu {
-        covis_with(Engine::cpu(), a)
+        covis_with(Engine::cpu_with(a.precision.precision)?, a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.adapter.choice())?;
+        let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
         let cache = super::pipeline_cache_line(&e.be);
         covis_with(e, a)?;
         if a.pairs.is_none() {
@@ -320,9 +324,9 @@ const DEMO1: &[u8] = include_bytes!("../../examples/images/slambook_3.png");
 /// `samatcher demo` entry point.
 pub fn run_demo(a: &DemoArgs) -> Result<()> {
     if a.cpu {
-        demo_with(Engine::cpu(), a)
+        demo_with(Engine::cpu_with(a.precision.precision)?, a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.adapter.choice())?;
+        let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
         demo_with(e, a)
     }
 }

@@ -42,6 +42,10 @@ pub struct ValidateArgs {
 pub struct BenchArgs {
     #[command(flatten)]
     pub adapter: AdapterArgs,
+    /// The model's precision (`--model`); the other precision's weights and peak tensor bytes
+    /// are reported too, where the adapter can run it.
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
     /// Benchmark every kernel of the validation table.
     #[arg(long)]
     pub kernels: bool,
@@ -99,6 +103,8 @@ pub struct BenchArgs {
 pub struct ForwardArgs {
     #[command(flatten)]
     pub adapter: AdapterArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
     /// Model weights (safetensors, official state_dict names).
     #[arg(long)]
     pub model: PathBuf,
@@ -282,9 +288,10 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
     }
     crate::cpu::init_threads(a.threads)?;
     if a.cpu_only {
+        a.precision.check_cpu()?;
         return bench_cpu_only(a);
     }
-    let gpu = a.adapter.open()?;
+    let gpu = a.precision.open(&a.adapter)?;
     let peak = roofline::peak(&gpu.info.adapter.name, a.peak_tflops, a.peak_gbs);
     let mut report = serde_json::Map::new();
     report.insert(
@@ -352,6 +359,9 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
             "model".into(),
             bench_model(&gpu, &file, cfg.clone(), a, peak.as_ref())?,
         );
+        if !a.once {
+            report.insert("precisions".into(), precision_memory(&file, cfg, a)?);
+        }
     }
     if a.json {
         println!(
@@ -609,8 +619,9 @@ fn bench_model(
     let stats = gpu.pool_stats();
     say!(
         a.json,
-        "GPU {}: load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}",
+        "GPU {} ({} precision): load {:.2}s, first forward {:.2}s, forward median {:.1} ms over {} (min {:.1}){}",
         gpu.adapter_name(),
+        gpu.precision(),
         load_s,
         warm_s,
         med,
@@ -674,7 +685,7 @@ fn bench_model(
     }
     Ok(serde_json::json!({
         "image_size": s,
-        "gpu": { "adapter": gpu.adapter_name(), "load_s": load_s, "first_forward_s": warm_s,
+        "gpu": { "adapter": gpu.adapter_name(), "precision": gpu.precision(), "load_s": load_s, "first_forward_s": warm_s,
                  "process_start_to_first_result_s": first_result_s, "first_over_warm": warm_s * 1e3 / med,
                  "pipeline_cache": gpu.pipeline_cache().0, "pipeline_cache_line": cache_line, "forward_ms_median": med, "forward_ms_all": times,
                  "weights_bytes": weights_bytes, "peak_tensor_bytes": stats.peak_live_bytes, "reserved_bytes": stats.reserved_bytes,
@@ -684,6 +695,56 @@ fn bench_model(
                               "total": row_json(&total, peak) } },
         "cpu": cpu_v,
     }))
+}
+
+/// Weights bytes and peak tensor bytes (the pool's high-water mark over a load and one
+/// forward) per precision, each on a freshly opened device; a precision the adapter cannot
+/// run is reported with the reason.
+fn precision_memory(
+    file: &WeightFile,
+    cfg: Option<Config>,
+    a: &BenchArgs,
+) -> Result<serde_json::Value> {
+    use crate::gpu::Precision;
+    say!(
+        a.json,
+        "memory per precision (fresh device, load + one forward):"
+    );
+    let mut rows = Vec::new();
+    for (name, p) in Precision::ALL {
+        let gpu = match Gpu::new(&super::gpu_choice(&a.adapter, Some(p))) {
+            Ok(g) => g,
+            Err(e) => {
+                say!(a.json, "  {name}: not supported here ({e})");
+                rows.push(serde_json::json!({ "precision": name, "error": e.to_string() }));
+                continue;
+            }
+        };
+        let model = SamMatcher::load(&gpu, file, cfg.clone())?;
+        gpu.wait()?;
+        let weights = gpu.pool_stats().live_bytes;
+        let s = model.config().image_size;
+        let (img, img2) = bench_images(s);
+        let i0 = gpu.upload(&[1, 3, s, s], &img)?;
+        let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
+        let o = model.forward(&gpu, &i0, &i1)?;
+        let masks = gpu.download(&o.masks)?;
+        crate::finite::check_values(&format!("the model's masks in {name} precision"), &masks)?;
+        drop(o);
+        let st = gpu.pool_stats();
+        say!(
+            a.json,
+            "  {name}: weights {:.2} MB, peak GPU tensors {:.2} MB (pool reserved {:.2} MB)",
+            weights as f64 / 1e6,
+            st.peak_live_bytes as f64 / 1e6,
+            st.reserved_bytes as f64 / 1e6
+        );
+        rows.push(
+            serde_json::json!({ "precision": name, "weights_bytes": weights,
+            "peak_tensor_bytes": st.peak_live_bytes, "reserved_bytes": st.reserved_bytes }),
+        );
+    }
+    Ok(serde_json::Value::Array(rows))
 }
 
 pub fn forward(a: &ForwardArgs) -> Result<()> {
@@ -708,10 +769,11 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
     if a.cpu {
+        a.precision.check_cpu()?;
         crate::cpu::init_threads(a.threads)?;
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {
-        run_forward(&a.adapter.open()?, &file, cfg, &i0, &i1, a)
+        run_forward(&a.precision.open(&a.adapter)?, &file, cfg, &i0, &i1, a)
     }
 }
 

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use clap::{Args, Parser, Subcommand};
 
 use crate::error::Result;
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::{AdapterChoice, Gpu, Precision};
 use crate::model::Config;
 use crate::pipeline::engine::{CovisOpts, Engine};
 use crate::source::model::ModelSource;
@@ -52,6 +52,44 @@ impl AdapterArgs {
     }
 }
 
+/// `--precision` of the commands that run the model.
+#[derive(Debug, Args, Clone, Default)]
+pub struct PrecisionArgs {
+    /// Model precision: f32 (exact official parity) or f16 (linear and conv weights stored as
+    /// f16, activations and accumulation f32; GPU only, needs SHADER_F16). Default:
+    /// `SAMATCHER_PRECISION`, else f32.
+    #[arg(long, value_parser = parse_precision)]
+    pub precision: Option<Precision>,
+}
+
+fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
+    Precision::parse(s).map_err(|e| e.to_string())
+}
+
+impl PrecisionArgs {
+    /// The adapter choice of `adapter` with this precision.
+    pub fn choice(&self, adapter: &AdapterArgs) -> AdapterChoice {
+        gpu_choice(adapter, self.precision)
+    }
+
+    /// Opens the adapter in this precision.
+    pub fn open(&self, adapter: &AdapterArgs) -> Result<Gpu> {
+        Gpu::new(&self.choice(adapter))
+    }
+
+    /// Checks that the CPU backend can run this precision (f32 only).
+    pub fn check_cpu(&self) -> Result<()> {
+        Precision::resolve(self.precision)?.check_cpu()
+    }
+}
+
+/// The adapter choice of `adapter` with `precision` (`None`: `SAMATCHER_PRECISION`).
+pub fn gpu_choice(adapter: &AdapterArgs, precision: Option<Precision>) -> AdapterChoice {
+    let mut c = adapter.choice();
+    c.precision = precision;
+    c
+}
+
 /// `--model` and friends, shared by `eval` and `match`.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct ModelArgs {
@@ -71,6 +109,9 @@ pub struct ModelArgs {
     /// Feed the model BGR (what the official DISK / LoFTR pipelines do).
     #[arg(long = "model-bgr")]
     pub model_bgr: bool,
+    /// The model's precision: f32 or f16 (GPU only; see `covis --precision`).
+    #[arg(long = "precision", requires = "model", value_parser = parse_precision)]
+    pub precision: Option<Precision>,
 }
 
 impl ModelArgs {
@@ -90,11 +131,11 @@ impl ModelArgs {
             ..Default::default()
         };
         Ok(Some(if self.model_cpu {
-            let e = Engine::cpu();
+            let e = Engine::cpu_with(self.precision)?;
             let m = e.load_model(path, cfg)?;
             Box::new(ModelSource::new(e, m, opts))
         } else {
-            let e: Engine<Gpu> = Engine::gpu(&adapter.choice())?;
+            let e: Engine<Gpu> = Engine::gpu(&gpu_choice(adapter, self.precision))?;
             let m = e.load_model(path, cfg)?;
             Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
         }))

@@ -15,7 +15,7 @@ use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
 use crate::decode::{decode_file, Decoded, SourceInfo};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::{AdapterChoice, Gpu, Precision};
 use crate::guide::region::RegionOpts;
 use crate::model::{Config, Hook, HostTensor, SamMatcher, WeightFile};
 use image::RgbImage;
@@ -143,7 +143,8 @@ pub struct Engine<B: EngineBackend> {
 }
 
 impl Engine<Gpu> {
-    /// Opens the adapter `choice` selects (see [`AdapterChoice`]).
+    /// Opens the adapter `choice` selects (see [`AdapterChoice`]), in `choice.precision`
+    /// (`None`: `SAMATCHER_PRECISION`, else f32; f16 needs `SHADER_F16`).
     pub fn gpu(choice: &AdapterChoice) -> Result<Self> {
         Ok(Engine {
             be: Gpu::new(choice)?,
@@ -155,6 +156,13 @@ impl Engine<Cpu> {
     /// The CPU reference backend.
     pub fn cpu() -> Self {
         Engine { be: Cpu::new() }
+    }
+
+    /// The CPU reference backend for `precision` (`None`: `SAMATCHER_PRECISION`, else f32):
+    /// it runs f32 only, so f16 is an error.
+    pub fn cpu_with(precision: Option<Precision>) -> Result<Self> {
+        Precision::resolve(precision)?.check_cpu()?;
+        Ok(Self::cpu())
     }
 }
 

@@ -14,7 +14,7 @@ use super::engine::{forward_host, Covis, CovisOpts, Engine, ModelInfo, RawOutput
 use crate::cpu::Cpu;
 use crate::decode::Decoded;
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::{AdapterChoice, Gpu, Precision};
 use crate::model::{Config, HostTensor};
 use image::RgbImage;
 use std::path::Path;
@@ -65,13 +65,28 @@ impl Session {
     /// Opens the device and loads a model file (config: `config`, else the file's metadata,
     /// else the official one).
     pub fn open(model: &Path, config: Option<Config>, device: &Device) -> Result<Session> {
+        Self::open_with(model, config, device, None)
+    }
+
+    /// [`Session::open`] in `precision` (`None`: `SAMATCHER_PRECISION`, else f32); f16 runs on
+    /// a GPU with `SHADER_F16` only (the CPU backend and other adapters refuse it).
+    pub fn open_with(
+        model: &Path,
+        config: Option<Config>,
+        device: &Device,
+        precision: Option<Precision>,
+    ) -> Result<Session> {
         // The model file is checked first: a missing file is reported as such, not as an
         // adapter problem.
         crate::fsutil::open_regular(model)?;
-        let gpu = |sel: Option<String>| Engine::gpu(&AdapterChoice::with_flags(None, sel));
+        let gpu = |sel: Option<String>| {
+            let mut c = AdapterChoice::with_flags(None, sel);
+            c.precision = precision;
+            Engine::gpu(&c)
+        };
         let inner = match device {
             Device::Cpu => {
-                let e = Engine::cpu();
+                let e = Engine::cpu_with(precision)?;
                 let m = e.load_model(model, config)?;
                 Inner::Cpu(e, m)
             }
@@ -87,7 +102,7 @@ impl Session {
                 }
                 Err(Error::NoAdapter(msg)) => {
                     log::info!("device auto: no GPU adapter ({msg}); using the CPU backend");
-                    let e = Engine::cpu();
+                    let e = Engine::cpu_with(precision)?;
                     let m = e.load_model(model, config)?;
                     Inner::Cpu(e, m)
                 }
