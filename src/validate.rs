@@ -446,7 +446,7 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         let co = c.op.apply(cpu, &ci)?;
         co.iter().map(|t| cpu.download(t)).collect()
     };
-    let run = || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64)> {
+    let run = || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64, bool)> {
         let cv = cpu_ref(&data)?;
         let gi: Vec<_> = c
             .inputs
@@ -467,6 +467,14 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             Some(g) => Some(gpu.set_gemm_choice(Some(g))?),
             None => None,
         };
+        // Whether the coop kernel (which rounds A to f16 too) serves this GEMM.
+        let coop = gemm_dims(&c.op, &c.inputs).is_some_and(|(m, n, k, tb)| {
+            let v = match c.op {
+                Op::Linear { .. } => crate::kernels::gemm::linear_variant(gpu, m, n, k),
+                _ => crate::kernels::gemm::variant(gpu, m, n, k, tb),
+            };
+            matches!(v, crate::kernels::gemm::Variant::Coop { .. })
+        });
         let t0 = std::time::Instant::now();
         let go = c.op.apply(gpu, &gi);
         let waited = gpu.wait();
@@ -477,20 +485,16 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         let go = go?;
         waited?;
         let gv: Vec<Vec<f32>> = go.iter().map(|t| gpu.download(t)).collect::<Result<_>>()?;
-        Ok((gv, cv, ms))
+        Ok((gv, cv, ms, coop))
     };
     // The f16-emulated reference: the operands the kernel rounds to f16 (the weight, input 1;
     // with the coop GEMM input 0 too) rounded, then the f32 CPU op.
-    let emulated = |gv: &[Vec<f32>]| -> Result<Option<(f64, f64)>> {
+    let emulated = |gv: &[Vec<f32>], coop: bool| -> Result<Option<(f64, f64)>> {
         let Some(tol) = c.f16_emulated_tol else {
             return Ok(None);
         };
         let mut d16 = data.clone();
-        let first = if c.gemm == Some(GemmChoice::Coop) {
-            0
-        } else {
-            1
-        };
+        let first = if coop { 0 } else { 1 };
         for d in d16.iter_mut().take(2).skip(first) {
             for v in d.iter_mut() {
                 *v = half::f16::from_f32(*v).to_f32();
@@ -508,8 +512,8 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
     };
     match run() {
         Err(e) => mk(f64::NAN, false, 0.0, format!("error: {e}")),
-        Ok((gv, cv, ms)) => {
-            let em = match emulated(&gv) {
+        Ok((gv, cv, ms, coop)) => {
+            let em = match emulated(&gv, coop) {
                 Ok(v) => v,
                 Err(e) => return mk(f64::NAN, false, ms, format!("error (f16 reference): {e}")),
             };
