@@ -147,3 +147,55 @@ fn bench_json_stdout_is_one_document_and_no_error_lines() {
         "error lines from `info`: {err}"
     );
 }
+
+/// `--precision f16` where it cannot run is a clear error, before anything is computed: the
+/// CPU backend runs f32 only (forward, demo, covis), an unknown `--precision` or
+/// `SAMATCHER_PRECISION` value names the valid ones.
+#[test]
+fn precision_f16_on_the_cpu_backend_is_a_clear_error() {
+    let g = support::golden_file("tiny_cosine_seed7");
+    let exe = env!("CARGO_BIN_EXE_samatcher");
+    let dir = std::env::temp_dir().join(format!("samatcher-cli-prec-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let run = |args: &[&str], env: Option<&str>| {
+        let mut c = Command::new(exe);
+        c.args(args).env_remove("SAMATCHER_PRECISION");
+        if let Some(v) = env {
+            c.env("SAMATCHER_PRECISION", v);
+        }
+        let o = c.output().unwrap();
+        assert!(!o.status.success(), "{args:?} succeeded");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let out = dir.join("o.safetensors");
+    let (gs, os) = (g.to_str().unwrap(), out.to_str().unwrap());
+    let fwd = ["forward", "--cpu", "--model", gs, "--inputs", gs, "-o", os];
+    let mut with_flag = fwd.to_vec();
+    with_flag.extend(["--precision", "f16"]);
+    let e = run(&with_flag, None);
+    assert!(e.contains("the CPU reference runs f32"), "{e}");
+    assert!(!out.exists(), "forward wrote an output");
+    let e = run(&fwd, Some("f16"));
+    assert!(e.contains("the CPU reference runs f32"), "{e}");
+    let e = run(&fwd, Some("fp8"));
+    assert!(
+        e.contains("unknown precision `fp8`") && e.contains("SAMATCHER_PRECISION"),
+        "{e}"
+    );
+    let d = dir.join("demo");
+    let e = run(
+        &[
+            "demo",
+            "--cpu",
+            "--precision",
+            "f16",
+            "-o",
+            d.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(e.contains("the CPU reference runs f32"), "{e}");
+    let e = run(&["demo", "--cpu", "--precision", "half"], None);
+    assert!(e.contains("unknown precision `half`"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -189,6 +189,15 @@ pub fn info(a: &InfoArgs) -> Result<()> {
             .unwrap_or_default()
     );
     println!(
+        "precision: {} (SAMATCHER_PRECISION; f16 {})",
+        i.precision,
+        if i.shader_f16 {
+            "available: f16 linear/conv weights"
+        } else {
+            "not supported here: no SHADER_F16"
+        }
+    );
+    println!(
         "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations/workgroup, {} workgroups/dim, immediates {} B, offset alignment {} B",
         i.max_storage_binding >> 20,
         i.max_buffer_size >> 20,
@@ -749,6 +758,9 @@ fn precision_memory(
 
 pub fn forward(a: &ForwardArgs) -> Result<()> {
     crate::fsutil::prepare_out_file(&a.output)?;
+    if a.cpu {
+        a.precision.check_cpu()?;
+    }
     let file = WeightFile::open(&a.model)?;
     let cfg = load_config(&a.config)?;
     let inputs = WeightFile::open(&a.inputs)?;
@@ -769,7 +781,6 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
     if a.cpu {
-        a.precision.check_cpu()?;
         crate::cpu::init_threads(a.threads)?;
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {

@@ -193,6 +193,18 @@ mod tests {
     use super::Device;
 
     #[test]
+    fn the_cpu_backend_refuses_f16_precision() {
+        use crate::gpu::Precision;
+        use crate::pipeline::Engine;
+        assert!(Engine::cpu_with(Some(Precision::F32)).is_ok());
+        let e = Engine::cpu_with(Some(Precision::F16))
+            .err()
+            .expect("f16 on the CPU backend")
+            .to_string();
+        assert!(e.contains("the CPU reference runs f32"), "{e}");
+    }
+
+    #[test]
     fn device_strings() {
         assert_eq!(Device::parse("auto").unwrap(), Device::Auto);
         assert_eq!(Device::parse("CPU").unwrap(), Device::Cpu);
