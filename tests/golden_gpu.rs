@@ -267,7 +267,8 @@ fn golden_with_coop_gemm_within_f16_tolerance() {
 }
 
 /// f16 precision (linear and conv weights stored as f16, activations and accumulation f32;
-/// the coop GEMM serves the linear layers where the adapter has cooperative matrices) on
+/// the adapter's automatic GEMM choice, and then the coop GEMM forced for every GEMM where the
+/// adapter has cooperative matrices) on
 /// every golden file: masks and boxes within 1e-2 (max|diff| / max|ref|, issue 10) of the
 /// official fp32 outputs, and the weights take less GPU memory than in f32. An adapter
 /// without SHADER_F16 must refuse f16 precision with an error naming the feature.
@@ -299,7 +300,15 @@ fn golden_f16_precision_within_f16_tolerance() {
         gemm,
         g.info.coop_unsupported().unwrap_or_else(|| "yes".into())
     );
-    for name in ["tiny_flash_seed7", "tiny_cosine_seed7"] {
+    let mut choices = vec![None];
+    if g.info.coop_unsupported().is_none() {
+        choices.push(Some(samatcher::gpu::device::GemmChoice::Coop));
+    }
+    for (choice, name) in choices
+        .into_iter()
+        .flat_map(|c| ["tiny_flash_seed7", "tiny_cosine_seed7"].map(|n| (c, n)))
+    {
+        g.set_gemm_choice(choice).expect("gemm choice");
         let file = WeightFile::open(golden_file(name)).expect("open golden file");
         let load = |be: &Gpu| {
             be.wait().unwrap();
@@ -336,7 +345,7 @@ fn golden_f16_precision_within_f16_tolerance() {
             );
             let e = rel_err(&ours, &refv.data);
             println!(
-                "{name} f16 precision on {}: {key} {e:.3e}",
+                "{name} f16 precision on {} (gemm {choice:?}): {key} {e:.3e}",
                 g.adapter_name()
             );
             assert!(e <= 1e-2, "{name}: {key} {e:.3e} > 1e-2 in f16 precision");

@@ -140,13 +140,18 @@ pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Varian
     }
 }
 
-/// The variant of a `linear` (weights (N, K)): in f16 precision the coop kernel where the
-/// adapter has it and nothing is forced (f16 weights, f32 accumulation), else [`variant`].
+/// The variant of a `linear` (weights (N, K)): in f16 precision the coop kernel where a GPU
+/// has it and nothing is forced (f16 weights, f32 accumulation), else [`variant`]. CPU adapters
+/// (llvmpipe) keep their subgroup kernel: they emulate the matrix ops per lane, and the coop
+/// kernel measured 3.5–4× slower there (`SAMATCHER_GEMM=coop` still forces it).
 /// (`matmul`, whose operands are activations such as the mask logits' factors, never switches
 /// to f16 operands by itself.)
 pub fn linear_variant(gpu: &Gpu, m: usize, n: usize, k: usize) -> Variant {
     let info = &gpu.info;
-    if gpu.precision() == Precision::F16 && gpu.gemm_choice().is_none() {
+    if gpu.precision() == Precision::F16
+        && gpu.gemm_choice().is_none()
+        && info.adapter.device_type != DeviceKind::Cpu
+    {
         if let (Some(cm), None) = (info.coop_f16_size(), info.coop_unsupported()) {
             return Variant::Coop {
                 cm,
