@@ -1,11 +1,15 @@
-//! `cargo bench --bench cpu`: the CPU backend's GEMM (`linear`) and attention at the official
-//! model's shapes (Hiera-L at 1024²: qkv / fc1 / fc2 of each stage, windowed and global
-//! attention). Median of N (`SAMATCHER_BENCH_ITERS`, default 5) after one warm-up; GFLOP/s.
-//! Threads: `SAMATCHER_THREADS` (default every core).
+//! `cargo bench --bench cpu`: the CPU backend's GEMM (`linear`, weights uploaded as the model
+//! does, with `ParamRole::LinearWeight`) and attention at the official model's shapes (Hiera-L
+//! at 1024²: qkv / fc1 / fc2 of each stage, windowed and global attention). Median of N
+//! (`SAMATCHER_BENCH_ITERS`, default 5) after one warm-up; GFLOP/s. Each linear row also times
+//! the `gemm` crate on the same product (plain `x·Wᵀ`, no epilogue; the CPU backend's fallback
+//! GEMM), the two runs interleaved iteration by iteration so load drift hits both alike.
+//! Threads: `SAMATCHER_THREADS` (default every core). `SAMATCHER_BENCH_ONLY=TEXT` runs only the
+//! rows whose label contains TEXT.
 
 use std::time::Instant;
 
-use samatcher::backend::{Act, AttnScale, AttnSpec, Cols};
+use samatcher::backend::{Act, AttnScale, AttnSpec, Cols, ParamRole};
 use samatcher::cpu::{init_threads, Cpu, CpuTensor};
 use samatcher::Backend;
 
@@ -39,6 +43,60 @@ fn time<F: FnMut()>(iters: usize, mut f: F) -> (f64, f64) {
     (t[t.len() / 2], t[0])
 }
 
+/// Medians of `f` and `g`, run alternately (one warm-up each).
+fn time2<F: FnMut(), G: FnMut()>(iters: usize, mut f: F, mut g: G) -> (f64, f64) {
+    f();
+    g();
+    let (mut tf, mut tg) = (Vec::new(), Vec::new());
+    for _ in 0..iters {
+        let s = Instant::now();
+        f();
+        tf.push(s.elapsed().as_secs_f64());
+        let s = Instant::now();
+        g();
+        tg.push(s.elapsed().as_secs_f64());
+    }
+    let med = |mut t: Vec<f64>| {
+        t.sort_by(|a, b| a.total_cmp(b));
+        t[t.len() / 2]
+    };
+    (med(tf), med(tg))
+}
+
+/// `c = x (m×k) · wᵀ` on the `gemm` crate, all threads.
+fn gemm_crate(x: &[f32], w: &[f32], c: &mut [f32], m: usize, n: usize, k: usize) {
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: x is m×k row-major, w is n×k row-major (read as its k×n transpose), c is m×n.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            x.as_ptr(),
+            1,
+            k as isize,
+            w.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
 fn main() {
     let threads = match init_threads(None) {
         Ok(n) => n,
@@ -51,11 +109,12 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(5);
+    let only = std::env::var("SAMATCHER_BENCH_ONLY").unwrap_or_default();
     let cpu = Cpu::new();
     println!("{} (median of {iters})", cpu.name());
     println!(
-        "{:<34} {:>28} {:>10} {:>10} {:>9}",
-        "op", "shape", "median ms", "min ms", "GFLOP/s"
+        "{:<34} {:>28} {:>10} {:>9} {:>14}",
+        "linear (fused epilogue)", "shape", "median ms", "GFLOP/s", "gemm crate GF/s"
     );
     // Hiera-L at 1024²: tokens per image and width per stage (qkv = 3·dim, mlp = 4·dim).
     let stages = [
@@ -72,23 +131,42 @@ fn main() {
             ("fc1 (+GELU)", &x, 4 * c, c, Act::Gelu),
             ("fc2", &h, c, 4 * c, Act::None),
         ] {
-            let w = tensor(&[n, k], 3);
+            let label = format!("linear stage{} {name}", si + 1);
+            if !label.contains(&only) {
+                continue;
+            }
+            let wv = rnd(n * k, 3);
+            let w = cpu
+                .upload_param(&[n, k], &wv, ParamRole::LinearWeight)
+                .expect("upload");
             let b = tensor(&[n], 4);
-            let (med, min) = time(iters, || {
-                let y = cpu.linear(xin, &w, Some(&b), act, None).expect("linear");
-                std::hint::black_box(y);
-            });
+            let mut cbuf = vec![0f32; m * n];
+            let (med, med_g) = time2(
+                iters,
+                || {
+                    let y = cpu.linear(xin, &w, Some(&b), act, None).expect("linear");
+                    std::hint::black_box(y);
+                },
+                || {
+                    gemm_crate(xin.data(), &wv, &mut cbuf, m, n, k);
+                    std::hint::black_box(&cbuf);
+                },
+            );
             let fl = 2.0 * (m * n * k) as f64;
             println!(
-                "{:<34} {:>28} {:>10.2} {:>10.2} {:>9.1}",
-                format!("linear stage{} {name}", si + 1),
+                "{:<34} {:>28} {:>10.2} {:>9.1} {:>14.1}",
+                label,
                 format!("{m}x{k} · {k}x{n}"),
                 med * 1e3,
-                min * 1e3,
-                fl / med / 1e9
+                fl / med / 1e9,
+                fl / med_g / 1e9
             );
         }
     }
+    println!(
+        "{:<34} {:>28} {:>10} {:>10} {:>9}",
+        "attention", "shape", "median ms", "min ms", "GFLOP/s"
+    );
     // Attention: (groups, tokens per group, width, heads) of the trunk's windowed blocks per
     // stage and of its global blocks.
     for (label, g, n, w, heads) in [
@@ -98,6 +176,9 @@ fn main() {
         ("attn stage3 global", 1, 4096, 576, 8),
         ("attn stage4 window 8", 16, 64, 1152, 16),
     ] {
+        if !label.contains(&only) {
+            continue;
+        }
         let qkv = tensor(&[g, n, 3 * w], 5);
         let d = w / heads;
         let spec = AttnSpec {

@@ -205,9 +205,8 @@ fn exp_rows(row: &mut [f32], mx: f32) -> f32 {
     exp_rows_body(row, mx)
 }
 
-/// Softmax numerators of one logit row, in place: `row ← exp(row·sc + mask − max)`; returns
-/// the row sum. NaN logits give a NaN sum (so a NaN output), never a silent 0.
-fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
+/// `row ← row·sc + mask`; returns `(row max, whether a logit is NaN)`.
+fn scale_mask_max(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> (f32, bool) {
     let mut mx = f32::NEG_INFINITY;
     let mut nan = false;
     match mask {
@@ -226,6 +225,13 @@ fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
             }
         }
     }
+    (mx, nan)
+}
+
+/// Softmax numerators of one logit row, in place: `row ← exp(row·sc + mask − max)`; returns
+/// the row sum. NaN logits give a NaN sum (so a NaN output), never a silent 0.
+fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
+    let (mx, nan) = scale_mask_max(row, sc, mask);
     if nan {
         return f32::NAN;
     }
@@ -234,6 +240,130 @@ fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
         return f32::NAN;
     }
     exp_rows(row, mx)
+}
+
+/// One `(group, head)` of the AVX-512 path.
+#[cfg(target_arch = "x86_64")]
+struct Task<'a> {
+    gi: usize,
+    h: usize,
+    nq: usize,
+    nk: usize,
+    d: usize,
+    rope: Option<&'a RopeTable>,
+    cosine: bool,
+    sc: f32,
+    mask: Option<(usize, &'a [f32])>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Task<'_> {
+    /// Queries `q0..q1` into `out ((q1−q0) × d)`: K and V packed once for the AVX-512 GEMM,
+    /// query blocks of up to 252 rows (multiples of the 14-row micro-tile), keys in blocks of
+    /// 512 when there are more than 1024 (online softmax: running row max and sum in f32, the
+    /// output rows rescaled when the max grows), so the score block stays ≤ 256 KiB.
+    fn run(
+        &self,
+        q: &Cols<'_, CpuTensor>,
+        k: &Cols<'_, CpuTensor>,
+        v: &Cols<'_, CpuTensor>,
+        q0: usize,
+        q1: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
+        use super::sgemm::{sgemm, Epilogue, PackedB, MR};
+        use super::vmath;
+        let (gi, h, nq, nk, d) = (self.gi, self.h, self.nq, self.nk, self.d);
+        let kh = head(k, gi, nk, 0, nk, h, d, self.rope, self.cosine);
+        let vh = head(v, gi, nk, 0, nk, h, d, None, false);
+        let pk = PackedB::pack(kh.mat_t(d), d, nk)?;
+        let pv = PackedB::pack(vh.mat(d), nk, d)?;
+        let kb = if nk <= 1024 { nk.max(1) } else { 512 };
+        let qb = (BLOCK_ELEMS / kb / MR * MR).clamp(MR, 18 * MR);
+        let rows = qb.min(q1 - q0);
+        let mut s = vec![0f32; rows * kb];
+        let (mut mx, mut l, mut fac) = (vec![0f32; rows], vec![0f32; rows], vec![1f32; rows]);
+        let mut nan = vec![false; rows];
+        let mut r0 = q0;
+        while r0 < q1 {
+            let r1 = (r0 + qb).min(q1);
+            let m = r1 - r0;
+            let qh = head(q, gi, nq, r0, r1, h, d, self.rope, self.cosine);
+            let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
+            mx[..m].fill(f32::NEG_INFINITY);
+            l[..m].fill(0.0);
+            nan[..m].fill(false);
+            let mut c0 = 0;
+            while c0 < nk {
+                let c1 = (c0 + kb).min(nk);
+                let w = c1 - c0;
+                let sb = &mut s[..m * w];
+                let pkv = pk.view().cols(c0, w);
+                sgemm(m, w, d, qh.mat(d), pkv, sb, w, Epilogue::default(), false)?;
+                for (i, row) in sb.chunks_mut(w).enumerate() {
+                    let ma = self.mask.map(|(nw, md)| {
+                        let base = ((gi % nw) * nq + r0 + i) * nk + c0;
+                        &md[base..base + w]
+                    });
+                    // SAFETY: the AVX-512 path runs only where the CPU has AVX-512F.
+                    let (bm, bn) = unsafe { vmath::scale_mask_max(row, self.sc, ma) };
+                    nan[i] |= bn;
+                    let new = if bm > mx[i] { bm } else { mx[i] };
+                    if new == f32::NEG_INFINITY {
+                        // Every logit so far is −∞: no weight yet.
+                        row.fill(0.0);
+                        fac[i] = 1.0;
+                        continue;
+                    }
+                    fac[i] = if mx[i] == f32::NEG_INFINITY {
+                        0.0
+                    } else {
+                        exp_nonpos(mx[i] - new)
+                    };
+                    // SAFETY: as above.
+                    let sum = unsafe { vmath::exp_sub_sum(row, new) };
+                    l[i] = l[i] * fac[i] + sum;
+                    mx[i] = new;
+                }
+                if c0 > 0 {
+                    for (row, &f) in o.chunks_mut(d).zip(&fac[..m]) {
+                        if f != 1.0 {
+                            // SAFETY: as above.
+                            unsafe { vmath::scale(row, f) };
+                        }
+                    }
+                }
+                let epi = Epilogue {
+                    accumulate: c0 > 0,
+                    ..Epilogue::default()
+                };
+                sgemm(
+                    m,
+                    d,
+                    w,
+                    Mat::rm(sb, w),
+                    pv.view().rows(c0, w),
+                    o,
+                    d,
+                    epi,
+                    false,
+                )?;
+                c0 = c1;
+            }
+            for (i, row) in o.chunks_mut(d).enumerate() {
+                // NaN logits, or a fully masked row (torch's softmax gives NaN there too).
+                let inv = if nan[i] || mx[i] == f32::NEG_INFINITY {
+                    f32::NAN
+                } else {
+                    1.0 / l[i]
+                };
+                // SAFETY: as above.
+                unsafe { vmath::scale(row, inv) };
+            }
+            r0 = r1;
+        }
+        Ok(())
+    }
 }
 
 pub(super) fn attention(
@@ -282,6 +412,22 @@ pub(super) fn attention(
             let (q0, q1) = ((c * per).min(nq), ((c + 1) * per).min(nq));
             let mut out = vec![0f32; (q1 - q0) * d];
             if q1 == q0 {
+                return Ok((gi, h, q0, out));
+            }
+            #[cfg(target_arch = "x86_64")]
+            if super::sgemm::available() {
+                let t = Task {
+                    gi,
+                    h,
+                    nq,
+                    nk,
+                    d,
+                    rope: rope.as_ref(),
+                    cosine,
+                    sc: scales[h],
+                    mask,
+                };
+                t.run(&q, &k, &v, q0, q1, &mut out)?;
                 return Ok((gi, h, q0, out));
             }
             let kh = head(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine);

@@ -4,6 +4,8 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::gemm::{gemm, par, Mat};
+#[cfg(target_arch = "x86_64")]
+use super::sgemm::{self, Bias, Epilogue, PackedB};
 use super::{gelu, numel, par_rows, relu, CpuTensor};
 use crate::backend::Act;
 use crate::error::Result;
@@ -19,6 +21,23 @@ pub(super) fn linear(
     act: Act,
     residual: Option<&CpuTensor>,
 ) -> Result<CpuTensor> {
+    #[cfg(target_arch = "x86_64")]
+    let fast = sgemm::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    let fast = false;
+    linear_with(x, w, b, act, residual, fast)
+}
+
+/// [`linear`] on the AVX-512 GEMM (`fast`, x86-64 with AVX-512 only) or on the portable path
+/// (the `gemm` crate, then the f64 activation pass); the tests run both.
+pub(super) fn linear_with(
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+    act: Act,
+    residual: Option<&CpuTensor>,
+    fast: bool,
+) -> Result<CpuTensor> {
     crate::shape::linear(
         &x.shape,
         &w.shape,
@@ -30,6 +49,28 @@ pub(super) fn linear(
     let mut shape = x.shape.clone();
     *shape.last_mut().unwrap_or(&mut 0) = n;
     let m = numel(&x.shape[..x.shape.len() - 1]);
+    let _ = fast;
+    #[cfg(target_arch = "x86_64")]
+    if fast && sgemm::available() {
+        let tmp;
+        let pb = match w.packed_weight() {
+            Some(p) => p.view(),
+            None => {
+                tmp = PackedB::pack_weight(w.data(), n, k)?;
+                tmp.view()
+            }
+        };
+        let mut out = vec![0f32; m * n];
+        let epi = Epilogue {
+            bias: b.map_or(Bias::None, |b| Bias::Col(b.data())),
+            act,
+            residual: residual.map(|r| (r.data(), n)),
+            ..Epilogue::default()
+        };
+        let top = rayon::current_thread_index().is_none();
+        sgemm::sgemm(m, n, k, Mat::rm(x.data(), k), pb, &mut out, n, epi, top)?;
+        return Ok(CpuTensor::new(shape, out));
+    }
     let bias = b.map(|b| b.data());
     // Without an activation, bias and residual go into the GEMM's initial accumulator; with one,
     // only the bias does and the activation (then the residual) follows in one pass.
@@ -95,6 +136,49 @@ pub(super) fn matmul(a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) ->
     let (bb, n) = (b.shape[0], if trans_b { b.shape[1] } else { b.shape[2] });
     let mut out = vec![0f32; batch * m * n];
     let (ad, bd) = (a.data(), b.data());
+    #[cfg(target_arch = "x86_64")]
+    if sgemm::available() && m * n > 0 {
+        let bmat = |bi: usize| {
+            let bs = &bd[bi * k * n..(bi + 1) * k * n];
+            if trans_b {
+                Mat::rm_t(bs, k)
+            } else {
+                Mat::rm(bs, n)
+            }
+        };
+        let shared = if bb == 1 {
+            Some(PackedB::pack(bmat(0), k, n)?)
+        } else {
+            None
+        };
+        let epi = Epilogue {
+            alpha,
+            ..Epilogue::default()
+        };
+        let one = |i: usize, dst: &mut [f32], par: bool| -> Result<()> {
+            let am = Mat::rm(&ad[i * m * k..(i + 1) * m * k], k);
+            let own;
+            let pb = match &shared {
+                Some(p) => p.view(),
+                None => {
+                    own = PackedB::pack(bmat(i), k, n)?;
+                    own.view()
+                }
+            };
+            sgemm::sgemm(m, n, k, am, pb, dst, n, epi, par)
+        };
+        let top = rayon::current_thread_index().is_none();
+        if m * n * k >= BIG_GEMM || batch == 1 || !top {
+            for (i, dst) in out.chunks_mut(m * n).enumerate() {
+                one(i, dst, top)?;
+            }
+        } else {
+            out.par_chunks_mut(m * n)
+                .enumerate()
+                .try_for_each(|(i, dst)| one(i, dst, false))?;
+        }
+        return Ok(CpuTensor::new(vec![batch, m, n], out));
+    }
     let one = |i: usize, dst: &mut [f32], p: Parallelism| -> Result<()> {
         let am = Mat::rm(&ad[i * m * k..(i + 1) * m * k], k);
         let bi = if bb == 1 { 0 } else { i };
@@ -147,6 +231,21 @@ pub(super) fn conv2d(
     let xd = x.data();
     if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
         // Pointwise: out[b] (O × HW) = W (O × I) · x[b] (I × HW), f32 GEMM.
+        #[cfg(target_arch = "x86_64")]
+        if sgemm::available() {
+            let epi = Epilogue {
+                bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
+                ..Epilogue::default()
+            };
+            let top = rayon::current_thread_index().is_none();
+            for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
+                let xs = Mat::rm(&xd[s * ci * hw..(s + 1) * ci * hw], hw);
+                let pb = PackedB::pack(xs, ci, hw)?;
+                let wm = Mat::rm(w.data(), ci);
+                sgemm::sgemm(co, ohw, ci, wm, pb.view(), dst, ohw, epi, top)?;
+            }
+            return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
+        }
         for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
             let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
             if let Some(b) = b {

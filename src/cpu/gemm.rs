@@ -35,7 +35,7 @@ impl<'a, T> Mat<'a, T> {
             cs: cols,
         }
     }
-    fn fits(&self, rows: usize, cols: usize) -> bool {
+    pub(crate) fn fits(&self, rows: usize, cols: usize) -> bool {
         if rows == 0 || cols == 0 {
             return true;
         }

@@ -1,23 +1,27 @@
 //! The CPU reference backend: plain loops over contiguous row-major `f32` storage.
 //!
 //! This is the reference every WGSL kernel is tested against, so it favours obvious correctness:
-//! * reductions accumulate in `f64` (LayerNorm statistics, softmax sums, convolution sums via an
-//!   `f64` GEMM, resampling taps); attention runs in `f32` (GEMMs for `QKᵀ` and `PV`, a
-//!   vectorised `exp`), its error bounded against an `f64` evaluation by a test;
-//! * `linear`, `matmul` and 1×1 convolutions use the `gemm` crate in `f32` (the op contract says
-//!   f32 accumulation there), parallelised with rayon;
-//! * elementwise ops evaluate in `f64` and round once to `f32`.
+//! * reductions accumulate in `f64` (softmax sums, k×k convolution sums via an `f64` GEMM,
+//!   resampling taps; LayerNorm statistics combine f32 lane sums in f64); attention runs in
+//!   `f32` (GEMMs for `QKᵀ` and `PV`, a vectorised `exp`, online softmax over key blocks), its
+//!   error bounded against an `f64` evaluation by a test;
+//! * `linear`, `matmul` and 1×1 convolutions run in `f32` (the op contract says f32
+//!   accumulation there) on the AVX-512 GEMM of [`sgemm`] where the CPU has AVX-512F (linear
+//!   weights pre-packed at load, bias/activation/residual fused into the tile epilogue), else on
+//!   the `gemm` crate; parallelised with rayon;
+//! * GELU and LayerNorm run in f32 AVX-512 ([`vmath`], a few ulp; tested against f64) where
+//!   the CPU has it, else in f64; the other elementwise ops evaluate in `f64` and round once.
 //!
 //! Every op validates its shapes and returns [`Error::Shape`] instead of panicking.
 
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
 use rayon::prelude::*;
 
 use crate::backend::{
-    Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, TensorLike,
-    Unary,
+    Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, ParamRole,
+    TensorLike, Unary,
 };
 use crate::ensure_shape;
 use crate::error::Result;
@@ -27,15 +31,49 @@ mod dense;
 pub(crate) mod gemm;
 mod resample;
 mod select;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod sgemm;
 #[cfg(test)]
 mod tests;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod vmath;
 mod window;
 
 /// A dense, contiguous, row-major `f32` tensor in host memory. Cloning is cheap (shared storage).
+///
+/// A linear weight uploaded with [`ParamRole::LinearWeight`] on a CPU with AVX-512 is stored
+/// only as the GEMM's packed panels ([`sgemm::PackedB`], no second copy of the weights);
+/// [`CpuTensor::data`] still returns the plain row-major values, unpacked once on first use.
 #[derive(Clone, Debug)]
 pub struct CpuTensor {
     shape: Vec<usize>,
-    data: Arc<Vec<f32>>,
+    data: Arc<Store>,
+}
+
+#[derive(Debug)]
+struct Store {
+    plain: OnceLock<Vec<f32>>,
+    #[cfg(target_arch = "x86_64")]
+    packed: Option<sgemm::PackedB>,
+}
+
+impl Store {
+    fn plain(data: Vec<f32>) -> Self {
+        Store {
+            plain: OnceLock::from(data),
+            #[cfg(target_arch = "x86_64")]
+            packed: None,
+        }
+    }
+    fn get(&self) -> &[f32] {
+        self.plain.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            if let Some(p) = &self.packed {
+                return p.unpack_weight();
+            }
+            Vec::new()
+        })
+    }
 }
 
 impl CpuTensor {
@@ -50,7 +88,7 @@ impl CpuTensor {
         );
         Ok(CpuTensor {
             shape: shape.to_vec(),
-            data: Arc::new(data),
+            data: Arc::new(Store::plain(data)),
         })
     }
 
@@ -59,18 +97,42 @@ impl CpuTensor {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         CpuTensor {
             shape,
-            data: Arc::new(data),
+            data: Arc::new(Store::plain(data)),
         }
     }
 
     /// The values, row-major.
     pub fn data(&self) -> &[f32] {
-        &self.data
+        self.data.get()
     }
 
     /// The values as an owned vector (no copy when this is the only handle).
     pub fn into_vec(self) -> Vec<f32> {
-        Arc::try_unwrap(self.data).unwrap_or_else(|a| (*a).clone())
+        match Arc::try_unwrap(self.data) {
+            Ok(s) => match s.plain.into_inner() {
+                Some(v) => v,
+                #[cfg(target_arch = "x86_64")]
+                None => s.packed.map(|p| p.unpack_weight()).unwrap_or_default(),
+                #[cfg(not(target_arch = "x86_64"))]
+                None => Vec::new(),
+            },
+            Err(a) => a.get().to_vec(),
+        }
+    }
+
+    /// The packed GEMM panels of a linear weight `(n, k)`, when it was uploaded as one and the
+    /// shape still matches (a reshaped handle falls back to the plain values).
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn packed_weight(&self) -> Option<&sgemm::PackedB> {
+        let p = self.data.packed.as_ref()?;
+        (self.shape.len() == 2 && self.shape[0] == p.n && self.shape[1] == p.k).then_some(p)
+    }
+
+    /// Whether the plain values have been materialised (tests: a packed weight is not
+    /// unpacked by `linear`).
+    #[cfg(test)]
+    pub(crate) fn has_plain(&self) -> bool {
+        self.data.plain.get().is_some()
     }
 }
 
@@ -285,8 +347,25 @@ impl Backend for Cpu {
         Ok(CpuTensor::new(shape.to_vec(), data.to_vec()))
     }
 
+    fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<CpuTensor> {
+        crate::shape::upload(shape, data.len())?;
+        #[cfg(target_arch = "x86_64")]
+        if role == ParamRole::LinearWeight && shape.len() == 2 && sgemm::available() {
+            let packed = sgemm::PackedB::pack_weight(data, shape[0], shape[1])?;
+            return Ok(CpuTensor {
+                shape: shape.to_vec(),
+                data: Arc::new(Store {
+                    plain: OnceLock::new(),
+                    packed: Some(packed),
+                }),
+            });
+        }
+        let _ = role;
+        Ok(CpuTensor::new(shape.to_vec(), data.to_vec()))
+    }
+
     fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {
-        Ok(t.data.as_ref().clone())
+        Ok(t.data().to_vec())
     }
 
     fn reshape(&self, t: &CpuTensor, shape: &[usize]) -> Result<CpuTensor> {
@@ -392,6 +471,12 @@ impl Backend for Cpu {
             let s = &src[c * CHUNK..c * CHUNK + dst.len()];
             match op {
                 Unary::Gelu => {
+                    #[cfg(target_arch = "x86_64")]
+                    if vmath::avx512() {
+                        // SAFETY: the CPU has AVX-512F (checked just above).
+                        unsafe { vmath::gelu_into(s, dst) };
+                        return;
+                    }
                     for i in 0..dst.len() {
                         dst[i] = gelu(s[i]);
                     }
@@ -465,6 +550,20 @@ impl Backend for Cpu {
         let c = x.shape[x.shape.len() - 1];
         let (src, gd, bd) = (x.data(), g.data(), b.data());
         let mut out = vec![0f32; x.numel()];
+        #[cfg(target_arch = "x86_64")]
+        if vmath::avx512() {
+            // f32 lanes, statistics combined in f64 (see `vmath::row_stats`).
+            par_rows(&mut out, c, |r, dst| {
+                let row = &src[r * c..(r + 1) * c];
+                // SAFETY: the CPU has AVX-512F (checked just above); all slices have length c.
+                unsafe {
+                    let (mean, var) = vmath::row_stats(row);
+                    let inv = 1.0 / (var + eps as f64).sqrt();
+                    vmath::norm_row(row, gd, bd, mean as f32, inv as f32, dst);
+                }
+            });
+            return Ok(CpuTensor::new(x.shape.clone(), out));
+        }
         par_rows(&mut out, c, |r, dst| {
             let row = &src[r * c..(r + 1) * c];
             let mut mean = 0f64;

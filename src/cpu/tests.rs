@@ -952,3 +952,410 @@ fn upload_and_from_vec_validate() {
     assert_eq!(cpu.download(&x).unwrap(), vec![1.0, 2.0]);
     assert_eq!(x.clone().into_vec(), vec![1.0, 2.0]);
 }
+
+/// `act(alpha·a·b + bias + init) + res` in f64 (the AVX-512 GEMM's contract).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+fn naive_epilogue(
+    a: &[f32],
+    b: &[f32],
+    (m, n, k): (usize, usize, usize),
+    alpha: f32,
+    bias: &super::sgemm::Bias<'_>,
+    act: Act,
+    init: Option<&[f32]>,
+    res: Option<&[f32]>,
+    ldc: usize,
+) -> Vec<f64> {
+    use super::sgemm::Bias;
+    let mut out = vec![0f64; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0f64;
+            for p in 0..k {
+                s += a[i * k + p] as f64 * b[p * n + j] as f64;
+            }
+            s *= alpha as f64;
+            s += match bias {
+                Bias::None => 0.0,
+                Bias::Col(v) => v[j] as f64,
+                Bias::Row(v) => v[i] as f64,
+            };
+            if let Some(c) = init {
+                s += c[i * ldc + j] as f64;
+            }
+            s = match act {
+                Act::None => s,
+                Act::Relu => s.max(0.0),
+                Act::Gelu => 0.5 * s * libm::erfc(-s * std::f64::consts::FRAC_1_SQRT_2),
+            };
+            if let Some(r) = res {
+                s += r[i * n + j] as f64;
+            }
+            out[i * n + j] = s;
+        }
+    }
+    out
+}
+
+/// `‖got − want‖ / ‖want‖` over an `m × n` block of `got` with row stride `ldc`; NaN if any
+/// value is not finite (so NaN never passes a `<=` check).
+#[cfg(target_arch = "x86_64")]
+fn rel_err(got: &[f32], ldc: usize, want: &[f64], m: usize, n: usize) -> f64 {
+    let (mut num, mut den) = (0f64, 0f64);
+    for i in 0..m {
+        for j in 0..n {
+            let g = got[i * ldc + j] as f64;
+            if !g.is_finite() {
+                return f64::NAN;
+            }
+            let w = want[i * n + j];
+            num += (g - w) * (g - w);
+            den += w * w;
+        }
+    }
+    (num / den.max(1e-300)).sqrt()
+}
+
+/// The AVX-512 GEMM against an f64 triple loop: odd sizes (edges in every direction, `k` across
+/// several KC passes), the model's (K, N) pairs, every epilogue combination, a row stride wider
+/// than the row (the padding must stay untouched), output poisoned with NaN first.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn sgemm_avx512_against_f64_all_epilogues() {
+    use super::gemm::Mat;
+    use super::sgemm::{available, sgemm, Bias, Epilogue, PackedB};
+    if !available() {
+        println!("sgemm_avx512_against_f64_all_epilogues: no AVX-512F on this CPU, skipped");
+        return;
+    }
+    const TOL: f64 = 1e-5;
+    let seed = fresh_seed("sgemm_avx512_against_f64_all_epilogues");
+    let mut sizes: Vec<(usize, usize, usize)> = vec![
+        (1, 1, 1),
+        (7, 13, 31),
+        (13, 33, 7),
+        (14, 32, 256),
+        (15, 31, 257),
+        (31, 65, 33),
+        (33, 127, 65),
+        (127, 7, 600),
+        (169, 65, 13),
+        (1, 300, 513),
+    ];
+    // The model's (K, N) pairs (Hiera-L qkv / fc1 / fc2 per stage) with a short odd M.
+    for (k, n) in [
+        (144, 432),
+        (144, 576),
+        (576, 144),
+        (288, 864),
+        (1152, 288),
+        (4608, 37),
+    ] {
+        sizes.push((23, n, k));
+    }
+    let mut checked = 0;
+    for (si, &(m, n, k)) in sizes.iter().enumerate() {
+        let s = seed.wrapping_add(si as u64 * 7919);
+        let a = rnd(m * k, s);
+        let b = rnd(k * n, s ^ 1);
+        let bias_c = rnd(n, s ^ 2);
+        let bias_r = rnd(m, s ^ 3);
+        let res = rnd(m * n, s ^ 4);
+        let ldc = n + 3;
+        let init: Vec<f32> = rnd(m * ldc, s ^ 5);
+        let pb = PackedB::pack(Mat::rm(&b, n), k, n).unwrap();
+        // Every combination on the first sizes; a rotating subset on the others.
+        let all = si < 4;
+        let mut combo = 0usize;
+        for bias in [Bias::None, Bias::Col(&bias_c), Bias::Row(&bias_r)] {
+            for act in [Act::None, Act::Relu, Act::Gelu] {
+                for with_res in [false, true] {
+                    for accumulate in [false, true] {
+                        for alpha in [1.0f32, 0.37] {
+                            combo += 1;
+                            if !all && (combo + si) % 7 != 0 {
+                                continue;
+                            }
+                            let mut c = if accumulate {
+                                init.clone()
+                            } else {
+                                vec![f32::NAN; m * ldc]
+                            };
+                            for i in 0..m {
+                                c[i * ldc + n..(i + 1) * ldc].fill(-7.25);
+                            }
+                            let epi = Epilogue {
+                                alpha,
+                                accumulate,
+                                bias,
+                                act,
+                                residual: with_res.then_some((res.as_slice(), n)),
+                            };
+                            sgemm(m, n, k, Mat::rm(&a, k), pb.view(), &mut c, ldc, epi, true)
+                                .unwrap();
+                            let want = naive_epilogue(
+                                &a,
+                                &b,
+                                (m, n, k),
+                                alpha,
+                                &bias,
+                                act,
+                                accumulate.then_some(init.as_slice()),
+                                with_res.then_some(res.as_slice()),
+                                ldc,
+                            );
+                            let err = rel_err(&c, ldc, &want, m, n);
+                            assert!(
+                                err <= TOL,
+                                "m={m} n={n} k={k} act={act:?} res={with_res} acc={accumulate} alpha={alpha}: rel err {err:e} (seed {seed})"
+                            );
+                            for i in 0..m {
+                                assert!(
+                                    c[i * ldc + n..(i + 1) * ldc].iter().all(|&v| v == -7.25),
+                                    "padding written (m={m} n={n} k={k})"
+                                );
+                            }
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    println!("sgemm: {checked} cases within {TOL:e}");
+    // A transposed (weight) operand and the unpacking that `CpuTensor::data` relies on.
+    let (n, k) = (45, 77);
+    let w = rnd(n * k, seed ^ 9);
+    let pw = PackedB::pack_weight(&w, n, k).unwrap();
+    assert_eq!(pw.unpack_weight(), w);
+    // Bad bounds are an error, not a crash.
+    let mut c = vec![0f32; 10];
+    assert!(sgemm(
+        4,
+        n,
+        k,
+        Mat::rm(&w, k),
+        pw.view(),
+        &mut c,
+        n,
+        Epilogue::default(),
+        false
+    )
+    .is_err());
+}
+
+/// `linear` on the AVX-512 GEMM (weights packed at load by `upload_param`, or per call) and on
+/// the portable path (`gemm` crate + f64 activation): both against f64, same tolerance class;
+/// a packed weight is never unpacked by `linear`, and reading it back gives the plain values.
+#[test]
+fn linear_fast_and_portable_paths_against_f64() {
+    let cpu = Cpu::new();
+    let seed = fresh_seed("linear_fast_and_portable_paths_against_f64");
+    for (si, &(m, k, n)) in [
+        (1usize, 1usize, 1usize),
+        (37, 144, 432),
+        (65, 33, 127),
+        (130, 576, 144),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let s = seed.wrapping_add(si as u64);
+        let (xv, wv, bv, rv) = (
+            rnd(m * k, s),
+            rnd(n * k, s ^ 1),
+            rnd(n, s ^ 2),
+            rnd(m * n, s ^ 3),
+        );
+        let x = t(&[m, k], xv.clone());
+        let wp = cpu
+            .upload_param(&[n, k], &wv, crate::backend::ParamRole::LinearWeight)
+            .unwrap();
+        let w = t(&[n, k], wv.clone());
+        let b = t(&[n], bv.clone());
+        let r = t(&[m, n], rv.clone());
+        let wt: Vec<f32> = (0..k * n).map(|i| wv[(i % n) * k + i / n]).collect();
+        for act in [Act::None, Act::Relu, Act::Gelu] {
+            for res in [None, Some(&r)] {
+                let mut want = vec![0f64; m * n];
+                for i in 0..m {
+                    for j in 0..n {
+                        let mut acc = bv[j] as f64;
+                        for p in 0..k {
+                            acc += xv[i * k + p] as f64 * wt[p * n + j] as f64;
+                        }
+                        acc = match act {
+                            Act::None => acc,
+                            Act::Relu => acc.max(0.0),
+                            Act::Gelu => {
+                                0.5 * acc * libm::erfc(-acc * std::f64::consts::FRAC_1_SQRT_2)
+                            }
+                        };
+                        want[i * n + j] = acc + res.map_or(0.0, |_| rv[i * n + j] as f64);
+                    }
+                }
+                for (label, weight, fast) in [
+                    ("packed", &wp, true),
+                    ("plain", &w, true),
+                    ("portable", &w, false),
+                ] {
+                    let y =
+                        super::dense::linear_with(&x, weight, Some(&b), act, res, fast).unwrap();
+                    let err = {
+                        let (mut num, mut den) = (0f64, 0f64);
+                        for (g, w) in y.data().iter().zip(&want) {
+                            let g = *g as f64;
+                            num += if g.is_finite() {
+                                (g - w) * (g - w)
+                            } else {
+                                f64::NAN
+                            };
+                            den += w * w;
+                        }
+                        (num / den.max(1e-300)).sqrt()
+                    };
+                    assert!(
+                        err <= 1e-5,
+                        "{label} m={m} k={k} n={n} {act:?}: rel err {err:e} (seed {seed})"
+                    );
+                }
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if super::sgemm::available() {
+            assert!(!wp.has_plain(), "linear unpacked a packed weight");
+        }
+        assert_eq!(wp.data(), wv.as_slice());
+        assert_eq!(cpu.download(&wp).unwrap(), wv);
+    }
+}
+
+/// The AVX-512 f32 GELU against `0.5·x·erfc(−x/√2)` in f64 over a dense sweep of [−10, 10]
+/// plus edge values; error in f32 ulps of the correctly rounded result.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn gelu_f32_avx512_dense_sweep() {
+    if !super::vmath::avx512() {
+        println!("gelu_f32_avx512_dense_sweep: no AVX-512F, skipped");
+        return;
+    }
+    const MAX_ULP: u32 = 8;
+    let want = |x: f32| {
+        let xd = x as f64;
+        (0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2)) as f32
+    };
+    let ulps = |a: f32, b: f32| -> u32 {
+        if a.is_nan() || b.is_nan() {
+            return if a.is_nan() && b.is_nan() {
+                0
+            } else {
+                u32::MAX
+            };
+        }
+        let key = |v: f32| {
+            let i = v.to_bits() as i32;
+            if i < 0 {
+                i32::MIN - i
+            } else {
+                i
+            }
+        };
+        (key(a) as i64 - key(b) as i64)
+            .unsigned_abs()
+            .min(u32::MAX as u64) as u32
+    };
+    let n = 4_000_000usize;
+    let mut xs: Vec<f32> = (0..=n)
+        .map(|i| (-10.0 + 20.0 * i as f64 / n as f64) as f32)
+        .collect();
+    xs.extend([
+        0.0,
+        -0.0,
+        f32::MIN_POSITIVE,
+        -f32::MIN_POSITIVE,
+        1e-30,
+        -1e-30,
+        1e-7,
+        -1e-7,
+        -12.0,
+        -13.0,
+        -13.5,
+        -14.0,
+        -20.0,
+        -30.0,
+        15.0,
+        20.0,
+        1e30,
+        f32::MAX,
+        f32::INFINITY,
+    ]);
+    let mut got = xs.clone();
+    // SAFETY: AVX-512F checked above.
+    unsafe { super::vmath::gelu_slice(&mut got) };
+    let (mut worst, mut at) = (0u32, 0f32);
+    for (&x, &g) in xs.iter().zip(&got) {
+        let w = want(x);
+        // Below ~1e-38 the reference itself is subnormal: compare absolutely there.
+        let u = if w.abs() < f32::MIN_POSITIVE {
+            if (g - w).abs() <= 2e-45 * 8.0 {
+                0
+            } else {
+                ulps(g, w)
+            }
+        } else {
+            ulps(g, w)
+        };
+        if u > worst {
+            (worst, at) = (u, x);
+        }
+    }
+    println!("gelu f32 AVX-512: max error {worst} ulp (at x = {at})");
+    assert!(worst <= MAX_ULP, "GELU max error {worst} ulp at x = {at}");
+    let mut nan = [f32::NAN, f32::NEG_INFINITY];
+    unsafe { super::vmath::gelu_slice(&mut nan) };
+    assert!(nan[0].is_nan() && nan[1].is_nan(), "{nan:?}");
+}
+
+/// The AVX-512 LayerNorm against the f64 formula (odd and model widths, offset rows).
+#[test]
+fn layer_norm_vectorised_against_f64() {
+    let cpu = Cpu::new();
+    let seed = fresh_seed("layer_norm_vectorised_against_f64");
+    for (si, &c) in [1usize, 7, 37, 144, 1152].iter().enumerate() {
+        let rows = 9;
+        let s = seed.wrapping_add(si as u64);
+        let xv: Vec<f32> = rnd(rows * c, s).iter().map(|v| v * 3.0 + 40.0).collect();
+        let (gv, bv) = (rnd(c, s ^ 1), rnd(c, s ^ 2));
+        let mut y = vec![f32::NAN; rows * c];
+        y.copy_from_slice(
+            cpu.layer_norm(
+                &t(&[rows, c], xv.clone()),
+                &t(&[c], gv.clone()),
+                &t(&[c], bv.clone()),
+                1e-6,
+            )
+            .unwrap()
+            .data(),
+        );
+        let (mut num, mut den) = (0f64, 0f64);
+        for r in 0..rows {
+            let row = &xv[r * c..(r + 1) * c];
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
+            let inv = 1.0 / (var + 1e-6).sqrt();
+            for i in 0..c {
+                let w = (row[i] as f64 - mean) * inv * gv[i] as f64 + bv[i] as f64;
+                let g = y[r * c + i] as f64;
+                num += if g.is_finite() {
+                    (g - w).powi(2)
+                } else {
+                    f64::NAN
+                };
+                den += w * w;
+            }
+        }
+        let err = (num / den.max(1e-300)).sqrt();
+        assert!(err <= 2e-6, "c={c}: rel err {err:e} (seed {seed})");
+    }
+}

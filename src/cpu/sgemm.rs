@@ -1,0 +1,483 @@
+//! A pure-Rust AVX-512 f32 GEMM with a fused epilogue, for the CPU backend's products.
+//!
+//! `C (m×n) = epilogue(alpha · A (m×k) · B (k×n))`:
+//! * micro-kernel 14×32: 28 zmm accumulators, B loaded as two vectors per `k`, A broadcast
+//!   (embedded broadcast operands), edges masked (rows by count, columns by `__mmask16`);
+//! * B comes pre-packed ([`PackedB`]: 32-column panels, `k`-major inside a panel, zero-padded
+//!   to a multiple of 32 columns). The model's linear weights are packed once at load
+//!   (`Backend::upload_param` with `ParamRole::LinearWeight`); other operands are packed per call;
+//! * A is packed per `MC × KC` block into a reused thread-local buffer (14-row micro-panels);
+//! * blocking: `KC = 256` (a B micro-panel, 32 KiB, stays in L1 while the A micro-panels of an
+//!   `MC = 168`-row block stream from L2); tasks are `(row block, column range)` pairs run on
+//!   rayon, each owning its C tile for the whole `k` loop, so the epilogue (`+ bias`, the
+//!   activation, `+ residual`) runs on the tile while it is hot, in the last `KC` pass.
+//!
+//! Only x86-64 CPUs with AVX-512F run it ([`available`]); elsewhere the callers use the
+//! `gemm` crate (see `super::gemm`).
+
+#![cfg(target_arch = "x86_64")]
+
+use std::arch::x86_64::*;
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::gemm::Mat;
+use super::vmath;
+use crate::backend::Act;
+use crate::error::{Error, Result};
+
+/// Micro-tile rows (broadcast A) and columns (two zmm of B).
+pub(crate) const MR: usize = 14;
+pub(crate) const NR: usize = 32;
+const KC: usize = 256;
+const MC: usize = MR * 12;
+
+/// Whether this CPU runs this GEMM.
+pub(crate) fn available() -> bool {
+    vmath::avx512()
+}
+
+/// `B (k×n)` packed for the micro-kernel: element `(p, j)` at
+/// `data[(j / 32)·panel + p·32 + j % 32]` with `panel = 32·k`; columns `n..` of the last panel
+/// are zero.
+#[derive(Debug)]
+pub(crate) struct PackedB {
+    pub k: usize,
+    pub n: usize,
+    data: Vec<f32>,
+}
+
+/// A view into a [`PackedB`] (a row range and a panel-aligned column range of it).
+#[derive(Clone, Copy)]
+pub(crate) struct PackedRef<'a> {
+    data: &'a [f32],
+    pub k: usize,
+    pub n: usize,
+    panel: usize,
+}
+
+impl PackedB {
+    /// Packs the `k × n` view `b`.
+    pub fn pack(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
+        if !b.fits(k, n) {
+            return Err(Error::Other(format!(
+                "internal sgemm pack bounds violation (k={k}, n={n}, len={})",
+                b.data.len()
+            )));
+        }
+        let panels = n.div_ceil(NR);
+        let mut data = vec![0f32; panels * k * NR];
+        if k > 0 && n > 0 {
+            let fill = |(jp, dst): (usize, &mut [f32])| {
+                let j0 = jp * NR;
+                let w = NR.min(n - j0);
+                if b.rs == 1 && b.cs != 1 {
+                    // Columns contiguous in memory (e.g. the transpose of a weight (N, K)).
+                    for jj in 0..w {
+                        let col = &b.data[(j0 + jj) * b.cs..];
+                        for p in 0..k {
+                            dst[p * NR + jj] = col[p];
+                        }
+                    }
+                } else {
+                    for p in 0..k {
+                        let row = &b.data[p * b.rs..];
+                        let d = &mut dst[p * NR..p * NR + w];
+                        for (jj, v) in d.iter_mut().enumerate() {
+                            *v = row[(j0 + jj) * b.cs];
+                        }
+                    }
+                }
+            };
+            if k * n >= 1 << 16 && rayon::current_thread_index().is_none() {
+                data.par_chunks_mut(k * NR).enumerate().for_each(fill);
+            } else {
+                data.chunks_mut(k * NR).enumerate().for_each(fill);
+            }
+        }
+        Ok(PackedB { k, n, data })
+    }
+
+    /// Packs the linear weight `w (n, k)` (row-major) as `B = wᵀ`.
+    pub fn pack_weight(w: &[f32], n: usize, k: usize) -> Result<Self> {
+        Self::pack(Mat::rm_t(w, k), k, n)
+    }
+
+    /// Unpacks the weight back to `w (n, k)` row-major (what [`PackedB::pack_weight`] read).
+    pub fn unpack_weight(&self) -> Vec<f32> {
+        let (k, n) = (self.k, self.n);
+        let mut w = vec![0f32; n * k];
+        for j in 0..n {
+            let (jp, jj) = (j / NR, j % NR);
+            for p in 0..k {
+                w[j * k + p] = self.data[jp * k * NR + p * NR + jj];
+            }
+        }
+        w
+    }
+
+    pub fn view(&self) -> PackedRef<'_> {
+        PackedRef {
+            data: &self.data,
+            k: self.k,
+            n: self.n,
+            panel: self.k * NR,
+        }
+    }
+}
+
+impl<'a> PackedRef<'a> {
+    /// Rows `p0..p0+len` (a `k` range).
+    pub fn rows(&self, p0: usize, len: usize) -> PackedRef<'a> {
+        assert!(p0 + len <= self.k, "packed rows out of range");
+        PackedRef {
+            data: &self.data[p0 * NR..],
+            k: len,
+            n: self.n,
+            panel: self.panel,
+        }
+    }
+    /// Columns `j0..j0+len`; `j0` must be a multiple of 32.
+    pub fn cols(&self, j0: usize, len: usize) -> PackedRef<'a> {
+        assert!(
+            j0 % NR == 0 && j0 + len <= self.n,
+            "packed columns out of range"
+        );
+        PackedRef {
+            data: &self.data[(j0 / NR) * self.panel..],
+            k: self.k,
+            n: len,
+            panel: self.panel,
+        }
+    }
+    /// Whether every element the kernel reads lies inside `data`.
+    fn in_bounds(&self) -> bool {
+        if self.k == 0 || self.n == 0 {
+            return true;
+        }
+        let panels = self.n.div_ceil(NR);
+        (panels - 1) * self.panel + self.k * NR <= self.data.len()
+    }
+}
+
+/// A bias added before the activation: one value per output column or per output row.
+#[derive(Clone, Copy)]
+pub(crate) enum Bias<'a> {
+    None,
+    Col(&'a [f32]),
+    Row(&'a [f32]),
+}
+
+/// `C = act(alpha·A·B + bias + (C if accumulate)) + residual`.
+#[derive(Clone, Copy)]
+pub(crate) struct Epilogue<'a> {
+    pub alpha: f32,
+    pub accumulate: bool,
+    pub bias: Bias<'a>,
+    pub act: Act,
+    /// `(data, row stride)` of an `m × n` residual.
+    pub residual: Option<(&'a [f32], usize)>,
+}
+
+impl Default for Epilogue<'_> {
+    fn default() -> Self {
+        Epilogue {
+            alpha: 1.0,
+            accumulate: false,
+            bias: Bias::None,
+            act: Act::None,
+            residual: None,
+        }
+    }
+}
+
+thread_local! {
+    static APACK: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Raw pointers of one task (the slices were bounds-checked by [`sgemm`]).
+#[derive(Clone, Copy)]
+struct Ptrs {
+    c: *mut f32,
+    ldc: usize,
+    bias_col: *const f32,
+    bias_row: *const f32,
+    res: *const f32,
+    ldr: usize,
+}
+// SAFETY: tasks write disjoint C tiles; everything else is read-only.
+unsafe impl Send for Ptrs {}
+unsafe impl Sync for Ptrs {}
+
+/// `C (m×n, row stride ldc) = epilogue(alpha · A·B)` with `b` packed. `parallel`: split over
+/// rayon's pool (pass `false` from inside a rayon task).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Mat<'_, f32>,
+    b: PackedRef<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: Epilogue<'_>,
+    parallel: bool,
+) -> Result<()> {
+    if !available() {
+        return Err(Error::Other(
+            "internal: sgemm called without AVX-512".into(),
+        ));
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let c_fits = ldc >= n && (m - 1) * ldc + n <= c.len();
+    let bias_ok = match epi.bias {
+        Bias::None => true,
+        Bias::Col(b) => b.len() >= n,
+        Bias::Row(b) => b.len() >= m,
+    };
+    let res_ok = epi
+        .residual
+        .is_none_or(|(r, ld)| ld >= n && (m - 1) * ld + n <= r.len());
+    if !a.fits(m, k) || b.k != k || b.n < n || !b.in_bounds() || !c_fits || !bias_ok || !res_ok {
+        return Err(Error::Other(format!(
+            "internal sgemm bounds violation (m={m}, n={n}, k={k}, a.len={}, b={}x{}, c.len={}, ldc={ldc})",
+            a.data.len(),
+            b.k,
+            b.n,
+            c.len()
+        )));
+    }
+    let ptrs = Ptrs {
+        c: c.as_mut_ptr(),
+        ldc,
+        bias_col: match epi.bias {
+            Bias::Col(b) => b.as_ptr(),
+            _ => std::ptr::null(),
+        },
+        bias_row: match epi.bias {
+            Bias::Row(b) => b.as_ptr(),
+            _ => std::ptr::null(),
+        },
+        res: epi.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr()),
+        ldr: epi.residual.map_or(0, |(_, ld)| ld),
+    };
+    let mblocks = m.div_ceil(MC);
+    let panels = n.div_ceil(NR);
+    let threads = if parallel {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    // Enough tasks to balance the pool: split the columns when there are few row blocks.
+    let nsplit = if threads > 1 {
+        (4 * threads).div_ceil(mblocks).clamp(1, panels)
+    } else {
+        1
+    };
+    let per = panels.div_ceil(nsplit);
+    let nsplit = panels.div_ceil(per);
+    let task = |t: usize| {
+        let (mb, ns) = (t / nsplit, t % nsplit);
+        let i0 = mb * MC;
+        let mc = MC.min(m - i0);
+        let j0 = ns * per * NR;
+        let j1 = ((ns + 1) * per * NR).min(n);
+        APACK.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            let need = MC * KC.min(k.max(1));
+            if buf.len() < need {
+                buf.resize(need, 0.0);
+            }
+            // SAFETY: bounds checked above; the task owns rows i0..i0+mc × cols j0..j1 of C.
+            unsafe { block(i0, mc, j0, j1, k, a, b, &mut buf, ptrs, &epi) }
+        });
+    };
+    let tasks = mblocks * nsplit;
+    if threads > 1 && tasks > 1 {
+        (0..tasks).into_par_iter().for_each(task);
+    } else {
+        (0..tasks).for_each(task);
+    }
+    Ok(())
+}
+
+/// Packs rows `i0..i0+mc`, columns `p0..p0+kc` of `a` into 14-row micro-panels
+/// (`buf[ir·kc·14 + p·14 + i]`), zero rows past `mc`.
+///
+/// # Safety
+/// `a` covers rows `i0..i0+mc` and columns `p0..p0+kc`.
+unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, buf: &mut [f32]) {
+    let src = a.data.as_ptr();
+    for ir in 0..mc.div_ceil(MR) {
+        let dst = &mut buf[ir * kc * MR..(ir + 1) * kc * MR];
+        let rows = MR.min(mc - ir * MR);
+        if rows < MR {
+            dst.fill(0.0);
+        }
+        for i in 0..rows {
+            let row = src.add((i0 + ir * MR + i) * a.rs + p0 * a.cs);
+            if a.cs == 1 {
+                for p in 0..kc {
+                    *dst.get_unchecked_mut(p * MR + i) = *row.add(p);
+                }
+            } else {
+                for p in 0..kc {
+                    *dst.get_unchecked_mut(p * MR + i) = *row.add(p * a.cs);
+                }
+            }
+        }
+    }
+}
+
+/// One task: C rows `i0..i0+mc`, columns `j0..j1`, all of `k`.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn block(
+    i0: usize,
+    mc: usize,
+    j0: usize,
+    j1: usize,
+    k: usize,
+    a: Mat<'_, f32>,
+    b: PackedRef<'_>,
+    buf: &mut [f32],
+    ptrs: Ptrs,
+    epi: &Epilogue<'_>,
+) {
+    let kpasses = k.div_ceil(KC).max(1);
+    for pass in 0..kpasses {
+        let p0 = pass * KC;
+        let kc = KC.min(k - p0.min(k));
+        pack_a(a, i0, mc, p0, kc, buf);
+        let first = pass == 0;
+        let last = pass + 1 == kpasses;
+        let mut j = j0;
+        while j < j1 {
+            let nr = NR.min(j1 - j);
+            let bp = b.data.as_ptr().add((j / NR) * b.panel + p0 * NR);
+            let mut ir = 0;
+            while ir < mc {
+                let mr = MR.min(mc - ir);
+                // Micro-panel ir / MR starts at (ir / MR)·kc·MR = ir·kc.
+                let ap = buf.as_ptr().add(ir * kc);
+                kernel(kc, ap, bp, i0 + ir, j, mr, nr, first, last, ptrs, epi);
+                ir += MR;
+            }
+            j += NR;
+        }
+    }
+}
+
+/// Column masks of a tile `nr` wide.
+#[inline(always)]
+fn masks(nr: usize) -> (__mmask16, __mmask16) {
+    let lo = if nr >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << nr) - 1) as u16
+    };
+    let hi = if nr >= 32 {
+        0xFFFF
+    } else if nr > 16 {
+        ((1u32 << (nr - 16)) - 1) as u16
+    } else {
+        0
+    };
+    (lo, hi)
+}
+
+/// The 14×32 micro-kernel plus the epilogue of tile `(i, j)` (`mr × nr` valid).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    i: usize,
+    j: usize,
+    mr: usize,
+    nr: usize,
+    first: bool,
+    last: bool,
+    ptrs: Ptrs,
+    epi: &Epilogue<'_>,
+) {
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    let mut ap = a;
+    let mut bp = b;
+    for _ in 0..kc {
+        let b0 = _mm512_loadu_ps(bp);
+        let b1 = _mm512_loadu_ps(bp.add(16));
+        macro_rules! row {
+            ($($r:literal)*) => {$(
+                let av = _mm512_set1_ps(*ap.add($r));
+                acc[$r][0] = _mm512_fmadd_ps(av, b0, acc[$r][0]);
+                acc[$r][1] = _mm512_fmadd_ps(av, b1, acc[$r][1]);
+            )*};
+        }
+        row!(0 1 2 3 4 5 6 7 8 9 10 11 12 13);
+        ap = ap.add(MR);
+        bp = bp.add(NR);
+    }
+    let (m0, m1) = masks(nr);
+    let alpha = _mm512_set1_ps(epi.alpha);
+    let scale = epi.alpha != 1.0;
+    let (bc0, bc1) = if first && !ptrs.bias_col.is_null() {
+        (
+            _mm512_maskz_loadu_ps(m0, ptrs.bias_col.add(j)),
+            _mm512_maskz_loadu_ps(m1, ptrs.bias_col.wrapping_add(j + 16)),
+        )
+    } else {
+        (_mm512_setzero_ps(), _mm512_setzero_ps())
+    };
+    let zero = _mm512_setzero_ps();
+    for (r, acc) in acc.iter().enumerate().take(mr) {
+        let cp = ptrs.c.add((i + r) * ptrs.ldc + j);
+        let mut v0 = acc[0];
+        let mut v1 = acc[1];
+        if scale {
+            v0 = _mm512_mul_ps(v0, alpha);
+            v1 = _mm512_mul_ps(v1, alpha);
+        }
+        if !first || epi.accumulate {
+            v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, cp));
+            v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, cp.wrapping_add(16)));
+        }
+        if first {
+            if !ptrs.bias_col.is_null() {
+                v0 = _mm512_add_ps(v0, bc0);
+                v1 = _mm512_add_ps(v1, bc1);
+            } else if !ptrs.bias_row.is_null() {
+                let bv = _mm512_set1_ps(*ptrs.bias_row.add(i + r));
+                v0 = _mm512_add_ps(v0, bv);
+                v1 = _mm512_add_ps(v1, bv);
+            }
+        }
+        if last {
+            match epi.act {
+                Act::None => {}
+                // `max(0, v)` returns `v` when it is NaN (second operand), like `torch.relu`.
+                Act::Relu => {
+                    v0 = _mm512_max_ps(zero, v0);
+                    v1 = _mm512_max_ps(zero, v1);
+                }
+                Act::Gelu => {
+                    v0 = vmath::gelu_ps(v0);
+                    v1 = vmath::gelu_ps(v1);
+                }
+            }
+            if !ptrs.res.is_null() {
+                let rp = ptrs.res.add((i + r) * ptrs.ldr + j);
+                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, rp));
+                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, rp.wrapping_add(16)));
+            }
+        }
+        // Masked lanes are neither read nor written (no fault past the slice end).
+        _mm512_mask_storeu_ps(cp, m0, v0);
+        _mm512_mask_storeu_ps(cp.wrapping_add(16), m1, v1);
+    }
+}
