@@ -43,24 +43,42 @@ fn time<F: FnMut()>(iters: usize, mut f: F) -> (f64, f64) {
     (t[t.len() / 2], t[0])
 }
 
-/// Medians of `f` and `g`, run alternately (one warm-up each).
-fn time2<F: FnMut(), G: FnMut()>(iters: usize, mut f: F, mut g: G) -> (f64, f64) {
+/// CPU time of this process (all threads), seconds; 0 where the clock is missing.
+fn cpu_time() -> f64 {
+    #[cfg(unix)]
+    {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: a plain clock query into a local.
+        if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) } == 0 {
+            return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
+        }
+    }
+    0.0
+}
+
+/// Medians of `f` and `g`, run alternately (one warm-up each): `(wall f, wall g, cpu f, cpu g)`
+/// (the CPU-time medians show the per-core speed even when other processes share the cores).
+fn time2<F: FnMut(), G: FnMut()>(iters: usize, mut f: F, mut g: G) -> [f64; 4] {
     f();
     g();
-    let (mut tf, mut tg) = (Vec::new(), Vec::new());
+    let mut t: [Vec<f64>; 4] = Default::default();
     for _ in 0..iters {
-        let s = Instant::now();
+        let (s, c) = (Instant::now(), cpu_time());
         f();
-        tf.push(s.elapsed().as_secs_f64());
-        let s = Instant::now();
+        t[0].push(s.elapsed().as_secs_f64());
+        t[2].push(cpu_time() - c);
+        let (s, c) = (Instant::now(), cpu_time());
         g();
-        tg.push(s.elapsed().as_secs_f64());
+        t[1].push(s.elapsed().as_secs_f64());
+        t[3].push(cpu_time() - c);
     }
-    let med = |mut t: Vec<f64>| {
+    t.map(|mut t| {
         t.sort_by(|a, b| a.total_cmp(b));
         t[t.len() / 2]
-    };
-    (med(tf), med(tg))
+    })
 }
 
 /// `c = x (m×k) · wᵀ` on the `gemm` crate, all threads.
@@ -113,8 +131,14 @@ fn main() {
     let cpu = Cpu::new();
     println!("{} (median of {iters})", cpu.name());
     println!(
-        "{:<34} {:>28} {:>10} {:>9} {:>14}",
-        "linear (fused epilogue)", "shape", "median ms", "GFLOP/s", "gemm crate GF/s"
+        "{:<26} {:>24} {:>9} {:>8} {:>10} | {:>8} {:>10}",
+        "linear (fused epilogue)",
+        "shape",
+        "median ms",
+        "GFLOP/s",
+        "GF/cpu-s",
+        "gemm GF/s",
+        "GF/cpu-s"
     );
     // Hiera-L at 1024²: tokens per image and width per stage (qkv = 3·dim, mlp = 4·dim).
     let stages = [
@@ -141,7 +165,7 @@ fn main() {
                 .expect("upload");
             let b = tensor(&[n], 4);
             let mut cbuf = vec![0f32; m * n];
-            let (med, med_g) = time2(
+            let [med, med_g, cpu, cpu_g] = time2(
                 iters,
                 || {
                     let y = cpu.linear(xin, &w, Some(&b), act, None).expect("linear");
@@ -154,12 +178,14 @@ fn main() {
             );
             let fl = 2.0 * (m * n * k) as f64;
             println!(
-                "{:<34} {:>28} {:>10.2} {:>9.1} {:>14.1}",
+                "{:<26} {:>24} {:>9.2} {:>8.1} {:>10.1} | {:>8.1} {:>10.1}",
                 label,
-                format!("{m}x{k} · {k}x{n}"),
+                format!("{m}x{k}·{k}x{n}"),
                 med * 1e3,
                 fl / med / 1e9,
-                fl / med_g / 1e9
+                fl / cpu / 1e9,
+                fl / med_g / 1e9,
+                fl / cpu_g / 1e9
             );
         }
     }

@@ -60,7 +60,8 @@ pub(super) fn linear_with(
                 tmp.view()
             }
         };
-        let mut out = vec![0f32; m * n];
+        // The GEMM writes every element (no accumulation): a pooled buffer will do.
+        let mut out = super::out_buf(m * n);
         let epi = Epilogue {
             bias: b.map_or(Bias::None, |b| Bias::Col(b.data())),
             act,

@@ -57,6 +57,59 @@ struct Store {
     packed: Option<sgemm::PackedB>,
 }
 
+/// Large freed output buffers, kept for the next op's output: a fresh multi-MiB allocation is a
+/// fresh `mmap`, and touching it costs a page fault (plus the kernel zeroing the page) every
+/// 4 KiB — measured at ~40 % of a stage-1 linear on this machine. Buffers of at least
+/// [`POOL_MIN`] floats go back here when their last tensor handle drops; the pool holds at most
+/// [`POOL_CAP`] floats (oldest dropped first), so the peak RSS grows by at most that much.
+static POOL: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+const POOL_MIN: usize = 1 << 20;
+const POOL_CAP: usize = 96 << 20;
+
+fn pool_put(v: Vec<f32>) {
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    pool.push(v);
+    let mut total: usize = pool.iter().map(|v| v.capacity()).sum();
+    while total > POOL_CAP && !pool.is_empty() {
+        total -= pool.remove(0).capacity();
+    }
+}
+
+/// A buffer of `len` floats for an op output that the op overwrites completely: a pooled
+/// buffer (stale values) when one fits (capacity in `[len, 1.25·len]`), else a new zeroed one.
+pub(crate) fn out_buf(len: usize) -> Vec<f32> {
+    if len >= POOL_MIN {
+        let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+        let best = pool
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.capacity() >= len && v.capacity() <= len + len / 4)
+            .min_by_key(|(_, v)| v.capacity())
+            .map(|(i, _)| i);
+        if let Some(i) = best {
+            let mut v = pool.swap_remove(i);
+            drop(pool);
+            if v.len() >= len {
+                v.truncate(len);
+            } else {
+                v.resize(len, 0.0);
+            }
+            return v;
+        }
+    }
+    vec![0f32; len]
+}
+
+impl Drop for Store {
+    fn drop(&mut self) {
+        if let Some(v) = self.plain.take() {
+            if v.capacity() >= POOL_MIN {
+                pool_put(v);
+            }
+        }
+    }
+}
+
 impl Store {
     fn plain(data: Vec<f32>) -> Self {
         Store {
@@ -109,10 +162,15 @@ impl CpuTensor {
     /// The values as an owned vector (no copy when this is the only handle).
     pub fn into_vec(self) -> Vec<f32> {
         match Arc::try_unwrap(self.data) {
-            Ok(s) => match s.plain.into_inner() {
+            #[allow(unused_mut)]
+            Ok(mut s) => match s.plain.take() {
                 Some(v) => v,
                 #[cfg(target_arch = "x86_64")]
-                None => s.packed.map(|p| p.unpack_weight()).unwrap_or_default(),
+                None => s
+                    .packed
+                    .take()
+                    .map(|p| p.unpack_weight())
+                    .unwrap_or_default(),
                 #[cfg(not(target_arch = "x86_64"))]
                 None => Vec::new(),
             },

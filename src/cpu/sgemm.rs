@@ -309,6 +309,7 @@ pub(crate) fn sgemm(
 ///
 /// # Safety
 /// `a` covers rows `i0..i0+mc` and columns `p0..p0+kc`.
+#[target_feature(enable = "avx512f")]
 unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, buf: &mut [f32]) {
     let src = a.data.as_ptr();
     for ir in 0..mc.div_ceil(MR) {
@@ -317,19 +318,83 @@ unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, bu
         if rows < MR {
             dst.fill(0.0);
         }
+        if a.cs == 1 {
+            let base = src.add((i0 + ir * MR) * a.rs + p0);
+            pack_rows_t(base, a.rs, rows, kc, dst.as_mut_ptr());
+            continue;
+        }
         for i in 0..rows {
             let row = src.add((i0 + ir * MR + i) * a.rs + p0 * a.cs);
-            if a.cs == 1 {
-                for p in 0..kc {
-                    *dst.get_unchecked_mut(p * MR + i) = *row.add(p);
-                }
-            } else {
-                for p in 0..kc {
-                    *dst.get_unchecked_mut(p * MR + i) = *row.add(p * a.cs);
-                }
+            for p in 0..kc {
+                *dst.get_unchecked_mut(p * MR + i) = *row.add(p * a.cs);
             }
         }
     }
+}
+
+/// `dst[p·14 + i] = src[i·ld + p]` for `i < rows ≤ 14`, `p < kc` (rows past `rows` are left
+/// as they are): 16×16 register transposes, 16 values of `p` at a time.
+///
+/// # Safety
+/// `src` rows `0..rows` hold `kc` values each; `dst` holds `kc·14` values.
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_rows_t(src: *const f32, ld: usize, rows: usize, kc: usize, dst: *mut f32) {
+    let mut p = 0;
+    while p < kc {
+        let w = (kc - p).min(16);
+        let lm: __mmask16 = if w == 16 {
+            0xFFFF
+        } else {
+            ((1u32 << w) - 1) as u16
+        };
+        let mut r = [_mm512_setzero_ps(); 16];
+        for (i, ri) in r.iter_mut().enumerate().take(rows) {
+            *ri = _mm512_maskz_loadu_ps(lm, src.add(i * ld + p));
+        }
+        let t = transpose16(r);
+        let sm: __mmask16 = if rows == MR {
+            0x3FFF
+        } else {
+            ((1u32 << rows) - 1) as u16
+        };
+        for (q, tq) in t.iter().enumerate().take(w) {
+            _mm512_mask_storeu_ps(dst.add((p + q) * MR), sm, *tq);
+        }
+        p += 16;
+    }
+}
+
+/// Transposes a 16×16 block held as 16 row vectors.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
+    let mut t = [_mm512_setzero_ps(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    let mut u = [_mm512_setzero_ps(); 16];
+    for g in 0..4 {
+        let b = 4 * g;
+        u[b] = _mm512_shuffle_ps::<0x44>(t[b], t[b + 2]);
+        u[b + 1] = _mm512_shuffle_ps::<0xEE>(t[b], t[b + 2]);
+        u[b + 2] = _mm512_shuffle_ps::<0x44>(t[b + 1], t[b + 3]);
+        u[b + 3] = _mm512_shuffle_ps::<0xEE>(t[b + 1], t[b + 3]);
+    }
+    let mut v = [_mm512_setzero_ps(); 16];
+    for h in 0..2 {
+        let b = 8 * h;
+        for j in 0..4 {
+            v[b + j] = _mm512_shuffle_f32x4::<0x88>(u[b + j], u[b + 4 + j]);
+            v[b + 4 + j] = _mm512_shuffle_f32x4::<0xDD>(u[b + j], u[b + 4 + j]);
+        }
+    }
+    let mut o = [_mm512_setzero_ps(); 16];
+    for j in 0..8 {
+        o[j] = _mm512_shuffle_f32x4::<0x88>(v[j], v[8 + j]);
+        o[8 + j] = _mm512_shuffle_f32x4::<0xDD>(v[j], v[8 + j]);
+    }
+    o
 }
 
 /// One task: C rows `i0..i0+mc`, columns `j0..j1`, all of `k`.

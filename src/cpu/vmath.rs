@@ -51,6 +51,40 @@ pub(crate) unsafe fn exp_ps(x: __m512) -> __m512 {
     _mm512_mul_ps(_mm512_mul_ps(y, s1), s2)
 }
 
+/// `e^(hi + lo)` with `|lo|` small (≲ 2): the Cody–Waite reduction subtracts `n·ln2` from `hi`
+/// exactly before `lo` is added, so a large `hi` loses no bits to rounding `hi + lo` first.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_hilo(hi: __m512, lo: __m512) -> __m512 {
+    // Below −104 the result rounds to 0 anyway; clamping `hi` keeps `r` in range.
+    let hi = _mm512_max_ps(_mm512_set1_ps(-104.0), hi);
+    let hi = _mm512_min_ps(_mm512_set1_ps(88.72), hi);
+    let x = _mm512_add_ps(hi, lo);
+    let x = _mm512_max_ps(_mm512_set1_ps(-104.0), x);
+    let x = _mm512_min_ps(_mm512_set1_ps(88.72), x);
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+        _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+    );
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), hi);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+    let r = _mm512_add_ps(r, lo);
+    let mut y = _mm512_set1_ps(1.987_569_1e-4);
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.398_199_9e-3));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.333_452e-3));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.166_579_6e-2));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.666_666_5e-1));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.000_000_1e-1));
+    let r2 = _mm512_mul_ps(r, r);
+    y = _mm512_fmadd_ps(y, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
+    let ni = _mm512_cvtps_epi32(n);
+    let n1 = _mm512_srai_epi32::<1>(ni);
+    let n2 = _mm512_sub_epi32(ni, n1);
+    let bias = _mm512_set1_epi32(127);
+    let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
+    let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
+    _mm512_mul_ps(_mm512_mul_ps(y, s1), s2)
+}
+
 /// Exact-erf GELU `0.5·x·(1 + erf(x/√2))`, 16 lanes (see the module docs). `gelu(+∞) = +∞`,
 /// `gelu(−∞) = NaN` (as `x·Φ(x)` in f64 gives), NaN propagates.
 #[inline]
@@ -62,7 +96,10 @@ pub(crate) unsafe fn gelu_ps(x: __m512) -> __m512 {
     let ax = _mm512_abs_ps(xc);
     let z = _mm512_mul_ps(ax, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
     let one = _mm512_set1_ps(1.0);
-    let t = _mm512_div_ps(one, _mm512_fmadd_ps(z, _mm512_set1_ps(0.5), one));
+    // t = 1/den: a 14-bit reciprocal and one Newton step (~1 ulp; a division is ~10× slower).
+    let den = _mm512_fmadd_ps(z, _mm512_set1_ps(0.5), one);
+    let r0 = _mm512_rcp14_ps(den);
+    let t = _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(den, r0, one), r0);
     let mut p = _mm512_set1_ps(0.170_872_77);
     for c in [
         -0.822_152_23f32,
@@ -81,10 +118,12 @@ pub(crate) unsafe fn gelu_ps(x: __m512) -> __m512 {
     let h = _mm512_mul_ps(ax, ax);
     let l = _mm512_fmsub_ps(ax, ax, h);
     let half = _mm512_set1_ps(0.5);
-    let e1 = exp_ps(_mm512_mul_ps(h, _mm512_set1_ps(-0.5)));
-    let e2 = exp_ps(_mm512_fnmadd_ps(l, half, p));
+    let e = exp_hilo(
+        _mm512_mul_ps(h, _mm512_set1_ps(-0.5)),
+        _mm512_fnmadd_ps(l, half, p),
+    );
     // c = Φ(−|x|) = ½·erfc(|x|/√2).
-    let c = _mm512_mul_ps(_mm512_mul_ps(_mm512_mul_ps(t, half), e1), e2);
+    let c = _mm512_mul_ps(_mm512_mul_ps(t, half), e);
     let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(xc, _mm512_setzero_ps());
     let phi = _mm512_mask_blend_ps(neg, _mm512_sub_ps(one, c), c);
     _mm512_mul_ps(x, phi)
