@@ -32,6 +32,8 @@ pub(crate) const MR: usize = 14;
 pub(crate) const NR: usize = 32;
 const KC: usize = 256;
 const MC: usize = MR * 12;
+/// Columns of C per L2-resident slice (a multiple of NR).
+const NCB: usize = 256;
 
 /// Whether this CPU runs this GEMM.
 pub(crate) fn available() -> bool {
@@ -287,7 +289,7 @@ pub(crate) fn sgemm(
         let j1 = ((ns + 1) * per * NR).min(n);
         APACK.with(|buf| {
             let mut buf = buf.borrow_mut();
-            let need = MC * KC.min(k.max(1));
+            let need = MC * KC * k.div_ceil(KC).max(1);
             if buf.len() < need {
                 buf.resize(need, 0.0);
             }
@@ -412,27 +414,40 @@ unsafe fn block(
     ptrs: Ptrs,
     epi: &Epilogue<'_>,
 ) {
+    // The whole A row block is packed once (pass by pass, MC·KC floats each); then for each
+    // NCB-column slice of C all KC passes run back to back, so that slice (≤ 168×256 floats)
+    // stays in L2 between passes instead of being reloaded from L3.
     let kpasses = k.div_ceil(KC).max(1);
     for pass in 0..kpasses {
         let p0 = pass * KC;
         let kc = KC.min(k - p0.min(k));
-        pack_a(a, i0, mc, p0, kc, buf);
-        let first = pass == 0;
-        let last = pass + 1 == kpasses;
-        let mut j = j0;
-        while j < j1 {
-            let nr = NR.min(j1 - j);
-            let bp = b.data.as_ptr().add((j / NR) * b.panel + p0 * NR);
-            let mut ir = 0;
-            while ir < mc {
-                let mr = MR.min(mc - ir);
-                // Micro-panel ir / MR starts at (ir / MR)·kc·MR = ir·kc.
-                let ap = buf.as_ptr().add(ir * kc);
-                kernel(kc, ap, bp, i0 + ir, j, mr, nr, first, last, ptrs, epi);
-                ir += MR;
+        pack_a(a, i0, mc, p0, kc, &mut buf[pass * MC * KC..]);
+    }
+    let mut jc = j0;
+    while jc < j1 {
+        let jce = (jc + NCB).min(j1);
+        for pass in 0..kpasses {
+            let p0 = pass * KC;
+            let kc = KC.min(k - p0.min(k));
+            let first = pass == 0;
+            let last = pass + 1 == kpasses;
+            let abase = buf.as_ptr().add(pass * MC * KC);
+            let mut j = jc;
+            while j < jce {
+                let nr = NR.min(jce - j);
+                let bp = b.data.as_ptr().add((j / NR) * b.panel + p0 * NR);
+                let mut ir = 0;
+                while ir < mc {
+                    let mr = MR.min(mc - ir);
+                    // Micro-panel ir / MR starts at (ir / MR)·kc·MR = ir·kc.
+                    let ap = abase.add(ir * kc);
+                    kernel(kc, ap, bp, i0 + ir, j, mr, nr, first, last, ptrs, epi);
+                    ir += MR;
+                }
+                j += NR;
             }
-            j += NR;
         }
+        jc = jce;
     }
 }
 
