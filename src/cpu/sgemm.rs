@@ -6,11 +6,13 @@
 //! * B comes pre-packed ([`PackedB`]: 32-column panels, `k`-major inside a panel, zero-padded
 //!   to a multiple of 32 columns). The model's linear weights are packed once at load
 //!   (`Backend::upload_param` with `ParamRole::LinearWeight`); other operands are packed per call;
-//! * A is packed per `MC × KC` block into a reused thread-local buffer (14-row micro-panels);
-//! * blocking: `KC = 256` (a B micro-panel, 32 KiB, stays in L1 while the A micro-panels of an
-//!   `MC = 168`-row block stream from L2); tasks are `(row block, column range)` pairs run on
-//!   rayon, each owning its C tile for the whole `k` loop, so the epilogue (`+ bias`, the
-//!   activation, `+ residual`) runs on the tile while it is hot, in the last `KC` pass.
+//! * A is packed per task (an `MC = 168`-row block, all of `k`, 14-row micro-panels per `KC`
+//!   pass, by 16×16 register transposes) into a reused thread-local buffer;
+//! * blocking: `KC = 256` (a B micro-panel, 32 KiB, stays in L1 while the A micro-panels of the
+//!   row block stream from L2); C is walked in 256-column slices with all `KC` passes of a
+//!   slice back to back (the slice stays in L2); tasks are `(row block, column range)` pairs
+//!   run on rayon, each owning its C tile for the whole `k` loop, so the epilogue (`+ bias`, the
+//!   activation, `+ residual`) runs on the tile while it is in registers, in the last pass.
 //!
 //! Only x86-64 CPUs with AVX-512F run it ([`available`]); elsewhere the callers use the
 //! `gemm` crate (see `super::gemm`).
