@@ -145,7 +145,7 @@ impl<'a> PackedRef<'a> {
     /// Columns `j0..j0+len`; `j0` must be a multiple of 32.
     pub fn cols(&self, j0: usize, len: usize) -> PackedRef<'a> {
         assert!(
-            j0 % NR == 0 && j0 + len <= self.n,
+            j0.is_multiple_of(NR) && j0 + len <= self.n,
             "packed columns out of range"
         );
         PackedRef {

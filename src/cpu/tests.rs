@@ -1074,7 +1074,7 @@ fn sgemm_avx512_against_f64_all_epilogues() {
                     for accumulate in [false, true] {
                         for alpha in [1.0f32, 0.37] {
                             combo += 1;
-                            if !all && (combo + si) % 7 != 0 {
+                            if !all && !(combo + si).is_multiple_of(7) {
                                 continue;
                             }
                             let mut c = if accumulate {

@@ -11,6 +11,7 @@
 //! error against an f64 `erfc` over `[−10, 10]`.
 
 #![cfg(target_arch = "x86_64")]
+#![allow(clippy::excessive_precision)]
 
 use std::arch::x86_64::*;
 
