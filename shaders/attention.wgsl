@@ -14,8 +14,14 @@ const TK: u32 = 32u;  // @define TK  (keys per tile)
 struct Params {
     nq: u32, nk: u32, heads: u32, nw: u32,       // nw: mask windows (0 = no mask)
     q_rs: u32, q_off: u32, k_rs: u32, k_off: u32,
-    v_rs: u32, v_off: u32, o_rs: u32, g_off: u32, // g_off: group index of this chunk's first group
+    v_rs: u32, v_off: u32, o_rs: u32, g_off: u32, // g_off: mask index of group 0 of the bound ranges
     cosine: u32, rope: u32, scale: f32, dh: u32,  // dh: real head dim (≤ 4·DH4)
+    // Window mode (win ≠ 0): q/k/v/O are un-partitioned channels-last grids; group g is window
+    // (g mod nwh·nww) of batch item g / (nwh·nww), token t its row-major position; the rolled,
+    // padded frame maps to grid rows in the loads and the store (win = 2: padded tokens read PAD).
+    win: u32, g_base: u32, shift: u32, nwh: u32,
+    nww: u32, qh: u32, qw: u32, qws: u32,
+    kh: u32, kw: u32, kws: u32,
 }
 
 var<immediate> p: Params;
@@ -27,18 +33,49 @@ var<immediate> p: Params;
 @group(0) @binding(4) var<storage, read> MASK: array<f32>;  // (nw, nq, nk)
 @group(0) @binding(5) var<storage, read> ROPE: array<f32>;  // (positions, dh): cos | sin
 @group(0) @binding(6) var<storage, read_write> O: array<f32>;
+@group(0) @binding(7) var<storage, read> PAD: array<f32>;   // pad row (win = 2)
+
+const PADDED: u32 = 0xffffffffu;
+
+// Grid row of token t of window g (local to the bound range) on an h × w grid with window ws,
+// or PADDED for a token of the padding: partition rolls by −shift, so the token at (y, x) of
+// the rolled frame is grid row ((y + shift) mod h, (x + shift) mod w); the reassembly rolls back
+// by +shift, which puts the output of that token on the same row.
+fn grid_row(g: u32, t: u32, h: u32, w: u32, ws: u32) -> u32 {
+    let per = p.nwh * p.nww;
+    let wi = g % per;
+    let y = (wi / p.nww) * ws + t / ws;
+    let x = (wi % p.nww) * ws + t % ws;
+    if (y >= h || x >= w) { return PADDED; }
+    return ((g / per) * h + (y + p.shift) % h) * w + (x + p.shift) % w;
+}
+
+fn q_row(g: u32, t: u32) -> u32 {
+    if (p.win == 0u) { return g * p.nq + t; }
+    return grid_row(g, t, p.qh, p.qw, p.qws);
+}
+
+fn kv_row(g: u32, t: u32) -> u32 {
+    if (p.win == 0u) { return g * p.nk + t; }
+    return grid_row(g, t, p.kh, p.kw, p.kws);
+}
 
 var<workgroup> Ks: array<vec4<f32>, TK * DH4>;
 var<workgroup> Vs: array<vec4<f32>, TK * DH4>;
 
-// Loads one head vector (row base `b`), applies RoPE at position `pos` if enabled, returns it
-// as a scalar array padded with zeros.
-fn load_row(src: u32, b: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+// Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
+// or the pad row's same columns when win = 2), applies RoPE at position `pos` if enabled,
+// returns it as a scalar array padded with zeros.
+fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
     var r: array<f32, 4 * DH4>;
+    let padded = row == PADDED;
+    let b = select(row * rs + col, col, padded);
     for (var i = 0u; i < 4u * DH4; i++) {
         var v = 0.0;
         if (i < p.dh) {
-            if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
+            if (padded) {
+                if (p.win == 2u) { v = PAD[b + i]; }
+            } else if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
         }
         r[i] = v;
     }
@@ -58,7 +95,7 @@ fn load_row(src: u32, b: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
 
 @compute @workgroup_size(64)
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let g = wid.z;
+    let g = wid.z + p.g_base;
     let h = wid.y;
     let qi = wid.x * 64u + lid;
     let valid = qi < p.nq;
@@ -68,7 +105,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var o: array<vec4<f32>, DH4>;
     for (var i = 0u; i < DH4; i++) { o[i] = vec4<f32>(0.0); q[i] = vec4<f32>(0.0); }
     if (valid) {
-        let r = load_row(0u, (g * p.nq + qi) * p.q_rs + p.q_off + h * p.dh, qi, rope);
+        let r = load_row(0u, q_row(g, qi), p.q_rs, p.q_off + h * p.dh, qi, rope);
         var f = p.scale;
         if (p.cosine != 0u) {
             var ss = 0.0;
@@ -89,7 +126,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             let j = t0 + rr;
             if (j < p.nk) {
                 if (isk) {
-                    let r = load_row(1u, (g * p.nk + j) * p.k_rs + p.k_off + h * p.dh, j, rope);
+                    let r = load_row(1u, kv_row(g, j), p.k_rs, p.k_off + h * p.dh, j, rope);
                     var f = 1.0;
                     if (p.cosine != 0u) {
                         var ss = 0.0;
@@ -100,7 +137,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
                         Ks[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
                     }
                 } else {
-                    let r = load_row(2u, (g * p.nk + j) * p.v_rs + p.v_off + h * p.dh, j, false);
+                    let r = load_row(2u, kv_row(g, j), p.v_rs, p.v_off + h * p.dh, j, false);
                     for (var i = 0u; i < DH4; i++) {
                         Vs[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]);
                     }
@@ -129,8 +166,9 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         }
         workgroupBarrier();
     }
-    if (valid) {
-        let ob = (g * p.nq + qi) * p.o_rs + h * p.dh;
+    let orow = select(PADDED, q_row(g, qi), valid);
+    if (orow != PADDED) {
+        let ob = orow * p.o_rs + h * p.dh;
         let inv = 1.0 / l;
         for (var i = 0u; i < DH4; i++) {
             let v = o[i] * inv;

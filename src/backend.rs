@@ -125,6 +125,33 @@ pub struct AttnSpec<'a, T> {
     pub mask: Option<&'a T>,
 }
 
+/// A channels-last token grid `(B, h, w, ·)` cut into `ws × ws` windows (see
+/// [`WindowAttn`]); `ceil(h/ws) × ceil(w/ws)` windows per batch item.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WinGrid {
+    pub h: usize,
+    pub w: usize,
+    pub ws: usize,
+}
+
+/// Windowed attention read straight from un-partitioned grids ([`Backend::window_attention`]).
+/// q (and the output) live on grid `q`, k and v on grid `kv`; both grids have the same window
+/// count (`ceil(h/ws)`, `ceil(w/ws)`), so window `g` of q attends to window `g` of k/v (q may be
+/// a pooled grid with half the window, as at Hiera's q-pool blocks).
+#[derive(Clone, Copy, Debug)]
+pub struct WindowAttn<'a, T> {
+    /// Batch items `B`.
+    pub batch: usize,
+    pub q: WinGrid,
+    pub kv: WinGrid,
+    /// Cyclic roll of both grids (as in [`Backend::window_partition`]).
+    pub shift: usize,
+    /// What a padded token holds: `None` = zeros (what `window_partition` writes); `Some(row)` =
+    /// this row (`numel` = the row width of the q, k and v tensors, read at the same columns).
+    /// SAM2's Hiera pads *before* the qkv projection, so its padded q/k/v equal the qkv bias.
+    pub pad: Option<&'a T>,
+}
+
 /// Result of [`Backend::select_masks`].
 #[derive(Clone, Debug)]
 pub struct MaskSelection<T> {
@@ -305,6 +332,22 @@ pub trait Backend {
         k: Cols<'_, Self::Tensor>,
         v: Cols<'_, Self::Tensor>,
         spec: &AttnSpec<'_, Self::Tensor>,
+    ) -> Result<Self::Tensor>;
+
+    /// Windowed multi-head attention without the copies: exactly
+    /// `window_unpartition(attention(P(q), P(k), P(v)), B, q.h, q.w, q.ws, shift)` where `P`
+    /// partitions a tensor as `window_partition(x as (B, h, w, C), ws, shift)` on its grid, with
+    /// padded tokens set to [`WindowAttn::pad`]. `q`, `k`, `v`: column ranges (as in
+    /// [`Backend::attention`]) of tensors holding `B·h·w` rows of their grid, row-major
+    /// (`(B, h, w, C)` or `(B, h·w, C)`); the mask, RoPE positions (token index inside a
+    /// window) and scale as in [`Backend::attention`]. Output `(B, q.h, q.w, heads·head_dim)`.
+    fn window_attention(
+        &self,
+        q: Cols<'_, Self::Tensor>,
+        k: Cols<'_, Self::Tensor>,
+        v: Cols<'_, Self::Tensor>,
+        spec: &AttnSpec<'_, Self::Tensor>,
+        win: &WindowAttn<'_, Self::Tensor>,
     ) -> Result<Self::Tensor>;
 
     // ---- decoder helpers -------------------------------------------------------------------------

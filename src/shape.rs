@@ -3,7 +3,7 @@
 //! reference and the GPU launchers accept exactly the same shapes and refuse the rest with the
 //! same error. The GPU launchers keep only their own binding / limit logic.
 
-use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike};
+use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike, WinGrid, WindowAttn};
 use crate::ensure_shape;
 use crate::error::Result;
 
@@ -464,6 +464,130 @@ pub fn attention(
         );
     }
     Ok(vec![g, nq, width])
+}
+
+/// `window_attention` ([`crate::backend::Backend::window_attention`]): q, k, v column ranges of
+/// tensors holding `B·h·w` rows of their grid (any leading axes, the last is the row); grids
+/// non-empty with `ws ≥ 1` and the same window count; a pad row as wide as every operand's
+/// row; then the [`attention`] rules on the partitioned shapes → `(B, q.h, q.w, heads·head_dim)`.
+pub fn window_attention(
+    q: ColsShape<'_>,
+    k: ColsShape<'_>,
+    v: ColsShape<'_>,
+    a: AttnShapes<'_>,
+    batch: usize,
+    qg: WinGrid,
+    kvg: WinGrid,
+    pad: Option<&[usize]>,
+) -> Result<Vec<usize>> {
+    for (what, g) in [("q", qg), ("k/v", kvg)] {
+        ensure_shape!(
+            g.ws >= 1 && g.h > 0 && g.w > 0,
+            "window_attention",
+            "{what} grid {}×{} window {} must be non-empty",
+            g.h,
+            g.w,
+            g.ws
+        );
+    }
+    let nwin = |g: WinGrid| (g.h.div_ceil(g.ws), g.w.div_ceil(g.ws));
+    ensure_shape!(
+        nwin(qg) == nwin(kvg),
+        "window_attention",
+        "q grid {}×{} / window {} and k/v grid {}×{} / window {} have different window counts",
+        qg.h,
+        qg.w,
+        qg.ws,
+        kvg.h,
+        kvg.w,
+        kvg.ws
+    );
+    ensure_shape!(batch >= 1, "window_attention", "batch must be ≥ 1");
+    let (nwh, nww) = nwin(qg);
+    let groups = batch * nwh * nww;
+    let mut part = Vec::with_capacity(3);
+    for (what, c, g) in [("q", &q, qg), ("k", &k, kvg), ("v", &v, kvg)] {
+        let s = c.shape;
+        ensure_shape!(
+            s.len() >= 2 && numel(&s[..s.len() - 1]) == batch * g.h * g.w,
+            "window_attention",
+            "{what} {s:?} must hold {batch}·{}·{} rows",
+            g.h,
+            g.w
+        );
+        let row = s[s.len() - 1];
+        if let Some(p) = pad {
+            ensure_shape!(
+                numel(p) == row,
+                "window_attention",
+                "pad row {p:?} must be as wide as the {what} rows ({row})"
+            );
+        }
+        part.push([groups, g.ws * g.ws, row]);
+    }
+    let cs = |c: &ColsShape<'_>, i: usize| ColsShape {
+        shape: &part[i],
+        start: c.start,
+        len: c.len,
+    };
+    let o = attention(
+        cs(&q, 0),
+        cs(&k, 1),
+        cs(&v, 2),
+        a.heads,
+        a.head_dim,
+        a.logit_scale,
+        a.rope_freqs,
+        a.mask,
+    )?;
+    Ok(vec![batch, qg.h, qg.w, o[2]])
+}
+
+/// The non-operand parts of an attention problem, for [`window_attention`].
+#[derive(Clone, Copy, Debug)]
+pub struct AttnShapes<'a> {
+    pub heads: usize,
+    pub head_dim: usize,
+    pub logit_scale: Option<&'a [usize]>,
+    pub rope_freqs: Option<usize>,
+    pub mask: Option<&'a [usize]>,
+}
+
+/// [`window_attention`] on a backend's operands.
+pub fn window_attention_of<T: TensorLike>(
+    q: &Cols<'_, T>,
+    k: &Cols<'_, T>,
+    v: &Cols<'_, T>,
+    spec: &AttnSpec<'_, T>,
+    win: &WindowAttn<'_, T>,
+) -> Result<Vec<usize>> {
+    fn cols<'a, T: TensorLike>(c: &Cols<'a, T>) -> ColsShape<'a> {
+        ColsShape {
+            shape: c.t.shape(),
+            start: c.start,
+            len: c.len,
+        }
+    }
+    let a = AttnShapes {
+        heads: spec.heads,
+        head_dim: spec.head_dim,
+        logit_scale: match spec.scale {
+            AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
+            AttnScale::Dot(_) => None,
+        },
+        rope_freqs: spec.rope.as_ref().map(|r| r.inv_freq.len()),
+        mask: spec.mask.map(|m| m.shape()),
+    };
+    window_attention(
+        cols(q),
+        cols(k),
+        cols(v),
+        a,
+        win.batch,
+        win.q,
+        win.kv,
+        win.pad.map(|p| p.shape()),
+    )
 }
 
 /// [`attention`] on a backend's operands.

@@ -112,6 +112,23 @@ pub enum Op {
         mask: bool,
         scale: f32,
     },
+    /// Windowed attention on un-partitioned grids (`Backend::window_attention`). Inputs:
+    /// qkv packed `(B, kv.h, kv.w, 3·h·d)` [, q `(B, q.h, q.w, h·d)` when `sep_q`: then q comes
+    /// from it, else from qkv] [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d),
+    /// only without `sep_q`].
+    WindowAttention {
+        heads: usize,
+        dh: usize,
+        cosine: bool,
+        rope: Option<Rope>,
+        mask: bool,
+        batch: usize,
+        q: WinGrid,
+        kv: WinGrid,
+        shift: usize,
+        pad: bool,
+        sep_q: bool,
+    },
     /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`.
     CrossAttention {
         heads: usize,
@@ -205,6 +222,57 @@ impl Op {
                     Cols::new(&x[0], w, w),
                     Cols::new(&x[0], 2 * w, w),
                     &spec,
+                )?]
+            }
+            Op::WindowAttention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                batch,
+                q,
+                kv,
+                shift,
+                pad,
+                sep_q,
+            } => {
+                let w = heads * dh;
+                let mut i = 1 + *sep_q as usize;
+                let mut next = |on: bool| {
+                    let r = on.then_some(i);
+                    i += on as usize;
+                    r
+                };
+                let (ls_idx, mask_idx, pad_idx) = (next(*cosine), next(*mask), next(*pad));
+                let spec = AttnSpec {
+                    heads: *heads,
+                    head_dim: *dh,
+                    scale: match ls_idx {
+                        Some(l) => AttnScale::Cosine { logit_scale: &x[l] },
+                        None => AttnScale::Dot(1.0 / (*dh as f32).sqrt()),
+                    },
+                    rope: rope.clone(),
+                    mask: mask_idx.map(|m| &x[m]),
+                };
+                let win = WindowAttn {
+                    batch: *batch,
+                    q: *q,
+                    kv: *kv,
+                    shift: *shift,
+                    pad: pad_idx.map(|p| &x[p]),
+                };
+                let qc = if *sep_q {
+                    Cols::new(&x[1], 0, w)
+                } else {
+                    Cols::new(&x[0], 0, w)
+                };
+                vec![be.window_attention(
+                    qc,
+                    Cols::new(&x[0], w, w),
+                    Cols::new(&x[0], 2 * w, w),
+                    &spec,
+                    &win,
                 )?]
             }
             Op::CrossAttention { heads, dh } => {
@@ -539,6 +607,83 @@ fn attn_case(
             rope: r,
             mask: mask.is_some(),
             scale: 1.0 / (dh as f32).sqrt(),
+        },
+        inputs,
+        tol,
+    )
+}
+
+/// A windowed-attention case on a `(B, h, w)` grid with window `ws`: Hiera-style (dot, no
+/// RoPE) or fuser-style (cosine + RoPE); `mask` adds a mask over every window, `pad` reads the
+/// padded tokens from a pad row, `q_pool` puts q on the 2×-pooled grid with half the window.
+#[allow(clippy::too_many_arguments)]
+pub fn win_case(
+    batch: usize,
+    (h, w, ws): (usize, usize, usize),
+    shift: usize,
+    heads: usize,
+    dh: usize,
+    fuser_style: bool,
+    mask: bool,
+    pad: bool,
+    q_pool: bool,
+    tol: f64,
+) -> Case {
+    let kv = WinGrid { h, w, ws };
+    let q = if q_pool {
+        WinGrid {
+            h: h / 2,
+            w: w / 2,
+            ws: ws / 2,
+        }
+    } else {
+        kv
+    };
+    let nw = h.div_ceil(ws) * w.div_ceil(ws);
+    let mut inputs = vec![inp(&[batch, h, w, 3 * heads * dh])];
+    if q_pool {
+        inputs.push(inp(&[batch, q.h, q.w, heads * dh]));
+    }
+    if fuser_style {
+        inputs.push(inp_d(&[heads], Dist::Uniform(1.0, 5.5)));
+    }
+    if mask {
+        inputs.push(inp_d(&[nw, q.ws * q.ws, ws * ws], Dist::Mask));
+    }
+    if pad {
+        inputs.push(inp(&[3 * heads * dh]));
+    }
+    let rope = fuser_style.then(|| Rope {
+        inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
+        offset_even: 0.0,
+        offset_odd: 0.1,
+    });
+    case(
+        "attention",
+        format!(
+            "windows B{batch} {h}x{w} ws{ws}{}{} h{heads} d{dh}{}{}{}",
+            if shift > 0 {
+                format!(" shift{shift}")
+            } else {
+                String::new()
+            },
+            if q_pool { " q-pool" } else { "" },
+            if fuser_style { " cos rope" } else { " dot" },
+            if mask { " mask" } else { "" },
+            if pad { " pad-row" } else { "" },
+        ),
+        Op::WindowAttention {
+            heads,
+            dh,
+            cosine: fuser_style,
+            rope,
+            mask,
+            batch,
+            q,
+            kv,
+            shift,
+            pad,
+            sep_q: q_pool,
         },
         inputs,
         tol,
@@ -1187,6 +1332,104 @@ fn base_cases(full: bool) -> Vec<Case> {
         vec![inp(&[2, 4096, 128]), inp(&[2, 9, 256])],
         1e-5,
     ));
+    // Windowed attention on un-partitioned grids: the small config's real shapes (Hiera
+    // stages at 512², the fuser's double grid with its shift), then padding and odd grids.
+    v.push(win_case(
+        1,
+        (128, 128, 8),
+        0,
+        1,
+        24,
+        false,
+        false,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (128, 128, 8),
+        0,
+        2,
+        24,
+        false,
+        false,
+        false,
+        true,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (32, 32, 6),
+        0,
+        4,
+        24,
+        false,
+        false,
+        true,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (32, 64, 8),
+        4,
+        8,
+        32,
+        true,
+        true,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        2,
+        (32, 32, 8),
+        4,
+        16,
+        16,
+        true,
+        true,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        2,
+        (13, 10, 4),
+        1,
+        3,
+        8,
+        false,
+        true,
+        true,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        3,
+        (11, 9, 5),
+        0,
+        2,
+        12,
+        true,
+        false,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (12, 20, 4),
+        2,
+        1,
+        20,
+        false,
+        false,
+        false,
+        true,
+        1e-5,
+    ));
     v.push(case(
         "select",
         "select 4 samples 64x64",
@@ -1256,6 +1499,56 @@ fn base_cases(full: bool) -> Vec<Case> {
             false,
             true,
             Some(64),
+            1e-5,
+        ));
+        // Hiera-L at 1024²: stage 0 (256², window 8, 2 heads of 72), the stage-1 q-pool block,
+        // stage 2 (64², window 16); the fuser's double grid (64×128, shift 4, mask).
+        v.push(win_case(
+            1,
+            (256, 256, 8),
+            0,
+            2,
+            72,
+            false,
+            false,
+            false,
+            false,
+            1e-5,
+        ));
+        v.push(win_case(
+            1,
+            (256, 256, 8),
+            0,
+            4,
+            72,
+            false,
+            false,
+            false,
+            true,
+            1e-5,
+        ));
+        v.push(win_case(
+            1,
+            (64, 64, 16),
+            0,
+            8,
+            72,
+            false,
+            false,
+            false,
+            false,
+            1e-5,
+        ));
+        v.push(win_case(
+            1,
+            (64, 128, 8),
+            4,
+            8,
+            32,
+            true,
+            true,
+            false,
+            false,
             1e-5,
         ));
         v.push(case(
@@ -1579,6 +1872,41 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
         mask,
         1e-5,
     ));
+    // Windowed attention on a random grid: odd sizes with padding (zeros or a pad row), a
+    // shift, a mask; or a q-pool layout (q on the pooled grid, half the window).
+    let (wb, wheads, wdh) = (r.gen_range(1..4), r.gen_range(1..4), 2 * r.gen_range(1..20));
+    let style = r.gen_bool(0.5);
+    if r.gen_bool(0.3) {
+        let ws = 2 * r.gen_range(1..5);
+        let (h, w) = (ws * r.gen_range(1..5), ws * r.gen_range(1..5));
+        v.push(win_case(
+            wb,
+            (h, w, ws),
+            0,
+            wheads,
+            wdh,
+            style,
+            r.gen_bool(0.5),
+            false,
+            true,
+            1e-5,
+        ));
+    } else {
+        let ws = r.gen_range(1..9);
+        let (h, w) = (r.gen_range(1..30), r.gen_range(1..30));
+        v.push(win_case(
+            wb,
+            (h, w, ws),
+            r.gen_range(0..ws),
+            wheads,
+            wdh,
+            style,
+            r.gen_bool(0.5),
+            r.gen_bool(0.5),
+            false,
+            1e-5,
+        ));
+    }
     let nq = r.gen_range(1..80);
     let nk = r.gen_range(1..600);
     let hd = [4usize, 8, 16, 32][r.gen_range(0..4)];

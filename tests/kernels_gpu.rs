@@ -289,6 +289,13 @@ fn split_under_small_binding_limit() {
             gemm: None,
             f16_emulated_tol: None,
         },
+        // Windowed attention: whole batch items per chunk (the mask index continues across
+        // chunks), and grids beyond one binding: bands of window rows (right padding with a
+        // pad row, cosine + RoPE, q-pool; a mask is bound whole, so none here).
+        win_case(8, (16, 16, 8), 4, 2, 16, true, true, false, false, 1e-5),
+        win_case(2, (40, 36, 8), 0, 2, 24, false, false, true, false, 1e-5),
+        win_case(2, (40, 40, 8), 0, 2, 24, true, false, false, false, 1e-5),
+        win_case(2, (48, 48, 8), 0, 2, 24, false, false, false, true, 1e-5),
     ];
     // Every GEMM variant through the split paths too.
     let mut list = list;
@@ -313,6 +320,38 @@ fn unsplittable_binding_is_a_clear_error() {
     let w = g.upload(&[4, 4096], &vec![1.0; 16384]).unwrap();
     let e = g
         .linear(&x, &w, None, Act::None, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("storage-binding limit"), "{e}");
+    // Windowed attention on a rolled grid whose one batch item exceeds the limit.
+    let qkv = g.upload(&[1, 16, 16, 12], &vec![0.5; 3072]).unwrap();
+    let spec = AttnSpec {
+        heads: 1,
+        head_dim: 4,
+        scale: AttnScale::Dot(0.5),
+        rope: None,
+        mask: None,
+    };
+    let grid = WinGrid {
+        h: 16,
+        w: 16,
+        ws: 4,
+    };
+    let win = WindowAttn {
+        batch: 1,
+        q: grid,
+        kv: grid,
+        shift: 2,
+        pad: None,
+    };
+    let e = g
+        .window_attention(
+            Cols::new(&qkv, 0, 4),
+            Cols::new(&qkv, 4, 4),
+            Cols::new(&qkv, 8, 4),
+            &spec,
+            &win,
+        )
         .unwrap_err()
         .to_string();
     assert!(e.contains("storage-binding limit"), "{e}");

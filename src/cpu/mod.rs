@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use crate::backend::{
     Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, TensorLike,
-    Unary,
+    Unary, WindowAttn,
 };
 use crate::ensure_shape;
 use crate::error::Result;
@@ -602,6 +602,17 @@ impl Backend for Cpu {
         spec: &AttnSpec<'_, CpuTensor>,
     ) -> Result<CpuTensor> {
         attention::attention(q, k, v, spec)
+    }
+
+    fn window_attention(
+        &self,
+        q: Cols<'_, CpuTensor>,
+        k: Cols<'_, CpuTensor>,
+        v: Cols<'_, CpuTensor>,
+        spec: &AttnSpec<'_, CpuTensor>,
+        win: &WindowAttn<'_, CpuTensor>,
+    ) -> Result<CpuTensor> {
+        window::window_attention(q, k, v, spec, win)
     }
 
     // ---- decoder helpers -------------------------------------------------------------------------

@@ -1,9 +1,22 @@
 //! Window partition / unpartition with cyclic roll and zero padding.
 
+use std::sync::Arc;
+
 use super::{par_rows, CpuTensor};
+use crate::backend::{AttnSpec, Cols, WinGrid, WindowAttn};
 use crate::error::Result;
 
 pub(super) fn partition(x: &CpuTensor, ws: usize, shift: usize) -> Result<CpuTensor> {
+    partition_padded(x, ws, shift, None)
+}
+
+/// [`partition`] with padded tokens set to `pad` (a row of `C` values) instead of zeros.
+pub(super) fn partition_padded(
+    x: &CpuTensor,
+    ws: usize,
+    shift: usize,
+    pad: Option<&[f32]>,
+) -> Result<CpuTensor> {
     crate::shape::window_partition(&x.shape, ws)?;
     let (b, h, w, c) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
@@ -21,12 +34,50 @@ pub(super) fn partition(x: &CpuTensor, ws: usize, shift: usize) -> Result<CpuTen
                 let (sy, sx) = ((y + shift) % h, (xx + shift) % w);
                 let s = ((bi * h + sy) * w + sx) * c;
                 d.copy_from_slice(&src[s..s + c]);
+            } else if let Some(p) = pad {
+                d.copy_from_slice(p);
             } else {
                 d.fill(0.0);
             }
         }
     });
     Ok(CpuTensor::new(vec![b * nwh * nww, ws * ws, c], out))
+}
+
+/// The reference of [`crate::backend::Backend::window_attention`], its definition spelled out:
+/// partition q, k, v on their grids (padded tokens = the pad row), the plain attention, reassemble.
+pub(super) fn window_attention(
+    q: Cols<'_, CpuTensor>,
+    k: Cols<'_, CpuTensor>,
+    v: Cols<'_, CpuTensor>,
+    spec: &AttnSpec<'_, CpuTensor>,
+    win: &WindowAttn<'_, CpuTensor>,
+) -> Result<CpuTensor> {
+    crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
+    let pad = win.pad.map(|p| p.data());
+    let part = |t: &CpuTensor, g: WinGrid| -> Result<CpuTensor> {
+        let c = t.shape[t.shape.len() - 1];
+        let grid = CpuTensor {
+            shape: vec![win.batch, g.h, g.w, c],
+            data: t.data.clone(),
+        };
+        partition_padded(&grid, g.ws, win.shift, pad)
+    };
+    let qp = part(q.t, win.q)?;
+    let kp = part(k.t, win.kv)?;
+    // v is usually the same tensor as k (a packed qkv): partition it once.
+    let vp = if Arc::ptr_eq(&k.t.data, &v.t.data) && k.t.shape == v.t.shape {
+        kp.clone()
+    } else {
+        part(v.t, win.kv)?
+    };
+    let o = super::attention::attention(
+        Cols::new(&qp, q.start, q.len),
+        Cols::new(&kp, k.start, k.len),
+        Cols::new(&vp, v.start, v.len),
+        spec,
+    )?;
+    unpartition(&o, win.batch, win.q.h, win.q.w, win.q.ws, win.shift)
 }
 
 pub(super) fn unpartition(

@@ -3,7 +3,7 @@
 //! split when q/k/v/out exceed the binding limit.
 
 use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
-use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike};
+use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike, WinGrid, WindowAttn};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
 use crate::gpu::roofline::{read_params, Work};
@@ -26,12 +26,26 @@ params! { Params {
     rope: u32,
     scale: f32,
     dh: u32,
+    // win 0: grouped `(G, N, C)` operands; 1: un-partitioned grids (window arithmetic in the
+    // loads and the store), padded tokens zero; 2: the same, padded tokens read the pad row.
+    win: u32,
+    // First group of this dispatch inside the bound ranges (window mode).
+    g_base: u32,
+    shift: u32,
+    nwh: u32,
+    nww: u32,
+    qh: u32,
+    qw: u32,
+    qws: u32,
+    kh: u32,
+    kw: u32,
+    kws: u32,
 } }
 
 const ATTENTION: Kernel = Kernel::new(
     Shader::Attention,
     "attention",
-    &[true, true, true, true, true, true, false],
+    &[true, true, true, true, true, true, false, true],
     Params::LAYOUT,
 );
 pub(crate) const KERNELS: [Kernel; 1] = [ATTENTION];
@@ -62,27 +76,26 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
     t
 }
 
-pub fn attention(
-    gpu: &Gpu,
-    q: Cols<'_, GpuTensor>,
-    k: Cols<'_, GpuTensor>,
-    v: Cols<'_, GpuTensor>,
-    spec: &AttnSpec<'_, GpuTensor>,
-) -> Result<GpuTensor> {
-    crate::shape::attention_of(&q, &k, &v, spec)?;
-    let (h, dh) = (spec.heads, spec.head_dim);
-    let width = h * dh;
+/// What every dispatch of one attention problem shares: pipeline, logit/RoPE/mask setup.
+struct Setup {
+    kk: crate::gpu::PipelineKey,
+    rope_t: Option<GpuTensor>,
+    cosine: u32,
+    scale: f32,
+    nw: usize,
+}
+
+fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Result<Setup> {
+    let dh = spec.head_dim;
     ensure_shape!(
         dh <= MAX_HEAD_DIM,
         "attention",
         "head dim {dh} above {MAX_HEAD_DIM}"
     );
-    let (g, nq, qrs) = (q.t.shape()[0], q.t.shape()[1], q.t.shape()[2]);
-    let (nk, krs, vrs) = (k.t.shape()[1], k.t.shape()[2], v.t.shape()[2]);
     let nw = spec.mask.map_or(0, |m| m.shape()[0]);
-    let (cosine, scale, ls) = match spec.scale {
-        AttnScale::Dot(s) => (0u32, s, None),
-        AttnScale::Cosine { logit_scale } => (1u32, 1.0, Some(logit_scale)),
+    let (cosine, scale) = match spec.scale {
+        AttnScale::Dot(s) => (0u32, s),
+        AttnScale::Cosine { .. } => (1u32, 1.0),
     };
     let rope_t = match &spec.rope {
         Some(r) => Some(gpu.cached(
@@ -101,7 +114,6 @@ pub fn attention(
         )?),
         None => None,
     };
-    let y = gpu.empty(&[g, nq, width])?;
     let tk = keys_per_tile(dh);
     let kk = key_with(
         &ATTENTION,
@@ -110,47 +122,211 @@ pub fn attention(
             ("TK", (tk as u32).into()),
         ],
     );
-    let dummy = gpu.dummy()?;
     let maxd = gpu.info.max_workgroups_per_dim as usize;
-    if nq.div_ceil(64) > maxd || h > maxd {
+    if nq.div_ceil(64) > maxd || spec.heads > maxd {
         return Err(Error::Device(format!(
-            "attention grid for {nq} queries × {h} heads exceeds the dispatch limit"
+            "attention grid for {nq} queries × {} heads exceeds the dispatch limit",
+            spec.heads
         )));
     }
+    Ok(Setup {
+        kk,
+        rope_t,
+        cosine,
+        scale,
+        nw,
+    })
+}
+
+/// The parameter block of a grouped (`win = 0`) dispatch; window launches fill the rest.
+#[allow(clippy::too_many_arguments)]
+fn base_params(
+    st: &Setup,
+    spec: &AttnSpec<'_, GpuTensor>,
+    q: &Cols<'_, GpuTensor>,
+    k: &Cols<'_, GpuTensor>,
+    v: &Cols<'_, GpuTensor>,
+    (nq, nk): (usize, usize),
+    rs: [usize; 3],
+    g_off: usize,
+) -> Params {
+    Params {
+        nq: nq as u32,
+        nk: nk as u32,
+        heads: spec.heads as u32,
+        nw: st.nw as u32,
+        q_rs: rs[0] as u32,
+        q_off: q.start as u32,
+        k_rs: rs[1] as u32,
+        k_off: k.start as u32,
+        v_rs: rs[2] as u32,
+        v_off: v.start as u32,
+        o_rs: (spec.heads * spec.head_dim) as u32,
+        g_off: g_off as u32,
+        cosine: st.cosine,
+        rope: st.rope_t.is_some() as u32,
+        scale: st.scale,
+        dh: spec.head_dim as u32,
+        win: 0,
+        g_base: 0,
+        shift: 0,
+        nwh: 0,
+        nww: 0,
+        qh: 0,
+        qw: 0,
+        qws: 0,
+        kh: 0,
+        kw: 0,
+        kws: 0,
+    }
+}
+
+/// Binds the problem's eight buffers: q, k, v ranges, logit scale, mask, RoPE table, output
+/// range, pad row.
+#[allow(clippy::too_many_arguments)]
+fn dispatch(
+    gpu: &Gpu,
+    st: &Setup,
+    spec: &AttnSpec<'_, GpuTensor>,
+    qkv: [(&GpuTensor, usize, usize); 3],
+    y: (&GpuTensor, usize, usize),
+    pad: Option<&GpuTensor>,
+    p: &Params,
+    groups: usize,
+) -> Result<()> {
+    let dummy = gpu.dummy()?;
+    let ls = match spec.scale {
+        AttnScale::Cosine { logit_scale } => logit_scale,
+        AttnScale::Dot(_) => &dummy,
+    };
+    gpu.dispatch(
+        &st.kk,
+        &[
+            range(qkv[0].0, qkv[0].1, qkv[0].2, true),
+            range(qkv[1].0, qkv[1].1, qkv[1].2, true),
+            range(qkv[2].0, qkv[2].1, qkv[2].2, true),
+            whole(ls, true),
+            whole(spec.mask.unwrap_or(&dummy), true),
+            whole(st.rope_t.as_ref().unwrap_or(&dummy), true),
+            range(y.0, y.1, y.2, false),
+            whole(pad.unwrap_or(&dummy), true),
+        ],
+        bytes_of(p),
+        [
+            (p.nq as usize).div_ceil(64) as u32,
+            spec.heads as u32,
+            groups as u32,
+        ],
+    )
+}
+
+pub fn attention(
+    gpu: &Gpu,
+    q: Cols<'_, GpuTensor>,
+    k: Cols<'_, GpuTensor>,
+    v: Cols<'_, GpuTensor>,
+    spec: &AttnSpec<'_, GpuTensor>,
+) -> Result<GpuTensor> {
+    crate::shape::attention_of(&q, &k, &v, spec)?;
+    let width = spec.heads * spec.head_dim;
+    let (g, nq, qrs) = (q.t.shape()[0], q.t.shape()[1], q.t.shape()[2]);
+    let (nk, krs, vrs) = (k.t.shape()[1], k.t.shape()[2], v.t.shape()[2]);
+    let st = setup(gpu, spec, nq, nk)?;
+    let y = gpu.empty(&[g, nq, width])?;
+    let maxd = gpu.info.max_workgroups_per_dim as usize;
     let per = [nq * qrs, nk * krs, nk * vrs, nq * width];
     for (s, len) in chunks(gpu, g, &per, "attention")? {
         for (s2, len2) in split(s, len, maxd) {
-            let p = Params {
-                nq: nq as u32,
-                nk: nk as u32,
-                heads: h as u32,
-                nw: nw as u32,
-                q_rs: qrs as u32,
-                q_off: q.start as u32,
-                k_rs: krs as u32,
-                k_off: k.start as u32,
-                v_rs: vrs as u32,
-                v_off: v.start as u32,
-                o_rs: width as u32,
-                g_off: s2 as u32,
-                cosine,
-                rope: rope_t.is_some() as u32,
-                scale,
-                dh: dh as u32,
-            };
-            gpu.dispatch(
-                &kk,
-                &[
-                    range(q.t, s2 * per[0], len2 * per[0], true),
-                    range(k.t, s2 * per[1], len2 * per[1], true),
-                    range(v.t, s2 * per[2], len2 * per[2], true),
-                    whole(ls.unwrap_or(&dummy), true),
-                    whole(spec.mask.unwrap_or(&dummy), true),
-                    whole(rope_t.as_ref().unwrap_or(&dummy), true),
-                    range(&y, s2 * per[3], len2 * per[3], false),
+            let p = base_params(&st, spec, &q, &k, &v, (nq, nk), [qrs, krs, vrs], s2);
+            let r = |i: usize| (s2 * per[i], len2 * per[i]);
+            dispatch(
+                gpu,
+                &st,
+                spec,
+                [
+                    (q.t, r(0).0, r(0).1),
+                    (k.t, r(1).0, r(1).1),
+                    (v.t, r(2).0, r(2).1),
                 ],
-                bytes_of(&p),
-                [nq.div_ceil(64) as u32, h as u32, len2 as u32],
+                (&y, r(3).0, r(3).1),
+                None,
+                &p,
+                len2,
+            )?;
+        }
+    }
+    Ok(y)
+}
+
+/// Windowed attention on un-partitioned grids: the kernel maps (window, token) to a grid row
+/// (roll, padding) in its loads and its store, so no partition / reassembly copies run. Chunks
+/// whole batch items under the binding limit, or bands of window rows when one item is larger
+/// (no roll, no bottom padding; otherwise a clear error, as `window_partition` gives).
+pub fn window_attention(
+    gpu: &Gpu,
+    q: Cols<'_, GpuTensor>,
+    k: Cols<'_, GpuTensor>,
+    v: Cols<'_, GpuTensor>,
+    spec: &AttnSpec<'_, GpuTensor>,
+    win: &WindowAttn<'_, GpuTensor>,
+) -> Result<GpuTensor> {
+    let osh = crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
+    let (qg, kg, b) = (win.q, win.kv, win.batch);
+    let (nwh, nww) = (qg.h.div_ceil(qg.ws), qg.w.div_ceil(qg.ws));
+    let nwin = nwh * nww;
+    let (nq, nk) = (qg.ws * qg.ws, kg.ws * kg.ws);
+    let last = |c: &Cols<'_, GpuTensor>| c.t.shape()[c.t.shape().len() - 1];
+    let (qrs, krs, vrs) = (last(&q), last(&k), last(&v));
+    let width = spec.heads * spec.head_dim;
+    let (qn, kn) = (qg.h * qg.w, kg.h * kg.w);
+    let per = [qn * qrs, kn * krs, kn * vrs, qn * width];
+    let maxd = gpu.info.max_workgroups_per_dim as usize;
+    let pieces = match chunks(gpu, b, &per, "window_attention") {
+        Ok(p) => p,
+        Err(e) => {
+            // One batch item's grid exceeds a binding. Without roll and with whole window rows
+            // (padding only at the right), every band of window rows is an item of its own:
+            // the same windows in the same order, so the mask index is unchanged.
+            if win.shift != 0 || qg.h % qg.ws != 0 || kg.h % kg.ws != 0 || nwh == 1 {
+                return Err(e);
+            }
+            let bands = WindowAttn {
+                batch: b * nwh,
+                q: WinGrid { h: qg.ws, ..qg },
+                kv: WinGrid { h: kg.ws, ..kg },
+                shift: 0,
+                pad: win.pad,
+            };
+            let y = window_attention(gpu, q, k, v, spec, &bands)?;
+            return Ok(y.with_shape(osh));
+        }
+    };
+    let st = setup(gpu, spec, nq, nk)?;
+    let y = gpu.empty(&osh)?;
+    for (s, len) in pieces {
+        let mut p = base_params(&st, spec, &q, &k, &v, (nq, nk), [qrs, krs, vrs], s * nwin);
+        p.win = if win.pad.is_some() { 2 } else { 1 };
+        p.shift = win.shift as u32;
+        (p.nwh, p.nww) = (nwh as u32, nww as u32);
+        (p.qh, p.qw, p.qws) = (qg.h as u32, qg.w as u32, qg.ws as u32);
+        (p.kh, p.kw, p.kws) = (kg.h as u32, kg.w as u32, kg.ws as u32);
+        let r = |i: usize| (s * per[i], len * per[i]);
+        // The z dimension covers whole windows; pieces of the chunk step `g_base`.
+        for (g0, gl) in split(0, len * nwin, maxd) {
+            p.g_base = g0 as u32;
+            dispatch(
+                gpu,
+                &st,
+                spec,
+                [
+                    (q.t, r(0).0, r(0).1),
+                    (k.t, r(1).0, r(1).1),
+                    (v.t, r(2).0, r(2).1),
+                ],
+                (&y, r(3).0, r(3).1),
+                win.pad,
+                &p,
+                gl,
             )?;
         }
     }

@@ -398,6 +398,17 @@ impl Backend for Gpu {
         attention::attention(self, q, k, v, spec)
     }
 
+    fn window_attention(
+        &self,
+        q: Cols<'_, GpuTensor>,
+        k: Cols<'_, GpuTensor>,
+        v: Cols<'_, GpuTensor>,
+        spec: &AttnSpec<'_, GpuTensor>,
+        win: &WindowAttn<'_, GpuTensor>,
+    ) -> Result<GpuTensor> {
+        attention::window_attention(self, q, k, v, spec, win)
+    }
+
     fn select_masks(
         &self,
         masks: &GpuTensor,

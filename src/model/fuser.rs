@@ -4,7 +4,9 @@ use super::config::{consts, Config, FuserBlockSpec};
 use super::schema::{self, SingleAttn};
 use super::weights::{HostTensor, Taker};
 use super::{up, Lin, Norm, Rec};
-use crate::backend::{Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike};
+use crate::backend::{
+    Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike, WinGrid, WindowAttn,
+};
 use crate::error::{Error, Result};
 
 /// The Swin shift mask `(nW, ws², ws²)` of a `(h, w)` grid: 0 inside a region, −100 across
@@ -167,9 +169,9 @@ impl<B: Backend> Block<B> {
             ));
         }
         let u = self.norm1.ln(be, z, consts::FUSER_LN_EPS)?;
-        let u = be.reshape(&u, &[b, h, w, c])?;
-        let t = be.window_partition(&u, sp.window, sp.shift)?;
-        let qkv = self.qkv.fwd(be, &t, Act::None, None)?;
+        // qkv is per token, so it runs on the grid and the attention kernel does the (shifted)
+        // window partition in its loads; a padded token (zero after norm1) has q/k/v = the bias.
+        let qkv = self.qkv.fwd(be, &u, Act::None, None)?;
         let scale = match &self.logit_scale {
             Some(ls) => AttnScale::Cosine { logit_scale: ls },
             None => AttnScale::Dot(1.0 / (sp.head_dim as f32).sqrt()),
@@ -185,13 +187,26 @@ impl<B: Backend> Block<B> {
             }),
             mask: self.mask.as_ref(),
         };
-        let o = be.attention(
+        let grid = WinGrid {
+            h,
+            w,
+            ws: sp.window,
+        };
+        let padded = h % sp.window != 0 || w % sp.window != 0;
+        let win = WindowAttn {
+            batch: b,
+            q: grid,
+            kv: grid,
+            shift: sp.shift,
+            pad: if padded { self.qkv.b.as_ref() } else { None },
+        };
+        let o = be.window_attention(
             Cols::new(&qkv, 0, c),
             Cols::new(&qkv, c, c),
             Cols::new(&qkv, 2 * c, c),
             &spec,
+            &win,
         )?;
-        let o = be.window_unpartition(&o, b, h, w, sp.window, sp.shift)?;
         let o = be.reshape(&o, &[b, l, c])?;
         // proj is per token (commutes with the window reassembly); the residual is fused.
         let z1 = self.proj.fwd(be, &o, Act::None, Some(z))?;

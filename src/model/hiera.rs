@@ -4,7 +4,8 @@ use super::config::{consts, Config, HieraBlockSpec};
 use super::weights::{HostTensor, Taker};
 use super::{up, up_as, Lin, Norm, Rec};
 use crate::backend::{
-    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, ParamRole, TensorLike,
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, ParamRole, TensorLike, WinGrid,
+    WindowAttn,
 };
 use crate::error::{Error, Result};
 
@@ -150,24 +151,7 @@ impl<B: Backend> Block<B> {
             }
             None => x.clone(),
         };
-        let (t, wh, ww) = if sp.window > 0 {
-            (be.window_partition(&u, sp.window, 0)?, sp.window, sp.window)
-        } else {
-            (be.reshape(&u, &[b, h * w, sp.dim])?, h, w)
-        };
-        let qkv = self.qkv.fwd(be, &t, Act::None, None)?;
-        let g = qkv.shape()[0];
         let d_out = sp.dim_out;
-        let pooled;
-        let q = if sp.q_pool {
-            let q = be.narrow(&qkv, 2, 0, d_out)?;
-            let q = be.reshape(&q, &[g, wh, ww, d_out])?;
-            let q = be.maxpool2x2(&q)?;
-            pooled = be.reshape(&q, &[g, (wh / 2) * (ww / 2), d_out])?;
-            Cols::new(&pooled, 0, d_out)
-        } else {
-            Cols::new(&qkv, 0, d_out)
-        };
         let hd = d_out / sp.heads;
         let spec = AttnSpec {
             heads: sp.heads,
@@ -176,18 +160,74 @@ impl<B: Backend> Block<B> {
             rope: None,
             mask: None,
         };
-        let o = be.attention(
-            q,
-            Cols::new(&qkv, d_out, d_out),
-            Cols::new(&qkv, 2 * d_out, d_out),
-            &spec,
-        )?;
         let (h2, w2) = (sc.shape()[1], sc.shape()[2]);
-        let o = if sp.window > 0 {
-            let ws = if sp.q_pool { sp.window / 2 } else { sp.window };
-            be.window_unpartition(&o, b, h2, w2, ws, 0)?
+        let ws = sp.window;
+        let padded = ws > 0 && (h % ws != 0 || w % ws != 0);
+        let o = if ws > 0 && !(sp.q_pool && (padded || ws % 2 != 0)) {
+            // Windowed attention straight on the grid: qkv is per token, so it commutes with
+            // the partition; a padded token (zero after the norm, SAM2 pads after norm1) has
+            // q/k/v = the qkv bias, which the kernel reads for it. At q-pool blocks the windows
+            // tile the grid exactly (even window, no padding), so pooling inside each window is
+            // the 2×2 pool of the grid, and q sits on the pooled grid with half the window.
+            let qkv = self.qkv.fwd(be, &u, Act::None, None)?;
+            let pooled;
+            let (q, qg) = if sp.q_pool {
+                pooled = be.maxpool2x2(&be.narrow(&qkv, 3, 0, d_out)?)?;
+                let g = WinGrid {
+                    h: h / 2,
+                    w: w / 2,
+                    ws: ws / 2,
+                };
+                (Cols::new(&pooled, 0, d_out), g)
+            } else {
+                (Cols::new(&qkv, 0, d_out), WinGrid { h, w, ws })
+            };
+            let win = WindowAttn {
+                batch: b,
+                q: qg,
+                kv: WinGrid { h, w, ws },
+                shift: 0,
+                pad: if padded { self.qkv.b.as_ref() } else { None },
+            };
+            be.window_attention(
+                q,
+                Cols::new(&qkv, d_out, d_out),
+                Cols::new(&qkv, 2 * d_out, d_out),
+                &spec,
+                &win,
+            )?
         } else {
-            be.reshape(&o, &[b, h2, w2, d_out])?
+            // Global attention, or a q-pool block whose windows are padded (pooling then mixes
+            // padded tokens): the explicit partition → attention → reassembly.
+            let (t, wh, ww) = if ws > 0 {
+                (be.window_partition(&u, ws, 0)?, ws, ws)
+            } else {
+                (be.reshape(&u, &[b, h * w, sp.dim])?, h, w)
+            };
+            let qkv = self.qkv.fwd(be, &t, Act::None, None)?;
+            let g = qkv.shape()[0];
+            let pooled;
+            let q = if sp.q_pool {
+                let q = be.narrow(&qkv, 2, 0, d_out)?;
+                let q = be.reshape(&q, &[g, wh, ww, d_out])?;
+                let q = be.maxpool2x2(&q)?;
+                pooled = be.reshape(&q, &[g, (wh / 2) * (ww / 2), d_out])?;
+                Cols::new(&pooled, 0, d_out)
+            } else {
+                Cols::new(&qkv, 0, d_out)
+            };
+            let o = be.attention(
+                q,
+                Cols::new(&qkv, d_out, d_out),
+                Cols::new(&qkv, 2 * d_out, d_out),
+                &spec,
+            )?;
+            if ws > 0 {
+                let ws = if sp.q_pool { ws / 2 } else { ws };
+                be.window_unpartition(&o, b, h2, w2, ws, 0)?
+            } else {
+                be.reshape(&o, &[b, h2, w2, d_out])?
+            }
         };
         // proj is per token, so it commutes with the window reassembly; fuse the residual.
         let x = self.proj.fwd(be, &o, Act::None, Some(&sc))?;
