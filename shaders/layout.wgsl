@@ -1,4 +1,4 @@
-// Data movement: strided copy (permute / narrow / concat pieces), Hiera/Swin window partition
+// Data movement: strided copy (permute / narrow / concat pieces: rows or tiled transpose), Hiera/Swin window partition
 // and reverse (cyclic roll, zero padding, crop), 2×2 max-pool on channels-last grids.
 
 // @include nan
@@ -26,15 +26,25 @@ fn pick(lo: vec4<u32>, hi: vec4<u32>, i: u32) -> u32 {
     return hi[i - 4u];
 }
 
+// Strided copy, rows: one invocation copies 4 consecutive elements of the innermost axis (one
+// index decomposition per 4 elements; unit strides on both sides, as narrow and concat have
+// them after the host merged axes, make the 4 accesses of an invocation and of neighbouring
+// invocations contiguous). Correct for any strides. n = rows · ⌈inner/4⌉ invocations.
 @compute @workgroup_size(256)
-fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                @builtin(local_invocation_index) lid: u32) {
+fn copy_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
     let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
     if (idx >= p.n) { return; }
-    var rem = idx;
-    var si = p.in_off;
-    var so = p.out_off;
-    for (var d = i32(p.rank) - 1; d >= 0; d--) {
+    let last = p.rank - 1u;
+    let inner = pick(p.shape_lo, p.shape_hi, last);
+    let quads = (inner + 3u) / 4u;
+    let c0 = (idx % quads) * 4u;
+    var rem = idx / quads;
+    let is = pick(p.in_lo, p.in_hi, last);
+    let os = pick(p.out_lo, p.out_hi, last);
+    var si = p.in_off + c0 * is;
+    var so = p.out_off + c0 * os;
+    for (var d = i32(last) - 1; d >= 0; d--) {
         let ud = u32(d);
         let s = pick(p.shape_lo, p.shape_hi, ud);
         let c = rem % s;
@@ -42,7 +52,54 @@ fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         si += c * pick(p.in_lo, p.in_hi, ud);
         so += c * pick(p.out_lo, p.out_hi, ud);
     }
-    y[so] = x[si];
+    let m = min(4u, inner - c0);
+    for (var j = 0u; j < m; j++) { y[so + j * os] = x[si + j * is]; }
+}
+
+// Strided copy, tiled transpose over the two innermost iteration axes (the host puts the axis
+// that is contiguous in the input second-innermost and the one contiguous in the output
+// innermost): a 16×16 tile is read along the input's contiguous axis and written along the
+// output's, through workgroup memory, so both sides are coalesced (NCHW ⇄ NHWC). Correct for
+// any strides. n = outer · ⌈A/16⌉ · ⌈I/16⌉ workgroups (rank ≥ 2).
+var<workgroup> tile: array<f32, 272>; // 16 × 17 (padded against bank conflicts)
+
+@compute @workgroup_size(256)
+fn copy_transpose(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                  @builtin(local_invocation_index) lid: u32) {
+    let t = wid.y * nwg.x + wid.x;
+    if (t >= p.n) { return; }
+    let lx = lid % 16u;
+    let ly = lid / 16u;
+    let ra = p.rank - 2u;
+    let ri = p.rank - 1u;
+    let na = pick(p.shape_lo, p.shape_hi, ra);
+    let ni = pick(p.shape_lo, p.shape_hi, ri);
+    let tan = (na + 15u) / 16u;
+    let tin = (ni + 15u) / 16u;
+    let ti = t % tin;
+    let ta = (t / tin) % tan;
+    var rem = t / (tin * tan);
+    var si = p.in_off;
+    var so = p.out_off;
+    for (var d = i32(ra) - 1; d >= 0; d--) {
+        let ud = u32(d);
+        let s = pick(p.shape_lo, p.shape_hi, ud);
+        let c = rem % s;
+        rem = rem / s;
+        si += c * pick(p.in_lo, p.in_hi, ud);
+        so += c * pick(p.out_lo, p.out_hi, ud);
+    }
+    let ar = ta * 16u + lx;
+    let ir = ti * 16u + ly;
+    if (ar < na && ir < ni) {
+        tile[ly * 17u + lx] = x[si + ar * pick(p.in_lo, p.in_hi, ra) + ir * pick(p.in_lo, p.in_hi, ri)];
+    }
+    workgroupBarrier();
+    let aw = ta * 16u + ly;
+    let iw = ti * 16u + lx;
+    if (aw < na && iw < ni) {
+        y[so + aw * pick(p.out_lo, p.out_hi, ra) + iw * pick(p.out_lo, p.out_hi, ri)] = tile[lx * 17u + ly];
+    }
 }
 
 // Window partition: (B, H, W, C) → (B·nWh·nWw, ws·ws, C); roll by −shift, then zero pad.

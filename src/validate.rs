@@ -1178,6 +1178,29 @@ fn base_cases(full: bool) -> Vec<Case> {
         vec![inp(&[8, 64, 64])],
         1e-5,
     ));
+    // The small config's real permutes: patch embedding → channels-last, a stage output →
+    // NCHW (tiled transpose), the decoder's view-major mask reorder (rows).
+    v.push(case(
+        "layout",
+        "permute patch embed 1x24x128x128 →NHWC",
+        Op::Permute(vec![0, 2, 3, 1]),
+        vec![inp(&[1, 24, 128, 128])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "permute stage 1x32x32x96 →NCHW",
+        Op::Permute(vec![0, 3, 1, 2]),
+        vec![inp(&[1, 32, 32, 96])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "permute masks 2x1x128x128 [1,0,2,3]",
+        Op::Permute(vec![1, 0, 2, 3]),
+        vec![inp(&[2, 1, 128, 128])],
+        1e-5,
+    ));
     v.push(case(
         "layout",
         "permute NCHW→NHWC 2x64x9x7",
@@ -1870,6 +1893,46 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
         cosine,
         rope,
         mask,
+        1e-5,
+    ));
+    // Strided copies: a random permute of a random rank-2..5 shape (rows or tiled transpose,
+    // edge tiles), a narrow and a concat along a random axis.
+    let rank = r.gen_range(2..6);
+    let pshape: Vec<usize> = (0..rank)
+        .map(|_| r.gen_range(1..(if rank > 3 { 9 } else { 40 })))
+        .collect();
+    let mut perm: Vec<usize> = (0..rank).collect();
+    for i in (1..rank).rev() {
+        perm.swap(i, r.gen_range(0..=i));
+    }
+    v.push(case(
+        "layout",
+        format!("permute {pshape:?} {perm:?}"),
+        Op::Permute(perm),
+        vec![inp(&pshape)],
+        1e-5,
+    ));
+    let ax = r.gen_range(0..rank);
+    let start = r.gen_range(0..pshape[ax]);
+    let len = r.gen_range(1..=pshape[ax] - start);
+    v.push(case(
+        "layout",
+        format!("narrow {pshape:?} axis{ax} {start}+{len}"),
+        Op::Narrow {
+            axis: ax,
+            start,
+            len,
+        },
+        vec![inp(&pshape)],
+        1e-5,
+    ));
+    let mut other = pshape.clone();
+    other[ax] = r.gen_range(1..7);
+    v.push(case(
+        "layout",
+        format!("concat {pshape:?} + {other:?} axis{ax}"),
+        Op::Concat { axis: ax },
+        vec![inp(&pshape), inp(&other)],
         1e-5,
     ));
     // Windowed attention on a random grid: odd sizes with padding (zeros or a pad row), a

@@ -19,9 +19,10 @@ params! { Params {
     rank: u32,
 } }
 
-const COPY_STRIDED: Kernel = Kernel::new(
+const COPY_ROWS: Kernel = Kernel::new(Shader::Layout, "copy_rows", &[true, false], Params::LAYOUT);
+const COPY_TRANSPOSE: Kernel = Kernel::new(
     Shader::Layout,
-    "copy_strided",
+    "copy_transpose",
     &[true, false],
     Params::LAYOUT,
 );
@@ -39,8 +40,9 @@ const WINDOW_UNPARTITION: Kernel = Kernel::new(
 );
 const MAXPOOL2X2: Kernel =
     Kernel::new(Shader::Layout, "maxpool2x2", &[true, false], Params::LAYOUT);
-pub(crate) const KERNELS: [Kernel; 4] = [
-    COPY_STRIDED,
+pub(crate) const KERNELS: [Kernel; 5] = [
+    COPY_ROWS,
+    COPY_TRANSPOSE,
     WINDOW_PARTITION,
     WINDOW_UNPARTITION,
     MAXPOOL2X2,
@@ -81,22 +83,44 @@ fn copy(
     if n == 0 {
         return Ok(());
     }
-    let (shape, in_st, out_st) = collapse(shape, in_st, out_st);
+    let (mut shape, mut in_st, mut out_st) = collapse(shape, in_st, out_st);
+    let r = shape.len();
+    // Tiled transpose when the input-contiguous axis is not the output-contiguous one (permutes
+    // that move the innermost axis); rows of 4-element runs otherwise. The iteration order of
+    // a copy is free, so the input-contiguous axis moves next to the innermost.
+    let a = (0..r.saturating_sub(1)).find(|&a| in_st[a] == 1 && shape[a] > 1);
+    let transpose = r >= 2 && out_st[r - 1] == 1 && in_st[r - 1] != 1 && a.is_some();
+    if let (true, Some(a)) = (transpose, a) {
+        for v in [&mut shape, &mut in_st, &mut out_st] {
+            let t = v.remove(a);
+            v.insert(r - 2, t);
+        }
+    }
+    let groups = if transpose {
+        let outer: usize = shape[..r - 2].iter().product();
+        outer * shape[r - 2].div_ceil(16) * shape[r - 1].div_ceil(16)
+    } else {
+        n / shape[r - 1] * shape[r - 1].div_ceil(4)
+    };
     let mut p = Params {
         shape: [1; 8],
         in_st: [0; 8],
         out_st: [0; 8],
         in_off: in_off as u32,
         out_off: out_off as u32,
-        n: n as u32,
-        rank: shape.len() as u32,
+        n: groups as u32,
+        rank: r as u32,
     };
-    for i in 0..shape.len() {
+    for i in 0..r {
         p.shape[i] = shape[i] as u32;
         p.in_st[i] = in_st[i] as u32;
         p.out_st[i] = out_st[i] as u32;
     }
-    let k = key(&COPY_STRIDED);
+    let (k, wgs) = if transpose {
+        (key(&COPY_TRANSPOSE), groups)
+    } else {
+        (key(&COPY_ROWS), groups.div_ceil(256))
+    };
     gpu.dispatch(
         &k,
         &[
@@ -104,7 +128,7 @@ fn copy(
             range(y, y_range.0, y_range.1, false),
         ],
         bytes_of(&p),
-        grid(gpu, n.div_ceil(256))?,
+        grid(gpu, wgs)?,
     )
 }
 
@@ -135,7 +159,7 @@ fn collapse(
         os.push(out_st[i]);
     }
     if sh.is_empty() {
-        return (vec![1], vec![0], vec![0]);
+        return (vec![1], vec![1], vec![1]);
     }
     (sh, is, os)
 }
@@ -362,14 +386,20 @@ pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
     Ok(y)
 }
 
-/// Layout kernels do no arithmetic; a strided copy moves its `n` elements once each way (its
-/// bindings may span more than it touches: narrow, concat).
+/// Layout kernels do no arithmetic; a strided copy moves the elements of its iteration shape
+/// once each way (its bindings may span more than it touches: narrow, concat).
 pub(crate) fn cost(entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
     match (entry, read_params::<Params>(imm)) {
-        ("copy_strided", Some(p)) => Work {
-            flops: 0.0,
-            bytes: Some(8.0 * p.n as f64),
-        },
+        ("copy_rows" | "copy_transpose", Some(p)) => {
+            let n: f64 = p.shape[..(p.rank as usize).min(8)]
+                .iter()
+                .map(|&s| s as f64)
+                .product();
+            Work {
+                flops: 0.0,
+                bytes: Some(8.0 * n),
+            }
+        }
         _ => Work::default(),
     }
 }
