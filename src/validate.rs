@@ -314,6 +314,9 @@ pub struct Case {
     /// For kernels that round their operands to f16 (the coop GEMM): a second bound, against
     /// the CPU reference run on the f16-rounded operands (inputs 0 and 1) with f32 arithmetic.
     pub f16_emulated_tol: Option<f64>,
+    /// The copy kernel forced for this case (`Some(true)`: tiled transpose, `Some(false)`:
+    /// rows; `None`: the adapter's choice, see `Gpu::tiled_copy`).
+    pub tiled_copy: Option<bool>,
 }
 
 /// The coop GEMM's bound against the f32 reference. Rounding A and B to f16 (unit roundoff
@@ -338,6 +341,7 @@ fn case(
         tol,
         gemm: None,
         f16_emulated_tol: None,
+        tiled_copy: None,
     }
 }
 
@@ -498,10 +502,12 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             Some(g) => Some(gpu.set_gemm_choice(Some(g))?),
             None => None,
         };
+        let prev_copy = gpu.set_tiled_copy(c.tiled_copy)?;
         let t0 = std::time::Instant::now();
         let go = c.op.apply(gpu, &gi);
         let waited = gpu.wait();
         let ms = t0.elapsed().as_secs_f64() * 1e3;
+        gpu.set_tiled_copy(prev_copy)?;
         if let Some(p) = prev {
             gpu.set_gemm_choice(p)?;
         }
@@ -690,6 +696,25 @@ pub fn win_case(
     )
 }
 
+/// Both copy kernels for every permute of `base` (labels prefixed `[copy tiled]` / `[copy rows]`): the
+/// adapter runs one of them by default, so each is validated on every adapter.
+pub fn copy_variants(base: &[Case]) -> Vec<Case> {
+    let mut v = Vec::new();
+    for c in base.iter().filter(|c| matches!(c.op, Op::Permute(_))) {
+        for tiled in [true, false] {
+            let mut f = c.clone();
+            f.label = format!(
+                "[copy {}] {}",
+                if tiled { "tiled" } else { "rows" },
+                c.label
+            );
+            f.tiled_copy = Some(tiled);
+            v.push(f);
+        }
+    }
+    v
+}
+
 /// `c` with GEMM variant `g` forced (label prefixed with the variant); the coop variant gets
 /// the f16 tolerance against the f32 reference and keeps `c.tol` against the f16-rounded one.
 pub fn forced(c: &Case, g: GemmChoice) -> Case {
@@ -751,6 +776,8 @@ pub fn cases(full: bool) -> Vec<Case> {
         1e-5,
     ));
     v.extend(gemm_variants(&g));
+    let c = copy_variants(&v);
+    v.extend(c);
     v
 }
 
@@ -1695,6 +1722,8 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     ));
     let g = gemm_variants(&v);
     v.extend(g);
+    let c = copy_variants(&v);
+    v.extend(c);
     v
 }
 
@@ -2042,7 +2071,9 @@ pub fn bench_case(
         Some(g) => Some(gpu.set_gemm_choice(Some(g))?),
         None => None,
     };
+    let prev_copy = gpu.set_tiled_copy(c.tiled_copy)?;
     let r = bench_inner(gpu, c, iters, peak);
+    gpu.set_tiled_copy(prev_copy)?;
     if let Some(p) = prev {
         gpu.set_gemm_choice(p)?;
     }

@@ -121,6 +121,7 @@ fn split_under_small_binding_limit() {
         tol: 1e-5,
         gemm: None,
         f16_emulated_tol: None,
+        tiled_copy: None,
     };
     let list = vec![
         c(
@@ -288,6 +289,7 @@ fn split_under_small_binding_limit() {
             tol: 1e-5,
             gemm: None,
             f16_emulated_tol: None,
+            tiled_copy: None,
         },
         // Windowed attention: whole batch items per chunk (the mask index continues across
         // chunks), and grids beyond one binding: bands of window rows (right padding with a
@@ -300,6 +302,8 @@ fn split_under_small_binding_limit() {
     // Every GEMM variant through the split paths too.
     let mut list = list;
     let variants = gemm_variants(&list);
+    list.extend(variants);
+    let variants = copy_variants(&list);
     list.extend(variants);
     let s = seed();
     println!("seed {s}, max binding {} bytes", g.max_binding());

@@ -87,6 +87,8 @@ pub struct Gpu {
     pcache: Mutex<pcache::DiskCache>,
     /// The forced GEMM variant (from `SAMATCHER_GEMM`, changeable with `set_gemm_choice`).
     gemm: Mutex<Option<device::GemmChoice>>,
+    /// Forced choice of the tiled-transpose copy (`None`: tiled on GPUs, rows on CPU adapters).
+    tiled_copy: Mutex<Option<bool>>,
 }
 
 impl Gpu {
@@ -115,12 +117,30 @@ impl Gpu {
             work: Mutex::new(roofline::Tally::default()),
             pcache: Mutex::new(pc),
             gemm: Mutex::new(gemm),
+            tiled_copy: Mutex::new(None),
         })
     }
 
     /// The forced GEMM variant, if any (see `kernels::gemm::variant`).
     pub fn gemm_choice(&self) -> Option<device::GemmChoice> {
         *self.gemm.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Whether permutes that move the innermost axis run as the tiled transpose (`copy_transpose`,
+    /// coalesced through workgroup memory: the choice on GPUs) or as 4-element rows
+    /// (`copy_rows`: faster on CPU adapters, where a workgroup barrier is expensive).
+    pub fn tiled_copy(&self) -> bool {
+        let forced = *self.tiled_copy.lock().unwrap_or_else(|e| e.into_inner());
+        forced.unwrap_or(self.info.adapter.device_type != device::DeviceKind::Cpu)
+    }
+
+    /// Forces the copy kernel choice of [`Gpu::tiled_copy`] (`None`: automatic); returns the
+    /// previous setting.
+    pub fn set_tiled_copy(&self, c: Option<bool>) -> Result<Option<bool>> {
+        Ok(std::mem::replace(
+            &mut *self.tiled_copy.lock().map_err(poison)?,
+            c,
+        ))
     }
 
     /// Forces a GEMM variant for the following ops (`None`: automatic choice); returns the

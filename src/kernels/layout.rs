@@ -86,10 +86,12 @@ fn copy(
     let (mut shape, mut in_st, mut out_st) = collapse(shape, in_st, out_st);
     let r = shape.len();
     // Tiled transpose when the input-contiguous axis is not the output-contiguous one (permutes
-    // that move the innermost axis); rows of 4-element runs otherwise. The iteration order of
-    // a copy is free, so the input-contiguous axis moves next to the innermost.
+    // that move the innermost axis) on GPUs; rows of 4-element runs of the output otherwise (on
+    // CPU adapters those beat the tile: lavapipe's barriers are expensive). The iteration order
+    // of a copy is free, so the input-contiguous axis moves next to the innermost.
     let a = (0..r.saturating_sub(1)).find(|&a| in_st[a] == 1 && shape[a] > 1);
-    let transpose = r >= 2 && out_st[r - 1] == 1 && in_st[r - 1] != 1 && a.is_some();
+    let transpose =
+        gpu.tiled_copy() && r >= 2 && out_st[r - 1] == 1 && in_st[r - 1] != 1 && a.is_some();
     if let (true, Some(a)) = (transpose, a) {
         for v in [&mut shape, &mut in_st, &mut out_st] {
             let t = v.remove(a);
