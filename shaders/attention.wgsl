@@ -8,6 +8,8 @@
 // small constant trip count: drivers unroll them (llvmpipe also caps the loop iterations of one
 // invocation at 65535, which long scalar loops over 4096 keys would exceed).
 
+// @include nan
+
 const DH4: u32 = 16u; // @define DH4 (head dim rounded up to 4, divided by 4)
 const TK: u32 = 32u;  // @define TK  (keys per tile)
 
@@ -21,7 +23,7 @@ struct Params {
     // padded frame maps to grid rows in the loads and the store (win = 2: padded tokens read PAD).
     win: u32, g_base: u32, shift: u32, nwh: u32,
     nww: u32, qh: u32, qw: u32, qws: u32,
-    kh: u32, kw: u32, kws: u32,
+    kh: u32, kw: u32, kws: u32, qpool: u32,     // qpool: q = 2×2 max-pool of a (2qh, 2qw) grid
 }
 
 var<immediate> p: Params;
@@ -64,9 +66,8 @@ var<workgroup> Ks: array<vec4<f32>, TK * DH4>;
 var<workgroup> Vs: array<vec4<f32>, TK * DH4>;
 
 // Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
-// or the pad row's same columns when win = 2), applies RoPE at position `pos` if enabled,
-// returns it as a scalar array padded with zeros.
-fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+// or the pad row's same columns when win = 2), as a scalar array padded with zeros.
+fn load_raw(src: u32, row: u32, rs: u32, col: u32) -> array<f32, 4 * DH4> {
     var r: array<f32, 4 * DH4>;
     let padded = row == PADDED;
     let b = select(row * rs + col, col, padded);
@@ -79,6 +80,31 @@ fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> arra
         }
         r[i] = v;
     }
+    return r;
+}
+
+// The q head vector of pooled-grid row `row` (not PADDED): the NaN-propagating max of its 2×2
+// block of the (2qh, 2qw) grid, in the order of the max-pool kernel.
+fn load_pooled(row: u32, col: u32) -> array<f32, 4 * DH4> {
+    let b = row / (p.qh * p.qw);
+    let y = (row / p.qw) % p.qh;
+    let x = row % p.qw;
+    let s00 = (b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x;
+    let s10 = s00 + 2u * p.qw;
+    let a = load_raw(0u, s00, p.q_rs, col);
+    let bb = load_raw(0u, s00 + 1u, p.q_rs, col);
+    let c = load_raw(0u, s10, p.q_rs, col);
+    let d = load_raw(0u, s10 + 1u, p.q_rs, col);
+    var r: array<f32, 4 * DH4>;
+    for (var i = 0u; i < 4u * DH4; i++) {
+        r[i] = max_nan(max_nan(a[i], bb[i]), max_nan(c[i], d[i]));
+    }
+    return r;
+}
+
+// RoPE at position `pos` if enabled.
+fn rope_row(r0: array<f32, 4 * DH4>, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    var r = r0;
     if (rope) {
         let half = p.dh / 2u;
         for (var i = 0u; i < half; i++) {
@@ -93,6 +119,10 @@ fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> arra
     return r;
 }
 
+fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    return rope_row(load_raw(src, row, rs, col), pos, rope);
+}
+
 @compute @workgroup_size(64)
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let g = wid.z + p.g_base;
@@ -105,7 +135,13 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var o: array<vec4<f32>, DH4>;
     for (var i = 0u; i < DH4; i++) { o[i] = vec4<f32>(0.0); q[i] = vec4<f32>(0.0); }
     if (valid) {
-        let r = load_row(0u, q_row(g, qi), p.q_rs, p.q_off + h * p.dh, qi, rope);
+        let qr = q_row(g, qi);
+        var r: array<f32, 4 * DH4>;
+        if (p.qpool != 0u && qr != PADDED) {
+            r = rope_row(load_pooled(qr, p.q_off + h * p.dh), qi, rope);
+        } else {
+            r = load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, qi, rope);
+        }
         var f = p.scale;
         if (p.cosine != 0u) {
             var ss = 0.0;

@@ -146,6 +146,9 @@ pub struct WindowAttn<'a, T> {
     pub kv: WinGrid,
     /// Cyclic roll of both grids (as in [`Backend::window_partition`]).
     pub shift: usize,
+    /// q tokens are the 2×2 max-pool (stride 2, NaN propagating, as [`Backend::maxpool2x2`])
+    /// of `q.t`, which then holds the rows of the `(B, 2·q.h, 2·q.w)` grid (Hiera's q-pool).
+    pub q_pool: bool,
     /// What a padded token holds: `None` = zeros (what `window_partition` writes); `Some(row)` =
     /// this row (`numel` = the row width of the q, k and v tensors, read at the same columns).
     /// SAM2's Hiera pads *before* the qkv projection, so its padded q/k/v equal the qkv bias.
@@ -335,9 +338,10 @@ pub trait Backend {
     ) -> Result<Self::Tensor>;
 
     /// Windowed multi-head attention without the copies: exactly
-    /// `window_unpartition(attention(P(q), P(k), P(v)), B, q.h, q.w, q.ws, shift)` where `P`
+    /// `window_unpartition(attention(P(q'), P(k), P(v)), B, q.h, q.w, q.ws, shift)` where `P`
     /// partitions a tensor as `window_partition(x as (B, h, w, C), ws, shift)` on its grid, with
-    /// padded tokens set to [`WindowAttn::pad`]. `q`, `k`, `v`: column ranges (as in
+    /// padded tokens set to [`WindowAttn::pad`], and `q' = maxpool2x2(q)` with
+    /// [`WindowAttn::q_pool`], else `q`. `q`, `k`, `v`: column ranges (as in
     /// [`Backend::attention`]) of tensors holding `B·h·w` rows of their grid, row-major
     /// (`(B, h, w, C)` or `(B, h·w, C)`); the mask, RoPE positions (token index inside a
     /// window) and scale as in [`Backend::attention`]. Output `(B, q.h, q.w, heads·head_dim)`.

@@ -469,7 +469,7 @@ pub fn attention(
 /// `window_attention` ([`crate::backend::Backend::window_attention`]): q, k, v column ranges of
 /// tensors holding `B·h·w` rows of their grid (any leading axes, the last is the row); grids
 /// non-empty with `ws ≥ 1` and the same window count; a pad row as wide as every operand's
-/// row; then the [`attention`] rules on the partitioned shapes → `(B, q.h, q.w, heads·head_dim)`.
+/// row; q on the doubled grid with `q_pool`; then the [`attention`] rules on the partitioned shapes → `(B, q.h, q.w, heads·head_dim)`.
 pub fn window_attention(
     q: ColsShape<'_>,
     k: ColsShape<'_>,
@@ -478,6 +478,7 @@ pub fn window_attention(
     batch: usize,
     qg: WinGrid,
     kvg: WinGrid,
+    q_pool: bool,
     pad: Option<&[usize]>,
 ) -> Result<Vec<usize>> {
     for (what, g) in [("q", qg), ("k/v", kvg)] {
@@ -506,7 +507,16 @@ pub fn window_attention(
     let (nwh, nww) = nwin(qg);
     let groups = batch * nwh * nww;
     let mut part = Vec::with_capacity(3);
-    for (what, c, g) in [("q", &q, qg), ("k", &k, kvg), ("v", &v, kvg)] {
+    let qsrc = if q_pool {
+        WinGrid {
+            h: 2 * qg.h,
+            w: 2 * qg.w,
+            ws: qg.ws,
+        }
+    } else {
+        qg
+    };
+    for (what, c, g) in [("q", &q, qsrc), ("k", &k, kvg), ("v", &v, kvg)] {
         let s = c.shape;
         ensure_shape!(
             s.len() >= 2 && numel(&s[..s.len() - 1]) == batch * g.h * g.w,
@@ -586,6 +596,7 @@ pub fn window_attention_of<T: TensorLike>(
         win.batch,
         win.q,
         win.kv,
+        win.q_pool,
         win.pad.map(|p| p.shape()),
     )
 }

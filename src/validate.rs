@@ -113,9 +113,8 @@ pub enum Op {
         scale: f32,
     },
     /// Windowed attention on un-partitioned grids (`Backend::window_attention`). Inputs:
-    /// qkv packed `(B, kv.h, kv.w, 3·h·d)` [, q `(B, q.h, q.w, h·d)` when `sep_q`: then q comes
-    /// from it, else from qkv] [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d),
-    /// only without `sep_q`].
+    /// qkv packed `(B, kv.h, kv.w, 3·h·d)` (with `q_pool`, q is its 2×2 max-pool on the grid
+    /// `q`) [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d)].
     WindowAttention {
         heads: usize,
         dh: usize,
@@ -127,7 +126,7 @@ pub enum Op {
         kv: WinGrid,
         shift: usize,
         pad: bool,
-        sep_q: bool,
+        q_pool: bool,
     },
     /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`.
     CrossAttention {
@@ -235,10 +234,10 @@ impl Op {
                 kv,
                 shift,
                 pad,
-                sep_q,
+                q_pool,
             } => {
                 let w = heads * dh;
-                let mut i = 1 + *sep_q as usize;
+                let mut i = 1;
                 let mut next = |on: bool| {
                     let r = on.then_some(i);
                     i += on as usize;
@@ -260,15 +259,11 @@ impl Op {
                     q: *q,
                     kv: *kv,
                     shift: *shift,
+                    q_pool: *q_pool,
                     pad: pad_idx.map(|p| &x[p]),
                 };
-                let qc = if *sep_q {
-                    Cols::new(&x[1], 0, w)
-                } else {
-                    Cols::new(&x[0], 0, w)
-                };
                 vec![be.window_attention(
-                    qc,
+                    Cols::new(&x[0], 0, w),
                     Cols::new(&x[0], w, w),
                     Cols::new(&x[0], 2 * w, w),
                     &spec,
@@ -621,7 +616,7 @@ fn attn_case(
 
 /// A windowed-attention case on a `(B, h, w)` grid with window `ws`: Hiera-style (dot, no
 /// RoPE) or fuser-style (cosine + RoPE); `mask` adds a mask over every window, `pad` reads the
-/// padded tokens from a pad row, `q_pool` puts q on the 2×-pooled grid with half the window.
+/// padded tokens from a pad row, `q_pool` max-pools q onto the 2×-pooled grid with half the window.
 #[allow(clippy::too_many_arguments)]
 pub fn win_case(
     batch: usize,
@@ -647,9 +642,6 @@ pub fn win_case(
     };
     let nw = h.div_ceil(ws) * w.div_ceil(ws);
     let mut inputs = vec![inp(&[batch, h, w, 3 * heads * dh])];
-    if q_pool {
-        inputs.push(inp(&[batch, q.h, q.w, heads * dh]));
-    }
     if fuser_style {
         inputs.push(inp_d(&[heads], Dist::Uniform(1.0, 5.5)));
     }
@@ -689,7 +681,7 @@ pub fn win_case(
             kv,
             shift,
             pad,
-            sep_q: q_pool,
+            q_pool,
         },
         inputs,
         tol,

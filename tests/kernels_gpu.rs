@@ -346,6 +346,7 @@ fn unsplittable_binding_is_a_clear_error() {
         q: grid,
         kv: grid,
         shift: 2,
+        q_pool: false,
         pad: None,
     };
     let e = g

@@ -45,7 +45,8 @@ pub(super) fn partition_padded(
 }
 
 /// The reference of [`crate::backend::Backend::window_attention`], its definition spelled out:
-/// partition q, k, v on their grids (padded tokens = the pad row), the plain attention, reassemble.
+/// max-pool q (q-pool), partition q, k, v on their grids (padded tokens = the pad row), the plain
+/// attention, reassemble.
 pub(super) fn window_attention(
     q: Cols<'_, CpuTensor>,
     k: Cols<'_, CpuTensor>,
@@ -63,7 +64,16 @@ pub(super) fn window_attention(
         };
         partition_padded(&grid, g.ws, win.shift, pad)
     };
-    let qp = part(q.t, win.q)?;
+    let qp = if win.q_pool {
+        let c = q.t.shape[q.t.shape.len() - 1];
+        let full = CpuTensor {
+            shape: vec![win.batch, 2 * win.q.h, 2 * win.q.w, c],
+            data: q.t.data.clone(),
+        };
+        part(&super::resample::maxpool2x2(&full)?, win.q)?
+    } else {
+        part(q.t, win.q)?
+    };
     let kp = part(k.t, win.kv)?;
     // v is usually the same tensor as k (a packed qkv): partition it once.
     let vp = if Arc::ptr_eq(&k.t.data, &v.t.data) && k.t.shape == v.t.shape {

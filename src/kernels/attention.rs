@@ -40,6 +40,8 @@ params! { Params {
     kh: u32,
     kw: u32,
     kws: u32,
+    // 1: q tokens are the 2×2 max-pool of the (2·qh, 2·qw) grid the q binding holds.
+    qpool: u32,
 } }
 
 const ATTENTION: Kernel = Kernel::new(
@@ -178,6 +180,7 @@ fn base_params(
         kh: 0,
         kw: 0,
         kws: 0,
+        qpool: 0,
     }
 }
 
@@ -278,8 +281,9 @@ pub fn window_attention(
     let last = |c: &Cols<'_, GpuTensor>| c.t.shape()[c.t.shape().len() - 1];
     let (qrs, krs, vrs) = (last(&q), last(&k), last(&v));
     let width = spec.heads * spec.head_dim;
-    let (qn, kn) = (qg.h * qg.w, kg.h * kg.w);
-    let per = [qn * qrs, kn * krs, kn * vrs, qn * width];
+    let qn = if win.q_pool { 4 } else { 1 } * qg.h * qg.w;
+    let kn = kg.h * kg.w;
+    let per = [qn * qrs, kn * krs, kn * vrs, qg.h * qg.w * width];
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     let pieces = match chunks(gpu, b, &per, "window_attention") {
         Ok(p) => p,
@@ -295,6 +299,7 @@ pub fn window_attention(
                 q: WinGrid { h: qg.ws, ..qg },
                 kv: WinGrid { h: kg.ws, ..kg },
                 shift: 0,
+                q_pool: win.q_pool,
                 pad: win.pad,
             };
             let y = window_attention(gpu, q, k, v, spec, &bands)?;
@@ -310,6 +315,7 @@ pub fn window_attention(
         (p.nwh, p.nww) = (nwh as u32, nww as u32);
         (p.qh, p.qw, p.qws) = (qg.h as u32, qg.w as u32, qg.ws as u32);
         (p.kh, p.kw, p.kws) = (kg.h as u32, kg.w as u32, kg.ws as u32);
+        p.qpool = win.q_pool as u32;
         let r = |i: usize| (s * per[i], len * per[i]);
         // The z dimension covers whole windows; pieces of the chunk step `g_base`.
         for (g0, gl) in split(0, len * nwin, maxd) {

@@ -198,6 +198,7 @@ impl<B: Backend> Block<B> {
             q: grid,
             kv: grid,
             shift: sp.shift,
+            q_pool: false,
             pad: if padded { self.qkv.b.as_ref() } else { None },
         };
         let o = be.window_attention(

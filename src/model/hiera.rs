@@ -168,29 +168,29 @@ impl<B: Backend> Block<B> {
             // the partition; a padded token (zero after the norm, SAM2 pads after norm1) has
             // q/k/v = the qkv bias, which the kernel reads for it. At q-pool blocks the windows
             // tile the grid exactly (even window, no padding), so pooling inside each window is
-            // the 2×2 pool of the grid, and q sits on the pooled grid with half the window.
+            // the 2×2 pool of the grid, which the kernel does in its q loads: q sits on the
+            // pooled grid with half the window.
             let qkv = self.qkv.fwd(be, &u, Act::None, None)?;
-            let pooled;
-            let (q, qg) = if sp.q_pool {
-                pooled = be.maxpool2x2(&be.narrow(&qkv, 3, 0, d_out)?)?;
-                let g = WinGrid {
+            let kv = WinGrid { h, w, ws };
+            let q = if sp.q_pool {
+                WinGrid {
                     h: h / 2,
                     w: w / 2,
                     ws: ws / 2,
-                };
-                (Cols::new(&pooled, 0, d_out), g)
+                }
             } else {
-                (Cols::new(&qkv, 0, d_out), WinGrid { h, w, ws })
+                kv
             };
             let win = WindowAttn {
                 batch: b,
-                q: qg,
-                kv: WinGrid { h, w, ws },
+                q,
+                kv,
                 shift: 0,
+                q_pool: sp.q_pool,
                 pad: if padded { self.qkv.b.as_ref() } else { None },
             };
             be.window_attention(
-                q,
+                Cols::new(&qkv, 0, d_out),
                 Cols::new(&qkv, d_out, d_out),
                 Cols::new(&qkv, 2 * d_out, d_out),
                 &spec,
