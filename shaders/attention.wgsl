@@ -39,88 +39,115 @@ var<immediate> p: Params;
 
 const PADDED: u32 = 0xffffffffu;
 
-// Grid row of token t of window g (local to the bound range) on an h × w grid with window ws,
-// or PADDED for a token of the padding: partition rolls by −shift, so the token at (y, x) of
-// the rolled frame is grid row ((y + shift) mod h, (x + shift) mod w); the reassembly rolls back
-// by +shift, which puts the output of that token on the same row.
-fn grid_row(g: u32, t: u32, h: u32, w: u32, ws: u32) -> u32 {
-    let per = p.nwh * p.nww;
-    let wi = g % per;
-    let y = (wi / p.nww) * ws + t / ws;
-    let x = (wi % p.nww) * ws + t % ws;
-    if (y >= h || x >= w) { return PADDED; }
-    return ((g / per) * h + (y + p.shift) % h) * w + (x + p.shift) % w;
+// Where window g (local to the bound range) of an h × w grid with window ws starts, per
+// invocation once: (batch item, first row, first column, roll mod h, roll mod w). Integer
+// division is scalarised on CPU adapters, so the per-token mapping below avoids it.
+struct Win { b: u32, y0: u32, x0: u32, sh: u32, sw: u32, h: u32, w: u32, ws: u32 }
+
+// a / b for a < 2²², b ≥ 1 in f32: (a + ½)/b is ≥ ½/b away from an integer, the rounding
+// error (≈ 2⁻²³·a/b) is smaller. CPU adapters scalarise integer division; this stays SIMD.
+fn fdiv(a: u32, b: u32) -> u32 {
+    return u32((f32(a) + 0.5) / f32(b));
 }
 
-fn q_row(g: u32, t: u32) -> u32 {
+fn win_of(g: u32, h: u32, w: u32, ws: u32) -> Win {
+    let nww = max(p.nww, 1u); // grouped mode (win = 0) passes no windows
+    let per = max(p.nwh, 1u) * nww;
+    let b = fdiv(g, per);
+    let wi = g - b * per;
+    let wy = fdiv(wi, nww);
+    let wx = wi - wy * nww;
+    let sh = p.shift - fdiv(p.shift, h) * h;
+    let sw = p.shift - fdiv(p.shift, w) * w;
+    return Win(b, wy * ws, wx * ws, sh, sw, h, w, ws);
+}
+
+// Grid row of token t (row-major inside the window), or PADDED for a token of the padding:
+// partition rolls by −shift, so the token at (y, x) of the rolled frame is grid row
+// ((y + shift) mod h, (x + shift) mod w); the reassembly rolls back by +shift, which puts the
+// output of that token on the same row (t < ws² < 2¹⁶: the launcher checks ws < 256).
+fn grid_row(o: Win, t: u32) -> u32 {
+    let ty = fdiv(t, o.ws);
+    let y = o.y0 + ty;
+    let x = o.x0 + t - ty * o.ws;
+    if (y >= o.h || x >= o.w) { return PADDED; }
+    var ys = y + o.sh;
+    if (ys >= o.h) { ys -= o.h; }
+    var xs = x + o.sw;
+    if (xs >= o.w) { xs -= o.w; }
+    return (o.b * o.h + ys) * o.w + xs;
+}
+
+fn q_row(g: u32, o: Win, t: u32) -> u32 {
     if (p.win == 0u) { return g * p.nq + t; }
-    return grid_row(g, t, p.qh, p.qw, p.qws);
+    return grid_row(o, t);
 }
 
-fn kv_row(g: u32, t: u32) -> u32 {
+fn kv_row(g: u32, o: Win, t: u32) -> u32 {
     if (p.win == 0u) { return g * p.nk + t; }
-    return grid_row(g, t, p.kh, p.kw, p.kws);
+    return grid_row(o, t);
 }
 
 var<workgroup> Ks: array<vec4<f32>, TK * DH4>;
 var<workgroup> Vs: array<vec4<f32>, TK * DH4>;
 
-// Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
-// or the pad row's same columns when win = 2), as a scalar array padded with zeros.
-fn load_raw(src: u32, row: u32, rs: u32, col: u32) -> array<f32, 4 * DH4> {
-    var r: array<f32, 4 * DH4>;
-    let padded = row == PADDED;
-    let b = select(row * rs + col, col, padded);
-    for (var i = 0u; i < 4u * DH4; i++) {
-        var v = 0.0;
-        if (i < p.dh) {
-            if (padded) {
-                if (p.win == 2u) { v = PAD[b + i]; }
-            } else if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
-        }
-        r[i] = v;
+// RoPE at position `pos`, in place.
+fn rope_apply(r: ptr<function, array<f32, 4 * DH4>>, pos: u32) {
+    let half = p.dh / 2u;
+    for (var i = 0u; i < half; i++) {
+        let c = ROPE[pos * p.dh + i];
+        let s = ROPE[pos * p.dh + half + i];
+        let x1 = (*r)[i];
+        let x2 = (*r)[i + half];
+        (*r)[i] = x1 * c - x2 * s;
+        (*r)[i + half] = x1 * s + x2 * c;
     }
+}
+
+// Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
+// or the pad row's same columns when win = 2), applies RoPE at position `pos` if enabled,
+// returns it as a scalar array padded with zeros.
+fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    var r: array<f32, 4 * DH4>;
+    if (row == PADDED) {
+        for (var i = 0u; i < 4u * DH4; i++) {
+            var v = 0.0;
+            if (i < p.dh && p.win == 2u) { v = PAD[col + i]; }
+            r[i] = v;
+        }
+    } else {
+        let b = row * rs + col;
+        for (var i = 0u; i < 4u * DH4; i++) {
+            var v = 0.0;
+            if (i < p.dh) {
+                if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
+            }
+            r[i] = v;
+        }
+    }
+    if (rope) { rope_apply(&r, pos); }
     return r;
 }
 
 // The q head vector of pooled-grid row `row` (not PADDED): the NaN-propagating max of its 2×2
-// block of the (2qh, 2qw) grid, in the order of the max-pool kernel.
-fn load_pooled(row: u32, col: u32) -> array<f32, 4 * DH4> {
+// block of the (2qh, 2qw) grid, in the order of the max-pool kernel; then RoPE.
+fn load_q_pooled(row: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
     let b = row / (p.qh * p.qw);
     let y = (row / p.qw) % p.qh;
     let x = row % p.qw;
-    let s00 = (b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x;
-    let s10 = s00 + 2u * p.qw;
-    let a = load_raw(0u, s00, p.q_rs, col);
-    let bb = load_raw(0u, s00 + 1u, p.q_rs, col);
-    let c = load_raw(0u, s10, p.q_rs, col);
-    let d = load_raw(0u, s10 + 1u, p.q_rs, col);
+    let s00 = ((b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x) * p.q_rs + col;
+    let s10 = s00 + 2u * p.qw * p.q_rs;
     var r: array<f32, 4 * DH4>;
     for (var i = 0u; i < 4u * DH4; i++) {
-        r[i] = max_nan(max_nan(a[i], bb[i]), max_nan(c[i], d[i]));
-    }
-    return r;
-}
-
-// RoPE at position `pos` if enabled.
-fn rope_row(r0: array<f32, 4 * DH4>, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
-    var r = r0;
-    if (rope) {
-        let half = p.dh / 2u;
-        for (var i = 0u; i < half; i++) {
-            let c = ROPE[pos * p.dh + i];
-            let s = ROPE[pos * p.dh + half + i];
-            let x1 = r[i];
-            let x2 = r[i + half];
-            r[i] = x1 * c - x2 * s;
-            r[i + half] = x1 * s + x2 * c;
+        var v = 0.0;
+        if (i < p.dh) {
+            v = max_nan(max_nan(Q[s00 + i], Q[s00 + p.q_rs + i]),
+                        max_nan(Q[s10 + i], Q[s10 + p.q_rs + i]));
         }
+        r[i] = v;
     }
+    if (rope) { rope_apply(&r, pos); }
     return r;
-}
-
-fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
-    return rope_row(load_raw(src, row, rs, col), pos, rope);
 }
 
 @compute @workgroup_size(64)
@@ -130,15 +157,17 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let qi = wid.x * 64u + lid;
     let valid = qi < p.nq;
     let rope = p.rope != 0u;
+    let qw = win_of(g, max(p.qh, 1u), max(p.qw, 1u), max(p.qws, 1u));
+    let kw = win_of(g, max(p.kh, 1u), max(p.kw, 1u), max(p.kws, 1u));
 
     var q: array<vec4<f32>, DH4>;
     var o: array<vec4<f32>, DH4>;
     for (var i = 0u; i < DH4; i++) { o[i] = vec4<f32>(0.0); q[i] = vec4<f32>(0.0); }
     if (valid) {
-        let qr = q_row(g, qi);
+        let qr = q_row(g, qw, qi);
         var r: array<f32, 4 * DH4>;
         if (p.qpool != 0u && qr != PADDED) {
-            r = rope_row(load_pooled(qr, p.q_off + h * p.dh), qi, rope);
+            r = load_q_pooled(qr, p.q_off + h * p.dh, qi, rope);
         } else {
             r = load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, qi, rope);
         }
@@ -162,7 +191,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             let j = t0 + rr;
             if (j < p.nk) {
                 if (isk) {
-                    let r = load_row(1u, kv_row(g, j), p.k_rs, p.k_off + h * p.dh, j, rope);
+                    let r = load_row(1u, kv_row(g, kw, j), p.k_rs, p.k_off + h * p.dh, j, rope);
                     var f = 1.0;
                     if (p.cosine != 0u) {
                         var ss = 0.0;
@@ -173,7 +202,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
                         Ks[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
                     }
                 } else {
-                    let r = load_row(2u, kv_row(g, j), p.v_rs, p.v_off + h * p.dh, j, false);
+                    let r = load_row(2u, kv_row(g, kw, j), p.v_rs, p.v_off + h * p.dh, j, false);
                     for (var i = 0u; i < DH4; i++) {
                         Vs[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]);
                     }
@@ -202,7 +231,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         }
         workgroupBarrier();
     }
-    let orow = select(PADDED, q_row(g, qi), valid);
+    let orow = select(PADDED, q_row(g, qw, qi), valid);
     if (orow != PADDED) {
         let ob = orow * p.o_rs + h * p.dh;
         let inv = 1.0 / l;

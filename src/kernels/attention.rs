@@ -275,6 +275,14 @@ pub fn window_attention(
 ) -> Result<GpuTensor> {
     let osh = crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
     let (qg, kg, b) = (win.q, win.kv, win.batch);
+    // The kernel divides token indices by the window in f32 (exact below 256).
+    ensure_shape!(
+        qg.ws < 256 && kg.ws < 256,
+        "window_attention",
+        "windows of {} / {} tokens a side: the kernel supports up to 255",
+        qg.ws,
+        kg.ws
+    );
     let (nwh, nww) = (qg.h.div_ceil(qg.ws), qg.w.div_ceil(qg.ws));
     let nwin = nwh * nww;
     let (nq, nk) = (qg.ws * qg.ws, kg.ws * kg.ws);
