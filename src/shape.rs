@@ -469,7 +469,8 @@ pub fn attention(
 /// `window_attention` ([`crate::backend::Backend::window_attention`]): q, k, v column ranges of
 /// tensors holding `B·h·w` rows of their grid (any leading axes, the last is the row); grids
 /// non-empty with `ws ≥ 1` and the same window count; a pad row as wide as every operand's
-/// row; q on the doubled grid with `q_pool`; then the [`attention`] rules on the partitioned shapes → `(B, q.h, q.w, heads·head_dim)`.
+/// row; q on the doubled grid with `q_pool`; then the [`attention`] rules on the partitioned
+/// shapes → `(B, q.h, q.w, heads·head_dim)`.
 pub fn window_attention(
     q: ColsShape<'_>,
     k: ColsShape<'_>,

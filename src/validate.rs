@@ -616,7 +616,8 @@ fn attn_case(
 
 /// A windowed-attention case on a `(B, h, w)` grid with window `ws`: Hiera-style (dot, no
 /// RoPE) or fuser-style (cosine + RoPE); `mask` adds a mask over every window, `pad` reads the
-/// padded tokens from a pad row, `q_pool` max-pools q onto the 2×-pooled grid with half the window.
+/// padded tokens from a pad row, `q_pool` max-pools q onto the 2×-pooled grid with half the
+/// window.
 #[allow(clippy::too_many_arguments)]
 pub fn win_case(
     batch: usize,
@@ -688,8 +689,9 @@ pub fn win_case(
     )
 }
 
-/// Both copy kernels for every permute of `base` (labels prefixed `[copy tiled]` / `[copy rows]`): the
-/// adapter runs one of them by default, so each is validated on every adapter.
+/// Both copy kernels for every permute of `base` (labels prefixed `[copy tiled]` /
+/// `[copy rows]`): the adapter runs one of them by default, so each is validated on every
+/// adapter.
 pub fn copy_variants(base: &[Case]) -> Vec<Case> {
     let mut v = Vec::new();
     for c in base.iter().filter(|c| matches!(c.op, Op::Permute(_))) {

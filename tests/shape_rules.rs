@@ -5,7 +5,8 @@
 mod support;
 
 use samatcher::backend::{
-    Act, AttnScale, AttnSpec, BinOp, Cols, Interp, MaskPost, MaskSelect, Rope, Unary,
+    Act, AttnScale, AttnSpec, BinOp, Cols, Interp, MaskPost, MaskSelect, Rope, Unary, WinGrid,
+    WindowAttn,
 };
 use samatcher::cpu::Cpu;
 use samatcher::{Backend, Error, TensorLike};
@@ -58,6 +59,44 @@ fn attn<B: Backend>(
         &spec,
     )
 }
+
+/// Windowed attention of 1 head of 4 over packed qkv `t[0]` (12 wide) on a `(1, 4, 4)` k/v grid
+/// with window 2; `q` the q grid, `pad` = `t[1]` when given.
+fn win_attn<B: Backend>(
+    be: &B,
+    t: &[B::Tensor],
+    q: WinGrid,
+    kv: WinGrid,
+    q_pool: bool,
+) -> samatcher::Result<B::Tensor> {
+    let spec = AttnSpec {
+        heads: 1,
+        head_dim: 4,
+        scale: AttnScale::Dot(0.5),
+        rope: None,
+        mask: None,
+    };
+    let win = WindowAttn {
+        batch: 1,
+        q,
+        kv,
+        shift: 1,
+        q_pool,
+        pad: t.get(1),
+    };
+    be.window_attention(
+        Cols::new(&t[0], 0, 4),
+        Cols::new(&t[0], 4, 4),
+        Cols::new(&t[0], 8, 4),
+        &spec,
+        &win,
+    )
+}
+
+const G4: WinGrid = WinGrid { h: 4, w: 4, ws: 2 };
+const G2: WinGrid = WinGrid { h: 2, w: 2, ws: 1 };
+const G4W3: WinGrid = WinGrid { h: 4, w: 4, ws: 3 };
+const G4W0: WinGrid = WinGrid { h: 4, w: 4, ws: 0 };
 
 /// `(op, input shapes, call)`; the call is generic so the same case runs on both backends.
 macro_rules! cases {
@@ -140,6 +179,15 @@ macro_rules! all_cases {
             "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8], [3]], |be, t| attn(be, t, 2, 4, 0, Some(3), false);
             "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8], [1, 3, 4]], |be, t| attn(be, t, 2, 4, 0, Some(3), false);
             "attention", [[3, 8], [2, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
+            "window_attention", [[1, 4, 4, 12]], |be, t| win_attn(be, t, G4, G4, false);
+            "window_attention", [[1, 16, 12], [12]], |be, t| win_attn(be, t, G4, G4, false);
+            "window_attention", [[1, 4, 4, 12]], |be, t| win_attn(be, t, G2, G4, true);
+            "window_attention", [[1, 4, 4, 12]], |be, t| win_attn(be, t, G2, G4, false);
+            "window_attention", [[1, 4, 3, 12]], |be, t| win_attn(be, t, G4, G4, false);
+            "window_attention", [[1, 4, 4, 12], [8]], |be, t| win_attn(be, t, G4, G4, false);
+            "window_attention", [[1, 4, 4, 12]], |be, t| win_attn(be, t, G4W3, G4, false);
+            "window_attention", [[1, 4, 4, 12]], |be, t| win_attn(be, t, G4W0, G4, false);
+            "window_attention", [[1, 4, 4, 8]], |be, t| win_attn(be, t, G4, G4, false);
         ]
     };
 }
