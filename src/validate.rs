@@ -112,6 +112,22 @@ pub enum Op {
         mask: bool,
         scale: f32,
     },
+    /// Windowed attention on un-partitioned grids (`Backend::window_attention`). Inputs:
+    /// qkv packed `(B, kv.h, kv.w, 3·h·d)` (with `q_pool`, q is its 2×2 max-pool on the grid
+    /// `q`) [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d)].
+    WindowAttention {
+        heads: usize,
+        dh: usize,
+        cosine: bool,
+        rope: Option<Rope>,
+        mask: bool,
+        batch: usize,
+        q: WinGrid,
+        kv: WinGrid,
+        shift: usize,
+        pad: bool,
+        q_pool: bool,
+    },
     /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`.
     CrossAttention {
         heads: usize,
@@ -207,6 +223,53 @@ impl Op {
                     &spec,
                 )?]
             }
+            Op::WindowAttention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                batch,
+                q,
+                kv,
+                shift,
+                pad,
+                q_pool,
+            } => {
+                let w = heads * dh;
+                let mut i = 1;
+                let mut next = |on: bool| {
+                    let r = on.then_some(i);
+                    i += on as usize;
+                    r
+                };
+                let (ls_idx, mask_idx, pad_idx) = (next(*cosine), next(*mask), next(*pad));
+                let spec = AttnSpec {
+                    heads: *heads,
+                    head_dim: *dh,
+                    scale: match ls_idx {
+                        Some(l) => AttnScale::Cosine { logit_scale: &x[l] },
+                        None => AttnScale::Dot(1.0 / (*dh as f32).sqrt()),
+                    },
+                    rope: rope.clone(),
+                    mask: mask_idx.map(|m| &x[m]),
+                };
+                let win = WindowAttn {
+                    batch: *batch,
+                    q: *q,
+                    kv: *kv,
+                    shift: *shift,
+                    q_pool: *q_pool,
+                    pad: pad_idx.map(|p| &x[p]),
+                };
+                vec![be.window_attention(
+                    Cols::new(&x[0], 0, w),
+                    Cols::new(&x[0], w, w),
+                    Cols::new(&x[0], 2 * w, w),
+                    &spec,
+                    &win,
+                )?]
+            }
             Op::CrossAttention { heads, dh } => {
                 let w = heads * dh;
                 let spec = AttnSpec {
@@ -250,6 +313,9 @@ pub struct Case {
     /// f16-weight build of the kernel runs, and `f16_emulated_tol` bounds the error against the
     /// reference on the f16-rounded weight. Needs `SHADER_F16` (else `not supported here`).
     pub f16_weight: bool,
+    /// The copy kernel forced for this case (`Some(true)`: tiled transpose, `Some(false)`:
+    /// rows; `None`: the adapter's choice, see `Gpu::tiled_copy`).
+    pub tiled_copy: Option<bool>,
 }
 
 /// The coop GEMM's bound against the f32 reference. Rounding A and B to f16 (unit roundoff
@@ -284,6 +350,7 @@ fn case(
         gemm: None,
         f16_emulated_tol: None,
         f16_weight: false,
+        tiled_copy: None,
     }
 }
 
@@ -475,10 +542,12 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             };
             matches!(v, crate::kernels::gemm::Variant::Coop { .. })
         });
+        let prev_copy = gpu.set_tiled_copy(c.tiled_copy)?;
         let t0 = std::time::Instant::now();
         let go = c.op.apply(gpu, &gi);
         let waited = gpu.wait();
         let ms = t0.elapsed().as_secs_f64() * 1e3;
+        gpu.set_tiled_copy(prev_copy)?;
         if let Some(p) = prev {
             gpu.set_gemm_choice(p)?;
         }
@@ -592,6 +661,101 @@ fn attn_case(
     )
 }
 
+/// A windowed-attention case on a `(B, h, w)` grid with window `ws`: Hiera-style (dot, no
+/// RoPE) or fuser-style (cosine + RoPE); `mask` adds a mask over every window, `pad` reads the
+/// padded tokens from a pad row, `q_pool` max-pools q onto the 2×-pooled grid with half the
+/// window.
+#[allow(clippy::too_many_arguments)]
+pub fn win_case(
+    batch: usize,
+    (h, w, ws): (usize, usize, usize),
+    shift: usize,
+    heads: usize,
+    dh: usize,
+    fuser_style: bool,
+    mask: bool,
+    pad: bool,
+    q_pool: bool,
+    tol: f64,
+) -> Case {
+    let kv = WinGrid { h, w, ws };
+    let q = if q_pool {
+        WinGrid {
+            h: h / 2,
+            w: w / 2,
+            ws: ws / 2,
+        }
+    } else {
+        kv
+    };
+    let nw = h.div_ceil(ws) * w.div_ceil(ws);
+    let mut inputs = vec![inp(&[batch, h, w, 3 * heads * dh])];
+    if fuser_style {
+        inputs.push(inp_d(&[heads], Dist::Uniform(1.0, 5.5)));
+    }
+    if mask {
+        inputs.push(inp_d(&[nw, q.ws * q.ws, ws * ws], Dist::Mask));
+    }
+    if pad {
+        inputs.push(inp(&[3 * heads * dh]));
+    }
+    let rope = fuser_style.then(|| Rope {
+        inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
+        offset_even: 0.0,
+        offset_odd: 0.1,
+    });
+    case(
+        "attention",
+        format!(
+            "windows B{batch} {h}x{w} ws{ws}{}{} h{heads} d{dh}{}{}{}",
+            if shift > 0 {
+                format!(" shift{shift}")
+            } else {
+                String::new()
+            },
+            if q_pool { " q-pool" } else { "" },
+            if fuser_style { " cos rope" } else { " dot" },
+            if mask { " mask" } else { "" },
+            if pad { " pad-row" } else { "" },
+        ),
+        Op::WindowAttention {
+            heads,
+            dh,
+            cosine: fuser_style,
+            rope,
+            mask,
+            batch,
+            q,
+            kv,
+            shift,
+            pad,
+            q_pool,
+        },
+        inputs,
+        tol,
+    )
+}
+
+/// Both copy kernels for every permute of `base` (labels prefixed `[copy tiled]` /
+/// `[copy rows]`): the adapter runs one of them by default, so each is validated on every
+/// adapter.
+pub fn copy_variants(base: &[Case]) -> Vec<Case> {
+    let mut v = Vec::new();
+    for c in base.iter().filter(|c| matches!(c.op, Op::Permute(_))) {
+        for tiled in [true, false] {
+            let mut f = c.clone();
+            f.label = format!(
+                "[copy {}] {}",
+                if tiled { "tiled" } else { "rows" },
+                c.label
+            );
+            f.tiled_copy = Some(tiled);
+            v.push(f);
+        }
+    }
+    v
+}
+
 /// `c` with GEMM variant `g` forced (label prefixed with the variant); the coop variant gets
 /// the f16 tolerance against the f32 reference and keeps `c.tol` against the f16-rounded one.
 pub fn forced(c: &Case, g: GemmChoice) -> Case {
@@ -689,6 +853,8 @@ pub fn cases(full: bool) -> Vec<Case> {
     v.extend(gemm_variants(&g));
     let f = f16_weight_cases(&v);
     v.extend(f);
+    let c = copy_variants(&v);
+    v.extend(c);
     v
 }
 
@@ -1116,6 +1282,29 @@ fn base_cases(full: bool) -> Vec<Case> {
         vec![inp(&[8, 64, 64])],
         1e-5,
     ));
+    // The small config's real permutes: patch embedding → channels-last, a stage output →
+    // NCHW (tiled transpose), the decoder's view-major mask reorder (rows).
+    v.push(case(
+        "layout",
+        "permute patch embed 1x24x128x128 →NHWC",
+        Op::Permute(vec![0, 2, 3, 1]),
+        vec![inp(&[1, 24, 128, 128])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "permute stage 1x32x32x96 →NCHW",
+        Op::Permute(vec![0, 3, 1, 2]),
+        vec![inp(&[1, 32, 32, 96])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "permute masks 2x1x128x128 [1,0,2,3]",
+        Op::Permute(vec![1, 0, 2, 3]),
+        vec![inp(&[2, 1, 128, 128])],
+        1e-5,
+    ));
     v.push(case(
         "layout",
         "permute NCHW→NHWC 2x64x9x7",
@@ -1270,6 +1459,104 @@ fn base_cases(full: bool) -> Vec<Case> {
         vec![inp(&[2, 4096, 128]), inp(&[2, 9, 256])],
         1e-5,
     ));
+    // Windowed attention on un-partitioned grids: the small config's real shapes (Hiera
+    // stages at 512², the fuser's double grid with its shift), then padding and odd grids.
+    v.push(win_case(
+        1,
+        (128, 128, 8),
+        0,
+        1,
+        24,
+        false,
+        false,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (128, 128, 8),
+        0,
+        2,
+        24,
+        false,
+        false,
+        false,
+        true,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (32, 32, 6),
+        0,
+        4,
+        24,
+        false,
+        false,
+        true,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (32, 64, 8),
+        4,
+        8,
+        32,
+        true,
+        true,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        2,
+        (32, 32, 8),
+        4,
+        16,
+        16,
+        true,
+        true,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        2,
+        (13, 10, 4),
+        1,
+        3,
+        8,
+        false,
+        true,
+        true,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        3,
+        (11, 9, 5),
+        0,
+        2,
+        12,
+        true,
+        false,
+        false,
+        false,
+        1e-5,
+    ));
+    v.push(win_case(
+        1,
+        (12, 20, 4),
+        2,
+        1,
+        20,
+        false,
+        false,
+        false,
+        true,
+        1e-5,
+    ));
     v.push(case(
         "select",
         "select 4 samples 64x64",
@@ -1339,6 +1626,56 @@ fn base_cases(full: bool) -> Vec<Case> {
             false,
             true,
             Some(64),
+            1e-5,
+        ));
+        // Hiera-L at 1024²: stage 0 (256², window 8, 2 heads of 72), the stage-1 q-pool block,
+        // stage 2 (64², window 16); the fuser's double grid (64×128, shift 4, mask).
+        v.push(win_case(
+            1,
+            (256, 256, 8),
+            0,
+            2,
+            72,
+            false,
+            false,
+            false,
+            false,
+            1e-5,
+        ));
+        v.push(win_case(
+            1,
+            (256, 256, 8),
+            0,
+            4,
+            72,
+            false,
+            false,
+            false,
+            true,
+            1e-5,
+        ));
+        v.push(win_case(
+            1,
+            (64, 64, 16),
+            0,
+            8,
+            72,
+            false,
+            false,
+            false,
+            false,
+            1e-5,
+        ));
+        v.push(win_case(
+            1,
+            (64, 128, 8),
+            4,
+            8,
+            32,
+            true,
+            true,
+            false,
+            false,
             1e-5,
         ));
         v.push(case(
@@ -1464,6 +1801,8 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     v.extend(g);
     let f = f16_weight_cases(&v);
     v.extend(f);
+    let c = copy_variants(&v);
+    v.extend(c);
     v
 }
 
@@ -1664,6 +2003,81 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
         mask,
         1e-5,
     ));
+    // Strided copies: a random permute of a random rank-2..5 shape (rows or tiled transpose,
+    // edge tiles), a narrow and a concat along a random axis.
+    let rank = r.gen_range(2..6);
+    let pshape: Vec<usize> = (0..rank)
+        .map(|_| r.gen_range(1..(if rank > 3 { 9 } else { 40 })))
+        .collect();
+    let mut perm: Vec<usize> = (0..rank).collect();
+    for i in (1..rank).rev() {
+        perm.swap(i, r.gen_range(0..=i));
+    }
+    v.push(case(
+        "layout",
+        format!("permute {pshape:?} {perm:?}"),
+        Op::Permute(perm),
+        vec![inp(&pshape)],
+        1e-5,
+    ));
+    let ax = r.gen_range(0..rank);
+    let start = r.gen_range(0..pshape[ax]);
+    let len = r.gen_range(1..=pshape[ax] - start);
+    v.push(case(
+        "layout",
+        format!("narrow {pshape:?} axis{ax} {start}+{len}"),
+        Op::Narrow {
+            axis: ax,
+            start,
+            len,
+        },
+        vec![inp(&pshape)],
+        1e-5,
+    ));
+    let mut other = pshape.clone();
+    other[ax] = r.gen_range(1..7);
+    v.push(case(
+        "layout",
+        format!("concat {pshape:?} + {other:?} axis{ax}"),
+        Op::Concat { axis: ax },
+        vec![inp(&pshape), inp(&other)],
+        1e-5,
+    ));
+    // Windowed attention on a random grid: odd sizes with padding (zeros or a pad row), a
+    // shift, a mask; or a q-pool layout (q on the pooled grid, half the window).
+    let (wb, wheads, wdh) = (r.gen_range(1..4), r.gen_range(1..4), 2 * r.gen_range(1..20));
+    let style = r.gen_bool(0.5);
+    if r.gen_bool(0.3) {
+        let ws = 2 * r.gen_range(1..5);
+        let (h, w) = (ws * r.gen_range(1..5), ws * r.gen_range(1..5));
+        v.push(win_case(
+            wb,
+            (h, w, ws),
+            0,
+            wheads,
+            wdh,
+            style,
+            r.gen_bool(0.5),
+            false,
+            true,
+            1e-5,
+        ));
+    } else {
+        let ws = r.gen_range(1..9);
+        let (h, w) = (r.gen_range(1..30), r.gen_range(1..30));
+        v.push(win_case(
+            wb,
+            (h, w, ws),
+            r.gen_range(0..ws),
+            wheads,
+            wdh,
+            style,
+            r.gen_bool(0.5),
+            r.gen_bool(0.5),
+            false,
+            1e-5,
+        ));
+    }
     let nq = r.gen_range(1..80);
     let nk = r.gen_range(1..600);
     let hd = [4usize, 8, 16, 32][r.gen_range(0..4)];
@@ -1736,7 +2150,9 @@ pub fn bench_case(
         Some(g) => Some(gpu.set_gemm_choice(Some(g))?),
         None => None,
     };
+    let prev_copy = gpu.set_tiled_copy(c.tiled_copy)?;
     let r = bench_inner(gpu, c, iters, peak);
+    gpu.set_tiled_copy(prev_copy)?;
     if let Some(p) = prev {
         gpu.set_gemm_choice(p)?;
     }

@@ -150,7 +150,7 @@ pub fn linear_variant(gpu: &Gpu, m: usize, n: usize, k: usize) -> Variant {
     let info = &gpu.info;
     if gpu.precision() == Precision::F16
         && gpu.gemm_choice().is_none()
-        && info.adapter.device_type != DeviceKind::Cpu
+        && info.adapter.device_type != crate::gpu::device::DeviceKind::Cpu
     {
         if let (Some(cm), None) = (info.coop_f16_size(), info.coop_unsupported()) {
             return Variant::Coop {
