@@ -34,22 +34,7 @@ pub(crate) unsafe fn exp_ps(x: __m512) -> __m512 {
     );
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
-    let mut y = _mm512_set1_ps(1.987_569_1e-4);
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.398_199_9e-3));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.333_452e-3));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.166_579_6e-2));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.666_666_5e-1));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.000_000_1e-1));
-    let r2 = _mm512_mul_ps(r, r);
-    y = _mm512_fmadd_ps(y, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
-    // 2^n as two factors so that n down to −150 stays representable (gradual underflow).
-    let ni = _mm512_cvtps_epi32(n);
-    let n1 = _mm512_srai_epi32::<1>(ni);
-    let n2 = _mm512_sub_epi32(ni, n1);
-    let bias = _mm512_set1_epi32(127);
-    let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
-    let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
-    _mm512_mul_ps(_mm512_mul_ps(y, s1), s2)
+    exp_finish(r, n)
 }
 
 /// `e^(hi + lo)` with `|lo|` small (≲ 2): the Cody–Waite reduction subtracts `n·ln2` from `hi`
@@ -69,6 +54,14 @@ unsafe fn exp_hilo(hi: __m512, lo: __m512) -> __m512 {
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), hi);
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
     let r = _mm512_add_ps(r, lo);
+    exp_finish(r, n)
+}
+
+/// The shared tail of [`exp_ps`] and [`exp_hilo`]: `e^r · 2^n` for the reduced argument
+/// `|r| ≤ ln2/2` and the integral `n` (as f32).
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_finish(r: __m512, n: __m512) -> __m512 {
     let mut y = _mm512_set1_ps(1.987_569_1e-4);
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.398_199_9e-3));
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.333_452e-3));
@@ -77,6 +70,7 @@ unsafe fn exp_hilo(hi: __m512, lo: __m512) -> __m512 {
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.000_000_1e-1));
     let r2 = _mm512_mul_ps(r, r);
     y = _mm512_fmadd_ps(y, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
+    // 2^n as two factors so that n down to −150 stays representable (gradual underflow).
     let ni = _mm512_cvtps_epi32(n);
     let n1 = _mm512_srai_epi32::<1>(ni);
     let n2 = _mm512_sub_epi32(ni, n1);
