@@ -33,7 +33,7 @@
 typedef enum samatcher_status {
   // Success.
   SAMATCHER_OK = 0,
-  // A NULL pointer, a string that is not UTF-8, or an unknown device string.
+  // A NULL pointer, a string that is not UTF-8, or an unknown device or precision string.
   SAMATCHER_ERR_ARGUMENT = 1,
   // Bad input data: sizes, shapes, NaN/inf values, an unsupported stride.
   SAMATCHER_ERR_INPUT = 2,
@@ -41,7 +41,8 @@ typedef enum samatcher_status {
   SAMATCHER_ERR_NOT_FOUND = 3,
   // Any other I/O error.
   SAMATCHER_ERR_IO = 4,
-  // The model file or its config is invalid (weights, checkpoint, config).
+  // The model file or its config is invalid (weights, checkpoint, config), or the model
+  // option cannot run on the chosen backend (precision "f16" on the CPU backend).
   SAMATCHER_ERR_MODEL = 5,
   // An image file could not be decoded.
   SAMATCHER_ERR_IMAGE = 6,
@@ -144,12 +145,24 @@ const char *samatcher_adapters(void);
 // `config_json_or_null`: the model config as JSON text, or NULL for the file's metadata (else
 // the official config). `device`: "auto" (the best GPU adapter, else the CPU backend), "gpu",
 // "gpu:INDEX" or "gpu:NAME" (as the CLI's --adapter; SAMATCHER_BACKEND / SAMATCHER_ADAPTER
-// apply) or "cpu". On success `*out` holds the model (free it with samatcher_close); on error
+// apply) or "cpu". The precision is SAMATCHER_PRECISION's, else "f32" (samatcher_open_with
+// chooses it). On success `*out` holds the model (free it with samatcher_close); on error
 // `*out` is set to NULL.
 int samatcher_open(const char *model_path,
                    const char *config_json_or_null,
                    const char *device,
                    struct samatcher_model **out);
+
+// samatcher_open with the model's precision: "f32" (exact official parity), "f16" (linear and
+// conv weights stored as f16 on the GPU, f32 accumulation; needs an adapter with SHADER_F16:
+// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend, which runs f32
+// only), or NULL (the SAMATCHER_PRECISION variable, else "f32"). An unknown string is
+// SAMATCHER_ERR_ARGUMENT. samatcher_model_precision tells which one a model runs in.
+int samatcher_open_with(const char *model_path,
+                        const char *config_json_or_null,
+                        const char *device,
+                        const char *precision_or_null,
+                        struct samatcher_model **out);
 
 // Releases a model (NULL is a no-op). No other call on it may run concurrently or follow.
 void samatcher_close(struct samatcher_model *m);
@@ -159,6 +172,9 @@ uint32_t samatcher_model_image_size(const struct samatcher_model *m);
 
 // "gpu" or "cpu": the backend the model runs on (a static string), NULL when m is NULL.
 const char *samatcher_model_backend(const struct samatcher_model *m);
+
+// "f32" or "f16": the precision the model runs in (a static string), NULL when m is NULL.
+const char *samatcher_model_precision(const struct samatcher_model *m);
 
 // The adapter's name (or the CPU backend's), valid while the model is open; NULL when m is
 // NULL.

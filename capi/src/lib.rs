@@ -9,6 +9,7 @@
 
 use samatcher::decode::decode_file;
 use samatcher::error::Error;
+use samatcher::gpu::Precision;
 use samatcher::model::{Config, HostTensor};
 use samatcher::pipeline::output::mask_u8;
 use samatcher::pipeline::{CovisOpts, Device, Session};
@@ -23,7 +24,7 @@ use std::path::Path;
 pub enum samatcher_status {
     /// Success.
     SAMATCHER_OK = 0,
-    /// A NULL pointer, a string that is not UTF-8, or an unknown device string.
+    /// A NULL pointer, a string that is not UTF-8, or an unknown device or precision string.
     SAMATCHER_ERR_ARGUMENT = 1,
     /// Bad input data: sizes, shapes, NaN/inf values, an unsupported stride.
     SAMATCHER_ERR_INPUT = 2,
@@ -31,7 +32,8 @@ pub enum samatcher_status {
     SAMATCHER_ERR_NOT_FOUND = 3,
     /// Any other I/O error.
     SAMATCHER_ERR_IO = 4,
-    /// The model file or its config is invalid (weights, checkpoint, config).
+    /// The model file or its config is invalid (weights, checkpoint, config), or the model
+    /// option cannot run on the chosen backend (precision "f16" on the CPU backend).
     SAMATCHER_ERR_MODEL = 5,
     /// An image file could not be decoded.
     SAMATCHER_ERR_IMAGE = 6,
@@ -260,13 +262,36 @@ pub extern "C" fn samatcher_adapters() -> *const c_char {
 /// `config_json_or_null`: the model config as JSON text, or NULL for the file's metadata (else
 /// the official config). `device`: "auto" (the best GPU adapter, else the CPU backend), "gpu",
 /// "gpu:INDEX" or "gpu:NAME" (as the CLI's --adapter; SAMATCHER_BACKEND / SAMATCHER_ADAPTER
-/// apply) or "cpu". On success `*out` holds the model (free it with samatcher_close); on error
+/// apply) or "cpu". The precision is SAMATCHER_PRECISION's, else "f32" (samatcher_open_with
+/// chooses it). On success `*out` holds the model (free it with samatcher_close); on error
 /// `*out` is set to NULL.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_open(
     model_path: *const c_char,
     config_json_or_null: *const c_char,
     device: *const c_char,
+    out: *mut *mut samatcher_model,
+) -> c_int {
+    samatcher_open_with(
+        model_path,
+        config_json_or_null,
+        device,
+        std::ptr::null(),
+        out,
+    )
+}
+
+/// samatcher_open with the model's precision: "f32" (exact official parity), "f16" (linear and
+/// conv weights stored as f16 on the GPU, f32 accumulation; needs an adapter with SHADER_F16:
+/// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend, which runs f32
+/// only), or NULL (the SAMATCHER_PRECISION variable, else "f32"). An unknown string is
+/// SAMATCHER_ERR_ARGUMENT. samatcher_model_precision tells which one a model runs in.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_open_with(
+    model_path: *const c_char,
+    config_json_or_null: *const c_char,
+    device: *const c_char,
+    precision_or_null: *const c_char,
     out: *mut *mut samatcher_model,
 ) -> c_int {
     guard(|| {
@@ -284,7 +309,13 @@ pub unsafe extern "C" fn samatcher_open(
             )?)?)
         };
         let dev = Device::parse(str_arg(device, "device")?).map_err(|e| arg(e.to_string()))?;
-        let session = Session::open(Path::new(path), cfg, &dev)?;
+        let precision = if precision_or_null.is_null() {
+            None
+        } else {
+            let s = str_arg(precision_or_null, "precision_or_null")?;
+            Some(Precision::parse_for(s, "precision_or_null").map_err(|e| arg(e.to_string()))?)
+        };
+        let session = Session::open_with(Path::new(path), cfg, &dev, precision)?;
         let adapter = CString::new(session.adapter().replace('\0', " ")).unwrap_or_default();
         *out = Box::into_raw(Box::new(samatcher_model { session, adapter }));
         Ok(())
@@ -315,6 +346,16 @@ pub unsafe extern "C" fn samatcher_model_backend(m: *const samatcher_model) -> *
     match m.as_ref().map(|m| m.session.backend()) {
         Some("gpu") => c"gpu".as_ptr(),
         Some(_) => c"cpu".as_ptr(),
+        None => std::ptr::null(),
+    }
+}
+
+/// "f32" or "f16": the precision the model runs in (a static string), NULL when m is NULL.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_model_precision(m: *const samatcher_model) -> *const c_char {
+    match m.as_ref().map(|m| m.session.precision()) {
+        Some(Precision::F16) => c"f16".as_ptr(),
+        Some(Precision::F32) => c"f32".as_ptr(),
         None => std::ptr::null(),
     }
 }

@@ -18,13 +18,32 @@ fn last() -> String {
 }
 
 fn open(path: &std::path::Path, device: &str) -> *mut samatcher_model {
+    open_in(path, device, None)
+}
+
+/// samatcher_open_with in `precision` (None: NULL).
+fn open_in(path: &std::path::Path, device: &str, precision: Option<&str>) -> *mut samatcher_model {
     let p = CString::new(path.to_str().unwrap()).unwrap();
     let d = CString::new(device).unwrap();
+    let pr = precision.map(|s| CString::new(s).unwrap());
+    let prp = pr.as_ref().map_or(null(), |c| c.as_ptr());
     let mut m = null_mut();
-    let rc = unsafe { samatcher_open(p.as_ptr(), null(), d.as_ptr(), &mut m) };
-    assert_eq!(rc, SAMATCHER_OK as i32, "open {device}: {}", last());
+    let rc = unsafe { samatcher_open_with(p.as_ptr(), null(), d.as_ptr(), prp, &mut m) };
+    assert_eq!(
+        rc,
+        SAMATCHER_OK as i32,
+        "open {device} {precision:?}: {}",
+        last()
+    );
     assert!(!m.is_null());
     m
+}
+
+fn precision_of(m: *const samatcher_model) -> String {
+    unsafe { CStr::from_ptr(samatcher_model_precision(m)) }
+        .to_str()
+        .unwrap()
+        .to_string()
 }
 
 fn max_rel(a: &[f32], b: &[f32]) -> f64 {
@@ -60,12 +79,19 @@ fn read_st(p: &std::path::Path) -> std::collections::HashMap<String, (Vec<usize>
 
 /// forward through the C ABI on one device vs `samatcher forward` (same device) and the golden.
 fn forward_parity(device: &str, cli_flag: Option<&str>) {
+    forward_parity_in(device, None, &Vec::from_iter(cli_flag), 1e-4);
+}
+
+/// forward_parity in `precision` (None: the NULL default), against the golden at `tol`
+/// (max|diff|/max|ref|) and bit for bit against `samatcher forward` with `cli_flags`.
+fn forward_parity_in(device: &str, precision: Option<&str>, cli_flags: &[&str], tol: f64) {
     let model = common::golden_model();
     let g = read_st(&model);
     let (shape, img0) = g["input.img0"].clone();
     let (_, img1) = g["input.img1"].clone();
     let (b, s) = (shape[0], shape[2]);
-    let m = open(&model, device);
+    let m = open_in(&model, device, precision);
+    assert_eq!(precision_of(m), precision.unwrap_or("f32"));
     assert_eq!(unsafe { samatcher_model_image_size(m) } as usize, s);
     // Outputs poisoned first: every value must be written.
     let mut masks = vec![f32::NAN; b * 2 * (s / 4) * (s / 4)];
@@ -90,14 +116,18 @@ fn forward_parity(device: &str, cli_flag: Option<&str>) {
         ("output.boxes1", &b1),
     ] {
         let e = max_rel(got, &g[n].1);
-        println!("{device}: {n} vs golden: max rel {e:.2e}");
+        println!("{device} {precision:?}: {n} vs golden: max rel {e:.2e} (bound {tol:.0e})");
         assert!(
-            e <= 1e-4,
-            "{device}: {n} differs from the golden output: {e:.2e}"
+            e <= tol,
+            "{device} {precision:?}: {n} differs from the golden output: {e:.2e}"
         );
     }
     // The command line on the same inputs: identical bits.
-    let d = common::tmp(&format!("fwd-{}", device.replace(':', "_")));
+    let d = common::tmp(&format!(
+        "fwd-{}-{}",
+        device.replace(':', "_"),
+        precision.unwrap_or("null")
+    ));
     let inputs = d.join("in.safetensors");
     let bytes = samatcher::pipeline::output::f32_safetensors(
         &[
@@ -118,7 +148,7 @@ fn forward_parity(device: &str, cli_flag: Option<&str>) {
         "-o",
         out.to_str().unwrap(),
     ];
-    args.extend(cli_flag);
+    args.extend(cli_flags);
     common::cli(&args);
     let c = read_st(&out);
     assert_eq!(c["output.masks"].0, vec![b, 2, s / 4, s / 4]);
@@ -141,6 +171,50 @@ fn forward_equals_cli_and_golden_gpu() {
     if common::gpu_available("forward_equals_cli_and_golden_gpu") {
         forward_parity("gpu", None);
     }
+}
+
+/// Precision f16 through samatcher_open_with: the GPU forward in f16 (f16 weights) is within the
+/// issue's 1e-2 of the official fp32 golden and bit-equal to `samatcher forward --precision
+/// f16`; "f32" is the default's exact path.
+#[test]
+fn forward_in_f16_precision_gpu() {
+    if common::gpu_available("forward_in_f16_precision_gpu") {
+        forward_parity_in("gpu", Some("f32"), &["--precision", "f32"], 1e-4);
+        forward_parity_in("gpu", Some("f16"), &["--precision", "f16"], 1e-2);
+    }
+}
+
+#[test]
+fn precision_strings_are_checked() {
+    let cs = |s: &str| CString::new(s).unwrap();
+    let model = common::golden_model();
+    let mp = cs(model.to_str().unwrap());
+    let dev = cs("cpu");
+    let mut m = 1 as *mut samatcher_model;
+    // An unknown precision string: an argument error naming it and the valid ones.
+    let bad = cs("f8");
+    assert_eq!(
+        unsafe { samatcher_open_with(mp.as_ptr(), null(), dev.as_ptr(), bad.as_ptr(), &mut m) },
+        SAMATCHER_ERR_ARGUMENT as i32
+    );
+    assert!(m.is_null(), "*out is NULL after an error");
+    assert!(
+        last().contains("`f8`") && last().contains("f32, f16"),
+        "{}",
+        last()
+    );
+    // f16 on the CPU backend: refused with the engine's message.
+    let f16 = cs("f16");
+    assert_eq!(
+        unsafe { samatcher_open_with(mp.as_ptr(), null(), dev.as_ptr(), f16.as_ptr(), &mut m) },
+        SAMATCHER_ERR_MODEL as i32
+    );
+    assert!(last().contains("CPU reference runs f32"), "{}", last());
+    // "F32" (any case) and NULL both open in f32; NULL model → NULL precision.
+    let m = open_in(&model, "cpu", Some("F32"));
+    assert_eq!(precision_of(m), "f32");
+    unsafe { samatcher_close(m) };
+    assert!(unsafe { samatcher_model_precision(null()) }.is_null());
 }
 
 fn png_gray(p: &std::path::Path) -> (u32, u32, Vec<u8>) {

@@ -97,13 +97,19 @@ class Model:
     of a JSON file.
     device: "auto" (the best GPU adapter, else the CPU backend), "gpu", "gpu:INDEX",
     "gpu:NAME" (see adapters()) or "cpu".
+    precision: None (the SAMATCHER_PRECISION variable, else "f32"), "f32" (exact official
+    parity) or "f16" (linear and conv weights stored as f16 on the GPU, f32 accumulation; needs
+    an adapter with SHADER_F16, RuntimeError otherwise; the CPU backend runs f32 only:
+    ValueError).
     """
 
-    def __init__(self, path, config=None, device="auto"):
+    def __init__(self, path, config=None, device="auto", precision=None):
         if not _pathlike(path):
             raise TypeError(f"path: expected a str or os.PathLike, got {type(path).__name__}")
         if not isinstance(device, str):
             raise TypeError(f"device: expected a str, got {type(device).__name__}")
+        if precision is not None and not isinstance(precision, str):
+            raise TypeError(f"precision: expected None or a str, got {type(precision).__name__}")
         cj = cp = None
         if isinstance(config, dict):
             cj = json.dumps(config)
@@ -113,12 +119,17 @@ class Model:
             cp = os.fsdecode(config)
         elif config is not None:
             raise TypeError(f"config: expected None, a dict, JSON text or a path, got {type(config).__name__}")
-        self._m = _native.Model(os.fsdecode(path), cj, cp, device)
+        self._m = _native.Model(os.fsdecode(path), cj, cp, device, precision)
 
     @property
     def backend(self):
         """"gpu" or "cpu"."""
         return self._m.backend
+
+    @property
+    def precision(self):
+        """"f32" or "f16": the precision the model runs in."""
+        return self._m.precision
 
     @property
     def adapter(self):

@@ -11,8 +11,10 @@ class Model:
         config_json: Optional[str] = None,
         config_path: Optional[str] = None,
         device: str = "auto",
+        precision: Optional[str] = None,
     ) -> None: ...
     backend: str
+    precision: str
     adapter: str
     image_size: int
     info_json: str

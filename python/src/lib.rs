@@ -9,6 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict};
 use samatcher::convert::{convert as convert_files, ConvertOptions, FloatStorage};
 use samatcher::error::Error;
+use samatcher::gpu::Precision;
 use samatcher::model::{Config, HostTensor};
 use samatcher::pipeline::output::mask_u8;
 use samatcher::pipeline::{Covis, CovisOpts, Device, Session};
@@ -120,22 +121,27 @@ struct Model {
 #[pymethods]
 impl Model {
     #[new]
-    #[pyo3(signature = (path, config_json=None, config_path=None, device="auto"))]
+    #[pyo3(signature = (path, config_json=None, config_path=None, device="auto", precision=None))]
     fn new(
         py: Python<'_>,
         path: PathBuf,
         config_json: Option<String>,
         config_path: Option<PathBuf>,
         device: &str,
+        precision: Option<&str>,
     ) -> PyResult<Self> {
         let dev = Device::parse(device).map_err(py_err)?;
+        let precision = precision
+            .map(|s| Precision::parse_for(s, "precision"))
+            .transpose()
+            .map_err(py_err)?;
         py.detach(|| {
             let cfg = match (config_json, config_path) {
                 (Some(j), _) => Some(Config::from_json(&j)?),
                 (None, Some(p)) => Some(Config::from_json_file(p)?),
                 (None, None) => None,
             };
-            Session::open(&path, cfg, &dev)
+            Session::open_with(&path, cfg, &dev, precision)
         })
         .map(|session| Model { session })
         .map_err(py_err)
@@ -144,6 +150,11 @@ impl Model {
     #[getter]
     fn backend(&self) -> &'static str {
         self.session.backend()
+    }
+
+    #[getter]
+    fn precision(&self) -> &'static str {
+        self.session.precision().name()
     }
 
     #[getter]

@@ -90,6 +90,36 @@ def test_covis_matches_cli(golden, cli, gpu_ok, tmp_path):
         print(f"{dev}: {r}")
 
 
+def test_precision(golden, cli, gpu_ok, tmp_path):
+    """precision="f16" on a GPU: within the issue's 1e-2 of the official fp32 golden and the
+    same bits as `samatcher forward --precision f16`; the CPU backend and unknown strings
+    refuse it."""
+    path, t = golden
+    img0, img1 = array(t["input.img0"]), array(t["input.img1"])
+    m = samatcher.Model(path, device="cpu", precision="f32")
+    assert m.precision == "f32"
+    with pytest.raises(ValueError, match="CPU reference runs f32"):
+        samatcher.Model(path, device="cpu", precision="f16")
+    with pytest.raises(ValueError, match="f8"):
+        samatcher.Model(path, device="cpu", precision="f8")
+    with pytest.raises(TypeError):
+        samatcher.Model(path, device="cpu", precision=16)
+    if not gpu_ok:
+        return
+    m = samatcher.Model(path, device="gpu", precision="f16")
+    assert m.precision == "f16"
+    out = m.forward(img0, img1)
+    for k in ("masks", "boxes0", "boxes1"):
+        e = max_rel(out[k], array(t[f"output.{k}"]))
+        print(f"gpu f16: {k} vs golden max rel {e:.2e} (bound 1e-2)")
+        assert e <= 1e-2, (k, e)
+    out_st = tmp_path / "out-f16.safetensors"
+    run_cli(cli, "forward", "--model", path, "--inputs", path, "-o", out_st, "--precision", "f16")
+    c, _ = read_safetensors(out_st)
+    for k in ("masks", "boxes0", "boxes1"):
+        assert np.array_equal(array(c[f"output.{k}"]), out[k]), k
+
+
 def test_bad_inputs_raise(golden, tmp_path):
     path, t = golden
     m = samatcher.Model(path, device="cpu")

@@ -123,6 +123,14 @@ impl Session {
         }
     }
 
+    /// The precision the model runs in (the CPU backend: always f32).
+    pub fn precision(&self) -> Precision {
+        match &self.inner {
+            Inner::Gpu(e, _) => e.be.precision(),
+            Inner::Cpu(..) => Precision::F32,
+        }
+    }
+
     /// The adapter's (or the CPU backend's) name.
     pub fn adapter(&self) -> String {
         match &self.inner {
