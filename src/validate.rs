@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use crate::backend::*;
 use crate::cpu::Cpu;
 use crate::error::Result;
-use crate::gpu::device::GemmChoice;
+use crate::gpu::device::{AttnChoice, GemmChoice};
 use crate::gpu::Gpu;
 
 /// How to draw an input.
@@ -306,6 +306,9 @@ pub struct Case {
     /// A GEMM variant forced for this case (`None`: the adapter's automatic choice). A forced
     /// variant the adapter (or the shape) cannot run is reported `not supported here`.
     pub gemm: Option<GemmChoice>,
+    /// An attention variant forced for this case (`None`: the adapter's automatic choice); one
+    /// the adapter (or the head dim) cannot run is reported `not supported here`.
+    pub attn: Option<AttnChoice>,
     /// For kernels that round their operands to f16 (the coop GEMM): a second bound, against
     /// the CPU reference run on the f16-rounded operands (inputs 0 and 1) with f32 arithmetic.
     pub f16_emulated_tol: Option<f64>,
@@ -334,6 +337,30 @@ pub const COOP_F32_TOL: f64 = 1.0 / 512.0;
 /// exactly, f16 → f32).
 pub const F16W_F32_TOL: f64 = 1.0 / 1024.0;
 
+/// The coop attention's bound against the f32 reference for `op` (an attention op). The kernel
+/// rounds the scaled q, the (normalised) k, the weights p = exp(s − m) and v to f16 (unit
+/// roundoff u = 2⁻¹¹, RMS u/√3 per uniform round-off); the softmax state and both products
+/// accumulate in f32. A logit s = Σᵢ qᵢkᵢ moves by δs = Σᵢ qᵢkᵢ(εqᵢ + εkᵢ), RMS u·√(2/3)·S with
+/// S = ‖q∘k‖₂; each weight then moves by a relative δs + εp and each value by εv, and the output
+/// o = Σⱼ wⱼvⱼ by a relative ≈ √(RMS(δs)² + 2u²/3) (the weights' errors average like the
+/// values). For the validation inputs (q, k, v uniform in [−1, 1)): dot attention with scale
+/// 1/√dh has S ≈ 1/3; cosine attention S ≈ λ/√dh with λ = exp(min(ls, ln 100)) ≤ 100. The
+/// bound is 4× that estimate: 4u·√((2/3)·S² + 2/3) (dot: 1.7e-3; cosine dh 32: 2.8e-2).
+pub fn attn_coop_tol(op: &Op) -> f64 {
+    let u = 1.0 / 2048.0;
+    let (cosine, dh) = match op {
+        Op::Attention { cosine, dh, .. } | Op::WindowAttention { cosine, dh, .. } => (*cosine, *dh),
+        Op::CrossAttention { dh, .. } => (false, *dh),
+        _ => return 0.0,
+    };
+    let s = if cosine {
+        100.0 / (dh as f64).sqrt()
+    } else {
+        1.0 / 3.0
+    };
+    4.0 * u * ((2.0 / 3.0) * s * s + 2.0 / 3.0).sqrt()
+}
+
 fn case(
     kernel: &'static str,
     label: impl Into<String>,
@@ -348,6 +375,7 @@ fn case(
         inputs,
         tol,
         gemm: None,
+        attn: None,
         f16_emulated_tol: None,
         f16_weight: false,
         tiled_copy: None,
@@ -435,6 +463,26 @@ pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
     if c.f16_weight && !gpu.info.shader_f16 {
         return Some("no SHADER_F16 (f16 weights)".into());
     }
+    if let Some(want) = c.attn {
+        let Some(dh) = attn_head_dim(&c.op) else {
+            return Some("an attention variant forced on a non-attention op".into());
+        };
+        if want == AttnChoice::Coop {
+            if let Some(why) = gpu.info.coop_unsupported() {
+                return Some(why);
+            }
+        }
+        let prev = gpu.set_attn_choice(Some(want)).ok()?;
+        let got = crate::kernels::attention::variant(gpu, dh).choice();
+        let _ = gpu.set_attn_choice(prev);
+        return (got != want).then(|| {
+            format!(
+                "{} would run the {} kernel (head dim {dh})",
+                want.name(),
+                got.name()
+            )
+        });
+    }
     let want = c.gemm?;
     if matches!(c.op, Op::Conv2d { .. } | Op::ConvT2x2 { .. }) {
         // The convolutions follow the GEMM's subgroup-or-not choice.
@@ -461,6 +509,16 @@ pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
     let got = crate::kernels::gemm::variant(gpu, m, n, k, tb).choice();
     let _ = gpu.set_gemm_choice(prev);
     (got != want).then(|| format!("{} would run the {} kernel", want.name(), got.name()))
+}
+
+/// The head dim of an attention op, `None` for other ops.
+fn attn_head_dim(op: &Op) -> Option<usize> {
+    match op {
+        Op::Attention { dh, .. }
+        | Op::WindowAttention { dh, .. }
+        | Op::CrossAttention { dh, .. } => Some(*dh),
+        _ => None,
+    }
 }
 
 /// ‖a − b‖₂ / ‖b‖₂ (absolute when ‖b‖ = 0); `None` when `a` has a non-finite value where `b`
@@ -543,10 +601,17 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             matches!(v, crate::kernels::gemm::Variant::Coop { .. })
         });
         let prev_copy = gpu.set_tiled_copy(c.tiled_copy)?;
+        let prev_attn = match c.attn {
+            Some(a) => Some(gpu.set_attn_choice(Some(a))?),
+            None => None,
+        };
         let t0 = std::time::Instant::now();
         let go = c.op.apply(gpu, &gi);
         let waited = gpu.wait();
         let ms = t0.elapsed().as_secs_f64() * 1e3;
+        if let Some(a) = prev_attn {
+            gpu.set_attn_choice(a)?;
+        }
         gpu.set_tiled_copy(prev_copy)?;
         if let Some(p) = prev {
             gpu.set_gemm_choice(p)?;
@@ -769,6 +834,32 @@ pub fn forced(c: &Case, g: GemmChoice) -> Case {
     f
 }
 
+/// `c` (an attention case) with attention variant `a` forced (label prefixed `[attn NAME]`);
+/// the coop variant gets the f16 bound [`attn_coop_tol`] (or `c.tol`, if larger).
+pub fn attn_forced(c: &Case, a: AttnChoice) -> Case {
+    let mut f = c.clone();
+    f.label = format!("[attn {}] {}", a.name(), c.label);
+    f.attn = Some(a);
+    if a == AttnChoice::Coop {
+        f.tol = c.tol.max(attn_coop_tol(&c.op));
+    }
+    f
+}
+
+/// Every attention case of `base` once per forced attention variant.
+pub fn attn_variants(base: &[Case]) -> Vec<Case> {
+    let mut v = Vec::new();
+    for (_, a) in AttnChoice::ALL {
+        for c in base
+            .iter()
+            .filter(|c| c.attn.is_none() && attn_head_dim(&c.op).is_some())
+        {
+            v.push(attn_forced(c, a));
+        }
+    }
+    v
+}
+
 /// `c` with its weight (input 1) stored as f16 (label prefixed `[f16w]`): bounded by
 /// [`F16W_F32_TOL`] (or the coop bound, if larger) against the f32 reference and by `c.tol`
 /// against the reference on the f16-rounded operands.
@@ -851,6 +942,8 @@ pub fn cases(full: bool) -> Vec<Case> {
         1e-5,
     ));
     v.extend(gemm_variants(&g));
+    let a = attn_variants(&v);
+    v.extend(a);
     let f = f16_weight_cases(&v);
     v.extend(f);
     let c = copy_variants(&v);
@@ -1799,6 +1892,25 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     ));
     let g = gemm_variants(&v);
     v.extend(g);
+    // Attention at the tile kernels' head dims (padding to 4, 8 and 16 lanes, the model's 72)
+    // with query / key counts that are not multiples of the tiles.
+    let dh = [16usize, 24, 32, 64, 72, 80, 112, 128][r.gen_range(0..8)];
+    let (ng, nt) = (r.gen_range(1..4), r.gen_range(1..150));
+    let (cosine, rope) = (r.gen_bool(0.5), r.gen_bool(0.5));
+    let mask = r.gen_bool(0.5).then(|| r.gen_range(1..=ng));
+    v.push(attn_case(
+        "attention",
+        ng,
+        nt,
+        r.gen_range(1..4),
+        dh,
+        cosine,
+        rope,
+        mask,
+        1e-5,
+    ));
+    let a = attn_variants(&v);
+    v.extend(a);
     let f = f16_weight_cases(&v);
     v.extend(f);
     let c = copy_variants(&v);
@@ -2151,7 +2263,14 @@ pub fn bench_case(
         None => None,
     };
     let prev_copy = gpu.set_tiled_copy(c.tiled_copy)?;
+    let prev_attn = match c.attn {
+        Some(a) => Some(gpu.set_attn_choice(Some(a))?),
+        None => None,
+    };
     let r = bench_inner(gpu, c, iters, peak);
+    if let Some(a) = prev_attn {
+        gpu.set_attn_choice(a)?;
+    }
     gpu.set_tiled_copy(prev_copy)?;
     if let Some(p) = prev {
         gpu.set_gemm_choice(p)?;

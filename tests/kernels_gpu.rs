@@ -5,7 +5,7 @@
 mod support;
 
 use samatcher::cpu::Cpu;
-use samatcher::gpu::device::GemmChoice;
+use samatcher::gpu::device::{AttnChoice, GemmChoice};
 use samatcher::gpu::{AdapterChoice, Gpu};
 use samatcher::validate::{cases, forced, random_cases, run_case, Case};
 use support::gpu_or_skip as gpu;
@@ -45,7 +45,7 @@ fn run_all(gpu: &Gpu, list: &[Case], seed: u64) -> usize {
             // Only a forced variant or f16 weights may be unsupported (f16 weights only
             // without SHADER_F16), and coop only where the adapter lacks it.
             assert!(
-                c.gemm.is_some() || c.f16_weight,
+                c.gemm.is_some() || c.attn.is_some() || c.f16_weight,
                 "{}: unsupported without a forced variant or f16 weights",
                 c.label
             );
@@ -56,7 +56,7 @@ fn run_all(gpu: &Gpu, list: &[Case], seed: u64) -> usize {
                     c.label
                 );
             }
-            if c.gemm == Some(GemmChoice::Coop) {
+            if c.gemm == Some(GemmChoice::Coop) || c.attn == Some(AttnChoice::Coop) {
                 assert!(
                     gpu.info.coop_unsupported().is_some(),
                     "{}: coop refused on an adapter that has it",
@@ -127,6 +127,7 @@ fn split_under_small_binding_limit() {
         inputs,
         tol: 1e-5,
         gemm: None,
+        attn: None,
         f16_emulated_tol: None,
         f16_weight: false,
         tiled_copy: None,
@@ -296,6 +297,7 @@ fn split_under_small_binding_limit() {
             ],
             tol: 1e-5,
             gemm: None,
+            attn: None,
             f16_emulated_tol: None,
             f16_weight: false,
             tiled_copy: None,
@@ -311,6 +313,9 @@ fn split_under_small_binding_limit() {
     // Every GEMM variant through the split paths too.
     let mut list = list;
     let variants = gemm_variants(&list);
+    list.extend(variants);
+    // Every attention variant through the split paths too.
+    let variants = samatcher::validate::attn_variants(&list);
     list.extend(variants);
     // And with f16 weights.
     let f16w = samatcher::validate::f16_weight_cases(&list);
@@ -431,6 +436,116 @@ fn every_gemm_variant_matches_cpu() {
             }
         }
         println!("gemm variant {name} (device-wide): seed {s}");
+        run_all(&g, &list, s);
+    }
+}
+
+/// Every attention variant forced device-wide, as `SAMATCHER_ATTN` does, on the attention
+/// cases of a random round (the per-case forcing of the tables is covered above), plus the
+/// model's Hiera / fuser window shapes with small-window packing. `coop` on an adapter without
+/// cooperative matrices refuses to open, with the reason; an unknown value is an error naming
+/// the valid ones.
+#[test]
+fn every_attention_variant_matches_cpu() {
+    let Some(g0) = gpu() else { return };
+    let mut bad = AdapterChoice::from_env();
+    bad.attn = Some("flash".into());
+    let e = Gpu::new(&bad)
+        .err()
+        .expect("unknown SAMATCHER_ATTN value")
+        .to_string();
+    assert!(
+        e.contains("flash") && e.contains("scalar, simt, coop"),
+        "{e}"
+    );
+    let coop = g0.info.coop_unsupported();
+    let _ = support::coop_or_skip(&g0, "coop attention");
+    let s = seed();
+    for (name, v) in AttnChoice::ALL {
+        let mut choice = AdapterChoice::from_env();
+        choice.attn = Some(name.to_string());
+        let opened = Gpu::new(&choice);
+        if v == AttnChoice::Coop {
+            if let Some(why) = &coop {
+                let e = opened
+                    .err()
+                    .expect("coop forced without support")
+                    .to_string();
+                assert!(
+                    e.contains("SAMATCHER_ATTN=coop") && e.contains(why.as_str()),
+                    "{e}"
+                );
+                let e = g0.set_attn_choice(Some(v)).unwrap_err().to_string();
+                assert!(e.contains(why.as_str()), "{e}");
+                println!("attention variant coop: not supported here ({why})");
+                continue;
+            }
+        }
+        let g = opened.expect("adapter opened above");
+        assert_eq!(g.attn_choice(), Some(v));
+        let mut list: Vec<Case> = random_cases(s)
+            .into_iter()
+            .filter(|c| c.kernel == "attention" && c.attn.is_none())
+            .collect();
+        // Packed small windows (4×4 and 5×5 tokens, padded, shifted, masked), q-pool.
+        use samatcher::validate::win_case;
+        list.push(win_case(
+            2,
+            (20, 12, 4),
+            2,
+            2,
+            16,
+            true,
+            true,
+            false,
+            false,
+            1e-5,
+        ));
+        list.push(win_case(
+            1,
+            (23, 17, 5),
+            0,
+            1,
+            24,
+            false,
+            false,
+            true,
+            false,
+            1e-5,
+        ));
+        list.push(win_case(
+            1,
+            (32, 32, 8),
+            0,
+            2,
+            72,
+            false,
+            false,
+            false,
+            true,
+            1e-5,
+        ));
+        if v == AttnChoice::Coop {
+            for c in &mut list {
+                c.tol = c.tol.max(samatcher::validate::attn_coop_tol(&c.op));
+            }
+        }
+        // Every case must really run the forced variant.
+        for c in &list {
+            let dh = match c.op {
+                samatcher::validate::Op::Attention { dh, .. }
+                | samatcher::validate::Op::WindowAttention { dh, .. }
+                | samatcher::validate::Op::CrossAttention { dh, .. } => dh,
+                _ => unreachable!("attention cases only"),
+            };
+            assert_eq!(
+                samatcher::kernels::attention::variant(&g, dh).choice(),
+                v,
+                "{}",
+                c.label
+            );
+        }
+        println!("attention variant {name} (device-wide): seed {s}");
         run_all(&g, &list, s);
     }
 }

@@ -160,3 +160,69 @@ fn define_of_the_wrong_kind_is_an_error() {
     assert!(source(Shader::GemmSimt, &[("TN", Def::Type("f16"))]).is_err());
     assert!(source(Shader::GemmCoop, &[("CoopA", Def::U32(8))]).is_err());
 }
+
+/// The tile attention kernels at every head dim the launcher builds (1..=256 in the shapes it
+/// picks for lavapipe's 32 KiB and a GPU's 48 KiB of workgroup memory): the SIMT kernel with
+/// the base capabilities, the coop kernel at both matrix sizes and real subgroup sizes with the
+/// cooperative-matrix and f16 capabilities (and failing without cooperative matrices).
+#[test]
+fn attention_tile_specialisations_validate() {
+    use naga::valid::Capabilities as C;
+    use samatcher::kernels::attention::{coop_config, defines, simt_config, Variant};
+    let validator = |caps| {
+        let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps);
+        v.subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+            .subgroup_operations(naga::valid::SubgroupOperationSet::all());
+        v
+    };
+    let base = C::SUBGROUP | C::IMMEDIATES;
+    let mut n = 0;
+    for dh in [
+        2usize, 4, 6, 16, 24, 32, 48, 64, 72, 80, 96, 112, 128, 200, 256,
+    ] {
+        for limit in [32 * 1024usize, 48 * 1024] {
+            if let Some((bq, tk)) = simt_config(dh, limit) {
+                let v = Variant::Simt { bq, tk };
+                let src = source(Shader::AttentionSimt, &defines(v, dh)).unwrap();
+                let what = format!("attention_simt dh={dh} {v:?}");
+                let m = naga::front::wgsl::parse_str(&src)
+                    .unwrap_or_else(|e| panic!("{what}: parse error:\n{}", e.emit_to_string(&src)));
+                validator(base)
+                    .validate(&m)
+                    .unwrap_or_else(|e| panic!("{what}: validation error: {e:?}"));
+                n += 1;
+            }
+            for (cm, sg) in [(8u32, 8u32), (8, 32), (16, 32), (16, 64)] {
+                let Some((nsg, tk)) = coop_config(dh, cm, sg, limit, 1024) else {
+                    continue;
+                };
+                let v = Variant::Coop { cm, sg, nsg, tk };
+                let src = source(Shader::AttentionCoop, &defines(v, dh)).unwrap();
+                assert!(src.contains(&format!("alias CoopA = coop_mat{cm}x{cm}<f16, A>;")));
+                let what = format!("attention_coop dh={dh} {v:?}");
+                let m = naga::front::wgsl::parse_str(&src)
+                    .unwrap_or_else(|e| panic!("{what}: parse error:\n{}", e.emit_to_string(&src)));
+                let caps = base | C::COOPERATIVE_MATRIX | C::SHADER_FLOAT16;
+                validator(caps)
+                    .validate(&m)
+                    .unwrap_or_else(|e| panic!("{what}: validation error: {e:?}"));
+                assert!(
+                    validator(caps - C::COOPERATIVE_MATRIX)
+                        .validate(&m)
+                        .is_err(),
+                    "{what}: validates without the cooperative-matrix capability"
+                );
+                n += 1;
+            }
+        }
+    }
+    // The model's head dims fit a tile on lavapipe (32 KiB) in both variants.
+    for dh in [16usize, 24, 32, 64, 72, 128] {
+        assert!(simt_config(dh, 32 * 1024).is_some(), "simt dh {dh}");
+        assert!(
+            coop_config(dh, 8, 8, 32 * 1024, 256).is_some(),
+            "coop dh {dh}"
+        );
+    }
+    println!("{n} tile attention specialisations validated");
+}

@@ -18,6 +18,9 @@ pub struct AdapterChoice {
     /// Force a GEMM kernel variant: `tiled`, `subgroup`, `simt` or `coop` (`SAMATCHER_GEMM`); parsed into a
     /// [`GemmChoice`] when the device opens (an unknown value is an error there).
     pub gemm: Option<String>,
+    /// Force an attention kernel variant: `scalar`, `simt` or `coop` (`SAMATCHER_ATTN`); parsed
+    /// into an [`AttnChoice`] when the device opens (an unknown value is an error there).
+    pub attn: Option<String>,
     /// The model's precision on this device (`None`: `SAMATCHER_PRECISION`, else f32); `f16`
     /// needs `SHADER_F16` (the device refuses to open without it).
     pub precision: Option<Precision>,
@@ -155,6 +158,51 @@ impl GemmChoice {
     }
 }
 
+/// A forced attention kernel variant (`SAMATCHER_ATTN`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AttnChoice {
+    /// One query per invocation, 64 per workgroup (`shaders/attention.wgsl`; CPU adapters).
+    Scalar,
+    /// The flash-attention-2 tile kernel with register-tiled f32 products
+    /// (`shaders/attention_simt.wgsl`; GPUs).
+    Simt,
+    /// The tile kernel with cooperative-matrix products (f16 Q/K/P/V, f32 accumulation and
+    /// softmax; `shaders/attention_coop.wgsl`): needs what the coop GEMM needs.
+    Coop,
+}
+
+impl AttnChoice {
+    pub const ALL: [(&'static str, AttnChoice); 3] = [
+        ("scalar", AttnChoice::Scalar),
+        ("simt", AttnChoice::Simt),
+        ("coop", AttnChoice::Coop),
+    ];
+
+    /// The variant's name as `SAMATCHER_ATTN` spells it.
+    pub fn name(self) -> &'static str {
+        Self::ALL
+            .iter()
+            .find(|(_, v)| *v == self)
+            .map(|(n, _)| *n)
+            .unwrap_or("?")
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        Self::ALL
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(s.trim()))
+            .map(|&(_, v)| v)
+            .ok_or_else(|| {
+                let valid: Vec<_> = Self::ALL.iter().map(|(n, _)| *n).collect();
+                Error::Device(format!(
+                    "unknown attention variant `{s}` (SAMATCHER_ATTN; valid: {})",
+                    valid.join(", ")
+                ))
+            })
+    }
+}
+
 /// What kind of device an adapter is (wgpu's `DeviceType`, printable and serialisable).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum DeviceKind {
@@ -200,6 +248,9 @@ impl AdapterChoice {
                 .map(|v| v == "1")
                 .unwrap_or(false),
             gemm: std::env::var("SAMATCHER_GEMM")
+                .ok()
+                .filter(|s| !s.is_empty()),
+            attn: std::env::var("SAMATCHER_ATTN")
                 .ok()
                 .filter(|s| !s.is_empty()),
             precision: None,
@@ -440,6 +491,8 @@ pub struct DeviceInfo {
     pub max_storage_buffers_per_stage: u32,
     /// GEMM variant forced by the adapter choice, if any.
     pub gemm_override: Option<GemmChoice>,
+    /// Attention variant forced by the adapter choice, if any.
+    pub attn_override: Option<AttnChoice>,
     /// The model's precision on this device.
     pub precision: Precision,
 }
@@ -455,6 +508,7 @@ pub(crate) struct Opened {
 pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     let backends = parse_backends(choice.backend.as_deref())?;
     let gemm_override = choice.gemm.as_deref().map(GemmChoice::parse).transpose()?;
+    let attn_override = choice.attn.as_deref().map(AttnChoice::parse).transpose()?;
     let precision = Precision::resolve(choice.precision)?;
     let adapters = candidates(choice)?;
     if adapters.is_empty() {
@@ -609,6 +663,7 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
         gemm_override,
+        attn_override,
         precision,
     };
     precision.check_device(&info.adapter.name, info.shader_f16)?;
@@ -616,6 +671,14 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         if let Some(why) = info.coop_unsupported() {
             return Err(Error::Device(format!(
                 "SAMATCHER_GEMM=coop: adapter `{}` cannot run the cooperative-matrix GEMM ({why})",
+                info.adapter.name
+            )));
+        }
+    }
+    if attn_override == Some(AttnChoice::Coop) {
+        if let Some(why) = info.coop_unsupported() {
+            return Err(Error::Device(format!(
+                "SAMATCHER_ATTN=coop: adapter `{}` cannot run the cooperative-matrix attention ({why})",
                 info.adapter.name
             )));
         }
@@ -662,6 +725,22 @@ mod tests {
         assert_eq!(GemmChoice::parse("COOP").unwrap(), GemmChoice::Coop);
         assert_eq!(GemmChoice::parse("simt").unwrap(), GemmChoice::Simt);
         for (n, v) in GemmChoice::ALL {
+            assert_eq!(v.name(), n);
+        }
+    }
+
+    #[test]
+    fn attn_choice_is_typed_and_unknown_values_are_errors() {
+        assert_eq!(AttnChoice::parse("Scalar").unwrap(), AttnChoice::Scalar);
+        assert_eq!(AttnChoice::parse("simt").unwrap(), AttnChoice::Simt);
+        assert_eq!(AttnChoice::parse("COOP").unwrap(), AttnChoice::Coop);
+        let e = AttnChoice::parse("flash").unwrap_err().to_string();
+        assert!(
+            e.contains("flash") && e.contains("SAMATCHER_ATTN") && e.contains("scalar, simt, coop"),
+            "{e}"
+        );
+        for (n, v) in AttnChoice::ALL {
+            assert_eq!(AttnChoice::parse(n).unwrap(), v);
             assert_eq!(v.name(), n);
         }
     }

@@ -92,6 +92,8 @@ pub struct Gpu {
     pcache: Mutex<pcache::DiskCache>,
     /// The forced GEMM variant (from `SAMATCHER_GEMM`, changeable with `set_gemm_choice`).
     gemm: Mutex<Option<device::GemmChoice>>,
+    /// The forced attention variant (from `SAMATCHER_ATTN`, changeable with `set_attn_choice`).
+    attn: Mutex<Option<device::AttnChoice>>,
     /// Forced choice of the tiled-transpose copy (`None`: tiled on GPUs, rows on CPU adapters).
     tiled_copy: Mutex<Option<bool>>,
 }
@@ -103,6 +105,7 @@ impl Gpu {
         let prof = profiler::Profiler::new(&o.device, &o.queue, o.info.timestamps);
         let pc = pcache::DiskCache::open(&o.device, &o.info, pcache::dir_from_env());
         let gemm = o.info.gemm_override;
+        let attn = o.info.attn_override;
         Ok(Gpu {
             device: o.device,
             queue: o.queue,
@@ -122,6 +125,7 @@ impl Gpu {
             work: Mutex::new(roofline::Tally::default()),
             pcache: Mutex::new(pc),
             gemm: Mutex::new(gemm),
+            attn: Mutex::new(attn),
             tiled_copy: Mutex::new(None),
         })
     }
@@ -129,6 +133,31 @@ impl Gpu {
     /// The forced GEMM variant, if any (see `kernels::gemm::variant`).
     pub fn gemm_choice(&self) -> Option<device::GemmChoice> {
         *self.gemm.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The forced attention variant, if any (see `kernels::attention::variant`).
+    pub fn attn_choice(&self) -> Option<device::AttnChoice> {
+        *self.attn.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Forces an attention variant for the following ops (`None`: automatic choice); returns
+    /// the previous setting. Forcing `coop` on an adapter that cannot run it is an error.
+    pub fn set_attn_choice(
+        &self,
+        c: Option<device::AttnChoice>,
+    ) -> Result<Option<device::AttnChoice>> {
+        if c == Some(device::AttnChoice::Coop) {
+            if let Some(why) = self.info.coop_unsupported() {
+                return Err(Error::Device(format!(
+                    "the cooperative-matrix attention is not supported on `{}` ({why})",
+                    self.info.adapter.name
+                )));
+            }
+        }
+        Ok(std::mem::replace(
+            &mut *self.attn.lock().map_err(poison)?,
+            c,
+        ))
     }
 
     /// Whether permutes that move the innermost axis run as the tiled transpose (`copy_transpose`,

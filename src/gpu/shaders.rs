@@ -23,12 +23,14 @@ pub enum Shader {
     Resize,
     Layout,
     Attention,
+    AttentionSimt,
+    AttentionCoop,
     Select,
 }
 
 impl Shader {
     /// Every shader family.
-    pub const ALL: [Shader; 12] = [
+    pub const ALL: [Shader; 14] = [
         Shader::Elementwise,
         Shader::Binary,
         Shader::Norm,
@@ -40,6 +42,8 @@ impl Shader {
         Shader::Resize,
         Shader::Layout,
         Shader::Attention,
+        Shader::AttentionSimt,
+        Shader::AttentionCoop,
         Shader::Select,
     ];
 
@@ -57,6 +61,8 @@ impl Shader {
             Shader::Resize => "resize",
             Shader::Layout => "layout",
             Shader::Attention => "attention",
+            Shader::AttentionSimt => "attention_simt",
+            Shader::AttentionCoop => "attention_coop",
             Shader::Select => "select",
         }
     }
@@ -75,6 +81,8 @@ impl Shader {
             Shader::Resize => include_str!("../../shaders/resize.wgsl"),
             Shader::Layout => include_str!("../../shaders/layout.wgsl"),
             Shader::Attention => include_str!("../../shaders/attention.wgsl"),
+            Shader::AttentionSimt => include_str!("../../shaders/attention_simt.wgsl"),
+            Shader::AttentionCoop => include_str!("../../shaders/attention_coop.wgsl"),
             Shader::Select => include_str!("../../shaders/select.wgsl"),
         }
     }
@@ -104,6 +112,11 @@ pub const INCLUDES: &[(&str, &str)] = &[
         "gemm_common",
         include_str!("../../shaders/gemm_common.wgsl"),
     ),
+    (
+        "attn_common",
+        include_str!("../../shaders/attn_common.wgsl"),
+    ),
+    ("attn_tile", include_str!("../../shaders/attn_tile.wgsl")),
 ];
 
 /// The source of `shader` with each `const NAME: u32 = …; // @define NAME` or

@@ -1,13 +1,18 @@
-//! `shaders/attention.wgsl`: flash-style multi-head attention over groups (windows), with
-//! cosine/dot logits, 1-D RoPE and additive window masks. One pipeline per head dim. Groups are
-//! split when q/k/v/out exceed the binding limit.
+//! `shaders/attention*.wgsl`: flash-style multi-head attention over groups (windows), with
+//! cosine/dot logits, 1-D RoPE and additive window masks, in three variants sharing one
+//! parameter block and one copy of the address code (`attn_common`): the scalar kernel (one
+//! query per invocation; CPU adapters), and the flash-attention-2 tile kernel (`attn_tile`)
+//! with register-tiled f32 products (SIMT; GPUs) or cooperative-matrix products (f16 operands,
+//! f32 accumulation; GPUs in f16 precision). One pipeline per head dim and tile shape. Groups
+//! are split when q/k/v/out exceed the binding limit.
 
 use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
 use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike, WinGrid, WindowAttn};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
+use crate::gpu::device::{AttnChoice, DeviceKind};
 use crate::gpu::roofline::{read_params, Work};
-use crate::gpu::{Gpu, GpuTensor, Shader};
+use crate::gpu::{Gpu, GpuTensor, Precision, Shader};
 
 params! { Params {
     nq: u32,
@@ -42,6 +47,8 @@ params! { Params {
     kws: u32,
     // 1: q tokens are the 2×2 max-pool of the (2·qh, 2·qw) grid the q binding holds.
     qpool: u32,
+    // Groups in this dispatch (the tile kernels pack several small ones per workgroup).
+    ng: u32,
 } }
 
 const ATTENTION: Kernel = Kernel::new(
@@ -50,7 +57,147 @@ const ATTENTION: Kernel = Kernel::new(
     &[true, true, true, true, true, true, false, true],
     Params::LAYOUT,
 );
-pub(crate) const KERNELS: [Kernel; 1] = [ATTENTION];
+const ATTENTION_SIMT: Kernel = Kernel::new(
+    Shader::AttentionSimt,
+    "attention_simt",
+    &[true, true, true, true, true, true, false, true],
+    Params::LAYOUT,
+);
+const ATTENTION_COOP: Kernel = Kernel::new(
+    Shader::AttentionCoop,
+    "attention_coop",
+    &[true, true, true, true, true, true, false, true],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 3] = [ATTENTION, ATTENTION_SIMT, ATTENTION_COOP];
+
+/// Which attention kernel serves a problem on this adapter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// One query per invocation, 64 per workgroup (`attention.wgsl`).
+    Scalar,
+    /// Tile kernel, f32 register-tiled products: `bq` query rows, `tk` keys per tile.
+    Simt { bq: u32, tk: u32 },
+    /// Tile kernel, `cm`×`cm` cooperative matrices (f16 operands, f32 accumulation), `nsg`
+    /// subgroups of `sg` lanes (`bq` = `nsg`·`cm` query rows), `tk` keys per tile.
+    Coop { cm: u32, sg: u32, nsg: u32, tk: u32 },
+}
+
+impl Variant {
+    /// The `SAMATCHER_ATTN` name of this variant.
+    pub fn choice(self) -> AttnChoice {
+        match self {
+            Variant::Scalar => AttnChoice::Scalar,
+            Variant::Simt { .. } => AttnChoice::Simt,
+            Variant::Coop { .. } => AttnChoice::Coop,
+        }
+    }
+
+    /// Query rows per workgroup.
+    pub fn rows(self) -> usize {
+        match self {
+            Variant::Scalar => 64,
+            Variant::Simt { bq, .. } => bq as usize,
+            Variant::Coop { cm, nsg, .. } => (cm * nsg) as usize,
+        }
+    }
+}
+
+/// The tile kernels' workgroup memory in bytes (as `attn_tile.wgsl` declares it, plus the coop
+/// kernel's f32 output tile): Q, K, V, P tiles of `es`-byte elements, the f32 logit tile, and
+/// per row / per key bookkeeping.
+pub fn tile_bytes(es: usize, bq: usize, tk: usize, dhp: usize, coop: bool) -> usize {
+    es * (bq * dhp + 2 * tk * dhp + bq * tk)
+        + 4 * bq * tk
+        + 24 * bq
+        + 8 * tk
+        + if coop { 4 * bq * dhp } else { 0 }
+}
+
+/// The SIMT tile shape `(bq, tk)` for head dim `dh` under `limit` bytes of workgroup memory
+/// (the largest tile that fits), `None` when none does.
+pub fn simt_config(dh: usize, limit: usize) -> Option<(u32, u32)> {
+    let dhp = dh.div_ceil(4) * 4;
+    [(64, 32), (64, 16), (32, 32), (32, 16), (16, 16), (16, 8)]
+        .into_iter()
+        .find(|&(bq, tk)| tile_bytes(4, bq, tk, dhp, false) <= limit)
+        .map(|(bq, tk)| (bq as u32, tk as u32))
+}
+
+/// The coop tile shape `(nsg, tk)` for head dim `dh`, `cm`×`cm` matrices and subgroups of
+/// `sg` lanes under `limit` bytes of workgroup memory and `max_inv` invocations.
+pub fn coop_config(dh: usize, cm: u32, sg: u32, limit: usize, max_inv: u32) -> Option<(u32, u32)> {
+    let dhp = dh.div_ceil(cm as usize) * cm as usize;
+    [(4u32, 32u32), (4, 16), (2, 32), (2, 16), (1, 16), (1, 8)]
+        .into_iter()
+        .filter(|&(nsg, tk)| tk >= cm && tk % cm == 0 && nsg * sg <= max_inv)
+        .find(|&(nsg, tk)| tile_bytes(2, (nsg * cm) as usize, tk as usize, dhp, true) <= limit)
+}
+
+/// The simt kernel's output micro-tiles per invocation (4×4 each, 64 invocations).
+fn simt_opt(bq: u32, dh: usize) -> u32 {
+    ((bq as usize / 4) * dh.div_ceil(4)).div_ceil(64) as u32
+}
+
+/// The `// @define`s of a variant's pipeline for head dim `dh`.
+pub fn defines(v: Variant, dh: usize) -> Vec<(&'static str, crate::gpu::Def)> {
+    match v {
+        Variant::Scalar => vec![
+            ("DH4", (dh.div_ceil(4) as u32).into()),
+            ("TK", (keys_per_tile(dh) as u32).into()),
+        ],
+        Variant::Simt { bq, tk } => vec![
+            ("DH4", (dh.div_ceil(4) as u32).into()),
+            ("BQ", bq.into()),
+            ("TK", tk.into()),
+            ("OPT", simt_opt(bq, dh).into()),
+        ],
+        Variant::Coop { cm, sg, nsg, tk } => {
+            let mut d = super::gemm::coop_defines(cm, sg);
+            d.retain(|(n, _)| *n != "CM" && *n != "SG");
+            let dhp = dh.div_ceil(cm as usize) * cm as usize;
+            d.extend([
+                ("DH4", ((dhp / 4) as u32).into()),
+                ("TK", tk.into()),
+                ("CM", cm.into()),
+                ("SG", sg.into()),
+                ("NSG", nsg.into()),
+            ]);
+            d
+        }
+    }
+}
+
+/// The variant for head dim `dh` on `gpu`. Automatic: the scalar kernel on CPU adapters
+/// (llvmpipe: one query per lane vectorises, the tile kernels' barriers and emulated matrix
+/// ops do not pay); on GPUs the coop kernel in f16 precision where the adapter has cooperative
+/// matrices (it rounds Q, K, P, V to f16: f32 precision keeps exact parity), else the SIMT
+/// tile kernel. `SAMATCHER_ATTN=scalar|simt|coop` ([`Gpu::attn_choice`]) forces one (`coop`
+/// needs the adapter's support: the device refuses to open without it); a tile variant whose
+/// tile does not fit the workgroup memory for this head dim falls back to the scalar kernel.
+pub fn variant(gpu: &Gpu, dh: usize) -> Variant {
+    let info = &gpu.info;
+    let limit = info.max_workgroup_storage as usize;
+    let simt = simt_config(dh, limit).map(|(bq, tk)| Variant::Simt { bq, tk });
+    let coop = match (info.coop_f16_size(), info.coop_unsupported()) {
+        (Some(cm), None) => {
+            let sg = info.subgroup_min_size;
+            coop_config(dh, cm, sg, limit, info.max_invocations_per_workgroup)
+                .map(|(nsg, tk)| Variant::Coop { cm, sg, nsg, tk })
+        }
+        _ => None,
+    };
+    match gpu.attn_choice() {
+        Some(AttnChoice::Scalar) => Variant::Scalar,
+        Some(AttnChoice::Simt) => simt.unwrap_or(Variant::Scalar),
+        Some(AttnChoice::Coop) => coop.unwrap_or(Variant::Scalar),
+        None if info.adapter.device_type == DeviceKind::Cpu => Variant::Scalar,
+        None if gpu.precision() == Precision::F16 && coop.is_some() => {
+            coop.unwrap_or(Variant::Scalar)
+        }
+        None => simt.unwrap_or(Variant::Scalar),
+    }
+}
 
 /// Largest head dim a pipeline is built for.
 pub const MAX_HEAD_DIM: usize = 256;
@@ -81,6 +228,7 @@ pub fn rope_table(n: usize, dh: usize, r: &Rope) -> Vec<f32> {
 /// What every dispatch of one attention problem shares: pipeline, logit/RoPE/mask setup.
 struct Setup {
     kk: crate::gpu::PipelineKey,
+    var: Variant,
     rope_t: Option<GpuTensor>,
     cosine: u32,
     scale: f32,
@@ -116,16 +264,30 @@ fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Res
         )?),
         None => None,
     };
-    let tk = keys_per_tile(dh);
-    let kk = key_with(
-        &ATTENTION,
-        vec![
-            ("DH4", (dh.div_ceil(4) as u32).into()),
-            ("TK", (tk as u32).into()),
-        ],
-    );
+    let var = variant(gpu, dh);
+    let kernel = match var {
+        Variant::Scalar => &ATTENTION,
+        Variant::Simt { .. } => &ATTENTION_SIMT,
+        Variant::Coop { .. } => &ATTENTION_COOP,
+    };
+    let kk = key_with(kernel, defines(var, dh));
+    if let Variant::Simt { tk, .. } | Variant::Coop { tk, .. } = var {
+        // llvmpipe stops a loop of one invocation after 65535 iterations: the key-tile loop
+        // runs ⌈keys per workgroup / tk⌉ times (several groups' keys when packed).
+        let rows = var.rows();
+        let keys = if nq >= rows {
+            nk
+        } else {
+            rows / nq.max(1) * nk
+        };
+        ensure_shape!(
+            keys.div_ceil(tk as usize) < 65535,
+            "attention",
+            "{keys} keys per workgroup exceed the kernel's loop limit"
+        );
+    }
     let maxd = gpu.info.max_workgroups_per_dim as usize;
-    if nq.div_ceil(64) > maxd || spec.heads > maxd {
+    if nq.div_ceil(var.rows()) > maxd || spec.heads > maxd {
         return Err(Error::Device(format!(
             "attention grid for {nq} queries × {} heads exceeds the dispatch limit",
             spec.heads
@@ -133,6 +295,7 @@ fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Res
     }
     Ok(Setup {
         kk,
+        var,
         rope_t,
         cosine,
         scale,
@@ -181,6 +344,7 @@ fn base_params(
         kw: 0,
         kws: 0,
         qpool: 0,
+        ng: 0,
     }
 }
 
@@ -197,6 +361,16 @@ fn dispatch(
     p: &Params,
     groups: usize,
 ) -> Result<()> {
+    let mut p = *p;
+    p.ng = groups as u32;
+    let p = &p;
+    let rows = st.var.rows();
+    // Several groups per workgroup when a group has fewer queries than the tile's rows.
+    let pk = if st.var == Variant::Scalar || p.nq as usize >= rows {
+        1
+    } else {
+        rows / (p.nq as usize).max(1)
+    };
     let dummy = gpu.dummy()?;
     let ls = match spec.scale {
         AttnScale::Cosine { logit_scale } => logit_scale,
@@ -216,9 +390,13 @@ fn dispatch(
         ],
         bytes_of(p),
         [
-            (p.nq as usize).div_ceil(64) as u32,
+            if pk > 1 {
+                1
+            } else {
+                (p.nq as usize).div_ceil(rows) as u32
+            },
             spec.heads as u32,
-            groups as u32,
+            groups.div_ceil(pk) as u32,
         ],
     )
 }
@@ -359,11 +537,12 @@ fn split(s: usize, len: usize, max: usize) -> Vec<(usize, usize)> {
     v
 }
 
-/// FLOPs of an attention dispatch: Q·Kᵀ and P·V, 4·nq·nk·dh per head and group (the grid's z
-/// is the group count); bytes are the bound ranges (q/k/v of a packed tensor count once).
-pub(crate) fn cost(_entry: &str, imm: &[u8], groups: [u32; 3]) -> Work {
+/// FLOPs of an attention dispatch: Q·Kᵀ and P·V, 4·nq·nk·dh per head and group (`ng` groups;
+/// the tile kernels' packing and padding are not counted); bytes are the bound ranges (q/k/v
+/// of a packed tensor count once).
+pub(crate) fn cost(_entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
     let Some(p) = read_params::<Params>(imm) else {
         return Work::default();
     };
-    Work::flops(4.0 * groups[2] as f64 * p.heads as f64 * p.nq as f64 * p.nk as f64 * p.dh as f64)
+    Work::flops(4.0 * p.ng as f64 * p.heads as f64 * p.nq as f64 * p.nk as f64 * p.dh as f64)
 }

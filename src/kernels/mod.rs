@@ -189,7 +189,7 @@ fn cost_fn(s: Shader) -> Option<crate::gpu::roofline::CostFn> {
     match s {
         Shader::Gemm | Shader::GemmSg => Some(gemm_cost::cost),
         Shader::Conv => Some(conv::cost),
-        Shader::Attention => Some(attention::cost),
+        Shader::Attention | Shader::AttentionSimt | Shader::AttentionCoop => Some(attention::cost),
         Shader::Layout => Some(layout::cost),
         _ => None,
     }

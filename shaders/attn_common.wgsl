@@ -1,0 +1,140 @@
+// The attention kernels' shared part (`// @include attn_common`, after `// @include nan`):
+// the parameter block, the bindings, the window / padding / roll / q-pool address helpers and
+// the row loads with RoPE. The including shader defines `DH4` (padded head dim / 4: the row
+// arrays hold 4·DH4 values).
+
+struct Params {
+    nq: u32, nk: u32, heads: u32, nw: u32,       // nw: mask windows (0 = no mask)
+    q_rs: u32, q_off: u32, k_rs: u32, k_off: u32,
+    v_rs: u32, v_off: u32, o_rs: u32, g_off: u32, // g_off: mask index of group 0 of the bound ranges
+    cosine: u32, rope: u32, scale: f32, dh: u32,  // dh: real head dim (≤ 4·DH4)
+    // Window mode (win ≠ 0): q/k/v/O are un-partitioned channels-last grids; group g is window
+    // (g mod nwh·nww) of batch item g / (nwh·nww), token t its row-major position; the rolled,
+    // padded frame maps to grid rows in the loads and the store (win = 2: padded tokens read PAD).
+    win: u32, g_base: u32, shift: u32, nwh: u32,
+    nww: u32, qh: u32, qw: u32, qws: u32,
+    kh: u32, kw: u32, kws: u32, qpool: u32,     // qpool: q = 2×2 max-pool of a (2qh, 2qw) grid
+    ng: u32,                                    // groups in this dispatch (the tile kernels pack several)
+}
+
+var<immediate> p: Params;
+
+@group(0) @binding(0) var<storage, read> Q: array<f32>;
+@group(0) @binding(1) var<storage, read> K: array<f32>;
+@group(0) @binding(2) var<storage, read> V: array<f32>;
+@group(0) @binding(3) var<storage, read> LS: array<f32>;    // logit scale per head (cosine)
+@group(0) @binding(4) var<storage, read> MASK: array<f32>;  // (nw, nq, nk)
+@group(0) @binding(5) var<storage, read> ROPE: array<f32>;  // (positions, dh): cos | sin
+@group(0) @binding(6) var<storage, read_write> O: array<f32>;
+@group(0) @binding(7) var<storage, read> PAD: array<f32>;   // pad row (win = 2)
+
+const PADDED: u32 = 0xffffffffu;
+
+// Where window g (local to the bound range) of an h × w grid with window ws starts, per
+// invocation once: (batch item, first row, first column, roll mod h, roll mod w). Integer
+// division is scalarised on CPU adapters, so the per-token mapping below avoids it.
+struct Win { b: u32, y0: u32, x0: u32, sh: u32, sw: u32, h: u32, w: u32, ws: u32 }
+
+// a / b for a < 2²², b ≥ 1 in f32: (a + ½)/b is ≥ ½/b away from an integer, the rounding
+// error (≈ 2⁻²³·a/b) is smaller. CPU adapters scalarise integer division; this stays SIMD.
+fn fdiv(a: u32, b: u32) -> u32 {
+    return u32((f32(a) + 0.5) / f32(b));
+}
+
+fn win_of(g: u32, h: u32, w: u32, ws: u32) -> Win {
+    let nww = max(p.nww, 1u); // grouped mode (win = 0) passes no windows
+    let per = max(p.nwh, 1u) * nww;
+    let b = fdiv(g, per);
+    let wi = g - b * per;
+    let wy = fdiv(wi, nww);
+    let wx = wi - wy * nww;
+    let sh = p.shift - fdiv(p.shift, h) * h;
+    let sw = p.shift - fdiv(p.shift, w) * w;
+    return Win(b, wy * ws, wx * ws, sh, sw, h, w, ws);
+}
+
+// Grid row of token t (row-major inside the window), or PADDED for a token of the padding:
+// partition rolls by −shift, so the token at (y, x) of the rolled frame is grid row
+// ((y + shift) mod h, (x + shift) mod w); the reassembly rolls back by +shift, which puts the
+// output of that token on the same row (t < ws² < 2¹⁶: the launcher checks ws < 256).
+fn grid_row(o: Win, t: u32) -> u32 {
+    let ty = fdiv(t, o.ws);
+    let y = o.y0 + ty;
+    let x = o.x0 + t - ty * o.ws;
+    if (y >= o.h || x >= o.w) { return PADDED; }
+    var ys = y + o.sh;
+    if (ys >= o.h) { ys -= o.h; }
+    var xs = x + o.sw;
+    if (xs >= o.w) { xs -= o.w; }
+    return (o.b * o.h + ys) * o.w + xs;
+}
+
+fn q_row(g: u32, o: Win, t: u32) -> u32 {
+    if (p.win == 0u) { return g * p.nq + t; }
+    return grid_row(o, t);
+}
+
+fn kv_row(g: u32, o: Win, t: u32) -> u32 {
+    if (p.win == 0u) { return g * p.nk + t; }
+    return grid_row(o, t);
+}
+
+// RoPE at position `pos`, in place.
+fn rope_apply(r: ptr<function, array<f32, 4 * DH4>>, pos: u32) {
+    let half = p.dh / 2u;
+    for (var i = 0u; i < half; i++) {
+        let c = ROPE[pos * p.dh + i];
+        let s = ROPE[pos * p.dh + half + i];
+        let x1 = (*r)[i];
+        let x2 = (*r)[i + half];
+        (*r)[i] = x1 * c - x2 * s;
+        (*r)[i + half] = x1 * s + x2 * c;
+    }
+}
+
+// Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
+// or the pad row's same columns when win = 2), applies RoPE at position `pos` if enabled,
+// returns it as a scalar array padded with zeros.
+fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    var r: array<f32, 4 * DH4>;
+    if (row == PADDED) {
+        for (var i = 0u; i < 4u * DH4; i++) {
+            var v = 0.0;
+            if (i < p.dh && p.win == 2u) { v = PAD[col + i]; }
+            r[i] = v;
+        }
+    } else {
+        let b = row * rs + col;
+        for (var i = 0u; i < 4u * DH4; i++) {
+            var v = 0.0;
+            if (i < p.dh) {
+                if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
+            }
+            r[i] = v;
+        }
+    }
+    if (rope) { rope_apply(&r, pos); }
+    return r;
+}
+
+// The q head vector of pooled-grid row `row` (not PADDED): the NaN-propagating max of its 2×2
+// block of the (2qh, 2qw) grid, in the order of the max-pool kernel; then RoPE.
+fn load_q_pooled(row: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    let b = row / (p.qh * p.qw);
+    let y = (row / p.qw) % p.qh;
+    let x = row % p.qw;
+    let s00 = ((b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x) * p.q_rs + col;
+    let s10 = s00 + 2u * p.qw * p.q_rs;
+    var r: array<f32, 4 * DH4>;
+    for (var i = 0u; i < 4u * DH4; i++) {
+        var v = 0.0;
+        if (i < p.dh) {
+            v = max_nan(max_nan(Q[s00 + i], Q[s00 + p.q_rs + i]),
+                        max_nan(Q[s10 + i], Q[s10 + p.q_rs + i]));
+        }
+        r[i] = v;
+    }
+    if (rope) { rope_apply(&r, pos); }
+    return r;
+}
+
