@@ -10,7 +10,9 @@
 #   kernels.json       kernel bench with GFLOP/s, GB/s, % of peak (--full-shapes unless --quick)
 #   model-<p>.json     the whole model, random weights, official full config (or --config),
 #                      per precision / GEMM variant the binary supports (detected: `--precision`
-#                      in `bench --help`, variants from the SAMATCHER_GEMM error message)
+#                      in `bench --help`, variants from the SAMATCHER_GEMM error message), and
+#                      per forced attention variant (model-<p>-attn-<v>.json: scalar, simt,
+#                      coop from the SAMATCHER_ATTN error message; coop where the GPU has it)
 #   cold-<n>.json      two fresh processes on an empty pipeline cache: first (cold) and second
 #                      (cache warm) process start -> first result, first vs warm forward
 #   summary.md         one page: pair latency, stages, top kernels, % of peak, cold start
@@ -86,6 +88,8 @@ step kernels "$OUT/kernels.json" -- "$BIN" bench --kernels ${FULL_K[@]+"${FULL_K
 
 # 3. The model, per precision and GEMM variant the binary has.
 VARIANTS=$(SAMATCHER_GEMM=__list__ "$BIN" info 2>&1 | sed -n 's/.*valid: \([^)]*\)).*/\1/p' | tr -d ' ' | tr ',' ' ')
+ATTN_VARIANTS=$(SAMATCHER_ATTN=__list__ "$BIN" info 2>&1 | sed -n 's/.*SAMATCHER_ATTN; valid: \([^)]*\)).*/\1/p' | tr -d ' ' | tr ',' ' ')
+COOP_OK=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1])).get("chosen") or {}; print(1 if c.get("cooperative_matrix") and c.get("shader_f16") else 0)' "$OUT/info.json" 2>/dev/null || echo 0)
 PRECISIONS="f32"
 "$BIN" bench --help 2>/dev/null | grep -q -- '--precision' && PRECISIONS="f32 f16"
 for p in $PRECISIONS; do
@@ -97,6 +101,11 @@ for p in $PRECISIONS; do
     case "$v" in
       *coop*) SAMATCHER_GEMM="$v" step "model-$p-gemm-$v" "$OUT/model-$p-gemm-$v.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json ;;
     esac
+  done
+  # Each attention variant forced (the automatic choice is in model-<p>.json).
+  for v in $ATTN_VARIANTS; do
+    [ "$v" = coop ] && [ "$COOP_OK" != 1 ] && { echo "gpu-bench: attention coop: not supported here (no cooperative matrices / f16)" >&2; continue; }
+    SAMATCHER_ATTN="$v" step "model-$p-attn-$v" "$OUT/model-$p-attn-$v.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json
   done
 done
 
@@ -165,6 +174,12 @@ if k and k.get("kernels"):
     print("\n## Kernel bench: fastest cases by GFLOP/s\n\n| kernel | shape | median ms | GFLOP/s | GB/s | %FLOP | %BW |\n|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['kernel']} | {r['label']} | {r['median_ms']:.3f} | {r['gflops']:.1f} | {r['gbps']:.1f} | {pct(r['pct_peak_flops'])} | {pct(r['pct_peak_bw'])} |")
+if k and k.get("kernels"):
+    att = [r for r in k["kernels"] if r["kernel"] == "attention"]
+    if att:
+        print("\n## Attention by variant (kernel bench; unprefixed rows: the automatic choice)\n\n| shape | median ms | GFLOP/s | %FLOP |\n|---|---|---|---|")
+        for r in att:
+            print(f"| {r['label']} | {r['median_ms']:.3f} | {r['gflops']:.1f} | {pct(r['pct_peak_flops'])} |")
 print("\n## Cold start (fresh processes, empty pipeline cache first)\n\n| process | cache | process start → first result s | first forward s | first / warm |\n|---|---|---|---|---|")
 for n in (1, 2):
     c = load(f"cold-{n}.json")

@@ -22,6 +22,7 @@ const NSG: u32 = 4u;  // @define NSG (subgroups per workgroup)
 alias CoopA = coop_mat8x8<f16, A>; // @define CoopA
 alias CoopB = coop_mat8x8<f16, B>; // @define CoopB
 alias CoopC = coop_mat8x8<f32, C>; // @define CoopC
+const PACK_KEYS: u32 = 256u; // @define PACK_KEYS (pack groups of at most this many keys)
 const BQ: u32 = NSG * CM;
 const WG: u32 = NSG * SG;
 
@@ -48,9 +49,11 @@ fn tile_s(lid: u32, sid: u32) {
     }
 }
 
+fn tile_rescale(r: u32, corr: f32) {
+    for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { Os[r * DHP + 4u * i4 + e] *= corr; } }
+}
+
 fn tile_pv(lid: u32, sid: u32) {
-    for (var i = lid; i < BQ * DHP; i += WG) { Os[i] *= Cs[i / DHP]; }
-    workgroupBarrier();
     let r0 = sid * CM;
     for (var dt = 0u; dt < DHP / CM; dt++) {
         var c = coopLoadT<CoopC>(&Os[r0 * DHP + dt * CM], DHP);

@@ -12,6 +12,7 @@ const BQ: u32 = 32u;  // @define BQ  (query rows per workgroup, a multiple of 4)
 const TK: u32 = 16u;  // @define TK  (keys per tile, a multiple of 4)
 const OPT: u32 = 2u;  // @define OPT (output micro-tiles per invocation: ⌈BQ·DHP / (16·WG)⌉)
 const WG: u32 = 64u;
+const PACK_KEYS: u32 = 256u; // @define PACK_KEYS (pack groups of at most this many keys)
 
 // @include attn_common
 // @include attn_tile
@@ -30,16 +31,19 @@ fn tile_s(lid: u32, sid: u32) {
         let r0 = (mt / nc) * 4u;
         let c0 = (mt % nc) * 4u;
         var s: array<vec4<f32>, 4>;
-        for (var d = 0u; d < DHP; d++) {
+        for (var d4 = 0u; d4 < DH4; d4++) { for (var e = 0u; e < 4u; e++) {
+            let d = 4u * d4 + e;
             let k = vec4<f32>(Ks[c0 * DHP + d], Ks[(c0 + 1u) * DHP + d],
                               Ks[(c0 + 2u) * DHP + d], Ks[(c0 + 3u) * DHP + d]);
             for (var i = 0u; i < 4u; i++) { s[i] = fma(vec4<f32>(Qs[(r0 + i) * DHP + d]), k, s[i]); }
-        }
+        } }
         for (var i = 0u; i < 4u; i++) {
             for (var c = 0u; c < 4u; c++) { Ss[(r0 + i) * TK + c0 + c] = s[i][c]; }
         }
     }
 }
+
+fn tile_rescale(r: u32, corr: f32) {} // the accumulators rescale in tile_pv (Cs)
 
 fn tile_pv(lid: u32, sid: u32) {
     let nc = DH4;

@@ -79,17 +79,23 @@ fn kv_row(g: u32, o: Win, t: u32) -> u32 {
     return grid_row(o, t);
 }
 
+// llvmpipe stops an invocation's loops after 65535 iterations in total (all loops together;
+// loops with a constant trip count of at most ~32 are unrolled and do not count): the
+// per-element loops below run DH4 × (4 or 2) with constant bounds, not 4·DH4 or dh / 2.
+
 // RoPE at position `pos`, in place.
 fn rope_apply(r: ptr<function, array<f32, 4 * DH4>>, pos: u32) {
     let half = p.dh / 2u;
-    for (var i = 0u; i < half; i++) {
+    for (var i4 = 0u; i4 < DH4; i4++) { for (var i2 = 0u; i2 < 2u; i2++) {
+        let i = 2u * i4 + i2;
+        if (i >= half) { continue; }
         let c = ROPE[pos * p.dh + i];
         let s = ROPE[pos * p.dh + half + i];
         let x1 = (*r)[i];
         let x2 = (*r)[i + half];
         (*r)[i] = x1 * c - x2 * s;
         (*r)[i + half] = x1 * s + x2 * c;
-    }
+    } }
 }
 
 // Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
@@ -98,20 +104,22 @@ fn rope_apply(r: ptr<function, array<f32, 4 * DH4>>, pos: u32) {
 fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
     var r: array<f32, 4 * DH4>;
     if (row == PADDED) {
-        for (var i = 0u; i < 4u * DH4; i++) {
+        for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
+            let i = 4u * i4 + c;
             var v = 0.0;
             if (i < p.dh && p.win == 2u) { v = PAD[col + i]; }
             r[i] = v;
-        }
+        } }
     } else {
         let b = row * rs + col;
-        for (var i = 0u; i < 4u * DH4; i++) {
+        for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
+            let i = 4u * i4 + c;
             var v = 0.0;
             if (i < p.dh) {
                 if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
             }
             r[i] = v;
-        }
+        } }
     }
     if (rope) { rope_apply(&r, pos); }
     return r;
@@ -126,14 +134,15 @@ fn load_q_pooled(row: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4
     let s00 = ((b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x) * p.q_rs + col;
     let s10 = s00 + 2u * p.qw * p.q_rs;
     var r: array<f32, 4 * DH4>;
-    for (var i = 0u; i < 4u * DH4; i++) {
+    for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
+        let i = 4u * i4 + c;
         var v = 0.0;
         if (i < p.dh) {
             v = max_nan(max_nan(Q[s00 + i], Q[s00 + p.q_rs + i]),
                         max_nan(Q[s10 + i], Q[s10 + p.q_rs + i]));
         }
         r[i] = v;
-    }
+    } }
     if (rope) { rope_apply(&r, pos); }
     return r;
 }

@@ -7,12 +7,15 @@
 //   → S = Q·Kᵀ (`tile_s`, the variant's tile product) → online softmax on S, P = exp(S − m)
 //   rounded to ET (Ls sums the rounded values, so the weights and their sum agree)
 //   → O = diag(corr)·O + P·V (`tile_pv`).
-// The including shader defines ET, BQ, TK, WG, DH4 (DHP = 4·DH4 ≥ dh, zero-padded), and the
-// variant functions `tile_init`, `tile_s`, `tile_pv`, `tile_store`.
+// The including shader defines ET, BQ, TK, WG, DH4 (DHP = 4·DH4 ≥ dh, zero-padded), PACK_KEYS,
+// and the variant functions `tile_init`, `tile_s`, `tile_rescale` (row r's accumulator times
+// corr, in the softmax phase), `tile_pv`, `tile_store`.
 // Packing (nq < BQ): a workgroup holds ⌊BQ / nq⌋ groups; its key stream is their keys one
 // group after another, and a score of a query and a key of different groups is left out (as a
-// mask would). Every loop of one invocation is short: the key-tile loop runs ⌈keys / TK⌉ times
-// (the launcher keeps that under llvmpipe's 65535), the others over TK, DHP or BQ.
+// mask would). llvmpipe's loop limit (65535 iterations per invocation, all loops together;
+// constant loops of ≤ ~32 trips are unrolled and free): per key tile an invocation runs O(1)
+// loops with a runtime bound, element loops are DH4 × 4 with constant bounds; the launcher
+// checks ⌈keys / TK⌉ tiles against the limit.
 
 const DHP: u32 = 4u * DH4;
 const NONE: u32 = 0xffffffffu;
@@ -31,9 +34,10 @@ var<workgroup> Ro: array<u32, BQ>;        // row's output offset, NONE if nothin
 var<workgroup> Kg: array<u32, TK>;        // key's group (dispatch-local), NONE if no key
 var<workgroup> Kt: array<u32, TK>;        // key's token in its group
 
-// Groups per workgroup: ⌊BQ / nq⌋ when a group has fewer queries than the tile, else 1.
+// Groups per workgroup: ⌊BQ / nq⌋ when a group has fewer queries than the tile and at most
+// PACK_KEYS keys (small windows; packing multiplies the keys a workgroup streams), else 1.
 fn packed() -> u32 {
-    if (p.nq >= BQ) { return 1u; }
+    if (p.nq >= BQ || p.nk > PACK_KEYS) { return 1u; }
     return BQ / max(p.nq, 1u);
 }
 
@@ -72,14 +76,14 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
             var f = p.scale;
             if (p.cosine != 0u) {
                 var ss = 0.0;
-                for (var i = 0u; i < DHP; i++) { ss += q[i] * q[i]; }
+                for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { ss += q[4u * i4 + c] * q[4u * i4 + c]; } }
                 f = exp(min(LS[h], 4.605170185988091)) / max(sqrt(ss), 1e-12);
             }
-            for (var i = 0u; i < DHP; i++) { q[i] *= f; }
+            for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { q[4u * i4 + c] *= f; } }
             if (qr != PADDED) { o = qr * p.o_rs + h * p.dh; }
         }
         Ro[r] = o;
-        for (var i = 0u; i < DHP; i++) { Qs[r * DHP + i] = ET(q[i]); }
+        for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { Qs[r * DHP + 4u * i4 + c] = ET(q[4u * i4 + c]); } }
     }
     tile_init(lid);
 
@@ -110,9 +114,9 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
                     r = load_row(1u, row, p.k_rs, p.k_off + h * p.dh, t, rope);
                     if (p.cosine != 0u) {
                         var ss = 0.0;
-                        for (var i = 0u; i < DHP; i++) { ss += r[i] * r[i]; }
+                        for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { ss += r[4u * i4 + e] * r[4u * i4 + e]; } }
                         let f = 1.0 / max(sqrt(ss), 1e-12);
-                        for (var i = 0u; i < DHP; i++) { r[i] *= f; }
+                        for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { r[4u * i4 + e] *= f; } }
                     }
                 } else {
                     r = load_row(2u, row, p.v_rs, p.v_off + h * p.dh, t, false);
@@ -121,9 +125,9 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
             if (isk) {
                 Kg[c] = g;
                 Kt[c] = t;
-                for (var i = 0u; i < DHP; i++) { Ks[c * DHP + i] = ET(r[i]); }
+                for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { Ks[c * DHP + 4u * i4 + e] = ET(r[4u * i4 + e]); } }
             } else {
-                for (var i = 0u; i < DHP; i++) { Vs[c * DHP + i] = ET(r[i]); }
+                for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { Vs[c * DHP + 4u * i4 + e] = ET(r[4u * i4 + e]); } }
             }
         }
         workgroupBarrier();
@@ -153,6 +157,7 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
             Ms[r] = mt;
             Ls[r] = Ls[r] * corr + l;
             Cs[r] = corr;
+            tile_rescale(r, corr);
         }
         workgroupBarrier();
         tile_pv(lid, sid);

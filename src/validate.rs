@@ -1538,6 +1538,17 @@ fn base_cases(full: bool) -> Vec<Case> {
         None,
         1e-4,
     ));
+    // Long key streams at the model's head dim 72 and at 128 (llvmpipe's loop limit for the
+    // tile kernels' element loops).
+    for (h, d) in [(2usize, 72usize), (1, 128)] {
+        v.push(case(
+            "attention",
+            format!("cross 1x40 vs 4096 h{h} d{d}"),
+            Op::CrossAttention { heads: h, dh: d },
+            vec![inp(&[1, 40, h * d]), inp(&[1, 4096, 2 * h * d])],
+            1e-4,
+        ));
+    }
     v.push(case(
         "attention",
         "token→image 2x9 vs 4096 h8 d16",

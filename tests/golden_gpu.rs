@@ -352,3 +352,78 @@ fn golden_f16_precision_within_f16_tolerance() {
         }
     }
 }
+
+/// Each attention variant forced for the whole model on every golden file, as
+/// `SAMATCHER_ATTN` does: `scalar` and `simt` (f32) within the f32 bound (1e-4, max|diff| /
+/// max|ref|) of the official fp32 outputs; `coop` (f16 Q/K/P/V, f32 softmax and accumulation;
+/// on an adapter with cooperative matrices) within issue 10's f16 bound 1e-2, in f32 precision
+/// and in f16 precision with the coop GEMM forced as well (the whole matrix path).
+#[test]
+fn golden_with_each_attention_variant() {
+    use samatcher::gpu::device::{AttnChoice, GemmChoice};
+    use samatcher::gpu::{AdapterChoice, Precision};
+    let Some(g) = gpu() else {
+        return;
+    };
+    let coop = support::coop_or_skip(&g, "golden coop attention").is_some();
+    let g16 = if coop {
+        let mut c = AdapterChoice::from_env();
+        c.precision = Some(Precision::F16);
+        let g16 = Gpu::new(&c).expect("f16 precision with cooperative matrices");
+        g16.set_gemm_choice(Some(GemmChoice::Coop))
+            .expect("coop GEMM");
+        Some(g16)
+    } else {
+        None
+    };
+    let mut runs: Vec<(&Gpu, AttnChoice, f64, &str)> = vec![
+        (&g, AttnChoice::Scalar, TOL, "f32"),
+        (&g, AttnChoice::Simt, TOL, "f32"),
+    ];
+    if let Some(g16) = &g16 {
+        runs.push((&g, AttnChoice::Coop, 1e-2, "f32"));
+        runs.push((g16, AttnChoice::Coop, 1e-2, "f16 + coop GEMM"));
+    } else {
+        assert!(g.set_attn_choice(Some(AttnChoice::Coop)).is_err());
+        println!("coop attention: not supported here");
+    }
+    for (be, attn, tol, what) in runs {
+        be.set_attn_choice(Some(attn)).expect("attention choice");
+        for name in ["tiny_flash_seed7", "tiny_cosine_seed7"] {
+            let file = WeightFile::open(golden_file(name)).expect("open golden file");
+            let model = SamMatcher::load(be, &file, None).expect("load model");
+            let input = |n: &str| {
+                let t = file.get(n).unwrap().unwrap();
+                be.upload(&t.shape, &t.data).unwrap()
+            };
+            be.poison_free_buffers(f32::NAN).unwrap();
+            let out = model
+                .forward(be, &input("input.img0"), &input("input.img1"))
+                .expect("forward");
+            for (key, t) in [
+                ("output.masks", &out.masks),
+                ("output.boxes0", &out.boxes0),
+                ("output.boxes1", &out.boxes1),
+            ] {
+                let refv = file.get(key).unwrap().unwrap();
+                let ours = be.download(t).unwrap();
+                assert!(
+                    ours.iter().all(|v| v.is_finite()),
+                    "{name}: {key} not finite"
+                );
+                let e = rel_err(&ours, &refv.data);
+                println!(
+                    "{name} attention {} ({what}) on {}: {key} {e:.3e}",
+                    attn.name(),
+                    be.adapter_name()
+                );
+                assert!(
+                    e <= tol,
+                    "{name}: {key} {e:.3e} > {tol:e} with attention {} ({what})",
+                    attn.name()
+                );
+            }
+        }
+        be.set_attn_choice(None).unwrap();
+    }
+}

@@ -103,6 +103,22 @@ impl Variant {
     }
 }
 
+/// Groups of at most this many keys are packed several per tile-kernel workgroup (the
+/// shaders' `PACK_KEYS`, set from here): small windows fill the query tile, while packing
+/// groups with long key streams would multiply the keys each workgroup reads.
+pub const PACK_KEYS: usize = 256;
+
+/// Groups per workgroup of variant `v` for `nq` queries and `nk` keys per group (as
+/// `packed()` in `attn_tile.wgsl` computes it): ⌊rows / nq⌋ for small groups, else 1.
+pub fn packed(v: Variant, nq: usize, nk: usize) -> usize {
+    let rows = v.rows();
+    if v == Variant::Scalar || nq >= rows || nk > PACK_KEYS {
+        1
+    } else {
+        rows / nq.max(1)
+    }
+}
+
 /// The tile kernels' workgroup memory in bytes (as `attn_tile.wgsl` declares it, plus the coop
 /// kernel's f32 output tile): Q, K, V, P tiles of `es`-byte elements, the f32 logit tile, and
 /// per row / per key bookkeeping.
@@ -151,6 +167,7 @@ pub fn defines(v: Variant, dh: usize) -> Vec<(&'static str, crate::gpu::Def)> {
             ("BQ", bq.into()),
             ("TK", tk.into()),
             ("OPT", simt_opt(bq, dh).into()),
+            ("PACK_KEYS", (PACK_KEYS as u32).into()),
         ],
         Variant::Coop { cm, sg, nsg, tk } => {
             let mut d = super::gemm::coop_defines(cm, sg);
@@ -162,6 +179,7 @@ pub fn defines(v: Variant, dh: usize) -> Vec<(&'static str, crate::gpu::Def)> {
                 ("CM", cm.into()),
                 ("SG", sg.into()),
                 ("NSG", nsg.into()),
+                ("PACK_KEYS", (PACK_KEYS as u32).into()),
             ]);
             d
         }
@@ -272,19 +290,19 @@ fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Res
     };
     let kk = key_with(kernel, defines(var, dh));
     if let Variant::Simt { tk, .. } | Variant::Coop { tk, .. } = var {
-        // llvmpipe stops a loop of one invocation after 65535 iterations: the key-tile loop
-        // runs ⌈keys per workgroup / tk⌉ times (several groups' keys when packed).
-        let rows = var.rows();
-        let keys = if nq >= rows {
-            nk
-        } else {
-            rows / nq.max(1) * nk
-        };
-        ensure_shape!(
-            keys.div_ceil(tk as usize) < 65535,
-            "attention",
-            "{keys} keys per workgroup exceed the kernel's loop limit"
-        );
+        if gpu.info.adapter.device_type == DeviceKind::Cpu {
+            // llvmpipe stops an invocation's loops after 65535 iterations in total: per key
+            // tile the tile kernels run a few runtime-bounded loops and element loops of DH4
+            // trips (unrolled when short); bound both.
+            let keys = packed(var, nq, nk) * nk;
+            let per_tile = 16 + 4 * dh.div_ceil(4);
+            ensure_shape!(
+                keys.div_ceil(tk as usize) * per_tile < 65535,
+                "attention",
+                "{keys} keys per workgroup at head dim {dh}: the {} kernel would exceed llvmpipe's loop limit (65535 iterations per invocation; SAMATCHER_ATTN=scalar runs it)",
+                var.choice().name()
+            );
+        }
     }
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     if nq.div_ceil(var.rows()) > maxd || spec.heads > maxd {
@@ -365,12 +383,7 @@ fn dispatch(
     p.ng = groups as u32;
     let p = &p;
     let rows = st.var.rows();
-    // Several groups per workgroup when a group has fewer queries than the tile's rows.
-    let pk = if st.var == Variant::Scalar || p.nq as usize >= rows {
-        1
-    } else {
-        rows / (p.nq as usize).max(1)
-    };
+    let pk = packed(st.var, p.nq as usize, p.nk as usize);
     let dummy = gpu.dummy()?;
     let ls = match spec.scale {
         AttnScale::Cosine { logit_scale } => logit_scale,
