@@ -366,6 +366,15 @@ pub trait Backend {
         mode: MaskSelect,
     ) -> Result<MaskSelection<Self::Tensor>>;
 
+    // ---- scheduling ------------------------------------------------------------------------------
+    /// Whether the model runs the two views of a pair as one batch of `2B` through the trunk
+    /// and the neck (they share every weight): half the launches of those stages, at twice
+    /// their activation peak. `false` runs them view by view (the same results) and stacks the
+    /// outputs; fuser and decoder always take both views as one batch. Default `true`.
+    fn batch_views(&self) -> bool {
+        true
+    }
+
     // ---- profiling -------------------------------------------------------------------------------
     /// Marks the start of a named stage (trunk, neck, fuser, decoder …) for timing.
     fn mark(&self, _label: &str) {}

@@ -15,9 +15,12 @@ use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
 
 const TOL: f64 = 1e-4;
 
-fn parity(file_name: &str, expect: SingleAttn) {
+/// `batch_views`: run trunk and neck on both views as one batch (the GPU's schedule) instead
+/// of view by view (the CPU backend's default); the same parity either way.
+fn parity(file_name: &str, expect: SingleAttn, batch_views: bool) {
     let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
-    let cpu = Cpu::new();
+    let cpu = Cpu::new().with_view_batching(batch_views);
+    eprintln!("{file_name}: views batched through trunk and neck: {batch_views}");
     let t0 = std::time::Instant::now();
     let model = SamMatcher::load(&cpu, &file, None).expect("load model from the golden file");
     let load_s = t0.elapsed().as_secs_f64();
@@ -129,10 +132,20 @@ fn parity(file_name: &str, expect: SingleAttn) {
 
 #[test]
 fn golden_tiny_flash() {
-    parity("tiny_flash_seed7", SingleAttn::Dot);
+    parity("tiny_flash_seed7", SingleAttn::Dot, false);
 }
 
 #[test]
 fn golden_tiny_cosine() {
-    parity("tiny_cosine_seed7", SingleAttn::Cosine);
+    parity("tiny_cosine_seed7", SingleAttn::Cosine, false);
+}
+
+#[test]
+fn golden_tiny_flash_views_batched() {
+    parity("tiny_flash_seed7", SingleAttn::Dot, true);
+}
+
+#[test]
+fn golden_tiny_cosine_views_batched() {
+    parity("tiny_cosine_seed7", SingleAttn::Cosine, true);
 }

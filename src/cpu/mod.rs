@@ -204,11 +204,21 @@ impl TensorLike for CpuTensor {
 #[derive(Debug, Default)]
 pub struct Cpu {
     marks: Mutex<Vec<(String, Instant)>>,
+    /// [`Backend::batch_views`]: `false` unless [`Cpu::with_view_batching`] sets it.
+    batch_views: bool,
 }
 
 impl Cpu {
     pub fn new() -> Self {
         Cpu::default()
+    }
+
+    /// Runs both views as one batch through trunk and neck ([`Backend::batch_views`]) instead of
+    /// view by view (the default: half the trunk's activation peak). The results are the same;
+    /// the tests compare the two schedules.
+    pub fn with_view_batching(mut self, on: bool) -> Self {
+        self.batch_views = on;
+        self
     }
 
     /// The stage marks recorded by [`Backend::mark`] since the last call, as
@@ -420,6 +430,13 @@ impl Backend for Cpu {
         }
         let _ = role;
         Ok(CpuTensor::new(shape.to_vec(), data.to_vec()))
+    }
+
+    /// View by view unless [`Cpu::with_view_batching`]: the reference keeps the trunk's
+    /// activation peak of one view (batching both views measured 2.97 GB peak RSS vs 2.20 GB
+    /// at the full config, 2 threads; PyTorch: 2.5 GB), and it gains nothing from fewer launches.
+    fn batch_views(&self) -> bool {
+        self.batch_views
     }
 
     fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {

@@ -237,20 +237,30 @@ impl<B: Backend> Decoder<B> {
         be.concat(&refs, 1)
     }
 
-    /// Runs both views as one batch of `2B` samples `[view 0 …, view 1 …]`.
+    /// Runs both views as one batch of `2B` samples `[view 0 …, view 1 …]`: the image
+    /// embeddings `e (2B, d, f, f)` and the high-resolution features `feat_s0`, `feat_s1` in
+    /// that batch order.
     pub fn forward(
         &self,
         be: &B,
         cfg: &Config,
-        emb: [&B::Tensor; 2],
-        feat_s0: [&B::Tensor; 2],
-        feat_s1: [&B::Tensor; 2],
+        e: &B::Tensor,
+        fs0: &B::Tensor,
+        fs1: &B::Tensor,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Output<B>> {
-        let e = be.concat(&[emb[0], emb[1]], 0)?;
+        if e.shape().len() != 4 || e.shape()[0] % 2 != 0 {
+            return Err(Error::shape(
+                "decoder",
+                format!(
+                    "image embeddings {:?} must be (2B, d, f, f): both views stacked",
+                    e.shape()
+                ),
+            ));
+        }
         let (n, d, fh, fw) = (e.shape()[0], e.shape()[1], e.shape()[2], e.shape()[3]);
         let bsz = n / 2;
-        let src = be.binary(&e, &self.dense_lemb, BinOp::Add)?;
+        let src = be.binary(e, &self.dense_lemb, BinOp::Add)?;
         let reps: Vec<&B::Tensor> = vec![&self.tokens0; n];
         let tokens = be.concat(&reps, 0)?;
         if rec.on() {
@@ -307,8 +317,6 @@ impl<B: Backend> Decoder<B> {
         }
         // Mask features.
         let s = be.permute(&be.reshape(&k, &[n, fh, fw, d])?, &[0, 3, 1, 2])?;
-        let fs1 = be.concat(&[feat_s1[0], feat_s1[1]], 0)?;
-        let fs0 = be.concat(&[feat_s0[0], feat_s0[1]], 0)?;
         let a = be.conv_transpose2x2(&s, &self.up0.w, Some(&self.up0.b))?;
         if a.shape() != fs1.shape() {
             return Err(Error::shape(
@@ -316,7 +324,7 @@ impl<B: Backend> Decoder<B> {
                 format!("upscaled {:?} vs feat_s1 {:?}", a.shape(), fs1.shape()),
             ));
         }
-        let a = be.binary(&a, &fs1, BinOp::Add)?;
+        let a = be.binary(&a, fs1, BinOp::Add)?;
         let a = be.unary(&self.up_ln.ln2d(be, &a, consts::LN2D_EPS)?, Unary::Gelu)?;
         let u = be.conv_transpose2x2(&a, &self.up3.w, Some(&self.up3.b))?;
         if u.shape() != fs0.shape() {
@@ -325,7 +333,7 @@ impl<B: Backend> Decoder<B> {
                 format!("upscaled {:?} vs feat_s0 {:?}", u.shape(), fs0.shape()),
             ));
         }
-        let u = be.unary(&be.binary(&u, &fs0, BinOp::Add)?, Unary::Gelu)?;
+        let u = be.unary(&be.binary(&u, fs0, BinOp::Add)?, Unary::Gelu)?;
         let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1)?;
         let uhq = be.unary(&self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS)?, Unary::Gelu)?;
         let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1)?;

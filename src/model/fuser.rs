@@ -3,7 +3,7 @@
 use super::config::{consts, Config, FuserBlockSpec};
 use super::schema::{self, SingleAttn};
 use super::weights::{HostTensor, Taker};
-use super::{up, Lin, Norm, Rec};
+use super::{up, Lin, Norm, Rec, Views};
 use crate::backend::{
     Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike, WinGrid, WindowAttn,
 };
@@ -285,55 +285,28 @@ impl<B: Backend> Fuser<B> {
         })
     }
 
-    /// Width interleaving: `X[y, 2x] = e0[y, x]`, `X[y, 2x+1] = e1[y, x]`.
-    fn interleave(&self, be: &B, e0: &B::Tensor, e1: &B::Tensor) -> Result<B::Tensor> {
-        let (b, l, c) = (e0.shape()[0], e0.shape()[1], e0.shape()[2]);
-        let f = self.feat;
-        let a = be.reshape(e0, &[b, f, f, 1, c])?;
-        let d = be.reshape(e1, &[b, f, f, 1, c])?;
-        let x = be.concat(&[&a, &d], 3)?;
-        be.reshape(&x, &[b, 2 * l, c])
-    }
-
-    fn deinterleave(&self, be: &B, x: &B::Tensor) -> Result<(B::Tensor, B::Tensor)> {
-        let (b, l2, c) = (x.shape()[0], x.shape()[1], x.shape()[2]);
-        let f = self.feat;
-        let x5 = be.reshape(x, &[b, f, f, 2, c])?;
-        let v0 = be.reshape(&be.narrow(&x5, 3, 0, 1)?, &[b, l2 / 2, c])?;
-        let v1 = be.reshape(&be.narrow(&x5, 3, 1, 1)?, &[b, l2 / 2, c])?;
-        Ok((v0, v1))
-    }
-
-    /// `l2_0, l2_1 (B, C, f, f)` → fused image embeddings `E0, E1 (B, C, f, f)`.
+    /// `l2 (2B, C, f, f)`, both views stacked along the batch (`[view 0 …, view 1 …]`) →
+    /// fused image embeddings `(2B, C, f, f)` in the same order.
     pub fn forward(
         &self,
         be: &B,
-        l2_0: &B::Tensor,
-        l2_1: &B::Tensor,
+        l2: &B::Tensor,
         rec: &mut Rec<'_, '_, B::Tensor>,
-    ) -> Result<(B::Tensor, B::Tensor)> {
+    ) -> Result<B::Tensor> {
         let f = self.feat;
-        let s = l2_0.shape().to_vec();
-        if s.len() != 4 || s[2] != f || s[3] != f || l2_1.shape() != s.as_slice() {
+        let s = l2.shape().to_vec();
+        if s.len() != 4 || s[0] % 2 != 0 || s[2] != f || s[3] != f {
             return Err(Error::shape(
                 "fuser",
-                format!(
-                    "inputs {:?} / {:?} must both be (B, C, {f}, {f})",
-                    s,
-                    l2_1.shape()
-                ),
+                format!("input {s:?} must be (2B, C, {f}, {f}): both views stacked"),
             ));
         }
-        let (b, c) = (s[0], s[1]);
-        let tokens = |x: &B::Tensor| -> Result<B::Tensor> {
-            let t = be.permute(x, &[0, 2, 3, 1])?;
-            be.reshape(&t, &[b, f * f, c])
-        };
-        let mut x0 = tokens(l2_0)?;
-        let mut x1 = tokens(l2_1)?;
+        let (b, c) = (s[0] / 2, s[1]);
+        let l = f * f;
+        let both = Views::both();
         if rec.on() {
-            rec.put("inter.fuser.in0", &x0);
-            rec.put("inter.fuser.in1", &x1);
+            let t = be.reshape(&be.permute(l2, &[0, 2, 3, 1])?, &[2 * b, l, c])?;
+            both.put(be, rec, |v| format!("inter.fuser.in{v}"), &t)?;
         }
         let off = if self.view_aware {
             consts::VIEW_OFFSET
@@ -341,8 +314,11 @@ impl<B: Backend> Fuser<B> {
             0.0
         };
         let rope_double = (0.0, off);
-        if !self.double.is_empty() {
-            let input = self.interleave(be, &x0, &x1)?;
+        // Tokens `(2B, f·f, C)`, view-major like the input.
+        let x = if !self.double.is_empty() {
+            // Width interleaving `X[b, y, 2x+v] = view v[b, y, x]` straight from NCHW: one copy.
+            let v5 = be.reshape(l2, &[2, b, c, f, f])?;
+            let input = be.reshape(&be.permute(&v5, &[1, 3, 4, 0, 2])?, &[b, 2 * l, c])?;
             let mut x = input.clone();
             for (i, stage) in self.double.iter().enumerate() {
                 if i == 0 && !self.seq0 {
@@ -368,27 +344,44 @@ impl<B: Backend> Fuser<B> {
                     }
                 }
             }
-            (x0, x1) = self.deinterleave(be, &x)?;
-        }
-        for (i, stage) in self.single.iter().enumerate() {
-            for (j, blk) in stage.iter().enumerate() {
-                x0 = blk.forward(be, &x0, (0.0, 0.0))?;
-                x1 = blk.forward(be, &x1, (off, off))?;
-                if rec.on() {
-                    rec.put(&format!("inter.fuser.single{i}.{j}.v0"), &x0);
-                    rec.put(&format!("inter.fuser.single{i}.{j}.v1"), &x1);
+            // De-interleave back to view-major: one copy.
+            let x5 = be.reshape(&x, &[b, f, f, 2, c])?;
+            be.reshape(&be.permute(&x5, &[3, 0, 1, 2, 4])?, &[2 * b, l, c])?
+        } else {
+            be.reshape(&be.permute(l2, &[0, 2, 3, 1])?, &[2 * b, l, c])?
+        };
+        let x = if self.single.iter().all(|st| st.is_empty()) {
+            x
+        } else if off == 0.0 {
+            // Both views run the same single blocks with the same RoPE: one batch.
+            let mut x = x;
+            for (i, stage) in self.single.iter().enumerate() {
+                for (j, blk) in stage.iter().enumerate() {
+                    x = blk.forward(be, &x, (0.0, 0.0))?;
+                    both.put(be, rec, |v| format!("inter.fuser.single{i}.{j}.v{v}"), &x)?;
                 }
             }
-        }
-        if rec.on() {
-            rec.put("inter.fuser.out0", &x0);
-            rec.put("inter.fuser.out1", &x1);
-        }
-        let embed = |x: &B::Tensor| -> Result<B::Tensor> {
-            let t = be.reshape(x, &[b, f, f, c])?;
-            be.permute(&t, &[0, 3, 1, 2])
+            x
+        } else {
+            // View-aware RoPE: view 1's positions are offset, so the views run one by one.
+            let mut x0 = be.narrow(&x, 0, 0, b)?;
+            let mut x1 = be.narrow(&x, 0, b, b)?;
+            drop(x);
+            for (i, stage) in self.single.iter().enumerate() {
+                for (j, blk) in stage.iter().enumerate() {
+                    x0 = blk.forward(be, &x0, (0.0, 0.0))?;
+                    x1 = blk.forward(be, &x1, (off, off))?;
+                    if rec.on() {
+                        rec.put(&format!("inter.fuser.single{i}.{j}.v0"), &x0);
+                        rec.put(&format!("inter.fuser.single{i}.{j}.v1"), &x1);
+                    }
+                }
+            }
+            be.concat(&[&x0, &x1], 0)?
         };
-        Ok((embed(&x0)?, embed(&x1)?))
+        both.put(be, rec, |v| format!("inter.fuser.out{v}"), &x)?;
+        let t = be.reshape(&x, &[2 * b, f, f, c])?;
+        be.permute(&t, &[0, 3, 1, 2])
     }
 }
 

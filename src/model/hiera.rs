@@ -2,7 +2,7 @@
 
 use super::config::{consts, Config, HieraBlockSpec};
 use super::weights::{HostTensor, Taker};
-use super::{up, up_as, Lin, Norm, Rec};
+use super::{up, up_as, Lin, Norm, Rec, Views};
 use crate::backend::{
     Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, ParamRole, TensorLike, WinGrid,
     WindowAttn,
@@ -88,21 +88,20 @@ impl<B: Backend> Trunk<B> {
         })
     }
 
-    /// One view: returns the four stage outputs, NCHW.
+    /// `imgs (V·B, 3, S, S)`, the views `views` stacked along the batch: returns the four stage
+    /// outputs, NCHW, in the same batch order.
     pub fn forward(
         &self,
         be: &B,
-        img: &B::Tensor,
-        v: usize,
+        imgs: &B::Tensor,
+        views: Views,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<B::Tensor>> {
-        let x = be.conv2d(img, &self.patch_w, Some(&self.patch_b), 4, 3)?;
+        let x = be.conv2d(imgs, &self.patch_w, Some(&self.patch_b), 4, 3)?;
         let x = be.permute(&x, &[0, 2, 3, 1])?;
-        if rec.on() {
-            rec.put(&format!("inter.trunk{v}.patch_embed"), &x);
-            if v == 0 {
-                rec.put("inter.trunk.pos_embed_full", &self.pos);
-            }
+        views.put(be, rec, |v| format!("inter.trunk{v}.patch_embed"), &x)?;
+        if views.first == 0 {
+            rec.put("inter.trunk.pos_embed_full", &self.pos);
         }
         if x.shape()[1..] != self.pos.shape()[1..] {
             return Err(Error::shape(
@@ -118,14 +117,11 @@ impl<B: Backend> Trunk<B> {
         let mut outs = Vec::with_capacity(4);
         for (i, blk) in self.blocks.iter().enumerate() {
             x = blk.forward(be, &x)?;
-            if rec.on() {
-                rec.put(&format!("inter.trunk{v}.block{i}"), &x);
-            }
+            views.put(be, rec, |v| format!("inter.trunk{v}.block{i}"), &x)?;
             if self.stage_ends.contains(&i) {
                 let s = be.permute(&x, &[0, 3, 1, 2])?;
-                if rec.on() {
-                    rec.put(&format!("inter.trunk{v}.stage{}", outs.len()), &s);
-                }
+                let k = outs.len();
+                views.put(be, rec, |v| format!("inter.trunk{v}.stage{k}"), &s)?;
                 outs.push(s);
             }
         }

@@ -222,6 +222,9 @@ impl<B: Backend> SamMatcher<B> {
     /// golden names (`inter.trunk0.block3`, `inter.fuser.double1.0`, `inter.dec.hs`, …). With a
     /// hook, the dead computations whose results the goldens record (the double-stage-0 blocks
     /// before the last, the object-score head) are also evaluated, only for the record.
+    ///
+    /// The two views run as one batch (one copy stacks them; [`SamMatcher::forward_stacked`]
+    /// takes them already stacked and saves that copy).
     pub fn forward_with(
         &self,
         be: &B,
@@ -229,14 +232,8 @@ impl<B: Backend> SamMatcher<B> {
         img1: &B::Tensor,
         hook: Option<Hook<'_, B::Tensor>>,
     ) -> Result<Output<B>> {
-        let s = self.cfg.image_size;
         for (n, t) in [("img0", img0), ("img1", img1)] {
-            let sh = t.shape();
-            if sh.len() != 4 || sh[1] != 3 || sh[2] != s || sh[3] != s || sh[0] == 0 {
-                return Err(Error::Input(format!(
-                    "{n} has shape {sh:?}; expected (B, 3, {s}, {s}) for image_size {s}"
-                )));
-            }
+            self.check_image_shape(n, t.shape())?;
         }
         if img0.shape() != img1.shape() {
             return Err(Error::Input(format!(
@@ -245,25 +242,120 @@ impl<B: Backend> SamMatcher<B> {
                 img1.shape()
             )));
         }
-        let mut rec = Rec { hook };
         be.mark("trunk");
-        let st0 = self.trunk.forward(be, img0, 0, &mut rec)?;
-        let st1 = self.trunk.forward(be, img1, 1, &mut rec)?;
-        be.mark("neck");
-        let n0 = self.neck.forward(be, &st0, 0, &mut rec)?;
-        drop(st0);
-        let n1 = self.neck.forward(be, &st1, 1, &mut rec)?;
-        drop(st1);
+        let imgs = be.concat(&[img0, img1], 0)?;
+        self.run(be, &imgs, hook)
+    }
+
+    /// [`SamMatcher::forward_with`] on both views stacked along the batch axis:
+    /// `imgs (2B, 3, S, S)` = `[img0 (B, …); img1 (B, …)]` (view 0's B images first).
+    pub fn forward_stacked(
+        &self,
+        be: &B,
+        imgs: &B::Tensor,
+        hook: Option<Hook<'_, B::Tensor>>,
+    ) -> Result<Output<B>> {
+        let sh = imgs.shape();
+        self.check_image_shape("the stacked views", sh)?;
+        if sh[0] % 2 != 0 {
+            return Err(Error::Input(format!(
+                "the stacked views have shape {sh:?}: the batch must be even (B pairs, view 0 \
+                 first, then view 1)"
+            )));
+        }
+        be.mark("trunk");
+        self.run(be, imgs, hook)
+    }
+
+    /// Checks that `sh` is a batch of images `(B, 3, S, S)` for this model (`n` names it).
+    pub fn check_image_shape(&self, n: &str, sh: &[usize]) -> Result<()> {
+        let s = self.cfg.image_size;
+        if sh.len() != 4 || sh[1] != 3 || sh[2] != s || sh[3] != s || sh[0] == 0 {
+            return Err(Error::Input(format!(
+                "{n} has shape {sh:?}; expected (B, 3, {s}, {s}) for image_size {s}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Both views as one batch `[view 0 …, view 1 …]` end to end (the model shares every
+    /// weight between the views; MODEL.md §2): trunk, neck, fuser and decoder each run once.
+    /// Where [`Backend::batch_views`] says no (the CPU reference: memory), trunk and neck run
+    /// view by view and their outputs are stacked.
+    fn run(
+        &self,
+        be: &B,
+        imgs: &B::Tensor,
+        hook: Option<Hook<'_, B::Tensor>>,
+    ) -> Result<Output<B>> {
+        let mut rec = Rec { hook };
+        let n = imgs.shape()[0];
+        let nk = if be.batch_views() {
+            let st = self.trunk.forward(be, imgs, Views::both(), &mut rec)?;
+            be.mark("neck");
+            self.neck.forward(be, &st, Views::both(), &mut rec)?
+        } else {
+            let mut outs = Vec::with_capacity(2);
+            for v in 0..2 {
+                be.mark("trunk");
+                let img = be.narrow(imgs, 0, v * n / 2, n / 2)?;
+                let st = self.trunk.forward(be, &img, Views::one(v), &mut rec)?;
+                drop(img);
+                be.mark("neck");
+                outs.push(self.neck.forward(be, &st, Views::one(v), &mut rec)?);
+            }
+            let cat = |f: fn(&neck::NeckOut<B::Tensor>) -> &B::Tensor| {
+                be.concat(&[f(&outs[0]), f(&outs[1])], 0)
+            };
+            neck::NeckOut {
+                feat_s0: cat(|o| &o.feat_s0)?,
+                feat_s1: cat(|o| &o.feat_s1)?,
+                level2: cat(|o| &o.level2)?,
+            }
+        };
         be.mark("fuser");
-        let (e0, e1) = self.fuser.forward(be, &n0.level2, &n1.level2, &mut rec)?;
+        let e = self.fuser.forward(be, &nk.level2, &mut rec)?;
         be.mark("decoder");
-        self.decoder.forward(
-            be,
-            &self.cfg,
-            [&e0, &e1],
-            [&n0.feat_s0, &n1.feat_s0],
-            [&n0.feat_s1, &n1.feat_s1],
-            &mut rec,
-        )
+        self.decoder
+            .forward(be, &self.cfg, &e, &nk.feat_s0, &nk.feat_s1, &mut rec)
+    }
+}
+
+/// Which views a batch holds: `count` equal batch slices, view `first + i` in slice `i`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Views {
+    pub first: usize,
+    pub count: usize,
+}
+
+impl Views {
+    pub fn both() -> Self {
+        Views { first: 0, count: 2 }
+    }
+    pub fn one(v: usize) -> Self {
+        Views { first: v, count: 1 }
+    }
+    /// Records `t` per view under `name(view)`: the batch slice of each view (a copy, made only
+    /// when a hook is on).
+    pub fn put<B: Backend>(
+        &self,
+        be: &B,
+        rec: &mut Rec<'_, '_, B::Tensor>,
+        name: impl Fn(usize) -> String,
+        t: &B::Tensor,
+    ) -> Result<()> {
+        if !rec.on() {
+            return Ok(());
+        }
+        if self.count == 1 {
+            rec.put(&name(self.first), t);
+            return Ok(());
+        }
+        let per = t.shape()[0] / self.count;
+        for i in 0..self.count {
+            let s = be.narrow(t, 0, i * per, per)?;
+            rec.put(&name(self.first + i), &s);
+        }
+        Ok(())
     }
 }

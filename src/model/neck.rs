@@ -1,7 +1,7 @@
 //! FPN neck (`image_encoder.neck`) and the decoder's high-resolution projections (MODEL.md §4).
 
 use super::weights::Taker;
-use super::{Conv, Rec};
+use super::{Conv, Rec, Views};
 use crate::backend::{Backend, BinOp, Interp, TensorLike};
 use crate::error::{Error, Result};
 
@@ -12,7 +12,7 @@ pub(crate) struct Neck<B: Backend> {
     conv_s1: Conv<B>,
 }
 
-/// The neck outputs of one view.
+/// The neck outputs, in the batch order of the trunk levels.
 pub(crate) struct NeckOut<T> {
     /// `conv_s0(L0)`, `(B, d/8, S/4, S/4)`.
     pub feat_s0: T,
@@ -38,12 +38,13 @@ impl<B: Backend> Neck<B> {
         be.conv2d(x, &c.w, Some(&c.b), 1, 0)
     }
 
-    /// `stages` = the trunk's four NCHW stage outputs of view `v`.
+    /// `stages` = the trunk's four NCHW stage outputs of the views `views` (stacked along the
+    /// batch).
     pub fn forward(
         &self,
         be: &B,
         stages: &[B::Tensor],
-        v: usize,
+        views: Views,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<NeckOut<B::Tensor>> {
         if stages.len() != 4 {
@@ -70,18 +71,14 @@ impl<B: Backend> Neck<B> {
         let p2 = be.binary(&lat2, &td, BinOp::Add)?;
         let p1 = Self::conv(be, &self.lat[2], &stages[1])?;
         let p0 = Self::conv(be, &self.lat[3], &stages[0])?;
-        if rec.on() {
-            rec.put(&format!("inter.neck{v}.level0"), &p0);
-            rec.put(&format!("inter.neck{v}.level1"), &p1);
-            rec.put(&format!("inter.neck{v}.level2"), &p2);
-        }
+        views.put(be, rec, |v| format!("inter.neck{v}.level0"), &p0)?;
+        views.put(be, rec, |v| format!("inter.neck{v}.level1"), &p1)?;
+        views.put(be, rec, |v| format!("inter.neck{v}.level2"), &p2)?;
         let feat_s0 = Self::conv(be, &self.conv_s0, &p0)?;
         let feat_s1 = Self::conv(be, &self.conv_s1, &p1)?;
-        if rec.on() {
-            rec.put(&format!("inter.fpn{v}.level0"), &feat_s0);
-            rec.put(&format!("inter.fpn{v}.level1"), &feat_s1);
-            rec.put(&format!("inter.fpn{v}.level2"), &p2);
-        }
+        views.put(be, rec, |v| format!("inter.fpn{v}.level0"), &feat_s0)?;
+        views.put(be, rec, |v| format!("inter.fpn{v}.level1"), &feat_s1)?;
+        views.put(be, rec, |v| format!("inter.fpn{v}.level2"), &p2)?;
         Ok(NeckOut {
             feat_s0,
             feat_s1,

@@ -224,12 +224,15 @@ impl<B: EngineBackend> Engine<B> {
         );
         let t1 = Instant::now();
         let s = pre.image_size;
-        let x0 = self.be.upload(&[1, 3, s, s], &p0.data)?;
-        let x1 = self.be.upload(&[1, 3, s, s], &p1.data)?;
-        drop((p0.data, p1.data));
+        // Both views as one upload `(2, 3, S, S)`: the model runs them as one batch.
+        let mut both = p0.data;
+        both.extend_from_slice(&p1.data);
+        drop(p1.data);
+        let x = self.be.upload(&[2, 3, s, s], &both)?;
+        drop(both);
         self.be.finish()?;
         let t2 = Instant::now();
-        let out = model.net.forward(&self.be, &x0, &x1)?;
+        let out = model.net.forward_stacked(&self.be, &x, None)?;
         // Reading a small output flushes and waits for the whole forward.
         let _ = self.be.download(&out.boxes1)?;
         let t3 = Instant::now();
@@ -304,9 +307,25 @@ pub fn forward_host<B: Backend>(
     }
     crate::finite::check_values("input.img0", &img0.data)?;
     crate::finite::check_values("input.img1", &img1.data)?;
-    let x0 = be.upload(&img0.shape, &img0.data)?;
-    let x1 = be.upload(&img1.shape, &img1.data)?;
-    let out = net.forward_with(be, &x0, &x1, hook)?;
+    for (n, t) in [("img0", img0), ("img1", img1)] {
+        net.check_image_shape(n, &t.shape)?;
+        if t.data.len() != t.shape.iter().product::<usize>() {
+            return Err(Error::Input(format!(
+                "{n} holds {} values for shape {:?}",
+                t.data.len(),
+                t.shape
+            )));
+        }
+    }
+    // Both views as one upload `(2B, 3, S, S)`, view 0 first: the model runs them as one batch.
+    let mut shape = img0.shape.clone();
+    shape[0] *= 2;
+    let mut both = Vec::with_capacity(img0.data.len() + img1.data.len());
+    both.extend_from_slice(&img0.data);
+    both.extend_from_slice(&img1.data);
+    let x = be.upload(&shape, &both)?;
+    drop(both);
+    let out = net.forward_stacked(be, &x, hook)?;
     let get = |n: &str, t: &B::Tensor| -> Result<HostTensor> {
         let d = be.download(t)?;
         crate::finite::check_values(&format!("the model's {n}"), &d)?;
