@@ -626,3 +626,45 @@ fn f16_tensors_convert_and_mismatches_are_errors() {
     let e = g.conv2d(&cx, &cw, None, 1, 0).unwrap_err().to_string();
     assert!(e.contains("wrong dtype"), "{e}");
 }
+
+/// A permute that moves only size-1 axes keeps the element order: the GPU returns the same
+/// storage under the new shape (no copy) and the values equal the CPU permute; a permute that
+/// moves a longer axis still copies.
+#[test]
+fn permute_of_size_one_axes_is_a_view() {
+    use samatcher::backend::Backend;
+    let Some(g) = gpu() else {
+        return;
+    };
+    let cpu = Cpu::new();
+    let s = seed();
+    println!("seed {s}");
+    let mut x = s | 1;
+    let mut next = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+    };
+    for (shape, perm, view) in [
+        (vec![2, 1, 7], vec![1, 0, 2], true),
+        (vec![1, 3, 1, 5], vec![2, 0, 1, 3], true),
+        (vec![2, 3, 1, 5], vec![0, 2, 1, 3], true),
+        (vec![2, 1, 7], vec![2, 1, 0], false),
+        (vec![1, 3, 5], vec![0, 2, 1], false),
+    ] {
+        let n: usize = shape.iter().product();
+        let d: Vec<f32> = (0..n).map(|_| next()).collect();
+        let xg = g.upload(&shape, &d).unwrap();
+        let yg = g.permute(&xg, &perm).unwrap();
+        let yc = cpu.permute(&cpu.upload(&shape, &d).unwrap(), &perm).unwrap();
+        use samatcher::backend::TensorLike;
+        assert_eq!(yg.shape(), yc.shape(), "{shape:?} {perm:?}");
+        assert_eq!(
+            g.download(&yg).unwrap(),
+            yc.data(),
+            "{shape:?} permuted by {perm:?}"
+        );
+        assert_eq!(yg.same_storage(&xg), view, "{shape:?} {perm:?}: view");
+    }
+}

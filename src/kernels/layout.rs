@@ -166,9 +166,20 @@ fn collapse(
     (sh, is, os)
 }
 
+/// Whether `perm` keeps the order of every axis longer than 1 (it moves only size-1 axes), so
+/// that the permuted tensor has the same element order: a reshape.
+pub(crate) fn order_preserving(shape: &[usize], perm: &[usize]) -> bool {
+    let kept: Vec<usize> = perm.iter().copied().filter(|&a| shape[a] > 1).collect();
+    kept.windows(2).all(|w| w[0] < w[1])
+}
+
 pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
     let osh = crate::shape::permute(x.shape(), perm)?;
     let ish = x.shape();
+    if x.dtype() == crate::gpu::DType::F32 && order_preserving(ish, perm) {
+        // Only size-1 axes move (e.g. `(2, 1, k)` → `(1, 2, k)`): same storage, no copy.
+        return Ok(x.with_shape(osh));
+    }
     let ist = strides(ish);
     let ost = strides(&osh);
     let y = gpu.empty(&osh)?;

@@ -3,9 +3,9 @@
 use super::config::{consts, Config};
 use super::schema::PE_MATRIX;
 use super::weights::{HostTensor, Taker};
-use super::{up, Conv, Lin, Norm, Output, Rec};
+use super::{up, up_as, Conv, Lin, Norm, Output, Rec};
 use crate::backend::{
-    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, TensorLike, Unary,
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, ParamRole, TensorLike, Unary,
 };
 use crate::error::{Error, Result};
 
@@ -38,6 +38,29 @@ struct AttnMod<B: Backend> {
     inner: usize,
 }
 
+/// Multi-head attention of projected q/k/v column ranges, then `out_proj` (+ residual).
+fn attend<B: Backend>(
+    be: &B,
+    q: Cols<'_, B::Tensor>,
+    k: Cols<'_, B::Tensor>,
+    v: Cols<'_, B::Tensor>,
+    inner: usize,
+    out: &Lin<B>,
+    res: Option<&B::Tensor>,
+) -> Result<B::Tensor> {
+    let heads = consts::TWOWAY_HEADS;
+    let hd = inner / heads;
+    let spec = AttnSpec {
+        heads,
+        head_dim: hd,
+        scale: AttnScale::Dot(1.0 / (hd as f32).sqrt()),
+        rope: None,
+        mask: None,
+    };
+    let o = be.attention(q, k, v, &spec)?;
+    out.fwd(be, &o, Act::None, res)
+}
+
 impl<B: Backend> AttnMod<B> {
     fn load(be: &B, tk: &Taker<'_>, p: &str, inner: usize) -> Result<Self> {
         Ok(AttnMod {
@@ -60,28 +83,117 @@ impl<B: Backend> AttnMod<B> {
         let qp = self.q.fwd(be, q, Act::None, None)?;
         let kp = self.k.fwd(be, k, Act::None, None)?;
         let vp = self.v.fwd(be, v, Act::None, None)?;
-        let heads = consts::TWOWAY_HEADS;
-        let hd = self.inner / heads;
-        let spec = AttnSpec {
-            heads,
-            head_dim: hd,
-            scale: AttnScale::Dot(1.0 / (hd as f32).sqrt()),
-            rope: None,
-            mask: None,
-        };
         let n = self.inner;
-        let o = be.attention(
+        attend(
+            be,
             Cols::new(&qp, 0, n),
             Cols::new(&kp, 0, n),
             Cols::new(&vp, 0, n),
-            &spec,
-        )?;
-        self.out.fwd(be, &o, Act::None, res)
+            n,
+            &self.out,
+            res,
+        )
+    }
+}
+
+/// The TwoWayTransformer's token self-attention with the projections that read one input
+/// fused at load into one linear over their stacked rows: `[q; k; v]` when q, k and v read the
+/// same tensor (the first layer, without PE), else `[q; k]` (both read `tokens + PE`) and v.
+/// The attention reads the column ranges of the fused output (same values, fewer launches).
+struct SelfAttn<B: Backend> {
+    /// `[q; k; v]` (no `v`) or `[q; k]`.
+    fused: Lin<B>,
+    v: Option<Lin<B>>,
+    out: Lin<B>,
+    inner: usize,
+}
+
+/// One linear from the rows of the `names` projections of `p` stacked in that order.
+fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, p: &str, names: &[&str]) -> Result<Lin<B>> {
+    let (mut w, mut b) = (Vec::new(), Vec::new());
+    let (mut rows, mut cols) = (0, None);
+    for n in names {
+        let wt = tk.get(&format!("{p}.{n}.weight"))?;
+        let bt = tk.get(&format!("{p}.{n}.bias"))?;
+        let k = wt.shape.get(1).copied();
+        if wt.shape.len() != 2 || (cols.is_some() && cols != k) || bt.shape != [wt.shape[0]] {
+            return Err(Error::Weights(format!(
+                "{p}.{n}: weight {:?} / bias {:?} cannot be stacked with the other projections",
+                wt.shape, bt.shape
+            )));
+        }
+        cols = k;
+        rows += wt.shape[0];
+        w.extend(wt.data);
+        b.extend(bt.data);
+    }
+    let k = cols.unwrap_or(0);
+    Ok(Lin {
+        w: up_as(be, HostTensor::new(vec![rows, k], w), ParamRole::LinearWeight)?,
+        b: Some(up(be, HostTensor::new(vec![rows], b))?),
+    })
+}
+
+impl<B: Backend> SelfAttn<B> {
+    fn load(be: &B, tk: &Taker<'_>, p: &str, inner: usize, v_apart: bool) -> Result<Self> {
+        let (fused, v) = if v_apart {
+            (
+                stacked_lin(be, tk, p, &["q_proj", "k_proj"])?,
+                Some(Lin::load(be, tk, &format!("{p}.v_proj"))?),
+            )
+        } else {
+            (stacked_lin(be, tk, p, &["q_proj", "k_proj", "v_proj"])?, None)
+        };
+        Ok(SelfAttn {
+            fused,
+            v,
+            out: Lin::load(be, tk, &format!("{p}.out_proj"))?,
+            inner,
+        })
+    }
+
+    /// q and k projected from `qk`; v from `v` (`None`: from `qk` too, the `[q; k; v]` form).
+    fn fwd(
+        &self,
+        be: &B,
+        qk: &B::Tensor,
+        v: Option<&B::Tensor>,
+        res: Option<&B::Tensor>,
+    ) -> Result<B::Tensor> {
+        let n = self.inner;
+        let f = self.fused.fwd(be, qk, Act::None, None)?;
+        match (&self.v, v) {
+            (None, None) => attend(
+                be,
+                Cols::new(&f, 0, n),
+                Cols::new(&f, n, n),
+                Cols::new(&f, 2 * n, n),
+                n,
+                &self.out,
+                res,
+            ),
+            (Some(lv), Some(v)) => {
+                let vp = lv.fwd(be, v, Act::None, None)?;
+                attend(
+                    be,
+                    Cols::new(&f, 0, n),
+                    Cols::new(&f, n, n),
+                    Cols::new(&vp, 0, n),
+                    n,
+                    &self.out,
+                    res,
+                )
+            }
+            _ => Err(Error::shape(
+                "decoder",
+                "self-attention called with another input split than it was loaded for",
+            )),
+        }
     }
 }
 
 struct Layer<B: Backend> {
-    self_attn: AttnMod<B>,
+    self_attn: SelfAttn<B>,
     norm1: Norm<B>,
     t2i: AttnMod<B>,
     norm2: Norm<B>,
@@ -167,7 +279,8 @@ impl<B: Backend> Decoder<B> {
         for l in 0..consts::TWOWAY_DEPTH {
             let p = format!("{md}.transformer.layers.{l}");
             layers.push(Layer {
-                self_attn: AttnMod::load(be, tk, &format!("{p}.self_attn"), d)?,
+                // The first layer has no PE on its queries: q, k, v all read the tokens.
+                self_attn: SelfAttn::load(be, tk, &format!("{p}.self_attn"), d, l != 0)?,
                 norm1: Norm::load(be, tk, &format!("{p}.norm1"))?,
                 t2i: AttnMod::load(be, tk, &format!("{p}.cross_attn_token_to_image"), ci)?,
                 norm2: Norm::load(be, tk, &format!("{p}.norm2"))?,
@@ -274,10 +387,10 @@ impl<B: Backend> Decoder<B> {
         let kpe = &self.pe_tokens;
         for layer in &self.layers {
             q = if layer.skip_first_layer_pe {
-                layer.self_attn.fwd(be, &q, &q, &q, None)?
+                layer.self_attn.fwd(be, &q, None, None)?
             } else {
                 let qq = be.binary(&q, &tokens, BinOp::Add)?;
-                layer.self_attn.fwd(be, &qq, &qq, &q, Some(&q))?
+                layer.self_attn.fwd(be, &qq, Some(&q), Some(&q))?
             };
             q = layer.norm1.ln(be, &q, consts::TWOWAY_LN_EPS)?;
             let qq = be.binary(&q, &tokens, BinOp::Add)?;
