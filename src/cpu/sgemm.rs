@@ -37,9 +37,29 @@ const MC: usize = MR * 12;
 /// Columns of C per L2-resident slice (a multiple of NR).
 const NCB: usize = 256;
 
-/// Whether this CPU runs this GEMM.
+/// Whether this CPU runs this GEMM (AVX-512F, and `prefetchw`, which every AVX-512 CPU has).
 pub(crate) fn available() -> bool {
-    vmath::avx512()
+    vmath::avx512() && prefetchw_supported()
+}
+
+/// CPUID `0x8000_0001` ECX bit 8 (`PRFCHW`, "3DNowPrefetch"): the `prefetchw` instruction.
+fn prefetchw_supported() -> bool {
+    static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *OK.get_or_init(|| {
+        // CPUID is available on every x86-64 CPU; the extended leaf is checked first.
+        __cpuid(0x8000_0000).eax >= 0x8000_0001 && __cpuid(0x8000_0001).ecx & (1 << 8) != 0
+    })
+}
+
+/// `prefetchw [p]`: fetch the line holding `p` for writing (no architectural effect; never
+/// faults). `std::arch`'s `_MM_HINT_ET0` emits a plain `prefetcht0` without the (unstable)
+/// `prfchw` target feature, hence the asm.
+///
+/// # Safety
+/// Only on a CPU where [`prefetchw_supported`] holds.
+#[inline(always)]
+unsafe fn prefetchw(p: *const i8) {
+    std::arch::asm!("prefetchw [{}]", in(reg) p, options(nostack, preserves_flags, readonly));
 }
 
 /// `B (k×n)` packed for the micro-kernel: element `(p, j)` at
@@ -337,32 +357,37 @@ unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, bu
 }
 
 /// `dst[p·14 + i] = src[i·ld + p]` for `i < rows ≤ 14`, `p < kc` (rows past `rows` are left
-/// as they are): 16×16 register transposes, 16 values of `p` at a time.
+/// as they are): 16×16 register transposes, 16 values of `p` at a time. The row loads and the
+/// column stores have constant trip counts (masks select the valid ones), so the 16 vectors
+/// stay in registers instead of going through the stack.
 ///
 /// # Safety
 /// `src` rows `0..rows` hold `kc` values each; `dst` holds `kc·14` values.
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_rows_t(src: *const f32, ld: usize, rows: usize, kc: usize, dst: *mut f32) {
+    let sm: __mmask16 = ((1u32 << rows.min(MR)) - 1) as u16;
     let mut p = 0;
     while p < kc {
         let w = (kc - p).min(16);
-        let lm: __mmask16 = if w == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << w) - 1) as u16
-        };
+        let lm: __mmask16 = ((1u32 << w) - 1) as u16;
         let mut r = [_mm512_setzero_ps(); 16];
-        for (i, ri) in r.iter_mut().enumerate().take(rows) {
-            *ri = _mm512_maskz_loadu_ps(lm, src.add(i * ld + p));
+        #[allow(clippy::needless_range_loop)]
+        for i in 0..MR {
+            if i < rows {
+                r[i] = _mm512_maskz_loadu_ps(lm, src.add(i * ld + p));
+            }
         }
         let t = transpose16(r);
-        let sm: __mmask16 = if rows == MR {
-            0x3FFF
+        if w == 16 {
+            for (q, tq) in t.iter().enumerate() {
+                _mm512_mask_storeu_ps(dst.add((p + q) * MR), sm, *tq);
+            }
         } else {
-            ((1u32 << rows) - 1) as u16
-        };
-        for (q, tq) in t.iter().enumerate().take(w) {
-            _mm512_mask_storeu_ps(dst.add((p + q) * MR), sm, *tq);
+            for (q, tq) in t.iter().enumerate() {
+                if q < w {
+                    _mm512_mask_storeu_ps(dst.add((p + q) * MR), sm, *tq);
+                }
+            }
         }
         p += 16;
     }
@@ -491,19 +516,43 @@ unsafe fn kernel(
     let mut acc = [[_mm512_setzero_ps(); 2]; MR];
     let mut ap = a;
     let mut bp = b;
-    for _ in 0..kc {
-        let b0 = _mm512_loadu_ps(bp);
-        let b1 = _mm512_loadu_ps(bp.add(16));
-        macro_rules! row {
-            ($($r:literal)*) => {$(
-                let av = _mm512_set1_ps(*ap.add($r));
-                acc[$r][0] = _mm512_fmadd_ps(av, b0, acc[$r][0]);
-                acc[$r][1] = _mm512_fmadd_ps(av, b1, acc[$r][1]);
-            )*};
+    macro_rules! rows {
+        ($b0:ident, $b1:ident; $($r:literal)*) => {$(
+            let av = _mm512_set1_ps(*ap.add($r));
+            acc[$r][0] = _mm512_fmadd_ps(av, $b0, acc[$r][0]);
+            acc[$r][1] = _mm512_fmadd_ps(av, $b1, acc[$r][1]);
+        )*};
+    }
+    macro_rules! step {
+        () => {
+            let b0 = _mm512_loadu_ps(bp);
+            let b1 = _mm512_loadu_ps(bp.add(16));
+            rows!(b0, b1; 0 1 2 3 4 5 6 7 8 9 10 11 12 13);
+            ap = ap.add(MR);
+            bp = bp.add(NR);
+        };
+    }
+    // The first `mr` steps each prefetch one row of the C tile (for writing: its lines are
+    // then owned by the time the epilogue stores, instead of each store waiting for a
+    // read-for-ownership from memory) and, in the last pass, of the residual. A row of the
+    // tile spans at most three 64-byte lines (`j`, `j + 16`, `j + 31`).
+    let pre = mr.min(kc);
+    let res = last && !ptrs.res.is_null();
+    for r in 0..pre {
+        let cp = ptrs.c.wrapping_add((i + r) * ptrs.ldc + j) as *const i8;
+        prefetchw(cp);
+        prefetchw(cp.wrapping_add(64));
+        prefetchw(cp.wrapping_add(124));
+        if res {
+            let rp = ptrs.res.wrapping_add((i + r) * ptrs.ldr + j) as *const i8;
+            _mm_prefetch::<_MM_HINT_T0>(rp);
+            _mm_prefetch::<_MM_HINT_T0>(rp.wrapping_add(64));
+            _mm_prefetch::<_MM_HINT_T0>(rp.wrapping_add(124));
         }
-        row!(0 1 2 3 4 5 6 7 8 9 10 11 12 13);
-        ap = ap.add(MR);
-        bp = bp.add(NR);
+        step!();
+    }
+    for _ in pre..kc {
+        step!();
     }
     let (m0, m1) = masks(nr);
     let alpha = _mm512_set1_ps(epi.alpha);
