@@ -657,7 +657,9 @@ fn permute_of_size_one_axes_is_a_view() {
         let d: Vec<f32> = (0..n).map(|_| next()).collect();
         let xg = g.upload(&shape, &d).unwrap();
         let yg = g.permute(&xg, &perm).unwrap();
-        let yc = cpu.permute(&cpu.upload(&shape, &d).unwrap(), &perm).unwrap();
+        let yc = cpu
+            .permute(&cpu.upload(&shape, &d).unwrap(), &perm)
+            .unwrap();
         use samatcher::backend::TensorLike;
         assert_eq!(yg.shape(), yc.shape(), "{shape:?} {perm:?}");
         assert_eq!(

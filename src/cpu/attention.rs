@@ -50,13 +50,24 @@ fn gather(
     d: usize,
     rope: Option<&RopeTable>,
     normalize: bool,
+    map: Option<TokenMap<'_>>,
 ) -> Vec<f32> {
-    let cw = c.t.shape()[2];
+    let cw = c.t.shape()[c.t.shape().len() - 1];
     let data = c.t.data();
     let mut out = vec![0f32; (r1 - r0) * d];
+    let zeros = vec![0f32; if map.is_some() { d } else { 0 }];
+    let col = c.start + h * d;
     for (ri, p) in (r0..r1).enumerate() {
-        let s = (g * n + p) * cw + c.start + h * d;
-        let src = &data[s..s + d];
+        let src = match map {
+            None => {
+                let s = (g * n + p) * cw + col;
+                &data[s..s + d]
+            }
+            Some(m) => match m.rows[g * n + p] {
+                PAD => m.pad.map_or(&zeros[..], |pr| &pr[col..col + d]),
+                r => &data[r as usize * cw + col..r as usize * cw + col + d],
+            },
+        };
         let row = &mut out[ri * d..(ri + 1) * d];
         match rope {
             Some(t) => t.apply(p, src, row),
@@ -73,6 +84,27 @@ fn gather(
         }
     }
     out
+}
+
+/// A padded token in a [`TokenMap`].
+pub(super) const PAD: u32 = u32::MAX;
+
+/// Where the tokens of windowed attention live when the windows are not partitioned into copies:
+/// token `p` of window `g` is row `rows[g·n + p]` of the (un-partitioned) tensor, or [`PAD`]: a
+/// padded token, whose values are the `pad` row (a full tensor row), or zeros.
+#[derive(Clone, Copy)]
+pub(super) struct TokenMap<'a> {
+    pub rows: &'a [u32],
+    pub pad: Option<&'a [f32]>,
+}
+
+/// The windowed form of [`attend`]: the q map also places each output row (padded q tokens
+/// are computed and dropped, as the reference's unpartition drops them); `out_rows` rows out.
+#[derive(Clone, Copy)]
+pub(super) struct Windowed<'a> {
+    pub q: TokenMap<'a>,
+    pub kv: TokenMap<'a>,
+    pub out_rows: usize,
 }
 
 /// One head of `c` for rows `r0..r1`: a contiguous copy when RoPE or normalisation apply,
@@ -115,9 +147,10 @@ fn head<'a>(
     d: usize,
     rope: Option<&RopeTable>,
     normalize: bool,
+    map: Option<TokenMap<'_>>,
 ) -> Head<'a> {
-    if rope.is_some() || normalize {
-        return Head::Owned(gather(c, g, n, r0, r1, h, d, rope, normalize));
+    if rope.is_some() || normalize || map.is_some() {
+        return Head::Owned(gather(c, g, n, r0, r1, h, d, rope, normalize, map));
     }
     let cw = c.t.shape()[2];
     let t: &'a CpuTensor = c.t;
@@ -254,6 +287,8 @@ struct Task<'a> {
     cosine: bool,
     sc: f32,
     mask: Option<(usize, &'a [f32])>,
+    qmap: Option<TokenMap<'a>>,
+    kvmap: Option<TokenMap<'a>>,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -274,8 +309,8 @@ impl Task<'_> {
         use super::sgemm::{sgemm, Epilogue, PackedB, MR};
         use super::vmath;
         let (gi, h, nq, nk, d) = (self.gi, self.h, self.nq, self.nk, self.d);
-        let kh = head(k, gi, nk, 0, nk, h, d, self.rope, self.cosine);
-        let vh = head(v, gi, nk, 0, nk, h, d, None, false);
+        let kh = head(k, gi, nk, 0, nk, h, d, self.rope, self.cosine, self.kvmap);
+        let vh = head(v, gi, nk, 0, nk, h, d, None, false, self.kvmap);
         let pk = PackedB::pack(kh.mat_t(d), d, nk)?;
         let pv = PackedB::pack(vh.mat(d), nk, d)?;
         let kb = if nk <= 1024 { nk.max(1) } else { 512 };
@@ -288,7 +323,7 @@ impl Task<'_> {
         while r0 < q1 {
             let r1 = (r0 + qb).min(q1);
             let m = r1 - r0;
-            let qh = head(q, gi, nq, r0, r1, h, d, self.rope, self.cosine);
+            let qh = head(q, gi, nq, r0, r1, h, d, self.rope, self.cosine, self.qmap);
             let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
             mx[..m].fill(f32::NEG_INFINITY);
             l[..m].fill(0.0);
@@ -373,9 +408,29 @@ pub(super) fn attention(
     spec: &AttnSpec<'_, CpuTensor>,
 ) -> Result<CpuTensor> {
     let out = crate::shape::attention_of(&q, &k, &v, spec)?;
-    let (heads, d) = (spec.heads, spec.head_dim);
-    let (g, nq, width) = (out[0], out[1], out[2]);
+    let (g, nq) = (out[0], out[1]);
     let nk = k.t.shape()[1];
+    let data = attend(&q, &k, &v, spec, g, nq, nk, None)?;
+    Ok(CpuTensor::new(out, data))
+}
+
+/// Multi-head attention of `g` groups of `nq` queries and `nk` keys: `(g·nq, heads·d)` values,
+/// or with `win` the windowed form (tokens addressed through its maps; `out_rows` rows out).
+/// The operands' shapes were checked by the caller.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn attend(
+    q: &Cols<'_, CpuTensor>,
+    k: &Cols<'_, CpuTensor>,
+    v: &Cols<'_, CpuTensor>,
+    spec: &AttnSpec<'_, CpuTensor>,
+    g: usize,
+    nq: usize,
+    nk: usize,
+    win: Option<Windowed<'_>>,
+) -> Result<Vec<f32>> {
+    let (heads, d) = (spec.heads, spec.head_dim);
+    let width = heads * d;
+    let (qmap, kvmap) = (win.map(|w| w.q), win.map(|w| w.kv));
     let rope = spec.rope.as_ref().map(|r| RopeTable::new(r, d, nq.max(nk)));
     // Per-head logit multiplier.
     let (scales, cosine): (Vec<f32>, bool) = match spec.scale {
@@ -393,8 +448,9 @@ pub(super) fn attention(
         }
     };
     let mask = spec.mask.map(|m| (m.shape()[0], m.data()));
+    let out_rows = win.map_or(g * nq, |w| w.out_rows);
     if g == 0 || nq == 0 {
-        return Ok(CpuTensor::new(vec![g, nq, width], Vec::new()));
+        return Ok(vec![0f32; out_rows * width]);
     }
     let q_block = (BLOCK_ELEMS / nk.max(1)).clamp(8, 256);
     // Tasks: (group, head, query range); K and V are prepared once per task.
@@ -426,19 +482,21 @@ pub(super) fn attention(
                     cosine,
                     sc: scales[h],
                     mask,
+                    qmap,
+                    kvmap,
                 };
                 t.run(&q, &k, &v, q0, q1, &mut out)?;
                 return Ok((gi, h, q0, out));
             }
-            let kh = head(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine);
-            let vh = head(&v, gi, nk, 0, nk, h, d, None, false);
+            let kh = head(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine, kvmap);
+            let vh = head(&v, gi, nk, 0, nk, h, d, None, false, kvmap);
             let sc = scales[h];
             let mut s = vec![0f32; q_block.min(q1 - q0) * nk];
             let mut r0 = q0;
             while r0 < q1 {
                 let r1 = (r0 + q_block).min(q1);
                 let m = r1 - r0;
-                let qh = head(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine);
+                let qh = head(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine, qmap);
                 let s = &mut s[..m * nk];
                 gemm(
                     m,
@@ -481,13 +539,22 @@ pub(super) fn attention(
             Ok((gi, h, q0, out))
         })
         .collect();
-    let mut out = vec![0f32; g * nq * width];
+    // Every element is written below (the heads tile the width; with windows, every grid row
+    // is one window token): a pooled buffer will do.
+    let mut out = super::out_buf(out_rows * width);
     for r in results {
         let (gi, h, r0, o) = r?;
         for (i, row) in o.chunks(d).enumerate() {
-            let s = (gi * nq + r0 + i) * width + h * d;
+            let dst = match qmap {
+                None => gi * nq + r0 + i,
+                Some(m) => match m.rows[gi * nq + r0 + i] {
+                    PAD => continue,
+                    r => r as usize,
+                },
+            };
+            let s = dst * width + h * d;
             out[s..s + d].copy_from_slice(row);
         }
     }
-    Ok(CpuTensor::new(vec![g, nq, width], out))
+    Ok(out)
 }

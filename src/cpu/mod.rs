@@ -462,7 +462,7 @@ impl Backend for Cpu {
         let inner = out_shape[rank - 1];
         let inner_stride = src_strides[rank - 1];
         let src = x.data();
-        let mut out = vec![0f32; x.numel()];
+        let mut out = out_buf(x.numel());
         par_rows(&mut out, inner, |row, chunk| {
             let mut rem = row;
             let mut off = 0;
@@ -485,7 +485,7 @@ impl Backend for Cpu {
         shape[axis] = len;
         let block = len * inner;
         let src = x.data();
-        let mut out = vec![0f32; outer * block];
+        let mut out = out_buf(outer * block);
         par_rows(&mut out, block, |o, dst| {
             let s = o * n * inner + start * inner;
             dst.copy_from_slice(&src[s..s + block]);
@@ -508,7 +508,7 @@ impl Backend for Cpu {
         let mut shape = first.clone();
         shape[axis] = total;
         let row = total * inner;
-        let mut out = vec![0f32; outer * row];
+        let mut out = out_buf(outer * row);
         par_rows(&mut out, row, |o, dst| {
             let mut at = 0;
             for t in xs {
@@ -541,7 +541,7 @@ impl Backend for Cpu {
 
     fn unary(&self, x: &CpuTensor, op: Unary) -> Result<CpuTensor> {
         let src = x.data();
-        let mut out = vec![0f32; src.len()];
+        let mut out = out_buf(src.len());
         par_rows(&mut out, CHUNK, |c, dst| {
             let s = &src[c * CHUNK..c * CHUNK + dst.len()];
             match op {
@@ -580,7 +580,7 @@ impl Backend for Cpu {
             BinOp::Mul => |x, y| x * y,
         };
         let (ad, bd) = (a.data(), b.data());
-        let mut out = vec![0f32; a.numel()];
+        let mut out = out_buf(a.numel());
         par_rows(&mut out, nb.max(1), |r, dst| {
             let s = r * nb;
             for (j, o) in dst.iter_mut().enumerate() {
@@ -592,7 +592,7 @@ impl Backend for Cpu {
 
     fn affine(&self, x: &CpuTensor, scale: f32, bias: f32) -> Result<CpuTensor> {
         let src = x.data();
-        let mut out = vec![0f32; src.len()];
+        let mut out = out_buf(src.len());
         par_rows(&mut out, CHUNK, |c, dst| {
             let s = &src[c * CHUNK..c * CHUNK + dst.len()];
             for i in 0..dst.len() {
@@ -606,7 +606,7 @@ impl Backend for Cpu {
         crate::shape::softmax(&x.shape)?;
         let c = x.shape[x.shape.len() - 1];
         let src = x.data();
-        let mut out = vec![0f32; x.numel()];
+        let mut out = out_buf(x.numel());
         par_rows(&mut out, c, |r, dst| {
             let row = &src[r * c..(r + 1) * c];
             softmax_row(row, dst);
@@ -624,7 +624,7 @@ impl Backend for Cpu {
         crate::shape::layer_norm(&x.shape, &g.shape, &b.shape)?;
         let c = x.shape[x.shape.len() - 1];
         let (src, gd, bd) = (x.data(), g.data(), b.data());
-        let mut out = vec![0f32; x.numel()];
+        let mut out = out_buf(x.numel());
         #[cfg(target_arch = "x86_64")]
         if vmath::avx512() {
             // f32 lanes, statistics combined in f64 (see `vmath::row_stats`).
@@ -670,7 +670,7 @@ impl Backend for Cpu {
         crate::shape::layer_norm2d(&x.shape, &g.shape, &b.shape)?;
         let (c, hw) = (x.shape[1], x.shape[2] * x.shape[3]);
         let (src, gd, bd) = (x.data(), g.data(), b.data());
-        let mut out = vec![0f32; x.numel()];
+        let mut out = out_buf(x.numel());
         // One task per sample; inside, positions are processed in place column by column.
         par_rows(&mut out, c * hw, |s, dst| {
             let base = s * c * hw;

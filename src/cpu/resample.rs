@@ -155,7 +155,7 @@ pub(super) fn maxpool2x2(x: &CpuTensor) -> Result<CpuTensor> {
     let (b, h, w, c) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (oh, ow) = (h / 2, w / 2);
     let src = x.data();
-    let mut out = vec![0f32; b * oh * ow * c];
+    let mut out = super::out_buf(b * oh * ow * c);
     par_rows(&mut out, ow * c, |r, dst| {
         let (bi, oy) = (r / oh, r % oh);
         for ox in 0..ow {

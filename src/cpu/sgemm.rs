@@ -97,12 +97,40 @@ impl PackedB {
                 let j0 = jp * NR;
                 let w = NR.min(n - j0);
                 if b.rs == 1 && b.cs != 1 {
-                    // Columns contiguous in memory (e.g. the transpose of a weight (N, K)).
-                    for jj in 0..w {
-                        let col = &b.data[(j0 + jj) * b.cs..];
-                        for p in 0..k {
-                            dst[p * NR + jj] = col[p];
+                    // Columns contiguous in memory (e.g. the transpose of a weight (N, K), or
+                    // of an attention head's keys): 16×16 register transposes when AVX-512
+                    // is there, 16 columns at a time.
+                    if available() {
+                        for h in 0..w.div_ceil(16) {
+                            let rows = 16.min(w - 16 * h);
+                            let src = &b.data[(j0 + 16 * h) * b.cs..];
+                            // In bounds: `b.fits(k, n)` covers column j0 + 16h + rows − 1
+                            // up to row k − 1; the destination holds k·32 values.
+                            // SAFETY: bounds as above; AVX-512F checked by `available`.
+                            unsafe {
+                                transpose_rows(
+                                    src.as_ptr(),
+                                    b.cs,
+                                    rows,
+                                    k,
+                                    dst.as_mut_ptr().add(16 * h),
+                                    NR,
+                                )
+                            };
                         }
+                    } else {
+                        for jj in 0..w {
+                            let col = &b.data[(j0 + jj) * b.cs..];
+                            for p in 0..k {
+                                dst[p * NR + jj] = col[p];
+                            }
+                        }
+                    }
+                } else if b.cs == 1 {
+                    // Rows contiguous: a straight copy of each row's 32-column stretch.
+                    for p in 0..k {
+                        let row = &b.data[p * b.rs + j0..p * b.rs + j0 + w];
+                        dst[p * NR..p * NR + w].copy_from_slice(row);
                     }
                 } else {
                     for p in 0..k {
@@ -357,22 +385,41 @@ unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, bu
 }
 
 /// `dst[p·14 + i] = src[i·ld + p]` for `i < rows ≤ 14`, `p < kc` (rows past `rows` are left
-/// as they are): 16×16 register transposes, 16 values of `p` at a time. The row loads and the
-/// column stores have constant trip counts (masks select the valid ones), so the 16 vectors
-/// stay in registers instead of going through the stack.
+/// as they are).
 ///
 /// # Safety
 /// `src` rows `0..rows` hold `kc` values each; `dst` holds `kc·14` values.
+#[inline]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_rows_t(src: *const f32, ld: usize, rows: usize, kc: usize, dst: *mut f32) {
-    let sm: __mmask16 = ((1u32 << rows.min(MR)) - 1) as u16;
+    transpose_rows(src, ld, rows.min(MR), kc, dst, MR)
+}
+
+/// `dst[p·dst_ld + i] = src[i·ld + p]` for `i < rows ≤ 16`, `p < kc` (the other values of
+/// `dst` are left as they are): 16×16 register transposes, 16 values of `p` at a time. The
+/// row loads and the column stores have constant trip counts (masks select the valid ones),
+/// so the 16 vectors stay in registers instead of going through the stack.
+///
+/// # Safety
+/// `src` rows `0..rows` hold `kc` values each; `dst` holds `(kc − 1)·dst_ld + rows` values.
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_rows(
+    src: *const f32,
+    ld: usize,
+    rows: usize,
+    kc: usize,
+    dst: *mut f32,
+    dst_ld: usize,
+) {
+    let rows = rows.min(16);
+    let sm: __mmask16 = ((1u32 << rows) - 1) as u16;
     let mut p = 0;
     while p < kc {
         let w = (kc - p).min(16);
         let lm: __mmask16 = ((1u32 << w) - 1) as u16;
         let mut r = [_mm512_setzero_ps(); 16];
         #[allow(clippy::needless_range_loop)]
-        for i in 0..MR {
+        for i in 0..16 {
             if i < rows {
                 r[i] = _mm512_maskz_loadu_ps(lm, src.add(i * ld + p));
             }
@@ -380,12 +427,12 @@ unsafe fn pack_rows_t(src: *const f32, ld: usize, rows: usize, kc: usize, dst: *
         let t = transpose16(r);
         if w == 16 {
             for (q, tq) in t.iter().enumerate() {
-                _mm512_mask_storeu_ps(dst.add((p + q) * MR), sm, *tq);
+                _mm512_mask_storeu_ps(dst.add((p + q) * dst_ld), sm, *tq);
             }
         } else {
             for (q, tq) in t.iter().enumerate() {
                 if q < w {
-                    _mm512_mask_storeu_ps(dst.add((p + q) * MR), sm, *tq);
+                    _mm512_mask_storeu_ps(dst.add((p + q) * dst_ld), sm, *tq);
                 }
             }
         }

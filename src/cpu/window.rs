@@ -1,7 +1,6 @@
 //! Window partition / unpartition with cyclic roll and zero padding.
 
-use std::sync::Arc;
-
+use super::attention::{TokenMap, Windowed, PAD};
 use super::{par_rows, CpuTensor};
 use crate::backend::{AttnSpec, Cols, WinGrid, WindowAttn};
 use crate::error::Result;
@@ -21,7 +20,7 @@ pub(super) fn partition_padded(
     let (b, h, w, c) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let src = x.data();
-    let mut out = vec![0f32; b * nwh * nww * ws * ws * c];
+    let mut out = super::out_buf(b * nwh * nww * ws * ws * c);
     // One row per (window, token row r): ws tokens of c channels.
     par_rows(&mut out, ws * c, |row, dst| {
         let (win, r) = (row / ws, row % ws);
@@ -44,9 +43,13 @@ pub(super) fn partition_padded(
     Ok(CpuTensor::new(vec![b * nwh * nww, ws * ws, c], out))
 }
 
-/// The reference of [`crate::backend::Backend::window_attention`], its definition spelled out:
-/// max-pool q (q-pool), partition q, k, v on their grids (padded tokens = the pad row), the plain
-/// attention, reassemble.
+/// [`crate::backend::Backend::window_attention`]: the definition (max-pool q for q-pool,
+/// partition q, k, v on their grids with padded tokens = the pad row, attention per window,
+/// reassemble) evaluated without the partition and reassembly copies: the attention reads each
+/// window's tokens through a row map of its grid ([`token_rows`], the index arithmetic of
+/// [`partition_padded`]) and writes each output row back to its grid row (that of
+/// [`unpartition`]). The q-pool stays an explicit max-pool. `tests` checks this against the
+/// explicit composition.
 pub(super) fn window_attention(
     q: Cols<'_, CpuTensor>,
     k: Cols<'_, CpuTensor>,
@@ -54,40 +57,74 @@ pub(super) fn window_attention(
     spec: &AttnSpec<'_, CpuTensor>,
     win: &WindowAttn<'_, CpuTensor>,
 ) -> Result<CpuTensor> {
-    crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
+    let out_shape = crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
     let pad = win.pad.map(|p| p.data());
-    let part = |t: &CpuTensor, g: WinGrid| -> Result<CpuTensor> {
-        let c = t.shape[t.shape.len() - 1];
-        let grid = CpuTensor {
-            shape: vec![win.batch, g.h, g.w, c],
-            data: t.data.clone(),
-        };
-        partition_padded(&grid, g.ws, win.shift, pad)
-    };
-    let qp = if win.q_pool {
+    let pooled;
+    let qt: &CpuTensor = if win.q_pool {
         let c = q.t.shape[q.t.shape.len() - 1];
         let full = CpuTensor {
             shape: vec![win.batch, 2 * win.q.h, 2 * win.q.w, c],
             data: q.t.data.clone(),
         };
-        part(&super::resample::maxpool2x2(&full)?, win.q)?
+        pooled = super::resample::maxpool2x2(&full)?;
+        &pooled
     } else {
-        part(q.t, win.q)?
+        q.t
     };
-    let kp = part(k.t, win.kv)?;
-    // v is usually the same tensor as k (a packed qkv): partition it once.
-    let vp = if Arc::ptr_eq(&k.t.data, &v.t.data) && k.t.shape == v.t.shape {
-        kp.clone()
+    let qrows = token_rows(win.batch, win.q, win.shift)?;
+    let kvrows = if win.kv == win.q {
+        None
     } else {
-        part(v.t, win.kv)?
+        Some(token_rows(win.batch, win.kv, win.shift)?)
     };
-    let o = super::attention::attention(
-        Cols::new(&qp, q.start, q.len),
-        Cols::new(&kp, k.start, k.len),
-        Cols::new(&vp, v.start, v.len),
-        spec,
-    )?;
-    unpartition(&o, win.batch, win.q.h, win.q.w, win.q.ws, win.shift)
+    let groups = win.batch * win.q.h.div_ceil(win.q.ws) * win.q.w.div_ceil(win.q.ws);
+    let (nq, nk) = (win.q.ws * win.q.ws, win.kv.ws * win.kv.ws);
+    let w = Windowed {
+        q: TokenMap { rows: &qrows, pad },
+        kv: TokenMap {
+            rows: kvrows.as_deref().unwrap_or(&qrows),
+            pad,
+        },
+        out_rows: win.batch * win.q.h * win.q.w,
+    };
+    let qc = Cols::new(qt, q.start, q.len);
+    let data = super::attention::attend(&qc, &k, &v, spec, groups, nq, nk, Some(w))?;
+    Ok(CpuTensor::new(out_shape, data))
+}
+
+/// The grid row that holds token `p` of window `g` (windows row-major per batch item, tokens
+/// row-major inside a window), as `rows[g·ws² + p]`, after the cyclic roll by `shift`: what
+/// [`partition_padded`] copies from; [`PAD`] where a window overhangs the grid.
+fn token_rows(b: usize, g: WinGrid, shift: usize) -> Result<Vec<u32>> {
+    let (nwh, nww, ws) = (g.h.div_ceil(g.ws), g.w.div_ceil(g.ws), g.ws);
+    if b * g.h * g.w >= PAD as usize {
+        return Err(crate::error::Error::shape(
+            "window_attention",
+            format!(
+                "a grid of {b}·{}·{} rows is too large for the CPU row map",
+                g.h, g.w
+            ),
+        ));
+    }
+    let mut rows = Vec::with_capacity(b * nwh * nww * ws * ws);
+    for bi in 0..b {
+        for wy in 0..nwh {
+            for wx in 0..nww {
+                for r in 0..ws {
+                    for col in 0..ws {
+                        let (y, x) = (wy * ws + r, wx * ws + col);
+                        rows.push(if y < g.h && x < g.w {
+                            let (sy, sx) = ((y + shift) % g.h, (x + shift) % g.w);
+                            ((bi * g.h + sy) * g.w + sx) as u32
+                        } else {
+                            PAD
+                        });
+                    }
+                }
+            }
+        }
+    }
+    Ok(rows)
 }
 
 pub(super) fn unpartition(
@@ -102,7 +139,7 @@ pub(super) fn unpartition(
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let (n, c) = (x.shape[1], x.shape[2]);
     let src = x.data();
-    let mut out = vec![0f32; b * h * w * c];
+    let mut out = super::out_buf(b * h * w * c);
     par_rows(&mut out, w * c, |row, dst| {
         let (bi, y) = (row / h, row % h);
         // Roll by +shift: out[y, x] = grid[(y − shift) mod h, (x − shift) mod w].

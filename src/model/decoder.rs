@@ -129,7 +129,11 @@ fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, p: &str, names: &[&str]) -> R
     }
     let k = cols.unwrap_or(0);
     Ok(Lin {
-        w: up_as(be, HostTensor::new(vec![rows, k], w), ParamRole::LinearWeight)?,
+        w: up_as(
+            be,
+            HostTensor::new(vec![rows, k], w),
+            ParamRole::LinearWeight,
+        )?,
         b: Some(up(be, HostTensor::new(vec![rows], b))?),
     })
 }
@@ -142,7 +146,10 @@ impl<B: Backend> SelfAttn<B> {
                 Some(Lin::load(be, tk, &format!("{p}.v_proj"))?),
             )
         } else {
-            (stacked_lin(be, tk, p, &["q_proj", "k_proj", "v_proj"])?, None)
+            (
+                stacked_lin(be, tk, p, &["q_proj", "k_proj", "v_proj"])?,
+                None,
+            )
         };
         Ok(SelfAttn {
             fused,
