@@ -268,33 +268,50 @@ pub(super) fn conv2d(
             )?;
         }
     } else {
-        // im2col in f64, then an f64 GEMM: out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW).
         let kk = ci * kh * kw;
+        let g = Im2col {
+            h,
+            wd,
+            kh,
+            kw,
+            oh,
+            ow,
+            stride,
+            pad,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if sgemm::available() {
+            // im2col in f32, then the AVX-512 GEMM with the bias in its epilogue:
+            // out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW), f32 accumulation.
+            let epi = Epilogue {
+                bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
+                ..Epilogue::default()
+            };
+            let top = rayon::current_thread_index().is_none();
+            let mut cols = vec![0f32; kk * ohw];
+            for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
+                g.fill(&xd[s * ci * hw..(s + 1) * ci * hw], &mut cols);
+                let pb = PackedB::pack(Mat::rm(&cols, ohw), kk, ohw)?;
+                sgemm::sgemm(
+                    co,
+                    ohw,
+                    kk,
+                    Mat::rm(w.data(), kk),
+                    pb.view(),
+                    dst,
+                    ohw,
+                    epi,
+                    top,
+                )?;
+            }
+            return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
+        }
+        // Elsewhere: im2col in f64, then an f64 GEMM (the portable path).
         let wf: Vec<f64> = w.data().iter().map(|&v| v as f64).collect();
         let mut cols = vec![0f64; kk * ohw];
         let mut acc = vec![0f64; co * ohw];
         for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
-            let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
-            cols.par_chunks_mut(ohw).enumerate().for_each(|(r, row)| {
-                let (c, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
-                for oy in 0..oh {
-                    let iy = (oy * stride + ky) as isize - pad as isize;
-                    let dst = &mut row[oy * ow..(oy + 1) * ow];
-                    if iy < 0 || iy >= h as isize {
-                        dst.fill(0.0);
-                        continue;
-                    }
-                    let src = &xs[c * hw + iy as usize * wd..c * hw + (iy as usize + 1) * wd];
-                    for (ox, d) in dst.iter_mut().enumerate() {
-                        let ix = (ox * stride + kx) as isize - pad as isize;
-                        *d = if ix < 0 || ix >= wd as isize {
-                            0.0
-                        } else {
-                            src[ix as usize] as f64
-                        };
-                    }
-                }
-            });
+            g.fill(&xd[s * ci * hw..(s + 1) * ci * hw], &mut cols);
             gemm(
                 co,
                 ohw,
@@ -316,6 +333,59 @@ pub(super) fn conv2d(
         }
     }
     Ok(CpuTensor::new(vec![bn, co, oh, ow], out))
+}
+
+/// The im2col of one image of a `kh × kw` convolution: row `(c, ky, kx)` of `cols`
+/// (`I·kh·kw × OH·OW`) holds input channel `c` at offset `(ky, kx)` of every output position
+/// (zero where the window overhangs the zero padding).
+struct Im2col {
+    h: usize,
+    wd: usize,
+    kh: usize,
+    kw: usize,
+    oh: usize,
+    ow: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl Im2col {
+    fn fill<T: Copy + Send + Sync + From<f32>>(&self, xs: &[f32], cols: &mut [T]) {
+        let Im2col {
+            h,
+            wd,
+            kh,
+            kw,
+            oh,
+            ow,
+            stride,
+            pad,
+        } = *self;
+        let hw = h * wd;
+        let zero = T::from(0.0);
+        cols.par_chunks_mut(oh * ow)
+            .enumerate()
+            .for_each(|(r, row)| {
+                let (c, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
+                for oy in 0..oh {
+                    let iy = (oy * stride + ky) as isize - pad as isize;
+                    let dst = &mut row[oy * ow..(oy + 1) * ow];
+                    if iy < 0 || iy >= h as isize {
+                        dst.fill(zero);
+                        continue;
+                    }
+                    let src = &xs[c * hw + iy as usize * wd..c * hw + (iy as usize + 1) * wd];
+                    for (ox, d) in dst.iter_mut().enumerate() {
+                        let ix = (ox * stride + kx) as isize - pad as isize;
+                        *d = if ix < 0 || ix >= wd as isize {
+                            zero
+                        } else {
+                            T::from(src[ix as usize])
+                        };
+                    }
+                }
+            });
+    }
 }
 
 pub(super) fn conv_transpose2x2(
