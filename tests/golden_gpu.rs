@@ -324,32 +324,8 @@ fn golden_f16_precision_within_f16_tolerance() {
             (w16 as f64) < 0.75 * w32 as f64,
             "{name}: f16 weights take {w16} B vs {w32} B in f32"
         );
-        let input = |n: &str| {
-            let t = file.get(n).unwrap().unwrap();
-            g.upload(&t.shape, &t.data).unwrap()
-        };
-        g.poison_free_buffers(f32::NAN).unwrap();
-        let out = model
-            .forward(&g, &input("input.img0"), &input("input.img1"))
-            .expect("forward");
-        for (key, t) in [
-            ("output.masks", &out.masks),
-            ("output.boxes0", &out.boxes0),
-            ("output.boxes1", &out.boxes1),
-        ] {
-            let refv = file.get(key).unwrap().unwrap();
-            let ours = g.download(t).unwrap();
-            assert!(
-                ours.iter().all(|v| v.is_finite()),
-                "{name}: {key} not finite"
-            );
-            let e = rel_err(&ours, &refv.data);
-            println!(
-                "{name} f16 precision on {} (gemm {choice:?}): {key} {e:.3e}",
-                g.adapter_name()
-            );
-            assert!(e <= 1e-2, "{name}: {key} {e:.3e} > 1e-2 in f16 precision");
-        }
+        let what = format!("f16 precision, gemm {choice:?}");
+        forward_within(&g, &model, &file, name, &what, 1e-2);
     }
 }
 
@@ -392,38 +368,45 @@ fn golden_with_each_attention_variant() {
         for name in ["tiny_flash_seed7", "tiny_cosine_seed7"] {
             let file = WeightFile::open(golden_file(name)).expect("open golden file");
             let model = SamMatcher::load(be, &file, None).expect("load model");
-            let input = |n: &str| {
-                let t = file.get(n).unwrap().unwrap();
-                be.upload(&t.shape, &t.data).unwrap()
-            };
-            be.poison_free_buffers(f32::NAN).unwrap();
-            let out = model
-                .forward(be, &input("input.img0"), &input("input.img1"))
-                .expect("forward");
-            for (key, t) in [
-                ("output.masks", &out.masks),
-                ("output.boxes0", &out.boxes0),
-                ("output.boxes1", &out.boxes1),
-            ] {
-                let refv = file.get(key).unwrap().unwrap();
-                let ours = be.download(t).unwrap();
-                assert!(
-                    ours.iter().all(|v| v.is_finite()),
-                    "{name}: {key} not finite"
-                );
-                let e = rel_err(&ours, &refv.data);
-                println!(
-                    "{name} attention {} ({what}) on {}: {key} {e:.3e}",
-                    attn.name(),
-                    be.adapter_name()
-                );
-                assert!(
-                    e <= tol,
-                    "{name}: {key} {e:.3e} > {tol:e} with attention {} ({what})",
-                    attn.name()
-                );
-            }
+            let label = format!("attention {} ({what})", attn.name());
+            forward_within(be, &model, &file, name, &label, tol);
         }
         be.set_attn_choice(None).unwrap();
+    }
+}
+
+/// One forward of `model` on `file`'s inputs (free buffers poisoned with NaN first): masks and
+/// boxes finite and within `tol` (max|diff| / max|ref|) of the official fp32 outputs; `what`
+/// names the run in the printout and the failure.
+fn forward_within(
+    be: &Gpu,
+    model: &SamMatcher<Gpu>,
+    file: &WeightFile,
+    name: &str,
+    what: &str,
+    tol: f64,
+) {
+    let input = |n: &str| {
+        let t = file.get(n).unwrap().unwrap();
+        be.upload(&t.shape, &t.data).unwrap()
+    };
+    be.poison_free_buffers(f32::NAN).unwrap();
+    let out = model
+        .forward(be, &input("input.img0"), &input("input.img1"))
+        .expect("forward");
+    for (key, t) in [
+        ("output.masks", &out.masks),
+        ("output.boxes0", &out.boxes0),
+        ("output.boxes1", &out.boxes1),
+    ] {
+        let refv = file.get(key).unwrap().unwrap();
+        let ours = be.download(t).unwrap();
+        assert!(
+            ours.iter().all(|v| v.is_finite()),
+            "{name}: {key} not finite ({what})"
+        );
+        let e = rel_err(&ours, &refv.data);
+        println!("{name} {what} on {}: {key} {e:.3e}", be.adapter_name());
+        assert!(e <= tol, "{name}: {key} {e:.3e} > {tol:e} ({what})");
     }
 }

@@ -11,7 +11,7 @@ use support::{golden_file, gpu_or_skip, max_rel_err as rel_err};
 
 use samatcher::backend::Backend;
 use samatcher::cpu::Cpu;
-use samatcher::model::{Config, HostTensor, SamMatcher, WeightFile};
+use samatcher::model::{Config, HostTensor, Output, SamMatcher, WeightFile};
 
 /// Same arithmetic, another batch layout: a GEMM row or an attention group does not depend on
 /// its neighbours, so only summation order inside a GEMM split can differ.
@@ -37,6 +37,11 @@ fn run<B: Backend>(be: &B, m: &SamMatcher<B>, a: &HostTensor, b: &HostTensor) ->
             &be.upload(&b.shape, &b.data).unwrap(),
         )
         .expect("forward");
+    host(be, &o)
+}
+
+/// The outputs of `o` downloaded, in [`NAMES`] order.
+fn host<B: Backend>(be: &B, o: &Output<B>) -> Vec<Vec<f32>> {
     [
         &o.masks,
         &o.boxes0,
@@ -160,17 +165,7 @@ fn stacked_entry_matches_two_tensor_entry() {
         assert!(names.insert(n.to_string()), "{n} recorded twice");
     };
     let o = m.forward_stacked(&cpu, &x, Some(&mut hook)).unwrap();
-    let got: Vec<Vec<f32>> = [
-        &o.masks,
-        &o.boxes0,
-        &o.boxes1,
-        &o.iou,
-        &o.stability,
-        &o.mask_index,
-    ]
-    .iter()
-    .map(|t| cpu.download(t).unwrap())
-    .collect();
+    let got = host(&cpu, &o);
     compare("stacked vs two tensors", &got, &want, 0.0);
     for v in 0..2 {
         for n in [

@@ -230,23 +230,54 @@ pub(super) fn conv2d(
         return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
     }
     let xd = x.data();
-    if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
-        // Pointwise: out[b] (O × HW) = W (O × I) · x[b] (I × HW), f32 GEMM.
-        #[cfg(target_arch = "x86_64")]
-        if sgemm::available() {
-            let epi = Epilogue {
-                bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
-                ..Epilogue::default()
+    let pointwise = kh == 1 && kw == 1 && stride == 1 && pad == 0;
+    let kk = ci * kh * kw;
+    let g = Im2col {
+        h,
+        wd,
+        kh,
+        kw,
+        oh,
+        ow,
+        stride,
+        pad,
+    };
+    #[cfg(target_arch = "x86_64")]
+    if sgemm::available() {
+        // out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW) on the AVX-512 GEMM (f32
+        // accumulation, the bias in its epilogue); a pointwise conv's cols are the image itself,
+        // otherwise its f32 im2col.
+        let epi = Epilogue {
+            bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
+            ..Epilogue::default()
+        };
+        let top = rayon::current_thread_index().is_none();
+        let mut cols = vec![0f32; if pointwise { 0 } else { kk * ohw }];
+        for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
+            let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
+            let src: &[f32] = if pointwise {
+                xs
+            } else {
+                g.fill(xs, &mut cols);
+                &cols
             };
-            let top = rayon::current_thread_index().is_none();
-            for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
-                let xs = Mat::rm(&xd[s * ci * hw..(s + 1) * ci * hw], hw);
-                let pb = PackedB::pack(xs, ci, hw)?;
-                let wm = Mat::rm(w.data(), ci);
-                sgemm::sgemm(co, ohw, ci, wm, pb.view(), dst, ohw, epi, top)?;
-            }
-            return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
+            let pb = PackedB::pack(Mat::rm(src, ohw), kk, ohw)?;
+            sgemm::sgemm(
+                co,
+                ohw,
+                kk,
+                Mat::rm(w.data(), kk),
+                pb.view(),
+                dst,
+                ohw,
+                epi,
+                top,
+            )?;
         }
+        return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
+    }
+    if pointwise {
+        // Pointwise: out[b] (O × HW) = W (O × I) · x[b] (I × HW), f32 GEMM.
         for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
             let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
             if let Some(b) = b {
@@ -268,44 +299,6 @@ pub(super) fn conv2d(
             )?;
         }
     } else {
-        let kk = ci * kh * kw;
-        let g = Im2col {
-            h,
-            wd,
-            kh,
-            kw,
-            oh,
-            ow,
-            stride,
-            pad,
-        };
-        #[cfg(target_arch = "x86_64")]
-        if sgemm::available() {
-            // im2col in f32, then the AVX-512 GEMM with the bias in its epilogue:
-            // out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW), f32 accumulation.
-            let epi = Epilogue {
-                bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
-                ..Epilogue::default()
-            };
-            let top = rayon::current_thread_index().is_none();
-            let mut cols = vec![0f32; kk * ohw];
-            for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
-                g.fill(&xd[s * ci * hw..(s + 1) * ci * hw], &mut cols);
-                let pb = PackedB::pack(Mat::rm(&cols, ohw), kk, ohw)?;
-                sgemm::sgemm(
-                    co,
-                    ohw,
-                    kk,
-                    Mat::rm(w.data(), kk),
-                    pb.view(),
-                    dst,
-                    ohw,
-                    epi,
-                    top,
-                )?;
-            }
-            return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
-        }
         // Elsewhere: im2col in f64, then an f64 GEMM (the portable path).
         let wf: Vec<f64> = w.data().iter().map(|&v| v as f64).collect();
         let mut cols = vec![0f64; kk * ohw];

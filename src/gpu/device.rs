@@ -136,26 +136,36 @@ impl GemmChoice {
 
     /// The variant's name as `SAMATCHER_GEMM` spells it.
     pub fn name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(_, v)| *v == self)
-            .map(|(n, _)| *n)
-            .unwrap_or("?")
+        choice_name(&Self::ALL, self)
     }
 
     pub fn parse(s: &str) -> Result<Self> {
-        Self::ALL
-            .iter()
-            .find(|(n, _)| n.eq_ignore_ascii_case(s))
-            .map(|&(_, v)| v)
-            .ok_or_else(|| {
-                let valid: Vec<_> = Self::ALL.iter().map(|(n, _)| *n).collect();
-                Error::Device(format!(
-                    "unknown GEMM variant `{s}` (SAMATCHER_GEMM; valid: {})",
-                    valid.join(", ")
-                ))
-            })
+        parse_choice(&Self::ALL, s, "GEMM", "SAMATCHER_GEMM")
     }
+}
+
+/// The name of `v` in a variant table (`"?"` if absent).
+fn choice_name<T: Copy + PartialEq>(all: &[(&'static str, T)], v: T) -> &'static str {
+    all.iter()
+        .find(|(_, x)| *x == v)
+        .map(|(n, _)| *n)
+        .unwrap_or("?")
+}
+
+/// The variant named `s` (any case, surrounding blanks ignored) in a table of `what` kernel
+/// variants forced by the environment variable `var`; an unknown name is an error listing
+/// the valid ones.
+fn parse_choice<T: Copy>(all: &[(&'static str, T)], s: &str, what: &str, var: &str) -> Result<T> {
+    all.iter()
+        .find(|(n, _)| n.eq_ignore_ascii_case(s.trim()))
+        .map(|&(_, v)| v)
+        .ok_or_else(|| {
+            let valid: Vec<_> = all.iter().map(|(n, _)| *n).collect();
+            Error::Device(format!(
+                "unknown {what} variant `{s}` ({var}; valid: {})",
+                valid.join(", ")
+            ))
+        })
 }
 
 /// A forced attention kernel variant (`SAMATCHER_ATTN`).
@@ -181,25 +191,11 @@ impl AttnChoice {
 
     /// The variant's name as `SAMATCHER_ATTN` spells it.
     pub fn name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(_, v)| *v == self)
-            .map(|(n, _)| *n)
-            .unwrap_or("?")
+        choice_name(&Self::ALL, self)
     }
 
     pub fn parse(s: &str) -> Result<Self> {
-        Self::ALL
-            .iter()
-            .find(|(n, _)| n.eq_ignore_ascii_case(s.trim()))
-            .map(|&(_, v)| v)
-            .ok_or_else(|| {
-                let valid: Vec<_> = Self::ALL.iter().map(|(n, _)| *n).collect();
-                Error::Device(format!(
-                    "unknown attention variant `{s}` (SAMATCHER_ATTN; valid: {})",
-                    valid.join(", ")
-                ))
-            })
+        parse_choice(&Self::ALL, s, "attention", "SAMATCHER_ATTN")
     }
 }
 
