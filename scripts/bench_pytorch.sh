@@ -31,7 +31,7 @@ fi
 
 cd "$here"
 cargo build --release --bin samatcher
-bin=$here/target/release/samatcher
+bin=${CARGO_TARGET_DIR:-$here/target}/release/samatcher
 if [ ! -f "$weights" ]; then
   # Seeded random weights under the official names; --cosine-fuser: the official code without
   # flash-attn (any CPU) runs the fuser's single blocks with cosine attention.

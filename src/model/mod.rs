@@ -297,7 +297,10 @@ impl<B: Backend> SamMatcher<B> {
         } else {
             let mut outs = Vec::with_capacity(2);
             for v in 0..2 {
-                be.mark("trunk");
+                if v > 0 {
+                    // View 0's trunk mark is the caller's (it also covers the input stacking).
+                    be.mark("trunk");
+                }
                 let img = be.narrow(imgs, 0, v * n / 2, n / 2)?;
                 let st = self.trunk.forward(be, &img, Views::one(v), &mut rec)?;
                 drop(img);
