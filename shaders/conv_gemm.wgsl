@@ -1,5 +1,5 @@
 // Convolutions as implicit GEMMs (no im2col buffer): a workgroup computes a 32×32 block of
-// C[row, col] = Σ_k A[row, k]·B[col, k] (+ bias), whose operands are gathered on the fly.
+// C[row, col] = Σ_k A[row, k]·B[col, k] (+ bias) (+ residual), whose operands are gathered on the fly.
 //
 // conv2d (NCHW, weight (O, I, kh, kw), zero padding, any stride): rows = output channels,
 // cols = output pixels of the batch (b, oy, ox), k = (c, ky, kx); A = the weight (row-major
@@ -16,7 +16,7 @@
 struct Params {
     n: u32, ci: u32, h: u32, w: u32,
     co: u32, oh: u32, ow: u32, kh: u32,
-    kw: u32, stride: u32, pad: u32, has_bias: u32,
+    kw: u32, stride: u32, pad: u32, flags: u32, // bit0 bias, bit1 residual
 }
 
 var<immediate> p: Params;
@@ -28,7 +28,15 @@ alias WT = f32; // @define WT
 
 @group(0) @binding(1) var<storage, read> wt: array<WT>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
-@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+// Added to the output after the bias (flags bit 1): shaped like y, bound over the same range.
+@group(0) @binding(3) var<storage, read> R: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+
+fn put(i: u32, v: f32) {
+    var r = v;
+    if ((p.flags & 2u) != 0u) { r += R[i]; }
+    y[i] = r;
+}
 
 // One output column of conv2d: where its input window starts and its output goes.
 struct Col2d {
@@ -98,11 +106,11 @@ fn store_t(c: ColT, r: u32, v: f32) {
     let i = (r / 2u) % 2u;
     let j = r % 2u;
     let ow = 2u * p.w;
-    y[((c.b * p.co + o) * 2u * p.h + 2u * c.iy + i) * ow + 2u * c.ix + j] = v;
+    put(((c.b * p.co + o) * 2u * p.h + 2u * c.iy + i) * ow + 2u * c.ix + j, v);
 }
 
 fn bias_of(o: u32) -> f32 {
-    return select(0.0, bias[o], p.has_bias != 0u);
+    return select(0.0, bias[o], (p.flags & 1u) != 0u);
 }
 
 // acc[4·s + i] += A[row 4·s + i] · bv for the rows lane s holds in `av`.
@@ -165,7 +173,7 @@ fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocatio
         if (o >= p.co) { break; }
         let bo = bias_of(o);
         for (var j = 0u; j < 4u; j++) {
-            if (cols[j].ok) { y[cols[j].ob + o * npix] = acc[r][j] + bo; }
+            if (cols[j].ok) { put(cols[j].ob + o * npix, acc[r][j] + bo); }
         }
     }
 }
@@ -228,7 +236,7 @@ fn conv2d_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         if (o >= p.co) { break; }
         let bo = bias_of(o);
         for (var j = 0u; j < 4u; j++) {
-            if (cols[j].ok) { y[cols[j].ob + o * npix] = acc[i][j] + bo; }
+            if (cols[j].ok) { put(cols[j].ob + o * npix, acc[i][j] + bo); }
         }
     }
 }

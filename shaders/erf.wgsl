@@ -1,4 +1,5 @@
-// Shared by the kernels that apply GELU (included with `// @include erf`, after `// @include nan`).
+// Shared by the kernels that apply GELU or sigmoid (included with `// @include erf`, after
+// `// @include nan`).
 
 // erfc with relative error < 1.2e-7 everywhere (Chebyshev fit, Numerical Recipes `erfcc`).
 fn erfc_approx(xv: f32) -> f32 {
@@ -14,4 +15,18 @@ fn erfc_approx(xv: f32) -> f32 {
 // NaN propagates, as in torch.nn.functional.gelu.
 fn gelu(v: f32) -> f32 {
     return select(0.5 * v * erfc_approx(-v * 0.70710678118654752), v, is_nan_f(v));
+}
+
+// Logistic sigmoid (the elementwise kernel and the GEMM epilogue).
+fn sigmoid(v: f32) -> f32 {
+    return 1.0 / (1.0 + exp(-v));
+}
+
+// A fused activation by its code (`act_code` in src/kernels/mod.rs): 0 none, 1 GELU, 2 ReLU,
+// 3 sigmoid.
+fn activation(v: f32, code: u32) -> f32 {
+    if (code == 1u) { return gelu(v); }
+    if (code == 2u) { return relu_nan(v); }
+    if (code == 3u) { return sigmoid(v); }
+    return v;
 }

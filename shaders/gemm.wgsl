@@ -33,7 +33,7 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let m0 = wid.y * TM;
     let bat = wid.z;
     let a_base = bat * p.a_bs;
-    let b_base = bat * p.b_bs;
+    let b_base = (p.g0 + bat) * p.b_bs;
     let c_base = bat * p.c_bs;
     let trans_b = (p.flags & 4u) != 0u;
 
@@ -91,6 +91,7 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
 
     let act = (p.flags >> 4u) & 3u;
     let has_bias = (p.flags & 1u) != 0u;
+    let bb = bias_base(bat);
     let has_res = (p.flags & 2u) != 0u;
     for (var i = 0u; i < 4u; i++) {
         let gm = m0 + ty * 4u + i;
@@ -99,7 +100,7 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             let gn = n0 + tx * 4u + j;
             if (gn >= p.n) { continue; }
             var v = acc[i][j] * p.alpha;
-            if (has_bias) { v += bias[gn]; }
+            if (has_bias) { v += bias[bb + gn]; }
             v = epilogue(v, act);
             let ci = c_base + gm * p.n + gn;
             if (has_res) { v += R[ci]; }

@@ -48,7 +48,7 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
     let m0 = wid.y * TILE;
     let bat = wid.z;
     let a_base = bat * p.a_bs;
-    let b_base = bat * p.b_bs;
+    let b_base = (p.g0 + bat) * p.b_bs;
     let c_base = bat * p.c_bs;
     let trans_b = (p.flags & 4u) != 0u;
     // This subgroup's 2×2 block of matrix tiles.
@@ -117,13 +117,14 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
 
     let act = (p.flags >> 4u) & 3u;
     let has_bias = (p.flags & 1u) != 0u;
+    let bb = bias_base(bat);
     let has_res = (p.flags & 2u) != 0u;
     for (var i = lid; i < TILE * TILE; i += WG) {
         let gm = m0 + i / TILE;
         let gn = n0 + i % TILE;
         if (gm >= p.m || gn >= p.n) { continue; }
         var v = Cs[i] * p.alpha;
-        if (has_bias) { v += bias[gn]; }
+        if (has_bias) { v += bias[bb + gn]; }
         v = epilogue(v, act);
         let ci = c_base + gm * p.n + gn;
         if (has_res) { v += R[ci]; }

@@ -24,7 +24,7 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
     let m0 = wid.y * 32u;
     let k4 = p.k / 4u;
     let a_base = wid.z * p.a_bs / 4u;
-    let b_base = wid.z * p.b_bs / 4u;
+    let b_base = (p.g0 + wid.z) * p.b_bs / 4u;
     var acc: array<vec4<f32>, 32>;
     for (var i = 0u; i < 32u; i++) { acc[i] = vec4<f32>(0.0); }
     let col = n0 + lane * 4u;
@@ -80,6 +80,7 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
     }
     let act = (p.flags >> 4u) & 3u;
     let has_bias = (p.flags & 1u) != 0u;
+    let bb = bias_base(wid.z);
     let has_res = (p.flags & 2u) != 0u;
     let c_base = wid.z * p.c_bs;
     for (var r = 0u; r < 32u; r++) {
@@ -89,7 +90,7 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
             let gn = col + j;
             if (gn >= p.n) { break; }
             var v = acc[r][j] * p.alpha;
-            if (has_bias) { v += bias[gn]; }
+            if (has_bias) { v += bias[bb + gn]; }
             v = epilogue(v, act);
             let ci = c_base + gm * p.n + gn;
             if (has_res) { v += R[ci]; }

@@ -46,7 +46,7 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let bat = wid.z;
     let k4 = p.k / 4u;
     let a_base = bat * p.a_bs / 4u;
-    let b_base = bat * p.b_bs / 4u;
+    let b_base = (p.g0 + bat) * p.b_bs / 4u;
     let c_base = bat * p.c_bs;
     let trans_b = (p.flags & 4u) != 0u;
     let n4 = p.n / 4u;
@@ -147,6 +147,7 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
 
     let act = (p.flags >> 4u) & 3u;
     let has_bias = (p.flags & 1u) != 0u;
+    let bb = bias_base(bat);
     let has_res = (p.flags & 2u) != 0u;
     for (var g = 0u; g < CG; g++) {
         for (var i = 0u; i < 8u; i++) {
@@ -156,7 +157,7 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
                 let gn = n0 + g * 64u + tx * 4u + j;
                 if (gn >= p.n) { continue; }
                 var v = acc[g * 8u + i][j] * p.alpha;
-                if (has_bias) { v += bias[gn]; }
+                if (has_bias) { v += bias[bb + gn]; }
                 v = epilogue(v, act);
                 let ci = c_base + gm * p.n + gn;
                 if (has_res) { v += R[ci]; }

@@ -5,7 +5,7 @@ struct Params {
     rows: u32,   // rows (layer_norm) or N·H·W pixels (layer_norm2d)
     c: u32,      // channels
     hw: u32,     // H·W (layer_norm2d)
-    _pad: u32,
+    act: u32,    // activation after the affine (layer_norm2d; `activation` codes)
     eps: f32,
 }
 
@@ -15,6 +15,9 @@ var<immediate> p: Params;
 @group(0) @binding(1) var<storage, read> g: array<f32>;
 @group(0) @binding(2) var<storage, read> bt: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
+
+// @include nan
+// @include erf
 
 var<workgroup> red: array<f32, 128>;
 
@@ -64,7 +67,7 @@ fn layer_norm2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     let inv = 1.0 / sqrt(v / f32(p.c) + p.eps);
     for (var c = 0u; c < p.c; c++) {
         let i = base + c * p.hw;
-        y[i] = (x[i] - mean) * inv * g[c] + bt[c];
+        y[i] = activation((x[i] - mean) * inv * g[c] + bt[c], p.act);
     }
 }
 

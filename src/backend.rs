@@ -26,13 +26,15 @@ pub enum ParamRole {
     Other,
 }
 
-/// Epilogue activation fused into [`Backend::linear`] / [`Backend::matmul`].
+/// Activation fused into [`Backend::linear`] (GEMM epilogue) and [`Backend::layer_norm2d`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Act {
     None,
     /// Exact erf GELU: `0.5·x·(1+erf(x/√2))`.
     Gelu,
     Relu,
+    /// `1/(1+e^(−x))` (the decoder's IoU and box heads end in it).
+    Sigmoid,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -226,7 +228,8 @@ pub trait Backend {
 
     // ---- dense algebra --------------------------------------------------------------------
     /// `y = act(x·Wᵀ + b) + residual`: `x (.., K)`, `w (N, K)`, `b (N)`, `residual` shaped like `y`
-    /// `(.., N)`. f32 accumulation.
+    /// `(.., N)`. f32 accumulation. Grouped: `w (G, N, K)` and `b (G, N)` give each slice `g`
+    /// of `x (G, .., K)` its own weight and bias (one launch for `G` small linears).
     fn linear(
         &self,
         x: &Self::Tensor,
@@ -262,13 +265,15 @@ pub trait Backend {
         b: &Self::Tensor,
         eps: f32,
     ) -> Result<Self::Tensor>;
-    /// LayerNorm over the channel axis of NCHW.
+    /// LayerNorm over the channel axis of NCHW, then `act` (the decoder's `LayerNorm2d → GELU`
+    /// in one pass).
     fn layer_norm2d(
         &self,
         x: &Self::Tensor,
         g: &Self::Tensor,
         b: &Self::Tensor,
         eps: f32,
+        act: Act,
     ) -> Result<Self::Tensor>;
 
     // ---- convolution / resampling -----------------------------------------------------------
@@ -280,14 +285,16 @@ pub trait Backend {
         b: Option<&Self::Tensor>,
         stride: usize,
         pad: usize,
+        residual: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor>;
     /// ConvTranspose2d kernel 2, stride 2, NCHW, weight `(I, O, 2, 2)`:
-    /// `out[o, 2y+i, 2x+j] = b[o] + Σ_c in[c,y,x]·W[c,o,i,j]`.
+    /// `out[o, 2y+i, 2x+j] = b[o] + Σ_c in[c,y,x]·W[c,o,i,j] (+ residual[o, 2y+i, 2x+j])`.
     fn conv_transpose2x2(
         &self,
         x: &Self::Tensor,
         w: &Self::Tensor,
         b: Option<&Self::Tensor>,
+        residual: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor>;
     /// Resize NCHW (any leading axes: the last two are (H, W)) to `(oh, ow)`.
     fn resize(&self, x: &Self::Tensor, oh: usize, ow: usize, mode: Interp) -> Result<Self::Tensor>;

@@ -155,6 +155,9 @@ pub fn layer_norm2d(x: &[usize], g: &[usize], b: &[usize]) -> Result<Vec<usize>>
 }
 
 /// `linear`: `x (…, K)`, `w (N, K)`, bias of `N`, residual shaped like the output `(…, N)`.
+/// Grouped: `w (G, N, K)` gives each of the `G` slices of `x (G, …, K)` its own weight (and
+/// its own bias row of a `(G, N)` bias): `y[g] = act(x[g]·w[g]ᵀ + b[g]) + residual[g]`, one
+/// launch for `G` small linears (the decoder's per-token MLPs).
 pub fn linear(
     x: &[usize],
     w: &[usize],
@@ -162,15 +165,30 @@ pub fn linear(
     residual: Option<&[usize]>,
 ) -> Result<Vec<usize>> {
     ensure_shape!(!x.is_empty(), "linear", "x is a scalar");
-    ensure_shape!(w.len() == 2, "linear", "weight must be (N, K), got {w:?}");
+    ensure_shape!(
+        w.len() == 2 || w.len() == 3,
+        "linear",
+        "weight must be (N, K) or grouped (G, N, K), got {w:?}"
+    );
     let k = x[x.len() - 1];
-    let (n, wk) = (w[0], w[1]);
+    let (n, wk) = (w[w.len() - 2], w[w.len() - 1]);
     ensure_shape!(
         wk == k,
         "linear",
         "x {x:?} has K = {k} but weight {w:?} expects {wk}"
     );
-    bias("linear", b, n)?;
+    let g = if w.len() == 3 {
+        ensure_shape!(
+            x.len() >= 2 && x[0] == w[0],
+            "linear",
+            "grouped weight {w:?} has {} groups but x {x:?} does not lead with them",
+            w[0]
+        );
+        w[0]
+    } else {
+        1
+    };
+    bias("linear", b, g * n)?;
     let mut out = x.to_vec();
     out[x.len() - 1] = n;
     if let Some(r) = residual {
@@ -181,6 +199,13 @@ pub fn linear(
         );
     }
     Ok(out)
+}
+
+/// `(groups, rows per group, n, k)` of a `linear` whose shapes passed [`linear`].
+pub fn linear_dims(x: &[usize], w: &[usize]) -> (usize, usize, usize, usize) {
+    let g = if w.len() == 3 { w[0] } else { 1 };
+    let (n, k) = (w[w.len() - 2], w[w.len() - 1]);
+    (g, numel(x) / (g * k).max(1), n, k)
 }
 
 /// `matmul`: `a (B, M, K)`, `b (B|1, K, N)` or `(B|1, N, K)` with `trans_b` → `(B, M, N)`.
@@ -217,6 +242,7 @@ pub fn conv2d(
     b: Option<&[usize]>,
     stride: usize,
     pad: usize,
+    residual: Option<&[usize]>,
 ) -> Result<Vec<usize>> {
     ensure_shape!(x.len() == 4, "conv2d", "x must be NCHW, got {x:?}");
     ensure_shape!(
@@ -241,11 +267,33 @@ pub fn conv2d(
     bias("conv2d", b, co)?;
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
-    Ok(vec![bn, co, oh, ow])
+    conv_residual("conv2d", residual, vec![bn, co, oh, ow])
 }
 
-/// `conv_transpose2x2` (stride 2): NCHW `x`, `w (I, O, 2, 2)`, bias of `O` → `(N, O, 2H, 2W)`.
-pub fn conv_transpose2x2(x: &[usize], w: &[usize], b: Option<&[usize]>) -> Result<Vec<usize>> {
+/// An optional residual of a convolution is shaped like its output `out`.
+fn conv_residual(
+    op: &'static str,
+    residual: Option<&[usize]>,
+    out: Vec<usize>,
+) -> Result<Vec<usize>> {
+    if let Some(r) = residual {
+        ensure_shape!(
+            r == out.as_slice(),
+            op,
+            "residual {r:?} is not shaped like the output {out:?}"
+        );
+    }
+    Ok(out)
+}
+
+/// `conv_transpose2x2` (stride 2): NCHW `x`, `w (I, O, 2, 2)`, bias of `O` → `(N, O, 2H, 2W)`;
+/// a residual is shaped like the output.
+pub fn conv_transpose2x2(
+    x: &[usize],
+    w: &[usize],
+    b: Option<&[usize]>,
+    residual: Option<&[usize]>,
+) -> Result<Vec<usize>> {
     ensure_shape!(
         x.len() == 4,
         "conv_transpose2x2",
@@ -264,7 +312,7 @@ pub fn conv_transpose2x2(x: &[usize], w: &[usize], b: Option<&[usize]>) -> Resul
         "x has {ci} channels but weight {w:?} expects {wi}"
     );
     bias("conv_transpose2x2", b, co)?;
-    Ok(vec![bn, co, 2 * h, 2 * wd])
+    conv_residual("conv_transpose2x2", residual, vec![bn, co, 2 * h, 2 * wd])
 }
 
 /// `window_partition`: channels-last `(B, H, W, C)`, non-empty grid, `ws ≥ 1` →

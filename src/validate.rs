@@ -60,14 +60,18 @@ pub enum Op {
     Affine(f32, f32),
     Softmax,
     LayerNorm(f32),
-    LayerNorm2d(f32),
+    LayerNorm2d(f32, Act),
+    /// Inputs: x, weight [, bias] [, residual].
     Conv2d {
         stride: usize,
         pad: usize,
         bias: bool,
+        residual: bool,
     },
+    /// Inputs: x, weight [, bias] [, residual].
     ConvT2x2 {
         bias: bool,
+        residual: bool,
     },
     Resize {
         oh: usize,
@@ -103,6 +107,10 @@ pub enum Op {
     Concat {
         axis: usize,
     },
+    /// `times` copies of the one input concatenated along axis 0 (a broadcast copy on the GPU).
+    Repeat {
+        times: usize,
+    },
     /// Inputs: qkv packed `(G, N, 3·h·d)` [, logit_scale (h)] [, mask (nW, N, N)].
     Attention {
         heads: usize,
@@ -136,6 +144,13 @@ pub enum Op {
     Select(MaskSelect),
 }
 
+/// The optional bias and residual inputs that follow inputs 0 and 1.
+fn bias_residual<T>(x: &[T], bias: bool, residual: bool) -> (Option<&T>, Option<&T>) {
+    let b = bias.then(|| &x[2]);
+    let r = residual.then(|| &x[2 + bias as usize]);
+    (b, r)
+}
+
 impl Op {
     /// Runs the op on any backend. Multi-output ops return every output.
     pub fn apply<B: Backend>(&self, be: &B, x: &[B::Tensor]) -> Result<Vec<B::Tensor>> {
@@ -159,18 +174,19 @@ impl Op {
             Op::Affine(s, b) => vec![be.affine(&x[0], *s, *b)?],
             Op::Softmax => vec![be.softmax(&x[0])?],
             Op::LayerNorm(eps) => vec![be.layer_norm(&x[0], &x[1], &x[2], *eps)?],
-            Op::LayerNorm2d(eps) => vec![be.layer_norm2d(&x[0], &x[1], &x[2], *eps)?],
-            Op::Conv2d { stride, pad, bias } => {
-                vec![be.conv2d(
-                    &x[0],
-                    &x[1],
-                    if *bias { Some(&x[2]) } else { None },
-                    *stride,
-                    *pad,
-                )?]
+            Op::LayerNorm2d(eps, act) => vec![be.layer_norm2d(&x[0], &x[1], &x[2], *eps, *act)?],
+            Op::Conv2d {
+                stride,
+                pad,
+                bias,
+                residual,
+            } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                vec![be.conv2d(&x[0], &x[1], b, *stride, *pad, r)?]
             }
-            Op::ConvT2x2 { bias } => {
-                vec![be.conv_transpose2x2(&x[0], &x[1], if *bias { Some(&x[2]) } else { None })?]
+            Op::ConvT2x2 { bias, residual } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                vec![be.conv_transpose2x2(&x[0], &x[1], b, r)?]
             }
             Op::Resize { oh, ow, mode } => vec![be.resize(&x[0], *oh, *ow, *mode)?],
             Op::UpsampleMask {
@@ -192,6 +208,7 @@ impl Op {
                 let r: Vec<&B::Tensor> = x.iter().collect();
                 vec![be.concat(&r, *axis)?]
             }
+            Op::Repeat { times } => vec![be.concat(&vec![&x[0]; *times], 0)?],
             Op::Attention {
                 heads,
                 dh,
@@ -445,8 +462,7 @@ impl Outcome {
 fn gemm_dims(op: &Op, inputs: &[Input]) -> Option<(usize, usize, usize, bool)> {
     match op {
         Op::Linear { .. } => {
-            let (n, k) = (inputs[1].shape[0], inputs[1].shape[1]);
-            let m = inputs[0].shape.iter().product::<usize>() / k.max(1);
+            let (_, m, n, k) = crate::shape::linear_dims(&inputs[0].shape, &inputs[1].shape);
             Some((m, n, k, true))
         }
         Op::Matmul { trans_b, .. } => {
@@ -983,6 +999,48 @@ fn base_cases(full: bool) -> Vec<Case> {
     ));
     v.push(case(
         "gemm",
+        "grouped linear 5x(2x256·256) relu +b (decoder MLPs)",
+        Op::Linear {
+            act: Act::Relu,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[5, 2, 256]), inp(&[5, 256, 256]), inp(&[5, 256])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "linear 2x256·4 sigmoid +b (decoder IoU / box head)",
+        Op::Linear {
+            act: Act::Sigmoid,
+            bias: true,
+            residual: false,
+        },
+        vec![
+            inp_d(&[2, 256], Dist::Uniform(-4.0, 4.0)),
+            inp(&[4, 256]),
+            inp(&[4]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "grouped linear 3x7x5x33·19 gelu +b +res",
+        Op::Linear {
+            act: Act::Gelu,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[3, 7, 5, 33]),
+            inp(&[3, 19, 33]),
+            inp(&[3, 19]),
+            inp(&[3, 7, 5, 19]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
         "linear 100x256·2048 relu",
         Op::Linear {
             act: Act::Relu,
@@ -1141,8 +1199,15 @@ fn base_cases(full: bool) -> Vec<Case> {
     v.push(case(
         "norm",
         "layer_norm2d 2x64x33x17",
-        Op::LayerNorm2d(1e-6),
+        Op::LayerNorm2d(1e-6, Act::None),
         vec![inp(&[2, 64, 33, 17]), inp(&[64]), inp(&[64])],
+        1e-5,
+    ));
+    v.push(case(
+        "norm",
+        "layer_norm2d gelu 2x64x128x128 (decoder upscaling)",
+        Op::LayerNorm2d(1e-6, Act::Gelu),
+        vec![inp(&[2, 64, 128, 128]), inp(&[64]), inp(&[64])],
         1e-5,
     ));
     // conv
@@ -1153,6 +1218,7 @@ fn base_cases(full: bool) -> Vec<Case> {
             stride: 4,
             pad: 3,
             bias: true,
+            residual: false,
         },
         vec![inp(&[1, 3, 67, 61]), inp(&[24, 3, 7, 7]), inp(&[24])],
         1e-5,
@@ -1164,6 +1230,7 @@ fn base_cases(full: bool) -> Vec<Case> {
             stride: 1,
             pad: 1,
             bias: true,
+            residual: false,
         },
         vec![inp(&[2, 32, 33, 31]), inp(&[64, 32, 3, 3]), inp(&[64])],
         1e-5,
@@ -1175,6 +1242,7 @@ fn base_cases(full: bool) -> Vec<Case> {
             stride: 1,
             pad: 0,
             bias: false,
+            residual: false,
         },
         vec![inp(&[1, 144, 40, 24]), inp(&[256, 144, 1, 1])],
         1e-5,
@@ -1186,6 +1254,7 @@ fn base_cases(full: bool) -> Vec<Case> {
             stride: 1,
             pad: 1,
             bias: true,
+            residual: false,
         },
         vec![inp(&[1, 32, 64, 64]), inp(&[16, 32, 3, 3]), inp(&[16])],
         1e-5,
@@ -1197,6 +1266,7 @@ fn base_cases(full: bool) -> Vec<Case> {
             stride: 2,
             pad: 0,
             bias: false,
+            residual: false,
         },
         vec![inp(&[1, 5, 9, 11]), inp(&[33, 5, 3, 3])],
         1e-5,
@@ -1204,15 +1274,65 @@ fn base_cases(full: bool) -> Vec<Case> {
     v.push(case(
         "conv",
         "convT2x2 2x256x16x16→64",
-        Op::ConvT2x2 { bias: true },
+        Op::ConvT2x2 {
+            bias: true,
+            residual: false,
+        },
         vec![inp(&[2, 256, 16, 16]), inp(&[256, 64, 2, 2]), inp(&[64])],
         1e-5,
     ));
     v.push(case(
         "conv",
         "convT2x2 1x5x3x7→3 nobias",
-        Op::ConvT2x2 { bias: false },
+        Op::ConvT2x2 {
+            bias: false,
+            residual: false,
+        },
         vec![inp(&[1, 5, 3, 7]), inp(&[5, 3, 2, 2])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "neck lateral 1x1 +res 2x48x16x16→32 (FPN top-down sum)",
+        Op::Conv2d {
+            stride: 1,
+            pad: 0,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[2, 48, 16, 16]),
+            inp(&[32, 48, 1, 1]),
+            inp(&[32]),
+            inp(&[2, 32, 16, 16]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "3x3 s2 p1 +res nobias 1x7x9x11→5",
+        Op::Conv2d {
+            stride: 2,
+            pad: 1,
+            bias: false,
+            residual: true,
+        },
+        vec![inp(&[1, 7, 9, 11]), inp(&[5, 7, 3, 3]), inp(&[1, 5, 5, 6])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "convT2x2 +res 2x256x32x32→64 (decoder upscaling + feat_s1)",
+        Op::ConvT2x2 {
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[2, 256, 32, 32]),
+            inp(&[256, 64, 2, 2]),
+            inp(&[64]),
+            inp(&[2, 64, 64, 64]),
+        ],
         1e-5,
     ));
     // resampling
@@ -1439,6 +1559,13 @@ fn base_cases(full: bool) -> Vec<Case> {
         "concat interleave 2x(1x4x8x1x16) axis3",
         Op::Concat { axis: 3 },
         vec![inp(&[1, 4, 8, 1, 16]), inp(&[1, 4, 8, 1, 16])],
+        1e-5,
+    ));
+    v.push(case(
+        "layout",
+        "concat 2 copies of decoder tokens 1x9x256 axis0",
+        Op::Repeat { times: 2 },
+        vec![inp(&[1, 9, 256])],
         1e-5,
     ));
     v.push(case(
@@ -1811,6 +1938,7 @@ fn base_cases(full: bool) -> Vec<Case> {
                 stride: 4,
                 pad: 3,
                 bias: true,
+                residual: false,
             },
             vec![inp(&[1, 3, 1024, 1024]), inp(&[144, 3, 7, 7]), inp(&[144])],
             1e-5,
@@ -1822,6 +1950,7 @@ fn base_cases(full: bool) -> Vec<Case> {
                 stride: 1,
                 pad: 1,
                 bias: true,
+                residual: false,
             },
             vec![inp(&[2, 32, 256, 256]), inp(&[64, 32, 3, 3]), inp(&[64])],
             1e-5,
@@ -1937,7 +2066,7 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
         r.gen_range(1..200),
         r.gen_range(1..400),
     );
-    let act = [Act::None, Act::Gelu, Act::Relu][r.gen_range(0..3)];
+    let act = [Act::None, Act::Gelu, Act::Relu, Act::Sigmoid][r.gen_range(0..4)];
     v.push(case(
         "gemm",
         format!("linear {m}x{k}·{n} {act:?} +b +res"),
@@ -1947,6 +2076,29 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
             residual: true,
         },
         vec![inp(&[m, k]), inp(&[n, k]), inp(&[n]), inp(&[m, n])],
+        1e-5,
+    ));
+    let (g, mg, ng, kg) = (
+        r.gen_range(2..7),
+        r.gen_range(1..40),
+        r.gen_range(1..90),
+        4 * r.gen_range(1..70),
+    );
+    let act_g = [Act::None, Act::Gelu, Act::Relu, Act::Sigmoid][r.gen_range(0..4)];
+    v.push(case(
+        "gemm",
+        format!("grouped linear {g}x({mg}x{kg}·{ng}) {act_g:?} +b +res"),
+        Op::Linear {
+            act: act_g,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[g, mg, kg]),
+            inp(&[g, ng, kg]),
+            inp(&[g, ng]),
+            inp(&[g, mg, ng]),
+        ],
         1e-5,
     ));
     let (m4, n4, k4) = (
@@ -1997,10 +2149,11 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
         r.gen_range(1..30),
         r.gen_range(1..30),
     );
+    let ln_act = [Act::None, Act::Gelu, Act::Relu, Act::Sigmoid][r.gen_range(0..4)];
     v.push(case(
         "norm",
-        format!("layer_norm2d {nb}x{cc}x{h}x{w}"),
-        Op::LayerNorm2d(1e-6),
+        format!("layer_norm2d {ln_act:?} {nb}x{cc}x{h}x{w}"),
+        Op::LayerNorm2d(1e-6, ln_act),
         vec![inp(&[nb, cc, h, w]), inp(&[cc]), inp(&[cc])],
         1e-5,
     ));
@@ -2011,22 +2164,36 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     );
     let (hh, ww) = (r.gen_range(kk..40), r.gen_range(kk..40));
     let (ci, co) = (r.gen_range(1..9), r.gen_range(1..17));
+    let with_res = r.gen_bool(0.5);
+    let (coh, cow) = ((hh + 2 * pd - kk) / st + 1, (ww + 2 * pd - kk) / st + 1);
+    let mut conv_in = vec![inp(&[nb, ci, hh, ww]), inp(&[co, ci, kk, kk]), inp(&[co])];
+    if with_res {
+        conv_in.push(inp(&[nb, co, coh, cow]));
+    }
     v.push(case(
         "conv",
-        format!("conv2d {nb}x{ci}x{hh}x{ww} k{kk} s{st} p{pd} →{co}"),
+        format!("conv2d {nb}x{ci}x{hh}x{ww} k{kk} s{st} p{pd} →{co} res={with_res}"),
         Op::Conv2d {
             stride: st,
             pad: pd,
             bias: true,
+            residual: with_res,
         },
-        vec![inp(&[nb, ci, hh, ww]), inp(&[co, ci, kk, kk]), inp(&[co])],
+        conv_in,
         1e-5,
     ));
+    let mut convt_in = vec![inp(&[nb, ci, h, w]), inp(&[ci, co, 2, 2]), inp(&[co])];
+    if with_res {
+        convt_in.push(inp(&[nb, co, 2 * h, 2 * w]));
+    }
     v.push(case(
         "conv",
-        format!("convT {nb}x{ci}x{h}x{w} →{co}"),
-        Op::ConvT2x2 { bias: true },
-        vec![inp(&[nb, ci, h, w]), inp(&[ci, co, 2, 2]), inp(&[co])],
+        format!("convT {nb}x{ci}x{h}x{w} →{co} res={with_res}"),
+        Op::ConvT2x2 {
+            bias: true,
+            residual: with_res,
+        },
+        convt_in,
         1e-5,
     ));
     let (oh, ow) = (r.gen_range(1..70), r.gen_range(1..70));
@@ -2154,6 +2321,14 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
             start,
             len,
         },
+        vec![inp(&pshape)],
+        1e-5,
+    ));
+    let times = r.gen_range(2..6);
+    v.push(case(
+        "layout",
+        format!("concat {times} copies of {pshape:?} axis0"),
+        Op::Repeat { times },
         vec![inp(&pshape)],
         1e-5,
     ));

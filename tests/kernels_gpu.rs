@@ -185,7 +185,7 @@ fn split_under_small_binding_limit() {
         c(
             "norm",
             "layer_norm2d 9x16x30x30",
-            Op::LayerNorm2d(1e-6),
+            Op::LayerNorm2d(1e-6, Act::Gelu),
             vec![u(&[9, 16, 30, 30]), u(&[16]), u(&[16])],
         ),
         c(
@@ -195,13 +195,17 @@ fn split_under_small_binding_limit() {
                 stride: 1,
                 pad: 1,
                 bias: true,
+                residual: false,
             },
             vec![u(&[6, 8, 40, 40]), u(&[8, 8, 3, 3]), u(&[8])],
         ),
         c(
             "conv",
             "convT 6x16x20x20",
-            Op::ConvT2x2 { bias: true },
+            Op::ConvT2x2 {
+                bias: true,
+                residual: false,
+            },
             vec![u(&[6, 16, 20, 20]), u(&[16, 8, 2, 2]), u(&[8])],
         ),
         c(
@@ -623,7 +627,10 @@ fn f16_tensors_convert_and_mismatches_are_errors() {
     // A conv's input must be f32.
     let cw = g.upload_f16(&[2, 1, 1, 1], &[1.0, 2.0]).unwrap();
     let cx = g.upload_f16(&[1, 1, 2, 2], &[1.0; 4]).unwrap();
-    let e = g.conv2d(&cx, &cw, None, 1, 0).unwrap_err().to_string();
+    let e = g
+        .conv2d(&cx, &cw, None, 1, 0, None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("wrong dtype"), "{e}");
 }
 

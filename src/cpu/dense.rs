@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use super::gemm::{gemm, par, Mat};
 #[cfg(target_arch = "x86_64")]
 use super::sgemm::{self, Bias, Epilogue, PackedB};
-use super::{gelu, numel, par_rows, relu, CpuTensor};
+use super::{numel, par_rows, CpuTensor};
 use crate::backend::Act;
 use crate::error::Result;
 
@@ -44,6 +44,9 @@ pub(super) fn linear_with(
         b.map(|b| b.shape.as_slice()),
         residual.map(|r| r.shape.as_slice()),
     )?;
+    if w.shape.len() == 3 {
+        return grouped(x, w, b, act, residual, fast);
+    }
     let k = *x.shape.last().unwrap_or(&0);
     let n = w.shape[0];
     let mut shape = x.shape.clone();
@@ -108,17 +111,9 @@ pub(super) fn linear_with(
     if res.is_some() || act != Act::None {
         par_rows(&mut out, n, |row, dst| {
             let r = res.map(|r| &r[row * n..(row + 1) * n]);
-            match act {
-                Act::None => {}
-                Act::Relu => {
-                    for v in dst.iter_mut() {
-                        *v = relu(*v);
-                    }
-                }
-                Act::Gelu => {
-                    for v in dst.iter_mut() {
-                        *v = gelu(*v);
-                    }
+            if act != Act::None {
+                for v in dst.iter_mut() {
+                    *v = super::activation(act, *v);
                 }
             }
             if let Some(r) = r {
@@ -128,6 +123,39 @@ pub(super) fn linear_with(
             }
         });
     }
+    Ok(CpuTensor::new(shape, out))
+}
+
+/// A grouped `linear` (`w (G, N, K)`): group `g`'s rows of `x`, its weight, bias row and
+/// residual rows through the plain linear, one group after the other (the reference: the
+/// groups are the decoder's few per-token MLPs).
+fn grouped(
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+    act: Act,
+    residual: Option<&CpuTensor>,
+    fast: bool,
+) -> Result<CpuTensor> {
+    let (g, m, n, k) = crate::shape::linear_dims(&x.shape, &w.shape);
+    let part = |t: &CpuTensor, i: usize, shape: Vec<usize>| {
+        let len = numel(&shape);
+        CpuTensor::new(shape, t.data()[i * len..(i + 1) * len].to_vec())
+    };
+    let mut out = Vec::with_capacity(g * m * n);
+    for i in 0..g {
+        let y = linear_with(
+            &part(x, i, vec![m, k]),
+            &part(w, i, vec![n, k]),
+            b.map(|b| part(b, i, vec![n])).as_ref(),
+            act,
+            residual.map(|r| part(r, i, vec![m, n])).as_ref(),
+            fast,
+        )?;
+        out.extend_from_slice(y.data());
+    }
+    let mut shape = x.shape.clone();
+    *shape.last_mut().unwrap_or(&mut 0) = n;
     Ok(CpuTensor::new(shape, out))
 }
 
@@ -219,6 +247,7 @@ pub(super) fn conv2d(
         b.map(|b| b.shape.as_slice()),
         stride,
         pad,
+        None,
     )?;
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (co, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
@@ -386,7 +415,7 @@ pub(super) fn conv_transpose2x2(
     w: &CpuTensor,
     b: Option<&CpuTensor>,
 ) -> Result<CpuTensor> {
-    crate::shape::conv_transpose2x2(&x.shape, &w.shape, b.map(|b| b.shape.as_slice()))?;
+    crate::shape::conv_transpose2x2(&x.shape, &w.shape, b.map(|b| b.shape.as_slice()), None)?;
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let co = w.shape[1];
     let hw = h * wd;

@@ -213,6 +213,14 @@ impl Cpu {
         Cpu::default()
     }
 
+    /// `y + residual` as the unfused composition computes it (the convolutions' residual).
+    fn plus(&self, y: CpuTensor, residual: Option<&CpuTensor>) -> Result<CpuTensor> {
+        match residual {
+            Some(r) => self.binary(&y, r, BinOp::Add),
+            None => Ok(y),
+        }
+    }
+
     /// Runs both views as one batch through trunk and neck ([`Backend::batch_views`]) instead of
     /// view by view (the default: half the trunk's activation peak). The results are the same;
     /// the tests compare the two schedules.
@@ -373,6 +381,16 @@ pub(crate) fn one_plus_erf(a: f64) -> f64 {
 /// Exact erf GELU, `0.5·x·(1 + erf(x/√2))` (f64 evaluation, ~1 ulp in f32; see
 /// [`one_plus_erf`]; unit-tested against a double-precision erf).
 #[inline]
+/// `act` of an f32 value, as the unfused ops compute it (GELU and sigmoid in f64).
+pub(crate) fn activation(act: Act, v: f32) -> f32 {
+    match act {
+        Act::None => v,
+        Act::Gelu => gelu(v),
+        Act::Relu => relu(v),
+        Act::Sigmoid => sigmoid(v as f64) as f32,
+    }
+}
+
 pub(crate) fn gelu(x: f32) -> f32 {
     let x = x as f64;
     (0.5 * x * one_plus_erf(x * std::f64::consts::FRAC_1_SQRT_2)) as f32
@@ -666,6 +684,7 @@ impl Backend for Cpu {
         g: &CpuTensor,
         b: &CpuTensor,
         eps: f32,
+        act: Act,
     ) -> Result<CpuTensor> {
         crate::shape::layer_norm2d(&x.shape, &g.shape, &b.shape)?;
         let (c, hw) = (x.shape[1], x.shape[2] * x.shape[3]);
@@ -702,7 +721,14 @@ impl Backend for Cpu {
                 }
             }
         });
-        Ok(CpuTensor::new(x.shape.clone(), out))
+        let y = CpuTensor::new(x.shape.clone(), out);
+        // The activation exactly as the unfused op computes it.
+        match act {
+            Act::None => Ok(y),
+            Act::Gelu => self.unary(&y, Unary::Gelu),
+            Act::Relu => self.unary(&y, Unary::Relu),
+            Act::Sigmoid => self.unary(&y, Unary::Sigmoid),
+        }
     }
 
     // ---- convolution / resampling --------------------------------------------------------------
@@ -714,8 +740,13 @@ impl Backend for Cpu {
         b: Option<&CpuTensor>,
         stride: usize,
         pad: usize,
+        residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        dense::conv2d(x, w, b, stride, pad)
+        let bs = b.map(|b| b.shape.as_slice());
+        let rs = residual.map(|r| r.shape.as_slice());
+        crate::shape::conv2d(&x.shape, &w.shape, bs, stride, pad, rs)?;
+        let y = dense::conv2d(x, w, b, stride, pad)?;
+        self.plus(y, residual)
     }
 
     fn conv_transpose2x2(
@@ -723,8 +754,15 @@ impl Backend for Cpu {
         x: &CpuTensor,
         w: &CpuTensor,
         b: Option<&CpuTensor>,
+        residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        dense::conv_transpose2x2(x, w, b)
+        let (bs, rs) = (
+            b.map(|b| b.shape.as_slice()),
+            residual.map(|r| r.shape.as_slice()),
+        );
+        crate::shape::conv_transpose2x2(&x.shape, &w.shape, bs, rs)?;
+        let y = dense::conv_transpose2x2(x, w, b)?;
+        self.plus(y, residual)
     }
 
     fn resize(&self, x: &CpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<CpuTensor> {

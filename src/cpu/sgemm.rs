@@ -647,6 +647,17 @@ unsafe fn kernel(
                     v0 = vmath::gelu_ps(v0);
                     v1 = vmath::gelu_ps(v1);
                 }
+                // Scalar, in f64 as `Unary::Sigmoid` (only the decoder's tiny heads use it).
+                Act::Sigmoid => {
+                    let mut t = [0f32; 32];
+                    _mm512_storeu_ps(t.as_mut_ptr(), v0);
+                    _mm512_storeu_ps(t.as_mut_ptr().add(16), v1);
+                    for v in &mut t {
+                        *v = super::sigmoid(*v as f64) as f32;
+                    }
+                    v0 = _mm512_loadu_ps(t.as_ptr());
+                    v1 = _mm512_loadu_ps(t.as_ptr().add(16));
+                }
             }
             if !ptrs.res.is_null() {
                 let rp = ptrs.res.add((i + r) * ptrs.ldr + j);

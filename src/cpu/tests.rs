@@ -240,9 +240,19 @@ fn layer_norms() {
     close(&y.data()[3..], &[0.0, 0.0, 0.5], 1e-6);
     // LN2d = LN over channels of NCHW.
     let x4 = t(&[1, 3, 1, 2], vec![1., -1., 2., -1., 3., -1.]);
-    let y = cpu.layer_norm2d(&x4, &g, &b, 0.0).unwrap();
+    let y = cpu.layer_norm2d(&x4, &g, &b, 0.0, Act::None).unwrap();
     let yp = cpu.permute(&y, &[0, 2, 3, 1]).unwrap();
     close(&yp.data()[..3], &[-s, 0.0, s + 0.5], 1e-6);
+    // A fused activation is the activation op on the normalised values, bit for bit.
+    let y = cpu.layer_norm2d(&x4, &g, &b, 1e-5, Act::None).unwrap();
+    for (act, u) in [
+        (Act::Gelu, Unary::Gelu),
+        (Act::Relu, Unary::Relu),
+        (Act::Sigmoid, Unary::Sigmoid),
+    ] {
+        let fused = cpu.layer_norm2d(&x4, &g, &b, 1e-5, act).unwrap();
+        assert_eq!(fused.data(), cpu.unary(&y, u).unwrap().data(), "{act:?}");
+    }
     is_shape_err(cpu.layer_norm(&x, &t(&[2], vec![1., 1.]), &b, 1e-5));
 }
 
@@ -365,6 +375,56 @@ fn naive_linear(x: &[f32], w: &[f32], b: &[f32], m: usize, n: usize, k: usize) -
         }
     }
     y
+}
+
+/// A grouped linear (`w (G, N, K)`, bias `(G, N)`) is group `g`'s naive linear on slice `g`,
+/// with activation and residual; mismatched groups or bias are shape errors.
+#[test]
+fn grouped_linear_is_one_linear_per_group() {
+    let cpu = Cpu::new();
+    let (g, m, n, k) = (3, 5, 7, 11);
+    let (xv, wv, bv, rv) = (
+        rnd(g * m * k, 21),
+        rnd(g * n * k, 22),
+        rnd(g * n, 23),
+        rnd(g * m * n, 24),
+    );
+    let y = cpu
+        .linear(
+            &t(&[g, m, k], xv.clone()),
+            &t(&[g, n, k], wv.clone()),
+            Some(&t(&[g, n], bv.clone())),
+            Act::Relu,
+            Some(&t(&[g, m, n], rv.clone())),
+        )
+        .unwrap();
+    assert_eq!(y.shape(), &[g, m, n]);
+    let mut want = Vec::new();
+    for i in 0..g {
+        let lin = naive_linear(
+            &xv[i * m * k..(i + 1) * m * k],
+            &wv[i * n * k..(i + 1) * n * k],
+            &bv[i * n..(i + 1) * n],
+            m,
+            n,
+            k,
+        );
+        let r = &rv[i * m * n..(i + 1) * m * n];
+        want.extend(lin.iter().zip(r).map(|(v, r)| v.max(0.0) + r));
+    }
+    close(y.data(), &want, 1e-5);
+    let x = t(&[g, m, k], xv);
+    let w = t(&[g, n, k], wv.clone());
+    // x must lead with the groups; the bias must hold G·N values.
+    is_shape_err(cpu.linear(
+        &t(&[g + 1, m, k], rnd((g + 1) * m * k, 25)),
+        &w,
+        None,
+        Act::None,
+        None,
+    ));
+    is_shape_err(cpu.linear(&x, &w, Some(&t(&[n], bv[..n].to_vec())), Act::None, None));
+    is_shape_err(cpu.linear(&t(&[k], rnd(k, 26)), &w, None, Act::None, None));
 }
 
 #[test]
@@ -504,6 +564,7 @@ fn conv2d_general_and_pointwise() {
                 Some(&t(&[co], bv.clone())),
                 stride,
                 pad,
+                None,
             )
             .unwrap();
         let want = naive_conv(&xv, &wv, &bv, (bn, ci, h, wd), (co, k, k), stride, pad);
@@ -527,15 +588,39 @@ fn conv2d_general_and_pointwise() {
             None,
             1,
             1,
+            None,
         )
         .unwrap();
     close(y.data(), &[10.0; 4], 0.0);
+    // A residual is added after the bias: the conv, then `binary(Add)`, bit for bit.
+    let r = t(&[1, 1, 2, 2], vec![0.25, -1.0, 3.0, f32::NAN]);
+    let y = cpu
+        .conv2d(
+            &t(&[1, 1, 2, 2], vec![1., 2., 3., 4.]),
+            &t(&[1, 1, 3, 3], vec![1.0; 9]),
+            Some(&t(&[1], vec![0.5])),
+            1,
+            1,
+            Some(&r),
+        )
+        .unwrap();
+    assert_eq!(&y.data()[..3], &[10.75, 9.5, 13.5]);
+    assert!(y.data()[3].is_nan());
+    is_shape_err(cpu.conv2d(
+        &t(&[1, 1, 2, 2], vec![0.0; 4]),
+        &t(&[1, 1, 3, 3], vec![1.0; 9]),
+        None,
+        1,
+        1,
+        Some(&t(&[1, 1, 2, 1], vec![0.0; 2])),
+    ));
     is_shape_err(cpu.conv2d(
         &t(&[1, 2, 2, 2], vec![0.0; 8]),
         &t(&[1, 1, 3, 3], vec![1.0; 9]),
         None,
         1,
         1,
+        None,
     ));
 }
 
@@ -549,12 +634,26 @@ fn conv_transpose_hand_values() {
     let y = cpu
         .conv_transpose2x2(
             &t(&[1, 1, 1, 1], vec![2.0]),
-            &t(&[1, 2, 2, 2], w),
+            &t(&[1, 2, 2, 2], w.clone()),
             Some(&t(&[2], vec![0.5, -0.5])),
+            None,
         )
         .unwrap();
     assert_eq!(y.shape(), &[1, 2, 2, 2]);
     close(y.data(), &[0.5, 2.5, 4.5, 6.5, 19.5, 21.5, 23.5, 25.5], 0.0);
+    let yr = cpu
+        .conv_transpose2x2(
+            &t(&[1, 1, 1, 1], vec![2.0]),
+            &t(&[1, 2, 2, 2], w),
+            Some(&t(&[2], vec![0.5, -0.5])),
+            Some(&t(&[1, 2, 2, 2], (0..8).map(|i| i as f32).collect())),
+        )
+        .unwrap();
+    close(
+        yr.data(),
+        &[0.5, 3.5, 6.5, 9.5, 23.5, 26.5, 29.5, 32.5],
+        0.0,
+    );
     // Random check against the definition.
     let (bn, ci, h, wd, co) = (2, 3, 2, 3, 4);
     let xv = rnd(bn * ci * h * wd, 40);
@@ -563,6 +662,7 @@ fn conv_transpose_hand_values() {
         .conv_transpose2x2(
             &t(&[bn, ci, h, wd], xv.clone()),
             &t(&[ci, co, 2, 2], wv.clone()),
+            None,
             None,
         )
         .unwrap();
@@ -988,6 +1088,7 @@ fn naive_epilogue(
                 Act::None => s,
                 Act::Relu => s.max(0.0),
                 Act::Gelu => 0.5 * s * libm::erfc(-s * std::f64::consts::FRAC_1_SQRT_2),
+                Act::Sigmoid => 1.0 / (1.0 + (-s).exp()),
             };
             if let Some(r) = res {
                 s += r[i * n + j] as f64;
@@ -1069,7 +1170,7 @@ fn sgemm_avx512_against_f64_all_epilogues() {
         let all = si < 4;
         let mut combo = 0usize;
         for bias in [Bias::None, Bias::Col(&bias_c), Bias::Row(&bias_r)] {
-            for act in [Act::None, Act::Relu, Act::Gelu] {
+            for act in [Act::None, Act::Relu, Act::Gelu, Act::Sigmoid] {
                 for with_res in [false, true] {
                     for accumulate in [false, true] {
                         for alpha in [1.0f32, 0.37] {
@@ -1176,7 +1277,7 @@ fn linear_fast_and_portable_paths_against_f64() {
         let b = t(&[n], bv.clone());
         let r = t(&[m, n], rv.clone());
         let wt: Vec<f32> = (0..k * n).map(|i| wv[(i % n) * k + i / n]).collect();
-        for act in [Act::None, Act::Relu, Act::Gelu] {
+        for act in [Act::None, Act::Relu, Act::Gelu, Act::Sigmoid] {
             for res in [None, Some(&r)] {
                 let mut want = vec![0f64; m * n];
                 for i in 0..m {
@@ -1191,6 +1292,7 @@ fn linear_fast_and_portable_paths_against_f64() {
                             Act::Gelu => {
                                 0.5 * acc * libm::erfc(-acc * std::f64::consts::FRAC_1_SQRT_2)
                             }
+                            Act::Sigmoid => 1.0 / (1.0 + (-acc).exp()),
                         };
                         want[i * n + j] = acc + res.map_or(0.0, |_| rv[i * n + j] as f64);
                     }

@@ -21,37 +21,37 @@ params! { Params {
     kw: u32,
     stride: u32,
     pad: u32,
-    has_bias: u32,
+    flags: u32,
 } }
 
-/// Input, bias and output f32; the weight is `WT` (f16 in f16 precision).
-const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32];
+/// Input, bias, residual and output f32; the weight is `WT` (f16 in f16 precision).
+const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
 
 const CONV2D_SG8: Kernel = Kernel::new(
     Shader::Conv,
     "conv2d_sg8",
-    &[true, true, true, false],
+    &[true, true, true, true, false],
     Params::LAYOUT,
 )
 .with_dtypes(DTYPES);
 const CONV_T2X2_SG8: Kernel = Kernel::new(
     Shader::Conv,
     "conv_t2x2_sg8",
-    &[true, true, true, false],
+    &[true, true, true, true, false],
     Params::LAYOUT,
 )
 .with_dtypes(DTYPES);
 const CONV2D_TILED: Kernel = Kernel::new(
     Shader::Conv,
     "conv2d_tiled",
-    &[true, true, true, false],
+    &[true, true, true, true, false],
     Params::LAYOUT,
 )
 .with_dtypes(DTYPES);
 const CONV_T2X2_TILED: Kernel = Kernel::new(
     Shader::Conv,
     "conv_t2x2_tiled",
-    &[true, true, true, false],
+    &[true, true, true, true, false],
     Params::LAYOUT,
 )
 .with_dtypes(DTYPES);
@@ -108,6 +108,24 @@ fn block_grid(gpu: &Gpu, cols: usize, rows: usize, op: &str) -> Result<[u32; 3]>
     Ok([g[0] as u32, g[1] as u32, 1])
 }
 
+/// The `flags` word: bit 0 bias, bit 1 residual.
+fn flags(b: Option<&GpuTensor>, residual: Option<&GpuTensor>) -> u32 {
+    b.is_some() as u32 | (residual.is_some() as u32) << 1
+}
+
+/// The residual over the output chunk `[start, start + len)` (the dummy without one).
+fn res_bind<'a>(
+    residual: Option<&'a GpuTensor>,
+    dummy: &'a GpuTensor,
+    start: usize,
+    len: usize,
+) -> super::Bind<'a> {
+    match residual {
+        Some(r) => range(r, start, len, true),
+        None => whole(dummy, true),
+    }
+}
+
 /// Conv2d (NCHW, zero padding) as an implicit GEMM: rows = output channels, columns = output
 /// pixels, k = (input channel, ky, kx) gathered from the input on the fly (no im2col buffer).
 /// 1×1 convolutions too: reading the NCHW input in place needs no permute to channels-last and
@@ -119,8 +137,16 @@ pub fn conv2d(
     b: Option<&GpuTensor>,
     stride: usize,
     pad: usize,
+    residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    crate::shape::conv2d(x.shape(), w.shape(), b.map(|b| b.shape()), stride, pad)?;
+    crate::shape::conv2d(
+        x.shape(),
+        w.shape(),
+        b.map(|b| b.shape()),
+        stride,
+        pad,
+        residual.map(|r| r.shape()),
+    )?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
     let oh = (h + 2 * pad - kh) / stride + 1;
@@ -142,7 +168,7 @@ pub fn conv2d(
             kw: kw as u32,
             stride: stride as u32,
             pad: pad as u32,
-            has_bias: b.is_some() as u32,
+            flags: flags(b, residual),
         };
         gpu.dispatch(
             &k,
@@ -150,6 +176,7 @@ pub fn conv2d(
                 range(x, s * ci * h * wd, len * ci * h * wd, true),
                 whole(w, true),
                 whole(b.unwrap_or(&dummy), true),
+                res_bind(residual, &dummy, s * co * oh * ow, len * co * oh * ow),
                 range(&y, s * co * oh * ow, len * co * oh * ow, false),
             ],
             bytes_of(&p),
@@ -166,8 +193,14 @@ pub fn conv_transpose2x2(
     x: &GpuTensor,
     w: &GpuTensor,
     b: Option<&GpuTensor>,
+    residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    crate::shape::conv_transpose2x2(x.shape(), w.shape(), b.map(|b| b.shape()))?;
+    crate::shape::conv_transpose2x2(
+        x.shape(),
+        w.shape(),
+        b.map(|b| b.shape()),
+        residual.map(|r| r.shape()),
+    )?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
@@ -187,7 +220,7 @@ pub fn conv_transpose2x2(
             kw: 2,
             stride: 2,
             pad: 0,
-            has_bias: b.is_some() as u32,
+            flags: flags(b, residual),
         };
         gpu.dispatch(
             &k,
@@ -195,6 +228,7 @@ pub fn conv_transpose2x2(
                 range(x, s * ci * h * wd, len * ci * h * wd, true),
                 whole(w, true),
                 whole(b.unwrap_or(&dummy), true),
+                res_bind(residual, &dummy, s * co * 4 * h * wd, len * co * 4 * h * wd),
                 range(&y, s * co * 4 * h * wd, len * co * 4 * h * wd, false),
             ],
             bytes_of(&p),

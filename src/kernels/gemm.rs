@@ -17,6 +17,7 @@ params! { Params {
     b_bs: u32,
     c_bs: u32,
     alpha: f32,
+    g0: u32,
 } }
 
 /// A and C (and bias, residual) are f32; B is the weight type `WT` (f16 weights in f16
@@ -233,11 +234,7 @@ fn kernel_for(
 }
 
 fn act_bits(a: Act) -> u32 {
-    match a {
-        Act::None => 0,
-        Act::Gelu => 1 << 4,
-        Act::Relu => 2 << 4,
-    }
+    super::act_code(a) << 4
 }
 
 fn groups(gpu: &Gpu, m: usize, n: usize, batch: usize) -> Result<[u32; 3]> {
@@ -259,20 +256,52 @@ pub fn linear(
     act: Act,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    crate::shape::linear(
+    let out_shape = crate::shape::linear(
         x.shape(),
         w.shape(),
         b.map(|b| b.shape()),
         residual.map(|r| r.shape()),
     )?;
-    let (n, k) = (w.shape()[0], w.shape()[1]);
-    let xs = x.shape();
-    let mut out_shape = xs.to_vec();
-    *out_shape.last_mut().expect("non-empty") = n;
-    let m = x.numel() / k.max(1);
+    let (g, m, n, k) = crate::shape::linear_dims(x.shape(), w.shape());
     let y = gpu.empty(&out_shape)?;
     let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
     let dummy = gpu.dummy()?;
+    let res_bind = |s: usize, len: usize| match residual {
+        Some(r) => range(r, s, len, true),
+        None => whole(&dummy, true),
+    };
+    if g > 1 {
+        // Grouped: one launch for all groups (grid z = group), each reading its own weight and
+        // bias row; groups are split only where x, residual or y would exceed a binding.
+        let var = linear_variant(gpu, m, n, k);
+        for (s, len) in chunks(gpu, g, &[m * k, m * n], "linear")? {
+            let (kk, grid) = kernel_for(gpu, var, m, n, len, w.dtype())?;
+            let p = Params {
+                m: m as u32,
+                n: n as u32,
+                k: k as u32,
+                flags: flags | b.map_or(0, |_| 8),
+                a_bs: (m * k) as u32,
+                b_bs: (n * k) as u32,
+                c_bs: (m * n) as u32,
+                alpha: 1.0,
+                g0: s as u32,
+            };
+            gpu.dispatch(
+                &kk,
+                &[
+                    range(x, s * m * k, len * m * k, true),
+                    whole(w, true),
+                    whole(b.unwrap_or(&dummy), true),
+                    res_bind(s * m * n, len * m * n),
+                    range(&y, s * m * n, len * m * n, false),
+                ],
+                bytes_of(&p),
+                grid,
+            )?;
+        }
+        return Ok(y);
+    }
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
         let var = linear_variant(gpu, len, n, k);
         let (kk, grid) = kernel_for(gpu, var, len, n, 1, w.dtype())?;
@@ -285,20 +314,15 @@ pub fn linear(
             b_bs: 0,
             c_bs: 0,
             alpha: 1.0,
-        };
-        let a_b = range(x, s * k, len * k, true);
-        let bias_b = whole(b.unwrap_or(&dummy), true);
-        let res_b = match residual {
-            Some(r) => range(r, s * n, len * n, true),
-            None => whole(&dummy, true),
+            g0: 0,
         };
         gpu.dispatch(
             &kk,
             &[
-                a_b,
+                range(x, s * k, len * k, true),
                 whole(w, true),
-                bias_b,
-                res_b,
+                whole(b.unwrap_or(&dummy), true),
+                res_bind(s * n, len * n),
                 range(&y, s * n, len * n, false),
             ],
             bytes_of(&p),
@@ -339,6 +363,7 @@ pub fn matmul(
             b_bs: if shared_b { 0 } else { (k * n) as u32 },
             c_bs: (m * n) as u32,
             alpha,
+            g0: 0,
         };
         let (kk, grid) = kernel_for(gpu, var, m, n, len, b.dtype())?;
         let b_bind = if shared_b {

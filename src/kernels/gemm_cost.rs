@@ -10,7 +10,11 @@ pub(crate) fn cost(_entry: &str, imm: &[u8], groups: [u32; 3]) -> Work {
         return Work::default();
     };
     let (m, n, k, batch) = (p.m as f64, p.n as f64, p.k as f64, groups[2] as f64);
-    let bias = if p.flags & 1 != 0 { n } else { 0.0 };
+    let bias = match (p.flags & 1 != 0, p.flags & 8 != 0) {
+        (false, _) => 0.0,
+        (true, false) => n,
+        (true, true) => batch * n,
+    };
     let res = if p.flags & 2 != 0 { batch * m * n } else { 0.0 };
     let b_mats = if p.b_bs != 0 { batch } else { 1.0 };
     Work {

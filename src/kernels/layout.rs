@@ -272,6 +272,36 @@ pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
     let shapes: Vec<&[usize]> = xs.iter().map(|x| x.shape()).collect();
     let osh = crate::shape::concat(&shapes, axis)?;
     let y = gpu.empty(&osh)?;
+    // `n` copies of one tensor along axis 0 (the decoder's prompt tokens for every sample):
+    // one broadcast copy (input stride 0 on the copy axis) instead of `n`.
+    let x0 = xs[0];
+    if axis == 0
+        && xs.len() > 1
+        && x0.shape().len() < MAX_RANK
+        && xs
+            .iter()
+            .all(|x| x.same_storage(x0) && x.shape() == x0.shape())
+    {
+        let sh = x0.shape();
+        let it: Vec<usize> = std::iter::once(xs.len())
+            .chain(sh.iter().copied())
+            .collect();
+        let ist: Vec<usize> = std::iter::once(0).chain(strides(sh)).collect();
+        let ost: Vec<usize> = std::iter::once(x0.numel()).chain(strides(sh)).collect();
+        copy(
+            gpu,
+            x0,
+            (0, x0.numel()),
+            &y,
+            (0, y.numel()),
+            &it,
+            &ist,
+            &ost,
+            0,
+            0,
+        )?;
+        return Ok(y);
+    }
     let ost = strides(&osh);
     let mut off = 0;
     for x in xs {

@@ -288,6 +288,17 @@ fn lcm(a: usize, b: usize) -> usize {
     a / gcd(a, b) * b
 }
 
+/// The WGSL `activation` code of `a` (`shaders/erf.wgsl`): the GEMM epilogue's flag bits
+/// 4..5 and the LayerNorm2d `act` field.
+pub(crate) fn act_code(a: Act) -> u32 {
+    match a {
+        Act::None => 0,
+        Act::Gelu => 1,
+        Act::Relu => 2,
+        Act::Sigmoid => 3,
+    }
+}
+
 pub(crate) fn bytes_of<T: bytemuck::Pod>(p: &T) -> &[u8] {
     bytemuck::bytes_of(p)
 }
@@ -381,8 +392,9 @@ impl Backend for Gpu {
         g: &GpuTensor,
         b: &GpuTensor,
         eps: f32,
+        act: Act,
     ) -> Result<GpuTensor> {
-        norm::layer_norm2d(self, x, g, b, eps)
+        norm::layer_norm2d(self, x, g, b, eps, act)
     }
 
     fn conv2d(
@@ -392,8 +404,9 @@ impl Backend for Gpu {
         b: Option<&GpuTensor>,
         stride: usize,
         pad: usize,
+        residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        conv::conv2d(self, x, w, b, stride, pad)
+        conv::conv2d(self, x, w, b, stride, pad, residual)
     }
 
     fn conv_transpose2x2(
@@ -401,8 +414,9 @@ impl Backend for Gpu {
         x: &GpuTensor,
         w: &GpuTensor,
         b: Option<&GpuTensor>,
+        residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        conv::conv_transpose2x2(self, x, w, b)
+        conv::conv_transpose2x2(self, x, w, b, residual)
     }
 
     fn resize(&self, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<GpuTensor> {

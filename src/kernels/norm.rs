@@ -1,7 +1,7 @@
 //! `shaders/norm.wgsl`: LayerNorm over the last axis, LayerNorm2d over the channels of NCHW.
 
 use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
-use crate::backend::TensorLike;
+use crate::backend::{Act, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -9,7 +9,7 @@ params! { Params {
     rows: u32,
     c: u32,
     hw: u32,
-    _pad: u32,
+    act: u32,
     eps: f32,
 } }
 
@@ -56,7 +56,7 @@ pub fn layer_norm(
             rows: len as u32,
             c: c as u32,
             hw: 0,
-            _pad: 0,
+            act: 0,
             eps,
         };
         let groups = if per_thread {
@@ -85,6 +85,7 @@ pub fn layer_norm2d(
     g: &GpuTensor,
     b: &GpuTensor,
     eps: f32,
+    act: Act,
 ) -> Result<GpuTensor> {
     crate::shape::layer_norm2d(x.shape(), g.shape(), b.shape())?;
     let (n, c, hw) = (x.shape()[0], x.shape()[1], x.shape()[2] * x.shape()[3]);
@@ -96,7 +97,7 @@ pub fn layer_norm2d(
             rows: px as u32,
             c: c as u32,
             hw: hw as u32,
-            _pad: 0,
+            act: super::act_code(act),
             eps,
         };
         gpu.dispatch(

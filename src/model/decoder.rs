@@ -108,26 +108,38 @@ struct SelfAttn<B: Backend> {
     inner: usize,
 }
 
-/// One linear from the rows of the `names` projections of `p` stacked in that order.
-fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, p: &str, names: &[&str]) -> Result<Lin<B>> {
-    let (mut w, mut b) = (Vec::new(), Vec::new());
-    let (mut rows, mut cols) = (0, None);
+/// Output rows of each linear, their common input width K, the weights and the biases
+/// concatenated in order.
+type Gathered = (Vec<usize>, usize, Vec<f32>, Vec<f32>);
+
+/// The weights and biases of the linears `names` (full key prefixes), which must share their
+/// input width.
+fn gather_lins(tk: &Taker<'_>, names: &[String]) -> Result<Gathered> {
+    let (mut w, mut b, mut rows) = (Vec::new(), Vec::new(), Vec::new());
+    let mut cols = None;
     for n in names {
-        let wt = tk.get(&format!("{p}.{n}.weight"))?;
-        let bt = tk.get(&format!("{p}.{n}.bias"))?;
+        let wt = tk.get(&format!("{n}.weight"))?;
+        let bt = tk.get(&format!("{n}.bias"))?;
         let k = wt.shape.get(1).copied();
         if wt.shape.len() != 2 || (cols.is_some() && cols != k) || bt.shape != [wt.shape[0]] {
             return Err(Error::Weights(format!(
-                "{p}.{n}: weight {:?} / bias {:?} cannot be stacked with the other projections",
+                "{n}: weight {:?} / bias {:?} cannot be stacked with {names:?}",
                 wt.shape, bt.shape
             )));
         }
         cols = k;
-        rows += wt.shape[0];
+        rows.push(wt.shape[0]);
         w.extend(wt.data);
         b.extend(bt.data);
     }
-    let k = cols.unwrap_or(0);
+    Ok((rows, cols.unwrap_or(0), w, b))
+}
+
+/// One linear from the rows of the `names` projections of `p` stacked in that order.
+fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, p: &str, names: &[&str]) -> Result<Lin<B>> {
+    let full: Vec<String> = names.iter().map(|n| format!("{p}.{n}")).collect();
+    let (rows, k, w, b) = gather_lins(tk, &full)?;
+    let rows: usize = rows.iter().sum();
     Ok(Lin {
         w: up_as(
             be,
@@ -135,6 +147,26 @@ fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, p: &str, names: &[&str]) -> R
             ParamRole::LinearWeight,
         )?,
         b: Some(up(be, HostTensor::new(vec![rows], b))?),
+    })
+}
+
+/// The linears `names` (equal shapes) as one grouped linear: weight `(G, N, K)`, bias `(G, N)`.
+fn grouped_lin<B: Backend>(be: &B, tk: &Taker<'_>, names: &[String]) -> Result<Lin<B>> {
+    let (rows, k, w, b) = gather_lins(tk, names)?;
+    let n = rows[0];
+    if rows.iter().any(|&r| r != n) {
+        return Err(Error::Weights(format!(
+            "{names:?}: output widths {rows:?} differ, so they cannot run as one grouped linear"
+        )));
+    }
+    let g = rows.len();
+    Ok(Lin {
+        w: up_as(
+            be,
+            HostTensor::new(vec![g, n, k], w),
+            ParamRole::LinearWeight,
+        )?,
+        b: Some(up(be, HostTensor::new(vec![g, n], b))?),
     })
 }
 
@@ -199,16 +231,27 @@ impl<B: Backend> SelfAttn<B> {
     }
 }
 
+/// A TwoWayTransformer block. Its two cross-attentions both project `keys + PE`
+/// (token→image as keys, image→token as queries): those two projections run as one linear over
+/// their stacked rows (`kk_proj = [t2i.k_proj; i2t.q_proj]`), each attention reading its
+/// column range.
 struct Layer<B: Backend> {
     self_attn: SelfAttn<B>,
     norm1: Norm<B>,
-    t2i: AttnMod<B>,
+    kk_proj: Lin<B>,
+    t2i_q: Lin<B>,
+    t2i_v: Lin<B>,
+    t2i_out: Lin<B>,
     norm2: Norm<B>,
     mlp0: Lin<B>,
     mlp1: Lin<B>,
     norm3: Norm<B>,
     norm4: Norm<B>,
-    i2t: AttnMod<B>,
+    i2t_k: Lin<B>,
+    i2t_v: Lin<B>,
+    i2t_out: Lin<B>,
+    /// The cross-attention width (`d / TWOWAY_DOWNSAMPLE`).
+    ci: usize,
     skip_first_layer_pe: bool,
 }
 
@@ -227,10 +270,25 @@ impl<B: Backend> Mlp3<B> {
             ],
         })
     }
+    /// The 3-layer MLPs `prefixes` (equal shapes) as one grouped MLP: `(G, M, in) → (G, M, out)`,
+    /// MLP `g` on slice `g` (three launches for all of them).
+    fn load_grouped(be: &B, tk: &Taker<'_>, prefixes: &[String]) -> Result<Self> {
+        let layer = |i: usize| {
+            let names: Vec<String> = prefixes.iter().map(|p| format!("{p}.layers.{i}")).collect();
+            grouped_lin(be, tk, &names)
+        };
+        Ok(Mlp3 {
+            l: [layer(0)?, layer(1)?, layer(2)?],
+        })
+    }
     fn fwd(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
+        self.fwd_then(be, x, Act::None)
+    }
+    /// [`Mlp3::fwd`] with `last` fused into the output layer (the heads' sigmoid).
+    fn fwd_then(&self, be: &B, x: &B::Tensor, last: Act) -> Result<B::Tensor> {
         let h = self.l[0].fwd(be, x, Act::Relu, None)?;
         let h = self.l[1].fwd(be, &h, Act::Relu, None)?;
-        self.l[2].fwd(be, &h, Act::None, None)
+        self.l[2].fwd(be, &h, last, None)
     }
 }
 
@@ -250,8 +308,8 @@ pub(crate) struct Decoder<B: Backend> {
     mf0: Conv<B>,
     mf_ln: Norm<B>,
     mf3: Conv<B>,
-    hyper: Vec<Mlp3<B>>,
-    hf_mlp: Mlp3<B>,
+    /// The four hypernetwork MLPs and `hf_mlp` (tokens 2..=6) as one grouped MLP.
+    hyper_hf: Mlp3<B>,
     iou_head: Mlp3<B>,
     bbox_head: Mlp3<B>,
     /// Object-score head (its output is unused by the official wrapper; exposed as a score).
@@ -285,17 +343,42 @@ impl<B: Backend> Decoder<B> {
         let mut layers = Vec::new();
         for l in 0..consts::TWOWAY_DEPTH {
             let p = format!("{md}.transformer.layers.{l}");
+            let (t2i, i2t) = (
+                format!("{p}.cross_attn_token_to_image"),
+                format!("{p}.cross_attn_image_to_token"),
+            );
+            let lin = |m: &str, n: &str| Lin::load(be, tk, &format!("{m}.{n}"));
+            let kk_names = [format!("{t2i}.k_proj"), format!("{i2t}.q_proj")];
+            let (rows, kdim, w, b) = gather_lins(tk, &kk_names)?;
+            if rows != [ci, ci] {
+                return Err(Error::Weights(format!(
+                    "{kk_names:?}: output widths {rows:?}, expected {ci} each"
+                )));
+            }
             layers.push(Layer {
                 // The first layer has no PE on its queries: q, k, v all read the tokens.
                 self_attn: SelfAttn::load(be, tk, &format!("{p}.self_attn"), d, l != 0)?,
                 norm1: Norm::load(be, tk, &format!("{p}.norm1"))?,
-                t2i: AttnMod::load(be, tk, &format!("{p}.cross_attn_token_to_image"), ci)?,
+                kk_proj: Lin {
+                    w: up_as(
+                        be,
+                        HostTensor::new(vec![2 * ci, kdim], w),
+                        ParamRole::LinearWeight,
+                    )?,
+                    b: Some(up(be, HostTensor::new(vec![2 * ci], b))?),
+                },
+                t2i_q: lin(&t2i, "q_proj")?,
+                t2i_v: lin(&t2i, "v_proj")?,
+                t2i_out: lin(&t2i, "out_proj")?,
                 norm2: Norm::load(be, tk, &format!("{p}.norm2"))?,
                 mlp0: Lin::load(be, tk, &format!("{p}.mlp.layers.0"))?,
                 mlp1: Lin::load(be, tk, &format!("{p}.mlp.layers.1"))?,
                 norm3: Norm::load(be, tk, &format!("{p}.norm3"))?,
                 norm4: Norm::load(be, tk, &format!("{p}.norm4"))?,
-                i2t: AttnMod::load(be, tk, &format!("{p}.cross_attn_image_to_token"), ci)?,
+                i2t_k: lin(&i2t, "k_proj")?,
+                i2t_v: lin(&i2t, "v_proj")?,
+                i2t_out: lin(&i2t, "out_proj")?,
+                ci,
                 skip_first_layer_pe: l == 0,
             });
         }
@@ -323,10 +406,14 @@ impl<B: Backend> Decoder<B> {
             mf0: Conv::load(be, tk, &format!("{md}.embedding_maskfeature.0"))?,
             mf_ln: Norm::load(be, tk, &format!("{md}.embedding_maskfeature.1"))?,
             mf3: Conv::load(be, tk, &format!("{md}.embedding_maskfeature.3"))?,
-            hyper: (0..consts::NUM_MASK_TOKENS)
-                .map(|i| Mlp3::load(be, tk, &format!("{md}.output_hypernetworks_mlps.{i}")))
-                .collect::<Result<_>>()?,
-            hf_mlp: Mlp3::load(be, tk, &format!("{md}.hf_mlp"))?,
+            hyper_hf: Mlp3::load_grouped(
+                be,
+                tk,
+                &(0..consts::NUM_MASK_TOKENS)
+                    .map(|i| format!("{md}.output_hypernetworks_mlps.{i}"))
+                    .chain([format!("{md}.hf_mlp")])
+                    .collect::<Vec<_>>(),
+            )?,
             iou_head: Mlp3::load(be, tk, &format!("{md}.iou_prediction_head"))?,
             bbox_head: Mlp3::load(be, tk, &format!("{md}.bbox_prediction_head"))?,
             obj_head: if obj_all {
@@ -392,21 +479,38 @@ impl<B: Backend> Decoder<B> {
         let keys0 = be.reshape(&be.permute(&src, &[0, 2, 3, 1])?, &[n, fh * fw, d])?;
         let (mut q, mut k) = (tokens.clone(), keys0);
         let kpe = &self.pe_tokens;
+        let lin = |l: &Lin<B>, x: &B::Tensor| l.fwd(be, x, Act::None, None);
+        // `queries + query_pe` of the last step: q is unchanged between a block's image→token
+        // attention and the next self-attention (or the final attention), so it is added once.
+        let mut q_pe: Option<B::Tensor> = None;
         for layer in &self.layers {
+            let ci = layer.ci;
             q = if layer.skip_first_layer_pe {
                 layer.self_attn.fwd(be, &q, None, None)?
             } else {
-                let qq = be.binary(&q, &tokens, BinOp::Add)?;
+                let qq = match q_pe.take() {
+                    Some(t) => t,
+                    None => be.binary(&q, &tokens, BinOp::Add)?,
+                };
                 layer.self_attn.fwd(be, &qq, Some(&q), Some(&q))?
             };
             q = layer.norm1.ln(be, &q, consts::TWOWAY_LN_EPS)?;
             let qq = be.binary(&q, &tokens, BinOp::Add)?;
             let kk = be.binary(&k, kpe, BinOp::Add)?;
-            q = layer.norm2.ln(
+            // [t2i keys | i2t queries], both from keys + PE.
+            let kkp = lin(&layer.kk_proj, &kk)?;
+            drop(kk);
+            let (tq, tv) = (lin(&layer.t2i_q, &qq)?, lin(&layer.t2i_v, &k)?);
+            let t2i = attend(
                 be,
-                &layer.t2i.fwd(be, &qq, &kk, &k, Some(&q))?,
-                consts::TWOWAY_LN_EPS,
+                Cols::new(&tq, 0, ci),
+                Cols::new(&kkp, 0, ci),
+                Cols::new(&tv, 0, ci),
+                ci,
+                &layer.t2i_out,
+                Some(&q),
             )?;
+            q = layer.norm2.ln(be, &t2i, consts::TWOWAY_LN_EPS)?;
             let m = layer.mlp0.fwd(be, &q, Act::Relu, None)?;
             q = layer.norm3.ln(
                 be,
@@ -414,13 +518,23 @@ impl<B: Backend> Decoder<B> {
                 consts::TWOWAY_LN_EPS,
             )?;
             let qq = be.binary(&q, &tokens, BinOp::Add)?;
-            k = layer.norm4.ln(
+            let (ik, iv) = (lin(&layer.i2t_k, &qq)?, lin(&layer.i2t_v, &q)?);
+            let i2t = attend(
                 be,
-                &layer.i2t.fwd(be, &kk, &qq, &q, Some(&k))?,
-                consts::TWOWAY_LN_EPS,
+                Cols::new(&kkp, ci, ci),
+                Cols::new(&ik, 0, ci),
+                Cols::new(&iv, 0, ci),
+                ci,
+                &layer.i2t_out,
+                Some(&k),
             )?;
+            k = layer.norm4.ln(be, &i2t, consts::TWOWAY_LN_EPS)?;
+            q_pe = Some(qq);
         }
-        let qq = be.binary(&q, &tokens, BinOp::Add)?;
+        let qq = match q_pe {
+            Some(t) => t,
+            None => be.binary(&q, &tokens, BinOp::Add)?,
+        };
         let kk = be.binary(&k, kpe, BinOp::Add)?;
         let hs = self.norm_final.ln(
             be,
@@ -437,26 +551,23 @@ impl<B: Backend> Decoder<B> {
         }
         // Mask features.
         let s = be.permute(&be.reshape(&k, &[n, fh, fw, d])?, &[0, 3, 1, 2])?;
-        let a = be.conv_transpose2x2(&s, &self.up0.w, Some(&self.up0.b))?;
-        if a.shape() != fs1.shape() {
-            return Err(Error::shape(
-                "decoder",
-                format!("upscaled {:?} vs feat_s1 {:?}", a.shape(), fs1.shape()),
-            ));
-        }
-        let a = be.binary(&a, fs1, BinOp::Add)?;
-        let a = be.unary(&self.up_ln.ln2d(be, &a, consts::LN2D_EPS)?, Unary::Gelu)?;
-        let u = be.conv_transpose2x2(&a, &self.up3.w, Some(&self.up3.b))?;
-        if u.shape() != fs0.shape() {
-            return Err(Error::shape(
-                "decoder",
-                format!("upscaled {:?} vs feat_s0 {:?}", u.shape(), fs0.shape()),
-            ));
-        }
-        let u = be.unary(&be.binary(&u, fs0, BinOp::Add)?, Unary::Gelu)?;
-        let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1)?;
-        let uhq = be.unary(&self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS)?, Unary::Gelu)?;
-        let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1)?;
+        // upscale(x) + feat: the sum fused into the transposed conv's epilogue.
+        let up = |x: &B::Tensor, c: &Conv<B>, feat: &B::Tensor, name: &str| {
+            let want = crate::shape::conv_transpose2x2(x.shape(), c.w.shape(), None, None)?;
+            if want != feat.shape() {
+                return Err(Error::shape(
+                    "decoder",
+                    format!("upscaled {want:?} vs {name} {:?}", feat.shape()),
+                ));
+            }
+            be.conv_transpose2x2(x, &c.w, Some(&c.b), Some(feat))
+        };
+        let a = up(&s, &self.up0, fs1, "feat_s1")?;
+        let a = self.up_ln.ln2d(be, &a, consts::LN2D_EPS, Act::Gelu)?;
+        let u = be.unary(&up(&a, &self.up3, fs0, "feat_s0")?, Unary::Gelu)?;
+        let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1, None)?;
+        let uhq = self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS, Act::Gelu)?;
+        let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1, None)?;
         if rec.on() {
             rec.put("inter.dec.upscaled", &u);
             rec.put("inter.dec.upscaled_hq", &uhq);
@@ -464,15 +575,13 @@ impl<B: Backend> Decoder<B> {
         // Hypernetworks and mask products.
         let (cu, mh, mw) = (u.shape()[1], u.shape()[2], u.shape()[3]);
         let hw = mh * mw;
-        let mut hyp = Vec::with_capacity(consts::NUM_MASK_TOKENS);
-        for (i, mlp) in self.hyper.iter().enumerate() {
-            hyp.push(mlp.fwd(be, &Self::token(be, &hs, 2 + i)?)?);
-        }
-        let hrefs: Vec<&B::Tensor> = hyp.iter().collect();
-        let hyper = be.concat(&hrefs, 1)?;
-        let h_hq = self
-            .hf_mlp
-            .fwd(be, &Self::token(be, &hs, 2 + consts::NUM_MASK_TOKENS)?)?;
+        // Tokens 2..=5 through hypernetwork MLP i, token 6 through hf_mlp (MODEL.md §8): one
+        // grouped MLP over the token-major slice `(5, N, d)`.
+        let nm = consts::NUM_MASK_TOKENS;
+        let toks = be.permute(&be.narrow(&hs, 1, 2, nm + 1)?, &[1, 0, 2])?;
+        let h = be.permute(&self.hyper_hf.fwd(be, &toks)?, &[1, 0, 2])?;
+        let hyper = be.narrow(&h, 1, 0, nm)?;
+        let h_hq = be.narrow(&h, 1, nm, 1)?;
         let masks_sam = be.matmul(&hyper, &be.reshape(&u, &[n, cu, hw])?, false, 1.0)?;
         let m_hq = be.matmul(&h_hq, &be.reshape(&uhq, &[n, cu, hw])?, false, 1.0)?;
         if rec.on() {
@@ -483,16 +592,14 @@ impl<B: Backend> Decoder<B> {
             );
         }
         // Heads.
-        let iou = be.unary(
-            &self.iou_head.fwd(be, &Self::token(be, &hs, 1)?)?,
-            Unary::Sigmoid,
-        )?;
+        let iou = self
+            .iou_head
+            .fwd_then(be, &Self::token(be, &hs, 1)?, Act::Sigmoid)?;
         let iou = be.reshape(&iou, &[n, consts::NUM_MASK_TOKENS])?;
         let bbox_tok = 3 + consts::NUM_MASK_TOKENS;
-        let bbox = be.unary(
-            &self.bbox_head.fwd(be, &Self::token(be, &hs, bbox_tok)?)?,
-            Unary::Sigmoid,
-        )?;
+        let bbox = self
+            .bbox_head
+            .fwd_then(be, &Self::token(be, &hs, bbox_tok)?, Act::Sigmoid)?;
         let bbox = be.reshape(&bbox, &[n, 4])?;
         let (delta, thresh) = (consts::STABILITY_DELTA, consts::STABILITY_THRESH);
         let sel = be.select_masks(&masks_sam, &iou, delta, thresh, cfg.mask_select)?;

@@ -97,7 +97,7 @@ impl<B: Backend> Trunk<B> {
         views: Views,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<B::Tensor>> {
-        let x = be.conv2d(imgs, &self.patch_w, Some(&self.patch_b), 4, 3)?;
+        let x = be.conv2d(imgs, &self.patch_w, Some(&self.patch_b), 4, 3, None)?;
         let x = be.permute(&x, &[0, 2, 3, 1])?;
         views.put(be, rec, |v| format!("inter.trunk{v}.patch_embed"), &x)?;
         if views.first == 0 {

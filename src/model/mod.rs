@@ -82,8 +82,9 @@ impl<B: Backend> Norm<B> {
     pub fn ln(&self, be: &B, x: &B::Tensor, eps: f32) -> Result<B::Tensor> {
         be.layer_norm(x, &self.g, &self.b, eps)
     }
-    pub fn ln2d(&self, be: &B, x: &B::Tensor, eps: f32) -> Result<B::Tensor> {
-        be.layer_norm2d(x, &self.g, &self.b, eps)
+    /// LayerNorm2d, then `act`.
+    pub fn ln2d(&self, be: &B, x: &B::Tensor, eps: f32, act: Act) -> Result<B::Tensor> {
+        be.layer_norm2d(x, &self.g, &self.b, eps, act)
     }
 }
 

@@ -2,7 +2,7 @@
 
 use super::weights::Taker;
 use super::{Conv, Rec, Views};
-use crate::backend::{Backend, BinOp, Interp, TensorLike};
+use crate::backend::{Backend, Interp, TensorLike};
 use crate::error::{Error, Result};
 
 pub(crate) struct Neck<B: Backend> {
@@ -35,7 +35,7 @@ impl<B: Backend> Neck<B> {
     }
 
     fn conv(be: &B, c: &Conv<B>, x: &B::Tensor) -> Result<B::Tensor> {
-        be.conv2d(x, &c.w, Some(&c.b), 1, 0)
+        be.conv2d(x, &c.w, Some(&c.b), 1, 0, None)
     }
 
     /// `stages` = the trunk's four NCHW stage outputs of the views `views` (stacked along the
@@ -55,20 +55,21 @@ impl<B: Backend> Neck<B> {
         }
         // Top-down only into level 2 (fpn_top_down_levels = [2, 3]); level 3 is dropped (scalp).
         let p3 = Self::conv(be, &self.lat[0], &stages[3])?;
-        let lat2 = Self::conv(be, &self.lat[1], &stages[2])?;
-        let (h, w) = (lat2.shape()[2], lat2.shape()[3]);
         let td = be.resize(&p3, 2 * p3.shape()[2], 2 * p3.shape()[3], Interp::Nearest)?;
-        if td.shape() != lat2.shape() {
+        // p2 = lateral(level 2) + top-down, the sum fused into the lateral conv's epilogue.
+        let (s2, co) = (stages[2].shape(), self.lat[1].w.shape()[0]);
+        if s2.len() != 4 || td.shape() != [s2[0], co, s2[2], s2[3]] {
             return Err(Error::shape(
                 "neck",
                 format!(
-                    "top-down {:?} does not match the level-2 lateral {:?} ({h}×{w})",
+                    "top-down {:?} does not match the level-2 lateral of level 2 {s2:?} \
+                     ({co} channels)",
                     td.shape(),
-                    lat2.shape()
                 ),
             ));
         }
-        let p2 = be.binary(&lat2, &td, BinOp::Add)?;
+        let c = &self.lat[1];
+        let p2 = be.conv2d(&stages[2], &c.w, Some(&c.b), 1, 0, Some(&td))?;
         let p1 = Self::conv(be, &self.lat[2], &stages[1])?;
         let p0 = Self::conv(be, &self.lat[3], &stages[0])?;
         views.put(be, rec, |v| format!("inter.neck{v}.level0"), &p0)?;
