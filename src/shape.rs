@@ -191,14 +191,7 @@ pub fn linear(
     bias("linear", b, g * n)?;
     let mut out = x.to_vec();
     out[x.len() - 1] = n;
-    if let Some(r) = residual {
-        ensure_shape!(
-            r == out.as_slice(),
-            "linear",
-            "residual {r:?} is not shaped like the output {out:?}"
-        );
-    }
-    Ok(out)
+    residual_like("linear", residual, out)
 }
 
 /// `(groups, rows per group, n, k)` of a `linear` whose shapes passed [`linear`].
@@ -267,11 +260,11 @@ pub fn conv2d(
     bias("conv2d", b, co)?;
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
-    conv_residual("conv2d", residual, vec![bn, co, oh, ow])
+    residual_like("conv2d", residual, vec![bn, co, oh, ow])
 }
 
-/// An optional residual of a convolution is shaped like its output `out`.
-fn conv_residual(
+/// An optional residual (added in an op's epilogue) is shaped like the op's output `out`.
+fn residual_like(
     op: &'static str,
     residual: Option<&[usize]>,
     out: Vec<usize>,
@@ -312,7 +305,7 @@ pub fn conv_transpose2x2(
         "x has {ci} channels but weight {w:?} expects {wi}"
     );
     bias("conv_transpose2x2", b, co)?;
-    conv_residual("conv_transpose2x2", residual, vec![bn, co, 2 * h, 2 * wd])
+    residual_like("conv_transpose2x2", residual, vec![bn, co, 2 * h, 2 * wd])
 }
 
 /// `window_partition`: channels-last `(B, H, W, C)`, non-empty grid, `ws ≥ 1` →
