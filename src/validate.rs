@@ -160,12 +160,7 @@ impl Op {
                 bias,
                 residual,
             } => {
-                let b = if *bias { Some(&x[2]) } else { None };
-                let r = if *residual {
-                    Some(&x[if *bias { 3 } else { 2 }])
-                } else {
-                    None
-                };
+                let (b, r) = bias_residual(x, *bias, *residual);
                 vec![be.linear(&x[0], &x[1], b, *act, r)?]
             }
             Op::Matmul { trans_b, alpha } => vec![be.matmul(&x[0], &x[1], *trans_b, *alpha)?],

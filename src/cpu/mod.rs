@@ -378,9 +378,6 @@ pub(crate) fn one_plus_erf(a: f64) -> f64 {
     }
 }
 
-/// Exact erf GELU, `0.5·x·(1 + erf(x/√2))` (f64 evaluation, ~1 ulp in f32; see
-/// [`one_plus_erf`]; unit-tested against a double-precision erf).
-#[inline]
 /// `act` of an f32 value, as the unfused ops compute it (GELU and sigmoid in f64).
 pub(crate) fn activation(act: Act, v: f32) -> f32 {
     match act {
@@ -391,6 +388,9 @@ pub(crate) fn activation(act: Act, v: f32) -> f32 {
     }
 }
 
+/// Exact erf GELU, `0.5·x·(1 + erf(x/√2))` (f64 evaluation, ~1 ulp in f32; see
+/// [`one_plus_erf`]; unit-tested against a double-precision erf).
+#[inline]
 pub(crate) fn gelu(x: f32) -> f32 {
     let x = x as f64;
     (0.5 * x * one_plus_erf(x * std::f64::consts::FRAC_1_SQRT_2)) as f32

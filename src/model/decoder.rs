@@ -135,10 +135,9 @@ fn gather_lins(tk: &Taker<'_>, names: &[String]) -> Result<Gathered> {
     Ok((rows, cols.unwrap_or(0), w, b))
 }
 
-/// One linear from the rows of the `names` projections of `p` stacked in that order.
-fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, p: &str, names: &[&str]) -> Result<Lin<B>> {
-    let full: Vec<String> = names.iter().map(|n| format!("{p}.{n}")).collect();
-    let (rows, k, w, b) = gather_lins(tk, &full)?;
+/// One linear from the rows of the linears `names` (full key prefixes) stacked in that order.
+fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, names: &[String]) -> Result<Lin<B>> {
+    let (rows, k, w, b) = gather_lins(tk, names)?;
     let rows: usize = rows.iter().sum();
     Ok(Lin {
         w: up_as(
@@ -174,12 +173,16 @@ impl<B: Backend> SelfAttn<B> {
     fn load(be: &B, tk: &Taker<'_>, p: &str, inner: usize, v_apart: bool) -> Result<Self> {
         let (fused, v) = if v_apart {
             (
-                stacked_lin(be, tk, p, &["q_proj", "k_proj"])?,
+                stacked_lin(be, tk, &[format!("{p}.q_proj"), format!("{p}.k_proj")])?,
                 Some(Lin::load(be, tk, &format!("{p}.v_proj"))?),
             )
         } else {
             (
-                stacked_lin(be, tk, p, &["q_proj", "k_proj", "v_proj"])?,
+                stacked_lin(
+                    be,
+                    tk,
+                    &["q_proj", "k_proj", "v_proj"].map(|n| format!("{p}.{n}")),
+                )?,
                 None,
             )
         };
@@ -348,25 +351,11 @@ impl<B: Backend> Decoder<B> {
                 format!("{p}.cross_attn_image_to_token"),
             );
             let lin = |m: &str, n: &str| Lin::load(be, tk, &format!("{m}.{n}"));
-            let kk_names = [format!("{t2i}.k_proj"), format!("{i2t}.q_proj")];
-            let (rows, kdim, w, b) = gather_lins(tk, &kk_names)?;
-            if rows != [ci, ci] {
-                return Err(Error::Weights(format!(
-                    "{kk_names:?}: output widths {rows:?}, expected {ci} each"
-                )));
-            }
             layers.push(Layer {
                 // The first layer has no PE on its queries: q, k, v all read the tokens.
                 self_attn: SelfAttn::load(be, tk, &format!("{p}.self_attn"), d, l != 0)?,
                 norm1: Norm::load(be, tk, &format!("{p}.norm1"))?,
-                kk_proj: Lin {
-                    w: up_as(
-                        be,
-                        HostTensor::new(vec![2 * ci, kdim], w),
-                        ParamRole::LinearWeight,
-                    )?,
-                    b: Some(up(be, HostTensor::new(vec![2 * ci], b))?),
-                },
+                kk_proj: stacked_lin(be, tk, &[format!("{t2i}.k_proj"), format!("{i2t}.q_proj")])?,
                 t2i_q: lin(&t2i, "q_proj")?,
                 t2i_v: lin(&t2i, "v_proj")?,
                 t2i_out: lin(&t2i, "out_proj")?,
@@ -551,20 +540,13 @@ impl<B: Backend> Decoder<B> {
         }
         // Mask features.
         let s = be.permute(&be.reshape(&k, &[n, fh, fw, d])?, &[0, 3, 1, 2])?;
-        // upscale(x) + feat: the sum fused into the transposed conv's epilogue.
-        let up = |x: &B::Tensor, c: &Conv<B>, feat: &B::Tensor, name: &str| {
-            let want = crate::shape::conv_transpose2x2(x.shape(), c.w.shape(), None, None)?;
-            if want != feat.shape() {
-                return Err(Error::shape(
-                    "decoder",
-                    format!("upscaled {want:?} vs {name} {:?}", feat.shape()),
-                ));
-            }
-            be.conv_transpose2x2(x, &c.w, Some(&c.b), Some(feat))
-        };
-        let a = up(&s, &self.up0, fs1, "feat_s1")?;
+        // upscale(x) + feat_s1 / feat_s0: the sums in the transposed convs' epilogue (their shape
+        // rule checks that the features match the upscaled grid).
+        let (u0, u3) = (&self.up0, &self.up3);
+        let a = be.conv_transpose2x2(&s, &u0.w, Some(&u0.b), Some(fs1))?;
         let a = self.up_ln.ln2d(be, &a, consts::LN2D_EPS, Act::Gelu)?;
-        let u = be.unary(&up(&a, &self.up3, fs0, "feat_s0")?, Unary::Gelu)?;
+        let u = be.conv_transpose2x2(&a, &u3.w, Some(&u3.b), Some(fs0))?;
+        let u = be.unary(&u, Unary::Gelu)?;
         let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1, None)?;
         let uhq = self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS, Act::Gelu)?;
         let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1, None)?;

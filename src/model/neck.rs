@@ -56,18 +56,8 @@ impl<B: Backend> Neck<B> {
         // Top-down only into level 2 (fpn_top_down_levels = [2, 3]); level 3 is dropped (scalp).
         let p3 = Self::conv(be, &self.lat[0], &stages[3])?;
         let td = be.resize(&p3, 2 * p3.shape()[2], 2 * p3.shape()[3], Interp::Nearest)?;
-        // p2 = lateral(level 2) + top-down, the sum fused into the lateral conv's epilogue.
-        let (s2, co) = (stages[2].shape(), self.lat[1].w.shape()[0]);
-        if s2.len() != 4 || td.shape() != [s2[0], co, s2[2], s2[3]] {
-            return Err(Error::shape(
-                "neck",
-                format!(
-                    "top-down {:?} does not match the level-2 lateral of level 2 {s2:?} \
-                     ({co} channels)",
-                    td.shape(),
-                ),
-            ));
-        }
+        // p2 = lateral(level 2) + top-down, the sum in the lateral conv's epilogue (its shape
+        // rule checks that the top-down grid matches).
         let c = &self.lat[1];
         let p2 = be.conv2d(&stages[2], &c.w, Some(&c.b), 1, 0, Some(&td))?;
         let p1 = Self::conv(be, &self.lat[2], &stages[1])?;
