@@ -100,7 +100,7 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             let gn = n0 + tx * 4u + j;
             if (gn >= p.n) { continue; }
             var v = acc[i][j] * p.alpha;
-            if (has_bias) { v += bias[bb + gn]; }
+            if (has_bias) { v += bias[bias_index(bb, gm, gn)]; }
             v = epilogue(v, act);
             let ci = c_base + gm * p.n + gn;
             if (has_res) { v += R[ci]; }

@@ -124,7 +124,7 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
         let gn = n0 + i % TILE;
         if (gm >= p.m || gn >= p.n) { continue; }
         var v = Cs[i] * p.alpha;
-        if (has_bias) { v += bias[bb + gn]; }
+        if (has_bias) { v += bias[bias_index(bb, gm, gn)]; }
         v = epilogue(v, act);
         let ci = c_base + gm * p.n + gn;
         if (has_res) { v += R[ci]; }

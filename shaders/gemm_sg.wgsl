@@ -2,7 +2,9 @@
 // workgroup computes a 32×32 block of C = act(A·Bᵀ + bias) + R. A rows are loaded once, spread
 // over the lanes (4 rows each, vec4 over k), and shared by subgroupBroadcast; each lane owns 4
 // output columns and reads its B rows as vec4. Loads per FMA are what limits such drivers, and
-// this layout does 64 FMAs per vec4 load. Requires K % 4 == 0 and trans_b (Linear weights).
+// this layout does 64 FMAs per vec4 load. Requires K % 4 == 0, and N % 4 == 0 when B is (K, N)
+// (not trans_b: a 1×1 convolution's input, the mask product's upscaled embedding), whose four
+// k rows at a lane's columns are already the k-major vec4s the FMAs take.
 
 // The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
 // also adds `enable f16;`); read into f32 registers, accumulation stays f32.
@@ -28,6 +30,8 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
     var acc: array<vec4<f32>, 32>;
     for (var i = 0u; i < 32u; i++) { acc[i] = vec4<f32>(0.0); }
     let col = n0 + lane * 4u;
+    let trans_b = (p.flags & 4u) != 0u;
+    let n4 = p.n / 4u;
     for (var kk = 0u; kk < k4; kk++) {
         // This lane's 4 rows of A (rows m0 + 4·lane + i) at k-chunk kk.
         var ar: array<vec4<f32>, 4>;
@@ -35,16 +39,32 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
             let row = m0 + lane * 4u + i;
             ar[i] = select(vec4<f32>(0.0), A[a_base + min(row, p.m - 1u) * k4 + kk], row < p.m);
         }
-        // B rows of this lane's 4 columns, transposed to k-major vec4s over the columns.
-        var bn: array<vec4<f32>, 4>;
-        for (var j = 0u; j < 4u; j++) {
-            let c = col + j;
-            bn[j] = select(vec4<f32>(0.0), vec4<f32>(B[b_base + min(c, p.n - 1u) * k4 + kk]), c < p.n);
+        // b0..b3: k-major vec4s over this lane's 4 columns at k = 4·kk + 0..3.
+        var b0: vec4<f32>;
+        var b1: vec4<f32>;
+        var b2: vec4<f32>;
+        var b3: vec4<f32>;
+        if (trans_b) {
+            // B rows of the 4 columns, transposed.
+            var bn: array<vec4<f32>, 4>;
+            for (var j = 0u; j < 4u; j++) {
+                let c = col + j;
+                bn[j] = select(vec4<f32>(0.0), vec4<f32>(B[b_base + min(c, p.n - 1u) * k4 + kk]), c < p.n);
+            }
+            b0 = vec4<f32>(bn[0].x, bn[1].x, bn[2].x, bn[3].x);
+            b1 = vec4<f32>(bn[0].y, bn[1].y, bn[2].y, bn[3].y);
+            b2 = vec4<f32>(bn[0].z, bn[1].z, bn[2].z, bn[3].z);
+            b3 = vec4<f32>(bn[0].w, bn[1].w, bn[2].w, bn[3].w);
+        } else {
+            // Four k rows of B at the 4 columns (N % 4 == 0: the quad is all in or all out).
+            let q = min(col / 4u, n4 - 1u);
+            let ok = col < p.n;
+            let r0 = b_base + 4u * kk * n4 + q;
+            b0 = select(vec4<f32>(0.0), vec4<f32>(B[r0]), ok);
+            b1 = select(vec4<f32>(0.0), vec4<f32>(B[r0 + n4]), ok);
+            b2 = select(vec4<f32>(0.0), vec4<f32>(B[r0 + 2u * n4]), ok);
+            b3 = select(vec4<f32>(0.0), vec4<f32>(B[r0 + 3u * n4]), ok);
         }
-        let b0 = vec4<f32>(bn[0].x, bn[1].x, bn[2].x, bn[3].x);
-        let b1 = vec4<f32>(bn[0].y, bn[1].y, bn[2].y, bn[3].y);
-        let b2 = vec4<f32>(bn[0].z, bn[1].z, bn[2].z, bn[3].z);
-        let b3 = vec4<f32>(bn[0].w, bn[1].w, bn[2].w, bn[3].w);
         { let a = subgroupBroadcast(ar[0], 0u); acc[0] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[0])))); }
         { let a = subgroupBroadcast(ar[1], 0u); acc[1] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[1])))); }
         { let a = subgroupBroadcast(ar[2], 0u); acc[2] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[2])))); }
@@ -90,7 +110,7 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
             let gn = col + j;
             if (gn >= p.n) { break; }
             var v = acc[r][j] * p.alpha;
-            if (has_bias) { v += bias[bb + gn]; }
+            if (has_bias) { v += bias[bias_index(bb, gm, gn)]; }
             v = epilogue(v, act);
             let ci = c_base + gm * p.n + gn;
             if (has_res) { v += R[ci]; }

@@ -874,6 +874,12 @@ pub fn attn_variants(base: &[Case]) -> Vec<Case> {
 /// `c` with its weight (input 1) stored as f16 (label prefixed `[f16w]`): bounded by
 /// [`F16W_F32_TOL`] (or the coop bound, if larger) against the f32 reference and by `c.tol`
 /// against the reference on the f16-rounded operands.
+///
+/// A sigmoid output without a residual gets 4× the bound: σ'(y)/σ(y) = 1 − σ(y) ≤ 1, so the
+/// output's relative error is the pre-activation's *absolute* error |Δy| (not its relative
+/// one), ≈ u/√3 · ‖x ⊙ w‖ per output; the table's sigmoid head (weights at a trained head's
+/// scale, ‖x ⊙ w‖ ≈ 1.3) has |Δy| ≈ 3.8e-4 RMS, so with few outputs 2u is only ≈ 2.6σ and
+/// 8u ≈ 10σ.
 pub fn f16_weight(c: &Case) -> Case {
     let mut f = c.clone();
     f.label = format!("[f16w] {}", c.label);
@@ -881,7 +887,17 @@ pub fn f16_weight(c: &Case) -> Case {
     if f.f16_emulated_tol.is_none() {
         f.f16_emulated_tol = Some(c.tol);
     }
-    f.tol = c.tol.max(F16W_F32_TOL);
+    let sigmoid_out = matches!(
+        c.op,
+        Op::Linear {
+            act: Act::Sigmoid,
+            residual: false,
+            ..
+        }
+    );
+    f.tol = c
+        .tol
+        .max(F16W_F32_TOL * if sigmoid_out { 4.0 } else { 1.0 });
     f
 }
 
@@ -906,15 +922,15 @@ pub fn f16_weight_cases(all: &[Case]) -> Vec<Case> {
 }
 
 /// Whether variant `g` can serve `c`'s shape at all (on an adapter that has it): the subgroup
-/// kernel needs K % 4 == 0 and B (N, K); the SIMT kernel K % 4 == 0 and, for B (K, N),
-/// N % 4 == 0; tiled and coop take any shape.
+/// and SIMT kernels need K % 4 == 0 and, for B (K, N), N % 4 == 0; tiled and coop take any
+/// shape.
 fn variant_fits(c: &Case, g: GemmChoice) -> bool {
     let Some((_, n, k, tb)) = gemm_dims(&c.op, &c.inputs) else {
         return false;
     };
     match g {
         GemmChoice::Tiled | GemmChoice::Coop => true,
-        GemmChoice::Subgroup => k % 4 == 0 && tb,
+        GemmChoice::Subgroup => k % 4 == 0 && (tb || n % 4 == 0),
         GemmChoice::Simt => k % 4 == 0 && (tb || n % 4 == 0),
     }
 }
@@ -1011,9 +1027,11 @@ fn base_cases(full: bool) -> Vec<Case> {
             bias: true,
             residual: false,
         },
+        // Weights at a trained head's scale (≈ 1/√K): pre-activations O(1), the sigmoid's
+        // working range (see `f16_weight` for what f16 weights do to it).
         vec![
             inp_d(&[2, 256], Dist::Uniform(-4.0, 4.0)),
-            inp(&[4, 256]),
+            inp_d(&[4, 256], Dist::Uniform(-0.0625, 0.0625)),
             inp(&[4]),
         ],
         1e-5,
@@ -1240,6 +1258,35 @@ fn base_cases(full: bool) -> Vec<Case> {
             residual: false,
         },
         vec![inp(&[1, 144, 40, 24]), inp(&[256, 144, 1, 1])],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "1x1 +res 1x12x5x7→9 (H·W odd: implicit-GEMM conv)",
+        Op::Conv2d {
+            stride: 1,
+            pad: 0,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[1, 12, 5, 7]),
+            inp(&[9, 12, 1, 1]),
+            inp(&[9]),
+            inp(&[1, 9, 5, 7]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
+        "decoder conv_s0 1x1 1x256x128x128→32 (as GEMM)",
+        Op::Conv2d {
+            stride: 1,
+            pad: 0,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[1, 256, 128, 128]), inp(&[32, 256, 1, 1]), inp(&[32])],
         1e-5,
     ));
     v.push(case(
@@ -2175,6 +2222,34 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
             residual: with_res,
         },
         conv_in,
+        1e-5,
+    ));
+    // A 1×1 convolution on the GEMM path (I and H·W multiples of 4; bias per output channel,
+    // maybe a residual), at odd output channels.
+    let (c1, o1, h1, w1) = (
+        4 * r.gen_range(1..40),
+        r.gen_range(1..70),
+        r.gen_range(1..30),
+        4 * r.gen_range(1..10),
+    );
+    let (bias1, res1) = (r.gen_bool(0.7), r.gen_bool(0.5));
+    let mut c1_in = vec![inp(&[nb, c1, h1, w1]), inp(&[o1, c1, 1, 1])];
+    if bias1 {
+        c1_in.push(inp(&[o1]));
+    }
+    if res1 {
+        c1_in.push(inp(&[nb, o1, h1, w1]));
+    }
+    v.push(case(
+        "conv",
+        format!("conv2d 1x1 as GEMM {nb}x{c1}x{h1}x{w1} →{o1} bias={bias1} res={res1}"),
+        Op::Conv2d {
+            stride: 1,
+            pad: 0,
+            bias: bias1,
+            residual: res1,
+        },
+        c1_in,
         1e-5,
     ));
     let mut convt_in = vec![inp(&[nb, ci, h, w]), inp(&[ci, co, 2, 2]), inp(&[co])];

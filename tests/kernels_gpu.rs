@@ -555,15 +555,16 @@ fn every_attention_variant_matches_cpu() {
 }
 
 /// Both implicit-GEMM convolution variants (subgroup: CPU adapters; workgroup: GPUs, forced here
-/// through `SAMATCHER_GEMM`, whose choice they follow): the conv cases of the table and random
-/// sizes against the CPU reference.
+/// through `SAMATCHER_GEMM`, whose choice they follow) and the 1×1 convolutions on each forced
+/// GEMM variant: the conv cases of the table and random sizes against the CPU reference.
 #[test]
 fn both_conv_variants_match_cpu() {
     if gpu().is_none() {
         return;
     }
     let s = seed();
-    for v in ["tiled", "subgroup"] {
+    // `simt` too: a 1×1 convolution runs on the forced GEMM variant.
+    for v in ["tiled", "subgroup", "simt"] {
         let mut choice = AdapterChoice::from_env();
         choice.gemm = Some(v.to_string());
         let g = Gpu::new(&choice).expect("adapter opened above");

@@ -128,8 +128,8 @@ fn res_bind<'a>(
 
 /// Conv2d (NCHW, zero padding) as an implicit GEMM: rows = output channels, columns = output
 /// pixels, k = (input channel, ky, kx) gathered from the input on the fly (no im2col buffer).
-/// 1×1 convolutions too: reading the NCHW input in place needs no permute to channels-last and
-/// back.
+/// 1×1 convolutions (stride 1, no padding) run as a plain GEMM over the NCHW input in place
+/// ([`super::gemm::conv1x1`]: no permute to channels-last and back), where its vec4 loads apply.
 pub fn conv2d(
     gpu: &Gpu,
     x: &GpuTensor,
@@ -149,6 +149,11 @@ pub fn conv2d(
     )?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
+    if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
+        if let Some(y) = super::gemm::conv1x1(gpu, x, w, b, residual)? {
+            return Ok(y);
+        }
+    }
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
     let y = gpu.empty(&[n, co, oh, ow])?;

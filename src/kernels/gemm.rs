@@ -98,7 +98,7 @@ pub fn simt_tn(m: usize, n: usize) -> u32 {
 /// The variant for an `m`×`n`×`k` problem (`trans_b`: B is (N, K)) on `gpu`.
 ///
 /// Automatic choice: the subgroup kernel on CPU adapters with exactly 8-lane subgroups (K % 4
-/// == 0, B (N, K)); the SIMT kernel on every other adapter where its vec4 loads apply (K % 4 ==
+/// == 0, and N % 4 == 0 when B is (K, N)); the SIMT kernel on every other adapter where its vec4 loads apply (K % 4 ==
 /// 0, and N % 4 == 0 when B is (K, N)); the tiled kernel otherwise. The coop kernel rounds its
 /// operands to f16, so it runs only when forced (f32 precision keeps exact parity).
 /// `SAMATCHER_GEMM=tiled|subgroup|simt|coop` ([`Gpu::gemm_choice`]) forces one: `coop` runs
@@ -111,7 +111,7 @@ pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Varian
         && info.subgroup_min_size == 8
         && info.subgroup_max_size == 8
         && k % 4 == 0
-        && trans_b;
+        && (trans_b || n % 4 == 0);
     let simt_possible = k % 4 == 0 && (trans_b || n % 4 == 0) && gpu.align() % 16 == 0;
     let simt = Variant::Simt { tn: simt_tn(m, n) };
     match gpu.gemm_choice() {
@@ -330,6 +330,61 @@ pub fn linear(
         )?;
     }
     Ok(y)
+}
+
+/// A 1×1 convolution, stride 1, no padding (NCHW, f32 weight (O, I, 1, 1)) as the batched GEMM
+/// `y[b] = W · x[b] (+ bias per output channel) (+ residual[b])`: M = O, K = I, N = H·W, with
+/// the weight shared over the batch and x[b] the (K, N) operand read in place, so neither side
+/// is permuted. `None` where the GEMM's vec4 loads do not apply (I or H·W not a multiple of 4,
+/// or f16 weights, which the GEMMs take only as the B operand): the caller then runs the
+/// implicit-GEMM convolution. Shapes are the caller's (`shape::conv2d` checked them).
+pub(crate) fn conv1x1(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    residual: Option<&GpuTensor>,
+) -> Result<Option<GpuTensor>> {
+    let (nb, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    let co = w.shape()[0];
+    let hw = h * wd;
+    if w.dtype() != crate::gpu::DType::F32 || ci % 4 != 0 || hw % 4 != 0 {
+        return Ok(None);
+    }
+    let var = variant(gpu, co, hw, ci, false);
+    let y = gpu.empty(&[nb, co, h, wd])?;
+    let flags = b.map_or(0, |_| 1 | 64) | residual.map_or(0, |_| 2);
+    let dummy = gpu.dummy()?;
+    for (s, len) in chunks(gpu, nb, &[ci * hw, co * hw], "conv2d 1x1")? {
+        let p = Params {
+            m: co as u32,
+            n: hw as u32,
+            k: ci as u32,
+            flags,
+            a_bs: 0,
+            b_bs: (ci * hw) as u32,
+            c_bs: (co * hw) as u32,
+            alpha: 1.0,
+            g0: 0,
+        };
+        let (kk, grid) = kernel_for(gpu, var, co, hw, len, x.dtype())?;
+        gpu.dispatch(
+            &kk,
+            &[
+                whole(w, true),
+                range(x, s * ci * hw, len * ci * hw, true),
+                whole(b.unwrap_or(&dummy), true),
+                match residual {
+                    Some(r) => range(r, s * co * hw, len * co * hw, true),
+                    None => whole(&dummy, true),
+                },
+                range(&y, s * co * hw, len * co * hw, false),
+            ],
+            bytes_of(&p),
+            grid,
+        )?;
+    }
+    Ok(Some(y))
 }
 
 pub fn matmul(
