@@ -7,12 +7,16 @@
 // The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
 // also adds `enable f16;`); read into f32 registers, accumulation stays f32.
 alias WT = f32; // @define WT
+// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
+const LN: u32 = 0u; // @define LN
 
 @group(0) @binding(0) var<storage, read> A: array<f32>;
 @group(0) @binding(1) var<storage, read> B: array<WT>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
+@group(0) @binding(5) var<storage, read> lng: array<f32>;
+@group(0) @binding(6) var<storage, read> lnb: array<f32>;
 
 const TM: u32 = 64u;
 const TN: u32 = 64u;
@@ -20,6 +24,9 @@ const TK: u32 = 16u;
 
 var<workgroup> As: array<vec4<f32>, 256>;  // [k][m/4]: 16 × 16 vec4
 var<workgroup> Bs: array<vec4<f32>, 256>;  // [k][n/4]
+var<workgroup> ln_mu: array<f32, 64>;      // LN prologue: mean and 1/σ of the tile's rows
+var<workgroup> ln_rs: array<f32, 64>;
+var<workgroup> ln_part: array<f32, 256>;   // the four partial sums of each row
 
 // @include nan
 // @include erf
@@ -40,6 +47,31 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     var acc: array<vec4<f32>, 4>;
     for (var i = 0u; i < 4u; i++) { acc[i] = vec4<f32>(0.0); }
 
+    // LN prologue: 4 invocations per row (k interleaved by 4), two passes, the four partial
+    // sums added in workgroup memory in one fixed order.
+    if (LN == 1u) {
+        let r = lid / 4u;
+        let part = lid % 4u;
+        let q = lid & ~3u;
+        let base = a_base + min(m0 + r, p.m - 1u) * p.k;
+        var s = 0.0;
+        for (var i = part; i < p.k; i += 4u) { s += A[base + i]; }
+        ln_part[lid] = s;
+        workgroupBarrier();
+        let mean = (ln_part[q] + ln_part[q + 1u] + ln_part[q + 2u] + ln_part[q + 3u]) / f32(p.k);
+        workgroupBarrier();
+        var v = 0.0;
+        for (var i = part; i < p.k; i += 4u) { let d = A[base + i] - mean; v += d * d; }
+        ln_part[lid] = v;
+        workgroupBarrier();
+        let var_ = (ln_part[q] + ln_part[q + 1u] + ln_part[q + 2u] + ln_part[q + 3u]) / f32(p.k);
+        if (part == 0u) {
+            ln_mu[r] = mean;
+            ln_rs[r] = 1.0 / sqrt(var_ + p.eps);
+        }
+        workgroupBarrier();
+    }
+
     let ktiles = (p.k + TK - 1u) / TK;
     for (var kt = 0u; kt < ktiles; kt++) {
         let k0 = kt * TK;
@@ -51,7 +83,13 @@ fn gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             var v = vec4<f32>(0.0);
             for (var j = 0u; j < 4u; j++) {
                 let gm = m0 + r4 * 4u + j;
-                if (gm < p.m && gk < p.k) { v[j] = A[a_base + gm * p.k + gk]; }
+                if (gm < p.m && gk < p.k) {
+                    v[j] = A[a_base + gm * p.k + gk];
+                    if (LN == 1u) {
+                        let r = r4 * 4u + j;
+                        v[j] = (v[j] - ln_mu[r]) * ln_rs[r] * lng[gk] + lnb[gk];
+                    }
+                }
             }
             As[kk * 16u + r4] = v;
         }

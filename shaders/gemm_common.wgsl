@@ -9,14 +9,23 @@ struct Params {
     flags: u32,      // bit0 bias, bit1 residual, bit2 trans_b, bit3 bias per group (row g of a
                      // (G, N) bias), bits 4..5 act (0 none, 1 gelu, 2 relu,
                      // 3 sigmoid), bit6 bias per row (bias[m]: a 1×1 convolution's
-                     // output channel) instead of per column
+                     // output channel) instead of per column, bit7 the LN prologue is
+                     // on (for the cost model; the kernels follow the LN define)
     a_bs: u32,       // batch strides in elements (0 = shared)
     b_bs: u32,
     c_bs: u32,
     alpha: f32,
     g0: u32,         // group of grid z = 0 (grouped linear split in chunks): B and bias rows
                      // are read at group g0 + z; A, C and R ranges are bound per chunk
+    eps: f32,        // LayerNorm epsilon of the LN prologue (LN = 1)
 }
+
+// LN = 1 (`// @define LN`): the LayerNorm prologue. Each A row is normalised over its K elements (biased
+// variance, two passes, as norm.wgsl) and scaled by `lng`/`lnb` (bindings 5, 6) as it is
+// loaded: C = act(alpha · LN(A)·op(B) + bias) + R in one launch, no LN(A) tensor. The rows'
+// statistics are computed by the workgroup that owns them (each N block recomputes its rows':
+// one more pass over A, against a written and re-read LN(A)). Zero padding past M and K stays
+// zero. (`const LN` is declared in each GEMM shader: defines apply to a shader's own lines.)
 
 var<immediate> p: Params;
 

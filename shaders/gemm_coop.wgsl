@@ -15,12 +15,16 @@ enable wgpu_cooperative_matrix;
 
 // B's element type: f32, or f16 weights staged into the f16 tile as they are (`// @define`).
 alias WT = f32; // @define WT
+// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
+const LN: u32 = 0u; // @define LN
 
 @group(0) @binding(0) var<storage, read> a_in: array<f32>;
 @group(0) @binding(1) var<storage, read> b_in: array<WT>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c_out: array<f32>;
+@group(0) @binding(5) var<storage, read> lng: array<f32>;
+@group(0) @binding(6) var<storage, read> lnb: array<f32>;
 
 const CM: u32 = 8u; // @define CM (matrix tile edge: 8 or 16)
 const SG: u32 = 8u; // @define SG (subgroup size)
@@ -35,6 +39,8 @@ const WG: u32 = 4u * SG;  // invocations: 4 subgroups
 var<workgroup> As: array<f16, TILE * TK>;  // [m][k], row-major
 var<workgroup> Bs: array<f16, TK * TILE>;  // [k][n], row-major
 var<workgroup> Cs: array<f32, TILE * TILE>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (CM 16)
+var<workgroup> ln_mu: array<f32, TILE>;      // LN prologue: mean and 1/σ of the tile's rows
+var<workgroup> ln_rs: array<f32, TILE>;
 
 // @include nan
 // @include erf
@@ -43,7 +49,8 @@ var<workgroup> Cs: array<f32, TILE * TILE>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (
 @compute @workgroup_size(WG)
 fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
              @builtin(local_invocation_index) lid: u32,
-             @builtin(subgroup_id) sid: u32) {
+             @builtin(subgroup_id) sid: u32,
+             @builtin(subgroup_invocation_id) lane: u32) {
     let n0 = wid.x * TILE;
     let m0 = wid.y * TILE;
     let bat = wid.z;
@@ -60,6 +67,26 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
     var c10: CoopC;
     var c11: CoopC;
 
+    // LN prologue, f32 (before the f16 staging): each subgroup takes TILE/4 rows, one at a
+    // time, its lanes striding over k (coalesced loads), two passes reduced by subgroupAdd.
+    if (LN == 1u) {
+        for (var rr = 0u; rr < TILE / 4u; rr++) {
+            let r = sid * (TILE / 4u) + rr;
+            let base = a_base + min(m0 + r, p.m - 1u) * p.k;
+            var s = 0.0;
+            for (var i = lane; i < p.k; i += SG) { s += a_in[base + i]; }
+            let mean = subgroupAdd(s) / f32(p.k);
+            var v = 0.0;
+            for (var i = lane; i < p.k; i += SG) { let d = a_in[base + i] - mean; v += d * d; }
+            let var_ = subgroupAdd(v) / f32(p.k);
+            if (lane == 0u) {
+                ln_mu[r] = mean;
+                ln_rs[r] = 1.0 / sqrt(var_ + p.eps);
+            }
+        }
+        workgroupBarrier();
+    }
+
     let ktiles = (p.k + TK - 1u) / TK;
     for (var kt = 0u; kt < ktiles; kt++) {
         let k0 = kt * TK;
@@ -70,7 +97,10 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
             let gm = m0 + r;
             let gk = k0 + kk;
             var v = 0.0;
-            if (gm < p.m && gk < p.k) { v = a_in[a_base + gm * p.k + gk]; }
+            if (gm < p.m && gk < p.k) {
+                v = a_in[a_base + gm * p.k + gk];
+                if (LN == 1u) { v = (v - ln_mu[r]) * ln_rs[r] * lng[gk] + lnb[gk]; }
+            }
             As[r * TK + kk] = f16(v);
         }
         // B tile, stored [k][n].

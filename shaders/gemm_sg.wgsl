@@ -9,12 +9,16 @@
 // The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
 // also adds `enable f16;`); read into f32 registers, accumulation stays f32.
 alias WT = f32; // @define WT
+// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
+const LN: u32 = 0u; // @define LN
 
 @group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> B: array<vec4<WT>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
+@group(0) @binding(5) var<storage, read> lng: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> lnb: array<vec4<f32>>;
 
 // @include nan
 // @include erf
@@ -32,12 +36,33 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_
     let col = n0 + lane * 4u;
     let trans_b = (p.flags & 4u) != 0u;
     let n4 = p.n / 4u;
+    // LN prologue: mean and 1/σ of this lane's 4 rows.
+    var mu = vec4<f32>(0.0);
+    var rs = vec4<f32>(0.0);
+    if (LN == 1u) {
+        for (var i = 0u; i < 4u; i++) {
+            let base = a_base + min(m0 + lane * 4u + i, p.m - 1u) * k4;
+            var s = vec4<f32>(0.0);
+            for (var kk = 0u; kk < k4; kk++) { s += A[base + kk]; }
+            let mean = (s.x + s.y + s.z + s.w) / f32(p.k);
+            var v = vec4<f32>(0.0);
+            for (var kk = 0u; kk < k4; kk++) { let d = A[base + kk] - vec4<f32>(mean); v += d * d; }
+            mu[i] = mean;
+            rs[i] = 1.0 / sqrt((v.x + v.y + v.z + v.w) / f32(p.k) + p.eps);
+        }
+    }
     for (var kk = 0u; kk < k4; kk++) {
         // This lane's 4 rows of A (rows m0 + 4·lane + i) at k-chunk kk.
         var ar: array<vec4<f32>, 4>;
         for (var i = 0u; i < 4u; i++) {
             let row = m0 + lane * 4u + i;
             ar[i] = select(vec4<f32>(0.0), A[a_base + min(row, p.m - 1u) * k4 + kk], row < p.m);
+        }
+        if (LN == 1u) {
+            // Rows past M are never stored: normalising their zeros is harmless.
+            let g = lng[kk];
+            let bt = lnb[kk];
+            for (var i = 0u; i < 4u; i++) { ar[i] = (ar[i] - vec4<f32>(mu[i])) * vec4<f32>(rs[i]) * g + bt; }
         }
         // b0..b3: k-major vec4s over this lane's 4 columns at k = 4·kk + 0..3.
         var b0: vec4<f32>;

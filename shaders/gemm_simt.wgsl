@@ -14,12 +14,16 @@
 // The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
 // also adds `enable f16;`); read into f32 registers, accumulation stays f32.
 alias WT = f32; // @define WT
+// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
+const LN: u32 = 0u; // @define LN
 
 @group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> B: array<vec4<WT>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> C: array<f32>;
+@group(0) @binding(5) var<storage, read> lng: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> lnb: array<vec4<f32>>;
 
 const TM: u32 = 128u;
 const TN: u32 = 128u; // @define TN (128 or 64)
@@ -32,6 +36,7 @@ const BSZ: u32 = TK * LDB;
 
 var<workgroup> As: array<vec4<f32>, 2u * ASZ>;  // [buf][k][m/4]
 var<workgroup> Bs: array<vec4<f32>, 2u * BSZ>;  // [buf][k][n/4]
+var<workgroup> ln_part: array<f32, 256>;        // LN prologue: the two halves of each row's sums
 
 // @include nan
 // @include erf
@@ -65,6 +70,26 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var acc: array<vec4<f32>, 16>;
     for (var i = 0u; i < 16u; i++) { acc[i] = vec4<f32>(0.0); }
 
+    // LN prologue: the two invocations that stage row a_row (quads a_q, a_q + 2, …) sum half
+    // of it each; both add the two halves in the same order, so both hold the row's mean and
+    // 1/σ, and normalise the quads they load.
+    var ln_mean = 0.0;
+    var ln_rs = 0.0;
+    if (LN == 1u) {
+        let base = a_base + min(m0 + a_row, p.m - 1u) * k4;
+        var s = vec4<f32>(0.0);
+        for (var q = a_q; q < k4; q += 2u) { s += A[base + q]; }
+        ln_part[lid] = s.x + s.y + s.z + s.w;
+        workgroupBarrier();
+        ln_mean = (ln_part[lid & ~1u] + ln_part[lid | 1u]) / f32(p.k);
+        workgroupBarrier();
+        var v = vec4<f32>(0.0);
+        for (var q = a_q; q < k4; q += 2u) { let d = A[base + q] - vec4<f32>(ln_mean); v += d * d; }
+        ln_part[lid] = v.x + v.y + v.z + v.w;
+        workgroupBarrier();
+        ln_rs = 1.0 / sqrt((ln_part[lid & ~1u] + ln_part[lid | 1u]) / f32(p.k) + p.eps);
+    }
+
     let ktiles = (p.k + TK - 1u) / TK;
     var ra: vec4<f32>;
     var rb: vec4<f32>;
@@ -74,7 +99,10 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         let gm = m0 + a_row;
         let kq = a_q;
         ra = vec4<f32>(0.0);
-        if (gm < p.m && kq < k4) { ra = A[a_base + gm * k4 + kq]; }
+        if (gm < p.m && kq < k4) {
+            ra = A[a_base + gm * k4 + kq];
+            if (LN == 1u) { ra = (ra - vec4<f32>(ln_mean)) * vec4<f32>(ln_rs) * lng[kq] + lnb[kq]; }
+        }
         rb = vec4<f32>(0.0);
         if (b_active) {
             if (trans_b) {
@@ -111,7 +139,11 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             let kq0 = (kt + 1u) * (TK / 4u);
             let gm = m0 + a_row;
             ra = vec4<f32>(0.0);
-            if (gm < p.m && kq0 + a_q < k4) { ra = A[a_base + gm * k4 + kq0 + a_q]; }
+            if (gm < p.m && kq0 + a_q < k4) {
+                let kq = kq0 + a_q;
+                ra = A[a_base + gm * k4 + kq];
+                if (LN == 1u) { ra = (ra - vec4<f32>(ln_mean)) * vec4<f32>(ln_rs) * lng[kq] + lnb[kq]; }
+            }
             rb = vec4<f32>(0.0);
             if (b_active) {
                 if (trans_b) {

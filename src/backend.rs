@@ -265,6 +265,25 @@ pub trait Backend {
         b: &Self::Tensor,
         eps: f32,
     ) -> Result<Self::Tensor>;
+    /// `linear(layer_norm(x, g, beta, eps), w, b, act, residual)`: the pre-norm of a
+    /// transformer block's qkv and fc1. This default is the reference composition (the CPU
+    /// backend keeps it); the GPU backend normalises the rows in the GEMM's prologue, one
+    /// launch and no normalised tensor.
+    #[allow(clippy::too_many_arguments)]
+    fn layer_norm_linear(
+        &self,
+        x: &Self::Tensor,
+        g: &Self::Tensor,
+        beta: &Self::Tensor,
+        eps: f32,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        act: Act,
+        residual: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor> {
+        let u = self.layer_norm(x, g, beta, eps)?;
+        self.linear(&u, w, b, act, residual)
+    }
     /// LayerNorm over the channel axis of NCHW, then `act` (the decoder's `LayerNorm2d → GELU`
     /// in one pass).
     fn layer_norm2d(

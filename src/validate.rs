@@ -55,6 +55,14 @@ pub enum Op {
         trans_b: bool,
         alpha: f32,
     },
+    /// `linear(layer_norm(x, γ, β, eps), w, …)` (`Backend::layer_norm_linear`). Inputs: x,
+    /// weight [, bias] [, residual], γ, β (the weight stays input 1, as in `Linear`).
+    LayerNormLinear {
+        eps: f32,
+        act: Act,
+        bias: bool,
+        residual: bool,
+    },
     Unary(Unary),
     Binary(BinOp),
     Affine(f32, f32),
@@ -164,6 +172,16 @@ impl Op {
                 vec![be.linear(&x[0], &x[1], b, *act, r)?]
             }
             Op::Matmul { trans_b, alpha } => vec![be.matmul(&x[0], &x[1], *trans_b, *alpha)?],
+            Op::LayerNormLinear {
+                eps,
+                act,
+                bias,
+                residual,
+            } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                let n = x.len();
+                vec![be.layer_norm_linear(&x[0], &x[n - 2], &x[n - 1], *eps, &x[1], b, *act, r)?]
+            }
             Op::Unary(u) => vec![be.unary(&x[0], *u)?],
             Op::Binary(o) => vec![be.binary(&x[0], &x[1], *o)?],
             Op::Affine(s, b) => vec![be.affine(&x[0], *s, *b)?],
@@ -456,7 +474,7 @@ impl Outcome {
 /// (m, n, k, trans_b) of a GEMM op, `None` for other ops.
 fn gemm_dims(op: &Op, inputs: &[Input]) -> Option<(usize, usize, usize, bool)> {
     match op {
-        Op::Linear { .. } => {
+        Op::Linear { .. } | Op::LayerNormLinear { .. } => {
             let (_, m, n, k) = crate::shape::linear_dims(&inputs[0].shape, &inputs[1].shape);
             Some((m, n, k, true))
         }
@@ -606,7 +624,9 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         // Whether the coop kernel (which rounds A to f16 too) serves this GEMM.
         let coop = gemm_dims(&c.op, &c.inputs).is_some_and(|(m, n, k, tb)| {
             let v = match c.op {
-                Op::Linear { .. } => crate::kernels::gemm::linear_variant(gpu, m, n, k),
+                Op::Linear { .. } | Op::LayerNormLinear { .. } => {
+                    crate::kernels::gemm::linear_variant(gpu, m, n, k)
+                }
                 _ => crate::kernels::gemm::variant(gpu, m, n, k, tb),
             };
             matches!(v, crate::kernels::gemm::Variant::Coop { .. })
@@ -633,19 +653,60 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         Ok((gv, cv, ms, coop))
     };
     // The f16-emulated reference: the operands the kernel rounds to f16 (the weight, input 1;
-    // with the coop GEMM input 0 too) rounded, then the f32 CPU op.
+    // with the coop GEMM input 0 too, or LN(x) for its LN prologue) rounded, then the f32 CPU
+    // op.
     let emulated = |gv: &[Vec<f32>], coop: bool| -> Result<Option<(f64, f64)>> {
-        let Some(tol) = c.f16_emulated_tol else {
+        let Some(mut tol) = c.f16_emulated_tol else {
             return Ok(None);
         };
         let mut d16 = data.clone();
-        let first = if coop { 0 } else { 1 };
-        for d in d16.iter_mut().take(2).skip(first) {
+        let round = |d: &mut Vec<f32>| {
             for v in d.iter_mut() {
                 *v = half::f16::from_f32(*v).to_f32();
             }
-        }
-        let ev = cpu_ref(&d16)?;
+        };
+        let ev = match c.op {
+            // The coop kernel rounds the normalised rows, LN(x), as it stages them: the
+            // reference is the linear on f16(LN(x)) and the (rounded) weight.
+            Op::LayerNormLinear {
+                eps,
+                act,
+                bias,
+                residual,
+            } if coop => {
+                // GPU and CPU LN agree to ε ≲ 1e-6 relative, not bit for bit, so a fraction
+                // ≈ ε/u of the values rounds to the neighbouring f16 (u = 2⁻¹¹), each off by
+                // ≈ u: normwise ≈ √(ε·u) ≈ 2e-5; bounded at 1e-4 (ε up to 2e-5).
+                tol = tol.max(1e-4);
+                let n = c.inputs.len();
+                let up = |j: usize| cpu.upload(&c.inputs[j].shape, &data[j]);
+                let u = cpu.layer_norm(&up(0)?, &up(n - 2)?, &up(n - 1)?, eps)?;
+                d16[0] = cpu.download(&u)?;
+                round(&mut d16[0]);
+                round(&mut d16[1]);
+                let ci: Vec<_> = c.inputs[..n - 2]
+                    .iter()
+                    .zip(&d16)
+                    .map(|(i, d)| cpu.upload(&i.shape, d))
+                    .collect::<Result<_>>()?;
+                let lin = Op::Linear {
+                    act,
+                    bias,
+                    residual,
+                };
+                let co = lin.apply(cpu, &ci)?;
+                co.iter()
+                    .map(|t| cpu.download(t))
+                    .collect::<Result<Vec<_>>>()?
+            }
+            _ => {
+                let first = if coop { 0 } else { 1 };
+                for d in d16.iter_mut().take(2).skip(first) {
+                    round(d);
+                }
+                cpu_ref(&d16)?
+            }
+        };
         let mut worst = 0f64;
         for (g, e) in gv.iter().zip(&ev) {
             match rel_err(g, e) {
@@ -893,6 +954,10 @@ pub fn f16_weight(c: &Case) -> Case {
             act: Act::Sigmoid,
             residual: false,
             ..
+        } | Op::LayerNormLinear {
+            act: Act::Sigmoid,
+            residual: false,
+            ..
         }
     );
     f.tol = c
@@ -908,7 +973,7 @@ pub fn f16_weight_cases(all: &[Case]) -> Vec<Case> {
     let mut v = Vec::new();
     for c in all {
         match c.op {
-            Op::Linear { .. } => v.push(f16_weight(c)),
+            Op::Linear { .. } | Op::LayerNormLinear { .. } => v.push(f16_weight(c)),
             Op::Conv2d { .. } | Op::ConvT2x2 { .. } if c.gemm.is_none() => {
                 v.push(f16_weight(c));
                 for g in [GemmChoice::Tiled, GemmChoice::Subgroup] {
@@ -978,8 +1043,70 @@ pub fn cases(full: bool) -> Vec<Case> {
     v
 }
 
+/// The inputs of a LayerNorm-prologue linear: x (rows × k, off-centre so the mean matters),
+/// the weight at a trained layer's scale (variance 1/k: pre-activations O(1) on the normalised
+/// rows), the optional bias and residual, γ and β.
+fn ln_linear_inputs(rows: &[usize], k: usize, n: usize, bias: bool, residual: bool) -> Vec<Input> {
+    let mut xs = rows.to_vec();
+    xs.push(k);
+    let a = (3.0 / k as f32).sqrt();
+    let mut v = vec![
+        inp_d(&xs, Dist::Uniform(-1.0, 3.0)),
+        inp_d(&[n, k], Dist::Uniform(-a, a)),
+    ];
+    if bias {
+        v.push(inp(&[n]));
+    }
+    if residual {
+        let mut ys = rows.to_vec();
+        ys.push(n);
+        v.push(inp(&ys));
+    }
+    v.push(inp_d(&[k], Dist::Uniform(0.5, 1.5)));
+    v.push(inp(&[k]));
+    v
+}
+
 fn base_cases(full: bool) -> Vec<Case> {
     let mut v = Vec::new();
+    // LayerNorm in the GEMM prologue (Hiera and fuser pre-norms), at the model's widths and
+    // odd sizes (K = 53: the tiled kernel).
+    v.push(case(
+        "gemm",
+        "ln+qkv 2x16x16x144·432 +b (Hiera-L stage 0)",
+        Op::LayerNormLinear {
+            eps: 1e-6,
+            act: Act::None,
+            bias: true,
+            residual: false,
+        },
+        ln_linear_inputs(&[2, 16, 16], 144, 432, true, false),
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "ln+fc1 1000x256·1024 gelu +b (fuser)",
+        Op::LayerNormLinear {
+            eps: 1e-5,
+            act: Act::Gelu,
+            bias: true,
+            residual: false,
+        },
+        ln_linear_inputs(&[1000], 256, 1024, true, false),
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "ln+linear 37x53·19 relu +res nobias",
+        Op::LayerNormLinear {
+            eps: 1e-6,
+            act: Act::Relu,
+            bias: false,
+            residual: true,
+        },
+        ln_linear_inputs(&[37], 53, 19, false, true),
+        1e-5,
+    ));
     // GEMM / linear
     v.push(case(
         "gemm",
@@ -2103,6 +2230,30 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
 fn random_base_cases(seed: u64) -> Vec<Case> {
     let mut r = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed_cafe);
     let mut v = Vec::new();
+    {
+        // LayerNorm-prologue linear: any act, bias and residual; K a multiple of 4 half the
+        // time (the subgroup and SIMT kernels), else any (the tiled kernel).
+        let (m, n) = (r.gen_range(1..300), r.gen_range(1..200));
+        let k = if r.gen_bool(0.5) {
+            4 * r.gen_range(1..100)
+        } else {
+            r.gen_range(2..300)
+        };
+        let act = [Act::None, Act::Gelu, Act::Relu, Act::Sigmoid][r.gen_range(0..4)];
+        let (bias, res) = (r.gen_bool(0.7), r.gen_bool(0.5));
+        v.push(case(
+            "gemm",
+            format!("ln+linear {m}x{k}·{n} {act:?} bias={bias} res={res}"),
+            Op::LayerNormLinear {
+                eps: 1e-6,
+                act,
+                bias,
+                residual: res,
+            },
+            ln_linear_inputs(&[m], k, n, bias, res),
+            1e-5,
+        ));
+    }
     let (m, n, k) = (
         r.gen_range(1..300),
         r.gen_range(1..200),

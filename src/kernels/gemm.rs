@@ -18,40 +18,22 @@ params! { Params {
     c_bs: u32,
     alpha: f32,
     g0: u32,
+    eps: f32,
 } }
 
-/// A and C (and bias, residual) are f32; B is the weight type `WT` (f16 weights in f16
-/// precision).
-const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
+/// A and C (and bias, residual, the LN prologue's γ and β) are f32; B is the weight type `WT`
+/// (f16 weights in f16 precision).
+const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32, Dt::F32, Dt::F32];
+/// Bindings: A, B, bias, R, C (written), LN γ, LN β.
+const ACCESS: &[bool] = &[true, true, true, true, false, true, true];
 
-const GEMM: Kernel = Kernel::new(
-    Shader::Gemm,
-    "gemm",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
-const GEMM_SG8: Kernel = Kernel::new(
-    Shader::GemmSg,
-    "gemm_sg8",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
-const GEMM_SIMT: Kernel = Kernel::new(
-    Shader::GemmSimt,
-    "gemm_simt",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
-const GEMM_COOP: Kernel = Kernel::new(
-    Shader::GemmCoop,
-    "gemm_coop",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
+const GEMM: Kernel = Kernel::new(Shader::Gemm, "gemm", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
+const GEMM_SG8: Kernel =
+    Kernel::new(Shader::GemmSg, "gemm_sg8", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
+const GEMM_SIMT: Kernel =
+    Kernel::new(Shader::GemmSimt, "gemm_simt", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
+const GEMM_COOP: Kernel =
+    Kernel::new(Shader::GemmCoop, "gemm_coop", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
 pub(crate) const KERNELS: [Kernel; 4] = [GEMM, GEMM_SG8, GEMM_SIMT, GEMM_COOP];
 
 const TILE: usize = 64;
@@ -207,10 +189,14 @@ fn kernel_for(
     n: usize,
     batch: usize,
     b_dtype: crate::gpu::DType,
+    ln: bool,
 ) -> Result<(crate::gpu::PipelineKey, [u32; 3])> {
     let wt = wt_defines(b_dtype);
     let with = |mut d: Vec<(&'static str, crate::gpu::Def)>| {
         d.extend(wt.iter().copied());
+        if ln {
+            d.push(("LN", 1u32.into()));
+        }
         d
     };
     match v {
@@ -256,6 +242,46 @@ pub fn linear(
     act: Act,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
+    linear_impl(gpu, x, None, w, b, act, residual)
+}
+
+/// `linear(layer_norm(x, g, beta, eps), w, b, act, residual)` in one launch: the GEMM's LN
+/// prologue normalises each row of x as it is loaded (`LN` define; see gemm_common.wgsl), so
+/// the normalised tensor is never written. Grouped weights (G, N, K) are refused (the caller
+/// composes the two ops there).
+#[allow(clippy::too_many_arguments)]
+pub fn layer_norm_linear(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    g: &GpuTensor,
+    beta: &GpuTensor,
+    eps: f32,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    act: Act,
+    residual: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
+    crate::shape::layer_norm(x.shape(), g.shape(), beta.shape())?;
+    if w.shape().len() != 2 {
+        return Err(Error::shape(
+            "layer_norm_linear",
+            format!("weight {:?}: the LN prologue takes a 2-D weight", w.shape()),
+        ));
+    }
+    linear_impl(gpu, x, Some((g, beta, eps)), w, b, act, residual)
+}
+
+type LnArgs<'a> = Option<(&'a GpuTensor, &'a GpuTensor, f32)>;
+
+fn linear_impl(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    ln: LnArgs<'_>,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    act: Act,
+    residual: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
     let out_shape = crate::shape::linear(
         x.shape(),
         w.shape(),
@@ -270,12 +296,20 @@ pub fn linear(
         Some(r) => range(r, s, len, true),
         None => whole(&dummy, true),
     };
+    let (ln_g, ln_b) = match ln {
+        Some((lg, lb, _)) => (lg, lb),
+        None => (&dummy, &dummy),
+    };
+    let eps = ln.map_or(0.0, |l| l.2);
+    // Bit 7 marks the LN prologue for the cost model (the kernels take it from the `LN`
+    // define).
+    let flags = flags | ln.map_or(0, |_| 128);
     if g > 1 {
         // Grouped: one launch for all groups (grid z = group), each reading its own weight and
         // bias row; groups are split only where x, residual or y would exceed a binding.
         let var = linear_variant(gpu, m, n, k);
         for (s, len) in chunks(gpu, g, &[m * k, m * n], "linear")? {
-            let (kk, grid) = kernel_for(gpu, var, m, n, len, w.dtype())?;
+            let (kk, grid) = kernel_for(gpu, var, m, n, len, w.dtype(), ln.is_some())?;
             let p = Params {
                 m: m as u32,
                 n: n as u32,
@@ -286,6 +320,7 @@ pub fn linear(
                 c_bs: (m * n) as u32,
                 alpha: 1.0,
                 g0: s as u32,
+                eps,
             };
             gpu.dispatch(
                 &kk,
@@ -295,6 +330,8 @@ pub fn linear(
                     whole(b.unwrap_or(&dummy), true),
                     res_bind(s * m * n, len * m * n),
                     range(&y, s * m * n, len * m * n, false),
+                    whole(ln_g, true),
+                    whole(ln_b, true),
                 ],
                 bytes_of(&p),
                 grid,
@@ -304,7 +341,7 @@ pub fn linear(
     }
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
         let var = linear_variant(gpu, len, n, k);
-        let (kk, grid) = kernel_for(gpu, var, len, n, 1, w.dtype())?;
+        let (kk, grid) = kernel_for(gpu, var, len, n, 1, w.dtype(), ln.is_some())?;
         let p = Params {
             m: len as u32,
             n: n as u32,
@@ -315,6 +352,7 @@ pub fn linear(
             c_bs: 0,
             alpha: 1.0,
             g0: 0,
+            eps,
         };
         gpu.dispatch(
             &kk,
@@ -324,6 +362,8 @@ pub fn linear(
                 whole(b.unwrap_or(&dummy), true),
                 res_bind(s * n, len * n),
                 range(&y, s * n, len * n, false),
+                whole(ln_g, true),
+                whole(ln_b, true),
             ],
             bytes_of(&p),
             grid,
@@ -366,8 +406,9 @@ pub(crate) fn conv1x1(
             c_bs: (co * hw) as u32,
             alpha: 1.0,
             g0: 0,
+            eps: 0.0,
         };
-        let (kk, grid) = kernel_for(gpu, var, co, hw, len, x.dtype())?;
+        let (kk, grid) = kernel_for(gpu, var, co, hw, len, x.dtype(), false)?;
         gpu.dispatch(
             &kk,
             &[
@@ -379,6 +420,8 @@ pub(crate) fn conv1x1(
                     None => whole(&dummy, true),
                 },
                 range(&y, s * co * hw, len * co * hw, false),
+                whole(&dummy, true),
+                whole(&dummy, true),
             ],
             bytes_of(&p),
             grid,
@@ -419,8 +462,9 @@ pub fn matmul(
             c_bs: (m * n) as u32,
             alpha,
             g0: 0,
+            eps: 0.0,
         };
-        let (kk, grid) = kernel_for(gpu, var, m, n, len, b.dtype())?;
+        let (kk, grid) = kernel_for(gpu, var, m, n, len, b.dtype(), false)?;
         let b_bind = if shared_b {
             whole(b, true)
         } else {
@@ -434,6 +478,8 @@ pub fn matmul(
                 whole(&dummy, true),
                 whole(&dummy, true),
                 range(&y, s * m * n, len * m * n, false),
+                whole(&dummy, true),
+                whole(&dummy, true),
             ],
             bytes_of(&p),
             grid,

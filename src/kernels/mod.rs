@@ -386,6 +386,25 @@ impl Backend for Gpu {
         norm::layer_norm(self, x, g, b, eps)
     }
 
+    fn layer_norm_linear(
+        &self,
+        x: &GpuTensor,
+        g: &GpuTensor,
+        beta: &GpuTensor,
+        eps: f32,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        act: Act,
+        residual: Option<&GpuTensor>,
+    ) -> Result<GpuTensor> {
+        if w.shape().len() != 2 {
+            // Grouped weights: the prologue serves 2-D weights only.
+            let u = norm::layer_norm(self, x, g, beta, eps)?;
+            return gemm::linear(self, &u, w, b, act, residual);
+        }
+        gemm::layer_norm_linear(self, x, g, beta, eps, w, b, act, residual)
+    }
+
     fn layer_norm2d(
         &self,
         x: &GpuTensor,

@@ -168,10 +168,12 @@ impl<B: Backend> Block<B> {
                 format!("{l} tokens do not form the {h}×{w} grid"),
             ));
         }
-        let u = self.norm1.ln(be, z, consts::FUSER_LN_EPS)?;
-        // qkv is per token, so it runs on the grid and the attention kernel does the (shifted)
-        // window partition in its loads; a padded token (zero after norm1) has q/k/v = the bias.
-        let qkv = self.qkv.fwd(be, &u, Act::None, None)?;
+        // qkv (norm1 in its GEMM prologue on the GPU) is per token, so it runs on the grid and
+        // the attention kernel does the (shifted) window partition in its loads; a padded
+        // token (zero after norm1) has q/k/v = the bias.
+        let qkv = self
+            .qkv
+            .fwd_ln(be, z, &self.norm1, consts::FUSER_LN_EPS, Act::None, None)?;
         let scale = match &self.logit_scale {
             Some(ls) => AttnScale::Cosine { logit_scale: ls },
             None => AttnScale::Dot(1.0 / (sp.head_dim as f32).sqrt()),
@@ -211,12 +213,9 @@ impl<B: Backend> Block<B> {
         let o = be.reshape(&o, &[b, l, c])?;
         // proj is per token (commutes with the window reassembly); the residual is fused.
         let z1 = self.proj.fwd(be, &o, Act::None, Some(z))?;
-        let m = self.fc1.fwd(
-            be,
-            &self.norm2.ln(be, &z1, consts::FUSER_LN_EPS)?,
-            Act::Gelu,
-            None,
-        )?;
+        let m = self
+            .fc1
+            .fwd_ln(be, &z1, &self.norm2, consts::FUSER_LN_EPS, Act::Gelu, None)?;
         self.fc2.fwd(be, &m, Act::None, Some(&z1))
     }
 }

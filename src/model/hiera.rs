@@ -134,18 +134,28 @@ impl<B: Backend> Block<B> {
     fn forward(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
         let sp = self.spec;
         let (b, h, w) = (x.shape()[0], x.shape()[1], x.shape()[2]);
-        let u = self.norm1.ln(be, x, consts::HIERA_LN_EPS)?;
+        let ws = sp.window;
+        let padded = ws > 0 && (h % ws != 0 || w % ws != 0);
+        let on_grid = ws > 0 && !(sp.q_pool && (padded || ws % 2 != 0));
+        // norm1(x) is materialised only where it has two readers (the shortcut projection and
+        // qkv) or is window-partitioned (SAM2 pads with zeros after norm1); elsewhere qkv
+        // normalises x in its GEMM prologue.
+        let u = if self.sc_proj.is_some() || (ws > 0 && !on_grid) {
+            Some(self.norm1.ln(be, x, consts::HIERA_LN_EPS)?)
+        } else {
+            None
+        };
         // Shortcut: projection of the normalised input, max-pooled (width changes only at q-pool).
-        let sc = match &self.sc_proj {
-            Some(p) => {
-                let s = p.fwd(be, &u, Act::None, None)?;
+        let sc = match (&self.sc_proj, &u) {
+            (Some(p), Some(u)) => {
+                let s = p.fwd(be, u, Act::None, None)?;
                 if sp.q_pool {
                     be.maxpool2x2(&s)?
                 } else {
                     s
                 }
             }
-            None => x.clone(),
+            _ => x.clone(),
         };
         let d_out = sp.dim_out;
         let hd = d_out / sp.heads;
@@ -157,16 +167,14 @@ impl<B: Backend> Block<B> {
             mask: None,
         };
         let (h2, w2) = (sc.shape()[1], sc.shape()[2]);
-        let ws = sp.window;
-        let padded = ws > 0 && (h % ws != 0 || w % ws != 0);
-        let o = if ws > 0 && !(sp.q_pool && (padded || ws % 2 != 0)) {
+        let o = if on_grid {
             // Windowed attention straight on the grid: qkv is per token, so it commutes with
             // the partition; a padded token (zero after the norm, SAM2 pads after norm1) has
             // q/k/v = the qkv bias, which the kernel reads for it. At q-pool blocks the windows
             // tile the grid exactly (even window, no padding), so pooling inside each window is
             // the 2×2 pool of the grid, which the kernel does in its q loads: q sits on the
             // pooled grid with half the window.
-            let qkv = self.qkv.fwd(be, &u, Act::None, None)?;
+            let qkv = self.qkv_of(be, x, u.as_ref())?;
             let kv = WinGrid { h, w, ws };
             let q = if sp.q_pool {
                 WinGrid {
@@ -195,12 +203,21 @@ impl<B: Backend> Block<B> {
         } else {
             // Global attention, or a q-pool block whose windows are padded (pooling then mixes
             // padded tokens): the explicit partition → attention → reassembly.
-            let (t, wh, ww) = if ws > 0 {
-                (be.window_partition(&u, ws, 0)?, ws, ws)
-            } else {
-                (be.reshape(&u, &[b, h * w, sp.dim])?, h, w)
+            let (qkv, wh, ww) = match &u {
+                Some(u) if ws > 0 => {
+                    let t = be.window_partition(u, ws, 0)?;
+                    (self.qkv.fwd(be, &t, Act::None, None)?, ws, ws)
+                }
+                _ => {
+                    // Global attention: the tokens in raster order (a view of the grid).
+                    let t = be.reshape(x, &[b, h * w, sp.dim])?;
+                    let tu = u
+                        .as_ref()
+                        .map(|u| be.reshape(u, &[b, h * w, sp.dim]))
+                        .transpose()?;
+                    (self.qkv_of(be, &t, tu.as_ref())?, h, w)
+                }
             };
-            let qkv = self.qkv.fwd(be, &t, Act::None, None)?;
             let g = qkv.shape()[0];
             let pooled;
             let q = if sp.q_pool {
@@ -227,12 +244,20 @@ impl<B: Backend> Block<B> {
         };
         // proj is per token, so it commutes with the window reassembly; fuse the residual.
         let x = self.proj.fwd(be, &o, Act::None, Some(&sc))?;
-        let hmid = self.fc1.fwd(
-            be,
-            &self.norm2.ln(be, &x, consts::HIERA_LN_EPS)?,
-            Act::Gelu,
-            None,
-        )?;
+        let hmid = self
+            .fc1
+            .fwd_ln(be, &x, &self.norm2, consts::HIERA_LN_EPS, Act::Gelu, None)?;
         self.fc2.fwd(be, &hmid, Act::None, Some(&x))
+    }
+
+    /// qkv of the tokens `x`: on `u` = norm1(x) where it is materialised, else with norm1 in
+    /// the GEMM's prologue.
+    fn qkv_of(&self, be: &B, x: &B::Tensor, u: Option<&B::Tensor>) -> Result<B::Tensor> {
+        match u {
+            Some(u) => self.qkv.fwd(be, u, Act::None, None),
+            None => self
+                .qkv
+                .fwd_ln(be, x, &self.norm1, consts::HIERA_LN_EPS, Act::None, None),
+        }
     }
 }

@@ -64,6 +64,28 @@ impl<B: Backend> Lin<B> {
     ) -> Result<B::Tensor> {
         be.linear(x, &self.w, self.b.as_ref(), act, residual)
     }
+    /// The layer on `norm(x)` (LayerNorm with `eps`): one launch on the GPU (see
+    /// [`Backend::layer_norm_linear`]).
+    pub fn fwd_ln(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        norm: &Norm<B>,
+        eps: f32,
+        act: Act,
+        residual: Option<&B::Tensor>,
+    ) -> Result<B::Tensor> {
+        be.layer_norm_linear(
+            x,
+            &norm.g,
+            &norm.b,
+            eps,
+            &self.w,
+            self.b.as_ref(),
+            act,
+            residual,
+        )
+    }
 }
 
 /// LayerNorm parameters.
