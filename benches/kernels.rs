@@ -1,6 +1,7 @@
 //! `cargo bench --bench kernels`: every kernel of the validation table on the chosen adapter
 //! (median of N after warm-up): ms, GFLOP/s, GB/s. `SAMATCHER_BENCH_FULL=1` adds the official
-//! model's largest shapes; `SAMATCHER_BENCH_ITERS` sets N (default 5).
+//! model's largest shapes; `SAMATCHER_BENCH_ITERS` sets N (default 5);
+//! `SAMATCHER_BENCH_ONLY=TEXT` runs only the rows whose label contains TEXT.
 
 use samatcher::gpu::Gpu;
 use samatcher::validate::{bench_case, cases};
@@ -24,7 +25,11 @@ fn main() {
         "{:<12} {:<58} {:>10} {:>9} {:>9} {:>12}",
         "kernel", "shape", "median ms", "GFLOP/s", "GB/s", "bytes"
     );
-    for c in cases(full) {
+    let only = std::env::var("SAMATCHER_BENCH_ONLY").ok();
+    for c in cases(full)
+        .into_iter()
+        .filter(|c| only.as_deref().is_none_or(|t| c.label.contains(t)))
+    {
         match bench_case(&gpu, &c, iters, peak.as_ref()) {
             Ok(r) => println!(
                 "{:<12} {:<58} {:>10.3} {:>9.2} {:>9.2} {:>12}",

@@ -1097,6 +1097,41 @@ fn base_cases(full: bool) -> Vec<Case> {
     ));
     v.push(case(
         "gemm",
+        "ln+linear 300x96·120 gelu +b (N within two GPU blocks: fused everywhere)",
+        Op::LayerNormLinear {
+            eps: 1e-6,
+            act: Act::Gelu,
+            bias: true,
+            residual: false,
+        },
+        ln_linear_inputs(&[300], 96, 120, true, false),
+        1e-5,
+    ));
+    // The unfused pair of ln+fc1, for `bench --kernels` (fused vs layer_norm + linear).
+    v.push(case(
+        "norm",
+        "layer_norm 1000x256 (ln+fc1 unfused)",
+        Op::LayerNorm(1e-5),
+        vec![
+            inp_d(&[1000, 256], Dist::Uniform(-1.0, 3.0)),
+            inp(&[256]),
+            inp(&[256]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "linear 1000x256·1024 gelu +b (ln+fc1 unfused)",
+        Op::Linear {
+            act: Act::Gelu,
+            bias: true,
+            residual: false,
+        },
+        vec![inp(&[1000, 256]), inp(&[1024, 256]), inp(&[1024])],
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
         "ln+linear 37x53·19 relu +res nobias",
         Op::LayerNormLinear {
             eps: 1e-6,

@@ -226,3 +226,51 @@ fn attention_tile_specialisations_validate() {
     }
     println!("{n} tile attention specialisations validated");
 }
+
+/// The LayerNorm-prologue build (`LN` = 1) of every GEMM variant, f32 and f16 weights, with the
+/// capabilities each needs.
+#[test]
+fn layer_norm_prologue_builds_validate() {
+    use naga::valid::Capabilities as C;
+    use samatcher::kernels::gemm::coop_defines;
+    let ln = ("LN", Def::U32(1));
+    let wt = ("WT", Def::Type("f16"));
+    let base = C::SUBGROUP | C::IMMEDIATES | C::SHADER_FLOAT16;
+    let mut builds: Vec<(String, Shader, Vec<(&str, Def)>, C)> = Vec::new();
+    for w in [None, Some(wt)] {
+        let with = |mut d: Vec<(&'static str, Def)>| {
+            d.push(ln);
+            d.extend(w);
+            d
+        };
+        builds.push(("gemm".into(), Shader::Gemm, with(vec![]), base));
+        builds.push(("gemm_sg".into(), Shader::GemmSg, with(vec![]), base));
+        for tn in [128u32, 64] {
+            builds.push((
+                format!("gemm_simt TN={tn}"),
+                Shader::GemmSimt,
+                with(vec![("TN", tn.into())]),
+                base,
+            ));
+        }
+        for (cm, sg) in [(8u32, 8u32), (16, 32)] {
+            builds.push((
+                format!("gemm_coop CM={cm} SG={sg}"),
+                Shader::GemmCoop,
+                with(coop_defines(cm, sg)),
+                base | C::COOPERATIVE_MATRIX,
+            ));
+        }
+    }
+    for (what, shader, defs, caps) in builds {
+        let src = source(shader, &defs).unwrap();
+        assert!(src.contains("const LN: u32 = 1u;"), "{what}");
+        let module = naga::front::wgsl::parse_str(&src)
+            .unwrap_or_else(|e| panic!("{what} LN=1: parse error:\n{}", e.emit_to_string(&src)));
+        let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps);
+        v.subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+            .subgroup_operations(naga::valid::SubgroupOperationSet::all());
+        v.validate(&module)
+            .unwrap_or_else(|e| panic!("{what} LN=1: validation error: {e:?}"));
+    }
+}

@@ -182,11 +182,13 @@ fn grid3(gpu: &Gpu, g: [usize; 3]) -> Result<[u32; 3]> {
 
 /// The pipeline key and grid of variant `v` for B elements of type `b_dtype` (the `WT`
 /// specialisation).
+#[allow(clippy::too_many_arguments)]
 fn kernel_for(
     gpu: &Gpu,
     v: Variant,
     m: usize,
     n: usize,
+    k: usize,
     batch: usize,
     b_dtype: crate::gpu::DType,
     ln: bool,
@@ -201,10 +203,18 @@ fn kernel_for(
     };
     match v {
         Variant::Tiled => Ok((key_with(&GEMM, with(vec![])), groups(gpu, m, n, batch)?)),
-        Variant::Subgroup8 => Ok((
-            key_with(&GEMM_SG8, with(vec![])),
-            grid3(gpu, [n.div_ceil(SG_TILE), m.div_ceil(SG_TILE), batch])?,
-        )),
+        Variant::Subgroup8 => {
+            let blocks = n.div_ceil(SG_TILE);
+            let x = if ln {
+                blocks.div_ceil(sg_ln_strip(k))
+            } else {
+                blocks
+            };
+            Ok((
+                key_with(&GEMM_SG8, with(vec![])),
+                grid3(gpu, [x, m.div_ceil(SG_TILE), batch])?,
+            ))
+        }
         Variant::Simt { tn } => Ok((
             key_with(&GEMM_SIMT, with(vec![("TN", tn.into())])),
             grid3(gpu, [n.div_ceil(tn as usize), m.div_ceil(SIMT_TM), batch])?,
@@ -217,6 +227,31 @@ fn kernel_for(
             ))
         }
     }
+}
+
+/// Column blocks per workgroup of the subgroup kernel's LN build (its rows' statistics are
+/// computed once per strip): as many as keep one invocation's loop iterations (two statistics
+/// passes of K/4, then K/4 + ~64 per block) within 32768, half of llvmpipe's per-invocation
+/// limit (65535, beyond which a shader silently stops early).
+fn sg_ln_strip(k: usize) -> usize {
+    let k4 = k / 4;
+    (32768usize.saturating_sub(8 * k4) / (k4 + 64)).max(1)
+}
+
+/// Whether variant `v` runs an LN-prologue GEMM with N columns fused: always on the subgroup
+/// kernel (statistics once per strip of column blocks); on the GPU kernels, whose every column
+/// block recomputes its rows' statistics (two more passes over its A rows), only where N spans
+/// at most two blocks. Measured on llvmpipe, per-block statistics made a 1000×256·1024 product
+/// 1.55× slower than LayerNorm + GEMM (40.3 vs 1.2 + 24.8 ms); wide-N GPU GEMMs are expected
+/// to pay the same way. Elsewhere the launcher runs the LayerNorm kernel, then the GEMM.
+fn ln_fused(v: Variant, n: usize) -> bool {
+    let block = match v {
+        Variant::Subgroup8 => return true,
+        Variant::Tiled => TILE,
+        Variant::Simt { tn } => tn as usize,
+        Variant::Coop { cm, .. } => 4 * cm as usize,
+    };
+    n.div_ceil(block) <= 2
 }
 
 fn act_bits(a: Act) -> u32 {
@@ -289,6 +324,12 @@ fn linear_impl(
         residual.map(|r| r.shape()),
     )?;
     let (g, m, n, k) = crate::shape::linear_dims(x.shape(), w.shape());
+    if let Some((lg, lb, eps)) = ln {
+        if !ln_fused(linear_variant(gpu, m, n, k), n) {
+            let u = super::norm::layer_norm(gpu, x, lg, lb, eps)?;
+            return linear_impl(gpu, &u, None, w, b, act, residual);
+        }
+    }
     let y = gpu.empty(&out_shape)?;
     let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
     let dummy = gpu.dummy()?;
@@ -309,7 +350,7 @@ fn linear_impl(
         // bias row; groups are split only where x, residual or y would exceed a binding.
         let var = linear_variant(gpu, m, n, k);
         for (s, len) in chunks(gpu, g, &[m * k, m * n], "linear")? {
-            let (kk, grid) = kernel_for(gpu, var, m, n, len, w.dtype(), ln.is_some())?;
+            let (kk, grid) = kernel_for(gpu, var, m, n, k, len, w.dtype(), ln.is_some())?;
             let p = Params {
                 m: m as u32,
                 n: n as u32,
@@ -341,7 +382,7 @@ fn linear_impl(
     }
     for (s, len) in chunks(gpu, m, &[k, n, n], "linear")? {
         let var = linear_variant(gpu, len, n, k);
-        let (kk, grid) = kernel_for(gpu, var, len, n, 1, w.dtype(), ln.is_some())?;
+        let (kk, grid) = kernel_for(gpu, var, len, n, k, 1, w.dtype(), ln.is_some())?;
         let p = Params {
             m: len as u32,
             n: n as u32,
@@ -408,7 +449,7 @@ pub(crate) fn conv1x1(
             g0: 0,
             eps: 0.0,
         };
-        let (kk, grid) = kernel_for(gpu, var, co, hw, len, x.dtype(), false)?;
+        let (kk, grid) = kernel_for(gpu, var, co, hw, ci, len, x.dtype(), false)?;
         gpu.dispatch(
             &kk,
             &[
@@ -464,7 +505,7 @@ pub fn matmul(
             g0: 0,
             eps: 0.0,
         };
-        let (kk, grid) = kernel_for(gpu, var, m, n, len, b.dtype(), false)?;
+        let (kk, grid) = kernel_for(gpu, var, m, n, k, len, b.dtype(), false)?;
         let b_bind = if shared_b {
             whole(b, true)
         } else {

@@ -187,7 +187,9 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>
 /// and are charged the bytes they bind (or count).
 fn cost_fn(s: Shader) -> Option<crate::gpu::roofline::CostFn> {
     match s {
-        Shader::Gemm | Shader::GemmSg => Some(gemm_cost::cost),
+        Shader::Gemm | Shader::GemmSg | Shader::GemmSimt | Shader::GemmCoop => {
+            Some(gemm_cost::cost)
+        }
         Shader::Conv => Some(conv::cost),
         Shader::Attention | Shader::AttentionSimt | Shader::AttentionCoop => Some(attention::cost),
         Shader::Layout => Some(layout::cost),
@@ -526,5 +528,53 @@ impl Backend for Gpu {
 
     fn sync(&self) -> Result<()> {
         self.wait()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every kernel that multiplies (each GEMM variant, the convolutions, each attention
+    /// variant) carries its family's FLOP model, so `bench` reports GFLOP/s for whichever
+    /// variant an adapter picks; a SIMT or coop GEMM once reported 0 GFLOP/s for lack of one.
+    #[test]
+    fn every_arithmetic_kernel_has_a_flop_model() {
+        for k in all_kernels() {
+            let arithmetic = matches!(
+                k.shader,
+                Shader::Gemm
+                    | Shader::GemmSg
+                    | Shader::GemmSimt
+                    | Shader::GemmCoop
+                    | Shader::Conv
+                    | Shader::Attention
+                    | Shader::AttentionSimt
+                    | Shader::AttentionCoop
+            );
+            if arithmetic {
+                assert!(key(&k).cost.0.is_some(), "{} has no FLOP model", k.entry);
+            }
+        }
+        // And the GEMM's model counts 2·M·N·K per batch for every variant's parameter block.
+        let p = gemm::Params {
+            m: 3,
+            n: 5,
+            k: 8,
+            flags: 4,
+            a_bs: 0,
+            b_bs: 0,
+            c_bs: 0,
+            alpha: 1.0,
+            g0: 0,
+            eps: 0.0,
+        };
+        for k in gemm::KERNELS {
+            let cost = key(&k).cost.0.unwrap();
+            assert_eq!(
+                cost(k.entry, bytes_of(&p), [1, 1, 2]).flops,
+                2.0 * 3.0 * 5.0 * 8.0 * 2.0
+            );
+        }
     }
 }

@@ -137,25 +137,28 @@ impl<B: Backend> Block<B> {
         let ws = sp.window;
         let padded = ws > 0 && (h % ws != 0 || w % ws != 0);
         let on_grid = ws > 0 && !(sp.q_pool && (padded || ws % 2 != 0));
-        // norm1(x) is materialised only where it has two readers (the shortcut projection and
-        // qkv) or is window-partitioned (SAM2 pads with zeros after norm1); elsewhere qkv
-        // normalises x in its GEMM prologue.
-        let u = if self.sc_proj.is_some() || (ws > 0 && !on_grid) {
+        // norm1(x) is materialised only where it is window-partitioned (SAM2 pads with zeros
+        // after norm1); elsewhere qkv and the shortcut projection normalise x in their GEMM
+        // prologues.
+        let u = if ws > 0 && !on_grid {
             Some(self.norm1.ln(be, x, consts::HIERA_LN_EPS)?)
         } else {
             None
         };
         // Shortcut: projection of the normalised input, max-pooled (width changes only at q-pool).
-        let sc = match (&self.sc_proj, &u) {
-            (Some(p), Some(u)) => {
-                let s = p.fwd(be, u, Act::None, None)?;
+        let sc = match &self.sc_proj {
+            Some(p) => {
+                let s = match &u {
+                    Some(u) => p.fwd(be, u, Act::None, None)?,
+                    None => p.fwd_ln(be, x, &self.norm1, consts::HIERA_LN_EPS, Act::None, None)?,
+                };
                 if sp.q_pool {
                     be.maxpool2x2(&s)?
                 } else {
                     s
                 }
             }
-            _ => x.clone(),
+            None => x.clone(),
         };
         let d_out = sp.dim_out;
         let hd = d_out / sp.heads;
