@@ -207,18 +207,14 @@ impl<B: Backend> Block<B> {
             // Global attention, or a q-pool block whose windows are padded (pooling then mixes
             // padded tokens): the explicit partition → attention → reassembly.
             let (qkv, wh, ww) = match &u {
-                Some(u) if ws > 0 => {
+                Some(u) => {
                     let t = be.window_partition(u, ws, 0)?;
                     (self.qkv.fwd(be, &t, Act::None, None)?, ws, ws)
                 }
-                _ => {
+                None => {
                     // Global attention: the tokens in raster order (a view of the grid).
                     let t = be.reshape(x, &[b, h * w, sp.dim])?;
-                    let tu = u
-                        .as_ref()
-                        .map(|u| be.reshape(u, &[b, h * w, sp.dim]))
-                        .transpose()?;
-                    (self.qkv_of(be, &t, tu.as_ref())?, h, w)
+                    (self.qkv_of(be, &t, None)?, h, w)
                 }
             };
             let g = qkv.shape()[0];
