@@ -23,9 +23,10 @@ struct Params {
 // LN = 1 (`// @define LN`): the LayerNorm prologue. Each A row is normalised over its K elements (biased
 // variance, two passes, as norm.wgsl) and scaled by `lng`/`lnb` (bindings 5, 6) as it is
 // loaded: C = act(alpha · LN(A)·op(B) + bias) + R in one launch, no LN(A) tensor. The rows'
-// statistics are computed by the workgroup that owns them (each N block recomputes its rows':
-// one more pass over A, against a written and re-read LN(A)). Zero padding past M and K stays
-// zero. (`const LN` is declared in each GEMM shader: defines apply to a shader's own lines.)
+// statistics are computed by the workgroup that owns them: two more passes over its A rows,
+// once per column block (gemm, gemm_simt, gemm_coop; the launcher fuses those only for narrow
+// N) or once per strip of blocks (gemm_sg). Zero padding past K stays zero; rows past M are
+// normalised too but never stored. (`const LN` is declared in each GEMM shader: defines apply to a shader's own lines.)
 
 var<immediate> p: Params;
 

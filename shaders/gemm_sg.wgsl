@@ -1,5 +1,6 @@
 // GEMM variant for CPU-style adapters with 8-lane subgroups (llvmpipe): one subgroup per
-// workgroup computes a 32×32 block of C = act(A·Bᵀ + bias) + R. A rows are loaded once, spread
+// workgroup computes a 32×32 block of C = act(A·Bᵀ + bias) + R (with the LN prologue, a strip
+// of such blocks along N). A rows are loaded once, spread
 // over the lanes (4 rows each, vec4 over k), and shared by subgroupBroadcast; each lane owns 4
 // output columns and reads its B rows as vec4. Loads per FMA are what limits such drivers, and
 // this layout does 64 FMAs per vec4 load. Requires K % 4 == 0, and N % 4 == 0 when B is (K, N)

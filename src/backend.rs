@@ -267,8 +267,9 @@ pub trait Backend {
     ) -> Result<Self::Tensor>;
     /// `linear(layer_norm(x, g, beta, eps), w, b, act, residual)`: the pre-norm of a
     /// transformer block's qkv and fc1. This default is the reference composition (the CPU
-    /// backend keeps it); the GPU backend normalises the rows in the GEMM's prologue, one
-    /// launch and no normalised tensor.
+    /// backend keeps it); the GPU backend normalises the rows in the GEMM's prologue (one
+    /// launch, no normalised tensor) where its cost rule says that pays, and composes
+    /// elsewhere (`kernels::gemm::layer_norm_linear`).
     #[allow(clippy::too_many_arguments)]
     fn layer_norm_linear(
         &self,

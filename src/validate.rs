@@ -1097,7 +1097,7 @@ fn base_cases(full: bool) -> Vec<Case> {
     ));
     v.push(case(
         "gemm",
-        "ln+linear 300x96·120 gelu +b (N within two GPU blocks: fused everywhere)",
+        "ln+linear 300x96·120 gelu +b (N within two SIMT / tiled blocks: fused there)",
         Op::LayerNormLinear {
             eps: 1e-6,
             act: Act::Gelu,
@@ -1105,6 +1105,30 @@ fn base_cases(full: bool) -> Vec<Case> {
             residual: false,
         },
         ln_linear_inputs(&[300], 96, 120, true, false),
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "ln+linear 45x64·60 +b +res (N ≤ 64: fused on every variant, coop too)",
+        Op::LayerNormLinear {
+            eps: 1e-6,
+            act: Act::None,
+            bias: true,
+            residual: true,
+        },
+        ln_linear_inputs(&[45], 64, 60, true, true),
+        1e-5,
+    ));
+    v.push(case(
+        "gemm",
+        "ln+fc1 37x1152·4608 gelu +b (Hiera-L stage 3: many subgroup strips)",
+        Op::LayerNormLinear {
+            eps: 1e-6,
+            act: Act::Gelu,
+            bias: true,
+            residual: false,
+        },
+        ln_linear_inputs(&[37], 1152, 4608, true, false),
         1e-5,
     ));
     // The unfused pair of ln+fc1, for `bench --kernels` (fused vs layer_norm + linear).

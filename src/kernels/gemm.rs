@@ -229,24 +229,35 @@ fn kernel_for(
     }
 }
 
-/// Column blocks per workgroup of the subgroup kernel's LN build (its rows' statistics are
-/// computed once per strip): as many as keep one invocation's loop iterations (two statistics
-/// passes of K/4, then K/4 + ~64 per block) within 32768, half of llvmpipe's per-invocation
-/// limit (65535, beyond which a shader silently stops early).
-fn sg_ln_strip(k: usize) -> usize {
+/// One invocation's loop iterations in the subgroup kernel's LN build, counted as if no loop
+/// were unrolled: the statistics (4 rows × 2 passes of K/4) and per column block 13·K/4 + 192
+/// (the k loop with its 4-trip inner loops, the accumulator reset, the epilogue).
+fn sg_ln_iters(k: usize, blocks: usize) -> usize {
     let k4 = k / 4;
-    (32768usize.saturating_sub(8 * k4) / (k4 + 64)).max(1)
+    8 * k4 + 4 + blocks * (13 * k4 + 192)
 }
 
-/// Whether variant `v` runs an LN-prologue GEMM with N columns fused: always on the subgroup
-/// kernel (statistics once per strip of column blocks); on the GPU kernels, whose every column
+/// llvmpipe stops a shader invocation silently after 65535 loop iterations in total (gallivm's
+/// loop limiter); the LN build keeps to half of that.
+const SG_LOOP_BUDGET: usize = 32768;
+
+/// Column blocks per workgroup of the subgroup kernel's LN build (its rows' statistics are
+/// computed once per strip): as many as [`SG_LOOP_BUDGET`] allows.
+fn sg_ln_strip(k: usize) -> usize {
+    let k4 = k / 4;
+    (SG_LOOP_BUDGET.saturating_sub(8 * k4 + 4) / (13 * k4 + 192)).max(1)
+}
+
+/// Whether variant `v` runs an LN-prologue GEMM with N columns fused: on the subgroup kernel
+/// always (statistics once per strip of column blocks) short of a huge K; on the GPU kernels, whose every column
 /// block recomputes its rows' statistics (two more passes over its A rows), only where N spans
 /// at most two blocks. Measured on llvmpipe, per-block statistics made a 1000×256·1024 product
 /// 1.55× slower than LayerNorm + GEMM (40.3 vs 1.2 + 24.8 ms); wide-N GPU GEMMs are expected
 /// to pay the same way. Elsewhere the launcher runs the LayerNorm kernel, then the GEMM.
-fn ln_fused(v: Variant, n: usize) -> bool {
+fn ln_fused(v: Variant, n: usize, k: usize) -> bool {
     let block = match v {
-        Variant::Subgroup8 => return true,
+        // Unless even a one-block strip would pass the loop budget (K beyond ~6000).
+        Variant::Subgroup8 => return sg_ln_iters(k, 1) <= SG_LOOP_BUDGET,
         Variant::Tiled => TILE,
         Variant::Simt { tn } => tn as usize,
         Variant::Coop { cm, .. } => 4 * cm as usize,
@@ -282,8 +293,8 @@ pub fn linear(
 
 /// `linear(layer_norm(x, g, beta, eps), w, b, act, residual)` in one launch: the GEMM's LN
 /// prologue normalises each row of x as it is loaded (`LN` define; see gemm_common.wgsl), so
-/// the normalised tensor is never written. Grouped weights (G, N, K) are refused (the caller
-/// composes the two ops there).
+/// the normalised tensor is never written, where `ln_fused` says it pays; elsewhere, and for
+/// grouped weights (G, N, K), LayerNorm then the GEMM.
 #[allow(clippy::too_many_arguments)]
 pub fn layer_norm_linear(
     gpu: &Gpu,
@@ -298,10 +309,8 @@ pub fn layer_norm_linear(
 ) -> Result<GpuTensor> {
     crate::shape::layer_norm(x.shape(), g.shape(), beta.shape())?;
     if w.shape().len() != 2 {
-        return Err(Error::shape(
-            "layer_norm_linear",
-            format!("weight {:?}: the LN prologue takes a 2-D weight", w.shape()),
-        ));
+        let u = super::norm::layer_norm(gpu, x, g, beta, eps)?;
+        return linear_impl(gpu, &u, None, w, b, act, residual);
     }
     linear_impl(gpu, x, Some((g, beta, eps)), w, b, act, residual)
 }
@@ -325,7 +334,7 @@ fn linear_impl(
     )?;
     let (g, m, n, k) = crate::shape::linear_dims(x.shape(), w.shape());
     if let Some((lg, lb, eps)) = ln {
-        if !ln_fused(linear_variant(gpu, m, n, k), n) {
+        if !ln_fused(linear_variant(gpu, m, n, k), n, k) {
             let u = super::norm::layer_norm(gpu, x, lg, lb, eps)?;
             return linear_impl(gpu, &u, None, w, b, act, residual);
         }
@@ -417,8 +426,8 @@ fn linear_impl(
 /// `y[b] = W · x[b] (+ bias per output channel) (+ residual[b])`: M = O, K = I, N = H·W, with
 /// the weight shared over the batch and x[b] the (K, N) operand read in place, so neither side
 /// is permuted. `None` where the GEMM's vec4 loads do not apply (I or H·W not a multiple of 4,
-/// or f16 weights, which the GEMMs take only as the B operand): the caller then runs the
-/// implicit-GEMM convolution. Shapes are the caller's (`shape::conv2d` checked them).
+/// or f16 weights, which the GEMMs take only as the B operand, or a forced coop GEMM): the
+/// caller then runs the implicit-GEMM convolution. Shapes are the caller's (`shape::conv2d` checked them).
 pub(crate) fn conv1x1(
     gpu: &Gpu,
     x: &GpuTensor,
@@ -433,6 +442,11 @@ pub(crate) fn conv1x1(
         return Ok(None);
     }
     let var = variant(gpu, co, hw, ci, false);
+    if matches!(var, Variant::Coop { .. }) {
+        // A forced coop GEMM would round the convolution's operands to f16: the implicit-GEMM
+        // convolution (no coop variant) keeps it f32, as before.
+        return Ok(None);
+    }
     let y = gpu.empty(&[nb, co, h, wd])?;
     let flags = b.map_or(0, |_| 1 | 64) | residual.map_or(0, |_| 2);
     let dummy = gpu.dummy()?;
@@ -527,4 +541,27 @@ pub fn matmul(
         )?;
     }
     Ok(y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every fused subgroup LN launch keeps each invocation within the loop budget, and the
+    /// model's widths get more than one block per strip (the point of strips).
+    #[test]
+    fn subgroup_ln_strips_fit_the_loop_budget() {
+        for k in (4..=8192).step_by(4) {
+            if ln_fused(Variant::Subgroup8, 4096, k) {
+                let s = sg_ln_strip(k);
+                assert!(sg_ln_iters(k, s) <= SG_LOOP_BUDGET, "K = {k}, strip {s}");
+            }
+        }
+        assert!(!ln_fused(Variant::Subgroup8, 64, 8192));
+        assert!(sg_ln_strip(256) >= 16 && sg_ln_strip(1152) >= 4);
+        // The GPU kernels fuse only narrow N.
+        assert!(ln_fused(Variant::Simt { tn: 128 }, 256, 1152));
+        assert!(!ln_fused(Variant::Simt { tn: 128 }, 257, 1152));
+        assert!(!ln_fused(Variant::Coop { cm: 8, sg: 8 }, 65, 64));
+    }
 }

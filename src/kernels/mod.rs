@@ -399,11 +399,6 @@ impl Backend for Gpu {
         act: Act,
         residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        if w.shape().len() != 2 {
-            // Grouped weights: the prologue serves 2-D weights only.
-            let u = norm::layer_norm(self, x, g, beta, eps)?;
-            return gemm::linear(self, &u, w, b, act, residual);
-        }
         gemm::layer_norm_linear(self, x, g, beta, eps, w, b, act, residual)
     }
 

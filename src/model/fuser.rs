@@ -168,7 +168,7 @@ impl<B: Backend> Block<B> {
                 format!("{l} tokens do not form the {h}×{w} grid"),
             ));
         }
-        // qkv (norm1 in its GEMM prologue on the GPU) is per token, so it runs on the grid and
+        // qkv (on norm1(z) via `layer_norm_linear`) is per token, so it runs on the grid and
         // the attention kernel does the (shifted) window partition in its loads; a padded
         // token (zero after norm1) has q/k/v = the bias.
         let qkv = self

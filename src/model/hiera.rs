@@ -137,28 +137,25 @@ impl<B: Backend> Block<B> {
         let ws = sp.window;
         let padded = ws > 0 && (h % ws != 0 || w % ws != 0);
         let on_grid = ws > 0 && !(sp.q_pool && (padded || ws % 2 != 0));
-        // norm1(x) is materialised only where it is window-partitioned (SAM2 pads with zeros
-        // after norm1); elsewhere qkv and the shortcut projection normalise x in their GEMM
-        // prologues.
-        let u = if ws > 0 && !on_grid {
+        // norm1(x) is materialised where it has two readers (the shortcut projection and qkv)
+        // or is window-partitioned (SAM2 pads with zeros after norm1); elsewhere qkv takes
+        // norm1 as `layer_norm_linear` (the GEMM's LN prologue where the backend fuses it).
+        let u = if self.sc_proj.is_some() || (ws > 0 && !on_grid) {
             Some(self.norm1.ln(be, x, consts::HIERA_LN_EPS)?)
         } else {
             None
         };
         // Shortcut: projection of the normalised input, max-pooled (width changes only at q-pool).
-        let sc = match &self.sc_proj {
-            Some(p) => {
-                let s = match &u {
-                    Some(u) => p.fwd(be, u, Act::None, None)?,
-                    None => p.fwd_ln(be, x, &self.norm1, consts::HIERA_LN_EPS, Act::None, None)?,
-                };
+        let sc = match (&self.sc_proj, &u) {
+            (Some(p), Some(u)) => {
+                let s = p.fwd(be, u, Act::None, None)?;
                 if sp.q_pool {
                     be.maxpool2x2(&s)?
                 } else {
                     s
                 }
             }
-            None => x.clone(),
+            _ => x.clone(),
         };
         let d_out = sp.dim_out;
         let hd = d_out / sp.heads;
@@ -206,16 +203,20 @@ impl<B: Backend> Block<B> {
         } else {
             // Global attention, or a q-pool block whose windows are padded (pooling then mixes
             // padded tokens): the explicit partition → attention → reassembly.
-            let (qkv, wh, ww) = match &u {
-                Some(u) => {
-                    let t = be.window_partition(u, ws, 0)?;
-                    (self.qkv.fwd(be, &t, Act::None, None)?, ws, ws)
-                }
-                None => {
-                    // Global attention: the tokens in raster order (a view of the grid).
-                    let t = be.reshape(x, &[b, h * w, sp.dim])?;
-                    (self.qkv_of(be, &t, None)?, h, w)
-                }
+            let (qkv, wh, ww) = if ws > 0 {
+                let u = u.as_ref().ok_or_else(|| {
+                    Error::shape("hiera block", "norm1 not materialised for the partition")
+                })?;
+                let t = be.window_partition(u, ws, 0)?;
+                (self.qkv.fwd(be, &t, Act::None, None)?, ws, ws)
+            } else {
+                // Global attention: the tokens in raster order (a view of the grid).
+                let t = be.reshape(x, &[b, h * w, sp.dim])?;
+                let tu = u
+                    .as_ref()
+                    .map(|u| be.reshape(u, &[b, h * w, sp.dim]))
+                    .transpose()?;
+                (self.qkv_of(be, &t, tu.as_ref())?, h, w)
             };
             let g = qkv.shape()[0];
             let pooled;
@@ -249,8 +250,8 @@ impl<B: Backend> Block<B> {
         self.fc2.fwd(be, &hmid, Act::None, Some(&x))
     }
 
-    /// qkv of the tokens `x`: on `u` = norm1(x) where it is materialised, else with norm1 in
-    /// the GEMM's prologue.
+    /// qkv of the tokens `x`: on `u` = norm1(x) where it is materialised, else as
+    /// `layer_norm_linear` with norm1.
     fn qkv_of(&self, be: &B, x: &B::Tensor, u: Option<&B::Tensor>) -> Result<B::Tensor> {
         match u {
             Some(u) => self.qkv.fwd(be, u, Act::None, None),

@@ -64,8 +64,8 @@ impl<B: Backend> Lin<B> {
     ) -> Result<B::Tensor> {
         be.linear(x, &self.w, self.b.as_ref(), act, residual)
     }
-    /// The layer on `norm(x)` (LayerNorm with `eps`): one launch on the GPU (see
-    /// [`Backend::layer_norm_linear`]).
+    /// The layer on `norm(x)` (LayerNorm with `eps`), as [`Backend::layer_norm_linear`]: on
+    /// the GPU one launch where the LN prologue pays.
     pub fn fwd_ln(
         &self,
         be: &B,
