@@ -2228,6 +2228,25 @@ fn base_cases(full: bool) -> Vec<Case> {
 
 /// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests; the GEMM
 /// cases once more per forced variant that fits their shape.
+/// Key streams at the subgroup attention kernel's loop-limit bound
+/// ([`crate::kernels::attention::sg_max_keys`]) at head dim `dh`: the longest it takes (a loop
+/// budget that undercounts would stop it early and fail) and one tile more (refused).
+pub fn sg_long_stream_cases(dh: usize) -> Vec<Case> {
+    let max = crate::kernels::attention::sg_max_keys(dh);
+    [max, max + 32]
+        .into_iter()
+        .map(|nk| {
+            case(
+                "attention",
+                format!("cross 1x8 vs {nk} h1 d{dh}"),
+                Op::CrossAttention { heads: 1, dh },
+                vec![inp(&[1, 8, dh]), inp(&[1, nk, 2 * dh])],
+                1e-4,
+            )
+        })
+        .collect()
+}
+
 pub fn random_cases(seed: u64) -> Vec<Case> {
     let mut v = random_base_cases(seed);
     let mut r = rand::rngs::StdRng::seed_from_u64(seed ^ 0x9e37_79b9);

@@ -459,7 +459,7 @@ fn every_attention_variant_matches_cpu() {
         .expect("unknown SAMATCHER_ATTN value")
         .to_string();
     assert!(
-        e.contains("flash") && e.contains("scalar, simt, coop"),
+        e.contains("flash") && e.contains("scalar, subgroup, simt, coop"),
         "{e}"
     );
     let coop = g0.info.coop_unsupported();
@@ -487,6 +487,11 @@ fn every_attention_variant_matches_cpu() {
         }
         let g = opened.expect("adapter opened above");
         assert_eq!(g.attn_choice(), Some(v));
+        if v == AttnChoice::Subgroup && samatcher::kernels::attention::variant(&g, 72).choice() != v
+        {
+            println!("attention variant subgroup: not supported here (no 8-lane subgroups)");
+            continue;
+        }
         let mut list: Vec<Case> = random_cases(s)
             .into_iter()
             .filter(|c| c.kernel == "attention" && c.attn.is_none())
@@ -533,6 +538,20 @@ fn every_attention_variant_matches_cpu() {
             for c in &mut list {
                 c.tol = c.tol.max(samatcher::validate::attn_coop_tol(&c.op));
             }
+        }
+        if v == AttnChoice::Subgroup {
+            // The longest key stream the loop budget admits runs on the subgroup kernel; one
+            // tile more is refused with the reason, not cut short.
+            let long = samatcher::validate::sg_long_stream_cases(72);
+            run_all(&g, &long[..1], s);
+            let o = samatcher::validate::run_case(&g, &Cpu::new(), &long[1], s);
+            assert!(
+                !o.pass && o.note.contains("loop limit") && o.note.contains("at most"),
+                "{}: {}",
+                o.label,
+                o.note
+            );
+            println!("{}: refused ({})", o.label, o.note);
         }
         // Every case must really run the forced variant.
         for c in &list {

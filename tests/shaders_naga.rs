@@ -162,13 +162,16 @@ fn define_of_the_wrong_kind_is_an_error() {
 }
 
 /// The tile attention kernels at every head dim the launcher builds (1..=256 in the shapes it
-/// picks for lavapipe's 32 KiB and a GPU's 48 KiB of workgroup memory): the SIMT kernel with
+/// picks for lavapipe's 32 KiB and a GPU's 48 KiB of workgroup memory): the subgroup kernel
+/// (CPU adapters) where its tiles fit, the SIMT kernel with
 /// the base capabilities, the coop kernel at both matrix sizes and real subgroup sizes with the
 /// cooperative-matrix and f16 capabilities (and failing without cooperative matrices).
 #[test]
 fn attention_tile_specialisations_validate() {
     use naga::valid::Capabilities as C;
-    use samatcher::kernels::attention::{coop_config, defines, simt_config, Variant};
+    use samatcher::kernels::attention::{
+        coop_config, defines, sg_bytes, simt_config, Variant, SG_RPL,
+    };
     let validator = |caps| {
         let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps);
         v.subgroup_stages(naga::valid::ShaderStages::COMPUTE)
@@ -181,6 +184,18 @@ fn attention_tile_specialisations_validate() {
         2usize, 4, 6, 16, 24, 32, 48, 64, 72, 80, 96, 112, 128, 200, 256,
     ] {
         for limit in [32 * 1024usize, 48 * 1024] {
+            if sg_bytes(dh, SG_RPL) <= limit {
+                let v = Variant::Subgroup { rpl: SG_RPL };
+                let src = source(Shader::AttentionSg, &defines(v, dh)).unwrap();
+                assert!(src.contains(&format!("const RPL: u32 = {SG_RPL}u;")));
+                let what = format!("attention_sg8 dh={dh} {v:?}");
+                let m = naga::front::wgsl::parse_str(&src)
+                    .unwrap_or_else(|e| panic!("{what}: parse error:\n{}", e.emit_to_string(&src)));
+                validator(base)
+                    .validate(&m)
+                    .unwrap_or_else(|e| panic!("{what}: validation error: {e:?}"));
+                n += 1;
+            }
             if let Some((bq, tk)) = simt_config(dh, limit) {
                 let v = Variant::Simt { bq, tk };
                 let src = source(Shader::AttentionSimt, &defines(v, dh)).unwrap();
@@ -219,6 +234,10 @@ fn attention_tile_specialisations_validate() {
     // The model's head dims fit a tile on lavapipe (32 KiB) in both variants.
     for dh in [16usize, 24, 32, 64, 72, 128] {
         assert!(simt_config(dh, 32 * 1024).is_some(), "simt dh {dh}");
+        assert!(
+            dh > 96 || sg_bytes(dh, SG_RPL) <= 32 * 1024,
+            "subgroup dh {dh}"
+        );
         assert!(
             coop_config(dh, 8, 8, 32 * 1024, 256).is_some(),
             "coop dh {dh}"

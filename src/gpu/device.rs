@@ -172,8 +172,11 @@ fn parse_choice<T: Copy>(all: &[(&'static str, T)], s: &str, what: &str, var: &s
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum AttnChoice {
-    /// One query per invocation, 64 per workgroup (`shaders/attention.wgsl`; CPU adapters).
+    /// One query per invocation, 64 per workgroup (`shaders/attention.wgsl`).
     Scalar,
+    /// One 8-lane subgroup per workgroup, scores and P·V shared by broadcast
+    /// (`shaders/attention_sg8.wgsl`; CPU adapters with 8-lane subgroups).
+    Subgroup,
     /// The flash-attention-2 tile kernel with register-tiled f32 products
     /// (`shaders/attention_simt.wgsl`; GPUs).
     Simt,
@@ -183,8 +186,9 @@ pub enum AttnChoice {
 }
 
 impl AttnChoice {
-    pub const ALL: [(&'static str, AttnChoice); 3] = [
+    pub const ALL: [(&'static str, AttnChoice); 4] = [
         ("scalar", AttnChoice::Scalar),
+        ("subgroup", AttnChoice::Subgroup),
         ("simt", AttnChoice::Simt),
         ("coop", AttnChoice::Coop),
     ];
@@ -730,9 +734,12 @@ mod tests {
         assert_eq!(AttnChoice::parse("Scalar").unwrap(), AttnChoice::Scalar);
         assert_eq!(AttnChoice::parse("simt").unwrap(), AttnChoice::Simt);
         assert_eq!(AttnChoice::parse("COOP").unwrap(), AttnChoice::Coop);
+        assert_eq!(AttnChoice::parse("subgroup").unwrap(), AttnChoice::Subgroup);
         let e = AttnChoice::parse("flash").unwrap_err().to_string();
         assert!(
-            e.contains("flash") && e.contains("SAMATCHER_ATTN") && e.contains("scalar, simt, coop"),
+            e.contains("flash")
+                && e.contains("SAMATCHER_ATTN")
+                && e.contains("scalar, subgroup, simt, coop"),
             "{e}"
         );
         for (n, v) in AttnChoice::ALL {

@@ -25,12 +25,13 @@ pub enum Shader {
     Attention,
     AttentionSimt,
     AttentionCoop,
+    AttentionSg,
     Select,
 }
 
 impl Shader {
     /// Every shader family.
-    pub const ALL: [Shader; 14] = [
+    pub const ALL: [Shader; 15] = [
         Shader::Elementwise,
         Shader::Binary,
         Shader::Norm,
@@ -44,6 +45,7 @@ impl Shader {
         Shader::Attention,
         Shader::AttentionSimt,
         Shader::AttentionCoop,
+        Shader::AttentionSg,
         Shader::Select,
     ];
 
@@ -63,6 +65,7 @@ impl Shader {
             Shader::Attention => "attention",
             Shader::AttentionSimt => "attention_simt",
             Shader::AttentionCoop => "attention_coop",
+            Shader::AttentionSg => "attention_sg8",
             Shader::Select => "select",
         }
     }
@@ -83,6 +86,7 @@ impl Shader {
             Shader::Attention => include_str!("../../shaders/attention.wgsl"),
             Shader::AttentionSimt => include_str!("../../shaders/attention_simt.wgsl"),
             Shader::AttentionCoop => include_str!("../../shaders/attention_coop.wgsl"),
+            Shader::AttentionSg => include_str!("../../shaders/attention_sg8.wgsl"),
             Shader::Select => include_str!("../../shaders/select.wgsl"),
         }
     }

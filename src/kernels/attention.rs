@@ -1,7 +1,8 @@
 //! `shaders/attention*.wgsl`: flash-style multi-head attention over groups (windows), with
-//! cosine/dot logits, 1-D RoPE and additive window masks, in three variants sharing one
+//! cosine/dot logits, 1-D RoPE and additive window masks, in four variants sharing one
 //! parameter block and one copy of the address code (`attn_common`): the scalar kernel (one
-//! query per invocation; CPU adapters), and the flash-attention-2 tile kernel (`attn_tile`)
+//! query per invocation), the subgroup kernel (one 8-lane subgroup per workgroup, operands
+//! shared by broadcast; CPU adapters), and the flash-attention-2 tile kernel (`attn_tile`)
 //! with register-tiled f32 products (SIMT; GPUs) or cooperative-matrix products (f16 operands,
 //! f32 accumulation; GPUs in f16 precision). One pipeline per head dim and tile shape. Groups
 //! are split when q/k/v/out exceed the binding limit.
@@ -69,13 +70,22 @@ const ATTENTION_COOP: Kernel = Kernel::new(
     &[true, true, true, true, true, true, false, true],
     Params::LAYOUT,
 );
-pub(crate) const KERNELS: [Kernel; 3] = [ATTENTION, ATTENTION_SIMT, ATTENTION_COOP];
+const ATTENTION_SG: Kernel = Kernel::new(
+    Shader::AttentionSg,
+    "attention_sg8",
+    &[true, true, true, true, true, true, false, true],
+    Params::LAYOUT,
+);
+pub(crate) const KERNELS: [Kernel; 4] = [ATTENTION, ATTENTION_SG, ATTENTION_SIMT, ATTENTION_COOP];
 
 /// Which attention kernel serves a problem on this adapter.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Variant {
     /// One query per invocation, 64 per workgroup (`attention.wgsl`).
     Scalar,
+    /// One 8-lane subgroup per workgroup, `8·rpl` query rows, keys in tiles of 32
+    /// (`attention_sg8.wgsl`).
+    Subgroup { rpl: u32 },
     /// Tile kernel, f32 register-tiled products: `bq` query rows, `tk` keys per tile.
     Simt { bq: u32, tk: u32 },
     /// Tile kernel, `cm`×`cm` cooperative matrices (f16 operands, f32 accumulation), `nsg`
@@ -88,6 +98,7 @@ impl Variant {
     pub fn choice(self) -> AttnChoice {
         match self {
             Variant::Scalar => AttnChoice::Scalar,
+            Variant::Subgroup { .. } => AttnChoice::Subgroup,
             Variant::Simt { .. } => AttnChoice::Simt,
             Variant::Coop { .. } => AttnChoice::Coop,
         }
@@ -97,6 +108,7 @@ impl Variant {
     pub fn rows(self) -> usize {
         match self {
             Variant::Scalar => 64,
+            Variant::Subgroup { rpl } => 8 * rpl as usize,
             Variant::Simt { bq, .. } => bq as usize,
             Variant::Coop { cm, nsg, .. } => (cm * nsg) as usize,
         }
@@ -112,7 +124,7 @@ pub const PACK_KEYS: usize = 256;
 /// `packed()` in `attn_tile.wgsl` computes it): ⌊rows / nq⌋ for small groups, else 1.
 pub fn packed(v: Variant, nq: usize, nk: usize) -> usize {
     let rows = v.rows();
-    if v == Variant::Scalar || nq >= rows || nk > PACK_KEYS {
+    if matches!(v, Variant::Scalar | Variant::Subgroup { .. }) || nq >= rows || nk > PACK_KEYS {
         1
     } else {
         rows / nq.max(1)
@@ -162,6 +174,9 @@ pub fn defines(v: Variant, dh: usize) -> Vec<(&'static str, crate::gpu::Def)> {
             ("DH4", (dh.div_ceil(4) as u32).into()),
             ("TK", (keys_per_tile(dh) as u32).into()),
         ],
+        Variant::Subgroup { rpl } => {
+            vec![("DH4", (dh.div_ceil(4) as u32).into()), ("RPL", rpl.into())]
+        }
         Variant::Simt { bq, tk } => vec![
             ("DH4", (dh.div_ceil(4) as u32).into()),
             ("BQ", bq.into()),
@@ -186,13 +201,17 @@ pub fn defines(v: Variant, dh: usize) -> Vec<(&'static str, crate::gpu::Def)> {
     }
 }
 
-/// The variant for head dim `dh` on `gpu`. Automatic: the scalar kernel on CPU adapters
-/// (llvmpipe: one query per lane vectorises, the tile kernels' barriers and emulated matrix
-/// ops do not pay); on GPUs the coop kernel in f16 precision where the adapter has cooperative
-/// matrices (it rounds Q, K, P, V to f16: f32 precision keeps exact parity), else the SIMT
-/// tile kernel. `SAMATCHER_ATTN=scalar|simt|coop` ([`Gpu::attn_choice`]) forces one (`coop`
-/// needs the adapter's support: the device refuses to open without it); a tile variant whose
-/// tile does not fit the workgroup memory for this head dim falls back to the scalar kernel.
+/// The variant for head dim `dh` on `gpu`. Automatic: on CPU adapters the subgroup kernel
+/// where subgroups are exactly 8 lanes (llvmpipe: loads inside loops are per-lane gathers,
+/// broadcasts from a constant lane are splats, so sharing operands by broadcast is what pays;
+/// the tile kernels' barriers and emulated matrix ops do not), else the scalar kernel; on GPUs
+/// the coop kernel in f16 precision where the adapter has cooperative matrices (it rounds Q,
+/// K, P, V to f16: f32 precision keeps exact parity), else the SIMT tile kernel.
+/// `SAMATCHER_ATTN=scalar|subgroup|simt|coop` ([`Gpu::attn_choice`]) forces one (`coop` needs
+/// the adapter's support: the device refuses to open without it); `subgroup` without 8-lane
+/// subgroups, or a tile variant whose tile does not fit the workgroup memory for this head
+/// dim, falls back to the scalar kernel. The subgroup kernel takes at most [`sg_max_keys`]
+/// keys (llvmpipe's loop limit; the launcher refuses more with a clear error).
 pub fn variant(gpu: &Gpu, dh: usize) -> Variant {
     let info = &gpu.info;
     let limit = info.max_workgroup_storage as usize;
@@ -205,16 +224,49 @@ pub fn variant(gpu: &Gpu, dh: usize) -> Variant {
         }
         _ => None,
     };
+    let sg = (info.subgroups
+        && info.subgroup_min_size == 8
+        && info.subgroup_max_size == 8
+        && sg_bytes(dh, SG_RPL) <= limit)
+        .then_some(Variant::Subgroup { rpl: SG_RPL });
     match gpu.attn_choice() {
         Some(AttnChoice::Scalar) => Variant::Scalar,
+        Some(AttnChoice::Subgroup) => sg.unwrap_or(Variant::Scalar),
         Some(AttnChoice::Simt) => simt.unwrap_or(Variant::Scalar),
         Some(AttnChoice::Coop) => coop.unwrap_or(Variant::Scalar),
-        None if info.adapter.device_type == DeviceKind::Cpu => Variant::Scalar,
+        None if info.adapter.device_type == DeviceKind::Cpu => sg.unwrap_or(Variant::Scalar),
         None if gpu.precision() == Precision::F16 && coop.is_some() => {
             coop.unwrap_or(Variant::Scalar)
         }
         None => simt.unwrap_or(Variant::Scalar),
     }
+}
+
+/// Query rows per lane of the subgroup kernel (`RPL`: 8·RPL rows per workgroup).
+pub const SG_RPL: u32 = 4;
+
+/// One invocation's loop iterations in the subgroup kernel for `nk` keys at head dim `dh`
+/// (llvmpipe stops an invocation after 65535 in total): its runtime-bounded loops, per tile
+/// of 32 keys the tile loop, the score loop (⌈dh / 4⌉ trips) and the P·V loop (≤ 8), plus the
+/// final rows; the constant-bound loops index register arrays and are unrolled. Counted twice
+/// over as a margin; `tests/kernels_gpu.rs` runs the longest stream this admits. (The scalar
+/// kernel is no way out past it: at head dim 72 it already stops early at 38784 keys.)
+pub fn sg_loop_iters(nk: usize, dh: usize) -> usize {
+    2 * (nk.div_ceil(32) * (1 + dh.div_ceil(4) + 8) + 64)
+}
+
+/// The most keys the subgroup kernel takes at head dim `dh` ([`sg_loop_iters`] < 65535).
+pub fn sg_max_keys(dh: usize) -> usize {
+    let per_tile = 2 * (1 + dh.div_ceil(4) + 8);
+    ((65535 - 1 - 128) / per_tile) * 32
+}
+
+/// The subgroup kernel's workgroup memory in bytes for head dim `dh` (as
+/// `attention_sg8.wgsl` declares it): prepared Q rows, prepared keys of a tile, P of a tile.
+pub fn sg_bytes(dh: usize, rpl: u32) -> usize {
+    let dh4 = dh.div_ceil(4);
+    let rq = 8 * rpl as usize;
+    16 * (rq * dh4 + 32 * dh4 + rq * 8)
 }
 
 /// Largest head dim a pipeline is built for.
@@ -283,8 +335,17 @@ fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Res
         None => None,
     };
     let var = variant(gpu, dh);
+    if let Variant::Subgroup { .. } = var {
+        ensure_shape!(
+            nk <= sg_max_keys(dh),
+            "attention",
+            "{nk} keys at head dim {dh}: the subgroup kernel streams at most {} under llvmpipe's loop limit (65535 iterations per invocation)",
+            sg_max_keys(dh)
+        );
+    }
     let kernel = match var {
         Variant::Scalar => &ATTENTION,
+        Variant::Subgroup { .. } => &ATTENTION_SG,
         Variant::Simt { .. } => &ATTENTION_SIMT,
         Variant::Coop { .. } => &ATTENTION_COOP,
     };

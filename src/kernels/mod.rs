@@ -191,7 +191,9 @@ fn cost_fn(s: Shader) -> Option<crate::gpu::roofline::CostFn> {
             Some(gemm_cost::cost)
         }
         Shader::Conv => Some(conv::cost),
-        Shader::Attention | Shader::AttentionSimt | Shader::AttentionCoop => Some(attention::cost),
+        Shader::Attention | Shader::AttentionSg | Shader::AttentionSimt | Shader::AttentionCoop => {
+            Some(attention::cost)
+        }
         Shader::Layout => Some(layout::cost),
         _ => None,
     }
