@@ -12,7 +12,8 @@
 #                      per precision / GEMM variant the binary supports (detected: `--precision`
 #                      in `bench --help`, variants from the SAMATCHER_GEMM error message), and
 #                      per forced attention variant (model-<p>-attn-<v>.json: scalar, simt,
-#                      coop from the SAMATCHER_ATTN error message; coop where the GPU has it)
+#                      coop from the SAMATCHER_ATTN error message; coop where the GPU has it;
+#                      subgroup, the CPU adapters' kernel, only with --allow-cpu)
 #   cold-<n>.json      two fresh processes on an empty pipeline cache: first (cold) and second
 #                      (cache warm) process start -> first result, first vs warm forward
 #   summary.md         one page: pair latency, stages, top kernels, % of peak, cold start
@@ -105,6 +106,8 @@ for p in $PRECISIONS; do
   # Each attention variant forced (the automatic choice is in model-<p>.json).
   for v in $ATTN_VARIANTS; do
     [ "$v" = coop ] && [ "$COOP_OK" != 1 ] && { echo "gpu-bench: attention coop: not supported here (no cooperative matrices / f16)" >&2; continue; }
+    # The subgroup kernel is for CPU adapters (8-lane subgroups); a GPU would run scalar.
+    [ "$v" = subgroup ] && [ $ALLOW_CPU -eq 0 ] && { echo "gpu-bench: attention subgroup: CPU adapters only, skipped" >&2; continue; }
     SAMATCHER_ATTN="$v" step "model-$p-attn-$v" "$OUT/model-$p-attn-$v.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json
   done
 done
