@@ -179,6 +179,13 @@ fn attention_tile_specialisations_validate() {
         v
     };
     let base = C::SUBGROUP | C::IMMEDIATES;
+    let parse_and_validate = |what: &str, src: &str| {
+        let m = naga::front::wgsl::parse_str(src)
+            .unwrap_or_else(|e| panic!("{what}: parse error:\n{}", e.emit_to_string(src)));
+        validator(base)
+            .validate(&m)
+            .unwrap_or_else(|e| panic!("{what}: validation error: {e:?}"));
+    };
     let mut n = 0;
     for dh in [
         2usize, 4, 6, 16, 24, 32, 48, 64, 72, 80, 96, 112, 128, 200, 256,
@@ -188,23 +195,13 @@ fn attention_tile_specialisations_validate() {
                 let v = Variant::Subgroup { rpl: SG_RPL };
                 let src = source(Shader::AttentionSg, &defines(v, dh)).unwrap();
                 assert!(src.contains(&format!("const RPL: u32 = {SG_RPL}u;")));
-                let what = format!("attention_sg8 dh={dh} {v:?}");
-                let m = naga::front::wgsl::parse_str(&src)
-                    .unwrap_or_else(|e| panic!("{what}: parse error:\n{}", e.emit_to_string(&src)));
-                validator(base)
-                    .validate(&m)
-                    .unwrap_or_else(|e| panic!("{what}: validation error: {e:?}"));
+                parse_and_validate(&format!("attention_sg8 dh={dh} {v:?}"), &src);
                 n += 1;
             }
             if let Some((bq, tk)) = simt_config(dh, limit) {
                 let v = Variant::Simt { bq, tk };
                 let src = source(Shader::AttentionSimt, &defines(v, dh)).unwrap();
-                let what = format!("attention_simt dh={dh} {v:?}");
-                let m = naga::front::wgsl::parse_str(&src)
-                    .unwrap_or_else(|e| panic!("{what}: parse error:\n{}", e.emit_to_string(&src)));
-                validator(base)
-                    .validate(&m)
-                    .unwrap_or_else(|e| panic!("{what}: validation error: {e:?}"));
+                parse_and_validate(&format!("attention_simt dh={dh} {v:?}"), &src);
                 n += 1;
             }
             for (cm, sg) in [(8u32, 8u32), (8, 32), (16, 32), (16, 64)] {
