@@ -255,10 +255,12 @@ pub fn sg_loop_iters(nk: usize, dh: usize) -> usize {
     2 * (nk.div_ceil(32) * (1 + dh.div_ceil(4) + 8) + 64)
 }
 
-/// The most keys the subgroup kernel takes at head dim `dh` ([`sg_loop_iters`] < 65535).
+/// The most keys the subgroup kernel takes at head dim `dh`: whole tiles while
+/// [`sg_loop_iters`] stays under 65535.
 pub fn sg_max_keys(dh: usize) -> usize {
-    let per_tile = 2 * (1 + dh.div_ceil(4) + 8);
-    ((65535 - 1 - 128) / per_tile) * 32
+    let base = sg_loop_iters(0, dh);
+    let per_tile = sg_loop_iters(32, dh) - base;
+    (65534 - base) / per_tile * 32
 }
 
 /// The subgroup kernel's workgroup memory in bytes for head dim `dh` (as
@@ -619,4 +621,23 @@ pub(crate) fn cost(_entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
         return Work::default();
     };
     Work::flops(4.0 * p.ng as f64 * p.heads as f64 * p.nq as f64 * p.nk as f64 * p.dh as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The subgroup kernel's key bound is the last whole tile under llvmpipe's loop limit,
+    /// and it covers the model's longest stream (4096 keys, Hiera-L's global attention).
+    #[test]
+    fn subgroup_key_bound_sits_at_the_loop_limit() {
+        for dh in [4usize, 16, 24, 32, 48, 72, 96, 128] {
+            let max = sg_max_keys(dh);
+            assert_eq!(max % 32, 0);
+            assert!(sg_loop_iters(max, dh) < 65535, "dh {dh}");
+            assert!(sg_loop_iters(max + 32, dh) >= 65535, "dh {dh}");
+            assert!(max >= 4096, "dh {dh}: {max}");
+        }
+        assert_eq!(sg_max_keys(72), 38752);
+    }
 }
