@@ -40,11 +40,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             r = load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, qi, rope);
         }
         var f = p.scale;
-        if (p.cosine != 0u) {
-            var ss = 0.0;
-            for (var i = 0u; i < 4u * DH4; i++) { ss += r[i] * r[i]; }
-            f = exp(min(LS[h], 4.605170185988091)) / max(sqrt(ss), 1e-12);
-        }
+        if (p.cosine != 0u) { f = logit_scale(h) / row_norm(r); }
         for (var i = 0u; i < DH4; i++) {
             q[i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
         }
@@ -61,11 +57,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
                 if (isk) {
                     let r = load_row(1u, kv_row(g, kw, j), p.k_rs, p.k_off + h * p.dh, j, rope);
                     var f = 1.0;
-                    if (p.cosine != 0u) {
-                        var ss = 0.0;
-                        for (var i = 0u; i < 4u * DH4; i++) { ss += r[i] * r[i]; }
-                        f = 1.0 / max(sqrt(ss), 1e-12);
-                    }
+                    if (p.cosine != 0u) { f = 1.0 / row_norm(r); }
                     for (var i = 0u; i < DH4; i++) {
                         Ks[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
                     }

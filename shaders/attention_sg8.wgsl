@@ -116,11 +116,7 @@ fn attention_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
             }
         }
         var f = p.scale;
-        if (p.cosine != 0u) {
-            var ss = 0.0;
-            for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { ss += r[4u * i4 + c] * r[4u * i4 + c]; } }
-            f = exp(min(LS[h], 4.605170185988091)) / max(sqrt(ss), 1e-12);
-        }
+        if (p.cosine != 0u) { f = logit_scale(h) / row_norm(r); }
         let qb = (lane * RPL + i) * DH4;
         for (var i4 = 0u; i4 < DH4; i4++) {
             Qs[qb + i4] = vec4<f32>(r[4u * i4], r[4u * i4 + 1u], r[4u * i4 + 2u], r[4u * i4 + 3u]) * f;
@@ -173,11 +169,7 @@ fn attention_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
                 let j = min(t0 + lane * 4u + e, p.nk - 1u);
                 let r = load_row(1u, kv_row(g, kw, j), p.k_rs, p.k_off + hcol, j, rope);
                 var f = 1.0;
-                if (p.cosine != 0u) {
-                    var ss = 0.0;
-                    for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { ss += r[4u * i4 + c] * r[4u * i4 + c]; } }
-                    f = 1.0 / max(sqrt(ss), 1e-12);
-                }
+                if (p.cosine != 0u) { f = 1.0 / row_norm(r); }
                 let kb = (lane * 4u + e) * DH4;
                 for (var i4 = 0u; i4 < DH4; i4++) {
                     Ks[kb + i4] = vec4<f32>(r[4u * i4], r[4u * i4 + 1u], r[4u * i4 + 2u], r[4u * i4 + 3u]) * f;

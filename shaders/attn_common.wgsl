@@ -98,6 +98,19 @@ fn rope_apply(r: ptr<function, array<f32, 4 * DH4>>, pos: u32) {
     } }
 }
 
+// Cosine attention (F.normalize): max(‖r‖, 1e-12) of a head vector, the squares summed in
+// element order; q is scaled by `logit_scale(h)` over it, k by its inverse.
+fn row_norm(r: array<f32, 4 * DH4>) -> f32 {
+    var ss = 0.0;
+    for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { ss += r[4u * i4 + c] * r[4u * i4 + c]; } }
+    return max(sqrt(ss), 1e-12);
+}
+
+// exp(min(logit_scale_h, ln 100)): the cosine logits' per-head scale.
+fn logit_scale(h: u32) -> f32 {
+    return exp(min(LS[h], 4.605170185988091));
+}
+
 // Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
 // or the pad row's same columns when win = 2), applies RoPE at position `pos` if enabled,
 // returns it as a scalar array padded with zeros.

@@ -74,11 +74,7 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
                 q = load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, t, rope);
             }
             var f = p.scale;
-            if (p.cosine != 0u) {
-                var ss = 0.0;
-                for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { ss += q[4u * i4 + c] * q[4u * i4 + c]; } }
-                f = exp(min(LS[h], 4.605170185988091)) / max(sqrt(ss), 1e-12);
-            }
+            if (p.cosine != 0u) { f = logit_scale(h) / row_norm(q); }
             for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { q[4u * i4 + c] *= f; } }
             if (qr != PADDED) { o = qr * p.o_rs + h * p.dh; }
         }
@@ -113,9 +109,7 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
                 if (isk) {
                     r = load_row(1u, row, p.k_rs, p.k_off + h * p.dh, t, rope);
                     if (p.cosine != 0u) {
-                        var ss = 0.0;
-                        for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { ss += r[4u * i4 + e] * r[4u * i4 + e]; } }
-                        let f = 1.0 / max(sqrt(ss), 1e-12);
+                        let f = 1.0 / row_norm(r);
                         for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { r[4u * i4 + e] *= f; } }
                     }
                 } else {
