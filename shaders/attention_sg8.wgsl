@@ -8,7 +8,7 @@
 //     and its keys 4L..4L+3, the rows are shared by broadcast (16 FMAs per broadcast vec4);
 //     lane L holds the scores of its 4 keys for all RQ rows. The keys come straight from K
 //     (cosine attention then scales the scores by the keys' inverse norms), or, with RoPE or
-//     padded windows, are first prepared by their lane into Ks (`load_row`);
+//     padded windows, are first prepared by their lane into Ks (`row_elem`, RoPE);
 //   online softmax in f32: the row max over the subgroup (subgroupMax), P = exp(S − m) into
 //     Ps; each lane keeps its partial row sums (summed over the subgroup at the end);
 //   O += P·V as the GEMM computes A·B with B (K, N): lane L owns output columns
@@ -18,8 +18,11 @@
 // that wrote them; Ps crosses lanes (two barriers per tile). Keys past the end of the stream
 // score nothing: P is 0 and the key loads are clamped to the last key. The product loops over
 // head channels and key chunks have runtime bounds so they stay rolled (unrolled, their bodies
-// made pipelines compile for minutes); llvmpipe's loop limit (65535 iterations per
-// invocation) then bounds the key stream: `sg_max_keys` in src/kernels/attention.rs.
+// made pipelines compile for minutes), and so have the loops that prepare the rows and keys:
+// llvmpipe compiles every load site into a loop over the lanes, and loading element by element
+// in unrolled loops made one pipeline compile for 35 s (head dim 72; 8 s rolled). llvmpipe's
+// loop limit (65535 iterations per invocation) then bounds the key stream: `sg_max_keys` in
+// src/kernels/attention.rs.
 
 // @include nan
 
@@ -104,23 +107,54 @@ fn attention_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
     let row0 = wid.x * RQ;
     let hcol = h * p.dh;
 
-    for (var i = 0u; i < RPL; i++) {
+    // Runtime trip counts keep the loops over head channels rolled (one load site each, see
+    // above); `one` (= 1: heads ≥ 1) does the same for the loop over this lane's rows.
+    let one = min(1u, p.heads);
+    let nkk = (p.dh + 3u) / 4u;
+    let half = p.dh / 2u;
+    // This lane's RPL query rows into Qs (q-pool, RoPE, scale or cosine factor, as the scalar
+    // kernel): rows past nq are zeros.
+    for (var i = 0u; i < one * RPL; i++) {
         let qi = row0 + lane * RPL + i;
-        var r: array<f32, DHP>;
-        if (qi < p.nq) {
-            let qr = q_row(g, qw, qi);
-            if (p.qpool != 0u && qr != PADDED) {
-                r = load_q_pooled(qr, p.q_off + hcol, qi, rope);
-            } else {
-                r = load_row(0u, qr, p.q_rs, p.q_off + hcol, qi, rope);
+        let qb = (lane * RPL + i) * DH4;
+        let live = qi < p.nq;
+        var qr = PADDED;
+        if (live) { qr = q_row(g, qw, qi); }
+        let pooled = p.qpool != 0u && qr != PADDED;
+        var s00 = 0u;
+        if (pooled) { s00 = pooled_base(qr, p.q_off + hcol); }
+        for (var i4 = 0u; i4 < nkk; i4++) {
+            var x = vec4<f32>(0.0);
+            if (live) {
+                for (var c = 0u; c < 4u; c++) {
+                    if (pooled) {
+                        x[c] = pooled_elem(s00, 4u * i4 + c);
+                    } else {
+                        x[c] = row_elem(0u, qr, p.q_rs, p.q_off + hcol, 4u * i4 + c);
+                    }
+                }
+            }
+            Qs[qb + i4] = x;
+        }
+        if (rope && live) {
+            for (var e = 0u; e < half; e++) {
+                let e2 = e + half;
+                let x = rope_rot(Qs[qb + e / 4u][e % 4u], Qs[qb + e2 / 4u][e2 % 4u], rope_cs(qi, e));
+                Qs[qb + e / 4u][e % 4u] = x.x;
+                Qs[qb + e2 / 4u][e2 % 4u] = x.y;
             }
         }
         var f = p.scale;
-        if (p.cosine != 0u) { f = logit_scale(h) / row_norm(r); }
-        let qb = (lane * RPL + i) * DH4;
-        for (var i4 = 0u; i4 < DH4; i4++) {
-            Qs[qb + i4] = vec4<f32>(r[4u * i4], r[4u * i4 + 1u], r[4u * i4 + 2u], r[4u * i4 + 3u]) * f;
+        if (p.cosine != 0u) {
+            // row_norm's sum, in element order.
+            var ss = 0.0;
+            for (var i4 = 0u; i4 < nkk; i4++) {
+                let x = Qs[qb + i4];
+                for (var c = 0u; c < 4u; c++) { ss += x[c] * x[c]; }
+            }
+            f = logit_scale(h) / max(sqrt(ss), 1e-12);
         }
+        for (var i4 = 0u; i4 < nkk; i4++) { Qs[qb + i4] *= f; }
     }
     for (var r = 0u; r < RQ; r++) {
         mx[r] = -3.4028235e38;
@@ -132,58 +166,64 @@ fn attention_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
     // Keys come straight from K unless RoPE or padded windows need the prepared copy.
     let kpad = p.win != 0u && (p.kh % max(p.kws, 1u) != 0u || p.kw % max(p.kws, 1u) != 0u);
     let direct = !rope && !kpad;
-    // Runtime trip counts keep the product loops rolled: their bodies are what the driver
-    // compiles, once (a constant bound of ≤ 32 would be unrolled DH4 times).
-    let nkk = (p.dh + 3u) / 4u;
 
     for (var t0 = 0u; t0 < p.nk; t0 += 32u) {
         // S = Q·Kᵀ over my 4 keys for all RQ rows.
         for (var r = 0u; r < RQ; r++) { s[r] = vec4<f32>(0.0); }
-        if (direct) {
-            // No RoPE and no padded key: the 4 keys are read from K where the products take
-            // them; cosine attention scales the scores by the keys' inverse norms after.
-            var kro: array<u32, 4>;
-            for (var e = 0u; e < 4u; e++) {
-                let j = min(t0 + lane * 4u + e, p.nk - 1u);
-                kro[e] = kv_row(g, kw, j) * p.k_rs + p.k_off + hcol;
+        var kro: array<u32, 4>;  // this lane's 4 key rows (grid rows, or PADDED)
+        for (var e = 0u; e < 4u; e++) { kro[e] = kv_row(g, kw, min(t0 + lane * 4u + e, p.nk - 1u)); }
+        let kb = lane * 4u * DH4;
+        if (!direct) {
+            // RoPE or padded windows: this lane's 4 keys prepared into Ks first.
+            for (var i4 = 0u; i4 < nkk; i4++) {
+                for (var e = 0u; e < 4u; e++) {
+                    var x: vec4<f32>;
+                    for (var c = 0u; c < 4u; c++) { x[c] = row_elem(1u, kro[e], p.k_rs, p.k_off + hcol, 4u * i4 + c); }
+                    Ks[kb + e * DH4 + i4] = x;
+                }
             }
-            var ss = vec4<f32>(0.0);
-            for (var kk = 0u; kk < nkk; kk++) {
-                var b: array<vec4<f32>, 4>;  // b[c]: channel 4·kk + c of my 4 keys
+            if (rope) {
+                for (var i = 0u; i < half; i++) {
+                    let i2 = i + half;
+                    for (var e = 0u; e < 4u; e++) {
+                        let b = kb + e * DH4;
+                        let x = rope_rot(Ks[b + i / 4u][i % 4u], Ks[b + i2 / 4u][i2 % 4u],
+                                         rope_cs(min(t0 + lane * 4u + e, p.nk - 1u), i));
+                        Ks[b + i / 4u][i % 4u] = x.x;
+                        Ks[b + i2 / 4u][i2 % 4u] = x.y;
+                    }
+                }
+            }
+        }
+        // Read from K where the products take them (or from Ks, prepared); cosine attention
+        // scales the scores by the keys' inverse norms after.
+        var kad: array<u32, 4>;  // direct: where my 4 keys start in K
+        if (direct) {
+            for (var e = 0u; e < 4u; e++) { kad[e] = kro[e] * p.k_rs + p.k_off + hcol; }
+        }
+        var ss = vec4<f32>(0.0);
+        for (var kk = 0u; kk < nkk; kk++) {
+            var b: array<vec4<f32>, 4>;  // b[c]: channel 4·kk + c of my 4 keys
+            if (direct) {
                 for (var c = 0u; c < 4u; c++) {
                     let d = 4u * kk + c;
-                    let ok = d < p.dh;
                     let dd = min(d, p.dh - 1u);
-                    b[c] = select(vec4<f32>(0.0), vec4<f32>(K[kro[0] + dd], K[kro[1] + dd], K[kro[2] + dd], K[kro[3] + dd]), ok);
-                    ss = fma(b[c], b[c], ss);
+                    b[c] = select(vec4<f32>(0.0), vec4<f32>(K[kad[0] + dd], K[kad[1] + dd], K[kad[2] + dd], K[kad[3] + dd]), d < p.dh);
                 }
-                s_chunk(kk, b[0], b[1], b[2], b[3], lane);
-            }
-            if (p.cosine != 0u) {
-                let kf = vec4<f32>(1.0) / max(sqrt(ss), vec4<f32>(1e-12));
-                for (var r = 0u; r < RQ; r++) { s[r] *= kf; }
-            }
-        } else {
-            // This lane's 4 keys, prepared (RoPE, pad row, cosine normalisation) into Ks.
-            for (var e = 0u; e < 4u; e++) {
-                let j = min(t0 + lane * 4u + e, p.nk - 1u);
-                let r = load_row(1u, kv_row(g, kw, j), p.k_rs, p.k_off + hcol, j, rope);
-                var f = 1.0;
-                if (p.cosine != 0u) { f = 1.0 / row_norm(r); }
-                let kb = (lane * 4u + e) * DH4;
-                for (var i4 = 0u; i4 < DH4; i4++) {
-                    Ks[kb + i4] = vec4<f32>(r[4u * i4], r[4u * i4 + 1u], r[4u * i4 + 2u], r[4u * i4 + 3u]) * f;
-                }
-            }
-            let kb = lane * 4u * DH4;
-            for (var kk = 0u; kk < nkk; kk++) {
+            } else {
                 let k0 = Ks[kb + kk];
                 let k1 = Ks[kb + DH4 + kk];
                 let k2 = Ks[kb + 2u * DH4 + kk];
                 let k3 = Ks[kb + 3u * DH4 + kk];
-                s_chunk(kk, vec4<f32>(k0.x, k1.x, k2.x, k3.x), vec4<f32>(k0.y, k1.y, k2.y, k3.y),
-                        vec4<f32>(k0.z, k1.z, k2.z, k3.z), vec4<f32>(k0.w, k1.w, k2.w, k3.w), lane);
+                b = array<vec4<f32>, 4>(vec4<f32>(k0.x, k1.x, k2.x, k3.x), vec4<f32>(k0.y, k1.y, k2.y, k3.y),
+                                        vec4<f32>(k0.z, k1.z, k2.z, k3.z), vec4<f32>(k0.w, k1.w, k2.w, k3.w));
             }
+            for (var c = 0u; c < 4u; c++) { ss = fma(b[c], b[c], ss); }
+            s_chunk(kk, b[0], b[1], b[2], b[3], lane);
+        }
+        if (p.cosine != 0u) {
+            let kf = vec4<f32>(1.0) / max(sqrt(ss), vec4<f32>(1e-12));
+            for (var r = 0u; r < RQ; r++) { s[r] *= kf; }
         }
         // Online softmax: mask, row max over the subgroup, P = exp(S − m) into Ps.
         let kin = vec4<u32>(t0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u) < vec4<u32>(p.nk);

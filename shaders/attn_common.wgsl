@@ -83,18 +83,25 @@ fn kv_row(g: u32, o: Win, t: u32) -> u32 {
 // loops with a constant trip count of at most ~32 are unrolled and do not count): the
 // per-element loops below run DH4 × (4 or 2) with constant bounds, not 4·DH4 or dh / 2.
 
+// RoPE's (cos θ, sin θ) of element pair (i, i + dh/2) at position `pos`, and the rotation of
+// that pair (rotate-half: x1·c − x2·s, x1·s + x2·c).
+fn rope_cs(pos: u32, i: u32) -> vec2<f32> {
+    return vec2<f32>(ROPE[pos * p.dh + i], ROPE[pos * p.dh + p.dh / 2u + i]);
+}
+
+fn rope_rot(x1: f32, x2: f32, cs: vec2<f32>) -> vec2<f32> {
+    return vec2<f32>(x1 * cs.x - x2 * cs.y, x1 * cs.y + x2 * cs.x);
+}
+
 // RoPE at position `pos`, in place.
 fn rope_apply(r: ptr<function, array<f32, 4 * DH4>>, pos: u32) {
     let half = p.dh / 2u;
     for (var i4 = 0u; i4 < DH4; i4++) { for (var i2 = 0u; i2 < 2u; i2++) {
         let i = 2u * i4 + i2;
         if (i >= half) { continue; }
-        let c = ROPE[pos * p.dh + i];
-        let s = ROPE[pos * p.dh + half + i];
-        let x1 = (*r)[i];
-        let x2 = (*r)[i + half];
-        (*r)[i] = x1 * c - x2 * s;
-        (*r)[i + half] = x1 * s + x2 * c;
+        let x = rope_rot((*r)[i], (*r)[i + half], rope_cs(pos, i));
+        (*r)[i] = x.x;
+        (*r)[i + half] = x.y;
     } }
 }
 
@@ -111,52 +118,59 @@ fn logit_scale(h: u32) -> f32 {
     return exp(min(LS[h], 4.605170185988091));
 }
 
-// Loads one head vector (row `row` of `rs` values, columns from `col`; a PADDED row is zeros,
-// or the pad row's same columns when win = 2), applies RoPE at position `pos` if enabled,
-// returns it as a scalar array padded with zeros.
-fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
-    var r: array<f32, 4 * DH4>;
-    if (row == PADDED) {
-        for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
-            let i = 4u * i4 + c;
-            var v = 0.0;
-            if (i < p.dh && p.win == 2u) { v = PAD[col + i]; }
-            r[i] = v;
-        } }
-    } else {
-        let b = row * rs + col;
-        for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
-            let i = 4u * i4 + c;
-            var v = 0.0;
-            if (i < p.dh) {
-                if (src == 0u) { v = Q[b + i]; } else if (src == 1u) { v = K[b + i]; } else { v = V[b + i]; }
-            }
-            r[i] = v;
-        } }
+// Element `i` of one head vector (row `row` of `rs` values, columns from `col`, of Q, K or V
+// by `src`): 0 from dh on; a PADDED row is zeros, or the pad row's same column when win = 2.
+fn row_elem(src: u32, row: u32, rs: u32, col: u32, i: u32) -> f32 {
+    var v = 0.0;
+    if (i < p.dh) {
+        if (row == PADDED) {
+            if (p.win == 2u) { v = PAD[col + i]; }
+        } else {
+            let b = row * rs + col + i;
+            if (src == 0u) { v = Q[b]; } else if (src == 1u) { v = K[b]; } else { v = V[b]; }
+        }
     }
-    if (rope) { rope_apply(&r, pos); }
-    return r;
+    return v;
 }
 
-// The q head vector of pooled-grid row `row` (not PADDED): the NaN-propagating max of its 2×2
-// block of the (2qh, 2qw) grid, in the order of the max-pool kernel; then RoPE.
-fn load_q_pooled(row: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
-    let b = row / (p.qh * p.qw);
-    let y = (row / p.qw) % p.qh;
-    let x = row % p.qw;
-    let s00 = ((b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x) * p.q_rs + col;
-    let s10 = s00 + 2u * p.qw * p.q_rs;
+// Loads one head vector (`row_elem` for every element), applies RoPE at position `pos` if
+// enabled, returns it as a scalar array padded with zeros.
+fn load_row(src: u32, row: u32, rs: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
     var r: array<f32, 4 * DH4>;
     for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
-        let i = 4u * i4 + c;
-        var v = 0.0;
-        if (i < p.dh) {
-            v = max_nan(max_nan(Q[s00 + i], Q[s00 + p.q_rs + i]),
-                        max_nan(Q[s10 + i], Q[s10 + p.q_rs + i]));
-        }
-        r[i] = v;
+        r[4u * i4 + c] = row_elem(src, row, rs, col, 4u * i4 + c);
     } }
     if (rope) { rope_apply(&r, pos); }
     return r;
 }
 
+// Where the 2×2 block of pooled-grid row `row` (not PADDED) starts in the (2qh, 2qw) grid the
+// q binding holds, at column `col`; `pooled_elem` is element `i` of its max-pool: the
+// NaN-propagating max of the block in the order of the max-pool kernel, 0 from dh on.
+fn pooled_base(row: u32, col: u32) -> u32 {
+    let b = row / (p.qh * p.qw);
+    let y = (row / p.qw) % p.qh;
+    let x = row % p.qw;
+    return ((b * 2u * p.qh + 2u * y) * 2u * p.qw + 2u * x) * p.q_rs + col;
+}
+
+fn pooled_elem(s00: u32, i: u32) -> f32 {
+    var v = 0.0;
+    if (i < p.dh) {
+        let s10 = s00 + 2u * p.qw * p.q_rs;
+        v = max_nan(max_nan(Q[s00 + i], Q[s00 + p.q_rs + i]),
+                    max_nan(Q[s10 + i], Q[s10 + p.q_rs + i]));
+    }
+    return v;
+}
+
+// The q head vector of pooled-grid row `row` (not PADDED), then RoPE.
+fn load_q_pooled(row: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4> {
+    let s00 = pooled_base(row, col);
+    var r: array<f32, 4 * DH4>;
+    for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) {
+        r[4u * i4 + c] = pooled_elem(s00, 4u * i4 + c);
+    } }
+    if (rope) { rope_apply(&r, pos); }
+    return r;
+}

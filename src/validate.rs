@@ -144,10 +144,12 @@ pub enum Op {
         pad: bool,
         q_pool: bool,
     },
-    /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`.
+    /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`; `rope`: 1-D RoPE (base 10000) at
+    /// the query and key indices.
     CrossAttention {
         heads: usize,
         dh: usize,
+        rope: bool,
     },
     Select(MaskSelect),
 }
@@ -300,13 +302,13 @@ impl Op {
                     &win,
                 )?]
             }
-            Op::CrossAttention { heads, dh } => {
+            Op::CrossAttention { heads, dh, rope } => {
                 let w = heads * dh;
                 let spec = AttnSpec {
                     heads: *heads,
                     head_dim: *dh,
                     scale: AttnScale::Dot(1.0 / (*dh as f32).sqrt()),
-                    rope: None,
+                    rope: rope.then(|| test_rope(*dh)),
                     mask: None,
                 };
                 vec![be.attention(
@@ -750,6 +752,15 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
     }
 }
 
+/// The tables' 1-D RoPE for head dim `dh` (base 10000, no offsets).
+fn test_rope(dh: usize) -> Rope {
+    Rope {
+        inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
+        offset_even: 0.0,
+        offset_odd: 0.0,
+    }
+}
+
 fn attn_case(
     kernel: &'static str,
     g: usize,
@@ -768,15 +779,7 @@ fn attn_case(
     if let Some(nw) = mask {
         inputs.push(inp_d(&[nw, n, n], Dist::Mask));
     }
-    let r = if rope {
-        Some(Rope {
-            inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
-            offset_even: 0.0,
-            offset_odd: 0.0,
-        })
-    } else {
-        None
-    };
+    let r = rope.then(|| test_rope(dh));
     case(
         kernel,
         format!(
@@ -1899,7 +1902,7 @@ fn base_cases(full: bool) -> Vec<Case> {
         v.push(case(
             "attention",
             format!("cross 1x40 vs 4096 h{h} d{d}"),
-            Op::CrossAttention { heads: h, dh: d },
+            Op::CrossAttention { heads: h, dh: d, rope: false },
             vec![inp(&[1, 40, h * d]), inp(&[1, 4096, 2 * h * d])],
             1e-4,
         ));
@@ -1907,14 +1910,14 @@ fn base_cases(full: bool) -> Vec<Case> {
     v.push(case(
         "attention",
         "token→image 2x9 vs 4096 h8 d16",
-        Op::CrossAttention { heads: 8, dh: 16 },
+        Op::CrossAttention { heads: 8, dh: 16, rope: false },
         vec![inp(&[2, 9, 128]), inp(&[2, 4096, 256])],
         1e-4,
     ));
     v.push(case(
         "attention",
         "image→token 2x4096 vs 9 h8 d16",
-        Op::CrossAttention { heads: 8, dh: 16 },
+        Op::CrossAttention { heads: 8, dh: 16, rope: false },
         vec![inp(&[2, 4096, 128]), inp(&[2, 9, 256])],
         1e-5,
     ));
@@ -2228,23 +2231,35 @@ fn base_cases(full: bool) -> Vec<Case> {
 
 /// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests; the GEMM
 /// cases once more per forced variant that fits their shape.
-/// Key streams at the subgroup attention kernel's loop-limit bound
-/// ([`crate::kernels::attention::sg_max_keys`]) at head dim `dh`: the longest it takes (a loop
-/// budget that undercounts would stop it early and fail) and one tile more (refused).
-pub fn sg_long_stream_cases(dh: usize) -> Vec<Case> {
-    let max = crate::kernels::attention::sg_max_keys(dh);
-    [max, max + 32]
-        .into_iter()
-        .map(|nk| {
-            case(
+/// Key streams at an attention kernel's loop-limit bound on CPU adapters at head dim `dh`:
+/// for the subgroup kernel ([`crate::kernels::attention::sg_max_keys`]) keys read straight from
+/// K and keys prepared (RoPE), for the scalar kernel
+/// ([`crate::kernels::attention::scalar_max_keys`]) dot attention; per stream the longest it
+/// takes (a loop budget that undercounts would stop it early and fail) and one tile more
+/// (refused).
+pub fn long_stream_cases(a: AttnChoice, dh: usize) -> Vec<Case> {
+    use crate::kernels::attention::{keys_per_tile, scalar_max_keys, sg_max_keys};
+    let streams = match a {
+        AttnChoice::Subgroup => vec![
+            (sg_max_keys(dh, false), 32, false),
+            (sg_max_keys(dh, true), 32, true),
+        ],
+        AttnChoice::Scalar => vec![(scalar_max_keys(dh), keys_per_tile(dh), false)],
+        _ => vec![],
+    };
+    let mut v = Vec::new();
+    for (max, tile, rope) in streams {
+        for nk in [max, max + tile] {
+            v.push(case(
                 "attention",
-                format!("cross 1x8 vs {nk} h1 d{dh}"),
-                Op::CrossAttention { heads: 1, dh },
+                format!("cross 1x8 vs {nk} h1 d{dh}{}", if rope { " rope" } else { "" }),
+                Op::CrossAttention { heads: 1, dh, rope },
                 vec![inp(&[1, 8, dh]), inp(&[1, nk, 2 * dh])],
                 1e-4,
-            )
-        })
-        .collect()
+            ));
+        }
+    }
+    v
 }
 
 pub fn random_cases(seed: u64) -> Vec<Case> {
@@ -2681,7 +2696,7 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     v.push(case(
         "attention",
         format!("cross {g}x{nq} vs {nk} h{heads} d{hd}"),
-        Op::CrossAttention { heads, dh: hd },
+        Op::CrossAttention { heads, dh: hd, rope: false },
         vec![inp(&[g, nq, heads * hd]), inp(&[g, nk, 2 * heads * hd])],
         1e-5,
     ));

@@ -539,19 +539,22 @@ fn every_attention_variant_matches_cpu() {
                 c.tol = c.tol.max(samatcher::validate::attn_coop_tol(&c.op));
             }
         }
-        if v == AttnChoice::Subgroup {
-            // The longest key stream the loop budget admits runs on the subgroup kernel; one
-            // tile more is refused with the reason, not cut short.
-            let long = samatcher::validate::sg_long_stream_cases(72);
-            run_all(&g, &long[..1], s);
-            let o = samatcher::validate::run_case(&g, &Cpu::new(), &long[1], s);
-            assert!(
-                !o.pass && o.note.contains("loop limit") && o.note.contains("at most"),
-                "{}: {}",
-                o.label,
-                o.note
-            );
-            println!("{}: refused ({})", o.label, o.note);
+        if g.info.adapter.device_type == samatcher::gpu::device::DeviceKind::Cpu {
+            // On CPU adapters the longest key streams the loop budget admits (subgroup: keys
+            // straight from K, and prepared with RoPE; scalar) run; one tile more is refused
+            // with the reason, not cut short.
+            let long = samatcher::validate::long_stream_cases(v, 72);
+            for pair in long.chunks(2) {
+                run_all(&g, &pair[..1], s);
+                let o = samatcher::validate::run_case(&g, &Cpu::new(), &pair[1], s);
+                assert!(
+                    !o.pass && o.note.contains("loop limit") && o.note.contains("at most"),
+                    "{}: {}",
+                    o.label,
+                    o.note
+                );
+                println!("{}: refused ({})", o.label, o.note);
+            }
         }
         // Every case must really run the forced variant.
         for c in &list {

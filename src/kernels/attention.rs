@@ -246,21 +246,49 @@ pub fn variant(gpu: &Gpu, dh: usize) -> Variant {
 pub const SG_RPL: u32 = 4;
 
 /// One invocation's loop iterations in the subgroup kernel for `nk` keys at head dim `dh`
-/// (llvmpipe stops an invocation after 65535 in total): its runtime-bounded loops, per tile
-/// of 32 keys the tile loop, the score loop (⌈dh / 4⌉ trips) and the P·V loop (≤ 8), plus the
-/// final rows; the constant-bound loops index register arrays and are unrolled. Counted twice
-/// over as a margin; `tests/kernels_gpu.rs` runs the longest stream this admits. (The scalar
-/// kernel is no way out past it: at head dim 72 it already stops early at 38784 keys.)
-pub fn sg_loop_iters(nk: usize, dh: usize) -> usize {
-    2 * (nk.div_ceil(32) * (1 + dh.div_ceil(4) + 8) + 64)
+/// (llvmpipe stops an invocation after 65535 in total): its runtime-bounded loops — the query
+/// rows' preparation once (per row: load, RoPE, norm, scale over ⌈dh / 4⌉ or dh / 2 trips),
+/// and per tile of 32 keys the tile loop, the score loop (⌈dh / 4⌉ trips) and the P·V loop
+/// (≤ 8), plus, with `prep` (RoPE or padded key windows: keys prepared in workgroup memory),
+/// the key load and RoPE loops — and the final rows; the constant-bound loops index register
+/// arrays and are unrolled. Counted twice over as a margin; `tests/kernels_gpu.rs` runs the
+/// longest stream this admits on both paths. (The scalar kernel is no way out past it: its
+/// own bound, [`scalar_max_keys`], is lower.)
+pub fn sg_loop_iters(nk: usize, dh: usize, prep: bool) -> usize {
+    let (dh4, half, rpl) = (dh.div_ceil(4), dh / 2, SG_RPL as usize);
+    let per_tile = 1 + dh4 + 8 + if prep { dh4 + half } else { 0 };
+    2 * (nk.div_ceil(32) * per_tile + rpl * (1 + 3 * dh4 + half) + 64)
 }
 
-/// The most keys the subgroup kernel takes at head dim `dh`: whole tiles while
-/// [`sg_loop_iters`] stays under 65535.
-pub fn sg_max_keys(dh: usize) -> usize {
-    let base = sg_loop_iters(0, dh);
-    let per_tile = sg_loop_iters(32, dh) - base;
+/// The most keys the subgroup kernel takes at head dim `dh` (`prep`: as in [`sg_loop_iters`]):
+/// whole tiles while [`sg_loop_iters`] stays under 65535.
+pub fn sg_max_keys(dh: usize, prep: bool) -> usize {
+    let base = sg_loop_iters(0, dh, prep);
+    let per_tile = sg_loop_iters(32, dh, prep) - base;
     (65534 - base) / per_tile * 32
+}
+
+/// An upper bound on one invocation's loop iterations in the scalar kernel for `nk` keys at head
+/// dim `dh`, as llvmpipe counts them (65535 in total per invocation). Per tile of TK keys the
+/// tile and load loops, TK key steps, and the element loops over ⌈dh / 4⌉ that llvmpipe keeps
+/// rolled from about 18 trips on (load, store, norm); once the query row's. Measured on
+/// lavapipe (the longest stream that still came out right, dot attention): 69 iterations per
+/// tile at head dims 16 and 32, 66 at 72, 96 at 128; this counts 81, 86 and 128, times 1.5.
+pub fn scalar_loop_iters(nk: usize, dh: usize) -> usize {
+    let dh4 = dh.div_ceil(4);
+    let per_tile = keys_per_tile(dh) + 3 * dh4 + 16;
+    3 * (nk.div_ceil(keys_per_tile(dh)) * per_tile + 4 * dh4 + 64) / 2
+}
+
+/// The most keys the scalar kernel takes at head dim `dh` on CPU adapters: whole tiles while
+/// [`scalar_loop_iters`] stays under 65535.
+pub fn scalar_max_keys(dh: usize) -> usize {
+    let tk = keys_per_tile(dh);
+    let mut tiles = 65534 / tk;
+    while scalar_loop_iters(tiles * tk, dh) >= 65535 {
+        tiles -= 1;
+    }
+    tiles * tk
 }
 
 /// The subgroup kernel's workgroup memory in bytes for head dim `dh` (as
@@ -307,7 +335,14 @@ struct Setup {
     nw: usize,
 }
 
-fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Result<Setup> {
+/// `kpad`: window mode with padded key windows (the subgroup kernel then prepares its keys).
+fn setup(
+    gpu: &Gpu,
+    spec: &AttnSpec<'_, GpuTensor>,
+    nq: usize,
+    nk: usize,
+    kpad: bool,
+) -> Result<Setup> {
     let dh = spec.head_dim;
     ensure_shape!(
         dh <= MAX_HEAD_DIM,
@@ -337,12 +372,22 @@ fn setup(gpu: &Gpu, spec: &AttnSpec<'_, GpuTensor>, nq: usize, nk: usize) -> Res
         None => None,
     };
     let var = variant(gpu, dh);
-    if let Variant::Subgroup { .. } = var {
+    if var == Variant::Scalar && gpu.info.adapter.device_type == DeviceKind::Cpu {
         ensure_shape!(
-            nk <= sg_max_keys(dh),
+            nk <= scalar_max_keys(dh),
             "attention",
-            "{nk} keys at head dim {dh}: the subgroup kernel streams at most {} under llvmpipe's loop limit (65535 iterations per invocation)",
-            sg_max_keys(dh)
+            "{nk} keys at head dim {dh}: the scalar kernel streams at most {} under llvmpipe's loop limit (65535 iterations per invocation)",
+            scalar_max_keys(dh)
+        );
+    }
+    if let Variant::Subgroup { .. } = var {
+        let prep = spec.rope.is_some() || kpad;
+        ensure_shape!(
+            nk <= sg_max_keys(dh, prep),
+            "attention",
+            "{nk} keys at head dim {dh}{}: the subgroup kernel streams at most {} under llvmpipe's loop limit (65535 iterations per invocation)",
+            if prep { " with RoPE or padded windows" } else { "" },
+            sg_max_keys(dh, prep)
         );
     }
     let kernel = match var {
@@ -488,7 +533,7 @@ pub fn attention(
     let width = spec.heads * spec.head_dim;
     let (g, nq, qrs) = (q.t.shape()[0], q.t.shape()[1], q.t.shape()[2]);
     let (nk, krs, vrs) = (k.t.shape()[1], k.t.shape()[2], v.t.shape()[2]);
-    let st = setup(gpu, spec, nq, nk)?;
+    let st = setup(gpu, spec, nq, nk, false)?;
     let y = gpu.empty(&[g, nq, width])?;
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     let per = [nq * qrs, nk * krs, nk * vrs, nq * width];
@@ -568,7 +613,7 @@ pub fn window_attention(
             return Ok(y.with_shape(osh));
         }
     };
-    let st = setup(gpu, spec, nq, nk)?;
+    let st = setup(gpu, spec, nq, nk, kg.h % kg.ws != 0 || kg.w % kg.ws != 0)?;
     let y = gpu.empty(&osh)?;
     for (s, len) in pieces {
         let mut p = base_params(&st, spec, &q, &k, &v, (nq, nk), [qrs, krs, vrs], s * nwin);
@@ -631,13 +676,33 @@ mod tests {
     /// and it covers the model's longest stream (4096 keys, Hiera-L's global attention).
     #[test]
     fn subgroup_key_bound_sits_at_the_loop_limit() {
-        for dh in [4usize, 16, 24, 32, 48, 72, 96, 128] {
-            let max = sg_max_keys(dh);
-            assert_eq!(max % 32, 0);
-            assert!(sg_loop_iters(max, dh) < 65535, "dh {dh}");
-            assert!(sg_loop_iters(max + 32, dh) >= 65535, "dh {dh}");
-            assert!(max >= 4096, "dh {dh}: {max}");
+        for prep in [false, true] {
+            for dh in [4usize, 16, 24, 32, 48, 72, 96, 128] {
+                let max = sg_max_keys(dh, prep);
+                assert_eq!(max % 32, 0);
+                assert!(sg_loop_iters(max, dh, prep) < 65535, "dh {dh}");
+                assert!(sg_loop_iters(max + 32, dh, prep) >= 65535, "dh {dh}");
+                assert!(max >= 4096, "dh {dh} prep {prep}: {max}");
+            }
         }
-        assert_eq!(sg_max_keys(72), 38752);
+        assert_eq!(sg_max_keys(72, false), 38304);
+        assert_eq!(sg_max_keys(72, true), 12768);
+    }
+
+    /// The scalar kernel's bound: whole tiles under the limit, 40–55 % of the longest stream
+    /// measured to come out right on lavapipe (15871 keys at head dim 72, 10909 at 128, 60786 at
+    /// 16 and 32), and the model's longest stream at its head dims.
+    #[test]
+    fn scalar_key_bound_sits_under_the_measured_limit() {
+        for (dh, measured) in [(16usize, 60786usize), (32, 60786), (72, 15871), (128, 10909)] {
+            let max = scalar_max_keys(dh);
+            assert_eq!(max % keys_per_tile(dh), 0);
+            assert!(scalar_loop_iters(max, dh) < 65535, "dh {dh}");
+            assert!(scalar_loop_iters(max + keys_per_tile(dh), dh) >= 65535, "dh {dh}");
+            assert!(max * 20 <= measured * 11 && max * 5 >= measured * 2, "dh {dh}: {max}");
+        }
+        for dh in [16usize, 24, 32, 72] {
+            assert!(scalar_max_keys(dh) >= 4096, "dh {dh}");
+        }
     }
 }
