@@ -14,6 +14,9 @@ if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
 fi
 if ! command -v c++ >/dev/null 2>&1; then apt_install g++; fi
 if ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then apt_install python3-venv python3-dev; fi
+# Mesa's shader disk cache in the build tree: every test process (and every lavapipe) shares the
+# pipelines it compiled, whatever HOME is on the machine (an empty cache costs minutes).
+export MESA_SHADER_CACHE_DIR="${MESA_SHADER_CACHE_DIR:-$PWD/target/mesa-shader-cache}"
 cargo test
 # `cargo test` builds only the rlib of capi; its C tests link the cdylib and staticlib.
 cargo build -p samatcher-capi
