@@ -1902,7 +1902,11 @@ fn base_cases(full: bool) -> Vec<Case> {
         v.push(case(
             "attention",
             format!("cross 1x40 vs 4096 h{h} d{d}"),
-            Op::CrossAttention { heads: h, dh: d, rope: false },
+            Op::CrossAttention {
+                heads: h,
+                dh: d,
+                rope: false,
+            },
             vec![inp(&[1, 40, h * d]), inp(&[1, 4096, 2 * h * d])],
             1e-4,
         ));
@@ -1910,14 +1914,22 @@ fn base_cases(full: bool) -> Vec<Case> {
     v.push(case(
         "attention",
         "token→image 2x9 vs 4096 h8 d16",
-        Op::CrossAttention { heads: 8, dh: 16, rope: false },
+        Op::CrossAttention {
+            heads: 8,
+            dh: 16,
+            rope: false,
+        },
         vec![inp(&[2, 9, 128]), inp(&[2, 4096, 256])],
         1e-4,
     ));
     v.push(case(
         "attention",
         "image→token 2x4096 vs 9 h8 d16",
-        Op::CrossAttention { heads: 8, dh: 16, rope: false },
+        Op::CrossAttention {
+            heads: 8,
+            dh: 16,
+            rope: false,
+        },
         vec![inp(&[2, 4096, 128]), inp(&[2, 9, 256])],
         1e-5,
     ));
@@ -2229,8 +2241,6 @@ fn base_cases(full: bool) -> Vec<Case> {
     v
 }
 
-/// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests; the GEMM
-/// cases once more per forced variant that fits their shape.
 /// Key streams at an attention kernel's loop-limit bound on CPU adapters at head dim `dh`:
 /// for the subgroup kernel ([`crate::kernels::attention::sg_max_keys`]) keys read straight from
 /// K and keys prepared (RoPE), for the scalar kernel
@@ -2252,7 +2262,10 @@ pub fn long_stream_cases(a: AttnChoice, dh: usize) -> Vec<Case> {
         for nk in [max, max + tile] {
             v.push(case(
                 "attention",
-                format!("cross 1x8 vs {nk} h1 d{dh}{}", if rope { " rope" } else { "" }),
+                format!(
+                    "cross 1x8 vs {nk} h1 d{dh}{}",
+                    if rope { " rope" } else { "" }
+                ),
                 Op::CrossAttention { heads: 1, dh, rope },
                 vec![inp(&[1, 8, dh]), inp(&[1, nk, 2 * dh])],
                 1e-4,
@@ -2262,6 +2275,8 @@ pub fn long_stream_cases(a: AttnChoice, dh: usize) -> Vec<Case> {
     v
 }
 
+/// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests; the GEMM
+/// cases once more per forced variant that fits their shape.
 pub fn random_cases(seed: u64) -> Vec<Case> {
     let mut v = random_base_cases(seed);
     let mut r = rand::rngs::StdRng::seed_from_u64(seed ^ 0x9e37_79b9);
@@ -2696,7 +2711,11 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     v.push(case(
         "attention",
         format!("cross {g}x{nq} vs {nk} h{heads} d{hd}"),
-        Op::CrossAttention { heads, dh: hd, rope: false },
+        Op::CrossAttention {
+            heads,
+            dh: hd,
+            rope: false,
+        },
         vec![inp(&[g, nq, heads * hd]), inp(&[g, nk, 2 * heads * hd])],
         1e-5,
     ));

@@ -694,12 +694,23 @@ mod tests {
     /// 16 and 32), and the model's longest stream at its head dims.
     #[test]
     fn scalar_key_bound_sits_under_the_measured_limit() {
-        for (dh, measured) in [(16usize, 60786usize), (32, 60786), (72, 15871), (128, 10909)] {
+        for (dh, measured) in [
+            (16usize, 60786usize),
+            (32, 60786),
+            (72, 15871),
+            (128, 10909),
+        ] {
             let max = scalar_max_keys(dh);
             assert_eq!(max % keys_per_tile(dh), 0);
             assert!(scalar_loop_iters(max, dh) < 65535, "dh {dh}");
-            assert!(scalar_loop_iters(max + keys_per_tile(dh), dh) >= 65535, "dh {dh}");
-            assert!(max * 20 <= measured * 11 && max * 5 >= measured * 2, "dh {dh}: {max}");
+            assert!(
+                scalar_loop_iters(max + keys_per_tile(dh), dh) >= 65535,
+                "dh {dh}"
+            );
+            assert!(
+                max * 20 <= measured * 11 && max * 5 >= measured * 2,
+                "dh {dh}: {max}"
+            );
         }
         for dh in [16usize, 24, 32, 72] {
             assert!(scalar_max_keys(dh) >= 4096, "dh {dh}");
