@@ -2,8 +2,12 @@
 // C[row, col] = Σ_k A[row, k]·B[col, k] (+ bias) (+ residual), whose operands are gathered on the fly.
 //
 // conv2d (NCHW, weight (O, I, kh, kw), zero padding, any stride): rows = output channels,
-// cols = output pixels of the batch (b, oy, ox), k = (c, ky, kx); A = the weight (row-major
-// (O, K)), B = the input pixel under tap k (0 in the padding).
+// cols = output pixels of the batch (b, oy, ox), k = (c, ky, kx); A = the weight, packed
+// k-major (conv_pack.wgsl: (o, k) at k·opad + o, opad = O rounded up to 4, pad rows zero) so
+// that the 4 rows a thread needs at one k are one vec4 load; B = the input pixel under tap k
+// (0 in the padding). With stride 1 and 4 | ow, a thread's 4 columns are neighbours in one
+// output row: their taps along kx slide over one input row, so each kx step loads one new
+// input value instead of four.
 // conv_t2x2 (ConvTranspose2d kernel 2 stride 2, weight (I, O, 2, 2)): rows = (o, i, j), cols =
 // input pixels (b, y, x), k = c; A[(o,i,j), c] = W[c, o, i, j], B = X[b, c, y, x]; the epilogue
 // scatters C[(o,i,j), (b,y,x)] to Y[b, o, 2y+i, 2x+j].
@@ -26,7 +30,9 @@ var<immediate> p: Params;
 // also adds `enable f16;`); read into f32 registers, accumulation stays f32.
 alias WT = f32; // @define WT
 
-@group(0) @binding(1) var<storage, read> wt: array<WT>;
+// conv2d: the packed weight; conv_t2x2: the dense (I, O, 2, 2) weight, whose 4·O rows (o, i, j)
+// at one input channel are contiguous (4 | 4·O: whole vec4s).
+@group(0) @binding(1) var<storage, read> wt: array<vec4<WT>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 // Added to the output after the bias (flags bit 1): shaped like y, bound over the same range.
 @group(0) @binding(3) var<storage, read> R: array<f32>;
@@ -125,45 +131,55 @@ fn mac_sg8(acc: ptr<function, array<vec4<f32>, 32>>, av: vec4<f32>, bv: vec4<f32
     { let a = subgroupBroadcast(av, 7u); (*acc)[28] = fma(vec4<f32>(a.x), bv, (*acc)[28]); (*acc)[29] = fma(vec4<f32>(a.y), bv, (*acc)[29]); (*acc)[30] = fma(vec4<f32>(a.z), bv, (*acc)[30]); (*acc)[31] = fma(vec4<f32>(a.w), bv, (*acc)[31]); }
 }
 
-// The 4 weights of rows r..r+3 at k (rows past `nrows` read as 0).
-fn a2d(r: u32, k: u32, kdim: u32) -> vec4<f32> {
-    var v: vec4<f32>;
-    for (var i = 0u; i < 4u; i++) {
-        let row = r + i;
-        v[i] = select(0.0, f32(wt[min(row, p.co - 1u) * kdim + k]), row < p.co);
-    }
-    return v;
+// The 4 packed weights of rows r..r+3 at k (4 | r; rows past O are the zero pad rows, blocks
+// past opad read 0).
+fn a2d(r: u32, k: u32) -> vec4<f32> {
+    let o4 = (p.co + 3u) / 4u;
+    let q = r / 4u;
+    return select(vec4<f32>(0.0), vec4<f32>(wt[k * o4 + min(q, o4 - 1u)]), q < o4);
 }
 
+// Rows r..r+3 (4 | r) of conv_t2x2's A at input channel c.
 fn at2x2(r: u32, c: u32) -> vec4<f32> {
-    let nr = 4u * p.co;
-    var v: vec4<f32>;
-    for (var i = 0u; i < 4u; i++) {
-        let row = r + i;
-        v[i] = select(0.0, f32(wt[c * nr + min(row, nr - 1u)]), row < nr);
-    }
-    return v;
+    let q = r / 4u;
+    return select(vec4<f32>(0.0), vec4<f32>(wt[c * p.co + min(q, p.co - 1u)]), q < p.co);
 }
 
 @compute @workgroup_size(8)
 fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let col0 = wid.x * 32u + lane * 4u;
     let r0 = wid.y * 32u;
-    let kdim = p.ci * p.kh * p.kw;
     var cols: array<Col2d, 4>;
     for (var j = 0u; j < 4u; j++) { cols[j] = col2d(col0 + j); }
     var acc: array<vec4<f32>, 32>;
     for (var i = 0u; i < 32u; i++) { acc[i] = vec4<f32>(0.0); }
+    let ra = r0 + lane * 4u;
     var k = 0u;
-    for (var ch = 0u; ch < p.ci; ch++) {
-        for (var ky = 0u; ky < p.kh; ky++) {
-            var ro: array<i32, 4>;
-            for (var j = 0u; j < 4u; j++) { ro[j] = row2d(cols[j], ch, ky); }
-            for (var kx = 0u; kx < p.kw; kx++) {
-                let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
-                                   tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
-                mac_sg8(&acc, a2d(r0 + lane * 4u, k, kdim), bv);
-                k++;
+    if (p.stride == 1u && p.ow % 4u == 0u) {
+        // Sliding taps: columns col0..col0+3 sit at ix0..ix0+3 of one input row.
+        for (var ch = 0u; ch < p.ci; ch++) {
+            for (var ky = 0u; ky < p.kh; ky++) {
+                let ro = row2d(cols[0], ch, ky);
+                var bv = vec4<f32>(tap2d(cols[0], ro, 0u), tap2d(cols[0], ro, 1u),
+                                   tap2d(cols[0], ro, 2u), tap2d(cols[0], ro, 3u));
+                for (var kx = 0u; kx < p.kw; kx++) {
+                    mac_sg8(&acc, a2d(ra, k), bv);
+                    k++;
+                    bv = vec4<f32>(bv.yzw, tap2d(cols[0], ro, kx + 4u));
+                }
+            }
+        }
+    } else {
+        for (var ch = 0u; ch < p.ci; ch++) {
+            for (var ky = 0u; ky < p.kh; ky++) {
+                var ro: array<i32, 4>;
+                for (var j = 0u; j < 4u; j++) { ro[j] = row2d(cols[j], ch, ky); }
+                for (var kx = 0u; kx < p.kw; kx++) {
+                    let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
+                                       tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
+                    mac_sg8(&acc, a2d(ra, k), bv);
+                    k++;
+                }
             }
         }
     }
@@ -208,7 +224,6 @@ fn conv_t2x2_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
 fn conv2d_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let col0 = wid.x * 32u + (lid % 8u) * 4u;
     let r0 = wid.y * 32u + (lid / 8u) * 4u;
-    let kdim = p.ci * p.kh * p.kw;
     var cols: array<Col2d, 4>;
     for (var j = 0u; j < 4u; j++) { cols[j] = col2d(col0 + j); }
     var acc: array<vec4<f32>, 4>;
@@ -221,7 +236,7 @@ fn conv2d_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             for (var kx = 0u; kx < p.kw; kx++) {
                 let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
                                    tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
-                let av = a2d(r0, k, kdim);
+                let av = a2d(r0, k);
                 acc[0] = fma(vec4<f32>(av.x), bv, acc[0]);
                 acc[1] = fma(vec4<f32>(av.y), bv, acc[1]);
                 acc[2] = fma(vec4<f32>(av.z), bv, acc[2]);

@@ -20,8 +20,10 @@ use crate::error::Result;
 pub enum ParamRole {
     /// The `w (N, K)` operand of [`Backend::linear`], nothing else.
     LinearWeight,
-    /// The weight of [`Backend::conv2d`] or [`Backend::conv_transpose2x2`], nothing else.
+    /// The weight `(O, I, kh, kw)` of [`Backend::conv2d`], nothing else.
     ConvWeight,
+    /// The weight `(I, O, 2, 2)` of [`Backend::conv_transpose2x2`], nothing else.
+    ConvTransposeWeight,
     /// Any other parameter (biases, norms, embeddings, prompts): used by any op.
     Other,
 }
@@ -201,9 +203,10 @@ pub trait Backend {
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
     /// Uploads a model parameter once, at load. `role` promises how the model uses the tensor
     /// (a [`ParamRole::LinearWeight`] only ever as the `w` of [`Backend::linear`], a
-    /// [`ParamRole::ConvWeight`] only as the weight of [`Backend::conv2d`] /
-    /// [`Backend::conv_transpose2x2`]), so a backend may keep it in another precision or a
-    /// pre-packed layout for those ops. The default uploads it as any tensor.
+    /// [`ParamRole::ConvWeight`] only as the weight of [`Backend::conv2d`], a
+    /// [`ParamRole::ConvTransposeWeight`] only as that of [`Backend::conv_transpose2x2`]), so a
+    /// backend may keep it in another precision or a pre-packed layout for that op. The default
+    /// uploads it as any tensor.
     fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<Self::Tensor> {
         let _ = role;
         self.upload(shape, data)

@@ -11,7 +11,7 @@ use crate::backend::*;
 use crate::cpu::Cpu;
 use crate::error::Result;
 use crate::gpu::device::{AttnChoice, GemmChoice};
-use crate::gpu::Gpu;
+use crate::gpu::{Gpu, GpuTensor};
 
 /// How to draw an input.
 #[derive(Clone, Debug)]
@@ -348,6 +348,10 @@ pub struct Case {
     /// f16-weight build of the kernel runs, and `f16_emulated_tol` bounds the error against the
     /// reference on the f16-rounded weight. Needs `SHADER_F16` (else `not supported here`).
     pub f16_weight: bool,
+    /// A conv2d weight (input 1) with a spatial kernel is uploaded dense, as a caller's own
+    /// `upload` gives it, so conv2d packs it on the device (`conv_pack`) before the product;
+    /// otherwise it is packed on the host as the model's `upload_param` does.
+    pub dense_weight: bool,
     /// The copy kernel forced for this case (`Some(true)`: tiled transpose, `Some(false)`:
     /// rows; `None`: the adapter's choice, see `Gpu::tiled_copy`).
     pub tiled_copy: Option<bool>,
@@ -410,7 +414,31 @@ fn case(
         attn: None,
         f16_emulated_tol: None,
         f16_weight: false,
+        dense_weight: false,
         tiled_copy: None,
+    }
+}
+
+/// Uploads input `j` of `c` as the op under test reads it: a conv2d weight with a spatial kernel
+/// packed on the host as the model's [`crate::backend::Backend::upload_param`] stores it (unless
+/// `dense_weight`), a linear or conv weight as f16 for `f16_weight`, anything else dense f32.
+fn upload_input(gpu: &Gpu, c: &Case, j: usize, shape: &[usize], d: &[f32]) -> Result<GpuTensor> {
+    let dtype = if c.f16_weight && j == 1 {
+        crate::gpu::DType::F16
+    } else {
+        crate::gpu::DType::F32
+    };
+    if j == 1
+        && !c.dense_weight
+        && matches!(c.op, Op::Conv2d { .. })
+        && shape.len() == 4
+        && shape[2] * shape[3] > 1
+    {
+        return crate::kernels::conv::upload_packed(gpu, shape, d, dtype);
+    }
+    match dtype {
+        crate::gpu::DType::F16 => gpu.upload_f16(shape, d),
+        crate::gpu::DType::F32 => gpu.upload(shape, d),
     }
 }
 
@@ -609,13 +637,7 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             .iter()
             .zip(&data)
             .enumerate()
-            .map(|(j, (i, d))| {
-                if c.f16_weight && j == 1 {
-                    gpu.upload_f16(&i.shape, d)
-                } else {
-                    gpu.upload(&i.shape, d)
-                }
-            })
+            .map(|(j, (i, d))| upload_input(gpu, c, j, &i.shape, d))
             .collect::<Result<_>>()?;
         gpu.poison_free_buffers(f32::NAN)?;
         gpu.wait()?;
@@ -989,6 +1011,26 @@ pub fn f16_weight_cases(all: &[Case]) -> Vec<Case> {
     v
 }
 
+/// The dense-weight rows of a table: every conv2d with a spatial kernel (automatic, forced and
+/// f16-weight rows alike) once more with its weight uploaded dense, so conv2d runs the on-device
+/// pack (`conv_pack`, f32 and f16) before the product.
+pub fn dense_weight_cases(all: &[Case]) -> Vec<Case> {
+    all.iter()
+        .filter(|c| {
+            matches!(c.op, Op::Conv2d { .. })
+                && c.inputs
+                    .get(1)
+                    .is_some_and(|w| w.shape.len() == 4 && w.shape[2] * w.shape[3] > 1)
+        })
+        .map(|c| {
+            let mut d = c.clone();
+            d.label = format!("[dense w] {}", c.label);
+            d.dense_weight = true;
+            d
+        })
+        .collect()
+}
+
 /// Whether variant `g` can serve `c`'s shape at all (on an adapter that has it): the subgroup
 /// and SIMT kernels need K % 4 == 0 and, for B (K, N), N % 4 == 0; tiled and coop take any
 /// shape.
@@ -1041,6 +1083,8 @@ pub fn cases(full: bool) -> Vec<Case> {
     v.extend(a);
     let f = f16_weight_cases(&v);
     v.extend(f);
+    let d = dense_weight_cases(&v);
+    v.extend(d);
     let c = copy_variants(&v);
     v.extend(c);
     v
@@ -2330,6 +2374,8 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     v.extend(a);
     let f = f16_weight_cases(&v);
     v.extend(f);
+    let d = dense_weight_cases(&v);
+    v.extend(d);
     let c = copy_variants(&v);
     v.extend(c);
     v
@@ -2809,13 +2855,7 @@ fn bench_inner(
         .iter()
         .zip(&data)
         .enumerate()
-        .map(|(j, (i, d))| {
-            if c.f16_weight && j == 1 {
-                gpu.upload_f16(&i.shape, d)
-            } else {
-                gpu.upload(&i.shape, d)
-            }
-        })
+        .map(|(j, (i, d))| upload_input(gpu, c, j, &i.shape, d))
         .collect::<Result<_>>()?;
     let _ = gpu.take_work();
     drop(c.op.apply(gpu, &gi)?);

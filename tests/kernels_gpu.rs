@@ -130,6 +130,7 @@ fn split_under_small_binding_limit() {
         attn: None,
         f16_emulated_tol: None,
         f16_weight: false,
+        dense_weight: false,
         tiled_copy: None,
     };
     let list = vec![
@@ -304,6 +305,7 @@ fn split_under_small_binding_limit() {
             attn: None,
             f16_emulated_tol: None,
             f16_weight: false,
+            dense_weight: false,
             tiled_copy: None,
         },
         // Windowed attention: whole batch items per chunk (the mask index continues across
@@ -324,6 +326,8 @@ fn split_under_small_binding_limit() {
     // And with f16 weights.
     let f16w = samatcher::validate::f16_weight_cases(&list);
     list.extend(f16w);
+    let dense = samatcher::validate::dense_weight_cases(&list);
+    list.extend(dense);
     let variants = copy_variants(&list);
     list.extend(variants);
     let s = seed();
@@ -699,4 +703,95 @@ fn permute_of_size_one_axes_is_a_view() {
         );
         assert_eq!(yg.same_storage(&xg), view, "{shape:?} {perm:?}: view");
     }
+}
+
+/// A conv2d weight from `upload_param(.., ConvWeight)` is packed on the host (the model's
+/// path); a dense upload is packed on the device by `conv_pack`. Both feed the same conv kernel,
+/// so the outputs agree bit for bit (f32 and f16 weights, 3×3 and 7×7/4). The packed tensor is
+/// refused by every other use: download, reshape, conv_transpose2x2 and linear name the problem.
+#[test]
+fn packed_conv_weights_match_device_packing_and_are_refused_elsewhere() {
+    use samatcher::backend::{Backend, ParamRole};
+    use samatcher::gpu::DType;
+    use samatcher::kernels::conv::upload_packed;
+    let Some(g) = gpu() else { return };
+    let s = seed();
+    println!("seed {s} on {}", g.adapter_name());
+    let data = |n: usize, k: u64| -> Vec<f32> {
+        let mut r = s.wrapping_add(k) | 1;
+        (0..n)
+            .map(|_| {
+                r ^= r << 13;
+                r ^= r >> 7;
+                r ^= r << 17;
+                (r >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect()
+    };
+    // (x shape, w shape, stride, pad): the HQ mask-feature 3×3 (sliding taps), an odd-width
+    // 3×3 and O % 4 != 0 (per-column taps, pad rows), the patch embedding 7×7/4.
+    let shapes: [([usize; 4], [usize; 4], usize, usize); 3] = [
+        ([2, 8, 16, 24], [12, 8, 3, 3], 1, 1),
+        ([1, 5, 9, 11], [7, 5, 3, 3], 1, 1),
+        ([1, 3, 35, 29], [24, 3, 7, 7], 4, 3),
+    ];
+    for (i, (xs, ws, stride, pad)) in shapes.into_iter().enumerate() {
+        let xd = data(xs.iter().product(), 10 * i as u64);
+        let wd = data(ws.iter().product(), 10 * i as u64 + 1);
+        let x = g.upload(&xs, &xd).unwrap();
+        for dt in [DType::F32, DType::F16] {
+            if dt == DType::F16 && !g.info.shader_f16 {
+                println!("{ws:?} f16: not supported here (no SHADER_F16)");
+                continue;
+            }
+            let dense = match dt {
+                DType::F32 => g.upload(&ws, &wd).unwrap(),
+                DType::F16 => g.upload_f16(&ws, &wd).unwrap(),
+            };
+            let packed = upload_packed(&g, &ws, &wd, dt).unwrap();
+            let a = g
+                .download(&g.conv2d(&x, &dense, None, stride, pad, None).unwrap())
+                .unwrap();
+            let b = g
+                .download(&g.conv2d(&x, &packed, None, stride, pad, None).unwrap())
+                .unwrap();
+            assert!(
+                a.iter().all(|v| v.is_finite()),
+                "{ws:?} {dt}: non-finite output"
+            );
+            assert!(
+                a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()),
+                "{ws:?} {dt}: device-packed and host-packed weights differ"
+            );
+            println!(
+                "{ws:?} {dt}: device and host packing agree on {} outputs",
+                a.len()
+            );
+        }
+    }
+    // A 2×2 conv2d weight (8, 4, 2, 2) has the shape of a conv_transpose2x2 weight (I = 8,
+    // O = 4), so only its layout can refuse it there.
+    let w = g
+        .upload_param(&[8, 4, 2, 2], &data(128, 99), ParamRole::ConvWeight)
+        .unwrap();
+    for e in [
+        g.download(&w).unwrap_err(),
+        g.reshape(&w, &[8, 16]).unwrap_err(),
+        g.conv_transpose2x2(
+            &g.upload(&[1, 8, 4, 4], &data(128, 7)).unwrap(),
+            &w,
+            None,
+            None,
+        )
+        .unwrap_err(),
+    ] {
+        let e = e.to_string();
+        assert!(e.contains("pre-packed conv weight"), "{e}");
+        println!("refused: {e}");
+    }
+    // A 1×1 conv weight stays dense (it runs as a plain GEMM over it).
+    let w1 = g
+        .upload_param(&[8, 4, 1, 1], &data(32, 98), ParamRole::ConvWeight)
+        .unwrap();
+    assert_eq!(g.download(&w1).unwrap().len(), 32);
 }

@@ -151,7 +151,8 @@ fn element_scalar(m: &naga::Module, ty: naga::Handle<naga::Type>) -> naga::Scala
 
 /// Every binding's element type matches the kernel's dtype declaration (`Kernel::dtypes`, the
 /// table each dispatch checks its operands against): in the default build every binding is
-/// f32; in the f16-weight build (`WT` = f16) exactly the `Dt::Wt` bindings are f16.
+/// f32; in the f16-weight build (`WT` = f16) exactly the `Dt::Wt` / `Dt::WtPacked` bindings are
+/// f16.
 #[test]
 fn binding_dtypes_match_the_wgsl() {
     use samatcher::gpu::shaders::Def;
@@ -163,7 +164,7 @@ fn binding_dtypes_match_the_wgsl() {
             k.dtypes.is_empty() || k.dtypes.len() == k.read_only.len(),
             "{what}: one dtype per binding"
         );
-        let has_wt = k.dtypes.contains(&Dt::Wt);
+        let has_wt = k.dtypes.iter().any(|d| matches!(d, Dt::Wt | Dt::WtPacked));
         let builds: Vec<(bool, Vec<(&str, Def)>)> = if has_wt {
             vec![(false, vec![]), (true, vec![("WT", Def::Type("f16"))])]
         } else {
@@ -179,7 +180,7 @@ fn binding_dtypes_match_the_wgsl() {
                 };
                 let i = g.binding.as_ref().unwrap().binding as usize;
                 let s = element_scalar(&m, g.ty);
-                let want_f16 = f16 && k.dtypes.get(i) == Some(&Dt::Wt);
+                let want_f16 = f16 && matches!(k.dtypes.get(i), Some(Dt::Wt | Dt::WtPacked));
                 let want = if want_f16 { 2 } else { 4 };
                 assert_eq!(
                     (s.kind, s.width),
@@ -190,6 +191,7 @@ fn binding_dtypes_match_the_wgsl() {
             }
         }
     }
-    // The four GEMM variants and the four conv entry points read f16 weights.
-    assert_eq!(f16_kernels, 8);
+    // The four GEMM variants and the four conv entry points read f16 weights; the conv weight
+    // pack reads and writes them.
+    assert_eq!(f16_kernels, 10);
 }

@@ -45,6 +45,9 @@ pub(crate) struct PipelineKey {
     /// The element type each binding must hold (empty: all f32), resolved from the kernel's
     /// declaration and this specialisation's `WT` define; checked on every dispatch.
     pub dtypes: Vec<DType>,
+    /// Per binding: it holds a pre-packed conv weight ([`tensor::Layout::ConvKMajor`]; every
+    /// other binding a dense tensor); checked on every dispatch.
+    pub packed: Vec<bool>,
     /// The family's FLOP/byte count of a dispatch (ignored by `Eq`/`Hash`).
     pub cost: roofline::CostModel,
 }
@@ -57,6 +60,8 @@ pub(crate) struct Bind<'a> {
     pub read_only: bool,
     /// The element type of the bound tensor.
     pub dtype: DType,
+    /// How its elements lie.
+    pub layout: tensor::Layout,
 }
 
 struct Recorded {
@@ -440,6 +445,15 @@ impl Gpu {
                     key.entry, b.dtype
                 )));
             }
+            let packed = key.packed.get(i).copied().unwrap_or(false);
+            if packed != (b.layout == tensor::Layout::ConvKMajor) {
+                return Err(Error::Device(format!(
+                    "kernel {}: binding {i} holds a {:?} tensor where this kernel reads {} (a pre-packed conv weight passed to another op, or the reverse)",
+                    key.entry,
+                    b.layout,
+                    if packed { "a packed conv weight" } else { "a dense one" }
+                )));
+            }
         }
         if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 || imm.len() != key.params {
             return Err(Error::Device(format!(
@@ -614,10 +628,27 @@ impl Gpu {
         Ok(GpuTensor::new(shape.to_vec(), dtype, buf))
     }
 
+    /// A pooled buffer of at least `bytes` (uninitialised), for a tensor a launcher builds itself.
+    pub(crate) fn take_buffer(&self, bytes: u64) -> Result<pool::PooledBuf> {
+        pool::Pool::take(&self.pool, &self.device, bytes, &self.info)
+    }
+
     /// Uploads host data as an f16 tensor (round to nearest even, once). Needs `SHADER_F16`;
     /// a value beyond f16's range (|x| > 65504, it would become ±inf) is an error, never
     /// an inf on the device.
     pub fn upload_f16(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
+        let h = self.f16_values(shape, data)?;
+        self.upload_bytes(
+            shape,
+            DType::F16,
+            tensor::Layout::Dense,
+            bytemuck::cast_slice(&h),
+        )
+    }
+
+    /// `data` rounded to f16 (nearest even) for an f16 tensor of `shape`: needs `SHADER_F16`;
+    /// a value beyond f16's range is an error naming it.
+    pub(crate) fn f16_values(&self, shape: &[usize], data: &[f32]) -> Result<Vec<half::f16>> {
         crate::shape::upload(shape, data.len())?;
         if !self.info.shader_f16 {
             return Err(Error::Device(format!(
@@ -635,14 +666,44 @@ impl Gpu {
             }
             h.push(x);
         }
-        if h.len() % 2 == 1 {
-            h.push(half::f16::ZERO); // writes are whole 4-byte words
-        }
+        Ok(h)
+    }
+
+    /// A new tensor of `shape`, `dtype` and `layout` holding `bytes` (its elements in buffer
+    /// order; [`GpuTensor::bytes`] of them, padded here to whole 4-byte words).
+    pub(crate) fn upload_bytes(
+        &self,
+        shape: &[usize],
+        dtype: DType,
+        layout: tensor::Layout,
+        bytes: &[u8],
+    ) -> Result<GpuTensor> {
+        // Recorded dispatches may still read a recycled buffer: submit them before the write.
         self.flush()?;
-        let t = self.empty_dtype(shape, DType::F16)?;
-        if !h.is_empty() {
-            self.queue
-                .write_buffer(t.buffer(), 0, bytemuck::cast_slice(&h));
+        let size = (bytes.len().max(1)).next_multiple_of(4) as u64;
+        let buf = pool::Pool::take(&self.pool, &self.device, size, &self.info)?;
+        let t = match layout {
+            tensor::Layout::Dense => GpuTensor::new(shape.to_vec(), dtype, buf),
+            tensor::Layout::ConvKMajor => GpuTensor::new_conv_packed(shape.to_vec(), dtype, buf),
+        };
+        if t.bytes() != bytes.len() as u64 {
+            return Err(Error::Device(format!(
+                "upload: {} bytes for a {t:?} tensor of {} bytes",
+                bytes.len(),
+                t.bytes()
+            )));
+        }
+        if !bytes.is_empty() {
+            let whole = bytes.len() / 4 * 4;
+            if whole > 0 {
+                self.queue.write_buffer(t.buffer(), 0, &bytes[..whole]);
+            }
+            if whole < bytes.len() {
+                // The last partial word (an odd f16 count): writes are whole 4-byte words.
+                let mut last = [0u8; 4];
+                last[..bytes.len() - whole].copy_from_slice(&bytes[whole..]);
+                self.queue.write_buffer(t.buffer(), whole as u64, &last);
+            }
         }
         Ok(t)
     }
@@ -650,18 +711,21 @@ impl Gpu {
     /// Uploads host data into a new tensor.
     pub fn upload_f32(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
         crate::shape::upload(shape, data.len())?;
-        // Recorded dispatches may still read a recycled buffer: submit them before the write.
-        self.flush()?;
-        let t = self.empty(shape)?;
-        if !data.is_empty() {
-            self.queue
-                .write_buffer(t.buffer(), 0, bytemuck::cast_slice(data));
-        }
-        Ok(t)
+        self.upload_bytes(
+            shape,
+            DType::F32,
+            tensor::Layout::Dense,
+            bytemuck::cast_slice(data),
+        )
     }
 
     /// Reads a tensor back to the host (an f16 tensor converted to f32).
     pub fn download_f32(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        if t.layout() != tensor::Layout::Dense {
+            return Err(Error::Device(format!(
+                "download: {t:?} is a pre-packed conv weight (only conv2d reads it)"
+            )));
+        }
         let n = t.numel();
         if n == 0 {
             return Ok(Vec::new());

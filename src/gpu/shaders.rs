@@ -20,6 +20,7 @@ pub enum Shader {
     GemmCoop,
     GemmSimt,
     Conv,
+    ConvPack,
     Resize,
     Layout,
     Attention,
@@ -31,7 +32,7 @@ pub enum Shader {
 
 impl Shader {
     /// Every shader family.
-    pub const ALL: [Shader; 15] = [
+    pub const ALL: [Shader; 16] = [
         Shader::Elementwise,
         Shader::Binary,
         Shader::Norm,
@@ -40,6 +41,7 @@ impl Shader {
         Shader::GemmCoop,
         Shader::GemmSimt,
         Shader::Conv,
+        Shader::ConvPack,
         Shader::Resize,
         Shader::Layout,
         Shader::Attention,
@@ -58,6 +60,7 @@ impl Shader {
             Shader::Gemm => "gemm",
             Shader::GemmSg => "gemm_sg",
             Shader::Conv => "conv_gemm",
+            Shader::ConvPack => "conv_pack",
             Shader::GemmCoop => "gemm_coop",
             Shader::GemmSimt => "gemm_simt",
             Shader::Resize => "resize",
@@ -79,6 +82,7 @@ impl Shader {
             Shader::Gemm => include_str!("../../shaders/gemm.wgsl"),
             Shader::GemmSg => include_str!("../../shaders/gemm_sg.wgsl"),
             Shader::Conv => include_str!("../../shaders/conv_gemm.wgsl"),
+            Shader::ConvPack => include_str!("../../shaders/conv_pack.wgsl"),
             Shader::GemmCoop => include_str!("../../shaders/gemm_coop.wgsl"),
             Shader::GemmSimt => include_str!("../../shaders/gemm_simt.wgsl"),
             Shader::Resize => include_str!("../../shaders/resize.wgsl"),

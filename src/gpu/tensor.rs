@@ -37,10 +37,22 @@ impl std::fmt::Display for DType {
     }
 }
 
+/// How a [`GpuTensor`]'s elements lie in its buffer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Layout {
+    /// Contiguous row-major over the shape.
+    Dense,
+    /// A conv2d weight `(O, I, kh, kw)` stored k-major for the conv kernels' vector loads:
+    /// element `(o, k)` (k = (c, ky, kx)) at `k · opad + o`, `opad` = O rounded up to a multiple
+    /// of 4, the pad rows zero ([`crate::kernels::conv::pack_len`]). Only conv2d reads it.
+    ConvKMajor,
+}
+
 #[derive(Clone)]
 pub struct GpuTensor {
     shape: Vec<usize>,
     dtype: DType,
+    layout: Layout,
     buf: Arc<PooledBuf>,
 }
 
@@ -49,15 +61,31 @@ impl GpuTensor {
         GpuTensor {
             shape,
             dtype,
+            layout: Layout::Dense,
             buf: Arc::new(buf),
         }
     }
+    /// A conv2d weight already in [`Layout::ConvKMajor`] (`buf` holds [`Self::bytes`]).
+    pub(crate) fn new_conv_packed(shape: Vec<usize>, dtype: DType, buf: PooledBuf) -> Self {
+        GpuTensor {
+            shape,
+            dtype,
+            layout: Layout::ConvKMajor,
+            buf: Arc::new(buf),
+        }
+    }
+    /// Same storage, another shape (dense tensors only: callers check [`Self::layout`]).
     pub(crate) fn with_shape(&self, shape: Vec<usize>) -> Self {
         GpuTensor {
             shape,
             dtype: self.dtype,
+            layout: self.layout,
             buf: self.buf.clone(),
         }
+    }
+    /// How the elements lie in the buffer.
+    pub fn layout(&self) -> Layout {
+        self.layout
     }
     pub fn buffer(&self) -> &wgpu::Buffer {
         self.buf.buffer()
@@ -66,9 +94,13 @@ impl GpuTensor {
     pub fn dtype(&self) -> DType {
         self.dtype
     }
-    /// Bytes of the elements (numel × element size).
+    /// Bytes of the elements (numel × element size; a packed conv weight's pad rows included).
     pub fn bytes(&self) -> u64 {
-        (self.numel() * self.dtype.size()) as u64
+        let n = match self.layout {
+            Layout::Dense => self.numel(),
+            Layout::ConvKMajor => crate::kernels::conv::pack_len(&self.shape),
+        };
+        (n * self.dtype.size()) as u64
     }
     /// Whether two tensors share storage.
     pub fn same_storage(&self, o: &GpuTensor) -> bool {
@@ -84,6 +116,10 @@ impl TensorLike for GpuTensor {
 
 impl std::fmt::Debug for GpuTensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "GpuTensor<{}>{:?}", self.dtype, self.shape)
+        write!(f, "GpuTensor<{}>{:?}", self.dtype, self.shape)?;
+        if self.layout != Layout::Dense {
+            write!(f, " {:?}", self.layout)?;
+        }
+        Ok(())
     }
 }

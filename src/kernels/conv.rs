@@ -1,13 +1,16 @@
 //! `shaders/conv_gemm.wgsl`: Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW) as implicit GEMMs
 //! (operands gathered on the fly, no im2col buffer), in a subgroup variant for CPU adapters and
 //! a workgroup variant for GPUs. Split over the batch when a tensor exceeds the binding limit
-//! or the grid limit.
+//! or the grid limit. conv2d reads its weight k-major ([`Layout::ConvKMajor`]): the model's
+//! weights are packed on the host at load ([`upload_packed`] via `upload_param`), a dense weight
+//! is packed on the device (`shaders/conv_pack.wgsl`) before the product.
 
-use super::{bytes_of, chunks, key_with, params, range, whole, wt_defines, Dt, Kernel};
+use super::{bytes_of, chunks, grid, key_with, params, range, whole, wt_defines, Dt, Kernel};
 use crate::backend::TensorLike;
 use crate::error::{Error, Result};
 use crate::gpu::roofline::{read_params, Work};
-use crate::gpu::{Gpu, GpuTensor, Shader};
+use crate::gpu::tensor::Layout;
+use crate::gpu::{DType, Gpu, GpuTensor, Shader};
 
 params! { Params {
     n: u32,
@@ -24,8 +27,17 @@ params! { Params {
     flags: u32,
 } }
 
-/// Input, bias, residual and output f32; the weight is `WT` (f16 in f16 precision).
-const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
+params! { PackParams {
+    co: u32,
+    k: u32,
+    n: u32,
+    _pad: u32,
+} }
+
+/// Input, bias, residual and output f32; the weight is `WT` (f16 in f16 precision), packed
+/// for conv2d ([`Layout::ConvKMajor`]), dense for conv_t2x2.
+const DTYPES: &[Dt] = &[Dt::F32, Dt::WtPacked, Dt::F32, Dt::F32, Dt::F32];
+const DTYPES_T: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
 
 const CONV2D_SG8: Kernel = Kernel::new(
     Shader::Conv,
@@ -40,7 +52,7 @@ const CONV_T2X2_SG8: Kernel = Kernel::new(
     &[true, true, true, true, false],
     Params::LAYOUT,
 )
-.with_dtypes(DTYPES);
+.with_dtypes(DTYPES_T);
 const CONV2D_TILED: Kernel = Kernel::new(
     Shader::Conv,
     "conv2d_tiled",
@@ -54,8 +66,94 @@ const CONV_T2X2_TILED: Kernel = Kernel::new(
     &[true, true, true, true, false],
     Params::LAYOUT,
 )
-.with_dtypes(DTYPES);
-pub(crate) const KERNELS: [Kernel; 4] = [CONV2D_SG8, CONV_T2X2_SG8, CONV2D_TILED, CONV_T2X2_TILED];
+.with_dtypes(DTYPES_T);
+/// Dense `(O, K)` weight (`WT`) → packed (`WT`).
+const CONV_PACK: Kernel = Kernel::new(
+    Shader::ConvPack,
+    "conv_pack",
+    &[true, false],
+    PackParams::LAYOUT,
+)
+.with_dtypes(&[Dt::Wt, Dt::WtPacked]);
+pub(crate) const KERNELS: [Kernel; 5] = [
+    CONV2D_SG8,
+    CONV_T2X2_SG8,
+    CONV2D_TILED,
+    CONV_T2X2_TILED,
+    CONV_PACK,
+];
+
+/// Elements of a conv2d weight of `shape` `(O, I, kh, kw)` in [`Layout::ConvKMajor`]:
+/// K = I·kh·kw rows of opad = O rounded up to 4.
+pub fn pack_len(shape: &[usize]) -> usize {
+    let k: usize = shape.iter().skip(1).product();
+    k * shape.first().copied().unwrap_or(0).next_multiple_of(4)
+}
+
+/// The packed layout of a dense `(O, K)` row-major weight (the reference of `conv_pack`).
+pub fn pack_host<T: Copy + Default>(data: &[T], co: usize, k: usize) -> Vec<T> {
+    let opad = co.next_multiple_of(4);
+    let mut out = vec![T::default(); k * opad];
+    for o in 0..co {
+        for kk in 0..k {
+            out[kk * opad + o] = data[o * k + kk];
+        }
+    }
+    out
+}
+
+/// Uploads a conv2d weight `(O, I, kh, kw)` packed on the host ([`Layout::ConvKMajor`]), as
+/// f32 or f16 (f16: rounded once, a value beyond its range an error).
+pub fn upload_packed(gpu: &Gpu, shape: &[usize], data: &[f32], dtype: DType) -> Result<GpuTensor> {
+    crate::shape::upload(shape, data.len())?;
+    if shape.len() != 4 {
+        return Err(Error::Shape {
+            op: "conv2d weight",
+            msg: format!("{shape:?} is not (O, I, kh, kw)"),
+        });
+    }
+    let (co, k) = (shape[0], shape[1] * shape[2] * shape[3]);
+    match dtype {
+        DType::F32 => {
+            let v = pack_host(data, co, k);
+            gpu.upload_bytes(shape, dtype, Layout::ConvKMajor, bytemuck::cast_slice(&v))
+        }
+        DType::F16 => {
+            let h = gpu.f16_values(shape, data)?;
+            let v = pack_host(&h, co, k);
+            gpu.upload_bytes(shape, dtype, Layout::ConvKMajor, bytemuck::cast_slice(&v))
+        }
+    }
+}
+
+/// `w` in [`Layout::ConvKMajor`]: itself, or packed on the device (a dense weight from a
+/// caller's own upload; the model's weights come packed from `upload_param`).
+fn packed(gpu: &Gpu, w: &GpuTensor) -> Result<GpuTensor> {
+    if w.layout() == Layout::ConvKMajor {
+        return Ok(w.clone());
+    }
+    let shape = w.shape();
+    let (co, k) = (shape[0], shape[1] * shape[2] * shape[3]);
+    let n = pack_len(shape);
+    let buf = gpu.take_buffer((n.max(1) * w.dtype().size()).next_multiple_of(4) as u64)?;
+    let out = GpuTensor::new_conv_packed(shape.to_vec(), w.dtype(), buf);
+    if n == 0 {
+        return Ok(out);
+    }
+    let p = PackParams {
+        co: co as u32,
+        k: k as u32,
+        n: (n / 4) as u32,
+        _pad: 0,
+    };
+    gpu.dispatch(
+        &key_with(&CONV_PACK, wt_defines(w.dtype())),
+        &[whole(w, true), whole(&out, false)],
+        bytes_of(&p),
+        grid(gpu, (n / 4).div_ceil(64))?,
+    )?;
+    Ok(out)
+}
 
 /// Rows and columns of the output block one workgroup computes.
 const BLOCK: usize = 32;
@@ -149,13 +247,14 @@ pub fn conv2d(
     )?;
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
-    if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
+    if kh == 1 && kw == 1 && stride == 1 && pad == 0 && w.layout() == Layout::Dense {
         if let Some(y) = super::gemm::conv1x1(gpu, x, w, b, residual)? {
             return Ok(y);
         }
     }
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
+    let w = &packed(gpu, w)?;
     let y = gpu.empty(&[n, co, oh, ow])?;
     let k = key_with(kernels_for(gpu).0, wt_defines(w.dtype()));
     let dummy = gpu.dummy()?;

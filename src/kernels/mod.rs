@@ -15,6 +15,7 @@ pub mod select;
 
 use crate::backend::*;
 use crate::error::{Error, Result};
+use crate::gpu::tensor::Layout;
 use crate::gpu::{Bind, DType, Def, Gpu, GpuTensor, PipelineKey, Precision, Shader};
 
 /// One kernel entry point, declared once next to its launcher: the shader, the bindings in
@@ -39,6 +40,8 @@ pub enum Dt {
     /// The weight type `WT` of the specialisation (`// @define WT`: f32, or f16 in f16
     /// precision).
     Wt,
+    /// `WT` in the packed conv-weight layout ([`crate::gpu::tensor::Layout::ConvKMajor`]).
+    WtPacked,
 }
 
 impl Kernel {
@@ -168,11 +171,13 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>
         .iter()
         .map(|d| match d {
             Dt::F32 => DType::F32,
-            Dt::Wt => wt,
+            Dt::Wt | Dt::WtPacked => wt,
         })
         .collect();
+    let packed = k.dtypes.iter().map(|d| *d == Dt::WtPacked).collect();
     PipelineKey {
         dtypes,
+        packed,
         shader: k.shader,
         entry: k.entry,
         params: k.params.size,
@@ -207,6 +212,7 @@ pub(crate) fn whole(t: &GpuTensor, read_only: bool) -> Bind<'_> {
         size: t.bytes().next_multiple_of(4).max(4),
         read_only,
         dtype: t.dtype(),
+        layout: t.layout(),
     }
 }
 
@@ -219,6 +225,7 @@ pub(crate) fn range(t: &GpuTensor, start: usize, len: usize, read_only: bool) ->
         size: (len.max(1) * es).next_multiple_of(4) as u64,
         read_only,
         dtype: t.dtype(),
+        layout: t.layout(),
     }
 }
 
@@ -319,10 +326,21 @@ impl Backend for Gpu {
     }
 
     /// In f16 precision linear and conv weights are stored as f16 (converted once, here);
-    /// everything else as f32.
+    /// everything else as f32. A conv2d weight with a spatial kernel (kh·kw > 1) is stored
+    /// pre-packed for the implicit-GEMM kernels ([`conv::upload_packed`]); a 1×1 one stays dense
+    /// (it runs as a plain GEMM over it).
     fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<GpuTensor> {
-        match (self.precision(), role) {
-            (Precision::F16, ParamRole::LinearWeight | ParamRole::ConvWeight) => {
+        let weight_dtype = match self.precision() {
+            Precision::F16 => DType::F16,
+            Precision::F32 => DType::F32,
+        };
+        match role {
+            ParamRole::ConvWeight if shape.len() == 4 && shape[2] * shape[3] > 1 => {
+                conv::upload_packed(self, shape, data, weight_dtype)
+            }
+            ParamRole::LinearWeight | ParamRole::ConvWeight | ParamRole::ConvTransposeWeight
+                if weight_dtype == DType::F16 =>
+            {
                 self.upload_f16(shape, data)
             }
             _ => self.upload_f32(shape, data),
@@ -334,6 +352,15 @@ impl Backend for Gpu {
     }
 
     fn reshape(&self, t: &GpuTensor, shape: &[usize]) -> Result<GpuTensor> {
+        if t.layout() != Layout::Dense {
+            return Err(Error::Shape {
+                op: "reshape",
+                msg: format!(
+                    "a {:?} tensor (a pre-packed conv weight) has no other shape",
+                    t.layout()
+                ),
+            });
+        }
         Ok(t.with_shape(crate::shape::reshape(t.shape(), shape)?))
     }
 

@@ -117,9 +117,17 @@ pub(crate) struct Conv<B: Backend> {
 }
 
 impl<B: Backend> Conv<B> {
+    /// A [`Backend::conv2d`]'s weight and bias.
     pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
+        Self::load_as(be, tk, p, ParamRole::ConvWeight)
+    }
+    /// A [`Backend::conv_transpose2x2`]'s weight and bias.
+    pub fn load_t(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
+        Self::load_as(be, tk, p, ParamRole::ConvTransposeWeight)
+    }
+    fn load_as(be: &B, tk: &weights::Taker<'_>, p: &str, role: ParamRole) -> Result<Self> {
         Ok(Conv {
-            w: up_as(be, tk.get(&format!("{p}.weight"))?, ParamRole::ConvWeight)?,
+            w: up_as(be, tk.get(&format!("{p}.weight"))?, role)?,
             b: up(be, tk.get(&format!("{p}.bias"))?)?,
         })
     }
