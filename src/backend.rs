@@ -405,6 +405,14 @@ pub trait Backend {
         true
     }
 
+    /// Prepares what the backend builds per kernel (GPU: the compute pipelines) for the ops
+    /// `run` issues, without computing them; the model calls it once at load with one forward.
+    /// The default (the CPU backend) does nothing and does not call `run`.
+    fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+        let _ = run;
+        Ok(())
+    }
+
     // ---- profiling -------------------------------------------------------------------------------
     /// Marks the start of a named stage (trunk, neck, fuser, decoder …) for timing.
     fn mark(&self, _label: &str) {}

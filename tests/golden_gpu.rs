@@ -29,8 +29,24 @@ fn parity(file_name: &str) {
         g.upload(&t.shape, &t.data).unwrap()
     };
     let (img0, img1) = (input("input.img0"), input("input.img1"));
-    // Warm-up forward (compiles pipelines, fills the pool), then one that must create nothing.
+    // The load created the forward's pipelines (in parallel, from a planned forward): the
+    // first forward creates none.
+    let loaded_pipes = g.pipeline_count();
+    if std::env::var("SAMATCHER_PRECOMPILE").as_deref() != Ok("0") {
+        let pre = g
+            .precompiled()
+            .expect("the load precompiled the forward's pipelines");
+        assert!(pre.pipelines > 0 && pre.threads >= 1, "{pre:?}");
+    }
+    // First forward (fills the pool), then one that must create nothing.
     let out = model.forward(&g, &img0, &img1).expect("forward");
+    if std::env::var("SAMATCHER_PRECOMPILE").as_deref() != Ok("0") {
+        assert_eq!(
+            g.pipeline_count(),
+            loaded_pipes,
+            "the first forward created pipelines the load did not precompile"
+        );
+    }
     let first = g.download(&out.masks).unwrap();
     drop(out);
     g.wait().unwrap();

@@ -642,12 +642,21 @@ fn bench_model(
             ""
         }
     );
+    let pre = gpu.precompiled();
+    let pre_line = match pre {
+        Some(p) => format!(
+            "load created {} pipelines in {:.2} s on {} threads",
+            p.pipelines, p.seconds, p.threads
+        ),
+        None => "no pipelines created at load (SAMATCHER_PRECOMPILE=0)".to_string(),
+    };
     say!(
         a.json,
-        "  cold start: process start → first forward result {:.2} s; first forward {:.2} s = {:.2}× the warm median; {}",
+        "  cold start: process start → first forward result {:.2} s; first forward {:.2} s = {:.2}× the warm median; {}; {}",
         first_result_s,
         warm_s,
         warm_s * 1e3 / med,
+        pre_line,
         cache_line
     );
     say!(a.json, "  weights {:.1} MB, peak GPU tensors {:.1} MB, pool reserved {:.1} MB, {} buffers, {} pipelines", weights_bytes as f64 / 1e6, stats.peak_live_bytes as f64 / 1e6, stats.reserved_bytes as f64 / 1e6, stats.allocations, gpu.pipeline_count());
@@ -695,7 +704,7 @@ fn bench_model(
     Ok(serde_json::json!({
         "image_size": s,
         "gpu": { "adapter": gpu.adapter_name(), "precision": gpu.precision(), "load_s": load_s, "first_forward_s": warm_s,
-                 "process_start_to_first_result_s": first_result_s, "first_over_warm": warm_s * 1e3 / med,
+                 "process_start_to_first_result_s": first_result_s, "first_over_warm": warm_s * 1e3 / med, "precompile": pre.map(|p| serde_json::json!({"pipelines": p.pipelines, "threads": p.threads, "seconds": p.seconds})),
                  "pipeline_cache": gpu.pipeline_cache().0, "pipeline_cache_line": cache_line, "forward_ms_median": med, "forward_ms_all": times,
                  "weights_bytes": weights_bytes, "peak_tensor_bytes": stats.peak_live_bytes, "reserved_bytes": stats.reserved_bytes,
                  "profile": { "source": prof.source,

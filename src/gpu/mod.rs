@@ -52,6 +52,15 @@ pub(crate) struct PipelineKey {
     pub cost: roofline::CostModel,
 }
 
+/// What [`Gpu::precompile`] did: pipelines created, on how many threads, in how long (the
+/// planning pass included).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Precompiled {
+    pub pipelines: usize,
+    pub threads: usize,
+    pub seconds: f64,
+}
+
 /// One buffer range bound to a kernel.
 pub(crate) struct Bind<'a> {
     pub buf: &'a wgpu::Buffer,
@@ -89,6 +98,10 @@ pub struct Gpu {
     rec: Mutex<Recorder>,
     pub(crate) profiler: Mutex<profiler::Profiler>,
     pipeline_creations: Mutex<usize>,
+    /// While [`Gpu::precompile`] plans: the pipeline keys dispatched (nothing is recorded).
+    plan: Mutex<Option<std::collections::HashSet<PipelineKey>>>,
+    /// What the last [`Gpu::precompile`] did.
+    precompiled: Mutex<Option<Precompiled>>,
     aux: Mutex<HashMap<String, GpuTensor>>,
     unchecked: bool,
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
@@ -123,6 +136,8 @@ impl Gpu {
             rec: Mutex::new(Recorder::default()),
             profiler: Mutex::new(prof),
             pipeline_creations: Mutex::new(0),
+            plan: Mutex::new(None),
+            precompiled: Mutex::new(None),
             aux: Mutex::new(HashMap::new()),
             unchecked: !choice.checked,
             bind_groups: Mutex::new(HashMap::new()),
@@ -316,6 +331,72 @@ impl Gpu {
         Ok((bgl, pl))
     }
 
+    /// Creates, in parallel on every core, the pipelines that `run` dispatches, without running
+    /// anything: `run` goes through its launchers with dispatches only collected (buffers it
+    /// allocates return to the pool, uploads are written, nothing is recorded or submitted).
+    /// The model calls it at load with one forward, so the first forward creates no pipeline;
+    /// creation (WGSL → SPIR-V → the driver's compiler) dominated a second process's first
+    /// forward on lavapipe. Pipelines that exist already are skipped; a key `run` misses is
+    /// still created on first use.
+    pub fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<Precompiled> {
+        let t0 = std::time::Instant::now();
+        *self.plan.lock().map_err(poison)? = Some(Default::default());
+        let r = run();
+        let keys = self.plan.lock().map_err(poison)?.take().unwrap_or_default();
+        r?;
+        let have = self.pipelines.lock().map_err(poison)?;
+        let mut todo: Vec<(usize, PipelineKey)> = keys
+            .into_iter()
+            .filter(|k| !have.contains_key(k))
+            .map(|k| {
+                let len = shaders::source(k.shader, &k.defines).map_or(0, |s| s.len());
+                (len, k)
+            })
+            .collect();
+        drop(have);
+        // The largest shaders first, so the threads finish together.
+        todo.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| a.1.entry.cmp(b.1.entry)));
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(todo.len())
+            .max(1);
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let work = || -> Result<()> {
+            loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some((_, k)) = todo.get(i) else {
+                    return Ok(());
+                };
+                self.pipeline(k)?;
+            }
+        };
+        std::thread::scope(|s| -> Result<()> {
+            let hs: Vec<_> = (1..threads).map(|_| s.spawn(work)).collect();
+            let mut res = work();
+            for h in hs {
+                let r = h
+                    .join()
+                    .unwrap_or_else(|_| Err(Error::Device("a pipeline thread panicked".into())));
+                if res.is_ok() {
+                    res = r;
+                }
+            }
+            res
+        })?;
+        let done = Precompiled {
+            pipelines: todo.len(),
+            threads,
+            seconds: t0.elapsed().as_secs_f64(),
+        };
+        *self.precompiled.lock().map_err(poison)? = Some(done);
+        Ok(done)
+    }
+
+    /// What the last [`Gpu::precompile`] created (none yet: `None`).
+    pub fn precompiled(&self) -> Option<Precompiled> {
+        self.precompiled.lock().ok().and_then(|p| *p)
+    }
+
     /// Returns the cached pipeline for `key`, compiling it on first use.
     pub(crate) fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>> {
         if let Some(p) = self.pipelines.lock().map_err(poison)?.get(key) {
@@ -490,6 +571,10 @@ impl Gpu {
                     self.align()
                 )));
             }
+        }
+        if let Some(plan) = self.plan.lock().map_err(poison)?.as_mut() {
+            plan.insert(key.clone());
+            return Ok(());
         }
         let pipeline = self.pipeline(key)?;
         let bind_group = self.bind_group(&key.read_only, binds)?;

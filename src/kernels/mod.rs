@@ -553,6 +553,17 @@ impl Backend for Gpu {
     fn sync(&self) -> Result<()> {
         self.wait()
     }
+
+    fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+        let p = Gpu::precompile(self, run)?;
+        log::info!(
+            "{} pipelines created at load in {:.2} s on {} threads",
+            p.pipelines,
+            p.seconds,
+            p.threads
+        );
+        Ok(())
+    }
 }
 
 #[cfg(test)]

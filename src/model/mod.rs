@@ -225,14 +225,25 @@ impl<B: Backend> SamMatcher<B> {
         let neck = neck::Neck::load(be, &tk)?;
         let fuser = fuser::Fuser::load(be, &cfg, &tk, &single_attn)?;
         let decoder = decoder::Decoder::load(be, &cfg, &tk)?;
-        Ok(SamMatcher {
+        let m = SamMatcher {
             cfg,
             single_attn,
             trunk,
             neck,
             fuser,
             decoder,
-        })
+        };
+        // The kernels of one forward prepared now (GPU: pipelines created in parallel), so the
+        // first forward runs at the warm speed. `SAMATCHER_PRECOMPILE=0` leaves it to first use.
+        if std::env::var("SAMATCHER_PRECOMPILE").as_deref() != Ok("0") {
+            let s = m.cfg.image_size;
+            let zeros = vec![0.0f32; 3 * s * s];
+            be.precompile(&mut || {
+                let x = be.upload(&[1, 3, s, s], &zeros)?;
+                m.forward(be, &x, &x).map(drop)
+            })?;
+        }
+        Ok(m)
     }
 
     pub fn config(&self) -> &Config {
