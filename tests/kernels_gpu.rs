@@ -795,3 +795,47 @@ fn packed_conv_weights_match_device_packing_and_are_refused_elsewhere() {
         .unwrap();
     assert_eq!(g.download(&w1).unwrap().len(), 32);
 }
+
+/// `Gpu::precompile` plans on its own thread only: the planned ops are collected, not run (their
+/// output stays poisoned), while another thread's ops on the same device run as always; the
+/// planned pipelines exist afterwards, and running the ops then creates none.
+#[test]
+fn precompile_plans_only_its_own_thread() {
+    use samatcher::backend::Backend;
+    let Some(g) = gpu() else { return };
+    let x: Vec<f32> = (0..4096).map(|i| i as f32 * 0.25 - 3.0).collect();
+    let t = g.upload(&[64, 64], &x).unwrap();
+    let mut planned_out = Vec::new();
+    let pre = g
+        .precompile(&mut || {
+            g.poison_free_buffers(f32::NAN)?;
+            let y = g.softmax(&t)?;
+            // Another thread meanwhile: its op runs and is exact.
+            std::thread::scope(|s| {
+                s.spawn(|| {
+                    let z = g.download(&g.affine(&t, 2.0, 1.0).unwrap()).unwrap();
+                    assert!(z.iter().zip(&x).all(|(a, b)| *a == 2.0 * b + 1.0));
+                })
+                .join()
+                .unwrap();
+            });
+            planned_out = g.download(&y)?;
+            Ok(())
+        })
+        .unwrap();
+    // Its output is still the poison (or a fresh buffer's zeros): softmax gives neither.
+    assert!(
+        planned_out.iter().all(|v| v.is_nan() || *v == 0.0),
+        "a planned op ran"
+    );
+    assert!(pre.pipelines >= 1, "{pre:?}");
+    let n = g.pipeline_count();
+    let y = g.download(&g.softmax(&t).unwrap()).unwrap();
+    assert!(y.iter().all(|v| v.is_finite()));
+    assert_eq!(
+        g.pipeline_count(),
+        n,
+        "softmax's pipeline was not precompiled"
+    );
+    println!("{pre:?}");
+}

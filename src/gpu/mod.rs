@@ -98,8 +98,9 @@ pub struct Gpu {
     rec: Mutex<Recorder>,
     pub(crate) profiler: Mutex<profiler::Profiler>,
     pipeline_creations: Mutex<usize>,
-    /// While [`Gpu::precompile`] plans: the pipeline keys dispatched (nothing is recorded).
-    plan: Mutex<Option<std::collections::HashSet<PipelineKey>>>,
+    /// Per thread inside [`Gpu::precompile`]: the pipeline keys it dispatched (nothing recorded;
+    /// other threads' dispatches run as always).
+    plan: Mutex<HashMap<std::thread::ThreadId, std::collections::HashSet<PipelineKey>>>,
     /// What the last [`Gpu::precompile`] did.
     precompiled: Mutex<Option<Precompiled>>,
     aux: Mutex<HashMap<String, GpuTensor>>,
@@ -136,7 +137,7 @@ impl Gpu {
             rec: Mutex::new(Recorder::default()),
             profiler: Mutex::new(prof),
             pipeline_creations: Mutex::new(0),
-            plan: Mutex::new(None),
+            plan: Mutex::new(HashMap::new()),
             precompiled: Mutex::new(None),
             aux: Mutex::new(HashMap::new()),
             unchecked: !choice.checked,
@@ -332,17 +333,24 @@ impl Gpu {
     }
 
     /// Creates, in parallel on every core, the pipelines that `run` dispatches, without running
-    /// anything: `run` goes through its launchers with dispatches only collected (buffers it
-    /// allocates return to the pool, uploads are written, nothing is recorded or submitted).
+    /// anything: `run` goes through its launchers with this thread's dispatches only collected
+    /// (buffers it allocates return to the pool, uploads are written, nothing is recorded or
+    /// submitted; other threads using the device meanwhile dispatch as always).
     /// The model calls it at load with one forward, so the first forward creates no pipeline;
     /// creation (WGSL → SPIR-V → the driver's compiler) dominated a second process's first
     /// forward on lavapipe. Pipelines that exist already are skipped; a key `run` misses is
     /// still created on first use.
     pub fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<Precompiled> {
         let t0 = std::time::Instant::now();
-        *self.plan.lock().map_err(poison)? = Some(Default::default());
+        let me = std::thread::current().id();
+        self.plan.lock().map_err(poison)?.entry(me).or_default();
         let r = run();
-        let keys = self.plan.lock().map_err(poison)?.take().unwrap_or_default();
+        let keys = self
+            .plan
+            .lock()
+            .map_err(poison)?
+            .remove(&me)
+            .unwrap_or_default();
         r?;
         let have = self.pipelines.lock().map_err(poison)?;
         let mut todo: Vec<(usize, PipelineKey)> = keys
@@ -572,9 +580,12 @@ impl Gpu {
                 )));
             }
         }
-        if let Some(plan) = self.plan.lock().map_err(poison)?.as_mut() {
-            plan.insert(key.clone());
-            return Ok(());
+        {
+            let mut plans = self.plan.lock().map_err(poison)?;
+            if let Some(plan) = plans.get_mut(&std::thread::current().id()) {
+                plan.insert(key.clone());
+                return Ok(());
+            }
         }
         let pipeline = self.pipeline(key)?;
         let bind_group = self.bind_group(&key.read_only, binds)?;
