@@ -84,6 +84,18 @@ fn tap2d(c: Col2d, rowoff: i32, kx: u32) -> f32 {
     return select(0.0, v, ok);
 }
 
+// row2d of 4 columns.
+fn rows4(c: array<Col2d, 4>, ch: u32, ky: u32) -> array<i32, 4> {
+    return array<i32, 4>(row2d(c[0], ch, ky), row2d(c[1], ch, ky), row2d(c[2], ch, ky),
+                         row2d(c[3], ch, ky));
+}
+
+// The taps at kx of 4 columns (their rows `ro` from rows4).
+fn taps4(c: array<Col2d, 4>, ro: array<i32, 4>, kx: u32) -> vec4<f32> {
+    return vec4<f32>(tap2d(c[0], ro[0], kx), tap2d(c[1], ro[1], kx), tap2d(c[2], ro[2], kx),
+                     tap2d(c[3], ro[3], kx));
+}
+
 // One input column of conv_t2x2.
 struct ColT {
     ok: bool,
@@ -172,12 +184,9 @@ fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocatio
     } else {
         for (var ch = 0u; ch < p.ci; ch++) {
             for (var ky = 0u; ky < p.kh; ky++) {
-                var ro: array<i32, 4>;
-                for (var j = 0u; j < 4u; j++) { ro[j] = row2d(cols[j], ch, ky); }
+                let ro = rows4(cols, ch, ky);
                 for (var kx = 0u; kx < p.kw; kx++) {
-                    let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
-                                       tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
-                    mac_sg8(&acc, a2d(ra, k), bv);
+                    mac_sg8(&acc, a2d(ra, k), taps4(cols, ro, kx));
                     k++;
                 }
             }
@@ -231,11 +240,9 @@ fn conv2d_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     var k = 0u;
     for (var ch = 0u; ch < p.ci; ch++) {
         for (var ky = 0u; ky < p.kh; ky++) {
-            var ro: array<i32, 4>;
-            for (var j = 0u; j < 4u; j++) { ro[j] = row2d(cols[j], ch, ky); }
+            let ro = rows4(cols, ch, ky);
             for (var kx = 0u; kx < p.kw; kx++) {
-                let bv = vec4<f32>(tap2d(cols[0], ro[0], kx), tap2d(cols[1], ro[1], kx),
-                                   tap2d(cols[2], ro[2], kx), tap2d(cols[3], ro[3], kx));
+                let bv = taps4(cols, ro, kx);
                 let av = a2d(r0, k);
                 acc[0] = fma(vec4<f32>(av.x), bv, acc[0]);
                 acc[1] = fma(vec4<f32>(av.y), bv, acc[1]);
