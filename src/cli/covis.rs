@@ -134,14 +134,21 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
     // `-o` is checked before the adapter, the model or any image is touched.
     a.out.prepare()?;
     if a.cpu {
-        covis_with(Engine::cpu_with(a.precision.precision)?, a)
+        covis_with(&Engine::cpu_with(a.precision.precision)?, a)
     } else {
         let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
         let cache = super::pipeline_cache_line(&e.be);
-        covis_with(e, a)?;
+        covis_with(&e, a)?;
         if a.pairs.is_none() {
+            let pre = match e.be.precompiled() {
+                Some(p) => format!(
+                    "the model load created {} pipelines in {:.2} s on {} threads",
+                    p.pipelines, p.seconds, p.threads
+                ),
+                None => "pipelines created on first use (SAMATCHER_PRECOMPILE=0)".into(),
+            };
             println!(
-                "cold start: process start → result written {:.2} s (one pair: its forward is this process's first, pipeline compilation included; {cache})",
+                "cold start: process start → result written {:.2} s (one pair, this process's first forward; {pre}; {cache})",
                 super::process_start().elapsed().as_secs_f64()
             );
         }
@@ -149,7 +156,7 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
     }
 }
 
-fn covis_with<B: EngineBackend>(e: Engine<B>, a: &CovisArgs) -> Result<()> {
+fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
     let opts = CovisOpts {
         stride: a.stride,
         bgr: a.bgr,
@@ -366,7 +373,7 @@ fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
     println!("decode (both embedded PNGs) {decode_ms:.1} ms, model load {load_ms:.1} ms");
     let opts = CovisOpts::default();
     let first = e.run(&model, &d0.rgb, &d1.rgb, &opts)?;
-    println!("first call (pipeline compilation included):");
+    println!("first call (the first dispatch of every pipeline included):");
     print_timings(&first.timings);
     let mut runs = Vec::new();
     for _ in 0..a.iters {
