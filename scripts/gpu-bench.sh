@@ -183,12 +183,14 @@ if k and k.get("kernels"):
         print("\n## Attention by variant (kernel bench; unprefixed rows: the automatic choice)\n\n| shape | median ms | GFLOP/s | %FLOP |\n|---|---|---|---|")
         for r in att:
             print(f"| {r['label']} | {r['median_ms']:.3f} | {r['gflops']:.1f} | {pct(r['pct_peak_flops'])} |")
-print("\n## Cold start (fresh processes, empty pipeline cache first)\n\n| process | cache | process start → first result s | first forward s | first / warm |\n|---|---|---|---|---|")
+print("\n## Cold start (fresh processes, empty pipeline cache first)\n\n| process | cache | load s (pipelines created at load) | process start → first result s | first forward s | first / warm |\n|---|---|---|---|---|---|")
 for n in (1, 2):
     c = load(f"cold-{n}.json")
     if c:
         g = c["model"]["gpu"]
-        print(f"| {n} | {g['pipeline_cache_line']} | {g['process_start_to_first_result_s']:.2f} | {g['first_forward_s']:.2f} | {g['first_over_warm']:.2f}× |")
+        pre = g.get("precompile")
+        pre_s = f"{pre['pipelines']} in {pre['seconds']:.2f} s on {pre['threads']} threads" if pre else "none"
+        print(f"| {n} | {g['pipeline_cache_line']} | {g['load_s']:.2f} ({pre_s}) | {g['process_start_to_first_result_s']:.2f} | {g['first_forward_s']:.2f} | {g['first_over_warm']:.2f}× |")
 PY
 echo "gpu-bench: wrote $OUT/summary.md ($(( $(date +%s) - T0 )) s)" >&2
 if [ ${#FAILED[@]} -gt 0 ]; then
