@@ -44,8 +44,15 @@ pub enum Layout {
     Dense,
     /// A conv2d weight `(O, I, kh, kw)` stored k-major for the conv kernels' vector loads:
     /// element `(o, k)` (k = (c, ky, kx)) at `k · opad + o`, `opad` = O rounded up to a multiple
-    /// of 4, the pad rows zero ([`crate::kernels::conv::pack_len`]). Only conv2d reads it.
+    /// of 4, the pad rows zero ([`conv_packed_len`] elements). Only conv2d reads it.
     ConvKMajor,
+}
+
+/// Elements of a conv2d weight of `shape` `(O, I, kh, kw)` in [`Layout::ConvKMajor`]:
+/// K = I·kh·kw rows of opad = O rounded up to 4.
+pub fn conv_packed_len(shape: &[usize]) -> usize {
+    let k: usize = shape.iter().skip(1).product();
+    k * shape.first().copied().unwrap_or(0).next_multiple_of(4)
 }
 
 #[derive(Clone)]
@@ -98,7 +105,7 @@ impl GpuTensor {
     pub fn bytes(&self) -> u64 {
         let n = match self.layout {
             Layout::Dense => self.numel(),
-            Layout::ConvKMajor => crate::kernels::conv::pack_len(&self.shape),
+            Layout::ConvKMajor => conv_packed_len(&self.shape),
         };
         (n * self.dtype.size()) as u64
     }

@@ -83,13 +83,6 @@ pub(crate) const KERNELS: [Kernel; 5] = [
     CONV_PACK,
 ];
 
-/// Elements of a conv2d weight of `shape` `(O, I, kh, kw)` in [`Layout::ConvKMajor`]:
-/// K = I·kh·kw rows of opad = O rounded up to 4.
-pub fn pack_len(shape: &[usize]) -> usize {
-    let k: usize = shape.iter().skip(1).product();
-    k * shape.first().copied().unwrap_or(0).next_multiple_of(4)
-}
-
 /// The packed layout of a dense `(O, K)` row-major weight (the reference of `conv_pack`).
 pub fn pack_host<T: Copy + Default>(data: &[T], co: usize, k: usize) -> Vec<T> {
     let opad = co.next_multiple_of(4);
@@ -134,7 +127,7 @@ fn packed(gpu: &Gpu, w: &GpuTensor) -> Result<GpuTensor> {
     }
     let shape = w.shape();
     let (co, k) = (shape[0], shape[1] * shape[2] * shape[3]);
-    let n = pack_len(shape);
+    let n = crate::gpu::tensor::conv_packed_len(shape);
     let buf = gpu.take_buffer((n.max(1) * w.dtype().size()).next_multiple_of(4) as u64)?;
     let out = GpuTensor::new_conv_packed(shape.to_vec(), w.dtype(), buf);
     if n == 0 {
