@@ -431,8 +431,7 @@ fn upload_input(gpu: &Gpu, c: &Case, j: usize, shape: &[usize], d: &[f32]) -> Re
     if j == 1
         && !c.dense_weight
         && matches!(c.op, Op::Conv2d { .. })
-        && shape.len() == 4
-        && shape[2] * shape[3] > 1
+        && crate::kernels::conv::stores_packed(shape)
     {
         return crate::kernels::conv::upload_packed(gpu, shape, d, dtype);
     }
@@ -1020,7 +1019,7 @@ pub fn dense_weight_cases(all: &[Case]) -> Vec<Case> {
             matches!(c.op, Op::Conv2d { .. })
                 && c.inputs
                     .get(1)
-                    .is_some_and(|w| w.shape.len() == 4 && w.shape[2] * w.shape[3] > 1)
+                    .is_some_and(|w| crate::kernels::conv::stores_packed(&w.shape))
         })
         .map(|c| {
             let mut d = c.clone();

@@ -718,15 +718,19 @@ impl Gpu {
 
     /// Allocates an uninitialised tensor of `dtype` from the pool (sized by bytes).
     pub fn empty_dtype(&self, shape: &[usize], dtype: DType) -> Result<GpuTensor> {
-        let n: usize = shape.iter().product();
-        let bytes = (n.max(1) * dtype.size()).next_multiple_of(4) as u64;
-        let buf = pool::Pool::take(&self.pool, &self.device, bytes, &self.info)?;
-        Ok(GpuTensor::new(shape.to_vec(), dtype, buf))
+        self.empty_layout(shape, dtype, tensor::Layout::Dense)
     }
 
-    /// A pooled buffer of at least `bytes` (uninitialised), for a tensor a launcher builds itself.
-    pub(crate) fn take_buffer(&self, bytes: u64) -> Result<pool::PooledBuf> {
-        pool::Pool::take(&self.pool, &self.device, bytes, &self.info)
+    /// Allocates an uninitialised tensor of `dtype` laid out as `layout` from the pool.
+    pub(crate) fn empty_layout(
+        &self,
+        shape: &[usize],
+        dtype: DType,
+        layout: tensor::Layout,
+    ) -> Result<GpuTensor> {
+        let bytes = (layout.len(shape).max(1) * dtype.size()).next_multiple_of(4) as u64;
+        let buf = pool::Pool::take(&self.pool, &self.device, bytes, &self.info)?;
+        Ok(GpuTensor::with_layout(shape.to_vec(), dtype, layout, buf))
     }
 
     /// Uploads host data as an f16 tensor (round to nearest even, once). Needs `SHADER_F16`;
@@ -776,19 +780,14 @@ impl Gpu {
     ) -> Result<GpuTensor> {
         // Recorded dispatches may still read a recycled buffer: submit them before the write.
         self.flush()?;
-        let size = (bytes.len().max(1)).next_multiple_of(4) as u64;
-        let buf = pool::Pool::take(&self.pool, &self.device, size, &self.info)?;
-        let t = match layout {
-            tensor::Layout::Dense => GpuTensor::new(shape.to_vec(), dtype, buf),
-            tensor::Layout::ConvKMajor => GpuTensor::new_conv_packed(shape.to_vec(), dtype, buf),
-        };
-        if t.bytes() != bytes.len() as u64 {
+        let want = (layout.len(shape) * dtype.size()) as u64;
+        if want != bytes.len() as u64 {
             return Err(Error::Device(format!(
-                "upload: {} bytes for a {t:?} tensor of {} bytes",
-                bytes.len(),
-                t.bytes()
+                "upload: {} bytes for a {shape:?} {dtype} {layout:?} tensor of {want} bytes",
+                bytes.len()
             )));
         }
+        let t = self.empty_layout(shape, dtype, layout)?;
         if !bytes.is_empty() {
             let whole = bytes.len() / 4 * 4;
             if whole > 0 {

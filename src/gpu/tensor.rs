@@ -44,15 +44,22 @@ pub enum Layout {
     Dense,
     /// A conv2d weight `(O, I, kh, kw)` stored k-major for the conv kernels' vector loads:
     /// element `(o, k)` (k = (c, ky, kx)) at `k · opad + o`, `opad` = O rounded up to a multiple
-    /// of 4, the pad rows zero ([`conv_packed_len`] elements). Only conv2d reads it.
+    /// of 4, the pad rows zero ([`Layout::len`] elements). Only conv2d reads it.
     ConvKMajor,
 }
 
-/// Elements of a conv2d weight of `shape` `(O, I, kh, kw)` in [`Layout::ConvKMajor`]:
-/// K = I·kh·kw rows of opad = O rounded up to 4.
-pub fn conv_packed_len(shape: &[usize]) -> usize {
-    let k: usize = shape.iter().skip(1).product();
-    k * shape.first().copied().unwrap_or(0).next_multiple_of(4)
+impl Layout {
+    /// Elements a tensor of `shape` occupies in this layout (ConvKMajor: K = I·kh·kw rows of
+    /// opad = O rounded up to 4).
+    pub fn len(self, shape: &[usize]) -> usize {
+        match self {
+            Layout::Dense => shape.iter().product(),
+            Layout::ConvKMajor => {
+                let k: usize = shape.iter().skip(1).product();
+                k * shape.first().copied().unwrap_or(0).next_multiple_of(4)
+            }
+        }
+    }
 }
 
 #[derive(Clone)]
@@ -64,20 +71,17 @@ pub struct GpuTensor {
 }
 
 impl GpuTensor {
-    pub(crate) fn new(shape: Vec<usize>, dtype: DType, buf: PooledBuf) -> Self {
+    /// A tensor whose elements lie in `buf` as `layout` says (`buf` holds [`Self::bytes`]).
+    pub(crate) fn with_layout(
+        shape: Vec<usize>,
+        dtype: DType,
+        layout: Layout,
+        buf: PooledBuf,
+    ) -> Self {
         GpuTensor {
             shape,
             dtype,
-            layout: Layout::Dense,
-            buf: Arc::new(buf),
-        }
-    }
-    /// A conv2d weight already in [`Layout::ConvKMajor`] (`buf` holds [`Self::bytes`]).
-    pub(crate) fn new_conv_packed(shape: Vec<usize>, dtype: DType, buf: PooledBuf) -> Self {
-        GpuTensor {
-            shape,
-            dtype,
-            layout: Layout::ConvKMajor,
+            layout,
             buf: Arc::new(buf),
         }
     }
@@ -103,11 +107,7 @@ impl GpuTensor {
     }
     /// Bytes of the elements (numel × element size; a packed conv weight's pad rows included).
     pub fn bytes(&self) -> u64 {
-        let n = match self.layout {
-            Layout::Dense => self.numel(),
-            Layout::ConvKMajor => conv_packed_len(&self.shape),
-        };
-        (n * self.dtype.size()) as u64
+        (self.layout.len(&self.shape) * self.dtype.size()) as u64
     }
     /// Whether two tensors share storage.
     pub fn same_storage(&self, o: &GpuTensor) -> bool {

@@ -95,6 +95,13 @@ pub fn pack_host<T: Copy + Default>(data: &[T], co: usize, k: usize) -> Vec<T> {
     out
 }
 
+/// Whether the model stores a conv2d weight of `shape` packed ([`Layout::ConvKMajor`], via
+/// `upload_param`): one with a spatial kernel (kh·kw > 1). A 1×1 weight stays dense: it runs as
+/// a plain GEMM over it.
+pub fn stores_packed(shape: &[usize]) -> bool {
+    shape.len() == 4 && shape[2] * shape[3] > 1
+}
+
 /// Uploads a conv2d weight `(O, I, kh, kw)` packed on the host ([`Layout::ConvKMajor`]), as
 /// f32 or f16 (f16: rounded once, a value beyond its range an error).
 pub fn upload_packed(gpu: &Gpu, shape: &[usize], data: &[f32], dtype: DType) -> Result<GpuTensor> {
@@ -127,9 +134,8 @@ fn packed(gpu: &Gpu, w: &GpuTensor) -> Result<GpuTensor> {
     }
     let shape = w.shape();
     let (co, k) = (shape[0], shape[1] * shape[2] * shape[3]);
-    let n = crate::gpu::tensor::conv_packed_len(shape);
-    let buf = gpu.take_buffer((n.max(1) * w.dtype().size()).next_multiple_of(4) as u64)?;
-    let out = GpuTensor::new_conv_packed(shape.to_vec(), w.dtype(), buf);
+    let n = Layout::ConvKMajor.len(shape);
+    let out = gpu.empty_layout(shape, w.dtype(), Layout::ConvKMajor)?;
     if n == 0 {
         return Ok(out);
     }
