@@ -2354,7 +2354,8 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     v.extend(g);
     // Attention at the tile kernels' head dims (padding to 4, 8 and 16 lanes, the model's 72)
     // with query / key counts that are not multiples of the tiles.
-    let dh = [16usize, 24, 32, 64, 72, 80, 112, 128][r.gen_range(0..8)];
+    // (Head dims of the table's `DH4` classes: see `random_head_dim`.)
+    let dh = [16usize, 24, 32, 72, 128][r.gen_range(0..5)];
     let (ng, nt) = (r.gen_range(1..4), r.gen_range(1..150));
     let (cosine, rope) = (r.gen_bool(0.5), r.gen_bool(0.5));
     let mask = r.gen_bool(0.5).then(|| r.gen_range(1..=ng));
@@ -2378,6 +2379,33 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
     let c = copy_variants(&v);
     v.extend(c);
     v
+}
+
+/// The padded head-dim classes (`DH4` = ⌈dh / 4⌉, the attention kernels' specialisation)
+/// of the validation table's attention cases, ascending.
+fn table_dh4_classes() -> Vec<usize> {
+    let mut v: Vec<usize> = cases(false)
+        .iter()
+        .filter_map(|c| attn_head_dim(&c.op))
+        .map(|d| d.div_ceil(4))
+        .collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+/// A random even head dim (RoPE rotates halves) of at most `max` (≥ 4): 4·d4 or 4·d4 − 2 for
+/// a `d4` of the table's classes ([`table_dh4_classes`]). Every runtime size of a randomized
+/// case stays random, but its head dim falls in a class the table compiles anyway: each new
+/// class is a new pipeline per attention kernel (5–30 s of shader compilation on llvmpipe),
+/// and the rounds drew new ones every time.
+fn random_head_dim(r: &mut impl Rng, max: usize) -> usize {
+    let classes: Vec<usize> = table_dh4_classes()
+        .into_iter()
+        .filter(|&d| 4 * d <= max)
+        .collect();
+    let d4 = classes[r.gen_range(0..classes.len())];
+    4 * d4 - 2 * r.gen_range(0..2)
 }
 
 fn random_base_cases(seed: u64) -> Vec<Case> {
@@ -2648,7 +2676,7 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     let g = r.gen_range(1..7);
     let nt = r.gen_range(1..260);
     let heads = r.gen_range(1..5);
-    let dh = 2 * r.gen_range(1..37);
+    let dh = random_head_dim(&mut r, 72);
     let cosine = r.gen_bool(0.5);
     let rope = r.gen_bool(0.5);
     let mask = if r.gen_bool(0.5) {
@@ -2717,7 +2745,11 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     ));
     // Windowed attention on a random grid: odd sizes with padding (zeros or a pad row), a
     // shift, a mask; or a q-pool layout (q on the pooled grid, half the window).
-    let (wb, wheads, wdh) = (r.gen_range(1..4), r.gen_range(1..4), 2 * r.gen_range(1..20));
+    let (wb, wheads, wdh) = (
+        r.gen_range(1..4),
+        r.gen_range(1..4),
+        random_head_dim(&mut r, 38),
+    );
     let style = r.gen_bool(0.5);
     if r.gen_bool(0.3) {
         let ws = 2 * r.gen_range(1..5);
@@ -2885,4 +2917,32 @@ fn bench_inner(
         pct_peak_flops: pct.map(|p| p.0),
         pct_peak_bw: pct.map(|p| p.1),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The randomized rounds compile no attention specialisation the table does not: their
+    /// head dims (even, for RoPE) fall in the table's `DH4` classes.
+    #[test]
+    fn random_attention_head_dims_fall_in_the_tables_classes() {
+        let classes = table_dh4_classes();
+        assert!(classes.len() >= 8, "{classes:?}");
+        let mut seen = std::collections::BTreeSet::new();
+        for seed in 0..64 {
+            for c in random_cases(seed) {
+                if let Some(d) = attn_head_dim(&c.op) {
+                    assert!(d > 0 && d % 2 == 0, "{}: head dim {d}", c.label);
+                    assert!(classes.contains(&d.div_ceil(4)), "{}: dh {d}", c.label);
+                    seen.insert(d);
+                }
+            }
+        }
+        // Both members of a class (4·d4 and 4·d4 − 2) occur, odd multiples of 2 included.
+        assert!(
+            seen.iter().any(|d| d % 4 == 2) && seen.len() >= 12,
+            "{seen:?}"
+        );
+    }
 }

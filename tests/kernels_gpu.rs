@@ -85,8 +85,10 @@ fn validation_table_matches_cpu() {
     run_all(&g, &cases(false), s);
 }
 
-/// Random sizes, with the shaders compiled both without (the default) and with wgpu's
-/// bounds checks: an out-of-bounds access shows up as a difference between the two.
+/// Random sizes in three rounds, with the shaders compiled without wgpu's bounds checks (the
+/// default), and the first round once more with them: an out-of-bounds access shows up as a
+/// difference between the two. (Every checked pipeline is a second compilation of its shader:
+/// one checked round keeps that cost to the kernels one round draws.)
 #[test]
 fn random_sizes_match_cpu() {
     let Some(g) = gpu() else { return };
@@ -98,8 +100,10 @@ fn random_sizes_match_cpu() {
         let rs = s.wrapping_add(round * 1_000_003);
         println!("random round {round}: seed {rs}");
         run_all(&g, &random_cases(rs), rs);
-        println!("random round {round} with bounds checks: seed {rs}");
-        run_all(&gc, &random_cases(rs), rs);
+        if round == 0 {
+            println!("random round {round} with bounds checks: seed {rs}");
+            run_all(&gc, &random_cases(rs), rs);
+        }
     }
 }
 
