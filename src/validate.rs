@@ -2939,7 +2939,8 @@ mod tests {
                 }
             }
         }
-        // Both members of a class (4·d4 and 4·d4 − 2) occur, odd multiples of 2 included.
+        // The draws spread over the classes, and dims with dh % 4 = 2 (padding inside a vec4)
+        // occur, not only multiples of 4.
         assert!(
             seen.iter().any(|d| d % 4 == 2) && seen.len() >= 12,
             "{seen:?}"
