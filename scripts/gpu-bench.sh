@@ -100,7 +100,9 @@ for p in $PRECISIONS; do
   # Cooperative matrices on and off: force each GEMM variant whose name says coop, and a SIMT one.
   for v in $VARIANTS; do
     case "$v" in
-      *coop*) SAMATCHER_GEMM="$v" step "model-$p-gemm-$v" "$OUT/model-$p-gemm-$v.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json ;;
+      *coop*)
+        [ "$COOP_OK" != 1 ] && { echo "gpu-bench: gemm $v: not supported here (no cooperative matrices / f16)" >&2; continue; }
+        SAMATCHER_GEMM="$v" step "model-$p-gemm-$v" "$OUT/model-$p-gemm-$v.json" -- "$BIN" bench "${MODEL[@]}" ${PFLAG[@]+"${PFLAG[@]}"} --no-cpu --iters "$ITERS" --json ;;
     esac
   done
   # Each attention variant forced (the automatic choice is in model-<p>.json).
@@ -141,8 +143,17 @@ if failed:
     print("**FAILED steps:** " + "; ".join(failed) + "\n")
 v = load("validate.json")
 if v:
-    n = len(v.get("cases", []))
-    print(f"validate: {n - v.get('failed', 0)}/{n} kernel cases pass (worst rel. error {max((c['rel_err'] for c in v['cases'] if c['rel_err']==c['rel_err']), default=0):.2e})\n")
+    cases = v.get("cases", [])
+    run = [c for c in cases if c.get("supported", True)]
+    errs = [c["rel_err"] for c in run if isinstance(c.get("rel_err"), (int, float)) and c["rel_err"] == c["rel_err"]]
+    worst = f"{max(errs):.2e}" if errs else "-"
+    print(f"validate: {sum(1 for c in run if c.get('pass'))}/{len(run)} kernel cases pass, {len(cases) - len(run)} not supported here "
+          f"(worst rel. error {worst})\n")
+    bad = [c for c in run if not c.get("pass")]
+    for c in bad[:10]:
+        print(f"- FAILED {c.get('kernel')} {c.get('label')}: rel {c.get('rel_err')} (tol {c.get('tol')}) {c.get('note', '')}")
+    if bad:
+        print()
 models = sorted(f for f in os.listdir(out) if f.startswith("model-") and f.endswith(".json"))
 peak = None
 print("## Pair latency (random weights)\n")
@@ -160,11 +171,13 @@ if peak:
     print(f"\npeak used for %: {peak['tflops']} TFLOP/s f32, {peak['gbs']} GB/s ({peak['source']})")
 else:
     print("\npeak: unknown for this adapter (pass --peak-tflops/--peak-gbs to `samatcher bench`)")
-m = load(models[0]) if models else None
+# The automatic choices' runs first (f32, then f16), else whatever ran.
+main = next((f for f in ("model-f32.json", "model-f16.json") if f in models), models[0] if models else None)
+m = load(main) if main else None
 if m:
     p = m["model"]["gpu"]["profile"]
     tot = p["total"]["ms"] or 1
-    print(f"\n## Stages and top kernels ({models[0][6:-5]}, one profiled forward, {p['source']}, {p['total']['dispatches']} dispatches)\n")
+    print(f"\n## Stages and top kernels ({main[6:-5]}, one profiled forward, {p['source']}, {p['total']['dispatches']} dispatches)\n")
     print("| stage | ms | GFLOP/s | GB/s | %FLOP | %BW |\n|---|---|---|---|---|---|")
     for r in p["stages"]:
         print(f"| {r['name']} | {r['ms']:.2f} | {r['gflops']:.1f} | {r['gbps']:.1f} | {pct(r['pct_peak_flops'])} | {pct(r['pct_peak_bw'])} |")

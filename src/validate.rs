@@ -419,19 +419,29 @@ fn case(
     }
 }
 
-/// Uploads input `j` of `c` as the op under test reads it: a conv2d weight with a spatial kernel
-/// packed on the host as the model's [`crate::backend::Backend::upload_param`] stores it (unless
-/// `dense_weight`), a linear or conv weight as f16 for `f16_weight`, anything else dense f32.
-fn upload_input(gpu: &Gpu, c: &Case, j: usize, shape: &[usize], d: &[f32]) -> Result<GpuTensor> {
-    let dtype = if c.f16_weight && j == 1 {
+/// The element type a case's weight (input 1) is uploaded in.
+fn weight_dtype(c: &Case) -> crate::gpu::DType {
+    if c.f16_weight {
         crate::gpu::DType::F16
+    } else {
+        crate::gpu::DType::F32
+    }
+}
+
+/// Uploads input `j` of `c` as the op under test reads it: a conv2d weight packed on the host
+/// where the model's [`crate::backend::Backend::upload_param`] stores it so
+/// ([`crate::kernels::conv::stores_packed`]; unless `dense_weight`), a linear or conv weight as
+/// f16 for `f16_weight`, anything else dense f32.
+fn upload_input(gpu: &Gpu, c: &Case, j: usize, shape: &[usize], d: &[f32]) -> Result<GpuTensor> {
+    let dtype = if j == 1 {
+        weight_dtype(c)
     } else {
         crate::gpu::DType::F32
     };
     if j == 1
         && !c.dense_weight
         && matches!(c.op, Op::Conv2d { .. })
-        && crate::kernels::conv::stores_packed(shape)
+        && crate::kernels::conv::stores_packed(shape, dtype)
     {
         return crate::kernels::conv::upload_packed(gpu, shape, d, dtype);
     }
@@ -1010,7 +1020,8 @@ pub fn f16_weight_cases(all: &[Case]) -> Vec<Case> {
     v
 }
 
-/// The dense-weight rows of a table: every conv2d with a spatial kernel (automatic, forced and
+/// The dense-weight rows of a table: every conv2d whose weight the model stores packed
+/// ([`crate::kernels::conv::stores_packed`]: a spatial kernel, or f16; automatic, forced and
 /// f16-weight rows alike) once more with its weight uploaded dense, so conv2d runs the on-device
 /// pack (`conv_pack`, f32 and f16) before the product.
 pub fn dense_weight_cases(all: &[Case]) -> Vec<Case> {
@@ -1019,7 +1030,7 @@ pub fn dense_weight_cases(all: &[Case]) -> Vec<Case> {
             matches!(c.op, Op::Conv2d { .. })
                 && c.inputs
                     .get(1)
-                    .is_some_and(|w| crate::kernels::conv::stores_packed(&w.shape))
+                    .is_some_and(|w| crate::kernels::conv::stores_packed(&w.shape, weight_dtype(c)))
         })
         .map(|c| {
             let mut d = c.clone();

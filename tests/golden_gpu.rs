@@ -393,7 +393,9 @@ fn golden_with_each_attention_variant() {
 
 /// One forward of `model` on `file`'s inputs (free buffers poisoned with NaN first): masks and
 /// boxes finite and within `tol` (max|diff| / max|ref|) of the official fp32 outputs; `what`
-/// names the run in the printout and the failure.
+/// names the run in the printout and the failure. The forward is profiled (where the adapter
+/// has timestamps): it must run no `conv_pack`, i.e. every conv weight the implicit-GEMM conv
+/// reads was packed once at load, none is packed again per forward.
 fn forward_within(
     be: &Gpu,
     model: &SamMatcher<Gpu>,
@@ -407,9 +409,24 @@ fn forward_within(
         be.upload(&t.shape, &t.data).unwrap()
     };
     be.poison_free_buffers(f32::NAN).unwrap();
+    be.take_profile().unwrap();
+    be.set_profiling(true);
     let out = model
         .forward(be, &input("input.img0"), &input("input.img1"))
         .expect("forward");
+    let prof = be.take_profile().unwrap();
+    be.set_profiling(false);
+    let kernels: Vec<&str> = prof.kernels.iter().map(|r| r.name.as_str()).collect();
+    if kernels.is_empty() {
+        println!(
+            "{name} {what}: no per-kernel profile here ({})",
+            prof.source
+        );
+    }
+    assert!(
+        !kernels.contains(&"conv_pack"),
+        "{name}: the forward packs conv weights ({what}): {kernels:?}"
+    );
     for (key, t) in [
         ("output.masks", &out.masks),
         ("output.boxes0", &out.boxes0),

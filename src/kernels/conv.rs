@@ -95,11 +95,14 @@ pub fn pack_host<T: Copy + Default>(data: &[T], co: usize, k: usize) -> Vec<T> {
     out
 }
 
-/// Whether the model stores a conv2d weight of `shape` packed ([`Layout::ConvKMajor`], via
-/// `upload_param`): one with a spatial kernel (kh·kw > 1). A 1×1 weight stays dense: it runs as
-/// a plain GEMM over it.
-pub fn stores_packed(shape: &[usize]) -> bool {
-    shape.len() == 4 && shape[2] * shape[3] > 1
+/// Whether the model stores a conv2d weight of `shape` in `dtype` packed
+/// ([`Layout::ConvKMajor`], via `upload_param`): every one that runs on the implicit-GEMM
+/// kernels, i.e. one with a spatial kernel (kh·kw > 1), and in f16 a 1×1 one too (the GEMMs
+/// take f16 only as their B operand, so an f16 1×1 conv is no plain GEMM over the input: see
+/// [`super::gemm::conv1x1`]). An f32 1×1 weight stays dense: it runs as a plain GEMM over it.
+/// Packed once at load, such a weight is never packed again per forward (`conv_pack`).
+pub fn stores_packed(shape: &[usize], dtype: DType) -> bool {
+    shape.len() == 4 && (shape[2] * shape[3] > 1 || dtype == DType::F16)
 }
 
 /// Uploads a conv2d weight `(O, I, kh, kw)` packed on the host ([`Layout::ConvKMajor`]), as

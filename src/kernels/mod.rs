@@ -326,15 +326,15 @@ impl Backend for Gpu {
     }
 
     /// In f16 precision linear and conv weights are stored as f16 (converted once, here);
-    /// everything else as f32. A conv2d weight with a spatial kernel is stored pre-packed for
-    /// the implicit-GEMM kernels ([`conv::stores_packed`], [`conv::upload_packed`]).
+    /// everything else as f32. A conv2d weight that runs on the implicit-GEMM kernels is stored
+    /// pre-packed for them ([`conv::stores_packed`], [`conv::upload_packed`]).
     fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<GpuTensor> {
         let weight_dtype = match self.precision() {
             Precision::F16 => DType::F16,
             Precision::F32 => DType::F32,
         };
         match role {
-            ParamRole::ConvWeight if conv::stores_packed(shape) => {
+            ParamRole::ConvWeight if conv::stores_packed(shape, weight_dtype) => {
                 conv::upload_packed(self, shape, data, weight_dtype)
             }
             ParamRole::LinearWeight | ParamRole::ConvWeight | ParamRole::ConvTransposeWeight
