@@ -14,8 +14,9 @@
 //
 // Two variants of the same product: `*_sg8` for CPU-style adapters with 8-lane subgroups
 // (llvmpipe): one subgroup per block, each lane loads 4 rows of A and 4 columns of B per k and
-// the A values are shared by subgroupBroadcast (32×4 multiply-adds per lane per 8 loads);
-// `*_tiled`: 64 invocations, each owning a 4×4 sub-block (GPUs).
+// the A values are shared by subgroupBroadcast (32×4 multiply-adds per lane per 8 loads), and
+// `*_sg8w`, their forms with 8 columns per lane where the output (conv2d) or input (conv_t2x2)
+// width is a multiple of 8; `*_tiled`: 64 invocations, each owning a 4×4 sub-block (GPUs).
 
 struct Params {
     n: u32, ci: u32, h: u32, w: u32,
@@ -199,6 +200,106 @@ fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocatio
         let bo = bias_of(o);
         for (var j = 0u; j < 4u; j++) {
             if (cols[j].ok) { put(cols[j].ob + o * npix, acc[r][j] + bo); }
+        }
+    }
+}
+
+// conv2d on CPU adapters where 8 | ow: each lane owns 8 neighbouring output pixels of one row
+// (a 32×64 block per subgroup, two accumulator blocks), so each weight vec4 — 4 gathered
+// components per k, the loads that dominate — feeds twice the multiply-adds of `conv2d_sg8`
+// (1.4× faster at the decoder's 3×3 shapes on llvmpipe). The 8 columns share one input row:
+// with stride 1 their taps slide along it (one new input value per kx step), otherwise each
+// kx step gathers the 8 taps kx + stride·j. With 8 | ow a lane's columns are all in or all
+// out of the batch.
+@compute @workgroup_size(8)
+fn conv2d_sg8w(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let c0 = col2d(wid.x * 64u + lane * 8u);
+    let r0 = wid.y * 32u;
+    var acc0: array<vec4<f32>, 32>;
+    var acc1: array<vec4<f32>, 32>;
+    for (var i = 0u; i < 32u; i++) { acc0[i] = vec4<f32>(0.0); acc1[i] = vec4<f32>(0.0); }
+    let ra = r0 + lane * 4u;
+    let s = p.stride;
+    var k = 0u;
+    if (s == 1u) {
+        for (var ch = 0u; ch < p.ci; ch++) {
+            for (var ky = 0u; ky < p.kh; ky++) {
+                // Taps kx..kx+7, sliding along the input row.
+                let ro = row2d(c0, ch, ky);
+                var b0 = vec4<f32>(tap2d(c0, ro, 0u), tap2d(c0, ro, 1u), tap2d(c0, ro, 2u), tap2d(c0, ro, 3u));
+                var b1 = vec4<f32>(tap2d(c0, ro, 4u), tap2d(c0, ro, 5u), tap2d(c0, ro, 6u), tap2d(c0, ro, 7u));
+                for (var kx = 0u; kx < p.kw; kx++) {
+                    let av = a2d(ra, k);
+                    mac_sg8(&acc0, av, b0);
+                    mac_sg8(&acc1, av, b1);
+                    k++;
+                    b0 = vec4<f32>(b0.yzw, b1.x);
+                    b1 = vec4<f32>(b1.yzw, tap2d(c0, ro, kx + 8u));
+                }
+            }
+        }
+    } else {
+        for (var ch = 0u; ch < p.ci; ch++) {
+            for (var ky = 0u; ky < p.kh; ky++) {
+                let ro = row2d(c0, ch, ky);
+                for (var kx = 0u; kx < p.kw; kx++) {
+                    let b0 = vec4<f32>(tap2d(c0, ro, kx), tap2d(c0, ro, kx + s), tap2d(c0, ro, kx + 2u * s),
+                                       tap2d(c0, ro, kx + 3u * s));
+                    let b1 = vec4<f32>(tap2d(c0, ro, kx + 4u * s), tap2d(c0, ro, kx + 5u * s),
+                                       tap2d(c0, ro, kx + 6u * s), tap2d(c0, ro, kx + 7u * s));
+                    let av = a2d(ra, k);
+                    mac_sg8(&acc0, av, b0);
+                    mac_sg8(&acc1, av, b1);
+                    k++;
+                }
+            }
+        }
+    }
+    if (!c0.ok) { return; }
+    let npix = p.oh * p.ow;
+    for (var r = 0u; r < 32u; r++) {
+        let o = r0 + r;
+        if (o >= p.co) { break; }
+        let bo = bias_of(o);
+        let ob = c0.ob + o * npix;
+        for (var j = 0u; j < 4u; j++) {
+            put(ob + j, acc0[r][j] + bo);
+            put(ob + 4u + j, acc1[r][j] + bo);
+        }
+    }
+}
+
+// conv_t2x2 on CPU adapters where 8 | w: each lane owns 8 neighbouring input pixels of one row
+// (a 32×64 block per subgroup), so each weight vec4 feeds twice the multiply-adds of
+// `conv_t2x2_sg8`.
+@compute @workgroup_size(8)
+fn conv_t2x2_sg8w(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let c0 = colt(wid.x * 64u + lane * 8u);
+    let r0 = wid.y * 32u;
+    let npix = p.h * p.w;
+    var acc0: array<vec4<f32>, 32>;
+    var acc1: array<vec4<f32>, 32>;
+    for (var i = 0u; i < 32u; i++) { acc0[i] = vec4<f32>(0.0); acc1[i] = vec4<f32>(0.0); }
+    let xb = select(0u, c0.xb, c0.ok);
+    for (var ch = 0u; ch < p.ci; ch++) {
+        let i = xb + ch * npix;
+        let b0 = select(vec4<f32>(0.0), vec4<f32>(x[i], x[i + 1u], x[i + 2u], x[i + 3u]), c0.ok);
+        let b1 = select(vec4<f32>(0.0), vec4<f32>(x[i + 4u], x[i + 5u], x[i + 6u], x[i + 7u]), c0.ok);
+        let av = at2x2(r0 + lane * 4u, ch);
+        mac_sg8(&acc0, av, b0);
+        mac_sg8(&acc1, av, b1);
+    }
+    if (!c0.ok) { return; }
+    for (var r = 0u; r < 32u; r++) {
+        let rr = r0 + r;
+        if (rr >= 4u * p.co) { break; }
+        let bo = bias_of(rr / 4u);
+        var c = c0;
+        for (var j = 0u; j < 4u; j++) {
+            c.ix = c0.ix + j;
+            store_t(c, rr, acc0[r][j] + bo);
+            c.ix = c0.ix + 4u + j;
+            store_t(c, rr, acc1[r][j] + bo);
         }
     }
 }

@@ -1546,6 +1546,23 @@ fn base_cases(full: bool) -> Vec<Case> {
     ));
     v.push(case(
         "conv",
+        "3x3 p1 +res 1x6x10x12→37 (4 | ow, 8 ∤ ow: 4 sliding columns per lane)",
+        Op::Conv2d {
+            stride: 1,
+            pad: 1,
+            bias: true,
+            residual: true,
+        },
+        vec![
+            inp(&[1, 6, 10, 12]),
+            inp(&[37, 6, 3, 3]),
+            inp(&[37]),
+            inp(&[1, 37, 10, 12]),
+        ],
+        1e-5,
+    ));
+    v.push(case(
+        "conv",
         "3x3 s2 p0 1x5x9x11→33 nobias",
         Op::Conv2d {
             stride: 2,
@@ -2565,6 +2582,32 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
             residual: with_res,
         },
         conv_in,
+        1e-5,
+    ));
+    // A stride-1 conv with 4 | ow, the sliding-tap kernels' case (8 | ow: 8 columns per lane on
+    // CPU adapters, else 4), at any kernel size, padding and output channels (over 32: two row
+    // blocks).
+    let (ks, ms) = ([1usize, 3, 5, 7][r.gen_range(0..4)], r.gen_range(1..12));
+    let ps = r.gen_range(0..=ks / 2);
+    let (hs, wsl) = (r.gen_range(ks..30), 4 * ms + ks - 1 - 2 * ps);
+    let (cis, cos) = (r.gen_range(1..9), r.gen_range(1..45));
+    v.push(case(
+        "conv",
+        format!(
+            "conv2d sliding {nb}x{cis}x{hs}x{wsl} k{ks} p{ps} →{cos} (ow {})",
+            4 * ms
+        ),
+        Op::Conv2d {
+            stride: 1,
+            pad: ps,
+            bias: true,
+            residual: false,
+        },
+        vec![
+            inp(&[nb, cis, hs, wsl]),
+            inp(&[cos, cis, ks, ks]),
+            inp(&[cos]),
+        ],
         1e-5,
     ));
     // A 1×1 convolution on the GEMM path (I and H·W multiples of 4; bias per output channel,

@@ -46,9 +46,23 @@ const CONV2D_SG8: Kernel = Kernel::new(
     Params::LAYOUT,
 )
 .with_dtypes(DTYPES);
+const CONV2D_SG8W: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv2d_sg8w",
+    &[true, true, true, true, false],
+    Params::LAYOUT,
+)
+.with_dtypes(DTYPES);
 const CONV_T2X2_SG8: Kernel = Kernel::new(
     Shader::Conv,
     "conv_t2x2_sg8",
+    &[true, true, true, true, false],
+    Params::LAYOUT,
+)
+.with_dtypes(DTYPES_T);
+const CONV_T2X2_SG8W: Kernel = Kernel::new(
+    Shader::Conv,
+    "conv_t2x2_sg8w",
     &[true, true, true, true, false],
     Params::LAYOUT,
 )
@@ -75,9 +89,11 @@ const CONV_PACK: Kernel = Kernel::new(
     PackParams::LAYOUT,
 )
 .with_dtypes(&[Dt::Wt, Dt::WtPacked]);
-pub(crate) const KERNELS: [Kernel; 5] = [
+pub(crate) const KERNELS: [Kernel; 7] = [
     CONV2D_SG8,
+    CONV2D_SG8W,
     CONV_T2X2_SG8,
+    CONV_T2X2_SG8W,
     CONV2D_TILED,
     CONV_T2X2_TILED,
     CONV_PACK,
@@ -157,8 +173,10 @@ fn packed(gpu: &Gpu, w: &GpuTensor) -> Result<GpuTensor> {
     Ok(out)
 }
 
-/// Rows and columns of the output block one workgroup computes.
+/// Rows and columns of the output block one workgroup computes (`conv2d_sg8w`: `WIDE`
+/// columns).
 const BLOCK: usize = 32;
+const WIDE: usize = 64;
 
 /// The implicit-GEMM variant for this adapter: the subgroup kernel wherever the GEMM picks its
 /// subgroup kernel (CPU adapters with 8-lane subgroups; `SAMATCHER_GEMM` forces either), the
@@ -170,15 +188,38 @@ fn kernels_for(gpu: &Gpu) -> (&'static Kernel, &'static Kernel) {
     }
 }
 
+/// conv2d's kernel and output columns per workgroup: on the subgroup variant the 8-column
+/// form where it applies (8 | ow).
+fn conv2d_kernel(gpu: &Gpu, ow: usize) -> (&'static Kernel, usize) {
+    let k = kernels_for(gpu).0;
+    if std::ptr::eq(k, &CONV2D_SG8) && ow % 8 == 0 {
+        (&CONV2D_SG8W, WIDE)
+    } else {
+        (k, BLOCK)
+    }
+}
+
+/// conv_t2x2's kernel and input columns per workgroup: on the subgroup variant the 8-column
+/// form where it applies (8 | w).
+fn conv_t2x2_kernel(gpu: &Gpu, w: usize) -> (&'static Kernel, usize) {
+    let k = kernels_for(gpu).1;
+    if std::ptr::eq(k, &CONV_T2X2_SG8) && w % 8 == 0 {
+        (&CONV_T2X2_SG8W, WIDE)
+    } else {
+        (k, BLOCK)
+    }
+}
+
 /// Splits the batch chunks of `chunks` further so that `cols_per_item` columns per item fit the
-/// grid's x limit (`BLOCK` columns per workgroup).
+/// grid's x limit (`block` columns per workgroup).
 fn grid_chunks(
     gpu: &Gpu,
     parts: Vec<(usize, usize)>,
     cols_per_item: usize,
+    block: usize,
     op: &str,
 ) -> Result<Vec<(usize, usize)>> {
-    let max_cols = gpu.info.max_workgroups_per_dim as usize * BLOCK;
+    let max_cols = gpu.info.max_workgroups_per_dim as usize * block;
     if cols_per_item > max_cols {
         return Err(Error::Device(format!(
             "{op}: {cols_per_item} output pixels per image exceed the dispatch limit of {max_cols}"
@@ -197,8 +238,8 @@ fn grid_chunks(
     Ok(v)
 }
 
-fn block_grid(gpu: &Gpu, cols: usize, rows: usize, op: &str) -> Result<[u32; 3]> {
-    let g = [cols.div_ceil(BLOCK), rows.div_ceil(BLOCK)];
+fn block_grid(gpu: &Gpu, cols: usize, block: usize, rows: usize, op: &str) -> Result<[u32; 3]> {
+    let g = [cols.div_ceil(block), rows.div_ceil(BLOCK)];
     let maxd = gpu.info.max_workgroups_per_dim as usize;
     if g.iter().any(|&v| v > maxd) {
         return Err(Error::Device(format!(
@@ -258,10 +299,11 @@ pub fn conv2d(
     let ow = (wd + 2 * pad - kw) / stride + 1;
     let w = &packed(gpu, w)?;
     let y = gpu.empty(&[n, co, oh, ow])?;
-    let k = key_with(kernels_for(gpu).0, wt_defines(w.dtype()));
+    let (kern, block) = conv2d_kernel(gpu, ow);
+    let k = key_with(kern, wt_defines(w.dtype()));
     let dummy = gpu.dummy()?;
     let parts = chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")?;
-    for (s, len) in grid_chunks(gpu, parts, oh * ow, "conv2d")? {
+    for (s, len) in grid_chunks(gpu, parts, oh * ow, block, "conv2d")? {
         let p = Params {
             n: len as u32,
             ci: ci as u32,
@@ -286,7 +328,7 @@ pub fn conv2d(
                 range(&y, s * co * oh * ow, len * co * oh * ow, false),
             ],
             bytes_of(&p),
-            block_grid(gpu, len * oh * ow, co, "conv2d")?,
+            block_grid(gpu, len * oh * ow, block, co, "conv2d")?,
         )?;
     }
     Ok(y)
@@ -310,10 +352,11 @@ pub fn conv_transpose2x2(
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
-    let k = key_with(kernels_for(gpu).1, wt_defines(w.dtype()));
+    let (kern, block) = conv_t2x2_kernel(gpu, wd);
+    let k = key_with(kern, wt_defines(w.dtype()));
     let dummy = gpu.dummy()?;
     let parts = chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")?;
-    for (s, len) in grid_chunks(gpu, parts, h * wd, "conv_transpose2x2")? {
+    for (s, len) in grid_chunks(gpu, parts, h * wd, block, "conv_transpose2x2")? {
         let p = Params {
             n: len as u32,
             ci: ci as u32,
@@ -338,7 +381,7 @@ pub fn conv_transpose2x2(
                 range(&y, s * co * 4 * h * wd, len * co * 4 * h * wd, false),
             ],
             bytes_of(&p),
-            block_grid(gpu, len * h * wd, 4 * co, "conv_transpose2x2")?,
+            block_grid(gpu, len * h * wd, block, 4 * co, "conv_transpose2x2")?,
         )?;
     }
     Ok(y)
@@ -351,7 +394,7 @@ pub(crate) fn cost(entry: &str, imm: &[u8], _groups: [u32; 3]) -> Work {
     };
     let f = |v: u32| v as f64;
     Work::flops(match entry {
-        "conv_t2x2_sg8" | "conv_t2x2_tiled" => {
+        "conv_t2x2_sg8" | "conv_t2x2_sg8w" | "conv_t2x2_tiled" => {
             2.0 * f(p.n) * f(p.co) * 4.0 * f(p.h) * f(p.w) * f(p.ci)
         }
         _ => 2.0 * f(p.n) * f(p.co) * f(p.oh) * f(p.ow) * f(p.ci) * f(p.kh) * f(p.kw),
