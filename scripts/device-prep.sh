@@ -54,10 +54,16 @@ case "${1:-}" in
   hide)
     mkdir -p "$(dirname "$EXCLUDE")"
     touch "$EXCLUDE"
-    grep -qxF "$MARK" "$EXCLUDE" || {
-      echo "$MARK" >>"$EXCLUDE"
-      for p in "${HIDE[@]}"; do echo "/$p/" >>"$EXCLUDE"; done
-    }
+    if grep -qxF "$MARK" "$EXCLUDE"; then
+      echo "device-prep: already hidden; travel size $(( $(travel_bytes) / 1048576 )) MiB" >&2
+      exit 0
+    fi
+    if [ -n "$(git diff --cached --name-only)" ]; then
+      echo "device-prep: FAILED: staged changes present; commit or unstage them first (restore resets the index of the hidden paths)" >&2
+      exit 1
+    fi
+    echo "$MARK" >>"$EXCLUDE"
+    for p in "${HIDE[@]}"; do echo "/$p/" >>"$EXCLUDE"; done
     git rm -r -q --cached -- "${HIDE[@]}"
     echo "device-prep: hidden ${HIDE[*]} (still on disk); travel size $(( $(travel_bytes) / 1048576 )) MiB. Run 'restore' afterwards." >&2
     ;;
