@@ -192,7 +192,7 @@ fn kernels_for(gpu: &Gpu) -> (&'static Kernel, &'static Kernel) {
 /// form where it applies (8 | ow).
 fn conv2d_kernel(gpu: &Gpu, ow: usize) -> (&'static Kernel, usize) {
     let k = kernels_for(gpu).0;
-    if std::ptr::eq(k, &CONV2D_SG8) && ow % 8 == 0 {
+    if std::ptr::eq(k, &CONV2D_SG8) && ow.is_multiple_of(8) {
         (&CONV2D_SG8W, WIDE)
     } else {
         (k, BLOCK)
@@ -203,7 +203,7 @@ fn conv2d_kernel(gpu: &Gpu, ow: usize) -> (&'static Kernel, usize) {
 /// form where it applies (8 | w).
 fn conv_t2x2_kernel(gpu: &Gpu, w: usize) -> (&'static Kernel, usize) {
     let k = kernels_for(gpu).1;
-    if std::ptr::eq(k, &CONV_T2X2_SG8) && w % 8 == 0 {
+    if std::ptr::eq(k, &CONV_T2X2_SG8) && w.is_multiple_of(8) {
         (&CONV_T2X2_SG8W, WIDE)
     } else {
         (k, BLOCK)
