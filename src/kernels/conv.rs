@@ -1,6 +1,6 @@
 //! `shaders/conv_gemm.wgsl`: Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW) as implicit GEMMs
-//! (operands gathered on the fly, no im2col buffer), in a subgroup variant for CPU adapters and
-//! a workgroup variant for GPUs. Split over the batch when a tensor exceeds the binding limit
+//! (operands gathered on the fly, no im2col buffer), in a subgroup variant for CPU adapters (8
+//! columns per lane where the width allows: `*_sg8w`) and a workgroup variant for GPUs. Split over the batch when a tensor exceeds the binding limit
 //! or the grid limit. conv2d reads its weight k-major ([`Layout::ConvKMajor`]): the model's
 //! weights are packed on the host at load ([`upload_packed`] via `upload_param`), a dense weight
 //! is packed on the device (`shaders/conv_pack.wgsl`) before the product.
@@ -173,7 +173,7 @@ fn packed(gpu: &Gpu, w: &GpuTensor) -> Result<GpuTensor> {
     Ok(out)
 }
 
-/// Rows and columns of the output block one workgroup computes (`conv2d_sg8w`: `WIDE`
+/// Rows and columns of the output block one workgroup computes (the `*_sg8w` kernels: `WIDE`
 /// columns).
 const BLOCK: usize = 32;
 const WIDE: usize = 64;
