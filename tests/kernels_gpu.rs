@@ -564,7 +564,13 @@ fn every_attention_variant_matches_cpu() {
                 println!("{}: refused ({})", o.label, o.note);
             }
         }
-        // Every case must really run the forced variant.
+        // Every case runs the forced variant, except where that variant has no kernel for the
+        // case's head dim on this adapter (its rows or tiles exceed the workgroup memory, e.g.
+        // the subgroup kernel at head dim 128 in 32 KiB): it then falls back to the scalar
+        // kernel, which `validate` reports as "not supported here". Those limits only grow
+        // with the head dim, so every served head dim lies below every refused one, and the
+        // model's head dims (≤ 72, the packed windows above) are always served.
+        let (mut served, mut refused) = (Vec::new(), Vec::new());
         for c in &list {
             let dh = match c.op {
                 samatcher::validate::Op::Attention { dh, .. }
@@ -572,12 +578,23 @@ fn every_attention_variant_matches_cpu() {
                 | samatcher::validate::Op::CrossAttention { dh, .. } => dh,
                 _ => unreachable!("attention cases only"),
             };
-            assert_eq!(
-                samatcher::kernels::attention::variant(&g, dh).choice(),
-                v,
-                "{}",
-                c.label
-            );
+            let got = samatcher::kernels::attention::variant(&g, dh).choice();
+            if got == v {
+                served.push(dh);
+            } else {
+                assert_eq!(got, AttnChoice::Scalar, "{}: forced {name}", c.label);
+                refused.push(dh);
+            }
+        }
+        if let (Some(hi), Some(lo)) = (served.iter().max(), refused.iter().min()) {
+            assert!(hi < lo, "{name}: head dim {lo} falls back while {hi} runs");
+        }
+        assert!(
+            refused.iter().all(|&d| d > 72),
+            "{name}: a model head dim falls back: {refused:?}"
+        );
+        if !refused.is_empty() {
+            println!("attention variant {name}: head dims {refused:?} not supported here (scalar)");
         }
         println!("attention variant {name} (device-wide): seed {s}");
         run_all(&g, &list, s);
