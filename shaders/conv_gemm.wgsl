@@ -207,7 +207,7 @@ fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocatio
 // conv2d on CPU adapters where 8 | ow: each lane owns 8 neighbouring output pixels of one row
 // (a 32×64 block per subgroup, two accumulator blocks), so each weight vec4 — 4 gathered
 // components per k, the loads that dominate — feeds twice the multiply-adds of `conv2d_sg8`
-// (1.4× faster at the decoder's 3×3 shapes on llvmpipe). The 8 columns share one input row:
+// (timings: the README's performance section). The 8 columns share one input row:
 // with stride 1 their taps slide along it (one new input value per kx step), otherwise each
 // kx step gathers the 8 taps kx + stride·j. With 8 | ow a lane's columns are all in or all
 // out of the batch.

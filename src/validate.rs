@@ -580,7 +580,7 @@ pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
 }
 
 /// The head dim of an attention op, `None` for other ops.
-fn attn_head_dim(op: &Op) -> Option<usize> {
+pub fn attn_head_dim(op: &Op) -> Option<usize> {
     match op {
         Op::Attention { dh, .. }
         | Op::WindowAttention { dh, .. }

@@ -572,12 +572,7 @@ fn every_attention_variant_matches_cpu() {
         // model's head dims (≤ 72, the packed windows above) are always served.
         let (mut served, mut refused) = (Vec::new(), Vec::new());
         for c in &list {
-            let dh = match c.op {
-                samatcher::validate::Op::Attention { dh, .. }
-                | samatcher::validate::Op::WindowAttention { dh, .. }
-                | samatcher::validate::Op::CrossAttention { dh, .. } => dh,
-                _ => unreachable!("attention cases only"),
-            };
+            let dh = samatcher::validate::attn_head_dim(&c.op).expect("attention cases only");
             let got = samatcher::kernels::attention::variant(&g, dh).choice();
             if got == v {
                 served.push(dh);

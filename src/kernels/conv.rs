@@ -1,9 +1,10 @@
 //! `shaders/conv_gemm.wgsl`: Conv2d and ConvTranspose2d 2×2 stride 2 (NCHW) as implicit GEMMs
 //! (operands gathered on the fly, no im2col buffer), in a subgroup variant for CPU adapters (8
-//! columns per lane where the width allows: `*_sg8w`) and a workgroup variant for GPUs. Split over the batch when a tensor exceeds the binding limit
-//! or the grid limit. conv2d reads its weight k-major ([`Layout::ConvKMajor`]): the model's
-//! weights are packed on the host at load ([`upload_packed`] via `upload_param`), a dense weight
-//! is packed on the device (`shaders/conv_pack.wgsl`) before the product.
+//! columns per lane where the width allows: `*_sg8w`) and a workgroup variant for GPUs. Split
+//! over the batch when a tensor exceeds the binding limit or the grid limit. conv2d reads its
+//! weight k-major ([`Layout::ConvKMajor`]): the model's weights are packed on the host at load
+//! ([`upload_packed`] via `upload_param`), a dense weight is packed on the device
+//! (`shaders/conv_pack.wgsl`) before the product.
 
 use super::{bytes_of, chunks, grid, key_with, params, range, whole, wt_defines, Dt, Kernel};
 use crate::backend::TensorLike;
@@ -39,48 +40,23 @@ params! { PackParams {
 const DTYPES: &[Dt] = &[Dt::F32, Dt::WtPacked, Dt::F32, Dt::F32, Dt::F32];
 const DTYPES_T: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
 
-const CONV2D_SG8: Kernel = Kernel::new(
-    Shader::Conv,
-    "conv2d_sg8",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
-const CONV2D_SG8W: Kernel = Kernel::new(
-    Shader::Conv,
-    "conv2d_sg8w",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
-const CONV_T2X2_SG8: Kernel = Kernel::new(
-    Shader::Conv,
-    "conv_t2x2_sg8",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES_T);
-const CONV_T2X2_SG8W: Kernel = Kernel::new(
-    Shader::Conv,
-    "conv_t2x2_sg8w",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES_T);
-const CONV2D_TILED: Kernel = Kernel::new(
-    Shader::Conv,
-    "conv2d_tiled",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES);
-const CONV_T2X2_TILED: Kernel = Kernel::new(
-    Shader::Conv,
-    "conv_t2x2_tiled",
-    &[true, true, true, true, false],
-    Params::LAYOUT,
-)
-.with_dtypes(DTYPES_T);
+/// One entry point of `conv_gemm.wgsl`: input, weight, bias and residual read, output written.
+const fn conv_entry(entry: &'static str, dtypes: &'static [Dt]) -> Kernel {
+    Kernel::new(
+        Shader::Conv,
+        entry,
+        &[true, true, true, true, false],
+        Params::LAYOUT,
+    )
+    .with_dtypes(dtypes)
+}
+
+const CONV2D_SG8: Kernel = conv_entry("conv2d_sg8", DTYPES);
+const CONV2D_SG8W: Kernel = conv_entry("conv2d_sg8w", DTYPES);
+const CONV_T2X2_SG8: Kernel = conv_entry("conv_t2x2_sg8", DTYPES_T);
+const CONV_T2X2_SG8W: Kernel = conv_entry("conv_t2x2_sg8w", DTYPES_T);
+const CONV2D_TILED: Kernel = conv_entry("conv2d_tiled", DTYPES);
+const CONV_T2X2_TILED: Kernel = conv_entry("conv_t2x2_tiled", DTYPES_T);
 /// Dense `(O, K)` weight (`WT`) → packed (`WT`).
 const CONV_PACK: Kernel = Kernel::new(
     Shader::ConvPack,
