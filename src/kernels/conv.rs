@@ -164,25 +164,19 @@ fn kernels_for(gpu: &Gpu) -> (&'static Kernel, &'static Kernel) {
     }
 }
 
-/// conv2d's kernel and output columns per workgroup: on the subgroup variant the 8-column
-/// form where it applies (8 | ow).
-fn conv2d_kernel(gpu: &Gpu, ow: usize) -> (&'static Kernel, usize) {
-    let k = kernels_for(gpu).0;
-    if std::ptr::eq(k, &CONV2D_SG8) && ow.is_multiple_of(8) {
-        (&CONV2D_SG8W, WIDE)
+/// The kernel and columns per workgroup for a product whose columns run along rows `width`
+/// wide: the subgroup kernel `sg`'s 8-column form `sg_wide` where `chosen` is `sg` and
+/// 8 | width (conv2d: output width; conv_t2x2: input width), else `chosen` itself.
+fn with_width(
+    chosen: &'static Kernel,
+    sg: &'static Kernel,
+    sg_wide: &'static Kernel,
+    width: usize,
+) -> (&'static Kernel, usize) {
+    if std::ptr::eq(chosen, sg) && width.is_multiple_of(8) {
+        (sg_wide, WIDE)
     } else {
-        (k, BLOCK)
-    }
-}
-
-/// conv_t2x2's kernel and input columns per workgroup: on the subgroup variant the 8-column
-/// form where it applies (8 | w).
-fn conv_t2x2_kernel(gpu: &Gpu, w: usize) -> (&'static Kernel, usize) {
-    let k = kernels_for(gpu).1;
-    if std::ptr::eq(k, &CONV_T2X2_SG8) && w.is_multiple_of(8) {
-        (&CONV_T2X2_SG8W, WIDE)
-    } else {
-        (k, BLOCK)
+        (chosen, BLOCK)
     }
 }
 
@@ -275,7 +269,7 @@ pub fn conv2d(
     let ow = (wd + 2 * pad - kw) / stride + 1;
     let w = &packed(gpu, w)?;
     let y = gpu.empty(&[n, co, oh, ow])?;
-    let (kern, block) = conv2d_kernel(gpu, ow);
+    let (kern, block) = with_width(kernels_for(gpu).0, &CONV2D_SG8, &CONV2D_SG8W, ow);
     let k = key_with(kern, wt_defines(w.dtype()));
     let dummy = gpu.dummy()?;
     let parts = chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")?;
@@ -328,7 +322,7 @@ pub fn conv_transpose2x2(
     let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
-    let (kern, block) = conv_t2x2_kernel(gpu, wd);
+    let (kern, block) = with_width(kernels_for(gpu).1, &CONV_T2X2_SG8, &CONV_T2X2_SG8W, wd);
     let k = key_with(kern, wt_defines(w.dtype()));
     let dummy = gpu.dummy()?;
     let parts = chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")?;
