@@ -6,6 +6,7 @@ pub mod cli;
 pub mod convert;
 pub mod cpu;
 pub mod decode;
+pub mod env;
 pub mod error;
 pub mod eval;
 pub mod finite;

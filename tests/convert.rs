@@ -662,7 +662,7 @@ fn refuses_models_that_cannot_run() {
     );
     o.config = Some(config_file("tiny"));
     let e = convert(&o).unwrap_err().to_string();
-    assert!(e.contains("one of the inputs"), "{e}");
+    assert!(e.contains("would destroy that input"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

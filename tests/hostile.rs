@@ -12,125 +12,11 @@
 mod support;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use samatcher::model::random::random_weights;
-use samatcher::model::{Config, SingleAttn};
-
-const EXE: &str = env!("CARGO_BIN_EXE_samatcher");
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("samatcher-hostile-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// Waits for `child` at most `secs`; a hang is a test failure (the child is killed).
-fn wait_bounded(mut child: Child, secs: u64, what: &str) -> Output {
-    let t0 = Instant::now();
-    loop {
-        if child.try_wait().unwrap().is_some() {
-            return child.wait_with_output().unwrap();
-        }
-        if t0.elapsed() > Duration::from_secs(secs) {
-            let _ = child.kill();
-            let o = child.wait_with_output().unwrap();
-            panic!(
-                "{what}: still running after {secs} s (a hang); stderr: {}",
-                String::from_utf8_lossy(&o.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-fn run(args: &[&str], secs: u64) -> Output {
-    let child = Command::new(EXE)
-        .args(args)
-        .env("SAMATCHER_BACKEND", "vulkan")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    wait_bounded(child, secs, &args.join(" "))
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn fails_with(args: &[&str], needle: &str) {
-    let o = run(args, 60);
-    assert!(
-        !o.status.success(),
-        "{args:?} must fail; stdout {}",
-        stdout(&o)
-    );
-    assert!(
-        stderr(&o).contains(needle),
-        "{args:?}: expected `{needle}` in: {}",
-        stderr(&o)
-    );
-}
-
-fn tiny_cfg() -> Config {
-    Config::from_json(include_str!("../configs/tiny.json")).unwrap()
-}
-
-/// The seeded random tiny model as a safetensors file (optionally with one poisoned weight).
-fn tiny_model(dir: &Path, poison: Option<f32>) -> PathBuf {
-    let cfg = tiny_cfg();
-    let f = random_weights(&cfg, 7, SingleAttn::Dot).unwrap();
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (i, n) in f.names().enumerate() {
-        let mut t = f.get(n).unwrap().unwrap();
-        if i == 3 {
-            if let Some(v) = poison {
-                t.data[0] = v;
-            }
-        }
-        tensors.push((
-            n.to_string(),
-            t.shape.clone(),
-            t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-        ));
-    }
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(n, s, b)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                    .unwrap(),
-            )
-        })
-        .collect();
-    let path = dir.join(if poison.is_some() {
-        "poisoned.safetensors"
-    } else {
-        "tiny.safetensors"
-    });
-    safetensors::serialize_to_file(views, Some(f.metadata().clone()), &path).unwrap();
-    path
-}
-
-fn png(path: &Path, w: u32, h: u32, seed: u32) {
-    let img = image::RgbImage::from_fn(w, h, |x, y| {
-        image::Rgb([
-            (x * 7 + seed * 31) as u8,
-            (y * 5 + seed * 17) as u8,
-            ((x ^ y) + seed) as u8,
-        ])
-    });
-    img.save(path).unwrap();
-}
+use samatcher::model::Config;
+use support::cli::*;
 
 #[cfg(unix)]
 fn mkfifo(p: &Path) {
@@ -359,7 +245,10 @@ impl BatchDir {
         let (mut done, mut partial) = (Vec::new(), Vec::new());
         for e in std::fs::read_dir(&self.out).into_iter().flatten().flatten() {
             let n = e.file_name().to_string_lossy().into_owned();
-            if n.starts_with(".partial-") {
+            if n.starts_with(".partial-")
+                || n.starts_with(".samatcher-tmp-")
+                || n.starts_with(".samatcher-stage-")
+            {
                 partial.push(n);
             } else if e.path().is_dir() {
                 assert!(e.path().join("result.json").is_file(), "{n} is incomplete");
@@ -407,7 +296,13 @@ fn batch_keys_resume_lock_and_stale_stages() {
         "2.png 1.png\n1.png 2.png\n1.png 2.png\n1.png 2-000001.png\n",
     )
     .unwrap();
-    // A stale stage of a dead process (pid above Linux's pid_max) is removed on start.
+    // A stale temporary file of a dead process (pid above Linux's pid_max) is removed on start;
+    // a user's folder that merely looks like an old stage name is not.
+    std::fs::write(
+        b.out.join(".samatcher-tmp-4194999-0-covis-failures.txt"),
+        b"x",
+    )
+    .unwrap();
     std::fs::create_dir_all(b.out.join(".partial-x-y-0-4194999")).unwrap();
     let o = b.run();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -417,7 +312,13 @@ fn batch_keys_resume_lock_and_stale_stages() {
         stdout(&o)
     );
     let (done, partial) = b.folders();
-    assert_eq!((done.len(), partial.len()), (3, 0), "{done:?} {partial:?}");
+    assert_eq!(done.len(), 3, "{done:?}");
+    assert_eq!(
+        partial,
+        [".partial-x-y-0-4194999"],
+        "only the engine's stale temp goes"
+    );
+    std::fs::remove_dir_all(b.out.join(".partial-x-y-0-4194999")).unwrap();
     // A folder holding another pair's result is not taken as done.
     let victim = b.out.join(&pairs[0].key).join("result.json");
     let t = std::fs::read_to_string(&victim).unwrap();
@@ -425,7 +326,7 @@ fn batch_keys_resume_lock_and_stale_stages() {
     let o = b.run();
     assert!(!o.status.success());
     assert!(
-        stderr(&o).contains("is the result of the pair"),
+        stderr(&o).contains("computed with other options: images"),
         "{}",
         stderr(&o)
     );

@@ -87,7 +87,8 @@ fn config(json: serde_json::Value) -> Config {
 
 /// A representative set of configs the schema accepts: the tiny golden config, a small one,
 /// and odd ones (non-power-of-two sizes, unshifted fuser windows, three double stages, fewer
-/// head entries than stages, the paper variants, unknown fields).
+/// head entries than stages, the paper variants). An unknown field is refused at every level
+/// (`model::config` tests).
 fn accepted_configs() -> Vec<(&'static str, serde_json::Value)> {
     let tiny: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.json"))
@@ -111,8 +112,7 @@ fn accepted_configs() -> Vec<(&'static str, serde_json::Value)> {
         "d_model": 16,
         "fuser": {"double_depths": [3, 1, 1], "single_depths": [2],
                   "num_heads": [2, 4], "window_size": 3},
-        "paper_variant": {"view_aware_rope": true, "double_stage0_sequential": true},
-        "a_field_this_engine_does_not_know": [1, 2]
+        "paper_variant": {"view_aware_rope": true, "double_stage0_sequential": true}
     });
     let unshifted = serde_json::json!({
         "image_size": 64,

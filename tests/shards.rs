@@ -4,7 +4,8 @@
 //! * `result.json`'s `timings_ms` (wall-clock milliseconds of that run) — compared with it
 //!   removed, every other field equal;
 //! * the batch lock files `.samatcher-batch[-i-of-n].lock`, named by shard on purpose (one
-//!   writer per shard) — listed separately and checked by name.
+//!   writer per shard) — listed separately and checked by name — and each pair folder's lock
+//!   file `.samatcher.lock` (it holds the writer's pid).
 
 mod support;
 
@@ -32,8 +33,8 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
 }
 
 fn is_lock(p: &Path) -> bool {
-    let n = p.to_string_lossy();
-    n.starts_with(".samatcher-batch") && n.ends_with(".lock")
+    let n = p.file_name().unwrap_or_default().to_string_lossy();
+    (n.starts_with(".samatcher-batch") && n.ends_with(".lock")) || n == ".samatcher.lock"
 }
 
 fn covis(model: &Path, out: &Path) -> std::process::Child {
@@ -121,7 +122,7 @@ fn two_shards_equal_the_unsharded_run() {
     let (a, b) = (files(&full), files(&sharded));
     let locks = |m: &BTreeMap<PathBuf, Vec<u8>>| -> Vec<String> {
         m.keys()
-            .filter(|p| is_lock(p))
+            .filter(|p| is_lock(p) && p.components().count() == 1)
             .map(|p| p.display().to_string())
             .collect()
     };

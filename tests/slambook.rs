@@ -232,7 +232,7 @@ fn aucs(d: &Path, matcher: &dyn Matcher, guided: bool, mode: Mode) -> [f64; 3] {
         .map(|p| {
             let a = load_rgb(&d.join(&p.name0)).unwrap();
             let b = load_rgb(&d.join(&p.name1)).unwrap();
-            let pm = matcher.for_pair(&p.key()).unwrap();
+            let pm = matcher.for_pair(&p.file_keys()).unwrap();
             let m = pm.as_deref().unwrap_or(matcher);
             let matches = if guided {
                 let region = src.region(p, &a, &b).unwrap();

@@ -238,6 +238,7 @@ fn epipolar_precision_and_metrics_against_analytic_values() {
         k1: s.k1,
         t_0to1: s.t,
         index: 0,
+        shared_stem_key: false,
     };
     let m = PairMatches {
         mkpts0: s.mk0.clone(),

@@ -6,8 +6,10 @@ use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
-use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
-use crate::pipeline::output::{write_atomic, write_pair, write_pair_staged, RunInfo};
+use crate::pipeline::engine::{
+    sha256_file, Covis, CovisOpts, Engine, EngineBackend, Model, Timings,
+};
+use crate::pipeline::output::{sha256_hex, write_atomic, write_pair, PairDir, RunInfo};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -156,31 +158,51 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
     }
 }
 
+/// SHA-256 of the model config in force (its JSON), recorded with every result.
+pub fn config_sha256<B: EngineBackend>(model: &Model<B>) -> String {
+    sha256_hex(model.net.config().to_json().as_bytes())
+}
+
 fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
     let opts = CovisOpts {
         stride: a.stride,
         bgr: a.bgr,
         ..Default::default()
     };
-    let model = e.load_model(&a.model, load_cfg(&a.config)?)?;
-    let info = |images: [String; 2]| RunInfo {
-        images,
-        model: &model.info,
-        adapter: e.adapter(),
-        backend: e.be.kind(),
-        stride: a.stride,
-        bgr: a.bgr,
-    };
     if let Some(pf) = &a.pairs {
+        let model = e.load_model(&a.model, load_cfg(&a.config)?)?;
         let root = a.images.clone().unwrap_or_else(|| PathBuf::from("."));
-        return batch(&e, &model, &opts, a, pf, &root, &info);
+        return batch(e, &model, &opts, a, pf, &root);
     }
     let (Some(p0), Some(p1)) = (&a.img0, &a.img1) else {
         return Err(Error::Config("covis needs IMG0 IMG1 or --pairs".into()));
     };
+    let inputs: Vec<(&str, &Path)> = [("--model", a.model.as_path()), ("IMG0", p0), ("IMG1", p1)]
+        .into_iter()
+        .chain(a.config.as_deref().map(|c| ("--config", c)))
+        .collect();
+    for f in crate::pipeline::output::PAIR_FILES {
+        crate::fsutil::write::refuse_input_as_output(&a.out.out.join(f), &inputs)?;
+    }
+    // The folder is ours from before the forward until its result is written.
+    let dir = PairDir::lock(&a.out.out)?;
+    let model = e.load_model(&a.model, load_cfg(&a.config)?)?;
+    let sha = [sha256_file(p0)?, sha256_file(p1)?];
     let (c, d) = e.run_paths(&model, p0, p1, &opts)?;
-    let ri = info([p0.display().to_string(), p1.display().to_string()]);
-    write_pair(&a.out.out, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
+    let ri = RunInfo {
+        images: [p0.display().to_string(), p1.display().to_string()],
+        image_root: None,
+        image_sha256: sha,
+        model: &model.info,
+        config_sha256: config_sha256(&model),
+        adapter: e.adapter(),
+        backend: e.be.kind(),
+        precision: e.be.precision_name(),
+        stride: a.stride,
+        bgr: a.bgr,
+        raw: a.raw,
+    };
+    dir.write(&c, [&d[0].rgb, &d[1].rgb], &ri)?;
     println!(
         "{} on {} → {}",
         model.info.label,
@@ -192,14 +214,29 @@ fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
     Ok(())
 }
 
-fn batch<'a, B: EngineBackend>(
+/// SHA-256 of each image file, computed once per name.
+struct ImageHashes<'r> {
+    root: &'r Path,
+    known: std::collections::HashMap<String, Option<String>>,
+}
+
+impl ImageHashes<'_> {
+    fn get(&mut self, name: &str) -> Option<String> {
+        let root = self.root;
+        self.known
+            .entry(name.to_string())
+            .or_insert_with(|| sha256_file(&root.join(name)).ok())
+            .clone()
+    }
+}
+
+fn batch<B: EngineBackend>(
     e: &Engine<B>,
     model: &Model<B>,
     opts: &CovisOpts,
     a: &CovisArgs,
     pf: &Path,
     root: &Path,
-    info: &dyn Fn([String; 2]) -> RunInfo<'a>,
 ) -> Result<()> {
     let b = batch::read_batch(pf)?;
     let (mut pairs, bad) = (b.pairs, b.bad);
@@ -210,15 +247,40 @@ fn batch<'a, B: EngineBackend>(
     let _lock = batch::lock_out_dir(&a.out.out, shard)?;
     let stale = batch::clean_stale(&a.out.out);
     if stale > 0 {
-        println!("removed {stale} stale partial output(s) of earlier, killed runs");
+        println!("removed {stale} stale temporary file(s) of earlier, killed runs");
     }
     for (line, first) in &b.repeats {
         println!("note: line {line} repeats the pair of line {first} (computed once)");
     }
-    let model_js = serde_json::to_value(&model.info).map_err(|e| Error::Other(e.to_string()))?;
+    // The image root as recorded: absolute, so another root is another run.
+    let root_abs = std::fs::canonicalize(root)
+        .map_err(|e| Error::Input(format!("--images {}: {e}", root.display())))?;
+    let cfg_sha = config_sha256(model);
+    let mut hashes = ImageHashes {
+        root,
+        known: Default::default(),
+    };
+    let info = |p: &BatchPair, sha: [String; 2]| RunInfo {
+        images: [p.name0.clone(), p.name1.clone()],
+        image_root: Some(root_abs.display().to_string()),
+        image_sha256: sha,
+        model: &model.info,
+        config_sha256: cfg_sha.clone(),
+        adapter: e.adapter(),
+        backend: e.be.kind(),
+        precision: e.be.precision_name(),
+        stride: a.stride,
+        bgr: a.bgr,
+        raw: a.raw,
+    };
     let mut todo: Vec<&BatchPair> = Vec::new();
     for p in &pairs {
-        match batch::done_state(&a.out.out.join(&p.key), p, &model_js) {
+        // A pair whose image cannot be read now is not done (it fails below, with the reason).
+        let (Some(h0), Some(h1)) = (hashes.get(&p.name0), hashes.get(&p.name1)) else {
+            todo.push(p);
+            continue;
+        };
+        match batch::done_state(&a.out.out.join(&p.key), &info(p, [h0, h1]).record()) {
             Done::Yes => {}
             Done::No => todo.push(p),
             Done::Other(m) => {
@@ -250,16 +312,21 @@ fn batch<'a, B: EngineBackend>(
             break;
         }
         pb.set_message(p.key.clone());
-        let r = e
-            .run_paths(model, &root.join(&p.name0), &root.join(&p.name1), opts)
-            .and_then(|(c, d)| {
-                if batch::interrupted() != 0 {
-                    return Err(Error::Other("interrupted".into()));
-                }
-                let ri = info([p.name0.clone(), p.name1.clone()]);
-                write_pair_staged(&a.out.out, &p.key, &c, [&d[0].rgb, &d[1].rgb], &ri, a.raw)?;
-                Ok(c.timings)
-            });
+        let (p0, p1) = (root.join(&p.name0), root.join(&p.name1));
+        let r = (|| {
+            let sha = [sha256_file(&p0)?, sha256_file(&p1)?];
+            let (c, d) = e.run_paths(model, &p0, &p1, opts)?;
+            if batch::interrupted() != 0 {
+                return Err(Error::Other("interrupted".into()));
+            }
+            write_pair(
+                &a.out.out.join(&p.key),
+                &c,
+                [&d[0].rgb, &d[1].rgb],
+                &info(p, sha),
+            )?;
+            Ok(c.timings)
+        })();
         match r {
             Ok(t) => {
                 ok += 1;
@@ -394,13 +461,18 @@ fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
             "examples/images/slambook_1.png".into(),
             "examples/images/slambook_3.png".into(),
         ],
+        image_root: None,
+        image_sha256: [sha256_hex(DEMO0), sha256_hex(DEMO1)],
         model: &model.info,
+        config_sha256: config_sha256(&model),
         adapter: e.adapter(),
         backend: e.be.kind(),
+        precision: e.be.precision_name(),
         stride: opts.stride,
         bgr: opts.bgr,
+        raw: false,
     };
-    write_pair(&a.out, &c, [&d0.rgb, &d1.rgb], &ri, false)?;
+    write_pair(&a.out, &c, [&d0.rgb, &d1.rgb], &ri)?;
     println!("wrote {}", a.out.display());
     if a.model.is_none() {
         println!("(random weights: the outputs above are not meaningful)");

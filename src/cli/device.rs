@@ -467,7 +467,7 @@ fn bench_weights(m: &str, a: &BenchArgs) -> Result<(WeightFile, Option<Config>)>
         let bytes = crate::pipeline::output::f32_safetensors(&tensors, Some(meta))
             .map_err(|e| Error::Other(format!("writing {}: {e}", path.display())))?;
         drop(tensors);
-        std::fs::write(path, bytes).map_err(|e| Error::io(path, e))?;
+        crate::fsutil::write::write_atomic(path, &bytes)?;
         say!(a.json, "  wrote the random weights to {}", path.display());
     }
     Ok((f, Some(c)))
@@ -767,6 +767,12 @@ fn precision_memory(
 
 pub fn forward(a: &ForwardArgs) -> Result<()> {
     crate::fsutil::prepare_out_file(&a.output)?;
+    let inputs: Vec<(&str, &std::path::Path)> =
+        [("--model", a.model.as_path()), ("--inputs", &a.inputs)]
+            .into_iter()
+            .chain(a.config.as_deref().map(|c| ("--config", c)))
+            .collect();
+    crate::fsutil::write::refuse_input_as_output(&a.output, &inputs)?;
     if a.cpu {
         a.precision.check_cpu()?;
     }
@@ -834,7 +840,7 @@ fn run_forward<B: Backend>(
     );
     let bytes = crate::pipeline::output::f32_safetensors(&tensors, Some(meta))
         .map_err(|e| Error::Other(format!("writing {}: {e}", a.output.display())))?;
-    std::fs::write(&a.output, bytes).map_err(|e| Error::io(&a.output, e))?;
+    crate::fsutil::write::write_atomic(&a.output, &bytes)?;
     println!(
         "{}: forward {:.1} ms, wrote {} tensors to {}",
         be.name(),

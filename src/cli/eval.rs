@@ -5,6 +5,7 @@ use crate::eval::covis::{mask_box, mask_iou};
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::eval::metrics::{summarize, PairEval, Summary};
 use crate::eval::pose::PoseOpts;
+use crate::fsutil::write::write_atomic;
 use crate::guide::filter::PostFilter;
 use crate::guide::image::{load_rgb, Image};
 use crate::guide::matcher::{Matcher, MatcherArgs};
@@ -236,7 +237,7 @@ pub fn run_with(
             .map(|p| {
                 let t0 = Instant::now();
                 let r = load_pair(&args.images, p).and_then(|(a, b)| {
-                    let pm = matcher.for_pair(&p.key())?;
+                    let pm = matcher.for_pair(&p.file_keys())?;
                     baseline_match(&a, &b, pm.as_deref().unwrap_or(matcher), &bo)
                 });
                 pb.inc(1);
@@ -286,7 +287,7 @@ pub fn run_with(
                 let t0 = Instant::now();
                 let r = load_pair(&args.images, p).and_then(|(a, b)| {
                     let region = src.region(p, &a, &b)?;
-                    let pm = matcher.for_pair(&p.key())?;
+                    let pm = matcher.for_pair(&p.file_keys())?;
                     let m = pm.as_deref().unwrap_or(matcher);
                     guided_match(&a, &b, &region, &p.dataset(), m, &go)
                 });
@@ -413,14 +414,14 @@ pub fn markdown(r: &EvalReport) -> String {
 }
 
 /// Write metrics.md, metrics.json and per-method pairs.jsonl under `out`.
+/// Every file is written atomically ([`write_atomic`]); match files are named by the unique pair
+/// key ([`crate::fsutil::pair_key`]).
 pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let md = markdown(r);
-    let p = out.join("metrics.md");
-    std::fs::write(&p, &md).map_err(|e| Error::io(&p, e))?;
-    let p = out.join("metrics.json");
+    write_atomic(&out.join("metrics.md"), md.as_bytes())?;
     let js = serde_json::to_string_pretty(r).map_err(|e| Error::Other(e.to_string()))?;
-    std::fs::write(&p, js).map_err(|e| Error::io(&p, e))?;
+    write_atomic(&out.join("metrics.json"), js.as_bytes())?;
     for m in &r.methods {
         let dir = out.join(m.name.replace(['/', '@', '+'], "_"));
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -429,19 +430,13 @@ pub fn write_report(out: &Path, r: &EvalReport, args: &EvalArgs) -> Result<()> {
             lines.push_str(&serde_json::to_string(rec).map_err(|e| Error::Other(e.to_string()))?);
             lines.push('\n');
         }
-        let p = dir.join("pairs.jsonl");
-        std::fs::write(&p, lines).map_err(|e| Error::io(&p, e))?;
+        write_atomic(&dir.join("pairs.jsonl"), lines.as_bytes())?;
         if args.save_matches {
             for rec in &m.pairs {
                 let Some(mm) = &rec.matches else { continue };
-                let key = format!(
-                    "{}-{}",
-                    crate::fsutil::stem(&rec.eval.name0),
-                    crate::fsutil::stem(&rec.eval.name1)
-                );
-                let p = dir.join(format!("{key}.json"));
+                let key = crate::fsutil::pair_key(&rec.eval.name0, &rec.eval.name1);
                 let js = serde_json::to_string(mm).map_err(|e| Error::Other(e.to_string()))?;
-                std::fs::write(&p, js).map_err(|e| Error::io(&p, e))?;
+                write_atomic(&dir.join(format!("{key}.json")), js.as_bytes())?;
             }
         }
     }
@@ -489,7 +484,7 @@ pub fn report_failures(out: &Path, r: &EvalReport) -> Result<()> {
         let _ = std::fs::remove_file(&log);
         return Ok(());
     }
-    crate::pipeline::output::write_atomic(&log, (lines.join("\n") + "\n").as_bytes())?;
+    write_atomic(&log, (lines.join("\n") + "\n").as_bytes())?;
     Err(Error::Other(format!(
         "{} pair evaluation(s) failed (listed in {}); the metrics count them as failed poses",
         lines.len(),

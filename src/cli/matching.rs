@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::eval::pose::{estimate_pose, pose_error, symmetric_epipolar, PoseOpts};
+use crate::fsutil::write::write_atomic;
 use crate::guide::draw::{render, MatchPlot};
 use crate::guide::filter::PostFilter;
 use crate::guide::image::load_rgb;
@@ -60,19 +61,31 @@ struct MatchJson {
     err_r: Option<f64>,
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
-}
-
-/// The pair line of a pair file whose names resolve to `img0`, `img1`.
+/// The pair line of a pair file whose names resolve to `img0`, `img1`. Several lines naming the
+/// pair are accepted only when they agree (same K0, K1, T_0to1); otherwise it is an error naming
+/// the lines, never a silent pick.
 pub fn find_pair(pairs: &Path, root: &Path, img0: &Path, img1: &Path) -> Result<PairGt> {
-    for p in read_pairs(pairs, PairFormat::Dloc)? {
-        if same_file(&root.join(&p.name0), img0) && same_file(&root.join(&p.name1), img1) {
-            return Ok(p);
+    use crate::fsutil::write::same_file;
+    let found: Vec<PairGt> = read_pairs(pairs, PairFormat::Dloc)?
+        .into_iter()
+        .filter(|p| same_file(&root.join(&p.name0), img0) && same_file(&root.join(&p.name1), img1))
+        .collect();
+    if let Some(first) = found.first() {
+        let same_gt = |p: &PairGt| p.k0 == first.k0 && p.k1 == first.k1 && p.t_0to1 == first.t_0to1;
+        if let Some(other) = found.iter().find(|p| !same_gt(p)) {
+            return Err(Error::Input(format!(
+                "{}: pairs {} and {} both name {} and {} with different intrinsics or poses: \
+                 keep one of them",
+                pairs.display(),
+                first.index + 1,
+                other.index + 1,
+                img0.display(),
+                img1.display()
+            )));
         }
+        let mut p = first.clone();
+        p.shared_stem_key = false;
+        return Ok(p);
     }
     Err(Error::Input(format!(
         "no line in {} names {} and {} (relative to {})",
@@ -114,7 +127,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
             crate::eval::dataset::parse_pair_line(&line, PairFormat::Dloc, 0)?
         }
     };
-    let pm = matcher.for_pair(&pair.key())?;
+    let pm = matcher.for_pair(&pair.file_keys())?;
     let matcher: &dyn crate::guide::matcher::Matcher = pm.as_deref().unwrap_or(matcher.as_ref());
     if a.region.gt_covis && gt.is_none() {
         return Err(Error::Config(
@@ -209,12 +222,8 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         err_t: et.map(|v| if v.is_finite() { v } else { -1.0 }),
         err_r: er.map(|v| if v.is_finite() { v } else { -1.0 }),
     };
-    let p = out.join("matches.json");
-    std::fs::write(
-        &p,
-        serde_json::to_string_pretty(&js).map_err(|e| Error::Other(e.to_string()))?,
-    )
-    .map_err(|e| Error::io(&p, e))?;
+    let js = serde_json::to_string_pretty(&js).map_err(|e| Error::Other(e.to_string()))?;
+    write_atomic(&out.join("matches.json"), js.as_bytes())?;
     let mut txt = String::from("# x0 y0 x1 y1 conf (original pixels)\n");
     for r in &rows {
         txt.push_str(&format!(
@@ -222,8 +231,7 @@ pub fn run(a: &MatchArgs) -> Result<()> {
             r[0], r[1], r[2], r[3], r[4]
         ));
     }
-    let p = out.join("matches.txt");
-    std::fs::write(&p, txt).map_err(|e| Error::io(&p, e))?;
+    write_atomic(&out.join("matches.txt"), txt.as_bytes())?;
     let plot = MatchPlot {
         img0: &img0,
         img1: &img1,
@@ -234,10 +242,14 @@ pub fn run(a: &MatchArgs) -> Result<()> {
         boxes,
     };
     let p = out.join("matches.png");
-    render(&plot).save(&p).map_err(|e| Error::Image {
-        path: p.display().to_string(),
-        msg: e.to_string(),
-    })?;
+    let mut png = std::io::Cursor::new(Vec::new());
+    render(&plot)
+        .write_to(&mut png, image::ImageFormat::Png)
+        .map_err(|e| Error::Image {
+            path: p.display().to_string(),
+            msg: e.to_string(),
+        })?;
+    write_atomic(&p, png.get_ref())?;
     println!("{} matches → {}", m.len(), out.display());
     Ok(())
 }

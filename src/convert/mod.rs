@@ -254,17 +254,10 @@ pub fn sha256_file(path: &Path, progress: bool) -> Result<(String, u64)> {
     Ok((hex, total))
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
-    }
-}
-
 /// Converts a SAM 2.1-HQ + SAMatcher checkpoint pair into one safetensors model file.
 /// Memory stays bounded by the pickles plus one 1 MiB chunk (plus the span of a strided view,
 /// if any): storages are read entry by entry and the output is written incrementally to
-/// `<output>.partial`, renamed when complete.
+/// a temporary file next to the output, renamed when complete ([`crate::fsutil::write`]).
 /// The output of `convert` is at most this many times the two checkpoints' total size ...
 pub const MAX_OUTPUT_FACTOR: u64 = 2;
 /// ... plus this.
@@ -283,14 +276,14 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
         ),
     };
     let (cfg, cfg_json) = merge::parse_config(&cfg_text, &config_name)?;
-    for input in [&opts.sam2, &opts.samatcher] {
-        if same_file(input, &opts.output) {
-            return Err(Error::Input(format!(
-                "the output {} is one of the inputs",
-                opts.output.display()
-            )));
-        }
+    let mut inputs = vec![
+        ("--sam2", opts.sam2.as_path()),
+        ("--samatcher", &opts.samatcher),
+    ];
+    if let Some(c) = &opts.config {
+        inputs.push(("--config", c));
     }
+    crate::fsutil::write::refuse_input_as_output(&opts.output, &inputs)?;
     let mut ck_sam2 = TorchCheckpoint::open(&opts.sam2)?;
     let mut ck_sam = TorchCheckpoint::open(&opts.samatcher)?;
     let sd_sam2 = ck_sam2.state_dict()?;

@@ -247,38 +247,16 @@ impl Cpu {
     }
 }
 
-/// The environment variable that sets the CPU backend's thread count when no flag does.
-pub const THREADS_ENV: &str = "SAMATCHER_THREADS";
-
-/// Parses a thread count: a positive integer.
-fn parse_threads(s: &str, from: &str) -> Result<usize> {
-    match s.trim().parse::<usize>() {
-        Ok(n) if n > 0 => Ok(n),
-        _ => Err(crate::Error::Input(format!(
-            "{from}: `{s}` is not a thread count (a positive integer)"
-        ))),
-    }
-}
-
 /// Sizes the CPU backend's thread pool (rayon's global pool, which the GEMM calls share):
-/// `threads` if given, else `SAMATCHER_THREADS`, else every core. Call it once, before the
-/// first CPU op; returns the count in force. A second call with another count is refused
-/// (rayon's global pool cannot be resized).
+/// `threads` if given, else `SAMATCHER_THREADS`, else every core; counts are bounded by
+/// [`crate::env::check_threads`]. Every front end calls it before its first CPU op (the CLI,
+/// [`crate::pipeline::Engine::cpu_with`], so also the C ABI and Python); returns the count in
+/// force. A later call asking for another count is refused (rayon's global pool cannot be
+/// resized); one asking for nothing keeps the pool as it is.
 pub fn init_threads(threads: Option<usize>) -> Result<usize> {
     let want = match threads {
-        Some(0) => {
-            return Err(crate::Error::Input(
-                "--threads 0: the thread count must be at least 1".into(),
-            ))
-        }
-        Some(n) => Some(n),
-        None => match std::env::var(THREADS_ENV) {
-            Ok(s) => Some(parse_threads(&s, THREADS_ENV)?),
-            Err(std::env::VarError::NotPresent) => None,
-            Err(e) => {
-                return Err(crate::Error::Input(format!("{THREADS_ENV}: {e}")));
-            }
-        },
+        Some(n) => Some(crate::env::check_threads(n, "--threads")?),
+        None => crate::env::threads()?,
     };
     let Some(n) = want else {
         return Ok(rayon::current_num_threads());

@@ -3,7 +3,6 @@
 
 use super::geom::{focal, mat3_from_rows, rigid_from_rows, DAffine3, DMat3};
 use crate::error::{Error, Result};
-use crate::fsutil::stem;
 use crate::guide::image::Grid;
 use std::path::{Path, PathBuf};
 
@@ -28,6 +27,9 @@ pub struct PairGt {
     pub t_0to1: DAffine3,
     /// 0-based index of the pair in its file.
     pub index: usize,
+    /// Another pair of the same file has the same stem key ([`PairGt::stem_key`]), so files
+    /// named by it are never read for this pair.
+    pub shared_stem_key: bool,
 }
 
 impl PairGt {
@@ -46,9 +48,23 @@ impl PairGt {
     pub fn dataset(&self) -> String {
         self.name1.split('/').next().unwrap_or("").to_string()
     }
-    /// `"<stem0>-<stem1>"`, the key of per-pair folders.
+    /// The unique pair key ([`crate::fsutil::pair_key`]): the name of every per-pair file or
+    /// folder the engine writes.
     pub fn key(&self) -> String {
-        format!("{}-{}", stem(&self.name0), stem(&self.name1))
+        crate::fsutil::pair_key(&self.name0, &self.name1)
+    }
+    /// `"<stem0>-<stem1>"`, the older key of per-pair files made elsewhere (dloc's mask folders).
+    pub fn stem_key(&self) -> String {
+        crate::fsutil::stem_key(&self.name0, &self.name1)
+    }
+    /// The names a per-pair file of this pair may have, in the order they are tried: the unique
+    /// key, then the stem key unless another pair of the file shares it.
+    pub fn file_keys(&self) -> Vec<String> {
+        let mut k = vec![self.key()];
+        if !self.shared_stem_key {
+            k.push(self.stem_key());
+        }
+        k
     }
 }
 
@@ -139,14 +155,15 @@ pub fn parse_pair_line(line: &str, fmt: PairFormat, index: usize) -> Result<Pair
         k1,
         t_0to1: t,
         index,
+        shared_stem_key: false,
     })
 }
 
 /// Read a pair file; blank lines and lines starting with `#` are skipped.
 pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
     let text = crate::fsutil::read_text(path, "pair file")?;
-    let mut out = Vec::new();
-    for line in text.lines() {
+    let mut out: Vec<PairGt> = Vec::new();
+    for (_, line) in crate::fsutil::text_lines(&text) {
         let l = line.trim();
         if l.is_empty() || l.starts_with('#') {
             continue;
@@ -156,6 +173,19 @@ pub fn read_pairs(path: &Path, fmt: PairFormat) -> Result<Vec<PairGt>> {
     }
     if out.is_empty() {
         return Err(Error::Input(format!("no pairs in {}", path.display())));
+    }
+    let mut by_stem: std::collections::HashMap<String, Vec<usize>> = Default::default();
+    for (i, p) in out.iter().enumerate() {
+        by_stem.entry(p.stem_key()).or_default().push(i);
+    }
+    for ix in by_stem.values() {
+        // The same pair repeated does not make its stem key ambiguous; other pairs do.
+        let first = (&out[ix[0]].name0, &out[ix[0]].name1);
+        if ix.iter().any(|&i| (&out[i].name0, &out[i].name1) != first) {
+            for &i in ix {
+                out[i].shared_stem_key = true;
+            }
+        }
     }
     Ok(out)
 }
@@ -280,7 +310,9 @@ mod tests {
         assert_eq!(p.t_0to1.translation.x, 0.5);
         assert_eq!(p.scene(), "b");
         assert_eq!(p.dataset(), "a");
-        assert_eq!(p.key(), "x-y");
+        assert_eq!(p.stem_key(), "x-y");
+        assert!(p.key().starts_with("x-y-") && p.key().len() == "x-y-".len() + 12);
+        assert_eq!(p.file_keys(), [p.key(), p.stem_key()]);
         let q = parse_pair_line("color/1.png color/2.png 1 0 0 0 1 0 0 0 1 1 0 0 0 1 0 0 0 1 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", PairFormat::Dloc, 0).unwrap();
         assert_eq!(q.scene(), "color");
     }
@@ -306,6 +338,29 @@ mod tests {
         assert!(parse_pair_line(&txt, PairFormat::Dloc, 0).is_err());
         let proj = LINE.replacen("0 0 0 1 10,20", "0 0 0.5 1 10,20", 1);
         assert!(parse_pair_line(&proj, PairFormat::Dloc, 0).is_err());
+    }
+
+    #[test]
+    fn pair_files_with_cr_lines_a_bom_and_shared_stems() {
+        let d = std::env::temp_dir().join(format!("samatcher-pairs-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let rest = LINE.split_once(' ').unwrap().1.split_once(' ').unwrap().1;
+        let text = format!(
+            "\u{feff}s0/color/1.jpg s0/color/2.jpg {rest}\rs1/color/1.jpg s1/color/2.jpg {rest}\r\
+             s0/color/1.jpg s0/color/3.jpg {rest}\r"
+        );
+        let f = d.join("pairs.txt");
+        std::fs::write(&f, text).unwrap();
+        let p = read_pairs(&f, PairFormat::Dloc).unwrap();
+        assert_eq!(p.len(), 3, "CR-only line endings are line endings");
+        assert_eq!(
+            p[0].name0, "s0/color/1.jpg",
+            "the BOM is not part of the name"
+        );
+        assert!(p[0].shared_stem_key && p[1].shared_stem_key && !p[2].shared_stem_key);
+        assert_ne!(p[0].key(), p[1].key());
+        assert_eq!(p[0].file_keys(), [p[0].key()]);
+        std::fs::remove_dir_all(&d).ok();
     }
 
     #[test]

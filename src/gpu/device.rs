@@ -244,9 +244,8 @@ impl AdapterChoice {
             max_binding_override: std::env::var("SAMATCHER_MAX_BINDING")
                 .ok()
                 .map(|s| s.trim().parse::<u64>().ok().filter(|&v| v > 0).unwrap_or(0)),
-            checked: std::env::var("SAMATCHER_CHECKED")
-                .map(|v| v == "1")
-                .unwrap_or(false),
+            // A bad value is reported when the device opens (`Gpu::new`).
+            checked: crate::env::checked().unwrap_or(false),
             gemm: std::env::var("SAMATCHER_GEMM")
                 .ok()
                 .filter(|s| !s.is_empty()),
@@ -634,6 +633,7 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
             }
         }));
     }
+    crate::env::checked()?;
     let mut max_binding = limits.max_storage_buffer_binding_size as u64;
     if let Some(o) = choice.max_binding_override {
         if o < 1024 {

@@ -143,10 +143,11 @@ pub trait Matcher: Send + Sync {
         ctx: &MatchContext,
         filter: Option<KeypointFilter>,
     ) -> Result<MatchSet>;
-    /// A matcher specialised to one pair (`key` = `"<stem0>-<stem1>"` of the pair line's names,
-    /// `PairGt::key`), e.g. one holding that pair's precomputed matches; `None` = use `self` for
+    /// A matcher specialised to one pair, e.g. one holding that pair's precomputed matches;
+    /// `keys` are the names its files may have, in order (`PairGt::file_keys`: the unique pair
+    /// key, then `"<stem0>-<stem1>"` where no other pair shares it); `None` = use `self` for
     /// every pair.
-    fn for_pair(&self, _key: &str) -> Result<Option<Box<dyn Matcher>>> {
+    fn for_pair(&self, _keys: &[String]) -> Result<Option<Box<dyn Matcher>>> {
         Ok(None)
     }
 }
@@ -503,13 +504,15 @@ impl Matcher for PrecomputedMatches {
     }
 }
 
-/// Precomputed matches read per pair from `DIR/<stem0>-<stem1>.json` (format: module docs).
+/// Precomputed matches read per pair from `DIR/<key>.json`, the key being the unique pair key
+/// (`<stem0>-<stem1>-<hash>`, as `eval --save-matches` writes them) or `<stem0>-<stem1>` where
+/// no other pair of the run has the same stems (format: module docs).
 pub struct MatchesDir {
     pub dir: PathBuf,
 }
 
 impl MatchesDir {
-    /// The match file of the pair with key `"<stem0>-<stem1>"`.
+    /// The match file of the pair with file key `key`.
     pub fn path(&self, key: &str) -> PathBuf {
         self.dir.join(format!("{key}.json"))
     }
@@ -530,8 +533,13 @@ impl Matcher for MatchesDir {
             "a match-file matcher needs the pair's names (Matcher::for_pair)".into(),
         ))
     }
-    fn for_pair(&self, key: &str) -> Result<Option<Box<dyn Matcher>>> {
-        let mut m = PrecomputedMatches::read(&self.path(key))?;
+    fn for_pair(&self, keys: &[String]) -> Result<Option<Box<dyn Matcher>>> {
+        let path = keys
+            .iter()
+            .map(|k| self.path(k))
+            .find(|p| p.exists())
+            .unwrap_or_else(|| self.path(keys.first().map_or("", String::as_str)));
+        let mut m = PrecomputedMatches::read(&path)?;
         m.name = self.name();
         Ok(Some(Box::new(m)))
     }
@@ -916,11 +924,14 @@ mod tests {
         std::fs::write(dir.join("a-b.json"), serde_json::to_string(&pm).unwrap()).unwrap();
         std::fs::write(dir.join("a-c.json"), "{\"kpts0\": 3}").unwrap();
         let md = MatchesDir { dir: dir.clone() };
-        let m = md.for_pair("a-b").unwrap().unwrap();
+        let keys = |k: &[&str]| k.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let m = md.for_pair(&keys(&["a-b-0123", "a-b"])).unwrap().unwrap();
         assert!(m.name().starts_with("file:"));
-        let e = md.for_pair("a-c").err().unwrap();
+        let e = md.for_pair(&keys(&["a-c"])).err().unwrap();
         assert!(e.to_string().contains("not a match file"), "{e}");
-        assert!(md.for_pair("a-zz").is_err());
+        assert!(md.for_pair(&keys(&["a-zz"])).is_err());
+        // Only the keys given are tried: a shared stem key is not.
+        assert!(md.for_pair(&keys(&["a-b-0123"])).is_err());
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -1,8 +1,6 @@
 //! Model configuration: the JSON schema of `tiny.json` / `official_config.json`, plus optional
 //! behaviour switches that default to the official inference code.
 
-use std::collections::BTreeMap;
-
 use serde::{Deserialize, Serialize};
 
 use crate::backend::MaskSelect;
@@ -46,8 +44,10 @@ pub struct PaperVariant {
     pub double_stage0_sequential: bool,
 }
 
-/// The model configuration.
+/// The model configuration. An unknown field is an error at every level (a misspelt field
+/// would otherwise be silently ignored).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Config {
     /// Input side length (inputs are `image_size²`).
     pub image_size: usize,
@@ -60,9 +60,6 @@ pub struct Config {
     pub mask_select: MaskSelect,
     #[serde(default)]
     pub paper_variant: PaperVariant,
-    /// Fields this engine does not know (kept to report them; they have no effect).
-    #[serde(flatten, skip_serializing)]
-    pub unknown: BTreeMap<String, serde_json::Value>,
 }
 
 /// Fixed architecture constants of the official code (not part of the config schema).
@@ -137,7 +134,7 @@ impl Config {
             .expect("the embedded official config is valid (tested)")
     }
 
-    /// Parses and validates a config from JSON text.
+    /// Parses and validates a config from JSON text; an unknown field at any level is an error.
     pub fn from_json(text: &str) -> Result<Config> {
         let c: Config = serde_json::from_str(text)
             .map_err(|e| Error::Config(format!("cannot parse config JSON: {e}")))?;
@@ -481,5 +478,22 @@ impl Config {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_fields_are_errors_at_every_level() {
+        let mut v: serde_json::Value = serde_json::from_str(OFFICIAL_CONFIG_JSON).unwrap();
+        v["image_sise"] = 1024.into();
+        let e = Config::from_json(&v.to_string()).unwrap_err().to_string();
+        assert!(e.contains("unknown field `image_sise`"), "{e}");
+        let mut v: serde_json::Value = serde_json::from_str(OFFICIAL_CONFIG_JSON).unwrap();
+        v["trunk"]["embed_dimm"] = 1.into();
+        let e = Config::from_json(&v.to_string()).unwrap_err().to_string();
+        assert!(e.contains("unknown field `embed_dimm`"), "{e}");
     }
 }

@@ -201,13 +201,6 @@ impl<B: Backend> SamMatcher<B> {
             },
         };
         cfg.validate()?;
-        if !cfg.unknown.is_empty() {
-            let names: Vec<&str> = cfg.unknown.keys().map(String::as_str).collect();
-            log::debug!(
-                "config fields without effect in this engine: {}",
-                names.join(", ")
-            );
-        }
         let single_attn = weights::single_variants(&cfg, file);
         let ok = weights::check(file, &schema::keys(&cfg, &single_attn))?;
         let tk = weights::Taker::new(file, ok);
@@ -235,7 +228,7 @@ impl<B: Backend> SamMatcher<B> {
         };
         // The kernels of one forward prepared now (GPU: pipelines created in parallel), so the
         // first forward runs at the warm speed. `SAMATCHER_PRECOMPILE=0` leaves it to first use.
-        if std::env::var("SAMATCHER_PRECOMPILE").as_deref() != Ok("0") {
+        if crate::env::precompile()? {
             let s = m.cfg.image_size;
             let zeros = vec![0.0f32; 3 * s * s];
             be.precompile(&mut || {

@@ -181,7 +181,15 @@ impl WeightFile {
             let v: serde_json::Value = serde_json::from_str(text)
                 .map_err(|e| cfg(format!("metadata `config` is not JSON: {e}")))?;
             if let Some(pv) = v.get("preset_values") {
-                let c: Config = serde_json::from_value(pv.clone())
+                // The official code's presets carry settings of its own (training, data):
+                // only the fields of our config schema are read from them.
+                let known: serde_json::Value =
+                    serde_json::from_str(&Config::official().to_json()).unwrap_or_default();
+                let mut pv = pv.clone();
+                if let (Some(m), Some(k)) = (pv.as_object_mut(), known.as_object()) {
+                    m.retain(|name, _| k.contains_key(name));
+                }
+                let c: Config = serde_json::from_value(pv)
                     .map_err(|e| cfg(format!("metadata `config` → `preset_values`: {e}")))?;
                 c.validate()
                     .map_err(|e| cfg(format!("metadata `config` → `preset_values`: {e}")))?;

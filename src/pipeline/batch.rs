@@ -5,28 +5,35 @@
 //!   tab is split on tabs (names may then contain spaces); otherwise on whitespace, where a
 //!   name with spaces is written in double quotes (`"my dir/a.png" b.png`). Tokens after the
 //!   first two are ignored (the dloc pair files carry intrinsics and poses there).
+//!   A UTF-8 byte-order mark is skipped and `\r\n`, `\n` or a lone `\r` end a line
+//!   ([`crate::fsutil::text_lines`]).
 //! * **Folder keys** are unique by construction and stable when lines are added or removed:
-//!   `<stem0>-<stem1>-<h>`, where `h` is 12 hex digits of SHA-256 over the two names, so a key
-//!   depends only on its own pair. A repeated identical pair shares its folder (computed once,
+//!   [`crate::fsutil::pair_key`]. A repeated identical pair shares its folder (computed once,
 //!   noted); two different pairs with one key (a 48-bit hash collision) are an error.
-//! * **Resume.** A folder counts as done only if its `result.json` names the same two images and
-//!   the same model (SHA-256, or label for in-memory weights); otherwise the batch stops with an
-//!   error naming the folder, never overwriting or skipping it silently.
+//! * **Writing** a pair folder follows the one staging rule of [`crate::pipeline::output`] (a
+//!   new folder appears whole; an existing one is locked and swapped in, `result.json` last), as
+//!   single-pair mode does.
+//! * **Resume.** A folder counts as done only if its `result.json` records the same run
+//!   ([`crate::pipeline::output::RunInfo::record`]: image names, image root, image content
+//!   hashes, model, config, preprocessing, precision, engine version) and its files are the ones
+//!   it lists. A done folder without `raw.safetensors` is computed again when `--raw` asks for
+//!   it. Any other difference stops the batch with an error naming the folder and what differs,
+//!   never overwriting or skipping it silently.
 //! * **Lock.** A batch holds an advisory lock (`.samatcher-batch[-i-of-n].lock`, `flock`) on its
 //!   output folder for its whole run; a second process on the same folder and shard refuses with a
 //!   message naming the holder (`--shard i/n` is the way to run several at once).
-//! * **Stale stages** `.partial-<key>-<pid>` of processes that no longer run (killed mid-write)
-//!   are removed on start.
+//! * **Stale files.** The engine's temporary files (`.samatcher-tmp-<pid>-…`) and stages
+//!   (`.samatcher-stage-<pid>` holding the engine's marker) of processes that no longer run are
+//!   removed on start, and a pair folder's stale stage when it is written again; nothing else
+//!   is ([`crate::fsutil::write`]).
 //! * **Interruption.** SIGINT/SIGTERM during a batch finish the pair being written (a folder
-//!   appears whole or not at all) and stop; a second signal exits at once (its stage is a stale
-//!   stage for the next run). Rerunning resumes with the first pair not done.
+//!   appears whole or not at all) and stop; a second signal exits at once (the folder is then
+//!   marked incomplete, or still holds its previous result). Rerunning resumes with the first
+//!   pair not done.
 
 use crate::error::{Error, Result};
-use crate::fsutil::stem;
-use sha2::{Digest, Sha256};
 use std::collections::HashMap;
-use std::fs::File;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// One batch line.
 #[derive(Clone, Debug, PartialEq)]
@@ -40,34 +47,8 @@ pub struct BatchPair {
     pub key: String,
 }
 
-/// The folder key of a pair (module docs).
-pub fn pair_key(name0: &str, name1: &str) -> String {
-    let mut h = Sha256::new();
-    h.update((name0.len() as u64).to_le_bytes());
-    h.update(name0.as_bytes());
-    h.update(name1.as_bytes());
-    let d = h.finalize();
-    let hex: String = d[..6].iter().map(|b| format!("{b:02x}")).collect();
-    // One path component whatever the names: separators and control characters become `_`,
-    // and a key never starts with `.` (hidden, or mistaken for a `.partial-` stage).
-    let clean = |s: String| -> String {
-        s.chars()
-            .map(|c| {
-                if c == '/' || c == '\\' || c.is_control() {
-                    '_'
-                } else {
-                    c
-                }
-            })
-            .collect()
-    };
-    let key = format!("{}-{}-{hex}", clean(stem(name0)), clean(stem(name1)));
-    if key.starts_with('.') {
-        format!("_{key}")
-    } else {
-        key
-    }
-}
+/// The folder key of a pair (module docs): [`crate::fsutil::pair_key`].
+pub use crate::fsutil::pair_key;
 
 /// The tokens of one pair-file line (module docs), or a message.
 pub fn split_line(t: &str) -> std::result::Result<Vec<String>, String> {
@@ -139,12 +120,11 @@ pub fn parse_batch(text: &str) -> Result<Batch> {
     let mut b = Batch::default();
     let mut by_key: HashMap<String, usize> = HashMap::new();
     let mut index = 0;
-    for (ln, l) in text.lines().enumerate() {
+    for (line, l) in crate::fsutil::text_lines(text) {
         let t = l.trim();
         if t.is_empty() || t.starts_with('#') {
             continue;
         }
-        let line = ln + 1;
         match split_line(t) {
             Err(m) => b.bad.push((line, format!("line {line}: {m}"))),
             Ok(tok) if tok.len() < 2 => b.bad.push((
@@ -184,19 +164,21 @@ pub fn parse_batch(text: &str) -> Result<Batch> {
 /// What an existing pair folder holds.
 #[derive(Debug, PartialEq)]
 pub enum Done {
-    /// No complete result.
+    /// No complete result (or one to compute again: see the module docs).
     No,
-    /// A complete result for this pair and model.
+    /// A complete result of this run's options.
     Yes,
     /// A complete result of something else (the message says what).
     Other(String),
 }
 
-/// Whether `dir` holds the result of `p` computed by the model `model` (its `result.json`'s
-/// `model` object: `sha256` compared when both have one, else `label`).
-pub fn done_state(dir: &Path, p: &BatchPair, model: &serde_json::Value) -> Done {
+/// Whether `dir` holds the result of the run `want` ([`RunInfo::record`]) (module docs).
+///
+/// [`RunInfo::record`]: crate::pipeline::output::RunInfo::record
+pub fn done_state(dir: &Path, want: &serde_json::Value) -> Done {
+    use crate::pipeline::output::{sha256_hex, INCOMPLETE_MARK};
     let rj = dir.join("result.json");
-    if !rj.is_file() {
+    if !rj.is_file() || dir.join(INCOMPLETE_MARK).exists() {
         return Done::No;
     }
     let doc: serde_json::Value = match crate::fsutil::read_text(&rj, "result.json")
@@ -206,121 +188,88 @@ pub fn done_state(dir: &Path, p: &BatchPair, model: &serde_json::Value) -> Done 
         Some(d) => d,
         None => return Done::Other(format!("{} is not readable JSON", rj.display())),
     };
-    let img = |v: usize| doc["views"][v]["image"].as_str().map(String::from);
-    if img(0).as_deref() != Some(&p.name0) || img(1).as_deref() != Some(&p.name1) {
+    let have = &doc["run"];
+    if !have.is_object() {
         return Done::Other(format!(
-            "{} is the result of the pair {:?} {:?}, not {} {}",
-            rj.display(),
-            img(0).unwrap_or_default(),
-            img(1).unwrap_or_default(),
-            p.name0,
-            p.name1
+            "{} was written by an earlier samatcher that did not record its options",
+            rj.display()
         ));
     }
-    let m = &doc["model"];
-    let same = match (m["sha256"].as_str(), model["sha256"].as_str()) {
-        (Some(a), Some(b)) => a == b,
-        _ => m["label"] == model["label"],
+    let show = |v: &serde_json::Value| match v {
+        serde_json::Value::Null => "none".to_string(),
+        v => v.to_string(),
     };
-    if !same {
+    let mut diff = Vec::new();
+    for (k, w) in want.as_object().into_iter().flatten() {
+        if k == "raw" || k == "model_label" {
+            continue;
+        }
+        // An in-memory model (no SHA-256) is compared by its label.
+        if k == "model_sha256" && w.is_null() {
+            if have["model_label"] != want["model_label"] {
+                diff.push(format!(
+                    "model {} (this run: {})",
+                    show(&have["model_label"]),
+                    show(&want["model_label"])
+                ));
+            }
+            continue;
+        }
+        if &have[k] != w {
+            diff.push(format!("{k} {} (this run: {})", show(&have[k]), show(w)));
+        }
+    }
+    if !diff.is_empty() {
         return Done::Other(format!(
-            "{} was computed by another model ({}), not {}",
+            "{} was computed with other options: {}",
             rj.display(),
-            m["label"],
-            model["label"]
+            diff.join(", ")
         ));
+    }
+    for (name, sha) in doc["files"].as_object().into_iter().flatten() {
+        let p = dir.join(name);
+        let ok = crate::fsutil::read_bounded(&p, crate::decode::MAX_FILE_BYTES, "output file")
+            .is_ok_and(|b| Some(sha256_hex(&b).as_str()) == sha.as_str());
+        if !ok {
+            return Done::Other(format!(
+                "{} is missing or is not the file {} lists (edited, or mixed with another result)",
+                p.display(),
+                rj.display()
+            ));
+        }
+    }
+    if want["raw"] == true && have["raw"] != true {
+        return Done::No;
     }
     Done::Yes
 }
 
 /// The advisory lock of a batch on its output folder, held until dropped.
-#[derive(Debug)]
-pub struct BatchLock {
-    _file: File,
-    pub path: PathBuf,
-}
+pub type BatchLock = crate::fsutil::write::FileLock;
 
 /// Takes the lock of `out` for the shard `shard` (`None`: the whole file).
 pub fn lock_out_dir(out: &Path, shard: Option<(usize, usize)>) -> Result<BatchLock> {
+    use crate::fsutil::write::{FileLock, Lock};
     let name = match shard {
         Some((i, n)) => format!(".samatcher-batch-{i}-of-{n}.lock"),
         None => ".samatcher-batch.lock".into(),
     };
-    let path = out.join(name);
-    let f = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .open(&path)
-        .map_err(|e| Error::io(&path, e))?;
-    match f.try_lock() {
-        Ok(()) => {}
-        Err(std::fs::TryLockError::WouldBlock) => {
-            let holder = std::fs::read_to_string(&path).unwrap_or_default();
-            return Err(Error::Input(format!(
-                "{}: another samatcher batch ({}) is writing this folder{}: wait for it to \
-                 finish, or run disjoint shards with --shard i/n",
-                out.display(),
-                if holder.trim().is_empty() {
-                    "pid unknown".to_string()
-                } else {
-                    format!("pid {}", holder.trim())
-                },
-                shard.map_or(String::new(), |(i, n)| format!(" (shard {i}/{n})"))
-            )));
-        }
-        Err(std::fs::TryLockError::Error(e)) => return Err(Error::io(&path, e)),
-    }
-    let _ = f.set_len(0);
-    let _ = std::fs::write(&path, std::process::id().to_string());
-    Ok(BatchLock { _file: f, path })
-}
-
-/// Whether process `pid` runs (Linux: `/proc/<pid>`; elsewhere assumed running, so nothing of
-/// another process is ever removed).
-fn pid_alive(pid: u32) -> bool {
-    if cfg!(target_os = "linux") {
-        Path::new("/proc").join(pid.to_string()).exists()
-    } else {
-        true
+    match FileLock::try_take(&out.join(name))? {
+        Lock::Taken(l) => Ok(l),
+        Lock::Busy(pid) => Err(Error::Input(format!(
+            "{}: another samatcher batch ({}) is writing this folder{}: wait for it to \
+             finish, or run disjoint shards with --shard i/n",
+            out.display(),
+            pid.map_or_else(|| "pid unknown".to_string(), |p| format!("pid {p}")),
+            shard.map_or(String::new(), |(i, n)| format!(" (shard {i}/{n})"))
+        ))),
     }
 }
 
-/// Removes `.partial-<key>-<pid>` stages (and `.<name>.tmp<pid>` files) of dead processes in
-/// `out`; returns how many.
+/// Removes the engine's stale temporary files and stages in `out` (module docs); returns how
+/// many.
 pub fn clean_stale(out: &Path) -> usize {
-    let Ok(rd) = std::fs::read_dir(out) else {
-        return 0;
-    };
-    let me = std::process::id();
-    let mut n = 0;
-    for e in rd.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let pid = if let Some(rest) = name.strip_prefix(".partial-") {
-            rest.rsplit('-').next().and_then(|p| p.parse::<u32>().ok())
-        } else if name.starts_with('.') && name.contains(".tmp") {
-            name.rsplit(".tmp")
-                .next()
-                .and_then(|p| p.parse::<u32>().ok())
-        } else {
-            None
-        };
-        let Some(pid) = pid else { continue };
-        if pid != me && pid_alive(pid) {
-            continue;
-        }
-        let p = e.path();
-        let r = if p.is_dir() {
-            std::fs::remove_dir_all(&p)
-        } else {
-            std::fs::remove_file(&p)
-        };
-        if r.is_ok() {
-            n += 1;
-        }
-    }
-    n
+    crate::fsutil::write::clean_stale_temps(out) + crate::fsutil::write::clean_stale_stages(out)
 }
 
 static INTERRUPTED: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(0);
@@ -394,31 +343,82 @@ mod tests {
     }
 
     #[test]
-    fn resume_checks_pair_and_model() {
+    fn resume_compares_every_option_and_the_files() {
         let d = std::env::temp_dir().join(format!("samatcher-resume-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap();
-        let p = parse_batch("a.png b.png\n").unwrap().pairs.remove(0);
-        let model = serde_json::json!({"label": "m", "sha256": "aa"});
-        assert_eq!(done_state(&d, &p, &model), Done::No);
-        let doc = |i0: &str, sha: &str| {
-            serde_json::json!({"views": [{"image": i0}, {"image": "b.png"}],
-                               "model": {"label": "m", "sha256": sha}})
-            .to_string()
+        let want = serde_json::json!({"images": ["a.png", "b.png"], "image_root": "/r",
+            "image_sha256": ["1", "2"], "model_sha256": "aa", "model_label": "m",
+            "config_sha256": "c", "precision": "f32", "stride": 1, "bgr": false,
+            "raw": false, "version": "0"});
+        assert_eq!(done_state(&d, &want), Done::No);
+        let write = |run: &serde_json::Value, files: serde_json::Value| {
+            let doc = serde_json::json!({"run": run, "files": files});
+            std::fs::write(d.join("result.json"), doc.to_string()).unwrap();
         };
-        std::fs::write(d.join("result.json"), doc("a.png", "aa")).unwrap();
-        assert_eq!(done_state(&d, &p, &model), Done::Yes);
-        std::fs::write(d.join("result.json"), doc("z.png", "aa")).unwrap();
-        assert!(matches!(done_state(&d, &p, &model), Done::Other(m) if m.contains("z.png")));
-        std::fs::write(d.join("result.json"), doc("a.png", "bb")).unwrap();
-        assert!(
-            matches!(done_state(&d, &p, &model), Done::Other(m) if m.contains("another model"))
-        );
+        std::fs::write(d.join("mask0.png"), b"m0").unwrap();
+        let files = serde_json::json!({"mask0.png": crate::pipeline::output::sha256_hex(b"m0")});
+        write(&want, files.clone());
+        assert_eq!(done_state(&d, &want), Done::Yes);
+        // Each option that changes a result makes the folder someone else's.
+        for (k, v) in [
+            ("images", serde_json::json!(["z.png", "b.png"])),
+            ("image_root", serde_json::json!("/other")),
+            ("image_sha256", serde_json::json!(["1", "changed"])),
+            ("model_sha256", serde_json::json!("bb")),
+            ("config_sha256", serde_json::json!("c2")),
+            ("precision", serde_json::json!("f16")),
+            ("stride", serde_json::json!(8)),
+            ("bgr", serde_json::json!(true)),
+        ] {
+            let mut other = want.clone();
+            other[k] = v;
+            write(&other, files.clone());
+            match done_state(&d, &want) {
+                Done::Other(m) => assert!(m.contains(k), "{k}: {m}"),
+                s => panic!("{k}: {s:?}"),
+            }
+        }
+        // --raw asks for more: computed again; an edited file is refused; no record: refused.
+        write(&want, files.clone());
+        let mut raw = want.clone();
+        raw["raw"] = true.into();
+        assert_eq!(done_state(&d, &raw), Done::No);
+        std::fs::write(d.join("mask0.png"), b"other").unwrap();
+        assert!(matches!(done_state(&d, &want), Done::Other(m) if m.contains("mask0.png")));
+        std::fs::write(d.join("result.json"), "{\"views\": []}").unwrap();
+        assert!(matches!(done_state(&d, &want), Done::Other(m) if m.contains("earlier")));
+        // A folder marked incomplete is not done.
+        std::fs::write(d.join("mask0.png"), b"m0").unwrap();
+        write(&want, files);
+        std::fs::write(d.join(crate::pipeline::output::INCOMPLETE_MARK), b"1").unwrap();
+        assert_eq!(done_state(&d, &want), Done::No);
         std::fs::remove_dir_all(&d).ok();
     }
 
     #[test]
-    fn lock_refuses_a_second_holder_and_stale_stages_go() {
+    fn lines_end_at_cr_and_a_bom_is_no_name() {
+        let b = parse_batch("\u{feff}a.png b.png\rc.png d.png\r\ne.png f.png").unwrap();
+        let names: Vec<(&str, usize)> =
+            b.pairs.iter().map(|p| (p.name0.as_str(), p.line)).collect();
+        assert_eq!(names, [("a.png", 1), ("c.png", 2), ("e.png", 3)]);
+    }
+
+    #[test]
+    fn long_stems_give_keys_that_fit_a_file_name() {
+        let long = "x".repeat(400) + ".png";
+        let k = pair_key(&long, &long);
+        let stage = format!("{}4194304", crate::fsutil::write::STAGE_PREFIX);
+        assert!(
+            k.len() + stage.len() < crate::fsutil::write::MAX_NAME_BYTES,
+            "{}",
+            k.len()
+        );
+        assert_ne!(k, pair_key(&(long.clone() + "y"), &long));
+    }
+
+    #[test]
+    fn lock_refuses_a_second_holder() {
         let d = std::env::temp_dir().join(format!("samatcher-lock-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap();
@@ -432,18 +432,6 @@ mod tests {
         let _s = lock_out_dir(&d, Some((0, 2))).unwrap();
         drop(l);
         let _l = lock_out_dir(&d, None).unwrap();
-        // A stage of a dead pid (pid_max is below 2^22 on Linux) goes, a live one stays.
-        std::fs::create_dir_all(d.join(".partial-a-b-0123-4194999")).unwrap();
-        std::fs::write(d.join(".partial-a-b-0123-4194999/mask0.png"), b"x").unwrap();
-        std::fs::write(d.join(".covis-failures.txt.tmp4194999"), b"x").unwrap();
-        // pid 1 always runs.
-        std::fs::create_dir_all(d.join(".partial-k-1")).unwrap();
-        let n = clean_stale(&d);
-        if cfg!(target_os = "linux") {
-            assert_eq!(n, 2);
-            assert!(!d.join(".partial-a-b-0123-4194999").exists());
-        }
-        assert!(d.join(".partial-k-1").exists());
         std::fs::remove_dir_all(&d).ok();
     }
 }

@@ -32,6 +32,8 @@ pub trait EngineBackend: Backend + Send + Sync {
     fn finish(&self) -> Result<()>;
     /// `"gpu"` or `"cpu"`.
     fn kind(&self) -> &'static str;
+    /// The model precision it runs (`--precision` spelling).
+    fn precision_name(&self) -> &'static str;
 }
 
 impl EngineBackend for Gpu {
@@ -44,6 +46,9 @@ impl EngineBackend for Gpu {
     fn kind(&self) -> &'static str {
         "gpu"
     }
+    fn precision_name(&self) -> &'static str {
+        self.precision().name()
+    }
 }
 
 impl EngineBackend for Cpu {
@@ -55,6 +60,9 @@ impl EngineBackend for Cpu {
     }
     fn kind(&self) -> &'static str {
         "cpu"
+    }
+    fn precision_name(&self) -> &'static str {
+        Precision::F32.name()
     }
 }
 
@@ -159,9 +167,11 @@ impl Engine<Cpu> {
     }
 
     /// The CPU reference backend for `precision` (`None`: `SAMATCHER_PRECISION`, else f32):
-    /// it runs f32 only, so f16 is an error.
+    /// it runs f32 only, so f16 is an error. The thread pool is sized by `SAMATCHER_THREADS`
+    /// if it is set ([`crate::cpu::init_threads`]).
     pub fn cpu_with(precision: Option<Precision>) -> Result<Self> {
         Precision::resolve(precision)?.check_cpu()?;
+        crate::cpu::init_threads(None)?;
         Ok(Self::cpu())
     }
 }

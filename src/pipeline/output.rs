@@ -4,11 +4,34 @@
 //! flags, sizes, timings, adapter, model SHA-256), `overlay.png`, and with `raw` a
 //! `raw.safetensors` (`output.masks (1,2,h,w)` logits and `output.boxes0/1 (1,4)` as the golden
 //! files lay them out; `orig.mask0/1 (H,W)` soft masks; `orig.bbox0/1`, `orig.refined_bbox0/1`).
-//! Every file is written under a temporary name and renamed, `result.json` last.
+//!
+//! ## The staging rule (single pair and batch alike)
+//! Every file of the new result is first written whole into a staging folder
+//! (`.samatcher-stage-<pid>`, see [`crate::fsutil::write`]): a full disk, an error or a kill
+//! there leaves any previous result untouched.
+//! * A **new** folder is that stage, renamed into place: it appears whole or not at all.
+//! * An **existing** folder (single-pair mode's `-o`, a batch folder computed again) is written
+//!   by one process at a time ([`PairDir::lock`], an advisory lock on `DIR/.samatcher.lock`;
+//!   `covis` holds it from before the forward, a second writer is refused with the holder's
+//!   pid). The stage is made inside it; the folder is marked incomplete
+//!   (`DIR/.samatcher-incomplete`), the old `result.json` removed, the staged files renamed into
+//!   place, every other file of an earlier result that this one does not have (a
+//!   `raw.safetensors` of an earlier `--raw` run) removed, `result.json` renamed last and the
+//!   mark removed.
+//!
+//! Readers ([`crate::source`], resume) refuse a marked folder, and `result.json` lists the
+//! SHA-256 of every file of its result (`files`), so a folder whose files do not belong together
+//! is detected. Files that are not the engine's are never touched.
+//!
+//! `result.json` also records every option that changes the result (`run`: image names and
+//! content hashes, image root, model and config hashes, preprocessing, precision, whether raw
+//! outputs were written, engine version): batch resume counts a folder as done only where all of
+//! them match ([`crate::pipeline::batch::done_state`]).
 
 use super::engine::{Covis, ModelInfo};
 use super::overlay;
 use crate::error::{Error, Result};
+use crate::fsutil::write::{FileLock, Lock, Stage};
 use crate::guide::image::Grid;
 use image::RgbImage;
 use serde_json::json;
@@ -16,12 +39,51 @@ use std::path::{Path, PathBuf};
 
 /// Context recorded in `result.json`.
 pub struct RunInfo<'a> {
+    /// The two image names as given (batch: relative to the image root).
     pub images: [String; 2],
+    /// Batch mode: the image root, absolute; single mode: `None` (the names are the paths).
+    pub image_root: Option<String>,
+    /// SHA-256 of the two image files (hex).
+    pub image_sha256: [String; 2],
     pub model: &'a ModelInfo,
+    /// SHA-256 of the model config in force (its JSON).
+    pub config_sha256: String,
     pub adapter: String,
     pub backend: &'static str,
+    /// The model precision (`f32`, `f16`).
+    pub precision: &'static str,
     pub stride: usize,
     pub bgr: bool,
+    /// Whether `raw.safetensors` is written.
+    pub raw: bool,
+}
+
+impl RunInfo<'_> {
+    /// The options that change a result (`result.json`'s `run`), compared on resume.
+    pub fn record(&self) -> serde_json::Value {
+        json!({
+            "images": self.images,
+            "image_root": self.image_root,
+            "image_sha256": self.image_sha256,
+            "model_sha256": self.model.sha256,
+            "model_label": self.model.label,
+            "config_sha256": self.config_sha256,
+            "precision": self.precision,
+            "stride": self.stride,
+            "bgr": self.bgr,
+            "raw": self.raw,
+            "version": env!("CARGO_PKG_VERSION"),
+        })
+    }
+}
+
+/// SHA-256 of bytes, hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// The `result.json` document.
@@ -64,24 +126,14 @@ pub fn result_json(c: &Covis, info: &RunInfo) -> serde_json::Value {
         "adapter": info.adapter,
         "backend": info.backend,
         "model": info.model,
+        "precision": info.precision,
         "preprocess": { "stride": info.stride, "bgr": info.bgr },
+        "run": info.record(),
         "version": env!("CARGO_PKG_VERSION"),
     })
 }
 
-fn tmp_name(p: &Path) -> PathBuf {
-    let name = p
-        .file_name()
-        .map_or_else(|| "out".to_string(), |n| n.to_string_lossy().into_owned());
-    p.with_file_name(format!(".{name}.tmp{}", std::process::id()))
-}
-
-/// Write `bytes` to `path` through a temporary name + rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let t = tmp_name(path);
-    std::fs::write(&t, bytes).map_err(|e| Error::io(&t, e))?;
-    std::fs::rename(&t, path).map_err(|e| Error::io(path, e))
-}
+pub use crate::fsutil::write::write_atomic;
 
 fn png_bytes(img: image::DynamicImage, what: &Path) -> Result<Vec<u8>> {
     let mut buf = std::io::Cursor::new(Vec::new());
@@ -154,60 +206,154 @@ pub fn f32_safetensors(
     safetensors::serialize(views, meta).map_err(|e| Error::Other(e.to_string()))
 }
 
-/// Write the pair folder `dir` (created if missing). Files appear atomically, `result.json` last.
-pub fn write_pair(
+/// The files the engine writes into a pair folder (anything else there is left alone).
+pub const PAIR_FILES: [&str; 5] = [
+    "mask0.png",
+    "mask1.png",
+    "overlay.png",
+    "raw.safetensors",
+    "result.json",
+];
+/// The mark of a pair folder being replaced (module docs).
+pub const INCOMPLETE_MARK: &str = ".samatcher-incomplete";
+/// The lock file of a pair folder.
+pub const PAIR_LOCK: &str = ".samatcher.lock";
+
+/// The files of one result, `result.json` (listing the others' SHA-256) last.
+fn encode_pair(
     dir: &Path,
     c: &Covis,
     imgs: [&RgbImage; 2],
     info: &RunInfo,
-    raw: bool,
-) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+) -> Result<Vec<(&'static str, Vec<u8>)>> {
+    let mut files: Vec<(&'static str, Vec<u8>)> = Vec::new();
     for (v, r) in c.post.views.iter().enumerate() {
-        let p = dir.join(format!("mask{v}.png"));
-        let b = png_bytes(image::DynamicImage::ImageLuma8(mask_u8(&r.soft)?), &p)?;
-        write_atomic(&p, &b)?;
+        let name = PAIR_FILES[v];
+        let img = image::DynamicImage::ImageLuma8(mask_u8(&r.soft)?);
+        files.push((name, png_bytes(img, &dir.join(name))?));
     }
-    let p = dir.join("overlay.png");
-    let ov = overlay::render(imgs, &c.post.views);
-    write_atomic(&p, &png_bytes(image::DynamicImage::ImageRgb8(ov), &p)?)?;
-    if raw {
-        write_atomic(&dir.join("raw.safetensors"), &raw_bytes(c)?)?;
+    let ov = image::DynamicImage::ImageRgb8(overlay::render(imgs, &c.post.views));
+    files.push(("overlay.png", png_bytes(ov, &dir.join("overlay.png"))?));
+    if info.raw {
+        files.push(("raw.safetensors", raw_bytes(c)?));
     }
-    let js = serde_json::to_string_pretty(&result_json(c, info))
-        .map_err(|e| Error::Other(e.to_string()))?;
-    write_atomic(&dir.join("result.json"), js.as_bytes())
+    let mut doc = result_json(c, info);
+    doc["files"] = files
+        .iter()
+        .map(|(n, b)| (n.to_string(), serde_json::Value::String(sha256_hex(b))))
+        .collect::<serde_json::Map<_, _>>()
+        .into();
+    let js = serde_json::to_string_pretty(&doc).map_err(|e| Error::Other(e.to_string()))?;
+    files.push(("result.json", js.into_bytes()));
+    Ok(files)
 }
 
-/// Batch form: build the folder under a staging name inside `root`, then rename it to
-/// `root/key` (an existing complete folder is never touched; a stale incomplete one is replaced).
-pub fn write_pair_staged(
-    root: &Path,
-    key: &str,
-    c: &Covis,
-    imgs: [&RgbImage; 2],
-    info: &RunInfo,
-    raw: bool,
-) -> Result<PathBuf> {
-    let fin = root.join(key);
-    let stage = root.join(format!(".partial-{key}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&stage);
-    let r = write_pair(&stage, c, imgs, info, raw).and_then(|()| {
-        if fin.exists() && !fin.join("result.json").exists() {
-            std::fs::remove_dir_all(&fin).map_err(|e| Error::io(&fin, e))?;
-        }
-        match std::fs::rename(&stage, &fin) {
-            Ok(()) => Ok(()),
-            // Completed meanwhile by another writer: theirs stands, ours is dropped.
-            Err(_) if fin.join("result.json").is_file() => {
-                let _ = std::fs::remove_dir_all(&stage);
-                Ok(())
-            }
-            Err(e) => Err(Error::io(&fin, e)),
-        }
-    });
-    if r.is_err() {
-        let _ = std::fs::remove_dir_all(&stage);
+/// A staging folder in `parent` holding every file of the result, written and synced.
+fn stage_pair(parent: &Path, files: &[(&str, Vec<u8>)]) -> Result<Stage> {
+    let stage = Stage::create(parent)?;
+    for (n, b) in files {
+        write_synced(&stage.dir.join(n), b)?;
     }
-    r.map(|()| fin)
+    Ok(stage)
+}
+
+/// A pair folder locked for writing by this process (module docs).
+pub struct PairDir {
+    pub dir: PathBuf,
+    _lock: FileLock,
+}
+
+impl PairDir {
+    /// Creates `dir` if missing and takes its lock, or says who holds it.
+    pub fn lock(dir: &Path) -> Result<PairDir> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        match FileLock::try_take(&dir.join(PAIR_LOCK))? {
+            Lock::Taken(l) => Ok(PairDir {
+                dir: dir.to_path_buf(),
+                _lock: l,
+            }),
+            Lock::Busy(pid) => Err(Error::Input(format!(
+                "{}: another samatcher process ({}) is writing this pair folder: wait for it, \
+                 or write to another folder",
+                dir.display(),
+                pid.map_or_else(|| "pid unknown".to_string(), |p| format!("pid {p}"))
+            ))),
+        }
+    }
+
+    /// Writes the result into this folder (module docs: staged inside it, swapped in with
+    /// `result.json` last under the incomplete mark).
+    pub fn write(&self, c: &Covis, imgs: [&RgbImage; 2], info: &RunInfo) -> Result<()> {
+        let files = encode_pair(&self.dir, c, imgs, info)?;
+        self.swap_in(&files)
+    }
+
+    fn swap_in(&self, files: &[(&str, Vec<u8>)]) -> Result<()> {
+        let dir = &self.dir;
+        // 1. Everything written whole into the stage; the old result is untouched until here.
+        let stage = stage_pair(dir, files)?;
+        // 2. Swap: mark, old result.json out, files in, leftovers out, result.json, unmark.
+        let mark = dir.join(INCOMPLETE_MARK);
+        write_synced(&mark, std::process::id().to_string().as_bytes())?;
+        let rj = dir.join("result.json");
+        if rj.exists() {
+            std::fs::remove_file(&rj).map_err(|e| Error::io(&rj, e))?;
+        }
+        for (n, _) in files.iter().filter(|(n, _)| *n != "result.json") {
+            let to = dir.join(n);
+            std::fs::rename(stage.dir.join(n), &to).map_err(|e| Error::io(&to, e))?;
+        }
+        for n in PAIR_FILES {
+            if !files.iter().any(|(f, _)| *f == n) {
+                let p = dir.join(n);
+                if p.exists() {
+                    std::fs::remove_file(&p).map_err(|e| Error::io(&p, e))?;
+                }
+            }
+        }
+        std::fs::rename(stage.dir.join("result.json"), &rj).map_err(|e| Error::io(&rj, e))?;
+        std::fs::remove_file(&mark).map_err(|e| Error::io(&mark, e))?;
+        sync_dir(dir);
+        Ok(())
+    }
+}
+
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
+/// Writes and syncs a file (inside a stage: the name is private until renamed).
+fn write_synced(p: &Path, b: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(p).map_err(|e| Error::io(p, e))?;
+    f.write_all(b)
+        .and_then(|()| f.sync_all())
+        .map_err(|e| Error::io(p, e))
+}
+
+/// Writes the pair folder `dir` (module docs). A folder that does not exist yet appears whole:
+/// it is built as a stage next to it and renamed into place. An existing one is locked and
+/// swapped in place ([`PairDir::write`]); so is one that appeared meanwhile.
+pub fn write_pair(dir: &Path, c: &Covis, imgs: [&RgbImage; 2], info: &RunInfo) -> Result<()> {
+    let files = encode_pair(dir, c, imgs, info)?;
+    if !dir.exists() {
+        let parent = match dir.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        let stage = stage_pair(parent, &files)?;
+        match std::fs::rename(&stage.dir, dir) {
+            Ok(()) => {
+                // The stage's marker came along; the stage path no longer exists.
+                let _ = std::fs::remove_file(dir.join(crate::fsutil::write::STAGE_MARKER));
+                sync_dir(parent);
+                return Ok(());
+            }
+            Err(_) if dir.exists() => {}
+            Err(e) => return Err(Error::io(dir, e)),
+        }
+    }
+    PairDir::lock(dir)?.swap_in(&files)
 }

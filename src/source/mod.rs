@@ -44,23 +44,25 @@ pub struct MasksDir {
 }
 
 impl MasksDir {
-    /// The pair's folder: the batch key of `covis --pairs`
-    /// ([`crate::pipeline::batch::pair_key`]), else `<stem0>-<stem1>`.
+    /// The pair's folder: the unique pair key of `covis --pairs`
+    /// ([`crate::fsutil::pair_key`]), else `<stem0>-<stem1>` where no other pair of the run
+    /// shares that name ([`PairGt::file_keys`]).
     pub fn pair_dir(&self, pair: &PairGt) -> Result<PathBuf> {
-        let a = self
-            .root
-            .join(crate::pipeline::batch::pair_key(&pair.name0, &pair.name1));
-        if a.is_dir() {
-            return Ok(a);
+        let keys = pair.file_keys();
+        for k in &keys {
+            let d = self.root.join(k);
+            if d.is_dir() {
+                return Ok(d);
+            }
         }
-        let b = self.root.join(pair.key());
-        if b.is_dir() {
-            return Ok(b);
-        }
+        let tried: Vec<String> = keys
+            .iter()
+            .map(|k| self.root.join(k).display().to_string())
+            .collect();
         Err(Error::Input(format!(
-            "no mask folder {} (or {})",
-            a.display(),
-            b.display()
+            "no mask folder {}{}",
+            tried.join(" (or "),
+            if tried.len() > 1 { ")" } else { "" }
         )))
     }
 }
@@ -83,7 +85,7 @@ pub fn read_mask(path: &Path) -> Result<Grid> {
     Grid::from_vec(w, h, data)
 }
 
-/// Write a mask in [0, 1] as a 16-bit PNG.
+/// Write a mask in [0, 1] as a 16-bit PNG (atomically).
 pub fn write_mask(path: &Path, m: &Grid) -> Result<()> {
     let buf: Vec<u16> = m
         .data
@@ -93,10 +95,13 @@ pub fn write_mask(path: &Path, m: &Grid) -> Result<()> {
     let img =
         image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(m.w as u32, m.h as u32, buf)
             .ok_or_else(|| Error::Input("mask buffer size".into()))?;
-    img.save(path).map_err(|e| Error::Image {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Png)
+        .map_err(|e| Error::Image {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+    crate::fsutil::write::write_atomic(path, buf.get_ref())
 }
 
 /// Save a region in the masks-directory format (`dir` is the pair folder).
@@ -109,11 +114,40 @@ pub fn save_region(dir: &Path, r: &PairRegion) -> Result<()> {
         bbox1: Some(r.boxes[1].to_array()),
     };
     let p = dir.join("result.json");
-    std::fs::write(
-        &p,
-        serde_json::to_string_pretty(&j).map_err(|e| Error::Other(e.to_string()))?,
-    )
-    .map_err(|e| Error::io(&p, e))
+    let js = serde_json::to_string_pretty(&j).map_err(|e| Error::Other(e.to_string()))?;
+    crate::fsutil::write::write_atomic(&p, js.as_bytes())
+}
+
+/// Refuses a pair folder that a `covis` run left incomplete (its mark, see
+/// [`crate::pipeline::output`]), and one whose files are not those its `result.json` lists.
+pub fn check_pair_dir(dir: &Path) -> Result<()> {
+    use crate::pipeline::output::{sha256_hex, INCOMPLETE_MARK};
+    if dir.join(INCOMPLETE_MARK).exists() {
+        return Err(Error::Input(format!(
+            "{}: incomplete (a covis run into it failed, was killed or is still running): run \
+             covis again",
+            dir.display()
+        )));
+    }
+    let rj = dir.join("result.json");
+    if !rj.is_file() {
+        return Ok(());
+    }
+    let t = crate::fsutil::read_text(&rj, "result.json")?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&t).map_err(|e| Error::Input(format!("{}: {e}", rj.display())))?;
+    for (name, sha) in doc["files"].as_object().into_iter().flatten() {
+        let p = dir.join(name);
+        let b = crate::fsutil::read_bounded(&p, crate::decode::MAX_FILE_BYTES, "output file")?;
+        if Some(sha256_hex(&b).as_str()) != sha.as_str() {
+            return Err(Error::Input(format!(
+                "{}: not the file {} lists (edited, or mixed with another result): run covis again",
+                p.display(),
+                rj.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 impl RegionSource for MasksDir {
@@ -127,6 +161,7 @@ impl RegionSource for MasksDir {
 
 /// Read one pair folder of the masks format.
 pub fn read_region_dir(dir: &Path, img0: &Image, img1: &Image) -> Result<PairRegion> {
+    check_pair_dir(dir)?;
     let rj = dir.join("result.json");
     let res: ResultJson = if rj.exists() {
         let t = crate::fsutil::read_text(&rj, "result.json")?;

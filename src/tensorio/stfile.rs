@@ -8,7 +8,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
+use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use serde_json::{json, Map, Value as Json};
@@ -301,12 +301,11 @@ impl SafetensorsFile {
     }
 }
 
-/// Writes a safetensors file to `<path>.partial` and renames it on [`StWriter::finish`];
-/// dropped unfinished, it removes the partial file.
+/// Writes a safetensors file atomically ([`crate::fsutil::write::AtomicFile`]: a temporary
+/// name in the output's folder, renamed on [`StWriter::finish`]); dropped unfinished, or failing,
+/// it removes the temporary file and leaves any earlier file at the path untouched.
 pub struct StWriter {
-    out: Option<BufWriter<File>>,
-    tmp: PathBuf,
-    path: PathBuf,
+    out: crate::fsutil::write::AtomicFile,
     expected: u64,
     written: u64,
 }
@@ -314,60 +313,37 @@ pub struct StWriter {
 impl StWriter {
     /// Creates the file and writes `header` (from [`encode_header`]); `data_len` bytes must follow.
     pub fn create(path: &Path, header: &[u8], data_len: u64) -> Result<Self> {
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".partial");
-        let tmp = PathBuf::from(tmp);
-        let f = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let mut w = StWriter {
-            out: Some(BufWriter::with_capacity(1 << 20, f)),
-            tmp,
-            path: path.to_path_buf(),
+        let mut out = crate::fsutil::write::AtomicFile::create(path)?;
+        let tmp = out.tmp_path().to_path_buf();
+        out.write_all(header).map_err(|e| Error::io(&tmp, e))?;
+        Ok(StWriter {
+            out,
             expected: data_len,
             written: 0,
-        };
-        let tmp = w.tmp.clone();
-        w.out
-            .as_mut()
-            .unwrap()
-            .write_all(header)
-            .map_err(|e| Error::io(&tmp, e))?;
-        Ok(w)
+        })
     }
 
-    pub fn finish(mut self) -> Result<u64> {
+    pub fn finish(self) -> Result<u64> {
         if self.written != self.expected {
             return Err(Error::Other(format!(
                 "internal: wrote {} data bytes, the header announced {}",
                 self.written, self.expected
             )));
         }
-        let out = self.out.take().unwrap();
-        let f = out
-            .into_inner()
-            .map_err(|e| Error::io(&self.tmp, e.into_error()))?;
-        f.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
-        drop(f);
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        Ok(self.written)
+        let n = self.written;
+        self.out.commit()?;
+        Ok(n)
     }
 }
 
 impl Write for StWriter {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        let n = self.out.as_mut().expect("unfinished writer").write(buf)?;
+        let n = self.out.write(buf)?;
         self.written += n as u64;
         Ok(n)
     }
     fn flush(&mut self) -> std::io::Result<()> {
-        self.out.as_mut().expect("unfinished writer").flush()
-    }
-}
-
-impl Drop for StWriter {
-    fn drop(&mut self) {
-        if self.out.take().is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+        self.out.flush()
     }
 }
 
@@ -452,7 +428,11 @@ mod tests {
             let mut w = StWriter::create(&path, &h, len).unwrap();
             w.write_all(&[0, 0]).unwrap();
         }
-        assert!(!path.exists() && !dir.join("m.safetensors.partial").exists());
+        assert_eq!(
+            std::fs::read_dir(&dir).unwrap().count(),
+            0,
+            "no file, no temporary left"
+        );
         let mut w = StWriter::create(&path, &h, len).unwrap();
         w.write_all(&1.0f32.to_le_bytes()).unwrap();
         w.finish().unwrap();

@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
 
+pub mod cli;
 pub mod golden_data;
 
 /// `tests/data/<rel>` (see `tests/data/README.md`). Missing data is a test failure, always.
@@ -74,7 +75,11 @@ pub fn golden_file(variant: &str) -> PathBuf {
 
 /// A fresh, empty temporary directory for one test.
 pub fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("samatcher-convert-{}-{name}", std::process::id()));
+    let d = std::env::temp_dir().join(format!(
+        "samatcher-test-{}-{}-{name}",
+        env!("CARGO_CRATE_NAME"),
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d

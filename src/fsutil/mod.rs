@@ -1,7 +1,10 @@
 //! File access for input that may be hostile: only regular files are opened (a FIFO, device or
 //! directory is refused before `open()` could block on it), every read is bounded by the size
 //! the file had when it was opened (so `/dev/zero`-like streams end), and the output folder is
-//! checked before any work starts.
+//! checked before any work starts. Outputs are written through [`write`] (atomic files, the
+//! engine's temporary and staging names, locks).
+
+pub mod write;
 
 use crate::error::{Error, Result};
 use std::fs::{File, Metadata};
@@ -103,6 +106,31 @@ pub fn read_text(path: &Path, what: &str) -> Result<String> {
     })
 }
 
+/// The lines of a text file, numbered from 1: a leading UTF-8 byte-order mark is dropped and
+/// `\r\n`, `\n` and a lone `\r` (old Mac files) all end a line, so every reader of pair files
+/// and lists sees the same lines.
+pub fn text_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut rest = Some(text);
+    std::iter::from_fn(move || {
+        let r = rest?;
+        match r.find(['\r', '\n']) {
+            Some(i) => {
+                let skip = if r[i..].starts_with("\r\n") { 2 } else { 1 };
+                let tail = &r[i + skip..];
+                rest = (!tail.is_empty()).then_some(tail);
+                Some(&r[..i])
+            }
+            None => {
+                rest = None;
+                (!r.is_empty()).then_some(r)
+            }
+        }
+    })
+    .enumerate()
+    .map(|(i, l)| (i + 1, l))
+}
+
 /// Checks that `out` can be an output folder before any work is done: an existing path must be
 /// a writable directory (a file there is named as such); a missing one must have a writable
 /// existing ancestor (it is created). Returns after creating the folder.
@@ -182,6 +210,52 @@ pub fn checked_product(dims: &[u64]) -> Option<u64> {
     dims.iter().try_fold(1u64, |a, &d| a.checked_mul(d))
 }
 
+/// Longest stem (bytes) a pair key keeps of each name: with the hash and the staging names the
+/// engine adds, a key always fits one file name ([`write::MAX_NAME_BYTES`]).
+pub const KEY_STEM_BYTES: usize = 80;
+
+/// The unique key of a pair, used wherever a pair names a file or folder (`covis --pairs`
+/// folders, `eval --save-matches` and `--matcher file` match files, `--masks` folders):
+/// `<stem0>-<stem1>-<h>`, where `h` is 12 hex digits of SHA-256 over the two full names, so
+/// pairs from different folders with equal stems (`scene*/color/1.jpg`) never share a key and
+/// a key depends only on its own pair. Stems longer than [`KEY_STEM_BYTES`] are cut (the hash
+/// keeps the key unique); path separators and control characters become `_`, and a key never
+/// starts with `.`.
+pub fn pair_key(name0: &str, name1: &str) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update((name0.len() as u64).to_le_bytes());
+    h.update(name0.as_bytes());
+    h.update(name1.as_bytes());
+    let d = h.finalize();
+    let hex: String = d[..6].iter().map(|b| format!("{b:02x}")).collect();
+    let clean = |s: String| -> String {
+        let c: String = s
+            .chars()
+            .map(|c| {
+                if c == '/' || c == '\\' || c.is_control() {
+                    '_'
+                } else {
+                    c
+                }
+            })
+            .collect();
+        write::truncate_bytes(&c, KEY_STEM_BYTES).to_string()
+    };
+    let key = format!("{}-{}-{hex}", clean(stem(name0)), clean(stem(name1)));
+    if key.starts_with('.') {
+        format!("_{key}")
+    } else {
+        key
+    }
+}
+
+/// The older, stem-only key `<stem0>-<stem1>` (dloc's mask folders, match files made
+/// elsewhere): read as a fallback only where no other pair of the same run shares it.
+pub fn stem_key(name0: &str, name1: &str) -> String {
+    format!("{}-{}", stem(name0), stem(name1))
+}
+
 /// The file stem of a pair-file name (`"a/b/1.png"` → `"1"`), the name itself when it has none.
 pub fn stem(name: &str) -> String {
     Path::new(name)
@@ -249,6 +323,19 @@ mod tests {
         prepare_out_dir(&d.join("new/nested")).unwrap();
         assert!(d.join("new/nested").is_dir());
         std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn lines_end_at_any_line_break_and_skip_a_bom() {
+        let got: Vec<(usize, &str)> = text_lines("\u{feff}a b\rc d\r\ne f\n\ng h").collect();
+        assert_eq!(
+            got,
+            [(1, "a b"), (2, "c d"), (3, "e f"), (4, ""), (5, "g h")]
+        );
+        assert_eq!(text_lines("x\n").count(), 1);
+        assert_eq!(text_lines("").count(), 0);
+        // Only a leading BOM is dropped.
+        assert_eq!(text_lines("a\n\u{feff}b").nth(1), Some((2, "\u{feff}b")));
     }
 
     #[test]
