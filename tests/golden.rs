@@ -11,7 +11,7 @@ use support::{golden_file, max_rel_err as rel_err};
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
-use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
+use samatcher::model::{Features, SamMatcher, SingleAttn, WeightFile};
 
 const TOL: f64 = 1e-4;
 
@@ -63,6 +63,34 @@ fn parity(file_name: &str, expect: SingleAttn, batch_views: bool) {
     );
     assert_eq!(plain.boxes0.data(), out.boxes0.data());
     assert_eq!(plain.boxes1.data(), out.boxes1.data());
+    // Through per-image embeddings (each view's trunk + neck alone, then the pair step on the
+    // stacked features): bit-identical to the forward, which runs the same kernels in the same
+    // order when views are not batched (and within 1e-6 when they are).
+    let via = {
+        let (e0, e1) = (
+            model.embed(&cpu, &img0, None).expect("embed img0"),
+            model.embed(&cpu, &img1, None).expect("embed img1"),
+        );
+        let cat = |a: &CpuTensor, b: &CpuTensor| cpu.concat(&[a, b], 0).unwrap();
+        let both = Features {
+            feat_s0: cat(&e0.feat_s0, &e1.feat_s0),
+            feat_s1: cat(&e0.feat_s1, &e1.feat_s1),
+            level2: cat(&e0.level2, &e1.level2),
+        };
+        model.pair(&cpu, &both, None).expect("pair step")
+    };
+    for (a, b, what) in [
+        (&via.masks, &plain.masks, "masks"),
+        (&via.boxes0, &plain.boxes0, "boxes0"),
+        (&via.boxes1, &plain.boxes1, "boxes1"),
+    ] {
+        if batch_views {
+            let e = rel_err(a.data(), b.data());
+            assert!(e <= 1e-6, "{file_name}: {what} through embeddings: {e:e}");
+        } else {
+            assert_eq!(a.data(), b.data(), "{file_name}: {what} through embeddings");
+        }
+    }
 
     // dloc upsampling of the output masks to the input size.
     let s = model.config().image_size;

@@ -81,6 +81,25 @@ fn parity(file_name: &str) {
         "the third forward created bind groups"
     );
     drop(third);
+    // Through per-image embeddings (each view's trunk alone, then the pair step): within 1e-5
+    // relative of the forward, which runs both views as one batch.
+    {
+        let (e0, e1) = (
+            model.embed(&g, &img0, None).expect("embed img0"),
+            model.embed(&g, &img1, None).expect("embed img1"),
+        );
+        let cat = |a: &<Gpu as Backend>::Tensor, b: &<Gpu as Backend>::Tensor| {
+            g.concat(&[a, b], 0).unwrap()
+        };
+        let both = samatcher::model::Features {
+            feat_s0: cat(&e0.feat_s0, &e1.feat_s0),
+            feat_s1: cat(&e0.feat_s1, &e1.feat_s1),
+            level2: cat(&e0.level2, &e1.level2),
+        };
+        let via = model.pair(&g, &both, None).expect("pair step");
+        let e = rel_err(&g.download(&via.masks).unwrap(), &first);
+        assert!(e <= 1e-5, "{file_name}: masks through embeddings: {e:e}");
+    }
 
     let mut got: BTreeMap<String, <Gpu as Backend>::Tensor> = BTreeMap::new();
     let out = {

@@ -11,7 +11,7 @@ mod support;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
 
 fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     let mut out = BTreeMap::new();
@@ -51,13 +51,19 @@ fn covis(model: &Path, out: &Path) -> std::process::Child {
     c.spawn().unwrap()
 }
 
-/// Array task `task` of a 2-task array: the Slurm script itself, run by bash with the
-/// variables Slurm sets.
-fn slurm_task(model: &Path, out: &Path, task: usize) -> std::process::Child {
+/// Array task `task` of a 2-task array of `script` (under `examples/slurm/`): the Slurm script
+/// itself, run by bash with the variables Slurm sets; `cache` is the embedding cache of the
+/// two-stage job.
+fn slurm(script: &str, model: &Path, out: &Path, task: usize, cache: Option<&Path>) -> Child {
     let data = support::test_data("slambook_rgbd");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/slurm/covis-array.sbatch");
-    Command::new("bash")
-        .arg(script)
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("examples/slurm")
+        .join(script);
+    let mut c = Command::new("bash");
+    if let Some(d) = cache {
+        c.env("CACHE", d).env("LIST", data.join("pairs.txt"));
+    }
+    c.arg(script)
         .env("SLURM_ARRAY_TASK_ID", task.to_string())
         .env("SLURM_ARRAY_TASK_MAX", "1")
         .env("SAMATCHER", env!("CARGO_BIN_EXE_samatcher"))
@@ -68,6 +74,10 @@ fn slurm_task(model: &Path, out: &Path, task: usize) -> std::process::Child {
         .env("OUT", out)
         .spawn()
         .unwrap()
+}
+
+fn slurm_task(model: &Path, out: &Path, task: usize) -> Child {
+    slurm("covis-array.sbatch", model, out, task, None)
 }
 
 /// The Kubernetes manifest runs the same command with `--shard INDEX/SHARDS`, and its
@@ -119,7 +129,52 @@ fn two_shards_equal_the_unsharded_run() {
     for j in &mut jobs {
         assert!(j.wait().unwrap().success(), "a covis run failed");
     }
-    let (a, b) = (files(&full), files(&sharded));
+    assert_same_run(&full, &sharded);
+}
+
+/// The two-stage collection job: `embed-array.sbatch` as two concurrent tasks into one cache,
+/// then `covis-array.sbatch` with that cache as two concurrent tasks: the union equals the
+/// single-process run without a cache, file for file, and the second stage computes no trunk.
+#[test]
+fn two_stage_collection_job_equals_the_single_run() {
+    let model = support::golden_file("tiny_flash_seed7");
+    let d = support::tmpdir("two-stage");
+    let (full, sharded, cache) = (d.join("full"), d.join("sharded"), d.join("cache"));
+    let mut jobs = vec![
+        covis(&model, &full),
+        slurm("embed-array.sbatch", &model, &cache, 0, Some(&cache)),
+        slurm("embed-array.sbatch", &model, &cache, 1, Some(&cache)),
+    ];
+    for j in &mut jobs {
+        assert!(j.wait().unwrap().success(), "a stage-1 run failed");
+    }
+    let entries = files(&cache).len();
+    assert!(entries >= 2, "{entries} cache entries");
+    let out = |t: usize| {
+        slurm("covis-array.sbatch", &model, &sharded, t, Some(&cache))
+            .wait_with_output()
+            .unwrap()
+    };
+    std::fs::create_dir_all(&sharded).unwrap();
+    let (o0, o1) = std::thread::scope(|s| {
+        let a = s.spawn(|| out(0));
+        let b = s.spawn(|| out(1));
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    for o in [&o0, &o1] {
+        assert!(o.status.success(), "a stage-2 task failed");
+    }
+    assert_eq!(
+        files(&cache).len(),
+        entries,
+        "stage 2 embedded images again"
+    );
+    assert_same_run(&full, &sharded);
+}
+
+/// `full` (one process) and `sharded` (two shards) hold the same results, file for file.
+fn assert_same_run(full: &Path, sharded: &Path) {
+    let (a, b) = (files(full), files(sharded));
     let locks = |m: &BTreeMap<PathBuf, Vec<u8>>| -> Vec<String> {
         m.keys()
             .filter(|p| is_lock(p) && p.components().count() == 1)

@@ -6,6 +6,10 @@
 #
 #   kubectl apply -f examples/k8s/covis-indexed-job.yaml
 #
+# Stage 2 of a collection job: `--cache /out/embeddings` reads the embeddings that
+# embed-indexed-job.yaml made (stage 1), so no trunk is computed again here (an image missing
+# from the cache is embedded and added). Without stage 1 it embeds each image once per pod.
+#
 # Edit: the image (one with the `samatcher` binary; without a GPU, add "--cpu" to the args and
 # drop the nvidia.com/gpu limit), the claims holding the model, images and output, and keep
 # `completions`, `parallelism` and SHARDS equal.
@@ -35,6 +39,7 @@ spec:
               --pairs /data/pairs.txt
               --images /data/images
               -o /out/covis
+              --cache /out/embeddings
               --shard "${JOB_COMPLETION_INDEX}/${SHARDS}"
           resources:
             limits:

@@ -9,6 +9,9 @@
 #   MODEL=/models/samatcher.safetensors PAIRS=pairs.txt IMAGES=/data/images OUT=/scratch/covis \
 #     sbatch --array=0-15 examples/slurm/covis-array.sbatch
 #
+# With CACHE set to the embedding cache that `embed-array.sbatch` filled (stage 1), no trunk is
+# computed again here: each pair costs its pair step only.
+#
 # Without a GPU on the nodes, set SAMATCHER_FLAGS=--cpu (the CPU reference backend).
 #SBATCH --job-name=samatcher-covis
 #SBATCH --output=covis-%A_%a.log
@@ -31,6 +34,8 @@ n=${SHARDS:-$(( ${SLURM_ARRAY_TASK_MAX:-0} + 1 ))}
 mkdir -p "$OUT"
 # A failed pair is listed in $OUT/covis-failures-$i-of-$n.txt and makes the task fail; the
 # other pairs are still written. SAMATCHER_FLAGS: e.g. --cpu, --stride 16 --bgr, --raw.
+cache=()
+if [ -n "${CACHE:-}" ]; then cache=(--cache "$CACHE"); fi
 # shellcheck disable=SC2086
 exec "$SAMATCHER" covis --model "$MODEL" --pairs "$PAIRS" --images "$IMAGES" -o "$OUT" \
-    --shard "$i/$n" ${SAMATCHER_FLAGS:-}
+    --shard "$i/$n" "${cache[@]}" ${SAMATCHER_FLAGS:-}

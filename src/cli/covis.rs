@@ -23,10 +23,10 @@ pub struct CovisArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// First image (single-pair mode).
-    #[arg(required_unless_present = "pairs")]
+    #[arg(required_unless_present_any = ["pairs", "sequence"])]
     pub img0: Option<PathBuf>,
     /// Second image (single-pair mode).
-    #[arg(required_unless_present = "pairs")]
+    #[arg(required_unless_present_any = ["pairs", "sequence"])]
     pub img1: Option<PathBuf>,
     /// Output folder (single pair: the pair folder; batch: the root of the pair folders).
     #[command(flatten)]
@@ -49,9 +49,24 @@ pub struct CovisArgs {
     /// Batch mode: root of the pair file's image paths.
     #[arg(long)]
     pub images: Option<PathBuf>,
-    /// Batch mode: process only pairs with index ≡ i (mod n), written `i/n`.
-    #[arg(long, requires = "pairs")]
+    /// Batch / sequence mode: process only pairs with index ≡ i (mod n), written `i/n`.
+    #[arg(long)]
     pub shard: Option<String>,
+    /// Sequence mode: a list of frames (names under `--images`, one per line, in order); each
+    /// frame is paired with its `--window` predecessors, each frame's trunk computed once.
+    #[arg(long, conflicts_with_all = ["img0", "img1", "pairs"], requires = "images")]
+    pub sequence: Option<PathBuf>,
+    /// Sequence mode: how many predecessors each frame is paired with.
+    #[arg(long, default_value_t = 1, requires = "sequence")]
+    pub window: usize,
+    /// Batch / sequence mode: the in-memory embedding cache in bytes (K/M/G/T suffixes; default
+    /// a quarter of the memory available; 0 keeps none).
+    #[arg(long, value_parser = crate::pipeline::cache::parse_bytes)]
+    pub cache_bytes: Option<u64>,
+    /// Batch / sequence mode: an on-disk embedding cache folder, read and filled (as
+    /// `samatcher embed -o DIR` fills it).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
     #[command(flatten)]
     pub precision: super::PrecisionArgs,
     #[command(flatten)]
@@ -169,10 +184,22 @@ fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
         bgr: a.bgr,
         ..Default::default()
     };
-    if let Some(pf) = &a.pairs {
+    if a.pairs.is_some() || a.sequence.is_some() {
+        let b = match (&a.pairs, &a.sequence) {
+            (Some(pf), _) => batch::read_batch(pf)?,
+            (None, Some(sf)) => {
+                batch::sequence_batch(&crate::fsutil::read_text(sf, "frame list")?, a.window)?
+            }
+            (None, None) => unreachable!("checked above"),
+        };
         let model = e.load_model(&a.model, load_cfg(&a.config)?)?;
         let root = a.images.clone().unwrap_or_else(|| PathBuf::from("."));
-        return batch(e, &model, &opts, a, pf, &root);
+        return batch(e, &model, &opts, a, b, &root);
+    }
+    if a.shard.is_some() || a.cache.is_some() || a.cache_bytes.is_some() {
+        return Err(Error::Config(
+            "--shard, --cache and --cache-bytes are for --pairs and --sequence".into(),
+        ));
     }
     let (Some(p0), Some(p1)) = (&a.img0, &a.img1) else {
         return Err(Error::Config("covis needs IMG0 IMG1 or --pairs".into()));
@@ -235,10 +262,9 @@ fn batch<B: EngineBackend>(
     model: &Model<B>,
     opts: &CovisOpts,
     a: &CovisArgs,
-    pf: &Path,
+    b: batch::Batch,
     root: &Path,
 ) -> Result<()> {
-    let b = batch::read_batch(pf)?;
     let (mut pairs, bad) = (b.pairs, b.bad);
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
     if let Some((i, n)) = shard {
@@ -291,6 +317,32 @@ fn batch<B: EngineBackend>(
         }
     }
     let done_before = pairs.len() - todo.len();
+    // Each image's trunk once: pairs grouped by image, embeddings cached (module docs of
+    // `pipeline::cache`).
+    let todo: Vec<&BatchPair> = {
+        let mut ids: std::collections::HashMap<&str, usize> = Default::default();
+        let mut idx: Vec<(usize, usize)> = Vec::with_capacity(todo.len());
+        for p in &todo {
+            let mut pair = [0usize; 2];
+            for (slot, n) in pair.iter_mut().zip([p.name0.as_str(), p.name1.as_str()]) {
+                let k = ids.len();
+                *slot = *ids.entry(n).or_insert(k);
+            }
+            idx.push((pair[0], pair[1]));
+        }
+        crate::pipeline::cache::cache_order(&idx)
+            .into_iter()
+            .map(|k| todo[k])
+            .collect()
+    };
+    let budget = a
+        .cache_bytes
+        .unwrap_or_else(crate::pipeline::cache::default_cache_bytes);
+    if let Some(d) = &a.cache {
+        crate::fsutil::prepare_out_dir(d)?;
+    }
+    let mut cache =
+        crate::pipeline::cache::EmbedCache::new(e, model, opts, budget, a.cache.clone());
     batch::catch_interrupts();
     let pb = indicatif::ProgressBar::new(todo.len() as u64);
     if let Ok(s) = indicatif::ProgressStyle::with_template(
@@ -313,20 +365,33 @@ fn batch<B: EngineBackend>(
         }
         pb.set_message(p.key.clone());
         let (p0, p1) = (root.join(&p.name0), root.join(&p.name1));
-        let r = (|| {
-            let sha = [sha256_file(&p0)?, sha256_file(&p1)?];
-            let (c, d) = e.run_paths(model, &p0, &p1, opts)?;
+        let mut r = || -> Result<Timings> {
+            let t = Instant::now();
+            let (e0, d0, o0) = cache.get(e, model, opts, &p0)?;
+            let (e1, d1, o1) = cache.get(e, model, opts, &p1)?;
+            let mut c = e.pair(model, &e0, &e1, opts)?;
+            // The stages this pair paid for: decode always, embeddings where computed now.
+            for (em, o) in [(&e0, o0), (&e1, o1)] {
+                if o == crate::pipeline::cache::Origin::Computed {
+                    c.timings.add_embedding(&em.timings);
+                }
+            }
+            c.timings.decode_ms = (t.elapsed().as_secs_f64() * 1e3 - c.timings.total_ms).max(0.0);
+            c.timings.total_ms += c.timings.decode_ms;
+            c.sources = Some([d0.info.clone(), d1.info.clone()]);
             if batch::interrupted() != 0 {
                 return Err(Error::Other("interrupted".into()));
             }
+            let sha = [e0.key.image_sha256.clone(), e1.key.image_sha256.clone()];
             write_pair(
                 &a.out.out.join(&p.key),
                 &c,
-                [&d[0].rgb, &d[1].rgb],
+                [&d0.rgb, &d1.rgb],
                 &info(p, sha),
             )?;
             Ok(c.timings)
-        })();
+        };
+        let r = r();
         match r {
             Ok(t) => {
                 ok += 1;
@@ -334,6 +399,8 @@ fn batch<B: EngineBackend>(
                 sum.preprocess_ms += t.preprocess_ms;
                 sum.upload_ms += t.upload_ms;
                 sum.forward_ms += t.forward_ms;
+                sum.embed_ms += t.embed_ms;
+                sum.pair_ms += t.pair_ms;
                 sum.postprocess_ms += t.postprocess_ms;
                 sum.total_ms += t.total_ms;
             }
@@ -365,10 +432,26 @@ fn batch<B: EngineBackend>(
             preprocess_ms: sum.preprocess_ms / n,
             upload_ms: sum.upload_ms / n,
             forward_ms: sum.forward_ms / n,
+            embed_ms: sum.embed_ms / n,
+            pair_ms: sum.pair_ms / n,
             postprocess_ms: sum.postprocess_ms / n,
             total_ms: sum.total_ms / n,
         });
     }
+    let st = cache.stats;
+    println!(
+        "embeddings: {} computed, {} from memory, {} from {} ({} refused and computed again), \
+         {} dropped from memory to stay within {} bytes",
+        st.computed,
+        st.memory_hits,
+        st.disk_hits,
+        a.cache
+            .as_deref()
+            .map_or("no disk cache".to_string(), |d| d.display().to_string()),
+        st.disk_refused,
+        st.evicted,
+        budget
+    );
     if stopped != 0 {
         return Err(Error::Other(format!(
             "interrupted by signal {stopped} after {ok} pair(s) of this run; no partial folder \

@@ -86,6 +86,19 @@ pub struct BenchArgs {
     /// CPU backend threads (default: `SAMATCHER_THREADS`, else every core).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// A collection of N synthetic images: per-image embeddings + pair steps vs the per-pair
+    /// path (images/s, pairs/s, wall time, ideal and measured speed-up). With `--cpu-only` on
+    /// the CPU backend.
+    #[arg(long, requires = "model", conflicts_with_all = ["kernels", "once"])]
+    pub collection: Option<usize>,
+    /// With `--collection`: each image is paired with its next K images (cyclically; K ≥ N−1:
+    /// every pair, as an exhaustive list).
+    #[arg(long, default_value_t = 4, requires = "collection")]
+    pub pairs_per_image: usize,
+    /// With `--collection`: how many pairs run the per-pair path (its mean time per pair is
+    /// extrapolated to the collection).
+    #[arg(long, default_value_t = 3, requires = "collection")]
+    pub per_pair_sample: usize,
     /// With `--model random`: also write the seeded random weights to this safetensors file
     /// (official names; e.g. for `scripts/bench_pytorch.py`, so both sides run the same weights).
     #[arg(long)]
@@ -296,6 +309,42 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         ));
     }
     crate::cpu::init_threads(a.threads)?;
+    if let Some(n) = a.collection {
+        let m = a.model.as_deref().unwrap_or("random");
+        let (file, cfg) = bench_weights(m, a)?;
+        let run = |v: serde_json::Value| {
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+            }
+        };
+        if a.cpu_only {
+            a.precision.check_cpu()?;
+            let e = crate::pipeline::Engine::cpu_with(a.precision.precision)?;
+            let model = e.load_weights(&file, cfg, m)?;
+            drop(file);
+            run(super::collection::bench_collection(
+                &e,
+                &model,
+                n,
+                a.pairs_per_image,
+                a.per_pair_sample,
+                a.json,
+            )?);
+        } else {
+            let e = crate::pipeline::Engine::new(a.precision.open(&a.adapter)?);
+            let model = e.load_weights(&file, cfg, m)?;
+            drop(file);
+            run(super::collection::bench_collection(
+                &e,
+                &model,
+                n,
+                a.pairs_per_image,
+                a.per_pair_sample,
+                a.json,
+            )?);
+        }
+        return Ok(());
+    }
     if a.cpu_only {
         a.precision.check_cpu()?;
         return bench_cpu_only(a);

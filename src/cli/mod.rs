@@ -2,6 +2,7 @@
 //! ([`AdapterArgs`], [`ModelArgs`], [`RegionArgs`], [`OutDirArgs`]); `src/bin/samatcher.rs` only
 //! parses and dispatches.
 
+pub mod collection;
 pub mod convert;
 pub mod covis;
 pub mod device;
@@ -220,8 +221,12 @@ pub enum Commands {
     Eval(eval::EvalArgs),
     /// Guided matching on one image pair (matches.json, matches.txt, matches.png).
     Match(matching::MatchArgs),
-    /// Co-visible regions of an image pair (or a batch of pairs): masks, boxes, overlay, JSON.
+    /// Co-visible regions of an image pair (or a batch of pairs, or a sequence): masks, boxes,
+    /// overlay, JSON.
     Covis(covis::CovisArgs),
+    /// Per-image embeddings of a folder or list of images into an on-disk cache (read by
+    /// `covis --pairs/--sequence --cache DIR`).
+    Embed(collection::EmbedArgs),
     /// The whole image-pair pipeline on two bundled images (random tiny model without --model).
     Demo(covis::DemoArgs),
 }
@@ -261,6 +266,7 @@ pub fn run(cli: &Cli) -> Result<()> {
         Commands::Eval(a) => eval::run(a),
         Commands::Match(a) => matching::run(a),
         Commands::Covis(a) => covis::run_covis(a),
+        Commands::Embed(a) => collection::run_embed(a),
         Commands::Demo(a) => covis::run_demo(a),
     }
 }

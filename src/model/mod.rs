@@ -19,6 +19,7 @@ use crate::backend::{Act, Backend, ParamRole, TensorLike};
 use crate::error::{Error, Result};
 
 pub use config::{Config, FuserConfig, PaperVariant, TrunkConfig};
+pub use neck::NeckOut as Features;
 pub use weights::{HostTensor, SingleAttn, WeightFile};
 
 /// Callback receiving `(name, tensor)` for every intermediate.
@@ -314,9 +315,8 @@ impl<B: Backend> SamMatcher<B> {
     }
 
     /// Both views as one batch `[view 0 …, view 1 …]` end to end (the model shares every
-    /// weight between the views; MODEL.md §2): trunk, neck, fuser and decoder each run once.
-    /// Where [`Backend::batch_views`] says no (the CPU reference: memory), trunk and neck run
-    /// view by view and their outputs are stacked.
+    /// weight between the views; MODEL.md §2): the embedding of both views
+    /// ([`SamMatcher::embed`]), then the pair step ([`SamMatcher::pair`]).
     fn run(
         &self,
         be: &B,
@@ -324,38 +324,123 @@ impl<B: Backend> SamMatcher<B> {
         hook: Option<Hook<'_, B::Tensor>>,
     ) -> Result<Output<B>> {
         let mut rec = Rec { hook };
+        let nk = self.embed_views(be, imgs, Views::both(), &mut rec)?;
+        self.pair_step(be, &nk, &mut rec)
+    }
+
+    /// Trunk + neck of a batch of images `(N, 3, S, S)`: each image's pair-independent
+    /// features `(N, …)` in the same order (MODEL.md §1: nothing before the fuser mixes the
+    /// views). The hook names image `i`'s intermediates as view `i`'s.
+    pub fn embed(
+        &self,
+        be: &B,
+        imgs: &B::Tensor,
+        hook: Option<Hook<'_, B::Tensor>>,
+    ) -> Result<Features<B::Tensor>> {
+        self.check_image_shape("the images", imgs.shape())?;
+        let mut rec = Rec { hook };
+        be.mark("trunk");
         let n = imgs.shape()[0];
-        let nk = if be.batch_views() {
-            let st = self.trunk.forward(be, imgs, Views::both(), &mut rec)?;
+        self.embed_views(be, imgs, Views { first: 0, count: n }, &mut rec)
+    }
+
+    /// The pair step on features of both views stacked along the batch,
+    /// `[view 0 (B, …); view 1 (B, …)]` (as [`SamMatcher::embed`] gives them, concatenated):
+    /// the fuser and the mask decoder.
+    pub fn pair(
+        &self,
+        be: &B,
+        both: &Features<B::Tensor>,
+        hook: Option<Hook<'_, B::Tensor>>,
+    ) -> Result<Output<B>> {
+        let want = self.feature_shapes();
+        for (name, t, w) in [
+            ("feat_s0", &both.feat_s0, &want.feat_s0),
+            ("feat_s1", &both.feat_s1, &want.feat_s1),
+            ("level2", &both.level2, &want.level2),
+        ] {
+            let sh = t.shape();
+            if sh.len() != 4 || sh[1..] != w[1..] || sh[0] % 2 != 0 || sh[0] == 0 {
+                return Err(Error::Input(format!(
+                    "the pair step's {name} has shape {sh:?}; expected (2B, {}, {}, {}): both \
+                     views' features stacked",
+                    w[1], w[2], w[3]
+                )));
+            }
+        }
+        let mut rec = Rec { hook };
+        self.pair_step(be, both, &mut rec)
+    }
+
+    /// The shapes of one image's features, `(1, …)` (the neck's output channels at S/4, S/8
+    /// and S/16).
+    pub fn feature_shapes(&self) -> Features<Vec<usize>> {
+        let (s, d) = (self.cfg.image_size, self.cfg.d_model);
+        let [c0, c1] = schema::high_res_channels(d);
+        Features {
+            feat_s0: vec![1, c0, s / 4, s / 4],
+            feat_s1: vec![1, c1, s / 8, s / 8],
+            level2: vec![1, d, s / 16, s / 16],
+        }
+    }
+
+    /// Trunk and neck of the views `views` stacked along the batch. Where
+    /// [`Backend::batch_views`] says no (the CPU reference: memory), they run view by view and
+    /// their outputs are stacked.
+    fn embed_views(
+        &self,
+        be: &B,
+        imgs: &B::Tensor,
+        views: Views,
+        rec: &mut Rec<'_, '_, B::Tensor>,
+    ) -> Result<Features<B::Tensor>> {
+        let n = imgs.shape()[0];
+        if be.batch_views() || views.count == 1 {
+            let st = self.trunk.forward(be, imgs, views, rec)?;
             be.mark("neck");
-            self.neck.forward(be, &st, Views::both(), &mut rec)?
-        } else {
-            let mut outs = Vec::with_capacity(2);
-            for v in 0..2 {
-                if v > 0 {
-                    // View 0's trunk mark is the caller's (it also covers the input stacking).
-                    be.mark("trunk");
-                }
-                let img = be.narrow(imgs, 0, v * n / 2, n / 2)?;
-                let st = self.trunk.forward(be, &img, Views::one(v), &mut rec)?;
-                drop(img);
-                be.mark("neck");
-                outs.push(self.neck.forward(be, &st, Views::one(v), &mut rec)?);
+            return self.neck.forward(be, &st, views, rec);
+        }
+        let per = n / views.count;
+        let mut outs = Vec::with_capacity(views.count);
+        for v in 0..views.count {
+            if v > 0 {
+                // View 0's trunk mark is the caller's (it also covers the input stacking).
+                be.mark("trunk");
             }
-            let cat = |f: fn(&neck::NeckOut<B::Tensor>) -> &B::Tensor| {
-                be.concat(&[f(&outs[0]), f(&outs[1])], 0)
-            };
-            neck::NeckOut {
-                feat_s0: cat(|o| &o.feat_s0)?,
-                feat_s1: cat(|o| &o.feat_s1)?,
-                level2: cat(|o| &o.level2)?,
-            }
+            let img = be.narrow(imgs, 0, v * per, per)?;
+            let st = self
+                .trunk
+                .forward(be, &img, Views::one(views.first + v), rec)?;
+            drop(img);
+            be.mark("neck");
+            outs.push(
+                self.neck
+                    .forward(be, &st, Views::one(views.first + v), rec)?,
+            );
+        }
+        let cat = |f: fn(&Features<B::Tensor>) -> &B::Tensor| {
+            let parts: Vec<&B::Tensor> = outs.iter().map(f).collect();
+            be.concat(&parts, 0)
         };
+        Ok(Features {
+            feat_s0: cat(|o| &o.feat_s0)?,
+            feat_s1: cat(|o| &o.feat_s1)?,
+            level2: cat(|o| &o.level2)?,
+        })
+    }
+
+    /// Fuser + decoder on both views' stacked features.
+    fn pair_step(
+        &self,
+        be: &B,
+        nk: &Features<B::Tensor>,
+        rec: &mut Rec<'_, '_, B::Tensor>,
+    ) -> Result<Output<B>> {
         be.mark("fuser");
-        let e = self.fuser.forward(be, &nk.level2, &mut rec)?;
+        let e = self.fuser.forward(be, &nk.level2, rec)?;
         be.mark("decoder");
         self.decoder
-            .forward(be, &self.cfg, &e, &nk.feat_s0, &nk.feat_s1, &mut rec)
+            .forward(be, &self.cfg, &e, &nk.feat_s0, &nk.feat_s1, rec)
     }
 }
 

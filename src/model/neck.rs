@@ -12,8 +12,9 @@ pub(crate) struct Neck<B: Backend> {
     conv_s1: Conv<B>,
 }
 
-/// The neck outputs, in the batch order of the trunk levels.
-pub(crate) struct NeckOut<T> {
+/// The neck outputs, in the batch order of the trunk levels: an image's pair-independent
+/// features (re-exported as [`crate::model::Features`]).
+pub struct NeckOut<T> {
     /// `conv_s0(L0)`, `(B, d/8, S/4, S/4)`.
     pub feat_s0: T,
     /// `conv_s1(L1)`, `(B, d/4, S/8, S/8)`.

@@ -226,8 +226,9 @@ pub fn keys(cfg: &Config, single: &[Vec<SingleAttn>]) -> Vec<KeySpec> {
         );
     }
     let md = "sam_mask_decoder";
-    k.conv(&format!("{md}.conv_s0"), [d / 8, d, 1, 1], d / 8);
-    k.conv(&format!("{md}.conv_s1"), [d / 4, d, 1, 1], d / 4);
+    let [c0, c1] = high_res_channels(d);
+    k.conv(&format!("{md}.conv_s0"), [c0, d, 1, 1], c0);
+    k.conv(&format!("{md}.conv_s1"), [c1, d, 1, 1], c1);
     // Fuser.
     for (i, st) in cfg.double_blocks().iter().enumerate() {
         for (j, b) in st.iter().enumerate() {
@@ -322,4 +323,10 @@ pub fn keys(cfg: &Config, single: &[Vec<SingleAttn>]) -> Vec<KeySpec> {
 pub fn in_model(name: &str) -> bool {
     MODULES.iter().any(|m| name.starts_with(m))
         || [SPARSE_PROMPT, DENSE_PROMPT, PE_MATRIX].contains(&name)
+}
+
+/// Output channels of the mask decoder's high-resolution projections `conv_s0`, `conv_s1` (the
+/// neck's `feat_s0`, `feat_s1`) at model width `d`.
+pub fn high_res_channels(d: usize) -> [usize; 2] {
+    [d / 8, d / 4]
 }

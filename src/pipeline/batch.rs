@@ -109,6 +109,49 @@ pub struct Batch {
     pub repeats: Vec<(usize, usize)>,
 }
 
+/// The pairs of a frame list (one name per line, `#` comments and blank lines skipped): each
+/// frame with its `window` predecessors, `(frame[i−d], frame[i])` for d = 1..window, in frame
+/// order. A repeated frame name is an error (a list, not a pair file).
+pub fn sequence_batch(text: &str, window: usize) -> Result<Batch> {
+    if window == 0 {
+        return Err(Error::Input(
+            "--window 0: each frame needs at least one predecessor".into(),
+        ));
+    }
+    let mut frames: Vec<(usize, String)> = Vec::new();
+    let mut seen: HashMap<String, usize> = HashMap::new();
+    for (line, l) in crate::fsutil::text_lines(text) {
+        let t = l.trim();
+        if t.is_empty() || t.starts_with('#') {
+            continue;
+        }
+        let tok =
+            split_line(t).map_err(|m| Error::Input(format!("frame list line {line}: {m}")))?;
+        let name = tok.into_iter().next().unwrap_or_default();
+        if let Some(first) = seen.insert(name.clone(), line) {
+            return Err(Error::Input(format!(
+                "frame list: line {line} repeats the frame `{name}` of line {first}"
+            )));
+        }
+        frames.push((line, name));
+    }
+    let mut b = Batch::default();
+    for i in 0..frames.len() {
+        for d in 1..=window.min(i) {
+            let (name0, name1) = (frames[i - d].1.clone(), frames[i].1.clone());
+            let key = pair_key(&name0, &name1);
+            b.pairs.push(BatchPair {
+                index: b.pairs.len(),
+                line: frames[i].0,
+                name0,
+                name1,
+                key,
+            });
+        }
+    }
+    Ok(b)
+}
+
 /// Reads a batch pair file (module docs).
 pub fn read_batch(path: &Path) -> Result<Batch> {
     let text = crate::fsutil::read_text(path, "pair file")?;

@@ -9,8 +9,7 @@
 //! number of callers. For throughput, use one `Engine` + `Model` per thread (or per device); on
 //! the CPU backend the ops themselves are parallel (rayon).
 
-use super::postprocess::{postprocess, PairPost};
-use super::preprocess::{preprocess, PreOpts};
+use super::postprocess::PairPost;
 use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
 use crate::decode::{decode_file, Decoded, SourceInfo};
@@ -94,11 +93,27 @@ pub struct Timings {
     pub decode_ms: f64,
     pub preprocess_ms: f64,
     pub upload_ms: f64,
-    /// The forward pass, until its small outputs are read back (GPU work included).
+    /// The forward pass, until its small outputs are read back (GPU work included):
+    /// `embed_ms + pair_ms`.
     pub forward_ms: f64,
+    /// Trunk + neck of the two views ([`Engine::embed_many`]; 0 for embeddings reused).
+    pub embed_ms: f64,
+    /// The pair step: fuser + decoder ([`Engine::pair`]).
+    pub pair_ms: f64,
     /// Mask upsampling to the original size + read-back, box mapping, refinement.
     pub postprocess_ms: f64,
     pub total_ms: f64,
+}
+
+impl Timings {
+    /// Adds the stages of making one embedding ([`Engine::embed_many`]) to this pair's.
+    pub fn add_embedding(&mut self, t: &super::embed::EmbedTimings) {
+        self.preprocess_ms += t.preprocess_ms;
+        self.upload_ms += t.upload_ms;
+        self.embed_ms += t.embed_ms;
+        self.forward_ms += t.embed_ms;
+        self.total_ms += t.preprocess_ms + t.upload_ms + t.embed_ms;
+    }
 }
 
 /// The result of one pair.
@@ -213,7 +228,9 @@ impl<B: EngineBackend> Engine<B> {
         Ok(Model { net, info })
     }
 
-    /// Runs the pipeline on two decoded RGB8 images (original resolution, EXIF already applied).
+    /// Runs the pipeline on two decoded RGB8 images (original resolution, EXIF already applied):
+    /// both embedded in one batch ([`Engine::embed_many`]), then the pair step
+    /// ([`Engine::pair`]) — the one path of every entry point.
     pub fn run(
         &self,
         model: &Model<B>,
@@ -221,53 +238,12 @@ impl<B: EngineBackend> Engine<B> {
         img1: &RgbImage,
         o: &CovisOpts,
     ) -> Result<Covis> {
-        let t0 = Instant::now();
-        let pre = PreOpts {
-            image_size: model.net.config().image_size,
-            stride: o.stride,
-            bgr: o.bgr,
-        };
-        let (p0, p1) = rayon::join(|| preprocess(img0, &pre), || preprocess(img1, &pre));
-        let (p0, p1) = (
-            p0.map_err(|e| Error::Input(format!("image 0: {e}")))?,
-            p1.map_err(|e| Error::Input(format!("image 1: {e}")))?,
-        );
-        let t1 = Instant::now();
-        let s = pre.image_size;
-        // Both views as one upload `(2, 3, S, S)`: the model runs them as one batch.
-        let mut both = p0.data;
-        both.extend_from_slice(&p1.data);
-        drop(p1.data);
-        let x = self.be.upload(&[2, 3, s, s], &both)?;
-        drop(both);
-        self.be.finish()?;
-        let t2 = Instant::now();
-        let out = model.net.forward_stacked(&self.be, &x, None)?;
-        // Reading a small output flushes and waits for the whole forward.
-        let _ = self.be.download(&out.boxes1)?;
-        let t3 = Instant::now();
-        let post = postprocess(&self.be, &out, &[p0.meta, p1.meta], &o.region)?;
-        for (v, r) in post.views.iter().enumerate() {
-            crate::finite::check_values(
-                &format!("the model's mask logits of view {v}"),
-                &r.logits.data,
-            )?;
-            crate::finite::check_values(&format!("the model's box of view {v}"), &r.box_input)?;
+        let e = self.embed_many(model, &[img0, img1], o)?;
+        let mut c = self.pair(model, &e[0], &e[1], o)?;
+        for x in &e {
+            c.timings.add_embedding(&x.timings);
         }
-        let t4 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        Ok(Covis {
-            post,
-            timings: Timings {
-                decode_ms: 0.0,
-                preprocess_ms: ms(t0, t1),
-                upload_ms: ms(t1, t2),
-                forward_ms: ms(t2, t3),
-                postprocess_ms: ms(t3, t4),
-                total_ms: ms(t0, t4),
-            },
-            sources: None,
-        })
+        Ok(c)
     }
 
     /// Decodes two image files (see [`crate::decode`]) and runs [`Engine::run`].

@@ -1,6 +1,7 @@
 //! From two image files to co-visible regions: decode (the product's one image loader,
 //! [`crate::decode`]), preprocess exactly as dloc's `read_overlap_image` ([`preprocess`]), the
-//! model on a backend ([`engine`]), post-processing on the backend + refinement
+//! model on a backend ([`engine`]; per-image embeddings and the pair step, [`embed`], cached
+//! across the pairs of a collection, [`cache`]), post-processing on the backend + refinement
 //! ([`postprocess`]), outputs ([`output`], [`overlay`]) and the batch rules ([`batch`]: keys,
 //! resume, lock, interruption). The model as a region source is [`crate::source::model`]; the
 //! `covis` / `demo` commands live in [`crate::cli::covis`].
@@ -20,6 +21,8 @@
 //! Thread-safety: see [`engine`].
 
 pub mod batch;
+pub mod cache;
+pub mod embed;
 pub mod engine;
 pub mod output;
 pub mod overlay;
@@ -27,5 +30,6 @@ pub mod postprocess;
 pub mod preprocess;
 pub mod session;
 
+pub use embed::{EmbedKey, Embedding, RunKey};
 pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, RawOutput, Timings};
 pub use session::{Device, Session};

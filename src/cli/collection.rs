@@ -1,0 +1,316 @@
+//! Image collections: `samatcher embed` (images → the on-disk embedding cache) and
+//! `samatcher bench --collection N` (a collection's wall time through per-image embeddings vs
+//! the per-pair path, with the ideal ratio from the measured stage times).
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::pipeline::cache::{EmbedCache, Origin};
+use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `samatcher embed`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EmbedArgs {
+    /// Model weights (safetensors).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Model config JSON (default: the file's metadata, else the official config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The images: a folder (its image files, recursively, in name order), or the root of
+    /// `--list`'s names.
+    #[arg(long)]
+    pub images: PathBuf,
+    /// A list of image names under `--images`, one per line (`#` comments and blank lines
+    /// skipped; a pairs file's first two names per line are taken too).
+    #[arg(long)]
+    pub list: Option<PathBuf>,
+    /// The embedding cache folder to fill (`covis --cache DIR` reads it).
+    #[arg(short = 'o', long = "out")]
+    pub out: PathBuf,
+    /// Feed BGR instead of RGB (as `covis --bgr`: the embeddings are keyed by it).
+    #[arg(long)]
+    pub bgr: bool,
+    /// Stride alignment of the model input content (as `covis --stride`).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Process only images with index ≡ i (mod n), written `i/n`.
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Run on the CPU backend.
+    #[arg(long)]
+    pub cpu: bool,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
+    #[command(flatten)]
+    pub adapter: super::AdapterArgs,
+}
+
+/// Image files are recognised by these extensions (any case) when `--images` is a folder.
+pub const IMAGE_EXTENSIONS: [&str; 8] = ["png", "jpg", "jpeg", "tif", "tiff", "bmp", "webp", "pgm"];
+
+/// The image names of `embed`: a list's names, or the folder's image files (relative, sorted).
+pub fn image_names(root: &Path, list: Option<&Path>) -> Result<Vec<String>> {
+    let mut names = Vec::new();
+    if let Some(l) = list {
+        let text = crate::fsutil::read_text(l, "image list")?;
+        for (line, t) in crate::fsutil::text_lines(&text) {
+            let t = t.trim();
+            if t.is_empty() || t.starts_with('#') {
+                continue;
+            }
+            let tok = crate::pipeline::batch::split_line(t)
+                .map_err(|m| Error::Input(format!("{}: line {line}: {m}", l.display())))?;
+            names.extend(tok.into_iter().take(2));
+        }
+    } else {
+        let mut stack = vec![root.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            let rd = std::fs::read_dir(&d).map_err(|e| Error::io(&d, e))?;
+            for e in rd.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.extension().is_some_and(|x| {
+                    IMAGE_EXTENSIONS.contains(&x.to_string_lossy().to_ascii_lowercase().as_str())
+                }) {
+                    if let Ok(rel) = p.strip_prefix(root) {
+                        names.push(rel.to_string_lossy().replace('\\', "/"));
+                    }
+                }
+            }
+        }
+    }
+    names.sort();
+    names.dedup();
+    if names.is_empty() {
+        return Err(Error::Input(format!(
+            "no images in {}",
+            list.unwrap_or(root).display()
+        )));
+    }
+    Ok(names)
+}
+
+/// `samatcher embed` entry point.
+pub fn run_embed(a: &EmbedArgs) -> Result<()> {
+    crate::fsutil::prepare_out_dir(&a.out)?;
+    let names = image_names(&a.images, a.list.as_deref())?;
+    let shard = a
+        .shard
+        .as_deref()
+        .map(super::covis::parse_shard)
+        .transpose()?;
+    let cfg = a
+        .config
+        .as_ref()
+        .map(crate::model::Config::from_json_file)
+        .transpose()?;
+    if a.cpu {
+        let e = Engine::cpu_with(a.precision.precision)?;
+        let m = e.load_model(&a.model, cfg)?;
+        embed_with(&e, &m, a, &names, shard)
+    } else {
+        let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
+        let m = e.load_model(&a.model, cfg)?;
+        embed_with(&e, &m, a, &names, shard)
+    }
+}
+
+fn embed_with<B: EngineBackend>(
+    e: &Engine<B>,
+    model: &Model<B>,
+    a: &EmbedArgs,
+    names: &[String],
+    shard: Option<(usize, usize)>,
+) -> Result<()> {
+    let opts = CovisOpts {
+        stride: a.stride,
+        bgr: a.bgr,
+        ..Default::default()
+    };
+    let mine: Vec<&String> = names
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| shard.is_none_or(|(k, n)| i % n == k))
+        .map(|(_, n)| n)
+        .collect();
+    // No embedding is kept in memory: each goes to disk and is dropped.
+    let mut cache = EmbedCache::new(e, model, &opts, 0, Some(a.out.clone()));
+    let pb = indicatif::ProgressBar::new(mine.len() as u64);
+    if let Ok(s) = indicatif::ProgressStyle::with_template(
+        "embed [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
+    ) {
+        pb.set_style(s.progress_chars("=> "));
+    }
+    let t0 = Instant::now();
+    let mut failures = Vec::new();
+    let (mut made, mut had) = (0usize, 0usize);
+    for name in mine.iter() {
+        pb.set_message(name.to_string());
+        match cache.get(e, model, &opts, &a.images.join(name)) {
+            Ok((_, _, Origin::Disk)) => had += 1,
+            Ok(_) => made += 1,
+            Err(err) => {
+                let m = format!("{name}: {err}");
+                pb.suspend(|| eprintln!("FAILED {m}"));
+                failures.push(m);
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let st = cache.stats;
+    println!(
+        "embed: {} images in this shard, {made} embedded now, {had} already in {}, {} failed, \
+         {} cache entries refused and made again ({:.1} s, {} on {})",
+        mine.len(),
+        a.out.display(),
+        failures.len(),
+        st.disk_refused,
+        t0.elapsed().as_secs_f64(),
+        model.info.label,
+        e.adapter()
+    );
+    if st.disk_write_failures > 0 {
+        return Err(Error::Other(format!(
+            "{} embedding(s) could not be written to {} (see the warnings)",
+            st.disk_write_failures,
+            a.out.display()
+        )));
+    }
+    if !failures.is_empty() {
+        return Err(Error::Other(format!("{} image(s) failed", failures.len())));
+    }
+    Ok(())
+}
+
+/// The pairs of a synthetic collection: image `i` with `i+1 … i+k` (mod `n`), each unordered
+/// pair once (`k ≥ n−1`: every pair, as an exhaustive list).
+pub fn ring_pairs(n: usize, k: usize) -> Vec<(usize, usize)> {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut out = Vec::new();
+    for i in 0..n {
+        for d in 1..=k.min(n.saturating_sub(1)) {
+            let j = (i + d) % n;
+            if seen.insert((i.min(j), i.max(j))) {
+                out.push((i, j));
+            }
+        }
+    }
+    out
+}
+
+/// `bench --collection N`: see the module docs. `sample` pairs run the per-pair path (its time
+/// per pair extrapolated to the collection); every pair runs the embedding path.
+pub fn bench_collection<B: EngineBackend>(
+    e: &Engine<B>,
+    model: &Model<B>,
+    n: usize,
+    k: usize,
+    sample: usize,
+    json: bool,
+) -> Result<serde_json::Value> {
+    if n < 2 {
+        return Err(Error::Input(format!(
+            "--collection {n}: a collection needs at least 2 images"
+        )));
+    }
+    let s = model.net.config().image_size;
+    let imgs: Vec<image::RgbImage> = (0..n)
+        .map(|i| {
+            image::RgbImage::from_fn(s as u32, (s * 3 / 4) as u32, |x, y| {
+                let v = (x as usize * (7 + i) + y as usize * (13 + 3 * i) + i * 31) % 251;
+                image::Rgb([
+                    v as u8,
+                    ((v * 3 + i) % 256) as u8,
+                    ((x ^ y) as usize % 256) as u8,
+                ])
+            })
+        })
+        .collect();
+    let pairs = ring_pairs(n, k);
+    let p = pairs.len();
+    let o = CovisOpts::default();
+    // Warm-up (first dispatch of every pipeline, page faults of the weights).
+    let _ = e.run(model, &imgs[0], &imgs[1], &o)?;
+    // The per-pair path on a sample.
+    let sample = sample.clamp(1, p);
+    let t = Instant::now();
+    let mut per_pair = Vec::new();
+    for &(i, j) in &pairs[..sample] {
+        per_pair.push(e.run(model, &imgs[i], &imgs[j], &o)?);
+    }
+    let t_pair = t.elapsed().as_secs_f64() / sample as f64;
+    // The embedding path over the whole collection: each image once, every pair after it.
+    let t = Instant::now();
+    let mut embs = Vec::with_capacity(n);
+    for img in &imgs {
+        embs.push(e.embed(model, img, None, &o)?);
+    }
+    let t_embed_all = t.elapsed().as_secs_f64();
+    let t2 = Instant::now();
+    let mut cached = Vec::with_capacity(p);
+    for &(i, j) in &pairs {
+        cached.push(e.pair(model, &embs[i], &embs[j], &o)?);
+    }
+    let t_pairs_all = t2.elapsed().as_secs_f64();
+    let wall_cached = t.elapsed().as_secs_f64();
+    // The same outputs both ways.
+    let mut max_diff = 0f32;
+    for (c, r) in cached.iter().zip(&per_pair) {
+        for v in 0..2 {
+            let (a, b) = (&c.post.views[v].logits.data, &r.post.views[v].logits.data);
+            for (x, y) in a.iter().zip(b) {
+                let d = (x - y).abs();
+                max_diff = if d.is_nan() {
+                    f32::INFINITY
+                } else {
+                    max_diff.max(d)
+                };
+            }
+        }
+    }
+    let (t_img, t_step) = (t_embed_all / n as f64, t_pairs_all / p as f64);
+    let uncached = p as f64 * t_pair;
+    let ideal = uncached / (n as f64 * t_img + p as f64 * t_step);
+    let measured = uncached / wall_cached;
+    let v = serde_json::json!({
+        "images": n, "pairs": p, "pairs_per_image": k, "adapter": e.adapter(),
+        "backend": e.be.kind(), "image_size": s,
+        "per_pair_s": t_pair, "per_pair_sample": sample,
+        "embed_s_per_image": t_img, "pair_step_s": t_step,
+        "pair_step_share": t_step / t_pair,
+        "images_per_s": 1.0 / t_img, "pairs_per_s": 1.0 / t_step,
+        "uncached_s": uncached, "cached_s": wall_cached,
+        "speedup_ideal": ideal, "speedup_measured": measured,
+        "fraction_of_ideal": measured / ideal,
+        "max_abs_logit_diff": max_diff,
+    });
+    if !json {
+        println!(
+            "collection bench on {} ({}), image {s}²: {n} images, {p} pairs ({k} per image)",
+            e.adapter(),
+            e.be.kind()
+        );
+        println!(
+            "  per-pair path: {:.3} s per pair (mean of {sample}) → {uncached:.1} s for the collection",
+            t_pair
+        );
+        println!(
+            "  embeddings: {:.3} s per image ({:.2} images/s), pair step {:.3} s ({:.2} pairs/s, {:.1} % of a pair)",
+            t_img,
+            1.0 / t_img,
+            t_step,
+            1.0 / t_step,
+            100.0 * t_step / t_pair
+        );
+        println!(
+            "  collection through embeddings: {wall_cached:.1} s; speed-up {measured:.2}× (ideal {ideal:.2}× from the stage times: {:.0} % of it)",
+            100.0 * measured / ideal
+        );
+        println!("  outputs, per-pair vs embeddings: max |Δ logit| {max_diff:e}");
+    }
+    Ok(v)
+}

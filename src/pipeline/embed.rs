@@ -1,0 +1,378 @@
+//! Per-image embeddings: an image's pair-independent features (the trunk + neck outputs, MODEL.md
+//! §1: nothing before the fuser mixes the two views) with what the pair step needs of the image,
+//! made once and paired many times. [`Engine::run`] is [`Engine::embed_many`] of the two images
+//! followed by [`Engine::pair`], so every entry point runs one path.
+//!
+//! An [`Embedding`] records what it was computed with ([`EmbedKey`]: the model's and config's
+//! SHA-256, preprocessing, precision, engine version, the image's content hash): two embeddings
+//! pair only when all but the image match this engine's model and options, and a saved one
+//! ([`save_embedding`]) loads only where all of them match ([`load_embedding`]).
+
+use super::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
+use super::postprocess::postprocess;
+use super::preprocess::{preprocess, PreOpts};
+use crate::backend::{Backend, TensorLike};
+use crate::error::{Error, Result};
+use crate::guide::region::InputMeta;
+use crate::model::Features;
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Instant;
+
+/// What the embeddings of one engine, model and options have in common: two embeddings can be
+/// paired only when these are equal.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RunKey {
+    pub model_sha256: Option<String>,
+    pub model_label: String,
+    pub config_sha256: String,
+    pub image_size: usize,
+    pub stride: usize,
+    pub bgr: bool,
+    pub precision: String,
+    pub version: String,
+}
+
+/// What one embedding was computed with: the run and the image's content hash (SHA-256 of
+/// the file's bytes; of the RGB8 pixels and size for in-memory images).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EmbedKey {
+    pub run: RunKey,
+    pub image_sha256: String,
+}
+
+/// Wall-clock milliseconds of making one embedding (a share of a batch's when several were made
+/// together).
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct EmbedTimings {
+    pub preprocess_ms: f64,
+    pub upload_ms: f64,
+    /// Trunk + neck, until their outputs are complete.
+    pub embed_ms: f64,
+}
+
+/// An image's pair-independent features (module docs). On the GPU it holds device memory
+/// while alive.
+pub struct Embedding<B: Backend> {
+    /// The neck's outputs for this image, batch 1.
+    pub feats: Features<B::Tensor>,
+    /// The image's geometry (original and content size, canvas).
+    pub meta: InputMeta,
+    pub key: EmbedKey,
+    pub timings: EmbedTimings,
+}
+
+impl<B: Backend> Embedding<B> {
+    /// Bytes its tensors hold (f32).
+    pub fn bytes(&self) -> u64 {
+        let f = &self.feats;
+        [&f.feat_s0, &f.feat_s1, &f.level2]
+            .iter()
+            .map(|t| t.shape().iter().product::<usize>() as u64 * 4)
+            .sum()
+    }
+}
+
+/// SHA-256 (hex) of an in-memory RGB8 image: its size and pixels.
+pub fn rgb_sha256(img: &RgbImage) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(img.width().to_le_bytes());
+    h.update(img.height().to_le_bytes());
+    h.update(img.as_raw());
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl<B: EngineBackend> Engine<B> {
+    /// The run key of `model` with options `o` on this engine.
+    pub fn run_key(&self, model: &Model<B>, o: &CovisOpts) -> RunKey {
+        RunKey {
+            model_sha256: model.info.sha256.clone(),
+            model_label: model.info.label.clone(),
+            config_sha256: super::output::sha256_hex(model.net.config().to_json().as_bytes()),
+            image_size: model.net.config().image_size,
+            stride: o.stride,
+            bgr: o.bgr,
+            precision: self.be.precision_name().to_string(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        }
+    }
+
+    /// Embeds one decoded RGB8 image (original resolution, EXIF applied); `image_sha256` names
+    /// its content (`None`: the hash of its pixels, [`rgb_sha256`]).
+    pub fn embed(
+        &self,
+        model: &Model<B>,
+        img: &RgbImage,
+        image_sha256: Option<String>,
+        o: &CovisOpts,
+    ) -> Result<Embedding<B>> {
+        let mut v = self.embed_many(model, &[img], o)?;
+        let mut e = v.pop().expect("one image, one embedding");
+        if let Some(h) = image_sha256 {
+            e.key.image_sha256 = h;
+        }
+        Ok(e)
+    }
+
+    /// Embeds several images in one batch (one upload; on the GPU one trunk pass where the
+    /// backend batches views). Their keys hash the pixels ([`rgb_sha256`]); callers that know
+    /// the file's hash set `key.image_sha256`.
+    pub fn embed_many(
+        &self,
+        model: &Model<B>,
+        imgs: &[&RgbImage],
+        o: &CovisOpts,
+    ) -> Result<Vec<Embedding<B>>> {
+        let n = imgs.len();
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let t0 = Instant::now();
+        let pre = PreOpts {
+            image_size: model.net.config().image_size,
+            stride: o.stride,
+            bgr: o.bgr,
+        };
+        let prepared: Vec<Result<_>> = {
+            use rayon::prelude::*;
+            imgs.par_iter().map(|im| preprocess(im, &pre)).collect()
+        };
+        let s = pre.image_size;
+        let mut data = Vec::new();
+        data.try_reserve_exact(n * 3 * s * s)
+            .map_err(|_| Error::Input(format!("{n} images of {s}²: out of memory")))?;
+        let mut metas = Vec::with_capacity(n);
+        for (i, p) in prepared.into_iter().enumerate() {
+            let p = p.map_err(|e| Error::Input(format!("image {i}: {e}")))?;
+            data.extend_from_slice(&p.data);
+            metas.push(p.meta);
+        }
+        let t1 = Instant::now();
+        let x = self.be.upload(&[n, 3, s, s], &data)?;
+        drop(data);
+        self.be.finish()?;
+        let t2 = Instant::now();
+        let f = model.net.embed(&self.be, &x, None)?;
+        drop(x);
+        self.be.finish()?;
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3 / n as f64;
+        let timings = EmbedTimings {
+            preprocess_ms: ms(t0, t1),
+            upload_ms: ms(t1, t2),
+            embed_ms: ms(t2, t3),
+        };
+        let run = self.run_key(model, o);
+        let parts = if n == 1 {
+            vec![f]
+        } else {
+            let take = |t: &B::Tensor, i: usize| self.be.narrow(t, 0, i, 1);
+            (0..n)
+                .map(|i| {
+                    Ok(Features {
+                        feat_s0: take(&f.feat_s0, i)?,
+                        feat_s1: take(&f.feat_s1, i)?,
+                        level2: take(&f.level2, i)?,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?
+        };
+        Ok(parts
+            .into_iter()
+            .zip(metas)
+            .zip(imgs)
+            .map(|((feats, meta), img)| Embedding {
+                feats,
+                meta,
+                key: EmbedKey {
+                    run: run.clone(),
+                    image_sha256: rgb_sha256(img),
+                },
+                timings,
+            })
+            .collect())
+    }
+
+    /// The pair step on two embeddings: fuser + decoder + mask post-processing. Both must come
+    /// from this model with these options ([`RunKey`]); the result is the one [`Engine::run`]
+    /// gives for the two images. Its timings are the pair step's only (`forward_ms` =
+    /// `pair_ms`); [`Timings::add_embedding`] adds an embedding's stages where the caller made
+    /// it for this pair.
+    pub fn pair(
+        &self,
+        model: &Model<B>,
+        e0: &Embedding<B>,
+        e1: &Embedding<B>,
+        o: &CovisOpts,
+    ) -> Result<Covis> {
+        let want = self.run_key(model, o);
+        for (v, e) in [e0, e1].into_iter().enumerate() {
+            if e.key.run != want {
+                return Err(Error::Input(format!(
+                    "embedding {v} was made {} and cannot be paired here ({})",
+                    describe(&e.key.run),
+                    describe(&want)
+                )));
+            }
+        }
+        let t0 = Instant::now();
+        let cat = |a: &B::Tensor, b: &B::Tensor| self.be.concat(&[a, b], 0);
+        let both = Features {
+            feat_s0: cat(&e0.feats.feat_s0, &e1.feats.feat_s0)?,
+            feat_s1: cat(&e0.feats.feat_s1, &e1.feats.feat_s1)?,
+            level2: cat(&e0.feats.level2, &e1.feats.level2)?,
+        };
+        let out = model.net.pair(&self.be, &both, None)?;
+        drop(both);
+        // Reading a small output flushes and waits for the whole pair step.
+        let _ = self.be.download(&out.boxes1)?;
+        let t1 = Instant::now();
+        let post = postprocess(&self.be, &out, &[e0.meta, e1.meta], &o.region)?;
+        for (v, r) in post.views.iter().enumerate() {
+            crate::finite::check_values(
+                &format!("the model's mask logits of view {v}"),
+                &r.logits.data,
+            )?;
+            crate::finite::check_values(&format!("the model's box of view {v}"), &r.box_input)?;
+        }
+        let t2 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(Covis {
+            post,
+            timings: Timings {
+                pair_ms: ms(t0, t1),
+                forward_ms: ms(t0, t1),
+                postprocess_ms: ms(t1, t2),
+                total_ms: ms(t0, t2),
+                ..Default::default()
+            },
+            sources: None,
+        })
+    }
+
+    /// An embedding's tensors on the host, with its facts, as one safetensors file's bytes.
+    pub fn embedding_bytes(&self, e: &Embedding<B>) -> Result<Vec<u8>> {
+        let mut tensors = Vec::with_capacity(3);
+        for (n, t) in [
+            ("feat_s0", &e.feats.feat_s0),
+            ("feat_s1", &e.feats.feat_s1),
+            ("level2", &e.feats.level2),
+        ] {
+            tensors.push((n.to_string(), t.shape().to_vec(), self.be.download(t)?));
+        }
+        let mut meta = HashMap::new();
+        meta.insert(
+            "samatcher.embedding".to_string(),
+            serde_json::to_string(&FileFacts {
+                key: e.key.clone(),
+                meta: e.meta,
+            })
+            .map_err(|x| Error::Other(x.to_string()))?,
+        );
+        super::output::f32_safetensors(&tensors, Some(meta))
+    }
+
+    /// Writes an embedding to `path` atomically.
+    pub fn save_embedding(&self, e: &Embedding<B>, path: &Path) -> Result<()> {
+        crate::fsutil::write::write_atomic(path, &self.embedding_bytes(e)?)
+    }
+
+    /// Reads an embedding written by [`Engine::save_embedding`]. With `expect`, every fact of
+    /// its key must match (else an error saying what differs); the tensors' shapes must be the
+    /// model's for its config, and their values finite.
+    pub fn load_embedding(
+        &self,
+        model: &Model<B>,
+        path: &Path,
+        expect: Option<&EmbedKey>,
+    ) -> Result<Embedding<B>> {
+        let bytes = crate::fsutil::read_bounded(path, MAX_EMBEDDING_BYTES, "embedding")?;
+        let bad = |m: String| Error::Input(format!("{}: {m}", path.display()));
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| bad(format!("not an embedding file ({e})")))?;
+        let (_, md) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(format!("not an embedding file ({e})")))?;
+        let facts: FileFacts = md
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("samatcher.embedding"))
+            .ok_or_else(|| bad("no `samatcher.embedding` metadata: not an embedding file".into()))
+            .and_then(|t| {
+                serde_json::from_str(t).map_err(|e| bad(format!("bad embedding metadata: {e}")))
+            })?;
+        if let Some(want) = expect {
+            if &facts.key != want {
+                return Err(bad(format!(
+                    "made {} of image {}, not {} of image {}",
+                    describe(&facts.key.run),
+                    short(&facts.key.image_sha256),
+                    describe(&want.run),
+                    short(&want.image_sha256)
+                )));
+            }
+        }
+        let shapes = model.net.feature_shapes();
+        let get = |name: &str, shape: &[usize]| -> Result<B::Tensor> {
+            let t = st
+                .tensor(name)
+                .map_err(|e| bad(format!("tensor `{name}`: {e}")))?;
+            if t.dtype() != safetensors::Dtype::F32 || t.shape() != shape {
+                return Err(bad(format!(
+                    "tensor `{name}` is {:?} {:?}, expected F32 {shape:?}",
+                    t.dtype(),
+                    t.shape()
+                )));
+            }
+            let v: Vec<f32> = t
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            crate::finite::check_values(&format!("{}: `{name}`", path.display()), &v)?;
+            self.be.upload(shape, &v)
+        };
+        let feats = Features {
+            feat_s0: get("feat_s0", &shapes.feat_s0)?,
+            feat_s1: get("feat_s1", &shapes.feat_s1)?,
+            level2: get("level2", &shapes.level2)?,
+        };
+        Ok(Embedding {
+            feats,
+            meta: facts.meta,
+            key: facts.key,
+            timings: EmbedTimings::default(),
+        })
+    }
+}
+
+/// Largest embedding file read: 1 GiB (the official config's is 16 MiB).
+pub const MAX_EMBEDDING_BYTES: u64 = 1 << 30;
+
+/// The facts stored with an embedding file.
+#[derive(Serialize, Deserialize)]
+struct FileFacts {
+    key: EmbedKey,
+    meta: InputMeta,
+}
+
+fn short(h: &str) -> &str {
+    &h[..h.len().min(12)]
+}
+
+/// A run key for messages.
+fn describe(k: &RunKey) -> String {
+    format!(
+        "by model {} ({}), config {}, image size {}, stride {}, {}, {}, samatcher {}",
+        k.model_label,
+        k.model_sha256.as_deref().map_or("in memory", short),
+        short(&k.config_sha256),
+        k.image_size,
+        k.stride,
+        if k.bgr { "BGR" } else { "RGB" },
+        k.precision,
+        k.version
+    )
+}
