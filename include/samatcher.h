@@ -54,6 +54,9 @@ typedef enum samatcher_status {
   SAMATCHER_ERR_PANIC = 9,
   // Any other error.
   SAMATCHER_ERR_OTHER = 10,
+  // A copy of a caller's buffer (within the size limits) could not be allocated: the host
+  // is out of memory. Nothing was changed; a smaller input may succeed.
+  SAMATCHER_ERR_NO_MEMORY = 11,
 } samatcher_status;
 
 // An open model: an engine on one device with a model loaded on it (opaque).
@@ -129,8 +132,11 @@ extern "C" {
 // The library version ("0.1.0"), a static string.
 const char *samatcher_version(void);
 
-// The message of the last samatcher_* call on this thread: "" when it succeeded. Valid until
-// the next samatcher_* call on the same thread; never NULL.
+// The message of the last samatcher_* call on this thread that returns a status (or
+// samatcher_adapters): "" when it succeeded. The cleanup calls (samatcher_close,
+// samatcher_covis_result_free, samatcher_image_free), the options initialiser and the model
+// accessors leave it unchanged, so it may be read after cleaning up. Valid until the next
+// samatcher_* call that sets it on the same thread; never NULL.
 const char *samatcher_last_error(void);
 
 // The GPU adapters that enumerate, as a JSON array of {index, name, backend, device_type,
@@ -164,7 +170,8 @@ int samatcher_open_with(const char *model_path,
                         const char *precision_or_null,
                         struct samatcher_model **out);
 
-// Releases a model (NULL is a no-op). No other call on it may run concurrently or follow.
+// Releases a model (NULL is a no-op); samatcher_last_error is left unchanged. No other call on
+// it may run concurrently or follow.
 void samatcher_close(struct samatcher_model *m);
 
 // The model input size S (the model's image_size), 0 when m is NULL.
@@ -185,7 +192,11 @@ const char *samatcher_model_adapter(const struct samatcher_model *m);
 // samatcher_model_image_size). Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
 // floats (the (B, 2, S/4, S/4) mask logits, channel 0 = view 0), `boxes0_out` and
 // `boxes1_out` batch*4 floats each ((x1, y1, x2, y2) in input pixels). NaN/inf in an input or
-// an output is an error. On error the outputs are left untouched.
+// an output is an error. A call takes at most as many pixels per view (batch*size*size) as the
+// image decoder's pixel limit (SAMATCHER_ERR_INPUT, naming it, beyond: nothing is read); a
+// copy of the inputs that cannot be allocated is SAMATCHER_ERR_NO_MEMORY. The whole batch runs
+// as one (the bits of `samatcher forward`), so memory grows with it: split a large batch into
+// several calls to bound it. On error the outputs are left untouched.
 int samatcher_forward(struct samatcher_model *m,
                       const float *img0,
                       const float *img1,
@@ -200,8 +211,11 @@ void samatcher_covis_options_init(struct samatcher_covis_options *opt);
 
 // The image pipeline of `samatcher covis` on two RGB8 images (w*h*3 bytes each, row-major,
 // already oriented): dloc preprocessing, the forward, masks at original resolution (8-bit),
-// model and refined boxes, scores, timings. `opt` may be NULL (defaults). On success `*out`
-// holds the result (free its masks with samatcher_covis_result_free); on error `*out` is zeroed.
+// model and refined boxes, scores, timings. `opt` may be NULL (defaults). Each image has at
+// most the image decoder's pixel limit (samatcher_load_rgb8's; SAMATCHER_ERR_INPUT, naming
+// it, beyond: nothing is read); a copy that cannot be allocated is SAMATCHER_ERR_NO_MEMORY. On
+// success `*out` holds the result (free its masks with samatcher_covis_result_free); on error
+// `*out` is zeroed.
 int samatcher_covis_rgb8(struct samatcher_model *m,
                          const uint8_t *rgb0,
                          uint32_t w0,
@@ -214,14 +228,17 @@ int samatcher_covis_rgb8(struct samatcher_model *m,
 
 // Frees the masks of a result (the struct itself is the caller's) and zeroes their pointers;
 // NULL, a zeroed result and a second call are no-ops. Do not change width/height before.
+// samatcher_last_error is left unchanged.
 void samatcher_covis_result_free(struct samatcher_covis_result *r);
 
 // Decodes an image file with the engine's loader (the one `samatcher covis` uses: PNG, JPEG,
-// TIFF, BMP, WebP, PGM; EXIF orientation applied; grey/RGBA/16-bit converted as imread does)
-// into `*out` (free with samatcher_image_free). On error `*out` is zeroed.
+// TIFF, BMP, WebP, and PGM / PPM of maxval 255 or 65535, binary or ASCII; EXIF orientation
+// applied; grey/RGBA/16-bit converted as imread does) into `*out` (free with
+// samatcher_image_free). On error `*out` is zeroed.
 int samatcher_load_rgb8(const char *path, struct samatcher_image *out);
 
 // Frees the pixels of an image and zeroes its pointer; NULL and a zeroed image are no-ops.
+// samatcher_last_error is left unchanged.
 void samatcher_image_free(struct samatcher_image *img);
 
 #ifdef __cplusplus

@@ -1,8 +1,10 @@
 //! Image decoding as OpenCV's `imread(path, IMREAD_COLOR)` delivers it to the official pipeline,
 //! but in RGB order (the preprocessing swaps to BGR on request).
 //!
-//! * Formats: whatever the `image` crate decodes here (PNG, JPEG, TIFF, BMP, WebP), found from the
-//!   content, not the file name.
+//! * Formats: whatever the `image` crate decodes here (PNG, JPEG, TIFF, BMP, WebP, and the binary
+//!   or ASCII PGM / PPM of maxval 255 or 65535: P2, P3, P5, P6), found from the content, not the
+//!   file name. Other PNM (PBM, PAM, other maxvals, whose samples the crate does not scale as
+//!   imread does) are refused ([`check_pnm`]).
 //! * EXIF orientation is applied (imread does so unless `IMREAD_IGNORE_ORIENTATION`), for every
 //!   format whose decoder reports one (JPEG, PNG `eXIf`, TIFF, WebP).
 //! * Channels: grey is replicated to three channels; an alpha channel is dropped (no
@@ -18,7 +20,8 @@
 //! * Files: only regular files (a FIFO or device is refused before it is opened), at most
 //!   [`MAX_FILE_BYTES`]; a JPEG without its end-of-image marker (a truncated file) is refused
 //!   instead of being decoded with grey filler, and so is one whose coded data is too short for
-//!   the size its frame header claims ([`check_jpeg`]).
+//!   the size its frame header claims ([`check_jpeg`]); so is a PGM / PPM too short for the
+//!   pixels its header claims.
 
 use crate::error::{Error, Result};
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
@@ -301,6 +304,75 @@ fn check_tiff(b: &[u8], max_pixels: u64, budget: u64) -> std::result::Result<(),
     Ok(())
 }
 
+/// Accepts only the PNM variants decoded as imread decodes them: PGM / PPM (`P2`, `P3` ASCII,
+/// `P5`, `P6` binary) of maxval 255 (8-bit samples as stored) or 65535 (16-bit, `>> 8` as for
+/// PNG); the crate leaves other maxvals unscaled and decodes binary PBM as 0/1. Also refuses a
+/// file too short for the pixels its header claims (a tiny file claiming 10000×10000 would
+/// otherwise allocate the whole buffer first): binary data needs every sample's bytes, ASCII
+/// data at least a digit and a separator per sample.
+fn check_pnm(b: &[u8]) -> std::result::Result<(), String> {
+    let kind = match b.get(..2) {
+        Some(b"P2") => "P2 (ASCII PGM)",
+        Some(b"P3") => "P3 (ASCII PPM)",
+        Some(b"P5") => "P5 (PGM)",
+        Some(b"P6") => "P6 (PPM)",
+        Some(m) => {
+            return Err(format!(
+                "PNM `{}` (PBM or PAM) is not supported: only PGM / PPM (P2, P3, P5, P6)",
+                String::from_utf8_lossy(m)
+            ))
+        }
+        None => return Err("truncated PNM header".into()),
+    };
+    // Width, height, maxval: decimal tokens separated by whitespace and `#` comments.
+    let mut pos = 2;
+    let mut fields = [0u64; 3];
+    for f in &mut fields {
+        loop {
+            match b.get(pos) {
+                Some(c) if c.is_ascii_whitespace() => pos += 1,
+                Some(b'#') => {
+                    while b.get(pos).is_some_and(|&c| c != b'\n' && c != b'\r') {
+                        pos += 1;
+                    }
+                }
+                _ => break,
+            }
+        }
+        let start = pos;
+        while let Some(c) = b.get(pos).filter(|c| c.is_ascii_digit()) {
+            *f = f.saturating_mul(10).saturating_add((c - b'0') as u64);
+            pos += 1;
+        }
+        if pos == start {
+            return Err(format!("malformed {kind} header"));
+        }
+    }
+    let [w, h, maxval] = fields;
+    if maxval != 255 && maxval != 65535 {
+        return Err(format!(
+            "{kind} of maxval {maxval} is not supported: only 255 (8-bit) or 65535 (16-bit)"
+        ));
+    }
+    let samples = w
+        .saturating_mul(h)
+        .saturating_mul(if matches!(b[1], b'3' | b'6') { 3 } else { 1 });
+    // One whitespace byte ends the header.
+    let data = b.len().saturating_sub(pos + 1) as u64;
+    let need = if matches!(b[1], b'5' | b'6') {
+        samples.saturating_mul(if maxval > 255 { 2 } else { 1 })
+    } else {
+        samples.saturating_mul(2).saturating_sub(1)
+    };
+    if data < need {
+        return Err(format!(
+            "{kind} claims {w}×{h} but holds only {data} bytes of pixel data, fewer than the \
+             {need} such an image needs: refusing to decode it"
+        ));
+    }
+    Ok(())
+}
+
 type Stored = (DynamicImage, (u32, u32), image::metadata::Orientation);
 
 fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Result<Stored> {
@@ -321,6 +393,9 @@ fn decode_stored(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Res
     }
     if format == image::ImageFormat::Jpeg {
         check_jpeg(bytes).map_err(|m| img_err(label, m))?;
+    }
+    if format == image::ImageFormat::Pnm {
+        check_pnm(bytes).map_err(|m| img_err(label, m))?;
     }
     let mut limits = image::Limits::default();
     limits.max_alloc = Some(budget);
@@ -532,6 +607,53 @@ mod tests {
         assert_eq!(d.rgb.get_pixel(0, 0).0, [0xAB; 3]);
         assert_eq!(d.rgb.get_pixel(1, 0).0, [0x01; 3]);
         assert_eq!(d.info.color, "L16");
+    }
+
+    /// PGM and PPM (binary and ASCII, 8- and 16-bit) decode under the imread rules; the PNM
+    /// variants the crate would decode differently, and a file too short for its header's
+    /// size, are refused with the reason.
+    #[test]
+    fn pgm_and_ppm_decode() {
+        // P5, 3×2, 8-bit, a comment in the header: grey replicated to RGB.
+        let mut p5 = b"P5\n# a comment\n3 2\n255\n".to_vec();
+        p5.extend_from_slice(&[0, 10, 20, 100, 200, 255]);
+        let d = decode_bytes(&p5, "a.pgm").unwrap();
+        assert_eq!((d.rgb.width(), d.rgb.height()), (3, 2));
+        assert_eq!(d.rgb.get_pixel(1, 0).0, [10; 3]);
+        assert_eq!(d.rgb.get_pixel(2, 1).0, [255; 3]);
+        assert_eq!(d.info.color, "L8");
+        // P6, 2×1, 8-bit.
+        let mut p6 = b"P6 2 1 255\n".to_vec();
+        p6.extend_from_slice(&[1, 2, 3, 250, 128, 0]);
+        let d = decode_bytes(&p6, "a.ppm").unwrap();
+        assert_eq!(d.rgb.get_pixel(0, 0).0, [1, 2, 3]);
+        assert_eq!(d.rgb.get_pixel(1, 0).0, [250, 128, 0]);
+        // P5 16-bit (big-endian samples): v >> 8.
+        let mut p16 = b"P5 2 1 65535\n".to_vec();
+        p16.extend_from_slice(&[0x12, 0xff, 0xab, 0x00]);
+        let d = decode_bytes(&p16, "b.pgm").unwrap();
+        assert_eq!(d.rgb.get_pixel(0, 0).0, [0x12; 3]);
+        assert_eq!(d.rgb.get_pixel(1, 0).0, [0xab; 3]);
+        // ASCII P3.
+        let d = decode_bytes(b"P3\n1 1\n255\n7 8 9\n", "c.ppm").unwrap();
+        assert_eq!(d.rgb.get_pixel(0, 0).0, [7, 8, 9]);
+        for (bytes, needle) in [
+            (&b"P4 8 1\n\x0f"[..], "PBM or PAM"),
+            (
+                &b"P7\nWIDTH 1\nHEIGHT 1\nDEPTH 1\nMAXVAL 255\nENDHDR\n\x00"[..],
+                "PBM or PAM",
+            ),
+            (&b"P5 2 1 15\n\x01\x02"[..], "maxval 15"),
+            (
+                &b"P6 10000 10000 255\n\x01\x02\x03"[..],
+                "holds only 3 bytes",
+            ),
+            (&b"P5 3 2 255\n\x01\x02\x03\x04\x05"[..], "fewer than the 6"),
+            (&b"P2 x"[..], "malformed P2"),
+        ] {
+            let e = decode_bytes(bytes, "bad.pnm").unwrap_err().to_string();
+            assert!(e.contains(needle) && e.contains("bad.pnm"), "{needle}: {e}");
+        }
     }
 
     #[test]

@@ -7,7 +7,7 @@
 // The raw-pointer entry points are `unsafe extern "C"`; their safety contract is the header.
 #![allow(clippy::missing_safety_doc)]
 
-use samatcher::decode::decode_file;
+use samatcher::decode::{decode_file, MAX_PIXELS};
 use samatcher::error::Error;
 use samatcher::gpu::Precision;
 use samatcher::model::{Config, HostTensor};
@@ -45,6 +45,9 @@ pub enum samatcher_status {
     SAMATCHER_ERR_PANIC = 9,
     /// Any other error.
     SAMATCHER_ERR_OTHER = 10,
+    /// A copy of a caller's buffer (within the size limits) could not be allocated: the host
+    /// is out of memory. Nothing was changed; a smaller input may succeed.
+    SAMATCHER_ERR_NO_MEMORY = 11,
 }
 
 use samatcher_status::*;
@@ -173,6 +176,10 @@ fn input(msg: impl Into<String>) -> Fail {
     Fail(SAMATCHER_ERR_INPUT, msg.into())
 }
 
+fn no_memory(msg: impl Into<String>) -> Fail {
+    Fail(SAMATCHER_ERR_NO_MEMORY, msg.into())
+}
+
 /// Runs `f`, catching panics; sets (or clears) the thread's last error; returns the status.
 fn guard(f: impl FnOnce() -> Result<(), Fail>) -> c_int {
     let r = catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| {
@@ -198,6 +205,12 @@ fn guard(f: impl FnOnce() -> Result<(), Fail>) -> c_int {
     }
 }
 
+/// Runs a cleanup `f`, catching panics (a void function cannot report one), and leaves the
+/// thread's last error as it was: a caller may free its objects before reading the message.
+fn cleanup(f: impl FnOnce()) {
+    let _ = catch_unwind(AssertUnwindSafe(f));
+}
+
 unsafe fn str_arg<'a>(p: *const c_char, what: &str) -> Result<&'a str, Fail> {
     if p.is_null() {
         return Err(arg(format!("{what} is NULL")));
@@ -218,14 +231,48 @@ fn count(dims: &[usize], what: &str) -> Result<usize, Fail> {
         .ok_or_else(|| input(format!("{what}: {dims:?} elements overflow")))
 }
 
+/// A copy of the caller's `n` values at `p`, allocated fallibly: SAMATCHER_ERR_NO_MEMORY, not
+/// an abort of the host process, when it does not fit.
+unsafe fn copy_in<T: Copy>(p: *const T, n: usize, what: &str) -> Result<Vec<T>, Fail> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| {
+        no_memory(format!(
+            "{what}: cannot allocate {} bytes to copy the input (out of memory)",
+            n.saturating_mul(std::mem::size_of::<T>())
+        ))
+    })?;
+    v.extend_from_slice(std::slice::from_raw_parts(p, n));
+    Ok(v)
+}
+
+/// The values of one input of a samatcher_forward of `batch` pairs at `size`: at most
+/// [`MAX_PIXELS`] pixels per view (batch × size², the image decoder's limit), checked before
+/// anything is read or allocated.
+fn forward_values(batch: usize, size: usize) -> Result<usize, Fail> {
+    let px = batch.checked_mul(size).and_then(|v| v.checked_mul(size));
+    match px {
+        Some(px) if px as u64 <= MAX_PIXELS => count(&[px, 3], "inputs"),
+        _ => Err(input(format!(
+            "batch {batch} of {size}×{size} images is {} pixels per view, more than the limit \
+             of {MAX_PIXELS} pixels per view and call (the image decoder's limit; at most \
+             {} pairs of this size per call)",
+            px.map_or_else(|| "overflowing".to_string(), |p| p.to_string()),
+            MAX_PIXELS / (size as u64 * size as u64).max(1)
+        ))),
+    }
+}
+
 /// The library version ("0.1.0"), a static string.
 #[no_mangle]
 pub extern "C" fn samatcher_version() -> *const c_char {
     concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
 }
 
-/// The message of the last samatcher_* call on this thread: "" when it succeeded. Valid until
-/// the next samatcher_* call on the same thread; never NULL.
+/// The message of the last samatcher_* call on this thread that returns a status (or
+/// samatcher_adapters): "" when it succeeded. The cleanup calls (samatcher_close,
+/// samatcher_covis_result_free, samatcher_image_free), the options initialiser and the model
+/// accessors leave it unchanged, so it may be read after cleaning up. Valid until the next
+/// samatcher_* call that sets it on the same thread; never NULL.
 #[no_mangle]
 pub extern "C" fn samatcher_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
@@ -322,14 +369,14 @@ pub unsafe extern "C" fn samatcher_open_with(
     })
 }
 
-/// Releases a model (NULL is a no-op). No other call on it may run concurrently or follow.
+/// Releases a model (NULL is a no-op); samatcher_last_error is left unchanged. No other call on
+/// it may run concurrently or follow.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_close(m: *mut samatcher_model) {
-    let _ = guard(|| {
+    cleanup(|| {
         if !m.is_null() {
             drop(Box::from_raw(m));
         }
-        Ok(())
     });
 }
 
@@ -372,7 +419,11 @@ pub unsafe extern "C" fn samatcher_model_adapter(m: *const samatcher_model) -> *
 /// samatcher_model_image_size). Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
 /// floats (the (B, 2, S/4, S/4) mask logits, channel 0 = view 0), `boxes0_out` and
 /// `boxes1_out` batch*4 floats each ((x1, y1, x2, y2) in input pixels). NaN/inf in an input or
-/// an output is an error. On error the outputs are left untouched.
+/// an output is an error. A call takes at most as many pixels per view (batch*size*size) as the
+/// image decoder's pixel limit (SAMATCHER_ERR_INPUT, naming it, beyond: nothing is read); a
+/// copy of the inputs that cannot be allocated is SAMATCHER_ERR_NO_MEMORY. The whole batch runs
+/// as one (the bits of `samatcher forward`), so memory grows with it: split a large batch into
+/// several calls to bound it. On error the outputs are left untouched.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_forward(
     m: *mut samatcher_model,
@@ -407,12 +458,15 @@ pub unsafe extern "C" fn samatcher_forward(
                 "size {s} differs from the model's image size {want}"
             )));
         }
+        // The limit first: nothing is read or allocated for a batch beyond it.
         let shape = [b, 3, s, s];
-        let n = count(&shape, "inputs")?;
-        let host = |p: *const f32| {
-            HostTensor::new(shape.to_vec(), std::slice::from_raw_parts(p, n).to_vec())
+        let n = forward_values(b, s)?;
+        let host = |p: *const f32, what: &str| -> Result<HostTensor, Fail> {
+            Ok(HostTensor::new(shape.to_vec(), copy_in(p, n, what)?))
         };
-        let out = m.session.forward(&host(img0), &host(img1))?;
+        let out = m
+            .session
+            .forward(&host(img0, "img0")?, &host(img1, "img1")?)?;
         let ms = [b, 2, s / 4, s / 4];
         if out.masks.shape != ms || out.boxes0.shape != [b, 4] || out.boxes1.shape != [b, 4] {
             return Err(Fail(
@@ -451,15 +505,25 @@ fn rgb_image(p: *const u8, w: u32, h: u32, v: usize) -> Result<image::RgbImage, 
             "image {v} is {w}×{h}: both sides must be positive"
         )));
     }
+    let px = w as u64 * h as u64;
+    if px > MAX_PIXELS {
+        return Err(input(format!(
+            "image {v} is {w}×{h} = {px} pixels, more than the limit of {MAX_PIXELS} pixels \
+             (the image decoder's)"
+        )));
+    }
     let n = count(&[w as usize, h as usize, 3], &format!("image {v}"))?;
-    let data = unsafe { std::slice::from_raw_parts(p, n) }.to_vec();
+    let data = unsafe { copy_in(p, n, &format!("image {v}")) }?;
     image::RgbImage::from_raw(w, h, data).ok_or_else(|| input(format!("image {v}: buffer size")))
 }
 
 /// The image pipeline of `samatcher covis` on two RGB8 images (w*h*3 bytes each, row-major,
 /// already oriented): dloc preprocessing, the forward, masks at original resolution (8-bit),
-/// model and refined boxes, scores, timings. `opt` may be NULL (defaults). On success `*out`
-/// holds the result (free its masks with samatcher_covis_result_free); on error `*out` is zeroed.
+/// model and refined boxes, scores, timings. `opt` may be NULL (defaults). Each image has at
+/// most the image decoder's pixel limit (samatcher_load_rgb8's; SAMATCHER_ERR_INPUT, naming
+/// it, beyond: nothing is read); a copy that cannot be allocated is SAMATCHER_ERR_NO_MEMORY. On
+/// success `*out` holds the result (free its masks with samatcher_covis_result_free); on error
+/// `*out` is zeroed.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_covis_rgb8(
     m: *mut samatcher_model,
@@ -537,21 +601,22 @@ unsafe fn free_bytes(p: &mut *mut u8, len: usize) {
 
 /// Frees the masks of a result (the struct itself is the caller's) and zeroes their pointers;
 /// NULL, a zeroed result and a second call are no-ops. Do not change width/height before.
+/// samatcher_last_error is left unchanged.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_covis_result_free(r: *mut samatcher_covis_result) {
-    let _ = guard(|| {
+    cleanup(|| {
         if let Some(r) = r.as_mut() {
             for v in &mut r.views {
                 free_bytes(&mut v.mask, v.width as usize * v.height as usize);
             }
         }
-        Ok(())
     });
 }
 
 /// Decodes an image file with the engine's loader (the one `samatcher covis` uses: PNG, JPEG,
-/// TIFF, BMP, WebP, PGM; EXIF orientation applied; grey/RGBA/16-bit converted as imread does)
-/// into `*out` (free with samatcher_image_free). On error `*out` is zeroed.
+/// TIFF, BMP, WebP, and PGM / PPM of maxval 255 or 65535, binary or ASCII; EXIF orientation
+/// applied; grey/RGBA/16-bit converted as imread does) into `*out` (free with
+/// samatcher_image_free). On error `*out` is zeroed.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_load_rgb8(
     path: *const c_char,
@@ -575,13 +640,13 @@ pub unsafe extern "C" fn samatcher_load_rgb8(
 }
 
 /// Frees the pixels of an image and zeroes its pointer; NULL and a zeroed image are no-ops.
+/// samatcher_last_error is left unchanged.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_image_free(img: *mut samatcher_image) {
-    let _ = guard(|| {
+    cleanup(|| {
         if let Some(i) = img.as_mut() {
             free_bytes(&mut i.data, i.width as usize * i.height as usize * 3);
         }
-        Ok(())
     });
 }
 

@@ -531,3 +531,346 @@ fn one_model_serves_threads() {
     }
     unsafe { samatcher_close(m as *mut samatcher_model) };
 }
+
+/// A batch or an image beyond the pixel limit (the image decoder's, named in the message) is
+/// SAMATCHER_ERR_INPUT before anything is read or allocated: the buffers passed here are far
+/// smaller than the sizes claimed, and the copies those sizes ask for would not fit in memory
+/// (an abort of the host process before the limits).
+#[test]
+fn huge_batches_and_images_are_refused_before_any_allocation() {
+    use samatcher::decode::MAX_PIXELS;
+    let lim = format!("limit of {MAX_PIXELS} pixels");
+    let model = common::golden_model();
+    let m = open(&model, "cpu");
+    let s = unsafe { samatcher_model_image_size(m) };
+    let img = [0.5f32; 16];
+    let (mut masks, mut b0, mut b1) = ([-7.0f32; 16], [-7.0f32; 4], [-7.0f32; 4]);
+    let over = (MAX_PIXELS / (s as u64 * s as u64) + 1) as u32;
+    for batch in [u32::MAX, 1 << 20, over] {
+        let rc = unsafe {
+            samatcher_forward(
+                m,
+                img.as_ptr(),
+                img.as_ptr(),
+                batch,
+                s,
+                masks.as_mut_ptr(),
+                b0.as_mut_ptr(),
+                b1.as_mut_ptr(),
+            )
+        };
+        assert_eq!(rc, SAMATCHER_ERR_INPUT as i32, "batch {batch}: {}", last());
+        let e = last();
+        assert!(
+            e.contains(&format!("batch {batch} ")) && e.contains(&lim),
+            "{e}"
+        );
+        assert!(e.contains(&format!("at most {} pairs", over - 1)), "{e}");
+    }
+    assert!(masks.iter().all(|&v| v == -7.0) && b0 == [-7.0; 4] && b1 == [-7.0; 4]);
+    let px = [7u8; 48];
+    let side = (MAX_PIXELS as f64).sqrt() as u32;
+    let mut r: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    for (w, h) in [(u32::MAX, u32::MAX), (1 << 20, 1 << 20), (side + 1, side)] {
+        for v in 0..2 {
+            let (w0, h0, w1, h1) = if v == 0 { (w, h, 4, 4) } else { (4, 4, w, h) };
+            let rc = unsafe {
+                samatcher_covis_rgb8(m, px.as_ptr(), w0, h0, px.as_ptr(), w1, h1, null(), &mut r)
+            };
+            assert_eq!(rc, SAMATCHER_ERR_INPUT as i32, "{w}×{h}: {}", last());
+            let e = last();
+            assert!(
+                e.contains(&format!("image {v} is {w}×{h}")) && e.contains(&lim),
+                "{e}"
+            );
+        }
+    }
+    assert!(r.views[0].mask.is_null());
+    unsafe { samatcher_close(m) };
+}
+
+/// A batch of several pairs through samatcher_forward has exactly the bits of `samatcher
+/// forward` on the whole batch (it runs as one: each pair alone agrees to 1e-5 only, as
+/// tests/view_batch.rs finds, so running a batch pair by pair would not be exact); a NaN in its
+/// last pair is refused with the whole batch's message.
+#[test]
+fn a_batch_equals_the_cli() {
+    let model = common::golden_model();
+    let g = read_st(&model);
+    let (shape, i0) = g["input.img0"].clone();
+    let (_, i1) = g["input.img1"].clone();
+    let s = shape[2];
+    let half: Vec<f32> = i0.iter().map(|v| v * 0.5).collect();
+    let pairs = [(&i0, &i1), (&i1, &i0), (&half, &i1)];
+    let b = pairs.len();
+    let cat = |k: usize| -> Vec<f32> {
+        pairs
+            .iter()
+            .flat_map(|p| if k == 0 { p.0 } else { p.1 }.iter().copied())
+            .collect()
+    };
+    let (a0, a1) = (cat(0), cat(1));
+    let m = open(&model, "cpu");
+    let fwd = |x0: &[f32], x1: &[f32], n: usize| {
+        let mut masks = vec![f32::NAN; n * 2 * (s / 4) * (s / 4)];
+        let (mut b0, mut b1) = (vec![f32::NAN; n * 4], vec![f32::NAN; n * 4]);
+        let rc = unsafe {
+            samatcher_forward(
+                m,
+                x0.as_ptr(),
+                x1.as_ptr(),
+                n as u32,
+                s as u32,
+                masks.as_mut_ptr(),
+                b0.as_mut_ptr(),
+                b1.as_mut_ptr(),
+            )
+        };
+        assert_eq!(rc, 0, "{}", last());
+        (masks, b0, b1)
+    };
+    let (masks, b0, b1) = fwd(&a0, &a1, b);
+    let mp = 2 * (s / 4) * (s / 4);
+    for (p, (x0, x1)) in pairs.iter().enumerate() {
+        let (m1, c0, c1) = fwd(x0, x1, 1);
+        for (n, got, alone) in [
+            ("masks", &masks[p * mp..][..mp], &m1[..]),
+            ("boxes0", &b0[p * 4..][..4], &c0[..]),
+            ("boxes1", &b1[p * 4..][..4], &c1[..]),
+        ] {
+            let e = max_rel(got, alone);
+            println!("pair {p}: {n} in the batch vs alone: max rel {e:.2e}");
+            assert!(e <= 1e-5, "pair {p}: {n} in the batch vs alone: {e:.2e}");
+        }
+    }
+    let d = common::tmp("fwd-batch");
+    let inputs = d.join("in.safetensors");
+    let bshape = vec![b, 3, s, s];
+    let bytes = samatcher::pipeline::output::f32_safetensors(
+        &[
+            ("input.img0".into(), bshape.clone(), a0.clone()),
+            ("input.img1".into(), bshape, a1.clone()),
+        ],
+        None,
+    )
+    .unwrap();
+    std::fs::write(&inputs, bytes).unwrap();
+    let out = d.join("out.safetensors");
+    common::cli(&[
+        "forward",
+        "--model",
+        model.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--cpu",
+    ]);
+    let c = read_st(&out);
+    assert_eq!(c["output.masks"].0, vec![b, 2, s / 4, s / 4]);
+    assert!(
+        c["output.masks"].1 == masks,
+        "masks differ from samatcher forward"
+    );
+    assert_eq!(c["output.boxes0"].1, b0);
+    assert_eq!(c["output.boxes1"].1, b1);
+    // A NaN in the last pair: refused, outputs untouched, the flat index over all pairs.
+    let mut nan = a1.clone();
+    let at = nan.len() - 5;
+    nan[at] = f32::NAN;
+    let mut masks2 = vec![-7.0f32; b * mp];
+    let (mut c0, mut c1) = (vec![-7.0f32; b * 4], vec![-7.0f32; b * 4]);
+    let rc = unsafe {
+        samatcher_forward(
+            m,
+            a0.as_ptr(),
+            nan.as_ptr(),
+            b as u32,
+            s as u32,
+            masks2.as_mut_ptr(),
+            c0.as_mut_ptr(),
+            c1.as_mut_ptr(),
+        )
+    };
+    assert_eq!(rc, SAMATCHER_ERR_INPUT as i32);
+    assert!(
+        last().contains("input.img1") && last().contains(&format!("flat index {at}")),
+        "{}",
+        last()
+    );
+    assert!(masks2.iter().chain(&c0).chain(&c1).all(|&v| v == -7.0));
+    unsafe { samatcher_close(m) };
+}
+
+/// The cleanup calls leave the last error as it was, so that a C caller may free its objects
+/// before printing it (examples/c/covis.c does).
+#[test]
+fn cleanup_keeps_the_last_error() {
+    let model = common::golden_model();
+    let m = open(&model, "cpu");
+    let missing = CString::new("/nonexistent/dir/frame.png").unwrap();
+    let mut img = samatcher_image {
+        data: null_mut(),
+        width: 0,
+        height: 0,
+    };
+    assert_eq!(
+        unsafe { samatcher_load_rgb8(missing.as_ptr(), &mut img) },
+        SAMATCHER_ERR_NOT_FOUND as i32
+    );
+    let msg = last();
+    assert!(msg.contains("/nonexistent/dir/frame.png"), "{msg}");
+    let mut r: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    unsafe {
+        samatcher_image_free(&mut img);
+        samatcher_image_free(null_mut());
+        samatcher_covis_result_free(&mut r);
+        samatcher_covis_result_free(null_mut());
+        samatcher_close(m);
+        samatcher_close(null_mut());
+    }
+    assert_eq!(last(), msg, "a cleanup call changed the last error");
+}
+
+/// PGM (P5) and PPM (P6) files, as the header documents, decode through samatcher_load_rgb8
+/// (grey replicated to RGB); PBM is refused with the reason.
+#[test]
+fn load_rgb8_decodes_pgm_and_ppm() {
+    let d = common::tmp("pnm");
+    let load = |name: &str, bytes: &[u8]| {
+        let p = d.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        let c = CString::new(p.to_str().unwrap()).unwrap();
+        let mut img = samatcher_image {
+            data: null_mut(),
+            width: 0,
+            height: 0,
+        };
+        let rc = unsafe { samatcher_load_rgb8(c.as_ptr(), &mut img) };
+        let px = if rc == 0 {
+            let n = img.width as usize * img.height as usize * 3;
+            unsafe { std::slice::from_raw_parts(img.data, n) }.to_vec()
+        } else {
+            Vec::new()
+        };
+        let out = (rc, img.width, img.height, px);
+        unsafe { samatcher_image_free(&mut img) };
+        out
+    };
+    let mut pgm = b"P5\n# grey\n3 2\n255\n".to_vec();
+    pgm.extend_from_slice(&[0, 40, 80, 120, 160, 255]);
+    let (rc, w, h, px) = load("g.pgm", &pgm);
+    assert_eq!(rc, 0, "{}", last());
+    assert_eq!((w, h), (3, 2));
+    let grey: Vec<u8> = [0u8, 40, 80, 120, 160, 255]
+        .iter()
+        .flat_map(|&v| [v; 3])
+        .collect();
+    assert_eq!(px, grey);
+    let mut ppm = b"P6 2 2 255\n".to_vec();
+    let rgb = [1u8, 2, 3, 10, 20, 30, 200, 100, 0, 255, 254, 253];
+    ppm.extend_from_slice(&rgb);
+    let (rc, w, h, px) = load("c.ppm", &ppm);
+    assert_eq!(rc, 0, "{}", last());
+    assert_eq!((w, h, px), (2, 2, rgb.to_vec()));
+    let (rc, ..) = load("b.pbm", b"P4 8 1\n\x0f");
+    assert_eq!(rc, SAMATCHER_ERR_IMAGE as i32);
+    assert!(last().contains("PBM or PAM"), "{}", last());
+}
+
+/// Copies of a caller's buffer (within the limits) are allocated fallibly: in a child process
+/// whose address space is capped 16 MiB above what it uses, an RGB8 image at the pixel limit and
+/// a batch at the limit are SAMATCHER_ERR_NO_MEMORY with a message, not an abort, and the model
+/// works again once memory is back. The caller's buffers are zero pages never touched (no
+/// memory is used for them).
+#[cfg(all(target_os = "linux", target_pointer_width = "64"))]
+#[test]
+fn a_copy_that_does_not_fit_is_an_error_not_an_abort() {
+    const CHILD: &str = "SAMATCHER_ABI_NO_MEMORY_CHILD";
+    const NAME: &str = "a_copy_that_does_not_fit_is_an_error_not_an_abort";
+    if std::env::var_os(CHILD).is_none() {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([NAME, "--exact", "--nocapture", "--test-threads=1"])
+            .env(CHILD, "1")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "child {}:\n{text}", out.status);
+        assert!(text.contains("no-memory child: ok"), "{text}");
+        return;
+    }
+    #[repr(C)]
+    struct Rlimit {
+        cur: u64,
+        max: u64,
+    }
+    extern "C" {
+        fn setrlimit(resource: i32, rlim: *const Rlimit) -> i32;
+        fn getrlimit(resource: i32, rlim: *mut Rlimit) -> i32;
+    }
+    const RLIMIT_AS: i32 = 9;
+    let vm_bytes = || -> u64 {
+        let st = std::fs::read_to_string("/proc/self/status").unwrap();
+        let l = st.lines().find(|l| l.starts_with("VmSize:")).unwrap();
+        l.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() * 1024
+    };
+    use samatcher::decode::MAX_PIXELS;
+    let model = common::golden_model();
+    let m = open(&model, "cpu");
+    let s = unsafe { samatcher_model_image_size(m) } as usize;
+    let (w, h) = (10_000u32, (MAX_PIXELS / 10_000) as u32);
+    let batch = MAX_PIXELS as usize / (s * s);
+    // Zeroed allocations: untouched pages (reading maps the shared zero page).
+    let rgb = vec![0u8; w as usize * h as usize * 3];
+    let floats = vec![0f32; batch * 3 * s * s];
+    let mut masks = vec![0f32; batch * 2 * (s / 4) * (s / 4)];
+    let (mut b0, mut b1) = (vec![0f32; batch * 4], vec![0f32; batch * 4]);
+    let mut old = Rlimit { cur: 0, max: 0 };
+    assert_eq!(unsafe { getrlimit(RLIMIT_AS, &mut old) }, 0);
+    let cap = Rlimit {
+        cur: vm_bytes() + (16 << 20),
+        max: old.max,
+    };
+    assert_eq!(unsafe { setrlimit(RLIMIT_AS, &cap) }, 0);
+    let mut r: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    let rc =
+        unsafe { samatcher_covis_rgb8(m, rgb.as_ptr(), w, h, rgb.as_ptr(), w, h, null(), &mut r) };
+    let e_covis = last();
+    // A batch at the limit: the copy of its inputs does not fit in the 16 MiB left.
+    let rc_fwd = unsafe {
+        samatcher_forward(
+            m,
+            floats.as_ptr(),
+            floats.as_ptr(),
+            batch as u32,
+            s as u32,
+            masks.as_mut_ptr(),
+            b0.as_mut_ptr(),
+            b1.as_mut_ptr(),
+        )
+    };
+    let e_fwd = last();
+    assert_eq!(unsafe { setrlimit(RLIMIT_AS, &old) }, 0);
+    assert_eq!(rc, SAMATCHER_ERR_NO_MEMORY as i32, "{e_covis}");
+    assert!(
+        e_covis.contains(&format!("image 0: cannot allocate {} bytes", rgb.len())),
+        "{e_covis}"
+    );
+    assert_eq!(rc_fwd, SAMATCHER_ERR_NO_MEMORY as i32, "{e_fwd}");
+    assert!(
+        e_fwd.contains(&format!("img0: cannot allocate {} bytes", floats.len() * 4)),
+        "{e_fwd}"
+    );
+    // Memory back: the same model runs.
+    let px = vec![90u8; 3 * 20 * 10];
+    let rc = unsafe {
+        samatcher_covis_rgb8(m, px.as_ptr(), 20, 10, px.as_ptr(), 20, 10, null(), &mut r)
+    };
+    assert_eq!(rc, 0, "{}", last());
+    unsafe {
+        samatcher_covis_result_free(&mut r);
+        samatcher_close(m);
+    }
+    println!("no-memory child: ok");
+}

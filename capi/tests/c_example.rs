@@ -103,6 +103,21 @@ fn c_example_prints_the_rust_boxes() {
         err.contains("samatcher_open failed (3)") && err.contains("/nonexistent/model.safetensors"),
         "{err}"
     );
+    // An image that does not load: the program frees what it holds, then prints the message
+    // (the cleanup calls leave it in place).
+    let out = Command::new(&exe)
+        .arg(&model)
+        .arg(&p0)
+        .arg("/nonexistent/frame.png")
+        .arg("cpu")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("samatcher_load_rgb8 failed (3)") && err.contains("/nonexistent/frame.png"),
+        "{err}"
+    );
 }
 
 const CPP: &str = r#"

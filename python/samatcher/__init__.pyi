@@ -67,7 +67,11 @@ class Model:
     @property
     def info(self) -> Dict[str, Any]: ...
     def forward(self, img0: npt.ArrayLike, img1: npt.ArrayLike) -> ForwardOutput:
-        """The raw model: (B,3,S,S) or (3,S,S) float32 in; masks (B,2,S/4,S/4), boxes0/1 (B,4)."""
+        """The raw model: (B,3,S,S) or (3,S,S) float32 in; masks (B,2,S/4,S/4), boxes0/1 (B,4).
+
+        At most the image decoder's pixel limit per view and call (B*S*S; ValueError naming it
+        beyond); a batch runs pair by pair (peak memory of one pair); MemoryError if a copy of
+        the input does not fit in memory."""
         ...
     def covis(
         self,
@@ -76,7 +80,10 @@ class Model:
         bgr: bool = False,
         stride: int = 1,
     ) -> CovisResult:
-        """The image pipeline of `samatcher covis` on two paths or (H,W,3) uint8 arrays."""
+        """The image pipeline of `samatcher covis` on two paths or (H,W,3) uint8 arrays.
+
+        An array has at most the image decoder's pixel limit (ValueError naming it beyond);
+        MemoryError if its copy does not fit in memory."""
         ...
 
 def adapters() -> List[Dict[str, Any]]:

@@ -20,10 +20,18 @@ class Model:
     info_json: str
     def forward(
         self, img0: bytes, img1: bytes, shape0: List[int], shape1: List[int]
-    ) -> Tuple[bytearray, List[int], bytearray, bytearray, List[int], float]: ...
+    ) -> Tuple[bytearray, List[int], bytearray, bytearray, List[int], float]:
+        """Little-endian float32 bytes + shapes in, (masks, masks shape, boxes0, boxes1, boxes
+        shape, engine ms) out. A shape beyond the pixel limit (MAX_PIXELS pixels of 3 channels
+        per view and call) or not matching its buffer: ValueError, checked before anything is
+        allocated; a copy that does not fit: MemoryError. A batch runs pair by pair."""
+        ...
     def covis_rgb8(
         self, rgb0: bytes, w0: int, h0: int, rgb1: bytes, w1: int, h1: int, bgr: bool, stride: int
-    ) -> Dict[str, Any]: ...
+    ) -> Dict[str, Any]:
+        """w*h beyond the pixel limit or a buffer not of w*h*3 bytes: ValueError, checked before
+        anything is allocated; a copy that does not fit: MemoryError."""
+        ...
     def covis_paths(self, path0: str, path1: str, bgr: bool, stride: int) -> Dict[str, Any]: ...
 
 def adapters_json() -> str: ...

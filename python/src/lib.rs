@@ -4,10 +4,11 @@
 //! The GIL is released during every model call; a model's calls are serialised by its
 //! [`Session`].
 
-use pyo3::exceptions::{PyFileNotFoundError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyFileNotFoundError, PyMemoryError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict};
 use samatcher::convert::{convert as convert_files, ConvertOptions, FloatStorage};
+use samatcher::decode::MAX_PIXELS;
 use samatcher::error::Error;
 use samatcher::gpu::Precision;
 use samatcher::model::{Config, HostTensor};
@@ -28,43 +29,98 @@ fn py_err(e: Error) -> PyErr {
     }
 }
 
-fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyByteArray> {
-    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-    PyByteArray::new(py, &b)
+/// `v` as a bytearray of little-endian floats (allocated by Python: MemoryError if it fails).
+fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> PyResult<Bound<'py, PyByteArray>> {
+    PyByteArray::new_with(py, std::mem::size_of_val(v), |b| {
+        for (d, x) in b.chunks_exact_mut(4).zip(v) {
+            d.copy_from_slice(&x.to_le_bytes());
+        }
+        Ok(())
+    })
 }
 
-fn host(data: &[u8], shape: Vec<usize>, what: &str) -> Result<HostTensor, Error> {
-    if data.len() % 4 != 0 {
-        return Err(Error::Input(format!(
+/// An empty vector with room for `n` values, allocated fallibly: MemoryError, not an abort of
+/// the interpreter, when it does not fit.
+fn room<T>(n: usize, what: &str) -> PyResult<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| {
+        PyMemoryError::new_err(format!(
+            "{what}: cannot allocate {} bytes (out of memory)",
+            n.saturating_mul(std::mem::size_of::<T>())
+        ))
+    })?;
+    Ok(v)
+}
+
+/// Checks a forward input of `shape` held in `data` before anything is allocated: at most [`MAX_PIXELS`] pixels of 3 channels per view and call (the image
+/// decoder's limit), and exactly the buffer's size.
+fn forward_values(data: &[u8], shape: &[usize], what: &str) -> PyResult<()> {
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| PyValueError::new_err(format!("{what}: shape {shape:?} overflows")))?;
+    if n as u64 / 3 > MAX_PIXELS {
+        return Err(PyValueError::new_err(format!(
+            "{what}: shape {shape:?} holds {n} values, more than the limit of {MAX_PIXELS} \
+             pixels of 3 channels per view and call (the image decoder's limit{})",
+            match shape {
+                [_, _, h, w] if h * w > 0 => format!(
+                    "; at most {} pairs of {h}×{w} per call",
+                    MAX_PIXELS / (h * w) as u64
+                ),
+                _ => String::new(),
+            }
+        )));
+    }
+    if !data.len().is_multiple_of(4) {
+        return Err(PyValueError::new_err(format!(
             "{what}: {} bytes is not a float32 buffer",
             data.len()
         )));
     }
-    let v: Vec<f32> = data
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    let n = shape
-        .iter()
-        .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or_else(|| Error::Input(format!("{what}: shape {shape:?} overflows")))?;
-    if n != v.len() {
-        return Err(Error::Input(format!(
+    if n != data.len() / 4 {
+        return Err(PyValueError::new_err(format!(
             "{what}: shape {shape:?} needs {n} values, the buffer holds {}",
-            v.len()
+            data.len() / 4
         )));
     }
+    Ok(())
+}
+
+/// Little-endian float32 bytes as a host tensor, allocated fallibly (MemoryError).
+fn host(data: &[u8], shape: Vec<usize>, what: &str) -> PyResult<HostTensor> {
+    let mut v = room::<f32>(data.len() / 4, what)?;
+    v.extend(
+        data.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+    );
     Ok(HostTensor::new(shape, v))
 }
 
-fn rgb(data: &[u8], w: u32, h: u32, v: usize) -> Result<image::RgbImage, Error> {
+fn rgb(data: &[u8], w: u32, h: u32, v: usize) -> PyResult<image::RgbImage> {
     if w == 0 || h == 0 {
-        return Err(Error::Input(format!(
+        return Err(PyValueError::new_err(format!(
             "image {v} is {w}×{h}: both sides must be positive"
         )));
     }
-    image::RgbImage::from_raw(w, h, data.to_vec())
-        .ok_or_else(|| Error::Input(format!("image {v}: {} bytes for {w}×{h}×3", data.len())))
+    let px = w as u64 * h as u64;
+    if px > MAX_PIXELS {
+        return Err(PyValueError::new_err(format!(
+            "image {v} is {w}×{h} = {px} pixels, more than the limit of {MAX_PIXELS} pixels (the \
+             image decoder's)"
+        )));
+    }
+    if data.len() as u64 != px * 3 {
+        return Err(PyValueError::new_err(format!(
+            "image {v}: {} bytes for {w}×{h}×3",
+            data.len()
+        )));
+    }
+    let mut buf = room::<u8>(data.len(), &format!("image {v}"))?;
+    buf.extend_from_slice(data);
+    image::RgbImage::from_raw(w, h, buf).ok_or_else(|| {
+        PyValueError::new_err(format!("image {v}: {} bytes for {w}×{h}×3", data.len()))
+    })
 }
 
 fn opts(bgr: bool, stride: usize) -> CovisOpts {
@@ -191,21 +247,31 @@ impl Model {
         Vec<usize>,
         f64,
     )> {
-        let (out, ms) = py
-            .detach(|| {
-                let a = host(img0, shape0, "img0")?;
-                let b = host(img1, shape1, "img1")?;
-                let t = std::time::Instant::now();
-                let out = self.session.forward(&a, &b)?;
-                Ok::<_, Error>((out, t.elapsed().as_secs_f64() * 1e3))
-            })
-            .map_err(py_err)?;
+        let (masks, ms_shape, b0, b1, b_shape, ms) = py.detach(|| -> PyResult<_> {
+            // The limit and sizes first: nothing is allocated for an input beyond them.
+            forward_values(img0, &shape0, "img0")?;
+            forward_values(img1, &shape1, "img1")?;
+            let a = host(img0, shape0, "img0")?;
+            let b = host(img1, shape1, "img1")?;
+            let t = std::time::Instant::now();
+            let o = self.session.forward(&a, &b).map_err(py_err)?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let bs = o.boxes0.shape;
+            Ok((
+                o.masks.data,
+                o.masks.shape,
+                o.boxes0.data,
+                o.boxes1.data,
+                bs,
+                ms,
+            ))
+        })?;
         Ok((
-            f32_bytes(py, &out.masks.data),
-            out.masks.shape.clone(),
-            f32_bytes(py, &out.boxes0.data),
-            f32_bytes(py, &out.boxes1.data),
-            out.boxes0.shape.clone(),
+            f32_bytes(py, &masks)?,
+            ms_shape,
+            f32_bytes(py, &b0)?,
+            f32_bytes(py, &b1)?,
+            b_shape,
             ms,
         ))
     }
@@ -224,13 +290,13 @@ impl Model {
         bgr: bool,
         stride: usize,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let c = py
-            .detach(|| {
-                let a = rgb(rgb0, w0, h0, 0)?;
-                let b = rgb(rgb1, w1, h1, 1)?;
-                self.session.covis(&a, &b, &opts(bgr, stride))
-            })
-            .map_err(py_err)?;
+        let c = py.detach(|| -> PyResult<_> {
+            let a = rgb(rgb0, w0, h0, 0)?;
+            let b = rgb(rgb1, w1, h1, 1)?;
+            self.session
+                .covis(&a, &b, &opts(bgr, stride))
+                .map_err(py_err)
+        })?;
         covis_dict(py, &c)
     }
 

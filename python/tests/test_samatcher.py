@@ -3,6 +3,9 @@ the `samatcher covis` command line for the same pair, bad inputs as exceptions, 
 
 import json
 import os
+import re
+import subprocess
+import sys
 import threading
 import time
 
@@ -162,6 +165,82 @@ def test_bad_inputs_raise(golden, tmp_path):
         samatcher.convert(tmp_path / "a", tmp_path / "b", tmp_path / "c", dtype="int8")
     # The model still works after all of that.
     assert m.forward(ok, ok)["masks"].shape == (1, 2, s // 4, s // 4)
+
+
+def test_huge_inputs_raise_and_the_process_survives(golden):
+    """A batch or an image beyond the pixel limit (the image decoder's, named in the message)
+    is a ValueError before anything is allocated: the buffers passed are empty, the copies the
+    sizes ask for would not fit in memory (an abort of the interpreter before the limits)."""
+    path, t = golden
+    m = samatcher.Model(path, device="cpu")
+    s = m.image_size
+    for b in (10**6, 2**40):
+        with pytest.raises(ValueError, match=r"limit of \d+ pixels of 3 channels per view") as e:
+            m._m.forward(b"", b"", [b, 3, s, s], [b, 3, s, s])
+        assert re.search(rf"at most \d+ pairs of {s}×{s} per call", str(e.value)), e.value
+    with pytest.raises(ValueError, match="overflows"):
+        m._m.forward(b"", b"", [2**62, 3, s, s], [1, 3, s, s])
+    for w, h in ((100_000, 100_000), (2**32 - 1, 2**32 - 1)):
+        with pytest.raises(ValueError, match=rf"image 0 is {w}×{h} = \d+ pixels, more than the limit"):
+            m._m.covis_rgb8(b"", w, h, b"", 4, 4, False, 1)
+        with pytest.raises(ValueError, match=rf"image 1 is {w}×{h}"):
+            m._m.covis_rgb8(bytes(48), 4, 4, b"", w, h, False, 1)
+    with pytest.raises(ValueError, match="48 bytes for 5×4×3"):
+        m._m.covis_rgb8(bytes(48), 5, 4, bytes(48), 4, 4, False, 1)
+    # A batch of two pairs within the limit still runs; the model works after all of that.
+    img0, img1 = array(t["input.img0"]), array(t["input.img1"])
+    out = m.forward(np.concatenate([img0, img1]), np.concatenate([img1, img0]))
+    assert out["masks"].shape == (2, 2, s // 4, s // 4) and out["boxes1"].shape == (2, 4)
+    assert m.forward(img0, img1)["masks"].shape == (1, 2, s // 4, s // 4)
+
+
+NO_MEMORY_CHILD = r"""
+import re, resource, sys
+import numpy as np
+import samatcher
+
+m = samatcher.Model(sys.argv[1], device="cpu")
+s = m.image_size
+try:
+    m._m.covis_rgb8(b"", 2**20, 2**20, b"", 4, 4, False, 1)
+except ValueError as e:
+    limit = int(re.search(r"limit of (\d+) pixels", str(e)).group(1))
+w = 10_000
+h = limit // w
+batch = limit // (s * s)
+rgb = bytes(w * h * 3)  # calloc'd: zero pages, never touched
+floats = bytes(batch * 3 * s * s * 4)
+soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+vm = int([l for l in open("/proc/self/status") if l.startswith("VmSize:")][0].split()[1]) * 1024
+resource.setrlimit(resource.RLIMIT_AS, (vm + (16 << 20), hard))
+got = []
+for f in (lambda: m._m.covis_rgb8(rgb, w, h, rgb, w, h, False, 1),
+          lambda: m._m.forward(floats, floats, [batch, 3, s, s], [batch, 3, s, s])):
+    try:
+        f()
+        got.append("no error")
+    except MemoryError as e:
+        got.append("MemoryError: " + str(e))
+resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+for g in got:
+    print(g)
+r = m.covis(np.zeros((10, 20, 3), np.uint8), np.zeros((10, 20, 3), np.uint8))
+print("alive", r.mask0.shape)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_AS and /proc: Linux")
+def test_a_copy_that_does_not_fit_is_memory_error(golden):
+    """Copies of a caller's buffer within the limits are allocated fallibly: with the address
+    space capped 16 MiB above what the process uses, an RGB8 image and a batch at the limit are
+    MemoryError (not an abort), and the model works once memory is back."""
+    path, _ = golden
+    r = subprocess.run([sys.executable, "-c", NO_MEMORY_CHILD, str(path)], capture_output=True, text=True)
+    assert r.returncode == 0, f"{r.returncode}\n{r.stdout}\n{r.stderr}"
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("MemoryError: image 0: cannot allocate"), r.stdout
+    assert lines[1].startswith("MemoryError: img0: cannot allocate"), r.stdout
+    assert lines[2] == "alive (10, 20)", r.stdout
 
 
 def test_threads_share_a_model_and_the_gil_is_released(golden):

@@ -44,8 +44,16 @@ impl fmt::Display for InspectReport {
             }
         }
         writeln!(f, "tensors ({}):", self.tensors.len())?;
-        let w = self.tensors.iter().map(|t| t.name.len()).max().unwrap_or(0);
-        for t in &self.tensors {
+        // Names as shown (long ones cut) and the name column's width in characters, bounded so
+        // that no name, however long, reaches the formatter's width limit (it panics at 2^16).
+        let names: Vec<String> = self.tensors.iter().map(|t| display_name(&t.name)).collect();
+        let w = names
+            .iter()
+            .map(|n| n.chars().count())
+            .max()
+            .unwrap_or(0)
+            .min(MAX_NAME_COLUMN);
+        for (t, name) in self.tensors.iter().zip(&names) {
             let shape = t
                 .shape
                 .iter()
@@ -54,8 +62,7 @@ impl fmt::Display for InspectReport {
                 .join(", ");
             writeln!(
                 f,
-                "  {:w$}  {:4}  [{shape}]{}",
-                t.name,
+                "  {name:w$}  {:4}  [{shape}]{}",
                 t.dtype,
                 if t.note.is_empty() {
                     String::new()
@@ -68,6 +75,20 @@ impl fmt::Display for InspectReport {
             writeln!(f, "{n}")?;
         }
         Ok(())
+    }
+}
+
+/// Most characters of a tensor name shown; a longer name is cut there and its length noted.
+pub const MAX_NAME_CHARS: usize = 200;
+/// Widest name column (a longer shown name just overflows it).
+const MAX_NAME_COLUMN: usize = 120;
+
+/// A tensor name as listed: whole up to [`MAX_NAME_CHARS`] characters, else its first
+/// [`MAX_NAME_CHARS`] characters, `…` and its length in bytes.
+fn display_name(name: &str) -> String {
+    match name.char_indices().nth(MAX_NAME_CHARS) {
+        None => name.to_string(),
+        Some((cut, _)) => format!("{}… ({} bytes)", &name[..cut], name.len()),
     }
 }
 
@@ -321,6 +342,45 @@ pub fn inspect_checkpoint(path: &Path) -> Result<InspectReport> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A tensor name of 2^16 bytes or more (the formatter's width limit) is listed cut, with its
+    /// length, instead of panicking the listing; short names stay whole and aligned.
+    #[test]
+    fn huge_tensor_names_are_cut_not_a_panic() {
+        use crate::tensorio::dtype::DType;
+        use crate::tensorio::stfile::encode_header;
+        let long = format!("{}é{}", "a".repeat(150), "b".repeat(70_000));
+        let tensors = vec![
+            (long.clone(), DType::F32, vec![1]),
+            ("short".to_string(), DType::F32, vec![2]),
+        ];
+        let (mut bytes, len) = encode_header(&tensors, &Default::default()).unwrap();
+        bytes.extend(std::iter::repeat_n(0u8, len as usize));
+        let dir = std::env::temp_dir().join(format!("inspect-long-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("long.safetensors");
+        std::fs::write(&path, &bytes).unwrap();
+        let rep = inspect(&path).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        assert_eq!(rep.tensors.len(), 2);
+        let text = rep.to_string();
+        let cut = format!(
+            "{}é{}… ({} bytes)",
+            "a".repeat(150),
+            "b".repeat(49),
+            long.len()
+        );
+        let line = text
+            .lines()
+            .find(|l| l.contains("… ("))
+            .expect("a cut name");
+        assert_eq!(line, format!("  {cut}  F32   [1]"));
+        // The column is as wide as the widest shown name (capped), so `short` is padded to it.
+        let w = cut.chars().count().min(MAX_NAME_COLUMN);
+        let short = text.lines().find(|l| l.contains("short")).unwrap();
+        assert_eq!(short, format!("  {:w$}  F32   [2]", "short"));
+        assert!(text.len() < 1000, "{} bytes listed", text.len());
+    }
 
     /// Issue 15.1: a list of a million references to one `None` (DUP) is listed up to
     /// [`MAX_LISTED`] entries and summarised, never expanded in memory.
