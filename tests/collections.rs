@@ -319,3 +319,108 @@ fn sequences_pair_each_frame_with_its_window() {
     assert!(stderr(&o).contains("line 3 repeats"), "{}", stderr(&o));
     std::fs::remove_dir_all(&c.dir).ok();
 }
+
+fn tsv(path: &Path) -> Vec<(String, String, f64, bool)> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split('\t').collect();
+            (c[0].into(), c[1].into(), c[2].parse().unwrap(), c[7] == "1")
+        })
+        .collect()
+}
+
+/// `pairs --gt-covis` on the slambook sequence: the ground-truth score falls with the frame
+/// gap for every image, `scores.tsv` is sorted, and `pairs.txt` keeps each image's best.
+#[test]
+fn pair_selection_ranks_by_ground_truth_overlap() {
+    let data = support::test_data("slambook_rgbd");
+    let d = tmp("pairs-gt");
+    let out = d.join("out");
+    let o = exec(&[
+        "pairs",
+        "--gt-covis",
+        "--pairs",
+        s(&data.join("pairs.txt")),
+        "--images",
+        s(&data),
+        "--top-k",
+        "2",
+        "-o",
+        s(&out),
+    ]);
+    ok(&o, "pairs --gt-covis");
+    let rows = tsv(&out.join("scores.tsv"));
+    assert_eq!(rows.len(), 10);
+    assert!(rows.windows(2).all(|w| w[0].2 >= w[1].2), "not sorted");
+    let frame = |n: &str| -> usize {
+        n.trim_start_matches("color/")
+            .trim_end_matches(".png")
+            .parse()
+            .unwrap()
+    };
+    let score = |a: usize, b: usize| {
+        rows.iter()
+            .find(|r| frame(&r.0) == a && frame(&r.1) == b)
+            .unwrap()
+            .2
+    };
+    for a in 1..=3 {
+        for b in a + 1..5 {
+            assert!(
+                score(a, b) > score(a, b + 1),
+                "frame {a}: gap {} scores {} ≤ gap {} {}",
+                b - a,
+                score(a, b),
+                b + 1 - a,
+                score(a, b + 1)
+            );
+        }
+    }
+    let kept: Vec<String> = std::fs::read_to_string(out.join("pairs.txt"))
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    assert_eq!(kept.len(), rows.iter().filter(|r| r.3).count());
+    for f in 1..=5 {
+        let n = format!("color/{f}.png");
+        let mine = kept.iter().filter(|l| l.split(' ').any(|x| x == n)).count();
+        assert!(mine >= 2, "{n} keeps {mine} pairs");
+    }
+    std::fs::remove_dir_all(&d).ok();
+}
+
+/// `pairs --exhaustive --model`: every pair of the folder scored once through the embedding
+/// cache (each image embedded once), the hloc file in `name0 name1` lines.
+#[test]
+fn pair_selection_with_the_model_is_plumbed_through() {
+    let c = Collection::new("pairs-model", 4);
+    let out = c.dir.join("out");
+    let o = exec(&[
+        "pairs",
+        "--cpu",
+        "--model",
+        s(&c.model),
+        "--exhaustive",
+        "--images",
+        s(&c.imgs),
+        "--top-k",
+        "1",
+        "-o",
+        s(&out),
+    ]);
+    ok(&o, "pairs --model");
+    let rows = tsv(&out.join("scores.tsv"));
+    assert_eq!(rows.len(), 6, "4 images: 6 pairs");
+    assert!(rows.iter().all(|r| (0.0..=1.0).contains(&r.2)));
+    let lines = std::fs::read_to_string(out.join("pairs.txt")).unwrap();
+    for l in lines.lines() {
+        let t: Vec<&str> = l.split(' ').collect();
+        assert!(t.len() == 2 && c.names.contains(&t[0].to_string()), "{l}");
+    }
+    assert!(!lines.is_empty());
+    std::fs::remove_dir_all(&c.dir).ok();
+}

@@ -8,6 +8,7 @@ pub mod covis;
 pub mod device;
 pub mod eval;
 pub mod matching;
+pub mod pairs;
 
 use std::path::{Path, PathBuf};
 
@@ -227,6 +228,9 @@ pub enum Commands {
     /// Per-image embeddings of a folder or list of images into an on-disk cache (read by
     /// `covis --pairs/--sequence --cache DIR`).
     Embed(collection::EmbedArgs),
+    /// Pair selection for SfM: score candidate pairs (exhaustive or from retrieval) by their
+    /// co-visibility and write an hloc pairs file with a scores TSV.
+    Pairs(pairs::PairsArgs),
     /// The whole image-pair pipeline on two bundled images (random tiny model without --model).
     Demo(covis::DemoArgs),
 }
@@ -267,6 +271,7 @@ pub fn run(cli: &Cli) -> Result<()> {
         Commands::Match(a) => matching::run(a),
         Commands::Covis(a) => covis::run_covis(a),
         Commands::Embed(a) => collection::run_embed(a),
+        Commands::Pairs(a) => pairs::run(a),
         Commands::Demo(a) => covis::run_demo(a),
     }
 }
