@@ -59,6 +59,11 @@ typedef enum samatcher_status {
   SAMATCHER_ERR_NO_MEMORY = 11,
 } samatcher_status;
 
+// An image's embedding (opaque): its trunk + neck outputs on the model's backend (device
+// memory on the GPU) and what it was made with. Made by samatcher_embed_rgb8, paired by
+// samatcher_covis_embedded, released by samatcher_embedding_free.
+typedef struct samatcher_embedding samatcher_embedding;
+
 // An open model: an engine on one device with a model loaded on it (opaque).
 typedef struct samatcher_model samatcher_model;
 
@@ -148,8 +153,11 @@ const char *samatcher_adapters(void);
 
 // Opens a device and loads a model file (safetensors, as `samatcher convert` writes it).
 //
-// `config_json_or_null`: the model config as JSON text, or NULL for the file's metadata (else
-// the official config). `device`: "auto" (the best GPU adapter, else the CPU backend), "gpu",
+// `config_json_or_null`: the model config as JSON text (starting with `{`) or the path of a
+// JSON file, or NULL for the file's metadata (else
+// the shipped config its weight shapes fit exactly, else the official one). `device`: "auto" (a
+// real GPU adapter, else the CPU backend; a CPU adapter such as lavapipe/llvmpipe only when
+// named), "gpu" (the best adapter of any kind, CPU adapters included),
 // "gpu:INDEX" or "gpu:NAME" (as the CLI's --adapter; SAMATCHER_BACKEND / SAMATCHER_ADAPTER
 // apply) or "cpu". The precision is SAMATCHER_PRECISION's, else "f32" (samatcher_open_with
 // chooses it). On success `*out` holds the model (free it with samatcher_close); on error
@@ -189,7 +197,10 @@ const char *samatcher_model_adapter(const struct samatcher_model *m);
 
 // The raw model, exactly what `samatcher forward` writes: `img0`, `img1` are preprocessed
 // images (batch, 3, size, size) float32, row-major (size must be the model's image size, see
-// samatcher_model_image_size). Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
+// samatcher_model_image_size), prepared as covis prepares a photo: the long side resized to
+// size (the other to round(side·size/long), half to even, then up to the stride), bilinear as
+// OpenCV's INTER_LINEAR, placed top left and zero-padded to size×size, RGB planar, values =
+// 8-bit pixel / 255 in [0, 1], no mean/std normalisation. Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
 // floats (the (B, 2, S/4, S/4) mask logits, channel 0 = view 0), `boxes0_out` and
 // `boxes1_out` batch*4 floats each ((x1, y1, x2, y2) in input pixels). NaN/inf in an input or
 // an output is an error. A call takes at most as many pixels per view (batch*size*size) as the
@@ -225,6 +236,37 @@ int samatcher_covis_rgb8(struct samatcher_model *m,
                          uint32_t h1,
                          const struct samatcher_covis_options *opt,
                          struct samatcher_covis_result *out);
+
+// The embedding of one RGB8 image (`rgb`: h*w*3 bytes, row-major, as for samatcher_covis_rgb8;
+// `opt`: bgr / stride, NULL for the defaults, part of the embedding's key): the image's trunk +
+// neck, about 95 % of a pair's work at the official size, computed once. On success `*out`
+// holds it (free it with samatcher_embedding_free); on error `*out` is NULL.
+//
+// Ownership and threads: an embedding belongs to the model that made it and pairs only with
+// that model's embeddings made with the same options (SAMATCHER_ERR_INPUT otherwise). Calls
+// on one model are serialised inside; an embedding may be paired from any thread while no
+// other call frees it. It may outlive samatcher_close of its model (its memory stays valid
+// until samatcher_embedding_free), but it can no longer be paired then.
+int samatcher_embed_rgb8(struct samatcher_model *m,
+                         const uint8_t *rgb,
+                         uint32_t w,
+                         uint32_t h,
+                         const struct samatcher_covis_options *opt,
+                         struct samatcher_embedding **out);
+
+// The pair step on two embeddings of this model (fuser + decoder + post-processing, a few
+// percent of a pair's work): the result samatcher_covis_rgb8 gives for the two images, with
+// the same options (`opt` must match the embeddings': SAMATCHER_ERR_INPUT otherwise). `*out`
+// as for samatcher_covis_rgb8 (free with samatcher_covis_result_free); its timings are the
+// pair step's.
+int samatcher_covis_embedded(struct samatcher_model *m,
+                             const struct samatcher_embedding *e0,
+                             const struct samatcher_embedding *e1,
+                             const struct samatcher_covis_options *opt,
+                             struct samatcher_covis_result *out);
+
+// Releases an embedding (NULL is a no-op); samatcher_last_error is left unchanged.
+void samatcher_embedding_free(struct samatcher_embedding *e);
 
 // Frees the masks of a result (the struct itself is the caller's) and zeroes their pointers;
 // NULL, a zeroed result and a second call are no-ops. Do not change width/height before.

@@ -38,6 +38,8 @@ case "${1:-}" in
     cargo build --release --bin samatcher
     mkdir -p "$DEV/gl"
     BIN="${CARGO_TARGET_DIR:-target}/release/samatcher"
+    # The release profile strips already (Cargo.toml); strip again for binaries built with an
+    # older profile or under CARGO_PROFILE_RELEASE_* overrides.
     strip -o "$DEV/samatcher" "$BIN"
     git rev-parse HEAD >"$DEV/commit"
     if ! ls "$DEV"/gl/libvulkan1_*.deb >/dev/null 2>&1; then

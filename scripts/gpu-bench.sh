@@ -82,6 +82,9 @@ echo "gpu-bench: adapter '$NAME' ($KIND)" >&2
 FULL_V=(--full) FULL_K=(--full-shapes)
 [ $QUICK -eq 1 ] && FULL_V=() FULL_K=()
 if [ -n "$CONFIG" ]; then MODEL=(--model random --config "$CONFIG"); else MODEL=(--model random --full); fi
+# The GPU path whatever the adapter (--allow-cpu: a CPU adapter; the binary's default would run
+# the model bench on the CPU backend there); older binaries without --gpu always ran it on the GPU.
+"$BIN" bench --help 2>/dev/null | grep -q -- '--gpu' && MODEL+=(--gpu)
 
 # 2. Kernels.
 step validate "$OUT/validate.json" -- "$BIN" validate ${FULL_V[@]+"${FULL_V[@]}"} --json

@@ -28,6 +28,9 @@ python3 -m venv "$venv"
 "$venv/bin/pip" install -q --disable-pip-version-check pytest numpy
 MATURIN_PEP517_ARGS="--profile dev" "$venv/bin/pip" install -q --disable-pip-version-check ./python
 SAMATCHER_BIN="$PWD/target/debug/samatcher" "$venv/bin/python" -m pytest -q python/tests
+# The README's Python snippet as written, with this wheel (tests/readme.rs; skipped in the
+# `cargo test` above, which runs before the wheel exists).
+SAMATCHER_PYTHON="$PWD/$venv/bin/python" cargo test -q --test readme python_snippet
 
 # --- last pass: mesa-coop lavapipe (cooperative matrices 8x8 f16->f32, SHADER_F16) ---
 if [ "${SAMATCHER_SKIP_COOP:-0}" = 1 ]; then

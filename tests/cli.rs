@@ -64,10 +64,11 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("/nonexistent.safetensors"), "{err}");
-    // Without --cpu the GPU backend runs (lavapipe in CI) and agrees with the CPU output.
+    // With --gpu the GPU path runs (lavapipe in CI: a CPU adapter, which the default would
+    // leave for the CPU backend) and agrees with the CPU output.
     let out_gpu = dir.join("out_gpu.safetensors");
     let o = Command::new(exe)
-        .args(["forward", "--model"])
+        .args(["forward", "--gpu", "--model"])
         .arg(&g)
         .arg("--inputs")
         .arg(&g)
@@ -107,7 +108,7 @@ fn bench_json_stdout_is_one_document_and_no_error_lines() {
     let exe = env!("CARGO_BIN_EXE_samatcher");
     let r = Command::new(exe)
         .args([
-            "bench", "--model", "random", "--iters", "1", "--no-cpu", "--json",
+            "bench", "--gpu", "--model", "random", "--iters", "1", "--no-cpu", "--json",
         ])
         .env_remove("XDG_RUNTIME_DIR")
         .env_remove("WAYLAND_DISPLAY")
@@ -198,4 +199,85 @@ fn precision_f16_on_the_cpu_backend_is_a_clear_error() {
     let e = run(&["demo", "--cpu", "--precision", "half"], None);
     assert!(e.contains("unknown precision `half`"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The default backend (no --cpu/--gpu, no adapter named): a real GPU adapter, else the CPU
+/// backend — never a software rasteriser unless asked for; the choice and its reason on stderr;
+/// the bindings' `Device::Auto` follows the same rule; `--cpu --gpu` is refused.
+#[test]
+fn the_default_backend_is_a_real_gpu_else_the_cpu_backend() {
+    use samatcher::gpu::device::auto_pick;
+    use samatcher::gpu::AdapterChoice;
+    use samatcher::pipeline::{Device, Session};
+    let dir = support::tmpdir("cli-auto");
+    let model = support::cli::tiny_model(&dir, None);
+    let imgs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/images");
+    // What the child processes see (SAMATCHER_BACKEND / _ADAPTER removed).
+    let plain = AdapterChoice::default();
+    let want = auto_pick(&plain).unwrap();
+    let exe = env!("CARGO_BIN_EXE_samatcher");
+    let covis = |extra: &[&str]| {
+        Command::new(exe)
+            .arg("covis")
+            .args(extra)
+            .arg("--model")
+            .arg(&model)
+            .arg(imgs.join("slambook_1.png"))
+            .arg(imgs.join("slambook_3.png"))
+            .arg("-o")
+            .arg(dir.join("out"))
+            .env_remove("SAMATCHER_BACKEND")
+            .env_remove("SAMATCHER_ADAPTER")
+            .output()
+            .unwrap()
+    };
+    let o = covis(&[]);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "{err}");
+    let js: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("out/result.json")).unwrap())
+            .unwrap();
+    assert_eq!(js["backend"], want.backend, "auto: {want:?}; stderr {err}");
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("backend: "))
+        .unwrap_or("");
+    assert!(
+        line.contains("auto: ") && line.contains(&want.reason),
+        "{err}"
+    );
+    let adapters = samatcher::gpu::device::enumerate(&plain).unwrap();
+    if adapters
+        .iter()
+        .all(|a| a.device_type == samatcher::gpu::device::DeviceKind::Cpu)
+    {
+        // lavapipe/llvmpipe (CI) or nothing: the CPU backend, not the software rasteriser.
+        assert_eq!(js["backend"], "cpu", "{err}");
+    }
+    // The bindings' "auto" picks the same (it reads this process's environment).
+    if std::env::var_os("SAMATCHER_BACKEND").is_none()
+        && std::env::var_os("SAMATCHER_ADAPTER").is_none()
+    {
+        let s = Session::open(&model, None, &Device::Auto).unwrap();
+        assert_eq!(s.backend(), want.backend);
+    }
+    // `info` says what auto picks and why.
+    let o = Command::new(exe)
+        .args(["info", "--json"])
+        .env_remove("SAMATCHER_BACKEND")
+        .env_remove("SAMATCHER_ADAPTER")
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["auto"]["backend"], want.backend, "{v}");
+    assert_eq!(v["auto"]["reason"], want.reason.as_str(), "{v}");
+    // Contradicting flags are refused before anything runs.
+    let o = covis(&["--cpu", "--gpu"]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--gpu and --cpu contradict"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -645,6 +645,9 @@ fn batch_rss_is_flat_1000_pairs() {
     cmd.arg("covis");
     if std::env::var_os("SAMATCHER_RSS_CPU").is_some() {
         cmd.arg("--cpu");
+    } else {
+        // The GPU path on any adapter (lavapipe included), as this measurement always meant.
+        cmd.arg("--gpu");
     }
     let child = cmd
         .arg("--model")

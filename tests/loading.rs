@@ -202,14 +202,73 @@ fn weight_errors_are_listed_together() {
     let e = load_err(m, meta.clone());
     assert!(e.contains(k), "{e}");
 
-    // Config mismatch against the file: every shape problem is reported, no panic.
-    let mut meta2 = meta.clone();
-    meta2.remove("config");
-    let e = load_err(map, meta2); // falls back to the official config
+    // Config mismatch against the file: counted, the first few named, short, with the fix.
+    let f = WeightFile::from_tensors(map.clone(), meta.clone()).unwrap();
+    let e = match SamMatcher::load(&Cpu::new(), &f, Some(Config::official())) {
+        Err(Error::Weights(m)) => m,
+        other => panic!("expected a weights error, got {:?}", other.err()),
+    };
     assert!(
-        e.contains("image_encoder.trunk.patch_embed.proj.weight"),
+        e.contains("image_encoder.trunk.patch_embed.proj.weight")
+            && e.contains("more")
+            && e.contains("the config given")
+            && e.contains("shipped `tiny` config")
+            && e.contains("--config FILE")
+            && e.contains("config="),
         "{e}"
     );
+    assert!(e.len() < 2048, "{} bytes: {e}", e.len());
+}
+
+/// The golden file without its config metadata: its shapes are those of the shipped tiny
+/// config, which is recognised and used (same outputs as with the metadata).
+#[test]
+fn weights_without_config_metadata_are_recognised_by_their_shapes() {
+    let p = support::golden_file("tiny_flash_seed7");
+    let (map, meta) = golden_map(&p);
+    let cpu = Cpu::new();
+    let with = SamMatcher::load(
+        &cpu,
+        &WeightFile::from_tensors(map.clone(), meta.clone()).unwrap(),
+        None,
+    )
+    .unwrap();
+    let mut bare = meta.clone();
+    bare.remove("config");
+    bare.remove("samatcher.config");
+    let f = WeightFile::from_tensors(map.clone(), bare.clone()).unwrap();
+    assert!(f.config().unwrap().is_none());
+    let m = SamMatcher::load(&cpu, &f, None).expect("the tiny shapes are recognised");
+    assert_eq!(
+        m.config(),
+        &Config::from_json_file(support::config_file("tiny")).unwrap()
+    );
+    assert_eq!(m.config(), with.config());
+    let (i0, i1) = (tensor(&f, "input.img0"), tensor(&f, "input.img1"));
+    assert_eq!(
+        m.forward(&cpu, &i0, &i1).unwrap().masks.data(),
+        with.forward(&cpu, &i0, &i1).unwrap().masks.data()
+    );
+
+    // Weights that fit no shipped config (every trunk weight one column wider): the official
+    // config is assumed and the error says so, short (< 2 kB), with the fix.
+    let mut odd = map.clone();
+    for (k, t) in odd.iter_mut() {
+        if k.starts_with("image_encoder.trunk.") && t.shape.len() == 2 {
+            t.shape[1] += 1;
+            t.data = vec![0.0; t.shape.iter().product()];
+        }
+    }
+    let e = load_err(odd, bare);
+    assert!(
+        e.contains("official config, assumed")
+            && e.contains("metadata holds no config")
+            && e.contains("key problem(s)")
+            && e.contains(" more")
+            && e.contains("--config FILE"),
+        "{e}"
+    );
+    assert!(e.len() < 2048, "{} bytes: {e}", e.len());
 }
 
 fn tensor(f: &WeightFile, n: &str) -> CpuTensor {

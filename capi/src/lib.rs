@@ -12,7 +12,7 @@ use samatcher::error::Error;
 use samatcher::gpu::Precision;
 use samatcher::model::{Config, HostTensor};
 use samatcher::pipeline::output::mask_u8;
-use samatcher::pipeline::{CovisOpts, Device, Session};
+use samatcher::pipeline::{CovisOpts, Device, Session, SessionEmbedding};
 use std::cell::RefCell;
 use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -306,8 +306,11 @@ pub extern "C" fn samatcher_adapters() -> *const c_char {
 
 /// Opens a device and loads a model file (safetensors, as `samatcher convert` writes it).
 ///
-/// `config_json_or_null`: the model config as JSON text, or NULL for the file's metadata (else
-/// the official config). `device`: "auto" (the best GPU adapter, else the CPU backend), "gpu",
+/// `config_json_or_null`: the model config as JSON text (starting with `{`) or the path of a
+/// JSON file, or NULL for the file's metadata (else
+/// the shipped config its weight shapes fit exactly, else the official one). `device`: "auto" (a
+/// real GPU adapter, else the CPU backend; a CPU adapter such as lavapipe/llvmpipe only when
+/// named), "gpu" (the best adapter of any kind, CPU adapters included),
 /// "gpu:INDEX" or "gpu:NAME" (as the CLI's --adapter; SAMATCHER_BACKEND / SAMATCHER_ADAPTER
 /// apply) or "cpu". The precision is SAMATCHER_PRECISION's, else "f32" (samatcher_open_with
 /// chooses it). On success `*out` holds the model (free it with samatcher_close); on error
@@ -350,10 +353,13 @@ pub unsafe extern "C" fn samatcher_open_with(
         let cfg = if config_json_or_null.is_null() {
             None
         } else {
-            Some(Config::from_json(str_arg(
-                config_json_or_null,
-                "config_json_or_null",
-            )?)?)
+            // JSON text, or the path of a JSON file (as the CLI's --config and Python's config=).
+            let c = str_arg(config_json_or_null, "config_json_or_null")?;
+            Some(if c.trim_start().starts_with('{') {
+                Config::from_json(c)?
+            } else {
+                Config::from_json_file(c)?
+            })
         };
         let dev = Device::parse(str_arg(device, "device")?).map_err(|e| arg(e.to_string()))?;
         let precision = if precision_or_null.is_null() {
@@ -416,7 +422,10 @@ pub unsafe extern "C" fn samatcher_model_adapter(m: *const samatcher_model) -> *
 
 /// The raw model, exactly what `samatcher forward` writes: `img0`, `img1` are preprocessed
 /// images (batch, 3, size, size) float32, row-major (size must be the model's image size, see
-/// samatcher_model_image_size). Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
+/// samatcher_model_image_size), prepared as covis prepares a photo: the long side resized to
+/// size (the other to round(side·size/long), half to even, then up to the stride), bilinear as
+/// OpenCV's INTER_LINEAR, placed top left and zero-padded to size×size, RGB planar, values =
+/// 8-bit pixel / 255 in [0, 1], no mean/std normalisation. Outputs, caller-allocated: `masks_out` batch*2*(size/4)*(size/4)
 /// floats (the (B, 2, S/4, S/4) mask logits, channel 0 = view 0), `boxes0_out` and
 /// `boxes1_out` batch*4 floats each ((x1, y1, x2, y2) in input pixels). NaN/inf in an input or
 /// an output is an error. A call takes at most as many pixels per view (batch*size*size) as the
@@ -542,54 +551,141 @@ pub unsafe extern "C" fn samatcher_covis_rgb8(
         }
         std::ptr::write_bytes(out, 0, 1);
         let m = model_ref(m)?;
-        let mut o = CovisOpts::default();
-        if let Some(opt) = opt.as_ref() {
-            o.stride = opt.stride as usize;
-            o.bgr = match opt.bgr {
-                0 => false,
-                1 => true,
-                v => return Err(arg(format!("options.bgr is {v}: use 0 or 1"))),
-            };
-        }
+        let o = covis_opts(opt)?;
         let (a, b) = (rgb_image(rgb0, w0, h0, 0)?, rgb_image(rgb1, w1, h1, 1)?);
-        let c = m.session.covis(&a, &b, &o)?;
-        let masks = [
-            mask_u8(&c.post.views[0].soft)?,
-            mask_u8(&c.post.views[1].soft)?,
-        ];
-        let view = |v: usize, mask: image::GrayImage| {
-            let r = &c.post.views[v];
-            let (w, h) = mask.dimensions();
-            samatcher_view {
-                width: w,
-                height: h,
-                mask: Box::into_raw(mask.into_raw().into_boxed_slice()).cast(),
-                model_box: r.model_box.to_array(),
-                refined_box: r.refined_box.to_array(),
-                box_input: r.box_input,
-                iou_pred: r.scores.iou_pred,
-                iou_selected: r.scores.iou_selected,
-                mask_token: r.scores.mask_token,
-                stability: r.scores.stability,
-                object_score: r.scores.object_score.unwrap_or(0.0),
-                has_object_score: r.scores.object_score.is_some() as i32,
-            }
-        };
-        let [m0, m1] = masks;
-        let t = &c.timings;
-        *out = samatcher_covis_result {
-            views: [view(0, m0), view(1, m1)],
-            degenerate: c.post.degenerate as i32,
-            timings: samatcher_timings {
-                preprocess_ms: t.preprocess_ms,
-                upload_ms: t.upload_ms,
-                forward_ms: t.forward_ms,
-                postprocess_ms: t.postprocess_ms,
-                total_ms: t.total_ms,
-            },
-        };
+        *out = covis_result(&m.session.covis(&a, &b, &o)?)?;
         Ok(())
     })
+}
+
+/// The options of a covis call (NULL: the defaults).
+unsafe fn covis_opts(opt: *const samatcher_covis_options) -> Result<CovisOpts, Fail> {
+    let mut o = CovisOpts::default();
+    if let Some(opt) = opt.as_ref() {
+        o.stride = opt.stride as usize;
+        o.bgr = match opt.bgr {
+            0 => false,
+            1 => true,
+            v => return Err(arg(format!("options.bgr is {v}: use 0 or 1"))),
+        };
+    }
+    Ok(o)
+}
+
+/// A result as the C struct (the masks moved to the heap, freed by samatcher_covis_result_free).
+fn covis_result(c: &samatcher::pipeline::Covis) -> Result<samatcher_covis_result, Fail> {
+    let masks = [
+        mask_u8(&c.post.views[0].soft)?,
+        mask_u8(&c.post.views[1].soft)?,
+    ];
+    let view = |v: usize, mask: image::GrayImage| {
+        let r = &c.post.views[v];
+        let (w, h) = mask.dimensions();
+        samatcher_view {
+            width: w,
+            height: h,
+            mask: Box::into_raw(mask.into_raw().into_boxed_slice()).cast(),
+            model_box: r.model_box.to_array(),
+            refined_box: r.refined_box.to_array(),
+            box_input: r.box_input,
+            iou_pred: r.scores.iou_pred,
+            iou_selected: r.scores.iou_selected,
+            mask_token: r.scores.mask_token,
+            stability: r.scores.stability,
+            object_score: r.scores.object_score.unwrap_or(0.0),
+            has_object_score: r.scores.object_score.is_some() as i32,
+        }
+    };
+    let [m0, m1] = masks;
+    let t = &c.timings;
+    Ok(samatcher_covis_result {
+        views: [view(0, m0), view(1, m1)],
+        degenerate: c.post.degenerate as i32,
+        timings: samatcher_timings {
+            preprocess_ms: t.preprocess_ms,
+            upload_ms: t.upload_ms,
+            forward_ms: t.forward_ms,
+            postprocess_ms: t.postprocess_ms,
+            total_ms: t.total_ms,
+        },
+    })
+}
+
+/// An image's embedding (opaque): its trunk + neck outputs on the model's backend (device
+/// memory on the GPU) and what it was made with. Made by samatcher_embed_rgb8, paired by
+/// samatcher_covis_embedded, released by samatcher_embedding_free.
+pub struct samatcher_embedding {
+    e: SessionEmbedding,
+}
+
+/// The embedding of one RGB8 image (`rgb`: h*w*3 bytes, row-major, as for samatcher_covis_rgb8;
+/// `opt`: bgr / stride, NULL for the defaults, part of the embedding's key): the image's trunk +
+/// neck, about 95 % of a pair's work at the official size, computed once. On success `*out`
+/// holds it (free it with samatcher_embedding_free); on error `*out` is NULL.
+///
+/// Ownership and threads: an embedding belongs to the model that made it and pairs only with
+/// that model's embeddings made with the same options (SAMATCHER_ERR_INPUT otherwise). Calls
+/// on one model are serialised inside; an embedding may be paired from any thread while no
+/// other call frees it. It may outlive samatcher_close of its model (its memory stays valid
+/// until samatcher_embedding_free), but it can no longer be paired then.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_embed_rgb8(
+    m: *mut samatcher_model,
+    rgb: *const u8,
+    w: u32,
+    h: u32,
+    opt: *const samatcher_covis_options,
+    out: *mut *mut samatcher_embedding,
+) -> c_int {
+    guard(|| {
+        if out.is_null() {
+            return Err(arg("out is NULL"));
+        }
+        *out = std::ptr::null_mut();
+        let m = model_ref(m)?;
+        let o = covis_opts(opt)?;
+        let img = rgb_image(rgb, w, h, 0)?;
+        let e = m.session.embed(&img, None, &o)?;
+        *out = Box::into_raw(Box::new(samatcher_embedding { e }));
+        Ok(())
+    })
+}
+
+/// The pair step on two embeddings of this model (fuser + decoder + post-processing, a few
+/// percent of a pair's work): the result samatcher_covis_rgb8 gives for the two images, with
+/// the same options (`opt` must match the embeddings': SAMATCHER_ERR_INPUT otherwise). `*out`
+/// as for samatcher_covis_rgb8 (free with samatcher_covis_result_free); its timings are the
+/// pair step's.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_covis_embedded(
+    m: *mut samatcher_model,
+    e0: *const samatcher_embedding,
+    e1: *const samatcher_embedding,
+    opt: *const samatcher_covis_options,
+    out: *mut samatcher_covis_result,
+) -> c_int {
+    guard(|| {
+        if out.is_null() {
+            return Err(arg("out is NULL"));
+        }
+        std::ptr::write_bytes(out, 0, 1);
+        let m = model_ref(m)?;
+        let a = e0.as_ref().ok_or_else(|| arg("e0 is NULL"))?;
+        let b = e1.as_ref().ok_or_else(|| arg("e1 is NULL"))?;
+        let o = covis_opts(opt)?;
+        *out = covis_result(&m.session.covis_embedded(&a.e, &b.e, &o)?)?;
+        Ok(())
+    })
+}
+
+/// Releases an embedding (NULL is a no-op); samatcher_last_error is left unchanged.
+#[no_mangle]
+pub unsafe extern "C" fn samatcher_embedding_free(e: *mut samatcher_embedding) {
+    cleanup(|| {
+        if !e.is_null() {
+            drop(Box::from_raw(e));
+        }
+    });
 }
 
 unsafe fn free_bytes(p: &mut *mut u8, len: usize) {

@@ -169,7 +169,7 @@ fn forward_equals_cli_and_golden_cpu() {
 #[test]
 fn forward_equals_cli_and_golden_gpu() {
     if common::gpu_available("forward_equals_cli_and_golden_gpu") {
-        forward_parity("gpu", None);
+        forward_parity("gpu", Some("--gpu"));
     }
 }
 
@@ -179,8 +179,8 @@ fn forward_equals_cli_and_golden_gpu() {
 #[test]
 fn forward_in_f16_precision_gpu() {
     if common::gpu_available("forward_in_f16_precision_gpu") {
-        forward_parity_in("gpu", Some("f32"), &["--precision", "f32"], 1e-4);
-        forward_parity_in("gpu", Some("f16"), &["--precision", "f16"], 1e-2);
+        forward_parity_in("gpu", Some("f32"), &["--gpu", "--precision", "f32"], 1e-4);
+        forward_parity_in("gpu", Some("f16"), &["--gpu", "--precision", "f16"], 1e-2);
     }
 }
 
@@ -323,7 +323,7 @@ fn covis_equals_cli_cpu() {
 #[test]
 fn covis_equals_cli_gpu() {
     if common::gpu_available("covis_equals_cli_gpu") {
-        covis_parity("gpu", None);
+        covis_parity("gpu", Some("--gpu"));
     }
 }
 
@@ -873,4 +873,92 @@ fn a_copy_that_does_not_fit_is_an_error_not_an_abort() {
         samatcher_close(m);
     }
     println!("no-memory child: ok");
+}
+
+/// samatcher_embed_rgb8 + samatcher_covis_embedded give samatcher_covis_rgb8's result byte for
+/// byte (CPU backend); other options or NULLs are refused with codes and messages; the config
+/// argument takes JSON text or a path.
+#[test]
+fn embeddings_pair_like_covis_and_config_takes_a_path() {
+    let model = common::golden_model();
+    let root = common::root().join("examples/images");
+    let m = open(&model, "cpu");
+    let img = |p: &str| {
+        let d = samatcher::decode::decode_file(&root.join(p)).unwrap().rgb;
+        (d.width(), d.height(), d.into_raw())
+    };
+    let ((w0, h0, a), (w1, h1, b)) = (img("slambook_1.png"), img("slambook_3.png"));
+    let mut opt = samatcher_covis_options { stride: 0, bgr: 0 };
+    unsafe { samatcher_covis_options_init(&mut opt) };
+    let mut r: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    let rc =
+        unsafe { samatcher_covis_rgb8(m, a.as_ptr(), w0, h0, b.as_ptr(), w1, h1, &opt, &mut r) };
+    assert_eq!(rc, 0, "{}", last());
+    let (mut e0, mut e1) = (null_mut(), null_mut());
+    unsafe {
+        assert_eq!(
+            samatcher_embed_rgb8(m, a.as_ptr(), w0, h0, &opt, &mut e0),
+            0,
+            "{}",
+            last()
+        );
+        assert_eq!(
+            samatcher_embed_rgb8(m, b.as_ptr(), w1, h1, null(), &mut e1),
+            0,
+            "{}",
+            last()
+        );
+    }
+    let mut q: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    assert_eq!(
+        unsafe { samatcher_covis_embedded(m, e0, e1, &opt, &mut q) },
+        0,
+        "{}",
+        last()
+    );
+    for v in 0..2 {
+        let n = r.views[v].width as usize * r.views[v].height as usize;
+        let (x, y) = unsafe {
+            (
+                std::slice::from_raw_parts(r.views[v].mask, n),
+                std::slice::from_raw_parts(q.views[v].mask, n),
+            )
+        };
+        assert_eq!(
+            (q.views[v].width, q.views[v].height),
+            (r.views[v].width, r.views[v].height)
+        );
+        assert!(x == y, "mask{v} through embeddings differs");
+        assert_eq!(q.views[v].model_box, r.views[v].model_box);
+    }
+    // Other options than the embeddings were made with: refused.
+    let other = samatcher_covis_options { stride: 16, bgr: 0 };
+    let mut z: samatcher_covis_result = unsafe { std::mem::zeroed() };
+    let rc = unsafe { samatcher_covis_embedded(m, e0, e1, &other, &mut z) };
+    assert_eq!(rc, SAMATCHER_ERR_INPUT as i32);
+    assert!(last().contains("cannot be paired"), "{}", last());
+    let rc = unsafe { samatcher_covis_embedded(m, e0, null(), &opt, &mut z) };
+    assert_eq!(rc, SAMATCHER_ERR_ARGUMENT as i32);
+    assert!(last().contains("e1 is NULL"), "{}", last());
+    unsafe {
+        samatcher_covis_result_free(&mut r);
+        samatcher_covis_result_free(&mut q);
+        samatcher_embedding_free(e0);
+        samatcher_embedding_free(e1);
+        samatcher_embedding_free(null_mut());
+        samatcher_close(m);
+    }
+    // The config as a path, like the CLI's --config; a missing file names the file.
+    let p = CString::new(model.to_str().unwrap()).unwrap();
+    let dev = CString::new("cpu").unwrap();
+    let cfg = CString::new(common::root().join("configs/tiny.json").to_str().unwrap()).unwrap();
+    let mut mm = null_mut();
+    let rc = unsafe { samatcher_open(p.as_ptr(), cfg.as_ptr(), dev.as_ptr(), &mut mm) };
+    assert_eq!(rc, 0, "a config path: {}", last());
+    unsafe { samatcher_close(mm) };
+    let missing = CString::new("/nonexistent/config.json").unwrap();
+    let rc = unsafe { samatcher_open(p.as_ptr(), missing.as_ptr(), dev.as_ptr(), &mut mm) };
+    assert_ne!(rc, 0);
+    assert!(last().contains("/nonexistent/config.json"), "{}", last());
+    assert!(!last().contains("cannot parse config JSON"), "{}", last());
 }

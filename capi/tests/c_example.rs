@@ -1,8 +1,11 @@
 //! `examples/c/covis.c` compiled with the system C compiler against the cdylib, run on the
 //! bundled slambook frames with the golden model, its printed boxes checked against the Rust
-//! API; a C++ program including the header, linked against the staticlib, run too.
+//! API; the README's C lines run as written; a C++ program including the header, linked
+//! against the staticlib, run too.
 
 mod common;
+#[path = "../../tests/support/readme.rs"]
+mod readme;
 
 use samatcher::pipeline::{CovisOpts, Device, Session};
 use std::path::Path;
@@ -116,6 +119,48 @@ fn c_example_prints_the_rust_boxes() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("samatcher_load_rgb8 failed (3)") && err.contains("/nonexistent/frame.png"),
+        "{err}"
+    );
+}
+
+/// The README's C block (build the library, compile covis.c with an rpath, run it) as written
+/// in a fresh folder holding the Quickstart's test model, `target/release` standing for the
+/// library folder of this build; its output compared with the README's (numbers aside). Then
+/// a model that fits no config: `samatcher_last_error` is short (< 2 kB) and names the fix.
+#[test]
+fn readme_c_lines_run_as_written() {
+    let md = readme::readme();
+    let block = readme::block(&md, "c");
+    let expected = readme::block(&md, "c-output");
+    let root = common::root();
+    let d = common::tmp("readme-c");
+    readme::link(&d, "include", &root.join("include"));
+    readme::link(&d, "examples", &root.join("examples"));
+    readme::link(&d, "target/release", &common::lib_dir());
+    let model = d.join("tiny.safetensors");
+    common::cli(&["make-test-model", "-o", model.to_str().unwrap()]);
+    let out = run(Command::new("bash")
+        .args(["-euo", "pipefail", "-c", &readme::script(&block)])
+        // A user's shell: the README's default device choice, not the test harness's.
+        .env_remove("SAMATCHER_BACKEND")
+        .env_remove("SAMATCHER_ADAPTER")
+        .current_dir(&d));
+    println!("README C lines:\n{out}");
+    readme::check_output("the README's C lines", &expected, &out, |l| {
+        l.starts_with("samatcher ")
+    });
+    readme::odd_model(&d.join("odd.safetensors"));
+    let o = Command::new(d.join("covis"))
+        .args(["odd.safetensors", "examples/images/slambook_1.png"])
+        .args(["examples/images/slambook_3.png", "cpu"])
+        .current_dir(&d)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.len() < 2048, "{} bytes: {err}", err.len());
+    assert!(
+        err.contains("official config, assumed") && err.contains("samatcher_open(path"),
         "{err}"
     );
 }

@@ -1,8 +1,13 @@
 /*
  * covis.c: the co-visible regions of two images through the samatcher C ABI.
  *
- *   cc -std=c99 -Wall -I include examples/c/covis.c -L target/release -lsamatcher_capi -o covis
- *   LD_LIBRARY_PATH=target/release ./covis MODEL.safetensors IMG0 IMG1 [auto|gpu|gpu:N|cpu]
+ *   cargo build -p samatcher-capi --release
+ *   cc -std=c99 -Wall -I include examples/c/covis.c -L target/release -lsamatcher_capi \
+ *      -Wl,-rpath,"$PWD/target/release" -o covis
+ *   ./covis MODEL.safetensors IMG0 IMG1 [auto|gpu|gpu:N|cpu]
+ *
+ * (without the -rpath: LD_LIBRARY_PATH=target/release ./covis ...; a test model:
+ * samatcher make-test-model -o tiny.safetensors). "auto": a real GPU, else the CPU backend.
  *
  * Prints one line per view: size, model box, refined box, predicted IoU, mask pixels > 0.5.
  */

@@ -6,8 +6,10 @@ backend), with no PyTorch and no CUDA.
     r = m.covis("a.jpg", "b.jpg")            # paths or (H, W, 3) uint8 arrays
     print(r.box0, r.box1, r.mask0.shape)     # boxes (x1, y1, x2, y2), uint8 masks at original size
     out = m.forward(img0, img1)              # raw model: (B,3,S,S) float32 -> masks, boxes0, boxes1
+    e0, e1 = m.embed("a.jpg"), m.embed("b.jpg")  # each image's trunk once (a collection) ...
+    r = m.covis_pair(e0, e1)                 # ... then every pair at a few percent of the cost
 
-Errors: ValueError (bad input: shapes, dtypes, NaN, a bad config or device string),
+Errors: ValueError (bad input: shapes, dtypes, NaN, a bad config, model file or device string),
 FileNotFoundError (a missing file), RuntimeError (anything else), with the engine's message.
 A Model may be shared by threads: its calls are serialised inside and release the GIL.
 """
@@ -21,7 +23,7 @@ import numpy as np
 from . import _native
 
 __version__ = _native.__version__
-__all__ = ["Model", "CovisResult", "adapters", "convert", "__version__"]
+__all__ = ["Model", "CovisResult", "Embedding", "adapters", "convert", "__version__"]
 
 
 def _pathlike(x):
@@ -89,13 +91,63 @@ class CovisResult:
                 f"degenerate={self.degenerate})")
 
 
+def _stride(stride):
+    if not isinstance(stride, int) or isinstance(stride, bool):
+        raise TypeError(f"stride: expected an int, got {type(stride).__name__}")
+    if stride < 0:
+        raise ValueError(f"stride {stride}: expected 1, 8 or 16")
+    return stride
+
+
+class Embedding:
+    """An image's pair-independent features (trunk + neck: ~95 % of a pair's work), made once
+    by Model.embed and paired many times by Model.covis_pair. Opaque; holds the model's device
+    memory while alive. It pairs only with embeddings of the same model made with the same
+    bgr / stride (ValueError otherwise).
+
+    key: what it was made with (dict: model and config SHA-256, preprocessing, precision,
+    engine version, the image's content SHA-256). nbytes: the bytes its tensors hold.
+    """
+
+    __slots__ = ("_e", "_model")
+
+    def __init__(self, native, model):
+        self._e = native
+        self._model = model
+
+    @property
+    def key(self):
+        return json.loads(self._e.key_json)
+
+    @property
+    def nbytes(self):
+        return self._e.nbytes
+
+    def save(self, path):
+        """Writes it as a safetensors file (atomically): the format of `samatcher embed`'s
+        cache entries."""
+        self._model._m.save_embedding(self._e, os.fsdecode(path))
+
+    @classmethod
+    def load(cls, model, path):
+        """Reads an embedding file made by `model` (same model and config, precision and engine
+        version; ValueError naming what differs otherwise)."""
+        return cls(model._m.load_embedding(os.fsdecode(path)), model)
+
+    def __repr__(self):
+        k = self.key
+        return f"samatcher.Embedding(image={k['image_sha256'][:12]}, nbytes={self.nbytes})"
+
+
 class Model:
     """A SAMatcher model loaded on one device.
 
     path: the model file (safetensors, as `samatcher convert` writes it).
-    config: None (the file's metadata, else the official config), a dict, JSON text, or the path
+    config: None (the file's metadata, else the shipped config its weight shapes fit exactly, else
+    the official one), a dict, JSON text, or the path
     of a JSON file.
-    device: "auto" (the best GPU adapter, else the CPU backend), "gpu", "gpu:INDEX",
+    device: "auto" (a real GPU adapter, else the CPU backend; a CPU adapter such as
+    lavapipe only when named), "gpu" (the best adapter of any kind), "gpu:INDEX",
     "gpu:NAME" (see adapters()) or "cpu".
     precision: None (the SAMATCHER_PRECISION variable, else "f32"), "f32" (exact official
     parity) or "f16" (linear and conv weights stored as f16 on the GPU, f32 accumulation; needs
@@ -149,7 +201,11 @@ class Model:
     def forward(self, img0, img1):
         """The raw model, exactly what `samatcher forward` writes.
 
-        img0, img1: preprocessed float32 arrays (B, 3, S, S) or (3, S, S), contiguous or not.
+        img0, img1: preprocessed float32 arrays (B, 3, S, S) or (3, S, S), contiguous or not,
+        prepared as covis prepares a photo: the long side resized to S (the other to
+        round(side*S/long), half to even, then up to the stride), bilinear as OpenCV's
+        INTER_LINEAR, placed top left and zero-padded to S x S, RGB planar, values = 8-bit
+        pixel / 255 in [0, 1], no mean/std normalisation.
         Returns {"masks": (B, 2, S/4, S/4) logits, "boxes0": (B, 4), "boxes1": (B, 4)},
         float32 numpy arrays (boxes (x1, y1, x2, y2) in input pixels).
         """
@@ -168,10 +224,7 @@ class Model:
         uint8 RGB arrays. bgr: feed the model BGR (the official DISK / LoFTR pipelines do).
         stride: input alignment 1, 8 (LoFTR) or 16 (DISK). Returns a CovisResult.
         """
-        if not isinstance(stride, int) or isinstance(stride, bool):
-            raise TypeError(f"stride: expected an int, got {type(stride).__name__}")
-        if stride < 0:
-            raise ValueError(f"stride {stride}: expected 1, 8 or 16")
+        stride = _stride(stride)
         if _pathlike(img0) and _pathlike(img1):
             d = self._m.covis_paths(os.fsdecode(img0), os.fsdecode(img1), bool(bgr), stride)
         elif _pathlike(img0) or _pathlike(img1):
@@ -183,6 +236,32 @@ class Model:
                 b.tobytes(), b.shape[1], b.shape[0], bool(bgr), stride,
             )
         return CovisResult(d)
+
+    def embed(self, image, bgr=False, stride=1):
+        """The embedding of one image (a path, decoded by the engine and keyed by the file's
+        content hash, or an (H, W, 3) uint8 RGB array): its trunk + neck, computed once. Pair
+        embeddings with covis_pair; bgr and stride as for covis (they are part of the key)."""
+        stride = _stride(stride)
+        if _pathlike(image):
+            e = self._m.embed_path(os.fsdecode(image), bool(bgr), stride)
+        else:
+            a = _rgb8(image, "image")
+            e = self._m.embed_rgb8(a.tobytes(), a.shape[1], a.shape[0], bool(bgr), stride)
+        return Embedding(e, self)
+
+    def covis_pair(self, e0, e1, bgr=False, stride=1):
+        """The pair step on two embeddings of this model (fuser + decoder + post-processing):
+        the CovisResult covis gives for the two images, at a few percent of its cost."""
+        for n, e in (("e0", e0), ("e1", e1)):
+            if not isinstance(e, Embedding):
+                raise TypeError(f"{n}: expected a samatcher.Embedding, got {type(e).__name__}")
+            if e._model is not self:
+                raise ValueError(f"{n}: an embedding of another Model object: embed with this one")
+        return CovisResult(self._m.covis_embedded(e0._e, e1._e, bool(bgr), _stride(stride)))
+
+    def load_embedding(self, path):
+        """Embedding.load(self, path)."""
+        return Embedding.load(self, path)
 
     def __repr__(self):
         return f"samatcher.Model(image_size={self.image_size}, backend={self.backend!r}, adapter={self.adapter!r})"

@@ -22,6 +22,8 @@ class Timings(TypedDict):
     preprocess_ms: float
     upload_ms: float
     forward_ms: float
+    embed_ms: float
+    pair_ms: float
     postprocess_ms: float
     total_ms: float
 
@@ -45,6 +47,21 @@ class CovisResult:
     degenerate: bool
     degenerate_reason: Optional[str]
     timings: Timings
+
+class Embedding:
+    """An image's pair-independent features (Model.embed); opaque, pairs with Model.covis_pair."""
+
+    @property
+    def key(self) -> Dict[str, Any]: ...
+    @property
+    def nbytes(self) -> int: ...
+    def save(self, path: PathLike) -> None:
+        """Writes it as a safetensors file (atomically), as `samatcher embed` writes entries."""
+        ...
+    @classmethod
+    def load(cls, model: "Model", path: PathLike) -> "Embedding":
+        """Reads an embedding file made by `model` (ValueError naming what differs otherwise)."""
+        ...
 
 class Model:
     """A SAMatcher model loaded on one device ("auto", "gpu", "gpu:INDEX", "gpu:NAME", "cpu")."""
@@ -70,7 +87,7 @@ class Model:
         """The raw model: (B,3,S,S) or (3,S,S) float32 in; masks (B,2,S/4,S/4), boxes0/1 (B,4).
 
         At most the image decoder's pixel limit per view and call (B*S*S; ValueError naming it
-        beyond); a batch runs pair by pair (peak memory of one pair); MemoryError if a copy of
+        beyond; split a large batch over calls to bound memory); MemoryError if a copy of
         the input does not fit in memory."""
         ...
     def covis(
@@ -85,6 +102,22 @@ class Model:
         An array has at most the image decoder's pixel limit (ValueError naming it beyond);
         MemoryError if its copy does not fit in memory."""
         ...
+
+    def embed(
+        self,
+        image: Union[PathLike, npt.NDArray[np.uint8]],
+        bgr: bool = False,
+        stride: int = 1,
+    ) -> Embedding:
+        """One image's trunk + neck (a path, keyed by its content hash, or an (H,W,3) uint8
+        array); bgr and stride are part of its key."""
+        ...
+    def covis_pair(
+        self, e0: Embedding, e1: Embedding, bgr: bool = False, stride: int = 1
+    ) -> CovisResult:
+        """The pair step on two embeddings of this model: the CovisResult covis gives."""
+        ...
+    def load_embedding(self, path: PathLike) -> Embedding: ...
 
 def adapters() -> List[Dict[str, Any]]:
     """The GPU adapters that enumerate."""

@@ -13,15 +13,20 @@ use samatcher::error::Error;
 use samatcher::gpu::Precision;
 use samatcher::model::{Config, HostTensor};
 use samatcher::pipeline::output::mask_u8;
-use samatcher::pipeline::{Covis, CovisOpts, Device, Session};
+use samatcher::pipeline::{Covis, CovisOpts, Device, Session, SessionEmbedding};
 use std::path::PathBuf;
 
-/// The engine's error as a Python exception: bad input → ValueError, a missing file →
+/// The engine's error as a Python exception: bad input (a bad config or weight file included) →
+/// ValueError, a missing file →
 /// FileNotFoundError, anything else → RuntimeError; the message is the engine's.
 fn py_err(e: Error) -> PyErr {
     let msg = e.to_string();
     match &e {
-        Error::Input(_) | Error::Shape { .. } | Error::Config(_) => PyValueError::new_err(msg),
+        Error::Input(_)
+        | Error::Shape { .. }
+        | Error::Config(_)
+        | Error::Weights(_)
+        | Error::Checkpoint { .. } => PyValueError::new_err(msg),
         Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
             PyFileNotFoundError::new_err(msg)
         }
@@ -159,6 +164,8 @@ fn covis_dict<'py>(py: Python<'py>, c: &Covis) -> PyResult<Bound<'py, PyDict>> {
         ("preprocess_ms", t.preprocess_ms),
         ("upload_ms", t.upload_ms),
         ("forward_ms", t.forward_ms),
+        ("embed_ms", t.embed_ms),
+        ("pair_ms", t.pair_ms),
         ("postprocess_ms", t.postprocess_ms),
         ("total_ms", t.total_ms),
     ] {
@@ -166,6 +173,28 @@ fn covis_dict<'py>(py: Python<'py>, c: &Covis) -> PyResult<Bound<'py, PyDict>> {
     }
     d.set_item("timings", td)?;
     Ok(d)
+}
+
+/// An image's embedding (see `samatcher.Embedding`): opaque, holds the backend's tensors.
+#[pyclass(frozen, module = "samatcher._native")]
+struct Embedding {
+    e: SessionEmbedding,
+}
+
+#[pymethods]
+impl Embedding {
+    /// What it was made with, as JSON (model and config SHA-256, preprocessing, precision,
+    /// engine version, the image's content SHA-256).
+    #[getter]
+    fn key_json(&self) -> String {
+        serde_json::to_string(self.e.key()).unwrap_or_default()
+    }
+
+    /// Bytes its tensors hold.
+    #[getter]
+    fn nbytes(&self) -> u64 {
+        self.e.bytes()
+    }
 }
 
 /// A model loaded on one device (see `samatcher.Model`).
@@ -300,6 +329,69 @@ impl Model {
         covis_dict(py, &c)
     }
 
+    /// The embedding of an RGB8 buffer (h*w*3 bytes).
+    fn embed_rgb8(
+        &self,
+        py: Python<'_>,
+        rgb0: &[u8],
+        w: u32,
+        h: u32,
+        bgr: bool,
+        stride: usize,
+    ) -> PyResult<Embedding> {
+        py.detach(|| -> PyResult<_> {
+            let a = rgb(rgb0, w, h, 0)?;
+            self.session
+                .embed(&a, None, &opts(bgr, stride))
+                .map_err(py_err)
+        })
+        .map(|e| Embedding { e })
+    }
+
+    /// The embedding of an image file (decoded by the engine, keyed by its content hash).
+    fn embed_path(
+        &self,
+        py: Python<'_>,
+        path: PathBuf,
+        bgr: bool,
+        stride: usize,
+    ) -> PyResult<Embedding> {
+        py.detach(|| self.session.embed_path(&path, &opts(bgr, stride)))
+            .map(|e| Embedding { e })
+            .map_err(py_err)
+    }
+
+    /// The pair step on two embeddings of this model: the result `covis_*` gives.
+    fn covis_embedded<'py>(
+        &self,
+        py: Python<'py>,
+        e0: &Embedding,
+        e1: &Embedding,
+        bgr: bool,
+        stride: usize,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let c = py
+            .detach(|| {
+                self.session
+                    .covis_embedded(&e0.e, &e1.e, &opts(bgr, stride))
+            })
+            .map_err(py_err)?;
+        covis_dict(py, &c)
+    }
+
+    /// Writes an embedding file (atomically).
+    fn save_embedding(&self, py: Python<'_>, e: &Embedding, path: PathBuf) -> PyResult<()> {
+        py.detach(|| self.session.save_embedding(&e.e, &path))
+            .map_err(py_err)
+    }
+
+    /// Reads an embedding file made by this model.
+    fn load_embedding(&self, py: Python<'_>, path: PathBuf) -> PyResult<Embedding> {
+        py.detach(|| self.session.load_embedding(&path))
+            .map(|e| Embedding { e })
+            .map_err(py_err)
+    }
+
     /// The image pipeline on two image files (decoded by the engine, as `samatcher covis`).
     fn covis_paths<'py>(
         &self,
@@ -362,6 +454,7 @@ fn convert(
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
+    m.add_class::<Embedding>()?;
     m.add_function(wrap_pyfunction!(adapters_json, m)?)?;
     m.add_function(wrap_pyfunction!(convert, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

@@ -50,7 +50,7 @@ def test_forward_matches_golden_and_cli(golden, cli, gpu_ok, tmp_path):
         assert np.array_equal(m.forward(nc0, img1)["masks"], out["masks"])
         # `samatcher forward` on the same inputs writes the same bits.
         out_st = tmp_path / f"out-{dev}.safetensors"
-        flags = ["--cpu"] if dev == "cpu" else []
+        flags = ["--cpu"] if dev == "cpu" else ["--gpu"]
         run_cli(cli, "forward", "--model", path, "--inputs", path, "-o", out_st, *flags)
         c, _ = read_safetensors(out_st)
         for k in ("masks", "boxes0", "boxes1"):
@@ -64,7 +64,7 @@ def test_covis_matches_cli(golden, cli, gpu_ok, tmp_path):
         m = samatcher.Model(str(path), device=dev)
         r = m.covis(p0, p1)
         d = tmp_path / f"cli-{dev}"
-        flags = ["--cpu"] if dev == "cpu" else []
+        flags = ["--cpu"] if dev == "cpu" else ["--gpu"]
         run_cli(cli, "covis", "--model", path, p0, p1, "-o", d, "--raw", *flags)
         js = json.loads((d / "result.json").read_text())
         raw, _ = read_safetensors(d / "raw.safetensors")
@@ -93,6 +93,38 @@ def test_covis_matches_cli(golden, cli, gpu_ok, tmp_path):
         print(f"{dev}: {r}")
 
 
+def test_embeddings_pair_like_covis_and_round_trip(golden, tmp_path):
+    path, _ = golden
+    p0, p1 = IMAGES / "slambook_1.png", IMAGES / "slambook_3.png"
+    m = samatcher.Model(str(path), device="cpu")
+    r = m.covis(p0, p1)
+    e0, e1 = m.embed(p0), m.embed(decode_png(p1))
+    assert e0.nbytes > 0 and len(e0.key["image_sha256"]) == 64
+    rp = m.covis_pair(e0, e1)
+    # The pair step on embeddings is the covis result, byte for byte (CPU backend).
+    for v in (0, 1):
+        assert np.array_equal(getattr(rp, f"mask{v}"), getattr(r, f"mask{v}"))
+        assert np.array_equal(getattr(rp, f"box{v}"), getattr(r, f"box{v}"))
+    assert rp.timings["embed_ms"] == 0 and rp.timings["pair_ms"] > 0
+    # Saved and loaded: the same result; a file that is not an embedding is a ValueError.
+    f = tmp_path / "e0.safetensors"
+    e0.save(f)
+    back = samatcher.Embedding.load(m, f)
+    assert back.key == e0.key
+    assert np.array_equal(m.covis_pair(back, e1).mask0, r.mask0)
+    f.write_bytes(f.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not an embedding"):
+        m.load_embedding(f)
+    # Other preprocessing: refused when paired; another Model's embedding: refused.
+    with pytest.raises(ValueError, match="cannot be paired"):
+        m.covis_pair(m.embed(p0, stride=16), e1)
+    m2 = samatcher.Model(str(path), device="cpu")
+    with pytest.raises(ValueError, match="another Model"):
+        m2.covis_pair(e0, e1)
+    with pytest.raises(TypeError):
+        m.covis_pair(e0, "e1")
+
+
 def test_precision(golden, cli, gpu_ok, tmp_path):
     """precision="f16" on a GPU: within the issue's 1e-2 of the official fp32 golden and the
     same bits as `samatcher forward --precision f16`; the CPU backend and unknown strings
@@ -117,7 +149,7 @@ def test_precision(golden, cli, gpu_ok, tmp_path):
         print(f"gpu f16: {k} vs golden max rel {e:.2e} (bound 1e-2)")
         assert e <= 1e-2, (k, e)
     out_st = tmp_path / "out-f16.safetensors"
-    run_cli(cli, "forward", "--model", path, "--inputs", path, "-o", out_st, "--precision", "f16")
+    run_cli(cli, "forward", "--model", path, "--inputs", path, "-o", out_st, "--gpu", "--precision", "f16")
     c, _ = read_safetensors(out_st)
     for k in ("masks", "boxes0", "boxes1"):
         assert np.array_equal(array(c[f"output.{k}"]), out[k]), k
@@ -159,7 +191,7 @@ def test_bad_inputs_raise(golden, tmp_path):
         samatcher.Model(path, device="cuda")
     with pytest.raises(ValueError, match="config"):
         samatcher.Model(path, config="{ not json", device="cpu")
-    with pytest.raises(RuntimeError):
+    with pytest.raises(ValueError, match="not a valid safetensors"):
         samatcher.Model(IMAGES / "slambook_1.png", device="cpu")
     with pytest.raises(ValueError, match="dtype"):
         samatcher.convert(tmp_path / "a", tmp_path / "b", tmp_path / "c", dtype="int8")
@@ -290,3 +322,18 @@ def test_adapters_and_convert(tmp_path, golden):
     assert max_rel(o["masks"], array(t["output.masks"])) <= TOL
     with pytest.raises(FileNotFoundError):
         samatcher.convert(tmp_path / "no.pt", GOLDEN / "tiny_seed7_samatcher_msd.ckpt", tmp_path / "x")
+
+
+def test_thread_variable_is_parsed_and_bounded(golden):
+    """SAMATCHER_THREADS is read by the Python package's CPU backend with the CLI's parser (a
+    fresh interpreter each: the thread pool is sized once per process)."""
+    path, _ = golden
+    code = "import sys, samatcher; samatcher.Model(sys.argv[1], device='cpu'); print('ok')"
+    env = dict(os.environ)
+    for bad in ("many", "0", "100000"):
+        env["SAMATCHER_THREADS"] = bad
+        r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env)
+        assert r.returncode != 0 and "SAMATCHER_THREADS" in r.stderr and "ValueError" in r.stderr, (bad, r.stderr)
+    env["SAMATCHER_THREADS"] = "1"
+    r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr

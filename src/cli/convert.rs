@@ -63,6 +63,59 @@ impl ConvertArgs {
     }
 }
 
+/// Write a seeded random model file: every weight under its official name, the config in the
+/// metadata. Its masks and boxes are NOT meaningful: it is for trying the commands, tests and
+/// benchmarks (the same weights as `demo` without `--model` and `bench --model random`).
+#[derive(Debug, Clone, Args)]
+pub struct MakeTestModelArgs {
+    /// Output model file.
+    #[arg(short, long, value_name = "OUT.safetensors")]
+    pub output: PathBuf,
+    /// Model config JSON (default: the shipped tiny config, configs/tiny.json: 256² input).
+    #[arg(long, value_name = "JSON")]
+    pub config: Option<PathBuf>,
+    /// Seed of the random weights.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// The fuser's single blocks with cosine attention (`logit_scale` keys), as the official
+    /// code runs without flash-attn; default: dot product.
+    #[arg(long)]
+    pub cosine_fuser: bool,
+}
+
+impl MakeTestModelArgs {
+    pub fn run(&self) -> Result<()> {
+        use crate::model::{random::random_weights, Config, SingleAttn};
+        let (cfg, which) = match &self.config {
+            Some(p) => (Config::from_json_file(p)?, p.display().to_string()),
+            None => (Config::shipped("tiny")?, "configs/tiny.json".to_string()),
+        };
+        let single = if self.cosine_fuser {
+            SingleAttn::Cosine
+        } else {
+            SingleAttn::Dot
+        };
+        let f = random_weights(&cfg, self.seed, single)?;
+        let n = f.names().count();
+        let bytes = super::device::write_weights(&f, &self.output)?;
+        println!(
+            "wrote {}: {n} tensors, {:.1} MB, seeded random weights (seed {}), config {which} \
+             (image {}, d_model {}; in the metadata)",
+            self.output.display(),
+            bytes as f64 / 1e6,
+            self.seed,
+            cfg.image_size,
+            cfg.d_model
+        );
+        println!(
+            "NOTE: random weights: its masks and boxes are NOT meaningful (for trying the \
+             commands and tests; for real masks convert the official checkpoints: README, \
+             \"Get a model\")"
+        );
+        Ok(())
+    }
+}
+
 /// List the tensors (name, dtype, shape) and metadata of a checkpoint or model file.
 #[derive(Debug, Clone, Args)]
 pub struct InspectArgs {

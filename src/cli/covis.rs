@@ -40,7 +40,8 @@ pub struct CovisArgs {
     /// Also write raw.safetensors (logits at model resolution, soft masks, boxes).
     #[arg(long)]
     pub raw: bool,
-    /// Run on the CPU reference backend.
+    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
+    /// `--gpu`: the GPU path on any adapter).
     #[arg(long)]
     pub cpu: bool,
     /// Batch mode: a pair file (the first two tokens of a line are image paths under --images).
@@ -81,7 +82,8 @@ pub struct DemoArgs {
     pub model: Option<PathBuf>,
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Run on the CPU reference backend.
+    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
+    /// `--gpu`: the GPU path on any adapter).
     #[arg(long)]
     pub cpu: bool,
     /// Where to write the pair folder.
@@ -150,7 +152,7 @@ fn print_result(c: &Covis) {
 pub fn run_covis(a: &CovisArgs) -> Result<()> {
     // `-o` is checked before the adapter, the model or any image is touched.
     a.out.prepare()?;
-    if a.cpu {
+    if super::wants_cpu(a.cpu, &a.adapter)? {
         covis_with(&Engine::cpu_with(a.precision.precision)?, a)
     } else {
         let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
@@ -320,20 +322,12 @@ fn batch<B: EngineBackend>(
     // Each image's trunk once: pairs grouped by image, embeddings cached (module docs of
     // `pipeline::cache`).
     let todo: Vec<&BatchPair> = {
-        let mut ids: std::collections::HashMap<&str, usize> = Default::default();
-        let mut idx: Vec<(usize, usize)> = Vec::with_capacity(todo.len());
-        for p in &todo {
-            let mut pair = [0usize; 2];
-            for (slot, n) in pair.iter_mut().zip([p.name0.as_str(), p.name1.as_str()]) {
-                let k = ids.len();
-                *slot = *ids.entry(n).or_insert(k);
-            }
-            idx.push((pair[0], pair[1]));
-        }
-        crate::pipeline::cache::cache_order(&idx)
-            .into_iter()
-            .map(|k| todo[k])
-            .collect()
+        crate::pipeline::cache::cache_order_by_name(
+            todo.iter().map(|p| (p.name0.as_str(), p.name1.as_str())),
+        )
+        .into_iter()
+        .map(|k| todo[k])
+        .collect()
     };
     let budget = a
         .cache_bytes
@@ -480,7 +474,7 @@ const DEMO1: &[u8] = include_bytes!("../../examples/images/slambook_3.png");
 
 /// `samatcher demo` entry point.
 pub fn run_demo(a: &DemoArgs) -> Result<()> {
-    if a.cpu {
+    if super::wants_cpu(a.cpu, &a.adapter)? {
         demo_with(Engine::cpu_with(a.precision.precision)?, a)
     } else {
         let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
@@ -499,7 +493,7 @@ fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
         None => {
             let cfg = match load_cfg(&a.config)? {
                 Some(c) => c,
-                None => Config::from_json(include_str!("../../configs/tiny.json"))?,
+                None => Config::shipped("tiny")?,
             };
             println!(
                 "NOTE: no --model given: using a seeded RANDOM model at the tiny config (image {}, d_model {}).\n      Its masks and boxes are NOT meaningful; this run only shows that the whole path works and how fast.",

@@ -130,7 +130,8 @@ pub struct ForwardArgs {
     /// Output safetensors file (`output.masks`, `output.boxes0`, `output.boxes1`).
     #[arg(short = 'o', long = "output")]
     pub output: PathBuf,
-    /// Run on the CPU reference backend instead of the GPU.
+    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
+    /// `--gpu`: the GPU path on any adapter).
     #[arg(long)]
     pub cpu: bool,
     /// CPU backend threads (default: `SAMATCHER_THREADS`, else every core).
@@ -144,10 +145,21 @@ pub struct ForwardArgs {
 pub fn info(a: &InfoArgs) -> Result<()> {
     let choice = AdapterChoice::with_flags(a.adapter.backend.clone(), a.adapter.adapter.clone());
     let all = crate::gpu::device::enumerate(&choice)?;
+    // What the commands without --cpu/--gpu and the bindings' device "auto" run on.
+    let auto = if a.adapter.gpu {
+        crate::gpu::device::AutoPick {
+            backend: "gpu",
+            adapter: None,
+            reason: "--gpu".into(),
+        }
+    } else {
+        crate::gpu::device::auto_pick(&choice)?
+    };
     let gpu = Gpu::new(&choice);
     if a.json {
         let v = serde_json::json!({
             "adapters": all,
+            "auto": auto,
             "chosen": gpu.as_ref().ok().map(|g| &g.info),
             "error": gpu.as_ref().err().map(|e| e.to_string()),
         });
@@ -161,10 +173,19 @@ pub fn info(a: &InfoArgs) -> Result<()> {
             s.index, s.name, s.backend, s.device_type, s.driver
         );
     }
+    println!(
+        "auto (the model commands without --cpu/--gpu, device \"auto\" in C and Python): {} ({})",
+        if auto.gpu() {
+            "the GPU path"
+        } else {
+            "the CPU backend"
+        },
+        auto.reason
+    );
     let g = gpu?;
     let i = &g.info;
     println!(
-        "chosen: [{}] {} ({})",
+        "chosen: [{}] {} ({}) (the GPU path: validate, bench --kernels, --gpu, device \"gpu\")",
         i.adapter.index, i.adapter.name, i.adapter.backend
     );
     println!(
@@ -309,43 +330,58 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         ));
     }
     crate::cpu::init_threads(a.threads)?;
+    // The kernel bench measures the WGSL kernels: the GPU path on the best adapter of any kind
+    // (as `validate`). The model bench follows the commands' backend rule.
+    let cpu = !a.kernels && super::wants_cpu(a.cpu_only, &a.adapter)?;
+    if cpu && !a.cpu_only && (a.no_cpu || a.once) {
+        return Err(Error::Input(format!(
+            "{} is an option of the GPU model bench, but no real GPU adapter was found and the \
+             CPU backend was chosen: pass --gpu to bench the GPU path on a CPU adapter, or drop it",
+            if a.no_cpu { "--no-cpu" } else { "--once" }
+        )));
+    }
     if let Some(n) = a.collection {
         let m = a.model.as_deref().unwrap_or("random");
         let (file, cfg) = bench_weights(m, a)?;
-        let run = |v: serde_json::Value| {
+        fn on<B: crate::pipeline::EngineBackend>(
+            e: crate::pipeline::Engine<B>,
+            file: WeightFile,
+            cfg: Option<Config>,
+            m: &str,
+            n: usize,
+            a: &BenchArgs,
+        ) -> Result<()> {
+            let model = e.load_weights(&file, cfg, m)?;
+            drop(file);
+            let k = (a.pairs_per_image, a.per_pair_sample);
+            let v = super::collection::bench_collection(&e, &model, n, k.0, k.1, a.json)?;
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
             }
-        };
-        if a.cpu_only {
-            a.precision.check_cpu()?;
-            let e = crate::pipeline::Engine::cpu_with(a.precision.precision)?;
-            let model = e.load_weights(&file, cfg, m)?;
-            drop(file);
-            run(super::collection::bench_collection(
-                &e,
-                &model,
-                n,
-                a.pairs_per_image,
-                a.per_pair_sample,
-                a.json,
-            )?);
-        } else {
-            let e = crate::pipeline::Engine::new(a.precision.open(&a.adapter)?);
-            let model = e.load_weights(&file, cfg, m)?;
-            drop(file);
-            run(super::collection::bench_collection(
-                &e,
-                &model,
-                n,
-                a.pairs_per_image,
-                a.per_pair_sample,
-                a.json,
-            )?);
+            Ok(())
         }
-        return Ok(());
+        return if cpu {
+            a.precision.check_cpu()?;
+            on(
+                crate::pipeline::Engine::cpu_with(a.precision.precision)?,
+                file,
+                cfg,
+                m,
+                n,
+                a,
+            )
+        } else {
+            on(
+                crate::pipeline::Engine::new(a.precision.open(&a.adapter)?),
+                file,
+                cfg,
+                m,
+                n,
+                a,
+            )
+        };
     }
-    if a.cpu_only {
+    if cpu {
         a.precision.check_cpu()?;
         return bench_cpu_only(a);
     }
@@ -490,7 +526,7 @@ fn bench_weights(m: &str, a: &BenchArgs) -> Result<(WeightFile, Option<Config>)>
     }
     let c = match &cfg {
         Some(c) => c.clone(),
-        None => Config::from_json(include_str!("../../configs/tiny.json"))?,
+        None => Config::shipped("tiny")?,
     };
     say!(
         a.json,
@@ -505,21 +541,28 @@ fn bench_weights(m: &str, a: &BenchArgs) -> Result<(WeightFile, Option<Config>)>
     };
     let f = random_weights(&c, 7, single)?;
     if let Some(path) = &a.write_model {
-        crate::fsutil::prepare_out_file(path)?;
-        let mut tensors = Vec::new();
-        for n in f.names() {
-            if let Some(t) = f.get(n)? {
-                tensors.push((n.to_string(), t.shape, t.data));
-            }
-        }
-        let meta = f.metadata().clone();
-        let bytes = crate::pipeline::output::f32_safetensors(&tensors, Some(meta))
-            .map_err(|e| Error::Other(format!("writing {}: {e}", path.display())))?;
-        drop(tensors);
-        crate::fsutil::write::write_atomic(path, &bytes)?;
+        write_weights(&f, path)?;
         say!(a.json, "  wrote the random weights to {}", path.display());
     }
     Ok((f, Some(c)))
+}
+
+/// Writes a weight file (its tensors as f32 and its metadata) to `path`, atomically; `path`
+/// is checked first (a writable file in a folder). Returns the bytes written.
+pub(super) fn write_weights(f: &WeightFile, path: &std::path::Path) -> Result<usize> {
+    crate::fsutil::prepare_out_file(path)?;
+    let mut tensors = Vec::new();
+    for n in f.names() {
+        if let Some(t) = f.get(n)? {
+            tensors.push((n.to_string(), t.shape, t.data));
+        }
+    }
+    let meta = f.metadata().clone();
+    let bytes = crate::pipeline::output::f32_safetensors(&tensors, Some(meta))
+        .map_err(|e| Error::Other(format!("writing {}: {e}", path.display())))?;
+    drop(tensors);
+    crate::fsutil::write::write_atomic(path, &bytes)?;
+    Ok(bytes.len())
 }
 
 /// The benchmark images: a fixed pattern and its reverse (`scripts/bench_pytorch.py` builds
@@ -822,7 +865,8 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
             .chain(a.config.as_deref().map(|c| ("--config", c)))
             .collect();
     crate::fsutil::write::refuse_input_as_output(&a.output, &inputs)?;
-    if a.cpu {
+    let cpu = super::wants_cpu(a.cpu, &a.adapter)?;
+    if cpu {
         a.precision.check_cpu()?;
     }
     let file = WeightFile::open(&a.model)?;
@@ -844,7 +888,7 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
             .ok_or_else(|| Error::Input(format!("`{}` holds no tensor `{n}`", a.inputs.display())))
     };
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
-    if a.cpu {
+    if cpu {
         crate::cpu::init_threads(a.threads)?;
         run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
     } else {

@@ -33,14 +33,47 @@ pub struct Cli {
 }
 
 /// Adapter selection (defaults: env `SAMATCHER_BACKEND`, `SAMATCHER_ADAPTER`; best adapter).
+/// The commands that run the model choose their backend with [`wants_cpu`].
 #[derive(Debug, Args, Clone, Default)]
 pub struct AdapterArgs {
-    /// Backend: vulkan, metal, dx12, gl or all.
+    /// Backend: vulkan, metal, dx12, gl or all (names the GPU path: a CPU adapter such as
+    /// lavapipe runs only when asked for like this).
     #[arg(long, global = true)]
     pub backend: Option<String>,
     /// Adapter index (see `samatcher info`) or a substring of its name.
     #[arg(long, global = true)]
     pub adapter: Option<String>,
+    /// Run the model on the GPU path on the best adapter of any kind, a CPU adapter (lavapipe,
+    /// llvmpipe) included. Default (neither --gpu nor --cpu): a real GPU adapter, else the CPU
+    /// backend (`samatcher info` says which and why).
+    #[arg(long, global = true)]
+    pub gpu: bool,
+}
+
+/// Whether a command that runs the model uses the CPU backend: `cpu_flag` (`--cpu`,
+/// `--model-cpu`, `--cpu-only`) says so; `--gpu` or an adapter / backend named by flag or
+/// environment asks for the GPU path; otherwise the `auto` rule of the bindings
+/// ([`crate::gpu::device::auto_pick`]: a real GPU adapter, else the CPU backend). The choice
+/// and its reason are printed on stderr.
+pub fn wants_cpu(cpu_flag: bool, adapter: &AdapterArgs) -> Result<bool> {
+    if cpu_flag && adapter.gpu {
+        return Err(crate::Error::Input(
+            "--gpu and --cpu contradict each other: pass one of them".into(),
+        ));
+    }
+    let (cpu, why) = if cpu_flag {
+        (true, "asked for".to_string())
+    } else if adapter.gpu {
+        (false, "--gpu".to_string())
+    } else {
+        let p = crate::gpu::device::auto_pick(&adapter.choice())?;
+        (!p.gpu(), format!("auto: {}", p.reason))
+    };
+    eprintln!(
+        "backend: {} ({why})",
+        if cpu { "CPU" } else { "GPU (wgpu)" }
+    );
+    Ok(cpu)
 }
 
 impl AdapterArgs {
@@ -95,11 +128,13 @@ pub fn gpu_choice(adapter: &AdapterArgs, precision: Option<Precision>) -> Adapte
 /// `--model` and friends, shared by `eval` and `match`.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct ModelArgs {
-    /// Region source: run the co-visibility model (safetensors model file) on each pair. GPU by
-    /// default (adapter: `--backend` / `--adapter`).
+    /// Region source: run the co-visibility model (safetensors model file) on each pair. A real
+    /// GPU adapter by default, else the CPU backend (`--gpu`, `--backend` / `--adapter`: the GPU
+    /// path on any adapter).
     #[arg(long = "model", conflicts_with_all = ["masks", "gt_covis"])]
     pub model: Option<PathBuf>,
-    /// Model config JSON (default: the file's metadata, else the official config).
+    /// Model config JSON (default: the file's metadata, else the shipped config the weights'
+    /// shapes match).
     #[arg(long = "model-config", requires = "model")]
     pub model_config: Option<PathBuf>,
     /// Run the model on the CPU reference backend.
@@ -132,7 +167,7 @@ impl ModelArgs {
             bgr: self.model_bgr,
             ..Default::default()
         };
-        Ok(Some(if self.model_cpu {
+        Ok(Some(if wants_cpu(self.model_cpu, adapter)? {
             let e = Engine::cpu_with(self.precision)?;
             let m = e.load_model(path, cfg)?;
             Box::new(ModelSource::new(e, m, opts))
@@ -218,6 +253,8 @@ pub enum Commands {
     Convert(convert::ConvertArgs),
     /// List the tensors and metadata of a checkpoint or model file.
     Inspect(convert::InspectArgs),
+    /// Write a seeded random model file (outputs NOT meaningful: for trying the commands).
+    MakeTestModel(convert::MakeTestModelArgs),
     /// Baseline and/or co-visibility-guided matching over a pair file, with the pose metrics.
     Eval(eval::EvalArgs),
     /// Guided matching on one image pair (matches.json, matches.txt, matches.png).
@@ -267,6 +304,7 @@ pub fn run(cli: &Cli) -> Result<()> {
         Commands::Forward(a) => device::forward(a),
         Commands::Convert(a) => a.run(),
         Commands::Inspect(a) => a.run(),
+        Commands::MakeTestModel(a) => a.run(),
         Commands::Eval(a) => eval::run(a),
         Commands::Match(a) => matching::run(a),
         Commands::Covis(a) => covis::run_covis(a),

@@ -156,7 +156,7 @@ pub fn run(a: &PairsArgs) -> Result<()> {
             .as_ref()
             .map(crate::model::Config::from_json_file)
             .transpose()?;
-        if a.cpu {
+        if super::wants_cpu(a.cpu, &a.adapter)? {
             let e = Engine::cpu_with(a.precision.precision)?;
             let m = e.load_model(model, cfg)?;
             score_model(&e, &m, a, &cands)?
@@ -269,19 +269,11 @@ fn score_model<B: EngineBackend>(
         crate::fsutil::prepare_out_dir(d)?;
     }
     let mut cache = EmbedCache::new(e, m, &o, budget, a.cache.clone());
-    let mut ids: HashMap<&str, usize> = HashMap::new();
-    let mut idx = Vec::with_capacity(cands.len());
-    for (n0, n1) in cands {
-        let mut pair = [0usize; 2];
-        for (slot, n) in pair.iter_mut().zip([n0.as_str(), n1.as_str()]) {
-            let k = ids.len();
-            *slot = *ids.entry(n).or_insert(k);
-        }
-        idx.push((pair[0], pair[1]));
-    }
     let pb = indicatif::ProgressBar::new(cands.len() as u64);
     let mut out: Vec<Option<Scored>> = vec![None; cands.len()];
-    for k in crate::pipeline::cache::cache_order(&idx) {
+    for k in crate::pipeline::cache::cache_order_by_name(
+        cands.iter().map(|(a, b)| (a.as_str(), b.as_str())),
+    ) {
         let (n0, n1) = &cands[k];
         let r = (|| -> Result<Scored> {
             let (e0, _, _) = cache.get(e, m, &o, &a.images.join(n0))?;

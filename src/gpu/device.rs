@@ -365,14 +365,17 @@ pub fn enumerate(choice: &AdapterChoice) -> Result<Vec<AdapterSummary>> {
         .collect())
 }
 
+/// The preference order of the default choice: discrete > integrated > virtual > other (GL
+/// reports many real GPUs as `Other`) > CPU adapters (software rasterisers: lavapipe/llvmpipe,
+/// WARP, SwiftShader), Vulkan/Metal/DX12 before GL.
 fn rank(a: &wgpu::Adapter) -> (u32, u32) {
     let info = a.get_info();
     let ty = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 5,
         wgpu::DeviceType::IntegratedGpu => 4,
         wgpu::DeviceType::VirtualGpu => 3,
-        wgpu::DeviceType::Cpu => 2,
-        wgpu::DeviceType::Other => 1,
+        wgpu::DeviceType::Other => 2,
+        wgpu::DeviceType::Cpu => 1,
     };
     // Prefer Vulkan/Metal/DX12 over GL (lavapipe enumerates on both Vulkan and GL).
     let be = match info.backend {
@@ -381,6 +384,109 @@ fn rank(a: &wgpu::Adapter) -> (u32, u32) {
         _ => 0,
     };
     (ty, be)
+}
+
+/// The index of the adapter the default choice takes (see [`rank`]), if any enumerate.
+fn best(adapters: &[wgpu::Adapter]) -> Option<usize> {
+    let mut best = None;
+    for (i, a) in adapters.iter().enumerate() {
+        if best.is_none_or(|b: usize| rank(a) > rank(&adapters[b])) {
+            best = Some(i);
+        }
+    }
+    best
+}
+
+/// What `auto` runs on ([`auto_pick`]): the GPU path on `adapter`, or the CPU backend.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AutoPick {
+    /// `"gpu"` or `"cpu"`.
+    pub backend: &'static str,
+    /// The adapter the GPU path opens (`None`: the CPU backend, or an adapter asked for by
+    /// name, which the device resolves when it opens).
+    pub adapter: Option<AdapterSummary>,
+    /// Why, in words (printed by the commands and `samatcher info`).
+    pub reason: String,
+}
+
+impl AutoPick {
+    pub fn gpu(&self) -> bool {
+        self.backend == "gpu"
+    }
+}
+
+/// Where `choice` asks for an adapter or backend by name: `--backend` / `--adapter` or
+/// `SAMATCHER_BACKEND` / `SAMATCHER_ADAPTER` (the flags were merged into `choice`).
+pub fn named(choice: &AdapterChoice) -> Option<String> {
+    let mut parts = Vec::new();
+    if let Some(b) = &choice.backend {
+        parts.push(format!("backend `{b}`"));
+    }
+    if let Some(a) = &choice.adapter {
+        parts.push(format!("adapter `{a}`"));
+    }
+    (!parts.is_empty()).then(|| parts.join(", "))
+}
+
+/// The one rule of `auto` (the bindings' `Device::Auto`, the command line without `--cpu` /
+/// `--gpu`): a real GPU adapter (any wgpu device type but `Cpu`), else the CPU backend, which
+/// runs the model 10–60× faster than a software rasteriser (lavapipe/llvmpipe). A CPU adapter
+/// runs only when asked for by name (`choice` names a backend or adapter: flags or
+/// `SAMATCHER_BACKEND` / `SAMATCHER_ADAPTER`), or through the explicit GPU path (`--gpu`,
+/// device `"gpu"`, which does not come here).
+pub fn auto_pick(choice: &AdapterChoice) -> Result<AutoPick> {
+    if let Some(n) = named(choice) {
+        return Ok(AutoPick {
+            backend: "gpu",
+            adapter: None,
+            reason: format!("asked for by name ({n})"),
+        });
+    }
+    let adapters = candidates(choice)?;
+    let list: Vec<(wgpu::DeviceType, AdapterSummary)> = adapters
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (a.get_info().device_type, summary(i, a)))
+        .collect();
+    Ok(auto_from(&list, best(&adapters)))
+}
+
+/// [`auto_pick`] over enumerated adapters (`best`: the default choice's index).
+fn auto_from(adapters: &[(wgpu::DeviceType, AdapterSummary)], best: Option<usize>) -> AutoPick {
+    let Some(b) = best else {
+        return AutoPick {
+            backend: "cpu",
+            adapter: None,
+            reason: "no GPU adapter enumerates".into(),
+        };
+    };
+    let (ty, s) = &adapters[b];
+    let s = s.clone();
+    if *ty == wgpu::DeviceType::Cpu {
+        let names: Vec<String> = adapters
+            .iter()
+            .map(|(_, s)| format!("{}, {}", s.name, s.backend))
+            .collect();
+        return AutoPick {
+            backend: "cpu",
+            adapter: None,
+            reason: format!(
+                "only CPU adapters: {}; a software rasteriser runs the model 10-60x slower than \
+                 the CPU backend (--gpu, --adapter/--backend, SAMATCHER_ADAPTER/_BACKEND or \
+                 device \"gpu\" use it anyway)",
+                names.join("; ")
+            ),
+        };
+    }
+    let reason = format!(
+        "GPU adapter [{b}] {} ({}, {})",
+        s.name, s.backend, s.device_type
+    );
+    AutoPick {
+        backend: "gpu",
+        adapter: Some(s),
+        reason,
+    }
 }
 
 /// Features we use when the adapter has them.
@@ -540,15 +646,7 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
                     })?
             }
         }
-        None => {
-            let mut best = 0;
-            for (i, a) in adapters.iter().enumerate() {
-                if rank(a) > rank(&adapters[best]) {
-                    best = i;
-                }
-            }
-            best
-        }
+        None => best(&adapters).unwrap_or(0),
     };
     let adapter = &adapters[idx];
     let feats = adapter.features() & WANTED_FEATURES;
@@ -711,6 +809,62 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(probe_order(&vk).unwrap(), vec![wgpu::Backends::VULKAN]);
+    }
+
+    fn adapter(i: usize, ty: wgpu::DeviceType, name: &str) -> (wgpu::DeviceType, AdapterSummary) {
+        (
+            ty,
+            AdapterSummary {
+                index: i,
+                name: name.into(),
+                backend: "Vulkan".into(),
+                device_type: ty.into(),
+                driver: String::new(),
+            },
+        )
+    }
+
+    /// `auto`: a real GPU adapter, else the CPU backend; a CPU adapter only when named.
+    #[test]
+    fn auto_takes_a_real_gpu_else_the_cpu_backend() {
+        use wgpu::DeviceType as T;
+        let none = auto_from(&[], None);
+        assert!(
+            !none.gpu() && none.reason.contains("no GPU adapter"),
+            "{none:?}"
+        );
+        let lvp = [adapter(0, T::Cpu, "llvmpipe")];
+        let p = auto_from(&lvp, Some(0));
+        assert!(!p.gpu() && p.adapter.is_none(), "{p:?}");
+        assert!(
+            p.reason.contains("llvmpipe") && p.reason.contains("--gpu"),
+            "{p:?}"
+        );
+        let both = [
+            adapter(0, T::Cpu, "llvmpipe"),
+            adapter(1, T::DiscreteGpu, "H100"),
+        ];
+        let p = auto_from(&both, Some(1));
+        assert!(p.gpu() && p.adapter.as_ref().unwrap().index == 1, "{p:?}");
+        assert!(p.reason.contains("H100"), "{p:?}");
+        // GL reports many real GPUs as `Other`: a GPU, ranked above CPU adapters.
+        let gl = [
+            adapter(0, T::Other, "Mesa Intel"),
+            adapter(1, T::Cpu, "llvmpipe"),
+        ];
+        assert!(auto_from(&gl, Some(0)).gpu());
+        // Named (flags or environment): the GPU path, whatever the adapter is.
+        let named = AdapterChoice {
+            adapter: Some("llvmpipe".into()),
+            ..Default::default()
+        };
+        let p = auto_pick(&named).unwrap();
+        assert!(p.gpu() && p.reason.contains("adapter `llvmpipe`"), "{p:?}");
+        let named = AdapterChoice {
+            backend: Some("vulkan".into()),
+            ..Default::default()
+        };
+        assert!(auto_pick(&named).unwrap().gpu());
     }
 
     #[test]

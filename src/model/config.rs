@@ -10,6 +10,15 @@ use crate::error::{Error, Result};
 /// embedded at compile time.
 pub const OFFICIAL_CONFIG_JSON: &str = include_str!("../../configs/official.json");
 
+/// The configs shipped in `configs/` (name, JSON), embedded at compile time: the official one
+/// first. A weight file without config metadata is matched against them by its shapes
+/// ([`crate::model::SamMatcher::load`]).
+pub const SHIPPED_CONFIGS: [(&str, &str); 3] = [
+    ("official", OFFICIAL_CONFIG_JSON),
+    ("small", include_str!("../../configs/small.json")),
+    ("tiny", include_str!("../../configs/tiny.json")),
+];
+
 /// Hiera trunk hyper-parameters (`image_encoder.trunk`).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -132,6 +141,22 @@ impl Config {
     pub fn official() -> Config {
         Config::from_json(OFFICIAL_CONFIG_JSON)
             .expect("the embedded official config is valid (tested)")
+    }
+
+    /// A config shipped in `configs/` by name (`official`, `small`, `tiny`:
+    /// [`SHIPPED_CONFIGS`]).
+    pub fn shipped(name: &str) -> Result<Config> {
+        let (_, json) = SHIPPED_CONFIGS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .ok_or_else(|| {
+                let names: Vec<&str> = SHIPPED_CONFIGS.iter().map(|(n, _)| *n).collect();
+                Error::Input(format!(
+                    "no shipped config `{name}` (shipped: {})",
+                    names.join(", ")
+                ))
+            })?;
+        Config::from_json(json)
     }
 
     /// Parses and validates a config from JSON text; an unknown field at any level is an error.

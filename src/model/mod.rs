@@ -143,6 +143,30 @@ pub(crate) fn up_as<B: Backend>(be: &B, h: HostTensor, role: ParamRole) -> Resul
     be.upload_param(&h.shape, &h.data, role)
 }
 
+/// The tail of a load error whose weights do not fit the config in force (`source` says which
+/// and where it came from; `n` problems): a shipped config the shapes fit, if one does, and,
+/// when it looks like a config mismatch (many problems, or a shipped config fits), how to pass
+/// the right one in each front end.
+fn config_hint(file: &WeightFile, source: &str, n: usize) -> String {
+    let mut s = format!("Config in force: {source}");
+    let fits = weights::shipped_fits(file);
+    let known = weights::recognise(&fits);
+    if let Some((name, _)) = &known {
+        s.push_str(&format!(
+            "; the weights' shapes match the shipped `{name}` config (configs/{name}.json)"
+        ));
+    }
+    if known.is_some() || n > weights::SHOWN_PROBLEMS {
+        s.push_str(
+            ". Fix: pass the config the weights were made with: `--config FILE` (CLI; \
+             `--model-config FILE` for eval/match), `samatcher.Model(path, config=FILE)` \
+             (Python), `samatcher_open(path, \"FILE\", …)` (C); or convert with \
+             `samatcher convert --config FILE` so the file carries it in its metadata",
+        );
+    }
+    s
+}
+
 /// Model outputs for a batch of `B` pairs.
 pub struct Output<B: Backend> {
     /// `(B, 2, S/4, S/4)` mask logits: channel 0 = img0, channel 1 = img1.
@@ -180,30 +204,64 @@ impl<B: Backend> SamMatcher<B> {
         SamMatcher::load(be, &file, config)
     }
 
-    /// Builds the model from an opened weight file (see [`SamMatcher::from_file`]).
+    /// Builds the model from an opened weight file (see [`SamMatcher::from_file`]). Without a
+    /// config given or stored in the metadata, the file is matched against the configs shipped
+    /// in `configs/` by its shapes: the one it fits exactly is used (logged), else the official
+    /// one is assumed. Weights that do not fit the config in force are ONE short error: the
+    /// config and where it came from, the first problems, and how to pass the right config.
     pub fn load(be: &B, file: &WeightFile, config: Option<Config>) -> Result<Self> {
-        let cfg = match config {
-            Some(c) => c,
+        let (cfg, source) = match config {
+            Some(c) => (
+                c,
+                "the config given (--config / config= / config_json)".to_string(),
+            ),
             None => match file.config()? {
                 Some(c) => {
                     log::info!(
                         "{}: using the config stored in the file's metadata",
                         file.label()
                     );
-                    c
+                    (c, "the config in the file's metadata".to_string())
                 }
-                None => {
-                    log::info!(
-                        "{}: no config in the metadata; using the official config",
-                        file.label()
-                    );
-                    Config::official()
-                }
+                None => match weights::recognise(&weights::shipped_fits(file)) {
+                    Some((name, c)) => {
+                        log::info!(
+                            "{}: no config in the metadata; the weights' shapes match the shipped \
+                             `{name}` config (configs/{name}.json): using it",
+                            file.label()
+                        );
+                        (
+                            c,
+                            format!("the shipped `{name}` config, recognised by the shapes"),
+                        )
+                    }
+                    None => {
+                        log::info!(
+                            "{}: no config in the metadata and no shipped config fits the \
+                             shapes; assuming the official config",
+                            file.label()
+                        );
+                        (
+                            Config::official(),
+                            "the official config, assumed: the file's metadata holds no config"
+                                .to_string(),
+                        )
+                    }
+                },
             },
         };
         cfg.validate()?;
         let single_attn = weights::single_variants(&cfg, file);
-        let ok = weights::check(file, &schema::keys(&cfg, &single_attn))?;
+        let keys = schema::keys(&cfg, &single_attn);
+        let problems = weights::problems(file, &keys);
+        if !problems.list.is_empty() {
+            return Err(Error::Weights(weights::report(
+                file,
+                &problems,
+                &config_hint(file, &source, problems.list.len()),
+            )));
+        }
+        let ok = problems.ok;
         let tk = weights::Taker::new(file, ok);
         let flat: Vec<SingleAttn> = single_attn.iter().flatten().copied().collect();
         let summary = if flat.iter().all(|&a| a == SingleAttn::Dot) {

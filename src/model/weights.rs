@@ -4,7 +4,8 @@
 //! A file may hold a full official state_dict (including modules the forward never runs, and
 //! for the golden files also `input.*`/`output.*`/`inter.*` tensors): whatever the model does
 //! not need is ignored and listed at debug level. Missing or mis-shaped keys are reported as
-//! ONE [`Error::Weights`] listing every problem.
+//! ONE short [`Error::Weights`]: how many, the first [`SHOWN_PROBLEMS`], the config in force and
+//! how to pass the right one.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
@@ -221,9 +222,85 @@ pub(crate) fn single_variants(cfg: &Config, file: &WeightFile) -> Vec<Vec<Single
         .collect()
 }
 
-/// Checks a file against the schema's keys; returns the set of usable keys, or ONE error
-/// listing every missing / mis-shaped key (and a prompt-naming explanation where it applies).
-pub(crate) fn check(file: &WeightFile, keys: &[KeySpec]) -> Result<BTreeSet<String>> {
+/// How many key problems an error lists (the rest are counted: "… and N more").
+pub const SHOWN_PROBLEMS: usize = 6;
+
+/// What a file lacks against a schema ([`problems`]).
+pub(crate) struct Problems {
+    /// One line per missing, mis-shaped or non-float key, in schema order.
+    pub list: Vec<String>,
+    /// An explanation that heads the list (per-view prompts), or empty.
+    pub head: String,
+    /// The usable keys.
+    pub ok: BTreeSet<String>,
+}
+
+/// The error text of a file that does not fit its schema ([`problems`]), with `context` (the
+/// config in force, the fix) after the list: short whatever the count (a wrong config gives
+/// ~900 problems).
+pub(crate) fn report(file: &WeightFile, p: &Problems, context: &str) -> String {
+    let mut msg = format!("{}: ", file.label());
+    if !p.head.is_empty() {
+        msg.push_str(&p.head);
+        msg.push(' ');
+    }
+    let shown: Vec<&str> = p
+        .list
+        .iter()
+        .take(SHOWN_PROBLEMS)
+        .map(String::as_str)
+        .collect();
+    msg.push_str(&format!(
+        "{} key problem(s): {}",
+        p.list.len(),
+        shown.join("; ")
+    ));
+    if p.list.len() > shown.len() {
+        msg.push_str(&format!(" … and {} more", p.list.len() - shown.len()));
+    }
+    if !context.is_empty() {
+        msg.push_str(". ");
+        msg.push_str(context);
+    }
+    msg
+}
+
+/// How many keys of the schema `file` lacks or holds in another shape (0: the shapes fit);
+/// silent, for recognising a config ([`recognise`]).
+pub(crate) fn misfits(file: &WeightFile, keys: &[KeySpec]) -> usize {
+    keys.iter()
+        .filter(|k| match file.shape(&k.name) {
+            None => k.required(),
+            Some(s) => s != k.shape.as_slice(),
+        })
+        .count()
+}
+
+/// The shipped configs ([`super::config::SHIPPED_CONFIGS`]) with the number of keys `file`
+/// lacks or holds in another shape against each (0: the weights fit it), in shipping order.
+pub(crate) fn shipped_fits(file: &WeightFile) -> Vec<(&'static str, Config, usize)> {
+    super::config::SHIPPED_CONFIGS
+        .iter()
+        .filter_map(|(name, json)| {
+            let c = Config::from_json(json).ok()?;
+            let n = misfits(file, &schema::keys(&c, &single_variants(&c, file)));
+            Some((*name, c, n))
+        })
+        .collect()
+}
+
+/// The shipped config whose every key `file` holds in the expected shape, when exactly one
+/// does (a file without config metadata is loaded with it).
+pub(crate) fn recognise(fits: &[(&'static str, Config, usize)]) -> Option<(&'static str, Config)> {
+    let mut exact = fits.iter().filter(|(_, _, n)| *n == 0);
+    match (exact.next(), exact.next()) {
+        (Some((name, c, _)), None) => Some((name, c.clone())),
+        _ => None,
+    }
+}
+
+/// The problems of `file` against the schema's keys (none: it loads).
+pub(crate) fn problems(file: &WeightFile, keys: &[KeySpec]) -> Problems {
     let mut problems = Vec::new();
     let mut ok = BTreeSet::new();
     for k in keys {
@@ -283,19 +360,12 @@ pub(crate) fn check(file: &WeightFile, keys: &[KeySpec]) -> Result<BTreeSet<Stri
                 unused.join(", ")
             );
         }
-        return Ok(ok);
     }
-    let mut msg = format!("{}: ", file.label());
-    if !head.is_empty() {
-        msg.push_str(&head);
-        msg.push(' ');
+    Problems {
+        list: problems,
+        head,
+        ok,
     }
-    msg.push_str(&format!(
-        "{} key problem(s): {}",
-        problems.len(),
-        problems.join("; ")
-    ));
-    Err(Error::Weights(msg))
 }
 
 /// Takes tensors after a successful [`check`].

@@ -261,6 +261,21 @@ pub fn cache_order(pairs: &[(usize, usize)]) -> Vec<usize> {
     order
 }
 
+/// [`cache_order`] of pairs of image names.
+pub fn cache_order_by_name<'a>(pairs: impl IntoIterator<Item = (&'a str, &'a str)>) -> Vec<usize> {
+    let mut ids: HashMap<&str, usize> = HashMap::new();
+    let mut idx = Vec::new();
+    for (a, b) in pairs {
+        let mut id = |n: &'a str| {
+            let k = ids.len();
+            *ids.entry(n).or_insert(k)
+        };
+        let i = id(a);
+        idx.push((i, id(b)));
+    }
+    cache_order(&idx)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

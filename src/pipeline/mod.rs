@@ -32,4 +32,4 @@ pub mod session;
 
 pub use embed::{EmbedKey, Embedding, RunKey};
 pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Model, RawOutput, Timings};
-pub use session::{Device, Session};
+pub use session::{Device, Session, SessionEmbedding};

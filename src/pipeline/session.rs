@@ -10,6 +10,7 @@
 //! so peak memory stays that of one call); open one `Session` per thread or device for parallel
 //! work.
 
+use super::embed::{EmbedKey, Embedding};
 use super::engine::{forward_host, Covis, CovisOpts, Engine, ModelInfo, RawOutput};
 use crate::cpu::Cpu;
 use crate::decode::Decoded;
@@ -20,9 +21,12 @@ use image::RgbImage;
 use std::path::Path;
 use std::sync::Mutex;
 
-/// Where a [`Session`] runs: `auto` (the best GPU adapter, else the CPU backend), `gpu` (the best
-/// adapter, or an error), `gpu:SEL` (adapter index or name substring, as the CLI's `--adapter`)
-/// or `cpu`. `SAMATCHER_BACKEND` / `SAMATCHER_ADAPTER` apply as for the CLI.
+/// Where a [`Session`] runs: `auto` (a real GPU adapter, else the CPU backend: a CPU adapter
+/// such as lavapipe/llvmpipe only when `SAMATCHER_BACKEND` / `SAMATCHER_ADAPTER` name it; the
+/// rule of [`crate::gpu::device::auto_pick`], the command line's default too), `gpu` (the best
+/// adapter of any kind, CPU adapters included, or an error), `gpu:SEL` (adapter index or name
+/// substring, as the CLI's `--adapter`) or `cpu`. `SAMATCHER_BACKEND` / `SAMATCHER_ADAPTER`
+/// apply as for the CLI.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Device {
     Auto,
@@ -43,8 +47,8 @@ impl Device {
             Some((g, sel)) if g.eq_ignore_ascii_case("gpu") && !sel.trim().is_empty() => {
                 Ok(Device::Gpu(Some(sel.trim().to_string())))
             }
-            _ => Err(Error::Config(format!(
-                "device `{s}`: expected \"auto\", \"gpu\", \"gpu:INDEX\", \"gpu:NAME\" or \"cpu\""
+            _ => Err(Error::Input(format!(
+                "the device argument `{s}`: expected \"auto\", \"gpu\", \"gpu:INDEX\", \"gpu:NAME\" or \"cpu\""
             ))),
         }
     }
@@ -63,7 +67,7 @@ pub struct Session {
 
 impl Session {
     /// Opens the device and loads a model file (config: `config`, else the file's metadata,
-    /// else the official one).
+    /// else the shipped config its weights' shapes match: [`crate::model::SamMatcher::load`]).
     pub fn open(model: &Path, config: Option<Config>, device: &Device) -> Result<Session> {
         Self::open_with(model, config, device, None)
     }
@@ -95,19 +99,21 @@ impl Session {
                 let m = e.load_model(model, config)?;
                 Inner::Gpu(e, m)
             }
-            Device::Auto => match gpu(None) {
-                Ok(e) => {
+            Device::Auto => {
+                // The rule the command line's default follows too (`gpu::device::auto_pick`):
+                // a real GPU, else the CPU backend; a CPU adapter only when named.
+                let pick = crate::gpu::device::auto_pick(&AdapterChoice::from_env())?;
+                log::info!("device auto: {} ({})", pick.backend, pick.reason);
+                if pick.gpu() {
+                    let e = gpu(None)?;
                     let m = e.load_model(model, config)?;
                     Inner::Gpu(e, m)
-                }
-                Err(Error::NoAdapter(msg)) => {
-                    log::info!("device auto: no GPU adapter ({msg}); using the CPU backend");
+                } else {
                     let e = Engine::cpu_with(precision)?;
                     let m = e.load_model(model, config)?;
                     Inner::Cpu(e, m)
                 }
-                Err(e) => return Err(e),
-            },
+            }
         };
         Ok(Session {
             inner,
@@ -190,10 +196,147 @@ impl Session {
     }
 }
 
+/// An image's embedding made by a [`Session`] ([`Session::embed`]): its backend's tensors
+/// (device memory on the GPU, held while alive) and what it was made with. It pairs only with
+/// embeddings of the same model, backend and options ([`Session::covis_embedded`]).
+pub struct SessionEmbedding {
+    inner: EmbeddingOn,
+}
+
+enum EmbeddingOn {
+    Gpu(Embedding<Gpu>),
+    Cpu(Embedding<Cpu>),
+}
+
+impl SessionEmbedding {
+    /// What it was made with (model, config, preprocessing, precision, version, image hash).
+    pub fn key(&self) -> &EmbedKey {
+        match &self.inner {
+            EmbeddingOn::Gpu(e) => &e.key,
+            EmbeddingOn::Cpu(e) => &e.key,
+        }
+    }
+
+    /// Bytes its tensors hold.
+    pub fn bytes(&self) -> u64 {
+        match &self.inner {
+            EmbeddingOn::Gpu(e) => e.bytes(),
+            EmbeddingOn::Cpu(e) => e.bytes(),
+        }
+    }
+}
+
+fn other_backend() -> Error {
+    Error::Input(
+        "this embedding was made on another backend (GPU vs CPU) than this model's: embed the \
+         image with this model"
+            .into(),
+    )
+}
+
+impl Session {
+    /// The embedding of a decoded RGB8 image ([`Engine::embed`]); `image_sha256` names its
+    /// content (`None`: the hash of its pixels).
+    pub fn embed(
+        &self,
+        img: &RgbImage,
+        image_sha256: Option<String>,
+        opts: &CovisOpts,
+    ) -> Result<SessionEmbedding> {
+        let _g = self.serial();
+        let inner = match &self.inner {
+            Inner::Gpu(e, m) => EmbeddingOn::Gpu(e.embed(m, img, image_sha256, opts)?),
+            Inner::Cpu(e, m) => EmbeddingOn::Cpu(e.embed(m, img, image_sha256, opts)?),
+        };
+        Ok(SessionEmbedding { inner })
+    }
+
+    /// The embedding of an image file (decoded by the engine's loader; keyed by the file's
+    /// content hash, as the embedding cache keys it).
+    pub fn embed_path(&self, path: &Path, opts: &CovisOpts) -> Result<SessionEmbedding> {
+        let bytes = crate::fsutil::read_bounded(path, crate::decode::MAX_FILE_BYTES, "image")?;
+        let sha = super::output::sha256_hex(&bytes);
+        let d = crate::decode::decode_bytes(&bytes, &path.display().to_string())?;
+        drop(bytes);
+        self.embed(&d.rgb, Some(sha), opts)
+    }
+
+    /// The pair step on two embeddings of this model ([`Engine::pair`]): the result
+    /// [`Session::covis`] gives for the two images.
+    pub fn covis_embedded(
+        &self,
+        e0: &SessionEmbedding,
+        e1: &SessionEmbedding,
+        opts: &CovisOpts,
+    ) -> Result<Covis> {
+        let _g = self.serial();
+        match (&self.inner, &e0.inner, &e1.inner) {
+            (Inner::Gpu(e, m), EmbeddingOn::Gpu(a), EmbeddingOn::Gpu(b)) => e.pair(m, a, b, opts),
+            (Inner::Cpu(e, m), EmbeddingOn::Cpu(a), EmbeddingOn::Cpu(b)) => e.pair(m, a, b, opts),
+            _ => Err(other_backend()),
+        }
+    }
+
+    /// Writes an embedding as a safetensors file (atomically), the format of the embedding
+    /// cache's entries.
+    pub fn save_embedding(&self, emb: &SessionEmbedding, path: &Path) -> Result<()> {
+        let _g = self.serial();
+        match (&self.inner, &emb.inner) {
+            (Inner::Gpu(e, _), EmbeddingOn::Gpu(x)) => e.save_embedding(x, path),
+            (Inner::Cpu(e, _), EmbeddingOn::Cpu(x)) => e.save_embedding(x, path),
+            _ => Err(other_backend()),
+        }
+    }
+
+    /// Reads an embedding file; it must have been made by this model (model and config
+    /// SHA-256, precision, engine version: an error says what differs). Its preprocessing is
+    /// checked when it is paired.
+    pub fn load_embedding(&self, path: &Path) -> Result<SessionEmbedding> {
+        let _g = self.serial();
+        fn check<B: super::engine::EngineBackend>(
+            e: &Engine<B>,
+            m: &super::engine::Model<B>,
+            x: &Embedding<B>,
+            path: &Path,
+        ) -> Result<()> {
+            let o = CovisOpts {
+                stride: x.key.run.stride,
+                bgr: x.key.run.bgr,
+                ..Default::default()
+            };
+            if x.key.run != e.run_key(m, &o) {
+                return Err(Error::Input(format!(
+                    "{}: an embedding of another model, config, precision or engine version \
+                     ({} {}, samatcher {}): embed the image with this model",
+                    path.display(),
+                    x.key.run.model_label,
+                    x.key.run.precision,
+                    x.key.run.version
+                )));
+            }
+            Ok(())
+        }
+        let inner = match &self.inner {
+            Inner::Gpu(e, m) => {
+                let x = e.load_embedding(m, path, None)?;
+                check(e, m, &x, path)?;
+                EmbeddingOn::Gpu(x)
+            }
+            Inner::Cpu(e, m) => {
+                let x = e.load_embedding(m, path, None)?;
+                check(e, m, &x, path)?;
+                EmbeddingOn::Cpu(x)
+            }
+        };
+        Ok(SessionEmbedding { inner })
+    }
+}
+
 #[allow(dead_code)]
 fn _assert_send_sync() {
     fn f<T: Send + Sync>() {}
     f::<Session>();
+    f::<SessionEmbedding>();
 }
 
 #[cfg(test)]
@@ -226,8 +369,14 @@ mod tests {
             Device::Gpu(Some("llvmpipe".into()))
         );
         for bad in ["", "gpu:", "cuda", "tpu:0", "gpu0"] {
-            let e = Device::parse(bad).unwrap_err().to_string();
+            let e = Device::parse(bad).unwrap_err();
+            assert!(matches!(e, crate::Error::Input(_)), "{bad}: {e:?}");
+            let e = e.to_string();
             assert!(e.contains("expected \"auto\""), "{bad}: {e}");
+            assert!(
+                e.contains("device argument") && !e.contains("config"),
+                "{bad}: {e}"
+            );
         }
     }
 }
