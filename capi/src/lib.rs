@@ -546,16 +546,24 @@ pub unsafe extern "C" fn samatcher_covis_rgb8(
     out: *mut samatcher_covis_result,
 ) -> c_int {
     guard(|| {
-        if out.is_null() {
-            return Err(arg("out is NULL"));
-        }
-        std::ptr::write_bytes(out, 0, 1);
-        let m = model_ref(m)?;
+        let m = covis_call(m, out)?;
         let o = covis_opts(opt)?;
         let (a, b) = (rgb_image(rgb0, w0, h0, 0)?, rgb_image(rgb1, w1, h1, 1)?);
         *out = covis_result(&m.session.covis(&a, &b, &o)?)?;
         Ok(())
     })
+}
+
+/// The start of a call that fills a covis result: `out` checked and zeroed, the model checked.
+unsafe fn covis_call<'a>(
+    m: *mut samatcher_model,
+    out: *mut samatcher_covis_result,
+) -> Result<&'a samatcher_model, Fail> {
+    if out.is_null() {
+        return Err(arg("out is NULL"));
+    }
+    std::ptr::write_bytes(out, 0, 1);
+    model_ref(m)
 }
 
 /// The options of a covis call (NULL: the defaults).
@@ -665,11 +673,7 @@ pub unsafe extern "C" fn samatcher_covis_embedded(
     out: *mut samatcher_covis_result,
 ) -> c_int {
     guard(|| {
-        if out.is_null() {
-            return Err(arg("out is NULL"));
-        }
-        std::ptr::write_bytes(out, 0, 1);
-        let m = model_ref(m)?;
+        let m = covis_call(m, out)?;
         let a = e0.as_ref().ok_or_else(|| arg("e0 is NULL"))?;
         let b = e1.as_ref().ok_or_else(|| arg("e1 is NULL"))?;
         let o = covis_opts(opt)?;

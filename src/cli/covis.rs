@@ -180,6 +180,31 @@ pub fn config_sha256<B: EngineBackend>(model: &Model<B>) -> String {
     sha256_hex(model.net.config().to_json().as_bytes())
 }
 
+/// The run record of a pair computed by `covis` with options `a` (`root`: batch mode's image
+/// root, absolute).
+fn run_info<'m, B: EngineBackend>(
+    e: &Engine<B>,
+    model: &'m Model<B>,
+    a: &CovisArgs,
+    images: [String; 2],
+    root: Option<&Path>,
+    image_sha256: [String; 2],
+) -> RunInfo<'m> {
+    RunInfo {
+        images,
+        image_root: root.map(|r| r.display().to_string()),
+        image_sha256,
+        model: &model.info,
+        config_sha256: config_sha256(model),
+        adapter: e.adapter(),
+        backend: e.be.kind(),
+        precision: e.be.precision_name(),
+        stride: a.stride,
+        bgr: a.bgr,
+        raw: a.raw,
+    }
+}
+
 fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
     let opts = CovisOpts {
         stride: a.stride,
@@ -218,19 +243,8 @@ fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
     let model = e.load_model(&a.model, load_cfg(&a.config)?)?;
     let sha = [sha256_file(p0)?, sha256_file(p1)?];
     let (c, d) = e.run_paths(&model, p0, p1, &opts)?;
-    let ri = RunInfo {
-        images: [p0.display().to_string(), p1.display().to_string()],
-        image_root: None,
-        image_sha256: sha,
-        model: &model.info,
-        config_sha256: config_sha256(&model),
-        adapter: e.adapter(),
-        backend: e.be.kind(),
-        precision: e.be.precision_name(),
-        stride: a.stride,
-        bgr: a.bgr,
-        raw: a.raw,
-    };
+    let images = [p0.display().to_string(), p1.display().to_string()];
+    let ri = run_info(e, &model, a, images, None, sha);
     dir.write(&c, [&d[0].rgb, &d[1].rgb], &ri)?;
     println!(
         "{} on {} → {}",
@@ -283,23 +297,13 @@ fn batch<B: EngineBackend>(
     // The image root as recorded: absolute, so another root is another run.
     let root_abs = std::fs::canonicalize(root)
         .map_err(|e| Error::Input(format!("--images {}: {e}", root.display())))?;
-    let cfg_sha = config_sha256(model);
     let mut hashes = ImageHashes {
         root,
         known: Default::default(),
     };
-    let info = |p: &BatchPair, sha: [String; 2]| RunInfo {
-        images: [p.name0.clone(), p.name1.clone()],
-        image_root: Some(root_abs.display().to_string()),
-        image_sha256: sha,
-        model: &model.info,
-        config_sha256: cfg_sha.clone(),
-        adapter: e.adapter(),
-        backend: e.be.kind(),
-        precision: e.be.precision_name(),
-        stride: a.stride,
-        bgr: a.bgr,
-        raw: a.raw,
+    let info = |p: &BatchPair, sha: [String; 2]| {
+        let images = [p.name0.clone(), p.name1.clone()];
+        run_info(e, model, a, images, Some(&root_abs), sha)
     };
     let mut todo: Vec<&BatchPair> = Vec::new();
     for p in &pairs {
