@@ -138,12 +138,7 @@ fn embed_with<B: EngineBackend>(
         .collect();
     // No embedding is kept in memory: each goes to disk and is dropped.
     let mut cache = EmbedCache::new(e, model, &opts, 0, Some(a.out.clone()));
-    let pb = indicatif::ProgressBar::new(mine.len() as u64);
-    if let Ok(s) = indicatif::ProgressStyle::with_template(
-        "embed [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
-    ) {
-        pb.set_style(s.progress_chars("=> "));
-    }
+    let pb = super::progress(mine.len(), "embed");
     let t0 = Instant::now();
     let mut failures = Vec::new();
     let (mut made, mut had) = (0usize, 0usize);

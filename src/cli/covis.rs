@@ -342,12 +342,7 @@ fn batch<B: EngineBackend>(
     let mut cache =
         crate::pipeline::cache::EmbedCache::new(e, model, opts, budget, a.cache.clone());
     batch::catch_interrupts();
-    let pb = indicatif::ProgressBar::new(todo.len() as u64);
-    if let Ok(s) = indicatif::ProgressStyle::with_template(
-        "covis [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
-    ) {
-        pb.set_style(s.progress_chars("=> "));
-    }
+    let pb = super::progress(todo.len(), "covis");
     let mut failures: Vec<String> = bad.iter().map(|(_, m)| m.clone()).collect();
     for (_, m) in &bad {
         pb.suspend(|| eprintln!("FAILED {m}"));

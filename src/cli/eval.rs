@@ -142,17 +142,6 @@ fn failed(p: &PairGt, e: &Error) -> PairRecord {
     }
 }
 
-fn progress(n: usize, msg: &str) -> indicatif::ProgressBar {
-    let pb = indicatif::ProgressBar::new(n as u64);
-    if let Ok(s) = indicatif::ProgressStyle::with_template(
-        "{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
-    ) {
-        pb.set_style(s.progress_chars("=> "));
-    }
-    pb.set_message(msg.to_string());
-    pb
-}
-
 /// One progress line per evaluated pair: runtime, matches, pose error (or the failure).
 fn pair_line(what: &str, r: &PairRecord) -> String {
     let e = &r.eval;
@@ -230,7 +219,7 @@ pub fn run_with(
             },
             pad_square: true,
         };
-        let pb = progress(pairs.len(), "baseline");
+        let pb = super::progress(pairs.len(), "baseline");
         let t = Instant::now();
         let recs: Vec<PairRecord> = pairs
             .par_iter()
@@ -279,7 +268,7 @@ pub fn run_with(
             g.depth_scale = args.region.depth_scale;
             g
         });
-        let pb = progress(pairs.len(), "guided");
+        let pb = super::progress(pairs.len(), "guided");
         let t = Instant::now();
         let recs: Vec<PairRecord> = pairs
             .par_iter()

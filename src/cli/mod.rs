@@ -223,6 +223,19 @@ impl RegionArgs {
     }
 }
 
+/// The progress bar of every command that walks a list (pairs, images): `label` in front, the
+/// current item as its message.
+pub(crate) fn progress(n: usize, label: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(n as u64);
+    if let Ok(s) = indicatif::ProgressStyle::with_template(
+        "{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
+    ) {
+        pb.set_style(s.progress_chars("=> "));
+    }
+    pb.set_prefix(label.to_string());
+    pb
+}
+
 /// `-o/--out`: an output folder, created if missing and checked writable before any work.
 #[derive(clap::Args, Debug, Clone)]
 pub struct OutDirArgs {

@@ -269,7 +269,7 @@ fn score_model<B: EngineBackend>(
         crate::fsutil::prepare_out_dir(d)?;
     }
     let mut cache = EmbedCache::new(e, m, &o, budget, a.cache.clone());
-    let pb = indicatif::ProgressBar::new(cands.len() as u64);
+    let pb = super::progress(cands.len(), "pairs");
     let mut out: Vec<Option<Scored>> = vec![None; cands.len()];
     for k in crate::pipeline::cache::cache_order_by_name(
         cands.iter().map(|(a, b)| (a.as_str(), b.as_str())),

@@ -130,6 +130,47 @@ impl<B: EngineBackend> Engine<B> {
         if n == 0 {
             return Ok(Vec::new());
         }
+        let (f, metas, timings) = self.embed_stacked(model, imgs, o)?;
+        let run = self.run_key(model, o);
+        let parts = if n == 1 {
+            vec![f]
+        } else {
+            let take = |t: &B::Tensor, i: usize| self.be.narrow(t, 0, i, 1);
+            (0..n)
+                .map(|i| {
+                    Ok(Features {
+                        feat_s0: take(&f.feat_s0, i)?,
+                        feat_s1: take(&f.feat_s1, i)?,
+                        level2: take(&f.level2, i)?,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?
+        };
+        Ok(parts
+            .into_iter()
+            .zip(metas)
+            .zip(imgs)
+            .map(|((feats, meta), img)| Embedding {
+                feats,
+                meta,
+                key: EmbedKey {
+                    run: run.clone(),
+                    image_sha256: rgb_sha256(img),
+                },
+                timings,
+            })
+            .collect())
+    }
+
+    /// The features of `imgs` (at least one) stacked in one batch, their geometry, and each
+    /// one's share of the stage times.
+    pub(crate) fn embed_stacked(
+        &self,
+        model: &Model<B>,
+        imgs: &[&RgbImage],
+        o: &CovisOpts,
+    ) -> Result<(Features<B::Tensor>, Vec<InputMeta>, EmbedTimings)> {
+        let n = imgs.len();
         let t0 = Instant::now();
         let pre = PreOpts {
             image_size: model.net.config().image_size,
@@ -165,35 +206,7 @@ impl<B: EngineBackend> Engine<B> {
             upload_ms: ms(t1, t2),
             embed_ms: ms(t2, t3),
         };
-        let run = self.run_key(model, o);
-        let parts = if n == 1 {
-            vec![f]
-        } else {
-            let take = |t: &B::Tensor, i: usize| self.be.narrow(t, 0, i, 1);
-            (0..n)
-                .map(|i| {
-                    Ok(Features {
-                        feat_s0: take(&f.feat_s0, i)?,
-                        feat_s1: take(&f.feat_s1, i)?,
-                        level2: take(&f.level2, i)?,
-                    })
-                })
-                .collect::<Result<Vec<_>>>()?
-        };
-        Ok(parts
-            .into_iter()
-            .zip(metas)
-            .zip(imgs)
-            .map(|((feats, meta), img)| Embedding {
-                feats,
-                meta,
-                key: EmbedKey {
-                    run: run.clone(),
-                    image_sha256: rgb_sha256(img),
-                },
-                timings,
-            })
-            .collect())
+        Ok((f, metas, timings))
     }
 
     /// The pair step on two embeddings: fuser + decoder + mask post-processing. Both must come
@@ -218,19 +231,32 @@ impl<B: EngineBackend> Engine<B> {
                 )));
             }
         }
-        let t0 = Instant::now();
         let cat = |a: &B::Tensor, b: &B::Tensor| self.be.concat(&[a, b], 0);
         let both = Features {
             feat_s0: cat(&e0.feats.feat_s0, &e1.feats.feat_s0)?,
             feat_s1: cat(&e0.feats.feat_s1, &e1.feats.feat_s1)?,
             level2: cat(&e0.feats.level2, &e1.feats.level2)?,
         };
+        self.pair_stacked(model, both, [e0.meta, e1.meta], o)
+    }
+
+    /// The pair step on both views' features already stacked (`[view 0; view 1]`, as
+    /// [`Engine::embed_stacked`] gives two images'): [`Engine::run`] takes this path, so a
+    /// single pair pays no split and concatenation of its features.
+    pub(crate) fn pair_stacked(
+        &self,
+        model: &Model<B>,
+        both: Features<B::Tensor>,
+        metas: [InputMeta; 2],
+        o: &CovisOpts,
+    ) -> Result<Covis> {
+        let t0 = Instant::now();
         let out = model.net.pair(&self.be, &both, None)?;
         drop(both);
         // Reading a small output flushes and waits for the whole pair step.
         let _ = self.be.download(&out.boxes1)?;
         let t1 = Instant::now();
-        let post = postprocess(&self.be, &out, &[e0.meta, e1.meta], &o.region)?;
+        let post = postprocess(&self.be, &out, &metas, &o.region)?;
         for (v, r) in post.views.iter().enumerate() {
             crate::finite::check_values(
                 &format!("the model's mask logits of view {v}"),

@@ -229,8 +229,9 @@ impl<B: EngineBackend> Engine<B> {
     }
 
     /// Runs the pipeline on two decoded RGB8 images (original resolution, EXIF already applied):
-    /// both embedded in one batch ([`Engine::embed_many`]), then the pair step
-    /// ([`Engine::pair`]) — the one path of every entry point.
+    /// both embedded in one batch ([`Engine::embed_stacked`]), then the pair step
+    /// ([`Engine::pair_stacked`]) — the path [`Engine::embed`] + [`Engine::pair`] take too,
+    /// without splitting and re-stacking the two images' features.
     pub fn run(
         &self,
         model: &Model<B>,
@@ -238,11 +239,10 @@ impl<B: EngineBackend> Engine<B> {
         img1: &RgbImage,
         o: &CovisOpts,
     ) -> Result<Covis> {
-        let e = self.embed_many(model, &[img0, img1], o)?;
-        let mut c = self.pair(model, &e[0], &e[1], o)?;
-        for x in &e {
-            c.timings.add_embedding(&x.timings);
-        }
+        let (both, metas, t) = self.embed_stacked(model, &[img0, img1], o)?;
+        let mut c = self.pair_stacked(model, both, [metas[0], metas[1]], o)?;
+        c.timings.add_embedding(&t);
+        c.timings.add_embedding(&t);
         Ok(c)
     }
 
