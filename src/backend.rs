@@ -211,6 +211,19 @@ pub trait Backend {
         let _ = role;
         self.upload(shape, data)
     }
+
+    /// [`Backend::upload_param`] for a parameter the model keeps at full precision where a
+    /// backend's reduced precision leaves the choice to it: the CPU's bf16 keeps the decoder
+    /// f32 through this. By default (the GPU, whose f16 stores every linear and conv weight in
+    /// f16) the same as `upload_param`.
+    fn upload_param_full(
+        &self,
+        shape: &[usize],
+        data: &[f32],
+        role: ParamRole,
+    ) -> Result<Self::Tensor> {
+        self.upload_param(shape, data, role)
+    }
     /// Reads a tensor back (flushes pending work). The model calls this only at the end of a
     /// forward, or for debugging intermediates.
     fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;

@@ -101,8 +101,8 @@ fn forward_subcommand_writes_outputs_and_intermediates() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `bench --model … --json`: stdout is exactly one JSON document (issue 9, defect 2); and no
-/// `error:` line on stderr of a successful run on a headless machine (defect 3).
+/// `bench --model … --json`: stdout is exactly one JSON document; and no `error:` line on
+/// stderr of a successful run on a headless machine.
 #[test]
 fn bench_json_stdout_is_one_document_and_no_error_lines() {
     let exe = env!("CARGO_BIN_EXE_samatcher");

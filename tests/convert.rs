@@ -302,7 +302,7 @@ fn cosine_variant_from_shared_strided_storage() {
 
 /// A checkpoint saved in half precision (every float tensor f16, as `model.half()` +
 /// `torch.save`): converts and loads, the stored (rounded) RoPE frequencies accepted; a real
-/// mismatch of a stored `inv_freq` is refused naming the key and the difference (issue 9, defect 1).
+/// mismatch of a stored `inv_freq` is refused naming the key and the difference.
 #[test]
 fn all_f16_checkpoint_converts_and_loads() {
     use samatcher::cpu::Cpu;
@@ -1086,7 +1086,7 @@ fn converted_model_reproduces_golden_outputs() {
     }
 }
 
-/// Issue 15.9 / 15.6: the total output is capped (a 4-byte storage viewed as a zero-stride
+/// The total output is capped (a 4-byte storage viewed as a zero-stride
 /// 8192×8192 tensor, kept by `--keep-all`, is refused instead of writing 256 MB), and a NaN
 /// weight converts with a warning.
 #[test]

@@ -177,3 +177,47 @@ fn golden_tiny_flash_views_batched() {
 fn golden_tiny_cosine_views_batched() {
     parity("tiny_cosine_seed7", SingleAttn::Cosine, true);
 }
+
+/// `--precision bf16` on the tiny golden model: the bf16 forward against the official fp32
+/// outputs (masks and boxes; max|diff| / max|ref|). The bound is the error of the official
+/// model's own bf16 autocast forward against its fp32 one, measured at the full config
+/// (masks 2.3e-2, boxes 2.8e-3; `docs/NUMERICS.md`); ours keeps norms, softmax, attention and
+/// the decoder in f32, so it must not be worse. Also: the bf16 model's weights are stored in
+/// bf16 (trunk, neck, fuser) and f32 (decoder), and the outputs differ from the f32 run (bf16
+/// is really in force).
+#[test]
+fn golden_tiny_bf16_within_the_official_bf16_error() {
+    for file_name in ["tiny_cosine_seed7", "tiny_flash_seed7"] {
+        let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
+        let cpu = Cpu::new()
+            .with_precision(samatcher::gpu::Precision::Bf16)
+            .unwrap();
+        let model = SamMatcher::load(&cpu, &file, None).expect("load bf16 model");
+        let input = |n: &str| {
+            let t = file.get(n).unwrap().unwrap();
+            CpuTensor::from_vec(&t.shape, t.data).unwrap()
+        };
+        let (img0, img1) = (input("input.img0"), input("input.img1"));
+        let out = model.forward(&cpu, &img0, &img1).expect("bf16 forward");
+        let f32cpu = Cpu::new();
+        let exact = SamMatcher::load(&f32cpu, &file, None)
+            .unwrap()
+            .forward(&f32cpu, &img0, &img1)
+            .unwrap();
+        assert_ne!(
+            out.masks.data(),
+            exact.masks.data(),
+            "{file_name}: the bf16 forward equals the f32 one"
+        );
+        for (name, ours, tol) in [
+            ("output.masks", &out.masks, 2.3e-2),
+            ("output.boxes0", &out.boxes0, 2.8e-3),
+            ("output.boxes1", &out.boxes1, 2.8e-3),
+        ] {
+            let refv = file.get(name).unwrap().unwrap();
+            let e = rel_err(ours.data(), &refv.data);
+            eprintln!("{file_name} bf16: {name} {e:.3e} (bound {tol:e})");
+            assert!(e.is_finite() && e <= tol, "{file_name} bf16: {name} {e:e} > {tol:e}");
+        }
+    }
+}

@@ -265,9 +265,9 @@ fn gpu_matches_cpu_with_fresh_weights() {
 }
 
 /// Every GEMM of the model on the cooperative-matrix kernel (f16 operands, f32 accumulation)
-/// on an adapter that has it: masks and boxes within the f16 bound of issue 10 (max|diff| /
-/// max|ref| ≤ 1e-2) of the official fp32 outputs, on both golden files. Everything else
-/// stays f32 (there is no f16 precision mode yet), so this bounds what f16 GEMM operands cost.
+/// on an adapter that has it: masks and boxes within the f16 bound (max|diff| / max|ref|
+/// ≤ 1e-2) of the official fp32 outputs, on both golden files. Everything else
+/// stays f32 (f32 precision), so this bounds what f16 GEMM operands cost.
 #[test]
 fn golden_with_coop_gemm_within_f16_tolerance() {
     let Some(g) = gpu() else {
@@ -304,7 +304,7 @@ fn golden_with_coop_gemm_within_f16_tolerance() {
 /// f16 precision (linear and conv weights stored as f16, activations and accumulation f32;
 /// the adapter's automatic GEMM choice, and then the coop GEMM forced for every GEMM where the
 /// adapter has cooperative matrices) on
-/// every golden file: masks and boxes within 1e-2 (max|diff| / max|ref|, issue 10) of the
+/// every golden file: masks and boxes within the f16 bound 1e-2 (max|diff| / max|ref|) of the
 /// official fp32 outputs, and the weights take less GPU memory than in f32. An adapter
 /// without SHADER_F16 must refuse f16 precision with an error naming the feature.
 #[test]
@@ -367,7 +367,7 @@ fn golden_f16_precision_within_f16_tolerance() {
 /// Each attention variant forced for the whole model on every golden file, as
 /// `SAMATCHER_ATTN` does: `scalar` and `simt` (f32) within the f32 bound (1e-4, max|diff| /
 /// max|ref|) of the official fp32 outputs; `coop` (f16 Q/K/P/V, f32 softmax and accumulation;
-/// on an adapter with cooperative matrices) within issue 10's f16 bound 1e-2, in f32 precision
+/// on an adapter with cooperative matrices) within the f16 bound 1e-2, in f32 precision
 /// and in f16 precision with the coop GEMM forced as well (the whole matrix path).
 #[test]
 fn golden_with_each_attention_variant() {

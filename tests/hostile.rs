@@ -1,4 +1,4 @@
-//! The hostile-input corpus of issue 15, generated small inside each test (nothing is stored):
+//! The hostile-input corpus, generated small inside each test (nothing is stored):
 //! FIFOs and devices as inputs, pickle bombs, overflowing image headers, batch folder-key
 //! collisions, resume of another pair's or model's folder, two writers on one folder, stale
 //! stages, signals mid-batch, NaN inputs and weights, failing eval pairs, `-o` naming a file,
@@ -24,7 +24,7 @@ fn mkfifo(p: &Path) {
     assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
 }
 
-/// Issue 15.3: a FIFO as model, image or `inspect` path and `/dev/zero` as the model are
+/// A FIFO as model, image or `inspect` path and `/dev/zero` as the model are
 /// refused at once (they used to block in `open()` or hash forever).
 #[cfg(unix)]
 #[test]
@@ -99,7 +99,7 @@ fn fifos_and_devices_never_hang() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 15.1: a 0.2 MB pickle feeding one big list to `OrderedDict` 20000 times (the copies
+/// A pickle bomb: 0.2 MB feeding one big list to `OrderedDict` 20000 times (the copies
 /// are charged against the budget) is refused by the reader and by `inspect` on a checkpoint
 /// holding it (it used to reach 8 GB and abort).
 #[test]
@@ -123,7 +123,7 @@ fn pickle_bomb_is_a_clear_error() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 15.2: a PGM depth map whose dimensions overflow `w*h*bpp` is an error, not a panic.
+/// A PGM depth map whose dimensions overflow `w*h*bpp` is an error, not a panic.
 #[test]
 fn pgm_with_overflowing_dimensions() {
     use samatcher::eval::dataset::{read_depth, read_pgm};
@@ -142,7 +142,7 @@ fn pgm_with_overflowing_dimensions() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 15.10: `-o` naming an existing file is refused before anything is computed.
+/// `-o` naming an existing file is refused before anything is computed.
 #[test]
 fn output_must_be_a_writable_folder() {
     let d = tmp("out");
@@ -269,8 +269,9 @@ impl BatchDir {
     }
 }
 
-/// Issue 15.5: the colliding trio of the old `-<index:06>` scheme; keys unique, stable when a
-/// line is added, every folder holding its own pair; resume refuses a folder of another pair.
+/// Batch folder keys: the trio that collided under the old `-<index:06>` scheme; keys unique,
+/// stable when a line is added, every folder holding its own pair; resume refuses a folder of
+/// another pair.
 #[test]
 fn batch_keys_resume_lock_and_stale_stages() {
     let b = BatchDir::new(
@@ -344,7 +345,7 @@ fn batch_keys_resume_lock_and_stale_stages() {
     std::fs::remove_dir_all(&b.dir).ok();
 }
 
-/// Issue 9.5: SIGTERM / SIGINT mid-batch leave no partial folder, and the rerun resumes with
+/// SIGTERM / SIGINT mid-batch leave no partial folder, and the rerun resumes with
 /// exactly the pairs not done.
 #[cfg(unix)]
 #[test]
@@ -393,7 +394,7 @@ fn interrupted_batch_resumes_exactly() {
     std::fs::remove_dir_all(&b.dir).ok();
 }
 
-/// Issue 15.6: NaN weights are refused at load by `covis` and `forward`; NaN inputs by
+/// NaN weights are refused at load by `covis` and `forward`; NaN inputs by
 /// `forward`; `convert`'s warning is covered in the converter tests.
 #[test]
 fn nan_weights_and_inputs_are_errors() {
@@ -453,7 +454,7 @@ fn nan_weights_and_inputs_are_errors() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 9.4: `eval` with a failing pair (missing image) exits non-zero, lists it in
+/// `eval` with a failing pair (missing image) exits non-zero, lists it in
 /// `eval-failures.txt`, and `metrics.json` writes its pose error as `"inf"` (a NaN as `"NaN"`).
 #[test]
 fn eval_failures_are_reported() {
@@ -619,8 +620,9 @@ fn nan_propagates_on_both_backends() {
     }
 }
 
-/// Issue 9.5, measured once (not a CI test): a 1000-pair batch on the tiny model; the RSS
-/// after the first 50 pairs and at the end are printed, and must agree within 5 %.
+/// A long batch's memory stays flat, measured on demand (not a CI test): a 1000-pair batch on
+/// the tiny model; the RSS after the first 50 pairs and at the end are printed, and must agree
+/// within 5 %.
 /// `SAMATCHER_RSS_CPU=1` runs the CPU backend instead of the GPU.
 #[cfg(target_os = "linux")]
 #[test]
@@ -721,7 +723,7 @@ fn batch_rss_is_flat_1000_pairs() {
     std::fs::remove_dir_all(&b.dir).ok();
 }
 
-/// Issue 15.8: odd values that used to pass silently are refused with a message.
+/// Odd values that used to pass silently are refused with a message.
 #[test]
 fn odd_values_are_refused() {
     use samatcher::eval::dataset::{parse_pair_line, PairFormat};
@@ -773,7 +775,7 @@ fn odd_values_are_refused() {
     }
 }
 
-/// Config sums and magnitudes are checked, never wrapped (issue 15.10: stages
+/// Config sums and magnitudes are checked, never wrapped (stages
 /// `[2^63, 2^63, 1, 1]` used to report "the trunk has only 2 blocks").
 #[test]
 fn config_arithmetic_is_checked() {
@@ -846,7 +848,7 @@ fn covis_args(d: &Path, model: &Path) -> Vec<String> {
         .collect()
 }
 
-/// Issue 15.8: a weight relabelled F32→I32 (same bytes) is refused, naming the key and dtype,
+/// A weight relabelled F32→I32 (same bytes) is refused, naming the key and dtype,
 /// not read as integers; U32 and BOOL are refused by the header parser.
 #[test]
 fn integer_weights_are_refused() {
@@ -875,7 +877,7 @@ fn integer_weights_are_refused() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 15.10: `inspect` and the model loader share one safetensors parser and report the
+/// `inspect` and the model loader share one safetensors parser and report the
 /// same message: a duplicate `__metadata__`, a corrupt header length, an unknown dtype.
 #[test]
 fn inspect_and_loader_agree_on_bad_safetensors() {
@@ -920,7 +922,7 @@ fn inspect_and_loader_agree_on_bad_safetensors() {
     std::fs::remove_dir_all(&d).ok();
 }
 
-/// Issue 15.8: a small JPEG whose frame header claims 9000×9000 cannot hold that image (a
+/// A small JPEG whose frame header claims 9000×9000 cannot hold that image (a
 /// baseline block needs ≥ 2 bits, a progressive one ≥ 1): refused before decoding, naming the
 /// claimed size and the file size. Honest JPEGs of smooth content still decode.
 #[test]
@@ -966,7 +968,7 @@ fn jpeg_claiming_more_than_it_holds() {
     }
 }
 
-/// Issue 15.10: `convert` with the two checkpoints swapped is refused with a message that
+/// `convert` with the two checkpoints swapped is refused with a message that
 /// suggests the swap (rule in `convert::merge::swapped_inputs`); the right order converts.
 #[test]
 fn convert_refuses_swapped_inputs() {

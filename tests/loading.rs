@@ -400,7 +400,7 @@ fn dead_weights_prefix_batching_and_modes() {
     ));
 }
 
-/// Missing test data is a failure, never a skip (issue 9).
+/// Missing test data is a failure, never a skip.
 #[test]
 #[should_panic(expected = "test data missing")]
 fn missing_test_data_is_a_failure() {

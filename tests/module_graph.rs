@@ -1,4 +1,4 @@
-//! The library's top-level modules form a DAG: each imports only modules below it (issue 9).
+//! The library's top-level modules form a DAG: each imports only modules below it.
 //! Edges are the `crate::<module>` paths in non-comment lines of `src/<module>/**.rs`.
 
 use std::collections::{BTreeMap, BTreeSet};

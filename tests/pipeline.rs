@@ -288,7 +288,7 @@ fn decode_matches_the_eval_loader_on_real_png() {
 }
 
 /// A lost device (`wgpu::Device::destroy`) surfaces as a typed error, and a new `Engine` opens and
-/// runs afterwards in the same process (issue 9, defect 5).
+/// runs afterwards in the same process.
 #[test]
 fn lost_device_is_a_typed_error_and_a_new_engine_runs() {
     if gpu().is_none() {

@@ -262,7 +262,7 @@ fn at_least(guided: [f64; 3], base: [f64; 3]) -> bool {
     guided.iter().zip(&base).all(|(g, b)| g >= b)
 }
 
-/// Issue 14's targets on the 10 pairs, Clean mode: the default built-in matcher beats OpenCV SIFT
+/// The matching targets on the 10 pairs, Clean mode: the default built-in matcher beats OpenCV SIFT
 /// + ratio 0.8 (the committed matches, same RANSAC) and GT-oracle guidance is at least as good as
 /// the best unguided built-in matcher at every threshold.
 #[test]

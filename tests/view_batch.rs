@@ -1,4 +1,4 @@
-//! Both views as one batch (issue 11): the trunk and neck run `[view 0 …, view 1 …]` as one
+//! Both views as one batch: the trunk and neck run `[view 0 …, view 1 …]` as one
 //! batch of `2B` where the backend batches views (the GPU; the CPU reference on request), the
 //! fuser and decoder always do. These tests check that the schedules agree with each other, that
 //! a batch of `B > 1` pairs equals its pairs run one by one (no op assumes B = 1), that the

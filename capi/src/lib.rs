@@ -33,7 +33,7 @@ pub enum samatcher_status {
     /// Any other I/O error.
     SAMATCHER_ERR_IO = 4,
     /// The model file or its config is invalid (weights, checkpoint, config), or the model
-    /// option cannot run on the chosen backend (precision "f16" on the CPU backend).
+    /// option cannot run on the chosen backend (precision "f16" on the CPU backend, "bf16" on a GPU).
     SAMATCHER_ERR_MODEL = 5,
     /// An image file could not be decoded.
     SAMATCHER_ERR_IMAGE = 6,
@@ -333,8 +333,10 @@ pub unsafe extern "C" fn samatcher_open(
 
 /// samatcher_open with the model's precision: "f32" (exact official parity), "f16" (linear and
 /// conv weights stored as f16 on the GPU, f32 accumulation; needs an adapter with SHADER_F16:
-/// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend, which runs f32
-/// only), or NULL (the SAMATCHER_PRECISION variable, else "f32"). An unknown string is
+/// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend), "bf16" (the
+/// CPU backend's: trunk, neck and fuser products on bf16 operands with f32 accumulation, half
+/// the weight memory; SAMATCHER_ERR_MODEL on a GPU device), or NULL (the SAMATCHER_PRECISION
+/// variable, else "f32"). An unknown string is
 /// SAMATCHER_ERR_ARGUMENT. samatcher_model_precision tells which one a model runs in.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_open_with(
@@ -403,12 +405,13 @@ pub unsafe extern "C" fn samatcher_model_backend(m: *const samatcher_model) -> *
     }
 }
 
-/// "f32" or "f16": the precision the model runs in (a static string), NULL when m is NULL.
+/// "f32", "f16" or "bf16": the precision the model runs in (a static string), NULL when m is NULL.
 #[no_mangle]
 pub unsafe extern "C" fn samatcher_model_precision(m: *const samatcher_model) -> *const c_char {
     match m.as_ref().map(|m| m.session.precision()) {
         Some(Precision::F16) => c"f16".as_ptr(),
         Some(Precision::F32) => c"f32".as_ptr(),
+        Some(Precision::Bf16) => c"bf16".as_ptr(),
         None => std::ptr::null(),
     }
 }

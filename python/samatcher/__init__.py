@@ -150,9 +150,10 @@ class Model:
     lavapipe only when named), "gpu" (the best adapter of any kind), "gpu:INDEX",
     "gpu:NAME" (see adapters()) or "cpu".
     precision: None (the SAMATCHER_PRECISION variable, else "f32"), "f32" (exact official
-    parity) or "f16" (linear and conv weights stored as f16 on the GPU, f32 accumulation; needs
-    an adapter with SHADER_F16, RuntimeError otherwise; the CPU backend runs f32 only:
-    ValueError).
+    parity), "f16" (linear and conv weights stored as f16 on the GPU, f32 accumulation; needs
+    an adapter with SHADER_F16, RuntimeError otherwise; ValueError on the CPU backend) or
+    "bf16" (the CPU backend's: trunk, neck and fuser products on bf16 operands with f32
+    accumulation, half the weight memory; ValueError on a GPU device).
     """
 
     def __init__(self, path, config=None, device="auto", precision=None):
@@ -180,7 +181,7 @@ class Model:
 
     @property
     def precision(self):
-        """"f32" or "f16": the precision the model runs in."""
+        """"f32", "f16" or "bf16": the precision the model runs in."""
         return self._m.precision
 
     @property

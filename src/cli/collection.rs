@@ -107,7 +107,7 @@ pub fn run_embed(a: &EmbedArgs) -> Result<()> {
         .as_ref()
         .map(crate::model::Config::from_json_file)
         .transpose()?;
-    if super::wants_cpu(a.cpu, &a.adapter)? {
+    if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
         let e = Engine::cpu_with(a.precision.precision)?;
         let m = e.load_model(&a.model, cfg)?;
         embed_with(&e, &m, a, &names, shard)

@@ -152,7 +152,7 @@ fn print_result(c: &Covis) {
 pub fn run_covis(a: &CovisArgs) -> Result<()> {
     // `-o` is checked before the adapter, the model or any image is touched.
     a.out.prepare()?;
-    if super::wants_cpu(a.cpu, &a.adapter)? {
+    if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
         covis_with(&Engine::cpu_with(a.precision.precision)?, a)
     } else {
         let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
@@ -473,7 +473,7 @@ const DEMO1: &[u8] = include_bytes!("../../examples/images/slambook_3.png");
 
 /// `samatcher demo` entry point.
 pub fn run_demo(a: &DemoArgs) -> Result<()> {
-    if super::wants_cpu(a.cpu, &a.adapter)? {
+    if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
         demo_with(Engine::cpu_with(a.precision.precision)?, a)
     } else {
         let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;

@@ -56,6 +56,16 @@ pub struct AdapterArgs {
 /// ([`crate::gpu::device::auto_pick`]: a real GPU adapter, else the CPU backend). The choice
 /// and its reason are printed on stderr.
 pub fn wants_cpu(cpu_flag: bool, adapter: &AdapterArgs) -> Result<bool> {
+    wants_cpu_for(cpu_flag, adapter, None)
+}
+
+/// [`wants_cpu`] for a command that runs the model in `precision` (`None`:
+/// `SAMATCHER_PRECISION`): auto picks the CPU backend for bf16, which only it runs.
+pub fn wants_cpu_for(
+    cpu_flag: bool,
+    adapter: &AdapterArgs,
+    precision: Option<Precision>,
+) -> Result<bool> {
     if cpu_flag && adapter.gpu {
         return Err(crate::Error::Input(
             "--gpu and --cpu contradict each other: pass one of them".into(),
@@ -66,7 +76,7 @@ pub fn wants_cpu(cpu_flag: bool, adapter: &AdapterArgs) -> Result<bool> {
     } else if adapter.gpu {
         (false, "--gpu".to_string())
     } else {
-        let p = crate::gpu::device::auto_pick(&adapter.choice())?;
+        let p = crate::gpu::device::auto_pick(&gpu_choice(adapter, precision))?;
         (!p.gpu(), format!("auto: {}", p.reason))
     };
     eprintln!(
@@ -90,9 +100,10 @@ impl AdapterArgs {
 /// `--precision` of the commands that run the model.
 #[derive(Debug, Args, Clone, Default)]
 pub struct PrecisionArgs {
-    /// Model precision: f32 (exact official parity) or f16 (linear and conv weights stored as
-    /// f16, activations and accumulation f32; GPU only, needs SHADER_F16). Default:
-    /// `SAMATCHER_PRECISION`, else f32.
+    /// Model precision: f32 (exact official parity), f16 (GPU only, needs SHADER_F16: linear
+    /// and conv weights stored as f16, activations and accumulation f32) or bf16 (CPU backend
+    /// only: trunk, neck and fuser products on bf16 operands, f32 accumulation, half the weight
+    /// memory). Default: `SAMATCHER_PRECISION`, else f32.
     #[arg(long, value_parser = parse_precision)]
     pub precision: Option<Precision>,
 }
@@ -112,7 +123,7 @@ impl PrecisionArgs {
         Gpu::new(&self.choice(adapter))
     }
 
-    /// Checks that the CPU backend can run this precision (f32 only).
+    /// Checks that the CPU backend can run this precision (f32, bf16).
     pub fn check_cpu(&self) -> Result<()> {
         Precision::resolve(self.precision)?.check_cpu()
     }
@@ -146,7 +157,7 @@ pub struct ModelArgs {
     /// Feed the model BGR (what the official DISK / LoFTR pipelines do).
     #[arg(long = "model-bgr")]
     pub model_bgr: bool,
-    /// The model's precision: f32 or f16 (GPU only; see `covis --precision`).
+    /// The model's precision: f32, f16 (GPU only) or bf16 (CPU only; see `covis --precision`).
     #[arg(long = "precision", requires = "model", value_parser = parse_precision)]
     pub precision: Option<Precision>,
 }
@@ -167,7 +178,7 @@ impl ModelArgs {
             bgr: self.model_bgr,
             ..Default::default()
         };
-        Ok(Some(if wants_cpu(self.model_cpu, adapter)? {
+        Ok(Some(if wants_cpu_for(self.model_cpu, adapter, self.precision)? {
             let e = Engine::cpu_with(self.precision)?;
             let m = e.load_model(path, cfg)?;
             Box::new(ModelSource::new(e, m, opts))

@@ -156,7 +156,7 @@ pub fn run(a: &PairsArgs) -> Result<()> {
             .as_ref()
             .map(crate::model::Config::from_json_file)
             .transpose()?;
-        if super::wants_cpu(a.cpu, &a.adapter)? {
+        if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
             let e = Engine::cpu_with(a.precision.precision)?;
             let m = e.load_model(model, cfg)?;
             score_model(&e, &m, a, &cands)?

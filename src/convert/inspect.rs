@@ -382,7 +382,7 @@ mod tests {
         assert!(text.len() < 1000, "{} bytes listed", text.len());
     }
 
-    /// Issue 15.1: a list of a million references to one `None` (DUP) is listed up to
+    /// A list of a million references to one `None` (DUP) is listed up to
     /// [`MAX_LISTED`] entries and summarised, never expanded in memory.
     #[test]
     fn walk_is_bounded_by_the_listing() {

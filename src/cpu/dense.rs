@@ -52,42 +52,94 @@ pub(super) fn linear_with(
     let mut shape = x.shape.clone();
     *shape.last_mut().unwrap_or(&mut 0) = n;
     let m = numel(&x.shape[..x.shape.len() - 1]);
+    if let Some(wb) = w.bf16_weight() {
+        let y = super::bf16::linear(
+            x.data(),
+            (m, n, k),
+            wb,
+            b.map(|b| b.data()),
+            act,
+            residual.map(|r| r.data()),
+            fast,
+        )?;
+        return Ok(CpuTensor::new(shape, y));
+    }
     let _ = fast;
     #[cfg(target_arch = "x86_64")]
-    if fast && sgemm::available() {
-        let tmp;
-        let pb = match w.packed_weight() {
-            Some(p) => p.view(),
+    let packed;
+    let wt = match () {
+        #[cfg(target_arch = "x86_64")]
+        () if fast && sgemm::available() => match w.packed_weight() {
+            Some(p) => Weight::Packed(p.view()),
             None => {
-                tmp = PackedB::pack_weight(w.data(), n, k)?;
-                tmp.view()
+                packed = PackedB::pack_weight(w.data(), n, k)?;
+                Weight::Packed(packed.view())
             }
-        };
-        // The GEMM writes every element (no accumulation): a pooled buffer will do.
-        let mut out = super::out_buf(m * n);
-        let epi = Epilogue {
-            bias: b.map_or(Bias::None, |b| Bias::Col(b.data())),
-            act,
-            residual: residual.map(|r| (r.data(), n)),
-            ..Epilogue::default()
-        };
-        let top = rayon::current_thread_index().is_none();
-        sgemm::sgemm(m, n, k, Mat::rm(x.data(), k), pb, &mut out, n, epi, top)?;
-        return Ok(CpuTensor::new(shape, out));
-    }
-    let bias = b.map(|b| b.data());
-    // Without an activation, bias and residual go into the GEMM's initial accumulator; with one,
-    // only the bias does and the activation (then the residual) follows in one pass.
-    let fuse_res = act == Act::None && residual.is_some();
-    let mut out = match residual {
-        Some(r) if fuse_res => r.data().to_vec(),
-        _ => vec![0f32; m * n],
+        },
+        () => Weight::Plain(w.data()),
     };
-    match (bias, fuse_res) {
-        (Some(bias), false) => par_rows(&mut out, n, |_, dst| dst.copy_from_slice(bias)),
-        (Some(bias), true) => par_rows(&mut out, n, |_, dst| {
-            dst.iter_mut().zip(bias).for_each(|(o, &b)| *o += b)
-        }),
+    // Every element is written (no accumulation into stale values): a pooled buffer will do.
+    let mut out = super::out_buf(m * n);
+    linear_rows(
+        x.data(),
+        (m, n, k),
+        wt,
+        b.map(|b| b.data()),
+        act,
+        residual.map(|r| r.data()),
+        &mut out,
+    )?;
+    Ok(CpuTensor::new(shape, out))
+}
+
+/// The `(N, K)` weight of one linear as a GEMM operand: plain row-major values (the portable
+/// path, the `gemm` crate) or the AVX-512 GEMM's packed panels.
+#[derive(Clone, Copy)]
+pub(super) enum Weight<'a> {
+    Plain(&'a [f32]),
+    #[cfg(target_arch = "x86_64")]
+    Packed(sgemm::PackedRef<'a>),
+}
+
+/// `out (m×n) = act(x (m×k) · Wᵀ + bias) + residual`, every element written. Packed weights
+/// run on the AVX-512 GEMM with the epilogue fused; plain ones on the portable path: without an
+/// activation, bias and residual go into the GEMM's initial accumulator; with one, only the
+/// bias does and the activation (then the residual) follows in one pass.
+pub(super) fn linear_rows(
+    xd: &[f32],
+    (m, n, k): (usize, usize, usize),
+    w: Weight<'_>,
+    bias: Option<&[f32]>,
+    act: Act,
+    residual: Option<&[f32]>,
+    out: &mut [f32],
+) -> Result<()> {
+    let wd = match w {
+        #[cfg(target_arch = "x86_64")]
+        Weight::Packed(pb) => {
+            let epi = Epilogue {
+                bias: bias.map_or(Bias::None, Bias::Col),
+                act,
+                residual: residual.map(|r| (r, n)),
+                ..Epilogue::default()
+            };
+            let top = rayon::current_thread_index().is_none();
+            return sgemm::sgemm(m, n, k, Mat::rm(xd, k), pb, out, n, epi, top);
+        }
+        Weight::Plain(wd) => wd,
+    };
+    let fuse_res = act == Act::None && residual.is_some();
+    match (bias, residual) {
+        (Some(bias), Some(r)) if fuse_res => {
+            par_rows(out, n, |i, dst| {
+                let r = &r[i * n..(i + 1) * n];
+                dst.iter_mut()
+                    .zip(r.iter().zip(bias))
+                    .for_each(|(o, (&r, &b))| *o = r + b)
+            })
+        }
+        (None, Some(r)) if fuse_res => out.copy_from_slice(&r[..m * n]),
+        (Some(bias), _) => par_rows(out, n, |_, dst| dst.copy_from_slice(bias)),
         (None, _) => {}
     }
     let accumulate = bias.is_some() || fuse_res;
@@ -95,21 +147,17 @@ pub(super) fn linear_with(
         m,
         n,
         k,
-        Mat::rm(x.data(), k),
-        Mat::rm_t(w.data(), k),
-        &mut out,
+        Mat::rm(xd, k),
+        Mat::rm_t(wd, k),
+        out,
         n,
         1.0,
         accumulate,
         par(),
     )?;
-    let res = if fuse_res {
-        None
-    } else {
-        residual.map(|r| r.data())
-    };
+    let res = if fuse_res { None } else { residual };
     if res.is_some() || act != Act::None {
-        par_rows(&mut out, n, |row, dst| {
+        par_rows(out, n, |row, dst| {
             let r = res.map(|r| &r[row * n..(row + 1) * n]);
             if act != Act::None {
                 for v in dst.iter_mut() {
@@ -123,7 +171,7 @@ pub(super) fn linear_with(
             }
         });
     }
-    Ok(CpuTensor::new(shape, out))
+    Ok(())
 }
 
 /// A grouped `linear` (`w (G, N, K)`): group `g`'s rows of `x`, its weight, bias row and
@@ -249,6 +297,9 @@ pub(super) fn conv2d(
         pad,
         None,
     )?;
+    if let Some(wb) = w.bf16_weight() {
+        return super::bf16::conv2d(x, w, wb, b, stride, pad);
+    }
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (co, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
     let oh = (h + 2 * pad - kh) / stride + 1;

@@ -25,8 +25,10 @@ use crate::backend::{
 };
 use crate::ensure_shape;
 use crate::error::Result;
+use crate::gpu::Precision;
 
 pub(crate) mod attention;
+pub(crate) mod bf16;
 mod dense;
 pub(crate) mod gemm;
 mod resample;
@@ -55,6 +57,8 @@ struct Store {
     plain: OnceLock<Vec<f32>>,
     #[cfg(target_arch = "x86_64")]
     packed: Option<sgemm::PackedB>,
+    /// A linear or convolution weight stored in bfloat16 (`--precision bf16`, [`bf16`]).
+    bf16: Option<Vec<u16>>,
 }
 
 /// Large freed output buffers, kept for the next op's output: a fresh multi-MiB allocation is a
@@ -63,10 +67,10 @@ struct Store {
 /// [`POOL_MIN`] floats go back here when their last tensor handle drops; the pool holds at most
 /// [`POOL_CAP`] floats (oldest dropped first), so the peak RSS grows by at most that much.
 static POOL: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
-const POOL_MIN: usize = 1 << 20;
+pub(crate) const POOL_MIN: usize = 1 << 20;
 const POOL_CAP: usize = 96 << 20;
 
-fn pool_put(v: Vec<f32>) {
+pub(crate) fn pool_put(v: Vec<f32>) {
     let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
     pool.push(v);
     let mut total: usize = pool.iter().map(|v| v.capacity()).sum();
@@ -116,16 +120,19 @@ impl Store {
             plain: OnceLock::from(data),
             #[cfg(target_arch = "x86_64")]
             packed: None,
+            bf16: None,
         }
     }
     fn get(&self) -> &[f32] {
-        self.plain.get_or_init(|| {
-            #[cfg(target_arch = "x86_64")]
-            if let Some(p) = &self.packed {
-                return p.unpack_weight();
-            }
-            Vec::new()
-        })
+        self.plain.get_or_init(|| self.unpack().unwrap_or_default())
+    }
+    /// The plain values of a packed or bf16 store.
+    fn unpack(&self) -> Option<Vec<f32>> {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(p) = &self.packed {
+            return Some(p.unpack_weight());
+        }
+        self.bf16.as_ref().map(|h| h.iter().map(|&h| bf16::widen(h)).collect())
     }
 }
 
@@ -165,14 +172,7 @@ impl CpuTensor {
             #[allow(unused_mut)]
             Ok(mut s) => match s.plain.take() {
                 Some(v) => v,
-                #[cfg(target_arch = "x86_64")]
-                None => s
-                    .packed
-                    .take()
-                    .map(|p| p.unpack_weight())
-                    .unwrap_or_default(),
-                #[cfg(not(target_arch = "x86_64"))]
-                None => Vec::new(),
+                None => s.unpack().unwrap_or_default(),
             },
             Err(a) => a.get().to_vec(),
         }
@@ -184,6 +184,13 @@ impl CpuTensor {
     pub(crate) fn packed_weight(&self) -> Option<&sgemm::PackedB> {
         let p = self.data.packed.as_ref()?;
         (self.shape.len() == 2 && self.shape[0] == p.n && self.shape[1] == p.k).then_some(p)
+    }
+
+    /// The bf16 values of a weight stored in bf16, when the shape still matches (a reshaped
+    /// handle has other dimensions: it reads the widened plain values).
+    pub(crate) fn bf16_weight(&self) -> Option<&[u16]> {
+        let h = self.data.bf16.as_deref()?;
+        (h.len() == numel(&self.shape) && matches!(self.shape.len(), 2 | 4)).then_some(h)
     }
 
     /// Whether the plain values have been materialised (tests: a packed weight is not
@@ -206,11 +213,36 @@ pub struct Cpu {
     marks: Mutex<Vec<(String, Instant)>>,
     /// [`Backend::batch_views`]: `false` unless [`Cpu::with_view_batching`] sets it.
     batch_views: bool,
+    /// f32 (the reference) or bf16 ([`bf16`]); set by [`Cpu::with_precision`].
+    precision: Precision,
 }
 
 impl Cpu {
     pub fn new() -> Self {
         Cpu::default()
+    }
+
+    /// The backend in `precision`: f32 (the reference, the default) or bf16 (linear and
+    /// convolution weights uploaded with [`Backend::upload_param`] are stored in bf16 and
+    /// their products take bf16 operands; see [`bf16`]). f16 is a GPU mode: an error.
+    pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
+        precision.check_cpu()?;
+        self.precision = precision;
+        Ok(self)
+    }
+
+    /// The precision in force.
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Which instructions run the bf16 products on this CPU (`info`, `bench`).
+    pub fn bf16_path() -> &'static str {
+        #[cfg(target_arch = "x86_64")]
+        if sgemm::available() {
+            return "bf16 operands widened to f32 for the AVX-512 f32 GEMM (no AVX512_BF16 kernel yet)";
+        }
+        "bf16 operands widened to f32 for the portable f32 GEMM (gemm crate)"
     }
 
     /// `y + residual` as the unfused composition computes it (the convolutions' residual).
@@ -401,7 +433,10 @@ impl Backend for Cpu {
     type Tensor = CpuTensor;
 
     fn name(&self) -> String {
-        format!("cpu (reference, {} threads)", rayon::current_num_threads())
+        match self.precision {
+            Precision::Bf16 => format!("cpu (bf16, {} threads)", rayon::current_num_threads()),
+            _ => format!("cpu (reference, {} threads)", rayon::current_num_threads()),
+        }
     }
 
     // ---- data movement ------------------------------------------------------------------------
@@ -412,6 +447,33 @@ impl Backend for Cpu {
     }
 
     fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<CpuTensor> {
+        let reduced = matches!(
+            (role, shape.len()),
+            (ParamRole::LinearWeight, 2) | (ParamRole::ConvWeight, 4)
+        );
+        if self.precision == Precision::Bf16 && reduced {
+            crate::shape::upload(shape, data.len())?;
+            let h = bf16::pack(shape, data)?;
+            return Ok(CpuTensor {
+                shape: shape.to_vec(),
+                data: Arc::new(Store {
+                    plain: OnceLock::new(),
+                    #[cfg(target_arch = "x86_64")]
+                    packed: None,
+                    bf16: Some(h),
+                }),
+            });
+        }
+        self.upload_param_full(shape, data, role)
+    }
+
+    /// The f32 storage whatever the precision (bf16 keeps these parameters f32).
+    fn upload_param_full(
+        &self,
+        shape: &[usize],
+        data: &[f32],
+        role: ParamRole,
+    ) -> Result<CpuTensor> {
         crate::shape::upload(shape, data.len())?;
         #[cfg(target_arch = "x86_64")]
         if role == ParamRole::LinearWeight && shape.len() == 2 && sgemm::available() {
@@ -421,6 +483,7 @@ impl Backend for Cpu {
                 data: Arc::new(Store {
                     plain: OnceLock::new(),
                     packed: Some(packed),
+                    bf16: None,
                 }),
             });
         }

@@ -74,6 +74,38 @@ pub fn open_regular(path: &Path) -> Result<(File, u64)> {
     Ok((f, md.len()))
 }
 
+/// Fills `buf` from `file` at byte `offset` (a positioned read: the file's cursor is not
+/// used, so shared handles may read concurrently); a file that ends early is an error.
+pub fn read_exact_at(file: &File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileExt;
+        file.read_exact_at(buf, offset)
+    }
+    #[cfg(windows)]
+    {
+        use std::os::windows::fs::FileExt;
+        let (mut done, mut buf) = (0u64, buf);
+        while !buf.is_empty() {
+            match file.seek_read(buf, offset + done) {
+                Ok(0) => {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::UnexpectedEof,
+                        "the file ends early",
+                    ))
+                }
+                Ok(n) => {
+                    done += n as u64;
+                    buf = &mut buf[n..];
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Reads a whole regular file, at most `max` bytes (an error names the limit), never more than
 /// the size it had when opened.
 pub fn read_bounded(path: &Path, max: u64, what: &str) -> Result<Vec<u8>> {

@@ -26,39 +26,55 @@ pub struct AdapterChoice {
     pub precision: Option<Precision>,
 }
 
-/// The precision the model runs in on the GPU (`--precision`, `SAMATCHER_PRECISION`).
+/// The precision the model runs in (`--precision`, `SAMATCHER_PRECISION`): one name through
+/// every entry point (CLI, C ABI, Python). Each backend runs the precisions it implements and
+/// refuses the others with a message naming the one that does; nothing falls back silently.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
-    /// Everything f32: exact official parity (the default).
+    /// Everything f32: exact official parity (the default, both backends).
     #[default]
     F32,
-    /// Linear and conv weights stored as f16 (converted once at load), read by the GEMM and
-    /// conv kernels with f32 accumulation; activations stay f32. Needs `SHADER_F16`; the coop
-    /// GEMM serves the linear layers where the adapter has cooperative matrices.
+    /// GPU: linear and conv weights stored as f16 (converted once at load), read by the GEMM
+    /// and conv kernels with f32 accumulation; activations stay f32. Needs `SHADER_F16`; the
+    /// coop GEMM serves the linear layers where the adapter has cooperative matrices.
     F16,
+    /// CPU: the linear and convolution layers of the trunk, neck and fuser take bfloat16
+    /// operands (weights rounded once at load and stored as bf16, half the memory;
+    /// activations rounded to bf16 as each product reads them) with f32 accumulation; norms,
+    /// softmax, attention, RoPE, elementwise ops and the whole decoder stay f32
+    /// (`docs/NUMERICS.md`).
+    Bf16,
 }
 
 impl Precision {
-    pub const ALL: [(&'static str, Precision); 2] =
-        [("f32", Precision::F32), ("f16", Precision::F16)];
+    pub const ALL: [(&'static str, Precision); 3] = [
+        ("f32", Precision::F32),
+        ("f16", Precision::F16),
+        ("bf16", Precision::Bf16),
+    ];
 
     /// The name as `--precision` spells it.
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::F16 => "f16",
+            Precision::Bf16 => "bf16",
         }
     }
 
-    /// `f32` or `f16` (case-insensitive); anything else is an error naming `what`.
+    /// `f32`, `f16` or `bf16` (case-insensitive); anything else is an error naming `what`.
     pub fn parse_for(s: &str, what: &str) -> Result<Self> {
         Self::ALL
             .iter()
             .find(|(n, _)| n.eq_ignore_ascii_case(s.trim()))
             .map(|&(_, v)| v)
             .ok_or_else(|| {
-                Error::Config(format!("unknown precision `{s}` ({what}; valid: f32, f16)"))
+                let valid: Vec<&str> = Self::ALL.iter().map(|(n, _)| *n).collect();
+                Error::Config(format!(
+                    "unknown precision `{s}` ({what}; valid: {})",
+                    valid.join(", ")
+                ))
             })
     }
 
@@ -82,25 +98,33 @@ impl Precision {
         }
     }
 
-    /// The check of the CPU backend: it is the f32 reference, so f16 is an error.
+    /// Whether the CPU backend runs this precision (f32, bf16).
+    pub fn on_cpu(self) -> bool {
+        matches!(self, Precision::F32 | Precision::Bf16)
+    }
+
+    /// The check of the CPU backend: f32 (the reference) and bf16; f16 is an error.
     pub fn check_cpu(self) -> Result<()> {
         match self {
-            Precision::F32 => Ok(()),
+            Precision::F32 | Precision::Bf16 => Ok(()),
             Precision::F16 => Err(Error::Config(
-                "precision f16 is a GPU mode: the CPU reference runs f32 (use --precision f32, or a GPU backend)"
+                "precision f16 is a GPU mode: the CPU reference runs f32, and the CPU backend also bf16 (use --precision f32 or bf16, or a GPU backend)"
                     .into(),
             )),
         }
     }
 
-    /// The check of a device: f16 needs `SHADER_F16`.
+    /// The check of a device: f16 needs `SHADER_F16`; bf16 is a CPU mode.
     pub fn check_device(self, adapter: &str, shader_f16: bool) -> Result<()> {
-        if self == Precision::F16 && !shader_f16 {
-            return Err(Error::Device(format!(
+        match self {
+            Precision::F16 if !shader_f16 => Err(Error::Device(format!(
                 "precision f16 needs the SHADER_F16 feature, which adapter `{adapter}` lacks (use --precision f32)"
-            )));
+            ))),
+            Precision::Bf16 => Err(Error::Config(format!(
+                "precision bf16 runs on the CPU backend only (--cpu); the GPU backend (adapter `{adapter}`) runs f32 or f16"
+            ))),
+            _ => Ok(()),
         }
-        Ok(())
     }
 }
 
@@ -442,6 +466,13 @@ pub fn auto_pick(choice: &AdapterChoice) -> Result<AutoPick> {
             reason: format!("asked for by name ({n})"),
         });
     }
+    if Precision::resolve(choice.precision)? == Precision::Bf16 {
+        return Ok(AutoPick {
+            backend: "cpu",
+            adapter: None,
+            reason: "precision bf16 runs on the CPU backend".into(),
+        });
+    }
     let adapters = candidates(choice)?;
     let list: Vec<(wgpu::DeviceType, AdapterSummary)> = adapters
         .iter()
@@ -615,6 +646,10 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     let gemm_override = choice.gemm.as_deref().map(GemmChoice::parse).transpose()?;
     let attn_override = choice.attn.as_deref().map(AttnChoice::parse).transpose()?;
     let precision = Precision::resolve(choice.precision)?;
+    if precision == Precision::Bf16 {
+        // Refused before any adapter is enumerated (see `check_device`).
+        precision.check_device(choice.adapter.as_deref().unwrap_or("any"), true)?;
+    }
     let adapters = candidates(choice)?;
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(
@@ -908,7 +943,7 @@ mod tests {
         assert_eq!(Precision::parse("F32").unwrap(), Precision::F32);
         assert_eq!(Precision::default(), Precision::F32);
         let e = Precision::parse("fp8").unwrap_err().to_string();
-        assert!(e.contains("fp8") && e.contains("f32, f16"), "{e}");
+        assert!(e.contains("fp8") && e.contains("f32, f16, bf16"), "{e}");
         let e = Precision::parse_for("half", "SAMATCHER_PRECISION")
             .unwrap_err()
             .to_string();
@@ -920,7 +955,15 @@ mod tests {
         // The CPU reference runs f32 only.
         assert!(Precision::F32.check_cpu().is_ok());
         let e = Precision::F16.check_cpu().unwrap_err().to_string();
-        assert!(e.contains("CPU reference runs f32"), "{e}");
+        assert!(e.contains("CPU reference runs f32") && e.contains("bf16"), "{e}");
+        assert!(Precision::Bf16.check_cpu().is_ok());
+        assert_eq!(Precision::parse("BF16").unwrap(), Precision::Bf16);
+        // bf16 on a GPU is refused, naming the backend that runs it.
+        let e = Precision::Bf16
+            .check_device("gpu0", true)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bf16") && e.contains("CPU backend") && e.contains("gpu0"), "{e}");
         // f16 without SHADER_F16 names the missing feature.
         assert!(Precision::F16.check_device("x", true).is_ok());
         assert!(Precision::F32.check_device("x", false).is_ok());

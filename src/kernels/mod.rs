@@ -331,7 +331,8 @@ impl Backend for Gpu {
     fn upload_param(&self, shape: &[usize], data: &[f32], role: ParamRole) -> Result<GpuTensor> {
         let weight_dtype = match self.precision() {
             Precision::F16 => DType::F16,
-            Precision::F32 => DType::F32,
+            // bf16 is a CPU mode: a device never opens in it (`Precision::check_device`).
+            Precision::F32 | Precision::Bf16 => DType::F32,
         };
         match role {
             ParamRole::ConvWeight if conv::stores_packed(shape, weight_dtype) => {

@@ -3,7 +3,7 @@
 use super::config::{consts, Config};
 use super::schema::PE_MATRIX;
 use super::weights::{HostTensor, Taker};
-use super::{up, up_as, Conv, Lin, Norm, Output, Rec};
+use super::{up, up_host, Conv, Lin, Norm, Output, Rec};
 use crate::backend::{
     Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, ParamRole, TensorLike, Unary,
 };
@@ -140,8 +140,10 @@ fn stacked_lin<B: Backend>(be: &B, tk: &Taker<'_>, names: &[String]) -> Result<L
     let (rows, k, w, b) = gather_lins(tk, names)?;
     let rows: usize = rows.iter().sum();
     Ok(Lin {
-        w: up_as(
+        w: up_host(
             be,
+            tk,
+            &names.join(", "),
             HostTensor::new(vec![rows, k], w),
             ParamRole::LinearWeight,
         )?,
@@ -160,8 +162,10 @@ fn grouped_lin<B: Backend>(be: &B, tk: &Taker<'_>, names: &[String]) -> Result<L
     }
     let g = rows.len();
     Ok(Lin {
-        w: up_as(
+        w: up_host(
             be,
+            tk,
+            &names.join(", "),
             HostTensor::new(vec![g, n, k], w),
             ParamRole::LinearWeight,
         )?,

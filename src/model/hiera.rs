@@ -2,7 +2,7 @@
 
 use super::config::{consts, Config, HieraBlockSpec};
 use super::weights::{HostTensor, Taker};
-use super::{up, up_as, Lin, Norm, Rec, Views};
+use super::{up, up_w, Lin, Norm, Rec, Views};
 use crate::backend::{
     Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, ParamRole, TensorLike, WinGrid,
     WindowAttn,
@@ -76,9 +76,10 @@ impl<B: Backend> Trunk<B> {
             });
         }
         Ok(Trunk {
-            patch_w: up_as(
+            patch_w: up_w(
                 be,
-                tk.get(&format!("{p}.patch_embed.proj.weight"))?,
+                tk,
+                &format!("{p}.patch_embed.proj.weight"),
                 ParamRole::ConvWeight,
             )?,
             patch_b: up(be, tk.get(&format!("{p}.patch_embed.proj.bias"))?)?,

@@ -52,7 +52,7 @@ pub(crate) struct Lin<B: Backend> {
 impl<B: Backend> Lin<B> {
     pub fn load(be: &B, tk: &weights::Taker<'_>, p: &str) -> Result<Self> {
         Ok(Lin {
-            w: up_as(be, tk.get(&format!("{p}.weight"))?, ParamRole::LinearWeight)?,
+            w: up_w(be, tk, &format!("{p}.weight"), ParamRole::LinearWeight)?,
             b: Some(up(be, tk.get(&format!("{p}.bias"))?)?),
         })
     }
@@ -128,10 +128,41 @@ impl<B: Backend> Conv<B> {
     }
     fn load_as(be: &B, tk: &weights::Taker<'_>, p: &str, role: ParamRole) -> Result<Self> {
         Ok(Conv {
-            w: up_as(be, tk.get(&format!("{p}.weight"))?, role)?,
+            w: up_w(be, tk, &format!("{p}.weight"), role)?,
             b: up(be, tk.get(&format!("{p}.bias"))?)?,
         })
     }
+}
+
+/// Weight `name` of the file, uploaded for `role` ([`up_host`]).
+pub(crate) fn up_w<B: Backend>(
+    be: &B,
+    tk: &weights::Taker<'_>,
+    name: &str,
+    role: ParamRole,
+) -> Result<B::Tensor> {
+    up_host(be, tk, name, tk.get(name)?, role)
+}
+
+/// A weight (`name`: its key, or the keys it was gathered from, for messages) uploaded for
+/// `role`: at the backend's precision, or at full precision while the taker says so (the
+/// decoder under the CPU's bf16).
+pub(crate) fn up_host<B: Backend>(
+    be: &B,
+    tk: &weights::Taker<'_>,
+    name: &str,
+    h: HostTensor,
+    role: ParamRole,
+) -> Result<B::Tensor> {
+    let r = if tk.full_precision() {
+        be.upload_param_full(&h.shape, &h.data, role)
+    } else {
+        be.upload_param(&h.shape, &h.data, role)
+    };
+    r.map_err(|e| match e {
+        Error::Weights(m) => Error::Weights(format!("`{name}`: {m}")),
+        e => e,
+    })
 }
 
 pub(crate) fn up<B: Backend>(be: &B, h: HostTensor) -> Result<B::Tensor> {
@@ -276,7 +307,11 @@ impl<B: Backend> SamMatcher<B> {
         let trunk = hiera::Trunk::load(be, &cfg, &tk)?;
         let neck = neck::Neck::load(be, &tk)?;
         let fuser = fuser::Fuser::load(be, &cfg, &tk, &single_attn)?;
+        // The decoder (< 3 % of a pair's work; the masks come straight out of it) stays f32
+        // under the CPU's bf16.
+        tk.set_full_precision(true);
         let decoder = decoder::Decoder::load(be, &cfg, &tk)?;
+        tk.set_full_precision(false);
         let m = SamMatcher {
             cfg,
             single_attn,

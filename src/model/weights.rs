@@ -41,32 +41,47 @@ struct Entry {
     end: usize,
 }
 
-/// An opened safetensors file: raw bytes plus an index (the header parsed by the product's one
-/// safetensors parser, [`crate::tensorio::stfile`]); tensors are converted to f32 on access.
-/// Model parameters and buffers must be float ([`check`]); other tensors of any dtype are read.
+/// An opened safetensors file: an index (the header parsed by the product's one safetensors
+/// parser, [`crate::tensorio::stfile`]) over the tensor data, which stays where it is (in the
+/// file, read tensor by tensor on access, or in memory for [`WeightFile::from_bytes`]):
+/// loading a model never holds the file's bytes beside the model's own copy. Tensors are
+/// converted to f32 on access. Model parameters and buffers must be float ([`check`]); other
+/// tensors of any dtype are read.
 pub struct WeightFile {
     label: String,
-    bytes: Vec<u8>,
+    source: Source,
     entries: BTreeMap<String, Entry>,
     metadata: HashMap<String, String>,
 }
 
+/// Where a [`WeightFile`]'s tensor data lives.
+enum Source {
+    Bytes(Vec<u8>),
+    File(std::fs::File),
+}
+
 impl WeightFile {
-    /// Reads a safetensors file.
+    /// Opens a safetensors file: reads and checks its header; tensor data is read on access.
     pub fn open(path: impl AsRef<Path>) -> Result<WeightFile> {
         let p = path.as_ref();
-        let bytes = crate::fsutil::read_bounded(p, u64::MAX, "model file")?;
-        WeightFile::from_bytes(bytes, &p.display().to_string())
+        let (header, file) = stfile::SafetensorsFile::open(p)?.into_parts();
+        Ok(Self::index(
+            header,
+            Source::File(file),
+            &p.display().to_string(),
+        ))
     }
 
     /// Parses safetensors bytes (`label` names the source in error messages).
     pub fn from_bytes(bytes: Vec<u8>, label: &str) -> Result<WeightFile> {
-        let ckpt = |msg: String| Error::Checkpoint {
+        let header = stfile::parse_bytes(&bytes).map_err(|msg| Error::Checkpoint {
             path: label.to_string(),
-            msg,
-        };
-        let header = stfile::parse_bytes(&bytes)
-            .map_err(|e| ckpt(format!("not a valid safetensors file: {e}")))?;
+            msg: format!("not a valid safetensors file: {msg}"),
+        })?;
+        Ok(Self::index(header, Source::Bytes(bytes), label))
+    }
+
+    fn index(header: stfile::StHeader, source: Source, label: &str) -> WeightFile {
         let base = header.data_start as usize;
         let mut entries = BTreeMap::new();
         for t in header.tensors {
@@ -99,12 +114,12 @@ impl WeightFile {
                 .map(|(k, v)| (k.strip_prefix(p).map(str::to_string).unwrap_or(k), v))
                 .collect();
         }
-        Ok(WeightFile {
+        WeightFile {
             label: label.to_string(),
-            bytes,
+            source,
             entries,
             metadata,
-        })
+        }
     }
 
     /// Builds an in-memory file from f32 tensors (tests, tools).
@@ -165,7 +180,19 @@ impl WeightFile {
         let Some(e) = self.entries.get(name) else {
             return Ok(None);
         };
-        let data = to_f32_vec(&self.bytes[e.start..e.end], e.dtype);
+        let data = match &self.source {
+            Source::Bytes(b) => to_f32_vec(&b[e.start..e.end], e.dtype),
+            Source::File(f) => {
+                let mut raw = vec![0u8; e.end - e.start];
+                crate::fsutil::read_exact_at(f, &mut raw, e.start as u64).map_err(|err| {
+                    Error::Checkpoint {
+                        path: self.label.clone(),
+                        msg: format!("tensor `{name}`: cannot read its bytes: {err}"),
+                    }
+                })?;
+                to_f32_vec(&raw, e.dtype)
+            }
+        };
         Ok(Some(HostTensor::new(e.shape.clone(), data)))
     }
 
@@ -372,11 +399,27 @@ pub(crate) fn problems(file: &WeightFile, keys: &[KeySpec]) -> Problems {
 pub(crate) struct Taker<'a> {
     pub file: &'a WeightFile,
     pub ok: BTreeSet<String>,
+    /// Weights taken now stay at full precision under a reduced one that leaves the choice to
+    /// the model ([`crate::backend::Backend::upload_param_full`]): set while the decoder loads.
+    full: std::cell::Cell<bool>,
 }
 
 impl<'a> Taker<'a> {
     pub fn new(file: &'a WeightFile, ok: BTreeSet<String>) -> Self {
-        Taker { file, ok }
+        Taker {
+            file,
+            ok,
+            full: std::cell::Cell::new(false),
+        }
+    }
+
+    /// See [`Taker::full`].
+    pub fn set_full_precision(&self, on: bool) {
+        self.full.set(on);
+    }
+
+    pub fn full_precision(&self) -> bool {
+        self.full.get()
     }
 
     pub fn has(&self, name: &str) -> bool {

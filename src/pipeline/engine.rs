@@ -61,7 +61,7 @@ impl EngineBackend for Cpu {
         "cpu"
     }
     fn precision_name(&self) -> &'static str {
-        Precision::F32.name()
+        self.precision().name()
     }
 }
 
@@ -181,13 +181,13 @@ impl Engine<Cpu> {
         Engine { be: Cpu::new() }
     }
 
-    /// The CPU reference backend for `precision` (`None`: `SAMATCHER_PRECISION`, else f32):
-    /// it runs f32 only, so f16 is an error. The thread pool is sized by `SAMATCHER_THREADS`
+    /// The CPU backend for `precision` (`None`: `SAMATCHER_PRECISION`, else f32): f32 (the
+    /// reference) or bf16; f16 is an error. The thread pool is sized by `SAMATCHER_THREADS`
     /// if it is set ([`crate::cpu::init_threads`]).
     pub fn cpu_with(precision: Option<Precision>) -> Result<Self> {
-        Precision::resolve(precision)?.check_cpu()?;
+        let be = Cpu::new().with_precision(Precision::resolve(precision)?)?;
         crate::cpu::init_threads(None)?;
-        Ok(Self::cpu())
+        Ok(Engine { be })
     }
 }
 

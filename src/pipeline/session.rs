@@ -102,7 +102,12 @@ impl Session {
             Device::Auto => {
                 // The rule the command line's default follows too (`gpu::device::auto_pick`):
                 // a real GPU, else the CPU backend; a CPU adapter only when named.
-                let pick = crate::gpu::device::auto_pick(&AdapterChoice::from_env())?;
+                // bf16 only runs on the CPU backend: auto picks it.
+                let choice = AdapterChoice {
+                    precision,
+                    ..AdapterChoice::from_env()
+                };
+                let pick = crate::gpu::device::auto_pick(&choice)?;
                 log::info!("device auto: {} ({})", pick.backend, pick.reason);
                 if pick.gpu() {
                     let e = gpu(None)?;
@@ -129,11 +134,11 @@ impl Session {
         }
     }
 
-    /// The precision the model runs in (the CPU backend: always f32).
+    /// The precision the model runs in.
     pub fn precision(&self) -> Precision {
         match &self.inner {
             Inner::Gpu(e, _) => e.be.precision(),
-            Inner::Cpu(..) => Precision::F32,
+            Inner::Cpu(e, _) => e.be.precision(),
         }
     }
 

@@ -251,7 +251,7 @@ impl SafetensorsFile {
     pub fn open(path: &Path) -> Result<Self> {
         let cerr = |msg: String| Error::Checkpoint {
             path: path.display().to_string(),
-            msg,
+            msg: format!("not a valid safetensors file: {msg}"),
         };
         let (mut file, len) = crate::fsutil::open_regular(path)?;
         let mut b = [0u8; 8];
@@ -267,6 +267,11 @@ impl SafetensorsFile {
             header,
             file,
         })
+    }
+
+    /// The parsed header and the open file (positioned anywhere; read with positioned reads).
+    pub fn into_parts(self) -> (StHeader, File) {
+        (self.header, self.file)
     }
 
     /// The raw little-endian bytes of tensor `name`.
