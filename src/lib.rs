@@ -15,6 +15,7 @@ pub mod gpu;
 pub mod guide;
 pub mod kernels;
 pub mod model;
+pub mod numerics;
 pub mod pipeline;
 pub mod rope;
 pub mod shape;

@@ -12,6 +12,7 @@ use crate::cpu::Cpu;
 use crate::error::Result;
 use crate::gpu::device::{AttnChoice, GemmChoice};
 use crate::gpu::{Gpu, GpuTensor};
+use crate::numerics::{rel_err, Norm};
 
 /// How to draw an input.
 #[derive(Clone, Debug)]
@@ -333,7 +334,7 @@ pub struct Case {
     pub label: String,
     pub op: Op,
     pub inputs: Vec<Input>,
-    /// Bound on ‖gpu − cpu‖₂ / ‖cpu‖₂.
+    /// Bound on ‖gpu − cpu‖₂ / ‖cpu‖₂ ([`crate::numerics::rel_err`] in [`Norm::L2`]).
     pub tol: f64,
     /// A GEMM variant forced for this case (`None`: the adapter's automatic choice). A forced
     /// variant the adapter (or the shape) cannot run is reported `not supported here`.
@@ -589,26 +590,6 @@ pub fn attn_head_dim(op: &Op) -> Option<usize> {
     }
 }
 
-/// ‖a − b‖₂ / ‖b‖₂ (absolute when ‖b‖ = 0); `None` when `a` has a non-finite value where `b`
-/// is finite, or the lengths differ.
-pub fn rel_err(gpu: &[f32], cpu: &[f32]) -> Option<f64> {
-    if gpu.len() != cpu.len() {
-        return None;
-    }
-    let (mut d, mut r) = (0f64, 0f64);
-    for (&g, &c) in gpu.iter().zip(cpu) {
-        if !g.is_finite() && c.is_finite() {
-            return None;
-        }
-        if !c.is_finite() {
-            continue;
-        }
-        d += (g as f64 - c as f64).powi(2);
-        r += (c as f64).powi(2);
-    }
-    Some(if r > 0.0 { (d / r).sqrt() } else { d.sqrt() })
-}
-
 /// Runs one case on both backends.
 pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
     let mk = |rel: f64, pass: bool, ms: f64, note: String| Outcome {
@@ -742,9 +723,9 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         };
         let mut worst = 0f64;
         for (g, e) in gv.iter().zip(&ev) {
-            match rel_err(g, e) {
-                Some(x) => worst = worst.max(x),
-                None => return Ok(Some((f64::NAN, tol))),
+            match rel_err(g, e, Norm::L2) {
+                x if x.is_finite() => worst = worst.max(x),
+                _ => return Ok(Some((f64::NAN, tol))),
             }
         }
         Ok(Some((worst, tol)))
@@ -758,9 +739,9 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             };
             let mut worst = 0f64;
             for (g, cc) in gv.iter().zip(&cv) {
-                match rel_err(g, cc) {
-                    Some(e) => worst = worst.max(e),
-                    None => {
+                match rel_err(g, cc, Norm::L2) {
+                    e if e.is_finite() => worst = worst.max(e),
+                    _ => {
                         return mk(
                             f64::NAN,
                             false,

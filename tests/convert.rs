@@ -1075,7 +1075,7 @@ fn converted_model_reproduces_golden_outputs() {
             ("output.boxes1", &o.boxes1),
         ] {
             let want = golden.get(n).unwrap().unwrap();
-            let e = support::max_rel_err(&be.download(t).unwrap(), &want.data);
+            let e = samatcher::numerics::max_rel_err(&be.download(t).unwrap(), &want.data);
             println!("{}: {n} {e:.2e}", be.name());
             assert!(e <= 1e-4, "{}: {n} off by {e:.2e}", be.name());
         }

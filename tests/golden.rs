@@ -7,7 +7,8 @@ mod support;
 
 use std::collections::BTreeMap;
 
-use support::{golden_file, max_rel_err as rel_err};
+use samatcher::numerics::max_rel_err as rel_err;
+use support::golden_file;
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};

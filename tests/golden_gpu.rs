@@ -6,7 +6,8 @@ mod support;
 
 use std::collections::BTreeMap;
 
-use support::{golden_file, gpu_or_skip as gpu, max_rel_err as rel_err};
+use samatcher::numerics::max_rel_err as rel_err;
+use support::{golden_file, gpu_or_skip as gpu};
 
 use samatcher::backend::{Backend, MaskPost, TensorLike};
 use samatcher::cpu::Cpu;

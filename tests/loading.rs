@@ -7,6 +7,7 @@ use std::path::Path;
 use samatcher::backend::{Backend, MaskSelect, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
 use samatcher::model::{Config, HostTensor, SamMatcher, WeightFile};
+use samatcher::numerics::max_rel_err as max_rel;
 use samatcher::Error;
 
 mod support;
@@ -274,17 +275,6 @@ fn weights_without_config_metadata_are_recognised_by_their_shapes() {
 fn tensor(f: &WeightFile, n: &str) -> CpuTensor {
     let t = f.get(n).unwrap().unwrap();
     CpuTensor::from_vec(&t.shape, t.data).unwrap()
-}
-
-fn max_rel(a: &[f32], b: &[f32]) -> f64 {
-    let m = b
-        .iter()
-        .fold(0f64, |m, &v| m.max((v as f64).abs()))
-        .max(1e-30);
-    a.iter()
-        .zip(b)
-        .fold(0f64, |x, (&p, &q)| x.max((p as f64 - q as f64).abs()))
-        / m
 }
 
 #[test]

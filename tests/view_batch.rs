@@ -7,7 +7,8 @@
 
 mod support;
 
-use support::{golden_file, gpu_or_skip, max_rel_err as rel_err};
+use samatcher::numerics::max_rel_err as rel_err;
+use support::{golden_file, gpu_or_skip};
 
 use samatcher::backend::Backend;
 use samatcher::cpu::Cpu;

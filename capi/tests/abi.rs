@@ -7,6 +7,7 @@ mod common;
 
 use samatcher_capi::samatcher_status::*;
 use samatcher_capi::*;
+use samatcher::numerics::max_rel_err as max_rel;
 use std::ffi::{CStr, CString};
 use std::ptr::{null, null_mut};
 
@@ -44,20 +45,6 @@ fn precision_of(m: *const samatcher_model) -> String {
         .to_str()
         .unwrap()
         .to_string()
-}
-
-fn max_rel(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    let m = b.iter().fold(0f64, |m, &x| m.max(x.abs() as f64));
-    let d = a
-        .iter()
-        .zip(b)
-        .fold(0f64, |m, (&x, &y)| m.max((x as f64 - y as f64).abs()));
-    if d.is_nan() {
-        f64::INFINITY
-    } else {
-        d / m.max(1e-30)
-    }
 }
 
 fn read_st(p: &std::path::Path) -> std::collections::HashMap<String, (Vec<usize>, Vec<f32>)> {

@@ -785,7 +785,8 @@ fn bench_model(
             say!(a.json, "    {n:<10} {:>10.2} ms", sec * 1e3);
         }
         let cm = cpu.download(&o.masks)?;
-        let e = validate::rel_err(&gpu_masks, &cm).unwrap_or(f64::NAN);
+        let e = crate::numerics::rel_err(&gpu_masks, &cm, crate::numerics::Norm::L2);
+        let e = if e.is_finite() { e } else { f64::NAN };
         say!(
             a.json,
             "  GPU vs CPU masks: rel. error {e:.2e} ({} values)",

@@ -4,6 +4,7 @@
 use super::resample::{cubic_weights, taps};
 use super::*;
 use crate::backend::{AttnScale, Rope};
+use crate::numerics::{rel_err, Norm};
 use crate::Error;
 
 fn t(shape: &[usize], data: Vec<f32>) -> CpuTensor {
@@ -893,7 +894,7 @@ fn attention_f32_long_rows_against_f64() {
                 &spec,
             )
             .unwrap();
-        let (mut num, mut den) = (0f64, 0f64);
+        let (mut got_rows, mut want_rows) = (Vec::new(), Vec::new());
         let rows: Vec<usize> = (0..nq).step_by((nq / 24).max(1)).chain([nq - 1]).collect();
         for h in 0..heads {
             for &i in &rows {
@@ -922,14 +923,14 @@ fn attention_f32_long_rows_against_f64() {
                     let o: f64 = (0..nk)
                         .map(|j| l[j] / sum * kv[j * 2 * w + w + h * d + c] as f64)
                         .sum();
-                    let got = y.data()[i * w + h * d + c] as f64;
+                    let got = y.data()[i * w + h * d + c];
                     assert!(got.is_finite(), "h{h} i{i} c{c}: {got}");
-                    num += (got - o) * (got - o);
-                    den += o * o;
+                    got_rows.push(got);
+                    want_rows.push(o);
                 }
             }
         }
-        let rel = (num / den).sqrt();
+        let rel = rel_err(&got_rows, &want_rows, Norm::L2);
         println!("nq {nq} nk {nk} heads {heads} d {d} mask {masked}: rel. error {rel:.2e}");
         assert!(rel < 1e-5, "relative error {rel:e} (tolerance 1e-5)");
     }
@@ -1099,23 +1100,13 @@ fn naive_epilogue(
     out
 }
 
-/// `‖got − want‖ / ‖want‖` over an `m × n` block of `got` with row stride `ldc`; NaN if any
-/// value is not finite (so NaN never passes a `<=` check).
+/// [`crate::numerics::rel_err`] (L2) over an `m × n` block of `got` with row stride `ldc`.
 #[cfg(target_arch = "x86_64")]
-fn rel_err(got: &[f32], ldc: usize, want: &[f64], m: usize, n: usize) -> f64 {
-    let (mut num, mut den) = (0f64, 0f64);
-    for i in 0..m {
-        for j in 0..n {
-            let g = got[i * ldc + j] as f64;
-            if !g.is_finite() {
-                return f64::NAN;
-            }
-            let w = want[i * n + j];
-            num += (g - w) * (g - w);
-            den += w * w;
-        }
-    }
-    (num / den.max(1e-300)).sqrt()
+fn block_rel_err(got: &[f32], ldc: usize, want: &[f64], m: usize, n: usize) -> f64 {
+    let block: Vec<f32> = (0..m)
+        .flat_map(|i| got[i * ldc..i * ldc + n].iter().copied())
+        .collect();
+    rel_err(&block, want, Norm::L2)
 }
 
 /// The AVX-512 GEMM against an f64 triple loop: odd sizes (edges in every direction, `k` across
@@ -1206,7 +1197,7 @@ fn sgemm_avx512_against_f64_all_epilogues() {
                                 with_res.then_some(res.as_slice()),
                                 ldc,
                             );
-                            let err = rel_err(&c, ldc, &want, m, n);
+                            let err = block_rel_err(&c, ldc, &want, m, n);
                             assert!(
                                 err <= TOL,
                                 "m={m} n={n} k={k} act={act:?} res={with_res} acc={accumulate} alpha={alpha}: rel err {err:e} (seed {seed})"
@@ -1304,19 +1295,7 @@ fn linear_fast_and_portable_paths_against_f64() {
                 ] {
                     let y =
                         super::dense::linear_with(&x, weight, Some(&b), act, res, fast).unwrap();
-                    let err = {
-                        let (mut num, mut den) = (0f64, 0f64);
-                        for (g, w) in y.data().iter().zip(&want) {
-                            let g = *g as f64;
-                            num += if g.is_finite() {
-                                (g - w) * (g - w)
-                            } else {
-                                f64::NAN
-                            };
-                            den += w * w;
-                        }
-                        (num / den.max(1e-300)).sqrt()
-                    };
+                    let err = rel_err(y.data(), &want, Norm::L2);
                     assert!(
                         err <= 1e-5,
                         "{label} m={m} k={k} n={n} {act:?}: rel err {err:e} (seed {seed})"
@@ -1440,24 +1419,17 @@ fn layer_norm_vectorised_against_f64() {
             .unwrap()
             .data(),
         );
-        let (mut num, mut den) = (0f64, 0f64);
+        let mut want = Vec::with_capacity(rows * c);
         for r in 0..rows {
             let row = &xv[r * c..(r + 1) * c];
             let mean = row.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
             let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
             let inv = 1.0 / (var + 1e-6).sqrt();
             for i in 0..c {
-                let w = (row[i] as f64 - mean) * inv * gv[i] as f64 + bv[i] as f64;
-                let g = y[r * c + i] as f64;
-                num += if g.is_finite() {
-                    (g - w).powi(2)
-                } else {
-                    f64::NAN
-                };
-                den += w * w;
+                want.push((row[i] as f64 - mean) * inv * gv[i] as f64 + bv[i] as f64);
             }
         }
-        let err = (num / den.max(1e-300)).sqrt();
+        let err = rel_err(&y, &want, Norm::L2);
         assert!(err <= 2e-6, "c={c}: rel err {err:e} (seed {seed})");
     }
 }
@@ -1657,18 +1629,7 @@ fn window_attention_row_maps_match_the_explicit_composition() {
         assert_eq!(got.shape(), want.shape(), "case {ci}");
         let (a, r) = (got.data(), want.data());
         let mx = r.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let err = a
-            .iter()
-            .zip(r)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, |m, e| {
-                if e.is_nan() || m.is_nan() {
-                    f32::NAN
-                } else {
-                    m.max(e)
-                }
-            })
-            / mx;
+        let err = rel_err(a, r, Norm::Max);
         println!("case {ci}: max rel err {err:e}");
         assert!(
             mx > 0.0 && err <= 1e-6,

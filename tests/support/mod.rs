@@ -497,27 +497,6 @@ pub fn gpu_or_skip() -> Option<samatcher::gpu::Gpu> {
     }
 }
 
-/// The golden files' metric: max|ours − ref| / max|ref| (max|diff| when ref is all zero; NaN → ∞).
-pub fn max_rel_err(ours: &[f32], refv: &[f32]) -> f64 {
-    let max_ref = refv.iter().fold(0f64, |m, &v| m.max((v as f64).abs()));
-    let max_diff = ours.iter().zip(refv).fold(0f64, |m, (&a, &b)| {
-        let d = (a as f64 - b as f64).abs();
-        if d.is_nan() {
-            f64::INFINITY
-        } else {
-            m.max(d)
-        }
-    });
-    if ours.len() != refv.len() {
-        return f64::INFINITY;
-    }
-    if max_ref == 0.0 {
-        max_diff
-    } else {
-        max_diff / max_ref
-    }
-}
-
 /// Whether this adapter runs the cooperative-matrix GEMM; `None` with the reason printed when
 /// it does not. Under `SAMATCHER_EXPECT_COOP=1` (set by `scripts/test.sh` for its mesa-coop
 /// pass) an adapter without it fails the test instead of skipping.
