@@ -35,7 +35,7 @@ fn main() {
                 "{:<12} {:<58} {:>10.3} {:>9.2} {:>9.2} {:>12}",
                 r.kernel, r.label, r.median_ms, r.gflops, r.gbps, r.bytes
             ),
-            Err(e) => println!("{:<12} {:<58} error: {e}", c.kernel, c.label),
+            Err(e) => println!("{:<12} {:<58} error: {e}", c.kernel(), c.label),
         }
     }
 }

@@ -7,7 +7,7 @@ mod support;
 use samatcher::cpu::Cpu;
 use samatcher::gpu::device::{AttnChoice, GemmChoice};
 use samatcher::gpu::{AdapterChoice, Gpu};
-use samatcher::validate::{cases, forced, random_cases, run_case, Case};
+use samatcher::validate::{cases, forced, random_cases, run_case, Case, Family};
 use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
@@ -124,22 +124,12 @@ fn split_under_small_binding_limit() {
         shape: s.to_vec(),
         dist: Dist::Uniform(-1.0, 1.0),
     };
-    let c = |k: &'static str, l: &str, op: Op, inputs: Vec<Input>| Case {
-        kernel: k,
+    let c = |l: &str, op: Op, inputs: Vec<Input>| Case {
         label: l.into(),
-        op,
-        inputs,
-        tol: 1e-5,
-        gemm: None,
-        attn: None,
-        f16_emulated_tol: None,
-        f16_weight: false,
-        dense_weight: false,
-        tiled_copy: None,
+        ..case(op, inputs)
     };
     let list = vec![
         c(
-            "gemm",
             "linear 5000x64·96 gelu +res",
             Op::Linear {
                 act: Act::Gelu,
@@ -149,7 +139,6 @@ fn split_under_small_binding_limit() {
             vec![u(&[5000, 64]), u(&[96, 64]), u(&[96]), u(&[5000, 96])],
         ),
         c(
-            "gemm",
             "matmul 60x33x17·17x21",
             Op::Matmul {
                 trans_b: false,
@@ -157,44 +146,29 @@ fn split_under_small_binding_limit() {
             },
             vec![u(&[60, 33, 17]), u(&[60, 17, 21])],
         ),
+        c("gelu 300001", Op::Unary(Unary::Gelu), vec![u(&[300001])]),
         c(
-            "elementwise",
-            "gelu 300001",
-            Op::Unary(Unary::Gelu),
-            vec![u(&[300001])],
-        ),
-        c(
-            "binary",
             "add same 300001",
             Op::Binary(BinOp::Add),
             vec![u(&[300001]), u(&[300001])],
         ),
         c(
-            "binary",
             "add bcast 1000x333 + 333",
             Op::Binary(BinOp::Add),
             vec![u(&[1000, 333]), u(&[333])],
         ),
+        c("softmax 300x1031", Op::Softmax, vec![u(&[300, 1031])]),
         c(
-            "elementwise",
-            "softmax 300x1031",
-            Op::Softmax,
-            vec![u(&[300, 1031])],
-        ),
-        c(
-            "norm",
             "layer_norm 5000x100",
             Op::LayerNorm(1e-6),
             vec![u(&[5000, 100]), u(&[100]), u(&[100])],
         ),
         c(
-            "norm",
             "layer_norm2d 9x16x30x30",
             Op::LayerNorm2d(1e-6, Act::Gelu),
             vec![u(&[9, 16, 30, 30]), u(&[16]), u(&[16])],
         ),
         c(
-            "conv",
             "conv2d 6x8x40x40 k3",
             Op::Conv2d {
                 stride: 1,
@@ -205,7 +179,6 @@ fn split_under_small_binding_limit() {
             vec![u(&[6, 8, 40, 40]), u(&[8, 8, 3, 3]), u(&[8])],
         ),
         c(
-            "conv",
             "convT 6x16x20x20",
             Op::ConvT2x2 {
                 bias: true,
@@ -214,7 +187,6 @@ fn split_under_small_binding_limit() {
             vec![u(&[6, 16, 20, 20]), u(&[16, 8, 2, 2]), u(&[8])],
         ),
         c(
-            "resize",
             "bilinear 40x50x50→60x60",
             Op::Resize {
                 oh: 60,
@@ -226,7 +198,6 @@ fn split_under_small_binding_limit() {
             vec![u(&[40, 50, 50])],
         ),
         c(
-            "resize",
             "upsample_mask 8x64x64",
             Op::UpsampleMask {
                 s: 256,
@@ -239,13 +210,11 @@ fn split_under_small_binding_limit() {
             vec![u(&[8, 64, 64])],
         ),
         c(
-            "layout",
             "window_partition 8x30x30x24 ws8",
             Op::WindowPartition { ws: 8, shift: 0 },
             vec![u(&[8, 30, 30, 24])],
         ),
         c(
-            "layout",
             "window_unpartition 72x64x24",
             Op::WindowUnpartition {
                 b: 8,
@@ -257,19 +226,16 @@ fn split_under_small_binding_limit() {
             vec![u(&[72, 64, 24])],
         ),
         c(
-            "layout",
             "maxpool 8x40x40x24",
             Op::MaxPool2x2,
             vec![u(&[8, 40, 40, 24])],
         ),
         c(
-            "layout",
             "permute 8x64x30x30 →NHWC",
             Op::Permute(vec![0, 2, 3, 1]),
             vec![u(&[8, 64, 30, 30])],
         ),
         c(
-            "layout",
             "narrow 8x300x100 axis2",
             Op::Narrow {
                 axis: 2,
@@ -279,7 +245,6 @@ fn split_under_small_binding_limit() {
             vec![u(&[8, 300, 100])],
         ),
         Case {
-            kernel: "attention",
             label: "64 windows N64 h2 d24 cos rope mask(4)".into(),
             op: Op::Attention {
                 heads: 2,
@@ -311,6 +276,7 @@ fn split_under_small_binding_limit() {
             f16_weight: false,
             dense_weight: false,
             tiled_copy: None,
+            automatic_only: false,
         },
         // Windowed attention: whole batch items per chunk (the mask index continues across
         // chunks), and grids beyond one binding: bands of window rows (right padding with a
@@ -439,7 +405,7 @@ fn every_gemm_variant_matches_cpu() {
         assert_eq!(g.gemm_choice(), Some(v));
         let mut list: Vec<Case> = random_cases(s)
             .into_iter()
-            .filter(|c| c.kernel == "gemm" && c.gemm.is_none() && !c.f16_weight)
+            .filter(|c| c.family() == Family::Gemm && c.gemm.is_none() && !c.f16_weight)
             .collect();
         if v == GemmChoice::Coop {
             list = list.iter().map(|c| forced(c, v)).collect();
@@ -502,7 +468,7 @@ fn every_attention_variant_matches_cpu() {
         }
         let mut list: Vec<Case> = random_cases(s)
             .into_iter()
-            .filter(|c| c.kernel == "attention" && c.attn.is_none())
+            .filter(|c| c.family() == Family::Attention && c.attn.is_none())
             .collect();
         // Packed small windows (4×4 and 5×5 tokens, padded, shifted, masked), q-pool.
         use samatcher::validate::win_case;
@@ -612,13 +578,13 @@ fn both_conv_variants_match_cpu() {
         let g = Gpu::new(&choice).expect("adapter opened above");
         let mut list: Vec<Case> = cases(false)
             .into_iter()
-            .filter(|c| c.kernel == "conv")
+            .filter(|c| c.family() == Family::Conv)
             .collect();
         for k in 0..4 {
             list.extend(
                 random_cases(s.wrapping_add(k))
                     .into_iter()
-                    .filter(|c| c.kernel == "conv"),
+                    .filter(|c| c.family() == Family::Conv),
             );
         }
         println!("conv variant {v}: seed {s}");

@@ -422,7 +422,7 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
                 say!(
                     a.json,
                     "{:<12} {:<58} not supported here ({why})",
-                    c.kernel,
+                    c.kernel(),
                     c.label
                 );
                 continue;

@@ -1,0 +1,661 @@
+//! The ops under test: their static parameters, how each runs on a backend, its kernel family
+//! and its label (from the parameters and the input shapes).
+
+use super::Input;
+use crate::backend::*;
+use crate::error::Result;
+
+/// An op with its static parameters; inputs come separately.
+#[derive(Clone, Debug)]
+pub enum Op {
+    Linear {
+        act: Act,
+        bias: bool,
+        residual: bool,
+    },
+    Matmul {
+        trans_b: bool,
+        alpha: f32,
+    },
+    /// `linear(layer_norm(x, γ, β, eps), w, …)` (`Backend::layer_norm_linear`). Inputs: x,
+    /// weight [, bias] [, residual], γ, β (the weight stays input 1, as in `Linear`).
+    LayerNormLinear {
+        eps: f32,
+        act: Act,
+        bias: bool,
+        residual: bool,
+    },
+    Unary(Unary),
+    Binary(BinOp),
+    Affine(f32, f32),
+    Softmax,
+    LayerNorm(f32),
+    LayerNorm2d(f32, Act),
+    /// Inputs: x, weight [, bias] [, residual].
+    Conv2d {
+        stride: usize,
+        pad: usize,
+        bias: bool,
+        residual: bool,
+    },
+    /// Inputs: x, weight [, bias] [, residual].
+    ConvT2x2 {
+        bias: bool,
+        residual: bool,
+    },
+    Resize {
+        oh: usize,
+        ow: usize,
+        mode: Interp,
+    },
+    UpsampleMask {
+        s: usize,
+        ch: usize,
+        cw: usize,
+        oh: usize,
+        ow: usize,
+        post: MaskPost,
+    },
+    MaxPool2x2,
+    WindowPartition {
+        ws: usize,
+        shift: usize,
+    },
+    WindowUnpartition {
+        b: usize,
+        h: usize,
+        w: usize,
+        ws: usize,
+        shift: usize,
+    },
+    Permute(Vec<usize>),
+    Narrow {
+        axis: usize,
+        start: usize,
+        len: usize,
+    },
+    Concat {
+        axis: usize,
+    },
+    /// `times` copies of the one input concatenated along axis 0 (a broadcast copy on the GPU).
+    Repeat {
+        times: usize,
+    },
+    /// Inputs: qkv packed `(G, N, 3·h·d)` [, logit_scale (h)] [, mask (nW, N, N)].
+    Attention {
+        heads: usize,
+        dh: usize,
+        cosine: bool,
+        rope: Option<Rope>,
+        mask: bool,
+        scale: f32,
+    },
+    /// Windowed attention on un-partitioned grids (`Backend::window_attention`). Inputs:
+    /// qkv packed `(B, kv.h, kv.w, 3·h·d)` (with `q_pool`, q is its 2×2 max-pool on the grid
+    /// `q`) [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d)].
+    WindowAttention {
+        heads: usize,
+        dh: usize,
+        cosine: bool,
+        rope: Option<Rope>,
+        mask: bool,
+        batch: usize,
+        q: WinGrid,
+        kv: WinGrid,
+        shift: usize,
+        pad: bool,
+        q_pool: bool,
+    },
+    /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`; `rope`: 1-D RoPE (base 10000) at
+    /// the query and key indices.
+    CrossAttention {
+        heads: usize,
+        dh: usize,
+        rope: bool,
+    },
+    Select(MaskSelect),
+}
+
+/// The optional bias and residual inputs that follow inputs 0 and 1.
+fn bias_residual<T>(x: &[T], bias: bool, residual: bool) -> (Option<&T>, Option<&T>) {
+    let b = bias.then(|| &x[2]);
+    let r = residual.then(|| &x[2 + bias as usize]);
+    (b, r)
+}
+
+impl Op {
+    /// The kernel family this op belongs to.
+    pub fn family(&self) -> Family {
+        match self {
+            Op::Linear { .. } | Op::Matmul { .. } | Op::LayerNormLinear { .. } => Family::Gemm,
+            Op::Unary(_) | Op::Affine(..) | Op::Softmax => Family::Elementwise,
+            Op::Binary(_) => Family::Binary,
+            Op::LayerNorm(_) | Op::LayerNorm2d(..) => Family::Norm,
+            Op::Conv2d { .. } | Op::ConvT2x2 { .. } => Family::Conv,
+            Op::Resize { .. } | Op::UpsampleMask { .. } => Family::Resize,
+            Op::MaxPool2x2
+            | Op::WindowPartition { .. }
+            | Op::WindowUnpartition { .. }
+            | Op::Permute(_)
+            | Op::Narrow { .. }
+            | Op::Concat { .. }
+            | Op::Repeat { .. } => Family::Layout,
+            Op::Attention { .. } | Op::WindowAttention { .. } | Op::CrossAttention { .. } => {
+                Family::Attention
+            }
+            Op::Select(_) => Family::Select,
+        }
+    }
+
+    /// The case label of this op on `inputs`: the op, its parameters and the input shapes.
+    pub fn label(&self, inputs: &[Input]) -> String {
+        let sh = |j: usize| dims(&inputs[j].shape);
+        let last = |j: usize| inputs[j].shape.last().copied().unwrap_or(1);
+        let extras = |bias: bool, residual: bool| {
+            format!(
+                "{}{}",
+                if bias { " +b" } else { "" },
+                if residual { " +res" } else { "" }
+            )
+        };
+        match self {
+            Op::Linear {
+                act,
+                bias,
+                residual,
+            }
+            | Op::LayerNormLinear {
+                act,
+                bias,
+                residual,
+                ..
+            } => {
+                let w = &inputs[1].shape;
+                format!(
+                    "{}{}linear {}·{}{}{}",
+                    if matches!(self, Op::LayerNormLinear { .. }) {
+                        "ln+"
+                    } else {
+                        ""
+                    },
+                    if w.len() == 3 { "grouped " } else { "" },
+                    sh(0),
+                    w[w.len() - 2],
+                    act_name(*act),
+                    extras(*bias, *residual)
+                )
+            }
+            Op::Matmul { trans_b, alpha } => format!(
+                "matmul {}·{}{}{}",
+                sh(0),
+                sh(1),
+                if *trans_b { "ᵀ" } else { "" },
+                if *alpha != 1.0 {
+                    format!(" α{alpha}")
+                } else {
+                    String::new()
+                }
+            ),
+            Op::Unary(u) => format!("{} {}", format!("{u:?}").to_lowercase(), sh(0)),
+            Op::Binary(o) => {
+                let sym = match o {
+                    BinOp::Add => "+",
+                    BinOp::Sub => "-",
+                    BinOp::Mul => "·",
+                };
+                let name = format!("{o:?}").to_lowercase();
+                format!("{name} {} {sym} {}", sh(0), sh(1))
+            }
+            Op::Affine(s, b) => format!("affine {} ·{s} {b:+}", sh(0)),
+            Op::Softmax => format!("softmax {}", sh(0)),
+            Op::LayerNorm(eps) => format!("layer_norm {} eps{eps:e}", sh(0)),
+            Op::LayerNorm2d(eps, act) => {
+                format!("layer_norm2d {}{} eps{eps:e}", sh(0), act_name(*act))
+            }
+            Op::Conv2d {
+                stride,
+                pad,
+                bias,
+                residual,
+            } => {
+                let w = &inputs[1].shape;
+                format!(
+                    "conv2d {}x{} s{stride} p{pad} {}→{}{}",
+                    w[2],
+                    w[3],
+                    sh(0),
+                    w[0],
+                    extras(*bias, *residual)
+                )
+            }
+            Op::ConvT2x2 { bias, residual } => format!(
+                "convT2x2 {}→{}{}",
+                sh(0),
+                inputs[1].shape[1],
+                extras(*bias, *residual)
+            ),
+            Op::Resize { oh, ow, mode } => {
+                let m = match mode {
+                    Interp::Bilinear {
+                        align_corners: false,
+                    } => "bilinear",
+                    Interp::Bilinear {
+                        align_corners: true,
+                    } => "bilinear ac",
+                    Interp::Bicubic => "bicubic",
+                    Interp::Nearest => "nearest",
+                };
+                format!("{m} {}→{oh}x{ow}", sh(0))
+            }
+            Op::UpsampleMask {
+                s,
+                ch,
+                cw,
+                oh,
+                ow,
+                post,
+            } => format!(
+                "upsample_mask {} →{s} crop {ch}x{cw} →{oh}x{ow} {}",
+                sh(0),
+                match post {
+                    MaskPost::None => "logits".to_string(),
+                    MaskPost::Sigmoid => "sigmoid".to_string(),
+                    MaskPost::Threshold(t) => format!("> {t}"),
+                }
+            ),
+            Op::MaxPool2x2 => format!("maxpool {}", sh(0)),
+            Op::WindowPartition { ws, shift } => {
+                format!("window_partition {} ws{ws}{}", sh(0), shift_name(*shift))
+            }
+            Op::WindowUnpartition {
+                h, w, ws, shift, ..
+            } => format!(
+                "window_unpartition {} → {h}x{w} ws{ws}{}",
+                sh(0),
+                shift_name(*shift)
+            ),
+            Op::Permute(p) => format!("permute {} {p:?}", sh(0)),
+            Op::Narrow { axis, start, len } => {
+                format!("narrow {} axis{axis} {start}..{}", sh(0), start + len)
+            }
+            Op::Concat { axis } => {
+                let parts: Vec<String> = (0..inputs.len()).map(sh).collect();
+                format!("concat {} axis{axis}", parts.join(" + "))
+            }
+            Op::Repeat { times } => format!("concat {times} copies of {} axis0", sh(0)),
+            Op::Attention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                ..
+            } => {
+                let s = &inputs[0].shape;
+                format!(
+                    "G{} N{} h{heads} d{dh}{}{}{}",
+                    s[0],
+                    s[1],
+                    if *cosine { " cos" } else { " dot" },
+                    if rope.is_some() { " rope" } else { "" },
+                    if *mask { " mask" } else { "" }
+                )
+            }
+            Op::WindowAttention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                batch,
+                kv,
+                shift,
+                pad,
+                q_pool,
+                ..
+            } => format!(
+                "windows B{batch} {}x{} ws{}{}{} h{heads} d{dh}{}{}{}{}",
+                kv.h,
+                kv.w,
+                kv.ws,
+                shift_name(*shift),
+                if *q_pool { " q-pool" } else { "" },
+                if *cosine { " cos" } else { " dot" },
+                if rope.is_some() { " rope" } else { "" },
+                if *mask { " mask" } else { "" },
+                if *pad { " pad-row" } else { "" },
+            ),
+            Op::CrossAttention { heads, dh, rope } => {
+                let (q, kv) = (&inputs[0].shape, &inputs[1].shape);
+                format!(
+                    "cross {}x{} vs {} h{heads} d{dh}{}",
+                    q[0],
+                    q[1],
+                    kv[1],
+                    if *rope { " rope" } else { "" }
+                )
+            }
+            Op::Select(mode) => format!(
+                "select {} {} samples x{}",
+                format!("{mode:?}").to_lowercase(),
+                inputs[0].shape[0],
+                last(0)
+            ),
+        }
+    }
+    /// Runs the op on any backend. Multi-output ops return every output.
+    pub fn apply<B: Backend>(&self, be: &B, x: &[B::Tensor]) -> Result<Vec<B::Tensor>> {
+        Ok(match self {
+            Op::Linear {
+                act,
+                bias,
+                residual,
+            } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                vec![be.linear(&x[0], &x[1], b, *act, r)?]
+            }
+            Op::Matmul { trans_b, alpha } => vec![be.matmul(&x[0], &x[1], *trans_b, *alpha)?],
+            Op::LayerNormLinear {
+                eps,
+                act,
+                bias,
+                residual,
+            } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                let n = x.len();
+                vec![be.layer_norm_linear(&x[0], &x[n - 2], &x[n - 1], *eps, &x[1], b, *act, r)?]
+            }
+            Op::Unary(u) => vec![be.unary(&x[0], *u)?],
+            Op::Binary(o) => vec![be.binary(&x[0], &x[1], *o)?],
+            Op::Affine(s, b) => vec![be.affine(&x[0], *s, *b)?],
+            Op::Softmax => vec![be.softmax(&x[0])?],
+            Op::LayerNorm(eps) => vec![be.layer_norm(&x[0], &x[1], &x[2], *eps)?],
+            Op::LayerNorm2d(eps, act) => vec![be.layer_norm2d(&x[0], &x[1], &x[2], *eps, *act)?],
+            Op::Conv2d {
+                stride,
+                pad,
+                bias,
+                residual,
+            } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                vec![be.conv2d(&x[0], &x[1], b, *stride, *pad, r)?]
+            }
+            Op::ConvT2x2 { bias, residual } => {
+                let (b, r) = bias_residual(x, *bias, *residual);
+                vec![be.conv_transpose2x2(&x[0], &x[1], b, r)?]
+            }
+            Op::Resize { oh, ow, mode } => vec![be.resize(&x[0], *oh, *ow, *mode)?],
+            Op::UpsampleMask {
+                s,
+                ch,
+                cw,
+                oh,
+                ow,
+                post,
+            } => vec![be.upsample_mask(&x[0], *s, *ch, *cw, *oh, *ow, *post)?],
+            Op::MaxPool2x2 => vec![be.maxpool2x2(&x[0])?],
+            Op::WindowPartition { ws, shift } => vec![be.window_partition(&x[0], *ws, *shift)?],
+            Op::WindowUnpartition { b, h, w, ws, shift } => {
+                vec![be.window_unpartition(&x[0], *b, *h, *w, *ws, *shift)?]
+            }
+            Op::Permute(p) => vec![be.permute(&x[0], p)?],
+            Op::Narrow { axis, start, len } => vec![be.narrow(&x[0], *axis, *start, *len)?],
+            Op::Concat { axis } => {
+                let r: Vec<&B::Tensor> = x.iter().collect();
+                vec![be.concat(&r, *axis)?]
+            }
+            Op::Repeat { times } => vec![be.concat(&vec![&x[0]; *times], 0)?],
+            Op::Attention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                scale,
+            } => {
+                let w = heads * dh;
+                let ls_idx = 1;
+                let mask_idx = if *cosine { 2 } else { 1 };
+                let spec = AttnSpec {
+                    heads: *heads,
+                    head_dim: *dh,
+                    scale: if *cosine {
+                        AttnScale::Cosine {
+                            logit_scale: &x[ls_idx],
+                        }
+                    } else {
+                        AttnScale::Dot(*scale)
+                    },
+                    rope: rope.clone(),
+                    mask: if *mask { Some(&x[mask_idx]) } else { None },
+                };
+                vec![be.attention(
+                    Cols::new(&x[0], 0, w),
+                    Cols::new(&x[0], w, w),
+                    Cols::new(&x[0], 2 * w, w),
+                    &spec,
+                )?]
+            }
+            Op::WindowAttention {
+                heads,
+                dh,
+                cosine,
+                rope,
+                mask,
+                batch,
+                q,
+                kv,
+                shift,
+                pad,
+                q_pool,
+            } => {
+                let w = heads * dh;
+                let mut i = 1;
+                let mut next = |on: bool| {
+                    let r = on.then_some(i);
+                    i += on as usize;
+                    r
+                };
+                let (ls_idx, mask_idx, pad_idx) = (next(*cosine), next(*mask), next(*pad));
+                let spec = AttnSpec {
+                    heads: *heads,
+                    head_dim: *dh,
+                    scale: match ls_idx {
+                        Some(l) => AttnScale::Cosine { logit_scale: &x[l] },
+                        None => AttnScale::Dot(1.0 / (*dh as f32).sqrt()),
+                    },
+                    rope: rope.clone(),
+                    mask: mask_idx.map(|m| &x[m]),
+                };
+                let win = WindowAttn {
+                    batch: *batch,
+                    q: *q,
+                    kv: *kv,
+                    shift: *shift,
+                    q_pool: *q_pool,
+                    pad: pad_idx.map(|p| &x[p]),
+                };
+                vec![be.window_attention(
+                    Cols::new(&x[0], 0, w),
+                    Cols::new(&x[0], w, w),
+                    Cols::new(&x[0], 2 * w, w),
+                    &spec,
+                    &win,
+                )?]
+            }
+            Op::CrossAttention { heads, dh, rope } => {
+                let w = heads * dh;
+                let spec = AttnSpec {
+                    heads: *heads,
+                    head_dim: *dh,
+                    scale: AttnScale::Dot(1.0 / (*dh as f32).sqrt()),
+                    rope: rope.then(|| test_rope(*dh)),
+                    mask: None,
+                };
+                vec![be.attention(
+                    Cols::new(&x[0], 0, w),
+                    Cols::new(&x[1], 0, w),
+                    Cols::new(&x[1], w, w),
+                    &spec,
+                )?]
+            }
+            Op::Select(mode) => {
+                let s = be.select_masks(&x[0], &x[1], 0.05, 0.98, *mode)?;
+                vec![s.selected, s.stability, s.index]
+            }
+        })
+    }
+}
+
+/// One-line constructors for the table (fields in declaration order).
+#[allow(clippy::too_many_arguments)]
+impl Op {
+    pub fn linear(act: Act, bias: bool, residual: bool) -> Op {
+        Op::Linear {
+            act,
+            bias,
+            residual,
+        }
+    }
+    pub fn ln_linear(eps: f32, act: Act, bias: bool, residual: bool) -> Op {
+        Op::LayerNormLinear {
+            eps,
+            act,
+            bias,
+            residual,
+        }
+    }
+    pub fn matmul(trans_b: bool, alpha: f32) -> Op {
+        Op::Matmul { trans_b, alpha }
+    }
+    pub fn conv(stride: usize, pad: usize, bias: bool, residual: bool) -> Op {
+        Op::Conv2d {
+            stride,
+            pad,
+            bias,
+            residual,
+        }
+    }
+    pub fn convt(bias: bool, residual: bool) -> Op {
+        Op::ConvT2x2 { bias, residual }
+    }
+    pub fn resize(oh: usize, ow: usize, mode: Interp) -> Op {
+        Op::Resize { oh, ow, mode }
+    }
+    pub fn upsample_mask(
+        s: usize,
+        ch: usize,
+        cw: usize,
+        oh: usize,
+        ow: usize,
+        post: MaskPost,
+    ) -> Op {
+        Op::UpsampleMask {
+            s,
+            ch,
+            cw,
+            oh,
+            ow,
+            post,
+        }
+    }
+    pub fn window_unpartition(b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Op {
+        Op::WindowUnpartition { b, h, w, ws, shift }
+    }
+    pub fn narrow(axis: usize, start: usize, len: usize) -> Op {
+        Op::Narrow { axis, start, len }
+    }
+    pub fn cross(heads: usize, dh: usize, rope: bool) -> Op {
+        Op::CrossAttention { heads, dh, rope }
+    }
+}
+
+/// The kernel family of an op (the validation table's first column).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Family {
+    Gemm,
+    Elementwise,
+    Binary,
+    Norm,
+    Conv,
+    Resize,
+    Layout,
+    Attention,
+    Select,
+}
+
+impl Family {
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Gemm => "gemm",
+            Family::Elementwise => "elementwise",
+            Family::Binary => "binary",
+            Family::Norm => "norm",
+            Family::Conv => "conv",
+            Family::Resize => "resize",
+            Family::Layout => "layout",
+            Family::Attention => "attention",
+            Family::Select => "select",
+        }
+    }
+}
+
+/// (m, n, k, trans_b) of a GEMM op, `None` for other ops.
+pub(super) fn gemm_dims(op: &Op, inputs: &[Input]) -> Option<(usize, usize, usize, bool)> {
+    match op {
+        Op::Linear { .. } | Op::LayerNormLinear { .. } => {
+            let (_, m, n, k) = crate::shape::linear_dims(&inputs[0].shape, &inputs[1].shape);
+            Some((m, n, k, true))
+        }
+        Op::Matmul { trans_b, .. } => {
+            let a = &inputs[0].shape;
+            let b = &inputs[1].shape;
+            Some((a[1], if *trans_b { b[1] } else { b[2] }, a[2], *trans_b))
+        }
+        _ => None,
+    }
+}
+
+/// The head dim of an attention op, `None` for other ops.
+pub fn attn_head_dim(op: &Op) -> Option<usize> {
+    match op {
+        Op::Attention { dh, .. }
+        | Op::WindowAttention { dh, .. }
+        | Op::CrossAttention { dh, .. } => Some(*dh),
+        _ => None,
+    }
+}
+
+/// The tables' 1-D RoPE for head dim `dh` (base 10000, no offsets).
+pub(super) fn test_rope(dh: usize) -> Rope {
+    Rope {
+        inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
+        offset_even: 0.0,
+        offset_odd: 0.0,
+    }
+}
+
+/// `a x b x c` of a shape.
+fn dims(s: &[usize]) -> String {
+    s.iter()
+        .map(|d| d.to_string())
+        .collect::<Vec<_>>()
+        .join("x")
+}
+
+/// ` gelu` etc. (nothing for no activation).
+fn act_name(a: Act) -> String {
+    match a {
+        Act::None => String::new(),
+        a => format!(" {}", format!("{a:?}").to_lowercase()),
+    }
+}
+
+/// ` shiftN` (nothing for no shift).
+fn shift_name(shift: usize) -> String {
+    if shift > 0 {
+        format!(" shift{shift}")
+    } else {
+        String::new()
+    }
+}
