@@ -18,6 +18,44 @@ use super::image::{resize_cv, Grid, Image, Interp};
 use super::matcher::{ColorInput, Detector, Features};
 use crate::error::{Error, Result};
 
+/// Runs `$body` compiled for AVX2 when the CPU has it, else for the baseline target. The body
+/// is the same code either way and Rust never contracts `a * b + c` into a fused multiply-add,
+/// so both builds perform the same IEEE operations in the same order: bit-identical results,
+/// only wider vectors.
+macro_rules! simd_dispatch {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                #[cfg(test)]
+                let forced = $crate::guide::sift::FORCE_BASELINE.load(std::sync::atomic::Ordering::Relaxed);
+                #[cfg(not(test))]
+                let forced = false;
+                if !forced && std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2 (checked at run time just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
+mod descriptor;
+mod detect;
+mod scale_space;
+
+use descriptor::*;
+use detect::*;
+use scale_space::*;
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct SiftParams {
     /// Keep the best N by response (0 = all), like `nfeatures`.
@@ -82,285 +120,9 @@ const INT_DESCR_FCTR: f32 = 512.0;
 const INIT_SIGMA: f32 = 0.5;
 pub const DESCR_DIM: usize = DESCR_WIDTH * DESCR_WIDTH * DESCR_HIST_BINS;
 
-#[inline]
-fn reflect101(mut p: i64, n: i64) -> usize {
-    if n == 1 {
-        return 0;
-    }
-    loop {
-        if p < 0 {
-            p = -p;
-        } else if p >= n {
-            p = 2 * n - 2 - p;
-        } else {
-            return p as usize;
-        }
-    }
-}
-
-/// `getGaussianKernel(cvRound(σ·8 + 1) | 1, σ)` for float images.
-fn gaussian_kernel(sigma: f32) -> Vec<f32> {
-    let ks = (((sigma as f64) * 8.0 + 1.0).round() as usize) | 1;
-    let c = (ks / 2) as f64;
-    let s2 = -0.5 / (sigma as f64 * sigma as f64);
-    let v: Vec<f64> = (0..ks)
-        .map(|i| ((i as f64 - c).powi(2) * s2).exp())
-        .collect();
-    let sum: f64 = v.iter().sum();
-    v.iter().map(|x| (x / sum) as f32).collect()
-}
-
-/// Runs `$body` compiled for AVX2 when the CPU has it, else for the baseline target. The body
-/// is the same code either way and Rust never contracts `a * b + c` into a fused multiply-add,
-/// so both builds perform the same IEEE operations in the same order: bit-identical results,
-/// only wider vectors.
-macro_rules! simd_dispatch {
-    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$m])*
-        fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn imp($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx2")]
-                unsafe fn avx2($($arg: $ty),*) {
-                    imp($($arg),*)
-                }
-                #[cfg(test)]
-                let forced = FORCE_BASELINE.load(std::sync::atomic::Ordering::Relaxed);
-                #[cfg(not(test))]
-                let forced = false;
-                if !forced && std::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU supports AVX2 (checked at run time just above).
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            imp($($arg),*)
-        }
-    };
-}
-
 /// Tests: run the baseline build of every `simd_dispatch!` function even where AVX2 exists.
 #[cfg(test)]
 static FORCE_BASELINE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// Columns per register-blocked step of the blur: 32 accumulators stay in vector registers
-/// while every tap is added, in tap order, exactly like a plain `out += v * w` loop over taps.
-const BLUR_BLOCK: usize = 32;
-
-simd_dispatch! {
-    fn blur_rows(src: &[f32], w: usize, k: &[f32], xidx: &[usize], buf: &mut [f32], dst: &mut [f32]) {
-        // horizontal pass, one row at a time, from a reflected copy of the row
-        let r = (k.len() - 1) / 2;
-        for (row, out) in src.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
-            buf[r..r + w].copy_from_slice(row);
-            for b in (0..r).chain(r + w..buf.len()) {
-                buf[b] = row[xidx[b]];
-            }
-            let mut x = 0;
-            while x + BLUR_BLOCK <= w {
-                let mut acc = [0f32; BLUR_BLOCK];
-                for (kk, &wk) in k.iter().enumerate() {
-                    let s = &buf[x + kk..x + kk + BLUR_BLOCK];
-                    for l in 0..BLUR_BLOCK {
-                        acc[l] += s[l] * wk;
-                    }
-                }
-                out[x..x + BLUR_BLOCK].copy_from_slice(&acc);
-                x += BLUR_BLOCK;
-            }
-            for (x, o) in out.iter_mut().enumerate().skip(x) {
-                let mut a = 0f32;
-                for (kk, &wk) in k.iter().enumerate() {
-                    a += buf[x + kk] * wk;
-                }
-                *o = a;
-            }
-        }
-    }
-}
-
-simd_dispatch! {
-    fn blur_cols(src: &[f32], w: usize, h: usize, k: &[f32], ys: &mut [usize], dst: &mut Vec<f32>) {
-        let r = (k.len() / 2) as i64;
-        for y in 0..h {
-            for (kk, sy) in ys.iter_mut().enumerate() {
-                *sy = reflect101(y as i64 + kk as i64 - r, h as i64) * w;
-            }
-            let mut x = 0;
-            while x + BLUR_BLOCK <= w {
-                let mut acc = [0f32; BLUR_BLOCK];
-                for (&wk, &sy) in k.iter().zip(ys.iter()) {
-                    let s = &src[sy + x..sy + x + BLUR_BLOCK];
-                    for l in 0..BLUR_BLOCK {
-                        acc[l] += s[l] * wk;
-                    }
-                }
-                dst.extend_from_slice(&acc);
-                x += BLUR_BLOCK;
-            }
-            for x in x..w {
-                let mut a = 0f32;
-                for (&wk, &sy) in k.iter().zip(ys.iter()) {
-                    a += src[sy + x] * wk;
-                }
-                dst.push(a);
-            }
-        }
-    }
-}
-
-/// Separable Gaussian blur, BORDER_REFLECT_101 (OpenCV's `GaussianBlur` default). Each output
-/// is `((0 + v₀w₀) + v₁w₁) + …` over the taps in order, first along rows, then along columns.
-/// `tmp` is scratch space for the row pass (reused across calls).
-fn gaussian_blur(src: &Grid, sigma: f32, tmp: &mut Vec<f32>) -> Grid {
-    let k = gaussian_kernel(sigma);
-    let r = (k.len() / 2) as i64;
-    let (w, h) = (src.w, src.h);
-    if w == 0 || h == 0 {
-        return src.clone();
-    }
-    tmp.resize(w * h, 0.0);
-    let tmp = &mut tmp[..w * h];
-    let mut buf = vec![0f32; w + 2 * r as usize];
-    let xidx: Vec<usize> = (0..buf.len() as i64)
-        .map(|i| reflect101(i - r, w as i64))
-        .collect();
-    blur_rows(&src.data, w, &k, &xidx, &mut buf, tmp);
-    let mut data = Vec::with_capacity(w * h);
-    let mut ys = vec![0usize; k.len()];
-    blur_cols(tmp, w, h, &k, &mut ys, &mut data);
-    Grid { w, h, data }
-}
-
-/// Every second pixel (`INTER_NEAREST` to half size).
-fn downsample(src: &Grid) -> Grid {
-    let (w, h) = (src.w / 2, src.h / 2);
-    let mut data = Vec::with_capacity(w * h);
-    for y in 0..h {
-        let row = src.row(2 * y);
-        data.extend((0..w).map(|x| row[2 * x]));
-    }
-    Grid { w, h, data }
-}
-
-fn sub(a: &Grid, b: &Grid) -> Grid {
-    Grid {
-        w: a.w,
-        h: a.h,
-        data: a.data.iter().zip(&b.data).map(|(x, y)| x - y).collect(),
-    }
-}
-
-/// Side of the square tiles in which [`GradCache`] computes gradients.
-const GRAD_TILE: usize = 8;
-
-const GRAD_TILE_LEN: usize = GRAD_TILE * GRAD_TILE;
-const NO_TILE: u32 = u32::MAX;
-
-/// Gradient magnitude and orientation (degrees in [0, 360)) of one pyramid image, with OpenCV's
-/// differences dx = I(x+1) − I(x−1), dy = I(y−1) − I(y+1), computed on demand in
-/// [`GRAD_TILE`]² tiles stored one after the other as they are first needed: only the pixels
-/// that orientation histograms and descriptors read pay for the `atan2`. Only interior pixels
-/// (1 ≤ x < w − 1, 1 ≤ y < h − 1) may be asked for.
-struct GradCache {
-    w: usize,
-    h: usize,
-    tiles_x: usize,
-    /// Per tile: its slot in `mag` / `ori` (units of [`GRAD_TILE_LEN`]), or [`NO_TILE`].
-    slot: Vec<u32>,
-    mag: Vec<f32>,
-    ori: Vec<f32>,
-}
-
-impl GradCache {
-    fn new(w: usize, h: usize) -> Self {
-        let tiles_x = w.div_ceil(GRAD_TILE);
-        GradCache {
-            w,
-            h,
-            tiles_x,
-            slot: vec![NO_TILE; tiles_x * h.div_ceil(GRAD_TILE)],
-            mag: Vec::new(),
-            ori: Vec::new(),
-        }
-    }
-
-    /// Makes pixel (x, y) available; returns its index into `mag` / `ori`.
-    #[inline]
-    fn at(&mut self, img: &Grid, x: usize, y: usize) -> usize {
-        let t = (y / GRAD_TILE) * self.tiles_x + x / GRAD_TILE;
-        let mut s = self.slot[t];
-        if s == NO_TILE {
-            s = self.fill(img, t);
-        }
-        s as usize * GRAD_TILE_LEN + (y % GRAD_TILE) * GRAD_TILE + x % GRAD_TILE
-    }
-
-    #[cold]
-    fn fill(&mut self, img: &Grid, t: usize) -> u32 {
-        let s = self.mag.len() / GRAD_TILE_LEN;
-        let (x0, y0) = (
-            (t % self.tiles_x) * GRAD_TILE,
-            (t / self.tiles_x) * GRAD_TILE,
-        );
-        self.mag.resize((s + 1) * GRAD_TILE_LEN, 0.0);
-        self.ori.resize((s + 1) * GRAD_TILE_LEN, 0.0);
-        grad_tile(
-            img,
-            x0,
-            y0,
-            (self.w, self.h),
-            &mut self.mag[s * GRAD_TILE_LEN..],
-            &mut self.ori[s * GRAD_TILE_LEN..],
-        );
-        self.slot[t] = s as u32;
-        s as u32
-    }
-}
-
-simd_dispatch! {
-    /// One tile of [`GradCache`]: the differences and magnitudes row-vectorised, then the angles.
-    fn grad_tile(img: &Grid, x0: usize, y0: usize, wh: (usize, usize), mag: &mut [f32], ori: &mut [f32]) {
-        let (w, h) = wh;
-        let (xa, xb) = (x0.max(1), (x0 + GRAD_TILE).min(w - 1));
-        for y in y0.max(1)..(y0 + GRAD_TILE).min(h - 1) {
-            let (up, row, down) = (img.row(y - 1), img.row(y), img.row(y + 1));
-            let o = (y - y0) * GRAD_TILE;
-            let mut dx = [0f32; GRAD_TILE];
-            let mut dy = [0f32; GRAD_TILE];
-            for x in xa..xb {
-                dx[x - x0] = row[x + 1] - row[x - 1];
-                dy[x - x0] = up[x] - down[x];
-            }
-            for l in 0..GRAD_TILE {
-                mag[o + l] = (dx[l] * dx[l] + dy[l] * dy[l]).sqrt();
-            }
-            for x in xa..xb {
-                let l = x - x0;
-                let mut a = dy[l].atan2(dx[l]).to_degrees();
-                if a < 0.0 {
-                    a += 360.0;
-                }
-                if a >= 360.0 {
-                    a -= 360.0;
-                }
-                ori[o + l] = a;
-            }
-        }
-    }
-}
-
-fn solve3(h: [[f32; 3]; 3], b: [f32; 3]) -> [f32; 3] {
-    let m = nalgebra::Matrix3::new(
-        h[0][0], h[0][1], h[0][2], h[1][0], h[1][1], h[1][2], h[2][0], h[2][1], h[2][2],
-    );
-    let v = nalgebra::Vector3::new(b[0], b[1], b[2]);
-    match m.lu().solve(&v) {
-        Some(x) if x.iter().all(|c| c.is_finite()) => [x[0], x[1], x[2]],
-        _ => [0.0; 3],
-    }
-}
 
 pub struct Sift {
     pub params: SiftParams,
@@ -633,288 +395,6 @@ impl Sift {
             scl,
         })
     }
-}
-
-simd_dispatch! {
-/// `calcOrientationHist` + peak interpolation: pushes one keypoint per dominant orientation.
-/// `weights` is scratch space for the Gaussian weights, which depend on i² + j² only: each is
-/// computed once per (|i|, |j|) pair instead of once per pixel (the same `exp` of the same
-/// argument).
-fn orientations(
-    img: &Grid,
-    g: &mut GradCache,
-    weights: &mut Vec<f32>,
-    kp: &mut SiftKeypoint,
-    out: &mut Vec<SiftKeypoint>,
-) {
-    let n = ORI_HIST_BINS;
-    let radius = (ORI_RADIUS * kp.scl).round() as i64;
-    let sigma = ORI_SIG_FCTR * kp.scl;
-    let expf_scale = -1.0 / (2.0 * sigma * sigma);
-    let (pc, pr) = (kp.oct_x.round() as i64, kp.oct_y.round() as i64);
-    // OpenCV uses the integer extremum position (c, r), which `oct_x − xc` rounds back to.
-    let side = (radius + 1) as usize;
-    weights.clear();
-    weights.resize(side * side, 0.0);
-    for a in 0..side {
-        for b in 0..=a {
-            let v = (((a * a + b * b) as f32) * expf_scale).exp();
-            weights[a * side + b] = v;
-            weights[b * side + a] = v;
-        }
-    }
-    let mut temp = [0f32; ORI_HIST_BINS + 4];
-    let (w, h) = (img.w as i64, img.h as i64);
-    for i in -radius..=radius {
-        let y = pr + i;
-        if y <= 0 || y >= h - 1 {
-            continue;
-        }
-        let wrow = &weights[i.unsigned_abs() as usize * side..][..side];
-        for j in -radius..=radius {
-            let x = pc + j;
-            if x <= 0 || x >= w - 1 {
-                continue;
-            }
-            let idx = g.at(img, x as usize, y as usize);
-            let wgt = wrow[j.unsigned_abs() as usize];
-            // the cached angle is in [0, 360): OpenCV's angle only wraps negatives, but an angle
-            // of exactly 360 falls in bin 36 → 0 either way
-            let a = g.ori[idx];
-            let mag = g.mag[idx];
-            let mut bin = ((n as f32 / 360.0) * a).round() as i64;
-            if bin >= n as i64 {
-                bin -= n as i64;
-            }
-            if bin < 0 {
-                bin += n as i64;
-            }
-            temp[bin as usize + 2] += wgt * mag;
-        }
-    }
-    temp[1] = temp[n + 1];
-    temp[0] = temp[n];
-    temp[n + 2] = temp[2];
-    temp[n + 3] = temp[3];
-    let hist: Vec<f32> = (0..n)
-        .map(|i| {
-            let t = |d: i64| temp[(i as i64 + 2 + d) as usize];
-            (t(-2) + t(2)) * (1.0 / 16.0) + (t(-1) + t(1)) * (4.0 / 16.0) + t(0) * (6.0 / 16.0)
-        })
-        .collect();
-    let omax = hist.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let thr = omax * ORI_PEAK_RATIO;
-    for j in 0..n {
-        let l = if j > 0 { j - 1 } else { n - 1 };
-        let r2 = if j < n - 1 { j + 1 } else { 0 };
-        if hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= thr {
-            let mut bin =
-                j as f32 + 0.5 * (hist[l] - hist[r2]) / (hist[l] - 2.0 * hist[j] + hist[r2]);
-            bin = if bin < 0.0 {
-                n as f32 + bin
-            } else if bin >= n as f32 {
-                bin - n as f32
-            } else {
-                bin
-            };
-            let mut angle = 360.0 - (360.0 / n as f32) * bin;
-            if (angle - 360.0).abs() < f32::EPSILON {
-                angle = 0.0;
-            }
-            kp.angle = angle;
-            out.push(*kp);
-        }
-    }
-}
-}
-
-simd_dispatch! {
-    /// Per pixel of a DoG row: whether it passes the contrast threshold and is not beaten by
-    /// its left and right neighbours (the first tests of the scan, vectorised; the border
-    /// pixels are never candidates). NaNs stay candidates, as in the plain scan.
-    fn row_candidates(row: &[f32], threshold: f32, cand: &mut Vec<bool>) {
-        let w = row.len();
-        cand.clear();
-        cand.resize(w, false);
-        if w < 3 {
-            return;
-        }
-        for (k, m) in cand[1..w - 1].iter_mut().enumerate() {
-            let (l, v, r) = (row[k], row[k + 1], row[k + 2]);
-            let pos = !(v < l) & !(v < r);
-            let neg = !(v > l) & !(v > r);
-            *m = !(v.abs() <= threshold) & if v > 0.0 { pos } else { neg };
-        }
-    }
-}
-
-/// `val` (the centre of `cur` at (c, r)) is ≥ (val > 0) or ≤ (val ≤ 0) all 26 neighbours. The
-/// centre layer's row neighbours are compared first: most candidates fail there.
-fn is_extremum(prev: &Grid, cur: &Grid, next: &Grid, c: usize, r: usize, val: f32) -> bool {
-    let w = cur.w;
-    let i = r * w + c;
-    let ring = [
-        i - 1,
-        i + 1,
-        i - w - 1,
-        i - w,
-        i - w + 1,
-        i + w - 1,
-        i + w,
-        i + w + 1,
-    ];
-    let (p, q, n) = (&prev.data, &cur.data, &next.data);
-    // written as "not beaten" (!(val < v)) so that NaNs behave exactly as in the plain scan
-    if val > 0.0 {
-        ring.iter().all(|&k| !(val < q[k]))
-            && !(val < p[i])
-            && !(val < n[i])
-            && ring.iter().all(|&k| !(val < p[k]) && !(val < n[k]))
-    } else {
-        ring.iter().all(|&k| !(val > q[k]))
-            && !(val > p[i])
-            && !(val > n[i])
-            && ring.iter().all(|&k| !(val > p[k]) && !(val > n[k]))
-    }
-}
-
-/// The columns j ∈ [−radius, radius] of descriptor row i whose rotated coordinates
-/// (j·cos − i·sin, j·sin + i·cos) can lie within ±`half` (the histogram window), widened by one
-/// column each side: the exact per-pixel test still decides, this only skips columns that
-/// cannot pass it.
-fn window_span(i: i64, radius: i64, cos_t: f32, sin_t: f32, half: f64) -> (i64, i64) {
-    let (mut lo, mut hi) = (-radius as f64, radius as f64);
-    let (fi, c, s) = (i as f64, cos_t as f64, sin_t as f64);
-    // a·j + b ∈ (−half, half) for (a, b) = (cos, −i·sin) and (sin, i·cos). The f32 products
-    // of the exact test differ from these f64 ones by far less than ERR (|values| ≲ 2·radius /
-    // hist_width < 20, f32 ulp ≈ 2e-6): the span is widened by ERR / |a| columns more.
-    const ERR: f64 = 1e-3;
-    for (a, b) in [(c, -fi * s), (s, fi * c)] {
-        if a.abs() > 1e-12 {
-            let (p, q) = ((-half - b) / a, (half - b) / a);
-            let m = ERR / a.abs() + 1.0;
-            lo = lo.max((p.min(q) - m).floor());
-            hi = hi.min((p.max(q) + m).ceil());
-        } else if b.abs() >= half + ERR {
-            return (0, -1);
-        }
-    }
-    if lo > hi {
-        return (0, -1);
-    }
-    (lo as i64, hi as i64)
-}
-
-simd_dispatch! {
-/// `calcSIFTDescriptor` (d = 4, n = 8) on cached gradients.
-fn describe(
-    img: &Grid,
-    g: &mut GradCache,
-    ptx: f32,
-    pty: f32,
-    ori: f32,
-    scl: f32,
-    dst: &mut [f32],
-) {
-    let (w, h) = (img.w, img.h);
-    let d = DESCR_WIDTH as i64;
-    let n = DESCR_HIST_BINS;
-    let (px, py) = (ptx.round() as i64, pty.round() as i64);
-    let rad = ori * (std::f32::consts::PI / 180.0);
-    let (mut cos_t, mut sin_t) = (rad.cos(), rad.sin());
-    let bins_per_rad = n as f32 / 360.0;
-    let exp_scale = -1.0 / (d as f32 * d as f32 * 0.5);
-    let hist_width = DESCR_SCL_FCTR * scl;
-    let mut radius =
-        (hist_width * std::f32::consts::SQRT_2 * (d as f32 + 1.0) * 0.5).round() as i64;
-    radius = radius.min(((w * w + h * h) as f64).sqrt() as i64);
-    cos_t /= hist_width;
-    sin_t /= hist_width;
-    let hd = (d + 2) as usize;
-    let mut hist = [0f32; (DESCR_WIDTH + 2) * (DESCR_WIDTH + 2) * (DESCR_HIST_BINS + 2)];
-    let (wi, hi) = (w as i64, h as i64);
-    // the Gaussian weight only depends on i² + j² (rotation keeps the norm)
-    let wk: Vec<f32> = (-radius..=radius)
-        .map(|i| ((i * i) as f32 / (hist_width * hist_width) * exp_scale).exp())
-        .collect();
-    for i in -radius..=radius {
-        let r = py + i;
-        if r <= 0 || r >= hi - 1 {
-            continue;
-        }
-        let (ja, jb) = window_span(i, radius, cos_t, sin_t, d as f64 / 2.0 + 0.5);
-        for j in ja.max(1 - px)..=jb.min(wi - 2 - px) {
-            let c = px + j;
-            let c_rot = j as f32 * cos_t - i as f32 * sin_t;
-            let r_rot = j as f32 * sin_t + i as f32 * cos_t;
-            let rbin = r_rot + (d / 2) as f32 - 0.5;
-            let cbin = c_rot + (d / 2) as f32 - 0.5;
-            if !(rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32) {
-                continue;
-            }
-            let idx = g.at(img, c as usize, r as usize);
-            let weight = wk[(i + radius) as usize] * wk[(j + radius) as usize];
-            let mag = g.mag[idx] * weight;
-            let obin = (g.ori[idx] - ori) * bins_per_rad;
-            let (r0, c0, o0) = (rbin.floor(), cbin.floor(), obin.floor());
-            let (rf, cf, of) = (rbin - r0, cbin - c0, obin - o0);
-            let mut o0 = o0 as i64;
-            if o0 < 0 {
-                o0 += n as i64;
-            }
-            if o0 >= n as i64 {
-                o0 -= n as i64;
-            }
-            let (r0, c0) = (r0 as i64, c0 as i64);
-            let v_r1 = mag * rf;
-            let v_r0 = mag - v_r1;
-            let v_rc11 = v_r1 * cf;
-            let v_rc10 = v_r1 - v_rc11;
-            let v_rc01 = v_r0 * cf;
-            let v_rc00 = v_r0 - v_rc01;
-            let v_rco111 = v_rc11 * of;
-            let v_rco110 = v_rc11 - v_rco111;
-            let v_rco101 = v_rc10 * of;
-            let v_rco100 = v_rc10 - v_rco101;
-            let v_rco011 = v_rc01 * of;
-            let v_rco010 = v_rc01 - v_rco011;
-            let v_rco001 = v_rc00 * of;
-            let v_rco000 = v_rc00 - v_rco001;
-            let n2 = n + 2;
-            let base = (((r0 + 1) as usize * hd) + (c0 + 1) as usize) * n2 + o0 as usize;
-            hist[base] += v_rco000;
-            hist[base + 1] += v_rco001;
-            hist[base + n2] += v_rco010;
-            hist[base + n2 + 1] += v_rco011;
-            hist[base + hd * n2] += v_rco100;
-            hist[base + hd * n2 + 1] += v_rco101;
-            hist[base + (hd + 1) * n2] += v_rco110;
-            hist[base + (hd + 1) * n2 + 1] += v_rco111;
-        }
-    }
-    let du = d as usize;
-    for i in 0..du {
-        for j in 0..du {
-            let idx = ((i + 1) * hd + (j + 1)) * (n + 2);
-            hist[idx] += hist[idx + n];
-            hist[idx + 1] += hist[idx + n + 1];
-            for k in 0..n {
-                dst[(i * du + j) * n + k] = hist[idx + k];
-            }
-        }
-    }
-    let nrm2: f32 = dst.iter().map(|v| v * v).sum();
-    let thr = nrm2.sqrt() * DESCR_MAG_THR;
-    let mut nrm2 = 0f32;
-    for v in dst.iter_mut() {
-        *v = v.min(thr);
-        nrm2 += *v * *v;
-    }
-    let s = INT_DESCR_FCTR / nrm2.sqrt().max(f32::EPSILON);
-    for v in dst.iter_mut() {
-        *v = (*v * s).round().clamp(0.0, 255.0);
-    }
-}
 }
 
 /// SIFT as a [`Detector`]: descriptors L2-normalised (cosine similarity for dloc's `NN`) or
