@@ -182,7 +182,6 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>
         entry: k.entry,
         params: k.params.size,
         defines,
-        overrides: vec![],
         read_only: k.read_only.to_vec(),
         cost: crate::gpu::roofline::CostModel(cost_fn(k.shader)),
     }
