@@ -6,6 +6,12 @@
 //! GEMM), the two runs interleaved iteration by iteration so load drift hits both alike.
 //! Threads: `SAMATCHER_THREADS` (default every core). `SAMATCHER_BENCH_ONLY=TEXT` runs only the
 //! rows whose label contains TEXT.
+//!
+//! `% peak` is against this CPU's peak measured first, on every thread at once: a loop of
+//! independent register-only `vfmadd231ps` (16 chains, zmm where the CPU has AVX-512F, else
+//! ymm) for f32, and of `vdpbf16ps` for the bf16 rows (`--precision bf16`'s GEMM, CPUs with
+//! AVX512_BF16), so the figure needs no clock rate or core count guess. The linear rows then run
+//! again in bf16 where the CPU has AVX512_BF16.
 
 use std::time::Instant;
 
@@ -115,6 +121,119 @@ fn gemm_crate(x: &[f32], w: &[f32], c: &mut [f32], m: usize, n: usize, k: usize)
     }
 }
 
+/// Register-only multiply-add throughput of every thread at once, GFLOP/s (a multiply-add is
+/// 2 FLOP; a `vdpbf16ps` lane does two of them): f32 FMA and, where the CPU has it, bf16 dot.
+fn peaks() -> (f64, Option<f64>) {
+    use rayon::prelude::*;
+    const N: u64 = 20_000_000;
+    let run = |bf16: bool| -> f64 {
+        let t = Instant::now();
+        let threads = rayon::current_num_threads();
+        let flop: f64 = (0..threads)
+            .into_par_iter()
+            .map(|_| fma_loop(N, bf16))
+            .sum();
+        flop / t.elapsed().as_secs_f64() / 1e9
+    };
+    let f32p = (0..3).map(|_| run(false)).fold(0f64, f64::max);
+    let bf = has_bf16().then(|| (0..3).map(|_| run(true)).fold(0f64, f64::max));
+    (f32p, bf)
+}
+
+fn has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bf16");
+    #[allow(unreachable_code)]
+    false
+}
+
+/// `iters` rounds of 16 independent multiply-adds on one thread; returns the FLOPs done.
+fn fma_loop(iters: u64, bf16: bool) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        // SAFETY: each variant runs only where its CPU features were detected.
+        unsafe {
+            if bf16 {
+                return dp_zmm(iters);
+            }
+            if has!("avx512f") {
+                return fma_zmm(iters);
+            }
+            if has!("avx2") && has!("fma") {
+                return fma_ymm(iters);
+            }
+        }
+    }
+    let _ = bf16;
+    // Scalar fallback: one chain per lane the compiler may vectorise.
+    let mut a = [1.0f32; 16];
+    for _ in 0..iters {
+        for v in &mut a {
+            *v = v.mul_add(0.999_999, 1e-7);
+        }
+    }
+    std::hint::black_box(a);
+    (iters * 16 * 2) as f64
+}
+
+#[cfg(target_arch = "x86_64")]
+macro_rules! chains {
+    ($iters:expr, $init:expr, $step:expr, $lanes:expr, $flop_per_lane:expr) => {{
+        let mut acc = [$init; 16];
+        for _ in 0..$iters {
+            for a in acc.iter_mut() {
+                *a = $step(*a);
+            }
+        }
+        std::hint::black_box(&acc);
+        ($iters * 16 * $lanes * $flop_per_lane) as f64
+    }};
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_zmm(iters: u64) -> f64 {
+    use std::arch::x86_64::*;
+    let (m, c) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+    chains!(
+        iters,
+        _mm512_set1_ps(1.0),
+        |a| _mm512_fmadd_ps(a, m, c),
+        16,
+        2
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_ymm(iters: u64) -> f64 {
+    use std::arch::x86_64::*;
+    let (m, c) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    chains!(
+        iters,
+        _mm256_set1_ps(1.0),
+        |a| _mm256_fmadd_ps(a, m, c),
+        8,
+        2
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn dp_zmm(iters: u64) -> f64 {
+    use std::arch::x86_64::*;
+    let x = _mm512_cvtne2ps_pbh(_mm512_set1_ps(1e-3), _mm512_set1_ps(1e-3));
+    chains!(
+        iters,
+        _mm512_setzero_ps(),
+        |a| _mm512_dpbf16_ps(a, x, x),
+        16,
+        4
+    )
+}
+
 fn main() {
     let threads = match init_threads(None) {
         Ok(n) => n,
@@ -128,112 +247,134 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(5);
     let only = std::env::var("SAMATCHER_BENCH_ONLY").unwrap_or_default();
-    let cpu = Cpu::new();
-    println!("{} (median of {iters})", cpu.name());
+    let (peak, peak_bf16) = peaks();
     println!(
-        "{:<26} {:>24} {:>9} {:>8} {:>10} | {:>8} {:>10}",
-        "linear (fused epilogue)",
-        "shape",
-        "median ms",
-        "GFLOP/s",
-        "GF/cpu-s",
-        "gemm GF/s",
-        "GF/cpu-s"
+        "measured peak, {threads} threads: f32 FMA {peak:.0} GFLOP/s{}",
+        peak_bf16
+            .map(|p| format!(", bf16 dot (vdpbf16ps) {p:.0} GFLOP/s"))
+            .unwrap_or_default()
     );
-    // Hiera-L at 1024²: tokens per image and width per stage (qkv = 3·dim, mlp = 4·dim).
-    let stages = [
-        (65536usize, 144usize),
-        (16384, 288),
-        (4096, 576),
-        (1024, 1152),
+    let precisions = [
+        Some((samatcher::gpu::Precision::F32, peak)),
+        peak_bf16.map(|p| (samatcher::gpu::Precision::Bf16, p)),
     ];
-    for (si, &(m, c)) in stages.iter().enumerate() {
-        let x = tensor(&[m, c], 1);
-        let h = tensor(&[m, 4 * c], 2);
-        for (name, xin, n, k, act) in [
-            ("qkv", &x, 3 * c, c, Act::None),
-            ("fc1 (+GELU)", &x, 4 * c, c, Act::Gelu),
-            ("fc2", &h, c, 4 * c, Act::None),
+    for (precision, peak) in precisions.into_iter().flatten() {
+        let cpu = Cpu::new()
+            .with_precision(precision)
+            .expect("a CPU precision");
+        println!("{} (median of {iters})", cpu.name());
+        println!(
+            "{:<26} {:>24} {:>9} {:>8} {:>6} {:>10} | {:>8} {:>10}",
+            "linear (fused epilogue)",
+            "shape",
+            "median ms",
+            "GFLOP/s",
+            "% peak",
+            "GF/cpu-s",
+            "gemm GF/s",
+            "GF/cpu-s"
+        );
+        // Hiera-L at 1024²: tokens per image and width per stage (qkv = 3·dim, mlp = 4·dim).
+        let stages = [
+            (65536usize, 144usize),
+            (16384, 288),
+            (4096, 576),
+            (1024, 1152),
+        ];
+        for (si, &(m, c)) in stages.iter().enumerate() {
+            let x = tensor(&[m, c], 1);
+            let h = tensor(&[m, 4 * c], 2);
+            for (name, xin, n, k, act) in [
+                ("qkv", &x, 3 * c, c, Act::None),
+                ("fc1 (+GELU)", &x, 4 * c, c, Act::Gelu),
+                ("fc2", &h, c, 4 * c, Act::None),
+            ] {
+                let label = format!("linear stage{} {name}", si + 1);
+                if !label.contains(&only) {
+                    continue;
+                }
+                let wv = rnd(n * k, 3);
+                let w = cpu
+                    .upload_param(&[n, k], &wv, ParamRole::LinearWeight)
+                    .expect("upload");
+                let b = tensor(&[n], 4);
+                let mut cbuf = vec![0f32; m * n];
+                let [med, med_g, cpu, cpu_g] = time2(
+                    iters,
+                    || {
+                        let y = cpu.linear(xin, &w, Some(&b), act, None).expect("linear");
+                        std::hint::black_box(y);
+                    },
+                    || {
+                        gemm_crate(xin.data(), &wv, &mut cbuf, m, n, k);
+                        std::hint::black_box(&cbuf);
+                    },
+                );
+                let fl = 2.0 * (m * n * k) as f64;
+                println!(
+                    "{:<26} {:>24} {:>9.2} {:>8.1} {:>6.1} {:>10.1} | {:>8.1} {:>10.1}",
+                    label,
+                    format!("{m}x{k}·{k}x{n}"),
+                    med * 1e3,
+                    fl / med / 1e9,
+                    100.0 * fl / med / 1e9 / peak,
+                    fl / cpu / 1e9,
+                    fl / med_g / 1e9,
+                    fl / cpu_g / 1e9
+                );
+            }
+        }
+    }
+    // Attention stays f32 under bf16 (norms, softmax and attention: `docs/NUMERICS.md`).
+    {
+        let cpu = Cpu::new();
+        println!(
+            "{:<34} {:>28} {:>10} {:>10} {:>9} {:>6}",
+            "attention (f32, every precision)", "shape", "median ms", "min ms", "GFLOP/s", "% peak"
+        );
+        // Attention: (groups, tokens per group, width, heads) of the trunk's windowed blocks per
+        // stage and of its global blocks.
+        for (label, g, n, w, heads) in [
+            ("attn stage1 window 8", 1024usize, 64usize, 144usize, 2usize),
+            ("attn stage2 window 4 (q-pool in)", 1024, 16, 288, 4),
+            ("attn stage3 window 16", 16, 256, 576, 8),
+            ("attn stage3 global", 1, 4096, 576, 8),
+            ("attn stage4 window 8", 16, 64, 1152, 16),
         ] {
-            let label = format!("linear stage{} {name}", si + 1);
             if !label.contains(&only) {
                 continue;
             }
-            let wv = rnd(n * k, 3);
-            let w = cpu
-                .upload_param(&[n, k], &wv, ParamRole::LinearWeight)
-                .expect("upload");
-            let b = tensor(&[n], 4);
-            let mut cbuf = vec![0f32; m * n];
-            let [med, med_g, cpu, cpu_g] = time2(
-                iters,
-                || {
-                    let y = cpu.linear(xin, &w, Some(&b), act, None).expect("linear");
-                    std::hint::black_box(y);
-                },
-                || {
-                    gemm_crate(xin.data(), &wv, &mut cbuf, m, n, k);
-                    std::hint::black_box(&cbuf);
-                },
-            );
-            let fl = 2.0 * (m * n * k) as f64;
+            let qkv = tensor(&[g, n, 3 * w], 5);
+            let d = w / heads;
+            let spec = AttnSpec {
+                heads,
+                head_dim: d,
+                scale: AttnScale::Dot(1.0 / (d as f32).sqrt()),
+                rope: None,
+                mask: None,
+            };
+            let (med, min) = time(iters, || {
+                let y = cpu
+                    .attention(
+                        Cols::new(&qkv, 0, w),
+                        Cols::new(&qkv, w, w),
+                        Cols::new(&qkv, 2 * w, w),
+                        &spec,
+                    )
+                    .expect("attention");
+                std::hint::black_box(y);
+            });
+            let fl = 4.0 * (g * n * n * w) as f64;
             println!(
-                "{:<26} {:>24} {:>9.2} {:>8.1} {:>10.1} | {:>8.1} {:>10.1}",
+                "{:<34} {:>28} {:>10.2} {:>10.2} {:>9.1} {:>6.1}",
                 label,
-                format!("{m}x{k}·{k}x{n}"),
+                format!("{g}x{n}x{w} h{heads}"),
                 med * 1e3,
+                min * 1e3,
                 fl / med / 1e9,
-                fl / cpu / 1e9,
-                fl / med_g / 1e9,
-                fl / cpu_g / 1e9
+                100.0 * fl / med / 1e9 / peak
             );
         }
-    }
-    println!(
-        "{:<34} {:>28} {:>10} {:>10} {:>9}",
-        "attention", "shape", "median ms", "min ms", "GFLOP/s"
-    );
-    // Attention: (groups, tokens per group, width, heads) of the trunk's windowed blocks per
-    // stage and of its global blocks.
-    for (label, g, n, w, heads) in [
-        ("attn stage1 window 8", 1024usize, 64usize, 144usize, 2usize),
-        ("attn stage2 window 4 (q-pool in)", 1024, 16, 288, 4),
-        ("attn stage3 window 16", 16, 256, 576, 8),
-        ("attn stage3 global", 1, 4096, 576, 8),
-        ("attn stage4 window 8", 16, 64, 1152, 16),
-    ] {
-        if !label.contains(&only) {
-            continue;
-        }
-        let qkv = tensor(&[g, n, 3 * w], 5);
-        let d = w / heads;
-        let spec = AttnSpec {
-            heads,
-            head_dim: d,
-            scale: AttnScale::Dot(1.0 / (d as f32).sqrt()),
-            rope: None,
-            mask: None,
-        };
-        let (med, min) = time(iters, || {
-            let y = cpu
-                .attention(
-                    Cols::new(&qkv, 0, w),
-                    Cols::new(&qkv, w, w),
-                    Cols::new(&qkv, 2 * w, w),
-                    &spec,
-                )
-                .expect("attention");
-            std::hint::black_box(y);
-        });
-        let fl = 4.0 * (g * n * n * w) as f64;
-        println!(
-            "{:<34} {:>28} {:>10.2} {:>10.2} {:>9.1}",
-            label,
-            format!("{g}x{n}x{w} h{heads}"),
-            med * 1e3,
-            min * 1e3,
-            fl / med / 1e9
-        );
     }
     println!("threads: {threads}");
 }

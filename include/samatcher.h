@@ -42,7 +42,7 @@ typedef enum samatcher_status {
   // Any other I/O error.
   SAMATCHER_ERR_IO = 4,
   // The model file or its config is invalid (weights, checkpoint, config), or the model
-  // option cannot run on the chosen backend (precision "f16" on the CPU backend).
+  // option cannot run on the chosen backend (precision "f16" on the CPU backend, "bf16" on a GPU).
   SAMATCHER_ERR_MODEL = 5,
   // An image file could not be decoded.
   SAMATCHER_ERR_IMAGE = 6,
@@ -169,8 +169,10 @@ int samatcher_open(const char *model_path,
 
 // samatcher_open with the model's precision: "f32" (exact official parity), "f16" (linear and
 // conv weights stored as f16 on the GPU, f32 accumulation; needs an adapter with SHADER_F16:
-// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend, which runs f32
-// only), or NULL (the SAMATCHER_PRECISION variable, else "f32"). An unknown string is
+// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend), "bf16" (the
+// CPU backend's: the trunk and neck's products on bf16 operands with f32 accumulation, half
+// their weight memory; SAMATCHER_ERR_MODEL on a GPU device), or NULL (the SAMATCHER_PRECISION
+// variable, else "f32"). An unknown string is
 // SAMATCHER_ERR_ARGUMENT. samatcher_model_precision tells which one a model runs in.
 int samatcher_open_with(const char *model_path,
                         const char *config_json_or_null,
@@ -188,7 +190,7 @@ uint32_t samatcher_model_image_size(const struct samatcher_model *m);
 // "gpu" or "cpu": the backend the model runs on (a static string), NULL when m is NULL.
 const char *samatcher_model_backend(const struct samatcher_model *m);
 
-// "f32" or "f16": the precision the model runs in (a static string), NULL when m is NULL.
+// "f32", "f16" or "bf16": the precision the model runs in (a static string), NULL when m is NULL.
 const char *samatcher_model_precision(const struct samatcher_model *m);
 
 // The adapter's name (or the CPU backend's), valid while the model is open; NULL when m is

@@ -201,6 +201,83 @@ fn precision_f16_on_the_cpu_backend_is_a_clear_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `--precision bf16` (or `SAMATCHER_PRECISION=bf16`) on the GPU path is a clear error before
+/// any adapter is opened; without `--gpu`/`--cpu` bf16 picks the CPU backend, whose forward
+/// differs from the f32 one (bf16 really in force) and stays within the bf16 golden bound.
+#[test]
+fn precision_bf16_runs_on_the_cpu_backend_only() {
+    let g = support::golden_file("tiny_cosine_seed7");
+    let exe = env!("CARGO_BIN_EXE_samatcher");
+    let dir = std::env::temp_dir().join(format!("samatcher-cli-bf16-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let gs = g.to_str().unwrap();
+    let run = |args: &[&str], env: Option<&str>| {
+        let mut c = Command::new(exe);
+        c.args(args).env_remove("SAMATCHER_PRECISION");
+        if let Some(v) = env {
+            c.env("SAMATCHER_PRECISION", v);
+        }
+        c.output().unwrap()
+    };
+    let out = |name: &str| dir.join(name);
+    let fwd = |o: &std::path::Path| {
+        vec![
+            "forward".to_string(),
+            "--model".into(),
+            gs.into(),
+            "--inputs".into(),
+            gs.into(),
+            "-o".into(),
+            o.to_str().unwrap().to_string(),
+        ]
+    };
+    for (flags, env) in [
+        (&["--gpu", "--precision", "bf16"][..], None),
+        (&["--gpu"][..], Some("bf16")),
+    ] {
+        let o = out("gpu.safetensors");
+        let mut args = fwd(&o);
+        args.extend(flags.iter().map(|s| s.to_string()));
+        let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+        let r = run(&a, env);
+        let e = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success(), "{a:?} succeeded");
+        assert!(
+            e.contains("precision bf16 runs on the CPU backend only"),
+            "{e}"
+        );
+        assert!(!o.exists(), "forward wrote an output");
+    }
+    let read = |p: &std::path::Path| samatcher::model::WeightFile::open(p).unwrap();
+    let mut outs = Vec::new();
+    for p in ["f32", "bf16"] {
+        let o = out(&format!("{p}.safetensors"));
+        let mut args = fwd(&o);
+        args.extend(["--precision".to_string(), p.to_string()]);
+        let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+        let r = run(&a, None);
+        assert!(
+            r.status.success(),
+            "{a:?}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+        let so = String::from_utf8_lossy(&r.stdout);
+        assert!(
+            so.contains(&format!(
+                "cpu ({}",
+                if p == "f32" { "reference" } else { "bf16" }
+            )),
+            "{so}"
+        );
+        outs.push(read(&o).get("output.masks").unwrap().unwrap().data);
+    }
+    assert_ne!(outs[0], outs[1], "the bf16 forward equals the f32 one");
+    let golden = read(&g).get("output.masks").unwrap().unwrap().data;
+    let e = samatcher::numerics::max_rel_err(&outs[1], &golden);
+    assert!(e <= 2.7e-2, "bf16 masks vs golden {e:e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The default backend (no --cpu/--gpu, no adapter named): a real GPU adapter, else the CPU
 /// backend — never a software rasteriser unless asked for; the choice and its reason on stderr;
 /// the bindings' `Device::Auto` follows the same rule; `--cpu --gpu` is refused.

@@ -179,16 +179,23 @@ fn golden_tiny_cosine_views_batched() {
     parity("tiny_cosine_seed7", SingleAttn::Cosine, true);
 }
 
-/// `--precision bf16` on the tiny golden model: the bf16 forward against the official fp32
-/// outputs (masks and boxes; max|diff| / max|ref|). The bound is the error of the official
-/// model's own bf16 autocast forward against its fp32 one, measured at the full config
-/// (masks 2.3e-2, boxes 2.8e-3; `docs/NUMERICS.md`); ours keeps norms, softmax, attention and
-/// the decoder in f32, so it must not be worse. Also: the bf16 model's weights are stored in
-/// bf16 (trunk, neck, fuser) and f32 (decoder), and the outputs differ from the f32 run (bf16
-/// is really in force).
+/// `--precision bf16` on the tiny golden models: the bf16 forward against the official fp32
+/// outputs (masks and boxes; max|diff| / max|ref|), anchored on the official model's own
+/// `torch.autocast("cpu", dtype=torch.bfloat16)` forward on the same weights and inputs
+/// against the same outputs (`scripts/bench_pytorch.py --golden`, PyTorch 2.16; its fp32
+/// forward reproduces the files to 1.2e-6 (cosine) and 3.6e-4 (flash)). Measured, ours / PyTorch:
+/// cosine masks 2.11e-2 / 2.10e-2, boxes 2.0e-3 / 3.9e-3 and 1.2e-3 / 1.1e-3; flash masks
+/// 1.34e-2 / 1.81e-2, boxes 1.3e-3 / 3.7e-3 and 7.2e-4 / 3.0e-3. The bound is 1.25× PyTorch's
+/// error per output (one random tiny model is a noisy sample: the full config is compared in
+/// `scripts/bench_pytorch.sh`). Also: the bf16 forward really differs from the f32 one.
 #[test]
 fn golden_tiny_bf16_within_the_official_bf16_error() {
-    for file_name in ["tiny_cosine_seed7", "tiny_flash_seed7"] {
+    const MARGIN: f64 = 1.25;
+    // PyTorch's bf16-autocast errors: masks, boxes0, boxes1.
+    for (file_name, torch_bf16) in [
+        ("tiny_cosine_seed7", [2.099e-2, 3.872e-3, 1.083e-3]),
+        ("tiny_flash_seed7", [1.809e-2, 3.651e-3, 3.019e-3]),
+    ] {
         let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
         let cpu = Cpu::new()
             .with_precision(samatcher::gpu::Precision::Bf16)
@@ -210,15 +217,24 @@ fn golden_tiny_bf16_within_the_official_bf16_error() {
             exact.masks.data(),
             "{file_name}: the bf16 forward equals the f32 one"
         );
-        for (name, ours, tol) in [
-            ("output.masks", &out.masks, 2.3e-2),
-            ("output.boxes0", &out.boxes0, 2.8e-3),
-            ("output.boxes1", &out.boxes1, 2.8e-3),
-        ] {
+        for ((name, ours), torch) in [
+            ("output.masks", &out.masks),
+            ("output.boxes0", &out.boxes0),
+            ("output.boxes1", &out.boxes1),
+        ]
+        .into_iter()
+        .zip(torch_bf16)
+        {
+            let tol = MARGIN * torch;
             let refv = file.get(name).unwrap().unwrap();
             let e = rel_err(ours.data(), &refv.data);
-            eprintln!("{file_name} bf16: {name} {e:.3e} (bound {tol:e})");
-            assert!(e.is_finite() && e <= tol, "{file_name} bf16: {name} {e:e} > {tol:e}");
+            eprintln!(
+                "{file_name} bf16: {name} {e:.3e} (PyTorch bf16 {torch:.3e}, bound {tol:.3e})"
+            );
+            assert!(
+                e.is_finite() && e <= tol,
+                "{file_name} bf16: {name} {e:e} > {tol:e}"
+            );
         }
     }
 }

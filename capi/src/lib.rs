@@ -334,8 +334,8 @@ pub unsafe extern "C" fn samatcher_open(
 /// samatcher_open with the model's precision: "f32" (exact official parity), "f16" (linear and
 /// conv weights stored as f16 on the GPU, f32 accumulation; needs an adapter with SHADER_F16:
 /// SAMATCHER_ERR_DEVICE otherwise, and SAMATCHER_ERR_MODEL on the CPU backend), "bf16" (the
-/// CPU backend's: trunk, neck and fuser products on bf16 operands with f32 accumulation, half
-/// the weight memory; SAMATCHER_ERR_MODEL on a GPU device), or NULL (the SAMATCHER_PRECISION
+/// CPU backend's: the trunk and neck's products on bf16 operands with f32 accumulation, half
+/// their weight memory; SAMATCHER_ERR_MODEL on a GPU device), or NULL (the SAMATCHER_PRECISION
 /// variable, else "f32"). An unknown string is
 /// SAMATCHER_ERR_ARGUMENT. samatcher_model_precision tells which one a model runs in.
 #[no_mangle]

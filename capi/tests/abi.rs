@@ -5,9 +5,9 @@
 
 mod common;
 
+use samatcher::numerics::max_rel_err as max_rel;
 use samatcher_capi::samatcher_status::*;
 use samatcher_capi::*;
-use samatcher::numerics::max_rel_err as max_rel;
 use std::ffi::{CStr, CString};
 use std::ptr::{null, null_mut};
 
@@ -171,6 +171,19 @@ fn forward_in_f16_precision_gpu() {
     }
 }
 
+/// Precision bf16 through samatcher_open_with on the CPU backend: bit-equal to
+/// `samatcher forward --cpu --precision bf16`, within the bf16 golden bound (1.25× the
+/// official bf16-autocast error, `tests/golden.rs`).
+#[test]
+fn forward_in_bf16_precision_cpu() {
+    forward_parity_in(
+        "cpu",
+        Some("bf16"),
+        &["--cpu", "--precision", "bf16"],
+        2.7e-2,
+    );
+}
+
 #[test]
 fn precision_strings_are_checked() {
     let cs = |s: &str| CString::new(s).unwrap();
@@ -197,6 +210,17 @@ fn precision_strings_are_checked() {
         SAMATCHER_ERR_MODEL as i32
     );
     assert!(last().contains("CPU reference runs f32"), "{}", last());
+    // bf16 on the GPU path: refused before any adapter is opened.
+    let (bf16, gpu) = (cs("bf16"), cs("gpu"));
+    assert_eq!(
+        unsafe { samatcher_open_with(mp.as_ptr(), null(), gpu.as_ptr(), bf16.as_ptr(), &mut m) },
+        SAMATCHER_ERR_MODEL as i32
+    );
+    assert!(
+        last().contains("bf16 runs on the CPU backend only"),
+        "{}",
+        last()
+    );
     // "F32" (any case) and NULL both open in f32; NULL model → NULL precision.
     let m = open_in(&model, "cpu", Some("F32"));
     assert_eq!(precision_of(m), "f32");

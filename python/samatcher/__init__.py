@@ -152,8 +152,8 @@ class Model:
     precision: None (the SAMATCHER_PRECISION variable, else "f32"), "f32" (exact official
     parity), "f16" (linear and conv weights stored as f16 on the GPU, f32 accumulation; needs
     an adapter with SHADER_F16, RuntimeError otherwise; ValueError on the CPU backend) or
-    "bf16" (the CPU backend's: trunk, neck and fuser products on bf16 operands with f32
-    accumulation, half the weight memory; ValueError on a GPU device).
+    "bf16" (the CPU backend's: the trunk and neck's products on bf16 operands with f32
+    accumulation, half their weight memory; ValueError on a GPU device).
     """
 
     def __init__(self, path, config=None, device="auto", precision=None):

@@ -139,6 +139,17 @@ def test_precision(golden, cli, gpu_ok, tmp_path):
         samatcher.Model(path, device="cpu", precision="f8")
     with pytest.raises(TypeError):
         samatcher.Model(path, device="cpu", precision=16)
+    # bf16: the CPU backend's (also what device="auto" picks for it); refused on the GPU path.
+    with pytest.raises(ValueError, match="bf16 runs on the CPU backend only"):
+        samatcher.Model(path, device="gpu", precision="bf16")
+    for dev in ("cpu", "auto"):
+        mb = samatcher.Model(path, device=dev, precision="bf16")
+        assert mb.precision == "bf16"
+    out = mb.forward(img0, img1)
+    exact = m.forward(img0, img1)
+    assert not np.array_equal(out["masks"], exact["masks"])
+    e = max_rel(out["masks"], array(t["output.masks"]))
+    assert e <= 2.7e-2, e
     if not gpu_ok:
         return
     m = samatcher.Model(path, device="gpu", precision="f16")

@@ -162,6 +162,7 @@ pub fn info(a: &InfoArgs) -> Result<()> {
             "auto": auto,
             "chosen": gpu.as_ref().ok().map(|g| &g.info),
             "error": gpu.as_ref().err().map(|e| e.to_string()),
+            "cpu_bf16": Cpu::bf16_path(),
         });
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
         return gpu.map(|_| ());
@@ -182,6 +183,7 @@ pub fn info(a: &InfoArgs) -> Result<()> {
         },
         auto.reason
     );
+    println!("CPU backend bf16 (--precision bf16): {}", Cpu::bf16_path());
     let g = gpu?;
     let i = &g.info;
     println!(
@@ -332,7 +334,7 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
     crate::cpu::init_threads(a.threads)?;
     // The kernel bench measures the WGSL kernels: the GPU path on the best adapter of any kind
     // (as `validate`). The model bench follows the commands' backend rule.
-    let cpu = !a.kernels && super::wants_cpu(a.cpu_only, &a.adapter)?;
+    let cpu = !a.kernels && super::wants_cpu_for(a.cpu_only, &a.adapter, a.precision.precision)?;
     if cpu && !a.cpu_only && (a.no_cpu || a.once) {
         return Err(Error::Input(format!(
             "{} is an option of the GPU model bench, but no real GPU adapter was found and the \
@@ -586,10 +588,18 @@ fn gb(b: Option<u64>) -> String {
         .unwrap_or_else(|| "n/a".into())
 }
 
+/// The CPU backend's precision for a report line: `f32`, or `bf16: <which instructions>`.
+fn cpu_precision_line(cpu: &Cpu) -> String {
+    match cpu.precision() {
+        crate::gpu::Precision::Bf16 => format!("bf16: {}", Cpu::bf16_path()),
+        p => p.name().to_string(),
+    }
+}
+
 /// `bench --cpu-only`: the CPU backend alone (no adapter).
 fn bench_cpu_only(a: &BenchArgs) -> Result<()> {
     let m = a.model.as_deref().unwrap_or("random");
-    let cpu = Cpu::new();
+    let cpu = a.precision.cpu()?;
     let t0 = Instant::now();
     let (file, cfg) = bench_weights(m, a)?;
     let model = SamMatcher::load(&cpu, &file, cfg)?;
@@ -605,7 +615,8 @@ fn bench_cpu_only(a: &BenchArgs) -> Result<()> {
     let reset = reset_peak_rss();
     say!(
         a.json,
-        "CPU backend, {} threads, image {s}: load {load_s:.2}s, peak RSS after load {}",
+        "CPU backend ({}), {} threads, image {s}: load {load_s:.2}s, peak RSS after load {}",
+        cpu_precision_line(&cpu),
         rayon::current_num_threads(),
         gb(load_rss)
     );
@@ -649,7 +660,9 @@ fn bench_cpu_only(a: &BenchArgs) -> Result<()> {
     say!(a.json, "  boxes0 {boxes:?}");
     if a.json {
         let v = serde_json::json!({
-            "backend": cpu.name(), "threads": rayon::current_num_threads(), "image_size": s,
+            "backend": cpu.name(), "precision": cpu.precision().name(),
+            "bf16_path": (cpu.precision() == crate::gpu::Precision::Bf16).then(Cpu::bf16_path),
+            "threads": rayon::current_num_threads(), "image_size": s,
             "load_s": load_s, "peak_rss_load_bytes": load_rss,
             "forward_s": times, "forward_s_median": med, "forward_s_min": sorted[0],
             "stages_s": stages, "peak_rss_forward_bytes": fwd_rss, "peak_rss_reset": reset,
@@ -866,7 +879,7 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
             .chain(a.config.as_deref().map(|c| ("--config", c)))
             .collect();
     crate::fsutil::write::refuse_input_as_output(&a.output, &inputs)?;
-    let cpu = super::wants_cpu(a.cpu, &a.adapter)?;
+    let cpu = super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)?;
     if cpu {
         a.precision.check_cpu()?;
     }
@@ -891,7 +904,7 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
     if cpu {
         crate::cpu::init_threads(a.threads)?;
-        run_forward(&Cpu::new(), &file, cfg, &i0, &i1, a)
+        run_forward(&a.precision.cpu()?, &file, cfg, &i0, &i1, a)
     } else {
         run_forward(&a.precision.open(&a.adapter)?, &file, cfg, &i0, &i1, a)
     }

@@ -102,8 +102,8 @@ impl AdapterArgs {
 pub struct PrecisionArgs {
     /// Model precision: f32 (exact official parity), f16 (GPU only, needs SHADER_F16: linear
     /// and conv weights stored as f16, activations and accumulation f32) or bf16 (CPU backend
-    /// only: trunk, neck and fuser products on bf16 operands, f32 accumulation, half the weight
-    /// memory). Default: `SAMATCHER_PRECISION`, else f32.
+    /// only: the trunk and neck's products on bf16 operands, f32 accumulation, half their weight
+    /// memory; the fuser and decoder stay f32). Default: `SAMATCHER_PRECISION`, else f32.
     #[arg(long, value_parser = parse_precision)]
     pub precision: Option<Precision>,
 }
@@ -126,6 +126,11 @@ impl PrecisionArgs {
     /// Checks that the CPU backend can run this precision (f32, bf16).
     pub fn check_cpu(&self) -> Result<()> {
         Precision::resolve(self.precision)?.check_cpu()
+    }
+
+    /// The CPU backend in this precision (an error for a GPU-only precision).
+    pub fn cpu(&self) -> Result<crate::cpu::Cpu> {
+        crate::cpu::Cpu::new().with_precision(Precision::resolve(self.precision)?)
     }
 }
 
@@ -178,15 +183,17 @@ impl ModelArgs {
             bgr: self.model_bgr,
             ..Default::default()
         };
-        Ok(Some(if wants_cpu_for(self.model_cpu, adapter, self.precision)? {
-            let e = Engine::cpu_with(self.precision)?;
-            let m = e.load_model(path, cfg)?;
-            Box::new(ModelSource::new(e, m, opts))
-        } else {
-            let e: Engine<Gpu> = Engine::gpu(&gpu_choice(adapter, self.precision))?;
-            let m = e.load_model(path, cfg)?;
-            Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
-        }))
+        Ok(Some(
+            if wants_cpu_for(self.model_cpu, adapter, self.precision)? {
+                let e = Engine::cpu_with(self.precision)?;
+                let m = e.load_model(path, cfg)?;
+                Box::new(ModelSource::new(e, m, opts))
+            } else {
+                let e: Engine<Gpu> = Engine::gpu(&gpu_choice(adapter, self.precision))?;
+                let m = e.load_model(path, cfg)?;
+                Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
+            },
+        ))
     }
 }
 

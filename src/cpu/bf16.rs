@@ -3,23 +3,29 @@
 //! The arithmetic, whatever instructions run it: each operand of a product is rounded to
 //! bfloat16 (round to nearest, ties to even: the weights once at load, stored as bf16; the
 //! activations as each product reads them), and the products are summed in f32. A product of
-//! two bf16 values is exact in f32 (8 + 8 significant bits), so this is what `vdpbf16ps`
-//! (AVX512_BF16) and AMX-BF16 compute too, up to the order of the f32 sums (and their flushing
-//! of subnormals). This portable path widens the bf16 weight to f32 for the duration of one
-//! call and runs the f32 GEMM of the backend ([`super::dense::linear_rows`]) on the rounded
-//! activations, a few thousand rows at a time, so its transient memory is one weight in f32 plus
-//! one block of rows. Resident weights are half their f32 size.
+//! two bf16 values is exact in f32 (8 + 8 significant bits), so every path computes the same
+//! function up to the order of the f32 sums (and `vdpbf16ps`'s flushing of subnormals):
+//! * CPUs with AVX512_BF16: the bf16 GEMM of [`super::sgemm`] (`vdpbf16ps`); linear weights
+//!   are stored only as its packed pairs, packed once at load; the activations are rounded as
+//!   the GEMM packs them;
+//! * other CPUs (the portable path): the bf16 weight is widened to f32 for the duration of one
+//!   call and the backend's f32 GEMM ([`super::dense::linear_rows`]) runs on the rounded
+//!   activations, a few thousand rows at a time, so its transient memory is one weight in f32
+//!   plus one block of rows.
 //!
-//! Which layers: the linear and convolution layers of the trunk, neck and fuser (the model's
-//! loader keeps the decoder f32 through [`crate::backend::Backend::upload_param_full`]); norms,
+//! Resident weights are half their f32 size either way. AMX tiles are not used.
+//!
+//! Which layers: the linear and convolution layers of the trunk and neck (the model's loader
+//! keeps the pair step, fuser and decoder, f32 through
+//! [`crate::backend::Backend::upload_param_full`]); norms,
 //! softmax, attention, RoPE, the elementwise ops, resampling and the post-processing are f32
 //! whatever the precision.
 
 use rayon::prelude::*;
 
+use super::dense::{self, linear_rows, Weight};
 #[cfg(target_arch = "x86_64")]
-use super::dense::Weight;
-use super::dense::{self, linear_rows};
+use super::sgemm::{self, Bf16x2, PackedB};
 use super::CpuTensor;
 use crate::backend::Act;
 use crate::error::{Error, Result};
@@ -46,6 +52,31 @@ pub(crate) fn widen(h: u16) -> f32 {
 #[inline]
 pub(crate) fn round(x: f32) -> f32 {
     widen(bits(x))
+}
+
+/// A weight stored in bf16: its bits (row-major, the tensor's shape), or, for a linear weight
+/// on a CPU with AVX512_BF16, the bf16 GEMM's packed pairs (the only copy).
+#[derive(Clone, Copy)]
+pub(crate) enum Bf16Weight<'a> {
+    Bits(&'a [u16]),
+    #[cfg(target_arch = "x86_64")]
+    Packed(&'a PackedB<Bf16x2>),
+}
+
+/// The weight's values widened to f32 (exact), row-major.
+pub(crate) fn widened(w: Bf16Weight<'_>) -> Vec<f32> {
+    let unpacked;
+    let bits = match w {
+        Bf16Weight::Bits(h) => h,
+        #[cfg(target_arch = "x86_64")]
+        Bf16Weight::Packed(p) => {
+            unpacked = p.unpack_weight_bits();
+            &unpacked
+        }
+    };
+    let mut out = super::out_buf(bits.len());
+    widen_into(bits, &mut out);
+    out
 }
 
 /// Elements per parallel task of the conversions.
@@ -88,28 +119,51 @@ pub(crate) fn pack(shape: &[usize], data: &[f32]) -> Result<Vec<u16>> {
 const ROW_BLOCK: usize = 1 << 21;
 
 /// `act(round(x) (m×k) · W_bf16ᵀ + bias) + residual` with f32 accumulation, `W (n×k)` bf16.
-/// `fast`: the AVX-512 GEMM where the CPU has it (the tests also run the portable path).
+/// `fast`: the AVX-512 GEMM where the CPU has it (the tests also run the portable path): with
+/// AVX512_BF16 the bf16 GEMM (`vdpbf16ps`, the activations rounded as they are packed, a bits
+/// weight packed for the call), else the f32 one on widened operands.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn linear(
     xd: &[f32],
     (m, n, k): (usize, usize, usize),
-    w: &[u16],
+    w: Bf16Weight<'_>,
     bias: Option<&[f32]>,
     act: Act,
     residual: Option<&[f32]>,
     fast: bool,
 ) -> Result<Vec<f32>> {
-    let mut wf = super::out_buf(n * k);
-    widen_into(w, &mut wf);
+    #[cfg(target_arch = "x86_64")]
+    if fast && sgemm::available_bf16() {
+        let own;
+        let pb = match w {
+            Bf16Weight::Packed(p) => p,
+            Bf16Weight::Bits(h) => {
+                own = PackedB::pack_weight_bits(h, n, k)?;
+                &own
+            }
+        };
+        let mut out = super::out_buf(m * n);
+        linear_rows(
+            xd,
+            (m, n, k),
+            Weight::PackedBf16(pb.view()),
+            bias,
+            act,
+            residual,
+            &mut out,
+        )?;
+        return Ok(out);
+    }
+    let wf = widened(w);
     #[cfg(target_arch = "x86_64")]
     let packed;
     let wt = match () {
         #[cfg(target_arch = "x86_64")]
-        () if fast && super::sgemm::available() => {
-            packed = super::sgemm::PackedB::pack_weight(&wf, n, k)?;
+        () if fast && sgemm::available() => {
+            packed = PackedB::pack_weight(&wf, n, k)?;
             Weight::Packed(packed.view())
         }
-        () => dense::Weight::Plain(&wf),
+        () => Weight::Plain(&wf),
     };
     let _ = fast;
     let mut out = super::out_buf(m * n);
@@ -137,20 +191,19 @@ pub(super) fn linear(
     Ok(out)
 }
 
-/// A convolution with a bf16 weight: the input rounded to bf16, the weight widened, then the
-/// f32 convolution of [`dense::conv2d`] (f32 accumulation for pointwise convolutions; the
-/// portable path sums k×k windows in f64, which is exact for these products).
+/// A convolution with a bf16 weight where the CPU has no AVX512_BF16: the input rounded to
+/// bf16, the weight widened, then the f32 convolution of [`dense::conv2d`] (f32 accumulation
+/// for pointwise convolutions; the portable path sums k×k windows in f64, which is exact for
+/// these products).
 pub(super) fn conv2d(
     x: &CpuTensor,
     w: &CpuTensor,
-    wb: &[u16],
+    wb: Bf16Weight<'_>,
     b: Option<&CpuTensor>,
     stride: usize,
     pad: usize,
 ) -> Result<CpuTensor> {
-    let mut wf = super::out_buf(wb.len());
-    widen_into(wb, &mut wf);
-    let wf = CpuTensor::new(w.shape.clone(), wf);
+    let wf = CpuTensor::new(w.shape.clone(), widened(wb));
     let mut xr = super::out_buf(x.data().len());
     round_into(x.data(), &mut xr);
     let xr = CpuTensor::new(x.shape.clone(), xr);
@@ -179,9 +232,22 @@ mod tests {
             ((z ^ (z >> 31)) >> 32) as u32
         };
         let mut cases: Vec<u32> = vec![
-            0, 0x8000_0000, 0x0000_8000, 0x0001_8000, 0x3f80_8000, 0x3f81_8000, 0x3f80_8001,
-            0x3f80_7fff, 0x7f7f_ffff, 0x7f7f_8000, 0x7f7f_7fff, 0xff7f_ffff, 0x0000_0001,
-            0x007f_ffff, 0x7f80_0000, 0xff80_0000,
+            0,
+            0x8000_0000,
+            0x0000_8000,
+            0x0001_8000,
+            0x3f80_8000,
+            0x3f81_8000,
+            0x3f80_8001,
+            0x3f80_7fff,
+            0x7f7f_ffff,
+            0x7f7f_8000,
+            0x7f7f_7fff,
+            0xff7f_ffff,
+            0x0000_0001,
+            0x007f_ffff,
+            0x7f80_0000,
+            0xff80_0000,
         ];
         cases.extend((0..100_000).map(|_| next_u32()));
         for u in cases {
@@ -210,7 +276,11 @@ mod tests {
             } else {
                 hi
             };
-            assert_eq!(got.to_bits(), want.to_bits(), "{u:#010x}: {got:e} vs {want:e}");
+            assert_eq!(
+                got.to_bits(),
+                want.to_bits(),
+                "{u:#010x}: {got:e} vs {want:e}"
+            );
         }
     }
 
@@ -251,19 +321,9 @@ mod tests {
             .collect()
     }
 
-    /// max|got − want| / max|want|, infinite when `got` holds a non-finite value (NaN never
-    /// passes).
+    /// max|got − want| / max|want| (NaN never passes: [`crate::numerics`]).
     fn rel(got: &[f32], want: &[f64]) -> f64 {
-        assert_eq!(got.len(), want.len());
-        if got.iter().any(|v| !v.is_finite()) {
-            return f64::INFINITY;
-        }
-        let scale = want.iter().fold(0f64, |a, &b| a.max(b.abs())).max(1e-30);
-        got.iter()
-            .zip(want)
-            .map(|(&g, &w)| (g as f64 - w).abs())
-            .fold(0f64, |a, b| if b > a { b } else { a })
-            / scale
+        crate::numerics::max_rel_err(got, want)
     }
 
     /// Stale pooled buffers full of NaN: an op that leaves an output element unwritten fails.
@@ -275,11 +335,14 @@ mod tests {
 
     /// bf16 `linear` (every epilogue) against an f64 evaluation on the bf16-rounded operands,
     /// at odd sizes and the model's shapes, on the portable path and (where the CPU has it)
-    /// the AVX-512 one; the weights stay bf16 (never widened into the tensor).
+    /// the AVX-512 one: the bf16 GEMM with AVX512_BF16, else the f32 GEMM on widened operands;
+    /// the weights stay bf16 (never widened into the tensor).
     #[test]
     fn linear_matches_f64_on_rounded_operands() {
         let mut s = seed("bf16 linear");
-        let cpu = Cpu::new().with_precision(crate::gpu::Precision::Bf16).unwrap();
+        let cpu = Cpu::new()
+            .with_precision(crate::gpu::Precision::Bf16)
+            .unwrap();
         // (m, n, k): odd sizes, Hiera-L stage-1 MLP (fc1, fc2 in one block of rows and in
         // several), a stage-4 projection, one row.
         let shapes = [
@@ -301,8 +364,16 @@ mod tests {
                 let b = values(&mut s, n);
                 let r = values(&mut s, m * n);
                 let xt = cpu.upload(&[m, k], &x).unwrap();
-                let wt = cpu.upload_param(&[n, k], &w, ParamRole::LinearWeight).unwrap();
-                assert!(wt.bf16_weight().is_some(), "the weight is stored in bf16");
+                let wt = cpu
+                    .upload_param(&[n, k], &w, ParamRole::LinearWeight)
+                    .unwrap();
+                match wt.bf16_weight() {
+                    // Where the CPU runs the bf16 GEMM, only its packed pairs are stored.
+                    #[cfg(target_arch = "x86_64")]
+                    Some(Bf16Weight::Packed(_)) => assert!(sgemm::available_bf16()),
+                    Some(_) => assert!(!cfg!(target_arch = "x86_64") || !sgemm::available_bf16()),
+                    None => panic!("the weight is not stored in bf16"),
+                }
                 let bt = cpu.upload(&[n], &b).unwrap();
                 let rt = cpu.upload(&[m, n], &r).unwrap();
                 let mut want = vec![0f64; m * n];
@@ -329,7 +400,10 @@ mod tests {
                     .unwrap();
                     let e = rel(y.data(), &want);
                     // f32 sums of exact products against f64: a few ulp of the largest value.
-                    assert!(e <= 2e-5, "({m},{n},{k}) {act:?} res {with_res} fast {fast}: {e:e}");
+                    assert!(
+                        e <= 2e-5,
+                        "({m},{n},{k}) {act:?} res {with_res} fast {fast}: {e:e}"
+                    );
                 }
                 assert!(!wt.has_plain(), "linear widened the stored weight for good");
             }
@@ -337,13 +411,17 @@ mod tests {
     }
 
     /// bf16 `conv2d` (the patch embedding's 7×7 stride 4, a 3×3, the neck's 1×1) against an
-    /// f64 evaluation on rounded operands.
+    /// f64 evaluation on rounded operands, on both paths.
     #[test]
     fn conv2d_matches_f64_on_rounded_operands() {
         let mut s = seed("bf16 conv2d");
-        let cpu = Cpu::new().with_precision(crate::gpu::Precision::Bf16).unwrap();
+        let cpu = Cpu::new()
+            .with_precision(crate::gpu::Precision::Bf16)
+            .unwrap();
         for &(bn, ci, co, h, wd, kk, stride, pad) in &[
-            (1usize, 3usize, 24usize, 67usize, 61usize, 7usize, 4usize, 3usize),
+            (
+                1usize, 3usize, 24usize, 67usize, 61usize, 7usize, 4usize, 3usize,
+            ),
             (2, 5, 7, 9, 11, 3, 1, 1),
             (1, 48, 32, 33, 35, 1, 1, 0),
         ] {
@@ -369,10 +447,12 @@ mod tests {
                                     for kx in 0..kk {
                                         let iy = (oy * stride + ky) as isize - pad as isize;
                                         let ix = (ox * stride + kx) as isize - pad as isize;
-                                        if iy < 0 || ix < 0 || iy >= h as isize || ix >= wd as isize {
+                                        if iy < 0 || ix < 0 || iy >= h as isize || ix >= wd as isize
+                                        {
                                             continue;
                                         }
-                                        let xv = x[((n * ci + c) * h + iy as usize) * wd + ix as usize];
+                                        let xv =
+                                            x[((n * ci + c) * h + iy as usize) * wd + ix as usize];
                                         let wv = w[((o * ci + c) * kk + ky) * kk + kx];
                                         acc += round(xv) as f64 * round(wv) as f64;
                                     }
@@ -383,11 +463,23 @@ mod tests {
                     }
                 }
             }
-            poison_pool(want.len());
-            let y = cpu.conv2d(&xt, &wt, Some(&bt), stride, pad, None).unwrap();
-            assert_eq!(y.shape, vec![bn, co, oh, ow]);
-            let e = rel(y.data(), &want);
-            assert!(e <= 2e-5, "conv ({ci}->{co}, {kk}x{kk}/{stride}): {e:e}");
+            // The backend's dispatch (the bf16 GEMM with AVX512_BF16), and the f32 convolution
+            // on rounded operands that CPUs without it run.
+            for portable in [false, true] {
+                poison_pool(want.len());
+                let y = if portable {
+                    let wb = wt.bf16_weight().unwrap();
+                    super::conv2d(&xt, &wt, wb, Some(&bt), stride, pad).unwrap()
+                } else {
+                    cpu.conv2d(&xt, &wt, Some(&bt), stride, pad, None).unwrap()
+                };
+                assert_eq!(y.shape, vec![bn, co, oh, ow]);
+                let e = rel(y.data(), &want);
+                assert!(
+                    e <= 2e-5,
+                    "conv ({ci}->{co}, {kk}x{kk}/{stride}) portable {portable}: {e:e}"
+                );
+            }
         }
     }
 
@@ -395,10 +487,14 @@ mod tests {
     /// an f32 backend never stores bf16.
     #[test]
     fn only_linear_and_conv_weights_are_stored_in_bf16() {
-        let bf = Cpu::new().with_precision(crate::gpu::Precision::Bf16).unwrap();
+        let bf = Cpu::new()
+            .with_precision(crate::gpu::Precision::Bf16)
+            .unwrap();
         let f32b = Cpu::new();
         let w = vec![0.1f32; 12];
-        let t = bf.upload_param(&[3, 4], &w, ParamRole::LinearWeight).unwrap();
+        let t = bf
+            .upload_param(&[3, 4], &w, ParamRole::LinearWeight)
+            .unwrap();
         assert!(t.bf16_weight().is_some());
         assert_eq!(t.data()[0], round(0.1));
         for (be, shape, role) in [
@@ -411,8 +507,12 @@ mod tests {
             assert!(t.bf16_weight().is_none(), "{shape:?} {role:?}");
             assert_eq!(t.data()[0], 0.1);
         }
-        let t = bf.upload_param_full(&[3, 4], &w, ParamRole::LinearWeight).unwrap();
+        let t = bf
+            .upload_param_full(&[3, 4], &w, ParamRole::LinearWeight)
+            .unwrap();
         assert!(t.bf16_weight().is_none());
-        assert!(Cpu::new().with_precision(crate::gpu::Precision::F16).is_err());
+        assert!(Cpu::new()
+            .with_precision(crate::gpu::Precision::F16)
+            .is_err());
     }
 }

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 
 use super::gemm::{gemm, par, Mat};
 #[cfg(target_arch = "x86_64")]
-use super::sgemm::{self, Bias, Epilogue, PackedB};
+use super::sgemm::{self, Bf16x2, Bias, Elem, Epilogue, PackedB};
 use super::{numel, par_rows, CpuTensor};
 use crate::backend::Act;
 use crate::error::Result;
@@ -99,6 +99,30 @@ pub(super) enum Weight<'a> {
     Plain(&'a [f32]),
     #[cfg(target_arch = "x86_64")]
     Packed(sgemm::PackedRef<'a>),
+    /// The bf16 GEMM's packed pairs (AVX512_BF16): the activations are rounded as packed.
+    #[cfg(target_arch = "x86_64")]
+    PackedBf16(sgemm::PackedRef<'a, Bf16x2>),
+}
+
+/// [`linear_rows`] on the AVX-512 GEMM with the epilogue fused (f32 or bf16 pairs).
+#[cfg(target_arch = "x86_64")]
+fn linear_packed<T: Elem>(
+    xd: &[f32],
+    (m, n, k): (usize, usize, usize),
+    pb: sgemm::PackedRef<'_, T>,
+    bias: Option<&[f32]>,
+    act: Act,
+    residual: Option<&[f32]>,
+    out: &mut [f32],
+) -> Result<()> {
+    let epi = Epilogue {
+        bias: bias.map_or(Bias::None, Bias::Col),
+        act,
+        residual: residual.map(|r| (r, n)),
+        ..Epilogue::default()
+    };
+    let top = rayon::current_thread_index().is_none();
+    sgemm::sgemm(m, n, k, Mat::rm(xd, k), pb, out, n, epi, top)
 }
 
 /// `out (m×n) = act(x (m×k) · Wᵀ + bias) + residual`, every element written. Packed weights
@@ -116,28 +140,21 @@ pub(super) fn linear_rows(
 ) -> Result<()> {
     let wd = match w {
         #[cfg(target_arch = "x86_64")]
-        Weight::Packed(pb) => {
-            let epi = Epilogue {
-                bias: bias.map_or(Bias::None, Bias::Col),
-                act,
-                residual: residual.map(|r| (r, n)),
-                ..Epilogue::default()
-            };
-            let top = rayon::current_thread_index().is_none();
-            return sgemm::sgemm(m, n, k, Mat::rm(xd, k), pb, out, n, epi, top);
+        Weight::Packed(pb) => return linear_packed(xd, (m, n, k), pb, bias, act, residual, out),
+        #[cfg(target_arch = "x86_64")]
+        Weight::PackedBf16(pb) => {
+            return linear_packed(xd, (m, n, k), pb, bias, act, residual, out)
         }
         Weight::Plain(wd) => wd,
     };
     let fuse_res = act == Act::None && residual.is_some();
     match (bias, residual) {
-        (Some(bias), Some(r)) if fuse_res => {
-            par_rows(out, n, |i, dst| {
-                let r = &r[i * n..(i + 1) * n];
-                dst.iter_mut()
-                    .zip(r.iter().zip(bias))
-                    .for_each(|(o, (&r, &b))| *o = r + b)
-            })
-        }
+        (Some(bias), Some(r)) if fuse_res => par_rows(out, n, |i, dst| {
+            let r = &r[i * n..(i + 1) * n];
+            dst.iter_mut()
+                .zip(r.iter().zip(bias))
+                .for_each(|(o, (&r, &b))| *o = r + b)
+        }),
         (None, Some(r)) if fuse_res => out.copy_from_slice(&r[..m * n]),
         (Some(bias), _) => par_rows(out, n, |_, dst| dst.copy_from_slice(bias)),
         (None, _) => {}
@@ -297,7 +314,14 @@ pub(super) fn conv2d(
         pad,
         None,
     )?;
-    if let Some(wb) = w.bf16_weight() {
+    // A bf16 weight: the bf16 GEMM where the CPU has AVX512_BF16 (below), else the f32
+    // convolution on rounded operands.
+    let bf = w.bf16_weight();
+    #[cfg(target_arch = "x86_64")]
+    let bf16_gemm = bf.is_some() && sgemm::available_bf16();
+    #[cfg(not(target_arch = "x86_64"))]
+    let bf16_gemm = false;
+    if let (Some(wb), false) = (bf, bf16_gemm) {
         return super::bf16::conv2d(x, w, wb, b, stride, pad);
     }
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
@@ -326,7 +350,16 @@ pub(super) fn conv2d(
     if sgemm::available() {
         // out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW) on the AVX-512 GEMM (f32
         // accumulation, the bias in its epilogue); a pointwise conv's cols are the image itself,
-        // otherwise its f32 im2col.
+        // otherwise its f32 im2col. bf16: the weight widened (exact), both operands rounded to
+        // bf16 pairs as they are packed.
+        let widened;
+        let wdata: &[f32] = match bf {
+            Some(wb) if bf16_gemm => {
+                widened = super::bf16::widened(wb);
+                &widened
+            }
+            _ => w.data(),
+        };
         let epi = Epilogue {
             bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
             ..Epilogue::default()
@@ -341,18 +374,14 @@ pub(super) fn conv2d(
                 g.fill(xs, &mut cols);
                 &cols
             };
-            let pb = PackedB::pack(Mat::rm(src, ohw), kk, ohw)?;
-            sgemm::sgemm(
-                co,
-                ohw,
-                kk,
-                Mat::rm(w.data(), kk),
-                pb.view(),
-                dst,
-                ohw,
-                epi,
-                top,
-            )?;
+            let a = Mat::rm(wdata, kk);
+            if bf16_gemm {
+                let pb = PackedB::<Bf16x2>::pack_rounded(Mat::rm(src, ohw), kk, ohw)?;
+                sgemm::sgemm(co, ohw, kk, a, pb.view(), dst, ohw, epi, top)?;
+            } else {
+                let pb = PackedB::pack(Mat::rm(src, ohw), kk, ohw)?;
+                sgemm::sgemm(co, ohw, kk, a, pb.view(), dst, ohw, epi, top)?;
+            }
         }
         return Ok(CpuTensor::new(vec![bn, co, oh, ow], out));
     }

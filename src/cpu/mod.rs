@@ -59,6 +59,10 @@ struct Store {
     packed: Option<sgemm::PackedB>,
     /// A linear or convolution weight stored in bfloat16 (`--precision bf16`, [`bf16`]).
     bf16: Option<Vec<u16>>,
+    /// A linear weight stored in bfloat16 on a CPU with AVX512_BF16: only as the bf16 GEMM's
+    /// packed pairs.
+    #[cfg(target_arch = "x86_64")]
+    packed_bf16: Option<sgemm::PackedB<sgemm::Bf16x2>>,
 }
 
 /// Large freed output buffers, kept for the next op's output: a fresh multi-MiB allocation is a
@@ -121,6 +125,8 @@ impl Store {
             #[cfg(target_arch = "x86_64")]
             packed: None,
             bf16: None,
+            #[cfg(target_arch = "x86_64")]
+            packed_bf16: None,
         }
     }
     fn get(&self) -> &[f32] {
@@ -132,7 +138,13 @@ impl Store {
         if let Some(p) = &self.packed {
             return Some(p.unpack_weight());
         }
-        self.bf16.as_ref().map(|h| h.iter().map(|&h| bf16::widen(h)).collect())
+        #[cfg(target_arch = "x86_64")]
+        if let Some(p) = &self.packed_bf16 {
+            return Some(bf16::widened(bf16::Bf16Weight::Packed(p)));
+        }
+        self.bf16
+            .as_ref()
+            .map(|h| bf16::widened(bf16::Bf16Weight::Bits(h)))
     }
 }
 
@@ -188,9 +200,15 @@ impl CpuTensor {
 
     /// The bf16 values of a weight stored in bf16, when the shape still matches (a reshaped
     /// handle has other dimensions: it reads the widened plain values).
-    pub(crate) fn bf16_weight(&self) -> Option<&[u16]> {
+    pub(crate) fn bf16_weight(&self) -> Option<bf16::Bf16Weight<'_>> {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(p) = &self.data.packed_bf16 {
+            let fits = self.shape.len() == 2 && self.shape[0] == p.n && self.shape[1] == p.k;
+            return fits.then_some(bf16::Bf16Weight::Packed(p));
+        }
         let h = self.data.bf16.as_deref()?;
-        (h.len() == numel(&self.shape) && matches!(self.shape.len(), 2 | 4)).then_some(h)
+        (h.len() == numel(&self.shape) && matches!(self.shape.len(), 2 | 4))
+            .then_some(bf16::Bf16Weight::Bits(h))
     }
 
     /// Whether the plain values have been materialised (tests: a packed weight is not
@@ -239,8 +257,12 @@ impl Cpu {
     /// Which instructions run the bf16 products on this CPU (`info`, `bench`).
     pub fn bf16_path() -> &'static str {
         #[cfg(target_arch = "x86_64")]
+        if sgemm::available_bf16() {
+            return "AVX512_BF16 GEMM (vdpbf16ps, f32 accumulation; weights packed at load)";
+        }
+        #[cfg(target_arch = "x86_64")]
         if sgemm::available() {
-            return "bf16 operands widened to f32 for the AVX-512 f32 GEMM (no AVX512_BF16 kernel yet)";
+            return "bf16 operands widened to f32 for the AVX-512 f32 GEMM (this CPU has no AVX512_BF16)";
         }
         "bf16 operands widened to f32 for the portable f32 GEMM (gemm crate)"
     }
@@ -454,13 +476,24 @@ impl Backend for Cpu {
         if self.precision == Precision::Bf16 && reduced {
             crate::shape::upload(shape, data.len())?;
             let h = bf16::pack(shape, data)?;
+            #[cfg(target_arch = "x86_64")]
+            let (h, packed_bf16) = if role == ParamRole::LinearWeight && sgemm::available_bf16() {
+                let p = sgemm::PackedB::pack_weight_bits(&h, shape[0], shape[1])?;
+                (None, Some(p))
+            } else {
+                (Some(h), None)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let h = Some(h);
             return Ok(CpuTensor {
                 shape: shape.to_vec(),
                 data: Arc::new(Store {
                     plain: OnceLock::new(),
                     #[cfg(target_arch = "x86_64")]
                     packed: None,
-                    bf16: Some(h),
+                    bf16: h,
+                    #[cfg(target_arch = "x86_64")]
+                    packed_bf16,
                 }),
             });
         }
@@ -484,6 +517,7 @@ impl Backend for Cpu {
                     plain: OnceLock::new(),
                     packed: Some(packed),
                     bf16: None,
+                    packed_bf16: None,
                 }),
             });
         }

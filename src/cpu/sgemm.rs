@@ -16,6 +16,13 @@
 //!
 //! Only x86-64 CPUs with AVX-512F run it ([`available`]); elsewhere the callers use the
 //! `gemm` crate (see `super::gemm`).
+//!
+//! The same driver runs the `--precision bf16` products on CPUs with AVX512_BF16
+//! ([`available_bf16`]): the packed operands then hold [`Bf16x2`] pairs (two consecutive `k`
+//! of one row of A or column of B, rounded to nearest even), the micro-kernel steps over pairs
+//! with `vdpbf16ps` (both products of a pair summed into the f32 accumulator; a product of two
+//! bf16 values is exact in f32), `KC` counts pairs, and A is rounded as it is packed
+//! (`vcvtne2ps2bf16`). Everything else (blocking, tasks, the epilogue) is shared.
 
 #![cfg(target_arch = "x86_64")]
 
@@ -42,6 +49,133 @@ pub(crate) fn available() -> bool {
     vmath::avx512() && prefetchw_supported()
 }
 
+/// Whether this CPU runs the bf16 products ([`Bf16x2`] operands): [`available`] and AVX512_BF16.
+pub(crate) fn available_bf16() -> bool {
+    static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *OK.get_or_init(|| available() && std::arch::is_x86_feature_detected!("avx512bf16"))
+}
+
+/// Two bfloat16 values of consecutive `k` (the lower `k` in the low 16 bits): the operand
+/// element of the bf16 products.
+#[derive(Clone, Copy, Default, Debug, PartialEq, Eq)]
+#[repr(transparent)]
+pub(crate) struct Bf16x2(pub u32);
+
+impl Bf16x2 {
+    fn new(lo: u16, hi: u16) -> Self {
+        Bf16x2(lo as u32 | (hi as u32) << 16)
+    }
+}
+
+/// What a packed operand holds: f32 values (one `k` each) or [`Bf16x2`] pairs.
+pub(crate) trait Elem: Copy + Default + Send + Sync + 'static {
+    /// `k` values per element.
+    const PER: usize;
+    /// Runs `f` on this thread's reused A-packing buffer, at least `need` elements long.
+    fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+    /// Packs rows `i0..i0+mc`, `k` values `p0..p0+kv` of `a` into 14-row micro-panels of
+    /// `steps` elements (`buf[ir·steps·14 + s·14 + i]`), zero past `mc` rows and past `kv`.
+    ///
+    /// # Safety
+    /// `a` covers those rows and values; the CPU runs this element's GEMM.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pack_a(
+        a: Mat<'_, f32>,
+        i0: usize,
+        mc: usize,
+        p0: usize,
+        kv: usize,
+        steps: usize,
+        buf: &mut [Self],
+    );
+    /// The 14×32 micro-kernel over `steps` elements, then the epilogue of `tile`.
+    ///
+    /// # Safety
+    /// `a` holds `steps·14` elements, `b` `steps·32`; `tile` lies inside C (and the bias and
+    /// residual) as [`sgemm`] checked; the CPU runs this element's GEMM.
+    unsafe fn kernel(
+        steps: usize,
+        a: *const Self,
+        b: *const Self,
+        tile: Tile,
+        ptrs: Ptrs,
+        epi: &Epilogue<'_>,
+    );
+}
+
+thread_local! {
+    static APACK: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static APACK_BF16: RefCell<Vec<Bf16x2>> = const { RefCell::new(Vec::new()) };
+}
+
+fn with_buf<T: Clone + Default, R>(
+    buf: &RefCell<Vec<T>>,
+    need: usize,
+    f: impl FnOnce(&mut [T]) -> R,
+) -> R {
+    let mut buf = buf.borrow_mut();
+    if buf.len() < need {
+        buf.resize(need, T::default());
+    }
+    f(&mut buf)
+}
+
+impl Elem for f32 {
+    const PER: usize = 1;
+    fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+        APACK.with(|b| with_buf(b, need, f))
+    }
+    unsafe fn pack_a(
+        a: Mat<'_, f32>,
+        i0: usize,
+        mc: usize,
+        p0: usize,
+        kv: usize,
+        _steps: usize,
+        buf: &mut [Self],
+    ) {
+        pack_a(a, i0, mc, p0, kv, buf)
+    }
+    unsafe fn kernel(
+        steps: usize,
+        a: *const Self,
+        b: *const Self,
+        tile: Tile,
+        ptrs: Ptrs,
+        epi: &Epilogue<'_>,
+    ) {
+        kernel(steps, a, b, tile, ptrs, epi)
+    }
+}
+
+impl Elem for Bf16x2 {
+    const PER: usize = 2;
+    fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+        APACK_BF16.with(|b| with_buf(b, need, f))
+    }
+    unsafe fn pack_a(
+        a: Mat<'_, f32>,
+        i0: usize,
+        mc: usize,
+        p0: usize,
+        kv: usize,
+        steps: usize,
+        buf: &mut [Self],
+    ) {
+        pack_a_bf16(a, i0, mc, p0, kv, steps, buf)
+    }
+    unsafe fn kernel(
+        steps: usize,
+        a: *const Self,
+        b: *const Self,
+        tile: Tile,
+        ptrs: Ptrs,
+        epi: &Epilogue<'_>,
+    ) {
+        kernel_bf16(steps, a, b, tile, ptrs, epi)
+    }
+}
+
 /// CPUID `0x8000_0001` ECX bit 8 (`PRFCHW`, "3DNowPrefetch"): the `prefetchw` instruction.
 fn prefetchw_supported() -> bool {
     static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
@@ -62,26 +196,102 @@ unsafe fn prefetchw(p: *const i8) {
     std::arch::asm!("prefetchw [{}]", in(reg) p, options(nostack, preserves_flags, readonly));
 }
 
-/// `B (k×n)` packed for the micro-kernel: element `(p, j)` at
-/// `data[(j / 32)·panel + p·32 + j % 32]` with `panel = 32·k`; columns `n..` of the last panel
-/// are zero.
+/// `B (k×n)` packed for the micro-kernel: element `(s, j)` (values `s·PER..` of column `j`) at
+/// `data[(j / 32)·panel + s·32 + j % 32]` with `panel = 32·⌈k / PER⌉`; columns `n..` of the last
+/// panel and values `k..` of the last element are zero.
 #[derive(Debug)]
-pub(crate) struct PackedB {
+pub(crate) struct PackedB<T = f32> {
     pub k: usize,
     pub n: usize,
-    data: Vec<f32>,
+    data: Vec<T>,
 }
 
 /// A view into a [`PackedB`] (a row range and a panel-aligned column range of it).
 #[derive(Clone, Copy)]
-pub(crate) struct PackedRef<'a> {
-    data: &'a [f32],
+pub(crate) struct PackedRef<'a, T = f32> {
+    data: &'a [T],
     pub k: usize,
     pub n: usize,
     panel: usize,
 }
 
-impl PackedB {
+impl<T: Elem> PackedB<T> {
+    pub fn view(&self) -> PackedRef<'_, T> {
+        PackedRef {
+            data: &self.data,
+            k: self.k,
+            n: self.n,
+            panel: self.k.div_ceil(T::PER) * NR,
+        }
+    }
+}
+
+impl PackedB<Bf16x2> {
+    /// Packs element by element: `get(p, j)` the bf16 bits of value `(p, j)` (`p < k`, `j < n`).
+    fn pack_bits(k: usize, n: usize, get: impl Fn(usize, usize) -> u16 + Sync) -> Self {
+        let steps = k.div_ceil(2);
+        let mut data = vec![Bf16x2(0); n.div_ceil(NR) * steps * NR];
+        let fill = |(jp, dst): (usize, &mut [Bf16x2])| {
+            let j0 = jp * NR;
+            for (s, row) in dst.chunks_mut(NR).enumerate() {
+                let (p0, p1) = (2 * s, 2 * s + 1);
+                for (jj, d) in row.iter_mut().enumerate().take(NR.min(n - j0)) {
+                    let hi = if p1 < k { get(p1, j0 + jj) } else { 0 };
+                    *d = Bf16x2::new(get(p0, j0 + jj), hi);
+                }
+            }
+        };
+        if steps > 0 {
+            if k * n >= 1 << 16 && rayon::current_thread_index().is_none() {
+                data.par_chunks_mut(steps * NR).enumerate().for_each(fill);
+            } else {
+                data.chunks_mut(steps * NR).enumerate().for_each(fill);
+            }
+        }
+        PackedB { k, n, data }
+    }
+
+    /// Packs the `k × n` view `b`, each value rounded to bf16 (nearest, ties to even).
+    pub fn pack_rounded(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
+        if !b.fits(k, n) {
+            return Err(Error::Other(format!(
+                "internal bf16 sgemm pack bounds violation (k={k}, n={n}, len={})",
+                b.data.len()
+            )));
+        }
+        Ok(Self::pack_bits(k, n, |p, j| {
+            super::bf16::bits(b.data[p * b.rs + j * b.cs])
+        }))
+    }
+
+    /// Packs the linear weight `w (n, k)` (row-major bf16 bits) as `B = wᵀ`.
+    pub fn pack_weight_bits(w: &[u16], n: usize, k: usize) -> Result<Self> {
+        if w.len() != n * k {
+            return Err(Error::Other(format!(
+                "internal bf16 weight pack: {} values for ({n}, {k})",
+                w.len()
+            )));
+        }
+        Ok(Self::pack_bits(k, n, |p, j| w[j * k + p]))
+    }
+
+    /// The weight back as `w (n, k)` bf16 bits (what [`PackedB::pack_weight_bits`] read).
+    pub fn unpack_weight_bits(&self) -> Vec<u16> {
+        let (k, n) = (self.k, self.n);
+        let panel = k.div_ceil(2) * NR;
+        let mut w = vec![0u16; n * k];
+        for j in 0..n {
+            let (jp, jj) = (j / NR, j % NR);
+            for p in 0..k {
+                let e = self.data[jp * panel + (p / 2) * NR + jj].0;
+                w[j * k + p] = (e >> (16 * (p % 2))) as u16;
+            }
+        }
+        w
+    }
+}
+
+impl PackedB<f32> {
     /// Packs the `k × n` view `b`.
     pub fn pack(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
         if !b.fits(k, n) {
@@ -168,30 +378,24 @@ impl PackedB {
         }
         w
     }
-
-    pub fn view(&self) -> PackedRef<'_> {
-        PackedRef {
-            data: &self.data,
-            k: self.k,
-            n: self.n,
-            panel: self.k * NR,
-        }
-    }
 }
 
-impl<'a> PackedRef<'a> {
-    /// Rows `p0..p0+len` (a `k` range).
-    pub fn rows(&self, p0: usize, len: usize) -> PackedRef<'a> {
-        assert!(p0 + len <= self.k, "packed rows out of range");
+impl<'a, T: Elem> PackedRef<'a, T> {
+    /// Rows `p0..p0+len` (a `k` range; `p0` a multiple of the element's `k` values).
+    pub fn rows(&self, p0: usize, len: usize) -> PackedRef<'a, T> {
+        assert!(
+            p0 + len <= self.k && p0.is_multiple_of(T::PER),
+            "packed rows out of range"
+        );
         PackedRef {
-            data: &self.data[p0 * NR..],
+            data: &self.data[(p0 / T::PER) * NR..],
             k: len,
             n: self.n,
             panel: self.panel,
         }
     }
     /// Columns `j0..j0+len`; `j0` must be a multiple of 32.
-    pub fn cols(&self, j0: usize, len: usize) -> PackedRef<'a> {
+    pub fn cols(&self, j0: usize, len: usize) -> PackedRef<'a, T> {
         assert!(
             j0.is_multiple_of(NR) && j0 + len <= self.n,
             "packed columns out of range"
@@ -209,7 +413,7 @@ impl<'a> PackedRef<'a> {
             return true;
         }
         let panels = self.n.div_ceil(NR);
-        (panels - 1) * self.panel + self.k * NR <= self.data.len()
+        (panels - 1) * self.panel + self.k.div_ceil(T::PER) * NR <= self.data.len()
     }
 }
 
@@ -244,13 +448,9 @@ impl Default for Epilogue<'_> {
     }
 }
 
-thread_local! {
-    static APACK: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
-
 /// Raw pointers of one task (the slices were bounds-checked by [`sgemm`]).
 #[derive(Clone, Copy)]
-struct Ptrs {
+pub(crate) struct Ptrs {
     c: *mut f32,
     ldc: usize,
     bias_col: *const f32,
@@ -265,20 +465,20 @@ unsafe impl Sync for Ptrs {}
 /// `C (m×n, row stride ldc) = epilogue(alpha · A·B)` with `b` packed. `parallel`: split over
 /// rayon's pool (pass `false` from inside a rayon task).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn sgemm(
+pub(crate) fn sgemm<T: Elem>(
     m: usize,
     n: usize,
     k: usize,
     a: Mat<'_, f32>,
-    b: PackedRef<'_>,
+    b: PackedRef<'_, T>,
     c: &mut [f32],
     ldc: usize,
     epi: Epilogue<'_>,
     parallel: bool,
 ) -> Result<()> {
-    if !available() {
+    if !available() || (T::PER == 2 && !available_bf16()) {
         return Err(Error::Other(
-            "internal: sgemm called without AVX-512".into(),
+            "internal: sgemm called without AVX-512 (or AVX512_BF16 for bf16 operands)".into(),
         ));
     }
     if m == 0 || n == 0 {
@@ -337,14 +537,10 @@ pub(crate) fn sgemm(
         let mc = MC.min(m - i0);
         let j0 = ns * per * NR;
         let j1 = ((ns + 1) * per * NR).min(n);
-        APACK.with(|buf| {
-            let mut buf = buf.borrow_mut();
-            let need = MC * KC * k.div_ceil(KC).max(1);
-            if buf.len() < need {
-                buf.resize(need, 0.0);
-            }
+        let need = MC * KC * k.div_ceil(T::PER).div_ceil(KC).max(1);
+        T::with_apack(need, |buf| {
             // SAFETY: bounds checked above; the task owns rows i0..i0+mc × cols j0..j1 of C.
-            unsafe { block(i0, mc, j0, j1, k, a, b, &mut buf, ptrs, &epi) }
+            unsafe { block(i0, mc, j0, j1, k, a, b, buf, ptrs, &epi) }
         });
     };
     let tasks = mblocks * nsplit;
@@ -380,6 +576,75 @@ unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, bu
             for p in 0..kc {
                 *dst.get_unchecked_mut(p * MR + i) = *row.add(p * a.cs);
             }
+        }
+    }
+}
+
+/// [`pack_a`] for the bf16 products: element `(s, i)` of a micro-panel holds values
+/// `p0 + 2s` and `p0 + 2s + 1` of row `i`, rounded to bf16 (nearest, ties to even); values past
+/// `kv` and rows past `mc` are zero. Contiguous rows go 32 values at a time through
+/// `vcvtne2ps2bf16` and a 16×16 transpose of the pairs.
+///
+/// # Safety
+/// `a` covers rows `i0..i0+mc` and values `p0..p0+kv`; `kv ≤ 2·steps`; the CPU has AVX512_BF16.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn pack_a_bf16(
+    a: Mat<'_, f32>,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kv: usize,
+    steps: usize,
+    buf: &mut [Bf16x2],
+) {
+    let lanes = |n: usize| -> __mmask16 {
+        if n >= 16 {
+            0xFFFF
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    };
+    for ir in 0..mc.div_ceil(MR) {
+        let dst = &mut buf[ir * steps * MR..(ir + 1) * steps * MR];
+        let rows = MR.min(mc - ir * MR);
+        if rows < MR {
+            dst.fill(Bf16x2(0));
+        }
+        let row0 = i0 + ir * MR;
+        if a.cs != 1 {
+            for i in 0..rows {
+                let get = |p: usize| {
+                    if p < kv {
+                        super::bf16::bits(a.data[(row0 + i) * a.rs + (p0 + p) * a.cs])
+                    } else {
+                        0
+                    }
+                };
+                for (s, d) in dst.chunks_mut(MR).enumerate() {
+                    d[i] = Bf16x2::new(get(2 * s), get(2 * s + 1));
+                }
+            }
+            continue;
+        }
+        let sm = lanes(rows);
+        let mut s = 0;
+        while s < steps {
+            let nv = kv.saturating_sub(2 * s).min(32);
+            let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (i, ri) in r.iter_mut().enumerate().take(rows) {
+                let src = a.data.as_ptr().add((row0 + i) * a.rs + p0 + 2 * s);
+                // Masked lanes are not read (no fault past the slice end).
+                let lo = _mm512_maskz_loadu_ps(mlo, src);
+                let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
+                *ri = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+            }
+            let t = transpose16(r);
+            for (q, tq) in t.iter().enumerate().take((steps - s).min(16)) {
+                _mm512_mask_storeu_ps(dst.as_mut_ptr().add((s + q) * MR) as *mut f32, sm, *tq);
+            }
+            s += 16;
         }
     }
 }
@@ -476,46 +741,62 @@ unsafe fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
 /// One task: C rows `i0..i0+mc`, columns `j0..j1`, all of `k`.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f")]
-unsafe fn block(
+unsafe fn block<T: Elem>(
     i0: usize,
     mc: usize,
     j0: usize,
     j1: usize,
     k: usize,
     a: Mat<'_, f32>,
-    b: PackedRef<'_>,
-    buf: &mut [f32],
+    b: PackedRef<'_, T>,
+    buf: &mut [T],
     ptrs: Ptrs,
     epi: &Epilogue<'_>,
 ) {
-    // The whole A row block is packed once (pass by pass, MC·KC floats each); then for each
+    // The whole A row block is packed once (pass by pass, MC·KC elements each); then for each
     // NCB-column slice of C all KC passes run back to back, so that slice (≤ 168×256 floats)
     // stays in L2 between passes instead of being reloaded from L3.
-    let kpasses = k.div_ceil(KC).max(1);
+    let steps = k.div_ceil(T::PER);
+    let kpasses = steps.div_ceil(KC).max(1);
+    let pass_steps = |pass: usize| KC.min(steps - (pass * KC).min(steps));
     for pass in 0..kpasses {
-        let p0 = pass * KC;
-        let kc = KC.min(k - p0.min(k));
-        pack_a(a, i0, mc, p0, kc, &mut buf[pass * MC * KC..]);
+        let p0 = pass * KC * T::PER;
+        let kv = (pass_steps(pass) * T::PER).min(k - p0.min(k));
+        T::pack_a(
+            a,
+            i0,
+            mc,
+            p0,
+            kv,
+            pass_steps(pass),
+            &mut buf[pass * MC * KC..],
+        );
     }
     let mut jc = j0;
     while jc < j1 {
         let jce = (jc + NCB).min(j1);
         for pass in 0..kpasses {
-            let p0 = pass * KC;
-            let kc = KC.min(k - p0.min(k));
-            let first = pass == 0;
-            let last = pass + 1 == kpasses;
+            let kc = pass_steps(pass);
+            let (first, last) = (pass == 0, pass + 1 == kpasses);
             let abase = buf.as_ptr().add(pass * MC * KC);
             let mut j = jc;
             while j < jce {
                 let nr = NR.min(jce - j);
-                let bp = b.data.as_ptr().add((j / NR) * b.panel + p0 * NR);
+                let bp = b.data.as_ptr().add((j / NR) * b.panel + pass * KC * NR);
                 let mut ir = 0;
                 while ir < mc {
                     let mr = MR.min(mc - ir);
                     // Micro-panel ir / MR starts at (ir / MR)·kc·MR = ir·kc.
                     let ap = abase.add(ir * kc);
-                    kernel(kc, ap, bp, i0 + ir, j, mr, nr, first, last, ptrs, epi);
+                    let tile = Tile {
+                        i: i0 + ir,
+                        j,
+                        mr,
+                        nr,
+                        first,
+                        last,
+                    };
+                    T::kernel(kc, ap, bp, tile, ptrs, epi);
                     ir += MR;
                 }
                 j += NR;
@@ -523,6 +804,17 @@ unsafe fn block(
         }
         jc = jce;
     }
+}
+
+/// One micro-tile of C: rows `i..i+mr`, columns `j..j+nr`, in the first and/or last `KC` pass.
+#[derive(Clone, Copy)]
+pub(crate) struct Tile {
+    i: usize,
+    j: usize,
+    mr: usize,
+    nr: usize,
+    first: bool,
+    last: bool,
 }
 
 /// Column masks of a tile `nr` wide.
@@ -543,23 +835,28 @@ fn masks(nr: usize) -> (__mmask16, __mmask16) {
     (lo, hi)
 }
 
-/// The 14×32 micro-kernel plus the epilogue of tile `(i, j)` (`mr × nr` valid).
-#[allow(clippy::too_many_arguments)]
+/// The first `mr` steps of a micro-kernel each prefetch one row of the C tile (for writing:
+/// its lines are then owned by the time the epilogue stores, instead of each store waiting for
+/// a read-for-ownership from memory) and, in the last pass, of the residual. A row of the tile
+/// spans at most three 64-byte lines (`j`, `j + 16`, `j + 31`).
+#[inline(always)]
+unsafe fn prefetch_row(t: Tile, ptrs: Ptrs, r: usize) {
+    let cp = ptrs.c.wrapping_add((t.i + r) * ptrs.ldc + t.j) as *const i8;
+    prefetchw(cp);
+    prefetchw(cp.wrapping_add(64));
+    prefetchw(cp.wrapping_add(124));
+    if t.last && !ptrs.res.is_null() {
+        let rp = ptrs.res.wrapping_add((t.i + r) * ptrs.ldr + t.j) as *const i8;
+        _mm_prefetch::<_MM_HINT_T0>(rp);
+        _mm_prefetch::<_MM_HINT_T0>(rp.wrapping_add(64));
+        _mm_prefetch::<_MM_HINT_T0>(rp.wrapping_add(124));
+    }
+}
+
+/// The 14×32 f32 micro-kernel plus the epilogue of `t`.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    i: usize,
-    j: usize,
-    mr: usize,
-    nr: usize,
-    first: bool,
-    last: bool,
-    ptrs: Ptrs,
-    epi: &Epilogue<'_>,
-) {
+unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
     let mut acc = [[_mm512_setzero_ps(); 2]; MR];
     let mut ap = a;
     let mut bp = b;
@@ -579,28 +876,70 @@ unsafe fn kernel(
             bp = bp.add(NR);
         };
     }
-    // The first `mr` steps each prefetch one row of the C tile (for writing: its lines are
-    // then owned by the time the epilogue stores, instead of each store waiting for a
-    // read-for-ownership from memory) and, in the last pass, of the residual. A row of the
-    // tile spans at most three 64-byte lines (`j`, `j + 16`, `j + 31`).
-    let pre = mr.min(kc);
-    let res = last && !ptrs.res.is_null();
+    let pre = t.mr.min(kc);
     for r in 0..pre {
-        let cp = ptrs.c.wrapping_add((i + r) * ptrs.ldc + j) as *const i8;
-        prefetchw(cp);
-        prefetchw(cp.wrapping_add(64));
-        prefetchw(cp.wrapping_add(124));
-        if res {
-            let rp = ptrs.res.wrapping_add((i + r) * ptrs.ldr + j) as *const i8;
-            _mm_prefetch::<_MM_HINT_T0>(rp);
-            _mm_prefetch::<_MM_HINT_T0>(rp.wrapping_add(64));
-            _mm_prefetch::<_MM_HINT_T0>(rp.wrapping_add(124));
-        }
+        prefetch_row(t, ptrs, r);
         step!();
     }
     for _ in pre..kc {
         step!();
     }
+    store_tile(&acc, t, ptrs, epi)
+}
+
+/// The 14×32 bf16 micro-kernel (`vdpbf16ps` over [`Bf16x2`] pairs) plus the epilogue of `t`.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn kernel_bf16(
+    kc: usize,
+    a: *const Bf16x2,
+    b: *const Bf16x2,
+    t: Tile,
+    ptrs: Ptrs,
+    epi: &Epilogue<'_>,
+) {
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    let mut ap = a as *const i32;
+    let mut bp = b as *const __m512bh;
+    macro_rules! rows {
+        ($b0:ident, $b1:ident; $($r:literal)*) => {$(
+            let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ap.add($r)));
+            acc[$r][0] = _mm512_dpbf16_ps(acc[$r][0], av, $b0);
+            acc[$r][1] = _mm512_dpbf16_ps(acc[$r][1], av, $b1);
+        )*};
+    }
+    macro_rules! step {
+        () => {
+            let b0 = bp.read_unaligned();
+            let b1 = bp.add(1).read_unaligned();
+            rows!(b0, b1; 0 1 2 3 4 5 6 7 8 9 10 11 12 13);
+            ap = ap.add(MR);
+            bp = bp.add(2);
+        };
+    }
+    let pre = t.mr.min(kc);
+    for r in 0..pre {
+        prefetch_row(t, ptrs, r);
+        step!();
+    }
+    for _ in pre..kc {
+        step!();
+    }
+    store_tile(&acc, t, ptrs, epi)
+}
+
+/// The epilogue of tile `t` (`mr × nr` valid) from its accumulators.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn store_tile(acc: &[[__m512; 2]; MR], t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+    let Tile {
+        i,
+        j,
+        mr,
+        nr,
+        first,
+        last,
+    } = t;
     let (m0, m1) = masks(nr);
     let alpha = _mm512_set1_ps(epi.alpha);
     let scale = epi.alpha != 1.0;

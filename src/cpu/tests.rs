@@ -1115,14 +1115,96 @@ fn block_rel_err(got: &[f32], ldc: usize, want: &[f64], m: usize, n: usize) -> f
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn sgemm_avx512_against_f64_all_epilogues() {
-    use super::gemm::Mat;
-    use super::sgemm::{available, sgemm, Bias, Epilogue, PackedB};
+    use super::sgemm::{available, PackedB};
     if !available() {
         println!("sgemm_avx512_against_f64_all_epilogues: no AVX-512F on this CPU, skipped");
         return;
     }
+    sgemm_against_f64(
+        "sgemm_avx512_against_f64_all_epilogues",
+        PackedB::pack,
+        |x| x,
+    );
+}
+
+/// The same cases on the bf16 GEMM (`vdpbf16ps`, [`super::sgemm::Bf16x2`] operands) against
+/// the f64 product of the bf16-rounded operands (a product of two bf16 values is exact, so the
+/// only error is the f32 summation: the same bound), plus a transposed (strided) A and the
+/// weight packing's round trip.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn sgemm_bf16_against_f64_on_rounded_operands() {
+    use super::gemm::Mat;
+    use super::sgemm::{available_bf16, sgemm, Bf16x2, Epilogue, PackedB};
+    if !available_bf16() {
+        println!("sgemm_bf16_against_f64_on_rounded_operands: no AVX512_BF16 on this CPU, skipped");
+        return;
+    }
+    let name = "sgemm_bf16_against_f64_on_rounded_operands";
+    sgemm_against_f64(name, PackedB::<Bf16x2>::pack_rounded, super::bf16::round);
+    let seed = fresh_seed(name);
+    for (m, n, k) in [(29, 45, 77), (14, 32, 1025), (3, 7, 2)] {
+        // A given transposed (column stride m): the element-wise packing path.
+        let at = rnd(m * k, seed ^ 11);
+        let b = rnd(k * n, seed ^ 12);
+        let pb = PackedB::<Bf16x2>::pack_rounded(Mat::rm(&b, n), k, n).unwrap();
+        let mut c = vec![f32::NAN; m * n];
+        sgemm(
+            m,
+            n,
+            k,
+            Mat::rm_t(&at, m),
+            pb.view(),
+            &mut c,
+            n,
+            Epilogue::default(),
+            true,
+        )
+        .unwrap();
+        let r = super::bf16::round;
+        let mut want = vec![0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                want[i * n + j] = (0..k)
+                    .map(|p| r(at[p * m + i]) as f64 * r(b[p * n + j]) as f64)
+                    .sum();
+            }
+        }
+        let err = rel_err(&c, &want, Norm::L2);
+        assert!(
+            err <= 1e-5,
+            "transposed A m={m} n={n} k={k}: {err:e} (seed {seed})"
+        );
+        // The weight packing round trip (odd k: the last pair's upper half is padding).
+        let w: Vec<u16> = rnd(n * k, seed ^ 13)
+            .iter()
+            .map(|&v| super::bf16::bits(v))
+            .collect();
+        assert_eq!(
+            PackedB::pack_weight_bits(&w, n, k)
+                .unwrap()
+                .unpack_weight_bits(),
+            w
+        );
+    }
+}
+
+/// The GEMM cases of the two tests above for one operand element type: `pack` packs B,
+/// `round` is what the element does to each operand value.
+#[cfg(target_arch = "x86_64")]
+fn sgemm_against_f64<T: super::sgemm::Elem>(
+    name: &str,
+    pack: fn(
+        super::gemm::Mat<'_, f32>,
+        usize,
+        usize,
+    ) -> crate::error::Result<super::sgemm::PackedB<T>>,
+    round: fn(f32) -> f32,
+) {
+    use super::gemm::Mat;
+    use super::sgemm::{sgemm, Bias, Epilogue, PackedB};
     const TOL: f64 = 1e-5;
-    let seed = fresh_seed("sgemm_avx512_against_f64_all_epilogues");
+    let seed = fresh_seed(name);
     let mut sizes: Vec<(usize, usize, usize)> = vec![
         (1, 1, 1),
         (7, 13, 31),
@@ -1156,7 +1238,11 @@ fn sgemm_avx512_against_f64_all_epilogues() {
         let res = rnd(m * n, s ^ 4);
         let ldc = n + 3;
         let init: Vec<f32> = rnd(m * ldc, s ^ 5);
-        let pb = PackedB::pack(Mat::rm(&b, n), k, n).unwrap();
+        let pb = pack(Mat::rm(&b, n), k, n).unwrap();
+        let (ar, br): (Vec<f32>, Vec<f32>) = (
+            a.iter().map(|&v| round(v)).collect(),
+            b.iter().map(|&v| round(v)).collect(),
+        );
         // Every combination on the first sizes; a rotating subset on the others.
         let all = si < 4;
         let mut combo = 0usize;
@@ -1187,8 +1273,8 @@ fn sgemm_avx512_against_f64_all_epilogues() {
                             sgemm(m, n, k, Mat::rm(&a, k), pb.view(), &mut c, ldc, epi, true)
                                 .unwrap();
                             let want = naive_epilogue(
-                                &a,
-                                &b,
+                                &ar,
+                                &br,
                                 (m, n, k),
                                 alpha,
                                 &bias,
@@ -1215,7 +1301,10 @@ fn sgemm_avx512_against_f64_all_epilogues() {
             }
         }
     }
-    println!("sgemm: {checked} cases within {TOL:e}");
+    println!("{name}: {checked} cases within {TOL:e}");
+    if T::PER != 1 {
+        return;
+    }
     // A transposed (weight) operand and the unpacking that `CpuTensor::data` relies on.
     let (n, k) = (45, 77);
     let w = rnd(n * k, seed ^ 9);

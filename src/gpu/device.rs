@@ -39,10 +39,10 @@ pub enum Precision {
     /// and conv kernels with f32 accumulation; activations stay f32. Needs `SHADER_F16`; the
     /// coop GEMM serves the linear layers where the adapter has cooperative matrices.
     F16,
-    /// CPU: the linear and convolution layers of the trunk, neck and fuser take bfloat16
+    /// CPU: the linear and convolution layers of the trunk and neck take bfloat16
     /// operands (weights rounded once at load and stored as bf16, half the memory;
     /// activations rounded to bf16 as each product reads them) with f32 accumulation; norms,
-    /// softmax, attention, RoPE, elementwise ops and the whole decoder stay f32
+    /// softmax, attention, RoPE, elementwise ops and the whole pair step (fuser, decoder) stay f32
     /// (`docs/NUMERICS.md`).
     Bf16,
 }
@@ -955,7 +955,10 @@ mod tests {
         // The CPU reference runs f32 only.
         assert!(Precision::F32.check_cpu().is_ok());
         let e = Precision::F16.check_cpu().unwrap_err().to_string();
-        assert!(e.contains("CPU reference runs f32") && e.contains("bf16"), "{e}");
+        assert!(
+            e.contains("CPU reference runs f32") && e.contains("bf16"),
+            "{e}"
+        );
         assert!(Precision::Bf16.check_cpu().is_ok());
         assert_eq!(Precision::parse("BF16").unwrap(), Precision::Bf16);
         // bf16 on a GPU is refused, naming the backend that runs it.
@@ -963,7 +966,10 @@ mod tests {
             .check_device("gpu0", true)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("bf16") && e.contains("CPU backend") && e.contains("gpu0"), "{e}");
+        assert!(
+            e.contains("bf16") && e.contains("CPU backend") && e.contains("gpu0"),
+            "{e}"
+        );
         // f16 without SHADER_F16 names the missing feature.
         assert!(Precision::F16.check_device("x", true).is_ok());
         assert!(Precision::F32.check_device("x", false).is_ok());

@@ -306,10 +306,12 @@ impl<B: Backend> SamMatcher<B> {
         log::info!("{}: fuser single-block attention: {summary}", file.label());
         let trunk = hiera::Trunk::load(be, &cfg, &tk)?;
         let neck = neck::Neck::load(be, &tk)?;
-        let fuser = fuser::Fuser::load(be, &cfg, &tk, &single_attn)?;
-        // The decoder (< 3 % of a pair's work; the masks come straight out of it) stays f32
-        // under the CPU's bf16.
+        // Under the CPU's bf16 only the per-image stage (trunk + neck, ≈ 95 % of a pair's
+        // work) runs on bf16 operands: the pair step (fuser + decoder; the masks come straight
+        // out of it) stays f32 (measured on the tiny golden files: the f32 fuser brings the
+        // mask error from 2.5e-2 to 2.1e-2 for 1.6 % of the bf16 forward's time).
         tk.set_full_precision(true);
+        let fuser = fuser::Fuser::load(be, &cfg, &tk, &single_attn)?;
         let decoder = decoder::Decoder::load(be, &cfg, &tk)?;
         tk.set_full_precision(false);
         let m = SamMatcher {
