@@ -97,7 +97,7 @@ impl MakeTestModelArgs {
         };
         let f = random_weights(&cfg, self.seed, single)?;
         let n = f.names().count();
-        let bytes = super::device::write_weights(&f, &self.output)?;
+        let bytes = super::bench::write_weights(&f, &self.output)?;
         println!(
             "wrote {}: {n} tensors, {:.1} MB, seeded random weights (seed {}), config {which} \
              (image {}, d_model {}; in the metadata)",

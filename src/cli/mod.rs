@@ -2,13 +2,16 @@
 //! ([`AdapterArgs`], [`ModelArgs`], [`RegionArgs`], [`OutDirArgs`]); `src/bin/samatcher.rs` only
 //! parses and dispatches.
 
+pub mod bench;
 pub mod collection;
 pub mod convert;
 pub mod covis;
-pub mod device;
 pub mod eval;
+pub mod forward;
+pub mod info;
 pub mod matching;
 pub mod pairs;
+pub mod validate;
 
 use std::path::{Path, PathBuf};
 
@@ -273,13 +276,13 @@ impl OutDirArgs {
 #[derive(Debug, Subcommand)]
 pub enum Commands {
     /// Adapters, the chosen adapter, granted features and limits.
-    Info(device::InfoArgs),
+    Info(info::InfoArgs),
     /// Run every WGSL kernel against its CPU reference on this adapter; non-zero exit on failure.
-    Validate(device::ValidateArgs),
+    Validate(validate::ValidateArgs),
     /// Benchmarks: kernels (`--kernels`) and/or the whole model (`--model`).
-    Bench(device::BenchArgs),
+    Bench(bench::BenchArgs),
     /// Run the raw model on preprocessed tensors (`input.img0`, `input.img1`).
-    Forward(device::ForwardArgs),
+    Forward(forward::ForwardArgs),
     /// Convert the PyTorch checkpoints (SAM 2.1-HQ + SAMatcher) into one safetensors model file.
     Convert(convert::ConvertArgs),
     /// List the tensors and metadata of a checkpoint or model file.
@@ -329,10 +332,10 @@ pub fn pipeline_cache_line(gpu: &Gpu) -> String {
 pub fn run(cli: &Cli) -> Result<()> {
     process_start();
     match &cli.command {
-        Commands::Info(a) => device::info(a),
-        Commands::Validate(a) => device::validate_cmd(a),
-        Commands::Bench(a) => device::bench(a),
-        Commands::Forward(a) => device::forward(a),
+        Commands::Info(a) => info::info(a),
+        Commands::Validate(a) => validate::validate_cmd(a),
+        Commands::Bench(a) => bench::bench(a),
+        Commands::Forward(a) => forward::forward(a),
         Commands::Convert(a) => a.run(),
         Commands::Inspect(a) => a.run(),
         Commands::MakeTestModel(a) => a.run(),
