@@ -1,0 +1,270 @@
+//! Attention: dot / cosine scale, masks, RoPE, heads, the exp kernel and long f32 rows.
+
+use super::*;
+
+#[test]
+fn attention_dot_mask_and_rope() {
+    let cpu = Cpu::new();
+    // One group, one head, d = 2, two tokens; q = k = v rows.
+    let x = t(&[1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+    fn c(t: &CpuTensor) -> Cols<'_, CpuTensor> {
+        Cols::new(t, 0, 2)
+    }
+    let spec = AttnSpec {
+        heads: 1,
+        head_dim: 2,
+        scale: AttnScale::Dot(2.0),
+        rope: None,
+        mask: None,
+    };
+    let y = cpu.attention(c(&x), c(&x), c(&x), &spec).unwrap();
+    // token 0: logits [2, 0] → p = [e²/(e²+1), 1/(e²+1)], out = p (since v = I).
+    let p = (2f64).exp() / ((2f64).exp() + 1.0);
+    close(
+        y.data(),
+        &[p as f32, (1.0 - p) as f32, (1.0 - p) as f32, p as f32],
+        1e-6,
+    );
+    // With a mask of -100 on the off-diagonal the result is ~the identity.
+    let m = t(&[1, 2, 2], vec![0.0, -100.0, -100.0, 0.0]);
+    let spec_m = AttnSpec {
+        mask: Some(&m),
+        ..spec.clone()
+    };
+    let y = cpu.attention(c(&x), c(&x), c(&x), &spec_m).unwrap();
+    close(y.data(), &[1.0, 0.0, 0.0, 1.0], 1e-6);
+    // RoPE with base 1: f_0 = 1, θ = p. q (p=0) = (1,0) is unrotated; k rows (1,0) at p=0, 1
+    // become (1,0) and (cos 1, sin 1) → logits [1, cos 1] (scale 1).
+    let ones = t(&[1, 2, 2], vec![1.0, 0.0, 1.0, 0.0]);
+    let vv = t(&[1, 2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+    let rope = Rope {
+        inv_freq: crate::rope::inv_freq(1.0, 2).into(),
+        offset_even: 0.0,
+        offset_odd: 0.0,
+    };
+    let spec_r = AttnSpec {
+        heads: 1,
+        head_dim: 2,
+        scale: AttnScale::Dot(1.0),
+        rope: Some(rope.clone()),
+        mask: None,
+    };
+    let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r).unwrap();
+    let (l0, l1) = (1f64, (1f64).cos());
+    let p0 = l0.exp() / (l0.exp() + l1.exp());
+    close(&y.data()[..2], &[p0 as f32, (1.0 - p0) as f32], 1e-6);
+    // offset_odd shifts odd positions: θ(p=1) = 1 + 0.5.
+    let rope2 = Rope {
+        offset_odd: 0.5,
+        ..rope.clone()
+    };
+    let spec_r2 = AttnSpec {
+        rope: Some(rope2),
+        ..spec_r.clone()
+    };
+    let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r2).unwrap();
+    let l1 = (1.5f64).cos();
+    let p0 = l0.exp() / (l0.exp() + l1.exp());
+    close(&y.data()[..2], &[p0 as f32, (1.0 - p0) as f32], 1e-6);
+}
+
+#[test]
+fn attention_cosine_and_heads_against_naive() {
+    let cpu = Cpu::new();
+    let (g, nq, nk, heads, d) = (3, 5, 7, 2, 4);
+    let w = heads * d;
+    // q packed at columns 3.. of a wider tensor to exercise Cols.
+    let qv = rnd(g * nq * (w + 3), 50);
+    let kv = rnd(g * nk * 2 * w, 51);
+    let q = t(&[g, nq, w + 3], qv.clone());
+    let kvt = t(&[g, nk, 2 * w], kv.clone());
+    let ls = t(&[heads, 1, 1], vec![(10f32).ln(), 5.0]); // second is clamped at ln 100
+    let mask_v = rnd(2 * nq * nk, 52);
+    let mask = t(&[2, nq, nk], mask_v.clone());
+    let spec = AttnSpec {
+        heads,
+        head_dim: d,
+        scale: AttnScale::Cosine { logit_scale: &ls },
+        rope: None,
+        mask: Some(&mask),
+    };
+    let y = cpu
+        .attention(
+            Cols::new(&q, 3, w),
+            Cols::new(&kvt, 0, w),
+            Cols::new(&kvt, w, w),
+            &spec,
+        )
+        .unwrap();
+    assert_eq!(y.shape(), &[g, nq, w]);
+    let sc = [10f64, 100f64];
+    for gi in 0..g {
+        for h in 0..heads {
+            for i in 0..nq {
+                let qi: Vec<f64> = (0..d)
+                    .map(|j| qv[(gi * nq + i) * (w + 3) + 3 + h * d + j] as f64)
+                    .collect();
+                let qn = qi.iter().map(|v| v * v).sum::<f64>().sqrt();
+                let mut logits = vec![0f64; nk];
+                for (jk, l) in logits.iter_mut().enumerate() {
+                    let kj: Vec<f64> = (0..d)
+                        .map(|j| kv[(gi * nk + jk) * 2 * w + h * d + j] as f64)
+                        .collect();
+                    let kn = kj.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    let dot: f64 = qi.iter().zip(&kj).map(|(a, b)| a * b).sum();
+                    *l = dot / qn / kn * sc[h] + mask_v[((gi % 2) * nq + i) * nk + jk] as f64;
+                }
+                let mx = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = logits.iter().map(|l| (l - mx).exp()).collect();
+                let s: f64 = e.iter().sum();
+                for j in 0..d {
+                    let o: f64 = (0..nk)
+                        .map(|jk| e[jk] / s * kv[(gi * nk + jk) * 2 * w + w + h * d + j] as f64)
+                        .sum();
+                    let got = y.data()[(gi * nq + i) * w + h * d + j];
+                    assert!(
+                        (got as f64 - o).abs() < 1e-5,
+                        "g{gi} h{h} i{i} j{j}: {got} vs {o}"
+                    );
+                }
+            }
+        }
+    }
+    is_shape_err(cpu.attention(
+        Cols::new(&q, 3, w),
+        Cols::new(&kvt, 0, w),
+        Cols::new(&kvt, w + 1, w),
+        &spec,
+    ));
+    let bad_ls = t(&[3], vec![0.0; 3]);
+    let spec_bad = AttnSpec {
+        scale: AttnScale::Cosine {
+            logit_scale: &bad_ls,
+        },
+        ..spec.clone()
+    };
+    is_shape_err(cpu.attention(
+        Cols::new(&q, 3, w),
+        Cols::new(&kvt, 0, w),
+        Cols::new(&kvt, w, w),
+        &spec_bad,
+    ));
+}
+
+#[test]
+fn attention_exp_matches_f64() {
+    let mut worst = 0f64;
+    for i in 0..=200_000 {
+        let x = -87.0 * i as f32 / 200_000.0;
+        let got = crate::cpu::attention::exp_nonpos_for_test(x) as f64;
+        let want = (x as f64).exp();
+        worst = worst.max((got - want).abs() / want);
+    }
+    assert!(worst < 4e-7, "worst relative error {worst:e}");
+    assert!(crate::cpu::attention::exp_nonpos_for_test(f32::NAN).is_nan());
+    assert!(crate::cpu::attention::exp_nonpos_for_test(-1e30) < 1e-37);
+}
+
+/// f32 accumulation at the model's longest softmax rows: a global Hiera-L block at 1024²
+/// (4096 tokens, head dim 72), peaked logits (std ≈ 4), against an f64 evaluation of sampled
+/// query rows. Also an odd shape (nk = 1031 with a mask) and NaN propagation.
+#[test]
+fn attention_f32_long_rows_against_f64() {
+    let cpu = Cpu::new();
+    for &(nq, nk, heads, d, masked) in &[
+        (4096usize, 4096usize, 2usize, 72usize, false),
+        (37, 1031, 3, 36, true),
+    ] {
+        let seed = fresh_seed("attention_f32_long_rows_against_f64");
+        let w = heads * d;
+        let qv: Vec<f32> = rnd(nq * w, seed).iter().map(|v| v * 2.0).collect();
+        let kv: Vec<f32> = rnd(nk * 2 * w, seed ^ 0x9e37)
+            .iter()
+            .map(|v| v * 2.0)
+            .collect();
+        let mask_v: Vec<f32> = rnd(nq * nk, seed ^ 0x51).iter().map(|v| v * 3.0).collect();
+        let q = t(&[1, nq, w], qv.clone());
+        let kvt = t(&[1, nk, 2 * w], kv.clone());
+        let mask = t(&[1, nq, nk], mask_v.clone());
+        let scale = 1.0 / (d as f32).sqrt();
+        let spec = AttnSpec {
+            heads,
+            head_dim: d,
+            scale: AttnScale::Dot(scale),
+            rope: None,
+            mask: if masked { Some(&mask) } else { None },
+        };
+        let y = cpu
+            .attention(
+                Cols::new(&q, 0, w),
+                Cols::new(&kvt, 0, w),
+                Cols::new(&kvt, w, w),
+                &spec,
+            )
+            .unwrap();
+        let (mut got_rows, mut want_rows) = (Vec::new(), Vec::new());
+        let rows: Vec<usize> = (0..nq).step_by((nq / 24).max(1)).chain([nq - 1]).collect();
+        for h in 0..heads {
+            for &i in &rows {
+                let mut l: Vec<f64> = (0..nk)
+                    .map(|j| {
+                        let dot: f64 = (0..d)
+                            .map(|c| {
+                                qv[i * w + h * d + c] as f64 * kv[j * 2 * w + h * d + c] as f64
+                            })
+                            .sum();
+                        dot * scale as f64
+                            + if masked {
+                                mask_v[i * nk + j] as f64
+                            } else {
+                                0.0
+                            }
+                    })
+                    .collect();
+                let mx = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let mut sum = 0f64;
+                for x in l.iter_mut() {
+                    *x = (*x - mx).exp();
+                    sum += *x;
+                }
+                for c in 0..d {
+                    let o: f64 = (0..nk)
+                        .map(|j| l[j] / sum * kv[j * 2 * w + w + h * d + c] as f64)
+                        .sum();
+                    let got = y.data()[i * w + h * d + c];
+                    assert!(got.is_finite(), "h{h} i{i} c{c}: {got}");
+                    got_rows.push(got);
+                    want_rows.push(o);
+                }
+            }
+        }
+        let rel = rel_err(&got_rows, &want_rows, Norm::L2);
+        println!("nq {nq} nk {nk} heads {heads} d {d} mask {masked}: rel. error {rel:.2e}");
+        assert!(rel < 1e-5, "relative error {rel:e} (tolerance 1e-5)");
+    }
+    // A NaN in one query poisons that query's output row, and only it.
+    let mut qv = rnd(4 * 8, 3);
+    qv[8] = f32::NAN;
+    let q = t(&[1, 4, 8], qv);
+    let kvt = t(&[1, 5, 16], rnd(5 * 16, 4));
+    let spec = AttnSpec {
+        heads: 1,
+        head_dim: 8,
+        scale: AttnScale::Dot(0.3),
+        rope: None,
+        mask: None,
+    };
+    let y = cpu
+        .attention(
+            Cols::new(&q, 0, 8),
+            Cols::new(&kvt, 0, 8),
+            Cols::new(&kvt, 8, 8),
+            &spec,
+        )
+        .unwrap();
+    assert!(y.data()[8..16].iter().all(|v| v.is_nan()));
+    assert!(y.data()[..8]
+        .iter()
+        .chain(&y.data()[16..])
+        .all(|v| v.is_finite()));
+}

@@ -1,0 +1,116 @@
+//! Unit tests of the CPU reference ops against small hand-computed values and naive loops.
+#![allow(clippy::excessive_precision)]
+
+use super::*;
+use crate::backend::{AttnScale, Rope};
+use crate::numerics::{rel_err, Norm};
+use crate::Error;
+
+mod attention;
+mod conv;
+mod elementwise;
+mod gemm;
+mod masks;
+mod resample;
+mod window;
+
+pub(super) fn t(shape: &[usize], data: Vec<f32>) -> CpuTensor {
+    CpuTensor::from_vec(shape, data).unwrap()
+}
+
+pub(super) fn close(a: &[f32], b: &[f32], tol: f32) {
+    assert_eq!(a.len(), b.len(), "length mismatch");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * (1.0 + y.abs()),
+            "element {i}: {x} vs {y}\n got {a:?}\nwant {b:?}"
+        );
+    }
+}
+
+/// Deterministic pseudo-random values in [-1, 1).
+pub(super) fn rnd(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+pub(super) fn is_shape_err<T: std::fmt::Debug>(r: Result<T>) {
+    match r {
+        Err(Error::Shape { .. }) => {}
+        other => panic!("expected a shape error, got {other:?}"),
+    }
+}
+
+/// A fresh seed per run (printed, so a failure can be replayed).
+pub(super) fn fresh_seed(name: &str) -> u64 {
+    let s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(1);
+    println!("{name}: seed {s}");
+    s
+}
+
+/// `act(alpha·a·b + bias + init) + res` in f64 (the AVX-512 GEMM's contract).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+pub(super) fn naive_epilogue(
+    a: &[f32],
+    b: &[f32],
+    (m, n, k): (usize, usize, usize),
+    alpha: f32,
+    bias: &super::sgemm::Bias<'_>,
+    act: Act,
+    init: Option<&[f32]>,
+    res: Option<&[f32]>,
+    ldc: usize,
+) -> Vec<f64> {
+    use super::sgemm::Bias;
+    let mut out = vec![0f64; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0f64;
+            for p in 0..k {
+                s += a[i * k + p] as f64 * b[p * n + j] as f64;
+            }
+            s *= alpha as f64;
+            s += match bias {
+                Bias::None => 0.0,
+                Bias::Col(v) => v[j] as f64,
+                Bias::Row(v) => v[i] as f64,
+            };
+            if let Some(c) = init {
+                s += c[i * ldc + j] as f64;
+            }
+            s = match act {
+                Act::None => s,
+                Act::Relu => s.max(0.0),
+                Act::Gelu => 0.5 * s * libm::erfc(-s * std::f64::consts::FRAC_1_SQRT_2),
+                Act::Sigmoid => 1.0 / (1.0 + (-s).exp()),
+            };
+            if let Some(r) = res {
+                s += r[i * n + j] as f64;
+            }
+            out[i * n + j] = s;
+        }
+    }
+    out
+}
+
+/// [`crate::numerics::rel_err`] (L2) over an `m × n` block of `got` with row stride `ldc`.
+#[cfg(target_arch = "x86_64")]
+pub(super) fn block_rel_err(got: &[f32], ldc: usize, want: &[f64], m: usize, n: usize) -> f64 {
+    let block: Vec<f32> = (0..m)
+        .flat_map(|i| got[i * ldc..i * ldc + n].iter().copied())
+        .collect();
+    rel_err(&block, want, Norm::L2)
+}
