@@ -51,7 +51,7 @@ pub fn decode_budget() -> Result<u64> {
 
 /// What the file held, for the record.
 #[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct SourceInfo {
+pub struct ImageSourceInfo {
     /// Stored size (before orientation).
     pub stored_width: u32,
     pub stored_height: u32,
@@ -65,7 +65,7 @@ pub struct SourceInfo {
 #[derive(Clone, Debug)]
 pub struct Decoded {
     pub rgb: RgbImage,
-    pub info: SourceInfo,
+    pub info: ImageSourceInfo,
 }
 
 fn img_err(label: &str, msg: impl Into<String>) -> Error {
@@ -114,7 +114,7 @@ fn decode_reader(bytes: &[u8], label: &str, max_pixels: u64, budget: u64) -> Res
     img.apply_orientation(orientation);
     Ok(Decoded {
         rgb: to_rgb8_imread(&img),
-        info: SourceInfo {
+        info: ImageSourceInfo {
             stored_width: w,
             stored_height: h,
             exif_orientation: orientation.to_exif(),

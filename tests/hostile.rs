@@ -747,10 +747,10 @@ fn odd_values_are_refused() {
         assert!(e.contains(needle), "{l}: {e}");
     }
     for kind in [
-        samatcher::guide::matcher::MatcherKind::SiftMnn,
-        samatcher::guide::matcher::MatcherKind::SiftRatio,
+        samatcher::cli::matcher_args::MatcherKind::SiftMnn,
+        samatcher::cli::matcher_args::MatcherKind::SiftRatio,
     ] {
-        let e = samatcher::guide::matcher::MatcherArgs {
+        let e = samatcher::cli::matcher_args::MatcherArgs {
             matcher: kind,
             max_distance: Some(f32::NAN),
             ..Default::default()

@@ -13,7 +13,7 @@ use samatcher::eval::metrics::PairEval;
 use samatcher::eval::pose::PoseOpts;
 use samatcher::guide::image::load_rgb;
 use samatcher::guide::matcher::{Descriptor, Matcher};
-use samatcher::guide::matcher::{MatcherArgs, MatcherKind};
+use samatcher::cli::matcher_args::{MatcherArgs, MatcherKind};
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
 use samatcher::guide::Mode;
 use samatcher::source::{GtCovis, RegionSource};

@@ -6,8 +6,9 @@ use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
+use crate::fsutil::sha256_file;
 use crate::pipeline::engine::{
-    sha256_file, Covis, CovisOpts, Engine, EngineBackend, Model, Timings,
+    Covis, CovisOpts, Engine, EngineBackend, Model, Timings,
 };
 use crate::pipeline::output::{sha256_hex, write_atomic, write_pair, PairDir, RunInfo};
 use std::path::{Path, PathBuf};

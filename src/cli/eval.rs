@@ -8,7 +8,8 @@ use crate::eval::pose::PoseOpts;
 use crate::fsutil::write::write_atomic;
 use crate::guide::filter::PostFilter;
 use crate::guide::image::{load_rgb, Image};
-use crate::guide::matcher::{Matcher, MatcherArgs};
+use super::matcher_args::MatcherArgs;
+use crate::guide::matcher::Matcher;
 use crate::guide::pipeline::{
     baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts, PairMatches,
 };

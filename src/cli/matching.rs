@@ -33,7 +33,7 @@ pub struct MatchArgs {
     #[arg(long)]
     pub images: Option<PathBuf>,
     #[command(flatten)]
-    pub matcher: crate::guide::matcher::MatcherArgs,
+    pub matcher: super::matcher_args::MatcherArgs,
     #[arg(long, value_enum, default_value_t = Mode::Official)]
     pub mode: Mode,
     #[arg(long)]

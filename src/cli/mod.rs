@@ -7,6 +7,7 @@ pub mod convert;
 pub mod covis;
 pub mod device;
 pub mod eval;
+pub mod matcher_args;
 pub mod matching;
 pub mod pairs;
 

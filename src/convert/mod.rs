@@ -67,7 +67,7 @@ pub struct ConvertOptions {
 
 /// A source file as recorded in the metadata.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct SourceInfo {
+pub struct CheckpointInfo {
     pub name: String,
     pub size: u64,
     pub sha256: String,
@@ -84,8 +84,8 @@ pub struct SourceInfo {
 #[derive(Debug, Clone)]
 pub struct ConvertReport {
     pub output: PathBuf,
-    pub sam2: SourceInfo,
-    pub samatcher: SourceInfo,
+    pub sam2: CheckpointInfo,
+    pub samatcher: CheckpointInfo,
     /// Written tensors per source, by name.
     pub from_sam2: Vec<String>,
     pub from_samatcher: Vec<String>,
@@ -105,7 +105,7 @@ pub struct ConvertReport {
 
 impl fmt::Display for ConvertReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let src = |f: &mut fmt::Formatter<'_>, label: &str, s: &SourceInfo| {
+        let src = |f: &mut fmt::Formatter<'_>, label: &str, s: &CheckpointInfo| {
             writeln!(
                 f,
                 "{label}: {} ({} bytes, sha256 {}), state_dict {} ({} entries{})",
@@ -232,26 +232,13 @@ fn progress_bar(enabled: bool, len: u64, msg: String) -> ProgressBar {
     pb
 }
 
-/// SHA-256 (hex) and size of a file, streamed.
-pub fn sha256_file(path: &Path, progress: bool) -> Result<(String, u64)> {
-    let mut f = File::open(path).map_err(|e| Error::io(path, e))?;
-    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+/// SHA-256 (hex) and size of a checkpoint, with a progress bar when `progress`.
+fn sha256_checkpoint(path: &Path, progress: bool) -> Result<(String, u64)> {
+    let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
     let pb = progress_bar(progress, len, format!("hashing {}", file_name(path)));
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut total = 0u64;
-    loop {
-        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-        total += n as u64;
-        pb.inc(n as u64);
-    }
+    let r = crate::fsutil::sha256_file_progress(path, |n| pb.inc(n));
     pb.finish_and_clear();
-    let hex = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
-    Ok((hex, total))
+    r
 }
 
 /// Converts a SAM 2.1-HQ + SAMatcher checkpoint pair into one safetensors model file.
@@ -314,11 +301,11 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
         ck.check_tensor(name, t)?;
     }
 
-    let (sha_a, size_a) = sha256_file(&opts.sam2, opts.progress)?;
-    let (sha_b, size_b) = sha256_file(&opts.samatcher, opts.progress)?;
+    let (sha_a, size_a) = sha256_checkpoint(&opts.sam2, opts.progress)?;
+    let (sha_b, size_b) = sha256_checkpoint(&opts.samatcher, opts.progress)?;
     let info =
         |path: &Path, sha: String, size: u64, ck: &TorchCheckpoint, sd: &torchzip::StateDict| {
-            SourceInfo {
+            CheckpointInfo {
                 name: file_name(path),
                 size,
                 sha256: sha,

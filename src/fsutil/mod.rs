@@ -242,6 +242,32 @@ pub fn checked_product(dims: &[u64]) -> Option<u64> {
     dims.iter().try_fold(1u64, |a, &d| a.checked_mul(d))
 }
 
+/// SHA-256 (hex) and length of a regular file, streamed in 1 MiB chunks, never reading more
+/// than its size at open (`/dev/zero` would never end); `progress` gets each chunk's length.
+pub fn sha256_file_progress(path: &Path, mut progress: impl FnMut(u64)) -> Result<(String, u64)> {
+    use sha2::{Digest, Sha256};
+    let (f, len) = open_regular(path)?;
+    let mut f = f.take(len);
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut total = 0u64;
+    loop {
+        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+        total += n as u64;
+        progress(n as u64);
+    }
+    Ok((h.finalize().iter().map(|b| format!("{b:02x}")).collect(), total))
+}
+
+/// SHA-256 (hex) of a regular file ([`sha256_file_progress`]).
+pub fn sha256_file(path: &Path) -> Result<String> {
+    Ok(sha256_file_progress(path, |_| {})?.0)
+}
+
 /// Longest stem (bytes) a pair key keeps of each name: with the hash and the staging names the
 /// engine adds, a key always fits one file name ([`write::MAX_NAME_BYTES`]).
 pub const KEY_STEM_BYTES: usize = 80;

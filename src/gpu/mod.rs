@@ -4,6 +4,7 @@
 //! several threads are serialised (one command stream per device). For parallel work, open one
 //! `Gpu` per thread.
 
+pub mod choice;
 pub mod device;
 pub mod pcache;
 pub mod pool;

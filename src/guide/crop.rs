@@ -1,7 +1,7 @@
 //! `tensor_overlap_crop` + `patch_resize` (MATCHING.md a.1 step 8) and the keypoint mapping back
 //! to original pixels (step 10).
 
-use super::image::{resize_cv, Grid, Image, Interp};
+use super::image::{resize_cv, Grid, Image, CvInterp};
 use super::region::BoxF;
 use super::Mode;
 use crate::error::{Error, Result};
@@ -89,7 +89,7 @@ impl CropPlan {
     }
 
     /// Crop a grid and resize it as planned (`interp` for each resize).
-    pub fn apply(&self, g: &Grid, interp: Interp) -> Result<Grid> {
+    pub fn apply(&self, g: &Grid, interp: CvInterp) -> Result<Grid> {
         let [x0, y0, x1, y1] = self.src;
         let c = g.crop(x0, y0, x1, y1)?;
         let mut r = resize_cv(&c, self.first.0, self.first.1, interp)?;
@@ -99,7 +99,7 @@ impl CropPlan {
         Ok(r)
     }
 
-    pub fn apply_image(&self, img: &Image, interp: Interp) -> Result<Image> {
+    pub fn apply_image(&self, img: &Image, interp: CvInterp) -> Result<Image> {
         img.map_channels(|g| self.apply(g, interp))
     }
 }
@@ -269,10 +269,10 @@ mod tests {
                 .collect(),
         )
         .unwrap();
-        let a = p[0].apply(&g, Interp::Cubic).unwrap();
+        let a = p[0].apply(&g, CvInterp::Cubic).unwrap();
         let mut single = p[0].clone();
         single.first = single.out;
-        let b = single.apply(&g, Interp::Cubic).unwrap();
+        let b = single.apply(&g, CvInterp::Cubic).unwrap();
         assert_eq!((a.w, a.h), (b.w, b.h));
         assert!(a
             .data

@@ -191,7 +191,7 @@ pub fn load_rgb(path: &std::path::Path) -> Result<Image> {
 
 /// Interpolation kernels of [`resize_cv`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Interp {
+pub enum CvInterp {
     Linear,
     Cubic,
 }
@@ -209,7 +209,7 @@ pub fn cubic_coeffs(x: f32) -> [f32; 4] {
 
 /// Per output index: 4 source indices (already border-clamped) and 4 weights (`cv2.resize`'s
 /// coefficient tables; shared with the model preprocessing).
-pub(crate) fn cv_axis(src: usize, dst: usize, interp: Interp) -> Vec<([usize; 4], [f32; 4])> {
+pub(crate) fn cv_axis(src: usize, dst: usize, interp: CvInterp) -> Vec<([usize; 4], [f32; 4])> {
     let inv_scale = dst as f64 / src as f64;
     let scale = 1.0 / inv_scale;
     let last = src as i64 - 1;
@@ -219,7 +219,7 @@ pub(crate) fn cv_axis(src: usize, dst: usize, interp: Interp) -> Vec<([usize; 4]
             let mut sx = fx.floor() as i64;
             fx -= sx as f32;
             match interp {
-                Interp::Linear => {
+                CvInterp::Linear => {
                     if sx < 0 {
                         fx = 0.0;
                         sx = 0;
@@ -232,7 +232,7 @@ pub(crate) fn cv_axis(src: usize, dst: usize, interp: Interp) -> Vec<([usize; 4]
                     let i1 = (sx + 1).min(last) as usize;
                     ([i0, i1, i1, i1], [1.0 - fx, fx, 0.0, 0.0])
                 }
-                Interp::Cubic => {
+                CvInterp::Cubic => {
                     let c = cubic_coeffs(fx);
                     let idx = [-1i64, 0, 1, 2].map(|k| (sx + k).clamp(0, last) as usize);
                     (idx, c)
@@ -243,7 +243,7 @@ pub(crate) fn cv_axis(src: usize, dst: usize, interp: Interp) -> Vec<([usize; 4]
 }
 
 /// `cv2.resize(src, (dw, dh), interpolation)` on a float grid.
-pub fn resize_cv(src: &Grid, dw: usize, dh: usize, interp: Interp) -> Result<Grid> {
+pub fn resize_cv(src: &Grid, dw: usize, dh: usize, interp: CvInterp) -> Result<Grid> {
     if src.is_empty() || dw == 0 || dh == 0 {
         return Err(Error::Input(format!(
             "resize of a {}×{} grid to {dw}×{dh}: sizes must be positive",
@@ -255,7 +255,7 @@ pub fn resize_cv(src: &Grid, dw: usize, dh: usize, interp: Interp) -> Result<Gri
     }
     let xt = cv_axis(src.w, dw, interp);
     let yt = cv_axis(src.h, dh, interp);
-    let ntaps = if interp == Interp::Linear { 2 } else { 4 };
+    let ntaps = if interp == CvInterp::Linear { 2 } else { 4 };
     // horizontal pass for every source row that is needed (all of them, simply)
     let mut tmp = vec![0f32; src.h * dw];
     for y in 0..src.h {
@@ -335,14 +335,14 @@ mod tests {
     fn cv_linear_upsample_matches_hand_values() {
         // 2 → 4: src = (d + 0.5)/2 − 0.5 = −0.25, 0.25, 0.75, 1.25 → clamp, 0.25, 0.75, clamp.
         let g = Grid::from_vec(2, 1, vec![0.0, 1.0]).unwrap();
-        let r = resize_cv(&g, 4, 1, Interp::Linear).unwrap();
+        let r = resize_cv(&g, 4, 1, CvInterp::Linear).unwrap();
         assert_eq!(r.data, vec![0.0, 0.25, 0.75, 1.0]);
     }
 
     #[test]
     fn cv_cubic_preserves_linear_ramp_inside_and_overshoots_steps() {
         let g = Grid::from_vec(8, 1, (0..8).map(|v| v as f32).collect()).unwrap();
-        let r = resize_cv(&g, 16, 1, Interp::Cubic).unwrap();
+        let r = resize_cv(&g, 16, 1, CvInterp::Cubic).unwrap();
         // interior samples of a ramp: src = (d+0.5)/2 − 0.5 has fraction 0.25 or 0.75, where the
         // A = −0.75 kernel gives frac + 0.046875·sign (A = −0.5 would reproduce the ramp exactly)
         for d in 4..12 {
@@ -356,7 +356,7 @@ mod tests {
             );
         }
         let step = Grid::from_vec(8, 1, vec![0., 0., 0., 0., 1., 1., 1., 1.]).unwrap();
-        let r = resize_cv(&step, 32, 1, Interp::Cubic).unwrap();
+        let r = resize_cv(&step, 32, 1, CvInterp::Cubic).unwrap();
         assert!(
             r.max() > 1.0 && r.data.iter().any(|&v| v < 0.0),
             "bicubic rings on a step"
@@ -385,7 +385,7 @@ mod tests {
     #[test]
     fn empty_inputs_error() {
         let g = Grid::new(0, 3, 0.0);
-        assert!(resize_cv(&g, 2, 2, Interp::Cubic).is_err());
+        assert!(resize_cv(&g, 2, 2, CvInterp::Cubic).is_err());
         let g = Grid::new(3, 3, 0.0);
         assert!(g.crop(2, 0, 2, 3).is_err());
         assert!(Grid::from_vec(2, 2, vec![0.0]).is_err());

@@ -2,7 +2,7 @@
 
 use super::crop::{plan_crops, CropPlan};
 use super::filter::{filter_matches, prefilter_keypoints, GridMask, PostFilter, Prefilter};
-use super::image::{resize_cv, Grid, Image, Interp};
+use super::image::{resize_cv, Grid, Image, CvInterp};
 use super::matcher::{ColorInput, MatchContext, MatchSet, Matcher};
 use super::region::{refine_region, BoxF, PairRegion, RefinedRegion, RegionDecision, RegionOpts};
 use super::Mode;
@@ -146,8 +146,8 @@ pub fn crop_masks(
     mode: Mode,
 ) -> Result<[Grid; 2]> {
     let interp = match mode {
-        Mode::Official => Interp::Cubic,
-        Mode::Clean => Interp::Linear,
+        Mode::Official => CvInterp::Cubic,
+        Mode::Clean => CvInterp::Linear,
     };
     let bin = |g: &Grid| g.map(|v| if v > thr { 1.0 } else { 0.0 });
     Ok([
@@ -193,8 +193,8 @@ pub fn guided_match(
     let (mut matches, mut branch) = match refined.decision {
         RegionDecision::Crop => {
             let p = plan_crops(&refined.boxes, sizes, matcher.crop_policy(), mode)?;
-            let c0 = p[0].apply_image(&in0, Interp::Cubic)?;
-            let c1 = p[1].apply_image(&in1, Interp::Cubic)?;
+            let c0 = p[0].apply_image(&in0, CvInterp::Cubic)?;
+            let c1 = p[1].apply_image(&in1, CvInterp::Cubic)?;
             let cms = crop_masks(&refined.soft, &p, opts.region.bin_thr, mode)?;
             let pre = opts.prefilter;
             let min_keep = opts.prefilter_min_keep;
@@ -311,7 +311,7 @@ pub fn baseline_input(
     let (nw, nh) = (meta.content_w, meta.content_h);
     let side = nw.max(nh);
     let out = img.map_channels(|g| {
-        let r = resize_cv(g, nw, nh, Interp::Linear)?;
+        let r = resize_cv(g, nw, nh, CvInterp::Linear)?;
         if !pad || (nw == side && nh == side) {
             return Ok(r);
         }

@@ -12,7 +12,7 @@
 use super::postprocess::PairPost;
 use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
-use crate::decode::{decode_file, Decoded, SourceInfo};
+use crate::decode::{decode_file, Decoded, ImageSourceInfo};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterChoice, Gpu, Precision};
 use crate::guide::region::RegionOpts;
@@ -122,7 +122,7 @@ pub struct Covis {
     pub post: PairPost,
     pub timings: Timings,
     /// Source facts per view (only for [`Engine::run_paths`]).
-    pub sources: Option<[SourceInfo; 2]>,
+    pub sources: Option<[ImageSourceInfo; 2]>,
 }
 
 /// Model metadata for reports.
@@ -142,23 +142,6 @@ pub struct Model<B: Backend> {
     pub info: ModelInfo,
 }
 
-/// SHA-256 of a file, hex.
-pub fn sha256_file(path: &Path) -> Result<String> {
-    use std::io::Read;
-    // Regular files only, and never more than the size at open (`/dev/zero` would never end).
-    let (f, len) = crate::fsutil::open_regular(path)?;
-    let mut f = f.take(len);
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
-}
 
 /// A backend plus the calls of the image-pair pipeline.
 pub struct Engine<B: EngineBackend> {
@@ -203,7 +186,7 @@ impl<B: EngineBackend> Engine<B> {
 
     /// Loads a model file (config: `config`, else the file's metadata, else the official one).
     pub fn load_model(&self, path: &Path, config: Option<Config>) -> Result<Model<B>> {
-        let sha = sha256_file(path)?;
+        let sha = crate::fsutil::sha256_file(path)?;
         let file = WeightFile::open(path)?;
         let mut m = self.load_weights(&file, config, &path.display().to_string())?;
         m.info.sha256 = Some(sha);

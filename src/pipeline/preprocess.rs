@@ -7,7 +7,7 @@
 //! the bilinear taps read), so a 100 MP photo costs a few tens of milliseconds.
 
 use crate::error::{Error, Result};
-use crate::guide::image::{cv_axis, Interp};
+use crate::guide::image::{cv_axis, CvInterp};
 use crate::guide::region::InputMeta;
 use image::RgbImage;
 use rayon::prelude::*;
@@ -64,8 +64,8 @@ fn resize_linear_into(
     let (sw, sh) = (img.width() as usize, img.height() as usize);
     let raw = img.as_raw();
     let copy = sw == dw && sh == dh;
-    let xt = cv_axis(sw, dw, Interp::Linear);
-    let yt = cv_axis(sh, dh, Interp::Linear);
+    let xt = cv_axis(sw, dw, CvInterp::Linear);
+    let yt = cv_axis(sh, dh, CvInterp::Linear);
     // Horizontal pass for the source rows the vertical taps need.
     let mut need: Vec<usize> = yt.iter().flat_map(|(i, _)| [i[0], i[1]]).collect();
     need.sort_unstable();
@@ -195,7 +195,7 @@ mod tests {
                 img.pixels().map(|p| p.0[c] as f32).collect(),
             )
             .unwrap();
-            let r = resize_cv(&g, m.content_w, m.content_h, Interp::Linear).unwrap();
+            let r = resize_cv(&g, m.content_w, m.content_h, CvInterp::Linear).unwrap();
             let oc = if o.bgr { 2 - c } else { c };
             for y in 0..m.content_h {
                 for x in 0..m.content_w {

@@ -14,7 +14,7 @@
 //! the extremum scan prefilters each row with the contrast and left/right tests. The bench
 //! (`benches/sift.rs`) prints a hash of the outputs to show that they stay identical.
 
-use super::image::{resize_cv, Grid, Image, Interp};
+use super::image::{resize_cv, Grid, Image, CvInterp};
 use super::matcher::{ColorInput, Detector, Features};
 use crate::error::{Error, Result};
 
@@ -153,7 +153,7 @@ impl Sift {
                 .max(0.01)
                 .sqrt();
             gaussian_blur(
-                &resize_cv(&img, img.w * 2, img.h * 2, Interp::Linear)?,
+                &resize_cv(&img, img.w * 2, img.h * 2, CvInterp::Linear)?,
                 sd,
                 &mut tmp,
             )

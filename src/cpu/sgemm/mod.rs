@@ -36,6 +36,9 @@ use super::vmath;
 use crate::backend::Act;
 use crate::error::{Error, Result};
 
+mod bf16;
+pub(crate) use bf16::{available_bf16, Bf16x2};
+
 /// Micro-tile rows (broadcast A) and columns (two zmm of B).
 pub(crate) const MR: usize = 14;
 pub(crate) const NR: usize = 32;
@@ -47,24 +50,6 @@ const NCB: usize = 256;
 /// Whether this CPU runs this GEMM (AVX-512F, and `prefetchw`, which every AVX-512 CPU has).
 pub(crate) fn available() -> bool {
     vmath::avx512() && prefetchw_supported()
-}
-
-/// Whether this CPU runs the bf16 products ([`Bf16x2`] operands): [`available`] and AVX512_BF16.
-pub(crate) fn available_bf16() -> bool {
-    static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *OK.get_or_init(|| available() && std::arch::is_x86_feature_detected!("avx512bf16"))
-}
-
-/// Two bfloat16 values of consecutive `k` (the lower `k` in the low 16 bits): the operand
-/// element of the bf16 products.
-#[derive(Clone, Copy, Default, Debug, PartialEq, Eq)]
-#[repr(transparent)]
-pub(crate) struct Bf16x2(pub u32);
-
-impl Bf16x2 {
-    fn new(lo: u16, hi: u16) -> Self {
-        Bf16x2(lo as u32 | (hi as u32) << 16)
-    }
 }
 
 /// What a packed operand holds: f32 values (one `k` each) or [`Bf16x2`] pairs.
@@ -105,7 +90,6 @@ pub(crate) trait Elem: Copy + Default + Send + Sync + 'static {
 
 thread_local! {
     static APACK: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-    static APACK_BF16: RefCell<Vec<Bf16x2>> = const { RefCell::new(Vec::new()) };
 }
 
 fn with_buf<T: Clone + Default, R>(
@@ -145,34 +129,6 @@ impl Elem for f32 {
         epi: &Epilogue<'_>,
     ) {
         kernel(steps, a, b, tile, ptrs, epi)
-    }
-}
-
-impl Elem for Bf16x2 {
-    const PER: usize = 2;
-    fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
-        APACK_BF16.with(|b| with_buf(b, need, f))
-    }
-    unsafe fn pack_a(
-        a: Mat<'_, f32>,
-        i0: usize,
-        mc: usize,
-        p0: usize,
-        kv: usize,
-        steps: usize,
-        buf: &mut [Self],
-    ) {
-        pack_a_bf16(a, i0, mc, p0, kv, steps, buf)
-    }
-    unsafe fn kernel(
-        steps: usize,
-        a: *const Self,
-        b: *const Self,
-        tile: Tile,
-        ptrs: Ptrs,
-        epi: &Epilogue<'_>,
-    ) {
-        kernel_bf16(steps, a, b, tile, ptrs, epi)
     }
 }
 
@@ -223,71 +179,6 @@ impl<T: Elem> PackedB<T> {
             n: self.n,
             panel: self.k.div_ceil(T::PER) * NR,
         }
-    }
-}
-
-impl PackedB<Bf16x2> {
-    /// Packs element by element: `get(p, j)` the bf16 bits of value `(p, j)` (`p < k`, `j < n`).
-    fn pack_bits(k: usize, n: usize, get: impl Fn(usize, usize) -> u16 + Sync) -> Self {
-        let steps = k.div_ceil(2);
-        let mut data = vec![Bf16x2(0); n.div_ceil(NR) * steps * NR];
-        let fill = |(jp, dst): (usize, &mut [Bf16x2])| {
-            let j0 = jp * NR;
-            for (s, row) in dst.chunks_mut(NR).enumerate() {
-                let (p0, p1) = (2 * s, 2 * s + 1);
-                for (jj, d) in row.iter_mut().enumerate().take(NR.min(n - j0)) {
-                    let hi = if p1 < k { get(p1, j0 + jj) } else { 0 };
-                    *d = Bf16x2::new(get(p0, j0 + jj), hi);
-                }
-            }
-        };
-        if steps > 0 {
-            if k * n >= 1 << 16 && rayon::current_thread_index().is_none() {
-                data.par_chunks_mut(steps * NR).enumerate().for_each(fill);
-            } else {
-                data.chunks_mut(steps * NR).enumerate().for_each(fill);
-            }
-        }
-        PackedB { k, n, data }
-    }
-
-    /// Packs the `k × n` view `b`, each value rounded to bf16 (nearest, ties to even).
-    pub fn pack_rounded(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
-        if !b.fits(k, n) {
-            return Err(Error::Other(format!(
-                "internal bf16 sgemm pack bounds violation (k={k}, n={n}, len={})",
-                b.data.len()
-            )));
-        }
-        Ok(Self::pack_bits(k, n, |p, j| {
-            super::bf16::bits(b.data[p * b.rs + j * b.cs])
-        }))
-    }
-
-    /// Packs the linear weight `w (n, k)` (row-major bf16 bits) as `B = wᵀ`.
-    pub fn pack_weight_bits(w: &[u16], n: usize, k: usize) -> Result<Self> {
-        if w.len() != n * k {
-            return Err(Error::Other(format!(
-                "internal bf16 weight pack: {} values for ({n}, {k})",
-                w.len()
-            )));
-        }
-        Ok(Self::pack_bits(k, n, |p, j| w[j * k + p]))
-    }
-
-    /// The weight back as `w (n, k)` bf16 bits (what [`PackedB::pack_weight_bits`] read).
-    pub fn unpack_weight_bits(&self) -> Vec<u16> {
-        let (k, n) = (self.k, self.n);
-        let panel = k.div_ceil(2) * NR;
-        let mut w = vec![0u16; n * k];
-        for j in 0..n {
-            let (jp, jj) = (j / NR, j % NR);
-            for p in 0..k {
-                let e = self.data[jp * panel + (p / 2) * NR + jj].0;
-                w[j * k + p] = (e >> (16 * (p % 2))) as u16;
-            }
-        }
-        w
     }
 }
 
@@ -580,75 +471,6 @@ unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, bu
     }
 }
 
-/// [`pack_a`] for the bf16 products: element `(s, i)` of a micro-panel holds values
-/// `p0 + 2s` and `p0 + 2s + 1` of row `i`, rounded to bf16 (nearest, ties to even); values past
-/// `kv` and rows past `mc` are zero. Contiguous rows go 32 values at a time through
-/// `vcvtne2ps2bf16` and a 16×16 transpose of the pairs.
-///
-/// # Safety
-/// `a` covers rows `i0..i0+mc` and values `p0..p0+kv`; `kv ≤ 2·steps`; the CPU has AVX512_BF16.
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn pack_a_bf16(
-    a: Mat<'_, f32>,
-    i0: usize,
-    mc: usize,
-    p0: usize,
-    kv: usize,
-    steps: usize,
-    buf: &mut [Bf16x2],
-) {
-    let lanes = |n: usize| -> __mmask16 {
-        if n >= 16 {
-            0xFFFF
-        } else {
-            ((1u32 << n) - 1) as u16
-        }
-    };
-    for ir in 0..mc.div_ceil(MR) {
-        let dst = &mut buf[ir * steps * MR..(ir + 1) * steps * MR];
-        let rows = MR.min(mc - ir * MR);
-        if rows < MR {
-            dst.fill(Bf16x2(0));
-        }
-        let row0 = i0 + ir * MR;
-        if a.cs != 1 {
-            for i in 0..rows {
-                let get = |p: usize| {
-                    if p < kv {
-                        super::bf16::bits(a.data[(row0 + i) * a.rs + (p0 + p) * a.cs])
-                    } else {
-                        0
-                    }
-                };
-                for (s, d) in dst.chunks_mut(MR).enumerate() {
-                    d[i] = Bf16x2::new(get(2 * s), get(2 * s + 1));
-                }
-            }
-            continue;
-        }
-        let sm = lanes(rows);
-        let mut s = 0;
-        while s < steps {
-            let nv = kv.saturating_sub(2 * s).min(32);
-            let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
-            let mut r = [_mm512_setzero_ps(); 16];
-            for (i, ri) in r.iter_mut().enumerate().take(rows) {
-                let src = a.data.as_ptr().add((row0 + i) * a.rs + p0 + 2 * s);
-                // Masked lanes are not read (no fault past the slice end).
-                let lo = _mm512_maskz_loadu_ps(mlo, src);
-                let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
-                *ri = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
-            }
-            let t = transpose16(r);
-            for (q, tq) in t.iter().enumerate().take((steps - s).min(16)) {
-                _mm512_mask_storeu_ps(dst.as_mut_ptr().add((s + q) * MR) as *mut f32, sm, *tq);
-            }
-            s += 16;
-        }
-    }
-}
-
 /// `dst[p·14 + i] = src[i·ld + p]` for `i < rows ≤ 14`, `p < kc` (rows past `rows` are left
 /// as they are).
 ///
@@ -835,6 +657,21 @@ fn masks(nr: usize) -> (__mmask16, __mmask16) {
     (lo, hi)
 }
 
+/// A micro-kernel's `kc` steps (`$step`), the first `mr` of them each after a [`prefetch_row`].
+macro_rules! steps {
+    ($kc:expr, $t:expr, $ptrs:expr, $step:expr) => {{
+        let pre = $t.mr.min($kc);
+        for r in 0..pre {
+            prefetch_row($t, $ptrs, r);
+            $step;
+        }
+        for _ in pre..$kc {
+            $step;
+        }
+    }};
+}
+pub(super) use steps;
+
 /// The first `mr` steps of a micro-kernel each prefetch one row of the C tile (for writing:
 /// its lines are then owned by the time the epilogue stores, instead of each store waiting for
 /// a read-for-ownership from memory) and, in the last pass, of the residual. A row of the tile
@@ -876,55 +713,7 @@ unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: Tile, ptrs: Ptrs, e
             bp = bp.add(NR);
         };
     }
-    let pre = t.mr.min(kc);
-    for r in 0..pre {
-        prefetch_row(t, ptrs, r);
-        step!();
-    }
-    for _ in pre..kc {
-        step!();
-    }
-    store_tile(&acc, t, ptrs, epi)
-}
-
-/// The 14×32 bf16 micro-kernel (`vdpbf16ps` over [`Bf16x2`] pairs) plus the epilogue of `t`.
-#[inline]
-#[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn kernel_bf16(
-    kc: usize,
-    a: *const Bf16x2,
-    b: *const Bf16x2,
-    t: Tile,
-    ptrs: Ptrs,
-    epi: &Epilogue<'_>,
-) {
-    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-    let mut ap = a as *const i32;
-    let mut bp = b as *const __m512bh;
-    macro_rules! rows {
-        ($b0:ident, $b1:ident; $($r:literal)*) => {$(
-            let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ap.add($r)));
-            acc[$r][0] = _mm512_dpbf16_ps(acc[$r][0], av, $b0);
-            acc[$r][1] = _mm512_dpbf16_ps(acc[$r][1], av, $b1);
-        )*};
-    }
-    macro_rules! step {
-        () => {
-            let b0 = bp.read_unaligned();
-            let b1 = bp.add(1).read_unaligned();
-            rows!(b0, b1; 0 1 2 3 4 5 6 7 8 9 10 11 12 13);
-            ap = ap.add(MR);
-            bp = bp.add(2);
-        };
-    }
-    let pre = t.mr.min(kc);
-    for r in 0..pre {
-        prefetch_row(t, ptrs, r);
-        step!();
-    }
-    for _ in pre..kc {
-        step!();
-    }
+    steps!(kc, t, ptrs, step!());
     store_tile(&acc, t, ptrs, epi)
 }
 
