@@ -9,6 +9,7 @@ pub mod covis;
 pub mod eval;
 pub mod forward;
 pub mod info;
+pub mod matcher_args;
 pub mod matching;
 pub mod pairs;
 pub mod validate;
