@@ -6,7 +6,7 @@
 //! `--variants` adds, per image, an odd-sized crop and a half-size resize. OpenCV's numbers for
 //! the same frames come from `scripts/gen_sift_opencv.py --time` (README table).
 
-use samatcher::guide::image::{load_rgb, resize_cv, GrayWeights, Grid, Interp};
+use samatcher::guide::image::{load_rgb, resize_cv, CvInterp, GrayWeights, Grid};
 use samatcher::guide::sift::{Sift, SiftKeypoint, SiftParams};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -77,7 +77,7 @@ fn main() {
             let (w, h) = (g.w - 11, g.h - 6);
             inputs.push((format!("{name} crop"), crop(&g, 3, 5, w, h)));
             let half =
-                resize_cv(&g, g.w.div_ceil(2), g.h.div_ceil(2), Interp::Linear).expect("resize");
+                resize_cv(&g, g.w.div_ceil(2), g.h.div_ceil(2), CvInterp::Linear).expect("resize");
             inputs.push((format!("{name} half"), half));
         }
         for (label, g) in &inputs {

@@ -6,14 +6,15 @@
 //! matches `tests/data/opencv_matches/`.
 
 use rayon::prelude::*;
+use samatcher::cli::matcher_args::Descriptor;
+use samatcher::cli::matcher_args::{MatcherArgs, MatcherKind};
 use samatcher::eval::dataset::{read_pairs, PairFormat};
 use samatcher::eval::geom::{mat3_from_rows, DAffine3, DQuat, DVec3};
 use samatcher::eval::metrics::summarize;
 use samatcher::eval::metrics::PairEval;
 use samatcher::eval::pose::PoseOpts;
 use samatcher::guide::image::load_rgb;
-use samatcher::guide::matcher::{Descriptor, Matcher};
-use samatcher::cli::matcher_args::{MatcherArgs, MatcherKind};
+use samatcher::guide::matcher::Matcher;
 use samatcher::guide::pipeline::{baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts};
 use samatcher::guide::Mode;
 use samatcher::source::{GtCovis, RegionSource};

@@ -2,14 +2,12 @@
 
 use crate::decode::decode_bytes;
 use crate::error::{Error, Result};
+use crate::fsutil::sha256_file;
 use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
-use crate::fsutil::sha256_file;
-use crate::pipeline::engine::{
-    Covis, CovisOpts, Engine, EngineBackend, Model, Timings,
-};
+use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
 use crate::pipeline::output::{sha256_hex, write_atomic, write_pair, PairDir, RunInfo};
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -1,5 +1,6 @@
 //! `samatcher eval`: baseline and/or guided matching over a pair file, metric tables.
 
+use super::matcher_args::MatcherArgs;
 use crate::error::{Error, Result};
 use crate::eval::covis::{mask_box, mask_iou};
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
@@ -8,7 +9,6 @@ use crate::eval::pose::PoseOpts;
 use crate::fsutil::write::write_atomic;
 use crate::guide::filter::PostFilter;
 use crate::guide::image::{load_rgb, Image};
-use super::matcher_args::MatcherArgs;
 use crate::guide::matcher::Matcher;
 use crate::guide::pipeline::{
     baseline_match, guided_match, BaselineOpts, Branch, GuidedOpts, PairMatches,

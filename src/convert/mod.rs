@@ -19,13 +19,10 @@ pub mod torchzip;
 
 use std::collections::BTreeMap;
 use std::fmt;
-use std::fs::File;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use sha2::{Digest, Sha256};
 
 pub use crate::tensorio::dtype::{DType, FloatStorage};
 pub use merge::{AttentionVariant, DropReason, PromptStatus, Source, OFFICIAL_CONFIG_JSON};
@@ -234,7 +231,9 @@ fn progress_bar(enabled: bool, len: u64, msg: String) -> ProgressBar {
 
 /// SHA-256 (hex) and size of a checkpoint, with a progress bar when `progress`.
 fn sha256_checkpoint(path: &Path, progress: bool) -> Result<(String, u64)> {
-    let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
+    let len = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
     let pb = progress_bar(progress, len, format!("hashing {}", file_name(path)));
     let r = crate::fsutil::sha256_file_progress(path, |n| pb.inc(n));
     pb.finish_and_clear();

@@ -17,8 +17,6 @@
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
-use rayon::prelude::*;
-
 use crate::backend::{
     Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, ParamRole,
     TensorLike, Unary, WindowAttn,
@@ -26,7 +24,7 @@ use crate::backend::{
 use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::Precision;
-pub(crate) use scalar::{activation, gelu, numel, one_plus_erf, par_rows, relu, sigmoid};
+pub(crate) use scalar::{activation, gelu, numel, par_rows, relu, sigmoid};
 use scalar::{softmax_row, split_axis, CHUNK};
 
 pub(crate) mod attention;

@@ -118,4 +118,3 @@ pub(super) fn split_axis(shape: &[usize], axis: usize) -> (usize, usize, usize) 
         numel(&shape[axis + 1..]),
     )
 }
-

@@ -260,7 +260,10 @@ pub fn sha256_file_progress(path: &Path, mut progress: impl FnMut(u64)) -> Resul
         total += n as u64;
         progress(n as u64);
     }
-    Ok((h.finalize().iter().map(|b| format!("{b:02x}")).collect(), total))
+    Ok((
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect(),
+        total,
+    ))
 }
 
 /// SHA-256 (hex) of a regular file ([`sha256_file_progress`]).

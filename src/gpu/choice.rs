@@ -204,4 +204,3 @@ impl AttnChoice {
         parse_choice(&Self::ALL, s, "attention", "SAMATCHER_ATTN")
     }
 }
-

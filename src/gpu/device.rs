@@ -2,8 +2,8 @@
 
 use std::sync::{Arc, Mutex};
 
-use crate::error::{Error, Result};
 pub use super::choice::{AttnChoice, GemmChoice, Precision};
+use crate::error::{Error, Result};
 
 /// How to choose the adapter. Defaults come from the environment:
 /// `SAMATCHER_BACKEND` (`vulkan`, `metal`, `dx12`, `gl`, `all`) and `SAMATCHER_ADAPTER`

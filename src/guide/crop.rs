@@ -1,7 +1,7 @@
 //! `tensor_overlap_crop` + `patch_resize` (MATCHING.md a.1 step 8) and the keypoint mapping back
 //! to original pixels (step 10).
 
-use super::image::{resize_cv, Grid, Image, CvInterp};
+use super::image::{resize_cv, CvInterp, Grid, Image};
 use super::region::BoxF;
 use super::Mode;
 use crate::error::{Error, Result};

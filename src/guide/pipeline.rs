@@ -2,7 +2,7 @@
 
 use super::crop::{plan_crops, CropPlan};
 use super::filter::{filter_matches, prefilter_keypoints, GridMask, PostFilter, Prefilter};
-use super::image::{resize_cv, Grid, Image, CvInterp};
+use super::image::{resize_cv, CvInterp, Grid, Image};
 use super::matcher::{ColorInput, MatchContext, MatchSet, Matcher};
 use super::region::{refine_region, BoxF, PairRegion, RefinedRegion, RegionDecision, RegionOpts};
 use super::Mode;

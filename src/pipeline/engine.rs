@@ -19,7 +19,6 @@ use crate::guide::region::RegionOpts;
 use crate::model::{Config, Hook, HostTensor, SamMatcher, WeightFile};
 use image::RgbImage;
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 use std::path::Path;
 use std::time::Instant;
 
@@ -141,7 +140,6 @@ pub struct Model<B: Backend> {
     pub net: SamMatcher<B>,
     pub info: ModelInfo,
 }
-
 
 /// A backend plus the calls of the image-pair pipeline.
 pub struct Engine<B: EngineBackend> {

@@ -9,8 +9,8 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::{
-    prefetch_row, steps, store_tile, transpose16, with_buf, Elem, Epilogue, Mat, PackedB, Ptrs, Tile, MR,
-    NR,
+    prefetch_row, steps, store_tile, transpose16, with_buf, Elem, Epilogue, Mat, PackedB, Ptrs,
+    Tile, MR, NR,
 };
 use crate::error::{Error, Result};
 
@@ -21,7 +21,7 @@ thread_local! {
 /// Whether this CPU runs the bf16 products ([`Bf16x2`] operands): [`super::available`] and AVX512_BF16.
 pub(crate) fn available_bf16() -> bool {
     static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *OK.get_or_init(|| available() && std::arch::is_x86_feature_detected!("avx512bf16"))
+    *OK.get_or_init(|| super::available() && std::arch::is_x86_feature_detected!("avx512bf16"))
 }
 
 /// Two bfloat16 values of consecutive `k` (the lower `k` in the low 16 bits): the operand

@@ -2,7 +2,8 @@
 
 use super::*;
 
-fn naive_conv(
+/// The convolution in f64 sums, rounded once (the reference of the conv tests).
+pub(super) fn naive_conv(
     x: &[f32],
     w: &[f32],
     b: &[f32],

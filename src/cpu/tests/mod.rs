@@ -7,6 +7,7 @@ use crate::numerics::{rel_err, Norm};
 use crate::Error;
 
 mod attention;
+mod bf16;
 mod conv;
 mod elementwise;
 mod gemm;

@@ -14,7 +14,7 @@
 //! the extremum scan prefilters each row with the contrast and left/right tests. The bench
 //! (`benches/sift.rs`) prints a hash of the outputs to show that they stay identical.
 
-use super::image::{resize_cv, Grid, Image, CvInterp};
+use super::image::{resize_cv, CvInterp, Grid, Image};
 use super::matcher::{ColorInput, Detector, Features};
 use crate::error::{Error, Result};
 
