@@ -156,14 +156,22 @@ pub fn cases(full: bool) -> Vec<Case> {
         uniform(&[&[3, 17, 36], &[3, 36, 20]]),
     ));
     v.extend(gemm_variants(&g));
-    let a = attn_variants(&v);
-    v.extend(a);
-    let f = f16_weight_cases(&v);
-    v.extend(f);
-    let d = dense_weight_cases(&v);
-    v.extend(d);
-    let c = copy_variants(&v);
-    v.extend(c);
+    with_variants(v)
+}
+
+/// `v` plus the rows derived from it, in order: the forced attention variants, the f16-weight
+/// cases, the dense-weight cases and the copy variants (each also over the rows added before
+/// it), as the fixed and the random tables both grow.
+pub(super) fn with_variants(mut v: Vec<Case>) -> Vec<Case> {
+    for derive in [
+        attn_variants,
+        f16_weight_cases,
+        dense_weight_cases,
+        copy_variants,
+    ] {
+        let d = derive(&v);
+        v.extend(d);
+    }
     v
 }
 

@@ -38,15 +38,7 @@ pub fn random_cases(seed: u64) -> Vec<Case> {
         mask,
         1e-5,
     ));
-    let a = attn_variants(&v);
-    v.extend(a);
-    let f = f16_weight_cases(&v);
-    v.extend(f);
-    let d = dense_weight_cases(&v);
-    v.extend(d);
-    let c = copy_variants(&v);
-    v.extend(c);
-    v
+    with_variants(v)
 }
 
 /// The padded head-dim classes (`DH4` = ⌈dh / 4⌉, the attention kernels' specialisation)
