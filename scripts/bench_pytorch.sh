@@ -46,13 +46,19 @@ fi
 inputs=$out/inputs_1024.safetensors
 [ -f "$inputs" ] || "$py" scripts/bench_pytorch.py --write-inputs "$inputs" --size 1024
 
-# `run NAME CMD...`: CMD's output, then its whole-process peak RSS.
+# `run NAME CMD...`: CMD's output, then its whole-process peak RSS (GB = 1e9 bytes; /usr/bin/time
+# reports KiB). A failed command stops the benchmark.
 run() {
-  local name=$1
+  local name=$1 rc=0
   shift
   echo "== $name"
-  /usr/bin/time -f '%M' -o "$out/rss.txt" "$@" 2>&1 | grep -v "^Flash Attention not available" || true
-  echo "   $name: whole-process peak RSS $(( $(tail -n 1 "$out/rss.txt") / 1024 )) MB"
+  /usr/bin/time -f '%M' -o "$out/rss.txt" "$@" >"$out/run.log" 2>&1 || rc=$?
+  grep -v "^Flash Attention not available" "$out/run.log" || true
+  if [ "$rc" -ne 0 ]; then
+    echo "$name failed (exit $rc)" >&2
+    exit "$rc"
+  fi
+  echo "   $name: whole-process peak RSS $(awk '{printf "%.2f", $1 * 1024 / 1e9}' <(tail -n 1 "$out/rss.txt")) GB"
 }
 for r in $(seq 1 "$reps"); do
   for t in $threads; do
