@@ -8,8 +8,7 @@
 //! to merge back into exactly the originals' tensors and metadata. Everything else is copied
 //! byte for byte. `tests/data/README.md` says what each file is.
 
-#[path = "../tests/support/golden_data.rs"]
-mod golden_data;
+use samatcher::tensorio::golden as golden_data;
 
 use std::path::{Path, PathBuf};
 

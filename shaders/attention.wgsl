@@ -46,7 +46,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         }
     }
 
-    var m = -3.4028235e38;
+    var m = -0x1.fffffep+127f;
     var l = 0.0;
     for (var t0 = 0u; t0 < p.nk; t0 += TK) {
         for (var rr0 = lid; rr0 < 2u * TK; rr0 += 64u) {

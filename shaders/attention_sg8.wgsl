@@ -157,7 +157,7 @@ fn attention_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
         for (var i4 = 0u; i4 < nkk; i4++) { Qs[qb + i4] *= f; }
     }
     for (var r = 0u; r < RQ; r++) {
-        mx[r] = -3.4028235e38;
+        mx[r] = -0x1.fffffep+127f;
         ls[r] = 0.0;
         for (var c = 0u; c < CPL; c++) { o[r][c] = 0.0; }
     }
@@ -235,7 +235,7 @@ fn attention_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
                     sr[e] += MASK[mb + min(t0 + lane * 4u + e, p.nk - 1u)];
                 }
             }
-            sr = select(vec4<f32>(-3.4028235e38), sr, kin);
+            sr = select(vec4<f32>(-0x1.fffffep+127f), sr, kin);
             let mt = max(mx[r], subgroupMax(max(max(sr.x, sr.y), max(sr.z, sr.w))));
             let corr = exp(mx[r] - mt);
             let pe = select(vec4<f32>(0.0), exp(sr - vec4<f32>(mt)), kin);

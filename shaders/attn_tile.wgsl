@@ -60,7 +60,7 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
         }
         Rg[r] = g;
         Rt[r] = t;
-        Ms[r] = -3.4028235e38;
+        Ms[r] = -0x1.fffffep+127f;
         Ls[r] = 0.0;
         var q: array<f32, 4 * DH4>;
         var o = NONE;

@@ -54,7 +54,7 @@ fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     let row = wid.y * nwg.x + wid.x;
     if (row >= p.rows) { return; }
     let base = row * p.cols;
-    var m = -3.4028235e38;
+    var m = -0x1.fffffep+127f;
     for (var c = lid; c < p.cols; c += 256u) { m = max(m, x[base + c]); }
     red[lid] = m;
     workgroupBarrier();

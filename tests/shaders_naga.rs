@@ -1,7 +1,7 @@
 //! Every WGSL shader parses and validates with naga (no adapter needed), including each
 //! specialisation the launchers build.
 
-use samatcher::gpu::shaders::{source, Def, Shader};
+use samatcher::gpu::shaders::{source, source_via, Def, ParamsVia, Shader};
 
 fn validate(name: &str, src: &str) {
     let module = naga::front::wgsl::parse_str(src)
@@ -92,6 +92,7 @@ fn f16_weight_specialisations_validate() {
         ("gemm".into(), Shader::Gemm, vec![wt], base),
         ("gemm_sg".into(), Shader::GemmSg, vec![wt], base),
         ("conv_gemm".into(), Shader::Conv, vec![wt], base),
+        ("conv_gemm_sg".into(), Shader::ConvSg, vec![wt], base),
     ];
     for tn in [128u32, 64] {
         builds.push((
@@ -138,7 +139,13 @@ fn f16_weight_specialisations_validate() {
         );
     }
     // The default (f32) builds need no f16 (the coop kernel always does).
-    for shader in [Shader::Gemm, Shader::GemmSg, Shader::GemmSimt, Shader::Conv] {
+    for shader in [
+        Shader::Gemm,
+        Shader::GemmSg,
+        Shader::GemmSimt,
+        Shader::Conv,
+        Shader::ConvSg,
+    ] {
         let src = source(shader, &[]).unwrap();
         assert!(
             !src.lines().any(|l| l.trim() == "enable f16;"),
@@ -288,5 +295,101 @@ fn layer_norm_prologue_builds_validate() {
             .subgroup_operations(naga::valid::SubgroupOperationSet::all());
         v.validate(&module)
             .unwrap_or_else(|e| panic!("{what} LN=1: validation error: {e:?}"));
+    }
+}
+
+/// The parameter block through a uniform buffer (adapters without immediates: the browser's
+/// WebGPU): every shader validates with the uniform declaration and without the immediates
+/// capability, and the immediate build needs it.
+#[test]
+fn every_shader_validates_with_uniform_parameters() {
+    use naga::valid::Capabilities as C;
+    for shader in Shader::ALL {
+        let src = source_via(shader, &[], ParamsVia::Uniform).unwrap();
+        assert!(
+            !src.contains("var<immediate>") && src.contains(ParamsVia::Uniform.declaration()),
+            "{}",
+            shader.name()
+        );
+        let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| {
+            panic!(
+                "{}: parse error:\n{}",
+                shader.name(),
+                e.emit_to_string(&src)
+            )
+        });
+        naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            C::all() - C::IMMEDIATES,
+        )
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{} (uniform parameters): {e:?}", shader.name()));
+        let imm = naga::front::wgsl::parse_str(&source(shader, &[]).unwrap()).unwrap();
+        assert!(
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                C::all() - C::IMMEDIATES
+            )
+            .validate(&imm)
+            .is_err(),
+            "{}: the immediate build validates without immediates",
+            shader.name()
+        );
+    }
+}
+
+/// WGSL compilers other than naga (the browser's) reject a subgroup built-in anywhere in a
+/// module compiled without subgroups, so only the subgroup and cooperative-matrix shaders may
+/// call them: every other shader validates without the subgroup capability.
+#[test]
+fn only_the_subgroup_shaders_call_subgroup_built_ins() {
+    use naga::valid::Capabilities as C;
+    let subgroup = [
+        Shader::GemmSg,
+        Shader::ConvSg,
+        Shader::AttentionSg,
+        Shader::GemmCoop,
+        Shader::AttentionCoop,
+    ];
+    for shader in Shader::ALL {
+        let src = source(shader, &[]).unwrap();
+        let module = naga::front::wgsl::parse_str(&src).unwrap();
+        let ok = naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            C::all() - C::SUBGROUP - C::COOPERATIVE_MATRIX,
+        )
+        .validate(&module)
+        .is_ok();
+        assert_eq!(
+            ok,
+            !subgroup.contains(&shader),
+            "{}: {}",
+            shader.name(),
+            if ok {
+                "listed as a subgroup shader but needs no subgroups"
+            } else {
+                "calls subgroup built-ins: move those entry points to a subgroup shader of their own"
+            }
+        );
+    }
+}
+
+/// Float literals every WGSL compiler accepts: `3.4028235e38` (f32::MAX as Rust prints it)
+/// or `3.40282347e38` is above f32's largest value in exact decimal, which naga rounds and
+/// the browser's compiler rejects ("cannot be represented as 'f32'"). The shaders write
+/// f32::MAX exactly, as the hex float `0x1.fffffep+127f`.
+#[test]
+fn float_literals_are_representable_in_f32() {
+    for shader in Shader::ALL {
+        let src = source(shader, &[]).unwrap();
+        for (i, line) in src.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            assert!(
+                !code.contains("e38"),
+                "{} line {}: a decimal literal near f32::MAX (write 0x1.fffffep+127f)",
+                shader.name(),
+                i + 1
+            );
+        }
     }
 }

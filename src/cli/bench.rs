@@ -1,7 +1,7 @@
 //! `bench`: the kernel and whole-model benchmarks (GPU path, CPU backend, collections).
 
 use std::path::PathBuf;
-use std::time::Instant;
+use web_time::Instant;
 
 use clap::Args;
 

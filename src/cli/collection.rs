@@ -7,7 +7,7 @@ use crate::gpu::Gpu;
 use crate::pipeline::cache::{EmbedCache, Origin};
 use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use web_time::Instant;
 
 /// `samatcher embed`.
 #[derive(clap::Args, Debug, Clone)]

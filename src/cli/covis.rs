@@ -10,7 +10,7 @@ use crate::pipeline::batch::{self, BatchPair, Done};
 use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
 use crate::pipeline::output::{sha256_hex, write_atomic, write_pair, PairDir, RunInfo};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use web_time::Instant;
 
 /// `samatcher covis`.
 #[derive(clap::Args, Debug, Clone)]

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use web_time::Instant;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct EvalArgs {

@@ -1,7 +1,7 @@
 //! `forward`: the raw model on preprocessed tensors, outputs (and intermediates) to safetensors.
 
 use std::path::PathBuf;
-use std::time::Instant;
+use web_time::Instant;
 
 use clap::Args;
 

@@ -65,13 +65,13 @@ pub fn info(a: &InfoArgs) -> Result<()> {
         i.adapter.index, i.adapter.name, i.adapter.backend
     );
     println!(
-        "features: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}, immediates {}",
+        "features: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}, parameters via {} (SAMATCHER_PARAMS)",
         i.shader_f16,
         i.subgroups,
         i.subgroup_min_size,
         i.subgroup_max_size,
         i.timestamps,
-        i.immediates
+        i.params.name()
     );
     let configs: Vec<String> = i.coop_configs.iter().map(|c| c.to_string()).collect();
     println!(

@@ -14,6 +14,10 @@ pub struct ValidateArgs {
     /// Also run the official model's largest real shapes (needs a few GB).
     #[arg(long)]
     pub full: bool,
+    /// The quick table: of each kernel variant and op, only the smallest case (every shader
+    /// compiled and checked once; for slow adapters such as software rasterisers).
+    #[arg(long, conflicts_with = "full")]
+    pub quick: bool,
     /// Seed of the random inputs (default: fixed 42 for reproducible tables).
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
@@ -25,7 +29,11 @@ pub struct ValidateArgs {
 pub fn validate_cmd(a: &ValidateArgs) -> Result<()> {
     let gpu = a.adapter.open()?;
     let cpu = Cpu::new();
-    let list = validate::cases(a.full);
+    let list = if a.quick {
+        validate::quick_cases()
+    } else {
+        validate::cases(a.full)
+    };
     let mut rows = Vec::new();
     if !a.json {
         println!("validate on {} (seed {})", gpu.adapter_name(), a.seed);

@@ -65,7 +65,8 @@ pub(crate) enum Bf16Weight<'a> {
 
 /// The weight's values widened to f32 (exact), row-major.
 pub(crate) fn widened(w: Bf16Weight<'_>) -> Vec<f32> {
-    let unpacked;
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+    let unpacked: Vec<u16>;
     let bits = match w {
         Bf16Weight::Bits(h) => h,
         #[cfg(target_arch = "x86_64")]

@@ -15,7 +15,7 @@
 //! Every op validates its shapes and returns [`Error::Shape`] instead of panicking.
 
 use std::sync::{Arc, Mutex, OnceLock};
-use std::time::Instant;
+use web_time::Instant;
 
 use crate::backend::{
     Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, ParamRole,

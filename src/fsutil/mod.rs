@@ -82,6 +82,14 @@ pub fn read_exact_at(file: &File, buf: &mut [u8], offset: u64) -> std::io::Resul
         use std::os::unix::fs::FileExt;
         file.read_exact_at(buf, offset)
     }
+    #[cfg(not(any(unix, windows)))]
+    {
+        let _ = (file, buf, offset);
+        Err(std::io::Error::new(
+            std::io::ErrorKind::Unsupported,
+            "positioned reads are not available on this platform (load the model from bytes)",
+        ))
+    }
     #[cfg(windows)]
     {
         use std::os::windows::fs::FileExt;

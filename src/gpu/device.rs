@@ -3,6 +3,8 @@
 use std::sync::{Arc, Mutex};
 
 pub use super::choice::{AttnChoice, GemmChoice, Precision};
+pub use super::shaders::ParamsVia;
+use super::IMMEDIATE_BYTES;
 use crate::error::{Error, Result};
 
 /// How to choose the adapter. Defaults come from the environment:
@@ -25,6 +27,10 @@ pub struct AdapterChoice {
     /// The model's precision on this device (`None`: `SAMATCHER_PRECISION`, else f32); `f16`
     /// needs `SHADER_F16` (the device refuses to open without it).
     pub precision: Option<Precision>,
+    /// How kernels receive their parameters: `immediate` or `uniform` (`SAMATCHER_PARAMS`;
+    /// `None`: immediates where the adapter has them, else a uniform buffer). Parsed into a
+    /// [`ParamsVia`] when the device opens (an unknown value is an error there).
+    pub params: Option<String>,
 }
 
 /// What kind of device an adapter is (wgpu's `DeviceType`, printable and serialisable).
@@ -77,6 +83,9 @@ impl AdapterChoice {
                 .ok()
                 .filter(|s| !s.is_empty()),
             precision: None,
+            params: std::env::var("SAMATCHER_PARAMS")
+                .ok()
+                .filter(|s| !s.is_empty()),
         }
     }
 
@@ -102,9 +111,10 @@ pub fn parse_backends(s: Option<&str>) -> Result<wgpu::Backends> {
             "metal" => wgpu::Backends::METAL,
             "dx12" => wgpu::Backends::DX12,
             "gl" | "gles" | "opengl" => wgpu::Backends::GL,
+            "webgpu" | "browser" => wgpu::Backends::BROWSER_WEBGPU,
             other => {
                 return Err(Error::Device(format!(
-                    "unknown backend `{other}` (expected vulkan, metal, dx12, gl or all)"
+                    "unknown backend `{other}` (expected vulkan, metal, dx12, gl, webgpu or all)"
                 )))
             }
         },
@@ -139,6 +149,7 @@ fn summary(i: usize, a: &wgpu::Adapter) -> AdapterSummary {
 /// machine libwayland then prints `error: XDG_RUNTIME_DIR is invalid …` for every instance. The
 /// engine ranks adapters itself (`--adapter`, [`AdapterChoice`]), so the layer is switched off
 /// with its own variable `NODEVICE_SELECT=1`, unless the user has set that variable.
+#[cfg(not(target_arch = "wasm32"))]
 fn quiet_device_select_layer() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -149,6 +160,7 @@ fn quiet_device_select_layer() {
 }
 
 fn instance(backends: wgpu::Backends) -> wgpu::Instance {
+    #[cfg(not(target_arch = "wasm32"))]
     quiet_device_select_layer();
     wgpu::Instance::new(wgpu::InstanceDescriptor {
         backends,
@@ -171,8 +183,28 @@ pub fn probe_order(choice: &AdapterChoice) -> Result<Vec<wgpu::Backends>> {
 
 /// The adapters of the first backend set in [`probe_order`] that has any.
 fn candidates(choice: &AdapterChoice) -> Result<Vec<wgpu::Adapter>> {
+    #[cfg(not(target_arch = "wasm32"))]
+    return pollster::block_on(candidates_async(choice));
+    #[cfg(target_arch = "wasm32")]
+    {
+        let _ = choice;
+        Err(browser_is_async())
+    }
+}
+
+/// The error of a blocking GPU call in the browser, where adapters, devices and readbacks
+/// answer only asynchronously.
+#[cfg(target_arch = "wasm32")]
+pub fn browser_is_async() -> Error {
+    Error::Device(
+        "in the browser the GPU answers asynchronously: use the async calls (Gpu::new_async, Gpu::download_f32_async)".into(),
+    )
+}
+
+/// [`candidates`], awaited (the browser answers asynchronously).
+async fn candidates_async(choice: &AdapterChoice) -> Result<Vec<wgpu::Adapter>> {
     for b in probe_order(choice)? {
-        let adapters = pollster::block_on(instance(b).enumerate_adapters(b));
+        let adapters = instance(b).enumerate_adapters(b).await;
         if !adapters.is_empty() {
             return Ok(adapters);
         }
@@ -379,6 +411,18 @@ impl DeviceInfo {
         })
     }
 
+    /// Why the SIMT tile attention does not run here (`None` when it does): in the browser it
+    /// gives wrong results (relative errors 0.1–0.9 on every validation case, measured on
+    /// Chromium's WebGPU over SwiftShader, where the same WGSL passes through naga on native
+    /// SwiftShader and lavapipe), so the automatic choice takes the scalar kernel there and a
+    /// forced `simt` is refused, until the cause is found.
+    pub fn simt_attention_unsupported(&self) -> Option<String> {
+        (self.adapter.backend == "BrowserWebGpu").then(|| {
+            "wrong results under the browser's WGSL compiler (the scalar kernel runs instead)"
+                .into()
+        })
+    }
+
     /// Why the coop GEMM cannot run here (`None` when it can).
     pub fn coop_unsupported(&self) -> Option<String> {
         if !self.cooperative_matrix {
@@ -412,7 +456,12 @@ pub struct DeviceInfo {
     pub subgroup_min_size: u32,
     pub subgroup_max_size: u32,
     pub timestamps: bool,
+    /// Kernels receive their parameters as immediate data (else through a uniform buffer).
     pub immediates: bool,
+    /// How kernels receive their parameters.
+    pub params: ParamsVia,
+    /// The adapter's uniform-buffer offset alignment (the parameter ring's stride unit).
+    pub uniform_offset_alignment: u32,
     /// `EXPERIMENTAL_COOPERATIVE_MATRIX` granted.
     pub cooperative_matrix: bool,
     /// The adapter's cooperative-matrix configurations.
@@ -442,6 +491,18 @@ pub(crate) struct Opened {
 }
 
 pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
+    #[cfg(not(target_arch = "wasm32"))]
+    return pollster::block_on(open_async(choice));
+    #[cfg(target_arch = "wasm32")]
+    {
+        let _ = choice;
+        Err(browser_is_async())
+    }
+}
+
+/// Opens the device (see [`open`]); the browser answers adapter and device requests
+/// asynchronously, so this is the core and native blocks on it.
+pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
     let backends = parse_backends(choice.backend.as_deref())?;
     let gemm_override = choice.gemm.as_deref().map(GemmChoice::parse).transpose()?;
     let attn_override = choice.attn.as_deref().map(AttnChoice::parse).transpose()?;
@@ -450,7 +511,8 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         // Refused before any adapter is enumerated (see `check_device`).
         precision.check_device(choice.adapter.as_deref().unwrap_or("any"), true)?;
     }
-    let adapters = candidates(choice)?;
+    let via = choice.params.as_deref().map(ParamsVia::parse).transpose()?;
+    let adapters = candidates_async(choice).await?;
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(
             " for backends {backends:?} (on Debian: apt-get install mesa-vulkan-drivers libvulkan1 for the lavapipe CPU Vulkan driver)"
@@ -484,8 +546,25 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         None => best(&adapters).unwrap_or(0),
     };
     let adapter = &adapters[idx];
-    let feats = adapter.features() & WANTED_FEATURES;
-    let feats = feats | (adapter.features() & super::pcache::FEATURE);
+    let mut feats = adapter.features() & WANTED_FEATURES;
+    feats |= adapter.features() & super::pcache::FEATURE;
+    let alim = adapter.limits();
+    let has_immediates =
+        feats.contains(wgpu::Features::IMMEDIATES) && alim.max_immediate_size >= IMMEDIATE_BYTES;
+    let via = match via {
+        Some(ParamsVia::Immediate) if !has_immediates => {
+            return Err(Error::Device(format!(
+                "SAMATCHER_PARAMS=immediate: adapter `{}` lacks immediate data (push constants) of at least {IMMEDIATE_BYTES} bytes",
+                adapter.get_info().name
+            )))
+        }
+        Some(v) => v,
+        None if has_immediates => ParamsVia::Immediate,
+        None => ParamsVia::Uniform,
+    };
+    if via == ParamsVia::Uniform {
+        feats.remove(wgpu::Features::IMMEDIATES);
+    }
     let coop = feats.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX);
     let coop_configs: Vec<CoopConfig> = if coop {
         adapter
@@ -503,7 +582,6 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     } else {
         Vec::new()
     };
-    let alim = adapter.limits();
     let mut limits = wgpu::Limits::downlevel_defaults();
     limits.max_storage_buffer_binding_size = alim.max_storage_buffer_binding_size;
     limits.max_buffer_size = alim.max_buffer_size;
@@ -517,36 +595,35 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
     limits.max_bind_groups = alim.max_bind_groups.min(4);
     limits.min_storage_buffer_offset_alignment = alim.min_storage_buffer_offset_alignment;
     limits.min_uniform_buffer_offset_alignment = alim.min_uniform_buffer_offset_alignment;
-    if feats.contains(wgpu::Features::IMMEDIATES) {
+    limits.max_uniform_buffer_binding_size = alim.max_uniform_buffer_binding_size;
+    if via == ParamsVia::Immediate {
         limits.max_immediate_size = alim.max_immediate_size.min(256);
+    } else {
+        limits.max_immediate_size = 0;
     }
-    if !feats.contains(wgpu::Features::IMMEDIATES) || limits.max_immediate_size < 128 {
-        return Err(Error::Device(format!(
-            "adapter `{}` lacks immediate data (push constants) of at least 128 bytes, which every kernel uses",
-            adapter.get_info().name
-        )));
-    }
-    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-        label: Some("samatcher"),
-        required_features: feats,
-        required_limits: limits.clone(),
-        // SAFETY: the only experimental feature requested is cooperative matrices, used by one
-        // kernel (`gemm_coop`) that is validated against the CPU reference on every adapter
-        // that has them (tests/kernels_gpu.rs on the mesa-coop lavapipe).
-        experimental_features: if coop {
-            unsafe { wgpu::ExperimentalFeatures::enabled() }
-        } else {
-            wgpu::ExperimentalFeatures::disabled()
-        },
-        memory_hints: wgpu::MemoryHints::Performance,
-        trace: wgpu::Trace::Off,
-    }))
-    .map_err(|e| {
-        Error::Device(format!(
-            "request_device on `{}`: {e}",
-            adapter.get_info().name
-        ))
-    })?;
+    let (device, queue) = adapter
+        .request_device(&wgpu::DeviceDescriptor {
+            label: Some("samatcher"),
+            required_features: feats,
+            required_limits: limits.clone(),
+            // SAFETY: the only experimental feature requested is cooperative matrices, used by one
+            // kernel (`gemm_coop`) that is validated against the CPU reference on every adapter
+            // that has them (tests/kernels_gpu.rs on the mesa-coop lavapipe).
+            experimental_features: if coop {
+                unsafe { wgpu::ExperimentalFeatures::enabled() }
+            } else {
+                wgpu::ExperimentalFeatures::disabled()
+            },
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        })
+        .await
+        .map_err(|e| {
+            Error::Device(format!(
+                "request_device on `{}`: {e}",
+                adapter.get_info().name
+            ))
+        })?;
 
     let lost = Arc::new(Mutex::new(None));
     let uncaptured = Arc::new(Mutex::new(None));
@@ -584,7 +661,9 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
         subgroup_min_size: adapter.get_info().subgroup_min_size,
         subgroup_max_size: adapter.get_info().subgroup_max_size,
         timestamps: feats.contains(wgpu::Features::TIMESTAMP_QUERY),
-        immediates: true,
+        immediates: via == ParamsVia::Immediate,
+        params: via,
+        uniform_offset_alignment: limits.min_uniform_buffer_offset_alignment,
         cooperative_matrix: coop,
         coop_configs,
         max_storage_binding: max_binding,

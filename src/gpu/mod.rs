@@ -21,7 +21,7 @@ use std::collections::HashMap;
 use std::sync::atomic::AtomicUsize;
 use std::sync::{Arc, Mutex};
 
-pub use device::{AdapterChoice, AdapterSummary, DeviceInfo, Precision};
+pub use device::{AdapterChoice, AdapterSummary, DeviceInfo, ParamsVia, Precision};
 pub use pool::PoolStats;
 pub use shaders::{Def, Shader};
 pub use tensor::{DType, GpuTensor};
@@ -29,7 +29,7 @@ pub use tensor::{DType, GpuTensor};
 pub(crate) use pipelines::PipelineKey;
 pub use pipelines::Precompiled;
 pub(crate) use recording::Bind;
-use recording::{BindKey, Recorder};
+use recording::{BindKey, ParamsRing, Recorder};
 
 use crate::backend::TensorLike;
 use crate::error::{Error, Result};
@@ -80,16 +80,29 @@ pub struct Gpu {
     attn: Mutex<Option<device::AttnChoice>>,
     /// Forced choice of the tiled-transpose copy (`None`: tiled on GPUs, rows on CPU adapters).
     tiled_copy: Mutex<Option<bool>>,
+    /// The parameter buffer where kernels read `Params` from a uniform (no immediates).
+    ring: Mutex<Option<ParamsRing>>,
 }
 impl Gpu {
     /// Opens the adapter chosen by `choice` (see [`AdapterChoice`]).
     pub fn new(choice: &AdapterChoice) -> Result<Self> {
-        let o = device::open(choice)?;
+        Ok(Self::from_opened(device::open(choice)?, choice))
+    }
+
+    /// Opens the adapter chosen by `choice`, awaiting the adapter and device requests (the
+    /// browser's WebGPU answers them asynchronously; [`Gpu::new`] blocks on this).
+    pub async fn new_async(choice: &AdapterChoice) -> Result<Self> {
+        Ok(Self::from_opened(device::open_async(choice).await?, choice))
+    }
+
+    fn from_opened(o: device::Opened, choice: &AdapterChoice) -> Self {
+        let ring = (o.info.params == device::ParamsVia::Uniform)
+            .then(|| ParamsRing::new(&o.device, o.info.uniform_offset_alignment));
         let prof = profiler::Profiler::new(&o.device, &o.queue, o.info.timestamps);
         let pc = pcache::DiskCache::open(&o.device, &o.info, pcache::dir_from_env());
         let gemm = o.info.gemm_override;
         let attn = o.info.attn_override;
-        Ok(Gpu {
+        Gpu {
             device: o.device,
             queue: o.queue,
             info: o.info,
@@ -111,7 +124,8 @@ impl Gpu {
             gemm: Mutex::new(gemm),
             attn: Mutex::new(attn),
             tiled_copy: Mutex::new(None),
-        })
+            ring: Mutex::new(ring),
+        }
     }
 
     /// The forced GEMM variant, if any (see `kernels::gemm::variant`).
@@ -242,6 +256,28 @@ impl Drop for Gpu {
         if let Err(e) = self.save_pipeline_cache() {
             log::warn!("{e}");
         }
+    }
+}
+
+/// Runs `f` inside an error scope of `filter`; returns its value and the error it raised. In the
+/// browser a scope's verdict arrives only asynchronously: there `f` runs without a scope, and
+/// its errors reach the uncaptured-error handler, which the next [`Gpu::check`] reports.
+pub(crate) fn scoped<T>(
+    device: &wgpu::Device,
+    filter: wgpu::ErrorFilter,
+    f: impl FnOnce() -> T,
+) -> (T, Option<wgpu::Error>) {
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        let scope = device.push_error_scope(filter);
+        let v = f();
+        let e = pollster::block_on(scope.pop());
+        (v, e)
+    }
+    #[cfg(target_arch = "wasm32")]
+    {
+        let _ = (device, filter);
+        (f(), None)
     }
 }
 

@@ -172,19 +172,21 @@ impl DiskCache {
             },
             Err(e) => (None, CacheState::Ignored(format!("unreadable: {e}"))),
         };
-        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        // SAFETY: `data` is only ever bytes that `PipelineCache::get_data` returned for this
-        // key (adapter, driver, engine and wgpu version), verified by length and SHA-256 before
-        // use; wgpu checks its own header (adapter and driver) too, and `fallback` makes it
-        // start an empty cache when the driver does not accept the data.
-        let cache = unsafe {
-            device.create_pipeline_cache(&wgpu::PipelineCacheDescriptor {
-                label: Some("samatcher pipelines"),
-                data: data.as_deref(),
-                fallback: true,
-            })
-        };
-        if let Some(e) = pollster::block_on(scope.pop()) {
+        let (cache, err) = super::scoped(device, wgpu::ErrorFilter::Validation, || {
+            // SAFETY: `data` is only ever bytes that `PipelineCache::get_data` returned for
+            // this key (adapter, driver, engine and wgpu version), verified by length and
+            // SHA-256 before use; wgpu checks its own header (adapter and driver) too, and
+            // `fallback` makes it start an empty cache when the driver does not accept the
+            // data.
+            unsafe {
+                device.create_pipeline_cache(&wgpu::PipelineCacheDescriptor {
+                    label: Some("samatcher pipelines"),
+                    data: data.as_deref(),
+                    fallback: true,
+                })
+            }
+        });
+        if let Some(e) = err {
             return disabled(&format!("create_pipeline_cache failed: {e}"));
         }
         DiskCache {

@@ -95,14 +95,24 @@ impl Gpu {
                 entries: &entries,
             },
         ));
-        let pl = Arc::new(
-            self.device
+        let ring = self.ring.lock().map_err(poison)?;
+        let pl = Arc::new(match ring.as_ref() {
+            None => self
+                .device
                 .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
                     label: None,
                     bind_group_layouts: &[Some(&bgl)],
                     immediate_size: IMMEDIATE_BYTES,
                 }),
-        );
+            Some(r) => self
+                .device
+                .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                    label: None,
+                    bind_group_layouts: &[Some(&bgl), Some(&r.bgl)],
+                    immediate_size: 0,
+                }),
+        });
+        drop(ring);
         layouts.insert(read_only.to_vec(), (bgl.clone(), pl.clone()));
         Ok((bgl, pl))
     }
@@ -116,7 +126,7 @@ impl Gpu {
     /// forward on lavapipe. Pipelines that exist already are skipped; a key `run` misses is
     /// still created on first use.
     pub fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<Precompiled> {
-        let t0 = std::time::Instant::now();
+        let t0 = web_time::Instant::now();
         let me = std::thread::current().id();
         self.plan.lock().map_err(poison)?.entry(me).or_default();
         let r = run();
@@ -185,39 +195,49 @@ impl Gpu {
         if let Some(p) = self.pipelines.lock().map_err(poison)?.get(key) {
             return Ok(p.clone());
         }
-        let src = shaders::source(key.shader, &key.defines)?;
-        let (_, pl) = self.layout(&key.read_only)?;
-        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let desc = wgpu::ShaderModuleDescriptor {
-            label: Some(key.shader.name()),
-            source: wgpu::ShaderSource::Wgsl(src.into()),
-        };
-        let module = if self.unchecked {
-            // SAFETY: every launcher validates shapes and every kernel guards its indices against
-            // the sizes it is given (the randomized tests run with checks on, and poisoned
-            // outputs, and once more with the checks on); `SAMATCHER_CHECKED=1` keeps wgpu's bounds checks.
-            unsafe {
-                self.device
-                    .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
-            }
+        let src = shaders::source_via(key.shader, &key.defines, self.info.params)?;
+        // The browser's WGSL compiler wants the extension enabled (naga rejects the line).
+        #[cfg(target_arch = "wasm32")]
+        let src = if src
+            .lines()
+            .any(|l| l.split("//").next().is_some_and(|c| c.contains("subgroup")))
+        {
+            format!("enable subgroups;\n{src}")
         } else {
-            self.device.create_shader_module(desc)
+            src
         };
+        let (_, pl) = self.layout(&key.read_only)?;
         let disk = self.pcache.lock().map_err(poison)?.cache.clone();
-        let pipe = self
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(key.entry),
-                layout: Some(&pl),
-                module: &module,
-                entry_point: Some(key.entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &[],
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: disk.as_ref(),
-            });
-        if let Some(e) = pollster::block_on(scope.pop()) {
+        let (pipe, err) = scoped(&self.device, wgpu::ErrorFilter::Validation, || {
+            let desc = wgpu::ShaderModuleDescriptor {
+                label: Some(key.shader.name()),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            };
+            let module = if self.unchecked {
+                // SAFETY: every launcher validates shapes and every kernel guards its indices
+                // against the sizes it is given (the randomized tests run with checks on, and
+                // poisoned outputs); `SAMATCHER_CHECKED=1` keeps wgpu's bounds checks.
+                unsafe {
+                    self.device
+                        .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+                }
+            } else {
+                self.device.create_shader_module(desc)
+            };
+            self.device
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(key.entry),
+                    layout: Some(&pl),
+                    module: &module,
+                    entry_point: Some(key.entry),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants: &[],
+                        zero_initialize_workgroup_memory: false,
+                    },
+                    cache: disk.as_ref(),
+                })
+        });
+        if let Some(e) = err {
             return Err(Error::Shader {
                 shader: format!("{}::{}", key.shader.name(), key.entry),
                 msg: e.to_string(),

@@ -99,16 +99,17 @@ impl Pool {
             Some(b) => b,
             None => {
                 drop(p);
-                let scope = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-                let b = device.create_buffer(&wgpu::BufferDescriptor {
-                    label: None,
-                    size: class,
-                    usage: wgpu::BufferUsages::STORAGE
-                        | wgpu::BufferUsages::COPY_SRC
-                        | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
+                let (b, err) = super::scoped(device, wgpu::ErrorFilter::OutOfMemory, || {
+                    device.create_buffer(&wgpu::BufferDescriptor {
+                        label: None,
+                        size: class,
+                        usage: wgpu::BufferUsages::STORAGE
+                            | wgpu::BufferUsages::COPY_SRC
+                            | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    })
                 });
-                if let Some(e) = pollster::block_on(scope.pop()) {
+                if let Some(e) = err {
                     return Err(Error::OutOfMemory(format!("allocating {class} bytes: {e}")));
                 }
                 p = pool.lock().map_err(super::poison)?;

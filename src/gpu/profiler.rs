@@ -3,7 +3,7 @@
 //! stage times (the GPU is drained at every stage mark).
 
 use std::collections::HashMap;
-use std::time::Instant;
+use web_time::Instant;
 
 use super::roofline::Tally;
 use crate::error::{Error, Result};

@@ -37,6 +37,97 @@ pub(super) struct Recorder {
     pub(super) cmds: Vec<Recorded>,
 }
 
+/// Where the device has no immediates (the browser's WebGPU, or `SAMATCHER_PARAMS=uniform`):
+/// the uniform buffer the kernels read their `Params` from, one [`IMMEDIATE_BYTES`] slot per
+/// dispatch of a flush at a stride of the uniform offset alignment, bound at group 1 with a
+/// dynamic offset. Written once per flush (`queue.write_buffer` is ordered after the
+/// submissions before it, so the previous flush's dispatches read their own values).
+pub(super) struct ParamsRing {
+    pub(super) bgl: wgpu::BindGroupLayout,
+    buf: wgpu::Buffer,
+    bg: wgpu::BindGroup,
+    slots: usize,
+    stride: u64,
+    /// The bytes of one flush, kept to avoid an allocation per flush.
+    staging: Vec<u8>,
+}
+
+impl ParamsRing {
+    pub(super) fn new(device: &wgpu::Device, align: u32) -> ParamsRing {
+        let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("params"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: true,
+                    min_binding_size: std::num::NonZeroU64::new(IMMEDIATE_BYTES as u64),
+                },
+                count: None,
+            }],
+        });
+        let stride = (IMMEDIATE_BYTES as u64).next_multiple_of(align.max(4) as u64);
+        let (buf, bg) = Self::buffer(device, &bgl, FLUSH_EVERY, stride);
+        ParamsRing {
+            bgl,
+            buf,
+            bg,
+            slots: FLUSH_EVERY,
+            stride,
+            staging: Vec::with_capacity(FLUSH_EVERY * stride as usize),
+        }
+    }
+
+    fn buffer(
+        device: &wgpu::Device,
+        bgl: &wgpu::BindGroupLayout,
+        slots: usize,
+        stride: u64,
+    ) -> (wgpu::Buffer, wgpu::BindGroup) {
+        let buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params"),
+            size: slots as u64 * stride,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("params"),
+            layout: bgl,
+            entries: &[wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &buf,
+                    offset: 0,
+                    size: std::num::NonZeroU64::new(IMMEDIATE_BYTES as u64),
+                }),
+            }],
+        });
+        (buf, bg)
+    }
+
+    /// Writes the parameter blocks of `cmds` (growing the buffer if a flush holds more
+    /// dispatches than it has slots).
+    fn write(&mut self, device: &wgpu::Device, queue: &wgpu::Queue, cmds: &[Recorded]) {
+        if cmds.len() > self.slots {
+            self.slots = cmds.len().next_power_of_two();
+            (self.buf, self.bg) = Self::buffer(device, &self.bgl, self.slots, self.stride);
+        }
+        self.staging.clear();
+        self.staging.resize(cmds.len() * self.stride as usize, 0);
+        for (i, c) in cmds.iter().enumerate() {
+            let at = i * self.stride as usize;
+            self.staging[at..at + c.imm.len()].copy_from_slice(&c.imm);
+        }
+        queue.write_buffer(&self.buf, 0, &self.staging);
+    }
+
+    /// Binds dispatch `i`'s parameter slot.
+    fn bind(&self, pass: &mut wgpu::ComputePass<'_>, i: usize) {
+        pass.set_bind_group(1, &self.bg, &[(i as u64 * self.stride) as u32]);
+    }
+}
+
 impl Gpu {
     /// The bind group for these buffer ranges, from the cache (a warm forward binds the same
     /// pooled buffers again, so it creates none).
@@ -213,6 +304,15 @@ impl Gpu {
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         let timed = prof.gpu_timing_active();
+        let mut ring = self.ring.lock().map_err(poison)?;
+        if let Some(r) = ring.as_mut() {
+            r.write(&self.device, &self.queue, &cmds);
+        }
+        let ring = ring.as_ref();
+        let set_params = |pass: &mut wgpu::ComputePass<'_>, i: usize, c: &Recorded| match ring {
+            Some(r) => r.bind(pass, i),
+            None => pass.set_immediates(0, &c.imm),
+        };
         if timed {
             let qs = prof.query_set(&self.device, cmds.len())?;
             for (i, c) in cmds.iter().enumerate() {
@@ -226,7 +326,7 @@ impl Gpu {
                 });
                 pass.set_pipeline(&c.pipeline);
                 pass.set_bind_group(0, &c.bind_group, &[]);
-                pass.set_immediates(0, &c.imm);
+                set_params(&mut pass, i, c);
                 pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
             }
             prof.resolve(&mut enc, cmds.len());
@@ -235,10 +335,10 @@ impl Gpu {
                 label: None,
                 timestamp_writes: None,
             });
-            for c in &cmds {
+            for (i, c) in cmds.iter().enumerate() {
                 pass.set_pipeline(&c.pipeline);
                 pass.set_bind_group(0, &c.bind_group, &[]);
-                pass.set_immediates(0, &c.imm);
+                set_params(&mut pass, i, c);
                 pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
             }
         }

@@ -20,6 +20,7 @@ pub enum Shader {
     GemmCoop,
     GemmSimt,
     Conv,
+    ConvSg,
     ConvPack,
     Resize,
     Layout,
@@ -32,7 +33,7 @@ pub enum Shader {
 
 impl Shader {
     /// Every shader family.
-    pub const ALL: [Shader; 16] = [
+    pub const ALL: [Shader; 17] = [
         Shader::Elementwise,
         Shader::Binary,
         Shader::Norm,
@@ -41,6 +42,7 @@ impl Shader {
         Shader::GemmCoop,
         Shader::GemmSimt,
         Shader::Conv,
+        Shader::ConvSg,
         Shader::ConvPack,
         Shader::Resize,
         Shader::Layout,
@@ -60,6 +62,7 @@ impl Shader {
             Shader::Gemm => "gemm",
             Shader::GemmSg => "gemm_sg",
             Shader::Conv => "conv_gemm",
+            Shader::ConvSg => "conv_gemm_sg",
             Shader::ConvPack => "conv_pack",
             Shader::GemmCoop => "gemm_coop",
             Shader::GemmSimt => "gemm_simt",
@@ -82,6 +85,7 @@ impl Shader {
             Shader::Gemm => include_str!("../../shaders/gemm.wgsl"),
             Shader::GemmSg => include_str!("../../shaders/gemm_sg.wgsl"),
             Shader::Conv => include_str!("../../shaders/conv_gemm.wgsl"),
+            Shader::ConvSg => include_str!("../../shaders/conv_gemm_sg.wgsl"),
             Shader::ConvPack => include_str!("../../shaders/conv_pack.wgsl"),
             Shader::GemmCoop => include_str!("../../shaders/gemm_coop.wgsl"),
             Shader::GemmSimt => include_str!("../../shaders/gemm_simt.wgsl"),
@@ -125,7 +129,80 @@ pub const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/attn_common.wgsl"),
     ),
     ("attn_tile", include_str!("../../shaders/attn_tile.wgsl")),
+    (
+        "conv_common",
+        include_str!("../../shaders/conv_common.wgsl"),
+    ),
 ];
+
+/// How a kernel receives its `Params` block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+pub enum ParamsVia {
+    /// Immediate data (push constants): `var<immediate> p: Params;`, the shaders' own text.
+    Immediate,
+    /// A uniform buffer at group 1, binding 0, bound with a dynamic offset per dispatch: for
+    /// adapters without immediates (the browser's WebGPU), or when `SAMATCHER_PARAMS=uniform`.
+    Uniform,
+}
+
+impl ParamsVia {
+    /// The parameter block's declaration in the shader text.
+    pub fn declaration(self) -> &'static str {
+        match self {
+            ParamsVia::Immediate => "var<immediate> p: Params;",
+            ParamsVia::Uniform => "@group(1) @binding(0) var<uniform> p: Params;",
+        }
+    }
+
+    /// `immediate` or `uniform`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ParamsVia::Immediate => "immediate",
+            ParamsVia::Uniform => "uniform",
+        }
+    }
+
+    /// Parses `immediate` / `uniform` (`SAMATCHER_PARAMS`).
+    pub fn parse(s: &str) -> Result<ParamsVia> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "immediate" | "immediates" | "push" => Ok(ParamsVia::Immediate),
+            "uniform" => Ok(ParamsVia::Uniform),
+            other => Err(Error::Config(format!(
+                "SAMATCHER_PARAMS: unknown value `{other}` (expected immediate or uniform)"
+            ))),
+        }
+    }
+}
+
+/// [`source`] for a device that passes parameters `via` immediates or a uniform buffer: the
+/// one `var<immediate> p: Params;` line (every shader has exactly one, after includes) becomes
+/// the uniform binding.
+pub fn source_via(shader: Shader, defines: &[(&str, Def)], via: ParamsVia) -> Result<String> {
+    let src = source(shader, defines)?;
+    if via == ParamsVia::Immediate {
+        return Ok(src);
+    }
+    let decl = ParamsVia::Immediate.declaration();
+    let n = src.lines().filter(|l| l.trim() == decl).count();
+    if n != 1 {
+        return Err(Error::Shader {
+            shader: shader.name().into(),
+            msg: format!("expected one `{decl}` line, found {n}"),
+        });
+    }
+    Ok(src
+        .lines()
+        .map(|l| {
+            if l.trim() == decl {
+                ParamsVia::Uniform.declaration()
+            } else {
+                l
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+        + "\n")
+}
 
 /// The source of `shader` with each `const NAME: u32 = …; // @define NAME` or
 /// `alias NAME = …; // @define NAME` line set to the given value (a value of the wrong kind

@@ -130,8 +130,25 @@ impl Gpu {
         )
     }
 
-    /// Reads a tensor back to the host (an f16 tensor converted to f32).
+    /// Reads a tensor back to the host (an f16 tensor converted to f32), blocking until the GPU
+    /// has produced it ([`Gpu::download_f32_async`], waited on). In the browser readback is
+    /// asynchronous only: there this is an error naming the async call.
     pub fn download_f32(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        #[cfg(not(target_arch = "wasm32"))]
+        {
+            pollster::block_on(self.download_f32_async(t))
+        }
+        #[cfg(target_arch = "wasm32")]
+        {
+            let _ = t;
+            Err(device::browser_is_async())
+        }
+    }
+
+    /// Reads a tensor back to the host (an f16 tensor converted to f32): the core of every
+    /// readback. Native drives the map callback by polling the device; in the browser the
+    /// callback runs from the event loop.
+    pub async fn download_f32_async(&self, t: &GpuTensor) -> Result<Vec<f32>> {
         if t.layout() != tensor::Layout::Dense {
             return Err(Error::Device(format!(
                 "download: {t:?} is a pre-packed conv weight (only conv2d reads it)"
@@ -154,18 +171,13 @@ impl Gpu {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.copy_buffer_to_buffer(t.buffer(), 0, &staging, 0, bytes);
         self.queue.submit(Some(enc.finish()));
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::Device(format!("poll: {e}")))?;
+        let (mapped, set) = Signal::new();
+        staging.slice(..).map_async(wgpu::MapMode::Read, set);
+        self.poll_native()?;
+        let r = mapped.await;
         self.check()?;
-        match rx.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(Error::Device(format!("map readback buffer: {e}"))),
-            Err(_) => return Err(Error::DeviceLost("readback callback never ran".into())),
+        if let Err(e) = r {
+            return Err(Error::Device(format!("map readback buffer: {e}")));
         }
         let view = staging
             .slice(..)
@@ -183,6 +195,27 @@ impl Gpu {
         Ok(out)
     }
 
+    /// Waits until the GPU has finished everything submitted so far (in the browser too: the
+    /// async twin of [`Gpu::wait`], for timings).
+    pub async fn wait_async(&self) -> Result<()> {
+        self.flush()?;
+        let (done, set) = Signal::new();
+        self.queue.on_submitted_work_done(move || set(()));
+        self.poll_native()?;
+        done.await;
+        self.check()
+    }
+
+    /// Native: drives callbacks until the queue is idle. The browser's WebGPU runs them from
+    /// its event loop.
+    fn poll_native(&self) -> Result<()> {
+        #[cfg(not(target_arch = "wasm32"))]
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Device(format!("poll: {e}")))?;
+        Ok(())
+    }
+
     /// Overwrites every pooled free buffer with `v` (tests poison outputs this way: an op's
     /// output comes from the pool, so an element the kernel never writes stays `v`).
     pub fn poison_free_buffers(&self, v: f32) -> Result<()> {
@@ -193,5 +226,38 @@ impl Gpu {
             self.queue.write_buffer(b, 0, bytemuck::cast_slice(&data));
         });
         Ok(())
+    }
+}
+
+/// A one-shot value set by a wgpu callback (buffer mapped, work done) and awaited.
+struct Signal<T>(Arc<Mutex<(Option<T>, Option<std::task::Waker>)>>);
+
+impl<T: Send + 'static> Signal<T> {
+    /// The future and the setter to give the callback.
+    fn new() -> (Signal<T>, impl FnOnce(T) + Send + 'static) {
+        let slot = Arc::new(Mutex::new((None, None::<std::task::Waker>)));
+        let s2 = slot.clone();
+        let set = move |v: T| {
+            let mut g = s2.lock().unwrap_or_else(|e| e.into_inner());
+            g.0 = Some(v);
+            if let Some(w) = g.1.take() {
+                w.wake();
+            }
+        };
+        (Signal(slot), set)
+    }
+}
+
+impl<T> std::future::Future for Signal<T> {
+    type Output = T;
+    fn poll(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<T> {
+        let mut g = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        match g.0.take() {
+            Some(v) => std::task::Poll::Ready(v),
+            None => {
+                g.1 = Some(cx.waker().clone());
+                std::task::Poll::Pending
+            }
+        }
     }
 }

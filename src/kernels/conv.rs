@@ -41,9 +41,9 @@ const DTYPES: &[Dt] = &[Dt::F32, Dt::WtPacked, Dt::F32, Dt::F32, Dt::F32];
 const DTYPES_T: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
 
 /// One entry point of `conv_gemm.wgsl`: input, weight, bias and residual read, output written.
-const fn conv_entry(entry: &'static str, dtypes: &'static [Dt]) -> Kernel {
+const fn conv_entry(shader: Shader, entry: &'static str, dtypes: &'static [Dt]) -> Kernel {
     Kernel::new(
-        Shader::Conv,
+        shader,
         entry,
         &[true, true, true, true, false],
         Params::LAYOUT,
@@ -51,12 +51,12 @@ const fn conv_entry(entry: &'static str, dtypes: &'static [Dt]) -> Kernel {
     .with_dtypes(dtypes)
 }
 
-const CONV2D_SG8: Kernel = conv_entry("conv2d_sg8", DTYPES);
-const CONV2D_SG8W: Kernel = conv_entry("conv2d_sg8w", DTYPES);
-const CONV_T2X2_SG8: Kernel = conv_entry("conv_t2x2_sg8", DTYPES_T);
-const CONV_T2X2_SG8W: Kernel = conv_entry("conv_t2x2_sg8w", DTYPES_T);
-const CONV2D_TILED: Kernel = conv_entry("conv2d_tiled", DTYPES);
-const CONV_T2X2_TILED: Kernel = conv_entry("conv_t2x2_tiled", DTYPES_T);
+const CONV2D_SG8: Kernel = conv_entry(Shader::ConvSg, "conv2d_sg8", DTYPES);
+const CONV2D_SG8W: Kernel = conv_entry(Shader::ConvSg, "conv2d_sg8w", DTYPES);
+const CONV_T2X2_SG8: Kernel = conv_entry(Shader::ConvSg, "conv_t2x2_sg8", DTYPES_T);
+const CONV_T2X2_SG8W: Kernel = conv_entry(Shader::ConvSg, "conv_t2x2_sg8w", DTYPES_T);
+const CONV2D_TILED: Kernel = conv_entry(Shader::Conv, "conv2d_tiled", DTYPES);
+const CONV_T2X2_TILED: Kernel = conv_entry(Shader::Conv, "conv_t2x2_tiled", DTYPES_T);
 /// Dense `(O, K)` weight (`WT`) → packed (`WT`).
 const CONV_PACK: Kernel = Kernel::new(
     Shader::ConvPack,

@@ -194,7 +194,7 @@ fn cost_fn(s: Shader) -> Option<crate::gpu::roofline::CostFn> {
         Shader::Gemm | Shader::GemmSg | Shader::GemmSimt | Shader::GemmCoop => {
             Some(gemm_cost::cost)
         }
-        Shader::Conv => Some(conv::cost),
+        Shader::Conv | Shader::ConvSg => Some(conv::cost),
         Shader::Attention | Shader::AttentionSg | Shader::AttentionSimt | Shader::AttentionCoop => {
             Some(attention::cost)
         }
@@ -582,6 +582,7 @@ mod tests {
                     | Shader::GemmSimt
                     | Shader::GemmCoop
                     | Shader::Conv
+                    | Shader::ConvSg
                     | Shader::Attention
                     | Shader::AttentionSimt
                     | Shader::AttentionCoop

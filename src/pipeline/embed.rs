@@ -9,7 +9,7 @@
 //! ([`save_embedding`]) loads only where all of them match ([`load_embedding`]).
 
 use super::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
-use super::postprocess::postprocess;
+use super::postprocess::{postprocess, PairPost};
 use super::preprocess::{preprocess, PreOpts};
 use crate::backend::{Backend, TensorLike};
 use crate::error::{Error, Result};
@@ -19,7 +19,79 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
-use std::time::Instant;
+use web_time::Instant;
+
+/// A pair's post-processed result checked for non-finite values, with its stage times
+/// (`t0`: the pair step began, `t1`: its outputs were read back, now: post-processed).
+fn finish_pair(post: PairPost, t0: Instant, t1: Instant) -> Result<Covis> {
+    for (v, r) in post.views.iter().enumerate() {
+        crate::finite::check_values(
+            &format!("the model's mask logits of view {v}"),
+            &r.logits.data,
+        )?;
+        crate::finite::check_values(&format!("the model's box of view {v}"), &r.box_input)?;
+    }
+    let t2 = Instant::now();
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    Ok(Covis {
+        post,
+        timings: Timings {
+            pair_ms: ms(t0, t1),
+            forward_ms: ms(t0, t1),
+            postprocess_ms: ms(t1, t2),
+            total_ms: ms(t0, t2),
+            ..Default::default()
+        },
+        sources: None,
+    })
+}
+
+impl Engine<crate::gpu::Gpu> {
+    /// [`Engine::run`] with the read-back awaited: the browser's path, where readback is
+    /// asynchronous only. The same embedding and pair step on the GPU; the outputs are read
+    /// back and post-processed by the CPU reference (the same upsampling semantics as the
+    /// backend's `upsample_mask`).
+    pub async fn run_async(
+        &self,
+        model: &Model<crate::gpu::Gpu>,
+        img0: &RgbImage,
+        img1: &RgbImage,
+        o: &CovisOpts,
+    ) -> Result<Covis> {
+        let (both, metas, mut t) = self.embed_stacked(model, &[img0, img1], o)?;
+        // The browser does not block in `embed_stacked`: the embedding's GPU time ends here.
+        let w = Instant::now();
+        self.be.wait_async().await?;
+        t.embed_ms += w.elapsed().as_secs_f64() * 1e3 / 2.0;
+        let t0 = Instant::now();
+        let out = model.net.pair(&self.be, &both, None)?;
+        drop(both);
+        let cpu = crate::cpu::Cpu::new();
+        let gpu = &self.be;
+        let fetch = async |t: &crate::gpu::GpuTensor| -> Result<crate::cpu::CpuTensor> {
+            cpu.upload(t.shape(), &gpu.download_f32_async(t).await?)
+        };
+        let host = crate::model::Output::<crate::cpu::Cpu> {
+            masks: fetch(&out.masks).await?,
+            boxes0: fetch(&out.boxes0).await?,
+            boxes1: fetch(&out.boxes1).await?,
+            iou: fetch(&out.iou).await?,
+            stability: fetch(&out.stability).await?,
+            mask_index: fetch(&out.mask_index).await?,
+            obj_score: match &out.obj_score {
+                Some(t) => Some(fetch(t).await?),
+                None => None,
+            },
+        };
+        drop(out);
+        let t1 = Instant::now();
+        let post = postprocess(&cpu, &host, &[metas[0], metas[1]], &o.region)?;
+        let mut c = finish_pair(post, t0, t1)?;
+        c.timings.add_embedding(&t);
+        c.timings.add_embedding(&t);
+        Ok(c)
+    }
+}
 
 /// What the embeddings of one engine, model and options have in common: two embeddings can be
 /// paired only when these are equal.
@@ -257,26 +329,7 @@ impl<B: EngineBackend> Engine<B> {
         let _ = self.be.download(&out.boxes1)?;
         let t1 = Instant::now();
         let post = postprocess(&self.be, &out, &metas, &o.region)?;
-        for (v, r) in post.views.iter().enumerate() {
-            crate::finite::check_values(
-                &format!("the model's mask logits of view {v}"),
-                &r.logits.data,
-            )?;
-            crate::finite::check_values(&format!("the model's box of view {v}"), &r.box_input)?;
-        }
-        let t2 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        Ok(Covis {
-            post,
-            timings: Timings {
-                pair_ms: ms(t0, t1),
-                forward_ms: ms(t0, t1),
-                postprocess_ms: ms(t1, t2),
-                total_ms: ms(t0, t2),
-                ..Default::default()
-            },
-            sources: None,
-        })
+        finish_pair(post, t0, t1)
     }
 
     /// An embedding's tensors on the host, with its facts, as one safetensors file's bytes.

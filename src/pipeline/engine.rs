@@ -20,7 +20,7 @@ use crate::model::{Config, Hook, HostTensor, SamMatcher, WeightFile};
 use image::RgbImage;
 use serde::Serialize;
 use std::path::Path;
-use std::time::Instant;
+use web_time::Instant;
 
 /// What the engine needs from a backend beyond [`Backend`].
 pub trait EngineBackend: Backend + Send + Sync {

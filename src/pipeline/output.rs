@@ -219,6 +219,17 @@ pub const INCOMPLETE_MARK: &str = ".samatcher-incomplete";
 /// The lock file of a pair folder.
 pub const PAIR_LOCK: &str = ".samatcher.lock";
 
+/// The files a pair folder gets (`mask0.png`, `mask1.png`, `overlay.png`, `raw.safetensors`
+/// with `info.raw`, `result.json`), as bytes: what [`write_pair`] writes, for callers with no
+/// file system (the browser page).
+pub fn pair_files(
+    c: &Covis,
+    imgs: [&RgbImage; 2],
+    info: &RunInfo,
+) -> Result<Vec<(&'static str, Vec<u8>)>> {
+    encode_pair(Path::new(""), c, imgs, info)
+}
+
 /// The files of one result, `result.json` (listing the others' SHA-256) last.
 fn encode_pair(
     dir: &Path,

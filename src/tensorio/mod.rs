@@ -3,4 +3,5 @@
 //! converter, `inspect` and `forward`.
 
 pub mod dtype;
+pub mod golden;
 pub mod stfile;

@@ -60,7 +60,7 @@ fn bench_inner(
     let work = gpu.take_work();
     let mut times = Vec::with_capacity(iters);
     for _ in 0..iters.max(1) {
-        let t0 = std::time::Instant::now();
+        let t0 = web_time::Instant::now();
         let o = c.op.apply(gpu, &gi)?;
         gpu.wait()?;
         times.push(t0.elapsed().as_secs_f64() * 1e3);

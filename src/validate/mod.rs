@@ -207,3 +207,79 @@ pub(crate) fn ln_linear(
     v.push(inp(&[k]));
     case(Op::ln_linear(eps, act, bias, residual), v)
 }
+
+/// The quick table: of each kernel variant and op in [`cases`] (the variant tags and the op's
+/// name in the label), the case with the fewest input elements. Every shader family and
+/// variant is compiled and checked once, for slow adapters (the browser page's default table;
+/// `samatcher validate` runs the whole one).
+pub fn quick_cases() -> Vec<Case> {
+    let key = |c: &Case| -> String {
+        let mut rest = c.label.as_str();
+        let mut k = c.kernel().to_string();
+        while let Some(r) = rest.strip_prefix('[') {
+            let Some(end) = r.find(']') else { break };
+            k.push_str(&format!(" [{}]", &r[..end]));
+            rest = r[end + 1..].trim_start();
+        }
+        k.push(' ');
+        k.push_str(rest.split_whitespace().next().unwrap_or(""));
+        k
+    };
+    let size = |c: &Case| -> usize {
+        c.inputs
+            .iter()
+            .map(|i| i.shape.iter().product::<usize>())
+            .sum()
+    };
+    let mut best: Vec<(String, Case)> = Vec::new();
+    for c in cases(false) {
+        let k = key(&c);
+        match best.iter_mut().find(|(bk, _)| *bk == k) {
+            Some((_, b)) if size(&c) < size(b) => *b = c,
+            Some(_) => {}
+            None => best.push((k, c)),
+        }
+    }
+    best.into_iter().map(|(_, c)| c).collect()
+}
+
+#[cfg(test)]
+mod quick_tests {
+    use super::*;
+
+    #[test]
+    fn the_quick_table_has_every_kernel_variant_of_the_whole_one() {
+        let all = cases(false);
+        let quick = quick_cases();
+        assert!(
+            quick.len() < all.len() / 3,
+            "{} of {}",
+            quick.len(),
+            all.len()
+        );
+        let kinds = |v: &[Case]| {
+            let mut k: Vec<(
+                String,
+                Option<GemmChoice>,
+                Option<AttnChoice>,
+                bool,
+                Option<bool>,
+            )> = v
+                .iter()
+                .map(|c| {
+                    (
+                        c.kernel().to_string(),
+                        c.gemm,
+                        c.attn,
+                        c.f16_weight,
+                        c.tiled_copy,
+                    )
+                })
+                .collect();
+            k.sort_by_key(|x| format!("{x:?}"));
+            k.dedup();
+            k
+        };
+        assert_eq!(kinds(&quick), kinds(&all));
+    }
+}

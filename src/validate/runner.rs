@@ -122,6 +122,11 @@ pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
                 return Some(why);
             }
         }
+        if want == AttnChoice::Simt {
+            if let Some(why) = gpu.info.simt_attention_unsupported() {
+                return Some(why);
+            }
+        }
         let prev = gpu.set_attn_choice(Some(want)).ok()?;
         let got = crate::kernels::attention::variant(gpu, dh).choice();
         let _ = gpu.set_attn_choice(prev);
@@ -184,8 +189,30 @@ pub(super) fn with_forced<R>(gpu: &Gpu, c: &Case, f: impl FnOnce() -> R) -> Resu
     Ok(r)
 }
 
-/// Runs one case on both backends.
+/// Runs one case on both backends (blocking on [`run_case_async`]; in the browser, which
+/// cannot block, the outcome is a failure naming the async call).
 pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
+    #[cfg(not(target_arch = "wasm32"))]
+    return pollster::block_on(run_case_async(gpu, cpu, c, seed));
+    #[cfg(target_arch = "wasm32")]
+    let _ = (gpu, cpu);
+    #[cfg(target_arch = "wasm32")]
+    Outcome {
+        kernel: c.kernel().to_string(),
+        label: c.label.clone(),
+        seed,
+        rel_err: f64::NAN,
+        tol: c.tol,
+        pass: false,
+        supported: true,
+        gpu_ms: 0.0,
+        note: format!("error: {}", crate::gpu::device::browser_is_async()),
+    }
+}
+
+/// Runs one case on both backends: the GPU's outputs are read back asynchronously, so the
+/// browser runs the same table.
+pub async fn run_case_async(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
     let mk = |rel: f64, pass: bool, ms: f64, note: String| Outcome {
         kernel: c.kernel().to_string(),
         label: c.label.clone(),
@@ -214,7 +241,7 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         let co = c.op.apply(cpu, &ci)?;
         co.iter().map(|t| cpu.download(t)).collect()
     };
-    let run = || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64, bool)> {
+    let run = async || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64, bool)> {
         let cv = cpu_ref(&data)?;
         let gi: Vec<_> = c
             .inputs
@@ -224,8 +251,8 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
             .map(|(j, (i, d))| upload_input(gpu, c, j, &i.shape, d))
             .collect::<Result<_>>()?;
         gpu.poison_free_buffers(f32::NAN)?;
-        gpu.wait()?;
-        let (go, waited, ms, coop) = with_forced(gpu, c, || {
+        gpu.wait_async().await?;
+        let (go, t0, coop) = with_forced(gpu, c, || {
             // Whether the coop kernel (which rounds A to f16 too) serves this GEMM.
             let coop = gemm_dims(&c.op, &c.inputs).is_some_and(|(m, n, k, tb)| {
                 let v = match c.op {
@@ -236,14 +263,18 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
                 };
                 matches!(v, crate::kernels::gemm::Variant::Coop { .. })
             });
-            let t0 = std::time::Instant::now();
-            let go = c.op.apply(gpu, &gi);
-            let waited = gpu.wait();
-            (go, waited, t0.elapsed().as_secs_f64() * 1e3, coop)
+            let t0 = web_time::Instant::now();
+            // Recorded under the forced variants; submitted and waited for below.
+            (c.op.apply(gpu, &gi), t0, coop)
         })?;
+        let waited = gpu.wait_async().await;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
         let go = go?;
         waited?;
-        let gv: Vec<Vec<f32>> = go.iter().map(|t| gpu.download(t)).collect::<Result<_>>()?;
+        let mut gv = Vec::with_capacity(go.len());
+        for t in &go {
+            gv.push(gpu.download_f32_async(t).await?);
+        }
         Ok((gv, cv, ms, coop))
     };
     // The f16-emulated reference: the operands the kernel rounds to f16 (the weight, input 1;
@@ -310,7 +341,7 @@ pub fn run_case(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcome {
         }
         Ok(Some((worst, tol)))
     };
-    match run() {
+    match run().await {
         Err(e) => mk(f64::NAN, false, 0.0, format!("error: {e}")),
         Ok((gv, cv, ms, coop)) => {
             let em = match emulated(&gv, coop) {

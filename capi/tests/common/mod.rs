@@ -4,8 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-#[path = "../../../tests/support/golden_data.rs"]
-pub mod golden_data;
+pub use samatcher::tensorio::golden as golden_data;
 
 pub fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")

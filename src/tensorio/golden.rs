@@ -2,8 +2,7 @@
 //! tensors both attention variants share (weights, inputs, the trunk/neck intermediates) once in
 //! [`COMMON`], each variant's own tensors and metadata in `<variant>.safetensors`. [`split`]
 //! makes that layout from the official files (`examples/make_test_data.rs`), [`merge`] turns it
-//! back into one file per variant for the tests.
-#![allow(dead_code)]
+//! back into one file per variant for the tests (and the browser page's golden check).
 
 use std::collections::{BTreeMap, HashMap};
 
