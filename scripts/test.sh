@@ -3,7 +3,8 @@
 # then runs every test: the engine (`cargo test`), the C ABI (`cargo test -p samatcher-capi`: header,
 # C example, C++ smoke), the Python package (a fresh venv, `pip install ./python`, pytest), and the GPU
 # test binaries (kernels, golden parity) a second time on the bundled Mesa 26 lavapipe with cooperative
-# matrices (tools/mesa-coop: needs libllvm19 and zstd, installed here on Debian).
+# matrices (tools/mesa-coop: needs libllvm19 and zstd, installed here on Debian). Between them, the
+# browser pass (scripts/web-test.sh: Debian's chromium and Node.js, installed here if missing).
 # SAMATCHER_SKIP_COOP=1 skips that last pass (printed); a failed set-up fails the script.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,6 +32,17 @@ SAMATCHER_BIN="$PWD/target/debug/samatcher" "$venv/bin/python" -m pytest -q pyth
 # The README's Python snippet as written, with this wheel (tests/readme.rs; skipped in the
 # `cargo test` above, which runs before the wheel exists).
 SAMATCHER_PYTHON="$PWD/$venv/bin/python" cargo test -q --test readme python_snippet
+
+# --- the browser: the page built for wasm32 and tested in headless Chromium (WebGPU on
+# SwiftShader), and a quick validation table on SwiftShader's native Vulkan driver ---
+if ! command -v chromium >/dev/null 2>&1; then apt_install chromium; fi
+if ! command -v node >/dev/null 2>&1; then apt_install nodejs npm; fi
+T0=$(date +%s)
+bash scripts/web-test.sh
+SS_ICD=/usr/lib/chromium/vk_swiftshader_icd.json
+echo "quick validation table on SwiftShader's native Vulkan driver ($SS_ICD)"
+VK_ICD_FILENAMES="$SS_ICD" target/debug/samatcher validate --gpu --quick | tail -1
+echo "browser pass: $(( $(date +%s) - T0 )) s"
 
 # --- last pass: mesa-coop lavapipe (cooperative matrices 8x8 f16->f32, SHADER_F16) ---
 if [ "${SAMATCHER_SKIP_COOP:-0}" = 1 ]; then

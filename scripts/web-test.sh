@@ -13,8 +13,9 @@ out=target/web-test
 rm -rf "$out"
 mkdir -p "$out"
 bash scripts/web.sh --build
-cargo build --release --bin samatcher
-bin=target/release/samatcher
+# The CLI side: the test build's binary (`cargo test` made it; SAMATCHER_BIN overrides).
+bin=${SAMATCHER_BIN:-target/debug/samatcher}
+[ -n "${SAMATCHER_BIN:-}" ] || cargo build --bin samatcher
 # The same model file for the page and the CLI: the seeded random tiny model.
 "$bin" bench --cpu-only --model random --iters 1 --write-model "$out/tiny-random.safetensors" >/dev/null
 img0=examples/images/slambook_1.png

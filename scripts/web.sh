@@ -25,10 +25,10 @@ if [ "$(wasm-bindgen --version 2>/dev/null)" != "wasm-bindgen $WASM_BINDGEN_VERS
   cargo install wasm-bindgen-cli --version "$WASM_BINDGEN_VERSION" --no-default-features \
     --bin wasm-bindgen
 fi
-echo "== cargo build -p samatcher-web --target wasm32-unknown-unknown --release"
-cargo build -p samatcher-web --target wasm32-unknown-unknown --release
+echo "== cargo build -p samatcher-web --target wasm32-unknown-unknown --profile web"
+cargo build -p samatcher-web --target wasm32-unknown-unknown --profile web
 wasm-bindgen --target web --no-typescript --out-dir web/pkg \
-  target/wasm32-unknown-unknown/release/samatcher_web.wasm
+  target/wasm32-unknown-unknown/web/samatcher_web.wasm
 # The tiny golden files, for the page's golden check (`window.samatcher.runGolden`).
 mkdir -p web/pkg/golden
 cp tests/data/golden/tiny_seed7_common.safetensors tests/data/golden/tiny_cosine_seed7.safetensors \

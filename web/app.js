@@ -25,6 +25,8 @@ const state = {
   demo: () => demoModel(),
   validate: (quick = true) => validate(quick),
   runGolden: (common, own) => runGolden(common, own),
+  bench: (config = "small", iters = 5) => bench(config, iters),
+  benchResult: null,
 };
 window.samatcher = state;
 let engine = null;
@@ -45,7 +47,7 @@ function fail(e) {
 
 // Runs `f` as the page's one task at a time (buttons off meanwhile).
 async function task(label, f) {
-  const buttons = ["run", "validate", "demo-model"].map($);
+  const buttons = ["run", "validate", "demo-model", "bench"].map($);
   buttons.forEach((b) => (b.disabled = true));
   state.error = null;
   setStatus("running", label + "…");
@@ -80,7 +82,7 @@ async function start() {
     `max storage binding ${(i.max_storage_binding / 2 ** 20).toFixed(0)} MiB, ` +
     `workgroup memory ${i.max_workgroup_storage / 1024} KiB`;
   setStatus("ready", "ready: pick a model (or the demo model) and two images");
-  ["validate", "demo-model"].forEach((id) => ($(id).disabled = false));
+  ["validate", "demo-model", "bench"].forEach((id) => ($(id).disabled = false));
 }
 
 function showModel(json, note) {
@@ -205,6 +207,18 @@ function validate(quick) {
   });
 }
 
+// `samatcher bench --model random --config CONFIG`'s forward, in the page.
+function bench(config, iters) {
+  return task(`benchmarking the ${config} config`, async () => {
+    state.benchResult = JSON.parse(await engine.bench(config, iters));
+    const b = state.benchResult;
+    $("bench-result").textContent =
+      `${config} config (${b.image_size}²): forward median ${b.forward_ms_median.toFixed(1)} ms ` +
+      `over ${b.forward_ms_all.length} (first ${(b.first_forward_s * 1e3).toFixed(0)} ms, load ${b.load_s.toFixed(2)} s)`;
+    return b;
+  });
+}
+
 // A golden file as tests/data/golden/ stores it: the variants' shared tensors and one's own.
 function runGolden(commonUrl, ownUrl) {
   return task("running the golden file", async () => {
@@ -222,6 +236,7 @@ $("model").addEventListener("change", (e) => e.target.files[0] && loadModel(e.ta
 $("demo-model").addEventListener("click", () => demoModel().catch(() => {}));
 $("run").addEventListener("click", () => run().catch(() => {}));
 $("validate").addEventListener("click", () => validate(!$("whole").checked).catch(() => {}));
+$("bench").addEventListener("click", () => bench($("bench-config").value, 5).catch(() => {}));
 
 start()
   .then(async () => {

@@ -221,6 +221,18 @@ impl Samatcher {
         })
     }
 
+    /// `samatcher bench --model random --config CONFIG --iters ITERS` in the page (the shipped
+    /// configs: tiny, small, official); resolves to JSON with the warm forward median (ms).
+    pub fn bench(&self, config: String, iters: u32) -> js_sys::Promise {
+        let st = self.st.clone();
+        wasm_bindgen_futures::future_to_promise(async move {
+            bench(&st, &config, iters as usize)
+                .await
+                .map(|s| JsValue::from_str(&s))
+                .map_err(|e| JsValue::from(js(e)))
+        })
+    }
+
     /// Runs a golden file (weights, inputs and the reference outputs, stored as
     /// `tests/data/golden/` stores them: the tensors the variants share in `common`, the
     /// variant's own in `own`): the forward on this device, then per output the max |diff| /
@@ -236,6 +248,46 @@ impl Samatcher {
                 .map_err(|e| JsValue::from(js(e)))
         })
     }
+}
+
+/// `samatcher bench --model random --config NAME`'s model forward in the page: the seeded
+/// random model (seed 7, dot-product single attention), the same synthetic inputs, a warm-up
+/// forward (pipelines compile), then `iters` timed forwards, each until its masks are read
+/// back.
+async fn bench(st: &State, config: &str, iters: usize) -> samatcher::Result<String> {
+    use samatcher::Backend;
+    let g = &st.engine.be;
+    let cfg = Config::shipped(config)?;
+    let file = samatcher::model::random::random_weights(&cfg, 7, SingleAttn::Dot)?;
+    let t0 = web_time::Instant::now();
+    let net = samatcher::model::SamMatcher::load(g, &file, Some(cfg))?;
+    g.wait_async().await?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let s = net.config().image_size;
+    let img: Vec<f32> = (0..3 * s * s)
+        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+        .collect();
+    let img2: Vec<f32> = img.iter().rev().copied().collect();
+    let i0 = g.upload(&[1, 3, s, s], &img)?;
+    let i1 = g.upload(&[1, 3, s, s], &img2)?;
+    let t1 = web_time::Instant::now();
+    let o = net.forward(g, &i0, &i1)?;
+    g.download_f32_async(&o.masks).await?;
+    let first_s = t1.elapsed().as_secs_f64();
+    let mut times = Vec::new();
+    for _ in 0..iters.max(1) {
+        let t = web_time::Instant::now();
+        let o = net.forward(g, &i0, &i1)?;
+        g.download_f32_async(&o.masks).await?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(|a, b| a.total_cmp(b));
+    Ok(serde_json::json!({
+        "config": config, "image_size": s, "load_s": load_s, "first_forward_s": first_s,
+        "forward_ms_median": times[times.len() / 2], "forward_ms_all": times,
+        "adapter": st.engine.adapter(),
+    })
+    .to_string())
 }
 
 async fn covis(

@@ -11,6 +11,7 @@
 //   4. a screenshot shows the result (the overlay and both masks loaded).
 // Usage: node browser.mjs --url URL --model FILE --cli DIR --img0 F --img1 F --out DIR
 //        [--whole] [--golden URL-of-the-folder-holding-the-golden-files]
+//    or: node browser.mjs --url URL --out DIR --bench CONFIG [--iters N]
 
 import { chromium } from "playwright-core";
 import fs from "node:fs";
@@ -22,7 +23,8 @@ for (let i = 2; i < process.argv.length; i++) {
   if (a === "whole") args.whole = true;
   else args[a] = process.argv[++i];
 }
-for (const k of ["url", "model", "cli", "img0", "img1", "out"]) {
+// `--bench CONFIG [--iters N]`: only the page's forward benchmark, printed as one JSON line.
+for (const k of args.bench ? ["url", "out"] : ["url", "model", "cli", "img0", "img1", "out"]) {
   if (!args[k]) throw new Error(`--${k} is required`);
 }
 fs.mkdirSync(args.out, { recursive: true });
@@ -73,6 +75,12 @@ try {
   await page.goto(args.url);
   await waitIdle("opening WebGPU", 60000);
   const info = await page.evaluate(() => window.samatcher.info);
+  if (args.bench) {
+    const b = await page.evaluate(([c, n]) => window.samatcher.bench(c, n), [args.bench, Number(args.iters || 5)]);
+    console.log("BENCH " + JSON.stringify(b));
+    await browser.close();
+    process.exit(0);
+  }
   console.log(
     `adapter: ${info.adapter.name || "(unnamed)"} (${info.adapter.backend}, ${info.adapter.device_type}), ` +
       `parameters via ${info.params}, shader-f16 ${info.shader_f16}, subgroups ${info.subgroups}`,
@@ -86,7 +94,9 @@ try {
   const bad = v.rows.filter((r) => r.supported && !r.pass);
   const passFlags = v.rows.filter((r) => !r.supported && r.pass);
   for (const r of bad) console.log(`  FAIL ${r.kernel} ${r.label}: rel ${r.rel_err} (tol ${r.tol}) ${r.note}`);
-  for (const r of v.rows.filter((r) => !r.supported)) console.log(`  not supported: ${r.kernel} ${r.label}: ${r.note}`);
+  const why = {};
+  for (const r of v.rows.filter((r) => !r.supported)) why[r.note] = (why[r.note] || 0) + 1;
+  for (const [w, n] of Object.entries(why)) console.log(`  not supported (${n}): ${w}`);
   check(
     v.done && bad.length === 0 && passFlags.length === 0 && v.passed > 0,
     `validation table (${v.quick ? "quick" : "whole"}) in the page: ${v.rows.length} cases, ` +
