@@ -35,7 +35,10 @@ SAMATCHER_PYTHON="$PWD/$venv/bin/python" cargo test -q --test readme python_snip
 
 # --- the browser: the page built for wasm32 and tested in headless Chromium (WebGPU on
 # SwiftShader), and a quick validation table on SwiftShader's native Vulkan driver ---
-if ! command -v chromium >/dev/null 2>&1; then apt_install chromium; fi
+# (with its recommended packages, fonts among them, as the test was written against)
+if ! command -v chromium >/dev/null 2>&1; then
+  as_root apt-get update -qq && as_root apt-get install -y -qq chromium >/dev/null
+fi
 if ! command -v node >/dev/null 2>&1; then apt_install nodejs npm; fi
 T0=$(date +%s)
 bash scripts/web-test.sh

@@ -26,10 +26,17 @@ port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); p
 python3 -m http.server --bind 127.0.0.1 --directory web "$port" >"$out/http.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null || true' EXIT
-for _ in $(seq 50); do
-  curl -sf "http://127.0.0.1:$port/index.html" >/dev/null && break
-  sleep 0.1
-done
+python3 - "$port" <<'PY'
+import sys, time, urllib.request
+for _ in range(100):
+    try:
+        urllib.request.urlopen(f"http://127.0.0.1:{sys.argv[1]}/index.html", timeout=1)
+        break
+    except OSError:
+        time.sleep(0.1)
+else:
+    sys.exit("the page server did not start")
+PY
 node web/test/browser.mjs --url "http://127.0.0.1:$port/index.html" \
   --golden "http://127.0.0.1:$port/pkg/golden" \
   --model "$out/tiny-random.safetensors" --cli "$out/cli" --img0 "$img0" --img1 "$img1" \
