@@ -10,7 +10,8 @@ use super::AdapterArgs;
 use crate::backend::{Backend, TensorLike};
 use crate::cpu::Cpu;
 use crate::gpu::{profiler, roofline, Gpu};
-use crate::model::{random::random_weights, Config, SamMatcher, SingleAttn, WeightFile};
+use crate::model::random::{bench_images, random_weights};
+use crate::model::{Config, SamMatcher, SingleAttn, WeightFile};
 use crate::validate;
 use crate::{Error, Result};
 
@@ -353,16 +354,6 @@ pub(super) fn write_weights(f: &WeightFile, path: &std::path::Path) -> Result<us
     Ok(bytes.len())
 }
 
-/// The benchmark images: a fixed pattern and its reverse (`scripts/bench_pytorch.py` builds
-/// the same two).
-fn bench_images(s: usize) -> (Vec<f32>, Vec<f32>) {
-    let img: Vec<f32> = (0..3 * s * s)
-        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
-        .collect();
-    let img2: Vec<f32> = img.iter().rev().copied().collect();
-    (img, img2)
-}
-
 /// Resets the kernel's peak-RSS mark of this process (`VmHWM`), so that a later
 /// [`crate::cpu::peak_rss_bytes`] covers only what follows. Returns whether it worked.
 fn reset_peak_rss() -> bool {
@@ -394,7 +385,7 @@ fn bench_cpu_only(a: &BenchArgs) -> Result<()> {
     let load_s = t0.elapsed().as_secs_f64();
     let load_rss = crate::cpu::peak_rss_bytes();
     let s = model.config().image_size;
-    let (img, img2) = bench_images(s);
+    let [img, img2] = bench_images(s);
     let c0 = cpu.upload(&[1, 3, s, s], &img)?;
     let c1 = cpu.upload(&[1, 3, s, s], &img2)?;
     drop((img, img2));
@@ -472,10 +463,7 @@ fn bench_model(
     let load_s = t0.elapsed().as_secs_f64();
     let s = model.config().image_size;
     let weights_bytes = gpu.pool_stats().live_bytes;
-    let img: Vec<f32> = (0..3 * s * s)
-        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
-        .collect();
-    let img2: Vec<f32> = img.iter().rev().copied().collect();
+    let [img, img2] = bench_images(s);
     let i0 = gpu.upload(&[1, 3, s, s], &img)?;
     let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
     let cache_line = super::pipeline_cache_line(gpu);
@@ -634,7 +622,7 @@ fn precision_memory(
         gpu.wait()?;
         let weights = gpu.pool_stats().live_bytes;
         let s = model.config().image_size;
-        let (img, img2) = bench_images(s);
+        let [img, img2] = bench_images(s);
         let i0 = gpu.upload(&[1, 3, s, s], &img)?;
         let i1 = gpu.upload(&[1, 3, s, s], &img2)?;
         let o = model.forward(&gpu, &i0, &i1)?;

@@ -60,3 +60,14 @@ pub fn random_weights(cfg: &Config, seed: u64, single: SingleAttn) -> Result<Wei
     meta.insert("samatcher.random_seed".to_string(), seed.to_string());
     WeightFile::from_tensors(tensors, meta)
 }
+
+/// The benchmark's two input images, `(3, s, s)` each: a fixed pattern and its reverse
+/// (`samatcher bench --model`, the browser page's bench; `scripts/bench_pytorch.py` builds the
+/// same two).
+pub fn bench_images(s: usize) -> [Vec<f32>; 2] {
+    let img: Vec<f32> = (0..3 * s * s)
+        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+        .collect();
+    let rev = img.iter().rev().copied().collect();
+    [img, rev]
+}

@@ -264,10 +264,7 @@ async fn bench(st: &State, config: &str, iters: usize) -> samatcher::Result<Stri
     g.wait_async().await?;
     let load_s = t0.elapsed().as_secs_f64();
     let s = net.config().image_size;
-    let img: Vec<f32> = (0..3 * s * s)
-        .map(|i| ((i * 7919) % 255) as f32 / 255.0)
-        .collect();
-    let img2: Vec<f32> = img.iter().rev().copied().collect();
+    let [img, img2] = samatcher::model::random::bench_images(s);
     let i0 = g.upload(&[1, 3, s, s], &img)?;
     let i1 = g.upload(&[1, 3, s, s], &img2)?;
     let t1 = web_time::Instant::now();
