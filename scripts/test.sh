@@ -4,7 +4,8 @@
 # C example, C++ smoke), the Python package (a fresh venv, `pip install ./python`, pytest), and the GPU
 # test binaries (kernels, golden parity) a second time on the bundled Mesa 26 lavapipe with cooperative
 # matrices (tools/mesa-coop: needs libllvm19 and zstd, installed here on Debian). Between them, the
-# browser pass (scripts/web-test.sh: Debian's chromium and Node.js, installed here if missing).
+# browser pass (scripts/web-test.sh: Debian's chromium and Node.js, installed here if missing) and
+# the validation-layer pass (scripts/vk-validation.sh: Debian's vulkan-validationlayers).
 # SAMATCHER_SKIP_COOP=1 skips that last pass (printed); a failed set-up fails the script.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -34,7 +35,8 @@ SAMATCHER_BIN="$PWD/target/debug/samatcher" "$venv/bin/python" -m pytest -q pyth
 SAMATCHER_PYTHON="$PWD/$venv/bin/python" cargo test -q --test readme python_snippet
 
 # --- the browser: the page built for wasm32 and tested in headless Chromium (WebGPU on
-# SwiftShader), and a quick validation table on SwiftShader's native Vulkan driver ---
+# SwiftShader); then the GPU golden tests and the quick validation table on SwiftShader's native
+# Vulkan driver (another compiler, subgroup size 4) ---
 # (with its recommended packages, fonts among them, as the test was written against)
 if ! command -v chromium >/dev/null 2>&1; then
   as_root apt-get update -qq && as_root apt-get install -y -qq chromium >/dev/null
@@ -43,9 +45,18 @@ if ! command -v node >/dev/null 2>&1; then apt_install nodejs npm; fi
 T0=$(date +%s)
 bash scripts/web-test.sh
 SS_ICD=/usr/lib/chromium/vk_swiftshader_icd.json
-echo "quick validation table on SwiftShader's native Vulkan driver ($SS_ICD)"
+echo "GPU golden tests and the quick validation table on SwiftShader's native Vulkan driver ($SS_ICD)"
+VK_ICD_FILENAMES="$SS_ICD" cargo test -q --test golden_gpu
 VK_ICD_FILENAMES="$SS_ICD" target/debug/samatcher validate --gpu --quick | tail -1
 echo "browser pass: $(( $(date +%s) - T0 )) s"
+
+# --- the GPU tests once under the Khronos validation layer (synchronization validation on) ---
+if [ ! -f /usr/share/vulkan/explicit_layer.d/VkLayer_khronos_validation.json ]; then
+  apt_install vulkan-validationlayers
+fi
+T0=$(date +%s)
+bash scripts/vk-validation.sh
+echo "validation-layer pass: $(( $(date +%s) - T0 )) s"
 
 # --- last pass: mesa-coop lavapipe (cooperative matrices 8x8 f16->f32, SHADER_F16) ---
 if [ "${SAMATCHER_SKIP_COOP:-0}" = 1 ]; then
