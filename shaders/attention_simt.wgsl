@@ -30,7 +30,9 @@ fn tile_s(lid: u32, sid: u32) {
     for (var mt = lid; mt < (BQ / 4u) * nc; mt += WG) {
         let r0 = (mt / nc) * 4u;
         let c0 = (mt % nc) * 4u;
-        var s: array<vec4<f32>, 4>;
+        // Zeroed explicitly: Chromium's WebGPU (on SwiftShader) did not re-zero a `var` without
+        // an initializer on each iteration of the loop, as WGSL requires (10-90 % errors).
+        var s = array<vec4<f32>, 4>(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0));
         for (var d4 = 0u; d4 < DH4; d4++) { for (var e = 0u; e < 4u; e++) {
             let d = 4u * d4 + e;
             let k = vec4<f32>(Ks[c0 * DHP + d], Ks[(c0 + 1u) * DHP + d],

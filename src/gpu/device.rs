@@ -411,18 +411,6 @@ impl DeviceInfo {
         })
     }
 
-    /// Why the SIMT tile attention does not run here (`None` when it does): in the browser it
-    /// gives wrong results (relative errors 0.1–0.9 on every validation case, measured on
-    /// Chromium's WebGPU over SwiftShader, where the same WGSL passes through naga on native
-    /// SwiftShader and lavapipe), so the automatic choice takes the scalar kernel there and a
-    /// forced `simt` is refused, until the cause is found.
-    pub fn simt_attention_unsupported(&self) -> Option<String> {
-        (self.adapter.backend == "BrowserWebGpu").then(|| {
-            "wrong results under the browser's WGSL compiler (the scalar kernel runs instead)"
-                .into()
-        })
-    }
-
     /// Why the coop GEMM cannot run here (`None` when it can).
     pub fn coop_unsupported(&self) -> Option<String> {
         if !self.cooperative_matrix {

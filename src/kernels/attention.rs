@@ -210,15 +210,12 @@ pub fn defines(v: Variant, dh: usize) -> Vec<(&'static str, crate::gpu::Def)> {
 /// `SAMATCHER_ATTN=scalar|subgroup|simt|coop` ([`Gpu::attn_choice`]) forces one (`coop` needs
 /// the adapter's support: the device refuses to open without it); `subgroup` without 8-lane
 /// subgroups, or a tile variant whose tile does not fit the workgroup memory for this head
-/// dim, falls back to the scalar kernel (and so does `simt` in the browser:
-/// [`crate::gpu::DeviceInfo::simt_attention_unsupported`]). The subgroup kernel takes at most [`sg_max_keys`]
+/// dim, falls back to the scalar kernel. The subgroup kernel takes at most [`sg_max_keys`]
 /// keys (llvmpipe's loop limit; the launcher refuses more with a clear error).
 pub fn variant(gpu: &Gpu, dh: usize) -> Variant {
     let info = &gpu.info;
     let limit = info.max_workgroup_storage as usize;
-    let simt = simt_config(dh, limit)
-        .filter(|_| info.simt_attention_unsupported().is_none())
-        .map(|(bq, tk)| Variant::Simt { bq, tk });
+    let simt = simt_config(dh, limit).map(|(bq, tk)| Variant::Simt { bq, tk });
     let coop = match (info.coop_f16_size(), info.coop_unsupported()) {
         (Some(cm), None) => {
             let sg = info.subgroup_min_size;

@@ -122,11 +122,6 @@ pub fn unsupported_reason(gpu: &Gpu, c: &Case) -> Option<String> {
                 return Some(why);
             }
         }
-        if want == AttnChoice::Simt {
-            if let Some(why) = gpu.info.simt_attention_unsupported() {
-                return Some(why);
-            }
-        }
         let prev = gpu.set_attn_choice(Some(want)).ok()?;
         let got = crate::kernels::attention::variant(gpu, dh).choice();
         let _ = gpu.set_attn_choice(prev);
