@@ -444,8 +444,6 @@ pub struct DeviceInfo {
     pub subgroup_min_size: u32,
     pub subgroup_max_size: u32,
     pub timestamps: bool,
-    /// Kernels receive their parameters as immediate data (else through a uniform buffer).
-    pub immediates: bool,
     /// How kernels receive their parameters.
     pub params: ParamsVia,
     /// The adapter's uniform-buffer offset alignment (the parameter ring's stride unit).
@@ -649,7 +647,6 @@ pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
         subgroup_min_size: adapter.get_info().subgroup_min_size,
         subgroup_max_size: adapter.get_info().subgroup_max_size,
         timestamps: feats.contains(wgpu::Features::TIMESTAMP_QUERY),
-        immediates: via == ParamsVia::Immediate,
         params: via,
         uniform_offset_alignment: limits.min_uniform_buffer_offset_alignment,
         cooperative_matrix: coop,
