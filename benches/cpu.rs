@@ -15,7 +15,7 @@
 
 use std::time::Instant;
 
-use samatcher::backend::{Act, AttnScale, AttnSpec, Cols, ParamRole};
+use samatcher::backend::{Act, AttnScale, AttnSpec, ParamRole, Qkv};
 use samatcher::cpu::{init_threads, Cpu, CpuTensor};
 use samatcher::Backend;
 
@@ -355,12 +355,7 @@ fn main() {
             };
             let (med, min) = time(iters, || {
                 let y = cpu
-                    .attention(
-                        Cols::new(&qkv, 0, w),
-                        Cols::new(&qkv, w, w),
-                        Cols::new(&qkv, 2 * w, w),
-                        &spec,
-                    )
+                    .attention(Qkv::packed(&qkv, w), &spec)
                     .expect("attention");
                 std::hint::black_box(y);
             });

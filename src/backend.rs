@@ -78,6 +78,101 @@ pub enum MaskPost {
     Threshold(f32),
 }
 
+/// The mask upsampling of [`Backend::upsample_mask`], as the dloc wrapper + evaluation.py do
+/// it: logits `(N, h, w)` → bilinear (align_corners=false) to `(square, square)` → crop the top
+/// left `crop = (ch, cw)` → bilinear to `out = (oh, ow)` → `post`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MaskUpsample {
+    /// The model's square input size.
+    pub square: usize,
+    /// The content's `(height, width)` on that square (`1..=square` each).
+    pub crop: (usize, usize),
+    /// The output `(height, width)`: the original image's.
+    pub out: (usize, usize),
+    pub post: MaskPost,
+}
+
+impl MaskUpsample {
+    pub fn new(square: usize, crop: (usize, usize), out: (usize, usize), post: MaskPost) -> Self {
+        MaskUpsample {
+            square,
+            crop,
+            out,
+            post,
+        }
+    }
+}
+
+/// A channels-last grid `(batch, h, w, ·)` cut into windows after a cyclic roll by `shift`
+/// (the layout of [`Backend::window_partition`]'s tokens; [`Backend::window_unpartition`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Windows {
+    pub batch: usize,
+    pub grid: WinGrid,
+    pub shift: usize,
+}
+
+impl Windows {
+    /// `batch` grids `(h, w)` in windows of `ws`, rolled by `shift`.
+    pub fn new(batch: usize, (h, w, ws): (usize, usize, usize), shift: usize) -> Self {
+        Windows {
+            batch,
+            grid: WinGrid { h, w, ws },
+            shift,
+        }
+    }
+}
+
+/// LayerNorm parameters: `(x−μ)/√(σ²+eps)·g+b` over the normalised axis.
+#[derive(Clone, Copy, Debug)]
+pub struct Ln<'a, T> {
+    pub g: &'a T,
+    pub b: &'a T,
+    pub eps: f32,
+}
+
+impl<'a, T> Ln<'a, T> {
+    pub fn new(g: &'a T, b: &'a T, eps: f32) -> Self {
+        Ln { g, b, eps }
+    }
+}
+
+/// A convolution's weight `(O, I, kh, kw)`, optional bias `(O)` and geometry (zero padding
+/// `pad` on every side, `stride` on both axes): [`Backend::conv2d`].
+#[derive(Clone, Copy, Debug)]
+pub struct ConvSpec<'a, T> {
+    pub w: &'a T,
+    pub b: Option<&'a T>,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl<'a, T> ConvSpec<'a, T> {
+    pub fn new(w: &'a T, b: Option<&'a T>, stride: usize, pad: usize) -> Self {
+        ConvSpec { w, b, stride, pad }
+    }
+}
+
+/// The parameters of [`Backend::select_masks`] (MODEL.md §8.5).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SelectOpts {
+    /// The threshold offset δ of the stability score (0.05).
+    pub delta: f32,
+    /// The stability a token-0 mask needs to be kept (0.98).
+    pub thresh: f32,
+    pub mode: MaskSelect,
+}
+
+impl SelectOpts {
+    pub fn new(delta: f32, thresh: f32, mode: MaskSelect) -> Self {
+        SelectOpts {
+            delta,
+            thresh,
+            mode,
+        }
+    }
+}
+
 /// How attention logits are formed.
 #[derive(Clone, Copy, Debug)]
 pub enum AttnScale<'a, T> {
@@ -118,6 +213,29 @@ impl<'a, T> Cols<'a, T> {
     }
 }
 
+/// The q, k and v operands of [`Backend::attention`] (column ranges, possibly of one packed
+/// tensor).
+#[derive(Clone, Copy, Debug)]
+pub struct Qkv<'a, T> {
+    pub q: Cols<'a, T>,
+    pub k: Cols<'a, T>,
+    pub v: Cols<'a, T>,
+}
+
+impl<'a, T> Qkv<'a, T> {
+    pub fn new(q: Cols<'a, T>, k: Cols<'a, T>, v: Cols<'a, T>) -> Self {
+        Qkv { q, k, v }
+    }
+    /// q, k and v side by side in one tensor, `width` columns each (`[q | k | v]`).
+    pub fn packed(t: &'a T, width: usize) -> Self {
+        Qkv {
+            q: Cols::new(t, 0, width),
+            k: Cols::new(t, width, width),
+            v: Cols::new(t, 2 * width, width),
+        }
+    }
+}
+
 /// Attention problem description for [`Backend::attention`].
 #[derive(Clone, Debug)]
 pub struct AttnSpec<'a, T> {
@@ -136,6 +254,17 @@ pub struct WinGrid {
     pub h: usize,
     pub w: usize,
     pub ws: usize,
+}
+
+impl WinGrid {
+    /// The grid of a 2×2 max-pool of this one, with half the window (Hiera's q-pool).
+    pub fn pooled(self) -> WinGrid {
+        WinGrid {
+            h: self.h / 2,
+            w: self.w / 2,
+            ws: self.ws / 2,
+        }
+    }
 }
 
 /// Windowed attention read straight from un-partitioned grids ([`Backend::window_attention`]).
@@ -274,31 +403,22 @@ pub trait Backend {
     /// Softmax over the last axis.
     fn softmax(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
     /// LayerNorm over the last axis, biased variance: `(x−μ)/√(σ²+eps)·γ+β`.
-    fn layer_norm(
-        &self,
-        x: &Self::Tensor,
-        g: &Self::Tensor,
-        b: &Self::Tensor,
-        eps: f32,
-    ) -> Result<Self::Tensor>;
-    /// `linear(layer_norm(x, g, beta, eps), w, b, act, residual)`: the pre-norm of a
-    /// transformer block's qkv and fc1. This default is the reference composition (the CPU
-    /// backend keeps it); the GPU backend normalises the rows in the GEMM's prologue (one
-    /// launch, no normalised tensor) where its cost rule says that pays, and composes
-    /// elsewhere (`kernels::gemm::layer_norm_linear`).
-    #[allow(clippy::too_many_arguments)]
+    fn layer_norm(&self, x: &Self::Tensor, ln: &Ln<'_, Self::Tensor>) -> Result<Self::Tensor>;
+    /// `linear(layer_norm(x, ln), w, b, act, residual)`: the pre-norm of a transformer
+    /// block's qkv and fc1. This default is the reference composition (the CPU backend keeps
+    /// it); the GPU backend normalises the rows in the GEMM's prologue (one launch, no
+    /// normalised tensor) where its cost rule says that pays, and composes elsewhere
+    /// (`kernels::gemm::linear`).
     fn layer_norm_linear(
         &self,
         x: &Self::Tensor,
-        g: &Self::Tensor,
-        beta: &Self::Tensor,
-        eps: f32,
+        ln: &Ln<'_, Self::Tensor>,
         w: &Self::Tensor,
         b: Option<&Self::Tensor>,
         act: Act,
         residual: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor> {
-        let u = self.layer_norm(x, g, beta, eps)?;
+        let u = self.layer_norm(x, ln)?;
         self.linear(&u, w, b, act, residual)
     }
     /// LayerNorm over the channel axis of NCHW, then `act` (the decoder's `LayerNorm2d → GELU`
@@ -306,21 +426,16 @@ pub trait Backend {
     fn layer_norm2d(
         &self,
         x: &Self::Tensor,
-        g: &Self::Tensor,
-        b: &Self::Tensor,
-        eps: f32,
+        ln: &Ln<'_, Self::Tensor>,
         act: Act,
     ) -> Result<Self::Tensor>;
 
     // ---- convolution / resampling -----------------------------------------------------------
-    /// Conv2d NCHW, weight `(O, I, kh, kw)`, zero padding, any stride.
+    /// Conv2d NCHW per [`ConvSpec`] (+ `residual`, shaped like the output).
     fn conv2d(
         &self,
         x: &Self::Tensor,
-        w: &Self::Tensor,
-        b: Option<&Self::Tensor>,
-        stride: usize,
-        pad: usize,
+        c: &ConvSpec<'_, Self::Tensor>,
         residual: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor>;
     /// ConvTranspose2d kernel 2, stride 2, NCHW, weight `(I, O, 2, 2)`:
@@ -334,20 +449,8 @@ pub trait Backend {
     ) -> Result<Self::Tensor>;
     /// Resize NCHW (any leading axes: the last two are (H, W)) to `(oh, ow)`.
     fn resize(&self, x: &Self::Tensor, oh: usize, ow: usize, mode: Interp) -> Result<Self::Tensor>;
-    /// Mask upsampling as the dloc wrapper + evaluation.py do it: logits `(N, h, w)` →
-    /// bilinear (align_corners=false) to `(s, s)` → crop `[0..ch, 0..cw]` → bilinear to `(oh, ow)`
-    /// → `post`. Output `(N, oh, ow)`.
-    #[allow(clippy::too_many_arguments)]
-    fn upsample_mask(
-        &self,
-        x: &Self::Tensor,
-        s: usize,
-        ch: usize,
-        cw: usize,
-        oh: usize,
-        ow: usize,
-        post: MaskPost,
-    ) -> Result<Self::Tensor>;
+    /// Mask upsampling per [`MaskUpsample`]: logits `(N, h, w)` → `(N, oh, ow)`.
+    fn upsample_mask(&self, x: &Self::Tensor, m: &MaskUpsample) -> Result<Self::Tensor>;
     /// 2×2 max-pool, stride 2, floor, on channels-last `(B, H, W, C)` → `(B, H/2, W/2, C)`.
     fn maxpool2x2(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
 
@@ -356,17 +459,10 @@ pub trait Backend {
     /// `−shift` on both axes (`u'[y,x] = u[(y+shift) mod H, (x+shift) mod W]`), then zero padding at
     /// the bottom/right to multiples of `ws`, windows row-major (batch-major), tokens row-major.
     fn window_partition(&self, x: &Self::Tensor, ws: usize, shift: usize) -> Result<Self::Tensor>;
-    /// Inverse: tokens `(B·nWh·nWw, ws·ws, C)` with `nWh = ⌈h/ws⌉`, `nWw = ⌈w/ws⌉` → reassemble
-    /// the padded grid, crop to `(h, w)`, roll by `+shift`. Output `(B, h, w, C)`.
-    fn window_unpartition(
-        &self,
-        x: &Self::Tensor,
-        b: usize,
-        h: usize,
-        w: usize,
-        ws: usize,
-        shift: usize,
-    ) -> Result<Self::Tensor>;
+    /// Inverse: tokens `(B·nWh·nWw, ws·ws, C)` with `nWh = ⌈h/ws⌉`, `nWw = ⌈w/ws⌉` of
+    /// `win.grid` → reassemble the padded grid, crop to `(h, w)`, roll by `+shift`. Output
+    /// `(B, h, w, C)`.
+    fn window_unpartition(&self, x: &Self::Tensor, win: Windows) -> Result<Self::Tensor>;
 
     // ---- attention ----------------------------------------------------------------------------
     /// Multi-head attention per group: `q (G, Nq, ·)`, `k`,`v` `(G, Nk, ·)` column ranges of width
@@ -374,9 +470,7 @@ pub trait Backend {
     /// `o = softmax(logits)·v` with logits per [`AttnScale`], optional [`Rope`] and mask.
     fn attention(
         &self,
-        q: Cols<'_, Self::Tensor>,
-        k: Cols<'_, Self::Tensor>,
-        v: Cols<'_, Self::Tensor>,
+        qkv: Qkv<'_, Self::Tensor>,
         spec: &AttnSpec<'_, Self::Tensor>,
     ) -> Result<Self::Tensor>;
 
@@ -390,23 +484,19 @@ pub trait Backend {
     /// window) and scale as in [`Backend::attention`]. Output `(B, q.h, q.w, heads·head_dim)`.
     fn window_attention(
         &self,
-        q: Cols<'_, Self::Tensor>,
-        k: Cols<'_, Self::Tensor>,
-        v: Cols<'_, Self::Tensor>,
+        qkv: Qkv<'_, Self::Tensor>,
         spec: &AttnSpec<'_, Self::Tensor>,
         win: &WindowAttn<'_, Self::Tensor>,
     ) -> Result<Self::Tensor>;
 
     // ---- decoder helpers -------------------------------------------------------------------------
     /// Dynamic-stability mask selection (MODEL.md §8.5): `masks (N, 4, HW)` SAM logits of tokens
-    /// 0..3, `iou (N, 4)`, threshold offset `delta` (0.05) and stability threshold (0.98).
+    /// 0..3, `iou (N, 4)`, the stability rule per [`SelectOpts`].
     fn select_masks(
         &self,
         masks: &Self::Tensor,
         iou: &Self::Tensor,
-        delta: f32,
-        thresh: f32,
-        mode: MaskSelect,
+        opts: SelectOpts,
     ) -> Result<MaskSelection<Self::Tensor>>;
 
     // ---- scheduling ------------------------------------------------------------------------------

@@ -3,7 +3,10 @@
 //! reference and the GPU launchers accept exactly the same shapes and refuse the rest with the
 //! same error. The GPU launchers keep only their own binding / limit logic.
 
-use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike, WinGrid, WindowAttn};
+use crate::backend::{
+    AttnScale, AttnSpec, Cols, ConvSpec, MaskUpsample, Qkv, TensorLike, WinGrid, WindowAttn,
+    Windows,
+};
 use crate::ensure_shape;
 use crate::error::Result;
 
@@ -229,14 +232,13 @@ pub fn matmul(a: &[usize], b: &[usize], trans_b: bool) -> Result<Vec<usize>> {
 
 /// `conv2d`: NCHW `x`, `w (O, I, kh, kw)` with `kh, kw ≥ 1` fitting the padded input,
 /// `stride ≥ 1`, bias of `O` → `(N, O, OH, OW)`.
-pub fn conv2d(
-    x: &[usize],
-    w: &[usize],
-    b: Option<&[usize]>,
-    stride: usize,
-    pad: usize,
-    residual: Option<&[usize]>,
+pub fn conv2d<T: TensorLike>(
+    x: &T,
+    c: &ConvSpec<'_, T>,
+    residual: Option<&T>,
 ) -> Result<Vec<usize>> {
+    let (x, w, b) = (x.shape(), c.w.shape(), c.b.map(|b| b.shape()));
+    let (stride, pad) = (c.stride, c.pad);
     ensure_shape!(x.len() == 4, "conv2d", "x must be NCHW, got {x:?}");
     ensure_shape!(
         w.len() == 4,
@@ -260,7 +262,7 @@ pub fn conv2d(
     bias("conv2d", b, co)?;
     let oh = (h + 2 * pad - kh) / stride + 1;
     let ow = (wd + 2 * pad - kw) / stride + 1;
-    residual_like("conv2d", residual, vec![bn, co, oh, ow])
+    residual_like("conv2d", residual.map(|r| r.shape()), vec![bn, co, oh, ow])
 }
 
 /// An optional residual (added in an op's epilogue) is shaped like the op's output `out`.
@@ -323,13 +325,8 @@ pub fn window_partition(x: &[usize], ws: usize) -> Result<Vec<usize>> {
 }
 
 /// `window_unpartition`: tokens `(B·nW, ws², C)` of a non-empty `h × w` grid → `(B, H, W, C)`.
-pub fn window_unpartition(
-    x: &[usize],
-    b: usize,
-    h: usize,
-    w: usize,
-    ws: usize,
-) -> Result<Vec<usize>> {
+pub fn window_unpartition(x: &[usize], win: Windows) -> Result<Vec<usize>> {
+    let (b, WinGrid { h, w, ws }) = (win.batch, win.grid);
     ensure_shape!(
         x.len() == 3,
         "window_unpartition",
@@ -383,14 +380,8 @@ pub fn resize(x: &[usize], oh: usize, ow: usize) -> Result<Vec<usize>> {
 
 /// `upsample_mask`: logits `(N, h, w)`, model size `s ≥ 1`, crop `(ch, cw)` in `1..=s`,
 /// non-empty output → `(N, oh, ow)`.
-pub fn upsample_mask(
-    x: &[usize],
-    s: usize,
-    ch: usize,
-    cw: usize,
-    oh: usize,
-    ow: usize,
-) -> Result<Vec<usize>> {
+pub fn upsample_mask(x: &[usize], m: &MaskUpsample) -> Result<Vec<usize>> {
+    let (s, (ch, cw), (oh, ow)) = (m.square, m.crop, m.out);
     ensure_shape!(
         x.len() == 3,
         "upsample_mask",
@@ -605,21 +596,21 @@ pub struct AttnShapes<'a> {
     pub mask: Option<&'a [usize]>,
 }
 
+/// The shape of a backend's column range.
+fn cols<'a, T: TensorLike>(c: &Cols<'a, T>) -> ColsShape<'a> {
+    ColsShape {
+        shape: c.t.shape(),
+        start: c.start,
+        len: c.len,
+    }
+}
+
 /// [`window_attention`] on a backend's operands.
 pub fn window_attention_of<T: TensorLike>(
-    q: &Cols<'_, T>,
-    k: &Cols<'_, T>,
-    v: &Cols<'_, T>,
+    qkv: &Qkv<'_, T>,
     spec: &AttnSpec<'_, T>,
     win: &WindowAttn<'_, T>,
 ) -> Result<Vec<usize>> {
-    fn cols<'a, T: TensorLike>(c: &Cols<'a, T>) -> ColsShape<'a> {
-        ColsShape {
-            shape: c.t.shape(),
-            start: c.start,
-            len: c.len,
-        }
-    }
     let a = AttnShapes {
         heads: spec.heads,
         head_dim: spec.head_dim,
@@ -631,9 +622,9 @@ pub fn window_attention_of<T: TensorLike>(
         mask: spec.mask.map(|m| m.shape()),
     };
     window_attention(
-        cols(q),
-        cols(k),
-        cols(v),
+        cols(&qkv.q),
+        cols(&qkv.k),
+        cols(&qkv.v),
         a,
         win.batch,
         win.q,
@@ -644,27 +635,15 @@ pub fn window_attention_of<T: TensorLike>(
 }
 
 /// [`attention`] on a backend's operands.
-pub fn attention_of<T: TensorLike>(
-    q: &Cols<'_, T>,
-    k: &Cols<'_, T>,
-    v: &Cols<'_, T>,
-    spec: &AttnSpec<'_, T>,
-) -> Result<Vec<usize>> {
-    fn cols<'a, T: TensorLike>(c: &Cols<'a, T>) -> ColsShape<'a> {
-        ColsShape {
-            shape: c.t.shape(),
-            start: c.start,
-            len: c.len,
-        }
-    }
+pub fn attention_of<T: TensorLike>(qkv: &Qkv<'_, T>, spec: &AttnSpec<'_, T>) -> Result<Vec<usize>> {
     let ls = match spec.scale {
         AttnScale::Cosine { logit_scale } => Some(logit_scale.shape()),
         AttnScale::Dot(_) => None,
     };
     attention(
-        cols(q),
-        cols(k),
-        cols(v),
+        cols(&qkv.q),
+        cols(&qkv.k),
+        cols(&qkv.v),
         spec.heads,
         spec.head_dim,
         ls,

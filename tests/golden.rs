@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use samatcher::numerics::max_rel_err as rel_err;
 use support::golden_file;
 
-use samatcher::backend::{Backend, MaskPost, TensorLike};
+use samatcher::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
 use samatcher::model::{Features, SamMatcher, SingleAttn, WeightFile};
 
@@ -100,7 +100,7 @@ fn parity(file_name: &str, expect: SingleAttn, batch_views: bool) {
         let mv = cpu.narrow(&out.masks, 1, v, 1).unwrap();
         let mv = cpu.reshape(&mv, &[1, ms, mh]).unwrap();
         let up = cpu
-            .upsample_mask(&mv, s, s, s, s, s, MaskPost::None)
+            .upsample_mask(&mv, &MaskUpsample::new(s, (s, s), (s, s), MaskPost::None))
             .unwrap();
         got.insert(format!("dloc.mask{v}"), cpu.reshape(&up, &[s, s]).unwrap());
     }

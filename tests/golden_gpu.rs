@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use samatcher::numerics::max_rel_err as rel_err;
 use support::{golden_file, gpu_or_skip as gpu};
 
-use samatcher::backend::{Backend, MaskPost, TensorLike};
+use samatcher::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
 use samatcher::cpu::Cpu;
 use samatcher::gpu::Gpu;
 use samatcher::model::{SamMatcher, WeightFile};
@@ -116,7 +116,8 @@ fn parity(file_name: &str) {
     for v in 0..2 {
         let mv = g.narrow(&out.masks, 1, v, 1).unwrap();
         let mv = g.reshape(&mv, &[1, mh, mw]).unwrap();
-        let up = g.upsample_mask(&mv, s, s, s, s, s, MaskPost::None).unwrap();
+        let m = MaskUpsample::new(s, (s, s), (s, s), MaskPost::None);
+        let up = g.upsample_mask(&mv, &m).unwrap();
         got.insert(format!("dloc.mask{v}"), g.reshape(&up, &[s, s]).unwrap());
     }
     got.insert("output.masks".into(), out.masks);

@@ -4,10 +4,11 @@
 
 mod support;
 
+use samatcher::backend::ConvSpec;
 use samatcher::cpu::Cpu;
 use samatcher::gpu::device::{AttnChoice, GemmChoice};
 use samatcher::gpu::{AdapterChoice, Gpu};
-use samatcher::validate::{cases, forced, random_cases, run_case, Case, Family};
+use samatcher::validate::{cases, forced, random_cases, run_case, Case, Family, WinCase};
 use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
@@ -199,14 +200,7 @@ fn split_under_small_binding_limit() {
         ),
         c(
             "upsample_mask 8x64x64",
-            Op::UpsampleMask {
-                s: 256,
-                ch: 200,
-                cw: 256,
-                oh: 150,
-                ow: 190,
-                post: MaskPost::None,
-            },
+            Op::upsample_mask(256, (200, 256), (150, 190), MaskPost::None),
             vec![u(&[8, 64, 64])],
         ),
         c(
@@ -216,13 +210,7 @@ fn split_under_small_binding_limit() {
         ),
         c(
             "window_unpartition 72x64x24",
-            Op::WindowUnpartition {
-                b: 8,
-                h: 20,
-                w: 22,
-                ws: 8,
-                shift: 0,
-            },
+            Op::window_unpartition(8, (20, 22, 8), 0),
             vec![u(&[72, 64, 24])],
         ),
         c(
@@ -281,10 +269,14 @@ fn split_under_small_binding_limit() {
         // Windowed attention: whole batch items per chunk (the mask index continues across
         // chunks), and grids beyond one binding: bands of window rows (right padding with a
         // pad row, cosine + RoPE, q-pool; a mask is bound whole, so none here).
-        win_case(8, (16, 16, 8), 4, 2, 16, true, true, false, false, 1e-5),
-        win_case(2, (40, 36, 8), 0, 2, 24, false, false, true, false, 1e-5),
-        win_case(2, (40, 40, 8), 0, 2, 24, true, false, false, false, 1e-5),
-        win_case(2, (48, 48, 8), 0, 2, 24, false, false, false, true, 1e-5),
+        WinCase::new(8, (16, 16, 8), 2, 16)
+            .shift(4)
+            .fuser(true)
+            .mask(true)
+            .case(),
+        WinCase::new(2, (40, 36, 8), 2, 24).pad(true).case(),
+        WinCase::new(2, (40, 40, 8), 2, 24).fuser(true).case(),
+        WinCase::new(2, (48, 48, 8), 2, 24).q_pool(true).case(),
     ];
     // Every GEMM variant through the split paths too.
     let mut list = list;
@@ -346,9 +338,11 @@ fn unsplittable_binding_is_a_clear_error() {
     };
     let e = g
         .window_attention(
-            Cols::new(&qkv, 0, 4),
-            Cols::new(&qkv, 4, 4),
-            Cols::new(&qkv, 8, 4),
+            Qkv::new(
+                Cols::new(&qkv, 0, 4),
+                Cols::new(&qkv, 4, 4),
+                Cols::new(&qkv, 8, 4),
+            ),
             &spec,
             &win,
         )
@@ -471,43 +465,15 @@ fn every_attention_variant_matches_cpu() {
             .filter(|c| c.family() == Family::Attention && c.attn.is_none())
             .collect();
         // Packed small windows (4×4 and 5×5 tokens, padded, shifted, masked), q-pool.
-        use samatcher::validate::win_case;
-        list.push(win_case(
-            2,
-            (20, 12, 4),
-            2,
-            2,
-            16,
-            true,
-            true,
-            false,
-            false,
-            1e-5,
-        ));
-        list.push(win_case(
-            1,
-            (23, 17, 5),
-            0,
-            1,
-            24,
-            false,
-            false,
-            true,
-            false,
-            1e-5,
-        ));
-        list.push(win_case(
-            1,
-            (32, 32, 8),
-            0,
-            2,
-            72,
-            false,
-            false,
-            false,
-            true,
-            1e-5,
-        ));
+        list.push(
+            WinCase::new(2, (20, 12, 4), 2, 16)
+                .shift(2)
+                .fuser(true)
+                .mask(true)
+                .case(),
+        );
+        list.push(WinCase::new(1, (23, 17, 5), 1, 24).pad(true).case());
+        list.push(WinCase::new(1, (32, 32, 8), 2, 72).q_pool(true).case());
         if v == AttnChoice::Coop {
             for c in &mut list {
                 c.tol = c.tol.max(samatcher::validate::attn_coop_tol(&c.op));
@@ -637,7 +603,7 @@ fn f16_tensors_convert_and_mismatches_are_errors() {
     let cw = g.upload_f16(&[2, 1, 1, 1], &[1.0, 2.0]).unwrap();
     let cx = g.upload_f16(&[1, 1, 2, 2], &[1.0; 4]).unwrap();
     let e = g
-        .conv2d(&cx, &cw, None, 1, 0, None)
+        .conv2d(&cx, &ConvSpec::new(&cw, None, 1, 0), None)
         .unwrap_err()
         .to_string();
     assert!(e.contains("wrong dtype"), "{e}");
@@ -732,10 +698,16 @@ fn packed_conv_weights_match_device_packing_and_are_refused_elsewhere() {
             };
             let packed = upload_packed(&g, &ws, &wd, dt).unwrap();
             let a = g
-                .download(&g.conv2d(&x, &dense, None, stride, pad, None).unwrap())
+                .download(
+                    &g.conv2d(&x, &ConvSpec::new(&dense, None, stride, pad), None)
+                        .unwrap(),
+                )
                 .unwrap();
             let b = g
-                .download(&g.conv2d(&x, &packed, None, stride, pad, None).unwrap())
+                .download(
+                    &g.conv2d(&x, &ConvSpec::new(&packed, None, stride, pad), None)
+                        .unwrap(),
+                )
                 .unwrap();
             assert!(
                 a.iter().all(|v| v.is_finite()),

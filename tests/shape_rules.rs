@@ -5,8 +5,8 @@
 mod support;
 
 use samatcher::backend::{
-    Act, AttnScale, AttnSpec, BinOp, Cols, Interp, MaskPost, MaskSelect, Rope, Unary, WinGrid,
-    WindowAttn,
+    Act, AttnScale, AttnSpec, BinOp, Cols, ConvSpec, Interp, Ln, MaskPost, MaskSelect,
+    MaskUpsample, Qkv, Rope, SelectOpts, Unary, WinGrid, WindowAttn, Windows,
 };
 use samatcher::cpu::Cpu;
 use samatcher::{Backend, Error, TensorLike};
@@ -53,9 +53,11 @@ fn attn<B: Backend>(
         mask,
     };
     be.attention(
-        Cols::new(&t[0], start, w),
-        Cols::new(&t[1], start, w),
-        Cols::new(&t[2], start, w),
+        Qkv::new(
+            Cols::new(&t[0], start, w),
+            Cols::new(&t[1], start, w),
+            Cols::new(&t[2], start, w),
+        ),
         &spec,
     )
 }
@@ -85,9 +87,11 @@ fn win_attn<B: Backend>(
         pad: t.get(1),
     };
     be.window_attention(
-        Cols::new(&t[0], 0, 4),
-        Cols::new(&t[0], 4, 4),
-        Cols::new(&t[0], 8, 4),
+        Qkv::new(
+            Cols::new(&t[0], 0, 4),
+            Cols::new(&t[0], 4, 4),
+            Cols::new(&t[0], 8, 4),
+        ),
         &spec,
         &win,
     )
@@ -144,37 +148,37 @@ macro_rules! all_cases {
             "binary", [[2, 3], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Mul);
             "binary", [[0], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Sub);
             "softmax", [[]], |be, t| be.softmax(&t[0]);
-            "layer_norm", [[2, 3], [3], [4]], |be, t| be.layer_norm(&t[0], &t[1], &t[2], 1e-5);
-            "layer_norm", [[2, 0], [0], [0]], |be, t| be.layer_norm(&t[0], &t[1], &t[2], 1e-5);
-            "layer_norm2d", [[2, 3, 4], [3], [3]], |be, t| be.layer_norm2d(&t[0], &t[1], &t[2], 1e-6, Act::None);
-            "layer_norm2d", [[1, 3, 2, 2], [2], [3]], |be, t| be.layer_norm2d(&t[0], &t[1], &t[2], 1e-6, Act::None);
-            "conv2d", [[1, 3, 5, 5], [4, 3, 0, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 0, None);
-            "conv2d", [[1, 3, 5, 5], [4, 2, 3, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1, None);
-            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 0, 1, None);
-            "conv2d", [[1, 3, 2, 2], [4, 3, 5, 5]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1, None);
-            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3], [3]], |be, t| be.conv2d(&t[0], &t[1], Some(&t[2]), 1, 1, None);
-            "conv2d", [[3, 5, 5], [4, 3, 3, 3]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1, None);
+            "layer_norm", [[2, 3], [3], [4]], |be, t| be.layer_norm(&t[0], &Ln::new(&t[1], &t[2], 1e-5));
+            "layer_norm", [[2, 0], [0], [0]], |be, t| be.layer_norm(&t[0], &Ln::new(&t[1], &t[2], 1e-5));
+            "layer_norm2d", [[2, 3, 4], [3], [3]], |be, t| be.layer_norm2d(&t[0], &Ln::new(&t[1], &t[2], 1e-6), Act::None);
+            "layer_norm2d", [[1, 3, 2, 2], [2], [3]], |be, t| be.layer_norm2d(&t[0], &Ln::new(&t[1], &t[2], 1e-6), Act::None);
+            "conv2d", [[1, 3, 5, 5], [4, 3, 0, 3]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], None, 1, 0), None);
+            "conv2d", [[1, 3, 5, 5], [4, 2, 3, 3]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], None, 1, 1), None);
+            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], None, 0, 1), None);
+            "conv2d", [[1, 3, 2, 2], [4, 3, 5, 5]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], None, 1, 1), None);
+            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3], [3]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], Some(&t[2]), 1, 1), None);
+            "conv2d", [[3, 5, 5], [4, 3, 3, 3]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], None, 1, 1), None);
             "conv_transpose2x2", [[1, 3, 2, 2], [3, 4, 3, 3]], |be, t| be.conv_transpose2x2(&t[0], &t[1], None, None);
             "conv_transpose2x2", [[1, 3, 2, 2], [2, 4, 2, 2]], |be, t| be.conv_transpose2x2(&t[0], &t[1], None, None);
             "conv_transpose2x2", [[1, 3, 2, 2], [3, 4, 2, 2], [3]], |be, t| be.conv_transpose2x2(&t[0], &t[1], Some(&t[2]), None);
-            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3], [1, 4, 5, 4]], |be, t| be.conv2d(&t[0], &t[1], None, 1, 1, Some(&t[2]));
+            "conv2d", [[1, 3, 5, 5], [4, 3, 3, 3], [1, 4, 5, 4]], |be, t| be.conv2d(&t[0], &ConvSpec::new(&t[1], None, 1, 1), Some(&t[2]));
             "conv_transpose2x2", [[1, 3, 2, 2], [3, 4, 2, 2], [1, 4, 4, 2]], |be, t| be.conv_transpose2x2(&t[0], &t[1], None, Some(&t[2]));
             "maxpool2x2", [[1, 1, 4, 3]], |be, t| be.maxpool2x2(&t[0]);
             "maxpool2x2", [[4, 4, 3]], |be, t| be.maxpool2x2(&t[0]);
             "window_partition", [[1, 4, 4, 3]], |be, t| be.window_partition(&t[0], 0, 0);
             "window_partition", [[1, 0, 4, 3]], |be, t| be.window_partition(&t[0], 2, 0);
             "window_partition", [[4, 4, 3]], |be, t| be.window_partition(&t[0], 2, 0);
-            "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 3, 0);
-            "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 0, 0);
-            "window_unpartition", [[4, 3]], |be, t| be.window_unpartition(&t[0], 1, 4, 4, 2, 0);
+            "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], Windows::new(1, (4, 4, 3), 0));
+            "window_unpartition", [[4, 4, 3]], |be, t| be.window_unpartition(&t[0], Windows::new(1, (4, 4, 0), 0));
+            "window_unpartition", [[4, 3]], |be, t| be.window_unpartition(&t[0], Windows::new(1, (4, 4, 2), 0));
             "resize", [[4]], |be, t| be.resize(&t[0], 2, 2, Interp::Nearest);
             "resize", [[1, 0, 4]], |be, t| be.resize(&t[0], 2, 2, Interp::Nearest);
             "resize", [[1, 3, 4]], |be, t| be.resize(&t[0], 0, 2, Interp::Nearest);
-            "upsample_mask", [[3, 4]], |be, t| be.upsample_mask(&t[0], 8, 8, 8, 5, 5, MaskPost::None);
-            "upsample_mask", [[1, 3, 4]], |be, t| be.upsample_mask(&t[0], 8, 9, 8, 5, 5, MaskPost::None);
-            "upsample_mask", [[1, 3, 4]], |be, t| be.upsample_mask(&t[0], 8, 8, 8, 0, 5, MaskPost::Sigmoid);
-            "select_masks", [[2, 3, 5], [2, 4]], |be, t| be.select_masks(&t[0], &t[1], 0.05, 0.98, MaskSelect::Official).map(|s| s.selected);
-            "select_masks", [[2, 4, 5], [3, 4]], |be, t| be.select_masks(&t[0], &t[1], 0.05, 0.98, MaskSelect::Official).map(|s| s.selected);
+            "upsample_mask", [[3, 4]], |be, t| be.upsample_mask(&t[0], &MaskUpsample::new(8, (8, 8), (5, 5), MaskPost::None));
+            "upsample_mask", [[1, 3, 4]], |be, t| be.upsample_mask(&t[0], &MaskUpsample::new(8, (9, 8), (5, 5), MaskPost::None));
+            "upsample_mask", [[1, 3, 4]], |be, t| be.upsample_mask(&t[0], &MaskUpsample::new(8, (8, 8), (0, 5), MaskPost::Sigmoid));
+            "select_masks", [[2, 3, 5], [2, 4]], |be, t| be.select_masks(&t[0], &t[1], SelectOpts::new(0.05, 0.98, MaskSelect::Official)).map(|s| s.selected);
+            "select_masks", [[2, 4, 5], [3, 4]], |be, t| be.select_masks(&t[0], &t[1], SelectOpts::new(0.05, 0.98, MaskSelect::Official)).map(|s| s.selected);
             "attention", [[2, 3, 8], [2, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
             "attention", [[2, 3, 8], [2, 5, 8], [2, 4, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);
             "attention", [[2, 3, 8], [1, 5, 8], [2, 5, 8]], |be, t| attn(be, t, 2, 4, 0, None, false);

@@ -3,9 +3,9 @@
 //! the per-pair path, with the ideal ratio from the measured stage times).
 
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
 use crate::pipeline::cache::{EmbedCache, Origin};
 use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
+
 use std::path::{Path, PathBuf};
 use web_time::Instant;
 
@@ -38,13 +38,8 @@ pub struct EmbedArgs {
     /// Process only images with index ≡ i (mod n), written `i/n`.
     #[arg(long)]
     pub shard: Option<String>,
-    /// Run on the CPU backend.
-    #[arg(long)]
-    pub cpu: bool,
     #[command(flatten)]
-    pub precision: super::PrecisionArgs,
-    #[command(flatten)]
-    pub adapter: super::AdapterArgs,
+    pub run: super::RunArgs,
 }
 
 /// Image files are recognised by these extensions (any case) when `--images` is a folder.
@@ -107,15 +102,8 @@ pub fn run_embed(a: &EmbedArgs) -> Result<()> {
         .as_ref()
         .map(crate::model::Config::from_json_file)
         .transpose()?;
-    if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
-        let e = Engine::cpu_with(a.precision.precision)?;
-        let m = e.load_model(&a.model, cfg)?;
-        embed_with(&e, &m, a, &names, shard)
-    } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
-        let m = e.load_model(&a.model, cfg)?;
-        embed_with(&e, &m, a, &names, shard)
-    }
+    let loaded = a.run.open(&a.model, cfg)?;
+    crate::with_loaded!(&loaded, |e, m| embed_with(e, m, a, &names, shard))
 }
 
 fn embed_with<B: EngineBackend>(

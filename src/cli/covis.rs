@@ -39,10 +39,6 @@ pub struct CovisArgs {
     /// Also write raw.safetensors (logits at model resolution, soft masks, boxes).
     #[arg(long)]
     pub raw: bool,
-    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
-    /// `--gpu`: the GPU path on any adapter).
-    #[arg(long)]
-    pub cpu: bool,
     /// Batch mode: a pair file (the first two tokens of a line are image paths under --images).
     #[arg(long, conflicts_with_all = ["img0", "img1"], requires = "images")]
     pub pairs: Option<PathBuf>,
@@ -68,9 +64,7 @@ pub struct CovisArgs {
     #[arg(long)]
     pub cache: Option<PathBuf>,
     #[command(flatten)]
-    pub precision: super::PrecisionArgs,
-    #[command(flatten)]
-    pub adapter: super::AdapterArgs,
+    pub run: super::RunArgs,
 }
 
 /// `samatcher demo`.
@@ -81,10 +75,6 @@ pub struct DemoArgs {
     pub model: Option<PathBuf>,
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
-    /// `--gpu`: the GPU path on any adapter).
-    #[arg(long)]
-    pub cpu: bool,
     /// Where to write the pair folder.
     #[arg(short = 'o', long = "out", default_value = "samatcher-demo")]
     pub out: PathBuf,
@@ -92,9 +82,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
     #[command(flatten)]
-    pub precision: super::PrecisionArgs,
-    #[command(flatten)]
-    pub adapter: super::AdapterArgs,
+    pub run: super::RunArgs,
 }
 
 fn load_cfg(p: &Option<PathBuf>) -> Result<Option<Config>> {
@@ -151,10 +139,10 @@ fn print_result(c: &Covis) {
 pub fn run_covis(a: &CovisArgs) -> Result<()> {
     // `-o` is checked before the adapter, the model or any image is touched.
     a.out.prepare()?;
-    if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
-        covis_with(&Engine::cpu_with(a.precision.precision)?, a)
+    if a.run.wants_cpu()? {
+        covis_with(&Engine::cpu_with(a.run.precision.precision)?, a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
+        let e: Engine<Gpu> = Engine::gpu(&a.run.choice())?;
         let cache = super::pipeline_cache_line(&e.be);
         covis_with(&e, a)?;
         if a.pairs.is_none() {
@@ -472,10 +460,10 @@ const DEMO1: &[u8] = include_bytes!("../../examples/images/slambook_3.png");
 
 /// `samatcher demo` entry point.
 pub fn run_demo(a: &DemoArgs) -> Result<()> {
-    if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
-        demo_with(Engine::cpu_with(a.precision.precision)?, a)
+    if a.run.wants_cpu()? {
+        demo_with(Engine::cpu_with(a.run.precision.precision)?, a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
+        let e: Engine<Gpu> = Engine::gpu(&a.run.choice())?;
         demo_with(e, a)
     }
 }

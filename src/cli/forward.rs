@@ -5,7 +5,6 @@ use web_time::Instant;
 
 use clap::Args;
 
-use super::AdapterArgs;
 use crate::backend::{Backend, TensorLike};
 use crate::model::{Config, SamMatcher, WeightFile};
 use crate::pipeline::engine::forward_host;
@@ -14,9 +13,7 @@ use crate::{Error, Result};
 #[derive(Debug, Args)]
 pub struct ForwardArgs {
     #[command(flatten)]
-    pub adapter: AdapterArgs,
-    #[command(flatten)]
-    pub precision: super::PrecisionArgs,
+    pub run: super::RunArgs,
     /// Model weights (safetensors, official state_dict names).
     #[arg(long)]
     pub model: PathBuf,
@@ -29,10 +26,6 @@ pub struct ForwardArgs {
     /// Output safetensors file (`output.masks`, `output.boxes0`, `output.boxes1`).
     #[arg(short = 'o', long = "output")]
     pub output: PathBuf,
-    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
-    /// `--gpu`: the GPU path on any adapter).
-    #[arg(long)]
-    pub cpu: bool,
     /// CPU backend threads (default: `SAMATCHER_THREADS`, else every core).
     #[arg(long, requires = "cpu")]
     pub threads: Option<usize>,
@@ -53,9 +46,9 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
             .chain(a.config.as_deref().map(|c| ("--config", c)))
             .collect();
     crate::fsutil::write::refuse_input_as_output(&a.output, &inputs)?;
-    let cpu = super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)?;
+    let cpu = a.run.wants_cpu()?;
     if cpu {
-        a.precision.check_cpu()?;
+        a.run.precision.check_cpu()?;
     }
     let file = WeightFile::open(&a.model)?;
     let cfg = load_config(&a.config)?;
@@ -78,9 +71,16 @@ pub fn forward(a: &ForwardArgs) -> Result<()> {
     let (i0, i1) = (get("input.img0")?, get("input.img1")?);
     if cpu {
         crate::cpu::init_threads(a.threads)?;
-        run_forward(&a.precision.cpu()?, &file, cfg, &i0, &i1, a)
+        run_forward(&a.run.precision.cpu()?, &file, cfg, &i0, &i1, a)
     } else {
-        run_forward(&a.precision.open(&a.adapter)?, &file, cfg, &i0, &i1, a)
+        run_forward(
+            &a.run.precision.open(&a.run.adapter)?,
+            &file,
+            cfg,
+            &i0,
+            &i1,
+            a,
+        )
     }
 }
 

@@ -21,7 +21,7 @@ use clap::{Args, Parser, Subcommand};
 use crate::error::Result;
 use crate::gpu::{AdapterChoice, Gpu, Precision};
 use crate::model::Config;
-use crate::pipeline::engine::{CovisOpts, Engine};
+use crate::pipeline::engine::{CovisOpts, Loaded};
 use crate::source::model::ModelSource;
 use crate::source::{GtCovis, RegionSource};
 
@@ -98,6 +98,34 @@ impl AdapterArgs {
 
     pub fn open(&self) -> Result<Gpu> {
         Gpu::new(&self.choice())
+    }
+}
+
+/// Where a command runs the model: `--cpu`, `--precision` and the adapter flags.
+#[derive(Debug, Args, Clone, Default)]
+pub struct RunArgs {
+    /// Run on the CPU reference backend (default: a real GPU adapter, else the CPU backend;
+    /// `--gpu`: the GPU path on any adapter).
+    #[arg(long)]
+    pub cpu: bool,
+    #[command(flatten)]
+    pub precision: PrecisionArgs,
+    #[command(flatten)]
+    pub adapter: AdapterArgs,
+}
+
+impl RunArgs {
+    /// Whether the CPU backend runs the model ([`wants_cpu_for`]; the choice is printed).
+    pub fn wants_cpu(&self) -> Result<bool> {
+        wants_cpu_for(self.cpu, &self.adapter, self.precision.precision)
+    }
+    /// The adapter these flags select, in their precision.
+    pub fn choice(&self) -> AdapterChoice {
+        self.precision.choice(&self.adapter)
+    }
+    /// Opens the backend these flags pick and loads the model file on it.
+    pub fn open(&self, model: &Path, config: Option<Config>) -> Result<Loaded> {
+        Loaded::open(model, config, self.wants_cpu()?, &self.choice())
     }
 }
 
@@ -187,17 +215,11 @@ impl ModelArgs {
             bgr: self.model_bgr,
             ..Default::default()
         };
-        Ok(Some(
-            if wants_cpu_for(self.model_cpu, adapter, self.precision)? {
-                let e = Engine::cpu_with(self.precision)?;
-                let m = e.load_model(path, cfg)?;
-                Box::new(ModelSource::new(e, m, opts))
-            } else {
-                let e: Engine<Gpu> = Engine::gpu(&gpu_choice(adapter, self.precision))?;
-                let m = e.load_model(path, cfg)?;
-                Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
-            },
-        ))
+        let cpu = wants_cpu_for(self.model_cpu, adapter, self.precision)?;
+        let loaded = Loaded::open(path, cfg, cpu, &gpu_choice(adapter, self.precision))?;
+        Ok(Some(crate::with_loaded!(loaded, |e, m| {
+            Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
+        })))
     }
 }
 

@@ -21,9 +21,9 @@
 use crate::error::{Error, Result};
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::fsutil::write::write_atomic;
-use crate::gpu::Gpu;
 use crate::pipeline::cache::EmbedCache;
 use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
+
 use crate::source::GtCovis;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -72,13 +72,8 @@ pub struct PairsArgs {
     /// The in-memory embedding cache in bytes (default: a quarter of the memory available).
     #[arg(long, value_parser = crate::pipeline::cache::parse_bytes)]
     pub cache_bytes: Option<u64>,
-    /// Run the model on the CPU backend.
-    #[arg(long)]
-    pub cpu: bool,
     #[command(flatten)]
-    pub precision: super::PrecisionArgs,
-    #[command(flatten)]
-    pub adapter: super::AdapterArgs,
+    pub run: super::RunArgs,
 }
 
 /// One scored candidate.
@@ -156,15 +151,8 @@ pub fn run(a: &PairsArgs) -> Result<()> {
             .as_ref()
             .map(crate::model::Config::from_json_file)
             .transpose()?;
-        if super::wants_cpu_for(a.cpu, &a.adapter, a.precision.precision)? {
-            let e = Engine::cpu_with(a.precision.precision)?;
-            let m = e.load_model(model, cfg)?;
-            score_model(&e, &m, a, &cands)?
-        } else {
-            let e: Engine<Gpu> = Engine::gpu(&a.precision.choice(&a.adapter))?;
-            let m = e.load_model(model, cfg)?;
-            score_model(&e, &m, a, &cands)?
-        }
+        let loaded = a.run.open(model, cfg)?;
+        crate::with_loaded!(&loaded, |e, m| score_model(e, m, a, &cands))?
     };
     let keep = select(&scored, a.top_k, a.min_score);
     let mut txt = String::new();

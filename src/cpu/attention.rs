@@ -12,9 +12,9 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::gemm::{gemm, Mat};
+use super::gemm::{gemm, Mat, Product};
 use super::CpuTensor;
-use crate::backend::{AttnScale, AttnSpec, Cols, TensorLike};
+use crate::backend::{AttnScale, AttnSpec, Cols, Qkv, TensorLike};
 use crate::error::Result;
 use crate::rope::RopeTable;
 
@@ -37,21 +37,52 @@ impl RopeTable {
     }
 }
 
-/// Rows `r0..r1` of one head of `c` as a contiguous f32 `(rows, d)` block, with optional RoPE
-/// and L2 normalisation (`x / max(‖x‖, 1e-12)`, the norm summed in f64).
-#[allow(clippy::too_many_arguments)]
-fn gather(
-    c: &Cols<'_, CpuTensor>,
+/// Which rows of an operand one attention head reads: rows `r0..r1` of group `g` (`n` tokens
+/// per group), head `h` of width `d`; with RoPE, L2 normalisation (`x / max(‖x‖, 1e-12)`, the
+/// norm summed in f64) and through a token map where those apply.
+#[derive(Clone, Copy)]
+struct HeadRows<'a> {
     g: usize,
     n: usize,
     r0: usize,
     r1: usize,
     h: usize,
     d: usize,
-    rope: Option<&RopeTable>,
+    rope: Option<&'a RopeTable>,
     normalize: bool,
-    map: Option<TokenMap<'_>>,
-) -> Vec<f32> {
+    map: Option<TokenMap<'a>>,
+}
+
+impl<'a> HeadRows<'a> {
+    /// All `n` rows of group `g`, head `h`, as they are (no RoPE, normalisation or map).
+    fn all(g: usize, n: usize, h: usize, d: usize) -> Self {
+        HeadRows {
+            g,
+            n,
+            r0: 0,
+            r1: n,
+            h,
+            d,
+            rope: None,
+            normalize: false,
+            map: None,
+        }
+    }
+}
+
+/// The rows `hr` of one head of `c` as a contiguous f32 `(rows, d)` block.
+fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
+    let HeadRows {
+        g,
+        n,
+        r0,
+        r1,
+        h,
+        d,
+        rope,
+        normalize,
+        map,
+    } = *hr;
     let cw = c.t.shape()[c.t.shape().len() - 1];
     let data = c.t.data();
     let mut out = vec![0f32; (r1 - r0) * d];
@@ -136,22 +167,13 @@ impl Head<'_> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn head<'a>(
-    c: &Cols<'a, CpuTensor>,
-    g: usize,
-    n: usize,
-    r0: usize,
-    r1: usize,
-    h: usize,
-    d: usize,
-    rope: Option<&RopeTable>,
-    normalize: bool,
-    map: Option<TokenMap<'_>>,
-) -> Head<'a> {
-    if rope.is_some() || normalize || map.is_some() {
-        return Head::Owned(gather(c, g, n, r0, r1, h, d, rope, normalize, map));
+fn head<'a>(c: &Cols<'a, CpuTensor>, hr: &HeadRows<'_>) -> Head<'a> {
+    if hr.rope.is_some() || hr.normalize || hr.map.is_some() {
+        return Head::Owned(gather(c, hr));
     }
+    let HeadRows {
+        g, n, r0, r1, h, d, ..
+    } = *hr;
     let cw = c.t.shape()[2];
     let t: &'a CpuTensor = c.t;
     let data: &'a [f32] = t.data();
@@ -309,8 +331,16 @@ impl Task<'_> {
         use super::sgemm::{sgemm, Epilogue, PackedB, MR};
         use super::vmath;
         let (gi, h, nq, nk, d) = (self.gi, self.h, self.nq, self.nk, self.d);
-        let kh = head(k, gi, nk, 0, nk, h, d, self.rope, self.cosine, self.kvmap);
-        let vh = head(v, gi, nk, 0, nk, h, d, None, false, self.kvmap);
+        let vr = HeadRows {
+            map: self.kvmap,
+            ..HeadRows::all(gi, nk, h, d)
+        };
+        let kr = HeadRows {
+            rope: self.rope,
+            normalize: self.cosine,
+            ..vr
+        };
+        let (kh, vh) = (head(k, &kr), head(v, &vr));
         let pk = PackedB::pack(kh.mat_t(d), d, nk)?;
         let pv = PackedB::pack(vh.mat(d), nk, d)?;
         let kb = if nk <= 1024 { nk.max(1) } else { 512 };
@@ -323,7 +353,14 @@ impl Task<'_> {
         while r0 < q1 {
             let r1 = (r0 + qb).min(q1);
             let m = r1 - r0;
-            let qh = head(q, gi, nq, r0, r1, h, d, self.rope, self.cosine, self.qmap);
+            let qr = HeadRows {
+                n: nq,
+                r0,
+                r1,
+                map: self.qmap,
+                ..kr
+            };
+            let qh = head(q, &qr);
             let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
             mx[..m].fill(f32::NEG_INFINITY);
             l[..m].fill(0.0);
@@ -402,12 +439,11 @@ impl Task<'_> {
 }
 
 pub(super) fn attention(
-    q: Cols<'_, CpuTensor>,
-    k: Cols<'_, CpuTensor>,
-    v: Cols<'_, CpuTensor>,
+    qkv: Qkv<'_, CpuTensor>,
     spec: &AttnSpec<'_, CpuTensor>,
 ) -> Result<CpuTensor> {
-    let out = crate::shape::attention_of(&q, &k, &v, spec)?;
+    let out = crate::shape::attention_of(&qkv, spec)?;
+    let Qkv { q, k, v } = qkv;
     let (g, nq) = (out[0], out[1]);
     let nk = k.t.shape()[1];
     let data = attend(&q, &k, &v, spec, g, nq, nk, None)?;
@@ -488,26 +524,35 @@ pub(super) fn attend(
                 t.run(&q, &k, &v, q0, q1, &mut out)?;
                 return Ok((gi, h, q0, out));
             }
-            let kh = head(&k, gi, nk, 0, nk, h, d, rope.as_ref(), cosine, kvmap);
-            let vh = head(&v, gi, nk, 0, nk, h, d, None, false, kvmap);
+            let vr = HeadRows {
+                map: kvmap,
+                ..HeadRows::all(gi, nk, h, d)
+            };
+            let kr = HeadRows {
+                rope: rope.as_ref(),
+                normalize: cosine,
+                ..vr
+            };
+            let (kh, vh) = (head(&k, &kr), head(&v, &vr));
             let sc = scales[h];
             let mut s = vec![0f32; q_block.min(q1 - q0) * nk];
             let mut r0 = q0;
             while r0 < q1 {
                 let r1 = (r0 + q_block).min(q1);
                 let m = r1 - r0;
-                let qh = head(&q, gi, nq, r0, r1, h, d, rope.as_ref(), cosine, qmap);
+                let qr = HeadRows {
+                    n: nq,
+                    r0,
+                    r1,
+                    map: qmap,
+                    ..kr
+                };
+                let qh = head(&q, &qr);
                 let s = &mut s[..m * nk];
                 gemm(
-                    m,
-                    nk,
-                    d,
-                    qh.mat(d),
-                    kh.mat_t(d),
+                    Product::new((m, nk, d), qh.mat(d), kh.mat_t(d)),
                     s,
                     nk,
-                    1.0,
-                    false,
                     Parallelism::None,
                 )?;
                 let mut inv = vec![0f32; m];
@@ -520,15 +565,9 @@ pub(super) fn attend(
                 }
                 let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
                 gemm(
-                    m,
-                    d,
-                    nk,
-                    Mat::rm(s, nk),
-                    vh.mat(d),
+                    Product::new((m, d, nk), Mat::rm(s, nk), vh.mat(d)),
                     o,
                     d,
-                    1.0,
-                    false,
                     Parallelism::None,
                 )?;
                 for (row, &f) in o.chunks_mut(d).zip(&inv) {

@@ -27,7 +27,7 @@ use super::dense::{self, linear_rows, Weight};
 #[cfg(target_arch = "x86_64")]
 use super::sgemm::{self, Bf16x2, PackedB};
 use super::CpuTensor;
-use crate::backend::Act;
+use crate::backend::{Act, ConvSpec};
 use crate::error::{Error, Result};
 
 /// `x` rounded to bfloat16 (round to nearest, ties to even), as its 16 bits. NaN stays NaN
@@ -198,15 +198,12 @@ pub(super) fn linear(
 /// these products).
 pub(super) fn conv2d(
     x: &CpuTensor,
-    w: &CpuTensor,
+    c: &ConvSpec<'_, CpuTensor>,
     wb: Bf16Weight<'_>,
-    b: Option<&CpuTensor>,
-    stride: usize,
-    pad: usize,
 ) -> Result<CpuTensor> {
-    let wf = CpuTensor::new(w.shape.clone(), widened(wb));
+    let wf = CpuTensor::new(c.w.shape.clone(), widened(wb));
     let mut xr = super::out_buf(x.data().len());
     round_into(x.data(), &mut xr);
     let xr = CpuTensor::new(x.shape.clone(), xr);
-    dense::conv2d(&xr, &wf, b, stride, pad)
+    dense::conv2d(&xr, &ConvSpec { w: &wf, ..*c })
 }

@@ -3,34 +3,28 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::gemm::{gemm, par, Mat};
+use super::gemm::{gemm, par, Mat, Product};
 #[cfg(target_arch = "x86_64")]
 use super::sgemm::{self, Bf16x2, Bias, Elem, Epilogue, PackedB};
 use super::{numel, par_rows, CpuTensor};
-use crate::backend::Act;
+use crate::backend::{Act, ConvSpec};
 use crate::error::Result;
 
 /// Above this many multiply-adds per matrix product, one product uses all threads; below it,
 /// independent products of a batch run in parallel with one thread each.
 const BIG_GEMM: usize = 1 << 20;
 
-pub(super) fn linear(
-    x: &CpuTensor,
-    w: &CpuTensor,
-    b: Option<&CpuTensor>,
-    act: Act,
-    residual: Option<&CpuTensor>,
-) -> Result<CpuTensor> {
+/// Whether this CPU runs the AVX-512 GEMM ([`linear`]'s `fast`).
+pub(super) fn fast() -> bool {
     #[cfg(target_arch = "x86_64")]
-    let fast = sgemm::available();
+    return sgemm::available();
     #[cfg(not(target_arch = "x86_64"))]
-    let fast = false;
-    linear_with(x, w, b, act, residual, fast)
+    false
 }
 
-/// [`linear`] on the AVX-512 GEMM (`fast`, x86-64 with AVX-512 only) or on the portable path
-/// (the `gemm` crate, then the f64 activation pass); the tests run both.
-pub(super) fn linear_with(
+/// `Backend::linear` on the AVX-512 GEMM (`fast`, x86-64 with AVX-512 only) or on the portable
+/// path (the `gemm` crate, then the f64 activation pass); the tests run both.
+pub(super) fn linear(
     x: &CpuTensor,
     w: &CpuTensor,
     b: Option<&CpuTensor>,
@@ -45,7 +39,9 @@ pub(super) fn linear_with(
         residual.map(|r| r.shape.as_slice()),
     )?;
     if w.shape.len() == 3 {
-        return grouped(x, w, b, act, residual, fast);
+        return grouped((x, w), b, residual, |x, w, b, r| {
+            linear(x, w, b, act, r, fast)
+        });
     }
     let k = *x.shape.last().unwrap_or(&0);
     let n = w.shape[0];
@@ -161,15 +157,9 @@ pub(super) fn linear_rows(
     }
     let accumulate = bias.is_some() || fuse_res;
     gemm(
-        m,
-        n,
-        k,
-        Mat::rm(xd, k),
-        Mat::rm_t(wd, k),
+        Product::new((m, n, k), Mat::rm(xd, k), Mat::rm_t(wd, k)).accumulate(accumulate),
         out,
         n,
-        1.0,
-        accumulate,
         par(),
     )?;
     let res = if fuse_res { None } else { residual };
@@ -192,15 +182,13 @@ pub(super) fn linear_rows(
 }
 
 /// A grouped `linear` (`w (G, N, K)`): group `g`'s rows of `x`, its weight, bias row and
-/// residual rows through the plain linear, one group after the other (the reference: the
-/// groups are the decoder's few per-token MLPs).
+/// residual rows through `one` (the plain linear), one group after the other (the reference:
+/// the groups are the decoder's few per-token MLPs).
 fn grouped(
-    x: &CpuTensor,
-    w: &CpuTensor,
+    (x, w): (&CpuTensor, &CpuTensor),
     b: Option<&CpuTensor>,
-    act: Act,
     residual: Option<&CpuTensor>,
-    fast: bool,
+    one: impl Fn(&CpuTensor, &CpuTensor, Option<&CpuTensor>, Option<&CpuTensor>) -> Result<CpuTensor>,
 ) -> Result<CpuTensor> {
     let (g, m, n, k) = crate::shape::linear_dims(&x.shape, &w.shape);
     let part = |t: &CpuTensor, i: usize, shape: Vec<usize>| {
@@ -209,13 +197,11 @@ fn grouped(
     };
     let mut out = Vec::with_capacity(g * m * n);
     for i in 0..g {
-        let y = linear_with(
+        let y = one(
             &part(x, i, vec![m, k]),
             &part(w, i, vec![n, k]),
             b.map(|b| part(b, i, vec![n])).as_ref(),
-            act,
             residual.map(|r| part(r, i, vec![m, n])).as_ref(),
-            fast,
         )?;
         out.extend_from_slice(y.data());
     }
@@ -282,7 +268,7 @@ pub(super) fn matmul(a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) ->
         } else {
             Mat::rm(bs, n)
         };
-        gemm(m, n, k, am, bm, dst, n, alpha, false, p)
+        gemm(Product::new((m, n, k), am, bm).scale(alpha), dst, n, p)
     };
     if m * n == 0 {
         return Ok(CpuTensor::new(vec![batch, m, n], out));
@@ -299,21 +285,9 @@ pub(super) fn matmul(a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) ->
     Ok(CpuTensor::new(vec![batch, m, n], out))
 }
 
-pub(super) fn conv2d(
-    x: &CpuTensor,
-    w: &CpuTensor,
-    b: Option<&CpuTensor>,
-    stride: usize,
-    pad: usize,
-) -> Result<CpuTensor> {
-    crate::shape::conv2d(
-        &x.shape,
-        &w.shape,
-        b.map(|b| b.shape.as_slice()),
-        stride,
-        pad,
-        None,
-    )?;
+pub(super) fn conv2d(x: &CpuTensor, c: &ConvSpec<'_, CpuTensor>) -> Result<CpuTensor> {
+    crate::shape::conv2d(x, c, None)?;
+    let ConvSpec { w, b, stride, pad } = *c;
     // A bf16 weight: the bf16 GEMM where the CPU has AVX512_BF16 (below), else the f32
     // convolution on rounded operands.
     let bf = w.bf16_weight();
@@ -322,7 +296,7 @@ pub(super) fn conv2d(
     #[cfg(not(target_arch = "x86_64"))]
     let bf16_gemm = false;
     if let (Some(wb), false) = (bf, bf16_gemm) {
-        return super::bf16::conv2d(x, w, wb, b, stride, pad);
+        return super::bf16::conv2d(x, c, wb);
     }
     let (bn, ci, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
     let (co, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
@@ -336,16 +310,7 @@ pub(super) fn conv2d(
     let xd = x.data();
     let pointwise = kh == 1 && kw == 1 && stride == 1 && pad == 0;
     let kk = ci * kh * kw;
-    let g = Im2col {
-        h,
-        wd,
-        kh,
-        kw,
-        oh,
-        ow,
-        stride,
-        pad,
-    };
+    let g = Im2col::new(x, c);
     #[cfg(target_arch = "x86_64")]
     if sgemm::available() {
         // out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW) on the AVX-512 GEMM (f32
@@ -395,15 +360,10 @@ pub(super) fn conv2d(
                 }
             }
             gemm(
-                co,
-                ohw,
-                ci,
-                Mat::rm(w.data(), ci),
-                Mat::rm(xs, hw),
+                Product::new((co, ohw, ci), Mat::rm(w.data(), ci), Mat::rm(xs, hw))
+                    .accumulate(b.is_some()),
                 dst,
                 ohw,
-                1.0,
-                b.is_some(),
                 par(),
             )?;
         }
@@ -415,15 +375,9 @@ pub(super) fn conv2d(
         for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
             g.fill(&xd[s * ci * hw..(s + 1) * ci * hw], &mut cols);
             gemm(
-                co,
-                ohw,
-                kk,
-                Mat::rm(&wf, kk),
-                Mat::rm(&cols, ohw),
+                Product::new((co, ohw, kk), Mat::rm(&wf, kk), Mat::rm(&cols, ohw)),
                 &mut acc,
                 ohw,
-                1.0,
-                false,
                 par(),
             )?;
             for (o, (drow, arow)) in dst.chunks_mut(ohw).zip(acc.chunks(ohw)).enumerate() {
@@ -452,6 +406,22 @@ struct Im2col {
 }
 
 impl Im2col {
+    /// The im2col of conv `c` on the NCHW input `x` (shapes checked by the caller).
+    fn new(x: &CpuTensor, c: &ConvSpec<'_, CpuTensor>) -> Self {
+        let (h, wd) = (x.shape[2], x.shape[3]);
+        let (kh, kw) = (c.w.shape[2], c.w.shape[3]);
+        let (stride, pad) = (c.stride, c.pad);
+        Im2col {
+            oh: (h + 2 * pad - kh) / stride + 1,
+            ow: (wd + 2 * pad - kw) / stride + 1,
+            h,
+            wd,
+            kh,
+            kw,
+            stride,
+            pad,
+        }
+    }
     fn fill<T: Copy + Send + Sync + From<f32>>(&self, xs: &[f32], cols: &mut [T]) {
         let Im2col {
             h,
@@ -515,15 +485,9 @@ pub(super) fn conv_transpose2x2(
             .map(|&v| v as f64)
             .collect();
         gemm(
-            r,
-            hw,
-            ci,
-            Mat::rm_t(&wf, r),
-            Mat::rm(&xs, hw),
+            Product::new((r, hw, ci), Mat::rm_t(&wf, r), Mat::rm(&xs, hw)),
             &mut y,
             hw,
-            1.0,
-            false,
             par(),
         )?;
         par_rows(dst, oh * ow, |o, plane| {

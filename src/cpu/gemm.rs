@@ -43,6 +43,36 @@ impl<'a, T> Mat<'a, T> {
     }
 }
 
+/// One product `scale · a·b` of an `m × k` view `a` and a `k × n` view `b` (`mnk`), written
+/// into or added to (`accumulate`) a row-major output (see [`gemm`]).
+#[derive(Clone, Copy)]
+pub(crate) struct Product<'a, T> {
+    pub mnk: (usize, usize, usize),
+    pub a: Mat<'a, T>,
+    pub b: Mat<'a, T>,
+    pub scale: T,
+    pub accumulate: bool,
+}
+
+impl<'a, T: GemmScalar> Product<'a, T> {
+    /// `a·b`, scale 1, overwriting the output.
+    pub fn new(mnk: (usize, usize, usize), a: Mat<'a, T>, b: Mat<'a, T>) -> Self {
+        Product {
+            mnk,
+            a,
+            b,
+            scale: T::one(),
+            accumulate: false,
+        }
+    }
+    pub fn scale(self, scale: T) -> Self {
+        Product { scale, ..self }
+    }
+    pub fn accumulate(self, accumulate: bool) -> Self {
+        Product { accumulate, ..self }
+    }
+}
+
 /// Worker count for a gemm call made outside of any rayon task.
 pub(crate) fn par() -> Parallelism {
     let n = rayon::current_num_threads();
@@ -57,18 +87,7 @@ pub(crate) trait GemmScalar: Copy + Default + 'static {
     fn one() -> Self;
     /// Runs the product on a BLAS when one is built in and the views suit it; `false` if not
     /// (the caller then uses the `gemm` crate).
-    #[allow(clippy::too_many_arguments)]
-    fn blas(
-        _m: usize,
-        _n: usize,
-        _k: usize,
-        _a: Mat<'_, Self>,
-        _b: Mat<'_, Self>,
-        _c: &mut [Self],
-        _ldc: usize,
-        _scale: Self,
-        _accumulate: bool,
-    ) -> bool {
+    fn blas(_p: &Product<'_, Self>, _c: &mut [Self], _ldc: usize) -> bool {
         false
     }
 }
@@ -77,18 +96,8 @@ impl GemmScalar for f32 {
         1.0
     }
     #[cfg(feature = "openblas")]
-    fn blas(
-        m: usize,
-        n: usize,
-        k: usize,
-        a: Mat<'_, f32>,
-        b: Mat<'_, f32>,
-        c: &mut [f32],
-        ldc: usize,
-        scale: f32,
-        accumulate: bool,
-    ) -> bool {
-        openblas::sgemm(m, n, k, a, b, c, ldc, scale, accumulate)
+    fn blas(p: &Product<'_, f32>, c: &mut [f32], ldc: usize) -> bool {
+        openblas::sgemm(p, c, ldc)
     }
 }
 impl GemmScalar for f64 {
@@ -99,7 +108,7 @@ impl GemmScalar for f64 {
 
 #[cfg(feature = "openblas")]
 mod openblas {
-    use super::Mat;
+    use super::{Mat, Product};
     use std::os::raw::c_int;
 
     const ROW_MAJOR: c_int = 101;
@@ -140,18 +149,14 @@ mod openblas {
 
     /// `cblas_sgemm` on bounds-checked views; `false` when a view has no unit stride or a
     /// size does not fit a C int.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn sgemm(
-        m: usize,
-        n: usize,
-        k: usize,
-        a: Mat<'_, f32>,
-        b: Mat<'_, f32>,
-        c: &mut [f32],
-        ldc: usize,
-        scale: f32,
-        accumulate: bool,
-    ) -> bool {
+    pub(super) fn sgemm(p: &Product<'_, f32>, c: &mut [f32], ldc: usize) -> bool {
+        let Product {
+            mnk: (m, n, k),
+            a,
+            b,
+            scale,
+            accumulate,
+        } = *p;
         let (Some((ta, lda)), Some((tb, ldb))) = (layout(&a, k), layout(&b, n)) else {
             return false;
         };
@@ -188,19 +193,19 @@ mod openblas {
 }
 
 /// `c (m×n, row-major with row stride ldc) = scale · a (m×k) · b (k×n)` (+ `c` if `accumulate`).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm<T: GemmScalar>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: Mat<'_, T>,
-    b: Mat<'_, T>,
+    p: Product<'_, T>,
     c: &mut [T],
     ldc: usize,
-    scale: T,
-    accumulate: bool,
     parallelism: Parallelism,
 ) -> Result<()> {
+    let Product {
+        mnk: (m, n, k),
+        a,
+        b,
+        scale,
+        accumulate,
+    } = p;
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -222,8 +227,7 @@ pub(crate) fn gemm<T: GemmScalar>(
         return Ok(());
     }
     // Top-level calls (not from inside a rayon task) may go to a BLAS.
-    if rayon::current_thread_index().is_none() && T::blas(m, n, k, a, b, c, ldc, scale, accumulate)
-    {
+    if rayon::current_thread_index().is_none() && T::blas(&p, c, ldc) {
         return Ok(());
     }
     // SAFETY: every index the kernel touches was bounds-checked above (the largest offsets of
@@ -273,17 +277,10 @@ mod tests {
             let bm = if bt { Mat::rm_t(&b, k) } else { Mat::rm(&b, n) };
             let mut c = vec![0.5f32; m * ldc];
             let init = c.clone();
-            assert!(f32::blas(
-                m,
-                n,
-                k,
-                Mat::rm(&a, k),
-                bm,
-                &mut c,
-                ldc,
-                0.75,
-                acc
-            ));
+            let p = Product::new((m, n, k), Mat::rm(&a, k), bm)
+                .scale(0.75)
+                .accumulate(acc);
+            assert!(f32::blas(&p, &mut c, ldc));
             for i in 0..m {
                 for j in 0..n {
                     let mut s = 0f64;

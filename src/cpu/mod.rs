@@ -18,8 +18,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 use web_time::Instant;
 
 use crate::backend::{
-    Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, ParamRole,
-    TensorLike, Unary, WindowAttn,
+    Act, AttnSpec, Backend, BinOp, ConvSpec, Interp, Ln, MaskSelection, MaskUpsample, ParamRole,
+    Qkv, SelectOpts, TensorLike, Unary, WindowAttn, Windows,
 };
 use crate::ensure_shape;
 use crate::error::Result;
@@ -510,7 +510,7 @@ impl Backend for Cpu {
         act: Act,
         residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        dense::linear(x, w, b, act, residual)
+        dense::linear(x, w, b, act, residual, dense::fast())
     }
 
     fn matmul(&self, a: &CpuTensor, b: &CpuTensor, trans_b: bool, alpha: f32) -> Result<CpuTensor> {
@@ -594,13 +594,8 @@ impl Backend for Cpu {
         Ok(CpuTensor::new(x.shape.clone(), out))
     }
 
-    fn layer_norm(
-        &self,
-        x: &CpuTensor,
-        g: &CpuTensor,
-        b: &CpuTensor,
-        eps: f32,
-    ) -> Result<CpuTensor> {
+    fn layer_norm(&self, x: &CpuTensor, ln: &Ln<'_, CpuTensor>) -> Result<CpuTensor> {
+        let Ln { g, b, eps } = *ln;
         crate::shape::layer_norm(&x.shape, &g.shape, &b.shape)?;
         let c = x.shape[x.shape.len() - 1];
         let (src, gd, bd) = (x.data(), g.data(), b.data());
@@ -640,14 +635,8 @@ impl Backend for Cpu {
         Ok(CpuTensor::new(x.shape.clone(), out))
     }
 
-    fn layer_norm2d(
-        &self,
-        x: &CpuTensor,
-        g: &CpuTensor,
-        b: &CpuTensor,
-        eps: f32,
-        act: Act,
-    ) -> Result<CpuTensor> {
+    fn layer_norm2d(&self, x: &CpuTensor, ln: &Ln<'_, CpuTensor>, act: Act) -> Result<CpuTensor> {
+        let Ln { g, b, eps } = *ln;
         crate::shape::layer_norm2d(&x.shape, &g.shape, &b.shape)?;
         let (c, hw) = (x.shape[1], x.shape[2] * x.shape[3]);
         let (src, gd, bd) = (x.data(), g.data(), b.data());
@@ -698,16 +687,11 @@ impl Backend for Cpu {
     fn conv2d(
         &self,
         x: &CpuTensor,
-        w: &CpuTensor,
-        b: Option<&CpuTensor>,
-        stride: usize,
-        pad: usize,
+        c: &ConvSpec<'_, CpuTensor>,
         residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        let bs = b.map(|b| b.shape.as_slice());
-        let rs = residual.map(|r| r.shape.as_slice());
-        crate::shape::conv2d(&x.shape, &w.shape, bs, stride, pad, rs)?;
-        let y = dense::conv2d(x, w, b, stride, pad)?;
+        crate::shape::conv2d(x, c, residual)?;
+        let y = dense::conv2d(x, c)?;
         self.plus(y, residual)
     }
 
@@ -731,17 +715,8 @@ impl Backend for Cpu {
         resample::resize(x, oh, ow, mode)
     }
 
-    fn upsample_mask(
-        &self,
-        x: &CpuTensor,
-        s: usize,
-        ch: usize,
-        cw: usize,
-        oh: usize,
-        ow: usize,
-        post: MaskPost,
-    ) -> Result<CpuTensor> {
-        resample::upsample_mask(x, s, ch, cw, oh, ow, post)
+    fn upsample_mask(&self, x: &CpuTensor, m: &MaskUpsample) -> Result<CpuTensor> {
+        resample::upsample_mask(x, m)
     }
 
     fn maxpool2x2(&self, x: &CpuTensor) -> Result<CpuTensor> {
@@ -754,39 +729,27 @@ impl Backend for Cpu {
         window::partition(x, ws, shift)
     }
 
-    fn window_unpartition(
-        &self,
-        x: &CpuTensor,
-        b: usize,
-        h: usize,
-        w: usize,
-        ws: usize,
-        shift: usize,
-    ) -> Result<CpuTensor> {
-        window::unpartition(x, b, h, w, ws, shift)
+    fn window_unpartition(&self, x: &CpuTensor, win: Windows) -> Result<CpuTensor> {
+        window::unpartition(x, win)
     }
 
     // ---- attention -------------------------------------------------------------------------------
 
     fn attention(
         &self,
-        q: Cols<'_, CpuTensor>,
-        k: Cols<'_, CpuTensor>,
-        v: Cols<'_, CpuTensor>,
+        qkv: Qkv<'_, CpuTensor>,
         spec: &AttnSpec<'_, CpuTensor>,
     ) -> Result<CpuTensor> {
-        attention::attention(q, k, v, spec)
+        attention::attention(qkv, spec)
     }
 
     fn window_attention(
         &self,
-        q: Cols<'_, CpuTensor>,
-        k: Cols<'_, CpuTensor>,
-        v: Cols<'_, CpuTensor>,
+        qkv: Qkv<'_, CpuTensor>,
         spec: &AttnSpec<'_, CpuTensor>,
         win: &WindowAttn<'_, CpuTensor>,
     ) -> Result<CpuTensor> {
-        window::window_attention(q, k, v, spec, win)
+        window::window_attention(qkv, spec, win)
     }
 
     // ---- decoder helpers -------------------------------------------------------------------------
@@ -795,11 +758,9 @@ impl Backend for Cpu {
         &self,
         masks: &CpuTensor,
         iou: &CpuTensor,
-        delta: f32,
-        thresh: f32,
-        mode: MaskSelect,
+        opts: SelectOpts,
     ) -> Result<MaskSelection<CpuTensor>> {
-        select::select_masks(masks, iou, delta, thresh, mode)
+        select::select_masks(masks, iou, opts)
     }
 
     fn mark(&self, label: &str) {

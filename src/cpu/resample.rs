@@ -1,7 +1,7 @@
 //! Resampling with PyTorch `F.interpolate` semantics, the mask upsampling chain and max-pooling.
 
 use super::{numel, par_rows, sigmoid, CpuTensor};
-use crate::backend::{Interp, MaskPost};
+use crate::backend::{Interp, MaskPost, MaskUpsample};
 use crate::error::Result;
 
 /// Up to four `(source index, weight)` taps of one output coordinate along one axis.
@@ -109,16 +109,9 @@ pub(super) fn resize(x: &CpuTensor, oh: usize, ow: usize, mode: Interp) -> Resul
     Ok(CpuTensor::new(shape, out))
 }
 
-pub(super) fn upsample_mask(
-    x: &CpuTensor,
-    s: usize,
-    ch: usize,
-    cw: usize,
-    oh: usize,
-    ow: usize,
-    post: MaskPost,
-) -> Result<CpuTensor> {
-    crate::shape::upsample_mask(&x.shape, s, ch, cw, oh, ow)?;
+pub(super) fn upsample_mask(x: &CpuTensor, m: &MaskUpsample) -> Result<CpuTensor> {
+    crate::shape::upsample_mask(&x.shape, m)?;
+    let (s, (ch, cw), (oh, ow), post) = (m.square, m.crop, m.out, m.post);
     let (n, h, w) = (x.shape[0], x.shape[1], x.shape[2]);
     let bil = Interp::Bilinear {
         align_corners: false,

@@ -1,17 +1,20 @@
 //! Dynamic-stability mask selection (MODEL.md §8.5).
 
 use super::CpuTensor;
-use crate::backend::{MaskSelect, MaskSelection};
+use crate::backend::{MaskSelect, MaskSelection, SelectOpts};
 use crate::error::Result;
 
 pub(super) fn select_masks(
     masks: &CpuTensor,
     iou: &CpuTensor,
-    delta: f32,
-    thresh: f32,
-    mode: MaskSelect,
+    opts: SelectOpts,
 ) -> Result<MaskSelection<CpuTensor>> {
     crate::shape::select_masks(&masks.shape, &iou.shape)?;
+    let SelectOpts {
+        delta,
+        thresh,
+        mode,
+    } = opts;
     let (n, hw) = (masks.shape[0], masks.shape[2]);
     let (md, id) = (masks.data(), iou.data());
     let mut selected = vec![0f32; n * hw];

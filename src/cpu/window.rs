@@ -2,7 +2,7 @@
 
 use super::attention::{TokenMap, Windowed, PAD};
 use super::{par_rows, CpuTensor};
-use crate::backend::{AttnSpec, Cols, WinGrid, WindowAttn};
+use crate::backend::{AttnSpec, Cols, Qkv, WinGrid, WindowAttn, Windows};
 use crate::error::Result;
 
 pub(super) fn partition(x: &CpuTensor, ws: usize, shift: usize) -> Result<CpuTensor> {
@@ -51,13 +51,12 @@ pub(super) fn partition_padded(
 /// [`unpartition`]). The q-pool stays an explicit max-pool. `tests` checks this against the
 /// explicit composition.
 pub(super) fn window_attention(
-    q: Cols<'_, CpuTensor>,
-    k: Cols<'_, CpuTensor>,
-    v: Cols<'_, CpuTensor>,
+    qkv: Qkv<'_, CpuTensor>,
     spec: &AttnSpec<'_, CpuTensor>,
     win: &WindowAttn<'_, CpuTensor>,
 ) -> Result<CpuTensor> {
-    let out_shape = crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
+    let out_shape = crate::shape::window_attention_of(&qkv, spec, win)?;
+    let Qkv { q, k, v } = qkv;
     let pad = win.pad.map(|p| p.data());
     let pooled;
     let qt: &CpuTensor = if win.q_pool {
@@ -127,15 +126,9 @@ fn token_rows(b: usize, g: WinGrid, shift: usize) -> Result<Vec<u32>> {
     Ok(rows)
 }
 
-pub(super) fn unpartition(
-    x: &CpuTensor,
-    b: usize,
-    h: usize,
-    w: usize,
-    ws: usize,
-    shift: usize,
-) -> Result<CpuTensor> {
-    crate::shape::window_unpartition(&x.shape, b, h, w, ws)?;
+pub(super) fn unpartition(x: &CpuTensor, win: Windows) -> Result<CpuTensor> {
+    crate::shape::window_unpartition(&x.shape, win)?;
+    let (b, WinGrid { h, w, ws }, shift) = (win.batch, win.grid, win.shift);
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let (n, c) = (x.shape[1], x.shape[2]);
     let src = x.data();

@@ -20,6 +20,7 @@
 
 use super::crop::{CropPlan, CropPolicy};
 use super::image::Image;
+use crate::cpu::gemm::{gemm, Mat, Product};
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -242,38 +243,12 @@ impl Default for NnParams {
 }
 
 /// Cosine similarity matrix `d0 · d1ᵀ` (n0 × n1, row major).
-fn similarity(f0: &Features, f1: &Features) -> Vec<f32> {
+fn similarity(f0: &Features, f1: &Features) -> Result<Vec<f32>> {
     let (n0, n1, k) = (f0.len(), f1.len(), f0.dim);
     let mut s = vec![0f32; n0 * n1];
-    if n0 == 0 || n1 == 0 || k == 0 {
-        return s;
-    }
-    // SAFETY: the pointers and strides describe the row-major buffers `f0.desc` (n0×k),
-    // `f1.desc` (n1×k, read transposed as k×n1) and `s` (n0×n1), all of which are live and sized.
-    unsafe {
-        gemm::gemm(
-            n0,
-            n1,
-            k,
-            s.as_mut_ptr(),
-            1,
-            n1 as isize,
-            false,
-            f0.desc.as_ptr(),
-            1,
-            k as isize,
-            f1.desc.as_ptr(),
-            k as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-    s
+    let p = Product::new((n0, n1, k), Mat::rm(&f0.desc, k), Mat::rm_t(&f1.desc, k));
+    gemm(p, &mut s, n1, gemm::Parallelism::None)?;
+    Ok(s)
 }
 
 /// `find_nn` for one direction: best (and second best) index per row, masked by the thresholds.
@@ -334,7 +309,7 @@ pub fn nn_match(f0: &Features, f1: &Features, p: &NnParams) -> Result<(Vec<i64>,
         )));
     }
     let (n0, n1) = (f0.len(), f1.len());
-    let sim = similarity(f0, f1);
+    let sim = similarity(f0, f1)?;
     let (mut m0, s0) = find_nn(&sim, n0, n1, false, p);
     if p.mutual {
         let (m1, _) = find_nn(&sim, n1, n0, true, p);

@@ -8,7 +8,7 @@
 //! are split when q/k/v/out exceed the binding limit.
 
 use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
-use crate::backend::{AttnScale, AttnSpec, Cols, Rope, TensorLike, WinGrid, WindowAttn};
+use crate::backend::{AttnScale, AttnSpec, Cols, Qkv, Rope, TensorLike, WinGrid, WindowAttn};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
 use crate::gpu::device::{AttnChoice, DeviceKind};
@@ -52,30 +52,16 @@ params! { Params {
     ng: u32,
 } }
 
-const ATTENTION: Kernel = Kernel::new(
-    Shader::Attention,
-    "attention",
-    &[true, true, true, true, true, true, false, true],
-    Params::LAYOUT,
-);
-const ATTENTION_SIMT: Kernel = Kernel::new(
-    Shader::AttentionSimt,
-    "attention_simt",
-    &[true, true, true, true, true, true, false, true],
-    Params::LAYOUT,
-);
-const ATTENTION_COOP: Kernel = Kernel::new(
-    Shader::AttentionCoop,
-    "attention_coop",
-    &[true, true, true, true, true, true, false, true],
-    Params::LAYOUT,
-);
-const ATTENTION_SG: Kernel = Kernel::new(
-    Shader::AttentionSg,
-    "attention_sg8",
-    &[true, true, true, true, true, true, false, true],
-    Params::LAYOUT,
-);
+/// Every attention kernel's bindings: q, k, v, logit scale, mask, pad row (read), unused,
+/// output.
+const fn attn_kernel(shader: Shader, entry: &'static str) -> Kernel {
+    const READS: &[bool] = &[true, true, true, true, true, true, false, true];
+    Kernel::new(shader, entry, READS, Params::LAYOUT)
+}
+const ATTENTION: Kernel = attn_kernel(Shader::Attention, "attention");
+const ATTENTION_SIMT: Kernel = attn_kernel(Shader::AttentionSimt, "attention_simt");
+const ATTENTION_COOP: Kernel = attn_kernel(Shader::AttentionCoop, "attention_coop");
+const ATTENTION_SG: Kernel = attn_kernel(Shader::AttentionSg, "attention_sg8");
 pub(crate) const KERNELS: [Kernel; 4] = [ATTENTION, ATTENTION_SG, ATTENTION_SIMT, ATTENTION_COOP];
 
 /// Which attention kernel serves a problem on this adapter.
@@ -474,19 +460,32 @@ fn base_params(
     }
 }
 
+/// The q, k, v and output tensors of a launch, their elements per item (a group or a batch
+/// item) and the items `(start, len)` bound.
+struct Bound<'a> {
+    t: [&'a GpuTensor; 4],
+    per: [usize; 4],
+    items: (usize, usize),
+}
+
 /// Binds the problem's eight buffers: q, k, v ranges, logit scale, mask, RoPE table, output
 /// range, pad row.
-#[allow(clippy::too_many_arguments)]
 fn dispatch(
     gpu: &Gpu,
     st: &Setup,
     spec: &AttnSpec<'_, GpuTensor>,
-    qkv: [(&GpuTensor, usize, usize); 3],
-    y: (&GpuTensor, usize, usize),
-    pad: Option<&GpuTensor>,
-    p: &Params,
+    io: &Bound<'_>,
+    (pad, p): (Option<&GpuTensor>, &Params),
     groups: usize,
 ) -> Result<()> {
+    let r = |i: usize| {
+        range(
+            io.t[i],
+            io.items.0 * io.per[i],
+            io.items.1 * io.per[i],
+            i < 3,
+        )
+    };
     let mut p = *p;
     p.ng = groups as u32;
     let p = &p;
@@ -500,13 +499,13 @@ fn dispatch(
     gpu.dispatch(
         &st.kk,
         &[
-            range(qkv[0].0, qkv[0].1, qkv[0].2, true),
-            range(qkv[1].0, qkv[1].1, qkv[1].2, true),
-            range(qkv[2].0, qkv[2].1, qkv[2].2, true),
+            r(0),
+            r(1),
+            r(2),
             whole(ls, true),
             whole(spec.mask.unwrap_or(&dummy), true),
             whole(st.rope_t.as_ref().unwrap_or(&dummy), true),
-            range(y.0, y.1, y.2, false),
+            r(3),
             whole(pad.unwrap_or(&dummy), true),
         ],
         bytes_of(p),
@@ -524,12 +523,11 @@ fn dispatch(
 
 pub fn attention(
     gpu: &Gpu,
-    q: Cols<'_, GpuTensor>,
-    k: Cols<'_, GpuTensor>,
-    v: Cols<'_, GpuTensor>,
+    qkv: Qkv<'_, GpuTensor>,
     spec: &AttnSpec<'_, GpuTensor>,
 ) -> Result<GpuTensor> {
-    crate::shape::attention_of(&q, &k, &v, spec)?;
+    crate::shape::attention_of(&qkv, spec)?;
+    let Qkv { q, k, v } = qkv;
     let width = spec.heads * spec.head_dim;
     let (g, nq, qrs) = (q.t.shape()[0], q.t.shape()[1], q.t.shape()[2]);
     let (nk, krs, vrs) = (k.t.shape()[1], k.t.shape()[2], v.t.shape()[2]);
@@ -540,21 +538,12 @@ pub fn attention(
     for (s, len) in chunks(gpu, g, &per, "attention")? {
         for (s2, len2) in split(s, len, maxd) {
             let p = base_params(&st, spec, &q, &k, &v, (nq, nk), [qrs, krs, vrs], s2);
-            let r = |i: usize| (s2 * per[i], len2 * per[i]);
-            dispatch(
-                gpu,
-                &st,
-                spec,
-                [
-                    (q.t, r(0).0, r(0).1),
-                    (k.t, r(1).0, r(1).1),
-                    (v.t, r(2).0, r(2).1),
-                ],
-                (&y, r(3).0, r(3).1),
-                None,
-                &p,
-                len2,
-            )?;
+            let io = Bound {
+                t: [q.t, k.t, v.t, &y],
+                per,
+                items: (s2, len2),
+            };
+            dispatch(gpu, &st, spec, &io, (None, &p), len2)?;
         }
     }
     Ok(y)
@@ -566,13 +555,12 @@ pub fn attention(
 /// (no roll, no bottom padding; otherwise a clear error, as `window_partition` gives).
 pub fn window_attention(
     gpu: &Gpu,
-    q: Cols<'_, GpuTensor>,
-    k: Cols<'_, GpuTensor>,
-    v: Cols<'_, GpuTensor>,
+    qkv: Qkv<'_, GpuTensor>,
     spec: &AttnSpec<'_, GpuTensor>,
     win: &WindowAttn<'_, GpuTensor>,
 ) -> Result<GpuTensor> {
-    let osh = crate::shape::window_attention_of(&q, &k, &v, spec, win)?;
+    let osh = crate::shape::window_attention_of(&qkv, spec, win)?;
+    let Qkv { q, k, v } = qkv;
     let (qg, kg, b) = (win.q, win.kv, win.batch);
     // The kernel divides token indices by the window in f32 (exact below 256).
     ensure_shape!(
@@ -609,7 +597,7 @@ pub fn window_attention(
                 q_pool: win.q_pool,
                 pad: win.pad,
             };
-            let y = window_attention(gpu, q, k, v, spec, &bands)?;
+            let y = window_attention(gpu, Qkv { q, k, v }, spec, &bands)?;
             return Ok(y.with_shape(osh));
         }
     };
@@ -623,24 +611,15 @@ pub fn window_attention(
         (p.qh, p.qw, p.qws) = (qg.h as u32, qg.w as u32, qg.ws as u32);
         (p.kh, p.kw, p.kws) = (kg.h as u32, kg.w as u32, kg.ws as u32);
         p.qpool = win.q_pool as u32;
-        let r = |i: usize| (s * per[i], len * per[i]);
+        let io = Bound {
+            t: [q.t, k.t, v.t, &y],
+            per,
+            items: (s, len),
+        };
         // The z dimension covers whole windows; pieces of the chunk step `g_base`.
         for (g0, gl) in split(0, len * nwin, maxd) {
             p.g_base = g0 as u32;
-            dispatch(
-                gpu,
-                &st,
-                spec,
-                [
-                    (q.t, r(0).0, r(0).1),
-                    (k.t, r(1).0, r(1).1),
-                    (v.t, r(2).0, r(2).1),
-                ],
-                (&y, r(3).0, r(3).1),
-                win.pad,
-                &p,
-                gl,
-            )?;
+            dispatch(gpu, &st, spec, &io, (win.pad, &p), gl)?;
         }
     }
     Ok(y)

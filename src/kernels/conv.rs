@@ -7,7 +7,7 @@
 //! (`shaders/conv_pack.wgsl`) before the product.
 
 use super::{bytes_of, chunks, grid, key_with, params, range, whole, wt_defines, Dt, Kernel};
-use crate::backend::TensorLike;
+use crate::backend::{ConvSpec, TensorLike};
 use crate::error::{Error, Result};
 use crate::gpu::roofline::{read_params, Work};
 use crate::gpu::tensor::Layout;
@@ -244,21 +244,12 @@ fn res_bind<'a>(
 pub fn conv2d(
     gpu: &Gpu,
     x: &GpuTensor,
-    w: &GpuTensor,
-    b: Option<&GpuTensor>,
-    stride: usize,
-    pad: usize,
+    c: &ConvSpec<'_, GpuTensor>,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    crate::shape::conv2d(
-        x.shape(),
-        w.shape(),
-        b.map(|b| b.shape()),
-        stride,
-        pad,
-        residual.map(|r| r.shape()),
-    )?;
-    let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    crate::shape::conv2d(x, c, residual)?;
+    let ConvSpec { w, b, stride, pad } = *c;
+    let (n, h, wd) = (x.shape()[0], x.shape()[2], x.shape()[3]);
     let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
     if kh == 1 && kw == 1 && stride == 1 && pad == 0 && w.layout() == Layout::Dense {
         if let Some(y) = super::gemm::conv1x1(gpu, x, w, b, residual)? {
@@ -270,37 +261,23 @@ pub fn conv2d(
     let w = &packed(gpu, w)?;
     let y = gpu.empty(&[n, co, oh, ow])?;
     let (kern, block) = with_width(kernels_for(gpu).0, &CONV2D_SG8, &CONV2D_SG8W, ow);
-    let k = key_with(kern, wt_defines(w.dtype()));
-    let dummy = gpu.dummy()?;
-    let parts = chunks(gpu, n, &[ci * h * wd, co * oh * ow], "conv2d")?;
-    for (s, len) in grid_chunks(gpu, parts, oh * ow, block, "conv2d")? {
-        let p = Params {
-            n: len as u32,
-            ci: ci as u32,
-            h: h as u32,
-            w: wd as u32,
-            co: co as u32,
-            oh: oh as u32,
-            ow: ow as u32,
-            kh: kh as u32,
-            kw: kw as u32,
-            stride: stride as u32,
-            pad: pad as u32,
-            flags: flags(b, residual),
-        };
-        gpu.dispatch(
-            &k,
-            &[
-                range(x, s * ci * h * wd, len * ci * h * wd, true),
-                whole(w, true),
-                whole(b.unwrap_or(&dummy), true),
-                res_bind(residual, &dummy, s * co * oh * ow, len * co * oh * ow),
-                range(&y, s * co * oh * ow, len * co * oh * ow, false),
-            ],
-            bytes_of(&p),
-            block_grid(gpu, len * oh * ow, block, co, "conv2d")?,
-        )?;
-    }
+    let geometry = Params {
+        oh: oh as u32,
+        ow: ow as u32,
+        kh: kh as u32,
+        kw: kw as u32,
+        stride: stride as u32,
+        pad: pad as u32,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    let io = Io {
+        x,
+        w,
+        b,
+        residual,
+        y: &y,
+    };
+    launch(gpu, (kern, block), io, geometry, (oh * ow, co), "conv2d")?;
     Ok(y)
 }
 
@@ -319,42 +296,86 @@ pub fn conv_transpose2x2(
         b.map(|b| b.shape()),
         residual.map(|r| r.shape()),
     )?;
-    let (n, ci, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+    let (n, h, wd) = (x.shape()[0], x.shape()[2], x.shape()[3]);
     let co = w.shape()[1];
     let y = gpu.empty(&[n, co, 2 * h, 2 * wd])?;
     let (kern, block) = with_width(kernels_for(gpu).1, &CONV_T2X2_SG8, &CONV_T2X2_SG8W, wd);
-    let k = key_with(kern, wt_defines(w.dtype()));
+    let geometry = Params {
+        kh: 2,
+        kw: 2,
+        stride: 2,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    let io = Io {
+        x,
+        w,
+        b,
+        residual,
+        y: &y,
+    };
+    launch(
+        gpu,
+        (kern, block),
+        io,
+        geometry,
+        (h * wd, 4 * co),
+        "conv_transpose2x2",
+    )?;
+    Ok(y)
+}
+
+/// The tensors of one conv launch (`w` as the kernel reads it).
+#[derive(Clone, Copy)]
+struct Io<'a> {
+    x: &'a GpuTensor,
+    w: &'a GpuTensor,
+    b: Option<&'a GpuTensor>,
+    residual: Option<&'a GpuTensor>,
+    y: &'a GpuTensor,
+}
+
+/// Dispatches `kern` (`block` output pixels per workgroup column) over the batch of x (NCHW)
+/// into y in chunks of whole images where a binding or the grid needs that: `geometry` holds
+/// the output size, kernel, stride and padding; per image `pix` output pixels and `rows`
+/// output rows (channels, or channel·tap).
+fn launch(
+    gpu: &Gpu,
+    (kern, block): (&'static Kernel, usize),
+    io: Io<'_>,
+    geometry: Params,
+    (pix, rows): (usize, usize),
+    op: &'static str,
+) -> Result<()> {
+    let xs = io.x.shape();
+    let (n, ci, h, wd) = (xs[0], xs[1], xs[2], xs[3]);
+    let (pi, po) = (ci * h * wd, io.y.numel() / n.max(1));
+    let k = key_with(kern, wt_defines(io.w.dtype()));
     let dummy = gpu.dummy()?;
-    let parts = chunks(gpu, n, &[ci * h * wd, co * 4 * h * wd], "conv_transpose2x2")?;
-    for (s, len) in grid_chunks(gpu, parts, h * wd, block, "conv_transpose2x2")? {
+    let parts = chunks(gpu, n, &[pi, po], op)?;
+    for (s, len) in grid_chunks(gpu, parts, pix, block, op)? {
         let p = Params {
             n: len as u32,
             ci: ci as u32,
             h: h as u32,
             w: wd as u32,
-            co: co as u32,
-            oh: 0,
-            ow: 0,
-            kh: 2,
-            kw: 2,
-            stride: 2,
-            pad: 0,
-            flags: flags(b, residual),
+            co: io.y.shape()[1] as u32,
+            flags: flags(io.b, io.residual),
+            ..geometry
         };
         gpu.dispatch(
             &k,
             &[
-                range(x, s * ci * h * wd, len * ci * h * wd, true),
-                whole(w, true),
-                whole(b.unwrap_or(&dummy), true),
-                res_bind(residual, &dummy, s * co * 4 * h * wd, len * co * 4 * h * wd),
-                range(&y, s * co * 4 * h * wd, len * co * 4 * h * wd, false),
+                range(io.x, s * pi, len * pi, true),
+                whole(io.w, true),
+                whole(io.b.unwrap_or(&dummy), true),
+                res_bind(io.residual, &dummy, s * po, len * po),
+                range(io.y, s * po, len * po, false),
             ],
             bytes_of(&p),
-            block_grid(gpu, len * h * wd, block, 4 * co, "conv_transpose2x2")?,
+            block_grid(gpu, len * pix, block, rows, op)?,
         )?;
     }
-    Ok(y)
+    Ok(())
 }
 
 /// FLOPs of a conv dispatch (2 per multiply-add); bytes are the bound ranges.

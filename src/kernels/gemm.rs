@@ -4,7 +4,7 @@
 //! so every binding fits the adapter's storage-binding limit.
 
 use super::{bytes_of, chunks, key_with, params, range, whole, wt_defines, Dt, Kernel};
-use crate::backend::{Act, TensorLike};
+use crate::backend::{Act, Ln, TensorLike};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GpuTensor, Precision, Shader};
 
@@ -280,52 +280,23 @@ fn groups(gpu: &Gpu, m: usize, n: usize, batch: usize) -> Result<[u32; 3]> {
     Ok([g[0] as u32, g[1] as u32, g[2] as u32])
 }
 
+/// `linear(layer_norm(x, ln), w, b, act, residual)` with `ln`, else `linear(x, …)`. The LN
+/// runs in one launch with the GEMM: its prologue normalises each row of x as it is loaded
+/// (`LN` define; see gemm_common.wgsl), so the normalised tensor is never written, where
+/// `ln_fused` says it pays; elsewhere, and for grouped weights (G, N, K), LayerNorm then the
+/// GEMM.
 pub fn linear(
     gpu: &Gpu,
     x: &GpuTensor,
+    ln: Option<&Ln<'_, GpuTensor>>,
     w: &GpuTensor,
     b: Option<&GpuTensor>,
     act: Act,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    linear_impl(gpu, x, None, w, b, act, residual)
-}
-
-/// `linear(layer_norm(x, g, beta, eps), w, b, act, residual)` in one launch: the GEMM's LN
-/// prologue normalises each row of x as it is loaded (`LN` define; see gemm_common.wgsl), so
-/// the normalised tensor is never written, where `ln_fused` says it pays; elsewhere, and for
-/// grouped weights (G, N, K), LayerNorm then the GEMM.
-#[allow(clippy::too_many_arguments)]
-pub fn layer_norm_linear(
-    gpu: &Gpu,
-    x: &GpuTensor,
-    g: &GpuTensor,
-    beta: &GpuTensor,
-    eps: f32,
-    w: &GpuTensor,
-    b: Option<&GpuTensor>,
-    act: Act,
-    residual: Option<&GpuTensor>,
-) -> Result<GpuTensor> {
-    crate::shape::layer_norm(x.shape(), g.shape(), beta.shape())?;
-    if w.shape().len() != 2 {
-        let u = super::norm::layer_norm(gpu, x, g, beta, eps)?;
-        return linear_impl(gpu, &u, None, w, b, act, residual);
+    if let Some(l) = ln {
+        crate::shape::layer_norm(x.shape(), l.g.shape(), l.b.shape())?;
     }
-    linear_impl(gpu, x, Some((g, beta, eps)), w, b, act, residual)
-}
-
-type LnArgs<'a> = Option<(&'a GpuTensor, &'a GpuTensor, f32)>;
-
-fn linear_impl(
-    gpu: &Gpu,
-    x: &GpuTensor,
-    ln: LnArgs<'_>,
-    w: &GpuTensor,
-    b: Option<&GpuTensor>,
-    act: Act,
-    residual: Option<&GpuTensor>,
-) -> Result<GpuTensor> {
     let out_shape = crate::shape::linear(
         x.shape(),
         w.shape(),
@@ -333,10 +304,10 @@ fn linear_impl(
         residual.map(|r| r.shape()),
     )?;
     let (g, m, n, k) = crate::shape::linear_dims(x.shape(), w.shape());
-    if let Some((lg, lb, eps)) = ln {
-        if !ln_fused(linear_variant(gpu, m, n, k), n, k) {
-            let u = super::norm::layer_norm(gpu, x, lg, lb, eps)?;
-            return linear_impl(gpu, &u, None, w, b, act, residual);
+    if let Some(l) = ln {
+        if w.shape().len() != 2 || !ln_fused(linear_variant(gpu, m, n, k), n, k) {
+            let u = super::norm::layer_norm(gpu, x, l)?;
+            return linear(gpu, &u, None, w, b, act, residual);
         }
     }
     let y = gpu.empty(&out_shape)?;
@@ -347,10 +318,10 @@ fn linear_impl(
         None => whole(&dummy, true),
     };
     let (ln_g, ln_b) = match ln {
-        Some((lg, lb, _)) => (lg, lb),
+        Some(l) => (l.g, l.b),
         None => (&dummy, &dummy),
     };
-    let eps = ln.map_or(0.0, |l| l.2);
+    let eps = ln.map_or(0.0, |l| l.eps);
     // Bit 7 marks the LN prologue for the cost model (the kernels take it from the `LN`
     // define).
     let flags = flags | ln.map_or(0, |_| 128);

@@ -3,7 +3,7 @@
 //! leading axis when a tensor exceeds the binding limit and the op keeps that axis.
 
 use super::{bytes_of, chunks, grid, key, params, range, Kernel};
-use crate::backend::TensorLike;
+use crate::backend::{TensorLike, WinGrid, Windows};
 use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::roofline::{read_params, Work};
@@ -58,21 +58,38 @@ fn strides(shape: &[usize]) -> Vec<usize> {
     s
 }
 
-/// Copies the region `shape` from `x` (strides `in_st`, element offset `in_off`) into `y`
-/// (strides `out_st`, offset `out_off`).
-#[allow(clippy::too_many_arguments)]
-fn copy(
-    gpu: &Gpu,
-    x: &GpuTensor,
-    x_range: (usize, usize),
-    y: &GpuTensor,
-    y_range: (usize, usize),
-    shape: &[usize],
-    in_st: &[usize],
-    out_st: &[usize],
-    in_off: usize,
-    out_off: usize,
-) -> Result<()> {
+/// One side of a strided [`copy`]: the element range of `t` bound to the kernel, the strides
+/// of the copied region in it and the region's first element (relative to the range).
+#[derive(Clone, Copy)]
+struct Side<'a> {
+    t: &'a GpuTensor,
+    range: (usize, usize),
+    st: &'a [usize],
+    off: usize,
+}
+
+impl<'a> Side<'a> {
+    /// All of `t` bound.
+    fn new(t: &'a GpuTensor, st: &'a [usize], off: usize) -> Self {
+        Side {
+            t,
+            range: (0, t.numel()),
+            st,
+            off,
+        }
+    }
+    /// Only elements `start..start+len` of `t` bound.
+    fn part(self, start: usize, len: usize) -> Self {
+        Side {
+            range: (start, len),
+            ..self
+        }
+    }
+}
+
+/// Copies the region `shape` from `from` into `to`.
+fn copy(gpu: &Gpu, shape: &[usize], from: Side<'_>, to: Side<'_>) -> Result<()> {
+    let (in_st, out_st) = (from.st, to.st);
     ensure_shape!(
         shape.len() <= MAX_RANK,
         "copy",
@@ -108,8 +125,8 @@ fn copy(
         shape: [1; 8],
         in_st: [0; 8],
         out_st: [0; 8],
-        in_off: in_off as u32,
-        out_off: out_off as u32,
+        in_off: from.off as u32,
+        out_off: to.off as u32,
         n: groups as u32,
         rank: r as u32,
     };
@@ -126,12 +143,34 @@ fn copy(
     gpu.dispatch(
         &k,
         &[
-            range(x, x_range.0, x_range.1, true),
-            range(y, y_range.0, y_range.1, false),
+            range(from.t, from.range.0, from.range.1, true),
+            range(to.t, to.range.0, to.range.1, false),
         ],
         bytes_of(&p),
         grid(gpu, wgs)?,
     )
+}
+
+/// [`copy`] of the region `shape` (whose axis 0 is the input's and the output's axis 0 when
+/// `split_lead`), in chunks of whole axis-0 items where a binding needs that.
+fn copy_split(
+    gpu: &Gpu,
+    shape: &[usize],
+    (from, to): (Side<'_>, Side<'_>),
+    split_lead: bool,
+    what: &'static str,
+) -> Result<()> {
+    if !split_lead {
+        return copy(gpu, shape, from, to);
+    }
+    let lead = shape[0];
+    let (pi, po) = (from.t.numel() / lead.max(1), to.t.numel() / lead.max(1));
+    for (s, l) in chunks(gpu, lead, &[pi, po], what)? {
+        let mut it = shape.to_vec();
+        it[0] = l;
+        copy(gpu, &it, from.part(s * pi, l * pi), to.part(s * po, l * po))?;
+    }
+    Ok(())
 }
 
 /// The same copy over fewer axes: size-1 axes dropped, and an axis merged into the next inner
@@ -184,39 +223,8 @@ pub fn permute(gpu: &Gpu, x: &GpuTensor, perm: &[usize]) -> Result<GpuTensor> {
     let ost = strides(&osh);
     let y = gpu.empty(&osh)?;
     let in_st: Vec<usize> = perm.iter().map(|&a| ist[a]).collect();
-    if perm.first() == Some(&0) {
-        let lead = ish[0];
-        let per = x.numel() / lead.max(1);
-        for (s, len) in chunks(gpu, lead, &[per, per], "permute")? {
-            let mut sh = osh.clone();
-            sh[0] = len;
-            copy(
-                gpu,
-                x,
-                (s * per, len * per),
-                &y,
-                (s * per, len * per),
-                &sh,
-                &in_st,
-                &ost,
-                0,
-                0,
-            )?;
-        }
-    } else {
-        copy(
-            gpu,
-            x,
-            (0, x.numel()),
-            &y,
-            (0, y.numel()),
-            &osh,
-            &in_st,
-            &ost,
-            0,
-            0,
-        )?;
-    }
+    let sides = (Side::new(x, &in_st, 0), Side::new(&y, &ost, 0));
+    copy_split(gpu, &osh, sides, perm.first() == Some(&0), "permute")?;
     Ok(y)
 }
 
@@ -232,39 +240,11 @@ pub fn narrow(
     let y = gpu.empty(&osh)?;
     let ist = strides(sh);
     let ost = strides(&osh);
-    if axis > 0 {
-        let lead = sh[0];
-        let (pi, po) = (x.numel() / lead.max(1), y.numel() / lead.max(1));
-        for (s, l) in chunks(gpu, lead, &[pi, po], "narrow")? {
-            let mut it = osh.clone();
-            it[0] = l;
-            copy(
-                gpu,
-                x,
-                (s * pi, l * pi),
-                &y,
-                (s * po, l * po),
-                &it,
-                &ist,
-                &ost,
-                start * ist[axis],
-                0,
-            )?;
-        }
-    } else {
-        copy(
-            gpu,
-            x,
-            (0, x.numel()),
-            &y,
-            (0, y.numel()),
-            &osh,
-            &ist,
-            &ost,
-            start * ist[axis],
-            0,
-        )?;
-    }
+    let sides = (
+        Side::new(x, &ist, start * ist[axis]),
+        Side::new(&y, &ost, 0),
+    );
+    copy_split(gpu, &osh, sides, axis > 0, "narrow")?;
     Ok(y)
 }
 
@@ -288,58 +268,51 @@ pub fn concat(gpu: &Gpu, xs: &[&GpuTensor], axis: usize) -> Result<GpuTensor> {
             .collect();
         let ist: Vec<usize> = std::iter::once(0).chain(strides(sh)).collect();
         let ost: Vec<usize> = std::iter::once(x0.numel()).chain(strides(sh)).collect();
-        copy(
-            gpu,
-            x0,
-            (0, x0.numel()),
-            &y,
-            (0, y.numel()),
-            &it,
-            &ist,
-            &ost,
-            0,
-            0,
-        )?;
+        copy(gpu, &it, Side::new(x0, &ist, 0), Side::new(&y, &ost, 0))?;
         return Ok(y);
     }
     let ost = strides(&osh);
     let mut off = 0;
     for x in xs {
         let sh = x.shape();
+        let ist = strides(sh);
         copy(
             gpu,
-            x,
-            (0, x.numel()),
-            &y,
-            (0, y.numel()),
             sh,
-            &strides(sh),
-            &ost,
-            0,
-            off * ost[axis],
+            Side::new(x, &ist, 0),
+            Side::new(&y, &ost, off * ost[axis]),
         )?;
         off += sh[axis];
     }
     Ok(y)
 }
 
-/// Dispatches `entry` once per chunk of the batch: `pi` input and `po` output elements per
-/// item, parameters from `params(items, output elements)`.
-#[allow(clippy::too_many_arguments)]
+/// Dispatches `kernel` once per chunk of the batch of `b` items (`pi` input and `po` output
+/// elements per item) with the window parameters `[items, h, w, c, ws, shift, nwh, nww]`
+/// (`dims` = the last seven) in the copy block's `shape`.
 fn per_batch(
     gpu: &Gpu,
     kernel: &Kernel,
-    x: &GpuTensor,
-    y: &GpuTensor,
-    b: usize,
-    pi: usize,
-    po: usize,
-    params: impl Fn(usize, usize) -> Params,
+    (x, y): (&GpuTensor, &GpuTensor),
+    (b, pi, po): (usize, usize, usize),
+    dims: [usize; 7],
 ) -> Result<()> {
     let k = key(kernel);
     for (s, len) in chunks(gpu, b, &[pi, po], kernel.entry)? {
         let n = len * po;
-        let p = params(len, n);
+        let mut p = Params {
+            shape: [0; 8],
+            in_st: [0; 8],
+            out_st: [0; 8],
+            in_off: 0,
+            out_off: 0,
+            n: n as u32,
+            rank: 0,
+        };
+        p.shape[0] = len as u32;
+        for (d, v) in p.shape[1..].iter_mut().zip(dims) {
+            *d = v as u32;
+        }
         gpu.dispatch(
             &k,
             &[
@@ -353,68 +326,26 @@ fn per_batch(
     Ok(())
 }
 
-fn window_params(
-    b: usize,
-    h: usize,
-    w: usize,
-    c: usize,
-    ws: usize,
-    shift: usize,
-    nwh: usize,
-    nww: usize,
-    n: usize,
-) -> Params {
-    let mut p = Params {
-        shape: [0; 8],
-        in_st: [0; 8],
-        out_st: [0; 8],
-        in_off: 0,
-        out_off: 0,
-        n: n as u32,
-        rank: 0,
-    };
-    p.shape = [
-        b as u32,
-        h as u32,
-        w as u32,
-        c as u32,
-        ws as u32,
-        shift as u32,
-        nwh as u32,
-        nww as u32,
-    ];
-    p
-}
-
 pub fn window_partition(gpu: &Gpu, x: &GpuTensor, ws: usize, shift: usize) -> Result<GpuTensor> {
     crate::shape::window_partition(x.shape(), ws)?;
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let y = gpu.empty(&[b * nwh * nww, ws * ws, c])?;
     let (pi, po) = (h * w * c, nwh * nww * ws * ws * c);
-    per_batch(gpu, &WINDOW_PARTITION, x, &y, b, pi, po, |len, n| {
-        window_params(len, h, w, c, ws, shift, nwh, nww, n)
-    })?;
+    let dims = [h, w, c, ws, shift, nwh, nww];
+    per_batch(gpu, &WINDOW_PARTITION, (x, &y), (b, pi, po), dims)?;
     Ok(y)
 }
 
-pub fn window_unpartition(
-    gpu: &Gpu,
-    x: &GpuTensor,
-    b: usize,
-    h: usize,
-    w: usize,
-    ws: usize,
-    shift: usize,
-) -> Result<GpuTensor> {
-    crate::shape::window_unpartition(x.shape(), b, h, w, ws)?;
+pub fn window_unpartition(gpu: &Gpu, x: &GpuTensor, win: Windows) -> Result<GpuTensor> {
+    crate::shape::window_unpartition(x.shape(), win)?;
+    let (b, WinGrid { h, w, ws }, shift) = (win.batch, win.grid, win.shift);
     let (nwh, nww) = (h.div_ceil(ws), w.div_ceil(ws));
     let c = x.shape()[2];
     let y = gpu.empty(&[b, h, w, c])?;
     let (pi, po) = (nwh * nww * ws * ws * c, h * w * c);
-    per_batch(gpu, &WINDOW_UNPARTITION, x, &y, b, pi, po, |len, n| {
-        window_params(len, h, w, c, ws, shift, nwh, nww, n)
-    })?;
+    let dims = [h, w, c, ws, shift, nwh, nww];
+    per_batch(gpu, &WINDOW_UNPARTITION, (x, &y), (b, pi, po), dims)?;
     Ok(y)
 }
 
@@ -423,9 +354,13 @@ pub fn maxpool2x2(gpu: &Gpu, x: &GpuTensor) -> Result<GpuTensor> {
     let (b, h, w, c) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
     let y = gpu.empty(&[b, h / 2, w / 2, c])?;
     let (pi, po) = (h * w * c, (h / 2) * (w / 2) * c);
-    per_batch(gpu, &MAXPOOL2X2, x, &y, b, pi, po, |len, n| {
-        window_params(len, h, w, c, 0, 0, 0, 0, n)
-    })?;
+    per_batch(
+        gpu,
+        &MAXPOOL2X2,
+        (x, &y),
+        (b, pi, po),
+        [h, w, c, 0, 0, 0, 0],
+    )?;
     Ok(y)
 }
 

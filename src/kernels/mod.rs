@@ -313,6 +313,32 @@ pub(crate) fn bytes_of<T: bytemuck::Pod>(p: &T) -> &[u8] {
     bytemuck::bytes_of(p)
 }
 
+impl Gpu {
+    /// A parameter for `role` as [`Backend::upload_param`] stores it, the weights (linear,
+    /// conv, conv-transpose) as `weight_dtype`: a conv weight pre-packed where the conv kernel
+    /// reads it so ([`conv::stores_packed`]), anything else dense. The model's parameters and
+    /// the validation cases' weights both come through here.
+    pub fn upload_weight(
+        &self,
+        shape: &[usize],
+        data: &[f32],
+        role: ParamRole,
+        weight_dtype: DType,
+    ) -> Result<GpuTensor> {
+        match role {
+            ParamRole::ConvWeight if conv::stores_packed(shape, weight_dtype) => {
+                conv::upload_packed(self, shape, data, weight_dtype)
+            }
+            ParamRole::LinearWeight | ParamRole::ConvWeight | ParamRole::ConvTransposeWeight
+                if weight_dtype == DType::F16 =>
+            {
+                self.upload_f16(shape, data)
+            }
+            _ => self.upload_f32(shape, data),
+        }
+    }
+}
+
 impl Backend for Gpu {
     type Tensor = GpuTensor;
 
@@ -333,17 +359,7 @@ impl Backend for Gpu {
             // bf16 is a CPU mode: a device never opens in it (`Precision::check_device`).
             Precision::F32 | Precision::Bf16 => DType::F32,
         };
-        match role {
-            ParamRole::ConvWeight if conv::stores_packed(shape, weight_dtype) => {
-                conv::upload_packed(self, shape, data, weight_dtype)
-            }
-            ParamRole::LinearWeight | ParamRole::ConvWeight | ParamRole::ConvTransposeWeight
-                if weight_dtype == DType::F16 =>
-            {
-                self.upload_f16(shape, data)
-            }
-            _ => self.upload_f32(shape, data),
-        }
+        self.upload_weight(shape, data, role, weight_dtype)
     }
 
     fn download(&self, t: &GpuTensor) -> Result<Vec<f32>> {
@@ -383,7 +399,7 @@ impl Backend for Gpu {
         act: Act,
         residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        gemm::linear(self, x, w, b, act, residual)
+        gemm::linear(self, x, None, w, b, act, residual)
     }
 
     fn matmul(&self, a: &GpuTensor, b: &GpuTensor, trans_b: bool, alpha: f32) -> Result<GpuTensor> {
@@ -406,51 +422,33 @@ impl Backend for Gpu {
         elementwise::softmax(self, x)
     }
 
-    fn layer_norm(
-        &self,
-        x: &GpuTensor,
-        g: &GpuTensor,
-        b: &GpuTensor,
-        eps: f32,
-    ) -> Result<GpuTensor> {
-        norm::layer_norm(self, x, g, b, eps)
+    fn layer_norm(&self, x: &GpuTensor, ln: &Ln<'_, GpuTensor>) -> Result<GpuTensor> {
+        norm::layer_norm(self, x, ln)
     }
 
     fn layer_norm_linear(
         &self,
         x: &GpuTensor,
-        g: &GpuTensor,
-        beta: &GpuTensor,
-        eps: f32,
+        ln: &Ln<'_, GpuTensor>,
         w: &GpuTensor,
         b: Option<&GpuTensor>,
         act: Act,
         residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        gemm::layer_norm_linear(self, x, g, beta, eps, w, b, act, residual)
+        gemm::linear(self, x, Some(ln), w, b, act, residual)
     }
 
-    fn layer_norm2d(
-        &self,
-        x: &GpuTensor,
-        g: &GpuTensor,
-        b: &GpuTensor,
-        eps: f32,
-        act: Act,
-    ) -> Result<GpuTensor> {
-        norm::layer_norm2d(self, x, g, b, eps, act)
+    fn layer_norm2d(&self, x: &GpuTensor, ln: &Ln<'_, GpuTensor>, act: Act) -> Result<GpuTensor> {
+        norm::layer_norm2d(self, x, ln, act)
     }
 
     fn conv2d(
         &self,
         x: &GpuTensor,
-        w: &GpuTensor,
-        b: Option<&GpuTensor>,
-        stride: usize,
-        pad: usize,
+        c: &ConvSpec<'_, GpuTensor>,
         residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        conv::conv2d(self, x, w, b, stride, pad, residual)
+        conv::conv2d(self, x, c, residual)
     }
 
     fn conv_transpose2x2(
@@ -467,17 +465,8 @@ impl Backend for Gpu {
         resize::resize(self, x, oh, ow, mode)
     }
 
-    fn upsample_mask(
-        &self,
-        x: &GpuTensor,
-        s: usize,
-        ch: usize,
-        cw: usize,
-        oh: usize,
-        ow: usize,
-        post: MaskPost,
-    ) -> Result<GpuTensor> {
-        resize::upsample_mask(self, x, s, ch, cw, oh, ow, post)
+    fn upsample_mask(&self, x: &GpuTensor, m: &MaskUpsample) -> Result<GpuTensor> {
+        resize::upsample_mask(self, x, m)
     }
 
     fn maxpool2x2(&self, x: &GpuTensor) -> Result<GpuTensor> {
@@ -488,48 +477,34 @@ impl Backend for Gpu {
         layout::window_partition(self, x, ws, shift)
     }
 
-    fn window_unpartition(
-        &self,
-        x: &GpuTensor,
-        b: usize,
-        h: usize,
-        w: usize,
-        ws: usize,
-        shift: usize,
-    ) -> Result<GpuTensor> {
-        layout::window_unpartition(self, x, b, h, w, ws, shift)
+    fn window_unpartition(&self, x: &GpuTensor, win: Windows) -> Result<GpuTensor> {
+        layout::window_unpartition(self, x, win)
     }
 
     fn attention(
         &self,
-        q: Cols<'_, GpuTensor>,
-        k: Cols<'_, GpuTensor>,
-        v: Cols<'_, GpuTensor>,
+        qkv: Qkv<'_, GpuTensor>,
         spec: &AttnSpec<'_, GpuTensor>,
     ) -> Result<GpuTensor> {
-        attention::attention(self, q, k, v, spec)
+        attention::attention(self, qkv, spec)
     }
 
     fn window_attention(
         &self,
-        q: Cols<'_, GpuTensor>,
-        k: Cols<'_, GpuTensor>,
-        v: Cols<'_, GpuTensor>,
+        qkv: Qkv<'_, GpuTensor>,
         spec: &AttnSpec<'_, GpuTensor>,
         win: &WindowAttn<'_, GpuTensor>,
     ) -> Result<GpuTensor> {
-        attention::window_attention(self, q, k, v, spec, win)
+        attention::window_attention(self, qkv, spec, win)
     }
 
     fn select_masks(
         &self,
         masks: &GpuTensor,
         iou: &GpuTensor,
-        delta: f32,
-        thresh: f32,
-        mode: MaskSelect,
+        opts: SelectOpts,
     ) -> Result<MaskSelection<GpuTensor>> {
-        select::select_masks(self, masks, iou, delta, thresh, mode)
+        select::select_masks(self, masks, iou, opts)
     }
 
     fn mark(&self, label: &str) {

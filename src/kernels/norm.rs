@@ -1,7 +1,7 @@
 //! `shaders/norm.wgsl`: LayerNorm over the last axis, LayerNorm2d over the channels of NCHW.
 
 use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
-use crate::backend::{Act, TensorLike};
+use crate::backend::{Act, Ln, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -33,13 +33,8 @@ const LAYER_NORM_ROWS: Kernel = Kernel::new(
 );
 pub(crate) const KERNELS: [Kernel; 3] = [LAYER_NORM2D, LAYER_NORM, LAYER_NORM_ROWS];
 
-pub fn layer_norm(
-    gpu: &Gpu,
-    x: &GpuTensor,
-    g: &GpuTensor,
-    b: &GpuTensor,
-    eps: f32,
-) -> Result<GpuTensor> {
+pub fn layer_norm(gpu: &Gpu, x: &GpuTensor, ln: &Ln<'_, GpuTensor>) -> Result<GpuTensor> {
+    let Ln { g, b, eps } = *ln;
     crate::shape::layer_norm(x.shape(), g.shape(), b.shape())?;
     let c = *x.shape().last().unwrap_or(&0);
     let rows = x.numel() / c;
@@ -82,11 +77,10 @@ pub fn layer_norm(
 pub fn layer_norm2d(
     gpu: &Gpu,
     x: &GpuTensor,
-    g: &GpuTensor,
-    b: &GpuTensor,
-    eps: f32,
+    ln: &Ln<'_, GpuTensor>,
     act: Act,
 ) -> Result<GpuTensor> {
+    let Ln { g, b, eps } = *ln;
     crate::shape::layer_norm2d(x.shape(), g.shape(), b.shape())?;
     let (n, c, hw) = (x.shape()[0], x.shape()[1], x.shape()[2] * x.shape()[3]);
     let y = gpu.empty(x.shape())?;

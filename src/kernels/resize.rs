@@ -1,7 +1,7 @@
 //! `shaders/resize.wgsl`: PyTorch-semantics interpolation and the fused dloc mask upsampling.
 
 use super::{bytes_of, chunks, grid, key, params, range, Kernel};
-use crate::backend::{Interp, MaskPost, TensorLike};
+use crate::backend::{Interp, MaskPost, MaskUpsample, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -48,47 +48,50 @@ pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> R
         Interp::Bicubic => 2,
         Interp::Nearest => 3,
     };
-    let k = key(&RESIZE);
-    for (s, len) in chunks(gpu, planes, &[ih * iw, oh * ow], "resize")? {
+    let p = Params {
+        mode: code,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    per_plane(gpu, &RESIZE, (x, &y), (planes, [ih, iw, oh, ow]), p)?;
+    Ok(y)
+}
+
+/// Dispatches `kernel` over `planes` planes of x (`ih × iw`) into y (`oh × ow`), in chunks
+/// of whole planes where a binding needs that; `p` holds the kernel's other parameters.
+fn per_plane(
+    gpu: &Gpu,
+    kernel: &Kernel,
+    (x, y): (&GpuTensor, &GpuTensor),
+    (planes, [ih, iw, oh, ow]): (usize, [usize; 4]),
+    p: Params,
+) -> Result<()> {
+    let k = key(kernel);
+    let (pi, po) = (ih * iw, oh * ow);
+    for (s, len) in chunks(gpu, planes, &[pi, po], kernel.entry)? {
         let p = Params {
             planes: len as u32,
             ih: ih as u32,
             iw: iw as u32,
             oh: oh as u32,
             ow: ow as u32,
-            mode: code,
-            s: 0,
-            ch: 0,
-            cw: 0,
-            post: 0,
-            thresh: 0.0,
-            _pad: 0,
+            ..p
         };
         gpu.dispatch(
             &k,
             &[
-                range(x, s * ih * iw, len * ih * iw, true),
-                range(&y, s * oh * ow, len * oh * ow, false),
+                range(x, s * pi, len * pi, true),
+                range(y, s * po, len * po, false),
             ],
             bytes_of(&p),
-            grid(gpu, (len * oh * ow).div_ceil(256))?,
+            grid(gpu, (len * po).div_ceil(256))?,
         )?;
     }
-    Ok(y)
+    Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-pub fn upsample_mask(
-    gpu: &Gpu,
-    x: &GpuTensor,
-    s: usize,
-    ch: usize,
-    cw: usize,
-    oh: usize,
-    ow: usize,
-    post: MaskPost,
-) -> Result<GpuTensor> {
-    crate::shape::upsample_mask(x.shape(), s, ch, cw, oh, ow)?;
+pub fn upsample_mask(gpu: &Gpu, x: &GpuTensor, m: &MaskUpsample) -> Result<GpuTensor> {
+    crate::shape::upsample_mask(x.shape(), m)?;
+    let (s, (ch, cw), (oh, ow), post) = (m.square, m.crop, m.out, m.post);
     let (n, ih, iw) = (x.shape()[0], x.shape()[1], x.shape()[2]);
     let (code, t) = match post {
         MaskPost::None => (0, 0.0),
@@ -96,31 +99,14 @@ pub fn upsample_mask(
         MaskPost::Threshold(t) => (2, t),
     };
     let y = gpu.empty(&[n, oh, ow])?;
-    let k = key(&UPSAMPLE_MASK);
-    for (st, len) in chunks(gpu, n, &[ih * iw, oh * ow], "upsample_mask")? {
-        let p = Params {
-            planes: len as u32,
-            ih: ih as u32,
-            iw: iw as u32,
-            oh: oh as u32,
-            ow: ow as u32,
-            mode: 0,
-            s: s as u32,
-            ch: ch as u32,
-            cw: cw as u32,
-            post: code,
-            thresh: t,
-            _pad: 0,
-        };
-        gpu.dispatch(
-            &k,
-            &[
-                range(x, st * ih * iw, len * ih * iw, true),
-                range(&y, st * oh * ow, len * oh * ow, false),
-            ],
-            bytes_of(&p),
-            grid(gpu, (len * oh * ow).div_ceil(256))?,
-        )?;
-    }
+    let p = Params {
+        s: s as u32,
+        ch: ch as u32,
+        cw: cw as u32,
+        post: code,
+        thresh: t,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    per_plane(gpu, &UPSAMPLE_MASK, (x, &y), (n, [ih, iw, oh, ow]), p)?;
     Ok(y)
 }

@@ -2,7 +2,7 @@
 //! readback of the decision).
 
 use super::{key, params, whole, Kernel};
-use crate::backend::{MaskSelect, MaskSelection, TensorLike};
+use crate::backend::{MaskSelect, MaskSelection, SelectOpts, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -27,11 +27,14 @@ pub fn select_masks(
     gpu: &Gpu,
     masks: &GpuTensor,
     iou: &GpuTensor,
-    delta: f32,
-    thresh: f32,
-    mode: MaskSelect,
+    opts: SelectOpts,
 ) -> Result<MaskSelection<GpuTensor>> {
     crate::shape::select_masks(masks.shape(), iou.shape())?;
+    let SelectOpts {
+        delta,
+        thresh,
+        mode,
+    } = opts;
     let (n, hw) = (masks.shape()[0], masks.shape()[2]);
     let sel = gpu.empty(&[n, hw])?;
     let stab = gpu.empty(&[n])?;

@@ -5,7 +5,8 @@ use super::schema::PE_MATRIX;
 use super::weights::{HostTensor, Taker};
 use super::{up, up_host, Conv, Lin, Norm, Output, Rec};
 use crate::backend::{
-    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, ParamRole, TensorLike, Unary,
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, ParamRole, Qkv, SelectOpts,
+    TensorLike, Unary,
 };
 use crate::error::{Error, Result};
 
@@ -57,7 +58,7 @@ fn attend<B: Backend>(
         rope: None,
         mask: None,
     };
-    let o = be.attention(q, k, v, &spec)?;
+    let o = be.attention(Qkv::new(q, k, v), &spec)?;
     out.fwd(be, &o, Act::None, res)
 }
 
@@ -551,9 +552,9 @@ impl<B: Backend> Decoder<B> {
         let a = self.up_ln.ln2d(be, &a, consts::LN2D_EPS, Act::Gelu)?;
         let u = be.conv_transpose2x2(&a, &u3.w, Some(&u3.b), Some(fs0))?;
         let u = be.unary(&u, Unary::Gelu)?;
-        let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1, None)?;
+        let uhq = be.conv2d(&u, &self.mf0.spec(1, 1), None)?;
         let uhq = self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS, Act::Gelu)?;
-        let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1, None)?;
+        let uhq = be.conv2d(&uhq, &self.mf3.spec(1, 1), None)?;
         if rec.on() {
             rec.put("inter.dec.upscaled", &u);
             rec.put("inter.dec.upscaled_hq", &uhq);
@@ -587,8 +588,12 @@ impl<B: Backend> Decoder<B> {
             .bbox_head
             .fwd_then(be, &Self::token(be, &hs, bbox_tok)?, Act::Sigmoid)?;
         let bbox = be.reshape(&bbox, &[n, 4])?;
-        let (delta, thresh) = (consts::STABILITY_DELTA, consts::STABILITY_THRESH);
-        let sel = be.select_masks(&masks_sam, &iou, delta, thresh, cfg.mask_select)?;
+        let opts = SelectOpts::new(
+            consts::STABILITY_DELTA,
+            consts::STABILITY_THRESH,
+            cfg.mask_select,
+        );
+        let sel = be.select_masks(&masks_sam, &iou, opts)?;
         let m = be.binary(&be.reshape(&m_hq, &[n, hw])?, &sel.selected, BinOp::Add)?;
         // Object-score logits (the official wrapper discards them; exposed as a score).
         let obj = match &self.obj_head {
@@ -609,14 +614,21 @@ impl<B: Backend> Decoder<B> {
             let official_idx = if cfg.mask_select == MaskSelect::Official {
                 sel.index.clone()
             } else {
-                be.select_masks(&masks_sam, &iou, delta, thresh, MaskSelect::Official)?
-                    .index
+                let official = SelectOpts {
+                    mode: MaskSelect::Official,
+                    ..opts
+                };
+                be.select_masks(&masks_sam, &iou, official)?.index
             };
             let stable = be.unary(&be.affine(&official_idx, -1.0, 1.0)?, Unary::Relu)?;
             rec.put("inter.dec.is_stable", &be.reshape(&stable, &[n, 1])?);
             // The fallback candidate 1 + argmax(iou[1..4]), whatever the stability.
-            let fb =
-                be.select_masks(&masks_sam, &iou, delta, f32::INFINITY, MaskSelect::Official)?;
+            let never_stable = SelectOpts {
+                thresh: f32::INFINITY,
+                mode: MaskSelect::Official,
+                ..opts
+            };
+            let fb = be.select_masks(&masks_sam, &iou, never_stable)?;
             rec.put("inter.dec.best_multimask_index", &fb.index);
             rec.put("inter.dec.selected_index", &sel.index);
             let oh = Self::one_hot4(be, &sel.index)?;

@@ -5,7 +5,7 @@ use super::schema::{self, SingleAttn};
 use super::weights::{HostTensor, Taker};
 use super::{up, Lin, Norm, Rec, Views};
 use crate::backend::{
-    Act, AttnScale, AttnSpec, Backend, Cols, Rope, TensorLike, WinGrid, WindowAttn,
+    Act, AttnScale, AttnSpec, Backend, Qkv, Rope, TensorLike, WinGrid, WindowAttn,
 };
 use crate::error::{Error, Result};
 
@@ -203,13 +203,7 @@ impl<B: Backend> Block<B> {
             q_pool: false,
             pad: if padded { self.qkv.b.as_ref() } else { None },
         };
-        let o = be.window_attention(
-            Cols::new(&qkv, 0, c),
-            Cols::new(&qkv, c, c),
-            Cols::new(&qkv, 2 * c, c),
-            &spec,
-            &win,
-        )?;
+        let o = be.window_attention(Qkv::packed(&qkv, c), &spec, &win)?;
         let o = be.reshape(&o, &[b, l, c])?;
         // proj is per token (commutes with the window reassembly); the residual is fused.
         let z1 = self.proj.fwd(be, &o, Act::None, Some(z))?;

@@ -4,8 +4,8 @@ use super::config::{consts, Config, HieraBlockSpec};
 use super::weights::{HostTensor, Taker};
 use super::{up, up_w, Lin, Norm, Rec, Views};
 use crate::backend::{
-    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, Interp, ParamRole, TensorLike, WinGrid,
-    WindowAttn,
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, ConvSpec, Interp, ParamRole, Qkv, TensorLike,
+    WinGrid, WindowAttn, Windows,
 };
 use crate::error::{Error, Result};
 
@@ -98,7 +98,8 @@ impl<B: Backend> Trunk<B> {
         views: Views,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<B::Tensor>> {
-        let x = be.conv2d(imgs, &self.patch_w, Some(&self.patch_b), 4, 3, None)?;
+        let patch = ConvSpec::new(&self.patch_w, Some(&self.patch_b), 4, 3);
+        let x = be.conv2d(imgs, &patch, None)?;
         let x = be.permute(&x, &[0, 2, 3, 1])?;
         views.put(be, rec, |v| format!("inter.trunk{v}.patch_embed"), &x)?;
         if views.first == 0 {
@@ -177,15 +178,7 @@ impl<B: Backend> Block<B> {
             // pooled grid with half the window.
             let qkv = self.qkv_of(be, x, u.as_ref())?;
             let kv = WinGrid { h, w, ws };
-            let q = if sp.q_pool {
-                WinGrid {
-                    h: h / 2,
-                    w: w / 2,
-                    ws: ws / 2,
-                }
-            } else {
-                kv
-            };
+            let q = if sp.q_pool { kv.pooled() } else { kv };
             let win = WindowAttn {
                 batch: b,
                 q,
@@ -194,13 +187,7 @@ impl<B: Backend> Block<B> {
                 q_pool: sp.q_pool,
                 pad: if padded { self.qkv.b.as_ref() } else { None },
             };
-            be.window_attention(
-                Cols::new(&qkv, 0, d_out),
-                Cols::new(&qkv, d_out, d_out),
-                Cols::new(&qkv, 2 * d_out, d_out),
-                &spec,
-                &win,
-            )?
+            be.window_attention(Qkv::packed(&qkv, d_out), &spec, &win)?
         } else {
             // Global attention, or a q-pool block whose windows are padded (pooling then mixes
             // padded tokens): the explicit partition → attention → reassembly.
@@ -231,14 +218,22 @@ impl<B: Backend> Block<B> {
                 Cols::new(&qkv, 0, d_out)
             };
             let o = be.attention(
-                q,
-                Cols::new(&qkv, d_out, d_out),
-                Cols::new(&qkv, 2 * d_out, d_out),
+                Qkv::new(
+                    q,
+                    Cols::new(&qkv, d_out, d_out),
+                    Cols::new(&qkv, 2 * d_out, d_out),
+                ),
                 &spec,
             )?;
             if ws > 0 {
                 let ws = if sp.q_pool { ws / 2 } else { ws };
-                be.window_unpartition(&o, b, h2, w2, ws, 0)?
+                let grid = WinGrid { h: h2, w: w2, ws };
+                let win = Windows {
+                    batch: b,
+                    grid,
+                    shift: 0,
+                };
+                be.window_unpartition(&o, win)?
             } else {
                 be.reshape(&o, &[b, h2, w2, d_out])?
             }

@@ -15,7 +15,7 @@ pub mod weights;
 
 use std::path::Path;
 
-use crate::backend::{Act, Backend, ParamRole, TensorLike};
+use crate::backend::{Act, Backend, ConvSpec, Ln, ParamRole, TensorLike};
 use crate::error::{Error, Result};
 
 pub use config::{Config, FuserConfig, PaperVariant, TrunkConfig};
@@ -76,16 +76,7 @@ impl<B: Backend> Lin<B> {
         act: Act,
         residual: Option<&B::Tensor>,
     ) -> Result<B::Tensor> {
-        be.layer_norm_linear(
-            x,
-            &norm.g,
-            &norm.b,
-            eps,
-            &self.w,
-            self.b.as_ref(),
-            act,
-            residual,
-        )
+        be.layer_norm_linear(x, &norm.spec(eps), &self.w, self.b.as_ref(), act, residual)
     }
 }
 
@@ -102,12 +93,20 @@ impl<B: Backend> Norm<B> {
             b: up(be, tk.get(&format!("{p}.bias"))?)?,
         })
     }
+    /// These parameters with `eps`, as the backend's LayerNorm ops take them.
+    pub fn spec(&self, eps: f32) -> Ln<'_, B::Tensor> {
+        Ln {
+            g: &self.g,
+            b: &self.b,
+            eps,
+        }
+    }
     pub fn ln(&self, be: &B, x: &B::Tensor, eps: f32) -> Result<B::Tensor> {
-        be.layer_norm(x, &self.g, &self.b, eps)
+        be.layer_norm(x, &self.spec(eps))
     }
     /// LayerNorm2d, then `act`.
     pub fn ln2d(&self, be: &B, x: &B::Tensor, eps: f32, act: Act) -> Result<B::Tensor> {
-        be.layer_norm2d(x, &self.g, &self.b, eps, act)
+        be.layer_norm2d(x, &self.spec(eps), act)
     }
 }
 
@@ -131,6 +130,10 @@ impl<B: Backend> Conv<B> {
             w: up_w(be, tk, &format!("{p}.weight"), role)?,
             b: up(be, tk.get(&format!("{p}.bias"))?)?,
         })
+    }
+    /// This conv at `stride` with zero padding `pad` ([`Backend::conv2d`]).
+    pub fn spec(&self, stride: usize, pad: usize) -> ConvSpec<'_, B::Tensor> {
+        ConvSpec::new(&self.w, Some(&self.b), stride, pad)
     }
 }
 

@@ -36,7 +36,7 @@ impl<B: Backend> Neck<B> {
     }
 
     fn conv(be: &B, c: &Conv<B>, x: &B::Tensor) -> Result<B::Tensor> {
-        be.conv2d(x, &c.w, Some(&c.b), 1, 0, None)
+        be.conv2d(x, &c.spec(1, 0), None)
     }
 
     /// `stages` = the trunk's four NCHW stage outputs of the views `views` (stacked along the
@@ -59,8 +59,7 @@ impl<B: Backend> Neck<B> {
         let td = be.resize(&p3, 2 * p3.shape()[2], 2 * p3.shape()[3], Interp::Nearest)?;
         // p2 = lateral(level 2) + top-down, the sum in the lateral conv's epilogue (its shape
         // rule checks that the top-down grid matches).
-        let c = &self.lat[1];
-        let p2 = be.conv2d(&stages[2], &c.w, Some(&c.b), 1, 0, Some(&td))?;
+        let p2 = be.conv2d(&stages[2], &self.lat[1].spec(1, 0), Some(&td))?;
         let p1 = Self::conv(be, &self.lat[2], &stages[1])?;
         let p0 = Self::conv(be, &self.lat[3], &stages[0])?;
         views.put(be, rec, |v| format!("inter.neck{v}.level0"), &p0)?;

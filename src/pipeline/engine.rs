@@ -172,6 +172,47 @@ impl Engine<Cpu> {
     }
 }
 
+/// An engine with a model loaded on it, on the backend the caller picked: the one way every
+/// entry point (the commands, [`super::Session`]) opens the model. [`crate::with_loaded`]
+/// runs generic code on either.
+pub enum Loaded {
+    Gpu(Engine<Gpu>, Model<Gpu>),
+    Cpu(Engine<Cpu>, Model<Cpu>),
+}
+
+impl Loaded {
+    /// Opens the CPU backend (`cpu`) or the adapter `choice` selects, in `choice.precision`,
+    /// and loads the model file `model` (config: `config`, else the file's).
+    pub fn open(
+        model: &Path,
+        config: Option<Config>,
+        cpu: bool,
+        choice: &AdapterChoice,
+    ) -> Result<Loaded> {
+        Ok(if cpu {
+            let e = Engine::cpu_with(choice.precision)?;
+            let m = e.load_model(model, config)?;
+            Loaded::Cpu(e, m)
+        } else {
+            let e = Engine::gpu(choice)?;
+            let m = e.load_model(model, config)?;
+            Loaded::Gpu(e, m)
+        })
+    }
+}
+
+/// `with_loaded!(loaded, |e, m| body)`: `body` with `e` and `m` bound to the engine and the
+/// model of a [`Loaded`] (by value, or by reference for `&loaded`), whichever backend it is.
+#[macro_export]
+macro_rules! with_loaded {
+    ($loaded:expr, |$e:pat_param, $m:pat_param| $body:expr) => {
+        match $loaded {
+            $crate::pipeline::engine::Loaded::Gpu($e, $m) => $body,
+            $crate::pipeline::engine::Loaded::Cpu($e, $m) => $body,
+        }
+    };
+}
+
 impl<B: EngineBackend> Engine<B> {
     pub fn new(be: B) -> Self {
         Engine { be }

@@ -5,7 +5,7 @@
 //! [`crate::guide::region`].
 
 use super::engine::EngineBackend;
-use crate::backend::{Backend, MaskPost, TensorLike};
+use crate::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
 use crate::guide::image::Grid;
@@ -91,18 +91,12 @@ pub fn postprocess<B: EngineBackend>(
     let mut soft = Vec::with_capacity(2);
     for (v, m) in metas.iter().enumerate() {
         let (cw, ch) = m.content_crop();
+        let up_spec =
+            MaskUpsample::new(m.canvas, (ch, cw), (m.orig_h, m.orig_w), MaskPost::Sigmoid);
         let bytes = (m.orig_w as u64) * (m.orig_h as u64) * 4;
         let g = if bytes <= be.max_plane_bytes() {
             let plane = be.reshape(&be.narrow(&out.masks, 1, v, 1)?, &[1, h, w])?;
-            let up = be.upsample_mask(
-                &plane,
-                m.canvas,
-                ch,
-                cw,
-                m.orig_h,
-                m.orig_w,
-                MaskPost::Sigmoid,
-            )?;
+            let up = be.upsample_mask(&plane, &up_spec)?;
             be.download(&up)?
         } else {
             log::info!(
@@ -112,15 +106,7 @@ pub fn postprocess<B: EngineBackend>(
             );
             let cpu = Cpu::new();
             let plane = cpu.upload(&[1, h, w], &logits_all[v * h * w..(v + 1) * h * w])?;
-            let up = cpu.upsample_mask(
-                &plane,
-                m.canvas,
-                ch,
-                cw,
-                m.orig_h,
-                m.orig_w,
-                MaskPost::Sigmoid,
-            )?;
+            let up = cpu.upsample_mask(&plane, &up_spec)?;
             cpu.download(&up)?
         };
         soft.push(Grid::from_vec(m.orig_w, m.orig_h, g)?);

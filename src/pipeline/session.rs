@@ -11,7 +11,7 @@
 //! work.
 
 use super::embed::{EmbedKey, Embedding};
-use super::engine::{forward_host, Covis, CovisOpts, Engine, ModelInfo, RawOutput};
+use super::engine::{forward_host, Covis, CovisOpts, Engine, Loaded, ModelInfo, RawOutput};
 use crate::cpu::Cpu;
 use crate::decode::Decoded;
 use crate::error::{Error, Result};
@@ -54,14 +54,9 @@ impl Device {
     }
 }
 
-enum Inner {
-    Gpu(Engine<Gpu>, super::engine::Model<Gpu>),
-    Cpu(Engine<Cpu>, super::engine::Model<Cpu>),
-}
-
 /// An engine and a model loaded on it; see the module docs.
 pub struct Session {
-    inner: Inner,
+    inner: Loaded,
     lock: Mutex<()>,
 }
 
@@ -83,43 +78,28 @@ impl Session {
         // The model file is checked first: a missing file is reported as such, not as an
         // adapter problem.
         crate::fsutil::open_regular(model)?;
-        let gpu = |sel: Option<String>| {
-            let mut c = AdapterChoice::with_flags(None, sel);
-            c.precision = precision;
-            Engine::gpu(&c)
+        let mut choice = match device {
+            Device::Gpu(sel) => AdapterChoice::with_flags(None, sel.clone()),
+            _ => AdapterChoice::from_env(),
         };
-        let inner = match device {
-            Device::Cpu => {
-                let e = Engine::cpu_with(precision)?;
-                let m = e.load_model(model, config)?;
-                Inner::Cpu(e, m)
-            }
-            Device::Gpu(sel) => {
-                let e = gpu(sel.clone())?;
-                let m = e.load_model(model, config)?;
-                Inner::Gpu(e, m)
-            }
+        choice.precision = precision;
+        let cpu = match device {
+            Device::Cpu => true,
+            Device::Gpu(_) => false,
             Device::Auto => {
                 // The rule the command line's default follows too (`gpu::device::auto_pick`):
                 // a real GPU, else the CPU backend; a CPU adapter only when named.
                 // bf16 only runs on the CPU backend: auto picks it.
-                let choice = AdapterChoice {
-                    precision,
-                    ..AdapterChoice::from_env()
-                };
                 let pick = crate::gpu::device::auto_pick(&choice)?;
                 log::info!("device auto: {} ({})", pick.backend, pick.reason);
                 if pick.gpu() {
-                    let e = gpu(None)?;
-                    let m = e.load_model(model, config)?;
-                    Inner::Gpu(e, m)
-                } else {
-                    let e = Engine::cpu_with(precision)?;
-                    let m = e.load_model(model, config)?;
-                    Inner::Cpu(e, m)
+                    choice = AdapterChoice::with_flags(None, None);
+                    choice.precision = precision;
                 }
+                !pick.gpu()
             }
         };
+        let inner = Loaded::open(model, config, cpu, &choice)?;
         Ok(Session {
             inner,
             lock: Mutex::new(()),
@@ -129,33 +109,24 @@ impl Session {
     /// `"gpu"` or `"cpu"`.
     pub fn backend(&self) -> &'static str {
         match &self.inner {
-            Inner::Gpu(..) => "gpu",
-            Inner::Cpu(..) => "cpu",
+            Loaded::Gpu(..) => "gpu",
+            Loaded::Cpu(..) => "cpu",
         }
     }
 
     /// The precision the model runs in.
     pub fn precision(&self) -> Precision {
-        match &self.inner {
-            Inner::Gpu(e, _) => e.be.precision(),
-            Inner::Cpu(e, _) => e.be.precision(),
-        }
+        crate::with_loaded!(&self.inner, |e, _| e.be.precision())
     }
 
     /// The adapter's (or the CPU backend's) name.
     pub fn adapter(&self) -> String {
-        match &self.inner {
-            Inner::Gpu(e, _) => e.adapter(),
-            Inner::Cpu(e, _) => e.adapter(),
-        }
+        crate::with_loaded!(&self.inner, |e, _| e.adapter())
     }
 
     /// The model's file label, SHA-256, image size and width.
     pub fn info(&self) -> &ModelInfo {
-        match &self.inner {
-            Inner::Gpu(_, m) => &m.info,
-            Inner::Cpu(_, m) => &m.info,
-        }
+        crate::with_loaded!(&self.inner, |_, m| &m.info)
     }
 
     /// The model input size S.
@@ -170,19 +141,15 @@ impl Session {
     /// The raw model on `(B,3,S,S)` preprocessed images ([`forward_host`]).
     pub fn forward(&self, img0: &HostTensor, img1: &HostTensor) -> Result<RawOutput> {
         let _g = self.serial();
-        match &self.inner {
-            Inner::Gpu(e, m) => forward_host(&e.be, &m.net, img0, img1, None),
-            Inner::Cpu(e, m) => forward_host(&e.be, &m.net, img0, img1, None),
-        }
+        crate::with_loaded!(&self.inner, |e, m| forward_host(
+            &e.be, &m.net, img0, img1, None
+        ))
     }
 
     /// The image pipeline on two decoded RGB8 images ([`Engine::run`]).
     pub fn covis(&self, img0: &RgbImage, img1: &RgbImage, opts: &CovisOpts) -> Result<Covis> {
         let _g = self.serial();
-        match &self.inner {
-            Inner::Gpu(e, m) => e.run(m, img0, img1, opts),
-            Inner::Cpu(e, m) => e.run(m, img0, img1, opts),
-        }
+        crate::with_loaded!(&self.inner, |e, m| e.run(m, img0, img1, opts))
     }
 
     /// The image pipeline on two image files ([`Engine::run_paths`], the path of
@@ -194,10 +161,7 @@ impl Session {
         opts: &CovisOpts,
     ) -> Result<(Covis, [Decoded; 2])> {
         let _g = self.serial();
-        match &self.inner {
-            Inner::Gpu(e, m) => e.run_paths(m, path0, path1, opts),
-            Inner::Cpu(e, m) => e.run_paths(m, path0, path1, opts),
-        }
+        crate::with_loaded!(&self.inner, |e, m| e.run_paths(m, path0, path1, opts))
     }
 }
 
@@ -250,8 +214,8 @@ impl Session {
     ) -> Result<SessionEmbedding> {
         let _g = self.serial();
         let inner = match &self.inner {
-            Inner::Gpu(e, m) => EmbeddingOn::Gpu(e.embed(m, img, image_sha256, opts)?),
-            Inner::Cpu(e, m) => EmbeddingOn::Cpu(e.embed(m, img, image_sha256, opts)?),
+            Loaded::Gpu(e, m) => EmbeddingOn::Gpu(e.embed(m, img, image_sha256, opts)?),
+            Loaded::Cpu(e, m) => EmbeddingOn::Cpu(e.embed(m, img, image_sha256, opts)?),
         };
         Ok(SessionEmbedding { inner })
     }
@@ -276,8 +240,8 @@ impl Session {
     ) -> Result<Covis> {
         let _g = self.serial();
         match (&self.inner, &e0.inner, &e1.inner) {
-            (Inner::Gpu(e, m), EmbeddingOn::Gpu(a), EmbeddingOn::Gpu(b)) => e.pair(m, a, b, opts),
-            (Inner::Cpu(e, m), EmbeddingOn::Cpu(a), EmbeddingOn::Cpu(b)) => e.pair(m, a, b, opts),
+            (Loaded::Gpu(e, m), EmbeddingOn::Gpu(a), EmbeddingOn::Gpu(b)) => e.pair(m, a, b, opts),
+            (Loaded::Cpu(e, m), EmbeddingOn::Cpu(a), EmbeddingOn::Cpu(b)) => e.pair(m, a, b, opts),
             _ => Err(other_backend()),
         }
     }
@@ -287,8 +251,8 @@ impl Session {
     pub fn save_embedding(&self, emb: &SessionEmbedding, path: &Path) -> Result<()> {
         let _g = self.serial();
         match (&self.inner, &emb.inner) {
-            (Inner::Gpu(e, _), EmbeddingOn::Gpu(x)) => e.save_embedding(x, path),
-            (Inner::Cpu(e, _), EmbeddingOn::Cpu(x)) => e.save_embedding(x, path),
+            (Loaded::Gpu(e, _), EmbeddingOn::Gpu(x)) => e.save_embedding(x, path),
+            (Loaded::Cpu(e, _), EmbeddingOn::Cpu(x)) => e.save_embedding(x, path),
             _ => Err(other_backend()),
         }
     }
@@ -322,12 +286,12 @@ impl Session {
             Ok(())
         }
         let inner = match &self.inner {
-            Inner::Gpu(e, m) => {
+            Loaded::Gpu(e, m) => {
                 let x = e.load_embedding(m, path, None)?;
                 check(e, m, &x, path)?;
                 EmbeddingOn::Gpu(x)
             }
-            Inner::Cpu(e, m) => {
+            Loaded::Cpu(e, m) => {
                 let x = e.load_embedding(m, path, None)?;
                 check(e, m, &x, path)?;
                 EmbeddingOn::Cpu(x)

@@ -1,6 +1,6 @@
 //! `samatcher bench --kernels`: a case's median GPU time and the work its dispatches recorded.
 
-use super::runner::{upload_input, with_forced};
+use super::runner::{upload_inputs, with_forced};
 use super::{make_inputs, unsupported_reason, Case};
 use crate::error::Result;
 use crate::gpu::Gpu;
@@ -47,13 +47,7 @@ fn bench_inner(
     peak: Option<&crate::gpu::roofline::Peak>,
 ) -> Result<BenchRow> {
     let data = make_inputs(&c.inputs, 1);
-    let gi: Vec<_> = c
-        .inputs
-        .iter()
-        .zip(&data)
-        .enumerate()
-        .map(|(j, (i, d))| upload_input(gpu, c, j, &i.shape, d))
-        .collect::<Result<_>>()?;
+    let gi = upload_inputs(gpu, c, &data)?;
     let _ = gpu.take_work();
     drop(c.op.apply(gpu, &gi)?);
     gpu.wait()?;

@@ -18,7 +18,7 @@ pub use bench::*;
 pub use op::*;
 pub use random::*;
 pub use runner::*;
-pub use table::{attn_case, long_stream_cases, win_case};
+pub use table::{attn_case, long_stream_cases, WinCase};
 pub use variants::*;
 
 /// How to draw an input.

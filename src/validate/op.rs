@@ -48,26 +48,13 @@ pub enum Op {
         ow: usize,
         mode: Interp,
     },
-    UpsampleMask {
-        s: usize,
-        ch: usize,
-        cw: usize,
-        oh: usize,
-        ow: usize,
-        post: MaskPost,
-    },
+    UpsampleMask(MaskUpsample),
     MaxPool2x2,
     WindowPartition {
         ws: usize,
         shift: usize,
     },
-    WindowUnpartition {
-        b: usize,
-        h: usize,
-        w: usize,
-        ws: usize,
-        shift: usize,
-    },
+    WindowUnpartition(Windows),
     Permute(Vec<usize>),
     Narrow {
         axis: usize,
@@ -90,22 +77,7 @@ pub enum Op {
         mask: bool,
         scale: f32,
     },
-    /// Windowed attention on un-partitioned grids (`Backend::window_attention`). Inputs:
-    /// qkv packed `(B, kv.h, kv.w, 3·h·d)` (with `q_pool`, q is its 2×2 max-pool on the grid
-    /// `q`) [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d)].
-    WindowAttention {
-        heads: usize,
-        dh: usize,
-        cosine: bool,
-        rope: Option<Rope>,
-        mask: bool,
-        batch: usize,
-        q: WinGrid,
-        kv: WinGrid,
-        shift: usize,
-        pad: bool,
-        q_pool: bool,
-    },
+    WindowAttention(WinAttnOp),
     /// Inputs: q `(G, Nq, h·d)`, kv packed `(G, Nk, 2·h·d)`; `rope`: 1-D RoPE (base 10000) at
     /// the query and key indices.
     CrossAttention {
@@ -114,6 +86,33 @@ pub enum Op {
         rope: bool,
     },
     Select(MaskSelect),
+}
+
+/// Windowed attention on un-partitioned grids (`Backend::window_attention`). Inputs: qkv
+/// packed `(B, kv.h, kv.w, 3·h·d)` (with `q_pool`, q is its 2×2 max-pool on the grid `q`)
+/// [, logit_scale (h)] [, mask (nW, Nq, Nk)] [, pad row (3·h·d)].
+#[derive(Clone, Debug)]
+pub struct WinAttnOp {
+    pub heads: usize,
+    pub dh: usize,
+    pub cosine: bool,
+    pub rope: Option<Rope>,
+    pub mask: bool,
+    pub batch: usize,
+    pub q: WinGrid,
+    pub kv: WinGrid,
+    pub shift: usize,
+    pub pad: bool,
+    pub q_pool: bool,
+}
+
+/// LayerNorm parameters from inputs `i` (γ) and `i + 1` (β).
+fn ln<T>(x: &[T], i: usize, eps: f32) -> Ln<'_, T> {
+    Ln {
+        g: &x[i],
+        b: &x[i + 1],
+        eps,
+    }
 }
 
 /// The optional bias and residual inputs that follow inputs 0 and 1.
@@ -247,14 +246,12 @@ impl Op {
                 };
                 format!("{m} {}→{oh}x{ow}", sh(0))
             }
-            Op::UpsampleMask {
-                s,
-                ch,
-                cw,
-                oh,
-                ow,
+            Op::UpsampleMask(MaskUpsample {
+                square: s,
+                crop: (ch, cw),
+                out: (oh, ow),
                 post,
-            } => format!(
+            }) => format!(
                 "upsample_mask {} →{s} crop {ch}x{cw} →{oh}x{ow} {}",
                 sh(0),
                 match post {
@@ -267,9 +264,11 @@ impl Op {
             Op::WindowPartition { ws, shift } => {
                 format!("window_partition {} ws{ws}{}", sh(0), shift_name(*shift))
             }
-            Op::WindowUnpartition {
-                h, w, ws, shift, ..
-            } => format!(
+            Op::WindowUnpartition(Windows {
+                grid: WinGrid { h, w, ws },
+                shift,
+                ..
+            }) => format!(
                 "window_unpartition {} → {h}x{w} ws{ws}{}",
                 sh(0),
                 shift_name(*shift)
@@ -301,29 +300,20 @@ impl Op {
                     if *mask { " mask" } else { "" }
                 )
             }
-            Op::WindowAttention {
-                heads,
-                dh,
-                cosine,
-                rope,
-                mask,
-                batch,
-                kv,
-                shift,
-                pad,
-                q_pool,
-                ..
-            } => format!(
-                "windows B{batch} {}x{} ws{}{}{} h{heads} d{dh}{}{}{}{}",
-                kv.h,
-                kv.w,
-                kv.ws,
-                shift_name(*shift),
-                if *q_pool { " q-pool" } else { "" },
-                if *cosine { " cos" } else { " dot" },
-                if rope.is_some() { " rope" } else { "" },
-                if *mask { " mask" } else { "" },
-                if *pad { " pad-row" } else { "" },
+            Op::WindowAttention(a) => format!(
+                "windows B{} {}x{} ws{}{}{} h{} d{}{}{}{}{}",
+                a.batch,
+                a.kv.h,
+                a.kv.w,
+                a.kv.ws,
+                shift_name(a.shift),
+                if a.q_pool { " q-pool" } else { "" },
+                a.heads,
+                a.dh,
+                if a.cosine { " cos" } else { " dot" },
+                if a.rope.is_some() { " rope" } else { "" },
+                if a.mask { " mask" } else { "" },
+                if a.pad { " pad-row" } else { "" },
             ),
             Op::CrossAttention { heads, dh, rope } => {
                 let (q, kv) = (&inputs[0].shape, &inputs[1].shape);
@@ -362,15 +352,15 @@ impl Op {
                 residual,
             } => {
                 let (b, r) = bias_residual(x, *bias, *residual);
-                let n = x.len();
-                vec![be.layer_norm_linear(&x[0], &x[n - 2], &x[n - 1], *eps, &x[1], b, *act, r)?]
+                let ln = ln(x, x.len() - 2, *eps);
+                vec![be.layer_norm_linear(&x[0], &ln, &x[1], b, *act, r)?]
             }
             Op::Unary(u) => vec![be.unary(&x[0], *u)?],
             Op::Binary(o) => vec![be.binary(&x[0], &x[1], *o)?],
             Op::Affine(s, b) => vec![be.affine(&x[0], *s, *b)?],
             Op::Softmax => vec![be.softmax(&x[0])?],
-            Op::LayerNorm(eps) => vec![be.layer_norm(&x[0], &x[1], &x[2], *eps)?],
-            Op::LayerNorm2d(eps, act) => vec![be.layer_norm2d(&x[0], &x[1], &x[2], *eps, *act)?],
+            Op::LayerNorm(eps) => vec![be.layer_norm(&x[0], &ln(x, 1, *eps))?],
+            Op::LayerNorm2d(eps, act) => vec![be.layer_norm2d(&x[0], &ln(x, 1, *eps), *act)?],
             Op::Conv2d {
                 stride,
                 pad,
@@ -378,26 +368,17 @@ impl Op {
                 residual,
             } => {
                 let (b, r) = bias_residual(x, *bias, *residual);
-                vec![be.conv2d(&x[0], &x[1], b, *stride, *pad, r)?]
+                vec![be.conv2d(&x[0], &ConvSpec::new(&x[1], b, *stride, *pad), r)?]
             }
             Op::ConvT2x2 { bias, residual } => {
                 let (b, r) = bias_residual(x, *bias, *residual);
                 vec![be.conv_transpose2x2(&x[0], &x[1], b, r)?]
             }
             Op::Resize { oh, ow, mode } => vec![be.resize(&x[0], *oh, *ow, *mode)?],
-            Op::UpsampleMask {
-                s,
-                ch,
-                cw,
-                oh,
-                ow,
-                post,
-            } => vec![be.upsample_mask(&x[0], *s, *ch, *cw, *oh, *ow, *post)?],
+            Op::UpsampleMask(m) => vec![be.upsample_mask(&x[0], m)?],
             Op::MaxPool2x2 => vec![be.maxpool2x2(&x[0])?],
             Op::WindowPartition { ws, shift } => vec![be.window_partition(&x[0], *ws, *shift)?],
-            Op::WindowUnpartition { b, h, w, ws, shift } => {
-                vec![be.window_unpartition(&x[0], *b, *h, *w, *ws, *shift)?]
-            }
+            Op::WindowUnpartition(win) => vec![be.window_unpartition(&x[0], *win)?],
             Op::Permute(p) => vec![be.permute(&x[0], p)?],
             Op::Narrow { axis, start, len } => vec![be.narrow(&x[0], *axis, *start, *len)?],
             Op::Concat { axis } => {
@@ -429,26 +410,17 @@ impl Op {
                     rope: rope.clone(),
                     mask: if *mask { Some(&x[mask_idx]) } else { None },
                 };
-                vec![be.attention(
-                    Cols::new(&x[0], 0, w),
-                    Cols::new(&x[0], w, w),
-                    Cols::new(&x[0], 2 * w, w),
-                    &spec,
-                )?]
+                vec![be.attention(Qkv::packed(&x[0], w), &spec)?]
             }
-            Op::WindowAttention {
-                heads,
-                dh,
-                cosine,
-                rope,
-                mask,
-                batch,
-                q,
-                kv,
-                shift,
-                pad,
-                q_pool,
-            } => {
+            Op::WindowAttention(a) => {
+                let WinAttnOp {
+                    heads,
+                    dh,
+                    cosine,
+                    mask,
+                    pad,
+                    ..
+                } = a;
                 let w = heads * dh;
                 let mut i = 1;
                 let mut next = |on: bool| {
@@ -464,24 +436,18 @@ impl Op {
                         Some(l) => AttnScale::Cosine { logit_scale: &x[l] },
                         None => AttnScale::Dot(1.0 / (*dh as f32).sqrt()),
                     },
-                    rope: rope.clone(),
+                    rope: a.rope.clone(),
                     mask: mask_idx.map(|m| &x[m]),
                 };
                 let win = WindowAttn {
-                    batch: *batch,
-                    q: *q,
-                    kv: *kv,
-                    shift: *shift,
-                    q_pool: *q_pool,
+                    batch: a.batch,
+                    q: a.q,
+                    kv: a.kv,
+                    shift: a.shift,
+                    q_pool: a.q_pool,
                     pad: pad_idx.map(|p| &x[p]),
                 };
-                vec![be.window_attention(
-                    Cols::new(&x[0], 0, w),
-                    Cols::new(&x[0], w, w),
-                    Cols::new(&x[0], 2 * w, w),
-                    &spec,
-                    &win,
-                )?]
+                vec![be.window_attention(Qkv::packed(&x[0], w), &spec, &win)?]
             }
             Op::CrossAttention { heads, dh, rope } => {
                 let w = heads * dh;
@@ -493,14 +459,17 @@ impl Op {
                     mask: None,
                 };
                 vec![be.attention(
-                    Cols::new(&x[0], 0, w),
-                    Cols::new(&x[1], 0, w),
-                    Cols::new(&x[1], w, w),
+                    Qkv::new(
+                        Cols::new(&x[0], 0, w),
+                        Cols::new(&x[1], 0, w),
+                        Cols::new(&x[1], w, w),
+                    ),
                     &spec,
                 )?]
             }
             Op::Select(mode) => {
-                let s = be.select_masks(&x[0], &x[1], 0.05, 0.98, *mode)?;
+                let opts = SelectOpts::new(0.05, 0.98, *mode);
+                let s = be.select_masks(&x[0], &x[1], opts)?;
                 vec![s.selected, s.stability, s.index]
             }
         })
@@ -542,25 +511,27 @@ impl Op {
     pub fn resize(oh: usize, ow: usize, mode: Interp) -> Op {
         Op::Resize { oh, ow, mode }
     }
+    /// [`MaskUpsample`] from the square size, the crop and the output size.
     pub fn upsample_mask(
-        s: usize,
-        ch: usize,
-        cw: usize,
-        oh: usize,
-        ow: usize,
+        square: usize,
+        crop: (usize, usize),
+        out: (usize, usize),
         post: MaskPost,
     ) -> Op {
-        Op::UpsampleMask {
-            s,
-            ch,
-            cw,
-            oh,
-            ow,
+        Op::UpsampleMask(MaskUpsample {
+            square,
+            crop,
+            out,
             post,
-        }
+        })
     }
-    pub fn window_unpartition(b: usize, h: usize, w: usize, ws: usize, shift: usize) -> Op {
-        Op::WindowUnpartition { b, h, w, ws, shift }
+    /// [`Windows`] of `batch` grids `(h, w, ws)`, rolled by `shift`.
+    pub fn window_unpartition(batch: usize, (h, w, ws): (usize, usize, usize), shift: usize) -> Op {
+        Op::WindowUnpartition(Windows {
+            batch,
+            grid: WinGrid { h, w, ws },
+            shift,
+        })
     }
     pub fn narrow(axis: usize, start: usize, len: usize) -> Op {
         Op::Narrow { axis, start, len }
@@ -620,7 +591,7 @@ pub(super) fn gemm_dims(op: &Op, inputs: &[Input]) -> Option<(usize, usize, usiz
 pub fn attn_head_dim(op: &Op) -> Option<usize> {
     match op {
         Op::Attention { dh, .. }
-        | Op::WindowAttention { dh, .. }
+        | Op::WindowAttention(WinAttnOp { dh, .. })
         | Op::CrossAttention { dh, .. } => Some(*dh),
         _ => None,
     }

@@ -210,7 +210,7 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     let s = r.gen_range(8..80);
     let (ch, cw) = (r.gen_range(1..=s), r.gen_range(1..=s));
     v.push(case(
-        Op::upsample_mask(s, ch, cw, oh, ow, MaskPost::Sigmoid),
+        Op::upsample_mask(s, (ch, cw), (oh, ow), MaskPost::Sigmoid),
         vec![inp_d(&[nb, h, w], Dist::Uniform(-5.0, 5.0))],
     ));
     let ws = r.gen_range(1..9);
@@ -227,7 +227,7 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     ));
     let nw = nb * gh.div_ceil(ws) * gw.div_ceil(ws);
     v.push(case(
-        Op::window_unpartition(nb, gh, gw, ws, 0),
+        Op::window_unpartition(nb, (gh, gw, ws), 0),
         uniform(&[&[nw, ws * ws, cc]]),
     ));
     let ph = 2 * r.gen_range(1..12) + r.gen_range(0..2);
@@ -279,33 +279,24 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     if r.gen_bool(0.3) {
         let ws = 2 * r.gen_range(1..5);
         let (h, w) = (ws * r.gen_range(1..5), ws * r.gen_range(1..5));
-        v.push(win_case(
-            wb,
-            (h, w, ws),
-            0,
-            wheads,
-            wdh,
-            style,
-            r.gen_bool(0.5),
-            false,
-            true,
-            1e-5,
-        ));
+        v.push(
+            WinCase::new(wb, (h, w, ws), wheads, wdh)
+                .fuser(style)
+                .mask(r.gen_bool(0.5))
+                .q_pool(true)
+                .case(),
+        );
     } else {
         let ws = r.gen_range(1..9);
         let (h, w) = (r.gen_range(1..30), r.gen_range(1..30));
-        v.push(win_case(
-            wb,
-            (h, w, ws),
-            r.gen_range(0..ws),
-            wheads,
-            wdh,
-            style,
-            r.gen_bool(0.5),
-            r.gen_bool(0.5),
-            false,
-            1e-5,
-        ));
+        v.push(
+            WinCase::new(wb, (h, w, ws), wheads, wdh)
+                .shift(r.gen_range(0..ws))
+                .fuser(style)
+                .mask(r.gen_bool(0.5))
+                .pad(r.gen_bool(0.5))
+                .case(),
+        );
     }
     let nq = r.gen_range(1..80);
     let nk = r.gen_range(1..600);

@@ -20,33 +20,21 @@ pub(super) fn weight_dtype(c: &Case) -> crate::gpu::DType {
     }
 }
 
-/// Uploads input `j` of `c` as the op under test reads it: a conv2d weight packed on the host
-/// where the model's [`crate::backend::Backend::upload_param`] stores it so
-/// ([`crate::kernels::conv::stores_packed`]; unless `dense_weight`), a linear or conv weight as
-/// f16 for `f16_weight`, anything else dense f32.
-pub(super) fn upload_input(
-    gpu: &Gpu,
-    c: &Case,
-    j: usize,
-    shape: &[usize],
-    d: &[f32],
-) -> Result<GpuTensor> {
-    let dtype = if j == 1 {
-        weight_dtype(c)
-    } else {
-        crate::gpu::DType::F32
+/// Uploads the inputs of `c` (host `data`) as the op under test reads them: input 1 (the
+/// weight of a weight op) as the model's parameters are stored ([`Gpu::upload_weight`]: a
+/// conv2d weight pre-packed unless `dense_weight`, f16 for `f16_weight`), the others dense
+/// f32.
+pub(super) fn upload_inputs(gpu: &Gpu, c: &Case, data: &[Vec<f32>]) -> Result<Vec<GpuTensor>> {
+    let role = match c.op {
+        Op::Conv2d { .. } if !c.dense_weight => ParamRole::ConvWeight,
+        _ => ParamRole::LinearWeight,
     };
-    if j == 1
-        && !c.dense_weight
-        && matches!(c.op, Op::Conv2d { .. })
-        && crate::kernels::conv::stores_packed(shape, dtype)
-    {
-        return crate::kernels::conv::upload_packed(gpu, shape, d, dtype);
-    }
-    match dtype {
-        crate::gpu::DType::F16 => gpu.upload_f16(shape, d),
-        crate::gpu::DType::F32 => gpu.upload(shape, d),
-    }
+    (c.inputs.iter().zip(data).enumerate())
+        .map(|(j, (i, d))| match j {
+            1 => gpu.upload_weight(&i.shape, d, role, weight_dtype(c)),
+            _ => gpu.upload(&i.shape, d),
+        })
+        .collect()
 }
 
 /// Host data for the inputs of a case.
@@ -238,13 +226,7 @@ pub async fn run_case_async(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcom
     };
     let run = async || -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>, f64, bool)> {
         let cv = cpu_ref(&data)?;
-        let gi: Vec<_> = c
-            .inputs
-            .iter()
-            .zip(&data)
-            .enumerate()
-            .map(|(j, (i, d))| upload_input(gpu, c, j, &i.shape, d))
-            .collect::<Result<_>>()?;
+        let gi = upload_inputs(gpu, c, &data)?;
         gpu.poison_free_buffers(f32::NAN)?;
         gpu.wait_async().await?;
         let (go, t0, coop) = with_forced(gpu, c, || {
@@ -300,7 +282,8 @@ pub async fn run_case_async(gpu: &Gpu, cpu: &Cpu, c: &Case, seed: u64) -> Outcom
                 tol = tol.max(1e-4);
                 let n = c.inputs.len();
                 let up = |j: usize| cpu.upload(&c.inputs[j].shape, &data[j]);
-                let u = cpu.layer_norm(&up(0)?, &up(n - 2)?, &up(n - 1)?, eps)?;
+                let (g, b) = (up(n - 2)?, up(n - 1)?);
+                let u = cpu.layer_norm(&up(0)?, &Ln { g: &g, b: &b, eps })?;
                 d16[0] = cpu.download(&u)?;
                 round(&mut d16[0]);
                 round(&mut d16[1]);

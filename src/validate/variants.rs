@@ -2,7 +2,7 @@
 //! uploaded dense; with the f16 kernels' error bounds.
 
 use super::runner::weight_dtype;
-use super::{attn_head_dim, gemm_dims, Case, Family, Op};
+use super::{attn_head_dim, gemm_dims, Case, Family, Op, WinAttnOp};
 use crate::backend::Act;
 use crate::gpu::device::{AttnChoice, GemmChoice};
 
@@ -34,7 +34,9 @@ pub const F16W_F32_TOL: f64 = 1.0 / 1024.0;
 pub fn attn_coop_tol(op: &Op) -> f64 {
     let u = 1.0 / 2048.0;
     let (cosine, dh) = match op {
-        Op::Attention { cosine, dh, .. } | Op::WindowAttention { cosine, dh, .. } => (*cosine, *dh),
+        Op::Attention { cosine, dh, .. } | Op::WindowAttention(WinAttnOp { cosine, dh, .. }) => {
+            (*cosine, *dh)
+        }
         Op::CrossAttention { dh, .. } => (false, *dh),
         _ => return 0.0,
     };

@@ -9,8 +9,8 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::{
-    prefetch_row, steps, store_tile, transpose16, with_buf, Elem, Epilogue, Mat, PackedB, Ptrs,
-    Tile, MR, NR,
+    prefetch_row, steps, store_tile, transpose16, with_buf, ABlock, Elem, Epilogue, Mat, PackedB,
+    Panels, Ptrs, Tile, MR, NR,
 };
 use crate::error::{Error, Result};
 
@@ -41,26 +41,11 @@ impl Elem for Bf16x2 {
     fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
         APACK_BF16.with(|b| with_buf(b, need, f))
     }
-    unsafe fn pack_a(
-        a: Mat<'_, f32>,
-        i0: usize,
-        mc: usize,
-        p0: usize,
-        kv: usize,
-        steps: usize,
-        buf: &mut [Self],
-    ) {
-        pack_a_bf16(a, i0, mc, p0, kv, steps, buf)
+    unsafe fn pack_a(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Self]) {
+        pack_a_bf16(a, blk, buf)
     }
-    unsafe fn kernel(
-        steps: usize,
-        a: *const Self,
-        b: *const Self,
-        tile: Tile,
-        ptrs: Ptrs,
-        epi: &Epilogue<'_>,
-    ) {
-        kernel_bf16(steps, a, b, tile, ptrs, epi)
+    unsafe fn kernel(p: Panels<Self>, tile: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+        kernel_bf16(p, tile, ptrs, epi)
     }
 }
 
@@ -136,17 +121,15 @@ impl PackedB<Bf16x2> {
 ///
 /// # Safety
 /// `a` covers rows `i0..i0+mc` and values `p0..p0+kv`; `kv ≤ 2·steps`; the CPU has AVX512_BF16.
-#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn pack_a_bf16(
-    a: Mat<'_, f32>,
-    i0: usize,
-    mc: usize,
-    p0: usize,
-    kv: usize,
-    steps: usize,
-    buf: &mut [Bf16x2],
-) {
+unsafe fn pack_a_bf16(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Bf16x2]) {
+    let ABlock {
+        i0,
+        mc,
+        p0,
+        kv,
+        steps,
+    } = blk;
     let lanes = |n: usize| -> __mmask16 {
         if n >= 16 {
             0xFFFF
@@ -201,17 +184,11 @@ unsafe fn pack_a_bf16(
 /// The 14×32 bf16 micro-kernel (`vdpbf16ps` over [`Bf16x2`] pairs) plus the epilogue of `t`.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn kernel_bf16(
-    kc: usize,
-    a: *const Bf16x2,
-    b: *const Bf16x2,
-    t: Tile,
-    ptrs: Ptrs,
-    epi: &Epilogue<'_>,
-) {
+unsafe fn kernel_bf16(p: Panels<Bf16x2>, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+    let kc = p.steps;
     let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-    let mut ap = a as *const i32;
-    let mut bp = b as *const __m512bh;
+    let mut ap = p.a as *const i32;
+    let mut bp = p.b as *const __m512bh;
     macro_rules! rows {
         ($b0:ident, $b1:ident; $($r:literal)*) => {$(
             let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ap.add($r)));

@@ -58,34 +58,37 @@ pub(crate) trait Elem: Copy + Default + Send + Sync + 'static {
     const PER: usize;
     /// Runs `f` on this thread's reused A-packing buffer, at least `need` elements long.
     fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
-    /// Packs rows `i0..i0+mc`, `k` values `p0..p0+kv` of `a` into 14-row micro-panels of
-    /// `steps` elements (`buf[ir·steps·14 + s·14 + i]`), zero past `mc` rows and past `kv`.
+    /// Packs `blk` of `a` into 14-row micro-panels of `blk.steps` elements
+    /// (`buf[ir·steps·14 + s·14 + i]`), zero past `mc` rows and past `kv` values.
     ///
     /// # Safety
     /// `a` covers those rows and values; the CPU runs this element's GEMM.
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn pack_a(
-        a: Mat<'_, f32>,
-        i0: usize,
-        mc: usize,
-        p0: usize,
-        kv: usize,
-        steps: usize,
-        buf: &mut [Self],
-    );
-    /// The 14×32 micro-kernel over `steps` elements, then the epilogue of `tile`.
+    unsafe fn pack_a(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Self]);
+    /// The 14×32 micro-kernel over the panels `p`, then the epilogue of `tile`.
     ///
     /// # Safety
-    /// `a` holds `steps·14` elements, `b` `steps·32`; `tile` lies inside C (and the bias and
-    /// residual) as [`sgemm`] checked; the CPU runs this element's GEMM.
-    unsafe fn kernel(
-        steps: usize,
-        a: *const Self,
-        b: *const Self,
-        tile: Tile,
-        ptrs: Ptrs,
-        epi: &Epilogue<'_>,
-    );
+    /// `p.a` holds `p.steps·14` elements, `p.b` `p.steps·32`; `tile` lies inside C (and the
+    /// bias and residual) as [`sgemm`] checked; the CPU runs this element's GEMM.
+    unsafe fn kernel(p: Panels<Self>, tile: Tile, ptrs: Ptrs, epi: &Epilogue<'_>);
+}
+
+/// The block of A one packing pass reads: rows `i0..i0+mc`, `k` values `p0..p0+kv`, packed
+/// as `steps` elements per row (`kv ≤ steps·PER`).
+#[derive(Clone, Copy)]
+pub(crate) struct ABlock {
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kv: usize,
+    steps: usize,
+}
+
+/// A packed A micro-panel (14 rows) and B micro-panel (32 columns) of `steps` elements.
+#[derive(Clone, Copy)]
+pub(crate) struct Panels<T> {
+    a: *const T,
+    b: *const T,
+    steps: usize,
 }
 
 thread_local! {
@@ -109,26 +112,11 @@ impl Elem for f32 {
     fn with_apack<R>(need: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
         APACK.with(|b| with_buf(b, need, f))
     }
-    unsafe fn pack_a(
-        a: Mat<'_, f32>,
-        i0: usize,
-        mc: usize,
-        p0: usize,
-        kv: usize,
-        _steps: usize,
-        buf: &mut [Self],
-    ) {
-        pack_a(a, i0, mc, p0, kv, buf)
+    unsafe fn pack_a(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Self]) {
+        pack_a(a, blk, buf)
     }
-    unsafe fn kernel(
-        steps: usize,
-        a: *const Self,
-        b: *const Self,
-        tile: Tile,
-        ptrs: Ptrs,
-        epi: &Epilogue<'_>,
-    ) {
-        kernel(steps, a, b, tile, ptrs, epi)
+    unsafe fn kernel(p: Panels<Self>, tile: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+        kernel(p, tile, ptrs, epi)
     }
 }
 
@@ -443,13 +431,16 @@ pub(crate) fn sgemm<T: Elem>(
     Ok(())
 }
 
-/// Packs rows `i0..i0+mc`, columns `p0..p0+kc` of `a` into 14-row micro-panels
+/// Packs `blk` of `a` (f32: `kc = kv = steps` columns) into 14-row micro-panels
 /// (`buf[ir·kc·14 + p·14 + i]`), zero rows past `mc`.
 ///
 /// # Safety
 /// `a` covers rows `i0..i0+mc` and columns `p0..p0+kc`.
 #[target_feature(enable = "avx512f")]
-unsafe fn pack_a(a: Mat<'_, f32>, i0: usize, mc: usize, p0: usize, kc: usize, buf: &mut [f32]) {
+unsafe fn pack_a(a: Mat<'_, f32>, blk: ABlock, buf: &mut [f32]) {
+    let ABlock {
+        i0, mc, p0, kv: kc, ..
+    } = blk;
     let src = a.data.as_ptr();
     for ir in 0..mc.div_ceil(MR) {
         let dst = &mut buf[ir * kc * MR..(ir + 1) * kc * MR];
@@ -584,15 +575,14 @@ unsafe fn block<T: Elem>(
     for pass in 0..kpasses {
         let p0 = pass * KC * T::PER;
         let kv = (pass_steps(pass) * T::PER).min(k - p0.min(k));
-        T::pack_a(
-            a,
+        let blk = ABlock {
             i0,
             mc,
             p0,
             kv,
-            pass_steps(pass),
-            &mut buf[pass * MC * KC..],
-        );
+            steps: pass_steps(pass),
+        };
+        T::pack_a(a, blk, &mut buf[pass * MC * KC..]);
     }
     let mut jc = j0;
     while jc < j1 {
@@ -618,7 +608,12 @@ unsafe fn block<T: Elem>(
                         first,
                         last,
                     };
-                    T::kernel(kc, ap, bp, tile, ptrs, epi);
+                    let p = Panels {
+                        a: ap,
+                        b: bp,
+                        steps: kc,
+                    };
+                    T::kernel(p, tile, ptrs, epi);
                     ir += MR;
                 }
                 j += NR;
@@ -693,10 +688,11 @@ unsafe fn prefetch_row(t: Tile, ptrs: Ptrs, r: usize) {
 /// The 14×32 f32 micro-kernel plus the epilogue of `t`.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+unsafe fn kernel(p: Panels<f32>, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+    let kc = p.steps;
     let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-    let mut ap = a;
-    let mut bp = b;
+    let mut ap = p.a;
+    let mut bp = p.b;
     macro_rules! rows {
         ($b0:ident, $b1:ident; $($r:literal)*) => {$(
             let av = _mm512_set1_ps(*ap.add($r));

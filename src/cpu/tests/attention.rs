@@ -17,7 +17,7 @@ fn attention_dot_mask_and_rope() {
         rope: None,
         mask: None,
     };
-    let y = cpu.attention(c(&x), c(&x), c(&x), &spec).unwrap();
+    let y = cpu.attention(Qkv::new(c(&x), c(&x), c(&x)), &spec).unwrap();
     // token 0: logits [2, 0] → p = [e²/(e²+1), 1/(e²+1)], out = p (since v = I).
     let p = (2f64).exp() / ((2f64).exp() + 1.0);
     close(
@@ -31,7 +31,9 @@ fn attention_dot_mask_and_rope() {
         mask: Some(&m),
         ..spec.clone()
     };
-    let y = cpu.attention(c(&x), c(&x), c(&x), &spec_m).unwrap();
+    let y = cpu
+        .attention(Qkv::new(c(&x), c(&x), c(&x)), &spec_m)
+        .unwrap();
     close(y.data(), &[1.0, 0.0, 0.0, 1.0], 1e-6);
     // RoPE with base 1: f_0 = 1, θ = p. q (p=0) = (1,0) is unrotated; k rows (1,0) at p=0, 1
     // become (1,0) and (cos 1, sin 1) → logits [1, cos 1] (scale 1).
@@ -49,7 +51,9 @@ fn attention_dot_mask_and_rope() {
         rope: Some(rope.clone()),
         mask: None,
     };
-    let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r).unwrap();
+    let y = cpu
+        .attention(Qkv::new(c(&ones), c(&ones), c(&vv)), &spec_r)
+        .unwrap();
     let (l0, l1) = (1f64, (1f64).cos());
     let p0 = l0.exp() / (l0.exp() + l1.exp());
     close(&y.data()[..2], &[p0 as f32, (1.0 - p0) as f32], 1e-6);
@@ -62,7 +66,9 @@ fn attention_dot_mask_and_rope() {
         rope: Some(rope2),
         ..spec_r.clone()
     };
-    let y = cpu.attention(c(&ones), c(&ones), c(&vv), &spec_r2).unwrap();
+    let y = cpu
+        .attention(Qkv::new(c(&ones), c(&ones), c(&vv)), &spec_r2)
+        .unwrap();
     let l1 = (1.5f64).cos();
     let p0 = l0.exp() / (l0.exp() + l1.exp());
     close(&y.data()[..2], &[p0 as f32, (1.0 - p0) as f32], 1e-6);
@@ -90,9 +96,11 @@ fn attention_cosine_and_heads_against_naive() {
     };
     let y = cpu
         .attention(
-            Cols::new(&q, 3, w),
-            Cols::new(&kvt, 0, w),
-            Cols::new(&kvt, w, w),
+            Qkv::new(
+                Cols::new(&q, 3, w),
+                Cols::new(&kvt, 0, w),
+                Cols::new(&kvt, w, w),
+            ),
             &spec,
         )
         .unwrap();
@@ -131,9 +139,11 @@ fn attention_cosine_and_heads_against_naive() {
         }
     }
     is_shape_err(cpu.attention(
-        Cols::new(&q, 3, w),
-        Cols::new(&kvt, 0, w),
-        Cols::new(&kvt, w + 1, w),
+        Qkv::new(
+            Cols::new(&q, 3, w),
+            Cols::new(&kvt, 0, w),
+            Cols::new(&kvt, w + 1, w),
+        ),
         &spec,
     ));
     let bad_ls = t(&[3], vec![0.0; 3]);
@@ -144,9 +154,11 @@ fn attention_cosine_and_heads_against_naive() {
         ..spec.clone()
     };
     is_shape_err(cpu.attention(
-        Cols::new(&q, 3, w),
-        Cols::new(&kvt, 0, w),
-        Cols::new(&kvt, w, w),
+        Qkv::new(
+            Cols::new(&q, 3, w),
+            Cols::new(&kvt, 0, w),
+            Cols::new(&kvt, w, w),
+        ),
         &spec_bad,
     ));
 }
@@ -196,9 +208,11 @@ fn attention_f32_long_rows_against_f64() {
         };
         let y = cpu
             .attention(
-                Cols::new(&q, 0, w),
-                Cols::new(&kvt, 0, w),
-                Cols::new(&kvt, w, w),
+                Qkv::new(
+                    Cols::new(&q, 0, w),
+                    Cols::new(&kvt, 0, w),
+                    Cols::new(&kvt, w, w),
+                ),
                 &spec,
             )
             .unwrap();
@@ -256,9 +270,11 @@ fn attention_f32_long_rows_against_f64() {
     };
     let y = cpu
         .attention(
-            Cols::new(&q, 0, 8),
-            Cols::new(&kvt, 0, 8),
-            Cols::new(&kvt, 8, 8),
+            Qkv::new(
+                Cols::new(&q, 0, 8),
+                Cols::new(&kvt, 0, 8),
+                Cols::new(&kvt, 8, 8),
+            ),
             &spec,
         )
         .unwrap();

@@ -169,7 +169,7 @@ fn linear_matches_f64_on_rounded_operands() {
             }
             for fast in [false, true] {
                 poison_pool(m * n);
-                let y = crate::cpu::dense::linear_with(
+                let y = crate::cpu::dense::linear(
                     &xt,
                     &wt,
                     Some(&bt),
@@ -230,9 +230,11 @@ fn conv2d_matches_f64_on_rounded_operands() {
             poison_pool(want.len());
             let y = if portable {
                 let wb = wt.bf16_weight().unwrap();
-                crate::cpu::bf16::conv2d(&xt, &wt, wb, Some(&bt), stride, pad).unwrap()
+                crate::cpu::bf16::conv2d(&xt, &ConvSpec::new(&wt, Some(&bt), stride, pad), wb)
+                    .unwrap()
             } else {
-                cpu.conv2d(&xt, &wt, Some(&bt), stride, pad, None).unwrap()
+                cpu.conv2d(&xt, &ConvSpec::new(&wt, Some(&bt), stride, pad), None)
+                    .unwrap()
             };
             assert_eq!(y.shape, vec![bn, co, oh, ow]);
             let e = rel(y.data(), &want);

@@ -56,10 +56,12 @@ fn conv2d_general_and_pointwise() {
         let y = cpu
             .conv2d(
                 &t(&[bn, ci, h, wd], xv.clone()),
-                &t(&[co, ci, k, k], wv.clone()),
-                Some(&t(&[co], bv.clone())),
-                stride,
-                pad,
+                &ConvSpec::new(
+                    &t(&[co, ci, k, k], wv.clone()),
+                    Some(&t(&[co], bv.clone())),
+                    stride,
+                    pad,
+                ),
                 None,
             )
             .unwrap();
@@ -80,10 +82,7 @@ fn conv2d_general_and_pointwise() {
     let y = cpu
         .conv2d(
             &t(&[1, 1, 2, 2], vec![1., 2., 3., 4.]),
-            &t(&[1, 1, 3, 3], vec![1.0; 9]),
-            None,
-            1,
-            1,
+            &ConvSpec::new(&t(&[1, 1, 3, 3], vec![1.0; 9]), None, 1, 1),
             None,
         )
         .unwrap();
@@ -93,10 +92,12 @@ fn conv2d_general_and_pointwise() {
     let y = cpu
         .conv2d(
             &t(&[1, 1, 2, 2], vec![1., 2., 3., 4.]),
-            &t(&[1, 1, 3, 3], vec![1.0; 9]),
-            Some(&t(&[1], vec![0.5])),
-            1,
-            1,
+            &ConvSpec::new(
+                &t(&[1, 1, 3, 3], vec![1.0; 9]),
+                Some(&t(&[1], vec![0.5])),
+                1,
+                1,
+            ),
             Some(&r),
         )
         .unwrap();
@@ -104,18 +105,12 @@ fn conv2d_general_and_pointwise() {
     assert!(y.data()[3].is_nan());
     is_shape_err(cpu.conv2d(
         &t(&[1, 1, 2, 2], vec![0.0; 4]),
-        &t(&[1, 1, 3, 3], vec![1.0; 9]),
-        None,
-        1,
-        1,
+        &ConvSpec::new(&t(&[1, 1, 3, 3], vec![1.0; 9]), None, 1, 1),
         Some(&t(&[1, 1, 2, 1], vec![0.0; 2])),
     ));
     is_shape_err(cpu.conv2d(
         &t(&[1, 2, 2, 2], vec![0.0; 8]),
-        &t(&[1, 1, 3, 3], vec![1.0; 9]),
-        None,
-        1,
-        1,
+        &ConvSpec::new(&t(&[1, 1, 3, 3], vec![1.0; 9]), None, 1, 1),
         None,
     ));
 }

@@ -8,28 +8,39 @@ fn layer_norms() {
     let x = t(&[2, 3], vec![1., 2., 3., -1., -1., -1.]);
     let g = t(&[3], vec![1., 2., 1.]);
     let b = t(&[3], vec![0., 0., 0.5]);
-    let y = cpu.layer_norm(&x, &g, &b, 0.0).unwrap();
+    let y = cpu.layer_norm(&x, &Ln::new(&g, &b, 0.0)).unwrap();
     let s = (1.5f64).sqrt() as f32; // (x-μ)/σ with σ² = 2/3
     close(&y.data()[..3], &[-s, 0.0, s + 0.5], 1e-6);
     // constant row with eps: zeros + beta
-    let y = cpu.layer_norm(&x, &g, &b, 1e-5).unwrap();
+    let y = cpu.layer_norm(&x, &Ln::new(&g, &b, 1e-5)).unwrap();
     close(&y.data()[3..], &[0.0, 0.0, 0.5], 1e-6);
     // LN2d = LN over channels of NCHW.
     let x4 = t(&[1, 3, 1, 2], vec![1., -1., 2., -1., 3., -1.]);
-    let y = cpu.layer_norm2d(&x4, &g, &b, 0.0, Act::None).unwrap();
+    let y = cpu
+        .layer_norm2d(&x4, &Ln::new(&g, &b, 0.0), Act::None)
+        .unwrap();
     let yp = cpu.permute(&y, &[0, 2, 3, 1]).unwrap();
     close(&yp.data()[..3], &[-s, 0.0, s + 0.5], 1e-6);
     // A fused activation is the activation op on the normalised values, bit for bit.
-    let y = cpu.layer_norm2d(&x4, &g, &b, 1e-5, Act::None).unwrap();
+    let y = cpu
+        .layer_norm2d(&x4, &Ln::new(&g, &b, 1e-5), Act::None)
+        .unwrap();
     for (act, u) in [
         (Act::Gelu, Unary::Gelu),
         (Act::Relu, Unary::Relu),
         (Act::Sigmoid, Unary::Sigmoid),
     ] {
-        let fused = cpu.layer_norm2d(&x4, &g, &b, 1e-5, act).unwrap();
+        let fused = cpu.layer_norm2d(&x4, &Ln::new(&g, &b, 1e-5), act).unwrap();
         assert_eq!(fused.data(), cpu.unary(&y, u).unwrap().data(), "{act:?}");
     }
-    is_shape_err(cpu.layer_norm(&x, &t(&[2], vec![1., 1.]), &b, 1e-5));
+    is_shape_err(cpu.layer_norm(
+        &x,
+        &Ln {
+            g: &t(&[2], vec![1., 1.]),
+            b: &b,
+            eps: 1e-5,
+        },
+    ));
 }
 
 #[test]
@@ -249,9 +260,11 @@ fn layer_norm_vectorised_against_f64() {
         y.copy_from_slice(
             cpu.layer_norm(
                 &t(&[rows, c], xv.clone()),
-                &t(&[c], gv.clone()),
-                &t(&[c], bv.clone()),
-                1e-6,
+                &Ln {
+                    g: &t(&[c], gv.clone()),
+                    b: &t(&[c], bv.clone()),
+                    eps: 1e-6,
+                },
             )
             .unwrap()
             .data(),

@@ -423,8 +423,8 @@ fn linear_fast_and_portable_paths_against_f64() {
                     ("plain", &w, true),
                     ("portable", &w, false),
                 ] {
-                    let y = crate::cpu::dense::linear_with(&x, weight, Some(&b), act, res, fast)
-                        .unwrap();
+                    let y =
+                        crate::cpu::dense::linear(&x, weight, Some(&b), act, res, fast).unwrap();
                     let err = rel_err(y.data(), &want, Norm::L2);
                     assert!(
                         err <= 1e-5,

@@ -2,7 +2,7 @@
 #![allow(clippy::excessive_precision)]
 
 use super::*;
-use crate::backend::{AttnScale, Rope};
+use crate::backend::{AttnScale, Cols, Rope};
 use crate::numerics::{rel_err, Norm};
 use crate::Error;
 

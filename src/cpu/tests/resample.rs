@@ -3,6 +3,13 @@
 use super::*;
 use crate::cpu::resample::{cubic_weights, taps};
 
+const BILINEAR: Interp = Interp::Bilinear {
+    align_corners: false,
+};
+const BILINEAR_AC: Interp = Interp::Bilinear {
+    align_corners: true,
+};
+
 #[test]
 fn cubic_weights_hand_values() {
     close(
@@ -53,64 +60,19 @@ fn bicubic_resize_matches_pytorch() {
 fn bilinear_resize_both_conventions() {
     let cpu = Cpu::new();
     let x = t(&[1, 2], vec![0.0, 1.0]);
-    let y = cpu
-        .resize(
-            &x,
-            1,
-            4,
-            Interp::Bilinear {
-                align_corners: false,
-            },
-        )
-        .unwrap();
+    let y = cpu.resize(&x, 1, 4, BILINEAR).unwrap();
     close(y.data(), &[0.0, 0.25, 0.75, 1.0], 1e-7);
-    let y = cpu
-        .resize(
-            &x,
-            1,
-            3,
-            Interp::Bilinear {
-                align_corners: true,
-            },
-        )
-        .unwrap();
+    let y = cpu.resize(&x, 1, 3, BILINEAR_AC).unwrap();
     close(y.data(), &[0.0, 0.5, 1.0], 1e-7);
     let x = t(&[1, 3], vec![0.0, 1.0, 4.0]);
-    let y = cpu
-        .resize(
-            &x,
-            1,
-            2,
-            Interp::Bilinear {
-                align_corners: true,
-            },
-        )
-        .unwrap();
+    let y = cpu.resize(&x, 1, 2, BILINEAR_AC).unwrap();
     close(y.data(), &[0.0, 4.0], 1e-7);
     // Shrinking 3 → 2 (align_corners=false): src = 0.25, 1.75 → 0.25, 1 + 0.75·3 = 3.25.
-    let y = cpu
-        .resize(
-            &x,
-            1,
-            2,
-            Interp::Bilinear {
-                align_corners: false,
-            },
-        )
-        .unwrap();
+    let y = cpu.resize(&x, 1, 2, BILINEAR).unwrap();
     close(y.data(), &[0.25, 3.25], 1e-7);
     // 2-D: 2×2 → 3×3 with align_corners=true is the midpoint grid.
     let x = t(&[1, 1, 2, 2], vec![0.0, 2.0, 4.0, 6.0]);
-    let y = cpu
-        .resize(
-            &x,
-            3,
-            3,
-            Interp::Bilinear {
-                align_corners: true,
-            },
-        )
-        .unwrap();
+    let y = cpu.resize(&x, 3, 3, BILINEAR_AC).unwrap();
     close(
         y.data(),
         &[0.0, 1.0, 2.0, 2.0, 3.0, 4.0, 4.0, 5.0, 6.0],

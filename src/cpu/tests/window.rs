@@ -15,7 +15,9 @@ fn window_partition_roll_and_pad() {
     close(&w.data()[4..8], &[7.0, 4.0, 11.0, 8.0], 0.0);
     // window 3 (bottom-right) wraps both axes: u[3,3]=15, u[3,0]=12, u[0,3]=3, u[0,0]=0
     close(&w.data()[12..16], &[15.0, 12.0, 3.0, 0.0], 0.0);
-    let back = cpu.window_unpartition(&w, 1, 4, 4, 2, 1).unwrap();
+    let back = cpu
+        .window_unpartition(&w, Windows::new(1, (4, 4, 2), 1))
+        .unwrap();
     close(back.data(), x.data(), 0.0);
 
     // 3×3 grid padded to 4×4 with zeros, no shift.
@@ -29,16 +31,20 @@ fn window_partition_roll_and_pad() {
         ],
         0.0,
     );
-    let back = cpu.window_unpartition(&w, 1, 3, 3, 2, 0).unwrap();
+    let back = cpu
+        .window_unpartition(&w, Windows::new(1, (3, 3, 2), 0))
+        .unwrap();
     close(back.data(), x.data(), 0.0);
 
     // Round trip with channels, batch 2, padding and shift together.
     let x = t(&[2, 5, 7, 3], rnd(2 * 5 * 7 * 3, 1));
     let w = cpu.window_partition(&x, 4, 2).unwrap();
     assert_eq!(w.shape(), &[2 * 2 * 2, 16, 3]);
-    let back = cpu.window_unpartition(&w, 2, 5, 7, 4, 2).unwrap();
+    let back = cpu
+        .window_unpartition(&w, Windows::new(2, (5, 7, 4), 2))
+        .unwrap();
     close(back.data(), x.data(), 0.0);
-    is_shape_err(cpu.window_unpartition(&w, 2, 5, 9, 4, 2));
+    is_shape_err(cpu.window_unpartition(&w, Windows::new(2, (5, 9, 4), 2)));
 }
 
 /// The CPU `window_attention` addresses window tokens through row maps (no partition or
@@ -204,9 +210,11 @@ fn window_attention_row_maps_match_the_explicit_composition() {
         };
         let got = cpu
             .window_attention(
-                Cols::new(qc.t, qc.start, qc.len),
-                Cols::new(kc.t, kc.start, kc.len),
-                Cols::new(vc.t, vc.start, vc.len),
+                Qkv::new(
+                    Cols::new(qc.t, qc.start, qc.len),
+                    Cols::new(kc.t, kc.start, kc.len),
+                    Cols::new(vc.t, vc.start, vc.len),
+                ),
                 &spec,
                 &win,
             )
@@ -226,13 +234,20 @@ fn window_attention_row_maps_match_the_explicit_composition() {
         let kp = window::partition_padded(&grid(kc.t, c.kv), c.kv.ws, c.shift, pr).unwrap();
         let vp = window::partition_padded(&grid(vc.t, c.kv), c.kv.ws, c.shift, pr).unwrap();
         let o = attention::attention(
-            Cols::new(&qp, qc.start, w),
-            Cols::new(&kp, kc.start, w),
-            Cols::new(&vp, vc.start, w),
+            Qkv::new(
+                Cols::new(&qp, qc.start, w),
+                Cols::new(&kp, kc.start, w),
+                Cols::new(&vp, vc.start, w),
+            ),
             &spec,
         )
         .unwrap();
-        let want = window::unpartition(&o, c.b, c.q.h, c.q.w, c.q.ws, c.shift).unwrap();
+        let win = Windows {
+            batch: c.b,
+            grid: c.q,
+            shift: c.shift,
+        };
+        let want = window::unpartition(&o, win).unwrap();
         assert_eq!(got.shape(), want.shape(), "case {ci}");
         let (a, r) = (got.data(), want.data());
         let mx = r.iter().fold(0f32, |m, v| m.max(v.abs()));

@@ -190,30 +190,22 @@ pub(super) fn describe(
                 o0 -= n as i64;
             }
             let (r0, c0) = (r0 as i64, c0 as i64);
-            let v_r1 = mag * rf;
-            let v_r0 = mag - v_r1;
-            let v_rc11 = v_r1 * cf;
-            let v_rc10 = v_r1 - v_rc11;
-            let v_rc01 = v_r0 * cf;
-            let v_rc00 = v_r0 - v_rc01;
-            let v_rco111 = v_rc11 * of;
-            let v_rco110 = v_rc11 - v_rco111;
-            let v_rco101 = v_rc10 * of;
-            let v_rco100 = v_rc10 - v_rco101;
-            let v_rco011 = v_rc01 * of;
-            let v_rco010 = v_rc01 - v_rco011;
-            let v_rco001 = v_rc00 * of;
-            let v_rco000 = v_rc00 - v_rco001;
             let n2 = n + 2;
             let base = (((r0 + 1) as usize * hd) + (c0 + 1) as usize) * n2 + o0 as usize;
-            hist[base] += v_rco000;
-            hist[base + 1] += v_rco001;
-            hist[base + n2] += v_rco010;
-            hist[base + n2 + 1] += v_rco011;
-            hist[base + hd * n2] += v_rco100;
-            hist[base + hd * n2 + 1] += v_rco101;
-            hist[base + (hd + 1) * n2] += v_rco110;
-            hist[base + (hd + 1) * n2 + 1] += v_rco111;
+            // Trilinear weights in OpenCV's operation order: each axis splits a weight v into
+            // (v − v·f, v·f) for the lower and the upper bin.
+            let split = |v: f32, f: f32| {
+                let hi = v * f;
+                [v - hi, hi]
+            };
+            for (dr, vr) in split(mag, rf).into_iter().enumerate() {
+                for (dc, vc) in split(vr, cf).into_iter().enumerate() {
+                    let [lo, hi] = split(vc, of);
+                    let at = base + (dr * hd + dc) * n2;
+                    hist[at] += lo;
+                    hist[at + 1] += hi;
+                }
+            }
         }
     }
     let du = d as usize;

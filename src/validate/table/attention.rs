@@ -43,102 +43,37 @@ pub(super) fn cases(full: bool) -> Vec<Case> {
     );
     // Windowed attention on un-partitioned grids: the small config's real shapes (Hiera
     // stages at 512², the fuser's double grid with its shift), then padding and odd grids.
-    v.push(win_case(
-        1,
-        (128, 128, 8),
-        0,
-        1,
-        24,
-        false,
-        false,
-        false,
-        false,
-        1e-5,
-    ));
-    v.push(win_case(
-        1,
-        (128, 128, 8),
-        0,
-        2,
-        24,
-        false,
-        false,
-        false,
-        true,
-        1e-5,
-    ));
-    v.push(win_case(
-        1,
-        (32, 32, 6),
-        0,
-        4,
-        24,
-        false,
-        false,
-        true,
-        false,
-        1e-5,
-    ));
-    v.push(win_case(
-        1,
-        (32, 64, 8),
-        4,
-        8,
-        32,
-        true,
-        true,
-        false,
-        false,
-        1e-5,
-    ));
-    v.push(win_case(
-        2,
-        (32, 32, 8),
-        4,
-        16,
-        16,
-        true,
-        true,
-        false,
-        false,
-        1e-5,
-    ));
-    v.push(win_case(
-        2,
-        (13, 10, 4),
-        1,
-        3,
-        8,
-        false,
-        true,
-        true,
-        false,
-        1e-5,
-    ));
-    v.push(win_case(
-        3,
-        (11, 9, 5),
-        0,
-        2,
-        12,
-        true,
-        false,
-        false,
-        false,
-        1e-5,
-    ));
-    v.push(win_case(
-        1,
-        (12, 20, 4),
-        2,
-        1,
-        20,
-        false,
-        false,
-        false,
-        true,
-        1e-5,
-    ));
+    v.push(WinCase::new(1, (128, 128, 8), 1, 24).case());
+    v.push(WinCase::new(1, (128, 128, 8), 2, 24).q_pool(true).case());
+    v.push(WinCase::new(1, (32, 32, 6), 4, 24).pad(true).case());
+    v.push(
+        WinCase::new(1, (32, 64, 8), 8, 32)
+            .shift(4)
+            .fuser(true)
+            .mask(true)
+            .case(),
+    );
+    v.push(
+        WinCase::new(2, (32, 32, 8), 16, 16)
+            .shift(4)
+            .fuser(true)
+            .mask(true)
+            .case(),
+    );
+    v.push(
+        WinCase::new(2, (13, 10, 4), 3, 8)
+            .shift(1)
+            .mask(true)
+            .pad(true)
+            .case(),
+    );
+    v.push(WinCase::new(3, (11, 9, 5), 2, 12).fuser(true).case());
+    v.push(
+        WinCase::new(1, (12, 20, 4), 1, 20)
+            .shift(2)
+            .q_pool(true)
+            .case(),
+    );
     if full {
         // The official model's real shapes (1024² input, B = 1).
         v.push(attn_case(64, 64, 2, 72, false, false, None, 1e-5));
@@ -148,54 +83,16 @@ pub(super) fn cases(full: bool) -> Vec<Case> {
         v.push(attn_case(64, 64, 64, 4, false, true, Some(64), 1e-5));
         // Hiera-L at 1024²: stage 0 (256², window 8, 2 heads of 72), the stage-1 q-pool block,
         // stage 2 (64², window 16); the fuser's double grid (64×128, shift 4, mask).
-        v.push(win_case(
-            1,
-            (256, 256, 8),
-            0,
-            2,
-            72,
-            false,
-            false,
-            false,
-            false,
-            1e-5,
-        ));
-        v.push(win_case(
-            1,
-            (256, 256, 8),
-            0,
-            4,
-            72,
-            false,
-            false,
-            false,
-            true,
-            1e-5,
-        ));
-        v.push(win_case(
-            1,
-            (64, 64, 16),
-            0,
-            8,
-            72,
-            false,
-            false,
-            false,
-            false,
-            1e-5,
-        ));
-        v.push(win_case(
-            1,
-            (64, 128, 8),
-            4,
-            8,
-            32,
-            true,
-            true,
-            false,
-            false,
-            1e-5,
-        ));
+        v.push(WinCase::new(1, (256, 256, 8), 2, 72).case());
+        v.push(WinCase::new(1, (256, 256, 8), 4, 72).q_pool(true).case());
+        v.push(WinCase::new(1, (64, 64, 16), 8, 72).case());
+        v.push(
+            WinCase::new(1, (64, 128, 8), 8, 32)
+                .shift(4)
+                .fuser(true)
+                .mask(true)
+                .case(),
+        );
     }
     v
 }
@@ -232,62 +129,99 @@ pub fn attn_case(
 }
 
 /// A windowed-attention case on a `(B, h, w)` grid with window `ws`: Hiera-style (dot, no
-/// RoPE) or fuser-style (cosine + RoPE); `mask` adds a mask over every window, `pad` reads the
-/// padded tokens from a pad row, `q_pool` max-pools q onto the 2×-pooled grid with half the
-/// window.
-#[allow(clippy::too_many_arguments)]
-pub fn win_case(
+/// RoPE) by default or fuser-style (cosine + RoPE); `mask` adds a mask over every window,
+/// `pad` reads the padded tokens from a pad row, `q_pool` max-pools q onto the 2×-pooled grid
+/// with half the window. Tolerance 1e-5 unless set.
+#[derive(Clone, Debug)]
+pub struct WinCase {
     batch: usize,
-    (h, w, ws): (usize, usize, usize),
-    shift: usize,
+    grid: (usize, usize, usize),
     heads: usize,
     dh: usize,
-    fuser_style: bool,
+    shift: usize,
+    fuser: bool,
     mask: bool,
     pad: bool,
     q_pool: bool,
     tol: f64,
-) -> Case {
-    let kv = WinGrid { h, w, ws };
-    let q = if q_pool {
-        WinGrid {
-            h: h / 2,
-            w: w / 2,
-            ws: ws / 2,
+}
+
+impl WinCase {
+    /// `batch` grids `(h, w, ws)` with `heads` heads of `dh`.
+    pub fn new(batch: usize, grid: (usize, usize, usize), heads: usize, dh: usize) -> Self {
+        WinCase {
+            batch,
+            grid,
+            heads,
+            dh,
+            shift: 0,
+            fuser: false,
+            mask: false,
+            pad: false,
+            q_pool: false,
+            tol: 1e-5,
         }
-    } else {
-        kv
-    };
-    let nw = h.div_ceil(ws) * w.div_ceil(ws);
-    let mut inputs = vec![inp(&[batch, h, w, 3 * heads * dh])];
-    if fuser_style {
-        inputs.push(inp_d(&[heads], Dist::Uniform(1.0, 5.5)));
     }
-    if mask {
-        inputs.push(inp_d(&[nw, q.ws * q.ws, ws * ws], Dist::Mask));
+    pub fn shift(self, shift: usize) -> Self {
+        WinCase { shift, ..self }
     }
-    if pad {
-        inputs.push(inp(&[3 * heads * dh]));
+    pub fn fuser(self, fuser: bool) -> Self {
+        WinCase { fuser, ..self }
     }
-    let rope = fuser_style.then(|| Rope {
-        inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
-        offset_even: 0.0,
-        offset_odd: 0.1,
-    });
-    let op = Op::WindowAttention {
-        heads,
-        dh,
-        cosine: fuser_style,
-        rope,
-        mask,
-        batch,
-        q,
-        kv,
-        shift,
-        pad,
-        q_pool,
-    };
-    case(op, inputs).tol(tol)
+    pub fn mask(self, mask: bool) -> Self {
+        WinCase { mask, ..self }
+    }
+    pub fn pad(self, pad: bool) -> Self {
+        WinCase { pad, ..self }
+    }
+    pub fn q_pool(self, q_pool: bool) -> Self {
+        WinCase { q_pool, ..self }
+    }
+    pub fn tol(self, tol: f64) -> Self {
+        WinCase { tol, ..self }
+    }
+    pub fn case(self) -> Case {
+        let WinCase {
+            batch,
+            grid: (h, w, ws),
+            heads,
+            dh,
+            fuser,
+            ..
+        } = self;
+        let kv = WinGrid { h, w, ws };
+        let q = if self.q_pool { kv.pooled() } else { kv };
+        let nw = h.div_ceil(ws) * w.div_ceil(ws);
+        let mut inputs = vec![inp(&[batch, h, w, 3 * heads * dh])];
+        if fuser {
+            inputs.push(inp_d(&[heads], Dist::Uniform(1.0, 5.5)));
+        }
+        if self.mask {
+            inputs.push(inp_d(&[nw, q.ws * q.ws, ws * ws], Dist::Mask));
+        }
+        if self.pad {
+            inputs.push(inp(&[3 * heads * dh]));
+        }
+        let rope = fuser.then(|| Rope {
+            inv_freq: crate::rope::inv_freq(10000.0, dh).into(),
+            offset_even: 0.0,
+            offset_odd: 0.1,
+        });
+        let op = Op::WindowAttention(WinAttnOp {
+            heads,
+            dh,
+            cosine: fuser,
+            rope,
+            mask: self.mask,
+            batch,
+            q,
+            kv,
+            shift: self.shift,
+            pad: self.pad,
+            q_pool: self.q_pool,
+        });
+        case(op, inputs).tol(self.tol)
+    }
 }
 
 /// Key streams at an attention kernel's loop-limit bound on CPU adapters at head dim `dh`:

@@ -14,12 +14,12 @@ pub(super) fn cases(full: bool) -> Vec<Case> {
             uniform(&[&[1, 16, 32, 64]]),
         ),
         case(
-            Op::window_unpartition(2, 8, 8, 3, 0),
+            Op::window_unpartition(2, (8, 8, 3), 0),
             uniform(&[&[18, 9, 24]]),
         )
         .note("cropped"),
         case(
-            Op::window_unpartition(1, 16, 32, 8, 4),
+            Op::window_unpartition(1, (16, 32, 8), 4),
             uniform(&[&[8, 64, 64]]),
         ),
         // The small config's real permutes: patch embedding → channels-last, a stage output →

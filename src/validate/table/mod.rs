@@ -11,7 +11,7 @@ mod norm;
 mod resize;
 mod select;
 
-pub use attention::{attn_case, long_stream_cases, win_case};
+pub use attention::{attn_case, long_stream_cases, WinCase};
 
 use super::*;
 

@@ -52,11 +52,11 @@ pub(super) fn cases(full: bool) -> Vec<Case> {
             uniform(&[&[1, 3, 7, 5]]),
         ),
         case(
-            Op::upsample_mask(256, 256, 171, 480, 321, MaskPost::None),
+            Op::upsample_mask(256, (256, 171), (480, 321), MaskPost::None),
             vec![inp_d(&[2, 64, 64], Dist::Uniform(-6.0, 6.0))],
         ),
         case(
-            Op::upsample_mask(256, 97, 256, 37, 100, MaskPost::Sigmoid),
+            Op::upsample_mask(256, (97, 256), (37, 100), MaskPost::Sigmoid),
             vec![inp_d(&[1, 64, 64], Dist::Uniform(-6.0, 6.0))],
         ),
     ];
@@ -69,7 +69,7 @@ pub(super) fn cases(full: bool) -> Vec<Case> {
             .note("pos-embed"),
         );
         v.push(case(
-            Op::upsample_mask(1024, 683, 1024, 960, 1280, MaskPost::Sigmoid),
+            Op::upsample_mask(1024, (683, 1024), (960, 1280), MaskPost::Sigmoid),
             vec![inp_d(&[2, 256, 256], Dist::Uniform(-6.0, 6.0))],
         ));
     }
