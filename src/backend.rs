@@ -322,11 +322,19 @@ pub trait TensorLike: Clone {
 }
 
 /// The op set. Every op validates shapes and returns a new contiguous tensor.
-pub trait Backend {
+pub trait Backend: Send + Sync {
     type Tensor: TensorLike;
 
     /// Human-readable backend/adapter name.
     fn name(&self) -> String;
+    /// `"gpu"` or `"cpu"`.
+    fn kind(&self) -> &'static str;
+    /// The model precision it runs, as `--precision` spells it.
+    fn precision_name(&self) -> &'static str;
+    /// The largest tensor (bytes) one op may read or write in one piece.
+    fn max_plane_bytes(&self) -> u64 {
+        u64::MAX
+    }
 
     // ---- data movement --------------------------------------------------------------------
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
@@ -358,7 +366,7 @@ pub trait Backend {
     fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;
     /// Same storage, new shape (same element count).
     fn reshape(&self, t: &Self::Tensor, shape: &[usize]) -> Result<Self::Tensor>;
-    /// General axis permutation (rank ≤ 6): `out.shape[i] = x.shape[perm[i]]`.
+    /// General axis permutation (rank ≤ [`crate::shape::MAX_RANK`]): `out.shape[i] = x.shape[perm[i]]`.
     fn permute(&self, x: &Self::Tensor, perm: &[usize]) -> Result<Self::Tensor>;
     /// `x[.., start..start+len, ..]` along `axis` (copy).
     fn narrow(

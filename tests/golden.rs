@@ -1,20 +1,15 @@
 //! Golden parity of the CPU backend against the official PyTorch outputs and every stored
-//! intermediate (`tests/data/golden`, see `tests/data/README.md`).
-//!
-//! Error metric per tensor: max|ours − ref| / max|ref|; the ceiling is 1e-4 (aim 1e-5).
+//! intermediate (`tests/data/golden`, see `tests/data/README.md`): the checks of
+//! `support/parity.rs` (ceiling 1e-4 per tensor), plus what only this backend has (its view
+//! scheduling, bf16).
 
 mod support;
 
-use std::collections::BTreeMap;
-
 use samatcher::numerics::max_rel_err as rel_err;
-use support::golden_file;
+use support::{golden_file, parity};
 
-use samatcher::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
 use samatcher::cpu::{Cpu, CpuTensor};
-use samatcher::model::{Features, SamMatcher, SingleAttn, WeightFile};
-
-const TOL: f64 = 1e-4;
+use samatcher::model::{SamMatcher, SingleAttn, WeightFile};
 
 /// `batch_views`: run trunk and neck on both views as one batch (the GPU's schedule) instead
 /// of view by view (the CPU backend's default); the same parity either way.
@@ -22,37 +17,15 @@ fn parity(file_name: &str, expect: SingleAttn, batch_views: bool) {
     let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
     let cpu = Cpu::new().with_view_batching(batch_views);
     eprintln!("{file_name}: views batched through trunk and neck: {batch_views}");
-    let t0 = std::time::Instant::now();
     let model = SamMatcher::load(&cpu, &file, None).expect("load model from the golden file");
-    let load_s = t0.elapsed().as_secs_f64();
     for st in model.single_attention() {
         assert!(
             st.iter().all(|&a| a == expect),
             "{file_name}: single-block variant {st:?}, expected {expect:?}"
         );
     }
-    let input = |n: &str| {
-        let t = file
-            .get(n)
-            .unwrap()
-            .unwrap_or_else(|| panic!("{n} missing"));
-        CpuTensor::from_vec(&t.shape, t.data).unwrap()
-    };
-    let (img0, img1) = (input("input.img0"), input("input.img1"));
-    let mut got: BTreeMap<String, CpuTensor> = BTreeMap::new();
-    let t1 = std::time::Instant::now();
-    let out = {
-        let mut hook = |n: &str, t: &CpuTensor| {
-            assert!(
-                got.insert(n.to_string(), t.clone()).is_none(),
-                "intermediate {n} recorded twice"
-            );
-        };
-        model
-            .forward_with(&cpu, &img0, &img1, Some(&mut hook))
-            .expect("forward")
-    };
-    let fwd_s = t1.elapsed().as_secs_f64();
+    let (img0, img1) = parity::inputs(&cpu, &file);
+    let out = parity::against_file(&cpu, &model, &file, (&img0, &img1), file_name);
     // A forward without the hook gives bit-identical outputs (the dead work is record-only).
     let plain = model
         .forward(&cpu, &img0, &img1)
@@ -64,99 +37,10 @@ fn parity(file_name: &str, expect: SingleAttn, batch_views: bool) {
     );
     assert_eq!(plain.boxes0.data(), out.boxes0.data());
     assert_eq!(plain.boxes1.data(), out.boxes1.data());
-    // Through per-image embeddings (each view's trunk + neck alone, then the pair step on the
-    // stacked features): bit-identical to the forward, which runs the same kernels in the same
-    // order when views are not batched (and within 1e-6 when they are).
-    let via = {
-        let (e0, e1) = (
-            model.embed(&cpu, &img0, None).expect("embed img0"),
-            model.embed(&cpu, &img1, None).expect("embed img1"),
-        );
-        let cat = |a: &CpuTensor, b: &CpuTensor| cpu.concat(&[a, b], 0).unwrap();
-        let both = Features {
-            feat_s0: cat(&e0.feat_s0, &e1.feat_s0),
-            feat_s1: cat(&e0.feat_s1, &e1.feat_s1),
-            level2: cat(&e0.level2, &e1.level2),
-        };
-        model.pair(&cpu, &both, None).expect("pair step")
-    };
-    for (a, b, what) in [
-        (&via.masks, &plain.masks, "masks"),
-        (&via.boxes0, &plain.boxes0, "boxes0"),
-        (&via.boxes1, &plain.boxes1, "boxes1"),
-    ] {
-        if batch_views {
-            let e = rel_err(a.data(), b.data());
-            assert!(e <= 1e-6, "{file_name}: {what} through embeddings: {e:e}");
-        } else {
-            assert_eq!(a.data(), b.data(), "{file_name}: {what} through embeddings");
-        }
-    }
-
-    // dloc upsampling of the output masks to the input size.
-    let s = model.config().image_size;
-    let (ms, mh) = (out.masks.shape()[2], out.masks.shape()[3]);
-    for v in 0..2 {
-        let mv = cpu.narrow(&out.masks, 1, v, 1).unwrap();
-        let mv = cpu.reshape(&mv, &[1, ms, mh]).unwrap();
-        let up = cpu
-            .upsample_mask(&mv, &MaskUpsample::new(s, (s, s), (s, s), MaskPost::None))
-            .unwrap();
-        got.insert(format!("dloc.mask{v}"), cpu.reshape(&up, &[s, s]).unwrap());
-    }
-    got.insert("output.masks".into(), out.masks);
-    got.insert("output.boxes0".into(), out.boxes0);
-    got.insert("output.boxes1".into(), out.boxes1);
-
-    let mut rows = Vec::new();
-    let mut missing = Vec::new();
-    for name in file.names() {
-        let compared = name.starts_with("inter.")
-            || name.starts_with("output.")
-            || name.starts_with("dloc.mask");
-        if !compared {
-            continue;
-        }
-        let refv = file.get(name).unwrap().unwrap();
-        let Some(ours) = got.get(name) else {
-            missing.push(name.to_string());
-            continue;
-        };
-        assert_eq!(
-            ours.shape(),
-            refv.shape.as_slice(),
-            "{file_name}: shape of {name}"
-        );
-        rows.push((rel_err(ours.data(), &refv.data), name.to_string()));
-    }
-    rows.sort_by(|a, b| b.0.total_cmp(&a.0));
-    eprintln!(
-        "{file_name}: {} tensors compared (load {load_s:.2}s, forward with intermediates {fwd_s:.2}s); worst:",
-        rows.len()
-    );
-    for (e, n) in rows.iter().take(6) {
-        eprintln!("  {e:.3e}  {n}");
-    }
-    for (e, n) in rows.iter().filter(|r| r.1.starts_with("output.")) {
-        eprintln!("  {e:.3e}  {n}");
-    }
-    assert!(
-        missing.is_empty(),
-        "{file_name}: intermediates not produced: {missing:?}"
-    );
-    assert!(
-        rows.len() >= 70,
-        "{file_name}: too few tensors compared ({})",
-        rows.len()
-    );
-    let bad: Vec<_> = rows
-        .iter()
-        .filter(|(e, _)| !e.is_finite() || *e > TOL)
-        .collect();
-    assert!(
-        bad.is_empty(),
-        "{file_name}: tensors above {TOL:e}: {bad:?}"
-    );
+    // Through per-image embeddings: the same kernels in the same order when views are not
+    // batched (bit-identical), within 1e-6 when they are.
+    let tol = if batch_views { 1e-6 } else { 0.0 };
+    parity::embeddings_match(&cpu, &model, (&img0, &img1), &plain, tol, file_name);
 }
 
 #[test]

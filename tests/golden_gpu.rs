@@ -1,35 +1,27 @@
 //! Golden parity of the GPU backend (WGSL kernels) against the official PyTorch outputs and every
-//! stored intermediate, plus GPU-vs-CPU whole-model parity with fresh random weights.
-//! Error metric per tensor: max|ours − ref| / max|ref| ≤ 1e-4 (README of the golden data).
+//! stored intermediate (the checks of `support/parity.rs`, ceiling 1e-4 per tensor), plus what
+//! only this backend has (pipelines and buffers reused across forwards, the kernel variants,
+//! f16) and GPU-vs-CPU whole-model parity with fresh random weights.
 
 mod support;
 
-use std::collections::BTreeMap;
-
 use samatcher::numerics::max_rel_err as rel_err;
-use support::{golden_file, gpu_or_skip as gpu};
+use support::{golden_file, gpu_or_skip as gpu, parity};
 
-use samatcher::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
+use samatcher::backend::Backend;
 use samatcher::cpu::Cpu;
 use samatcher::gpu::Gpu;
 use samatcher::model::{SamMatcher, WeightFile};
 
-const TOL: f64 = 1e-4;
+use parity::TOL;
 
-fn parity(file_name: &str) {
+fn gpu_parity(file_name: &str) {
     let Some(g) = gpu() else {
         return;
     };
     let file = WeightFile::open(golden_file(file_name)).expect("open golden file");
     let model = SamMatcher::load(&g, &file, None).expect("load model onto the GPU");
-    let input = |n: &str| {
-        let t = file
-            .get(n)
-            .unwrap()
-            .unwrap_or_else(|| panic!("{n} missing"));
-        g.upload(&t.shape, &t.data).unwrap()
-    };
-    let (img0, img1) = (input("input.img0"), input("input.img1"));
+    let (img0, img1) = parity::inputs(&g, &file);
     // The load created the forward's pipelines (in parallel, from a planned forward): the
     // first forward creates none.
     let loaded_pipes = g.pipeline_count();
@@ -82,104 +74,22 @@ fn parity(file_name: &str) {
         "the third forward created bind groups"
     );
     drop(third);
-    // Through per-image embeddings (each view's trunk alone, then the pair step): within 1e-5
-    // relative of the forward, which runs both views as one batch.
-    {
-        let (e0, e1) = (
-            model.embed(&g, &img0, None).expect("embed img0"),
-            model.embed(&g, &img1, None).expect("embed img1"),
-        );
-        let cat = |a: &<Gpu as Backend>::Tensor, b: &<Gpu as Backend>::Tensor| {
-            g.concat(&[a, b], 0).unwrap()
-        };
-        let both = samatcher::model::Features {
-            feat_s0: cat(&e0.feat_s0, &e1.feat_s0),
-            feat_s1: cat(&e0.feat_s1, &e1.feat_s1),
-            level2: cat(&e0.level2, &e1.level2),
-        };
-        let via = model.pair(&g, &both, None).expect("pair step");
-        let e = rel_err(&g.download(&via.masks).unwrap(), &first);
-        assert!(e <= 1e-5, "{file_name}: masks through embeddings: {e:e}");
-    }
-
-    let mut got: BTreeMap<String, <Gpu as Backend>::Tensor> = BTreeMap::new();
-    let out = {
-        let mut hook = |n: &str, t: &<Gpu as Backend>::Tensor| {
-            got.insert(n.to_string(), t.clone());
-        };
-        model
-            .forward_with(&g, &img0, &img1, Some(&mut hook))
-            .expect("forward with intermediates")
-    };
-    let s = model.config().image_size;
-    let (mh, mw) = (out.masks.shape()[2], out.masks.shape()[3]);
-    for v in 0..2 {
-        let mv = g.narrow(&out.masks, 1, v, 1).unwrap();
-        let mv = g.reshape(&mv, &[1, mh, mw]).unwrap();
-        let m = MaskUpsample::new(s, (s, s), (s, s), MaskPost::None);
-        let up = g.upsample_mask(&mv, &m).unwrap();
-        got.insert(format!("dloc.mask{v}"), g.reshape(&up, &[s, s]).unwrap());
-    }
-    got.insert("output.masks".into(), out.masks);
-    got.insert("output.boxes0".into(), out.boxes0);
-    got.insert("output.boxes1".into(), out.boxes1);
-    let mut rows = Vec::new();
-    let mut missing = Vec::new();
-    for name in file.names() {
-        if !(name.starts_with("inter.")
-            || name.starts_with("output.")
-            || name.starts_with("dloc.mask"))
-        {
-            continue;
-        }
-        let refv = file.get(name).unwrap().unwrap();
-        let Some(ours) = got.get(name) else {
-            missing.push(name.to_string());
-            continue;
-        };
-        assert_eq!(
-            ours.shape(),
-            refv.shape.as_slice(),
-            "{file_name}: shape of {name}"
-        );
-        rows.push((
-            rel_err(&g.download(ours).unwrap(), &refv.data),
-            name.to_string(),
-        ));
-    }
-    rows.sort_by(|a, b| b.0.total_cmp(&a.0));
-    eprintln!(
-        "{file_name} on {}: {} tensors; worst:",
-        g.adapter_name(),
-        rows.len()
-    );
-    for (e, n) in rows.iter().take(8) {
-        eprintln!("  {e:.3e}  {n}");
-    }
-    assert!(
-        missing.is_empty(),
-        "{file_name}: intermediates not produced: {missing:?}"
-    );
-    assert!(
-        rows.len() >= 70,
-        "{file_name}: too few tensors compared ({})",
-        rows.len()
-    );
-    let bad: Vec<_> = rows.iter().filter(|(e, _)| !(*e <= TOL)).collect();
-    assert!(
-        bad.is_empty(),
-        "{file_name}: tensors above {TOL:e}: {bad:?}"
-    );
+    // Through per-image embeddings: within 1e-5 relative of the forward, which runs both
+    // views as one batch.
+    let direct = model.forward(&g, &img0, &img1).expect("forward");
+    parity::embeddings_match(&g, &model, (&img0, &img1), &direct, 1e-5, file_name);
+    drop(direct);
+    parity::against_file(&g, &model, &file, (&img0, &img1), file_name);
 }
 
 #[test]
 fn golden_tiny_flash_gpu() {
-    parity("tiny_flash_seed7");
+    gpu_parity("tiny_flash_seed7");
 }
 
 #[test]
 fn golden_tiny_cosine_gpu() {
-    parity("tiny_cosine_seed7");
+    gpu_parity("tiny_cosine_seed7");
 }
 
 /// The whole model on GPU and CPU with fresh random weights (golden weights permuted by a new
@@ -315,7 +225,7 @@ fn golden_f16_precision_within_f16_tolerance() {
     let Some(g32) = gpu() else {
         return;
     };
-    let mut choice = AdapterChoice::from_env();
+    let mut choice = AdapterChoice::from_env().unwrap();
     choice.precision = Some(Precision::F16);
     let g = match Gpu::new(&choice) {
         Ok(g) => g,
@@ -380,7 +290,7 @@ fn golden_with_each_attention_variant() {
     };
     let coop = support::coop_or_skip(&g, "golden coop attention").is_some();
     let g16 = if coop {
-        let mut c = AdapterChoice::from_env();
+        let mut c = AdapterChoice::from_env().unwrap();
         c.precision = Some(Precision::F16);
         let g16 = Gpu::new(&c).expect("f16 precision with cooperative matrices");
         g16.set_gemm_choice(Some(GemmChoice::Coop))

@@ -93,7 +93,7 @@ fn validation_table_matches_cpu() {
 #[test]
 fn random_sizes_match_cpu() {
     let Some(g) = gpu() else { return };
-    let mut choice = AdapterChoice::from_env();
+    let mut choice = AdapterChoice::from_env().unwrap();
     choice.checked = true;
     let gc = Gpu::new(&choice).expect("adapter opened above");
     let s = seed();
@@ -117,7 +117,7 @@ fn split_under_small_binding_limit() {
     }
     use samatcher::backend::*;
     use samatcher::validate::*;
-    let mut choice = AdapterChoice::from_env();
+    let mut choice = AdapterChoice::from_env().unwrap();
     choice.max_binding_override = Some(256 * 1024);
     let g = Gpu::new(&choice).expect("adapter opened above");
     assert_eq!(g.max_binding(), 256 * 1024);
@@ -303,7 +303,7 @@ fn unsplittable_binding_is_a_clear_error() {
     if gpu().is_none() {
         return;
     }
-    let mut choice = AdapterChoice::from_env();
+    let mut choice = AdapterChoice::from_env().unwrap();
     choice.max_binding_override = Some(4096);
     let g = Gpu::new(&choice).unwrap();
     use samatcher::backend::*;
@@ -358,9 +358,7 @@ fn unsplittable_binding_is_a_clear_error() {
 #[test]
 fn every_gemm_variant_matches_cpu() {
     let Some(g0) = gpu() else { return };
-    let mut bad = AdapterChoice::from_env();
-    bad.gemm = Some("tilde".into());
-    let e = Gpu::new(&bad)
+    let e = GemmChoice::parse("tilde")
         .err()
         .expect("unknown SAMATCHER_GEMM value")
         .to_string();
@@ -379,8 +377,8 @@ fn every_gemm_variant_matches_cpu() {
     );
     let s = seed();
     for (name, v) in GemmChoice::ALL {
-        let mut choice = AdapterChoice::from_env();
-        choice.gemm = Some(name.to_string());
+        let mut choice = AdapterChoice::from_env().unwrap();
+        choice.gemm = Some(v);
         let opened = Gpu::new(&choice);
         if v == GemmChoice::Coop {
             if let Some(why) = &coop {
@@ -420,9 +418,7 @@ fn every_gemm_variant_matches_cpu() {
 #[test]
 fn every_attention_variant_matches_cpu() {
     let Some(g0) = gpu() else { return };
-    let mut bad = AdapterChoice::from_env();
-    bad.attn = Some("flash".into());
-    let e = Gpu::new(&bad)
+    let e = AttnChoice::parse("flash")
         .err()
         .expect("unknown SAMATCHER_ATTN value")
         .to_string();
@@ -434,8 +430,8 @@ fn every_attention_variant_matches_cpu() {
     let _ = support::coop_or_skip(&g0, "coop attention");
     let s = seed();
     for (name, v) in AttnChoice::ALL {
-        let mut choice = AdapterChoice::from_env();
-        choice.attn = Some(name.to_string());
+        let mut choice = AdapterChoice::from_env().unwrap();
+        choice.attn = Some(v);
         let opened = Gpu::new(&choice);
         if v == AttnChoice::Coop {
             if let Some(why) = &coop {
@@ -538,9 +534,9 @@ fn both_conv_variants_match_cpu() {
     }
     let s = seed();
     // `simt` too: a 1×1 convolution runs on the forced GEMM variant.
-    for v in ["tiled", "subgroup", "simt"] {
-        let mut choice = AdapterChoice::from_env();
-        choice.gemm = Some(v.to_string());
+    for v in [GemmChoice::Tiled, GemmChoice::Subgroup, GemmChoice::Simt] {
+        let mut choice = AdapterChoice::from_env().unwrap();
+        choice.gemm = Some(v);
         let g = Gpu::new(&choice).expect("adapter opened above");
         let mut list: Vec<Case> = cases(false)
             .into_iter()
@@ -553,7 +549,7 @@ fn both_conv_variants_match_cpu() {
                     .filter(|c| c.family() == Family::Conv),
             );
         }
-        println!("conv variant {v}: seed {s}");
+        println!("conv variant {}: seed {s}", v.name());
         run_all(&g, &list, s);
     }
 }

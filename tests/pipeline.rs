@@ -4,12 +4,13 @@
 //! with bad pairs, resume), and its output read back by the `--masks` region source.
 //! Missing data is a failure. No GPU adapter: fail under `CI`, skip loudly otherwise.
 
+use samatcher::backend::Backend;
 use samatcher::decode::decode_file;
 use samatcher::gpu::Gpu;
 use samatcher::guide::image::{load_rgb, Grid};
 use samatcher::guide::region::{raw_to_region, RawCovis};
 use samatcher::model::Config;
-use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model};
+use samatcher::pipeline::engine::{Covis, CovisOpts, Engine, Model};
 use samatcher::source::read_region_dir;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -49,7 +50,7 @@ fn rel(a: &[f32], b: &[f32]) -> f64 {
         / m
 }
 
-fn run<B: EngineBackend>(e: &Engine<B>, m: &Model<B>, c: &Path, o: &CovisOpts) -> Covis {
+fn run<B: Backend>(e: &Engine<B>, m: &Model<B>, c: &Path, o: &CovisOpts) -> Covis {
     e.run_paths(m, &c.join("1.png"), &c.join("3.png"), o)
         .expect("pipeline run")
         .0
@@ -297,7 +298,7 @@ fn lost_device_is_a_typed_error_and_a_new_engine_runs() {
     let (model, cfg, color) = data();
     let cfg = Config::from_json_file(&cfg).unwrap();
     let o = CovisOpts::default();
-    let choice = samatcher::gpu::AdapterChoice::from_env();
+    let choice = samatcher::gpu::AdapterChoice::from_env().unwrap();
     let e = Engine::gpu(&choice).unwrap();
     let m = e.load_model(&model, Some(cfg.clone())).unwrap();
     let before = run(&e, &m, &color, &o);

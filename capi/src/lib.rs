@@ -287,7 +287,7 @@ pub extern "C" fn samatcher_last_error() -> *const c_char {
 pub extern "C" fn samatcher_adapters() -> *const c_char {
     let mut out: *const c_char = std::ptr::null();
     let rc = guard(|| {
-        let list = samatcher::gpu::device::enumerate(&samatcher::gpu::AdapterChoice::from_env())?;
+        let list = samatcher::gpu::device::enumerate(&samatcher::gpu::AdapterChoice::from_env()?)?;
         let js =
             serde_json::to_string(&list).map_err(|e| Fail(SAMATCHER_ERR_OTHER, e.to_string()))?;
         let c = CString::new(js).map_err(|e| Fail(SAMATCHER_ERR_OTHER, e.to_string()))?;

@@ -412,7 +412,7 @@ impl Model {
 #[pyfunction]
 fn adapters_json(py: Python<'_>) -> PyResult<String> {
     let list = py
-        .detach(|| samatcher::gpu::device::enumerate(&samatcher::gpu::AdapterChoice::from_env()))
+        .detach(|| samatcher::gpu::device::enumerate(&samatcher::gpu::AdapterChoice::from_env()?))
         .map_err(py_err)?;
     serde_json::to_string(&list).map_err(|e| PyRuntimeError::new_err(e.to_string()))
 }

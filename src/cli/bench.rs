@@ -132,7 +132,7 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
     if let Some(n) = a.collection {
         let m = a.model.as_deref().unwrap_or("random");
         let (file, cfg) = bench_weights(m, a)?;
-        fn on<B: crate::pipeline::EngineBackend>(
+        fn on<B: crate::backend::Backend>(
             e: crate::pipeline::Engine<B>,
             file: WeightFile,
             cfg: Option<Config>,
@@ -610,7 +610,7 @@ fn precision_memory(
     );
     let mut rows = Vec::new();
     for (name, p) in Precision::ALL {
-        let gpu = match Gpu::new(&super::gpu_choice(&a.adapter, Some(p))) {
+        let gpu = match Gpu::new(&super::gpu_choice(&a.adapter, Some(p))?) {
             Ok(g) => g,
             Err(e) => {
                 say!(a.json, "  {name}: not supported here ({e})");

@@ -2,9 +2,10 @@
 //! `samatcher bench --collection N` (a collection's wall time through per-image embeddings vs
 //! the per-pair path, with the ideal ratio from the measured stage times).
 
+use crate::backend::Backend;
 use crate::error::{Error, Result};
 use crate::pipeline::cache::{EmbedCache, Origin};
-use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
+use crate::pipeline::engine::{CovisOpts, Engine, Model};
 
 use std::path::{Path, PathBuf};
 use web_time::Instant;
@@ -106,7 +107,7 @@ pub fn run_embed(a: &EmbedArgs) -> Result<()> {
     crate::with_loaded!(&loaded, |e, m| embed_with(e, m, a, &names, shard))
 }
 
-fn embed_with<B: EngineBackend>(
+fn embed_with<B: Backend>(
     e: &Engine<B>,
     model: &Model<B>,
     a: &EmbedArgs,
@@ -187,7 +188,7 @@ pub fn ring_pairs(n: usize, k: usize) -> Vec<(usize, usize)> {
 
 /// `bench --collection N`: see the module docs. `sample` pairs run the per-pair path (its time
 /// per pair extrapolated to the collection); every pair runs the embedding path.
-pub fn bench_collection<B: EngineBackend>(
+pub fn bench_collection<B: Backend>(
     e: &Engine<B>,
     model: &Model<B>,
     n: usize,

@@ -1,5 +1,6 @@
 //! `samatcher covis` (one pair or a batch) and `samatcher demo`.
 
+use crate::backend::Backend;
 use crate::decode::decode_bytes;
 use crate::error::{Error, Result};
 use crate::fsutil::sha256_file;
@@ -7,7 +8,7 @@ use crate::gpu::Gpu;
 use crate::model::random::random_weights;
 use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
-use crate::pipeline::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
+use crate::pipeline::engine::{Covis, CovisOpts, Engine, Model, Timings};
 use crate::pipeline::output::{sha256_hex, write_atomic, write_pair, PairDir, RunInfo};
 use std::path::{Path, PathBuf};
 use web_time::Instant;
@@ -142,7 +143,7 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
     if a.run.wants_cpu()? {
         covis_with(&Engine::cpu_with(a.run.precision.precision)?, a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.run.choice())?;
+        let e: Engine<Gpu> = Engine::gpu(&a.run.choice()?)?;
         let cache = super::pipeline_cache_line(&e.be);
         covis_with(&e, a)?;
         if a.pairs.is_none() {
@@ -163,13 +164,13 @@ pub fn run_covis(a: &CovisArgs) -> Result<()> {
 }
 
 /// SHA-256 of the model config in force (its JSON), recorded with every result.
-pub fn config_sha256<B: EngineBackend>(model: &Model<B>) -> String {
+pub fn config_sha256<B: Backend>(model: &Model<B>) -> String {
     sha256_hex(model.net.config().to_json().as_bytes())
 }
 
 /// The run record of a pair computed by `covis` with options `a` (`root`: batch mode's image
 /// root, absolute).
-fn run_info<'m, B: EngineBackend>(
+fn run_info<'m, B: Backend>(
     e: &Engine<B>,
     model: &'m Model<B>,
     a: &CovisArgs,
@@ -192,7 +193,7 @@ fn run_info<'m, B: EngineBackend>(
     }
 }
 
-fn covis_with<B: EngineBackend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
+fn covis_with<B: Backend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
     let opts = CovisOpts {
         stride: a.stride,
         bgr: a.bgr,
@@ -260,7 +261,7 @@ impl ImageHashes<'_> {
     }
 }
 
-fn batch<B: EngineBackend>(
+fn batch<B: Backend>(
     e: &Engine<B>,
     model: &Model<B>,
     opts: &CovisOpts,
@@ -463,12 +464,12 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
     if a.run.wants_cpu()? {
         demo_with(Engine::cpu_with(a.run.precision.precision)?, a)
     } else {
-        let e: Engine<Gpu> = Engine::gpu(&a.run.choice())?;
+        let e: Engine<Gpu> = Engine::gpu(&a.run.choice()?)?;
         demo_with(e, a)
     }
 }
 
-fn demo_with<B: EngineBackend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
+fn demo_with<B: Backend>(e: Engine<B>, a: &DemoArgs) -> Result<()> {
     let t = Instant::now();
     let d0 = decode_bytes(DEMO0, "examples/images/slambook_1.png")?;
     let d1 = decode_bytes(DEMO1, "examples/images/slambook_3.png")?;

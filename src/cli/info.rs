@@ -4,7 +4,7 @@ use clap::Args;
 
 use super::AdapterArgs;
 use crate::cpu::Cpu;
-use crate::gpu::{AdapterChoice, Gpu};
+use crate::gpu::Gpu;
 use crate::Result;
 
 #[derive(Debug, Args)]
@@ -17,7 +17,7 @@ pub struct InfoArgs {
 }
 
 pub fn info(a: &InfoArgs) -> Result<()> {
-    let choice = AdapterChoice::with_flags(a.adapter.backend.clone(), a.adapter.adapter.clone());
+    let choice = a.adapter.choice()?;
     let all = crate::gpu::device::enumerate(&choice)?;
     // What the commands without --cpu/--gpu and the bindings' device "auto" run on.
     let auto = if a.adapter.gpu {

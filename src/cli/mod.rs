@@ -80,7 +80,7 @@ pub fn wants_cpu_for(
     } else if adapter.gpu {
         (false, "--gpu".to_string())
     } else {
-        let p = crate::gpu::device::auto_pick(&gpu_choice(adapter, precision))?;
+        let p = crate::gpu::device::auto_pick(&gpu_choice(adapter, precision)?)?;
         (!p.gpu(), format!("auto: {}", p.reason))
     };
     eprintln!(
@@ -92,12 +92,12 @@ pub fn wants_cpu_for(
 
 impl AdapterArgs {
     /// The adapter choice: these flags over the environment's.
-    pub fn choice(&self) -> AdapterChoice {
-        AdapterChoice::with_flags(self.backend.clone(), self.adapter.clone())
+    pub fn choice(&self) -> Result<AdapterChoice> {
+        AdapterChoice::with_flags(self.backend.as_deref(), self.adapter.as_deref())
     }
 
     pub fn open(&self) -> Result<Gpu> {
-        Gpu::new(&self.choice())
+        Gpu::new(&self.choice()?)
     }
 }
 
@@ -120,12 +120,14 @@ impl RunArgs {
         wants_cpu_for(self.cpu, &self.adapter, self.precision.precision)
     }
     /// The adapter these flags select, in their precision.
-    pub fn choice(&self) -> AdapterChoice {
+    pub fn choice(&self) -> Result<AdapterChoice> {
         self.precision.choice(&self.adapter)
     }
     /// Opens the backend these flags pick and loads the model file on it.
     pub fn open(&self, model: &Path, config: Option<Config>) -> Result<Loaded> {
-        Loaded::open(model, config, self.wants_cpu()?, &self.choice())
+        let cpu = self.wants_cpu()?;
+        let choice = backend_choice(cpu, &self.adapter, self.precision.precision)?;
+        Loaded::open(model, config, cpu, &choice)
     }
 }
 
@@ -146,13 +148,13 @@ fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
 
 impl PrecisionArgs {
     /// The adapter choice of `adapter` with this precision.
-    pub fn choice(&self, adapter: &AdapterArgs) -> AdapterChoice {
+    pub fn choice(&self, adapter: &AdapterArgs) -> Result<AdapterChoice> {
         gpu_choice(adapter, self.precision)
     }
 
     /// Opens the adapter in this precision.
     pub fn open(&self, adapter: &AdapterArgs) -> Result<Gpu> {
-        Gpu::new(&self.choice(adapter))
+        Gpu::new(&self.choice(adapter)?)
     }
 
     /// Checks that the CPU backend can run this precision (f32, bf16).
@@ -167,10 +169,26 @@ impl PrecisionArgs {
 }
 
 /// The adapter choice of `adapter` with `precision` (`None`: `SAMATCHER_PRECISION`).
-pub fn gpu_choice(adapter: &AdapterArgs, precision: Option<Precision>) -> AdapterChoice {
-    let mut c = adapter.choice();
+/// What [`Loaded::open`] needs: on the CPU backend only the precision (the GPU's flags and
+/// variables play no part there), else [`gpu_choice`].
+fn backend_choice(
+    cpu: bool,
+    adapter: &AdapterArgs,
+    precision: Option<Precision>,
+) -> Result<AdapterChoice> {
+    if cpu {
+        return Ok(AdapterChoice {
+            precision,
+            ..Default::default()
+        });
+    }
+    gpu_choice(adapter, precision)
+}
+
+pub fn gpu_choice(adapter: &AdapterArgs, precision: Option<Precision>) -> Result<AdapterChoice> {
+    let mut c = adapter.choice()?;
     c.precision = precision;
-    c
+    Ok(c)
 }
 
 /// `--model` and friends, shared by `eval` and `match`.
@@ -216,7 +234,12 @@ impl ModelArgs {
             ..Default::default()
         };
         let cpu = wants_cpu_for(self.model_cpu, adapter, self.precision)?;
-        let loaded = Loaded::open(path, cfg, cpu, &gpu_choice(adapter, self.precision))?;
+        let loaded = Loaded::open(
+            path,
+            cfg,
+            cpu,
+            &backend_choice(cpu, adapter, self.precision)?,
+        )?;
         Ok(Some(crate::with_loaded!(loaded, |e, m| {
             Box::new(ModelSource::new(e, m, opts)) as Box<dyn RegionSource>
         })))

@@ -18,11 +18,12 @@
 //! pairs it is part of (a pair is kept if it is among the best of either image; `--top-k 0`:
 //! no limit). `pairs.txt` lists them best first; `scores.tsv` every candidate, best first.
 
+use crate::backend::Backend;
 use crate::error::{Error, Result};
 use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::fsutil::write::write_atomic;
 use crate::pipeline::cache::EmbedCache;
-use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
+use crate::pipeline::engine::{CovisOpts, Engine, Model};
 
 use crate::source::GtCovis;
 use std::collections::HashMap;
@@ -243,7 +244,7 @@ fn score_gt(gt: &GtCovis, p: &PairGt) -> Scored {
     }
 }
 
-fn score_model<B: EngineBackend>(
+fn score_model<B: Backend>(
     e: &Engine<B>,
     m: &Model<B>,
     a: &PairsArgs,

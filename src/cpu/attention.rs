@@ -70,6 +70,20 @@ impl<'a> HeadRows<'a> {
     }
 }
 
+impl<'a> HeadRows<'a> {
+    /// The same head and treatment for rows `r0..r1` of groups of `n` tokens through `map`
+    /// (the q operand of a k operand's rows).
+    fn rows(self, n: usize, (r0, r1): (usize, usize), map: Option<TokenMap<'a>>) -> Self {
+        HeadRows {
+            n,
+            r0,
+            r1,
+            map,
+            ..self
+        }
+    }
+}
+
 /// The rows `hr` of one head of `c` as a contiguous f32 `(rows, d)` block.
 fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
     let HeadRows {
@@ -353,13 +367,7 @@ impl Task<'_> {
         while r0 < q1 {
             let r1 = (r0 + qb).min(q1);
             let m = r1 - r0;
-            let qr = HeadRows {
-                n: nq,
-                r0,
-                r1,
-                map: self.qmap,
-                ..kr
-            };
+            let qr = kr.rows(nq, (r0, r1), self.qmap);
             let qh = head(q, &qr);
             let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
             mx[..m].fill(f32::NEG_INFINITY);
@@ -540,13 +548,7 @@ pub(super) fn attend(
             while r0 < q1 {
                 let r1 = (r0 + q_block).min(q1);
                 let m = r1 - r0;
-                let qr = HeadRows {
-                    n: nq,
-                    r0,
-                    r1,
-                    map: qmap,
-                    ..kr
-                };
+                let qr = kr.rows(nq, (r0, r1), qmap);
                 let qh = head(&q, &qr);
                 let s = &mut s[..m * nk];
                 gemm(

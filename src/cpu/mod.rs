@@ -763,6 +763,14 @@ impl Backend for Cpu {
         select::select_masks(masks, iou, opts)
     }
 
+    fn kind(&self) -> &'static str {
+        "cpu"
+    }
+
+    fn precision_name(&self) -> &'static str {
+        self.precision().name()
+    }
+
     fn mark(&self, label: &str) {
         log::debug!("cpu: stage `{label}`");
         self.marks

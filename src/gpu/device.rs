@@ -7,30 +7,61 @@ pub use super::shaders::ParamsVia;
 use super::IMMEDIATE_BYTES;
 use crate::error::{Error, Result};
 
-/// How to choose the adapter. Defaults come from the environment:
-/// `SAMATCHER_BACKEND` (`vulkan`, `metal`, `dx12`, `gl`, `all`) and `SAMATCHER_ADAPTER`
-/// (an index into the enumeration, or a case-insensitive substring of the adapter name).
+/// How to choose the adapter and configure the device, every value typed: [`AdapterChoice::from_env`]
+/// parses the environment (`SAMATCHER_BACKEND`, `SAMATCHER_ADAPTER`, …: an unknown value is an
+/// error naming it); `Default` asks for nothing.
 #[derive(Clone, Debug, Default)]
 pub struct AdapterChoice {
-    pub backend: Option<String>,
-    pub adapter: Option<String>,
+    /// The wgpu backends to enumerate (`SAMATCHER_BACKEND`: `vulkan`, `metal`, `dx12`, `gl`,
+    /// `webgpu`, `all`); `None`: the primary ones first, GL only when they have nothing.
+    pub backend: Option<wgpu::Backends>,
+    /// The adapter (`SAMATCHER_ADAPTER`): an index into the enumeration or a name substring.
+    pub adapter: Option<AdapterSel>,
     /// Force a smaller max storage-binding size (bytes), to exercise the splitting paths.
     pub max_binding_override: Option<u64>,
     /// Keep the driver-side bounds checks in every shader (slower; `SAMATCHER_CHECKED=1`).
     pub checked: bool,
-    /// Force a GEMM kernel variant: `tiled`, `subgroup`, `simt` or `coop` (`SAMATCHER_GEMM`); parsed into a
-    /// [`GemmChoice`] when the device opens (an unknown value is an error there).
-    pub gemm: Option<String>,
-    /// Force an attention kernel variant: `scalar`, `simt` or `coop` (`SAMATCHER_ATTN`); parsed
-    /// into an [`AttnChoice`] when the device opens (an unknown value is an error there).
-    pub attn: Option<String>,
+    /// Force a GEMM kernel variant (`SAMATCHER_GEMM`).
+    pub gemm: Option<GemmChoice>,
+    /// Force an attention kernel variant (`SAMATCHER_ATTN`).
+    pub attn: Option<AttnChoice>,
     /// The model's precision on this device (`None`: `SAMATCHER_PRECISION`, else f32); `f16`
     /// needs `SHADER_F16` (the device refuses to open without it).
     pub precision: Option<Precision>,
-    /// How kernels receive their parameters: `immediate` or `uniform` (`SAMATCHER_PARAMS`;
-    /// `None`: immediates where the adapter has them, else a uniform buffer). Parsed into a
-    /// [`ParamsVia`] when the device opens (an unknown value is an error there).
-    pub params: Option<String>,
+    /// How kernels receive their parameters (`SAMATCHER_PARAMS`; `None`: immediates where the
+    /// adapter has them, else a uniform buffer).
+    pub params: Option<ParamsVia>,
+}
+
+/// Which adapter of the enumeration: its index, or a case-insensitive substring of its name.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum AdapterSel {
+    Index(usize),
+    Name(String),
+}
+
+impl AdapterSel {
+    /// An index when `s` is a whole number, else a name substring.
+    pub fn parse(s: &str) -> AdapterSel {
+        match s.trim().parse::<usize>() {
+            Ok(i) => AdapterSel::Index(i),
+            Err(_) => AdapterSel::Name(s.trim().to_string()),
+        }
+    }
+}
+
+impl std::fmt::Display for AdapterSel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            AdapterSel::Index(i) => write!(f, "{i}"),
+            AdapterSel::Name(n) => f.write_str(n),
+        }
+    }
+}
+
+/// A set, non-empty environment variable.
+fn env_value(name: &str) -> Option<String> {
+    std::env::var(name).ok().filter(|s| !s.trim().is_empty())
 }
 
 /// What kind of device an adapter is (wgpu's `DeviceType`, printable and serialisable).
@@ -62,48 +93,59 @@ impl std::fmt::Display for DeviceKind {
 }
 
 impl AdapterChoice {
-    pub fn from_env() -> Self {
-        AdapterChoice {
-            backend: std::env::var("SAMATCHER_BACKEND")
-                .ok()
-                .filter(|s| !s.is_empty()),
-            adapter: std::env::var("SAMATCHER_ADAPTER")
-                .ok()
-                .filter(|s| !s.is_empty()),
-            // A bad value is reported when the device opens (`Gpu::new`).
-            max_binding_override: std::env::var("SAMATCHER_MAX_BINDING")
-                .ok()
-                .map(|s| s.trim().parse::<u64>().ok().filter(|&v| v > 0).unwrap_or(0)),
-            // A bad value is reported when the device opens (`Gpu::new`).
-            checked: crate::env::checked().unwrap_or(false),
-            gemm: std::env::var("SAMATCHER_GEMM")
-                .ok()
-                .filter(|s| !s.is_empty()),
-            attn: std::env::var("SAMATCHER_ATTN")
-                .ok()
-                .filter(|s| !s.is_empty()),
+    /// The choice the environment asks for; a value that does not parse is an error naming the
+    /// variable.
+    pub fn from_env() -> Result<Self> {
+        let named = |var: &str, e: Error| Error::Config(format!("{var}: {e}"));
+        let max_binding_override = match env_value("SAMATCHER_MAX_BINDING") {
+            None => None,
+            Some(s) => match s.trim().parse::<u64>() {
+                Ok(v) if v >= 1024 => Some(v),
+                _ => {
+                    return Err(Error::Config(format!(
+                        "SAMATCHER_MAX_BINDING must be a whole number of bytes ≥ 1024, got `{s}`"
+                    )))
+                }
+            },
+        };
+        Ok(AdapterChoice {
+            backend: env_value("SAMATCHER_BACKEND")
+                .map(|s| parse_backends(&s))
+                .transpose()
+                .map_err(|e| named("SAMATCHER_BACKEND", e))?,
+            adapter: env_value("SAMATCHER_ADAPTER").map(|s| AdapterSel::parse(&s)),
+            max_binding_override,
+            checked: crate::env::checked()?,
+            gemm: env_value("SAMATCHER_GEMM")
+                .map(|s| GemmChoice::parse(&s))
+                .transpose()?,
+            attn: env_value("SAMATCHER_ATTN")
+                .map(|s| AttnChoice::parse(&s))
+                .transpose()?,
             precision: None,
-            params: std::env::var("SAMATCHER_PARAMS")
-                .ok()
-                .filter(|s| !s.is_empty()),
-        }
+            params: env_value("SAMATCHER_PARAMS")
+                .map(|s| ParamsVia::parse(&s))
+                .transpose()?,
+        })
     }
 
-    /// Environment values unless overridden by explicit flags.
-    pub fn with_flags(backend: Option<String>, adapter: Option<String>) -> Self {
-        let mut c = Self::from_env();
-        if backend.is_some() {
-            c.backend = backend;
+    /// The environment's choice with the flags `--backend` / `--adapter` (where given) in
+    /// place of `SAMATCHER_BACKEND` / `SAMATCHER_ADAPTER`.
+    pub fn with_flags(backend: Option<&str>, adapter: Option<&str>) -> Result<Self> {
+        let mut c = Self::from_env()?;
+        if let Some(b) = backend {
+            c.backend = Some(parse_backends(b)?);
         }
-        if adapter.is_some() {
-            c.adapter = adapter;
+        if let Some(a) = adapter {
+            c.adapter = Some(AdapterSel::parse(a));
         }
-        c
+        Ok(c)
     }
 }
 
-pub fn parse_backends(s: Option<&str>) -> Result<wgpu::Backends> {
-    Ok(match s.map(|s| s.to_ascii_lowercase()) {
+/// A `--backend` / `SAMATCHER_BACKEND` value.
+pub fn parse_backends(s: &str) -> Result<wgpu::Backends> {
+    Ok(match Some(s.trim().to_ascii_lowercase()) {
         None => wgpu::Backends::all(),
         Some(s) => match s.as_str() {
             "all" => wgpu::Backends::all(),
@@ -173,11 +215,9 @@ fn instance(backends: wgpu::Backends) -> wgpu::Instance {
 /// backend Vulkan/Metal/DX12 first and GL only when they have nothing (GL enumeration probes a
 /// display: on a headless machine it prints `error: XDG_RUNTIME_DIR …` and is slower).
 pub fn probe_order(choice: &AdapterChoice) -> Result<Vec<wgpu::Backends>> {
-    let backends = parse_backends(choice.backend.as_deref())?;
-    Ok(if choice.backend.is_none() {
-        vec![wgpu::Backends::PRIMARY, backends]
-    } else {
-        vec![backends]
+    Ok(match choice.backend {
+        None => vec![wgpu::Backends::PRIMARY, wgpu::Backends::all()],
+        Some(b) => vec![b],
     })
 }
 
@@ -276,7 +316,7 @@ impl AutoPick {
 pub fn named(choice: &AdapterChoice) -> Option<String> {
     let mut parts = Vec::new();
     if let Some(b) = &choice.backend {
-        parts.push(format!("backend `{b}`"));
+        parts.push(format!("backend {b:?}"));
     }
     if let Some(a) = &choice.adapter {
         parts.push(format!("adapter `{a}`"));
@@ -489,15 +529,17 @@ pub(crate) fn open(choice: &AdapterChoice) -> Result<Opened> {
 /// Opens the device (see [`open`]); the browser answers adapter and device requests
 /// asynchronously, so this is the core and native blocks on it.
 pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
-    let backends = parse_backends(choice.backend.as_deref())?;
-    let gemm_override = choice.gemm.as_deref().map(GemmChoice::parse).transpose()?;
-    let attn_override = choice.attn.as_deref().map(AttnChoice::parse).transpose()?;
+    let backends = choice.backend.unwrap_or(wgpu::Backends::all());
+    let (gemm_override, attn_override, via) = (choice.gemm, choice.attn, choice.params);
     let precision = Precision::resolve(choice.precision)?;
     if precision == Precision::Bf16 {
         // Refused before any adapter is enumerated (see `check_device`).
-        precision.check_device(choice.adapter.as_deref().unwrap_or("any"), true)?;
+        let what = choice
+            .adapter
+            .as_ref()
+            .map_or("any".into(), |a| a.to_string());
+        precision.check_device(&what, true)?;
     }
-    let via = choice.params.as_deref().map(ParamsVia::parse).transpose()?;
     let adapters = candidates_async(choice).await?;
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(
@@ -505,29 +547,27 @@ pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
         )));
     }
     let idx = match &choice.adapter {
-        Some(sel) => {
-            if let Ok(i) = sel.parse::<usize>() {
-                if i >= adapters.len() {
-                    return Err(Error::NoAdapter(format!(
-                        ": adapter index {i} requested but only {} enumerate",
-                        adapters.len()
-                    )));
-                }
-                i
-            } else {
-                let low = sel.to_ascii_lowercase();
-                adapters
-                    .iter()
-                    .position(|a| a.get_info().name.to_ascii_lowercase().contains(&low))
-                    .ok_or_else(|| {
-                        let names: Vec<String> =
-                            adapters.iter().map(|a| a.get_info().name).collect();
-                        Error::NoAdapter(format!(
-                            " matching `{sel}` (available: {})",
-                            names.join(", ")
-                        ))
-                    })?
+        Some(AdapterSel::Index(i)) => {
+            if *i >= adapters.len() {
+                return Err(Error::NoAdapter(format!(
+                    ": adapter index {i} requested but only {} enumerate",
+                    adapters.len()
+                )));
             }
+            *i
+        }
+        Some(AdapterSel::Name(sel)) => {
+            let low = sel.to_ascii_lowercase();
+            adapters
+                .iter()
+                .position(|a| a.get_info().name.to_ascii_lowercase().contains(&low))
+                .ok_or_else(|| {
+                    let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+                    Error::NoAdapter(format!(
+                        " matching `{sel}` (available: {})",
+                        names.join(", ")
+                    ))
+                })?
         }
         None => best(&adapters).unwrap_or(0),
     };
@@ -629,15 +669,8 @@ pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
             }
         }));
     }
-    crate::env::checked()?;
     let mut max_binding = limits.max_storage_buffer_binding_size as u64;
     if let Some(o) = choice.max_binding_override {
-        if o < 1024 {
-            return Err(Error::Config(format!(
-                "SAMATCHER_MAX_BINDING must be a whole number of bytes ≥ 1024, got `{}`",
-                std::env::var("SAMATCHER_MAX_BINDING").unwrap_or_else(|_| o.to_string())
-            )));
-        }
         max_binding = max_binding.min(o);
     }
     let info = DeviceInfo {
@@ -699,12 +732,12 @@ mod tests {
         assert_eq!(auto[0], wgpu::Backends::PRIMARY);
         assert!(!auto[0].contains(wgpu::Backends::GL));
         let gl = AdapterChoice {
-            backend: Some("gl".into()),
+            backend: Some(wgpu::Backends::GL),
             ..Default::default()
         };
         assert_eq!(probe_order(&gl).unwrap(), vec![wgpu::Backends::GL]);
         let vk = AdapterChoice {
-            backend: Some("vulkan".into()),
+            backend: Some(wgpu::Backends::VULKAN),
             ..Default::default()
         };
         assert_eq!(probe_order(&vk).unwrap(), vec![wgpu::Backends::VULKAN]);
@@ -754,13 +787,13 @@ mod tests {
         assert!(auto_from(&gl, Some(0)).gpu());
         // Named (flags or environment): the GPU path, whatever the adapter is.
         let named = AdapterChoice {
-            adapter: Some("llvmpipe".into()),
+            adapter: Some(AdapterSel::parse("llvmpipe")),
             ..Default::default()
         };
         let p = auto_pick(&named).unwrap();
         assert!(p.gpu() && p.reason.contains("adapter `llvmpipe`"), "{p:?}");
         let named = AdapterChoice {
-            backend: Some("vulkan".into()),
+            backend: Some(wgpu::Backends::VULKAN),
             ..Default::default()
         };
         assert!(auto_pick(&named).unwrap().gpu());

@@ -193,7 +193,7 @@ impl Gpu {
 
     /// The default adapter from the environment (`SAMATCHER_BACKEND`, `SAMATCHER_ADAPTER`).
     pub fn from_env() -> Result<Self> {
-        Self::new(&AdapterChoice::from_env())
+        Self::new(&AdapterChoice::from_env()?)
     }
 
     /// The wgpu device (e.g. to destroy it: every later call then fails with

@@ -528,6 +528,18 @@ impl Backend for Gpu {
         self.wait()
     }
 
+    fn kind(&self) -> &'static str {
+        "gpu"
+    }
+
+    fn precision_name(&self) -> &'static str {
+        self.precision().name()
+    }
+
+    fn max_plane_bytes(&self) -> u64 {
+        self.max_binding()
+    }
+
     fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<()> {
         let p = Gpu::precompile(self, run)?;
         log::info!(

@@ -14,7 +14,8 @@
 //! write (a full disk) is a warning; the pair is still computed and written.
 
 use super::embed::{EmbedKey, Embedding, RunKey};
-use super::engine::{CovisOpts, Engine, EngineBackend, Model};
+use super::engine::{CovisOpts, Engine, Model};
+use crate::backend::Backend;
 use crate::decode::{decode_bytes, Decoded, MAX_FILE_BYTES};
 use crate::error::Result;
 use std::collections::HashMap;
@@ -105,7 +106,7 @@ pub struct EmbedCache<B: crate::backend::Backend> {
     pub stats: CacheStats,
 }
 
-impl<B: EngineBackend> EmbedCache<B> {
+impl<B: Backend> EmbedCache<B> {
     /// A cache of at most `budget` bytes in memory (0: none kept), with an optional disk folder.
     pub fn new(
         engine: &Engine<B>,

@@ -8,7 +8,7 @@
 //! pair only when all but the image match this engine's model and options, and a saved one
 //! ([`save_embedding`]) loads only where all of them match ([`load_embedding`]).
 
-use super::engine::{Covis, CovisOpts, Engine, EngineBackend, Model, Timings};
+use super::engine::{Covis, CovisOpts, Engine, Model, Timings};
 use super::postprocess::{postprocess, PairPost};
 use super::preprocess::{preprocess, PreOpts};
 use crate::backend::{Backend, TensorLike};
@@ -157,7 +157,7 @@ pub fn rgb_sha256(img: &RgbImage) -> String {
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-impl<B: EngineBackend> Engine<B> {
+impl<B: Backend> Engine<B> {
     /// The run key of `model` with options `o` on this engine.
     pub fn run_key(&self, model: &Model<B>, o: &CovisOpts) -> RunKey {
         RunKey {
@@ -266,11 +266,11 @@ impl<B: EngineBackend> Engine<B> {
         let t1 = Instant::now();
         let x = self.be.upload(&[n, 3, s, s], &data)?;
         drop(data);
-        self.be.finish()?;
+        self.be.sync()?;
         let t2 = Instant::now();
         let f = model.net.embed(&self.be, &x, None)?;
         drop(x);
-        self.be.finish()?;
+        self.be.sync()?;
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3 / n as f64;
         let timings = EmbedTimings {

@@ -22,48 +22,6 @@ use serde::Serialize;
 use std::path::Path;
 use web_time::Instant;
 
-/// What the engine needs from a backend beyond [`Backend`].
-pub trait EngineBackend: Backend + Send + Sync {
-    /// Largest tensor (bytes) one op may read or write in one piece.
-    fn max_plane_bytes(&self) -> u64;
-    /// Waits for all submitted work (for honest stage timings).
-    fn finish(&self) -> Result<()>;
-    /// `"gpu"` or `"cpu"`.
-    fn kind(&self) -> &'static str;
-    /// The model precision it runs (`--precision` spelling).
-    fn precision_name(&self) -> &'static str;
-}
-
-impl EngineBackend for Gpu {
-    fn max_plane_bytes(&self) -> u64 {
-        self.max_binding()
-    }
-    fn finish(&self) -> Result<()> {
-        self.wait()
-    }
-    fn kind(&self) -> &'static str {
-        "gpu"
-    }
-    fn precision_name(&self) -> &'static str {
-        self.precision().name()
-    }
-}
-
-impl EngineBackend for Cpu {
-    fn max_plane_bytes(&self) -> u64 {
-        u64::MAX
-    }
-    fn finish(&self) -> Result<()> {
-        Ok(())
-    }
-    fn kind(&self) -> &'static str {
-        "cpu"
-    }
-    fn precision_name(&self) -> &'static str {
-        self.precision().name()
-    }
-}
-
 /// Per-call options.
 #[derive(Clone, Debug)]
 pub struct CovisOpts {
@@ -142,7 +100,7 @@ pub struct Model<B: Backend> {
 }
 
 /// A backend plus the calls of the image-pair pipeline.
-pub struct Engine<B: EngineBackend> {
+pub struct Engine<B: Backend> {
     pub be: B,
 }
 
@@ -213,7 +171,7 @@ macro_rules! with_loaded {
     };
 }
 
-impl<B: EngineBackend> Engine<B> {
+impl<B: Backend> Engine<B> {
     pub fn new(be: B) -> Self {
         Engine { be }
     }
@@ -240,7 +198,7 @@ impl<B: EngineBackend> Engine<B> {
         label: &str,
     ) -> Result<Model<B>> {
         let net = SamMatcher::load(&self.be, file, config)?;
-        self.be.finish()?;
+        self.be.sync()?;
         let info = ModelInfo {
             label: label.to_string(),
             sha256: None,

@@ -31,5 +31,5 @@ pub mod preprocess;
 pub mod session;
 
 pub use embed::{EmbedKey, Embedding, RunKey};
-pub use engine::{Covis, CovisOpts, Engine, EngineBackend, Loaded, Model, RawOutput, Timings};
+pub use engine::{Covis, CovisOpts, Engine, Loaded, Model, RawOutput, Timings};
 pub use session::{Device, Session, SessionEmbedding};

@@ -4,7 +4,6 @@
 //! refinement and the degenerate test are the guided pipeline's own functions in
 //! [`crate::guide::region`].
 
-use super::engine::EngineBackend;
 use crate::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
@@ -64,9 +63,9 @@ fn scalar<B: Backend>(be: &B, t: &B::Tensor) -> Result<Vec<f32>> {
 }
 
 /// Post-process the outputs of one pair (batch size 1). Soft masks whose plane exceeds the
-/// backend's binding limit ([`EngineBackend::max_plane_bytes`]) are upsampled by the CPU
+/// backend's binding limit ([`Backend::max_plane_bytes`]) are upsampled by the CPU
 /// reference instead (same semantics).
-pub fn postprocess<B: EngineBackend>(
+pub fn postprocess<B: Backend>(
     be: &B,
     out: &Output<B>,
     metas: &[InputMeta; 2],

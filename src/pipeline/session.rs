@@ -79,8 +79,9 @@ impl Session {
         // adapter problem.
         crate::fsutil::open_regular(model)?;
         let mut choice = match device {
-            Device::Gpu(sel) => AdapterChoice::with_flags(None, sel.clone()),
-            _ => AdapterChoice::from_env(),
+            Device::Gpu(sel) => AdapterChoice::with_flags(None, sel.as_deref())?,
+            Device::Auto => AdapterChoice::from_env()?,
+            Device::Cpu => AdapterChoice::default(),
         };
         choice.precision = precision;
         let cpu = match device {
@@ -92,10 +93,6 @@ impl Session {
                 // bf16 only runs on the CPU backend: auto picks it.
                 let pick = crate::gpu::device::auto_pick(&choice)?;
                 log::info!("device auto: {} ({})", pick.backend, pick.reason);
-                if pick.gpu() {
-                    choice = AdapterChoice::with_flags(None, None);
-                    choice.precision = precision;
-                }
                 !pick.gpu()
             }
         };
@@ -262,7 +259,7 @@ impl Session {
     /// checked when it is paired.
     pub fn load_embedding(&self, path: &Path) -> Result<SessionEmbedding> {
         let _g = self.serial();
-        fn check<B: super::engine::EngineBackend>(
+        fn check<B: crate::backend::Backend>(
             e: &Engine<B>,
             m: &super::engine::Model<B>,
             x: &Embedding<B>,

@@ -3,25 +3,26 @@
 //! the soft masks and model boxes at original resolution (refinement happens in the pipeline).
 
 use super::RegionSource;
+use crate::backend::Backend;
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
 use crate::eval::dataset::PairGt;
 use crate::gpu::Gpu;
 use crate::guide::image::Image;
 use crate::guide::region::PairRegion;
-use crate::pipeline::engine::{CovisOpts, Engine, EngineBackend, Model};
+use crate::pipeline::engine::{CovisOpts, Engine, Model};
 use image::RgbImage;
 use std::sync::Mutex;
 
 /// Runs the model through an [`Engine`]; calls are serialised (one forward at a time).
-pub struct ModelSource<B: EngineBackend> {
+pub struct ModelSource<B: Backend> {
     engine: Engine<B>,
     model: Model<B>,
     opts: CovisOpts,
     lock: Mutex<()>,
 }
 
-impl<B: EngineBackend> ModelSource<B> {
+impl<B: Backend> ModelSource<B> {
     pub fn new(engine: Engine<B>, model: Model<B>, opts: CovisOpts) -> Self {
         ModelSource {
             engine,
@@ -49,7 +50,7 @@ pub fn image_to_rgb8(img: &Image) -> Result<RgbImage> {
     }))
 }
 
-impl<B: EngineBackend> RegionSource for ModelSource<B>
+impl<B: Backend> RegionSource for ModelSource<B>
 where
     Model<B>: Send + Sync,
 {

@@ -7,6 +7,7 @@ use std::io::{Cursor, Write};
 use std::path::{Path, PathBuf};
 
 pub mod cli;
+pub mod parity;
 pub use samatcher::tensorio::golden as golden_data;
 
 /// `tests/data/<rel>` (see `tests/data/README.md`). Missing data is a test failure, always.

@@ -62,8 +62,12 @@ pub struct Samatcher {
 /// limits are too small.
 #[wasm_bindgen]
 pub async fn open(params: Option<String>) -> Result<Samatcher, JsError> {
+    let params = params
+        .map(|p| samatcher::gpu::ParamsVia::parse(&p))
+        .transpose()
+        .map_err(js)?;
     let choice = AdapterChoice {
-        backend: Some("webgpu".into()),
+        backend: Some(samatcher::gpu::device::parse_backends("webgpu").map_err(js)?),
         params,
         ..Default::default()
     };

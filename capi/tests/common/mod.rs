@@ -72,7 +72,7 @@ pub fn cli(args: &[&str]) {
 /// Whether a GPU adapter opens; under `CI=true` a missing adapter is a failure, elsewhere the
 /// GPU half of a test is skipped loudly.
 pub fn gpu_available(test: &str) -> bool {
-    match samatcher::gpu::Gpu::new(&samatcher::gpu::AdapterChoice::from_env()) {
+    match samatcher::gpu::Gpu::new(&samatcher::gpu::AdapterChoice::from_env().unwrap()) {
         Ok(_) => true,
         Err(e) => {
             assert!(
