@@ -115,14 +115,22 @@ fn ln<T>(x: &[T], i: usize, eps: f32) -> Ln<'_, T> {
     }
 }
 
-/// The optional bias and residual inputs that follow inputs 0 and 1.
-fn bias_residual<T>(x: &[T], bias: bool, residual: bool) -> (Option<&T>, Option<&T>) {
-    let b = bias.then(|| &x[2]);
-    let r = residual.then(|| &x[2 + bias as usize]);
-    (b, r)
-}
-
 impl Op {
+    /// The optional bias and residual inputs of a linear or conv op (they follow inputs 0 and
+    /// 1); none for the other ops.
+    fn bias_residual<'t, T>(&self, x: &'t [T]) -> (Option<&'t T>, Option<&'t T>) {
+        let (bias, residual) = match *self {
+            Op::Linear { bias, residual, .. }
+            | Op::LayerNormLinear { bias, residual, .. }
+            | Op::Conv2d { bias, residual, .. }
+            | Op::ConvT2x2 { bias, residual } => (bias, residual),
+            _ => (false, false),
+        };
+        let b = bias.then(|| &x[2]);
+        let r = residual.then(|| &x[2 + bias as usize]);
+        (b, r)
+    }
+
     /// The kernel family this op belongs to.
     pub fn family(&self) -> Family {
         match self {
@@ -335,23 +343,11 @@ impl Op {
     }
     /// Runs the op on any backend. Multi-output ops return every output.
     pub fn apply<B: Backend>(&self, be: &B, x: &[B::Tensor]) -> Result<Vec<B::Tensor>> {
+        let (b, r) = self.bias_residual(x);
         Ok(match self {
-            Op::Linear {
-                act,
-                bias,
-                residual,
-            } => {
-                let (b, r) = bias_residual(x, *bias, *residual);
-                vec![be.linear(&x[0], &x[1], b, *act, r)?]
-            }
+            Op::Linear { act, .. } => vec![be.linear(&x[0], &x[1], b, *act, r)?],
             Op::Matmul { trans_b, alpha } => vec![be.matmul(&x[0], &x[1], *trans_b, *alpha)?],
-            Op::LayerNormLinear {
-                eps,
-                act,
-                bias,
-                residual,
-            } => {
-                let (b, r) = bias_residual(x, *bias, *residual);
+            Op::LayerNormLinear { eps, act, .. } => {
                 let ln = ln(x, x.len() - 2, *eps);
                 vec![be.layer_norm_linear(&x[0], &ln, &x[1], b, *act, r)?]
             }
@@ -361,19 +357,10 @@ impl Op {
             Op::Softmax => vec![be.softmax(&x[0])?],
             Op::LayerNorm(eps) => vec![be.layer_norm(&x[0], &ln(x, 1, *eps))?],
             Op::LayerNorm2d(eps, act) => vec![be.layer_norm2d(&x[0], &ln(x, 1, *eps), *act)?],
-            Op::Conv2d {
-                stride,
-                pad,
-                bias,
-                residual,
-            } => {
-                let (b, r) = bias_residual(x, *bias, *residual);
+            Op::Conv2d { stride, pad, .. } => {
                 vec![be.conv2d(&x[0], &ConvSpec::new(&x[1], b, *stride, *pad), r)?]
             }
-            Op::ConvT2x2 { bias, residual } => {
-                let (b, r) = bias_residual(x, *bias, *residual);
-                vec![be.conv_transpose2x2(&x[0], &x[1], b, r)?]
-            }
+            Op::ConvT2x2 { .. } => vec![be.conv_transpose2x2(&x[0], &x[1], b, r)?],
             Op::Resize { oh, ow, mode } => vec![be.resize(&x[0], *oh, *ow, *mode)?],
             Op::UpsampleMask(m) => vec![be.upsample_mask(&x[0], m)?],
             Op::MaxPool2x2 => vec![be.maxpool2x2(&x[0])?],
