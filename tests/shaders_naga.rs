@@ -393,3 +393,26 @@ fn float_literals_are_representable_in_f32() {
         }
     }
 }
+
+/// An include named again (by the shader or by another include) is pulled in once.
+#[test]
+fn includes_are_expanded_once() {
+    for shader in Shader::ALL {
+        let src = source(shader, &[]).unwrap();
+        assert!(
+            !src.lines().any(|l| l.trim().starts_with("// @include")),
+            "{}",
+            shader.name()
+        );
+        for f in ["fn is_nan_f(", "fn activation(", "const FLAG_BIAS:"] {
+            assert!(src.matches(f).count() <= 1, "{}: {f}", shader.name());
+        }
+    }
+    assert_eq!(
+        source(Shader::Gemm, &[])
+            .unwrap()
+            .matches("fn is_nan_f(")
+            .count(),
+        1
+    );
+}

@@ -1,103 +1,74 @@
-//! The WGSL sources (embedded from `shaders/`), and the `// @define NAME` substitution that
-//! specialises a shader per pipeline: a tagged `const NAME: u32 = …;` line takes a
-//! [`Def::U32`] (array sizes, tile shapes), a tagged `alias NAME = …;` line a [`Def::Type`]
-//! (element and cooperative-matrix types). One mechanism for both: the launchers build the
-//! list, the pipeline key carries it, naga validates every specialisation in
-//! `tests/shaders_naga.rs`. A [`Def::Type`] naming `f16` (e.g. `WT` = `f16`, the f16-weight
-//! build of the GEMM and conv kernels) makes the source start with `enable f16;` (unless the
-//! shader has that line already), so the f32 build needs no f16 support.
+//! The WGSL sources (embedded from `shaders/`), the `// @include NAME` expansion (shared
+//! snippets, [`INCLUDES`]; an include may include others, each is pulled in once) and the
+//! `// @define NAME` substitution that specialises a shader per pipeline: a tagged
+//! `const NAME: u32 = …;` line takes a [`Def::U32`] (array sizes, tile shapes), a tagged
+//! `alias NAME = …;` line a [`Def::Type`] (element and cooperative-matrix types), whether the
+//! line is the shader's own or an include's (`WT` and `LN` of the GEMMs live in
+//! `gemm_common.wgsl`). One mechanism for both: the launchers build the list, the pipeline key
+//! carries it, naga validates every specialisation in `tests/shaders_naga.rs`. A [`Def::Type`]
+//! naming `f16` (e.g. `WT` = `f16`, the f16-weight build of the GEMM and conv kernels) makes
+//! the source start with `enable f16;` (unless the shader has that line already), so the f32
+//! build needs no f16 support.
 
 use crate::error::{Error, Result};
 
-/// One shader family (`shaders/<name>.wgsl`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Shader {
-    Elementwise,
-    Binary,
-    Norm,
-    Gemm,
-    GemmSg,
-    GemmCoop,
-    GemmSimt,
-    Conv,
-    ConvSg,
-    ConvPack,
-    Resize,
-    Layout,
-    Attention,
-    AttentionSimt,
-    AttentionCoop,
-    AttentionSg,
-    Select,
+/// Declares [`Shader`] from one list, a line per family (`Variant => "file_stem"`, the file
+/// `shaders/<file_stem>.wgsl`): the enum, [`Shader::ALL`], [`Shader::name`] and
+/// [`Shader::text`] all come from it.
+macro_rules! shaders {
+    ($($variant:ident => $stem:literal,)*) => {
+        /// One shader family (`shaders/<name>.wgsl`).
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+        pub enum Shader {
+            $($variant,)*
+        }
+
+        impl Shader {
+            /// Every shader family.
+            pub const ALL: [Shader; [$($stem),*].len()] = [$(Shader::$variant),*];
+
+            /// The file stem under `shaders/`.
+            pub fn name(self) -> &'static str {
+                match self {
+                    $(Shader::$variant => $stem,)*
+                }
+            }
+
+            /// The embedded WGSL text (before `@include` / `@define` processing).
+            pub fn text(self) -> &'static str {
+                match self {
+                    $(Shader::$variant => wgsl!($stem),)*
+                }
+            }
+        }
+    };
 }
 
-impl Shader {
-    /// Every shader family.
-    pub const ALL: [Shader; 17] = [
-        Shader::Elementwise,
-        Shader::Binary,
-        Shader::Norm,
-        Shader::Gemm,
-        Shader::GemmSg,
-        Shader::GemmCoop,
-        Shader::GemmSimt,
-        Shader::Conv,
-        Shader::ConvSg,
-        Shader::ConvPack,
-        Shader::Resize,
-        Shader::Layout,
-        Shader::Attention,
-        Shader::AttentionSimt,
-        Shader::AttentionCoop,
-        Shader::AttentionSg,
-        Shader::Select,
-    ];
+/// The text of `shaders/<stem>.wgsl`.
+macro_rules! wgsl {
+    ($stem:literal) => {
+        include_str!(concat!("../../shaders/", $stem, ".wgsl"))
+    };
+}
 
-    /// The file stem under `shaders/`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Shader::Elementwise => "elementwise",
-            Shader::Binary => "binary",
-            Shader::Norm => "norm",
-            Shader::Gemm => "gemm",
-            Shader::GemmSg => "gemm_sg",
-            Shader::Conv => "conv_gemm",
-            Shader::ConvSg => "conv_gemm_sg",
-            Shader::ConvPack => "conv_pack",
-            Shader::GemmCoop => "gemm_coop",
-            Shader::GemmSimt => "gemm_simt",
-            Shader::Resize => "resize",
-            Shader::Layout => "layout",
-            Shader::Attention => "attention",
-            Shader::AttentionSimt => "attention_simt",
-            Shader::AttentionCoop => "attention_coop",
-            Shader::AttentionSg => "attention_sg8",
-            Shader::Select => "select",
-        }
-    }
-
-    /// The embedded WGSL text (before `@include` / `@define` processing).
-    pub fn text(self) -> &'static str {
-        match self {
-            Shader::Elementwise => include_str!("../../shaders/elementwise.wgsl"),
-            Shader::Binary => include_str!("../../shaders/binary.wgsl"),
-            Shader::Norm => include_str!("../../shaders/norm.wgsl"),
-            Shader::Gemm => include_str!("../../shaders/gemm.wgsl"),
-            Shader::GemmSg => include_str!("../../shaders/gemm_sg.wgsl"),
-            Shader::Conv => include_str!("../../shaders/conv_gemm.wgsl"),
-            Shader::ConvSg => include_str!("../../shaders/conv_gemm_sg.wgsl"),
-            Shader::ConvPack => include_str!("../../shaders/conv_pack.wgsl"),
-            Shader::GemmCoop => include_str!("../../shaders/gemm_coop.wgsl"),
-            Shader::GemmSimt => include_str!("../../shaders/gemm_simt.wgsl"),
-            Shader::Resize => include_str!("../../shaders/resize.wgsl"),
-            Shader::Layout => include_str!("../../shaders/layout.wgsl"),
-            Shader::Attention => include_str!("../../shaders/attention.wgsl"),
-            Shader::AttentionSimt => include_str!("../../shaders/attention_simt.wgsl"),
-            Shader::AttentionCoop => include_str!("../../shaders/attention_coop.wgsl"),
-            Shader::AttentionSg => include_str!("../../shaders/attention_sg8.wgsl"),
-            Shader::Select => include_str!("../../shaders/select.wgsl"),
-        }
-    }
+shaders! {
+    Elementwise => "elementwise",
+    Binary => "binary",
+    Norm => "norm",
+    Gemm => "gemm",
+    GemmSg => "gemm_sg",
+    GemmCoop => "gemm_coop",
+    GemmSimt => "gemm_simt",
+    Conv => "conv_gemm",
+    ConvSg => "conv_gemm_sg",
+    ConvPack => "conv_pack",
+    Resize => "resize",
+    Layout => "layout",
+    Attention => "attention",
+    AttentionSimt => "attention_simt",
+    AttentionCoop => "attention_coop",
+    AttentionSg => "attention_sg8",
+    Select => "select",
 }
 
 /// One specialisation value.
@@ -116,24 +87,24 @@ impl From<u32> for Def {
     }
 }
 
-/// Snippets a shader pulls in with a `// @include NAME` line (WGSL has no imports).
-pub const INCLUDES: &[(&str, &str)] = &[
-    ("nan", include_str!("../../shaders/nan.wgsl")),
-    ("erf", include_str!("../../shaders/erf.wgsl")),
-    (
-        "gemm_common",
-        include_str!("../../shaders/gemm_common.wgsl"),
-    ),
-    (
-        "attn_common",
-        include_str!("../../shaders/attn_common.wgsl"),
-    ),
-    ("attn_tile", include_str!("../../shaders/attn_tile.wgsl")),
-    (
-        "conv_common",
-        include_str!("../../shaders/conv_common.wgsl"),
-    ),
-];
+/// Declares [`INCLUDES`], a file stem per snippet.
+macro_rules! includes {
+    ($($stem:literal,)*) => {
+        /// Snippets a shader pulls in with a `// @include NAME` line (WGSL has no imports):
+        /// `shaders/<NAME>.wgsl`. An include may include others; each is pulled in once per
+        /// shader, where it is first named.
+        pub const INCLUDES: &[(&str, &str)] = &[$(($stem, wgsl!($stem))),*];
+    };
+}
+
+includes! {
+    "nan",
+    "erf",
+    "gemm_common",
+    "attn_common",
+    "attn_tile",
+    "conv_common",
+}
 
 /// How a kernel receives its `Params` block.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
@@ -204,64 +175,100 @@ pub fn source_via(shader: Shader, defines: &[(&str, Def)], via: ParamsVia) -> Re
         + "\n")
 }
 
-/// The source of `shader` with each `const NAME: u32 = …; // @define NAME` or
-/// `alias NAME = …; // @define NAME` line set to the given value (a value of the wrong kind
-/// for its line, or one without a line, is an error).
+/// The source of `shader`, its `// @include`s expanded, with each
+/// `const NAME: u32 = …; // @define NAME` or `alias NAME = …; // @define NAME` line (of the
+/// shader or of an include it pulls in) set to the given value (a value of the wrong kind for
+/// its line, or one without a line, is an error).
 pub fn source(shader: Shader, defines: &[(&str, Def)]) -> Result<String> {
     let src = shader.text();
-    let mut out = String::with_capacity(src.len() + 64);
+    let mut b = Expand {
+        shader,
+        defines,
+        seen: vec![false; defines.len()],
+        included: Vec::new(),
+        out: String::with_capacity(src.len() + 64),
+    };
     let wants_f16 = defines
         .iter()
         .any(|(_, d)| matches!(d, Def::Type(t) if t.contains("f16")));
     if wants_f16 && !src.lines().any(|l| l.trim() == "enable f16;") {
-        out.push_str("enable f16;\n");
+        b.out.push_str("enable f16;\n");
     }
-    let mut seen = vec![false; defines.len()];
-    for line in src.lines() {
-        if let Some(name) = line.trim().strip_prefix("// @include ") {
-            let inc = INCLUDES
-                .iter()
-                .find(|(n, _)| *n == name.trim())
-                .ok_or_else(|| Error::Shader {
-                    shader: shader.name().into(),
-                    msg: format!("unknown include `{}`", name.trim()),
-                })?;
-            out.push_str(inc.1);
-            continue;
+    b.text(src)?;
+    if let Some(i) = b.seen.iter().position(|s| !s) {
+        return Err(b.error(format!(
+            "define `{}` has no `// @define` line",
+            defines[i].0
+        )));
+    }
+    Ok(b.out)
+}
+
+/// The state of one [`source`] expansion.
+struct Expand<'a> {
+    shader: Shader,
+    defines: &'a [(&'a str, Def)],
+    /// Per define: whether its line was found.
+    seen: Vec<bool>,
+    /// The includes pulled in so far (each once).
+    included: Vec<&'static str>,
+    out: String,
+}
+
+impl Expand<'_> {
+    fn error(&self, msg: String) -> Error {
+        Error::Shader {
+            shader: self.shader.name().into(),
+            msg,
         }
-        let mut replaced = false;
-        if let Some(pos) = line.find("// @define ") {
-            let name = line[pos + 11..].split_whitespace().next().unwrap_or("");
-            if let Some(i) = defines.iter().position(|(n, _)| *n == name) {
-                let is_alias = line.trim_start().starts_with("alias ");
-                let text = match (defines[i].1, is_alias) {
-                    (Def::U32(v), false) => format!("const {name}: u32 = {v}u;"),
-                    (Def::Type(t), true) => format!("alias {name} = {t};"),
-                    (d, _) => {
-                        return Err(Error::Shader {
-                            shader: shader.name().into(),
-                            msg: format!(
-                                "define `{name}` = {d:?} does not fit its line `{}`",
-                                line.trim()
-                            ),
-                        })
-                    }
-                };
-                out.push_str(&format!("{text} // @define {name}\n"));
-                seen[i] = true;
-                replaced = true;
+    }
+
+    /// Appends `text`, expanding its includes and setting its define lines.
+    fn text(&mut self, text: &'static str) -> Result<()> {
+        for line in text.lines() {
+            if let Some(name) = line.trim().strip_prefix("// @include ") {
+                let name = name.trim();
+                let &(name, inc) = INCLUDES
+                    .iter()
+                    .find(|(n, _)| *n == name)
+                    .ok_or_else(|| self.error(format!("unknown include `{name}`")))?;
+                if !self.included.contains(&name) {
+                    self.included.push(name);
+                    self.text(inc)?;
+                }
+                continue;
             }
+            if let Some(text) = self.define(line)? {
+                self.out.push_str(&text);
+            } else {
+                self.out.push_str(line);
+            }
+            self.out.push('\n');
         }
-        if !replaced {
-            out.push_str(line);
-            out.push('\n');
-        }
+        Ok(())
     }
-    if let Some(i) = seen.iter().position(|s| !s) {
-        return Err(Error::Shader {
-            shader: shader.name().into(),
-            msg: format!("define `{}` has no `// @define` line", defines[i].0),
-        });
+
+    /// The replacement of `line` if it is the `// @define` line of a given define.
+    fn define(&mut self, line: &str) -> Result<Option<String>> {
+        let Some(pos) = line.find("// @define ") else {
+            return Ok(None);
+        };
+        let name = line[pos + 11..].split_whitespace().next().unwrap_or("");
+        let Some(i) = self.defines.iter().position(|(n, _)| *n == name) else {
+            return Ok(None);
+        };
+        let is_alias = line.trim_start().starts_with("alias ");
+        let text = match (self.defines[i].1, is_alias) {
+            (Def::U32(v), false) => format!("const {name}: u32 = {v}u;"),
+            (Def::Type(t), true) => format!("alias {name} = {t};"),
+            (d, _) => {
+                return Err(self.error(format!(
+                    "define `{name}` = {d:?} does not fit its line `{}`",
+                    line.trim()
+                )))
+            }
+        };
+        self.seen[i] = true;
+        Ok(Some(format!("{text} // @define {name}")))
     }
-    Ok(out)
 }
