@@ -1,29 +1,31 @@
-// The convolutions' shared part (conv_gemm.wgsl, conv_gemm_sg.wgsl): parameters, bindings,
-// the implicit-GEMM gathers and scatters, the bias and the packed-weight loads.
+// The convolutions' shared part (conv_gemm.wgsl, conv_gemm_sg.wgsl): the weight type,
+// parameters, bindings, the implicit-GEMM gathers and scatters, the bias and the packed-weight
+// loads.
+
+// @include flags
+// @include wt
 
 struct Params {
     n: u32, ci: u32, h: u32, w: u32,
     co: u32, oh: u32, ow: u32, kh: u32,
-    kw: u32, stride: u32, pad: u32, flags: u32, // bit0 bias, bit1 residual
+    kw: u32, stride: u32, pad: u32, flags: u32, // FLAG_BIAS, FLAG_RESIDUAL (flags.wgsl)
 }
 
 var<immediate> p: Params;
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
-// `WT`, the weight element type, is declared by each including shader (defines apply to a
-// shader's own lines).
 
 // conv2d: the packed weight; conv_t2x2: the dense (I, O, 2, 2) weight, whose 4·O rows (o, i, j)
 // at one input channel are contiguous (4 | 4·O: whole vec4s).
 @group(0) @binding(1) var<storage, read> wt: array<vec4<WT>>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
-// Added to the output after the bias (flags bit 1): shaped like y, bound over the same range.
+// Added to the output after the bias (FLAG_RESIDUAL): shaped like y, bound over the same range.
 @group(0) @binding(3) var<storage, read> R: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
 fn put(i: u32, v: f32) {
     var r = v;
-    if ((p.flags & 2u) != 0u) { r += R[i]; }
+    if ((p.flags & FLAG_RESIDUAL) != 0u) { r += R[i]; }
     y[i] = r;
 }
 
@@ -36,20 +38,31 @@ struct Col2d {
     ob: u32,     // b·co·oh·ow + oy·ow + ox
 }
 
+// Column `col` of a GEMM whose columns are the `npix` pixels of each batch item: whether it
+// is one (col < N·npix), and the batch item and pixel of it (of the last column if not).
+struct ColPos {
+    ok: bool,
+    b: u32,
+    pix: u32,
+}
+
+fn col_pos(col: u32, npix: u32) -> ColPos {
+    let ncol = p.n * npix;
+    let cc = min(col, ncol - 1u);
+    return ColPos(col < ncol, cc / npix, cc % npix);
+}
+
 fn col2d(col: u32) -> Col2d {
     let npix = p.oh * p.ow;
-    let ncol = p.n * npix;
+    let cp = col_pos(col, npix);
+    let oy = cp.pix / p.ow;
+    let ox = cp.pix % p.ow;
     var c: Col2d;
-    c.ok = col < ncol;
-    let cc = min(col, ncol - 1u);
-    let b = cc / npix;
-    let pix = cc % npix;
-    let oy = pix / p.ow;
-    let ox = pix % p.ow;
-    c.xb = b * p.ci * p.h * p.w;
+    c.ok = cp.ok;
+    c.xb = cp.b * p.ci * p.h * p.w;
     c.iy0 = i32(oy * p.stride) - i32(p.pad);
     c.ix0 = i32(ox * p.stride) - i32(p.pad);
-    c.ob = b * p.co * npix + pix;
+    c.ob = cp.b * p.co * npix + cp.pix;
     return c;
 }
 
@@ -90,16 +103,8 @@ struct ColT {
 
 fn colt(col: u32) -> ColT {
     let npix = p.h * p.w;
-    let ncol = p.n * npix;
-    var c: ColT;
-    c.ok = col < ncol;
-    let cc = min(col, ncol - 1u);
-    c.b = cc / npix;
-    let pix = cc % npix;
-    c.iy = pix / p.w;
-    c.ix = pix % p.w;
-    c.xb = c.b * p.ci * npix + pix;
-    return c;
+    let cp = col_pos(col, npix);
+    return ColT(cp.ok, cp.b * p.ci * npix + cp.pix, cp.b, cp.pix / p.w, cp.pix % p.w);
 }
 
 fn store_t(c: ColT, r: u32, v: f32) {
@@ -111,7 +116,25 @@ fn store_t(c: ColT, r: u32, v: f32) {
 }
 
 fn bias_of(o: u32) -> f32 {
-    return select(0.0, bias[o], (p.flags & 1u) != 0u);
+    return select(0.0, bias[o], (p.flags & FLAG_BIAS) != 0u);
+}
+
+// Stores output channel o (< co) of the 4 conv2d columns `cols` (those in the batch): v + bias.
+fn store_cols2d(cols: ptr<function, array<Col2d, 4>>, o: u32, v: vec4<f32>) {
+    let npix = p.oh * p.ow;
+    let bo = bias_of(o);
+    for (var j = 0u; j < 4u; j++) {
+        if ((*cols)[j].ok) { put((*cols)[j].ob + o * npix, v[j] + bo); }
+    }
+}
+
+// Stores row rr (< 4·co) of conv_t2x2's product at the 4 columns `cols` (those in the batch):
+// v + bias.
+fn store_cols_t(cols: ptr<function, array<ColT, 4>>, rr: u32, v: vec4<f32>) {
+    let bo = bias_of(rr / 4u);
+    for (var j = 0u; j < 4u; j++) {
+        if ((*cols)[j].ok) { store_t((*cols)[j], rr, v[j] + bo); }
+    }
 }
 
 // The 4 packed weights of rows r..r+3 at k (4 | r; rows past O are the zero pad rows, blocks

@@ -19,10 +19,6 @@
 // `*_sg8w`, their forms with 8 columns per lane where the output (conv2d) or input (conv_t2x2)
 // width is a multiple of 8; `*_tiled`: 64 invocations, each owning a 4×4 sub-block (GPUs).
 
-// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
-// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
-alias WT = f32; // @define WT
-
 // @include conv_common
 
 @compute @workgroup_size(64)
@@ -48,14 +44,9 @@ fn conv2d_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             }
         }
     }
-    let npix = p.oh * p.ow;
     for (var i = 0u; i < 4u; i++) {
-        let o = r0 + i;
-        if (o >= p.co) { break; }
-        let bo = bias_of(o);
-        for (var j = 0u; j < 4u; j++) {
-            if (cols[j].ok) { put(cols[j].ob + o * npix, acc[i][j] + bo); }
-        }
+        if (r0 + i >= p.co) { break; }
+        store_cols2d(&cols, r0 + i, acc[i]);
     }
 }
 
@@ -80,11 +71,7 @@ fn conv_t2x2_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         acc[3] = fma(vec4<f32>(av.w), bv, acc[3]);
     }
     for (var i = 0u; i < 4u; i++) {
-        let rr = r0 + i;
-        if (rr >= 4u * p.co) { break; }
-        let bo = bias_of(rr / 4u);
-        for (var j = 0u; j < 4u; j++) {
-            if (cols[j].ok) { store_t(cols[j], rr, acc[i][j] + bo); }
-        }
+        if (r0 + i >= 4u * p.co) { break; }
+        store_cols_t(&cols, r0 + i, acc[i]);
     }
 }

@@ -2,10 +2,6 @@
 // conv_gemm.wgsl for the product): one subgroup per 32×32 block, the A values shared by
 // subgroupBroadcast.
 
-// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
-// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
-alias WT = f32; // @define WT
-
 // @include conv_common
 
 // acc[4·s + i] += A[row 4·s + i] · bv for the rows lane s holds in `av`.
@@ -55,14 +51,9 @@ fn conv2d_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocatio
             }
         }
     }
-    let npix = p.oh * p.ow;
     for (var r = 0u; r < 32u; r++) {
-        let o = r0 + r;
-        if (o >= p.co) { break; }
-        let bo = bias_of(o);
-        for (var j = 0u; j < 4u; j++) {
-            if (cols[j].ok) { put(cols[j].ob + o * npix, acc[r][j] + bo); }
-        }
+        if (r0 + r >= p.co) { break; }
+        store_cols2d(&cols, r0 + r, acc[r]);
     }
 }
 
@@ -183,11 +174,7 @@ fn conv_t2x2_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invoca
         mac_sg8(&acc, at2x2(r0 + lane * 4u, ch), bv);
     }
     for (var r = 0u; r < 32u; r++) {
-        let rr = r0 + r;
-        if (rr >= 4u * p.co) { break; }
-        let bo = bias_of(rr / 4u);
-        for (var j = 0u; j < 4u; j++) {
-            if (cols[j].ok) { store_t(cols[j], rr, acc[r][j] + bo); }
-        }
+        if (r0 + r >= 4u * p.co) { break; }
+        store_cols_t(&cols, r0 + r, acc[r]);
     }
 }

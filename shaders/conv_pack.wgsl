@@ -13,8 +13,7 @@ struct Params {
 
 var<immediate> p: Params;
 
-// The weight element type: f32, or f16 for f16 weights (launcher `// @define`).
-alias WT = f32; // @define WT
+// @include wt
 
 @group(0) @binding(0) var<storage, read> src: array<WT>;
 @group(0) @binding(1) var<storage, read_write> dst: array<vec4<WT>>;

@@ -1,5 +1,6 @@
-// Shared by the kernels that apply GELU or sigmoid (included with `// @include erf`, after
-// `// @include nan`).
+// The activations (`// @include erf`): GELU, sigmoid, and `activation` by code.
+
+// @include nan
 
 // erfc with relative error < 1.2e-7 everywhere (Chebyshev fit, Numerical Recipes `erfcc`).
 fn erfc_approx(xv: f32) -> f32 {
@@ -22,11 +23,18 @@ fn sigmoid(v: f32) -> f32 {
     return 1.0 / (1.0 + exp(-v));
 }
 
-// A fused activation by its code (`act_code` in src/kernels/mod.rs): 0 none, 1 GELU, 2 ReLU,
-// 3 sigmoid.
+// The activation codes: `act_code` of `Act` in src/kernels/mod.rs (tests/shaders_naga.rs
+// checks that they agree). The GEMM epilogue (flags bits FLAG_ACT), LayerNorm2d and the
+// elementwise `unary` take them.
+const ACT_NONE: u32 = 0u;
+const ACT_GELU: u32 = 1u;
+const ACT_RELU: u32 = 2u;
+const ACT_SIGMOID: u32 = 3u;
+
+// Activation `code` (ACT_*) of v.
 fn activation(v: f32, code: u32) -> f32 {
-    if (code == 1u) { return gelu(v); }
-    if (code == 2u) { return relu_nan(v); }
-    if (code == 3u) { return sigmoid(v); }
+    if (code == ACT_GELU) { return gelu(v); }
+    if (code == ACT_RELU) { return relu_nan(v); }
+    if (code == ACT_SIGMOID) { return sigmoid(v); }
     return v;
 }

@@ -13,18 +13,12 @@
 enable f16;
 enable wgpu_cooperative_matrix;
 
-// B's element type: f32, or f16 weights staged into the f16 tile as they are (`// @define`).
-alias WT = f32; // @define WT
-// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
-const LN: u32 = 0u; // @define LN
+// @include gemm_common
 
-@group(0) @binding(0) var<storage, read> a_in: array<f32>;
-@group(0) @binding(1) var<storage, read> b_in: array<WT>;
-@group(0) @binding(2) var<storage, read> bias: array<f32>;
-@group(0) @binding(3) var<storage, read> R: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c_out: array<f32>;
-@group(0) @binding(5) var<storage, read> lng: array<f32>;
-@group(0) @binding(6) var<storage, read> lnb: array<f32>;
+// Scalar bindings (gemm_common.wgsl).
+alias AV = f32;
+alias BV = WT;
+const VW: u32 = 1u;
 
 const CM: u32 = 8u; // @define CM (matrix tile edge: 8 or 16)
 const SG: u32 = 8u; // @define SG (subgroup size)
@@ -42,10 +36,6 @@ var<workgroup> Cs: array<f32, TILE * TILE>;  // [m][n]: 4 KiB (CM 8) or 16 KiB (
 var<workgroup> ln_mu: array<f32, TILE>;      // LN prologue: mean and 1/σ of the tile's rows
 var<workgroup> ln_rs: array<f32, TILE>;
 
-// @include nan
-// @include erf
-// @include gemm_common
-
 @compute @workgroup_size(WG)
 fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
              @builtin(local_invocation_index) lid: u32,
@@ -53,11 +43,7 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
              @builtin(subgroup_invocation_id) lane: u32) {
     let n0 = wid.x * TILE;
     let m0 = wid.y * TILE;
-    let bat = wid.z;
-    let a_base = bat * p.a_bs;
-    let b_base = (p.g0 + bat) * p.b_bs;
-    let c_base = bat * p.c_bs;
-    let trans_b = (p.flags & 4u) != 0u;
+    let o = operands(wid.z);
     // This subgroup's 2×2 block of matrix tiles.
     let sm = (sid / 2u) * 2u * CM;
     let sn = (sid % 2u) * 2u * CM;
@@ -72,16 +58,16 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
     if (LN == 1u) {
         for (var rr = 0u; rr < TILE / 4u; rr++) {
             let r = sid * (TILE / 4u) + rr;
-            let base = a_base + min(m0 + r, p.m - 1u) * p.k;
+            let base = o.a + min(m0 + r, p.m - 1u) * p.k;
             var s = 0.0;
             for (var i = lane; i < p.k; i += SG) { s += a_in[base + i]; }
             let mean = subgroupAdd(s) / f32(p.k);
             var v = 0.0;
             for (var i = lane; i < p.k; i += SG) { let d = a_in[base + i] - mean; v += d * d; }
-            let var_ = subgroupAdd(v) / f32(p.k);
+            let ss = subgroupAdd(v);
             if (lane == 0u) {
                 ln_mu[r] = mean;
-                ln_rs[r] = 1.0 / sqrt(var_ + p.eps);
+                ln_rs[r] = ln_rstd(ss);
             }
         }
         workgroupBarrier();
@@ -98,31 +84,24 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
             let gk = k0 + kk;
             var v = 0.0;
             if (gm < p.m && gk < p.k) {
-                v = a_in[a_base + gm * p.k + gk];
-                if (LN == 1u) { v = (v - ln_mu[r]) * ln_rs[r] * lng[gk] + lnb[gk]; }
+                v = a_in[o.a + gm * p.k + gk];
+                if (LN == 1u) { v = ln_affine(v, ln_mu[r], ln_rs[r], lng[gk], lnb[gk]); }
             }
             As[r * TK + kk] = f16(v);
         }
-        // B tile, stored [k][n].
-        if (trans_b) {
+        // B tile, stored [k][n] (consecutive invocations read along k when B is (N×K), along n
+        // otherwise).
+        if (o.trans_b) {
             for (var i = lid; i < TILE * TK; i += WG) {
                 let c = i / TK;
                 let kk = i % TK;
-                let gn = n0 + c;
-                let gk = k0 + kk;
-                var v = WT(0.0);
-                if (gn < p.n && gk < p.k) { v = b_in[b_base + gn * p.k + gk]; }
-                Bs[kk * TILE + c] = f16(v);
+                Bs[kk * TILE + c] = f16(b_elem(o.b, n0 + c, k0 + kk, p.k, 1u));
             }
         } else {
             for (var i = lid; i < TILE * TK; i += WG) {
                 let kk = i / TILE;
                 let c = i % TILE;
-                let gn = n0 + c;
-                let gk = k0 + kk;
-                var v = WT(0.0);
-                if (gn < p.n && gk < p.k) { v = b_in[b_base + gk * p.n + gn]; }
-                Bs[kk * TILE + c] = f16(v);
+                Bs[kk * TILE + c] = f16(b_elem(o.b, n0 + c, k0 + kk, 1u, p.n));
             }
         }
         workgroupBarrier();
@@ -145,19 +124,10 @@ fn gemm_coop(@builtin(workgroup_id) wid: vec3<u32>,
     coopStoreT(c11, &Cs[(sm + CM) * TILE + sn + CM], TILE);
     workgroupBarrier();
 
-    let act = (p.flags >> 4u) & 3u;
-    let has_bias = (p.flags & 1u) != 0u;
-    let bb = bias_base(bat);
-    let has_res = (p.flags & 2u) != 0u;
+    let e = epilogue_of(wid.z);
     for (var i = lid; i < TILE * TILE; i += WG) {
         let gm = m0 + i / TILE;
         let gn = n0 + i % TILE;
-        if (gm >= p.m || gn >= p.n) { continue; }
-        var v = Cs[i] * p.alpha;
-        if (has_bias) { v += bias[bias_index(bb, gm, gn)]; }
-        v = epilogue(v, act);
-        let ci = c_base + gm * p.n + gn;
-        if (has_res) { v += R[ci]; }
-        c_out[ci] = v;
+        if (gm < p.m && gn < p.n) { epilogue_store(e, gm, gn, Cs[i]); }
     }
 }

@@ -7,32 +7,19 @@
 // (not trans_b: a 1×1 convolution's input, the mask product's upscaled embedding), whose four
 // k rows at a lane's columns are already the k-major vec4s the FMAs take.
 
-// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
-// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
-alias WT = f32; // @define WT
-// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
-const LN: u32 = 0u; // @define LN
-
-@group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
-@group(0) @binding(1) var<storage, read> B: array<vec4<WT>>;
-@group(0) @binding(2) var<storage, read> bias: array<f32>;
-@group(0) @binding(3) var<storage, read> R: array<f32>;
-@group(0) @binding(4) var<storage, read_write> C: array<f32>;
-@group(0) @binding(5) var<storage, read> lng: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read> lnb: array<vec4<f32>>;
-
-// @include nan
-// @include erf
 // @include gemm_common
+
+// vec4 bindings over k (gemm_common.wgsl); B (K×N) as vec4s over n.
+alias AV = vec4<f32>;
+alias BV = vec4<WT>;
+const VW: u32 = 4u;
 
 @compute @workgroup_size(8)
 fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
             @builtin(subgroup_invocation_id) lane: u32) {
     let m0 = wid.y * 32u;
     let k4 = p.k / 4u;
-    let a_base = wid.z * p.a_bs / 4u;
-    let b_base = (p.g0 + wid.z) * p.b_bs / 4u;
-    let trans_b = (p.flags & 4u) != 0u;
+    let o = operands(wid.z);
     let n4 = p.n / 4u;
     // The 32-column blocks this workgroup computes: block wid.x; with the LN prologue a strip
     // of ⌈blocks / nwg.x⌉ consecutive blocks, so each row's statistics are computed once per
@@ -49,14 +36,14 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
     var rs = vec4<f32>(0.0);
     if (LN == 1u) {
         for (var i = 0u; i < 4u; i++) {
-            let base = a_base + min(m0 + lane * 4u + i, p.m - 1u) * k4;
+            let base = o.a + min(m0 + lane * 4u + i, p.m - 1u) * k4;
             var s = vec4<f32>(0.0);
-            for (var kk = 0u; kk < k4; kk++) { s += A[base + kk]; }
+            for (var kk = 0u; kk < k4; kk++) { s += a_in[base + kk]; }
             let mean = (s.x + s.y + s.z + s.w) / f32(p.k);
             var v = vec4<f32>(0.0);
-            for (var kk = 0u; kk < k4; kk++) { let d = A[base + kk] - vec4<f32>(mean); v += d * d; }
+            for (var kk = 0u; kk < k4; kk++) { let d = a_in[base + kk] - vec4<f32>(mean); v += d * d; }
             mu[i] = mean;
-            rs[i] = 1.0 / sqrt((v.x + v.y + v.z + v.w) / f32(p.k) + p.eps);
+            rs[i] = ln_rstd(v.x + v.y + v.z + v.w);
         }
     }
     for (var blk = blk0; blk < blk1; blk++) {
@@ -69,25 +56,25 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
             var ar: array<vec4<f32>, 4>;
             for (var i = 0u; i < 4u; i++) {
                 let row = m0 + lane * 4u + i;
-                ar[i] = select(vec4<f32>(0.0), A[a_base + min(row, p.m - 1u) * k4 + kk], row < p.m);
+                ar[i] = select(vec4<f32>(0.0), a_in[o.a + min(row, p.m - 1u) * k4 + kk], row < p.m);
             }
             if (LN == 1u) {
                 // Rows past M are never stored: normalising their zeros is harmless.
                 let g = lng[kk];
                 let bt = lnb[kk];
-                for (var i = 0u; i < 4u; i++) { ar[i] = (ar[i] - vec4<f32>(mu[i])) * vec4<f32>(rs[i]) * g + bt; }
+                for (var i = 0u; i < 4u; i++) { ar[i] = ln_affine(ar[i], mu[i], rs[i], g, bt); }
             }
             // b0..b3: k-major vec4s over this lane's 4 columns at k = 4·kk + 0..3.
             var b0: vec4<f32>;
             var b1: vec4<f32>;
             var b2: vec4<f32>;
             var b3: vec4<f32>;
-            if (trans_b) {
+            if (o.trans_b) {
                 // B rows of the 4 columns, transposed.
                 var bn: array<vec4<f32>, 4>;
                 for (var j = 0u; j < 4u; j++) {
                     let c = col + j;
-                    bn[j] = select(vec4<f32>(0.0), vec4<f32>(B[b_base + min(c, p.n - 1u) * k4 + kk]), c < p.n);
+                    bn[j] = select(vec4<f32>(0.0), vec4<f32>(b_in[o.b + min(c, p.n - 1u) * k4 + kk]), c < p.n);
                 }
                 b0 = vec4<f32>(bn[0].x, bn[1].x, bn[2].x, bn[3].x);
                 b1 = vec4<f32>(bn[0].y, bn[1].y, bn[2].y, bn[3].y);
@@ -97,11 +84,11 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
                 // Four k rows of B at the 4 columns (N % 4 == 0: the quad is all in or all out).
                 let q = min(col / 4u, n4 - 1u);
                 let ok = col < p.n;
-                let r0 = b_base + 4u * kk * n4 + q;
-                b0 = select(vec4<f32>(0.0), vec4<f32>(B[r0]), ok);
-                b1 = select(vec4<f32>(0.0), vec4<f32>(B[r0 + n4]), ok);
-                b2 = select(vec4<f32>(0.0), vec4<f32>(B[r0 + 2u * n4]), ok);
-                b3 = select(vec4<f32>(0.0), vec4<f32>(B[r0 + 3u * n4]), ok);
+                let r0 = o.b + 4u * kk * n4 + q;
+                b0 = select(vec4<f32>(0.0), vec4<f32>(b_in[r0]), ok);
+                b1 = select(vec4<f32>(0.0), vec4<f32>(b_in[r0 + n4]), ok);
+                b2 = select(vec4<f32>(0.0), vec4<f32>(b_in[r0 + 2u * n4]), ok);
+                b3 = select(vec4<f32>(0.0), vec4<f32>(b_in[r0 + 3u * n4]), ok);
             }
             { let a = subgroupBroadcast(ar[0], 0u); acc[0] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[0])))); }
             { let a = subgroupBroadcast(ar[1], 0u); acc[1] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[1])))); }
@@ -136,23 +123,14 @@ fn gemm_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
             { let a = subgroupBroadcast(ar[2], 7u); acc[30] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[30])))); }
             { let a = subgroupBroadcast(ar[3], 7u); acc[31] = fma(vec4<f32>(a.x), b0, fma(vec4<f32>(a.y), b1, fma(vec4<f32>(a.z), b2, fma(vec4<f32>(a.w), b3, acc[31])))); }
         }
-        let act = (p.flags >> 4u) & 3u;
-        let has_bias = (p.flags & 1u) != 0u;
-        let bb = bias_base(wid.z);
-        let has_res = (p.flags & 2u) != 0u;
-        let c_base = wid.z * p.c_bs;
+        let e = epilogue_of(wid.z);
         for (var r = 0u; r < 32u; r++) {
             let gm = m0 + r;
             if (gm >= p.m) { break; }
             for (var j = 0u; j < 4u; j++) {
                 let gn = col + j;
                 if (gn >= p.n) { break; }
-                var v = acc[r][j] * p.alpha;
-                if (has_bias) { v += bias[bias_index(bb, gm, gn)]; }
-                v = epilogue(v, act);
-                let ci = c_base + gm * p.n + gn;
-                if (has_res) { v += R[ci]; }
-                C[ci] = v;
+                epilogue_store(e, gm, gn, acc[r][j]);
             }
         }
     }

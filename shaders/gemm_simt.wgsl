@@ -11,19 +11,12 @@
 // not a k quad land in different banks). The next tile's loads are issued before the current
 // tile's FMAs; one barrier per tile. M and N edges are zero-filled and bounds-checked.
 
-// The weight element type: f32, or f16 for f16 weights (launcher `// @define`, which then
-// also adds `enable f16;`); read into f32 registers, accumulation stays f32.
-alias WT = f32; // @define WT
-// The LayerNorm prologue (gemm_common.wgsl): 1 = on.
-const LN: u32 = 0u; // @define LN
+// @include gemm_common
 
-@group(0) @binding(0) var<storage, read> A: array<vec4<f32>>;
-@group(0) @binding(1) var<storage, read> B: array<vec4<WT>>;
-@group(0) @binding(2) var<storage, read> bias: array<f32>;
-@group(0) @binding(3) var<storage, read> R: array<f32>;
-@group(0) @binding(4) var<storage, read_write> C: array<f32>;
-@group(0) @binding(5) var<storage, read> lng: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read> lnb: array<vec4<f32>>;
+// vec4 bindings (gemm_common.wgsl): A and (N×K) B over k, (K×N) B over n.
+alias AV = vec4<f32>;
+alias BV = vec4<WT>;
+const VW: u32 = 4u;
 
 const TM: u32 = 128u;
 const TN: u32 = 128u; // @define TN (128 or 64)
@@ -38,9 +31,27 @@ var<workgroup> As: array<vec4<f32>, 2u * ASZ>;  // [buf][k][m/4]
 var<workgroup> Bs: array<vec4<f32>, 2u * BSZ>;  // [buf][k][n/4]
 var<workgroup> ln_part: array<f32, 256>;        // LN prologue: the two halves of each row's sums
 
-// @include nan
-// @include erf
-// @include gemm_common
+// The A vec4 at row gm, k quad kq (K = 4·k4), LN-normalised; 0 outside A.
+fn load_a(a: u32, gm: u32, kq: u32, k4: u32, mean: f32, rs: f32) -> vec4<f32> {
+    var ra = vec4<f32>(0.0);
+    if (gm < p.m && kq < k4) {
+        ra = a_in[a + gm * k4 + kq];
+        if (LN == 1u) { ra = ln_affine(ra, mean, rs, lng[kq], lnb[kq]); }
+    }
+    return ra;
+}
+
+// The B vec4 of (N×K) B at row gn, k quad kq, or of (K×N) B at k row gk, n quad gq (N = 4·n4);
+// 0 outside B.
+fn load_b(o: Operands, gn: u32, kq: u32, gk: u32, gq: u32, k4: u32, n4: u32) -> vec4<f32> {
+    var rb = vec4<f32>(0.0);
+    if (o.trans_b) {
+        if (gn < p.n && kq < k4) { rb = vec4<f32>(b_in[o.b + gn * k4 + kq]); }
+    } else {
+        if (gk < p.k && gq < n4) { rb = vec4<f32>(b_in[o.b + gk * n4 + gq]); }
+    }
+    return rb;
+}
 
 @compute @workgroup_size(256)
 fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -48,12 +59,8 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let ty = lid / 16u;
     let n0 = wid.x * TN;
     let m0 = wid.y * TM;
-    let bat = wid.z;
     let k4 = p.k / 4u;
-    let a_base = bat * p.a_bs / 4u;
-    let b_base = (p.g0 + bat) * p.b_bs / 4u;
-    let c_base = bat * p.c_bs;
-    let trans_b = (p.flags & 4u) != 0u;
+    let o = operands(wid.z);
     let n4 = p.n / 4u;
 
     // Staging roles. A: row lid/2, k quad lid%2 (128 rows × 2 quads = 256 vec4s).
@@ -76,44 +83,25 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var ln_mean = 0.0;
     var ln_rs = 0.0;
     if (LN == 1u) {
-        let base = a_base + min(m0 + a_row, p.m - 1u) * k4;
+        let base = o.a + min(m0 + a_row, p.m - 1u) * k4;
         var s = vec4<f32>(0.0);
-        for (var q = a_q; q < k4; q += 2u) { s += A[base + q]; }
+        for (var q = a_q; q < k4; q += 2u) { s += a_in[base + q]; }
         ln_part[lid] = s.x + s.y + s.z + s.w;
         workgroupBarrier();
         ln_mean = (ln_part[lid & ~1u] + ln_part[lid | 1u]) / f32(p.k);
         workgroupBarrier();
         var v = vec4<f32>(0.0);
-        for (var q = a_q; q < k4; q += 2u) { let d = A[base + q] - vec4<f32>(ln_mean); v += d * d; }
+        for (var q = a_q; q < k4; q += 2u) { let d = a_in[base + q] - vec4<f32>(ln_mean); v += d * d; }
         ln_part[lid] = v.x + v.y + v.z + v.w;
         workgroupBarrier();
-        ln_rs = 1.0 / sqrt((ln_part[lid & ~1u] + ln_part[lid | 1u]) / f32(p.k) + p.eps);
+        ln_rs = ln_rstd(ln_part[lid & ~1u] + ln_part[lid | 1u]);
     }
 
     let ktiles = (p.k + TK - 1u) / TK;
-    var ra: vec4<f32>;
-    var rb: vec4<f32>;
-
     // Tile 0 into registers.
-    {
-        let gm = m0 + a_row;
-        let kq = a_q;
-        ra = vec4<f32>(0.0);
-        if (gm < p.m && kq < k4) {
-            ra = A[a_base + gm * k4 + kq];
-            if (LN == 1u) { ra = (ra - vec4<f32>(ln_mean)) * vec4<f32>(ln_rs) * lng[kq] + lnb[kq]; }
-        }
-        rb = vec4<f32>(0.0);
-        if (b_active) {
-            if (trans_b) {
-                let gn = n0 + bt_row;
-                if (gn < p.n && bt_q < k4) { rb = vec4<f32>(B[b_base + gn * k4 + bt_q]); }
-            } else {
-                let gq = n0 / 4u + bn_q;
-                if (bn_k < p.k && gq < n4) { rb = vec4<f32>(B[b_base + bn_k * n4 + gq]); }
-            }
-        }
-    }
+    var ra = load_a(o.a, m0 + a_row, a_q, k4, ln_mean, ln_rs);
+    var rb = vec4<f32>(0.0);
+    if (b_active) { rb = load_b(o, n0 + bt_row, bt_q, bn_k, n0 / 4u + bn_q, k4, n4); }
     for (var kt = 0u; kt < ktiles; kt++) {
         let cur = kt % 2u;
         // Registers → workgroup buffer `cur` (k-major; A and B (N×K) transposed on the way).
@@ -124,7 +112,7 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             }
             if (b_active) {
                 let bb = cur * BSZ;
-                if (trans_b) {
+                if (o.trans_b) {
                     for (var j = 0u; j < 4u; j++) {
                         Bs[bb + (bt_q * 4u + j) * LDB + bt_row / 4u][bt_row % 4u] = rb[j];
                     }
@@ -137,23 +125,10 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         // Next tile's global loads, in flight during this tile's FMAs.
         if (kt + 1u < ktiles) {
             let kq0 = (kt + 1u) * (TK / 4u);
-            let gm = m0 + a_row;
-            ra = vec4<f32>(0.0);
-            if (gm < p.m && kq0 + a_q < k4) {
-                let kq = kq0 + a_q;
-                ra = A[a_base + gm * k4 + kq];
-                if (LN == 1u) { ra = (ra - vec4<f32>(ln_mean)) * vec4<f32>(ln_rs) * lng[kq] + lnb[kq]; }
-            }
+            ra = load_a(o.a, m0 + a_row, kq0 + a_q, k4, ln_mean, ln_rs);
             rb = vec4<f32>(0.0);
             if (b_active) {
-                if (trans_b) {
-                    let gn = n0 + bt_row;
-                    if (gn < p.n && kq0 + bt_q < k4) { rb = vec4<f32>(B[b_base + gn * k4 + kq0 + bt_q]); }
-                } else {
-                    let gk = (kt + 1u) * TK + bn_k;
-                    let gq = n0 / 4u + bn_q;
-                    if (gk < p.k && gq < n4) { rb = vec4<f32>(B[b_base + gk * n4 + gq]); }
-                }
+                rb = load_b(o, n0 + bt_row, kq0 + bt_q, (kt + 1u) * TK + bn_k, n0 / 4u + bn_q, k4, n4);
             }
         }
         let ab = cur * ASZ;
@@ -177,23 +152,14 @@ fn gemm_simt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         // barrier per tile suffices.
     }
 
-    let act = (p.flags >> 4u) & 3u;
-    let has_bias = (p.flags & 1u) != 0u;
-    let bb = bias_base(bat);
-    let has_res = (p.flags & 2u) != 0u;
+    let e = epilogue_of(wid.z);
     for (var g = 0u; g < CG; g++) {
         for (var i = 0u; i < 8u; i++) {
             let gm = m0 + (i / 4u) * 64u + ty * 4u + i % 4u;
             if (gm >= p.m) { continue; }
             for (var j = 0u; j < 4u; j++) {
                 let gn = n0 + g * 64u + tx * 4u + j;
-                if (gn >= p.n) { continue; }
-                var v = acc[g * 8u + i][j] * p.alpha;
-                if (has_bias) { v += bias[bias_index(bb, gm, gn)]; }
-                v = epilogue(v, act);
-                let ci = c_base + gm * p.n + gn;
-                if (has_res) { v += R[ci]; }
-                C[ci] = v;
+                if (gn < p.n) { epilogue_store(e, gm, gn, acc[g * 8u + i][j]); }
             }
         }
     }

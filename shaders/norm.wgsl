@@ -16,7 +16,6 @@ var<immediate> p: Params;
 @group(0) @binding(2) var<storage, read> bt: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
-// @include nan
 // @include erf
 
 var<workgroup> red: array<f32, 128>;

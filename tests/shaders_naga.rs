@@ -394,6 +394,77 @@ fn float_literals_are_representable_in_f32() {
     }
 }
 
+/// The module-scope `u32` constants of a shader, by name (naga keeps the unused ones).
+fn u32_constants(shader: Shader) -> std::collections::BTreeMap<String, u32> {
+    let src = source(shader, &[]).unwrap();
+    let m = naga::front::wgsl::parse_str(&src).unwrap();
+    m.constants
+        .iter()
+        .filter_map(|(_, c)| {
+            let name = c.name.clone()?;
+            match m.global_expressions[c.init] {
+                naga::Expression::Literal(naga::Literal::U32(v)) => Some((name, v)),
+                _ => None,
+            }
+        })
+        .collect()
+}
+
+/// The codes the launchers write into parameter blocks are the shaders' named constants, as
+/// the `Params` layouts are (tests/params_layout.rs): every `GemmFlags` bit is a `FLAG_*` of
+/// shaders/flags.wgsl and back (the ACT field with its shift), and every `Act` code
+/// (`kernels::act_code`) an `ACT_*` of shaders/erf.wgsl and back, in every shader that
+/// includes them.
+#[test]
+fn flags_and_activation_codes_match_the_wgsl() {
+    use samatcher::backend::Act;
+    use samatcher::kernels::{act_code, gemm::GemmFlags};
+    let shift = GemmFlags::ACT.bits().trailing_zeros();
+    let mut flags: std::collections::BTreeMap<String, u32> = GemmFlags::all()
+        .iter_names()
+        .map(|(name, f)| (format!("FLAG_{name}"), f.bits()))
+        .collect();
+    assert_eq!(flags.len(), 7, "{flags:?}");
+    flags.insert("FLAG_ACT_SHIFT".into(), shift);
+    let mut acts = std::collections::BTreeMap::new();
+    for a in [Act::None, Act::Gelu, Act::Relu, Act::Sigmoid] {
+        // A new activation fails to compile here until it is listed (and named in erf.wgsl).
+        let name = match a {
+            Act::None => "ACT_NONE",
+            Act::Gelu => "ACT_GELU",
+            Act::Relu => "ACT_RELU",
+            Act::Sigmoid => "ACT_SIGMOID",
+        };
+        acts.insert(name.to_string(), act_code(a));
+        // The ACT field holds every code.
+        let f = GemmFlags::activation(a);
+        assert!(GemmFlags::ACT.contains(f), "{a:?}");
+        assert_eq!(f.bits() >> shift, act_code(a), "{a:?}");
+    }
+    let subset = |c: &std::collections::BTreeMap<String, u32>, prefix: &str| {
+        c.iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(n, v)| (n.clone(), *v))
+            .collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let mut checked = (0, 0);
+    for shader in Shader::ALL {
+        let c = u32_constants(shader);
+        let (f, a) = (subset(&c, "FLAG_"), subset(&c, "ACT_"));
+        if !f.is_empty() {
+            assert_eq!(f, flags, "{}: FLAG_* (WGSL) vs GemmFlags", shader.name());
+            checked.0 += 1;
+        }
+        if !a.is_empty() {
+            assert_eq!(a, acts, "{}: ACT_* (WGSL) vs act_code", shader.name());
+            checked.1 += 1;
+        }
+    }
+    // The four GEMMs and the two convolutions take the flags; the GEMMs, the elementwise
+    // and the norm shaders the activations.
+    assert_eq!(checked, (6, 6));
+}
+
 /// An include named again (by the shader or by another include) is pulled in once.
 #[test]
 fn includes_are_expanded_once() {

@@ -100,6 +100,8 @@ macro_rules! includes {
 includes! {
     "nan",
     "erf",
+    "flags",
+    "wt",
     "gemm_common",
     "attn_common",
     "attn_tile",

@@ -219,9 +219,9 @@ fn block_grid(gpu: &Gpu, cols: usize, block: usize, rows: usize, op: &str) -> Re
     Ok([g[0] as u32, g[1] as u32, 1])
 }
 
-/// The `flags` word: bit 0 bias, bit 1 residual.
+/// The `flags` word: the GEMM's bias and residual bits.
 fn flags(b: Option<&GpuTensor>, residual: Option<&GpuTensor>) -> u32 {
-    b.is_some() as u32 | (residual.is_some() as u32) << 1
+    super::gemm::GemmFlags::epilogue(b.is_some(), residual.is_some()).bits()
 }
 
 /// The residual over the output chunk `[start, start + len)` (the dummy without one).

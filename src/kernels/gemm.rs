@@ -8,6 +8,48 @@ use crate::backend::{Act, TensorLike};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GpuTensor, Precision, Shader};
 
+bitflags::bitflags! {
+    /// The `flags` word of the GEMM `Params`, named once for the launchers and the cost
+    /// model; the shaders name the same bits `FLAG_*` (`shaders/flags.wgsl`, checked against
+    /// these by `tests/shaders_naga.rs`). The convolutions' `flags` use [`BIAS`](Self::BIAS)
+    /// and [`RESIDUAL`](Self::RESIDUAL).
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    pub struct GemmFlags: u32 {
+        /// Add the bias.
+        const BIAS = 1;
+        /// Add the residual R (after the activation).
+        const RESIDUAL = 1 << 1;
+        /// B is (N, K) (a Linear weight), else (K, N).
+        const TRANS_B = 1 << 2;
+        /// The bias is row `g0 + z` of a (G, N) bias (grouped linear).
+        const BIAS_PER_GROUP = 1 << 3;
+        /// Bits 4..5: the activation's code ([`act_code`](super::act_code));
+        /// [`GemmFlags::activation`] sets it.
+        const ACT = 0b11 << 4;
+        /// The bias is per row, `bias[m]` (a 1×1 convolution's output channel), not per
+        /// column.
+        const BIAS_PER_ROW = 1 << 6;
+        /// The LN prologue is on (for the cost model: the kernels follow the `LN` define).
+        const LN = 1 << 7;
+    }
+}
+
+impl GemmFlags {
+    /// [`BIAS`](Self::BIAS) and [`RESIDUAL`](Self::RESIDUAL) as the operands are given.
+    pub fn epilogue(bias: bool, residual: bool) -> GemmFlags {
+        let mut f = GemmFlags::empty();
+        f.set(GemmFlags::BIAS, bias);
+        f.set(GemmFlags::RESIDUAL, residual);
+        f
+    }
+
+    /// The [`ACT`](Self::ACT) field holding activation `a`.
+    pub fn activation(a: Act) -> GemmFlags {
+        let shift = GemmFlags::ACT.bits().trailing_zeros();
+        GemmFlags::from_bits_retain(super::act_code(a) << shift)
+    }
+}
+
 params! { Params {
     m: u32,
     n: u32,
@@ -265,10 +307,6 @@ fn ln_fused(v: Variant, n: usize, k: usize) -> bool {
     n.div_ceil(block) <= 2
 }
 
-fn act_bits(a: Act) -> u32 {
-    super::act_code(a) << 4
-}
-
 fn groups(gpu: &Gpu, m: usize, n: usize, batch: usize) -> Result<[u32; 3]> {
     let g = [n.div_ceil(TILE), m.div_ceil(TILE), batch];
     let maxd = gpu.info.max_workgroups_per_dim as usize;
@@ -340,7 +378,9 @@ fn linear_impl(
         }
     }
     let y = gpu.empty(&out_shape)?;
-    let flags = b.map_or(0, |_| 1) | residual.map_or(0, |_| 2) | 4 | act_bits(act);
+    let mut flags = GemmFlags::epilogue(b.is_some(), residual.is_some())
+        | GemmFlags::TRANS_B
+        | GemmFlags::activation(act);
     let dummy = gpu.dummy()?;
     let res_bind = |s: usize, len: usize| match residual {
         Some(r) => range(r, s, len, true),
@@ -351,20 +391,20 @@ fn linear_impl(
         None => (&dummy, &dummy),
     };
     let eps = ln.map_or(0.0, |l| l.2);
-    // Bit 7 marks the LN prologue for the cost model (the kernels take it from the `LN`
-    // define).
-    let flags = flags | ln.map_or(0, |_| 128);
+    // LN marks the LN prologue for the cost model (the kernels take it from the `LN` define).
+    flags.set(GemmFlags::LN, ln.is_some());
     if g > 1 {
         // Grouped: one launch for all groups (grid z = group), each reading its own weight and
         // bias row; groups are split only where x, residual or y would exceed a binding.
         let var = linear_variant(gpu, m, n, k);
+        let bias_rows = b.map_or(GemmFlags::empty(), |_| GemmFlags::BIAS_PER_GROUP);
         for (s, len) in chunks(gpu, g, &[m * k, m * n], "linear")? {
             let (kk, grid) = kernel_for(gpu, var, m, n, k, len, w.dtype(), ln.is_some())?;
             let p = Params {
                 m: m as u32,
                 n: n as u32,
                 k: k as u32,
-                flags: flags | b.map_or(0, |_| 8),
+                flags: (flags | bias_rows).bits(),
                 a_bs: (m * k) as u32,
                 b_bs: (n * k) as u32,
                 c_bs: (m * n) as u32,
@@ -396,7 +436,7 @@ fn linear_impl(
             m: len as u32,
             n: n as u32,
             k: k as u32,
-            flags,
+            flags: flags.bits(),
             a_bs: 0,
             b_bs: 0,
             c_bs: 0,
@@ -448,14 +488,15 @@ pub(crate) fn conv1x1(
         return Ok(None);
     }
     let y = gpu.empty(&[nb, co, h, wd])?;
-    let flags = b.map_or(0, |_| 1 | 64) | residual.map_or(0, |_| 2);
+    let mut flags = GemmFlags::epilogue(b.is_some(), residual.is_some());
+    flags.set(GemmFlags::BIAS_PER_ROW, b.is_some());
     let dummy = gpu.dummy()?;
     for (s, len) in chunks(gpu, nb, &[ci * hw, co * hw], "conv2d 1x1")? {
         let p = Params {
             m: co as u32,
             n: hw as u32,
             k: ci as u32,
-            flags,
+            flags: flags.bits(),
             a_bs: 0,
             b_bs: (ci * hw) as u32,
             c_bs: (co * hw) as u32,
@@ -497,7 +538,8 @@ pub fn matmul(
     let (bb, b1, b2) = (b.shape()[0], b.shape()[1], b.shape()[2]);
     let n = if trans_b { b1 } else { b2 };
     let y = gpu.empty(&[batch, m, n])?;
-    let flags = if trans_b { 4 } else { 0 };
+    let mut flags = GemmFlags::empty();
+    flags.set(GemmFlags::TRANS_B, trans_b);
     let shared_b = bb == 1;
     let var = variant(gpu, m, n, k, trans_b);
     let dummy = gpu.dummy()?;
@@ -511,7 +553,7 @@ pub fn matmul(
             m: m as u32,
             n: n as u32,
             k: k as u32,
-            flags,
+            flags: flags.bits(),
             a_bs: (m * k) as u32,
             b_bs: if shared_b { 0 } else { (k * n) as u32 },
             c_bs: (m * n) as u32,

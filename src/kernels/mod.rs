@@ -298,9 +298,10 @@ fn lcm(a: usize, b: usize) -> usize {
     a / gcd(a, b) * b
 }
 
-/// The WGSL `activation` code of `a` (`shaders/erf.wgsl`): the GEMM epilogue's flag bits
-/// 4..5 and the LayerNorm2d `act` field.
-pub(crate) fn act_code(a: Act) -> u32 {
+/// The code of activation `a`, named `ACT_*` in `shaders/erf.wgsl` (its `activation`; checked
+/// by `tests/shaders_naga.rs`): the GEMM epilogue's [`gemm::GemmFlags::ACT`] field, the
+/// LayerNorm2d `act` field and the elementwise `unary` op.
+pub fn act_code(a: Act) -> u32 {
     match a {
         Act::None => 0,
         Act::Gelu => 1,
@@ -596,7 +597,7 @@ mod tests {
             m: 3,
             n: 5,
             k: 8,
-            flags: 4,
+            flags: gemm::GemmFlags::TRANS_B.bits(),
             a_bs: 0,
             b_bs: 0,
             c_bs: 0,
