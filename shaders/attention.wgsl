@@ -8,8 +8,6 @@
 // small constant trip count: drivers unroll them (llvmpipe also caps the loop iterations of one
 // invocation at 65535, which long scalar loops over 4096 keys would exceed).
 
-// @include nan
-
 const DH4: u32 = 16u; // @define DH4 (head dim rounded up to 4, divided by 4)
 const TK: u32 = 32u;  // @define TK  (keys per tile)
 
@@ -32,18 +30,9 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var o: array<vec4<f32>, DH4>;
     for (var i = 0u; i < DH4; i++) { o[i] = vec4<f32>(0.0); q[i] = vec4<f32>(0.0); }
     if (valid) {
-        let qr = q_row(g, qw, qi);
-        var r: array<f32, 4 * DH4>;
-        if (p.qpool != 0u && qr != PADDED) {
-            r = load_q_pooled(qr, p.q_off + h * p.dh, qi, rope);
-        } else {
-            r = load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, qi, rope);
-        }
-        var f = p.scale;
-        if (p.cosine != 0u) { f = logit_scale(h) / row_norm(r); }
-        for (var i = 0u; i < DH4; i++) {
-            q[i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
-        }
+        let r = load_q(q_row(g, qw, qi), h, qi, rope);
+        let f = q_scale(h, r);
+        for (var i = 0u; i < DH4; i++) { q[i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f; }
     }
 
     var m = -0x1.fffffep+127f;
@@ -55,17 +44,14 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             let j = t0 + rr;
             if (j < p.nk) {
                 if (isk) {
-                    let r = load_row(1u, kv_row(g, kw, j), p.k_rs, p.k_off + h * p.dh, j, rope);
-                    var f = 1.0;
-                    if (p.cosine != 0u) { f = 1.0 / row_norm(r); }
+                    let r = load_k(kv_row(g, kw, j), h, j, rope);
+                    let f = k_scale(r);
                     for (var i = 0u; i < DH4; i++) {
                         Ks[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]) * f;
                     }
                 } else {
-                    let r = load_row(2u, kv_row(g, kw, j), p.v_rs, p.v_off + h * p.dh, j, false);
-                    for (var i = 0u; i < DH4; i++) {
-                        Vs[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]);
-                    }
+                    let r = load_v(kv_row(g, kw, j), h);
+                    for (var i = 0u; i < DH4; i++) { Vs[rr * DH4 + i] = vec4<f32>(r[4u * i], r[4u * i + 1u], r[4u * i + 2u], r[4u * i + 3u]); }
                 }
             }
         }

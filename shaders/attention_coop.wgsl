@@ -11,8 +11,6 @@
 enable f16;
 enable wgpu_cooperative_matrix;
 
-// @include nan
-
 alias ET = f16;
 const DH4: u32 = 18u; // @define DH4 (head dim rounded up to CM, divided by 4)
 const TK: u32 = 32u;  // @define TK  (keys per tile, a multiple of CM)

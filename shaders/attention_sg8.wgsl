@@ -24,8 +24,6 @@
 // loop limit (65535 iterations per invocation) then bounds the key stream: `sg_max_keys` in
 // src/kernels/attention.rs.
 
-// @include nan
-
 const DH4: u32 = 16u; // @define DH4 (head dim rounded up to 4, divided by 4)
 const RPL: u32 = 4u;  // @define RPL (query rows per lane: the workgroup owns 8·RPL)
 const RQ: u32 = 8u * RPL;

@@ -4,8 +4,6 @@
 // 4 rows × 4 head channels of the output O in registers across the whole key stream (rescaled
 // by the row's exp(m_old − m_new), then O += P·V over the tile's TK keys).
 
-// @include nan
-
 alias ET = f32;
 const DH4: u32 = 16u; // @define DH4 (head dim rounded up to 4, divided by 4)
 const BQ: u32 = 32u;  // @define BQ  (query rows per workgroup, a multiple of 4)
@@ -47,13 +45,20 @@ fn tile_s(lid: u32, sid: u32) {
 
 fn tile_rescale(r: u32, corr: f32) {} // the accumulators rescale in tile_pv (Cs)
 
+// Output micro-tile u of invocation lid (u < OPT): its first row and head channel, or none
+// past the (BQ/4)·DH4 micro-tiles of the tile.
+fn out_tile(lid: u32, u: u32) -> vec2<u32> {
+    let mt = lid + u * WG;
+    if (mt >= (BQ / 4u) * DH4) { return vec2<u32>(NONE); }
+    return vec2<u32>((mt / DH4) * 4u, (mt % DH4) * 4u);
+}
+
 fn tile_pv(lid: u32, sid: u32) {
-    let nc = DH4;
     for (var u = 0u; u < OPT; u++) {
-        let mt = lid + u * WG;
-        if (mt >= (BQ / 4u) * nc) { break; }
-        let r0 = (mt / nc) * 4u;
-        let c0 = (mt % nc) * 4u;
+        let rc = out_tile(lid, u);
+        if (rc.x == NONE) { break; }
+        let r0 = rc.x;
+        let c0 = rc.y;
         var a = acc[u];
         for (var i = 0u; i < 4u; i++) { a[i] *= Cs[r0 + i]; }
         for (var j = 0u; j < TK; j++) {
@@ -66,12 +71,11 @@ fn tile_pv(lid: u32, sid: u32) {
 }
 
 fn tile_store(lid: u32) {
-    let nc = DH4;
     for (var u = 0u; u < OPT; u++) {
-        let mt = lid + u * WG;
-        if (mt >= (BQ / 4u) * nc) { break; }
-        let r0 = (mt / nc) * 4u;
-        let c0 = (mt % nc) * 4u;
+        let rc = out_tile(lid, u);
+        if (rc.x == NONE) { break; }
+        let r0 = rc.x;
+        let c0 = rc.y;
         for (var i = 0u; i < 4u; i++) {
             let o = Ro[r0 + i];
             if (o == NONE) { continue; }

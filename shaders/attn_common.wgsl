@@ -1,7 +1,9 @@
-// The attention kernels' shared part (`// @include attn_common`, after `// @include nan`):
+// The attention kernels' shared part (`// @include attn_common`):
 // the parameter block, the bindings, the window / padding / roll / q-pool address helpers and
 // the row loads with RoPE. The including shader defines `DH4` (padded head dim / 4: the row
 // arrays hold 4·DH4 values).
+
+// @include nan
 
 struct Params {
     nq: u32, nk: u32, heads: u32, nw: u32,       // nw: mask windows (0 = no mask)
@@ -173,4 +175,35 @@ fn load_q_pooled(row: u32, col: u32, pos: u32, rope: bool) -> array<f32, 4 * DH4
     } }
     if (rope) { rope_apply(&r, pos); }
     return r;
+}
+
+// The q head vector of head h at grid row `qr` (from q_row; PADDED for a token of the
+// padding), token t: max-pooled (qpool) or loaded, RoPE at t.
+fn load_q(qr: u32, h: u32, t: u32, rope: bool) -> array<f32, 4 * DH4> {
+    if (p.qpool != 0u && qr != PADDED) {
+        return load_q_pooled(qr, p.q_off + h * p.dh, t, rope);
+    }
+    return load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, t, rope);
+}
+
+// The k head vector of head h at grid row `row` (from kv_row), token t, RoPE at t.
+fn load_k(row: u32, h: u32, t: u32, rope: bool) -> array<f32, 4 * DH4> {
+    return load_row(1u, row, p.k_rs, p.k_off + h * p.dh, t, rope);
+}
+
+// The v head vector of head h at grid row `row`.
+fn load_v(row: u32, h: u32) -> array<f32, 4 * DH4> {
+    return load_row(2u, row, p.v_rs, p.v_off + h * p.dh, 0u, false);
+}
+
+// What q is scaled by: the dot scale, or for cosine attention logit_scale(h) / ‖q‖.
+fn q_scale(h: u32, q: array<f32, 4 * DH4>) -> f32 {
+    if (p.cosine != 0u) { return logit_scale(h) / row_norm(q); }
+    return p.scale;
+}
+
+// What k is scaled by: 1, or for cosine attention 1 / ‖k‖.
+fn k_scale(k: array<f32, 4 * DH4>) -> f32 {
+    if (p.cosine != 0u) { return 1.0 / row_norm(k); }
+    return 1.0;
 }

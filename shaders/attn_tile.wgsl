@@ -41,6 +41,11 @@ fn packed() -> u32 {
     return BQ / max(p.nq, 1u);
 }
 
+// r · f, in place.
+fn scale_row(r: ptr<function, array<f32, 4 * DH4>>, f: f32) {
+    for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { (*r)[4u * i4 + c] *= f; } }
+}
+
 fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
     let h = wid.y;
     let pk = packed();
@@ -68,14 +73,8 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
             let ga = g + p.g_base;
             let qw = win_of(ga, max(p.qh, 1u), max(p.qw, 1u), max(p.qws, 1u));
             let qr = q_row(ga, qw, t);
-            if (p.qpool != 0u && qr != PADDED) {
-                q = load_q_pooled(qr, p.q_off + h * p.dh, t, rope);
-            } else {
-                q = load_row(0u, qr, p.q_rs, p.q_off + h * p.dh, t, rope);
-            }
-            var f = p.scale;
-            if (p.cosine != 0u) { f = logit_scale(h) / row_norm(q); }
-            for (var i4 = 0u; i4 < DH4; i4++) { for (var c = 0u; c < 4u; c++) { q[4u * i4 + c] *= f; } }
+            q = load_q(qr, h, t, rope);
+            scale_row(&q, q_scale(h, q));
             if (qr != PADDED) { o = qr * p.o_rs + h * p.dh; }
         }
         Ro[r] = o;
@@ -107,13 +106,10 @@ fn attn_tile_main(wid: vec3<u32>, lid: u32, sid: u32) {
                 let kw = win_of(ga, max(p.kh, 1u), max(p.kw, 1u), max(p.kws, 1u));
                 let row = kv_row(ga, kw, t);
                 if (isk) {
-                    r = load_row(1u, row, p.k_rs, p.k_off + h * p.dh, t, rope);
-                    if (p.cosine != 0u) {
-                        let f = 1.0 / row_norm(r);
-                        for (var i4 = 0u; i4 < DH4; i4++) { for (var e = 0u; e < 4u; e++) { r[4u * i4 + e] *= f; } }
-                    }
+                    r = load_k(row, h, t, rope);
+                    if (p.cosine != 0u) { scale_row(&r, k_scale(r)); }
                 } else {
-                    r = load_row(2u, row, p.v_rs, p.v_off + h * p.dh, t, false);
+                    r = load_v(row, h);
                 }
             }
             if (isk) {

@@ -26,6 +26,38 @@ fn pick(lo: vec4<u32>, hi: vec4<u32>, i: u32) -> u32 {
     return hi[i - 4u];
 }
 
+// Strided copy: (si, so) plus the input and output offsets of iteration index `idx` over the
+// outer axes 0..n (axis n − 1 varying fastest).
+fn offsets(idx: u32, n: u32, si: u32, so: u32) -> vec2<u32> {
+    var rem = idx;
+    var o = vec2<u32>(si, so);
+    for (var d = i32(n) - 1; d >= 0; d--) {
+        let ud = u32(d);
+        let s = pick(p.shape_lo, p.shape_hi, ud);
+        let c = rem % s;
+        rem = rem / s;
+        o += c * vec2<u32>(pick(p.in_lo, p.in_hi, ud), pick(p.out_lo, p.out_hi, ud));
+    }
+    return o;
+}
+
+// Window partition / reverse: the grid and windows, packed in the generic fields as
+// shape_lo = (B, H, W, C), shape_hi = (ws, shift, nWh, nWw).
+struct Windows {
+    h: u32,
+    w: u32,
+    c: u32,
+    ws: u32,
+    sh: u32,
+    nwh: u32,
+    nww: u32,
+}
+
+fn windows() -> Windows {
+    return Windows(p.shape_lo.y, p.shape_lo.z, p.shape_lo.w, p.shape_hi.x, p.shape_hi.y,
+                   p.shape_hi.z, p.shape_hi.w);
+}
+
 // Strided copy, rows: one invocation copies 4 consecutive elements of the innermost axis (one
 // index decomposition per 4 elements; unit strides on both sides, as narrow and concat have
 // them after the host merged axes, make the 4 accesses of an invocation and of neighbouring
@@ -39,21 +71,11 @@ fn copy_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     let inner = pick(p.shape_lo, p.shape_hi, last);
     let quads = (inner + 3u) / 4u;
     let c0 = (idx % quads) * 4u;
-    var rem = idx / quads;
     let is = pick(p.in_lo, p.in_hi, last);
     let os = pick(p.out_lo, p.out_hi, last);
-    var si = p.in_off + c0 * is;
-    var so = p.out_off + c0 * os;
-    for (var d = i32(last) - 1; d >= 0; d--) {
-        let ud = u32(d);
-        let s = pick(p.shape_lo, p.shape_hi, ud);
-        let c = rem % s;
-        rem = rem / s;
-        si += c * pick(p.in_lo, p.in_hi, ud);
-        so += c * pick(p.out_lo, p.out_hi, ud);
-    }
+    let o = offsets(idx / quads, last, p.in_off + c0 * is, p.out_off + c0 * os);
     let m = min(4u, inner - c0);
-    for (var j = 0u; j < m; j++) { y[so + j * os] = x[si + j * is]; }
+    for (var j = 0u; j < m; j++) { y[o.y + j * os] = x[o.x + j * is]; }
 }
 
 // Strided copy, tiled transpose over the two innermost iteration axes (the host puts the axis
@@ -78,85 +100,63 @@ fn copy_transpose(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
     let tin = (ni + 15u) / 16u;
     let ti = t % tin;
     let ta = (t / tin) % tan;
-    var rem = t / (tin * tan);
-    var si = p.in_off;
-    var so = p.out_off;
-    for (var d = i32(ra) - 1; d >= 0; d--) {
-        let ud = u32(d);
-        let s = pick(p.shape_lo, p.shape_hi, ud);
-        let c = rem % s;
-        rem = rem / s;
-        si += c * pick(p.in_lo, p.in_hi, ud);
-        so += c * pick(p.out_lo, p.out_hi, ud);
-    }
+    let o = offsets(t / (tin * tan), ra, p.in_off, p.out_off);
     let ar = ta * 16u + lx;
     let ir = ti * 16u + ly;
     if (ar < na && ir < ni) {
-        tile[ly * 17u + lx] = x[si + ar * pick(p.in_lo, p.in_hi, ra) + ir * pick(p.in_lo, p.in_hi, ri)];
+        tile[ly * 17u + lx] = x[o.x + ar * pick(p.in_lo, p.in_hi, ra) + ir * pick(p.in_lo, p.in_hi, ri)];
     }
     workgroupBarrier();
     let aw = ta * 16u + ly;
     let iw = ti * 16u + lx;
     if (aw < na && iw < ni) {
-        y[so + aw * pick(p.out_lo, p.out_hi, ra) + iw * pick(p.out_lo, p.out_hi, ri)] = tile[lx * 17u + ly];
+        y[o.y + aw * pick(p.out_lo, p.out_hi, ra) + iw * pick(p.out_lo, p.out_hi, ri)] = tile[lx * 17u + ly];
     }
 }
 
-// Window partition: (B, H, W, C) → (B·nWh·nWw, ws·ws, C); roll by −shift, then zero pad.
-// Packed in the generic fields: shape_lo = (B, H, W, C), shape_hi = (ws, shift, nWh, nWw).
+// Window partition: (B, H, W, C) → (B·nWh·nWw, ws·ws, C); roll by −shift, then zero pad
+// (`windows`).
 @compute @workgroup_size(256)
 fn window_partition(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                     @builtin(local_invocation_index) lid: u32) {
     let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
     if (idx >= p.n) { return; }
-    let h = p.shape_lo.y;
-    let w = p.shape_lo.z;
-    let c = p.shape_lo.w;
-    let ws = p.shape_hi.x;
-    let sh = p.shape_hi.y;
-    let nwh = p.shape_hi.z;
-    let nww = p.shape_hi.w;
-    let ch = idx % c;
-    let t = (idx / c) % (ws * ws);
-    let win = idx / (c * ws * ws);
-    let b = win / (nwh * nww);
-    let wy = (win / nww) % nwh;
-    let wx = win % nww;
-    let yy = wy * ws + t / ws;
-    let xx = wx * ws + t % ws;
+    let g = windows();
+    let ch = idx % g.c;
+    let t = (idx / g.c) % (g.ws * g.ws);
+    let win = idx / (g.c * g.ws * g.ws);
+    let b = win / (g.nwh * g.nww);
+    let wy = (win / g.nww) % g.nwh;
+    let wx = win % g.nww;
+    let yy = wy * g.ws + t / g.ws;
+    let xx = wx * g.ws + t % g.ws;
     var v = 0.0;
-    if (yy < h && xx < w) {
-        let sy = (yy + sh) % h;
-        let sx = (xx + sh) % w;
-        v = x[((b * h + sy) * w + sx) * c + ch];
+    if (yy < g.h && xx < g.w) {
+        let sy = (yy + g.sh) % g.h;
+        let sx = (xx + g.sh) % g.w;
+        v = x[((b * g.h + sy) * g.w + sx) * g.c + ch];
     }
     y[idx] = v;
 }
 
-// Window reverse: (B·nWh·nWw, ws·ws, C) → (B, h, w, C): crop the padded grid, roll by +shift.
-// shape_lo = (B, h, w, C), shape_hi = (ws, shift, nWh, nWw). One thread per output element.
+// Window reverse: (B·nWh·nWw, ws·ws, C) → (B, h, w, C): crop the padded grid, roll by +shift
+// (`windows`: (H, W) = (h, w)). One thread per output element.
 @compute @workgroup_size(256)
 fn window_unpartition(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                       @builtin(local_invocation_index) lid: u32) {
     let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
     if (idx >= p.n) { return; }
-    let h = p.shape_lo.y;
-    let w = p.shape_lo.z;
-    let c = p.shape_lo.w;
-    let ws = p.shape_hi.x;
-    let sh = p.shape_hi.y;
-    let nwh = p.shape_hi.z;
-    let nww = p.shape_hi.w;
-    let ch = idx % c;
-    let ox = (idx / c) % w;
-    let oy = (idx / (c * w)) % h;
-    let b = idx / (c * w * h);
+    let g = windows();
+    let ch = idx % g.c;
+    let ox = (idx / g.c) % g.w;
+    let oy = (idx / (g.c * g.w)) % g.h;
+    let b = idx / (g.c * g.w * g.h);
     // Output (oy, ox) holds the unrolled value at ((oy − shift) mod h, (ox − shift) mod w).
-    let yy = (oy + h - sh % h) % h;
-    let xx = (ox + w - sh % w) % w;
-    let win = (b * nwh + yy / ws) * nww + xx / ws;
-    let t = (yy % ws) * ws + xx % ws;
-    y[idx] = x[(win * ws * ws + t) * c + ch];
+    let yy = (oy + g.h - g.sh % g.h) % g.h;
+    let xx = (ox + g.w - g.sh % g.w) % g.w;
+    let win = (b * g.nwh + yy / g.ws) * g.nww + xx / g.ws;
+    let t = (yy % g.ws) * g.ws + xx % g.ws;
+    y[idx] = x[(win * g.ws * g.ws + t) * g.c + ch];
 }
 
 // 2×2 max-pool, stride 2, floor, channels-last: shape_lo = (B, H, W, C), out (B, H/2, W/2, C).

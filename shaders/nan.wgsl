@@ -1,4 +1,4 @@
-// PyTorch's NaN semantics (included with `// @include nan`, before `// @include erf`).
+// PyTorch's NaN semantics (`// @include nan`).
 // NaN is tested on the bits, so that no fast-math assumption of a driver can fold it away.
 
 fn is_nan_f(v: f32) -> bool {

@@ -29,29 +29,58 @@ fn px(base: u32, yy: i32, xx: i32) -> f32 {
     return x[base + cy * p.iw + cx];
 }
 
-// Bilinear sample of input plane `base` at source coordinates (sy, sx) ≥ 0: taps ⌊s⌋ and
-// min(⌊s⌋+1, in−1), as PyTorch's upsample_bilinear2d.
+// The bilinear taps along one axis of `n` samples at source coordinate s ≥ 0: ⌊s⌋ and
+// min(⌊s⌋+1, n−1), and the weight of the second, as PyTorch's upsample_bilinear2d.
+struct Taps {
+    i0: u32,
+    i1: u32,
+    l: f32,
+}
+
+fn taps(s: f32, n: u32) -> Taps {
+    let i0 = min(u32(floor(s)), n - 1u);
+    return Taps(i0, min(i0 + 1u, n - 1u), s - f32(i0));
+}
+
+// The bilinear blend of the samples v00 (ty.i0, tx.i0), v01 (ty.i0, tx.i1), v10, v11.
+fn blend(ty: Taps, tx: Taps, v00: f32, v01: f32, v10: f32, v11: f32) -> f32 {
+    let top = (1.0 - tx.l) * v00 + tx.l * v01;
+    let bot = (1.0 - tx.l) * v10 + tx.l * v11;
+    return (1.0 - ty.l) * top + ty.l * bot;
+}
+
+// Bilinear sample of input plane `base` at source coordinates (sy, sx) ≥ 0.
 fn bilerp(base: u32, sy: f32, sx: f32) -> f32 {
-    let y0 = min(u32(floor(sy)), p.ih - 1u);
-    let x0 = min(u32(floor(sx)), p.iw - 1u);
-    let y1 = min(y0 + 1u, p.ih - 1u);
-    let x1 = min(x0 + 1u, p.iw - 1u);
-    let ly = sy - f32(y0);
-    let lx = sx - f32(x0);
-    let top = (1.0 - lx) * x[base + y0 * p.iw + x0] + lx * x[base + y0 * p.iw + x1];
-    let bot = (1.0 - lx) * x[base + y1 * p.iw + x0] + lx * x[base + y1 * p.iw + x1];
-    return (1.0 - ly) * top + ly * bot;
+    let ty = taps(sy, p.ih);
+    let tx = taps(sx, p.iw);
+    return blend(ty, tx, x[base + ty.i0 * p.iw + tx.i0], x[base + ty.i0 * p.iw + tx.i1],
+                 x[base + ty.i1 * p.iw + tx.i0], x[base + ty.i1 * p.iw + tx.i1]);
+}
+
+// The output element of an invocation (one per element of the `planes` (oh, ow) planes): its
+// index, column, row and its input plane's offset; `ok` false past the last.
+struct Out {
+    idx: u32,
+    ok: bool,
+    ox: u32,
+    oy: u32,
+    base: u32,
+}
+
+fn out_at(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> Out {
+    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
+    let pl = idx / (p.ow * p.oh);
+    return Out(idx, idx < p.planes * p.oh * p.ow, idx % p.ow, (idx / p.ow) % p.oh, pl * p.ih * p.iw);
 }
 
 @compute @workgroup_size(256)
 fn resize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) lid: u32) {
-    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
-    if (idx >= p.planes * p.oh * p.ow) { return; }
-    let ox = idx % p.ow;
-    let oy = (idx / p.ow) % p.oh;
-    let pl = idx / (p.ow * p.oh);
-    let base = pl * p.ih * p.iw;
+    let o = out_at(wid, nwg, lid);
+    if (!o.ok) { return; }
+    let ox = o.ox;
+    let oy = o.oy;
+    let base = o.base;
     var r = 0.0;
     if (p.mode == 3u) {
         let sy = min(u32(floor(f32(oy) * (f32(p.ih) / f32(p.oh)))), p.ih - 1u);
@@ -87,7 +116,7 @@ fn resize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         }
         r = bilerp(base, sy, sx);
     }
-    y[idx] = r;
+    y[o.idx] = r;
 }
 
 // Value of the (s × s) bilinear upsampling of plane `base` at integer position (yy, xx).
@@ -98,28 +127,17 @@ fn up_s(base: u32, yy: u32, xx: u32) -> f32 {
 @compute @workgroup_size(256)
 fn upsample_mask(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                  @builtin(local_invocation_index) lid: u32) {
-    let idx = (wid.y * nwg.x + wid.x) * 256u + lid;
-    if (idx >= p.planes * p.oh * p.ow) { return; }
-    let ox = idx % p.ow;
-    let oy = (idx / p.ow) % p.oh;
-    let pl = idx / (p.ow * p.oh);
-    let base = pl * p.ih * p.iw;
+    let o = out_at(wid, nwg, lid);
+    if (!o.ok) { return; }
     // Second resize: from the cropped (ch × cw) grid to (oh × ow).
-    let sy = src_half(oy, p.ch, p.oh);
-    let sx = src_half(ox, p.cw, p.ow);
-    let y0 = min(u32(floor(sy)), p.ch - 1u);
-    let x0 = min(u32(floor(sx)), p.cw - 1u);
-    let y1 = min(y0 + 1u, p.ch - 1u);
-    let x1 = min(x0 + 1u, p.cw - 1u);
-    let ly = sy - f32(y0);
-    let lx = sx - f32(x0);
-    let top = (1.0 - lx) * up_s(base, y0, x0) + lx * up_s(base, y0, x1);
-    let bot = (1.0 - lx) * up_s(base, y1, x0) + lx * up_s(base, y1, x1);
-    var r = (1.0 - ly) * top + ly * bot;
+    let ty = taps(src_half(o.oy, p.ch, p.oh), p.ch);
+    let tx = taps(src_half(o.ox, p.cw, p.ow), p.cw);
+    var r = blend(ty, tx, up_s(o.base, ty.i0, tx.i0), up_s(o.base, ty.i0, tx.i1),
+                  up_s(o.base, ty.i1, tx.i0), up_s(o.base, ty.i1, tx.i1));
     if (p.post == 1u) {
         r = 1.0 / (1.0 + exp(-r));
     } else if (p.post == 2u) {
         r = select(0.0, 1.0, 1.0 / (1.0 + exp(-r)) > p.thresh);
     }
-    y[idx] = r;
+    y[o.idx] = r;
 }
