@@ -4,7 +4,7 @@
 struct Params {
     n: u32,      // elements in this dispatch
     bn: u32,     // elements of the cyclic second operand (binary)
-    op: u32,     // unary: 0 gelu, 1 relu, 2 sigmoid; binary: 0 add, 1 sub, 2 mul
+    op: u32,     // unary: the activation code (ACT_*, erf.wgsl); binary: 0 add, 1 sub, 2 mul
     b_off: u32,  // element offset of this chunk inside the cyclic operand (binary)
     scale: f32,
     bias: f32,
@@ -17,7 +17,6 @@ var<immediate> p: Params;
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read_write> y: array<f32>;
 
-// @include nan
 // @include erf
 
 
@@ -30,14 +29,7 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
          @builtin(local_invocation_index) lid: u32) {
     let i = flat_id(wid, nwg, lid);
     if (i >= p.n) { return; }
-    let v = x[i];
-    var r: f32;
-    switch p.op {
-        case 0u: { r = gelu(v); }
-        case 1u: { r = relu_nan(v); }
-        default: { r = sigmoid(v); }
-    }
-    y[i] = r;
+    y[i] = activation(x[i], p.op);
 }
 
 @compute @workgroup_size(256)

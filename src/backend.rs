@@ -28,7 +28,8 @@ pub enum ParamRole {
     Other,
 }
 
-/// Activation fused into [`Backend::linear`] (GEMM epilogue) and [`Backend::layer_norm2d`].
+/// Activation fused into [`Backend::linear`] (GEMM epilogue) and [`Backend::layer_norm2d`],
+/// and the elementwise [`Backend::unary`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Act {
     None,
@@ -36,14 +37,6 @@ pub enum Act {
     Gelu,
     Relu,
     /// `1/(1+e^(−x))` (the decoder's IoU and box heads end in it).
-    Sigmoid,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Unary {
-    /// Exact erf GELU.
-    Gelu,
-    Relu,
     Sigmoid,
 }
 
@@ -265,7 +258,8 @@ pub trait Backend {
     ) -> Result<Self::Tensor>;
 
     // ---- elementwise / normalisation -------------------------------------------------------
-    fn unary(&self, x: &Self::Tensor, op: Unary) -> Result<Self::Tensor>;
+    /// The activation `op` of every element (`Act::None`: a copy).
+    fn unary(&self, x: &Self::Tensor, op: Act) -> Result<Self::Tensor>;
     /// `out[i] = a[i] op b[i mod b.numel()]` (b.numel() must divide a.numel(): this covers
     /// same-shape and trailing-suffix broadcasting such as `(B,C,H,W) + (1,C,H,W)`).
     fn binary(&self, a: &Self::Tensor, b: &Self::Tensor, op: BinOp) -> Result<Self::Tensor>;

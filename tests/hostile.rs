@@ -510,7 +510,7 @@ fn eval_failures_are_reported() {
 #[test]
 fn nan_propagates_on_both_backends() {
     use rand::{Rng, SeedableRng};
-    use samatcher::backend::{Act, Unary};
+    use samatcher::backend::Act;
     use samatcher::cpu::Cpu;
     use samatcher::Backend;
     let seed = std::env::var("SAMATCHER_SEED")
@@ -542,9 +542,9 @@ fn nan_propagates_on_both_backends() {
     let cpu = Cpu::new();
     // The CPU reference against PyTorch's rules.
     let x = cpu.upload(&[4], &[f32::NAN, -1.0, 2.0, -0.0]).unwrap();
-    let r = cpu.download(&cpu.unary(&x, Unary::Relu).unwrap()).unwrap();
+    let r = cpu.download(&cpu.unary(&x, Act::Relu).unwrap()).unwrap();
     assert!(r[0].is_nan() && r[1] == 0.0 && r[2] == 2.0);
-    let g = cpu.download(&cpu.unary(&x, Unary::Gelu).unwrap()).unwrap();
+    let g = cpu.download(&cpu.unary(&x, Act::Gelu).unwrap()).unwrap();
     assert!(g[0].is_nan());
     let p = cpu
         .upload(&[1, 2, 2, 1], &[1.0, f32::NAN, 3.0, 0.0])
@@ -569,7 +569,7 @@ fn nan_propagates_on_both_backends() {
     for round in 0..3 {
         let n = rng.gen_range(1..5000);
         let v = data(n, &mut rng);
-        for op in [Unary::Relu, Unary::Gelu] {
+        for op in [Act::Relu, Act::Gelu] {
             let c = cpu.download(&cpu.unary(&cpu.upload(&[n], &v).unwrap(), op).unwrap());
             let gp = gpu.download(&gpu.unary(&gpu.upload(&[n], &v).unwrap(), op).unwrap());
             same(

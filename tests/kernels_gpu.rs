@@ -146,7 +146,12 @@ fn split_under_small_binding_limit() {
             },
             vec![u(&[60, 33, 17]), u(&[60, 17, 21])],
         ),
-        c("gelu 300001", Op::Unary(Unary::Gelu), vec![u(&[300001])]),
+        c("gelu 300001", Op::Unary(Act::Gelu), vec![u(&[300001])]),
+        c(
+            "unary none (a copy) 300001",
+            Op::Unary(Act::None),
+            vec![u(&[300001])],
+        ),
         c(
             "add same 300001",
             Op::Binary(BinOp::Add),
@@ -618,7 +623,7 @@ fn f16_tensors_convert_and_mismatches_are_errors() {
     let e = g.upload_f16(&[2], &[1.0, 70000.0]).unwrap_err().to_string();
     assert!(e.contains("70000") && e.contains("f16"), "{e}");
     // Activation ops read f32 only.
-    let e = g.unary(&t, Unary::Gelu).unwrap_err().to_string();
+    let e = g.unary(&t, Act::Gelu).unwrap_err().to_string();
     assert!(e.contains("f16") && e.contains("wrong dtype"), "{e}");
     let t2 = g.reshape(&t, &[1, 37]).unwrap();
     let e = g.permute(&t2, &[1, 0]).unwrap_err().to_string();

@@ -5,8 +5,7 @@
 mod support;
 
 use samatcher::backend::{
-    Act, AttnScale, AttnSpec, BinOp, Cols, Interp, MaskPost, MaskSelect, Rope, Unary, WinGrid,
-    WindowAttn,
+    Act, AttnScale, AttnSpec, BinOp, Cols, Interp, MaskPost, MaskSelect, Rope, WinGrid, WindowAttn,
 };
 use samatcher::cpu::Cpu;
 use samatcher::{Backend, Error, TensorLike};
@@ -139,7 +138,7 @@ macro_rules! all_cases {
             "matmul", [[2, 3, 4], [2, 5, 6]], |be, t| be.matmul(&t[0], &t[1], false, 1.0);
             "matmul", [[2, 3, 4], [3, 4, 6]], |be, t| be.matmul(&t[0], &t[1], false, 1.0);
             "matmul", [[2, 3, 4], [4, 6]], |be, t| be.matmul(&t[0], &t[1], true, 1.0);
-            "unary", [[0]], |be, t| be.unary(&t[0], Unary::Gelu);
+            "unary", [[0]], |be, t| be.unary(&t[0], Act::Gelu);
             "binary", [[2, 3], [4]], |be, t| be.binary(&t[0], &t[1], BinOp::Add);
             "binary", [[2, 3], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Mul);
             "binary", [[0], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Sub);

@@ -19,7 +19,7 @@ use web_time::Instant;
 
 use crate::backend::{
     Act, AttnSpec, Backend, BinOp, Cols, Interp, MaskPost, MaskSelect, MaskSelection, ParamRole,
-    TensorLike, Unary, WindowAttn,
+    TensorLike, WindowAttn,
 };
 use crate::ensure_shape;
 use crate::error::Result;
@@ -519,13 +519,14 @@ impl Backend for Cpu {
 
     // ---- elementwise / normalisation -----------------------------------------------------------
 
-    fn unary(&self, x: &CpuTensor, op: Unary) -> Result<CpuTensor> {
+    fn unary(&self, x: &CpuTensor, op: Act) -> Result<CpuTensor> {
         let src = x.data();
         let mut out = out_buf(src.len());
         par_rows(&mut out, CHUNK, |c, dst| {
             let s = &src[c * CHUNK..c * CHUNK + dst.len()];
             match op {
-                Unary::Gelu => {
+                Act::None => dst.copy_from_slice(s),
+                Act::Gelu => {
                     #[cfg(target_arch = "x86_64")]
                     if vmath::avx512() {
                         // SAFETY: the CPU has AVX-512F (checked just above).
@@ -536,12 +537,12 @@ impl Backend for Cpu {
                         dst[i] = gelu(s[i]);
                     }
                 }
-                Unary::Relu => {
+                Act::Relu => {
                     for i in 0..dst.len() {
                         dst[i] = relu(s[i]);
                     }
                 }
-                Unary::Sigmoid => {
+                Act::Sigmoid => {
                     for i in 0..dst.len() {
                         dst[i] = sigmoid(s[i] as f64) as f32;
                     }
@@ -687,9 +688,7 @@ impl Backend for Cpu {
         // The activation exactly as the unfused op computes it.
         match act {
             Act::None => Ok(y),
-            Act::Gelu => self.unary(&y, Unary::Gelu),
-            Act::Relu => self.unary(&y, Unary::Relu),
-            Act::Sigmoid => self.unary(&y, Unary::Sigmoid),
+            _ => self.unary(&y, act),
         }
     }
 

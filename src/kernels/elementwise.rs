@@ -2,7 +2,7 @@
 //! affine, row softmax.
 
 use super::{bytes_of, chunks, grid, key, params, range, Kernel};
-use crate::backend::{BinOp, TensorLike, Unary};
+use crate::backend::{Act, BinOp, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -70,13 +70,10 @@ fn run_map(
     Ok(y)
 }
 
-pub fn unary(gpu: &Gpu, x: &GpuTensor, op: Unary) -> Result<GpuTensor> {
-    let code = match op {
-        Unary::Gelu => 0,
-        Unary::Relu => 1,
-        Unary::Sigmoid => 2,
-    };
-    run_map(gpu, &UNARY, x, code, 0.0, 0.0)
+/// The activation `op` of every element (`Act::None`: a copy), by its code
+/// ([`act_code`](super::act_code)).
+pub fn unary(gpu: &Gpu, x: &GpuTensor, op: Act) -> Result<GpuTensor> {
+    run_map(gpu, &UNARY, x, super::act_code(op), 0.0, 0.0)
 }
 
 pub fn affine(gpu: &Gpu, x: &GpuTensor, scale: f32, bias: f32) -> Result<GpuTensor> {

@@ -391,7 +391,7 @@ impl Backend for Gpu {
         gemm::matmul(self, a, b, trans_b, alpha)
     }
 
-    fn unary(&self, x: &GpuTensor, op: Unary) -> Result<GpuTensor> {
+    fn unary(&self, x: &GpuTensor, op: Act) -> Result<GpuTensor> {
         elementwise::unary(self, x, op)
     }
 

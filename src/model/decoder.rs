@@ -5,7 +5,7 @@ use super::schema::PE_MATRIX;
 use super::weights::{HostTensor, Taker};
 use super::{up, up_host, Conv, Lin, Norm, Output, Rec};
 use crate::backend::{
-    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, ParamRole, TensorLike, Unary,
+    Act, AttnScale, AttnSpec, Backend, BinOp, Cols, MaskSelect, ParamRole, TensorLike,
 };
 use crate::error::{Error, Result};
 
@@ -429,8 +429,8 @@ impl<B: Backend> Decoder<B> {
         let n = idx.shape()[0];
         let mut cols = Vec::with_capacity(4);
         for k in 0..4 {
-            let a = be.unary(&be.affine(idx, -1.0, 1.0 + k as f32)?, Unary::Relu)?;
-            let b = be.unary(&be.affine(idx, 1.0, 1.0 - k as f32)?, Unary::Relu)?;
+            let a = be.unary(&be.affine(idx, -1.0, 1.0 + k as f32)?, Act::Relu)?;
+            let b = be.unary(&be.affine(idx, 1.0, 1.0 - k as f32)?, Act::Relu)?;
             cols.push(be.reshape(&be.binary(&a, &b, BinOp::Mul)?, &[n, 1])?);
         }
         let refs: Vec<&B::Tensor> = cols.iter().collect();
@@ -550,7 +550,7 @@ impl<B: Backend> Decoder<B> {
         let a = be.conv_transpose2x2(&s, &u0.w, Some(&u0.b), Some(fs1))?;
         let a = self.up_ln.ln2d(be, &a, consts::LN2D_EPS, Act::Gelu)?;
         let u = be.conv_transpose2x2(&a, &u3.w, Some(&u3.b), Some(fs0))?;
-        let u = be.unary(&u, Unary::Gelu)?;
+        let u = be.unary(&u, Act::Gelu)?;
         let uhq = be.conv2d(&u, &self.mf0.w, Some(&self.mf0.b), 1, 1, None)?;
         let uhq = self.mf_ln.ln2d(be, &uhq, consts::LN2D_EPS, Act::Gelu)?;
         let uhq = be.conv2d(&uhq, &self.mf3.w, Some(&self.mf3.b), 1, 1, None)?;
@@ -612,7 +612,7 @@ impl<B: Backend> Decoder<B> {
                 be.select_masks(&masks_sam, &iou, delta, thresh, MaskSelect::Official)?
                     .index
             };
-            let stable = be.unary(&be.affine(&official_idx, -1.0, 1.0)?, Unary::Relu)?;
+            let stable = be.unary(&be.affine(&official_idx, -1.0, 1.0)?, Act::Relu)?;
             rec.put("inter.dec.is_stable", &be.reshape(&stable, &[n, 1])?);
             // The fallback candidate 1 + argmax(iou[1..4]), whatever the stability.
             let fb =

@@ -25,7 +25,7 @@ pub enum Op {
         bias: bool,
         residual: bool,
     },
-    Unary(Unary),
+    Unary(Act),
     Binary(BinOp),
     Affine(f32, f32),
     Softmax,

@@ -316,7 +316,7 @@ fn random_base_cases(seed: u64) -> Vec<Case> {
     ));
     let n = r.gen_range(1..100_000);
     v.push(case(
-        Op::Unary(Unary::Gelu),
+        Op::Unary(Act::Gelu),
         vec![inp_d(&[n], Dist::Uniform(-6.0, 6.0))],
     ));
     let (sr, sc) = (r.gen_range(1..50), r.gen_range(1..3000));

@@ -775,7 +775,7 @@ unsafe fn store_tile(acc: &[[__m512; 2]; MR], t: Tile, ptrs: Ptrs, epi: &Epilogu
                     v0 = vmath::gelu_ps(v0);
                     v1 = vmath::gelu_ps(v1);
                 }
-                // Scalar, in f64 as `Unary::Sigmoid` (only the decoder's tiny heads use it).
+                // Scalar, in f64 as the sigmoid `unary` (only the decoder's tiny heads use it).
                 Act::Sigmoid => {
                     let mut t = [0f32; 32];
                     _mm512_storeu_ps(t.as_mut_ptr(), v0);

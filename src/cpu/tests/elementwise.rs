@@ -22,9 +22,10 @@ fn layer_norms() {
     // A fused activation is the activation op on the normalised values, bit for bit.
     let y = cpu.layer_norm2d(&x4, &g, &b, 1e-5, Act::None).unwrap();
     for (act, u) in [
-        (Act::Gelu, Unary::Gelu),
-        (Act::Relu, Unary::Relu),
-        (Act::Sigmoid, Unary::Sigmoid),
+        (Act::None, Act::None),
+        (Act::Gelu, Act::Gelu),
+        (Act::Relu, Act::Relu),
+        (Act::Sigmoid, Act::Sigmoid),
     ] {
         let fused = cpu.layer_norm2d(&x4, &g, &b, 1e-5, act).unwrap();
         assert_eq!(fused.data(), cpu.unary(&y, u).unwrap().data(), "{act:?}");
@@ -59,17 +60,17 @@ fn elementwise_and_softmax() {
     let cpu = Cpu::new();
     let x = t(&[4], vec![-1.0, 0.0, 1.0, 2.0]);
     close(
-        cpu.unary(&x, Unary::Gelu).unwrap().data(),
+        cpu.unary(&x, Act::Gelu).unwrap().data(),
         &[-0.15865525, 0.0, 0.8413447, 1.9544997],
         1e-6,
     );
     close(
-        cpu.unary(&x, Unary::Relu).unwrap().data(),
+        cpu.unary(&x, Act::Relu).unwrap().data(),
         &[0.0, 0.0, 1.0, 2.0],
         0.0,
     );
     close(
-        cpu.unary(&x, Unary::Sigmoid).unwrap().data(),
+        cpu.unary(&x, Act::Sigmoid).unwrap().data(),
         &[0.26894142, 0.5, 0.7310586, 0.8807971],
         1e-6,
     );

@@ -4,7 +4,7 @@ use crate::backend::*;
 pub(super) fn cases(_full: bool) -> Vec<Case> {
     let mut v = Vec::new();
     // elementwise
-    for u in [Unary::Gelu, Unary::Relu, Unary::Sigmoid] {
+    for u in [Act::Gelu, Act::Relu, Act::Sigmoid] {
         v.push(case(
             Op::Unary(u),
             vec![inp_d(&[1000003], Dist::Uniform(-8.0, 8.0))],
