@@ -28,7 +28,8 @@ pub enum ParamRole {
     Other,
 }
 
-/// Activation fused into [`Backend::linear`] (GEMM epilogue) and [`Backend::layer_norm2d`].
+/// Activation fused into [`Backend::linear`] (GEMM epilogue) and [`Backend::layer_norm2d`],
+/// and the elementwise [`Backend::unary`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Act {
     None,
@@ -36,14 +37,6 @@ pub enum Act {
     Gelu,
     Relu,
     /// `1/(1+e^(−x))` (the decoder's IoU and box heads end in it).
-    Sigmoid,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Unary {
-    /// Exact erf GELU.
-    Gelu,
-    Relu,
     Sigmoid,
 }
 
@@ -331,10 +324,6 @@ pub trait Backend: Send + Sync {
     fn kind(&self) -> &'static str;
     /// The model precision it runs, as `--precision` spells it.
     fn precision_name(&self) -> &'static str;
-    /// The largest tensor (bytes) one op may read or write in one piece.
-    fn max_plane_bytes(&self) -> u64 {
-        u64::MAX
-    }
 
     // ---- data movement --------------------------------------------------------------------
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
@@ -402,7 +391,8 @@ pub trait Backend: Send + Sync {
     ) -> Result<Self::Tensor>;
 
     // ---- elementwise / normalisation -------------------------------------------------------
-    fn unary(&self, x: &Self::Tensor, op: Unary) -> Result<Self::Tensor>;
+    /// The activation `op` of every element (`Act::None`: a copy).
+    fn unary(&self, x: &Self::Tensor, op: Act) -> Result<Self::Tensor>;
     /// `out[i] = a[i] op b[i mod b.numel()]` (b.numel() must divide a.numel(): this covers
     /// same-shape and trailing-suffix broadcasting such as `(B,C,H,W) + (1,C,H,W)`).
     fn binary(&self, a: &Self::Tensor, b: &Self::Tensor, op: BinOp) -> Result<Self::Tensor>;

@@ -109,7 +109,8 @@ fn random_sizes_match_cpu() {
 }
 
 /// Forcing a small storage-binding limit (256 KiB) exercises every split path: rows, batches,
-/// planes and attention groups (incl. the window-mask index of later chunks).
+/// planes, element bands of one plane larger than a binding, and attention groups (incl. the
+/// window-mask index of later chunks).
 #[test]
 fn split_under_small_binding_limit() {
     if gpu().is_none() {
@@ -147,7 +148,12 @@ fn split_under_small_binding_limit() {
             },
             vec![u(&[60, 33, 17]), u(&[60, 17, 21])],
         ),
-        c("gelu 300001", Op::Unary(Unary::Gelu), vec![u(&[300001])]),
+        c("gelu 300001", Op::Unary(Act::Gelu), vec![u(&[300001])]),
+        c(
+            "unary none (a copy) 300001",
+            Op::Unary(Act::None),
+            vec![u(&[300001])],
+        ),
         c(
             "add same 300001",
             Op::Binary(BinOp::Add),
@@ -202,6 +208,13 @@ fn split_under_small_binding_limit() {
             "upsample_mask 8x64x64",
             Op::upsample_mask(256, (200, 256), (150, 190), MaskPost::None),
             vec![u(&[8, 64, 64])],
+        ),
+        // One output plane (400×333 floats, 533 KB) beyond the binding: element bands, the
+        // second and third plane starting mid-band.
+        c(
+            "upsample_mask 3x64x64 plane above the binding",
+            Op::upsample_mask(256, (256, 213), (400, 333), MaskPost::Sigmoid),
+            vec![u(&[3, 64, 64])],
         ),
         c(
             "window_partition 8x30x30x24 ws8",
@@ -580,7 +593,7 @@ fn f16_tensors_convert_and_mismatches_are_errors() {
     let e = g.upload_f16(&[2], &[1.0, 70000.0]).unwrap_err().to_string();
     assert!(e.contains("70000") && e.contains("f16"), "{e}");
     // Activation ops read f32 only.
-    let e = g.unary(&t, Unary::Gelu).unwrap_err().to_string();
+    let e = g.unary(&t, Act::Gelu).unwrap_err().to_string();
     assert!(e.contains("f16") && e.contains("wrong dtype"), "{e}");
     let t2 = g.reshape(&t, &[1, 37]).unwrap();
     let e = g.permute(&t2, &[1, 0]).unwrap_err().to_string();

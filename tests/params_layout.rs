@@ -155,7 +155,7 @@ fn element_scalar(m: &naga::Module, ty: naga::Handle<naga::Type>) -> naga::Scala
 /// f16.
 #[test]
 fn binding_dtypes_match_the_wgsl() {
-    use samatcher::gpu::shaders::Def;
+    use samatcher::gpu::{shaders::Def, DType};
     use samatcher::kernels::Dt;
     let mut f16_kernels = 0;
     for k in all_kernels() {
@@ -166,7 +166,7 @@ fn binding_dtypes_match_the_wgsl() {
         );
         let has_wt = k.dtypes.iter().any(|d| matches!(d, Dt::Wt | Dt::WtPacked));
         let builds: Vec<(bool, Vec<(&str, Def)>)> = if has_wt {
-            vec![(false, vec![]), (true, vec![("WT", Def::Type("f16"))])]
+            vec![(false, vec![]), (true, vec![("WT", Def::Elem(DType::F16))])]
         } else {
             vec![(false, vec![])]
         };

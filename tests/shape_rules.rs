@@ -6,7 +6,7 @@ mod support;
 
 use samatcher::backend::{
     Act, AttnScale, AttnSpec, BinOp, Cols, ConvSpec, Interp, Ln, MaskPost, MaskSelect,
-    MaskUpsample, Qkv, Rope, SelectOpts, Unary, WinGrid, WindowAttn, Windows,
+    MaskUpsample, Qkv, Rope, SelectOpts, WinGrid, WindowAttn, Windows,
 };
 use samatcher::cpu::Cpu;
 use samatcher::{Backend, Error, TensorLike};
@@ -143,7 +143,7 @@ macro_rules! all_cases {
             "matmul", [[2, 3, 4], [2, 5, 6]], |be, t| be.matmul(&t[0], &t[1], false, 1.0);
             "matmul", [[2, 3, 4], [3, 4, 6]], |be, t| be.matmul(&t[0], &t[1], false, 1.0);
             "matmul", [[2, 3, 4], [4, 6]], |be, t| be.matmul(&t[0], &t[1], true, 1.0);
-            "unary", [[0]], |be, t| be.unary(&t[0], Unary::Gelu);
+            "unary", [[0]], |be, t| be.unary(&t[0], Act::Gelu);
             "binary", [[2, 3], [4]], |be, t| be.binary(&t[0], &t[1], BinOp::Add);
             "binary", [[2, 3], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Mul);
             "binary", [[0], [0]], |be, t| be.binary(&t[0], &t[1], BinOp::Sub);

@@ -23,7 +23,7 @@ use std::sync::{Arc, Mutex};
 
 pub use device::{AdapterChoice, AdapterSummary, DeviceInfo, ParamsVia, Precision};
 pub use pool::PoolStats;
-pub use shaders::{Def, Shader};
+pub use shaders::{CoopRole, Def, Shader};
 pub use tensor::{DType, GpuTensor};
 
 pub(crate) use pipelines::PipelineKey;

@@ -71,7 +71,7 @@ impl Kernel {
 pub(crate) fn wt_defines(w: DType) -> Vec<(&'static str, Def)> {
     match w {
         DType::F32 => vec![],
-        DType::F16 => vec![("WT", Def::Type("f16"))],
+        DType::F16 => vec![("WT", Def::Elem(DType::F16))],
     }
 }
 
@@ -163,7 +163,7 @@ pub(crate) fn key(k: &Kernel) -> PipelineKey {
 /// The pipeline key of `k` with `// @define` values.
 pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>) -> PipelineKey {
     let wt = match defines.iter().find(|(n, _)| *n == "WT") {
-        Some((_, Def::Type("f16"))) => DType::F16,
+        Some((_, Def::Elem(d))) => *d,
         _ => DType::F32,
     };
     let dtypes = k
@@ -298,9 +298,10 @@ fn lcm(a: usize, b: usize) -> usize {
     a / gcd(a, b) * b
 }
 
-/// The WGSL `activation` code of `a` (`shaders/erf.wgsl`): the GEMM epilogue's flag bits
-/// 4..5 and the LayerNorm2d `act` field.
-pub(crate) fn act_code(a: Act) -> u32 {
+/// The code of activation `a`, named `ACT_*` in `shaders/erf.wgsl` (its `activation`; checked
+/// by `tests/shaders_naga.rs`): the GEMM epilogue's [`gemm::GemmFlags::ACT`] field, the
+/// LayerNorm2d `act` field and the elementwise `unary` op.
+pub fn act_code(a: Act) -> u32 {
     match a {
         Act::None => 0,
         Act::Gelu => 1,
@@ -406,7 +407,7 @@ impl Backend for Gpu {
         gemm::matmul(self, a, b, trans_b, alpha)
     }
 
-    fn unary(&self, x: &GpuTensor, op: Unary) -> Result<GpuTensor> {
+    fn unary(&self, x: &GpuTensor, op: Act) -> Result<GpuTensor> {
         elementwise::unary(self, x, op)
     }
 
@@ -536,10 +537,6 @@ impl Backend for Gpu {
         self.precision().name()
     }
 
-    fn max_plane_bytes(&self) -> u64 {
-        self.max_binding()
-    }
-
     fn precompile(&self, run: &mut dyn FnMut() -> Result<()>) -> Result<()> {
         let p = Gpu::precompile(self, run)?;
         log::info!(
@@ -583,7 +580,7 @@ mod tests {
             m: 3,
             n: 5,
             k: 8,
-            flags: 4,
+            flags: gemm::GemmFlags::TRANS_B.bits(),
             a_bs: 0,
             b_bs: 0,
             c_bs: 0,

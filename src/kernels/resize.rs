@@ -1,7 +1,8 @@
 //! `shaders/resize.wgsl`: PyTorch-semantics interpolation and the fused dloc mask upsampling.
 
-use super::{bytes_of, chunks, grid, key, params, range, Kernel};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
 use crate::backend::{Interp, MaskPost, MaskUpsample, TensorLike};
+use crate::ensure_shape;
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
 
@@ -17,7 +18,11 @@ params! { Params {
     cw: u32,
     post: u32,
     thresh: f32,
-    _pad: u32,
+    e0: u32,
+    count: u32,
+    _p0: u32,
+    _p1: u32,
+    _p2: u32,
 } }
 
 const RESIZE: Kernel = Kernel::new(Shader::Resize, "resize", &[true, false], Params::LAYOUT);
@@ -74,6 +79,8 @@ fn per_plane(
             iw: iw as u32,
             oh: oh as u32,
             ow: ow as u32,
+            e0: 0,
+            count: (len * po) as u32,
             ..p
         };
         gpu.dispatch(
@@ -107,6 +114,36 @@ pub fn upsample_mask(gpu: &Gpu, x: &GpuTensor, m: &MaskUpsample) -> Result<GpuTe
         thresh: t,
         ..bytemuck::Zeroable::zeroed()
     };
-    per_plane(gpu, &UPSAMPLE_MASK, (x, &y), (n, [ih, iw, oh, ow]), p)?;
+    if (oh * ow) as u64 * 4 <= gpu.max_binding() {
+        per_plane(gpu, &UPSAMPLE_MASK, (x, &y), (n, [ih, iw, oh, ow]), p)?;
+        return Ok(y);
+    }
+    // One output plane exceeds a binding (a very large original image): the output in aligned
+    // element bands, each reading the whole (small) logits.
+    let total = n * oh * ow;
+    ensure_shape!(
+        total <= u32::MAX as usize && (x.numel() as u64) * 4 <= gpu.max_binding(),
+        "upsample_mask",
+        "{n} planes of {oh}×{ow}: beyond what one upsampling indexes (2³² elements, logits in one binding)"
+    );
+    let k = key(&UPSAMPLE_MASK);
+    for (s, len) in chunks(gpu, total, &[1], "upsample_mask")? {
+        let p = Params {
+            planes: n as u32,
+            ih: ih as u32,
+            iw: iw as u32,
+            oh: oh as u32,
+            ow: ow as u32,
+            e0: s as u32,
+            count: len as u32,
+            ..p
+        };
+        gpu.dispatch(
+            &k,
+            &[whole(x, true), range(&y, s, len, false)],
+            bytes_of(&p),
+            grid(gpu, len.div_ceil(256))?,
+        )?;
+    }
     Ok(y)
 }

@@ -10,7 +10,7 @@
 //! use samatcher::decode::decode_file;
 //! use samatcher::pipeline::engine::{CovisOpts, Engine};
 //! # fn main() -> samatcher::Result<()> {
-//! let engine = Engine::gpu(&samatcher::gpu::AdapterChoice::from_env())?;
+//! let engine = Engine::gpu(&samatcher::gpu::AdapterChoice::from_env()?)?;
 //! let model = engine.load_model("model.safetensors".as_ref(), None)?;
 //! let (a, b) = (decode_file("a.jpg".as_ref())?, decode_file("b.jpg".as_ref())?);
 //! let r = engine.run(&model, &a.rgb, &b.rgb, &CovisOpts::default())?;

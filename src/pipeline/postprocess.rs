@@ -5,7 +5,6 @@
 //! [`crate::guide::region`].
 
 use crate::backend::{Backend, MaskPost, MaskUpsample, TensorLike};
-use crate::cpu::Cpu;
 use crate::error::{Error, Result};
 use crate::guide::image::Grid;
 use crate::guide::region::{
@@ -62,9 +61,8 @@ fn scalar<B: Backend>(be: &B, t: &B::Tensor) -> Result<Vec<f32>> {
     be.download(t)
 }
 
-/// Post-process the outputs of one pair (batch size 1). Soft masks whose plane exceeds the
-/// backend's binding limit ([`Backend::max_plane_bytes`]) are upsampled by the CPU
-/// reference instead (same semantics).
+/// Post-process the outputs of one pair (batch size 1), on the backend the model ran on (a mask
+/// larger than one GPU binding is upsampled there in bands).
 pub fn postprocess<B: Backend>(
     be: &B,
     out: &Output<B>,
@@ -92,22 +90,8 @@ pub fn postprocess<B: Backend>(
         let (cw, ch) = m.content_crop();
         let up_spec =
             MaskUpsample::new(m.canvas, (ch, cw), (m.orig_h, m.orig_w), MaskPost::Sigmoid);
-        let bytes = (m.orig_w as u64) * (m.orig_h as u64) * 4;
-        let g = if bytes <= be.max_plane_bytes() {
-            let plane = be.reshape(&be.narrow(&out.masks, 1, v, 1)?, &[1, h, w])?;
-            let up = be.upsample_mask(&plane, &up_spec)?;
-            be.download(&up)?
-        } else {
-            log::info!(
-                "view {v}: {}×{} mask exceeds the adapter's binding limit; upsampling on the CPU",
-                m.orig_w,
-                m.orig_h
-            );
-            let cpu = Cpu::new();
-            let plane = cpu.upload(&[1, h, w], &logits_all[v * h * w..(v + 1) * h * w])?;
-            let up = cpu.upsample_mask(&plane, &up_spec)?;
-            cpu.download(&up)?
-        };
+        let plane = be.reshape(&be.narrow(&out.masks, 1, v, 1)?, &[1, h, w])?;
+        let g = be.download(&be.upsample_mask(&plane, &up_spec)?)?;
         soft.push(Grid::from_vec(m.orig_w, m.orig_h, g)?);
     }
     let soft: [Grid; 2] = soft
