@@ -25,23 +25,12 @@ fn layer_norms() {
     let y = cpu
         .layer_norm2d(&x4, &Ln::new(&g, &b, 1e-5), Act::None)
         .unwrap();
-    for (act, u) in [
-        (Act::None, Act::None),
-        (Act::Gelu, Act::Gelu),
-        (Act::Relu, Act::Relu),
-        (Act::Sigmoid, Act::Sigmoid),
-    ] {
+    for act in [Act::None, Act::Gelu, Act::Relu, Act::Sigmoid] {
         let fused = cpu.layer_norm2d(&x4, &Ln::new(&g, &b, 1e-5), act).unwrap();
-        assert_eq!(fused.data(), cpu.unary(&y, u).unwrap().data(), "{act:?}");
+        assert_eq!(fused.data(), cpu.unary(&y, act).unwrap().data(), "{act:?}");
     }
-    is_shape_err(cpu.layer_norm(
-        &x,
-        &Ln {
-            g: &t(&[2], vec![1., 1.]),
-            b: &b,
-            eps: 1e-5,
-        },
-    ));
+    let g2 = t(&[2], vec![1., 1.]);
+    is_shape_err(cpu.layer_norm(&x, &Ln::new(&g2, &b, 1e-5)));
 }
 
 #[test]
