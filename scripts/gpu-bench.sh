@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # One prepared GPU benchmark: every number of the performance section from one command.
 #
-#   bash scripts/gpu-bench.sh OUTDIR [--allow-cpu] [--config C.json] [--quick] [--iters N]
+#   bash scripts/gpu-bench.sh OUTDIR [--allow-cpu] [--config C.json] [--quick] [--iters N] [--pack F.tar.gz]
+#   bash scripts/gpu-bench.sh --bundle DIR    # a copy that runs on a machine without a toolchain
 #
 # Builds the release binary if needed (or uses $SAMATCHER_BIN), refuses to run on a CPU adapter
-# (llvmpipe, ...) unless --allow-cpu, then writes into OUTDIR:
+# (llvmpipe, ...) unless --allow-cpu, then writes into OUTDIR (and with --pack also packs it
+# into one archive, summary.md beside it):
 #   info.json          adapters, the chosen one, features, limits
 #   validate.json      every kernel vs. the CPU reference (--full shapes unless --quick)
 #   kernels.json       kernel bench with GFLOP/s, GB/s, % of peak (--full-shapes unless --quick)
@@ -20,12 +22,21 @@
 #   *.log              each command's human-readable output (stderr)
 # Target: < 8 minutes on an H100. Exit status non-zero when any step failed (the summary says
 # which); a missing GPU is a loud failure before anything runs.
+#
+# --bundle DIR writes DIR/samatcher (the stripped release binary), DIR/gpu-bench.sh (this
+# script), DIR/commit and, where apt works, DIR/debs/ (the Vulkan loader and the GL vendor
+# libraries a bare NVIDIA machine's driver needs); `bash DIR/gpu-bench.sh OUT` then runs there
+# with the bundled binary, unpacking the loader first (as root) when the machine has none and
+# pointing it at the NVIDIA driver's ICD when none is registered.
 set -uo pipefail
 
-usage() { sed -n '2,20p' "$0" >&2; exit 2; }
-OUT="" ALLOW_CPU=0 CONFIG="" QUICK=0 ITERS=5
+usage() { sed -n '2,30p' "$0" >&2; exit 2; }
+HERE="$(cd "$(dirname "$0")" && pwd)"
+OUT="" ALLOW_CPU=0 CONFIG="" QUICK=0 ITERS=5 PACK="" BUNDLE=""
 while [ $# -gt 0 ]; do
   case "$1" in
+    --bundle) BUNDLE="${2:?--bundle needs a folder}"; shift ;;
+    --pack) PACK="${2:?--pack needs a file name}"; shift ;;
     --allow-cpu) ALLOW_CPU=1 ;;
     --config) CONFIG="${2:?--config needs a file}"; shift ;;
     --quick) QUICK=1 ;;
@@ -36,12 +47,56 @@ while [ $# -gt 0 ]; do
   esac
   shift
 done
+ROOT="$(cd "$HERE/.." && pwd)"
+
+if [ -n "$BUNDLE" ]; then
+  [ -f "$ROOT/Cargo.toml" ] || { echo "gpu-bench: FAILED: --bundle runs in the repository" >&2; exit 1; }
+  mkdir -p "$BUNDLE/debs" || exit 1
+  BIN="${SAMATCHER_BIN:-}"
+  if [ -z "$BIN" ]; then
+    (cd "$ROOT" && cargo build --release --bin samatcher) || { echo "gpu-bench: FAILED: release build" >&2; exit 1; }
+    BIN="${CARGO_TARGET_DIR:-$ROOT/target}/release/samatcher"
+  fi
+  strip -o "$BUNDLE/samatcher" "$BIN" 2>/dev/null || cp "$BIN" "$BUNDLE/samatcher"
+  cp "$0" "$BUNDLE/gpu-bench.sh"
+  git -C "$ROOT" rev-parse HEAD >"$BUNDLE/commit" 2>/dev/null || echo unknown >"$BUNDLE/commit"
+  if command -v apt-get >/dev/null && ! ls "$BUNDLE"/debs/libvulkan1_*.deb >/dev/null 2>&1; then
+    o=(-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/gpu-bench-apt)
+    mkdir -p /tmp/gpu-bench-apt/partial
+    apt-get "${o[@]}" update -qq && (cd "$BUNDLE/debs" &&
+      apt-get "${o[@]}" download libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2) ||
+      echo "gpu-bench: WARNING: no loader packages fetched (the target machine then needs libvulkan1)" >&2
+  fi
+  du -sh "$BUNDLE" >&2
+  echo "gpu-bench: bundle of $(cat "$BUNDLE/commit") in $BUNDLE: run 'bash $BUNDLE/gpu-bench.sh OUTDIR' on the GPU machine" >&2
+  exit 0
+fi
+
 [ -n "$OUT" ] || usage
 command -v python3 >/dev/null || { echo "gpu-bench: FAILED: python3 is needed to read the JSON reports" >&2; exit 1; }
-ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 mkdir -p "$OUT" || exit 1
 OUT="$(cd "$OUT" && pwd)"
 T0=$(date +%s)
+
+# A bundle (--bundle): its binary, and the machine's Vulkan loader and driver made findable.
+if [ -x "$HERE/samatcher" ] && [ -z "${SAMATCHER_BIN:-}" ]; then
+  SAMATCHER_BIN="$HERE/samatcher"
+  echo "gpu-bench: bundled binary of commit $(cat "$HERE/commit" 2>/dev/null || echo unknown)" >&2
+  if ! ldconfig -p 2>/dev/null | grep 'libvulkan\.so\.1' >/dev/null; then  # (not -q: under pipefail an early exit reads as a failure)
+    n=0
+    for f in "$HERE"/debs/*.deb; do [ -e "$f" ] && dpkg -x "$f" / && n=$((n + 1)); done
+    ldconfig 2>/dev/null
+    echo "gpu-bench: unpacked $n loader packages" >&2
+  fi
+  if [ -z "${VK_DRIVER_FILES:-}${VK_ICD_FILENAMES:-}" ]; then
+    for j in /usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json /usr/share/vulkan/icd.d/nvidia_icd.json /etc/vulkan/icd.d/nvidia_icd.json; do
+      if [ -e "$j" ]; then export VK_DRIVER_FILES="$j"; break; fi
+    done
+  fi
+  e=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+  [ -e "$e" ] && export __EGL_VENDOR_LIBRARY_FILENAMES="$e"
+fi
+command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,clocks.max.sm,memory.total --format=csv >"$OUT/nvidia-smi.csv" 2>&1
 
 BIN="${SAMATCHER_BIN:-$ROOT/target/release/samatcher}"
 if [ -z "${SAMATCHER_BIN:-}" ]; then
@@ -209,6 +264,11 @@ for n in (1, 2):
         print(f"| {n} | {g['pipeline_cache_line']} | {g['load_s']:.2f} ({pre_s}) | {g['process_start_to_first_result_s']:.2f} | {g['first_forward_s']:.2f} | {g['first_over_warm']:.2f}× |")
 PY
 echo "gpu-bench: wrote $OUT/summary.md ($(( $(date +%s) - T0 )) s)" >&2
+if [ -n "$PACK" ]; then
+  tar -C "$(dirname "$OUT")" --exclude="$(basename "$OUT")/pipeline-cache" -czf "$PACK" "$(basename "$OUT")" &&
+    cp "$OUT/summary.md" "$(dirname "$PACK")/summary.md" 2>/dev/null
+  echo "gpu-bench: packed into $PACK" >&2
+fi
 if [ ${#FAILED[@]} -gt 0 ]; then
   printf 'gpu-bench: FAILED: %s\n' "${FAILED[@]}" >&2
   exit 1
