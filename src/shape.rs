@@ -485,7 +485,7 @@ pub fn attention(
     }
     if let Some(nf) = rope_freqs {
         ensure_shape!(
-            head_dim % 2 == 0,
+            head_dim.is_multiple_of(2),
             "attention",
             "RoPE needs an even head_dim, got {head_dim}"
         );

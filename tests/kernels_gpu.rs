@@ -372,8 +372,7 @@ fn unsplittable_binding_is_a_clear_error() {
 fn every_gemm_variant_matches_cpu() {
     let Some(g0) = gpu() else { return };
     let e = GemmChoice::parse("tilde")
-        .err()
-        .expect("unknown SAMATCHER_GEMM value")
+        .expect_err("unknown SAMATCHER_GEMM value")
         .to_string();
     assert!(
         e.contains("tilde") && e.contains("tiled, subgroup, simt, coop"),
@@ -432,8 +431,7 @@ fn every_gemm_variant_matches_cpu() {
 fn every_attention_variant_matches_cpu() {
     let Some(g0) = gpu() else { return };
     let e = AttnChoice::parse("flash")
-        .err()
-        .expect("unknown SAMATCHER_ATTN value")
+        .expect_err("unknown SAMATCHER_ATTN value")
         .to_string();
     assert!(
         e.contains("flash") && e.contains("scalar, subgroup, simt, coop"),
@@ -599,8 +597,8 @@ fn f16_tensors_convert_and_mismatches_are_errors() {
     let e = g.permute(&t2, &[1, 0]).unwrap_err().to_string();
     assert!(e.contains("wrong dtype"), "{e}");
     // The GEMM's A must be f32; its B (the weight) may be f16.
-    let w = g.upload_f16(&[5, 8], &vec![0.25; 40]).unwrap();
-    let x = g.upload(&[3, 8], &vec![1.0; 24]).unwrap();
+    let w = g.upload_f16(&[5, 8], &[0.25; 40]).unwrap();
+    let x = g.upload(&[3, 8], &[1.0; 24]).unwrap();
     let e = g
         .linear(&w, &w, None, Act::None, None)
         .unwrap_err()

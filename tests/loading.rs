@@ -73,7 +73,7 @@ fn official_and_tiny_configs_validate() {
     let s = off.single_blocks();
     assert_eq!((s[1][1].heads, s[1][1].head_dim, s[1][1].shift), (64, 4, 4));
     assert_eq!(
-        Config::from_json_file(&support::config_file("official")).unwrap(),
+        Config::from_json_file(support::config_file("official")).unwrap(),
         off
     );
     let tiny = Config::from_json(tiny_json()).unwrap();

@@ -271,7 +271,7 @@ fn score_model<B: Backend>(
             let v = &c.post.views;
             let frac = |i: usize| {
                 let g = &v[i].soft;
-                g.sum() as f64 / (g.w * g.h).max(1) as f64
+                g.sum() / (g.w * g.h).max(1) as f64
             };
             let area = [frac(0), frac(1)];
             let iou = [

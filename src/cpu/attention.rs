@@ -215,7 +215,7 @@ fn exp_nonpos(x: f32) -> f32 {
     y = y * r + 8.333_452e-3;
     y = y * r + 4.166_579_6e-2;
     y = y * r + 1.666_666_5e-1;
-    y = y * r + 5.000_000_1e-1;
+    y = y * r + 5e-1;
     y = y * r * r + r + 1.0;
     let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
     y * scale
@@ -529,7 +529,7 @@ pub(super) fn attend(
                     qmap,
                     kvmap,
                 };
-                t.run(&q, &k, &v, q0, q1, &mut out)?;
+                t.run(q, k, v, q0, q1, &mut out)?;
                 return Ok((gi, h, q0, out));
             }
             let vr = HeadRows {
@@ -541,7 +541,7 @@ pub(super) fn attend(
                 normalize: cosine,
                 ..vr
             };
-            let (kh, vh) = (head(&k, &kr), head(&v, &vr));
+            let (kh, vh) = (head(k, &kr), head(v, &vr));
             let sc = scales[h];
             let mut s = vec![0f32; q_block.min(q1 - q0) * nk];
             let mut r0 = q0;
@@ -549,7 +549,7 @@ pub(super) fn attend(
                 let r1 = (r0 + q_block).min(q1);
                 let m = r1 - r0;
                 let qr = kr.rows(nq, (r0, r1), qmap);
-                let qh = head(&q, &qr);
+                let qh = head(q, &qr);
                 let s = &mut s[..m * nk];
                 gemm(
                     Product::new((m, nk, d), qh.mat(d), kh.mat_t(d)),

@@ -669,7 +669,7 @@ pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
             }
         }));
     }
-    let mut max_binding = limits.max_storage_buffer_binding_size as u64;
+    let mut max_binding = limits.max_storage_buffer_binding_size;
     if let Some(o) = choice.max_binding_override {
         max_binding = max_binding.min(o);
     }

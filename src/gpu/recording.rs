@@ -212,7 +212,10 @@ impl Gpu {
                 )));
             }
         }
-        if imm.len() > IMMEDIATE_BYTES as usize || imm.len() % 4 != 0 || imm.len() != key.params {
+        if imm.len() > IMMEDIATE_BYTES as usize
+            || !imm.len().is_multiple_of(4)
+            || imm.len() != key.params
+        {
             return Err(Error::Device(format!(
                 "kernel {}: parameter block of {} bytes (its `Params` has {})",
                 key.entry,

@@ -270,7 +270,7 @@ mod tests {
         )
         .unwrap();
         let a = p[0].apply(&g, CvInterp::Cubic).unwrap();
-        let mut single = p[0].clone();
+        let mut single = p[0];
         single.first = single.out;
         let b = single.apply(&g, CvInterp::Cubic).unwrap();
         assert_eq!((a.w, a.h), (b.w, b.h));

@@ -206,12 +206,12 @@ pub fn guided_match(
                     Mode::Official => sizes,
                     Mode::Clean => [p[0].out, p[1].out],
                 },
-                crops: Some(p.clone()),
+                crops: Some(p),
                 scale: [(1.0, 1.0); 2],
             };
             let set = matcher.match_pair(&c0, &c1, &ctx, Some(&filter))?;
             set.validate()?;
-            let (p0, p1) = (p[0].clone(), p[1].clone());
+            let (p0, p1) = (p[0], p[1]);
             let m = PairMatches::from_set(&set, |q| p0.to_original(q), |q| p1.to_original(q));
             plans = Some(p);
             (m, Branch::Crop)
@@ -387,7 +387,7 @@ mod tests {
                 .unwrap()
                 .push(((a.w(), a.h()), (b.w(), b.h()), f.is_some()));
             let plans = if f.is_some() {
-                self.plans.lock().unwrap().clone()
+                *self.plans.lock().unwrap()
             } else {
                 None
             };

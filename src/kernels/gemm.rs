@@ -134,9 +134,10 @@ pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Varian
     let sg_possible = info.subgroups
         && info.subgroup_min_size == 8
         && info.subgroup_max_size == 8
-        && k % 4 == 0
-        && (trans_b || n % 4 == 0);
-    let simt_possible = k % 4 == 0 && (trans_b || n % 4 == 0) && gpu.align() % 16 == 0;
+        && k.is_multiple_of(4)
+        && (trans_b || n.is_multiple_of(4));
+    let simt_possible =
+        k.is_multiple_of(4) && (trans_b || n.is_multiple_of(4)) && gpu.align().is_multiple_of(16);
     let simt = Variant::Simt { tn: simt_tn(m, n) };
     match gpu.gemm_choice() {
         Some(GemmChoice::Tiled) => return Variant::Tiled,

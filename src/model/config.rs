@@ -257,7 +257,7 @@ impl Config {
     /// smaller than the grid's short side becomes that side, without shift).
     fn fuser_block(&self, heads: usize, j: usize, grid: (usize, usize)) -> FuserBlockSpec {
         let ws = self.fuser.window_size;
-        let mut shift = if j % 2 == 0 { 0 } else { ws / 2 };
+        let mut shift = if j.is_multiple_of(2) { 0 } else { ws / 2 };
         let mut window = ws;
         if grid.0.min(grid.1) <= ws {
             shift = 0;
@@ -364,7 +364,7 @@ impl Config {
         let bad = |m: String| Err(Error::Config(m));
         let t = &self.trunk;
         let s = self.image_size;
-        if s == 0 || s % 32 != 0 {
+        if s == 0 || !s.is_multiple_of(32) {
             return bad(format!(
                 "image_size {s} must be a positive multiple of 32 (patch stride 4 × three 2× poolings, \
                  and the FPN top-down ×2 must meet the stride-16 level)"
@@ -389,7 +389,7 @@ impl Config {
                 t.stages.len()
             ));
         }
-        if t.embed_dim == 0 || t.num_heads == 0 || t.embed_dim % t.num_heads != 0 {
+        if t.embed_dim == 0 || t.num_heads == 0 || !t.embed_dim.is_multiple_of(t.num_heads) {
             return bad(format!(
                 "trunk.embed_dim {} must be a positive multiple of trunk.num_heads {}",
                 t.embed_dim, t.num_heads
@@ -411,7 +411,7 @@ impl Config {
         }
         let g = self.patch_grid();
         let w0 = t.window_spec[0];
-        if w0 == 0 || g % w0 != 0 {
+        if w0 == 0 || !g.is_multiple_of(w0) {
             return bad(format!(
                 "the patch grid {g} (image_size/4) must be a multiple of trunk.window_spec[0] = {w0} \
                  (the window position embedding is tiled over it)"
@@ -442,13 +442,13 @@ impl Config {
             }
         }
         let d = self.d_model;
-        if d == 0 || d % 8 != 0 {
+        if d == 0 || !d.is_multiple_of(8) {
             return bad(format!(
                 "d_model {d} must be a positive multiple of 8 (decoder upscaling to d/4 and d/8 channels)"
             ));
         }
-        if d % consts::TWOWAY_HEADS != 0
-            || (d / consts::TWOWAY_DOWNSAMPLE) % consts::TWOWAY_HEADS != 0
+        if !d.is_multiple_of(consts::TWOWAY_HEADS)
+            || !(d / consts::TWOWAY_DOWNSAMPLE).is_multiple_of(consts::TWOWAY_HEADS)
         {
             return bad(format!(
                 "d_model {d}: the decoder's {} attention heads must divide both d_model and d_model/2",
@@ -475,12 +475,12 @@ impl Config {
         let nstages = f.double_depths.len() + f.single_depths.len();
         for idx in 0..nstages {
             let h = self.fuser_heads(idx);
-            if h == 0 || d % h != 0 {
+            if h == 0 || !d.is_multiple_of(h) {
                 return bad(format!(
                     "fuser stage {idx}: d_model {d} is not divisible by {h} heads (fuser.num_heads)"
                 ));
             }
-            if (d / h) % 2 != 0 {
+            if !(d / h).is_multiple_of(2) {
                 return bad(format!(
                     "fuser stage {idx}: head dim d_model/heads = {d}/{h} = {} must be even (RoPE rotates halves)",
                     d / h

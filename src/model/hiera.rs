@@ -138,7 +138,7 @@ impl<B: Backend> Block<B> {
         let (b, h, w) = (x.shape()[0], x.shape()[1], x.shape()[2]);
         let ws = sp.window;
         let padded = ws > 0 && (h % ws != 0 || w % ws != 0);
-        let on_grid = ws > 0 && !(sp.q_pool && (padded || ws % 2 != 0));
+        let on_grid = ws > 0 && !(sp.q_pool && (padded || !ws.is_multiple_of(2)));
         // norm1(x) is materialised where it has two readers (the shortcut projection and qkv)
         // or is window-partitioned (SAM2 pads with zeros after norm1); elsewhere qkv takes
         // norm1 as `layer_norm_linear` (the GEMM's LN prologue where the backend fuses it).

@@ -31,7 +31,7 @@ impl PreOpts {
                 self.stride
             )));
         }
-        if self.image_size == 0 || self.image_size % self.stride != 0 {
+        if self.image_size == 0 || !self.image_size.is_multiple_of(self.stride) {
             return Err(Error::Config(format!(
                 "image_size {} must be a positive multiple of the stride {}",
                 self.image_size, self.stride
