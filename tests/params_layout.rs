@@ -92,28 +92,35 @@ fn params_and_bindings_match_the_wgsl() {
                 "{what}: member at offset {off}"
             );
         }
-        // Bindings: group 0, indices 0..n, `read` exactly where the launcher binds read-only.
-        let mut binds: Vec<(u32, u32, bool)> = m
+        // Bindings: group 0, indices 0..n, each with the declared name, and `read` exactly
+        // where the launcher binds read-only.
+        let mut binds: Vec<(u32, u32, String, bool)> = m
             .global_variables
             .iter()
             .filter_map(|(_, g)| match g.space {
                 AddressSpace::Storage { access } => {
                     let b = g.binding.as_ref().expect("storage binding");
-                    Some((b.group, b.binding, !access.contains(StorageAccess::STORE)))
+                    let name = g.name.clone().unwrap_or_default();
+                    Some((
+                        b.group,
+                        b.binding,
+                        name,
+                        !access.contains(StorageAccess::STORE),
+                    ))
                 }
                 _ => None,
             })
             .collect();
         binds.sort();
-        let want: Vec<(u32, u32, bool)> = k
-            .read_only
+        let want: Vec<(u32, u32, String, bool)> = k
+            .bindings
             .iter()
             .enumerate()
-            .map(|(i, &r)| (0, i as u32, r))
+            .map(|(i, b)| (0, i as u32, b.name.to_string(), b.read_only))
             .collect();
         assert_eq!(
             binds, want,
-            "{what}: (group, binding, read-only), WGSL vs Rust"
+            "{what}: (group, binding, name, read-only), WGSL vs Rust"
         );
     }
     // Every compute entry point of every shader has its declaration.
@@ -149,8 +156,8 @@ fn element_scalar(m: &naga::Module, ty: naga::Handle<naga::Type>) -> naga::Scala
     }
 }
 
-/// Every binding's element type matches the kernel's dtype declaration (`Kernel::dtypes`, the
-/// table each dispatch checks its operands against): in the default build every binding is
+/// Every binding's element type matches the kernel's declaration (`Binding::dtype`, what each
+/// dispatch checks its operands against): in the default build every binding is
 /// f32; in the f16-weight build (`WT` = f16) exactly the `Dt::Wt` / `Dt::WtPacked` bindings are
 /// f16.
 #[test]
@@ -160,11 +167,13 @@ fn binding_dtypes_match_the_wgsl() {
     let mut f16_kernels = 0;
     for k in all_kernels() {
         let what = format!("{}::{}", k.shader.name(), k.entry);
-        assert!(
-            k.dtypes.is_empty() || k.dtypes.len() == k.read_only.len(),
-            "{what}: one dtype per binding"
-        );
-        let has_wt = k.dtypes.iter().any(|d| matches!(d, Dt::Wt | Dt::WtPacked));
+        let wt = |i: usize| {
+            matches!(
+                k.bindings.get(i).map(|b| b.dtype),
+                Some(Dt::Wt | Dt::WtPacked)
+            )
+        };
+        let has_wt = (0..k.bindings.len()).any(wt);
         let builds: Vec<(bool, Vec<(&str, Def)>)> = if has_wt {
             vec![(false, vec![]), (true, vec![("WT", Def::Elem(DType::F16))])]
         } else {
@@ -180,7 +189,7 @@ fn binding_dtypes_match_the_wgsl() {
                 };
                 let i = g.binding.as_ref().unwrap().binding as usize;
                 let s = element_scalar(&m, g.ty);
-                let want_f16 = f16 && matches!(k.dtypes.get(i), Some(Dt::Wt | Dt::WtPacked));
+                let want_f16 = f16 && wt(i);
                 let want = if want_f16 { 2 } else { 4 };
                 assert_eq!(
                     (s.kind, s.width),

@@ -7,7 +7,7 @@
 //! f32 accumulation; GPUs in f16 precision). One pipeline per head dim and tile shape. Groups
 //! are split when q/k/v/out exceed the binding limit.
 
-use super::{bytes_of, chunks, key_with, params, range, whole, Kernel};
+use super::{bytes_of, chunks, key_with, params, range, whole, Binding, Kernel};
 use crate::backend::{AttnScale, AttnSpec, Cols, Qkv, Rope, TensorLike, WinGrid, WindowAttn};
 use crate::ensure_shape;
 use crate::error::{Error, Result};
@@ -52,11 +52,20 @@ params! { Params {
     ng: u32,
 } }
 
-/// Every attention kernel's bindings: q, k, v, logit scale, mask, pad row (read), unused,
-/// output.
+/// Every attention kernel's bindings (`attn_common.wgsl`): q, k, v, logit scale, mask, RoPE
+/// table read, output written, pad row read.
 const fn attn_kernel(shader: Shader, entry: &'static str) -> Kernel {
-    const READS: &[bool] = &[true, true, true, true, true, true, false, true];
-    Kernel::new(shader, entry, READS, Params::LAYOUT)
+    const BINDINGS: &[Binding] = &[
+        Binding::read("Q"),
+        Binding::read("K"),
+        Binding::read("V"),
+        Binding::read("LS"),
+        Binding::read("MASK"),
+        Binding::read("ROPE"),
+        Binding::write("O"),
+        Binding::read("PAD"),
+    ];
+    Kernel::new(shader, entry, BINDINGS, Params::LAYOUT)
 }
 const ATTENTION: Kernel = attn_kernel(Shader::Attention, "attention");
 const ATTENTION_SIMT: Kernel = attn_kernel(Shader::AttentionSimt, "attention_simt");

@@ -6,7 +6,9 @@
 //! ([`upload_packed`] via `upload_param`), a dense weight is packed on the device
 //! (`shaders/conv_pack.wgsl`) before the product.
 
-use super::{bytes_of, chunks, grid, key_with, params, range, whole, wt_defines, Dt, Kernel};
+use super::{
+    bytes_of, chunks, grid, key_with, params, range, whole, wt_defines, Binding, Dt, Kernel,
+};
 use crate::backend::{ConvSpec, TensorLike};
 use crate::error::{Error, Result};
 use crate::gpu::roofline::{read_params, Work};
@@ -37,34 +39,44 @@ params! { PackParams {
 
 /// Input, bias, residual and output f32; the weight is `WT` (f16 in f16 precision), packed
 /// for conv2d ([`Layout::ConvKMajor`]), dense for conv_t2x2.
-const DTYPES: &[Dt] = &[Dt::F32, Dt::WtPacked, Dt::F32, Dt::F32, Dt::F32];
-const DTYPES_T: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32];
+/// The conv kernels' bindings: input, weight (`WT`; the conv2d weight packed k-major), bias and
+/// residual read, output written.
+const BINDINGS: &[Binding] = &[
+    Binding::read("x"),
+    Binding::read("wt").of(Dt::WtPacked),
+    Binding::read("bias"),
+    Binding::read("R"),
+    Binding::write("y"),
+];
+const BINDINGS_T: &[Binding] = &[
+    Binding::read("x"),
+    Binding::read("wt").of(Dt::Wt),
+    Binding::read("bias"),
+    Binding::read("R"),
+    Binding::write("y"),
+];
 
-/// One entry point of `conv_gemm.wgsl`: input, weight, bias and residual read, output written.
-const fn conv_entry(shader: Shader, entry: &'static str, dtypes: &'static [Dt]) -> Kernel {
-    Kernel::new(
-        shader,
-        entry,
-        &[true, true, true, true, false],
-        Params::LAYOUT,
-    )
-    .with_dtypes(dtypes)
+/// One entry point of `conv_gemm.wgsl` / `conv_gemm_sg.wgsl`.
+const fn conv_entry(shader: Shader, entry: &'static str, bindings: &'static [Binding]) -> Kernel {
+    Kernel::new(shader, entry, bindings, Params::LAYOUT)
 }
 
-const CONV2D_SG8: Kernel = conv_entry(Shader::ConvSg, "conv2d_sg8", DTYPES);
-const CONV2D_SG8W: Kernel = conv_entry(Shader::ConvSg, "conv2d_sg8w", DTYPES);
-const CONV_T2X2_SG8: Kernel = conv_entry(Shader::ConvSg, "conv_t2x2_sg8", DTYPES_T);
-const CONV_T2X2_SG8W: Kernel = conv_entry(Shader::ConvSg, "conv_t2x2_sg8w", DTYPES_T);
-const CONV2D_TILED: Kernel = conv_entry(Shader::Conv, "conv2d_tiled", DTYPES);
-const CONV_T2X2_TILED: Kernel = conv_entry(Shader::Conv, "conv_t2x2_tiled", DTYPES_T);
+const CONV2D_SG8: Kernel = conv_entry(Shader::ConvSg, "conv2d_sg8", BINDINGS);
+const CONV2D_SG8W: Kernel = conv_entry(Shader::ConvSg, "conv2d_sg8w", BINDINGS);
+const CONV_T2X2_SG8: Kernel = conv_entry(Shader::ConvSg, "conv_t2x2_sg8", BINDINGS_T);
+const CONV_T2X2_SG8W: Kernel = conv_entry(Shader::ConvSg, "conv_t2x2_sg8w", BINDINGS_T);
+const CONV2D_TILED: Kernel = conv_entry(Shader::Conv, "conv2d_tiled", BINDINGS);
+const CONV_T2X2_TILED: Kernel = conv_entry(Shader::Conv, "conv_t2x2_tiled", BINDINGS_T);
 /// Dense `(O, K)` weight (`WT`) → packed (`WT`).
 const CONV_PACK: Kernel = Kernel::new(
     Shader::ConvPack,
     "conv_pack",
-    &[true, false],
+    &[
+        Binding::read("src").of(Dt::Wt),
+        Binding::write("dst").of(Dt::WtPacked),
+    ],
     PackParams::LAYOUT,
-)
-.with_dtypes(&[Dt::Wt, Dt::WtPacked]);
+);
 pub(crate) const KERNELS: [Kernel; 7] = [
     CONV2D_SG8,
     CONV2D_SG8W,

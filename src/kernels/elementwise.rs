@@ -1,7 +1,7 @@
 //! `shaders/elementwise.wgsl`, `shaders/binary.wgsl`: activations, broadcasting binary ops,
 //! affine, row softmax.
 
-use super::{bytes_of, chunks, grid, key, params, range, Kernel};
+use super::{bytes_of, chunks, grid, key, params, range, Binding, Kernel, X_Y};
 use crate::backend::{Act, BinOp, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
@@ -25,7 +25,7 @@ params! { BinaryParams {
 } }
 
 const fn map(entry: &'static str) -> Kernel {
-    Kernel::new(Shader::Elementwise, entry, &[true, false], Params::LAYOUT)
+    Kernel::new(Shader::Elementwise, entry, X_Y, Params::LAYOUT)
 }
 const UNARY: Kernel = map("unary");
 const AFFINE: Kernel = map("affine");
@@ -33,7 +33,7 @@ const SOFTMAX: Kernel = map("softmax");
 const BINARY: Kernel = Kernel::new(
     Shader::Binary,
     "binary",
-    &[true, true, false],
+    &[Binding::read("a"), Binding::read("b"), Binding::write("y")],
     BinaryParams::LAYOUT,
 );
 pub(crate) const KERNELS: [Kernel; 4] = [UNARY, AFFINE, SOFTMAX, BINARY];

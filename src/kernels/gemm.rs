@@ -3,7 +3,7 @@
 //! subgroup, GPU-class SIMT, cooperative matrix). Rows (linear) or batches (matmul) are split
 //! so every binding fits the adapter's storage-binding limit.
 
-use super::{bytes_of, chunks, key_with, params, range, whole, wt_defines, Dt, Kernel};
+use super::{bytes_of, chunks, key_with, params, range, whole, wt_defines, Binding, Dt, Kernel};
 use crate::backend::{Act, Ln, TensorLike};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GpuTensor, Precision, Shader};
@@ -63,19 +63,22 @@ params! { Params {
     eps: f32,
 } }
 
-/// A and C (and bias, residual, the LN prologue's γ and β) are f32; B is the weight type `WT`
-/// (f16 weights in f16 precision).
-const DTYPES: &[Dt] = &[Dt::F32, Dt::Wt, Dt::F32, Dt::F32, Dt::F32, Dt::F32, Dt::F32];
-/// Bindings: A, B, bias, R, C (written), LN γ, LN β.
-const ACCESS: &[bool] = &[true, true, true, true, false, true, true];
+/// A, B, bias, R, C (written), LN γ, LN β: all f32 but B, the weight type `WT` (f16 weights in
+/// f16 precision).
+const BINDINGS: &[Binding] = &[
+    Binding::read("a_in"),
+    Binding::read("b_in").of(Dt::Wt),
+    Binding::read("bias"),
+    Binding::read("R"),
+    Binding::write("c_out"),
+    Binding::read("lng"),
+    Binding::read("lnb"),
+];
 
-const GEMM: Kernel = Kernel::new(Shader::Gemm, "gemm", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
-const GEMM_SG8: Kernel =
-    Kernel::new(Shader::GemmSg, "gemm_sg8", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
-const GEMM_SIMT: Kernel =
-    Kernel::new(Shader::GemmSimt, "gemm_simt", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
-const GEMM_COOP: Kernel =
-    Kernel::new(Shader::GemmCoop, "gemm_coop", ACCESS, Params::LAYOUT).with_dtypes(DTYPES);
+const GEMM: Kernel = Kernel::new(Shader::Gemm, "gemm", BINDINGS, Params::LAYOUT);
+const GEMM_SG8: Kernel = Kernel::new(Shader::GemmSg, "gemm_sg8", BINDINGS, Params::LAYOUT);
+const GEMM_SIMT: Kernel = Kernel::new(Shader::GemmSimt, "gemm_simt", BINDINGS, Params::LAYOUT);
+const GEMM_COOP: Kernel = Kernel::new(Shader::GemmCoop, "gemm_coop", BINDINGS, Params::LAYOUT);
 pub(crate) const KERNELS: [Kernel; 4] = [GEMM, GEMM_SG8, GEMM_SIMT, GEMM_COOP];
 
 const TILE: usize = 64;

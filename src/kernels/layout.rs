@@ -2,7 +2,7 @@
 //! with cyclic shift and zero padding, 2×2 max-pool on channels-last grids. Split along the
 //! leading axis when a tensor exceeds the binding limit and the op keeps that axis.
 
-use super::{bytes_of, chunks, grid, key, params, range, Kernel};
+use super::{bytes_of, chunks, grid, key, params, range, Kernel, X_Y};
 use crate::backend::{TensorLike, WinGrid, Windows};
 use crate::ensure_shape;
 use crate::error::Result;
@@ -19,27 +19,13 @@ params! { Params {
     rank: u32,
 } }
 
-const COPY_ROWS: Kernel = Kernel::new(Shader::Layout, "copy_rows", &[true, false], Params::LAYOUT);
-const COPY_TRANSPOSE: Kernel = Kernel::new(
-    Shader::Layout,
-    "copy_transpose",
-    &[true, false],
-    Params::LAYOUT,
-);
-const WINDOW_PARTITION: Kernel = Kernel::new(
-    Shader::Layout,
-    "window_partition",
-    &[true, false],
-    Params::LAYOUT,
-);
-const WINDOW_UNPARTITION: Kernel = Kernel::new(
-    Shader::Layout,
-    "window_unpartition",
-    &[true, false],
-    Params::LAYOUT,
-);
-const MAXPOOL2X2: Kernel =
-    Kernel::new(Shader::Layout, "maxpool2x2", &[true, false], Params::LAYOUT);
+const COPY_ROWS: Kernel = Kernel::new(Shader::Layout, "copy_rows", X_Y, Params::LAYOUT);
+const COPY_TRANSPOSE: Kernel = Kernel::new(Shader::Layout, "copy_transpose", X_Y, Params::LAYOUT);
+const WINDOW_PARTITION: Kernel =
+    Kernel::new(Shader::Layout, "window_partition", X_Y, Params::LAYOUT);
+const WINDOW_UNPARTITION: Kernel =
+    Kernel::new(Shader::Layout, "window_unpartition", X_Y, Params::LAYOUT);
+const MAXPOOL2X2: Kernel = Kernel::new(Shader::Layout, "maxpool2x2", X_Y, Params::LAYOUT);
 pub(crate) const KERNELS: [Kernel; 5] = [
     COPY_ROWS,
     COPY_TRANSPOSE,

@@ -18,20 +18,57 @@ use crate::error::{Error, Result};
 use crate::gpu::tensor::Layout;
 use crate::gpu::{Bind, DType, Def, Gpu, GpuTensor, PipelineKey, Precision, Shader};
 
-/// One kernel entry point, declared once next to its launcher: the shader, the bindings in
-/// binding order (`true` = `read`, `false` = `read_write`), the element type of each binding
-/// and the layout of its immediate `Params` block. The pipeline layout is built from it, every
-/// dispatch checks the dtypes of its operands against it, and `tests/params_layout.rs` checks
-/// it against the WGSL through naga reflection.
+/// One kernel entry point, declared once next to its launcher: the shader, its bindings in
+/// binding order and the layout of its immediate `Params` block. The pipeline layout is built
+/// from it, every dispatch checks the dtypes of its operands against it, and
+/// `tests/params_layout.rs` checks it (names, access, element types) against the WGSL through
+/// naga reflection.
 #[derive(Clone, Copy, Debug)]
 pub struct Kernel {
     pub shader: Shader,
     pub entry: &'static str,
-    pub read_only: &'static [bool],
-    /// Per binding (empty: every binding f32).
-    pub dtypes: &'static [Dt],
+    pub bindings: &'static [Binding],
     pub params: ParamsLayout,
 }
+
+/// One binding of a kernel: the WGSL variable's name, whether the kernel only reads it
+/// (`var<storage, read>`; else `read_write`), and the element type it holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Binding {
+    pub name: &'static str,
+    pub read_only: bool,
+    pub dtype: Dt,
+}
+
+impl Binding {
+    /// An f32 binding the kernel reads.
+    pub const fn read(name: &'static str) -> Binding {
+        Binding {
+            name,
+            read_only: true,
+            dtype: Dt::F32,
+        }
+    }
+    /// An f32 binding the kernel writes.
+    pub const fn write(name: &'static str) -> Binding {
+        Binding {
+            name,
+            read_only: false,
+            dtype: Dt::F32,
+        }
+    }
+    /// The same binding holding `dtype`.
+    pub const fn of(self, dtype: Dt) -> Binding {
+        Binding {
+            name: self.name,
+            read_only: self.read_only,
+            dtype,
+        }
+    }
+}
+
+/// The bindings `x` (read) and `y` (written) of the one-input kernels.
+pub(crate) const X_Y: &[Binding] = &[Binding::read("x"), Binding::write("y")];
 
 /// The element type a kernel binding holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -48,21 +85,15 @@ impl Kernel {
     pub(crate) const fn new(
         shader: Shader,
         entry: &'static str,
-        read_only: &'static [bool],
+        bindings: &'static [Binding],
         params: ParamsLayout,
     ) -> Kernel {
         Kernel {
             shader,
             entry,
-            read_only,
-            dtypes: &[],
+            bindings,
             params,
         }
-    }
-
-    /// The same kernel with per-binding element types.
-    pub(crate) const fn with_dtypes(self, dtypes: &'static [Dt]) -> Kernel {
-        Kernel { dtypes, ..self }
     }
 }
 
@@ -167,14 +198,14 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>
         _ => DType::F32,
     };
     let dtypes = k
-        .dtypes
+        .bindings
         .iter()
-        .map(|d| match d {
+        .map(|b| match b.dtype {
             Dt::F32 => DType::F32,
             Dt::Wt | Dt::WtPacked => wt,
         })
         .collect();
-    let packed = k.dtypes.iter().map(|d| *d == Dt::WtPacked).collect();
+    let packed = k.bindings.iter().map(|b| b.dtype == Dt::WtPacked).collect();
     PipelineKey {
         dtypes,
         packed,
@@ -182,7 +213,7 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>
         entry: k.entry,
         params: k.params.size,
         defines,
-        read_only: k.read_only.to_vec(),
+        read_only: k.bindings.iter().map(|b| b.read_only).collect(),
         cost: crate::gpu::roofline::CostModel(cost_fn(k.shader)),
     }
 }

@@ -1,6 +1,6 @@
 //! `shaders/norm.wgsl`: LayerNorm over the last axis, LayerNorm2d over the channels of NCHW.
 
-use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Binding, Kernel};
 use crate::backend::{Act, Ln, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
@@ -13,22 +13,20 @@ params! { Params {
     eps: f32,
 } }
 
-const LAYER_NORM2D: Kernel = Kernel::new(
-    Shader::Norm,
-    "layer_norm2d",
-    &[true, true, true, false],
-    Params::LAYOUT,
-);
-const LAYER_NORM: Kernel = Kernel::new(
-    Shader::Norm,
-    "layer_norm",
-    &[true, true, true, false],
-    Params::LAYOUT,
-);
+/// x, γ, β read, y written.
+const NORM_BINDINGS: &[Binding] = &[
+    Binding::read("x"),
+    Binding::read("g"),
+    Binding::read("bt"),
+    Binding::write("y"),
+];
+const LAYER_NORM2D: Kernel =
+    Kernel::new(Shader::Norm, "layer_norm2d", NORM_BINDINGS, Params::LAYOUT);
+const LAYER_NORM: Kernel = Kernel::new(Shader::Norm, "layer_norm", NORM_BINDINGS, Params::LAYOUT);
 const LAYER_NORM_ROWS: Kernel = Kernel::new(
     Shader::Norm,
     "layer_norm_rows",
-    &[true, true, true, false],
+    NORM_BINDINGS,
     Params::LAYOUT,
 );
 pub(crate) const KERNELS: [Kernel; 3] = [LAYER_NORM2D, LAYER_NORM, LAYER_NORM_ROWS];

@@ -1,6 +1,6 @@
 //! `shaders/resize.wgsl`: PyTorch-semantics interpolation and the fused dloc mask upsampling.
 
-use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel};
+use super::{bytes_of, chunks, grid, key, params, range, whole, Kernel, X_Y};
 use crate::backend::{Interp, MaskPost, MaskUpsample, TensorLike};
 use crate::ensure_shape;
 use crate::error::Result;
@@ -25,13 +25,8 @@ params! { Params {
     _p2: u32,
 } }
 
-const RESIZE: Kernel = Kernel::new(Shader::Resize, "resize", &[true, false], Params::LAYOUT);
-const UPSAMPLE_MASK: Kernel = Kernel::new(
-    Shader::Resize,
-    "upsample_mask",
-    &[true, false],
-    Params::LAYOUT,
-);
+const RESIZE: Kernel = Kernel::new(Shader::Resize, "resize", X_Y, Params::LAYOUT);
+const UPSAMPLE_MASK: Kernel = Kernel::new(Shader::Resize, "upsample_mask", X_Y, Params::LAYOUT);
 pub(crate) const KERNELS: [Kernel; 2] = [RESIZE, UPSAMPLE_MASK];
 
 pub fn resize(gpu: &Gpu, x: &GpuTensor, oh: usize, ow: usize, mode: Interp) -> Result<GpuTensor> {

@@ -1,7 +1,7 @@
 //! `shaders/select.wgsl`: the decoder's dynamic-stability mask selection, on the GPU (no
 //! readback of the decision).
 
-use super::{key, params, whole, Kernel};
+use super::{key, params, whole, Binding, Kernel};
 use crate::backend::{MaskSelect, MaskSelection, SelectOpts, TensorLike};
 use crate::error::Result;
 use crate::gpu::{Gpu, GpuTensor, Shader};
@@ -18,7 +18,13 @@ params! { Params {
 const SELECT_MASKS: Kernel = Kernel::new(
     Shader::Select,
     "select_masks",
-    &[true, true, false, false, false],
+    &[
+        Binding::read("masks"),
+        Binding::read("iou"),
+        Binding::write("sel"),
+        Binding::write("stab"),
+        Binding::write("index"),
+    ],
     Params::LAYOUT,
 );
 pub(crate) const KERNELS: [Kernel; 1] = [SELECT_MASKS];
