@@ -39,22 +39,19 @@ params! { PackParams {
 
 /// Input, bias, residual and output f32; the weight is `WT` (f16 in f16 precision), packed
 /// for conv2d ([`Layout::ConvKMajor`]), dense for conv_t2x2.
-/// The conv kernels' bindings: input, weight (`WT`; the conv2d weight packed k-major), bias and
-/// residual read, output written.
-const BINDINGS: &[Binding] = &[
-    Binding::read("x"),
-    Binding::read("wt").of(Dt::WtPacked),
-    Binding::read("bias"),
-    Binding::read("R"),
-    Binding::write("y"),
-];
-const BINDINGS_T: &[Binding] = &[
-    Binding::read("x"),
-    Binding::read("wt").of(Dt::Wt),
-    Binding::read("bias"),
-    Binding::read("R"),
-    Binding::write("y"),
-];
+/// The conv kernels' bindings: input, weight (`wt`: the weight type `WT`, for conv2d packed
+/// k-major), bias and residual read, output written.
+const fn conv_bindings(wt: Dt) -> [Binding; 5] {
+    [
+        Binding::read("x"),
+        Binding::read("wt").of(wt),
+        Binding::read("bias"),
+        Binding::read("R"),
+        Binding::write("y"),
+    ]
+}
+const BINDINGS: &[Binding] = &conv_bindings(Dt::WtPacked);
+const BINDINGS_T: &[Binding] = &conv_bindings(Dt::Wt);
 
 /// One entry point of `conv_gemm.wgsl` / `conv_gemm_sg.wgsl`.
 const fn conv_entry(shader: Shader, entry: &'static str, bindings: &'static [Binding]) -> Kernel {
