@@ -96,7 +96,10 @@ impl AdapterChoice {
     /// The choice the environment asks for; a value that does not parse is an error naming the
     /// variable.
     pub fn from_env() -> Result<Self> {
-        let named = |var: &str, e: Error| Error::Config(format!("{var}: {e}"));
+        let named = |var: &str, e: Error| match e {
+            Error::Device(m) => Error::Device(format!("{var}: {m}")),
+            e => e,
+        };
         let max_binding_override = match env_value("SAMATCHER_MAX_BINDING") {
             None => None,
             Some(s) => match s.trim().parse::<u64>() {
@@ -145,21 +148,18 @@ impl AdapterChoice {
 
 /// A `--backend` / `SAMATCHER_BACKEND` value.
 pub fn parse_backends(s: &str) -> Result<wgpu::Backends> {
-    Ok(match Some(s.trim().to_ascii_lowercase()) {
-        None => wgpu::Backends::all(),
-        Some(s) => match s.as_str() {
-            "all" => wgpu::Backends::all(),
-            "vulkan" | "vk" => wgpu::Backends::VULKAN,
-            "metal" => wgpu::Backends::METAL,
-            "dx12" => wgpu::Backends::DX12,
-            "gl" | "gles" | "opengl" => wgpu::Backends::GL,
-            "webgpu" | "browser" => wgpu::Backends::BROWSER_WEBGPU,
-            other => {
-                return Err(Error::Device(format!(
-                    "unknown backend `{other}` (expected vulkan, metal, dx12, gl, webgpu or all)"
-                )))
-            }
-        },
+    Ok(match s.trim().to_ascii_lowercase().as_str() {
+        "all" => wgpu::Backends::all(),
+        "vulkan" | "vk" => wgpu::Backends::VULKAN,
+        "metal" => wgpu::Backends::METAL,
+        "dx12" => wgpu::Backends::DX12,
+        "gl" | "gles" | "opengl" => wgpu::Backends::GL,
+        "webgpu" | "browser" => wgpu::Backends::BROWSER_WEBGPU,
+        other => {
+            return Err(Error::Device(format!(
+                "unknown backend `{other}` (expected vulkan, metal, dx12, gl, webgpu or all)"
+            )))
+        }
     })
 }
 

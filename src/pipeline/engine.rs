@@ -130,9 +130,10 @@ impl Engine<Cpu> {
     }
 }
 
-/// An engine with a model loaded on it, on the backend the caller picked: the one way every
-/// entry point (the commands, [`super::Session`]) opens the model. [`crate::with_loaded`]
-/// runs generic code on either.
+/// An engine with a model loaded on it, on the backend the caller picked: how `embed`,
+/// `pairs`, the `--model` region source of `eval`/`match` and [`super::Session`] open a model
+/// file ([`crate::with_loaded`] runs generic code on either). `covis`, `demo` and `forward`
+/// open the engine first and load (or make) the model after their own checks.
 pub enum Loaded {
     Gpu(Engine<Gpu>, Model<Gpu>),
     Cpu(Engine<Cpu>, Model<Cpu>),

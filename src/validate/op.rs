@@ -498,27 +498,18 @@ impl Op {
     pub fn resize(oh: usize, ow: usize, mode: Interp) -> Op {
         Op::Resize { oh, ow, mode }
     }
-    /// [`MaskUpsample`] from the square size, the crop and the output size.
+    /// [`MaskUpsample::new`] as an op.
     pub fn upsample_mask(
         square: usize,
         crop: (usize, usize),
         out: (usize, usize),
         post: MaskPost,
     ) -> Op {
-        Op::UpsampleMask(MaskUpsample {
-            square,
-            crop,
-            out,
-            post,
-        })
+        Op::UpsampleMask(MaskUpsample::new(square, crop, out, post))
     }
-    /// [`Windows`] of `batch` grids `(h, w, ws)`, rolled by `shift`.
-    pub fn window_unpartition(batch: usize, (h, w, ws): (usize, usize, usize), shift: usize) -> Op {
-        Op::WindowUnpartition(Windows {
-            batch,
-            grid: WinGrid { h, w, ws },
-            shift,
-        })
+    /// [`Windows::new`] as an op.
+    pub fn window_unpartition(batch: usize, grid: (usize, usize, usize), shift: usize) -> Op {
+        Op::WindowUnpartition(Windows::new(batch, grid, shift))
     }
     pub fn narrow(axis: usize, start: usize, len: usize) -> Op {
         Op::Narrow { axis, start, len }
