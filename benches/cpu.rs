@@ -280,6 +280,8 @@ fn main() {
             (16384, 288),
             (4096, 576),
             (1024, 1152),
+            // The fuser: both views' 64×64 tokens, width 256 (every block).
+            (8192, 256),
         ];
         for (si, &(m, c)) in stages.iter().enumerate() {
             let x = tensor(&[m, c], 1);
@@ -289,7 +291,11 @@ fn main() {
                 ("fc1 (+GELU)", &x, 4 * c, c, Act::Gelu),
                 ("fc2", &h, c, 4 * c, Act::None),
             ] {
-                let label = format!("linear stage{} {name}", si + 1);
+                let label = if si < 4 {
+                    format!("linear stage{} {name}", si + 1)
+                } else {
+                    format!("linear fuser {name}")
+                };
                 if !label.contains(&only) {
                     continue;
                 }
@@ -325,6 +331,58 @@ fn main() {
             }
         }
     }
+    // Convolutions of the pair step (f32 in every precision: the decoder stays f32): the
+    // HQ mask-feature 3×3 convs at S/4 on both views, and the trunk's patch embedding.
+    {
+        let cpu = Cpu::new();
+        println!(
+            "{:<34} {:>28} {:>10} {:>10} {:>9} {:>6}",
+            "conv2d (f32)", "shape", "median ms", "min ms", "GFLOP/s", "% peak"
+        );
+        for (label, n, ci, hw, co, k, stride, pad) in [
+            (
+                "conv decoder hq 3x3 32->64",
+                2usize,
+                32usize,
+                256usize,
+                64usize,
+                3usize,
+                1usize,
+                1usize,
+            ),
+            ("conv decoder hq 3x3 64->32", 2, 64, 256, 32, 3, 1, 1),
+            ("conv trunk patch 7x7/4 3->144", 2, 3, 1024, 144, 7, 4, 3),
+        ] {
+            if !label.contains(&only) {
+                continue;
+            }
+            let x = tensor(&[n, ci, hw, hw], 6);
+            let w = cpu
+                .upload_param(
+                    &[co, ci, k, k],
+                    &rnd(co * ci * k * k, 7),
+                    ParamRole::ConvWeight,
+                )
+                .expect("upload");
+            let b = tensor(&[co], 8);
+            let spec = samatcher::backend::ConvSpec::new(&w, Some(&b), stride, pad);
+            let (med, min) = time(iters, || {
+                let y = cpu.conv2d(&x, &spec, None).expect("conv2d");
+                std::hint::black_box(y);
+            });
+            let o = (hw + 2 * pad - k) / stride + 1;
+            let fl = 2.0 * (n * co * o * o * ci * k * k) as f64;
+            println!(
+                "{:<34} {:>28} {:>10.2} {:>10.2} {:>9.1} {:>6.1}",
+                label,
+                format!("{n}x{ci}x{hw}² k{k} s{stride} → {co}"),
+                med * 1e3,
+                min * 1e3,
+                fl / med / 1e9,
+                100.0 * fl / med / 1e9 / peak
+            );
+        }
+    }
     // Attention stays f32 under bf16 (norms, softmax and attention: `docs/NUMERICS.md`).
     {
         let cpu = Cpu::new();
@@ -340,6 +398,9 @@ fn main() {
             ("attn stage3 window 16", 16, 256, 576, 8),
             ("attn stage3 global", 1, 4096, 576, 8),
             ("attn stage4 window 8", 16, 64, 1152, 16),
+            // The fuser's 8×8 windows over both views (heads 8, 16, 32, 64 by stage).
+            ("attn fuser window 8 h8", 128, 64, 256, 8),
+            ("attn fuser window 8 h64", 128, 64, 256, 64),
         ] {
             if !label.contains(&only) {
                 continue;

@@ -138,32 +138,62 @@ fn cached_batch_equals_the_per_pair_path() {
             "single",
         );
     }
-    let (a, b) = (files(&out), files(&single));
-    let keys = |m: &BTreeMap<PathBuf, Vec<u8>>| m.keys().cloned().collect::<Vec<_>>();
-    assert_eq!(keys(&a), keys(&b));
-    for (p, x) in &a {
-        if p.ends_with("result.json") {
-            // The run records differ where single mode names paths and batch mode a root.
-            let strip = |b: &[u8]| {
-                let mut v: serde_json::Value = serde_json::from_slice(b).unwrap();
-                for k in ["run", "views"] {
-                    v.as_object_mut().unwrap().remove(k);
+    // In fixed batches of 4 (groups of 4 and 2) and of 1 the files are the same too (the
+    // default `auto` above tried 1 and 2): every op treats batch rows independently.
+    let mut runs = vec![("auto", out.clone())];
+    for n in ["4", "1"] {
+        let o = c.dir.join(format!("out-b{n}"));
+        let so = ok(
+            &c.covis(&["--pairs", s(&pairs), "-o", s(&o), "--pair-batch", n]),
+            "batched",
+        );
+        assert!(so.contains(&format!("pair batch {n}")), "{so}");
+        runs.push((n, o));
+    }
+    let b = files(&single);
+    for (what, out) in &runs {
+        let a = files(out);
+        let keys = |m: &BTreeMap<PathBuf, Vec<u8>>| m.keys().cloned().collect::<Vec<_>>();
+        assert_eq!(keys(&a), keys(&b), "pair batch {what}");
+        for (p, x) in &a {
+            if p.ends_with("result.json") {
+                // The run records differ where single mode names paths and batch mode a root.
+                let strip = |b: &[u8]| {
+                    let mut v: serde_json::Value = serde_json::from_slice(b).unwrap();
+                    for k in ["run", "views"] {
+                        v.as_object_mut().unwrap().remove(k);
+                    }
+                    v
+                };
+                assert_eq!(strip(x), strip(&b[p]), "pair batch {what}: {}", p.display());
+                let (vx, vy): (serde_json::Value, serde_json::Value) = (
+                    serde_json::from_slice(x).unwrap(),
+                    serde_json::from_slice(&b[p]).unwrap(),
+                );
+                for v in 0..2 {
+                    assert_eq!(vx["views"][v]["model_box"], vy["views"][v]["model_box"]);
+                    assert_eq!(vx["views"][v]["scores"], vy["views"][v]["scores"]);
                 }
-                v
-            };
-            assert_eq!(strip(x), strip(&b[p]), "{}", p.display());
-            let (vx, vy): (serde_json::Value, serde_json::Value) = (
-                serde_json::from_slice(x).unwrap(),
-                serde_json::from_slice(&b[p]).unwrap(),
-            );
-            for v in 0..2 {
-                assert_eq!(vx["views"][v]["model_box"], vy["views"][v]["model_box"]);
-                assert_eq!(vx["views"][v]["scores"], vy["views"][v]["scores"]);
+            } else {
+                assert!(x == &b[p], "pair batch {what}: {} differs", p.display());
             }
-        } else {
-            assert!(x == &b[p], "{} differs", p.display());
         }
     }
+    // Not a size: a clear error before any work.
+    let e = c.covis(&[
+        "--pairs",
+        s(&pairs),
+        "-o",
+        s(&c.dir.join("bad")),
+        "--pair-batch",
+        "0",
+    ]);
+    assert!(!e.status.success());
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(
+        err.contains("auto, or a number of pairs from 1 to 64"),
+        "{err}"
+    );
     // A budget of 0 keeps nothing in memory: every pair embeds its two images again.
     let out0 = c.dir.join("out0");
     let so = ok(
@@ -423,4 +453,55 @@ fn pair_selection_with_the_model_is_plumbed_through() {
     }
     assert!(!lines.is_empty());
     std::fs::remove_dir_all(&c.dir).ok();
+}
+
+/// On the GPU (lavapipe in CI): `covis --pairs` in batches of 3 pairs per pair step (groups of
+/// 3 and 2) writes the same files as one pair per step.
+#[test]
+fn gpu_pair_batches_equal_one_by_one() {
+    if support::gpu_or_skip().is_none() {
+        return;
+    }
+    let c = Collection::new("gpu-batch", 4);
+    let pairs = c.dir.join("pairs.txt");
+    let text: String = [(0, 1), (2, 3), (0, 2), (1, 3), (3, 0)]
+        .iter()
+        .map(|&(i, j)| format!("{} {}\n", c.names[i], c.names[j]))
+        .collect();
+    std::fs::write(&pairs, text).unwrap();
+    let run = |n: &str| {
+        let out = c.dir.join(format!("out-b{n}"));
+        let so = ok(
+            &exec(&[
+                "covis",
+                "--gpu",
+                "--model",
+                s(&c.model),
+                "--images",
+                s(&c.imgs),
+                "--pairs",
+                s(&pairs),
+                "-o",
+                s(&out),
+                "--pair-batch",
+                n,
+            ]),
+            "gpu batch",
+        );
+        assert!(so.contains(&format!("pair batch {n}")), "{so}");
+        assert!(so.contains("5 done now"), "{so}");
+        files(&out)
+    };
+    let (one, three) = (run("1"), run("3"));
+    assert_eq!(
+        one.keys().collect::<Vec<_>>(),
+        three.keys().collect::<Vec<_>>()
+    );
+    for (p, x) in &one {
+        assert!(
+            x == &three[p],
+            "{} differs between pair batches 1 and 3",
+            p.display()
+        );
+    }
 }

@@ -621,8 +621,9 @@ fn nan_propagates_on_both_backends() {
 }
 
 /// A long batch's memory stays flat, measured on demand (not a CI test): a 1000-pair batch on
-/// the tiny model; the RSS after the first 50 pairs and at the end are printed, and must agree
-/// within 5 %.
+/// the tiny model, RSS sampled every 200 ms. The peak over the last quarter of the pairs must be
+/// within 5 % of the peak over pairs 50–250 (both windows hold whole pair batches of the size
+/// `--pair-batch auto` settled on; the first 50 pairs also hold its trials).
 /// `SAMATCHER_RSS_CPU=1` runs the CPU backend instead of the GPU.
 #[cfg(target_os = "linux")]
 #[test]
@@ -699,26 +700,30 @@ fn batch_rss_is_flat_1000_pairs() {
         .find(|s| s.0 >= 990)
         .map(|s| s.1)
         .unwrap();
-    let peak = samples
-        .iter()
-        .filter(|s| s.0 >= 50)
-        .map(|s| s.1)
-        .max()
-        .unwrap();
+    let peak_in = |lo: usize, hi: usize| {
+        samples
+            .iter()
+            .filter(|s| s.0 >= lo && s.0 < hi)
+            .map(|s| s.1)
+            .max()
+            .unwrap()
+    };
+    let (early, late) = (peak_in(50, 250), peak_in(750, usize::MAX));
     println!(
         "{}: 1000 pairs in {:.0} s; RSS after 50 pairs {} KiB, after 250 {} KiB, 500 {} KiB, \
-         750 {} KiB, at the end {end} KiB, peak after 50 {peak} KiB ({:+.2} %)",
+         750 {} KiB, at the end {end} KiB; peak over pairs 50-250 {early} KiB, over the last \
+         quarter {late} KiB ({:+.2} %)",
         stdout(&o).lines().last().unwrap_or(""),
         t0.elapsed().as_secs_f64(),
         r50,
         at(250),
         at(500),
         at(750),
-        (peak as f64 / r50 as f64 - 1.0) * 100.0
+        (late as f64 / early as f64 - 1.0) * 100.0
     );
     assert!(
-        peak as f64 <= r50 as f64 * 1.05,
-        "RSS grew by more than 5 % after the first 50 pairs"
+        late as f64 <= early as f64 * 1.05,
+        "RSS grew by more than 5 % over the run"
     );
     std::fs::remove_dir_all(&b.dir).ok();
 }

@@ -186,6 +186,21 @@ pub fn ring_pairs(n: usize, k: usize) -> Vec<(usize, usize)> {
     out
 }
 
+/// Max |a − b| (infinite where either is NaN, or the lengths differ).
+fn logit_diff(a: &[f32], b: &[f32]) -> f32 {
+    if a.len() != b.len() {
+        return f32::INFINITY;
+    }
+    a.iter().zip(b).fold(0f32, |m, (x, y)| {
+        let d = (x - y).abs();
+        if d.is_nan() {
+            f32::INFINITY
+        } else {
+            m.max(d)
+        }
+    })
+}
+
 /// `bench --collection N`: see the module docs. `sample` pairs run the per-pair path (its time
 /// per pair extrapolated to the collection); every pair runs the embedding path.
 pub fn bench_collection<B: Backend>(
@@ -245,16 +260,40 @@ pub fn bench_collection<B: Backend>(
     let mut max_diff = 0f32;
     for (c, r) in cached.iter().zip(&per_pair) {
         for v in 0..2 {
-            let (a, b) = (&c.post.views[v].logits.data, &r.post.views[v].logits.data);
-            for (x, y) in a.iter().zip(b) {
-                let d = (x - y).abs();
-                max_diff = if d.is_nan() {
-                    f32::INFINITY
-                } else {
-                    max_diff.max(d)
-                };
+            max_diff = max_diff.max(logit_diff(
+                &c.post.views[v].logits.data,
+                &r.post.views[v].logits.data,
+            ));
+        }
+    }
+    // The pair step in batches (`--pair-batch`): one group of each size on the collection's
+    // first pairs, its time per pair, and its outputs against the batch-of-one ones.
+    let mut batches = Vec::new();
+    for &size in crate::pipeline::pair_batch::TRIAL_SIZES.iter() {
+        if size > p {
+            break;
+        }
+        let refs: Vec<_> = pairs[..size]
+            .iter()
+            .map(|&(i, j)| (&embs[i], &embs[j]))
+            .collect();
+        let t = Instant::now();
+        let got = e.pair_many(model, &refs, &o)?;
+        let per = t.elapsed().as_secs_f64() / size as f64;
+        let mut diff = 0f32;
+        for (g, c) in got.into_iter().zip(&cached) {
+            let g = g?;
+            for v in 0..2 {
+                diff = diff.max(logit_diff(
+                    &g.post.views[v].logits.data,
+                    &c.post.views[v].logits.data,
+                ));
             }
         }
+        batches.push(serde_json::json!({
+            "pair_batch": size, "pair_step_s": per, "pairs_per_s": 1.0 / per,
+            "max_abs_logit_diff": diff,
+        }));
     }
     let (t_img, t_step) = (t_embed_all / n as f64, t_pairs_all / p as f64);
     let uncached = p as f64 * t_pair;
@@ -271,6 +310,7 @@ pub fn bench_collection<B: Backend>(
         "speedup_ideal": ideal, "speedup_measured": measured,
         "fraction_of_ideal": measured / ideal,
         "max_abs_logit_diff": max_diff,
+        "pair_batches": batches,
     });
     if !json {
         println!(
@@ -295,6 +335,15 @@ pub fn bench_collection<B: Backend>(
             100.0 * measured / ideal
         );
         println!("  outputs, per-pair vs embeddings: max |Δ logit| {max_diff:e}");
+        for b in v["pair_batches"].as_array().into_iter().flatten() {
+            println!(
+                "  pair step in batches of {}: {:.3} s per pair ({:.2} pairs/s), max |Δ logit| vs one by one {:e}",
+                b["pair_batch"],
+                b["pair_step_s"].as_f64().unwrap_or(f64::NAN),
+                b["pairs_per_s"].as_f64().unwrap_or(f64::NAN),
+                b["max_abs_logit_diff"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
     }
     Ok(v)
 }

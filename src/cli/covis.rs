@@ -10,6 +10,7 @@ use crate::model::{Config, SingleAttn};
 use crate::pipeline::batch::{self, BatchPair, Done};
 use crate::pipeline::engine::{Covis, CovisOpts, Engine, Model, Timings};
 use crate::pipeline::output::{sha256_hex, write_atomic, write_pair, PairDir, RunInfo};
+use crate::pipeline::pair_batch::{pair_group, BatchSizer, PairBatch};
 use std::path::{Path, PathBuf};
 use web_time::Instant;
 
@@ -64,6 +65,11 @@ pub struct CovisArgs {
     /// `samatcher embed -o DIR` fills it).
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// Batch / sequence mode: pairs per pair step (fuser + decoder), `auto` or 1–64. `auto`
+    /// measures on the run's first pairs (1, 2, 4, 8 tried, the fastest per pair kept).
+    /// Results equal one-by-one ones up to float summation order.
+    #[arg(long, default_value = "auto", value_parser = PairBatch::parse)]
+    pub pair_batch: PairBatch,
     #[command(flatten)]
     pub run: super::RunArgs,
 }
@@ -211,9 +217,14 @@ fn covis_with<B: Backend>(e: &Engine<B>, a: &CovisArgs) -> Result<()> {
         let root = a.images.clone().unwrap_or_else(|| PathBuf::from("."));
         return batch(e, &model, &opts, a, b, &root);
     }
-    if a.shard.is_some() || a.cache.is_some() || a.cache_bytes.is_some() {
+    if a.shard.is_some()
+        || a.cache.is_some()
+        || a.cache_bytes.is_some()
+        || a.pair_batch != PairBatch::Auto
+    {
         return Err(Error::Config(
-            "--shard, --cache and --cache-bytes are for --pairs and --sequence".into(),
+            "--shard, --cache, --cache-bytes and --pair-batch are for --pairs and --sequence"
+                .into(),
         ));
     }
     let (Some(p0), Some(p1)) = (&a.img0, &a.img1) else {
@@ -339,72 +350,88 @@ fn batch<B: Backend>(
     let mut sum = Timings::default();
     let t0 = Instant::now();
     let mut stopped = 0;
-    for p in todo {
-        if batch::interrupted() != 0 {
-            stopped = batch::interrupted();
-            break;
-        }
-        pb.set_message(p.key.clone());
-        let (p0, p1) = (root.join(&p.name0), root.join(&p.name1));
-        let mut r = || -> Result<Timings> {
+    let mut sizer = BatchSizer::new(a.pair_batch);
+    let mut rest = &todo[..];
+    'groups: while !rest.is_empty() {
+        let (group, tail) = rest.split_at(sizer.next().min(rest.len()));
+        rest = tail;
+        // Each pair's embeddings (decoded, from the cache or computed now), then one pair step
+        // for the group.
+        let mut prepared = Vec::with_capacity(group.len());
+        for p in group {
+            if batch::interrupted() != 0 {
+                stopped = batch::interrupted();
+                break 'groups;
+            }
+            pb.set_message(p.key.clone());
             let t = Instant::now();
-            let (e0, d0, o0) = cache.get(e, model, opts, &p0)?;
-            let (e1, d1, o1) = cache.get(e, model, opts, &p1)?;
-            let mut c = e.pair(model, &e0, &e1, opts)?;
-            // The stages this pair paid for: decode always, embeddings where computed now.
-            for (em, o) in [(&e0, o0), (&e1, o1)] {
-                if o == crate::pipeline::cache::Origin::Computed {
-                    c.timings.add_embedding(&em.timings);
+            prepared.push(
+                cache
+                    .get(e, model, opts, &root.join(&p.name0))
+                    .and_then(|v0| Ok((v0, cache.get(e, model, opts, &root.join(&p.name1))?)))
+                    .map(|(v0, v1)| (v0, v1, t.elapsed())),
+            );
+        }
+        let results = pair_group(e, model, opts, &mut sizer, prepared, |(v0, v1, _)| {
+            (&*v0.0, &*v1.0)
+        });
+        for (p, r) in group.iter().zip(results) {
+            if batch::interrupted() != 0 {
+                stopped = batch::interrupted();
+                break 'groups;
+            }
+            let r = r.and_then(|(((e0, d0, o0), (e1, d1, o1), got), mut c)| {
+                // The stages this pair paid for: decode always, embeddings where computed now.
+                let mut embed_ms = 0.0;
+                for (em, o) in [(&e0, o0), (&e1, o1)] {
+                    if o == crate::pipeline::cache::Origin::Computed {
+                        c.timings.add_embedding(&em.timings);
+                        let t = &em.timings;
+                        embed_ms += t.preprocess_ms + t.upload_ms + t.embed_ms;
+                    }
+                }
+                c.timings.decode_ms = (got.as_secs_f64() * 1e3 - embed_ms).max(0.0);
+                c.timings.total_ms += c.timings.decode_ms;
+                c.sources = Some([d0.info.clone(), d1.info.clone()]);
+                let sha = [e0.key.image_sha256.clone(), e1.key.image_sha256.clone()];
+                write_pair(
+                    &a.out.out.join(&p.key),
+                    &c,
+                    [&d0.rgb, &d1.rgb],
+                    &info(p, sha),
+                )?;
+                Ok(c.timings)
+            });
+            match r {
+                Ok(t) => {
+                    ok += 1;
+                    sum.decode_ms += t.decode_ms;
+                    sum.preprocess_ms += t.preprocess_ms;
+                    sum.upload_ms += t.upload_ms;
+                    sum.forward_ms += t.forward_ms;
+                    sum.embed_ms += t.embed_ms;
+                    sum.pair_ms += t.pair_ms;
+                    sum.postprocess_ms += t.postprocess_ms;
+                    sum.total_ms += t.total_ms;
+                }
+                Err(err) => {
+                    let m = format!("line {} ({} {}): {err}", p.line, p.name0, p.name1);
+                    pb.suspend(|| eprintln!("FAILED {m}"));
+                    failures.push(m);
                 }
             }
-            c.timings.decode_ms = (t.elapsed().as_secs_f64() * 1e3 - c.timings.total_ms).max(0.0);
-            c.timings.total_ms += c.timings.decode_ms;
-            c.sources = Some([d0.info.clone(), d1.info.clone()]);
-            if batch::interrupted() != 0 {
-                return Err(Error::Other("interrupted".into()));
-            }
-            let sha = [e0.key.image_sha256.clone(), e1.key.image_sha256.clone()];
-            write_pair(
-                &a.out.out.join(&p.key),
-                &c,
-                [&d0.rgb, &d1.rgb],
-                &info(p, sha),
-            )?;
-            Ok(c.timings)
-        };
-        let r = r();
-        match r {
-            Ok(t) => {
-                ok += 1;
-                sum.decode_ms += t.decode_ms;
-                sum.preprocess_ms += t.preprocess_ms;
-                sum.upload_ms += t.upload_ms;
-                sum.forward_ms += t.forward_ms;
-                sum.embed_ms += t.embed_ms;
-                sum.pair_ms += t.pair_ms;
-                sum.postprocess_ms += t.postprocess_ms;
-                sum.total_ms += t.total_ms;
-            }
-            Err(_) if batch::interrupted() != 0 => {
-                stopped = batch::interrupted();
-                break;
-            }
-            Err(err) => {
-                let m = format!("line {} ({} {}): {err}", p.line, p.name0, p.name1);
-                pb.suspend(|| eprintln!("FAILED {m}"));
-                failures.push(m);
-            }
+            pb.inc(1);
         }
-        pb.inc(1);
     }
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     println!(
-        "covis batch: {} pairs in this shard, {ok} done now, {done_before} already done, {} failed ({secs:.1} s, {} on {})",
+        "covis batch: {} pairs in this shard, {ok} done now, {done_before} already done, {} failed ({secs:.1} s, {} on {}, {})",
         pairs.len() + bad.len(),
         failures.len(),
         model.info.label,
-        e.adapter()
+        e.adapter(),
+        sizer.describe()
     );
     if ok > 0 {
         let n = ok as f64;

@@ -24,6 +24,7 @@ use crate::eval::dataset::{read_pairs, PairFormat, PairGt};
 use crate::fsutil::write::write_atomic;
 use crate::pipeline::cache::EmbedCache;
 use crate::pipeline::engine::{CovisOpts, Engine, Model};
+use crate::pipeline::pair_batch::{pair_group, BatchSizer, PairBatch};
 
 use crate::source::GtCovis;
 use std::collections::HashMap;
@@ -73,6 +74,9 @@ pub struct PairsArgs {
     /// The in-memory embedding cache in bytes (default: a quarter of the memory available).
     #[arg(long, value_parser = crate::pipeline::cache::parse_bytes)]
     pub cache_bytes: Option<u64>,
+    /// Pairs per pair step, `auto` or 1–64 (as `covis --pair-batch`).
+    #[arg(long, default_value = "auto", value_parser = PairBatch::parse, requires = "model")]
+    pub pair_batch: PairBatch,
     #[command(flatten)]
     pub run: super::RunArgs,
 }
@@ -260,45 +264,61 @@ fn score_model<B: Backend>(
     let mut cache = EmbedCache::new(e, m, &o, budget, a.cache.clone());
     let pb = super::progress(cands.len(), "pairs");
     let mut out: Vec<Option<Scored>> = vec![None; cands.len()];
-    for k in crate::pipeline::cache::cache_order_by_name(
+    let order = crate::pipeline::cache::cache_order_by_name(
         cands.iter().map(|(a, b)| (a.as_str(), b.as_str())),
-    ) {
-        let (n0, n1) = &cands[k];
-        let r = (|| -> Result<Scored> {
-            let (e0, _, _) = cache.get(e, m, &o, &a.images.join(n0))?;
-            let (e1, _, _) = cache.get(e, m, &o, &a.images.join(n1))?;
-            let c = e.pair(m, &e0, &e1, &o)?;
-            let v = &c.post.views;
-            let frac = |i: usize| {
-                let g = &v[i].soft;
-                g.sum() / (g.w * g.h).max(1) as f64
-            };
-            let area = [frac(0), frac(1)];
-            let iou = [
-                v[0].scores.iou_selected as f64,
-                v[1].scores.iou_selected as f64,
-            ];
-            Ok(Scored {
-                name0: n0.clone(),
-                name1: n1.clone(),
-                score: score(area, iou, c.post.degenerate),
-                area,
-                iou,
-                error: None,
+    );
+    let mut sizer = BatchSizer::new(a.pair_batch);
+    let mut rest = &order[..];
+    while !rest.is_empty() {
+        let (group, tail) = rest.split_at(sizer.next().min(rest.len()));
+        rest = tail;
+        let prepared = group
+            .iter()
+            .map(|&k| {
+                let (n0, n1) = &cands[k];
+                let (e0, _, _) = cache.get(e, m, &o, &a.images.join(n0))?;
+                let (e1, _, _) = cache.get(e, m, &o, &a.images.join(n1))?;
+                Ok((e0, e1))
             })
-        })();
-        out[k] = Some(r.unwrap_or_else(|err| {
-            pb.suspend(|| eprintln!("FAILED {n0} {n1}: {err}"));
-            Scored {
-                name0: n0.clone(),
-                name1: n1.clone(),
-                score: 0.0,
-                area: [0.0; 2],
-                iou: [0.0; 2],
-                error: Some(err.to_string()),
-            }
-        }));
-        pb.inc(1);
+            .collect();
+        let results = pair_group(e, m, &o, &mut sizer, prepared, |(e0, e1)| (&**e0, &**e1));
+        for (&k, r) in group.iter().zip(results) {
+            let (n0, n1) = &cands[k];
+            out[k] = Some(match r {
+                Ok((_, c)) => {
+                    let v = &c.post.views;
+                    let frac = |i: usize| {
+                        let g = &v[i].soft;
+                        g.sum() / (g.w * g.h).max(1) as f64
+                    };
+                    let area = [frac(0), frac(1)];
+                    let iou = [
+                        v[0].scores.iou_selected as f64,
+                        v[1].scores.iou_selected as f64,
+                    ];
+                    Scored {
+                        name0: n0.clone(),
+                        name1: n1.clone(),
+                        score: score(area, iou, c.post.degenerate),
+                        area,
+                        iou,
+                        error: None,
+                    }
+                }
+                Err(err) => {
+                    pb.suspend(|| eprintln!("FAILED {n0} {n1}: {err}"));
+                    Scored {
+                        name0: n0.clone(),
+                        name1: n1.clone(),
+                        score: 0.0,
+                        area: [0.0; 2],
+                        iou: [0.0; 2],
+                        error: Some(err.to_string()),
+                    }
+                }
+            });
+            pb.inc(1);
+        }
     }
     pb.finish_and_clear();
     Ok(out

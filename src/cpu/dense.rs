@@ -325,6 +325,16 @@ pub(super) fn conv2d(x: &CpuTensor, c: &ConvSpec<'_, CpuTensor>) -> Result<CpuTe
             }
             _ => w.data(),
         };
+        if !pointwise {
+            let bias = b.map(|b| b.data());
+            return if bf16_gemm {
+                conv_pixel_major::<Bf16x2>(x, (wdata, co), bias, &g, &mut out)
+                    .map(|()| CpuTensor::new(vec![bn, co, oh, ow], out))
+            } else {
+                conv_pixel_major::<f32>(x, (wdata, co), bias, &g, &mut out)
+                    .map(|()| CpuTensor::new(vec![bn, co, oh, ow], out))
+            };
+        }
         let epi = Epilogue {
             bias: b.map_or(Bias::None, |b| Bias::Row(b.data())),
             ..Epilogue::default()
@@ -389,6 +399,140 @@ pub(super) fn conv2d(x: &CpuTensor, c: &ConvSpec<'_, CpuTensor>) -> Result<CpuTe
         }
     }
     Ok(CpuTensor::new(vec![bn, co, oh, ow], out))
+}
+
+/// Output pixels per task of [`conv_pixel_major`]: a block's patch rows (`ROWS × K` f32, at
+/// most 256 KiB for the model's K ≤ 576) stay in L2 between the copy and the GEMM.
+#[cfg(target_arch = "x86_64")]
+const CONV_ROWS: usize = 112;
+
+/// A `kh × kw` convolution (any stride, zero padding) as pixel-major GEMMs on the AVX-512
+/// kernel: `outᵀ (OH·OW × O) = P (OH·OW × K) · W'ᵀ (K × O)`, with `K = kh·kw·I` ordered
+/// `(ky, kx, c)`. The input goes once into a zero-padded NHWC copy, so each patch row `P[p]` is
+/// `kh` contiguous runs of `kw·I` values; blocks of [`CONV_ROWS`] output pixels run as
+/// independent tasks (one thread each: build the block's patch rows, one GEMM with the bias in
+/// its epilogue), and a last pass transposes `outᵀ` to NCHW. Compared with the channel-major
+/// im2col (`O × OH·OW` outputs from a `K × OH·OW` column matrix) it never materialises the
+/// whole patch matrix nor packs it, and keeps the GEMM's long axis on the pixels: the decoder's
+/// small-channel 3×3 convs at S/4 (32 → 64 → 32 channels) ran at a few % of the FMA peak that
+/// way. f32 accumulation; `T` = [`Bf16x2`] rounds both operands to bf16 as they are packed.
+#[cfg(target_arch = "x86_64")]
+fn conv_pixel_major<T: Elem>(
+    x: &CpuTensor,
+    (w, co): (&[f32], usize),
+    bias: Option<&[f32]>,
+    g: &Im2col,
+    out: &mut [f32],
+) -> Result<()>
+where
+    PackedB<T>: PackRows,
+{
+    let Im2col {
+        h,
+        wd,
+        kh,
+        kw,
+        oh,
+        ow,
+        stride,
+        pad,
+    } = *g;
+    let ci = x.shape[1];
+    let (hp, wp) = (h + 2 * pad, wd + 2 * pad);
+    let k = kh * kw * ci;
+    let ohw = oh * ow;
+    // W (O, I, kh, kw) → W' (O, kh, kw, I): the patch rows' (ky, kx, c) order; B = W'ᵀ.
+    let mut wp_t = vec![0f32; co * k];
+    for o in 0..co {
+        for c in 0..ci {
+            for ky in 0..kh {
+                for kx in 0..kw {
+                    wp_t[o * k + (ky * kw + kx) * ci + c] = w[((o * ci + c) * kh + ky) * kw + kx];
+                }
+            }
+        }
+    }
+    let pb = PackedB::<T>::pack_rows(Mat::rm_t(&wp_t, k), k, co)?;
+    let epi = Epilogue {
+        bias: bias.map_or(Bias::None, Bias::Col),
+        ..Epilogue::default()
+    };
+    let mut padded = vec![0f32; hp * wp * ci];
+    let mut t = vec![0f32; ohw * co];
+    let xd = x.data();
+    for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
+        let xs = &xd[s * ci * h * wd..(s + 1) * ci * h * wd];
+        // NCHW → zero-padded NHWC (the border stays zero from the allocation).
+        padded
+            .par_chunks_mut(wp * ci)
+            .skip(pad)
+            .take(h)
+            .enumerate()
+            .for_each(|(y, row)| {
+                for c in 0..ci {
+                    let src = &xs[(c * h + y) * wd..(c * h + y + 1) * wd];
+                    for (xx, &v) in src.iter().enumerate() {
+                        row[(xx + pad) * ci + c] = v;
+                    }
+                }
+            });
+        let padded = &padded;
+        t.par_chunks_mut(CONV_ROWS * co)
+            .enumerate()
+            .try_for_each_init(
+                || vec![0f32; CONV_ROWS * k],
+                |patch, (blk, tb)| -> Result<()> {
+                    let p0 = blk * CONV_ROWS;
+                    let rows = tb.len() / co;
+                    for r in 0..rows {
+                        let (oy, ox) = ((p0 + r) / ow, (p0 + r) % ow);
+                        let prow = &mut patch[r * k..(r + 1) * k];
+                        for ky in 0..kh {
+                            let at = ((oy * stride + ky) * wp + ox * stride) * ci;
+                            prow[ky * kw * ci..(ky + 1) * kw * ci]
+                                .copy_from_slice(&padded[at..at + kw * ci]);
+                        }
+                    }
+                    sgemm::sgemm(
+                        rows,
+                        co,
+                        k,
+                        Mat::rm(&patch[..rows * k], k),
+                        pb.view(),
+                        tb,
+                        co,
+                        epi,
+                        false,
+                    )
+                },
+            )?;
+        // outᵀ (OH·OW × O) → out (O × OH·OW).
+        let t = &t;
+        dst.par_chunks_mut(ohw).enumerate().for_each(|(o, row)| {
+            for (p, d) in row.iter_mut().enumerate() {
+                *d = t[p * co + o];
+            }
+        });
+    }
+    Ok(())
+}
+
+/// The weight packing of [`conv_pixel_major`] for either operand element.
+#[cfg(target_arch = "x86_64")]
+trait PackRows: Sized {
+    fn pack_rows(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self>;
+}
+#[cfg(target_arch = "x86_64")]
+impl PackRows for PackedB<f32> {
+    fn pack_rows(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
+        PackedB::pack(b, k, n)
+    }
+}
+#[cfg(target_arch = "x86_64")]
+impl PackRows for PackedB<Bf16x2> {
+    fn pack_rows(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
+        PackedB::<Bf16x2>::pack_rounded(b, k, n)
+    }
 }
 
 /// The im2col of one image of a `kh × kw` convolution: row `(c, ky, kx)` of `cols`

@@ -220,6 +220,28 @@ pub struct Output<B: Backend> {
     pub obj_score: Option<B::Tensor>,
 }
 
+impl<B: Backend> Output<B> {
+    /// Pair `i` of the batch as an output of one pair (`(1, …)` slices of every output).
+    pub fn pair(&self, be: &B, i: usize) -> Result<Output<B>> {
+        let n = self.masks.shape()[0];
+        if i >= n {
+            return Err(Error::Input(format!(
+                "pair {i} of a batch of {n} pairs asked for"
+            )));
+        }
+        let one = |t: &B::Tensor| be.narrow(t, 0, i, 1);
+        Ok(Output {
+            masks: one(&self.masks)?,
+            boxes0: one(&self.boxes0)?,
+            boxes1: one(&self.boxes1)?,
+            iou: one(&self.iou)?,
+            stability: one(&self.stability)?,
+            mask_index: one(&self.mask_index)?,
+            obj_score: self.obj_score.as_ref().map(one).transpose()?,
+        })
+    }
+}
+
 /// The SAMatcher model with its weights resident on a backend.
 pub struct SamMatcher<B: Backend> {
     cfg: Config,

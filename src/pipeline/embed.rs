@@ -293,23 +293,79 @@ impl<B: Backend> Engine<B> {
         e1: &Embedding<B>,
         o: &CovisOpts,
     ) -> Result<Covis> {
+        self.pair_many(model, &[(e0, e1)], o)?
+            .pop()
+            .expect("one pair, one result")
+    }
+
+    /// The pair step of several pairs as one batch (`[view 0 of each pair; view 1 of each
+    /// pair]`): one fuser and decoder pass, then each pair post-processed as [`Engine::pair`]
+    /// does (which is a batch of one). The outer error is the batch's (the backend failed); each
+    /// inner result is its pair's, in order (an embedding from another run or options, a
+    /// non-finite output), so one bad pair never costs the others. Every op treats the batch
+    /// rows independently: a pair's outputs equal its own batch-of-one run up to the summation
+    /// order inside a split GEMM (`tests/view_batch.rs`, `tests/collections.rs`). Each pair's
+    /// `pair_ms` is its share of the batch's time.
+    pub fn pair_many(
+        &self,
+        model: &Model<B>,
+        pairs: &[(&Embedding<B>, &Embedding<B>)],
+        o: &CovisOpts,
+    ) -> Result<Vec<Result<Covis>>> {
         let want = self.run_key(model, o);
-        for (v, e) in [e0, e1].into_iter().enumerate() {
-            if e.key.run != want {
-                return Err(Error::Input(format!(
-                    "embedding {v} was made {} and cannot be paired here ({})",
-                    describe(&e.key.run),
-                    describe(&want)
-                )));
+        let mut results: Vec<Option<Result<Covis>>> = Vec::with_capacity(pairs.len());
+        let mut run = Vec::with_capacity(pairs.len());
+        for (i, (e0, e1)) in pairs.iter().enumerate() {
+            let bad = [e0, e1]
+                .into_iter()
+                .enumerate()
+                .find(|(_, e)| e.key.run != want)
+                .map(|(v, e)| {
+                    Error::Input(format!(
+                        "embedding {v} was made {} and cannot be paired here ({})",
+                        describe(&e.key.run),
+                        describe(&want)
+                    ))
+                });
+            results.push(bad.map(Err));
+            if results[i].is_none() {
+                run.push(i);
             }
         }
-        let cat = |a: &B::Tensor, b: &B::Tensor| self.be.concat(&[a, b], 0);
-        let both = Features {
-            feat_s0: cat(&e0.feats.feat_s0, &e1.feats.feat_s0)?,
-            feat_s1: cat(&e0.feats.feat_s1, &e1.feats.feat_s1)?,
-            level2: cat(&e0.feats.level2, &e1.feats.level2)?,
-        };
-        self.pair_stacked(model, both, [e0.meta, e1.meta], o)
+        if !run.is_empty() {
+            let cat = |f: fn(&Embedding<B>) -> &B::Tensor| -> Result<B::Tensor> {
+                let mut parts: Vec<&B::Tensor> = run.iter().map(|&i| f(pairs[i].0)).collect();
+                parts.extend(run.iter().map(|&i| f(pairs[i].1)));
+                self.be.concat(&parts, 0)
+            };
+            let both = Features {
+                feat_s0: cat(|e| &e.feats.feat_s0)?,
+                feat_s1: cat(|e| &e.feats.feat_s1)?,
+                level2: cat(|e| &e.feats.level2)?,
+            };
+            let t0 = Instant::now();
+            let out = model.net.pair(&self.be, &both, None)?;
+            drop(both);
+            // Reading a small output flushes and waits for the whole pair step.
+            let _ = self.be.download(&out.boxes1)?;
+            let share = t0.elapsed() / run.len() as u32;
+            for (b, &i) in run.iter().enumerate() {
+                let one = if run.len() == 1 {
+                    None
+                } else {
+                    Some(out.pair(&self.be, b)?)
+                };
+                let t1 = Instant::now();
+                let metas = [pairs[i].0.meta, pairs[i].1.meta];
+                let r = postprocess(&self.be, one.as_ref().unwrap_or(&out), &metas, &o.region)
+                    .and_then(|post| finish_pair(post, t1 - share, t1));
+                results[i] = Some(r);
+            }
+        }
+        Ok(results
+            .into_iter()
+            .map(|r| r.expect("every pair has a result"))
+            .collect())
     }
 
     /// The pair step on both views' features already stacked (`[view 0; view 1]`, as

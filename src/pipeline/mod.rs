@@ -26,6 +26,7 @@ pub mod embed;
 pub mod engine;
 pub mod output;
 pub mod overlay;
+pub mod pair_batch;
 pub mod postprocess;
 pub mod preprocess;
 pub mod session;

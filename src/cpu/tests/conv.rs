@@ -49,6 +49,10 @@ fn conv2d_general_and_pointwise() {
         (1, 4, 6, 6, 3, 3, 1, 1),
         (2, 6, 5, 4, 7, 1, 1, 0),
         (1, 2, 5, 5, 2, 2, 2, 0),
+        // Several pixel blocks of the AVX-512 path, the last one partial: the decoder's
+        // 32 → 64 3×3 shape on a small grid, and a patch embedding's 7×7 / 4 on 3 channels.
+        (1, 32, 23, 21, 64, 3, 1, 1),
+        (2, 3, 67, 61, 48, 7, 4, 3),
     ] {
         let xv = rnd(bn * ci * h * wd, 10 + k as u64);
         let wv = rnd(co * ci * k * k, 20 + k as u64);
