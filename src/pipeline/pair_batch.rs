@@ -58,6 +58,9 @@ pub struct BatchSizer {
     state: State,
     /// `(size, seconds per pair)` of each trial so far.
     pub trials: Vec<(usize, f64)>,
+    /// A batch that failed as a whole: its size and error (its pairs ran one by one, and the
+    /// run went on at the fastest size tried below it, else 1).
+    pub failed: Option<(usize, String)>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -79,7 +82,22 @@ impl BatchSizer {
         BatchSizer {
             state,
             trials: Vec::new(),
+            failed: None,
         }
+    }
+
+    /// A batch of `n > 1` pairs failed as a whole (e.g. out of device memory): no larger batch
+    /// is tried again in this run.
+    pub fn batch_failed(&mut self, n: usize, err: &Error) {
+        log::warn!("a pair step of {n} pairs failed ({err}); its pairs ran one by one");
+        let fallback = self
+            .trials
+            .iter()
+            .filter(|t| t.0 < n)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(1, |t| t.0);
+        self.state = State::Fixed(fallback);
+        self.failed.get_or_insert((n, err.to_string()));
     }
 
     /// The size of the next group.
@@ -134,9 +152,14 @@ impl BatchSizer {
                 .collect();
             format!(" (measured per pair: {})", t.join(", "))
         };
+        let failed = self
+            .failed
+            .as_ref()
+            .map(|(n, e)| format!("; a batch of {n} failed ({e})"))
+            .unwrap_or_default();
         match self.state {
-            State::Fixed(n) => format!("pair batch {n}{trials}"),
-            _ => format!("pair batch still being measured{trials}"),
+            State::Fixed(n) => format!("pair batch {n}{trials}{failed}"),
+            _ => format!("pair batch still being measured{trials}{failed}"),
         }
     }
 }
@@ -144,7 +167,8 @@ impl BatchSizer {
 /// The pair step of one group: `prepared` holds each pair's embeddings (as `embs` reads them
 /// from the caller's item) or the error that kept it from them. The ready pairs run as one
 /// batch ([`Engine::pair_many`], timed into `sizer`); a batch that fails as a whole is run
-/// again pair by pair, so a pair that breaks the backend costs only itself. Returns each item
+/// again pair by pair, so a pair that breaks the backend costs only itself, and the sizer
+/// tries no batch that large again ([`BatchSizer::batch_failed`]). Returns each item
 /// with its result, in order.
 pub fn pair_group<B: Backend, P>(
     e: &Engine<B>,
@@ -177,13 +201,16 @@ pub fn pair_group<B: Backend, P>(
                 sizer.record(ready.len(), took);
                 v
             }
-            Err(_) if ready.len() > 1 => ready
-                .iter()
-                .map(|(_, p)| {
-                    let (a, b) = embs(p);
-                    e.pair(model, a, b, o)
-                })
-                .collect(),
+            Err(err) if ready.len() > 1 => {
+                sizer.batch_failed(ready.len(), &err);
+                ready
+                    .iter()
+                    .map(|(_, p)| {
+                        let (a, b) = embs(p);
+                        e.pair(model, a, b, o)
+                    })
+                    .collect()
+            }
             Err(err) => vec![Err(err)],
         };
         for ((i, p), r) in ready.into_iter().zip(results) {
@@ -253,6 +280,23 @@ mod tests {
             s.record(n, ms(t));
         }
         assert_eq!(s.next(), 8);
+        // A failed batch: the fastest smaller trial from then on.
+        let mut s = BatchSizer::new(PairBatch::Auto);
+        s.record(1, ms(100.0));
+        s.record(1, ms(10.0));
+        s.record(2, ms(12.0));
+        assert_eq!(s.next(), 4);
+        s.batch_failed(4, &Error::Other("out of memory".into()));
+        assert_eq!(s.next(), 2);
+        assert!(
+            s.describe()
+                .ends_with("; a batch of 4 failed (out of memory)"),
+            "{}",
+            s.describe()
+        );
+        let mut s = BatchSizer::new(PairBatch::Fixed(8));
+        s.batch_failed(8, &Error::Other("x".into()));
+        assert_eq!(s.next(), 1);
         // A short group (the run's last pairs, a pair that failed before its step) is no trial.
         let mut s = BatchSizer::new(PairBatch::Auto);
         s.record(1, ms(100.0));
