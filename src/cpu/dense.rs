@@ -427,17 +427,8 @@ fn conv_pixel_major<T: Elem>(
 where
     PackedB<T>: PackRows,
 {
-    let Im2col {
-        h,
-        wd,
-        kh,
-        kw,
-        oh,
-        ow,
-        stride,
-        pad,
-    } = *g;
-    let ci = x.shape[1];
+    let (h, wd, kh, kw, stride, pad) = (g.h, g.wd, g.kh, g.kw, g.stride, g.pad);
+    let (ci, oh, ow) = (x.shape[1], g.oh, g.ow);
     let (hp, wp) = (h + 2 * pad, wd + 2 * pad);
     let k = kh * kw * ci;
     let ohw = oh * ow;
