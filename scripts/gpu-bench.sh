@@ -18,6 +18,8 @@
 #                      subgroup, the CPU adapters' kernel, only with --allow-cpu)
 #   cold-<n>.json      two fresh processes on an empty pipeline cache: first (cold) and second
 #                      (cache warm) process start -> first result, first vs warm forward
+#   collection.json    8 images, 24 pairs: embeddings + pair steps vs the per-pair path, and the
+#                      pair step in batches of 1, 2, 4, 8 (what `--pair-batch auto` chooses from)
 #   summary.md         one page: pair latency, stages, top kernels, % of peak, cold start
 #   *.log              each command's human-readable output (stderr)
 # Target: < 8 minutes on an H100. Exit status non-zero when any step failed (the summary says
@@ -179,7 +181,12 @@ for n in 1 2; do
   SAMATCHER_PIPELINE_CACHE="$PC" step "cold-$n" "$OUT/cold-$n.json" -- "$BIN" bench "${MODEL[@]}" --no-cpu --iters 3 --json
 done
 
-# 5. The one-page summary.
+# 5. A collection: per-image embeddings, pair steps, pair batches (binaries that have them).
+if "$BIN" bench --help 2>/dev/null | grep -q -- '--collection'; then
+  step collection "$OUT/collection.json" -- "$BIN" bench "${MODEL[@]}" --collection 8 --pairs-per-image 3 --json
+fi
+
+# 6. The one-page summary.
 python3 - "$OUT" "$(( $(date +%s) - T0 ))" "${FAILED[@]+"${FAILED[@]}"}" <<'PY' >"$OUT/summary.md"
 import json, os, sys
 out, secs, failed = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
@@ -254,6 +261,15 @@ if k and k.get("kernels"):
         print("\n## Attention by variant (kernel bench; unprefixed rows: the automatic choice)\n\n| shape | median ms | GFLOP/s | %FLOP |\n|---|---|---|---|")
         for r in att:
             print(f"| {r['label']} | {r['median_ms']:.3f} | {r['gflops']:.1f} | {pct(r['pct_peak_flops'])} |")
+c = load("collection.json")
+if c:
+    print(f"\n## Collection ({c['images']} images, {c['pairs']} pairs, {c['image_size']}²)\n")
+    print(f"per-pair path {c['per_pair_s']*1e3:.1f} ms, embedding {c['embed_s_per_image']*1e3:.1f} ms per image, "
+          f"pair step {c['pair_step_s']*1e3:.1f} ms ({100*c['pair_step_share']:.1f} % of a pair); speed-up "
+          f"{c['speedup_measured']:.2f}× (ideal {c['speedup_ideal']:.2f}×), max |Δ logit| {c['max_abs_logit_diff']:g}\n")
+    print("| pair batch | ms per pair | pairs/s | max abs Δ logit vs one by one |\n|---|---|---|---|")
+    for b in c.get("pair_batches", []):
+        print(f"| {b['pair_batch']} | {b['pair_step_s']*1e3:.1f} | {b['pairs_per_s']:.2f} | {b['max_abs_logit_diff']:g} |")
 print("\n## Cold start (fresh processes, empty pipeline cache first)\n\n| process | cache | load s (pipelines created at load) | process start → first result s | first forward s | first / warm |\n|---|---|---|---|---|---|")
 for n in (1, 2):
     c = load(f"cold-{n}.json")
