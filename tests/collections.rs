@@ -191,7 +191,7 @@ fn cached_batch_equals_the_per_pair_path() {
     assert!(!e.status.success());
     let err = String::from_utf8_lossy(&e.stderr);
     assert!(
-        err.contains("auto, or a number of pairs from 1 to 64"),
+        err.contains("auto, or a number of pairs from 1 to 16"),
         "{err}"
     );
     // A budget of 0 keeps nothing in memory: every pair embeds its two images again.

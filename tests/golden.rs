@@ -72,7 +72,7 @@ fn golden_tiny_cosine_views_batched() {
 /// 1.30e-2 / 1.81e-2, boxes 1.5e-3 / 3.7e-3 and 8.3e-4 / 3.0e-3.
 ///
 /// The bounds are 1.25× PyTorch's error: on the masks per file, and on the boxes as the sum of
-/// both views' errors. One view's box is 4 numbers from one random model: any change of the
+/// both views' errors (each view also within 2× PyTorch's, a guard against one view going wrong). One view's box is 4 numbers from one random model: any change of the
 /// f32 summation order (a kernel's blocking) flips some bf16 roundings of activations
 /// downstream and redraws that sample (cosine boxes1 has read 1.2e-3 and 1.4e-3 against
 /// PyTorch's 1.1e-3 with the same bf16 operands), so a per-view bound tests the draw, not the
@@ -81,6 +81,7 @@ fn golden_tiny_cosine_views_batched() {
 #[test]
 fn golden_tiny_bf16_within_the_official_bf16_error() {
     const MARGIN: f64 = 1.25;
+    const VIEW_MARGIN: f64 = 2.0;
     // PyTorch's bf16-autocast errors: masks, boxes0, boxes1.
     for (file_name, torch_bf16) in [
         ("tiny_cosine_seed7", [2.099e-2, 3.872e-3, 1.083e-3]),
@@ -114,7 +115,19 @@ fn golden_tiny_bf16_within_the_official_bf16_error() {
             e
         };
         let masks = err("output.masks", &out.masks);
-        let boxes = err("output.boxes0", &out.boxes0) + err("output.boxes1", &out.boxes1);
+        let views = [
+            err("output.boxes0", &out.boxes0),
+            err("output.boxes1", &out.boxes1),
+        ];
+        // Each view on its own: a loose guard against one view's box going wrong (2×).
+        for (v, e) in views.iter().enumerate() {
+            let tol = VIEW_MARGIN * torch_bf16[1 + v];
+            assert!(
+                e.is_finite() && *e <= tol,
+                "{file_name} bf16: boxes{v} {e:e} > {tol:e} ({VIEW_MARGIN}× PyTorch's)"
+            );
+        }
+        let boxes = views[0] + views[1];
         for (what, e, torch) in [
             ("masks", masks, torch_bf16[0]),
             ("boxes (both views)", boxes, torch_bf16[1] + torch_bf16[2]),

@@ -706,7 +706,7 @@ fn batch_rss_is_flat_1000_pairs() {
             .filter(|s| s.0 >= lo && s.0 < hi)
             .map(|s| s.1)
             .max()
-            .unwrap()
+            .unwrap_or_else(|| panic!("no RSS sample between pairs {lo} and {hi}"))
     };
     let (early, late) = (peak_in(50, 250), peak_in(750, usize::MAX));
     println!(

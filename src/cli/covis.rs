@@ -65,7 +65,7 @@ pub struct CovisArgs {
     /// `samatcher embed -o DIR` fills it).
     #[arg(long)]
     pub cache: Option<PathBuf>,
-    /// Batch / sequence mode: pairs per pair step (fuser + decoder), `auto` or 1–64. `auto`
+    /// Batch / sequence mode: pairs per pair step (fuser + decoder), `auto` or 1–16. `auto`
     /// measures on the run's first pairs (1, 2, 4, 8 tried, the fastest per pair kept).
     /// Results equal one-by-one ones up to float summation order.
     #[arg(long, default_value = "auto", value_parser = PairBatch::parse)]

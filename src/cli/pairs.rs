@@ -74,7 +74,7 @@ pub struct PairsArgs {
     /// The in-memory embedding cache in bytes (default: a quarter of the memory available).
     #[arg(long, value_parser = crate::pipeline::cache::parse_bytes)]
     pub cache_bytes: Option<u64>,
-    /// Pairs per pair step, `auto` or 1–64 (as `covis --pair-batch`).
+    /// Pairs per pair step, `auto` or 1–16 (as `covis --pair-batch`).
     #[arg(long, default_value = "auto", value_parser = PairBatch::parse, requires = "model")]
     pub pair_batch: PairBatch,
     #[command(flatten)]

@@ -14,15 +14,17 @@
 //! values equal its batch-of-one run up to a split GEMM's summation order
 //! (`bench --collection` prints the difference).
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 
 use super::embed::Embedding;
 use super::engine::{Covis, CovisOpts, Engine, Model};
 use crate::backend::Backend;
 use crate::error::{Error, Result};
 
-/// The largest `--pair-batch`.
-pub const MAX_PAIR_BATCH: usize = 64;
+/// The largest `--pair-batch`: a group holds its pairs' decoded images and embeddings until its
+/// pairs are written (32 images at 16), on top of the cache's budget.
+pub const MAX_PAIR_BATCH: usize = 16;
 /// The sizes `auto` tries on a GPU, in order.
 pub const TRIAL_SIZES: [usize; 4] = [1, 2, 4, 8];
 /// How much faster per pair a larger trial size must be to be tried further (5 %).
@@ -76,7 +78,7 @@ impl BatchSizer {
     /// The sizer for `choice`.
     pub fn new(choice: PairBatch) -> Self {
         let state = match choice {
-            PairBatch::Fixed(n) => State::Fixed(n),
+            PairBatch::Fixed(n) => State::Fixed(n.clamp(1, MAX_PAIR_BATCH)),
             PairBatch::Auto => State::Warmup,
         };
         BatchSizer {
@@ -234,11 +236,14 @@ mod tests {
     fn parse_sizes() {
         assert_eq!(PairBatch::parse("auto"), Ok(PairBatch::Auto));
         assert_eq!(PairBatch::parse("1"), Ok(PairBatch::Fixed(1)));
-        assert_eq!(PairBatch::parse("64"), Ok(PairBatch::Fixed(64)));
-        for bad in ["0", "65", "-1", "two", ""] {
+        assert_eq!(PairBatch::parse("16"), Ok(PairBatch::Fixed(16)));
+        for bad in ["0", "17", "-1", "two", ""] {
             let e = PairBatch::parse(bad).unwrap_err();
-            assert!(e.contains("auto, or a number of pairs from 1 to 64"), "{e}");
+            assert!(e.contains("auto, or a number of pairs from 1 to 16"), "{e}");
         }
+        // Sizes made in code are kept in range too (0 would never advance).
+        assert_eq!(BatchSizer::new(PairBatch::Fixed(0)).next(), 1);
+        assert_eq!(BatchSizer::new(PairBatch::Fixed(99)).next(), 16);
     }
 
     #[test]
