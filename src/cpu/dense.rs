@@ -313,10 +313,10 @@ pub(super) fn conv2d(x: &CpuTensor, c: &ConvSpec<'_, CpuTensor>) -> Result<CpuTe
     let g = Im2col::new(x, c);
     #[cfg(target_arch = "x86_64")]
     if sgemm::available() {
-        // out[b] (O × OHW) = W (O × I·kh·kw) · cols (I·kh·kw × OHW) on the AVX-512 GEMM (f32
-        // accumulation, the bias in its epilogue); a pointwise conv's cols are the image itself,
-        // otherwise its f32 im2col. bf16: the weight widened (exact), both operands rounded to
-        // bf16 pairs as they are packed.
+        // On the AVX-512 GEMM (f32 accumulation, the bias in its epilogue): a `kh × kw` conv
+        // pixel-major ([`conv_pixel_major`]); a pointwise one as out[b] (O × HW) = W (O × I) ·
+        // x[b] (I × HW), the image itself the B operand. bf16: the weight widened (exact), both
+        // operands rounded to bf16 pairs as they are packed.
         let widened;
         let wdata: &[f32] = match bf {
             Some(wb) if bf16_gemm => {
@@ -340,15 +340,8 @@ pub(super) fn conv2d(x: &CpuTensor, c: &ConvSpec<'_, CpuTensor>) -> Result<CpuTe
             ..Epilogue::default()
         };
         let top = rayon::current_thread_index().is_none();
-        let mut cols = vec![0f32; if pointwise { 0 } else { kk * ohw }];
         for (s, dst) in out.chunks_mut(co * ohw).enumerate() {
-            let xs = &xd[s * ci * hw..(s + 1) * ci * hw];
-            let src: &[f32] = if pointwise {
-                xs
-            } else {
-                g.fill(xs, &mut cols);
-                &cols
-            };
+            let src = &xd[s * ci * hw..(s + 1) * ci * hw];
             let a = Mat::rm(wdata, kk);
             if bf16_gemm {
                 let pb = PackedB::<Bf16x2>::pack_rounded(Mat::rm(src, ohw), kk, ohw)?;
