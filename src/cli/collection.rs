@@ -234,31 +234,55 @@ pub fn bench_collection<B: Backend>(
     let o = CovisOpts::default();
     // Warm-up (first dispatch of every pipeline, page faults of the weights).
     let _ = e.run(model, &imgs[0], &imgs[1], &o)?;
-    // The per-pair path on a sample.
+    // The embedding path over the whole collection (each image embedded when its first pair
+    // comes, pairs in the order `covis --pairs` runs them), with the per-pair path run on
+    // `sample` pairs spread over the same period: a machine whose speed drifts during the run
+    // then moves both sides alike (stage times are the sums of their own timed segments; the
+    // path's wall time is the loop's but for the per-pair runs).
     let sample = sample.clamp(1, p);
-    let t = Instant::now();
-    let mut per_pair = Vec::new();
-    for &(i, j) in &pairs[..sample] {
-        per_pair.push(e.run(model, &imgs[i], &imgs[j], &o)?);
+    let order = crate::pipeline::cache::cache_order(&pairs);
+    let every = p.div_ceil(sample);
+    let mut embs: Vec<Option<crate::pipeline::Embedding<B>>> = (0..n).map(|_| None).collect();
+    let mut cached: Vec<Option<crate::pipeline::Covis>> = (0..p).map(|_| None).collect();
+    let mut per_pair = Vec::with_capacity(sample);
+    let (mut t_embed_all, mut t_pairs_all, mut t_per_pair) = (0f64, 0f64, 0f64);
+    let t_loop = Instant::now();
+    for (rank, &q) in order.iter().enumerate() {
+        let (i, j) = pairs[q];
+        if rank % every == 0 && per_pair.len() < sample {
+            let t = Instant::now();
+            per_pair.push((q, e.run(model, &imgs[i], &imgs[j], &o)?));
+            t_per_pair += t.elapsed().as_secs_f64();
+        }
+        for v in [i, j] {
+            if embs[v].is_none() {
+                let t = Instant::now();
+                embs[v] = Some(e.embed(model, &imgs[v], None, &o)?);
+                t_embed_all += t.elapsed().as_secs_f64();
+            }
+        }
+        let (Some(a), Some(b)) = (&embs[i], &embs[j]) else {
+            unreachable!("both embedded above");
+        };
+        let t = Instant::now();
+        cached[q] = Some(e.pair(model, a, b, &o)?);
+        t_pairs_all += t.elapsed().as_secs_f64();
     }
-    let t_pair = t.elapsed().as_secs_f64() / sample as f64;
-    // The embedding path over the whole collection: each image once, every pair after it.
-    let t = Instant::now();
-    let mut embs = Vec::with_capacity(n);
-    for img in &imgs {
-        embs.push(e.embed(model, img, None, &o)?);
-    }
-    let t_embed_all = t.elapsed().as_secs_f64();
-    let t2 = Instant::now();
-    let mut cached = Vec::with_capacity(p);
-    for &(i, j) in &pairs {
-        cached.push(e.pair(model, &embs[i], &embs[j], &o)?);
-    }
-    let t_pairs_all = t2.elapsed().as_secs_f64();
-    let wall_cached = t.elapsed().as_secs_f64();
+    let sample = per_pair.len();
+    let t_pair = t_per_pair / sample as f64;
+    // The embedding path's wall time: the whole loop but the per-pair samples.
+    let wall_cached = t_loop.elapsed().as_secs_f64() - t_per_pair;
+    let embs: Vec<_> = embs
+        .into_iter()
+        .map(|e| e.expect("every image embedded"))
+        .collect();
+    let cached: Vec<_> = cached
+        .into_iter()
+        .map(|c| c.expect("every pair run"))
+        .collect();
     // The same outputs both ways.
     let mut max_diff = 0f32;
-    for (c, r) in cached.iter().zip(&per_pair) {
+    for (c, r) in per_pair.iter().map(|(q, r)| (&cached[*q], r)) {
         for v in 0..2 {
             max_diff = max_diff.max(logit_diff(
                 &c.post.views[v].logits.data,
@@ -305,6 +329,7 @@ pub fn bench_collection<B: Backend>(
         "per_pair_s": t_pair, "per_pair_sample": sample,
         "embed_s_per_image": t_img, "pair_step_s": t_step,
         "pair_step_share": t_step / t_pair,
+        "pair_step_share_of_stages": t_step / (2.0 * t_img + t_step),
         "images_per_s": 1.0 / t_img, "pairs_per_s": 1.0 / t_step,
         "uncached_s": uncached, "cached_s": wall_cached,
         "speedup_ideal": ideal, "speedup_measured": measured,
@@ -323,12 +348,13 @@ pub fn bench_collection<B: Backend>(
             t_pair
         );
         println!(
-            "  embeddings: {:.3} s per image ({:.2} images/s), pair step {:.3} s ({:.2} pairs/s, {:.1} % of a pair)",
+            "  embeddings: {:.3} s per image ({:.2} images/s), pair step {:.3} s ({:.2} pairs/s, {:.1} % of a pair; {:.1} % of two embeddings + a pair step)",
             t_img,
             1.0 / t_img,
             t_step,
             1.0 / t_step,
-            100.0 * t_step / t_pair
+            100.0 * t_step / t_pair,
+            100.0 * t_step / (2.0 * t_img + t_step)
         );
         println!(
             "  collection through embeddings: {wall_cached:.1} s; speed-up {measured:.2}× (ideal {ideal:.2}× from the stage times: {:.0} % of it)",
