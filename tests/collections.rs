@@ -505,3 +505,43 @@ fn gpu_pair_batches_equal_one_by_one() {
         );
     }
 }
+
+/// `bench --collection` runs on the CPU backend and on the GPU path (lavapipe in CI): one JSON
+/// document whose stage times add up, whose outputs agree both ways and across pair batches.
+#[test]
+fn collection_bench_runs_on_both_backends() {
+    let mut backends = vec![vec!["--cpu-only"]];
+    if support::gpu_or_skip().is_some() {
+        backends.push(vec!["--gpu"]);
+    }
+    for extra in backends {
+        let mut args = vec![
+            "bench",
+            "--model",
+            "random",
+            "--collection",
+            "4",
+            "--pairs-per-image",
+            "2",
+            "--json",
+        ];
+        args.extend_from_slice(&extra);
+        let so = ok(&exec(&args), "bench --collection");
+        let v: serde_json::Value = serde_json::from_str(&so).expect("one JSON document");
+        assert_eq!(v["images"], 4, "{extra:?}: {v}");
+        // Each image with its next 2, cyclically: (0,2) and (2,0) are one pair, so are (1,3), (3,1).
+        assert_eq!(v["pairs"], 6, "{extra:?}: {v}");
+        assert_eq!(v["per_pair_sample"], 3, "{extra:?}: {v}");
+        for k in ["per_pair_s", "embed_s_per_image", "pair_step_s", "cached_s"] {
+            let x = v[k].as_f64().unwrap_or(f64::NAN);
+            assert!(x > 0.0 && x.is_finite(), "{extra:?}: {k} = {x}");
+        }
+        assert_eq!(v["max_abs_logit_diff"], 0.0, "{extra:?}: {v}");
+        let b = v["pair_batches"].as_array().expect("pair batches");
+        // Batches of 1, 2 and 4 (8 > 6 pairs).
+        assert_eq!(b.len(), 3, "{extra:?}: {v}");
+        for r in b {
+            assert_eq!(r["max_abs_logit_diff"], 0.0, "{extra:?}: {r}");
+        }
+    }
+}
