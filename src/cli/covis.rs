@@ -350,7 +350,7 @@ fn batch<B: Backend>(
     let mut sum = Timings::default();
     let t0 = Instant::now();
     let mut stopped = 0;
-    let mut sizer = BatchSizer::new(a.pair_batch);
+    let mut sizer = BatchSizer::new(a.pair_batch)?;
     let mut rest = &todo[..];
     'groups: while !rest.is_empty() {
         let (group, tail) = rest.split_at(sizer.next().min(rest.len()));

@@ -267,7 +267,7 @@ fn score_model<B: Backend>(
     let order = crate::pipeline::cache::cache_order_by_name(
         cands.iter().map(|(a, b)| (a.as_str(), b.as_str())),
     );
-    let mut sizer = BatchSizer::new(a.pair_batch);
+    let mut sizer = BatchSizer::new(a.pair_batch)?;
     let mut rest = &order[..];
     while !rest.is_empty() {
         let (group, tail) = rest.split_at(sizer.next().min(rest.len()));

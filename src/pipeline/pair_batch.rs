@@ -46,12 +46,13 @@ impl PairBatch {
         }
         match s.parse::<usize>() {
             Ok(n) if (1..=MAX_PAIR_BATCH).contains(&n) => Ok(PairBatch::Fixed(n)),
-            _ => Err(format!(
-                "`{s}` is not a pair batch size: auto, or a number of pairs from 1 to \
-                 {MAX_PAIR_BATCH}"
-            )),
+            _ => Err(not_a_size(s)),
         }
     }
+}
+
+fn not_a_size(s: &str) -> String {
+    format!("`{s}` is not a pair batch size: auto, or a number of pairs from 1 to {MAX_PAIR_BATCH}")
 }
 
 /// Picks each group's size ([`PairBatch`]); fed the pair-step time of each group.
@@ -75,17 +76,19 @@ enum State {
 }
 
 impl BatchSizer {
-    /// The sizer for `choice`.
-    pub fn new(choice: PairBatch) -> Self {
+    /// The sizer for `choice`; a fixed size outside `1..=MAX_PAIR_BATCH` (one made in code,
+    /// not by [`PairBatch::parse`]) is an error.
+    pub fn new(choice: PairBatch) -> Result<Self> {
         let state = match choice {
-            PairBatch::Fixed(n) => State::Fixed(n.clamp(1, MAX_PAIR_BATCH)),
+            PairBatch::Fixed(n) if (1..=MAX_PAIR_BATCH).contains(&n) => State::Fixed(n),
+            PairBatch::Fixed(n) => return Err(Error::Config(not_a_size(&n.to_string()))),
             PairBatch::Auto => State::Warmup,
         };
-        BatchSizer {
+        Ok(BatchSizer {
             state,
             trials: Vec::new(),
             failed: None,
-        }
+        })
     }
 
     /// A batch of `n > 1` pairs failed as a whole (e.g. out of device memory): no larger batch
@@ -241,14 +244,21 @@ mod tests {
             let e = PairBatch::parse(bad).unwrap_err();
             assert!(e.contains("auto, or a number of pairs from 1 to 16"), "{e}");
         }
-        // Sizes made in code are kept in range too (0 would never advance).
-        assert_eq!(BatchSizer::new(PairBatch::Fixed(0)).next(), 1);
-        assert_eq!(BatchSizer::new(PairBatch::Fixed(99)).next(), 16);
+        // Sizes made in code are checked too (0 would never advance).
+        for n in [0, 17] {
+            let e = BatchSizer::new(PairBatch::Fixed(n))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!("`{n}` is not a pair batch size")),
+                "{e}"
+            );
+        }
     }
 
     #[test]
     fn fixed_stays_fixed() {
-        let mut s = BatchSizer::new(PairBatch::Fixed(3));
+        let mut s = BatchSizer::new(PairBatch::Fixed(3)).unwrap();
         s.record(3, ms(1.0));
         assert_eq!(s.next(), 3);
         assert_eq!(s.describe(), "pair batch 3");
@@ -258,7 +268,7 @@ mod tests {
     fn auto_keeps_the_fastest_per_pair() {
         // Warm-up, then 1: 10 ms, 2: 12 ms (6 per pair), 4: 23.2 ms (5.8 per pair: the fastest, but
         // not 5 % faster than 6, so 8 is not tried) → 4.
-        let mut s = BatchSizer::new(PairBatch::Auto);
+        let mut s = BatchSizer::new(PairBatch::Auto).unwrap();
         assert_eq!(s.next(), 1);
         s.record(1, ms(500.0));
         assert_eq!(s.next(), 1);
@@ -272,13 +282,13 @@ mod tests {
             .describe()
             .starts_with("pair batch 4 (measured per pair: 1: 10.0 ms"));
         // Batching slower at once: back to 1.
-        let mut s = BatchSizer::new(PairBatch::Auto);
+        let mut s = BatchSizer::new(PairBatch::Auto).unwrap();
         s.record(1, ms(100.0));
         s.record(1, ms(10.0));
         s.record(2, ms(30.0));
         assert_eq!(s.next(), 1);
         // Every size better: the last trial.
-        let mut s = BatchSizer::new(PairBatch::Auto);
+        let mut s = BatchSizer::new(PairBatch::Auto).unwrap();
         s.record(1, ms(100.0));
         for (n, t) in [(1, 10.0), (2, 10.0), (4, 10.0), (8, 10.0)] {
             assert_eq!(s.next(), n);
@@ -286,7 +296,7 @@ mod tests {
         }
         assert_eq!(s.next(), 8);
         // A failed batch: the fastest smaller trial from then on.
-        let mut s = BatchSizer::new(PairBatch::Auto);
+        let mut s = BatchSizer::new(PairBatch::Auto).unwrap();
         s.record(1, ms(100.0));
         s.record(1, ms(10.0));
         s.record(2, ms(12.0));
@@ -299,11 +309,11 @@ mod tests {
             "{}",
             s.describe()
         );
-        let mut s = BatchSizer::new(PairBatch::Fixed(8));
+        let mut s = BatchSizer::new(PairBatch::Fixed(8)).unwrap();
         s.batch_failed(8, &Error::Other("x".into()));
         assert_eq!(s.next(), 1);
         // A short group (the run's last pairs, a pair that failed before its step) is no trial.
-        let mut s = BatchSizer::new(PairBatch::Auto);
+        let mut s = BatchSizer::new(PairBatch::Auto).unwrap();
         s.record(1, ms(100.0));
         s.record(1, ms(10.0));
         s.record(1, ms(1.0));
