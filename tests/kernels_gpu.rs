@@ -375,7 +375,7 @@ fn every_gemm_variant_matches_cpu() {
         .expect_err("unknown SAMATCHER_GEMM value")
         .to_string();
     assert!(
-        e.contains("tilde") && e.contains("tiled, subgroup, simt, coop"),
+        e.contains("tilde") && e.contains("tiled, subgroup, simt, direct, coop"),
         "{e}"
     );
     let coop = g0.info.coop_unsupported();

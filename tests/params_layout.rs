@@ -200,7 +200,7 @@ fn binding_dtypes_match_the_wgsl() {
             }
         }
     }
-    // The four GEMM variants and the six conv entry points read f16 weights; the conv weight
+    // The five GEMM variants and the six conv entry points read f16 weights; the conv weight
     // pack reads and writes them.
-    assert_eq!(f16_kernels, 12);
+    assert_eq!(f16_kernels, 13);
 }

@@ -92,6 +92,7 @@ fn f16_weight_specialisations_validate() {
     let mut builds: Vec<(String, Shader, Vec<(&str, Def)>, C)> = vec![
         ("gemm".into(), Shader::Gemm, vec![wt], base),
         ("gemm_sg".into(), Shader::GemmSg, vec![wt], base),
+        ("gemm_direct".into(), Shader::GemmDirect, vec![wt], base),
         ("conv_gemm".into(), Shader::Conv, vec![wt], base),
         ("conv_gemm_sg".into(), Shader::ConvSg, vec![wt], base),
     ];
@@ -144,6 +145,7 @@ fn f16_weight_specialisations_validate() {
         Shader::Gemm,
         Shader::GemmSg,
         Shader::GemmSimt,
+        Shader::GemmDirect,
         Shader::Conv,
         Shader::ConvSg,
     ] {
@@ -269,6 +271,7 @@ fn layer_norm_prologue_builds_validate() {
         };
         builds.push(("gemm".into(), Shader::Gemm, with(vec![]), base));
         builds.push(("gemm_sg".into(), Shader::GemmSg, with(vec![]), base));
+        builds.push(("gemm_direct".into(), Shader::GemmDirect, with(vec![]), base));
         for tn in [128u32, 64] {
             builds.push((
                 format!("gemm_simt TN={tn}"),
@@ -461,9 +464,9 @@ fn flags_and_activation_codes_match_the_wgsl() {
             checked.1 += 1;
         }
     }
-    // The four GEMMs and the two convolutions take the flags; the GEMMs, the elementwise
+    // The five GEMMs and the two convolutions take the flags; the GEMMs, the elementwise
     // and the norm shaders the activations.
-    assert_eq!(checked, (6, 6));
+    assert_eq!(checked, (7, 7));
 }
 
 /// An include named again (by the shader or by another include) is pulled in once.

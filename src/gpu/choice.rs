@@ -123,16 +123,20 @@ pub enum GemmChoice {
     /// The GPU-class SIMT kernel (128×128 / 128×64 block tiles, 8×8 / 8×4 outputs per
     /// invocation, vec4 loads, double-buffered workgroup memory) where the shape allows it.
     Simt,
+    /// The CPU-adapter kernel without workgroup memory or barriers (4×4 outputs per
+    /// invocation from its own vec4 loads) where the shape allows it.
+    Direct,
     /// The cooperative-matrix kernel (f16 operands, f32 accumulation): needs
     /// `EXPERIMENTAL_COOPERATIVE_MATRIX`, `SHADER_F16` and an f16→f32 configuration.
     Coop,
 }
 
 impl GemmChoice {
-    pub const ALL: [(&'static str, GemmChoice); 4] = [
+    pub const ALL: [(&'static str, GemmChoice); 5] = [
         ("tiled", GemmChoice::Tiled),
         ("subgroup", GemmChoice::Subgroup),
         ("simt", GemmChoice::Simt),
+        ("direct", GemmChoice::Direct),
         ("coop", GemmChoice::Coop),
     ];
 

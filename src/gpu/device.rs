@@ -31,6 +31,65 @@ pub struct AdapterChoice {
     /// How kernels receive their parameters (`SAMATCHER_PARAMS`; `None`: immediates where the
     /// adapter has them, else a uniform buffer).
     pub params: Option<ParamsVia>,
+    /// What the browser says of its WebGPU adapter (`GPUAdapterInfo`), which wgpu's WebGPU
+    /// backend does not pass on: it reports every adapter that is not a fallback one as
+    /// `Other`, with the description as its only name. Given, it names the adapter and, where
+    /// the backend reports `Other`, sets its kind ([`BrowserAdapterInfo::kind`]), so a software
+    /// adapter (SwiftShader) gets the kernel choices it gets natively.
+    pub browser_info: Option<BrowserAdapterInfo>,
+}
+
+/// A browser's `GPUAdapterInfo` (the strings as the browser gives them, possibly empty).
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct BrowserAdapterInfo {
+    pub vendor: String,
+    pub architecture: String,
+    pub device: String,
+    pub description: String,
+    /// `isFallbackAdapter`.
+    pub fallback: bool,
+}
+
+impl BrowserAdapterInfo {
+    /// `Cpu` for a software adapter (a fallback adapter, or SwiftShader, llvmpipe / lavapipe,
+    /// softpipe or WARP by any of the strings), else `Other`: the kernels' CPU-adapter choices
+    /// (`kernels::gemm::variant`, the attention variant, the copy kernel) measured 2.2× faster
+    /// on SwiftShader than the GPU ones.
+    pub fn kind(&self) -> DeviceKind {
+        const SOFTWARE: [&str; 6] = [
+            "swiftshader",
+            "llvmpipe",
+            "lavapipe",
+            "softpipe",
+            "warp",
+            "basic render",
+        ];
+        let said = [
+            &self.vendor,
+            &self.architecture,
+            &self.device,
+            &self.description,
+        ]
+        .map(|s| s.to_ascii_lowercase());
+        if self.fallback || said.iter().any(|s| SOFTWARE.iter().any(|w| s.contains(w))) {
+            DeviceKind::Cpu
+        } else {
+            DeviceKind::Other
+        }
+    }
+
+    /// The adapter's name: the description, else vendor, architecture and device.
+    pub fn name(&self) -> String {
+        if !self.description.trim().is_empty() {
+            return self.description.trim().to_string();
+        }
+        [&self.vendor, &self.architecture, &self.device]
+            .iter()
+            .map(|s| s.trim())
+            .filter(|s| !s.is_empty())
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
 }
 
 /// Which adapter of the enumeration: its index, or a case-insensitive substring of its name.
@@ -129,6 +188,7 @@ impl AdapterChoice {
             params: env_value("SAMATCHER_PARAMS")
                 .map(|s| ParamsVia::parse(&s))
                 .transpose()?,
+            browser_info: None,
         })
     }
 
@@ -673,8 +733,17 @@ pub(crate) async fn open_async(choice: &AdapterChoice) -> Result<Opened> {
     if let Some(o) = choice.max_binding_override {
         max_binding = max_binding.min(o);
     }
+    let mut described = summary(idx, adapter);
+    if let Some(b) = &choice.browser_info {
+        if described.name.trim().is_empty() {
+            described.name = b.name();
+        }
+        if described.device_type == DeviceKind::Other {
+            described.device_type = b.kind();
+        }
+    }
     let info = DeviceInfo {
-        adapter: summary(idx, adapter),
+        adapter: described,
         shader_f16: feats.contains(wgpu::Features::SHADER_F16),
         subgroups: feats.contains(wgpu::Features::SUBGROUP),
         subgroup_min_size: adapter.get_info().subgroup_min_size,
@@ -756,6 +825,39 @@ mod tests {
         )
     }
 
+    /// The browser's adapter strings: software adapters are CPU adapters (the kernel choices
+    /// of SwiftShader natively), GPUs stay `Other`; the name falls back to the other strings.
+    #[test]
+    fn browser_adapters_are_classified_from_their_info() {
+        let info = |vendor: &str, arch: &str, desc: &str, fallback| BrowserAdapterInfo {
+            vendor: vendor.into(),
+            architecture: arch.into(),
+            device: String::new(),
+            description: desc.into(),
+            fallback,
+        };
+        let swiftshader = info("google", "swiftshader", "", false);
+        assert_eq!(swiftshader.kind(), DeviceKind::Cpu);
+        assert_eq!(swiftshader.name(), "google swiftshader");
+        assert_eq!(info("", "", "", true).kind(), DeviceKind::Cpu);
+        assert_eq!(
+            info("microsoft", "", "Microsoft Basic Render Driver", false).kind(),
+            DeviceKind::Cpu
+        );
+        assert_eq!(info("mesa", "LLVMpipe", "", false).kind(), DeviceKind::Cpu);
+        let gpu = info("nvidia", "ampere", "NVIDIA GeForce RTX 3080", false);
+        assert_eq!(gpu.kind(), DeviceKind::Other);
+        assert_eq!(gpu.name(), "NVIDIA GeForce RTX 3080");
+        for (v, a) in [
+            ("apple", "metal-3"),
+            ("intel", "gen-12lp"),
+            ("amd", "rdna-3"),
+            ("arm", "valhall"),
+        ] {
+            assert_eq!(info(v, a, "", false).kind(), DeviceKind::Other, "{v} {a}");
+        }
+    }
+
     /// `auto`: a real GPU adapter, else the CPU backend; a CPU adapter only when named.
     #[test]
     fn auto_takes_a_real_gpu_else_the_cpu_backend() {
@@ -805,11 +907,12 @@ mod tests {
         assert_eq!(GemmChoice::parse("Subgroup").unwrap(), GemmChoice::Subgroup);
         let e = GemmChoice::parse("tilde").unwrap_err().to_string();
         assert!(
-            e.contains("tilde") && e.contains("tiled, subgroup, simt, coop"),
+            e.contains("tilde") && e.contains("tiled, subgroup, simt, direct, coop"),
             "{e}"
         );
         assert_eq!(GemmChoice::parse("COOP").unwrap(), GemmChoice::Coop);
         assert_eq!(GemmChoice::parse("simt").unwrap(), GemmChoice::Simt);
+        assert_eq!(GemmChoice::parse("Direct").unwrap(), GemmChoice::Direct);
         for (n, v) in GemmChoice::ALL {
             assert_eq!(v.name(), n);
         }

@@ -60,6 +60,7 @@ shaders! {
     GemmSg => "gemm_sg",
     GemmCoop => "gemm_coop",
     GemmSimt => "gemm_simt",
+    GemmDirect => "gemm_direct",
     Conv => "conv_gemm",
     ConvSg => "conv_gemm_sg",
     ConvPack => "conv_pack",

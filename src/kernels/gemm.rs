@@ -79,11 +79,15 @@ const GEMM: Kernel = Kernel::new(Shader::Gemm, "gemm", BINDINGS, Params::LAYOUT)
 const GEMM_SG8: Kernel = Kernel::new(Shader::GemmSg, "gemm_sg8", BINDINGS, Params::LAYOUT);
 const GEMM_SIMT: Kernel = Kernel::new(Shader::GemmSimt, "gemm_simt", BINDINGS, Params::LAYOUT);
 const GEMM_COOP: Kernel = Kernel::new(Shader::GemmCoop, "gemm_coop", BINDINGS, Params::LAYOUT);
-pub(crate) const KERNELS: [Kernel; 4] = [GEMM, GEMM_SG8, GEMM_SIMT, GEMM_COOP];
+const GEMM_DIRECT: Kernel =
+    Kernel::new(Shader::GemmDirect, "gemm_direct", BINDINGS, Params::LAYOUT);
+pub(crate) const KERNELS: [Kernel; 5] = [GEMM, GEMM_SG8, GEMM_SIMT, GEMM_COOP, GEMM_DIRECT];
 
 const TILE: usize = 64;
 const SG_TILE: usize = 32;
 const SIMT_TM: usize = 128;
+/// The direct kernel's block (rows and columns per workgroup).
+const DIRECT_TILE: usize = 32;
 
 /// Which GEMM kernel serves a problem on this adapter.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -94,6 +98,9 @@ pub enum Variant {
     Subgroup8,
     /// 128×`tn` block tile (`tn` 128 or 64), 8×(`tn`/16) outputs per invocation (GPUs, f32).
     Simt { tn: u32 },
+    /// 32×32 block per 64 invocations, 4×4 outputs each from their own loads: no workgroup
+    /// memory, no barrier (CPU adapters without 8-lane subgroups).
+    Direct,
     /// Cooperative matrices `cm`×`cm` (8 or 16), f16 operands, f32 accumulation, subgroups of
     /// `sg` lanes.
     Coop { cm: u32, sg: u32 },
@@ -107,6 +114,7 @@ impl Variant {
             Variant::Tiled => GemmChoice::Tiled,
             Variant::Subgroup8 => GemmChoice::Subgroup,
             Variant::Simt { .. } => GemmChoice::Simt,
+            Variant::Direct => GemmChoice::Direct,
             Variant::Coop { .. } => GemmChoice::Coop,
         }
     }
@@ -124,12 +132,13 @@ pub fn simt_tn(m: usize, n: usize) -> u32 {
 
 /// The variant for an `m`×`n`×`k` problem (`trans_b`: B is (N, K)) on `gpu`.
 ///
-/// Automatic choice: the subgroup kernel on CPU adapters with exactly 8-lane subgroups (K % 4
-/// == 0, and N % 4 == 0 when B is (K, N)); the SIMT kernel on every other adapter where its vec4 loads apply (K % 4 ==
-/// 0, and N % 4 == 0 when B is (K, N)); the tiled kernel otherwise. The coop kernel rounds its
-/// operands to f16, so it runs only when forced (f32 precision keeps exact parity).
-/// `SAMATCHER_GEMM=tiled|subgroup|simt|coop` ([`Gpu::gemm_choice`]) forces one: `coop` runs
-/// every shape (the device refuses to open without it), `subgroup` and `simt` fall back to the
+/// Automatic choice: on CPU adapters the subgroup kernel where subgroups have exactly 8 lanes,
+/// else the direct kernel (no workgroup memory: SwiftShader natively and in a browser); the
+/// SIMT kernel on every other adapter. Each needs its vec4 loads to apply (K % 4 == 0, and
+/// N % 4 == 0 when B is (K, N)); the tiled kernel takes the other shapes. The coop kernel
+/// rounds its operands to f16, so it runs only when forced (f32 precision keeps exact parity).
+/// `SAMATCHER_GEMM=tiled|subgroup|simt|direct|coop` ([`Gpu::gemm_choice`]) forces one: `coop`
+/// runs every shape (the device refuses to open without it), the others fall back to the
 /// tiled kernel for shapes they cannot serve.
 pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Variant {
     use crate::gpu::device::{DeviceKind, GemmChoice};
@@ -146,6 +155,7 @@ pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Varian
         Some(GemmChoice::Tiled) => return Variant::Tiled,
         Some(GemmChoice::Subgroup) if sg_possible => return Variant::Subgroup8,
         Some(GemmChoice::Simt) if simt_possible => return simt,
+        Some(GemmChoice::Direct) if simt_possible => return Variant::Direct,
         Some(GemmChoice::Coop) => {
             if let (Some(cm), None) = (info.coop_f16_size(), info.coop_unsupported()) {
                 return Variant::Coop {
@@ -159,6 +169,8 @@ pub fn variant(gpu: &Gpu, m: usize, n: usize, k: usize, trans_b: bool) -> Varian
     if info.adapter.device_type == DeviceKind::Cpu {
         if sg_possible {
             Variant::Subgroup8
+        } else if simt_possible {
+            Variant::Direct
         } else {
             Variant::Tiled
         }
@@ -249,6 +261,13 @@ fn kernel_for(
                 grid3(gpu, [x, m.div_ceil(SG_TILE), batch])?,
             ))
         }
+        Variant::Direct => Ok((
+            key_with(&GEMM_DIRECT, with(vec![])),
+            grid3(
+                gpu,
+                [n.div_ceil(DIRECT_TILE), m.div_ceil(DIRECT_TILE), batch],
+            )?,
+        )),
         Variant::Simt { tn } => Ok((
             key_with(&GEMM_SIMT, with(vec![("TN", tn.into())])),
             grid3(gpu, [n.div_ceil(tn as usize), m.div_ceil(SIMT_TM), batch])?,
@@ -294,6 +313,7 @@ fn ln_fused(v: Variant, n: usize, k: usize) -> bool {
         Variant::Subgroup8 => return sg_ln_iters(k, 1) <= SG_LOOP_BUDGET,
         Variant::Tiled => TILE,
         Variant::Simt { tn } => tn as usize,
+        Variant::Direct => DIRECT_TILE,
         Variant::Coop { cm, .. } => 4 * cm as usize,
     };
     n.div_ceil(block) <= 2

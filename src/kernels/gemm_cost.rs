@@ -1,6 +1,6 @@
 //! The FLOP and byte count of the `shaders/gemm*.wgsl` dispatches, from their `Params` block
 //! (`gemm::Params`: m, n, k, flags, batch strides; the batch is the grid's z). Kept beside
-//! `gemm.rs`, one cost model shared by the four GEMM variants.
+//! `gemm.rs`, one cost model shared by the five GEMM variants.
 
 use super::gemm::{GemmFlags, Params};
 use crate::gpu::roofline::{read_params, Work};

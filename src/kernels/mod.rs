@@ -222,9 +222,11 @@ pub(crate) fn key_with(k: &Kernel, defines: Vec<(&'static str, crate::gpu::Def)>
 /// and are charged the bytes they bind (or count).
 fn cost_fn(s: Shader) -> Option<crate::gpu::roofline::CostFn> {
     match s {
-        Shader::Gemm | Shader::GemmSg | Shader::GemmSimt | Shader::GemmCoop => {
-            Some(gemm_cost::cost)
-        }
+        Shader::Gemm
+        | Shader::GemmSg
+        | Shader::GemmSimt
+        | Shader::GemmDirect
+        | Shader::GemmCoop => Some(gemm_cost::cost),
         Shader::Conv | Shader::ConvSg => Some(conv::cost),
         Shader::Attention | Shader::AttentionSg | Shader::AttentionSimt | Shader::AttentionCoop => {
             Some(attention::cost)
@@ -595,6 +597,7 @@ mod tests {
                 Shader::Gemm
                     | Shader::GemmSg
                     | Shader::GemmSimt
+                    | Shader::GemmDirect
                     | Shader::GemmCoop
                     | Shader::Conv
                     | Shader::ConvSg

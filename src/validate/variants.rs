@@ -182,8 +182,8 @@ pub fn dense_weight_cases(all: &[Case]) -> Vec<Case> {
         .collect()
 }
 
-/// Whether variant `g` can serve `c`'s shape at all (on an adapter that has it): the subgroup
-/// and SIMT kernels need K % 4 == 0 and, for B (K, N), N % 4 == 0; tiled and coop take any
+/// Whether variant `g` can serve `c`'s shape at all (on an adapter that has it): the subgroup,
+/// SIMT and direct kernels need K % 4 == 0 and, for B (K, N), N % 4 == 0; tiled and coop take any
 /// shape.
 fn variant_fits(c: &Case, g: GemmChoice) -> bool {
     let Some((_, n, k, tb)) = gemm_dims(&c.op, &c.inputs) else {
@@ -192,7 +192,7 @@ fn variant_fits(c: &Case, g: GemmChoice) -> bool {
     match g {
         GemmChoice::Tiled | GemmChoice::Coop => true,
         GemmChoice::Subgroup => k % 4 == 0 && (tb || n % 4 == 0),
-        GemmChoice::Simt => k % 4 == 0 && (tb || n % 4 == 0),
+        GemmChoice::Simt | GemmChoice::Direct => k % 4 == 0 && (tb || n % 4 == 0),
     }
 }
 

@@ -37,6 +37,40 @@ fn js(e: impl std::fmt::Display) -> JsError {
     JsError::new(&e.to_string())
 }
 
+/// What `navigator.gpu.requestAdapter()` says of the adapter (`GPUAdapterInfo`), which wgpu
+/// does not pass on: the engine names the adapter with it and treats a software adapter
+/// (SwiftShader) as the CPU adapter it is, with native's kernel choices. `None` where WebGPU is
+/// missing or gives no adapter (opening the device then says so).
+async fn adapter_info() -> Option<samatcher::gpu::device::BrowserAdapterInfo> {
+    use js_sys::Reflect;
+    let get = |o: &JsValue, k: &str| Reflect::get(o, &JsValue::from_str(k)).ok();
+    let nav = get(&js_sys::global(), "navigator")?;
+    let gpu = get(&nav, "gpu").filter(|g| g.is_object())?;
+    let request: js_sys::Function = get(&gpu, "requestAdapter")?.dyn_into().ok()?;
+    let promise: js_sys::Promise = request.call0(&gpu).ok()?.dyn_into().ok()?;
+    let adapter = wasm_bindgen_futures::JsFuture::from(promise)
+        .await
+        .ok()
+        .filter(|a| a.is_object())?;
+    let info = get(&adapter, "info").filter(|i| i.is_object())?;
+    let text = |k| {
+        get(&info, k)
+            .and_then(|v| v.as_string())
+            .unwrap_or_default()
+    };
+    // `isFallbackAdapter` moved from the adapter to its info; either says it.
+    let fallback = [&info, &adapter]
+        .iter()
+        .any(|o| get(o, "isFallbackAdapter").and_then(|v| v.as_bool()) == Some(true));
+    Some(samatcher::gpu::device::BrowserAdapterInfo {
+        vendor: text("vendor"),
+        architecture: text("architecture"),
+        device: text("device"),
+        description: text("description"),
+        fallback,
+    })
+}
+
 /// The bundled example pair (`samatcher demo`'s): slambook frames 1 and 3.
 const DEMO0: &[u8] = include_bytes!("../../examples/images/slambook_1.png");
 const DEMO1: &[u8] = include_bytes!("../../examples/images/slambook_3.png");
@@ -69,6 +103,7 @@ pub async fn open(params: Option<String>) -> Result<Samatcher, JsError> {
     let choice = AdapterChoice {
         backend: Some(samatcher::gpu::device::parse_backends("webgpu").map_err(js)?),
         params,
+        browser_info: adapter_info().await,
         ..Default::default()
     };
     let gpu = Gpu::new_async(&choice).await.map_err(js)?;
