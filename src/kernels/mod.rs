@@ -277,34 +277,36 @@ pub(crate) fn grid(gpu: &Gpu, n: usize) -> Result<[u32; 3]> {
     Ok([x as u32, y as u32, 1])
 }
 
-/// Splits `outer` items, each spanning `per_item[i]` elements in binding `i`, into chunks whose
-/// every binding fits the storage-binding limit and starts at an aligned offset.
+/// Splits `outer` items, each spanning `per_item[i]` f32 elements in binding `i`, into chunks
+/// whose every binding fits the storage-binding limit and starts at an aligned offset. (What
+/// is bound in chunks is always an f32 activation; weights, f16 ones included, are bound whole.)
 pub(crate) fn chunks(
     gpu: &Gpu,
     outer: usize,
     per_item: &[usize],
     op: &'static str,
 ) -> Result<Vec<(usize, usize)>> {
+    let elem = crate::gpu::DType::F32.size();
     let limit = gpu.max_binding() as usize;
     let align = gpu.align() as usize;
     let max_item = per_item.iter().copied().max().unwrap_or(1).max(1);
-    if max_item * 4 * outer.max(1) <= limit {
+    if max_item * elem * outer.max(1) <= limit {
         return Ok(vec![(0, outer)]);
     }
-    if max_item * 4 > limit {
+    if max_item * elem > limit {
         return Err(Error::Device(format!(
             "{op}: one item of {} bytes exceeds the adapter's storage-binding limit of {limit} bytes",
-            max_item * 4
+            max_item * elem
         )));
     }
     // Items per chunk must keep each binding's byte offset a multiple of `align`.
     let mut step = 1usize;
     for &e in per_item {
-        let bytes = (e * 4).max(1);
+        let bytes = (e * elem).max(1);
         let need = align / gcd(align, bytes);
         step = lcm(step, need);
     }
-    let per = (limit / (max_item * 4)) / step * step;
+    let per = (limit / (max_item * elem)) / step * step;
     if per == 0 {
         return Err(Error::Device(format!(
             "{op}: cannot split under the storage-binding limit of {limit} bytes"
