@@ -510,6 +510,41 @@ fn gpu_pair_batches_equal_one_by_one() {
 /// document whose stage times add up, whose outputs agree both ways and across pair batches.
 #[test]
 fn collection_bench_runs_on_both_backends() {
+    // Bad sizes are errors naming the flag (a sample larger than the pairs is not clamped).
+    for (flag, val, want) in [
+        ("--pairs-per-image", "0", "at least one partner"),
+        (
+            "--per-pair-sample",
+            "0",
+            "from 1 to the collection's 6 pairs",
+        ),
+        (
+            "--per-pair-sample",
+            "7",
+            "from 1 to the collection's 6 pairs",
+        ),
+    ] {
+        let base = [
+            "bench",
+            "--model",
+            "random",
+            "--cpu-only",
+            "--collection",
+            "4",
+        ];
+        let mut args = base.to_vec();
+        if flag == "--per-pair-sample" {
+            args.extend(["--pairs-per-image", "2"]);
+        }
+        args.extend([flag, val]);
+        let o = exec(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(&format!("{flag} {val}")) && err.contains(want),
+            "{flag} {val}: {err}"
+        );
+        assert!(!err.contains("panicked"), "{flag} {val}: {err}");
+    }
     let mut backends = vec![vec!["--cpu-only"]];
     if support::gpu_or_skip().is_some() {
         backends.push(vec!["--gpu"]);

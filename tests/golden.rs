@@ -72,8 +72,9 @@ fn golden_tiny_cosine_views_batched() {
 /// 1.30e-2 / 1.81e-2, boxes 1.5e-3 / 3.7e-3 and 8.3e-4 / 3.0e-3.
 ///
 /// The bounds are 1.25× PyTorch's error: on the masks per file, and on the boxes as the sum of
-/// both views' errors (each view also within 2× PyTorch's, a guard against one view going wrong). One view's box is 4 numbers from one random model: any change of the
-/// f32 summation order (a kernel's blocking) flips some bf16 roundings of activations
+/// both views' errors (each view also within 2× PyTorch's, a guard against one view going
+/// wrong). One view's box is 4 numbers from one random model: any change of the f32 summation
+/// order (a kernel's blocking) flips some bf16 roundings of activations
 /// downstream and redraws that sample (cosine boxes1 has read 1.2e-3 and 1.4e-3 against
 /// PyTorch's 1.1e-3 with the same bf16 operands), so a per-view bound tests the draw, not the
 /// arithmetic. The full config is compared in `scripts/bench_pytorch.sh`. Also: the bf16

@@ -544,8 +544,13 @@ fn both_conv_variants_match_cpu() {
         return;
     }
     let s = seed();
-    // `simt` too: a 1×1 convolution runs on the forced GEMM variant.
-    for v in [GemmChoice::Tiled, GemmChoice::Subgroup, GemmChoice::Simt] {
+    // `simt` and `direct` too: a 1×1 convolution runs on the forced GEMM variant.
+    for v in [
+        GemmChoice::Tiled,
+        GemmChoice::Subgroup,
+        GemmChoice::Simt,
+        GemmChoice::Direct,
+    ] {
         let mut choice = AdapterChoice::from_env().unwrap();
         choice.gemm = Some(v);
         let g = Gpu::new(&choice).expect("adapter opened above");

@@ -73,9 +73,10 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 4, requires = "collection")]
     pub pairs_per_image: usize,
     /// With `--collection`: how many pairs run the per-pair path (its mean time per pair is
-    /// extrapolated to the collection).
-    #[arg(long, default_value_t = 3, requires = "collection")]
-    pub per_pair_sample: usize,
+    /// extrapolated to the collection), from 1 to the number of pairs [default: 3, or every
+    /// pair of a smaller collection]
+    #[arg(long, requires = "collection")]
+    pub per_pair_sample: Option<usize>,
     /// With `--model random`: also write the seeded random weights to this safetensors file
     /// (official names; e.g. for `scripts/bench_pytorch.py`, so both sides run the same weights).
     #[arg(long)]

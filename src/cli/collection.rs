@@ -202,19 +202,25 @@ fn logit_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `bench --collection N`: see the module docs. `sample` pairs run the per-pair path (its time
-/// per pair extrapolated to the collection); every pair runs the embedding path.
+/// per pair extrapolated to the collection; `None`: 3, or every pair where there are fewer);
+/// every pair runs the embedding path.
 pub fn bench_collection<B: Backend>(
     e: &Engine<B>,
     model: &Model<B>,
     n: usize,
     k: usize,
-    sample: usize,
+    sample: Option<usize>,
     json: bool,
 ) -> Result<serde_json::Value> {
     if n < 2 {
         return Err(Error::Input(format!(
             "--collection {n}: a collection needs at least 2 images"
         )));
+    }
+    if k == 0 {
+        return Err(Error::Input(
+            "--pairs-per-image 0: each image needs at least one partner".into(),
+        ));
     }
     let s = model.net.config().image_size;
     let imgs: Vec<image::RgbImage> = (0..n)
@@ -231,6 +237,15 @@ pub fn bench_collection<B: Backend>(
         .collect();
     let pairs = ring_pairs(n, k);
     let p = pairs.len();
+    let sample = match sample {
+        None => p.min(3),
+        Some(s) if (1..=p).contains(&s) => s,
+        Some(s) => {
+            return Err(Error::Input(format!(
+                "--per-pair-sample {s}: from 1 to the collection's {p} pairs"
+            )))
+        }
+    };
     let o = CovisOpts::default();
     // Warm-up (first dispatch of every pipeline, page faults of the weights).
     let _ = e.run(model, &imgs[0], &imgs[1], &o)?;
@@ -239,7 +254,6 @@ pub fn bench_collection<B: Backend>(
     // `sample` pairs spread over the same period: a machine whose speed drifts during the run
     // then moves both sides alike (stage times are the sums of their own timed segments; the
     // path's wall time is the loop's but for the per-pair runs).
-    let sample = sample.clamp(1, p);
     let order = crate::pipeline::cache::cache_order(&pairs);
     let every = p.div_ceil(sample);
     let mut embs: Vec<Option<crate::pipeline::Embedding<B>>> = (0..n).map(|_| None).collect();
@@ -262,7 +276,9 @@ pub fn bench_collection<B: Backend>(
             }
         }
         let (Some(a), Some(b)) = (&embs[i], &embs[j]) else {
-            unreachable!("both embedded above");
+            return Err(Error::Other(
+                "internal: a pair's image was not embedded".into(),
+            ));
         };
         let t = Instant::now();
         cached[q] = Some(e.pair(model, a, b, &o)?);
@@ -272,14 +288,17 @@ pub fn bench_collection<B: Backend>(
     let t_pair = t_per_pair / sample as f64;
     // The embedding path's wall time: the whole loop but the per-pair samples.
     let wall_cached = t_loop.elapsed().as_secs_f64() - t_per_pair;
+    // Every image is in a pair (k ≥ 1), and every pair ran.
+    let missing =
+        || Error::Other("internal: an image or pair of the collection did not run".into());
     let embs: Vec<_> = embs
         .into_iter()
-        .map(|e| e.expect("every image embedded"))
-        .collect();
+        .collect::<Option<_>>()
+        .ok_or_else(missing)?;
     let cached: Vec<_> = cached
         .into_iter()
-        .map(|c| c.expect("every pair run"))
-        .collect();
+        .collect::<Option<_>>()
+        .ok_or_else(missing)?;
     // The same outputs both ways.
     let mut max_diff = 0f32;
     for (c, r) in per_pair.iter().map(|(q, r)| (&cached[*q], r)) {
