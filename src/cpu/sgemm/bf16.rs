@@ -9,8 +9,8 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::{
-    prefetch_row, steps, store_tile, transpose16, with_buf, ABlock, Elem, Epilogue, Mat, PackedB,
-    Panels, Ptrs, Tile, MR, NR,
+    detach, prefetch_row, steps, store_tile, transpose16, with_buf, ABlock, Elem, Epilogue, Mat,
+    PackedB, Panels, Ptrs, Tile, MR, NR,
 };
 use crate::error::{Error, Result};
 
@@ -206,5 +206,5 @@ unsafe fn kernel_bf16(p: Panels<Bf16x2>, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>
         };
     }
     steps!(kc, t, ptrs, step!());
-    store_tile(&acc, t, ptrs, epi)
+    store_tile(&detach!(acc), t, ptrs, epi)
 }

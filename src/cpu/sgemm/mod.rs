@@ -685,6 +685,24 @@ unsafe fn prefetch_row(t: Tile, ptrs: Ptrs, r: usize) {
     }
 }
 
+/// A copy of a micro-kernel's accumulators, row by row with constant indices, for
+/// [`store_tile`]. Passing the accumulator array itself would let its address escape (a
+/// by-reference or large by-value argument), and LLVM then keeps it in memory and stores
+/// every accumulator to the stack after each step of the `k` loop: 28 extra stores per 28
+/// multiply-adds, which halved the kernel's speed.
+macro_rules! detach {
+    ($acc:ident) => {
+        detach!($acc; 0 1 2 3 4 5 6 7 8 9 10 11 12 13)
+    };
+    ($acc:ident; $($r:literal)*) => {{
+        let mut out = [[_mm512_setzero_ps(); 2]; MR];
+        $(out[$r] = $acc[$r];)*
+        out
+    }};
+}
+pub(super) use detach;
+const _: () = assert!(MR == 14, "detach! copies MR rows by name");
+
 /// The 14×32 f32 micro-kernel plus the epilogue of `t`.
 #[inline]
 #[target_feature(enable = "avx512f")]
@@ -710,7 +728,7 @@ unsafe fn kernel(p: Panels<f32>, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
         };
     }
     steps!(kc, t, ptrs, step!());
-    store_tile(&acc, t, ptrs, epi)
+    store_tile(&detach!(acc), t, ptrs, epi)
 }
 
 /// The epilogue of tile `t` (`mr × nr` valid) from its accumulators.

@@ -51,17 +51,25 @@ pub(super) fn is_shape_err<T: std::fmt::Debug>(r: Result<T>) {
     }
 }
 
-/// A fresh seed per run (printed, so a failure can be replayed).
+/// A fresh seed per run, printed; `SAMATCHER_SEED=<seed>` replays a failure.
 pub(super) fn fresh_seed(name: &str) -> u64 {
-    let s = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(1);
+    let s = std::env::var("SAMATCHER_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(1)
+        });
     println!("{name}: seed {s}");
     s
 }
 
-/// `act(alpha·a·b + bias + init) + res` in f64 (the AVX-512 GEMM's contract).
+/// `act(alpha·a·b + bias + init) + res` in f64 (the AVX-512 GEMM's contract), and per element
+/// the magnitude its rounding error scales with: `|alpha·a·b + bias + init| + |act(·)| + |res|`.
+/// (A relative error against the result alone is unbounded where `act(·)` and `res` cancel:
+/// a 1×1 GELU plus residual once came out 1e-3 "wrong" for an absolute error of 1e-9.)
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 pub(super) fn naive_epilogue(
@@ -74,9 +82,10 @@ pub(super) fn naive_epilogue(
     init: Option<&[f32]>,
     res: Option<&[f32]>,
     ldc: usize,
-) -> Vec<f64> {
+) -> (Vec<f64>, Vec<f64>) {
     use super::sgemm::Bias;
     let mut out = vec![0f64; m * n];
+    let mut mag = vec![0f64; m * n];
     for i in 0..m {
         for j in 0..n {
             let mut s = 0f64;
@@ -92,26 +101,53 @@ pub(super) fn naive_epilogue(
             if let Some(c) = init {
                 s += c[i * ldc + j] as f64;
             }
+            let pre = s.abs();
             s = match act {
                 Act::None => s,
                 Act::Relu => s.max(0.0),
                 Act::Gelu => 0.5 * s * libm::erfc(-s * std::f64::consts::FRAC_1_SQRT_2),
                 Act::Sigmoid => 1.0 / (1.0 + (-s).exp()),
             };
+            let mut m_ij = pre + s.abs();
             if let Some(r) = res {
                 s += r[i * n + j] as f64;
+                m_ij += (r[i * n + j] as f64).abs();
             }
             out[i * n + j] = s;
+            mag[i * n + j] = m_ij;
         }
     }
-    out
+    (out, mag)
 }
 
-/// [`crate::numerics::rel_err`] (L2) over an `m × n` block of `got` with row stride `ldc`.
+/// `‖got − want‖₂ / ‖mag‖₂` over an `m × n` block of `got` with row stride `ldc` (`want`, `mag`
+/// from [`naive_epilogue`]); NaN or infinity in `got` gives infinity (never passes).
 #[cfg(target_arch = "x86_64")]
-pub(super) fn block_rel_err(got: &[f32], ldc: usize, want: &[f64], m: usize, n: usize) -> f64 {
-    let block: Vec<f32> = (0..m)
-        .flat_map(|i| got[i * ldc..i * ldc + n].iter().copied())
-        .collect();
-    rel_err(&block, want, Norm::L2)
+pub(super) fn block_rel_err(
+    got: &[f32],
+    ldc: usize,
+    (want, mag): &(Vec<f64>, Vec<f64>),
+    m: usize,
+    n: usize,
+) -> f64 {
+    let (mut num, mut den) = (0f64, 0f64);
+    for i in 0..m {
+        for j in 0..n {
+            let g = got[i * ldc + j] as f64;
+            if !g.is_finite() {
+                return f64::INFINITY;
+            }
+            num += (g - want[i * n + j]).powi(2);
+            den += mag[i * n + j].powi(2);
+        }
+    }
+    if den == 0.0 {
+        if num == 0.0 {
+            0.0
+        } else {
+            f64::INFINITY
+        }
+    } else {
+        (num / den).sqrt()
+    }
 }
