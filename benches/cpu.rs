@@ -383,12 +383,31 @@ fn main() {
             );
         }
     }
-    // Attention stays f32 under bf16 (norms, softmax and attention: `docs/NUMERICS.md`).
-    {
-        let cpu = Cpu::new();
+    // Attention in f32, then as the trunk's runs in bf16 precision (`AttnSpec::reduced`: bf16
+    // products, f32 softmax; `docs/NUMERICS.md`), against the bf16 peak.
+    let attn_runs = [
+        Some((
+            samatcher::gpu::Precision::F32,
+            false,
+            peak,
+            "attention (f32)",
+        )),
+        peak_bf16.map(|p| {
+            (
+                samatcher::gpu::Precision::Bf16,
+                true,
+                p,
+                "attention (bf16 products, trunk)",
+            )
+        }),
+    ];
+    for (precision, reduced, peak, title) in attn_runs.into_iter().flatten() {
+        let cpu = Cpu::new()
+            .with_precision(precision)
+            .expect("a CPU precision");
         println!(
             "{:<34} {:>28} {:>10} {:>10} {:>9} {:>6}",
-            "attention (f32, every precision)", "shape", "median ms", "min ms", "GFLOP/s", "% peak"
+            title, "shape", "median ms", "min ms", "GFLOP/s", "% peak"
         );
         // Attention: (groups, tokens per group, width, heads) of the trunk's windowed blocks per
         // stage and of its global blocks.
@@ -408,6 +427,7 @@ fn main() {
             let qkv = tensor(&[g, n, 3 * w], 5);
             let d = w / heads;
             let spec = AttnSpec {
+                reduced,
                 heads,
                 head_dim: d,
                 scale: AttnScale::Dot(1.0 / (d as f32).sqrt()),

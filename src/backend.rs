@@ -238,6 +238,12 @@ pub struct AttnSpec<'a, T> {
     pub rope: Option<Rope>,
     /// Additive mask `(nW, Nq, Nk)`: group `g` adds `mask[g mod nW]` to its logits (after scaling).
     pub mask: Option<&'a T>,
+    /// The two products may take the backend's reduced-precision operands: on the CPU backend
+    /// in bf16 precision, Q, K, V and the softmax numerators are rounded to bf16 and the
+    /// products sum in f32 (the scale, mask, softmax and its normalisation stay f32), as
+    /// PyTorch's bf16 autocast runs attention. Set by the trunk, whose linear layers are bf16
+    /// too; the fuser and decoder keep f32 attention. The GPU backend ignores it.
+    pub reduced: bool,
 }
 
 /// A channels-last token grid `(B, h, w, ·)` cut into `ws × ws` windows (see

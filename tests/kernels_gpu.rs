@@ -330,6 +330,7 @@ fn unsplittable_binding_is_a_clear_error() {
     // Windowed attention on a rolled grid whose one batch item exceeds the limit.
     let qkv = g.upload(&[1, 16, 16, 12], &vec![0.5; 3072]).unwrap();
     let spec = AttnSpec {
+        reduced: false,
         heads: 1,
         head_dim: 4,
         scale: AttnScale::Dot(0.5),

@@ -42,6 +42,7 @@ fn attn<B: Backend>(
         _ => AttnScale::Dot(0.5),
     };
     let spec = AttnSpec {
+        reduced: false,
         heads,
         head_dim: dh,
         scale,
@@ -72,6 +73,7 @@ fn win_attn<B: Backend>(
     q_pool: bool,
 ) -> samatcher::Result<B::Tensor> {
     let spec = AttnSpec {
+        reduced: false,
         heads: 1,
         head_dim: 4,
         scale: AttnScale::Dot(0.5),

@@ -51,10 +51,13 @@ struct HeadRows<'a> {
     rope: Option<&'a RopeTable>,
     normalize: bool,
     map: Option<TokenMap<'a>>,
+    /// Rounded to bf16 (after RoPE and normalisation): a reduced-precision attention.
+    bf16: bool,
 }
 
 impl<'a> HeadRows<'a> {
-    /// All `n` rows of group `g`, head `h`, as they are (no RoPE, normalisation or map).
+    /// All `n` rows of group `g`, head `h`, as they are (no RoPE, normalisation, map or
+    /// rounding).
     fn all(g: usize, n: usize, h: usize, d: usize) -> Self {
         HeadRows {
             g,
@@ -66,6 +69,7 @@ impl<'a> HeadRows<'a> {
             rope: None,
             normalize: false,
             map: None,
+            bf16: false,
         }
     }
 }
@@ -96,6 +100,7 @@ fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
         rope,
         normalize,
         map,
+        bf16,
     } = *hr;
     let cw = c.t.shape()[c.t.shape().len() - 1];
     let data = c.t.data();
@@ -126,6 +131,9 @@ fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
                 .sqrt()
                 .max(1e-12);
             row.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
+        }
+        if bf16 {
+            row.iter_mut().for_each(|v| *v = super::bf16::round(*v));
         }
     }
     out
@@ -182,7 +190,7 @@ impl Head<'_> {
 }
 
 fn head<'a>(c: &Cols<'a, CpuTensor>, hr: &HeadRows<'_>) -> Head<'a> {
-    if hr.rope.is_some() || hr.normalize || hr.map.is_some() {
+    if hr.rope.is_some() || hr.normalize || hr.map.is_some() || hr.bf16 {
         return Head::Owned(gather(c, hr));
     }
     let HeadRows {
@@ -325,14 +333,17 @@ struct Task<'a> {
     mask: Option<(usize, &'a [f32])>,
     qmap: Option<TokenMap<'a>>,
     kvmap: Option<TokenMap<'a>>,
+    /// Reduced precision: Q, K, V and the softmax numerators rounded to bf16 (the heads come
+    /// rounded; the numerators are rounded as the bf16 GEMM packs them, or in place).
+    bf16: bool,
 }
 
 #[cfg(target_arch = "x86_64")]
 impl Task<'_> {
-    /// Queries `q0..q1` into `out ((q1−q0) × d)`: K and V packed once for the AVX-512 GEMM,
-    /// query blocks of up to 252 rows (multiples of the 14-row micro-tile), keys in blocks of
-    /// 512 when there are more than 1024 (online softmax: running row max and sum in f32, the
-    /// output rows rescaled when the max grows), so the score block stays ≤ 256 KiB.
+    /// [`Task::run_with`] on the bf16 GEMM (`vdpbf16ps`) where the attention is reduced, the
+    /// CPU has AVX512_BF16 and `path` allows it, else on the f32 GEMM (on rounded operands
+    /// where reduced).
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         q: &Cols<'_, CpuTensor>,
@@ -341,12 +352,42 @@ impl Task<'_> {
         q0: usize,
         q1: usize,
         out: &mut [f32],
+        path: Path,
     ) -> Result<()> {
-        use super::sgemm::{sgemm, Epilogue, PackedB, MR};
+        use super::sgemm::{available_bf16, Bf16x2, PackedB};
+        if self.bf16 && available_bf16() && path == Path::Fast {
+            self.run_with::<Bf16x2>(q, k, v, q0, q1, out, PackedB::pack_rounded, false)
+        } else {
+            self.run_with::<f32>(q, k, v, q0, q1, out, PackedB::pack, self.bf16)
+        }
+    }
+
+    /// Queries `q0..q1` into `out ((q1−q0) × d)`: K and V packed once for the AVX-512 GEMM,
+    /// query blocks of up to 252 rows (multiples of the 14-row micro-tile), keys in blocks of
+    /// 512 when there are more than 1024 (online softmax: running row max and sum in f32, the
+    /// output rows rescaled when the max grows), so the score block stays ≤ 256 KiB. K and V
+    /// are packed by `pack` as GEMM operands `E`; `round_p`: round the numerators in place
+    /// before `P·V` (a bf16 GEMM rounds its A operand itself).
+    #[allow(clippy::too_many_arguments)]
+    fn run_with<E: super::sgemm::Elem>(
+        &self,
+        q: &Cols<'_, CpuTensor>,
+        k: &Cols<'_, CpuTensor>,
+        v: &Cols<'_, CpuTensor>,
+        q0: usize,
+        q1: usize,
+        out: &mut [f32],
+        pack: fn(Mat<'_, f32>, usize, usize) -> Result<super::sgemm::PackedB<E>>,
+        round_p: bool,
+    ) -> Result<()> {
+        use super::sgemm::{sgemm, Epilogue, MR};
         use super::vmath;
         let (gi, h, nq, nk, d) = (self.gi, self.h, self.nq, self.nk, self.d);
+        // Rounded heads only where the products run on the f32 GEMM: the bf16 GEMM rounds
+        // its operands as it packs them (no copy of each head first).
         let vr = HeadRows {
             map: self.kvmap,
+            bf16: round_p,
             ..HeadRows::all(gi, nk, h, d)
         };
         let kr = HeadRows {
@@ -355,8 +396,8 @@ impl Task<'_> {
             ..vr
         };
         let (kh, vh) = (head(k, &kr), head(v, &vr));
-        let pk = PackedB::pack(kh.mat_t(d), d, nk)?;
-        let pv = PackedB::pack(vh.mat(d), nk, d)?;
+        let pk = pack(kh.mat_t(d), d, nk)?;
+        let pv = pack(vh.mat(d), nk, d)?;
         let kb = if nk <= 1024 { nk.max(1) } else { 512 };
         let qb = (BLOCK_ELEMS / kb / MR * MR).clamp(MR, 18 * MR);
         let rows = qb.min(q1 - q0);
@@ -404,6 +445,9 @@ impl Task<'_> {
                     let sum = unsafe { vmath::exp_sub_sum(row, new) };
                     l[i] = l[i] * fac[i] + sum;
                     mx[i] = new;
+                    if round_p {
+                        row.iter_mut().for_each(|x| *x = super::bf16::round(*x));
+                    }
                 }
                 if c0 > 0 {
                     for (row, &f) in o.chunks_mut(d).zip(&fac[..m]) {
@@ -446,15 +490,27 @@ impl Task<'_> {
     }
 }
 
+/// Which code runs an attention: the fastest this CPU has, or (for the tests) the AVX-512
+/// f32 GEMM even where AVX512_BF16 is there, or the portable path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) enum Path {
+    Fast,
+    F32Gemm,
+    Portable,
+}
+
+/// `bf16`: the reduced-precision products ([`AttnSpec::reduced`] in bf16 precision).
 pub(super) fn attention(
     qkv: Qkv<'_, CpuTensor>,
     spec: &AttnSpec<'_, CpuTensor>,
+    bf16: bool,
 ) -> Result<CpuTensor> {
     let out = crate::shape::attention_of(&qkv, spec)?;
     let Qkv { q, k, v } = qkv;
     let (g, nq) = (out[0], out[1]);
     let nk = k.t.shape()[1];
-    let data = attend(&q, &k, &v, spec, g, nq, nk, None)?;
+    let data = attend(&q, &k, &v, spec, g, nq, nk, None, bf16, Path::Fast)?;
     Ok(CpuTensor::new(out, data))
 }
 
@@ -471,6 +527,8 @@ pub(super) fn attend(
     nq: usize,
     nk: usize,
     win: Option<Windowed<'_>>,
+    bf16: bool,
+    path: Path,
 ) -> Result<Vec<f32>> {
     let (heads, d) = (spec.heads, spec.head_dim);
     let width = heads * d;
@@ -515,7 +573,7 @@ pub(super) fn attend(
                 return Ok((gi, h, q0, out));
             }
             #[cfg(target_arch = "x86_64")]
-            if super::sgemm::available() {
+            if super::sgemm::available() && path != Path::Portable {
                 let t = Task {
                     gi,
                     h,
@@ -528,12 +586,14 @@ pub(super) fn attend(
                     mask,
                     qmap,
                     kvmap,
+                    bf16,
                 };
-                t.run(q, k, v, q0, q1, &mut out)?;
+                t.run(q, k, v, q0, q1, &mut out, path)?;
                 return Ok((gi, h, q0, out));
             }
             let vr = HeadRows {
                 map: kvmap,
+                bf16,
                 ..HeadRows::all(gi, nk, h, d)
             };
             let kr = HeadRows {
@@ -564,6 +624,9 @@ pub(super) fn attend(
                         &md[base..base + nk]
                     });
                     inv[i] = 1.0 / softmax_numerators(row, sc, ma);
+                    if bf16 {
+                        row.iter_mut().for_each(|x| *x = super::bf16::round(*x));
+                    }
                 }
                 let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
                 gemm(

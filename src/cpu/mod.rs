@@ -255,6 +255,12 @@ impl Cpu {
         self.precision
     }
 
+    /// Whether an attention runs its products on bf16 operands: one that allows it
+    /// ([`AttnSpec::reduced`]: the trunk's) in bf16 precision.
+    fn reduced_attention(&self, spec: &AttnSpec<'_, CpuTensor>) -> bool {
+        spec.reduced && self.precision == Precision::Bf16
+    }
+
     /// Which instructions run the bf16 products on this CPU (`info`, `bench`).
     pub fn bf16_path() -> &'static str {
         #[cfg(target_arch = "x86_64")]
@@ -739,7 +745,7 @@ impl Backend for Cpu {
         qkv: Qkv<'_, CpuTensor>,
         spec: &AttnSpec<'_, CpuTensor>,
     ) -> Result<CpuTensor> {
-        attention::attention(qkv, spec)
+        attention::attention(qkv, spec, self.reduced_attention(spec))
     }
 
     fn window_attention(
@@ -748,7 +754,7 @@ impl Backend for Cpu {
         spec: &AttnSpec<'_, CpuTensor>,
         win: &WindowAttn<'_, CpuTensor>,
     ) -> Result<CpuTensor> {
-        window::window_attention(qkv, spec, win)
+        window::window_attention(qkv, spec, win, self.reduced_attention(spec))
     }
 
     // ---- decoder helpers -------------------------------------------------------------------------

@@ -54,6 +54,7 @@ pub(super) fn window_attention(
     qkv: Qkv<'_, CpuTensor>,
     spec: &AttnSpec<'_, CpuTensor>,
     win: &WindowAttn<'_, CpuTensor>,
+    bf16: bool,
 ) -> Result<CpuTensor> {
     let out_shape = crate::shape::window_attention_of(&qkv, spec, win)?;
     let Qkv { q, k, v } = qkv;
@@ -87,7 +88,18 @@ pub(super) fn window_attention(
         out_rows: win.batch * win.q.h * win.q.w,
     };
     let qc = Cols::new(qt, q.start, q.len);
-    let data = super::attention::attend(&qc, &k, &v, spec, groups, nq, nk, Some(w))?;
+    let data = super::attention::attend(
+        &qc,
+        &k,
+        &v,
+        spec,
+        groups,
+        nq,
+        nk,
+        Some(w),
+        bf16,
+        super::attention::Path::Fast,
+    )?;
     Ok(CpuTensor::new(out_shape, data))
 }
 

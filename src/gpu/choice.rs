@@ -17,11 +17,11 @@ pub enum Precision {
     /// and conv kernels with f32 accumulation; activations stay f32. Needs `SHADER_F16`; the
     /// coop GEMM serves the linear layers where the adapter has cooperative matrices.
     F16,
-    /// CPU: the linear and convolution layers of the trunk and neck take bfloat16
-    /// operands (weights rounded once at load and stored as bf16, half the memory;
-    /// activations rounded to bf16 as each product reads them) with f32 accumulation; norms,
-    /// softmax, attention, RoPE, elementwise ops and the whole pair step (fuser, decoder) stay f32
-    /// (`docs/NUMERICS.md`).
+    /// CPU: the linear and convolution layers of the trunk and neck, and the trunk's attention
+    /// products (`Q·Kᵀ`, `P·V`), take bfloat16 operands (weights rounded once at load and
+    /// stored as bf16, half the memory; activations rounded to bf16 as each product reads them)
+    /// with f32 accumulation; norms, softmax, RoPE, elementwise ops and the whole pair step
+    /// (fuser, decoder) stay f32 (`docs/NUMERICS.md`).
     Bf16,
 }
 

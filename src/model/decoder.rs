@@ -52,6 +52,7 @@ fn attend<B: Backend>(
     let heads = consts::TWOWAY_HEADS;
     let hd = inner / heads;
     let spec = AttnSpec {
+        reduced: false,
         heads,
         head_dim: hd,
         scale: AttnScale::Dot(1.0 / (hd as f32).sqrt()),

@@ -179,6 +179,7 @@ impl<B: Backend> Block<B> {
             None => AttnScale::Dot(1.0 / (sp.head_dim as f32).sqrt()),
         };
         let spec = AttnSpec {
+            reduced: false,
             heads: sp.heads,
             head_dim: sp.head_dim,
             scale,

@@ -162,6 +162,7 @@ impl<B: Backend> Block<B> {
         let d_out = sp.dim_out;
         let hd = d_out / sp.heads;
         let spec = AttnSpec {
+            reduced: true,
             heads: sp.heads,
             head_dim: hd,
             scale: AttnScale::Dot(1.0 / (hd as f32).sqrt()),

@@ -385,6 +385,7 @@ impl Op {
                 let ls_idx = 1;
                 let mask_idx = if *cosine { 2 } else { 1 };
                 let spec = AttnSpec {
+                    reduced: false,
                     heads: *heads,
                     head_dim: *dh,
                     scale: if *cosine {
@@ -417,6 +418,7 @@ impl Op {
                 };
                 let (ls_idx, mask_idx, pad_idx) = (next(*cosine), next(*mask), next(*pad));
                 let spec = AttnSpec {
+                    reduced: false,
                     heads: *heads,
                     head_dim: *dh,
                     scale: match ls_idx {
@@ -439,6 +441,7 @@ impl Op {
             Op::CrossAttention { heads, dh, rope } => {
                 let w = heads * dh;
                 let spec = AttnSpec {
+                    reduced: false,
                     heads: *heads,
                     head_dim: *dh,
                     scale: AttnScale::Dot(1.0 / (*dh as f32).sqrt()),

@@ -82,6 +82,26 @@ impl PackedB<Bf16x2> {
                 b.data.len()
             )));
         }
+        if k > 0 && n > 0 && (b.rs == 1 || b.cs == 1) {
+            // The layouts attention packs per head (Kᵀ: columns contiguous; V: rows
+            // contiguous), rounded by `vcvtne2ps2bf16` / `vcvtneps2bf16` 16 values at a time.
+            let steps = k.div_ceil(2);
+            let mut data = vec![Bf16x2(0); n.div_ceil(NR) * steps * NR];
+            let cols_contiguous = b.rs == 1 && b.cs != 1;
+            for (jp, dst) in data.chunks_mut(steps * NR).enumerate() {
+                // SAFETY: `b.fits(k, n)` covers every value read (masked lanes are not read);
+                // `dst` holds `steps·32` elements; AVX512_BF16 is checked by the callers'
+                // `available_bf16` (the only path that packs bf16 operands).
+                unsafe {
+                    if cols_contiguous {
+                        pack_panel_cols(b, k, n, jp * NR, dst)
+                    } else {
+                        pack_panel_rows(b, k, n, jp * NR, dst)
+                    }
+                }
+            }
+            return Ok(PackedB { k, n, data });
+        }
         Ok(Self::pack_bits(k, n, |p, j| {
             crate::cpu::bf16::bits(b.data[p * b.rs + j * b.cs])
         }))
@@ -111,6 +131,86 @@ impl PackedB<Bf16x2> {
             }
         }
         w
+    }
+}
+
+/// The lanes below `n` (all 16 from 16 up).
+#[inline(always)]
+fn lanes(n: usize) -> __mmask16 {
+    if n >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << n) - 1) as u16
+    }
+}
+
+/// One 32-column panel of a packed bf16 B whose columns are contiguous (`b.rs == 1`: value
+/// `(p, j)` at `j·cs + p`, so a pair `(2s, 2s + 1)` of a column is two adjacent floats): each
+/// column's values rounded 32 at a time, then 16 columns × 16 pairs transposed.
+///
+/// # Safety
+/// `b` covers `k × n`; `dst` holds `⌈k/2⌉·32` elements; the CPU has AVX512_BF16.
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn pack_panel_cols(b: Mat<'_, f32>, k: usize, n: usize, j0: usize, dst: &mut [Bf16x2]) {
+    let steps = k.div_ceil(2);
+    let w = NR.min(n - j0);
+    for h in 0..w.div_ceil(16) {
+        let cols = 16.min(w - 16 * h);
+        let sm = lanes(cols);
+        let mut s0 = 0;
+        while s0 < steps {
+            let nv = k.saturating_sub(2 * s0).min(32);
+            let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (i, ri) in r.iter_mut().enumerate().take(cols) {
+                let src = b.data.as_ptr().add((j0 + 16 * h + i) * b.cs + 2 * s0);
+                let lo = _mm512_maskz_loadu_ps(mlo, src);
+                let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
+                *ri = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+            }
+            let t = transpose16(r);
+            for (q, tq) in t.iter().enumerate().take((steps - s0).min(16)) {
+                let d = dst.as_mut_ptr().add((s0 + q) * NR + 16 * h) as *mut f32;
+                _mm512_mask_storeu_ps(d, sm, *tq);
+            }
+            s0 += 16;
+        }
+    }
+}
+
+/// One 32-column panel of a packed bf16 B whose rows are contiguous (`b.cs == 1`): rows `2s`
+/// and `2s + 1` rounded 16 columns at a time and interleaved into pairs.
+///
+/// # Safety
+/// As [`pack_panel_cols`].
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn pack_panel_rows(b: Mat<'_, f32>, k: usize, n: usize, j0: usize, dst: &mut [Bf16x2]) {
+    let w = NR.min(n - j0);
+    let round16 = |v: __m512| -> __m512i {
+        _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(
+            _mm512_cvtneps_pbh(v),
+        ))
+    };
+    for s in 0..k.div_ceil(2) {
+        let (p0, p1) = (2 * s, 2 * s + 1);
+        for h in 0..w.div_ceil(16) {
+            let m = lanes(w - 16 * h);
+            let col = j0 + 16 * h;
+            let lo = round16(_mm512_maskz_loadu_ps(
+                m,
+                b.data.as_ptr().add(p0 * b.rs + col),
+            ));
+            let hi = if p1 < k {
+                round16(_mm512_maskz_loadu_ps(
+                    m,
+                    b.data.as_ptr().add(p1 * b.rs + col),
+                ))
+            } else {
+                _mm512_setzero_si512()
+            };
+            let pair = _mm512_or_si512(lo, _mm512_slli_epi32::<16>(hi));
+            _mm512_storeu_si512(dst.as_mut_ptr().add(s * NR + 16 * h) as *mut _, pair);
+        }
     }
 }
 

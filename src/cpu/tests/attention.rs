@@ -11,6 +11,7 @@ fn attention_dot_mask_and_rope() {
         Cols::new(t, 0, 2)
     }
     let spec = AttnSpec {
+        reduced: false,
         heads: 1,
         head_dim: 2,
         scale: AttnScale::Dot(2.0),
@@ -45,6 +46,7 @@ fn attention_dot_mask_and_rope() {
         offset_odd: 0.0,
     };
     let spec_r = AttnSpec {
+        reduced: false,
         heads: 1,
         head_dim: 2,
         scale: AttnScale::Dot(1.0),
@@ -88,6 +90,7 @@ fn attention_cosine_and_heads_against_naive() {
     let mask_v = rnd(2 * nq * nk, 52);
     let mask = t(&[2, nq, nk], mask_v.clone());
     let spec = AttnSpec {
+        reduced: false,
         heads,
         head_dim: d,
         scale: AttnScale::Cosine { logit_scale: &ls },
@@ -200,6 +203,7 @@ fn attention_f32_long_rows_against_f64() {
         let mask = t(&[1, nq, nk], mask_v.clone());
         let scale = 1.0 / (d as f32).sqrt();
         let spec = AttnSpec {
+            reduced: false,
             heads,
             head_dim: d,
             scale: AttnScale::Dot(scale),
@@ -262,6 +266,7 @@ fn attention_f32_long_rows_against_f64() {
     let q = t(&[1, 4, 8], qv);
     let kvt = t(&[1, 5, 16], rnd(5 * 16, 4));
     let spec = AttnSpec {
+        reduced: false,
         heads: 1,
         head_dim: 8,
         scale: AttnScale::Dot(0.3),

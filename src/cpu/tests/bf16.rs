@@ -276,3 +276,115 @@ fn only_linear_and_conv_weights_are_stored_in_bf16() {
         .with_precision(crate::gpu::Precision::F16)
         .is_err());
 }
+
+/// A reduced attention (the trunk's, [`AttnSpec::reduced`]) in bf16 precision against an f64
+/// evaluation on bf16-rounded Q, K, V and numerators (the softmax's sum and normalisation
+/// unrounded), at odd sizes and Hiera-L's shapes (a stage-1 window, a stage-3 window, global
+/// attention at 1024 keys, the online-softmax key blocks past 1024); a non-reduced one in bf16
+/// precision is the f32 attention, bit for bit, and the reduced one differs from it.
+#[test]
+fn reduced_attention_matches_f64_on_rounded_operands() {
+    let mut values = values("bf16 attention");
+    let cpu = bf16_cpu();
+    let f32_cpu = Cpu::new();
+    // (groups, nq, nk, heads, d)
+    for &(g, nq, nk, heads, d) in &[
+        (3, 7, 11, 2, 5),
+        (4, 64, 64, 2, 72),
+        (2, 196, 196, 1, 144),
+        (1, 33, 1024, 2, 64),
+        (1, 20, 1500, 1, 36),
+    ] {
+        let w = heads * d;
+        let q = CpuTensor::new(vec![g, nq, w], values(g * nq * w));
+        // Scores of a few units: a softmax that is neither flat nor one-hot.
+        let k = CpuTensor::new(
+            vec![g, nk, w],
+            values(g * nk * w).iter().map(|v| v * 3.0).collect(),
+        );
+        let v = CpuTensor::new(vec![g, nk, w], values(g * nk * w));
+        let sc = 1.0 / (d as f32).sqrt();
+        let spec = |reduced| AttnSpec {
+            heads,
+            head_dim: d,
+            scale: AttnScale::Dot(sc),
+            rope: None,
+            mask: None,
+            reduced,
+        };
+        let run = |be: &Cpu, reduced| {
+            poison_pool(g * nq * w);
+            be.attention(
+                Qkv::new(
+                    Cols::new(&q, 0, w),
+                    Cols::new(&k, 0, w),
+                    Cols::new(&v, 0, w),
+                ),
+                &spec(reduced),
+            )
+            .unwrap()
+        };
+        let on = |path| {
+            poison_pool(g * nq * w);
+            let (qc, kc, vc) = (
+                Cols::new(&q, 0, w),
+                Cols::new(&k, 0, w),
+                Cols::new(&v, 0, w),
+            );
+            crate::cpu::attention::attend(&qc, &kc, &vc, &spec(true), g, nq, nk, None, true, path)
+                .unwrap()
+        };
+        let got = run(&cpu, true);
+        let (qd, kd, vd) = (q.data(), k.data(), v.data());
+        let mut want = vec![0f64; g * nq * w];
+        for gi in 0..g {
+            for h in 0..heads {
+                for i in 0..nq {
+                    let qi = &qd[(gi * nq + i) * w + h * d..][..d];
+                    let s: Vec<f64> = (0..nk)
+                        .map(|j| {
+                            let kj = &kd[(gi * nk + j) * w + h * d..][..d];
+                            let dot: f64 = (0..d)
+                                .map(|c| round(qi[c]) as f64 * round(kj[c]) as f64)
+                                .sum();
+                            dot * sc as f64
+                        })
+                        .collect();
+                    let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
+                    let l: f64 = e.iter().sum();
+                    for c in 0..d {
+                        let o: f64 = (0..nk)
+                            .map(|j| {
+                                round(e[j] as f32) as f64
+                                    * round(vd[(gi * nk + j) * w + h * d + c]) as f64
+                            })
+                            .sum();
+                        want[(gi * nq + i) * w + h * d + c] = o / l;
+                    }
+                }
+            }
+        }
+        let e = rel(got.data(), &want);
+        let vs_f32 = rel(got.data(), run(&f32_cpu, false).data());
+        println!("g {g} nq {nq} nk {nk} heads {heads} d {d}: {e:.2e} (against f32 attention {vs_f32:.2e})");
+        // A numerator whose f32 value lies within a few ulp of a bf16 rounding boundary may
+        // round the other way than the f64 one does: one bf16 ulp (2⁻⁸) of one term.
+        assert!(e <= 4e-3, "({g},{nq},{nk},{heads},{d}): {e:e}");
+        use crate::cpu::attention::Path;
+        for path in [Path::F32Gemm, Path::Portable] {
+            let e = rel(&on(path), &want);
+            println!("  {path:?}: {e:.2e}");
+            assert!(e <= 4e-3, "({g},{nq},{nk},{heads},{d}) {path:?}: {e:e}");
+        }
+        assert!(
+            vs_f32 > 1e-4,
+            "({g},{nq},{nk},{heads},{d}): not rounded ({vs_f32:e})"
+        );
+        assert_eq!(
+            run(&cpu, false).data(),
+            run(&f32_cpu, false).data(),
+            "a non-reduced attention in bf16 precision is not the f32 one"
+        );
+    }
+}

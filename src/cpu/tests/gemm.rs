@@ -216,6 +216,40 @@ fn sgemm_bf16_against_f64_on_rounded_operands() {
             err <= 1e-5,
             "transposed A m={m} n={n} k={k}: {err:e} (seed {seed})"
         );
+        // Rounded packing: rows contiguous (V, a row-major B), columns contiguous (Kᵀ, a
+        // transposed weight) and a strided view (the element-wise path) hold the same bf16
+        // values, bit for bit, as rounding each value alone.
+        let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
+        let want_bits: Vec<u16> = bt.iter().map(|&v| crate::cpu::bf16::bits(v)).collect();
+        let wide: Vec<f32> = b.iter().flat_map(|&v| [v, f32::NAN]).collect();
+        for (layout, packed) in [
+            (
+                "rows contiguous",
+                PackedB::<Bf16x2>::pack_rounded(Mat::rm(&b, n), k, n),
+            ),
+            (
+                "columns contiguous",
+                PackedB::<Bf16x2>::pack_rounded(Mat::rm_t(&bt, k), k, n),
+            ),
+            (
+                "strided",
+                PackedB::<Bf16x2>::pack_rounded(
+                    Mat {
+                        data: &wide,
+                        rs: 2 * n,
+                        cs: 2,
+                    },
+                    k,
+                    n,
+                ),
+            ),
+        ] {
+            assert_eq!(
+                packed.unwrap().unpack_weight_bits(),
+                want_bits,
+                "{layout} packing m={m} n={n} k={k} (seed {seed})"
+            );
+        }
         // The weight packing round trip (odd k: the last pair's upper half is padding).
         let w: Vec<u16> = rnd(n * k, seed ^ 13)
             .iter()

@@ -186,6 +186,7 @@ fn window_attention_row_maps_match_the_explicit_composition() {
             rnd(nwin * nq * nk, s ^ 4).iter().map(|v| v * 4.0).collect(),
         );
         let spec = AttnSpec {
+            reduced: false,
             heads,
             head_dim: d,
             scale: if c.cosine {
@@ -240,6 +241,7 @@ fn window_attention_row_maps_match_the_explicit_composition() {
                 Cols::new(&vp, vc.start, w),
             ),
             &spec,
+            false,
         )
         .unwrap();
         let win = Windows {
