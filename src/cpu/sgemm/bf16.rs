@@ -161,17 +161,25 @@ unsafe fn pack_panel_cols(b: Mat<'_, f32>, k: usize, n: usize, j0: usize, dst: &
         while s0 < steps {
             let nv = k.saturating_sub(2 * s0).min(32);
             let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
+            // Constant trip counts, as in `pack_a_bf16`.
             let mut r = [_mm512_setzero_ps(); 16];
-            for (i, ri) in r.iter_mut().enumerate().take(cols) {
-                let src = b.data.as_ptr().add((j0 + 16 * h + i) * b.cs + 2 * s0);
-                let lo = _mm512_maskz_loadu_ps(mlo, src);
-                let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
-                *ri = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+            #[allow(clippy::needless_range_loop)]
+            for i in 0..16 {
+                if i < cols {
+                    let src = b.data.as_ptr().add((j0 + 16 * h + i) * b.cs + 2 * s0);
+                    let lo = _mm512_maskz_loadu_ps(mlo, src);
+                    let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
+                    r[i] = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+                }
             }
             let t = transpose16(r);
-            for (q, tq) in t.iter().enumerate().take((steps - s0).min(16)) {
-                let d = dst.as_mut_ptr().add((s0 + q) * NR + 16 * h) as *mut f32;
-                _mm512_mask_storeu_ps(d, sm, *tq);
+            let live = (steps - s0).min(16);
+            #[allow(clippy::needless_range_loop)]
+            for q in 0..16 {
+                if q < live {
+                    let d = dst.as_mut_ptr().add((s0 + q) * NR + 16 * h) as *mut f32;
+                    _mm512_mask_storeu_ps(d, sm, t[q]);
+                }
             }
             s0 += 16;
         }
@@ -264,17 +272,27 @@ unsafe fn pack_a_bf16(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Bf16x2]) {
         while s < steps {
             let nv = kv.saturating_sub(2 * s).min(32);
             let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
+            // Constant trip counts (the rows and steps past the ends masked by `if`), so the
+            // 16 vectors stay in registers instead of going through the stack.
             let mut r = [_mm512_setzero_ps(); 16];
-            for (i, ri) in r.iter_mut().enumerate().take(rows) {
-                let src = a.data.as_ptr().add((row0 + i) * a.rs + p0 + 2 * s);
-                // Masked lanes are not read (no fault past the slice end).
-                let lo = _mm512_maskz_loadu_ps(mlo, src);
-                let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
-                *ri = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+            #[allow(clippy::needless_range_loop)]
+            for i in 0..16 {
+                if i < rows {
+                    let src = a.data.as_ptr().add((row0 + i) * a.rs + p0 + 2 * s);
+                    // Masked lanes are not read (no fault past the slice end).
+                    let lo = _mm512_maskz_loadu_ps(mlo, src);
+                    let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
+                    r[i] = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+                }
             }
             let t = transpose16(r);
-            for (q, tq) in t.iter().enumerate().take((steps - s).min(16)) {
-                _mm512_mask_storeu_ps(dst.as_mut_ptr().add((s + q) * MR) as *mut f32, sm, *tq);
+            let live = (steps - s).min(16);
+            #[allow(clippy::needless_range_loop)]
+            for q in 0..16 {
+                if q < live {
+                    let d = dst.as_mut_ptr().add((s + q) * MR) as *mut f32;
+                    _mm512_mask_storeu_ps(d, sm, t[q]);
+                }
             }
             s += 16;
         }
