@@ -383,31 +383,27 @@ fn main() {
             );
         }
     }
-    // Attention in f32, then as the trunk's runs in bf16 precision (`AttnSpec::reduced`: bf16
-    // products, f32 softmax; `docs/NUMERICS.md`), against the bf16 peak.
-    let attn_runs = [
-        Some((
-            samatcher::gpu::Precision::F32,
-            false,
-            peak,
-            "attention (f32)",
-        )),
-        peak_bf16.map(|p| {
-            (
-                samatcher::gpu::Precision::Bf16,
-                true,
-                p,
-                "attention (bf16 products, trunk)",
-            )
-        }),
-    ];
-    for (precision, reduced, peak, title) in attn_runs.into_iter().flatten() {
-        let cpu = Cpu::new()
-            .with_precision(precision)
-            .expect("a CPU precision");
+    // Attention in f32 and, where the CPU has AVX512_BF16, as the trunk's runs in bf16
+    // precision (`AttnSpec::reduced`: bf16 products, f32 softmax; `docs/NUMERICS.md`), the two
+    // timed interleaved iteration by iteration so load drift hits both alike.
+    {
+        let f32_cpu = Cpu::new();
+        let bf16_cpu = peak_bf16.and_then(|_| {
+            Cpu::new()
+                .with_precision(samatcher::gpu::Precision::Bf16)
+                .ok()
+        });
         println!(
-            "{:<34} {:>28} {:>10} {:>10} {:>9} {:>6}",
-            title, "shape", "median ms", "min ms", "GFLOP/s", "% peak"
+            "{:<34} {:>22} {:>9} {:>8} {:>6} | {:>9} {:>8} {:>6} {:>9}",
+            "attention (f32 | bf16 products)",
+            "shape",
+            "median ms",
+            "GFLOP/s",
+            "% peak",
+            "bf16 ms",
+            "GFLOP/s",
+            "% peak",
+            "bf16/f32"
         );
         // Attention: (groups, tokens per group, width, heads) of the trunk's windowed blocks per
         // stage and of its global blocks.
@@ -417,7 +413,8 @@ fn main() {
             ("attn stage3 window 16", 16, 256, 576, 8),
             ("attn stage3 global", 1, 4096, 576, 8),
             ("attn stage4 window 8", 16, 64, 1152, 16),
-            // The fuser's 8×8 windows over both views (heads 8, 16, 32, 64 by stage).
+            // The fuser's 8×8 windows over both views (heads 8, 16, 32, 64 by stage): f32 in
+            // every precision, its bf16 column for comparison only.
             ("attn fuser window 8 h8", 128, 64, 256, 8),
             ("attn fuser window 8 h64", 128, 64, 256, 64),
         ] {
@@ -426,7 +423,7 @@ fn main() {
             }
             let qkv = tensor(&[g, n, 3 * w], 5);
             let d = w / heads;
-            let spec = AttnSpec {
+            let spec = |reduced| AttnSpec {
                 reduced,
                 heads,
                 head_dim: d,
@@ -434,22 +431,44 @@ fn main() {
                 rope: None,
                 mask: None,
             };
-            let (med, min) = time(iters, || {
+            let (f32_spec, bf16_spec) = (spec(false), spec(true));
+            let run = |cpu: &Cpu, spec: &AttnSpec<'_, CpuTensor>| {
                 let y = cpu
-                    .attention(Qkv::packed(&qkv, w), &spec)
+                    .attention(Qkv::packed(&qkv, w), spec)
                     .expect("attention");
                 std::hint::black_box(y);
-            });
+            };
             let fl = 4.0 * (g * n * n * w) as f64;
-            println!(
-                "{:<34} {:>28} {:>10.2} {:>10.2} {:>9.1} {:>6.1}",
-                label,
-                format!("{g}x{n}x{w} h{heads}"),
-                med * 1e3,
-                min * 1e3,
-                fl / med / 1e9,
-                100.0 * fl / med / 1e9 / peak
-            );
+            let shape = format!("{g}x{n}x{w} h{heads}");
+            match (&bf16_cpu, peak_bf16) {
+                (Some(bcpu), Some(bpeak)) => {
+                    let [med, med_b, _, _] =
+                        time2(iters, || run(&f32_cpu, &f32_spec), || run(bcpu, &bf16_spec));
+                    println!(
+                        "{:<34} {:>22} {:>9.2} {:>8.1} {:>6.1} | {:>9.2} {:>8.1} {:>6.1} {:>9.2}",
+                        label,
+                        shape,
+                        med * 1e3,
+                        fl / med / 1e9,
+                        100.0 * fl / med / 1e9 / peak,
+                        med_b * 1e3,
+                        fl / med_b / 1e9,
+                        100.0 * fl / med_b / 1e9 / bpeak,
+                        med_b / med
+                    );
+                }
+                _ => {
+                    let (med, _) = time(iters, || run(&f32_cpu, &f32_spec));
+                    println!(
+                        "{:<34} {:>22} {:>9.2} {:>8.1} {:>6.1} |",
+                        label,
+                        shape,
+                        med * 1e3,
+                        fl / med / 1e9,
+                        100.0 * fl / med / 1e9 / peak
+                    );
+                }
+            }
         }
     }
     println!("threads: {threads}");
