@@ -513,15 +513,7 @@ fn nan_propagates_on_both_backends() {
     use samatcher::backend::Act;
     use samatcher::cpu::Cpu;
     use samatcher::Backend;
-    let seed = std::env::var("SAMATCHER_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .unwrap()
-                .as_nanos() as u64
-        });
+    let seed = samatcher::validate::fresh_seed();
     println!("seed {seed}");
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let data = |n: usize, rng: &mut rand::rngs::StdRng| -> Vec<f32> {

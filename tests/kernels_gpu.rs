@@ -12,15 +12,7 @@ use samatcher::validate::{cases, forced, random_cases, run_case, Case, Family, W
 use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
-    std::env::var("SAMATCHER_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_nanos() as u64)
-                .unwrap_or(1)
-        })
+    samatcher::validate::fresh_seed()
 }
 
 /// Runs every case; a case whose forced GEMM variant this adapter cannot run is printed as

@@ -322,6 +322,9 @@ fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
 /// One `(group, head)` of the AVX-512 path.
 #[cfg(target_arch = "x86_64")]
 struct Task<'a> {
+    q: &'a Cols<'a, CpuTensor>,
+    k: &'a Cols<'a, CpuTensor>,
+    v: &'a Cols<'a, CpuTensor>,
     gi: usize,
     h: usize,
     nq: usize,
@@ -343,22 +346,12 @@ impl Task<'_> {
     /// [`Task::run_with`] on the bf16 GEMM (`vdpbf16ps`) where the attention is reduced, the
     /// CPU has AVX512_BF16 and `path` allows it, else on the f32 GEMM (on rounded operands
     /// where reduced).
-    #[allow(clippy::too_many_arguments)]
-    fn run(
-        &self,
-        q: &Cols<'_, CpuTensor>,
-        k: &Cols<'_, CpuTensor>,
-        v: &Cols<'_, CpuTensor>,
-        q0: usize,
-        q1: usize,
-        out: &mut [f32],
-        path: Path,
-    ) -> Result<()> {
+    fn run(&self, q0: usize, q1: usize, out: &mut [f32], path: Path) -> Result<()> {
         use super::sgemm::{available_bf16, Bf16x2, PackedB};
         if self.bf16 && available_bf16() && path == Path::Fast {
-            self.run_with::<Bf16x2>(q, k, v, q0, q1, out, PackedB::pack_rounded, false)
+            self.run_with::<Bf16x2>(q0, q1, out, PackedB::pack_rounded, false)
         } else {
-            self.run_with::<f32>(q, k, v, q0, q1, out, PackedB::pack, self.bf16)
+            self.run_with::<f32>(q0, q1, out, PackedB::pack, self.bf16)
         }
     }
 
@@ -368,12 +361,8 @@ impl Task<'_> {
     /// output rows rescaled when the max grows), so the score block stays ≤ 256 KiB. K and V
     /// are packed by `pack` as GEMM operands `E`; `round_p`: round the numerators in place
     /// before `P·V` (a bf16 GEMM rounds its A operand itself).
-    #[allow(clippy::too_many_arguments)]
     fn run_with<E: super::sgemm::Elem>(
         &self,
-        q: &Cols<'_, CpuTensor>,
-        k: &Cols<'_, CpuTensor>,
-        v: &Cols<'_, CpuTensor>,
         q0: usize,
         q1: usize,
         out: &mut [f32],
@@ -383,6 +372,7 @@ impl Task<'_> {
         use super::sgemm::{sgemm, Epilogue, MR};
         use super::vmath;
         let (gi, h, nq, nk, d) = (self.gi, self.h, self.nq, self.nk, self.d);
+        let (q, k, v) = (self.q, self.k, self.v);
         // Rounded heads only where the products run on the f32 GEMM: the bf16 GEMM rounds
         // its operands as it packs them (no copy of each head first).
         let vr = HeadRows {
@@ -575,6 +565,9 @@ pub(super) fn attend(
             #[cfg(target_arch = "x86_64")]
             if super::sgemm::available() && path != Path::Portable {
                 let t = Task {
+                    q,
+                    k,
+                    v,
                     gi,
                     h,
                     nq,
@@ -588,7 +581,7 @@ pub(super) fn attend(
                     kvmap,
                     bf16,
                 };
-                t.run(q, k, v, q0, q1, &mut out, path)?;
+                t.run(q0, q1, &mut out, path)?;
                 return Ok((gi, h, q0, out));
             }
             let vr = HeadRows {

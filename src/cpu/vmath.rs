@@ -221,7 +221,7 @@ pub(crate) unsafe fn norm_row(
 
 /// Lane mask of the first `len.min(16)` lanes.
 #[inline]
-fn lanes(len: usize) -> __mmask16 {
+pub(crate) fn lanes(len: usize) -> __mmask16 {
     if len >= 16 {
         0xFFFF
     } else {

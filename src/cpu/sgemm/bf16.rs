@@ -12,6 +12,7 @@ use super::{
     detach, prefetch_row, steps, store_tile, transpose16, with_buf, ABlock, Elem, Epilogue, Mat,
     PackedB, Panels, Ptrs, Tile, MR, NR,
 };
+use crate::cpu::vmath::lanes;
 use crate::error::{Error, Result};
 
 thread_local! {
@@ -134,13 +135,45 @@ impl PackedB<Bf16x2> {
     }
 }
 
-/// The lanes below `n` (all 16 from 16 up).
-#[inline(always)]
-fn lanes(n: usize) -> __mmask16 {
-    if n >= 16 {
-        0xFFFF
-    } else {
-        ((1u32 << n) - 1) as u16
+/// Up to 16 rows × 32 values (16 pairs) rounded and transposed: row `i < rows` starts at
+/// `src + i·ld` and holds `nv ≤ 32` values (the rest read as zero); pair `q < live` of every
+/// row goes to `dst + q·dst_ld` (a 16-lane vector, lane `i` = row `i`, lanes past `rows` left
+/// as they are). The loops have constant trip counts (rows and pairs past the ends masked by
+/// `if`), so the 16 vectors stay in registers instead of going through the stack.
+///
+/// # Safety
+/// The `rows` rows hold `nv` readable values each; `dst` holds `(live − 1)·dst_ld + 16`
+/// elements; the CPU has AVX512_BF16.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn round_transpose_pairs(
+    src: *const f32,
+    ld: usize,
+    rows: usize,
+    nv: usize,
+    dst: *mut Bf16x2,
+    dst_ld: usize,
+    live: usize,
+) {
+    let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
+    let mut r = [_mm512_setzero_ps(); 16];
+    #[allow(clippy::needless_range_loop)]
+    for i in 0..16 {
+        if i < rows {
+            let p = src.add(i * ld);
+            // Masked lanes are not read (no fault past the slice end).
+            let lo = _mm512_maskz_loadu_ps(mlo, p);
+            let hi = _mm512_maskz_loadu_ps(mhi, p.wrapping_add(16));
+            r[i] = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
+        }
+    }
+    let t = transpose16(r);
+    let sm = lanes(rows);
+    #[allow(clippy::needless_range_loop)]
+    for q in 0..16 {
+        if q < live {
+            _mm512_mask_storeu_ps(dst.add(q * dst_ld) as *mut f32, sm, t[q]);
+        }
     }
 }
 
@@ -156,31 +189,17 @@ unsafe fn pack_panel_cols(b: Mat<'_, f32>, k: usize, n: usize, j0: usize, dst: &
     let w = NR.min(n - j0);
     for h in 0..w.div_ceil(16) {
         let cols = 16.min(w - 16 * h);
-        let sm = lanes(cols);
         let mut s0 = 0;
         while s0 < steps {
-            let nv = k.saturating_sub(2 * s0).min(32);
-            let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
-            // Constant trip counts, as in `pack_a_bf16`.
-            let mut r = [_mm512_setzero_ps(); 16];
-            #[allow(clippy::needless_range_loop)]
-            for i in 0..16 {
-                if i < cols {
-                    let src = b.data.as_ptr().add((j0 + 16 * h + i) * b.cs + 2 * s0);
-                    let lo = _mm512_maskz_loadu_ps(mlo, src);
-                    let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
-                    r[i] = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
-                }
-            }
-            let t = transpose16(r);
-            let live = (steps - s0).min(16);
-            #[allow(clippy::needless_range_loop)]
-            for q in 0..16 {
-                if q < live {
-                    let d = dst.as_mut_ptr().add((s0 + q) * NR + 16 * h) as *mut f32;
-                    _mm512_mask_storeu_ps(d, sm, t[q]);
-                }
-            }
+            round_transpose_pairs(
+                b.data.as_ptr().add((j0 + 16 * h) * b.cs + 2 * s0),
+                b.cs,
+                cols,
+                k.saturating_sub(2 * s0).min(32),
+                dst.as_mut_ptr().add(s0 * NR + 16 * h),
+                NR,
+                (steps - s0).min(16),
+            );
             s0 += 16;
         }
     }
@@ -238,13 +257,6 @@ unsafe fn pack_a_bf16(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Bf16x2]) {
         kv,
         steps,
     } = blk;
-    let lanes = |n: usize| -> __mmask16 {
-        if n >= 16 {
-            0xFFFF
-        } else {
-            ((1u32 << n) - 1) as u16
-        }
-    };
     for ir in 0..mc.div_ceil(MR) {
         let dst = &mut buf[ir * steps * MR..(ir + 1) * steps * MR];
         let rows = MR.min(mc - ir * MR);
@@ -267,33 +279,17 @@ unsafe fn pack_a_bf16(a: Mat<'_, f32>, blk: ABlock, buf: &mut [Bf16x2]) {
             }
             continue;
         }
-        let sm = lanes(rows);
         let mut s = 0;
         while s < steps {
-            let nv = kv.saturating_sub(2 * s).min(32);
-            let (mlo, mhi) = (lanes(nv), lanes(nv.saturating_sub(16)));
-            // Constant trip counts (the rows and steps past the ends masked by `if`), so the
-            // 16 vectors stay in registers instead of going through the stack.
-            let mut r = [_mm512_setzero_ps(); 16];
-            #[allow(clippy::needless_range_loop)]
-            for i in 0..16 {
-                if i < rows {
-                    let src = a.data.as_ptr().add((row0 + i) * a.rs + p0 + 2 * s);
-                    // Masked lanes are not read (no fault past the slice end).
-                    let lo = _mm512_maskz_loadu_ps(mlo, src);
-                    let hi = _mm512_maskz_loadu_ps(mhi, src.wrapping_add(16));
-                    r[i] = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(hi, lo));
-                }
-            }
-            let t = transpose16(r);
-            let live = (steps - s).min(16);
-            #[allow(clippy::needless_range_loop)]
-            for q in 0..16 {
-                if q < live {
-                    let d = dst.as_mut_ptr().add((s + q) * MR) as *mut f32;
-                    _mm512_mask_storeu_ps(d, sm, t[q]);
-                }
-            }
+            round_transpose_pairs(
+                a.data.as_ptr().add(row0 * a.rs + p0 + 2 * s),
+                a.rs,
+                rows,
+                kv.saturating_sub(2 * s).min(32),
+                dst.as_mut_ptr().add(s * MR),
+                MR,
+                (steps - s).min(16),
+            );
             s += 16;
         }
     }

@@ -53,15 +53,7 @@ pub(super) fn is_shape_err<T: std::fmt::Debug>(r: Result<T>) {
 
 /// A fresh seed per run, printed; `SAMATCHER_SEED=<seed>` replays a failure.
 pub(super) fn fresh_seed(name: &str) -> u64 {
-    let s = std::env::var("SAMATCHER_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_nanos() as u64)
-                .unwrap_or(1)
-        });
+    let s = crate::validate::fresh_seed();
     println!("{name}: seed {s}");
     s
 }
