@@ -513,7 +513,7 @@ fn nan_propagates_on_both_backends() {
     use samatcher::backend::Act;
     use samatcher::cpu::Cpu;
     use samatcher::Backend;
-    let seed = samatcher::validate::fresh_seed();
+    let seed = samatcher::numerics::fresh_seed();
     println!("seed {seed}");
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let data = |n: usize, rng: &mut rand::rngs::StdRng| -> Vec<f32> {

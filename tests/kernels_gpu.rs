@@ -12,7 +12,7 @@ use samatcher::validate::{cases, forced, random_cases, run_case, Case, Family, W
 use support::gpu_or_skip as gpu;
 
 fn seed() -> u64 {
-    samatcher::validate::fresh_seed()
+    samatcher::numerics::fresh_seed()
 }
 
 /// Runs every case; a case whose forced GEMM variant this adapter cannot run is printed as

@@ -520,6 +520,9 @@ pub(super) fn attend(
     bf16: bool,
     path: Path,
 ) -> Result<Vec<f32>> {
+    // Only the AVX-512 GEMM paths differ by `path`.
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = path;
     let (heads, d) = (spec.heads, spec.head_dim);
     let width = heads * d;
     let (qmap, kvmap) = (win.map(|w| w.q), win.map(|w| w.kv));

@@ -5,20 +5,6 @@ use rand::{Rng, SeedableRng};
 use super::*;
 use crate::backend::*;
 
-/// A randomized test's seed: `SAMATCHER_SEED` where it is set (to replay a printed seed), else
-/// fresh from the clock (nanoseconds). The tests print it.
-pub fn fresh_seed() -> u64 {
-    std::env::var("SAMATCHER_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_nanos() as u64)
-                .unwrap_or(1)
-        })
-}
-
 /// Cases with random (odd, ragged) sizes drawn from `seed`, for the randomized tests; the GEMM
 /// cases once more per forced variant that fits their shape.
 pub fn random_cases(seed: u64) -> Vec<Case> {

@@ -83,16 +83,17 @@ impl PackedB<Bf16x2> {
                 b.data.len()
             )));
         }
-        if k > 0 && n > 0 && (b.rs == 1 || b.cs == 1) {
+        if k > 0 && n > 0 && (b.rs == 1 || b.cs == 1) && available_bf16() {
             // The layouts attention packs per head (Kᵀ: columns contiguous; V: rows
-            // contiguous), rounded by `vcvtne2ps2bf16` / `vcvtneps2bf16` 16 values at a time.
+            // contiguous) and the convolutions' patch matrices, rounded by `vcvtne2ps2bf16` /
+            // `vcvtneps2bf16` 16 values at a time (the same bits as `bits` for every normal
+            // value; a subnormal input becomes zero, as `vdpbf16ps` reads it anyway).
             let steps = k.div_ceil(2);
             let mut data = vec![Bf16x2(0); n.div_ceil(NR) * steps * NR];
             let cols_contiguous = b.rs == 1 && b.cs != 1;
-            for (jp, dst) in data.chunks_mut(steps * NR).enumerate() {
+            let fill = |(jp, dst): (usize, &mut [Bf16x2])| {
                 // SAFETY: `b.fits(k, n)` covers every value read (masked lanes are not read);
-                // `dst` holds `steps·32` elements; AVX512_BF16 is checked by the callers'
-                // `available_bf16` (the only path that packs bf16 operands).
+                // `dst` holds `steps·32` elements; AVX512_BF16 checked above.
                 unsafe {
                     if cols_contiguous {
                         pack_panel_cols(b, k, n, jp * NR, dst)
@@ -100,6 +101,11 @@ impl PackedB<Bf16x2> {
                         pack_panel_rows(b, k, n, jp * NR, dst)
                     }
                 }
+            };
+            if k * n >= 1 << 16 && rayon::current_thread_index().is_none() {
+                data.par_chunks_mut(steps * NR).enumerate().for_each(fill);
+            } else {
+                data.chunks_mut(steps * NR).enumerate().for_each(fill);
             }
             return Ok(PackedB { k, n, data });
         }
@@ -142,7 +148,7 @@ impl PackedB<Bf16x2> {
 /// `if`), so the 16 vectors stay in registers instead of going through the stack.
 ///
 /// # Safety
-/// The `rows` rows hold `nv` readable values each; `dst` holds `(live − 1)·dst_ld + 16`
+/// The `rows` rows hold `nv` readable values each; `dst` holds `(live − 1)·dst_ld + rows`
 /// elements; the CPU has AVX512_BF16.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bf16")]

@@ -160,6 +160,12 @@ pub(crate) struct PackedRef<'a, T = f32> {
 }
 
 impl<T: Elem> PackedB<T> {
+    /// The packed elements, padding included (for the layout tests).
+    #[cfg(test)]
+    pub(crate) fn raw(&self) -> &[T] {
+        &self.data
+    }
+
     pub fn view(&self) -> PackedRef<'_, T> {
         PackedRef {
             data: &self.data,

@@ -368,14 +368,30 @@ fn reduced_attention_matches_f64_on_rounded_operands() {
         let e = rel(got.data(), &want);
         let vs_f32 = rel(got.data(), run(&f32_cpu, false).data());
         println!("g {g} nq {nq} nk {nk} heads {heads} d {d}: {e:.2e} (against f32 attention {vs_f32:.2e})");
-        // A numerator whose f32 value lies within a few ulp of a bf16 rounding boundary may
-        // round the other way than the f64 one does: one bf16 ulp (2⁻⁸) of one term.
-        assert!(e <= 4e-3, "({g},{nq},{nk},{heads},{d}): {e:e}");
+        // Against f64 on rounded operands: a numerator whose f32 value lies within a few ulp
+        // of a bf16 rounding boundary may round the other way than the f64 one does (one bf16
+        // ulp, 2⁻⁸, of one term: ≤ 2e-4 measured). Past 1024 keys the blocked online softmax
+        // rounds each numerator against its key block's running maximum and rescales it later
+        // (round(a)·f ≠ round(a·f)), which the reference does not model: 4e-3 there.
+        let bound = if nk <= 1024 { 1e-3 } else { 4e-3 };
+        assert!(e <= bound, "({g},{nq},{nk},{heads},{d}): {e:e}");
+        // The paths round the same f32 values: they agree far more closely than either does
+        // with the reference (a path missing one rounding, of P or of V, is off by ~1e-3).
         use crate::cpu::attention::Path;
         for path in [Path::F32Gemm, Path::Portable] {
-            let e = rel(&on(path), &want);
-            println!("  {path:?}: {e:.2e}");
-            assert!(e <= 4e-3, "({g},{nq},{nk},{heads},{d}) {path:?}: {e:e}");
+            let p = on(path);
+            let e = rel(&p, &want);
+            let vs_fast = rel(&p, got.data());
+            println!("  {path:?}: {e:.2e} (against the bf16 GEMM path {vs_fast:.2e})");
+            assert!(e <= bound, "({g},{nq},{nk},{heads},{d}) {path:?}: {e:e}");
+            // The portable path has no key blocks: past 1024 keys it rounds against the
+            // row's maximum, as the reference does.
+            if path == Path::F32Gemm || nk <= 1024 {
+                assert!(
+                    vs_fast <= 2e-4,
+                    "({g},{nq},{nk},{heads},{d}) {path:?} against the bf16 GEMM: {vs_fast:e}"
+                );
+            }
         }
         assert!(
             vs_f32 > 1e-4,

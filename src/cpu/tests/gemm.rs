@@ -184,7 +184,13 @@ fn sgemm_bf16_against_f64_on_rounded_operands() {
         crate::cpu::bf16::round,
     );
     let seed = fresh_seed(name);
-    for (m, n, k) in [(29, 45, 77), (14, 32, 1025), (3, 7, 2)] {
+    for (m, n, k) in [
+        (29, 45, 77),
+        (14, 32, 1025),
+        (3, 7, 2),
+        (5, 70, 19),
+        (2, 300, 301),
+    ] {
         // A given transposed (column stride m): the element-wise packing path.
         let at = rnd(m * k, seed ^ 11);
         let b = rnd(k * n, seed ^ 12);
@@ -217,11 +223,36 @@ fn sgemm_bf16_against_f64_on_rounded_operands() {
             "transposed A m={m} n={n} k={k}: {err:e} (seed {seed})"
         );
         // Rounded packing: rows contiguous (V, a row-major B), columns contiguous (Kᵀ, a
-        // transposed weight) and a strided view (the element-wise path) hold the same bf16
-        // values, bit for bit, as rounding each value alone.
+        // transposed weight; also with a row stride past k whose gap holds NaN) and a strided
+        // view (the element-wise path) give the packed layout itself, padding included: pair
+        // `(2s, 2s + 1)` of column j at `(j / 32)·32·⌈k/2⌉ + 32·s + j % 32`, low k in the low
+        // 16 bits, each value rounded alone, zero past k and past n.
         let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
-        let want_bits: Vec<u16> = bt.iter().map(|&v| crate::cpu::bf16::bits(v)).collect();
+        let steps = k.div_ceil(2);
+        let mut want_raw = vec![0u32; n.div_ceil(32) * steps * 32];
+        for j in 0..n {
+            for s in 0..steps {
+                let lo = crate::cpu::bf16::bits(b[2 * s * n + j]) as u32;
+                let hi = if 2 * s + 1 < k {
+                    crate::cpu::bf16::bits(b[(2 * s + 1) * n + j]) as u32
+                } else {
+                    0
+                };
+                want_raw[(j / 32) * steps * 32 + s * 32 + j % 32] = lo | hi << 16;
+            }
+        }
         let wide: Vec<f32> = b.iter().flat_map(|&v| [v, f32::NAN]).collect();
+        let gap = 3;
+        let bt_gap: Vec<f32> = (0..n * (k + gap))
+            .map(|i| {
+                let (j, p) = (i / (k + gap), i % (k + gap));
+                if p < k {
+                    bt[j * k + p]
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect();
         for (layout, packed) in [
             (
                 "rows contiguous",
@@ -230,6 +261,18 @@ fn sgemm_bf16_against_f64_on_rounded_operands() {
             (
                 "columns contiguous",
                 PackedB::<Bf16x2>::pack_rounded(Mat::rm_t(&bt, k), k, n),
+            ),
+            (
+                "columns contiguous, NaN past k",
+                PackedB::<Bf16x2>::pack_rounded(
+                    Mat {
+                        data: &bt_gap,
+                        rs: 1,
+                        cs: k + gap,
+                    },
+                    k,
+                    n,
+                ),
             ),
             (
                 "strided",
@@ -244,10 +287,10 @@ fn sgemm_bf16_against_f64_on_rounded_operands() {
                 ),
             ),
         ] {
-            assert_eq!(
-                packed.unwrap().unpack_weight_bits(),
-                want_bits,
-                "{layout} packing m={m} n={n} k={k} (seed {seed})"
+            let raw: Vec<u32> = packed.unwrap().raw().iter().map(|e| e.0).collect();
+            assert!(
+                raw == want_raw,
+                "{layout} packing m={m} n={n} k={k} differs from the layout (seed {seed})"
             );
         }
         // The weight packing round trip (odd k: the last pair's upper half is padding).

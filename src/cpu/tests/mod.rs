@@ -53,7 +53,7 @@ pub(super) fn is_shape_err<T: std::fmt::Debug>(r: Result<T>) {
 
 /// A fresh seed per run, printed; `SAMATCHER_SEED=<seed>` replays a failure.
 pub(super) fn fresh_seed(name: &str) -> u64 {
-    let s = crate::validate::fresh_seed();
+    let s = crate::numerics::fresh_seed();
     println!("{name}: seed {s}");
     s
 }

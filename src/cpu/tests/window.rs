@@ -138,7 +138,16 @@ fn window_attention_row_maps_match_the_explicit_composition() {
             mask: false,
         },
     ];
-    for (ci, c) in cases.iter().enumerate() {
+    // Each case twice: f32, and reduced (the trunk's bf16 attention products) in bf16
+    // precision, where both sides round the same values.
+    let bf16_cpu = Cpu::new()
+        .with_precision(crate::gpu::Precision::Bf16)
+        .unwrap();
+    for (ci, (c, reduced)) in cases
+        .iter()
+        .flat_map(|c| [(c, false), (c, true)])
+        .enumerate()
+    {
         let s = seed.wrapping_add(ci as u64 * 1009);
         let (heads, d) = (2, 6);
         let w = heads * d;
@@ -186,7 +195,7 @@ fn window_attention_row_maps_match_the_explicit_composition() {
             rnd(nwin * nq * nk, s ^ 4).iter().map(|v| v * 4.0).collect(),
         );
         let spec = AttnSpec {
-            reduced: false,
+            reduced,
             heads,
             head_dim: d,
             scale: if c.cosine {
@@ -209,7 +218,8 @@ fn window_attention_row_maps_match_the_explicit_composition() {
             q_pool: c.q_pool,
             pad: c.pad.then_some(&pad),
         };
-        let got = cpu
+        let be = if reduced { &bf16_cpu } else { &cpu };
+        let got = be
             .window_attention(
                 Qkv::new(
                     Cols::new(qc.t, qc.start, qc.len),
@@ -241,7 +251,7 @@ fn window_attention_row_maps_match_the_explicit_composition() {
                 Cols::new(&vp, vc.start, w),
             ),
             &spec,
-            false,
+            reduced,
         )
         .unwrap();
         let win = Windows {
@@ -254,10 +264,10 @@ fn window_attention_row_maps_match_the_explicit_composition() {
         let (a, r) = (got.data(), want.data());
         let mx = r.iter().fold(0f32, |m, v| m.max(v.abs()));
         let err = rel_err(a, r, Norm::Max);
-        println!("case {ci}: max rel err {err:e}");
+        println!("case {ci} (reduced {reduced}): max rel err {err:e}");
         assert!(
             mx > 0.0 && err <= 1e-6,
-            "case {ci}: rel err {err:e} (seed {seed})"
+            "case {ci} (reduced {reduced}): rel err {err:e} (seed {seed})"
         );
     }
 }
