@@ -133,7 +133,7 @@ fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
             row.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
         }
         if bf16 {
-            row.iter_mut().for_each(|v| *v = super::bf16::round(*v));
+            super::bf16::round_in_place(row);
         }
     }
     out
@@ -436,7 +436,7 @@ impl Task<'_> {
                     l[i] = l[i] * fac[i] + sum;
                     mx[i] = new;
                     if round_p {
-                        row.iter_mut().for_each(|x| *x = super::bf16::round(*x));
+                        super::bf16::round_in_place(row);
                     }
                 }
                 if c0 > 0 {
@@ -621,7 +621,7 @@ pub(super) fn attend(
                     });
                     inv[i] = 1.0 / softmax_numerators(row, sc, ma);
                     if bf16 {
-                        row.iter_mut().for_each(|x| *x = super::bf16::round(*x));
+                        super::bf16::round_in_place(row);
                     }
                 }
                 let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];

@@ -90,6 +90,11 @@ pub(crate) fn round_into(src: &[f32], dst: &mut [f32]) {
         .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, &s)| *d = round(s)));
 }
 
+/// `v[i] = round(v[i])`, on the calling thread (for slices inside a parallel task).
+pub(crate) fn round_in_place(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = round(*x));
+}
+
 /// `dst[i] = widen(src[i])`.
 pub(crate) fn widen_into(src: &[u16], dst: &mut [f32]) {
     dst.par_chunks_mut(TASK)

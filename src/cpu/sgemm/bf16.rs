@@ -51,20 +51,15 @@ impl Elem for Bf16x2 {
 }
 
 impl PackedB<Bf16x2> {
-    /// Packs element by element: `get(p, j)` the bf16 bits of value `(p, j)` (`p < k`, `j < n`).
-    fn pack_bits(k: usize, n: usize, get: impl Fn(usize, usize) -> u16 + Sync) -> Self {
+    /// A zeroed packed `k × n` operand with `fill(panel index, panel)` run on every 32-column
+    /// panel (`⌈k/2⌉·32` elements), in parallel for a large operand outside rayon's pool.
+    fn with_panels(
+        k: usize,
+        n: usize,
+        fill: impl Fn((usize, &mut [Bf16x2])) + Send + Sync,
+    ) -> Self {
         let steps = k.div_ceil(2);
         let mut data = vec![Bf16x2(0); n.div_ceil(NR) * steps * NR];
-        let fill = |(jp, dst): (usize, &mut [Bf16x2])| {
-            let j0 = jp * NR;
-            for (s, row) in dst.chunks_mut(NR).enumerate() {
-                let (p0, p1) = (2 * s, 2 * s + 1);
-                for (jj, d) in row.iter_mut().enumerate().take(NR.min(n - j0)) {
-                    let hi = if p1 < k { get(p1, j0 + jj) } else { 0 };
-                    *d = Bf16x2::new(get(p0, j0 + jj), hi);
-                }
-            }
-        };
         if steps > 0 {
             if k * n >= 1 << 16 && rayon::current_thread_index().is_none() {
                 data.par_chunks_mut(steps * NR).enumerate().for_each(fill);
@@ -75,6 +70,20 @@ impl PackedB<Bf16x2> {
         PackedB { k, n, data }
     }
 
+    /// Packs element by element: `get(p, j)` the bf16 bits of value `(p, j)` (`p < k`, `j < n`).
+    fn pack_bits(k: usize, n: usize, get: impl Fn(usize, usize) -> u16 + Sync) -> Self {
+        Self::with_panels(k, n, |(jp, dst)| {
+            let j0 = jp * NR;
+            for (s, row) in dst.chunks_mut(NR).enumerate() {
+                let (p0, p1) = (2 * s, 2 * s + 1);
+                for (jj, d) in row.iter_mut().enumerate().take(NR.min(n - j0)) {
+                    let hi = if p1 < k { get(p1, j0 + jj) } else { 0 };
+                    *d = Bf16x2::new(get(p0, j0 + jj), hi);
+                }
+            }
+        })
+    }
+
     /// Packs the `k × n` view `b`, each value rounded to bf16 (nearest, ties to even).
     pub fn pack_rounded(b: Mat<'_, f32>, k: usize, n: usize) -> Result<Self> {
         if !b.fits(k, n) {
@@ -83,17 +92,15 @@ impl PackedB<Bf16x2> {
                 b.data.len()
             )));
         }
-        if k > 0 && n > 0 && (b.rs == 1 || b.cs == 1) && available_bf16() {
+        if (b.rs == 1 || b.cs == 1) && available_bf16() {
             // The layouts attention packs per head (Kᵀ: columns contiguous; V: rows
             // contiguous) and the convolutions' patch matrices, rounded by `vcvtne2ps2bf16` /
             // `vcvtneps2bf16` 16 values at a time (the same bits as `bits` for every normal
             // value; a subnormal input becomes zero, as `vdpbf16ps` reads it anyway).
-            let steps = k.div_ceil(2);
-            let mut data = vec![Bf16x2(0); n.div_ceil(NR) * steps * NR];
             let cols_contiguous = b.rs == 1 && b.cs != 1;
-            let fill = |(jp, dst): (usize, &mut [Bf16x2])| {
+            return Ok(Self::with_panels(k, n, |(jp, dst)| {
                 // SAFETY: `b.fits(k, n)` covers every value read (masked lanes are not read);
-                // `dst` holds `steps·32` elements; AVX512_BF16 checked above.
+                // `dst` holds `⌈k/2⌉·32` elements; AVX512_BF16 checked above.
                 unsafe {
                     if cols_contiguous {
                         pack_panel_cols(b, k, n, jp * NR, dst)
@@ -101,13 +108,7 @@ impl PackedB<Bf16x2> {
                         pack_panel_rows(b, k, n, jp * NR, dst)
                     }
                 }
-            };
-            if k * n >= 1 << 16 && rayon::current_thread_index().is_none() {
-                data.par_chunks_mut(steps * NR).enumerate().for_each(fill);
-            } else {
-                data.chunks_mut(steps * NR).enumerate().for_each(fill);
-            }
-            return Ok(PackedB { k, n, data });
+            }));
         }
         Ok(Self::pack_bits(k, n, |p, j| {
             crate::cpu::bf16::bits(b.data[p * b.rs + j * b.cs])
