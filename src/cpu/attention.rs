@@ -5,9 +5,13 @@
 //! normalisation gather a head into a contiguous copy. Queries go in blocks whose `m × Nk` f32
 //! score block stays cache-resident (the full score matrix never exists): `S = Q·Kᵀ` (GEMM), one
 //! pass of scale + mask + row max, one vectorised `exp` pass with its row sum, `O = P·V` (GEMM),
-//! and the `1/Σ` scaling on the `m × d` output. Accumulation is f32 throughout; the test
+//! and the `1/Σ` scaling on the `m × d` output, which the task then writes straight into its
+//! rows and head columns of the result (the output and score blocks are per-thread buffers
+//! reused across tasks: no allocation per task). Accumulation is f32 throughout; the test
 //! `attention_f32_long_rows_against_f64` bounds the error against an f64 evaluation at the
 //! model's longest rows (4096 keys).
+
+use std::cell::RefCell;
 
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -21,8 +25,65 @@ use crate::rope::RopeTable;
 /// Score-block budget in f32 elements (256 KiB): a block of `m` queries has `m·Nk ≤` this.
 const BLOCK_ELEMS: usize = 64 * 1024;
 
-/// `(group, head, first query, output block)` of one task.
-type TaskOut = Result<(usize, usize, usize, Vec<f32>)>;
+thread_local! {
+    /// Per-thread buffers of the attention tasks, reused from task to task: the output block
+    /// and the score block. Allocating them per task made a many-window attention spend much
+    /// of its time in page faults (tens of MiB of short-lived blocks a call, returned to the OS
+    /// and faulted in again by the next call).
+    static SCRATCH: RefCell<[Vec<f32>; 2]> = const { RefCell::new([Vec::new(), Vec::new()]) };
+}
+
+/// Runs `f` on this thread's output-block buffer (resized to `len`, stale contents: `f`
+/// writes before it reads) and score-block buffer (`f` sizes it). A re-entrant call (none is
+/// expected) gets fresh buffers.
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32], &mut Vec<f32>) -> R) -> R {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut bufs) => {
+            let [o, s] = &mut *bufs;
+            if o.len() < len {
+                o.resize(len, 0.0);
+            }
+            f(&mut o[..len], s)
+        }
+        Err(_) => f(&mut vec![0f32; len], &mut Vec::new()),
+    })
+}
+
+/// Fills this thread's scratch buffers with NaN (for the tests: a task that reads a value it
+/// did not write fails).
+#[cfg(test)]
+pub(super) fn poison_scratch(len: usize) {
+    SCRATCH.with(|cell| {
+        for v in cell.borrow_mut().iter_mut() {
+            v.clear();
+            v.resize(len, f32::NAN);
+        }
+    });
+}
+
+/// The attention output shared by its tasks: each writes only its own rows × head columns.
+#[derive(Clone, Copy)]
+struct OutPtr {
+    p: *mut f32,
+    len: usize,
+}
+// SAFETY: the tasks write disjoint elements (see `attend`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// Copies `src` to elements `at..at + src.len()`.
+    ///
+    /// # Safety
+    /// No other task writes those elements.
+    unsafe fn write(&self, at: usize, src: &[f32]) {
+        assert!(
+            at + src.len() <= self.len,
+            "attention output row out of range"
+        );
+        std::ptr::copy_nonoverlapping(src.as_ptr(), self.p.add(at), src.len());
+    }
+}
 
 impl RopeTable {
     /// Rotates one head vector (f32 arithmetic, like the reference implementation).
@@ -346,12 +407,19 @@ impl Task<'_> {
     /// [`Task::run_with`] on the bf16 GEMM (`vdpbf16ps`) where the attention is reduced, the
     /// CPU has AVX512_BF16 and `path` allows it, else on the f32 GEMM (on rounded operands
     /// where reduced).
-    fn run(&self, q0: usize, q1: usize, out: &mut [f32], path: Path) -> Result<()> {
+    fn run(
+        &self,
+        q0: usize,
+        q1: usize,
+        out: &mut [f32],
+        s: &mut Vec<f32>,
+        path: Path,
+    ) -> Result<()> {
         use super::sgemm::{available_bf16, Bf16x2, PackedB};
         if self.bf16 && available_bf16() && path == Path::Fast {
-            self.run_with::<Bf16x2>(q0, q1, out, PackedB::pack_rounded, false)
+            self.run_with::<Bf16x2>(q0, q1, out, s, PackedB::pack_rounded, false)
         } else {
-            self.run_with::<f32>(q0, q1, out, PackedB::pack, self.bf16)
+            self.run_with::<f32>(q0, q1, out, s, PackedB::pack, self.bf16)
         }
     }
 
@@ -366,6 +434,7 @@ impl Task<'_> {
         q0: usize,
         q1: usize,
         out: &mut [f32],
+        s: &mut Vec<f32>,
         pack: fn(Mat<'_, f32>, usize, usize) -> Result<super::sgemm::PackedB<E>>,
         round_p: bool,
     ) -> Result<()> {
@@ -391,7 +460,10 @@ impl Task<'_> {
         let kb = if nk <= 1024 { nk.max(1) } else { 512 };
         let qb = (BLOCK_ELEMS / kb / MR * MR).clamp(MR, 18 * MR);
         let rows = qb.min(q1 - q0);
-        let mut s = vec![0f32; rows * kb];
+        // Stale contents: each block's `Q·Kᵀ` writes it before anything reads it.
+        if s.len() < rows * kb {
+            s.resize(rows * kb, 0.0);
+        }
         let (mut mx, mut l, mut fac) = (vec![0f32; rows], vec![0f32; rows], vec![1f32; rows]);
         let mut nan = vec![false; rows];
         let mut r0 = q0;
@@ -557,17 +629,26 @@ pub(super) fn attend(
     let tasks: Vec<(usize, usize, usize)> = (0..g)
         .flat_map(|gi| (0..heads).flat_map(move |h| (0..splits).map(move |c| (gi, h, c))))
         .collect();
-    let results: Vec<TaskOut> = tasks
-        .par_iter()
-        .map(|&(gi, h, c)| {
-            let (q0, q1) = ((c * per).min(nq), ((c + 1) * per).min(nq));
-            let mut out = vec![0f32; (q1 - q0) * d];
-            if q1 == q0 {
-                return Ok((gi, h, q0, out));
-            }
+    // Every element is written by one task (the heads tile the width; with windows, every grid
+    // row is one window token): a pooled buffer will do.
+    let mut out = super::out_buf(out_rows * width);
+    let dst = OutPtr {
+        p: out.as_mut_ptr(),
+        len: out.len(),
+    };
+    tasks.par_iter().try_for_each(|&(gi, h, c)| -> Result<()> {
+        let (q0, q1) = ((c * per).min(nq), ((c + 1) * per).min(nq));
+        if q1 == q0 {
+            return Ok(());
+        }
+        with_scratch((q1 - q0) * d, |o, sbuf| {
             #[cfg(target_arch = "x86_64")]
-            if super::sgemm::available() && path != Path::Portable {
-                let t = Task {
+            let fast = super::sgemm::available() && path != Path::Portable;
+            #[cfg(not(target_arch = "x86_64"))]
+            let fast = false;
+            if fast {
+                #[cfg(target_arch = "x86_64")]
+                Task {
                     q,
                     k,
                     v,
@@ -583,78 +664,77 @@ pub(super) fn attend(
                     qmap,
                     kvmap,
                     bf16,
+                }
+                .run(q0, q1, o, sbuf, path)?;
+            } else {
+                let vr = HeadRows {
+                    map: kvmap,
+                    bf16,
+                    ..HeadRows::all(gi, nk, h, d)
                 };
-                t.run(q0, q1, &mut out, path)?;
-                return Ok((gi, h, q0, out));
-            }
-            let vr = HeadRows {
-                map: kvmap,
-                bf16,
-                ..HeadRows::all(gi, nk, h, d)
-            };
-            let kr = HeadRows {
-                rope: rope.as_ref(),
-                normalize: cosine,
-                ..vr
-            };
-            let (kh, vh) = (head(k, &kr), head(v, &vr));
-            let sc = scales[h];
-            let mut s = vec![0f32; q_block.min(q1 - q0) * nk];
-            let mut r0 = q0;
-            while r0 < q1 {
-                let r1 = (r0 + q_block).min(q1);
-                let m = r1 - r0;
-                let qr = kr.rows(nq, (r0, r1), qmap);
-                let qh = head(q, &qr);
-                let s = &mut s[..m * nk];
-                gemm(
-                    Product::new((m, nk, d), qh.mat(d), kh.mat_t(d)),
-                    s,
-                    nk,
-                    Parallelism::None,
-                )?;
-                let mut inv = vec![0f32; m];
-                for (i, row) in s.chunks_mut(nk).enumerate() {
-                    let ma = mask.map(|(nw, md)| {
-                        let base = ((gi % nw) * nq + r0 + i) * nk;
-                        &md[base..base + nk]
-                    });
-                    inv[i] = 1.0 / softmax_numerators(row, sc, ma);
-                    if bf16 {
-                        super::bf16::round_in_place(row);
+                let kr = HeadRows {
+                    rope: rope.as_ref(),
+                    normalize: cosine,
+                    ..vr
+                };
+                let (kh, vh) = (head(k, &kr), head(v, &vr));
+                let sc = scales[h];
+                let rows = q_block.min(q1 - q0);
+                if sbuf.len() < rows * nk {
+                    sbuf.resize(rows * nk, 0.0);
+                }
+                let mut r0 = q0;
+                while r0 < q1 {
+                    let r1 = (r0 + q_block).min(q1);
+                    let m = r1 - r0;
+                    let qr = kr.rows(nq, (r0, r1), qmap);
+                    let qh = head(q, &qr);
+                    let s = &mut sbuf[..m * nk];
+                    gemm(
+                        Product::new((m, nk, d), qh.mat(d), kh.mat_t(d)),
+                        s,
+                        nk,
+                        Parallelism::None,
+                    )?;
+                    let mut inv = vec![0f32; m];
+                    for (i, row) in s.chunks_mut(nk).enumerate() {
+                        let ma = mask.map(|(nw, md)| {
+                            let base = ((gi % nw) * nq + r0 + i) * nk;
+                            &md[base..base + nk]
+                        });
+                        inv[i] = 1.0 / softmax_numerators(row, sc, ma);
+                        if bf16 {
+                            super::bf16::round_in_place(row);
+                        }
                     }
+                    let ob = &mut o[(r0 - q0) * d..(r1 - q0) * d];
+                    gemm(
+                        Product::new((m, d, nk), Mat::rm(s, nk), vh.mat(d)),
+                        ob,
+                        d,
+                        Parallelism::None,
+                    )?;
+                    for (row, &f) in ob.chunks_mut(d).zip(&inv) {
+                        row.iter_mut().for_each(|x| *x *= f);
+                    }
+                    r0 = r1;
                 }
-                let o = &mut out[(r0 - q0) * d..(r1 - q0) * d];
-                gemm(
-                    Product::new((m, d, nk), Mat::rm(s, nk), vh.mat(d)),
-                    o,
-                    d,
-                    Parallelism::None,
-                )?;
-                for (row, &f) in o.chunks_mut(d).zip(&inv) {
-                    row.iter_mut().for_each(|x| *x *= f);
-                }
-                r0 = r1;
             }
-            Ok((gi, h, q0, out))
+            for (i, row) in o.chunks(d).enumerate() {
+                let r = match qmap {
+                    None => gi * nq + q0 + i,
+                    Some(m) => match m.rows[gi * nq + q0 + i] {
+                        PAD => continue,
+                        r => r as usize,
+                    },
+                };
+                // SAFETY: row r's columns h·d.. belong to this task alone: (group, head,
+                // query range) tasks are distinct, and a token map sends every kept query
+                // token of every window to its own row.
+                unsafe { dst.write(r * width + h * d, row) };
+            }
+            Ok(())
         })
-        .collect();
-    // Every element is written below (the heads tile the width; with windows, every grid row
-    // is one window token): a pooled buffer will do.
-    let mut out = super::out_buf(out_rows * width);
-    for r in results {
-        let (gi, h, r0, o) = r?;
-        for (i, row) in o.chunks(d).enumerate() {
-            let dst = match qmap {
-                None => gi * nq + r0 + i,
-                Some(m) => match m.rows[gi * nq + r0 + i] {
-                    PAD => continue,
-                    r => r as usize,
-                },
-            };
-            let s = dst * width + h * d;
-            out[s..s + d].copy_from_slice(row);
-        }
-    }
+    })?;
     Ok(out)
 }

@@ -124,6 +124,52 @@ pub(crate) unsafe fn gelu_ps(x: __m512) -> __m512 {
     _mm512_mul_ps(x, phi)
 }
 
+/// The GELU of the bf16 products' epilogue (`--precision bf16`, where the value is rounded to
+/// bf16 next, a relative step of 2⁻⁸): `½x·(1 + erf(x/√2))` with `erf(z)` as the odd rational
+/// `z·P(z²)/Q(z²)` on `z` clamped to `[−4, 4]` (degrees 13/8, the fit Eigen uses for f32),
+/// the division a 14-bit reciprocal and one Newton step. About 20 operations against
+/// [`gelu_ps`]'s 55; absolute error ≤ 3e-7·max(|x|, 1) (the negative tail loses relative
+/// accuracy below |gelu| ≈ 1e-3, by cancellation in `1 + erf`). The test
+/// `gelu_fast_avx512_dense_sweep` measures it against f64. `gelu(+∞) = +∞`, `gelu(−∞) = NaN`
+/// (as [`gelu_ps`]), NaN propagates.
+#[inline]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn gelu_fast_ps(x: __m512) -> __m512 {
+    let z = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+    // `max/min(bound, z)` return `z` when it is NaN (the second operand).
+    let z = _mm512_max_ps(_mm512_set1_ps(-4.0), z);
+    let z = _mm512_min_ps(_mm512_set1_ps(4.0), z);
+    let z2 = _mm512_mul_ps(z, z);
+    let mut p = _mm512_set1_ps(-2.726_142_3e-10);
+    for c in [
+        2.770_681_4e-8f32,
+        -2.101_024e-6,
+        -5.692_506_4e-5,
+        -7.349_906_3e-4,
+        -2.954_600e-3,
+        -1.609_603_3e-2,
+    ] {
+        p = _mm512_fmadd_ps(p, z2, _mm512_set1_ps(c));
+    }
+    let p = _mm512_mul_ps(p, z);
+    let mut q = _mm512_set1_ps(-1.456_607_2e-5);
+    for c in [
+        -2.133_740_6e-4f32,
+        -1.682_827e-3,
+        -7.373_329_2e-3,
+        -1.426_474e-2,
+    ] {
+        q = _mm512_fmadd_ps(q, z2, _mm512_set1_ps(c));
+    }
+    // Q < 0 everywhere (every coefficient is negative): the reciprocal is finite.
+    let one = _mm512_set1_ps(1.0);
+    let r0 = _mm512_rcp14_ps(q);
+    let r = _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(q, r0, one), r0);
+    let erf = _mm512_mul_ps(p, r);
+    let h = _mm512_mul_ps(x, _mm512_set1_ps(0.5));
+    _mm512_fmadd_ps(h, erf, h)
+}
+
 /// `v ← gelu(v)` over a slice (masked tail).
 #[target_feature(enable = "avx512f")]
 pub(crate) unsafe fn gelu_slice(v: &mut [f32]) {

@@ -326,6 +326,27 @@ unsafe fn kernel_bf16(p: Panels<Bf16x2>, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>
             bp = bp.add(2);
         };
     }
-    steps!(kc, t, ptrs, step!());
-    store_tile(&detach!(acc), t, ptrs, epi)
+    // A tile at most 16 columns wide (a last panel) multiplies only its first half of B.
+    macro_rules! rows_lo {
+        ($b0:ident; $($r:literal)*) => {$(
+            let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ap.add($r)));
+            acc[$r][0] = _mm512_dpbf16_ps(acc[$r][0], av, $b0);
+        )*};
+    }
+    macro_rules! step_lo {
+        () => {
+            let b0 = bp.read_unaligned();
+            rows_lo!(b0; 0 1 2 3 4 5 6 7 8 9 10 11 12 13);
+            ap = ap.add(MR);
+            bp = bp.add(2);
+        };
+    }
+    if t.nr <= 16 {
+        steps!(kc, t, ptrs, step_lo!());
+    } else {
+        steps!(kc, t, ptrs, step!());
+    }
+    // GELU to bf16 accuracy: in the model only the trunk MLP's first product has it, and the
+    // second product rounds that output to bf16 as it packs it.
+    store_tile(&detach!(acc), t, ptrs, epi, true)
 }

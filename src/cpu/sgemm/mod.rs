@@ -2,7 +2,9 @@
 //!
 //! `C (m×n) = epilogue(alpha · A (m×k) · B (k×n))`:
 //! * micro-kernel 14×32: 28 zmm accumulators, B loaded as two vectors per `k`, A broadcast
-//!   (embedded broadcast operands), edges masked (rows by count, columns by `__mmask16`);
+//!   (embedded broadcast operands), edges masked (rows by count, columns by `__mmask16`); a
+//!   tile at most 16 columns wide (the last panel of `n` = 72, every attention head's `P·V`, or
+//!   `n` = 144, 432) multiplies only its first 16 columns;
 //! * B comes pre-packed ([`PackedB`]: 32-column panels, `k`-major inside a panel, zero-padded
 //!   to a multiple of 32 columns). The model's linear weights are packed once at load
 //!   (`Backend::upload_param` with `ParamRole::LinearWeight`); other operands are packed per call;
@@ -22,7 +24,9 @@
 //! of one row of A or column of B, rounded to nearest even), the micro-kernel steps over pairs
 //! with `vdpbf16ps` (both products of a pair summed into the f32 accumulator; a product of two
 //! bf16 values is exact in f32), `KC` counts pairs, and A is rounded as it is packed
-//! (`vcvtne2ps2bf16`). Everything else (blocking, tasks, the epilogue) is shared.
+//! (`vcvtne2ps2bf16`). Everything else (blocking, tasks, the epilogue) is shared, except that
+//! the bf16 products' GELU epilogue is [`vmath::gelu_fast_ps`] (bf16 accuracy; the exact-erf
+//! one costs as much as the product itself at the trunk's first stage, `k` = 144).
 
 #![cfg(target_arch = "x86_64")]
 
@@ -733,14 +737,40 @@ unsafe fn kernel(p: Panels<f32>, t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
             bp = bp.add(NR);
         };
     }
-    steps!(kc, t, ptrs, step!());
-    store_tile(&detach!(acc), t, ptrs, epi)
+    // A tile at most 16 columns wide (a last panel) multiplies only its first half of B.
+    macro_rules! rows_lo {
+        ($b0:ident; $($r:literal)*) => {$(
+            acc[$r][0] = _mm512_fmadd_ps(_mm512_set1_ps(*ap.add($r)), $b0, acc[$r][0]);
+        )*};
+    }
+    macro_rules! step_lo {
+        () => {
+            let b0 = _mm512_loadu_ps(bp);
+            rows_lo!(b0; 0 1 2 3 4 5 6 7 8 9 10 11 12 13);
+            ap = ap.add(MR);
+            bp = bp.add(NR);
+        };
+    }
+    if t.nr <= 16 {
+        steps!(kc, t, ptrs, step_lo!());
+    } else {
+        steps!(kc, t, ptrs, step!());
+    }
+    store_tile(&detach!(acc), t, ptrs, epi, false)
 }
 
-/// The epilogue of tile `t` (`mr × nr` valid) from its accumulators.
+/// The epilogue of tile `t` (`mr × nr` valid) from its accumulators. `fast_gelu`: GELU as
+/// [`vmath::gelu_fast_ps`] (the bf16 products, whose outputs are rounded to bf16 next), else
+/// the exact-erf [`vmath::gelu_ps`].
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn store_tile(acc: &[[__m512; 2]; MR], t: Tile, ptrs: Ptrs, epi: &Epilogue<'_>) {
+unsafe fn store_tile(
+    acc: &[[__m512; 2]; MR],
+    t: Tile,
+    ptrs: Ptrs,
+    epi: &Epilogue<'_>,
+    fast_gelu: bool,
+) {
     let Tile {
         i,
         j,
@@ -790,6 +820,10 @@ unsafe fn store_tile(acc: &[[__m512; 2]; MR], t: Tile, ptrs: Ptrs, epi: &Epilogu
                 Act::Relu => {
                     v0 = _mm512_max_ps(zero, v0);
                     v1 = _mm512_max_ps(zero, v1);
+                }
+                Act::Gelu if fast_gelu => {
+                    v0 = vmath::gelu_fast_ps(v0);
+                    v1 = vmath::gelu_fast_ps(v1);
                 }
                 Act::Gelu => {
                     v0 = vmath::gelu_ps(v0);

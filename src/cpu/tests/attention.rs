@@ -289,3 +289,67 @@ fn attention_f32_long_rows_against_f64() {
         .chain(&y.data()[16..])
         .all(|v| v.is_finite()));
 }
+
+/// The per-thread scratch buffers carry stale values from task to task and call to call: with
+/// every thread's buffers poisoned (NaN) between calls, and a larger call before smaller ones,
+/// each path (the fastest, the f32 GEMM, the portable one; dot and cosine scale, a mask, odd
+/// sizes, several query splits) gives the same bits as on fresh buffers, and no NaN.
+#[test]
+fn attention_scratch_reuse_is_invisible() {
+    use crate::cpu::attention::{attend, poison_scratch, Path};
+    let seed = fresh_seed("attention_scratch_reuse_is_invisible");
+    // (groups, queries, keys, heads, head dim, masked, cosine, reduced)
+    let cases = [
+        (
+            2usize, 300usize, 1100usize, 2usize, 72usize, false, false, true,
+        ),
+        (5, 37, 41, 3, 8, true, false, false),
+        (9, 16, 16, 4, 72, false, true, true),
+        (1, 3, 5, 1, 4, false, true, false),
+    ];
+    let run = |ci: usize, path: Path| {
+        let (g, nq, nk, heads, d, masked, cosine, reduced) = cases[ci];
+        let s = seed.wrapping_add(ci as u64 * 7919);
+        let w = heads * d;
+        let q = t(&[g, nq, w], rnd(g * nq * w, s));
+        let kv = t(&[g, nk, 2 * w], rnd(g * nk * 2 * w, s ^ 1));
+        let mask = t(&[g, nq, nk], rnd(g * nq * nk, s ^ 2));
+        let ls = t(&[heads], rnd(heads, s ^ 3));
+        let spec = AttnSpec {
+            reduced,
+            heads,
+            head_dim: d,
+            scale: if cosine {
+                AttnScale::Cosine { logit_scale: &ls }
+            } else {
+                AttnScale::Dot(1.0 / (d as f32).sqrt())
+            },
+            rope: None,
+            mask: masked.then_some(&mask),
+        };
+        let (qc, kc, vc) = (
+            Cols::new(&q, 0, w),
+            Cols::new(&kv, 0, w),
+            Cols::new(&kv, w, w),
+        );
+        attend(&qc, &kc, &vc, &spec, g, nq, nk, None, reduced, path).unwrap()
+    };
+    for path in [Path::Fast, Path::F32Gemm, Path::Portable] {
+        let fresh: Vec<Vec<f32>> = (0..cases.len()).map(|ci| run(ci, path)).collect();
+        for (ci, want) in fresh.iter().enumerate() {
+            assert!(
+                want.iter().all(|v| v.is_finite()),
+                "case {ci} {path:?}: NaN"
+            );
+            rayon::broadcast(|_| poison_scratch(1 << 20));
+            poison_scratch(1 << 20);
+            let got = run(ci, path);
+            assert!(
+                got.iter()
+                    .zip(want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "case {ci} {path:?}: stale scratch changed the result (seed {seed})"
+            );
+        }
+    }
+}

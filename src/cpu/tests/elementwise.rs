@@ -236,6 +236,66 @@ fn gelu_f32_avx512_dense_sweep() {
     assert!(nan[0].is_nan() && nan[1].is_nan(), "{nan:?}");
 }
 
+/// The bf16 epilogue's GELU ([`crate::cpu::vmath::gelu_fast_ps`]) against the f64 formula over
+/// a dense sweep of [−12, 12] and edge values: absolute error ≤ 3e-7·max(|x|, 1) (its
+/// documented bound; a bf16 rounding of the result is ≥ 100× that for |gelu| ≥ 1e-3), and the
+/// specials as the exact GELU gives them.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn gelu_fast_avx512_dense_sweep() {
+    use std::arch::x86_64::*;
+    if !crate::cpu::vmath::avx512() {
+        println!("gelu_fast_avx512_dense_sweep: no AVX-512F, skipped");
+        return;
+    }
+    let fast = |xs: &[f32]| -> Vec<f32> {
+        let mut out = vec![f32::NAN; xs.len()];
+        for (src, dst) in xs.chunks(16).zip(out.chunks_mut(16)) {
+            let m: __mmask16 = ((1u32 << src.len()) - 1) as __mmask16;
+            // SAFETY: AVX-512F checked above; masked lanes are neither read nor written.
+            unsafe {
+                let v = crate::cpu::vmath::gelu_fast_ps(_mm512_maskz_loadu_ps(m, src.as_ptr()));
+                _mm512_mask_storeu_ps(dst.as_mut_ptr(), m, v);
+            }
+        }
+        out
+    };
+    let n = 2_000_000usize;
+    let mut xs: Vec<f32> = (0..=n)
+        .map(|i| (-12.0 + 24.0 * i as f64 / n as f64) as f32)
+        .collect();
+    xs.extend([
+        0.0,
+        -0.0,
+        1e-30,
+        -1e-30,
+        f32::MIN_POSITIVE,
+        40.0,
+        -40.0,
+        1e30,
+        -1e30,
+    ]);
+    let got = fast(&xs);
+    let (mut worst, mut at) = (0f64, 0f32);
+    for (&x, &g) in xs.iter().zip(&got) {
+        let xd = x as f64;
+        let want = 0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2);
+        // NaN never passes.
+        let e = match (g as f64 - want).abs() / xd.abs().max(1.0) {
+            e if e.is_nan() => f64::INFINITY,
+            e => e,
+        };
+        if e > worst {
+            (worst, at) = (e, x);
+        }
+    }
+    println!("gelu fast AVX-512: max |error| / max(|x|, 1) = {worst:e} (at x = {at})");
+    assert!(worst <= 3e-7, "fast GELU error {worst:e} at x = {at}");
+    let sp = fast(&[f32::INFINITY, f32::NEG_INFINITY, f32::NAN, -f32::NAN]);
+    assert_eq!(sp[0], f32::INFINITY, "{sp:?}");
+    assert!(sp[1].is_nan() && sp[2].is_nan() && sp[3].is_nan(), "{sp:?}");
+}
+
 /// The AVX-512 LayerNorm against the f64 formula (odd and model widths, offset rows).
 #[test]
 fn layer_norm_vectorised_against_f64() {
