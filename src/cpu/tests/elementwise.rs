@@ -150,20 +150,41 @@ fn upload_and_from_vec_validate() {
     assert_eq!(x.clone().into_vec(), vec![1.0, 2.0]);
 }
 
-/// The AVX-512 f32 GELU against `0.5·x·erfc(−x/√2)` in f64 over a dense sweep of [−10, 10]
-/// plus edge values; error in f32 ulps of the correctly rounded result.
+/// `0.5·x·erfc(−x/√2)` in f64: the GELU reference of the AVX-512 sweeps.
+#[cfg(target_arch = "x86_64")]
+fn gelu_f64(x: f32) -> f64 {
+    let xd = x as f64;
+    0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2)
+}
+
+/// `n + 1` evenly spaced points from `lo` to `hi`.
+#[cfg(target_arch = "x86_64")]
+fn sweep(lo: f64, hi: f64, n: usize) -> Vec<f32> {
+    (0..=n)
+        .map(|i| (lo + (hi - lo) * i as f64 / n as f64) as f32)
+        .collect()
+}
+
+/// Whether the AVX-512 sweep `name` runs on this CPU (it says so when it does not).
+#[cfg(target_arch = "x86_64")]
+fn avx512_sweep(name: &str) -> bool {
+    let ok = crate::cpu::vmath::avx512();
+    if !ok {
+        println!("{name}: no AVX-512F, skipped");
+    }
+    ok
+}
+
+/// The AVX-512 f32 GELU against [`gelu_f64`] over a dense sweep of [−10, 10] plus edge
+/// values; error in f32 ulps of the correctly rounded result.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn gelu_f32_avx512_dense_sweep() {
-    if !crate::cpu::vmath::avx512() {
-        println!("gelu_f32_avx512_dense_sweep: no AVX-512F, skipped");
+    if !avx512_sweep("gelu_f32_avx512_dense_sweep") {
         return;
     }
     const MAX_ULP: u32 = 8;
-    let want = |x: f32| {
-        let xd = x as f64;
-        (0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2)) as f32
-    };
+    let want = |x: f32| gelu_f64(x) as f32;
     let ulps = |a: f32, b: f32| -> u32 {
         if a.is_nan() || b.is_nan() {
             return if a.is_nan() && b.is_nan() {
@@ -184,10 +205,7 @@ fn gelu_f32_avx512_dense_sweep() {
             .unsigned_abs()
             .min(u32::MAX as u64) as u32
     };
-    let n = 4_000_000usize;
-    let mut xs: Vec<f32> = (0..=n)
-        .map(|i| (-10.0 + 20.0 * i as f64 / n as f64) as f32)
-        .collect();
+    let mut xs = sweep(-10.0, 10.0, 4_000_000);
     xs.extend([
         0.0,
         -0.0,
@@ -236,16 +254,15 @@ fn gelu_f32_avx512_dense_sweep() {
     assert!(nan[0].is_nan() && nan[1].is_nan(), "{nan:?}");
 }
 
-/// The bf16 epilogue's GELU ([`crate::cpu::vmath::gelu_fast_ps`]) against the f64 formula over
-/// a dense sweep of [−12, 12] and edge values: absolute error ≤ 3e-7·max(|x|, 1) (its
-/// documented bound; a bf16 rounding of the result is ≥ 100× that for |gelu| ≥ 1e-3), and the
+/// The bf16 epilogue's GELU ([`crate::cpu::vmath::gelu_fast_ps`]) against [`gelu_f64`] over a
+/// dense sweep of [−12, 12] and edge values: absolute error ≤ 3e-7·max(|x|, 1), its documented
+/// bound (the product after it rounds the value to bf16, a relative half-step of 2⁻⁹), and the
 /// specials as the exact GELU gives them.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn gelu_fast_avx512_dense_sweep() {
     use std::arch::x86_64::*;
-    if !crate::cpu::vmath::avx512() {
-        println!("gelu_fast_avx512_dense_sweep: no AVX-512F, skipped");
+    if !avx512_sweep("gelu_fast_avx512_dense_sweep") {
         return;
     }
     let fast = |xs: &[f32]| -> Vec<f32> {
@@ -260,10 +277,7 @@ fn gelu_fast_avx512_dense_sweep() {
         }
         out
     };
-    let n = 2_000_000usize;
-    let mut xs: Vec<f32> = (0..=n)
-        .map(|i| (-12.0 + 24.0 * i as f64 / n as f64) as f32)
-        .collect();
+    let mut xs = sweep(-12.0, 12.0, 2_000_000);
     xs.extend([
         0.0,
         -0.0,
@@ -278,10 +292,8 @@ fn gelu_fast_avx512_dense_sweep() {
     let got = fast(&xs);
     let (mut worst, mut at) = (0f64, 0f32);
     for (&x, &g) in xs.iter().zip(&got) {
-        let xd = x as f64;
-        let want = 0.5 * xd * libm::erfc(-xd * std::f64::consts::FRAC_1_SQRT_2);
         // NaN never passes.
-        let e = match (g as f64 - want).abs() / xd.abs().max(1.0) {
+        let e = match (g as f64 - gelu_f64(x)).abs() / (x as f64).abs().max(1.0) {
             e if e.is_nan() => f64::INFINITY,
             e => e,
         };
