@@ -6,8 +6,8 @@
 //! score block stays cache-resident (the full score matrix never exists): `S = Q·Kᵀ` (GEMM), one
 //! pass of scale + mask + row max, one vectorised `exp` pass with its row sum, `O = P·V` (GEMM),
 //! and the `1/Σ` scaling on the `m × d` output, which the task then writes straight into its
-//! rows and head columns of the result (the output and score blocks are per-thread buffers
-//! reused across tasks: no allocation per task). Accumulation is f32 throughout; the test
+//! rows and head columns of the result (the output and score blocks, the large per-task
+//! buffers, are per-thread and reused across tasks). Accumulation is f32 throughout; the test
 //! `attention_f32_long_rows_against_f64` bounds the error against an f64 evaluation at the
 //! model's longest rows (4096 keys).
 
@@ -380,8 +380,7 @@ fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
     exp_rows(row, mx)
 }
 
-/// One `(group, head)` of the AVX-512 path.
-#[cfg(target_arch = "x86_64")]
+/// One `(group, head)` of an attention, on the AVX-512 GEMM or the portable path.
 struct Task<'a> {
     q: &'a Cols<'a, CpuTensor>,
     k: &'a Cols<'a, CpuTensor>,
@@ -400,13 +399,16 @@ struct Task<'a> {
     /// Reduced precision: Q, K, V and the softmax numerators rounded to bf16 (the heads come
     /// rounded; the numerators are rounded as the bf16 GEMM packs them, or in place).
     bf16: bool,
+    /// Queries per block of the portable path.
+    q_block: usize,
 }
 
-#[cfg(target_arch = "x86_64")]
 impl Task<'_> {
-    /// [`Task::run_with`] on the bf16 GEMM (`vdpbf16ps`) where the attention is reduced, the
-    /// CPU has AVX512_BF16 and `path` allows it, else on the f32 GEMM (on rounded operands
-    /// where reduced).
+    /// Queries `q0..q1` into `out ((q1−q0) × d)`, `s` the score-block buffer: on the AVX-512
+    /// GEMM unless `path` is [`Path::Portable`] or the CPU lacks it ([`Task::run_with`]: the
+    /// bf16 GEMM (`vdpbf16ps`) where the attention is reduced, the CPU has AVX512_BF16 and
+    /// `path` is [`Path::Fast`], else the f32 GEMM, on rounded operands where reduced), else
+    /// on the `gemm` crate ([`Task::run_portable`]).
     fn run(
         &self,
         q0: usize,
@@ -415,12 +417,83 @@ impl Task<'_> {
         s: &mut Vec<f32>,
         path: Path,
     ) -> Result<()> {
-        use super::sgemm::{available_bf16, Bf16x2, PackedB};
-        if self.bf16 && available_bf16() && path == Path::Fast {
-            self.run_with::<Bf16x2>(q0, q1, out, s, PackedB::pack_rounded, false)
-        } else {
-            self.run_with::<f32>(q0, q1, out, s, PackedB::pack, self.bf16)
+        #[cfg(target_arch = "x86_64")]
+        if super::sgemm::available() && path != Path::Portable {
+            use super::sgemm::{available_bf16, Bf16x2, PackedB};
+            return if self.bf16 && available_bf16() && path == Path::Fast {
+                self.run_with::<Bf16x2>(q0, q1, out, s, PackedB::pack_rounded, false)
+            } else {
+                self.run_with::<f32>(q0, q1, out, s, PackedB::pack, self.bf16)
+            };
         }
+        // Only the AVX-512 GEMM paths differ by `path`.
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = path;
+        self.run_portable(q0, q1, out, s)
+    }
+
+    /// The rows of K and of V this task reads (`rounded`: as bf16 values), K's with RoPE and
+    /// the cosine normalisation where they apply (its rows also describe Q's).
+    fn kv_rows(&self, rounded: bool) -> (HeadRows<'_>, HeadRows<'_>) {
+        let vr = HeadRows {
+            map: self.kvmap,
+            bf16: rounded,
+            ..HeadRows::all(self.gi, self.nk, self.h, self.d)
+        };
+        let kr = HeadRows {
+            rope: self.rope,
+            normalize: self.cosine,
+            ..vr
+        };
+        (kr, vr)
+    }
+
+    /// [`Task::run`] on the `gemm` crate: query blocks of `q_block` rows against all keys.
+    fn run_portable(&self, q0: usize, q1: usize, o: &mut [f32], sbuf: &mut Vec<f32>) -> Result<()> {
+        let (gi, nq, nk, d, q_block) = (self.gi, self.nq, self.nk, self.d, self.q_block);
+        let (kr, vr) = self.kv_rows(self.bf16);
+        let (kh, vh) = (head(self.k, &kr), head(self.v, &vr));
+        let rows = q_block.min(q1 - q0);
+        if sbuf.len() < rows * nk {
+            sbuf.resize(rows * nk, 0.0);
+        }
+        let mut r0 = q0;
+        while r0 < q1 {
+            let r1 = (r0 + q_block).min(q1);
+            let m = r1 - r0;
+            let qr = kr.rows(nq, (r0, r1), self.qmap);
+            let qh = head(self.q, &qr);
+            let s = &mut sbuf[..m * nk];
+            gemm(
+                Product::new((m, nk, d), qh.mat(d), kh.mat_t(d)),
+                s,
+                nk,
+                Parallelism::None,
+            )?;
+            let mut inv = vec![0f32; m];
+            for (i, row) in s.chunks_mut(nk).enumerate() {
+                let ma = self.mask.map(|(nw, md)| {
+                    let base = ((gi % nw) * nq + r0 + i) * nk;
+                    &md[base..base + nk]
+                });
+                inv[i] = 1.0 / softmax_numerators(row, self.sc, ma);
+                if self.bf16 {
+                    super::bf16::round_in_place(row);
+                }
+            }
+            let ob = &mut o[(r0 - q0) * d..(r1 - q0) * d];
+            gemm(
+                Product::new((m, d, nk), Mat::rm(s, nk), vh.mat(d)),
+                ob,
+                d,
+                Parallelism::None,
+            )?;
+            for (row, &f) in ob.chunks_mut(d).zip(&inv) {
+                row.iter_mut().for_each(|x| *x *= f);
+            }
+            r0 = r1;
+        }
+        Ok(())
     }
 
     /// Queries `q0..q1` into `out ((q1−q0) × d)`: K and V packed once for the AVX-512 GEMM,
@@ -429,6 +502,7 @@ impl Task<'_> {
     /// output rows rescaled when the max grows), so the score block stays ≤ 256 KiB. K and V
     /// are packed by `pack` as GEMM operands `E`; `round_p`: round the numerators in place
     /// before `P·V` (a bf16 GEMM rounds its A operand itself).
+    #[cfg(target_arch = "x86_64")]
     fn run_with<E: super::sgemm::Elem>(
         &self,
         q0: usize,
@@ -440,20 +514,11 @@ impl Task<'_> {
     ) -> Result<()> {
         use super::sgemm::{sgemm, Epilogue, MR};
         use super::vmath;
-        let (gi, h, nq, nk, d) = (self.gi, self.h, self.nq, self.nk, self.d);
+        let (gi, nq, nk, d) = (self.gi, self.nq, self.nk, self.d);
         let (q, k, v) = (self.q, self.k, self.v);
         // Rounded heads only where the products run on the f32 GEMM: the bf16 GEMM rounds
         // its operands as it packs them (no copy of each head first).
-        let vr = HeadRows {
-            map: self.kvmap,
-            bf16: round_p,
-            ..HeadRows::all(gi, nk, h, d)
-        };
-        let kr = HeadRows {
-            rope: self.rope,
-            normalize: self.cosine,
-            ..vr
-        };
+        let (kr, vr) = self.kv_rows(round_p);
         let (kh, vh) = (head(k, &kr), head(v, &vr));
         let pk = pack(kh.mat_t(d), d, nk)?;
         let pv = pack(vh.mat(d), nk, d)?;
@@ -592,9 +657,6 @@ pub(super) fn attend(
     bf16: bool,
     path: Path,
 ) -> Result<Vec<f32>> {
-    // Only the AVX-512 GEMM paths differ by `path`.
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = path;
     let (heads, d) = (spec.heads, spec.head_dim);
     let width = heads * d;
     let (qmap, kvmap) = (win.map(|w| w.q), win.map(|w| w.kv));
@@ -642,84 +704,25 @@ pub(super) fn attend(
             return Ok(());
         }
         with_scratch((q1 - q0) * d, |o, sbuf| {
-            #[cfg(target_arch = "x86_64")]
-            let fast = super::sgemm::available() && path != Path::Portable;
-            #[cfg(not(target_arch = "x86_64"))]
-            let fast = false;
-            if fast {
-                #[cfg(target_arch = "x86_64")]
-                Task {
-                    q,
-                    k,
-                    v,
-                    gi,
-                    h,
-                    nq,
-                    nk,
-                    d,
-                    rope: rope.as_ref(),
-                    cosine,
-                    sc: scales[h],
-                    mask,
-                    qmap,
-                    kvmap,
-                    bf16,
-                }
-                .run(q0, q1, o, sbuf, path)?;
-            } else {
-                let vr = HeadRows {
-                    map: kvmap,
-                    bf16,
-                    ..HeadRows::all(gi, nk, h, d)
-                };
-                let kr = HeadRows {
-                    rope: rope.as_ref(),
-                    normalize: cosine,
-                    ..vr
-                };
-                let (kh, vh) = (head(k, &kr), head(v, &vr));
-                let sc = scales[h];
-                let rows = q_block.min(q1 - q0);
-                if sbuf.len() < rows * nk {
-                    sbuf.resize(rows * nk, 0.0);
-                }
-                let mut r0 = q0;
-                while r0 < q1 {
-                    let r1 = (r0 + q_block).min(q1);
-                    let m = r1 - r0;
-                    let qr = kr.rows(nq, (r0, r1), qmap);
-                    let qh = head(q, &qr);
-                    let s = &mut sbuf[..m * nk];
-                    gemm(
-                        Product::new((m, nk, d), qh.mat(d), kh.mat_t(d)),
-                        s,
-                        nk,
-                        Parallelism::None,
-                    )?;
-                    let mut inv = vec![0f32; m];
-                    for (i, row) in s.chunks_mut(nk).enumerate() {
-                        let ma = mask.map(|(nw, md)| {
-                            let base = ((gi % nw) * nq + r0 + i) * nk;
-                            &md[base..base + nk]
-                        });
-                        inv[i] = 1.0 / softmax_numerators(row, sc, ma);
-                        if bf16 {
-                            super::bf16::round_in_place(row);
-                        }
-                    }
-                    let ob = &mut o[(r0 - q0) * d..(r1 - q0) * d];
-                    gemm(
-                        Product::new((m, d, nk), Mat::rm(s, nk), vh.mat(d)),
-                        ob,
-                        d,
-                        Parallelism::None,
-                    )?;
-                    for (row, &f) in ob.chunks_mut(d).zip(&inv) {
-                        row.iter_mut().for_each(|x| *x *= f);
-                    }
-                    r0 = r1;
-                }
+            Task {
+                q,
+                k,
+                v,
+                gi,
+                h,
+                nq,
+                nk,
+                d,
+                rope: rope.as_ref(),
+                cosine,
+                sc: scales[h],
+                mask,
+                qmap,
+                kvmap,
+                bf16,
+                q_block,
             }
+            .run(q0, q1, o, sbuf, path)?;
             for (i, row) in o.chunks(d).enumerate() {
                 let r = match qmap {
                     None => gi * nq + q0 + i,

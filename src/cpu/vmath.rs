@@ -125,9 +125,9 @@ pub(crate) unsafe fn gelu_ps(x: __m512) -> __m512 {
 }
 
 /// The GELU of the bf16 products' epilogue (`--precision bf16`, where the value is rounded to
-/// bf16 next, a relative step of 2⁻⁸): `½x·(1 + erf(x/√2))` with `erf(z)` as the odd rational
-/// `z·P(z²)/Q(z²)` on `z` clamped to `[−4, 4]` (degrees 13/8, the fit Eigen uses for f32),
-/// the division a 14-bit reciprocal and one Newton step. About 20 operations against
+/// bf16 next, a relative error of up to 2⁻⁸): `½x·(1 + erf(x/√2))` with `erf(z)` as the odd
+/// rational `z·P(z²)/Q(z²)` on `z` clamped to `[−4, 4]` (degrees 13/8, the fit Eigen uses for
+/// f32), the division a 14-bit reciprocal and one Newton step. About 20 operations against
 /// [`gelu_ps`]'s 55; absolute error ≤ 3e-7·max(|x|, 1) (the negative tail loses relative
 /// accuracy below |gelu| ≈ 1e-3, by cancellation in `1 + erf`). The test
 /// `gelu_fast_avx512_dense_sweep` measures it against f64. `gelu(+∞) = +∞`, `gelu(−∞) = NaN`

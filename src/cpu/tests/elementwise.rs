@@ -256,7 +256,7 @@ fn gelu_f32_avx512_dense_sweep() {
 
 /// The bf16 epilogue's GELU ([`crate::cpu::vmath::gelu_fast_ps`]) against [`gelu_f64`] over a
 /// dense sweep of [−12, 12] and edge values: absolute error ≤ 3e-7·max(|x|, 1), its documented
-/// bound (the product after it rounds the value to bf16, a relative half-step of 2⁻⁹), and the
+/// bound (the product after it rounds the value to bf16, a relative error of up to 2⁻⁸), and the
 /// specials as the exact GELU gives them.
 #[cfg(target_arch = "x86_64")]
 #[test]
