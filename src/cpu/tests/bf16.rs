@@ -93,6 +93,21 @@ fn rel<W: Copy + Into<f64>>(got: &[f32], want: &[W]) -> f64 {
     crate::numerics::max_rel_err(got, want)
 }
 
+/// How many `d`-wide rows of `a` differ from `b`'s by more than `tol` of `b`'s largest value
+/// (NaN counts as differing).
+fn differing_rows(a: &[f32], b: &[f64], d: usize, tol: f64) -> usize {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+    a.chunks(d)
+        .zip(b.chunks(d))
+        .filter(|(x, y)| {
+            !x.iter()
+                .zip(y.iter())
+                .all(|(p, q)| (*p as f64 - q).abs() <= tol * scale)
+        })
+        .count()
+}
+
 /// A stream of values in [-1, 1) from a fresh seed (printed under `name`).
 fn values(name: &str) -> impl FnMut(usize) -> Vec<f32> {
     let mut s = fresh_seed(name);
@@ -365,38 +380,71 @@ fn reduced_attention_matches_f64_on_rounded_operands() {
                 }
             }
         }
-        let e = rel(got.data(), &want);
-        let vs_f32 = rel(got.data(), run(&f32_cpu, false).data());
-        println!("g {g} nq {nq} nk {nk} heads {heads} d {d}: {e:.2e} (against f32 attention {vs_f32:.2e})");
-        // Against f64 on rounded operands: a numerator whose f32 value lies within a few ulp
-        // of a bf16 rounding boundary may round the other way than the f64 one does (one bf16
-        // ulp, 2⁻⁸, of one term: ≤ 2e-4 measured). Past 1024 keys the blocked online softmax
-        // rounds each numerator against its key block's running maximum and rescales it later
-        // (round(a)·f ≠ round(a·f)), which the reference does not model: 4e-3 there.
-        let bound = if nk <= 1024 { 1e-3 } else { 4e-3 };
-        assert!(e <= bound, "({g},{nq},{nk},{heads},{d}): {e:e}");
-        // The paths round the same f32 values: they agree far more closely than either does
-        // with the reference (a path missing one rounding, of P or of V, is off by ~1e-3).
+        let plain = run(&f32_cpu, false);
+        // A numerator within a few f32 ulp of a bf16 rounding boundary may round the other way
+        // than in another evaluation: f64, another summation order, or past 1024 keys the
+        // blocked online softmax, which rounds each numerator against its key block's running
+        // maximum and rescales it later (round(a)·f ≠ round(a·f)). Each such flip moves one
+        // term by one bf16 ulp, at most 2⁻⁷ of it, so however many flip a row moves by at most
+        // 2⁻⁷·max|v|. Away from the key blocks flips are rare, about one per 30 thousand terms
+        // (at most 7 rows at these sizes over 400 seeds; 12 or an eighth of the rows allowed);
+        // a path missing a rounding, of P or of V, moves every row.
+        let vmax = v
+            .data()
+            .iter()
+            .fold(0f64, |m, x| m.max((round(*x) as f64).abs()));
+        let flip_bound = vmax / 128.0 + 1e-6;
+        let rows = g * nq * heads;
+        let differing = |a: &[f32], b: &[f64]| differing_rows(a, b, d, 1e-5);
+        let got64: Vec<f64> = got.data().iter().map(|x| *x as f64).collect();
+        let f32_rows = differing(plain.data(), &want);
+        println!(
+            "g {g} nq {nq} nk {nk} heads {heads} d {d}: the f32 attention differs from the \
+             reference in {f32_rows} of {rows} rows"
+        );
+        assert!(
+            f32_rows * 10 >= rows * 9,
+            "({g},{nq},{nk},{heads},{d}): the reference is not rounded ({f32_rows} of {rows})"
+        );
         use crate::cpu::attention::Path;
-        for path in [Path::F32Gemm, Path::Portable] {
-            let p = on(path);
-            let e = rel(&p, &want);
-            let vs_fast = rel(&p, got.data());
-            println!("  {path:?}: {e:.2e} (against the bf16 GEMM path {vs_fast:.2e})");
-            assert!(e <= bound, "({g},{nq},{nk},{heads},{d}) {path:?}: {e:e}");
-            // The portable path has no key blocks: past 1024 keys it rounds against the
-            // row's maximum, as the reference does.
-            if path == Path::F32Gemm || nk <= 1024 {
+        for (name, out) in [
+            ("bf16 GEMM", got.data().to_vec()),
+            ("F32Gemm", on(Path::F32Gemm)),
+            ("Portable", on(Path::Portable)),
+        ] {
+            let worst = out
+                .iter()
+                .zip(&want)
+                .fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
+            // Past 1024 keys the F32Gemm path is compared with the bf16 GEMM path, which
+            // blocks the keys alike (and the bf16 GEMM path with nothing); the portable path
+            // rounds against the row's maximum, as the reference does.
+            let twin = match (nk > 1024, name) {
+                (false, _) | (true, "Portable") => Some(("the reference", &want)),
+                (true, "F32Gemm") => Some(("the bf16 GEMM path", &got64)),
+                _ => None,
+            };
+            let moved = twin.map(|(_, t)| differing(&out, t));
+            println!(
+                "  {name}: {:.2e} of max|v| off the reference (at most 2^-7 = 7.8e-3){}",
+                worst / vmax,
+                match (twin, moved) {
+                    (Some((t, _)), Some(m)) => format!(", {m} of {rows} rows differ from {t}"),
+                    _ => String::new(),
+                }
+            );
+            assert!(
+                worst <= flip_bound,
+                "({g},{nq},{nk},{heads},{d}) {name}: {worst:e} off, more than one bf16 ulp of \
+                 each term"
+            );
+            if let Some(m) = moved {
                 assert!(
-                    vs_fast <= 2e-4,
-                    "({g},{nq},{nk},{heads},{d}) {path:?} against the bf16 GEMM: {vs_fast:e}"
+                    m <= (rows / 8).max(12),
+                    "({g},{nq},{nk},{heads},{d}) {name}: {m} of {rows} rows differ"
                 );
             }
         }
-        assert!(
-            vs_f32 > 1e-4,
-            "({g},{nq},{nk},{heads},{d}): not rounded ({vs_f32:e})"
-        );
         assert_eq!(
             run(&cpu, false).data(),
             run(&f32_cpu, false).data(),
