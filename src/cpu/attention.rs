@@ -151,6 +151,13 @@ impl<'a> HeadRows<'a> {
 
 /// The rows `hr` of one head of `c` as a contiguous f32 `(rows, d)` block.
 fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
+    let mut out = vec![0f32; (hr.r1 - hr.r0) * hr.d];
+    gather_into(c, hr, &mut out, hr.d);
+    out
+}
+
+/// [`gather`] into `dst`, row `i` at `dst[i·stride..]` (its first `d` values).
+fn gather_into(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>, dst: &mut [f32], stride: usize) {
     let HeadRows {
         g,
         n,
@@ -165,8 +172,14 @@ fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
     } = *hr;
     let cw = c.t.shape()[c.t.shape().len() - 1];
     let data = c.t.data();
-    let mut out = vec![0f32; (r1 - r0) * d];
-    let zeros = vec![0f32; if map.is_some() { d } else { 0 }];
+    const ZEROS: [f32; 256] = [0f32; 256];
+    let zeros_vec;
+    let zeros: &[f32] = if d <= ZEROS.len() {
+        &ZEROS[..d]
+    } else {
+        zeros_vec = vec![0f32; d];
+        &zeros_vec
+    };
     let col = c.start + h * d;
     for (ri, p) in (r0..r1).enumerate() {
         let src = match map {
@@ -175,11 +188,11 @@ fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
                 &data[s..s + d]
             }
             Some(m) => match m.rows[g * n + p] {
-                PAD => m.pad.map_or(&zeros[..], |pr| &pr[col..col + d]),
+                PAD => m.pad.map_or(zeros, |pr| &pr[col..col + d]),
                 r => &data[r as usize * cw + col..r as usize * cw + col + d],
             },
         };
-        let row = &mut out[ri * d..(ri + 1) * d];
+        let row = &mut dst[ri * stride..ri * stride + d];
         match rope {
             Some(t) => t.apply(p, src, row),
             None => row.copy_from_slice(src),
@@ -197,7 +210,6 @@ fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
             super::bf16::round_in_place(row);
         }
     }
-    out
 }
 
 /// A padded token in a [`TokenMap`].
@@ -617,6 +629,212 @@ impl Task<'_> {
     }
 }
 
+/// What [`attend_small`] shares with its tasks.
+#[cfg(target_arch = "x86_64")]
+struct Small<'a> {
+    q: &'a Cols<'a, CpuTensor>,
+    k: &'a Cols<'a, CpuTensor>,
+    v: &'a Cols<'a, CpuTensor>,
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    d: usize,
+    rope: Option<&'a RopeTable>,
+    cosine: bool,
+    scales: &'a [f32],
+    mask: Option<(usize, &'a [f32])>,
+    qmap: Option<TokenMap<'a>>,
+    kvmap: Option<TokenMap<'a>>,
+    bf16: bool,
+}
+
+/// Queries per task of [`attend_small`].
+#[cfg(target_arch = "x86_64")]
+const SMALL_QB: usize = 64;
+
+/// [`attend`] with at most [`MAX_KEYS`](super::small_attn::MAX_KEYS) keys on AVX-512: one task
+/// per `(group, block of up to 64 queries)` and all heads, so a window's token rows are copied
+/// once (all heads' columns; RoPE, the cosine normalisation and the bf16 rounding applied in
+/// place), each head's products run from those copies in registers
+/// ([`super::small_attn`]), the softmax rows as on the GEMM path, and the output rows are
+/// written in place. Many small windows cost their products, not a GEMM's set-up per
+/// `(window, head)`.
+#[cfg(target_arch = "x86_64")]
+fn attend_small(t: &Small<'_>, g: usize, out: &mut [f32]) -> Result<()> {
+    let (nq, heads) = (t.nq, t.heads);
+    let width = heads * t.d;
+    let chunks = nq.div_ceil(SMALL_QB);
+    let dst = OutPtr {
+        p: out.as_mut_ptr(),
+        len: out.len(),
+    };
+    (0..g * chunks).into_par_iter().for_each(|task| {
+        let (gi, c) = (task / chunks, task % chunks);
+        let (q0, q1) = (c * SMALL_QB, ((c + 1) * SMALL_QB).min(nq));
+        with_scratch(0, |_, sbuf| small_task(t, gi, (q0, q1), width, dst, sbuf));
+    });
+    Ok(())
+}
+
+/// The rows `r0..r1` of group `gi` (`n` per group) of `c`, all heads' columns, into `dst`
+/// (`ld` apart): through `map` where there is one (a padded token is its `pad` row, or zeros),
+/// then per head RoPE and the cosine normalisation where they apply, then the bf16 rounding.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+fn window_rows(
+    c: &Cols<'_, CpuTensor>,
+    (gi, n, r0, r1): (usize, usize, usize, usize),
+    map: Option<TokenMap<'_>>,
+    (heads, d): (usize, usize),
+    (rope, normalize, bf16): (Option<&RopeTable>, bool, bool),
+    dst: &mut [f32],
+    ld: usize,
+) {
+    let w = heads * d;
+    let cw = c.t.shape()[c.t.shape().len() - 1];
+    let data = c.t.data();
+    let mut tmp = [0f32; 256];
+    for (ri, p) in (r0..r1).enumerate() {
+        let row = &mut dst[ri * ld..ri * ld + w];
+        let src = match map {
+            None => Some((gi * n + p) * cw),
+            Some(m) => match m.rows[gi * n + p] {
+                PAD => None,
+                r => Some(r as usize * cw),
+            },
+        };
+        match (src, map.and_then(|m| m.pad)) {
+            (Some(s), _) => row.copy_from_slice(&data[s + c.start..s + c.start + w]),
+            (None, Some(pr)) => row.copy_from_slice(&pr[c.start..c.start + w]),
+            (None, None) => row.fill(0.0),
+        }
+        if rope.is_some() || normalize {
+            for hv in row.chunks_exact_mut(d) {
+                if let Some(t) = rope {
+                    let x = &mut tmp[..d];
+                    x.copy_from_slice(hv);
+                    t.apply(p, x, hv);
+                }
+                if normalize {
+                    let norm = hv
+                        .iter()
+                        .map(|&v| v as f64 * v as f64)
+                        .sum::<f64>()
+                        .sqrt()
+                        .max(1e-12);
+                    hv.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
+                }
+            }
+        }
+        if bf16 {
+            super::bf16::round_in_place(row);
+        }
+    }
+}
+
+/// One task of [`attend_small`]: queries `q0..q1` of group `gi`, every head.
+#[cfg(target_arch = "x86_64")]
+fn small_task(
+    t: &Small<'_>,
+    gi: usize,
+    (q0, q1): (usize, usize),
+    width: usize,
+    dst: OutPtr,
+    sbuf: &mut Vec<f32>,
+) {
+    use super::{small_attn, vmath};
+    let (nq, nk, heads, d) = (t.nq, t.nk, t.heads, t.d);
+    let (m, w) = (q1 - q0, width);
+    let ldk = nk.div_ceil(16).max(1) * 16;
+    // V's last head is read in whole registers: 16 values of slack past its last row.
+    let need = m * w + nk * w + (nk * w + 16) + d * ldk + m * ldk;
+    if sbuf.len() < need {
+        sbuf.resize(need, 0.0);
+    }
+    // Stale contents: every region is written before it is read (V's slack is read into
+    // lanes that are never stored).
+    let (qb, rest) = sbuf.split_at_mut(m * w);
+    let (kb, rest) = rest.split_at_mut(nk * w);
+    let (vb, rest) = rest.split_at_mut(nk * w + 16);
+    let (kt, rest) = rest.split_at_mut(d * ldk);
+    let sb = &mut rest[..m * ldk];
+    let treat = (t.rope, t.cosine, t.bf16);
+    window_rows(t.q, (gi, nq, q0, q1), t.qmap, (heads, d), treat, qb, w);
+    window_rows(t.k, (gi, nk, 0, nk), t.kvmap, (heads, d), treat, kb, w);
+    window_rows(
+        t.v,
+        (gi, nk, 0, nk),
+        t.kvmap,
+        (heads, d),
+        (None, false, t.bf16),
+        vb,
+        w,
+    );
+    // Each kept query's output row (null: a padded query token, computed and dropped).
+    let mut rows = [std::ptr::null_mut::<f32>(); SMALL_QB];
+    for (i, r) in rows[..m].iter_mut().enumerate() {
+        let at = match t.qmap {
+            None => gi * nq + q0 + i,
+            Some(map) => match map.rows[gi * nq + q0 + i] {
+                PAD => continue,
+                r => r as usize,
+            },
+        };
+        assert!(
+            (at + 1) * width <= dst.len,
+            "attention output row out of range"
+        );
+        // SAFETY: in bounds (checked just above).
+        *r = unsafe { dst.p.add(at * width) };
+    }
+    let mut inv = [0f32; SMALL_QB];
+    let mut heads_rows = [std::ptr::null_mut::<f32>(); SMALL_QB];
+    for h in 0..heads {
+        for (j, krow) in kb.chunks_exact(w).enumerate() {
+            for (c, &x) in krow[h * d..(h + 1) * d].iter().enumerate() {
+                kt[c * ldk + j] = x;
+            }
+        }
+        // SAFETY: this path runs only where the CPU has AVX-512F; the buffers are sized
+        // above.
+        unsafe { small_attn::qk(&qb[h * d..], w, (m, d), kt, ldk, sb) };
+        for (i, iv) in inv[..m].iter_mut().enumerate() {
+            let row = &mut sb[i * ldk..i * ldk + nk];
+            let ma = t.mask.map(|(nw, md)| {
+                let base = ((gi % nw) * nq + q0 + i) * nk;
+                &md[base..base + nk]
+            });
+            // SAFETY: as above.
+            let (mx, nan) = unsafe { vmath::scale_mask_max(row, t.scales[h], ma) };
+            // NaN logits, or a fully masked row (torch's softmax gives NaN there too): a
+            // NaN output row.
+            *iv = if nan || mx == f32::NEG_INFINITY {
+                row.fill(0.0);
+                f32::NAN
+            } else {
+                // SAFETY: as above.
+                let l = unsafe { vmath::exp_sub_sum(row, mx) };
+                if t.bf16 {
+                    super::bf16::round_in_place(row);
+                }
+                1.0 / l
+            };
+        }
+        for (o, r) in heads_rows[..m].iter_mut().zip(&rows[..m]) {
+            // SAFETY: a row pointer plus the head's column offset stays inside that row.
+            *o = if r.is_null() {
+                std::ptr::null_mut()
+            } else {
+                unsafe { r.add(h * d) }
+            };
+        }
+        // SAFETY: as above; row `i`'s columns `h·d..(h+1)·d` belong to this task alone
+        // (distinct (group, query block) tasks; a token map sends every kept query token of
+        // every window to its own row).
+        unsafe { small_attn::pv(sb, ldk, m, nk, &vb[h * d..], w, d, &inv, &heads_rows[..m]) };
+    }
+}
+
 /// Which code runs an attention: the fastest this CPU has, or (for the tests) the AVX-512
 /// f32 GEMM even where AVX512_BF16 is there, or the portable path.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -680,6 +898,32 @@ pub(super) fn attend(
     let out_rows = win.map_or(g * nq, |w| w.out_rows);
     if g == 0 || nq == 0 {
         return Ok(vec![0f32; out_rows * width]);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if path == Path::Fast
+        && nk <= super::small_attn::MAX_KEYS
+        && d <= 256
+        && super::sgemm::available()
+    {
+        let mut out = super::out_buf(out_rows * width);
+        let t = Small {
+            q,
+            k,
+            v,
+            nq,
+            nk,
+            heads,
+            d,
+            rope: rope.as_ref(),
+            cosine,
+            scales: &scales,
+            mask,
+            qmap,
+            kvmap,
+            bf16,
+        };
+        attend_small(&t, g, &mut out)?;
+        return Ok(out);
     }
     let q_block = (BLOCK_ELEMS / nk.max(1)).clamp(8, 256);
     // Tasks: (group, head, query range); K and V are prepared once per task.

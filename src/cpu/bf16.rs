@@ -92,7 +92,40 @@ pub(crate) fn round_into(src: &[f32], dst: &mut [f32]) {
 
 /// `v[i] = round(v[i])`, on the calling thread (for slices inside a parallel task).
 pub(crate) fn round_in_place(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if super::vmath::avx512() {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        return unsafe { round_in_place_avx512(v) };
+    }
     v.iter_mut().for_each(|x| *x = round(*x));
+}
+
+/// [`round_in_place`] 16 values at a time: the same bits as [`round`] (nearest, ties to even;
+/// NaN quieted with its sign and upper payload kept).
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn round_in_place_avx512(v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (n, p) = (v.len(), v.as_mut_ptr());
+    let hi = _mm512_set1_epi32(0xffff_0000u32 as i32);
+    let bias = _mm512_set1_epi32(0x7fff);
+    let one = _mm512_set1_epi32(1);
+    let quiet = _mm512_set1_epi32(0x0040_0000);
+    let mut i = 0;
+    while i < n {
+        let m = super::vmath::lanes(n - i);
+        let x = _mm512_maskz_loadu_ps(m, p.add(i));
+        let u = _mm512_castps_si512(x);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(u), one);
+        let r = _mm512_and_si512(_mm512_add_epi32(u, _mm512_add_epi32(bias, lsb)), hi);
+        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+        let r = _mm512_mask_mov_epi32(r, nan, _mm512_and_si512(_mm512_or_si512(u, quiet), hi));
+        _mm512_mask_storeu_ps(p.add(i), m, _mm512_castsi512_ps(r));
+        i += 16;
+    }
 }
 
 /// `dst[i] = widen(src[i])`.

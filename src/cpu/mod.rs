@@ -36,6 +36,8 @@ mod scalar;
 mod select;
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod sgemm;
+#[cfg(target_arch = "x86_64")]
+mod small_attn;
 #[cfg(test)]
 mod tests;
 #[cfg(target_arch = "x86_64")]

@@ -145,27 +145,43 @@ pub(super) fn upsample_mask(x: &CpuTensor, m: &MaskUpsample) -> Result<CpuTensor
 
 pub(super) fn maxpool2x2(x: &CpuTensor) -> Result<CpuTensor> {
     crate::shape::maxpool2x2(&x.shape)?;
+    maxpool2x2_cols(x, 0, x.shape[3])
+}
+
+/// [`maxpool2x2`] of channels `start..start + len` only (`(B, H/2, W/2, len)`): the pooled
+/// queries of a packed qkv tensor without pooling its keys and values.
+pub(super) fn maxpool2x2_cols(x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
+    crate::shape::maxpool2x2(&x.shape)?;
     let (b, h, w, c) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+    if start + len > c {
+        return Err(crate::error::Error::shape(
+            "maxpool2x2",
+            format!("channels {start}..{} of {c}", start + len),
+        ));
+    }
     let (oh, ow) = (h / 2, w / 2);
     let src = x.data();
-    let mut out = super::out_buf(b * oh * ow * c);
-    par_rows(&mut out, ow * c, |r, dst| {
+    let mut out = super::out_buf(b * oh * ow * len);
+    par_rows(&mut out, ow * len, |r, dst| {
         let (bi, oy) = (r / oh, r % oh);
         for ox in 0..ow {
-            for ch in 0..c {
-                let mut m = f32::NEG_INFINITY;
-                for dy in 0..2 {
-                    for dx in 0..2 {
-                        let v = src[((bi * h + 2 * oy + dy) * w + 2 * ox + dx) * c + ch];
-                        // NaN propagates, as in PyTorch's max-pool.
-                        if v > m || v.is_nan() {
-                            m = v;
-                        }
+            let at = |dy: usize, dx: usize| {
+                let s = ((bi * h + 2 * oy + dy) * w + 2 * ox + dx) * c + start;
+                &src[s..s + len]
+            };
+            let (a, bb, cc, dd) = (at(0, 0), at(0, 1), at(1, 0), at(1, 1));
+            let o = &mut dst[ox * len..(ox + 1) * len];
+            for (i, m) in o.iter_mut().enumerate() {
+                let mut v = f32::NEG_INFINITY;
+                for x in [a[i], bb[i], cc[i], dd[i]] {
+                    // NaN propagates, as in PyTorch's max-pool.
+                    if x > v || x.is_nan() {
+                        v = x;
                     }
                 }
-                dst[ox * c + ch] = m;
+                *m = v;
             }
         }
     });
-    Ok(CpuTensor::new(vec![b, oh, ow, c], out))
+    Ok(CpuTensor::new(vec![b, oh, ow, len], out))
 }

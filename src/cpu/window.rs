@@ -56,20 +56,32 @@ pub(super) fn window_attention(
     win: &WindowAttn<'_, CpuTensor>,
     bf16: bool,
 ) -> Result<CpuTensor> {
+    window_attention_on(qkv, spec, win, bf16, super::attention::Path::Fast)
+}
+
+/// [`window_attention`] on a given attention path (the tests compare them).
+pub(super) fn window_attention_on(
+    qkv: Qkv<'_, CpuTensor>,
+    spec: &AttnSpec<'_, CpuTensor>,
+    win: &WindowAttn<'_, CpuTensor>,
+    bf16: bool,
+    path: super::attention::Path,
+) -> Result<CpuTensor> {
     let out_shape = crate::shape::window_attention_of(&qkv, spec, win)?;
     let Qkv { q, k, v } = qkv;
     let pad = win.pad.map(|p| p.data());
+    // Pooled queries: only Q's columns are pooled.
     let pooled;
-    let qt: &CpuTensor = if win.q_pool {
+    let (qt, qstart): (&CpuTensor, usize) = if win.q_pool {
         let c = q.t.shape[q.t.shape.len() - 1];
         let full = CpuTensor {
             shape: vec![win.batch, 2 * win.q.h, 2 * win.q.w, c],
             data: q.t.data.clone(),
         };
-        pooled = super::resample::maxpool2x2(&full)?;
-        &pooled
+        pooled = super::resample::maxpool2x2_cols(&full, q.start, q.len)?;
+        (&pooled, 0)
     } else {
-        q.t
+        (q.t, q.start)
     };
     let qrows = token_rows(win.batch, win.q, win.shift)?;
     let kvrows = if win.kv == win.q {
@@ -87,19 +99,8 @@ pub(super) fn window_attention(
         },
         out_rows: win.batch * win.q.h * win.q.w,
     };
-    let qc = Cols::new(qt, q.start, q.len);
-    let data = super::attention::attend(
-        &qc,
-        &k,
-        &v,
-        spec,
-        groups,
-        nq,
-        nk,
-        Some(w),
-        bf16,
-        super::attention::Path::Fast,
-    )?;
+    let qc = Cols::new(qt, qstart, q.len);
+    let data = super::attention::attend(&qc, &k, &v, spec, groups, nq, nk, Some(w), bf16, path)?;
     Ok(CpuTensor::new(out_shape, data))
 }
 

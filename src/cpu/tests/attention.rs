@@ -353,3 +353,258 @@ fn attention_scratch_reuse_is_invisible() {
         }
     }
 }
+
+/// An attention evaluated in f64: `(g·nq, heads·d)` values from `(g·n, heads·d)` operands, with
+/// per-head scales, RoPE (from the f32 table) and the cosine normalisation where given, and a
+/// `(nw, nq, nk)` mask (group `gi` takes window `gi % nw`). A row whose logits are all `-inf`
+/// or hold a NaN is NaN.
+#[allow(clippy::too_many_arguments)]
+fn attention_f64(
+    (qd, kd, vd): (&[f32], &[f32], &[f32]),
+    (g, nq, nk, heads, d): (usize, usize, usize, usize, usize),
+    scales: &[f64],
+    rope: Option<&crate::rope::RopeTable>,
+    cosine: bool,
+    mask: Option<(usize, &[f32])>,
+) -> Vec<f64> {
+    let w = heads * d;
+    let prep = |x: &[f32], p: usize| -> Vec<f64> {
+        let mut v: Vec<f64> = x.iter().map(|&a| a as f64).collect();
+        if let Some(t) = rope {
+            let h = t.half;
+            let r = v.clone();
+            for i in 0..h {
+                let (c, s) = (t.cos[p * h + i] as f64, t.sin[p * h + i] as f64);
+                v[i] = r[i] * c - r[i + h] * s;
+                v[i + h] = r[i] * s + r[i + h] * c;
+            }
+        }
+        if cosine {
+            let n = v.iter().map(|a| a * a).sum::<f64>().sqrt().max(1e-12);
+            v.iter_mut().for_each(|a| *a /= n);
+        }
+        v
+    };
+    let mut out = vec![0f64; g * nq * w];
+    for gi in 0..g {
+        for h in 0..heads {
+            let ks: Vec<Vec<f64>> = (0..nk)
+                .map(|j| prep(&kd[(gi * nk + j) * w + h * d..][..d], j))
+                .collect();
+            for i in 0..nq {
+                let qi = prep(&qd[(gi * nq + i) * w + h * d..][..d], i);
+                let l: Vec<f64> = ks
+                    .iter()
+                    .enumerate()
+                    .map(|(j, kj)| {
+                        let dot: f64 = qi.iter().zip(kj).map(|(a, b)| a * b).sum();
+                        dot * scales[h]
+                            + mask.map_or(0.0, |(nw, m)| m[((gi % nw) * nq + i) * nk + j] as f64)
+                    })
+                    .collect();
+                let mx = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let o = &mut out[(gi * nq + i) * w + h * d..][..d];
+                if mx == f64::NEG_INFINITY || l.iter().any(|x| x.is_nan()) {
+                    o.fill(f64::NAN);
+                    continue;
+                }
+                let e: Vec<f64> = l.iter().map(|x| (x - mx).exp()).collect();
+                let s: f64 = e.iter().sum();
+                for (c, oc) in o.iter_mut().enumerate() {
+                    *oc = (0..nk)
+                        .map(|j| e[j] * vd[(gi * nk + j) * w + h * d + c] as f64)
+                        .sum::<f64>()
+                        / s;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Attentions of at most 64 keys (the trunk's 4×4 and 8×8 windows, the fuser's windows, the
+/// decoder's token keys) take a register path on AVX-512 ([`Path::Fast`]): against an f64
+/// evaluation, and against the f32 GEMM and portable paths (f32: within 1e-5 of the
+/// largest output; reduced bf16: within one bf16 ulp of every term, a numerator rounding the
+/// other way in a few rows at most), at odd key counts around the register widths (1, 5, 16,
+/// 17, 33, 63, 64), head dims around them (4, 5, 17, 81 and the model's 16, 32, 72, 128,
+/// 256), query blocks past 64, masks (one row fully `-inf`: a NaN row, as torch's softmax), a
+/// NaN query (its row only), dot and cosine scale, RoPE; on poisoned scratch and a poisoned
+/// output buffer (a value read before it is written, or an output left unwritten, fails).
+#[test]
+fn small_key_attention_matches_f64_and_the_gemm_paths() {
+    use crate::cpu::attention::{attend, poison_scratch, Path};
+    let seed = fresh_seed("small_key_attention_matches_f64_and_the_gemm_paths");
+    // (groups, nq, nk, heads, d, masked, cosine, rope)
+    let cases = [
+        (3usize, 1usize, 1usize, 1usize, 4usize, false, false, false),
+        (2, 17, 16, 2, 5, true, false, false),
+        (5, 16, 17, 3, 8, false, true, false),
+        (1, 130, 63, 1, 72, true, false, true),
+        (3, 64, 64, 2, 81, false, false, false),
+        (2, 70, 33, 2, 128, true, true, false),
+        (1, 9, 49, 1, 256, false, false, true),
+        (2, 65, 5, 4, 17, true, false, false),
+        // The trunk's stage-1 8×8 windows and stage-2 4×4 windows (head dim 72).
+        (16, 64, 64, 2, 72, false, false, false),
+        (25, 16, 16, 4, 72, false, false, false),
+        // Image tokens against the decoder's 7 tokens (8 heads of 16); its output is as
+        // large as a pooled buffer, so it lands in a poisoned one.
+        (2, 4096, 7, 8, 16, false, false, false),
+        (1, 40, 64, 1, 32, true, true, true),
+    ];
+    for (ci, &(g, nq, nk, heads, d, masked, cosine, roped)) in cases.iter().enumerate() {
+        let s = seed.wrapping_add(ci as u64 * 7919);
+        let w = heads * d;
+        let mut qv = rnd(g * nq * w, s);
+        // Scores of a few units: a softmax neither flat nor one-hot.
+        let kv: Vec<f32> = rnd(g * nk * 2 * w, s ^ 1).iter().map(|v| v * 3.0).collect();
+        let nw = 2.min(g);
+        let mut mv: Vec<f32> = rnd(nw * nq * nk, s ^ 2).iter().map(|v| v * 4.0).collect();
+        if masked && nq > 2 {
+            // Query 2 of window 0: every key masked (a NaN row); key 0 masked for query 1.
+            mv[2 * nk..3 * nk].fill(f32::NEG_INFINITY);
+            mv[nk] = f32::NEG_INFINITY;
+        }
+        if ci % 3 == 1 {
+            // A NaN in the last query's first head: that row of that head only.
+            qv[(g * nq - 1) * w] = f32::NAN;
+        }
+        let ls = t(
+            &[heads],
+            rnd(heads, s ^ 3).iter().map(|v| v + 2.0).collect(),
+        );
+        let q = t(&[g, nq, w], qv.clone());
+        let kvt = t(&[g, nk, 2 * w], kv.clone());
+        let mask = t(&[nw, nq, nk], mv.clone());
+        let rope = Rope {
+            inv_freq: crate::rope::inv_freq(100.0, d).into(),
+            offset_even: 0.0,
+            offset_odd: 0.5,
+        };
+        let dot = 1.0 / (d as f32).sqrt();
+        let spec = |reduced| AttnSpec {
+            reduced,
+            heads,
+            head_dim: d,
+            scale: if cosine {
+                AttnScale::Cosine { logit_scale: &ls }
+            } else {
+                AttnScale::Dot(dot)
+            },
+            rope: roped.then(|| rope.clone()),
+            mask: masked.then_some(&mask),
+        };
+        let run = |path: Path, reduced: bool| {
+            rayon::broadcast(|_| poison_scratch(1 << 16));
+            poison_scratch(1 << 16);
+            for _ in 0..2 {
+                crate::cpu::pool_put(vec![f32::NAN; (g * nq * w).max(crate::cpu::POOL_MIN)]);
+            }
+            let (qc, kc, vc) = (
+                Cols::new(&q, 0, w),
+                Cols::new(&kvt, 0, w),
+                Cols::new(&kvt, w, w),
+            );
+            attend(
+                &qc,
+                &kc,
+                &vc,
+                &spec(reduced),
+                g,
+                nq,
+                nk,
+                None,
+                reduced,
+                path,
+            )
+            .unwrap()
+        };
+        let scales: Vec<f64> = if cosine {
+            ls.data()
+                .iter()
+                .map(|&l| l.min(100f32.ln()).exp() as f64)
+                .collect()
+        } else {
+            vec![dot as f64; heads]
+        };
+        let table = crate::rope::RopeTable::new(&rope, d, nq.max(nk));
+        let (kd, vd): (Vec<f32>, Vec<f32>) = {
+            let (mut k, mut v) = (Vec::new(), Vec::new());
+            for r in kv.chunks(2 * w) {
+                k.extend_from_slice(&r[..w]);
+                v.extend_from_slice(&r[w..]);
+            }
+            (k, v)
+        };
+        let want = attention_f64(
+            (&qv, &kd, &vd),
+            (g, nq, nk, heads, d),
+            &scales,
+            roped.then_some(&table),
+            cosine,
+            masked.then_some((nw, mv.as_slice())),
+        );
+        let vmax = vd.iter().fold(0f64, |m, x| m.max(x.abs() as f64));
+        let tag = format!("case {ci} ({g},{nq},{nk},{heads},{d}) seed {seed}");
+        // NaN exactly where the reference has NaN.
+        let nan_at =
+            |o: &[f32]| -> Vec<usize> { (0..o.len()).filter(|&i| o[i].is_nan()).collect() };
+        let want_nan: Vec<usize> = (0..want.len()).filter(|&i| want[i].is_nan()).collect();
+        assert_eq!(
+            want_nan.is_empty(),
+            !(masked && nq > 2) && ci % 3 != 1,
+            "{tag}: the reference's NaN rows"
+        );
+        let fast = run(Path::Fast, false);
+        for (name, out) in [
+            ("fastest", fast.clone()),
+            ("F32Gemm", run(Path::F32Gemm, false)),
+            ("Portable", run(Path::Portable, false)),
+        ] {
+            assert_eq!(nan_at(&out), want_nan, "{tag} {name}: NaN elements");
+            let worst = out
+                .iter()
+                .zip(&want)
+                .filter(|(_, b)| !b.is_nan())
+                .fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
+            println!("{tag} {name}: max |err| {worst:.2e} of max |v| {vmax:.2}");
+            assert!(worst <= 1e-5 * vmax, "{tag} {name}: max |err| {worst:e}");
+        }
+        // Reduced (the trunk's bf16 products): the fastest path against the f32 GEMM path,
+        // which rounds the same operands and numerators and sums in another order.
+        let (a, b) = (run(Path::Fast, true), run(Path::F32Gemm, true));
+        assert_eq!(nan_at(&a), want_nan, "{tag} reduced: NaN elements");
+        assert_eq!(nan_at(&b), want_nan, "{tag} reduced F32Gemm: NaN elements");
+        let (mut worst, mut differ, mut moved) = (0f64, 0usize, 0usize);
+        for ((x, y), f) in a.chunks(d).zip(b.chunks(d)).zip(fast.chunks(d)) {
+            let dr = x
+                .iter()
+                .zip(y)
+                .filter(|(p, _)| !p.is_nan())
+                .fold(0f64, |m, (p, q)| m.max((*p as f64 - *q as f64).abs()));
+            worst = worst.max(dr);
+            differ += (dr > 1e-5 * vmax) as usize;
+            moved += x
+                .iter()
+                .zip(f)
+                .any(|(p, q)| (*p as f64 - *q as f64).abs() > 1e-5 * vmax)
+                as usize;
+        }
+        let rows = g * nq * heads;
+        println!("{tag} reduced: max |diff| {worst:.2e}, {differ} of {rows} rows differ");
+        assert!(
+            worst <= vmax / 128.0 + 1e-6,
+            "{tag} reduced: |diff| {worst:e}"
+        );
+        assert!(
+            differ <= (rows / 8).max(12),
+            "{tag} reduced: {differ} of {rows} rows differ"
+        );
+        // The reduced path rounds: most rows move from the f32 result.
+        assert!(
+            nk == 1 || moved * 10 >= rows * 9,
+            "{tag} reduced: only {moved} of {rows} rows moved from f32"
+        );
+    }
+}

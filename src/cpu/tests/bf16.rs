@@ -42,7 +42,7 @@ fn rounding_is_nearest_even() {
         0xff80_0000,
     ];
     cases.extend((0..100_000).map(|_| next_u32()));
-    for u in cases {
+    for &u in &cases {
         let x = f32::from_bits(u);
         let got = round(x);
         if x.is_nan() {
@@ -73,6 +73,30 @@ fn rounding_is_nearest_even() {
             want.to_bits(),
             "{u:#010x}: {got:e} vs {want:e}"
         );
+    }
+    // In place (16 lanes at a time with AVX-512, and a masked tail): the same bits as one
+    // at a time, NaN payloads included, at every length and offset around the lane width.
+    let xs: Vec<f32> = cases.iter().map(|&u| f32::from_bits(u)).collect();
+    let want: Vec<u32> = xs.iter().map(|&x| round(x).to_bits()).collect();
+    for (start, len) in [
+        (0, xs.len()),
+        (1, 15),
+        (3, 16),
+        (5, 17),
+        (0, 1),
+        (7, 0),
+        (2, 33),
+    ] {
+        let mut v = xs[start..start + len].to_vec();
+        crate::cpu::bf16::round_in_place(&mut v);
+        for (i, x) in v.iter().enumerate() {
+            let u = cases[start + i];
+            assert_eq!(
+                x.to_bits(),
+                want[start + i],
+                "in place, {u:#010x} at {i} of {len}"
+            );
+        }
     }
 }
 
@@ -408,7 +432,7 @@ fn reduced_attention_matches_f64_on_rounded_operands() {
         );
         use crate::cpu::attention::Path;
         for (name, out) in [
-            ("bf16 GEMM", got.data().to_vec()),
+            ("fastest", got.data().to_vec()),
             ("F32Gemm", on(Path::F32Gemm)),
             ("Portable", on(Path::Portable)),
         ] {
@@ -417,7 +441,7 @@ fn reduced_attention_matches_f64_on_rounded_operands() {
                 .zip(&want)
                 .fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
             // Past 1024 keys the F32Gemm path is compared with the bf16 GEMM path, which
-            // blocks the keys alike (and the bf16 GEMM path with nothing); the portable path
+            // blocks the keys alike (and the fastest path, the bf16 GEMM there, with nothing); the portable path
             // rounds against the row's maximum, as the reference does.
             let twin = match (nk > 1024, name) {
                 (false, _) | (true, "Portable") => Some(("the reference", &want)),

@@ -110,3 +110,41 @@ fn maxpool_floor_channels_last() {
     close(cpu.maxpool2x2(&x).unwrap().data(), &[4.0, -1.0], 0.0);
     is_shape_err(cpu.maxpool2x2(&t(&[1, 1, 4, 1], vec![0.0; 4])));
 }
+
+/// The pool of a channel range (the queries of a packed qkv tensor) equals the whole pool's
+/// columns of that range, on odd sizes, with NaN (it propagates) and -inf among the values; a
+/// range past the channels is a shape error.
+#[test]
+fn maxpool_of_a_channel_range() {
+    let seed = fresh_seed("maxpool_of_a_channel_range");
+    for &(b, h, w, c, start, len) in &[
+        (1usize, 5usize, 7usize, 9usize, 2usize, 5usize),
+        (2, 4, 4, 3, 0, 3),
+        (1, 6, 3, 17, 16, 1),
+        (2, 8, 6, 36, 12, 12),
+    ] {
+        let mut v = rnd(b * h * w * c, seed ^ (c as u64));
+        v[c + start] = f32::NAN;
+        v[2 * w * c + start + len - 1] = f32::NEG_INFINITY;
+        let x = t(&[b, h, w, c], v);
+        let whole = crate::cpu::resample::maxpool2x2(&x).unwrap();
+        let part = crate::cpu::resample::maxpool2x2_cols(&x, start, len).unwrap();
+        let (oh, ow) = (h / 2, w / 2);
+        assert_eq!(part.shape(), &[b, oh, ow, len]);
+        let want: Vec<f32> = whole
+            .data()
+            .chunks(c)
+            .flat_map(|r| r[start..start + len].to_vec())
+            .collect();
+        assert!(part.data()[0].is_nan(), "NaN propagates");
+        assert!(
+            part.data()
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "({b},{h},{w},{c}) {start}+{len}"
+        );
+    }
+    let x = t(&[1, 2, 2, 4], vec![0.0; 16]);
+    is_shape_err(crate::cpu::resample::maxpool2x2_cols(&x, 2, 3));
+}

@@ -219,17 +219,45 @@ fn window_attention_row_maps_match_the_explicit_composition() {
             pad: c.pad.then_some(&pad),
         };
         let be = if reduced { &bf16_cpu } else { &cpu };
-        let got = be
-            .window_attention(
-                Qkv::new(
-                    Cols::new(qc.t, qc.start, qc.len),
-                    Cols::new(kc.t, kc.start, kc.len),
-                    Cols::new(vc.t, vc.start, vc.len),
-                ),
-                &spec,
-                &win,
+        let qkv = || {
+            Qkv::new(
+                Cols::new(qc.t, qc.start, qc.len),
+                Cols::new(kc.t, kc.start, kc.len),
+                Cols::new(vc.t, vc.start, vc.len),
             )
-            .unwrap();
+        };
+        let got = be.window_attention(qkv(), &spec, &win).unwrap();
+        // The row maps on the other attention paths (the fastest one is a register path at
+        // these window sizes on AVX-512): f32 within 1e-5 of the largest value; reduced within
+        // one bf16 ulp of every term, a numerator rounding the other way in a few rows at most.
+        let vmax =
+            vc.t.data()
+                .chunks(vc.t.shape()[3])
+                .flat_map(|r| &r[vc.start..vc.start + w])
+                .fold(0f32, |m, x| m.max(x.abs()));
+        for path in [attention::Path::F32Gemm, attention::Path::Portable] {
+            let other = window::window_attention_on(qkv(), &spec, &win, reduced, path).unwrap();
+            let (mut worst, mut differ) = (0f32, 0usize);
+            for (x, y) in got.data().chunks(d).zip(other.data().chunks(d)) {
+                let dr = x.iter().zip(y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                assert!(!dr.is_nan(), "case {ci} {path:?}: NaN");
+                worst = worst.max(dr);
+                differ += (dr > 1e-5 * vmax) as usize;
+            }
+            let rows = got.data().len() / d;
+            println!("case {ci} (reduced {reduced}) {path:?}: max |diff| {worst:e}, {differ} of {rows} rows");
+            if reduced {
+                assert!(
+                    worst <= vmax / 128.0 + 1e-6 && differ <= (rows / 8).max(12),
+                    "case {ci} {path:?}: |diff| {worst:e}, {differ} of {rows} rows (seed {seed})"
+                );
+            } else {
+                assert!(
+                    worst <= 1e-5 * vmax,
+                    "case {ci} {path:?}: |diff| {worst:e} (seed {seed})"
+                );
+            }
+        }
         // The definition, op by op.
         let pr = c.pad.then(|| pad.data());
         let grid = |x: &CpuTensor, gr: WinGrid| {
