@@ -198,18 +198,23 @@ fn gather_into(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>, dst: &mut [f32], stri
             None => row.copy_from_slice(src),
         }
         if normalize {
-            let norm = row
-                .iter()
-                .map(|&v| v as f64 * v as f64)
-                .sum::<f64>()
-                .sqrt()
-                .max(1e-12);
-            row.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
+            l2_normalize(row);
         }
         if bf16 {
             super::bf16::round_in_place(row);
         }
     }
+}
+
+/// `x / max(‖x‖, 1e-12)`, the norm summed in f64 (the cosine attention's normalisation).
+fn l2_normalize(x: &mut [f32]) {
+    let norm = x
+        .iter()
+        .map(|&v| v as f64 * v as f64)
+        .sum::<f64>()
+        .sqrt()
+        .max(1e-12);
+    x.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
 }
 
 /// A padded token in a [`TokenMap`].
@@ -392,27 +397,41 @@ fn softmax_numerators(row: &mut [f32], sc: f32, mask: Option<&[f32]>) -> f32 {
     exp_rows(row, mx)
 }
 
-/// One `(group, head)` of an attention, on the AVX-512 GEMM or the portable path.
-struct Task<'a> {
+/// What every task of one attention reads: the operands, `nq` queries and `nk` keys per group,
+/// head width `d`, and how the rows are treated.
+#[derive(Clone, Copy)]
+struct Operands<'a> {
     q: &'a Cols<'a, CpuTensor>,
     k: &'a Cols<'a, CpuTensor>,
     v: &'a Cols<'a, CpuTensor>,
-    gi: usize,
-    h: usize,
     nq: usize,
     nk: usize,
     d: usize,
     rope: Option<&'a RopeTable>,
     cosine: bool,
-    sc: f32,
     mask: Option<(usize, &'a [f32])>,
     qmap: Option<TokenMap<'a>>,
     kvmap: Option<TokenMap<'a>>,
     /// Reduced precision: Q, K, V and the softmax numerators rounded to bf16 (the heads come
     /// rounded; the numerators are rounded as the bf16 GEMM packs them, or in place).
     bf16: bool,
+}
+
+/// One `(group, head)` of an attention, on the AVX-512 GEMM or the portable path.
+struct Task<'a> {
+    ops: Operands<'a>,
+    gi: usize,
+    h: usize,
+    sc: f32,
     /// Queries per block of the portable path.
     q_block: usize,
+}
+
+impl<'a> std::ops::Deref for Task<'a> {
+    type Target = Operands<'a>;
+    fn deref(&self) -> &Operands<'a> {
+        &self.ops
+    }
 }
 
 impl Task<'_> {
@@ -629,23 +648,21 @@ impl Task<'_> {
     }
 }
 
-/// What [`attend_small`] shares with its tasks.
+/// What [`attend_small`] shares with its tasks: the operands, the heads and their logit
+/// multipliers.
 #[cfg(target_arch = "x86_64")]
 struct Small<'a> {
-    q: &'a Cols<'a, CpuTensor>,
-    k: &'a Cols<'a, CpuTensor>,
-    v: &'a Cols<'a, CpuTensor>,
-    nq: usize,
-    nk: usize,
+    ops: Operands<'a>,
     heads: usize,
-    d: usize,
-    rope: Option<&'a RopeTable>,
-    cosine: bool,
     scales: &'a [f32],
-    mask: Option<(usize, &'a [f32])>,
-    qmap: Option<TokenMap<'a>>,
-    kvmap: Option<TokenMap<'a>>,
-    bf16: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<'a> std::ops::Deref for Small<'a> {
+    type Target = Operands<'a>;
+    fn deref(&self) -> &Operands<'a> {
+        &self.ops
+    }
 }
 
 /// Queries per task of [`attend_small`].
@@ -716,13 +733,7 @@ fn window_rows(
                     t.apply(p, x, hv);
                 }
                 if normalize {
-                    let norm = hv
-                        .iter()
-                        .map(|&v| v as f64 * v as f64)
-                        .sum::<f64>()
-                        .sqrt()
-                        .max(1e-12);
-                    hv.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
+                    l2_normalize(hv);
                 }
             }
         }
@@ -899,6 +910,20 @@ pub(super) fn attend(
     if g == 0 || nq == 0 {
         return Ok(vec![0f32; out_rows * width]);
     }
+    let ops = Operands {
+        q,
+        k,
+        v,
+        nq,
+        nk,
+        d,
+        rope: rope.as_ref(),
+        cosine,
+        mask,
+        qmap,
+        kvmap,
+        bf16,
+    };
     #[cfg(target_arch = "x86_64")]
     if path == Path::Fast
         && nk <= super::small_attn::MAX_KEYS
@@ -907,20 +932,9 @@ pub(super) fn attend(
     {
         let mut out = super::out_buf(out_rows * width);
         let t = Small {
-            q,
-            k,
-            v,
-            nq,
-            nk,
+            ops,
             heads,
-            d,
-            rope: rope.as_ref(),
-            cosine,
             scales: &scales,
-            mask,
-            qmap,
-            kvmap,
-            bf16,
         };
         attend_small(&t, g, &mut out)?;
         return Ok(out);
@@ -949,21 +963,10 @@ pub(super) fn attend(
         }
         with_scratch((q1 - q0) * d, |o, sbuf| {
             Task {
-                q,
-                k,
-                v,
+                ops,
                 gi,
                 h,
-                nq,
-                nk,
-                d,
-                rope: rope.as_ref(),
-                cosine,
                 sc: scales[h],
-                mask,
-                qmap,
-                kvmap,
-                bf16,
                 q_block,
             }
             .run(q0, q1, o, sbuf, path)?;

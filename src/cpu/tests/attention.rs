@@ -319,11 +319,7 @@ fn attention_scratch_reuse_is_invisible() {
             reduced,
             heads,
             head_dim: d,
-            scale: if cosine {
-                AttnScale::Cosine { logit_scale: &ls }
-            } else {
-                AttnScale::Dot(1.0 / (d as f32).sqrt())
-            },
+            scale: scale_of(cosine, &ls, 1.0 / (d as f32).sqrt()),
             rope: None,
             mask: masked.then_some(&mask),
         };
@@ -351,6 +347,15 @@ fn attention_scratch_reuse_is_invisible() {
                 "case {ci} {path:?}: stale scratch changed the result (seed {seed})"
             );
         }
+    }
+}
+
+/// Cosine scale with `logit_scale` where `cosine`, else the dot product scaled by `dot`.
+fn scale_of(cosine: bool, logit_scale: &CpuTensor, dot: f32) -> AttnScale<'_, CpuTensor> {
+    if cosine {
+        AttnScale::Cosine { logit_scale }
+    } else {
+        AttnScale::Dot(dot)
     }
 }
 
@@ -487,11 +492,7 @@ fn small_key_attention_matches_f64_and_the_gemm_paths() {
             reduced,
             heads,
             head_dim: d,
-            scale: if cosine {
-                AttnScale::Cosine { logit_scale: &ls }
-            } else {
-                AttnScale::Dot(dot)
-            },
+            scale: scale_of(cosine, &ls, dot),
             rope: roped.then(|| rope.clone()),
             mask: masked.then_some(&mask),
         };
