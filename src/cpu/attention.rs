@@ -152,12 +152,19 @@ impl<'a> HeadRows<'a> {
 /// The rows `hr` of one head of `c` as a contiguous f32 `(rows, d)` block.
 fn gather(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>) -> Vec<f32> {
     let mut out = vec![0f32; (hr.r1 - hr.r0) * hr.d];
-    gather_into(c, hr, &mut out, hr.d);
+    gather_into(c, hr, 1, &mut out, hr.d);
     out
 }
 
-/// [`gather`] into `dst`, row `i` at `dst[i·stride..]` (its first `d` values).
-fn gather_into(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>, dst: &mut [f32], stride: usize) {
+/// The rows `hr` of `heads` consecutive heads from `hr.h` (each treated as `hr` says) into
+/// `dst`, row `i` at `dst[i·stride..]` (its first `heads·d` values).
+fn gather_into(
+    c: &Cols<'_, CpuTensor>,
+    hr: &HeadRows<'_>,
+    heads: usize,
+    dst: &mut [f32],
+    stride: usize,
+) {
     let HeadRows {
         g,
         n,
@@ -170,35 +177,35 @@ fn gather_into(c: &Cols<'_, CpuTensor>, hr: &HeadRows<'_>, dst: &mut [f32], stri
         map,
         bf16,
     } = *hr;
+    let w = heads * d;
     let cw = c.t.shape()[c.t.shape().len() - 1];
     let data = c.t.data();
-    const ZEROS: [f32; 256] = [0f32; 256];
-    let zeros_vec;
-    let zeros: &[f32] = if d <= ZEROS.len() {
-        &ZEROS[..d]
-    } else {
-        zeros_vec = vec![0f32; d];
-        &zeros_vec
-    };
     let col = c.start + h * d;
     for (ri, p) in (r0..r1).enumerate() {
         let src = match map {
-            None => {
-                let s = (g * n + p) * cw + col;
-                &data[s..s + d]
-            }
+            None => Some(&data[(g * n + p) * cw + col..][..w]),
             Some(m) => match m.rows[g * n + p] {
-                PAD => m.pad.map_or(zeros, |pr| &pr[col..col + d]),
-                r => &data[r as usize * cw + col..r as usize * cw + col + d],
+                PAD => m.pad.map(|pr| &pr[col..col + w]),
+                r => Some(&data[r as usize * cw + col..][..w]),
             },
         };
-        let row = &mut dst[ri * stride..ri * stride + d];
+        let row = &mut dst[ri * stride..ri * stride + w];
+        let Some(src) = src else {
+            // A padded token without a pad row: zeros, as RoPE, the normalisation and the
+            // rounding leave them.
+            row.fill(0.0);
+            continue;
+        };
         match rope {
-            Some(t) => t.apply(p, src, row),
+            Some(t) => {
+                for (x, o) in src.chunks_exact(d).zip(row.chunks_exact_mut(d)) {
+                    t.apply(p, x, o);
+                }
+            }
             None => row.copy_from_slice(src),
         }
         if normalize {
-            l2_normalize(row);
+            row.chunks_exact_mut(d).for_each(l2_normalize);
         }
         if bf16 {
             super::bf16::round_in_place(row);
@@ -417,6 +424,24 @@ struct Operands<'a> {
     bf16: bool,
 }
 
+impl Operands<'_> {
+    /// The rows of K and of V of group `gi`, head `h` (`rounded`: as bf16 values), K's with
+    /// RoPE and the cosine normalisation where they apply (its rows also describe Q's).
+    fn kv_rows(&self, gi: usize, h: usize, rounded: bool) -> (HeadRows<'_>, HeadRows<'_>) {
+        let vr = HeadRows {
+            map: self.kvmap,
+            bf16: rounded,
+            ..HeadRows::all(gi, self.nk, h, self.d)
+        };
+        let kr = HeadRows {
+            rope: self.rope,
+            normalize: self.cosine,
+            ..vr
+        };
+        (kr, vr)
+    }
+}
+
 /// One `(group, head)` of an attention, on the AVX-512 GEMM or the portable path.
 struct Task<'a> {
     ops: Operands<'a>,
@@ -463,26 +488,10 @@ impl Task<'_> {
         self.run_portable(q0, q1, out, s)
     }
 
-    /// The rows of K and of V this task reads (`rounded`: as bf16 values), K's with RoPE and
-    /// the cosine normalisation where they apply (its rows also describe Q's).
-    fn kv_rows(&self, rounded: bool) -> (HeadRows<'_>, HeadRows<'_>) {
-        let vr = HeadRows {
-            map: self.kvmap,
-            bf16: rounded,
-            ..HeadRows::all(self.gi, self.nk, self.h, self.d)
-        };
-        let kr = HeadRows {
-            rope: self.rope,
-            normalize: self.cosine,
-            ..vr
-        };
-        (kr, vr)
-    }
-
     /// [`Task::run`] on the `gemm` crate: query blocks of `q_block` rows against all keys.
     fn run_portable(&self, q0: usize, q1: usize, o: &mut [f32], sbuf: &mut Vec<f32>) -> Result<()> {
         let (gi, nq, nk, d, q_block) = (self.gi, self.nq, self.nk, self.d, self.q_block);
-        let (kr, vr) = self.kv_rows(self.bf16);
+        let (kr, vr) = self.kv_rows(self.gi, self.h, self.bf16);
         let (kh, vh) = (head(self.k, &kr), head(self.v, &vr));
         let rows = q_block.min(q1 - q0);
         if sbuf.len() < rows * nk {
@@ -549,7 +558,7 @@ impl Task<'_> {
         let (q, k, v) = (self.q, self.k, self.v);
         // Rounded heads only where the products run on the f32 GEMM: the bf16 GEMM rounds
         // its operands as it packs them (no copy of each head first).
-        let (kr, vr) = self.kv_rows(round_p);
+        let (kr, vr) = self.kv_rows(self.gi, self.h, round_p);
         let (kh, vh) = (head(k, &kr), head(v, &vr));
         let pk = pack(kh.mat_t(d), d, nk)?;
         let pv = pack(vh.mat(d), nk, d)?;
@@ -693,56 +702,6 @@ fn attend_small(t: &Small<'_>, g: usize, out: &mut [f32]) -> Result<()> {
     Ok(())
 }
 
-/// The rows `r0..r1` of group `gi` (`n` per group) of `c`, all heads' columns, into `dst`
-/// (`ld` apart): through `map` where there is one (a padded token is its `pad` row, or zeros),
-/// then per head RoPE and the cosine normalisation where they apply, then the bf16 rounding.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-fn window_rows(
-    c: &Cols<'_, CpuTensor>,
-    (gi, n, r0, r1): (usize, usize, usize, usize),
-    map: Option<TokenMap<'_>>,
-    (heads, d): (usize, usize),
-    (rope, normalize, bf16): (Option<&RopeTable>, bool, bool),
-    dst: &mut [f32],
-    ld: usize,
-) {
-    let w = heads * d;
-    let cw = c.t.shape()[c.t.shape().len() - 1];
-    let data = c.t.data();
-    let mut tmp = [0f32; 256];
-    for (ri, p) in (r0..r1).enumerate() {
-        let row = &mut dst[ri * ld..ri * ld + w];
-        let src = match map {
-            None => Some((gi * n + p) * cw),
-            Some(m) => match m.rows[gi * n + p] {
-                PAD => None,
-                r => Some(r as usize * cw),
-            },
-        };
-        match (src, map.and_then(|m| m.pad)) {
-            (Some(s), _) => row.copy_from_slice(&data[s + c.start..s + c.start + w]),
-            (None, Some(pr)) => row.copy_from_slice(&pr[c.start..c.start + w]),
-            (None, None) => row.fill(0.0),
-        }
-        if rope.is_some() || normalize {
-            for hv in row.chunks_exact_mut(d) {
-                if let Some(t) = rope {
-                    let x = &mut tmp[..d];
-                    x.copy_from_slice(hv);
-                    t.apply(p, x, hv);
-                }
-                if normalize {
-                    l2_normalize(hv);
-                }
-            }
-        }
-        if bf16 {
-            super::bf16::round_in_place(row);
-        }
-    }
-}
-
 /// One task of [`attend_small`]: queries `q0..q1` of group `gi`, every head.
 #[cfg(target_arch = "x86_64")]
 fn small_task(
@@ -769,18 +728,11 @@ fn small_task(
     let (vb, rest) = rest.split_at_mut(nk * w + 16);
     let (kt, rest) = rest.split_at_mut(d * ldk);
     let sb = &mut rest[..m * ldk];
-    let treat = (t.rope, t.cosine, t.bf16);
-    window_rows(t.q, (gi, nq, q0, q1), t.qmap, (heads, d), treat, qb, w);
-    window_rows(t.k, (gi, nk, 0, nk), t.kvmap, (heads, d), treat, kb, w);
-    window_rows(
-        t.v,
-        (gi, nk, 0, nk),
-        t.kvmap,
-        (heads, d),
-        (None, false, t.bf16),
-        vb,
-        w,
-    );
+    // Every head's rows at once (from head 0), as the GEMM path's tasks build one head's.
+    let (kr, vr) = t.kv_rows(gi, 0, t.bf16);
+    gather_into(t.q, &kr.rows(nq, (q0, q1), t.qmap), heads, qb, w);
+    gather_into(t.k, &kr, heads, kb, w);
+    gather_into(t.v, &vr, heads, vb, w);
     // Each kept query's output row (null: a padded query token, computed and dropped).
     let mut rows = [std::ptr::null_mut::<f32>(); SMALL_QB];
     for (i, r) in rows[..m].iter_mut().enumerate() {

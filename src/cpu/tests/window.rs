@@ -124,14 +124,15 @@ fn window_attention_row_maps_match_the_explicit_composition() {
             rope: false,
             mask: false,
         },
-        // q-pool with padded windows and a pad row.
+        // q-pool with padded windows and a pad row, from a packed qkv tensor (Hiera's q-pool
+        // blocks: q is pooled from the columns it starts at).
         Case {
             b: 2,
             q: g(5, 5, 2),
             kv: g(10, 10, 4),
             shift: 0,
             q_pool: true,
-            packed: false,
+            packed: true,
             pad: true,
             cosine: false,
             rope: false,
