@@ -15,7 +15,7 @@
 
 use std::time::Instant;
 
-use samatcher::backend::{Act, AttnScale, AttnSpec, ParamRole, Qkv};
+use samatcher::backend::{mlp_composed, Act, AttnScale, AttnSpec, Ln, Mlp, ParamRole, Qkv};
 use samatcher::cpu::{init_threads, Cpu, CpuTensor};
 use samatcher::Backend;
 
@@ -254,6 +254,15 @@ fn main() {
             .map(|p| format!(", bf16 dot (vdpbf16ps) {p:.0} GFLOP/s"))
             .unwrap_or_default()
     );
+    // Hiera-L at 1024²: tokens per image and width per stage (qkv = 3·dim, mlp = 4·dim).
+    let stages = [
+        (65536usize, 144usize),
+        (16384, 288),
+        (4096, 576),
+        (1024, 1152),
+        // The fuser: both views' 64×64 tokens, width 256 (every block).
+        (8192, 256),
+    ];
     let precisions = [
         Some((samatcher::gpu::Precision::F32, peak)),
         peak_bf16.map(|p| (samatcher::gpu::Precision::Bf16, p)),
@@ -274,15 +283,6 @@ fn main() {
             "gemm GF/s",
             "GF/cpu-s"
         );
-        // Hiera-L at 1024²: tokens per image and width per stage (qkv = 3·dim, mlp = 4·dim).
-        let stages = [
-            (65536usize, 144usize),
-            (16384, 288),
-            (4096, 576),
-            (1024, 1152),
-            // The fuser: both views' 64×64 tokens, width 256 (every block).
-            (8192, 256),
-        ];
         for (si, &(m, c)) in stages.iter().enumerate() {
             let x = tensor(&[m, c], 1);
             let h = tensor(&[m, 4 * c], 2);
@@ -329,6 +329,70 @@ fn main() {
                     fl / cpu_g / 1e9
                 );
             }
+        }
+    }
+    // The blocks' MLP (`Backend::mlp`: LayerNorm → fc1 + GELU → fc2 + residual) fused row
+    // block by row block against its composition, alternated call by call, per precision.
+    for (precision, peak) in precisions.into_iter().flatten() {
+        let cpu = Cpu::new()
+            .with_precision(precision)
+            .expect("a CPU precision");
+        println!(
+            "{:<28} {:>22} {:>9} {:>11} {:>8} {:>8} {:>6}  ({})",
+            "mlp (LN, fc1+GELU, fc2+res)",
+            "rows x dim -> hidden",
+            "fused ms",
+            "composed ms",
+            "fused/c",
+            "GFLOP/s",
+            "% peak",
+            cpu.name()
+        );
+        for (si, &(m, c)) in stages.iter().enumerate() {
+            let label = if si < 4 {
+                format!("mlp stage{}", si + 1)
+            } else {
+                "mlp fuser".to_string()
+            };
+            if !label.contains(&only) {
+                continue;
+            }
+            let x = tensor(&[m, c], 5);
+            let weight = |n: usize, k: usize, seed: u64| {
+                cpu.upload_param(&[n, k], &rnd(n * k, seed), ParamRole::LinearWeight)
+                    .expect("upload")
+            };
+            let (w1, w2) = (weight(4 * c, c, 6), weight(c, 4 * c, 7));
+            let (b1, b2) = (tensor(&[4 * c], 8), tensor(&[c], 9));
+            let (g, beta) = (tensor(&[c], 10), tensor(&[c], 11));
+            let mlp = Mlp {
+                ln: Some(Ln::new(&g, &beta, 1e-6)),
+                w1: &w1,
+                b1: Some(&b1),
+                act: Act::Gelu,
+                w2: &w2,
+                b2: Some(&b2),
+            };
+            let [fused, composed, _, _] = time2(
+                iters,
+                || {
+                    std::hint::black_box(cpu.mlp(&x, &mlp, Some(&x)).expect("mlp"));
+                },
+                || {
+                    std::hint::black_box(mlp_composed(&cpu, &x, &mlp, Some(&x)).expect("mlp"));
+                },
+            );
+            let fl = 2.0 * 2.0 * (m * c * 4 * c) as f64;
+            println!(
+                "{:<28} {:>22} {:>9.2} {:>11.2} {:>8.3} {:>8.1} {:>6.1}",
+                label,
+                format!("{m}x{c} -> {}", 4 * c),
+                fused * 1e3,
+                composed * 1e3,
+                fused / composed,
+                fl / fused / 1e9,
+                100.0 * fl / fused / 1e9 / peak
+            );
         }
     }
     // Convolutions of the pair step (f32 in every precision: the decoder stays f32): the

@@ -117,7 +117,7 @@ impl Windows {
 }
 
 /// LayerNorm parameters: `(x−μ)/√(σ²+eps)·g+b` over the normalised axis.
-#[derive(Clone, Copy, Debug)]
+#[derive(Debug)]
 pub struct Ln<'a, T> {
     pub g: &'a T,
     pub b: &'a T,
@@ -128,6 +128,49 @@ impl<'a, T> Ln<'a, T> {
     pub fn new(g: &'a T, b: &'a T, eps: f32) -> Self {
         Ln { g, b, eps }
     }
+}
+
+// References only: copyable whatever `T` is (a derive would ask `T: Copy`).
+impl<T> Clone for Ln<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Ln<'_, T> {}
+
+/// A transformer block's MLP as [`Backend::mlp`] takes it: `fc2(act(fc1(norm(x))))`, the
+/// pre-norm optional, each linear's weight `(N, K)` and optional bias as in
+/// [`Backend::linear`].
+#[derive(Debug)]
+pub struct Mlp<'a, T> {
+    pub ln: Option<Ln<'a, T>>,
+    pub w1: &'a T,
+    pub b1: Option<&'a T>,
+    pub act: Act,
+    pub w2: &'a T,
+    pub b2: Option<&'a T>,
+}
+
+impl<T> Clone for Mlp<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Mlp<'_, T> {}
+
+/// [`Backend::mlp`] as its reference composition: `layer_norm_linear` (or `linear`) with the
+/// activation, then `linear` with the residual.
+pub fn mlp_composed<B: Backend + ?Sized>(
+    be: &B,
+    x: &B::Tensor,
+    m: &Mlp<'_, B::Tensor>,
+    residual: Option<&B::Tensor>,
+) -> Result<B::Tensor> {
+    let h = match &m.ln {
+        Some(ln) => be.layer_norm_linear(x, ln, m.w1, m.b1, m.act, None)?,
+        None => be.linear(x, m.w1, m.b1, m.act, None)?,
+    };
+    be.linear(&h, m.w2, m.b2, Act::None, residual)
 }
 
 /// A convolution's weight `(O, I, kh, kw)`, optional bias `(O)` and geometry (zero padding
@@ -424,6 +467,19 @@ pub trait Backend: Send + Sync {
     ) -> Result<Self::Tensor> {
         let u = self.layer_norm(x, ln)?;
         self.linear(&u, w, b, act, residual)
+    }
+    /// A transformer block's MLP, `fc2(act(fc1(norm(x)))) + residual` ([`Mlp`]; `residual`
+    /// shaped like the output). This default is the reference composition
+    /// ([`mlp_composed`], the GPU backend's path); the CPU backend runs it row block by row
+    /// block with the block's hidden activations in cache, never in memory whole, with the
+    /// same results bit for bit.
+    fn mlp(
+        &self,
+        x: &Self::Tensor,
+        m: &Mlp<'_, Self::Tensor>,
+        residual: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor> {
+        mlp_composed(self, x, m, residual)
     }
     /// LayerNorm over the channel axis of NCHW, then `act` (the decoder's `LayerNorm2d → GELU`
     /// in one pass).

@@ -18,8 +18,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 use web_time::Instant;
 
 use crate::backend::{
-    Act, AttnSpec, Backend, BinOp, ConvSpec, Interp, Ln, MaskSelection, MaskUpsample, ParamRole,
-    Qkv, SelectOpts, TensorLike, WindowAttn, Windows,
+    Act, AttnSpec, Backend, BinOp, ConvSpec, Interp, Ln, MaskSelection, MaskUpsample, Mlp,
+    ParamRole, Qkv, SelectOpts, TensorLike, WindowAttn, Windows,
 };
 use crate::ensure_shape;
 use crate::error::Result;
@@ -31,6 +31,7 @@ pub(crate) mod attention;
 pub(crate) mod bf16;
 mod dense;
 pub(crate) mod gemm;
+mod mlp;
 mod resample;
 mod scalar;
 mod select;
@@ -109,6 +110,47 @@ pub(crate) fn out_buf(len: usize) -> Vec<f32> {
         }
     }
     vec![0f32; len]
+}
+
+/// Whether this CPU runs the AVX-512 paths (false off x86-64).
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return vmath::avx512();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// One row of LayerNorm (biased variance, statistics in f64): `dst = (row − μ)/√(σ² + eps)·g + b`
+/// on f32 lanes with the statistics combined in f64 where `avx` (AVX-512, see
+/// `vmath::row_stats`), else in f64 throughout. `layer_norm` and the fused MLP's pre-norm.
+pub(crate) fn ln_row(row: &[f32], (g, b, eps): (&[f32], &[f32], f32), dst: &mut [f32], avx: bool) {
+    let c = row.len();
+    #[cfg(target_arch = "x86_64")]
+    if avx {
+        // SAFETY: the caller checked AVX-512F (`avx`); `row`, `g`, `b`, `dst` hold c values.
+        unsafe {
+            let (mean, var) = vmath::row_stats(row);
+            let inv = 1.0 / (var + eps as f64).sqrt();
+            vmath::norm_row(row, g, b, mean as f32, inv as f32, dst);
+        }
+        return;
+    }
+    let _ = avx;
+    let mut mean = 0f64;
+    for &v in row {
+        mean += v as f64;
+    }
+    mean /= c as f64;
+    let mut var = 0f64;
+    for &v in row {
+        let d = v as f64 - mean;
+        var += d * d;
+    }
+    var /= c as f64;
+    let inv = 1.0 / (var + eps as f64).sqrt();
+    for i in 0..c {
+        dst[i] = ((row[i] as f64 - mean) * inv * g[i] as f64 + b[i] as f64) as f32;
+    }
 }
 
 impl Drop for Store {
@@ -609,39 +651,20 @@ impl Backend for Cpu {
         let c = x.shape[x.shape.len() - 1];
         let (src, gd, bd) = (x.data(), g.data(), b.data());
         let mut out = out_buf(x.numel());
-        #[cfg(target_arch = "x86_64")]
-        if vmath::avx512() {
-            // f32 lanes, statistics combined in f64 (see `vmath::row_stats`).
-            par_rows(&mut out, c, |r, dst| {
-                let row = &src[r * c..(r + 1) * c];
-                // SAFETY: the CPU has AVX-512F (checked just above); all slices have length c.
-                unsafe {
-                    let (mean, var) = vmath::row_stats(row);
-                    let inv = 1.0 / (var + eps as f64).sqrt();
-                    vmath::norm_row(row, gd, bd, mean as f32, inv as f32, dst);
-                }
-            });
-            return Ok(CpuTensor::new(x.shape.clone(), out));
-        }
+        let avx = avx512();
         par_rows(&mut out, c, |r, dst| {
-            let row = &src[r * c..(r + 1) * c];
-            let mut mean = 0f64;
-            for &v in row {
-                mean += v as f64;
-            }
-            mean /= c as f64;
-            let mut var = 0f64;
-            for &v in row {
-                let d = v as f64 - mean;
-                var += d * d;
-            }
-            var /= c as f64;
-            let inv = 1.0 / (var + eps as f64).sqrt();
-            for i in 0..c {
-                dst[i] = ((row[i] as f64 - mean) * inv * gd[i] as f64 + bd[i] as f64) as f32;
-            }
+            ln_row(&src[r * c..(r + 1) * c], (gd, bd, eps), dst, avx)
         });
         Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn mlp(
+        &self,
+        x: &CpuTensor,
+        m: &Mlp<'_, CpuTensor>,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        mlp::mlp(self, x, m, residual, dense::fast())
     }
 
     fn layer_norm2d(&self, x: &CpuTensor, ln: &Ln<'_, CpuTensor>, act: Act) -> Result<CpuTensor> {

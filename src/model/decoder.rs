@@ -506,12 +506,14 @@ impl<B: Backend> Decoder<B> {
                 Some(&q),
             )?;
             q = layer.norm2.ln(be, &t2i, consts::TWOWAY_LN_EPS)?;
-            let m = layer.mlp0.fwd(be, &q, Act::Relu, None)?;
-            q = layer.norm3.ln(
+            let m = super::mlp(
                 be,
-                &layer.mlp1.fwd(be, &m, Act::None, Some(&q))?,
-                consts::TWOWAY_LN_EPS,
+                &q,
+                None,
+                (&layer.mlp0, Act::Relu, &layer.mlp1),
+                Some(&q),
             )?;
+            q = layer.norm3.ln(be, &m, consts::TWOWAY_LN_EPS)?;
             let qq = be.binary(&q, &tokens, BinOp::Add)?;
             let (ik, iv) = (lin(&layer.i2t_k, &qq)?, lin(&layer.i2t_v, &q)?);
             let i2t = attend(

@@ -208,10 +208,13 @@ impl<B: Backend> Block<B> {
         let o = be.reshape(&o, &[b, l, c])?;
         // proj is per token (commutes with the window reassembly); the residual is fused.
         let z1 = self.proj.fwd(be, &o, Act::None, Some(z))?;
-        let m = self
-            .fc1
-            .fwd_ln(be, &z1, &self.norm2, consts::FUSER_LN_EPS, Act::Gelu, None)?;
-        self.fc2.fwd(be, &m, Act::None, Some(&z1))
+        super::mlp(
+            be,
+            &z1,
+            Some((&self.norm2, consts::FUSER_LN_EPS)),
+            (&self.fc1, Act::Gelu, &self.fc2),
+            Some(&z1),
+        )
     }
 }
 

@@ -98,33 +98,53 @@ impl<B: Backend> Trunk<B> {
         views: Views,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<B::Tensor>> {
+        let mut outs = self.forward_each(be, &[(imgs.clone(), views)], rec)?;
+        Ok(outs.pop().unwrap_or_default())
+    }
+
+    /// [`Trunk::forward`] of several batches, each `(imgs, views)` on its own, stepped block
+    /// by block: block `i` runs on every batch before block `i + 1` runs on any. The results
+    /// are each batch's own; what the interleaving buys is that consecutive ops share their
+    /// shapes and weights, so the backend's freed buffers and caches serve the next batch
+    /// (the CPU runs the two views of a pair one after the other this way).
+    pub fn forward_each(
+        &self,
+        be: &B,
+        batches: &[(B::Tensor, Views)],
+        rec: &mut Rec<'_, '_, B::Tensor>,
+    ) -> Result<Vec<Vec<B::Tensor>>> {
         let patch = ConvSpec::new(&self.patch_w, Some(&self.patch_b), 4, 3);
-        let x = be.conv2d(imgs, &patch, None)?;
-        let x = be.permute(&x, &[0, 2, 3, 1])?;
-        views.put(be, rec, |v| format!("inter.trunk{v}.patch_embed"), &x)?;
-        if views.first == 0 {
-            rec.put("inter.trunk.pos_embed_full", &self.pos);
+        let mut xs = Vec::with_capacity(batches.len());
+        for (imgs, views) in batches {
+            let x = be.conv2d(imgs, &patch, None)?;
+            let x = be.permute(&x, &[0, 2, 3, 1])?;
+            views.put(be, rec, |v| format!("inter.trunk{v}.patch_embed"), &x)?;
+            if views.first == 0 {
+                rec.put("inter.trunk.pos_embed_full", &self.pos);
+            }
+            if x.shape()[1..] != self.pos.shape()[1..] {
+                return Err(Error::shape(
+                    "hiera",
+                    format!(
+                        "patch grid {:?} does not match the position embedding {:?}",
+                        x.shape(),
+                        self.pos.shape()
+                    ),
+                ));
+            }
+            xs.push(be.binary(&x, &self.pos, BinOp::Add)?);
         }
-        if x.shape()[1..] != self.pos.shape()[1..] {
-            return Err(Error::shape(
-                "hiera",
-                format!(
-                    "patch grid {:?} does not match the position embedding {:?}",
-                    x.shape(),
-                    self.pos.shape()
-                ),
-            ));
-        }
-        let mut x = be.binary(&x, &self.pos, BinOp::Add)?;
-        let mut outs = Vec::with_capacity(4);
+        let mut outs: Vec<Vec<B::Tensor>> = batches.iter().map(|_| Vec::with_capacity(4)).collect();
         for (i, blk) in self.blocks.iter().enumerate() {
-            x = blk.forward(be, &x)?;
-            views.put(be, rec, |v| format!("inter.trunk{v}.block{i}"), &x)?;
-            if self.stage_ends.contains(&i) {
-                let s = be.permute(&x, &[0, 3, 1, 2])?;
-                let k = outs.len();
-                views.put(be, rec, |v| format!("inter.trunk{v}.stage{k}"), &s)?;
-                outs.push(s);
+            for ((x, (_, views)), out) in xs.iter_mut().zip(batches).zip(&mut outs) {
+                *x = blk.forward(be, x)?;
+                views.put(be, rec, |v| format!("inter.trunk{v}.block{i}"), x)?;
+                if self.stage_ends.contains(&i) {
+                    let s = be.permute(x, &[0, 3, 1, 2])?;
+                    let k = out.len();
+                    views.put(be, rec, |v| format!("inter.trunk{v}.stage{k}"), &s)?;
+                    out.push(s);
+                }
             }
         }
         Ok(outs)
@@ -241,10 +261,13 @@ impl<B: Backend> Block<B> {
         };
         // proj is per token, so it commutes with the window reassembly; fuse the residual.
         let x = self.proj.fwd(be, &o, Act::None, Some(&sc))?;
-        let hmid = self
-            .fc1
-            .fwd_ln(be, &x, &self.norm2, consts::HIERA_LN_EPS, Act::Gelu, None)?;
-        self.fc2.fwd(be, &hmid, Act::None, Some(&x))
+        super::mlp(
+            be,
+            &x,
+            Some((&self.norm2, consts::HIERA_LN_EPS)),
+            (&self.fc1, Act::Gelu, &self.fc2),
+            Some(&x),
+        )
     }
 
     /// qkv of the tokens `x`: on `u` = norm1(x) where it is materialised, else as

@@ -15,7 +15,7 @@ pub mod weights;
 
 use std::path::Path;
 
-use crate::backend::{Act, Backend, ConvSpec, Ln, ParamRole, TensorLike};
+use crate::backend::{Act, Backend, ConvSpec, Ln, Mlp, ParamRole, TensorLike};
 use crate::error::{Error, Result};
 
 pub use config::{Config, FuserConfig, PaperVariant, TrunkConfig};
@@ -78,6 +78,26 @@ impl<B: Backend> Lin<B> {
     ) -> Result<B::Tensor> {
         be.layer_norm_linear(x, &norm.spec(eps), &self.w, self.b.as_ref(), act, residual)
     }
+}
+
+/// A block's MLP, `fc2(act(fc1(norm(x)))) + residual` (`norm` with its eps, optional), as
+/// [`Backend::mlp`].
+pub(crate) fn mlp<B: Backend>(
+    be: &B,
+    x: &B::Tensor,
+    norm: Option<(&Norm<B>, f32)>,
+    (fc1, act, fc2): (&Lin<B>, Act, &Lin<B>),
+    residual: Option<&B::Tensor>,
+) -> Result<B::Tensor> {
+    let m = Mlp {
+        ln: norm.map(|(n, eps)| n.spec(eps)),
+        w1: &fc1.w,
+        b1: fc1.b.as_ref(),
+        act,
+        w2: &fc2.w,
+        b2: fc2.b.as_ref(),
+    };
+    be.mlp(x, &m, residual)
 }
 
 /// LayerNorm parameters.
@@ -520,18 +540,21 @@ impl<B: Backend> SamMatcher<B> {
             be.mark("neck");
             return self.neck.forward(be, &st, views, rec);
         }
+        // View by view (half the activation memory of one batch of both), the trunk's blocks
+        // interleaved across the views (`Trunk::forward_each`), then each view's neck.
         let per = n / views.count;
+        let batches = (0..views.count)
+            .map(|v| {
+                Ok((
+                    be.narrow(imgs, 0, v * per, per)?,
+                    Views::one(views.first + v),
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let sts = self.trunk.forward_each(be, &batches, rec)?;
+        drop(batches);
         let mut outs = Vec::with_capacity(views.count);
-        for v in 0..views.count {
-            if v > 0 {
-                // View 0's trunk mark is the caller's (it also covers the input stacking).
-                be.mark("trunk");
-            }
-            let img = be.narrow(imgs, 0, v * per, per)?;
-            let st = self
-                .trunk
-                .forward(be, &img, Views::one(views.first + v), rec)?;
-            drop(img);
+        for (v, st) in sts.into_iter().enumerate() {
             be.mark("neck");
             outs.push(
                 self.neck

@@ -46,8 +46,8 @@ pub(crate) use bf16::{available_bf16, Bf16x2};
 /// Micro-tile rows (broadcast A) and columns (two zmm of B).
 pub(crate) const MR: usize = 14;
 pub(crate) const NR: usize = 32;
-const KC: usize = 256;
-const MC: usize = MR * 12;
+pub(crate) const KC: usize = 256;
+pub(crate) const MC: usize = MR * 12;
 /// Columns of C per L2-resident slice (a multiple of NR).
 const NCB: usize = 256;
 

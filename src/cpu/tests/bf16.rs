@@ -148,7 +148,7 @@ fn bf16_cpu() -> Cpu {
 }
 
 /// Stale pooled buffers full of NaN: an op that leaves an output element unwritten fails.
-fn poison_pool(len: usize) {
+pub(super) fn poison_pool(len: usize) {
     for _ in 0..3 {
         crate::cpu::pool_put(vec![f32::NAN; len.max(crate::cpu::POOL_MIN)]);
     }

@@ -12,6 +12,7 @@ mod conv;
 mod elementwise;
 mod gemm;
 mod masks;
+mod mlp;
 mod resample;
 mod window;
 
