@@ -98,7 +98,7 @@ impl<B: Backend> Trunk<B> {
         views: Views,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<B::Tensor>> {
-        let mut outs = self.forward_each(be, &[(imgs.clone(), views)], rec)?;
+        let mut outs = self.forward_each(be, vec![(imgs.clone(), views)], rec)?;
         Ok(outs.pop().unwrap_or_default())
     }
 
@@ -106,17 +106,20 @@ impl<B: Backend> Trunk<B> {
     /// by block: block `i` runs on every batch before block `i + 1` runs on any. The results
     /// are each batch's own; what the interleaving buys is that consecutive ops share their
     /// shapes and weights, so the backend's freed buffers and caches serve the next batch
-    /// (the CPU runs the two views of a pair one after the other this way).
+    /// (the CPU runs the two views of a pair one after the other this way). Each batch's
+    /// images are dropped once embedded.
     pub fn forward_each(
         &self,
         be: &B,
-        batches: &[(B::Tensor, Views)],
+        batches: Vec<(B::Tensor, Views)>,
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<Vec<B::Tensor>>> {
         let patch = ConvSpec::new(&self.patch_w, Some(&self.patch_b), 4, 3);
+        let views: Vec<Views> = batches.iter().map(|(_, v)| *v).collect();
         let mut xs = Vec::with_capacity(batches.len());
         for (imgs, views) in batches {
-            let x = be.conv2d(imgs, &patch, None)?;
+            let x = be.conv2d(&imgs, &patch, None)?;
+            drop(imgs);
             let x = be.permute(&x, &[0, 2, 3, 1])?;
             views.put(be, rec, |v| format!("inter.trunk{v}.patch_embed"), &x)?;
             if views.first == 0 {
@@ -134,9 +137,9 @@ impl<B: Backend> Trunk<B> {
             }
             xs.push(be.binary(&x, &self.pos, BinOp::Add)?);
         }
-        let mut outs: Vec<Vec<B::Tensor>> = batches.iter().map(|_| Vec::with_capacity(4)).collect();
+        let mut outs: Vec<Vec<B::Tensor>> = views.iter().map(|_| Vec::with_capacity(4)).collect();
         for (i, blk) in self.blocks.iter().enumerate() {
-            for ((x, (_, views)), out) in xs.iter_mut().zip(batches).zip(&mut outs) {
+            for ((x, views), out) in xs.iter_mut().zip(&views).zip(&mut outs) {
                 *x = blk.forward(be, x)?;
                 views.put(be, rec, |v| format!("inter.trunk{v}.block{i}"), x)?;
                 if self.stage_ends.contains(&i) {

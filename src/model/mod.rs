@@ -541,25 +541,32 @@ impl<B: Backend> SamMatcher<B> {
             return self.neck.forward(be, &st, views, rec);
         }
         // View by view (half the activation memory of one batch of both), the trunk's blocks
-        // interleaved across the views (`Trunk::forward_each`), then each view's neck.
+        // interleaved across two views at a time (`Trunk::forward_each`: the second view's ops
+        // reuse the buffers the first's just freed), then each view's neck. Two at a time, so
+        // the live activations are two views' whatever the count.
         let per = n / views.count;
-        let batches = (0..views.count)
-            .map(|v| {
-                Ok((
-                    be.narrow(imgs, 0, v * per, per)?,
-                    Views::one(views.first + v),
-                ))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let sts = self.trunk.forward_each(be, &batches, rec)?;
-        drop(batches);
         let mut outs = Vec::with_capacity(views.count);
-        for (v, st) in sts.into_iter().enumerate() {
-            be.mark("neck");
-            outs.push(
-                self.neck
-                    .forward(be, &st, Views::one(views.first + v), rec)?,
-            );
+        for v0 in (0..views.count).step_by(PAIRED_VIEWS) {
+            if v0 > 0 {
+                // The first group's trunk mark is the caller's (it also covers the stacking).
+                be.mark("trunk");
+            }
+            let batches = (v0..(v0 + PAIRED_VIEWS).min(views.count))
+                .map(|v| {
+                    Ok((
+                        be.narrow(imgs, 0, v * per, per)?,
+                        Views::one(views.first + v),
+                    ))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let sts = self.trunk.forward_each(be, batches, rec)?;
+            for (v, st) in (v0..).zip(sts) {
+                be.mark("neck");
+                outs.push(
+                    self.neck
+                        .forward(be, &st, Views::one(views.first + v), rec)?,
+                );
+            }
         }
         let cat = |f: fn(&Features<B::Tensor>) -> &B::Tensor| {
             let parts: Vec<&B::Tensor> = outs.iter().map(f).collect();
@@ -586,6 +593,10 @@ impl<B: Backend> SamMatcher<B> {
             .forward(be, &self.cfg, &e, &nk.feat_s0, &nk.feat_s1, rec)
     }
 }
+
+/// Views the trunk steps through its blocks together where the backend runs them one by one
+/// (`Backend::batch_views` false): a pair's two.
+const PAIRED_VIEWS: usize = 2;
 
 /// Which views a batch holds: `count` equal batch slices, view `first + i` in slice `i`.
 #[derive(Clone, Copy, Debug)]

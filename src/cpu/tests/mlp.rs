@@ -18,7 +18,8 @@ fn same_bits(a: &[f32], b: &[f32]) -> Option<usize> {
 /// 256-value (f32) and 256-pair (bf16) chunks, a hidden width below one panel and widths
 /// that are not a multiple of 32; output widths below and across a panel; with and without
 /// the pre-norm, the biases and the residual; GELU, ReLU and none; a row holding a NaN and
-/// a row of a large offset; NaN-poisoned pooled outputs. The model's shapes: a stage-1 MLP
+/// a row of a large offset; NaN-poisoned pooled outputs; called from inside a rayon task
+/// (the row blocks then run on that thread). The model's shapes: a stage-1 MLP
 /// (144 → 576 → 144) on more rows than one pooled buffer, a stage-3 one, the decoder's
 /// (256 → 2048 → 256 on 7 tokens).
 #[test]
@@ -34,6 +35,8 @@ fn fused_mlp_is_the_composition_bit_for_bit() {
         (7300, 144, 576, 144),
         (61, 576, 2304, 576),
         (7, 256, 2048, 256),
+        // Several chunks in both precisions, the last partial, on a pooled (poisoned) output.
+        (8192, 64, 1030, 144),
     ];
     let cases = [
         (true, true, Act::Gelu, true),
@@ -78,6 +81,13 @@ fn fused_mlp_is_the_composition_bit_for_bit() {
                 let want = mlp_composed(&cpu, &xt, &mlp, res).unwrap();
                 poison_pool(m * n2);
                 let got = cpu.mlp(&xt, &mlp, res).unwrap();
+                // Inside a rayon task the row blocks run on the calling thread.
+                let inner = rayon::scope(|_| cpu.mlp(&xt, &mlp, res)).unwrap();
+                assert_eq!(
+                    same_bits(inner.data(), want.data()),
+                    None,
+                    "in a rayon task"
+                );
                 let what = format!(
                     "{precision:?} ({m}, {k}, {n1}, {n2}) ln {with_ln} bias {with_b} {act:?} res {with_res}"
                 );
