@@ -48,7 +48,7 @@ pub(super) mod fused {
     use rayon::prelude::*;
 
     use super::super::gemm::Mat;
-    use super::super::sgemm::{self, Bias, Elem, Epilogue, PackedRef, KC, MC, MR};
+    use super::super::sgemm::{self, Bf16x2, Bias, Elem, Epilogue, PackedRef, KC, MC, MR};
     use super::super::{bf16::Bf16Weight, ln_row, numel, out_buf, CpuTensor};
     use crate::backend::{Act, Mlp};
     use crate::error::Result;
@@ -86,34 +86,40 @@ pub(super) mod fused {
         if m.w1.shape.len() != 2 || m.w2.shape.len() != 2 || k == 0 || m.w1.shape[0] == 0 {
             return Ok(None);
         }
+        // Both weights packed for one GEMM, checked before the output is taken from the pool.
+        let weights = match (m.w1.packed_weight(), m.w2.packed_weight()) {
+            (Some(p1), Some(p2)) if sgemm::available() => Weights::F32(p1.view(), p2.view()),
+            _ => match (m.w1.bf16_weight(), m.w2.bf16_weight()) {
+                (Some(Bf16Weight::Packed(p1)), Some(Bf16Weight::Packed(p2)))
+                    if sgemm::available_bf16() =>
+                {
+                    Weights::Bf16(p1.view(), p2.view())
+                }
+                _ => return Ok(None),
+            },
+        };
         let (n1, n2) = (m.w1.shape[0], m.w2.shape[0]);
         let dims = Dims { rows, k, n1, n2 };
-        let mut out = out_buf(rows * n2);
-        let ln = m.ln.map(|ln| (ln.g.data(), ln.b.data(), ln.eps));
         let ops = Ops {
             x: x.data(),
-            ln,
+            ln: m.ln.map(|ln| (ln.g.data(), ln.b.data(), ln.eps)),
             b1: m.b1.map(|b| b.data()),
             act: m.act,
             b2: m.b2.map(|b| b.data()),
             residual: residual.map(|r| r.data()),
         };
-        let done = match (m.w1.packed_weight(), m.w2.packed_weight()) {
-            (Some(p1), Some(p2)) if sgemm::available() => {
-                blocks(dims, &ops, (p1.view(), p2.view()), &mut out)?;
-                true
-            }
-            _ => match (m.w1.bf16_weight(), m.w2.bf16_weight()) {
-                (Some(Bf16Weight::Packed(p1)), Some(Bf16Weight::Packed(p2)))
-                    if sgemm::available_bf16() =>
-                {
-                    blocks(dims, &ops, (p1.view(), p2.view()), &mut out)?;
-                    true
-                }
-                _ => false,
-            },
-        };
-        Ok(done.then(|| CpuTensor::new(shape, out)))
+        let mut out = out_buf(rows * n2);
+        match weights {
+            Weights::F32(p1, p2) => blocks(dims, &ops, (p1, p2), &mut out)?,
+            Weights::Bf16(p1, p2) => blocks(dims, &ops, (p1, p2), &mut out)?,
+        }
+        Ok(Some(CpuTensor::new(shape, out)))
+    }
+
+    /// fc1's and fc2's packed weights, of one element kind.
+    enum Weights<'a> {
+        F32(PackedRef<'a>, PackedRef<'a>),
+        Bf16(PackedRef<'a, Bf16x2>, PackedRef<'a, Bf16x2>),
     }
 
     #[derive(Clone, Copy)]

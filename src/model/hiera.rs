@@ -115,7 +115,7 @@ impl<B: Backend> Trunk<B> {
         rec: &mut Rec<'_, '_, B::Tensor>,
     ) -> Result<Vec<Vec<B::Tensor>>> {
         let patch = ConvSpec::new(&self.patch_w, Some(&self.patch_b), 4, 3);
-        let views: Vec<Views> = batches.iter().map(|(_, v)| *v).collect();
+        let all_views: Vec<Views> = batches.iter().map(|(_, v)| *v).collect();
         let mut xs = Vec::with_capacity(batches.len());
         for (imgs, views) in batches {
             let x = be.conv2d(&imgs, &patch, None)?;
@@ -137,9 +137,10 @@ impl<B: Backend> Trunk<B> {
             }
             xs.push(be.binary(&x, &self.pos, BinOp::Add)?);
         }
-        let mut outs: Vec<Vec<B::Tensor>> = views.iter().map(|_| Vec::with_capacity(4)).collect();
+        let mut outs: Vec<Vec<B::Tensor>> =
+            all_views.iter().map(|_| Vec::with_capacity(4)).collect();
         for (i, blk) in self.blocks.iter().enumerate() {
-            for ((x, views), out) in xs.iter_mut().zip(&views).zip(&mut outs) {
+            for ((x, views), out) in xs.iter_mut().zip(&all_views).zip(&mut outs) {
                 *x = blk.forward(be, x)?;
                 views.put(be, rec, |v| format!("inter.trunk{v}.block{i}"), x)?;
                 if self.stage_ends.contains(&i) {
